@@ -16,10 +16,10 @@ Three pieces, each off the tick except the ring's two calls:
   socketcan and udp_multicast), and :class:`CanTraceRecorder` takes frames the service hands
   it (one deque append per frame on the tick, the logger in a thread; works for any bus).
 
-Session file format, version 1 (all integers little-endian)::
+Session file format, version 2 (all integers little-endian; version 1 differs where marked)::
 
     file header   magic  8s   b"RHILSESS"
-                  version u16  1
+                  version u16  2 (1: the old format, still read)
                   flags   u16  0
                   json_len u32
                   json    json_len bytes, UTF-8 (see below)
@@ -27,21 +27,33 @@ Session file format, version 1 (all integers little-endian)::
     chunk (repeated)
                   magic   4s   b"RHCK"
                   kind    u16  1 = records, 2 = event (JSON), 3 = end (JSON)
-                  flags   u16  0
+                  flags   u16  kind 1 of version 2: 3 = CHUNK_ZLIB | CHUNK_SHUFFLE; else 0
                   seq     u32  0, 1, 2, ... (chunk sequence number)
                   first   u64  index of the first record in this chunk (kind 1), else the
                                number of records written before this chunk
                   n       u32  number of records (kind 1), else 0
-                  length  u32  payload bytes (kind 1: n * record_size)
-                  payload length bytes (kind 1: n rows of record_size bytes, float64 "<f8"
-                               in field order; kinds 2/3: UTF-8 JSON object)
-                  crc32   u32  zlib.crc32 of the chunk head and payload
+                  length  u32  payload bytes as stored (version 1 kind 1: n * record_size)
+                  payload length bytes (kinds 2/3: UTF-8 JSON object; kind 1: below)
+                  crc32   u32  zlib.crc32 of the chunk head and payload (as stored)
 
-Header JSON: ``{"format": "rehab-hil-session", "version": 1, "dtype": "<f8", "record_size": B,
-"fields": [{"name", "unit", "description"}, ...], "created_at": ISO-8601 UTC,
-"software": {"name": "rehab-hil", "version": ...}, "metadata": {free JSON: config, patient id,
-estimators, ...}}``. The header is written and fsync'd (and the directory fsync'd) before the
-first chunk. Chunks are only ever appended, each written with one ``write`` then ``fsync``.
+Record payload (kind 1). Version 1: n rows of record_size bytes, float64 ``"<f8"`` in field
+order. Version 2: each field has its own storage dtype (``"<f8"`` or ``"<f4"``, header
+``fields[i].dtype``); the n records are laid out column by column, each column's bytes
+shuffled (byte 0 of every value, then byte 1, ...: flag ``CHUNK_SHUFFLE``), and the whole
+compressed with zlib (flag ``CHUNK_ZLIB``); inflated it holds exactly n * record_size bytes.
+Without ``CHUNK_SHUFFLE`` the inflated payload is row-major records of the storage dtypes.
+Which fields are float32 (:data:`FLOAT32_FIELDS`) is chosen so that nothing replay or the
+analyses need loses a bit: the estimators' inputs and outputs, ``t_s`` and ``tick`` stay
+float64; angles, currents, torques and timings are float32 (a relative resolution of 6e-8,
+far below the encoder's 1.5e-4 rad and the drive's 1 mA); flags and codes are small integers,
+exact in float32 (and NaN stays NaN). Measured by ``tools/bench_session_size.py``.
+
+Header JSON: ``{"format": "rehab-hil-session", "version": 2, "dtype": "mixed" (version 1:
+"<f8"), "record_size": B (bytes of one stored record), "chunk_encoding": "zlib+shuffle"
+(version 2 only), "fields": [{"name", "unit", "description", "dtype"}, ...] (version 1: no
+"dtype", all "<f8"), "created_at": ISO-8601 UTC, "software": {"name": "rehab-hil", "version":
+...}, "metadata": {free JSON: config, patient id, estimators, ...}}``. The header is written
+and fsync'd (and the directory fsync'd) before the first chunk. Chunks are only ever appended, each written with one ``write`` then ``fsync``.
 A crash (kill -9, power loss) can therefore only leave the *last* chunk incomplete; the reader
 verifies every chunk's magic, sequence, length and CRC32 and stops at the first bad one,
 reporting ``torn_tail`` and why. A clean close writes a final ``end`` chunk.
@@ -85,7 +97,12 @@ log = logging.getLogger(__name__)
 
 FILE_MAGIC = b"RHILSESS"
 CHUNK_MAGIC = b"RHCK"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+READABLE_VERSIONS = (1, 2)
+CHUNK_ZLIB = 1  # record chunk flag: the payload is zlib-compressed
+CHUNK_SHUFFLE = 2  # record chunk flag: column-major, each column's bytes shuffled
+ZLIB_LEVEL = 1  # level 6 saves 2 % more for about 1.5x the CPU (tools/bench_session_size.py)
+STORAGE_DTYPES = ("<f8", "<f4")
 FORMAT_NAME = "rehab-hil-session"
 KIND_RECORDS = 1
 KIND_EVENT = 2
@@ -103,17 +120,19 @@ MAX_JSON_BYTES = 16 * 1024 * 1024
 
 @dataclass(frozen=True)
 class Field:
-    """One float64 column of the telemetry record.
+    """One column of the telemetry record (float64 in the ring, ``dtype`` in the file).
 
     Attributes:
         name: Column name (unique; ``"<estimator>.<quantity>"`` for estimator columns).
         unit: SI unit or ``"1"`` for dimensionless/codes.
         description: What it holds.
+        dtype: Storage dtype in a version-2 session file, ``"<f8"`` or ``"<f4"``.
     """
 
     name: str
     unit: str
     description: str = ""
+    dtype: str = "<f8"
 
 
 ESTIMATOR_QUANTITIES: tuple[tuple[str, str, str], ...] = (
@@ -150,6 +169,14 @@ _TAIL_FIELDS: tuple[Field, ...] = (
 )
 
 
+# Stored as float32 (version 2): not read by replay, and float32's resolution is far below the
+# quantity's own quantum or noise; flags and codes are small integers (exact in float32).
+FLOAT32_FIELDS = frozenset({
+    "theta_rad", "dtheta_rad_s", "theta_ref_rad", "current_ref_a", "current_a", "torque_nm", "tau_rec_nm",
+    "est_update", "ff_nm", "ff_active", "support_level", "state_code", "wake_us", "cost_us", "statusword",
+})
+
+
 def default_fields(estimator_names: Sequence[str], extra: Sequence[Field] = ()) -> tuple[Field, ...]:
     """DESIGN.md's per-tick record, with four columns per estimator.
 
@@ -170,22 +197,31 @@ def default_fields(estimator_names: Sequence[str], extra: Sequence[Field] = ()) 
             raise ConfigError(f"bad estimator name {name!r}", key="telemetry.estimators", allowed="non-empty, no '.'")
         for q, unit, desc in ESTIMATOR_QUANTITIES:
             est.append(Field(f"{name}.{q}", unit, f"{name}: {desc}"))
-    fields = (*_BASE_FIELDS, *est, *_TAIL_FIELDS, *extra)
+    stored = tuple(Field(f.name, f.unit, f.description, "<f4") if f.name in FLOAT32_FIELDS else f
+                   for f in (*_BASE_FIELDS, *_TAIL_FIELDS))
+    base, tail = stored[: len(_BASE_FIELDS)], stored[len(_BASE_FIELDS):]
+    fields = (*base, *est, *tail, *extra)
     RecordLayout(fields)  # validates
     return fields
 
 
 class RecordLayout:
-    """Fixed float64 layout of named fields.
+    """Fixed float64 layout of named fields (the ring's), and the file's storage layout.
+
+    Attributes:
+        dtype, record_size: The ring's all-float64 record (numpy structured dtype, bytes).
+        storage_dtype, storage_size: One record as a version-2 file stores it (each field's
+            ``dtype``).
 
     Args:
         fields: Columns, in order.
 
     Raises:
-        ConfigError: No fields, duplicate names, or a non-string name/unit.
+        ConfigError: No fields, duplicate names, a non-string name/unit, or a storage dtype
+            other than ``"<f8"``/``"<f4"``.
     """
 
-    __slots__ = ("fields", "names", "units", "n", "record_size", "dtype", "_index")
+    __slots__ = ("fields", "names", "units", "n", "record_size", "dtype", "storage_dtype", "storage_size", "_index")
 
     def __init__(self, fields: Sequence[Field]) -> None:
         if not fields:
@@ -194,6 +230,9 @@ class RecordLayout:
         for f in fields:
             if not isinstance(f, Field) or not isinstance(f.name, str) or not f.name or not isinstance(f.unit, str):
                 raise ConfigError(f"bad field {f!r}", key="telemetry.fields", allowed="Field(name: str, unit: str)")
+            if f.dtype not in STORAGE_DTYPES:
+                raise ConfigError(f"field {f.name!r}: storage dtype {f.dtype!r}", key="telemetry.fields",
+                                  allowed=" or ".join(STORAGE_DTYPES))
             names.append(f.name)
         dup = {n for n in names if names.count(n) > 1}
         if dup:
@@ -204,6 +243,8 @@ class RecordLayout:
         self.n = len(fields)
         self.record_size = 8 * self.n
         self.dtype = np.dtype([(n, "<f8") for n in names])
+        self.storage_dtype = np.dtype([(f.name, f.dtype) for f in fields])
+        self.storage_size = self.storage_dtype.itemsize
         self._index = {n: i for i, n in enumerate(names)}
 
     def index(self, name: str) -> int:
@@ -220,9 +261,11 @@ class RecordLayout:
     def __contains__(self, name: object) -> bool:
         return name in self._index
 
-    def to_json(self) -> list[dict[str, str]]:
-        """Field list as written in the session header."""
-        return [{"name": f.name, "unit": f.unit, "description": f.description} for f in self.fields]
+    def to_json(self, version: int = 2) -> list[dict[str, str]]:
+        """Field list as written in the session header (version 1: without ``dtype``)."""
+        if version == 1:
+            return [{"name": f.name, "unit": f.unit, "description": f.description} for f in self.fields]
+        return [{"name": f.name, "unit": f.unit, "description": f.description, "dtype": f.dtype} for f in self.fields]
 
 
 # --------------------------------------------------------------------------------------------
@@ -367,37 +410,108 @@ def _dumps(obj: Any) -> bytes:
     return json.dumps(obj, default=_json_default, allow_nan=True, separators=(",", ":")).encode("utf-8")
 
 
-def encode_header(layout: RecordLayout, metadata: Mapping[str, Any], created_at: str | None = None) -> bytes:
-    """Bytes of a version-1 file header (pure; see the module docstring).
+def encode_header(layout: RecordLayout, metadata: Mapping[str, Any], created_at: str | None = None, *,
+                  version: int = FORMAT_VERSION) -> bytes:
+    """Bytes of a file header (pure; see the module docstring).
+
+    Args:
+        layout: Record layout.
+        metadata: Free JSON metadata.
+        created_at: ISO-8601 UTC time (default: now).
+        version: Format version, 2 (default) or 1 (all float64, uncompressed: benchmarks and
+            tests of old files).
 
     Raises:
-        ConfigError: Metadata not JSON-serialisable or too large.
+        ConfigError: Metadata not JSON-serialisable or too large, or an unknown version.
     """
-    doc = {
+    if version not in READABLE_VERSIONS:
+        raise ConfigError(f"format version {version!r}", key="telemetry.format_version", allowed="1 or 2")
+    doc: dict[str, Any] = {
         "format": FORMAT_NAME,
-        "version": FORMAT_VERSION,
-        "dtype": "<f8",
-        "record_size": layout.record_size,
-        "fields": layout.to_json(),
+        "version": version,
+        "dtype": "<f8" if version == 1 else "mixed",
+        "record_size": layout.record_size if version == 1 else layout.storage_size,
+    }
+    if version >= 2:
+        doc["chunk_encoding"] = "zlib+shuffle"
+    doc.update({
+        "fields": layout.to_json(version),
         "created_at": created_at or _utc_now_iso(),
         "software": {"name": "rehab-hil", "version": __version__},
         "metadata": dict(metadata),
-    }
+    })
     try:
         js = _dumps(doc)
     except (TypeError, ValueError) as err:
         raise ConfigError(f"session metadata is not JSON-serialisable: {err}", key="telemetry.metadata") from None
     if len(js) > MAX_JSON_BYTES:
         raise ConfigError(f"header JSON is {len(js)} bytes", key="telemetry.metadata", allowed=f"<= {MAX_JSON_BYTES}")
-    head = _FILE_HEAD.pack(FILE_MAGIC, FORMAT_VERSION, 0, len(js)) + js
+    head = _FILE_HEAD.pack(FILE_MAGIC, version, 0, len(js)) + js
     return head + _CRC.pack(zlib.crc32(head))
 
 
-def encode_chunk(kind: int, seq: int, first: int, n_records: int, payload: bytes) -> bytes:
+def encode_chunk(kind: int, seq: int, first: int, n_records: int, payload: bytes, flags: int = 0) -> bytes:
     """Bytes of one chunk (pure; see the module docstring)."""
-    head = _CHUNK_HEAD.pack(CHUNK_MAGIC, kind, 0, seq, first, n_records, len(payload))
+    head = _CHUNK_HEAD.pack(CHUNK_MAGIC, kind, flags, seq, first, n_records, len(payload))
     crc = zlib.crc32(payload, zlib.crc32(head))
     return head + payload + _CRC.pack(crc)
+
+
+def encode_records(layout: RecordLayout, rows: bytes, level: int = ZLIB_LEVEL) -> tuple[int, bytes]:
+    """A version-2 record payload from ring rows (pure; off the tick).
+
+    Args:
+        layout: Record layout (its fields' storage dtypes).
+        rows: n float64 ring rows, as :meth:`TelemetryRing.drain` returns them.
+        level: zlib level.
+
+    Returns:
+        ``(flags, payload)``: ``CHUNK_ZLIB | CHUNK_SHUFFLE`` and the compressed columns.
+    """
+    rec = np.frombuffer(rows, dtype=layout.dtype)
+    n = len(rec)
+    parts = []
+    with np.errstate(over="ignore"):  # a float32 field beyond 3.4e38 is stored as inf
+        for f in layout.fields:
+            col = rec[f.name].astype(f.dtype)  # a contiguous copy in the storage dtype
+            parts.append(col.view(np.uint8).reshape(n, col.itemsize).T.tobytes())
+    return CHUNK_ZLIB | CHUNK_SHUFFLE, zlib.compress(b"".join(parts), level)
+
+
+def decode_records(layout: RecordLayout, payload: Any, n: int, flags: int, out: np.ndarray | None = None) -> np.ndarray:
+    """Records of a version-2 record payload, in ``layout.storage_dtype`` (pure).
+
+    Args:
+        layout: Record layout.
+        payload: The chunk's payload as stored.
+        n: Records in the chunk.
+        flags: The chunk's flags.
+        out: Array of ``n`` records of ``layout.storage_dtype`` to decode into (default: a new one).
+
+    Raises:
+        ValueError: The payload does not inflate to ``n`` records (zlib.error is a ValueError
+            subclass here: it is re-raised as one).
+    """
+    raw: Any = payload
+    if flags & CHUNK_ZLIB:
+        try:
+            raw = zlib.decompress(payload)
+        except zlib.error as err:
+            raise ValueError(f"zlib: {err}") from None
+    if len(raw) != n * layout.storage_size:
+        raise ValueError(f"{len(raw)} bytes inflated, {n} records need {n * layout.storage_size}")
+    if out is None:
+        out = np.empty(n, dtype=layout.storage_dtype)
+    if not flags & CHUNK_SHUFFLE:
+        out[:] = np.frombuffer(raw, dtype=layout.storage_dtype, count=n)
+        return out
+    buf = np.frombuffer(raw, dtype=np.uint8)
+    at = 0
+    for f in layout.fields:
+        size = np.dtype(f.dtype).itemsize
+        out[f.name] = buf[at : at + n * size].reshape(size, n).T.copy().view(f.dtype).reshape(n)
+        at += n * size
+    return out
 
 
 @dataclass(frozen=True)
@@ -435,6 +549,16 @@ class SessionWriter:
             A crash loses at most about one chunk: min(chunk_records, chunk_period_s x rate).
         fsync: fsync each chunk (turn off only for throw-away benchmarks).
         max_events: Bound of the event queue.
+        format_version: 2 (compressed, per-field storage dtypes) or 1 (the old all-float64
+            format: benchmarks and tests of old readers).
+        warn_bytes: Log a warning each time the file grows past another multiple of this
+            (bytes; None: never). The file is not rotated: a later part could not be replayed
+            on its own, because the estimators' state is not in a header.
+        min_free_bytes: Log a warning when the file system has less free space than this
+            (checked at most every 10 s; None: never).
+
+    Attributes:
+        chunk_costs_s: ``(encode_s, write_fsync_s)`` of the last 100 000 record chunks.
 
     Raises:
         InitializationError: The file exists or cannot be created.
@@ -451,6 +575,9 @@ class SessionWriter:
         chunk_period_s: float = 0.5,
         fsync: bool = True,
         max_events: int = 10000,
+        format_version: int = FORMAT_VERSION,
+        warn_bytes: int | None = 1 << 30,
+        min_free_bytes: int | None = 1 << 30,
     ) -> None:
         if isinstance(chunk_records, bool) or not isinstance(chunk_records, int) or chunk_records < 1:
             raise ConfigError(f"{chunk_records!r}", key="telemetry.chunk_records", allowed="integer >= 1")
@@ -479,7 +606,14 @@ class SessionWriter:
         self._end_metadata: dict[str, Any] = {}
         self._closed = False
         self.created_at = _utc_now_iso()
-        header = encode_header(self.layout, self.metadata, self.created_at)
+        self.format_version = format_version
+        self.warn_bytes = warn_bytes
+        self.min_free_bytes = min_free_bytes
+        self.chunk_costs_s: collections.deque[tuple[float, float]] = collections.deque(maxlen=100_000)
+        self._next_size_warn = warn_bytes if warn_bytes else None
+        self._next_free_check = 0.0
+        self._low_disk_warned = False
+        header = encode_header(self.layout, self.metadata, self.created_at, version=format_version)
         self._open(header)
 
     def _open(self, header: bytes) -> None:
@@ -600,9 +734,9 @@ class SessionWriter:
 
     # -- thread -----------------------------------------------------------------------------
 
-    def _write_chunk(self, kind: int, first: int, n: int, payload: bytes) -> None:
+    def _write_chunk(self, kind: int, first: int, n: int, payload: bytes, flags: int = 0) -> None:
         assert self._fd is not None
-        data = encode_chunk(kind, self._seq, first, n, payload)
+        data = encode_chunk(kind, self._seq, first, n, payload, flags)
         t0 = time.monotonic()
         written = 0
         while written < len(data):  # os.write may be partial
@@ -617,6 +751,26 @@ class SessionWriter:
         self._bytes += len(data)
         if kind == KIND_RECORDS:
             self._records_written += n
+        self._check_size(t0)
+
+    def _check_size(self, now: float) -> None:
+        """Warn on a large file or a filling disk (off the tick; logging only)."""
+        if self._next_size_warn is not None and self._bytes >= self._next_size_warn:
+            log.warning("session file %s is %.2f GB (%d records); it is not rotated", self.path, self._bytes / 1e9,
+                        self._records_written)
+            while self._next_size_warn <= self._bytes:
+                self._next_size_warn += self.warn_bytes or 1
+        if self.min_free_bytes is not None and now >= self._next_free_check:
+            self._next_free_check = now + 10.0
+            try:
+                import shutil
+
+                free = shutil.disk_usage(self.path.parent).free
+            except OSError:
+                return
+            if free < self.min_free_bytes and not self._low_disk_warned:
+                log.warning("only %.2f GB free where the session file %s is written", free / 1e9, self.path)
+            self._low_disk_warned = free < self.min_free_bytes
 
     def _flush_events(self) -> None:
         while self._events:
@@ -636,7 +790,13 @@ class SessionWriter:
             first, payload = self.ring.drain(min(self.chunk_records, pending))
             n = len(payload) // self.layout.record_size
             if n:
-                self._write_chunk(KIND_RECORDS, first, n, payload)
+                t0 = time.perf_counter()
+                flags = 0
+                if self.format_version >= 2:
+                    flags, payload = encode_records(self.layout, payload)
+                t1 = time.perf_counter()
+                self._write_chunk(KIND_RECORDS, first, n, payload, flags)
+                self.chunk_costs_s.append((t1 - t0, time.perf_counter() - t1))
 
     def _flush_all(self) -> None:
         # Order in the file does not matter for replay (events carry record_index).
@@ -710,7 +870,9 @@ class Session:
     Attributes:
         path: File read.
         header: Decoded header.
-        records: numpy structured array, one float64 field per column.
+        records: numpy structured array, one field per column: float64 for a version-1 file;
+            for version 2 each field's storage dtype (float64, or float32 for
+            :data:`FLOAT32_FIELDS`).
         events: Event chunks in order (dicts, each with ``record_index``).
         end: The end chunk's JSON, or None if the file was not closed cleanly.
         torn_tail: True if reading stopped at an incomplete or corrupt chunk.
@@ -772,6 +934,21 @@ def read_session(path: str | Path) -> Session:
                 mv.release()
 
 
+def _count_records(data: Any, pos: int) -> int:
+    """Sum of the record counts in the chunk heads from ``pos`` (no CRC check: an upper bound
+    for sizing, as long as the heads are well formed)."""
+    total = len(data)
+    n_total = 0
+    while total - pos >= _CHUNK_HEAD.size + _CRC.size:
+        cmagic, kind, _f, _seq, _first, n, length = _CHUNK_HEAD.unpack_from(data, pos)
+        if cmagic != CHUNK_MAGIC:
+            break
+        if kind == KIND_RECORDS:
+            n_total += n
+        pos += _CHUNK_HEAD.size + length + _CRC.size
+    return n_total
+
+
 def _read_session_buffer(p: Path, data: Any) -> Session:
     """:func:`read_session` on a bytes-like ``data`` (the mapped file); ``p`` names it."""
     if len(data) < _FILE_HEAD.size + _CRC.size:
@@ -779,8 +956,8 @@ def _read_session_buffer(p: Path, data: Any) -> Session:
     magic, version, _flags, jlen = _FILE_HEAD.unpack_from(data, 0)
     if magic != FILE_MAGIC:
         raise SessionFormatError(f"{p}: not a rehab-hil session file (magic {magic!r})")
-    if version != FORMAT_VERSION:
-        raise SessionFormatError(f"{p}: format version {version} (this reader knows {FORMAT_VERSION})")
+    if version not in READABLE_VERSIONS:
+        raise SessionFormatError(f"{p}: format version {version} (this reader knows {', '.join(map(str, READABLE_VERSIONS))})")
     hend = _FILE_HEAD.size + jlen
     if jlen > MAX_JSON_BYTES or hend + _CRC.size > len(data):
         raise SessionFormatError(f"{p}: header truncated")
@@ -789,11 +966,14 @@ def _read_session_buffer(p: Path, data: Any) -> Session:
         raise SessionFormatError(f"{p}: header CRC mismatch")
     try:
         doc = json.loads(bytes(data[_FILE_HEAD.size : hend]).decode("utf-8"))
-        fields = tuple(Field(f["name"], f["unit"], f.get("description", "")) for f in doc["fields"])
+        fields = tuple(Field(f["name"], f["unit"], f.get("description", ""), "<f8" if version == 1 else f["dtype"])
+                       for f in doc["fields"])
         rs = int(doc["record_size"])
-    except (ValueError, KeyError, TypeError) as err:
+        layout = RecordLayout(fields)
+    except (ValueError, KeyError, TypeError, ConfigError) as err:
         raise SessionFormatError(f"{p}: header JSON invalid: {err}") from None
-    if doc.get("dtype") != "<f8" or rs != 8 * len(fields):
+    if (version == 1 and (doc.get("dtype") != "<f8" or rs != 8 * len(fields))) or (
+            version >= 2 and rs != layout.storage_size):
         raise SessionFormatError(f"{p}: unsupported record layout (dtype {doc.get('dtype')}, size {rs})")
     header = SessionHeader(
         version=version,
@@ -803,10 +983,12 @@ def _read_session_buffer(p: Path, data: Any) -> Session:
         metadata=dict(doc.get("metadata", {})),
         raw=doc,
     )
-    layout = RecordLayout(fields)
 
     pos = hend + _CRC.size
-    spans: list[tuple[int, int]] = []  # (offset, n_records) of each valid record chunk
+    spans: list[tuple[int, int]] = []  # version 1: (offset, n_records) of each valid record chunk
+    records = np.empty(0, dtype=layout.storage_dtype)
+    if version >= 2:  # decode straight into one array, sized from a quick walk of the chunk heads
+        records = np.empty(_count_records(data, hend + _CRC.size), dtype=layout.storage_dtype)
     events: list[dict[str, Any]] = []
     end: dict[str, Any] | None = None
     seq = 0
@@ -820,7 +1002,7 @@ def _read_session_buffer(p: Path, data: Any) -> Session:
         if total - pos < _CHUNK_HEAD.size + _CRC.size:
             reason = f"incomplete chunk head at byte {pos} ({total - pos} bytes left)"
             break
-        cmagic, kind, _f, cseq, first, n, length = _CHUNK_HEAD.unpack_from(data, pos)
+        cmagic, kind, cflags, cseq, first, n, length = _CHUNK_HEAD.unpack_from(data, pos)
         if cmagic != CHUNK_MAGIC:
             reason = f"bad chunk magic at byte {pos}"
             break
@@ -836,10 +1018,19 @@ def _read_session_buffer(p: Path, data: Any) -> Session:
             reason = f"chunk at byte {pos}: sequence {cseq}, expected {seq}"
             break
         if kind == KIND_RECORDS:
-            if length != n * rs or first != n_records:
+            if first != n_records or (version == 1 and length != n * rs):
                 reason = f"chunk {cseq} at byte {pos}: inconsistent record count/index"
                 break
-            spans.append((body, n))
+            if version == 1:
+                spans.append((body, n))
+            else:
+                try:
+                    if n_records + n > len(records):
+                        raise ValueError("more records than the chunk heads announced")
+                    decode_records(layout, data[body : body + length], n, cflags, records[n_records : n_records + n])
+                except ValueError as err:
+                    reason = f"chunk {cseq} at byte {pos}: bad record payload ({err})"
+                    break
             n_records += n
         elif kind in (KIND_EVENT, KIND_END):
             try:
@@ -856,11 +1047,14 @@ def _read_session_buffer(p: Path, data: Any) -> Session:
             break
         pos = body + length + _CRC.size
         seq += 1
-    records = np.empty(n_records, dtype=layout.dtype)
-    at = 0
-    for off, n in spans:  # one copy into the result; the file itself is memory-mapped
-        records[at : at + n] = np.frombuffer(data, dtype=layout.dtype, count=n, offset=off)
-        at += n
+    if version == 1:
+        records = np.empty(n_records, dtype=layout.dtype)
+        at = 0
+        for off, n in spans:  # one copy into the result; the file itself is memory-mapped
+            records[at : at + n] = np.frombuffer(data, dtype=layout.dtype, count=n, offset=off)
+            at += n
+    else:
+        records = records[:n_records]
     return Session(
         path=p,
         header=header,
@@ -1071,9 +1265,12 @@ __all__ = [
     "SessionWriter",
     "TelemetryRing",
     "WriterStats",
+    "FLOAT32_FIELDS",
+    "decode_records",
     "default_fields",
     "encode_chunk",
     "encode_header",
+    "encode_records",
     "read_session",
     "start_can_trace_process",
     "stop_can_trace_process",

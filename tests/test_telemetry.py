@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import gc
+import math
 import os
 import signal
 import struct
@@ -20,6 +21,9 @@ import pytest
 from hil.errors import ConfigError, InitializationError, OperationError
 from hil.telemetry import (
     CHUNK_MAGIC,
+    CHUNK_SHUFFLE,
+    CHUNK_ZLIB,
+    FLOAT32_FIELDS,
     KIND_RECORDS,
     CanTraceRecorder,
     Field,
@@ -27,8 +31,10 @@ from hil.telemetry import (
     SessionFormatError,
     SessionWriter,
     TelemetryRing,
+    decode_records,
     default_fields,
     encode_chunk,
+    encode_records,
     read_session,
 )
 
@@ -200,9 +206,9 @@ def test_writer_io_error_is_reported_and_tick_side_keeps_going(tmp_path: Path):
     w.close()
 
 
-def _write_session(path: Path, n: int, chunk: int) -> None:
+def _write_session(path: Path, n: int, chunk: int, version: int = 2) -> None:
     ring = TelemetryRing(small_layout(), capacity=n + 1)
-    w = SessionWriter(path, ring, chunk_records=chunk, chunk_period_s=100.0)
+    w = SessionWriter(path, ring, chunk_records=chunk, chunk_period_s=100.0, format_version=version)
     for k in range(n):
         fill(ring, k)
     w._flush_records(force=True)  # synchronous: exact chunk boundaries for the test
@@ -211,12 +217,15 @@ def _write_session(path: Path, n: int, chunk: int) -> None:
     w._closed = True
 
 
-def test_reader_stops_at_every_possible_torn_tail(tmp_path: Path):
+@pytest.mark.parametrize("version", [1, 2])
+def test_reader_stops_at_every_possible_torn_tail(tmp_path: Path, version: int):
     p = tmp_path / "e.session"
-    _write_session(p, 300, 100)  # 3 chunks of 100, no end chunk (as after a crash)
+    _write_session(p, 300, 100, version)  # 3 chunks of 100, no end chunk (as after a crash)
     data = p.read_bytes()
-    rs = 24
-    chunk_len = 28 + 100 * rs + 4
+    payload_len = [len(c[3]) for c in _walk_chunks(data)][-1]
+    if version == 1:
+        assert payload_len == 100 * 24
+    chunk_len = 28 + payload_len + 4
     last_start = len(data) - chunk_len
     s = read_session(p)
     assert len(s.records) == 300 and not s.torn_tail and s.end is None and not s.closed_cleanly
@@ -230,11 +239,12 @@ def test_reader_stops_at_every_possible_torn_tail(tmp_path: Path):
         assert s.bytes_valid == last_start
 
 
-def test_reader_detects_corruption_in_the_last_chunk(tmp_path: Path):
+@pytest.mark.parametrize("version", [1, 2])
+def test_reader_detects_corruption_in_the_last_chunk(tmp_path: Path, version: int):
     p = tmp_path / "f.session"
-    _write_session(p, 300, 100)
+    _write_session(p, 300, 100, version)
     data = bytearray(p.read_bytes())
-    data[-50] ^= 0x01  # one bit in the last chunk's payload
+    data[-20] ^= 0x01  # one bit in the last chunk's payload
     p.write_bytes(bytes(data))
     s = read_session(p)
     assert s.torn_tail and "CRC mismatch" in s.tail_reason
@@ -437,3 +447,134 @@ def test_can_trace_process_refuses_virtual(tmp_path: Path):
 
     with pytest.raises(NotAvailableError, match="virtual"):
         start_can_trace_process(tmp_path / "x.asc", interface="virtual", channel="x")
+
+
+# ---------------------------------------------------------------- format version 2: size
+
+
+DATA = Path(__file__).resolve().parent / "data"
+
+
+def _fill_default(ring: TelemetryRing, n: int, seed: int = 3) -> np.ndarray:
+    """n records of the service's layout with awkward values; returns what the tick wrote."""
+    rnd = np.random.default_rng(seed)
+    lay = ring.layout
+    wrote = np.empty(n, dtype=lay.dtype)
+    for k in range(n):
+        row = ring.claim()
+        vals = rnd.normal(size=lay.n) * 10.0 ** rnd.integers(-6, 6, size=lay.n)
+        vals[lay.index("tick")] = k
+        vals[lay.index("t_s")] = k * 0.001
+        vals[lay.index("state_code")] = k % 7
+        vals[lay.index("statusword")] = 0x1237 if k % 3 else 0x0637
+        if k % 11 == 0:
+            vals[lay.index("rls.var_j_h")] = float("inf")
+            vals[lay.index("theta_rad")] = float("nan")
+            vals[lay.index("y_nm")] = float("nan")
+        for i, v in enumerate(vals):
+            row[i] = float(v)
+        wrote[k] = tuple(vals)
+        ring.commit()
+    return wrote
+
+
+def test_v2_keeps_every_float64_field_bit_for_bit_and_float32_fields_as_float32(tmp_path: Path):
+    lay = RecordLayout(default_fields(["rls", "kalman_pc"]))
+    assert {f.name for f in lay.fields if f.dtype == "<f4"} == set(FLOAT32_FIELDS)
+    for name in ("t_s", "tick", "ddtheta_rad_s2", "cos_theta", "y_nm", "rls.j_h_kgm2", "kalman_pc.var_g_h"):
+        assert lay.fields[lay.index(name)].dtype == "<f8", name  # what replay reads stays float64
+    ring = TelemetryRing(lay, capacity=4096)
+    w = SessionWriter(tmp_path / "v2.rhs", ring, chunk_records=333, chunk_period_s=100.0)
+    wrote = _fill_default(ring, 2000)
+    w.close()
+    s = read_session(tmp_path / "v2.rhs")
+    assert s.header.version == 2 and s.closed_cleanly and len(s.records) == 2000
+    assert s.header.raw["record_size"] == lay.storage_size < lay.record_size
+    for f in lay.fields:
+        got = s.records[f.name]
+        assert got.dtype == np.dtype(f.dtype), f.name
+        want = wrote[f.name].astype(f.dtype)
+        assert got.tobytes() == want.tobytes(), f.name  # bit for bit, NaN and inf included
+    for name in ("state_code", "statusword"):  # small integers survive float32 exactly
+        np.testing.assert_array_equal(s.records[name].astype(np.float64), wrote[name])
+
+
+def test_v2_is_smaller_than_v1_on_the_same_records(tmp_path: Path):
+    lay = RecordLayout(default_fields(["rls", "kalman_pc"]))
+    sizes = {}
+    for version in (1, 2):
+        ring = TelemetryRing(lay, capacity=4096)
+        w = SessionWriter(tmp_path / f"v{version}.rhs", ring, chunk_records=500, chunk_period_s=100.0,
+                          format_version=version, fsync=False)
+        t = np.arange(3000) * 0.001
+        for k in range(3000):  # smooth signals, as a session has
+            row = ring.claim()
+            for i in range(lay.n):
+                row[i] = math.sin(t[k] * (1 + i)) if i != 1 else float(k)
+            ring.commit()
+        w.close()
+        sizes[version] = (tmp_path / f"v{version}.rhs").stat().st_size
+        assert len(read_session(tmp_path / f"v{version}.rhs").records) == 3000
+    assert sizes[2] < 0.8 * sizes[1], sizes
+
+
+def test_a_version_1_file_written_by_the_old_code_still_reads(tmp_path: Path):
+    # tests/data/session-v1.rhs was written by the format-1 writer before format 2 existed
+    s = read_session(DATA / "session-v1.rhs")
+    assert s.header.version == 1 and s.closed_cleanly and len(s.records) == 200
+    assert all(s.records.dtype[n] == np.float64 for n in s.records.dtype.names)
+    np.testing.assert_array_equal(s.records["tick"], np.arange(200.0))
+    assert s.header.metadata["patient_id"] == "P0001"
+    assert s.events[0]["kind"] == "transition" and s.events[0]["record_index"] == 100
+    # and the format-1 writer (kept for benchmarks) writes the same kind of file
+    ring = TelemetryRing(small_layout(), 64)
+    w = SessionWriter(tmp_path / "old.rhs", ring, format_version=1, chunk_records=10, chunk_period_s=100.0)
+    for k in range(25):
+        fill(ring, k)
+    w.close()
+    old = read_session(tmp_path / "old.rhs")
+    assert old.header.version == 1 and old.header.raw["dtype"] == "<f8" and "chunk_encoding" not in old.header.raw
+    np.testing.assert_array_equal(old.records["x"], 2.0 * np.arange(25.0))
+
+
+def test_record_payload_golden_layout():
+    lay = RecordLayout((Field("a", "1"), Field("b", "1", dtype="<f4")))
+    rows = struct.pack("<4d", 1.0, 2.0, 3.0, 4.0)  # records (a=1, b=2), (a=3, b=4)
+    flags, payload = encode_records(lay, rows)
+    assert flags == CHUNK_ZLIB | CHUNK_SHUFFLE == 3
+    raw = zlib.decompress(payload)
+    a = struct.pack("<2d", 1.0, 3.0)
+    b = struct.pack("<2f", 2.0, 4.0)
+    want = bytes(a[i + 8 * r] for i in range(8) for r in range(2)) + bytes(b[i + 4 * r] for i in range(4) for r in range(2))
+    assert raw == want
+    rec = decode_records(lay, payload, 2, flags)
+    assert rec["a"].tolist() == [1.0, 3.0] and rec["b"].tolist() == [2.0, 4.0] and rec.dtype["b"] == np.float32
+    with pytest.raises(ValueError, match="records need"):
+        decode_records(lay, payload, 3, flags)
+
+
+def test_a_record_chunk_that_does_not_inflate_ends_the_valid_prefix(tmp_path: Path):
+    p = tmp_path / "z.rhs"
+    _write_session(p, 200, 100)
+    data = p.read_bytes()
+    bad = encode_chunk(KIND_RECORDS, 2, 200, 100, b"not zlib at all", CHUNK_ZLIB | CHUNK_SHUFFLE)  # a valid CRC
+    p.write_bytes(data + bad)
+    s = read_session(p)
+    assert s.torn_tail and "bad record payload" in s.tail_reason and len(s.records) == 200
+    np.testing.assert_array_equal(s.records["tick"], np.arange(200.0))
+
+
+def test_writer_warns_when_the_file_grows_and_records_its_cost(tmp_path: Path, caplog: pytest.LogCaptureFixture):
+    ring = TelemetryRing(small_layout(), 4096)
+    w = SessionWriter(tmp_path / "big.rhs", ring, chunk_records=100, chunk_period_s=100.0, warn_bytes=2000,
+                      min_free_bytes=1 << 62, fsync=False)
+    with caplog.at_level("WARNING", logger="hil.telemetry"):
+        for k in range(3000):
+            fill(ring, k)
+        w._flush_records(force=True)
+    w.close()
+    size = (tmp_path / "big.rhs").stat().st_size
+    warnings = [r.getMessage() for r in caplog.records]
+    assert 1 <= sum("it is not rotated" in m for m in warnings) <= size // 2000
+    assert sum("free where the session file" in m for m in warnings) == 1  # once, not per chunk
+    assert len(w.chunk_costs_s) == 30 and all(e >= 0 and wr >= 0 for e, wr in w.chunk_costs_s)

@@ -173,10 +173,10 @@ def test_session_survives_kill_minus_9_and_replays_to_the_same_estimates(tmp_pat
         assert proc.stdout.readline().strip() == "ready"
         deadline = time.monotonic() + 60
         while time.monotonic() < deadline:
-            # 256-byte records: 700 kB is ~2700 records, well past the reset (1500) and the NaN (1700)
-            if p.exists() and p.stat().st_size > 700_000:
+            # 2700 records: well past the reset (1500) and the NaN (1700), whatever the format's size
+            if p.exists() and len(read_session(p).records) > 2700:
                 break
-            time.sleep(0.05)
+            time.sleep(0.1)
         os.kill(proc.pid, signal.SIGKILL)
         proc.wait(10)
     finally:
