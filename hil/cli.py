@@ -25,6 +25,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "doctor": ("hil.doctor", "check this machine, the CAN interface and the drive; never changes anything"),
     "calibrate": ("hil.calibrate", "identify the robot's own J_n, k_t, B, F_S and m_R g r_R (no patient attached)"),
     "patients": ("hil.patients", "list patients' parameter history (pseudonymous IDs)"),
+    "export": ("hil.export", "session files to Parquet, CSV or MCAP, or a clinic's hive-partitioned Parquet dataset"),
+    "bridge": ("hil.bridge", "serve the control socket's snapshots live to Foxglove (WebSocket); a client, like the dashboard"),
 }
 
 

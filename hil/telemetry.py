@@ -556,6 +556,8 @@ class SessionWriter:
             on its own, because the estimators' state is not in a header.
         min_free_bytes: Log a warning when the file system has less free space than this
             (checked at most every 10 s; None: never).
+        created_at: The header's ISO-8601 UTC creation time (default: now; tests and tools that
+            rewrite a session give its own).
 
     Attributes:
         chunk_costs_s: ``(encode_s, write_fsync_s)`` of the last 100 000 record chunks.
@@ -578,6 +580,7 @@ class SessionWriter:
         format_version: int = FORMAT_VERSION,
         warn_bytes: int | None = 1 << 30,
         min_free_bytes: int | None = 1 << 30,
+        created_at: str | None = None,
     ) -> None:
         if isinstance(chunk_records, bool) or not isinstance(chunk_records, int) or chunk_records < 1:
             raise ConfigError(f"{chunk_records!r}", key="telemetry.chunk_records", allowed="integer >= 1")
@@ -605,7 +608,7 @@ class SessionWriter:
         self._fd: int | None = None
         self._end_metadata: dict[str, Any] = {}
         self._closed = False
-        self.created_at = _utc_now_iso()
+        self.created_at = created_at or _utc_now_iso()
         self.format_version = format_version
         self.warn_bytes = warn_bytes
         self.min_free_bytes = min_free_bytes
