@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import os
 import signal
 import subprocess
@@ -10,6 +11,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from hil.telemetry import read_session
@@ -237,3 +239,49 @@ def test_bench_session_size_prints_before_and_after(session_file: Path):
         assert fmt["chunk_total_ms"]["median"] >= 0 and fmt["chunk_total_ms"]["p99"] >= fmt["chunk_total_ms"]["median"]
     bad = _run(REPO / "tools" / "bench_session_size.py", REPO / "nope.rhs")
     assert bad.returncode == 2 and "no such file" in bad.stderr
+
+
+def _plot_module():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("plot_session", PLOT)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_plot_session_uses_the_header_truth_titles_and_the_applied_feedforward(tmp_path: Path):
+    from hil.telemetry import Field, RecordLayout, SessionWriter, TelemetryRing
+
+    lay = RecordLayout(tuple(Field(n, "1") for n in (
+        "t_s", "theta_rad", "cos_theta", "ff_nm", "ff_active", "rls.j_h_kgm2", "rls.g_h_nm", "wake_us", "cost_us")))
+    ring = TelemetryRing(lay, 1024)
+    meta = {"dt_s": 0.001, "robot_nominal": {"g_r_nm": 0.981},
+            "config": {"sim": {"patient": {"j_h_kgm2": 0.05, "g_h_nm": 3.0, "label": "test arm"}}}}
+    p = tmp_path / "session-20261218T010203.000000Z-1.rhs"
+    w = SessionWriter(p, ring, metadata=meta, chunk_records=100, chunk_period_s=100.0, fsync=False,
+                      created_at="2026-12-18T01:02:03.000+00:00")
+    w.log_event({"kind": "session_start", "patient_id": "P0042"})
+    for k in range(600):
+        th = 0.3 * math.sin(k * 0.01)
+        active = k >= 300
+        row = ring.claim()
+        row[0], row[1], row[2] = k * 0.001, th, math.cos(th)
+        row[3] = 0.981 * math.cos(th) + (2.5 * math.cos(th) if active else 0.0)  # the robot's part is always on
+        row[4] = 1.0 if active else 0.0
+        row[5], row[6], row[7], row[8] = 0.04, 2.9, float(k % 5), 200.0
+        ring.commit()
+    w.close()
+    mod = _plot_module()
+    s = read_session(p)
+    # the simulated patient in the header's config is the truth (no --truth-* needed)
+    assert mod._truth(s, None, None) == (0.05, 3.0, "simulated truth")
+    assert mod._truth(s, 0.1, None) == (0.1, 3.0, "truth")
+    title = mod.session_title(s)
+    assert title == "session 2026-12-18 01:02 UTC, patient P0042" and p.name not in title
+    robot, human = mod.feedforward_parts(s)
+    assert np.all(human[:300] == 0.0) and np.all(human[300:] > 2.0)  # "on" where the human part is applied
+    np.testing.assert_allclose(robot, 0.981 * s.records["cos_theta"], atol=1e-6)
+    files = mod.plot_session(s, tmp_path / "plots")
+    assert {f.name for f in files} == {"estimates.png", "feedforward.png", "loop.png"}  # no theta_ref: no angle.png
+    assert mod.LABELS["wake_us"] == "wake-up latency (µs)"
