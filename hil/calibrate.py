@@ -260,6 +260,7 @@ def plot_calibration(recs: list[Recording], ident: Identified, cfg: ExcitationCo
         axes[0].plot(t, rec.theta_ref_rad, lw=0.8, label="reference")
         axes[0].plot(t, rec.theta_rad, lw=0.8, label="measured")
         axes[0].set_ylabel("theta (rad)")
+        axes[0].set_xlabel("time (s)")
         axes[0].legend(loc="upper right")
         axes[0].set_title("excitation: probe, friction sweeps, gravity sweep, chirp")
         X, y = regressors(rec, cfg)
@@ -268,6 +269,7 @@ def plot_calibration(recs: list[Recording], ident: Identified, cfg: ExcitationCo
         axes[1].plot(y, lw=0.6, label="measured current (fit samples)")
         axes[1].plot(X @ pa, lw=0.6, label="model")
         axes[1].set_ylabel("I (A)")
+        axes[1].set_xlabel("fit sample index (samples with |dtheta| > v_min, away from reversals, in time order)")
         axes[1].legend(loc="upper right")
         w = X[:, 1]
         fr = k * (y - X[:, 0] * pa[0] - X[:, 3] * pa[3])

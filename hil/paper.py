@@ -473,17 +473,21 @@ def write_figures(rep: Reproduction, out: Path) -> list[Path]:
         fig.tight_layout()
         paths.append(_save(fig, out / f"{fig_no.get(name, 'fig09x')}_{name}.png"))
 
-    fig, ax = plt.subplots(1, 2, figsize=(10, 4.5))
+    fig, ax = plt.subplots(1, 2, figsize=(10, 4.8))
     names = list(rep.per_method)
+    # boxes: IQR (numpy's linear percentiles, as in the tables); line: median; whiskers: min and max
     ax[0].boxplot([rep.per_method[n].j_final for n in names], whis=(0, 100))
-    ax[0].axhline(j_true, color="k", lw=0.8)
-    ax[0].set_title("(a) estimated inertia (kg m^2)")
+    ax[0].axhline(j_true, color="k", lw=0.8, ls="--", label=f"truth {j_true:.4g}")
+    ax[0].set_title("(a) final J_H (kg m^2)")
     ax[1].boxplot([rep.per_method[n].g_final for n in names], whis=(0, 100))
-    ax[1].axhline(g_true, color="k", lw=0.8)
-    ax[1].set_title("(b) estimated gravity torque (Nm)")
+    ax[1].axhline(g_true, color="k", lw=0.8, ls="--", label=f"truth {g_true:.4g}")
+    ax[1].set_title("(b) final m_H g r_H (Nm)")
     for a in ax:
         a.set_xticks(range(1, len(names) + 1), names, rotation=20)
-    fig.suptitle(f"Fig. 10 analogue: min/max/median over n = {len(rep.seeds)} runs ({scen})")
+        a.set_xlabel("estimator")
+        a.legend(loc="best", fontsize=8)
+    fig.suptitle(f"Fig. 10 analogue: final estimates over n = {len(rep.seeds)} runs ({scen}); "
+                 "box = IQR, line = median, whiskers = min/max")
     fig.tight_layout()
     paths.append(_save(fig, out / "fig10_boxplots.png"))
 
