@@ -38,7 +38,8 @@ Session file format, version 2 (all integers little-endian; version 1 differs wh
 
 Record payload (kind 1). Version 1: n rows of record_size bytes, float64 ``"<f8"`` in field
 order. Version 2: each field has its own storage dtype (``"<f8"`` or ``"<f4"``, header
-``fields[i].dtype``); the n records are laid out column by column, each column's bytes
+``fields[i].dtype``); the n records are laid out column by column, first the float64
+columns in field order, then the float32 columns in field order, each column's bytes
 shuffled (byte 0 of every value, then byte 1, ...: flag ``CHUNK_SHUFFLE``), and the whole
 compressed with zlib (flag ``CHUNK_ZLIB``); inflated it holds exactly n * record_size bytes.
 Without ``CHUNK_SHUFFLE`` the inflated payload is row-major records of the storage dtypes.
@@ -212,6 +213,7 @@ class RecordLayout:
         dtype, record_size: The ring's all-float64 record (numpy structured dtype, bytes).
         storage_dtype, storage_size: One record as a version-2 file stores it (each field's
             ``dtype``).
+        storage_groups: Indices of the float64 fields, then of the float32 fields.
 
     Args:
         fields: Columns, in order.
@@ -221,7 +223,8 @@ class RecordLayout:
             other than ``"<f8"``/``"<f4"``.
     """
 
-    __slots__ = ("fields", "names", "units", "n", "record_size", "dtype", "storage_dtype", "storage_size", "_index")
+    __slots__ = ("fields", "names", "units", "n", "record_size", "dtype", "storage_dtype", "storage_size",
+                 "storage_groups", "_index")
 
     def __init__(self, fields: Sequence[Field]) -> None:
         if not fields:
@@ -245,6 +248,9 @@ class RecordLayout:
         self.dtype = np.dtype([(n, "<f8") for n in names])
         self.storage_dtype = np.dtype([(f.name, f.dtype) for f in fields])
         self.storage_size = self.storage_dtype.itemsize
+        # (float64 field indices, float32 field indices): the order of a version-2 payload
+        self.storage_groups = (np.array([i for i, f in enumerate(fields) if f.dtype == "<f8"], dtype=np.intp),
+                               np.array([i for i, f in enumerate(fields) if f.dtype == "<f4"], dtype=np.intp))
         self._index = {n: i for i, n in enumerate(names)}
 
     def index(self, name: str) -> int:
@@ -468,13 +474,17 @@ def encode_records(layout: RecordLayout, rows: bytes, level: int = ZLIB_LEVEL) -
     Returns:
         ``(flags, payload)``: ``CHUNK_ZLIB | CHUNK_SHUFFLE`` and the compressed columns.
     """
-    rec = np.frombuffer(rows, dtype=layout.dtype)
-    n = len(rec)
+    n = len(rows) // layout.record_size
+    cols = np.frombuffer(rows, dtype="<f8", count=n * layout.n).reshape(n, layout.n).T  # (field, record) view
     parts = []
-    with np.errstate(over="ignore"):  # a float32 field beyond 3.4e38 is stored as inf
-        for f in layout.fields:
-            col = rec[f.name].astype(f.dtype)  # a contiguous copy in the storage dtype
-            parts.append(col.view(np.uint8).reshape(n, col.itemsize).T.tobytes())
+    # a few whole-block numpy operations, not a few per field: the writer holds the GIL less
+    f8, f4 = layout.storage_groups
+    if len(f8):
+        parts.append(cols[f8].view(np.uint8).reshape(len(f8), n, 8).transpose(0, 2, 1).tobytes())
+    if len(f4):
+        with np.errstate(over="ignore"):  # a float32 field beyond 3.4e38 is stored as inf
+            c4 = cols[f4].astype("<f4")
+        parts.append(c4.view(np.uint8).reshape(len(f4), n, 4).transpose(0, 2, 1).tobytes())
     return CHUNK_ZLIB | CHUNK_SHUFFLE, zlib.compress(b"".join(parts), level)
 
 
@@ -507,10 +517,15 @@ def decode_records(layout: RecordLayout, payload: Any, n: int, flags: int, out: 
         return out
     buf = np.frombuffer(raw, dtype=np.uint8)
     at = 0
-    for f in layout.fields:
-        size = np.dtype(f.dtype).itemsize
-        out[f.name] = buf[at : at + n * size].reshape(size, n).T.copy().view(f.dtype).reshape(n)
-        at += n * size
+    names = layout.names
+    for idx, dt, size in zip(layout.storage_groups, ("<f8", "<f4"), (8, 4)):
+        k = len(idx)
+        if not k:
+            continue
+        block = buf[at : at + k * n * size].reshape(k, size, n).transpose(0, 2, 1).copy().view(dt).reshape(k, n)
+        for j, i in enumerate(idx.tolist()):
+            out[names[i]] = block[j]
+        at += k * n * size
     return out
 
 

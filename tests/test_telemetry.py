@@ -538,8 +538,8 @@ def test_a_version_1_file_written_by_the_old_code_still_reads(tmp_path: Path):
 
 
 def test_record_payload_golden_layout():
-    lay = RecordLayout((Field("a", "1"), Field("b", "1", dtype="<f4")))
-    rows = struct.pack("<4d", 1.0, 2.0, 3.0, 4.0)  # records (a=1, b=2), (a=3, b=4)
+    lay = RecordLayout((Field("b", "1", dtype="<f4"), Field("a", "1")))
+    rows = struct.pack("<4d", 2.0, 1.0, 4.0, 3.0)  # records (b=2, a=1), (b=4, a=3): float64 columns go first
     flags, payload = encode_records(lay, rows)
     assert flags == CHUNK_ZLIB | CHUNK_SHUFFLE == 3
     raw = zlib.decompress(payload)
