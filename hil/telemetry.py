@@ -952,16 +952,20 @@ def read_session(path: str | Path) -> Session:
                 mv.release()
 
 
-def _count_records(data: Any, pos: int) -> int:
-    """Sum of the record counts in the chunk heads from ``pos`` (no CRC check: an upper bound
-    for sizing, as long as the heads are well formed)."""
+def _count_records(data: Any, pos: int, record_size: int) -> int:
+    """Sum of the record counts in the chunk heads from ``pos``, for sizing the result (no CRC
+    check). It stops at the first head that is not whole in the file or whose count could not
+    come from its payload (zlib inflates at most ~1032:1), so a torn or garbled head cannot
+    make the reader allocate more than the file could hold."""
     total = len(data)
     n_total = 0
     while total - pos >= _CHUNK_HEAD.size + _CRC.size:
         cmagic, kind, _f, _seq, _first, n, length = _CHUNK_HEAD.unpack_from(data, pos)
-        if cmagic != CHUNK_MAGIC:
+        if cmagic != CHUNK_MAGIC or pos + _CHUNK_HEAD.size + length + _CRC.size > total:
             break
         if kind == KIND_RECORDS:
+            if n * record_size > 1100 * length + 1024:
+                break
             n_total += n
         pos += _CHUNK_HEAD.size + length + _CRC.size
     return n_total
@@ -1006,7 +1010,7 @@ def _read_session_buffer(p: Path, data: Any) -> Session:
     spans: list[tuple[int, int]] = []  # version 1: (offset, n_records) of each valid record chunk
     records = np.empty(0, dtype=layout.storage_dtype)
     if version >= 2:  # decode straight into one array, sized from a quick walk of the chunk heads
-        records = np.empty(_count_records(data, hend + _CRC.size), dtype=layout.storage_dtype)
+        records = np.empty(_count_records(data, hend + _CRC.size, layout.storage_size), dtype=layout.storage_dtype)
     events: list[dict[str, Any]] = []
     end: dict[str, Any] | None = None
     seq = 0

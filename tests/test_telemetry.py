@@ -578,3 +578,13 @@ def test_writer_warns_when_the_file_grows_and_records_its_cost(tmp_path: Path, c
     assert 1 <= sum("it is not rotated" in m for m in warnings) <= size // 2000
     assert sum("free where the session file" in m for m in warnings) == 1  # once, not per chunk
     assert len(w.chunk_costs_s) == 30 and all(e >= 0 and wr >= 0 for e, wr in w.chunk_costs_s)
+
+
+def test_a_garbled_record_count_cannot_make_the_reader_allocate_a_huge_array(tmp_path: Path):
+    p = tmp_path / "huge.rhs"
+    _write_session(p, 200, 100)
+    data = p.read_bytes()
+    # a CRC-valid chunk that claims 4e9 records in 15 bytes
+    p.write_bytes(data + encode_chunk(KIND_RECORDS, 2, 200, 0xFFFFFFF0, b"x" * 15, CHUNK_ZLIB | CHUNK_SHUFFLE))
+    s = read_session(p)
+    assert s.torn_tail and "bad record payload" in s.tail_reason and len(s.records) == 200
