@@ -539,6 +539,8 @@ def run(args: argparse.Namespace) -> int:
             continue
         long = len(s.records) >= 100_000 and not args.quiet
         progress = (lambda m, p=p: _say(f"{p.name}: {m}")) if long else None
+        if long:
+            _say(f"{p.name}: {len(s.records)} records to {args.to or 'the dataset'} ...")
         if args.dataset is not None:
             for f in export_dataset_session(s, Path(args.dataset).expanduser()):
                 print(f)

@@ -326,3 +326,18 @@ def test_truth_and_pandas_helpers(session: Path):
         df = to_pandas(s)
         assert len(df) == 3000 and df.attrs["units"]["theta_rad"] == "rad"
         assert _same(df["rls.j_h_kgm2"].to_numpy(), s.records["rls.j_h_kgm2"])
+
+
+def test_an_old_format_session_exports_too(tmp_path: Path):
+    import pyarrow.parquet as pq
+
+    old = REPO / "tests" / "data" / "session-v1.rhs"  # written by the format-1 writer
+    res = hil("export", old, "--to", "parquet", "--out", tmp_path)
+    assert res.returncode == 0, res.stderr
+    s = read_session(old)
+    t = pq.read_table(tmp_path / "session-v1.parquet")
+    assert json.loads(t.schema.metadata[b"rehab_hil.source"])["format_version"] == 1
+    for f in s.header.fields:
+        assert t.column(f.name).to_numpy().tobytes() == s.records[f.name].tobytes(), f.name
+    res = hil("export", "--dataset", tmp_path / "ds", old)
+    assert res.returncode == 0 and "patient=P0001" in res.stdout  # metadata.patient_id, no session events
