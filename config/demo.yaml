@@ -49,7 +49,7 @@ rtob:
   gravity_removal: filtered
 
 estimators:
-  run: [rls, adaline, rls_pc, kalman_pc]
+  run: [rls, adaline, rls_pc, kalman_pc, kalman_iv]
   j_h0_kgm2: 0.065               # W(0): an anthropometric forearm (Winter, 70 kg, 1.70 m)
   g_h0_nm: 2.557
   warmup_s: 0.2

@@ -72,7 +72,7 @@ rtob:                            # reaction torque observer (eqs 6-9)
   friction_velocity: midpoint    # midpoint | tick
 
 estimators:
-  run: [rls, adaline, rls_pc, kalman_pc]   # side by side; each has its telemetry columns
+  run: [rls, adaline, rls_pc, kalman_pc, kalman_iv]   # side by side; each has its telemetry columns
   j_h0_kgm2: 0.065               # W(0) for a new patient: Winter forearm + hand, 70 kg, 1.70 m
   g_h0_nm: 2.557
   warmup_s: 0.2                  # estimators start 0.2 s after the drive is enabled

@@ -203,7 +203,7 @@ class EstimatorsConfig:
             and the correction's acceleration is not in the reference).
     """
 
-    run: tuple[str, ...] = ("rls", "adaline", "rls_pc", "kalman_pc")
+    run: tuple[str, ...] = ("rls", "adaline", "rls_pc", "kalman_pc", "kalman_iv")
     j_h0_kgm2: float = 0.065
     g_h0_nm: float = 3.5
     params: Mapping[str, Mapping[str, Any]] = _field(default_factory=dict)

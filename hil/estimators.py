@@ -35,6 +35,10 @@ Estimators:
 * ``kalman_pc``: Kalman filter on the parameters (random walk with per-sample variance q, a
   measurement variance r), phase-consistent regressors, prior P0 from the spread of
   anthropometric patients instead of an arbitrary delta.
+* ``kalman_iv``: ``kalman_pc`` made consistent on measured regressors (errors in variables): a
+  second common low-pass on regressors and target, the reference acceleration as instrument,
+  no update near velocity reversals or at rest, and no update without excitation
+  (:class:`InstrumentalKalmanEstimator`).
 """
 
 from __future__ import annotations
@@ -130,13 +134,18 @@ class Estimator(abc.ABC):
         self.diverged = False
         self._reset_state()
 
-    def update(self, ddtheta_rad_s2: float, cos_theta: float, y_nm: float) -> None:
+    def update(self, ddtheta_rad_s2: float, cos_theta: float, y_nm: float, dtheta_rad_s: float = math.nan,
+               ddtheta_ref_rad_s2: float = math.nan) -> None:
         """Use one sample (raw regressors x = [ddtheta, cos theta], target y_k).
 
         Args:
             ddtheta_rad_s2: Angular acceleration (rad/s^2).
             cos_theta: cos of the joint angle.
             y_nm: Modified RTOB output y_k (Nm), eq 9.
+            dtheta_rad_s: Measured velocity (rad/s), for estimators that skip velocity reversals
+                (``kalman_iv``); NaN = unknown. The paper's estimators ignore it.
+            ddtheta_ref_rad_s2: Reference acceleration of the command that acted during the step
+                (rad/s^2), the instrument of ``kalman_iv``; NaN = none. The others ignore it.
         """
         if self.diverged:
             return
@@ -520,20 +529,267 @@ class KalmanParameterEstimator(Estimator):
         }
 
 
+class _Lowpass2:
+    """Backward-Euler low-pass of one signal, primed at its first sample (allocation-free)."""
+
+    __slots__ = ("c", "z", "primed")
+
+    def __init__(self, c: float) -> None:
+        self.c = c
+        self.z = 0.0
+        self.primed = False
+
+    def update(self, u: float) -> float:
+        if self.primed:
+            self.z += self.c * (u - self.z)
+        else:
+            self.z = u
+            self.primed = True
+        return self.z
+
+
+INSTRUMENTS = ("reference", "none")
+"""``kalman_iv`` instruments: the reference acceleration, or none (the regressor is its own)."""
+
+
+class InstrumentalKalmanEstimator(Estimator):
+    """Kalman parameter estimator that stays consistent on measured regressors (errors in variables).
+
+    The acceleration regressor of a real loop is the encoder angle differentiated twice. Its
+    noise n enters the regressor and, through the RTOB's -J_n ddtheta term, the target as well:
+    y = J_H x - (J_n + J_H) LP(n) + ..., so least squares on x is biased towards a smaller (even
+    negative) J_H, in proportion to var(n)/var(x). Four measures, each chosen by measurement
+    (README, "Estimation on real sensors"):
+
+    1. **Phase consistency**: x passes through the RTOB's g_rec low-pass, as in ``kalman_pc``.
+    2. **A second common low-pass** (``lp_rad_s``) on both regressors, the instrument *and* the
+       target. A common linear filter keeps y = W^T x exact; at the default 30 rad/s (10x the
+       exercise's 3.1 rad/s) it removes most of the differentiated quantisation noise, which
+       lives at high frequency.
+    3. **Instrumental variables** (``instrument="reference"``): the gain uses z = [LP(ddtheta_ref),
+       LP(cos theta)] in place of x, P(k) = P(k|k-1) - K x^T P(k|k-1), K = P z / (x^T P z + r).
+       The reference is uncorrelated with the sensor noise, so the estimate is consistent
+       whatever the noise, and it does not assume that the arm follows the reference (a stalled
+       loop, a patient who resists): it only needs the two to be correlated. A sample without a
+       finite reference uses x as its own instrument (plain Kalman).
+    4. **No update near a velocity reversal or at rest** (``v_min_rad_s``, ``reversal_holdoff_s``):
+       the RTOB models Coulomb friction as F_S sign(dtheta); at a reversal, and while the arm
+       rests on stiction, that model is wrong by up to F_S, and the reversals coincide with the
+       acceleration peaks. Samples with |dtheta| < v_min, and those up to the hold-off after
+       them (the low-passes' memory), are not used. An unknown velocity (NaN) is not gated.
+
+    **Excitation.** ``excitation`` is the smallest eigenvalue of the exponentially weighted
+    (time constant ``excitation_window_s``, normalised by the weight accumulated so far, so that
+    it is the mean since the start until the window is full) information matrix E[x x^T] of the filtered
+    regressors, with x_1 scaled by ``excitation_scale_s2`` (s^2, so that both entries are
+    dimensionless). Below ``min_excitation`` the sample is not used: W and P stay as they are
+    (no information gained without excitation), so an arm held still cannot drift the estimate.
+
+    ``var_j_h``/``var_g_h`` are P's diagonal (the posterior variance under the model). The
+    filters run on every sample, used or not. Counters: ``n_skipped_reversal``,
+    ``n_skipped_excitation``; ``last_used`` tells whether the last sample was used.
+
+    Args:
+        r_nm2: Measurement variance r of the target's white noise per sample (Nm^2), > 0.
+        q_j, q_g: Per-used-sample random-walk variances of J_H and m_H g r_H, >= 0.
+        sigma_j0_kgm2, sigma_g0_nm: Prior standard deviations, > 0.
+        g_rec_rad_s: RTOB cut-off (rad/s).
+        dt_s: Sample period (s).
+        lp_rad_s: Cut-off of the second common low-pass (rad/s), >= 0 (0 = off).
+        instrument: ``"reference"`` or ``"none"``.
+        v_min_rad_s: Velocity below which samples are not used (rad/s), >= 0 (0 = off).
+        reversal_holdoff_s: Samples this long after one below v_min are not used either (s).
+        excitation_window_s: Time constant of the information matrix (s), > 0.
+        excitation_scale_s2: Scale of the acceleration regressor in the excitation (s^2), > 0.
+        min_excitation: Smallest eigenvalue needed to use a sample (dimensionless), >= 0.
+
+    Raises:
+        ConfigError: Any parameter out of range or non-finite.
+    """
+
+    name: ClassVar[str] = "kalman_iv"
+    __slots__ = (
+        "r", "q_j", "q_g", "sigma_j0", "sigma_g0", "g_rec_rad_s", "lp_rad_s", "instrument", "v_min_rad_s",
+        "reversal_holdoff_s", "excitation_window_s", "excitation_scale_s2", "min_excitation", "excitation",
+        "n_skipped_reversal", "n_skipped_excitation", "last_used",
+        "p11", "p12", "p21", "p22", "_use_ref", "_c1", "_c2", "_f", "_hold_n", "_skip", "_a", "_r11", "_r12", "_r22",
+        "_wsum",
+    )
+
+    def __init__(
+        self,
+        *,
+        r_nm2: float = 2.5e-3,
+        q_j: float = 0.0,
+        q_g: float = 0.0,
+        sigma_j0_kgm2: float = 0.05,
+        sigma_g0_nm: float = 2.0,
+        g_rec_rad_s: float = 200.0,
+        dt_s: float = 0.001,
+        lp_rad_s: float = 30.0,
+        instrument: str = "reference",
+        v_min_rad_s: float = 0.1,
+        reversal_holdoff_s: float = 0.1,
+        excitation_window_s: float = 1.0,
+        excitation_scale_s2: float = 0.1,
+        min_excitation: float = 0.02,
+        divergence_limit: float = DEFAULT_DIVERGENCE_LIMIT,
+    ) -> None:
+        super().__init__(divergence_limit=divergence_limit)
+        k = f"estimator.{self.name}"
+        self.r = v.positive(f"{k}.r_nm2", r_nm2, unit="Nm^2")
+        self.q_j = v.non_negative(f"{k}.q_j", q_j)
+        self.q_g = v.non_negative(f"{k}.q_g", q_g)
+        self.sigma_j0 = v.positive(f"{k}.sigma_j0_kgm2", sigma_j0_kgm2, unit="kg m^2")
+        self.sigma_g0 = v.positive(f"{k}.sigma_g0_nm", sigma_g0_nm, unit="Nm")
+        self.g_rec_rad_s = v.positive(f"{k}.g_rec_rad_s", g_rec_rad_s, unit="rad/s")
+        dt = v.positive(f"{k}.dt_s", dt_s, unit="s")
+        self.lp_rad_s = v.in_range(f"{k}.lp_rad_s", lp_rad_s, 0.0, 0.5 * math.pi / dt, unit="rad/s")
+        self.instrument = v.one_of(f"{k}.instrument", instrument, INSTRUMENTS)
+        self.v_min_rad_s = v.in_range(f"{k}.v_min_rad_s", v_min_rad_s, 0.0, 10.0, unit="rad/s")
+        self.reversal_holdoff_s = v.in_range(f"{k}.reversal_holdoff_s", reversal_holdoff_s, 0.0, 10.0, unit="s")
+        self.excitation_window_s = v.in_range(f"{k}.excitation_window_s", excitation_window_s, 0.0, 600.0,
+                                              lo_open=True, unit="s")
+        self.excitation_scale_s2 = v.positive(f"{k}.excitation_scale_s2", excitation_scale_s2, unit="s^2")
+        self.min_excitation = v.in_range(f"{k}.min_excitation", min_excitation, 0.0, 1.0)
+        self._use_ref = self.instrument == "reference"
+        self._c1 = lowpass_coefficient(self.g_rec_rad_s, dt)
+        self._c2 = lowpass_coefficient(self.lp_rad_s, dt) if self.lp_rad_s > 0.0 else 1.0
+        c1, c2 = self._c1, self._c2
+        # stage 1 (g_rec) on x1, x2, z1; stage 2 (lp) on x1, x2, z1, y
+        self._f = (_Lowpass2(c1), _Lowpass2(c1), _Lowpass2(c1), _Lowpass2(c2), _Lowpass2(c2), _Lowpass2(c2),
+                   _Lowpass2(c2))
+        self._hold_n = int(round(self.reversal_holdoff_s / dt))
+        self._a = min(1.0, dt / self.excitation_window_s)
+        self.p11 = self.p12 = self.p21 = self.p22 = 0.0
+        self.excitation = 0.0
+        self.n_skipped_reversal = 0
+        self.n_skipped_excitation = 0
+        self.last_used = False
+        self._skip = 0
+        self._r11 = self._r12 = self._r22 = self._wsum = 0.0
+        self.reset(0.0, 0.0)
+
+    def _reset_state(self) -> None:
+        self.p11 = self.sigma_j0 * self.sigma_j0 if self._var_j0 is None else self._var_j0
+        self.p12 = self.p21 = 0.0
+        self.p22 = self.sigma_g0 * self.sigma_g0 if self._var_g0 is None else self._var_g0
+        self.var_j_h = self.p11
+        self.var_g_h = self.p22
+        for f in self._f:
+            f.z = 0.0
+            f.primed = False
+        self.excitation = 0.0
+        self.n_skipped_reversal = 0
+        self.n_skipped_excitation = 0
+        self.last_used = False
+        self._skip = 0
+        self._r11 = self._r12 = self._r22 = self._wsum = 0.0
+
+    def update(self, ddtheta_rad_s2: float, cos_theta: float, y_nm: float, dtheta_rad_s: float = math.nan,
+               ddtheta_ref_rad_s2: float = math.nan) -> None:
+        """One sample; see :meth:`Estimator.update` (velocity and reference are used here)."""
+        self.last_used = False
+        if self.diverged:
+            return
+        if not (math.isfinite(ddtheta_rad_s2) and math.isfinite(cos_theta) and math.isfinite(y_nm)):
+            self.n_rejected += 1
+            return
+        f1x1, f1x2, f1z1, f2x1, f2x2, f2z1, f2y = self._f
+        x1 = f2x1.update(f1x1.update(ddtheta_rad_s2))
+        x2 = f2x2.update(f1x2.update(cos_theta))
+        y = f2y.update(y_nm)
+        if self._use_ref and math.isfinite(ddtheta_ref_rad_s2):
+            z1 = f2z1.update(f1z1.update(ddtheta_ref_rad_s2))
+        else:
+            z1 = x1
+        # excitation: smallest eigenvalue of E[x x^T], x = [s ddtheta_f, cos_f]
+        a = self._a
+        xs = x1 * self.excitation_scale_s2
+        r11 = self._r11 + a * (xs * xs - self._r11)
+        r12 = self._r12 + a * (xs * x2 - self._r12)
+        r22 = self._r22 + a * (x2 * x2 - self._r22)
+        dif = r11 - r22
+        disc = dif * dif + 4.0 * r12 * r12
+        if not (abs(r11) < 1e300 and abs(r22) < 1e300 and disc < 1e300 and abs(y) < 1e300):
+            self.diverged = True  # an absurd sample would poison the window: frozen until reset
+            return
+        self._r11, self._r12, self._r22 = r11, r12, r22
+        self._wsum += a * (1.0 - self._wsum)  # weight of the window so far: a mean from the start
+        self.excitation = 0.5 * (r11 + r22 - math.sqrt(disc)) / self._wsum
+        # velocity reversal / rest: friction model wrong, skip and hold off
+        if dtheta_rad_s == dtheta_rad_s and -self.v_min_rad_s < dtheta_rad_s < self.v_min_rad_s:
+            self._skip = self._hold_n + 1
+        if self._skip > 0:
+            self._skip -= 1
+            self.n_skipped_reversal += 1
+            return
+        if self.excitation < self.min_excitation:
+            self.n_skipped_excitation += 1
+            return
+        w1 = self.j_h_kgm2
+        w2 = self.g_h_nm
+        p11 = self.p11 + self.q_j
+        p12 = self.p12
+        p21 = self.p21
+        p22 = self.p22 + self.q_g
+        e = y - (x1 * w1 + x2 * w2)
+        # P z, x^T P (P is not symmetric with an instrument)
+        pz1 = p11 * z1 + p12 * x2
+        pz2 = p21 * z1 + p22 * x2
+        xp1 = x1 * p11 + x2 * p21
+        xp2 = x1 * p12 + x2 * p22
+        s = x1 * pz1 + x2 * pz2 + self.r
+        if not s > 0.0:
+            return
+        k1 = pz1 / s
+        k2 = pz2 / s
+        nw1 = w1 + k1 * e
+        nw2 = w2 + k2 * e
+        if not self._ok(nw1, nw2):
+            return
+        self.j_h_kgm2 = nw1
+        self.g_h_nm = nw2
+        self.p11 = p11 - k1 * xp1
+        self.p12 = p12 - k1 * xp2
+        self.p21 = p21 - k2 * xp1
+        self.p22 = p22 - k2 * xp2
+        self.var_j_h = self.p11 if self.p11 > 0.0 else 0.0
+        self.var_g_h = self.p22 if self.p22 > 0.0 else 0.0
+        self.error_nm = e
+        self.n_updates += 1
+        self.last_used = True
+
+    def _update(self, x1: float, x2: float, y: float) -> None:  # pragma: no cover - update() is overridden
+        self.update(x1, x2, y)
+
+    def describe(self) -> dict[str, Any]:
+        return {
+            "name": self.name, "r_nm2": self.r, "q_j": self.q_j, "q_g": self.q_g, "sigma_j0_kgm2": self.sigma_j0,
+            "sigma_g0_nm": self.sigma_g0, "g_rec_rad_s": self.g_rec_rad_s, "lp_rad_s": self.lp_rad_s,
+            "instrument": self.instrument, "v_min_rad_s": self.v_min_rad_s,
+            "reversal_holdoff_s": self.reversal_holdoff_s, "excitation_window_s": self.excitation_window_s,
+            "excitation_scale_s2": self.excitation_scale_s2, "min_excitation": self.min_excitation,
+        }
+
+
 ESTIMATORS: dict[str, type] = {
     RlsEstimator.name: RlsEstimator,
     AdalineEstimator.name: AdalineEstimator,
     PhaseConsistentRlsEstimator.name: PhaseConsistentRlsEstimator,
     KalmanParameterEstimator.name: KalmanParameterEstimator,
+    InstrumentalKalmanEstimator.name: InstrumentalKalmanEstimator,
 }
 """Registry: name -> class."""
 
-BEST_ESTIMATOR: str = "kalman_pc"
-"""The estimator that beats the paper's RLS on the paper reproduction (see README)."""
+BEST_ESTIMATOR: str = "kalman_iv"
+"""The estimator measured best on real sensors (measured regressors, coarse encoder, current
+noise, transport delay; README "Estimation on real sensors"). On the paper's simulator-clean
+regressors ``kalman_pc`` is faster; ``hil paper`` names the best of each scenario by measurement."""
 
 # Which constructor keywords each estimator accepts from make_estimator's common arguments.
-_TAKES_DT = {AdalineEstimator, PhaseConsistentRlsEstimator, KalmanParameterEstimator}
-_TAKES_GREC = {PhaseConsistentRlsEstimator, KalmanParameterEstimator}
+_TAKES_DT = {AdalineEstimator, PhaseConsistentRlsEstimator, KalmanParameterEstimator, InstrumentalKalmanEstimator}
+_TAKES_GREC = {PhaseConsistentRlsEstimator, KalmanParameterEstimator, InstrumentalKalmanEstimator}
 
 
 def make_estimator(name: str, *, dt_s: float, g_rec_rad_s: float, **params: Any) -> Estimator:
@@ -573,6 +829,8 @@ __all__ = [
     "PhaseConsistentRlsEstimator",
     "AdalineEstimator",
     "KalmanParameterEstimator",
+    "InstrumentalKalmanEstimator",
+    "INSTRUMENTS",
     "ESTIMATORS",
     "BEST_ESTIMATOR",
     "make_estimator",

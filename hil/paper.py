@@ -8,6 +8,10 @@ method sees the same samples and the same initial weights), computes the metrics
   the best estimator appears under its own name and as ``best`` (its name in
   ``scenario["best_estimator"]``);
 * ``details.json``: per-run values, every settling definition, batch least-squares floor;
+* beside the estimators, the **information limit** (:func:`hil.simulate.oracle_estimates`):
+  ``oracle``, Bayesian least squares on the simulator's true states with every sample, and
+  ``oracle_kalman_iv``, the same on exactly the samples ``kalman_iv`` used (its mask). They are
+  in ``table3.json``'s ``methods`` and in the tables, marked as oracles, never as ``best``;
 * PNG figures like the paper's Figs 7-10.
 
 Aggregation (stated, also in the README):
@@ -37,8 +41,7 @@ from typing import Any, Callable, Sequence
 import numpy as np
 
 from hil import metrics as m
-from hil.estimators import BEST_ESTIMATOR
-from hil.simulate import RunResult, SimConfig, batch_least_squares, lowpass_array, simulate_run
+from hil.simulate import RunResult, SimConfig, batch_least_squares, lowpass_array, oracle_estimates, simulate_run
 
 log = logging.getLogger(__name__)
 
@@ -102,15 +105,24 @@ class Reproduction:
     example: RunResult
     runs_for_plots: list[RunResult]
     wall_s: float
+    oracle: dict[str, MethodRuns] = field(default_factory=dict)
+    oracle_runs: list[dict[str, tuple[np.ndarray, np.ndarray]]] = field(default_factory=list)
 
     @property
     def best_name(self) -> str:
-        """The registry's best estimator if it ran, else the method with the lowest t_2pct mean."""
-        if BEST_ESTIMATOR in self.per_method:
-            return BEST_ESTIMATOR
-        table = self.method_table()
-        finite = {k: v["t_2pct_s_mean"] for k, v in table.items() if v["t_2pct_s_mean"] is not None}
-        return min(finite, key=finite.get) if finite else next(iter(table))
+        """The estimator measured best here: the lowest t_2pct mean, then the lowest final error.
+
+        Chosen per scenario by measurement (oracles excluded): ``kalman_pc`` on the paper's
+        simulator-clean regressors, ``kalman_iv`` on measured ones (README).
+        """
+        table = self.method_table(oracles=False)
+        j_true, g_true = self.truth
+
+        def key(name: str) -> tuple[float, float]:
+            t = table[name]["t_2pct_s_mean"]
+            return (math.inf if t is None else t, table[name]["j_h_err_pct"] + table[name]["g_h_err_pct"])
+
+        return min(table, key=key)
 
     # -- aggregation -----------------------------------------------------------------------
     def _t_mean(self, ts: Sequence[float | None]) -> float | None:
@@ -118,11 +130,12 @@ class Reproduction:
             return None
         return float(np.mean([self.cfg.duration_s if t is None else t for t in ts]))
 
-    def method_table(self) -> dict[str, dict[str, Any]]:
-        """The ``methods`` mapping of table3.json (without ``best``)."""
+    def method_table(self, *, oracles: bool = True) -> dict[str, dict[str, Any]]:
+        """The ``methods`` mapping of table3.json (without ``best``; with the oracles if asked)."""
         j_true, g_true = self.truth
         out: dict[str, dict[str, Any]] = {}
-        for name, r in self.per_method.items():
+        items = list(self.per_method.items()) + (list(self.oracle.items()) if oracles else [])
+        for name, r in items:
             jm = float(np.median(r.j_final))
             gm = float(np.median(r.g_final))
             out[name] = {
@@ -184,7 +197,7 @@ class Reproduction:
         """Per-run values, all settling definitions and the batch least-squares floor."""
         j_true, g_true = self.truth
         per: dict[str, Any] = {}
-        for name, r in self.per_method.items():
+        for name, r in list(self.per_method.items()) + list(self.oracle.items()):
             per[name] = {
                 "j_final": r.j_final,
                 "g_final": r.g_final,
@@ -241,12 +254,13 @@ class Reproduction:
         """Rows of the comparison table: ours beside the paper's Table III."""
         table = self.method_table()
         rows = []
-        for name in list(self.per_method):
+        best = self.best_name
+        for name in list(self.per_method) + list(self.oracle):
             t = table[name]
-            r = self.per_method[name]
+            r = self.per_method[name] if name in self.per_method else self.oracle[name]
             never = sum(x is None for x in r.t_2pct)
             t2 = "never" if t["t_2pct_s_mean"] is None else f"{t['t_2pct_s_mean']:.3f}" + (f" ({never} unsettled)" if never else "")
-            label = name + (" (best)" if name == self.best_name else "")
+            label = name + (" (best)" if name == best else "") + (" (limit: true states)" if name in self.oracle else "")
             rows.append(
                 [
                     label,
@@ -327,10 +341,11 @@ def _json_default(o: Any) -> Any:
     raise TypeError(f"not JSON serialisable: {type(o).__name__}")
 
 
-def evaluate_run(r: RunResult, truth: tuple[float, float], t_after_s: Sequence[float], store: dict[str, MethodRuns]) -> None:
-    """Add one run's metrics for every method to ``store``."""
+def evaluate_run(r: RunResult, truth: tuple[float, float], t_after_s: Sequence[float], store: dict[str, MethodRuns],
+                 estimates: dict[str, tuple[np.ndarray, np.ndarray]] | None = None) -> None:
+    """Add one run's metrics for every method (or every trajectory of ``estimates``) to ``store``."""
     j_true, g_true = truth
-    for name, (j, g) in r.estimates.items():
+    for name, (j, g) in (r.estimates if estimates is None else estimates).items():
         mr = store.setdefault(name, MethodRuns())
         mr.j_final.append(float(j[-1]))
         mr.g_final.append(float(g[-1]))
@@ -343,8 +358,8 @@ def evaluate_run(r: RunResult, truth: tuple[float, float], t_after_s: Sequence[f
                 mr.t_param.setdefault(f"{d}/{pname}", []).append(m.settling_time(r.t_s, est, definition=d, truth=tv))
         for ta in t_after_s:
             mr.max_after.setdefault(_t_key(ta), []).append(m.max_error_pct_after(r.t_s, [j, g], [j_true, g_true], ta))
-        mr.diverged.append(r.diverged[name])
-        mr.rejected.append(r.rejected[name])
+        mr.diverged.append(r.diverged.get(name, False))
+        mr.rejected.append(r.rejected.get(name, 0))
 
 
 def run_reproduction(
@@ -376,10 +391,15 @@ def run_reproduction(
     store: dict[str, MethodRuns] = {name: MethodRuns() for name in cfg.methods}
     batch: dict[str, list[tuple[float, float]]] = {"raw": [], "phase_consistent": []}
     kept: list[RunResult] = []
+    oracle: dict[str, MethodRuns] = {}
+    oracle_runs: list[dict[str, tuple[np.ndarray, np.ndarray]]] = []
     t0 = time.perf_counter()
     for i in range(runs):
         r = simulate_run(cfg, seed + i)
         evaluate_run(r, truth, t_after, store)
+        orc = run_oracles(r)
+        evaluate_run(r, truth, t_after, oracle, orc)
+        oracle_runs.append(orc)
         c = np.cos(r.theta_meas_rad)
         batch["raw"].append(batch_least_squares(r.ddtheta_used, c, r.y_nm))
         batch["phase_consistent"].append(
@@ -402,7 +422,19 @@ def run_reproduction(
         example=kept[0],
         runs_for_plots=kept,
         wall_s=wall,
+        oracle=oracle,
+        oracle_runs=oracle_runs,
     )
+
+
+def run_oracles(r: RunResult) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """The information limit of a run: ``oracle`` (every sample) and ``oracle_<m>`` on the mask of
+    each estimator ``m`` that skips samples (``kalman_iv``)."""
+    out = {"oracle": oracle_estimates(r)}
+    for name, used in r.used.items():
+        if used.size and not used.all() and name in r.estimates and not r.diverged.get(name, False):
+            out[f"oracle_{name}"] = oracle_estimates(r, used)
+    return out
 
 
 def _thin(r: RunResult) -> RunResult:
@@ -460,6 +492,11 @@ def write_figures(rep: Reproduction, out: Path) -> list[Path]:
             ax[0].plot(tt, r.errors_nm[name], lw=0.3)
             ax[1].plot(tt, j, lw=0.6)
             ax[2].plot(tt, g, lw=0.6)
+        if rep.oracle_runs:  # the information limit of the first run, on this method's samples
+            orc = rep.oracle_runs[0]
+            oj, og = orc.get(f"oracle_{name}", orc["oracle"])
+            ax[1].plot(rep.runs_for_plots[0].t_s, oj, "k--", lw=0.9, label="oracle (true states), run 1")
+            ax[2].plot(rep.runs_for_plots[0].t_s, og, "k--", lw=0.9, label="oracle (true states), run 1")
         for a, tv in ((ax[1], j_true), (ax[2], g_true)):
             a.axhline(tv, color="k", lw=0.8)
             a.axhspan(tv * 0.98, tv * 1.02, color="g", alpha=0.12, label="truth +-2 %")
@@ -492,6 +529,9 @@ def write_figures(rep: Reproduction, out: Path) -> list[Path]:
         j, g = ex.estimates[name]
         ax[0].plot(t, m.error_pct(j, j_true), lw=0.8, label=name)
         ax[1].plot(t, m.error_pct(g, g_true), lw=0.8, label=name)
+    for name, (j, g) in (rep.oracle_runs[0].items() if rep.oracle_runs else ()):
+        ax[0].plot(t, m.error_pct(j, j_true), "--", lw=0.9, label=name + " (limit)")
+        ax[1].plot(t, m.error_pct(g, g_true), "--", lw=0.9, label=name + " (limit)")
     for a, lab in ((ax[0], "J_H error (%)"), (ax[1], "g_h error (%)")):
         a.axhspan(-2, 2, color="g", alpha=0.12)
         a.set_ylim(-20, 20)

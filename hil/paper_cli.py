@@ -18,7 +18,8 @@ import dataclasses
 from hil.errors import ConfigError
 from hil.estimators import ESTIMATORS
 from hil.paper import DEFAULT_T_AFTER_S, run_reproduction
-from hil.simulate import DEFAULT_METHODS, INIT_MODES, SCENARIOS, SimConfig
+from hil.params import PAPER_PATIENT, PatientParams
+from hil.simulate import DEFAULT_METHODS, INIT_MODES, SCENARIOS, VELOCITY_SOURCES, SimConfig
 from hil.statefilter import KINDS
 
 _D = SimConfig.__dataclass_fields__
@@ -47,6 +48,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--encoder-step-rad", type=float, default=_default("encoder_step_rad"), help="realistic: angle quantum (rad), default %(default).3g")
     p.add_argument("--current-noise-a", type=float, default=_default("current_noise_std_a"), help="realistic: current noise 1 sigma (A), default %(default)s")
     p.add_argument("--current-quantum-a", type=float, default=_default("current_quantum_a"), help="realistic: current resolution (A), default %(default)s")
+    p.add_argument("--delay-samples", type=int, default=None, help="transport delay of the current command (ticks); default: paper 0, realistic 1")
+    p.add_argument("--velocity-source", choices=VELOCITY_SOURCES, default=_default("velocity_source"), help="realistic: D-term/RTOB velocity, drive (quantised, no lag) or filter, default %(default)s")
+    p.add_argument("--velocity-quantum", type=float, default=_default("velocity_quantum_rad_s"), help="realistic: drive velocity quantum (rad/s), default %(default).3g (1 motor rpm at gear 13)")
+    p.add_argument("--patient", default="paper", help="the simulated forearm: paper (Table III) or a config/patients/*.yaml file, default %(default)s")
     p.add_argument("--state-filter", choices=KINDS, default=_default("state_filter_kind"), help="realistic: state filter kind, default %(default)s")
     p.add_argument("--g-rec", type=float, default=_default("g_rec_rad_s"), help="RTOB cut-off (rad/s), default %(default)s")
     p.add_argument("--kp", type=float, default=_default("kp"), help="PID P, default %(default)s")
@@ -78,6 +83,10 @@ def config_from_args(args: argparse.Namespace) -> SimConfig:
         "adaline": {"alpha_i": args.alpha_i, "alpha_f": args.alpha_f},
     }
     return SimConfig(
+        patient=load_patient(args.patient),
+        delay_samples=args.delay_samples,
+        velocity_source=args.velocity_source,
+        velocity_quantum_rad_s=args.velocity_quantum,
         scenario=args.scenario,
         duration_s=args.duration_s,
         dt_s=args.dt_s,
@@ -99,6 +108,29 @@ def config_from_args(args: argparse.Namespace) -> SimConfig:
         methods=methods,
         estimator_params={k: v for k, v in est_params.items() if k in methods},
     )
+
+
+def load_patient(spec: str) -> PatientParams:
+    """``paper`` or a patient file (``sim: patient: {j_h_kgm2, g_h_nm, label}``, config/patients/).
+
+    Raises:
+        ConfigError: The file is missing, not YAML, or has no valid ``sim.patient`` mapping.
+    """
+    if spec == "paper":
+        return PAPER_PATIENT
+    import yaml
+
+    try:
+        with open(spec, encoding="utf-8") as fh:
+            doc = yaml.safe_load(fh)
+    except OSError as err:
+        raise ConfigError(f"cannot read the patient file: {err.strerror}", key="--patient", source=spec) from None
+    except yaml.YAMLError as err:
+        raise ConfigError(f"not YAML: {err}", key="--patient", source=spec) from None
+    pat = (doc or {}).get("sim", {}).get("patient") if isinstance(doc, dict) and isinstance(doc.get("sim", {}), dict) else None
+    if not isinstance(pat, dict):
+        raise ConfigError("no sim.patient mapping", key="--patient", source=spec, allowed="paper or a config/patients/*.yaml")
+    return PatientParams.from_mapping(pat, key="sim.patient", source=spec)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -148,4 +180,4 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-__all__ = ["add_arguments", "run", "config_from_args"]
+__all__ = ["add_arguments", "run", "config_from_args", "load_patient"]

@@ -680,8 +680,8 @@ class HilService:
                 self._holdoff_until_s = t + self._holdoff_s
                 est_update = False
         if est_update:
-            for e in self.estimators:
-                e.update(ddtheta, cos_th, y)
+            for e in self.estimators:  # velocity and reference: kalman_iv's reversal gate and instrument
+                e.update(ddtheta, cos_th, y, dtheta, self._ddref_applied)
             self.est_updates += 1
         fe = self.ff_estimator
         if fe is not None:

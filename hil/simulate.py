@@ -51,12 +51,23 @@ from hil.estimators import Estimator, make_estimator
 from hil.params import PAPER_PATIENT, PAPER_ROBOT, PatientParams, RobotParams
 from hil.plant import ElbowPlant
 from hil.rtob import Rtob
-from hil.statefilter import DEFAULT_ENCODER_STEP_RAD, make_state_filter
+from hil.statefilter import make_state_filter
 
 SCENARIOS = ("paper", "realistic")
 INIT_MODES = ("anthropometric", "truth", "zero")
 
-DEFAULT_METHODS = ("rls", "adaline", "rls_pc", "kalman_pc")
+DEFAULT_METHODS = ("rls", "adaline", "rls_pc", "kalman_pc", "kalman_iv")
+
+EPOS4_ENCODER_STEP_RAD = 2.0 * math.pi / (3200 * 13)
+"""Joint angle quantum of the shipped EPOS4 set-up (rad): 0x3000:05 = 3200 motor increments per
+turn *after* quadrature (the DCF's value, which the simulated drive uses), gear 13:1: 1.51e-4 rad.
+The default of the ``realistic`` scenario, so the study and the simulated drive agree."""
+
+EPOS4_VELOCITY_QUANTUM_RAD_S = 2.0 * math.pi / 60.0 / 13
+"""Joint velocity quantum of the drive's velocity actual value 0x606C in the EPOS4's default unit
+0x60A9 = 0x00B44700 (1 rpm of the motor) at gear 13:1 (rad/s): 8.05e-3 rad/s."""
+
+VELOCITY_SOURCES = ("drive", "filter")
 
 
 @dataclass(frozen=True)
@@ -72,9 +83,20 @@ class SimConfig:
         settle_s: Hold at the start angle before the exercise (s): PID, RTOB and state filter run,
             the estimators do not; primes the RTOB with a real history instead of a guess.
         noise_pct: Paper scenario: half-width of the multiplicative uniform noise (%).
-        encoder_step_rad: Realistic scenario: angle quantum (rad).
+        encoder_step_rad: Realistic scenario: angle quantum (rad); default
+            :data:`EPOS4_ENCODER_STEP_RAD`, the simulated drive's.
         current_noise_std_a: Realistic scenario: current measurement noise (A, 1 sigma).
         current_quantum_a: Realistic scenario: current measurement resolution (A).
+        delay_samples: Transport delay of the current command (ticks): the command computed at
+            tick k acts on the plant from tick k + delay (the CAN round trip: RPDO applied at the
+            next SYNC). The measured current is the applied one (the drive measures it). None =
+            the scenario's default: 0 for ``paper``, 1 for ``realistic``.
+        velocity_source: Realistic scenario: the velocity of the controller's D term and the RTOB,
+            ``drive`` (the drive's velocity actual value: the plant's velocity quantised to
+            ``velocity_quantum_rad_s``, no lag, as the simulated drive and the service's default
+            ``service.velocity_source: drive``) or ``filter`` (the state filter's dtheta, which
+            lags and so biases J_H through the viscous-friction term).
+        velocity_quantum_rad_s: Quantum of the drive's velocity (rad/s).
         state_filter_kind: Realistic scenario: :func:`hil.statefilter.make_state_filter` kind.
         state_filter_params: Its parameters.
         g_rec_rad_s: RTOB cut-off (Table II: 200).
@@ -97,9 +119,12 @@ class SimConfig:
     ramp_s: float = 0.0
     settle_s: float = 0.5
     noise_pct: float = 5.0
-    encoder_step_rad: float = DEFAULT_ENCODER_STEP_RAD
+    encoder_step_rad: float = EPOS4_ENCODER_STEP_RAD
     current_noise_std_a: float = 0.02
     current_quantum_a: float = 0.001
+    delay_samples: int | None = None
+    velocity_source: str = "drive"
+    velocity_quantum_rad_s: float = EPOS4_VELOCITY_QUANTUM_RAD_S
     state_filter_kind: str = "pseudo_diff"
     state_filter_params: Mapping[str, Any] = field(default_factory=dict)
     g_rec_rad_s: float = 200.0
@@ -123,6 +148,11 @@ class SimConfig:
         v.in_range("encoder_step_rad", self.encoder_step_rad, 0.0, 0.1, unit="rad")
         v.non_negative("current_noise_std_a", self.current_noise_std_a, unit="A")
         v.non_negative("current_quantum_a", self.current_quantum_a, unit="A")
+        if self.delay_samples is None:
+            object.__setattr__(self, "delay_samples", 1 if self.scenario == "realistic" else 0)
+        v.integer("delay_samples", self.delay_samples, 0, 10)
+        v.one_of("velocity_source", self.velocity_source, VELOCITY_SOURCES)
+        v.non_negative("velocity_quantum_rad_s", self.velocity_quantum_rad_s, unit="rad/s")
         v.positive("g_rec_rad_s", self.g_rec_rad_s, unit="rad/s")
         v.positive("current_limit_a", self.current_limit_a, unit="A")
         v.one_of("init", self.init, INIT_MODES)
@@ -159,6 +189,11 @@ class RunResult:
         y_nm: RTOB output y_k; reaction_true_nm: analytic J_H ddtheta + g_h cos(theta).
         estimates: method -> (j_h array, g_h array).
         errors_nm: method -> a-priori error array.
+        used: method -> bool array, the sample changed the estimator's state (its mask).
+        y_oracle_nm: The target an oracle sees: J_H ddtheta + g_h cos(theta) on the TRUE state
+            plus the same current-measurement error as y_k (k_t (I_m - I)), i.e. y without the
+            sensor noise in the states and without the RTOB's filter and friction model.
+        oracle_noise_var_nm2: Variance of that current error (Nm^2), per sample.
         initial: (J_H0, g_h0) used by every method.
         diverged: method -> bool; rejected: method -> count.
     """
@@ -180,6 +215,10 @@ class RunResult:
     initial: tuple[float, float]
     diverged: dict[str, bool]
     rejected: dict[str, int]
+    ddtheta_ref_rad_s2: np.ndarray = field(default_factory=lambda: np.empty(0))
+    used: dict[str, np.ndarray] = field(default_factory=dict)
+    y_oracle_nm: np.ndarray = field(default_factory=lambda: np.empty(0))
+    oracle_noise_var_nm2: float = 0.0
 
 
 def _make_trajectory(cfg: SimConfig) -> tuple[PassiveRomTrajectory, float]:
@@ -246,6 +285,8 @@ def simulate_run(cfg: SimConfig, seed: int) -> RunResult:
     filt = make_state_filter(cfg.state_filter_kind, dt, **dict(cfg.state_filter_params))
     realistic = cfg.scenario == "realistic"
     q = cfg.encoder_step_rad
+    vq = cfg.velocity_quantum_rad_s
+    vel_drive = cfg.velocity_source == "drive"
     qi = cfg.current_quantum_a
     sig_i = cfg.current_noise_std_a
     p_noise = cfg.noise_pct / 100.0
@@ -262,10 +303,14 @@ def simulate_run(cfg: SimConfig, seed: int) -> RunResult:
     g_h = cfg.patient.g_h_nm
     j_h = cfg.patient.j_h_kgm2
 
-    cols = {k: np.empty(n) for k in ("t", "th", "w", "a", "ref", "i", "im", "thm", "au", "y", "yt")}
+    cols = {k: np.empty(n) for k in ("t", "th", "w", "a", "ref", "i", "im", "thm", "au", "y", "yt", "yo", "ddr")}
     est_j = [np.empty(n) for _ in ests]
     est_g = [np.empty(n) for _ in ests]
     est_e = [np.empty(n) for _ in ests]
+    est_u = [np.zeros(n, dtype=bool) for _ in ests]
+    delay = int(cfg.delay_samples or 0)
+    pending = [0.0] * (delay + 1)  # commands in flight (ring), the oldest acts now
+    pend_i = 0
     uni = rng.uniform
     gauss = rng.gauss
     th_fb = plant.theta_rad
@@ -284,6 +329,12 @@ def simulate_run(cfg: SimConfig, seed: int) -> RunResult:
             cur = i_lim
         elif cur < -i_lim:
             cur = -i_lim
+        if delay:
+            if k == -n_pre:  # in flight before the start: the first command
+                pending = [cur] * (delay + 1)
+            pending[pend_i] = cur
+            pend_i = (pend_i + 1) % (delay + 1)
+            cur = pending[pend_i]  # the command sent `delay` ticks ago
         plant.step_current(cur, dt)
         th = plant.theta_rad
         if realistic:
@@ -293,7 +344,10 @@ def simulate_run(cfg: SimConfig, seed: int) -> RunResult:
                 i_m = round(i_m / qi) * qi
             filt.update(th_m)
             th_fb = filt.theta_rad
-            w_fb = filt.dtheta_rad_s
+            if vel_drive:
+                w_fb = round(plant.dtheta_rad_s / vq) * vq if vq > 0.0 else plant.dtheta_rad_s
+            else:
+                w_fb = filt.dtheta_rad_s
             w_used = w_fb
             a_used = filt.ddtheta_rad_s2
         else:
@@ -307,11 +361,14 @@ def simulate_run(cfg: SimConfig, seed: int) -> RunResult:
         if k < 0:
             continue
         c = math.cos(th_m)
+        ddr = traj.ddtheta_ref_rad_s2
         for idx, e in enumerate(ests):
-            e.update(a_used, c, y)
+            nu = e.n_updates
+            e.update(a_used, c, y, w_used, ddr)
             est_j[idx][k] = e.j_h_kgm2
             est_g[idx][k] = e.g_h_nm
             est_e[idx][k] = e.error_nm
+            est_u[idx][k] = e.n_updates != nu
         cols["t"][k] = (k + 1) * dt
         cols["th"][k] = th
         cols["w"][k] = plant.dtheta_rad_s
@@ -323,6 +380,8 @@ def simulate_run(cfg: SimConfig, seed: int) -> RunResult:
         cols["au"][k] = a_used
         cols["y"][k] = y
         cols["yt"][k] = j_h * plant.ddtheta_rad_s2 + g_h * math.cos(th)
+        cols["yo"][k] = cols["yt"][k] + k_tn * (i_m - cur)
+        cols["ddr"][k] = ddr
     return RunResult(
         seed=seed,
         t_s=cols["t"],
@@ -341,6 +400,10 @@ def simulate_run(cfg: SimConfig, seed: int) -> RunResult:
         initial=(j0, g0),
         diverged={name: e.diverged for name, e in zip(cfg.methods, ests)},
         rejected={name: e.n_rejected for name, e in zip(cfg.methods, ests)},
+        ddtheta_ref_rad_s2=cols["ddr"],
+        used={name: est_u[i] for i, name in enumerate(cfg.methods)},
+        y_oracle_nm=cols["yo"],
+        oracle_noise_var_nm2=float(np.var(cols["yo"] - cols["yt"])) if n else 0.0,
     )
 
 
@@ -349,6 +412,46 @@ def batch_least_squares(x1: np.ndarray, x2: np.ndarray, y: np.ndarray) -> tuple[
     a = np.column_stack([x1, x2])
     w, *_ = np.linalg.lstsq(a, y, rcond=None)
     return float(w[0]), float(w[1])
+
+
+def oracle_estimates(
+    r: RunResult,
+    mask: np.ndarray | None = None,
+    *,
+    sigma_j0_kgm2: float = 0.05,
+    sigma_g0_nm: float = 2.0,
+) -> tuple[np.ndarray, np.ndarray]:
+    """The information limit: Bayesian least squares on the simulator's TRUE states.
+
+    At every sample k, the minimum-variance estimate from the samples 0..k that ``mask`` lets
+    through (the same samples an estimator used), with the regressors x = [ddtheta, cos theta]
+    of the true state, the target :attr:`RunResult.y_oracle_nm` (the true reaction torque plus
+    the run's own current-measurement error), its true noise variance, and the same Gaussian
+    prior as ``kalman_pc``/``kalman_iv`` (mean W(0) of the run, std ``sigma_j0_kgm2``,
+    ``sigma_g0_nm``). No estimator that sees the same current noise and the same prior can be
+    more precise, except by luck of a seed: it is the floor for a trajectory and a current noise.
+
+    Args:
+        r: A run of :func:`simulate_run`.
+        mask: Samples used (bool, len n); None = all.
+        sigma_j0_kgm2, sigma_g0_nm: Prior standard deviations.
+
+    Returns:
+        (J_H, m_H g r_H) trajectories (arrays of len n).
+    """
+    x1 = np.asarray(r.ddtheta_rad_s2, dtype=float)
+    x2 = np.cos(np.asarray(r.theta_rad, dtype=float))
+    y = np.asarray(r.y_oracle_nm, dtype=float)
+    m = np.ones(x1.shape, dtype=float) if mask is None else np.asarray(mask, dtype=float)
+    var = max(r.oracle_noise_var_nm2, 1e-12)
+    j0, g0 = r.initial
+    a11 = np.cumsum(m * x1 * x1) / var + 1.0 / sigma_j0_kgm2**2
+    a12 = np.cumsum(m * x1 * x2) / var
+    a22 = np.cumsum(m * x2 * x2) / var + 1.0 / sigma_g0_nm**2
+    b1 = np.cumsum(m * x1 * y) / var + j0 / sigma_j0_kgm2**2
+    b2 = np.cumsum(m * x2 * y) / var + g0 / sigma_g0_nm**2
+    det = a11 * a22 - a12 * a12
+    return (a22 * b1 - a12 * b2) / det, (a11 * b2 - a12 * b1) / det
 
 
 def lowpass_array(x: np.ndarray, g_rad_s: float, dt_s: float) -> np.ndarray:
@@ -374,5 +477,9 @@ __all__ = [
     "initial_weights",
     "peak_reference_acceleration",
     "batch_least_squares",
+    "oracle_estimates",
     "lowpass_array",
+    "EPOS4_ENCODER_STEP_RAD",
+    "EPOS4_VELOCITY_QUANTUM_RAD_S",
+    "VELOCITY_SOURCES",
 ]

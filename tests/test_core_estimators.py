@@ -160,7 +160,9 @@ def test_non_finite_samples_rejected_counted_never_propagated(name):
     assert (est.j_h_kgm2, est.g_h_nm, est.var_j_h, est.var_g_h, est.n_updates) == before
     _feed(est, data[100:])
     assert math.isfinite(est.j_h_kgm2) and math.isfinite(est.g_h_nm)
-    assert est.n_updates == 300 and not est.diverged
+    # every finite sample is used, or (kalman_iv) counted as skipped for lack of excitation
+    skipped = getattr(est, "n_skipped_excitation", 0) + getattr(est, "n_skipped_reversal", 0)
+    assert est.n_updates + skipped == 300 and not est.diverged
 
 
 @pytest.mark.parametrize("name", sorted(ESTIMATORS))
@@ -266,3 +268,81 @@ def test_seeded_prior_variance_sets_kalman_p0_and_speeds_convergence():
     assert rls.p11 == pytest.approx(1e5) and rls.p22 == pytest.approx(1e5)  # eqs 17-20: P(0) = delta I, as the paper has it
     with pytest.raises(ConfigError):
         tight.reset(seed_j, seed_g, var_j_h0=-1.0)
+
+
+# -- kalman_iv: measured regressors (issue 11) ----------------------------------------------------
+def _realistic_final_errors(step_rad, methods=("kalman_pc", "kalman_iv"), seeds=range(3), **kw):
+    from hil.simulate import SimConfig, simulate_run
+
+    cfg = SimConfig(scenario="realistic", methods=methods, encoder_step_rad=step_rad, duration_s=6.0, **kw)
+    out = {m: [] for m in methods}
+    for s in seeds:
+        r = simulate_run(cfg, s)
+        for m in methods:
+            j, g = r.estimates[m]
+            out[m].append((j[-1] / cfg.patient.j_h_kgm2 - 1.0, g[-1] / cfg.patient.g_h_nm - 1.0))
+    return out
+
+
+def test_kalman_iv_is_consistent_on_a_coarse_encoder_where_kalman_pc_is_biased():
+    """Errors in variables: at 2e-4 rad (a 2048-count encoder at gear 15), the twice-differentiated
+    angle's noise biases kalman_pc's J_H by several per cent; kalman_iv (second common low-pass,
+    reference instrument, no update at reversals) stays within 1 %."""
+    out = _realistic_final_errors(2e-4)
+    pc_j = sum(e[0] for e in out["kalman_pc"]) / 3
+    iv = out["kalman_iv"]
+    assert pc_j < -0.03, pc_j  # the bias this estimator exists to remove (else the test shows nothing)
+    for ej, eg in iv:
+        assert abs(ej) < 0.01 and abs(eg) < 0.005, iv
+
+
+def test_kalman_iv_gains_no_information_at_rest_or_without_excitation():
+    """Held still with a biased target (stiction): W and P stay; the counters say why."""
+    est = make_estimator("kalman_iv", dt_s=DT, g_rec_rad_s=200.0)
+    _feed(est, _samples(n=3000, lowpass_y=True))
+    w = (est.j_h_kgm2, est.g_h_nm)
+    p = (est.p11, est.p12, est.p21, est.p22)
+    n = est.n_updates
+    assert n > 1000
+    c = math.cos(0.3)
+    for _ in range(5000):  # at rest: velocity 0, y carries 0.2 Nm of stiction
+        est.update(0.0, c, G_H * c + 0.2, 0.0, 0.0)
+    assert (est.j_h_kgm2, est.g_h_nm) == w and (est.p11, est.p12, est.p21, est.p22) == p and est.n_updates == n
+    assert est.n_skipped_reversal >= 5000
+    for _ in range(5000):  # moving at constant speed (no reversal) but no acceleration: no excitation
+        est.update(0.0, c, G_H * c + 0.2, 0.5, 0.0)
+    assert (est.j_h_kgm2, est.g_h_nm) == w and est.n_updates == n
+    assert est.n_skipped_excitation > 3000 and est.excitation < est.min_excitation
+
+
+def test_kalman_iv_instrument_ignores_regressor_noise():
+    """Regressor noise that also enters y (the RTOB's -J_n ddtheta): the reference instrument
+    keeps J_H, plain regression (instrument none, no second low-pass) loses it."""
+    import random
+
+    rng = random.Random(1)
+    data = _samples(n=12000, lowpass_y=False)
+    noisy = []
+    for a, c, y in data:
+        n = rng.gauss(0.0, 3.0)
+        noisy.append((a + n, c, y - 0.1 * n, 1.0, a))  # x1 = a + n, y = J_H a - J_n n + g cos
+    iv = make_estimator("kalman_iv", dt_s=DT, g_rec_rad_s=200.0, v_min_rad_s=0.0, lp_rad_s=0.0)
+    plain = make_estimator("kalman_iv", dt_s=DT, g_rec_rad_s=200.0, v_min_rad_s=0.0, lp_rad_s=0.0, instrument="none")
+    for est in (iv, plain):
+        est.reset(0.05, 3.0)
+        for s in noisy:
+            est.update(*s)
+    assert abs(iv.j_h_kgm2 / J_H - 1.0) < 0.05, (iv.j_h_kgm2, plain.j_h_kgm2)
+    assert plain.j_h_kgm2 / J_H - 1.0 < -0.3, (iv.j_h_kgm2, plain.j_h_kgm2)
+
+
+def test_kalman_iv_rejects_bad_parameters_and_samples():
+    for bad in ({"lp_rad_s": -1.0}, {"instrument": "trajectory"}, {"v_min_rad_s": math.nan},
+                {"excitation_window_s": 0.0}, {"min_excitation": 2.0}, {"r_nm2": 0.0}):
+        with pytest.raises(ConfigError):
+            make_estimator("kalman_iv", dt_s=DT, g_rec_rad_s=200.0, **bad)
+    est = make_estimator("kalman_iv", dt_s=DT, g_rec_rad_s=200.0)
+    est.reset(0.04, 3.0)
+    est.update(math.nan, 1.0, 1.0)
+    est.update(1.0, 1.0, math.inf, 1.0, 1.0)
+    assert est.n_rejected == 2 and (est.j_h_kgm2, est.g_h_nm) == (0.04, 3.0)

@@ -52,7 +52,7 @@ def test_demo_lockstep_json_contract_and_accuracy(tmp_path: Path, mcast_group: s
     assert set(data) == KEYS
     assert set(data["loop"]) == LOOP_KEYS
     assert data["truth"] == {"j_h": 0.0325, "g_h": 2.6736}
-    assert set(data["estimates"]) == {"rls", "adaline", "rls_pc", "kalman_pc"}
+    assert set(data["estimates"]) == {"rls", "adaline", "rls_pc", "kalman_pc", "kalman_iv"}
     for name, e in data["estimates"].items():
         assert set(e) == {"j_h", "g_h"}
         assert abs(e["j_h"] - 0.0325) / 0.0325 < 0.03, (name, e)

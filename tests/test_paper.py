@@ -87,3 +87,34 @@ def test_deterministic(tmp_path):
     a = run_reproduction(SimConfig(methods=("rls", "kalman_pc")), 2, 7).table3()
     b = run_reproduction(SimConfig(methods=("rls", "kalman_pc")), 2, 7).table3()
     assert a == b
+
+
+PAPER_ROWS_BEFORE_ISSUE_11 = {
+    # hil paper --runs 10 (paper scenario, seeds 0-9), as printed before the measured-regressor work
+    "rls": {"j_h_median": 0.03240926448211652, "g_h_median": 2.6731887624758226, "j_h_iqr": 0.0005481059981023231,
+            "g_h_iqr": 0.0010278321071695018, "t_2pct_s_mean": 4.2421, "t_stepinfo_s_mean": 3.235},
+    "adaline": {"j_h_median": 0.03270195855963195, "g_h_median": 2.673919363632949, "j_h_iqr": 0.0005802497255517694,
+                "g_h_iqr": 0.011049580600514641, "t_2pct_s_mean": 5.6554, "t_stepinfo_s_mean": 5.1626},
+}
+
+
+def test_paper_rls_and_adaline_rows_are_unchanged():
+    """The reproduction stays honest: the paper's two estimators on the paper's scenario print the
+    same figures as before the estimators for real sensors were added beside them."""
+    methods = run_reproduction(SimConfig(), 10, 0).table3()["methods"]
+    for name, row in PAPER_ROWS_BEFORE_ISSUE_11.items():
+        for k, v in row.items():
+            assert methods[name][k] == pytest.approx(v, rel=1e-9, abs=1e-12), (name, k)
+
+
+def test_oracle_is_beside_every_method_and_best_is_never_an_oracle():
+    rep = run_reproduction(SimConfig(scenario="realistic"), 2, 0)
+    doc = rep.table3()
+    assert {"oracle", "oracle_kalman_iv"} <= set(doc["methods"])
+    assert not doc["scenario"]["best_estimator"].startswith("oracle")
+    assert doc["scenario"]["best_estimator"] == "kalman_iv"  # measured best on measured regressors
+    # the limit on true states is unbiased and at least as fast as kalman_iv on the same samples
+    o = doc["methods"]["oracle_kalman_iv"]
+    assert o["j_h_err_pct"] < 1.0 and o["g_h_err_pct"] < 0.2
+    assert rep.oracle["oracle"].t_2pct[0] is not None
+    assert "oracle (limit: true states)" in rep.markdown()
