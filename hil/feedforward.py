@@ -15,7 +15,10 @@ Trust (every threshold is in :class:`FeedForwardConfig`):
 * **acquire** when all hold:
   - *excitation*: the smallest eigenvalue of the exponentially weighted information matrix
     E[x x^T] of the regressors x = [ddtheta (rad/s^2), cos theta] over ``excitation_window_s``
-    is at least ``min_excitation``; without it J_H and m_H g r_H are not separable;
+    is at least ``min_excitation``; without it J_H and m_H g r_H are not separable. ddtheta
+    first passes two first-order low-passes at ``excitation_lowpass_rad_s``: a measured
+    (twice-differentiated encoder) acceleration is mostly high-frequency noise, which must not
+    count as excitation while the arm is held still;
   - *covariance*: sqrt(var_g_h)/|g_h| <= ``max_rel_std_g_h`` and sqrt(var_j_h)/|j_h| <=
     ``max_rel_std_j_h`` (the estimator's own variance, see :mod:`hil.estimators`);
   - *stability*: over ``stable_window_s`` the spread (max - min) of g_h is at most
@@ -25,8 +28,14 @@ Trust (every threshold is in :class:`FeedForwardConfig`):
   ``release_factor`` x the acquire thresholds. Excitation is *not* needed to keep trust (an arm
   held still gives no new information but does not make the last good estimate wrong); without
   it ``g_h_used`` is simply frozen.
-* ``g_h_used`` is refreshed from the estimator only at the stability window's decimation points
-  and only while all acquire conditions hold, so a drifting estimate moves the feed-forward by at
+* **drift detector**: trust is lost (``DRIFT``) as soon as the estimator's present estimate is
+  farther than ``max_drift_from_used_rel`` (g_h) or ``max_drift_from_used_rel_j_h`` (J_H) from
+  the accepted value: an estimate that walks away slowly (without excitation, on a biased
+  target) passes the window spread check but not this one.
+* ``g_h_used`` is refreshed from the estimator (and trust acquired) only at the stability
+  window's decimation points, only while all acquire conditions hold *and* the arm is excited
+  now: the same information matrix over the short ``refresh_window_s`` also reaches
+  ``min_excitation`` (the long window remembers an exercise for seconds after the arm stopped), so a drifting estimate moves the feed-forward by at
   most ``max_drift_rel`` per window before trust is lost.
 * A **diverged** (or non-finite) estimator latches the gate shut until :meth:`reset`: its values
   are never copied into ``g_h_used``; the feed-forward ramps out on the last accepted value.
@@ -57,6 +66,7 @@ class TrustStatus(enum.Enum):
     UNSTABLE = "estimate not stable over the window"
     IMPLAUSIBLE = "estimate outside the plausible range"
     DIVERGED = "estimator diverged (latched)"
+    DRIFT = "estimate drifted from the accepted value"
 
 
 @dataclass(frozen=True, slots=True)
@@ -78,6 +88,11 @@ class FeedForwardConfig:
         stable_window_s: Window of the stability check (s).
         max_drift_rel: Allowed spread of g_h over the window, relative to |g_h|.
         max_drift_rel_j_h: Allowed spread of j_h over the window, relative to |j_h|.
+        excitation_lowpass_rad_s: Cut-off of the two low-passes on ddtheta before the excitation
+            measure (rad/s); 0 = none.
+        refresh_window_s: Time constant of the short information matrix (present excitation) (s).
+        max_drift_from_used_rel: Drift detector: largest |g_h - g_h_used| / |g_h_used| kept trusted.
+        max_drift_from_used_rel_j_h: The same for J_H.
         g_h_min_nm, g_h_max_nm: Plausible range of m_H g r_H (Nm).
         j_h_min_kgm2, j_h_max_kgm2: Plausible range of J_H (kg m^2).
 
@@ -97,6 +112,10 @@ class FeedForwardConfig:
     stable_window_s: float = 1.0
     max_drift_rel: float = 0.02
     max_drift_rel_j_h: float = 0.10
+    excitation_lowpass_rad_s: float = 10.0
+    refresh_window_s: float = 0.25
+    max_drift_from_used_rel: float = 0.02
+    max_drift_from_used_rel_j_h: float = 0.05
     g_h_min_nm: float = 0.2
     g_h_max_nm: float = 20.0
     j_h_min_kgm2: float = 0.0
@@ -118,6 +137,10 @@ class FeedForwardConfig:
         v.in_range(k + "stable_window_s", self.stable_window_s, 0.0, 600.0, lo_open=True, unit="s")
         v.in_range(k + "max_drift_rel", self.max_drift_rel, 0.0, 1.0, lo_open=True)
         v.in_range(k + "max_drift_rel_j_h", self.max_drift_rel_j_h, 0.0, 10.0, lo_open=True)
+        v.in_range(k + "excitation_lowpass_rad_s", self.excitation_lowpass_rad_s, 0.0, 1000.0, unit="rad/s")
+        v.in_range(k + "refresh_window_s", self.refresh_window_s, 0.0, 600.0, lo_open=True, unit="s")
+        v.in_range(k + "max_drift_from_used_rel", self.max_drift_from_used_rel, 0.0, 1.0, lo_open=True)
+        v.in_range(k + "max_drift_from_used_rel_j_h", self.max_drift_from_used_rel_j_h, 0.0, 10.0, lo_open=True)
         v.in_range(k + "g_h_min_nm", self.g_h_min_nm, 0.0, 50.0, unit="Nm")
         v.in_range(k + "g_h_max_nm", self.g_h_max_nm, 0.0, 50.0, lo_open=True, unit="Nm")
         v.in_range(k + "j_h_min_kgm2", self.j_h_min_kgm2, 0.0, 2.0, unit="kg m^2")
@@ -179,7 +202,8 @@ class GravityFeedForward:
         "cfg", "dt_s", "ff_nm", "trusted", "status", "gain", "support_target", "support_eff",
         "g_h_used_nm", "j_h_used_kgm2", "excitation", "active_s", "max_abs_nm", "ever_trusted",
         "_r11", "_r12", "_r22", "_a", "_ramp_step", "_dec", "_dec_count", "_ring_g", "_ring_j",
-        "_ring_n", "_ring_i", "_stable", "_diverged",
+        "_ring_n", "_ring_i", "_stable", "_diverged", "_c_lp", "_lp1", "_lp2", "_lp_primed",
+        "excitation_now", "_as", "_s11", "_s12", "_s22",
     )
 
     def __init__(self, config: FeedForwardConfig, *, dt_s: float) -> None:
@@ -188,6 +212,9 @@ class GravityFeedForward:
         self.cfg = config
         self.dt_s = float(dt_s)
         self._a = min(1.0, self.dt_s / config.excitation_window_s)
+        self._as = min(1.0, self.dt_s / config.refresh_window_s)
+        g = config.excitation_lowpass_rad_s
+        self._c_lp = g * self.dt_s / (1.0 + g * self.dt_s) if g > 0.0 else 1.0
         self._ramp_step = self.dt_s / config.ramp_s
         self._dec = max(1, int(round(config.stable_window_s / self.dt_s / _RING)))
         self._ring_g = [0.0] * _RING
@@ -209,6 +236,10 @@ class GravityFeedForward:
         self.max_abs_nm = 0.0
         self.ever_trusted = False
         self._r11 = self._r12 = self._r22 = 0.0
+        self._lp1 = self._lp2 = 0.0
+        self._lp_primed = False
+        self._s11 = self._s12 = self._s22 = 0.0
+        self.excitation_now = 0.0
         self._dec_count = 0
         self._ring_n = 0
         self._ring_i = 0
@@ -249,13 +280,27 @@ class GravityFeedForward:
         finite_in = math.isfinite(c) and math.isfinite(ddtheta_rad_s2)
         # excitation: EWMA of x x^T, x = [ddtheta, cos theta]
         if finite_in:
+            if self._lp_primed:
+                cl = self._c_lp
+                self._lp1 += cl * (ddtheta_rad_s2 - self._lp1)
+                self._lp2 += cl * (self._lp1 - self._lp2)
+            else:
+                self._lp1 = self._lp2 = ddtheta_rad_s2 if self._c_lp >= 1.0 else 0.0
+                self._lp_primed = True
+            dd = self._lp2
             a = self._a
-            self._r11 += a * (ddtheta_rad_s2 * ddtheta_rad_s2 - self._r11)
-            self._r12 += a * (ddtheta_rad_s2 * c - self._r12)
+            self._r11 += a * (dd * dd - self._r11)
+            self._r12 += a * (dd * c - self._r12)
             self._r22 += a * (c * c - self._r22)
             tr = self._r11 + self._r22
             dif = self._r11 - self._r22
             self.excitation = 0.5 * (tr - math.sqrt(dif * dif + 4.0 * self._r12 * self._r12))
+            a = self._as
+            self._s11 += a * (dd * dd - self._s11)
+            self._s12 += a * (dd * c - self._s12)
+            self._s22 += a * (c * c - self._s22)
+            dif = self._s11 - self._s22
+            self.excitation_now = 0.5 * (self._s11 + self._s22 - math.sqrt(dif * dif + 4.0 * self._s12 * self._s12))
         est_finite = math.isfinite(j_h_kgm2) and math.isfinite(g_h_nm)
         if diverged or not est_finite:
             self._diverged = True
@@ -286,12 +331,18 @@ class GravityFeedForward:
             rel_g = math.sqrt(var_g_h) / ag if ag > 0.0 and var_g_h >= 0.0 else math.inf
             rel_j = math.sqrt(var_j_h) / aj if aj > 0.0 and var_j_h >= 0.0 else math.inf
             cov_ok = rel_g <= cfg.max_rel_std_g_h and rel_j <= cfg.max_rel_std_j_h
-            exc_ok = self.excitation >= cfg.min_excitation
+            exc_ok = self.excitation >= cfg.min_excitation and self.excitation_now >= cfg.min_excitation
             if self.trusted:
                 f = cfg.release_factor
+                gu = self.g_h_used_nm
+                ju = self.j_h_used_kgm2
                 if not plausible:
                     self.trusted = False
                     self.status = TrustStatus.IMPLAUSIBLE
+                elif abs(g_h_nm - gu) > cfg.max_drift_from_used_rel * abs(gu) or (
+                        abs(j_h_kgm2 - ju) > cfg.max_drift_from_used_rel_j_h * abs(ju)):
+                    self.trusted = False
+                    self.status = TrustStatus.DRIFT
                 elif not self._stable:
                     self.trusted = False
                     self.status = TrustStatus.UNSTABLE

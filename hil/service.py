@@ -329,6 +329,8 @@ class HilService:
         self._g_r = cfg.robot.g_r_nm
         self._warmup_s = cfg.estimators.warmup_s
         self._lockstep_timeout_s = cfg.service.lockstep_timeout_s
+        self.stalls: Any = None  # a hil.stalls.StallInjector, attached by tests and benchmarks only
+        self._stall_ticks = 0  # lockstep ticks the injector stalled (service time includes them)
         # -- telemetry / control / session -------------------------------------------------------
         self.ring: Any = None
         self.writer: Any = None
@@ -590,12 +592,14 @@ class HilService:
         drive = self.drive
         sup = self.sup
         if self.lockstep:
-            t = (loop.tick_index + 1) * dt
+            t = (loop.tick_index + 1 + self._stall_ticks) * dt
         else:
             # the tick's deadline on the grid: advances by exactly (skipped + 1) periods
             if loop.tick_index == 0:
                 self._t0_ns = loop.deadline_ns - loop.period_ns
             t = (loop.deadline_ns - self._t0_ns) * 1e-9
+        if self.stalls is not None:  # test/benchmark seam: injected stalls (hil/stalls.py)
+            t = self.stalls.inject(self, t)
         # Exercise time follows the deadline grid (skipped grid points included) so the
         # reference runs at wall-clock speed, but never jumps more than 3 periods after a stall.
         elapsed = t - self.t_s if t > self.t_s else dt

@@ -215,3 +215,41 @@ def test_estimator_name_resolves_best() -> None:
 
     assert FeedForwardConfig().estimator_name() == BEST_ESTIMATOR
     assert FeedForwardConfig(estimator="rls").estimator_name() == "rls"
+
+
+def test_held_still_on_a_biased_target_the_drift_detector_releases_trust() -> None:
+    """After an exercise the arm is held still: no excitation, and the target is biased (stiction
+    holds part of the arm, +6 % here). An estimator that keeps updating (the paper's RLS) walks
+    g_h away slowly, inside the window-spread limit; the drift detector releases trust when it is
+    2 % from the accepted value, and the accepted value itself never follows it."""
+    ff = GravityFeedForward(FeedForwardConfig(), dt_s=DT)
+    est = rls()
+    t = run(ff, est, 8.0)
+    assert ff.trusted
+    used = ff.g_h_used_nm
+    trace: list = []
+    th = 0.3
+    for _ in range(30000):
+        est.update(0.0, math.cos(th), 1.06 * G_H * math.cos(th))
+        ff.update(th, 0.0, est.j_h_kgm2, est.g_h_nm, est.var_j_h, est.var_g_h, est.diverged)
+        trace.append((ff.trusted, ff.status, est.g_h_nm))
+    assert est.g_h_nm > 1.025 * used  # the estimator did drift (else this shows nothing)
+    assert not ff.trusted
+    lost = next(i for i, (tr, _, _) in enumerate(trace) if not tr)
+    assert trace[lost][1] is TrustStatus.DRIFT  # then NO_EXCITATION: why it is not acquired again
+    assert abs(trace[lost][2] / ff.g_h_used_nm - 1.0) <= 0.021
+    # the accepted value follows the drift only while the arm was last excited (refresh window)
+    assert abs(ff.g_h_used_nm / used - 1.0) < 0.025
+
+
+def test_measured_acceleration_noise_is_not_excitation() -> None:
+    """A still arm with a twice-differentiated encoder: ddtheta is noise of several rad/s^2 RMS.
+    The low-passes keep that from counting as excitation; trust is never acquired."""
+    ff = GravityFeedForward(FeedForwardConfig(), dt_s=DT)
+    est = rls()
+    rng = random.Random(3)
+    for _ in range(8000):
+        dd = rng.gauss(0.0, 4.0)
+        ff.update(0.3, dd, J_H, G_H, 1e-12, 1e-12, False)
+    assert ff.excitation < ff.cfg.min_excitation and not ff.ever_trusted
+    assert ff.status is TrustStatus.NO_EXCITATION

@@ -44,7 +44,10 @@ def sim(sim_factory: Any, virtual_channel: str) -> Any:
 
 def test_passive_exercise_estimates_within_3_percent_and_feedforward(sim: Any, virtual_channel: str,
                                                                      tmp_path: Path) -> None:
-    svc = HilService(make_cfg(virtual_channel, tmp_path), duration_s=10.0, install_signal_handlers=False)
+    # the reference regressor: the paper's estimators are consistent only on it (issue 11 made the
+    # measured one the default; tests/test_estimation_service.py covers that)
+    svc = HilService(make_cfg(virtual_channel, tmp_path, estimators={"regressor": "reference"}), duration_s=10.0,
+                     install_signal_handlers=False)
     try:
         svc.open()
         summary = svc.run()

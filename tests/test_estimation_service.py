@@ -1,0 +1,117 @@
+"""Estimation through the real service (lockstep, simulated EPOS4 on a virtual bus): a measured
+regressor, holds without excitation, and deterministic stall injection (issue 11)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from hil.config import compose_service_config
+from hil.errors import ConfigError
+from hil.safety import SupervisorState as S
+from hil.service import HilService
+from hil.stalls import StallInjector, StallPlan
+
+TRUTH_J = 0.0325
+TRUTH_G = 2.6736
+
+
+def _cfg(channel: str, tmp_path: Path, **sections: dict[str, Any]) -> Any:
+    doc: dict[str, Any] = {
+        "bus": {"interface": "virtual", "channel": channel},
+        "drive": {"driver": "cia402", "drive_heartbeat_timeout_s": 1.0},
+        "loop": {"mode": "lockstep"},
+        "exercise": {"autostart": True, "amplitude_rad": 0.4, "period_s": 2.0, "centre_rad": 0.3},
+        "telemetry": {"data_dir": str(tmp_path / "data"), "record": False},
+        "control": {"enabled": False},
+        "safety": {"rom_min_rad": -0.7},
+    }
+    for k, v in sections.items():
+        doc[k] = {**doc.get(k, {}), **v}
+    return compose_service_config(doc, source="test")
+
+
+def _ticks(svc: HilService, n: int) -> None:
+    loop = svc.loop
+    for _ in range(n):
+        loop.wait_next()
+        svc._tick()
+        loop.tick_done()
+
+
+@pytest.fixture
+def sim(sim_factory: Any, virtual_channel: str) -> Any:
+    return sim_factory("virtual", virtual_channel, lockstep=True, theta0_rad=-0.7, theta_min_rad=-0.7)
+
+
+@pytest.mark.slow
+def test_held_still_60_s_after_an_exercise_the_feedforward_estimate_does_not_drift(
+        sim: Any, virtual_channel: str, tmp_path: Path) -> None:
+    """Issue 11: after a short exercise the arm is held still for 60 s. The landed kalman_pc kept
+    updating on the hold's biased target (stiction) and walked g_h from +0.07 % to +8 %; the
+    feed-forward estimator must move by at most 0.2 % (g_h) and 0.5 % (J_H), and the accepted
+    feed-forward value not at all."""
+    cfg = _cfg(virtual_channel, tmp_path, exercise={"repetitions": 3})
+    assert cfg.estimators.regressor == "state_filter"  # the default: a measured regressor
+    svc = HilService(cfg, install_signal_handlers=False)
+    try:
+        svc.open()
+        svc.sup.reset(0.0)
+        svc.loop.start()
+        for _ in range(400):
+            _ticks(svc, 50)
+            if svc.sup.state is S.HOLDING and svc.runner.done:
+                break
+        assert svc.sup.state is S.HOLDING and svc.runner.done, svc.sup.reason_text()
+        fe = svc.ff_estimator
+        j0, g0 = fe.j_h_kgm2, fe.g_h_nm
+        assert abs(j0 / TRUTH_J - 1) < 0.03 and abs(g0 / TRUTH_G - 1) < 0.01  # it did learn
+        assert svc.ff.trusted
+        used = svc.ff.g_h_used_nm
+        _ticks(svc, 60_000)
+        assert svc.sup.state is S.HOLDING
+        assert abs(fe.g_h_nm / g0 - 1.0) <= 0.002, (g0, fe.g_h_nm)
+        assert abs(fe.j_h_kgm2 / j0 - 1.0) <= 0.005, (j0, fe.j_h_kgm2)
+        assert svc.ff.g_h_used_nm == used
+    finally:
+        svc.close()
+
+
+def test_stall_plan_is_deterministic_and_has_the_asked_fraction() -> None:
+    a = StallPlan(seed=5, fraction=0.1, stall_s=0.03, horizon_s=600.0).starts_s()
+    b = StallPlan(seed=5, fraction=0.1, stall_s=0.03, horizon_s=600.0).starts_s()
+    assert (a == b).all() and len(a) > 1000
+    assert StallPlan(seed=6, fraction=0.1, horizon_s=600.0).starts_s()[0] != a[0]
+    assert (a[1:] - a[:-1] >= 0.03).all()  # stalls never overlap
+    assert 0.09 < len(a) * 0.03 / (600.0 - 1.0) < 0.11
+    assert StallPlan(fraction=0.0).starts_s().size == 0
+    for bad in ({"fraction": 0.7}, {"stall_s": 0.0}, {"seed": -1}, {"horizon_s": 0.0}):
+        with pytest.raises(ConfigError):
+            StallPlan(**bad)
+
+
+@pytest.mark.slow
+def test_injected_stalls_in_lockstep_and_the_measured_regressor_keeps_j_h(
+        sim: Any, virtual_channel: str, tmp_path: Path) -> None:
+    """10 % of the time stalled (30 ms stalls, seeded) in lockstep: the drive runs on with the
+    last command, the service sees each stall as an irregular sample and pauses the estimators.
+    The feed-forward estimator on the measured regressor ends within 2 % of the patient."""
+    cfg = _cfg(virtual_channel, tmp_path, exercise={"repetitions": 20})
+    svc = HilService(cfg, duration_s=20.0, install_signal_handlers=False)
+    svc.stalls = StallInjector(StallPlan(seed=1, fraction=0.10, stall_s=0.03), dt_s=cfg.dt_s)
+    try:
+        svc.open()
+        summary = svc.run()
+    finally:
+        svc.close()
+    st = svc.stalls.summary()
+    assert st["n_stalls"] > 40 and 0.07 < st["stalled_s"] / 20.0 < 0.13, st
+    assert svc.irregular_samples >= st["n_stalls"]  # every stall reached the gap logic
+    assert summary["final_state"] == "idle", summary.get("final_reason")
+    e = summary["estimates"][svc.ff_estimator.name]
+    assert not e["diverged"]
+    assert abs(e["j_h"] / TRUTH_J - 1.0) < 0.02, e
+    assert abs(e["g_h"] / TRUTH_G - 1.0) < 0.01, e
+    assert summary["feedforward"]["ever_trusted"]
