@@ -53,7 +53,7 @@ estimators:
   j_h0_kgm2: 0.065               # W(0): an anthropometric forearm (Winter, 70 kg, 1.70 m)
   g_h0_nm: 2.557
   warmup_s: 0.2
-  regressor: state_filter         # measured; kalman_iv (best) is consistent on it (README)
+  regressor: velocity_difference  # measured; kalman_iv (best) is consistent on it (README)
 
 exercise:
   amplitude_rad: 0.4

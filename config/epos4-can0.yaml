@@ -76,7 +76,7 @@ estimators:
   j_h0_kgm2: 0.065               # W(0) for a new patient: Winter forearm + hand, 70 kg, 1.70 m
   g_h0_nm: 2.557
   warmup_s: 0.2                  # estimators start 0.2 s after the drive is enabled
-  regressor: state_filter        # acceleration regressor: state_filter (measured) | reference | velocity_difference (README)
+  regressor: velocity_difference # acceleration regressor: velocity_difference | state_filter (measured) | reference (README)
   max_sample_jitter: 0.3         # a SYNC interval off by > 30 % of the period is an irregular sample ...
   gap_holdoff_s: 0.03            # ... after which the estimators pause 30 ms (the RTOB forgets it)
   params:                        # per-estimator constructor parameters (Table II defaults)

@@ -185,16 +185,18 @@ class EstimatorsConfig:
         warmup_s: After enabling, the estimators start this long later (RTOB and state filter
             settle first) (s).
         regressor: Source of the acceleration regressor x_1 (the paper leaves it open):
-            ``state_filter`` (default): the state filter's ddtheta, measured. Its noise also
-            enters y_k through the RTOB's -J_n ddtheta term, which biases least squares on it
-            towards a smaller J_H (errors in variables: rls -40 %, kalman_pc -4 % on the
-            simulated EPOS4's 3200-increment encoder); ``kalman_iv``, the feed-forward's
-            estimator (``best``), is built to be consistent on it (the reference acceleration is
-            its instrument) and stays so when the arm does not follow the reference (stalls,
-            modes where the patient moves). ``reference``: the trajectory's ddtheta_ref,
-            noise-free, valid only while the PID tracks the reference (the tracking-error gate
-            bounds the difference); the paper's estimators need it. ``velocity_difference``:
-            the backward difference of the velocity fed to the RTOB.
+            ``velocity_difference`` (default): the backward difference of the velocity fed to
+            the RTOB, measured, and the very signal the RTOB's implicit acceleration is made of
+            (so regressor and target carry the same lag). ``state_filter``: the state filter's
+            ddtheta, measured, lagging it by the filter's delay. A measured regressor's noise
+            also enters y_k through the RTOB's -J_n ddtheta term, which biases least squares on
+            it towards a smaller J_H (errors in variables: rls -80 %, kalman_pc -8 % on the
+            simulated EPOS4); ``kalman_iv``, the feed-forward's estimator (``best``), is built to
+            be consistent on it (the reference acceleration is its instrument) and stays so when
+            the arm does not follow the reference (stalls, modes where the patient moves).
+            ``reference``: the trajectory's ddtheta_ref, noise-free, valid only while the PID
+            tracks the reference (the tracking-error gate bounds the difference); the paper's
+            estimators need it.
         max_sample_jitter: A sample whose SYNC interval differs from the period by more than
             this fraction of it, or that follows a lost sample, is irregular: the RTOB's
             discrete model assumes exactly one period per sample (real time only).
@@ -211,7 +213,7 @@ class EstimatorsConfig:
     g_h0_nm: float = 3.5
     params: Mapping[str, Mapping[str, Any]] = _field(default_factory=dict)
     warmup_s: float = 0.2
-    regressor: str = "state_filter"
+    regressor: str = "velocity_difference"
     max_sample_jitter: float = 0.3
     gap_holdoff_s: float = 0.03
     max_tracking_error_rad: float = 0.01

@@ -68,6 +68,8 @@ EPOS4_VELOCITY_QUANTUM_RAD_S = 2.0 * math.pi / 60.0 / 13
 0x60A9 = 0x00B44700 (1 rpm of the motor) at gear 13:1 (rad/s): 8.05e-3 rad/s."""
 
 VELOCITY_SOURCES = ("drive", "filter")
+TRAJECTORIES = ("cosine", "identification")
+REGRESSORS = ("state_filter", "velocity_difference")
 
 
 @dataclass(frozen=True)
@@ -80,6 +82,11 @@ class SimConfig:
         dt_s: Tick (s); Table II: 1 ms.
         amplitude_rad, period_s, centre_rad: Sinusoidal passive ROM (rad, s, rad).
         ramp_s: 0 = cosine start at rest (default); > 0 = smoothstep ramp from the centre (s).
+        trajectory: ``cosine`` (the paper's exercise, below) or ``identification``: the multi-sine
+            of :class:`hil.excitation.IdentificationTrajectory` designed for information within
+            the same range [centre - amplitude, centre + amplitude], ``ident_max_speed_rad_s``,
+            ``ident_max_accel_rad_s2``, with ``ident_harmonics`` sines of ``period_s`` and an
+            amplitude ramp of ``ident_ramp_s``.
         settle_s: Hold at the start angle before the exercise (s): PID, RTOB and state filter run,
             the estimators do not; primes the RTOB with a real history instead of a guess.
         noise_pct: Paper scenario: half-width of the multiplicative uniform noise (%).
@@ -97,6 +104,10 @@ class SimConfig:
             ``service.velocity_source: drive``) or ``filter`` (the state filter's dtheta, which
             lags and so biases J_H through the viscous-friction term).
         velocity_quantum_rad_s: Quantum of the drive's velocity (rad/s).
+        regressor: Realistic scenario: the acceleration regressor, ``velocity_difference``
+            (default, as the service's: the backward difference of the RTOB's velocity, the same
+            signal and so the same lag as the RTOB's implicit acceleration) or ``state_filter``
+            (the state filter's ddtheta, which lags it).
         state_filter_kind: Realistic scenario: :func:`hil.statefilter.make_state_filter` kind.
         state_filter_params: Its parameters.
         g_rec_rad_s: RTOB cut-off (Table II: 200).
@@ -117,6 +128,11 @@ class SimConfig:
     period_s: float = 2.0
     centre_rad: float = 0.0
     ramp_s: float = 0.0
+    trajectory: str = "cosine"
+    ident_max_speed_rad_s: float = 2.5
+    ident_max_accel_rad_s2: float = 10.0
+    ident_harmonics: int = 4
+    ident_ramp_s: float = 0.3
     settle_s: float = 0.5
     noise_pct: float = 5.0
     encoder_step_rad: float = EPOS4_ENCODER_STEP_RAD
@@ -125,6 +141,7 @@ class SimConfig:
     delay_samples: int | None = None
     velocity_source: str = "drive"
     velocity_quantum_rad_s: float = EPOS4_VELOCITY_QUANTUM_RAD_S
+    regressor: str = "velocity_difference"
     state_filter_kind: str = "pseudo_diff"
     state_filter_params: Mapping[str, Any] = field(default_factory=dict)
     g_rec_rad_s: float = 200.0
@@ -152,6 +169,8 @@ class SimConfig:
             object.__setattr__(self, "delay_samples", 1 if self.scenario == "realistic" else 0)
         v.integer("delay_samples", self.delay_samples, 0, 10)
         v.one_of("velocity_source", self.velocity_source, VELOCITY_SOURCES)
+        v.one_of("trajectory", self.trajectory, TRAJECTORIES)
+        v.one_of("regressor", self.regressor, REGRESSORS)
         v.non_negative("velocity_quantum_rad_s", self.velocity_quantum_rad_s, unit="rad/s")
         v.positive("g_rec_rad_s", self.g_rec_rad_s, unit="rad/s")
         v.positive("current_limit_a", self.current_limit_a, unit="A")
@@ -221,8 +240,17 @@ class RunResult:
     oracle_noise_var_nm2: float = 0.0
 
 
-def _make_trajectory(cfg: SimConfig) -> tuple[PassiveRomTrajectory, float]:
+def _make_trajectory(cfg: SimConfig) -> tuple[Any, float]:
     """The reference and its time offset (quarter period for the cosine start)."""
+    if cfg.trajectory == "identification":
+        from hil.excitation import IdentificationTrajectory
+
+        reps = max(1, int(math.ceil(cfg.duration_s / cfg.period_s)) + 1)
+        return IdentificationTrajectory(
+            rom_min_rad=cfg.centre_rad - cfg.amplitude_rad, rom_max_rad=cfg.centre_rad + cfg.amplitude_rad,
+            max_speed_rad_s=cfg.ident_max_speed_rad_s, max_accel_rad_s2=cfg.ident_max_accel_rad_s2,
+            period_s=cfg.period_s, harmonics=cfg.ident_harmonics, repetitions=reps, ramp_s=cfg.ident_ramp_s,
+        ), 0.0
     offset = 0.25 * cfg.period_s if cfg.ramp_s == 0.0 else 0.0
     reps = max(1, int(math.ceil((cfg.duration_s + offset) / cfg.period_s)) + 1)
     traj = PassiveRomTrajectory(cfg.amplitude_rad, cfg.period_s, cfg.centre_rad, cfg.ramp_s, reps)
@@ -287,6 +315,8 @@ def simulate_run(cfg: SimConfig, seed: int) -> RunResult:
     q = cfg.encoder_step_rad
     vq = cfg.velocity_quantum_rad_s
     vel_drive = cfg.velocity_source == "drive"
+    vdiff = cfg.regressor == "velocity_difference"
+    w_used = plant.dtheta_rad_s
     qi = cfg.current_quantum_a
     sig_i = cfg.current_noise_std_a
     p_noise = cfg.noise_pct / 100.0
@@ -348,8 +378,8 @@ def simulate_run(cfg: SimConfig, seed: int) -> RunResult:
                 w_fb = round(plant.dtheta_rad_s / vq) * vq if vq > 0.0 else plant.dtheta_rad_s
             else:
                 w_fb = filt.dtheta_rad_s
+            a_used = (w_fb - w_used) / dt if vdiff else filt.ddtheta_rad_s2
             w_used = w_fb
-            a_used = filt.ddtheta_rad_s2
         else:
             th_m = th * (1.0 + p_noise * uni(-1.0, 1.0))
             i_m = cur * (1.0 + p_noise * uni(-1.0, 1.0))

@@ -54,7 +54,7 @@ def test_held_still_60_s_after_an_exercise_the_feedforward_estimate_does_not_dri
     feed-forward estimator must move by at most 0.2 % (g_h) and 0.5 % (J_H), and the accepted
     feed-forward value not at all."""
     cfg = _cfg(virtual_channel, tmp_path, exercise={"repetitions": 3})
-    assert cfg.estimators.regressor == "state_filter"  # the default: a measured regressor
+    assert cfg.estimators.regressor == "velocity_difference"  # the default: a measured regressor
     svc = HilService(cfg, install_signal_handlers=False)
     try:
         svc.open()
