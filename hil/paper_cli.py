@@ -19,7 +19,7 @@ from hil.errors import ConfigError
 from hil.estimators import ESTIMATORS
 from hil.paper import DEFAULT_T_AFTER_S, run_reproduction
 from hil.params import PAPER_PATIENT, PatientParams
-from hil.simulate import DEFAULT_METHODS, INIT_MODES, SCENARIOS, VELOCITY_SOURCES, SimConfig
+from hil.simulate import DEFAULT_METHODS, INIT_MODES, REGRESSORS, SCENARIOS, TRAJECTORIES, VELOCITY_SOURCES, SimConfig
 from hil.statefilter import KINDS
 
 _D = SimConfig.__dataclass_fields__
@@ -51,6 +51,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--delay-samples", type=int, default=None, help="transport delay of the current command (ticks); default: paper 0, realistic 1")
     p.add_argument("--velocity-source", choices=VELOCITY_SOURCES, default=_default("velocity_source"), help="realistic: D-term/RTOB velocity, drive (quantised, no lag) or filter, default %(default)s")
     p.add_argument("--velocity-quantum", type=float, default=_default("velocity_quantum_rad_s"), help="realistic: drive velocity quantum (rad/s), default %(default).3g (1 motor rpm at gear 13)")
+    p.add_argument("--trajectory", choices=TRAJECTORIES, default=_default("trajectory"), help="cosine (the paper's) or identification (multi-sine for information within the same ROM), default %(default)s")
+    p.add_argument("--regressor", choices=REGRESSORS, default=_default("regressor"), help="realistic: acceleration regressor, default %(default)s")
     p.add_argument("--patient", default="paper", help="the simulated forearm: paper (Table III) or a config/patients/*.yaml file, default %(default)s")
     p.add_argument("--state-filter", choices=KINDS, default=_default("state_filter_kind"), help="realistic: state filter kind, default %(default)s")
     p.add_argument("--g-rec", type=float, default=_default("g_rec_rad_s"), help="RTOB cut-off (rad/s), default %(default)s")
@@ -87,6 +89,8 @@ def config_from_args(args: argparse.Namespace) -> SimConfig:
         delay_samples=args.delay_samples,
         velocity_source=args.velocity_source,
         velocity_quantum_rad_s=args.velocity_quantum,
+        trajectory=args.trajectory,
+        regressor=args.regressor,
         scenario=args.scenario,
         duration_s=args.duration_s,
         dt_s=args.dt_s,

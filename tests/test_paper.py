@@ -118,3 +118,20 @@ def test_oracle_is_beside_every_method_and_best_is_never_an_oracle():
     assert o["j_h_err_pct"] < 1.0 and o["g_h_err_pct"] < 0.2
     assert rep.oracle["oracle"].t_2pct[0] is not None
     assert "oracle (limit: true states)" in rep.markdown()
+
+
+def test_realistic_options_patient_trajectory_and_bad_patient_file(tmp_path, capsys):
+    patient = "config/patients/winter-55kg-160cm.yaml"
+    out = tmp_path / "w55"
+    rc = main(["paper", "--runs", "1", "--out", str(out), "--scenario", "realistic", "--patient", patient,
+               "--trajectory", "identification", "--delay-samples", "2", "--no-figures", "--methods", "kalman_iv"])
+    assert rc == 0
+    sc = json.loads((out / "table3.json").read_text())["scenario"]
+    assert sc["trajectory"] == "identification" and sc["delay_samples"] == 2
+    assert sc["patient"]["label"].startswith("Winter") and sc["encoder_step_rad"] == pytest.approx(2 * math.pi / (3200 * 13))
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("sim: {patient: {j_h_kgm2: -1.0, g_h_nm: 2.0}}\n", encoding="utf-8")
+    assert main(["paper", "--runs", "1", "--out", str(tmp_path / "x"), "--patient", str(bad)]) == 1
+    assert "j_h_kgm2" in capsys.readouterr().err
+    assert main(["paper", "--runs", "1", "--out", str(tmp_path / "y"), "--patient", str(tmp_path / "none.yaml")]) == 1
+    assert "patient" in capsys.readouterr().err
