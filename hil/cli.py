@@ -25,6 +25,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "doctor": ("hil.doctor", "check this machine, the CAN interface and the drive; never changes anything"),
     "calibrate": ("hil.calibrate", "identify the robot's own J_n, k_t, B, F_S and m_R g r_R (no patient attached)"),
     "patients": ("hil.patients", "list patients' parameter history (pseudonymous IDs)"),
+    "report": ("hil.report", "a session report (HTML + PDF) from the service's session file"),
 }
 
 

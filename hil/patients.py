@@ -91,6 +91,22 @@ def default_patient_root(data_dir: str | Path | None = None) -> Path:
     return base / "rehab-hil" / "patients"
 
 
+#: The deployed service's data directory (systemd ``StateDirectory=rehab-hil``).
+DEPLOYED_DATA_DIR = Path("/var/lib/rehab-hil")
+
+
+def reader_data_dir() -> Path:
+    """The data directory the clinician's tools (``hil patients``, ``hil report``) read by default:
+    the deployed service's (``/var/lib/rehab-hil``, where ``rehab-hil.service`` keeps the patient
+    history and the reports) when it exists, else this user's own
+    (:func:`hil.config.default_data_dir`, where a service run by this user writes)."""
+    from hil.config import default_data_dir  # noqa: PLC0415
+
+    if (DEPLOYED_DATA_DIR / "patients").is_dir() or (DEPLOYED_DATA_DIR / "reports").is_dir():
+        return DEPLOYED_DATA_DIR
+    return default_data_dir()
+
+
 def _timestamp(key: str, value: Any) -> str:
     """Normalise a time stamp to ISO 8601 (UTC when it carries no zone)."""
     if isinstance(value, _dt.datetime):
@@ -195,6 +211,107 @@ class PatientEstimate:
             raise ConfigError("missing field", key=str(err.args[0])) from None
 
 
+PROGRESS_VERSION = 1
+"""Version of the progress records (``<root>/progress/<patient_id>.jsonl``)."""
+
+
+def _opt_number(d: dict[str, Any], key: str, lo: float, hi: float) -> float | None:
+    v = d.get(key)
+    return None if v is None else _number(key, v, lo, hi)
+
+
+@dataclass(frozen=True, slots=True)
+class SessionProgress:
+    """One session's outcome for the progress over sessions (written by the session report).
+
+    Attributes:
+        patient_id: Pseudonymous ID.
+        started_at: Session start, ISO 8601.
+        ended_at: Session end, ISO 8601 ("" if the file does not hold it).
+        session_file: The session file the numbers come from.
+        rom_min_deg, rom_max_deg: Range of motion achieved over the session's exercises, degrees
+            (None: no exercise reached its own trajectory).
+        repetitions_done, repetitions_planned: Over the session's exercises.
+        support_pct: Gravity support while exercising (median), % (None: no exercise).
+        g_h_nm: m_H g r_H, "arm weight (gravity torque)", Nm, at the end (None if unknown).
+        j_h_kgm2: J_H, "forearm inertia", kg m^2, at the end (None if unknown).
+        estimator: The estimator the two come from.
+        pain: The last pain rating 0-10 entered (None if none).
+        therapist: As entered ("" if not).
+    """
+
+    patient_id: str
+    started_at: str
+    ended_at: str
+    session_file: str
+    rom_min_deg: float | None
+    rom_max_deg: float | None
+    repetitions_done: int
+    repetitions_planned: int
+    support_pct: float | None
+    g_h_nm: float | None
+    j_h_kgm2: float | None
+    estimator: str
+    pain: int | None
+    therapist: str
+
+    @property
+    def rom_range_deg(self) -> float | None:
+        """Range of motion achieved, degrees."""
+        if self.rom_min_deg is None or self.rom_max_deg is None:
+            return None
+        return self.rom_max_deg - self.rom_min_deg
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready dict (with the schema version)."""
+        d: dict[str, Any] = {"v": PROGRESS_VERSION}
+        d.update(asdict(self))
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "SessionProgress":
+        """Parse one stored record.
+
+        Raises:
+            ConfigError: A field is missing or invalid, or the version is unknown.
+        """
+        if d.get("v") != PROGRESS_VERSION:
+            raise ConfigError(f"unknown record version {d.get('v')!r}", key="v", allowed=str(PROGRESS_VERSION))
+        try:
+            pain = d.get("pain")
+            if pain is not None and (isinstance(pain, bool) or not isinstance(pain, int) or not 0 <= pain <= 10):
+                raise ConfigError(f"{pain!r} is not a 0-10 rating", key="pain")
+            return cls(
+                patient_id=validate_patient_id(d["patient_id"]),
+                started_at=_timestamp("started_at", d["started_at"]),
+                ended_at=_timestamp("ended_at", d["ended_at"]) if d.get("ended_at") else "",
+                session_file=str(d.get("session_file", "")),
+                rom_min_deg=_opt_number(d, "rom_min_deg", -360.0, 360.0),
+                rom_max_deg=_opt_number(d, "rom_max_deg", -360.0, 360.0),
+                repetitions_done=int(_number("repetitions_done", d["repetitions_done"], 0, 1e6)),
+                repetitions_planned=int(_number("repetitions_planned", d["repetitions_planned"], 0, 1e6)),
+                support_pct=_opt_number(d, "support_pct", 0.0, 100.0),
+                g_h_nm=_opt_number(d, "g_h_nm", -_G_H_MAX_NM, _G_H_MAX_NM),
+                j_h_kgm2=_opt_number(d, "j_h_kgm2", -_J_H_MAX_KGM2, _J_H_MAX_KGM2),
+                estimator=str(d.get("estimator", "")),
+                pain=pain,
+                therapist=str(d.get("therapist", "")),
+            )
+        except KeyError as err:
+            raise ConfigError("missing field", key=str(err.args[0])) from None
+
+
+def progress_from_summary(s: Any, session_file: str) -> SessionProgress:
+    """A :class:`SessionProgress` from a :class:`hil.report.SessionSummary`."""
+    return SessionProgress(
+        patient_id=validate_patient_id(s.patient_id), started_at=_timestamp("started_at", s.started_at),
+        ended_at=_timestamp("ended_at", s.ended_at) if s.ended_at else "", session_file=session_file,
+        rom_min_deg=s.rom_min_deg, rom_max_deg=s.rom_max_deg, repetitions_done=int(s.repetitions_done),
+        repetitions_planned=int(s.repetitions_planned), support_pct=s.support_pct, g_h_nm=s.g_h_nm,
+        j_h_kgm2=s.j_h_kgm2, estimator=s.estimator, pain=s.pain[-1][1] if s.pain else None,
+        therapist=s.therapist)
+
+
 class PatientStore:
     """Append-only, crash-safe per-patient history of final session estimates.
 
@@ -266,11 +383,14 @@ class PatientStore:
 
     def _append(self, path: Path, line: bytes) -> None:
         created_dir = not self.root.exists()
-        self.root.mkdir(parents=True, exist_ok=True, mode=0o700)
+        self.root.mkdir(parents=True, exist_ok=True, mode=0o750)
         if created_dir:
             _fsync_dir(self.root.parent)
+        self._append_to(path, line)
+
+    def _append_to(self, path: Path, line: bytes) -> None:
         created = not path.exists()
-        fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o600)
+        fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o640)
         try:
             fcntl.flock(fd, fcntl.LOCK_EX)
             size = os.fstat(fd).st_size
@@ -289,7 +409,7 @@ class PatientStore:
         finally:
             os.close(fd)
         if created:
-            _fsync_dir(self.root)
+            _fsync_dir(path.parent)
 
     def history(self, patient_id: str) -> list[PatientEstimate]:
         """All recorded sessions of a patient, oldest first (in append order).
@@ -332,6 +452,48 @@ class PatientStore:
         """
         hist = self.history(patient_id)
         return hist[-1] if hist else None
+
+    def _progress_path(self, patient_id: str) -> Path:
+        return self.root / "progress" / f"{validate_patient_id(patient_id)}.jsonl"
+
+    def record_progress(self, rec: SessionProgress) -> None:
+        """Append one session's progress record (same crash safety as :meth:`record_session`).
+        A later record for the same session (a report made again) replaces it on reading.
+
+        Raises:
+            ConfigError: The record does not survive its own validation (nothing is written).
+            OSError: The file cannot be written.
+        """
+        d = rec.to_dict()
+        SessionProgress.from_dict(json.loads(json.dumps(d)))  # the record must read back
+        line = (json.dumps(d, separators=(",", ":"), allow_nan=False) + "\n").encode("utf-8")
+        path = self._progress_path(rec.patient_id)
+        path.parent.mkdir(parents=True, exist_ok=True, mode=0o750)
+        self._append_to(path, line)
+
+    def progress(self, patient_id: str) -> list[SessionProgress]:
+        """The patient's sessions' progress records, oldest session first (one per session).
+
+        Raises:
+            ConfigError: ``patient_id`` is not a valid pseudonymous ID.
+        """
+        path = self._progress_path(patient_id)
+        try:
+            data = path.read_bytes()
+        except FileNotFoundError:
+            return []
+        by_session: dict[tuple[str, str], SessionProgress] = {}
+        for n, raw in enumerate(data.split(b"\n"), start=1):
+            if not raw.strip():
+                continue
+            try:
+                rec = SessionProgress.from_dict(json.loads(raw.decode("utf-8")))
+            except (ValueError, ConfigError, AttributeError, TypeError) as err:
+                log.warning("%s line %d: corrupt progress record skipped: %s", path, n, err)
+                continue
+            if rec.patient_id == patient_id:
+                by_session[(rec.session_file, rec.started_at)] = rec
+        return sorted(by_session.values(), key=lambda r: r.started_at)
 
     def patients(self) -> list[str]:
         """Sorted IDs of all patients with a history file (files with invalid names are ignored)."""
@@ -399,9 +561,12 @@ def plot_history(history: Iterable[PatientEstimate], path: str | Path) -> Path:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Arguments of ``hil patients``."""
     parser.add_argument("patient_id", nargs="?", help="show this patient's history (default: list patients)")
-    parser.add_argument("--root", type=Path, default=None, help="patient store directory (default: XDG data dir)")
+    parser.add_argument("--root", type=Path, default=None,
+                        help="patient store directory (default: the deployed service's /var/lib/rehab-hil/patients "
+                             "if it exists, else your $XDG_DATA_HOME/rehab-hil/patients)")
     parser.add_argument("--config", type=Path, default=None, help="service config: use its telemetry.data_dir")
-    parser.add_argument("--plot", type=Path, default=None, metavar="PNG", help="write J_H and m_H g r_H over sessions")
+    parser.add_argument("--plot", type=Path, default=None, metavar="PNG",
+                        help="plot the progress over sessions (ROM, repetitions, support, arm weight, J_H)")
     parser.add_argument("--json", action="store_true", help="machine-readable output")
 
 
@@ -418,7 +583,7 @@ def _root_from_args(args: argparse.Namespace) -> Path:
             if not isinstance(data_dir, str) or not data_dir:
                 raise ConfigError("must be a non-empty path string", key="telemetry.data_dir", source=src)
             return default_patient_root(data_dir)
-    return default_patient_root()
+    return default_patient_root(reader_data_dir())
 
 
 def run(args: argparse.Namespace) -> int:
@@ -454,6 +619,9 @@ def run(args: argparse.Namespace) -> int:
 
     pid = validate_patient_id(args.patient_id)
     hist = store.history(pid)
+    prog = store.progress(pid)
+    if prog:
+        return _show_progress(console, store, pid, hist, prog, args)
     if not hist:
         msg = f"no sessions recorded for patient {pid} in {store.root}"
         if args.json:
@@ -492,10 +660,89 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
+def plot_progress(progress: Iterable[SessionProgress], path: str | Path) -> Path:
+    """Plot ROM achieved (degrees), repetitions, support level (%), arm weight m_H g r_H (Nm) and
+    forearm inertia J_H (kg m^2) over sessions to a PNG.
+
+    Raises:
+        ConfigError: no sessions.
+    """
+    prog = list(progress)
+    if not prog:
+        raise ConfigError("no sessions to plot", key="patient_id")
+    from matplotlib.backends.backend_agg import FigureCanvasAgg  # noqa: PLC0415
+    from matplotlib.figure import Figure  # noqa: PLC0415
+
+    fig = Figure(figsize=(7, 9), dpi=100, layout="constrained")
+    FigureCanvasAgg(fig)
+    x = list(range(1, len(prog) + 1))
+    series = (("range of motion [°]", [p.rom_range_deg for p in prog]),
+              ("repetitions", [p.repetitions_done for p in prog]),
+              ("support [%]", [p.support_pct for p in prog]),
+              ("arm weight m_H g r_H [Nm]", [p.g_h_nm for p in prog]),
+              ("forearm inertia J_H [kg m²]", [p.j_h_kgm2 for p in prog]))
+    axes = [fig.add_subplot(len(series), 1, i + 1) for i in range(len(series))]
+    for ax, (label, ys) in zip(axes, series):
+        ax.plot(x, [math.nan if y is None else y for y in ys], "o-")
+        ax.set_ylabel(label, fontsize="small")
+        ax.set_xticks(x)
+        ax.grid(True, alpha=0.3)
+    axes[0].set_title(f"Patient {prog[0].patient_id}: progress over sessions")
+    axes[-1].set_xticklabels([p.started_at[:10] + f"\n#{i}" for i, p in zip(x, prog)], fontsize=7)
+    axes[-1].set_xlabel("session")
+    out = Path(path)
+    fig.savefig(out)
+    return out
+
+
+def _local(iso: str) -> str:
+    try:
+        return _dt.datetime.fromisoformat(iso).astimezone().strftime("%Y-%m-%d %H:%M %Z")
+    except ValueError:
+        return iso
+
+
+def _show_progress(console: Any, store: PatientStore, pid: str, hist: list[PatientEstimate],
+                   prog: list[SessionProgress], args: argparse.Namespace) -> int:
+    """``hil patients PID`` with progress records: the progress table (and plot)."""
+    from rich.table import Table
+
+    if args.plot is not None:
+        plot_progress(prog, args.plot)
+    if args.json:
+        out: dict[str, Any] = {"patient_id": pid, "progress": [p.to_dict() for p in prog],
+                               "sessions": [h.to_dict() for h in hist], "skipped_lines": store.skipped_lines}
+        if args.plot is not None:
+            out["plot"] = str(args.plot)
+        print(json.dumps(out))
+        return 0
+    table = Table(title=f"patient {pid}: progress over {len(prog)} session(s)")
+    for col in ("#", "start (local)", "ROM achieved", "reps done/planned", "support", "arm weight (Nm)",
+                "J_H (kg m²)", "pain 0-10", "therapist"):
+        table.add_column(col)
+    for i, p in enumerate(prog, start=1):
+        rom = (f"{p.rom_min_deg:+.0f}..{p.rom_max_deg:+.0f}° ({p.rom_range_deg:.1f}°)"
+               if p.rom_range_deg is not None else "-")
+        table.add_row(str(i), _local(p.started_at), rom, f"{p.repetitions_done}/{p.repetitions_planned}",
+                      "-" if p.support_pct is None else f"{p.support_pct:.0f} %",
+                      "-" if p.g_h_nm is None else f"{p.g_h_nm:.2f}",
+                      "-" if p.j_h_kgm2 is None else f"{p.j_h_kgm2:.4f}",
+                      "-" if p.pain is None else str(p.pain), p.therapist or "-")
+    console.print(table)
+    console.print(f"store: {store.root}")
+    if args.plot is not None:
+        console.print(f"plot written: {args.plot}")
+    return 0
+
+
 __all__ = [
     "PATIENT_ID_RE",
     "PatientEstimate",
     "PatientStore",
+    "SessionProgress",
+    "plot_progress",
+    "progress_from_summary",
+    "reader_data_dir",
     "add_arguments",
     "default_patient_root",
     "plot_history",

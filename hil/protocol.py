@@ -83,7 +83,9 @@ class ArgSpec:
     def allowed(self) -> str:
         """Human-readable allowed range."""
         if self.kind == "str":
-            return "a string" if self.check is None else "a pseudonymous ID"
+            if self.check is None:
+                return "a string"
+            return "a pseudonymous ID" if self.name == "patient_id" else (self.description or "a valid string")
         lo = "-inf" if self.lo is None else f"{self.lo:g}"
         hi = "inf" if self.hi is None else f"{self.hi:g}"
         what = "integer" if self.kind == "int" else "number"
@@ -114,6 +116,18 @@ def _patient_id(value: Any) -> str:
     from hil.patients import validate_patient_id  # lazy: keep the protocol import light
 
     return validate_patient_id(value)
+
+
+def _note_text(value: Any) -> str:
+    from hil.report import check_note  # lazy, as above
+
+    return check_note(value)
+
+
+def _therapist(value: Any) -> str:
+    from hil.report import check_therapist  # lazy, as above
+
+    return check_therapist(value)
 
 
 # Ranges a command may carry at all. The service's configured limits (hil.safety) are tighter
@@ -162,6 +176,22 @@ COMMANDS: dict[str, CommandSpec] = {
             description="start recording a session for a patient",
         ),
         CommandSpec("end_session", (), description="end the session"),
+        # session events for the report (hil.report): refused by the service without a session
+        CommandSpec(
+            "add_note",
+            (ArgSpec("text", "str", check=_note_text, description="free-text session note, 1-1000 characters"),),
+            description="add a clinician's note to the session",
+        ),
+        CommandSpec(
+            "set_therapist",
+            (ArgSpec("name", "str", check=_therapist, description="therapist's name or initials, one line"),),
+            description="name the therapist of the session",
+        ),
+        CommandSpec(
+            "report_pain",
+            (ArgSpec("level", "int", 0, 10, unit="(0 = no pain, 10 = worst)", description="pain rating 0-10"),),
+            description="record the patient's pain rating (numeric rating scale 0-10)",
+        ),
     )
 }
 """The command table: name -> :class:`CommandSpec`."""

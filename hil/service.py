@@ -41,6 +41,7 @@ from drivers.base import DriveABC
 from hil.config import ServiceConfig
 from hil.errors import CommandRejected, ConfigError, HilError, HilTimeoutError, InitializationError, NonFiniteError
 from hil.feedforward import GravityFeedForward
+from hil.report import REPORT_FIELDS, SESSION_NOTE_COMMANDS, SessionReports, exercise_event
 from hil.rtloop import RtLoop, configure_realtime, gc_frozen
 from hil.safety import TORQUE_STATES, DriveRequest, Reason, Supervisor, SupervisorState, format_reason
 
@@ -337,6 +338,8 @@ class HilService:
         self.patient_id: str | None = None
         self.session_started_at: str | None = None
         self.sessions_recorded = 0
+        self.reports = SessionReports(self)  # hil.report: reports made from the session file
+        self._rom_sample = False  # this tick's sample counts towards the ROM achieved (telemetry)
         self._ix: tuple[int, ...] = ()
         self._est_idx: list[tuple[int, int, int, int]] = []
         self._housekeeper: threading.Thread | None = None
@@ -433,12 +436,12 @@ class HilService:
         from hil.telemetry import RecordLayout, SessionWriter, TelemetryRing, default_fields
 
         tcfg = self.cfg.telemetry
-        layout = RecordLayout(default_fields(self.est_names))
+        layout = RecordLayout(default_fields(self.est_names, REPORT_FIELDS))
         self.ring = TelemetryRing(layout, capacity=tcfg.ring_capacity)
         self._ix = tuple(layout.index(n) for n in (
             "t_s", "tick", "theta_rad", "dtheta_rad_s", "ddtheta_rad_s2", "cos_theta", "theta_ref_rad", "current_ref_a",
             "current_a", "torque_nm", "tau_rec_nm", "y_nm", "est_update", "ff_nm", "ff_active", "support_level",
-            "state_code", "wake_us", "cost_us", "statusword"))
+            "state_code", "wake_us", "cost_us", "statusword", "rom_sample", "rep_done"))
         self._est_idx = [
             (layout.index(f"{n}.j_h_kgm2"), layout.index(f"{n}.g_h_nm"), layout.index(f"{n}.var_j_h"),
              layout.index(f"{n}.var_g_h")) for n in self.est_names
@@ -496,6 +499,7 @@ class HilService:
             except Exception as err:  # noqa: BLE001
                 log.error("session writer close failed: %s", err)
             self.writer = None
+        self.reports.finish()  # the session file is complete now: make the reports still due
         if self.control is not None:
             try:
                 self.control.close()
@@ -654,7 +658,8 @@ class HilService:
             ddtheta = filt.ddtheta_rad_s2
         self.theta_rad = theta
         self.dtheta_rad_s = dtheta
-        if fresh and sup.state is S.EXERCISING and self.runner.on_trajectory:  # ROM achieved, every sample
+        self._rom_sample = fresh and sup.state is S.EXERCISING and self.runner.on_trajectory
+        if self._rom_sample:  # ROM achieved, every sample on the exercise's own trajectory
             if theta < self.rom_achieved_min_rad:
                 self.rom_achieved_min_rad = theta
             if theta > self.rom_achieved_max_rad:
@@ -837,6 +842,8 @@ class HilService:
         row[ix[17]] = stats.last_wake_ns * 1e-3
         row[ix[18]] = stats.last_cost_ns * 1e-3
         row[ix[19]] = st.statusword
+        row[ix[20]] = 1.0 if self._rom_sample else 0.0
+        row[ix[21]] = self.runner.traj.repetitions_done
         ring.commit()
 
     def _handle_stop_request(self, t: float) -> None:
@@ -887,6 +894,8 @@ class HilService:
                 self.rom_achieved_max_rad = -math.inf
                 run.begin(type(nt)(nt.amplitude_rad, nt.period_s, nt.centre_rad, nt.ramp_s, nt.repetitions),
                           self.hold_rad, self._stop_speed)
+                if self.writer is not None:  # the report's exercise parameters (rare: a dict is fine)
+                    self.writer.log_event(exercise_event(t, nt, self.ff.support_target, self.patient_id))
         elif to is S.STOPPING:
             self.lowering.active = False
             self.lowering.done = False
@@ -992,6 +1001,8 @@ class HilService:
                 return False, "refused: no session is active", None
             rec = self._end_session()
             return True, "", rec
+        if name in SESSION_NOTE_COMMANDS:
+            return self.reports.session_note(name, args, t)
         return False, f"unknown command {name!r}", None
 
     def _patient_store(self) -> Any:
@@ -1025,7 +1036,8 @@ class HilService:
                                            "g_h0_nm": last.g_h_nm})
             self.ff.reset()
         if self.writer is not None:
-            self.writer.log_event({"kind": "session_start", "patient_id": pid, "seeded": last is not None})
+            self.writer.log_event({"kind": "session_start", "patient_id": pid, "seeded": last is not None,
+                                   "started_at": self.session_started_at})
         return ""
 
     def _end_session(self) -> dict[str, Any]:
@@ -1042,7 +1054,8 @@ class HilService:
             rec["recorded"] = False
             rec["reason"] = "no usable estimate (never updated, diverged or no covariance)"
         if self.writer is not None:
-            self.writer.log_event({"kind": "session_end", **_jsonable(rec)})
+            self.writer.log_event({"kind": "session_end", "ended_at": _iso_now(), **_jsonable(rec)})
+        rec.update(self.reports.schedule(self.patient_id, self.session_started_at))
         self.patient_id = None
         return rec
 
@@ -1053,6 +1066,7 @@ class HilService:
         while not self._hk_stop.wait(0.05):
             try:
                 self._drain_events()
+                self.reports.poll()
             except Exception as err:  # noqa: BLE001 - never kill the thread
                 log.error("housekeeping: %s", err)
 
@@ -1101,6 +1115,8 @@ class HilService:
                                    "var_g_h": e.var_g_h, "diverged": e.diverged} for e in self.estimators},
             "exercise": {"running": sup.state is S.EXERCISING and not run.paused, "paused": run.paused,
                          "rep_done": traj.repetitions_done if run.active else 0, "rep_planned": traj.repetitions,
+                         # the present or the last exercise's count: it survives an e-stop
+                         "last_rep_done": run.traj.repetitions_done, "last_rep_planned": run.traj.repetitions,
                          "elapsed_s": run.tau_s if run.active else 0.0, "rom_min_rad": traj.rom_min_rad,
                          "rom_max_rad": traj.rom_max_rad, "amplitude_rad": traj.amplitude_rad,
                          "period_s": traj.period_s, "centre_rad": traj.centre_rad,

@@ -75,7 +75,7 @@ def test_roundtrip_history_and_last(tmp_path: Path) -> None:
     assert last.started_at.startswith("2027-01-1") and last.started_at.endswith("+00:00")
     assert math.isclose(last.std_g_h_nm, 0.02)
     mode = (tmp_path / "p" / "P0001.jsonl").stat().st_mode & 0o777
-    assert mode == 0o600
+    assert mode & 0o027 == 0 and mode & 0o600 == 0o600  # owner rw, group at most r, others nothing
 
 
 @pytest.mark.parametrize(
