@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # One-time (idempotent) set-up of a machine for rehab-hil:
 #  - Debian packages: user-mode-linux + kmod + iproute2 + can-utils (SocketCAN tests on kernels
-#    without AF_CAN), tmux (terminal check of the dashboard), systemd (systemd-analyze verify).
+#    without AF_CAN), tmux (terminal check of the dashboard), systemd (systemd-analyze verify),
+#    chromium + poppler-utils (the session report rendered and its PDF read back in the tests).
 #  - a virtual environment in .venv with the project and its test extras.
 # Re-running it is cheap: it installs only what is missing.
 set -euo pipefail
@@ -15,6 +16,8 @@ command -v candump >/dev/null 2>&1 || need_apt+=(can-utils)
 command -v tmux >/dev/null 2>&1 || need_apt+=(tmux)
 command -v systemd-analyze >/dev/null 2>&1 || need_apt+=(systemd)
 command -v patchelf >/dev/null 2>&1 || need_apt+=(patchelf)
+command -v chromium >/dev/null 2>&1 || need_apt+=(chromium)        # renders the session report (test_report)
+command -v pdftotext >/dev/null 2>&1 || need_apt+=(poppler-utils) # reads the report's PDF back (test_report)
 if [ ${#need_apt[@]} -gt 0 ]; then
   if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then
     echo "setup: installing Debian packages: ${need_apt[*]}"
