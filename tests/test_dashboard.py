@@ -15,6 +15,7 @@ import importlib.util
 import json
 import math
 import os
+import re
 import socket
 import sys
 import threading
@@ -119,7 +120,7 @@ async def until(pilot: Any, pred: Callable[[], bool], what: str, timeout_s: floa
 def make_app(sock: Path, tmp_path: Path, **kw: Any):
     from hil.dashboard.app import DashboardApp
 
-    return DashboardApp(sock, report_root=tmp_path / "reports", **kw)
+    return DashboardApp(sock, **kw)
 
 
 def run(coro: Any) -> Any:
@@ -133,39 +134,54 @@ def run(coro: Any) -> Any:
 
 @pytest.mark.multiprocess
 @pytest.mark.slow
-def test_live_numbers_change_and_all_panels_fill(demo: Any, tmp_path: Path) -> None:
+def test_live_numbers_change_and_both_views_fill(demo: Any, tmp_path: Path) -> None:
     app = make_app(demo.sock, tmp_path)
 
     async def body() -> None:
         async with app.run_test(size=(80, 24)) as pilot:
             await until(pilot, lambda: "LINK OK" in app.view_text.get("top", ""), "LINK OK")
-            await until(pilot, lambda: "J_H" in app.view_text.get("estimates", ""), "estimates")
+            await until(pilot, lambda: "arm weight" in app.view_text.get("estimates", ""), "clinician estimate")
             first = dict(app.view_text)
             await pilot.press("s")
             await until(pilot, lambda: app.view_text.get("plot") != first.get("plot")
                         and app.view_text.get("top") != first.get("top"), "changing angle and time")
             await pilot.pause(1.0)
             v = app.view_text
-            assert "STATE" in v["state"] and "why:" in v["state"]
             snap = app.link.latest_snapshot()[1]
-            assert snap["state"].upper() in v["state"]
+            # the clinician view (default): plain words, clinical units, one estimate
+            assert snap["state"].upper() in v["state"] and "why:" in v["state"]
             assert "angle" in v["plot"] and "°" in v["plot"]
+            assert re.search(r"^ *[+-]\d+°\|", v["plot"], re.M), "the plot's y axis has no unit"
+            assert "repetitions" in v["exercise"] and "range achieved" in v["exercise"] and "°" in v["exercise"]
+            assert "time per repetition" in v["exercise"]
+            for words in ("GRAVITY SUPPORT", "%", "arm weight (gravity torque)", "forearm inertia", "confidence",
+                          "Nm", "kg m²"):
+                assert words in v["estimates"], words
+            for jargon in ("J_H", "mgr_H", "kalman", "e-0", "jitter", "sw 0x", "ignored", "_rad"):
+                assert jargon not in " ".join(v[k] for k in ("state", "exercise", "estimates")), jargon
+            assert re.search(r"arm weight \(gravity torque\) \d+\.\d\d Nm", v["estimates"]), v["estimates"]
+            # the engineer view, a key away: everything
+            await pilot.press("v")
+            await pilot.pause(0.3)
+            v = app.view_text
             assert "LOOP" in v["loop"] and "missed" in v["loop"]
             assert "BUS" in v["bus"] and "heartbeat" in v["bus"]
             for name in snap["estimates"]:
                 assert name[:6] in v["estimates"]
             assert "SUPPORT" in v["estimates"] and "%" in v["estimates"]
             assert "reps" in v["exercise"] and "ROM" in v["exercise"]
-            # the numbers shown are the service's numbers
             t_shown = float(v["top"].split(" t ")[1].split(" s")[0])
-            assert abs(t_shown - snap["t_s"]) < 1.0
+            assert abs(t_shown - app.link.latest_snapshot()[1]["t_s"]) < 1.0
+            await pilot.press("v")
+            await pilot.pause(0.3)
+            assert "arm weight" in app.view_text["estimates"]
 
     run(body())
 
 
 @pytest.mark.multiprocess
 @pytest.mark.slow
-def test_keys_send_the_right_commands(demo: Any, tmp_path: Path) -> None:
+def test_keys_send_the_right_commands_in_clinical_units(demo: Any, tmp_path: Path) -> None:
     app = make_app(demo.sock, tmp_path)
 
     async def body() -> None:
@@ -173,40 +189,55 @@ def test_keys_send_the_right_commands(demo: Any, tmp_path: Path) -> None:
             await until(pilot, lambda: "LINK OK" in app.view_text.get("top", ""), "LINK OK")
             with ControlClient(demo.sock) as c:  # hil demo autostarts the exercise: stop it first
                 TOOL.ensure_stopped(c)
-            # set-up dialog: amplitude, period, repetitions (service sees the new values)
+            # set-up dialog: the range in degrees (from, to), time per repetition, repetitions
             await pilot.press("e")
             await pilot.pause(0.2)
             dialog = app.screen
-            for field, value in (("amplitude_deg", "20"), ("period_s", "3"), ("repetitions", "7")):
-                inp = dialog.query_one(f"#field-{field}")
-                inp.value = value
+            for field, value in (("from_deg", "0"), ("to_deg", "40"), ("period_s", "3"), ("repetitions", "7")):
+                dialog.query_one(f"#field-{field}").value = value
             await pilot.press("enter")
             s = wait_status(demo.sock, lambda s: s["exercise"]["rep_planned"] == 7, "7 repetitions planned")
             assert s["exercise"]["amplitude_rad"] == pytest.approx(math.radians(20.0))
+            assert s["exercise"]["centre_rad"] == pytest.approx(math.radians(20.0))
             assert s["exercise"]["period_s"] == pytest.approx(3.0)
-            # support level dialog
+            echo = [m for m in app.history if "-> set exercise" in m][-1]
+            assert "range +0° to +40° (40°)" in echo and "rad" not in echo
+            # support level dialog, in %
             await pilot.press("g")
             await pilot.pause(0.2)
             app.screen.query_one("#field-level_pct").value = "40"
             await pilot.press("enter")
             wait_status(demo.sock, lambda s: abs(s["support_level"] - 0.4) < 1e-9, "support 40 %")
-            # start, pause, stop
+            # start, pause, stop (a running exercise stops without a question: the arm is held)
             await pilot.press("s")
             wait_status(demo.sock, lambda s: s["exercise"]["running"] and not s["exercise"]["paused"], "running")
             await pilot.press("p")
             wait_status(demo.sock, lambda s: s["exercise"]["paused"], "paused")
             await pilot.press("t")
-            wait_status(demo.sock, lambda s: not s["exercise"]["running"], "stopped")
+            wait_status(demo.sock, lambda s: not s["exercise"]["running"] and not s["exercise"]["paused"], "stopped")
             await until(pilot, lambda: sum(1 for o in app.outcomes if o.reply and o.reply.ok) >= 5, "5 OK replies")
             sent = [o.cmd for o in app.outcomes]
             assert sent[:5] == ["set_exercise", "set_support", "start_exercise", "pause_exercise", "stop_exercise"]
+            s = wait_status(demo.sock, lambda s: s["state"].upper() == "HOLDING", "holding")
+            # t with no exercise lowers the arm and switches the drive off: it asks; n keeps holding
+            await pilot.press("t")
+            await pilot.pause(0.3)
+            assert type(app.screen).__name__ == "ConfirmDialog"
+            await pilot.press("n")
+            await pilot.pause(1.0)
+            assert status(demo.sock)["state"].upper() == "HOLDING"
+            assert [o.cmd for o in app.outcomes].count("stop_exercise") == 1
+            await pilot.press("t")
+            await pilot.pause(0.3)
+            await pilot.press("y")
+            wait_status(demo.sock, lambda s: s["state"].upper() in ("STOPPING", "IDLE"), "lowering")
 
     run(body())
 
 
 @pytest.mark.multiprocess
 @pytest.mark.slow
-def test_estop_works_even_in_a_dialog_and_refusals_show_reasons(demo: Any, tmp_path: Path) -> None:
+def test_estop_key_works_in_a_text_field_holding_a_space(demo: Any, tmp_path: Path) -> None:
     app = make_app(demo.sock, tmp_path)
 
     async def body() -> None:
@@ -214,104 +245,197 @@ def test_estop_works_even_in_a_dialog_and_refusals_show_reasons(demo: Any, tmp_p
             await until(pilot, lambda: "LINK OK" in app.view_text.get("top", ""), "LINK OK")
             await pilot.press("s")
             wait_status(demo.sock, lambda s: s["exercise"]["running"], "running")
-            # a refused value: 150 % support is outside the protocol's range; the reason is shown
+            # 150 % support is refused in the clinician's unit, in the dialog; nothing is sent
             await pilot.press("g")
             await pilot.pause(0.2)
             app.screen.query_one("#field-level_pct").value = "150"
             await pilot.press("enter")
-            await until(pilot, lambda: "REFUSED set_support" in app.view_text.get("messages", ""), "refusal")
-            refusal = [o for o in app.outcomes if o.cmd == "set_support"][-1]
-            assert refusal.reply is not None and not refusal.reply.ok and refusal.reply.reason
-            assert flat(refusal.reply.reason) in flat(app.view_text["messages"])
-            assert "1.5" in refusal.reply.reason
-            # the e-stop key inside an open dialog
-            await pilot.press("e")
             await pilot.pause(0.2)
-            assert len(app.screen_stack) == 2
-            await pilot.press("space")
+            err = str(app.screen.query_one("#dialog-error").render())
+            assert "allowed: 0-100 %" in err and "150" in err
+            assert not any(o.cmd == "set_support" for o in app.outcomes)
+            await pilot.press("escape")
+            # a note holding spaces: SPACE types a space, it is NOT an e-stop in a text field
+            await pilot.press("o")
+            await pilot.pause(0.2)
+            for ch in "P T":
+                await pilot.press("space" if ch == " " else ch)
+            await pilot.pause(0.5)
+            assert app.screen.query_one("#field-text").value == "P T"
+            assert status(demo.sock)["state"].upper() == "EXERCISING"
+            assert not any(o.cmd == "estop" for o in app.outcomes)
+            # F1 inside that text field is the e-stop
+            await pilot.press("f1")
             wait_status(demo.sock, lambda s: s["state"].upper() == "ESTOP", "ESTOP", timeout_s=5.0)
             await until(pilot, lambda: "ESTOP" in app.view_text.get("state", ""), "ESTOP on screen")
             assert len(app.screen_stack) == 1, "the e-stop closes the dialog so the state is in view"
+            # the repetition counter survives the e-stop
+            await until(pilot, lambda: "(last exercise)" in app.view_text.get("exercise", ""), "last reps")
             # the supervisor refuses a start while in ESTOP, with its reason
             await pilot.press("s")
-            await until(pilot, lambda: "REFUSED start_exercise" in app.view_text.get("messages", ""), "refused start")
+            await until(pilot, lambda: "REFUSED start exercise" in app.view_text.get("messages", ""), "refused start")
             reason = [o for o in app.outcomes if o.cmd == "start_exercise"][-1].reply.reason
-            assert reason and flat(reason) in flat(app.view_text["messages"])
-            assert status(demo.sock)["state"].upper() == "ESTOP"
-            # acknowledge
+            assert reason and flat(reason) in flat(" ".join(app.history))
             await pilot.press("a")
             wait_status(demo.sock, lambda s: s["state"].upper() != "ESTOP", "leaving ESTOP after ack")
+            # SPACE on the main screen (no text field there) is an e-stop too
+            await pilot.press("space")
+            wait_status(demo.sock, lambda s: s["state"].upper() == "ESTOP", "ESTOP by SPACE", timeout_s=5.0)
+            # every message is kept in the history pane
+            await pilot.press("h")
+            await pilot.pause(0.3)
+            assert type(app.screen).__name__ == "HistoryScreen"
+            log_lines = "\n".join(app.screen.lines)
+            assert "REFUSED start exercise" in log_lines and "E-STOP sent" in log_lines
+            await pilot.press("f1")  # the e-stop from the history screen as well
+            await pilot.pause(0.3)
+            assert len(app.screen_stack) == 1
 
     run(body())
 
 
 @pytest.mark.multiprocess
 @pytest.mark.slow
-def test_connection_loss_is_shown_and_reconnect_works(demo: Any, tmp_path: Path) -> None:
+def test_connection_loss_shows_the_last_known_state_and_reconnect_works(demo: Any, tmp_path: Path) -> None:
     app = make_app(demo.sock, tmp_path)
 
     async def body() -> None:
         async with app.run_test(size=(80, 24)) as pilot:
             await until(pilot, lambda: "LINK OK" in app.view_text.get("top", ""), "LINK OK")
-            # "LINK OK" can show a tick before the first snapshot reaches the state panel
             await until(pilot, lambda: "no data" not in app.view_text.get("state", "no data"), "a state")
-            state_before = app.view_text["state"]
+            state_before = app.view_text["state"].split("why:")[0].split()[1]
             demo.kill()
             await until(pilot, lambda: "LINK LOST" in app.view_text.get("top", ""), "LINK LOST", timeout_s=10)
-            assert "NOT LIVE" in app.view_text["state"]
+            assert "NOT LIVE" in app.view_text["state"] and "LAST KNOWN" in app.view_text["state"]
             assert "STALE" in app.view_text["plot"]
-            assert state_before.split("why:")[0].strip() in app.view_text["state"]
+            assert state_before in app.view_text["state"]
+            assert "is rehab-hil.service running?" in app.view_text["top"]
+            assert all(len(line) <= 80 for line in app.view_text["top"].split("\n"))
             # an e-stop that cannot be delivered says so, loudly
-            await pilot.press("space")
+            await pilot.press("f1")
             await until(pilot, lambda: "NOT DELIVERED E-STOP" in app.view_text.get("messages", ""), "not delivered")
             assert "HARDWARE E-STOP" in app.view_text["messages"]
-            # the service comes back on the same socket: the dashboard reconnects by itself
             demo.start()
             await until(pilot, lambda: "LINK OK" in app.view_text.get("top", "")
                         and "reconnected" in app.view_text.get("top", ""), "reconnected", timeout_s=30)
             seq0 = app.link.latest_snapshot()[0]
             await until(pilot, lambda: app.link.latest_snapshot()[0] > seq0 + 5, "snapshots after reconnect")
             assert "NOT LIVE" not in app.view_text["state"]
-            # commands work again on the new connection
             await pilot.press("s")
             wait_status(demo.sock, lambda s: s["exercise"]["running"], "running after reconnect")
 
     run(body())
 
 
+def test_lost_link_state_is_the_last_event_not_a_stale_snapshot(tmp_path: Path) -> None:
+    """The last snapshot said STOPPING, then the IDLE event came, then the link died: the
+    dashboard shows IDLE as the last known state (it showed STOPPING)."""
+    from hil.dashboard.client import LinkStatus, ServiceEvent
+
+    class FakeLink:  # a link that is down, holding what a real one held (only the UI logic is tested)
+        on_snapshot = None
+
+        def __init__(self) -> None:
+            self.status = LinkStatus(LinkPhase.LOST, "/x", time.monotonic(), 1, 1, "connection lost: closed")
+            self.items = [ServiceEvent({"type": "event", "kind": "transition", "from": "stopping", "to": "idle",
+                                        "reason": "drive disabled", "t_s": 3.0})]
+
+        def latest_snapshot(self) -> tuple[int, dict]:
+            return 7, {"state": "stopping", "state_reason": "stop requested", "t_s": 2.9}
+
+        def drain(self) -> list:
+            items, self.items = self.items, []
+            return items
+
+        def start(self) -> None: ...
+        def close(self) -> None: ...
+        def send(self, *a: Any, **k: Any) -> None: ...
+
+    app = make_app(Path("/x"), tmp_path, link=FakeLink())
+
+    async def body() -> None:
+        async with app.run_test(size=(80, 24)) as pilot:
+            await pilot.pause(0.3)
+            st = app.view_text["state"]
+            assert "IDLE" in st and "STOPPING" not in st and "LAST KNOWN" in st, st
+
+    run(body())
+
+
+def test_no_service_error_is_readable_with_the_hint_in_80_columns(tmp_path: Path) -> None:
+    sock = short_socket_path()
+    app = make_app(sock, tmp_path)
+
+    async def body() -> None:
+        async with app.run_test(size=(80, 24)) as pilot:
+            await until(pilot, lambda: "No such file" in app.view_text.get("top", ""), "the error", timeout_s=10)
+            top = app.view_text["top"]
+            assert "NO CONNECTION" in top and "is rehab-hil.service running?" in top
+            assert all(len(line) <= 80 for line in top.split("\n"))
+            assert "…" not in top, "the error is cut"
+
+    run(body())
+
+
 @pytest.mark.multiprocess
 @pytest.mark.slow
-def test_session_with_patient_and_report(demo: Any, tmp_path: Path) -> None:
+def test_session_notes_and_the_service_made_report(demo: Any, tmp_path: Path) -> None:
     with ControlClient(demo.sock) as c:  # a session starts with the exercise stopped
         TOOL.ensure_stopped(c)
+    # ... and over: not running, and no longer ramping down either (elapsed_s is 0 once it is over)
+    wait_status(demo.sock, lambda s: not s["exercise"]["running"] and s["exercise"]["elapsed_s"] == 0, "over")
     app = make_app(demo.sock, tmp_path, patient_id="P0042")
 
     async def body() -> None:
         async with app.run_test(size=(80, 24)) as pilot:
-            # --patient starts the session when none is open
             await until(pilot, lambda: any(o.cmd == "start_session" for o in app.outcomes), "start_session sent")
             assert app.outcomes[0].reply is not None and app.outcomes[0].reply.ok, list(app.messages)
-            s = wait_status(demo.sock, lambda s: (s.get("session") or {}).get("patient_id") == "P0042", "session P0042")
+            wait_status(demo.sock, lambda s: (s.get("session") or {}).get("patient_id") == "P0042", "session P0042")
             await until(pilot, lambda: "P0042" in app.view_text.get("top", ""), "patient on screen")
+            # note and pain through their dialogs
+            await pilot.press("o")
+            await pilot.pause(0.2)
+            app.screen.query_one("#field-text").value = "tolerated well, no spasm"
+            await pilot.press("enter")
+            await pilot.press("r")
+            await pilot.pause(0.2)
+            app.screen.query_one("#field-level").value = "11"
+            await pilot.press("enter")
+            await pilot.pause(0.2)
+            assert "allowed: 0-10" in str(app.screen.query_one("#dialog-error").render())
+            app.screen.query_one("#field-level").value = "2"
+            await pilot.press("enter")
+            await until(pilot, lambda: "PAIN recorded: 2 / 10" in " ".join(app.history), "pain event")
             await pilot.press("s")
             wait_status(demo.sock, lambda s: s["exercise"]["running"], "running")
             await pilot.pause(3.0)
+            # m while the exercise runs asks first; n keeps the session
             await pilot.press("m")
+            await pilot.pause(0.3)
+            assert type(app.screen).__name__ == "ConfirmDialog"
+            await pilot.press("n")
+            await pilot.pause(0.5)
+            assert (status(demo.sock).get("session") or {}).get("patient_id") == "P0042"
+            await pilot.press("m")
+            await pilot.pause(0.3)
+            await pilot.press("y")
             wait_status(demo.sock, lambda s: not (s.get("session") or {}).get("patient_id"), "session ended")
-            await until(pilot, lambda: bool(app.reports), "report written", timeout_s=30)
-            html = app.reports[0].read_text()
-            md = app.reports[0].with_suffix(".md").read_text()
-            assert "P0042" in html and "P0042" in md
-            assert (s["session"].get("started_at") or "n/a") in md
-            for png in ("estimates.png", "motion.png", "repetitions.png"):
-                assert (app.reports[0].parent / png).stat().st_size > 1000
-            await until(pilot, lambda: "REPORT written" in " ".join(app.messages), "report message")
-            # a new session through the dialog: a refused (non-pseudonymous) ID shows the reason
+            await until(pilot, lambda: bool(app.reports), "report event", timeout_s=90)
+            html = next(p for p in app.reports if p.suffix == ".html")
+            assert html.is_relative_to(demo.work / "data" / "reports" / "P0042")
+            text = html.read_text()
+            assert "tolerated well, no spasm" in text and "pain 2 / 10" in text
+            assert any("REPORT ready" in m and str(html) in m for m in app.history)
+            # the ID was sent once (the --patient auto-session and nothing else)
+            assert [o.cmd for o in app.outcomes].count("start_session") == 1
+            # a new session through the dialog: sent once; a refused (non-pseudonymous) ID shows why
             await pilot.press("n")
             await pilot.pause(0.2)
             app.screen.query_one("#field-patient_id").value = "Maria Meier"
             await pilot.press("enter")
-            await until(pilot, lambda: "REFUSED start_session" in app.view_text.get("messages", ""), "refused ID")
+            await until(pilot, lambda: "REFUSED start session" in app.view_text.get("messages", ""), "refused ID")
+            await pilot.pause(1.0)
+            assert [o.cmd for o in app.outcomes].count("start_session") == 2
 
     run(body())
 

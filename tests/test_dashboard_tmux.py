@@ -1,6 +1,11 @@
-"""Real-terminal check: ``tools/dashboard_tmux.sh`` runs ``hil demo`` + ``hil dashboard`` in an
-80x24 tmux pane; the captured text must show the angle, the estimates and the safety state.
-The committed capture ``tests/fixtures/dashboard_tmux_80x24.txt`` is checked by the same rules.
+"""Real terminals: ``hil dashboard`` in a private tmux server (80x24 and 120x40, colour and
+NO_COLOR) against the real demo service (lockstep), driven key by key through every key and
+dialog -- the e-stop pressed inside a text field that holds a space included. Every capture must
+fit the pane and show the e-stop key; the service is asked (a second client) what each key did.
+
+``tools/dashboard_tmux.sh`` (a one-shot capture for a quick look) is checked against the
+committed capture ``tests/fixtures/dashboard_tmux_80x24.txt`` by :func:`check_capture`.
+Set ``HIL_TMUX_CAPTURE_DIR`` to keep the captures (the README's screenshots in docs/ come from it).
 """
 
 from __future__ import annotations
@@ -11,33 +16,42 @@ import re
 import shutil
 import subprocess
 import sys
+import time
+import uuid
 from pathlib import Path
+from typing import Any, Callable, Iterator
 
 import pytest
+
+from hil.control import ControlClient
 
 REPO = Path(__file__).resolve().parents[1]
 FIXTURE = Path(__file__).parent / "fixtures" / "dashboard_tmux_80x24.txt"
 STATES = ("IDLE", "ENABLING", "HOLDING", "EXERCISING", "STOPPING", "FAULT", "ESTOP")
 
 
-def check_capture(text: str) -> None:
-    """The rules a real 80x24 capture of a live dashboard must satisfy."""
+def check_capture(text: str, width: int = 80, height: int = 24) -> None:
+    """The rules a real capture of a live dashboard's clinician view must satisfy."""
     lines = text.rstrip("\n").split("\n")
-    assert len(lines) <= 24, f"{len(lines)} lines: does not fit 24 rows"
-    assert all(len(line) <= 80 for line in lines), "a line is wider than 80 columns"
+    assert len(lines) <= height, f"{len(lines)} lines: does not fit {height} rows"
+    assert all(len(line) <= width for line in lines), f"a line is wider than {width} columns"
     assert "LINK OK" in text, "link state not shown as live"
-    m = re.search(r"STATE\s+(\w+)\s+why:", text)
-    assert m and m.group(1) in STATES, "safety state (with the reason label) not shown"
+    m = re.search(r"STATE\s+(\w+)\s", text)
+    assert m and m.group(1) in STATES, "safety state not shown"
     assert re.search(r"angle [+-]\d+\.\d°", text), "numeric joint angle not shown"
     assert re.search(r"target [+-]\d+\.\d°", text), "numeric target not shown"
+    assert re.search(r"[+-]\d+°\|", text), "the plot's y axis has no unit"
     assert re.search(r"[\u2801-\u28ff]", text), "no braille plot trace"
-    assert "J_H" in text and "mgr_H" in text, "estimate headings not shown"
-    assert re.search(r"\b\d\.\d{4}±", text), "no J_H estimate with its spread"
-    assert re.search(r"SUPPORT \d+%", text), "support level not shown"
-    for label in ("LOOP", "missed", "BUS", "heartbeat", "EXERCISE", "reps"):
+    assert "arm weight (gravity torque)" in text and "forearm inertia" in text, "the estimate is not named"
+    assert "confidence" in text, "no confidence indicator"
+    assert re.search(r"GRAVITY SUPPORT \d+ %", text), "support level not shown in %"
+    for label in ("EXERCISE", "repetitions", "range achieved", "time per repetition"):
         assert label in text, f"{label!r} not shown"
-    for key in ("[SPACE] E-STOP", "[s] start", "[p] pause", "[t] stop", "[e] exercise", "[g] support",
-                "[a] ack fault", "[n] new session", "[m] end session", "[q] quit"):
+    for jargon in ("J_H", "mgr_H", "jitter", "sw 0x"):
+        assert jargon not in text, f"engineer's {jargon!r} in the clinician view"
+    for key in ("[F1/SPACE] E-STOP", "[s] start", "[p] pause", "[t] stop", "[e] exercise", "[g] support",
+                "[a] ack fault", "[n] new session", "[m] end session", "[o] note", "[r] pain", "[v] engineer view",
+                "[h] history", "[q] quit"):
         assert key in text, f"key binding {key!r} not on screen"
 
 
@@ -45,25 +59,235 @@ def test_committed_capture_fixture() -> None:
     check_capture(FIXTURE.read_text(encoding="utf-8"))
 
 
-@pytest.mark.multiprocess
-@pytest.mark.slow
-@pytest.mark.timeout(180)
-@pytest.mark.parametrize("no_color", [False, True], ids=["colour", "NO_COLOR"])
-def test_live_capture_under_tmux(tmp_path: Path, no_color: bool) -> None:
+# ------------------------------------------------------------------------------------------------
+# the live walk through every key and dialog
+# ------------------------------------------------------------------------------------------------
+
+
+def _load_tool() -> Any:
+    spec = importlib.util.spec_from_file_location("dashboard_load", REPO / "tools" / "dashboard_load.py")
+    mod = importlib.util.module_from_spec(spec)
+    assert spec.loader is not None
+    spec.loader.exec_module(mod)
+    return mod
+
+
+TOOL = _load_tool()
+
+
+@pytest.fixture(scope="module")
+def demo(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Any]:
     if shutil.which("tmux") is None:
         pytest.skip("tmux is not installed (tools/setup.sh installs it)")
-    if importlib.util.find_spec("hil.demo") is None or importlib.util.find_spec("hil.service") is None:
-        pytest.skip("the demo service (hil.demo / hil.service, issue 4) is not in this tree yet")
-    out = tmp_path / "capture.txt"
-    env = dict(os.environ, PYTHON=sys.executable, WAIT_S="90")
-    env.pop("NO_COLOR", None)
-    if no_color:
-        env["NO_COLOR"] = "1"
-    r = subprocess.run(["bash", str(REPO / "tools" / "dashboard_tmux.sh"), str(out)], cwd=REPO, env=env,
-                       capture_output=True, text=True, timeout=170)
-    text = out.read_text(encoding="utf-8") if out.exists() else ""
-    demo_log = Path(str(out) + ".demo.log")
-    assert r.returncode == 0, (f"{r.stdout}{r.stderr}\n--- capture ---\n{text}\n--- demo log ---\n"
-                               f"{demo_log.read_text()[-2000:] if demo_log.exists() else ''}")
-    assert "pane 80x24" in r.stdout
-    check_capture(text)
+    reason = TOOL.service_missing_reason()
+    if reason:
+        pytest.skip(reason)
+    d = Path("/tmp") / f"hil-tmux-{os.getpid()}-{uuid.uuid4().hex[:8]}"
+    d.mkdir(mode=0o700)
+    svc = TOOL.ServiceUnderTest(d / "control.sock", tmp_path_factory.mktemp("demo"), (), lockstep=True).start()
+    try:
+        yield svc
+    finally:
+        svc.stop()
+        shutil.rmtree(d, ignore_errors=True)
+
+
+def status(sock: Path) -> dict[str, Any]:
+    with ControlClient(sock, timeout_s=5.0) as c:
+        r = c.request("get_status")
+    assert r["ok"], r
+    return r["data"]
+
+
+class Pane:
+    """One dashboard in its own tmux server, ``width`` x ``height``."""
+
+    def __init__(self, sock: Path, width: int, height: int, no_color: bool, keep: Path | None) -> None:
+        self.server = f"hil-dash-{os.getpid()}-{uuid.uuid4().hex[:6]}"
+        self.width, self.height = width, height
+        self.keep = keep
+        self.shots = 0
+        env = f"{'NO_COLOR=1 ' if no_color else ''}TERM=xterm-256color"
+        cmd = f"{env} exec {sys.executable} -m hil.cli dashboard --socket '{sock}'"
+        self.tm("new-session", "-d", "-s", "dash", "-x", str(width), "-y", str(height), cmd)
+        self.tm("set-option", "-t", "dash", "status", "off")
+        self.tm("resize-window", "-t", "dash", "-x", str(width), "-y", str(height), check=False)
+
+    def tm(self, *args: str, check: bool = True) -> str:
+        r = subprocess.run(["tmux", "-L", self.server, "-f", "/dev/null", *args], capture_output=True, text=True,
+                           timeout=30, env={k: v for k, v in os.environ.items() if k != "TMUX"})
+        if check:
+            assert r.returncode == 0, r.stderr
+        return r.stdout
+
+    def capture(self, escapes: bool = False) -> str:
+        return self.tm("capture-pane", "-p", *(["-e"] if escapes else []), "-t", "dash")
+
+    def keys(self, *keys: str) -> None:
+        for k in keys:
+            self.tm("send-keys", "-t", "dash", k)
+            time.sleep(0.15)
+
+    def wait(self, pred: Callable[[str], bool], what: str, timeout_s: float = 30.0) -> str:
+        deadline = time.monotonic() + timeout_s
+        text = ""
+        while time.monotonic() < deadline:
+            text = self.capture()
+            if pred(text):
+                self.fits(text)
+                return text
+            time.sleep(0.25)
+        raise AssertionError(f"the dashboard never showed {what}:\n{text}")
+
+    def fits(self, text: str) -> None:
+        lines = text.rstrip("\n").split("\n")
+        assert len(lines) <= self.height and all(len(line) <= self.width for line in lines), text
+        assert "F1" in text and "E-STOP" in text, f"the e-stop key is not on this screen:\n{text}"
+
+    def save(self, name: str, text: str) -> None:
+        if self.keep is not None:
+            self.keep.mkdir(parents=True, exist_ok=True)
+            (self.keep / f"{name}-{self.width}x{self.height}.txt").write_text(text, encoding="utf-8")
+
+    def close(self) -> None:
+        self.tm("kill-server", check=False)
+
+
+def wait_service(sock: Path, pred: Callable[[dict[str, Any]], bool], what: str, timeout_s: float = 20.0) -> dict:
+    deadline = time.monotonic() + timeout_s
+    s: dict[str, Any] = {}
+    while time.monotonic() < deadline:
+        s = status(sock)
+        if pred(s):
+            return s
+        time.sleep(0.1)
+    raise AssertionError(f"the service never showed {what}: state {s.get('state')!r} {s.get('state_reason')!r}")
+
+
+def exercise_over(s: dict[str, Any]) -> bool:
+    ex = s["exercise"]
+    return not ex["running"] and not ex["paused"] and ex["elapsed_s"] == 0
+
+
+@pytest.mark.multiprocess
+@pytest.mark.slow
+@pytest.mark.timeout(300)
+@pytest.mark.parametrize("size", [(80, 24), (120, 40)], ids=["80x24", "120x40"])
+@pytest.mark.parametrize("no_color", [False, True], ids=["colour", "NO_COLOR"])
+def test_every_key_and_dialog_in_a_real_terminal(demo: Any, size: tuple[int, int], no_color: bool) -> None:
+    sock = demo.sock
+    keep = Path(os.environ["HIL_TMUX_CAPTURE_DIR"]) if os.environ.get("HIL_TMUX_CAPTURE_DIR") else None
+    with ControlClient(sock) as c:  # a known start: no e-stop latched, no exercise, no session
+        for cmd in ("ack_fault", "end_session"):
+            c.request(cmd)
+        TOOL.ensure_stopped(c)
+    wait_service(sock, exercise_over, "no exercise")
+    pane = Pane(sock, *size, no_color, keep)
+    try:
+        main = pane.wait(lambda t: "LINK OK" in t and "arm weight" in t and re.search(r"angle [+-]\d", t) is not None,
+                         "live data")
+        check_capture(main, *size)
+        pane.save("clinician", main)
+        raw = pane.capture(escapes=True)
+        colours = re.findall(r"\x1b\[[0-9;]*(?:38|48);[25];", raw)
+        if no_color:
+            assert not colours, "NO_COLOR: the dashboard still sends colours"
+        else:
+            assert colours, "no colour at all in a colour terminal"
+        # v: the engineer view, and back
+        pane.keys("v")
+        eng = pane.wait(lambda t: "J_H" in t and "LOOP" in t and "BUS" in t, "the engineer view")
+        assert "[v] clinician view" in eng
+        pane.save("engineer", eng)
+        pane.keys("v")
+        pane.wait(lambda t: "arm weight" in t and "[v] engineer view" in t, "the clinician view again")
+        # n: new session dialog (patient ID and therapist; the therapist's name holds a space)
+        pane.keys("n")
+        pane.wait(lambda t: "Start a session" in t and "F1 = E-STOP" in t, "the session dialog")
+        pane.keys("P", "0", "0", "4", "2", "Tab", "A", "Space", "W", "Enter")
+        wait_service(sock, lambda s: (s.get("session") or {}).get("patient_id") == "P0042", "the session")
+        pane.wait(lambda t: "patient P0042" in t, "the patient on screen")
+        # e: exercise set-up, the range in degrees; Esc cancels
+        pane.keys("e")
+        dlg = pane.wait(lambda t: "Exercise set-up" in t and "range of motion from [°]" in t, "the exercise dialog")
+        pane.save("dialog-exercise", dlg)
+        pane.keys("Escape")
+        pane.wait(lambda t: "Exercise set-up" not in t, "the dialog closed")
+        # g: 150 % is refused in the dialog as "allowed: 0-100 %"; nothing is sent
+        level = status(sock)["support_level"]
+        pane.keys("g")
+        pane.wait(lambda t: "Gravity support level" in t, "the support dialog")
+        pane.keys("BSpace", "BSpace", "BSpace", "BSpace", "1", "5", "0", "Enter")
+        pane.wait(lambda t: "allowed: 0-100 %" in t, "the refusal in %")
+        assert status(sock)["support_level"] == level
+        pane.keys("Escape")
+        # o: a note holding a space; SPACE types it, F1 inside that field is the e-stop
+        pane.keys("s")
+        wait_service(sock, lambda s: s["exercise"]["running"], "the exercise running")
+        pane.keys("o")
+        pane.wait(lambda t: "Session note" in t, "the note dialog")
+        pane.keys("P", "Space", "T")
+        note = pane.wait(lambda t: "P T" in t, "the note with its space")
+        pane.save("dialog-note", note)
+        assert status(sock)["state"].upper() == "EXERCISING", "SPACE in a text field must not e-stop"
+        pane.keys("F1")
+        wait_service(sock, lambda s: s["state"].upper() == "ESTOP", "ESTOP from F1 in the text field", timeout_s=5)
+        pane.wait(lambda t: "ESTOP" in t and "Session note" not in t, "ESTOP on screen, the dialog closed")
+        pane.wait(lambda t: "(last exercise)" in t, "the repetition count kept after the e-stop")
+        # a: acknowledge
+        pane.keys("a")
+        wait_service(sock, lambda s: s["state"].upper() != "ESTOP", "ESTOP acknowledged")
+        # SPACE on the main screen (no text field) is an e-stop as well; then acknowledge again
+        pane.keys("Space")
+        wait_service(sock, lambda s: s["state"].upper() == "ESTOP", "ESTOP from SPACE", timeout_s=5)
+        pane.keys("a")
+        wait_service(sock, lambda s: s["state"].upper() != "ESTOP", "ESTOP acknowledged")
+        # r: pain 0-10 (11 refused in the dialog), then 3 is recorded
+        pane.keys("r")
+        pane.wait(lambda t: "Patient-reported pain" in t, "the pain dialog")
+        pane.keys("1", "1", "Enter")
+        pane.wait(lambda t: "allowed: 0-10" in t, "the pain refusal")
+        pane.keys("BSpace", "BSpace", "3", "Enter")
+        pane.wait(lambda t: "PAIN recorded: 3 / 10" in t, "the pain recorded")
+        # s p t: start, pause, stop (a running exercise stops without a question)
+        pane.keys("s")
+        wait_service(sock, lambda s: s["exercise"]["running"], "running")
+        pane.keys("p")
+        wait_service(sock, lambda s: s["exercise"]["paused"], "paused")
+        # m while the exercise runs (paused counts) asks first; n keeps the session
+        pane.keys("m")
+        pane.wait(lambda t: "still RUNNING" in t and "[y] yes" in t, "the end-session question")
+        pane.keys("n")
+        pane.wait(lambda t: "CANCELLED end session" in t, "the cancel")
+        assert (status(sock).get("session") or {}).get("patient_id") == "P0042"
+        pane.keys("t")
+        wait_service(sock, exercise_over, "the exercise over")
+        wait_service(sock, lambda s: s["state"].upper() == "HOLDING", "holding")
+        # t with no exercise lowers the arm and switches the drive off: it asks; n keeps holding
+        pane.keys("t")
+        ask = pane.wait(lambda t: "LOWERS THE ARM" in t, "the lower-the-arm question")
+        pane.save("dialog-confirm", ask)
+        pane.keys("n")
+        time.sleep(0.5)
+        assert status(sock)["state"].upper() == "HOLDING"
+        # m: end the session; the service writes the report and the path shows
+        pane.keys("m")
+        pane.wait(lambda t: "REPORT ready" in " ".join(t.split()), "the report path", timeout_s=120)
+        # h: the history keeps every event, refusal and report path
+        pane.keys("h")
+        hist = pane.wait(lambda t: "MESSAGE HISTORY" in t and "report.html" in "".join(t.split()),
+                         "the history, newest at the bottom (the wrapped report path)")
+        pane.save("history", hist)
+        pane.keys("Home")  # the oldest: nothing was dropped
+        pane.wait(lambda t: "LINK connected" in t and "E-STOP sent" in t, "the oldest messages")
+        pane.keys("Escape")
+        pane.wait(lambda t: "MESSAGE HISTORY" not in t, "back from the history")
+        # q: quit; the service keeps running
+        pane.keys("q")
+        deadline = time.monotonic() + 15
+        while time.monotonic() < deadline and pane.tm("list-sessions", check=False).strip():
+            time.sleep(0.2)
+        assert not pane.tm("list-sessions", check=False).strip(), "the dashboard did not quit"
+        assert status(sock)["state"]
+    finally:
+        pane.close()

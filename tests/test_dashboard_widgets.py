@@ -42,3 +42,45 @@ def test_the_feedforward_estimator_is_marked_and_listed_first_when_it_would_not_
     assert len(rows) == 4 and rows[0].startswith("kalman_p*")
     assert sum("*" in r[:9] for r in rows) == 1
     assert "80%" in text
+
+
+def test_clinician_view_in_plain_words_and_clinical_units() -> None:
+    from hil.dashboard.widgets import format_exercise_clinical, format_support_clinical
+
+    snap = {"state": "exercising", "support_level": 0.8, "ff_active": True, "trusted": True,
+            "ff_estimator": "kalman_pc",
+            "estimates": {"rls": {"j_h_kgm2": 0.5, "g_h_nm": 9.0, "var_j_h": 1.0, "var_g_h": 1.0},
+                          "kalman_pc": {"j_h_kgm2": 0.0330, "g_h_nm": 2.66, "var_j_h": (0.1 * 0.0330) ** 2,
+                                        "var_g_h": 0.02 ** 2, "diverged": False}},
+            "exercise": {"running": True, "paused": False, "rep_done": 3, "rep_planned": 10, "elapsed_s": 65.0,
+                         "rom_min_rad": math.radians(20), "rom_max_rad": math.radians(80), "period_s": 4.0}}
+    rom = RomTracker()
+    rom.min_rad, rom.max_rad = math.radians(20.2), math.radians(79.6)
+    ex = format_exercise_clinical(snap, rom).plain
+    assert "repetitions 3 of 10" in ex and "1:05" in ex
+    assert "range achieved +20° to +80° (59.4°)" in ex and "planned range  +20° to +80° (60°)" in ex
+    assert "time per repetition 4 s" in ex
+    sup = format_support_clinical(snap).plain
+    assert "GRAVITY SUPPORT 80 % on" in sup
+    # the feed-forward's estimate only (not rls's 9.00 Nm), named, explained, with its confidence
+    assert "arm weight (gravity torque) 2.66 Nm" in sup and "9.00" not in sup
+    assert "forearm inertia 0.0330 kg m²" in sup
+    assert "confidence ■■■ good (±1 %)" in sup and "confidence ■■□ fair (±10 %)" in sup
+    assert "pull of the forearm's weight" in sup and "how hard the forearm is to move" in sup
+    assert "sensor feedback" not in sup  # an older service without the field: nothing shown
+    stale = format_support_clinical({**snap, "feedback": {"fresh": False, "age_s": 0.12}}).plain
+    assert "sensor feedback STALE 0.12 s old, extrapolated" in stale
+    live = format_support_clinical({**snap, "feedback": {"fresh": True, "age_s": 0.001}}).plain
+    assert "sensor feedback live" in live
+    learning = format_support_clinical({**snap, "trusted": False, "ff_active": False}).plain
+    assert "80 % off (still learning)" in learning
+
+
+def test_repetitions_of_the_last_exercise_survive_its_end() -> None:
+    from hil.dashboard.widgets import exercise_reps, format_exercise_clinical
+
+    after_estop = {"state": "estop", "exercise": {"running": False, "paused": False, "rep_done": 0,
+                                                  "rep_planned": 10, "last_rep_done": 4, "last_rep_planned": 10}}
+    assert exercise_reps(after_estop) == (4, 10, True)
+    assert "repetitions 4 of 10 (last exercise)" in format_exercise_clinical(after_estop).plain
+

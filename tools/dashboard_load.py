@@ -222,8 +222,8 @@ class PtyDashboard:
         fcntl.ioctl(slave, termios.TIOCSWINSZ, struct.pack("HHHH", 24, 80, 0, 0))
         env = dict(os.environ, TERM="xterm-256color")
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "hil.cli", "dashboard", "--socket", str(sock), "--rate-hz", str(rate_hz),
-             "--report-dir", str(report_dir)],
+            # report_dir is unused: the service makes the session reports now (hil.report)
+            [sys.executable, "-m", "hil.cli", "dashboard", "--socket", str(sock), "--rate-hz", str(rate_hz)],
             cwd=REPO, stdin=slave, stdout=slave, stderr=slave, env=env, start_new_session=True,
         )
         os.close(slave)

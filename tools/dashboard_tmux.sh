@@ -37,12 +37,12 @@ tm new-session -d -s demo -x 120 -y 40 \
   "exec $PY -m hil.cli demo --socket '$sock' --duration ${DEMO_DURATION_S:-600} ${HIL_DEMO_ARGS:-} >'$work/demo.log' 2>&1"
 tm set-option -g status off
 tm new-session -d -s dash -x 80 -y 24 \
-  "sleep 0.5; ${nc_env}TERM=xterm-256color exec $PY -m hil.cli dashboard --socket '$sock' --report-dir '$work/reports'"
+  "sleep 0.5; ${nc_env}TERM=xterm-256color exec $PY -m hil.cli dashboard --socket '$sock'"
 tm set-option -t dash status off
 tm resize-window -t dash -x 80 -y 24 2>/dev/null
 
 capture() { tm capture-pane -p -t dash > "$OUT"; }
-live() { grep -q "LINK OK" "$OUT" && grep -q "J_H" "$OUT" && grep -Eq "angle [+-][0-9]" "$OUT"; }
+live() { grep -q "LINK OK" "$OUT" && grep -q "arm weight" "$OUT" && grep -Eq "angle [+-][0-9]" "$OUT"; }
 
 deadline=$(( $(date +%s) + WAIT_S ))
 ok=1

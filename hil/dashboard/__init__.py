@@ -2,7 +2,6 @@
 
 It never talks to the drive. Modules: :mod:`~hil.dashboard.client` (socket link thread with
 reconnect), :mod:`~hil.dashboard.app` (the textual App), :mod:`~hil.dashboard.widgets` (panels and
-the braille angle plot), :mod:`~hil.dashboard.report` (session report, Markdown + HTML + PNG),
-:mod:`~hil.dashboard.cli` (``hil dashboard``). textual and matplotlib are imported only by the
-modules that need them.
+the braille angle plot), :mod:`~hil.dashboard.cli` (``hil dashboard``). Session reports are made by the service from its
+session file (:mod:`hil.report`); textual is imported only by the modules that need it.
 """

@@ -1,7 +1,8 @@
 """``hil dashboard [--socket PATH] [--patient ID]``: the clinician's terminal dashboard.
 
-Precedence: defaults, then the command line. The socket defaults to the service's default
-(``$XDG_RUNTIME_DIR/rehab-hil/control.sock`` else ``/tmp/rehab-hil-$UID/control.sock``).
+Precedence: defaults, then the command line. The socket defaults to the deployed service's
+(:func:`hil.control.default_socket_path`, the one rule both sides use). Session reports are made
+by the service (``hil report``); the dashboard prints the paths the service announced.
 """
 
 from __future__ import annotations
@@ -25,8 +26,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="pseudonymous patient ID: starts a session for it if none is open")
     parser.add_argument("--rate-hz", type=float, default=20.0,
                         help="snapshot rate to subscribe at, 1..50 Hz (default 20)")
-    parser.add_argument("--report-dir", metavar="DIR", default=None,
-                        help="where session reports go (default $XDG_DATA_HOME/rehab-hil/reports)")
+    parser.add_argument("--view", choices=("clinician", "engineer"), default="clinician",
+                        help="the view to start in (default clinician; the key v switches)")
     parser.add_argument("--window-s", type=float, default=10.0,
                         help="time span of the angle plot, s (default 10)")
     parser.add_argument("--nice", type=int, default=10,
@@ -62,10 +63,10 @@ def run(args: argparse.Namespace) -> int:
         Path(args.socket) if args.socket else default_socket_path(),
         patient_id=patient,
         rate_hz=args.rate_hz,
-        report_root=args.report_dir,
+        view=args.view,
         window_s=args.window_s,
     )
     code = app.run()
     for path in app.reports:
-        print(f"session report: {path}")
+        print(f"session report (made by the service): {path}")
     return int(code or 0)

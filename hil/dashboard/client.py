@@ -43,20 +43,11 @@ MAX_LINE_BYTES = protocol.MAX_LINE_BYTES
 
 
 def default_socket_path() -> Path:
-    """The service's default control socket: ``$XDG_RUNTIME_DIR/rehab-hil/control.sock``, else
-    ``/tmp/rehab-hil-$UID/control.sock`` (INTERFACES.md). Uses ``hil.control`` when it has it."""
-    try:  # the control module is the owner of this rule; use it when it is there
-        from hil import control  # noqa: PLC0415
+    """The service's default control socket: :func:`hil.control.default_socket_path` (the one
+    rule the service and its clients share)."""
+    from hil import control  # noqa: PLC0415
 
-        fn = getattr(control, "default_socket_path", None)
-        if callable(fn):
-            return Path(fn())
-    except ImportError:
-        pass
-    runtime = os.environ.get("XDG_RUNTIME_DIR")
-    if runtime:
-        return Path(runtime) / "rehab-hil" / "control.sock"
-    return Path(f"/tmp/rehab-hil-{os.getuid()}") / "control.sock"
+    return Path(control.default_socket_path())
 
 
 class LinkPhase(enum.Enum):

@@ -315,7 +315,22 @@ def format_session(snapshot: Mapping[str, Any] | None) -> Text:
     if not pid:
         return _line(("patient ", "bold"), "none (no session)")
     started = session.get("started_at")
-    return _line(("patient ", "bold"), (str(pid), "bold"), " since ", str(started or MISSING))
+    return _line(("patient ", "bold"), (str(pid), "bold"), " since ", local_clock(started))
+
+
+def local_clock(iso: Any) -> str:
+    """An ISO 8601 time (the service's, UTC) as local ``HH:MM:SS`` with the zone's name."""
+    import datetime as _dt  # noqa: PLC0415
+
+    if not isinstance(iso, str) or not iso:
+        return MISSING
+    try:
+        ts = _dt.datetime.fromisoformat(iso)
+    except ValueError:
+        return iso
+    if ts.tzinfo is None:
+        ts = ts.replace(tzinfo=_dt.timezone.utc)
+    return ts.astimezone().strftime("%H:%M:%S %Z")
 
 
 # --------------------------------------------------------------------------------------------
@@ -453,9 +468,9 @@ class AnglePlot(Static):
         have = top > bottom
         for i, row in enumerate(rows):
             if have and i == 0:
-                label = f"{top:+5.0f}"
+                label = f"{top:+4.0f}°"
             elif have and i == len(rows) - 1:
-                label = f"{bottom:+5.0f}"
+                label = f"{bottom:+4.0f}°"
             else:
                 label = "     "
             text.append(label + "|")
@@ -507,6 +522,141 @@ class KeyBar(Static):
             text.append(f" {label}")
             col += item_len
         return text
+
+
+# --------------------------------------------------------------------------------------------
+# The clinician's view (plain language, clinical units)
+# --------------------------------------------------------------------------------------------
+
+#: What each safety state means, in plain words.
+STATE_MEANING: dict[str, str] = {
+    "IDLE": "drive off, the arm is free",
+    "ENABLING": "switching the drive on",
+    "HOLDING": "holding the arm still",
+    "EXERCISING": "moving the arm through the exercise",
+    "STOPPING": "lowering the arm to rest, then drive off",
+    "FAULT": "stopped by a fault - see why, then [a]",
+    "ESTOP": "EMERGENCY STOP - check the patient, then [a]",
+}
+
+#: Plain names of the estimated quantities and one-line explanations (hil.report uses the same).
+ARM_WEIGHT_LABEL = "arm weight (gravity torque)"
+ARM_WEIGHT_EXPLAINED = "weight of the forearm, at the elbow"
+INERTIA_LABEL = "forearm inertia"
+INERTIA_EXPLAINED = "how hard the forearm is to move"
+
+
+def confidence(value: Any, var: Any) -> tuple[str, str]:
+    """``(bars, word)`` of an estimate's confidence from its relative standard deviation:
+    ``###`` good (< 5 %), ``##-`` fair (< 20 %), ``#--`` low (otherwise or unknown)."""
+    v, sd = num(value), sd_of(var)
+    if v is None or sd is None or v == 0:
+        return "■□□", "low"
+    rel = abs(sd / v)
+    pct = f"±{max(1, round(100 * rel))} %" if rel < 10 else "spread unknown"
+    if rel < 0.05:
+        return "■■■", f"good ({pct})"
+    if rel < 0.20:
+        return "■■□", f"fair ({pct})"
+    return "■□□", f"low ({pct})"
+
+
+def format_state_clinical(snapshot: Mapping[str, Any] | None, *, state: str | None = None) -> Text:
+    """``STATE  EXERCISING  moving the arm ...  why: <reason>`` (``state`` overrides the snapshot's)."""
+    if snapshot is None and state is None:
+        return _line(("STATE ", "bold"), (MISSING, "bold"), "  (no data from the service yet)")
+    st = (state or str((snapshot or {}).get("state") or MISSING)).upper()
+    reason = str((snapshot or {}).get("state_reason") or "")
+    return _line(("STATE ", "bold"), (f" {st} ", STATE_STYLES.get(st, "bold")), "  ", STATE_MEANING.get(st, ""),
+                 ("  why: ", "bold"), reason or MISSING)
+
+
+def exercise_reps(snapshot: Mapping[str, Any] | None) -> tuple[int | None, int | None, bool]:
+    """``(done, planned, of the last exercise)``: while none runs, the last one's count (it
+    survives an e-stop: ``last_rep_done``), else the present one's."""
+    ex = _section(snapshot or {}, "exercise")
+    active = bool(ex.get("running")) or bool(ex.get("paused"))
+    if not active and num(ex.get("last_rep_done")) is not None:
+        done, planned = num(ex.get("last_rep_done")), num(ex.get("last_rep_planned"))
+        return (int(done) if done is not None else None, int(planned) if planned is not None else None, True)
+    done, planned = num(ex.get("rep_done")), num(ex.get("rep_planned"))
+    return (int(done) if done is not None else None, int(planned) if planned is not None else None, False)
+
+
+def format_feedback(snapshot: Mapping[str, Any] | None) -> Text | None:
+    """The sensor feedback's freshness if the service reports it (``feedback: {fresh, age_s}``)."""
+    fb = _section(snapshot or {}, "feedback")
+    if not fb:
+        return None
+    age = num(fb.get("age_s"))
+    if fb.get("fresh", True):
+        return _line("sensor feedback ", ("live", "bold"), f" ({age * 1000:.0f} ms)" if age is not None else "")
+    return _line(("sensor feedback STALE", "bold reverse"), f" {age:.2f} s old, extrapolated" if age is not None
+                 else " (extrapolated)")
+
+
+def format_exercise_clinical(snapshot: Mapping[str, Any] | None, rom: RomTracker | None = None) -> Text:
+    """The exercise in clinical units: status, repetitions, time, range achieved and planned."""
+    ex = _section(snapshot or {}, "exercise")
+    if ex.get("paused"):
+        status = "PAUSED"
+    elif ex.get("running"):
+        status = "RUNNING"
+    elif snapshot is None:
+        status = MISSING
+    else:
+        status = "not running"
+    done, planned, last = exercise_reps(snapshot)
+    reps = f"{MISSING if done is None else done} of {MISSING if planned is None else planned}"
+    lo = rom.min_rad if rom is not None else None
+    hi = rom.max_rad if rom is not None else None
+    achieved = (f"{fmt_deg(lo, '+.0f')} to {fmt_deg(hi, '+.0f')}" if lo is not None and hi is not None else MISSING)
+    span = fmt_deg(hi - lo, ".1f") if lo is not None and hi is not None else ""
+    plo, phi = num(ex.get("rom_min_rad")), num(ex.get("rom_max_rad"))
+    planned_rng = (f"{fmt_deg(plo, '+.0f')} to {fmt_deg(phi, '+.0f')}" if plo is not None and phi is not None
+                   else MISSING)
+    pspan = fmt_deg(phi - plo, ".0f") if plo is not None and phi is not None else ""
+    return _join([
+        _line(("EXERCISE ", "bold"), (status, "bold"), "  ", fmt_duration(ex.get("elapsed_s"))),
+        _line("repetitions ", (reps, "bold"), " (last exercise)" if last else ""),
+        _line("range achieved ", (achieved, "bold"), f" ({span})" if span else ""),
+        _line("planned range  ", planned_rng, f" ({pspan})" if pspan else ""),
+        _line("time per repetition ", fmt(ex.get("period_s"), ".3g", "s")),
+    ])
+
+
+def format_support_clinical(snapshot: Mapping[str, Any] | None) -> Text:
+    """Gravity support and the one estimate it uses (the feed-forward's), in plain words."""
+    snap = snapshot or {}
+    level = num(snap.get("support_level"))
+    level_text = MISSING if level is None else f"{level * 100:.0f} %"
+    if snapshot is None:
+        on = MISSING
+    elif snap.get("ff_active"):
+        on = "on"
+    else:
+        on = "off"
+    learn = "" if snapshot is None else ("" if snap.get("trusted") else " (still learning)")
+    estimates = _section(snap, "estimates")
+    name = snap.get("ff_estimator")
+    est = estimates.get(name) if isinstance(name, str) else None
+    est = est if isinstance(est, Mapping) else {}
+    g_bars, g_word = confidence(est.get("g_h_nm"), est.get("var_g_h"))
+    j_bars, j_word = confidence(est.get("j_h_kgm2"), est.get("var_j_h"))
+    diverged = bool(est.get("diverged"))
+    lines = [
+        _line(("GRAVITY SUPPORT ", "bold"), (level_text, "bold"), f" {on}{learn}"),
+        _line(ARM_WEIGHT_LABEL, " ", (fmt(est.get("g_h_nm"), ".2f", "Nm"), "bold")),
+        _line("  ", ARM_WEIGHT_EXPLAINED),
+        _line("  confidence ", (g_bars, "bold"), " ", "NOT USABLE (diverged)" if diverged else g_word),
+        _line(INERTIA_LABEL, " ", (fmt(est.get("j_h_kgm2"), ".4f", "kg m²"), "bold")),
+        _line("  ", INERTIA_EXPLAINED),
+        _line("  confidence ", (j_bars, "bold"), " ", "NOT USABLE (diverged)" if diverged else j_word),
+    ]
+    fb = format_feedback(snapshot)
+    if fb is not None:
+        lines.append(fb)
+    return _join(lines)
 
 
 def local_time_text(epoch_s: float | None = None) -> str:
