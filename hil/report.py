@@ -74,8 +74,10 @@ ARM_WEIGHT_HELP = ("the torque the weight of the forearm and hand pulls at the e
 INERTIA = "forearm inertia"
 INERTIA_HELP = "how hard the forearm is to speed up or slow down at the elbow, J_H"
 
-#: How long the service waits for its report processes at shutdown, s.
-REPORT_TIMEOUT_S = 120.0
+#: How long the service waits for its report processes at shutdown, s: within systemd's
+#: TimeoutStopSec (15 s); the drive is already shut down by then. A report cut short can be
+#: made again with ``hil report SESSION_FILE``.
+REPORT_TIMEOUT_S = 10.0
 
 
 # ------------------------------------------------------------------------------------------------
@@ -172,6 +174,8 @@ class SessionReports:
         self._running: list[_Job] = []
         #: ``report`` events published so far (for tests and the summary).
         self.done: list[dict[str, Any]] = []
+        #: How long :meth:`finish` waits at close, s.
+        self.finish_timeout_s = REPORT_TIMEOUT_S
 
     # -- commands -------------------------------------------------------------------------------
     def session_note(self, name: str, args: Mapping[str, Any], t_s: float) -> tuple[bool, str, dict[str, Any] | None]:
@@ -224,7 +228,7 @@ class SessionReports:
         cmd = [sys.executable, "-m", "hil.report", str(self.svc.session_file), "--started-at", job.started_at,
                "--out", str(job.out_dir), "--patients-root",
                str(default_patient_root(self.svc.cfg.telemetry.data_dir)), "--wait-s", "60",
-               "--parent-pid", str(os.getpid()), "--nice", "10", "--json"]
+               "--parent-pid", str(os.getpid()), "--nice", "5", "--json"]
         try:
             job.proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
                                         stderr=subprocess.PIPE, text=True)
@@ -255,7 +259,8 @@ class SessionReports:
                 return False
             proc.kill()
             out, err = proc.communicate()
-            self._publish(job, {"ok": False, "error": f"the report took longer than {REPORT_TIMEOUT_S:g} s; stopped"})
+            self._publish(job, {"ok": False, "error": f"the report was not done when the service stopped; make it "
+                                                      f"with: hil report {self.svc.session_file}"})
             return True
         try:
             result = json.loads(out.strip().splitlines()[-1]) if out.strip() else {}
@@ -279,10 +284,11 @@ class SessionReports:
                 still.append(job)
         self._running = still
 
-    def finish(self, timeout_s: float = REPORT_TIMEOUT_S) -> None:
-        """At close (the session file is complete): run the due reports and wait for all."""
+    def finish(self, timeout_s: float | None = None) -> None:
+        """At close (the session file is complete): run the due reports and wait for all, at
+        most ``timeout_s`` (default :attr:`finish_timeout_s`); the rest are stopped."""
         self.poll()
-        deadline = time.monotonic() + timeout_s
+        deadline = time.monotonic() + (self.finish_timeout_s if timeout_s is None else timeout_s)
         for job in self._running:
             self._reap(job, max(0.1, deadline - time.monotonic()))
         self._running = []
@@ -447,6 +453,7 @@ class SessionSummary:
     estimators: dict[str, tuple[float | None, float | None, float | None, float | None]]
     notes: tuple[tuple[str, str], ...]
     pain: tuple[tuple[str, int], ...]
+    entries: tuple[tuple[str, str], ...]
     transitions: tuple[tuple[float, str, str, str], ...]
     samples: int
     wake_p99_us: float | None
@@ -544,6 +551,7 @@ def summarize(ps: PatientSession) -> SessionSummary:
     therapist = ""
     notes: list[tuple[str, str]] = []
     pain: list[tuple[str, int]] = []
+    entries: list[tuple[str, str]] = []  # notes and pain ratings in the order entered
     transitions: list[tuple[float, str, str, str]] = []
     for ev in ps.events:
         kind = ev.get("kind")
@@ -552,8 +560,10 @@ def summarize(ps: PatientSession) -> SessionSummary:
             therapist = str(ev.get("name") or "")
         elif kind == "note":
             notes.append((when, str(ev.get("text") or "")))
+            entries.append(notes[-1])
         elif kind == "pain" and isinstance(ev.get("level"), int):
             pain.append((when, int(ev["level"])))
+            entries.append((when, f"pain {int(ev['level'])} / 10"))
         elif "from" in ev and "to" in ev:
             transitions.append((float(ev.get("t_s") or 0.0), str(ev["from"]).upper(), str(ev["to"]).upper(),
                                 str(ev.get("reason") or "")))
@@ -566,7 +576,7 @@ def summarize(ps: PatientSession) -> SessionSummary:
         repetitions_planned=sum(e.repetitions_planned for e in exercises),
         rom_min_deg=min(los) if los else None, rom_max_deg=max(his) if his else None, support_pct=support,
         estimator=ff_name, g_h_nm=g, sd_g_h_nm=sg, j_h_kgm2=j, sd_j_h_kgm2=sj, estimators=estimators,
-        notes=tuple(notes), pain=tuple(pain), transitions=tuple(transitions), samples=n,
+        notes=tuple(notes), pain=tuple(pain), entries=tuple(entries), transitions=tuple(transitions), samples=n,
         wake_p99_us=float(np.percentile(wake, 99)) if wake is not None and n else None)
 
 
@@ -577,7 +587,7 @@ def confidence_text(value: float | None, sd: float | None) -> str:
         return "low (no spread known)"
     rel = abs(sd / value)
     label = "good" if rel < 0.05 else "fair" if rel < 0.20 else "low"
-    return f"{label} (±{100 * rel:.0f} %)"
+    return f"{label} (±{max(1, round(100 * rel))} %)"
 
 
 # ------------------------------------------------------------------------------------------------
@@ -629,11 +639,11 @@ def report_tables(s: SessionSummary, progress: Sequence[Any] = ()) -> list[Table
         for e in s.exercises
     ]
     est_rows = [
-        [ARM_WEIGHT, _v(s.g_h_nm, ".2f", " Nm"), _v(s.sd_g_h_nm, ".2f", " Nm"), confidence_text(s.g_h_nm, s.sd_g_h_nm)],
+        [ARM_WEIGHT, _v(s.g_h_nm, ".2f", " Nm"), _v(s.sd_g_h_nm, ".3f", " Nm"), confidence_text(s.g_h_nm, s.sd_g_h_nm)],
         [INERTIA, _v(s.j_h_kgm2, ".4f", " kg m²"), _v(s.sd_j_h_kgm2, ".4f", " kg m²"),
          confidence_text(s.j_h_kgm2, s.sd_j_h_kgm2)],
     ]
-    notes_rows = [[w, f"pain {p} / 10"] for w, p in s.pain] + [[w, text] for w, text in s.notes]
+    notes_rows = [[w, text] for w, text in s.entries]
     prog_rows = [
         [str(i), local_time(p.started_at)[:16], _v(p.rom_range_deg, ".1f", "°"), str(p.repetitions_done),
          _v(p.support_pct, ".0f", " %"), _v(p.g_h_nm, ".2f", " Nm"), _v(p.j_h_kgm2, ".4f"),
@@ -898,6 +908,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Run ``hil report``: 0 written, 1 failed (the error is printed)."""
+    if args.parent_pid is not None:
+        _die_with_parent(args.parent_pid)
     if args.nice:
         try:
             os.nice(int(args.nice))
@@ -926,6 +938,21 @@ def run(args: argparse.Namespace) -> int:
         print(f"  {files.html}")
         print(f"  {files.pdf}")
     return 0
+
+
+def _die_with_parent(parent_pid: int) -> None:
+    """The service's report child never outlives the service: SIGTERM when it dies (Linux
+    ``PR_SET_PDEATHSIG``), and out at once if it is already gone."""
+    import signal  # noqa: PLC0415
+
+    try:
+        import ctypes  # noqa: PLC0415
+
+        ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGTERM), 0, 0, 0)  # PR_SET_PDEATHSIG = 1
+    except (OSError, AttributeError):
+        pass
+    if os.getppid() != parent_pid:
+        raise OperationError(f"the service (pid {parent_pid}) is gone; no report")
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -56,6 +56,11 @@ DEMO_ARGS: tuple[str, ...] = tuple(os.environ.get("HIL_DASHBOARD_DEMO_ARGS", "")
 LOCKSTEP = os.environ.get("HIL_DASHBOARD_REALTIME", "") != "1"
 
 
+#: The UI is under test here, not the watchdogs: a machine shared by many (load 10 on 2 cores)
+#: stalls the lockstep demo past its 0.25 s drive heartbeat and 0.5 s TPDO limits and ends it.
+UI_TEST_WATCHDOGS = {"drive": {"drive_heartbeat_timeout_s": 3.0}, "service": {"lockstep_timeout_s": 3.0}}
+
+
 def _load_tool() -> Any:
     """``tools/dashboard_load.py`` holds :class:`ServiceUnderTest` (shared with the benchmark)."""
     spec = importlib.util.spec_from_file_location("dashboard_load", REPO / "tools" / "dashboard_load.py")
@@ -75,7 +80,8 @@ def demo(tmp_path: Path) -> Iterator[Any]:
     reason = TOOL.service_missing_reason()
     if reason:
         pytest.skip(reason)
-    svc = TOOL.ServiceUnderTest(short_socket_path(), tmp_path, DEMO_ARGS, lockstep=LOCKSTEP).start()
+    svc = TOOL.ServiceUnderTest(short_socket_path(), tmp_path, DEMO_ARGS, lockstep=LOCKSTEP,
+                                overrides=UI_TEST_WATCHDOGS).start()
     try:
         yield svc
     finally:

@@ -64,6 +64,11 @@ def test_committed_capture_fixture() -> None:
 # ------------------------------------------------------------------------------------------------
 
 
+#: The UI is under test here, not the watchdogs: a machine shared by many (load 10 on 2 cores)
+#: stalls the lockstep demo past its 0.25 s drive heartbeat and 0.5 s TPDO limits and ends it.
+UI_TEST_WATCHDOGS = {"drive": {"drive_heartbeat_timeout_s": 3.0}, "service": {"lockstep_timeout_s": 3.0}}
+
+
 def _load_tool() -> Any:
     spec = importlib.util.spec_from_file_location("dashboard_load", REPO / "tools" / "dashboard_load.py")
     mod = importlib.util.module_from_spec(spec)
@@ -84,7 +89,8 @@ def demo(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Any]:
         pytest.skip(reason)
     d = Path("/tmp") / f"hil-tmux-{os.getpid()}-{uuid.uuid4().hex[:8]}"
     d.mkdir(mode=0o700)
-    svc = TOOL.ServiceUnderTest(d / "control.sock", tmp_path_factory.mktemp("demo"), (), lockstep=True).start()
+    svc = TOOL.ServiceUnderTest(d / "control.sock", tmp_path_factory.mktemp("demo"), (), lockstep=True,
+                                overrides=UI_TEST_WATCHDOGS).start()
     try:
         yield svc
     finally:
@@ -126,7 +132,11 @@ class Pane:
     def keys(self, *keys: str) -> None:
         for k in keys:
             self.tm("send-keys", "-t", "dash", k)
-            time.sleep(0.15)
+            time.sleep(0.3)
+
+    def type(self, text: str) -> None:
+        """Clear the focused text field (ctrl+u) and type ``text``, key by key."""
+        self.keys("C-u", *("Space" if ch == " " else ch for ch in text))
 
     def wait(self, pred: Callable[[str], bool], what: str, timeout_s: float = 30.0) -> str:
         deadline = time.monotonic() + timeout_s
@@ -171,7 +181,7 @@ def exercise_over(s: dict[str, Any]) -> bool:
 
 @pytest.mark.multiprocess
 @pytest.mark.slow
-@pytest.mark.timeout(300)
+@pytest.mark.timeout(600)  # the report child runs niced: minutes on a machine at load 10
 @pytest.mark.parametrize("size", [(80, 24), (120, 40)], ids=["80x24", "120x40"])
 @pytest.mark.parametrize("no_color", [False, True], ids=["colour", "NO_COLOR"])
 def test_every_key_and_dialog_in_a_real_terminal(demo: Any, size: tuple[int, int], no_color: bool) -> None:
@@ -201,32 +211,39 @@ def test_every_key_and_dialog_in_a_real_terminal(demo: Any, size: tuple[int, int
         pane.save("engineer", eng)
         pane.keys("v")
         pane.wait(lambda t: "arm weight" in t and "[v] engineer view" in t, "the clinician view again")
-        # n: new session dialog (patient ID and therapist; the therapist's name holds a space)
+        # n: new session dialog (patient ID; the therapist is optional)
         pane.keys("n")
         pane.wait(lambda t: "Start a session" in t and "F1 = E-STOP" in t, "the session dialog")
-        pane.keys("P", "0", "0", "4", "2", "Tab", "A", "Space", "W", "Enter")
-        wait_service(sock, lambda s: (s.get("session") or {}).get("patient_id") == "P0042", "the session")
-        pane.wait(lambda t: "patient P0042" in t, "the patient on screen")
+        pane.type("P0042")
+        pane.keys("Enter")
+        got = pane.wait(lambda t: "patient P0042" in t or "REFUSED start session" in " ".join(t.split()),
+                        "the session's patient on screen")
+        assert "REFUSED" not in got, got
+        assert (status(sock).get("session") or {}).get("patient_id") == "P0042"
         # e: exercise set-up, the range in degrees; Esc cancels
         pane.keys("e")
         dlg = pane.wait(lambda t: "Exercise set-up" in t and "range of motion from [°]" in t, "the exercise dialog")
         pane.save("dialog-exercise", dlg)
         pane.keys("Escape")
         pane.wait(lambda t: "Exercise set-up" not in t, "the dialog closed")
+        time.sleep(0.5)
         # g: 150 % is refused in the dialog as "allowed: 0-100 %"; nothing is sent
         level = status(sock)["support_level"]
         pane.keys("g")
         pane.wait(lambda t: "Gravity support level" in t, "the support dialog")
-        pane.keys("BSpace", "BSpace", "BSpace", "BSpace", "1", "5", "0", "Enter")
+        pane.type("150")
+        pane.keys("Enter")
         pane.wait(lambda t: "allowed: 0-100 %" in t, "the refusal in %")
         assert status(sock)["support_level"] == level
         pane.keys("Escape")
+        pane.wait(lambda t: "Gravity support level" not in t, "the dialog closed")
+        time.sleep(0.5)  # a key right after ESC reads as Alt+key in a terminal
         # o: a note holding a space; SPACE types it, F1 inside that field is the e-stop
         pane.keys("s")
         wait_service(sock, lambda s: s["exercise"]["running"], "the exercise running")
         pane.keys("o")
         pane.wait(lambda t: "Session note" in t, "the note dialog")
-        pane.keys("P", "Space", "T")
+        pane.keys("P", "Space", "T")  # key by key: SPACE itself is the point
         note = pane.wait(lambda t: "P T" in t, "the note with its space")
         pane.save("dialog-note", note)
         assert status(sock)["state"].upper() == "EXERCISING", "SPACE in a text field must not e-stop"
@@ -245,9 +262,11 @@ def test_every_key_and_dialog_in_a_real_terminal(demo: Any, size: tuple[int, int
         # r: pain 0-10 (11 refused in the dialog), then 3 is recorded
         pane.keys("r")
         pane.wait(lambda t: "Patient-reported pain" in t, "the pain dialog")
-        pane.keys("1", "1", "Enter")
+        pane.type("11")
+        pane.keys("Enter")
         pane.wait(lambda t: "allowed: 0-10" in t, "the pain refusal")
-        pane.keys("BSpace", "BSpace", "3", "Enter")
+        pane.type("3")
+        pane.keys("Enter")
         pane.wait(lambda t: "PAIN recorded: 3 / 10" in t, "the pain recorded")
         # s p t: start, pause, stop (a running exercise stops without a question)
         pane.keys("s")
@@ -272,7 +291,7 @@ def test_every_key_and_dialog_in_a_real_terminal(demo: Any, size: tuple[int, int
         assert status(sock)["state"].upper() == "HOLDING"
         # m: end the session; the service writes the report and the path shows
         pane.keys("m")
-        pane.wait(lambda t: "REPORT ready" in " ".join(t.split()), "the report path", timeout_s=120)
+        pane.wait(lambda t: "REPORT ready" in " ".join(t.split()), "the report path", timeout_s=300)
         # h: the history keeps every event, refusal and report path
         pane.keys("h")
         hist = pane.wait(lambda t: "MESSAGE HISTORY" in t and "report.html" in "".join(t.split()),
@@ -282,6 +301,7 @@ def test_every_key_and_dialog_in_a_real_terminal(demo: Any, size: tuple[int, int
         pane.wait(lambda t: "LINK connected" in t and "E-STOP sent" in t, "the oldest messages")
         pane.keys("Escape")
         pane.wait(lambda t: "MESSAGE HISTORY" not in t, "back from the history")
+        time.sleep(0.5)
         # q: quit; the service keeps running
         pane.keys("q")
         deadline = time.monotonic() + 15

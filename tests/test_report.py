@@ -116,6 +116,7 @@ def test_service_report_from_the_session_file(sim: Any, virtual_channel: str, tm
 
     cfg = make_cfg(virtual_channel, tmp_path)
     svc = HilService(cfg, install_signal_handlers=False)
+    svc.reports.finish_timeout_s = 280.0  # a loaded test machine; the service's own default is 10 s
     try:
         svc.open()
         svc.sup.reset(0.0)

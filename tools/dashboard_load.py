@@ -95,7 +95,8 @@ class ServiceUnderTest:
     """
 
     def __init__(self, sock: Path, work: Path, demo_args: Sequence[str] = (), *, lockstep: bool = False,
-                 autostart: bool = False, duration_s: float = 3600.0) -> None:
+                 autostart: bool = False, duration_s: float = 3600.0,
+                 overrides: dict[str, dict[str, Any]] | None = None) -> None:
         self.lockstep = lockstep
         self.autostart = autostart
         self.duration_s = duration_s
@@ -106,6 +107,9 @@ class ServiceUnderTest:
         self.procs: list[subprocess.Popen] = []
         self.log_path = self.work / "service.log"
         self.starts = 0
+        #: Config sections merged over config/demo.yaml (e.g. wider watchdogs for UI tests on a
+        #: loaded machine, where the UI is under test, not the watchdogs).
+        self.overrides = overrides or {}
 
     def _config(self) -> Path:
         import random
@@ -116,6 +120,8 @@ class ServiceUnderTest:
         doc.setdefault("bus", {})["channel"] = f"239.255.{random.randint(1, 254)}.{random.randint(1, 254)}"
         doc.setdefault("exercise", {})["autostart"] = self.autostart
         doc.setdefault("telemetry", {})["data_dir"] = str(self.work / "data")
+        for section, values in self.overrides.items():
+            doc.setdefault(section, {}).update(values)
         path = self.work / "service.yaml"
         path.write_text(yaml.safe_dump(doc, sort_keys=False))
         return path
