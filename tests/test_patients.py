@@ -199,3 +199,36 @@ def test_cli_root_from_config(tmp_path: Path, capsys: pytest.CaptureFixture[str]
     cfg.write_text("telemetry:\n  data_dir: 5\n")
     assert main(["patients", "--config", str(cfg)]) == 1
     assert "telemetry.data_dir" in capsys.readouterr().err
+
+
+def test_progress_records_one_per_session_and_corrupt_lines_skipped(tmp_path: Path) -> None:
+    from hil.patients import SessionProgress
+
+    store = PatientStore(tmp_path / "p")
+
+    def rec(started: str, reps: int, f: str = "s1.rhs") -> SessionProgress:
+        return SessionProgress("P0042", started, "", f, -5.0, 45.0, reps, 10, 60.0, 2.6, 0.033, "rls", 3, "AW")
+
+    store.record_progress(rec("2027-01-02T10:00:00+00:00", 4))
+    store.record_progress(rec("2027-01-01T10:00:00+00:00", 8, "s0.rhs"))
+    store.record_progress(rec("2027-01-02T10:00:00+00:00", 5))  # the same session's report made again
+    with open(tmp_path / "p" / "progress" / "P0042.jsonl", "ab") as fh:
+        fh.write(b'{"v": 1, "patient_id": "P0042", "started_at": "not a time"\n')
+    prog = store.progress("P0042")
+    assert [p.repetitions_done for p in prog] == [8, 5]  # oldest first, the remade one replaced
+    assert prog[0].rom_range_deg == 50.0
+    assert store.patients() == []  # progress records are not estimate histories
+    with pytest.raises(ConfigError):
+        store.record_progress(SessionProgress("P0042", "2027-01-03T10:00:00+00:00", "", "x", None, None, 0, 0,
+                                              150.0, None, None, "", None, ""))  # 150 % support
+
+
+def test_tools_read_the_deployed_services_data_dir_when_it_exists(tmp_path: Path,
+                                                                   monkeypatch: pytest.MonkeyPatch) -> None:
+    import hil.patients as patients
+
+    monkeypatch.setenv("XDG_DATA_HOME", str(tmp_path / "home"))
+    monkeypatch.setattr(patients, "DEPLOYED_DATA_DIR", tmp_path / "var-lib")
+    assert patients.reader_data_dir() == tmp_path / "home" / "rehab-hil"
+    (tmp_path / "var-lib" / "patients").mkdir(parents=True)
+    assert patients.reader_data_dir() == tmp_path / "var-lib"
