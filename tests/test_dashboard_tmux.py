@@ -163,6 +163,30 @@ class Pane:
         self.tm("kill-server", check=False)
 
 
+def chromatic_colours(raw: str) -> set[str]:
+    """The non-grey colours in a capture with escapes (``tmux capture-pane -e``): 256-colour
+    indices off the grey ramp and cube diagonal, and 24-bit colours with r, g, b not all equal."""
+    greys_256 = {0, 7, 8, 15, 16, 59, 102, 145, 188, 231, *range(232, 256)}
+    found: set[str] = set()
+    for params in re.findall(r"\x1b\[([0-9;]*)m", raw):
+        p = [int(x) for x in params.split(";") if x.isdigit()]
+        i = 0
+        while i < len(p):
+            if p[i] in (38, 48) and i + 2 < len(p) and p[i + 1] == 5:
+                if p[i + 2] not in greys_256:
+                    found.add(f"256:{p[i + 2]}")
+                i += 3
+            elif p[i] in (38, 48) and i + 4 < len(p) and p[i + 1] == 2:
+                if len({p[i + 2], p[i + 3], p[i + 4]}) > 1:
+                    found.add(f"rgb:{p[i + 2]},{p[i + 3]},{p[i + 4]}")
+                i += 5
+            else:
+                if 31 <= p[i] <= 36 or 41 <= p[i] <= 46 or 91 <= p[i] <= 96 or 101 <= p[i] <= 106:
+                    found.add(f"ansi:{p[i]}")
+                i += 1
+    return found
+
+
 def wait_service(sock: Path, pred: Callable[[dict[str, Any]], bool], what: str, timeout_s: float = 20.0) -> dict:
     deadline = time.monotonic() + timeout_s
     s: dict[str, Any] = {}
@@ -198,16 +222,15 @@ def test_every_key_and_dialog_in_a_real_terminal(demo: Any, size: tuple[int, int
                          "live data")
         check_capture(main, *size)
         pane.save("clinician", main)
-        raw = pane.capture(escapes=True)
-        colours = re.findall(r"\x1b\[[0-9;]*(?:38|48);[25];", raw)
-        if no_color:
-            assert not colours, "NO_COLOR: the dashboard still sends colours"
+        hues = chromatic_colours(pane.capture(escapes=True))
+        if no_color:  # textual's NO_COLOR is monochrome: greys only, the meaning is in the words
+            assert not hues, f"NO_COLOR: the dashboard still sends colours {sorted(hues)[:8]}"
         else:
-            assert colours, "no colour at all in a colour terminal"
+            assert hues, "no colour at all in a colour terminal"
         # v: the engineer view, and back
         pane.keys("v")
-        eng = pane.wait(lambda t: "J_H" in t and "LOOP" in t and "BUS" in t, "the engineer view")
-        assert "[v] clinician view" in eng
+        eng = pane.wait(lambda t: "J_H" in t and "LOOP" in t and "BUS" in t and "[v] clinician view" in t,
+                        "the engineer view (and its key to go back)")
         pane.save("engineer", eng)
         pane.keys("v")
         pane.wait(lambda t: "arm weight" in t and "[v] engineer view" in t, "the clinician view again")
