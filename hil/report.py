@@ -843,12 +843,12 @@ def write_pdf(path: Path, s: SessionSummary, tables: Sequence[Table], figures: S
 
 
 def write_report(ps: PatientSession, out_dir: str | os.PathLike[str], *, patients_root: str | os.PathLike[str] | None
-                 = None) -> tuple[ReportFiles, SessionSummary]:
+                 = None, record_progress: bool = True) -> tuple[ReportFiles, SessionSummary]:
     """Write ``report.html`` and ``report.pdf`` for one patient session into ``out_dir``.
 
     With ``patients_root``, the session's progress record is appended to the patient's progress
-    history first (replacing an earlier one for the same session), and the progress over all
-    recorded sessions goes into the report.
+    history first (replacing an earlier one for the same session; not with ``record_progress``
+    False), and the progress over all recorded sessions goes into the report.
 
     Raises:
         OperationError: no samples, or the files cannot be written.
@@ -862,7 +862,8 @@ def write_report(ps: PatientSession, out_dir: str | os.PathLike[str], *, patient
 
         store = PatientStore(patients_root)
         try:
-            store.record_progress(progress_from_summary(s, str(ps.path)))
+            if record_progress:
+                store.record_progress(progress_from_summary(s, str(ps.path)))
         except OSError as err:
             raise OperationError(f"cannot record the progress of {ps.patient_id} in {patients_root}: {err}") from err
         progress = store.progress(ps.patient_id)
@@ -903,6 +904,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--wait-s", type=float, default=0.0, help=argparse.SUPPRESS)
     parser.add_argument("--parent-pid", type=int, default=None, help=argparse.SUPPRESS)
     parser.add_argument("--nice", type=int, default=0, help=argparse.SUPPRESS)
+    parser.add_argument("--no-progress", action="store_true",
+                        help="do not add the session to the patient's progress history (default: added, "
+                             "or replaced if it is there, unless --out is given without --data-dir)")
     parser.add_argument("--json", action="store_true", help="print the result as one JSON line")
 
 
@@ -923,7 +927,9 @@ def run(args: argparse.Namespace) -> int:
         data_dir = args.data_dir if args.data_dir is not None else reader_data_dir()
         out = args.out or report_dir_for(report_root(data_dir), ps.patient_id, ps.started_at)
         root = args.patients_root if args.patients_root is not None else default_patient_root(data_dir)
-        files, s = write_report(ps, out, patients_root=root if ps.patient_id else None)
+        # a report to a directory of one's own (--out alone) leaves the patient history alone
+        keep_out = args.no_progress or (args.out is not None and args.data_dir is None and args.patients_root is None)
+        files, s = write_report(ps, out, patients_root=root if ps.patient_id else None, record_progress=not keep_out)
     except (OperationError, ConfigError) as err:
         if args.json:
             print(json.dumps({"ok": False, "error": str(err)}))

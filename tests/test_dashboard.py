@@ -386,9 +386,15 @@ def test_no_service_error_is_readable_with_the_hint_in_80_columns(tmp_path: Path
 @pytest.mark.multiprocess
 @pytest.mark.slow
 def test_session_notes_and_the_service_made_report(demo: Any, tmp_path: Path) -> None:
-    with ControlClient(demo.sock) as c:  # a session starts with the exercise stopped
-        TOOL.ensure_stopped(c)
-    # ... and over: not running, and no longer ramping down either (elapsed_s is 0 once it is over)
+    # a session starts with the exercise stopped and over (not ramping down: elapsed_s is 0 then);
+    # hil demo starts its exercise by itself, so stop until it stays stopped
+    for _ in range(5):
+        with ControlClient(demo.sock) as c:
+            TOOL.ensure_stopped(c)
+        time.sleep(1.0)
+        s = status(demo.sock)
+        if not s["exercise"]["running"] and not s["exercise"]["paused"] and s["exercise"]["elapsed_s"] == 0:
+            break
     wait_status(demo.sock, lambda s: not s["exercise"]["running"] and s["exercise"]["elapsed_s"] == 0, "over")
     app = make_app(demo.sock, tmp_path, patient_id="P0042")
 

@@ -66,7 +66,7 @@ def test_clinician_view_in_plain_words_and_clinical_units() -> None:
     assert "arm weight (gravity torque) 2.66 Nm" in sup and "9.00" not in sup
     assert "forearm inertia 0.0330 kg m²" in sup
     assert "confidence ■■■ good (±1 %)" in sup and "confidence ■■□ fair (±10 %)" in sup
-    assert "pull of the forearm's weight" in sup and "how hard the forearm is to move" in sup
+    assert "weight of the forearm, at the elbow" in sup and "how hard the forearm is to move" in sup
     assert "sensor feedback" not in sup  # an older service without the field: nothing shown
     stale = format_support_clinical({**snap, "feedback": {"fresh": False, "age_s": 0.12}}).plain
     assert "sensor feedback STALE 0.12 s old, extrapolated" in stale
