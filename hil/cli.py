@@ -27,6 +27,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "patients": ("hil.patients", "list patients' parameter history (pseudonymous IDs)"),
     "export": ("hil.export", "session files to Parquet, CSV or MCAP, or a clinic's hive-partitioned Parquet dataset"),
     "bridge": ("hil.bridge", "serve the control socket's snapshots live to Foxglove (WebSocket); a client, like the dashboard"),
+    "report": ("hil.report", "a session report (HTML + PDF) from the service's session file"),
 }
 
 
