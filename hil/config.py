@@ -23,6 +23,93 @@ CONFIG_DIR = Path(__file__).resolve().parent.parent / "config"
 """The project's ``config/`` folder (profiles shipped with the source tree)."""
 
 
+MAX_CONFIG_BYTES = 1 << 20
+"""Largest config file read (bytes): a profile is ~11 KiB; anything near this is not a config."""
+
+MAX_YAML_DEPTH = 32
+"""Deepest nesting of mappings/sequences accepted in a config file (a profile nests 3 deep)."""
+
+
+class _StrictLoader(yaml.SafeLoader):
+    """``yaml.SafeLoader`` that is total and bounded on any input.
+
+    * Aliases (``*name``) are refused: a config never needs them, and they are how a few
+      hundred bytes expand into gigabytes (the "billion laughs" alias bomb). Anchors alone are
+      harmless and accepted.
+    * Duplicate keys in one mapping are refused (plain YAML silently keeps the last).
+    * Nesting deeper than :data:`MAX_YAML_DEPTH` is refused before the composer recurses
+      (PyYAML's recursive composer would otherwise die with ``RecursionError``).
+    """
+
+    def __init__(self, stream: str) -> None:
+        super().__init__(stream)
+        self._depth = 0
+
+    def compose_node(self, parent: Any, index: Any) -> Any:  # noqa: D102 - PyYAML hook
+        if self.check_event(yaml.AliasEvent):
+            ev = self.peek_event()
+            raise yaml.composer.ComposerError(None, None, f"alias *{ev.anchor} is not allowed in a config file",
+                                              ev.start_mark)
+        if self.check_event(yaml.MappingStartEvent) or self.check_event(yaml.SequenceStartEvent):
+            self._depth += 1
+            if self._depth > MAX_YAML_DEPTH:
+                ev = self.peek_event()
+                raise yaml.composer.ComposerError(None, None, f"nesting deeper than {MAX_YAML_DEPTH} levels",
+                                                  ev.start_mark)
+            try:
+                return super().compose_node(parent, index)
+            finally:
+                self._depth -= 1
+        return super().compose_node(parent, index)
+
+    def construct_mapping(self, node: Any, deep: bool = False) -> Any:  # noqa: D102 - PyYAML hook
+        if isinstance(node, yaml.MappingNode):
+            seen: dict[Any, Any] = {}
+            for key_node, _ in node.value:
+                if key_node.tag == "tag:yaml.org,2002:merge":
+                    raise yaml.constructor.ConstructorError(None, None, "merge keys (<<) are not allowed in a config file",
+                                                            key_node.start_mark)
+                key = self.construct_object(key_node, deep=True)
+                try:
+                    first = seen.get(key)
+                except TypeError:
+                    continue  # unhashable: the base class reports it with its mark
+                if first is not None:
+                    raise yaml.constructor.ConstructorError(
+                        None, None, f"duplicate key {key!r} (first at line {first.line + 1})", key_node.start_mark)
+                seen[key] = key_node.start_mark
+        return super().construct_mapping(node, deep=deep)
+
+
+def parse_yaml_text(text: str, *, source: str | None = None) -> Any:
+    """Parse one YAML document with the strict loader (see :class:`_StrictLoader`).
+
+    Total: any input gives a value or a :class:`ConfigError`, bounded in time and memory by
+    the input's length (no aliases, bounded depth).
+
+    Raises:
+        ConfigError: Invalid YAML, an alias, a merge key, a duplicate key, too deep, or a
+            scalar Python refuses (e.g. an integer of more than 4300 digits); the message gives
+            the line and column where PyYAML knows them.
+    """
+    loader = _StrictLoader(text)
+    try:
+        return loader.get_single_data()
+    except yaml.YAMLError as err:
+        mark = getattr(err, "problem_mark", None)
+        where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark is not None else ""
+        problem = getattr(err, "problem", None) or str(err)
+        raise ConfigError(f"invalid YAML{where}: {problem}", source=source) from None
+    except RecursionError:
+        raise ConfigError(f"invalid YAML: nested too deeply (allowed: <= {MAX_YAML_DEPTH} levels)",
+                          source=source) from None
+    except (ValueError, OverflowError, TypeError, ArithmeticError) as err:
+        # scalars Python itself refuses: int('9' * 5000), a timestamp out of range, ...
+        raise ConfigError(f"invalid YAML value: {type(err).__name__}: {str(err)[:200]}", source=source) from None
+    finally:
+        loader.dispose()
+
+
 def read_yaml(path: str | Path) -> dict[str, Any]:
     """Read a YAML config file into a dict.
 
@@ -33,24 +120,31 @@ def read_yaml(path: str | Path) -> dict[str, Any]:
         The top-level mapping (an empty file gives ``{}``).
 
     Raises:
-        ConfigError: The file is missing or unreadable, is not valid YAML (the error gives the
-            line and column), or its top level is not a mapping.
+        ConfigError: The file is missing or unreadable, larger than :data:`MAX_CONFIG_BYTES`,
+            not UTF-8, not valid YAML (the error gives the line and column), uses aliases or
+            merge keys, repeats a key, nests deeper than :data:`MAX_YAML_DEPTH`, or its top
+            level is not a mapping.
     """
     p = Path(path)
     source = str(p)
     try:
-        text = p.read_text(encoding="utf-8")
+        with open(p, "rb") as f:
+            raw = f.read(MAX_CONFIG_BYTES + 1)
     except FileNotFoundError:
         raise ConfigError("config file not found", source=source) from None
+    except IsADirectoryError:
+        raise ConfigError("config path is a directory, not a file", source=source) from None
     except OSError as err:
-        raise ConfigError(f"cannot read config file: {err.strerror}", source=source) from None
+        raise ConfigError(f"cannot read config file: {err.strerror or err}", source=source) from None
+    if len(raw) > MAX_CONFIG_BYTES:
+        raise ConfigError(f"config file too large (allowed: <= {MAX_CONFIG_BYTES} bytes)", source=source)
     try:
-        data = yaml.safe_load(text)
-    except yaml.YAMLError as err:
-        mark = getattr(err, "problem_mark", None)
-        where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark is not None else ""
-        problem = getattr(err, "problem", None) or str(err)
-        raise ConfigError(f"invalid YAML{where}: {problem}", source=source) from None
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as err:
+        line = raw.count(b"\n", 0, err.start) + 1
+        raise ConfigError(f"not UTF-8: byte 0x{raw[err.start]:02X} at offset {err.start} (line {line})",
+                          source=source) from None
+    data = parse_yaml_text(text, source=source)
     if data is None:
         return {}
     if not isinstance(data, dict):

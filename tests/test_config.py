@@ -181,3 +181,46 @@ def test_can_trace_on_a_virtual_bus_is_refused_before_anything_starts() -> None:
     with pytest.raises(ConfigError, match="telemetry.can_trace") as err:
         compose_service_config(doc, source="lab.yaml")
     assert "lab.yaml" in str(err.value)
+
+
+# -- issue 10: reading a config file is total and bounded -----------------------------------------
+
+_HOSTILE_YAML = {
+    # each of these gave a traceback, hung or silently took a value before the strict loader
+    "non_utf8": (b"bus:\n  channel: \xff\xfe\n", "not UTF-8"),
+    "deep_flow": (b"a: " + b"[" * 5000 + b"]" * 5000 + b"\n", "nesting deeper"),
+    "deep_block": ("".join("  " * i + f"k{i}:\n" for i in range(100)).encode(), "nesting deeper"),
+    "alias_bomb": (b"a: &a [x, x, x, x, x, x, x, x, x]\nb: &b [*a, *a, *a, *a, *a, *a, *a, *a, *a]\n"
+                   b"c: &c [*b, *b, *b, *b, *b, *b, *b, *b, *b]\nd: [*c, *c, *c, *c, *c, *c, *c, *c, *c]\n", "alias"),
+    "duplicate_top": (b"bus:\n  port: 40000\nbus:\n  port: 40001\n", "duplicate key 'bus'"),
+    "duplicate_inner": (b"bus:\n  port: 40000\n  port: 40001\n", "duplicate key 'port'"),
+    "merge_key": (b"a: &x {p: 1}\nb:\n  <<: *x\n", "alias"),
+    "huge_int": (b"loop:\n  period_s: " + b"9" * 5000 + b"\n", "4300 digits"),
+    "bad_timestamp": (b"a: 2024-13-45\n", "month"),
+    "huge_file": (b"a: 1\n" + b"#" * (2 << 20) + b"\n", "too large"),
+}
+
+
+@pytest.mark.parametrize("name", sorted(_HOSTILE_YAML))
+def test_hostile_yaml_gives_a_config_error_naming_the_file(tmp_path: Path, name: str) -> None:
+    data, expect = _HOSTILE_YAML[name]
+    p = tmp_path / f"{name}.yaml"
+    p.write_bytes(data)
+    with pytest.raises(ConfigError) as ei:
+        read_yaml(p)
+    assert str(p) in str(ei.value) and expect in str(ei.value)
+    with pytest.raises(ConfigError):
+        load_service_config(p)
+
+
+def test_anchor_without_alias_and_shipped_profiles_still_load(tmp_path: Path) -> None:
+    p = tmp_path / "anchor.yaml"
+    p.write_text("bus: &b\n  port: 40000\n")
+    assert read_yaml(p) == {"bus": {"port": 40000}}
+    for f in [*CONFIG_DIR.glob("*.yaml"), *CONFIG_DIR.glob("patients/*.yaml")]:
+        assert isinstance(read_yaml(f), dict)
+
+
+def test_a_directory_is_a_config_error(tmp_path: Path) -> None:
+    with pytest.raises(ConfigError, match="directory"):
+        read_yaml(tmp_path)
