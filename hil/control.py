@@ -19,10 +19,30 @@ A client that stops reading is dropped once its output buffer exceeds ``max_out_
 client sending a line over 64 KiB is told why and dropped; a dead client is dropped on the
 next read/write error. None of this reaches the loop.
 
-Socket file: the directory is created 0o750 (0o770 with ``group``), the socket chmod'ed to
-``mode`` (0o660) and chgrp'ed to ``group`` if given. A live server already bound at the path
-is a clear :class:`~hil.errors.InitializationError`; a stale socket file is removed. The
-socket file is removed on close (only if it is still ours).
+The e-stop path cannot die silently, and no client can starve it or the loop:
+
+* every line gets a reply or a counted drop: :func:`hil.protocol.parse_line` is total, and any
+  other exception while handling a line or a step is caught, counted (``internal_errors``) and
+  logged (rate-limited); only a persistent failure of the server's own machinery ends the
+  thread, and :attr:`ControlServer.error` keeps why. The service checks :attr:`running` every
+  tick, pauses the exercise into HOLDING and restarts the server (:meth:`restart`);
+* per client, at most ``max_commands_per_s`` commands are parsed (a token bucket; ``estop`` is
+  never rate-limited), and at most ``max_read_bytes_per_s`` bytes are read: past that the
+  client is not read again until its one-second window ends, so the kernel's socket buffer
+  holds a flood back and the server thread's cost stays bounded;
+* ``estop`` jumps the queue to the loop and is never refused as "busy";
+* one process holds at most ``max_clients_per_process`` connections (``SO_PEERCRED``); when
+  every slot is taken, a new connection still gets one of ``reserved_estop_slots`` slots that
+  accept only ``estop`` and ``get_status`` (the oldest such connection is closed to make room,
+  and an idle one after :data:`RESTRICTED_IDLE_S`). :func:`send_estop` is the one-shot client
+  for that case.
+
+Socket file: its directory must be ours (:func:`hil.trusted_dirs.check_trusted_dir`, like
+OpenSSH's StrictModes): created 0o750 (0o770 with ``group``) if missing, refused if it or a
+parent belongs to another user or is writable by others. The socket is chmod'ed to ``mode``
+(0o660) and chgrp'ed to ``group`` if given. A live server already bound at the path is a clear
+:class:`~hil.errors.InitializationError`; a stale socket file is removed. The socket file is
+removed on close (only if it is still ours).
 """
 
 from __future__ import annotations
@@ -34,6 +54,7 @@ import os
 import selectors
 import socket
 import stat
+import struct
 import threading
 import time
 from dataclasses import dataclass
@@ -49,12 +70,53 @@ log = logging.getLogger(__name__)
 SnapshotProvider = Callable[[], Mapping[str, Any]]
 
 
+SYSTEM_SOCKET_PATH = Path("/run/rehab-hil/control.sock")
+"""The service's socket when it runs as root or as the systemd unit (``RuntimeDirectory``)."""
+
+RESTRICTED_IDLE_S = 5.0
+"""A connection in a reserved e-stop slot is closed after this long without a command (s)."""
+
+_PEERCRED = struct.Struct("3i")
+
+
 def default_socket_path() -> Path:
-    """``$XDG_RUNTIME_DIR/rehab-hil/control.sock``, else ``/tmp/rehab-hil-$UID/control.sock``."""
-    xdg = os.environ.get("XDG_RUNTIME_DIR")
-    if xdg:
-        return Path(xdg) / "rehab-hil" / "control.sock"
-    return Path(f"/tmp/rehab-hil-{os.getuid()}") / "control.sock"
+    """The control socket's default path, the same for the service and the dashboard.
+
+    * running as root: ``/run/rehab-hil/control.sock`` (:data:`SYSTEM_SOCKET_PATH`);
+    * else ``$XDG_RUNTIME_DIR/rehab-hil/control.sock`` if ``XDG_RUNTIME_DIR`` is set, absolute,
+      and a directory owned by this user and private to them (mode 0700, as systemd makes it);
+    * else ``/tmp/rehab-hil-$UID/control.sock``. A directory there that someone else made is
+      refused when the server starts (:func:`hil.trusted_dirs.check_trusted_dir`), never used.
+    """
+    uid = os.geteuid()
+    if uid == 0:
+        return SYSTEM_SOCKET_PATH
+    xdg = os.environ.get("XDG_RUNTIME_DIR", "")
+    if xdg and os.path.isabs(xdg):
+        try:
+            st = os.stat(xdg)
+            if stat.S_ISDIR(st.st_mode) and st.st_uid == uid and not stat.S_IMODE(st.st_mode) & 0o077:
+                return Path(xdg) / "rehab-hil" / "control.sock"
+        except OSError:
+            pass
+    return Path(f"/tmp/rehab-hil-{uid}") / "control.sock"
+
+
+def send_estop(path: str | Path | None = None, *, timeout_s: float = 1.0) -> dict[str, Any]:
+    """One-shot e-stop: connect, send ``estop``, wait for its reply, close.
+
+    It gets through when every ordinary slot is taken (a reserved e-stop slot accepts it).
+
+    Returns:
+        The reply message.
+
+    Raises:
+        NotAvailableError: Nothing is listening at ``path``.
+        HilTimeoutError: No reply within ``timeout_s``.
+        ConnectionClosed: The service closed the connection first.
+    """
+    with ControlClient(path, timeout_s=timeout_s) as c:
+        return c.request("estop", timeout_s=timeout_s)
 
 
 class ConnectionClosed(OperationError):
@@ -77,6 +139,12 @@ class ServerStats:
         snapshots_sent: Snapshot lines queued to clients.
         provider_errors: Exceptions raised by the snapshot provider.
         outbox_dropped: Replies/events dropped because the server thread fell behind.
+        rate_limited: Lines dropped unparsed because their client exceeded its command rate.
+        read_paused: Times a client was not read for the rest of its window (byte budget).
+        restricted: Connections given a reserved e-stop slot.
+        refused_process: Connections over ``max_clients_per_process`` (then restricted).
+        internal_errors: Exceptions caught while handling a line or a step (never silent).
+        restarts: Times :meth:`ControlServer.restart` restarted the thread.
     """
 
     clients: int
@@ -90,12 +158,21 @@ class ServerStats:
     snapshots_sent: int
     provider_errors: int
     outbox_dropped: int = 0
+    rate_limited: int = 0
+    read_paused: int = 0
+    restricted: int = 0
+    refused_process: int = 0
+    internal_errors: int = 0
+    restarts: int = 0
 
 
 class _Client:
-    __slots__ = ("num", "sock", "lines", "out", "rate_hz", "next_snap", "writing")
+    __slots__ = ("num", "sock", "lines", "out", "rate_hz", "next_snap", "writing", "pid", "uid", "restricted",
+                 "tokens", "tokens_t", "win_start", "win_bytes", "paused", "last_cmd_s", "dropped_lines",
+                 "last_drop_reply_s")
 
-    def __init__(self, num: int, sock: socket.socket) -> None:
+    def __init__(self, num: int, sock: socket.socket, now: float = 0.0, pid: int = 0, uid: int = -1,
+                 restricted: bool = False, burst: float = 1.0) -> None:
         self.num = num
         self.sock = sock
         self.lines = proto.LineBuffer()
@@ -103,6 +180,30 @@ class _Client:
         self.rate_hz = 0.0
         self.next_snap = 0.0
         self.writing = False
+        self.pid = pid
+        self.uid = uid
+        self.restricted = restricted
+        self.tokens = burst
+        self.tokens_t = now
+        self.win_start = now
+        self.win_bytes = 0
+        self.paused = False
+        self.last_cmd_s = now
+        self.dropped_lines = 0
+        self.last_drop_reply_s = -1e9
+
+
+def _peercred(sock: socket.socket) -> tuple[int, int]:
+    """(pid, uid) of the peer of a Unix socket, or (0, -1) if the kernel will not say."""
+    try:
+        pid, uid, _gid = _PEERCRED.unpack(sock.getsockopt(socket.SOL_SOCKET, socket.SO_PEERCRED, _PEERCRED.size))
+        return pid, uid
+    except (OSError, AttributeError, struct.error):
+        return 0, -1
+
+
+_RESTRICTED_COMMANDS = frozenset(("estop", "get_status"))
+_STEP_FAILURES_LIMIT = 50  # consecutive failed steps after which the thread gives up (and says why)
 
 
 _LISTEN = object()
@@ -126,6 +227,13 @@ class ControlServer:
         max_rate_hz: Highest snapshot rate served to any one client (Hz); a ``subscribe`` above
             it is served at this rate, and its reply says so (``rate_hz`` served,
             ``requested_hz``, and a reason naming ``service.snapshot_rate_hz``).
+        max_commands_per_s: Commands parsed per client per second (token bucket, burst of the
+            same size); ``estop`` is exempt.
+        max_read_bytes_per_s: Bytes read per client per one-second window before it is paused.
+        max_clients_per_process: Connections one peer process may hold (``SO_PEERCRED``).
+        reserved_estop_slots: Extra connections, beyond ``max_clients``, that accept only
+            ``estop`` and ``get_status``.
+        check_dir: Check the socket directory with :func:`hil.trusted_dirs.check_trusted_dir`.
 
     Raises:
         InitializationError (from :meth:`start`): a live server is bound at ``path``, the path
@@ -144,6 +252,11 @@ class ControlServer:
         max_queue: int = 256,
         max_outbox: int = 10_000,
         max_rate_hz: float = proto.SUBSCRIBE_RATE_HZ_RANGE[1],
+        max_commands_per_s: float = 50.0,
+        max_read_bytes_per_s: int = 64 * 1024,
+        max_clients_per_process: int = 4,
+        reserved_estop_slots: int = 4,
+        check_dir: bool = True,
     ) -> None:
         self.path = Path(path)
         self.max_rate_hz = float(max_rate_hz)
@@ -154,6 +267,11 @@ class ControlServer:
         self.max_out_bytes = max_out_bytes
         self.max_queue = max_queue
         self.max_outbox = max_outbox
+        self.max_commands_per_s = float(max_commands_per_s)
+        self.max_read_bytes_per_s = int(max_read_bytes_per_s)
+        self.max_clients_per_process = int(max_clients_per_process)
+        self.reserved_estop_slots = int(reserved_estop_slots)
+        self.check_dir = bool(check_dir)
         self._cmds: collections.deque[Command] = collections.deque()
         self._outbox: collections.deque[tuple[int | None, dict[str, Any]]] = collections.deque(maxlen=max_outbox)
         self._outbox_in = 0  # hand-offs made by the loop (outbox_dropped = _outbox_in - delivered - len)
@@ -169,7 +287,10 @@ class ControlServer:
         self._inode: tuple[int, int] | None = None
         self._last_provider_log = 0.0
         self._c = dict(accepted=0, dropped_slow=0, dropped_protocol=0, refused_full=0, commands=0, rejected=0,
-                       queue_full=0, snapshots_sent=0, provider_errors=0)
+                       queue_full=0, snapshots_sent=0, provider_errors=0, rate_limited=0, read_paused=0,
+                       restricted=0, refused_process=0, internal_errors=0, restarts=0)
+        self._paused: list[_Client] = []
+        self._last_internal_log = 0.0
         self.error: BaseException | None = None
 
     # -- lifecycle --------------------------------------------------------------------------
@@ -191,7 +312,7 @@ class ControlServer:
             os.chmod(self.path, self.mode)
             if gid is not None:
                 os.chown(self.path, -1, gid)
-            lsock.listen(16)
+            lsock.listen(64)
             lsock.setblocking(False)
             st = os.stat(self.path)
             self._inode = (st.st_dev, st.st_ino)
@@ -224,22 +345,18 @@ class ControlServer:
             raise InitializationError(f"control socket group {self.group!r} does not exist") from None
 
     def _prepare_dir(self, gid: int | None) -> None:
+        from hil.trusted_dirs import check_trusted_dir, ensure_private_dir
+
         d = self.path.parent
-        if d.exists():
+        if not self.check_dir:
             if not d.is_dir():
-                raise InitializationError(f"control socket directory {d} is not a directory")
-            if stat.S_IMODE(os.stat(d).st_mode) & 0o002:
-                log.warning("control socket directory %s is world-writable; anyone could replace the socket", d)
+                d.mkdir(parents=True, mode=0o700, exist_ok=True)
             return
-        try:
-            d.mkdir(parents=True, mode=0o700)
-            os.chmod(d, 0o770 if gid is not None else 0o750)
-            if gid is not None:
-                os.chown(d, -1, gid)
-        except FileExistsError:
-            pass
-        except OSError as err:
-            raise InitializationError(f"cannot create control socket directory {d}: {err.strerror}") from err
+        if os.path.lexists(d):
+            check_trusted_dir(d, what="control socket directory", group_gid=gid)
+            return
+        ensure_private_dir(d, what="control socket directory", mode=0o770 if gid is not None else 0o750,
+                           group_gid=gid)
 
     def _clear_stale(self) -> None:
         p = self.path
@@ -293,6 +410,26 @@ class ControlServer:
             pass
         except OSError as err:
             log.warning("cannot remove control socket %s: %s", self.path, err)
+
+    def restart(self) -> None:
+        """Close and start again (same path and settings); the counters carry on.
+
+        Called by the service when :attr:`running` went False (the thread died); the old
+        connections are closed, so clients reconnect.
+
+        Raises:
+            InitializationError: see :meth:`start`.
+        """
+        if self.error is not None:
+            log.error("restarting the control server after: %r", self.error)
+        self.close(timeout_s=1.0)
+        self._stop = False
+        self.error = None
+        self._clients = {}
+        self._paused = []
+        self._cmds.clear()
+        self._c["restarts"] += 1
+        self.start()
 
     def __enter__(self) -> "ControlServer":
         return self.start()
@@ -348,12 +485,28 @@ class ControlServer:
     # -- server thread ----------------------------------------------------------------------
 
     def _run(self) -> None:
+        failures = 0
         try:
             while not self._stop:
-                self._step()
+                try:
+                    self._step()
+                    failures = 0
+                except Exception as err:  # noqa: BLE001 - counted, logged, and the e-stop path lives on
+                    failures += 1
+                    self._internal_error("server step", err)
+                    if failures >= _STEP_FAILURES_LIMIT:
+                        raise
+                    time.sleep(0.01)  # a persistent failure must not spin
         except BaseException as err:  # never silently: keep it for the owner and log it
             self.error = err
             log.exception("control server thread died")
+
+    def _internal_error(self, where: str, err: BaseException) -> None:
+        self._c["internal_errors"] += 1
+        now = time.monotonic()
+        if now - self._last_internal_log > 5.0:
+            self._last_internal_log = now
+            log.error("control server: %s failed (%d so far): %r", where, self._c["internal_errors"], err)
 
     def _step(self) -> None:
         assert self._sel is not None
@@ -362,6 +515,8 @@ class ControlServer:
         for c in self._clients.values():
             if c.rate_hz > 0:
                 timeout = min(timeout, max(0.0, c.next_snap - now))
+        if self._paused:
+            timeout = min(timeout, max(0.0, min(c.win_start for c in self._paused) + 1.0 - now))
         for key, mask in self._sel.select(timeout):
             if key.data is _LISTEN:
                 self._accept()
@@ -375,12 +530,52 @@ class ControlServer:
                 c = key.data
                 if c.num not in self._clients:
                     continue
-                if mask & selectors.EVENT_READ:
+                if mask & selectors.EVENT_READ and not c.paused:
                     self._read(c)
                 if mask & selectors.EVENT_WRITE and c.num in self._clients:
                     self._flush(c)
         self._deliver_outbox()
-        self._snapshots(time.monotonic())
+        now = time.monotonic()
+        self._snapshots(now)
+        if self._paused:
+            self._resume_paused(now)
+        if self.reserved_estop_slots:
+            for c in [c for c in self._clients.values() if c.restricted and now - c.last_cmd_s > RESTRICTED_IDLE_S]:
+                self._drop(c, "idle in a reserved e-stop slot")
+
+    def _resume_paused(self, now: float) -> None:
+        keep = []
+        for c in self._paused:
+            if c.num not in self._clients:
+                continue
+            if now - c.win_start >= 1.0:
+                c.paused = False
+                c.win_start = now
+                c.win_bytes = 0
+                self._set_events(c)
+            else:
+                keep.append(c)
+        self._paused = keep
+
+    def _set_events(self, c: _Client) -> None:
+        if self._sel is None or c.num not in self._clients:
+            return
+        want_w = bool(c.out)
+        c.writing = want_w
+        ev = (0 if c.paused else selectors.EVENT_READ) | (selectors.EVENT_WRITE if want_w else 0)
+        try:
+            if ev:
+                try:
+                    self._sel.modify(c.sock, ev, c)
+                except KeyError:
+                    self._sel.register(c.sock, ev, c)
+            else:
+                try:
+                    self._sel.unregister(c.sock)
+                except KeyError:
+                    pass
+        except (OSError, ValueError) as err:
+            self._drop(c, f"selector: {err}")
 
     def _accept(self) -> None:
         assert self._lsock is not None
@@ -393,20 +588,40 @@ class ControlServer:
                 log.warning("control socket accept failed: %s", err)
                 return
             sock.setblocking(False)
-            if len(self._clients) >= self.max_clients:
+            now = time.monotonic()
+            pid, uid = _peercred(sock)
+            general = [c for c in self._clients.values() if not c.restricted]
+            same_proc = sum(1 for c in general if pid and c.pid == pid)
+            restricted = False
+            why = ""
+            if len(general) >= self.max_clients:
+                restricted, why = True, f"too many clients (max {self.max_clients})"
+            elif same_proc >= self.max_clients_per_process:
+                self._c["refused_process"] += 1
+                restricted, why = True, f"too many connections from process {pid} (max {self.max_clients_per_process})"
+            if restricted:
+                res = sorted((c for c in self._clients.values() if c.restricted), key=lambda c: c.last_cmd_s)
+                if self.reserved_estop_slots <= 0:
+                    self._c["refused_full"] += 1
+                    try:
+                        sock.send(proto.encode_message(proto.reply_message(None, False, why)))
+                    except OSError:
+                        pass
+                    sock.close()
+                    continue
+                if len(res) >= self.reserved_estop_slots:
+                    self._drop(res[0], "reserved e-stop slot needed by a newer connection")
                 self._c["refused_full"] += 1
-                try:
-                    sock.send(proto.encode_message(proto.reply_message(None, False, f"too many clients (max {self.max_clients})")))
-                except OSError:
-                    pass
-                sock.close()
-                continue
-            c = _Client(next(self._nums), sock)
+                self._c["restricted"] += 1
+            c = _Client(next(self._nums), sock, now, pid, uid, restricted, burst=max(1.0, self.max_commands_per_s))
             self._clients[c.num] = c
             assert self._sel is not None
             self._sel.register(sock, selectors.EVENT_READ, c)
             self._c["accepted"] += 1
-            log.debug("control client %d connected", c.num)
+            if restricted:
+                self._queue(c, proto.reply_message(None, False, f"{why}: this connection accepts only estop and get_status"))
+            log.debug("control client %d connected (pid %d, uid %d%s)", c.num, pid, uid,
+                      ", reserved e-stop slot" if restricted else "")
 
     def _drop(self, c: _Client, why: str | None) -> None:
         if self._clients.pop(c.num, None) is None:
@@ -432,8 +647,16 @@ class ControlServer:
             self._drop(c, None)
             return
         now = time.monotonic()
+        if now - c.win_start >= 1.0:
+            c.win_start = now
+            c.win_bytes = 0
+        c.win_bytes += len(data)
         for line in c.lines.feed(data):
-            self._handle_line(c, line, now)
+            try:
+                self._handle_line(c, line, now)
+            except Exception as err:  # noqa: BLE001 - never let one line end the e-stop path
+                self._internal_error("handling a line", err)
+                self._queue(c, proto.reply_message(None, False, f"internal error ({type(err).__name__}); line dropped"))
             if c.num not in self._clients:
                 return
         if c.lines.overflowed:
@@ -441,16 +664,68 @@ class ControlServer:
             self._queue(c, proto.reply_message(None, False, f"line too long (allowed: <= {proto.MAX_LINE_BYTES} bytes); closing"))
             self._flush(c)
             self._drop(c, "line too long")
+            return
+        if c.win_bytes > self.max_read_bytes_per_s and not c.paused:
+            # the kernel's buffer holds the rest back; this client costs nothing until its window ends
+            c.paused = True
+            self._c["read_paused"] += 1
+            self._paused.append(c)
+            self._set_events(c)
+
+    def _take_token(self, c: _Client, now: float) -> bool:
+        rate = self.max_commands_per_s
+        if rate <= 0:
+            return True
+        tok = c.tokens + (now - c.tokens_t) * rate
+        c.tokens_t = now
+        burst = max(1.0, rate)
+        if tok > burst:
+            tok = burst
+        if tok >= 1.0:
+            c.tokens = tok - 1.0
+            return True
+        c.tokens = tok
+        return False
+
+    def _rate_drop(self, c: _Client, now: float) -> None:
+        self._c["rate_limited"] += 1
+        c.dropped_lines += 1
+        if now - c.last_drop_reply_s >= 1.0:  # one notice a second, not one a line
+            c.last_drop_reply_s = now
+            self._queue(c, proto.reply_message(
+                None, False, f"rate limited: over {self.max_commands_per_s:g} commands/s "
+                f"(control.max_commands_per_s); {c.dropped_lines} line(s) dropped so far; estop is never limited"))
 
     def _handle_line(self, c: _Client, line: bytes, now: float) -> None:
+        allowed = self._take_token(c, now)
+        if not allowed and b"estop" not in line:  # over the rate: dropped unparsed (cheap)
+            self._rate_drop(c, now)
+            return
         try:
             cmd = proto.parse_line(line, client=c.num, received_s=now)
         except proto.ProtocolError as err:
             self._c["rejected"] += 1
             self._queue(c, proto.reply_message(err.cmd_id, False, err.reason))
             return
+        if not allowed and cmd.name != "estop":
+            self._rate_drop(c, now)
+            return
         self._c["commands"] += 1
-        if cmd.name == "subscribe":
+        if c.restricted:
+            if cmd.name not in _RESTRICTED_COMMANDS:
+                self._queue(c, proto.reply_message(cmd.id, False, "refused: this connection is in a reserved e-stop "
+                                                   "slot (the service is full); it accepts only estop and get_status"))
+                return
+            c.last_cmd_s = now
+        if cmd.name == "estop":
+            # first in line for the loop, and never refused as busy; a flood of them is bounded:
+            # past twice the queue, one e-stop is already waiting at the head
+            if len(self._cmds) >= 2 * self.max_queue and self._cmds and self._cmds[0].name == "estop":
+                self._c["queue_full"] += 1
+                self._queue(c, proto.reply_message(cmd.id, True, "e-stop already pending"))
+            else:
+                self._cmds.appendleft(cmd)
+        elif cmd.name == "subscribe":
             asked = float(cmd.args["rate_hz"])
             c.rate_hz = min(asked, self.max_rate_hz)
             c.next_snap = now
@@ -516,9 +791,7 @@ class ControlServer:
                 return
         want = bool(c.out)
         if want != c.writing and self._sel is not None:
-            c.writing = want
-            ev = selectors.EVENT_READ | (selectors.EVENT_WRITE if want else 0)
-            self._sel.modify(c.sock, ev, c)
+            self._set_events(c)
 
     def _deliver_outbox(self) -> None:
         while self._outbox:
@@ -737,6 +1010,9 @@ class ControlClient:
 
 
 __all__ = [
+    "RESTRICTED_IDLE_S",
+    "SYSTEM_SOCKET_PATH",
+    "send_estop",
     "ConnectionClosed",
     "ControlClient",
     "ControlServer",

@@ -34,6 +34,16 @@ MAX_LINE_BYTES = 64 * 1024
 MAX_ID = 2**53 - 1
 """Largest accepted command id (JSON-safe integer)."""
 
+MAX_BRACKETS = 32
+"""Most ``[`` plus ``{`` accepted in one incoming line. A valid command has two; the count is an
+upper bound on the nesting depth, so the JSON decoder's recursion is bounded by it (``"[" *
+3000`` raised RecursionError out of the decoder)."""
+
+MAX_NUMBER_CHARS = 40
+"""Longest number literal accepted in an incoming line (characters). A 5000-digit integer made
+the decoder raise a plain ValueError (Python's 4300-digit limit) and a 400-digit one overflowed
+``float()``; no argument needs more than 17 significant digits."""
+
 PROTOCOL_VERSION = 1
 
 
@@ -219,7 +229,10 @@ def _check_arg(spec: ArgSpec, value: Any, cmd_id: int, cmd: str) -> Any:
                                     cmd_id=cmd_id, field=field)
             value = int(value)
     else:
-        value = float(value)
+        try:
+            value = float(value)
+        except OverflowError:
+            value = math.inf if value > 0 else -math.inf
         if not math.isfinite(value):
             raise ProtocolError(f"{where}: must be finite (allowed: {spec.allowed()})", cmd_id=cmd_id, field=field)
     if (spec.lo is not None and value < spec.lo) or (spec.hi is not None and value > spec.hi):
@@ -277,22 +290,69 @@ def parse_command(obj: Any, *, client: int = 0, received_s: float = 0.0) -> Comm
     return Command(cmd_id, name, out, client, received_s)
 
 
+class _BadNumber(ValueError):
+    """Raised from the decoder's number hooks (internal to :func:`parse_line`)."""
+
+
+def _parse_int(text: str) -> int:
+    if len(text) > MAX_NUMBER_CHARS:
+        raise _BadNumber(f"number of {len(text)} digits (allowed: <= {MAX_NUMBER_CHARS} characters)")
+    return int(text)
+
+
+def _parse_float(text: str) -> float:
+    if len(text) > MAX_NUMBER_CHARS:
+        raise _BadNumber(f"number of {len(text)} characters (allowed: <= {MAX_NUMBER_CHARS})")
+    return float(text)
+
+
+def _parse_constant(text: str) -> float:
+    raise _BadNumber(f"{text} is not JSON (allowed: finite numbers)")
+
+
+_DECODER = json.JSONDecoder(parse_int=_parse_int, parse_float=_parse_float, parse_constant=_parse_constant)
+
+
 def parse_line(line: bytes | str, *, client: int = 0, received_s: float = 0.0) -> Command:
     """Decode one line (without its newline) and validate it.
 
+    Total: any bytes give a :class:`Command` or a :class:`ProtocolError`, in time bounded by the
+    line's length (at most :data:`MAX_LINE_BYTES`, :data:`MAX_BRACKETS` brackets,
+    :data:`MAX_NUMBER_CHARS` per number).
+
     Raises:
-        ProtocolError: Too long, not UTF-8, not JSON, or any :func:`parse_command` failure.
+        ProtocolError: Too long, too deeply nested, not UTF-8, not JSON, a number too long, or
+            any :func:`parse_command` failure.
     """
     if len(line) > MAX_LINE_BYTES:
         raise ProtocolError(f"line too long ({len(line)} bytes, allowed: <= {MAX_LINE_BYTES})")
     try:
-        text = line.decode("utf-8") if isinstance(line, (bytes, bytearray)) else line
-        obj = json.loads(text)
+        raw = line.encode("utf-8", "surrogatepass") if isinstance(line, str) else bytes(line)
+    except UnicodeError:
+        raise ProtocolError("line is not valid UTF-8") from None
+    n_brackets = raw.count(b"[") + raw.count(b"{")
+    if n_brackets > MAX_BRACKETS:
+        raise ProtocolError(f"line has {n_brackets} brackets (allowed: <= {MAX_BRACKETS})")
+    try:
+        text = raw.decode("utf-8")
+        obj = _DECODER.decode(text)
     except UnicodeDecodeError:
         raise ProtocolError("line is not valid UTF-8") from None
-    except ValueError as err:
+    except _BadNumber as err:
+        raise ProtocolError(f"line is not acceptable JSON: {err}") from None
+    except json.JSONDecodeError as err:
         raise ProtocolError(f"line is not valid JSON: {err.msg} at column {err.colno}") from None
-    return parse_command(obj, client=client, received_s=received_s)
+    except (ValueError, RecursionError, OverflowError, MemoryError) as err:  # belt and braces
+        raise ProtocolError(f"line is not valid JSON ({type(err).__name__})") from None
+    try:
+        return parse_command(obj, client=client, received_s=received_s)
+    except ProtocolError:
+        raise
+    except Exception as err:  # noqa: BLE001 - any other failure of a validator is a refusal, never a crash
+        cmd_id = obj.get("id") if isinstance(obj, dict) else None
+        if isinstance(cmd_id, bool) or not isinstance(cmd_id, int) or not 0 <= cmd_id <= MAX_ID:
+            cmd_id = None
+        raise ProtocolError(f"command not understood ({type(err).__name__})", cmd_id=cmd_id) from None
 
 
 def describe_commands() -> list[dict[str, Any]]:
@@ -438,7 +498,9 @@ __all__ = [
     "Command",
     "CommandSpec",
     "LineBuffer",
+    "MAX_BRACKETS",
     "MAX_LINE_BYTES",
+    "MAX_NUMBER_CHARS",
     "PERIOD_S_RANGE",
     "PROTOCOL_VERSION",
     "ProtocolError",

@@ -131,11 +131,24 @@ def test_close_removes_only_its_own_socket(sockdir):
         other.close()
 
 
-def test_default_socket_path(monkeypatch):
-    monkeypatch.setenv("XDG_RUNTIME_DIR", "/run/user/1234")
-    assert default_socket_path() == Path("/run/user/1234/rehab-hil/control.sock")
+def test_default_socket_path(monkeypatch, sockdir):
+    # root (the systemd unit, and this test run): the system path, whatever the environment says
+    monkeypatch.setenv("XDG_RUNTIME_DIR", str(sockdir))
+    if os.geteuid() == 0:
+        assert default_socket_path() == Path("/run/rehab-hil/control.sock")
+    # another user: the runtime dir only if it is theirs and private (changed by issue 10: a
+    # runtime dir that is missing or someone else's was used as is)
+    uid = 4321
+    monkeypatch.setattr(os, "geteuid", lambda: uid)
+    os.chown(sockdir, uid, -1)
+    os.chmod(sockdir, 0o700)
+    assert default_socket_path() == sockdir / "rehab-hil" / "control.sock"
+    os.chmod(sockdir, 0o755)
+    assert default_socket_path() == Path(f"/tmp/rehab-hil-{uid}/control.sock")
+    monkeypatch.setenv("XDG_RUNTIME_DIR", "/run/user/1234")  # missing
+    assert default_socket_path() == Path(f"/tmp/rehab-hil-{uid}/control.sock")
     monkeypatch.delenv("XDG_RUNTIME_DIR")
-    assert default_socket_path() == Path(f"/tmp/rehab-hil-{os.getuid()}/control.sock")
+    assert default_socket_path() == Path(f"/tmp/rehab-hil-{uid}/control.sock")
 
 
 # ---------------------------------------------------------------- commands and replies
@@ -225,9 +238,10 @@ def test_events_reach_every_client(server):
 def test_full_command_queue_says_busy(sockdir):
     with ControlServer(sockdir / "q.sock", Provider(), max_queue=2) as srv:
         with ControlClient(srv.path) as c:
-            c.send("estop")
-            c.send("estop")
-            r = c.request("estop")
+            # (issue 10: estop is never refused as busy, so the queue is filled with other commands)
+            c.send("start_exercise")
+            c.send("start_exercise")
+            r = c.request("start_exercise")
             assert r["ok"] is False and "busy" in r["reason"]
         assert srv.stats().queue_full == 1
 
@@ -390,3 +404,220 @@ def test_subscribe_above_the_services_limit_is_served_at_the_limit(sockdir):
             assert 1 <= n <= 15  # about 5 in a second: a fifth of what was asked, not 50
     finally:
         srv.close()
+
+
+# ---------------------------------------------------------------- issue 10: hostile input and capacity
+
+
+def _line(obj_text: str) -> bytes:
+    return obj_text.encode() + b"\n"
+
+
+KILLER_LINES = [
+    # each of these ended the server thread on the landed main (one line, then estop timed out)
+    _line('{"id": 1, "cmd": "set_support", "args": {"level": ' + "1" * 400 + "}}"),  # OverflowError
+    b"[" * 3000 + b"\n",  # RecursionError
+    _line('{"id": ' + "9" * 5000 + ', "cmd": "estop"}'),  # ValueError, then AttributeError on err.msg
+    _line('{"id": 2, "cmd": "set_exercise", "args": {"repetitions": ' + "7" * 4400 + "}}"),
+    b'{"id": 3, "cmd": "set_support", "args": {"level": NaN}}\n',
+]
+
+
+@pytest.mark.parametrize("line", KILLER_LINES, ids=["float400", "nest3000", "int5000", "int4400", "nan"])
+def test_no_single_line_kills_the_server(server, line):
+    with ControlClient(server.path, timeout_s=2.0) as c:
+        c.send_raw(line)
+        r = c.wait_for(lambda m: m.get("type") == "reply")
+        assert r["ok"] is False and r["reason"]
+        assert server.running and server.error is None
+        i = c.send("estop")
+    got = _wait_cmd(server)
+    assert got.name == "estop" and got.id == i
+
+
+def _wait_cmd(server, timeout_s: float = 3.0):
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        cmd = server.poll_command()
+        if cmd is not None:
+            return cmd
+        time.sleep(0.002)
+    raise AssertionError("no command reached the loop")
+
+
+def test_a_failing_step_is_counted_and_the_thread_lives(sockdir):
+    """An exception inside a step (here: the snapshot encoder, fed an object it cannot encode)
+    is caught and counted; the thread goes on serving estop."""
+
+    class Weird:
+        def __repr__(self) -> str:
+            raise RuntimeError("cannot even repr")
+
+    prov = Provider()
+    prov.snapshot = {"t_s": 0.0, "bad": Weird()}
+    with ControlServer(sockdir / "s.sock", prov) as srv:
+        with ControlClient(srv.path, timeout_s=2.0) as c:
+            c.request("subscribe", {"rate_hz": 50.0})
+            time.sleep(0.2)
+            assert srv.running
+            i = c.send("estop")
+            assert _wait_cmd(srv).id == i
+
+
+def test_estop_beats_a_full_queue(sockdir):
+    with ControlServer(sockdir / "s.sock", Provider(), max_queue=4, max_commands_per_s=1000) as srv:
+        with ControlClient(srv.path, timeout_s=2.0) as c:
+            for _ in range(4):
+                c.send("start_exercise")
+            busy = c.request("stop_exercise")
+            assert busy["ok"] is False and "busy" in busy["reason"]
+            i = c.send("estop")
+            deadline = time.monotonic() + 2
+            while srv.stats().commands < 6 and time.monotonic() < deadline:
+                time.sleep(0.005)
+        first = srv.poll_command()
+        assert first is not None and first.name == "estop" and first.id == i
+
+
+def test_held_connections_cannot_lock_out_the_estop(sockdir):
+    """32 held connections (max_clients) used to refuse the dashboard's e-stop with 'too many
+    clients'; a reserved slot now takes it."""
+    with ControlServer(sockdir / "s.sock", Provider(), max_clients=32, max_clients_per_process=64) as srv:
+        held = []
+        try:
+            for _ in range(40):  # 32, and 8 more holding the reserved slots
+                h = ControlClient(srv.path, timeout_s=2.0).connect()
+                held.append(h)
+                h.request("get_status")
+            from hil.control import send_estop
+
+            done = threading.Event()
+            reply: list = []
+            t = threading.Thread(target=lambda: (reply.append(send_estop(srv.path, timeout_s=3.0)), done.set()))
+            t.start()
+            cmd = _wait_cmd(srv)
+            assert cmd.name == "estop"
+            srv.reply(cmd, True, "e-stop")
+            t.join(3.0)
+            assert reply and reply[0]["ok"] is True
+            # a reserved slot accepts nothing else
+            with ControlClient(srv.path, timeout_s=2.0) as extra:
+                refused = extra.request("start_exercise")
+                assert refused["ok"] is False and "reserved e-stop slot" in refused["reason"]
+                assert extra.request("get_status")["ok"] is True
+            assert srv.stats().restricted >= 2
+        finally:
+            for h in held:
+                h.close()
+
+
+def test_one_process_cannot_take_every_slot(sockdir):
+    with ControlServer(sockdir / "s.sock", Provider(), max_clients=32, max_clients_per_process=4) as srv:
+        conns = [ControlClient(srv.path, timeout_s=2.0).connect() for _ in range(6)]
+        try:
+            assert conns[3].request("get_status", timeout_s=2.0)["ok"] is True
+            r = conns[5].request("start_exercise")
+            assert r["ok"] is False and "reserved e-stop slot" in r["reason"]
+            assert srv.stats().refused_process >= 2
+        finally:
+            for c in conns:
+                c.close()
+
+
+def test_rate_limit_drops_a_flood_but_never_an_estop(sockdir):
+    with ControlServer(sockdir / "s.sock", Provider(), max_commands_per_s=20, max_queue=10_000) as srv:
+        with ControlClient(srv.path, timeout_s=2.0) as c:
+            flood = b"".join(b'{"id": %d, "cmd": "set_support", "args": {"level": 0.5}}\n' % i for i in range(500))
+            c.send_raw(flood)
+            i = c.send("estop")
+            deadline = time.monotonic() + 3
+            while srv.stats().rate_limited + srv.stats().commands < 501 and time.monotonic() < deadline:
+                time.sleep(0.01)
+            notice = c.wait_for(lambda m: m.get("type") == "reply" and "rate limited" in m.get("reason", ""))
+            assert "control.max_commands_per_s" in notice["reason"]
+        st = srv.stats()
+        assert st.rate_limited >= 400 and st.commands <= 60
+        names = []
+        while (cmd := srv.poll_command()) is not None:
+            names.append((cmd.name, cmd.id))
+        assert ("estop", i) in names
+
+
+def test_a_byte_flood_pauses_reading_that_client_only(sockdir):
+    with ControlServer(sockdir / "s.sock", Provider(), max_read_bytes_per_s=4096) as srv:
+        with ControlClient(srv.path, timeout_s=2.0) as flooder, ControlClient(srv.path, timeout_s=2.0) as other:
+            assert flooder.request("get_status")["ok"]
+            flooder._sock.setblocking(False)
+            junk = b"x" * 1000 + b"\n"
+            deadline = time.monotonic() + 5
+            while srv.stats().read_paused < 1 and time.monotonic() < deadline:
+                try:
+                    flooder._sock.send(junk)
+                except BlockingIOError:
+                    time.sleep(0.05)  # the server stopped reading: the kernel buffer is full
+            flooder._sock.setblocking(True)
+            assert srv.stats().read_paused >= 1
+            t0 = time.monotonic()
+            assert other.request("get_status", timeout_s=2.0)["ok"]
+            assert time.monotonic() - t0 < 2.0
+
+
+def test_socket_directory_of_another_user_is_refused(sockdir):
+    """A directory pre-created by another user (mode 755) used to be taken without a word; the
+    other user could replace the socket and swallow the clinician's estop."""
+    d = sockdir / "rehab-hil-1000"
+    d.mkdir(mode=0o755)
+    os.chown(d, 12345, 12345)
+    with pytest.raises(InitializationError, match="belongs to another user"):
+        ControlServer(d / "control.sock", Provider()).start()
+    os.chown(d, os.geteuid(), -1)
+    os.chmod(d, 0o777)
+    with pytest.raises(InitializationError, match="writable by others"):
+        ControlServer(d / "control.sock", Provider()).start()
+    os.chmod(d, 0o750)
+    link = sockdir / "link"
+    link.symlink_to(d)
+    with pytest.raises(InitializationError, match="symlink"):
+        ControlServer(link / "control.sock", Provider()).start()
+    with ControlServer(d / "control.sock", Provider()) as srv:
+        assert srv.running
+
+
+def test_a_parent_writable_by_others_is_refused(sockdir):
+    parent = sockdir / "shared"
+    parent.mkdir()
+    os.chmod(parent, 0o777)  # no sticky bit: anyone can rename our directory away
+    with pytest.raises(InitializationError, match="writable by others"):
+        ControlServer(parent / "mine" / "control.sock", Provider()).start()
+    os.chmod(parent, 0o1777)  # like /tmp: sticky, ours stays ours
+    with ControlServer(parent / "mine" / "control.sock", Provider()) as srv:
+        assert srv.running
+
+
+def test_restart_after_the_thread_died(sockdir):
+    class Boom(BaseException):
+        pass
+
+    prov = Provider()
+    with ControlServer(sockdir / "s.sock", prov) as srv:
+        with ControlClient(srv.path, timeout_s=2.0) as c:
+            prov.fail = True
+            orig = prov.__class__.__call__
+
+            def die(self):  # noqa: ARG001 - the thread's own machinery failing, not a line
+                raise Boom()
+
+            prov.__class__.__call__ = die
+            try:
+                c.send("get_status")
+                deadline = time.monotonic() + 2
+                while srv.running and time.monotonic() < deadline:
+                    time.sleep(0.01)
+            finally:
+                prov.__class__.__call__ = orig
+                prov.fail = False
+            assert not srv.running and isinstance(srv.error, Boom)
+        srv.restart()
+        assert srv.running and srv.stats().restarts == 1
+        with ControlClient(srv.path, timeout_s=2.0) as c:
+            assert c.request("get_status")["ok"]

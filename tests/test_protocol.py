@@ -171,3 +171,24 @@ def test_line_buffer_framing():
     lb3 = LineBuffer(max_line=20)
     assert lb3.feed(b"ok\n" + b"z" * 25 + b"\n") == [b"ok"]
     assert lb3.overflowed
+
+
+# -- issue 10: parse_line is total ----------------------------------------------------------------
+
+@pytest.mark.parametrize("line, fragment", [
+    (b'{"id": 1, "cmd": "set_support", "args": {"level": ' + b"1" * 400 + b"}}", "digits"),  # was OverflowError
+    (b'{"id": 1, "cmd": "set_support", "args": {"level": 0.' + b"1" * 400 + b"}}", "characters"),
+    (b"[" * 3000, "brackets"),  # was RecursionError
+    (b'{"id": ' + b"9" * 5000 + b', "cmd": "estop"}', "digits"),  # was AttributeError on err.msg
+    (b'{"id": 1, "cmd": "set_support", "args": {"level": Infinity}}', "Infinity"),
+    (b'{"id": 1, "cmd": "estop", "args": {"x": "\xed\xa0\x80"}}', "UTF-8"),
+])
+def test_parse_line_refuses_hostile_lines(line: bytes, fragment: str) -> None:
+    with pytest.raises(ProtocolError) as ei:
+        parse_line(line)
+    assert fragment in ei.value.reason
+
+
+def test_parse_command_bounds_a_huge_integer_argument() -> None:
+    with pytest.raises(ProtocolError, match="must be finite|out of range"):
+        parse_command({"id": 1, "cmd": "set_support", "args": {"level": 10**400}})
