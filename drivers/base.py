@@ -174,6 +174,11 @@ class DriveABC(abc.ABC):
     :meth:`shutdown`, which may also run from a signal handler's deferred path.
     """
 
+    bus_ok: bool = True
+    """False while the driver judges the bus unhealthy (sustained receive errors, two producers
+    of one COB-ID, ...); the service passes it to the supervisor every tick. A plain attribute:
+    reading it costs nothing."""
+
     def __init__(self) -> None:
         self._is_shutdown = False
         self._is_open = False

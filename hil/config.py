@@ -484,7 +484,11 @@ class ControlConfig:
             ``--socket`` overrides it.
         mode: Permission bits of the socket file, as an octal string (``"0660"``) or int.
         group: Group name (or gid) allowed to connect, or None.
-        max_clients: Connections beyond this are refused.
+        max_clients: Connections beyond this get only a reserved e-stop slot.
+        max_clients_per_process: Connections one peer process may hold (SO_PEERCRED).
+        reserved_estop_slots: Extra connections that accept only estop and get_status.
+        max_commands_per_s: Commands parsed per client per second (estop exempt).
+        max_read_bytes_per_s: Bytes read per client per second before it is paused.
     """
 
     enabled: bool = True
@@ -492,6 +496,10 @@ class ControlConfig:
     mode: int | str = 0o660
     group: str | int | None = None
     max_clients: int = 32
+    max_clients_per_process: int = 4
+    reserved_estop_slots: int = 4
+    max_commands_per_s: float = 50.0
+    max_read_bytes_per_s: int = 65536
 
     def __post_init__(self) -> None:
         _bool("control.enabled", self.enabled)
@@ -511,6 +519,10 @@ class ControlConfig:
         if self.group is not None and (isinstance(self.group, bool) or not isinstance(self.group, (str, int))):
             raise ConfigError(f"expected a group name or gid, got {self.group!r}", key="control.group")
         _v.integer("control.max_clients", self.max_clients, 1, 1024)
+        _v.integer("control.max_clients_per_process", self.max_clients_per_process, 1, 1024)
+        _v.integer("control.reserved_estop_slots", self.reserved_estop_slots, 1, 64)
+        _v.in_range("control.max_commands_per_s", self.max_commands_per_s, 1.0, 10_000.0, unit="1/s")
+        _v.integer("control.max_read_bytes_per_s", self.max_read_bytes_per_s, 4096, 16 << 20)
 
     @classmethod
     def from_mapping(cls, data: Mapping[str, Any], *, source: str | None = None) -> "ControlConfig":

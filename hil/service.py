@@ -348,6 +348,9 @@ class HilService:
         self.can_trace_file: str | None = None
         self._opened = False
         self._old_handlers: dict[int, Any] = {}
+        self.poll_errors = 0  # exceptions out of drive.poll other than its timeout (counted, survived)
+        self.control_deaths = 0  # control-server threads found dead by the tick (restarted off the tick)
+        self._control_dead = False
 
     # ==========================================================================================
     # Life cycle
@@ -385,7 +388,11 @@ class HilService:
                     path = str(default_socket_path())
                 self.control = ControlServer(path, self.snapshot, mode=int(cfg.control.mode), group=cfg.control.group,
                                              max_clients=cfg.control.max_clients,
-                                             max_rate_hz=cfg.service.snapshot_rate_hz).start()
+                                             max_rate_hz=cfg.service.snapshot_rate_hz,
+                                             max_commands_per_s=cfg.control.max_commands_per_s,
+                                             max_read_bytes_per_s=cfg.control.max_read_bytes_per_s,
+                                             max_clients_per_process=cfg.control.max_clients_per_process,
+                                             reserved_estop_slots=cfg.control.reserved_estop_slots).start()
             if cfg.service.patient_id:
                 reason = self._start_session(cfg.service.patient_id)
                 if reason:
@@ -524,7 +531,7 @@ class HilService:
     def _install_signal_handlers(self) -> None:
         if not self._install_signals or threading.current_thread() is not threading.main_thread():
             return
-        for sig in (signal.SIGTERM, signal.SIGINT):
+        for sig in (signal.SIGTERM, signal.SIGINT, signal.SIGHUP):  # SIGHUP: a closed terminal stops it orderly
             self._old_handlers[sig] = signal.signal(sig, self._on_signal)
 
     def _restore_signals(self) -> None:
@@ -620,6 +627,10 @@ class HilService:
                 if self._lockstep_misses >= 3:
                     self.last_error = "lockstep: the drive stopped answering SYNC"
                     self._done = True
+        except Exception:  # noqa: BLE001 - a transport error the driver did not absorb: no sample this tick
+            self.poll_errors += 1
+            self.tick_errors += 1
+            st = drive.state
         else:
             self._lockstep_misses = 0
         si = st.sample_index
@@ -696,7 +707,7 @@ class HilService:
         if self._stop_requested:
             self._handle_stop_request(t)
         sup.observe(t, fresh, theta, dtheta, cur, st.phase, st.fault_code, st.emcy_count,
-                    loop.stats.streak, diverged, True)
+                    loop.stats.streak, diverged, drive.bus_ok)
         req = sup.drive_request
         if req is not DriveRequest.NONE or sup.reseed:
             self._perform_request(req, theta)
@@ -782,6 +793,8 @@ class HilService:
             self._record(ring, t, st, theta, dtheta, ddtheta, cos_th, ref, cur, y, est_update, off)
         # ---- 7. commands, autostart, end ------------------------------------------------------------
         ctl = self.control
+        if ctl is not None and not self._control_dead and not ctl.running:
+            self._on_control_dead(t)
         if ctl is not None:
             for _ in range(_MAX_COMMANDS_PER_TICK):
                 cmd = ctl.poll_command()
@@ -803,6 +816,34 @@ class HilService:
             st_now = sup.state
             if st_now is S.IDLE or st_now is S.FAULT or st_now is S.ESTOP or t >= self._stop_t_s:
                 self._done = True
+
+    def _on_control_dead(self, t: float) -> None:
+        """The control server's thread died: nobody can e-stop through the socket. Rare: allocates.
+
+        The exercise pauses into HOLDING (the arm is held, never dropped: a lost e-stop path is not
+        a reason to let it fall); housekeeping restarts the server off the tick."""
+        self._control_dead = True
+        self.control_deaths += 1
+        err = self.control.error
+        self.last_error = f"control server died ({err!r}); exercise paused, restarting the server"
+        log.error("%s", self.last_error)
+        if self.sup.state is S.EXERCISING:
+            self.execute("pause_exercise")
+
+    def _bus_health(self) -> dict[str, Any]:
+        """The driver's bus-health counters (off the tick)."""
+        return _bus_health_of(self.drive)
+
+    def _restart_control(self) -> None:
+        ctl = self.control
+        if ctl is None or not self._control_dead:
+            return
+        try:
+            ctl.restart()
+            self._control_dead = False
+            log.warning("control server restarted at %s (%d deaths so far)", ctl.path, self.control_deaths)
+        except Exception as err:  # noqa: BLE001 - try again on the next round
+            log.error("control server restart failed: %s", err)
 
     def _record(self, ring: Any, t: float, st: Any, theta: float, dtheta: float, ddtheta: float, cos_th: float,
                 ref: float, cur: float, y: float, est_update: bool, off: float) -> None:
@@ -1052,6 +1093,8 @@ class HilService:
     def _housekeeping(self) -> None:
         while not self._hk_stop.wait(0.05):
             try:
+                if self._control_dead:
+                    self._restart_control()
                 self._drain_events()
             except Exception as err:  # noqa: BLE001 - never kill the thread
                 log.error("housekeeping: %s", err)
@@ -1113,7 +1156,8 @@ class HilService:
             "bus": {"drive_phase": st.phase.value if st else "offline", "statusword": st.statusword if st else 0,
                     "rx_ignored": st.rx_ignored if st else 0, "emcy_count": st.emcy_count if st else 0,
                     "fault_code": st.fault_code if st else 0, "fault_text": st.fault_text if st else "",
-                    "heartbeat_age_s": (now - st.t_s) if st and st.t_s > 0 else None},
+                    "heartbeat_age_s": (now - st.t_s) if st and st.t_s > 0 else None,
+                    **self._bus_health()},
             "session": {"patient_id": self.patient_id, "started_at": self.session_started_at,
                         "file": self.session_file},
             "limits": sup.limits.to_dict(),
@@ -1149,12 +1193,23 @@ class HilService:
             "poll_timeouts": self.poll_timeouts,
             "tick_errors": self.tick_errors,
             "last_error": self.last_error,
+            "control_deaths": self.control_deaths,
+            "poll_errors": self.poll_errors,
+            "bus_health": self._bus_health(),
             "ring_overflow": self.ring.overflow if self.ring is not None else 0,
             "drive": {"phase": st.phase.value, "fault_code": st.fault_code, "fault_text": st.fault_text,
                       "emcy_count": st.emcy_count, "rx_ignored": st.rx_ignored} if st else None,
             "realtime": self.realtime_report.to_dict() if self.realtime_report is not None else None,
             "lockstep": self.lockstep,
         }
+
+
+def _bus_health_of(drive: Any) -> dict[str, Any]:
+    if drive is None:
+        return {"bus_ok": True, "rx_errors": 0, "duplicate_frames": 0, "bus_fault_text": ""}
+    return {"bus_ok": bool(getattr(drive, "bus_ok", True)), "rx_errors": int(getattr(drive, "rx_errors", 0)),
+            "duplicate_frames": int(getattr(drive, "duplicate_frames", 0)),
+            "bus_fault_text": str(getattr(drive, "bus_fault_text", ""))}
 
 
 def _num(x: float) -> float | None:

@@ -84,6 +84,14 @@ class Cia402Config:
         sdo_timeout_s: Per-request SDO timeout during start-up (s).
         nmt_on_shutdown: ``"pre_operational"`` (SDO stays available) or ``"stopped"``.
         vendor: EMCY text table to consult first (``"epos4"`` or ``"generic"``).
+        bus_error_limit_per_s: Receive errors of the transport (python-can's ``CanOperationError``
+            for an undecodable datagram, ``OSError``, ...) tolerated in any one-second window;
+            above it the driver reports the bus unhealthy (``bus_ok``) and the supervisor faults.
+            Fewer are counted and logged (rate-limited), and the loop goes on.
+        duplicate_frame_limit: Frames beyond what one producer can send (a TPDO more often
+            than SYNCs were sent, a SYNC or RPDO1 of ours that we did not send) tolerated in
+            any one-second window before the bus is reported unhealthy: two producers of one
+            COB-ID.
     """
 
     node_id: int = 1
@@ -106,6 +114,8 @@ class Cia402Config:
     sdo_timeout_s: float = 0.5
     nmt_on_shutdown: str = "pre_operational"
     vendor: str = "epos4"
+    bus_error_limit_per_s: int = 20
+    duplicate_frame_limit: int = 3
 
     SECTION = "drive"
 
@@ -160,6 +170,8 @@ class Cia402Config:
         v.in_range(f"{k}.sdo_timeout_s", self.sdo_timeout_s, 0.01, 30.0, unit="s")
         v.one_of(f"{k}.nmt_on_shutdown", self.nmt_on_shutdown, ("pre_operational", "stopped"))
         v.one_of(f"{k}.vendor", self.vendor, ("epos4", "generic"))
+        v.integer(f"{k}.bus_error_limit_per_s", self.bus_error_limit_per_s, 0, 100_000)
+        v.integer(f"{k}.duplicate_frame_limit", self.duplicate_frame_limit, 1, 100_000)
 
     @classmethod
     def from_mapping(cls, data: Mapping[str, Any], *, source: str | None = None) -> "Cia402Config":

@@ -65,6 +65,10 @@ FIRST_SAMPLE_GRACE_S = 0.25
 """Real-time deadline for the very first sample after start-up (drives need a moment)."""
 TX_ERROR_LIMIT = 10
 """Consecutive failed sends after which send_sync raises OperationError."""
+BUS_WINDOW_S = 1.0
+"""Window of the bus-health counters (s): receive errors and duplicate frames per window."""
+RX_ERROR_LOG_S = 5.0
+"""At most one log line per this long about receive errors or duplicate frames (s)."""
 _U32 = struct.Struct("<I")
 
 
@@ -131,7 +135,17 @@ class Cia402Drive(DriveABC):
         self._rpdo_msg: Any = None
         self._sync_msg: Any = None
         self._hb_msg: Any = None
-
+        # bus health: transport receive errors and duplicate producers (see poll())
+        self.rx_errors = 0
+        self.duplicate_frames = 0
+        self.bus_fault_text = ""
+        self._win_start = 0.0
+        self._win_rx_errors = 0
+        self._win_dups = 0
+        self._last_rx_log = -1e9
+        self._echoes = bus.interface == "udp_multicast"  # python-can loops our own frames back there
+        self._credit_cap = max(64, int(round(1.0 / self.period_s)))
+        self._credit = [0, 0, 0, 0, 0]  # frames still owed: TPDO1, TPDO2, SYNC echo, RPDO1 echo, heartbeat echo
     # ------------------------------------------------------------------ construction
     @classmethod
     def from_config(cls, bus: BusConfig, section: Mapping[str, Any], *, period_s: float,
@@ -411,11 +425,11 @@ class Cia402Drive(DriveABC):
             ids.tpdo2: self._on_tpdo2,
             ids.emcy: self._on_emcy,
             ids.heartbeat: self._on_heartbeat,
-            # our own frames: udp_multicast (and socketcan with own-message echo) hands every
-            # bus its own transmissions back; they are ours, not garbage, so not rx_ignored
-            c.COB_SYNC: self._on_own_frame,
-            ids.rpdo1: self._on_own_frame,
-            c.COB_HEARTBEAT_BASE + self.config.master_node_id: self._on_own_frame,
+            # our own frames: udp_multicast hands every bus its own transmissions back; they are
+            # ours, not garbage, so not rx_ignored -- but never more of them than we sent
+            c.COB_SYNC: self._on_sync_echo,
+            ids.rpdo1: self._on_rpdo_echo,
+            c.COB_HEARTBEAT_BASE + self.config.master_node_id: self._on_hb_echo,
         }
 
     # ------------------------------------------------------------------ requests
@@ -502,9 +516,19 @@ class Cia402Drive(DriveABC):
         self._cw_last = cw
         send = self._bus.send
         ok = True
+        cr = self._credit
+        cap = self._credit_cap
         try:
             send(self._rpdo_msg)
+            if self._echoes and cr[3] < cap:
+                cr[3] += 1
             send(self._sync_msg)
+            if self._echoes and cr[2] < cap:
+                cr[2] += 1
+            if cr[0] < cap:  # one SYNC: at most one TPDO1 and one TPDO2 answer it
+                cr[0] += 1
+            if cr[1] < cap:
+                cr[1] += 1
         except Exception as err:  # can.CanError, OSError: counted, raised when persistent
             ok = False
             self._tx_failed(err)
@@ -512,6 +536,8 @@ class Cia402Drive(DriveABC):
         if self._cycle % self._hb_every == 0:
             try:
                 send(self._hb_msg)
+                if self._echoes and cr[4] < cap:
+                    cr[4] += 1
             except Exception as err:
                 ok = False
                 self._tx_failed(err)
@@ -544,26 +570,76 @@ class Cia402Drive(DriveABC):
             raise OperationError("poll() before open()")
         recv = bus.recv
         handle = self._handle
-        deadline = time.monotonic() + timeout_s if timeout_s > 0.0 else 0.0
+        now = time.monotonic()
+        if now - self._win_start >= BUS_WINDOW_S:
+            self._roll_bus_window(now)
+        deadline = now + timeout_s if timeout_s > 0.0 else 0.0
         n = 0
         while n < MAX_FRAMES_PER_POLL:
-            msg = recv(0.0)
-            if msg is None:
-                if deadline == 0.0 or self._pending_since is None:
-                    break
-                remaining = deadline - time.monotonic()
-                if remaining <= 0.0:
-                    raise HilTimeoutError(self._timeout_text(timeout_s))
-                msg = recv(remaining)
+            try:
+                msg = recv(0.0)
                 if msg is None:
-                    continue
-            handle(msg)
+                    if deadline == 0.0 or self._pending_since is None:
+                        break
+                    remaining = deadline - time.monotonic()
+                    if remaining <= 0.0:
+                        raise HilTimeoutError(self._timeout_text(timeout_s))
+                    msg = recv(remaining)
+                    if msg is None:
+                        continue
+                handle(msg)
+            except HilTimeoutError:
+                raise
+            except Exception as err:  # noqa: BLE001 - garbage on the bus never ends the tick
+                # python-can's CanOperationError ("could not unpack received message": any local
+                # process can send a datagram to the multicast group), OSError, a handler's bug
+                self._rx_error(err)
             n += 1
         if self._pending_since is not None and deadline == 0.0:
             limit = FIRST_SAMPLE_GRACE_S if self._first_sample else self.config.tpdo_timeout_s
             if time.monotonic() - self._pending_since > limit:
                 raise HilTimeoutError(self._timeout_text(limit))
         return self.state
+
+    def _rx_error(self, err: BaseException) -> None:
+        """A receive error: counted; the bus turns unhealthy only if they are sustained."""
+        self.rx_errors += 1
+        self._win_rx_errors += 1
+        if self._win_rx_errors > self.config.bus_error_limit_per_s and self.bus_ok:
+            self.bus_ok = False
+            self.bus_fault_text = (f"{self._win_rx_errors} receive errors within {BUS_WINDOW_S:g} s "
+                                   f"(limit drive.bus_error_limit_per_s = {self.config.bus_error_limit_per_s}); "
+                                   f"last: {err}")
+        now = time.monotonic()
+        if now - self._last_rx_log >= RX_ERROR_LOG_S:  # rare and bounded: at most one line per 5 s
+            self._last_rx_log = now
+            log.warning("node %d: CAN receive error (%d so far, %d in this window): %s: %s", self.config.node_id,
+                        self.rx_errors, self._win_rx_errors, type(err).__name__, err)
+
+    def _duplicate(self, cob: int, what: str) -> None:
+        """A frame no single producer could have sent: two nodes send ``cob``."""
+        self.duplicate_frames += 1
+        self._win_dups += 1
+        if self._win_dups >= self.config.duplicate_frame_limit and self.bus_ok:
+            self.bus_ok = False
+            self.bus_fault_text = (f"two producers of COB-ID 0x{cob:03X}: {what} "
+                                   f"({self._win_dups} within {BUS_WINDOW_S:g} s)")
+        now = time.monotonic()
+        if now - self._last_rx_log >= RX_ERROR_LOG_S:
+            self._last_rx_log = now
+            log.warning("node %d: duplicate frame on COB-ID 0x%03X (%s); %d so far", self.config.node_id, cob,
+                        what, self.duplicate_frames)
+
+    def _roll_bus_window(self, now: float) -> None:
+        """Start a new window; the bus is healthy again after a window within the limits."""
+        bad = (self._win_rx_errors > self.config.bus_error_limit_per_s
+               or self._win_dups >= self.config.duplicate_frame_limit)
+        if not bad and not self.bus_ok:
+            self.bus_ok = True
+            log.warning("node %d: bus healthy again after: %s", self.config.node_id, self.bus_fault_text)
+        self._win_start = now
+        self._win_rx_errors = 0
+        self._win_dups = 0
 
     def _timeout_text(self, timeout_s: float) -> str:
         missing = [name for bit, name in ((1, "TPDO1"), (2, "TPDO2")) if not self._rx_flags & bit]
@@ -580,12 +656,38 @@ class Cia402Drive(DriveABC):
             return
         h(msg.data)
 
-    @staticmethod
-    def _on_own_frame(data: bytearray) -> None:
-        """An echo of a frame this master sent (SYNC, RPDO1, its heartbeat): dropped silently."""
+    def _on_sync_echo(self, data: bytearray) -> None:  # noqa: ARG002
+        """A SYNC: the echo of ours (udp_multicast), or someone else's SYNC."""
+        cr = self._credit
+        if cr[2] > 0:
+            cr[2] -= 1
+        else:
+            self._duplicate(c.COB_SYNC, "a SYNC this master did not send")
+
+    def _on_rpdo_echo(self, data: bytearray) -> None:  # noqa: ARG002
+        """RPDO1 of our drive: the echo of ours (udp_multicast), or another master's."""
+        cr = self._credit
+        if cr[3] > 0:
+            cr[3] -= 1
+        else:
+            self._duplicate(self._ids.rpdo1, "an RPDO1 this master did not send")
+
+    def _on_hb_echo(self, data: bytearray) -> None:  # noqa: ARG002
+        """The master heartbeat: the echo of ours, or another node using our node id."""
+        cr = self._credit
+        if cr[4] > 0:
+            cr[4] -= 1
+        else:
+            self._duplicate(c.COB_HEARTBEAT_BASE + self.config.master_node_id,
+                            "a heartbeat of this master's node id that it did not send")
 
     def _on_tpdo1(self, data: bytearray) -> None:
         st = self.state
+        cr = self._credit
+        if cr[0] > 0:
+            cr[0] -= 1
+        else:
+            self._duplicate(self._ids.tpdo1, "more TPDO1 frames than SYNCs")
         if len(data) != c.TPDO1_SIZE:
             st.rx_ignored += 1
             return
@@ -607,6 +709,11 @@ class Cia402Drive(DriveABC):
 
     def _on_tpdo2(self, data: bytearray) -> None:
         st = self.state
+        cr = self._credit
+        if cr[1] > 0:
+            cr[1] -= 1
+        else:
+            self._duplicate(self._ids.tpdo2, "more TPDO2 frames than SYNCs")
         if len(data) != c.TPDO2_SIZE:
             st.rx_ignored += 1
             return

@@ -91,6 +91,30 @@ from hil.plant import ElbowPlant
 
 log = logging.getLogger(__name__)
 
+_RX_LOG_INTERVAL_S: Final = 5.0  # at most one log line per this long about bad received frames
+_RX_BACKOFF_AFTER: Final = 20  # consecutive receive errors before the receive loop backs off 10 ms
+
+
+class _RateLimitedLog:
+    """One log line per interval at most; the rest are counted and summed into the next line."""
+
+    __slots__ = ("interval_s", "_last_s", "_suppressed")
+
+    def __init__(self, interval_s: float) -> None:
+        self.interval_s = interval_s
+        self._last_s = -math.inf
+        self._suppressed = 0
+
+    def __call__(self, level: int, msg: str, *args: Any, exc_info: bool = False) -> None:
+        now = time.monotonic()
+        if now - self._last_s < self.interval_s:
+            self._suppressed += 1
+            return
+        self._last_s = now
+        extra = f" ({self._suppressed} more since the last report)" if self._suppressed else ""
+        self._suppressed = 0
+        log.log(level, msg + extra, *args, exc_info=exc_info)
+
 DCF_PATH: Final = Path(__file__).resolve().parent.parent / "data" / "maxon-epos4-50-15-node1.dcf"
 
 MODE_CST: Final = 10
@@ -222,6 +246,7 @@ class SimDrive:
         self.node_id = sim_config.node_id
         self._bus = bus
         self._own_bus = bus is None
+        self._frame_log = _RateLimitedLog(_RX_LOG_INTERVAL_S)
         self._thread: threading.Thread | None = None
         self._stop_event = threading.Event()
         self._ready = threading.Event()
@@ -566,6 +591,8 @@ class SimDrive:
         self._next_step_s = now + self._period_s
         stop = self._stop_event
         recv = bus.recv
+        rx_log = _RateLimitedLog(_RX_LOG_INTERVAL_S)
+        errors_in_row = 0
         while not stop.is_set():
             now = time.monotonic()
             deadline = now + IDLE_WAKE_S
@@ -582,11 +609,17 @@ class SimDrive:
             timeout = deadline - now
             try:
                 msg = recv(timeout if timeout > 0.0 else 0.0)
-            except can.CanError as err:
+            except Exception as err:  # noqa: BLE001 - garbage on the bus (an undecodable datagram) never stops the drive
                 self.counters.handler_errors += 1
-                log.warning("bus receive failed: %s", err)
-                stop.wait(0.01)
+                self.counters.rx_malformed += 1
+                rx_log(logging.WARNING, "bus receive failed: %s: %s", type(err).__name__, err)
+                errors_in_row += 1
+                if errors_in_row >= _RX_BACKOFF_AFTER:  # the bus itself is broken, not one datagram
+                    errors_in_row = 0
+                    stop.wait(0.01)
+                self._on_time(time.monotonic())
                 continue
+            errors_in_row = 0
             if msg is not None:
                 self._on_frame(msg)
             self._on_time(time.monotonic())
@@ -662,7 +695,7 @@ class SimDrive:
         except Exception:  # a frame must never stop the drive
             self.counters.handler_errors += 1
             self.counters.rx_malformed += 1
-            log.exception("error handling frame 0x%03X %s", cob, bytes(msg.data).hex())
+            self._frame_log(logging.ERROR, "error handling frame 0x%03X %s", cob, bytes(msg.data).hex(), exc_info=True)
         if self._pdo_dirty:
             self._rebuild()
 
