@@ -23,7 +23,11 @@ wake_max_us}, ``truth`` {j_h, g_h} (the simulated patient), ``estimates`` {name:
 the fallback ran).
 
 Exit code: 0 the service ended in IDLE, 3 it ended in FAULT/ESTOP, 1 a configuration or start-up
-error.
+error, 128 + N after signal N (SIGTERM, SIGHUP).
+
+Process lifetime: on SIGTERM, SIGINT or SIGHUP the demo asks the service for its orderly stop
+(SIGTERM), then stops the simulated drive; if the demo itself is killed, both children get
+SIGTERM from the kernel (``PR_SET_PDEATHSIG``, :mod:`hil.proclife`). Nothing is left running.
 """
 
 from __future__ import annotations
@@ -48,6 +52,8 @@ from hil.errors import ConfigError, InitializationError, NotAvailableError
 
 DEFAULT_CONFIG = CONFIG_DIR / "demo.yaml"
 LOOP_KEYS = ("rate_hz", "ticks", "missed", "wake_p50_us", "wake_p99_us", "wake_max_us")
+SERVICE_STOP_TIMEOUT_S = 15.0
+"""How long the demo waits for the service's orderly stop (SIGTERM) before it kills it (s)."""
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -147,7 +153,13 @@ def run(args: argparse.Namespace) -> int:
         con.print(f"[bold red]{fallback}[/bold red]")
         summary = _run_in_process(doc, src, args.duration)
     else:
-        summary = _run_processes(doc, work, args, con)
+        from hil.proclife import Terminated
+
+        try:
+            summary = _run_processes(doc, work, args, con)
+        except Terminated as sig:  # both children are stopped by now (see _run_processes)
+            con.print(f"hil demo: {sig}; the simulated drive and the service are stopped")
+            return 128 + sig.signum
     out = {
         "loop": {k: summary["loop"][k] for k in LOOP_KEYS},
         "truth": truth,
@@ -189,10 +201,16 @@ def _run_processes(doc: dict[str, Any], work: Path, args: argparse.Namespace, co
     channel = bus.get("channel", "239.74.163.2")
     lockstep = bool(doc["sim"].get("lockstep"))
     prio = ((doc.get("loop") or {}).get("realtime") or {}).get("priority")
-    sim = start_sim_drive_process(cfg_path, interface=interface, channel=channel, lockstep=lockstep,
-                                  ready_timeout_s=20.0)
+    from hil.proclife import die_with_parent, terminate_on_signals
+
+    # SIGTERM/SIGHUP raise here like Ctrl-C does, so the finally below stops both children; if
+    # this process is killed outright, PR_SET_PDEATHSIG sends them SIGTERM (no orphans either way)
+    restore = terminate_on_signals()
+    sim = None
     svc: subprocess.Popen[str] | None = None
     try:
+        sim = start_sim_drive_process(cfg_path, interface=interface, channel=channel, lockstep=lockstep,
+                                      ready_timeout_s=20.0)
         _set_fifo(sim.pid, prio)
         cmd = [sys.executable, "-m", "hil.cli", "run", "--config", str(cfg_path), "--duration", str(args.duration),
                "--json", str(service_json), "--socket", sock]
@@ -200,7 +218,8 @@ def _run_processes(doc: dict[str, Any], work: Path, args: argparse.Namespace, co
             cmd.append("--lockstep")
         log_path = work / "service.log"
         with open(log_path, "w", encoding="utf-8") as log_file:
-            svc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=log_file, stdin=subprocess.DEVNULL)
+            svc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=log_file, stdin=subprocess.DEVNULL,
+                                   preexec_fn=die_with_parent())
             _watch(svc, sock, args.duration, con)
             timeout = args.duration + 60.0
             try:
@@ -214,10 +233,19 @@ def _run_processes(doc: dict[str, Any], work: Path, args: argparse.Namespace, co
             raise InitializationError(f"the service exited with code {svc.returncode} without a summary:\n{tail}")
         return json.loads(service_json.read_text(encoding="utf-8"))
     finally:
-        if svc is not None and svc.poll() is None:
-            svc.kill()
-            svc.wait(5.0)
-        stop_process(sim)
+        try:
+            if svc is not None and svc.poll() is None:
+                # the service's own orderly stop first (it lowers the arm and disables the drive)
+                svc.terminate()
+                try:
+                    svc.wait(SERVICE_STOP_TIMEOUT_S)
+                except subprocess.TimeoutExpired:
+                    svc.kill()
+                    svc.wait(5.0)
+        finally:
+            if sim is not None:
+                stop_process(sim)
+            restore()
 
 
 def _watch(svc: subprocess.Popen[str], sock: str, duration_s: float, con: Any) -> None:

@@ -1023,7 +1023,12 @@ def start_can_trace_process(
         cmd += ["-b", str(int(bitrate_bps))]
     if port is not None:
         cmd += ["--bus-kwargs", f"port={int(port)}"]  # python-can >= 4.5
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True)
+    from hil.proclife import parent_death_preexec
+
+    # its own session (a Ctrl-C to the service does not cut the trace short), and SIGINT -- the
+    # logger's clean stop -- if the service dies without stopping it
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True,
+                            preexec_fn=parent_death_preexec(_signal.SIGINT))
     deadline = time.monotonic() + ready_timeout_s
     assert proc.stdout is not None
     seen = b""

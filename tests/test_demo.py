@@ -127,3 +127,73 @@ def test_demo_over_socketcan_vcan_in_lockstep(tmp_path: Path, require_socketcan:
         assert abs(e["j_h"] - 0.0325) / 0.0325 < 0.03, (name, e)
         assert abs(e["g_h"] - 2.6736) / 2.6736 < 0.03, (name, e)
     assert data["feedforward"]["active_s"] > 5.0
+
+
+# -- issue 10: no orphans -------------------------------------------------------------------------
+
+def _children(pid: int) -> list[int]:
+    out = subprocess.run(["ps", "-o", "pid=", "--ppid", str(pid)], capture_output=True, text=True).stdout
+    return [int(x) for x in out.split()]
+
+
+def _alive(pids: list[int]) -> list[int]:
+    out = subprocess.run(["ps", "-o", "pid=,stat=", "-p", ",".join(map(str, pids))], capture_output=True,
+                         text=True).stdout
+    return [int(line.split()[0]) for line in out.splitlines() if line.split() and "Z" not in line.split()[1]]
+
+
+def _start_demo_and_wait_for_children(tmp_path: Path, group: str) -> tuple[subprocess.Popen[str], list[int]]:
+    import os
+    import time
+
+    cfg = demo_config(tmp_path, group)
+    env = dict(os.environ, CAN_CONFIG=json.dumps({"port": random.randrange(20000, 60000)}))
+    demo = subprocess.Popen([sys.executable, "-m", "hil.cli", "demo", "--config", str(cfg), "--duration", "120"],
+                            cwd=str(ROOT), env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 60
+    kids: list[int] = []
+    while time.monotonic() < deadline and demo.poll() is None:
+        kids = _children(demo.pid)
+        if len(kids) >= 2:  # the simulated drive, then the service
+            break
+        time.sleep(0.2)
+    assert len(kids) >= 2, f"demo did not start its processes: {demo.stderr.read() if demo.poll() is not None else ''}"
+    time.sleep(1.5)  # the service is up and holding the bus
+    return demo, kids
+
+
+def _wait_gone(pids: list[int], timeout_s: float = 30.0) -> list[int]:
+    import time
+
+    deadline = time.monotonic() + timeout_s
+    left = _alive(pids)
+    while left and time.monotonic() < deadline:
+        time.sleep(0.2)
+        left = _alive(pids)
+    return left
+
+
+@pytest.mark.multiprocess
+@pytest.mark.slow
+@pytest.mark.parametrize("sig", ["SIGTERM", "SIGHUP", "SIGKILL"])
+def test_demo_leaves_no_orphans(tmp_path: Path, mcast_group: str, sig: str) -> None:
+    """SIGTERM to ``hil demo`` left the simulated drive and the service running with PPID 1."""
+    import os
+    import signal
+
+    demo, kids = _start_demo_and_wait_for_children(tmp_path, mcast_group)
+    try:
+        os.kill(demo.pid, getattr(signal, sig))
+        demo.wait(40)
+        left = _wait_gone(kids)
+        assert not left, f"orphans after {sig}: " + subprocess.run(
+            ["ps", "-o", "pid,ppid,args", "-p", ",".join(map(str, left))], capture_output=True, text=True).stdout
+        if sig != "SIGKILL":
+            assert demo.returncode == 128 + getattr(signal, sig), demo.stderr.read()[-2000:]
+    finally:
+        for p in _alive(kids):
+            os.kill(p, signal.SIGKILL)
+        if demo.poll() is None:
+            demo.kill()
+            demo.wait(5)
+        demo.stderr.close()

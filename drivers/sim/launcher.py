@@ -2,7 +2,8 @@
 
 :func:`start_sim_drive_process` runs ``python -m hil.cli sim-drive ...`` and returns once the
 drive has printed its ready line (booted, SDO server answering); :func:`stop_process` ends it
-(SIGTERM, then SIGKILL). The child's stderr goes to a temporary file whose tail is put into the
+(SIGTERM, then SIGKILL). The child gets SIGTERM if this process dies first, however it dies
+(``PR_SET_PDEATHSIG``, :mod:`hil.proclife`): no orphaned drive. The child's stderr goes to a temporary file whose tail is put into the
 error when the drive fails to start; its path is ``proc.stderr_path``.
 """
 
@@ -63,8 +64,11 @@ def start_sim_drive_process(
     err_file = tempfile.NamedTemporaryFile(prefix="sim-drive-", suffix=".stderr", delete=False)
     env = dict(os.environ)
     env["PYTHONPATH"] = str(_ROOT) + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+    from hil.proclife import die_with_parent
+
+    # the drive never outlives this process, however it ends (SIGKILL included): PR_SET_PDEATHSIG
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=err_file, stdin=subprocess.DEVNULL,
-                            text=True, env=env, cwd=str(_ROOT))
+                            text=True, env=env, cwd=str(_ROOT), preexec_fn=die_with_parent())
     err_file.close()
     proc.stderr_path = err_file.name  # type: ignore[attr-defined]
     assert proc.stdout is not None

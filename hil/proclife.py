@@ -1,0 +1,101 @@
+"""Process lifetime: nothing this project starts outlives the process that started it.
+
+Two mechanisms, because either alone leaves a gap:
+
+* :func:`die_with_parent` is a ``preexec_fn`` for :class:`subprocess.Popen`: in the child,
+  between fork and exec, it asks Linux for ``PR_SET_PDEATHSIG`` = SIGTERM, so the child is sent
+  SIGTERM when its parent dies *for any reason*, SIGKILL included (nothing in the parent runs
+  then). The signal is SIGTERM, not SIGKILL, so a ``hil run`` child still performs its orderly
+  stop (lower the arm, disable the drive). Caveat from prctl(2): the signal follows the death
+  of the parent *thread* that forked, so start children from a long-lived thread (the main
+  thread, as everything here does). If the parent died before the prctl, the child exits at
+  once.
+* :func:`terminate_on_signals` turns SIGTERM and SIGHUP (SIGINT already is) into an exception in
+  the main thread, so the ``finally`` blocks that stop the children run: ``kill PID``, a
+  systemd stop, a closed terminal and a test harness's ``terminate()`` then end the children
+  as cleanly as Ctrl-C does.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import ctypes.util
+import os
+import signal
+from types import FrameType
+from typing import Any, Callable
+
+PR_SET_PDEATHSIG = 1
+
+_libc: Any = None
+
+
+def _prctl() -> Any:
+    global _libc
+    if _libc is None:
+        _libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
+    return _libc.prctl
+
+
+def parent_death_preexec(sig: int = signal.SIGTERM) -> Callable[[], None]:
+    """A ``preexec_fn`` that makes the child receive ``sig`` when this process dies.
+
+    Built in the parent (libc is looked up here, not in the forked child).
+    """
+    prctl = _prctl()
+    parent = os.getpid()
+
+    def preexec() -> None:
+        prctl(PR_SET_PDEATHSIG, int(sig), 0, 0, 0)
+        if os.getppid() != parent:  # the parent died before the prctl took effect
+            os._exit(1)
+
+    return preexec
+
+
+def die_with_parent() -> Callable[[], None]:
+    """:func:`parent_death_preexec` with SIGTERM (the orderly stop of every child here)."""
+    return parent_death_preexec(signal.SIGTERM)
+
+
+class Terminated(BaseException):
+    """SIGTERM or SIGHUP arrived (raised in the main thread by :func:`terminate_on_signals`).
+
+    A BaseException, like KeyboardInterrupt, so that ``except Exception`` does not swallow it.
+
+    Attributes:
+        signum: The signal.
+    """
+
+    def __init__(self, signum: int) -> None:
+        super().__init__(f"terminated by {signal.Signals(signum).name}")
+        self.signum = signum
+
+
+def terminate_on_signals(signals: tuple[int, ...] = (signal.SIGTERM, signal.SIGHUP)) -> Callable[[], None]:
+    """Raise :class:`Terminated` in the main thread on these signals; returns a function that
+    restores the previous handlers. A second signal while the first is being handled is
+    ignored (the cleanup is already running)."""
+    old: dict[int, Any] = {}
+    fired = [False]
+
+    def handler(signum: int, frame: FrameType | None) -> None:  # noqa: ARG001
+        if fired[0]:
+            return
+        fired[0] = True
+        raise Terminated(signum)
+
+    for s in signals:
+        old[s] = signal.signal(s, handler)
+
+    def restore() -> None:
+        for s, h in old.items():
+            try:
+                signal.signal(s, h)
+            except (ValueError, TypeError):
+                pass
+
+    return restore
+
+
+__all__ = ["PR_SET_PDEATHSIG", "Terminated", "die_with_parent", "parent_death_preexec", "terminate_on_signals"]
