@@ -445,6 +445,7 @@ class TelemetryConfig:
     chunk_period_s: float = 0.25
     fsync: bool = True
     can_trace: str | None = None
+    min_free_s: float = 3600.0
 
     def __post_init__(self) -> None:
         for k in ("data_dir", "session_file", "can_trace"):
@@ -456,6 +457,7 @@ class TelemetryConfig:
         _v.integer("telemetry.ring_capacity", self.ring_capacity, 2, 10_000_000)
         _v.integer("telemetry.chunk_records", self.chunk_records, 1, 1_000_000)
         _v.in_range("telemetry.chunk_period_s", self.chunk_period_s, 0.001, 60.0, unit="s")
+        _v.in_range("telemetry.min_free_s", self.min_free_s, 0.0, 7 * 86400.0, unit="s")
         if self.can_trace is not None and not self.can_trace.endswith((".asc", ".blf", ".log")):
             raise ConfigError(f"unsupported trace format {self.can_trace!r}", key="telemetry.can_trace",
                               allowed=".asc, .blf, .log")

@@ -349,6 +349,7 @@ class HilService:
         self._opened = False
         self._old_handlers: dict[int, Any] = {}
         self.poll_errors = 0  # exceptions out of drive.poll other than its timeout (counted, survived)
+        self._recording_failed = False
         self.control_deaths = 0  # control-server threads found dead by the tick (restarted off the tick)
         self._control_dead = False
 
@@ -473,9 +474,48 @@ class HilService:
             "patient_id": self.cfg.service.patient_id,
             "state_codes": {st.value: int(c) for st, c in STATE_CODES.items()},
         }
+        self._check_recording_space(path, layout)
         self.writer = SessionWriter(path, self.ring, metadata=meta, chunk_records=tcfg.chunk_records,
                                     chunk_period_s=tcfg.chunk_period_s, fsync=tcfg.fsync).start()
         self.session_file = str(path)
+
+    def _check_recording_space(self, path: Path, layout: Any) -> None:
+        """The session's directory must be ours (hil.trusted_dirs) and hold the planned recording:
+        the run's duration if it has one, else ``telemetry.min_free_s``, at the measured bytes per
+        second (288-byte records at 1 kHz: about 1.04 GB/h), plus 10 %."""
+        from hil.telemetry import check_free_space, session_bytes_per_s
+        from hil.trusted_dirs import ensure_private_dir
+
+        tcfg = self.cfg.telemetry
+        ensure_private_dir(path.parent, what="session directory", mode=0o750)
+        seconds = self.duration_s if self.duration_s is not None else tcfg.min_free_s
+        need = 1.1 * session_bytes_per_s(layout, 1.0 / self.dt_s, tcfg.chunk_records) * seconds
+        free = check_free_space(path.parent, need)
+        log.info("session file %s: %.0f MB free, %.0f MB planned", path, free / 1e6, need / 1e6)
+
+    def recording_status(self) -> dict[str, Any]:
+        """The session recording's health (snapshot, summary): see SessionWriter.recording_status."""
+        w = self.writer
+        if w is None:
+            return {"ok": True, "error": "", "errno": None, "records_written": 0, "records_lost": 0,
+                    "bytes_written": 0, "file": self.session_file, "enabled": False}
+        return {**w.recording_status(), "enabled": True}
+
+    def _watch_recording(self) -> None:
+        """Off the tick: the first writer error is published to every client and the session file
+        log at once (the writer thread has logged it). The exercise goes on: losing the recording
+        is not a reason to move or drop the arm."""
+        w = self.writer
+        if w is None or self._recording_failed or w.error is None:
+            return
+        self._recording_failed = True
+        st = w.recording_status()
+        self.last_error = f"recording failed: {st['error']} ({st['records_lost']} records lost so far)"
+        log.error("%s; the session continues unrecorded", self.last_error)
+        if self.control is not None:
+            self.control.publish_event({"kind": "recording_failed", "t_s": self.t_s, "error": st["error"],
+                                        "errno": st["errno"], "records_lost": st["records_lost"],
+                                        "file": st["file"]})
 
     def close(self) -> None:
         """Shut down the drive (disable + release the bus), the socket and the writer. Idempotent."""
@@ -1095,6 +1135,7 @@ class HilService:
             try:
                 if self._control_dead:
                     self._restart_control()
+                self._watch_recording()
                 self._drain_events()
             except Exception as err:  # noqa: BLE001 - never kill the thread
                 log.error("housekeeping: %s", err)
@@ -1161,6 +1202,7 @@ class HilService:
             "session": {"patient_id": self.patient_id, "started_at": self.session_started_at,
                         "file": self.session_file},
             "limits": sup.limits.to_dict(),
+            "recording": self.recording_status(),
         }
 
     def summary(self) -> dict[str, Any]:
@@ -1196,6 +1238,7 @@ class HilService:
             "control_deaths": self.control_deaths,
             "poll_errors": self.poll_errors,
             "bus_health": self._bus_health(),
+            "recording": self.recording_status(),
             "ring_overflow": self.ring.overflow if self.ring is not None else 0,
             "drive": {"phase": st.phase.value, "fault_code": st.fault_code, "fault_text": st.fault_text,
                       "emcy_count": st.emcy_count, "rx_ignored": st.rx_ignored} if st else None,

@@ -74,7 +74,7 @@ import time
 import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Mapping, Sequence
+from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 
@@ -393,6 +393,34 @@ def encode_header(layout: RecordLayout, metadata: Mapping[str, Any], created_at:
     return head + _CRC.pack(zlib.crc32(head))
 
 
+def session_bytes_per_s(layout: RecordLayout, rate_hz: float, chunk_records: int) -> float:
+    """Bytes a session file grows by per second of recording (records plus chunk framing).
+
+    With the default fields (4 estimators) a record is 288 bytes: about 1.04 GB an hour at 1 kHz.
+    """
+    per_chunk = _CHUNK_HEAD.size + _CRC.size
+    return rate_hz * (layout.record_size + per_chunk / max(1, chunk_records))
+
+
+def check_free_space(directory: str | Path, need_bytes: float, *, what: str = "session") -> int:
+    """Refuse to start a recording that cannot fit.
+
+    Returns:
+        The free bytes (for the log).
+
+    Raises:
+        InitializationError: Fewer than ``need_bytes`` are free for this user in ``directory``.
+    """
+    st = os.statvfs(directory)
+    free = st.f_bavail * st.f_frsize
+    if free < need_bytes:
+        raise InitializationError(
+            f"not enough free space for the {what} in {directory}: {free / 1e6:.1f} MB free, "
+            f"{need_bytes / 1e6:.1f} MB needed (telemetry.min_free_s of recording, or the run's --duration); "
+            f"free some space or point telemetry.data_dir elsewhere")
+    return free
+
+
 def encode_chunk(kind: int, seq: int, first: int, n_records: int, payload: bytes) -> bytes:
     """Bytes of one chunk (pure; see the module docstring)."""
     head = _CHUNK_HEAD.pack(CHUNK_MAGIC, kind, 0, seq, first, n_records, len(payload))
@@ -435,6 +463,14 @@ class SessionWriter:
             A crash loses at most about one chunk: min(chunk_records, chunk_period_s x rate).
         fsync: fsync each chunk (turn off only for throw-away benchmarks).
         max_events: Bound of the event queue.
+        write_fn: The function that writes bytes to the file descriptor, ``os.write`` (the
+            default). A documented test seam: a test passes one that raises
+            ``OSError(ENOSPC)`` after some bytes to stand for a full disk where it cannot mount a
+            small tmpfs. The product always uses ``os.write``.
+
+    Storage failures are never silent: any error that stops the writer is logged at once, kept
+    in :attr:`error`, and reported by :meth:`recording_status` (``ok``, ``error``,
+    ``records_lost``), which the service puts into every snapshot and its summary.
 
     Raises:
         InitializationError: The file exists or cannot be created.
@@ -451,7 +487,9 @@ class SessionWriter:
         chunk_period_s: float = 0.5,
         fsync: bool = True,
         max_events: int = 10000,
+        write_fn: Callable[[int, bytes], int] | None = None,
     ) -> None:
+        self._write = os.write if write_fn is None else write_fn
         if isinstance(chunk_records, bool) or not isinstance(chunk_records, int) or chunk_records < 1:
             raise ConfigError(f"{chunk_records!r}", key="telemetry.chunk_records", allowed="integer >= 1")
         if not (isinstance(chunk_period_s, (int, float)) and math.isfinite(chunk_period_s) and chunk_period_s > 0):
@@ -544,6 +582,28 @@ class SessionWriter:
         if self._error is not None:
             raise OperationError(f"session writer for {self.path} failed: {self._error}") from self._error
 
+    @property
+    def records_lost(self) -> int:
+        """Records that will never reach the file: dropped by a full ring, plus, once the writer
+        has stopped on an error, every record committed since the last one written."""
+        lost = self.ring.overflow
+        if self._error is not None:
+            lost += max(0, self.ring.committed - self._records_written)
+        return lost
+
+    def recording_status(self) -> dict[str, Any]:
+        """JSON-ready state of the recording, for snapshots and summaries (any thread).
+
+        Returns:
+            ``{"ok", "error", "errno", "records_written", "records_lost", "bytes_written",
+            "file"}``; ``ok`` is False once the writer stopped on an error or lost records.
+        """
+        err = self._error
+        lost = self.records_lost
+        return {"ok": err is None and lost == 0, "error": "" if err is None else str(err),
+                "errno": getattr(err, "errno", None), "records_written": self._records_written,
+                "records_lost": lost, "bytes_written": self._bytes, "file": str(self.path)}
+
     def stats(self) -> WriterStats:
         """Current counters."""
         return WriterStats(
@@ -606,7 +666,7 @@ class SessionWriter:
         t0 = time.monotonic()
         written = 0
         while written < len(data):  # os.write may be partial
-            written += os.write(self._fd, data[written:])
+            written += self._write(self._fd, data[written:])
         if self.fsync:
             os.fsync(self._fd)
         dt = time.monotonic() - t0
@@ -660,9 +720,10 @@ class SessionWriter:
                     self._flush_records(force=True)
                     next_t = now + self.chunk_period_s
             self._flush_all()
-        except OSError as err:
+        except Exception as err:  # noqa: BLE001 - OSError (ENOSPC, EIO, ...) or anything else: never silent
             self._error = err
-            log.error("session writer stopped: cannot write %s: %s", self.path, err)
+            log.error("session writer stopped: cannot write %s: %s; the recording is lost from record %d on "
+                      "(the loop goes on)", self.path, err, self._records_written)
 
 
 # --------------------------------------------------------------------------------------------
@@ -1077,7 +1138,9 @@ __all__ = [
     "TelemetryRing",
     "WriterStats",
     "default_fields",
+    "check_free_space",
     "encode_chunk",
+    "session_bytes_per_s",
     "encode_header",
     "read_session",
     "start_can_trace_process",

@@ -173,3 +173,120 @@ def test_a_dead_control_server_pauses_the_exercise_and_is_restarted(sim_factory:
         assert svc.summary()["control_deaths"] == 1
     finally:
         svc.close()
+
+
+# -- storage failures are visible ------------------------------------------------------------------
+
+@pytest.fixture
+def tiny_fs(tmp_path: Path):
+    """A 2 MB tmpfs (needs CAP_SYS_ADMIN: root here; skipped where mounting is not permitted, and
+    the writer-level test below covers ENOSPC through the writer's documented seam)."""
+    import subprocess
+
+    d = tmp_path / "tiny"
+    d.mkdir()
+    r = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=2m,mode=0700", "tmpfs", str(d)], capture_output=True)
+    if r.returncode != 0:
+        pytest.skip(f"cannot mount a tmpfs here: {r.stderr.decode(errors='replace').strip()}")
+    try:
+        yield d
+    finally:
+        subprocess.run(["umount", "-l", str(d)], check=False)
+
+
+@pytest.mark.multiprocess
+def test_a_full_disk_reaches_the_snapshot_and_the_summary_and_the_arm_stays_held(
+        sim_factory: Any, virtual_channel: str, tmp_path: Path, tiny_fs: Path) -> None:
+    """With the session on a 2 MB tmpfs the writer stopped with ENOSPC after 7 s: one log line,
+    nothing in the summary JSON, the snapshot or the dashboard."""
+    sim_factory("virtual", virtual_channel, lockstep=True, theta0_rad=-0.7, theta_min_rad=-0.7)
+    cfg = make_cfg(virtual_channel, tmp_path, telemetry={"data_dir": str(tiny_fs), "record": True, "min_free_s": 1.0},
+                   control={"enabled": True, "socket_path": str(tmp_path / "run" / "c.sock")})
+    svc = HilService(cfg, install_signal_handlers=False)
+    try:
+        _start_manual(svc)
+        with ControlClient(tmp_path / "run" / "c.sock", timeout_s=2.0) as client:
+            client.request("subscribe", {"rate_hz": 1.0})
+            _manual(svc, 1500)
+            assert svc.sup.state is S.EXERCISING
+            assert svc.snapshot()["recording"]["ok"] is True
+            deadline = time.monotonic() + 60
+            while svc.writer.error is None and time.monotonic() < deadline:
+                _manual(svc, 200)
+            assert svc.writer.error is not None
+            _manual(svc, 500)
+            rec = svc.snapshot()["recording"]
+            assert rec["ok"] is False and rec["errno"] == 28 and "No space left" in rec["error"]
+            assert rec["records_lost"] >= 500
+            svc._watch_recording()  # what housekeeping does off the tick
+            ev = client.wait_for(lambda m: m.get("type") == "event" and m.get("kind") == "recording_failed")
+            assert ev["errno"] == 28 and ev["records_lost"] > 0
+        assert svc.sup.state is S.EXERCISING  # the recording is lost, the exercise and the arm are not
+        summ = svc.summary()["recording"]
+        assert summ["ok"] is False and summ["records_lost"] >= rec["records_lost"]
+    finally:
+        svc.close()
+
+
+def test_a_session_that_cannot_fit_is_refused_before_it_starts(virtual_channel: str, tmp_path: Path,
+                                                               tiny_fs: Path) -> None:
+    from hil.errors import InitializationError
+
+    cfg = make_cfg(virtual_channel, tmp_path, telemetry={"data_dir": str(tiny_fs), "record": True,
+                                                         "min_free_s": 60.0})
+    svc = HilService(cfg, install_signal_handlers=False)
+    with pytest.raises(InitializationError, match="not enough free space"):
+        svc.open()
+    svc.close()
+
+
+def test_a_session_directory_of_another_user_is_refused(virtual_channel: str, tmp_path: Path) -> None:
+    import os
+
+    from hil.errors import InitializationError
+
+    data = tmp_path / "data"
+    (data / "sessions").mkdir(parents=True)
+    os.chown(data / "sessions", 12345, 12345)
+    svc = HilService(make_cfg(virtual_channel, tmp_path, telemetry={"data_dir": str(data), "record": True}),
+                     install_signal_handlers=False)
+    with pytest.raises(InitializationError, match="another user"):
+        svc.open()
+    svc.close()
+
+
+def test_writer_error_through_the_write_seam(tmp_path: Path) -> None:
+    """The same failure without a tmpfs: SessionWriter's documented write_fn seam raises
+    ENOSPC after 64 KiB, as a full disk does."""
+    import errno
+    import os
+
+    from hil.telemetry import RecordLayout, SessionWriter, TelemetryRing, default_fields
+
+    budget = [64 * 1024]
+
+    def full_disk_write(fd: int, data: bytes) -> int:
+        if budget[0] <= 0:
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        n = min(len(data), budget[0])
+        budget[0] -= n
+        return os.write(fd, data[:n])
+
+    layout = RecordLayout(default_fields(("rls",)))
+    ring = TelemetryRing(layout, capacity=1024)
+    w = SessionWriter(tmp_path / "s.rhs", ring, chunk_records=50, chunk_period_s=0.01, write_fn=full_disk_write).start()
+    try:
+        for i in range(3000):
+            row = ring.claim()
+            row[0] = i * 1e-3
+            ring.commit()
+            if i % 100 == 0:
+                time.sleep(0.005)
+        deadline = time.monotonic() + 5
+        while w.error is None and time.monotonic() < deadline:
+            time.sleep(0.01)
+        st = w.recording_status()
+        assert st["ok"] is False and st["errno"] == errno.ENOSPC
+        assert st["records_written"] + st["records_lost"] == 3000
+    finally:
+        w.close()
