@@ -92,8 +92,9 @@ def parse_yaml_text(text: str, *, source: str | None = None) -> Any:
             scalar Python refuses (e.g. an integer of more than 4300 digits); the message gives
             the line and column where PyYAML knows them.
     """
-    loader = _StrictLoader(text)
+    loader: _StrictLoader | None = None
     try:
+        loader = _StrictLoader(text)  # the reader already refuses control characters here
         return loader.get_single_data()
     except yaml.YAMLError as err:
         mark = getattr(err, "problem_mark", None)
@@ -107,7 +108,8 @@ def parse_yaml_text(text: str, *, source: str | None = None) -> Any:
         # scalars Python itself refuses: int('9' * 5000), a timestamp out of range, ...
         raise ConfigError(f"invalid YAML value: {type(err).__name__}: {str(err)[:200]}", source=source) from None
     finally:
-        loader.dispose()
+        if loader is not None:
+            loader.dispose()
 
 
 def read_yaml(path: str | Path) -> dict[str, Any]:

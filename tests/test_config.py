@@ -198,6 +198,7 @@ _HOSTILE_YAML = {
     "huge_int": (b"loop:\n  period_s: " + b"9" * 5000 + b"\n", "4300 digits"),
     "bad_timestamp": (b"a: 2024-13-45\n", "month"),
     "huge_file": (b"a: 1\n" + b"#" * (2 << 20) + b"\n", "too large"),
+    "control_char": (b"a: \x01\n", "invalid YAML"),  # found by tests/test_fuzz_config.py
 }
 
 
