@@ -1236,6 +1236,7 @@ class HilService:
             "tick_errors": self.tick_errors,
             "last_error": self.last_error,
             "control_deaths": self.control_deaths,
+            "control": _control_stats(self.control),
             "poll_errors": self.poll_errors,
             "bus_health": self._bus_health(),
             "recording": self.recording_status(),
@@ -1245,6 +1246,14 @@ class HilService:
             "realtime": self.realtime_report.to_dict() if self.realtime_report is not None else None,
             "lockstep": self.lockstep,
         }
+
+
+def _control_stats(ctl: Any) -> dict[str, Any] | None:
+    if ctl is None:
+        return None
+    import dataclasses
+
+    return dataclasses.asdict(ctl.stats())
 
 
 def _bus_health_of(drive: Any) -> dict[str, Any]:
