@@ -35,6 +35,8 @@ drive:
   sdo_timeout_s: 0.5             # per SDO request at start-up
   nmt_on_shutdown: pre_operational   # NMT state left at exit (SDO stays available)
   vendor: epos4                  # EMCY text table
+  bus_error_limit_per_s: 20      # receive errors (undecodable frames) tolerated per second; above: bus unhealthy -> FAULT
+  duplicate_frame_limit: 3       # frames no single producer could send (2 producers of a COB-ID) per second before FAULT
 
 robot:                           # NOMINAL robot at the joint (commissioning: hil calibrate)
   j_kgm2: 0.1                    # J_M + J_R (kg m^2) = J_n of the paper
@@ -141,13 +143,18 @@ telemetry:
   chunk_period_s: 0.25
   fsync: true
   can_trace: null                # e.g. /var/lib/rehab-hil/trace.blf: raw bus by python-can's can.logger in its own process (.asc/.blf/.log; never overwritten)
+  min_free_s: 3600               # a run without --duration needs room for this much recording (~1.04 GB/h at 1 kHz) or is refused
 
 control:                         # the clinician's dashboard connects here (never over the network)
   enabled: true
-  socket_path: null              # null: $XDG_RUNTIME_DIR/rehab-hil/control.sock (systemd RuntimeDirectory)
+  socket_path: null              # null: root -> /run/rehab-hil/control.sock, else a private $XDG_RUNTIME_DIR, else /tmp/rehab-hil-$UID
   mode: "0660"                   # owner + group; never world-accessible
   group: null                    # e.g. rehab-clinic: the group allowed to connect
-  max_clients: 32
+  max_clients: 32                # beyond: only a reserved e-stop slot
+  max_clients_per_process: 4     # connections one client process may hold
+  reserved_estop_slots: 4        # extra connections that accept only estop and get_status
+  max_commands_per_s: 50.0       # per client (estop is never limited)
+  max_read_bytes_per_s: 65536    # per client; beyond, it is not read until its second is over
 
 service:
   patient_id: null               # start a session at start-up (seeds the estimators from the patient's history)

@@ -82,20 +82,26 @@ _PEERCRED = struct.Struct("3i")
 def default_socket_path() -> Path:
     """The control socket's default path, the same for the service and the dashboard.
 
-    * running as root: ``/run/rehab-hil/control.sock`` (:data:`SYSTEM_SOCKET_PATH`);
+    * ``/run/rehab-hil/control.sock`` (:data:`SYSTEM_SOCKET_PATH`) when running as root, or when
+      ``/run/rehab-hil`` exists: the systemd unit's ``RuntimeDirectory``, so that a clinician's
+      dashboard finds the system service whatever its own runtime directory is;
     * else ``$XDG_RUNTIME_DIR/rehab-hil/control.sock`` if ``XDG_RUNTIME_DIR`` is set, absolute,
-      and a directory owned by this user and private to them (mode 0700, as systemd makes it);
-    * else ``/tmp/rehab-hil-$UID/control.sock``. A directory there that someone else made is
-      refused when the server starts (:func:`hil.trusted_dirs.check_trusted_dir`), never used.
+      a directory, owned by this user or root and writable by nobody else (systemd's
+      ``/run/user/$UID``, mode 0700);
+    * else ``/tmp/rehab-hil-$UID/control.sock``.
+
+    Whatever the path, the server refuses a socket directory that someone else could change
+    when it starts (:func:`hil.trusted_dirs.check_trusted_dir`): a directory pre-created by
+    another user is never used.
     """
     uid = os.geteuid()
-    if uid == 0:
+    if uid == 0 or SYSTEM_SOCKET_PATH.parent.is_dir():
         return SYSTEM_SOCKET_PATH
     xdg = os.environ.get("XDG_RUNTIME_DIR", "")
     if xdg and os.path.isabs(xdg):
         try:
             st = os.stat(xdg)
-            if stat.S_ISDIR(st.st_mode) and st.st_uid == uid and not stat.S_IMODE(st.st_mode) & 0o077:
+            if stat.S_ISDIR(st.st_mode) and st.st_uid in (uid, 0) and not stat.S_IMODE(st.st_mode) & 0o022:
                 return Path(xdg) / "rehab-hil" / "control.sock"
         except OSError:
             pass

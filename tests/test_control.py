@@ -136,14 +136,26 @@ def test_default_socket_path(monkeypatch, sockdir):
     monkeypatch.setenv("XDG_RUNTIME_DIR", str(sockdir))
     if os.geteuid() == 0:
         assert default_socket_path() == Path("/run/rehab-hil/control.sock")
-    # another user: the runtime dir only if it is theirs and private (changed by issue 10: a
-    # runtime dir that is missing or someone else's was used as is)
+    # another user: the system service's runtime directory if it exists (the dashboard of a
+    # clinician finds the systemd service), else the runtime dir only if it is theirs (or root's)
+    # and writable by nobody else (changed by issue 10: any runtime dir was used as is)
+    import hil.control as hc
+
     uid = 4321
     monkeypatch.setattr(os, "geteuid", lambda: uid)
+    (sockdir / "sys").mkdir()
+    monkeypatch.setattr(hc, "SYSTEM_SOCKET_PATH", sockdir / "sys" / "control.sock")
+    assert default_socket_path() == sockdir / "sys" / "control.sock"
+    monkeypatch.setattr(hc, "SYSTEM_SOCKET_PATH", sockdir / "absent" / "control.sock")
     os.chown(sockdir, uid, -1)
     os.chmod(sockdir, 0o700)
     assert default_socket_path() == sockdir / "rehab-hil" / "control.sock"
-    os.chmod(sockdir, 0o755)
+    os.chmod(sockdir, 0o777)
+    assert default_socket_path() == Path(f"/tmp/rehab-hil-{uid}/control.sock")
+    os.chown(sockdir, 0, -1)
+    os.chmod(sockdir, 0o755)  # root's and closed, like /run for the systemd unit (XDG_RUNTIME_DIR=%t)
+    assert default_socket_path() == sockdir / "rehab-hil" / "control.sock"
+    os.chown(sockdir, 12345, -1)
     assert default_socket_path() == Path(f"/tmp/rehab-hil-{uid}/control.sock")
     monkeypatch.setenv("XDG_RUNTIME_DIR", "/run/user/1234")  # missing
     assert default_socket_path() == Path(f"/tmp/rehab-hil-{uid}/control.sock")
