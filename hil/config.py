@@ -23,6 +23,95 @@ CONFIG_DIR = Path(__file__).resolve().parent.parent / "config"
 """The project's ``config/`` folder (profiles shipped with the source tree)."""
 
 
+MAX_CONFIG_BYTES = 1 << 20
+"""Largest config file read (bytes): a profile is ~11 KiB; anything near this is not a config."""
+
+MAX_YAML_DEPTH = 32
+"""Deepest nesting of mappings/sequences accepted in a config file (a profile nests 3 deep)."""
+
+
+class _StrictLoader(yaml.SafeLoader):
+    """``yaml.SafeLoader`` that is total and bounded on any input.
+
+    * Aliases (``*name``) are refused: a config never needs them, and they are how a few
+      hundred bytes expand into gigabytes (the "billion laughs" alias bomb). Anchors alone are
+      harmless and accepted.
+    * Duplicate keys in one mapping are refused (plain YAML silently keeps the last).
+    * Nesting deeper than :data:`MAX_YAML_DEPTH` is refused before the composer recurses
+      (PyYAML's recursive composer would otherwise die with ``RecursionError``).
+    """
+
+    def __init__(self, stream: str) -> None:
+        super().__init__(stream)
+        self._depth = 0
+
+    def compose_node(self, parent: Any, index: Any) -> Any:  # noqa: D102 - PyYAML hook
+        if self.check_event(yaml.AliasEvent):
+            ev = self.peek_event()
+            raise yaml.composer.ComposerError(None, None, f"alias *{ev.anchor} is not allowed in a config file",
+                                              ev.start_mark)
+        if self.check_event(yaml.MappingStartEvent) or self.check_event(yaml.SequenceStartEvent):
+            self._depth += 1
+            if self._depth > MAX_YAML_DEPTH:
+                ev = self.peek_event()
+                raise yaml.composer.ComposerError(None, None, f"nesting deeper than {MAX_YAML_DEPTH} levels",
+                                                  ev.start_mark)
+            try:
+                return super().compose_node(parent, index)
+            finally:
+                self._depth -= 1
+        return super().compose_node(parent, index)
+
+    def construct_mapping(self, node: Any, deep: bool = False) -> Any:  # noqa: D102 - PyYAML hook
+        if isinstance(node, yaml.MappingNode):
+            seen: dict[Any, Any] = {}
+            for key_node, _ in node.value:
+                if key_node.tag == "tag:yaml.org,2002:merge":
+                    raise yaml.constructor.ConstructorError(None, None, "merge keys (<<) are not allowed in a config file",
+                                                            key_node.start_mark)
+                key = self.construct_object(key_node, deep=True)
+                try:
+                    first = seen.get(key)
+                except TypeError:
+                    continue  # unhashable: the base class reports it with its mark
+                if first is not None:
+                    raise yaml.constructor.ConstructorError(
+                        None, None, f"duplicate key {key!r} (first at line {first.line + 1})", key_node.start_mark)
+                seen[key] = key_node.start_mark
+        return super().construct_mapping(node, deep=deep)
+
+
+def parse_yaml_text(text: str, *, source: str | None = None) -> Any:
+    """Parse one YAML document with the strict loader (see :class:`_StrictLoader`).
+
+    Total: any input gives a value or a :class:`ConfigError`, bounded in time and memory by
+    the input's length (no aliases, bounded depth).
+
+    Raises:
+        ConfigError: Invalid YAML, an alias, a merge key, a duplicate key, too deep, or a
+            scalar Python refuses (e.g. an integer of more than 4300 digits); the message gives
+            the line and column where PyYAML knows them.
+    """
+    loader: _StrictLoader | None = None
+    try:
+        loader = _StrictLoader(text)  # the reader already refuses control characters here
+        return loader.get_single_data()
+    except yaml.YAMLError as err:
+        mark = getattr(err, "problem_mark", None)
+        where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark is not None else ""
+        problem = getattr(err, "problem", None) or str(err)
+        raise ConfigError(f"invalid YAML{where}: {problem}", source=source) from None
+    except RecursionError:
+        raise ConfigError(f"invalid YAML: nested too deeply (allowed: <= {MAX_YAML_DEPTH} levels)",
+                          source=source) from None
+    except (ValueError, OverflowError, TypeError, ArithmeticError) as err:
+        # scalars Python itself refuses: int('9' * 5000), a timestamp out of range, ...
+        raise ConfigError(f"invalid YAML value: {type(err).__name__}: {str(err)[:200]}", source=source) from None
+    finally:
+        if loader is not None:
+            loader.dispose()
+
+
 def read_yaml(path: str | Path) -> dict[str, Any]:
     """Read a YAML config file into a dict.
 
@@ -33,24 +122,31 @@ def read_yaml(path: str | Path) -> dict[str, Any]:
         The top-level mapping (an empty file gives ``{}``).
 
     Raises:
-        ConfigError: The file is missing or unreadable, is not valid YAML (the error gives the
-            line and column), or its top level is not a mapping.
+        ConfigError: The file is missing or unreadable, larger than :data:`MAX_CONFIG_BYTES`,
+            not UTF-8, not valid YAML (the error gives the line and column), uses aliases or
+            merge keys, repeats a key, nests deeper than :data:`MAX_YAML_DEPTH`, or its top
+            level is not a mapping.
     """
     p = Path(path)
     source = str(p)
     try:
-        text = p.read_text(encoding="utf-8")
+        with open(p, "rb") as f:
+            raw = f.read(MAX_CONFIG_BYTES + 1)
     except FileNotFoundError:
         raise ConfigError("config file not found", source=source) from None
+    except IsADirectoryError:
+        raise ConfigError("config path is a directory, not a file", source=source) from None
     except OSError as err:
-        raise ConfigError(f"cannot read config file: {err.strerror}", source=source) from None
+        raise ConfigError(f"cannot read config file: {err.strerror or err}", source=source) from None
+    if len(raw) > MAX_CONFIG_BYTES:
+        raise ConfigError(f"config file too large (allowed: <= {MAX_CONFIG_BYTES} bytes)", source=source)
     try:
-        data = yaml.safe_load(text)
-    except yaml.YAMLError as err:
-        mark = getattr(err, "problem_mark", None)
-        where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark is not None else ""
-        problem = getattr(err, "problem", None) or str(err)
-        raise ConfigError(f"invalid YAML{where}: {problem}", source=source) from None
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as err:
+        line = raw.count(b"\n", 0, err.start) + 1
+        raise ConfigError(f"not UTF-8: byte 0x{raw[err.start]:02X} at offset {err.start} (line {line})",
+                          source=source) from None
+    data = parse_yaml_text(text, source=source)
     if data is None:
         return {}
     if not isinstance(data, dict):
@@ -356,6 +452,7 @@ class TelemetryConfig:
     chunk_period_s: float = 0.25
     fsync: bool = True
     can_trace: str | None = None
+    min_free_s: float = 3600.0
 
     def __post_init__(self) -> None:
         for k in ("data_dir", "session_file", "can_trace"):
@@ -367,6 +464,7 @@ class TelemetryConfig:
         _v.integer("telemetry.ring_capacity", self.ring_capacity, 2, 10_000_000)
         _v.integer("telemetry.chunk_records", self.chunk_records, 1, 1_000_000)
         _v.in_range("telemetry.chunk_period_s", self.chunk_period_s, 0.001, 60.0, unit="s")
+        _v.in_range("telemetry.min_free_s", self.min_free_s, 0.0, 7 * 86400.0, unit="s")
         if self.can_trace is not None and not self.can_trace.endswith((".asc", ".blf", ".log")):
             raise ConfigError(f"unsupported trace format {self.can_trace!r}", key="telemetry.can_trace",
                               allowed=".asc, .blf, .log")
@@ -395,7 +493,11 @@ class ControlConfig:
             ``--socket`` overrides it.
         mode: Permission bits of the socket file, as an octal string (``"0660"``) or int.
         group: Group name (or gid) allowed to connect, or None.
-        max_clients: Connections beyond this are refused.
+        max_clients: Connections beyond this get only a reserved e-stop slot.
+        max_clients_per_process: Connections one peer process may hold (SO_PEERCRED).
+        reserved_estop_slots: Extra connections that accept only estop and get_status.
+        max_commands_per_s: Commands parsed per client per second (estop exempt).
+        max_read_bytes_per_s: Bytes read per client per second before it is paused.
     """
 
     enabled: bool = True
@@ -403,6 +505,10 @@ class ControlConfig:
     mode: int | str = 0o660
     group: str | int | None = None
     max_clients: int = 32
+    max_clients_per_process: int = 4
+    reserved_estop_slots: int = 4
+    max_commands_per_s: float = 50.0
+    max_read_bytes_per_s: int = 65536
 
     def __post_init__(self) -> None:
         _bool("control.enabled", self.enabled)
@@ -422,6 +528,10 @@ class ControlConfig:
         if self.group is not None and (isinstance(self.group, bool) or not isinstance(self.group, (str, int))):
             raise ConfigError(f"expected a group name or gid, got {self.group!r}", key="control.group")
         _v.integer("control.max_clients", self.max_clients, 1, 1024)
+        _v.integer("control.max_clients_per_process", self.max_clients_per_process, 1, 1024)
+        _v.integer("control.reserved_estop_slots", self.reserved_estop_slots, 1, 64)
+        _v.in_range("control.max_commands_per_s", self.max_commands_per_s, 1.0, 10_000.0, unit="1/s")
+        _v.integer("control.max_read_bytes_per_s", self.max_read_bytes_per_s, 4096, 16 << 20)
 
     @classmethod
     def from_mapping(cls, data: Mapping[str, Any], *, source: str | None = None) -> "ControlConfig":

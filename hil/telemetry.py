@@ -87,7 +87,7 @@ import time
 import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Mapping, Sequence
+from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 
@@ -456,6 +456,37 @@ def encode_header(layout: RecordLayout, metadata: Mapping[str, Any], created_at:
     return head + _CRC.pack(zlib.crc32(head))
 
 
+def session_bytes_per_s(layout: RecordLayout, rate_hz: float, chunk_records: int) -> float:
+    """Upper bound on the bytes a session file grows by per second of recording (records
+    uncompressed, plus chunk framing): the free-space check plans with it.
+
+    With the default fields a record is about 300 bytes uncompressed: about 1.1 GB an hour at
+    1 kHz. Format 2's compressed chunks measure about a third of that
+    (``tools/bench_session_size.py``), so the check errs on the safe side.
+    """
+    per_chunk = _CHUNK_HEAD.size + _CRC.size
+    return rate_hz * (layout.record_size + per_chunk / max(1, chunk_records))
+
+
+def check_free_space(directory: str | Path, need_bytes: float, *, what: str = "session") -> int:
+    """Refuse to start a recording that cannot fit.
+
+    Returns:
+        The free bytes (for the log).
+
+    Raises:
+        InitializationError: Fewer than ``need_bytes`` are free for this user in ``directory``.
+    """
+    st = os.statvfs(directory)
+    free = st.f_bavail * st.f_frsize
+    if free < need_bytes:
+        raise InitializationError(
+            f"not enough free space for the {what} in {directory}: {free / 1e6:.1f} MB free, "
+            f"{need_bytes / 1e6:.1f} MB needed (telemetry.min_free_s of recording, or the run's --duration); "
+            f"free some space or point telemetry.data_dir elsewhere")
+    return free
+
+
 def encode_chunk(kind: int, seq: int, first: int, n_records: int, payload: bytes, flags: int = 0) -> bytes:
     """Bytes of one chunk (pure; see the module docstring)."""
     head = _CHUNK_HEAD.pack(CHUNK_MAGIC, kind, flags, seq, first, n_records, len(payload))
@@ -576,6 +607,14 @@ class SessionWriter:
 
     Attributes:
         chunk_costs_s: ``(encode_s, write_fsync_s)`` of the last 100 000 record chunks.
+        write_fn: The function that writes bytes to the file descriptor, ``os.write`` (the
+            default). A documented test seam: a test passes one that raises
+            ``OSError(ENOSPC)`` after some bytes to stand for a full disk where it cannot mount a
+            small tmpfs. The product always uses ``os.write``.
+
+    Storage failures are never silent: any error that stops the writer is logged at once, kept
+    in :attr:`error`, and reported by :meth:`recording_status` (``ok``, ``error``,
+    ``records_lost``), which the service puts into every snapshot and its summary.
 
     Raises:
         InitializationError: The file exists or cannot be created.
@@ -596,7 +635,9 @@ class SessionWriter:
         warn_bytes: int | None = 1 << 30,
         min_free_bytes: int | None = 1 << 30,
         created_at: str | None = None,
+        write_fn: Callable[[int, bytes], int] | None = None,
     ) -> None:
+        self._write = os.write if write_fn is None else write_fn
         if isinstance(chunk_records, bool) or not isinstance(chunk_records, int) or chunk_records < 1:
             raise ConfigError(f"{chunk_records!r}", key="telemetry.chunk_records", allowed="integer >= 1")
         if not (isinstance(chunk_period_s, (int, float)) and math.isfinite(chunk_period_s) and chunk_period_s > 0):
@@ -696,6 +737,28 @@ class SessionWriter:
         if self._error is not None:
             raise OperationError(f"session writer for {self.path} failed: {self._error}") from self._error
 
+    @property
+    def records_lost(self) -> int:
+        """Records that will never reach the file: dropped by a full ring, plus, once the writer
+        has stopped on an error, every record committed since the last one written."""
+        lost = self.ring.overflow
+        if self._error is not None:
+            lost += max(0, self.ring.committed - self._records_written)
+        return lost
+
+    def recording_status(self) -> dict[str, Any]:
+        """JSON-ready state of the recording, for snapshots and summaries (any thread).
+
+        Returns:
+            ``{"ok", "error", "errno", "records_written", "records_lost", "bytes_written",
+            "file"}``; ``ok`` is False once the writer stopped on an error or lost records.
+        """
+        err = self._error
+        lost = self.records_lost
+        return {"ok": err is None and lost == 0, "error": "" if err is None else str(err),
+                "errno": getattr(err, "errno", None), "records_written": self._records_written,
+                "records_lost": lost, "bytes_written": self._bytes, "file": str(self.path)}
+
     def stats(self) -> WriterStats:
         """Current counters."""
         return WriterStats(
@@ -758,7 +821,7 @@ class SessionWriter:
         t0 = time.monotonic()
         written = 0
         while written < len(data):  # os.write may be partial
-            written += os.write(self._fd, data[written:])
+            written += self._write(self._fd, data[written:])
         if self.fsync:
             os.fsync(self._fd)
         dt = time.monotonic() - t0
@@ -838,9 +901,10 @@ class SessionWriter:
                     self._flush_records(force=True)
                     next_t = now + self.chunk_period_s
             self._flush_all()
-        except OSError as err:
+        except Exception as err:  # noqa: BLE001 - OSError (ENOSPC, EIO, ...) or anything else: never silent
             self._error = err
-            log.error("session writer stopped: cannot write %s: %s", self.path, err)
+            log.error("session writer stopped: cannot write %s: %s; the recording is lost from record %d on "
+                      "(the loop goes on)", self.path, err, self._records_written)
 
 
 # --------------------------------------------------------------------------------------------
@@ -1239,7 +1303,12 @@ def start_can_trace_process(
         cmd += ["-b", str(int(bitrate_bps))]
     if port is not None:
         cmd += ["--bus-kwargs", f"port={int(port)}"]  # python-can >= 4.5
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True)
+    from hil.proclife import parent_death_preexec
+
+    # its own session (a Ctrl-C to the service does not cut the trace short), and SIGINT -- the
+    # logger's clean stop -- if the service dies without stopping it
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True,
+                            preexec_fn=parent_death_preexec(_signal.SIGINT))
     deadline = time.monotonic() + ready_timeout_s
     assert proc.stdout is not None
     seen = b""
@@ -1290,7 +1359,9 @@ __all__ = [
     "FLOAT32_FIELDS",
     "decode_records",
     "default_fields",
+    "check_free_space",
     "encode_chunk",
+    "session_bytes_per_s",
     "encode_header",
     "encode_records",
     "read_session",
