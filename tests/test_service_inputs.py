@@ -264,6 +264,7 @@ def test_writer_error_through_the_write_seam(tmp_path: Path) -> None:
     from hil.telemetry import RecordLayout, SessionWriter, TelemetryRing, default_fields
 
     budget = [64 * 1024]
+    rng = __import__("numpy").random.default_rng(7)  # random rows: compressed chunks stay large
 
     def full_disk_write(fd: int, data: bytes) -> int:
         if budget[0] <= 0:
@@ -278,6 +279,7 @@ def test_writer_error_through_the_write_seam(tmp_path: Path) -> None:
     try:
         for i in range(3000):
             row = ring.claim()
+            row[:] = rng.random(len(row))
             row[0] = i * 1e-3
             ring.commit()
             if i % 100 == 0:
