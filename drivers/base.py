@@ -236,6 +236,26 @@ class DriveABC(abc.ABC):
     def request_fault_reset(self) -> None:
         """Ask for a fault reset (controlword bit 7 rising edge)."""
 
+    # -- recovery and feedback health (defaults for drives without them) -----------------------
+    def request_resume_hold(self) -> None:
+        """Back to torque control from the drive's quick stop without removing torque.
+
+        A CiA 402 drive takes QUICK STOP ACTIVE -> OPERATION ENABLED (transition 16) and the
+        RPDO carrying that controlword already carries the staged command, so the arm the
+        quick stop holds is never released. Default: :meth:`request_enable`.
+        """
+        self.request_enable()
+
+    def request_recover(self) -> None:
+        """Bring a drive that left its cyclic state (e.g. NMT PRE-OPERATIONAL after its
+        heartbeat reaction) back: NMT start, sample counters re-synchronised. Default: nothing."""
+
+    @property
+    def feedback_lag_periods(self) -> int:
+        """SYNCs sent since the last re-synchronisation that no sample has answered yet
+        (0 for a drive that does not count them)."""
+        return 0
+
     # -- tear-down ----------------------------------------------------------------------------
     def shutdown(self) -> None:
         """Disable the drive if possible and release the bus. Idempotent."""

@@ -75,8 +75,8 @@ TRANSITIONS: dict[SupervisorState, frozenset[SupervisorState]] = {
     S.HOLDING: frozenset({S.EXERCISING, S.STOPPING, S.FAULT, S.ESTOP}),
     S.EXERCISING: frozenset({S.HOLDING, S.STOPPING, S.FAULT, S.ESTOP}),
     S.STOPPING: frozenset({S.IDLE, S.FAULT, S.ESTOP}),
-    S.FAULT: frozenset({S.IDLE, S.ESTOP}),
-    S.ESTOP: frozenset({S.IDLE}),
+    S.FAULT: frozenset({S.IDLE, S.ENABLING, S.ESTOP}),  # -> ENABLING: ack while the drive holds
+    S.ESTOP: frozenset({S.IDLE, S.ENABLING}),
 }
 """Allowed transitions; anything else is a programming error (raises in :meth:`Supervisor._go`)."""
 
@@ -92,6 +92,8 @@ class DriveRequest(enum.Enum):
     DISABLE = "disable"
     QUICK_STOP = "quick_stop"
     FAULT_RESET = "fault_reset"
+    RESUME = "resume"  # back to OPERATION ENABLED from the drive's quick stop, torque never removed
+    RECOVER = "recover"  # NMT start + sample counters re-synchronised (drive left OPERATIONAL)
 
 
 class Reason(enum.Enum):
@@ -130,7 +132,35 @@ class Reason(enum.Enum):
     TRACKING_ERROR = "|tracking error| {value:.4f} rad above the limit {limit:.4f} rad"
     ENABLE_TIMEOUT = "drive did not enable within {limit:.2f} s"
     DISABLE_TIMEOUT = "drive did not disable within {limit:.2f} s"
+    # acknowledgement and recovery (hil/safety.py: ack_fault)
+    FAULT_ACK_HOLD = "fault acknowledged; the drive holds the arm: resuming the hold at {value:.4f} rad"
+    RESUMED = "drive back in OPERATION ENABLED; holding {value:.4f} rad"
+    FAULT_ACK_NO_HOLD = ("fault acknowledged; the drive could not hold the arm (drive phase {phase}): "
+                         "fault reset, power stage off")
+    RECOVERING = "fault acknowledged; bringing the drive back (NMT start, fault reset)"
+    RECOVERY_FAILED = "recovery failed: no sample from the drive {value:.2f} s after the NMT start (limit {limit:.2f} s)"
+    RESUME_TIMEOUT = "the drive did not leave its quick stop within {limit:.2f} s (it still holds the arm)"
+    # feedback and command health
+    STALE_FEEDBACK = "no fresh sample for {value_ms:.1f} ms while powered (limit {limit_ms:.1f} ms)"
+    FEEDBACK_LATE = "feedback {value_ms:.1f} ms behind the SYNCs (limit {limit_ms:.1f} ms)"
+    OSCILLATION = "current command reversed {value:.0f} times within {limit:.2f} s (oscillation)"
+    SATURATED = "current command at its limit for {value:.3f} s (limit {limit:.3f} s)"
+    # plausibility at enable (hil/plausibility.py)
+    IMPLAUSIBLE_SIGN = ("drive direction reversed against the robot model: hold-torque ratio {value:+.2f} "
+                        "(expected +{limit:.2f}..); quick stop, the drive holds the arm; fix drive.gear_ratio")
+    IMPLAUSIBLE_SCALE = ("drive scale does not match the robot model: hold-torque ratio {value:.2f} "
+                         "(bound {limit:.2f}); lowering to rest; check robot.k_t_nm_per_a and drive.gear_ratio")
+    IMPLAUSIBLE_MOTION = ("position and drive velocity disagree: ratio {value:.2f} (bound {limit:.2f}); "
+                          "lowering to rest; check drive.counts_per_motor_rev")
+    IMPLAUSIBLE_FOLLOW = ("the arm did not follow the plausibility test move: |error| {value:.4f} rad "
+                          "(limit {limit:.4f} rad); quick stop")
+    IMPLAUSIBLE_GRAVITY = ("gravity is uninformative at {value:.3f} rad (|cos| below {limit:.2f}); "
+                           "lower the arm before starting")
+    PLAUSIBLE = "plausibility at enable passed: hold-torque ratio {value:.2f}, motion ratio {limit:.2f}"
     # refusals
+    REFUSED_IMPLAUSIBLE = "refused: the drive failed the plausibility check ({state}); fix the configuration"
+    REFUSED_REVERSED = ("refused: the drive direction is reversed against the robot model; the drive's "
+                        "quick stop holds the arm: support it, then shut down and fix drive.gear_ratio")
     REFUSED_LATCHED = "refused: {state} is latched until the fault is acknowledged"
     REFUSED_STATE = "refused in state {state}"
     REFUSED_NOT_LATCHED = "refused: nothing to acknowledge"
@@ -174,6 +204,32 @@ class SafetyLimits:
         disable_timeout_s: Drive not disabled this long after the stop ramp -> FAULT (s).
         on_estimator_divergence: ``fault``, ``stop`` (orderly STOPPING) or ``warn`` (the
             feed-forward alone drops it) when the feed-forward's estimator diverges while powered.
+        stale_feedback_s: While powered, a tick without a fresh sample commands a bounded hold
+            (gravity at the last measured angle, the PID torque decaying to zero, no feedback on
+            extrapolated state); no fresh sample for this long -> FAULT (quick stop) (s).
+        max_feedback_lag_s: SYNCs unanswered by a sample (counted by the driver since the last
+            re-sync) x period above this while powered -> FAULT: late feedback (s).
+        max_current_slew_a_s: Slew limit on the total current command |d(target + offset)/dt|/k_t
+            (A/s).
+        osc_current_a: A reversal of the PID current (target / k_t) counts for the oscillation
+            watchdog when it swings from above +this to below -this or back (A).
+        osc_window_s: ``osc_max_reversals`` such reversals within this window -> FAULT (s).
+        osc_max_reversals: See ``osc_window_s``.
+        saturation_fault_s: The total current command clamped at its limit this long without a
+            break -> FAULT (s).
+        plausibility_check: Check the drive's direction and scale against the robot model after
+            each enable, before an exercise may start (:mod:`hil.plausibility`).
+        plausibility_lift_rad: Size of the check's test move, toward the middle of the ROM (rad).
+        plausibility_window_s: Hold window over which the hold torque is averaged (s).
+        plausibility_ratio_min: Lowest accepted ratio of the commanded hold torque to the model's
+            gravity (robot + human prior) at the held angle.
+        plausibility_ratio_max: Highest accepted ratio (see ``plausibility_ratio_min``).
+        plausibility_motion_tol: Accepted relative disagreement of the test move's position change
+            and the integral of the drive's velocity (a wrong counts per revolution).
+        plausibility_min_cos: Below this |cos theta| at the hold angle gravity says nothing about
+            the drive's direction: the start is refused.
+        plausibility_max_error_rad: |tracking error| during the test move above this -> the arm
+            does not follow: FAULT (quick stop) (rad).
 
     Raises:
         ConfigError: A value is non-finite, out of its range, or the ROM is empty.
@@ -201,6 +257,21 @@ class SafetyLimits:
     start_max_velocity_rad_s: float = 0.5
     disable_timeout_s: float = 1.0
     on_estimator_divergence: str = "stop"
+    stale_feedback_s: float = 0.01
+    max_feedback_lag_s: float = 0.01
+    max_current_slew_a_s: float = 2000.0
+    osc_current_a: float = 2.0
+    osc_window_s: float = 0.5
+    osc_max_reversals: int = 6
+    saturation_fault_s: float = 0.1
+    plausibility_check: bool = True
+    plausibility_lift_rad: float = 0.1
+    plausibility_window_s: float = 0.2
+    plausibility_ratio_min: float = 0.6
+    plausibility_ratio_max: float = 1.6
+    plausibility_motion_tol: float = 0.2
+    plausibility_min_cos: float = 0.3
+    plausibility_max_error_rad: float = 0.03
 
     def __post_init__(self) -> None:
         k = "safety."
@@ -233,6 +304,28 @@ class SafetyLimits:
         v.in_range(k + "start_max_velocity_rad_s", self.start_max_velocity_rad_s, 0.0, 20.0, lo_open=True, unit="rad/s")
         v.in_range(k + "disable_timeout_s", self.disable_timeout_s, 0.0, 60.0, lo_open=True, unit="s")
         v.one_of(k + "on_estimator_divergence", self.on_estimator_divergence, DIVERGENCE_ACTIONS)
+        v.in_range(k + "stale_feedback_s", self.stale_feedback_s, 0.0, 1.0, lo_open=True, unit="s")
+        v.in_range(k + "max_feedback_lag_s", self.max_feedback_lag_s, 0.0, 1.0, lo_open=True, unit="s")
+        v.in_range(k + "max_current_slew_a_s", self.max_current_slew_a_s, 0.0, 1e6, lo_open=True, unit="A/s")
+        v.in_range(k + "osc_current_a", self.osc_current_a, 0.0, 100.0, lo_open=True, unit="A")
+        v.in_range(k + "osc_window_s", self.osc_window_s, 0.0, 10.0, lo_open=True, unit="s")
+        v.integer(k + "osc_max_reversals", self.osc_max_reversals, 2, _OSC_RING)
+        v.in_range(k + "saturation_fault_s", self.saturation_fault_s, 0.0, 10.0, lo_open=True, unit="s")
+        if not isinstance(self.plausibility_check, bool):
+            raise ConfigError(f"must be true or false, got {self.plausibility_check!r}",
+                              key=k + "plausibility_check", allowed="true | false")
+        v.in_range(k + "plausibility_lift_rad", self.plausibility_lift_rad, 0.0, 0.5, unit="rad")
+        v.in_range(k + "plausibility_window_s", self.plausibility_window_s, 0.0, 5.0, lo_open=True, unit="s")
+        v.in_range(k + "plausibility_ratio_min", self.plausibility_ratio_min, 0.0, 1.0, lo_open=True)
+        v.in_range(k + "plausibility_ratio_max", self.plausibility_ratio_max, 1.0, 10.0)
+        v.in_range(k + "plausibility_motion_tol", self.plausibility_motion_tol, 0.0, 1.0, lo_open=True)
+        v.in_range(k + "plausibility_min_cos", self.plausibility_min_cos, 0.0, 1.0)
+        v.in_range(k + "plausibility_max_error_rad", self.plausibility_max_error_rad, 0.0, 1.0, lo_open=True,
+                   unit="rad")
+        if self.stale_feedback_s > self.tpdo_timeout_s:
+            raise ConfigError(
+                f"stale_feedback_s {self.stale_feedback_s:g} is above tpdo_timeout_s {self.tpdo_timeout_s:g}",
+                key=k + "stale_feedback_s", allowed=f"(0, tpdo_timeout_s = {self.tpdo_timeout_s:g}] s")
         if self.fault_current_a < self.max_current_a:
             raise ConfigError(
                 f"fault_current_a {self.fault_current_a:g} is below max_current_a {self.max_current_a:g}",
@@ -274,6 +367,7 @@ class SafetyLimits:
 
 
 _EVENT_RING = 256
+_OSC_RING = 64
 
 
 class Supervisor:
@@ -309,6 +403,10 @@ class Supervisor:
         "_emcy_count", "_stop_ramp_done", "_stop_done_t_s", "_ff_diverged_seen", "_theta_rad",
         "_ev_t", "_ev_from", "_ev_to", "_ev_reason", "_ev_value", "_ev_limit", "_ev_written",
         "_ev_read", "events_dropped", "_ack_t_s", "_ramping", "_dtheta_rad_s",
+        # issue 9: resume/recovery, feedback health, command slew/oscillation, plausibility
+        "resuming", "_resume_first", "_recover_t_s", "_current_a", "_k_t", "_prev_cmd_nm", "_slew_nm",
+        "_osc_sign", "_osc_t", "_osc_n", "_sat_s", "plausible", "implausible", "reversed",
+        "feedback_age_s",
     )
 
     def __init__(self, limits: SafetyLimits, *, k_t_nm_per_a: float, dt_s: float) -> None:
@@ -320,6 +418,10 @@ class Supervisor:
         self.dt_s = float(dt_s)
         self._torque_max_nm = min(limits.max_torque_nm, limits.max_current_a * k_t_nm_per_a)
         self._ff_step_nm = limits.max_ff_rate_nm_s * self.dt_s
+        self._k_t = float(k_t_nm_per_a)
+        self._slew_nm = limits.max_current_slew_a_s * self._k_t * self.dt_s
+        self._osc_t = [0.0] * _OSC_RING
+        self.reversed = False  # latched for the life of the supervisor: the config is wrong
         self._ev_t = [0.0] * _EVENT_RING
         self._ev_from: list[SupervisorState] = [S.IDLE] * _EVENT_RING
         self._ev_to: list[SupervisorState] = [S.IDLE] * _EVENT_RING
@@ -360,6 +462,34 @@ class Supervisor:
         self._ack_t_s = -math.inf
         self._ramping = False
         self._dtheta_rad_s = 0.0
+        self.resuming = False
+        self._resume_first = False
+        self._recover_t_s = math.inf
+        self._current_a = 0.0
+        self._prev_cmd_nm = 0.0
+        self._osc_sign = 0
+        self._osc_n = 0
+        self._sat_s = 0.0
+        self.plausible = not self.limits.plausibility_check
+        self.implausible = False
+        self.feedback_age_s = 0.0
+
+    def _event(self, t_s: float, reason: Reason, value: float = 0.0, limit: float = 0.0) -> None:
+        """Record an event without a transition (e.g. a failed recovery while latched)."""
+        i = self._ev_written % _EVENT_RING
+        if self._ev_written - self._ev_read >= _EVENT_RING:
+            self.events_dropped += 1
+            self._ev_read += 1
+        self._ev_t[i] = t_s
+        self._ev_from[i] = self.state
+        self._ev_to[i] = self.state
+        self._ev_reason[i] = reason
+        self._ev_value[i] = value
+        self._ev_limit[i] = limit
+        self._ev_written += 1
+        self.reason = reason
+        self.reason_value = value
+        self.reason_limit = limit
 
     def _go(self, t_s: float, to: SupervisorState, reason: Reason, value: float = 0.0, limit: float = 0.0) -> None:
         frm = self.state
@@ -381,8 +511,13 @@ class Supervisor:
         self._ev_value[i] = value
         self._ev_limit[i] = limit
         self._ev_written += 1
+        self._osc_n = 0
+        self._sat_s = 0.0
+        if to is not S.ENABLING and not (to is S.HOLDING and frm is S.ENABLING):
+            self.resuming = False
         if to is S.FAULT or to is S.ESTOP:
             self.drive_request = DriveRequest.QUICK_STOP
+            self._recover_t_s = math.inf
             self.exercise_pending = False
             self.torque_nm = 0.0
             self.offset_nm = 0.0
@@ -392,9 +527,14 @@ class Supervisor:
             self.offset_gain = 0.0
             self.torque_gain = 1.0
         elif to is S.HOLDING:
-            self.hold_rad = self._theta_rad if frm is S.ENABLING else self.hold_rad
-            self.reseed = frm is S.ENABLING
+            fresh_enable = frm is S.ENABLING and not self.resuming
+            self.hold_rad = self._theta_rad if fresh_enable else self.hold_rad
+            self.reseed = fresh_enable
             self.torque_gain = 1.0
+            if fresh_enable:
+                self.plausible = not self.limits.plausibility_check
+                self.implausible = False
+            self.resuming = False
         elif to is S.STOPPING:
             self.hold_rad = self._theta_rad
             self.reseed = True
@@ -437,6 +577,11 @@ class Supervisor:
             return None
         if st is S.ENABLING:
             self.exercise_pending = True
+            return None
+        if self.implausible:
+            return Reason.REFUSED_IMPLAUSIBLE
+        if st is S.HOLDING and not self.plausible:
+            self.exercise_pending = True  # starts once the plausibility check has passed
             return None
         if st is S.HOLDING:
             self._go(t_s, S.EXERCISING, Reason.EXERCISE_STARTED)
@@ -497,16 +642,81 @@ class Supervisor:
             self.drive_request = DriveRequest.QUICK_STOP
 
     def ack_fault(self, t_s: float, drive_phase: DrivePhase = DrivePhase.DISABLED) -> Reason | None:
-        """Acknowledge a latched FAULT/ESTOP: -> IDLE and a drive fault reset. Refused if nothing
-        is latched."""
+        """Acknowledge a latched FAULT/ESTOP without ever dropping an arm the drive still holds.
+
+        - The drive is powered (QUICK STOP ACTIVE holding, or still OPERATION ENABLED) and its
+          samples are fresh: -> ENABLING with :attr:`resuming` and :attr:`DriveRequest.RESUME`
+          (transition 16): the hold at the present measured angle is commanded from the first
+          tick (PID re-seeded, gravity offset in full), then HOLDING once the drive reports
+          OPERATION ENABLED. Lowering and disabling stay explicit requests.
+        - No fresh sample or the drive is OFFLINE (not NMT operational, e.g. after its heartbeat
+          reaction): stays latched, :attr:`DriveRequest.RECOVER` (NMT start); the acknowledgement
+          completes by itself on the first fresh sample (:meth:`observe`), or is given up after
+          ``enable_timeout_s`` (an event says why).
+        - The drive cannot hold (FAULT after its fault reaction, power stage off): -> IDLE with a
+          fault reset, and the reason says the drive could not hold.
+
+        Refused if nothing is latched, or after a reversed drive direction was found.
+        """
         if self.state is not S.FAULT and self.state is not S.ESTOP:
             return Reason.REFUSED_NOT_LATCHED
-        self._go(t_s, S.IDLE, Reason.FAULT_ACK)
+        if self.reversed:
+            return Reason.REFUSED_REVERSED
+        self._emcy_count = -1
+        stale = not self._seen_sample or t_s - self._last_fresh_t_s > self.limits.stale_feedback_s
+        if stale or drive_phase is DrivePhase.OFFLINE:
+            self._recover_t_s = t_s
+            self.drive_request = DriveRequest.RECOVER
+            self._event(t_s, Reason.RECOVERING)
+            return None
+        self._finish_ack(t_s, drive_phase)
+        return None
+
+    def _finish_ack(self, t_s: float, drive_phase: DrivePhase) -> None:
+        self._recover_t_s = math.inf
         self._ack_t_s = t_s
+        if drive_phase is DrivePhase.QUICK_STOP or drive_phase is DrivePhase.ENABLED:
+            self._go(t_s, S.ENABLING, Reason.FAULT_ACK_HOLD, self._theta_rad)
+            self.resuming = True
+            self._resume_first = True
+            self.exercise_pending = False
+            self.drive_request = DriveRequest.RESUME
+            self.hold_rad = self._theta_rad
+            self.reseed = True
+            self.offset_gain = 1.0  # gravity offset in full from the first tick: no sag
+            self._prev_cmd_nm = self._current_a * self._k_t  # the drive's own hold torque (slew start)
+            return
+        self._go(t_s, S.IDLE, Reason.FAULT_ACK_NO_HOLD, 0.0, float(_PHASES.index(drive_phase)))
         self._seen_sample = False
         self._last_fresh_t_s = t_s
-        self._emcy_count = -1
-        return None
+
+    def plausibility_passed(self, t_s: float, ratio: float, motion_ratio: float) -> None:
+        """The check at enable passed: an exercise may start (a pending start does now)."""
+        self.plausible = True
+        self._event(t_s, Reason.PLAUSIBLE, ratio, motion_ratio)
+        if self.exercise_pending and self.state is S.HOLDING:
+            self.exercise_pending = False
+            self._go(t_s, S.EXERCISING, Reason.EXERCISE_STARTED)
+
+    def plausibility_failed(self, t_s: float, reason: Reason, value: float, limit: float, *,
+                            reversed_direction: bool) -> None:
+        """The check at enable failed: refuse the exercise and go to a safe state.
+
+        A reversed direction quick-stops (the drive's own loop holds the arm; lowering "to rest"
+        in a mirrored frame would LIFT it) and latches: :meth:`ack_fault` is refused. Any other
+        failure lowers the arm under control (STOPPING), whose direction is right.
+        """
+        self.exercise_pending = False
+        self.implausible = True
+        if self.state is not S.HOLDING:
+            return
+        if reversed_direction:
+            self.reversed = True
+            self._go(t_s, S.FAULT, reason, value, limit)
+        elif reason is Reason.IMPLAUSIBLE_FOLLOW or reason is Reason.IMPLAUSIBLE_GRAVITY:  # direction unknown
+            self._go(t_s, S.FAULT, reason, value, limit)
+        else:
+            self._go(t_s, S.STOPPING, reason, value, limit)
 
     def fault(self, t_s: float, reason: Reason, value: float = 0.0, limit: float = 0.0) -> None:
         """Latch a FAULT now (used by the service for failures it detects itself)."""
@@ -527,6 +737,8 @@ class Supervisor:
         overrun_streak: int,
         ff_estimator_diverged: bool,
         bus_ok: bool = True,
+        feedback_lag_s: float = 0.0,
+        feedback_age_s: float = -1.0,
     ) -> None:
         """Run every watchdog and advance the state machine. Allocation-free.
 
@@ -542,19 +754,41 @@ class Supervisor:
             overrun_streak: Present run of consecutive missed deadlines.
             ff_estimator_diverged: The estimator feeding the feed-forward has diverged.
             bus_ok: False if the driver reports a bus error / bus-off.
+            feedback_lag_s: Unanswered SYNCs x period (the driver's count, late feedback) (s).
+            feedback_age_s: How long the oldest unanswered SYNC has waited for its sample (s), for
+                the stale-feedback watchdog; < 0: use the time since the last fresh sample.
         """
         st = self.state
         lim = self.limits
         if fresh:
             self._last_fresh_t_s = t_s
             self._seen_sample = True
-        if st is S.ESTOP:
+        self.feedback_age_s = feedback_age_s if feedback_age_s >= 0.0 else t_s - self._last_fresh_t_s
+        self._current_a = current_a
+        if st is S.ESTOP or st is S.FAULT:
+            if fresh and math.isfinite(theta_rad) and math.isfinite(dtheta_rad_s):
+                self._theta_rad = theta_rad  # ack_fault resumes the hold HERE: keep it current
+                self._dtheta_rad_s = dtheta_rad_s
+            if self._recover_t_s < math.inf:  # an acknowledgement waits for the drive to come back
+                if fresh and t_s > self._recover_t_s and phase is not DrivePhase.OFFLINE:
+                    self._finish_ack(t_s, phase)
+                elif t_s - self._recover_t_s > lim.enable_timeout_s:
+                    self._event(t_s, Reason.RECOVERY_FAILED, t_s - self._recover_t_s, lim.enable_timeout_s)
+                    self._recover_t_s = math.inf
             return
         if st is not S.FAULT:
             # --- watchdogs, in order of severity --------------------------------------------------
             age = t_s - self._last_fresh_t_s
+            hot = ((st is S.HOLDING or st is S.EXERCISING or (st is S.STOPPING and not self._stop_ramp_done))
+                   or (st is S.ENABLING and self.resuming))
+            if hot and self.feedback_age_s > lim.stale_feedback_s:
+                self._go(t_s, S.FAULT, Reason.STALE_FEEDBACK, self.feedback_age_s, lim.stale_feedback_s)
+                return
             if age > lim.tpdo_timeout_s:
                 self._go(t_s, S.FAULT, Reason.TPDO_TIMEOUT, age, lim.tpdo_timeout_s)
+                return
+            if hot and feedback_lag_s > lim.max_feedback_lag_s:
+                self._go(t_s, S.FAULT, Reason.FEEDBACK_LATE, feedback_lag_s, lim.max_feedback_lag_s)
                 return
             if not bus_ok:
                 self._go(t_s, S.FAULT, Reason.BUS_ERROR)
@@ -611,9 +845,17 @@ class Supervisor:
                         return
             # --- progress -------------------------------------------------------------------------
             if st is S.ENABLING:
+                if self.resuming:
+                    if phase is DrivePhase.ENABLED:
+                        self._go(t_s, S.HOLDING, Reason.RESUMED, self.hold_rad)
+                    elif phase is not DrivePhase.QUICK_STOP:
+                        self._go(t_s, S.FAULT, Reason.DRIVE_LOST_ENABLE)
+                    elif t_s - self.t_state_s > lim.enable_timeout_s:
+                        self._go(t_s, S.FAULT, Reason.RESUME_TIMEOUT, t_s - self.t_state_s, lim.enable_timeout_s)
+                    return
                 if phase is DrivePhase.ENABLED:
                     self._go(t_s, S.HOLDING, Reason.ENABLED, theta_rad)
-                    if self.exercise_pending:
+                    if self.exercise_pending and self.plausible:
                         self.exercise_pending = False
                         self._go(t_s, S.EXERCISING, Reason.EXERCISE_STARTED)
                 elif t_s - self.t_state_s > lim.enable_timeout_s:
@@ -651,11 +893,12 @@ class Supervisor:
             theta_rad: Measured (filtered) angle (rad).
         """
         st = self.state
-        if not (st is S.HOLDING or st is S.EXERCISING or st is S.STOPPING) or (
+        if not (st is S.HOLDING or st is S.EXERCISING or st is S.STOPPING or (st is S.ENABLING and self.resuming)) or (
             st is S.STOPPING and self._stop_ramp_done
         ):
             self.torque_nm = 0.0
             self.offset_nm = 0.0
+            self._prev_cmd_nm = 0.0
             return
         lim = self.limits
         if not (math.isfinite(torque_nm) and math.isfinite(offset_nm) and math.isfinite(theta_ref_rad)):
@@ -690,6 +933,9 @@ class Supervisor:
             off = -mx
             sat = True
         prev = self.offset_nm
+        if self._resume_first:  # resuming a hold: the gravity offset in full at once (the drive held it)
+            self._resume_first = False
+            prev = off
         d = self._ff_step_nm
         if off > prev + d:
             off = prev + d
@@ -698,17 +944,54 @@ class Supervisor:
             off = prev - d
             sat = True
         tq = torque_nm * self.torque_gain
+        # slew limit on the total command (what the exercise can need; measured, README)
+        pc = self._prev_cmd_nm
+        ds = self._slew_nm
+        if tq + off > pc + ds:
+            tq = pc + ds - off
+            sat = True
+        elif tq + off < pc - ds:
+            tq = pc - ds - off
+            sat = True
         tmax = self._torque_max_nm
+        clamped = False
         if tq + off > tmax:
             tq = tmax - off
-            sat = True
+            clamped = True
         elif tq + off < -tmax:
             tq = -tmax - off
-            sat = True
+            clamped = True
         self.torque_nm = tq
         self.offset_nm = off
-        if sat:
+        self._prev_cmd_nm = tq + off
+        if sat or clamped:
             self.saturations += 1
+        # sustained saturation, and reversals of the PID current (oscillation)
+        if clamped:
+            self._sat_s += self.dt_s
+            if self._sat_s >= lim.saturation_fault_s:
+                self._go(t_s, S.FAULT, Reason.SATURATED, self._sat_s, lim.saturation_fault_s)
+                self.torque_nm = 0.0
+                self.offset_nm = 0.0
+                return
+        else:
+            self._sat_s = 0.0
+        ia = tq / self._k_t
+        a = lim.osc_current_a
+        sgn = 1 if ia > a else (-1 if ia < -a else 0)
+        if sgn != 0 and sgn != self._osc_sign:
+            if self._osc_sign != 0:
+                n = self._osc_n
+                self._osc_t[n % _OSC_RING] = t_s
+                n += 1
+                self._osc_n = n
+                m = lim.osc_max_reversals
+                if n >= m and t_s - self._osc_t[(n - m) % _OSC_RING] <= lim.osc_window_s:
+                    self._go(t_s, S.FAULT, Reason.OSCILLATION, float(m), lim.osc_window_s)
+                    self.torque_nm = 0.0
+                    self.offset_nm = 0.0
+                    return
+            self._osc_sign = sgn
 
     # -- off the tick ---------------------------------------------------------------------------
     def reason_text(self, reason: Reason | None = None, value: float | None = None, limit: float | None = None) -> str:
@@ -731,7 +1014,8 @@ class Supervisor:
             out.append(
                 {
                     "type": "event",
-                    "kind": "transition",
+                    # from == to: an event without a transition (plausibility verdict, recovery)
+                    "kind": "transition" if self._ev_from[j] is not self._ev_to[j] else "safety",
                     "from": self._ev_from[j].value,
                     "to": self._ev_to[j].value,
                     "reason": format_reason(r, self._ev_value[j], self._ev_limit[j], self._ev_from[j]),
@@ -749,11 +1033,16 @@ class Supervisor:
         return self._torque_max_nm
 
 
+_PHASES = tuple(DrivePhase)
+
+
 def format_reason(reason: Reason, value: float, limit: float, state: SupervisorState) -> str:
     """Format a :class:`Reason` template (allocates; off the tick)."""
     try:
+        phase = _PHASES[int(limit)].value if 0 <= limit < len(_PHASES) else "?"
         return reason.value.format(value=value if reason.name not in ("DRIVE_FAULT", "DRIVE_EMCY") else int(value),
-                                   limit=limit, state=state.name)
+                                   limit=limit, state=state.name, value_ms=value * 1e3, limit_ms=limit * 1e3,
+                                   phase=phase)
     except (ValueError, KeyError):
         return reason.value
 

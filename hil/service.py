@@ -37,10 +37,11 @@ import time
 from pathlib import Path
 from typing import Any
 
-from drivers.base import DriveABC
+from drivers.base import DriveABC, DrivePhase
 from hil.config import ServiceConfig
 from hil.errors import CommandRejected, ConfigError, HilError, HilTimeoutError, InitializationError, NonFiniteError
 from hil.feedforward import GravityFeedForward
+from hil.plausibility import PlausibilityCheck
 from hil.rtloop import RtLoop, configure_realtime, gc_frozen
 from hil.safety import TORQUE_STATES, DriveRequest, Reason, Supervisor, SupervisorState, format_reason
 
@@ -266,6 +267,14 @@ class HilService:
         self.ff = GravityFeedForward(cfg.feedforward, dt_s=dt)
         self.pid = cfg.controller.make_pid(dt)
         self.sup = Supervisor(cfg.safety, k_t_nm_per_a=cfg.robot.k_t_nm_per_a, dt_s=dt)
+        self.plaus = PlausibilityCheck(cfg.safety, cfg.robot.g_r_nm)
+        self._theta_meas = 0.0  # last measured (fresh-sample) angle: stale ticks hold on it
+        self._pid_tq_nm = 0.0  # last PID torque computed from a fresh sample (decays while stale)
+        self._stale_s = cfg.safety.stale_feedback_s
+        self.fresh = False
+        self._have_meas = False
+        self._wait_ns = 0  # real time: send time of the oldest SYNC no sample has answered yet (0: none)
+        self.feedback_age_s = 0.0  # how long the oldest unanswered SYNC has waited for its sample (s)
         self.exercise_cfg = cfg.exercise
         self.runner = ExerciseRunner(cfg.exercise.trajectory(), cfg.exercise.pause_ramp_s)
         self._next_traj = cfg.exercise.trajectory()  # the planned exercise (set_exercise changes it)
@@ -645,6 +654,22 @@ class HilService:
         except NonFiniteError:
             self.tick_errors += 1
         theta = filt.theta_rad
+        if fresh:
+            self._theta_meas = theta
+            self._have_meas = True
+        elif self._have_meas:
+            theta = self._theta_meas  # no feedback on extrapolated state (safety.stale_feedback_s)
+        self.fresh = fresh
+        # Feedback age counted from the SYNC that asked for the missing sample, not from the
+        # last sample: a stall of THIS process sends no SYNC, so it does not make feedback stale.
+        if fresh or self.lockstep:
+            self._wait_ns = 0
+            fb_age = 0.0
+        elif self._wait_ns:
+            fb_age = (time.perf_counter_ns() - self._wait_ns) * 1e-9
+        else:
+            fb_age = 0.0
+        self.feedback_age_s = fb_age
         dtheta = st.velocity_rad_s if self._vel_drive else filt.dtheta_rad_s
         if self._reg_vdiff:
             ddtheta = (dtheta - self._dtheta_prev) * self._inv_dt if fresh else self.ddtheta_rad_s2
@@ -696,7 +721,8 @@ class HilService:
         if self._stop_requested:
             self._handle_stop_request(t)
         sup.observe(t, fresh, theta, dtheta, cur, st.phase, st.fault_code, st.emcy_count,
-                    loop.stats.streak, diverged, True)
+                    loop.stats.streak, diverged, True, drive.feedback_lag_periods * dt,
+                    -1.0 if self.lockstep else fb_age)
         req = sup.drive_request
         if req is not DriveRequest.NONE or sup.reseed:
             self._perform_request(req, theta)
@@ -707,6 +733,15 @@ class HilService:
         # ---- 4. reference and PID ------------------------------------------------------------
         run = self.runner
         low = self.lowering
+        hold_like = state is S.ENABLING and sup.resuming  # resuming a hold from the drive's quick stop
+        pl = self.plaus
+        if pl.active and (state is not S.HOLDING or run.active):
+            pl.cancel()
+        if state is S.HOLDING and pl.active:
+            pl.step(elapsed, theta, dtheta, self.torque_nm + self.offset_nm)
+            self.hold_rad = pl.theta_ref_rad
+            if pl.verdict is not None:
+                self._plausibility_verdict(t)
         if state is S.STOPPING and not run.active:
             if not low.active and not low.done:
                 low.begin(self.hold_rad, self._rest_rad, self._stop_speed)
@@ -727,7 +762,11 @@ class HilService:
                 self.hold_rad = ref
                 if state is S.EXERCISING:
                     sup.exercise_finished(t, float(run.traj.repetitions_done))
-        elif state is S.HOLDING or state is S.STOPPING:
+        elif state is S.HOLDING and pl.active:
+            ref = pl.theta_ref_rad
+            dref = pl.dtheta_ref_rad_s
+            ddref = pl.ddtheta_ref_rad_s2
+        elif state is S.HOLDING or state is S.STOPPING or hold_like:
             ref = self.hold_rad
             dref = 0.0
             ddref = 0.0
@@ -741,12 +780,20 @@ class HilService:
         self.ddtheta_ref_rad_s2 = ddref
         torque = 0.0
         offset = 0.0
-        if state in TORQUE_STATES:
+        if (state in TORQUE_STATES or hold_like) and not fresh and self._have_meas:
+            # stale: a bounded hold, no feedback on extrapolated state; gravity at the last
+            # measured angle, the last PID torque decaying to zero over stale_feedback_s, then
+            # the supervisor quick-stops
+            k = 1.0 - fb_age / self._stale_s
+            torque = self._pid_tq_nm * k if k > 0.0 else 0.0
+            offset = self._g_r * cos_th + ffh
+        elif state in TORQUE_STATES or hold_like:
             try:
                 a_ref = self.pid.update(ref, dref, theta, dtheta, ddref)
                 torque = self._j_model * a_ref
             except NonFiniteError:
                 torque = math.nan  # the supervisor turns it into FAULT and a zero command
+            self._pid_tq_nm = torque
             offset = self._g_r * cos_th + ffh
         sup.limit(t, torque, offset, ref, theta)
         tq = sup.torque_nm
@@ -762,6 +809,8 @@ class HilService:
                 sn = self._sync_ns
                 sn[1] = sn[0]
                 sn[0] = time.perf_counter_ns()
+                if not self._wait_ns:
+                    self._wait_ns = sn[0]
                 # A SYNC interval far from the period (this process stalled, or skipped grid
                 # points) makes the sample answering this SYNC, and the motion behind it, span
                 # the wrong time. Its answer arrives a tick or more later, possibly after a tick
@@ -859,6 +908,15 @@ class HilService:
                 d.request_quick_stop()
             elif req is DriveRequest.FAULT_RESET:
                 d.request_fault_reset()
+            elif req is DriveRequest.RESUME:
+                d.request_resume_hold()  # transition 16: torque never removed
+            elif req is DriveRequest.RECOVER:
+                d.request_recover()  # NMT start, counters re-synchronised
+                self._first_sample = True  # the filter is re-seeded from the first fresh sample
+            if req is DriveRequest.ENABLE or req is DriveRequest.RESUME:
+                rs = getattr(d, "resync_feedback", None)
+                if rs is not None:
+                    rs()
         except HilError:
             self.tick_errors += 1
         if self.sup.reseed:
@@ -867,11 +925,24 @@ class HilService:
             self.hold_rad = self.sup.hold_rad
         self.sup.clear_request()
 
+    def _plausibility_verdict(self, t: float) -> None:
+        """The check at enable ended (rare): tell the supervisor, which refuses or lets go."""
+        pl = self.plaus
+        if pl.verdict is Reason.PLAUSIBLE:
+            self.sup.plausibility_passed(t, pl.ratio, pl.motion_ratio)
+        else:
+            self.last_error = format_reason(pl.verdict, pl.value, pl.limit, self.sup.state)
+            self.sup.plausibility_failed(t, pl.verdict, pl.value, pl.limit,
+                                         reversed_direction=pl.reversed_direction)
+
     def _on_state_change(self, frm: SupervisorState, to: SupervisorState, t: float, theta: float) -> None:
         if frm is S.ENABLING:
             self._enabled_t_s = t
         if to is S.HOLDING:
-            pass
+            if frm is S.ENABLING and self.sup.reason is Reason.ENABLED and self.cfg.safety.plausibility_check:
+                fe = self.ff_estimator
+                g_h = fe.g_h_nm if fe is not None else self.cfg.estimators.g_h0_nm
+                self.plaus.begin(t, self.sup.hold_rad, g_h)
         elif to is S.EXERCISING:
             run = self.runner
             if run.active and run.paused:
@@ -983,7 +1054,11 @@ class HilService:
             self.ff.set_support(args["level"])
             return True, "", {"support_level": self.ff.support_target}
         if name == "ack_fault":
-            return self._refuse(sup.ack_fault(t))
+            r = sup.ack_fault(t, self.drive.state.phase if self.drive is not None else DrivePhase.OFFLINE)
+            if r is None:
+                self._first_sample = True  # re-seed the filter from the next fresh sample
+                return True, sup.reason_text(), None
+            return self._refuse(r)
         if name == "start_session":
             r = self._start_session(args["patient_id"])
             return (False, r, None) if r else (True, "", {"patient_id": self.patient_id, "file": self.session_file})
@@ -1117,6 +1192,17 @@ class HilService:
             "session": {"patient_id": self.patient_id, "started_at": self.session_started_at,
                         "file": self.session_file},
             "limits": sup.limits.to_dict(),
+            # feedback health: the angle and velocity above come from a fresh sample only when
+            # fresh is true; otherwise they are the last MEASURED values, never extrapolated
+            "feedback": {"fresh": self.fresh, "age_s": self.feedback_age_s,
+                         "latency_s": (self.drive.feedback_lag_periods * self.dt_s) if self.drive is not None else None,
+                         "drive_online": bool(st is not None and st.phase is not DrivePhase.OFFLINE)},
+            "state_extrapolated": not self.fresh,
+            "plausibility": {"required": sup.limits.plausibility_check, "passed": sup.plausible,
+                             "running": self.plaus.active, "ratio": _num(self.plaus.ratio),
+                             "motion_ratio": _num(self.plaus.motion_ratio),
+                             "verdict": self.plaus.verdict.name if self.plaus.verdict is not None else None,
+                             "reversed_direction": sup.reversed},
         }
 
     def summary(self) -> dict[str, Any]:
@@ -1138,7 +1224,10 @@ class HilService:
                             "g_h_used_nm": self.ff.g_h_used_nm},
             "final_state": self.sup.state.value,
             "final_reason": self.sup.reason_text(),
-            "transitions": [{k: ev[k] for k in ("t_s", "from", "to", "reason")} for ev in self.events],
+            "transitions": [{k: ev[k] for k in ("t_s", "from", "to", "reason")} for ev in self.events
+                            if ev.get("kind") == "transition"],
+            "safety_events": [{k: ev[k] for k in ("t_s", "code", "reason")} for ev in self.events
+                              if ev.get("kind") == "safety"],
             "session_file": self.session_file,
             "can_trace_file": self.can_trace_file,
             "saturations": self.sup.saturations,

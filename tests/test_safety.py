@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import gc
 import math
 
@@ -27,7 +28,8 @@ class Rig:
     """Drives a Supervisor tick by tick with a plausible healthy drive."""
 
     def __init__(self, limits: SafetyLimits | None = None) -> None:
-        self.lim = limits or SafetyLimits()
+        # the plausibility check at enable is run by the service (tests/test_arm_safety.py)
+        self.lim = dataclasses.replace(limits or SafetyLimits(), plausibility_check=False)
         self.sup = Supervisor(self.lim, k_t_nm_per_a=KT, dt_s=DT)
         self.t = 0.0
         self.theta = 0.2
@@ -54,6 +56,8 @@ class Rig:
                 self.phase = DrivePhase.DISABLED
             elif req is DriveRequest.QUICK_STOP:
                 self.phase = DrivePhase.QUICK_STOP
+            elif req is DriveRequest.RESUME:
+                self.phase = DrivePhase.ENABLED
             elif req is DriveRequest.FAULT_RESET:
                 self.phase = DrivePhase.DISABLED
                 self.fault_code = 0
@@ -75,9 +79,10 @@ def events(sup: Supervisor) -> list[tuple[str, str, str]]:
 
 def test_transition_table_is_complete_and_latches() -> None:
     assert set(TRANSITIONS) == set(S)
-    # FAULT and ESTOP leave only through IDLE (acknowledge); ESTOP is reachable from everywhere.
-    assert TRANSITIONS[S.FAULT] == {S.IDLE, S.ESTOP}
-    assert TRANSITIONS[S.ESTOP] == {S.IDLE}
+    # FAULT and ESTOP leave only by an acknowledgement: to IDLE, or to ENABLING (resuming the
+    # hold of a drive that still holds the arm); ESTOP is reachable from everywhere.
+    assert TRANSITIONS[S.FAULT] == {S.IDLE, S.ENABLING, S.ESTOP}
+    assert TRANSITIONS[S.ESTOP] == {S.IDLE, S.ENABLING}
     for st in S:
         if st is not S.ESTOP:
             assert S.ESTOP in TRANSITIONS[st]
@@ -196,7 +201,7 @@ def test_stop_ramps_command_out_monotonically() -> None:
 @pytest.mark.parametrize(
     "setup, reason",
     [
-        (lambda r: setattr(r, "fresh", False), Reason.TPDO_TIMEOUT),
+        (lambda r: setattr(r, "fresh", False), Reason.STALE_FEEDBACK),  # powered: ms, before TPDO_TIMEOUT
         (lambda r: setattr(r, "bus_ok", False), Reason.BUS_ERROR),
         (lambda r: (setattr(r, "phase", DrivePhase.FAULT), setattr(r, "fault_code", 0x8130)), Reason.DRIVE_FAULT),
         (lambda r: (setattr(r, "emcy", 1), setattr(r, "fault_code", 0x7320)), Reason.DRIVE_EMCY),
@@ -351,7 +356,7 @@ def test_refusals_carry_reasons() -> None:
 
 def test_limits_clamp_offset_magnitude_rate_and_total_torque() -> None:
     lim = SafetyLimits(max_ff_nm=2.0, max_ff_rate_nm_s=10.0, max_torque_nm=5.0, max_current_a=3.0,
-                       enable_ramp_s=0.0)
+                       enable_ramp_s=0.0, saturation_fault_s=10.0)  # saturated on purpose for 1 s
     r = Rig(lim)
     r.to_exercising()
     # rate: 10 Nm/s = 0.01 Nm per tick
@@ -366,7 +371,10 @@ def test_limits_clamp_offset_magnitude_rate_and_total_torque() -> None:
     r.tick(torque=50.0, offset=-100.0, n=1000)
     assert r.sup.offset_nm == pytest.approx(-2.0)
     assert r.sup.torque_nm + r.sup.offset_nm == pytest.approx(4.2)
-    r.tick(torque=-50.0, offset=-2.0)
+    r.tick(torque=-50.0, offset=-2.0)  # the total command slews at max_current_slew_a_s
+    slew = lim.max_current_slew_a_s * KT * DT
+    assert r.sup.torque_nm + r.sup.offset_nm == pytest.approx(4.2 - slew)
+    r.tick(torque=-50.0, offset=-2.0, n=5)
     assert r.sup.torque_nm + r.sup.offset_nm == pytest.approx(-4.2)
     assert r.sup.saturations > 0
 
@@ -406,6 +414,7 @@ def test_event_ring_overflow_is_counted() -> None:
     r.tick()
     for _ in range(200):
         r.sup.request_estop(r.t)
+        r.tick()  # a fresh sample: the acknowledgement decides at once (IDLE: the drive is off)
         r.sup.ack_fault(r.t)
     ev = r.sup.drain_events()
     assert len(ev) == 256 and r.sup.events_dropped == 400 - 256

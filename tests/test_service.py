@@ -162,20 +162,16 @@ def test_commands_pause_resume_stop_estop_ack(sim: Any, virtual_channel: str, tm
         assert svc.torque_nm == 0.0 and svc.offset_nm == 0.0
         ok, reason, _ = svc.execute("start_exercise")
         assert not ok and "latched" in reason
-        ok, _, _ = svc.execute("ack_fault")
-        assert ok and svc.sup.state is S.IDLE
+        # acknowledged while the drive's quick stop holds the arm: back to HOLDING where it is
+        # (issue 9; it used to go IDLE and disable the drive, dropping the arm)
+        theta_held = sim.drive.plant.theta_rad
+        ok, reason, _ = svc.execute("ack_fault")
+        assert ok and svc.sup.state is S.ENABLING and "resuming the hold" in reason, reason
         _manual(svc, 100)
-        assert svc.sup.state is S.IDLE
-        # released, the arm sinks onto its rest; enabling is refused until it is at rest
-        refusals = set()
-        for _ in range(50):
-            ok, reason, _ = svc.execute("start_exercise")
-            if ok:
-                break
-            refusals.add(reason.split(" at ")[0])
-            _manual(svc, 50)
-        assert ok, refusals
-        assert refusals <= {"refused: the arm is moving"}
+        assert svc.sup.state is S.HOLDING, svc.sup.reason_text()
+        assert abs(sim.drive.plant.theta_rad - theta_held) < 0.01
+        ok, reason, _ = svc.execute("start_exercise")
+        assert ok, reason
         _manual(svc, 300)
         assert svc.sup.state is S.EXERCISING
         assert svc.runner.traj.amplitude_rad == 0.2  # the new exercise

@@ -131,6 +131,12 @@ class Cia402Drive(DriveABC):
         self._rpdo_msg: Any = None
         self._sync_msg: Any = None
         self._hb_msg: Any = None
+        # feedback latency (SYNCs sent vs TPDO1 answers since the last re-sync) and recovery
+        self._syncs_sent = 0
+        self._tpdo1_rx = 0
+        self._sync_base = 0
+        self._rx_base = 0
+        self._resume_qs = False
 
     # ------------------------------------------------------------------ construction
     @classmethod
@@ -298,8 +304,10 @@ class Cia402Drive(DriveABC):
             if counts is None:
                 counts = drive_counts
             elif counts != drive_counts:
-                log.warning("node %d: counts_per_motor_rev %d in config, drive says 0x3000:05 = %d; "
-                            "using config", n, counts, drive_counts)
+                # a wrong resolution scales every angle (and so the ROM): refuse, never guess
+                raise InitializationError(
+                    f"node {n}: drive.counts_per_motor_rev {counts} in the config, but the drive's "
+                    f"0x3000:05 main sensor resolution is {drive_counts}; fix the config")
         if counts is None or counts <= 0:
             raise InitializationError(
                 f"node {n}: encoder resolution unknown (no 0x3000:05); set drive.counts_per_motor_rev")
@@ -308,8 +316,11 @@ class Cia402Drive(DriveABC):
             den = read(0x3003, 2, "gear denominator")
             ident["gear_reduction"] = (num, den)
             if den and not math.isclose(num / den, abs(cfg.gear_ratio), rel_tol=1e-6):
-                log.warning("node %d: gear_ratio %g in config, drive says 0x3003 = %d:%d; using config",
-                            n, cfg.gear_ratio, num, den)
+                # a wrong gear scales angle and torque; its SIGN cannot be read from the drive
+                # (the plausibility check at enable catches that, hil/plausibility.py)
+                raise InitializationError(
+                    f"node {n}: drive.gear_ratio {cfg.gear_ratio:g} in the config, but the drive's "
+                    f"0x3003 gear reduction is {num}:{den}; fix the config")
         vel_unit = 1.0 / 60.0
         if has(0x60A9):
             raw_unit = read(0x60A9, 0, "SI unit velocity")
@@ -434,6 +445,58 @@ class Cia402Drive(DriveABC):
         self._target = S.QUICK_STOP_ACTIVE
         self._update_phase()
 
+    def request_resume_hold(self) -> None:
+        """Back to OPERATION ENABLED from QUICK STOP ACTIVE by transition 16, torque never removed.
+
+        CiA 402 allows transition 16 for 0x605A options 5..8 (the default 6 of this driver and
+        of the EPOS4 DCF: the drive holds the arm at standstill after its ramp). The RPDO that
+        carries "enable operation" also carries the command staged by :meth:`write` (normally
+        zero until the drive reports OPERATION ENABLED), so the drive switches from its own
+        hold straight to the supervisor's hold command. From any other state this is
+        :meth:`request_enable`.
+        """
+        cia = self._cia_state
+        self._target = S.OPERATION_ENABLED
+        self._resume_qs = cia is S.QUICK_STOP_ACTIVE or cia is S.OPERATION_ENABLED
+        self._update_phase()
+
+    def request_recover(self) -> None:
+        """NMT start (a drive left OPERATIONAL, e.g. by its heartbeat reaction, sends no PDOs and
+        ignores RPDOs), then re-synchronise the sample counters. Rare: allocates one frame."""
+        self._send_raw(c.COB_NMT, c.encode_nmt(c.NmtCommand.START, self.config.node_id))
+        self.resync_feedback()
+        self._rx_flags = 0
+        self._pending_since = None
+        self._first_sample = True  # the first sample after the restart gets the start-up grace
+
+    def resync_feedback(self) -> None:
+        """Start counting unanswered SYNCs afresh (after a recovery or an enable)."""
+        self._sync_base = self._syncs_sent
+        self._rx_base = self._tpdo1_rx
+
+    @property
+    def feedback_lag_periods(self) -> int:
+        """SYNCs sent since :meth:`resync_feedback` minus the TPDO1 frames that answered them.
+
+        0 or 1 on a healthy link (the answer to the last SYNC may still be on its way). A late
+        link raises it by one per period of lag; a lost TPDO1 raises it by one for good (by
+        counting alone a lost answer cannot be told from a late one: both are feedback faults).
+        """
+        d = (self._syncs_sent - self._sync_base) - (self._tpdo1_rx - self._rx_base)
+        return d if d > 0 else 0
+
+    def _on_not_operational(self) -> None:
+        """The drive's heartbeat says it is not NMT OPERATIONAL: no PDOs flow, the last
+        statusword is stale, so the phase is OFFLINE (never "enabled") until a TPDO1 arrives."""
+        st = self.state
+        if st.phase is DrivePhase.OFFLINE or not self._started:
+            return
+        st.phase = DrivePhase.OFFLINE
+        self._resume_qs = False
+        self._torque_pm = self._offset_pm = 0
+        if st.fault_code == 0:
+            st.fault_text = f"drive NMT state 0x{st.heartbeat_state:02X} (not operational): no PDOs"
+
     def request_fault_reset(self) -> None:
         """Fault reset (bit-7 rising edge, held up to 20 cycles); afterwards the drive is disabled."""
         self._reset_pending = True
@@ -454,7 +517,7 @@ class Cia402Drive(DriveABC):
         if not (math.isfinite(torque_nm) and math.isfinite(offset_nm)):
             self._torque_pm = self._offset_pm = 0
             raise NonFiniteError(f"drive command not finite: torque {torque_nm!r} Nm, offset {offset_nm!r} Nm")
-        if self.state.phase is not DrivePhase.ENABLED:
+        if self.state.phase is not DrivePhase.ENABLED and not self._resume_qs:
             self._torque_pm = self._offset_pm = 0
             return
         m = self._max_torque_nm
@@ -494,7 +557,7 @@ class Cia402Drive(DriveABC):
         if self._rpdo_msg is None:
             raise OperationError("send_sync() before open()")
         cw = self._next_controlword()
-        if cw == 0x000F and self.state.phase is DrivePhase.ENABLED:
+        if cw == 0x000F and (self.state.phase is DrivePhase.ENABLED or self._resume_qs):
             tq, off = self._torque_pm, self._offset_pm
         else:
             tq = off = 0
@@ -517,6 +580,7 @@ class Cia402Drive(DriveABC):
                 self._tx_failed(err)
         if ok:
             self._tx_errors_in_row = 0
+        self._syncs_sent += 1
         self._rx_flags = 0
         if self._pending_since is None:
             self._pending_since = time.monotonic()
@@ -586,6 +650,7 @@ class Cia402Drive(DriveABC):
 
     def _on_tpdo1(self, data: bytearray) -> None:
         st = self.state
+        self._tpdo1_rx += 1  # every TPDO1 answers one SYNC, even a garbled one (feedback_lag_periods)
         if len(data) != c.TPDO1_SIZE:
             st.rx_ignored += 1
             return
@@ -649,6 +714,8 @@ class Cia402Drive(DriveABC):
             return
         st.heartbeat_state = data[0] & 0x7F
         self.heartbeat_t_s = time.monotonic()
+        if st.heartbeat_state != c.NmtState.OPERATIONAL:
+            self._on_not_operational()
 
     def _update_phase(self) -> None:
         st = self.state
@@ -659,7 +726,9 @@ class Cia402Drive(DriveABC):
         phase = sm.PHASE_BY_STATE[cia]
         if phase is DrivePhase.DISABLED and self._target is S.OPERATION_ENABLED:
             phase = DrivePhase.ENABLING
-        if phase is not DrivePhase.ENABLED:
+        if phase is DrivePhase.ENABLED or self._target is not S.OPERATION_ENABLED:
+            self._resume_qs = False
+        if phase is not DrivePhase.ENABLED and not self._resume_qs:
             self._torque_pm = self._offset_pm = 0
         if phase is DrivePhase.FAULT and old is not DrivePhase.FAULT and st.fault_code == 0:
             st.fault_text = "drive reports FAULT (no EMCY received)"
