@@ -11,8 +11,9 @@ so the ratio of the commanded hold torque to the model's gravity ``G cos theta_m
 ``g_r`` + the human prior ``g_h``) is about +1 for a correct drive, about -1 for a reversed
 direction, about 2 for k_t x 0.5 and about 0.5 for k_t x 2 (times G_true / G_model, which the
 human prior's spread keeps within about +-20 % for adults). A wrong counts per revolution
-scales the measured angle but not the drive's own velocity (0x606C, rpm): the test move's
-position change against the integral of that velocity exposes it (the driver also compares the
+scales the measured angle but not the drive's own velocity (0x606C, rpm): the integral of that
+velocity over the test move (over the samples' own time steps), against the measured position
+change, exposes it (the driver also compares the
 configured resolution and gear with 0x3000:05 / 0x3003 at set-up where the drive has them).
 
 The check (:class:`PlausibilityCheck`), run by the service in HOLDING after every fresh enable
@@ -70,7 +71,7 @@ class PlausibilityCheck:
         theta_ref_rad, dtheta_ref_rad_s, ddtheta_ref_rad_s2: The test move's reference.
         verdict: None while running; then the :class:`~hil.safety.Reason` (PLAUSIBLE or why not).
         ratio: Commanded hold torque / model gravity at the held angle (NaN before the window).
-        motion_ratio: Position change / integral of the drive's velocity over the move.
+        motion_ratio: Measured position change / integral of the drive's velocity over the move.
         reversed_direction: The verdict is a reversed direction.
         value, limit: The verdict's measured value and the limit it broke.
         target_rad: Where the test move ends (the service holds there afterwards).
@@ -78,7 +79,7 @@ class PlausibilityCheck:
 
     __slots__ = ("lim", "g_r", "g_model", "active", "phase", "t0_s", "start_rad", "target_rad", "move_s",
                  "theta_ref_rad", "dtheta_ref_rad_s", "ddtheta_ref_rad_s2", "verdict", "ratio", "motion_ratio",
-                 "reversed_direction", "value", "limit", "_vint", "_sum_tau", "_sum_cos", "_n", "_t_phase")
+                 "reversed_direction", "value", "limit", "_vint", "_rint", "_sum_tau", "_sum_cos", "_n", "_t_phase")
 
     def __init__(self, limits: SafetyLimits, g_r_nm: float) -> None:
         self.lim = limits
@@ -94,7 +95,7 @@ class PlausibilityCheck:
         self.motion_ratio = math.nan
         self.reversed_direction = False
         self.value = self.limit = 0.0
-        self._vint = self._sum_tau = self._sum_cos = 0.0
+        self._vint = self._rint = self._sum_tau = self._sum_cos = 0.0
         self._n = 0
         self._t_phase = 0.0
 
@@ -115,7 +116,7 @@ class PlausibilityCheck:
         self.ratio = self.motion_ratio = math.nan
         self.reversed_direction = False
         self.value = self.limit = 0.0
-        self._vint = self._sum_tau = self._sum_cos = 0.0
+        self._vint = self._rint = self._sum_tau = self._sum_cos = 0.0
         self._n = 0
         self.theta_ref_rad = hold_rad
         self.dtheta_ref_rad_s = self.ddtheta_ref_rad_s2 = 0.0
@@ -135,7 +136,8 @@ class PlausibilityCheck:
         self.active = False
         self.phase = _DONE
 
-    def step(self, dt_s: float, theta_rad: float, velocity_rad_s: float, torque_cmd_nm: float) -> None:
+    def step(self, dt_s: float, theta_rad: float, velocity_rad_s: float, torque_cmd_nm: float,
+             sample_dt_s: float) -> None:
         """Advance one tick: sets the reference, and the verdict when the check ends.
 
         Args:
@@ -143,6 +145,8 @@ class PlausibilityCheck:
             theta_rad: Measured angle (rad).
             velocity_rad_s: The drive's velocity (rad/s).
             torque_cmd_nm: Total torque commanded on the previous tick (target + offset, Nm).
+            sample_dt_s: Time the drive's velocity sample stands for (s): the period in
+                lockstep, the time since the previous fresh sample in real time, 0 when stale.
         """
         if not self.active:
             return
@@ -155,7 +159,7 @@ class PlausibilityCheck:
             self.theta_ref_rad = self.start_rad + d * s
             self.dtheta_ref_rad_s = d * s1 / big_t
             self.ddtheta_ref_rad_s2 = d * s2 / (big_t * big_t)
-            self._vint += velocity_rad_s * dt_s
+            self._vint += velocity_rad_s * sample_dt_s
             err = self.theta_ref_rad - theta_rad
             if abs(err) > lim.plausibility_max_error_rad:
                 # moved against the command: the direction is reversed (e.g. pressed into a stop)
@@ -170,8 +174,10 @@ class PlausibilityCheck:
                 self.dtheta_ref_rad_s = self.ddtheta_ref_rad_s2 = 0.0
             return
         if self.phase == _SETTLE:
-            self._vint += velocity_rad_s * dt_s
+            self._vint += velocity_rad_s * sample_dt_s
             if self._t_phase >= SETTLE_S:
+                # the measured position change against the drive's own velocity (independent of
+                # counts per revolution) integrated over the samples' own time steps
                 moved = theta_rad - self.start_rad
                 self.motion_ratio = moved / self._vint if abs(self._vint) > 1e-9 else math.nan
                 self.phase = _WINDOW

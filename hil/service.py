@@ -273,6 +273,8 @@ class HilService:
         self._stale_s = cfg.safety.stale_feedback_s
         self.fresh = False
         self._have_meas = False
+        self._sample_t_s = 0.0  # receive time of the last fresh sample (drive clock, s)
+        self._sample_dt_s = dt
         self._wait_ns = 0  # real time: send time of the oldest SYNC no sample has answered yet (0: none)
         self.feedback_age_s = 0.0  # how long the oldest unanswered SYNC has waited for its sample (s)
         self.exercise_cfg = cfg.exercise
@@ -657,6 +659,8 @@ class HilService:
         if fresh:
             self._theta_meas = theta
             self._have_meas = True
+            self._sample_dt_s = st.t_s - self._sample_t_s if self._sample_t_s > 0.0 else dt
+            self._sample_t_s = st.t_s
         elif self._have_meas:
             theta = self._theta_meas  # no feedback on extrapolated state (safety.stale_feedback_s)
         self.fresh = fresh
@@ -738,7 +742,8 @@ class HilService:
         if pl.active and (state is not S.HOLDING or run.active):
             pl.cancel()
         if state is S.HOLDING and pl.active:
-            pl.step(elapsed, theta, dtheta, self.torque_nm + self.offset_nm)
+            pl.step(elapsed, theta, st.velocity_rad_s, self.torque_nm + self.offset_nm,
+                    (dt if self.lockstep else self._sample_dt_s) if fresh else 0.0)
             self.hold_rad = pl.theta_ref_rad
             if pl.verdict is not None:
                 self._plausibility_verdict(t)

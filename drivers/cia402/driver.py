@@ -699,8 +699,10 @@ class Cia402Drive(DriveABC):
         self.last_emcy = frame
         st.emcy_count += 1
         if frame.code == 0:
+            # "error reset / no error": the fault is gone, even if the TPDO with the new
+            # statusword has not arrived yet (a code left here re-latched FAULT on ack)
+            st.fault_code = 0
             if st.phase is not DrivePhase.FAULT:
-                st.fault_code = 0
                 st.fault_text = ""
             return
         st.fault_code = frame.code

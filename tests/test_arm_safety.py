@@ -1,0 +1,343 @@
+"""Issue 9: no unintended motion of the arm on any fault or operator action.
+
+Each test reproduces one of the five failures the issue found on the landed main, with the real
+code path (Cia402Drive <-> python-can virtual bus <-> SimDrive with the EPOS4 dictionary and the
+plant) and asserts on the simulated arm's TRUE motion, read from the simulator's plant (the same
+values 0x5F02 serves over SDO), never on what the service believes. Lockstep where the fault
+allows it, real time where it must (stale and late feedback).
+
+Criteria (the issue's): peak |velocity| not above the exercise's own by more than 0.3 rad/s; no
+fall when torque is removed (drop <= 0.05 rad, or a controlled lowering at <= 0.5 rad/s);
+|current| within the exercise's envelope.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from drivers.base import DrivePhase
+from hil.safety import Reason, SupervisorState as S
+from hil.service import HilService
+from test_service import _manual, _start_manual, make_cfg
+
+AMP, PERIOD = 0.4, 2.0  # make_cfg's exercise: centre 0.3 rad
+EXERCISE_PEAK_RAD_S = AMP * 2.0 * math.pi / PERIOD  # 1.257 rad/s
+V_MARGIN = 0.3
+DROP_MAX = 0.05
+LOWER_MAX_RAD_S = 0.5 * 1.875 + 0.05  # stop_speed 0.5 rad/s mean, quintic peak 1.875 x
+
+
+class Truth:
+    """The simulated arm's true state, sampled after every tick."""
+
+    def __init__(self, sim: Any) -> None:
+        self.plant = sim.drive.plant
+        self.drive = sim.drive
+        self.reset()
+
+    def reset(self) -> None:
+        p = self.plant
+        self.theta0 = p.theta_rad
+        self.v_max = 0.0
+        self.i_max = 0.0
+        self.theta_min = self.theta_max = p.theta_rad
+
+    def sample(self) -> None:
+        p = self.plant
+        th, v = p.theta_rad, p.dtheta_rad_s
+        self.v_max = max(self.v_max, abs(v))
+        self.i_max = max(self.i_max, abs(self.drive.current_a))
+        self.theta_min = min(self.theta_min, th)
+        self.theta_max = max(self.theta_max, th)
+
+    @property
+    def drop(self) -> float:
+        return self.theta0 - self.theta_min
+
+    @property
+    def excursion(self) -> float:
+        return max(self.theta_max - self.theta0, self.theta0 - self.theta_min)
+
+
+def run(svc: HilService, truth: Truth, n: int) -> None:
+    loop = svc.loop
+    for _ in range(n):
+        loop.wait_next()
+        svc._tick()
+        loop.tick_done()
+        truth.sample()
+
+
+def run_until(svc: HilService, truth: Truth, cond: Any, limit: int = 20000) -> None:
+    for _ in range(limit):
+        run(svc, truth, 1)
+        if cond():
+            return
+    raise AssertionError(f"condition not reached in {limit} ticks: {svc.sup.state} {svc.sup.reason_text()}")
+
+
+@pytest.fixture
+def sim(sim_factory: Any, virtual_channel: str) -> Any:
+    return sim_factory("virtual", virtual_channel, lockstep=True, theta0_rad=-0.7, theta_min_rad=-0.7)
+
+
+def model_envelope_a() -> float:
+    """What the exercise can need (A): gravity of robot + patient at its worst, the peak
+    acceleration of the trajectory on both inertias, friction at the peak speed, + 0.5 A."""
+    j, g = 0.1 + 0.0325, 0.981 + 2.6736
+    a_peak = AMP * (2.0 * math.pi / PERIOD) ** 2
+    return (g + j * a_peak + 0.2966 + 0.3925 * EXERCISE_PEAK_RAD_S) / 1.4 + 0.5
+
+
+def _exercise_envelope(svc: HilService, truth: Truth) -> float:
+    """Run a full repetition of the exercise and return its peak |true current| (A)."""
+    run_until(svc, truth, lambda: svc.sup.state is S.EXERCISING and svc.runner.on_trajectory)
+    truth.reset()
+    run(svc, truth, int(PERIOD / svc.dt_s))
+    assert truth.v_max < EXERCISE_PEAK_RAD_S + 0.1
+    return truth.i_max
+
+
+# -- 1. acknowledging an e-stop must not drop the arm ------------------------------------------
+@pytest.mark.parametrize("end", ["high", "low"])
+def test_estop_ack_resumes_the_hold_and_the_arm_does_not_fall(sim: Any, virtual_channel: str, tmp_path: Path,
+                                                             end: str) -> None:
+    svc = HilService(make_cfg(virtual_channel, tmp_path), install_signal_handlers=False)
+    truth = Truth(sim)
+    try:
+        _start_manual(svc)
+        _exercise_envelope(svc, truth)
+        plant = sim.drive.plant
+        if end == "high":  # near the top of the exercise (0.7 rad), rising
+            run_until(svc, truth, lambda: plant.theta_rad > 0.52 and plant.dtheta_rad_s > 0)
+        else:  # near the bottom (-0.1 rad), falling
+            run_until(svc, truth, lambda: plant.theta_rad < 0.0 and plant.dtheta_rad_s < 0)
+        ok, _, _ = svc.execute("estop")
+        assert ok
+        run(svc, truth, 500)  # the drive's quick stop (0x605A = 6) stops and holds the arm
+        assert svc.sup.state is S.ESTOP
+        assert sim.drive.cia402_state.name == "QUICK_STOP_ACTIVE"
+        truth.reset()
+        ok, reason, _ = svc.execute("ack_fault")
+        assert ok and "holds the arm" in reason, reason
+        run(svc, truth, 2000)
+        # main: ESTOP -> IDLE, drive disabled, the arm free-falls 1.2 rad at up to 5.4 rad/s
+        assert truth.drop <= DROP_MAX, truth.drop
+        assert truth.excursion <= DROP_MAX, truth.excursion
+        assert truth.v_max <= EXERCISE_PEAK_RAD_S + V_MARGIN
+        assert svc.sup.state is S.HOLDING, svc.sup.reason_text()
+        assert sim.drive.cia402_state.name == "OPERATION_ENABLED"
+        # lowering stays an explicit request, under control
+        truth.reset()
+        ok, _, _ = svc.execute("stop_exercise")
+        assert ok
+        run_until(svc, truth, lambda: svc.sup.state is S.IDLE, limit=15000)
+        assert truth.v_max <= LOWER_MAX_RAD_S, truth.v_max
+        assert plant.theta_rad < -0.6  # on its rest
+    finally:
+        svc.close()
+
+
+def test_ack_with_the_drive_in_fault_goes_idle_and_says_the_drive_could_not_hold(
+        sim: Any, virtual_channel: str, tmp_path: Path) -> None:
+    svc = HilService(make_cfg(virtual_channel, tmp_path), install_signal_handlers=False)
+    truth = Truth(sim)
+    try:
+        _start_manual(svc)
+        run_until(svc, truth, lambda: svc.sup.state is S.EXERCISING)
+        sim.drive.inject_fault(0x1000)  # generic device fault: fault reaction, then power off
+        run_until(svc, truth, lambda: svc.drive.state.phase is DrivePhase.FAULT and
+                  sim.drive.cia402_state.name == "FAULT", limit=3000)
+        assert svc.sup.state is S.FAULT
+        ok, reason, _ = svc.execute("ack_fault")
+        assert ok and "could not hold" in reason and "fault" in reason, reason
+        assert svc.sup.state is S.IDLE
+        run(svc, truth, 300)
+        assert svc.sup.state is S.IDLE and svc.drive.state.phase is DrivePhase.DISABLED, svc.sup.reason_text()
+    finally:
+        svc.close()
+
+
+# -- 2. stale feedback must never drive the PID (real time) ------------------------------------
+def _realtime_cfg(channel: str, tmp_path: Path, **safety: Any) -> Any:
+    # this shared 2-core VM (load 7): samples come 10-50 ms late without any fault injected, so
+    # the windows are wider than the defaults (10 ms), as in config/demo.yaml
+    safety = {"tpdo_timeout_s": 0.15, "max_overrun_streak": 1000, "stale_feedback_s": 0.03,
+              "max_feedback_lag_s": 0.03, "plausibility_max_error_rad": 0.06, **safety}
+    # Table II's gains (P 11200, D 630) have almost no phase margin for the 5-15 ms latencies this
+    # VM adds under load (the oscillation watchdog then fires before any fault is injected);
+    # softer gains keep the healthy part of these tests healthy. The faults do not care.
+    return make_cfg(channel, tmp_path, loop={"mode": "realtime"}, telemetry={"record": False}, safety=safety,
+                    controller={"kp": 2500.0, "kd": 250.0})
+
+
+def _moving(svc: HilService, sim: Any, truth: Truth) -> None:
+    """Real time: into the exercise, until the arm moves at > 0.6 rad/s (the injection point)."""
+    run_until(svc, truth, lambda: svc.sup.state is S.EXERCISING and abs(sim.drive.plant.dtheta_rad_s) > 0.6,
+              limit=6000)
+
+
+@pytest.mark.slow
+def test_dropped_tpdos_hold_then_quick_stop_no_runaway(sim_factory: Any, virtual_channel: str,
+                                                       tmp_path: Path) -> None:
+    sim = sim_factory("virtual", virtual_channel, lockstep=False, theta0_rad=-0.7, theta_min_rad=-0.7)
+    svc = HilService(_realtime_cfg(virtual_channel, tmp_path), install_signal_handlers=False)
+    truth = Truth(sim)
+    try:
+        _start_manual(svc)
+        envelope = model_envelope_a()
+        _moving(svc, sim, truth)
+        truth.reset()
+        sim.drive.faults.drop_tpdo_permille = 1000  # every TPDO lost; RPDOs still arrive
+        t0 = time.monotonic()
+        run_until(svc, truth, lambda: svc.sup.state is S.FAULT, limit=2000)
+        t_safe = time.monotonic() - t0
+        run(svc, truth, 300)
+        # main: the PID on extrapolated state drives 9.5 A, the arm moves 1.36 rad at 10.6 rad/s
+        assert svc.sup.reason in (Reason.STALE_FEEDBACK, Reason.FEEDBACK_LATE), svc.sup.reason_text()
+        assert truth.v_max <= EXERCISE_PEAK_RAD_S + V_MARGIN, truth.v_max
+        assert truth.excursion <= 0.1, truth.excursion  # moving at <= 1.26 rad/s for ms, then held
+        assert truth.i_max <= envelope + 1.0, (truth.i_max, envelope)
+        assert sim.drive.cia402_state.name == "QUICK_STOP_ACTIVE"
+        print(f"stale: safe state after {t_safe * 1e3:.1f} ms; excursion {truth.excursion:.4f} rad, "
+              f"peak {truth.v_max:.3f} rad/s, peak current {truth.i_max:.2f} A (envelope {envelope:.2f} A)")
+    finally:
+        svc.close()
+
+
+# -- 5. late feedback: oscillation at full current (real time) ---------------------------------
+@pytest.mark.slow
+def test_late_feedback_faults_before_the_loop_oscillates(sim_factory: Any, virtual_channel: str,
+                                                         tmp_path: Path) -> None:
+    sim = sim_factory("virtual", virtual_channel, lockstep=False, theta0_rad=-0.7, theta_min_rad=-0.7)
+    svc = HilService(_realtime_cfg(virtual_channel, tmp_path), install_signal_handlers=False)
+    truth = Truth(sim)
+    try:
+        _start_manual(svc)
+        envelope = model_envelope_a()
+        _moving(svc, sim, truth)
+        truth.reset()
+        sim.drive.faults.delay_tpdo_s = 0.06  # every sample 30 ms late, consecutive indices
+        run_until(svc, truth, lambda: svc.sup.state is S.FAULT, limit=2000)
+        run(svc, truth, 300)
+        # main: the command swings between +8 and -8 A until the velocity watchdog fires
+        assert svc.sup.reason in (Reason.STALE_FEEDBACK, Reason.FEEDBACK_LATE), svc.sup.reason_text()
+        assert truth.i_max <= envelope + 1.0, (truth.i_max, envelope)
+        assert truth.v_max <= EXERCISE_PEAK_RAD_S + V_MARGIN, truth.v_max
+    finally:
+        svc.close()
+
+
+@pytest.mark.slow
+def test_feedback_latency_is_detected_by_counting_unanswered_syncs(sim_factory: Any, virtual_channel: str,
+                                                                   tmp_path: Path) -> None:
+    """A lag shorter than the stale window (samples keep coming, each 18 ms late, against a
+    30 ms stale window) is caught by the driver's count of unanswered SYNCs (10 ms limit)."""
+    sim = sim_factory("virtual", virtual_channel, lockstep=False, theta0_rad=-0.7, theta_min_rad=-0.7)
+    svc = HilService(_realtime_cfg(virtual_channel, tmp_path, max_feedback_lag_s=0.01),
+                     install_signal_handlers=False)
+    truth = Truth(sim)
+    try:
+        _start_manual(svc)
+        run_until(svc, truth, lambda: svc.sup.state is S.EXERCISING)
+        svc.execute("pause_exercise")  # holding: the quietest real-time state on a loaded VM
+        run(svc, truth, 300)
+        assert svc.sup.state is S.HOLDING, svc.sup.reason_text()
+        sim.drive.faults.delay_tpdo_s = 0.018
+        run_until(svc, truth, lambda: svc.sup.state is S.FAULT, limit=2000)
+        assert svc.sup.reason is Reason.FEEDBACK_LATE, svc.sup.reason_text()
+        assert "behind the SYNCs" in svc.sup.reason_text()
+    finally:
+        svc.close()
+
+
+# -- 3. a reversed motor direction must be caught before any exercise --------------------------
+def test_reversed_gear_is_refused_with_a_quick_stop_and_never_lifts_the_arm(sim: Any, virtual_channel: str,
+                                                                           tmp_path: Path) -> None:
+    cfg = make_cfg(virtual_channel, tmp_path, drive={"gear_ratio": -13.0})
+    svc = HilService(cfg, install_signal_handlers=False)
+    truth = Truth(sim)
+    try:
+        _start_manual(svc)
+        run_until(svc, truth, lambda: svc.sup.state is S.FAULT, limit=5000)
+        assert svc.sup.reason is Reason.IMPLAUSIBLE_SIGN, svc.sup.reason_text()
+        assert "reversed" in svc.sup.reason_text()
+        assert svc.plaus.ratio < 0.0
+        run(svc, truth, 2000)
+        # main: the exercise runs mirrored (0.79 rad), then "lower to rest" lifts the arm 1.4 rad
+        assert truth.theta_max - truth.theta0 <= 0.15, truth.theta_max  # only the 0.1 rad test move
+        assert truth.v_max <= 0.5
+        assert svc.rom_achieved_max_rad == -math.inf  # no exercise ever ran
+        ok, reason, _ = svc.execute("ack_fault")  # acknowledging would resume a mirrored loop
+        assert not ok and "reversed" in reason
+        ok, reason, _ = svc.execute("start_exercise")
+        assert not ok
+        assert svc.snapshot()["plausibility"]["reversed_direction"] is True
+    finally:
+        svc.close()
+
+
+@pytest.mark.parametrize("kt_factor", [0.5, 2.0])
+def test_wrong_torque_constant_is_refused_and_the_arm_lowered(sim_factory: Any, virtual_channel: str,
+                                                              tmp_path: Path, kt_factor: float) -> None:
+    robot = {"j_kgm2": 0.1, "k_t_nm_per_a": 1.4 * kt_factor, "b_nms_per_rad": 0.3925, "f_s_nm": 0.2966,
+             "g_r_nm": 0.981}
+    sim = sim_factory("virtual", virtual_channel, lockstep=True, theta0_rad=-0.7, theta_min_rad=-0.7, robot=robot,
+                      drive_k_t_nm_per_a=1.4 / 13.0)  # the drive believes the nominal k_t
+    svc = HilService(make_cfg(virtual_channel, tmp_path), install_signal_handlers=False)
+    truth = Truth(sim)
+    try:
+        _start_manual(svc)
+        run_until(svc, truth, lambda: svc.sup.state is S.STOPPING, limit=5000)
+        assert svc.sup.reason is Reason.IMPLAUSIBLE_SCALE, svc.sup.reason_text()
+        ratio = svc.plaus.ratio
+        assert (ratio > 1.6) if kt_factor < 1 else (ratio < 0.6), ratio
+        run_until(svc, truth, lambda: svc.sup.state is S.IDLE, limit=10000)
+        assert svc.rom_achieved_max_rad == -math.inf
+        assert truth.v_max <= LOWER_MAX_RAD_S
+    finally:
+        svc.close()
+
+
+# -- 4. recovery after the drive's heartbeat reaction ------------------------------------------
+def test_recovery_after_the_heartbeat_reaction_without_a_restart(sim: Any, virtual_channel: str,
+                                                                  tmp_path: Path) -> None:
+    # the master heartbeat every 5 ticks: even the slow ticks of a lockstep loop without TPDOs
+    # (each waits lockstep_timeout_s) keep it within the drive's consumer timeout after the ack
+    cfg = make_cfg(virtual_channel, tmp_path, drive={"drive_heartbeat_timeout_s": 0.5, "master_heartbeat_period_s": 0.005},
+                   service={"lockstep_timeout_s": 0.03})
+    svc = HilService(cfg, install_signal_handlers=False)
+    truth = Truth(sim)
+    try:
+        _start_manual(svc)
+        run_until(svc, truth, lambda: svc.sup.state is S.EXERCISING)
+        svc.execute("pause_exercise")
+        run(svc, truth, 800)
+        truth.reset()
+        time.sleep(1.0)  # the service stalls: the drive's consumer heartbeat trips (EMCY 0x8130)
+        run(svc, truth, 40)
+        assert svc.sup.state is S.FAULT
+        assert sim.drive.nmt_state.name == "PRE_OPERATIONAL"
+        snap = svc.snapshot()
+        assert snap["bus"]["drive_phase"] != "enabled" and snap["feedback"]["fresh"] is False
+        assert abs(snap["theta_rad"] - sim.drive.plant.theta_rad) < 0.05  # not extrapolated away
+        ok, reason, _ = svc.execute("ack_fault")
+        assert ok and "bringing the drive back" in reason, reason
+        run_until(svc, truth, lambda: svc.sup.state is S.HOLDING, limit=200)
+        assert sim.drive.nmt_state.name == "OPERATIONAL"
+        run(svc, truth, 500)
+        assert svc.sup.state is S.HOLDING, svc.sup.reason_text()
+        # main: every ack cycles FAULT -> IDLE -> FAULT "no TPDO"; the arm fell when disabled
+        assert truth.drop <= DROP_MAX and truth.excursion <= DROP_MAX, (truth.drop, truth.excursion)
+        ok, reason, _ = svc.execute("start_exercise")
+        assert ok, reason
+        run(svc, truth, 1500)
+        assert svc.sup.state is S.EXERCISING, svc.sup.reason_text()
+        assert svc.snapshot()["feedback"]["fresh"] is True
+    finally:
+        svc.close()
