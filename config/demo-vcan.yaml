@@ -71,6 +71,8 @@ safety:
   rom_min_rad: -0.7               # includes the arm's rest on the lower end stop (sim.theta_min_rad)
   rom_max_rad: 1.3
   tpdo_timeout_s: 0.15            # no sample for 150 ms -> FAULT (this shared 2-core VM stalls up to ~90 ms)
+  stale_feedback_s: 0.03          # hold on the last measured angle, then FAULT (default 0.01; see config/demo.yaml)
+  max_feedback_lag_s: 0.03
   max_overrun_streak: 200
 
 telemetry:

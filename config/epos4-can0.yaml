@@ -131,6 +131,24 @@ safety:                          # checked in one place, the supervisor (hil/saf
   stop_timeout_s: 10.0           # lowering longer -> ramp out where the arm is
   disable_timeout_s: 1.0         # drive not disabled after the ramp-out -> FAULT
   on_estimator_divergence: stop  # fault | stop | warn when the feed-forward's estimator diverges
+  # -- feedback and command health (README "Arm safety on faults and operator actions") --
+  stale_feedback_s: 0.01         # a tick without a fresh sample holds (gravity at the last measured angle,
+                                 # PID torque decaying); none for this long (from the SYNC that asked) -> FAULT
+  max_feedback_lag_s: 0.01       # SYNCs unanswered x period above this -> FAULT (late feedback)
+  max_current_slew_a_s: 2000.0   # slew limit on the total current command (A/s; ~4x the noise of a normal exercise)
+  osc_current_a: 2.0             # a reversal of the PID current from above +2 A to below -2 A (or back) ...
+  osc_window_s: 0.5              # ... osc_max_reversals times within this window -> FAULT (oscillation)
+  osc_max_reversals: 6
+  saturation_fault_s: 0.1        # total current command at its clamp this long without a break -> FAULT
+  # -- plausibility of the drive's direction and scale at every enable (hil/plausibility.py) --
+  plausibility_check: true       # no exercise starts before it passes
+  plausibility_lift_rad: 0.1     # test move toward the middle of the ROM (lifts the arm off its end stop)
+  plausibility_window_s: 0.2     # hold window the hold torque is averaged over
+  plausibility_ratio_min: 0.62   # accepted hold-torque / model-gravity ratio (correct drives: 0.70-1.09 for
+  plausibility_ratio_max: 1.25   #   the paper and Winter 55-90 kg patients; k_t x2: <= 0.54, x0.5: >= 1.42)
+  plausibility_motion_tol: 0.2   # position change vs the drive's own velocity, relative (counts per revolution)
+  plausibility_min_cos: 0.3      # |cos theta| below: gravity says nothing, the start is refused (quick stop)
+  plausibility_max_error_rad: 0.03  # the arm does not follow the test move -> FAULT (quick stop)
 
 telemetry:
   data_dir: null                 # sessions in <data_dir>/sessions, patients in <data_dir>/patients; null = ~/.local/share/rehab-hil

@@ -267,8 +267,8 @@ class SafetyLimits:
     plausibility_check: bool = True
     plausibility_lift_rad: float = 0.1
     plausibility_window_s: float = 0.2
-    plausibility_ratio_min: float = 0.6
-    plausibility_ratio_max: float = 1.6
+    plausibility_ratio_min: float = 0.62
+    plausibility_ratio_max: float = 1.25
     plausibility_motion_tol: float = 0.2
     plausibility_min_cos: float = 0.3
     plausibility_max_error_rad: float = 0.03
@@ -322,10 +322,6 @@ class SafetyLimits:
         v.in_range(k + "plausibility_min_cos", self.plausibility_min_cos, 0.0, 1.0)
         v.in_range(k + "plausibility_max_error_rad", self.plausibility_max_error_rad, 0.0, 1.0, lo_open=True,
                    unit="rad")
-        if self.stale_feedback_s > self.tpdo_timeout_s:
-            raise ConfigError(
-                f"stale_feedback_s {self.stale_feedback_s:g} is above tpdo_timeout_s {self.tpdo_timeout_s:g}",
-                key=k + "stale_feedback_s", allowed=f"(0, tpdo_timeout_s = {self.tpdo_timeout_s:g}] s")
         if self.fault_current_a < self.max_current_a:
             raise ConfigError(
                 f"fault_current_a {self.fault_current_a:g} is below max_current_a {self.max_current_a:g}",

@@ -162,7 +162,8 @@ def test_killing_the_service_mid_exercise_lets_the_drive_stop_the_motor(
 def test_killing_the_drive_faults_the_service_within_one_watchdog_period(
         tmp_path: Path, mcast_group: str, port_env: int, sim_factory: Any, services: list[Service]) -> None:
     cfg = write_config(tmp_path, mcast_group)
-    limit = read_yaml(cfg)["safety"]["tpdo_timeout_s"]
+    # powered, the stale-feedback watchdog (ms) fires long before the TPDO watchdog (issue 9)
+    limit = read_yaml(cfg)["safety"]["stale_feedback_s"]
     sim = sim_factory("udp_multicast", mcast_group, config=cfg, lockstep=False)
     svc = Service(cfg, tmp_path)
     services.append(svc)
@@ -172,16 +173,17 @@ def test_killing_the_drive_faults_the_service_within_one_watchdog_period(
     sim.proc.kill()
     sim.proc.wait(10)
     ev = client.wait_for(lambda m: m.get("type") == "event" and m.get("to") == "fault", timeout_s=10.0)
-    assert "no TPDO" in ev["reason"], ev
+    assert "no fresh sample" in ev["reason"], ev
     st = svc.status()
-    assert st["state"] == "fault" and "no TPDO" in st["state_reason"]
+    assert st["state"] == "fault" and "no fresh sample" in st["state_reason"]
+    assert st["feedback"]["fresh"] is False and st["state_extrapolated"] is True
     assert st["current_a"] is not None
     assert svc.stop() == 3  # ended in a safe state, exit code says so
     summary = json.loads(svc.json.read_text())
     last = summary["transitions"][-1]
     assert last["to"] == "fault"
-    # "no TPDO from the drive for X s (limit L s)": X is the supervisor's own measure
-    age = float(last["reason"].split(" for ")[1].split(" s")[0])
+    # "no fresh sample for X ms while powered (limit L ms)": X is the supervisor's own measure
+    age = float(last["reason"].split(" for ")[1].split(" ms")[0]) * 1e-3
     assert limit <= age < limit + 0.05, last
 
 
@@ -201,11 +203,15 @@ def test_estop_from_the_socket(tmp_path: Path, mcast_group: str, port_env: int, 
     assert sim.sdo_u(0x6041, 0) & 0x006F == SW_QUICK_STOP_ACTIVE
     reply = client.request("start_exercise")
     assert not reply["ok"] and "latched" in reply["reason"]
+    # the quick stop holds the arm: the acknowledgement resumes the hold (issue 9), never drops it
+    th = real32(sim.sdo_upload(0x5F02, 1))
     reply = client.request("ack_fault")
-    assert reply["ok"], reply
-    svc.wait_state("idle", timeout_s=5.0)
+    assert reply["ok"] and "holds the arm" in reply["reason"], reply
+    svc.wait_state("holding", timeout_s=5.0)
     time.sleep(0.3)
-    assert svc.status()["state"] == "idle"
+    assert svc.status()["state"] == "holding"
+    assert sim.sdo_u(0x6041, 0) & 0x006F == SW_OPERATION_ENABLED
+    assert abs(real32(sim.sdo_upload(0x5F02, 1)) - th) < 0.05
     assert svc.stop() == 0
 
 
