@@ -13,8 +13,8 @@ direction, about 2 for k_t x 0.5 and about 0.5 for k_t x 2 (times G_true / G_mod
 human prior's spread keeps within about +-20 % for adults). A wrong counts per revolution
 scales the measured angle but not the drive's own velocity (0x606C, rpm): the integral of that
 velocity over the test move (over the samples' own time steps), against the measured position
-change, exposes it (the driver also compares the
-configured resolution and gear with 0x3000:05 / 0x3003 at set-up where the drive has them).
+change, exposes it (the driver also refuses a configured
+resolution that contradicts the drive's 0x3000:05 at set-up).
 
 The check (:class:`PlausibilityCheck`), run by the service in HOLDING after every fresh enable
 (never after a resumed hold), before an exercise may start:

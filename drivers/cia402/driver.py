@@ -316,11 +316,11 @@ class Cia402Drive(DriveABC):
             den = read(0x3003, 2, "gear denominator")
             ident["gear_reduction"] = (num, den)
             if den and not math.isclose(num / den, abs(cfg.gear_ratio), rel_tol=1e-6):
-                # a wrong gear scales angle and torque; its SIGN cannot be read from the drive
-                # (the plausibility check at enable catches that, hil/plausibility.py)
-                raise InitializationError(
-                    f"node {n}: drive.gear_ratio {cfg.gear_ratio:g} in the config, but the drive's "
-                    f"0x3003 gear reduction is {num}:{den}; fix the config")
+                # 0x3003 is only the drive's own note of the gearhead (the EPOS4 DCF says 26:1,
+                # the robot here has 13): a warning; a wrong gear's scale and sign are caught
+                # by the plausibility check at enable (hil/plausibility.py)
+                log.warning("node %d: gear_ratio %g in config, drive says 0x3003 = %d:%d; using config",
+                            n, cfg.gear_ratio, num, den)
         vel_unit = 1.0 / 60.0
         if has(0x60A9):
             raw_unit = read(0x60A9, 0, "SI unit velocity")
