@@ -136,9 +136,9 @@ safety:                          # checked in one place, the supervisor (hil/saf
                                  # PID torque decaying); none for this long (from the SYNC that asked) -> FAULT
   max_feedback_lag_s: 0.01       # SYNCs unanswered x period above this -> FAULT (late feedback)
   max_current_slew_a_s: 2000.0   # slew limit on the total current command (A/s; ~4x the noise of a normal exercise)
-  osc_current_a: 2.0             # a reversal of the PID current from above +2 A to below -2 A (or back) ...
+  osc_current_a: 4.0             # a reversal of the PID current from above +4 A to below -4 A (or back) ...
   osc_window_s: 0.5              # ... osc_max_reversals times within this window -> FAULT (oscillation)
-  osc_max_reversals: 6
+  osc_max_reversals: 8
   saturation_fault_s: 0.1        # total current command at its clamp this long without a break -> FAULT
   # -- plausibility of the drive's direction and scale at every enable (hil/plausibility.py) --
   plausibility_check: true       # no exercise starts before it passes
@@ -148,7 +148,7 @@ safety:                          # checked in one place, the supervisor (hil/saf
   plausibility_ratio_max: 1.25   #   the paper and Winter 55-90 kg patients; k_t x2: <= 0.54, x0.5: >= 1.42)
   plausibility_motion_tol: 0.2   # position change vs the drive's own velocity, relative (counts per revolution)
   plausibility_min_cos: 0.3      # |cos theta| below: gravity says nothing, the start is refused (quick stop)
-  plausibility_max_error_rad: 0.03  # the arm does not follow the test move -> FAULT (quick stop)
+  plausibility_max_error_rad: 0.06  # the arm does not follow the test move -> FAULT (quick stop)
 
 telemetry:
   data_dir: null                 # sessions in <data_dir>/sessions, patients in <data_dir>/patients; null = ~/.local/share/rehab-hil

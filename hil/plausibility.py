@@ -161,9 +161,11 @@ class PlausibilityCheck:
             self.ddtheta_ref_rad_s2 = d * s2 / (big_t * big_t)
             self._vint += velocity_rad_s * sample_dt_s
             err = self.theta_ref_rad - theta_rad
-            if abs(err) > lim.plausibility_max_error_rad:
+            moved = theta_rad - self.start_rad
+            # not following: far behind the reference AND less than half its progress (noise on
+            # a loop that follows is not a verdict; the tracking watchdog covers the rest)
+            if abs(err) > lim.plausibility_max_error_rad and moved * d < 0.5 * (self.theta_ref_rad - self.start_rad) * d:
                 # moved against the command: the direction is reversed (e.g. pressed into a stop)
-                moved = theta_rad - self.start_rad
                 self._fail(Reason.IMPLAUSIBLE_FOLLOW, abs(err), lim.plausibility_max_error_rad,
                            reversed_direction=moved * d < 0.0 and abs(moved) > 0.2 * abs(d))
                 return

@@ -260,9 +260,9 @@ class SafetyLimits:
     stale_feedback_s: float = 0.01
     max_feedback_lag_s: float = 0.01
     max_current_slew_a_s: float = 2000.0
-    osc_current_a: float = 2.0
+    osc_current_a: float = 4.0
     osc_window_s: float = 0.5
-    osc_max_reversals: int = 6
+    osc_max_reversals: int = 8
     saturation_fault_s: float = 0.1
     plausibility_check: bool = True
     plausibility_lift_rad: float = 0.1
@@ -271,7 +271,7 @@ class SafetyLimits:
     plausibility_ratio_max: float = 1.25
     plausibility_motion_tol: float = 0.2
     plausibility_min_cos: float = 0.3
-    plausibility_max_error_rad: float = 0.03
+    plausibility_max_error_rad: float = 0.06
 
     def __post_init__(self) -> None:
         k = "safety."

@@ -342,3 +342,46 @@ def test_recovery_after_the_heartbeat_reaction_without_a_restart(sim: Any, virtu
         assert svc.snapshot()["feedback"]["fresh"] is True
     finally:
         svc.close()
+
+
+# -- the pieces, without a drive ---------------------------------------------------------------
+def _run_check(theta_of: Any, tau_nm: float, *, velocity_scale: float = 1.0, hold: float = -0.6) -> Any:
+    """Drive a PlausibilityCheck with a synthetic arm: angle theta_of(ref), hold torque tau."""
+    from hil.plausibility import PlausibilityCheck
+    from hil.safety import SafetyLimits
+
+    pl = PlausibilityCheck(SafetyLimits(rom_min_rad=-0.7), g_r_nm=0.981)
+    pl.begin(0.0, hold, 2.557)
+    dt = 0.001
+    th = hold
+    for _ in range(5000):
+        new = theta_of(pl.theta_ref_rad)
+        v = (new - th) / dt * velocity_scale
+        th = new
+        pl.step(dt, th, v, tau_nm * math.cos(th), dt)
+        if pl.verdict is not None:
+            return pl
+    raise AssertionError("no verdict")
+
+
+def test_plausibility_verdicts_on_a_synthetic_arm() -> None:
+    g = 0.981 + 2.557
+    assert _run_check(lambda r: r, g).verdict is Reason.PLAUSIBLE
+    pl = _run_check(lambda r: r, -g)
+    assert pl.verdict is Reason.IMPLAUSIBLE_SIGN and pl.reversed_direction
+    assert _run_check(lambda r: r, 2 * g).verdict is Reason.IMPLAUSIBLE_SCALE
+    assert _run_check(lambda r: r, 0.5 * g).verdict is Reason.IMPLAUSIBLE_SCALE
+    # counts per revolution twice too high: the measured move is half the drive's own velocity's
+    assert _run_check(lambda r: r, g, velocity_scale=2.0).verdict is Reason.IMPLAUSIBLE_MOTION
+    # pressed into its stop (does not move): does not follow; moving against the command: reversed
+    pl = _run_check(lambda r: -0.6, g)
+    assert pl.verdict is Reason.IMPLAUSIBLE_FOLLOW and not pl.reversed_direction
+    pl = _run_check(lambda r: -0.6 - (r + 0.6), g)
+    assert pl.verdict is Reason.IMPLAUSIBLE_FOLLOW and pl.reversed_direction
+    # near vertical gravity says nothing: refused before any move
+    from hil.plausibility import PlausibilityCheck
+    from hil.safety import SafetyLimits
+
+    pl = PlausibilityCheck(SafetyLimits(rom_min_rad=-0.7), g_r_nm=0.981)
+    pl.begin(0.0, 1.5, 2.557)
+    assert pl.verdict is Reason.IMPLAUSIBLE_GRAVITY and not pl.active

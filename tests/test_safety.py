@@ -500,3 +500,73 @@ def test_rest_angle_and_bad_rest() -> None:
     with pytest.raises(ConfigError) as err:
         SafetyLimits(rest_rad=3.0)
     assert err.value.key == "safety.rest_rad"
+
+
+def test_oscillating_pid_current_faults_and_a_steady_one_does_not() -> None:
+    r = Rig()
+    r.to_exercising()
+    a = (r.lim.osc_current_a + 1.0) * KT
+    r.tick(torque=a, n=200)  # large but steady: no reversal
+    assert r.sup.state is S.EXERCISING
+    sign = 1.0
+    for _ in range(r.lim.osc_max_reversals + 1):
+        sign = -sign
+        r.tick(torque=sign * a, n=20)  # +-5 A every 20 ms: 25 Hz
+        if r.sup.state is S.FAULT:
+            break
+    assert r.sup.state is S.FAULT and r.sup.reason is Reason.OSCILLATION, r.sup.reason_text()
+    assert r.sup.torque_nm == 0.0
+
+
+def test_sustained_saturation_faults() -> None:
+    r = Rig()
+    r.to_exercising()
+    r.tick(torque=1e3, n=int(r.lim.saturation_fault_s / DT) + 20)
+    assert r.sup.state is S.FAULT and r.sup.reason is Reason.SATURATED
+
+
+def test_late_feedback_faults_while_powered() -> None:
+    r = Rig()
+    r.to_exercising()
+    for _ in range(3):
+        r.t += DT
+        r.sup.observe(r.t, True, r.theta, 0.0, 0.0, DrivePhase.ENABLED, 0, 0, 0, False, True,
+                      r.lim.max_feedback_lag_s + 0.002)
+    assert r.sup.state is S.FAULT and r.sup.reason is Reason.FEEDBACK_LATE
+    assert "behind the SYNCs" in r.sup.reason_text()
+
+
+def test_ack_resumes_a_holding_drive_and_recovers_an_offline_one() -> None:
+    r = Rig()
+    r.to_exercising()
+    r.theta = 0.4
+    r.tick(n=5)
+    r.sup.request_estop(r.t)
+    r.tick(n=5)  # the drive is in QUICK_STOP, samples fresh
+    assert r.sup.ack_fault(r.t, DrivePhase.QUICK_STOP) is None
+    assert r.sup.state is S.ENABLING and r.sup.resuming and r.sup.drive_request is DriveRequest.RESUME
+    assert r.sup.hold_rad == pytest.approx(0.4) and r.sup.offset_gain == 1.0
+    r.sup.clear_request()
+    r.sup.limit(r.t, 0.0, 2.0, 0.4, 0.4)  # the hold command reaches the drive at once, in full
+    assert r.sup.offset_nm == pytest.approx(2.0)
+    r.phase = DrivePhase.ENABLED
+    r.tick()
+    assert r.sup.state is S.HOLDING and r.sup.reason is Reason.RESUMED
+    # offline drive (NMT pre-operational): the ack waits for it, then completes by itself
+    r.sup.request_estop(r.t)
+    r.fresh = False
+    r.tick(n=30)
+    assert r.sup.ack_fault(r.t, DrivePhase.OFFLINE) is None
+    assert r.sup.state is S.ESTOP and r.sup.drive_request is DriveRequest.RECOVER
+    r.sup.clear_request()
+    r.fresh, r.phase = True, DrivePhase.QUICK_STOP
+    r.tick()
+    assert r.sup.state is S.HOLDING or r.sup.state is S.ENABLING
+    # a drive that cannot hold: IDLE, and the reason says so
+    r2 = Rig()
+    r2.to_exercising()
+    r2.phase = DrivePhase.FAULT
+    r2.tick()
+    assert r2.sup.state is S.FAULT
+    assert r2.sup.ack_fault(r2.t, DrivePhase.FAULT) is None
+    assert r2.sup.state is S.IDLE and "could not hold" in r2.sup.reason_text()
