@@ -944,7 +944,11 @@ class HilService:
         if frm is S.ENABLING:
             self._enabled_t_s = t
         if to is S.HOLDING:
-            if frm is S.ENABLING and self.sup.reason is Reason.ENABLED and self.cfg.safety.plausibility_check:
+            # after each fresh enable; after a resumed hold only if the check had not passed yet
+            # (a fault during the check), or no exercise could ever start
+            sup = self.sup
+            if frm is S.ENABLING and self.cfg.safety.plausibility_check and (
+                    sup.reason is Reason.ENABLED or (sup.reason is Reason.RESUMED and not sup.plausible)):
                 fe = self.ff_estimator
                 g_h = fe.g_h_nm if fe is not None else self.cfg.estimators.g_h0_nm
                 self.plaus.begin(t, self.sup.hold_rad, g_h)

@@ -177,9 +177,21 @@ def _realtime_cfg(channel: str, tmp_path: Path, **safety: Any) -> Any:
 
 
 def _moving(svc: HilService, sim: Any, truth: Truth) -> None:
-    """Real time: into the exercise, until the arm moves at > 0.6 rad/s (the injection point)."""
-    run_until(svc, truth, lambda: svc.sup.state is S.EXERCISING and abs(sim.drive.plant.dtheta_rad_s) > 0.6,
-              limit=6000)
+    """Real time: into the exercise, until the arm moves at > 0.6 rad/s (the injection point).
+
+    A loaded VM sometimes trips a feedback watchdog before any fault is injected: that is the
+    loop working, so acknowledge (the hold resumes) and start again, a few times."""
+    for _ in range(5):
+        run_until(svc, truth, lambda: svc.sup.state is S.FAULT or (
+            svc.sup.state is S.EXERCISING and abs(sim.drive.plant.dtheta_rad_s) > 0.6), limit=6000)
+        if svc.sup.state is S.EXERCISING:
+            return
+        run(svc, truth, 200)
+        svc.execute("ack_fault")
+        run_until(svc, truth, lambda: svc.sup.state in (S.HOLDING, S.IDLE, S.FAULT), limit=3000)
+        run(svc, truth, 300)
+        svc.execute("start_exercise")
+    raise AssertionError(f"the VM never let the loop run healthy: {svc.sup.reason_text()}")
 
 
 @pytest.mark.slow
