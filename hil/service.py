@@ -47,6 +47,7 @@ from hil.safety import TORQUE_STATES, DriveRequest, Reason, Supervisor, Supervis
 
 log = logging.getLogger(__name__)
 
+STALE_PID_DECAY_S = 0.01  # longest decay of the held PID torque on stale ticks (s)
 CAN_TRACE_DRAIN_S = 0.3  # time the raw-trace logger gets to read queued frames before it is stopped
 
 S = SupervisorState
@@ -270,7 +271,9 @@ class HilService:
         self.plaus = PlausibilityCheck(cfg.safety, cfg.robot.g_r_nm)
         self._theta_meas = 0.0  # last measured (fresh-sample) angle: stale ticks hold on it
         self._pid_tq_nm = 0.0  # last PID torque computed from a fresh sample (decays while stale)
-        self._stale_s = cfg.safety.stale_feedback_s
+        # the last PID torque decays to zero over this while stale (at most 10 ms: a torque held
+        # open-loop for long would push the arm wherever it last pushed)
+        self._stale_s = min(cfg.safety.stale_feedback_s, STALE_PID_DECAY_S)
         self.fresh = False
         self._have_meas = False
         self._sample_t_s = 0.0  # receive time of the last fresh sample (drive clock, s)
@@ -703,7 +706,7 @@ class HilService:
             # the reference acceleration of the command that acted during the last step; valid
             # only while the PID tracks the reference
             ddtheta = self._ddref_applied
-            e = self.theta_ref_rad - theta
+            e = self.theta_ref_rad - filt.theta_rad  # the filter's own (coasted) angle, as before issue 9
             if (e > self._track_gate or e < -self._track_gate) and powered:
                 self.untracked_samples += 1
                 self._holdoff_until_s = t + self._holdoff_s

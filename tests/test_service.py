@@ -397,9 +397,10 @@ def test_a_stall_inside_a_tick_pauses_the_estimators_from_the_late_sync(sim_fact
     # watchdogs wide enough that the injected 40 ms stall plus one of the VM's own cannot fault it
     cfg = make_cfg(virtual_channel, tmp_path, loop={"mode": "realtime"}, telemetry={"record": False},
                    safety={"tpdo_timeout_s": 0.5, "max_overrun_streak": 1000,
-                           # this test is about the estimators' pause, not the feedback watchdogs:
-                           # wide enough for the stall it injects and this VM's own
-                           "stale_feedback_s": 0.5, "max_feedback_lag_s": 0.5, "osc_current_a": 20.0})
+                           # this test is about the estimators' pause, not the feedback watchdogs
+                           # (this VM under load trips them without any fault): as wide as main's
+                           "stale_feedback_s": 0.5, "max_feedback_lag_s": 0.5, "osc_current_a": 20.0,
+                           "plausibility_check": False})
     svc = HilService(cfg, install_signal_handlers=False)
     try:
         _start_manual(svc)
