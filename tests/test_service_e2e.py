@@ -209,7 +209,8 @@ def test_estop_from_the_socket(tmp_path: Path, mcast_group: str, port_env: int, 
     assert reply["ok"] and "holds the arm" in reply["reason"], reply
     svc.wait_state("holding", timeout_s=5.0)
     time.sleep(0.3)
-    assert svc.status()["state"] == "holding"
+    st = svc.status()
+    assert st["state"] == "holding", st["state_reason"]
     assert sim.sdo_u(0x6041, 0) & 0x006F == SW_OPERATION_ENABLED
     assert abs(real32(sim.sdo_upload(0x5F02, 1)) - th) < 0.05
     assert svc.stop() == 0
