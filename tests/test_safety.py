@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import gc
 import math
 
@@ -27,7 +28,8 @@ class Rig:
     """Drives a Supervisor tick by tick with a plausible healthy drive."""
 
     def __init__(self, limits: SafetyLimits | None = None) -> None:
-        self.lim = limits or SafetyLimits()
+        # the plausibility check at enable is run by the service (tests/test_arm_safety.py)
+        self.lim = dataclasses.replace(limits or SafetyLimits(), plausibility_check=False)
         self.sup = Supervisor(self.lim, k_t_nm_per_a=KT, dt_s=DT)
         self.t = 0.0
         self.theta = 0.2
@@ -54,6 +56,8 @@ class Rig:
                 self.phase = DrivePhase.DISABLED
             elif req is DriveRequest.QUICK_STOP:
                 self.phase = DrivePhase.QUICK_STOP
+            elif req is DriveRequest.RESUME:
+                self.phase = DrivePhase.ENABLED
             elif req is DriveRequest.FAULT_RESET:
                 self.phase = DrivePhase.DISABLED
                 self.fault_code = 0
@@ -75,9 +79,10 @@ def events(sup: Supervisor) -> list[tuple[str, str, str]]:
 
 def test_transition_table_is_complete_and_latches() -> None:
     assert set(TRANSITIONS) == set(S)
-    # FAULT and ESTOP leave only through IDLE (acknowledge); ESTOP is reachable from everywhere.
-    assert TRANSITIONS[S.FAULT] == {S.IDLE, S.ESTOP}
-    assert TRANSITIONS[S.ESTOP] == {S.IDLE}
+    # FAULT and ESTOP leave only by an acknowledgement: to IDLE, or to ENABLING (resuming the
+    # hold of a drive that still holds the arm); ESTOP is reachable from everywhere.
+    assert TRANSITIONS[S.FAULT] == {S.IDLE, S.ENABLING, S.ESTOP}
+    assert TRANSITIONS[S.ESTOP] == {S.IDLE, S.ENABLING}
     for st in S:
         if st is not S.ESTOP:
             assert S.ESTOP in TRANSITIONS[st]
@@ -196,7 +201,7 @@ def test_stop_ramps_command_out_monotonically() -> None:
 @pytest.mark.parametrize(
     "setup, reason",
     [
-        (lambda r: setattr(r, "fresh", False), Reason.TPDO_TIMEOUT),
+        (lambda r: setattr(r, "fresh", False), Reason.STALE_FEEDBACK),  # powered: ms, before TPDO_TIMEOUT
         (lambda r: setattr(r, "bus_ok", False), Reason.BUS_ERROR),
         (lambda r: (setattr(r, "phase", DrivePhase.FAULT), setattr(r, "fault_code", 0x8130)), Reason.DRIVE_FAULT),
         (lambda r: (setattr(r, "emcy", 1), setattr(r, "fault_code", 0x7320)), Reason.DRIVE_EMCY),
@@ -351,7 +356,7 @@ def test_refusals_carry_reasons() -> None:
 
 def test_limits_clamp_offset_magnitude_rate_and_total_torque() -> None:
     lim = SafetyLimits(max_ff_nm=2.0, max_ff_rate_nm_s=10.0, max_torque_nm=5.0, max_current_a=3.0,
-                       enable_ramp_s=0.0)
+                       enable_ramp_s=0.0, saturation_fault_s=10.0)  # saturated on purpose for 1 s
     r = Rig(lim)
     r.to_exercising()
     # rate: 10 Nm/s = 0.01 Nm per tick
@@ -366,7 +371,10 @@ def test_limits_clamp_offset_magnitude_rate_and_total_torque() -> None:
     r.tick(torque=50.0, offset=-100.0, n=1000)
     assert r.sup.offset_nm == pytest.approx(-2.0)
     assert r.sup.torque_nm + r.sup.offset_nm == pytest.approx(4.2)
-    r.tick(torque=-50.0, offset=-2.0)
+    r.tick(torque=-50.0, offset=-2.0)  # the total command slews at max_current_slew_a_s
+    slew = lim.max_current_slew_a_s * KT * DT
+    assert r.sup.torque_nm + r.sup.offset_nm == pytest.approx(4.2 - slew)
+    r.tick(torque=-50.0, offset=-2.0, n=5)
     assert r.sup.torque_nm + r.sup.offset_nm == pytest.approx(-4.2)
     assert r.sup.saturations > 0
 
@@ -406,6 +414,7 @@ def test_event_ring_overflow_is_counted() -> None:
     r.tick()
     for _ in range(200):
         r.sup.request_estop(r.t)
+        r.tick()  # a fresh sample: the acknowledgement decides at once (IDLE: the drive is off)
         r.sup.ack_fault(r.t)
     ev = r.sup.drain_events()
     assert len(ev) == 256 and r.sup.events_dropped == 400 - 256
@@ -491,3 +500,73 @@ def test_rest_angle_and_bad_rest() -> None:
     with pytest.raises(ConfigError) as err:
         SafetyLimits(rest_rad=3.0)
     assert err.value.key == "safety.rest_rad"
+
+
+def test_oscillating_pid_current_faults_and_a_steady_one_does_not() -> None:
+    r = Rig()
+    r.to_exercising()
+    a = (r.lim.osc_current_a + 1.0) * KT
+    r.tick(torque=a, n=200)  # large but steady: no reversal
+    assert r.sup.state is S.EXERCISING
+    sign = 1.0
+    for _ in range(r.lim.osc_max_reversals + 1):
+        sign = -sign
+        r.tick(torque=sign * a, n=20)  # +-5 A every 20 ms: 25 Hz
+        if r.sup.state is S.FAULT:
+            break
+    assert r.sup.state is S.FAULT and r.sup.reason is Reason.OSCILLATION, r.sup.reason_text()
+    assert r.sup.torque_nm == 0.0
+
+
+def test_sustained_saturation_faults() -> None:
+    r = Rig()
+    r.to_exercising()
+    r.tick(torque=1e3, n=int(r.lim.saturation_fault_s / DT) + 20)
+    assert r.sup.state is S.FAULT and r.sup.reason is Reason.SATURATED
+
+
+def test_late_feedback_faults_while_powered() -> None:
+    r = Rig()
+    r.to_exercising()
+    for _ in range(3):
+        r.t += DT
+        r.sup.observe(r.t, True, r.theta, 0.0, 0.0, DrivePhase.ENABLED, 0, 0, 0, False, True,
+                      r.lim.max_feedback_lag_s + 0.002)
+    assert r.sup.state is S.FAULT and r.sup.reason is Reason.FEEDBACK_LATE
+    assert "behind the SYNCs" in r.sup.reason_text()
+
+
+def test_ack_resumes_a_holding_drive_and_recovers_an_offline_one() -> None:
+    r = Rig()
+    r.to_exercising()
+    r.theta = 0.4
+    r.tick(n=5)
+    r.sup.request_estop(r.t)
+    r.tick(n=5)  # the drive is in QUICK_STOP, samples fresh
+    assert r.sup.ack_fault(r.t, DrivePhase.QUICK_STOP) is None
+    assert r.sup.state is S.ENABLING and r.sup.resuming and r.sup.drive_request is DriveRequest.RESUME
+    assert r.sup.hold_rad == pytest.approx(0.4) and r.sup.offset_gain == 1.0
+    r.sup.clear_request()
+    r.sup.limit(r.t, 0.0, 2.0, 0.4, 0.4)  # the hold command reaches the drive at once, in full
+    assert r.sup.offset_nm == pytest.approx(2.0)
+    r.phase = DrivePhase.ENABLED
+    r.tick()
+    assert r.sup.state is S.HOLDING and r.sup.reason is Reason.RESUMED
+    # offline drive (NMT pre-operational): the ack waits for it, then completes by itself
+    r.sup.request_estop(r.t)
+    r.fresh = False
+    r.tick(n=30)
+    assert r.sup.ack_fault(r.t, DrivePhase.OFFLINE) is None
+    assert r.sup.state is S.ESTOP and r.sup.drive_request is DriveRequest.RECOVER
+    r.sup.clear_request()
+    r.fresh, r.phase = True, DrivePhase.QUICK_STOP
+    r.tick()
+    assert r.sup.state is S.HOLDING or r.sup.state is S.ENABLING
+    # a drive that cannot hold: IDLE, and the reason says so
+    r2 = Rig()
+    r2.to_exercising()
+    r2.phase = DrivePhase.FAULT
+    r2.tick()
+    assert r2.sup.state is S.FAULT
+    assert r2.sup.ack_fault(r2.t, DrivePhase.FAULT) is None
+    assert r2.sup.state is S.IDLE and "could not hold" in r2.sup.reason_text()

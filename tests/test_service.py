@@ -165,20 +165,16 @@ def test_commands_pause_resume_stop_estop_ack(sim: Any, virtual_channel: str, tm
         assert svc.torque_nm == 0.0 and svc.offset_nm == 0.0
         ok, reason, _ = svc.execute("start_exercise")
         assert not ok and "latched" in reason
-        ok, _, _ = svc.execute("ack_fault")
-        assert ok and svc.sup.state is S.IDLE
+        # acknowledged while the drive's quick stop holds the arm: back to HOLDING where it is
+        # (issue 9; it used to go IDLE and disable the drive, dropping the arm)
+        theta_held = sim.drive.plant.theta_rad
+        ok, reason, _ = svc.execute("ack_fault")
+        assert ok and svc.sup.state is S.ENABLING and "resuming the hold" in reason, reason
         _manual(svc, 100)
-        assert svc.sup.state is S.IDLE
-        # released, the arm sinks onto its rest; enabling is refused until it is at rest
-        refusals = set()
-        for _ in range(50):
-            ok, reason, _ = svc.execute("start_exercise")
-            if ok:
-                break
-            refusals.add(reason.split(" at ")[0])
-            _manual(svc, 50)
-        assert ok, refusals
-        assert refusals <= {"refused: the arm is moving"}
+        assert svc.sup.state is S.HOLDING, svc.sup.reason_text()
+        assert abs(sim.drive.plant.theta_rad - theta_held) < 0.01
+        ok, reason, _ = svc.execute("start_exercise")
+        assert ok, reason
         _manual(svc, 300)
         assert svc.sup.state is S.EXERCISING
         assert svc.runner.traj.amplitude_rad == 0.2  # the new exercise
@@ -403,7 +399,11 @@ def test_a_stall_inside_a_tick_pauses_the_estimators_from_the_late_sync(sim_fact
     sim_factory("virtual", virtual_channel, lockstep=False, theta0_rad=-0.7, theta_min_rad=-0.7)
     # watchdogs wide enough that the injected 40 ms stall plus one of the VM's own cannot fault it
     cfg = make_cfg(virtual_channel, tmp_path, loop={"mode": "realtime"}, telemetry={"record": False},
-                   safety={"tpdo_timeout_s": 0.5, "max_overrun_streak": 1000})
+                   safety={"tpdo_timeout_s": 0.5, "max_overrun_streak": 1000,
+                           # this test is about the estimators' pause, not the feedback watchdogs
+                           # (this VM under load trips them without any fault): as wide as main's
+                           "stale_feedback_s": 0.5, "max_feedback_lag_s": 0.5, "osc_current_a": 20.0,
+                           "plausibility_check": False})
     svc = HilService(cfg, install_signal_handlers=False)
     try:
         _start_manual(svc)
