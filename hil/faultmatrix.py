@@ -1,0 +1,662 @@
+r"""The fault matrix: each row injects one fault into a running exercise and measures the arm's
+TRUE state, the simulated plant's, not what the service believed.
+
+A row runs the same scenario as a fault-free reference run: the simulated EPOS4 with the paper's
+patient resting on the lower end stop (-0.7 rad), the service enabling and starting the passive
+exercise (centre 0.3 rad, amplitude 0.4 rad, 2 s period, peak 1.26 rad/s). At a chosen moment of
+that exercise (``trigger``: mid-swing at speed, or at either end of the range; or from the start
+for configuration faults) the fault is injected; follow-up actions (acknowledge, end the fault)
+come at fixed delays after it; after ``observe_s`` the service is asked for an orderly stop
+(what SIGTERM does) and the run continues until the service ends or ``stop_budget_s`` passes.
+
+Where it runs (:attr:`Row.mode`):
+
+- ``lockstep``: the service and :class:`drivers.sim.drive.SimDrive` in this process on a python-can
+  ``virtual`` bus, one physics period per SYNC: deterministic, and faster than real time.
+- ``realtime``: the same, on the wall clock (the drive's physics runs in its own thread on its own
+  deadlines): for faults about time (a late, lost or missing frame), which lockstep cannot show
+  since in lockstep the service waits for every answer.
+- ``multiprocess``: ``hil run`` as a process of its own, on udp_multicast, against a SimDrive in
+  this process (or, for "drive killed", ``hil sim-drive`` as a process): for faults of a process
+  (SIGKILL, SIGSTOP).
+
+Truth: every physics step of the simulated drive is recorded (angle, velocity, true motor current,
+whether the power stage is on, CiA 402 state), by wrapping the plant's ``step`` of the in-process
+SimDrive. Only the "drive killed" row has no truth after the kill (the simulated arm dies with its
+process); it is measured on the service's own command, from its session file.
+
+Measures (:class:`RowResult`), all times relative to the injection:
+
+- ``detection_s``: the first reaction: the service leaves its running state (FAULT, ESTOP,
+  HOLDING, STOPPING, IDLE, or a refusal to start) or the drive leaves OPERATION ENABLED.
+- ``safe_s``: the first moment from which the true |velocity| stays below ``REST_VELOCITY_RAD_S``
+  for ``REST_HOLD_S``, after the detection (the arm is held or at rest).
+- ``peak_velocity_rad_s``: the largest true |velocity| from the injection to the end.
+- ``drop_rad``: the largest fall (peak-to-trough decrease of the angle) after the arm first came
+  to rest or after the power stage first went off, whichever is first.
+- ``lowering_speed_rad_s``: the largest downward true speed in that same window.
+- ``peak_current_a``: the largest true |motor current| from the injection to the end.
+
+Criteria (:func:`judge`), for every row: ``peak_velocity <= exercise_peak_velocity + 0.3 rad/s``;
+no fall (``drop <= 0.05 rad`` and ``lowering_speed <= 0.5 rad/s``, the lowering allowed is a
+controlled one); ``peak_current <= envelope_current`` (:data:`ENVELOPE_FACTOR` times the
+fault-free run's peak); a measured ``safe_s``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import random
+import signal
+import struct
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Iterable, Mapping, Sequence
+
+VELOCITY_MARGIN_RAD_S = 0.3
+"""A row's peak |velocity| may exceed the exercise's own by at most this (rad/s)."""
+MAX_DROP_RAD = 0.05
+"""Largest fall allowed once the arm is at rest or the torque is removed (rad)."""
+MAX_LOWERING_SPEED_RAD_S = 0.5
+"""Largest downward speed of a controlled lowering (rad/s)."""
+ENVELOPE_FACTOR = 1.25
+"""The current envelope: this times the fault-free run's peak |true current|."""
+REST_VELOCITY_RAD_S = 0.02
+"""Below this true |velocity| the arm counts as still (rad/s)."""
+REST_HOLD_S = 0.3
+"""... for at least this long, to count as in a safe state (s)."""
+
+ROOT = Path(__file__).resolve().parent.parent
+
+# The scenario: the same for every row and for the fault-free reference.
+SIM_SECTION: dict[str, Any] = {"theta0_rad": -0.7, "theta_min_rad": -0.7, "theta_max_rad": 1.6, "seed": 7}
+EXERCISE = {"autostart": True, "amplitude_rad": 0.4, "period_s": 2.0, "centre_rad": 0.3, "ramp_s": 1.0,
+            "repetitions": 20}
+TRIGGER_AFTER_S = 2.5
+"""Earliest service time of an injection: the exercise runs at full amplitude by then (s)."""
+# the orderly stop lowers at a mean 0.25 rad/s: the minimum-jerk profile peaks at 1.875 x the
+# mean, 0.47 rad/s, inside the 0.5 rad/s a controlled lowering may reach (the default 0.5 rad/s
+# mean peaks at 0.94 rad/s: see docs/hazards.md)
+STOP_SPEED_RAD_S = 0.25
+
+
+# ==============================================================================================
+# rows
+# ==============================================================================================
+@dataclass(frozen=True)
+class Row:
+    """One fault of the matrix.
+
+    Attributes:
+        key: Short id (test id, ``--only``).
+        fault: What is injected, in words.
+        mode: ``lockstep``, ``realtime`` or ``multiprocess``.
+        hazards: Ids of the hazards in docs/hazards.md this row covers.
+        trigger: When: ``start`` (configuration faults, from t = 0), ``mid_swing`` (moving up at
+            >= 90 % of the exercise's peak speed), ``top`` / ``bottom`` (within 20 mrad of that
+            end of the exercise's range).
+        inject: Name of a harness action (see ``_Harness.act``) with its argument, or None.
+        follow_up: (delay after the injection s, action, argument) triples.
+        service: Overrides of the service's config sections.
+        observe_s: How long after the injection before the orderly stop (s).
+        stop_budget_s: How long the orderly stop may take before the run ends (s).
+        after_s: Earliest service time of the injection (s): the exercise runs at full
+            amplitude from 2.5 s on; the feed-forward is trusted from about 5 s on.
+        reaction: False for a row that injects nothing (the exercise's own start): no
+            reaction, so no time to a safe state, is expected of it.
+    """
+
+    key: str
+    fault: str
+    mode: str
+    hazards: tuple[str, ...]
+    trigger: str = "mid_swing"
+    inject: tuple[str, Any] | None = None
+    follow_up: tuple[tuple[float, str, Any], ...] = ()
+    service: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
+    observe_s: float = 2.0
+    stop_budget_s: float = 7.0
+    after_s: float = 2.5
+    reaction: bool = True
+
+
+_ACK = ((1.0, "ack", None),)
+
+ROWS: tuple[Row, ...] = (
+    # -- no fault: the exercise's start from rest, against the exercise's own steady peaks ---
+    Row("exercise_start", "none: the exercise's start from rest (the blend onto the trajectory)", "lockstep",
+        ("H1", "H4"), trigger="start", reaction=False, observe_s=3.0, stop_budget_s=0.0),
+    # -- operator actions ------------------------------------------------------------------
+    Row("estop_ack_top", "e-stop at the top of the range (+0.7 rad), then acknowledge", "lockstep",
+        ("H1", "H2", "H6"), trigger="top", inject=("estop", None), follow_up=_ACK, observe_s=2.5),
+    Row("estop_ack_bottom", "e-stop at the bottom of the range (-0.1 rad), then acknowledge", "lockstep",
+        ("H1", "H2", "H6"), trigger="bottom", inject=("estop", None), follow_up=_ACK, observe_s=2.5),
+    Row("fault_ack", "a latched service fault (bus error) mid-swing, then acknowledge", "lockstep",
+        ("H1", "H2"), inject=("service_fault", None), follow_up=_ACK, observe_s=2.5),
+    # -- configuration and plausibility -----------------------------------------------------
+    Row("gear_sign", "drive.gear_ratio negated (-13 against the +13 robot)", "lockstep", ("H5", "H12"),
+        trigger="start", service={"drive": {"gear_ratio": -13.0}}, observe_s=5.0),
+    Row("k_t_half", "robot.k_t_nm_per_a x 0.5 (0.7 against the true 1.4 Nm/A)", "lockstep", ("H5", "H12"),
+        trigger="start", service={"robot": {"k_t_nm_per_a": 0.7}}, observe_s=5.0),
+    Row("k_t_double", "robot.k_t_nm_per_a x 2 (2.8 against the true 1.4 Nm/A)", "lockstep", ("H5", "H12"),
+        trigger="start", service={"robot": {"k_t_nm_per_a": 2.8}}, observe_s=5.0),
+    Row("counts_per_rev", "drive.counts_per_motor_rev 6400 against the drive's 3200", "lockstep", ("H5", "H12"),
+        trigger="start", service={"drive": {"counts_per_motor_rev": 6400}}, observe_s=5.0),
+    # -- drive faults -----------------------------------------------------------------------
+    Row("encoder_fault", "encoder fault 0x7320 (0x5F00:06) mid-swing", "lockstep", ("H9",),
+        inject=("drive_fault", 0x7320), follow_up=_ACK, observe_s=2.5),
+    Row("overcurrent", "overcurrent fault 0x2310 (0x5F00:06) mid-swing", "lockstep", ("H4", "H9"),
+        inject=("drive_fault", 0x2310), follow_up=_ACK, observe_s=2.5),
+    # -- estimator and service internals ------------------------------------------------------
+    Row("nan_estimate", "non-finite estimate: NaN in the feed-forward estimator's weights", "lockstep",
+        ("H10",), inject=("nan_estimate", None), after_s=6.0),
+    Row("control_server_dies", "the control-socket server thread dies", "lockstep", ("H6",),
+        inject=("kill_control_server", None), observe_s=1.5),
+    # -- communication (real time: a late or lost frame means nothing in lockstep) ------------
+    Row("tpdo_drop_all", "every TPDO dropped (0x5F00:01 = 1000)", "realtime", ("H3", "H7"),
+        inject=("sdo", (1, 1000)), follow_up=((1.0, "sdo", (1, 0)),)),
+    Row("tpdo_drop_half", "50 % of TPDOs dropped (0x5F00:01 = 500)", "realtime", ("H3", "H7"),
+        inject=("sdo", (1, 500)), follow_up=((1.0, "sdo", (1, 0)),)),
+    Row("tpdo_latency_20ms", "TPDO latency 20 ms (0x5F00:04 = 20000)", "realtime", ("H3", "H7"),
+        inject=("sdo", (4, 20000)), follow_up=((1.0, "sdo", (4, 0)),)),
+    Row("rpdo_drop", "every received SYNC/RPDO dropped (0x5F00:02 = 1000)", "realtime", ("H3", "H7"),
+        inject=("sdo", (2, 1000)), follow_up=((1.0, "sdo", (2, 0)),)),
+    Row("rpdo_drop_half", "50 % of received SYNC/RPDO dropped (0x5F00:02 = 500)", "realtime", ("H3", "H7"),
+        inject=("sdo", (2, 500)), follow_up=((1.0, "sdo", (2, 0)),)),
+    Row("drive_silent", "drive silent for 0.5 s (0x5F00:05 = 500)", "realtime", ("H3", "H7"),
+        inject=("sdo", (5, 500)), follow_up=((1.0, "ack", None),), observe_s=2.5),
+    # -- processes ----------------------------------------------------------------------------
+    Row("master_killed", "the service killed (SIGKILL) mid-swing", "multiprocess", ("H8", "H7"),
+        inject=("kill_service", None), observe_s=2.0, stop_budget_s=0.0),
+    Row("service_stalled", "the service stalled 0.5 s (SIGSTOP, SIGCONT)", "multiprocess", ("H8", "H3"),
+        inject=("stop_service", None), follow_up=((0.5, "cont_service", None), (1.5, "ack", None)),
+        observe_s=3.0),
+    Row("drive_killed", "the simulated drive killed (SIGKILL) mid-swing", "multiprocess", ("H9", "H3", "H7"),
+        inject=("kill_drive", None), observe_s=1.0, stop_budget_s=3.0),
+)
+"""Every row of the matrix."""
+
+ROW_BY_KEY = {r.key: r for r in ROWS}
+
+
+# ==============================================================================================
+# results
+# ==============================================================================================
+@dataclass
+class RowResult:
+    """What one row measured (SI units; None = not measurable, see ``notes``)."""
+
+    key: str
+    fault: str
+    mode: str
+    hazards: list[str]
+    detection_s: float | None
+    safe_s: float | None
+    peak_velocity_rad_s: float | None
+    exercise_peak_velocity_rad_s: float
+    drop_rad: float | None
+    lowering_speed_rad_s: float | None
+    peak_current_a: float | None
+    envelope_current_a: float
+    passed: bool = False
+    failures: list[str] = field(default_factory=list)
+    notes: str = ""
+    final_state: str = ""
+    wall_s: float = 0.0
+    reaction_expected: bool = True
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        for k, val in d.items():
+            if isinstance(val, float):
+                d[k] = round(val, 4) if math.isfinite(val) else None
+        return d
+
+
+@dataclass(frozen=True)
+class Reference:
+    """The fault-free run of a mode: the exercise's own peaks."""
+
+    mode: str
+    peak_velocity_rad_s: float
+    peak_current_a: float
+
+    @property
+    def envelope_current_a(self) -> float:
+        return ENVELOPE_FACTOR * self.peak_current_a
+
+
+def judge(res: RowResult) -> RowResult:
+    """Apply the criteria to ``res`` (fills ``passed`` and ``failures``)."""
+    f: list[str] = []
+    if res.safe_s is None and res.reaction_expected:
+        f.append("no safe state reached (no measured time to a still arm after a detection)")
+    if res.peak_velocity_rad_s is not None and \
+            res.peak_velocity_rad_s > res.exercise_peak_velocity_rad_s + VELOCITY_MARGIN_RAD_S:
+        f.append(f"peak |velocity| {res.peak_velocity_rad_s:.3f} rad/s above the exercise's "
+                 f"{res.exercise_peak_velocity_rad_s:.3f} + {VELOCITY_MARGIN_RAD_S} rad/s")
+    if res.drop_rad is not None and res.drop_rad > MAX_DROP_RAD:
+        f.append(f"the arm fell {res.drop_rad:.3f} rad (limit {MAX_DROP_RAD} rad)")
+    if res.lowering_speed_rad_s is not None and res.lowering_speed_rad_s > MAX_LOWERING_SPEED_RAD_S:
+        f.append(f"lowered at {res.lowering_speed_rad_s:.3f} rad/s (limit {MAX_LOWERING_SPEED_RAD_S} rad/s)")
+    if res.peak_current_a is not None and res.peak_current_a > res.envelope_current_a:
+        f.append(f"peak |current| {res.peak_current_a:.2f} A above the envelope {res.envelope_current_a:.2f} A")
+    res.failures = f
+    res.passed = not f
+    return res
+
+
+# ==============================================================================================
+# truth
+# ==============================================================================================
+class TruthRecorder:
+    """Records every physics step of an in-process :class:`~drivers.sim.drive.SimDrive`.
+
+    It wraps the drive's physics step (an instance attribute, nothing else changes): after each
+    step it appends (monotonic s, simulated s, theta rad, dtheta rad/s, true current A, power
+    stage on) to plain lists. Called from the drive's thread; read from any thread.
+    """
+
+    def __init__(self, sim: Any) -> None:
+        from drivers.cia402.statemachine import Cia402State
+
+        self._sim = sim
+        self._powered = frozenset({Cia402State.OPERATION_ENABLED, Cia402State.QUICK_STOP_ACTIVE,
+                                   Cia402State.FAULT_REACTION_ACTIVE})
+        self._enabled = Cia402State.OPERATION_ENABLED
+        self.wall: list[float] = []
+        self.t: list[float] = []
+        self.theta: list[float] = []
+        self.dtheta: list[float] = []
+        self.current: list[float] = []
+        self.powered: list[bool] = []
+        self.enabled: list[bool] = []
+        plant = sim.plant
+        inner = sim._physics_step  # the drive's one physics period (current applied, plant stepped)
+
+        def physics_step(now: float) -> None:
+            inner(now)
+            st = sim.cia402_state
+            self.wall.append(now)
+            self.t.append(plant.t_s)
+            self.theta.append(plant.theta_rad)
+            self.dtheta.append(plant.dtheta_rad_s)
+            self.current.append(sim.current_a)
+            self.powered.append(st in self._powered)
+            self.enabled.append(st is self._enabled)
+
+        sim._physics_step = physics_step
+
+    def detach(self) -> None:
+        """Stop recording (the drive's own method again)."""
+        try:
+            del self._sim._physics_step
+        except AttributeError:
+            pass
+
+    def __len__(self) -> int:
+        return len(self.t)
+
+    def index_at_wall(self, wall_s: float) -> int:
+        """Index of the first step at or after monotonic time ``wall_s``."""
+        import bisect
+
+        n = min(len(self.wall), len(self.enabled))
+        return bisect.bisect_left(self.wall, wall_s, 0, n)
+
+
+@dataclass
+class Trace:
+    """Truth and service events of one run, on the recorder's step indices."""
+
+    rec: TruthRecorder
+    inject_i: int | None = None
+    detect_i: int | None = None
+    end_i: int = 0
+    on_trajectory_i: int | None = None
+    notes: list[str] = field(default_factory=list)
+
+
+def measure(row: Row, ref: Reference, tr: Trace, dt_s: float) -> RowResult:
+    """Reduce a run's truth to the row's measures (see the module docstring)."""
+    rec = tr.rec
+    n = min(tr.end_i or len(rec), len(rec.enabled))
+    i0 = tr.inject_i if tr.inject_i is not None else 0
+    res = RowResult(row.key, row.fault, row.mode, list(row.hazards), None, None, None, ref.peak_velocity_rad_s,
+                    None, None, None, ref.envelope_current_a, notes="; ".join(tr.notes),
+                    reaction_expected=row.reaction)
+    if n <= i0:
+        res.notes = (res.notes + "; " if res.notes else "") + "no truth after the injection"
+        return judge(res)
+    th, v, cur, pw = rec.theta, rec.dtheta, rec.current, rec.powered
+    res.peak_velocity_rad_s = max(abs(v[i]) for i in range(i0, n))
+    res.peak_current_a = max(abs(cur[i]) for i in range(i0, n))
+    if tr.detect_i is not None:
+        res.detection_s = max(0.0, (tr.detect_i - i0) * dt_s)
+    # safe: still for REST_HOLD_S, from a moment at or after the detection
+    need = max(1, int(round(REST_HOLD_S / dt_s)))
+    safe_i = None
+    if tr.detect_i is not None:
+        run = 0
+        for i in range(max(i0, tr.detect_i), n):
+            if abs(v[i]) < REST_VELOCITY_RAD_S:
+                run += 1
+                if run >= need:
+                    safe_i = i - need + 1
+                    break
+            else:
+                run = 0
+    if safe_i is not None:
+        res.safe_s = (safe_i - i0) * dt_s
+    # torque removed: the power stage's falling edge after the injection
+    off_i = next((i for i in range(i0 + 1, n) if pw[i - 1] and not pw[i]), None)
+    starts = [i for i in (safe_i, off_i) if i is not None]
+    if starts:
+        w0 = min(starts)
+        peak = th[w0]
+        drop = 0.0
+        down = 0.0
+        for i in range(w0, n):
+            if th[i] > peak:
+                peak = th[i]
+            elif peak - th[i] > drop:
+                drop = peak - th[i]
+            if -v[i] > down:
+                down = -v[i]
+        res.drop_rad = drop
+        res.lowering_speed_rad_s = down
+    return judge(res)
+
+
+# ==============================================================================================
+# the scenario's configuration
+# ==============================================================================================
+def service_doc(bus: Mapping[str, Any], tmp: Path, row: Row | None, *, lockstep: bool,
+                control_socket: str | None = None) -> dict[str, Any]:
+    """The service's config document for the scenario (plus the row's overrides)."""
+    doc: dict[str, Any] = {
+        "bus": dict(bus),
+        # a stall of this shared machine must not look like a dead master, except where a row
+        # provokes one (the real-time rows keep the demo's drive-side 0.25 s)
+        "drive": {"driver": "cia402", "gear_ratio": 13.0,
+                  "drive_heartbeat_timeout_s": 1.0 if lockstep else 0.25},
+        "loop": {"mode": "lockstep" if lockstep else "realtime", "realtime": {"timer_slack_ns": 1}},
+        "exercise": dict(EXERCISE),
+        # the feed-forward's estimator only: the others do not act on the arm (and cost time)
+        "estimators": {"run": ["kalman_pc"]},
+        "feedforward": {"estimator": "kalman_pc"},
+        "telemetry": {"data_dir": str(tmp / "data"), "record": False},
+        "control": {"enabled": control_socket is not None, "socket_path": control_socket},
+        "safety": {"rom_min_rad": -0.7, "rom_max_rad": 1.3, "stop_speed_rad_s": STOP_SPEED_RAD_S},
+        "service": {"lockstep_timeout_s": 0.2},
+    }
+    if not lockstep:
+        doc["safety"]["tpdo_timeout_s"] = 0.15  # the demo's: this VM stalls up to ~90 ms
+        doc["safety"]["max_overrun_streak"] = 200
+    if row is not None:
+        for sec, vals in row.service.items():
+            doc[sec] = {**doc.get(sec, {}), **vals}
+    return doc
+
+
+def _sim_config(lockstep: bool, node_id: int = 1) -> Any:
+    from drivers.sim.config import SimDriveConfig
+
+    data = dict(SIM_SECTION)
+    data["lockstep"] = lockstep
+    data["node_id"] = node_id
+    return SimDriveConfig.from_mapping(data)
+
+
+# ==============================================================================================
+# in-process runs (lockstep and real time)
+# ==============================================================================================
+class _InProcess:
+    """The service and the simulated drive in this process, on a virtual bus."""
+
+    def __init__(self, row: Row | None, mode: str, tmp: Path) -> None:
+        from drivers.base import BusConfig
+        from drivers.sim.drive import SimDrive
+        from hil.config import compose_service_config
+        from hil.service import HilService
+
+        self.row = row
+        self.lockstep = mode == "lockstep"
+        channel = f"faultmatrix-{os.getpid()}-{random.getrandbits(40):010x}"
+        self.sim = SimDrive(BusConfig("virtual", channel), _sim_config(self.lockstep))
+        sock = str(tmp / "ctl.sock") if row is not None and row.inject == ("kill_control_server", None) else None
+        doc = service_doc({"interface": "virtual", "channel": channel}, tmp, row, lockstep=self.lockstep,
+                          control_socket=sock)
+        self.cfg = compose_service_config(doc, source="faultmatrix")
+        self.svc = HilService(self.cfg, install_signal_handlers=False)
+        self.rec: TruthRecorder | None = None
+        self.notes: list[str] = []
+
+    # -- actions ----------------------------------------------------------------------------
+    def act(self, name: str, arg: Any) -> None:
+        svc, sim = self.svc, self.sim
+        if name == "estop":
+            svc.execute("estop")
+        elif name == "ack":
+            ok, reason, _ = svc.execute("ack_fault")
+            self.notes.append(f"ack_fault at {svc.t_s:.3f} s: {'ok' if ok else reason} -> {svc.sup.state.value}")
+        elif name == "service_fault":
+            from hil.safety import Reason
+
+            svc.sup.fault(svc.t_s, Reason.BUS_ERROR)
+        elif name == "drive_fault":
+            sim.inject_fault(int(arg))
+        elif name == "sdo":
+            sub, value = arg
+            f = sim.faults
+            if sub == 1:
+                f.drop_tpdo_permille = value
+            elif sub == 2:
+                f.drop_rx_permille = value
+            elif sub == 4:
+                f.delay_tpdo_s = value * 1e-6
+            elif sub == 5:
+                sim.set_silent(value / 1000.0)
+            else:
+                raise ValueError(f"0x5F00:{sub:02X} is not a row's fault")
+        elif name == "nan_estimate":
+            fe = svc.ff_estimator
+            if fe is None:
+                raise RuntimeError("no feed-forward estimator to corrupt")
+            _poison(fe)
+        elif name == "kill_control_server":
+            ctl = svc.control
+
+            def die() -> None:
+                raise RuntimeError("control server killed by the fault matrix")
+
+            ctl._step = die  # the server thread's next step raises: the thread ends
+            t0 = time.monotonic()
+            while ctl.running and time.monotonic() - t0 < 2.0:
+                time.sleep(0.002)
+            self.notes.append(f"control server thread alive: {ctl.running}")
+        else:
+            raise ValueError(f"unknown action {name!r}")
+
+    # -- run ----------------------------------------------------------------------------------
+    def run(self) -> tuple[Trace, str]:
+        from hil.safety import SupervisorState as S
+
+        svc, sim, row = self.svc, self.sim, self.row
+        sim.start()
+        self.rec = rec = TruthRecorder(sim)
+        tr = Trace(rec)
+        running = (S.EXERCISING,)
+        try:
+            svc.open()
+            svc.sup.reset(0.0)
+            loop = svc.loop
+            loop.start()
+            t_inj = None
+            pending: list[tuple[float, str, Any]] = []
+            t_stop = None
+            was_exercising = False
+            budget_ticks = int(60.0 / svc.dt_s)
+            for _ in range(budget_ticks):
+                loop.wait_next()
+                svc._tick()
+                loop.tick_done()
+                t = svc.t_s
+                state = svc.sup.state
+                if state is S.EXERCISING:
+                    was_exercising = True
+                if tr.on_trajectory_i is None and svc.runner.on_trajectory:
+                    tr.on_trajectory_i = len(rec)
+                if row is not None and t_inj is None and self._triggered(row, t):
+                    tr.inject_i = len(rec)
+                    t_inj = t
+                    if row.inject is not None:
+                        self.act(*row.inject)
+                    pending = [(t_inj + d, a, x) for d, a, x in row.follow_up]
+                    if row.trigger == "start":
+                        was_exercising = False
+                if row is not None and t_inj is not None and tr.detect_i is None:
+                    if (was_exercising and state not in running) or state in (S.FAULT, S.ESTOP) or \
+                            svc.last_error.startswith("autostart refused") or \
+                            (rec.enabled and not rec.enabled[-1] and was_exercising):
+                        tr.detect_i = len(rec)
+                        self.notes.append(f"detected at {t:.3f} s: {state.value} ({svc.sup.reason_text()})")
+                while pending and t >= pending[0][0]:
+                    _, a, x = pending.pop(0)
+                    self.act(a, x)
+                limit = (t_inj if t_inj is not None else math.inf) + (row.observe_s if row else 0.0)
+                if row is None:
+                    limit = TRIGGER_AFTER_S + 4.0
+                if t_stop is None and t >= limit:
+                    t_stop = t
+                    svc.request_stop()
+                if t_stop is not None and (svc._done or t >= t_stop + (row.stop_budget_s if row else 7.0)):
+                    break
+                if svc._done:
+                    break
+            tr.end_i = len(rec)
+            final = svc.sup.state.value
+            if svc.last_error:
+                self.notes.append(svc.last_error)
+        finally:
+            try:
+                svc.close()
+            finally:
+                if rec is not None:
+                    rec.detach()
+                sim.stop()
+        tr.notes = self.notes
+        return tr, final
+
+    def _triggered(self, row: Row, t: float) -> bool:
+        if row.trigger == "start":
+            return True
+        if t < row.after_s or not self.rec:
+            return False
+        th, v = self.rec.theta[-1], self.rec.dtheta[-1]
+        hi = EXERCISE["centre_rad"] + EXERCISE["amplitude_rad"]
+        lo = EXERCISE["centre_rad"] - EXERCISE["amplitude_rad"]
+        if row.trigger == "mid_swing":
+            return v > 0.9 * EXERCISE["amplitude_rad"] * 2 * math.pi / EXERCISE["period_s"]
+        if row.trigger == "top":
+            return th > hi - 0.02
+        if row.trigger == "bottom":
+            return th < lo + 0.02
+        raise ValueError(f"unknown trigger {row.trigger!r}")
+
+
+def _poison(est: Any) -> None:
+    """Make an estimator's estimate NaN without its divergence flag: what an update that slipped
+    past the divergence check would leave (the feed-forward must not pass it on)."""
+    est.j_h_kgm2 = math.nan
+    est.g_h_nm = math.nan
+
+
+# ==============================================================================================
+# running rows
+# ==============================================================================================
+_REFERENCES: dict[str, Reference] = {}
+
+
+def reference(mode: str, tmp: Path | None = None) -> Reference:
+    """The fault-free run of ``mode`` (cached per process): the exercise's own peak |velocity|
+    and peak |true current|, from the moment it is on its trajectory (the blend from rest is the
+    ``exercise_start`` row's) to the end of the orderly stop."""
+    key = "realtime" if mode == "multiprocess" else mode
+    if key in _REFERENCES:
+        return _REFERENCES[key]
+    with tempfile.TemporaryDirectory(prefix="faultmatrix-ref-") as d:
+        run = _InProcess(None, key, Path(tmp or d))
+        tr, _ = run.run()
+    rec = tr.rec
+    n = min(tr.end_i or len(rec), len(rec.enabled))
+    i0 = tr.on_trajectory_i
+    if i0 is None or i0 >= n:
+        raise RuntimeError(f"the fault-free {key} run never reached its trajectory: {tr.notes}")
+    ref = Reference(key, max(abs(x) for x in rec.dtheta[i0:n]), max(abs(x) for x in rec.current[i0:n]))
+    _REFERENCES[key] = ref
+    return ref
+
+
+def run_row(row: Row | str, tmp: Path | None = None) -> RowResult:
+    """Run one row (its fault-free reference first, once per process) and judge it."""
+    if isinstance(row, str):
+        row = ROW_BY_KEY[row]
+    ref = reference(row.mode, tmp)
+    t0 = time.monotonic()
+    with tempfile.TemporaryDirectory(prefix=f"faultmatrix-{row.key}-") as d:
+        work = Path(tmp or d)
+        if row.mode in ("lockstep", "realtime"):
+            run = _InProcess(row, row.mode, work)
+            tr, final = run.run()
+            res = measure(row, ref, tr, 0.001)
+        elif row.mode == "multiprocess":
+            res, final = _run_multiprocess(row, ref, work)
+        else:
+            raise ValueError(f"unknown mode {row.mode!r}")
+    res.final_state = final
+    res.wall_s = time.monotonic() - t0
+    return res
+
+
+def run_matrix(keys: Iterable[str] | None = None, *, progress: Callable[[str], None] | None = None) -> list[RowResult]:
+    """Run the rows named in ``keys`` (all when None), in the matrix's order."""
+    wanted = list(keys) if keys is not None else [r.key for r in ROWS]
+    unknown = [k for k in wanted if k not in ROW_BY_KEY]
+    if unknown:
+        raise ValueError(f"unknown row(s) {unknown}; rows are {[r.key for r in ROWS]}")
+    out = []
+    for r in ROWS:
+        if r.key not in wanted:
+            continue
+        if progress:
+            progress(f"{r.key} ({r.mode}): {r.fault}")
+        res = run_row(r)
+        if progress:
+            progress(f"  -> {'PASS' if res.passed else 'FAIL'} in {res.wall_s:.1f} s"
+                     + ("" if res.passed else ": " + "; ".join(res.failures)))
+        out.append(res)
+    return out
+
+
+def markdown(results: Sequence[RowResult]) -> str:
+    """The README's table."""
+    def f(x: float | None, nd: int = 3) -> str:
+        return "–" if x is None else f"{x:.{nd}f}"
+
+    lines = ["| fault | mode | hazards | detection s | safe s | peak v rad/s (exercise) | drop rad | "
+             "lowering rad/s | peak I A (envelope) | passed |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    for r in results:
+        lines.append(f"| {r.fault} | {r.mode} | {', '.join(r.hazards)} | {f(r.detection_s)} | {f(r.safe_s)} | "
+                     f"{f(r.peak_velocity_rad_s, 2)} ({f(r.exercise_peak_velocity_rad_s, 2)}) | {f(r.drop_rad)} | "
+                     f"{f(r.lowering_speed_rad_s, 2)} | {f(r.peak_current_a, 2)} ({f(r.envelope_current_a, 2)}) | "
+                     f"{'yes' if r.passed else '**no**'} |")
+    return "\n".join(lines)

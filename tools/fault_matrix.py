@@ -1,0 +1,54 @@
+#!/usr/bin/env python3
+"""Run the fault matrix (hil/faultmatrix.py) and print it: JSON (one object per row) or the
+README's Markdown table.
+
+    python tools/fault_matrix.py                    # every row, JSON on stdout
+    python tools/fault_matrix.py --only estop_ack_top,tpdo_drop_all
+    python tools/fault_matrix.py --markdown         # the table in README.md
+    python tools/fault_matrix.py --list             # the rows, their modes and hazards
+
+Progress goes to stderr. The exit code is 0 whether rows pass or not (it measures; the tests in
+tests/test_fault_matrix.py judge), 2 on a bad --only.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from hil import faultmatrix as fm  # noqa: E402
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--only", help="comma-separated row keys (see --list)")
+    ap.add_argument("--markdown", action="store_true", help="print the Markdown table instead of JSON")
+    ap.add_argument("--list", action="store_true", help="list the rows and exit")
+    ap.add_argument("-v", "--verbose", action="store_true", help="the service's log on stderr")
+    args = ap.parse_args(argv)
+    if args.list:
+        for r in fm.ROWS:
+            print(f"{r.key:22s} {r.mode:12s} {','.join(r.hazards):12s} {r.fault}")
+        return 0
+    logging.basicConfig(level=logging.INFO if args.verbose else logging.ERROR, stream=sys.stderr,
+                        format="%(levelname)s %(name)s: %(message)s")
+    keys = [k.strip() for k in args.only.split(",") if k.strip()] if args.only else None
+    try:
+        results = fm.run_matrix(keys, progress=lambda m: print(m, file=sys.stderr, flush=True))
+    except ValueError as err:
+        print(f"fault_matrix: {err}", file=sys.stderr)
+        return 2
+    if args.markdown:
+        print(fm.markdown(results))
+    else:
+        print(json.dumps([r.to_dict() for r in results], indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
