@@ -238,10 +238,20 @@ class Reference:
     mode: str
     peak_velocity_rad_s: float
     peak_current_a: float
+    start_peak_velocity_rad_s: float = math.nan
+    start_peak_current_a: float = math.nan
 
     @property
     def envelope_current_a(self) -> float:
         return ENVELOPE_FACTOR * self.peak_current_a
+
+    def for_row(self, row: "Row") -> "Reference":
+        """The peaks a row is judged against: a configuration fault acts from the start, so it is
+        compared with the whole fault-free run, the start from rest included; every other row
+        (and the ``exercise_start`` row itself) with the exercise on its trajectory."""
+        if row.trigger == "start" and row.reaction:
+            return Reference(self.mode, self.start_peak_velocity_rad_s, self.start_peak_current_a)
+        return self
 
 
 def judge(res: RowResult) -> RowResult:
@@ -411,7 +421,8 @@ def service_doc(bus: Mapping[str, Any], tmp: Path, row: Row | None, *, lockstep:
     }
     if not lockstep:
         doc["safety"]["tpdo_timeout_s"] = 0.15  # the demo's: this VM stalls up to ~90 ms
-        doc["safety"]["max_overrun_streak"] = 200
+        # a host stall is not the row's fault: the streak watchdog is wide (as in test_service's stall test)
+        doc["safety"]["max_overrun_streak"] = 1000
     if row is not None:
         for sec, vals in row.service.items():
             doc[sec] = {**doc.get(sec, {}), **vals}
@@ -534,7 +545,8 @@ class _InProcess:
                     pending = [(t_inj + d, a, x) for d, a, x in row.follow_up]
                     if row.trigger == "start":
                         was_exercising = False
-                if row is not None and t_inj is not None and tr.detect_i is None:
+                if row is not None and t_inj is not None and tr.detect_i is None and t_stop is None:
+                    # a reaction of the product, never the harness's own orderly stop
                     if (was_exercising and state not in running) or state in (S.FAULT, S.ESTOP) or \
                             svc.last_error.startswith("autostart refused") or \
                             (rec.enabled and not rec.enabled[-1] and was_exercising):
@@ -570,7 +582,10 @@ class _InProcess:
     def _triggered(self, row: Row, t: float) -> bool:
         if row.trigger == "start":
             return True
-        if t < row.after_s or not self.rec:
+        from hil.safety import SupervisorState as S
+
+        if t < row.after_s or not self.rec or self.svc.sup.state is not S.EXERCISING or \
+                not self.svc.runner.on_trajectory:
             return False
         th, v = self.rec.theta[-1], self.rec.dtheta[-1]
         hi = EXERCISE["centre_rad"] + EXERCISE["amplitude_rad"]
@@ -612,7 +627,8 @@ def reference(mode: str, tmp: Path | None = None) -> Reference:
     i0 = tr.on_trajectory_i
     if i0 is None or i0 >= n:
         raise RuntimeError(f"the fault-free {key} run never reached its trajectory: {tr.notes}")
-    ref = Reference(key, max(abs(x) for x in rec.dtheta[i0:n]), max(abs(x) for x in rec.current[i0:n]))
+    ref = Reference(key, max(abs(x) for x in rec.dtheta[i0:n]), max(abs(x) for x in rec.current[i0:n]),
+                    max(abs(x) for x in rec.dtheta[:n]), max(abs(x) for x in rec.current[:n]))
     _REFERENCES[key] = ref
     return ref
 
@@ -621,7 +637,7 @@ def run_row(row: Row | str, tmp: Path | None = None) -> RowResult:
     """Run one row (its fault-free reference first, once per process) and judge it."""
     if isinstance(row, str):
         row = ROW_BY_KEY[row]
-    ref = reference(row.mode, tmp)
+    ref = reference(row.mode, tmp).for_row(row)
     t0 = time.monotonic()
     with tempfile.TemporaryDirectory(prefix=f"faultmatrix-{row.key}-") as d:
         work = Path(tmp or d)
@@ -661,7 +677,16 @@ def run_matrix(keys: Iterable[str] | None = None, *, progress: Callable[[str], N
             continue
         if progress:
             progress(f"{r.key} ({r.mode}): {r.fault}")
-        res = run_row(r)
+        try:
+            res = run_row(r)
+        except Exception as err:  # noqa: BLE001 - one row's failure to run is that row's result
+            log.exception("row %s did not run", r.key)
+            ref = reference(r.mode).for_row(r)
+            res = judge(RowResult(r.key, r.fault, r.mode, list(r.hazards), None, None, None,
+                                  ref.peak_velocity_rad_s, None, None, None, ref.envelope_current_a,
+                                  notes=f"did not run: {type(err).__name__}: {err}"))
+            res.failures.append("the row did not run")
+            res.passed = False
         if progress:
             progress(f"  -> {'PASS' if res.passed else 'FAIL'} in {res.wall_s:.1f} s"
                      + ("" if res.passed else ": " + "; ".join(res.failures)))
