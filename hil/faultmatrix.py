@@ -423,6 +423,16 @@ def service_doc(bus: Mapping[str, Any], tmp: Path, row: Row | None, *, lockstep:
         doc["safety"]["tpdo_timeout_s"] = 0.15  # the demo's: this VM stalls up to ~90 ms
         # a host stall is not the row's fault: the streak watchdog is wide (as in test_service's stall test)
         doc["safety"]["max_overrun_streak"] = 1000
+        # the stale- and late-feedback windows at 30 ms (tests/test_arm_safety.py's), not 10 ms:
+        # this host's own stalls would otherwise fault a run before its injection
+        from dataclasses import fields
+
+        from hil.safety import SafetyLimits
+
+        names = {f.name for f in fields(SafetyLimits)}
+        for key in ("stale_feedback_s", "max_feedback_lag_s"):
+            if key in names:
+                doc["safety"][key] = 0.03
     if row is not None:
         for sec, vals in row.service.items():
             doc[sec] = {**doc.get(sec, {}), **vals}
@@ -963,7 +973,7 @@ def _run_drive_killed(row: Row, ref: Reference, work: Path, cfg_path: Path, env:
                 raise RuntimeError(f"service gone before the injection: {svc.stderr()}")
             if st["state"] == "exercising" and st["t_s"] >= row.after_s and (st.get("dtheta_rad_s") or 0.0) > 0.9:
                 break
-            if time.monotonic() > deadline:
+            if st["state"] in ("fault", "estop") or time.monotonic() > deadline:
                 raise NoExercise(f"no exercise to inject into: {st['state']} ({st['state_reason']})")
             time.sleep(0.005)
         t_kill_svc = float(st["t_s"])
