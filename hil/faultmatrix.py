@@ -60,6 +60,8 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Iterable, Mapping, Sequence
 
+from hil.errors import HilError
+
 VELOCITY_MARGIN_RAD_S = 0.3
 """A row's peak |velocity| may exceed the exercise's own by at most this (rad/s)."""
 MAX_DROP_RAD = 0.05
@@ -323,6 +325,18 @@ class TruthRecorder:
         except AttributeError:
             pass
 
+    def append_now(self) -> None:
+        """Record the plant as it is, without a physics step (a drive that was never commanded)."""
+        sim, plant = self._sim, self._sim.plant
+        st = sim.cia402_state
+        self.wall.append(time.monotonic())
+        self.t.append(plant.t_s)
+        self.theta.append(plant.theta_rad)
+        self.dtheta.append(plant.dtheta_rad_s)
+        self.current.append(sim.current_a)
+        self.powered.append(st in self._powered)
+        self.enabled.append(st is self._enabled)
+
     def __len__(self) -> int:
         return len(self.t)
 
@@ -378,7 +392,7 @@ def measure(row: Row, ref: Reference, tr: Trace, dt_s: float) -> RowResult:
     if safe_i is not None:
         res.safe_s = (safe_i - i0) * dt_s
     # torque removed: the power stage's falling edge after the injection
-    off_i = next((i for i in range(i0 + 1, n) if pw[i - 1] and not pw[i]), None)
+    off_i = next((i for i in range(max(i0, 1), n) if pw[i - 1] and not pw[i]), None)
     starts = [i for i in (safe_i, off_i) if i is not None]
     if starts:
         w0 = min(starts)
@@ -433,6 +447,8 @@ def service_doc(bus: Mapping[str, Any], tmp: Path, row: Row | None, *, lockstep:
         for key in ("stale_feedback_s", "max_feedback_lag_s"):
             if key in names:
                 doc["safety"][key] = 0.03
+        if "plausibility_max_error_rad" in names:  # the test move's tracking under host stalls
+            doc["safety"]["plausibility_max_error_rad"] = 0.06
     if row is not None:
         for sec, vals in row.service.items():
             doc[sec] = {**doc.get(sec, {}), **vals}
@@ -528,7 +544,19 @@ class _InProcess:
         tr = Trace(rec)
         running = (S.EXERCISING,)
         try:
-            svc.open()
+            try:
+                svc.open()
+            except HilError as err:
+                # refused before anything moved (a configuration the driver's set-up rejects): a
+                # detection at once; the arm's truth is the drive's plant, still at rest
+                if row is None or row.trigger != "start":
+                    raise
+                self.notes.append(f"refused at start-up: {err}")
+                for _ in range(int(round(REST_HOLD_S / 0.001)) + 1):
+                    rec.append_now()
+                tr.inject_i, tr.detect_i, tr.end_i = 0, 0, len(rec)
+                tr.notes = self.notes
+                return tr, "refused"
             svc.sup.reset(0.0)
             loop = svc.loop
             loop.start()
