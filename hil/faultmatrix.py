@@ -32,8 +32,10 @@ Measures (:class:`RowResult`), all times relative to the injection:
 - ``safe_s``: the first moment from which the true |velocity| stays below ``REST_VELOCITY_RAD_S``
   for ``REST_HOLD_S``, after the detection (the arm is held or at rest).
 - ``peak_velocity_rad_s``: the largest true |velocity| from the injection to the end.
-- ``drop_rad``: the largest fall (peak-to-trough decrease of the angle) after the arm first came
-  to rest or after the power stage first went off, whichever is first.
+- ``drop_rad``: the fall after torque removal: the largest descent below the angle at which the
+  power stage went off (0 if it never did during the run).
+- ``descent_rad``: the largest peak-to-trough descent after the arm first came to rest or the
+  power stage first went off, whichever is first (a held arm that sags, or a lowering).
 - ``lowering_speed_rad_s``: the largest downward true speed in that same window.
 - ``peak_current_a``: the largest true |motor current| from the injection to the end.
 
@@ -224,6 +226,7 @@ class RowResult:
     final_state: str = ""
     wall_s: float = 0.0
     reaction_expected: bool = True
+    descent_rad: float | None = None
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
@@ -265,10 +268,11 @@ def judge(res: RowResult) -> RowResult:
             res.peak_velocity_rad_s > res.exercise_peak_velocity_rad_s + VELOCITY_MARGIN_RAD_S:
         f.append(f"peak |velocity| {res.peak_velocity_rad_s:.3f} rad/s above the exercise's "
                  f"{res.exercise_peak_velocity_rad_s:.3f} + {VELOCITY_MARGIN_RAD_S} rad/s")
-    # a fall: more than MAX_DROP_RAD of descent, faster than a controlled lowering
-    if res.drop_rad is not None and res.drop_rad > MAX_DROP_RAD and \
-            (res.lowering_speed_rad_s or 0.0) > MAX_LOWERING_SPEED_RAD_S:
-        f.append(f"the arm fell {res.drop_rad:.3f} rad at up to {res.lowering_speed_rad_s:.3f} rad/s "
+    # a fall: more than MAX_DROP_RAD after torque removal, or of descent once still, faster than
+    # a controlled lowering
+    worst = max(res.drop_rad or 0.0, res.descent_rad or 0.0)
+    if worst > MAX_DROP_RAD and (res.lowering_speed_rad_s or 0.0) > MAX_LOWERING_SPEED_RAD_S:
+        f.append(f"the arm fell {worst:.3f} rad at up to {res.lowering_speed_rad_s:.3f} rad/s "
                  f"(a fall is > {MAX_DROP_RAD} rad faster than {MAX_LOWERING_SPEED_RAD_S} rad/s)")
     if res.peak_current_a is not None and res.peak_current_a > res.envelope_current_a:
         f.append(f"peak |current| {res.peak_current_a:.2f} A above the envelope {res.envelope_current_a:.2f} A")
@@ -393,20 +397,29 @@ def measure(row: Row, ref: Reference, tr: Trace, dt_s: float) -> RowResult:
         res.safe_s = (safe_i - i0) * dt_s
     # torque removed: the power stage's falling edge after the injection
     off_i = next((i for i in range(max(i0, 1), n) if pw[i - 1] and not pw[i]), None)
+    if off_i is not None:
+        res.notes = (res.notes + "; " if res.notes else "") + \
+            f"torque removed (power stage off) {(off_i - i0) * dt_s:.3f} s after the injection"
+        # the fall after torque removal: the largest descent from the angle where it was removed
+        res.drop_rad = max(0.0, max(th[off_i] - th[i] for i in range(off_i, n)))
+    else:
+        res.drop_rad = 0.0  # the torque was never removed
     starts = [i for i in (safe_i, off_i) if i is not None]
     if starts:
+        # any descent once the arm was still or released (held arms must not sag; a lowering
+        # must be a controlled one): its size and its largest downward speed
         w0 = min(starts)
         peak = th[w0]
-        drop = 0.0
+        descent = 0.0
         down = 0.0
         for i in range(w0, n):
             if th[i] > peak:
                 peak = th[i]
-            elif peak - th[i] > drop:
-                drop = peak - th[i]
+            elif peak - th[i] > descent:
+                descent = peak - th[i]
             if -v[i] > down:
                 down = -v[i]
-        res.drop_rad = drop
+        res.descent_rad = descent
         res.lowering_speed_rad_s = down
     return judge(res)
 
@@ -737,12 +750,12 @@ def markdown(results: Sequence[RowResult]) -> str:
     def f(x: float | None, nd: int = 3) -> str:
         return "–" if x is None else f"{x:.{nd}f}"
 
-    lines = ["| fault | mode | hazards | detection s | safe s | peak v rad/s (exercise) | drop rad | "
+    lines = ["| fault | mode | hazards | detection s | safe s | peak v rad/s (exercise) | drop / descent rad | "
              "lowering rad/s | peak I A (envelope) | passed |",
              "|---|---|---|---|---|---|---|---|---|---|"]
     for r in results:
         lines.append(f"| {r.fault} | {r.mode} | {', '.join(r.hazards)} | {f(r.detection_s)} | {f(r.safe_s)} | "
-                     f"{f(r.peak_velocity_rad_s, 2)} ({f(r.exercise_peak_velocity_rad_s, 2)}) | {f(r.drop_rad)} | "
+                     f"{f(r.peak_velocity_rad_s, 2)} ({f(r.exercise_peak_velocity_rad_s, 2)}) | {f(r.drop_rad)} / {f(r.descent_rad)} | "
                      f"{f(r.lowering_speed_rad_s, 2)} | {f(r.peak_current_a, 2)} ({f(r.envelope_current_a, 2)}) | "
                      f"{'yes' if r.passed else '**no**'} |")
     return "\n".join(lines)

@@ -73,10 +73,12 @@ def test_the_judge_fails_a_fall_after_torque_removal_and_passes_a_held_arm() -> 
     res = _judge(fall, [True] * 1000 + [False] * 1000)
     assert not res.passed
     assert res.drop_rad == pytest.approx(0.3, abs=1e-6) and res.lowering_speed_rad_s == pytest.approx(1.0)
+    assert "torque removed (power stage off) 1.000 s after the injection" in res.notes
     # a controlled lowering at 0.4 rad/s is allowed
     low = [0.5] * 1000 + [0.5 - 0.0004 * k for k in range(1000)] + [0.1] * 500
     res = _judge(low, [True] * 2500)
-    assert res.drop_rad == pytest.approx(0.4, abs=1e-6) and res.lowering_speed_rad_s == pytest.approx(0.4)
+    assert res.drop_rad == 0.0 and res.descent_rad == pytest.approx(0.4, abs=1e-6)
+    assert res.lowering_speed_rad_s == pytest.approx(0.4)
     assert res.passed, res.failures
     # ... at 0.6 rad/s it is a fall
     low = [0.5] * 1000 + [0.5 - 0.0006 * k for k in range(500)] + [0.2] * 500
