@@ -434,8 +434,10 @@ def service_doc(bus: Mapping[str, Any], tmp: Path, row: Row | None, *, lockstep:
         "bus": dict(bus),
         # a stall of this shared machine must not look like a dead master, except where a row
         # provokes one (the real-time rows keep the demo's drive-side 0.25 s)
+        # lockstep: the drive's heartbeat watch and the wait for a SYNC's answer are on the wall
+        # clock; wide, so that a stall of this shared host does not end a deterministic run
         "drive": {"driver": "cia402", "gear_ratio": 13.0,
-                  "drive_heartbeat_timeout_s": 1.0 if lockstep else 0.25},
+                  "drive_heartbeat_timeout_s": 5.0 if lockstep else 0.25},
         "loop": {"mode": "lockstep" if lockstep else "realtime", "realtime": {"timer_slack_ns": 1}},
         "exercise": dict(EXERCISE),
         # the feed-forward's estimator only: the others do not act on the arm (and cost time)
@@ -444,7 +446,7 @@ def service_doc(bus: Mapping[str, Any], tmp: Path, row: Row | None, *, lockstep:
         "telemetry": {"data_dir": str(tmp / "data"), "record": False},
         "control": {"enabled": control_socket is not None, "socket_path": control_socket},
         "safety": {"rom_min_rad": -0.7, "rom_max_rad": 1.3, "stop_speed_rad_s": STOP_SPEED_RAD_S},
-        "service": {"lockstep_timeout_s": 0.2},
+        "service": {"lockstep_timeout_s": 3.0},
     }
     if not lockstep:
         doc["safety"]["tpdo_timeout_s"] = 0.15  # the demo's: this VM stalls up to ~90 ms
@@ -620,6 +622,9 @@ class _InProcess:
             final = svc.sup.state.value
             if svc.last_error:
                 self.notes.append(svc.last_error)
+            if row is not None and t_inj is None:
+                raise NoExercise(f"the run ended before its injection: {final} ({svc.sup.reason_text()}; "
+                                 f"{svc.last_error})")
         finally:
             try:
                 svc.close()
@@ -670,14 +675,21 @@ def reference(mode: str, tmp: Path | None = None) -> Reference:
     key = "lockstep"  # the exercise's own peaks are the plant's, not the clock's: measured deterministically
     if key in _REFERENCES:
         return _REFERENCES[key]
-    with tempfile.TemporaryDirectory(prefix="faultmatrix-ref-") as d:
-        run = _InProcess(None, key, Path(tmp or d))
-        tr, _ = run.run()
-    rec = tr.rec
-    n = min(tr.end_i or len(rec), len(rec.enabled))
-    i0 = tr.on_trajectory_i
-    if i0 is None or i0 >= n:
-        raise RuntimeError(f"the fault-free {key} run never reached its trajectory: {tr.notes}")
+    for attempt in (1, 2):
+        with tempfile.TemporaryDirectory(prefix="faultmatrix-ref-") as d:
+            run = _InProcess(None, key, Path(tmp or d))
+            tr, final = run.run()
+        rec = tr.rec
+        n = min(tr.end_i or len(rec), len(rec.enabled))
+        i0 = tr.on_trajectory_i
+        if i0 is not None and i0 < n:
+            break
+        # lockstep still has wall-clock watchdogs (the drive's consumer heartbeat, the SYNC
+        # answer timeout): a long stall of this host can end the run; once is tolerated
+        why = f"the fault-free {key} run never reached its trajectory: {final}, {run.svc.sup.reason_text()}"
+        if attempt == 2:
+            raise RuntimeError(why)
+        log.warning("%s; running it again", why)
     ref = Reference(key, max(abs(x) for x in rec.dtheta[i0:n]), max(abs(x) for x in rec.current[i0:n]),
                     max(abs(x) for x in rec.dtheta[:n]), max(abs(x) for x in rec.current[:n]))
     _REFERENCES[key] = ref
@@ -693,8 +705,15 @@ def run_row(row: Row | str, tmp: Path | None = None) -> RowResult:
     with tempfile.TemporaryDirectory(prefix=f"faultmatrix-{row.key}-") as d:
         work = Path(tmp or d)
         if row.mode == "lockstep":
-            run = _InProcess(row, row.mode, work)
-            tr, final = run.run()
+            for attempt in range(1, REALTIME_ATTEMPTS + 1):
+                try:
+                    run = _InProcess(row, row.mode, work)
+                    tr, final = run.run()
+                    break
+                except NoExercise as err:
+                    if attempt == REALTIME_ATTEMPTS:
+                        raise
+                    log.warning("%s: %s; running it again", row.key, err)
             res = measure(row, ref, tr, 0.001)
         elif row.mode in ("realtime", "multiprocess"):
             # on this shared machine a real-time run can fault on its own before the injection

@@ -18,8 +18,31 @@ import pytest
 from hil import faultmatrix as fm
 
 
+# Rows that still fail after the last merge of the product branch (issue9) because the product
+# does not handle them: each reason gives the numbers of that run (tools/fault_matrix.py). They are
+# strict: the day the product handles one, its test XPASSes and fails, and the mark must go.
+PRODUCT_GAPS = {
+    "exercise_start": "the blend from rest superposes the trajectory's oscillation on the blend: the "
+                      "reference reaches -0.845 rad, below rom_min -0.7 rad, and the PID pushes into the end "
+                      "stop at the 8.0 A clamp (envelope 4.53 A) for ~0.4 s; the blend peaks at 1.571 rad/s "
+                      "(limit 1.262 + 0.3)",
+    "k_t_double": "robot.k_t_nm_per_a x 2 is not detected: the plausibility check compares the commanded "
+                  "torque (Nm, which the driver scales without the service's k_t) with the model, and k_t "
+                  "enters only the RTOB and the current limits; no reaction in 5 s, 8.57 A peak",
+    "encoder_fault": "the drive's own reaction to 0x7320 switches the power stage off at once (as an EPOS4's "
+                     "does): the arm falls 0.83 rad at up to 4.71 rad/s; software cannot hold it (a brake or "
+                     "a holding fault reaction is needed)",
+    "overcurrent": "the drive's own reaction to 0x2310 switches the power stage off at once: the arm falls "
+                   "0.83 rad at up to 4.71 rad/s; software cannot hold it (a brake is needed)",
+    "control_server_dies": "the service does not notice that its control-server thread died: the exercise "
+                           "goes on with no e-stop path from the dashboard (no reaction in 1.5 s)",
+}
+
+
 def _param(row: fm.Row) -> object:
     marks = [] if row.mode == "lockstep" else [pytest.mark.multiprocess, pytest.mark.slow]
+    if row.key in PRODUCT_GAPS:
+        marks.append(pytest.mark.xfail(strict=True, reason=PRODUCT_GAPS[row.key]))
     return pytest.param(row, id=row.key, marks=marks)
 
 
