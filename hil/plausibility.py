@@ -13,8 +13,8 @@ direction, about 2 for k_t x 0.5 and about 0.5 for k_t x 2 (times G_true / G_mod
 human prior's spread keeps within about +-20 % for adults). A wrong counts per revolution
 scales the measured angle but not the drive's own velocity (0x606C, rpm): the integral of that
 velocity over the test move (over the samples' own time steps), against the measured position
-change, exposes it (the driver also compares the
-configured resolution and gear with 0x3000:05 / 0x3003 at set-up where the drive has them).
+change, exposes it (the driver also refuses a configured
+resolution that contradicts the drive's 0x3000:05 at set-up).
 
 The check (:class:`PlausibilityCheck`), run by the service in HOLDING after every fresh enable
 (never after a resumed hold), before an exercise may start:
@@ -161,9 +161,11 @@ class PlausibilityCheck:
             self.ddtheta_ref_rad_s2 = d * s2 / (big_t * big_t)
             self._vint += velocity_rad_s * sample_dt_s
             err = self.theta_ref_rad - theta_rad
-            if abs(err) > lim.plausibility_max_error_rad:
+            moved = theta_rad - self.start_rad
+            # not following: far behind the reference AND less than half its progress (noise on
+            # a loop that follows is not a verdict; the tracking watchdog covers the rest)
+            if abs(err) > lim.plausibility_max_error_rad and moved * d < 0.5 * (self.theta_ref_rad - self.start_rad) * d:
                 # moved against the command: the direction is reversed (e.g. pressed into a stop)
-                moved = theta_rad - self.start_rad
                 self._fail(Reason.IMPLAUSIBLE_FOLLOW, abs(err), lim.plausibility_max_error_rad,
                            reversed_direction=moved * d < 0.0 and abs(moved) > 0.2 * abs(d))
                 return
