@@ -776,7 +776,7 @@ def markdown(results: Sequence[RowResult]) -> str:
         lines.append(f"| {r.fault} | {r.mode} | {', '.join(r.hazards)} | {f(r.detection_s)} | {f(r.safe_s)} | "
                      f"{f(r.peak_velocity_rad_s, 2)} ({f(r.exercise_peak_velocity_rad_s, 2)}) | {f(r.drop_rad)} / {f(r.descent_rad)} | "
                      f"{f(r.lowering_speed_rad_s, 2)} | {f(r.peak_current_a, 2)} ({f(r.envelope_current_a, 2)}) | "
-                     f"{'yes' if r.passed else '**no**'} |")
+                     f"{'yes' if r.passed else ('did not run' if r.notes.startswith('did not run') else '**no**')} |")
     return "\n".join(lines)
 
 
