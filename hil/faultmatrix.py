@@ -13,12 +13,17 @@ Where it runs (:attr:`Row.mode`):
 
 - ``lockstep``: the service and :class:`drivers.sim.drive.SimDrive` in this process on a python-can
   ``virtual`` bus, one physics period per SYNC: deterministic, and faster than real time.
-- ``realtime``: the same, on the wall clock (the drive's physics runs in its own thread on its own
-  deadlines): for faults about time (a late, lost or missing frame), which lockstep cannot show
-  since in lockstep the service waits for every answer.
-- ``multiprocess``: ``hil run`` as a process of its own, on udp_multicast, against a SimDrive in
-  this process (or, for "drive killed", ``hil sim-drive`` as a process): for faults of a process
-  (SIGKILL, SIGSTOP).
+- ``realtime``: ``hil run`` as a process of its own on udp_multicast, on the wall clock, against a
+  SimDrive in this process whose physics runs in its own thread on its own deadlines: for faults
+  about time (a late, lost or missing frame), which lockstep cannot show since in lockstep the
+  service waits for every answer. Faults are set through the drive's in-process fault API (what
+  an SDO write to 0x5F00 sets), so no SDO transfer blocks the drive's thread.
+- ``multiprocess``: the same, for faults of a process (SIGKILL, SIGSTOP of the service); for
+  "drive killed", ``hil sim-drive`` is a process too.
+
+The exercise's own peaks come from the fault-free run in lockstep (:func:`reference`): they are
+the plant's, not the clock's. A real-time run that faults before its injection (a stall of the
+host) measures nothing about its row and is run again (:data:`REALTIME_ATTEMPTS`).
 
 Truth: every physics step of the simulated drive is recorded (angle, velocity, true motor current,
 whether the power stage is on, CiA 402 state), by wrapping the plant's ``step`` of the in-process
