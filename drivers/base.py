@@ -179,6 +179,17 @@ class DriveABC(abc.ABC):
     of one COB-ID, ...); the service passes it to the supervisor every tick. A plain attribute:
     reading it costs nothing."""
 
+    heartbeat_paused: bool = False
+    """Set by the service while it has lost the drive's feedback in FAULT/ESTOP: the master
+    heartbeat is withheld, so a drive that no longer hears our commands (lost RPDOs) runs its
+    own heartbeat reaction (0x6007: quick stop, which holds the arm) instead of applying the
+    last command for ever. Cleared as soon as a fresh sample arrives."""
+
+    hold_on_shutdown: bool = False
+    """Set by the service when it exits without an orderly stop (FAULT, ESTOP, or a powered
+    state): :meth:`shutdown` then leaves a powered drive in its quick stop, which holds the arm,
+    instead of disabling the power stage (which lets it fall)."""
+
     def __init__(self) -> None:
         self._is_shutdown = False
         self._is_open = False
@@ -263,7 +274,10 @@ class DriveABC(abc.ABC):
 
     # -- tear-down ----------------------------------------------------------------------------
     def shutdown(self) -> None:
-        """Disable the drive if possible and release the bus. Idempotent."""
+        """Disable the drive if possible and release the bus. Idempotent.
+
+        With :attr:`hold_on_shutdown` a drive that is still powered is left in its quick stop
+        (holding) rather than disabled."""
         if self._is_shutdown:
             return
         self._is_shutdown = True

@@ -46,6 +46,11 @@ SETTLE_S = 0.1
 """Hold after the test move before the averaging window (s)."""
 MIN_MOVE_S = 0.4
 """Shortest test move (s)."""
+CURRENT_RATIO_TOL = 0.25
+"""The measured current times the model's k_t must give the commanded hold torque within this
+(relative): the drive turns the torque command into current with ITS motor data, so the hold
+torque ratio above cannot see a wrong ``robot.k_t_nm_per_a``, but the current can (about 2 for
+k_t x 2, 0.5 for k_t x 0.5)."""
 _IDLE, _MOVE, _SETTLE, _WINDOW, _DONE = range(5)
 
 
@@ -65,6 +70,8 @@ class PlausibilityCheck:
     Args:
         limits: The ``safety:`` section (``plausibility_*``, ROM, ``stop_speed_rad_s``).
         g_r_nm: The model's robot gravity torque m_R g r_R (Nm).
+        k_t_nm_per_a: The model's torque constant at the joint (Nm/A), for the current check;
+            None: no current check.
 
     Attributes:
         active: The check is running (the service takes its reference).
@@ -72,6 +79,7 @@ class PlausibilityCheck:
         verdict: None while running; then the :class:`~hil.safety.Reason` (PLAUSIBLE or why not).
         ratio: Commanded hold torque / model gravity at the held angle (NaN before the window).
         motion_ratio: Measured position change / integral of the drive's velocity over the move.
+        current_ratio: Measured current x model k_t / commanded torque over the window.
         reversed_direction: The verdict is a reversed direction.
         value, limit: The verdict's measured value and the limit it broke.
         target_rad: Where the test move ends (the service holds there afterwards).
@@ -79,10 +87,14 @@ class PlausibilityCheck:
 
     __slots__ = ("lim", "g_r", "g_model", "active", "phase", "t0_s", "start_rad", "target_rad", "move_s",
                  "theta_ref_rad", "dtheta_ref_rad_s", "ddtheta_ref_rad_s2", "verdict", "ratio", "motion_ratio",
-                 "reversed_direction", "value", "limit", "_vint", "_rint", "_sum_tau", "_sum_cos", "_n", "_t_phase")
+                 "reversed_direction", "value", "limit", "_vint", "_rint", "_sum_tau", "_sum_cos", "_n", "_t_phase",
+                 "k_t", "current_ratio", "_sum_i")
 
-    def __init__(self, limits: SafetyLimits, g_r_nm: float) -> None:
+    def __init__(self, limits: SafetyLimits, g_r_nm: float, k_t_nm_per_a: float | None = None) -> None:
         self.lim = limits
+        self.k_t = math.nan if k_t_nm_per_a is None else float(k_t_nm_per_a)
+        self.current_ratio = math.nan
+        self._sum_i = 0.0
         self.g_r = float(g_r_nm)
         self.g_model = self.g_r
         self.active = False
@@ -113,10 +125,10 @@ class PlausibilityCheck:
         self.phase = _MOVE
         self.active = True
         self.verdict = None
-        self.ratio = self.motion_ratio = math.nan
+        self.ratio = self.motion_ratio = self.current_ratio = math.nan
         self.reversed_direction = False
         self.value = self.limit = 0.0
-        self._vint = self._rint = self._sum_tau = self._sum_cos = 0.0
+        self._vint = self._rint = self._sum_tau = self._sum_cos = self._sum_i = 0.0
         self._n = 0
         self.theta_ref_rad = hold_rad
         self.dtheta_ref_rad_s = self.ddtheta_ref_rad_s2 = 0.0
@@ -137,7 +149,7 @@ class PlausibilityCheck:
         self.phase = _DONE
 
     def step(self, dt_s: float, theta_rad: float, velocity_rad_s: float, torque_cmd_nm: float,
-             sample_dt_s: float) -> None:
+             sample_dt_s: float, current_a: float = math.nan) -> None:
         """Advance one tick: sets the reference, and the verdict when the check ends.
 
         Args:
@@ -147,6 +159,7 @@ class PlausibilityCheck:
             torque_cmd_nm: Total torque commanded on the previous tick (target + offset, Nm).
             sample_dt_s: Time the drive's velocity sample stands for (s): the period in
                 lockstep, the time since the previous fresh sample in real time, 0 when stale.
+            current_a: Measured motor current (A) (NaN: no current check).
         """
         if not self.active:
             return
@@ -188,6 +201,7 @@ class PlausibilityCheck:
         # window: average the commanded torque and the model's gravity shape
         self._sum_tau += torque_cmd_nm
         self._sum_cos += math.cos(theta_rad)
+        self._sum_i += current_a
         self._n += 1
         if self._t_phase < lim.plausibility_window_s:
             return
@@ -211,6 +225,13 @@ class PlausibilityCheck:
         if abs(self.target_rad - self.start_rad) > 0.0 and not (1.0 - tol <= m <= 1.0 + tol):
             self._fail(Reason.IMPLAUSIBLE_MOTION, m, (1.0 - tol) if not m > 1.0 else (1.0 + tol))
             return
+        if math.isfinite(self.k_t) and math.isfinite(self._sum_i) and self._sum_tau != 0.0:
+            ri = self.k_t * self._sum_i / self._sum_tau
+            self.current_ratio = ri
+            lo, hi = 1.0 / (1.0 + CURRENT_RATIO_TOL), 1.0 + CURRENT_RATIO_TOL
+            if not lo <= ri <= hi:
+                self._fail(Reason.IMPLAUSIBLE_SCALE, ri, lo if ri < lo else hi)
+                return
         self.verdict = Reason.PLAUSIBLE
         self.value = r
         self.limit = m
@@ -218,4 +239,4 @@ class PlausibilityCheck:
         self.phase = _DONE
 
 
-__all__ = ["PlausibilityCheck", "SETTLE_S", "MIN_MOVE_S"]
+__all__ = ["PlausibilityCheck", "SETTLE_S", "MIN_MOVE_S", "CURRENT_RATIO_TOL"]

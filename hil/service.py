@@ -74,10 +74,12 @@ class ExerciseRunner:
 
     Exercise time tau advances at rate r (0..1): ``dtau/dt = r``. Pause and stop slew r to 0
     over ``pause_ramp_s``, resume slews it back to 1, so the reference velocity never jumps.
-    At the start, the reference is blended from the hold angle to the trajectory (which starts
-    at its centre) with a quintic over ``blend_s`` of exercise time::
+    At the start, the reference is blended from the hold angle to the trajectory's start (its
+    centre, at rest) with a quintic over ``blend_s`` of exercise time; the trajectory's own
+    clock starts after the blend, so the reference never leaves [hold, centre]::
 
-        theta_ref = traj(tau) + (hold - centre) (1 - s(tau / blend_s))
+        theta_ref = centre + (hold - centre) (1 - s(tau / blend_s))    tau < blend_s
+        theta_ref = traj(tau - blend_s)                                 after
 
     Derivatives by the chain rule (r' = dr/dt)::
 
@@ -167,17 +169,21 @@ class ExerciseRunner:
         rdot = (r - r0) / dt_s
         self.tau_s += r * dt_s
         tr = self.traj
-        tr.evaluate(self.tau_s)
-        th = tr.theta_ref_rad
-        dth = tr.dtheta_ref_rad_s
-        ddth = tr.ddtheta_ref_rad_s2
         off = self._offset
-        if off != 0.0:
-            bl = self._blend_s
+        bl = self._blend_s
+        if off != 0.0 and self.tau_s < bl:
+            # the blend: from the hold angle to the trajectory's start (its centre) alone, with
+            # the trajectory's clock held, so the reference stays between the two (inside the
+            # ROM: a blend summed onto a running trajectory undershot the rest angle)
             s, s1, s2 = _smooth(self.tau_s / bl)
-            th += off * (1.0 - s)
-            dth -= off * s1 / bl
-            ddth -= off * s2 / (bl * bl)
+            th = tr.centre_rad + off * (1.0 - s)
+            dth = -off * s1 / bl
+            ddth = -off * s2 / (bl * bl)
+        else:
+            tr.evaluate(self.tau_s - bl if off != 0.0 else self.tau_s)
+            th = tr.theta_ref_rad
+            dth = tr.dtheta_ref_rad_s
+            ddth = tr.ddtheta_ref_rad_s2
         self.theta_ref_rad = th
         self.dtheta_ref_rad_s = dth * r
         self.ddtheta_ref_rad_s2 = ddth * r * r + dth * rdot
@@ -269,8 +275,10 @@ class HilService:
         self.ff = GravityFeedForward(cfg.feedforward, dt_s=dt)
         self.pid = cfg.controller.make_pid(dt)
         self.sup = Supervisor(cfg.safety, k_t_nm_per_a=cfg.robot.k_t_nm_per_a, dt_s=dt)
-        self.plaus = PlausibilityCheck(cfg.safety, cfg.robot.g_r_nm)
+        self.plaus = PlausibilityCheck(cfg.safety, cfg.robot.g_r_nm, cfg.robot.k_t_nm_per_a)
         self._theta_meas = 0.0  # last measured (fresh-sample) angle: stale ticks hold on it
+        self._fresh_t_s = 0.0  # loop time of the last fresh sample (s)
+        self._hb_pause_s = cfg.safety.stale_feedback_s  # latched and silent this long: heartbeat withheld
         self._pid_tq_nm = 0.0  # last PID torque computed from a fresh sample (decays while stale)
         # the last PID torque decays to zero over this while stale (at most 10 ms: a torque held
         # open-loop for long would push the arm wherever it last pushed)
@@ -645,8 +653,12 @@ class HilService:
             return
         try:
             d.write(0.0, 0.0)
-            if self.sup.state in TORQUE_STATES or self.sup.state is S.ENABLING:
+            st = self.sup.state
+            if st in TORQUE_STATES or st is S.ENABLING:
                 d.request_quick_stop()
+            # no orderly stop completed: a drive that still holds the arm is left holding it
+            # (its quick stop) at shutdown, never disabled where the arm would fall
+            d.hold_on_shutdown = st is not S.IDLE
             d.send_sync()
         except Exception as err:  # noqa: BLE001
             log.error("final safe command failed: %s", err)
@@ -719,6 +731,7 @@ class HilService:
             self.tick_errors += 1
         theta = filt.theta_rad
         if fresh:
+            self._fresh_t_s = t
             self._theta_meas = theta
             self._have_meas = True
             self._sample_dt_s = st.t_s - self._sample_t_s if self._sample_t_s > 0.0 else dt
@@ -790,6 +803,10 @@ class HilService:
         sup.observe(t, fresh, theta, dtheta, cur, st.phase, st.fault_code, st.emcy_count,
                     loop.stats.streak, diverged, drive.bus_ok, drive.feedback_lag_periods * dt,
                     -1.0 if self.lockstep else fb_age)
+        # Latched with no answer from the drive: it may not hear our quick stop either (lost
+        # RPDOs). Withhold the master heartbeat so that its own heartbeat reaction takes over.
+        lat = sup.state
+        drive.heartbeat_paused = (lat is S.FAULT or lat is S.ESTOP) and t - self._fresh_t_s > self._hb_pause_s
         req = sup.drive_request
         if req is not DriveRequest.NONE or sup.reseed:
             self._perform_request(req, theta)
@@ -806,7 +823,7 @@ class HilService:
             pl.cancel()
         if state is S.HOLDING and pl.active:
             pl.step(elapsed, theta, st.velocity_rad_s, self.torque_nm + self.offset_nm,
-                    (dt if self.lockstep else self._sample_dt_s) if fresh else 0.0)
+                    (dt if self.lockstep else self._sample_dt_s) if fresh else 0.0, cur)
             self.hold_rad = pl.theta_ref_rad
             if pl.verdict is not None:
                 self._plausibility_verdict(t)
@@ -1319,6 +1336,7 @@ class HilService:
             "plausibility": {"required": sup.limits.plausibility_check, "passed": sup.plausible,
                              "running": self.plaus.active, "ratio": _num(self.plaus.ratio),
                              "motion_ratio": _num(self.plaus.motion_ratio),
+                             "current_ratio": _num(self.plaus.current_ratio),
                              "verdict": self.plaus.verdict.name if self.plaus.verdict is not None else None,
                              "reversed_direction": sup.reversed},
         }

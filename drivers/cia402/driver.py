@@ -597,7 +597,7 @@ class Cia402Drive(DriveABC):
             ok = False
             self._tx_failed(err)
         self._cycle += 1
-        if self._cycle % self._hb_every == 0:
+        if self._cycle % self._hb_every == 0 and not self.heartbeat_paused:
             try:
                 send(self._hb_msg)
                 if self._echoes and cr[4] < cap:
@@ -852,7 +852,21 @@ class Cia402Drive(DriveABC):
         if self._bus is None:
             return
         try:
-            if self._started:
+            if self._started and self.hold_on_shutdown and self.state.phase not in (
+                    DrivePhase.DISABLED, DrivePhase.FAULT):  # powered, or not known (offline)
+                # The arm may be away from rest and the drive can hold it: disabling the power
+                # stage would let it fall. Leave the drive in its quick stop (controlword 0x0002
+                # keeps QUICK STOP ACTIVE, or enters it), keep its heartbeat watch on (it sees
+                # the master go and runs its 0x6007 reaction, a quick stop again) and the node
+                # in OPERATIONAL. The arm is held until a service lowers it.
+                for _ in range(3):
+                    c.RPDO1.pack_into(self._rpdo_msg.data, 0, 0x0002, 0, 0)
+                    self._bus.send(self._rpdo_msg)
+                    self._bus.send(self._sync_msg)
+                    time.sleep(0.002)
+                log.warning("node %d: left in its quick stop, holding the arm (the service stopped "
+                            "without lowering it); restart the service to lower it", self.config.node_id)
+            elif self._started:
                 self._target = S.SWITCH_ON_DISABLED
                 self._reset_pending = False
                 self.state.phase = DrivePhase.DISABLED if self.state.phase is not DrivePhase.FAULT else self.state.phase
