@@ -607,6 +607,7 @@ class _InProcess:
                     # a reaction of the product, never the harness's own orderly stop
                     if (was_exercising and state not in running) or state in (S.FAULT, S.ESTOP) or \
                             svc.last_error.startswith("autostart refused") or \
+                            (svc.plaus.verdict is not None and svc.plaus.verdict.name != "PLAUSIBLE") or \
                             (rec.enabled and not rec.enabled[-1] and was_exercising):
                         tr.detect_i = len(rec)
                         self.notes.append(f"detected at {t:.3f} s: {state.value} ({svc.sup.reason_text()})")
