@@ -48,11 +48,13 @@ loop:
   mode: realtime                 # realtime (we send SYNC on our clock) | lockstep (simulated drive only)
   spin_s: 0.0002                 # sleep until 200 us before each deadline, then spin
   late_threshold_s: null         # a tick starting later than this is missed; null = half a period
-  realtime:
-    priority: 50                 # SCHED_FIFO priority (rehab-hil.service grants it; reported once if not)
-    cpus: [1]                    # pin the loop to CPU 1 (keep CPU 0 for the rest of the system)
+  realtime:                      # the ONE source of rehab-hil.service's CPUScheduling*/CPUAffinity/TimerSlackNSec/
+                                 # LimitMEMLOCK: `hil doctor --config C --print-unit` writes them into the unit,
+                                 # `hil doctor --config C --unit-file U` names every difference (tests keep them equal)
+    priority: 80                 # SCHED_FIFO priority (rehab-hil.service grants it; reported once if not)
+    cpus: [2]                    # pin the loop to CPU 2, isolated (isolcpus=2); CPUs 0-1 for the rest of the system
     timer_slack_ns: 1            # prctl(PR_SET_TIMERSLACK): 50 us default -> 1 ns
-    lock_memory: false           # mlockall, only with an unlimited RLIMIT_MEMLOCK
+    lock_memory: true            # mlockall (the unit's LimitMEMLOCK=infinity allows it): no page fault in the tick
 
 state_filter:                    # theta (PID P term, cos theta) from the encoder; also ddtheta for telemetry
   kind: pseudo_diff              # pseudo_diff | kalman_ca | kalman_ca_ss (Kalman velocity in the D term is unstable with these gains)

@@ -118,11 +118,24 @@ class BusConfig:
     """Which CAN bus to open with python-can.
 
     Attributes:
-        interface: python-can interface name: ``socketcan``, ``udp_multicast`` or ``virtual``.
+        interface: Any python-can interface name (``can.interfaces.VALID_INTERFACES``):
+            ``socketcan`` (PEAK peak_usb, Kvaser kvaser_usb, candleLight gs_usb, slcand and
+            vcan on Linux), ``udp_multicast``, ``virtual``, or a vendor-library interface such
+            as ``pcan``, ``kvaser``, ``ixxat``, ``vector``, ``gs_usb`` or ``slcan``. A vendor
+            library that is missing is reported when the bus is opened (:func:`open_bus`),
+            not here, so a config for the lab PC validates anywhere.
         channel: Channel name (``can0``, ``vcan0``, a multicast group such as ``239.74.163.2``,
-            or any name for ``virtual``).
+            ``PCAN_USBBUS1``, ``0`` for kvaser/ixxat, ``/dev/ttyACM0@115200`` for slcan, or any
+            name for ``virtual``).
         bitrate_bps: Nominal bitrate (bit/s); used for bus-load figures and checked by
-            ``hil doctor`` against the interface. python-can does not set it on socketcan.
+            ``hil doctor`` against the interface. On socketcan the kernel sets it (``ip link``);
+            on the vendor-library interfaces (every one but socketcan, udp_multicast and
+            virtual) it is passed to python-can as ``bitrate``.
+        kwargs: The interface's own keyword arguments, passed through to ``can.Bus``
+            unchanged (e.g. ``{fd: false}`` for pcan, ``{accept_virtual: false}`` for kvaser,
+            ``{tty_baudrate: 115200}`` for slcan). ``interface``, ``channel``, ``bitrate``,
+            ``receive_own_messages`` and ``port`` are refused here: they have keys of their
+            own. Values must be scalars (str, int, float, bool) or lists of them.
         port: UDP port of a ``udp_multicast`` bus, [1024, 65535]; None = python-can's default
             (43113, or ``port`` in its ``CAN_CONFIG`` environment variable). Linux delivers every
             multicast group joined on a port to every socket bound to that port, so two buses on
@@ -133,11 +146,19 @@ class BusConfig:
     channel: str = "239.74.163.2"
     bitrate_bps: int = 1_000_000
     port: int | None = None
+    kwargs: Mapping[str, Any] | None = None
 
     INTERFACES = ("socketcan", "udp_multicast", "virtual")
+    """The interfaces that need no vendor hardware (the simulated drive's choices)."""
+    KERNEL_BITRATE_INTERFACES = ("socketcan", "udp_multicast", "virtual")
+    """Interfaces whose bitrate python-can does not set (``bitrate`` is not passed to them)."""
+    RESERVED_KWARGS = ("interface", "channel", "bitrate", "receive_own_messages", "port")
 
     def __post_init__(self) -> None:
-        v.one_of("bus.interface", self.interface, self.INTERFACES)
+        v.one_of("bus.interface", self.interface, python_can_interfaces())
+        _check_bus_kwargs(self.kwargs, self.RESERVED_KWARGS)
+        if self.kwargs is not None:
+            object.__setattr__(self, "kwargs", dict(self.kwargs))
         if not isinstance(self.channel, str) or not self.channel:
             from hil.errors import ConfigError
 
@@ -157,6 +178,10 @@ class BusConfig:
         kw: dict[str, Any] = {"interface": self.interface, "channel": self.channel, "receive_own_messages": False}
         if self.port is not None:
             kw["port"] = self.port
+        if self.interface not in self.KERNEL_BITRATE_INTERFACES:
+            kw["bitrate"] = self.bitrate_bps
+        if self.kwargs:
+            kw.update(self.kwargs)
         return kw
 
     @classmethod
@@ -165,6 +190,91 @@ class BusConfig:
         from hil.validate import dataclass_from_mapping
 
         return dataclass_from_mapping(cls, data, "bus", source)
+
+
+def python_can_interfaces() -> tuple[str, ...]:
+    """Every interface name python-can knows (``can.interfaces.VALID_INTERFACES``), sorted.
+
+    Importing ``can.interfaces`` loads no vendor library (python-can imports each backend only
+    when a bus of it is opened), so this works on a machine without any adapter.
+    """
+    try:
+        from can.interfaces import VALID_INTERFACES
+    except ImportError:  # pragma: no cover - python-can is a dependency
+        return BusConfig.INTERFACES
+    return tuple(sorted(VALID_INTERFACES))
+
+
+def _check_bus_kwargs(kwargs: Any, reserved: tuple[str, ...]) -> None:
+    from hil.errors import ConfigError
+
+    if kwargs is None:
+        return
+    if not isinstance(kwargs, Mapping):
+        raise ConfigError(f"expected a mapping of python-can keyword arguments, got {type(kwargs).__name__}",
+                          key="bus.kwargs")
+    for name, value in kwargs.items():
+        if not isinstance(name, str) or not name.isidentifier():
+            raise ConfigError(f"{name!r} is not a keyword argument name", key="bus.kwargs")
+        if name in reserved:
+            raise ConfigError(f"{name!r} has a key of its own", key=f"bus.kwargs.{name}",
+                              allowed="bus.interface, bus.channel, bus.bitrate_bps, bus.port (receive_own_messages "
+                                      "is always false)")
+        items = value if isinstance(value, list) else [value]
+        if not all(x is None or isinstance(x, (str, int, float, bool)) for x in items):
+            raise ConfigError(f"unsupported value {value!r}", key=f"bus.kwargs.{name}",
+                              allowed="a string, number, boolean, null or a list of them")
+
+
+INTERFACE_NEEDS: dict[str, str] = {
+    "pcan": "PEAK's PCAN-Basic library (libpcanbasic.so from peak-system.com on Linux, PCANBasic.dll on "
+            "Windows); on Linux a PEAK adapter also works without it as SocketCAN (kernel driver peak_usb: "
+            "bus.interface socketcan, channel can0)",
+    "kvaser": "Kvaser CANlib (libcanlib.so from Kvaser's Linux SDK, canlib32.dll on Windows); on Linux a Kvaser "
+              "USB adapter also works without it as SocketCAN (kernel driver kvaser_usb: bus.interface socketcan)",
+    "ixxat": "HMS IXXAT VCI (Windows VCI 4 driver) or the IXXAT ECI/socketcan driver on Linux",
+    "vector": "Vector XL Driver Library (vxlapi64.dll; Windows only)",
+    "gs_usb": "pyusb and gs_usb (pip install 'python-can[gs-usb]') and a udev rule for the device; on Linux a "
+              "candleLight adapter also works as SocketCAN (kernel driver gs_usb: bus.interface socketcan)",
+    "slcan": "pyserial (pip install 'python-can[serial]'); on Linux you can also attach it with slcand and use "
+             "bus.interface socketcan",
+    "serial": "pyserial (pip install 'python-can[serial]')",
+    "robotell": "pyserial (pip install 'python-can[serial]')",
+    "seeedstudio": "pyserial (pip install 'python-can[serial]')",
+    "canalystii": "canalystii (pip install 'python-can[canalystii]')",
+    "cantact": "cantact (pip install 'python-can[cantact]')",
+    "nixnet": "NI-XNET driver and nixnet (pip install 'python-can[nixnet]')",
+    "nican": "the NI-CAN driver (Windows)",
+    "neovi": "python-ics (pip install 'python-can[neovi]') and Intrepid's libicsneo",
+    "etas": "ETAS BOA (Windows)",
+    "systec": "SYS TEC USB-CANmodul driver (Windows)",
+    "usb2can": "8devices USB2CAN driver (Windows; on Linux use the usb_8dev kernel driver with socketcan)",
+    "udp_multicast": "msgpack (pip install 'python-can[multicast]') and a multicast route",
+    "socketcan": "a Linux kernel with AF_CAN and the interface up (ip link set can0 up type can bitrate 1000000)",
+}
+"""What each python-can interface needs to open, for the error at :func:`open_bus`."""
+
+
+def open_bus(bus: BusConfig) -> Any:
+    """Open ``bus`` with python-can (set-up only; blocking).
+
+    Raises:
+        NotAvailableError: The interface's library, driver or device is missing, or the channel
+            cannot be opened; the message names the interface, the channel and what to install.
+    """
+    from hil.errors import NotAvailableError
+
+    try:
+        import can
+    except ImportError as err:  # pragma: no cover - python-can is a dependency
+        raise NotAvailableError(f"python-can is not installed: {err}") from err
+    try:
+        return can.Bus(**bus.can_kwargs())
+    except Exception as err:  # noqa: BLE001 - vendor backends raise OSError, NameError, CanError, ...
+        needs = INTERFACE_NEEDS.get(bus.interface, f"the python-can backend {bus.interface!r} and its driver")
+        raise NotAvailableError(
+            f"cannot open CAN bus {bus.interface}:{bus.channel}: {type(err).__name__}: {err}. "
+            f"The {bus.interface!r} interface needs {needs}") from err
 
 
 class DriveABC(abc.ABC):

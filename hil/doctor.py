@@ -154,6 +154,10 @@ class DoctorOptions:
         cpus: CPUs the service will be pinned to (None: not configured).
         lock_memory: Whether the service will mlockall.
         source: Config file, for the report header.
+        realtime: The config's ``loop.realtime`` (:class:`hil.rtloop.RealtimeConfig`), which the
+            systemd unit must agree with; None: no config.
+        unit_path: systemd unit to compare with the config (None: the installed
+            /etc/systemd/system/rehab-hil.service when it exists).
     """
 
     bus: Any = None
@@ -168,6 +172,8 @@ class DoctorOptions:
     cpus: tuple[int, ...] | None = None
     lock_memory: bool = False
     source: str | None = None
+    realtime: Any = None
+    unit_path: Path | None = None
 
 
 def default_socket_path() -> Path:
@@ -229,6 +235,7 @@ def options_from_config(path: str | Path | None, **overrides: Any) -> DoctorOpti
             kw["rt_priority"] = loop.realtime.priority
             kw["cpus"] = loop.realtime.cpus
             kw["lock_memory"] = loop.realtime.lock_memory
+            kw["realtime"] = loop.realtime
         control = section(doc, "control", source=src)
         sock = control.get("socket_path")
         if sock:
@@ -403,8 +410,11 @@ def assess_can_link(link: Mapping[str, Any], *, ifname: str, bitrate_bps: int | 
 
 
 def check_interface(opts: DoctorOptions) -> list[Check]:
-    """The configured SocketCAN interface, from ``ip -details -json``."""
+    """The configured SocketCAN interface, from ``ip -details -json``; another python-can
+    interface (pcan, kvaser, ...) is opened once, so a missing vendor library is a FAIL line."""
     bus = opts.bus
+    if bus is not None and bus.interface not in ("socketcan", "udp_multicast", "virtual"):
+        return check_library_interface(bus)
     if bus is None or bus.interface != "socketcan":
         return []
     link, err = ip_link_json(bus.channel)
@@ -418,6 +428,25 @@ def check_interface(opts: DoctorOptions) -> list[Check]:
     out += assess_can_link(link, ifname=bus.channel, bitrate_bps=bus.bitrate_bps, restart_ms=opts.restart_ms,
                            min_txqueuelen=opts.min_txqueuelen)
     return out
+
+
+def check_library_interface(bus: Any) -> list[Check]:
+    """Open a vendor-library / serial python-can interface once (and close it at once)."""
+    from drivers.base import open_bus
+    from hil.errors import NotAvailableError
+
+    name = f"{bus.interface}:{bus.channel}"
+    try:
+        b = open_bus(bus)
+    except NotAvailableError as err:
+        text = str(err)
+        detail, _, needs = text.partition(". The ")
+        return [Check(f"{name}: open", Status.FAIL, detail, ("the " + needs) if needs else "see the README, CAN adapters")]
+    try:
+        info = getattr(b, "channel_info", "") or ""
+    finally:
+        b.shutdown()
+    return [Check(f"{name}: open", Status.PASS, f"python-can opens it{(': ' + str(info)) if info else ''}")]
 
 
 def check_multicast(opts: DoctorOptions) -> list[Check]:
@@ -634,6 +663,34 @@ def check_realtime(opts: DoctorOptions) -> list[Check]:
         else:
             out.append(Check("rt: isolated CPU", Status.PASS, f"CPUs {list(opts.cpus)} isolated"))
     return out
+
+
+def check_unit(opts: DoctorOptions) -> list[Check]:
+    """The systemd unit's real-time and device settings against the config (:mod:`hil.unitfile`).
+
+    Every difference is a FAIL line of its own, naming the unit key, the config key and both values.
+    """
+    from hil import unitfile
+
+    path = opts.unit_path
+    if path is None:
+        if not unitfile.INSTALLED_UNIT.exists():
+            return [Check("unit: settings", Status.SKIP, f"{unitfile.INSTALLED_UNIT} not installed (--unit-file PATH to check one)")]
+        path = unitfile.INSTALLED_UNIT
+    if opts.realtime is None:
+        return [Check("unit: settings", Status.SKIP, f"{path}: no config given (--config) to compare it with")]
+    try:
+        text = Path(path).read_text(encoding="utf-8")
+    except OSError as err:
+        return [Check("unit: settings", Status.FAIL, f"cannot read {path}: {err.strerror or err}", "check --unit-file")]
+    diffs = unitfile.compare(text, opts.realtime, opts.bus)
+    if not diffs:
+        return [Check("unit: settings", Status.PASS, f"{path} agrees with {opts.source or 'the config'} "
+                                                     "(priority, CPUs, timer slack, memory lock, devices)")]
+    cfg = opts.source or "CONFIG"
+    return [Check(f"unit: {d.unit_key}", Status.FAIL, f"{path}: {d.text()}",
+                  f"{d.fix}; or regenerate the unit: hil doctor --config {cfg} --print-unit > {path}")
+            for d in diffs]
 
 
 def timer_slack_ns() -> int | None:
@@ -899,6 +956,7 @@ def run_checks(opts: DoctorOptions, *, clock_samples: int = 200) -> list[Check]:
         lambda: check_multicast(opts),
         lambda: check_permissions(opts),
         lambda: check_realtime(opts),
+        lambda: check_unit(opts),
         lambda: check_clock(clock_samples),
         lambda: check_drive(opts),
     ):
@@ -948,6 +1006,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--cpu", type=int, action="append", default=None, help="CPU the loop will be pinned to (repeatable)")
     parser.add_argument("--socket", type=Path, default=None, help="control socket path (default: the service's)")
     parser.add_argument("--no-clock-sample", action="store_true", help="skip the 0.3 s sleep-overshoot sample")
+    parser.add_argument("--unit-file", type=Path, default=None,
+                        help="systemd unit to compare with --config (default: /etc/systemd/system/rehab-hil.service if installed)")
+    parser.add_argument("--print-unit", action="store_true",
+                        help="print the unit (--unit-file, else the shipped one) with --config's real-time settings, and exit")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -958,7 +1020,10 @@ def run(args: argparse.Namespace) -> int:
         heartbeat_timeout_s=None if args.heartbeat_timeout_ms is None else args.heartbeat_timeout_ms / 1000.0,
         cpus=tuple(args.cpu) if args.cpu else None,
         socket_path=args.socket,
+        unit_path=getattr(args, "unit_file", None),
     )
+    if getattr(args, "print_unit", False):
+        return print_unit(opts)
     checks = run_checks(opts, clock_samples=0 if args.no_clock_sample else 200)
     code = exit_code(checks)
     if args.json:
@@ -967,6 +1032,26 @@ def run(args: argparse.Namespace) -> int:
     else:
         render(checks, title=f"hil doctor ({opts.source or 'no config: generic machine checks'})")
     return code
+
+
+def print_unit(opts: DoctorOptions) -> int:
+    """Print the unit with the config's real-time settings (``--print-unit``); 0, or 1 on error."""
+    import sys
+
+    from hil import unitfile
+
+    if opts.realtime is None:
+        print("hil doctor --print-unit: needs --config with a loop: section", file=sys.stderr)
+        return 1
+    template = opts.unit_path or unitfile.SHIPPED_UNIT
+    try:
+        text = Path(template).read_text(encoding="utf-8")
+    except OSError as err:
+        print(f"hil doctor --print-unit: cannot read the template {template}: {err.strerror or err} "
+              "(give one with --unit-file)", file=sys.stderr)
+        return 1
+    sys.stdout.write(unitfile.render(text, opts.realtime, opts.bus))
+    return 0
 
 
 __all__ = [
@@ -978,6 +1063,8 @@ __all__ = [
     "add_arguments",
     "assess_can_link",
     "check_drive",
+    "check_unit",
+    "print_unit",
     "exit_code",
     "options_from_config",
     "parse_cpu_list",

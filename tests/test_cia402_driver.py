@@ -14,6 +14,7 @@ import struct
 import threading
 import time
 import uuid
+from pathlib import Path
 from typing import Any
 
 import can
@@ -25,7 +26,8 @@ from drivers.cia402 import codec as c
 from drivers.cia402 import statemachine as sm
 from drivers.cia402.config import DEFAULT_DCF, Cia402Config
 from drivers.cia402.driver import Cia402Drive
-from hil.errors import ConfigError, HilTimeoutError, InitializationError, NonFiniteError, OperationError
+from hil.errors import (ConfigError, HilTimeoutError, InitializationError, NonFiniteError, NotAvailableError,
+                        OperationError)
 
 S = sm.Cia402State
 NODE = 1
@@ -496,3 +498,48 @@ def test_negative_gear_flips_command_and_measurement(epos: LocalEpos4, channel: 
         assert epos.applied_torque_pm == -150  # +1 Nm at the joint = -150 per-mille at the motor
         assert st.torque_nm == pytest.approx(1.0, abs=0.01)
         assert st.position_rad < 0 < epos.position_inc
+
+
+# ---------------------------------------------------------------------------------- adapters
+def test_any_python_can_interface_validates_with_its_own_kwargs() -> None:
+    from can.interfaces import VALID_INTERFACES
+
+    for name in ("pcan", "kvaser", "ixxat", "gs_usb", "slcan", "vector", "socketcan"):
+        assert name in VALID_INTERFACES
+        BusConfig.from_mapping({"interface": name, "channel": "0"})
+    bus = BusConfig.from_mapping({"interface": "pcan", "channel": "PCAN_USBBUS1", "bitrate_bps": 500_000,
+                                  "kwargs": {"fd": False, "state": "ACTIVE"}}, source="lab.yaml")
+    assert bus.can_kwargs() == {"interface": "pcan", "channel": "PCAN_USBBUS1", "receive_own_messages": False,
+                                "bitrate": 500_000, "fd": False, "state": "ACTIVE"}
+    # the kernel sets a SocketCAN bitrate: python-can is not asked to
+    assert "bitrate" not in BusConfig("socketcan", "can0").can_kwargs()
+    with pytest.raises(ConfigError, match="bus.interface.*not a valid choice.*pcan"):
+        BusConfig.from_mapping({"interface": "peak", "channel": "x"})
+    with pytest.raises(ConfigError, match="bus.kwargs.bitrate.*key of its own"):
+        BusConfig.from_mapping({"interface": "kvaser", "channel": "0", "kwargs": {"bitrate": 250_000}})
+    with pytest.raises(ConfigError, match="bus.kwargs.x"):
+        BusConfig.from_mapping({"interface": "kvaser", "channel": "0", "kwargs": {"x": {"nested": 1}}})
+
+
+def test_pcan_without_its_library_fails_at_open_naming_it(tmp_path: Any) -> None:
+    """`bus.interface: pcan` passes validation (the lab config loads anywhere) and fails at open
+    with the interface and what to install, released cleanly (no traceback, no leaked bus)."""
+    from hil.config import load_service_config
+
+    lab = Path(__file__).resolve().parent.parent / "config" / "epos4-can0.yaml"
+    cfg = tmp_path / "pcan.yaml"
+    cfg.write_text(lab.read_text().replace("interface: socketcan ", "interface: pcan ", 1)
+                   .replace("channel: can0 ", "channel: PCAN_USBBUS1 ", 1))
+    svc = load_service_config(cfg)
+    assert svc.bus.interface == "pcan"
+    try:
+        import can.interfaces.pcan.basic as basic
+
+        basic.PCANBasic()
+        pytest.skip("PCAN-Basic is installed on this machine")
+    except Exception:  # noqa: BLE001 - the library is absent, as on CI
+        pass
+    drive = Cia402Drive(svc.bus, Cia402Config(), period_s=0.001)
+    with pytest.raises(NotAvailableError, match=r"pcan:PCAN_USBBUS1.*'pcan' interface needs PEAK's PCAN-Basic"):
+        drive.open()
+    drive.shutdown()

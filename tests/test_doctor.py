@@ -348,3 +348,72 @@ def test_green_on_vcan_with_the_simulated_drive_and_nothing_changed(require_sock
         assert proc.poll() is None
     finally:
         stop_process(proc)
+
+
+# -- the systemd unit against the config (hil.unitfile) ----------------------------------------
+
+ROOT = Path(__file__).resolve().parent.parent
+SHIPPED_UNIT = ROOT / "config" / "systemd" / "rehab-hil.service"
+LAB_CONFIG = ROOT / "config" / "epos4-can0.yaml"
+
+
+def _contradicting_config(tmp_path: Path) -> Path:
+    """The lab config as it shipped before issue 13: priority 50, CPU 1, no memory lock."""
+    text = LAB_CONFIG.read_text()
+    for old, new in (("priority: 80 ", "priority: 50 "), ("cpus: [2] ", "cpus: [1] "),
+                     ("lock_memory: true ", "lock_memory: false ")):
+        assert old in text
+        text = text.replace(old, new, 1)
+    cfg = tmp_path / "old-lab.yaml"
+    cfg.write_text(text)
+    return cfg
+
+
+def test_doctor_names_every_unit_difference(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    cfg = _contradicting_config(tmp_path)
+    rc = main(["doctor", "--config", str(cfg), "--unit-file", str(SHIPPED_UNIT), "--json", "--no-clock-sample"])
+    rep = json.loads(capsys.readouterr().out)
+    lines = {c["name"]: c for c in rep["checks"] if c["name"].startswith("unit:")}
+    assert set(lines) == {"unit: CPUSchedulingPriority", "unit: CPUAffinity", "unit: isolcpus", "unit: LimitMEMLOCK"}
+    assert all(c["status"] == "FAIL" for c in lines.values()) and rc == 1
+    assert "CPUSchedulingPriority=80 but config loop.realtime.priority = 50" in lines["unit: CPUSchedulingPriority"]["detail"]
+    assert "CPUAffinity=2 but config loop.realtime.cpus = [1]" in lines["unit: CPUAffinity"]["detail"]
+    assert "isolcpus=2 nohz_full=2 rcu_nocbs=2" in lines["unit: isolcpus"]["detail"]
+    assert "LimitMEMLOCK=infinity but config loop.realtime.lock_memory = false" in lines["unit: LimitMEMLOCK"]["detail"]
+    assert "--print-unit" in lines["unit: CPUAffinity"]["fix"]
+
+
+def test_doctor_unit_agrees_with_the_shipped_config(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    main(["doctor", "--config", str(LAB_CONFIG), "--unit-file", str(SHIPPED_UNIT), "--json", "--no-clock-sample"])
+    rep = json.loads(capsys.readouterr().out)
+    lines = [c for c in rep["checks"] if c["name"].startswith("unit:")]
+    assert [(c["name"], c["status"]) for c in lines] == [("unit: settings", "PASS")]
+
+
+def test_print_unit_regenerates_a_unit_that_then_agrees(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    cfg = _contradicting_config(tmp_path)
+    assert main(["doctor", "--config", str(cfg), "--print-unit"]) == 0
+    unit = tmp_path / "rehab-hil.service"
+    unit.write_text(capsys.readouterr().out)
+    text = unit.read_text()
+    assert "CPUSchedulingPriority=50\n" in text and "CPUAffinity=1\n" in text and "LimitMEMLOCK" not in text
+    assert "isolcpus=1 nohz_full=1 rcu_nocbs=1" in text
+    main(["doctor", "--config", str(cfg), "--unit-file", str(unit), "--json", "--no-clock-sample"])
+    rep = json.loads(capsys.readouterr().out)
+    assert [c["status"] for c in rep["checks"] if c["name"].startswith("unit:")] == ["PASS"]
+
+
+def test_device_node_adapter_against_private_devices(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    cfg = tmp_path / "pcan.yaml"
+    cfg.write_text(LAB_CONFIG.read_text().replace("interface: socketcan ", "interface: pcan ", 1)
+                   .replace("channel: can0 ", "channel: PCAN_USBBUS1 ", 1))
+    main(["doctor", "--config", str(cfg), "--unit-file", str(SHIPPED_UNIT), "--json", "--no-clock-sample"])
+    rep = json.loads(capsys.readouterr().out)
+    lines = {c["name"]: c for c in rep["checks"]}
+    assert lines["unit: PrivateDevices"]["status"] == "FAIL"
+    assert "PrivateDevices=no" in lines["unit: PrivateDevices"]["fix"]
+    # the vendor library is not installed here: a FAIL line naming it, not a traceback
+    line = lines["pcan:PCAN_USBBUS1: open"]
+    assert line["status"] == "FAIL" and "PCAN-Basic" in line["fix"] and "peak_usb" in line["fix"]
+    assert main(["doctor", "--config", str(cfg), "--print-unit"]) == 0
+    assert "PrivateDevices=no\n" in capsys.readouterr().out

@@ -197,3 +197,31 @@ def test_link_keys_known_to_installed_udevd() -> None:
     if not found:
         pytest.skip("systemd-udevd not installed here (container): the .link keys are checked on a full Debian only")
     assert any(_binary_knows(p, _keys(UNITS / "80-can0.link")) == [] for p in found)
+
+
+def test_shipped_unit_is_generated_from_the_shipped_config() -> None:
+    """One source of truth: the unit's real-time lines are what the lab config asks for."""
+    from drivers.base import BusConfig
+    from hil import unitfile
+    from hil.config import read_yaml, section
+    from hil.rtloop import LoopConfig
+
+    doc = read_yaml(ROOT / "config" / "epos4-can0.yaml")
+    loop = LoopConfig.from_mapping(section(doc, "loop"))
+    bus = BusConfig.from_mapping(section(doc, "bus"))
+    text = (UNITS / "rehab-hil.service").read_text()
+    assert unitfile.compare(text, loop.realtime, bus) == []
+    assert unitfile.render(text, loop.realtime, bus) == text
+    svc = dict(_parse_unit(UNITS / "rehab-hil.service")["Service"])
+    assert svc["CPUAffinity"] == " ".join(map(str, loop.realtime.cpus))
+    assert int(svc["CPUSchedulingPriority"]) == loop.realtime.priority
+    assert (svc["LimitMEMLOCK"] == "infinity") is loop.realtime.lock_memory is True
+
+
+def test_documentation_link_is_installed_by_the_instructions() -> None:
+    text = (UNITS / "rehab-hil.service").read_text()
+    docs = [v for k, v in _parse_unit(UNITS / "rehab-hil.service")["Unit"] if k == "Documentation"]
+    for doc in docs:
+        if doc.startswith("file://"):
+            path = doc[len("file://"):]
+            assert re.search(rf"^#\s+install .*{re.escape(path)}", text, re.M), f"{path} is never installed"

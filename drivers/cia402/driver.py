@@ -39,7 +39,7 @@ import struct
 import time
 from typing import Any, Callable, Mapping
 
-from drivers.base import BusConfig, DriveABC, DrivePhase, DriveState
+from drivers.base import BusConfig, DriveABC, DrivePhase, DriveState, open_bus
 from drivers.cia402 import codec as c
 from drivers.cia402 import statemachine as sm
 from drivers.cia402.config import Cia402Config
@@ -183,12 +183,7 @@ class Cia402Drive(DriveABC):
             od = canopen.import_od(cfg.dcf_path, cfg.node_id)
         except Exception as err:
             raise InitializationError(f"cannot read the object dictionary {cfg.dcf_path}: {err}") from err
-        try:
-            self._bus = can.Bus(**self.bus_config.can_kwargs())
-        except (can.CanError, OSError, ValueError) as err:
-            raise NotAvailableError(
-                f"cannot open CAN bus {self.bus_config.interface}:{self.bus_config.channel}: {err}"
-            ) from err
+        self._bus = open_bus(self.bus_config)
         try:
             self._configure(canopen, od)
         except BaseException:

@@ -80,7 +80,7 @@ import canopen
 import canopen.objectdictionary as cod
 from canopen.sdo.exceptions import SdoAbortedError
 
-from drivers.base import BusConfig
+from drivers.base import BusConfig, open_bus
 from drivers.cia402 import codec
 from drivers.cia402.codec import MappedObject, NmtCommand, NmtState, PdoLayout, UnitScale
 from drivers.cia402.statemachine import Cia402State, SlaveStateMachine
@@ -268,15 +268,15 @@ class SimDrive:
             return
         bc = self.bus_config
         try:
-            self._bus = can.Bus(**bc.can_kwargs())
-        except (OSError, can.CanError, ImportError, ValueError) as err:
+            self._bus = open_bus(bc)
+        except NotAvailableError as err:
             hint = ""
             if bc.interface == "udp_multicast":
                 hint = (" (udp_multicast needs a multicast route: in a loopback-only namespace run "
                         "'ip link set lo multicast on; ip route add 224.0.0.0/4 dev lo')")
             elif bc.interface == "socketcan":
                 hint = " (this kernel may have no AF_CAN: run inside tools/uml-vcan.sh)"
-            raise NotAvailableError(f"cannot open {bc.interface} bus {bc.channel!r}: {err}{hint}") from err
+            raise NotAvailableError(f"{err}{hint}") from err
 
     def start(self, ready_timeout_s: float = 5.0) -> None:
         """Open the bus, boot (boot-up message) and serve in a background thread.
