@@ -17,11 +17,14 @@ drive:
   driver: cia402                 # drivers.BACKENDS name: the CiA 402 CST (mode 10) driver
   node_id: 1                     # the EPOS4's CANopen node id (DIP switches / 0x2000)
   master_node_id: 127            # our heartbeat's node id; the drive's consumer heartbeat 0x1016 watches it
-  # dcf_path: /path/to/your-drive.dcf   # object dictionary; default: the shipped EPOS4 50/15 DCF
+  profile: epos4                 # drive profile: epos4 (0x30D1:02 mA, 0x6076 in uNm) | generic (any CiA 402 EDS; README)
+  # dcf_path: /path/to/your-drive.dcf   # object dictionary; default: the profile's (the shipped EPOS4 50/15 DCF)
   gear_ratio: 26.0               # motor turns per joint turn (sign = direction); the DCF's gear says 26:1
   counts_per_motor_rev: null     # null: read 0x3000:05 (3200 for a 800-pulse MILE encoder x 4)
-  expected_vendor_id: 0x000000FB # 0x1018:01 must match (maxon), else start-up refuses
-  expected_product_code: 0x65520000  # 0x1018:02 must match (EPOS4 50/15); null accepts any maxon product
+  expected_vendor_id: 0x000000FB # 0x1018:01 must match (maxon), else start-up refuses; null: the DCF's VendorNumber
+  expected_product_code: 0x65520000  # 0x1018:02 must match (EPOS4 50/15); null: the DCF's; any: any maxon product
+  current_actual_object: null    # null: the profile's (EPOS4: 0x30D1:02 current actual value, mA)
+  velocity_unit: null            # null: 0x60A9 (the EPOS4 default: motor rpm)
   master_heartbeat_period_s: 0.02    # our heartbeat, sent from the tick (a hung loop stops it)
   drive_heartbeat_timeout_s: 0.1     # 0x1016:01: the drive reacts 0.1 s after our heartbeat stops
   drive_producer_heartbeat_s: 0.1    # 0x1017: the drive's own heartbeat
@@ -29,12 +32,12 @@ drive:
   quick_stop_option: 6           # 0x605A: ramp down on 0x6085, then STAY in QUICK STOP ACTIVE holding the arm
   allow_coasting_quick_stop: false   # must be true to allow quick_stop_option 0 (coast: the arm falls)
   quick_stop_deceleration: null  # 0x6085 in rpm/s (motor); null keeps the drive's value
-  max_current_a: 8.0             # written to 0x3001:02 (A, motor); the drive's own hard limit
+  max_current_a: 8.0             # written to 0x3001:02 (A, motor; generic: 0x6073); the drive's own hard limit
   max_torque_nm: null            # driver-side clamp on target + offset (Nm, joint); null: from the drive
   tpdo_timeout_s: 0.005          # poll() reports a missing sample after this (the supervisor decides)
   sdo_timeout_s: 0.5             # per SDO request at start-up
   nmt_on_shutdown: pre_operational   # NMT state left at exit (SDO stays available)
-  vendor: epos4                  # EMCY text table
+  vendor: epos4                  # EMCY text table (null: the profile's)
 
 robot:                           # NOMINAL robot at the joint (commissioning: hil calibrate)
   j_kgm2: 0.1                    # J_M + J_R (kg m^2) = J_n of the paper

@@ -195,12 +195,17 @@ def _drive_expectation(drive: Mapping[str, Any], source: str | None) -> DriveExp
         return None
     from drivers.cia402.config import Cia402Config
 
+    from drivers.cia402.profiles import expected_identity
+
     body = {k: val for k, val in drive.items() if k != "driver"}
     cfg = Cia402Config.from_mapping(body, source=source)
+    # the identity the driver will insist on: the config's, else the EDS/DCF's [DeviceInfo]
+    vendor_id, product_code, _where = expected_identity(cfg.load_od(), cfg.expected_vendor_id,
+                                                        cfg.expected_product_code, str(cfg.dcf_path))
     return DriveExpectation(
         node_id=cfg.node_id,
-        vendor_id=cfg.expected_vendor_id,
-        product_code=cfg.expected_product_code,
+        vendor_id=vendor_id,
+        product_code=product_code,
         counts_per_motor_rev=cfg.counts_per_motor_rev,
         producer_heartbeat_s=cfg.drive_producer_heartbeat_s,
         vendor=cfg.vendor,

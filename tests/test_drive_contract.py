@@ -1,5 +1,10 @@
 """One driver-contract suite, run against the simulated drive on every transport and against a
-real drive when ``REHAB_HIL_REAL_DRIVE=<socketcan channel>:<node id>`` (e.g. ``can0:1``) names one.
+real drive when ``REHAB_HIL_REAL_DRIVE=<socketcan channel>:<node id>`` (e.g. ``can0:1``) names one
+(a drive of another vendor: ``REHAB_HIL_REAL_PROFILE=generic`` and ``REHAB_HIL_REAL_DCF=its.eds``).
+
+Two drive profiles (``drivers/cia402/profiles.py``): the simulated EPOS4 (maxon's DCF), and the
+simulated generic CiA 402 drive serving ``drivers/data/generic-cia402-cst.eds`` (current 0x6078,
+0x6076 in mNm, velocity in increments/s, no 0x30D1), each on every transport.
 
 Transports: ``virtual`` (sim in-process), ``udp_multicast`` (sim in another process),
 ``socketcan`` vcan0 (sim in another process; marked ``socketcan``: CI runs it inside UML with
@@ -27,22 +32,40 @@ from hil.errors import HilTimeoutError
 
 DATA = Path(__file__).resolve().parent / "data"
 CONFIG = DATA / "sim_inertia.yaml"
+GENERIC_CONFIG = DATA / "sim_generic_inertia.yaml"
 J_TOTAL = 0.1325  # sim_inertia.yaml: J_R + J_H, no gravity, no friction
 REAL = os.environ.get("REHAB_HIL_REAL_DRIVE", "")
 PERIOD_S = 0.001
+# the driver's view of each simulated profile (what a lab's drive: section would say)
+PROFILE_DRIVE = {
+    "epos4": {},
+    "generic": {"profile": "generic", "velocity_unit": "increments_per_s"},
+}
+SIM_CONFIG = {"epos4": CONFIG, "generic": GENERIC_CONFIG}
 
 TRANSPORTS = [
-    pytest.param("virtual", id="virtual"),
-    pytest.param("udp_multicast", id="udp_multicast", marks=pytest.mark.multiprocess),
-    pytest.param("socketcan", id="socketcan", marks=[pytest.mark.socketcan, pytest.mark.multiprocess]),
-    pytest.param("real", id="real", marks=[pytest.mark.socketcan, pytest.mark.skipif(
-        not REAL, reason="no real drive: set REHAB_HIL_REAL_DRIVE=can0:1 to run the contract against one")]),
+    pytest.param(("virtual", "epos4"), id="virtual"),
+    pytest.param(("udp_multicast", "epos4"), id="udp_multicast", marks=pytest.mark.multiprocess),
+    pytest.param(("socketcan", "epos4"), id="socketcan", marks=[pytest.mark.socketcan, pytest.mark.multiprocess]),
+    pytest.param(("virtual", "generic"), id="virtual-generic"),
+    pytest.param(("udp_multicast", "generic"), id="udp_multicast-generic", marks=pytest.mark.multiprocess),
+    pytest.param(("socketcan", "generic"), id="socketcan-generic",
+                 marks=[pytest.mark.socketcan, pytest.mark.multiprocess]),
+    pytest.param(("real", os.environ.get("REHAB_HIL_REAL_PROFILE", "epos4")), id="real",
+                 marks=[pytest.mark.socketcan, pytest.mark.skipif(
+                     not REAL, reason="no real drive: set REHAB_HIL_REAL_DRIVE=can0:1 to run the contract against one")]),
 ]
 
 
 class Target:
-    def __init__(self, kind: str, bus: BusConfig, node_id: int, sim=None) -> None:
-        self.kind, self.bus, self.node_id, self.sim = kind, bus, node_id, sim
+    def __init__(self, kind: str, bus: BusConfig, node_id: int, sim=None, profile: str = "epos4") -> None:
+        self.kind, self.bus, self.node_id, self.sim, self.profile = kind, bus, node_id, sim, profile
+
+    def drive_config(self, **kw) -> Cia402Config:
+        extra = dict(PROFILE_DRIVE.get(self.profile, {"profile": self.profile}))
+        if self.kind == "real" and os.environ.get("REHAB_HIL_REAL_DCF"):
+            extra["dcf_path"] = os.environ["REHAB_HIL_REAL_DCF"]
+        return Cia402Config(node_id=self.node_id, **extra, **kw)
 
     @property
     def is_sim(self) -> bool:
@@ -51,18 +74,19 @@ class Target:
 
 @pytest.fixture(params=TRANSPORTS)
 def target(request, sim_factory, virtual_channel, mcast_group):
-    kind = request.param
+    kind, profile = request.param
+    config = SIM_CONFIG.get(profile, CONFIG)
     if kind == "virtual":
-        sim = sim_factory("virtual", virtual_channel, config=CONFIG)
+        sim = sim_factory("virtual", virtual_channel, config=config)
     elif kind == "udp_multicast":
-        sim = sim_factory("udp_multicast", mcast_group, config=CONFIG)
+        sim = sim_factory("udp_multicast", mcast_group, config=config)
     elif kind == "socketcan":
         channel = request.getfixturevalue("require_socketcan")
-        sim = sim_factory("socketcan", channel, config=CONFIG)
+        sim = sim_factory("socketcan", channel, config=config)
     else:
         channel, _, node = REAL.partition(":")
-        return Target("real", BusConfig("socketcan", channel), int(node or 1))
-    return Target(kind, sim.bus_config, sim.node_id, sim)
+        return Target("real", BusConfig("socketcan", channel), int(node or 1), profile=profile)
+    return Target(kind, sim.bus_config, sim.node_id, sim, profile=profile)
 
 
 @pytest.fixture
@@ -72,7 +96,7 @@ def drive(target):
     # hundred ms would trip it mid-test. 1 s for the simulated drives, 0.3 s for a real one (the
     # EPOS4 profile uses 0.1 s). The heartbeat-loss test bounds the reaction by this timeout.
     hb_s = 0.3 if target.kind == "real" else 1.0
-    drv = Cia402Drive(target.bus, Cia402Config(node_id=target.node_id, drive_heartbeat_timeout_s=hb_s),
+    drv = Cia402Drive(target.bus, target.drive_config(drive_heartbeat_timeout_s=hb_s),
                       period_s=PERIOD_S, lockstep=target.is_sim)
     drv.open()
     yield drv
@@ -107,11 +131,25 @@ def listen(bus_cfg: BusConfig) -> can.BusABC:
 
 
 class TestDriveContract:
-    def test_startup_to_operation_enabled_in_cst(self, drive):
+    def test_startup_to_operation_enabled_in_cst(self, drive, target):
         enable(drive)
         st = drive.state
         assert decode_statusword(st.statusword) is Cia402State.OPERATION_ENABLED
         assert st.statusword & 0x1000  # CST: the drive follows the command value (mode 10)
+        assert drive.identity["profile"] == target.profile
+        if target.is_sim and target.profile == "generic":  # what the second dictionary offers
+            assert drive.identity["current_feedback"] == "0x6078:00 per-mille of 0x6075"
+            assert drive.identity["tpdo2"] == "PdoLayout(0x606C:00/i32, 0x6078:00/i16)"
+            assert drive.identity["main_sensor_resolution"] == 4096 and drive.identity["rated_current_ma"] == 3000
+
+    def test_current_is_measured_in_amperes(self, drive, target):
+        """The current feedback (0x30D1:02 mA, or 0x6078 per-mille of 0x6075) decodes to amperes."""
+        enable(drive)
+        tau = 1.0 if target.is_sim else float(os.environ.get("REHAB_HIL_REAL_TORQUE_NM", "0.2"))
+        st = cycle(drive, 20, tau)
+        k_t = drive.identity["torque_constant_nm_per_a"] * abs(drive.config.gear_ratio)
+        assert st.current_a == pytest.approx(tau / k_t, rel=0.02 if target.is_sim else 0.2)
+        cycle(drive, 20, -tau)
 
     @pytest.mark.slow
     def test_cyclic_exchange_5s_at_1khz_lockstep(self, drive, target):
@@ -222,7 +260,7 @@ class TestDriveContract:
             if st.phase is DrivePhase.FAULT and st.fault_code:
                 break
         assert st.phase is DrivePhase.FAULT and st.fault_code == 0x2310
-        assert "overcurrent" in st.fault_text.lower()
+        assert "overcurrent" in st.fault_text.lower().replace("over current", "overcurrent")  # EPOS4 / CiA 301 text
         drive.request_fault_reset()
         cycle(drive, 10)
         enable(drive)

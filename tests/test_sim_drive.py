@@ -148,6 +148,24 @@ def test_config_from_mapping_nested_and_errors_name_key_and_file():
         SimDriveConfig(node_id=128)
 
 
+def test_patient_null_means_no_patient():
+    """`sim.patient: null` is nothing attached (J_H = 0, m_H g r_H = 0), not the paper's patient."""
+    c = SimDriveConfig.from_mapping({"patient": None})
+    assert (c.patient.j_h_kgm2, c.patient.g_h_nm) == (0.0, 0.0)
+    assert SimDriveConfig.from_mapping({}).patient.g_h_nm == pytest.approx(2.6736)  # absent: the default
+
+
+def test_config_profile_and_dictionary():
+    from drivers.cia402.profiles import EPOS4_DCF, GENERIC_EDS
+
+    assert SimDriveConfig().dcf_path == str(EPOS4_DCF)
+    assert SimDriveConfig(profile="generic").dcf_path == str(GENERIC_EDS)
+    with pytest.raises(ConfigError, match="sim.profile"):
+        SimDriveConfig(profile="elmo")
+    with pytest.raises(ConfigError, match="sim.dcf_path"):
+        SimDriveConfig(dcf_path="/nonexistent.eds")
+
+
 def test_cli_bad_config_exits_1_and_names_the_key():
     out = subprocess.run([sys.executable, "-m", "hil.cli", "sim-drive", "--bus", "virtual", "--channel", "x",
                           "--config", str(DATA / "sim_bad_key.yaml")], capture_output=True, text=True, timeout=60)
@@ -170,6 +188,23 @@ def test_boot_up_message_and_epos4_identity(sim_factory, virtual_channel, raw):
     assert decode_statusword(h.sdo_u(0x6041, 0)) is Cia402State.SWITCH_ON_DISABLED
     boot = [m for m in raw.drain() if m.arbitration_id == 0x701]
     assert boot and bytes(boot[0].data) == b"\x00"
+
+
+def test_generic_profile_serves_the_cia402_objects(sim_factory, virtual_channel):
+    h = sim_factory("virtual", virtual_channel, config=DATA / "sim_generic_inertia.yaml")
+    assert h.sdo_u(0x1000, 0) == 0x00020192 and h.sdo_u(0x1018, 1) == 0 and h.sdo_u(0x1018, 2) == 0x402
+    assert h.sdo_u(0x6075, 0) == 3000  # mA
+    assert h.sdo_u(0x6076, 0) == 323  # mNm = 3 A x 1.4 / 13 Nm/A
+    assert h.sdo_u(0x6073, 0) == 2000  # per-mille of 0x6075
+    assert (h.sdo_u(0x608F, 1), h.sdo_u(0x608F, 2)) == (4096, 1)
+    assert (h.sdo_u(0x6091, 1), h.sdo_u(0x6091, 2)) == (13, 1)
+    for index, sub in ((0x30D1, 2), (0x3001, 5), (0x60A9, 0), (0x2000, 0)):
+        with pytest.raises(SdoAbortedError) as e:
+            h.sdo_upload(index, sub)
+        assert e.value.code == 0x0602_0000  # not in this dictionary
+    h.sdo_download(0x6073, 0, struct.pack("<H", 1000))  # the master may lower the limit
+    assert h.drive._current_limit_a == pytest.approx(3.0)  # noqa: SLF001 - the physics uses it
+    assert h.sdo_u(0x6078, 0) == 0  # current actual, per-mille, at rest
 
 
 def test_sdo_refuses_as_an_epos4_does(sim_factory, virtual_channel):

@@ -429,6 +429,11 @@ class PdoLayout:
         self.size = st.size
 
     @property
+    def struct(self) -> struct.Struct:
+        """The precompiled little-endian layout (for a driver's cyclic decode)."""
+        return self._struct
+
+    @property
     def mapping_values(self) -> tuple[int, ...]:
         """The u32 values to write to sub 1..n of the mapping object."""
         return tuple(encode_mapping_entry(e.index, e.subindex, e.bit_length) for e in self.entries)

@@ -51,8 +51,14 @@ class Cia402Config:
         master_node_id: Node id the master's heartbeat is produced under (COB-ID
             0x700 + id) and the drive's consumer heartbeat 0x1016:01 points at (1..127,
             different from ``node_id``).
+        profile: Drive profile (:data:`drivers.cia402.profiles.PROFILES`): ``epos4`` (maxon EPOS4:
+            current 0x30D1:02 in mA, 0x6076 in uNm, motor data in 0x3000/0x3001/0x3003) or
+            ``generic`` (any CiA 402 drive: current 0x6078 per-mille of 0x6075, 0x6076 in mNm,
+            0x608F/0x6073/0x6091). The feedback objects are then chosen from what ``dcf_path``
+            offers (:func:`drivers.cia402.profiles.resolve`).
         dcf_path: Object dictionary of the drive (DCF/EDS); relative paths are taken from the
-            current directory. Default: the shipped EPOS4 DCF.
+            current directory. ``None``: the profile's shipped file (the EPOS4 DCF, or the
+            generic CiA 402 EDS).
         gear_ratio: Motor turns per joint turn; the sign sets the direction (negative if the
             motor's positive direction is joint extension). Checked against 0x3003 where the
             drive has it (warning on mismatch; config wins). The DCF says 26:1; the simulated
@@ -60,9 +66,20 @@ class Cia402Config:
         counts_per_motor_rev: Position increments per motor turn after quadrature; ``None``
             reads 0x3000:05 from the drive (3200 for the shipped DCF: 800-pulse MILE encoder
             x 4). When given, a differing drive value is warned about and config wins.
-        expected_vendor_id: 0x1018:01 the drive must report (maxon: 0x000000FB).
+        expected_vendor_id: 0x1018:01 the drive must report (maxon: 0x000000FB); ``None``:
+            the VendorNumber of the EDS/DCF (its [DeviceInfo]), so that the drive on the bus
+            must be the one the dictionary describes.
         expected_product_code: 0x1018:02 the drive must report (EPOS4 50/15: 0x65520000);
-            ``None`` accepts any product of the vendor.
+            ``None``: the EDS/DCF's ProductNumber; ``"any"`` accepts any product of the vendor.
+        current_actual_object: The current-actual object to map, e.g. ``"0x30D1:02"`` or
+            ``"0x6078"``; ``None``: the profile's (EPOS4: 0x30D1:02; generic: 0x6078).
+        current_actual_unit_a: A per unit of a vendor current object (``None``: the profile's,
+            1e-3 = mA). 0x6078 is always per-mille of 0x6075.
+        velocity_unit: Unit of 0x606C: ``si_unit_object`` (read 0x60A9), ``rpm`` or
+            ``increments_per_s``; ``None``: 0x60A9 where the dictionary has it, else the
+            profile's default (which then needs 0x60A9: set this key for such a drive).
+        rated_torque_unit_nm: Nm per unit of 0x6076 motor rated torque (``None``: the profile's:
+            EPOS4 1e-6, CiA 402 1e-3).
         master_heartbeat_period_s: Period of the master's heartbeat (s); sent every
             ``round(period / loop period)`` cycles from the tick.
         drive_heartbeat_timeout_s: Consumer heartbeat time written to the drive's 0x1016:01
@@ -83,16 +100,22 @@ class Cia402Config:
             be missing before ``poll`` raises HilTimeoutError (s).
         sdo_timeout_s: Per-request SDO timeout during start-up (s).
         nmt_on_shutdown: ``"pre_operational"`` (SDO stays available) or ``"stopped"``.
-        vendor: EMCY text table to consult first (``"epos4"`` or ``"generic"``).
+        vendor: EMCY text table to consult first (``"epos4"`` or ``"generic"``; ``None``: the
+            profile's).
     """
 
     node_id: int = 1
     master_node_id: int = 127
-    dcf_path: str = str(DEFAULT_DCF)
+    profile: str = "epos4"
+    dcf_path: str | None = None
     gear_ratio: float = 13.0
     counts_per_motor_rev: int | None = None
-    expected_vendor_id: int = 0x000000FB
-    expected_product_code: int | None = 0x65520000
+    expected_vendor_id: int | None = None
+    expected_product_code: int | str | None = None
+    current_actual_object: str | None = None
+    current_actual_unit_a: float | None = None
+    velocity_unit: str | None = None
+    rated_torque_unit_nm: float | None = None
     master_heartbeat_period_s: float = 0.02
     drive_heartbeat_timeout_s: float = 0.1
     drive_producer_heartbeat_s: float = 0.1
@@ -105,7 +128,7 @@ class Cia402Config:
     tpdo_timeout_s: float = 0.005
     sdo_timeout_s: float = 0.5
     nmt_on_shutdown: str = "pre_operational"
-    vendor: str = "epos4"
+    vendor: str | None = None
 
     SECTION = "drive"
 
@@ -115,6 +138,12 @@ class Cia402Config:
         v.integer(f"{k}.master_node_id", self.master_node_id, 1, 127)
         if self.master_node_id == self.node_id:
             raise ConfigError("must differ from node_id", key=f"{k}.master_node_id")
+        from drivers.cia402.profiles import PROFILES, VelocityUnit, parse_object_address
+
+        v.one_of(f"{k}.profile", self.profile, tuple(sorted(PROFILES)))
+        spec = PROFILES[self.profile]
+        if self.dcf_path is None:
+            object.__setattr__(self, "dcf_path", str(spec.default_dcf))
         if not isinstance(self.dcf_path, (str, Path)) or not str(self.dcf_path):
             raise ConfigError("must be a file path", key=f"{k}.dcf_path")
         if not Path(self.dcf_path).is_file():
@@ -127,9 +156,23 @@ class Cia402Config:
         object.__setattr__(self, "gear_ratio", g)
         if self.counts_per_motor_rev is not None:
             v.integer(f"{k}.counts_per_motor_rev", self.counts_per_motor_rev, 4, 2**31 - 1)
-        v.integer(f"{k}.expected_vendor_id", self.expected_vendor_id, 0, 0xFFFFFFFF)
-        if self.expected_product_code is not None:
+        if self.expected_vendor_id is not None:
+            v.integer(f"{k}.expected_vendor_id", self.expected_vendor_id, 0, 0xFFFFFFFF)
+        if self.expected_product_code is not None and self.expected_product_code != "any":
+            if isinstance(self.expected_product_code, str):
+                raise ConfigError(f"{self.expected_product_code!r} is not a product code",
+                                  key=f"{k}.expected_product_code", allowed="0..0xFFFFFFFF, null (the EDS's) or 'any'")
             v.integer(f"{k}.expected_product_code", self.expected_product_code, 0, 0xFFFFFFFF)
+        if self.current_actual_object is not None:
+            parse_object_address(self.current_actual_object, f"{k}.current_actual_object")
+        if self.current_actual_unit_a is not None:
+            object.__setattr__(self, "current_actual_unit_a", v.in_range(
+                f"{k}.current_actual_unit_a", self.current_actual_unit_a, 0.0, 1000.0, lo_open=True, unit="A"))
+        if self.velocity_unit is not None:
+            v.one_of(f"{k}.velocity_unit", self.velocity_unit, tuple(u.value for u in VelocityUnit))
+        if self.rated_torque_unit_nm is not None:
+            object.__setattr__(self, "rated_torque_unit_nm", v.in_range(
+                f"{k}.rated_torque_unit_nm", self.rated_torque_unit_nm, 1e-9, 1.0, unit="Nm"))
         hb = v.in_range(f"{k}.master_heartbeat_period_s", self.master_heartbeat_period_s,
                         0.001, 10.0, unit="s")
         to = v.in_range(f"{k}.drive_heartbeat_timeout_s", self.drive_heartbeat_timeout_s,
@@ -159,6 +202,8 @@ class Cia402Config:
         v.in_range(f"{k}.tpdo_timeout_s", self.tpdo_timeout_s, 0.0, 10.0, lo_open=True, unit="s")
         v.in_range(f"{k}.sdo_timeout_s", self.sdo_timeout_s, 0.01, 30.0, unit="s")
         v.one_of(f"{k}.nmt_on_shutdown", self.nmt_on_shutdown, ("pre_operational", "stopped"))
+        if self.vendor is None:
+            object.__setattr__(self, "vendor", spec.emcy_vendor)
         v.one_of(f"{k}.vendor", self.vendor, ("epos4", "generic"))
 
     @classmethod
@@ -171,6 +216,53 @@ class Cia402Config:
         from hil.validate import dataclass_from_mapping
 
         return dataclass_from_mapping(cls, data, cls.SECTION, source)
+
+    @property
+    def profile_spec(self) -> Any:
+        """The :class:`drivers.cia402.profiles.ProfileSpec` named by ``profile``."""
+        from drivers.cia402.profiles import PROFILES
+
+        return PROFILES[self.profile]
+
+    def resolve_profile(self, od: Any) -> Any:
+        """The profile against the drive's dictionary ``od`` (canopen ObjectDictionary).
+
+        Returns:
+            :class:`drivers.cia402.profiles.ResolvedProfile`.
+
+        Raises:
+            ConfigError: The dictionary lacks what the cyclic exchange needs (names the object
+                and the config key that would supply it).
+        """
+        from drivers.cia402.profiles import VelocityUnit, parse_object_address, resolve
+
+        obj = (parse_object_address(self.current_actual_object, f"{self.SECTION}.current_actual_object")
+               if self.current_actual_object is not None else None)
+        return resolve(self.profile_spec, od, source=str(self.dcf_path), current_object=obj,
+                       current_object_unit_a=self.current_actual_unit_a,
+                       velocity_unit=VelocityUnit(self.velocity_unit) if self.velocity_unit else None,
+                       vendor_id=self.expected_vendor_id, product_code=self.expected_product_code)
+
+    def load_od(self, node_id: int | None = None) -> Any:
+        """Import ``dcf_path`` with canopen (set-up only).
+
+        Raises:
+            ConfigError: The file cannot be parsed as an EDS/DCF.
+        """
+        import canopen
+
+        try:
+            return canopen.import_od(str(self.dcf_path), self.node_id if node_id is None else node_id)
+        except Exception as err:  # canopen raises several types for a bad file
+            raise ConfigError(f"cannot read the object dictionary {self.dcf_path}: {err}",
+                              key=f"{self.SECTION}.dcf_path") from err
+
+    @property
+    def rated_torque_unit(self) -> float:
+        """Nm per unit of 0x6076 (config, else the profile's)."""
+        if self.rated_torque_unit_nm is not None:
+            return float(self.rated_torque_unit_nm)
+        return float(self.profile_spec.rated_torque_unit_nm)
 
     def heartbeat_every_n_cycles(self, period_s: float) -> int:
         """Cycles between master heartbeats for a loop period (at least 1).

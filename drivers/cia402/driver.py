@@ -43,6 +43,7 @@ from drivers.base import BusConfig, DriveABC, DrivePhase, DriveState, open_bus
 from drivers.cia402 import codec as c
 from drivers.cia402 import statemachine as sm
 from drivers.cia402.config import Cia402Config
+from drivers.cia402.profiles import MotorData, velocity_rev_s_per_unit
 from drivers.cia402.emcy import describe_emcy, describe_emcy_frame
 from hil.errors import (
     HilTimeoutError,
@@ -66,6 +67,7 @@ FIRST_SAMPLE_GRACE_S = 0.25
 TX_ERROR_LIMIT = 10
 """Consecutive failed sends after which send_sync raises OperationError."""
 _U32 = struct.Struct("<I")
+UnitScale_A_PER_MA = c.UnitScale.A_PER_MA
 
 
 def _clamp(x: float, lo: float, hi: float) -> float:
@@ -131,6 +133,15 @@ class Cia402Drive(DriveABC):
         self._rpdo_msg: Any = None
         self._sync_msg: Any = None
         self._hb_msg: Any = None
+        # cyclic decode, from the drive profile (set by _setup_node; EPOS4 layout until then)
+        self.profile: Any = None
+        self._tpdo1_struct = c.TPDO1
+        self._tpdo2_struct = c.TPDO2
+        self._tpdo1_size = c.TPDO1_SIZE
+        self._tpdo2_size = c.TPDO2_SIZE
+        self._torque_in_pdo = True
+        self._a_per_current_unit = UnitScale_A_PER_MA
+        self._nm_per_a_joint = 0.0
 
     # ------------------------------------------------------------------ construction
     @classmethod
@@ -183,6 +194,7 @@ class Cia402Drive(DriveABC):
             od = canopen.import_od(cfg.dcf_path, cfg.node_id)
         except Exception as err:
             raise InitializationError(f"cannot read the object dictionary {cfg.dcf_path}: {err}") from err
+        self.profile = cfg.resolve_profile(od)  # ConfigError: the EDS lacks what CST needs
         self._bus = open_bus(self.bus_config)
         try:
             self._configure(canopen, od)
@@ -247,6 +259,8 @@ class Cia402Drive(DriveABC):
             return sub is None or sub in od[index]
 
         # -- NMT pre-operational, identity ------------------------------------------------
+        prof = self.profile
+        spec = prof.spec
         node.nmt.send_command(int(c.NmtCommand.ENTER_PRE_OPERATIONAL))
         time.sleep(0.01)
         device_type = read(0x1000, 0, "device type")
@@ -256,70 +270,115 @@ class Cia402Drive(DriveABC):
                 f"(low word {device_type & 0xFFFF}, expected {DEVICE_PROFILE_402})")
         vendor = read(0x1018, 1, "vendor id")
         product = read(0x1018, 2, "product code")
-        if vendor != cfg.expected_vendor_id:
+        described = f"{prof.vendor_name} {prof.product_name}".strip() or "the drive it describes"
+        if prof.vendor_id is not None and vendor != prof.vendor_id:
             raise InitializationError(
-                f"node {n}: vendor id 0x{vendor:08X}, expected 0x{cfg.expected_vendor_id:08X}")
-        if cfg.expected_product_code is not None and product != cfg.expected_product_code:
+                f"node {n}: vendor id 0x{vendor:08X}, expected 0x{prof.vendor_id:08X} ({prof.identity_source}: "
+                f"{described}); the drive on the bus is not the one {cfg.dcf_path} describes: give its own EDS "
+                "as drive.dcf_path (and drive.profile), or set drive.expected_vendor_id")
+        if prof.product_code is not None and product != prof.product_code:
             raise InitializationError(
-                f"node {n}: product code 0x{product:08X}, expected 0x{cfg.expected_product_code:08X}")
+                f"node {n}: product code 0x{product:08X}, expected 0x{prof.product_code:08X} ({prof.identity_source}: "
+                f"{described}); give this drive's EDS as drive.dcf_path, or set drive.expected_product_code "
+                "(a number, or 'any')")
         ident: dict[str, Any] = {"device_type": device_type, "vendor_id": vendor, "product_code": product}
         for sub, name in ((3, "revision"), (4, "serial")):
             try:
                 ident[name] = read(0x1018, sub, name)
             except InitializationError as err:
                 log.warning("%s", err)
+        ident.update(prof.describe())
 
-        # -- drive data ---------------------------------------------------------------------
+        # -- drive data (where this profile keeps it; SI from here on) ------------------------
         supported = read(0x6502, 0, "supported drive modes")
         if not supported & MODE_CST_SUPPORTED_BIT:
             raise InitializationError(
                 f"node {n}: 0x6502 = 0x{supported:08X} does not support cyclic synchronous "
                 "torque (mode 10, bit 9)")
-        rated_unm = read(0x6076, 0, "motor rated torque")
-        if rated_unm <= 0:
-            raise InitializationError(f"node {n}: 0x6076 motor rated torque is {rated_unm} uNm")
-        ident.update(supported_modes=supported, rated_torque_unm=rated_unm)
-        torque_constant_unm_a = None
-        current_limit_ma = None
-        if has(0x3001):
-            ident["nominal_current_ma"] = read(0x3001, 1, "nominal current")
-            current_limit_ma = read(0x3001, 2, "output current limit")
-            torque_constant_unm_a = read(0x3001, 5, "torque constant")
-            ident["torque_constant_unm_a"] = torque_constant_unm_a
+        rated_raw = read(0x6076, 0, "motor rated torque")
+        if rated_raw <= 0:
+            raise InitializationError(f"node {n}: 0x6076 motor rated torque is {rated_raw}")
+        rated_nm = rated_raw * cfg.rated_torque_unit
+        ident.update(supported_modes=supported, rated_torque_unm=round(rated_nm * 1e6), rated_torque_nm=rated_nm)
+        kt_motor: float | None = None  # motor torque constant (Nm/A)
+        rated_current_a: float | None = None
+        current_limit_a: float | None = None
         counts = cfg.counts_per_motor_rev
-        if has(0x3000, 5):
-            drive_counts = read(0x3000, 5, "main sensor resolution")
-            ident["main_sensor_resolution"] = drive_counts
+        drive_counts: int | None = None
+        gear: tuple[int, int] | None = None
+        if spec.motor_data is MotorData.EPOS4:
+            if has(0x3001):
+                ident["nominal_current_ma"] = read(0x3001, 1, "nominal current")
+                current_limit_a = read(0x3001, 2, "output current limit") * 1e-3
+                kt_motor = read(0x3001, 5, "torque constant") * 1e-6 or None
+            if has(0x3000, 5):
+                drive_counts = read(0x3000, 5, "main sensor resolution")
+                ident["main_sensor_resolution"] = drive_counts
+            if has(0x3003, 1) and has(0x3003, 2):
+                gear = (read(0x3003, 1, "gear numerator"), read(0x3003, 2, "gear denominator"))
+        else:
+            if has(0x6075):
+                rated_current_a = read(0x6075, 0, "motor rated current") * spec.rated_current_unit_a
+                ident["rated_current_ma"] = round(rated_current_a * 1e3)
+                if rated_current_a > 0:
+                    kt_motor = rated_nm / rated_current_a
+                    if has(0x6073):
+                        current_limit_a = read(0x6073, 0, "max current") * 1e-3 * rated_current_a
+            if has(0x608F, 1) and has(0x608F, 2):
+                inc = read(0x608F, 1, "position encoder resolution: increments")
+                revs = read(0x608F, 2, "position encoder resolution: motor revolutions")
+                if revs > 0 and inc % revs == 0:
+                    drive_counts = inc // revs
+                    ident["main_sensor_resolution"] = drive_counts
+            if has(0x6091, 1) and has(0x6091, 2):
+                gear = (read(0x6091, 1, "gear ratio: motor revolutions"), read(0x6091, 2, "gear ratio: shaft revolutions"))
+        if drive_counts is not None:
             if counts is None:
                 counts = drive_counts
             elif counts != drive_counts:
-                log.warning("node %d: counts_per_motor_rev %d in config, drive says 0x3000:05 = %d; "
-                            "using config", n, counts, drive_counts)
+                log.warning("node %d: counts_per_motor_rev %d in config, drive says %d; using config",
+                            n, counts, drive_counts)
         if counts is None or counts <= 0:
+            where = "0x3000:05" if spec.motor_data is MotorData.EPOS4 else "0x608F"
             raise InitializationError(
-                f"node {n}: encoder resolution unknown (no 0x3000:05); set drive.counts_per_motor_rev")
-        if has(0x3003, 1) and has(0x3003, 2):
-            num = read(0x3003, 1, "gear numerator")
-            den = read(0x3003, 2, "gear denominator")
+                f"node {n}: encoder resolution unknown (no {where}); set drive.counts_per_motor_rev")
+        if gear is not None:
+            num, den = gear
             ident["gear_reduction"] = (num, den)
+            where = "0x3003" if spec.motor_data is MotorData.EPOS4 else "0x6091"
             if den and not math.isclose(num / den, abs(cfg.gear_ratio), rel_tol=1e-6):
-                log.warning("node %d: gear_ratio %g in config, drive says 0x3003 = %d:%d; using config",
-                            n, cfg.gear_ratio, num, den)
-        vel_unit = 1.0 / 60.0
-        if has(0x60A9):
-            raw_unit = read(0x60A9, 0, "SI unit velocity")
-            try:
-                vel_unit = c.decode_si_unit_velocity(raw_unit)
-            except ValueError as err:
-                raise InitializationError(f"node {n}: {err}") from err
-        self.scale = c.UnitScale(rated_unm * 1e-6, cfg.gear_ratio, counts, vel_unit)
+                log.warning("node %d: gear_ratio %g in config, drive says %s = %d:%d; using config",
+                            n, cfg.gear_ratio, where, num, den)
+        if kt_motor is not None:
+            ident["torque_constant_nm_per_a"] = kt_motor
+            ident["torque_constant_unm_a"] = round(kt_motor * 1e6)
+        try:
+            vel_unit = velocity_rev_s_per_unit(prof.velocity_unit, counts,
+                                               read(0x60A9, 0, "SI unit velocity") if has(0x60A9) else None)
+        except ValueError as err:
+            raise InitializationError(f"node {n}: {err}") from err
+        self.scale = c.UnitScale(rated_nm, cfg.gear_ratio, counts, vel_unit)
+        # cyclic decode of the feedback this profile maps
+        if prof.current_per_mille:
+            if not rated_current_a:
+                raise InitializationError(f"node {n}: 0x6078 is per-mille of 0x6075, which reads 0")
+            self._a_per_current_unit = rated_current_a * 1e-3
+        else:
+            self._a_per_current_unit = prof.current_unit_a
+        self._torque_in_pdo = prof.torque_in_pdo
+        if not prof.torque_in_pdo:
+            if kt_motor is None:
+                raise InitializationError(f"node {n}: no 0x6077 torque actual and no torque constant to derive it")
+            self._nm_per_a_joint = kt_motor * cfg.gear_ratio
+        self._tpdo1_struct, self._tpdo1_size = prof.tpdo1.struct, prof.tpdo1.size
+        self._tpdo2_struct, self._tpdo2_size = prof.tpdo2.struct, prof.tpdo2.size
         statusword = read(0x6041, 0, "statusword")
         ident["statusword_at_start"] = statusword
 
         # -- PDO mapping --------------------------------------------------------------------
-        self._map_pdo(write, read, has, 0x1400, 0x1600, self._ids.rpdo1, c.RPDO1_LAYOUT, rx=True)
-        self._map_pdo(write, read, has, 0x1800, 0x1A00, self._ids.tpdo1, c.TPDO1_LAYOUT, rx=False)
-        self._map_pdo(write, read, has, 0x1801, 0x1A01, self._ids.tpdo2, c.TPDO2_LAYOUT, rx=False)
+        self._map_pdo(write, read, has, 0x1400, 0x1600, self._ids.rpdo1, prof.rpdo, rx=True)
+        self._map_pdo(write, read, has, 0x1800, 0x1A00, self._ids.tpdo1, prof.tpdo1, rx=False)
+        self._map_pdo(write, read, has, 0x1801, 0x1A01, self._ids.tpdo2, prof.tpdo2, rx=False)
         for comm in (0x1401, 0x1402, 0x1403, 0x1802, 0x1803):
             if has(comm, 1):
                 cob = read(comm, 1, f"PDO COB-ID 0x{comm:04X}")
@@ -344,20 +403,32 @@ class Cia402Drive(DriveABC):
         if cfg.quick_stop_deceleration is not None:
             write(0x6085, 0, "I", cfg.quick_stop_deceleration, "quick stop deceleration")
         if cfg.max_current_a is not None:
-            current_limit_ma = round(cfg.max_current_a * 1000)
-            write(0x3001, 2, "I", current_limit_ma, "output current limit")
+            current_limit_a = cfg.max_current_a
+            if spec.motor_data is MotorData.EPOS4:
+                write(0x3001, 2, "I", round(cfg.max_current_a * 1000), "output current limit")
+            elif has(0x6073) and rated_current_a:
+                pm = round(cfg.max_current_a / rated_current_a * 1000)
+                if not 1 <= pm <= 0xFFFF:
+                    raise InitializationError(f"node {n}: max_current_a {cfg.max_current_a:g} A is {pm} per-mille of "
+                                              f"0x6075 = {rated_current_a:g} A, outside 0x6073's range")
+                write(0x6073, 0, "H", pm, "max current (per-mille of 0x6075)")
+                current_limit_a = pm * 1e-3 * rated_current_a
+            else:
+                raise InitializationError(f"node {n}: drive.max_current_a needs 0x6073 max current and 0x6075 motor "
+                                          f"rated current, which {cfg.dcf_path} lacks: set max_current_a: null")
         write(0x6071, 0, "h", 0, "target torque = 0")
         write(0x60B2, 0, "h", 0, "torque offset = 0")
-        ident["output_current_limit_ma"] = current_limit_ma
+        ident["output_current_limit_ma"] = round(current_limit_a * 1e3) if current_limit_a is not None else None
 
         # -- torque limit (joint) -------------------------------------------------------------
         pm_hi = 32767
         if has(0x6071) and od[0x6071].max is not None:
             pm_hi = min(int(od[0x6071].max), -int(od[0x6071].min) if od[0x6071].min is not None else pm_hi)
+        if has(0x6072):
+            pm_hi = min(pm_hi, read(0x6072, 0, "max torque") or pm_hi)
         limit_nm = abs(self.scale.permille_to_nm(pm_hi))
-        if current_limit_ma and torque_constant_unm_a:
-            limit_nm = min(limit_nm, current_limit_ma * 1e-3 * torque_constant_unm_a * 1e-6
-                           * abs(cfg.gear_ratio))
+        if current_limit_a and kt_motor:
+            limit_nm = min(limit_nm, current_limit_a * kt_motor * abs(cfg.gear_ratio))
         if cfg.max_torque_nm is not None:
             if cfg.max_torque_nm > limit_nm * (1 + 1e-9):
                 log.warning("node %d: max_torque_nm %.3f exceeds what the drive can give (%.3f Nm)",
@@ -581,10 +652,12 @@ class Cia402Drive(DriveABC):
 
     def _on_tpdo1(self, data: bytearray) -> None:
         st = self.state
-        if len(data) != c.TPDO1_SIZE:
+        if len(data) != self._tpdo1_size:
             st.rx_ignored += 1
             return
-        sw, pos, tq = c.TPDO1.unpack(data)
+        vals = self._tpdo1_struct.unpack(data)
+        sw = vals[0]
+        pos = vals[1]
         cia = sm.decode_statusword(sw)
         if cia is None:
             st.rx_ignored += 1
@@ -592,7 +665,8 @@ class Cia402Drive(DriveABC):
         scale = self.scale
         st.statusword = sw
         st.position_rad = pos * scale.rad_per_count  # type: ignore[union-attr]
-        st.torque_nm = tq * scale.nm_per_permille  # type: ignore[union-attr]
+        if self._torque_in_pdo:
+            st.torque_nm = vals[2] * scale.nm_per_permille  # type: ignore[union-attr]
         if cia is not self._cia_state or st.phase is DrivePhase.OFFLINE:
             self._cia_state = cia
             self._update_phase()
@@ -602,12 +676,14 @@ class Cia402Drive(DriveABC):
 
     def _on_tpdo2(self, data: bytearray) -> None:
         st = self.state
-        if len(data) != c.TPDO2_SIZE:
+        if len(data) != self._tpdo2_size:
             st.rx_ignored += 1
             return
-        vel, cur = c.TPDO2.unpack(data)
+        vel, cur = self._tpdo2_struct.unpack(data)
         st.velocity_rad_s = vel * self.scale.rad_s_per_unit  # type: ignore[union-attr]
-        st.current_a = cur * 1e-3
+        st.current_a = cur * self._a_per_current_unit
+        if not self._torque_in_pdo:
+            st.torque_nm = st.current_a * self._nm_per_a_joint
         self._rx_flags |= 2
         if self._rx_flags == 3:
             self._sample_complete()

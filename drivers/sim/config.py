@@ -7,6 +7,9 @@ Schema (every key optional; defaults shown)::
 
     sim:
       node_id: 1                   # CANopen node id 1..127
+      profile: epos4               # drive profile (drivers/cia402/profiles.py): epos4 | generic
+      dcf_path: null               # the dictionary it serves; null: the profile's shipped file
+                                   # (the EPOS4 DCF, or the generic CiA 402 EDS)
       lockstep: false              # false: physics follows the wall clock; true: one period per SYNC
       period_s: 0.001              # physics step (s); in lockstep the step per SYNC
       substeps: 4                  # RK4 sub-steps per period
@@ -16,16 +19,16 @@ Schema (every key optional; defaults shown)::
         b_nms_per_rad: 0.3925
         f_s_nm: 0.2966
         g_r_nm: 0.981
-      patient:                     # ACTUAL forearm (hil.params.PatientParams)
-        j_h_kgm2: 0.0325
+      patient:                     # ACTUAL forearm (hil.params.PatientParams); null = no patient
+        j_h_kgm2: 0.0325           # (nothing attached: J_H = 0, m_H g r_H = 0), as for hil calibrate
         g_h_nm: 2.6736
         label: ...
-      gear_ratio: 13.0             # motor turns per joint turn (0x3003:01/02 in the dictionary)
-      encoder_counts_per_rev: 3200 # motor increments per turn after quadrature (0x3000:05)
+      gear_ratio: 13.0             # motor turns per joint turn (0x3003:01/02; generic: 0x6091)
+      encoder_counts_per_rev: 3200 # motor increments per turn after quadrature (0x3000:05; generic: 0x608F)
       drive_k_t_nm_per_a: null     # the drive's own motor torque constant 0x3001:05 (Nm/A, motor
-                                   # side); null = robot.k_t_nm_per_a / gear_ratio (well tuned)
-      nominal_current_a: 4.76      # 0x3001:01; with drive k_t it gives 0x6076 rated torque
-      current_limit_a: 9.52        # 0x3001:02 output current limit (the master may rewrite it)
+                                   # side; generic: 0x6076 / 0x6075); null = robot.k_t_nm_per_a / gear_ratio
+      nominal_current_a: 4.76      # 0x3001:01 (generic: 0x6075); with drive k_t it gives 0x6076 rated torque
+      current_limit_a: 9.52        # 0x3001:02 output current limit (generic: 0x6073 per-mille of 0x6075)
       theta0_rad: 0.0              # initial joint angle (0 = forearm horizontal)
       dtheta0_rad_s: 0.0
       theta_min_rad: -1.2          # mechanical end stops (null = none)
@@ -47,6 +50,9 @@ Schema (every key optional; defaults shown)::
 
 The defaults make the simulated drive a maxon EPOS4 50/15 (the shipped DCF) driving the paper's
 robot (Table II: k_tn = 1.4 Nm/A at the joint = 0.1077 Nm/A x 13) with the paper's patient.
+With ``profile: generic`` it serves the generic CiA 402 EDS instead: motor data in 0x6075/0x6076
+(mNm)/0x6073/0x608F/0x6091, current actual in 0x6078 (per-mille of 0x6075), velocity 0x606C in
+encoder increments per second (the EDS has no 0x60A9), no manufacturer objects.
 """
 
 from __future__ import annotations
@@ -59,6 +65,10 @@ from hil import validate as v
 from hil.validate import dataclass_from_mapping
 from hil.errors import ConfigError
 from hil.params import PAPER_PATIENT, PAPER_ROBOT, PatientParams, RobotParams
+
+
+NO_PATIENT = PatientParams(j_h_kgm2=0.0, g_h_nm=0.0, label="none (sim.patient: null): nothing attached")
+"""What ``sim.patient: null`` means: no forearm on the robot."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -119,6 +129,8 @@ class SimDriveConfig:
     """
 
     node_id: int = 1
+    profile: str = "epos4"
+    dcf_path: str | None = None
     lockstep: bool = False
     period_s: float = 0.001
     substeps: int = 4
@@ -141,6 +153,16 @@ class SimDriveConfig:
 
     def __post_init__(self) -> None:
         v.integer("sim.node_id", self.node_id, 1, 127)
+        from pathlib import Path
+
+        from drivers.cia402.profiles import PROFILES
+
+        v.one_of("sim.profile", self.profile, tuple(sorted(PROFILES)))
+        if self.dcf_path is None:
+            object.__setattr__(self, "dcf_path", str(PROFILES[self.profile].default_dcf))
+        if not isinstance(self.dcf_path, (str, Path)) or not Path(self.dcf_path).is_file():
+            raise ConfigError(f"file not found: {self.dcf_path}", key="sim.dcf_path")
+        object.__setattr__(self, "dcf_path", str(self.dcf_path))
         if not isinstance(self.lockstep, bool):
             raise ConfigError(f"expected true or false, got {self.lockstep!r}", key="sim.lockstep")
         v.in_range("sim.period_s", self.period_s, 1e-4, 0.1, unit="s")
@@ -210,8 +232,11 @@ class SimDriveConfig:
             if "robot" in values:
                 values["robot"] = RobotParams.from_mapping(values["robot"] or {}, key="sim.robot", source=source)
             if "patient" in values:
-                values["patient"] = PatientParams.from_mapping(values["patient"] or {}, key="sim.patient",
-                                                               source=source)
+                if values["patient"] is None:  # null: nothing attached (not the default patient)
+                    values["patient"] = NO_PATIENT
+                else:
+                    values["patient"] = PatientParams.from_mapping(values["patient"], key="sim.patient",
+                                                                   source=source)
         except ConfigError as err:  # hil.params names its keys "robot.x": say where they are
             key = err.key if err.key is None or err.key.startswith("sim.") else f"sim.{err.key}"
             raise ConfigError(err.message, key=key, allowed=err.allowed, source=err.source or source) from None
@@ -220,4 +245,4 @@ class SimDriveConfig:
         return dataclass_from_mapping(cls, values, "sim", source)
 
 
-__all__ = ["SimDriveConfig", "SimFaultConfig"]
+__all__ = ["NO_PATIENT", "SimDriveConfig", "SimFaultConfig"]

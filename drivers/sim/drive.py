@@ -45,6 +45,13 @@ What a master meets on the bus is what a real EPOS4 presents:
   (EPOS4 default rpm; a prefix such as 0xFD = 10^-3 is honoured), torque actual 0x6077 in
   per-mille of 0x6076 (the drive's estimate: current x its k_t), current actual 0x30D1:02 in mA.
 
+Profiles (``sim.profile``, :mod:`drivers.cia402.profiles`): the above is the ``epos4`` profile.
+With ``generic`` the drive serves the generic CiA 402 EDS (``drivers/data/generic-cia402-cst.eds``,
+or ``sim.dcf_path``): motor data in 0x6075 rated current (mA), 0x6076 rated torque (mNm), 0x6073
+max current (per-mille of 0x6075), 0x608F encoder resolution and 0x6091 gear; its torque constant
+is 0x6076 / 0x6075; current actual 0x6078 in per-mille of 0x6075; velocity 0x606C in encoder
+increments per second where the dictionary has no 0x60A9; no manufacturer objects.
+
 Timing, two modes:
 
 - real time: the physics advances on absolute deadlines of the monotonic clock, ``period_s``
@@ -84,6 +91,7 @@ from drivers.base import BusConfig, open_bus
 from drivers.cia402 import codec
 from drivers.cia402.codec import MappedObject, NmtCommand, NmtState, PdoLayout, UnitScale
 from drivers.cia402.statemachine import Cia402State, SlaveStateMachine
+from drivers.cia402.profiles import PROFILES, MotorData, VelocityUnit, velocity_rev_s_per_unit
 from drivers.sim import faults as F
 from drivers.sim.config import SimDriveConfig
 from hil.errors import InitializationError, NotAvailableError
@@ -234,10 +242,12 @@ class SimDrive:
             dtheta0_rad_s=sim_config.dtheta0_rad_s, substeps=sim_config.substeps,
             theta_min_rad=sim_config.theta_min_rad, theta_max_rad=sim_config.theta_max_rad,
         )
+        self._spec = PROFILES[sim_config.profile]
+        dcf = sim_config.dcf_path or str(self._spec.default_dcf)
         try:
-            od = canopen.import_od(str(DCF_PATH), self.node_id)
+            od = canopen.import_od(str(dcf), self.node_id)
         except Exception as err:  # canopen raises several types for a bad file
-            raise InitializationError(f"cannot load the drive's object dictionary {DCF_PATH}: {err}") from err
+            raise InitializationError(f"cannot load the drive's object dictionary {dcf}: {err}") from err
         F.add_simulator_objects(od)
         self.od = od
         self.node = canopen.LocalNode(self.node_id, od)
@@ -359,7 +369,6 @@ class SimDrive:
         n = self.node_id
 
         put = self._store
-        put(0x2000, 0, n)
         put(0x1014, 0, codec.COB_EMCY_BASE + n)
         put(0x1200, 1, codec.COB_SDO_RX_BASE + n)
         put(0x1200, 2, codec.COB_SDO_TX_BASE + n)
@@ -370,18 +379,26 @@ class SimDrive:
             old = self._od_int(0x1800 + i, 1)
             put(0x1800 + i, 1, (old & ~0x7FF) | (base + n))
         put(0x1017, 0, cfg.producer_heartbeat_ms)
-        put(0x3000, 5, cfg.encoder_counts_per_rev)
-        put(0x3001, 1, round(cfg.nominal_current_a * 1000))
-        put(0x3001, 2, round(cfg.current_limit_a * 1000))
-        put(0x3001, 5, round(cfg.motor_k_t_nm_per_a * 1e6))
-        put(0x6076, 0, round(cfg.rated_torque_nm * 1e6))
         gear = cfg.gear_ratio
-        if abs(gear - round(gear)) < 1e-9:
-            put(0x3003, 1, int(round(gear)))
-            put(0x3003, 2, 1)
-        else:
-            put(0x3003, 1, int(round(gear * 1000)))
-            put(0x3003, 2, 1000)
+        gear_num, gear_den = (int(round(gear)), 1) if abs(gear - round(gear)) < 1e-9 else (int(round(gear * 1000)), 1000)
+        spec = self._spec
+        if spec.motor_data is MotorData.EPOS4:
+            put(0x2000, 0, n)
+            put(0x3000, 5, cfg.encoder_counts_per_rev)
+            put(0x3001, 1, round(cfg.nominal_current_a * 1000))
+            put(0x3001, 2, round(cfg.current_limit_a * 1000))
+            put(0x3001, 5, round(cfg.motor_k_t_nm_per_a * 1e6))
+            put(0x6076, 0, round(cfg.rated_torque_nm / spec.rated_torque_unit_nm))
+            put(0x3003, 1, gear_num)
+            put(0x3003, 2, gear_den)
+        else:  # CiA 402 objects: rated current (mA), rated torque (mNm), max current (per-mille)
+            put(0x608F, 1, cfg.encoder_counts_per_rev)
+            put(0x608F, 2, 1)
+            put(0x6075, 0, round(cfg.nominal_current_a / spec.rated_current_unit_a))
+            put(0x6076, 0, round(cfg.rated_torque_nm / spec.rated_torque_unit_nm))
+            put(0x6073, 0, round(cfg.current_limit_a / cfg.nominal_current_a * 1000))
+            put(0x6091, 1, gear_num)
+            put(0x6091, 2, gear_den)
 
     def _reset_drive_state(self) -> None:
         self._sm = SlaveStateMachine(quick_stop_option=self._od_int(0x605A, 0))
@@ -423,17 +440,27 @@ class SimDrive:
     def _reload_drive_params(self) -> None:
         """Cache the live OD values the physics uses every step."""
         cfg = self.config
-        self._rated_nm = self._od_int(0x6076, 0) * 1e-6
-        self._kt_motor = self._od_int(0x3001, 5) * 1e-6
-        self._current_limit_a = self._od_int(0x3001, 2) * 1e-3
+        spec = self._spec
+        self._rated_nm = self._od_int(0x6076, 0) * spec.rated_torque_unit_nm
+        if spec.motor_data is MotorData.EPOS4:
+            self._rated_current_a = self._od_int(0x3001, 1) * 1e-3
+            self._kt_motor = self._od_int(0x3001, 5) * 1e-6
+            self._current_limit_a = self._od_int(0x3001, 2) * 1e-3
+        else:  # the drive's k_t is what its rated torque and current say
+            self._rated_current_a = self._od_int(0x6075, 0) * spec.rated_current_unit_a
+            self._kt_motor = self._rated_nm / self._rated_current_a
+            self._current_limit_a = self._od_int(0x6073, 0) * 1e-3 * self._rated_current_a
         self._quick_stop_option = self._od_int(0x605A, 0)
         self._fault_reaction_option = self._od_int(0x605E, 0)
         self._abort_option = self._od_int(0x6007, 0)
         self._comm_error_behaviour = self._od_int(0x1029, 1)
-        vel_unit = codec.decode_si_unit_velocity(self._od_int(0x60A9, 0))
+        if 0x60A9 in self.od:
+            vel_unit = codec.decode_si_unit_velocity(self._od_int(0x60A9, 0))
+        else:  # no SI unit object: this (generic) drive reports encoder increments per second
+            vel_unit = velocity_rev_s_per_unit(VelocityUnit.INCREMENTS_PER_S, cfg.encoder_counts_per_rev, None)
         self._scale = UnitScale(self._rated_nm, cfg.gear_ratio, cfg.encoder_counts_per_rev, vel_unit)
-        # joint rad/s^2 per (rpm/s at the motor)
-        acc_scale = 2.0 * math.pi / 60.0 / cfg.gear_ratio
+        # joint rad/s^2 per (velocity unit per second at the motor: rpm/s on the EPOS4)
+        acc_scale = 2.0 * math.pi * vel_unit / cfg.gear_ratio
         self._slow_down_decel = self._od_int(0x6084, 0) * acc_scale
         self._quick_stop_decel = self._od_int(0x6085, 0) * acc_scale
         if hasattr(self, "_sm"):
@@ -1043,6 +1070,7 @@ class SimDrive:
         s[(0x30D3, 1)] = velocity
         s[(0x60E5, 1)] = velocity
         s[(0x30D1, 2)] = current_ma
+        s[(0x6078, 0)] = codec.saturate_i16(codec.round_half_away(current / self._rated_current_a * 1e3))
         s[(0x30D1, 1)] = current_ma
         s[(0x30D0, 0)] = scale.a_to_ma(self._current_demand_a)
         s[(0x6061, 0)] = self._mode
@@ -1084,7 +1112,7 @@ class SimDrive:
             self._target_pm = value
         elif index == 0x60B2:
             self._offset_pm = value
-        elif index in (0x6076, 0x6084, 0x6085) or (index == 0x3001 and subindex in (2, 5)):
+        elif index in (0x6073, 0x6075, 0x6076, 0x6084, 0x6085) or (index == 0x3001 and subindex in (1, 2, 5)):
             if value <= 0:
                 raise SdoAbortedError(ABORT_VALUE_TOO_LOW)
             self._after_store(self._reload_drive_params)
@@ -1230,7 +1258,8 @@ class SimDrive:
 
 
 _DYNAMIC_INDICES: Final = frozenset((0x6041, 0x6064, 0x60E4, 0x6062, 0x6077, 0x30D2, 0x606C, 0x606B, 0x30D3, 0x60E5,
-                                     0x30D1, 0x30D0, 0x6061, 0x6060, 0x603F, 0x6040, 0x6071, 0x60B2, 0x1001))
+                                     0x30D1, 0x30D0, 0x6061, 0x6060, 0x603F, 0x6040, 0x6071, 0x60B2, 0x1001,
+                                     0x6078))
 
 
 __all__ = ["SimDrive", "SimCounters", "DCF_PATH", "NMT_TABLE", "MODE_CST"]
