@@ -14,10 +14,16 @@ Config sections used (each parsed by its owner): ``bus`` (BusConfig), ``drive`` 
 Scale (see :mod:`hil.identification`): by default k_t is taken from the drive: 0x3001:05 torque
 constant x ``drive.gear_ratio`` x ``--gear-efficiency`` (1.0 unless given), with
 ``--kt-rel-uncertainty`` (default 0.05) in the intervals. For k_t in absolute terms use a test
-mass, in two runs::
+mass: in one invocation, which pauses between the run with nothing attached and the run with the
+mass for the operator to attach it, or in two::
 
-    hil calibrate --config C --save-recording robot.npz            # nothing attached
+    hil calibrate --config C --test-mass-kg 1.0 --test-mass-radius-m 0.2                  # one, with the pause
+    hil calibrate --config C --save-recording robot.npz                                   # or: nothing attached
     hil calibrate --config C --test-mass-kg 1.0 --test-mass-radius-m 0.2 --robot-recording robot.npz
+
+Late frames are handled as ``hil run`` handles them (:class:`DriveIO`); every failure is one
+clear line and exit 1, never a traceback. ``config/calibrate-sim.yaml`` rehearses it all on the
+simulator.
 """
 
 from __future__ import annotations
@@ -62,38 +68,123 @@ class DriveIO:
     """A :class:`drivers.base.DriveABC` as a :class:`hil.identification.JointIO`.
 
     The requested current is sent as a joint torque ``current x k_t_cmd`` (``k_t_cmd`` is the
-    driver's own conversion constant, 0x3001:05 x gear ratio, so the drive applies that current);
-    the measurement is the drive's position, velocity and *measured* current.
+    driver's own conversion constant, the drive's torque constant x gear ratio, so the drive
+    applies that current); the measurement is the drive's position, velocity and *measured*
+    current.
+
+    Late frames are handled as ``hil run`` handles them. In real time a SYNC whose samples have
+    not arrived by the next tick is not fatal: the tick goes on with the last state and the
+    sample is marked irregular (:attr:`regular` False; the fit keeps its filter window clear of
+    it), and only ``tpdo_timeout_s`` without any fresh sample (``safety.tpdo_timeout_s``, the
+    supervisor's watchdog) aborts. A tick that starts more than 30 % of a period late is
+    irregular too. In lockstep a SYNC unanswered within ``lockstep_timeout_s`` aborts.
 
     Args:
         drive: An opened drive.
         period_s: Loop period (s).
         lockstep: SYNC then wait for the TPDOs (simulated drive), else real-time deadlines.
         k_t_cmd_nm_per_a: Joint torque per motor ampere the drive uses to convert commands.
+        tpdo_timeout_s: Real time: no fresh sample for this long aborts (s).
+        lockstep_timeout_s: Lockstep: how long to wait for one SYNC's samples (s).
+
+    Attributes:
+        regular: Whether the sample of the last :meth:`cycle` came on time, exactly one new one.
+        irregular_samples: Count of samples that were not regular.
+        poll_timeouts: Ticks whose samples had not arrived.
     """
 
-    def __init__(self, drive: Any, period_s: float, lockstep: bool, k_t_cmd_nm_per_a: float) -> None:
+    FIRST_SAMPLE_S = 0.25
+    """Grace for the very first sample (as the driver's)."""
+    LATE_FRACTION = 0.3
+    """A tick starting later than this fraction of a period is irregular."""
+    KEEP_UP_WINDOW_S = 0.25
+    """Time constant of the running fraction of irregular samples (s)."""
+    KEEP_UP_MAX = 0.5
+    """More than this running fraction of irregular samples aborts: a loop that cannot keep up
+    (a loaded host) would track the excitation on stale samples, and its PD loop, tuned for one
+    sample of delay, goes unstable; better a clear refusal than a robot swinging to a limit."""
+
+    def __init__(self, drive: Any, period_s: float, lockstep: bool, k_t_cmd_nm_per_a: float, *,
+                 tpdo_timeout_s: float = 0.05, lockstep_timeout_s: float = 0.5) -> None:
         self.drive = drive
         self.period_s = period_s
         self.lockstep = lockstep
         self.k = k_t_cmd_nm_per_a
+        self.tpdo_timeout_s = tpdo_timeout_s
+        self.lockstep_timeout_s = max(lockstep_timeout_s, 50 * period_s)
         self._deadline = time.monotonic()
+        self._last_index = drive.state.sample_index
+        self._last_fresh_s = time.monotonic()
+        self._first = True
         self.stopped = False
+        self.regular = True
+        self.irregular_samples = 0
+        self.poll_timeouts = 0
+        self.late_ticks = 0
+        self.stale_ticks = 0
+        self.max_stale_ms = 0.0
+        self.irregular_fraction = 0.0
+        self._ticks = 0
+        self._alpha = min(1.0, period_s / self.KEEP_UP_WINDOW_S)
 
     def cycle(self, torque_nm: float) -> Any:
-        """One period with ``torque_nm``; returns the DriveState."""
+        """One period with ``torque_nm``; returns the DriveState.
+
+        Raises:
+            CalibrationAborted: No fresh sample within the watchdog (real time), or a SYNC not
+                answered (lockstep).
+        """
         d = self.drive
         if self.lockstep:
             d.write(torque_nm, 0.0)
             d.send_sync()
-            return d.poll(max(0.5, 50 * self.period_s))
+            try:
+                st = d.poll(self.lockstep_timeout_s)
+            except HilTimeoutError as err:
+                raise CalibrationAborted(f"the drive stopped answering SYNC (lockstep): {err}") from err
+            self.regular = st.sample_index == self._last_index + 1
+            self._last_index = st.sample_index
+            return st
         self._deadline += self.period_s
         now = time.monotonic()
+        late = False
         if self._deadline > now:
             time.sleep(self._deadline - now)
+            now = time.monotonic()
         else:
+            late = now - self._deadline > self.LATE_FRACTION * self.period_s
             self._deadline = now
-        st = d.poll(0.0)
+            self.late_ticks += late
+        try:
+            st = d.poll(0.0)
+        except HilTimeoutError:
+            self.poll_timeouts += 1
+            st = d.state
+        idx = st.sample_index
+        if idx != self._last_index:
+            self.regular = idx == self._last_index + 1 and not late
+            self._last_index = idx
+            self._last_fresh_s = now
+            self._first = False
+        else:
+            self.regular = False
+            self.stale_ticks += 1
+            self.max_stale_ms = max(self.max_stale_ms, (now - self._last_fresh_s) * 1e3)
+            limit = max(self.tpdo_timeout_s, self.FIRST_SAMPLE_S) if self._first else self.tpdo_timeout_s
+            if now - self._last_fresh_s > limit:
+                raise CalibrationAborted(
+                    f"no sample from the drive for {(now - self._last_fresh_s) * 1e3:.0f} ms "
+                    f"(safety.tpdo_timeout_s = {self.tpdo_timeout_s * 1e3:.0f} ms)")
+        if not self.regular:
+            self.irregular_samples += 1
+        self._ticks += 1
+        self.irregular_fraction += self._alpha * ((0.0 if self.regular else 1.0) - self.irregular_fraction)
+        if (not self.stopped and self._ticks * self.period_s > self.KEEP_UP_WINDOW_S
+                and self.irregular_fraction > self.KEEP_UP_MAX):
+            raise CalibrationAborted(
+                f"the loop cannot keep up in real time: {self.irregular_fraction * 100:.0f} % of the samples of the "
+                f"last {self.KEEP_UP_WINDOW_S:g} s came late or not at all (a loaded host?); calibrate on a quiet "
+                "host with the real-time settings (hil doctor), or rehearse in lockstep (loop.mode: lockstep)")
         d.write(torque_nm, 0.0)
         d.send_sync()
         return st
@@ -103,9 +194,9 @@ class DriveIO:
 
         try:
             st = self.cycle(current_a * self.k)
-        except HilTimeoutError as err:
+        except CalibrationAborted:
             self.safe_stop()
-            raise CalibrationAborted(f"drive stopped answering: {err}") from err
+            raise
         if st.phase is not DrivePhase.ENABLED:
             self.safe_stop()
             raise CalibrationAborted(
@@ -122,8 +213,8 @@ class DriveIO:
             self.drive.request_quick_stop()
             for _ in range(max(1, int(0.5 / self.period_s))):
                 self.cycle(0.0)
-        except HilError:
-            log.exception("safe stop: the drive did not answer")
+        except HilError as err:  # the drive's own heartbeat watch quick-stops it anyway
+            log.warning("safe stop: the drive did not answer (%s); its heartbeat timeout will quick-stop it", err)
 
 
 def _wait_phase(io: DriveIO, want: Any, timeout_s: float, torque_nm: float = 0.0) -> Any:
@@ -202,7 +293,8 @@ def save_recording(rec: Recording, path: Path) -> None:
     """Store a recording (npz) for the test-mass second run."""
     np.savez_compressed(path, dt_s=rec.dt_s, theta_rad=rec.theta_rad, dtheta_rad_s=rec.dtheta_rad_s,
                         current_a=rec.current_a, current_cmd_a=rec.current_cmd_a, theta_ref_rad=rec.theta_ref_rad,
-                        phase=rec.phase, label=rec.label)
+                        phase=rec.phase, label=rec.label,
+                        valid=rec.valid if rec.valid is not None else np.ones(len(rec.theta_rad), dtype=bool))
 
 
 def load_recording(path: Path) -> Recording:
@@ -214,7 +306,8 @@ def load_recording(path: Path) -> Recording:
     try:
         z = np.load(path)
         return Recording(float(z["dt_s"]), z["theta_rad"], z["dtheta_rad_s"], z["current_a"], z["current_cmd_a"],
-                         z["theta_ref_rad"], z["phase"], str(z["label"]))
+                         z["theta_ref_rad"], z["phase"], str(z["label"]),
+                         z["valid"].astype(bool) if "valid" in z.files else None)
     except (OSError, KeyError, ValueError) as err:
         raise ConfigError(f"cannot read recording: {err}", key="--robot-recording", source=str(path)) from None
 
@@ -289,17 +382,64 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", type=Path, required=True, help="service config (bus, drive, robot, safety, loop, calibration)")
     parser.add_argument("--out", type=Path, default=None, help="new YAML fragment to write (default calibration-<UTC>.yaml)")
     parser.add_argument("--yes", action="store_true", help="do not ask for the 'nothing attached' confirmation")
-    parser.add_argument("--gear-efficiency", type=float, default=1.0, help="for k_t from the drive: joint k_t = 0x3001:05 x gear x this")
+    parser.add_argument("--gear-efficiency", type=float, default=1.0,
+                        help="for k_t from the drive: joint k_t = the drive's torque constant (0x3001:05; 0x6076/0x6075) x gear x this")
     parser.add_argument("--kt-nm-per-a", type=float, default=None, help="joint k_t known from elsewhere (Nm/A), instead of the drive's")
     parser.add_argument("--kt-rel-uncertainty", type=float, default=0.05, help="1-sigma relative uncertainty of that k_t")
     parser.add_argument("--save-recording", type=Path, default=None, help="also store the recording (npz) for a test-mass run")
     parser.add_argument("--test-mass-kg", type=float, default=None, help="a known test mass is attached (second run)")
     parser.add_argument("--test-mass-radius-m", type=float, default=None, help="its centre of mass from the axis (m)")
-    parser.add_argument("--robot-recording", type=Path, default=None, help="the first (nothing attached) run's --save-recording file")
+    parser.add_argument("--robot-recording", type=Path, default=None,
+                        help="the first (nothing attached) run's --save-recording file; without it a test-mass "
+                             "calibration runs both, pausing between them to attach the mass")
+    parser.add_argument("--no-pause", action="store_true",
+                        help="do not wait for the operator to attach the test mass between the two runs")
+
+
+def _confirm(con: Any, text: str) -> bool:
+    """Ask on the terminal; True only for 'yes'. End of input counts as no."""
+    con.print(text, end="")
+    try:
+        return input().strip().lower() == "yes"
+    except EOFError:
+        return False
+
+
+def _one_pass(io: DriveIO, cfg: dict[str, Any], nominal: RobotParams, *, label: str, estop: threading.Event,
+              con: Any, lockstep: bool, period: float) -> tuple[Recording, Any, float]:
+    """Precheck, enable, probe + excitation, disable: one recording of the robot as it is now.
+
+    Raises:
+        CalibrationRefused / CalibrationAborted: as :func:`hil.identification.run_procedure`.
+    """
+    drive = io.drive
+    io.stopped = False
+    st = precheck_drive(io)
+    theta0 = st.position_rad
+    hold = nominal.g_r_nm * math.cos(theta0)
+    drive.request_enable()
+    st = _wait_phase(io, _enabled(), 2.0, torque_nm=hold)
+    if st.phase is not _enabled():
+        raise CalibrationRefused(f"the drive did not enable within 2 s ({st.phase.value})")
+    con.print(f"drive enabled at {st.position_rad:.3f} rad; running the experiments ({label}, "
+              f"{'lockstep' if lockstep else 'real time'}, {period * 1e3:g} ms)...")
+    rec, exc, resid = run_procedure(io, st.position_rad, nominal, cfg["limits"], cfg["calibration"],
+                                    label=label, estop=estop.is_set, dt_s=period)
+    con.print(f"probe: unexplained torque {resid:.2f} Nm (nothing unexpected attached); {exc.duration_s:.0f} s of data"
+              + (f"; {io.irregular_samples} late or missing samples left out of the fit" if io.irregular_samples else ""))
+    drive.request_disable()
+    _wait_phase(io, _disabled(), 1.0)
+    return rec, exc, resid
 
 
 def run(args: argparse.Namespace) -> int:
-    """Run ``hil calibrate``; 0 when a fragment was written."""
+    """Run ``hil calibrate``; 0 when a fragment was written.
+
+    With ``--test-mass-kg``/``--test-mass-radius-m`` and no ``--robot-recording`` both runs
+    happen in one invocation: the robot alone, then the drive is disabled and the operator is
+    asked to attach the test mass (``--no-pause`` skips that pause, for scripted rigs), then the
+    run with the mass. Declining keeps the first run's recording for a later second invocation.
+    """
     from rich.console import Console
 
     from drivers import get_driver_class
@@ -309,51 +449,61 @@ def run(args: argparse.Namespace) -> int:
     cfg = _load(args.config)
     out = _out_paths(args, args.config)
     mass_mode = args.test_mass_kg is not None or args.test_mass_radius_m is not None
-    if mass_mode and (args.test_mass_kg is None or args.test_mass_radius_m is None or args.robot_recording is None):
-        raise ConfigError("a test-mass run needs --test-mass-kg, --test-mass-radius-m and --robot-recording", key="--test-mass-kg")
-    robot_rec = load_recording(args.robot_recording) if mass_mode else None
+    if mass_mode and (args.test_mass_kg is None or args.test_mass_radius_m is None):
+        raise ConfigError("a test-mass run needs --test-mass-kg and --test-mass-radius-m", key="--test-mass-kg")
+    robot_rec = load_recording(args.robot_recording) if mass_mode and args.robot_recording else None
+    both_runs = mass_mode and robot_rec is None
     if not args.yes:
-        what = (f"the {args.test_mass_kg:g} kg test mass at {args.test_mass_radius_m:g} m and nothing else" if mass_mode
-                else "NOTHING (no patient's arm, no load)")
-        con.print(f"The robot will move through [{cfg['limits'].rom_min_rad:g}, {cfg['limits'].rom_max_rad:g}] rad. "
-                  f"Attached must be {what}. Type 'yes' to start: ", end="")
-        if input().strip().lower() != "yes":
+        what = (f"the {args.test_mass_kg:g} kg test mass at {args.test_mass_radius_m:g} m and nothing else"
+                if mass_mode and not both_runs else "NOTHING (no patient's arm, no load)")
+        if not _confirm(con, f"The robot will move through [{cfg['limits'].rom_min_rad:g}, "
+                             f"{cfg['limits'].rom_max_rad:g}] rad. Attached must be {what}. Type 'yes' to start: "):
             con.print("not started")
             return 1
     loop = cfg["loop"]
     period = loop.period_s
     lockstep = loop.mode is LoopMode.LOCKSTEP
     nominal: RobotParams = cfg["robot"]
-    run_nominal = with_added_load(nominal, mass_kg=args.test_mass_kg, radius_m=args.test_mass_radius_m) if mass_mode else nominal
+    mass_nominal = (with_added_load(nominal, mass_kg=args.test_mass_kg, radius_m=args.test_mass_radius_m)
+                    if mass_mode else nominal)
     estop = threading.Event()
     old = signal.signal(signal.SIGINT, lambda *_: estop.set())
     drive = get_driver_class(cfg["driver"]).from_config(cfg["bus"], cfg["drive"], period_s=period, lockstep=lockstep,
                                                          source=cfg["source"])
+    rec: Recording | None = None
     try:
         drive.open()
         identity = dict(getattr(drive, "identity", {}) or {})
         gear = float(getattr(getattr(drive, "config", None), "gear_ratio", 1.0))
-        kt_unm = identity.get("torque_constant_unm_a")
-        if not kt_unm:
-            raise CalibrationRefused("the drive reports no torque constant (0x3001:05): cannot command a current")
-        k_cmd = kt_unm * 1e-6 * abs(gear)
-        io = DriveIO(drive, period, lockstep, k_cmd)
-        st = precheck_drive(io)
-        theta0 = st.position_rad
-        hold = run_nominal.g_r_nm * math.cos(theta0)
-        drive.request_enable()
-        st = _wait_phase(io, _enabled(), 2.0, torque_nm=hold)
-        if st.phase is not _enabled():
-            raise CalibrationRefused(f"the drive did not enable within 2 s ({st.phase.value})")
-        con.print(f"drive enabled at {st.position_rad:.3f} rad; running the experiments "
-                  f"({'lockstep' if lockstep else 'real time'}, {period * 1e3:g} ms)...")
-        rec, exc, resid = run_procedure(io, st.position_rad, run_nominal, cfg["limits"], cfg["calibration"],
-                                        label="mass" if mass_mode else "robot", estop=estop.is_set, dt_s=period)
-        con.print(f"probe: unexplained torque {resid:.2f} Nm (nothing unexpected attached); {exc.duration_s:.0f} s of data")
-        drive.request_disable()
-        _wait_phase(io, _disabled(), 1.0)
+        kt_motor = identity.get("torque_constant_nm_per_a")
+        if not kt_motor and identity.get("torque_constant_unm_a"):
+            kt_motor = identity["torque_constant_unm_a"] * 1e-6
+        if not kt_motor:
+            raise CalibrationRefused("the drive reports no torque constant (EPOS4 0x3001:05, or 0x6076 / 0x6075): "
+                                     "cannot command a current")
+        k_cmd = kt_motor * abs(gear)
+        io = DriveIO(drive, period, lockstep, k_cmd, tpdo_timeout_s=cfg["limits"].tpdo_timeout_s)
+        if both_runs:
+            robot_rec, _exc, _resid = _one_pass(io, cfg, nominal, label="robot", estop=estop, con=con,
+                                                lockstep=lockstep, period=period)
+            keep = out.with_suffix(".robot.npz")
+            save_recording(robot_rec, keep)
+            con.print(f"robot alone: done (recording {keep}). The drive is disabled.")
+            if not args.no_pause and not _confirm(
+                    con, f"Attach the {args.test_mass_kg:g} kg test mass at {args.test_mass_radius_m:g} m from the axis "
+                         "(nothing else), then type 'yes' to continue: "):
+                con.print(f"stopped after the first run; to continue later: hil calibrate --config {args.config} "
+                          f"--test-mass-kg {args.test_mass_kg:g} --test-mass-radius-m {args.test_mass_radius_m:g} "
+                          f"--robot-recording {keep}")
+                return 1
+        rec, exc, resid = _one_pass(io, cfg, mass_nominal if mass_mode else nominal,
+                                    label="mass" if mass_mode else "robot", estop=estop, con=con,
+                                    lockstep=lockstep, period=period)
     except (CalibrationAborted, CalibrationRefused) as err:
         con.print(f"[bold red]REFUSED/ABORTED[/]: {err}")
+        return 1
+    except HilError as err:  # a drive that stops answering, a bus error: said so, never a traceback
+        con.print(f"[bold red]ABORTED[/]: {type(err).__name__}: {err}")
         return 1
     finally:
         signal.signal(signal.SIGINT, old)
@@ -370,14 +520,18 @@ def run(args: argparse.Namespace) -> int:
         kt = args.kt_nm_per_a if args.kt_nm_per_a is not None else k_cmd * args.gear_efficiency
         ident = scale_known_kt(fit_per_ampere([rec], ccfg), kt, args.kt_rel_uncertainty)
         if args.kt_nm_per_a is None:
+            where = "0x3001:05" if "torque_constant_unm_a" in identity and identity.get("profile", "epos4") == "epos4" \
+                else "0x6076 / 0x6075"
             ident = Identified(ident.params, ident.ci95, ident.kt_source, ident.per_ampere, ident.notes + (
-                f"k_t source: drive 0x3001:05 = {kt_unm} uNm/A x gear {abs(gear):g} x efficiency {args.gear_efficiency:g}",))
+                f"k_t source: drive {where} = {kt_motor * 1e6:.0f} uNm/A x gear {abs(gear):g} x efficiency "
+                f"{args.gear_efficiency:g}",))
         recs = [rec]
     bad = check_plausible(ident, nominal, ccfg.plausible_factor)
     wide = [n for n in ("j_kgm2", "k_t_nm_per_a", "g_r_nm")
             if ident.ci95.get(n, 0.0) > _MAX_REL_CI95 * getattr(ident.params, n)]
     report = ident.to_dict() | {"config": cfg["source"], "identity": {k: v for k, v in identity.items() if isinstance(v, (int, float, str))},
-                                "probe_residual_nm": resid, "implausible": bad, "too_uncertain": wide}
+                                "probe_residual_nm": resid, "implausible": bad, "too_uncertain": wide,
+                                "irregular_samples": io.irregular_samples, "poll_timeouts": io.poll_timeouts}
     report_path = out.with_suffix(".json")
     if bad or wide:
         report_path.write_text(json.dumps(report, indent=1))

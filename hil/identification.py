@@ -198,6 +198,9 @@ class MotionLimits:
     max_velocity_rad_s: float
     max_current_a: float
     max_tracking_error_rad: float = 0.25
+    tpdo_timeout_s: float = 0.05
+    """No fresh sample for this long aborts (s): ``safety.tpdo_timeout_s``, the same watchdog as
+    ``hil run``'s supervisor; a single late or lost sample is tolerated, as there."""
 
     REQUIRED = ("rom_min_rad", "rom_max_rad", "max_velocity_rad_s", "max_current_a")
     """Keys that must be written explicitly in the config's ``safety:`` section to calibrate."""
@@ -213,6 +216,7 @@ class MotionLimits:
         v.positive("safety.max_current_a", self.max_current_a, "A")
         v.positive("safety.max_tracking_error_rad", self.max_tracking_error_rad, "rad")
         v.non_negative("safety.rom_margin_rad", self.rom_margin_rad, "rad")
+        v.positive("safety.tpdo_timeout_s", self.tpdo_timeout_s, "s")
 
     @classmethod
     def from_safety_section(cls, data: Any, *, source: str | None = None) -> "MotionLimits":
@@ -234,7 +238,7 @@ class MotionLimits:
             )
         s = SafetyLimits.from_mapping(raw, source=source)
         return cls(s.rom_min_rad, s.rom_max_rad, s.rom_margin_rad, s.max_velocity_rad_s, s.max_current_a,
-                   s.max_tracking_error_rad)
+                   s.max_tracking_error_rad, s.tpdo_timeout_s)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -340,6 +344,12 @@ class _Builder:
         )
 
 
+ROM_START_TOLERANCE_RAD = 0.01
+"""A start angle this close outside the ROM is accepted (rad). A robot at rest on its end stop,
+with the ROM's lower bound at that stop, reads a few encoder counts either side of the bound
+(and the stop gives a little); the first move is into the ROM anyway."""
+
+
 def build_excitation(theta0_rad: float, limits: MotionLimits, cfg: ExcitationConfig, *, dt_s: float = 0.001,
                      probe_only: bool = False) -> Excitation:
     """The whole reference trajectory, starting at the measured angle ``theta0_rad``.
@@ -350,10 +360,11 @@ def build_excitation(theta0_rad: float, limits: MotionLimits, cfg: ExcitationCon
     """
     lo = limits.rom_min_rad + cfg.sweep_margin_rad
     hi = limits.rom_max_rad - cfg.sweep_margin_rad
-    if not limits.rom_min_rad <= theta0_rad <= limits.rom_max_rad:
+    tol = ROM_START_TOLERANCE_RAD
+    if not limits.rom_min_rad - tol <= theta0_rad <= limits.rom_max_rad + tol:
         raise CalibrationRefused(
-            f"the arm is at {theta0_rad:.3f} rad, outside the ROM [{limits.rom_min_rad:g}, {limits.rom_max_rad:g}] rad: "
-            "move it inside by hand (drive disabled) first")
+            f"the arm is at {theta0_rad:.4f} rad, outside the ROM [{limits.rom_min_rad:g}, {limits.rom_max_rad:g}] rad "
+            f"(+-{tol:g} rad): move it inside by hand (drive disabled) first")
     vmax = max(max(cfg.sweep_velocities_rad_s), cfg.gravity_velocity_rad_s, cfg.probe_velocity_rad_s)
     if vmax > 0.8 * limits.max_velocity_rad_s:
         raise CalibrationRefused(
@@ -394,7 +405,9 @@ def build_excitation(theta0_rad: float, limits: MotionLimits, cfg: ExcitationCon
     b.hold(0.3)
     exc = b.build()
     exc.probe_slice = probe
-    if exc.theta_rad.min() < limits.rom_min_rad - 1e-9 or exc.theta_rad.max() > limits.rom_max_rad + 1e-9:
+    # the start (where the arm already is) may lie within ROM_START_TOLERANCE_RAD outside
+    if (exc.theta_rad.min() < min(limits.rom_min_rad, theta0_rad) - 1e-9
+            or exc.theta_rad.max() > max(limits.rom_max_rad, theta0_rad) + 1e-9):
         raise CalibrationRefused("internal: the excitation leaves the ROM")  # cannot happen by construction
     return exc
 
@@ -473,6 +486,19 @@ class Recording:
     theta_ref_rad: np.ndarray
     phase: np.ndarray
     label: str = ""
+    valid: np.ndarray | None = None
+    """Per sample: True where it came on time, one new sample per period (real time: a late
+    SYNC, a missing or a doubled sample is False). The fit keeps a filter window clear of every
+    False sample. None: all valid (lockstep, or an old recording)."""
+
+
+def _near_invalid(rec: Recording, half: int) -> np.ndarray:
+    """True within ``half`` samples of an invalid one (all False when every sample is valid)."""
+    n = len(rec.theta_rad)
+    if rec.valid is None or bool(np.all(rec.valid)):
+        return np.zeros(n, dtype=bool)
+    bad = (~np.asarray(rec.valid, dtype=bool)).astype(float)
+    return np.convolve(bad, np.ones(2 * half + 1), mode="same") > 0
 
 
 class ExperimentRunner:
@@ -518,6 +544,7 @@ class ExperimentRunner:
         w_m = np.empty(n)
         i_m = np.empty(n)
         i_c = np.empty(n)
+        ok_m = np.ones(n, dtype=bool)
         nom = self.nominal
         jk, bk, fk, gk = (nom.j_kgm2 / nom.k_t_nm_per_a, nom.b_nms_per_rad / nom.k_t_nm_per_a,
                           nom.f_s_nm / nom.k_t_nm_per_a, nom.g_r_nm / nom.k_t_nm_per_a)
@@ -556,10 +583,11 @@ class ExperimentRunner:
                 sat = 0
             theta, dtheta, i_meas = self.io.exchange(i)
             th_m[k], w_m[k], i_m[k], i_c[k] = theta, dtheta, i_meas, i
+            ok_m[k] = getattr(self.io, "regular", True)  # the drive adapter says if it came on time
         if not np.all(np.isfinite(i_m)):
             self.io.safe_stop()
             raise CalibrationAborted(f"non-finite current measurement ({label})")
-        return Recording(exc.dt_s, th_m, w_m, i_m, i_c, exc.theta_rad.copy(), exc.phase.copy(), label)
+        return Recording(exc.dt_s, th_m, w_m, i_m, i_c, exc.theta_rad.copy(), exc.phase.copy(), label, ok_m)
 
     def check_no_arm(self, rec: Recording, exc: Excitation) -> float:
         """The probe's gravity check; returns the unexplained torque (Nm).
@@ -578,6 +606,10 @@ class ExperimentRunner:
         vel = exc.dtheta_rad_s[a:b]
         acc = exc.ddtheta_rad_s2[a:b]
         steady = np.abs(acc) < 1e-9
+        sub = Recording(rec.dt_s, rec.theta_rad[a:b], rec.dtheta_rad_s[a:b], rec.current_a[a:b], rec.current_cmd_a[a:b],
+                        rec.theta_ref_rad[a:b], rec.phase[a:b], rec.label,
+                        None if rec.valid is None else rec.valid[a:b])
+        steady &= ~_near_invalid(sub, max(3, int(round(self.cfg.sg_window_s / rec.dt_s / 2))))
         up = steady & (vel > 0.5 * self.cfg.probe_velocity_rad_s)
         down = steady & (vel < -0.5 * self.cfg.probe_velocity_rad_s)
         if up.sum() < 20 or down.sum() < 20:
@@ -674,6 +706,7 @@ def regressors(rec: Recording, cfg: ExcitationConfig, *, trim_s: float = 0.1) ->
     flips = np.zeros(len(w))
     flips[1:] = (np.diff(sgs) != 0) | (np.abs(w[1:]) <= cfg.v_min_rad_s)
     near = np.convolve(flips, np.ones(2 * half + 1), mode="same") > 0
+    near |= _near_invalid(rec, half)  # late or missing samples (real time): their derivatives are wrong
     mask = (np.abs(w) > cfg.v_min_rad_s) & ~near
     trim = int(round(trim_s / rec.dt_s))
     mask[:trim] = False
@@ -909,6 +942,7 @@ __all__ = [
     "PerAmpereFit",
     "Phase",
     "PlantIO",
+    "ROM_START_TOLERANCE_RAD",
     "Recording",
     "build_excitation",
     "check_plausible",

@@ -4,6 +4,7 @@ stated tolerances, the test-mass route to k_t, and the refusals."""
 
 from __future__ import annotations
 
+import random
 import uuid
 from pathlib import Path
 from typing import Any, Iterator
@@ -146,3 +147,92 @@ def test_drive_in_fault_refused(tmp_path: Path, channel: str, capsys: pytest.Cap
         sim.stop()
     out = capsys.readouterr()
     assert "FAULT" in out.out + out.err and not (tmp_path / "x.yaml").exists()
+
+
+# -- the rehearsal from the shipped config (config/calibrate-sim.yaml) --------------------------
+
+SHIPPED = Path(__file__).resolve().parent.parent / "config" / "calibrate-sim.yaml"
+
+
+def _shipped_copy(tmp: Path, group: str, *, lockstep: bool) -> Path:
+    """The shipped file, on a bus of this test's own (group and port), in the mode asked."""
+    doc = read_yaml(SHIPPED)
+    doc["bus"]["channel"] = group
+    doc["bus"]["port"] = random.randrange(20000, 60000)
+    doc["loop"]["mode"] = "lockstep" if lockstep else "realtime"
+    doc["sim"]["lockstep"] = lockstep
+    p = tmp / "calibrate-sim.yaml"
+    p.write_text(yaml.safe_dump(doc))
+    return p
+
+
+@pytest.mark.multiprocess
+@pytest.mark.parametrize("lockstep", [True, False], ids=["lockstep", "realtime"])
+def test_rehearsal_on_the_simulator_from_the_shipped_config(tmp_path: Path, mcast_group: str, sim_factory: Any,
+                                                             lockstep: bool, capsys: pytest.CaptureFixture[str]) -> None:
+    """The shipped config's limits suffice, the rest angle on the ROM's bound is accepted,
+    sim.patient: null is nothing attached, and in real time late frames do not abort; the
+    fragment finds the simulated robot within 2 %."""
+    cfg = _shipped_copy(tmp_path, mcast_group, lockstep=lockstep)
+    sim_factory("udp_multicast", mcast_group, config=cfg, lockstep=lockstep)
+    out = tmp_path / "robot.yaml"
+    rc = _calibrate(cfg, out)
+    text = capsys.readouterr().out
+    assert "Traceback" not in text
+    if rc == 1 and not lockstep and "the loop cannot keep up in real time" in text:
+        # the safety refusal (tested as such): this shared host starved the loop or the sim
+        pytest.xfail("host overloaded: " + text.strip().splitlines()[-1][:300])
+    assert rc == 0, text[-3000:]
+    actual = read_yaml(SHIPPED)["sim"]["robot"]
+    p = _fragment(out)
+    for name, truth in actual.items():
+        assert abs(getattr(p, name) - truth) <= 0.02 * truth, f"{name}: {getattr(p, name)} vs {truth}"
+    assert "Traceback" not in text
+
+
+def test_rom_bound_at_the_rest_angle_is_inclusive() -> None:
+    from hil.identification import ROM_START_TOLERANCE_RAD, CalibrationRefused, ExcitationConfig, MotionLimits, \
+        build_excitation
+
+    lim = MotionLimits(-0.7, 1.3, 0.15, 4.0, 8.0)
+    cfg = ExcitationConfig()
+    exc = build_excitation(-0.7 - 2e-4, lim, cfg, probe_only=True)  # one encoder count below the bound
+    assert exc.theta_rad[0] == pytest.approx(-0.7002)
+    with pytest.raises(CalibrationRefused, match="outside the ROM"):
+        build_excitation(-0.7 - 2 * ROM_START_TOLERANCE_RAD, lim, cfg, probe_only=True)
+
+
+def test_a_dead_drive_mid_run_is_a_clear_error(tmp_path: Path, channel: str, capsys: pytest.CaptureFixture[str]) -> None:
+    """The drive goes silent for good during the experiments (real time): one clear line, exit 1."""
+    sim = _sim(channel, lockstep=False, faults={"silent_after_s": 1.5})
+    try:
+        cfg = _config(tmp_path, channel, loop={"mode": "realtime", "period_s": 0.001})
+        assert _calibrate(cfg, tmp_path / "x.yaml") == 1
+    finally:
+        sim.stop()
+    out = capsys.readouterr()
+    assert "no sample from the drive for" in out.out and "safety.tpdo_timeout_s" in out.out
+    assert "Traceback" not in out.out + out.err and not (tmp_path / "x.yaml").exists()
+
+
+def test_test_mass_pause_declined_keeps_the_first_run(tmp_path: Path, channel: str, monkeypatch: pytest.MonkeyPatch,
+                                                      capsys: pytest.CaptureFixture[str]) -> None:
+    """One invocation with a test mass: the robot-alone run, then a pause to attach the mass; an
+    operator who does not confirm gets the first run's recording and the command to go on."""
+    import io
+
+    sim = _sim(channel)
+    try:
+        monkeypatch.setattr("sys.stdin", io.StringIO("no\n"))  # the operator's answer at the pause
+        out = tmp_path / "mass.yaml"
+        rc = _calibrate(_config(tmp_path, channel), out, "--test-mass-kg", "1.0", "--test-mass-radius-m", "0.2")
+    finally:
+        sim.stop()
+    text = capsys.readouterr().out
+    assert rc == 1 and "Attach the 1 kg test mass at 0.2 m" in text, text[-2000:]
+    keep = out.with_suffix(".robot.npz")
+    assert keep.exists() and f"--robot-recording {keep}" in text and not out.exists()
+    from hil.calibrate import load_recording
+
+    rec = load_recording(keep)
+    assert rec.label == "robot" and rec.valid is not None and rec.valid.all()  # lockstep: every sample on time
