@@ -223,3 +223,27 @@ def test_drive_without_torque_actual_reports_current_times_kt(sim_factory: Any, 
         st = _cycles(d, 50, -1.4)
         assert st.torque_nm == pytest.approx(-1.4, rel=0.01)
         assert st.torque_nm == pytest.approx(st.current_a * d.identity["torque_constant_nm_per_a"] * 13)
+
+
+def test_bus_budget_rows_behind_the_readme() -> None:
+    """tools/bench_driver.py's bus budget (worst-case stuffing): what the README's table says."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("bench_driver", Path(__file__).resolve().parent.parent / "tools"
+                                                  / "bench_driver.py")
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    rows = {}
+    for name in ("epos4", "generic"):
+        _spec, prof = bench._profile_layouts(name)
+        b = bench.bus_budget(prof, rate_hz=1000.0, bitrates=[125_000, 250_000, 500_000, 1_000_000], axes=[1, 2],
+                             n_hb=20, m_hb=100, max_load=0.8)
+        rows[name] = {(r["bitrate_bps"], r["axes"]): r for r in b["rows"]}
+    # a standard frame of n bytes: 34 + 8n stuffed bits, worst case + floor((33 + 8n) / 4), + 13
+    assert rows["epos4"][(1_000_000, 1)]["bits_per_tick_worst"] == pytest.approx(55 + 115 + 2 * 135 + 65 / 20 + 65 / 100)
+    assert rows["epos4"][(1_000_000, 1)]["holds"] and not rows["epos4"][(1_000_000, 2)]["holds"]
+    assert rows["generic"][(1_000_000, 2)]["holds"]  # TPDO2 of 6 bytes: 0.79
+    for name in rows:
+        for (br, axes), r in rows[name].items():
+            assert r["holds"] == (br == 1_000_000 and (axes == 1 or name == "generic"))
+    assert rows["epos4"][(500_000, 1)]["max_rate_hz"] == pytest.approx(901, abs=1)

@@ -18,9 +18,19 @@ Prints one JSON object. Sections:
   lockstep ``send_sync()`` + ``poll()`` round trip through the virtual bus and the simulated
   drive's thread (dominated by the bus and the other thread, not by the driver).
 
+- ``bus_budget``: the load for 125/250/500/1000 kbit/s and 1 or 2 axes (``--bitrates``,
+  ``--axes``) at ``--rate-hz``, from the frames per tick of the drive profile's layout
+  (``--profile epos4|generic``: TPDO2 is 8 or 6 bytes) with worst-case bit stuffing, and, with
+  ``--measure-bus``, from the frame counts measured on the wire (per-axis frames times the
+  axes, SYNC and the master heartbeat once). Each axis is one drive with its own RPDO1, TPDO1,
+  TPDO2 and heartbeat; SYNC and the master heartbeat are shared. ``holds`` is true when the
+  worst-case load is at most ``--max-load`` (0.8: a fifth of the bus left for EMCY, SDO and
+  arbitration delays, so that every TPDO answering a SYNC arrives within the period);
+  ``max_rate_hz`` is the loop rate at which the worst case reaches that load.
+
 Timing figures are noisy on a shared machine; rerun on a quiet one.
 
-Usage: ``python tools/bench_driver.py [--ticks 20000] [--measure-bus] [--rate-hz 1000]``
+Usage: ``python tools/bench_driver.py [--ticks 20000] [--measure-bus] [--rate-hz 1000] [--profile generic]``
 """
 
 from __future__ import annotations
@@ -141,6 +151,11 @@ def bench_bus(ticks: int, cfg: Cia402Config, period_s: float) -> dict[str, Any]:
         from drivers.sim.drive import SimDrive
     except ImportError as err:
         return {"skipped": f"simulated drive not available: {err}"}
+    import dataclasses
+
+    # a 1 s consumer heartbeat, as the tests use: a shared VM stalls the process for 100+ ms at
+    # times, and the 0.1 s default then quick-stops the simulated drive mid-measurement
+    cfg = dataclasses.replace(cfg, drive_heartbeat_timeout_s=max(cfg.drive_heartbeat_timeout_s, 1.0))
     channel = f"bench-{uuid.uuid4().hex}"
     bus_cfg = BusConfig(interface="virtual", channel=channel)
     sim = SimDrive(bus_cfg, SimDriveConfig(lockstep=True, period_s=period_s,
@@ -189,6 +204,61 @@ def bench_bus(ticks: int, cfg: Cia402Config, period_s: float) -> dict[str, Any]:
     }
 
 
+def _profile_layouts(name: str) -> Any:
+    """The shipped dictionary of profile ``name`` resolved (the layouts the driver maps)."""
+    from drivers.cia402.profiles import PROFILES
+
+    cfg = Cia402Config(profile=name, velocity_unit="increments_per_s" if name == "generic" else None)
+    return PROFILES[name], cfg.resolve_profile(cfg.load_od())
+
+
+def bus_budget(profile: Any, *, rate_hz: float, bitrates: list[int], axes: list[int], n_hb: int, m_hb: int,
+               max_load: float, measured: dict[str, int] | None = None, measured_ticks: int = 0) -> dict[str, Any]:
+    """Bus load per (bitrate, axes), worst-case stuffing; see the module docstring."""
+    ids = c.cob_ids(1)
+    per_axis = {  # frames per tick, bits per frame (worst case), for one drive
+        "rpdo1": (1.0, frame_bits(ids.rpdo1, bytes(profile.rpdo.size))["worst_case"]),
+        "tpdo1": (1.0, frame_bits(ids.tpdo1, bytes(profile.tpdo1.size))["worst_case"]),
+        "tpdo2": (1.0, frame_bits(ids.tpdo2, bytes(profile.tpdo2.size))["worst_case"]),
+        "drive_heartbeat": ((1.0 / m_hb) if m_hb else 0.0, frame_bits(ids.heartbeat, b"\x05")["worst_case"]),
+    }
+    shared = {
+        "sync": (1.0, frame_bits(c.COB_SYNC, b"")["worst_case"]),
+        "master_heartbeat": (1.0 / n_hb, frame_bits(0x77F, b"\x05")["worst_case"]),
+    }
+    bits_axis = sum(r * b for r, b in per_axis.values())
+    bits_shared = sum(r * b for r, b in shared.values())
+    meas_axis = meas_shared = None
+    if measured and measured_ticks:
+        rate = {k: v / measured_ticks for k, v in measured.items()}
+        meas_axis = sum(rate.get(k, 0.0) * b for k, (_, b) in per_axis.items())
+        meas_shared = sum(rate.get(k, 0.0) * b for k, (_, b) in shared.items())
+    rows = []
+    for br in bitrates:
+        for n in axes:
+            bits = bits_shared + n * bits_axis
+            load = bits * rate_hz / br
+            row: dict[str, Any] = {
+                "bitrate_bps": br, "axes": n,
+                "frames_per_tick": round(sum(r for r, _ in shared.values()) + n * sum(r for r, _ in per_axis.values()), 4),
+                "bits_per_tick_worst": round(bits, 1),
+                "load_worst": round(load, 4),
+                "holds": load <= max_load,
+                "max_rate_hz": round(max_load * br / bits, 1),
+            }
+            if meas_axis is not None and meas_shared is not None:
+                row["load_measured_frames"] = round((meas_shared + n * meas_axis) * rate_hz / br, 4)
+            rows.append(row)
+    return {
+        "profile": profile.spec.name,
+        "frame_bytes": {"rpdo1": profile.rpdo.size, "tpdo1": profile.tpdo1.size, "tpdo2": profile.tpdo2.size},
+        "rate_hz": rate_hz,
+        "max_load": max_load,
+        "rows": rows,
+        "holds_at_rate": [f"{r['bitrate_bps'] // 1000} kbit/s x {r['axes']}" for r in rows if r["holds"]],
+    }
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--ticks", type=int, default=20000)
@@ -196,6 +266,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--bitrate", type=int, default=1_000_000)
     ap.add_argument("--measure-bus", action="store_true",
                     help="also run against the simulated drive on a virtual bus")
+    ap.add_argument("--profile", choices=("epos4", "generic"), default="epos4",
+                    help="drive profile whose PDO layout sets the frame sizes of bus_budget")
+    ap.add_argument("--bitrates", type=int, nargs="+", default=[125_000, 250_000, 500_000, 1_000_000])
+    ap.add_argument("--axes", type=int, nargs="+", default=[1, 2])
+    ap.add_argument("--max-load", type=float, default=0.8, help="worst-case load that still holds the rate")
     args = ap.parse_args(argv)
     period_s = 1.0 / args.rate_hz
     cfg = Cia402Config()
@@ -232,6 +307,11 @@ def main(argv: list[str] | None = None) -> int:
     }
     if args.measure_bus:
         result["bus_run"] = bench_bus(min(args.ticks, 5000), cfg, period_s)
+    run = result.get("bus_run") or {}
+    _spec, resolved = _profile_layouts(args.profile)
+    result["bus_budget"] = bus_budget(resolved, rate_hz=args.rate_hz, bitrates=args.bitrates, axes=args.axes,
+                                      n_hb=n_hb, m_hb=m_hb, max_load=args.max_load,
+                                      measured=run.get("frames_by_kind"), measured_ticks=run.get("ticks", 0))
     print(json.dumps(result, indent=2))
     return 0
 
