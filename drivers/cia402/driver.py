@@ -6,7 +6,14 @@ mode, heartbeats, 0x6007 / 0x605A and limits, then NMT start. Its Notifier threa
 before the loop; the cyclic path is raw python-can frames and the precompiled codecs of
 :mod:`drivers.cia402.codec` only (no canopen object, no SDO, no extra thread).
 
-Cyclic frames (node id n, master node id m; see :mod:`.codec` for byte layouts)::
+The drive's profile (:mod:`.profiles`, ``drive.profile``) decides which objects are read and
+mapped: the EPOS4's (0x30D1:02 current in mA, 0x6076 in uNm, 0x3000/0x3001/0x3003) or any CiA
+402 drive's (0x6078 per-mille of 0x6075, 0x6076 in mNm, 0x608F/0x6073/0x6091), resolved against
+the drive's own EDS/DCF before the bus is opened; the identity check expects what that
+dictionary names unless the config says otherwise.
+
+Cyclic frames (node id n, master node id m; see :mod:`.codec` for byte layouts; TPDO2 carries
+the profile's current object, TPDO1 the torque actual where the dictionary has 0x6077)::
 
     send_sync():  RPDO1 0x200+n (cw, target torque, offset)  then  SYNC 0x080,
                   and every N-th call the master heartbeat 0x700+m = 0x05 (operational)
@@ -75,7 +82,8 @@ def _clamp(x: float, lo: float, hi: float) -> float:
 
 
 class Cia402Drive(DriveABC):
-    """A CiA 402 drive (maxon EPOS4 by default) in cyclic synchronous torque mode.
+    """A CiA 402 drive (maxon EPOS4 by default, any CiA 402 drive with ``profile: generic``) in
+    cyclic synchronous torque mode.
 
     Args:
         bus: Which CAN bus to open.
@@ -90,7 +98,9 @@ class Cia402Drive(DriveABC):
     Attributes (besides :attr:`state`):
         scale: :class:`~drivers.cia402.codec.UnitScale` in use (after :meth:`open`).
         identity: Dict of what the drive reported at start-up (vendor, product, revision,
-            serial, rated torque, ...; after :meth:`open`).
+            serial, rated torque, torque constant, the profile and its layout, ...; after
+            :meth:`open`).
+        profile: The :class:`~drivers.cia402.profiles.ResolvedProfile` in use (after :meth:`open`).
         heartbeat_t_s: Monotonic time of the last drive heartbeat (0.0 if none yet).
         last_emcy: Last :class:`~drivers.cia402.codec.EmcyFrame` received, or None.
         tx_errors: Frames that failed to send.
