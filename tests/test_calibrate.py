@@ -203,15 +203,15 @@ def test_rom_bound_at_the_rest_angle_is_inclusive() -> None:
 
 
 def test_a_dead_drive_mid_run_is_a_clear_error(tmp_path: Path, channel: str, capsys: pytest.CaptureFixture[str]) -> None:
-    """The drive goes silent for good during the experiments (real time): one clear line, exit 1."""
-    sim = _sim(channel, lockstep=False, faults={"silent_after_s": 1.5})
+    """The drive goes silent for good during the experiments: one clear line, exit 1, no
+    traceback (the safe stop that cannot reach the drive says so in one log line)."""
+    sim = _sim(channel, faults={"silent_after_s": 1.5})  # simulated time: during the probe
     try:
-        cfg = _config(tmp_path, channel, loop={"mode": "realtime", "period_s": 0.001})
-        assert _calibrate(cfg, tmp_path / "x.yaml") == 1
+        assert _calibrate(_config(tmp_path, channel), tmp_path / "x.yaml") == 1
     finally:
         sim.stop()
     out = capsys.readouterr()
-    assert "no sample from the drive for" in out.out and "safety.tpdo_timeout_s" in out.out
+    assert "the drive stopped answering SYNC" in out.out
     assert "Traceback" not in out.out + out.err and not (tmp_path / "x.yaml").exists()
 
 
@@ -236,3 +236,36 @@ def test_test_mass_pause_declined_keeps_the_first_run(tmp_path: Path, channel: s
 
     rec = load_recording(keep)
     assert rec.label == "robot" and rec.valid is not None and rec.valid.all()  # lockstep: every sample on time
+
+
+def test_late_and_lost_frames_are_tolerated_in_real_time(channel: str) -> None:
+    """hil run's TPDO semantics: a lost or late sample is marked, not fatal (it used to be: "no
+    TPDO1+TPDO2 within 5.0 ms after SYNC" ended the calibration); only the watchdog aborts."""
+    from drivers.base import BusConfig, DrivePhase
+    from drivers.cia402.config import Cia402Config
+    from drivers.cia402.driver import Cia402Drive
+    from hil.calibrate import DriveIO
+    from hil.identification import CalibrationAborted
+
+    sim = _sim(channel, lockstep=False, faults={"drop_tpdo_probability": 0.05})
+    drive = Cia402Drive(BusConfig("virtual", channel), Cia402Config(drive_heartbeat_timeout_s=1.0), period_s=0.001)
+    try:
+        drive.open()
+        io = DriveIO(drive, 0.001, False, 1.4, tpdo_timeout_s=0.5)
+        io.KEEP_UP_MAX = 1.01  # this test is about single frames, not about a starved host
+        drive.request_enable()
+        for _ in range(300):
+            st = io.cycle(0.0)
+        assert st.phase is DrivePhase.ENABLED
+        for _ in range(700):
+            io.exchange(0.0)
+        assert io.irregular_samples > 0 and io.poll_timeouts >= 0
+        assert not io.stopped
+        sim.set_silent(None)  # now for good: the watchdog ends it, with the reason
+        with pytest.raises(CalibrationAborted, match=r"no sample from the drive for \d+ ms \(safety.tpdo_timeout_s = 500"):
+            for _ in range(2000):
+                io.exchange(0.0)
+        assert io.stopped  # the safe stop was tried
+    finally:
+        drive.shutdown()
+        sim.stop()
