@@ -18,7 +18,7 @@ drive:
   gear_ratio: 13.0               # 13 x 0.1231 Nm/A: the sim's drive holds sim.robot.k_t / 13 in 0x3001:05
   counts_per_motor_rev: 3200
   master_heartbeat_period_s: 0.02
-  drive_heartbeat_timeout_s: 0.5 # the drive quick-stops 0.5 s after calibrate dies (this shared VM stalls up to ~100 ms)
+  drive_heartbeat_timeout_s: 1.0 # the drive quick-stops 1 s after calibrate dies (a loaded shared VM stalls a process for 0.5 s)
 
 robot:                           # NOMINAL robot: the datasheet values the feed-forward and the arm check start from
   j_kgm2: 0.1

@@ -85,7 +85,8 @@ class DriveIO:
         lockstep: SYNC then wait for the TPDOs (simulated drive), else real-time deadlines.
         k_t_cmd_nm_per_a: Joint torque per motor ampere the drive uses to convert commands.
         tpdo_timeout_s: Real time: no fresh sample for this long aborts (s).
-        lockstep_timeout_s: Lockstep: how long to wait for one SYNC's samples (s).
+        lockstep_timeout_s: Lockstep: how long to wait for one SYNC's samples (s); in lockstep a
+            stalled process only pauses the run, so this is generous.
 
     Attributes:
         regular: Whether the sample of the last :meth:`cycle` came on time, exactly one new one.
@@ -105,7 +106,7 @@ class DriveIO:
     sample of delay, goes unstable; better a clear refusal than a robot swinging to a limit."""
 
     def __init__(self, drive: Any, period_s: float, lockstep: bool, k_t_cmd_nm_per_a: float, *,
-                 tpdo_timeout_s: float = 0.05, lockstep_timeout_s: float = 0.5) -> None:
+                 tpdo_timeout_s: float = 0.05, lockstep_timeout_s: float = 2.0) -> None:
         self.drive = drive
         self.period_s = period_s
         self.lockstep = lockstep
