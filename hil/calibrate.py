@@ -85,6 +85,8 @@ class DriveIO:
         lockstep: SYNC then wait for the TPDOs (simulated drive), else real-time deadlines.
         k_t_cmd_nm_per_a: Joint torque per motor ampere the drive uses to convert commands.
         tpdo_timeout_s: Real time: no fresh sample for this long aborts (s).
+        spin_s: Real time: sleep until this long before each deadline, then spin (s), as
+            :class:`hil.rtloop.RtLoop` does (``loop.spin_s``).
         lockstep_timeout_s: Lockstep: how long to wait for one SYNC's samples (s); in lockstep a
             stalled process only pauses the run, so this is generous.
 
@@ -98,6 +100,11 @@ class DriveIO:
     """Grace for the very first sample (as the driver's)."""
     LATE_FRACTION = 0.3
     """A tick starting later than this fraction of a period is irregular."""
+    MAX_STALL_S = 0.02
+    """A tick that starts this much after its deadline aborts: the robot ran on the held command
+    for that long (the drive applies the last RPDO until the next SYNC), and chasing the
+    excitation afterwards swings it toward the velocity limit. A lab PC with the real-time
+    settings never stalls this long; a loaded shared host does."""
     KEEP_UP_WINDOW_S = 0.25
     """Time constant of the running fraction of irregular samples (s)."""
     KEEP_UP_MAX = 0.5
@@ -106,9 +113,10 @@ class DriveIO:
     sample of delay, goes unstable; better a clear refusal than a robot swinging to a limit."""
 
     def __init__(self, drive: Any, period_s: float, lockstep: bool, k_t_cmd_nm_per_a: float, *,
-                 tpdo_timeout_s: float = 0.05, lockstep_timeout_s: float = 2.0) -> None:
+                 tpdo_timeout_s: float = 0.05, lockstep_timeout_s: float = 2.0, spin_s: float = 0.0002) -> None:
         self.drive = drive
         self.period_s = period_s
+        self.spin_s = spin_s
         self.lockstep = lockstep
         self.k = k_t_cmd_nm_per_a
         self.tpdo_timeout_s = tpdo_timeout_s
@@ -127,6 +135,11 @@ class DriveIO:
         self.irregular_fraction = 0.0
         self._ticks = 0
         self._alpha = min(1.0, period_s / self.KEEP_UP_WINDOW_S)
+
+    def resync(self) -> None:
+        """Restart the deadline grid now, after a deliberate pause between experiments (a fit,
+        building the next excitation), which is not a stall of the loop."""
+        self._deadline = time.monotonic()
 
     def cycle(self, torque_nm: float) -> Any:
         """One period with ``torque_nm``; returns the DriveState.
@@ -150,12 +163,22 @@ class DriveIO:
         now = time.monotonic()
         late = False
         if self._deadline > now:
-            time.sleep(self._deadline - now)
+            rest = self._deadline - now - self.spin_s
+            if rest > 0.0:
+                time.sleep(rest)
+            while time.monotonic() < self._deadline:
+                pass
             now = time.monotonic()
         else:
-            late = now - self._deadline > self.LATE_FRACTION * self.period_s
+            behind = now - self._deadline
+            late = behind > self.LATE_FRACTION * self.period_s
             self._deadline = now
             self.late_ticks += late
+            if behind > self.MAX_STALL_S and not self.stopped and not self._first:
+                raise CalibrationAborted(
+                    f"the loop stalled for {behind * 1e3:.0f} ms (more than {self.MAX_STALL_S * 1e3:.0f} ms on the held "
+                    "command); calibrate on a quiet host with the real-time settings (hil doctor), or rehearse in "
+                    "lockstep (loop.mode: lockstep)")
         try:
             st = d.poll(0.0)
         except HilTimeoutError:
@@ -424,8 +447,11 @@ def _one_pass(io: DriveIO, cfg: dict[str, Any], nominal: RobotParams, *, label: 
         raise CalibrationRefused(f"the drive did not enable within 2 s ({st.phase.value})")
     con.print(f"drive enabled at {st.position_rad:.3f} rad; running the experiments ({label}, "
               f"{'lockstep' if lockstep else 'real time'}, {period * 1e3:g} ms)...")
-    rec, exc, resid = run_procedure(io, st.position_rad, nominal, cfg["limits"], cfg["calibration"],
-                                    label=label, estop=estop.is_set, dt_s=period)
+    from hil.rtloop import gc_frozen
+
+    with gc_frozen():  # no collector pause inside the experiments (25-30 ms for a gen-2 pass here)
+        rec, exc, resid = run_procedure(io, st.position_rad, nominal, cfg["limits"], cfg["calibration"],
+                                        label=label, estop=estop.is_set, dt_s=period)
     con.print(f"probe: unexplained torque {resid:.2f} Nm (nothing unexpected attached); {exc.duration_s:.0f} s of data"
               + (f"; {io.irregular_samples} late or missing samples left out of the fit" if io.irregular_samples else ""))
     drive.request_disable()
@@ -444,7 +470,7 @@ def run(args: argparse.Namespace) -> int:
     from rich.console import Console
 
     from drivers import get_driver_class
-    from hil.rtloop import LoopMode
+    from hil.rtloop import LoopMode, configure_realtime
 
     con = Console(highlight=False, soft_wrap=True)
     cfg = _load(args.config)
@@ -483,7 +509,9 @@ def run(args: argparse.Namespace) -> int:
             raise CalibrationRefused("the drive reports no torque constant (EPOS4 0x3001:05, or 0x6076 / 0x6075): "
                                      "cannot command a current")
         k_cmd = kt_motor * abs(gear)
-        io = DriveIO(drive, period, lockstep, k_cmd, tpdo_timeout_s=cfg["limits"].tpdo_timeout_s)
+        io = DriveIO(drive, period, lockstep, k_cmd, tpdo_timeout_s=cfg["limits"].tpdo_timeout_s, spin_s=loop.spin_s)
+        if not lockstep:  # what hil run asks of the OS (loop.realtime), reported once
+            configure_realtime(loop.realtime, logger=log)
         if both_runs:
             robot_rec, _exc, _resid = _one_pass(io, cfg, nominal, label="robot", estop=estop, con=con,
                                                 lockstep=lockstep, period=period)

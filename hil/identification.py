@@ -554,6 +554,9 @@ class ExperimentRunner:
         vmax, emax = lim.max_velocity_rad_s, lim.max_tracking_error_rad
         th_r, w_r, a_r = exc.theta_rad.tolist(), exc.dtheta_rad_s.tolist(), exc.ddtheta_rad_s2.tolist()
         theta, dtheta = theta0_rad, dtheta0_rad_s
+        resync = getattr(self.io, "resync", None)
+        if resync is not None:  # the set-up before this run was a deliberate pause, not a stall
+            resync()
         sat = 0
         cos, tanh, isfinite = math.cos, math.tanh, math.isfinite
         for k in range(n):

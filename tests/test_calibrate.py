@@ -179,7 +179,7 @@ def test_rehearsal_on_the_simulator_from_the_shipped_config(tmp_path: Path, mcas
     rc = _calibrate(cfg, out)
     text = capsys.readouterr().out
     assert "Traceback" not in text
-    if rc == 1 and not lockstep and "the loop cannot keep up in real time" in text:
+    if rc == 1 and not lockstep and ("the loop cannot keep up in real time" in text or "the loop stalled for" in text):
         # the safety refusal (tested as such): this shared host starved the loop or the sim
         pytest.xfail("host overloaded: " + text.strip().splitlines()[-1][:300])
     assert rc == 0, text[-3000:]
@@ -253,6 +253,7 @@ def test_late_and_lost_frames_are_tolerated_in_real_time(channel: str) -> None:
         drive.open()
         io = DriveIO(drive, 0.001, False, 1.4, tpdo_timeout_s=0.5)
         io.KEEP_UP_MAX = 1.01  # this test is about single frames, not about a starved host
+        io.MAX_STALL_S = 10.0
         drive.request_enable()
         for _ in range(300):
             st = io.cycle(0.0)
