@@ -13,6 +13,7 @@ from __future__ import annotations
 import re
 import shutil
 import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -55,6 +56,9 @@ def _verify(tmp: Path, *units: Path) -> subprocess.CompletedProcess[str]:
 
 def _installed_hil() -> str:
     hil = shutil.which("hil")
+    beside = Path(sys.executable).parent / "hil"  # the venv's, also when it is not on PATH
+    if hil is None and beside.exists():
+        hil = str(beside)
     if hil is None:
         pytest.skip("the `hil` console script is not installed (pip install -e .)")
     return str(Path(hil).resolve())
