@@ -278,6 +278,7 @@ class HilService:
         self.plaus = PlausibilityCheck(cfg.safety, cfg.robot.g_r_nm, cfg.robot.k_t_nm_per_a)
         self._theta_meas = 0.0  # last measured (fresh-sample) angle: stale ticks hold on it
         self._fresh_t_s = 0.0  # loop time of the last fresh sample (s)
+        self._ddref_used = 0.0  # the reference acceleration given to the estimators this tick (rad/s^2)
         self._hb_pause_s = cfg.safety.stale_feedback_s  # latched and silent this long: heartbeat withheld
         self._pid_tq_nm = 0.0  # last PID torque computed from a fresh sample (decays while stale)
         # the last PID torque decays to zero over this while stale (at most 10 ms: a torque held
@@ -473,7 +474,7 @@ class HilService:
         self._ix = tuple(layout.index(n) for n in (
             "t_s", "tick", "theta_rad", "dtheta_rad_s", "ddtheta_rad_s2", "cos_theta", "theta_ref_rad", "current_ref_a",
             "current_a", "torque_nm", "tau_rec_nm", "y_nm", "est_update", "ff_nm", "ff_active", "support_level",
-            "state_code", "wake_us", "cost_us", "statusword", "rom_sample", "rep_done"))
+            "state_code", "wake_us", "cost_us", "statusword", "rom_sample", "rep_done", "ddtheta_ref_used_rad_s2"))
         self._est_idx = [
             (layout.index(f"{n}.j_h_kgm2"), layout.index(f"{n}.g_h_nm"), layout.index(f"{n}.var_j_h"),
              layout.index(f"{n}.var_g_h")) for n in self.est_names
@@ -784,6 +785,7 @@ class HilService:
                 self.untracked_samples += 1
                 self._holdoff_until_s = t + self._holdoff_s
                 est_update = False
+        self._ddref_used = self._ddref_applied  # recorded: replay feeds kalman_iv the same instrument
         if est_update:
             for e in self.estimators:  # velocity and reference: kalman_iv's reversal gate and instrument
                 e.update(ddtheta, cos_th, y, dtheta, self._ddref_applied)
@@ -1003,6 +1005,7 @@ class HilService:
         row[ix[19]] = st.statusword
         row[ix[20]] = 1.0 if self._rom_sample else 0.0
         row[ix[21]] = self.runner.traj.repetitions_done
+        row[ix[22]] = self._ddref_used
         ring.commit()
 
     def _handle_stop_request(self, t: float) -> None:

@@ -157,6 +157,9 @@ _BASE_FIELDS: tuple[Field, ...] = (
     Field("tau_rec_nm", "Nm", "RTOB reaction torque (eq 8)"),
     Field("y_nm", "Nm", "modified RTOB output y_k (eq 9), the estimators' target"),
     Field("est_update", "1", "1 if the estimators were updated this tick, else 0"),
+    Field("ddtheta_ref_used_rad_s2", "rad/s^2",
+          "reference acceleration of the command that acted during the step, given to the estimators "
+          "(kalman_iv's instrument)"),
 )
 
 _TAIL_FIELDS: tuple[Field, ...] = (
@@ -170,10 +173,10 @@ _TAIL_FIELDS: tuple[Field, ...] = (
 )
 
 
-# Stored as float32 (version 2): not read by replay, and float32's resolution is far below the
+# Stored as float32 (version 2): not read by replay (dtheta_rad_s is: kalman_iv's reversal gate), and float32's resolution is far below the
 # quantity's own quantum or noise; flags and codes are small integers (exact in float32).
 FLOAT32_FIELDS = frozenset({
-    "theta_rad", "dtheta_rad_s", "theta_ref_rad", "current_ref_a", "current_a", "torque_nm", "tau_rec_nm",
+    "theta_rad", "theta_ref_rad", "current_ref_a", "current_a", "torque_nm", "tau_rec_nm",
     "est_update", "ff_nm", "ff_active", "support_level", "state_code", "wake_us", "cost_us", "statusword",
 })
 

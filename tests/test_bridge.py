@@ -137,7 +137,7 @@ def test_a_foxglove_client_receives_live_snapshots_from_hil_demo(tmp_path: Path,
             now_ns = time.time_ns()
             assert all(abs(lt - now_ns) < 60e9 for lt, _ in got["/state"])  # wall-clock log times
             est = got["/estimates"][-1][1]["estimates"]
-            assert set(est) == {"rls", "adaline", "rls_pc", "kalman_pc"}
+            assert set(est) == {"rls", "adaline", "rls_pc", "kalman_pc", "kalman_iv"}  # the demo's estimators.run
             assert 0.0 < est["kalman_pc"]["j_h_kgm2"] < 1.0
             # the service ends: the bridge stays up and says so
             assert demo.wait(120) == 0, demo.stderr.read()[-3000:]

@@ -158,17 +158,19 @@ def test_service_report_from_the_session_file(sim: Any, virtual_channel: str, tm
     html_path, pdf_path = Path(events[-1]["html"]), Path(events[-1]["pdf"])
     assert html_path.parent == report_dir and pdf_path.parent == report_dir
 
-    # the numbers: ROM counted on the exercise's own trajectory = the dashboard's (the service's)
+    # the numbers: ROM counted on the exercise's own trajectory = the dashboard's (the service's);
+    # the session file stores angles as float32 (format 2): equal to float32's resolution,
+    # about 1e-6 degrees, far below the encoder's 0.009 degree step
     ps = load_patient_session(svc.session_file)
     s = summarize(ps)
     assert s.patient_id == "P0042" and s.therapist == "Dr. A. Weber" and s.complete
     assert [e.repetitions_planned for e in s.exercises] == [3, 5]
     assert [e.repetitions_done for e in s.exercises] == [3, reps_before]
     e1, e2 = s.exercises
-    assert e1.rom_min_deg == pytest.approx(math.degrees(dash_lo), abs=1e-9)
-    assert e1.rom_max_deg == pytest.approx(math.degrees(dash_hi), abs=1e-9)
-    assert e2.rom_min_deg == pytest.approx(math.degrees(dash2_lo), abs=1e-9)
-    assert e2.rom_max_deg == pytest.approx(math.degrees(dash2_hi), abs=1e-9)
+    assert e1.rom_min_deg == pytest.approx(math.degrees(dash_lo), abs=1e-5)
+    assert e1.rom_max_deg == pytest.approx(math.degrees(dash_hi), abs=1e-5)
+    assert e2.rom_min_deg == pytest.approx(math.degrees(dash2_lo), abs=1e-5)
+    assert e2.rom_max_deg == pytest.approx(math.degrees(dash2_hi), abs=1e-5)
     # ... and not the blend up from rest (-40 deg): the planned range is -5..+45 deg
     assert e1.rom_min_deg > -10.0 and 35.0 < e1.rom_max_deg < 50.0
     assert e1.range_min_deg == pytest.approx(-5.0) and e1.range_max_deg == pytest.approx(45.0)

@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 import os
 import random
+import re
 import signal
 import struct
 import subprocess
@@ -173,17 +174,21 @@ def test_killing_the_drive_faults_the_service_within_one_watchdog_period(
     sim.proc.kill()
     sim.proc.wait(10)
     ev = client.wait_for(lambda m: m.get("type") == "event" and m.get("to") == "fault", timeout_s=10.0)
-    assert "no fresh sample" in ev["reason"], ev
+    # a dead drive answers no SYNC: the stale watchdog ("no fresh sample for X ms") or the late
+    # feedback one ("feedback X ms behind the SYNCs"), same window, whichever sees it first
+    dead = ("no fresh sample", "behind the SYNCs")
+    assert any(d in ev["reason"] for d in dead), ev
     st = svc.status()
-    assert st["state"] == "fault" and "no fresh sample" in st["state_reason"]
+    assert st["state"] == "fault" and any(d in st["state_reason"] for d in dead)
     assert st["feedback"]["fresh"] is False and st["state_extrapolated"] is True
     assert st["current_a"] is not None
     assert svc.stop() == 3  # ended in a safe state, exit code says so
     summary = json.loads(svc.json.read_text())
     last = summary["transitions"][-1]
     assert last["to"] == "fault"
-    # "no fresh sample for X ms while powered (limit L ms)": X is the supervisor's own measure
-    age = float(last["reason"].split(" for ")[1].split(" ms")[0]) * 1e-3
+    # "no fresh sample for X ms while powered (limit L ms)" or "feedback X ms behind the SYNCs
+    # (limit L ms)": X is the supervisor's own measure
+    age = float(re.search(r"([0-9.]+) ms", last["reason"]).group(1)) * 1e-3
     assert limit <= age < limit + 0.05, last
 
 

@@ -231,10 +231,10 @@ def test_bench_session_size_prints_before_and_after(session_file: Path):
     assert rep["records"] == 4000 and rep["rate_hz"] == 1000.0
     v1, v2 = rep["v1"], rep["v2"]
     assert v1["format_version"] == 1 and v2["format_version"] == 2 and v1["chunks"] == v2["chunks"] == 16
-    assert v1["bytes_per_record"] == pytest.approx(32 * 8 + 32 * 16 / 4000, abs=0.1)  # 32 float64, chunk framing, events
+    assert v1["bytes_per_record"] == pytest.approx(33 * 8 + 33 * 16 / 4000, abs=0.1)  # 33 float64, chunk framing, events
     assert v2["bytes_per_record"] < 0.75 * v1["bytes_per_record"]
     assert v1["bytes_per_hour"] > 3600 * 1000 * 256
-    assert rep["float64_fields_identical"] is True and rep["float32_fields"] == 15
+    assert rep["float64_fields_identical"] is True and rep["float32_fields"] == 14
     for fmt in (v1, v2):
         assert fmt["chunk_total_ms"]["median"] >= 0 and fmt["chunk_total_ms"]["p99"] >= fmt["chunk_total_ms"]["median"]
     bad = _run(REPO / "tools" / "bench_session_size.py", REPO / "nope.rhs")

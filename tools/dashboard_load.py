@@ -209,8 +209,12 @@ def ensure_stopped(c: ControlClient, timeout_s: float = 30.0) -> None:
     """
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
-        ex = (c.request("get_status").get("data") or {}).get("exercise") or {}
-        if ex.get("autostart_pending"):  # not started yet: stopping now would race the autostart
+        data = c.request("get_status").get("data") or {}
+        ex = data.get("exercise") or {}
+        # not started yet: stopping now would race the autostart (pending, the drive enabling,
+        # or the plausibility check at enable, after which the exercise starts by itself)
+        if ex.get("autostart_pending") or data.get("state") == "enabling" or \
+                (data.get("plausibility") or {}).get("running"):
             time.sleep(0.05)
             continue
         if not ex.get("running") and not ex.get("paused"):

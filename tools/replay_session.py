@@ -2,7 +2,8 @@
 """Replay a session file's recorded regressors through the estimators, offline and deterministically.
 
 For every record with ``est_update == 1`` the exact values the service passed to
-``Estimator.update`` (fields ``ddtheta_rad_s2``, ``cos_theta``, ``y_nm``) are fed to a fresh
+``Estimator.update`` (fields ``ddtheta_rad_s2``, ``cos_theta``, ``y_nm``, and for ``kalman_iv``
+``dtheta_rad_s`` and ``ddtheta_ref_used_rad_s2``) are fed to a fresh
 estimator built with the session header's settings (``metadata["estimators"]``: name, params,
 initial weights; ``metadata["dt_s"]``, ``metadata["g_rec_rad_s"]``). ``estimator_reset`` events
 are applied before the record whose index they carry. Where the session recorded that
@@ -101,6 +102,10 @@ def replay(session: Session, names: list[str] | None = None) -> dict[str, Any]:
     cs = rec["cos_theta"].tolist()
     ys = rec["y_nm"].tolist()
     upd = rec["est_update"].tolist()
+    # kalman_iv's velocity (reversal gate) and instrument; NaN where a session predates them
+    names_ = session.header.names
+    vs = rec["dtheta_rad_s"].tolist() if "dtheta_rad_s" in names_ else [math.nan] * n
+    rs = rec["ddtheta_ref_used_rad_s2"].tolist() if "ddtheta_ref_used_rad_s2" in names_ else [math.nan] * n
     gaps = 0
     if "tick" in session.header.names and n > 1:
         import numpy as np
@@ -138,7 +143,7 @@ def replay(session: Session, names: list[str] | None = None) -> dict[str, Any]:
                 if ev.get("name") == name:
                     est.reset(float(ev["j_h0_kgm2"]), float(ev["g_h0_nm"]))
             if upd[i] == 1.0:
-                est.update(dd[i], cs[i], ys[i])
+                est.update(dd[i], cs[i], ys[i], vs[i], rs[i])
             if recorded is not None:
                 vals = (est.j_h_kgm2, est.g_h_nm, est.var_j_h, est.var_g_h)
                 for q in range(4):
