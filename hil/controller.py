@@ -32,6 +32,19 @@ PAPER_KD = 630.0
 """Table II derivative gain (1/s: rad/s^2 per rad/s of velocity error)."""
 
 
+def quintic_smoothstep(u: float) -> tuple[float, float, float]:
+    """Quintic smoothstep s(u) = 10u^3 - 15u^4 + 6u^5 and its derivatives s'(u), s''(u), with u
+    clamped to [0, 1] (rest-to-rest: s' and s'' are 0 at both ends). Allocation-free apart from
+    the returned tuple of floats."""
+    if u <= 0.0:
+        return 0.0, 0.0, 0.0
+    if u >= 1.0:
+        return 1.0, 0.0, 0.0
+    u2 = u * u
+    return (u2 * u * (10.0 + u * (-15.0 + 6.0 * u)), 30.0 * u2 * (1.0 + u * (-2.0 + u)),
+            u * (60.0 + u * (-180.0 + 120.0 * u)))
+
+
 class Pid:
     """PID position controller whose output is an acceleration reference (rad/s^2).
 

@@ -29,13 +29,7 @@ import numpy as np
 
 from hil import validate as v
 from hil.errors import ConfigError, NonFiniteError
-
-
-def _smooth(u: float) -> tuple[float, float, float]:
-    """Quintic smoothstep s(u) and its first two derivatives in u."""
-    u2 = u * u
-    return (u2 * u * (10.0 + u * (-15.0 + 6.0 * u)), 30.0 * u2 * (1.0 + u * (-2.0 + u)),
-            u * (60.0 + u * (-180.0 + 120.0 * u)))
+from hil.controller import quintic_smoothstep
 
 
 def design_multisine(
@@ -214,7 +208,7 @@ class IdentificationTrajectory:
         if ramp > 0.0 and (t_s < ramp or t_s > total - ramp):
             u = t_s * self._inv_ramp if t_s < ramp else (total - t_s) * self._inv_ramp
             sgn = 1.0 if t_s < ramp else -1.0
-            e, de, dde = _smooth(u)
+            e, de, dde = quintic_smoothstep(u)
             de *= sgn * self._inv_ramp
             dde *= self._inv_ramp * self._inv_ramp
             th, dth, ddth = e * th, de * th + e * dth, dde * th + 2.0 * de * dth + e * ddth

@@ -41,6 +41,7 @@ from __future__ import annotations
 import math
 
 from hil.safety import Reason, SafetyLimits
+from hil.controller import quintic_smoothstep
 
 SETTLE_S = 0.1
 """Hold after the test move before the averaging window (s)."""
@@ -52,16 +53,6 @@ CURRENT_RATIO_TOL = 0.25
 torque ratio above cannot see a wrong ``robot.k_t_nm_per_a``, but the current can (about 2 for
 k_t x 2, 0.5 for k_t x 0.5)."""
 _IDLE, _MOVE, _SETTLE, _WINDOW, _DONE = range(5)
-
-
-def _smooth(u: float) -> tuple[float, float, float]:
-    if u <= 0.0:
-        return 0.0, 0.0, 0.0
-    if u >= 1.0:
-        return 1.0, 0.0, 0.0
-    u2 = u * u
-    return (u2 * u * (10.0 + u * (-15.0 + 6.0 * u)), 30.0 * u2 * (1.0 + u * (-2.0 + u)),
-            u * (60.0 + u * (-180.0 + 120.0 * u)))
 
 
 class PlausibilityCheck:
@@ -168,7 +159,7 @@ class PlausibilityCheck:
         if self.phase == _MOVE:
             big_t = self.move_s
             d = self.target_rad - self.start_rad
-            s, s1, s2 = _smooth(self._t_phase / big_t)
+            s, s1, s2 = quintic_smoothstep(self._t_phase / big_t)
             self.theta_ref_rad = self.start_rad + d * s
             self.dtheta_ref_rad_s = d * s1 / big_t
             self.ddtheta_ref_rad_s2 = d * s2 / (big_t * big_t)

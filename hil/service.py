@@ -45,6 +45,7 @@ from hil.report import REPORT_FIELDS, SESSION_NOTE_COMMANDS, SessionReports, exe
 from hil.plausibility import PlausibilityCheck
 from hil.rtloop import RtLoop, configure_realtime, gc_frozen
 from hil.safety import TORQUE_STATES, DriveRequest, Reason, Supervisor, SupervisorState, format_reason
+from hil.controller import quintic_smoothstep
 
 log = logging.getLogger(__name__)
 
@@ -56,17 +57,6 @@ STATE_CODES: dict[SupervisorState, float] = {st: float(i) for i, st in enumerate
 """Telemetry ``state_code``: index of the state in :class:`~hil.safety.SupervisorState`."""
 
 _MAX_COMMANDS_PER_TICK = 4
-
-
-def _smooth(u: float) -> tuple[float, float, float]:
-    """Quintic smoothstep s(u) and its derivatives s'(u), s''(u) (0 <= u <= 1)."""
-    if u <= 0.0:
-        return 0.0, 0.0, 0.0
-    if u >= 1.0:
-        return 1.0, 0.0, 0.0
-    u2 = u * u
-    return (u2 * u * (10.0 + u * (-15.0 + 6.0 * u)), 30.0 * u2 * (1.0 + u * (-2.0 + u)),
-            u * (60.0 + u * (-180.0 + 120.0 * u)))
 
 
 class ExerciseRunner:
@@ -175,7 +165,7 @@ class ExerciseRunner:
             # the blend: from the hold angle to the trajectory's start (its centre) alone, with
             # the trajectory's clock held, so the reference stays between the two (inside the
             # ROM: a blend summed onto a running trajectory undershot the rest angle)
-            s, s1, s2 = _smooth(self.tau_s / bl)
+            s, s1, s2 = quintic_smoothstep(self.tau_s / bl)
             th = tr.centre_rad + off * (1.0 - s)
             dth = -off * s1 / bl
             ddth = -off * s2 / (bl * bl)
@@ -231,7 +221,7 @@ class LoweringMove:
         self.t_s += dt_s
         big_t = self.duration_s
         d = self.end_rad - self.start_rad
-        s, s1, s2 = _smooth(self.t_s / big_t)
+        s, s1, s2 = quintic_smoothstep(self.t_s / big_t)
         self.theta_ref_rad = self.start_rad + d * s
         self.dtheta_ref_rad_s = d * s1 / big_t
         self.ddtheta_ref_rad_s2 = d * s2 / (big_t * big_t)
