@@ -325,7 +325,11 @@ def test_hung_and_dying_clients_do_not_affect_the_server(server):
     assert server.running
 
 
-def test_many_clients_at_once(server):
+def test_many_clients_at_once(sockdir):
+    # 20 clients of ONE process (this test's threads): the per-process cap (4 by default, tested
+    # on its own) would refuse some of them whenever more than 4 overlap, as they do under load
+    srv = ControlServer(sockdir / "many.sock", Provider(), max_clients=32, max_clients_per_process=20).start()
+    server = srv
     results = []
 
     def client(k: int) -> None:
@@ -338,6 +342,7 @@ def test_many_clients_at_once(server):
         t.start()
     for t in threads:
         t.join(20)
+    srv.close()
     assert results == [True] * 20
 
 

@@ -318,7 +318,7 @@ def test_exercise_runner_and_lowering_are_smooth() -> None:
     prev = (run.theta_ref_rad, run.dtheta_ref_rad_s)
     assert prev == (-0.7, 0.0)
     worst_dv = 0.0
-    for k in range(6000):
+    for k in range(9000):  # the 2 s blend from rest, 2 x 2 s repetitions, the 1 s pause and its ramps
         if k == 2500:
             run.pause()
         if k == 3500:
