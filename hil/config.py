@@ -176,7 +176,7 @@ def check_sections(doc: Mapping[str, Any], allowed: tuple[str, ...], *, source: 
     Raises:
         ConfigError: A top-level key is not in ``allowed``.
     """
-    unknown = sorted(set(doc) - set(allowed))
+    unknown = sorted((str(k) for k in set(doc) - set(allowed)))  # keys may be any YAML scalar (None, 1, ...)
     if unknown:
         raise ConfigError(f"unknown section(s) {unknown}", allowed=", ".join(allowed), source=source)
 

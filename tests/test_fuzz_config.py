@@ -7,7 +7,7 @@ import tempfile
 from pathlib import Path
 
 import yaml
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from hil.config import compose_service_config, read_yaml
@@ -37,6 +37,7 @@ def _check(path: Path) -> None:
 @settings(max_examples=300, deadline=None)
 @given(st.binary(max_size=600) | st.lists(_yaml_bits, max_size=60).map(lambda xs: "".join(xs).encode("utf-8",
                                                                                                       "surrogatepass")))
+@example(b"(:\n?")  # found by this test: keys None and "(" made the unknown-section message's sort raise
 def test_any_bytes_in_a_config_file(data: bytes) -> None:
     with tempfile.TemporaryDirectory() as d:
         p = Path(d) / "fuzz.yaml"
