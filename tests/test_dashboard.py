@@ -309,6 +309,10 @@ def test_connection_loss_shows_the_last_known_state_and_reconnect_works(demo: An
         async with app.run_test(size=(80, 24)) as pilot:
             await until(pilot, lambda: "LINK OK" in app.view_text.get("top", ""), "LINK OK")
             await until(pilot, lambda: "no data" not in app.view_text.get("state", "no data"), "a state")
+            # the demo's autostart passes ENABLING and HOLDING (the plausibility check) within a
+            # second: wait for its long EXERCISING state, so the state shown cannot change between
+            # reading it and the kill
+            await until(pilot, lambda: "EXERCISING" in app.view_text.get("state", ""), "EXERCISING", timeout_s=20)
             state_before = app.view_text["state"].split("why:")[0].split()[1]
             demo.kill()
             await until(pilot, lambda: "LINK LOST" in app.view_text.get("top", ""), "LINK LOST", timeout_s=10)
