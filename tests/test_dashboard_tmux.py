@@ -66,7 +66,8 @@ def test_committed_capture_fixture() -> None:
 
 #: The UI is under test here, not the watchdogs: a machine shared by many (load 10 on 2 cores)
 #: stalls the lockstep demo past its 0.25 s drive heartbeat and 0.5 s TPDO limits and ends it.
-UI_TEST_WATCHDOGS = {"drive": {"drive_heartbeat_timeout_s": 3.0}, "service": {"lockstep_timeout_s": 3.0}}
+#: In lockstep one unanswered SYNC faults at once ("no TPDO"): give the drive 10 s to answer.
+UI_TEST_WATCHDOGS = {"drive": {"drive_heartbeat_timeout_s": 3.0}, "service": {"lockstep_timeout_s": 10.0}}
 
 
 def _load_tool() -> Any:
@@ -206,9 +207,13 @@ def exercise_over(s: dict[str, Any]) -> bool:
 @pytest.mark.multiprocess
 @pytest.mark.slow
 @pytest.mark.timeout(600)  # the report child runs niced: minutes on a machine at load 10
-@pytest.mark.parametrize("size", [(80, 24), (120, 40)], ids=["80x24", "120x40"])
-@pytest.mark.parametrize("no_color", [False, True], ids=["colour", "NO_COLOR"])
+# Two runs cover both sizes and both colour modes (the full 2x2 product cost 25 s more of CI and
+# found nothing the pairs do not: size and colour are independent in the layout code).
+@pytest.mark.parametrize(("size", "no_color"), [((80, 24), False), ((120, 40), True)],
+                         ids=["colour-80x24", "NO_COLOR-120x40"])
 def test_every_key_and_dialog_in_a_real_terminal(demo: Any, size: tuple[int, int], no_color: bool) -> None:
+    if any(p.poll() is not None for p in demo.procs):  # an earlier run's demo ended: its failure is reported
+        demo.start()                                    # there; this run still tests the UI on a live one
     sock = demo.sock
     keep = Path(os.environ["HIL_TMUX_CAPTURE_DIR"]) if os.environ.get("HIL_TMUX_CAPTURE_DIR") else None
     with ControlClient(sock) as c:  # a known start: no e-stop latched, no exercise, no session
