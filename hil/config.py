@@ -385,6 +385,8 @@ class ExerciseConfig:
         repetitions: Repetitions per exercise.
         pause_ramp_s: Time to slow the exercise to a stop on pause/stop, and back on resume (s).
         autostart: Start the exercise by itself as soon as the drive answers (demo, tests).
+        kind: ``passive_rom`` (the cosine) or ``identification``: a multi-sine within the same range,
+            chosen for the information it gives the inertia estimate (:func:`hil.excitation.make_exercise`).
     """
 
     amplitude_rad: float = 0.4
@@ -394,6 +396,7 @@ class ExerciseConfig:
     repetitions: int = 10
     pause_ramp_s: float = 0.5
     autostart: bool = False
+    kind: str = "passive_rom"
 
     def __post_init__(self) -> None:
         _v.in_range("exercise.pause_ramp_s", self.pause_ramp_s, 0.01, 10.0, unit="s")
@@ -406,10 +409,11 @@ class ExerciseConfig:
         return _strict(cls, data, "exercise", source)
 
     def trajectory(self) -> Any:
-        """A new :class:`hil.controller.PassiveRomTrajectory` with these parameters."""
-        from hil.controller import PassiveRomTrajectory
+        """A new trajectory of ``kind`` with these parameters (:func:`hil.excitation.make_exercise`)."""
+        from hil.excitation import make_exercise
 
-        return PassiveRomTrajectory(self.amplitude_rad, self.period_s, self.centre_rad, self.ramp_s, self.repetitions)
+        return make_exercise(self.kind, amplitude_rad=self.amplitude_rad, period_s=self.period_s,
+                             centre_rad=self.centre_rad, repetitions=self.repetitions, ramp_s=self.ramp_s)
 
     def to_dict(self) -> dict[str, Any]:
         """Plain-dict form."""

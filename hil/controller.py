@@ -202,6 +202,7 @@ class PassiveRomTrajectory:
         ConfigError: An argument out of range.
     """
 
+    kind = "passive_rom"
     __slots__ = ("amplitude_rad", "period_s", "centre_rad", "ramp_s", "repetitions", "total_s",
                  "theta_ref_rad", "dtheta_ref_rad_s", "ddtheta_ref_rad_s2", "repetitions_done", "done", "_w",
                  "_inv_ramp")

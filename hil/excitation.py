@@ -22,6 +22,7 @@ same quintic amplitude ramp in and out, so the service and the simulation can ru
 
 from __future__ import annotations
 
+import functools
 import math
 from typing import Any
 
@@ -41,11 +42,15 @@ def design_multisine(
     period_s: float,
     harmonics: int,
     v_min_rad_s: float = 0.1,
+    holdoff_s: float = 0.0,
     accel_scale_s2: float = 0.1,
     candidates: int = 400,
     seed: int = 0,
 ) -> tuple[np.ndarray, np.ndarray, float]:
     """D-optimal multi-sine: (amplitudes (rad), phases (rad), log det F per sample).
+
+    The mask m_k drops the samples ``kalman_iv`` drops: |dtheta| < ``v_min_rad_s`` and the
+    ``holdoff_s`` after them (periodically: the design repeats).
 
     Raises:
         ConfigError: Limits out of range (names the key).
@@ -59,37 +64,93 @@ def design_multisine(
     amax = v.in_range("exercise.max_accel_rad_s2", max_accel_rad_s2, 0.0, 50.0, lo_open=True, unit="rad/s^2")
     period = v.in_range("exercise.period_s", period_s, 0.5, 60.0, unit="s")
     k_max = v.integer("exercise.harmonics", harmonics, 1, 8)
+    hold = v.in_range("exercise.holdoff_s", holdoff_s, 0.0, 1.0, unit="s")
+    n_cand = v.integer("exercise.candidates", candidates, 1, 100000)
+    a, ph, ld = _design_cached(lo, hi, vmax, amax, period, k_max, float(v_min_rad_s), hold, float(accel_scale_s2),
+                               n_cand, int(seed))
+    return a.copy(), ph.copy(), ld
+
+
+@functools.lru_cache(maxsize=32)
+def _design_cached(lo: float, hi: float, vmax: float, amax: float, period: float, k_max: int, v_min_rad_s: float,
+                   holdoff_s: float, accel_scale_s2: float, candidates: int, seed: int
+                   ) -> tuple[np.ndarray, np.ndarray, float]:
+    # vectorised over the candidates, in batches (a set_exercise runs it in the loop's command slot:
+    # cached, so a range asked for before costs nothing)
     centre = 0.5 * (lo + hi)
     half = 0.5 * (hi - lo)
-    n = 1000
+    n = 500
     t = np.arange(n) * (period / n)
+    hold_n = int(round(holdoff_s / (period / n)))
     w = 2.0 * np.pi * np.arange(1, k_max + 1) / period
     rng = np.random.Generator(np.random.PCG64(seed))
-    best = (None, None, -np.inf)
-    for i in range(candidates):
-        if i == 0:  # the plain sinusoid is a candidate: the design never does worse than it
-            a = np.zeros(k_max)
-            a[0] = 1.0
-            ph = np.zeros(k_max)
-        else:
-            a = rng.uniform(0.0, 1.0, k_max) / np.arange(1, k_max + 1) ** rng.uniform(0.0, 2.0)
-            ph = rng.uniform(0.0, 2.0 * np.pi, k_max)
-        arg = np.outer(t, w) + ph
-        th = np.sin(arg) @ a
-        dth = np.cos(arg) @ (a * w)
-        ddth = -np.sin(arg) @ (a * w * w)
-        scale = min(half / np.max(np.abs(th)), vmax / np.max(np.abs(dth)), amax / np.max(np.abs(ddth)))
+    amps = rng.uniform(0.0, 1.0, (candidates, k_max)) / np.arange(1, k_max + 1) ** rng.uniform(0.0, 2.0, (candidates, 1))
+    phs = rng.uniform(0.0, 2.0 * np.pi, (candidates, k_max))
+    amps[0] = 0.0  # the plain sinusoid is a candidate: the design never does worse than it
+    amps[0, 0] = 1.0
+    phs[0] = 0.0
+    best = (amps[0], phs[0], -np.inf)
+    for b0 in range(0, candidates, 100):
+        a = amps[b0:b0 + 100]
+        ph = phs[b0:b0 + 100]
+        arg = t[None, :, None] * w[None, None, :] + ph[:, None, :]  # (C, n, K)
+        sn, cs_ = np.sin(arg), np.cos(arg)
+        th = np.einsum("cnk,ck->cn", sn, a)
+        dth = np.einsum("cnk,ck->cn", cs_, a * w)
+        ddth = -np.einsum("cnk,ck->cn", sn, a * w * w)
+        scale = np.minimum(np.minimum(half / np.max(np.abs(th), axis=1), vmax / np.max(np.abs(dth), axis=1)),
+                           amax / np.max(np.abs(ddth), axis=1))[:, None]
         th, dth, ddth = centre + scale * th, scale * dth, scale * ddth
-        m = np.abs(dth) >= v_min_rad_s
-        if m.sum() < n // 10:
-            continue
-        x = np.stack([ddth[m] * accel_scale_s2, np.cos(th[m])])
-        f = x @ x.T / n
-        ld = float(np.log(max(np.linalg.det(f), 1e-300)))
-        if ld > best[2]:
-            best = (a * scale, ph, ld)
-    assert best[0] is not None
-    return np.asarray(best[0]), np.asarray(best[1]), best[2]
+        slow = (np.abs(dth) < v_min_rad_s).astype(np.int64)
+        # not slow, nor within the hold-off after a slow sample (periodic: the design repeats)
+        cs = np.concatenate((np.zeros((len(a), 1), dtype=np.int64),
+                             np.cumsum(np.concatenate((slow[:, n - hold_n:], slow), axis=1), axis=1)), axis=1)
+        m = (cs[:, hold_n + 1:] - cs[:, :n] == 0).astype(float)
+        x1 = ddth * accel_scale_s2
+        x2 = np.cos(th)
+        f11 = np.sum(m * x1 * x1, axis=1) / n
+        f12 = np.sum(m * x1 * x2, axis=1) / n
+        f22 = np.sum(m * x2 * x2, axis=1) / n
+        det = f11 * f22 - f12 * f12
+        det[np.sum(m, axis=1) < n // 10] = 0.0
+        ld = np.log(np.maximum(det, 1e-300))
+        i = int(np.argmax(ld))
+        if ld[i] > best[2]:
+            best = (a[i] * scale[i, 0], ph[i].copy(), float(ld[i]))
+    a_best, ph_best, ld_best = best
+    if not np.isfinite(ld_best):
+        raise ConfigError("no multi-sine fits these limits", key="exercise.max_speed_rad_s")
+    a_best = np.asarray(a_best, dtype=float)
+    a_best.flags.writeable = False
+    ph_best = np.asarray(ph_best, dtype=float)
+    ph_best.flags.writeable = False
+    return a_best, ph_best, ld_best
+
+
+def _rest_start_s(a: np.ndarray, ph: np.ndarray, period_s: float) -> float:
+    """Time in [0, period) of the multi-sine's velocity zero with the largest |acceleration| (s)."""
+    w = 2.0 * np.pi * np.arange(1, len(a) + 1) / period_s
+
+    def vel(t: float) -> float:
+        return float(np.cos(w * t + ph) @ (a * w))
+
+    n = 2000
+    ts = np.arange(n + 1) * (period_s / n)
+    dth = np.cos(np.outer(ts, w) + ph) @ (a * w)
+    best_t, best_acc = 0.0, -1.0
+    for i in np.nonzero(np.sign(dth[:-1]) != np.sign(dth[1:]))[0]:
+        lo, hi = float(ts[i]), float(ts[i + 1])
+        for _ in range(50):  # bisection on the sign change
+            mid = 0.5 * (lo + hi)
+            if (vel(mid) > 0.0) == (vel(lo) > 0.0):
+                lo = mid
+            else:
+                hi = mid
+        t = 0.5 * (lo + hi)
+        acc = abs(float(np.sin(w * t + ph) @ (a * w * w)))
+        if acc > best_acc:
+            best_t, best_acc = t, acc
+    return best_t % period_s
 
 
 class IdentificationTrajectory:
@@ -134,9 +195,15 @@ class IdentificationTrajectory:
         self.amplitudes_rad = a
         self.phases_rad = ph
         self.log_det_information = ld
-        self.amplitude_rad = float(np.sum(np.abs(a)))  # a bound of the excursion (for reports)
+        self.amplitude_rad = 0.5 * (float(rom_max_rad) - float(rom_min_rad))  # the range it keeps to, about the centre
         self._w = [2.0 * math.pi * (k + 1) / self.period_s for k in range(len(a))]
         self._a = [float(x) for x in a]
+        if self.ramp_s == 0.0:
+            # no ramp: start (and end, a whole number of periods later) at rest, on the design's
+            # velocity reversal of largest |acceleration|, as the default exercise starts at rest at
+            # its extreme: the velocity is continuous, the acceleration steps by at most its limit
+            t0 = _rest_start_s(np.asarray(a), np.asarray(ph), self.period_s)
+            ph = np.asarray(ph) + np.asarray(self._w) * t0
         self._ph = [float(x) for x in ph]
         if self.ramp_s > 0.0:
             # the envelope's derivatives add speed and acceleration during the ramps: lengthen
@@ -167,6 +234,11 @@ class IdentificationTrajectory:
 
     def _offset0(self) -> float:
         return sum(a * math.sin(p) for a, p in zip(self._a, self._ph)) if self.ramp_s == 0.0 else 0.0
+
+    @property
+    def start_rad(self) -> float:
+        """Angle the reference starts (and ends) at, at rest (rad): the centre with a ramp."""
+        return self.centre_rad + self._offset0()
 
     @property
     def rom_min_rad(self) -> float:
@@ -226,4 +298,42 @@ class IdentificationTrajectory:
                 "repetitions": self.repetitions, "ramp_s": self.ramp_s}
 
 
-__all__ = ["IdentificationTrajectory", "design_multisine"]
+EXERCISE_KINDS = ("passive_rom", "identification")
+"""Exercise kinds (``exercise.kind``, ``set_exercise``'s ``kind``): the passive range-of-motion
+cosine (:class:`hil.controller.PassiveRomTrajectory`) or this module's identification multi-sine."""
+
+
+def check_exercise_kind(value: Any) -> str:
+    """An exercise kind of :data:`EXERCISE_KINDS`.
+
+    Raises:
+        ConfigError: Anything else (names the allowed kinds).
+    """
+    if not isinstance(value, str) or value not in EXERCISE_KINDS:
+        raise ConfigError(f"unknown exercise kind {value!r}", key="exercise.kind", allowed=", ".join(EXERCISE_KINDS))
+    return value
+
+
+def make_exercise(kind: str, *, amplitude_rad: float, period_s: float, centre_rad: float, repetitions: int,
+                  ramp_s: float) -> Any:
+    """The exercise's trajectory.
+
+    ``passive_rom``: the cosine of ``amplitude_rad`` about ``centre_rad`` with the amplitude ramp
+    ``ramp_s``. ``identification``: the multi-sine designed within the same range
+    [centre - amplitude, centre + amplitude] (2.5 rad/s, 10 rad/s^2, 4 harmonics of ``period_s``),
+    without an amplitude ramp: it starts and ends at rest on one of its velocity reversals, to which
+    the service blends from the hold angle (``start_rad``).
+
+    Raises:
+        ConfigError: Unknown kind, or parameters out of range.
+    """
+    kind = check_exercise_kind(kind)
+    if kind == "identification":
+        return IdentificationTrajectory(rom_min_rad=centre_rad - amplitude_rad, rom_max_rad=centre_rad + amplitude_rad,
+                                        period_s=period_s, repetitions=repetitions, ramp_s=0.0)
+    from hil.controller import PassiveRomTrajectory
+
+    return PassiveRomTrajectory(amplitude_rad, period_s, centre_rad, ramp_s, repetitions)
+
+
+__all__ = ["IdentificationTrajectory", "design_multisine", "EXERCISE_KINDS", "check_exercise_kind", "make_exercise"]

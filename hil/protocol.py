@@ -134,6 +134,12 @@ def _note_text(value: Any) -> str:
     return check_note(value)
 
 
+def _exercise_kind(value: Any) -> str:
+    from hil.excitation import check_exercise_kind  # lazy, as above
+
+    return check_exercise_kind(value)
+
+
 def _therapist(value: Any) -> str:
     from hil.report import check_therapist  # lazy, as above
 
@@ -169,6 +175,8 @@ COMMANDS: dict[str, CommandSpec] = {
                 ArgSpec("period_s", "float", *PERIOD_S_RANGE, unit="s", required=False),
                 ArgSpec("centre_rad", "float", *CENTRE_RAD_RANGE, unit="rad", required=False),
                 ArgSpec("repetitions", "int", *REPETITIONS_RANGE, required=False),
+                ArgSpec("kind", "str", required=False, check=_exercise_kind,
+                        description="passive_rom or identification"),
             ),
             at_least_one=True,
             description="change the exercise (any subset of its parameters)",

@@ -86,7 +86,7 @@ class ExerciseRunner:
     """
 
     __slots__ = ("traj", "pause_ramp_s", "theta_ref_rad", "dtheta_ref_rad_s", "ddtheta_ref_rad_s2", "active",
-                 "paused", "stopping", "done", "tau_s", "rate", "_target", "_offset", "_blend_s")
+                 "paused", "stopping", "done", "tau_s", "rate", "_target", "_offset", "_blend_s", "_start_rad")
 
     def __init__(self, traj: Any, pause_ramp_s: float) -> None:
         self.traj = traj
@@ -103,6 +103,7 @@ class ExerciseRunner:
         self._target = 0.0
         self._offset = 0.0
         self._blend_s = 1.0
+        self._start_rad = 0.0
 
     def begin(self, traj: Any, hold_rad: float, blend_speed_rad_s: float = 0.5) -> None:
         """Start ``traj`` from the hold angle (rate at 1 at once: the blend starts at rest).
@@ -113,7 +114,9 @@ class ExerciseRunner:
         self.tau_s = 0.0
         self.rate = 1.0
         self._target = 1.0
-        self._offset = hold_rad - traj.centre_rad
+        # the trajectory's start at rest: its centre, or where the identification exercise starts
+        self._start_rad = getattr(traj, "start_rad", traj.centre_rad)
+        self._offset = hold_rad - self._start_rad
         self._blend_s = max(traj.ramp_s, 0.5, abs(self._offset) / blend_speed_rad_s)
         self.active = True
         self.paused = False
@@ -166,7 +169,7 @@ class ExerciseRunner:
             # the trajectory's clock held, so the reference stays between the two (inside the
             # ROM: a blend summed onto a running trajectory undershot the rest angle)
             s, s1, s2 = quintic_smoothstep(self.tau_s / bl)
-            th = tr.centre_rad + off * (1.0 - s)
+            th = self._start_rad + off * (1.0 - s)
             dth = -off * s1 / bl
             ddth = -off * s2 / (bl * bl)
         else:
@@ -1070,7 +1073,10 @@ class HilService:
                 nt = self._next_traj
                 self.rom_achieved_min_rad = math.inf  # a new exercise: its own range of motion
                 self.rom_achieved_max_rad = -math.inf
-                run.begin(type(nt)(nt.amplitude_rad, nt.period_s, nt.centre_rad, nt.ramp_s, nt.repetitions),
+                from hil.excitation import make_exercise  # a fresh copy of the plan (its design is cached)
+
+                run.begin(make_exercise(nt.kind, amplitude_rad=nt.amplitude_rad, period_s=nt.period_s,
+                                        centre_rad=nt.centre_rad, repetitions=nt.repetitions, ramp_s=nt.ramp_s),
                           self.hold_rad, self._stop_speed)
                 if self.writer is not None:  # the report's exercise parameters (rare: a dict is fine)
                     self.writer.log_event(exercise_event(t, nt, self.ff.support_target, self.patient_id))
@@ -1150,13 +1156,15 @@ class HilService:
                 "period_s": args.get("period_s", cur.period_s),
                 "centre_rad": args.get("centre_rad", cur.centre_rad),
                 "repetitions": args.get("repetitions", cur.repetitions),
+                "kind": args.get("kind", cur.kind),
             }
-            from hil.controller import PassiveRomTrajectory
+            from hil.excitation import make_exercise
 
             ramp = min(self.exercise_cfg.ramp_s, 0.5 * params["repetitions"] * params["period_s"])
             try:
-                traj = PassiveRomTrajectory(params["amplitude_rad"], params["period_s"], params["centre_rad"], ramp,
-                                            params["repetitions"])
+                traj = make_exercise(params["kind"], amplitude_rad=params["amplitude_rad"],
+                                     period_s=params["period_s"], centre_rad=params["centre_rad"],
+                                     repetitions=params["repetitions"], ramp_s=ramp)
             except ConfigError as err:
                 return False, f"refused: {err}", None
             lo, hi = traj.rom_min_rad, traj.rom_max_rad
@@ -1304,7 +1312,7 @@ class HilService:
                          "last_rep_done": run.traj.repetitions_done, "last_rep_planned": run.traj.repetitions,
                          "elapsed_s": run.tau_s if run.active else 0.0, "rom_min_rad": traj.rom_min_rad,
                          "rom_max_rad": traj.rom_max_rad, "amplitude_rad": traj.amplitude_rad,
-                         "period_s": traj.period_s, "centre_rad": traj.centre_rad,
+                         "period_s": traj.period_s, "centre_rad": traj.centre_rad, "kind": traj.kind,
                          "autostart_pending": self._autostart_pending,
                          # the present or the last exercise from the end of its blend, every 1 kHz
                          # sample; None before one

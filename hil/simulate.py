@@ -132,7 +132,7 @@ class SimConfig:
     ident_max_speed_rad_s: float = 2.5
     ident_max_accel_rad_s2: float = 10.0
     ident_harmonics: int = 4
-    ident_ramp_s: float = 0.3
+    ident_ramp_s: float = 0.0
     settle_s: float = 0.5
     noise_pct: float = 5.0
     encoder_step_rad: float = EPOS4_ENCODER_STEP_RAD

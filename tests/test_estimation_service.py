@@ -115,3 +115,90 @@ def test_injected_stalls_in_lockstep_and_the_measured_regressor_keeps_j_h(
     assert abs(e["j_h"] / TRUTH_J - 1.0) < 0.02, e
     assert abs(e["g_h"] / TRUTH_G - 1.0) < 0.01, e
     assert summary["feedforward"]["ever_trusted"]
+
+
+def _t2_from_start(svc: HilService, n_ticks: int) -> tuple[float, float, float]:
+    """Tick the service ``n_ticks`` from now; (time to 2 % of both parameters of the feed-forward
+    estimator, counted from now and staying inside from then on (inf: never), final J_H error,
+    final g_h error)."""
+    fe = svc.ff_estimator
+    t0 = svc.t_s
+    last_out = 0.0
+    for _ in range(n_ticks // 10):
+        _ticks(svc, 10)
+        if abs(fe.j_h_kgm2 / TRUTH_J - 1.0) > 0.02 or abs(fe.g_h_nm / TRUTH_G - 1.0) > 0.02:
+            last_out = svc.t_s - t0
+    return last_out, fe.j_h_kgm2 / TRUTH_J - 1.0, fe.g_h_nm / TRUTH_G - 1.0
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("via", ["config", "set_exercise"])
+def test_the_identification_exercise_through_the_service_converges_faster_than_the_default(
+        sim_factory: Any, virtual_channel: str, tmp_path: Path, via: str) -> None:
+    """Issue 11: the identification exercise is offered by the service (``exercise.kind`` and
+    ``set_exercise``'s ``kind``). In lockstep, from the configured prior at the end of the blend
+    from the hold angle, the feed-forward estimator (kalman_iv on the measured regressor)
+    reaches 2 % of the patient in at most 0.6x the time of the default exercise over the same
+    ROM (measured 0.32x: 0.29 s against 0.90 s), and the arm stays in that ROM."""
+    results = {}
+    for i, kind in enumerate(("passive_rom", "identification")):
+        ch = f"{virtual_channel}-{i}"
+        sim_factory("virtual", ch, lockstep=True, theta0_rad=-0.7, theta_min_rad=-0.7)
+        ex: dict[str, Any] = {"autostart": False, "repetitions": 6}
+        if via == "config":
+            ex["kind"] = kind
+        cfg = _cfg(ch, tmp_path / kind, exercise=ex)
+        svc = HilService(cfg, install_signal_handlers=False)
+        try:
+            svc.open()
+            svc.sup.reset(0.0)
+            svc.loop.start()
+            _ticks(svc, 300)
+            if via == "set_exercise":
+                ok, why, data = svc.execute("set_exercise", {"kind": kind})
+                assert ok and data["exercise"]["kind"] == kind, why
+            assert svc._next_traj.kind == kind
+            ok, why, _ = svc.execute("start_exercise")
+            assert ok, why
+            for _ in range(300):  # enabling, the plausibility check, then the exercise
+                _ticks(svc, 10)
+                if svc.sup.state is S.EXERCISING:
+                    break
+            assert svc.sup.state is S.EXERCISING, svc.sup.reason_text()
+            while not svc.runner.on_trajectory:  # the blend from the hold angle is informative too:
+                _ticks(svc, 10)                  # count from the exercise's own start, from the prior
+            svc.ff_estimator.reset(cfg.estimators.j_h0_kgm2, cfg.estimators.g_h0_nm)
+            results[kind] = _t2_from_start(svc, 8000)
+            assert svc.sup.state is S.EXERCISING, svc.sup.reason_text()
+            snap = svc.snapshot()["exercise"]
+            assert snap["kind"] == kind
+            assert -0.1 - 0.02 <= svc.rom_achieved_min_rad and svc.rom_achieved_max_rad <= 0.7 + 0.02  # tracking
+        finally:
+            svc.close()
+    t_def, t_id = results["passive_rom"][0], results["identification"][0]
+    assert t_id < 8.0 and abs(results["identification"][1]) < 0.02, results
+    print(results)
+    assert t_id <= 0.6 * t_def, results
+
+
+def test_set_exercise_refuses_an_unknown_kind_and_keeps_the_planned_exercise(
+        sim: Any, virtual_channel: str, tmp_path: Path) -> None:
+    cfg = _cfg(virtual_channel, tmp_path, exercise={"autostart": False})
+    svc = HilService(cfg, install_signal_handlers=False)
+    try:
+        svc.open()
+        before = svc._next_traj
+        ok, why, _ = svc.execute("set_exercise", {"kind": "multisine"})
+        assert not ok and "unknown exercise kind 'multisine'" in why and "identification" in why
+        assert svc._next_traj is before
+        ok, why, data = svc.execute("set_exercise", {"kind": "identification", "amplitude_rad": 0.3})
+        assert ok, why
+        assert svc._next_traj.kind == "identification" and svc._next_traj.rom_max_rad == pytest.approx(0.6)
+        # the range check applies to the identification exercise's range too
+        ok, why, _ = svc.execute("set_exercise", {"centre_rad": -0.6})
+        assert not ok and "range of motion" in why
+        assert svc._next_traj.kind == "identification"
+    finally:
+        svc.close()
+    with pytest.raises(ConfigError, match="exercise.kind"):
+        _cfg(virtual_channel, tmp_path, exercise={"kind": "chirp"})

@@ -53,9 +53,9 @@ def test_bad_limits_are_refused():
 
 def test_identification_exercise_cuts_the_time_to_2_percent_at_1_5_percent_current_noise():
     """Realistic scenario, 1.5 % of the peak current as noise (0.055 A), the default encoder and
-    delay, the same ROM: kalman_iv's mean time to 2 % over 10 seeds drops below 0.7x (measured
-    0.57x over 10 seeds, README; the issue's target of 0.5x is met only without the ramp-in that
-    keeps the start within the speed and acceleration limits, so it is not met)."""
+    delay, the same ROM: kalman_iv's mean time to 2 % over 10 seeds is at most half that of the
+    default exercise (issue 11; measured 0.82 s against 2.33 s, 0.35x). The landed design, with
+    its amplitude ramp lengthened to 0.9 s to keep the limits, saved only 0.58x."""
     from hil import metrics as m
     from hil.simulate import SimConfig, simulate_run
 
@@ -70,4 +70,22 @@ def test_identification_exercise_cuts_the_time_to_2_percent_at_1_5_percent_curre
         return float(np.mean(ts))
 
     t_default, t_ident = t2("cosine"), t2("identification")
-    assert t_ident <= 0.7 * t_default, (t_default, t_ident)
+    assert t_ident <= 0.5 * t_default, (t_default, t_ident)
+
+
+def test_without_a_ramp_it_starts_and_ends_at_rest_on_a_reversal_within_the_limits():
+    traj = IdentificationTrajectory(rom_min_rad=-0.1, rom_max_rad=0.7, repetitions=2, ramp_s=0.0)
+    x = _sampled(traj, traj.total_s + 0.2)
+    assert abs(x[0, 1]) < 1e-9 and abs(x[-1, 1]) < 1e-9  # at rest at both ends
+    assert x[0, 0] == pytest.approx(traj.start_rad) and x[-1, 0] == pytest.approx(traj.start_rad)
+    assert x[:, 0].min() >= -0.1 - 1e-9 and x[:, 0].max() <= 0.7 + 1e-9
+    assert np.abs(x[:, 1]).max() <= 2.5 * 1.0001 and np.abs(x[:, 2]).max() <= 10.0 * 1.0001
+    assert np.abs(np.diff(x[:, 1])).max() < 0.03  # the velocity never steps (the acceleration may, within its limit)
+
+
+def test_the_design_is_cached_and_cannot_be_changed_through_its_result():
+    kw = dict(rom_min_rad=-0.5, rom_max_rad=0.5, max_speed_rad_s=2.5, max_accel_rad_s2=10.0, period_s=2.0, harmonics=4)
+    a, ph, ld = design_multisine(**kw)
+    a[:] = 0.0
+    b, _, ld2 = design_multisine(**kw)
+    assert ld2 == ld and np.all(b != 0.0)

@@ -103,7 +103,7 @@ def _aggregate(rows: list[dict[str, float]]) -> dict[str, float]:
 
 
 def sim_point(seeds: int, *, step: float, noise_pct: float, delay: int, patient: str = "paper",
-              trajectory: str = "cosine", duration_s: float = 6.0) -> dict[str, Any]:
+              trajectory: str = "cosine", duration_s: float = 6.0, bias_seeds: int = 0) -> dict[str, Any]:
     pat = load_patient(PATIENTS[patient])
     sig = noise_pct / 100.0 * peak_current_a(patient)
     cfg = SimConfig(scenario="realistic", methods=METHODS, encoder_step_rad=step, current_noise_std_a=sig,
@@ -118,18 +118,50 @@ def sim_point(seeds: int, *, step: float, noise_pct: float, delay: int, patient:
         for name, (j, g) in est.items():
             per.setdefault(name, []).append(_times(r.t_s, j, g, truth, duration_s))
     res = {name: _aggregate(rows) for name, rows in per.items()}
+    bias = _bias(cfg, truth, seeds, bias_seeds, per) if bias_seeds > seeds else None
     best, orc = res["kalman_iv"], res["oracle_kalman_iv"]
     res["targets"] = {
         "t2_within_1.25x_oracle": best["t2_s_mean"] <= 1.25 * orc["t2_s_mean"],
         "err6s_within_oracle_spread": all(abs(best[f"err_{p}_pct_mean"]) <= abs(orc[f"err_{p}_pct_mean"]) +
                                           orc[f"err_{p}_pct_std"] and best[f"err_{p}_pct_std"] <=
                                           1.5 * orc[f"err_{p}_pct_std"] + 0.05 for p in ("j", "g")),
-        "bias_within_0.3pct": abs(best["err_j_pct_mean"]) <= 0.3 and abs(best["err_g_pct_mean"]) <= 0.3,
+        "bias_10_seeds_within_0.3pct": abs(best["err_j_pct_mean"]) <= 0.3 and abs(best["err_g_pct_mean"]) <= 0.3,
         "within_2pct_by_2s": best["t2_s_mean"] <= 2.0,
     }
+    if bias is not None:
+        res["bias"] = bias
+        res["targets"]["bias_within_0.3pct"] = abs(bias["err_j_pct_mean"]) <= 0.3 and abs(bias["err_g_pct_mean"]) <= 0.3
     return {"point": {"encoder_step_rad": step, "current_noise_pct_of_peak": noise_pct, "current_noise_a": sig,
-                      "delay_samples": delay, "patient": patient, "trajectory": trajectory, "seeds": seeds},
+                      "delay_samples": delay, "patient": patient, "trajectory": trajectory, "seeds": seeds,
+                      "bias_seeds": max(seeds, bias_seeds)},
             "results": res}
+
+
+def _bias(cfg: SimConfig, truth: tuple[float, float], seeds: int, bias_seeds: int,
+          per: dict[str, list[dict[str, float]]]) -> dict[str, float]:
+    """kalman_iv's bias at 6 s over ``bias_seeds`` seeds (the first ``seeds`` are reused).
+
+    The mean over 10 seeds has a standard error of sd/sqrt(10), 0.3 % at 1.5 % current noise:
+    the same size as the +-0.3 % it is checked against, and the same seeds' current noise is
+    shared by every point of a sweep. So the bias is the mean over more seeds, with its standard
+    error, and beside it the mean paired difference to the oracle on the same samples (the same
+    noise realisation), which takes the seeds' shared luck out.
+    """
+    ej = [r["err_j_pct"] for r in per["kalman_iv"]]
+    eg = [r["err_g_pct"] for r in per["kalman_iv"]]
+    dj = [a["err_j_pct"] - b["err_j_pct"] for a, b in zip(per["kalman_iv"], per["oracle_kalman_iv"])]
+    for s in range(seeds, bias_seeds):
+        r = simulate_run(cfg, s)
+        j, g = r.estimates["kalman_iv"]
+        jo, _ = oracle_estimates(r, r.used["kalman_iv"])
+        ej.append(100.0 * (float(j[-1]) / truth[0] - 1.0))
+        eg.append(100.0 * (float(g[-1]) / truth[1] - 1.0))
+        dj.append(ej[-1] - 100.0 * (float(jo[-1]) / truth[0] - 1.0))
+    n = len(ej)
+    return {"seeds": n, "err_j_pct_mean": float(np.mean(ej)), "err_j_pct_se": float(np.std(ej) / math.sqrt(n)),
+            "err_g_pct_mean": float(np.mean(eg)), "err_g_pct_se": float(np.std(eg) / math.sqrt(n)),
+            "paired_err_j_minus_oracle_pct_mean": float(np.mean(dj)),
+            "paired_err_j_minus_oracle_pct_se": float(np.std(dj) / math.sqrt(n))}
 
 
 def service_point(seeds: int, *, mode: str, stall_pct: float, duration_s: float) -> dict[str, Any]:
@@ -207,7 +239,8 @@ def plan(args: argparse.Namespace) -> list[tuple[str, dict[str, Any]]]:
     pts: list[tuple[str, dict[str, Any]]] = []
     for sw in sweeps:
         if sw == "encoder":
-            pts += [("sim", dict(step=s, noise_pct=args.noise_pct, delay=args.delay)) for s in steps]
+            pts += [("sim", dict(step=s, noise_pct=args.noise_pct, delay=args.delay, bias_seeds=args.bias_seeds))
+                    for s in steps]
             pts += [("sim", dict(step=s, noise_pct=0.5, delay=args.delay)) for s in steps]  # a good current sensor
         elif sw == "noise":
             pts += [("sim", dict(step=args.step, noise_pct=n, delay=args.delay)) for n in noises]
@@ -265,6 +298,8 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--sweep", default="encoder,noise,delay,patient,trajectory,service")
     ap.add_argument("--seeds", type=int, default=10)
+    ap.add_argument("--bias-seeds", type=int, default=100,
+                    help="seeds of the bias check at the encoder sweep's noise (default 100; <= --seeds: off)")
     ap.add_argument("--quick", action="store_true", help="a representative subset of the points")
     ap.add_argument("--noise-pct", type=float, default=1.5, help="current noise, %% of the peak current (default 1.5)")
     ap.add_argument("--step", type=float, default=EPOS4_ENCODER_STEP_RAD, help="encoder step (rad) of the other sweeps")
