@@ -9,7 +9,9 @@ counts as the run's length), and the signed final error (%) of J_H and g_h: mean
 Sweeps (``--sweep``, comma list):
 
 * ``encoder``: encoder step {1e-5, 3.78e-5, 7.5e-5, 1.18e-4, 1.51e-4, 2e-4, 3e-4} rad at
-  ``--noise-pct`` (default 1.5 % of the patient's peak current) and ``--delay`` (default 1);
+  ``--noise-pct`` (default 1.5 % of the patient's peak current) and ``--delay`` (default 1); at
+  that noise the bias target is checked over ``--bias-seeds`` (default 100: a 10-seed mean has a
+  standard error of 0.3 %), with its standard error and the paired difference to the oracle;
 * ``noise``: current noise {0, 0.5, 1, 1.5, 2} % of the peak current at ``--step`` (default the
   EPOS4 DCF's 1.51e-4 rad);
 * ``delay``: {0, 1, 2} samples;
