@@ -97,6 +97,7 @@ exercise:                        # the passive range-of-motion exercise
   repetitions: 20
   pause_ramp_s: 0.5              # pause/stop slow the exercise to rest over this (s)
   autostart: false               # the clinician starts it (dashboard / control socket)
+  kind: passive_rom              # or identification: a multi-sine in the same range for the inertia estimate (README)
 
 feedforward:                     # human gravity support; the thresholds decide when it is trustworthy
   enabled: true
