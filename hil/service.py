@@ -64,11 +64,12 @@ class ExerciseRunner:
 
     Exercise time tau advances at rate r (0..1): ``dtau/dt = r``. Pause and stop slew r to 0
     over ``pause_ramp_s``, resume slews it back to 1, so the reference velocity never jumps.
-    At the start, the reference is blended from the hold angle to the trajectory's start (its
-    centre, at rest) with a quintic over ``blend_s`` of exercise time; the trajectory's own
-    clock starts after the blend, so the reference never leaves [hold, centre]::
+    At the start, the reference is blended from the hold angle to the trajectory's start at rest
+    (its centre; the identification exercise's ``start_rad``) with a quintic over ``blend_s`` of
+    exercise time; the trajectory's own clock starts after the blend, so the reference never
+    leaves [hold, start]::
 
-        theta_ref = centre + (hold - centre) (1 - s(tau / blend_s))    tau < blend_s
+        theta_ref = start + (hold - start) (1 - s(tau / blend_s))      tau < blend_s
         theta_ref = traj(tau - blend_s)                                 after
 
     Derivatives by the chain rule (r' = dr/dt)::
@@ -108,7 +109,7 @@ class ExerciseRunner:
     def begin(self, traj: Any, hold_rad: float, blend_speed_rad_s: float = 0.5) -> None:
         """Start ``traj`` from the hold angle (rate at 1 at once: the blend starts at rest).
 
-        The blend lasts ``max(traj.ramp_s, 0.5 s, |hold - centre| / blend_speed_rad_s)``.
+        The blend lasts ``max(traj.ramp_s, 0.5 s, |hold - start| / blend_speed_rad_s)``.
         """
         self.traj = traj
         self.tau_s = 0.0

@@ -11,7 +11,8 @@ Sweeps (``--sweep``, comma list):
 * ``encoder``: encoder step {1e-5, 3.78e-5, 7.5e-5, 1.18e-4, 1.51e-4, 2e-4, 3e-4} rad at
   ``--noise-pct`` (default 1.5 % of the patient's peak current) and ``--delay`` (default 1); at
   that noise the bias target is checked over ``--bias-seeds`` (default 100: a 10-seed mean has a
-  standard error of 0.3 %), with its standard error and the paired difference to the oracle;
+  standard error of 0.3 %), with its standard error and the paired difference to the oracle
+  (the ``delay`` and ``patient`` sweeps too);
 * ``noise``: current noise {0, 0.5, 1, 1.5, 2} % of the peak current at ``--step`` (default the
   EPOS4 DCF's 1.51e-4 rad);
 * ``delay``: {0, 1, 2} samples;
@@ -247,9 +248,11 @@ def plan(args: argparse.Namespace) -> list[tuple[str, dict[str, Any]]]:
         elif sw == "noise":
             pts += [("sim", dict(step=args.step, noise_pct=n, delay=args.delay)) for n in noises]
         elif sw == "delay":
-            pts += [("sim", dict(step=args.step, noise_pct=args.noise_pct, delay=d)) for d in (0, 1, 2)]
+            pts += [("sim", dict(step=args.step, noise_pct=args.noise_pct, delay=d, bias_seeds=args.bias_seeds))
+                    for d in (0, 1, 2)]
         elif sw == "patient":
-            pts += [("sim", dict(step=args.step, noise_pct=args.noise_pct, delay=args.delay, patient=p)) for p in PATIENTS]
+            pts += [("sim", dict(step=args.step, noise_pct=args.noise_pct, delay=args.delay, patient=p,
+                                 bias_seeds=args.bias_seeds)) for p in PATIENTS]
         elif sw == "trajectory":
             pts += [("sim", dict(step=args.step, noise_pct=args.noise_pct, delay=args.delay, trajectory=t))
                     for t in ("cosine", "identification")]
