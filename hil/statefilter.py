@@ -64,7 +64,7 @@ from __future__ import annotations
 import math
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
-from typing import Any, Mapping
+from typing import Any, Callable, Mapping
 
 import numpy as np
 
@@ -613,7 +613,7 @@ class PseudoDiffFilter(StateFilter):
 # ------------------------------------------------------------------------------------------------
 # Factory, config, analysis
 # ------------------------------------------------------------------------------------------------
-_PARAMS: dict[str, tuple[type[StateFilter], tuple[str, ...]]] = {
+_PARAMS: dict[str, tuple[Callable[..., StateFilter], tuple[str, ...]]] = {
     "kalman_ca": (KalmanCaFilter, ("meas_std_rad", "accel_change_var", "bandwidth_hz", "initial_cov")),
     "kalman_ca_ss": (KalmanCaSteadyFilter, ("meas_std_rad", "accel_change_var", "bandwidth_hz")),
     "pseudo_diff": (PseudoDiffFilter, ("g_vel_rad_s", "g_acc_rad_s", "discretization")),

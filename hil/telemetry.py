@@ -87,12 +87,15 @@ import time
 import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Mapping, Sequence
+from typing import TYPE_CHECKING, Any, Callable, Mapping, Sequence
 
 import numpy as np
 
 from hil import __version__
 from hil.errors import ConfigError, InitializationError, OperationError
+
+if TYPE_CHECKING:  # the CAN trace process's annotations only: imported lazily at run time
+    import subprocess
 
 log = logging.getLogger(__name__)
 

@@ -97,8 +97,9 @@ def dataclass_from_mapping(cls: Any, data: Any, key: str, source: str | None = N
     unknown = sorted(set(data) - names)
     if unknown:
         raise ConfigError(f"unknown key(s) {unknown}", key=key, allowed=", ".join(sorted(names)), source=source)
+    make: Any = cls  # a dataclass type (is_dataclass also accepts an instance: then TypeError below)
     try:
-        return cls(**dict(data))
+        return make(**dict(data))
     except ConfigError as err:
         if source and not err.source:
             raise err.with_source(source) from None

@@ -1,0 +1,64 @@
+"""ruff and mypy over the tree, with the configuration in pyproject.toml.
+
+- ``ruff check``: the rule sets in ``[tool.ruff.lint]`` minus its "pending" list, over every
+  Python file of the repository. A new violation of an enforced rule fails here.
+- ``mypy``: the modules listed in ``[tool.mypy] files`` (the ones clean today). A module joins the
+  list once it is clean, and the list never shrinks.
+
+LINTFIX.md at the repository root says how the pending list empties after the package move.
+"""
+
+from __future__ import annotations
+
+import shutil
+import subprocess
+import sys
+import tomllib
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+BIN = Path(sys.executable).parent
+
+
+def _tool(name: str) -> str:
+    exe = BIN / name
+    if exe.exists():
+        return str(exe)
+    found = shutil.which(name)
+    if found is None:
+        pytest.fail(f"{name} is not installed: it is in the test extras (pip install -e '.[test]')")
+    return found
+
+
+def _run(*cmd: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=600)
+
+
+def test_ruff_check_is_clean():
+    res = _run(_tool("ruff"), "check", "--no-cache", "--output-format", "concise", ".")
+    assert res.returncode == 0, f"ruff check found:\n{res.stdout}{res.stderr}"
+
+
+def test_ruff_never_ignores_undefined_names():
+    # F821 (an undefined name: a NameError waiting on a path no test took) must never be pending.
+    cfg = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["ruff"]["lint"]
+    assert "F821" not in cfg.get("ignore", []) and "F" in cfg["select"]
+    res = _run(_tool("ruff"), "check", "--no-cache", "--select", "F821,F811,F823,E9,F63,F7", ".")
+    assert res.returncode == 0, res.stdout + res.stderr
+
+
+def test_ruff_catches_an_undefined_name(tmp_path):
+    # The check can fail: the same configuration on a file with the F821 of telemetry.py's past.
+    bad = tmp_path / "bad.py"
+    bad.write_text('from __future__ import annotations\n\n\ndef f() -> "subprocess.Popen[bytes]":\n    raise SystemExit\n')
+    res = _run(_tool("ruff"), "check", "--no-cache", "--config", str(ROOT / "pyproject.toml"), str(bad))
+    assert res.returncode == 1 and "F821" in res.stdout, res.stdout + res.stderr
+
+
+def test_mypy_on_the_enforced_modules():
+    files = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["mypy"]["files"]
+    assert "hil/plant.py" in files and all((ROOT / f).exists() for f in files), files
+    res = _run(sys.executable, "-m", "mypy", "--no-incremental")
+    assert res.returncode == 0, f"mypy on {files}:\n{res.stdout}{res.stderr}"
