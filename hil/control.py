@@ -64,6 +64,7 @@ from typing import Any, Callable, Iterator, Mapping
 from hil import protocol as proto
 from hil.errors import HilTimeoutError, InitializationError, NotAvailableError, OperationError
 from hil.protocol import Command
+from hil.hotpath import realtime
 
 log = logging.getLogger(__name__)
 
@@ -450,6 +451,7 @@ class ControlServer:
 
     # -- loop side (non-blocking) -----------------------------------------------------------
 
+    @realtime
     def poll_command(self) -> Command | None:
         """Pop the oldest queued command, or None. Never blocks."""
         if self._cmds:

@@ -23,6 +23,7 @@ from typing import Any, Mapping
 
 from hil import validate as v
 from hil.errors import ConfigError, NonFiniteError
+from hil.hotpath import realtime
 
 PAPER_KP = 11200.0
 """Table II proportional gain (1/s^2: rad/s^2 of acceleration reference per rad of error)."""
@@ -32,6 +33,7 @@ PAPER_KD = 630.0
 """Table II derivative gain (1/s: rad/s^2 per rad/s of velocity error)."""
 
 
+@realtime
 def quintic_smoothstep(u: float) -> tuple[float, float, float]:
     """Quintic smoothstep s(u) = 10u^3 - 15u^4 + 6u^5 and its derivatives s'(u), s''(u), with u
     clamped to [0, 1] (rest-to-rest: s' and s'' are 0 at both ends). Allocation-free apart from
@@ -41,7 +43,7 @@ def quintic_smoothstep(u: float) -> tuple[float, float, float]:
     if u >= 1.0:
         return 1.0, 0.0, 0.0
     u2 = u * u
-    return (u2 * u * (10.0 + u * (-15.0 + 6.0 * u)), 30.0 * u2 * (1.0 + u * (-2.0 + u)),
+    return (u2 * u * (10.0 + u * (-15.0 + 6.0 * u)), 30.0 * u2 * (1.0 + u * (-2.0 + u)),  # hot: ok the 3-tuple result
             u * (60.0 + u * (-180.0 + 120.0 * u)))
 
 
@@ -97,6 +99,7 @@ class Pid:
         self.error_rad = 0.0
         self.integral_rad_s2 = 0.0
 
+    @realtime
     def update(
         self,
         theta_ref_rad: float,
@@ -129,7 +132,7 @@ class Pid:
             i = -lim
         a = ddtheta_ref_rad_s2 + self.kp * e + i + self.kd * (dtheta_ref_rad_s - dtheta_rad_s)
         if not math.isfinite(a) or not math.isfinite(i):
-            raise NonFiniteError(
+            raise NonFiniteError(  # hot: ok the fault path: a non-finite PID output ends the exercise
                 f"PID output {a!r} from ref ({theta_ref_rad!r}, {dtheta_ref_rad_s!r}, {ddtheta_ref_rad_s2!r}) "
                 f"and feedback ({theta_rad!r}, {dtheta_rad_s!r})"
             )
@@ -238,6 +241,7 @@ class PassiveRomTrajectory:
         """Highest reference angle (rad)."""
         return self.centre_rad + self.amplitude_rad
 
+    @realtime
     def evaluate(self, t_s: float) -> None:
         """Set the reference attributes for exercise time ``t_s`` (s since the start).
 
@@ -245,7 +249,7 @@ class PassiveRomTrajectory:
             NonFiniteError: ``t_s`` is NaN or infinite (attributes unchanged).
         """
         if not math.isfinite(t_s):
-            raise NonFiniteError(f"trajectory evaluated at t = {t_s!r} s")
+            raise NonFiniteError(f"trajectory evaluated at t = {t_s!r} s")  # hot: ok fault path
         total = self.total_s
         if t_s <= 0.0 or t_s >= total:
             self.theta_ref_rad = self.centre_rad

@@ -50,6 +50,7 @@ from typing import Any, ClassVar
 from hil import validate as v
 from hil.errors import ConfigError
 from hil.rtob import lowpass_coefficient
+from hil.hotpath import realtime
 
 DEFAULT_DIVERGENCE_LIMIT = 1e3
 
@@ -134,6 +135,7 @@ class Estimator(abc.ABC):
         self.diverged = False
         self._reset_state()
 
+    @realtime
     def update(self, ddtheta_rad_s2: float, cos_theta: float, y_nm: float, dtheta_rad_s: float = math.nan,
                ddtheta_ref_rad_s2: float = math.nan) -> None:
         """Use one sample (raw regressors x = [ddtheta, cos theta], target y_k).
@@ -154,6 +156,7 @@ class Estimator(abc.ABC):
             return
         self._update(ddtheta_rad_s2, cos_theta, y_nm)
 
+    @realtime
     def _ok(self, w1: float, w2: float) -> bool:
         lim = self.divergence_limit
         # abs() < lim is False for NaN, so this also catches non-finite values.
@@ -194,6 +197,7 @@ class _PhaseConsistent:
         self.z2 = 0.0
         self.primed = False
 
+    @realtime
     def update(self, x1: float, x2: float) -> None:
         """Filter one sample of both regressors into ``z1``, ``z2`` (in place, no allocation)."""
         if self.primed:
@@ -242,9 +246,11 @@ class RlsEstimator(Estimator):
         self.var_j_h = math.inf
         self.var_g_h = math.inf
 
+    @realtime
     def _regressors(self, x1: float, x2: float) -> tuple[float, float]:
-        return x1, x2
+        return x1, x2  # hot: ok a 2-tuple from the free list; the stage frame (issue 15) removes it
 
+    @realtime
     def _update(self, x1: float, x2: float, y: float) -> None:
         x1, x2 = self._regressors(x1, x2)
         w1 = self.j_h_kgm2
@@ -324,10 +330,11 @@ class PhaseConsistentRlsEstimator(RlsEstimator):
         super()._reset_state()
         self._pc.reset()
 
+    @realtime
     def _regressors(self, x1: float, x2: float) -> tuple[float, float]:
         pc = self._pc
         pc.update(x1, x2)
-        return pc.z1, pc.z2
+        return pc.z1, pc.z2  # hot: ok a 2-tuple from the free list; the stage frame (issue 15) removes it
 
     def describe(self) -> dict[str, Any]:
         d = super().describe()
@@ -387,6 +394,7 @@ class AdalineEstimator(Estimator):
         self.var_j_h = math.inf
         self.var_g_h = math.inf
 
+    @realtime
     def _update(self, x1: float, x2: float, y: float) -> None:
         # x(k) = [ddtheta_k, cos(theta_k)]^T                                            (12)
         # W = [w1, w2]^T                                                                 (13)
@@ -484,6 +492,7 @@ class KalmanParameterEstimator(Estimator):
         self.var_g_h = self.p22
         self._pc.reset()
 
+    @realtime
     def _update(self, x1: float, x2: float, y: float) -> None:
         pc = self._pc
         pc.update(x1, x2)
@@ -539,6 +548,7 @@ class _Lowpass2:
         self.z = 0.0
         self.primed = False
 
+    @realtime
     def update(self, u: float) -> float:
         if self.primed:
             self.z += self.c * (u - self.z)
@@ -686,6 +696,7 @@ class InstrumentalKalmanEstimator(Estimator):
         self._skip = 0
         self._r11 = self._r12 = self._r22 = self._wsum = 0.0
 
+    @realtime
     def update(self, ddtheta_rad_s2: float, cos_theta: float, y_nm: float, dtheta_rad_s: float = math.nan,
                ddtheta_ref_rad_s2: float = math.nan) -> None:
         """One sample; see :meth:`Estimator.update` (velocity and reference are used here)."""

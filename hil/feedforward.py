@@ -52,6 +52,7 @@ from typing import Any, Mapping
 
 from hil import validate as v
 from hil.errors import ConfigError
+from hil.hotpath import realtime
 
 _RING = 32
 
@@ -259,6 +260,7 @@ class GravityFeedForward:
         """The feeding estimator diverged since the last :meth:`reset`."""
         return self._diverged
 
+    @realtime
     def update(self, theta_rad: float, ddtheta_rad_s2: float, j_h_kgm2: float, g_h_nm: float,
                var_j_h: float, var_g_h: float, diverged: bool, apply: bool = True) -> float:
         """One tick: update the trust windows and return tau_ff_h (Nm). Allocation-free.
@@ -391,6 +393,7 @@ class GravityFeedForward:
                 self.max_abs_nm = abs(ff)
         return ff
 
+    @realtime
     def _window_stable(self) -> bool:
         rg = self._ring_g
         rj = self._ring_j

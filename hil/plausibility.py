@@ -42,6 +42,7 @@ import math
 
 from hil.safety import Reason, SafetyLimits
 from hil.controller import quintic_smoothstep
+from hil.hotpath import realtime
 
 SETTLE_S = 0.1
 """Hold after the test move before the averaging window (s)."""
@@ -139,6 +140,7 @@ class PlausibilityCheck:
         self.active = False
         self.phase = _DONE
 
+    @realtime
     def step(self, dt_s: float, theta_rad: float, velocity_rad_s: float, torque_cmd_nm: float,
              sample_dt_s: float, current_a: float = math.nan) -> None:
         """Advance one tick: sets the reference, and the verdict when the check ends.

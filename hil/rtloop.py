@@ -65,6 +65,7 @@ from typing import Any, Callable, Iterator, Mapping
 
 from hil import validate as v
 from hil.errors import ConfigError
+from hil.hotpath import realtime
 
 log = logging.getLogger(__name__)
 
@@ -341,6 +342,7 @@ class LoopStats:
         self.last_wake_ns = 0
         self.last_cost_ns = 0
 
+    @realtime
     def record(self, wake_ns: int, cost_ns: int, missed: bool, late: bool, overrun: bool, skipped: int) -> None:
         """Record one tick (called by the loop; allocation-free apart from int arithmetic).
 
@@ -515,6 +517,7 @@ class RtLoop:
         """True after :meth:`request_stop`."""
         return self._stop
 
+    @realtime
     def wait_next(self) -> int:
         """Wait for the next deadline (real time) or return at once (lockstep).
 
@@ -536,7 +539,7 @@ class RtLoop:
             deadline = self._next_deadline_ns
             remaining = deadline - _perf_ns()
             if remaining > self.spin_ns:
-                _sleep((remaining - self.spin_ns) * 1e-9)
+                _sleep((remaining - self.spin_ns) * 1e-9)  # hot: ok the deadline wait itself, between ticks
             now = _perf_ns()
             while now < deadline:
                 now = _perf_ns()
@@ -557,6 +560,7 @@ class RtLoop:
         self.tick_index += 1
         return self.tick_index
 
+    @realtime
     def tick_done(self) -> None:
         """Mark the end of the current tick and record its statistics."""
         if not self._in_tick:

@@ -43,6 +43,7 @@ import math
 from hil import validate as v
 from hil.errors import ConfigError
 from hil.params import RobotParams
+from hil.hotpath import realtime
 
 GRAVITY_REMOVAL_MODES = ("filtered", "direct")
 FRICTION_VELOCITY_MODES = ("midpoint", "tick")
@@ -93,6 +94,7 @@ class Lowpass:
             self.z = float(value)
             self._primed = True
 
+    @realtime
     def update(self, u: float) -> float:
         """Filter one sample and return the output (same unit as ``u``)."""
         if self._primed:
@@ -185,6 +187,7 @@ class Rtob:
         self._w_prev = 0.0
         self._primed = False
 
+    @realtime
     def update(self, current_a: float, theta_rad: float, dtheta_rad_s: float) -> float:
         """Process one sample and return y_k (Nm).
 

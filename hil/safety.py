@@ -53,6 +53,7 @@ from typing import Any, Mapping
 from drivers.base import DrivePhase
 from hil import validate as v
 from hil.errors import ConfigError
+from hil.hotpath import realtime
 
 
 class SupervisorState(enum.Enum):
@@ -720,6 +721,7 @@ class Supervisor:
             self._go(t_s, S.FAULT, reason, value, limit)
 
     # -- per tick -------------------------------------------------------------------------------
+    @realtime
     def observe(
         self,
         t_s: float,
@@ -874,6 +876,7 @@ class Supervisor:
                 return
         # FAULT: keep asking for the quick stop while the drive is still enabled (idempotent).
 
+    @realtime
     def limit(self, t_s: float, torque_nm: float, offset_nm: float, theta_ref_rad: float, theta_rad: float) -> None:
         """Apply every command limit; the result is in :attr:`torque_nm` / :attr:`offset_nm`.
 

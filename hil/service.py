@@ -46,6 +46,7 @@ from hil.plausibility import PlausibilityCheck
 from hil.rtloop import RtLoop, configure_realtime, gc_frozen
 from hil.safety import TORQUE_STATES, DriveRequest, Reason, Supervisor, SupervisorState, format_reason
 from hil.controller import quintic_smoothstep
+from hil.hotpath import realtime
 
 log = logging.getLogger(__name__)
 
@@ -145,6 +146,7 @@ class ExerciseRunner:
         self.stopping = True
         self.paused = False
 
+    @realtime
     def step(self, dt_s: float) -> None:
         """Advance one tick and set the reference."""
         if not self.active:
@@ -214,6 +216,7 @@ class LoweringMove:
         self.active = True
         self.done = False
 
+    @realtime
     def step(self, dt_s: float) -> None:
         """Advance one tick."""
         if not self.active:
@@ -654,6 +657,7 @@ class HilService:
         except Exception as err:  # noqa: BLE001
             log.error("final safe command failed: %s", err)
 
+    @realtime
     def _tick(self) -> None:  # noqa: C901 - the one place everything joins
         loop = self.loop
         dt = self.dt_s
@@ -923,7 +927,7 @@ class HilService:
                 if r is Reason.REFUSED_MOVING:
                     self._autostart_pending = True  # wait until the arm has come to rest
                 else:
-                    self.last_error = "autostart refused: " + format_reason(r, theta, 0.0, sup.state)
+                    self.last_error = "autostart refused: " + format_reason(r, theta, 0.0, sup.state)  # hot: ok once
         if self.duration_s is not None and t >= self.duration_s and not self._stop_requested:
             self.request_stop(Reason.SHUTDOWN)
             self._signals -= 1
@@ -960,6 +964,7 @@ class HilService:
         except Exception as err:  # noqa: BLE001 - try again on the next round
             log.error("control server restart failed: %s", err)
 
+    @realtime
     def _record(self, ring: Any, t: float, st: Any, theta: float, dtheta: float, ddtheta: float, cos_th: float,
                 ref: float, cur: float, y: float, est_update: bool, off: float) -> None:
         ix = self._ix

@@ -70,6 +70,7 @@ import numpy as np
 
 from hil import validate as v
 from hil.errors import ConfigError, NonFiniteError
+from hil.hotpath import realtime
 
 DEFAULT_ENCODER_STEP_RAD = 2.0 * math.pi / (3200 * 4 * 13)
 """Angle quantum of the reference encoder: 3200 lines, x4 quadrature, 13:1 gear (rad)."""
@@ -119,6 +120,7 @@ class StateFilter(ABC):
         self.ddtheta_rad_s2 = 0.0
 
     @abstractmethod
+    @realtime
     def update(self, theta_meas_rad: float) -> None:
         """Consume one angle sample (rad) taken dt_s after the previous one.
 
@@ -127,6 +129,7 @@ class StateFilter(ABC):
         """
 
     @abstractmethod
+    @realtime
     def coast(self) -> None:
         """Advance one tick without a measurement (lost sample): predict only."""
 
@@ -147,9 +150,10 @@ class StateFilter(ABC):
         """Design parameters as a plain dict (for logs and JSON headers)."""
 
 
+@realtime
 def _check_meas(theta_meas_rad: float, kind: str) -> None:
     if not math.isfinite(theta_meas_rad):
-        raise NonFiniteError(f"state filter {kind}: non-finite angle sample {theta_meas_rad!r}")
+        raise NonFiniteError(f"state filter {kind}: non-finite angle sample {theta_meas_rad!r}")  # hot: ok fault path
 
 
 # ------------------------------------------------------------------------------------------------
@@ -363,6 +367,7 @@ class KalmanCaFilter(StateFilter):
         self._p00, self._p01, self._p02, self._p11, self._p12, self._p22 = self._p0
         self.n_coasted = 0
 
+    @realtime
     def _predict(self) -> None:
         # x = F x
         dt = self._dt
@@ -372,7 +377,8 @@ class KalmanCaFilter(StateFilter):
         self.theta_rad = self.theta_rad + dt * x1 + h * x2
         self.dtheta_rad_s = x1 + dt * x2
         # P = F P F' + Q, on the six distinct entries. Rows of F P:
-        p00, p01, p02, p11, p12, p22 = self._p00, self._p01, self._p02, self._p11, self._p12, self._p22
+        p00, p01, p02 = self._p00, self._p01, self._p02  # in threes: compiled without building a tuple
+        p11, p12, p22 = self._p11, self._p12, self._p22
         r00 = p00 + dt * p01 + h * p02
         r01 = p01 + dt * p11 + h * p12
         r02 = p02 + dt * p12 + h * p22
@@ -385,6 +391,7 @@ class KalmanCaFilter(StateFilter):
         self._p12 = r12 + self._q12
         self._p22 = p22 + self._q22
 
+    @realtime
     def update(self, theta_meas_rad: float) -> None:
         _check_meas(theta_meas_rad, self.kind)
         self._predict()
@@ -409,6 +416,7 @@ class KalmanCaFilter(StateFilter):
         self._p12 -= k1 * p02
         self._p22 -= k2 * p02
 
+    @realtime
     def coast(self) -> None:
         self._predict()
         self.n_coasted += 1
@@ -474,6 +482,7 @@ class KalmanCaSteadyFilter(StateFilter):
         self.ddtheta_rad_s2 = 0.0
         self.n_coasted = 0
 
+    @realtime
     def update(self, theta_meas_rad: float) -> None:
         _check_meas(theta_meas_rad, self.kind)
         a = self.ddtheta_rad_s2
@@ -485,6 +494,7 @@ class KalmanCaSteadyFilter(StateFilter):
         self.dtheta_rad_s = w + self._k1 * y
         self.ddtheta_rad_s2 = a + self._k2 * y
 
+    @realtime
     def coast(self) -> None:
         a = self.ddtheta_rad_s2
         self.theta_rad += self._dt * self.dtheta_rad_s + self._h * a
@@ -572,6 +582,7 @@ class PseudoDiffFilter(StateFilter):
         self.ddtheta_rad_s2 = 0.0
         self.n_coasted = 0
 
+    @realtime
     def update(self, theta_meas_rad: float) -> None:
         _check_meas(theta_meas_rad, self.kind)
         v_prev = self.dtheta_rad_s
@@ -581,6 +592,7 @@ class PseudoDiffFilter(StateFilter):
         self._z_prev = theta_meas_rad
         self.theta_rad = theta_meas_rad
 
+    @realtime
     def coast(self) -> None:
         # No sample: extrapolate the angle with the last velocity and feed that as the sample, so
         # velocity/acceleration carry on smoothly and the next real sample differences correctly.

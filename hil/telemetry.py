@@ -93,6 +93,7 @@ import numpy as np
 
 from hil import __version__
 from hil.errors import ConfigError, InitializationError, OperationError
+from hil.hotpath import realtime
 
 if TYPE_CHECKING:  # the CAN trace process's annotations only: imported lazily at run time
     import subprocess
@@ -329,6 +330,7 @@ class TelemetryRing:
 
     # -- producer (tick) --------------------------------------------------------------------
 
+    @realtime
     def claim(self) -> memoryview:
         """Return the row to fill for this tick (allocation-free).
 
@@ -342,6 +344,7 @@ class TelemetryRing:
         self._dropping = False
         return self._rows[head % self.capacity]
 
+    @realtime
     def commit(self) -> None:
         """Publish the claimed row (or count it as overflow if the ring was full)."""
         if self._dropping:

@@ -44,6 +44,7 @@ import struct
 from typing import NamedTuple, Sequence
 
 from hil.errors import NonFiniteError
+from hil.hotpath import realtime
 
 # --------------------------------------------------------------------------------------------
 # COB-IDs (CiA 301 pre-defined connection set)
@@ -678,6 +679,7 @@ def decode_si_unit_velocity(value: int) -> float:
     return (10.0**prefix) / per_s
 
 
+@realtime
 def round_half_away(x: float) -> int:
     """Round to the nearest int, halves away from zero (symmetric for +/- commands)."""
     return int(x + 0.5) if x >= 0.0 else -int(0.5 - x)
@@ -730,6 +732,7 @@ class UnitScale:
         self.unit_per_rad_s = 1.0 / self.rad_s_per_unit
 
     # -- master direction ------------------------------------------------------------------
+    @realtime
     def torque_nm_to_permille(self, torque_nm: float) -> int:
         """Joint Nm -> per-mille of rated motor torque, rounded half away, saturated to i16.
 
@@ -737,8 +740,8 @@ class UnitScale:
             NonFiniteError: ``torque_nm`` is NaN or infinite.
         """
         x = torque_nm * self.permille_per_nm
-        if x != x or x in (math.inf, -math.inf):
-            raise NonFiniteError(f"torque command is not finite: {torque_nm!r} Nm")
+        if not math.isfinite(x):  # (was `x in (math.inf, -math.inf)`: a tuple built per call)
+            raise NonFiniteError(f"torque command is not finite: {torque_nm!r} Nm")  # hot: ok fault path
         if x >= I16_MAX:
             return I16_MAX
         if x <= I16_MIN:

@@ -59,6 +59,7 @@ from hil.errors import (
     NotAvailableError,
     OperationError,
 )
+from hil.hotpath import realtime
 
 log = logging.getLogger(__name__)
 
@@ -81,6 +82,7 @@ _U32 = struct.Struct("<I")
 UnitScale_A_PER_MA = c.UnitScale.A_PER_MA
 
 
+@realtime
 def _clamp(x: float, lo: float, hi: float) -> float:
     return lo if x < lo else (hi if x > hi else x)
 
@@ -596,6 +598,7 @@ class Cia402Drive(DriveABC):
         self._update_phase()
 
     # ------------------------------------------------------------------ cyclic path
+    @realtime
     def write(self, torque_nm: float, offset_nm: float) -> None:
         """Stage the joint torque command (Nm) for the next SYNC.
 
@@ -607,7 +610,7 @@ class Cia402Drive(DriveABC):
         """
         if not (math.isfinite(torque_nm) and math.isfinite(offset_nm)):
             self._torque_pm = self._offset_pm = 0
-            raise NonFiniteError(f"drive command not finite: torque {torque_nm!r} Nm, offset {offset_nm!r} Nm")
+            raise NonFiniteError(f"drive command not finite: torque {torque_nm!r} Nm, offset {offset_nm!r} Nm")  # hot: ok fault path
         if self.state.phase is not DrivePhase.ENABLED and not self._resume_qs:
             self._torque_pm = self._offset_pm = 0
             return
@@ -623,6 +626,7 @@ class Cia402Drive(DriveABC):
         self._torque_pm = scale.torque_nm_to_permille(tq)
         self._offset_pm = scale.torque_nm_to_permille(off)
 
+    @realtime
     def _next_controlword(self) -> int:
         st = self._cia_state
         if self._reset_pending:
@@ -631,7 +635,7 @@ class Cia402Drive(DriveABC):
                     self._reset_hold += 1
                     if self._reset_hold >= FAULT_RESET_HOLD_CYCLES:
                         self._reset_pending = False
-                        self.state.fault_text = (self.state.fault_text + " (fault reset failed)").lstrip()
+                        self.state.fault_text = (self.state.fault_text + " (fault reset failed)").lstrip()  # hot: ok once per failed reset
                         return 0x0000
                 return sm.CW_FAULT_RESET
             if st is S.FAULT_REACTION_ACTIVE:
@@ -639,6 +643,7 @@ class Cia402Drive(DriveABC):
             self._reset_pending = False
         return sm.master_controlword(st, self._target)
 
+    @realtime
     def send_sync(self) -> None:
         """Send RPDO1 (controlword + staged command), SYNC, and the heartbeat every N calls.
 
@@ -694,6 +699,7 @@ class Cia402Drive(DriveABC):
         if self._tx_errors_in_row >= TX_ERROR_LIMIT:
             raise OperationError(f"CAN send failed {self._tx_errors_in_row} times in a row: {err}") from err
 
+    @realtime
     def poll(self, timeout_s: float) -> DriveState:
         """Drain received frames and decode them into :attr:`state` (in place).
 
@@ -718,14 +724,14 @@ class Cia402Drive(DriveABC):
         n = 0
         while n < MAX_FRAMES_PER_POLL:
             try:
-                msg = recv(0.0)
+                msg = recv(0.0)  # hot: ok a zero timeout: returns at once
                 if msg is None:
                     if deadline == 0.0 or self._pending_since is None:
                         break
                     remaining = deadline - time.monotonic()
                     if remaining <= 0.0:
                         raise HilTimeoutError(self._timeout_text(timeout_s))
-                    msg = recv(remaining)
+                    msg = recv(remaining)  # hot: ok lockstep only (timeout_s > 0): waits for the TPDOs by design
                     if msg is None:
                         continue
                 handle(msg)
@@ -787,6 +793,7 @@ class Cia402Drive(DriveABC):
         return (f"node {self.config.node_id}: no {'+'.join(missing)} within {timeout_s * 1e3:.1f} ms "
                 f"after SYNC (sample {self.state.sample_index})")
 
+    @realtime
     def _handle(self, msg: Any) -> None:
         if msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id:
             self.state.rx_ignored += 1
@@ -797,6 +804,7 @@ class Cia402Drive(DriveABC):
             return
         h(msg.data)
 
+    @realtime
     def _on_sync_echo(self, data: bytearray) -> None:  # noqa: ARG002
         """A SYNC: the echo of ours (udp_multicast), or someone else's SYNC."""
         cr = self._credit
@@ -805,6 +813,7 @@ class Cia402Drive(DriveABC):
         else:
             self._duplicate(c.COB_SYNC, "a SYNC this master did not send")
 
+    @realtime
     def _on_rpdo_echo(self, data: bytearray) -> None:  # noqa: ARG002
         """RPDO1 of our drive: the echo of ours (udp_multicast), or another master's."""
         cr = self._credit
@@ -813,6 +822,7 @@ class Cia402Drive(DriveABC):
         else:
             self._duplicate(self._ids.rpdo1, "an RPDO1 this master did not send")
 
+    @realtime
     def _on_hb_echo(self, data: bytearray) -> None:  # noqa: ARG002
         """The master heartbeat: the echo of ours, or another node using our node id."""
         cr = self._credit
@@ -822,6 +832,7 @@ class Cia402Drive(DriveABC):
             self._duplicate(c.COB_HEARTBEAT_BASE + self.config.master_node_id,
                             "a heartbeat of this master's node id that it did not send")
 
+    @realtime
     def _on_tpdo1(self, data: bytearray) -> None:
         st = self.state
         cr = self._credit
@@ -852,6 +863,7 @@ class Cia402Drive(DriveABC):
         if self._rx_flags == 3:
             self._sample_complete()
 
+    @realtime
     def _on_tpdo2(self, data: bytearray) -> None:
         st = self.state
         cr = self._credit
@@ -871,6 +883,7 @@ class Cia402Drive(DriveABC):
         if self._rx_flags == 3:
             self._sample_complete()
 
+    @realtime
     def _sample_complete(self) -> None:
         st = self.state
         st.t_s = time.monotonic()
