@@ -93,10 +93,14 @@ def _start_manual(svc: HilService) -> None:
 
 
 @pytest.mark.multiprocess
-def test_tick_allocates_no_tracked_objects(sim_factory: Any, mcast_group: str, tmp_path: Path,
-                                           monkeypatch: pytest.MonkeyPatch) -> None:
-    """gc counts over 3000 ticks of the whole tick (drive I/O, estimation, control, supervisor,
-    telemetry ring) with the simulated drive in its own process, so only this process counts."""
+def test_tick_retains_no_gc_tracked_objects(sim_factory: Any, mcast_group: str, tmp_path: Path,
+                                            monkeypatch: pytest.MonkeyPatch) -> None:
+    """The gen-0 count over 3000 ticks of the whole tick (drive I/O, estimation, control,
+    supervisor, telemetry ring), the simulated drive in its own process.
+
+    gc.get_count()[0] rises on each allocation of a gc-tracked container and falls on each
+    deallocation: this measures containers *retained* across ticks (what would feed a collection
+    pass), not what a tick allocates. tests/test_tick_allocation.py measures allocation."""
     import json
     import random
 
