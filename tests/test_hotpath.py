@@ -25,6 +25,7 @@ import inspect
 import re
 import textwrap
 from dataclasses import dataclass
+from typing import Any
 
 import pytest
 
@@ -194,21 +195,21 @@ def check_source(src: str, first_line: int = 1) -> tuple[list[Finding], list[Fin
     return found, escaped
 
 
-def _marked() -> dict[str, object]:
+def _marked() -> dict[str, Any]:
     for m in MODULES:
         importlib.import_module(m)
-    out: dict[str, object] = {}
+    out: dict[str, Any] = {}
     for name in hotpath.REGISTRY:
         mod, qual = name.split(":")
-        obj: object = importlib.import_module(mod)
+        obj: Any = importlib.import_module(mod)
         for part in qual.split("."):
             obj = getattr(obj, part)
         out[name] = obj
     return out
 
 
-def _check(fn: object) -> tuple[list[Finding], list[Finding]]:
-    lines, start = inspect.getsourcelines(fn)  # type: ignore[arg-type]
+def _check(fn: Any) -> tuple[list[Finding], list[Finding]]:
+    lines, start = inspect.getsourcelines(fn)
     # skip the decorator lines: the def is what we parse
     i = 0
     while lines[i].lstrip().startswith("@"):
@@ -236,7 +237,7 @@ def test_marker_returns_the_function_unchanged():
 def test_realtime_function_obeys_the_hot_loop_rules(name):
     fn = _marked()[name]
     found, _ = _check(fn)
-    path = inspect.getsourcefile(fn)  # type: ignore[arg-type]
+    path = inspect.getsourcefile(fn)
     assert not found, "\n".join(f"{path}:{f.line}: {f.rule}: {f.text}" for f in found)
 
 
@@ -244,7 +245,7 @@ def test_escapes_are_listed(capsys):
     rows = []
     for name, fn in sorted(_marked().items()):
         _, escaped = _check(fn)
-        path = inspect.getsourcefile(fn)  # type: ignore[arg-type]
+        path = inspect.getsourcefile(fn)
         rows += [f"{path}:{e.line}: {name}: {e.rule}: {e.text}" for e in escaped]
     with capsys.disabled():
         print(f"\n# hot: ok escapes in real-time functions ({len(rows)}):")

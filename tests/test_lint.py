@@ -62,3 +62,12 @@ def test_mypy_on_the_enforced_modules():
     assert "hil/plant.py" in files and all((ROOT / f).exists() for f in files), files
     res = _run(sys.executable, "-m", "mypy", "--no-incremental")
     assert res.returncode == 0, f"mypy on {files}:\n{res.stdout}{res.stderr}"
+
+
+def test_mypy_catches_a_type_error(tmp_path):
+    # The check can fail: the same configuration on a file that returns a str as an int.
+    bad = tmp_path / "bad.py"
+    bad.write_text("def f() -> int:\n    return 'x'\n")
+    res = _run(sys.executable, "-m", "mypy", "--no-incremental", "--config-file", str(ROOT / "pyproject.toml"),
+               str(bad))
+    assert res.returncode == 1 and "[return-value]" in res.stdout, res.stdout + res.stderr
