@@ -49,8 +49,8 @@ from typing import Any, ClassVar
 
 from hil import validate as v
 from hil.errors import ConfigError
-from hil.rtob import lowpass_coefficient
 from hil.hotpath import realtime
+from hil.rtob import lowpass_coefficient
 
 DEFAULT_DIVERGENCE_LIMIT = 1e3
 

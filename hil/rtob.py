@@ -42,8 +42,8 @@ import math
 
 from hil import validate as v
 from hil.errors import ConfigError
-from hil.params import RobotParams
 from hil.hotpath import realtime
+from hil.params import RobotParams
 
 GRAVITY_REMOVAL_MODES = ("filtered", "direct")
 FRICTION_VELOCITY_MODES = ("midpoint", "tick")

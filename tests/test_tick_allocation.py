@@ -32,10 +32,10 @@ from typing import Any
 
 import pytest
 import yaml
+from test_service import _manual, _start_manual, make_cfg
 
 from hil.safety import SupervisorState as S
 from hil.service import HilService
-from test_service import _manual, _start_manual, make_cfg
 
 N_WARM = 2000
 N = 2000
