@@ -12,7 +12,8 @@ check), carries ``# hot: ok <reason>``; the test lists every such escape, so the
 
 from __future__ import annotations
 
-from typing import Callable, TypeVar
+from collections.abc import Callable
+from typing import TypeVar
 
 __all__ = ["REGISTRY", "realtime"]
 
