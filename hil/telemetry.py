@@ -87,12 +87,16 @@ import time
 import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Mapping, Sequence
+from typing import TYPE_CHECKING, Any, Callable, Mapping, Sequence
 
 import numpy as np
 
 from hil import __version__
 from hil.errors import ConfigError, InitializationError, OperationError
+from hil.hotpath import realtime
+
+if TYPE_CHECKING:  # the CAN trace process's annotations only: imported lazily at run time
+    import subprocess
 
 log = logging.getLogger(__name__)
 
@@ -326,6 +330,7 @@ class TelemetryRing:
 
     # -- producer (tick) --------------------------------------------------------------------
 
+    @realtime
     def claim(self) -> memoryview:
         """Return the row to fill for this tick (allocation-free).
 
@@ -339,6 +344,7 @@ class TelemetryRing:
         self._dropping = False
         return self._rows[head % self.capacity]
 
+    @realtime
     def commit(self) -> None:
         """Publish the claimed row (or count it as overflow if the ring was full)."""
         if self._dropping:
