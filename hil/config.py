@@ -581,7 +581,7 @@ class ServiceOptions:
         _v.in_range("service.gil_switch_interval_s", self.gil_switch_interval_s, 1e-5, 0.1, unit="s")
         _v.one_of("service.velocity_source", self.velocity_source, ("drive", "filter"))
         if self.patient_id is not None:
-            from hil.patients import validate_patient_id
+            from hil.patient_id import validate_patient_id
 
             validate_patient_id(self.patient_id)
         _v.in_range("service.lockstep_timeout_s", self.lockstep_timeout_s, 0.001, 60.0, unit="s")

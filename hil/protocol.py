@@ -123,7 +123,7 @@ class CommandSpec:
 
 
 def _patient_id(value: Any) -> str:
-    from hil.patients import validate_patient_id  # lazy: keep the protocol import light
+    from hil.patient_id import validate_patient_id  # lazy: keep the protocol import light
 
     return validate_patient_id(value)
 

@@ -1194,7 +1194,7 @@ class HilService:
 
     def _start_session(self, patient_id: str) -> str:
         """Start a session; returns '' or the refusal reason."""
-        from hil.patients import validate_patient_id
+        from hil.patient_id import validate_patient_id
 
         try:
             pid = validate_patient_id(patient_id)

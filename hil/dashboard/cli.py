@@ -43,7 +43,7 @@ def run(args: argparse.Namespace) -> int:
     """
     patient = args.patient
     if patient is not None:
-        from hil.patients import validate_patient_id  # noqa: PLC0415  (owner G's rule)
+        from hil.patient_id import validate_patient_id  # noqa: PLC0415  (owner G's rule)
 
         patient = validate_patient_id(patient)
     validate.in_range("--rate-hz", args.rate_hz, 1.0, 50.0, unit="Hz")
