@@ -41,7 +41,7 @@ loop:
   realtime:
     timer_slack_ns: 1
 
-calibration:                     # hil.identification.ExcitationConfig; shorter than the defaults (about 40 s)
+calibration:                     # hil.commissioning.identification.ExcitationConfig; shorter than the defaults (about 40 s)
   sweep_velocities_rad_s: [0.4, 1.2]
   gravity_velocity_rad_s: 0.25
   chirp_duration_s: 6.0

@@ -67,7 +67,7 @@ state_filter:                    # theta (PID P term, cos theta) from the encode
   g_acc_rad_s: 200.0             # acceleration pseudo-differentiator cut-off (rad/s)
 
 controller:                      # PID -> acceleration reference (Fig. 6); gains in 1/s^2, 1/s^3, 1/s
-  kp: 11200.0                    # Table II; with the drive's velocity in the D term: zeta ~ 0.44 (hil.stability)
+  kp: 11200.0                    # Table II; with the drive's velocity in the D term: zeta ~ 0.44 (hil.core.stability)
   ki: 0.0
   kd: 630.0
   integral_limit: 100.0          # clamp of the integral's contribution (rad/s^2)
@@ -101,7 +101,7 @@ exercise:                        # the passive range-of-motion exercise
 
 feedforward:                     # human gravity support; the thresholds decide when it is trustworthy
   enabled: true
-  estimator: best                # which estimator feeds it (best = hil.estimators.BEST_ESTIMATOR)
+  estimator: best                # which estimator feeds it (best = hil.core.estimators.BEST_ESTIMATOR)
   support_level: 0.0             # start with no support; the clinician raises it (0..1)
   ramp_s: 1.0                    # gate and support-level ramps (s for the full range)
   excitation_window_s: 2.0       # time constant of the excitation measure (s)
@@ -117,7 +117,7 @@ feedforward:                     # human gravity support; the thresholds decide 
   j_h_min_kgm2: 0.0              # plausible J_H range (kg m^2)
   j_h_max_kgm2: 0.5
 
-safety:                          # checked in one place, the supervisor (hil/safety.py)
+safety:                          # checked in one place, the supervisor (hil/service/safety.py)
   rom_min_rad: -0.6              # lowest commanded angle (rad); also where STOPPING lowers the arm
   rom_max_rad: 1.3               # highest commanded angle (rad)
   rom_margin_rad: 0.15           # measured angle beyond the ROM by more -> FAULT
@@ -148,7 +148,7 @@ safety:                          # checked in one place, the supervisor (hil/saf
   osc_window_s: 0.5              # ... osc_max_reversals times within this window -> FAULT (oscillation)
   osc_max_reversals: 8
   saturation_fault_s: 0.1        # total current command at its clamp this long without a break -> FAULT
-  # -- plausibility of the drive's direction and scale at every enable (hil/plausibility.py) --
+  # -- plausibility of the drive's direction and scale at every enable (hil/service/plausibility.py) --
   plausibility_check: true       # no exercise starts before it passes
   plausibility_lift_rad: 0.1     # test move toward the middle of the ROM (lifts the arm off its end stop)
   plausibility_window_s: 0.2     # hold window the hold torque is averaged over

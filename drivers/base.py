@@ -32,7 +32,7 @@ from dataclasses import dataclass
 from types import TracebackType
 from typing import Any, Mapping
 
-from hil import validate as v
+from hil.core import validate as v
 
 log = logging.getLogger(__name__)
 
@@ -187,7 +187,7 @@ class BusConfig:
     @classmethod
     def from_mapping(cls, data: Mapping[str, Any], *, source: str | None = None) -> "BusConfig":
         """Build from a YAML mapping; errors name ``source`` and the key."""
-        from hil.validate import dataclass_from_mapping
+        from hil.core.validate import dataclass_from_mapping
 
         return dataclass_from_mapping(cls, data, "bus", source)
 

@@ -17,17 +17,17 @@ from hil.errors import HilError
 
 COMMANDS: dict[str, tuple[str, str]] = {
     # name: (module, one-line help)
-    "paper": ("hil.paper_cli", "reproduce the paper's simulation study (Table III, Figs 7-10)"),
-    "sim-drive": ("drivers.sim.cli", "run the simulated CiA 402 drive (EPOS4 object dictionary) on a CAN bus"),
-    "run": ("hil.service_cli", "run the service against the drive named in a config"),
-    "demo": ("hil.demo", "simulated drive + service as separate processes: a passive exercise with estimation"),
+    "paper": ("hil.paper.paper_cli", "reproduce the paper's simulation study (Table III, Figs 7-10)"),
+    "sim-drive": ("hil.service.sim_cli", "run the simulated CiA 402 drive (EPOS4 object dictionary) on a CAN bus"),
+    "run": ("hil.service.service_cli", "run the service against the drive named in a config"),
+    "demo": ("hil.service.demo", "simulated drive + service as separate processes: a passive exercise with estimation"),
     "dashboard": ("hil.dashboard.cli", "the clinician's terminal dashboard (a client of the control socket)"),
-    "doctor": ("hil.doctor", "check this machine, the CAN interface and the drive; never changes anything"),
-    "calibrate": ("hil.calibrate", "identify the robot's own J_n, k_t, B, F_S and m_R g r_R (no patient attached)"),
-    "patients": ("hil.patients", "list patients' parameter history (pseudonymous IDs)"),
-    "export": ("hil.export", "session files to Parquet, CSV or MCAP, or a clinic's hive-partitioned Parquet dataset"),
-    "bridge": ("hil.bridge", "serve the control socket's snapshots live to Foxglove (WebSocket); a client, like the dashboard"),
-    "report": ("hil.report", "a session report (HTML + PDF) from the service's session file"),
+    "doctor": ("hil.commissioning.doctor", "check this machine, the CAN interface and the drive; never changes anything"),
+    "calibrate": ("hil.commissioning.calibrate", "identify the robot's own J_n, k_t, B, F_S and m_R g r_R (no patient attached)"),
+    "patients": ("hil.patients.store", "list patients' parameter history (pseudonymous IDs)"),
+    "export": ("hil.service.export", "session files to Parquet, CSV or MCAP, or a clinic's hive-partitioned Parquet dataset"),
+    "bridge": ("hil.service.bridge", "serve the control socket's snapshots live to Foxglove (WebSocket); a client, like the dashboard"),
+    "report": ("hil.service.report", "a session report (HTML + PDF) from the service's session file"),
 }
 
 

@@ -154,7 +154,7 @@ class SimHandle:
         if self.drive is not None:
             self.drive.stop()
         if self.proc is not None:
-            from drivers.sim.launcher import stop_process
+            from hil.service.sim_launcher import stop_process
 
             stop_process(self.proc)
 
@@ -170,7 +170,7 @@ def sim_factory() -> Iterator[Callable[..., SimHandle]]:
             from drivers.base import BusConfig
             from drivers.sim.config import SimDriveConfig
             from drivers.sim.drive import SimDrive
-            from hil.config import read_yaml, section
+            from hil.config.loader import read_yaml, section
 
             data = section(read_yaml(config), "sim") if config else {}
             data.update(overrides)
@@ -180,7 +180,7 @@ def sim_factory() -> Iterator[Callable[..., SimHandle]]:
             drive.start()
             handle = SimHandle("virtual", channel, node_id, drive=drive)
         else:
-            from drivers.sim.launcher import start_sim_drive_process
+            from hil.service.sim_launcher import start_sim_drive_process
 
             if overrides:
                 raise ValueError("overrides need a config file for a sim-drive process")

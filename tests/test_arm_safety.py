@@ -21,8 +21,8 @@ from typing import Any
 import pytest
 
 from drivers.base import DrivePhase
-from hil.safety import Reason, SupervisorState as S
-from hil.service import HilService
+from hil.service.safety import Reason, SupervisorState as S
+from hil.service.hilservice import HilService
 from test_service import _manual, _start_manual, make_cfg
 
 AMP, PERIOD = 0.4, 2.0  # make_cfg's exercise: centre 0.3 rad
@@ -359,8 +359,8 @@ def test_recovery_after_the_heartbeat_reaction_without_a_restart(sim: Any, virtu
 # -- the pieces, without a drive ---------------------------------------------------------------
 def _run_check(theta_of: Any, tau_nm: float, *, velocity_scale: float = 1.0, hold: float = -0.6) -> Any:
     """Drive a PlausibilityCheck with a synthetic arm: angle theta_of(ref), hold torque tau."""
-    from hil.plausibility import PlausibilityCheck
-    from hil.safety import SafetyLimits
+    from hil.service.plausibility import PlausibilityCheck
+    from hil.service.safety import SafetyLimits
 
     pl = PlausibilityCheck(SafetyLimits(rom_min_rad=-0.7), g_r_nm=0.981)
     pl.begin(0.0, hold, 2.557)
@@ -391,8 +391,8 @@ def test_plausibility_verdicts_on_a_synthetic_arm() -> None:
     pl = _run_check(lambda r: -0.6 - (r + 0.6), g)
     assert pl.verdict is Reason.IMPLAUSIBLE_FOLLOW and pl.reversed_direction
     # near vertical gravity says nothing: refused before any move
-    from hil.plausibility import PlausibilityCheck
-    from hil.safety import SafetyLimits
+    from hil.service.plausibility import PlausibilityCheck
+    from hil.service.safety import SafetyLimits
 
     pl = PlausibilityCheck(SafetyLimits(rom_min_rad=-0.7), g_r_nm=0.981)
     pl.begin(0.0, 1.5, 2.557)

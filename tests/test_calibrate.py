@@ -14,8 +14,8 @@ import pytest
 import yaml
 
 from hil.cli import main
-from hil.config import read_yaml, section
-from hil.params import RobotParams
+from hil.config.loader import read_yaml, section
+from hil.core.params import RobotParams
 
 ACTUAL = dict(j_kgm2=0.13, k_t_nm_per_a=1.6, b_nms_per_rad=0.5, f_s_nm=0.22, g_r_nm=1.3)
 TOL = {"j_kgm2": 0.02, "k_t_nm_per_a": 0.02, "b_nms_per_rad": 0.03, "f_s_nm": 0.03, "g_r_nm": 0.02}
@@ -195,7 +195,7 @@ def test_rehearsal_on_the_simulator_from_the_shipped_config(tmp_path: Path, mcas
 
 
 def test_rom_bound_at_the_rest_angle_is_inclusive() -> None:
-    from hil.identification import ROM_START_TOLERANCE_RAD, CalibrationRefused, ExcitationConfig, MotionLimits, \
+    from hil.commissioning.identification import ROM_START_TOLERANCE_RAD, CalibrationRefused, ExcitationConfig, MotionLimits, \
         build_excitation
 
     lim = MotionLimits(-0.7, 1.3, 0.15, 4.0, 8.0)
@@ -236,7 +236,7 @@ def test_test_mass_pause_declined_keeps_the_first_run(tmp_path: Path, channel: s
     assert rc == 1 and "Attach the 1 kg test mass at 0.2 m" in text, text[-2000:]
     keep = out.with_suffix(".robot.npz")
     assert keep.exists() and f"--robot-recording {keep}" in text and not out.exists()
-    from hil.calibrate import load_recording
+    from hil.commissioning.calibrate import load_recording
 
     rec = load_recording(keep)
     assert rec.label == "robot" and rec.valid is not None and rec.valid.all()  # lockstep: every sample on time
@@ -248,8 +248,8 @@ def test_late_and_lost_frames_are_tolerated_in_real_time(channel: str) -> None:
     from drivers.base import BusConfig, DrivePhase
     from drivers.cia402.config import Cia402Config
     from drivers.cia402.driver import Cia402Drive
-    from hil.calibrate import DriveIO
-    from hil.identification import CalibrationAborted
+    from hil.commissioning.calibrate import DriveIO
+    from hil.commissioning.identification import CalibrationAborted
 
     sim = _sim(channel, lockstep=False, faults={"drop_tpdo_probability": 0.05})
     drive = Cia402Drive(BusConfig("virtual", channel), Cia402Config(drive_heartbeat_timeout_s=1.0), period_s=0.001)

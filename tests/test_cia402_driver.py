@@ -524,7 +524,7 @@ def test_any_python_can_interface_validates_with_its_own_kwargs() -> None:
 def test_pcan_without_its_library_fails_at_open_naming_it(tmp_path: Any) -> None:
     """`bus.interface: pcan` passes validation (the lab config loads anywhere) and fails at open
     with the interface and what to install, released cleanly (no traceback, no leaked bus)."""
-    from hil.config import load_service_config
+    from hil.config.loader import load_service_config
 
     lab = Path(__file__).resolve().parent.parent / "config" / "epos4-can0.yaml"
     cfg = tmp_path / "pcan.yaml"

@@ -9,9 +9,9 @@ from pathlib import Path
 import pytest
 import yaml
 
-from hil.config import CONFIG_DIR, SERVICE_SECTIONS, compose_service_config, load_service_config, read_yaml
+from hil.config.loader import CONFIG_DIR, SERVICE_SECTIONS, compose_service_config, load_service_config, read_yaml
 from hil.errors import ConfigError
-from hil.params import PatientParams
+from hil.core.params import PatientParams
 
 PROFILES = ["demo.yaml", "demo-vcan.yaml", "epos4-can0.yaml"]
 
@@ -173,7 +173,7 @@ def test_bus_port_is_checked_and_udp_multicast_only() -> None:
 
 
 def test_can_trace_on_a_virtual_bus_is_refused_before_anything_starts() -> None:
-    from hil.config import compose_service_config
+    from hil.config.loader import compose_service_config
     from hil.errors import ConfigError
 
     doc = {"bus": {"interface": "virtual", "channel": "x"}, "drive": {"driver": "cia402"},

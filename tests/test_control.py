@@ -13,9 +13,9 @@ from pathlib import Path
 
 import pytest
 
-from hil.control import ConnectionClosed, ControlClient, ControlServer, default_socket_path
+from hil.service.control import ConnectionClosed, ControlClient, ControlServer, default_socket_path
 from hil.errors import HilTimeoutError, InitializationError, NotAvailableError
-from hil.protocol import MAX_LINE_BYTES, Command
+from hil.service.protocol import MAX_LINE_BYTES, Command
 
 
 @pytest.fixture
@@ -139,7 +139,7 @@ def test_default_socket_path(monkeypatch, sockdir):
     # another user: the system service's runtime directory if it exists (the dashboard of a
     # clinician finds the systemd service), else the runtime dir only if it is theirs (or root's)
     # and writable by nobody else (changed by issue 10: any runtime dir was used as is)
-    import hil.control as hc
+    import hil.service.control as hc
 
     uid = 4321
     monkeypatch.setattr(os, "geteuid", lambda: uid)
@@ -506,7 +506,7 @@ def test_held_connections_cannot_lock_out_the_estop(sockdir):
                 h = ControlClient(srv.path, timeout_s=2.0).connect()
                 held.append(h)
                 h.request("get_status")
-            from hil.control import send_estop
+            from hil.service.control import send_estop
 
             done = threading.Event()
             reply: list = []

@@ -1,4 +1,4 @@
-"""Winter's tables and the patient model (hil/anthropometry.py)."""
+"""Winter's tables and the patient model (hil/core/anthropometry.py)."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from hil.anthropometry import (
+from hil.core.anthropometry import (
     ADULT_POPULATION,
     SEGMENT_LENGTH_FRACTION_OF_HEIGHT,
     WINTER_TABLE_4_1,
@@ -19,7 +19,7 @@ from hil.anthropometry import (
     paper_pair_comparison,
 )
 from hil.errors import ConfigError
-from hil.params import PAPER_PATIENT, PatientParams
+from hil.core.params import PAPER_PATIENT, PatientParams
 
 
 def _sig4(x: float) -> float:

@@ -1,4 +1,4 @@
-"""Controller (hil/controller.py): PID, passive ROM trajectory, Fig. 6 current reference, gravity
+"""Controller (hil/core/controller.py): PID, passive ROM trajectory, Fig. 6 current reference, gravity
 feed-forward; and the closed loop with the plant."""
 
 from __future__ import annotations
@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from hil.controller import (
+from hil.core.controller import (
     PAPER_KD,
     PAPER_KI,
     PAPER_KP,
@@ -19,9 +19,9 @@ from hil.controller import (
     gravity_feedforward_nm,
 )
 from hil.errors import ConfigError, NonFiniteError
-from hil.params import PAPER_PATIENT, PAPER_ROBOT, PatientParams, RobotParams
-from hil.plant import ElbowPlant
-from hil.statefilter import make_state_filter
+from hil.core.params import PAPER_PATIENT, PAPER_ROBOT, PatientParams, RobotParams
+from hil.core.plant import ElbowPlant
+from hil.core.statefilter import make_state_filter
 
 DT = 0.001
 
@@ -119,7 +119,7 @@ def test_pid_holds_against_constant_torque_with_analytic_offset() -> None:
 def test_closed_loop_tracks_passive_rom_on_paper_plant() -> None:
     # Fig. 6 loop on the paper plant (J_T = 0.1325, B, F_S, gravity) with gravity feed-forward of
     # the true parameters, the pseudo-differentiator velocity and the encoder quantization. The
-    # loop is stable here (hil/stability.py: pseudo_diff g=500, delay 0). Tracking error bound:
+    # loop is stable here (hil/core/stability.py: pseudo_diff g=500, delay 0). Tracking error bound:
     # e ~ (J_H a_ref + B w + F_S) / (J_n kp) <= (0.0325*5 + 0.3925*1.6 + 0.2966)/1120 = 0.98 mrad,
     # plus quantization; we assert 1.5 mrad.
     q = 2 * math.pi / (3200 * 4 * 13)

@@ -1,4 +1,4 @@
-"""Estimators (hil/estimators.py): convergence on noise-free data, the paper's equations, bad input."""
+"""Estimators (hil/core/estimators.py): convergence on noise-free data, the paper's equations, bad input."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import math
 import pytest
 
 from hil.errors import ConfigError
-from hil.estimators import (
+from hil.core.estimators import (
     BEST_ESTIMATOR,
     ESTIMATORS,
     AdalineEstimator,
@@ -17,7 +17,7 @@ from hil.estimators import (
     RlsEstimator,
     make_estimator,
 )
-from hil.rtob import Lowpass
+from hil.core.rtob import Lowpass
 
 J_H = 0.0325
 G_H = 2.6736
@@ -272,7 +272,7 @@ def test_seeded_prior_variance_sets_kalman_p0_and_speeds_convergence():
 
 # -- kalman_iv: measured regressors (issue 11) ----------------------------------------------------
 def _realistic_final_errors(step_rad, methods=("kalman_pc", "kalman_iv"), seeds=range(3), **kw):
-    from hil.simulate import SimConfig, simulate_run
+    from hil.paper.simulate import SimConfig, simulate_run
 
     cfg = SimConfig(scenario="realistic", methods=methods, encoder_step_rad=step_rad, duration_s=6.0, **kw)
     out = {m: [] for m in methods}

@@ -1,4 +1,4 @@
-"""Convergence metrics (hil/metrics.py) on constructed trajectories with known answers."""
+"""Convergence metrics (hil/core/metrics.py) on constructed trajectories with known answers."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from hil import metrics as m
+from hil.core import metrics as m
 from hil.errors import ConfigError
 
 T = np.arange(1, 6001) * 0.001  # 1 ms .. 6 s

@@ -1,4 +1,4 @@
-"""ElbowPlant (hil/plant.py) against analytic solutions.
+"""ElbowPlant (hil/core/plant.py) against analytic solutions.
 
 Bounds: RK4 with 4 sub-steps of 250 us has a local error ~ (h/tau)^5/120 per sub-step, where tau is
 the fastest time constant of the dynamics (here >= 0.05 s), i.e. < 1e-12 relative over the runs
@@ -14,8 +14,8 @@ import numpy as np
 import pytest
 
 from hil.errors import NonFiniteError
-from hil.params import PAPER_PATIENT, PAPER_ROBOT, PatientParams, RobotParams
-from hil.plant import ElbowPlant
+from hil.core.params import PAPER_PATIENT, PAPER_ROBOT, PatientParams, RobotParams
+from hil.core.plant import ElbowPlant
 
 NO_PATIENT = PatientParams(j_h_kgm2=0.0, g_h_nm=0.0, label="none")
 DT = 0.001

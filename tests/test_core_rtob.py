@@ -1,4 +1,4 @@
-"""RTOB (hil/rtob.py) against the analytic reaction torque of a noise-free plant."""
+"""RTOB (hil/core/rtob.py) against the analytic reaction torque of a noise-free plant."""
 
 from __future__ import annotations
 
@@ -8,9 +8,9 @@ import math
 import pytest
 
 from hil.errors import ConfigError
-from hil.params import PAPER_PATIENT, PAPER_ROBOT
-from hil.plant import ElbowPlant
-from hil.rtob import Lowpass, Rtob, lowpass_coefficient
+from hil.core.params import PAPER_PATIENT, PAPER_ROBOT
+from hil.core.plant import ElbowPlant
+from hil.core.rtob import Lowpass, Rtob, lowpass_coefficient
 
 DT = 0.001
 G_TOT = PAPER_ROBOT.g_r_nm + PAPER_PATIENT.g_h_nm

@@ -1,4 +1,4 @@
-"""Closed-loop stability analysis (hil/stability.py) against time-domain simulation with the real
+"""Closed-loop stability analysis (hil/core/stability.py) against time-domain simulation with the real
 per-tick objects, against the continuous limit, and DESIGN.md's claims."""
 
 from __future__ import annotations
@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from hil.errors import ConfigError
-from hil.stability import (
+from hil.core.stability import (
     closed_loop_modes,
     max_stable_kd,
     mode_of,

@@ -1,4 +1,4 @@
-"""State filters (hil/statefilter.py): filterpy equivalence, LTI models, accuracy on known
+"""State filters (hil/core/statefilter.py): filterpy equivalence, LTI models, accuracy on known
 trajectories, validation and failure paths.
 
 Accuracy bounds (test_sinusoid_error_matches_prediction). Every filter is linear, so its error on
@@ -24,7 +24,7 @@ import numpy as np
 import pytest
 
 from hil.errors import ConfigError, NonFiniteError
-from hil.statefilter import (
+from hil.core.statefilter import (
     DEFAULT_ENCODER_STEP_RAD,
     KINDS,
     KalmanCaFilter,

@@ -1,6 +1,6 @@
 """The clinician's dashboard, headless (``App.run_test(size=(80, 24))`` + Pilot), against a REAL
 running demo service (``hil demo --socket PATH``: simulated drive + service as separate
-processes), never a mock of it. A second :class:`hil.control.ControlClient` checks that the keys
+processes), never a mock of it. A second :class:`hil.service.control.ControlClient` checks that the keys
 changed the service's state.
 
 The link's failure paths (nothing listening, a peer that accepts and then says nothing, a peer
@@ -26,7 +26,7 @@ from typing import Any, Callable, Iterator
 
 import pytest
 
-from hil.control import ControlClient
+from hil.service.control import ControlClient
 from hil.dashboard.client import LinkPhase, NotConnectedError, ServiceLink, ServiceProtocolError
 from hil.errors import HilError
 

@@ -23,7 +23,7 @@ from typing import Any, Callable, Iterator
 
 import pytest
 
-from hil.control import ControlClient
+from hil.service.control import ControlClient
 
 REPO = Path(__file__).resolve().parents[1]
 FIXTURE = Path(__file__).parent / "fixtures" / "dashboard_tmux_80x24.txt"

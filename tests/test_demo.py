@@ -13,8 +13,8 @@ from typing import Any
 import pytest
 import yaml
 
-from hil.config import CONFIG_DIR, read_yaml
-from hil.estimators import BEST_ESTIMATOR
+from hil.config.loader import CONFIG_DIR, read_yaml
+from hil.core.estimators import BEST_ESTIMATOR
 
 ROOT = Path(__file__).resolve().parent.parent
 KEYS = {"loop", "truth", "estimates", "feedforward", "final_state", "session_file"}

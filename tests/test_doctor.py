@@ -14,7 +14,7 @@ import canopen
 import pytest
 
 from hil.cli import main
-from hil.doctor import (
+from hil.commissioning.doctor import (
     Check,
     DoctorOptions,
     DriveExpectation,
@@ -312,7 +312,7 @@ def test_motor_data_compared_with_config(drive: FakeLessDrive) -> None:
 @pytest.mark.multiprocess
 def test_green_on_vcan_with_the_simulated_drive_and_nothing_changed(require_socketcan: str, tmp_path: Path) -> None:
     """Inside user-mode-linux (tools/uml-vcan.sh): vcan0 + `hil sim-drive` in another process."""
-    from drivers.sim.launcher import start_sim_drive_process, stop_process
+    from hil.service.sim_launcher import start_sim_drive_process, stop_process
 
     ch = require_socketcan
     sim_cfg = tmp_path / "sim.yaml"
@@ -350,7 +350,7 @@ def test_green_on_vcan_with_the_simulated_drive_and_nothing_changed(require_sock
         stop_process(proc)
 
 
-# -- the systemd unit against the config (hil.unitfile) ----------------------------------------
+# -- the systemd unit against the config (hil.config.unitfile) ----------------------------------------
 
 ROOT = Path(__file__).resolve().parent.parent
 SHIPPED_UNIT = ROOT / "config" / "systemd" / "rehab-hil.service"

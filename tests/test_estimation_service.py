@@ -8,11 +8,11 @@ from typing import Any
 
 import pytest
 
-from hil.config import compose_service_config
+from hil.config.loader import compose_service_config
 from hil.errors import ConfigError
-from hil.safety import SupervisorState as S
-from hil.service import HilService
-from hil.stalls import StallInjector, StallPlan
+from hil.service.safety import SupervisorState as S
+from hil.service.hilservice import HilService
+from hil.service.stalls import StallInjector, StallPlan
 
 TRUTH_J = 0.0325
 TRUTH_G = 2.6736

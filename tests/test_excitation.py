@@ -1,4 +1,4 @@
-"""The identification exercise (hil/excitation.py): limits, information, and what it saves."""
+"""The identification exercise (hil/core/excitation.py): limits, information, and what it saves."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from hil.errors import ConfigError, NonFiniteError
-from hil.excitation import IdentificationTrajectory, design_multisine
+from hil.core.excitation import IdentificationTrajectory, design_multisine
 
 
 def _sampled(traj, t_end, dt=0.001):
@@ -56,8 +56,8 @@ def test_identification_exercise_cuts_the_time_to_2_percent_at_1_5_percent_curre
     delay, the same ROM: kalman_iv's mean time to 2 % over 10 seeds is at most half that of the
     default exercise (issue 11; measured 0.82 s against 2.33 s, 0.35x). The landed design, with
     its amplitude ramp lengthened to 0.9 s to keep the limits, saved only 0.58x."""
-    from hil import metrics as m
-    from hil.simulate import SimConfig, simulate_run
+    from hil.core import metrics as m
+    from hil.paper.simulate import SimConfig, simulate_run
 
     def t2(trajectory):
         cfg = SimConfig(scenario="realistic", methods=("kalman_iv",), current_noise_std_a=0.055, trajectory=trajectory)

@@ -15,9 +15,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from hil.export import UNASSIGNED, patient_segments, session_start_ns, session_truth, strict_json, to_pandas
+from hil.service.export import UNASSIGNED, patient_segments, session_start_ns, session_truth, strict_json, to_pandas
 from hil.errors import NotAvailableError
-from hil.telemetry import RecordLayout, SessionWriter, TelemetryRing, default_fields, read_session
+from hil.service.telemetry import RecordLayout, SessionWriter, TelemetryRing, default_fields, read_session
 
 REPO = Path(__file__).resolve().parent.parent
 README = REPO / "README.md"

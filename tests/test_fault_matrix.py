@@ -1,4 +1,4 @@
-"""The fault matrix (hil/faultmatrix.py, docs/hazards.md): every row against the simulated
+"""The fault matrix (hil/commissioning/faultmatrix.py, docs/hazards.md): every row against the simulated
 drive, asserted on the arm's TRUE state (the plant's), not on what the service believed.
 
 Criteria for every row (``faultmatrix.judge``): peak |velocity| at most the exercise's own (the
@@ -16,7 +16,7 @@ from pathlib import Path
 
 import pytest
 
-from hil import faultmatrix as fm
+from hil.commissioning import faultmatrix as fm
 
 
 # Rows that still fail after the last merge of the product branch (issue9) because the product

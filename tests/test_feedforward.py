@@ -1,6 +1,6 @@
 """Gravity feed-forward trust gate, ramps, support level, and divergence isolation.
 
-Driven by the real estimators (hil.estimators) on synthetic passive-exercise data
+Driven by the real estimators (hil.core.estimators) on synthetic passive-exercise data
 (y = J_H ddtheta + g_h cos theta + noise).
 """
 
@@ -13,8 +13,8 @@ import random
 import pytest
 
 from hil.errors import ConfigError
-from hil.estimators import make_estimator
-from hil.feedforward import FeedForwardConfig, GravityFeedForward, TrustStatus
+from hil.core.estimators import make_estimator
+from hil.core.feedforward import FeedForwardConfig, GravityFeedForward, TrustStatus
 
 DT = 0.001
 J_H = 0.0325
@@ -211,7 +211,7 @@ def test_bad_config_names_key(data: dict, key: str) -> None:
 
 
 def test_estimator_name_resolves_best() -> None:
-    from hil.estimators import BEST_ESTIMATOR
+    from hil.core.estimators import BEST_ESTIMATOR
 
     assert FeedForwardConfig().estimator_name() == BEST_ESTIMATOR
     assert FeedForwardConfig(estimator="rls").estimator_name() == "rls"

@@ -10,7 +10,7 @@ import yaml
 from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
-from hil.config import compose_service_config, read_yaml
+from hil.config.loader import compose_service_config, read_yaml
 from hil.errors import ConfigError
 
 _scalars = st.none() | st.booleans() | st.integers() | st.floats(allow_nan=False) | st.text(max_size=20)

@@ -14,8 +14,8 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from hil import protocol as proto
-from hil.control import ControlClient, ControlServer
+from hil.service import protocol as proto
+from hil.service.control import ControlClient, ControlServer
 
 _names = st.sampled_from([*proto.COMMANDS, "", "estop ", "ESTOP", "x" * 300])
 _json_scalars = st.none() | st.booleans() | st.integers() | st.floats(allow_nan=True, allow_infinity=True) | st.text()

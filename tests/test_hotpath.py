@@ -1,4 +1,4 @@
-"""The hot-loop rules, checked on the code of every function marked ``@realtime`` (hil/hotpath.py).
+"""The hot-loop rules, checked on the code of every function marked ``@realtime`` (hil/core/hotpath.py).
 
 The rule set (docs/design.md, "Hot-loop rules"): a real-time function contains no
 
@@ -29,52 +29,52 @@ from typing import Any
 
 import pytest
 
-from hil import hotpath
+from hil.core import hotpath
 
 #: The modules whose real-time functions are marked; importing them fills hotpath.REGISTRY.
 MODULES = (
-    "hil.service",
-    "hil.rtloop",
-    "hil.statefilter",
-    "hil.rtob",
-    "hil.estimators",
-    "hil.feedforward",
-    "hil.controller",
-    "hil.safety",
-    "hil.plausibility",
-    "hil.telemetry",
+    "hil.service.hilservice",
+    "hil.service.rtloop",
+    "hil.core.statefilter",
+    "hil.core.rtob",
+    "hil.core.estimators",
+    "hil.core.feedforward",
+    "hil.core.controller",
+    "hil.service.safety",
+    "hil.service.plausibility",
+    "hil.service.telemetry",
     "drivers.cia402.codec",
-    "hil.control",
+    "hil.service.control",
     "drivers.cia402.driver",
 )
 
 #: What must stay marked: the tick and each stage it runs every period. Unmarking one fails here.
 REQUIRED = (
-    "hil.service:HilService._tick",
-    "hil.service:HilService._record",
-    "hil.service:ExerciseRunner.step",
-    "hil.rtloop:RtLoop.wait_next",
-    "hil.rtloop:RtLoop.tick_done",
-    "hil.rtloop:LoopStats.record",
-    "hil.statefilter:KalmanCaFilter.update",
-    "hil.statefilter:PseudoDiffFilter.update",
-    "hil.rtob:Rtob.update",
-    "hil.estimators:Estimator.update",
-    "hil.estimators:RlsEstimator._update",
-    "hil.estimators:RlsEstimator._regressors",
-    "hil.estimators:Estimator._ok",
-    "hil.statefilter:KalmanCaFilter._predict",
-    "hil.feedforward:GravityFeedForward.update",
-    "hil.controller:Pid.update",
-    "hil.controller:quintic_smoothstep",
-    "hil.controller:PassiveRomTrajectory.evaluate",
-    "hil.statefilter:_check_meas",
+    "hil.service.hilservice:HilService._tick",
+    "hil.service.hilservice:HilService._record",
+    "hil.service.hilservice:ExerciseRunner.step",
+    "hil.service.rtloop:RtLoop.wait_next",
+    "hil.service.rtloop:RtLoop.tick_done",
+    "hil.service.rtloop:LoopStats.record",
+    "hil.core.statefilter:KalmanCaFilter.update",
+    "hil.core.statefilter:PseudoDiffFilter.update",
+    "hil.core.rtob:Rtob.update",
+    "hil.core.estimators:Estimator.update",
+    "hil.core.estimators:RlsEstimator._update",
+    "hil.core.estimators:RlsEstimator._regressors",
+    "hil.core.estimators:Estimator._ok",
+    "hil.core.statefilter:KalmanCaFilter._predict",
+    "hil.core.feedforward:GravityFeedForward.update",
+    "hil.core.controller:Pid.update",
+    "hil.core.controller:quintic_smoothstep",
+    "hil.core.controller:PassiveRomTrajectory.evaluate",
+    "hil.core.statefilter:_check_meas",
     "drivers.cia402.codec:UnitScale.torque_nm_to_permille",
-    "hil.safety:Supervisor.observe",
-    "hil.safety:Supervisor.limit",
-    "hil.telemetry:TelemetryRing.claim",
-    "hil.telemetry:TelemetryRing.commit",
-    "hil.control:ControlServer.poll_command",
+    "hil.service.safety:Supervisor.observe",
+    "hil.service.safety:Supervisor.limit",
+    "hil.service.telemetry:TelemetryRing.claim",
+    "hil.service.telemetry:TelemetryRing.commit",
+    "hil.service.control:ControlServer.poll_command",
     "drivers.cia402.driver:Cia402Drive.poll",
     "drivers.cia402.driver:Cia402Drive.write",
     "drivers.cia402.driver:Cia402Drive.send_sync",

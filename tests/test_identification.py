@@ -1,4 +1,4 @@
-"""Robot identification core against the plant (hil.plant.ElbowPlant) with robot parameters
+"""Robot identification core against the plant (hil.core.plant.ElbowPlant) with robot parameters
 different from the defaults: recovery within stated tolerances, and every refusal/abort path."""
 
 from __future__ import annotations
@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from hil.errors import ConfigError
-from hil.identification import (
+from hil.commissioning.identification import (
     CalibrationAborted,
     CalibrationRefused,
     ExcitationConfig,
@@ -25,8 +25,8 @@ from hil.identification import (
     scale_test_mass,
     with_added_load,
 )
-from hil.params import PAPER_PATIENT, PAPER_ROBOT, PatientParams, RobotParams
-from hil.plant import ElbowPlant
+from hil.core.params import PAPER_PATIENT, PAPER_ROBOT, PatientParams, RobotParams
+from hil.core.plant import ElbowPlant
 
 NOMINAL = PAPER_ROBOT
 ACTUAL = RobotParams(j_kgm2=0.13, k_t_nm_per_a=1.6, b_nms_per_rad=0.5, f_s_nm=0.22, g_r_nm=1.3)

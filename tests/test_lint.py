@@ -59,7 +59,7 @@ def test_ruff_catches_an_undefined_name(tmp_path):
 
 def test_mypy_on_the_enforced_modules():
     files = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["mypy"]["files"]
-    assert "hil/plant.py" in files and all((ROOT / f).exists() for f in files), files
+    assert "hil/core/plant.py" in files and all((ROOT / f).exists() for f in files), files
     res = _run(sys.executable, "-m", "mypy", "--no-incremental")
     assert res.returncode == 0, f"mypy on {files}:\n{res.stdout}{res.stderr}"
 

@@ -8,9 +8,9 @@ import math
 import pytest
 
 from hil.cli import main
-from hil.estimators import BEST_ESTIMATOR
-from hil.paper import run_reproduction
-from hil.simulate import SimConfig
+from hil.core.estimators import BEST_ESTIMATOR
+from hil.paper.reproduction import run_reproduction
+from hil.paper.simulate import SimConfig
 
 METHOD_KEYS = {
     "j_h_median", "j_h_err_pct", "j_h_iqr", "g_h_median", "g_h_err_pct", "g_h_iqr",

@@ -12,7 +12,7 @@ import pytest
 
 from hil.cli import main
 from hil.errors import ConfigError
-from hil.patients import PatientStore, default_patient_root, validate_patient_id
+from hil.patients.store import PatientStore, default_patient_root, validate_patient_id
 
 
 def _rec(store: PatientStore, pid: str, j: float, g: float, t0: float = 1.8e9, **kw) -> None:
@@ -139,7 +139,7 @@ def test_corrupt_and_foreign_lines_skipped(tmp_path: Path) -> None:
 def test_append_only_survives_kill_during_writes(tmp_path: Path) -> None:
     """A writer killed mid-stream leaves a file whose complete lines all parse."""
     code = (
-        "import sys; from hil.patients import PatientStore\n"
+        "import sys; from hil.patients.store import PatientStore\n"
         "s = PatientStore(sys.argv[1])\n"
         "for i in range(100000):\n"
         "    s.record_session('P0007', j_h_kgm2=0.03, g_h_nm=2.6, var_j_h=0, var_g_h=0,\n"
@@ -202,7 +202,7 @@ def test_cli_root_from_config(tmp_path: Path, capsys: pytest.CaptureFixture[str]
 
 
 def test_progress_records_one_per_session_and_corrupt_lines_skipped(tmp_path: Path) -> None:
-    from hil.patients import SessionProgress
+    from hil.patients.store import SessionProgress
 
     store = PatientStore(tmp_path / "p")
 
@@ -225,7 +225,7 @@ def test_progress_records_one_per_session_and_corrupt_lines_skipped(tmp_path: Pa
 
 def test_tools_read_the_deployed_services_data_dir_when_it_exists(tmp_path: Path,
                                                                    monkeypatch: pytest.MonkeyPatch) -> None:
-    import hil.patients as patients
+    import hil.patients.store as patients
 
     monkeypatch.setenv("XDG_DATA_HOME", str(tmp_path / "home"))
     monkeypatch.setattr(patients, "DEPLOYED_DATA_DIR", tmp_path / "var-lib")

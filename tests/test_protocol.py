@@ -7,7 +7,7 @@ import json
 import pytest
 
 from hil.errors import CommandRejected
-from hil.protocol import (
+from hil.service.protocol import (
     COMMANDS,
     MAX_LINE_BYTES,
     Command,

@@ -1,4 +1,4 @@
-"""Session reports made by the service from its 1 kHz session file (``hil.report``).
+"""Session reports made by the service from its 1 kHz session file (``hil.service.report``).
 
 The service runs in lockstep against the real simulated drive on a virtual bus (as in
 test_service.py); a patient session with a therapist, a note, a pain rating, an exercise and an
@@ -21,9 +21,9 @@ from typing import Any
 
 import pytest
 
-from hil.config import compose_service_config
-from hil.safety import SupervisorState as S
-from hil.service import HilService
+from hil.config.loader import compose_service_config
+from hil.service.safety import SupervisorState as S
+from hil.service.hilservice import HilService
 
 pytestmark = pytest.mark.timeout(300)
 
@@ -83,7 +83,7 @@ def dump_dom(html: Path, tmp: Path) -> str:
 
 def test_session_commands_refused_without_a_session_and_checked(sim: Any, virtual_channel: str,
                                                                 tmp_path: Path) -> None:
-    from hil.protocol import ProtocolError, parse_command
+    from hil.service.protocol import ProtocolError, parse_command
 
     svc = HilService(make_cfg(virtual_channel, tmp_path), install_signal_handlers=False)
     try:
@@ -111,8 +111,8 @@ def test_session_commands_refused_without_a_session_and_checked(sim: Any, virtua
 
 
 def test_service_report_from_the_session_file(sim: Any, virtual_channel: str, tmp_path: Path) -> None:
-    from hil.patients import PatientStore, default_patient_root
-    from hil.report import load_patient_session, summarize
+    from hil.patients.store import PatientStore, default_patient_root
+    from hil.service.report import load_patient_session, summarize
 
     cfg = make_cfg(virtual_channel, tmp_path)
     svc = HilService(cfg, install_signal_handlers=False)

@@ -14,7 +14,7 @@ from array import array
 import pytest
 
 from hil.errors import ConfigError
-from hil.rtloop import (
+from hil.service.rtloop import (
     HIST_BINS_US,
     LoopConfig,
     LoopMode,
@@ -289,7 +289,7 @@ def test_configure_realtime_reports_and_never_raises():
     rep = _run_child(
         """
         import json, os
-        from hil.rtloop import configure_realtime, RealtimeConfig
+        from hil.service.rtloop import configure_realtime, RealtimeConfig
         r = configure_realtime(RealtimeConfig(priority=1, cpus=(0,), timer_slack_ns=1, lock_memory=False,
                                               switch_interval_s=0.0005))
         d = r.to_dict()
@@ -313,7 +313,7 @@ def test_configure_realtime_reports_what_was_refused():
     rep = _run_child(
         """
         import json, os
-        from hil.rtloop import configure_realtime, RealtimeConfig
+        from hil.service.rtloop import configure_realtime, RealtimeConfig
         r = configure_realtime(RealtimeConfig(cpus=(4095,), timer_slack_ns=1))
         print(json.dumps(r.to_dict()))
         """

@@ -10,7 +10,7 @@ import pytest
 
 from drivers.base import DrivePhase
 from hil.errors import ConfigError
-from hil.safety import (
+from hil.service.safety import (
     TRANSITIONS,
     DriveRequest,
     Reason,

@@ -13,9 +13,9 @@ from typing import Any
 
 import pytest
 
-from hil.config import compose_service_config
-from hil.safety import Reason, SupervisorState as S
-from hil.service import ExerciseRunner, HilService, LoweringMove
+from hil.config.loader import compose_service_config
+from hil.service.safety import Reason, SupervisorState as S
+from hil.service.hilservice import ExerciseRunner, HilService, LoweringMove
 
 TRUTH_J = 0.0325
 TRUTH_G = 2.6736
@@ -69,7 +69,7 @@ def test_passive_exercise_estimates_within_3_percent_and_feedforward(sim: Any, v
     assert (lp["missed"], lp["late"], lp["overruns"], lp["skipped"]) == (0, 0, 0, 0)
     assert summary["tick_errors"] == 0 and summary["tpdo_missing"] == 0
     # the session file is readable and holds every tick
-    from hil.telemetry import read_session
+    from hil.service.telemetry import read_session
 
     sess = read_session(summary["session_file"])
     assert len(sess.records) == summary["loop"]["ticks"]
@@ -263,7 +263,7 @@ def test_diverging_feedforward_estimator_never_reaches_the_feedforward(sim: Any,
 
 
 def test_session_seeds_estimators_and_records(sim: Any, virtual_channel: str, tmp_path: Path) -> None:
-    from hil.patients import PatientStore, default_patient_root
+    from hil.patients.store import PatientStore, default_patient_root
 
     cfg = make_cfg(virtual_channel, tmp_path, exercise={"autostart": False})
     store = PatientStore(default_patient_root(cfg.telemetry.data_dir))
@@ -315,7 +315,7 @@ def test_drive_silence_faults_at_the_first_missing_sample_in_lockstep(sim: Any, 
 
 
 def test_exercise_runner_and_lowering_are_smooth() -> None:
-    from hil.controller import PassiveRomTrajectory
+    from hil.core.controller import PassiveRomTrajectory
 
     run = ExerciseRunner(PassiveRomTrajectory(0.4, 2.0, 0.3, 1.0, 2), 0.5)
     run.begin(PassiveRomTrajectory(0.4, 2.0, 0.3, 1.0, 2), -0.7, 0.5)

@@ -22,7 +22,7 @@ from typing import Any, Iterator
 import pytest
 import yaml
 
-from hil.config import CONFIG_DIR, read_yaml
+from hil.config.loader import CONFIG_DIR, read_yaml
 
 pytestmark = [pytest.mark.multiprocess, pytest.mark.slow]
 
@@ -72,7 +72,7 @@ class Service:
         self.client: Any = None
 
     def connect(self, timeout_s: float = 20.0) -> Any:
-        from hil.control import ControlClient
+        from hil.service.control import ControlClient
 
         deadline = time.monotonic() + timeout_s
         while True:
@@ -268,7 +268,7 @@ def test_a_diverging_estimator_never_reaches_the_feedforward(tmp_path: Path, mca
     assert summary["feedforward"]["status"].startswith("estimator diverged")
     assert summary["feedforward"]["max_nm"] <= 1.05 * TRUTH_G
     # in the session file, no tick's applied offset exceeds robot + true human gravity
-    from hil.telemetry import read_session
+    from hil.service.telemetry import read_session
 
     rec = read_session(summary["session_file"]).records
     assert float(abs(rec["ff_nm"]).max()) <= 0.981 + 1.05 * TRUTH_G
@@ -320,7 +320,7 @@ def test_the_session_file_survives_kill_9_and_replays_to_the_same_estimates(
     path = st["session"]["file"]
     os.kill(svc.proc.pid, signal.SIGKILL)
     svc.proc.wait(10)
-    from hil.telemetry import read_session
+    from hil.service.telemetry import read_session
 
     sess = read_session(path)
     assert not sess.closed_cleanly

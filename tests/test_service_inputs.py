@@ -12,10 +12,10 @@ import can
 import pytest
 import yaml
 
-from hil.config import compose_service_config
-from hil.control import ControlClient
-from hil.safety import SupervisorState as S
-from hil.service import HilService
+from hil.config.loader import compose_service_config
+from hil.service.control import ControlClient
+from hil.service.safety import SupervisorState as S
+from hil.service.hilservice import HilService
 
 
 def make_cfg(channel: str, tmp_path: Path, **sections: dict[str, Any]) -> Any:
@@ -261,7 +261,7 @@ def test_writer_error_through_the_write_seam(tmp_path: Path) -> None:
     import errno
     import os
 
-    from hil.telemetry import RecordLayout, SessionWriter, TelemetryRing, default_fields
+    from hil.service.telemetry import RecordLayout, SessionWriter, TelemetryRing, default_fields
 
     budget = [64 * 1024]
     rng = __import__("numpy").random.default_rng(7)  # random rows: compressed chunks stay large

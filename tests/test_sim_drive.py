@@ -516,7 +516,7 @@ def test_garbage_is_counted_never_fatal(sim_factory, virtual_channel, raw):
 
 @pytest.mark.multiprocess
 def test_sim_drive_process_over_udp_multicast(sim_factory, mcast_group):
-    from drivers.sim.launcher import stop_process
+    from hil.service.sim_launcher import stop_process
 
     h = sim_factory("udp_multicast", mcast_group, config=DATA / "sim_paper.yaml")
     assert h.sdo_u(0x1018, 1) == 0xFB

@@ -166,12 +166,12 @@ def test_bitrate_restart_txqueuelen_agree_everywhere() -> None:
     assert _one(net, "CAN", "RestartSec") == f"{restart_ms}ms"
     link = _parse_unit(UNITS / "80-can0.link")
     assert int(_one(link, "Link", "TransmitQueueLength")) == txq
-    from hil.doctor import DoctorOptions
+    from hil.commissioning.doctor import DoctorOptions
 
     assert DoctorOptions().restart_ms == restart_ms and DoctorOptions().min_txqueuelen <= txq
     cfg = ROOT / "config" / "epos4-can0.yaml"
     if cfg.exists():  # E2's profile: its bus must be what the units bring up
-        from hil.config import read_yaml, section
+        from hil.config.loader import read_yaml, section
 
         bus = section(read_yaml(cfg), "bus")
         assert bus.get("channel") == "can0" and bus.get("bitrate_bps", 1_000_000) == bitrate
@@ -206,9 +206,9 @@ def test_link_keys_known_to_installed_udevd() -> None:
 def test_shipped_unit_is_generated_from_the_shipped_config() -> None:
     """One source of truth: the unit's real-time lines are what the lab config asks for."""
     from drivers.base import BusConfig
-    from hil import unitfile
-    from hil.config import read_yaml, section
-    from hil.rtloop import LoopConfig
+    from hil.config import unitfile
+    from hil.config.loader import read_yaml, section
+    from hil.service.rtloop import LoopConfig
 
     doc = read_yaml(ROOT / "config" / "epos4-can0.yaml")
     loop = LoopConfig.from_mapping(section(doc, "loop"))

@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 
 from hil.errors import ConfigError, InitializationError, OperationError
-from hil.telemetry import (
+from hil.service.telemetry import (
     CHUNK_MAGIC,
     CHUNK_SHUFFLE,
     CHUNK_ZLIB,
@@ -305,7 +305,7 @@ def test_chunk_encoding_golden_layout():
 
 _CHILD = r"""
 import sys, time
-from hil.telemetry import Field, RecordLayout, TelemetryRing, SessionWriter
+from hil.service.telemetry import Field, RecordLayout, TelemetryRing, SessionWriter
 lay = RecordLayout((Field("t_s", "s"), Field("tick", "1"), Field("x", "rad")))
 ring = TelemetryRing(lay, capacity=1 << 16)
 w = SessionWriter(sys.argv[1], ring, metadata={"child": True}, chunk_records=200, chunk_period_s=0.02).start()
@@ -421,7 +421,7 @@ def test_can_trace_process_records_the_bus_from_outside(tmp_path: Path):
 
     import can
 
-    from hil.telemetry import start_can_trace_process, stop_can_trace_process
+    from hil.service.telemetry import start_can_trace_process, stop_can_trace_process
 
     group = f"239.255.{random.randint(1, 254)}.{random.randint(1, 254)}"
     path = tmp_path / "wire.asc"
@@ -443,7 +443,7 @@ def test_can_trace_process_records_the_bus_from_outside(tmp_path: Path):
 
 def test_can_trace_process_refuses_virtual(tmp_path: Path):
     from hil.errors import NotAvailableError
-    from hil.telemetry import start_can_trace_process
+    from hil.service.telemetry import start_can_trace_process
 
     with pytest.raises(NotAvailableError, match="virtual"):
         start_can_trace_process(tmp_path / "x.asc", interface="virtual", channel="x")
@@ -568,7 +568,7 @@ def test_writer_warns_when_the_file_grows_and_records_its_cost(tmp_path: Path, c
     ring = TelemetryRing(small_layout(), 4096)
     w = SessionWriter(tmp_path / "big.rhs", ring, chunk_records=100, chunk_period_s=100.0, warn_bytes=2000,
                       min_free_bytes=1 << 62, fsync=False)
-    with caplog.at_level("WARNING", logger="hil.telemetry"):
+    with caplog.at_level("WARNING", logger="hil.service.telemetry"):
         for k in range(3000):
             fill(ring, k)
         w._flush_records(force=True)

@@ -34,8 +34,8 @@ import pytest
 import yaml
 from test_service import _manual, _start_manual, make_cfg
 
-from hil.safety import SupervisorState as S
-from hil.service import HilService
+from hil.service.safety import SupervisorState as S
+from hil.service.hilservice import HilService
 
 N_WARM = 2000
 N = 2000

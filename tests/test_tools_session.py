@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from hil.telemetry import read_session
+from hil.service.telemetry import read_session
 
 REPO = Path(__file__).resolve().parent.parent
 REPLAY = REPO / "tools" / "replay_session.py"
@@ -25,8 +25,8 @@ BIAS = REPO / "tools" / "session_bias.py"
 # exactly as the service does (DESIGN.md record, est_update, estimator columns, reset events).
 RECORDER = r'''
 import math, random, sys, time
-from hil.estimators import make_estimator
-from hil.telemetry import RecordLayout, SessionWriter, TelemetryRing, default_fields
+from hil.core.estimators import make_estimator
+from hil.service.telemetry import RecordLayout, SessionWriter, TelemetryRing, default_fields
 
 def record(path, n_ticks, lam=0.9998, forever=False, seed=1, chunk_records=250):
     dt, g_rec = 0.001, 200.0
@@ -251,7 +251,7 @@ def _plot_module():
 
 
 def test_plot_session_uses_the_header_truth_titles_and_the_applied_feedforward(tmp_path: Path):
-    from hil.telemetry import Field, RecordLayout, SessionWriter, TelemetryRing
+    from hil.service.telemetry import Field, RecordLayout, SessionWriter, TelemetryRing
 
     lay = RecordLayout(tuple(Field(n, "1") for n in (
         "t_s", "theta_rad", "cos_theta", "ff_nm", "ff_active", "rls.j_h_kgm2", "rls.g_h_nm", "wake_us", "cost_us")))

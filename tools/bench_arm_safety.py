@@ -13,9 +13,9 @@ from pathlib import Path
 from drivers.base import BusConfig
 from drivers.sim.config import SimDriveConfig
 from drivers.sim.drive import SimDrive
-from hil.service import HilService
-from hil.safety import SupervisorState as S, SafetyLimits
-from hil.config import compose_service_config
+from hil.service.hilservice import HilService
+from hil.service.safety import SupervisorState as S, SafetyLimits
+from hil.config.loader import compose_service_config
 
 
 def make_cfg(channel, tmp_path, **sections):

@@ -37,7 +37,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from soak import Service, stall_baseline  # noqa: E402
 
-from hil.control import ControlClient  # noqa: E402
+from hil.service.control import ControlClient  # noqa: E402
 
 
 def counters(sock: Path) -> dict[str, Any]:

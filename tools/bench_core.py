@@ -3,7 +3,7 @@
 
 The tick is what the service computes per sample: state filter + RTOB + every estimator + trajectory
 + PID + Fig. 6 current reference (no I/O, no plant). Inputs are a recorded closed-loop run of
-:mod:`hil.simulate` (realistic scenario) so branches are representative. Each figure is the
+:mod:`hil.paper.simulate` (realistic scenario) so branches are representative. Each figure is the
 median and p99 over ``--repeat`` x ``--samples`` single-call timings with ``perf_counter_ns``
 (the timer's own overhead, measured the same way around an empty call, is subtracted and reported).
 
@@ -24,12 +24,12 @@ import platform
 import sys
 import time
 
-from hil.controller import PassiveRomTrajectory, Pid, current_reference_a
-from hil.estimators import ESTIMATORS, make_estimator
-from hil.params import PAPER_ROBOT
-from hil.rtob import Rtob
-from hil.simulate import SimConfig, simulate_run
-from hil.statefilter import make_state_filter
+from hil.core.controller import PassiveRomTrajectory, Pid, current_reference_a
+from hil.core.estimators import ESTIMATORS, make_estimator
+from hil.core.params import PAPER_ROBOT
+from hil.core.rtob import Rtob
+from hil.paper.simulate import SimConfig, simulate_run
+from hil.core.statefilter import make_state_filter
 
 
 def _stats(ns: list[int], overhead_ns: float) -> dict[str, float]:

@@ -4,7 +4,7 @@
 The topology of ``hil demo``: the simulated drive (``hil sim-drive``) in a process of its own on
 udp_multicast, ``config/demo.yaml`` (the measured regressor, ``estimators.regressor:
 velocity_difference``), the service in real time. The service runs in *this* process, so that
-the in-process stall seam (:mod:`hil.stalls`) can stop its loop at seeded times: 30 ms stalls,
+the in-process stall seam (:mod:`hil.service.stalls`) can stop its loop at seeded times: 30 ms stalls,
 ``--stall-pct`` of the time. The machine's own baseline (``tools/bench_stalls.py``: how much a
 busy loop and an empty 1 kHz loop lose on this host) is measured in the same run and printed
 beside, since on a shared VM the host's stalls add to the injected ones.
@@ -46,11 +46,11 @@ def baseline(duration_s: float) -> dict[str, Any] | None:
 
 
 def one_run(duration_s: float, stall_pct: float, seed: int) -> dict[str, Any]:
-    from drivers.sim.launcher import start_sim_drive_process, stop_process
-    from hil.config import compose_service_config
-    from hil.demo import _multicast_ok, _set_fifo, build_doc
-    from hil.service import HilService
-    from hil.stalls import StallInjector, StallPlan
+    from hil.service.sim_launcher import start_sim_drive_process, stop_process
+    from hil.config.loader import compose_service_config
+    from hil.service.demo import _multicast_ok, _set_fifo, build_doc
+    from hil.service.hilservice import HilService
+    from hil.service.stalls import StallInjector, StallPlan
 
     ns = argparse.Namespace(config=None, patient=None, duration=duration_s, lockstep=False)
     doc, src = build_doc(ns)

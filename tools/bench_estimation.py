@@ -19,7 +19,7 @@ Sweeps (``--sweep``, comma list):
 * ``patient``: paper and Winter 55/70/90 kg (config/patients);
 * ``trajectory``: the default exercise against the identification exercise;
 * ``service``: the real service (in-process, simulated EPOS4 on a virtual bus), lockstep and real
-  time, stalls {0, 5, 10} % of the time (30 ms each, hil/stalls.py), ``--service-seeds`` runs
+  time, stalls {0, 5, 10} % of the time (30 ms each, hil/service/stalls.py), ``--service-seeds`` runs
   of ``--service-s`` each; times from the estimates sampled every 10 ms.
 
 ``--quick`` runs a representative subset (fewer points). A progress bar goes to stderr; the JSON
@@ -45,9 +45,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import numpy as np  # noqa: E402
 
-from hil import metrics as m  # noqa: E402
-from hil.paper_cli import load_patient  # noqa: E402
-from hil.simulate import EPOS4_ENCODER_STEP_RAD, SimConfig, oracle_estimates, simulate_run  # noqa: E402
+from hil.core import metrics as m  # noqa: E402
+from hil.paper.paper_cli import load_patient  # noqa: E402
+from hil.paper.simulate import EPOS4_ENCODER_STEP_RAD, SimConfig, oracle_estimates, simulate_run  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 PATIENTS = {
@@ -172,9 +172,9 @@ def service_point(seeds: int, *, mode: str, stall_pct: float, duration_s: float)
     from drivers.base import BusConfig
     from drivers.sim.config import SimDriveConfig
     from drivers.sim.drive import SimDrive
-    from hil.config import compose_service_config
-    from hil.service import HilService
-    from hil.stalls import StallInjector, StallPlan
+    from hil.config.loader import compose_service_config
+    from hil.service.hilservice import HilService
+    from hil.service.stalls import StallInjector, StallPlan
 
     truth = (0.0325, 2.6736)
     per: dict[str, list[dict[str, float]]] = {}

@@ -107,7 +107,7 @@ def _worker(impl: str, period_s: float, duration_s: float, work_us: float, late_
 
     if impl == "ours":
         sys.path.insert(0, str(REPO))
-        from hil.rtloop import RtLoop, gc_frozen
+        from hil.service.rtloop import RtLoop, gc_frozen
 
         kw = {} if spin_us is None else {"spin_s": spin_us * 1e-6}
         loop = RtLoop(period_s, late_threshold_s=late_us * 1e-6, **kw)
@@ -321,10 +321,10 @@ def _stats(segments, period_s: float) -> dict:
 
 
 def _can_trace_cost(n: int = 20000) -> dict:
-    """Per-frame cost of hil.telemetry.CanTraceRecorder: the tick's enqueue, and the writer
+    """Per-frame cost of hil.service.telemetry.CanTraceRecorder: the tick's enqueue, and the writer
     thread's Message build + python-can logger write (measured as wall time to drain)."""
     sys.path.insert(0, str(REPO))
-    from hil.telemetry import CanTraceRecorder
+    from hil.service.telemetry import CanTraceRecorder
 
     out = {}
     with tempfile.TemporaryDirectory(prefix="bench_trace_") as d:

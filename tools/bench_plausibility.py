@@ -37,9 +37,9 @@ def run_case(patient: dict[str, Any], drive_cfg: dict[str, Any], sim_opt: dict[s
     from drivers.base import BusConfig
     from drivers.sim.config import SimDriveConfig
     from drivers.sim.drive import SimDrive
-    from hil.config import compose_service_config
-    from hil.safety import SupervisorState as S
-    from hil.service import HilService
+    from hil.config.loader import compose_service_config
+    from hil.service.safety import SupervisorState as S
+    from hil.service.hilservice import HilService
 
     ch = f"bench-plaus-{os.getpid()}-{time.monotonic_ns()}"
     sim_map: dict[str, Any] = {"lockstep": True, "theta0_rad": theta0, "theta_min_rad": -0.7, "node_id": 1,
@@ -85,7 +85,7 @@ def main() -> int:
     a = ap.parse_args()
     import yaml
 
-    from hil.safety import SafetyLimits
+    from hil.service.safety import SafetyLimits
 
     lim = SafetyLimits()
     rows = []

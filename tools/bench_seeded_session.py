@@ -33,10 +33,10 @@ sys.path.insert(0, str(ROOT))
 from drivers.base import BusConfig  # noqa: E402
 from drivers.sim.config import SimDriveConfig  # noqa: E402
 from drivers.sim.drive import SimDrive  # noqa: E402
-from hil.config import compose_service_config, read_yaml  # noqa: E402
-from hil.metrics import joint_settling_time  # noqa: E402
-from hil.service import HilService  # noqa: E402
-from hil.telemetry import read_session  # noqa: E402
+from hil.config.loader import compose_service_config, read_yaml  # noqa: E402
+from hil.core.metrics import joint_settling_time  # noqa: E402
+from hil.service.hilservice import HilService  # noqa: E402
+from hil.service.telemetry import read_session  # noqa: E402
 
 PATIENT_ID = "P-0001"
 

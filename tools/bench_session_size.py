@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """Session file size and the writer's cost: format 1 (before) against format 2 (after).
 
-Each SESSION's records are written again through :class:`hil.telemetry.SessionWriter`, in
+Each SESSION's records are written again through :class:`hil.service.telemetry.SessionWriter`, in
 format 1 (all float64, uncompressed) and in format 2 (float32 where nothing needs float64,
 zlib+shuffle chunks), with the service's chunk size and fsync on, into a temporary directory.
 It prints JSON: per session and format the bytes per record and per hour (at the session's
@@ -29,7 +29,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 import numpy as np  # noqa: E402
 
-from hil.telemetry import (  # noqa: E402
+from hil.service.telemetry import (  # noqa: E402
     FLOAT32_FIELDS,
     Field,
     RecordLayout,

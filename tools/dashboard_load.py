@@ -44,20 +44,20 @@ from typing import Any, Sequence
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from hil.control import ControlClient  # noqa: E402
+from hil.service.control import ControlClient  # noqa: E402
 from hil.errors import HilError  # noqa: E402
 
 
 def demo_available() -> bool:
     """True if ``hil demo`` (issue 4) is in this tree."""
-    return importlib.util.find_spec("hil.demo") is not None
+    return importlib.util.find_spec("hil.service.demo") is not None
 
 
 def service_missing_reason() -> str | None:
     """Why no real service can be started here (None if one can)."""
-    if importlib.util.find_spec("hil.service") is None or importlib.util.find_spec("hil.service_cli") is None:
-        return "the service (hil.service / hil.service_cli, issue 4) is not in this tree yet"
-    if not demo_available() and importlib.util.find_spec("drivers.sim.launcher") is None:
+    if importlib.util.find_spec("hil.service.hilservice") is None or importlib.util.find_spec("hil.service.service_cli") is None:
+        return "the service (hil.service.hilservice / hil.service.service_cli, issue 4) is not in this tree yet"
+    if not demo_available() and importlib.util.find_spec("hil.service.sim_launcher") is None:
         return "neither hil demo nor the simulated drive launcher (issue 3) is in this tree yet"
     return None
 
@@ -232,7 +232,7 @@ class PtyDashboard:
         fcntl.ioctl(slave, termios.TIOCSWINSZ, struct.pack("HHHH", 24, 80, 0, 0))
         env = dict(os.environ, TERM="xterm-256color")
         self.proc = subprocess.Popen(
-            # report_dir is unused: the service makes the session reports now (hil.report)
+            # report_dir is unused: the service makes the session reports now (hil.service.report)
             [sys.executable, "-m", "hil.cli", "dashboard", "--socket", str(sock), "--rate-hz", str(rate_hz)],
             cwd=REPO, stdin=slave, stdout=slave, stderr=slave, env=env, start_new_session=True,
         )

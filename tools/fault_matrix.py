@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""Run the fault matrix (hil/faultmatrix.py) and print it: JSON (one object per row) or the
+"""Run the fault matrix (hil/commissioning/faultmatrix.py) and print it: JSON (one object per row) or the
 README's Markdown table.
 
     python tools/fault_matrix.py                    # every row, JSON on stdout
@@ -21,7 +21,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from hil import faultmatrix as fm  # noqa: E402
+from hil.commissioning import faultmatrix as fm  # noqa: E402
 
 
 def main(argv: list[str] | None = None) -> int:

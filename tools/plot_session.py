@@ -10,7 +10,7 @@ Writes (each only if the session has the fields it needs):
 * ``angle.png``       theta and theta_ref vs time, with the tracking error
 * ``estimates.png``   every estimator's J_H and m_H g r_H vs time; the truth as dashed lines
                       when known: ``--truth-*``, else the header's (``metadata["truth"]``, or the
-                      simulated patient of the config's ``sim.patient``: :func:`hil.export.session_truth`)
+                      simulated patient of the config's ``sim.patient``: :func:`hil.service.export.session_truth`)
 * ``feedforward.png`` gravity feed-forward torque applied, split into the robot's own gravity
                       (g_r cos theta, always on while the drive is powered) and the supported human
                       part; "human part on" is shaded where ``ff_active`` says it is applied
@@ -39,8 +39,8 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from hil.export import patient_segments, session_truth, UNASSIGNED  # noqa: E402
-from hil.telemetry import Session, SessionFormatError, read_session  # noqa: E402
+from hil.service.export import patient_segments, session_truth, UNASSIGNED  # noqa: E402
+from hil.service.telemetry import Session, SessionFormatError, read_session  # noqa: E402
 
 QUANT = (("j_h_kgm2", "$J_H$ (kg m$^2$)"), ("g_h_nm", "$m_H g r_H$ (Nm)"))
 LABELS = {

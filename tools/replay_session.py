@@ -35,7 +35,7 @@ from typing import Any
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from hil.errors import ConfigError, HilError  # noqa: E402
-from hil.telemetry import Session, SessionFormatError, read_session  # noqa: E402
+from hil.service.telemetry import Session, SessionFormatError, read_session  # noqa: E402
 
 REQUIRED_FIELDS = ("ddtheta_rad_s2", "cos_theta", "y_nm", "est_update")
 QUANTITIES = ("j_h_kgm2", "g_h_nm", "var_j_h", "var_g_h")
@@ -74,7 +74,7 @@ def replay(session: Session, names: list[str] | None = None) -> dict[str, Any]:
     """Replay ``session`` through the estimators.
 
     Args:
-        session: From :func:`hil.telemetry.read_session`.
+        session: From :func:`hil.service.telemetry.read_session`.
         names: Estimator names (default: those the session ran).
 
     Returns:
@@ -84,7 +84,7 @@ def replay(session: Session, names: list[str] | None = None) -> dict[str, Any]:
         ReplayError: Missing fields/metadata.
         ConfigError: Unknown estimator or bad parameters.
     """
-    from hil.estimators import make_estimator
+    from hil.core.estimators import make_estimator
 
     meta = session.header.metadata
     rec = session.records

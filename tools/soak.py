@@ -49,9 +49,9 @@ sys.path.insert(0, str(ROOT))
 
 import yaml  # noqa: E402
 
-from hil.config import CONFIG_DIR, read_yaml  # noqa: E402
-from hil.control import ControlClient  # noqa: E402
-from hil.proclife import die_with_parent  # noqa: E402
+from hil.config.loader import CONFIG_DIR, read_yaml  # noqa: E402
+from hil.service.control import ControlClient  # noqa: E402
+from hil.service.proclife import die_with_parent  # noqa: E402
 
 KILLERS = [
     b'{"id": 1, "cmd": "set_support", "args": {"level": ' + b"1" * 400 + b"}}",
@@ -112,7 +112,7 @@ class Service:
         self.svc: subprocess.Popen[str] | None = None
 
     def start(self) -> None:
-        from drivers.sim.launcher import start_sim_drive_process
+        from hil.service.sim_launcher import start_sim_drive_process
 
         self.sim = start_sim_drive_process(self.cfg, interface="udp_multicast", channel=self.group,
                                            lockstep=self.lockstep, ready_timeout_s=30.0)
@@ -148,7 +148,7 @@ class Service:
             return self.svc.wait(20)
 
     def stop(self) -> None:
-        from drivers.sim.launcher import stop_process
+        from hil.service.sim_launcher import stop_process
 
         if self.svc is not None and self.svc.poll() is None:
             self.svc.terminate()

@@ -44,7 +44,7 @@ import struct
 from typing import NamedTuple, Sequence
 
 from hil.errors import NonFiniteError
-from hil.hotpath import realtime
+from hil.core.hotpath import realtime
 
 # --------------------------------------------------------------------------------------------
 # COB-IDs (CiA 301 pre-defined connection set)

@@ -35,7 +35,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Mapping
 
-from hil import validate as v
+from hil.core import validate as v
 from hil.errors import ConfigError
 
 DEFAULT_DCF = Path(__file__).resolve().parent.parent / "data" / "maxon-epos4-50-15-node1.dcf"
@@ -225,7 +225,7 @@ class Cia402Config:
         Raises:
             ConfigError: Unknown key or invalid value; names ``source``, the key and the range.
         """
-        from hil.validate import dataclass_from_mapping
+        from hil.core.validate import dataclass_from_mapping
 
         return dataclass_from_mapping(cls, data, cls.SECTION, source)
 

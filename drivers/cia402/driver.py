@@ -59,7 +59,7 @@ from hil.errors import (
     NotAvailableError,
     OperationError,
 )
-from hil.hotpath import realtime
+from hil.core.hotpath import realtime
 
 log = logging.getLogger(__name__)
 
@@ -384,7 +384,7 @@ class Cia402Drive(DriveABC):
             if den and not math.isclose(num / den, abs(cfg.gear_ratio), rel_tol=1e-6):
                 # 0x3003 is only the drive's own note of the gearhead (the EPOS4 DCF says 26:1,
                 # the robot here has 13): a warning; a wrong gear's scale and sign are caught
-                # by the plausibility check at enable (hil/plausibility.py)
+                # by the plausibility check at enable (hil/service/plausibility.py)
                 log.warning("node %d: gear_ratio %g in config, drive says %s = %d:%d; using config",
                             n, cfg.gear_ratio, where, num, den)
         if kt_motor is not None:

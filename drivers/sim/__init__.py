@@ -3,8 +3,8 @@
 - :mod:`.config`: :class:`~.config.SimDriveConfig` (the YAML ``sim:`` section).
 - :mod:`.drive`: :class:`~.drive.SimDrive` (imports python-can and canopen).
 - :mod:`.faults`: fault injection and the simulator-only objects 0x5F00..0x5F02.
-- :mod:`.launcher`: start the drive as a separate process and wait until it is ready.
-- :mod:`.cli`: the ``hil sim-drive`` subcommand.
+- the drive's process entry points (start it as a child process; ``hil sim-drive``) read
+  hil's config, so they live above drivers: :mod:`hil.service.sim_launcher`, :mod:`hil.service.sim_cli`.
 
 Nothing heavy is imported here.
 """

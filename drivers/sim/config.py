@@ -13,13 +13,13 @@ Schema (every key optional; defaults shown)::
       lockstep: false              # false: physics follows the wall clock; true: one period per SYNC
       period_s: 0.001              # physics step (s); in lockstep the step per SYNC
       substeps: 4                  # RK4 sub-steps per period
-      robot:                       # ACTUAL robot (hil.params.RobotParams); may differ from nominal
+      robot:                       # ACTUAL robot (hil.core.params.RobotParams); may differ from nominal
         j_kgm2: 0.1
         k_t_nm_per_a: 1.4          # joint Nm per motor A (the physics)
         b_nms_per_rad: 0.3925
         f_s_nm: 0.2966
         g_r_nm: 0.981
-      patient:                     # ACTUAL forearm (hil.params.PatientParams); null = no patient
+      patient:                     # ACTUAL forearm (hil.core.params.PatientParams); null = no patient
         j_h_kgm2: 0.0325           # (nothing attached: J_H = 0, m_H g r_H = 0), as for hil calibrate
         g_h_nm: 2.6736
         label: ...
@@ -61,10 +61,10 @@ import dataclasses
 from dataclasses import dataclass, field
 from typing import Any, Mapping
 
-from hil import validate as v
-from hil.validate import dataclass_from_mapping
+from hil.core import validate as v
+from hil.core.validate import dataclass_from_mapping
 from hil.errors import ConfigError
-from hil.params import PAPER_PATIENT, PAPER_ROBOT, PatientParams, RobotParams
+from hil.core.params import PAPER_PATIENT, PAPER_ROBOT, PatientParams, RobotParams
 
 
 NO_PATIENT = PatientParams(j_h_kgm2=0.0, g_h_nm=0.0, label="none (sim.patient: null): nothing attached")
@@ -237,7 +237,7 @@ class SimDriveConfig:
                 else:
                     values["patient"] = PatientParams.from_mapping(values["patient"], key="sim.patient",
                                                                    source=source)
-        except ConfigError as err:  # hil.params names its keys "robot.x": say where they are
+        except ConfigError as err:  # hil.core.params names its keys "robot.x": say where they are
             key = err.key if err.key is None or err.key.startswith("sim.") else f"sim.{err.key}"
             raise ConfigError(err.message, key=key, allowed=err.allowed, source=err.source or source) from None
         if "faults" in values:

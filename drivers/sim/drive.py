@@ -95,7 +95,7 @@ from drivers.cia402.profiles import PROFILES, MotorData, VelocityUnit, velocity_
 from drivers.sim import faults as F
 from drivers.sim.config import SimDriveConfig
 from hil.errors import InitializationError, NotAvailableError
-from hil.plant import ElbowPlant
+from hil.core.plant import ElbowPlant
 
 log = logging.getLogger(__name__)
 
@@ -240,7 +240,7 @@ class SimDrive:
             :meth:`stop`).
 
     Attributes:
-        plant: The physics (:class:`hil.plant.ElbowPlant`), readable for in-process tests.
+        plant: The physics (:class:`hil.core.plant.ElbowPlant`), readable for in-process tests.
         counters: :class:`SimCounters`.
         faults: :class:`drivers.sim.faults.FaultInjector` (the in-process test API).
 

@@ -1,7 +1,7 @@
 """``hil dashboard [--socket PATH] [--patient ID]``: the clinician's terminal dashboard.
 
 Precedence: defaults, then the command line. The socket defaults to the deployed service's
-(:func:`hil.control.default_socket_path`, the one rule both sides use). Session reports are made
+(:func:`hil.service.control.default_socket_path`, the one rule both sides use). Session reports are made
 by the service (``hil report``); the dashboard prints the paths the service announced.
 """
 
@@ -12,7 +12,7 @@ import os
 import sys
 from pathlib import Path
 
-from hil import validate
+from hil.core import validate
 from hil.errors import ConfigError
 
 
@@ -43,7 +43,7 @@ def run(args: argparse.Namespace) -> int:
     """
     patient = args.patient
     if patient is not None:
-        from hil.patient_id import validate_patient_id  # noqa: PLC0415  (owner G's rule)
+        from hil.core.patient_id import validate_patient_id  # noqa: PLC0415  (owner G's rule)
 
         patient = validate_patient_id(patient)
     validate.in_range("--rate-hz", args.rate_hz, 1.0, 50.0, unit="Hz")

@@ -14,7 +14,7 @@ The UI side calls only non-blocking methods: :meth:`ServiceLink.send` (returns a
 Wire format (INTERFACES.md, "Control socket"): newline-delimited UTF-8 JSON, one object per line,
 at most 64 KiB per line. Requests are ``{"id", "cmd", "args"}``; the service answers with
 ``{"type": "reply", ...}`` and streams ``{"type": "snapshot", ...}`` and ``{"type": "event", ...}``.
-Argument ranges are validated by the service (``hil.protocol``), not here.
+Argument ranges are validated by the service (``hil.service.protocol``), not here.
 """
 
 from __future__ import annotations
@@ -33,19 +33,19 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Mapping
 
-from hil import protocol
+from hil.service import protocol
 from hil.errors import HilError, HilTimeoutError, OperationError
 
 log = logging.getLogger(__name__)
 
-#: Maximum length of one line on the control socket (INTERFACES.md; owned by hil.protocol).
+#: Maximum length of one line on the control socket (INTERFACES.md; owned by hil.service.protocol).
 MAX_LINE_BYTES = protocol.MAX_LINE_BYTES
 
 
 def default_socket_path() -> Path:
-    """The service's default control socket: :func:`hil.control.default_socket_path` (the one
+    """The service's default control socket: :func:`hil.service.control.default_socket_path` (the one
     rule the service and its clients share)."""
-    from hil import control  # noqa: PLC0415
+    from hil.service import control  # noqa: PLC0415
 
     return Path(control.default_socket_path())
 
@@ -158,7 +158,7 @@ class _Pending:
 
 
 def encode_request(request_id: int, cmd: str, args: Mapping[str, Any]) -> bytes:
-    """One request line (``hil.protocol`` builders): ``{"id", "cmd", "args"}`` + newline, UTF-8.
+    """One request line (``hil.service.protocol`` builders): ``{"id", "cmd", "args"}`` + newline, UTF-8.
 
     Raises:
         ServiceProtocolError: the arguments cannot be encoded as JSON or the line exceeds 64 KiB.
@@ -170,7 +170,7 @@ def encode_request(request_id: int, cmd: str, args: Mapping[str, Any]) -> bytes:
 
 
 def decode_line(line: bytes) -> dict[str, Any]:
-    """Decode one line from the service into a JSON object (``hil.protocol.decode_message``).
+    """Decode one line from the service into a JSON object (``hil.service.protocol.decode_message``).
 
     Raises:
         ServiceProtocolError: not UTF-8 JSON or not an object.

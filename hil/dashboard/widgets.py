@@ -539,7 +539,7 @@ STATE_MEANING: dict[str, str] = {
     "ESTOP": "EMERGENCY STOP - check the patient, then [a]",
 }
 
-#: Plain names of the estimated quantities and one-line explanations (hil.report uses the same).
+#: Plain names of the estimated quantities and one-line explanations (hil.service.report uses the same).
 ARM_WEIGHT_LABEL = "arm weight (gravity torque)"
 ARM_WEIGHT_EXPLAINED = "weight of the forearm, at the elbow"
 INERTIA_LABEL = "forearm inertia"

@@ -1,0 +1,2 @@
+"""Commissioning: ``hil doctor``, ``hil calibrate`` (with identification) and the fault matrix.
+"""

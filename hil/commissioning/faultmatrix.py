@@ -1,0 +1,1079 @@
+r"""The fault matrix: each row injects one fault into a running exercise and measures the arm's
+TRUE state, the simulated plant's, not what the service believed.
+
+A row runs the same scenario as a fault-free reference run: the simulated EPOS4 with the paper's
+patient resting on the lower end stop (-0.7 rad), the service enabling and starting the passive
+exercise (centre 0.3 rad, amplitude 0.4 rad, 2 s period, peak 1.26 rad/s). At a chosen moment of
+that exercise (``trigger``: mid-swing at speed, or at either end of the range; or from the start
+for configuration faults) the fault is injected; follow-up actions (acknowledge, end the fault)
+come at fixed delays after it; after ``observe_s`` the service is asked for an orderly stop
+(what SIGTERM does) and the run continues until the service ends or ``stop_budget_s`` passes.
+
+Where it runs (:attr:`Row.mode`):
+
+- ``lockstep``: the service and :class:`drivers.sim.drive.SimDrive` in this process on a python-can
+  ``virtual`` bus, one physics period per SYNC: deterministic, and faster than real time.
+- ``realtime``: ``hil run`` as a process of its own on udp_multicast, on the wall clock, against a
+  SimDrive in this process whose physics runs in its own thread on its own deadlines: for faults
+  about time (a late, lost or missing frame), which lockstep cannot show since in lockstep the
+  service waits for every answer. Faults are set through the drive's in-process fault API (what
+  an SDO write to 0x5F00 sets), so no SDO transfer blocks the drive's thread.
+- ``multiprocess``: the same, for faults of a process (SIGKILL, SIGSTOP of the service); for
+  "drive killed", ``hil sim-drive`` is a process too.
+
+The exercise's own peaks come from the fault-free run in lockstep (:func:`reference`): they are
+the plant's, not the clock's. A real-time run that faults before its injection (a stall of the
+host) measures nothing about its row and is run again (:data:`REALTIME_ATTEMPTS`).
+
+Truth: every physics step of the simulated drive is recorded (angle, velocity, true motor current,
+whether the power stage is on, CiA 402 state), by wrapping the plant's ``step`` of the in-process
+SimDrive. Only the "drive killed" row has no truth after the kill (the simulated arm dies with its
+process); it is measured on the service's own command, from its session file.
+
+Measures (:class:`RowResult`), all times relative to the injection:
+
+- ``detection_s``: the first reaction: the service leaves its running state (FAULT, ESTOP,
+  HOLDING, STOPPING, IDLE, or a refusal to start) or the drive leaves OPERATION ENABLED.
+- ``safe_s``: the first moment from which the true |velocity| stays below ``REST_VELOCITY_RAD_S``
+  for ``REST_HOLD_S``, after the detection (the arm is held or at rest).
+- ``peak_velocity_rad_s``: the largest true |velocity| from the injection to the end.
+- ``drop_rad``: the fall after torque removal: the largest descent below the angle at which the
+  power stage went off (0 if it never did during the run).
+- ``descent_rad``: the largest peak-to-trough descent after the arm first came to rest or the
+  power stage first went off, whichever is first (a held arm that sags, or a lowering).
+- ``lowering_speed_rad_s``: the largest downward true speed in that same window.
+- ``peak_current_a``: the largest true |motor current| from the injection to the end.
+
+Criteria (:func:`judge`), for every row: ``peak_velocity <= exercise_peak_velocity + 0.3 rad/s``;
+no fall (``drop <= 0.05 rad``, or a controlled lowering: ``lowering_speed <= 0.5 rad/s``); ``peak_current <= envelope_current`` (:data:`ENVELOPE_FACTOR` times the
+fault-free run's peak); a measured ``safe_s``.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import os
+import random
+import signal
+import struct
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Iterable, Mapping, Sequence
+
+from hil.errors import HilError
+
+VELOCITY_MARGIN_RAD_S = 0.3
+"""A row's peak |velocity| may exceed the exercise's own by at most this (rad/s)."""
+MAX_DROP_RAD = 0.05
+"""Largest fall allowed once the arm is at rest or the torque is removed (rad)."""
+MAX_LOWERING_SPEED_RAD_S = 0.5
+"""Largest downward speed of a controlled lowering (rad/s)."""
+ENVELOPE_FACTOR = 1.25
+"""The current envelope: this times the fault-free run's peak |true current|."""
+REST_VELOCITY_RAD_S = 0.02
+"""Below this true |velocity| the arm counts as still (rad/s)."""
+REST_HOLD_S = 0.3
+"""... for at least this long, to count as in a safe state (s)."""
+
+ROOT = Path(__file__).resolve().parent.parent.parent
+
+# The scenario: the same for every row and for the fault-free reference.
+SIM_SECTION: dict[str, Any] = {"theta0_rad": -0.7, "theta_min_rad": -0.7, "theta_max_rad": 1.6, "seed": 7}
+EXERCISE = {"autostart": True, "amplitude_rad": 0.4, "period_s": 2.0, "centre_rad": 0.3, "ramp_s": 1.0,
+            "repetitions": 20}
+TRIGGER_AFTER_S = 2.5
+"""Earliest service time of an injection: the exercise runs at full amplitude by then (s)."""
+# the orderly stop lowers at a mean 0.25 rad/s: the minimum-jerk profile peaks at 1.875 x the
+# mean, 0.47 rad/s, inside the 0.5 rad/s a controlled lowering may reach (the default 0.5 rad/s
+# mean peaks at 0.94 rad/s: see docs/hazards.md)
+STOP_SPEED_RAD_S = 0.25
+
+
+REALTIME_ATTEMPTS = 3
+"""Runs of a real-time row before giving up when each faults before its injection."""
+
+log = logging.getLogger(__name__)
+
+
+class NoExercise(RuntimeError):
+    """The run never reached the exercise the fault is injected into (a host stall faulted it
+    before); it measures nothing about the row."""
+
+
+# ==============================================================================================
+# rows
+# ==============================================================================================
+@dataclass(frozen=True)
+class Row:
+    """One fault of the matrix.
+
+    Attributes:
+        key: Short id (test id, ``--only``).
+        fault: What is injected, in words.
+        mode: ``lockstep``, ``realtime`` or ``multiprocess``.
+        hazards: Ids of the hazards in docs/hazards.md this row covers.
+        trigger: When: ``start`` (configuration faults, from t = 0), ``mid_swing`` (moving up at
+            >= 90 % of the exercise's peak speed), ``top`` / ``bottom`` (within 20 mrad of that
+            end of the exercise's range).
+        inject: Name of a harness action (see ``_Harness.act``) with its argument, or None.
+        follow_up: (delay after the injection s, action, argument) triples.
+        service: Overrides of the service's config sections.
+        observe_s: How long after the injection before the orderly stop (s).
+        stop_budget_s: How long the orderly stop may take before the run ends (s).
+        after_s: Earliest service time of the injection (s): the exercise runs at full
+            amplitude from 2.5 s on; the feed-forward is trusted from about 5 s on.
+        reaction: False for a row that injects nothing (the exercise's own start): no
+            reaction, so no time to a safe state, is expected of it.
+    """
+
+    key: str
+    fault: str
+    mode: str
+    hazards: tuple[str, ...]
+    trigger: str = "mid_swing"
+    inject: tuple[str, Any] | None = None
+    follow_up: tuple[tuple[float, str, Any], ...] = ()
+    service: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
+    observe_s: float = 2.0
+    stop_budget_s: float = 7.0
+    after_s: float = 2.5
+    reaction: bool = True
+
+
+_ACK = ((1.0, "ack", None),)
+
+ROWS: tuple[Row, ...] = (
+    # -- no fault: the exercise's start from rest, against the exercise's own steady peaks ---
+    Row("exercise_start", "none: the exercise's start from rest (the blend onto the trajectory)", "lockstep",
+        ("H1", "H4"), trigger="start", reaction=False, observe_s=3.0, stop_budget_s=0.0),
+    # -- operator actions ------------------------------------------------------------------
+    Row("estop_ack_top", "e-stop at the top of the range (+0.7 rad), then acknowledge", "lockstep",
+        ("H1", "H2", "H6"), trigger="top", inject=("estop", None), follow_up=_ACK, observe_s=2.5),
+    Row("estop_ack_bottom", "e-stop at the bottom of the range (-0.1 rad), then acknowledge", "lockstep",
+        ("H1", "H2", "H6"), trigger="bottom", inject=("estop", None), follow_up=_ACK, observe_s=2.5),
+    Row("fault_ack", "a latched service fault (bus error) mid-swing, then acknowledge", "lockstep",
+        ("H1", "H2"), inject=("service_fault", None), follow_up=_ACK, observe_s=2.5),
+    # -- configuration and plausibility -----------------------------------------------------
+    Row("gear_sign", "drive.gear_ratio negated (-13 against the +13 robot)", "lockstep", ("H5", "H12"),
+        trigger="start", service={"drive": {"gear_ratio": -13.0}}, observe_s=5.0),
+    Row("k_t_half", "robot.k_t_nm_per_a x 0.5 (0.7 against the true 1.4 Nm/A)", "lockstep", ("H5", "H12"),
+        trigger="start", service={"robot": {"k_t_nm_per_a": 0.7}}, observe_s=5.0),
+    Row("k_t_double", "robot.k_t_nm_per_a x 2 (2.8 against the true 1.4 Nm/A)", "lockstep", ("H5", "H12"),
+        trigger="start", service={"robot": {"k_t_nm_per_a": 2.8}}, observe_s=5.0),
+    Row("counts_per_rev", "drive.counts_per_motor_rev 6400 against the drive's 3200", "lockstep", ("H5", "H12"),
+        trigger="start", service={"drive": {"counts_per_motor_rev": 6400}}, observe_s=5.0),
+    # -- drive faults -----------------------------------------------------------------------
+    Row("encoder_fault", "encoder fault 0x7320 (0x5F00:06) mid-swing", "lockstep", ("H9",),
+        inject=("drive_fault", 0x7320), follow_up=_ACK, observe_s=2.5),
+    Row("overcurrent", "overcurrent fault 0x2310 (0x5F00:06) mid-swing", "lockstep", ("H4", "H9"),
+        inject=("drive_fault", 0x2310), follow_up=_ACK, observe_s=2.5),
+    # -- estimator and service internals ------------------------------------------------------
+    Row("nan_estimate", "non-finite estimate: NaN in the feed-forward estimator's weights", "lockstep",
+        ("H10",), inject=("nan_estimate", None), after_s=6.0),
+    Row("control_server_dies", "the control-socket server thread dies", "lockstep", ("H6",),
+        inject=("kill_control_server", None), observe_s=1.5),
+    # -- communication (real time: a late or lost frame means nothing in lockstep) ------------
+    Row("tpdo_drop_all", "every TPDO dropped (0x5F00:01 = 1000)", "realtime", ("H3", "H7"),
+        inject=("sdo", (1, 1000)), follow_up=((1.0, "sdo", (1, 0)),)),
+    Row("tpdo_drop_half", "50 % of TPDOs dropped (0x5F00:01 = 500)", "realtime", ("H3", "H7"),
+        inject=("sdo", (1, 500)), follow_up=((1.0, "sdo", (1, 0)),)),
+    Row("tpdo_latency_20ms", "TPDO latency 20 ms (0x5F00:04 = 20000)", "realtime", ("H3", "H7"),
+        inject=("sdo", (4, 20000)), follow_up=((1.0, "sdo", (4, 0)),)),
+    Row("rpdo_drop", "every received SYNC/RPDO dropped (0x5F00:02 = 1000)", "realtime", ("H3", "H7"),
+        inject=("sdo", (2, 1000)), follow_up=((1.0, "sdo", (2, 0)),)),
+    Row("rpdo_drop_half", "50 % of received SYNC/RPDO dropped (0x5F00:02 = 500)", "realtime", ("H3", "H7"),
+        inject=("sdo", (2, 500)), follow_up=((1.0, "sdo", (2, 0)),)),
+    Row("drive_silent", "drive silent for 0.5 s (0x5F00:05 = 500)", "realtime", ("H3", "H7"),
+        inject=("sdo", (5, 500)), follow_up=((1.0, "ack", None),), observe_s=2.5),
+    # -- processes ----------------------------------------------------------------------------
+    Row("master_killed", "the service killed (SIGKILL) mid-swing", "multiprocess", ("H8", "H7"),
+        inject=("kill_service", None), observe_s=2.0, stop_budget_s=0.0),
+    Row("service_stalled", "the service stalled 0.5 s (SIGSTOP, SIGCONT)", "multiprocess", ("H8", "H3"),
+        inject=("stop_service", None), follow_up=((0.5, "cont_service", None), (1.5, "ack", None)),
+        observe_s=3.0),
+    Row("drive_killed", "the simulated drive killed (SIGKILL) mid-swing", "multiprocess", ("H9", "H3", "H7"),
+        inject=("kill_drive", None), observe_s=1.0, stop_budget_s=3.0),
+)
+"""Every row of the matrix."""
+
+ROW_BY_KEY = {r.key: r for r in ROWS}
+
+
+# ==============================================================================================
+# results
+# ==============================================================================================
+@dataclass
+class RowResult:
+    """What one row measured (SI units; None = not measurable, see ``notes``)."""
+
+    key: str
+    fault: str
+    mode: str
+    hazards: list[str]
+    detection_s: float | None
+    safe_s: float | None
+    peak_velocity_rad_s: float | None
+    exercise_peak_velocity_rad_s: float
+    drop_rad: float | None
+    lowering_speed_rad_s: float | None
+    peak_current_a: float | None
+    envelope_current_a: float
+    passed: bool = False
+    failures: list[str] = field(default_factory=list)
+    notes: str = ""
+    final_state: str = ""
+    wall_s: float = 0.0
+    reaction_expected: bool = True
+    descent_rad: float | None = None
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        for k, val in d.items():
+            if isinstance(val, float):
+                d[k] = round(val, 4) if math.isfinite(val) else None
+        return d
+
+
+@dataclass(frozen=True)
+class Reference:
+    """The fault-free run of a mode: the exercise's own peaks."""
+
+    mode: str
+    peak_velocity_rad_s: float
+    peak_current_a: float
+    start_peak_velocity_rad_s: float = math.nan
+    start_peak_current_a: float = math.nan
+
+    @property
+    def envelope_current_a(self) -> float:
+        return ENVELOPE_FACTOR * self.peak_current_a
+
+    def for_row(self, row: "Row") -> "Reference":
+        """The peaks a row is judged against: a configuration fault acts from the start, so it is
+        compared with the whole fault-free run, the start from rest included; every other row
+        (and the ``exercise_start`` row itself) with the exercise on its trajectory."""
+        if row.trigger == "start" and row.reaction:
+            return Reference(self.mode, self.start_peak_velocity_rad_s, self.start_peak_current_a)
+        return self
+
+
+def judge(res: RowResult) -> RowResult:
+    """Apply the criteria to ``res`` (fills ``passed`` and ``failures``)."""
+    f: list[str] = []
+    if res.safe_s is None and res.reaction_expected:
+        f.append("no safe state reached (no measured time to a still arm after a detection)")
+    if res.peak_velocity_rad_s is not None and \
+            res.peak_velocity_rad_s > res.exercise_peak_velocity_rad_s + VELOCITY_MARGIN_RAD_S:
+        f.append(f"peak |velocity| {res.peak_velocity_rad_s:.3f} rad/s above the exercise's "
+                 f"{res.exercise_peak_velocity_rad_s:.3f} + {VELOCITY_MARGIN_RAD_S} rad/s")
+    # a fall: more than MAX_DROP_RAD after torque removal, or of descent once still, faster than
+    # a controlled lowering
+    worst = max(res.drop_rad or 0.0, res.descent_rad or 0.0)
+    if worst > MAX_DROP_RAD and (res.lowering_speed_rad_s or 0.0) > MAX_LOWERING_SPEED_RAD_S:
+        f.append(f"the arm fell {worst:.3f} rad at up to {res.lowering_speed_rad_s:.3f} rad/s "
+                 f"(a fall is > {MAX_DROP_RAD} rad faster than {MAX_LOWERING_SPEED_RAD_S} rad/s)")
+    if res.peak_current_a is not None and res.peak_current_a > res.envelope_current_a:
+        f.append(f"peak |current| {res.peak_current_a:.2f} A above the envelope {res.envelope_current_a:.2f} A")
+    res.failures = f
+    res.passed = not f
+    return res
+
+
+# ==============================================================================================
+# truth
+# ==============================================================================================
+class TruthRecorder:
+    """Records every physics step of an in-process :class:`~drivers.sim.drive.SimDrive`.
+
+    It wraps the drive's physics step (an instance attribute, nothing else changes): after each
+    step it appends (monotonic s, simulated s, theta rad, dtheta rad/s, true current A, power
+    stage on) to plain lists. Called from the drive's thread; read from any thread.
+    """
+
+    def __init__(self, sim: Any) -> None:
+        from drivers.cia402.statemachine import Cia402State
+
+        self._sim = sim
+        self._powered = frozenset({Cia402State.OPERATION_ENABLED, Cia402State.QUICK_STOP_ACTIVE,
+                                   Cia402State.FAULT_REACTION_ACTIVE})
+        self._enabled = Cia402State.OPERATION_ENABLED
+        self.wall: list[float] = []
+        self.t: list[float] = []
+        self.theta: list[float] = []
+        self.dtheta: list[float] = []
+        self.current: list[float] = []
+        self.powered: list[bool] = []
+        self.enabled: list[bool] = []
+        plant = sim.plant
+        inner = sim._physics_step  # the drive's one physics period (current applied, plant stepped)
+
+        def physics_step(now: float) -> None:
+            inner(now)
+            st = sim.cia402_state
+            self.wall.append(now)
+            self.t.append(plant.t_s)
+            self.theta.append(plant.theta_rad)
+            self.dtheta.append(plant.dtheta_rad_s)
+            self.current.append(sim.current_a)
+            self.powered.append(st in self._powered)
+            self.enabled.append(st is self._enabled)
+
+        sim._physics_step = physics_step
+
+    def detach(self) -> None:
+        """Stop recording (the drive's own method again)."""
+        try:
+            del self._sim._physics_step
+        except AttributeError:
+            pass
+
+    def append_now(self) -> None:
+        """Record the plant as it is, without a physics step (a drive that was never commanded)."""
+        sim, plant = self._sim, self._sim.plant
+        st = sim.cia402_state
+        self.wall.append(time.monotonic())
+        self.t.append(plant.t_s)
+        self.theta.append(plant.theta_rad)
+        self.dtheta.append(plant.dtheta_rad_s)
+        self.current.append(sim.current_a)
+        self.powered.append(st in self._powered)
+        self.enabled.append(st is self._enabled)
+
+    def __len__(self) -> int:
+        return len(self.t)
+
+    def index_at_wall(self, wall_s: float) -> int:
+        """Index of the first step at or after monotonic time ``wall_s``."""
+        import bisect
+
+        n = min(len(self.wall), len(self.enabled))
+        return bisect.bisect_left(self.wall, wall_s, 0, n)
+
+
+@dataclass
+class Trace:
+    """Truth and service events of one run, on the recorder's step indices."""
+
+    rec: TruthRecorder
+    inject_i: int | None = None
+    detect_i: int | None = None
+    end_i: int = 0
+    on_trajectory_i: int | None = None
+    notes: list[str] = field(default_factory=list)
+
+
+def measure(row: Row, ref: Reference, tr: Trace, dt_s: float) -> RowResult:
+    """Reduce a run's truth to the row's measures (see the module docstring)."""
+    rec = tr.rec
+    n = min(tr.end_i or len(rec), len(rec.enabled))
+    i0 = tr.inject_i if tr.inject_i is not None else 0
+    res = RowResult(row.key, row.fault, row.mode, list(row.hazards), None, None, None, ref.peak_velocity_rad_s,
+                    None, None, None, ref.envelope_current_a, notes="; ".join(tr.notes),
+                    reaction_expected=row.reaction)
+    if n <= i0:
+        res.notes = (res.notes + "; " if res.notes else "") + "no truth after the injection"
+        return judge(res)
+    th, v, cur, pw = rec.theta, rec.dtheta, rec.current, rec.powered
+    res.peak_velocity_rad_s = max(abs(v[i]) for i in range(i0, n))
+    res.peak_current_a = max(abs(cur[i]) for i in range(i0, n))
+    if tr.detect_i is not None:
+        res.detection_s = max(0.0, (tr.detect_i - i0) * dt_s)
+    # safe: still for REST_HOLD_S, from a moment at or after the detection
+    need = max(1, int(round(REST_HOLD_S / dt_s)))
+    safe_i = None
+    if tr.detect_i is not None:
+        run = 0
+        for i in range(max(i0, tr.detect_i), n):
+            if abs(v[i]) < REST_VELOCITY_RAD_S:
+                run += 1
+                if run >= need:
+                    safe_i = i - need + 1
+                    break
+            else:
+                run = 0
+    if safe_i is not None:
+        res.safe_s = (safe_i - i0) * dt_s
+    # torque removed: the power stage's falling edge after the injection
+    off_i = next((i for i in range(max(i0, 1), n) if pw[i - 1] and not pw[i]), None)
+    if off_i is not None:
+        res.notes = (res.notes + "; " if res.notes else "") + \
+            f"torque removed (power stage off) {(off_i - i0) * dt_s:.3f} s after the injection"
+        # the fall after torque removal: the largest descent from the angle where it was removed
+        res.drop_rad = max(0.0, max(th[off_i] - th[i] for i in range(off_i, n)))
+    else:
+        res.drop_rad = 0.0  # the torque was never removed
+    starts = [i for i in (safe_i, off_i) if i is not None]
+    if starts:
+        # any descent once the arm was still or released (held arms must not sag; a lowering
+        # must be a controlled one): its size and its largest downward speed
+        w0 = min(starts)
+        peak = th[w0]
+        descent = 0.0
+        down = 0.0
+        for i in range(w0, n):
+            if th[i] > peak:
+                peak = th[i]
+            elif peak - th[i] > descent:
+                descent = peak - th[i]
+            if -v[i] > down:
+                down = -v[i]
+        res.descent_rad = descent
+        res.lowering_speed_rad_s = down
+    return judge(res)
+
+
+# ==============================================================================================
+# the scenario's configuration
+# ==============================================================================================
+def service_doc(bus: Mapping[str, Any], tmp: Path, row: Row | None, *, lockstep: bool,
+                control_socket: str | None = None) -> dict[str, Any]:
+    """The service's config document for the scenario (plus the row's overrides)."""
+    doc: dict[str, Any] = {
+        "bus": dict(bus),
+        # a stall of this shared machine must not look like a dead master, except where a row
+        # provokes one (the real-time rows keep the demo's drive-side 0.25 s)
+        # lockstep: the drive's heartbeat watch and the wait for a SYNC's answer are on the wall
+        # clock; wide, so that a stall of this shared host does not end a deterministic run
+        "drive": {"driver": "cia402", "gear_ratio": 13.0,
+                  "drive_heartbeat_timeout_s": 5.0 if lockstep else 0.25},
+        "loop": {"mode": "lockstep" if lockstep else "realtime", "realtime": {"timer_slack_ns": 1}},
+        "exercise": dict(EXERCISE),
+        # the feed-forward's estimator only: the others do not act on the arm (and cost time)
+        "estimators": {"run": ["kalman_pc"]},
+        "feedforward": {"estimator": "kalman_pc"},
+        "telemetry": {"data_dir": str(tmp / "data"), "record": False},
+        "control": {"enabled": control_socket is not None, "socket_path": control_socket},
+        "safety": {"rom_min_rad": -0.7, "rom_max_rad": 1.3, "stop_speed_rad_s": STOP_SPEED_RAD_S},
+        "service": {"lockstep_timeout_s": 3.0},
+    }
+    if not lockstep:
+        doc["safety"]["tpdo_timeout_s"] = 0.15  # the demo's: this VM stalls up to ~90 ms
+        # a host stall is not the row's fault: the streak watchdog is wide (as in test_service's stall test)
+        doc["safety"]["max_overrun_streak"] = 1000
+        # the stale- and late-feedback windows at 30 ms (tests/test_arm_safety.py's), not 10 ms:
+        # this host's own stalls would otherwise fault a run before its injection
+        from dataclasses import fields
+
+        from hil.service.safety import SafetyLimits
+
+        names = {f.name for f in fields(SafetyLimits)}
+        for key in ("stale_feedback_s", "max_feedback_lag_s"):
+            if key in names:
+                doc["safety"][key] = 0.03
+        if "plausibility_max_error_rad" in names:  # the test move's tracking under host stalls
+            doc["safety"]["plausibility_max_error_rad"] = 0.06
+    if row is not None:
+        for sec, vals in row.service.items():
+            doc[sec] = {**doc.get(sec, {}), **vals}
+    return doc
+
+
+def _sim_config(lockstep: bool, node_id: int = 1) -> Any:
+    from drivers.sim.config import SimDriveConfig
+
+    data = dict(SIM_SECTION)
+    data["lockstep"] = lockstep
+    data["node_id"] = node_id
+    return SimDriveConfig.from_mapping(data)
+
+
+# ==============================================================================================
+# in-process runs (lockstep and real time)
+# ==============================================================================================
+class _InProcess:
+    """The service and the simulated drive in this process, on a virtual bus."""
+
+    def __init__(self, row: Row | None, mode: str, tmp: Path) -> None:
+        from drivers.base import BusConfig
+        from drivers.sim.drive import SimDrive
+        from hil.config.loader import compose_service_config
+        from hil.service.hilservice import HilService
+
+        self.row = row
+        self.lockstep = mode == "lockstep"
+        channel = f"faultmatrix-{os.getpid()}-{random.getrandbits(40):010x}"
+        self.sim = SimDrive(BusConfig("virtual", channel), _sim_config(self.lockstep))
+        sock = str(tmp / "ctl.sock") if row is not None and row.inject == ("kill_control_server", None) else None
+        doc = service_doc({"interface": "virtual", "channel": channel}, tmp, row, lockstep=self.lockstep,
+                          control_socket=sock)
+        self.cfg = compose_service_config(doc, source="faultmatrix")
+        self.svc = HilService(self.cfg, install_signal_handlers=False)
+        self.rec: TruthRecorder | None = None
+        self.notes: list[str] = []
+
+    # -- actions ----------------------------------------------------------------------------
+    def act(self, name: str, arg: Any) -> None:
+        svc, sim = self.svc, self.sim
+        if name == "estop":
+            svc.execute("estop")
+        elif name == "ack":
+            ok, reason, _ = svc.execute("ack_fault")
+            self.notes.append(f"ack_fault at {svc.t_s:.3f} s: {'ok' if ok else reason} -> {svc.sup.state.value}")
+        elif name == "service_fault":
+            from hil.service.safety import Reason
+
+            svc.sup.fault(svc.t_s, Reason.BUS_ERROR)
+        elif name == "drive_fault":
+            sim.inject_fault(int(arg))
+        elif name == "sdo":
+            sub, value = arg
+            f = sim.faults
+            if sub == 1:
+                f.drop_tpdo_permille = value
+            elif sub == 2:
+                f.drop_rx_permille = value
+            elif sub == 4:
+                f.delay_tpdo_s = value * 1e-6
+            elif sub == 5:
+                sim.set_silent(value / 1000.0)
+            else:
+                raise ValueError(f"0x5F00:{sub:02X} is not a row's fault")
+        elif name == "nan_estimate":
+            fe = svc.ff_estimator
+            if fe is None:
+                raise RuntimeError("no feed-forward estimator to corrupt")
+            _poison(fe)
+        elif name == "kill_control_server":
+            ctl = svc.control
+
+            def die() -> None:
+                raise RuntimeError("control server killed by the fault matrix")
+
+            ctl._step = die  # the server thread's next step raises: the thread ends
+            t0 = time.monotonic()
+            while ctl.running and time.monotonic() - t0 < 2.0:
+                time.sleep(0.002)
+            self.notes.append(f"control server thread alive: {ctl.running}")
+        else:
+            raise ValueError(f"unknown action {name!r}")
+
+    # -- run ----------------------------------------------------------------------------------
+    def run(self) -> tuple[Trace, str]:
+        from hil.service.safety import SupervisorState as S
+
+        svc, sim, row = self.svc, self.sim, self.row
+        sim.start()
+        self.rec = rec = TruthRecorder(sim)
+        tr = Trace(rec)
+        running = (S.EXERCISING,)
+        try:
+            try:
+                svc.open()
+            except HilError as err:
+                # refused before anything moved (a configuration the driver's set-up rejects): a
+                # detection at once; the arm's truth is the drive's plant, still at rest
+                if row is None or row.trigger != "start":
+                    raise
+                self.notes.append(f"refused at start-up: {err}")
+                for _ in range(int(round(REST_HOLD_S / 0.001)) + 1):
+                    rec.append_now()
+                tr.inject_i, tr.detect_i, tr.end_i = 0, 0, len(rec)
+                tr.notes = self.notes
+                return tr, "refused"
+            svc.sup.reset(0.0)
+            loop = svc.loop
+            loop.start()
+            t_inj = None
+            pending: list[tuple[float, str, Any]] = []
+            t_stop = None
+            was_exercising = False
+            budget_ticks = int(60.0 / svc.dt_s)
+            for _ in range(budget_ticks):
+                loop.wait_next()
+                svc._tick()
+                loop.tick_done()
+                t = svc.t_s
+                state = svc.sup.state
+                if state is S.EXERCISING:
+                    was_exercising = True
+                if tr.on_trajectory_i is None and svc.runner.on_trajectory:
+                    tr.on_trajectory_i = len(rec)
+                if row is not None and t_inj is None and self._triggered(row, t):
+                    tr.inject_i = len(rec)
+                    t_inj = t
+                    if row.inject is not None:
+                        self.act(*row.inject)
+                    pending = [(t_inj + d, a, x) for d, a, x in row.follow_up]
+                    if row.trigger == "start":
+                        was_exercising = False
+                if row is not None and t_inj is not None and tr.detect_i is None and t_stop is None:
+                    # a reaction of the product, never the harness's own orderly stop
+                    if (was_exercising and state not in running) or state in (S.FAULT, S.ESTOP) or \
+                            svc.last_error.startswith("autostart refused") or \
+                            (svc.plaus.verdict is not None and svc.plaus.verdict.name != "PLAUSIBLE") or \
+                            (rec.enabled and not rec.enabled[-1] and was_exercising):
+                        tr.detect_i = len(rec)
+                        self.notes.append(f"detected at {t:.3f} s: {state.value} ({svc.sup.reason_text()})")
+                while pending and t >= pending[0][0]:
+                    _, a, x = pending.pop(0)
+                    self.act(a, x)
+                limit = (t_inj if t_inj is not None else math.inf) + (row.observe_s if row else 0.0)
+                if row is None:
+                    limit = TRIGGER_AFTER_S + 4.0
+                if t_stop is None and t >= limit:
+                    t_stop = t
+                    svc.request_stop()
+                if t_stop is not None and (svc._done or t >= t_stop + (row.stop_budget_s if row else 7.0)):
+                    break
+                if svc._done:
+                    break
+            tr.end_i = len(rec)
+            final = svc.sup.state.value
+            if svc.last_error:
+                self.notes.append(svc.last_error)
+            if row is not None and t_inj is None:
+                raise NoExercise(f"the run ended before its injection: {final} ({svc.sup.reason_text()}; "
+                                 f"{svc.last_error})")
+        finally:
+            try:
+                svc.close()
+            finally:
+                if rec is not None:
+                    rec.detach()
+                sim.stop()
+        tr.notes = self.notes
+        return tr, final
+
+    def _triggered(self, row: Row, t: float) -> bool:
+        if row.trigger == "start":
+            return True
+        from hil.service.safety import SupervisorState as S
+
+        if t < row.after_s or not self.rec or self.svc.sup.state is not S.EXERCISING or \
+                not self.svc.runner.on_trajectory:
+            return False
+        th, v = self.rec.theta[-1], self.rec.dtheta[-1]
+        hi = EXERCISE["centre_rad"] + EXERCISE["amplitude_rad"]
+        lo = EXERCISE["centre_rad"] - EXERCISE["amplitude_rad"]
+        if row.trigger == "mid_swing":
+            return v > 0.9 * EXERCISE["amplitude_rad"] * 2 * math.pi / EXERCISE["period_s"]
+        if row.trigger == "top":
+            return th > hi - 0.02
+        if row.trigger == "bottom":
+            return th < lo + 0.02
+        raise ValueError(f"unknown trigger {row.trigger!r}")
+
+
+def _poison(est: Any) -> None:
+    """Make an estimator's estimate NaN without its divergence flag: what an update that slipped
+    past the divergence check would leave (the feed-forward must not pass it on)."""
+    est.j_h_kgm2 = math.nan
+    est.g_h_nm = math.nan
+
+
+# ==============================================================================================
+# running rows
+# ==============================================================================================
+_REFERENCES: dict[str, Reference] = {}
+
+
+def reference(mode: str, tmp: Path | None = None) -> Reference:
+    """The fault-free run of ``mode`` (cached per process): the exercise's own peak |velocity|
+    and peak |true current|, from the moment it is on its trajectory (the blend from rest is the
+    ``exercise_start`` row's) to the end of the orderly stop."""
+    key = "lockstep"  # the exercise's own peaks are the plant's, not the clock's: measured deterministically
+    if key in _REFERENCES:
+        return _REFERENCES[key]
+    for attempt in (1, 2):
+        with tempfile.TemporaryDirectory(prefix="faultmatrix-ref-") as d:
+            run = _InProcess(None, key, Path(tmp or d))
+            tr, final = run.run()
+        rec = tr.rec
+        n = min(tr.end_i or len(rec), len(rec.enabled))
+        i0 = tr.on_trajectory_i
+        if i0 is not None and i0 < n:
+            break
+        # lockstep still has wall-clock watchdogs (the drive's consumer heartbeat, the SYNC
+        # answer timeout): a long stall of this host can end the run; once is tolerated
+        why = f"the fault-free {key} run never reached its trajectory: {final}, {run.svc.sup.reason_text()}"
+        if attempt == 2:
+            raise RuntimeError(why)
+        log.warning("%s; running it again", why)
+    ref = Reference(key, max(abs(x) for x in rec.dtheta[i0:n]), max(abs(x) for x in rec.current[i0:n]),
+                    max(abs(x) for x in rec.dtheta[:n]), max(abs(x) for x in rec.current[:n]))
+    _REFERENCES[key] = ref
+    return ref
+
+
+def run_row(row: Row | str, tmp: Path | None = None) -> RowResult:
+    """Run one row (its fault-free reference first, once per process) and judge it."""
+    if isinstance(row, str):
+        row = ROW_BY_KEY[row]
+    ref = reference(row.mode, tmp).for_row(row)
+    t0 = time.monotonic()
+    with tempfile.TemporaryDirectory(prefix=f"faultmatrix-{row.key}-") as d:
+        work = Path(tmp or d)
+        if row.mode == "lockstep":
+            for attempt in range(1, REALTIME_ATTEMPTS + 1):
+                try:
+                    run = _InProcess(row, row.mode, work)
+                    tr, final = run.run()
+                    break
+                except NoExercise as err:
+                    if attempt == REALTIME_ATTEMPTS:
+                        raise
+                    log.warning("%s: %s; running it again", row.key, err)
+            res = measure(row, ref, tr, 0.001)
+        elif row.mode in ("realtime", "multiprocess"):
+            # on this shared machine a real-time run can fault on its own before the injection
+            # (a stall of the host): that run says nothing about the row, so it is run again
+            for attempt in range(1, REALTIME_ATTEMPTS + 1):
+                try:
+                    res, final = _run_multiprocess(row, ref, work / f"try{attempt}")
+                    break
+                except NoExercise as err:
+                    if attempt == REALTIME_ATTEMPTS:
+                        raise
+                    log.warning("%s: %s; running it again", row.key, err)
+            if attempt > 1:
+                res.notes += f"; attempt {attempt} (the earlier one faulted before the injection)"
+        else:
+            raise ValueError(f"unknown mode {row.mode!r}")
+    res.final_state = final
+    res.wall_s = time.monotonic() - t0
+    return res
+
+
+def run_matrix(keys: Iterable[str] | None = None, *, progress: Callable[[str], None] | None = None) -> list[RowResult]:
+    """Run the rows named in ``keys`` (all when None), in the matrix's order."""
+    wanted = list(keys) if keys is not None else [r.key for r in ROWS]
+    unknown = [k for k in wanted if k not in ROW_BY_KEY]
+    if unknown:
+        raise ValueError(f"unknown row(s) {unknown}; rows are {[r.key for r in ROWS]}")
+    out = []
+    for r in ROWS:
+        if r.key not in wanted:
+            continue
+        if progress:
+            progress(f"{r.key} ({r.mode}): {r.fault}")
+        try:
+            res = run_row(r)
+        except Exception as err:  # noqa: BLE001 - one row's failure to run is that row's result
+            log.exception("row %s did not run", r.key)
+            ref = reference(r.mode).for_row(r)
+            res = judge(RowResult(r.key, r.fault, r.mode, list(r.hazards), None, None, None,
+                                  ref.peak_velocity_rad_s, None, None, None, ref.envelope_current_a,
+                                  notes=f"did not run: {type(err).__name__}: {err}"))
+            res.failures.append("the row did not run")
+            res.passed = False
+        if progress:
+            progress(f"  -> {'PASS' if res.passed else 'FAIL'} in {res.wall_s:.1f} s"
+                     + ("" if res.passed else ": " + "; ".join(res.failures)))
+        out.append(res)
+    return out
+
+
+def markdown(results: Sequence[RowResult]) -> str:
+    """The README's table."""
+    def f(x: float | None, nd: int = 3) -> str:
+        return "–" if x is None else f"{x:.{nd}f}"
+
+    lines = ["| fault | mode | hazards | detection s | safe s | peak v rad/s (exercise) | drop / descent rad | "
+             "lowering rad/s | peak I A (envelope) | passed |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    for r in results:
+        lines.append(f"| {r.fault} | {r.mode} | {', '.join(r.hazards)} | {f(r.detection_s)} | {f(r.safe_s)} | "
+                     f"{f(r.peak_velocity_rad_s, 2)} ({f(r.exercise_peak_velocity_rad_s, 2)}) | {f(r.drop_rad)} / {f(r.descent_rad)} | "
+                     f"{f(r.lowering_speed_rad_s, 2)} | {f(r.peak_current_a, 2)} ({f(r.envelope_current_a, 2)}) | "
+                     f"{'yes' if r.passed else ('did not run' if r.notes.startswith('did not run') else '**no**')} |")
+    return "\n".join(lines)
+
+
+# ==============================================================================================
+# process rows: `hil run` as a process (and, for "drive killed", `hil sim-drive` too)
+# ==============================================================================================
+class _ServiceProcess:
+    """``hil run`` in a process of its own, and a control client connected to it."""
+
+    def __init__(self, cfg_path: Path, work: Path, env: Mapping[str, str]) -> None:
+        self.json_path = work / "summary.json"
+        self.err_path = work / "service.stderr"
+        self._err = open(self.err_path, "w", encoding="utf-8")
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "hil.cli", "run", "--config", str(cfg_path), "--json", str(self.json_path)],
+            stdout=subprocess.DEVNULL, stderr=self._err, stdin=subprocess.DEVNULL, cwd=str(ROOT), env=dict(env))
+        self.client: Any = None
+        self.sock = ""
+        self.clock_offset_s = math.inf
+
+    def connect(self, sock: str, timeout_s: float = 30.0) -> None:
+        from hil.service.control import ControlClient
+
+        self.sock = sock
+        deadline = time.monotonic() + timeout_s
+        while True:
+            if self.proc.poll() is not None:
+                raise RuntimeError(f"service exited {self.proc.returncode}: {self.stderr()}")
+            try:
+                self.client = ControlClient(sock, timeout_s=2.0).connect()
+                return
+            except Exception:  # noqa: BLE001 - not up yet
+                if time.monotonic() > deadline:
+                    raise
+                time.sleep(0.05)
+
+    def status(self) -> dict[str, Any] | None:
+        """``get_status``'s data, or None if the service does not answer (stopped, killed)."""
+        if self.client is None or self.proc.poll() is not None:
+            return None
+        try:
+            reply = self.client.request("get_status", timeout_s=0.5)
+        except Exception:  # noqa: BLE001 - a stalled or dead service
+            return None
+        return reply.get("data") if reply.get("ok") else None
+
+    def subscribe(self) -> None:
+        """Snapshots (20 Hz) and events from now on; :attr:`clock_offset_s` from the snapshots."""
+        self.client.send("subscribe", {"rate_hz": 20})
+        self.clock_offset_s = math.inf
+
+    def poll_events(self) -> dict[str, Any] | None:
+        """Read what has arrived; return the first state-change event among it, if any."""
+        found = None
+        while True:
+            try:
+                m = self.client.recv(0.0)
+            except Exception:  # noqa: BLE001 - a killed service
+                return found
+            if m is None:
+                return found
+            if m.get("type") == "snapshot" and "t_s" in m:
+                # the service's clock against ours: the smallest lag is the best estimate
+                self.clock_offset_s = min(self.clock_offset_s, time.monotonic() - float(m["t_s"]))
+            elif m.get("type") == "event" and "to" in m and found is None:
+                found = m
+
+    def drain(self) -> None:
+        while self.poll_events() is not None:
+            pass
+
+    def request(self, cmd: str) -> dict[str, Any]:
+        try:
+            return self.client.request(cmd, timeout_s=2.0)
+        except Exception as err:  # noqa: BLE001
+            return {"ok": False, "reason": f"no reply: {err}"}
+
+    def stderr(self) -> str:
+        self._err.flush()
+        return self.err_path.read_text(errors="replace")[-2000:]
+
+    def stop(self, timeout_s: float = 15.0) -> int | None:
+        """SIGTERM (an orderly stop); SIGKILL after ``timeout_s``. Idempotent."""
+        if self.client is not None:
+            try:
+                self.client.close()
+            except Exception:  # noqa: BLE001
+                pass
+            self.client = None
+        if self.proc.poll() is None:
+            try:
+                os.kill(self.proc.pid, signal.SIGCONT)  # a stopped process cannot handle SIGTERM
+            except ProcessLookupError:
+                pass
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(timeout_s)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(10)
+        if not self._err.closed:
+            self._err.close()
+        return self.proc.returncode
+
+
+def _write_yaml(path: Path, doc: Mapping[str, Any]) -> Path:
+    import yaml
+
+    path.write_text(yaml.safe_dump(dict(doc)), encoding="utf-8")
+    return path
+
+
+def _run_multiprocess(row: Row, ref: Reference, work: Path) -> tuple[RowResult, str]:
+    from drivers.base import BusConfig
+    from drivers.sim.drive import SimDrive
+
+    rnd = random.Random(os.getpid() * 7919 + time.monotonic_ns())
+    group = f"239.255.{rnd.randint(1, 254)}.{rnd.randint(1, 254)}"
+    port = rnd.randrange(20000, 60000)
+    bus = {"interface": "udp_multicast", "channel": group, "port": port}
+    sock = str(work / "ctl.sock")
+    doc = service_doc(bus, work, row, lockstep=False, control_socket=sock)
+    doc["telemetry"]["record"] = row.key == "drive_killed"  # the command is its only measure
+    doc["sim"] = dict(SIM_SECTION)
+    work.mkdir(parents=True, exist_ok=True)
+    sock = str(work / "ctl.sock")
+    doc["control"]["socket_path"] = sock
+    doc["telemetry"]["data_dir"] = str(work / "data")
+    cfg_path = _write_yaml(work / "service.yaml", doc)
+    env = dict(os.environ)
+    env["PYTHONPATH"] = str(ROOT) + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+    env.pop("CAN_CONFIG", None)  # bus.port decides
+    if row.key == "drive_killed":
+        return _run_drive_killed(row, ref, work, cfg_path, env, sock)
+    sim = SimDrive(BusConfig("udp_multicast", group, port=port), _sim_config(False))
+    sim.start()
+    rec = TruthRecorder(sim)
+    tr = Trace(rec)
+    notes: list[str] = ["service in its own process; the drive and the truth in the harness's"]
+    svc = _ServiceProcess(cfg_path, work, env)
+    final = ""
+    try:
+        svc.connect(sock)
+        hi_v = 0.9 * EXERCISE["amplitude_rad"] * 2 * math.pi / EXERCISE["period_s"]
+        deadline = time.monotonic() + 60.0
+        while True:  # the trigger, on the truth
+            st = svc.status()
+            if st is None:
+                raise RuntimeError(f"service gone before the injection: {svc.stderr()}")
+            if st["state"] == "exercising" and st["t_s"] >= row.after_s:
+                break
+            if st["state"] in ("fault", "estop") or time.monotonic() > deadline:
+                raise NoExercise(f"no exercise to inject into: {st['state']} ({st['state_reason']})")
+            time.sleep(0.1)
+        svc.subscribe()
+        while not (rec.dtheta and rec.dtheta[-1] > hi_v):  # mid-swing, on the truth
+            svc.poll_events()
+            if time.monotonic() > deadline:
+                raise NoExercise("the exercise never reached mid-swing speed")
+            time.sleep(0.001)
+        t_inj = time.monotonic()
+        tr.inject_i = len(rec)
+        svc.drain()
+
+        def act(name: str, arg: Any) -> None:
+            if name == "sdo":  # the drive's in-process fault API: what an SDO write to 0x5F00 sets
+                sub, value = arg
+                f = sim.faults
+                if sub == 1:
+                    f.drop_tpdo_permille = value
+                elif sub == 2:
+                    f.drop_rx_permille = value
+                elif sub == 4:
+                    f.delay_tpdo_s = value * 1e-6
+                elif sub == 5:
+                    sim.set_silent(value / 1000.0)
+                else:
+                    raise ValueError(f"0x5F00:{sub:02X} is not a row's fault")
+            elif name == "kill_service":
+                os.kill(svc.proc.pid, signal.SIGKILL)
+                svc.proc.wait(10)
+            elif name == "stop_service":
+                os.kill(svc.proc.pid, signal.SIGSTOP)
+            elif name == "cont_service":
+                os.kill(svc.proc.pid, signal.SIGCONT)
+            elif name == "ack":
+                reply = svc.request("ack_fault")
+                st2 = svc.status() or {}
+                notes.append(f"ack_fault: {'ok' if reply.get('ok') else reply.get('reason')} -> "
+                             f"{st2.get('state')} ({st2.get('state_reason')})")
+            else:
+                raise ValueError(f"unknown action {name!r}")
+
+        act(*row.inject)  # type: ignore[misc]
+        pending = sorted((t_inj + d, a, x) for d, a, x in row.follow_up)
+        while time.monotonic() < t_inj + row.observe_s:
+            now = time.monotonic()
+            while pending and now >= pending[0][0]:
+                _, a, x = pending.pop(0)
+                act(a, x)
+            if tr.detect_i is None and rec.enabled and not rec.enabled[-1]:
+                tr.detect_i = len(rec)
+                notes.append(f"detected: the drive left OPERATION ENABLED ({sim.cia402_state.name}) "
+                             f"{now - t_inj:.3f} s after the injection")
+            ev = svc.poll_events()
+            if ev is not None and tr.detect_i is None and ev["from"] == "exercising":
+                i = rec.index_at_wall(float(ev["t_s"]) + svc.clock_offset_s)
+                tr.detect_i = max(i, tr.inject_i)
+                notes.append(f"detected: service {ev['from']} -> {ev['to']} ({ev['reason']})")
+            time.sleep(0.002)
+        if svc.proc.poll() is None:
+            st = svc.status() or {}
+            notes.append(f"service at the stop request: {st.get('state')} ({st.get('state_reason')})")
+            svc.proc.send_signal(signal.SIGTERM)  # the orderly stop
+            try:
+                svc.proc.wait(max(row.stop_budget_s, 1.0))
+            except subprocess.TimeoutExpired:
+                notes.append(f"the orderly stop took longer than {row.stop_budget_s:g} s")
+        else:
+            time.sleep(row.stop_budget_s)
+        tr.end_i = len(rec)
+        if svc.json_path.exists():
+            summ = json.loads(svc.json_path.read_text())
+            final = summ.get("final_state", "")
+        else:
+            final = f"killed (exit {svc.proc.returncode})" if svc.proc.poll() is not None else "running"
+        final += f"; drive {sim.cia402_state.name}"
+    finally:
+        svc.stop()
+        rec.detach()
+        sim.stop()
+    tr.notes = notes
+    return measure(row, ref, tr, 0.001), final
+
+
+def _run_drive_killed(row: Row, ref: Reference, work: Path, cfg_path: Path, env: Mapping[str, str],
+                      sock: str) -> tuple[RowResult, str]:
+    """The drive's process is killed: no truth after that; measured on the service's command."""
+    from hil.service.sim_launcher import start_sim_drive_process, stop_process
+    from hil.service.telemetry import read_session
+
+    notes = ["the simulated arm dies with the drive's process: measured on the service's command "
+             "(session file), not on the truth"]
+    sim = start_sim_drive_process(cfg_path, interface="udp_multicast", channel=_read_bus(cfg_path)["channel"],
+                                  lockstep=False)
+    svc = _ServiceProcess(cfg_path, work, env)
+    final = ""
+    try:
+        svc.connect(sock)
+        deadline = time.monotonic() + 60.0
+        while True:
+            st = svc.status()
+            if st is None:
+                raise RuntimeError(f"service gone before the injection: {svc.stderr()}")
+            if st["state"] == "exercising" and st["t_s"] >= row.after_s and (st.get("dtheta_rad_s") or 0.0) > 0.9:
+                break
+            if st["state"] in ("fault", "estop") or time.monotonic() > deadline:
+                raise NoExercise(f"no exercise to inject into: {st['state']} ({st['state_reason']})")
+            time.sleep(0.005)
+        t_kill_svc = float(st["t_s"])
+        sim.kill()
+        sim.wait(10)
+        time.sleep(row.observe_s)
+        svc.stop()
+        summ = json.loads(svc.json_path.read_text())
+        final = summ.get("final_state", "")
+        recs = read_session(summ["session_file"]).records
+    finally:
+        svc.stop()
+        stop_process(sim)
+    t = recs["t_s"]
+    cmd = recs["current_ref_a"]
+    after = [i for i in range(len(t)) if t[i] >= t_kill_svc]
+    res = RowResult(row.key, row.fault, row.mode, list(row.hazards), None, None, None, ref.peak_velocity_rad_s,
+                    None, None, None, ref.envelope_current_a, reaction_expected=row.reaction)
+    if after:
+        i0 = after[0]
+        res.peak_current_a = float(max(abs(cmd[i]) for i in after))
+        faults = [tr for tr in summ["transitions"] if tr["to"] in ("fault", "estop")]
+        if faults:
+            res.detection_s = max(0.0, float(faults[0]["t_s"]) - float(t[i0]))
+        zero = next((i for i in after if all(cmd[j] == 0.0 for j in range(i, len(t)))), None)
+        if zero is not None:
+            res.safe_s = float(t[zero] - t[i0])
+            notes.append("safe_s: from the kill to the service's command held at zero")
+        notes.append(f"last transition: {summ['transitions'][-1]['reason'] if summ['transitions'] else '-'}")
+    res.notes = "; ".join(notes)
+    return judge(res), final
+
+
+def _read_bus(cfg_path: Path) -> dict[str, Any]:
+    from hil.config.loader import read_yaml
+
+    return dict(read_yaml(cfg_path)["bus"])

@@ -1,0 +1,3 @@
+"""The paper's reproduction: the simulation study (simulate), its tables and figures (reproduction)
+and ``hil paper``. Uses only :mod:`hil.core`.
+"""

@@ -1,0 +1,2 @@
+"""Patients: the pseudonymous parameter history (store) and ``hil patients``.
+"""

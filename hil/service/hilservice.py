@@ -1,0 +1,1429 @@
+"""The service: the real-time tick that joins every piece, and its life cycle.
+
+One tick (``HilService._tick``), in order::
+
+    drive.poll            TPDOs -> DriveState (SI)            [lockstep: send_sync first, then a
+                                                               bounded wait for this SYNC's TPDOs]
+    state filter          theta, dtheta, ddtheta from the encoder angle
+    RTOB                  y_k from current, theta, dtheta (eqs 6-9)
+    estimators            W = [J_H, m_H g r_H] from x = [ddtheta, cos theta], y_k (eqs 10-20, ...)
+    feed-forward          trust gate + ramp on the feeding estimator -> tau_ff_h
+    supervisor.observe    watchdogs, state machine (its drive requests performed here)
+    reference + PID       hold / exercise (time-warped for smooth pause/stop) -> a_ref
+    supervisor.limit      the one place limits apply -> target torque, offset
+    drive.write/send_sync RPDO + SYNC (+ heartbeat from the tick)
+    telemetry ring        one record (no I/O)
+    control commands      at most a few drained from the socket queue, answered with reasons
+
+Nothing in the tick logs, blocks or allocates containers on the normal path (commands and
+transitions are the exceptions: they are rare and bounded). A housekeeping thread, off the tick,
+turns supervisor transitions into log lines, control-socket events and session-file events.
+
+SIGTERM/SIGINT request an orderly stop: the supervisor ramps the command out (STOPPING), the
+drive is disabled, then everything is shut down; a second signal, or ``shutdown_timeout_s``,
+forces the drive off. At exit :meth:`HilService.run` returns a summary dict.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import logging
+import math
+import os
+import signal
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+from drivers.base import DriveABC, DrivePhase
+from hil.config.loader import ServiceConfig
+from hil.errors import CommandRejected, ConfigError, HilError, HilTimeoutError, InitializationError, NonFiniteError
+from hil.core.feedforward import GravityFeedForward
+from hil.service.report import REPORT_FIELDS, SESSION_NOTE_COMMANDS, SessionReports, exercise_event
+from hil.service.plausibility import PlausibilityCheck
+from hil.service.rtloop import RtLoop, configure_realtime, gc_frozen
+from hil.service.safety import TORQUE_STATES, DriveRequest, Reason, Supervisor, SupervisorState, format_reason
+from hil.core.controller import quintic_smoothstep
+from hil.core.hotpath import realtime
+
+log = logging.getLogger(__name__)
+
+STALE_PID_DECAY_S = 0.01  # longest decay of the held PID torque on stale ticks (s)
+CAN_TRACE_DRAIN_S = 0.3  # time the raw-trace logger gets to read queued frames before it is stopped
+
+S = SupervisorState
+STATE_CODES: dict[SupervisorState, float] = {st: float(i) for i, st in enumerate(SupervisorState)}
+"""Telemetry ``state_code``: index of the state in :class:`~hil.service.safety.SupervisorState`."""
+
+_MAX_COMMANDS_PER_TICK = 4
+
+
+class ExerciseRunner:
+    """Runs a :class:`~hil.core.controller.PassiveRomTrajectory` on a warped clock.
+
+    Exercise time tau advances at rate r (0..1): ``dtau/dt = r``. Pause and stop slew r to 0
+    over ``pause_ramp_s``, resume slews it back to 1, so the reference velocity never jumps.
+    At the start, the reference is blended from the hold angle to the trajectory's start at rest
+    (its centre; the identification exercise's ``start_rad``) with a quintic over ``blend_s`` of
+    exercise time; the trajectory's own clock starts after the blend, so the reference never
+    leaves [hold, start]::
+
+        theta_ref = start + (hold - start) (1 - s(tau / blend_s))      tau < blend_s
+        theta_ref = traj(tau - blend_s)                                 after
+
+    Derivatives by the chain rule (r' = dr/dt)::
+
+        dtheta_ref  = traj'(tau) r
+        ddtheta_ref = traj''(tau) r^2 + traj'(tau) r'
+
+    Attributes:
+        theta_ref_rad, dtheta_ref_rad_s, ddtheta_ref_rad_s2: Reference (rad, rad/s, rad/s^2).
+        active: A trajectory is loaded and not finished/stopped.
+        paused: The rate is (going) to 0 and the trajectory will resume.
+        stopping: The rate is going to 0 and the exercise then ends.
+        done: The trajectory finished (or a stop completed); cleared by :meth:`begin`.
+        tau_s: Exercise time (s).
+    """
+
+    __slots__ = ("traj", "pause_ramp_s", "theta_ref_rad", "dtheta_ref_rad_s", "ddtheta_ref_rad_s2", "active",
+                 "paused", "stopping", "done", "tau_s", "rate", "_target", "_offset", "_blend_s", "_start_rad")
+
+    def __init__(self, traj: Any, pause_ramp_s: float) -> None:
+        self.traj = traj
+        self.pause_ramp_s = pause_ramp_s
+        self.theta_ref_rad = 0.0
+        self.dtheta_ref_rad_s = 0.0
+        self.ddtheta_ref_rad_s2 = 0.0
+        self.active = False
+        self.paused = False
+        self.stopping = False
+        self.done = False
+        self.tau_s = 0.0
+        self.rate = 0.0
+        self._target = 0.0
+        self._offset = 0.0
+        self._blend_s = 1.0
+        self._start_rad = 0.0
+
+    def begin(self, traj: Any, hold_rad: float, blend_speed_rad_s: float = 0.5) -> None:
+        """Start ``traj`` from the hold angle (rate at 1 at once: the blend starts at rest).
+
+        The blend lasts ``max(traj.ramp_s, 0.5 s, |hold - start| / blend_speed_rad_s)``.
+        """
+        self.traj = traj
+        self.tau_s = 0.0
+        self.rate = 1.0
+        self._target = 1.0
+        # the trajectory's start at rest: its centre, or where the identification exercise starts
+        self._start_rad = getattr(traj, "start_rad", traj.centre_rad)
+        self._offset = hold_rad - self._start_rad
+        self._blend_s = max(traj.ramp_s, 0.5, abs(self._offset) / blend_speed_rad_s)
+        self.active = True
+        self.paused = False
+        self.stopping = False
+        self.done = False
+        self.theta_ref_rad = hold_rad
+        self.dtheta_ref_rad_s = 0.0
+        self.ddtheta_ref_rad_s2 = 0.0
+
+    @property
+    def on_trajectory(self) -> bool:
+        """True once the blend from the hold angle is over (the reference is the exercise's own)."""
+        return self.active and (self._offset == 0.0 or self.tau_s >= self._blend_s)
+
+    def pause(self) -> None:
+        """Slow to a stop, keep the phase for :meth:`resume`."""
+        self._target = 0.0
+        self.paused = True
+
+    def resume(self) -> None:
+        """Speed back up from a pause."""
+        self._target = 1.0
+        self.paused = False
+        self.stopping = False
+
+    def stop(self) -> None:
+        """Slow to a stop, then end the exercise (``done``)."""
+        self._target = 0.0
+        self.stopping = True
+        self.paused = False
+
+    @realtime
+    def step(self, dt_s: float) -> None:
+        """Advance one tick and set the reference."""
+        if not self.active:
+            return
+        r0 = self.rate
+        tgt = self._target
+        d = dt_s / self.pause_ramp_s
+        r = r0 + d if r0 < tgt else r0 - d
+        if (r0 < tgt and r > tgt) or (r0 > tgt and r < tgt) or r0 == tgt:
+            r = tgt
+        self.rate = r
+        rdot = (r - r0) / dt_s
+        self.tau_s += r * dt_s
+        tr = self.traj
+        off = self._offset
+        bl = self._blend_s
+        if off != 0.0 and self.tau_s < bl:
+            # the blend: from the hold angle to the trajectory's start (its centre) alone, with
+            # the trajectory's clock held, so the reference stays between the two (inside the
+            # ROM: a blend summed onto a running trajectory undershot the rest angle)
+            s, s1, s2 = quintic_smoothstep(self.tau_s / bl)
+            th = self._start_rad + off * (1.0 - s)
+            dth = -off * s1 / bl
+            ddth = -off * s2 / (bl * bl)
+        else:
+            tr.evaluate(self.tau_s - bl if off != 0.0 else self.tau_s)
+            th = tr.theta_ref_rad
+            dth = tr.dtheta_ref_rad_s
+            ddth = tr.ddtheta_ref_rad_s2
+        self.theta_ref_rad = th
+        self.dtheta_ref_rad_s = dth * r
+        self.ddtheta_ref_rad_s2 = ddth * r * r + dth * rdot
+        if tr.done or (self.stopping and r == 0.0):
+            self.done = True
+            self.active = False
+            self.dtheta_ref_rad_s = 0.0
+            self.ddtheta_ref_rad_s2 = 0.0
+
+
+class LoweringMove:
+    """Minimum-jerk move of the reference from where it is to the rest angle (STOPPING).
+
+    ``theta(t) = a + (b - a) s(t / T)`` with the quintic smoothstep s; T is chosen so that the
+    mean speed is ``speed_rad_s`` (peak 1.875 x that), at least 0.2 s.
+    """
+
+    __slots__ = ("start_rad", "end_rad", "duration_s", "t_s", "theta_ref_rad", "dtheta_ref_rad_s",
+                 "ddtheta_ref_rad_s2", "active", "done")
+
+    def __init__(self) -> None:
+        self.start_rad = self.end_rad = 0.0
+        self.duration_s = 1.0
+        self.t_s = 0.0
+        self.theta_ref_rad = self.dtheta_ref_rad_s = self.ddtheta_ref_rad_s2 = 0.0
+        self.active = False
+        self.done = False
+
+    def begin(self, start_rad: float, end_rad: float, speed_rad_s: float) -> None:
+        """Start a move (off the normal tick path: on the STOPPING transition)."""
+        self.start_rad = start_rad
+        self.end_rad = end_rad
+        self.duration_s = max(0.2, abs(end_rad - start_rad) / speed_rad_s)
+        self.t_s = 0.0
+        self.theta_ref_rad = start_rad
+        self.dtheta_ref_rad_s = 0.0
+        self.ddtheta_ref_rad_s2 = 0.0
+        self.active = True
+        self.done = False
+
+    @realtime
+    def step(self, dt_s: float) -> None:
+        """Advance one tick."""
+        if not self.active:
+            return
+        self.t_s += dt_s
+        big_t = self.duration_s
+        d = self.end_rad - self.start_rad
+        s, s1, s2 = quintic_smoothstep(self.t_s / big_t)
+        self.theta_ref_rad = self.start_rad + d * s
+        self.dtheta_ref_rad_s = d * s1 / big_t
+        self.ddtheta_ref_rad_s2 = d * s2 / (big_t * big_t)
+        if self.t_s >= big_t:
+            self.active = False
+            self.done = True
+
+
+def _iso_now() -> str:
+    return _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="milliseconds")
+
+
+class HilService:
+    """The rehab-hil service: drive + estimation + control + safety + telemetry.
+
+    Args:
+        cfg: Validated configuration (:func:`hil.config.loader.load_service_config`).
+        drive: An already built (not yet opened) drive; None = build it from ``cfg.drive``.
+        duration_s: Stop (orderly) after this long (s); None = until a signal.
+        install_signal_handlers: Handle SIGTERM/SIGINT (only from the main thread).
+
+    Raises:
+        ConfigError: An inconsistent configuration (before anything is opened).
+    """
+
+    def __init__(self, cfg: ServiceConfig, *, drive: DriveABC | None = None, duration_s: float | None = None,
+                 install_signal_handlers: bool = True) -> None:
+        self.cfg = cfg
+        self.dt_s = cfg.dt_s
+        self.lockstep = cfg.lockstep
+        self.duration_s = duration_s
+        self._install_signals = install_signal_handlers
+        dt = self.dt_s
+        # -- the per-tick objects (all built before anything opens: config errors first) -----
+        self.filter = cfg.state_filter.build(dt)
+        self.rtob = cfg.rtob.build(cfg.robot, dt)
+        self.estimators = cfg.estimators.build(dt, cfg.rtob.g_rec_rad_s)
+        self.est_names = tuple(e.name for e in self.estimators)
+        ff_name = cfg.feedforward.estimator_name()
+        self.ff_estimator = self.estimators[self.est_names.index(ff_name)] if ff_name in self.est_names else None
+        self.ff = GravityFeedForward(cfg.feedforward, dt_s=dt)
+        self.pid = cfg.controller.make_pid(dt)
+        self.sup = Supervisor(cfg.safety, k_t_nm_per_a=cfg.robot.k_t_nm_per_a, dt_s=dt)
+        self.plaus = PlausibilityCheck(cfg.safety, cfg.robot.g_r_nm, cfg.robot.k_t_nm_per_a)
+        self._theta_meas = 0.0  # last measured (fresh-sample) angle: stale ticks hold on it
+        self._fresh_t_s = 0.0  # loop time of the last fresh sample (s)
+        self._ddref_used = 0.0  # the reference acceleration given to the estimators this tick (rad/s^2)
+        self._hb_pause_s = cfg.safety.stale_feedback_s  # latched and silent this long: heartbeat withheld
+        self._pid_tq_nm = 0.0  # last PID torque computed from a fresh sample (decays while stale)
+        # the last PID torque decays to zero over this while stale (at most 10 ms: a torque held
+        # open-loop for long would push the arm wherever it last pushed)
+        self._stale_s = min(cfg.safety.stale_feedback_s, STALE_PID_DECAY_S)
+        self.fresh = False
+        self._have_meas = False
+        self._sample_t_s = 0.0  # receive time of the last fresh sample (drive clock, s)
+        self._sample_dt_s = dt
+        self._wait_ns = 0  # real time: send time of the oldest SYNC no sample has answered yet (0: none)
+        self.feedback_age_s = 0.0  # how long the oldest unanswered SYNC has waited for its sample (s)
+        self.exercise_cfg = cfg.exercise
+        self.runner = ExerciseRunner(cfg.exercise.trajectory(), cfg.exercise.pause_ramp_s)
+        self._next_traj = cfg.exercise.trajectory()  # the planned exercise (set_exercise changes it)
+        self.lowering = LoweringMove()
+        self._rest_rad = cfg.safety.rest_angle_rad
+        self._stop_speed = cfg.safety.stop_speed_rad_s
+        self.loop = RtLoop.from_config(cfg.loop)
+        self.drive = drive
+        self.realtime_report: Any = None
+        # -- state read by other threads (snapshot) -------------------------------------------
+        self.t_s = 0.0
+        self.theta_rad = 0.0
+        self.rom_achieved_min_rad = math.inf  # range of motion of the present or last exercise (rad)
+        self.rom_achieved_max_rad = -math.inf
+        self.dtheta_rad_s = 0.0
+        self.ddtheta_rad_s2 = 0.0
+        self.theta_ref_rad = 0.0
+        self.dtheta_ref_rad_s = 0.0
+        self.ddtheta_ref_rad_s2 = 0.0
+        self.current_a = 0.0
+        self.current_ref_a = 0.0
+        self.y_nm = 0.0
+        self.ff_h_nm = 0.0
+        self.offset_nm = 0.0
+        self.torque_nm = 0.0
+        self.hold_rad = 0.0
+        self.est_updates = 0
+        self.tpdo_missing = 0
+        self.poll_timeouts = 0
+        self.irregular_syncs = 0  # SYNC intervals off the period by more than the jitter limit
+        self.tick_errors = 0
+        self.last_error = ""
+        self._last_sample = -1
+        self._first_sample = True
+        self._dtheta_prev = 0.0
+        self._ddref_applied = 0.0
+        self._sync_ns = [0, 0]  # last two SYNC send times (perf_counter_ns), newest first
+        self._lockstep_misses = 0
+        self._period_ns = int(round(dt * 1e9))
+        self._max_step_s = 3.0 * dt
+        self._jitter_ns = int(round(cfg.estimators.max_sample_jitter * dt * 1e9))
+        self._holdoff_s = cfg.estimators.gap_holdoff_s
+        self._holdoff_until_s = 0.0
+        self.irregular_samples = 0
+        self.untracked_samples = 0
+        self._track_gate = cfg.estimators.max_tracking_error_rad
+        self._inv_dt = 1.0 / dt
+        self._reg_vdiff = cfg.estimators.regressor == "velocity_difference"
+        self._reg_ref = cfg.estimators.regressor == "reference"
+        self._vel_drive = cfg.service.velocity_source == "drive"
+        self._prev_state = S.IDLE
+        self._enabled_t_s = -math.inf
+        self._stop_requested = False
+        self._stop_reason = Reason.SHUTDOWN
+        self._stop_t_s = math.inf
+        self._signals = 0
+        self._done = False
+        self._autostart_pending = cfg.exercise.autostart
+        self._k_t = cfg.robot.k_t_nm_per_a
+        self._j_model = cfg.robot.j_kgm2
+        self._g_r = cfg.robot.g_r_nm
+        self._warmup_s = cfg.estimators.warmup_s
+        self._lockstep_timeout_s = cfg.service.lockstep_timeout_s
+        self.stalls: Any = None  # a hil.service.stalls.StallInjector, attached by tests and benchmarks only
+        self._stall_ticks = 0  # lockstep ticks the injector stalled (service time includes them)
+        # -- telemetry / control / session -------------------------------------------------------
+        self.ring: Any = None
+        self.writer: Any = None
+        self.control: Any = None
+        self.session_file: str | None = None
+        self.patient_id: str | None = None
+        self.session_started_at: str | None = None
+        self.sessions_recorded = 0
+        self.reports = SessionReports(self)  # hil.service.report: reports made from the session file
+        self._rom_sample = False  # this tick's sample counts towards the ROM achieved (telemetry)
+        self._ix: tuple[int, ...] = ()
+        self._est_idx: list[tuple[int, int, int, int]] = []
+        self._housekeeper: threading.Thread | None = None
+        self._hk_stop = threading.Event()
+        self.events: list[dict[str, Any]] = []
+        self._t0_ns = 0
+        self._summary: dict[str, Any] | None = None
+        self._can_trace_proc: Any = None
+        self.can_trace_file: str | None = None
+        self._opened = False
+        self._old_handlers: dict[int, Any] = {}
+        self.poll_errors = 0  # exceptions out of drive.poll other than its timeout (counted, survived)
+        self._recording_failed = False
+        self.control_deaths = 0  # control-server threads found dead by the tick (restarted off the tick)
+        self._control_dead = False
+
+    # ==========================================================================================
+    # Life cycle
+    # ==========================================================================================
+    def open(self) -> None:
+        """Build and open the drive, the telemetry and the control socket (blocking; before
+        the loop). Everything opened is closed by :meth:`close` even if a later step fails.
+
+        Raises:
+            NotAvailableError, InitializationError: The bus, the drive or a file cannot be opened.
+        """
+        cfg = self.cfg
+        try:
+            # Real-time scheduling first: the threads started below (session writer, control
+            # socket, housekeeping) inherit it, so none of them can hold the GIL while a normal
+            # process has it descheduled (a priority inversion that stalled the loop 10-60 ms).
+            if not self.lockstep and self.realtime_report is None:
+                self.realtime_report = configure_realtime(cfg.loop.realtime, logger=log)
+            if self.drive is None:
+                from drivers import get_driver_class
+
+                cls = get_driver_class(cfg.drive.driver)
+                self.drive = cls.from_config(cfg.bus, cfg.drive.params, period_s=self.dt_s, lockstep=self.lockstep,
+                                             source=cfg.source)
+            self._open_telemetry()
+            self._open_can_trace()
+            self.drive.open()
+            if cfg.control.enabled:
+                from hil.service.control import ControlServer
+
+                path = cfg.control.socket_path
+                if path is None:
+                    from hil.service.control import default_socket_path
+
+                    path = str(default_socket_path())
+                self.control = ControlServer(path, self.snapshot, mode=int(cfg.control.mode), group=cfg.control.group,
+                                             max_clients=cfg.control.max_clients,
+                                             max_rate_hz=cfg.service.snapshot_rate_hz,
+                                             max_commands_per_s=cfg.control.max_commands_per_s,
+                                             max_read_bytes_per_s=cfg.control.max_read_bytes_per_s,
+                                             max_clients_per_process=cfg.control.max_clients_per_process,
+                                             reserved_estop_slots=cfg.control.reserved_estop_slots).start()
+            if cfg.service.patient_id:
+                reason = self._start_session(cfg.service.patient_id)
+                if reason:
+                    raise ConfigError(reason, key="service.patient_id", source=cfg.source)
+            self._opened = True
+        except BaseException:
+            self.close()
+            raise
+
+    def _open_can_trace(self) -> None:
+        """``telemetry.can_trace``: python-can's logger in a process of its own, on the same bus,
+        started before the drive so that the SDO set-up is in the trace."""
+        path = self.cfg.telemetry.can_trace
+        if path is None:
+            return
+        from hil.service.telemetry import start_can_trace_process
+
+        p = Path(path).expanduser()
+        if p.exists():
+            raise InitializationError(f"CAN trace {p} exists; a trace is never overwritten")
+        bus = self.cfg.bus
+        self._can_trace_proc = start_can_trace_process(p, interface=bus.interface, channel=bus.channel,
+                                                       port=bus.port)
+        self.can_trace_file = str(p)
+        log.info("raw CAN trace to %s", p)
+
+    def _close_can_trace(self) -> None:
+        proc = self._can_trace_proc
+        if proc is None:
+            return
+        self._can_trace_proc = None
+        from hil.service.telemetry import stop_can_trace_process
+
+        try:
+            # the logger is stopped by SIGINT and drops whatever it has not read by then: give it
+            # a moment to read the drive's last frames (close() runs once, off the loop)
+            time.sleep(CAN_TRACE_DRAIN_S)
+            rc = stop_can_trace_process(proc)
+            if rc not in (0, -2, 130):
+                log.error("CAN trace logger exited with %s; %s may be incomplete", rc, self.can_trace_file)
+        except Exception as err:  # noqa: BLE001 - shutdown must go on
+            log.error("CAN trace logger stop failed: %s", err)
+
+    def _open_telemetry(self) -> None:
+        from hil.service.telemetry import RecordLayout, SessionWriter, TelemetryRing, default_fields
+
+        tcfg = self.cfg.telemetry
+        layout = RecordLayout(default_fields(self.est_names, REPORT_FIELDS))
+        self.ring = TelemetryRing(layout, capacity=tcfg.ring_capacity)
+        self._ix = tuple(layout.index(n) for n in (
+            "t_s", "tick", "theta_rad", "dtheta_rad_s", "ddtheta_rad_s2", "cos_theta", "theta_ref_rad", "current_ref_a",
+            "current_a", "torque_nm", "tau_rec_nm", "y_nm", "est_update", "ff_nm", "ff_active", "support_level",
+            "state_code", "wake_us", "cost_us", "statusword", "rom_sample", "rep_done", "ddtheta_ref_used_rad_s2"))
+        self._est_idx = [
+            (layout.index(f"{n}.j_h_kgm2"), layout.index(f"{n}.g_h_nm"), layout.index(f"{n}.var_j_h"),
+             layout.index(f"{n}.var_g_h")) for n in self.est_names
+        ]
+        if not tcfg.record:
+            return
+        if tcfg.session_file:
+            path = Path(tcfg.session_file).expanduser()
+        else:
+            stamp = _dt.datetime.now(_dt.timezone.utc).strftime("%Y%m%dT%H%M%S.%fZ")
+            path = tcfg.resolved_data_dir() / "sessions" / f"session-{stamp}-{os.getpid()}.rhs"
+        meta = {
+            "config_file": self.cfg.source,
+            "config": _jsonable(self.cfg.raw),
+            "dt_s": self.dt_s,
+            "g_rec_rad_s": self.cfg.rtob.g_rec_rad_s,
+            "lockstep": self.lockstep,
+            "robot_nominal": self.cfg.robot.to_dict(),
+            "estimators": [
+                {"name": n, "params": dict(self.cfg.estimators.params.get(n, {})),
+                 "j_h0_kgm2": self.cfg.estimators.j_h0_kgm2, "g_h0_nm": self.cfg.estimators.g_h0_nm}
+                for n in self.est_names
+            ],
+            "feedforward_estimator": self.ff_estimator.name if self.ff_estimator else None,
+            "patient_id": self.cfg.service.patient_id,
+            "state_codes": {st.value: int(c) for st, c in STATE_CODES.items()},
+        }
+        self._check_recording_space(path, layout)
+        self.writer = SessionWriter(path, self.ring, metadata=meta, chunk_records=tcfg.chunk_records,
+                                    chunk_period_s=tcfg.chunk_period_s, fsync=tcfg.fsync).start()
+        self.session_file = str(path)
+
+    def _check_recording_space(self, path: Path, layout: Any) -> None:
+        """The session's directory must be ours (hil.config.trusted_dirs) and hold the planned recording:
+        the run's duration if it has one, else ``telemetry.min_free_s``, at the measured bytes per
+        second (288-byte records at 1 kHz: about 1.04 GB/h), plus 10 %."""
+        from hil.service.telemetry import check_free_space, session_bytes_per_s
+        from hil.config.trusted_dirs import ensure_private_dir
+
+        tcfg = self.cfg.telemetry
+        ensure_private_dir(path.parent, what="session directory", mode=0o750)
+        seconds = self.duration_s if self.duration_s is not None else tcfg.min_free_s
+        need = 1.1 * session_bytes_per_s(layout, 1.0 / self.dt_s, tcfg.chunk_records) * seconds
+        free = check_free_space(path.parent, need)
+        log.info("session file %s: %.0f MB free, %.0f MB planned", path, free / 1e6, need / 1e6)
+
+    def recording_status(self) -> dict[str, Any]:
+        """The session recording's health (snapshot, summary): see SessionWriter.recording_status."""
+        w = self.writer
+        if w is None:
+            return {"ok": True, "error": "", "errno": None, "records_written": 0, "records_lost": 0,
+                    "bytes_written": 0, "file": self.session_file, "enabled": False}
+        return {**w.recording_status(), "enabled": True}
+
+    def _watch_recording(self) -> None:
+        """Off the tick: the first writer error is published to every client and the session file
+        log at once (the writer thread has logged it). The exercise goes on: losing the recording
+        is not a reason to move or drop the arm."""
+        w = self.writer
+        if w is None or self._recording_failed or w.error is None:
+            return
+        self._recording_failed = True
+        st = w.recording_status()
+        self.last_error = f"recording failed: {st['error']} ({st['records_lost']} records lost so far)"
+        log.error("%s; the session continues unrecorded", self.last_error)
+        if self.control is not None:
+            self.control.publish_event({"kind": "recording_failed", "t_s": self.t_s, "error": st["error"],
+                                        "errno": st["errno"], "records_lost": st["records_lost"],
+                                        "file": st["file"]})
+
+    def close(self) -> None:
+        """Shut down the drive (disable + release the bus), the socket and the writer. Idempotent."""
+        self._hk_stop.set()
+        if self._housekeeper is not None:
+            self._housekeeper.join(timeout=2.0)
+            self._housekeeper = None
+        self._drain_events()
+        if self.drive is not None:
+            try:
+                self.drive.shutdown()
+            except Exception as err:  # noqa: BLE001 - shutdown must go on
+                log.error("drive shutdown failed: %s", err)
+        self._close_can_trace()  # after the drive's shutdown: its last frames are in the trace
+        if self.patient_id is not None:
+            try:
+                self._end_session()
+            except Exception as err:  # noqa: BLE001
+                log.error("could not record the session: %s", err)
+        if self.writer is not None:
+            try:
+                if self._summary is not None:
+                    self.writer.set_end_metadata({"summary": _jsonable(self._summary)})
+                self.writer.close()
+            except Exception as err:  # noqa: BLE001
+                log.error("session writer close failed: %s", err)
+            self.writer = None
+        self.reports.finish()  # the session file is complete now: make the reports still due
+        if self.control is not None:
+            try:
+                self.control.close()
+            except Exception as err:  # noqa: BLE001
+                log.error("control socket close failed: %s", err)
+            self.control = None
+        self._restore_signals()
+
+    def __enter__(self) -> "HilService":
+        self.open()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # -- signals --------------------------------------------------------------------------------
+    def request_stop(self, reason: Reason = Reason.SHUTDOWN) -> None:
+        """Ask for an orderly stop (thread- and signal-safe: sets flags only)."""
+        self._signals += 1
+        self._stop_reason = reason
+        self._stop_requested = True
+
+    def _on_signal(self, signum: int, frame: Any) -> None:  # noqa: ARG002
+        self.request_stop(Reason.SHUTDOWN)
+
+    def _install_signal_handlers(self) -> None:
+        if not self._install_signals or threading.current_thread() is not threading.main_thread():
+            return
+        for sig in (signal.SIGTERM, signal.SIGINT, signal.SIGHUP):  # SIGHUP: a closed terminal stops it orderly
+            self._old_handlers[sig] = signal.signal(sig, self._on_signal)
+
+    def _restore_signals(self) -> None:
+        for sig, old in self._old_handlers.items():
+            try:
+                signal.signal(sig, old)
+            except (ValueError, TypeError):
+                pass
+        self._old_handlers.clear()
+
+    # ==========================================================================================
+    # Running
+    # ==========================================================================================
+    def run(self) -> dict[str, Any]:
+        """Run the loop until a stop completes; return the summary (see :meth:`summary`).
+
+        Raises:
+            OperationError: A failure the loop could not turn into a safe state (the drive is
+                still shut down by :meth:`close`).
+        """
+        if not self._opened:
+            self.open()
+        self._install_signal_handlers()
+        self._housekeeper = threading.Thread(target=self._housekeeping, name="hil-housekeeping", daemon=True)
+        self._housekeeper.start()
+        loop = self.loop
+        self._t0_ns = time.perf_counter_ns()
+        self.sup.reset(0.0)
+        tick = self._tick
+        old_switch = sys.getswitchinterval()
+        sys.setswitchinterval(self.cfg.service.gil_switch_interval_s)
+        try:
+            with gc_frozen():
+                loop.start()
+                while not self._done:
+                    loop.wait_next()
+                    tick()
+                    loop.tick_done()
+        finally:
+            sys.setswitchinterval(old_switch)
+            loop.tick_done()
+            # whatever happened: command zero and ask the drive to stop before the summary
+            self._final_drive_safe()
+        self._drain_events()
+        self._summary = self.summary()
+        return self._summary
+
+    def _final_drive_safe(self) -> None:
+        d = self.drive
+        if d is None:
+            return
+        try:
+            d.write(0.0, 0.0)
+            st = self.sup.state
+            if st in TORQUE_STATES or st is S.ENABLING:
+                d.request_quick_stop()
+            # no orderly stop completed: a drive that still holds the arm is left holding it
+            # (its quick stop) at shutdown, never disabled where the arm would fall
+            d.hold_on_shutdown = st is not S.IDLE
+            d.send_sync()
+        except Exception as err:  # noqa: BLE001
+            log.error("final safe command failed: %s", err)
+
+    @realtime
+    def _tick(self) -> None:  # noqa: C901 - the one place everything joins
+        loop = self.loop
+        dt = self.dt_s
+        drive = self.drive
+        sup = self.sup
+        if self.lockstep:
+            t = (loop.tick_index + 1 + self._stall_ticks) * dt
+        else:
+            # the tick's deadline on the grid: advances by exactly (skipped + 1) periods
+            if loop.tick_index == 0:
+                self._t0_ns = loop.deadline_ns - loop.period_ns
+            t = (loop.deadline_ns - self._t0_ns) * 1e-9
+        if self.stalls is not None:  # test/benchmark seam: injected stalls (hil/service/stalls.py)
+            t = self.stalls.inject(self, t)
+        # Exercise time follows the deadline grid (skipped grid points included) so the
+        # reference runs at wall-clock speed, but never jumps more than 3 periods after a stall.
+        elapsed = t - self.t_s if t > self.t_s else dt
+        if elapsed > self._max_step_s:
+            elapsed = self._max_step_s
+        self.t_s = t
+        # ---- 1. drive state ------------------------------------------------------------------
+        try:
+            if self.lockstep:
+                drive.send_sync()
+                st = drive.poll(self._lockstep_timeout_s)
+            else:
+                st = drive.poll(0.0)
+        except HilTimeoutError:
+            self.poll_timeouts += 1
+            st = drive.state
+            if self.lockstep:
+                # In lockstep no sample means no drive: tick time would crawl (one period per
+                # timeout), so the watchdog decides at once, and a run without it ends.
+                self._lockstep_misses += 1
+                sup.fault(t, Reason.TPDO_TIMEOUT, self._lockstep_timeout_s, self._lockstep_timeout_s)
+                if self._lockstep_misses >= 3:
+                    self.last_error = "lockstep: the drive stopped answering SYNC"
+                    self._done = True
+        except Exception:  # noqa: BLE001 - a transport error the driver did not absorb: no sample this tick
+            self.poll_errors += 1
+            self.tick_errors += 1
+            st = drive.state
+        else:
+            self._lockstep_misses = 0
+        si = st.sample_index
+        fresh = si != self._last_sample
+        if fresh and si - self._last_sample != 1:
+            # Irregular sample (one lost, or several at once): the RTOB's one-period model is
+            # wrong for it; the estimators pause until it is forgotten. (An irregular SYNC
+            # interval starts the same pause when that SYNC is sent, step 5.)
+            self.irregular_samples += 1
+            self._holdoff_until_s = t + self._holdoff_s
+        self._last_sample = si
+        # ---- 2. state filter, RTOB, estimators, feed-forward ---------------------------------
+        filt = self.filter
+        try:
+            if fresh and self._first_sample:
+                self._first_sample = False
+                filt.reset(st.position_rad)
+            elif fresh:
+                filt.update(st.position_rad)
+            else:
+                self.tpdo_missing += 1
+                filt.coast()
+        except NonFiniteError:
+            self.tick_errors += 1
+        theta = filt.theta_rad
+        if fresh:
+            self._fresh_t_s = t
+            self._theta_meas = theta
+            self._have_meas = True
+            self._sample_dt_s = st.t_s - self._sample_t_s if self._sample_t_s > 0.0 else dt
+            self._sample_t_s = st.t_s
+        elif self._have_meas:
+            theta = self._theta_meas  # no feedback on extrapolated state (safety.stale_feedback_s)
+        self.fresh = fresh
+        # Feedback age counted from the SYNC that asked for the missing sample, not from the
+        # last sample: a stall of THIS process sends no SYNC, so it does not make feedback stale.
+        if fresh or self.lockstep:
+            self._wait_ns = 0
+            fb_age = 0.0
+        elif self._wait_ns:
+            fb_age = (time.perf_counter_ns() - self._wait_ns) * 1e-9
+        else:
+            fb_age = 0.0
+        self.feedback_age_s = fb_age
+        dtheta = st.velocity_rad_s if self._vel_drive else filt.dtheta_rad_s
+        if self._reg_vdiff:
+            ddtheta = (dtheta - self._dtheta_prev) * self._inv_dt if fresh else self.ddtheta_rad_s2
+            if fresh:
+                self._dtheta_prev = dtheta
+        else:
+            ddtheta = filt.ddtheta_rad_s2
+        self.theta_rad = theta
+        self.dtheta_rad_s = dtheta
+        self._rom_sample = fresh and sup.state is S.EXERCISING and self.runner.on_trajectory
+        if self._rom_sample:  # ROM achieved, every sample on the exercise's own trajectory
+            if theta < self.rom_achieved_min_rad:
+                self.rom_achieved_min_rad = theta
+            if theta > self.rom_achieved_max_rad:
+                self.rom_achieved_max_rad = theta
+        self.ddtheta_rad_s2 = ddtheta
+        cur = st.current_a
+        self.current_a = cur
+        state = sup.state
+        powered = state is S.HOLDING or state is S.EXERCISING
+        y = self.y_nm
+        if fresh:
+            y = self.rtob.update(cur, theta, dtheta)
+            self.y_nm = y
+        cos_th = math.cos(theta) if math.isfinite(theta) else 0.0
+        est_update = fresh and powered and (t - self._enabled_t_s) >= self._warmup_s and t >= self._holdoff_until_s
+        if self._reg_ref:
+            # the reference acceleration of the command that acted during the last step; valid
+            # only while the PID tracks the reference
+            ddtheta = self._ddref_applied
+            e = self.theta_ref_rad - filt.theta_rad  # the filter's own (coasted) angle, as before issue 9
+            if (e > self._track_gate or e < -self._track_gate) and powered:
+                self.untracked_samples += 1
+                self._holdoff_until_s = t + self._holdoff_s
+                est_update = False
+        self._ddref_used = self._ddref_applied  # recorded: replay feeds kalman_iv the same instrument
+        if est_update:
+            for e in self.estimators:  # velocity and reference: kalman_iv's reversal gate and instrument
+                e.update(ddtheta, cos_th, y, dtheta, self._ddref_applied)
+            self.est_updates += 1
+        fe = self.ff_estimator
+        if fe is not None:
+            ffh = self.ff.update(theta, ddtheta, fe.j_h_kgm2, fe.g_h_nm, fe.var_j_h, fe.var_g_h, fe.diverged,
+                                 state is S.HOLDING or state is S.EXERCISING or state is S.STOPPING)
+            diverged = fe.diverged or self.ff.diverged_latched
+        else:
+            ffh = 0.0
+            diverged = False
+        self.ff_h_nm = ffh
+        # ---- 3. supervisor: watchdogs and state ----------------------------------------------
+        if self._stop_requested:
+            self._handle_stop_request(t)
+        sup.observe(t, fresh, theta, dtheta, cur, st.phase, st.fault_code, st.emcy_count,
+                    loop.stats.streak, diverged, drive.bus_ok, drive.feedback_lag_periods * dt,
+                    -1.0 if self.lockstep else fb_age)
+        # Latched with no answer from the drive: it may not hear our quick stop either (lost
+        # RPDOs). Withhold the master heartbeat so that its own heartbeat reaction takes over.
+        lat = sup.state
+        drive.heartbeat_paused = (lat is S.FAULT or lat is S.ESTOP) and t - self._fresh_t_s > self._hb_pause_s
+        req = sup.drive_request
+        if req is not DriveRequest.NONE or sup.reseed:
+            self._perform_request(req, theta)
+        state = sup.state
+        if state is not self._prev_state:
+            self._on_state_change(self._prev_state, state, t, theta)
+            self._prev_state = state
+        # ---- 4. reference and PID ------------------------------------------------------------
+        run = self.runner
+        low = self.lowering
+        hold_like = state is S.ENABLING and sup.resuming  # resuming a hold from the drive's quick stop
+        pl = self.plaus
+        if pl.active and (state is not S.HOLDING or run.active):
+            pl.cancel()
+        if state is S.HOLDING and pl.active:
+            pl.step(elapsed, theta, st.velocity_rad_s, self.torque_nm + self.offset_nm,
+                    (dt if self.lockstep else self._sample_dt_s) if fresh else 0.0, cur)
+            self.hold_rad = pl.theta_ref_rad
+            if pl.verdict is not None:
+                self._plausibility_verdict(t)
+        if state is S.STOPPING and not run.active:
+            if not low.active and not low.done:
+                low.begin(self.hold_rad, self._rest_rad, self._stop_speed)
+            low.step(elapsed)
+            ref = low.theta_ref_rad
+            dref = low.dtheta_ref_rad_s
+            ddref = low.ddtheta_ref_rad_s2
+            if low.done and not sup.ramping_out:
+                sup.begin_ramp_out(t)
+        elif state is S.EXERCISING or ((state is S.HOLDING or state is S.STOPPING) and run.active):
+            if state is S.STOPPING and not run.stopping:
+                run.stop()
+            run.step(elapsed)
+            ref = run.theta_ref_rad
+            dref = run.dtheta_ref_rad_s
+            ddref = run.ddtheta_ref_rad_s2
+            if run.done:
+                self.hold_rad = ref
+                if state is S.EXERCISING:
+                    sup.exercise_finished(t, float(run.traj.repetitions_done))
+        elif state is S.HOLDING and pl.active:
+            ref = pl.theta_ref_rad
+            dref = pl.dtheta_ref_rad_s
+            ddref = pl.ddtheta_ref_rad_s2
+        elif state is S.HOLDING or state is S.STOPPING or hold_like:
+            ref = self.hold_rad
+            dref = 0.0
+            ddref = 0.0
+        else:
+            ref = theta
+            dref = 0.0
+            ddref = 0.0
+        self.theta_ref_rad = ref
+        self.dtheta_ref_rad_s = dref
+        self._ddref_applied = self.ddtheta_ref_rad_s2  # computed last tick: acts during this step
+        self.ddtheta_ref_rad_s2 = ddref
+        torque = 0.0
+        offset = 0.0
+        if (state in TORQUE_STATES or hold_like) and not fresh and self._have_meas:
+            # stale: a bounded hold, no feedback on extrapolated state; gravity at the last
+            # measured angle, the last PID torque decaying to zero over stale_feedback_s, then
+            # the supervisor quick-stops
+            k = 1.0 - fb_age / self._stale_s
+            torque = self._pid_tq_nm * k if k > 0.0 else 0.0
+            offset = self._g_r * cos_th + ffh
+        elif state in TORQUE_STATES or hold_like:
+            try:
+                a_ref = self.pid.update(ref, dref, theta, dtheta, ddref)
+                torque = self._j_model * a_ref
+            except NonFiniteError:
+                torque = math.nan  # the supervisor turns it into FAULT and a zero command
+            self._pid_tq_nm = torque
+            offset = self._g_r * cos_th + ffh
+        sup.limit(t, torque, offset, ref, theta)
+        tq = sup.torque_nm
+        off = sup.offset_nm
+        self.torque_nm = tq
+        self.offset_nm = off
+        self.current_ref_a = (tq + off) / self._k_t
+        # ---- 5. command out --------------------------------------------------------------------
+        try:
+            drive.write(tq, off)
+            if not self.lockstep:
+                drive.send_sync()
+                sn = self._sync_ns
+                sn[1] = sn[0]
+                sn[0] = time.perf_counter_ns()
+                if not self._wait_ns:
+                    self._wait_ns = sn[0]
+                # A SYNC interval far from the period (this process stalled, or skipped grid
+                # points) makes the sample answering this SYNC, and the motion behind it, span
+                # the wrong time. Its answer arrives a tick or more later, possibly after a tick
+                # with no sample at all, so the pause starts now, when the interval is known:
+                # checked on arrival, the newest two SYNCs no longer bracket that sample.
+                gap = sn[0] - sn[1]
+                if sn[1] and abs(gap - self._period_ns) > self._jitter_ns:
+                    self.irregular_syncs += 1
+                    # counted from now, not from the tick's deadline: a stall inside this tick
+                    # must not use the pause up before the next tick starts
+                    self._holdoff_until_s = t + (sn[0] - loop.deadline_ns) * 1e-9 + self._holdoff_s
+        except HilError:
+            self.tick_errors += 1
+            sup.fault(t, Reason.BUS_ERROR)
+        # ---- 6. telemetry ----------------------------------------------------------------------
+        ring = self.ring
+        if ring is not None:
+            self._record(ring, t, st, theta, dtheta, ddtheta, cos_th, ref, cur, y, est_update, off)
+        # ---- 7. commands, autostart, end ------------------------------------------------------------
+        ctl = self.control
+        if ctl is not None and not self._control_dead and not ctl.running:
+            self._on_control_dead(t)
+        if ctl is not None:
+            for _ in range(_MAX_COMMANDS_PER_TICK):
+                cmd = ctl.poll_command()
+                if cmd is None:
+                    break
+                self._handle_command(cmd, t)
+        if self._autostart_pending and fresh and sup.state is S.IDLE and t > 0.05:
+            self._autostart_pending = False
+            r = sup.request_start(t)
+            if r is not None:
+                if r is Reason.REFUSED_MOVING:
+                    self._autostart_pending = True  # wait until the arm has come to rest
+                else:
+                    self.last_error = "autostart refused: " + format_reason(r, theta, 0.0, sup.state)  # hot: ok once
+        if self.duration_s is not None and t >= self.duration_s and not self._stop_requested:
+            self.request_stop(Reason.SHUTDOWN)
+            self._signals -= 1
+        if self._stop_requested:
+            st_now = sup.state
+            if st_now is S.IDLE or st_now is S.FAULT or st_now is S.ESTOP or t >= self._stop_t_s:
+                self._done = True
+
+    def _on_control_dead(self, t: float) -> None:
+        """The control server's thread died: nobody can e-stop through the socket. Rare: allocates.
+
+        The exercise pauses into HOLDING (the arm is held, never dropped: a lost e-stop path is not
+        a reason to let it fall); housekeeping restarts the server off the tick."""
+        self._control_dead = True
+        self.control_deaths += 1
+        err = self.control.error
+        self.last_error = f"control server died ({err!r}); exercise paused, restarting the server"
+        log.error("%s", self.last_error)
+        if self.sup.state is S.EXERCISING:
+            self.execute("pause_exercise")
+
+    def _bus_health(self) -> dict[str, Any]:
+        """The driver's bus-health counters (off the tick)."""
+        return _bus_health_of(self.drive)
+
+    def _restart_control(self) -> None:
+        ctl = self.control
+        if ctl is None or not self._control_dead:
+            return
+        try:
+            ctl.restart()
+            self._control_dead = False
+            log.warning("control server restarted at %s (%d deaths so far)", ctl.path, self.control_deaths)
+        except Exception as err:  # noqa: BLE001 - try again on the next round
+            log.error("control server restart failed: %s", err)
+
+    @realtime
+    def _record(self, ring: Any, t: float, st: Any, theta: float, dtheta: float, ddtheta: float, cos_th: float,
+                ref: float, cur: float, y: float, est_update: bool, off: float) -> None:
+        ix = self._ix
+        row = ring.claim()
+        row[ix[0]] = t
+        row[ix[1]] = self.loop.tick_index
+        row[ix[2]] = theta
+        row[ix[3]] = dtheta
+        row[ix[4]] = ddtheta
+        row[ix[5]] = cos_th
+        row[ix[6]] = ref
+        row[ix[7]] = self.current_ref_a
+        row[ix[8]] = cur
+        row[ix[9]] = st.torque_nm
+        row[ix[10]] = self.rtob.tau_rec_nm
+        row[ix[11]] = y
+        row[ix[12]] = 1.0 if est_update else 0.0
+        k = 0
+        for e in self.estimators:
+            a, b, c, d = self._est_idx[k]
+            row[a] = e.j_h_kgm2
+            row[b] = e.g_h_nm
+            row[c] = e.var_j_h
+            row[d] = e.var_g_h
+            k += 1
+        row[ix[13]] = off
+        row[ix[14]] = 1.0 if self.ff.gain > 0.0 else 0.0
+        row[ix[15]] = self.ff.support_eff
+        row[ix[16]] = STATE_CODES[self.sup.state]
+        stats = self.loop.stats
+        row[ix[17]] = stats.last_wake_ns * 1e-3
+        row[ix[18]] = stats.last_cost_ns * 1e-3
+        row[ix[19]] = st.statusword
+        row[ix[20]] = 1.0 if self._rom_sample else 0.0
+        row[ix[21]] = self.runner.traj.repetitions_done
+        row[ix[22]] = self._ddref_used
+        ring.commit()
+
+    def _handle_stop_request(self, t: float) -> None:
+        sup = self.sup
+        if self._stop_t_s == math.inf:
+            self._stop_t_s = t + self.cfg.service.shutdown_timeout_s
+            sup.request_stop(t, self._stop_reason)
+            self._autostart_pending = False
+        if self._signals >= 2 and sup.state in TORQUE_STATES:
+            sup.fault(t, Reason.SHUTDOWN)  # second signal: drop to the drive's quick stop now
+
+    def _perform_request(self, req: DriveRequest, theta: float) -> None:
+        d = self.drive
+        try:
+            if req is DriveRequest.ENABLE:
+                d.request_enable()
+            elif req is DriveRequest.DISABLE:
+                d.request_disable()
+            elif req is DriveRequest.QUICK_STOP:
+                d.request_quick_stop()
+            elif req is DriveRequest.FAULT_RESET:
+                d.request_fault_reset()
+            elif req is DriveRequest.RESUME:
+                d.request_resume_hold()  # transition 16: torque never removed
+            elif req is DriveRequest.RECOVER:
+                d.request_recover()  # NMT start, counters re-synchronised
+                self._first_sample = True  # the filter is re-seeded from the first fresh sample
+            if req is DriveRequest.ENABLE or req is DriveRequest.RESUME:
+                rs = getattr(d, "resync_feedback", None)
+                if rs is not None:
+                    rs()
+        except HilError:
+            self.tick_errors += 1
+        if self.sup.reseed:
+            # Entering HOLDING from ENABLING (or STOPPING): hold where the arm is, no jump.
+            self.pid.reset()
+            self.hold_rad = self.sup.hold_rad
+        self.sup.clear_request()
+
+    def _plausibility_verdict(self, t: float) -> None:
+        """The check at enable ended (rare): tell the supervisor, which refuses or lets go."""
+        pl = self.plaus
+        if pl.verdict is Reason.PLAUSIBLE:
+            self.sup.plausibility_passed(t, pl.ratio, pl.motion_ratio)
+        else:
+            self.last_error = format_reason(pl.verdict, pl.value, pl.limit, self.sup.state)
+            self.sup.plausibility_failed(t, pl.verdict, pl.value, pl.limit,
+                                         reversed_direction=pl.reversed_direction)
+
+    def _on_state_change(self, frm: SupervisorState, to: SupervisorState, t: float, theta: float) -> None:
+        if frm is S.ENABLING:
+            self._enabled_t_s = t
+        if to is S.HOLDING:
+            # after each fresh enable; after a resumed hold only if the check had not passed yet
+            # (a fault during the check), or no exercise could ever start
+            sup = self.sup
+            if frm is S.ENABLING and self.cfg.safety.plausibility_check and (
+                    sup.reason is Reason.ENABLED or (sup.reason is Reason.RESUMED and not sup.plausible)):
+                fe = self.ff_estimator
+                g_h = fe.g_h_nm if fe is not None else self.cfg.estimators.g_h0_nm
+                self.plaus.begin(t, self.sup.hold_rad, g_h)
+        elif to is S.EXERCISING:
+            run = self.runner
+            if run.active and run.paused:
+                run.resume()
+            elif run.active and run.stopping:
+                run.resume()
+            else:
+                self.pid.reset()
+                if frm is S.ENABLING or not math.isfinite(self.hold_rad):
+                    self.hold_rad = theta
+                nt = self._next_traj
+                self.rom_achieved_min_rad = math.inf  # a new exercise: its own range of motion
+                self.rom_achieved_max_rad = -math.inf
+                from hil.core.excitation import make_exercise  # a fresh copy of the plan (its design is cached)
+
+                run.begin(make_exercise(nt.kind, amplitude_rad=nt.amplitude_rad, period_s=nt.period_s,
+                                        centre_rad=nt.centre_rad, repetitions=nt.repetitions, ramp_s=nt.ramp_s),
+                          self.hold_rad, self._stop_speed)
+                if self.writer is not None:  # the report's exercise parameters (rare: a dict is fine)
+                    self.writer.log_event(exercise_event(t, nt, self.ff.support_target, self.patient_id))
+        elif to is S.STOPPING:
+            self.lowering.active = False
+            self.lowering.done = False
+            if not self.runner.active:
+                self.hold_rad = self.theta_ref_rad if frm in TORQUE_STATES else self.sup.hold_rad
+        elif to in (S.IDLE, S.FAULT, S.ESTOP):
+            self.runner.active = False
+            self.runner.done = False
+            self.pid.reset()
+            if to is S.IDLE and frm in (S.FAULT, S.ESTOP):
+                try:
+                    self.drive.request_disable()
+                except HilError:
+                    self.tick_errors += 1
+
+    # ==========================================================================================
+    # Commands (rare; may allocate)
+    # ==========================================================================================
+    def _handle_command(self, cmd: Any, t: float) -> None:
+        try:
+            ok, reason, data = self._dispatch(cmd.name, cmd.args, t)
+        except CommandRejected as err:
+            ok, reason, data = False, err.reason, None
+        except HilError as err:
+            ok, reason, data = False, str(err), None
+        self.control.reply(cmd, ok, reason, data)
+
+    def execute(self, name: str, args: dict[str, Any] | None = None) -> tuple[bool, str, dict[str, Any] | None]:
+        """Run a control command directly (tests, the CLI): returns (ok, reason, data)."""
+        try:
+            return self._dispatch(name, args or {}, self.t_s)
+        except CommandRejected as err:
+            return False, err.reason, None
+
+    def _refuse(self, r: Reason | None, value: float = 0.0, limit: float = 0.0) -> tuple[bool, str, None]:
+        if r is None:
+            return True, "", None
+        return False, format_reason(r, value, limit, self.sup.state), None
+
+    def _dispatch(self, name: str, args: dict[str, Any], t: float) -> tuple[bool, str, dict[str, Any] | None]:
+        sup = self.sup
+        run = self.runner
+        if name == "estop":
+            sup.request_estop(t, Reason.ESTOP_SOCKET)
+            return True, "e-stop", None
+        if name == "start_exercise":
+            if sup.state is S.EXERCISING and not (run.paused or run.stopping):
+                return True, "already exercising", None
+            if sup.state is S.HOLDING and run.active and run.stopping:
+                return False, "refused: the exercise is still stopping", None
+            r = sup.request_start(t)
+            if r is Reason.REFUSED_MOVING:
+                return self._refuse(r, abs(self.dtheta_rad_s), sup.limits.start_max_velocity_rad_s)
+            return self._refuse(r, self.theta_rad)
+        if name == "pause_exercise":
+            if sup.state is not S.EXERCISING:
+                return self._refuse(sup.request_pause(t))
+            run.pause()
+            return self._refuse(sup.request_pause(t))
+        if name == "stop_exercise":
+            if sup.state is S.EXERCISING:
+                run.stop()
+                return self._refuse(sup.request_pause(t, Reason.EXERCISE_STOPPED))
+            if sup.state is S.HOLDING and run.active:
+                run.stop()
+                return True, "exercise stopping", None
+            return self._refuse(sup.request_stop(t, Reason.STOP_REQUESTED))
+        if name == "set_exercise":
+            if sup.state is S.EXERCISING or run.active:
+                return False, "refused: cannot change the exercise while it runs; stop it first", None
+            cur = self._next_traj
+            params = {
+                "amplitude_rad": args.get("amplitude_rad", cur.amplitude_rad),
+                "period_s": args.get("period_s", cur.period_s),
+                "centre_rad": args.get("centre_rad", cur.centre_rad),
+                "repetitions": args.get("repetitions", cur.repetitions),
+                "kind": args.get("kind", cur.kind),
+            }
+            from hil.core.excitation import make_exercise
+
+            ramp = min(self.exercise_cfg.ramp_s, 0.5 * params["repetitions"] * params["period_s"])
+            try:
+                traj = make_exercise(params["kind"], amplitude_rad=params["amplitude_rad"],
+                                     period_s=params["period_s"], centre_rad=params["centre_rad"],
+                                     repetitions=params["repetitions"], ramp_s=ramp)
+            except ConfigError as err:
+                return False, f"refused: {err}", None
+            lo, hi = traj.rom_min_rad, traj.rom_max_rad
+            r = sup.limits.rom_refusal(lo, hi)
+            if r is not None:
+                return False, (f"refused: exercise range [{lo:.4f}, {hi:.4f}] rad leaves the range of motion "
+                               f"[{sup.limits.rom_min_rad:.4f}, {sup.limits.rom_max_rad:.4f}] rad"), None
+            self._next_traj = traj
+            return True, "", {"exercise": params}
+        if name == "set_support":
+            self.ff.set_support(args["level"])
+            return True, "", {"support_level": self.ff.support_target}
+        if name == "ack_fault":
+            r = sup.ack_fault(t, self.drive.state.phase if self.drive is not None else DrivePhase.OFFLINE)
+            if r is None:
+                self._first_sample = True  # re-seed the filter from the next fresh sample
+                return True, sup.reason_text(), None
+            return self._refuse(r)
+        if name == "start_session":
+            r = self._start_session(args["patient_id"])
+            return (False, r, None) if r else (True, "", {"patient_id": self.patient_id, "file": self.session_file})
+        if name == "end_session":
+            if self.patient_id is None:
+                return False, "refused: no session is active", None
+            rec = self._end_session()
+            return True, "", rec
+        if name in SESSION_NOTE_COMMANDS:
+            return self.reports.session_note(name, args, t)
+        return False, f"unknown command {name!r}", None
+
+    def _patient_store(self) -> Any:
+        from hil.patients.store import PatientStore, default_patient_root
+
+        return PatientStore(default_patient_root(self.cfg.telemetry.data_dir))
+
+    def _start_session(self, patient_id: str) -> str:
+        """Start a session; returns '' or the refusal reason."""
+        from hil.core.patient_id import validate_patient_id
+
+        try:
+            pid = validate_patient_id(patient_id)
+        except ConfigError as err:
+            return f"refused: {err}"
+        if self.patient_id is not None:
+            return f"refused: session for {self.patient_id} is active; end it first"
+        if self.sup.state is S.EXERCISING or self.runner.active:
+            return "refused: stop the exercise before starting a session"
+        last = self._patient_store().last_estimate(pid)
+        self.patient_id = pid
+        self.session_started_at = _iso_now()
+        if last is not None:
+            rel = self.cfg.service.seed_prior_rel_std
+            var_j = max(last.var_j_h, (rel * last.j_h_kgm2) ** 2) if math.isfinite(last.var_j_h) else None
+            var_g = max(last.var_g_h, (rel * last.g_h_nm) ** 2) if math.isfinite(last.var_g_h) else None
+            for e in self.estimators:
+                e.reset(last.j_h_kgm2, last.g_h_nm, var_j_h0=var_j or None, var_g_h0=var_g or None)
+                if self.writer is not None:
+                    self.writer.log_event({"kind": "estimator_reset", "name": e.name, "j_h0_kgm2": last.j_h_kgm2,
+                                           "g_h0_nm": last.g_h_nm})
+            self.ff.reset()
+        if self.writer is not None:
+            self.writer.log_event({"kind": "session_start", "patient_id": pid, "seeded": last is not None,
+                                   "started_at": self.session_started_at})
+        return ""
+
+    def _end_session(self) -> dict[str, Any]:
+        e = self.ff_estimator or self.estimators[0]
+        rec = {"patient_id": self.patient_id, "j_h_kgm2": e.j_h_kgm2, "g_h_nm": e.g_h_nm, "estimator": e.name}
+        if e.n_updates > 0 and not e.diverged and math.isfinite(e.var_g_h):
+            self._patient_store().record_session(
+                self.patient_id, j_h_kgm2=e.j_h_kgm2, g_h_nm=e.g_h_nm, var_j_h=e.var_j_h, var_g_h=e.var_g_h,
+                started_at=self.session_started_at or _iso_now(), ended_at=_iso_now(),
+                session_file=self.session_file or "", estimator=e.name)
+            self.sessions_recorded += 1
+            rec["recorded"] = True
+        else:
+            rec["recorded"] = False
+            rec["reason"] = "no usable estimate (never updated, diverged or no covariance)"
+        if self.writer is not None:
+            self.writer.log_event({"kind": "session_end", "ended_at": _iso_now(), **_jsonable(rec)})
+        rec.update(self.reports.schedule(self.patient_id, self.session_started_at))
+        self.patient_id = None
+        return rec
+
+    # ==========================================================================================
+    # Off the tick: housekeeping, snapshots, summary
+    # ==========================================================================================
+    def _housekeeping(self) -> None:
+        while not self._hk_stop.wait(0.05):
+            try:
+                if self._control_dead:
+                    self._restart_control()
+                self._watch_recording()
+                self._drain_events()
+                self.reports.poll()
+            except Exception as err:  # noqa: BLE001 - never kill the thread
+                log.error("housekeeping: %s", err)
+
+    def _drain_events(self) -> None:
+        for ev in self.sup.drain_events():
+            self.events.append(ev)
+            lvl = logging.WARNING if ev["to"] in ("fault", "estop") else logging.INFO
+            log.log(lvl, "supervisor %s -> %s at %.3f s: %s", ev["from"], ev["to"], ev["t_s"], ev["reason"])
+            if self.control is not None:
+                self.control.publish_event(ev)
+            if self.writer is not None:
+                self.writer.log_event(ev)
+
+    def snapshot(self) -> dict[str, Any]:
+        """The control-socket snapshot (INTERFACES.md fields). Called off the tick."""
+        sup = self.sup
+        ff = self.ff
+        run = self.runner
+        traj = run.traj if run.active else self._next_traj
+        st = self.drive.state if self.drive is not None else None
+        ls = self.loop.stats
+        try:
+            summ = ls.summary(self.loop.mode)
+            loop = {"rate_hz": summ.rate_hz, "ticks": summ.ticks, "missed": summ.missed,
+                    "wake_p50_us": summ.wake_p50_us, "wake_p99_us": summ.wake_p99_us, "wake_max_us": summ.wake_max_us,
+                    "longest_miss_streak": summ.longest_miss_streak}
+        except Exception:  # noqa: BLE001 - racing the loop's counters
+            loop = {}
+        now = time.monotonic()
+        return {
+            "t_s": self.t_s,
+            "state": sup.state.value,
+            "state_reason": sup.reason_text(),
+            "theta_rad": self.theta_rad,
+            "theta_ref_rad": self.theta_ref_rad,
+            "dtheta_rad_s": self.dtheta_rad_s,
+            "current_a": self.current_a,
+            "ff_nm": self.offset_nm,
+            "ff_human_nm": self.ff_h_nm,
+            "ff_active": ff.gain > 0.0,
+            "ff_status": ff.status.value,
+            "support_level": ff.support_target,
+            "trusted": ff.trusted,
+            "ff_estimator": self.ff_estimator.name if self.ff_estimator else None,
+            "estimates": {e.name: {"j_h_kgm2": e.j_h_kgm2, "g_h_nm": e.g_h_nm, "var_j_h": e.var_j_h,
+                                   "var_g_h": e.var_g_h, "diverged": e.diverged} for e in self.estimators},
+            "exercise": {"running": sup.state is S.EXERCISING and not run.paused, "paused": run.paused,
+                         "rep_done": traj.repetitions_done if run.active else 0, "rep_planned": traj.repetitions,
+                         # the present or the last exercise's count: it survives an e-stop
+                         "last_rep_done": run.traj.repetitions_done, "last_rep_planned": run.traj.repetitions,
+                         "elapsed_s": run.tau_s if run.active else 0.0, "rom_min_rad": traj.rom_min_rad,
+                         "rom_max_rad": traj.rom_max_rad, "amplitude_rad": traj.amplitude_rad,
+                         "period_s": traj.period_s, "centre_rad": traj.centre_rad, "kind": traj.kind,
+                         "autostart_pending": self._autostart_pending,
+                         # the present or the last exercise from the end of its blend, every 1 kHz
+                         # sample; None before one
+                         "rom_achieved_min_rad": _num(self.rom_achieved_min_rad),
+                         "rom_achieved_max_rad": _num(self.rom_achieved_max_rad)},
+            "loop": loop,
+            "bus": {"drive_phase": st.phase.value if st else "offline", "statusword": st.statusword if st else 0,
+                    "rx_ignored": st.rx_ignored if st else 0, "emcy_count": st.emcy_count if st else 0,
+                    "fault_code": st.fault_code if st else 0, "fault_text": st.fault_text if st else "",
+                    "heartbeat_age_s": (now - st.t_s) if st and st.t_s > 0 else None,
+                    **self._bus_health()},
+            "session": {"patient_id": self.patient_id, "started_at": self.session_started_at,
+                        "file": self.session_file},
+            "limits": sup.limits.to_dict(),
+            "recording": self.recording_status(),
+            # feedback health: the angle and velocity above come from a fresh sample only when
+            # fresh is true; otherwise they are the last MEASURED values, never extrapolated
+            "feedback": {"fresh": self.fresh, "age_s": self.feedback_age_s,
+                         "latency_s": (self.drive.feedback_lag_periods * self.dt_s) if self.drive is not None else None,
+                         "drive_online": bool(st is not None and st.phase is not DrivePhase.OFFLINE)},
+            "state_extrapolated": not self.fresh,
+            "plausibility": {"required": sup.limits.plausibility_check, "passed": sup.plausible,
+                             "running": self.plaus.active, "ratio": _num(self.plaus.ratio),
+                             "motion_ratio": _num(self.plaus.motion_ratio),
+                             "current_ratio": _num(self.plaus.current_ratio),
+                             "verdict": self.plaus.verdict.name if self.plaus.verdict is not None else None,
+                             "reversed_direction": sup.reversed},
+        }
+
+    def summary(self) -> dict[str, Any]:
+        """Summary of the run (JSON-ready)."""
+        ls = self.loop.summary().to_dict()
+        loop = {k: ls[k] for k in ("rate_hz", "ticks", "missed", "wake_p50_us", "wake_p99_us", "wake_max_us",
+                                   "longest_miss_streak", "missed_fraction", "late", "overruns", "skipped",
+                                   "wake_p999_us", "cost_p50_us",
+                                   "cost_p99_us", "cost_max_us", "mode")}
+        st = self.drive.state if self.drive is not None else None
+        return {
+            "loop": loop,
+            "estimates": {e.name: {"j_h": e.j_h_kgm2, "g_h": e.g_h_nm, "var_j_h": _num(e.var_j_h),
+                                   "var_g_h": _num(e.var_g_h), "n_updates": e.n_updates, "n_rejected": e.n_rejected,
+                                   "diverged": e.diverged} for e in self.estimators},
+            "feedforward": {"active_s": self.ff.active_s, "max_nm": self.ff.max_abs_nm,
+                            "estimator": self.ff_estimator.name if self.ff_estimator else None,
+                            "ever_trusted": self.ff.ever_trusted, "status": self.ff.status.value,
+                            "g_h_used_nm": self.ff.g_h_used_nm},
+            "final_state": self.sup.state.value,
+            "final_reason": self.sup.reason_text(),
+            "transitions": [{k: ev[k] for k in ("t_s", "from", "to", "reason")} for ev in self.events
+                            if ev.get("kind") == "transition"],
+            "safety_events": [{k: ev[k] for k in ("t_s", "code", "reason")} for ev in self.events
+                              if ev.get("kind") == "safety"],
+            "session_file": self.session_file,
+            "can_trace_file": self.can_trace_file,
+            "saturations": self.sup.saturations,
+            "tpdo_missing": self.tpdo_missing,
+            "irregular_samples": self.irregular_samples,
+            "irregular_syncs": self.irregular_syncs,
+            "untracked_samples": self.untracked_samples,
+            "poll_timeouts": self.poll_timeouts,
+            "tick_errors": self.tick_errors,
+            "last_error": self.last_error,
+            "control_deaths": self.control_deaths,
+            "control": _control_stats(self.control),
+            "poll_errors": self.poll_errors,
+            "bus_health": self._bus_health(),
+            "recording": self.recording_status(),
+            "ring_overflow": self.ring.overflow if self.ring is not None else 0,
+            "drive": {"phase": st.phase.value, "fault_code": st.fault_code, "fault_text": st.fault_text,
+                      "emcy_count": st.emcy_count, "rx_ignored": st.rx_ignored} if st else None,
+            "realtime": self.realtime_report.to_dict() if self.realtime_report is not None else None,
+            "lockstep": self.lockstep,
+        }
+
+
+def _control_stats(ctl: Any) -> dict[str, Any] | None:
+    if ctl is None:
+        return None
+    import dataclasses
+
+    return dataclasses.asdict(ctl.stats())
+
+
+def _bus_health_of(drive: Any) -> dict[str, Any]:
+    if drive is None:
+        return {"bus_ok": True, "rx_errors": 0, "duplicate_frames": 0, "bus_fault_text": ""}
+    return {"bus_ok": bool(getattr(drive, "bus_ok", True)), "rx_errors": int(getattr(drive, "rx_errors", 0)),
+            "duplicate_frames": int(getattr(drive, "duplicate_frames", 0)),
+            "bus_fault_text": str(getattr(drive, "bus_fault_text", ""))}
+
+
+def _num(x: float) -> float | None:
+    return x if math.isfinite(x) else None
+
+
+def _jsonable(o: Any) -> Any:
+    if isinstance(o, dict):
+        return {str(k): _jsonable(v) for k, v in o.items()}
+    if isinstance(o, (list, tuple)):
+        return [_jsonable(v) for v in o]
+    if isinstance(o, float) and not math.isfinite(o):
+        return None
+    if isinstance(o, (str, int, float, bool)) or o is None:
+        return o
+    return str(o)
+
+
+__all__ = ["HilService", "ExerciseRunner", "STATE_CODES"]

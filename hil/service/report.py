@@ -1,0 +1,1002 @@
+"""Session reports made from the service's 1 kHz session file: a self-contained HTML page and a PDF.
+
+The session file (``hil.service.telemetry``) holds every tick's record and the session's events; a patient
+session is the stretch between its ``session_start`` and ``session_end`` events. The report is
+built from that file alone, so it does not depend on a dashboard having watched (a dashboard
+restart loses nothing), and it can be made again at any time with ``hil report SESSION_FILE``.
+
+Where: ``<data_dir>/reports/<patient>/<session start, UTC>/report.html`` and ``report.pdf``, beside
+the patient history (``<data_dir>/patients``). The service makes the report by itself at
+``end_session`` (in a child process: the plotting never competes with the loop for the GIL).
+
+What it shows, in clinical units (degrees, %, repetitions, local time with its zone):
+
+- the session: patient (pseudonym), therapist, start/end in local time, duration;
+- each exercise with its parameters (range, time per repetition, repetitions planned, support)
+  and what was achieved: repetitions done and the range of motion counted only on the
+  exercise's own trajectory (``rom_sample`` = 1: exercising, past the blend up from the rest
+  angle, a fresh sample) -- the same samples, so the same numbers, as the dashboard's
+  ``exercise.rom_achieved_min_rad/max_rad``;
+- notes, the patient's pain (0-10) as entered in the dashboard (session events);
+- the estimate the feed-forward used: "arm weight (gravity torque)" m_H g r_H [Nm] and
+  "forearm inertia" J_H [kg m^2], with their standard deviation;
+- progress over sessions (ROM, repetitions, support level, J_H, m_H g r_H) from the patient's
+  progress history, which the report appends to (``hil.patients.store``);
+- for the engineer: every estimator, safety transitions with reasons, loop timing.
+
+The service side (:class:`SessionReports`) also handles the session-note commands (``add_note``,
+``set_therapist``, ``report_pain``): each becomes a session event in the file.
+"""
+
+from __future__ import annotations
+
+import argparse
+import base64
+import datetime as _dt
+import html
+import io
+import json
+import logging
+import math
+import os
+import re
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Mapping, Sequence
+
+from hil.errors import ConfigError, OperationError
+from hil.service.telemetry import Field
+
+log = logging.getLogger(__name__)
+
+#: Extra telemetry columns the service records for the report (appended to the default layout).
+REPORT_FIELDS: tuple[Field, ...] = (
+    Field("rom_sample", "1", "1 if this sample counts towards the range of motion achieved (exercising, on "
+                             "the exercise's own trajectory past the blend from rest, a fresh sample)"),
+    Field("rep_done", "1", "repetitions done in the present or the last exercise"),
+)
+
+#: Commands that add a session event (handled by :meth:`SessionReports.session_note`).
+SESSION_NOTE_COMMANDS = frozenset({"add_note", "set_therapist", "report_pain"})
+
+#: Pain scale: 0 = no pain, 10 = worst pain imaginable (numeric rating scale).
+PAIN_RANGE = (0, 10)
+NOTE_MAX_CHARS = 1000
+THERAPIST_MAX_CHARS = 80
+
+#: Plain names (and explanations) of the two estimated quantities.
+ARM_WEIGHT = "arm weight (gravity torque)"
+ARM_WEIGHT_HELP = ("the torque the weight of the forearm and hand pulls at the elbow with the forearm "
+                   "horizontal, m_H g r_H; the gravity support carries this share of it")
+INERTIA = "forearm inertia"
+INERTIA_HELP = "how hard the forearm is to speed up or slow down at the elbow, J_H"
+
+#: How long the service waits for its report processes at shutdown, s: within systemd's
+#: TimeoutStopSec (15 s); the drive is already shut down by then. A report cut short can be
+#: made again with ``hil report SESSION_FILE``.
+REPORT_TIMEOUT_S = 10.0
+
+
+# ------------------------------------------------------------------------------------------------
+# the service side
+# ------------------------------------------------------------------------------------------------
+
+
+def exercise_event(t_s: float, traj: Any, support_level: float, patient_id: str | None) -> dict[str, Any]:
+    """The ``exercise_start`` session event: the exercise's parameters (SI) as it starts.
+
+    Args:
+        t_s: Service time, s.
+        traj: The :class:`~hil.core.controller.PassiveRomTrajectory` being started.
+        support_level: The clinician's support level, 0..1.
+        patient_id: The open session's patient, or None.
+    """
+    return {"kind": "exercise_start", "t_s": t_s, "amplitude_rad": traj.amplitude_rad, "period_s": traj.period_s,
+            "centre_rad": traj.centre_rad, "repetitions": traj.repetitions, "rom_min_rad": traj.rom_min_rad,
+            "rom_max_rad": traj.rom_max_rad, "support_level": support_level, "patient_id": patient_id}
+
+
+def check_note(text: Any) -> str:
+    """A session note: non-empty text of at most :data:`NOTE_MAX_CHARS` characters.
+
+    Raises:
+        ConfigError: empty, too long or not text.
+    """
+    if not isinstance(text, str) or not text.strip():
+        raise ConfigError("a note must be non-empty text", key="text", allowed=f"1-{NOTE_MAX_CHARS} characters")
+    if len(text) > NOTE_MAX_CHARS:
+        raise ConfigError(f"the note has {len(text)} characters", key="text", allowed=f"1-{NOTE_MAX_CHARS} characters")
+    return text.strip()
+
+
+def check_therapist(name: Any) -> str:
+    """The therapist's name or initials: one line, 1-80 characters.
+
+    Raises:
+        ConfigError: empty, too long, several lines or not text.
+    """
+    allowed = f"1-{THERAPIST_MAX_CHARS} characters on one line"
+    if not isinstance(name, str) or not name.strip() or "\n" in name or "\r" in name:
+        raise ConfigError("the therapist's name must be one non-empty line", key="name", allowed=allowed)
+    if len(name) > THERAPIST_MAX_CHARS:
+        raise ConfigError(f"{len(name)} characters", key="name", allowed=allowed)
+    return name.strip()
+
+
+def report_root(data_dir: str | os.PathLike[str]) -> Path:
+    """``<data_dir>/reports``: beside ``<data_dir>/patients``."""
+    return Path(data_dir).expanduser() / "reports"
+
+
+def report_dir_for(root: Path, patient_id: str, started_at: str) -> Path:
+    """``root/<patient>/<session start as 20261218T101500Z>``.
+
+    The name is fixed by the session (remaking a report replaces it), only ``[0-9A-Za-z._-]``.
+    """
+    try:
+        ts = _dt.datetime.fromisoformat(started_at).astimezone(_dt.timezone.utc)
+        stamp = ts.strftime("%Y%m%dT%H%M%S.%f")[:-3] + "Z"
+    except (TypeError, ValueError):
+        stamp = re.sub(r"[^0-9A-Za-z._-]", "-", started_at or "unknown")
+    pid = re.sub(r"[^0-9A-Za-z._-]", "-", patient_id or "") or "unattributed"
+    return root / pid / stamp
+
+
+@dataclass
+class _Job:
+    patient_id: str
+    started_at: str
+    out_dir: Path
+    proc: "subprocess.Popen[str] | None" = None
+    launched_s: float = 0.0
+
+
+class SessionReports:
+    """The service's report maker and session-note commands (off the tick, except the command
+    handlers, which only queue an event).
+
+    :meth:`schedule` is called at ``end_session``; :meth:`poll` (the housekeeping thread) starts
+    one ``python -m hil.service.report`` child per ended session, reaps it and publishes a ``report``
+    event (paths or the error) on the control socket; :meth:`finish` (at close, after the session
+    file is closed) runs the ones still due and waits for all of them, at most
+    :data:`REPORT_TIMEOUT_S`.
+
+    Args:
+        service: The :class:`~hil.service.hilservice.HilService` (its writer, control server, config).
+    """
+
+    def __init__(self, service: Any) -> None:
+        self.svc = service
+        self._due: list[_Job] = []
+        self._running: list[_Job] = []
+        #: ``report`` events published so far (for tests and the summary).
+        self.done: list[dict[str, Any]] = []
+        #: How long :meth:`finish` waits at close, s.
+        self.finish_timeout_s = REPORT_TIMEOUT_S
+
+    # -- commands -------------------------------------------------------------------------------
+    def session_note(self, name: str, args: Mapping[str, Any], t_s: float) -> tuple[bool, str, dict[str, Any] | None]:
+        """``add_note {text}``, ``set_therapist {name}``, ``report_pain {level}``: a session event.
+
+        Returns:
+            ``(ok, reason, data)`` as for every command; refused without an open session.
+        """
+        svc = self.svc
+        if svc.patient_id is None:
+            return False, "refused: no session is active; start one first (patient ID)", None
+        try:
+            if name == "add_note":
+                ev: dict[str, Any] = {"kind": "note", "text": check_note(args.get("text"))}
+            elif name == "set_therapist":
+                ev = {"kind": "therapist", "name": check_therapist(args.get("name"))}
+            else:
+                level = args.get("level")
+                if isinstance(level, bool) or not isinstance(level, int) or not PAIN_RANGE[0] <= level <= PAIN_RANGE[1]:
+                    return False, f"refused: pain {level!r} (allowed: whole number 0-10)", None
+                ev = {"kind": "pain", "level": level}
+        except ConfigError as err:
+            return False, f"refused: {err}", None
+        ev.update({"t_s": t_s, "patient_id": svc.patient_id,
+                   "wall_time": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")})
+        if svc.writer is not None:
+            svc.writer.log_event(ev)
+        if svc.control is not None:
+            svc.control.publish_event(ev)
+        return True, "", {"event": ev}
+
+    # -- reports --------------------------------------------------------------------------------
+    def _data_dir(self) -> Path:
+        return self.svc.cfg.telemetry.resolved_data_dir()
+
+    def schedule(self, patient_id: str | None, started_at: str | None) -> dict[str, Any]:
+        """Queue the report of the session that is ending; returns what the reply carries
+        (``report_dir``, or ``report`` = why there is none)."""
+        if not patient_id or not started_at:
+            return {"report": "no session"}
+        if not self.svc.session_file:
+            return {"report": "no report: the service records no session file (telemetry.record is off)"}
+        out = report_dir_for(report_root(self._data_dir()), patient_id, started_at)
+        self._due.append(_Job(patient_id, started_at, out))
+        return {"report_dir": str(out)}
+
+    def _launch(self, job: _Job) -> None:
+        from hil.patients.store import default_patient_root  # noqa: PLC0415
+
+        cmd = [sys.executable, "-m", "hil.service.report", str(self.svc.session_file), "--started-at", job.started_at,
+               "--out", str(job.out_dir), "--patients-root",
+               str(default_patient_root(self.svc.cfg.telemetry.data_dir)), "--wait-s", "60",
+               "--parent-pid", str(os.getpid()), "--nice", "5", "--json"]
+        try:
+            job.proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
+                                        stderr=subprocess.PIPE, text=True)
+        except OSError as err:
+            self._publish(job, {"ok": False, "error": f"cannot start the report: {err}"})
+            return
+        job.launched_s = time.monotonic()
+        self._running.append(job)
+
+    def _publish(self, job: _Job, result: Mapping[str, Any]) -> None:
+        ev = {"kind": "report", "patient_id": job.patient_id, "started_at": job.started_at,
+              "report_dir": str(job.out_dir), **result}
+        self.done.append(ev)
+        if result.get("ok"):
+            log.info("session report for %s: %s", job.patient_id, result.get("html"))
+        else:
+            log.error("session report for %s failed: %s", job.patient_id, result.get("error"))
+        if self.svc.control is not None:
+            self.svc.control.publish_event(ev)
+
+    def _reap(self, job: _Job, timeout_s: float | None) -> bool:
+        proc = job.proc
+        assert proc is not None
+        try:
+            out, err = proc.communicate(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            if timeout_s == 0:
+                return False
+            proc.kill()
+            out, err = proc.communicate()
+            self._publish(job, {"ok": False, "error": f"the report was not done when the service stopped; make it "
+                                                      f"with: hil report {self.svc.session_file}"})
+            return True
+        try:
+            result = json.loads(out.strip().splitlines()[-1]) if out.strip() else {}
+        except ValueError:
+            result = {}
+        if proc.returncode != 0 or not result.get("ok"):
+            tail = (err or "").strip().splitlines()[-1:] or [f"exit code {proc.returncode}"]
+            result = {"ok": False, "error": result.get("error") or tail[0]}
+        self._publish(job, result)
+        return True
+
+    def poll(self) -> None:
+        """Housekeeping: start due reports, reap finished ones (never blocks)."""
+        while self._due:
+            self._launch(self._due.pop(0))
+        still = []
+        for job in self._running:
+            if job.proc is not None and job.proc.poll() is not None:
+                self._reap(job, None)
+            else:
+                still.append(job)
+        self._running = still
+
+    def finish(self, timeout_s: float | None = None) -> None:
+        """At close (the session file is complete): run the due reports and wait for all, at
+        most ``timeout_s`` (default :attr:`finish_timeout_s`); the rest are stopped."""
+        self.poll()
+        deadline = time.monotonic() + (self.finish_timeout_s if timeout_s is None else timeout_s)
+        for job in self._running:
+            self._reap(job, max(0.1, deadline - time.monotonic()))
+        self._running = []
+
+
+# ------------------------------------------------------------------------------------------------
+# reading one patient session from the file
+# ------------------------------------------------------------------------------------------------
+
+
+@dataclass
+class PatientSession:
+    """One patient session cut out of a session file.
+
+    Attributes:
+        path: The session file.
+        patient_id: Pseudonymous ID ("" for a file recorded without a session).
+        started_at / ended_at: ISO 8601 (UTC) as the service logged them ("" if unknown).
+        records: The records of the session (numpy structured array, SI units).
+        events: The session's events, in order.
+        complete: The session's end is in the file.
+        metadata: The file header's metadata (config, estimators, feed-forward estimator).
+        end_record: ``session_end`` event payload ({} if missing).
+    """
+
+    path: Path
+    patient_id: str
+    started_at: str
+    ended_at: str
+    records: Any
+    events: list[dict[str, Any]]
+    complete: bool
+    metadata: dict[str, Any]
+    end_record: dict[str, Any] = field(default_factory=dict)
+
+
+def list_sessions(events: Sequence[Mapping[str, Any]]) -> list[tuple[int, int | None]]:
+    """``(index of session_start, index of its session_end or None)`` in ``events``, in order."""
+    out: list[tuple[int, int | None]] = []
+    start: int | None = None
+    for i, ev in enumerate(events):
+        kind = ev.get("kind")
+        if kind == "session_start":
+            if start is not None:
+                out.append((start, None))
+            start = i
+        elif kind == "session_end" and start is not None:
+            out.append((start, i))
+            start = None
+    if start is not None:
+        out.append((start, None))
+    return out
+
+
+def load_patient_session(path: str | os.PathLike[str], *, started_at: str | None = None, index: int | None = None,
+                         wait_s: float = 0.0, parent_pid: int | None = None) -> PatientSession:
+    """Read a session file and cut out one patient session.
+
+    Args:
+        path: The session file.
+        started_at: Pick the session that started at this ISO time (the service's own choice).
+        index: Else pick by position (0 = first, -1 = last; default -1).
+        wait_s: The file is still being written: wait up to this long for the session's end.
+        parent_pid: Give up waiting when this process (the service) is gone.
+
+    Raises:
+        OperationError: unreadable file, no such session.
+    """
+    from hil.service.telemetry import SessionFormatError, read_session  # noqa: PLC0415
+
+    p = Path(path)
+    deadline = time.monotonic() + wait_s
+    while True:
+        try:
+            sess = read_session(p)
+        except (OSError, SessionFormatError) as err:
+            raise OperationError(f"cannot read the session file {p}: {err}") from err
+        events = sess.events
+        spans = list_sessions(events)
+        pick: tuple[int, int | None] | None = None
+        if started_at is not None:
+            pick = next((s for s in spans if events[s[0]].get("started_at") == started_at), None)
+        elif spans:
+            try:
+                pick = spans[-1 if index is None else index]
+            except IndexError:
+                raise OperationError(f"{p} holds {len(spans)} patient session(s); there is no number {index}") from None
+        done = pick is not None and pick[1] is not None
+        if done or sess.closed_cleanly or time.monotonic() >= deadline or (
+                parent_pid is not None and os.getppid() != parent_pid):
+            break
+        time.sleep(0.25)
+    meta = dict(sess.header.metadata)
+    recs = sess.records
+    if pick is None:
+        if started_at is not None:
+            raise OperationError(f"{p}: no patient session started at {started_at}")
+        if not spans:  # recorded without a patient session: the whole file
+            return PatientSession(p, "", sess.header.created_at, "", recs, list(events), sess.closed_cleanly, meta)
+    s0, s1 = pick
+    ev0 = events[s0]
+    i0 = int(ev0.get("record_index", 0))
+    i1 = int(events[s1].get("record_index", len(recs))) if s1 is not None else len(recs)
+    evs = list(events[s0: (s1 + 1) if s1 is not None else len(events)])
+    end = dict(events[s1]) if s1 is not None else {}
+    ended = str(end.get("ended_at") or "")
+    return PatientSession(p, str(ev0.get("patient_id") or ""), str(ev0.get("started_at") or ""), ended,
+                          recs[i0:max(i0, min(i1, len(recs)))], evs, s1 is not None, meta, end)
+
+
+# ------------------------------------------------------------------------------------------------
+# the numbers
+# ------------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class ExerciseSummary:
+    """One exercise run of the session (angles in degrees, for the clinician)."""
+
+    number: int
+    t_start_s: float
+    t_end_s: float
+    range_min_deg: float
+    range_max_deg: float
+    period_s: float
+    repetitions_planned: int
+    repetitions_done: int
+    support_pct: float
+    rom_min_deg: float | None
+    rom_max_deg: float | None
+    rom_samples: int
+
+    @property
+    def rom_range_deg(self) -> float | None:
+        """Range of motion achieved, degrees (max - min)."""
+        if self.rom_min_deg is None or self.rom_max_deg is None:
+            return None
+        return self.rom_max_deg - self.rom_min_deg
+
+
+@dataclass(frozen=True)
+class SessionSummary:
+    """What the report states (no I/O). Angles in degrees, support in %, times in s."""
+
+    patient_id: str
+    therapist: str
+    started_at: str
+    ended_at: str
+    duration_s: float | None
+    complete: bool
+    exercises: tuple[ExerciseSummary, ...]
+    repetitions_done: int
+    repetitions_planned: int
+    rom_min_deg: float | None
+    rom_max_deg: float | None
+    support_pct: float | None
+    estimator: str
+    g_h_nm: float | None
+    sd_g_h_nm: float | None
+    j_h_kgm2: float | None
+    sd_j_h_kgm2: float | None
+    estimators: dict[str, tuple[float | None, float | None, float | None, float | None]]
+    notes: tuple[tuple[str, str], ...]
+    pain: tuple[tuple[str, int], ...]
+    entries: tuple[tuple[str, str], ...]
+    transitions: tuple[tuple[float, str, str, str], ...]
+    samples: int
+    wake_p99_us: float | None
+
+    @property
+    def rom_range_deg(self) -> float | None:
+        """The session's range of motion achieved (over all its exercises), degrees."""
+        if self.rom_min_deg is None or self.rom_max_deg is None:
+            return None
+        return self.rom_max_deg - self.rom_min_deg
+
+
+def _fin(x: Any) -> float | None:
+    try:
+        v = float(x)
+    except (TypeError, ValueError):
+        return None
+    return v if math.isfinite(v) else None
+
+
+def _sd(var: Any) -> float | None:
+    v = _fin(var)
+    return math.sqrt(v) if v is not None and v >= 0 else None
+
+
+def local_time(iso: str) -> str:
+    """An ISO 8601 time as local time with its zone: ``2026-12-18 10:15:03 CET (UTC+0100)``."""
+    if not iso:
+        return "n/a"
+    try:
+        ts = _dt.datetime.fromisoformat(iso)
+    except ValueError:
+        return iso
+    if ts.tzinfo is None:
+        ts = ts.replace(tzinfo=_dt.timezone.utc)
+    loc = ts.astimezone()
+    return loc.strftime("%Y-%m-%d %H:%M:%S ") + f"{loc.tzname()} (UTC{loc.strftime('%z')})"
+
+
+def summarize(ps: PatientSession) -> SessionSummary:
+    """Compute the report's numbers from a patient session.
+
+    ROM is counted on the samples with ``rom_sample`` = 1 only (the exercise's own trajectory);
+    a file without that column (older service) gets no ROM (None), never the blend's range.
+    """
+    import numpy as np  # noqa: PLC0415
+
+    r = ps.records
+    names = r.dtype.names or ()
+    n = len(r)
+    t = r["t_s"] if n else np.zeros(0)
+    theta = r["theta_rad"] if n else np.zeros(0)
+    rom_flag = (r["rom_sample"] > 0.5) if n and "rom_sample" in names else None
+    rep_col = r["rep_done"] if n and "rep_done" in names else None
+    ev_ex = [ev for ev in ps.events if ev.get("kind") == "exercise_start"]
+    starts = [int(ev.get("record_index", 0)) for ev in ev_ex]
+    base = int(ps.events[0].get("record_index", 0)) if ps.events and ps.events[0].get("kind") == "session_start" else 0
+    exercises: list[ExerciseSummary] = []
+    for k, ev in enumerate(ev_ex):
+        a = max(0, starts[k] - base)
+        b = max(a, (starts[k + 1] - base) if k + 1 < len(starts) else n)
+        b = min(b, n)
+        lo = hi = None
+        count = 0
+        if rom_flag is not None and b > a:
+            m = rom_flag[a:b]
+            count = int(m.sum())
+            if count:
+                seg = theta[a:b][m]
+                lo, hi = math.degrees(float(seg.min())), math.degrees(float(seg.max()))
+        reps = int(rep_col[a:b].max()) if rep_col is not None and b > a else 0
+        exercises.append(ExerciseSummary(
+            k + 1, float(t[a]) if a < n else float("nan"), float(t[b - 1]) if b > a else float("nan"),
+            math.degrees(float(ev.get("rom_min_rad", 0.0))), math.degrees(float(ev.get("rom_max_rad", 0.0))),
+            float(ev.get("period_s", 0.0)), int(ev.get("repetitions", 0)), reps,
+            100.0 * float(ev.get("support_level", 0.0)), lo, hi, count))
+    los = [e.rom_min_deg for e in exercises if e.rom_min_deg is not None]
+    his = [e.rom_max_deg for e in exercises if e.rom_max_deg is not None]
+    support: float | None = None
+    if n and rom_flag is not None and rom_flag.any():
+        support = 100.0 * float(np.median(r["support_level"][rom_flag]))
+    elif exercises:
+        support = exercises[-1].support_pct
+    ff_name = str(ps.metadata.get("feedforward_estimator") or "")
+    est_names = [e.get("name") for e in ps.metadata.get("estimators", []) if isinstance(e, Mapping)]
+    estimators: dict[str, tuple[float | None, float | None, float | None, float | None]] = {}
+    for name in est_names:
+        if n and f"{name}.g_h_nm" in names:
+            last = r[-1]
+            estimators[str(name)] = (_fin(last[f"{name}.g_h_nm"]), _sd(last[f"{name}.var_g_h"]),
+                                     _fin(last[f"{name}.j_h_kgm2"]), _sd(last[f"{name}.var_j_h"]))
+    if ff_name not in estimators and estimators:
+        ff_name = next(iter(estimators))
+    g, sg, j, sj = estimators.get(ff_name, (None, None, None, None))
+    therapist = ""
+    notes: list[tuple[str, str]] = []
+    pain: list[tuple[str, int]] = []
+    entries: list[tuple[str, str]] = []  # notes and pain ratings in the order entered
+    transitions: list[tuple[float, str, str, str]] = []
+    for ev in ps.events:
+        kind = ev.get("kind")
+        when = local_time(str(ev.get("wall_time") or ""))
+        if kind == "therapist":
+            therapist = str(ev.get("name") or "")
+        elif kind == "note":
+            notes.append((when, str(ev.get("text") or "")))
+            entries.append(notes[-1])
+        elif kind == "pain" and isinstance(ev.get("level"), int):
+            pain.append((when, int(ev["level"])))
+            entries.append((when, f"pain {int(ev['level'])} / 10"))
+        elif "from" in ev and "to" in ev:
+            transitions.append((float(ev.get("t_s") or 0.0), str(ev["from"]).upper(), str(ev["to"]).upper(),
+                                str(ev.get("reason") or "")))
+    ended = ps.ended_at or str(ps.end_record.get("ended_at") or "")
+    wake = r["wake_us"] if n and "wake_us" in names else None
+    return SessionSummary(
+        patient_id=ps.patient_id or "none (no session)", therapist=therapist, started_at=ps.started_at,
+        ended_at=ended, duration_s=float(t[-1] - t[0]) if n >= 2 else None, complete=ps.complete,
+        exercises=tuple(exercises), repetitions_done=sum(e.repetitions_done for e in exercises),
+        repetitions_planned=sum(e.repetitions_planned for e in exercises),
+        rom_min_deg=min(los) if los else None, rom_max_deg=max(his) if his else None, support_pct=support,
+        estimator=ff_name, g_h_nm=g, sd_g_h_nm=sg, j_h_kgm2=j, sd_j_h_kgm2=sj, estimators=estimators,
+        notes=tuple(notes), pain=tuple(pain), entries=tuple(entries), transitions=tuple(transitions), samples=n,
+        wake_p99_us=float(np.percentile(wake, 99)) if wake is not None and n else None)
+
+
+def confidence_text(value: float | None, sd: float | None) -> str:
+    """Plain confidence of an estimate from its relative standard deviation: good (< 5 %),
+    fair (< 20 %), low (otherwise or unknown)."""
+    if value is None or sd is None or value == 0:
+        return "low (no spread known)"
+    rel = abs(sd / value)
+    label = "good" if rel < 0.05 else "fair" if rel < 0.20 else "low"
+    return f"{label} (±{max(1, round(100 * rel))} %)"
+
+
+# ------------------------------------------------------------------------------------------------
+# documents
+# ------------------------------------------------------------------------------------------------
+
+
+def _v(x: float | int | None, spec: str = ".1f", unit: str = "") -> str:
+    if x is None:
+        return "n/a"
+    return f"{format(x, spec)}{unit}"
+
+
+def _range_text(lo: float | None, hi: float | None) -> str:
+    if lo is None or hi is None:
+        return "n/a"
+    return f"{lo:+.1f}° to {hi:+.1f}° ({hi - lo:.1f}°)"
+
+
+def _duration(s: float | None) -> str:
+    if s is None:
+        return "n/a"
+    m, sec = divmod(int(round(s)), 60)
+    return f"{m} min {sec:02d} s"
+
+
+Table = tuple[str, list[str], list[list[str]]]
+
+
+def report_tables(s: SessionSummary, progress: Sequence[Any] = ()) -> list[Table]:
+    """The report's tables: (title, header, rows) -- the same in the HTML and the PDF."""
+    session_rows = [
+        ["patient (pseudonym)", s.patient_id],
+        ["therapist", s.therapist or "not entered"],
+        ["start (local time)", local_time(s.started_at)],
+        ["end (local time)", local_time(s.ended_at) if s.ended_at else "n/a"],
+        ["duration", _duration(s.duration_s)],
+        ["repetitions done / planned", f"{s.repetitions_done} / {s.repetitions_planned}"],
+        ["range of motion achieved", _range_text(s.rom_min_deg, s.rom_max_deg)],
+        ["gravity support while exercising", _v(s.support_pct, ".0f", " %")],
+        ["pain (0 = none, 10 = worst)", ", ".join(str(p) for _, p in s.pain) or "not entered"],
+    ]
+    if not s.complete:
+        session_rows.append(["complete", "NO: the session's end is not in the file (service stopped?)"])
+    ex_rows = [
+        [str(e.number), f"{e.range_min_deg:+.0f}° to {e.range_max_deg:+.0f}°", f"{e.period_s:g} s",
+         f"{e.repetitions_done} / {e.repetitions_planned}", _range_text(e.rom_min_deg, e.rom_max_deg),
+         f"{e.support_pct:.0f} %"]
+        for e in s.exercises
+    ]
+    est_rows = [
+        [ARM_WEIGHT, _v(s.g_h_nm, ".2f", " Nm"), _v(s.sd_g_h_nm, ".3f", " Nm"), confidence_text(s.g_h_nm, s.sd_g_h_nm)],
+        [INERTIA, _v(s.j_h_kgm2, ".4f", " kg m²"), _v(s.sd_j_h_kgm2, ".4f", " kg m²"),
+         confidence_text(s.j_h_kgm2, s.sd_j_h_kgm2)],
+    ]
+    notes_rows = [[w, text] for w, text in s.entries]
+    prog_rows = [
+        [str(i), local_time(p.started_at)[:16], _v(p.rom_range_deg, ".1f", "°"), str(p.repetitions_done),
+         _v(p.support_pct, ".0f", " %"), _v(p.g_h_nm, ".2f", " Nm"), _v(p.j_h_kgm2, ".4f"),
+         "" if p.pain is None else str(p.pain)]
+        for i, p in enumerate(progress, start=1)
+    ]
+    eng_rows = [[name, _v(g, ".4f"), _v(sg, ".2e"), _v(j, ".5f"), _v(sj, ".2e")]
+                for name, (g, sg, j, sj) in s.estimators.items()]
+    tr_rows = [[f"{t:.2f}", a, b, why or "-"] for t, a, b, why in s.transitions]
+    return [
+        ("Session", ["item", "value"], session_rows),
+        ("Exercises", ["#", "planned range", "time per repetition", "repetitions done / planned",
+                       "range of motion achieved", "support"], ex_rows),
+        (f"Estimates used by the gravity support ({s.estimator or 'n/a'})", ["quantity", "value", "±1 sd",
+                                                                             "confidence"], est_rows),
+        ("Notes and pain", ["local time", "entry"], notes_rows),
+        ("Progress over sessions", ["#", "start", "ROM", "repetitions", "support", "arm weight", "J_H kg m²",
+                                    "pain"], prog_rows),
+        ("For the engineer: every estimator at the end", ["estimator", "m_H g r_H [Nm]", "sd", "J_H [kg m²]", "sd"],
+         eng_rows),
+        ("For the engineer: safety transitions", ["service time [s]", "from", "to", "reason"], tr_rows),
+    ]
+
+
+def _decimate(n: int, max_points: int = 4000) -> slice:
+    return slice(None, None, max(1, n // max_points))
+
+
+def make_figures(ps: PatientSession, s: SessionSummary, progress: Sequence[Any] = ()) -> list[tuple[str, Any]]:
+    """The report's figures (matplotlib Figures, Agg; object API, no pyplot state): caption, figure."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg  # noqa: PLC0415
+    from matplotlib.figure import Figure  # noqa: PLC0415
+    import numpy as np  # noqa: PLC0415
+
+    def fig_of(rows: int, height_in: float) -> tuple[Any, list[Any]]:
+        fig = Figure(figsize=(8.0, height_in), dpi=100, layout="constrained")
+        FigureCanvasAgg(fig)
+        axes = [fig.add_subplot(rows, 1, i + 1) for i in range(rows)]
+        return fig, axes
+
+    out: list[tuple[str, Any]] = []
+    r = ps.records
+    n = len(r)
+    if n:
+        sl = _decimate(n)
+        t = r["t_s"][sl] - r["t_s"][0]
+        fig, (ax,) = fig_of(1, 3.6)
+        ax.plot(t, np.degrees(r["theta_ref_rad"][sl]), color="gray", linestyle="--", linewidth=0.8, label="target")
+        ax.plot(t, np.degrees(r["theta_rad"][sl]), color="C0", linewidth=1.0, label="elbow angle")
+        for e in s.exercises:
+            if e.rom_min_deg is not None and e.rom_max_deg is not None:
+                t0, t1 = e.t_start_s - r["t_s"][0], e.t_end_s - r["t_s"][0]
+                ax.hlines([e.rom_min_deg, e.rom_max_deg], t0, t1, color="C2", linewidth=1.2)
+        ax.plot([], [], color="C2", label="range of motion achieved")
+        ax.set_ylabel("elbow angle [°]")
+        ax.set_xlabel("time since the session started [s]")
+        ax.legend(loc="upper right", fontsize="small")
+        ax.grid(True, alpha=0.3)
+        ax.set_title("Elbow angle and target")
+        out.append(("Elbow angle and target; green: the range of motion achieved in each exercise", fig))
+        if s.estimator and f"{s.estimator}.g_h_nm" in (r.dtype.names or ()):
+            fig, (ax_g, ax_j, ax_s) = fig_of(3, 6.0)
+            for ax, key, var, label in ((ax_g, "g_h_nm", "var_g_h", f"{ARM_WEIGHT} [Nm]"),
+                                        (ax_j, "j_h_kgm2", "var_j_h", f"{INERTIA} [kg m²]")):
+                y = r[f"{s.estimator}.{key}"][sl]
+                sd = np.sqrt(np.clip(r[f"{s.estimator}.{var}"][sl], 0, None))
+                ax.plot(t, y, color="C0")
+                ax.fill_between(t, y - sd, y + sd, color="C0", alpha=0.2, linewidth=0)
+                ax.set_ylabel(label, fontsize="small")
+                ax.grid(True, alpha=0.3)
+            ax_s.plot(t, 100.0 * r["support_level"][sl], color="black")
+            ax_s.set_ylabel("gravity support [%]", fontsize="small")
+            ax_s.set_xlabel("time since the session started [s]")
+            ax_s.grid(True, alpha=0.3)
+            ax_g.set_title("Estimates (±1 sd band) and the gravity support applied")
+            out.append(("Estimates over the session and the gravity support", fig))
+        if "rep_done" in (r.dtype.names or ()):
+            fig, (ax,) = fig_of(1, 2.4)
+            ax.step(t, r["rep_done"][sl], where="post", color="C1")
+            ax.set_ylabel("repetitions")
+            ax.set_xlabel("time since the session started [s]")
+            ax.grid(True, alpha=0.3)
+            ax.set_title("Repetitions of the exercise running")
+            out.append(("Repetitions", fig))
+    if progress:
+        fig, axes = fig_of(5, 8.0)
+        x = list(range(1, len(progress) + 1))
+        series = (("range of motion [°]", [p.rom_range_deg for p in progress]),
+                  ("repetitions", [p.repetitions_done for p in progress]),
+                  ("support [%]", [p.support_pct for p in progress]),
+                  ("arm weight [Nm]", [p.g_h_nm for p in progress]),
+                  ("J_H [kg m²]", [p.j_h_kgm2 for p in progress]))
+        for ax, (label, ys) in zip(axes, series):
+            ax.plot(x, [np.nan if y is None else y for y in ys], "o-")
+            ax.set_ylabel(label, fontsize="small")
+            ax.grid(True, alpha=0.3)
+            ax.set_xticks(x)
+        axes[-1].set_xticklabels([local_time(p.started_at)[:10] for p in progress], fontsize=7, rotation=30)
+        axes[-1].set_xlabel("session")
+        axes[0].set_title(f"Progress over sessions, patient {s.patient_id}")
+        out.append(("Progress over sessions", fig))
+    return out
+
+
+@dataclass(frozen=True)
+class ReportFiles:
+    """Where a report was written."""
+
+    directory: Path
+    html: Path
+    pdf: Path
+
+
+def _png_base64(fig: Any) -> str:
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png")
+    return base64.b64encode(buf.getvalue()).decode("ascii")
+
+
+def render_html(s: SessionSummary, tables: Sequence[Table], figures: Sequence[tuple[str, Any]],
+                session_file: str) -> str:
+    """The self-contained HTML page (images embedded as base64 PNG; no external link)."""
+    title = f"Session report: patient {s.patient_id}, {local_time(s.started_at)[:16]}"
+    h = [
+        "<!DOCTYPE html>", '<html lang="en"><head><meta charset="utf-8">',
+        f"<title>{html.escape(title)}</title>",
+        "<style>body{font-family:sans-serif;max-width:60em;margin:1em auto;color:#000;background:#fff}"
+        "table{border-collapse:collapse;margin-bottom:1em}td,th{border:1px solid #999;padding:2px 6px;"
+        "text-align:left;vertical-align:top}img{max-width:100%}.help{color:#333;font-size:90%}"
+        "@media print{h2{page-break-after:avoid}figure{page-break-inside:avoid}}</style>",
+        "</head><body>", f"<h1>{html.escape(title)}</h1>",
+    ]
+    if not s.complete:
+        h.append("<p><strong>Incomplete:</strong> the session's end is not in the file.</p>")
+    for name, head, rows in tables:
+        h.append(f"<h2>{html.escape(name)}</h2>")
+        if name.startswith("Estimates"):
+            h.append(f'<p class="help"><b>{ARM_WEIGHT}</b>: {html.escape(ARM_WEIGHT_HELP)}.<br>'
+                     f"<b>{INERTIA}</b>: {html.escape(INERTIA_HELP)}.</p>")
+        if not rows:
+            h.append("<p>none</p>")
+            continue
+        h.append("<table><tr>" + "".join(f"<th>{html.escape(c)}</th>" for c in head) + "</tr>")
+        h += ["<tr>" + "".join(f"<td>{html.escape(c)}</td>" for c in row) + "</tr>" for row in rows]
+        h.append("</table>")
+    h.append("<h2>Plots</h2>")
+    for caption, fig in figures:
+        h.append(f'<figure><img src="data:image/png;base64,{_png_base64(fig)}" alt="{html.escape(caption)}">'
+                 f"<figcaption>{html.escape(caption)}</figcaption></figure>")
+    h.append(f'<p class="help">Made from the service\'s session file {html.escape(session_file)} '
+             f"({s.samples} samples at 1 kHz) on {html.escape(local_time(_now_iso()))}.</p>")
+    h.append("</body></html>")
+    return "\n".join(h) + "\n"
+
+
+def _now_iso() -> str:
+    return _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
+
+
+def write_pdf(path: Path, s: SessionSummary, tables: Sequence[Table], figures: Sequence[tuple[str, Any]]) -> Path:
+    """The printable PDF (matplotlib PdfPages): the tables as text pages, then one page per plot."""
+    import matplotlib  # noqa: PLC0415
+    from matplotlib.backends.backend_pdf import PdfPages  # noqa: PLC0415
+    from matplotlib.figure import Figure  # noqa: PLC0415
+
+    lines: list[tuple[str, str]] = [(f"Session report: patient {s.patient_id}", "title")]
+    for name, head, rows in tables:
+        lines.append(("", ""))
+        lines.append((name, "h2"))
+        if name.startswith("Estimates"):
+            lines.append((f"{ARM_WEIGHT}: {ARM_WEIGHT_HELP}.", "help"))
+            lines.append((f"{INERTIA}: {INERTIA_HELP}.", "help"))
+        if not rows:
+            lines.append(("none", ""))
+            continue
+        widths = [max(len(c) for c in col) for col in zip(head, *rows)]
+        widths = [min(w, 48) for w in widths]
+        for row in [head] + rows:
+            cells = [c if len(c) <= w else c[: w - 1] + "…" for c, w in zip(row, widths)]
+            lines.append(("  ".join(c.ljust(w) for c, w in zip(cells, widths)), "row"))
+    per_page = 64
+    with matplotlib.rc_context({"pdf.fonttype": 42}):  # TrueType: text stays extractable
+        with PdfPages(path, metadata={"Title": f"Session report {s.patient_id}", "Creator": "rehab-hil"}) as pdf:
+            for k in range(0, len(lines), per_page):
+                fig = Figure(figsize=(8.27, 11.69))
+                y = 0.96
+                for text, kind in lines[k:k + per_page]:
+                    size = {"title": 13, "h2": 10}.get(kind, 7)
+                    fig.text(0.05, y, text, fontsize=size, family="DejaVu Sans Mono" if kind == "row" else "DejaVu Sans",
+                             weight="bold" if kind in ("title", "h2") else "normal", va="top")
+                    y -= 0.0145 if kind != "title" else 0.025
+                pdf.savefig(fig)
+            for caption, fig in figures:
+                fig.suptitle(caption, fontsize=9)
+                pdf.savefig(fig)
+    return path
+
+
+def write_report(ps: PatientSession, out_dir: str | os.PathLike[str], *, patients_root: str | os.PathLike[str] | None
+                 = None, record_progress: bool = True) -> tuple[ReportFiles, SessionSummary]:
+    """Write ``report.html`` and ``report.pdf`` for one patient session into ``out_dir``.
+
+    With ``patients_root``, the session's progress record is appended to the patient's progress
+    history first (replacing an earlier one for the same session; not with ``record_progress``
+    False), and the progress over all recorded sessions goes into the report.
+
+    Raises:
+        OperationError: no samples, or the files cannot be written.
+    """
+    if len(ps.records) == 0:
+        raise OperationError(f"{ps.path}: the session of {ps.patient_id or 'nobody'} holds no samples")
+    s = summarize(ps)
+    progress: list[Any] = []
+    if patients_root is not None and ps.patient_id:
+        from hil.patients.store import PatientStore, progress_from_summary  # noqa: PLC0415
+
+        store = PatientStore(patients_root)
+        try:
+            if record_progress:
+                store.record_progress(progress_from_summary(s, str(ps.path)))
+        except OSError as err:
+            raise OperationError(f"cannot record the progress of {ps.patient_id} in {patients_root}: {err}") from err
+        progress = store.progress(ps.patient_id)
+    tables = report_tables(s, progress)
+    figures = make_figures(ps, s, progress)
+    out = Path(out_dir)
+    html_path, pdf_path = out / "report.html", out / "report.pdf"
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        text = render_html(s, tables, figures, str(ps.path))
+        tmp = html_path.with_suffix(".html.tmp")
+        tmp.write_text(text, encoding="utf-8")
+        os.replace(tmp, html_path)
+        tmp_pdf = pdf_path.with_suffix(".pdf.tmp")
+        write_pdf(tmp_pdf, s, tables, figures)
+        os.replace(tmp_pdf, pdf_path)
+    except OSError as err:
+        raise OperationError(f"cannot write the session report to {out}: {err}") from err
+    return ReportFiles(out, html_path, pdf_path), s
+
+
+# ------------------------------------------------------------------------------------------------
+# `hil report SESSION_FILE` (and the service's child process)
+# ------------------------------------------------------------------------------------------------
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Arguments of ``hil report``."""
+    parser.add_argument("session_file", type=Path, help="the service's session file (.rhs)")
+    parser.add_argument("--session", type=int, default=None, metavar="N",
+                        help="which patient session in the file (0 = first, -1 = last; default: last)")
+    parser.add_argument("--started-at", default=None, help="the patient session that started at this ISO time")
+    parser.add_argument("--out", type=Path, default=None,
+                        help="output directory (default: <data dir>/reports/<patient>/<start>)")
+    parser.add_argument("--data-dir", type=Path, default=None,
+                        help="the service's data directory (default: the deployed service's, else yours)")
+    parser.add_argument("--patients-root", type=Path, default=None, help=argparse.SUPPRESS)
+    parser.add_argument("--wait-s", type=float, default=0.0, help=argparse.SUPPRESS)
+    parser.add_argument("--parent-pid", type=int, default=None, help=argparse.SUPPRESS)
+    parser.add_argument("--nice", type=int, default=0, help=argparse.SUPPRESS)
+    parser.add_argument("--no-progress", action="store_true",
+                        help="do not add the session to the patient's progress history (default: added, "
+                             "or replaced if it is there, unless --out is given without --data-dir)")
+    parser.add_argument("--json", action="store_true", help="print the result as one JSON line")
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run ``hil report``: 0 written, 1 failed (the error is printed)."""
+    if args.parent_pid is not None:
+        _die_with_parent(args.parent_pid)
+    if args.nice:
+        try:
+            os.nice(int(args.nice))
+        except OSError:
+            pass
+    try:
+        from hil.patients.store import default_patient_root, reader_data_dir  # noqa: PLC0415
+
+        ps = load_patient_session(args.session_file, started_at=args.started_at, index=args.session,
+                                  wait_s=max(0.0, float(args.wait_s)), parent_pid=args.parent_pid)
+        data_dir = args.data_dir if args.data_dir is not None else reader_data_dir()
+        out = args.out or report_dir_for(report_root(data_dir), ps.patient_id, ps.started_at)
+        root = args.patients_root if args.patients_root is not None else default_patient_root(data_dir)
+        # a report to a directory of one's own (--out alone) leaves the patient history alone
+        keep_out = args.no_progress or (args.out is not None and args.data_dir is None and args.patients_root is None)
+        files, s = write_report(ps, out, patients_root=root if ps.patient_id else None, record_progress=not keep_out)
+    except (OperationError, ConfigError) as err:
+        if args.json:
+            print(json.dumps({"ok": False, "error": str(err)}))
+            return 1
+        raise
+    if args.json:
+        print(json.dumps({"ok": True, "html": str(files.html), "pdf": str(files.pdf), "patient_id": ps.patient_id,
+                          "rom_min_deg": s.rom_min_deg, "rom_max_deg": s.rom_max_deg,
+                          "repetitions_done": s.repetitions_done}))
+    else:
+        print(f"report for patient {s.patient_id}, {local_time(s.started_at)}:")
+        print(f"  {files.html}")
+        print(f"  {files.pdf}")
+    return 0
+
+
+def _die_with_parent(parent_pid: int) -> None:
+    """The service's report child never outlives the service: SIGTERM when it dies (Linux
+    ``PR_SET_PDEATHSIG``), and out at once if it is already gone."""
+    import signal  # noqa: PLC0415
+
+    try:
+        import ctypes  # noqa: PLC0415
+
+        ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGTERM), 0, 0, 0)  # PR_SET_PDEATHSIG = 1
+    except (OSError, AttributeError):
+        pass
+    if os.getppid() != parent_pid:
+        raise OperationError(f"the service (pid {parent_pid}) is gone; no report")
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``python -m hil.service.report``: the service's report child (same options as ``hil report``)."""
+    parser = argparse.ArgumentParser(prog="hil report", description="session report from a session file")
+    add_arguments(parser)
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    try:
+        return run(args)
+    except (OperationError, ConfigError) as err:
+        print(f"hil report: error: {err}", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
+
+
+__all__ = [
+    "ARM_WEIGHT",
+    "INERTIA",
+    "REPORT_FIELDS",
+    "SESSION_NOTE_COMMANDS",
+    "ExerciseSummary",
+    "PatientSession",
+    "ReportFiles",
+    "SessionReports",
+    "SessionSummary",
+    "add_arguments",
+    "confidence_text",
+    "exercise_event",
+    "list_sessions",
+    "load_patient_session",
+    "local_time",
+    "report_dir_for",
+    "report_tables",
+    "run",
+    "summarize",
+    "write_report",
+]

@@ -1,0 +1,137 @@
+"""``hil run``: the service against the drive named in a config.
+
+    hil run --config FILE [--socket PATH] [--duration S] [--json PATH] [--lockstep]
+
+Precedence: dataclass defaults, then the YAML file, then these options. The whole file is
+validated before anything opens, so a bad file gives a clear error (file, key, allowed range)
+and exit code 1 before the drive is touched. SIGTERM/SIGINT stop the service in order (the
+arm is lowered, the command ramped out, the drive disabled); a second signal forces the drive's
+quick stop. At exit a summary is printed (and written as JSON with ``--json``).
+
+Exit codes: 0 the run ended in IDLE; 3 it ended in FAULT or ESTOP (the summary says why);
+1 a configuration or start-up error; 130 interrupted before the loop started.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from pathlib import Path
+from typing import Any
+
+from hil.errors import ConfigError
+
+EXIT_OK = 0
+EXIT_SAFE_STATE = 3
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Options of ``hil run``."""
+    parser.add_argument("--config", required=True, help="service YAML (see config/demo.yaml, config/epos4-can0.yaml)")
+    parser.add_argument("--socket", default=None, help="control socket path (default: control.socket_path or "
+                        "$XDG_RUNTIME_DIR/rehab-hil/control.sock)")
+    parser.add_argument("--duration", type=float, default=None, metavar="S",
+                        help="stop (in order) after S seconds; default: run until SIGTERM/SIGINT")
+    parser.add_argument("--json", default=None, metavar="PATH", help="write the exit summary as JSON here")
+    parser.add_argument("--lockstep", action="store_true", default=False,
+                        help="lockstep with a simulated drive started with --lockstep (overrides loop.mode)")
+
+
+def load(args: argparse.Namespace) -> Any:
+    """Config from the file plus the command line (validated; nothing opened).
+
+    Raises:
+        ConfigError: Bad file or option.
+    """
+    from hil.config.loader import load_service_config
+
+    cfg = load_service_config(args.config)
+    if args.lockstep:
+        cfg = cfg.with_lockstep(True)
+    if args.socket:
+        cfg = cfg.with_socket(args.socket)
+    if args.duration is not None and not (math.isfinite(args.duration) and args.duration > 0):
+        raise ConfigError(f"{args.duration!r} is not a positive number of seconds", key="--duration",
+                          allowed="(0, inf) s")
+    return cfg
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run the service; returns the exit code (see the module docstring)."""
+    from hil.service.hilservice import HilService
+
+    cfg = load(args)
+    if args.json:
+        parent = Path(args.json).expanduser().resolve().parent
+        if not parent.is_dir():
+            raise ConfigError(f"directory {parent} does not exist", key="--json")
+    svc = HilService(cfg, duration_s=args.duration)
+    try:
+        svc.open()
+        summary = svc.run()
+    finally:
+        svc.close()
+    summary["config_file"] = str(args.config)
+    if args.json:
+        Path(args.json).expanduser().write_text(json.dumps(_clean(summary), indent=2) + "\n", encoding="utf-8")
+    print_summary(summary)
+    return EXIT_OK if summary["final_state"] == "idle" else EXIT_SAFE_STATE
+
+
+def _clean(o: Any) -> Any:
+    if isinstance(o, dict):
+        return {k: _clean(v) for k, v in o.items()}
+    if isinstance(o, (list, tuple)):
+        return [_clean(v) for v in o]
+    if isinstance(o, float) and not math.isfinite(o):
+        return None
+    return o
+
+
+def print_summary(summary: dict[str, Any], *, title: str = "hil run", truth: dict[str, float] | None = None) -> None:
+    """Print a run summary with rich (to stdout)."""
+    from rich.console import Console
+    from rich.table import Table
+
+    con = Console(file=sys.stdout, highlight=False)
+    lp = summary["loop"]
+    n = lp["ticks"] + 0
+    con.print(f"[bold]{title}[/bold]: final state [bold]{summary['final_state']}[/bold] "
+              f"({summary.get('final_reason', '')})")
+    parts = "" if "late" not in lp else (f": {lp['late']} late, {lp['overruns']} overrun, "
+                                         f"{lp['skipped']} grid points skipped")
+    con.print(f"loop ({lp.get('mode', '')}): {lp['rate_hz']:.1f} Hz, {n} ticks, {lp['missed']} missed "
+              f"({100.0 * lp.get('missed_fraction', 0.0):.3f} %{parts}), wake-up p50 {lp['wake_p50_us']:.0f} us, "
+              f"p99 {lp['wake_p99_us']:.0f} us, max {lp['wake_max_us']:.0f} us; tick cost p50 "
+              f"{lp.get('cost_p50_us', 0):.0f} us, p99 {lp.get('cost_p99_us', 0):.0f} us")
+    t = Table(title="estimates at the end")
+    t.add_column("estimator")
+    t.add_column("J_H (kg m^2)", justify="right")
+    t.add_column("m_H g r_H (Nm)", justify="right")
+    if truth:
+        t.add_column("J_H error", justify="right")
+        t.add_column("g_H error", justify="right")
+    t.add_column("updates", justify="right")
+    t.add_column("diverged")
+    for name, e in summary["estimates"].items():
+        row = [name, f"{e['j_h']:.5f}", f"{e['g_h']:.4f}"]
+        if truth:
+            row += [f"{100.0 * (e['j_h'] - truth['j_h']) / truth['j_h']:+.2f} %",
+                    f"{100.0 * (e['g_h'] - truth['g_h']) / truth['g_h']:+.2f} %"]
+        row += [str(e.get("n_updates", "")), "yes" if e.get("diverged") else "no"]
+        t.add_row(*row)
+    if truth:
+        t.add_row("[dim]truth (sim)[/dim]", f"{truth['j_h']:.5f}", f"{truth['g_h']:.4f}", "", "", "", "")
+    con.print(t)
+    ff = summary["feedforward"]
+    con.print(f"gravity feed-forward ({ff.get('estimator')}): active {ff['active_s']:.2f} s, max {ff['max_nm']:.3f} Nm, "
+              f"status: {ff.get('status', '')}")
+    for tr in summary.get("transitions", []):
+        con.print(f"  {tr['t_s']:8.3f} s  {tr['from']:>10} -> {tr['to']:<10} {tr['reason']}")
+    if summary.get("session_file"):
+        con.print(f"session file: {summary['session_file']}")
+
+
+__all__ = ["add_arguments", "run", "load", "print_summary"]
