@@ -37,6 +37,10 @@ Schema (every key optional; defaults shown)::
       encoder_noise_counts: 0.0    # std dev of encoder noise (motor increments), on top of
                                    # quantisation
       producer_heartbeat_ms: 0     # 0x1017 at boot (the master normally writes it)
+      holding_brake_torque_nm: null # a holding brake on the motor, its holding torque referred to
+                                   # the joint (Nm; motor-side torque x gear); null = none fitted.
+                                   # Engaged whenever the power stage is off, closed after the
+                                   # brake fall time 0x3158:02 (see drivers/sim/drive.py)
       seed: 1                      # RNG seed (noise, random frame drops): runs are repeatable
       faults:                      # see drivers/sim/faults.py; all off by default
         drop_tpdo_probability: 0.0     # 0..1 per TPDO
@@ -148,6 +152,7 @@ class SimDriveConfig:
     current_noise_a: float = 0.0
     encoder_noise_counts: float = 0.0
     producer_heartbeat_ms: int = 0
+    holding_brake_torque_nm: float | None = None
     seed: int = 1
     faults: SimFaultConfig = field(default_factory=SimFaultConfig)
 
@@ -196,6 +201,9 @@ class SimDriveConfig:
         v.in_range("sim.current_noise_a", self.current_noise_a, 0.0, 10.0, unit="A")
         v.in_range("sim.encoder_noise_counts", self.encoder_noise_counts, 0.0, 1e4, unit="counts")
         v.integer("sim.producer_heartbeat_ms", self.producer_heartbeat_ms, 0, 65535)
+        if self.holding_brake_torque_nm is not None:
+            v.in_range("sim.holding_brake_torque_nm", self.holding_brake_torque_nm, 0.0, 1000.0, lo_open=True,
+                       unit="Nm")
         v.integer("sim.seed", self.seed, 0, 2**63 - 1)
         if not isinstance(self.faults, SimFaultConfig):
             raise ConfigError("must be a faults mapping", key="sim.faults")

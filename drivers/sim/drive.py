@@ -30,6 +30,17 @@ What a master meets on the bus is what a real EPOS4 presents:
   The ramps are tracked by a velocity PI loop tuned to the true plant inertia (25 Hz).
   Disable operation (transition 5), shutdown (8) and disable voltage (9) switch the power stage
   off at once (0x605B/0x605C ramps are not modelled).
+- **Holding brake** (``sim.holding_brake_torque_nm``; none by default). The EPOS4 drives a motor
+  brake from a digital output (0x3151, "Configuration of digital outputs"; timing in 0x3158
+  "Holding brake parameters": :01 rise time, :02 fall time, in ms, :03 state). Modelled: the
+  brake is engaged whenever the power stage is off (disable, shutdown, FAULT after any fault
+  reaction, including the immediate one of an overcurrent or encoder fault) and released while it
+  is on (OPERATION ENABLED, QUICK STOP ACTIVE, FAULT REACTION ACTIVE). Engaged, it grips after the
+  fall time 0x3158:02, then acts as a friction torque of up to ``holding_brake_torque_nm`` at the
+  joint: it locks the joint if that stops it within the step, else it brakes at that torque.
+  0x3158:03 reads 1 while engaged. Not modelled: the rise time on enable (the EPOS4 waits for it
+  before OPERATION ENABLED), wear, and which output 0x3151 assigns to the brake (fitted or not is
+  this config key).
 - **CST** (mode 10; the only mode the simulator implements, so 0x6060 accepts only 10): torque
   = target 0x6071 + offset 0x60B2 (per-mille of 0x6076), converted to motor current with the
   drive's own torque constant 0x3001:05 and clamped at the output current limit 0x3001:02; the
@@ -444,6 +455,7 @@ class SimDrive:
         self._stop_integral = 0.0
         self._stop_decel = 0.0
         self._standstill_s = 0.0
+        self._brake_off_s = 0.0  # how long the power stage has been off (the brake's fall time runs)
         self._reload_drive_params()
 
     def _reset_communication_state(self) -> None:
@@ -488,6 +500,8 @@ class SimDrive:
         acc_scale = 2.0 * math.pi * vel_unit / cfg.gear_ratio
         self._slow_down_decel = self._od_int(0x6084, 0) * acc_scale
         self._quick_stop_decel = self._od_int(0x6085, 0) * acc_scale
+        self._brake_nm = cfg.holding_brake_torque_nm or 0.0
+        self._brake_fall_s = self._od_int(0x3158, 2) * 1e-3 if 0x3158 in self.od else 0.0
         if hasattr(self, "_sm"):
             self._sm.quick_stop_option = self._quick_stop_option if 0 <= self._quick_stop_option <= 8 else 2
         j = self.plant.j_total_kgm2
@@ -1025,10 +1039,39 @@ class SimDrive:
             current, self._internal_limit = demand, False
         self._current_demand_a = demand
         self._current_a = current
-        plant.step(plant.robot.k_t_nm_per_a * current, dt)
+        motor_nm = plant.robot.k_t_nm_per_a * current
+        if self._brake_nm > 0.0 and not self._sm.power_stage_on:
+            self._brake_off_s += dt
+            if self._brake_off_s >= self._brake_fall_s:
+                motor_nm += self._brake_torque(motor_nm, dt)
+        else:
+            self._brake_off_s = 0.0
+        plant.step(motor_nm, dt)
         if self._tpdos and self._nmt is NmtState.OPERATIONAL and any(t.trans_type >= 254 for t in self._tpdos):
             self._refresh_sample()
             self._send_event_tpdos(now)
+
+    def _brake_torque(self, motor_nm: float, dt: float) -> float:
+        """The closed holding brake's torque at the joint (Nm): a friction of up to its rating.
+
+        If the brake can stop the joint within this step (and hold it against the load), the
+        joint is locked: its velocity is zeroed and the brake cancels the load exactly, so the
+        plant's own stiction keeps it still. Otherwise the brake slips at its full torque.
+        """
+        plant = self.plant
+        v = plant.dtheta_rad_s
+        load = motor_nm - plant.gravity_torque_nm(plant.theta_rad)
+        need = -plant.j_total_kgm2 * v / dt - load
+        cap = self._brake_nm
+        if -cap <= need <= cap:
+            plant.dtheta_rad_s = 0.0
+            return -load
+        return cap if need > 0.0 else -cap
+
+    @property
+    def brake_engaged(self) -> bool:
+        """A holding brake is fitted and engaged (power stage off; 0x3158:03)."""
+        return self._brake_nm > 0.0 and not self._sm.power_stage_on
 
     def _stop_current(self, dt: float, limit: float) -> float:
         """Velocity PI tracking the stop ramp to standstill; returns the current demand (A)."""
@@ -1124,6 +1167,8 @@ class SimDrive:
             p = self.plant
             return (p.theta_rad, p.dtheta_rad_s, p.ddtheta_rad_s2, p.motor_torque_nm, p.t_s, self._current_a,
                     p.reaction_torque_nm())[subindex - 1]
+        if index == 0x3158 and subindex == 3:
+            return int(self.brake_engaged)
         if index == F.OBJ_FAULTS and subindex:
             f = self.faults
             return (f.drop_tpdo_permille, f.drop_rx_permille, f.corrupt_tpdo_permille,
