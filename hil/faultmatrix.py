@@ -85,7 +85,15 @@ REST_HOLD_S = 0.3
 ROOT = Path(__file__).resolve().parent.parent
 
 # The scenario: the same for every row and for the fault-free reference.
-SIM_SECTION: dict[str, Any] = {"theta0_rad": -0.7, "theta_min_rad": -0.7, "theta_max_rad": 1.6, "seed": 7}
+SIM_SECTION: dict[str, Any] = {"theta0_rad": -0.7, "theta_min_rad": -0.7, "theta_max_rad": 1.6, "seed": 7,
+                               "holding_brake_torque_nm": 5.2}
+"""The simulated exoskeleton. Its motor has a holding brake of 0.4 Nm (a typical maxon brake for a
+motor of this size) x 13 = 5.2 Nm at the joint, above the arm's largest gravity torque (3.65 Nm)."""
+QUICK_STOP_DECELERATION_RPM_S = 2000
+"""0x6085 written by the service (motor rpm/s): 2000 x 2 pi / 60 / 13 = 16.1 rad/s^2 at the joint,
+J 0.1325 kg m^2 x 16.1 = 2.1 Nm (1.5 A) on top of the arm's gravity; from the exercise's 1.26 rad/s
+the arm stops within 78 ms and 0.05 rad. The EPOS4's default 10000 rpm/s (80 rad/s^2, 10.7 Nm) needs
+more current than the exercise's envelope: the drive's current limit would cut that ramp anyway."""
 EXERCISE = {"autostart": True, "amplitude_rad": 0.4, "period_s": 2.0, "centre_rad": 0.3, "ramp_s": 1.0,
             "repetitions": 20}
 TRIGGER_AFTER_S = 2.5
@@ -131,6 +139,8 @@ class Row:
             amplitude from 2.5 s on; the feed-forward is trusted from about 5 s on.
         reaction: False for a row that injects nothing (the exercise's own start): no
             reaction, so no time to a safe state, is expected of it.
+        sim: Overrides of the simulated drive's ``sim:`` section (:data:`SIM_SECTION`), e.g. no
+            holding brake.
     """
 
     key: str
@@ -145,6 +155,7 @@ class Row:
     stop_budget_s: float = 7.0
     after_s: float = 2.5
     reaction: bool = True
+    sim: Mapping[str, Any] = field(default_factory=dict)
 
 
 _ACK = ((1.0, "ack", None),)
@@ -442,7 +453,8 @@ def service_doc(bus: Mapping[str, Any], tmp: Path, row: Row | None, *, lockstep:
         # lockstep: the drive's heartbeat watch and the wait for a SYNC's answer are on the wall
         # clock; wide, so that a stall of this shared host does not end a deterministic run
         "drive": {"driver": "cia402", "gear_ratio": 13.0,
-                  "drive_heartbeat_timeout_s": 5.0 if lockstep else 0.25},
+                  "drive_heartbeat_timeout_s": 5.0 if lockstep else 0.25,
+                  "quick_stop_deceleration": QUICK_STOP_DECELERATION_RPM_S},
         "loop": {"mode": "lockstep" if lockstep else "realtime", "realtime": {"timer_slack_ns": 1}},
         "exercise": dict(EXERCISE),
         # the feed-forward's estimator only: the others do not act on the arm (and cost time)
@@ -450,7 +462,8 @@ def service_doc(bus: Mapping[str, Any], tmp: Path, row: Row | None, *, lockstep:
         "feedforward": {"estimator": "kalman_pc"},
         "telemetry": {"data_dir": str(tmp / "data"), "record": False},
         "control": {"enabled": control_socket is not None, "socket_path": control_socket},
-        "safety": {"rom_min_rad": -0.7, "rom_max_rad": 1.3, "stop_speed_rad_s": STOP_SPEED_RAD_S},
+        "safety": {"rom_min_rad": -0.7, "rom_max_rad": 1.3, "stop_speed_rad_s": STOP_SPEED_RAD_S,
+                   "holding_brake": True},
         "service": {"lockstep_timeout_s": 3.0},
     }
     if not lockstep:
@@ -472,13 +485,30 @@ def service_doc(bus: Mapping[str, Any], tmp: Path, row: Row | None, *, lockstep:
     if row is not None:
         for sec, vals in row.service.items():
             doc[sec] = {**doc.get(sec, {}), **vals}
+    # the drive's own current limit (0x3001:02) at the service's clamp for the exercise: the
+    # drive's quick stop and fault reaction then stay inside the same envelope
+    doc["drive"].setdefault("max_current_a", round(current_clamp_a(doc), 3))
     return doc
 
 
-def _sim_config(lockstep: bool, node_id: int = 1) -> Any:
+def current_clamp_a(doc: Mapping[str, Any]) -> float:
+    """The service's current clamp for the exercise of config document ``doc`` (A): what
+    ``HilService`` derives (hil.safety.exercise_current_need_a x the margin, at most
+    ``safety.max_current_a``)."""
+    from hil.config import compose_service_config
+    from hil.safety import Supervisor, exercise_current_need_a
+
+    cfg = compose_service_config({k: v for k, v in doc.items() if k != "sim"}, source="faultmatrix")
+    est, ex = cfg.estimators, cfg.exercise
+    need = exercise_current_need_a(cfg.robot, est.j_h0_kgm2, est.g_h0_nm, ex.amplitude_rad, ex.period_s,
+                                   ex.centre_rad, cfg.safety)
+    return Supervisor(cfg.safety, k_t_nm_per_a=cfg.robot.k_t_nm_per_a, dt_s=0.001).set_current_envelope(need)
+
+
+def _sim_config(lockstep: bool, node_id: int = 1, row: Row | None = None) -> Any:
     from drivers.sim.config import SimDriveConfig
 
-    data = dict(SIM_SECTION)
+    data = {**SIM_SECTION, **(row.sim if row is not None else {})}
     data["lockstep"] = lockstep
     data["node_id"] = node_id
     return SimDriveConfig.from_mapping(data)
@@ -499,7 +529,7 @@ class _InProcess:
         self.row = row
         self.lockstep = mode == "lockstep"
         channel = f"faultmatrix-{os.getpid()}-{random.getrandbits(40):010x}"
-        self.sim = SimDrive(BusConfig("virtual", channel), _sim_config(self.lockstep))
+        self.sim = SimDrive(BusConfig("virtual", channel), _sim_config(self.lockstep, row=row))
         sock = str(tmp / "ctl.sock") if row is not None and row.inject == ("kill_control_server", None) else None
         doc = service_doc({"interface": "virtual", "channel": channel}, tmp, row, lockstep=self.lockstep,
                           control_socket=sock)
@@ -515,7 +545,8 @@ class _InProcess:
             svc.execute("estop")
         elif name == "ack":
             ok, reason, _ = svc.execute("ack_fault")
-            self.notes.append(f"ack_fault at {svc.t_s:.3f} s: {'ok' if ok else reason} -> {svc.sup.state.value}")
+            self.notes.append(f"ack_fault at {svc.t_s:.3f} s: {'ok' if ok else reason} -> {svc.sup.state.value} "
+                              f"({svc.sup.reason_text()})")
         elif name == "service_fault":
             from hil.safety import Reason
 
@@ -608,6 +639,7 @@ class _InProcess:
                     if (was_exercising and state not in running) or state in (S.FAULT, S.ESTOP) or \
                             svc.last_error.startswith("autostart refused") or \
                             (svc.plaus.verdict is not None and svc.plaus.verdict.name != "PLAUSIBLE") or \
+                            svc.sup.implausible or \
                             (rec.enabled and not rec.enabled[-1] and was_exercising):
                         tr.detect_i = len(rec)
                         self.notes.append(f"detected at {t:.3f} s: {state.value} ({svc.sup.reason_text()})")
@@ -906,7 +938,7 @@ def _run_multiprocess(row: Row, ref: Reference, work: Path) -> tuple[RowResult, 
     sock = str(work / "ctl.sock")
     doc = service_doc(bus, work, row, lockstep=False, control_socket=sock)
     doc["telemetry"]["record"] = row.key == "drive_killed"  # the command is its only measure
-    doc["sim"] = dict(SIM_SECTION)
+    doc["sim"] = {**SIM_SECTION, **row.sim}
     work.mkdir(parents=True, exist_ok=True)
     sock = str(work / "ctl.sock")
     doc["control"]["socket_path"] = sock
@@ -917,7 +949,7 @@ def _run_multiprocess(row: Row, ref: Reference, work: Path) -> tuple[RowResult, 
     env.pop("CAN_CONFIG", None)  # bus.port decides
     if row.key == "drive_killed":
         return _run_drive_killed(row, ref, work, cfg_path, env, sock)
-    sim = SimDrive(BusConfig("udp_multicast", group, port=port), _sim_config(False))
+    sim = SimDrive(BusConfig("udp_multicast", group, port=port), _sim_config(False, row=row))
     sim.start()
     rec = TruthRecorder(sim)
     tr = Trace(rec)

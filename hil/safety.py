@@ -122,7 +122,7 @@ class Reason(enum.Enum):
     NON_FINITE_STATE = "non-finite measured state"
     NON_FINITE_COMMAND = "non-finite command"
     ESTIMATOR_DIVERGED = "the feed-forward estimator diverged"
-    DRIVE_FAULT = "drive fault 0x{value:04X}"
+    DRIVE_FAULT = "drive fault 0x{value:04X}; power stage off: {brake}"
     DRIVE_EMCY = "drive EMCY 0x{value:04X}"
     DRIVE_LOST_ENABLE = "drive left OPERATION ENABLED unexpectedly"
     BUS_ERROR = "CAN bus error"
@@ -136,13 +136,18 @@ class Reason(enum.Enum):
     FAULT_ACK_HOLD = "fault acknowledged; the drive holds the arm: resuming the hold at {value:.4f} rad"
     RESUMED = "drive back in OPERATION ENABLED; holding {value:.4f} rad"
     FAULT_ACK_NO_HOLD = ("fault acknowledged; the drive could not hold the arm (drive phase {phase}): "
-                         "fault reset, power stage off")
+                         "fault reset, power stage off; NO holding brake is fitted (safety.holding_brake): "
+                         "nothing holds the arm")
+    FAULT_ACK_BRAKE = ("fault acknowledged; the drive's power stage is off (drive phase {phase}): fault reset; "
+                       "the holding brake holds the arm")
     RECOVERING = "fault acknowledged; bringing the drive back (NMT start, fault reset)"
     RECOVERY_FAILED = "recovery failed: no sample from the drive {value:.2f} s after the NMT start (limit {limit:.2f} s)"
     RESUME_TIMEOUT = "the drive did not leave its quick stop within {limit:.2f} s (it still holds the arm)"
     # feedback and command health
     STALE_FEEDBACK = "no fresh sample for {value_ms:.1f} ms while powered (limit {limit_ms:.1f} ms)"
     FEEDBACK_LATE = "feedback {value_ms:.1f} ms behind the SYNCs (limit {limit_ms:.1f} ms)"
+    FEEDBACK_LATE_SUSTAINED = ("feedback {value_ms:.1f} ms behind the SYNCs on every sample of a row "
+                               "(limit {limit_ms:.1f} ms, safety.latency_lag_s / latency_samples): late feedback")
     OSCILLATION = "current command reversed {value:.0f} times within {limit:.2f} s (oscillation)"
     SATURATED = "current command at its limit for {value:.3f} s (limit {limit:.3f} s)"
     # plausibility at enable (hil/plausibility.py)
@@ -156,6 +161,9 @@ class Reason(enum.Enum):
                           "(limit {limit:.4f} rad); quick stop")
     IMPLAUSIBLE_GRAVITY = ("gravity is uninformative at {value:.3f} rad (|cos| below {limit:.2f}); "
                            "lower the arm before starting")
+    IMPLAUSIBLE_SATURATED = ("the hold before the plausibility check's verdict needs more than the exercise's "
+                             "current envelope for {value:.3f} s (limit {limit:.3f} s): drive scale does not match "
+                             "the robot model; lowering to rest; check robot.k_t_nm_per_a and drive.gear_ratio")
     PLAUSIBLE = "plausibility at enable passed: hold-torque ratio {value:.2f}, motion ratio {limit:.2f}"
     # refusals
     REFUSED_IMPLAUSIBLE = "refused: the drive failed the plausibility check ({state}); fix the configuration"
@@ -230,6 +238,19 @@ class SafetyLimits:
             the drive's direction: the start is refused.
         plausibility_max_error_rad: |tracking error| during the test move above this -> the arm
             does not follow: FAULT (quick stop) (rad).
+        holding_brake: A holding brake is fitted and wired to the drive's brake output (it
+            engages whenever the power stage is off). Without one, a drive fault whose reaction
+            switches the power stage off (encoder, overcurrent) lets the arm fall, and every
+            message about it says that the arm is not held.
+        current_envelope_margin: The current command is clamped at this times what the planned
+            exercise needs (:func:`exercise_current_need_a`), and at ``max_current_a``.
+        latency_lag_s: Sustained late feedback: while powered, ``latency_samples`` fresh samples
+            in a row each arriving with the SYNC-to-TPDO lag (the driver's count x period) at or
+            above this -> FAULT (s). A late link answers every SYNC, late, so the lag stays up
+            while samples keep arriving; a stall of the host delays answers and then delivers
+            them in a burst that brings the lag back down (``max_feedback_lag_s`` is the
+            instantaneous limit, which a loaded host needs wide).
+        latency_samples: See ``latency_lag_s``.
 
     Raises:
         ConfigError: A value is non-finite, out of its range, or the ROM is empty.
@@ -272,6 +293,10 @@ class SafetyLimits:
     plausibility_motion_tol: float = 0.2
     plausibility_min_cos: float = 0.3
     plausibility_max_error_rad: float = 0.06
+    holding_brake: bool = False
+    current_envelope_margin: float = 1.1
+    latency_lag_s: float = 0.005
+    latency_samples: int = 10
 
     def __post_init__(self) -> None:
         k = "safety."
@@ -322,6 +347,12 @@ class SafetyLimits:
         v.in_range(k + "plausibility_min_cos", self.plausibility_min_cos, 0.0, 1.0)
         v.in_range(k + "plausibility_max_error_rad", self.plausibility_max_error_rad, 0.0, 1.0, lo_open=True,
                    unit="rad")
+        if not isinstance(self.holding_brake, bool):
+            raise ConfigError(f"must be true or false, got {self.holding_brake!r}",
+                              key=k + "holding_brake", allowed="true | false")
+        v.in_range(k + "current_envelope_margin", self.current_envelope_margin, 1.0, 10.0)
+        v.in_range(k + "latency_lag_s", self.latency_lag_s, 0.0, 1.0, lo_open=True, unit="s")
+        v.integer(k + "latency_samples", self.latency_samples, 1, 100_000)
         if self.fault_current_a < self.max_current_a:
             raise ConfigError(
                 f"fault_current_a {self.fault_current_a:g} is below max_current_a {self.max_current_a:g}",
@@ -365,6 +396,50 @@ class SafetyLimits:
 _EVENT_RING = 256
 _OSC_RING = 64
 
+LOWERING_PEAK_FACTOR = 1.875
+"""Peak speed of the minimum-jerk lowering over its mean speed (``stop_speed_rad_s``)."""
+
+
+def exercise_current_need_a(robot: Any, j_h_kgm2: float, g_h_nm: float, amplitude_rad: float, period_s: float,
+                            centre_rad: float, limits: SafetyLimits, samples: int = 720) -> float:
+    """The motor current (A) the planned exercise can need, from the robot and patient model.
+
+    The passive exercise is theta = c + A sin(w t), w = 2 pi / period. Its model torque (eqs 1-5)::
+
+        tau(t) = (J_R + J_H) ddtheta + B dtheta + F_S sign(dtheta) + (g_R + g_H) cos theta
+
+    is evaluated over one period (``samples`` points, F_S counted in full everywhere); its largest
+    |tau| is compared with holding the arm anywhere in the ROM and lowering it at the lowering's
+    peak speed (``LOWERING_PEAK_FACTOR`` x ``stop_speed_rad_s``): (g_R + g_H) max|cos| + F_S +
+    B v_low. The larger of the two, divided by the nominal k_t, is the need. The plausibility
+    test move and the blend onto the trajectory need less (docs/hazards.md, H4).
+
+    Args:
+        robot: The nominal :class:`hil.params.RobotParams`.
+        j_h_kgm2: The patient's inertia (the estimators' prior J_H(0)) (kg m^2).
+        g_h_nm: The patient's gravity torque m_H g r_H (the prior g_H(0)) (Nm).
+        amplitude_rad: The exercise's amplitude A (rad).
+        period_s: Its period (s), > 0.
+        centre_rad: Its centre c (rad).
+        limits: The ``safety:`` section (ROM, lowering speed).
+        samples: Points per period.
+    """
+    j = robot.j_kgm2 + max(j_h_kgm2, 0.0)
+    g = robot.g_r_nm + max(g_h_nm, 0.0)
+    w = 2.0 * math.pi / period_s
+    a = abs(amplitude_rad)
+    worst = 0.0
+    for k in range(samples):
+        ph = 2.0 * math.pi * k / samples
+        s, c = math.sin(ph), math.cos(ph)
+        tau = abs(-j * a * w * w * s + robot.b_nms_per_rad * a * w * c + g * math.cos(centre_rad + a * s)) \
+            + robot.f_s_nm
+        worst = max(worst, tau)
+    lo, hi = limits.rom_min_rad, limits.rom_max_rad
+    cos_max = 1.0 if lo <= 0.0 <= hi else max(abs(math.cos(lo)), abs(math.cos(hi)))
+    hold = g * cos_max + robot.f_s_nm + robot.b_nms_per_rad * LOWERING_PEAK_FACTOR * limits.stop_speed_rad_s
+    return max(worst, hold) / robot.k_t_nm_per_a
+
 
 class Supervisor:
     """The safety state machine; see the module docstring.
@@ -402,7 +477,7 @@ class Supervisor:
         # issue 9: resume/recovery, feedback health, command slew/oscillation, plausibility
         "resuming", "_resume_first", "_recover_t_s", "_current_a", "_k_t", "_prev_cmd_nm", "_slew_nm",
         "_osc_sign", "_osc_t", "_osc_n", "_sat_s", "plausible", "implausible", "reversed",
-        "feedback_age_s",
+        "feedback_age_s", "_late_n",
     )
 
     def __init__(self, limits: SafetyLimits, *, k_t_nm_per_a: float, dt_s: float) -> None:
@@ -466,6 +541,7 @@ class Supervisor:
         self._osc_sign = 0
         self._osc_n = 0
         self._sat_s = 0.0
+        self._late_n = 0
         self.plausible = not self.limits.plausibility_check
         self.implausible = False
         self.feedback_age_s = 0.0
@@ -509,6 +585,7 @@ class Supervisor:
         self._ev_written += 1
         self._osc_n = 0
         self._sat_s = 0.0
+        self._late_n = 0
         if to is not S.ENABLING and not (to is S.HOLDING and frm is S.ENABLING):
             self.resuming = False
         if to is S.FAULT or to is S.ESTOP:
@@ -544,6 +621,21 @@ class Supervisor:
             self.torque_gain = 1.0
             if frm is S.FAULT or frm is S.ESTOP:
                 self.drive_request = DriveRequest.FAULT_RESET
+
+    def set_current_envelope(self, need_a: float) -> float:
+        """Clamp the current command at ``current_envelope_margin`` x ``need_a`` (what the
+        planned exercise needs, :func:`exercise_current_need_a`) and at ``max_current_a``.
+        Off the tick (at start-up and when the exercise is changed). Returns the clamp (A).
+
+        Raises:
+            ConfigError: ``need_a`` is not a positive finite number.
+        """
+        if not (math.isfinite(need_a) and need_a > 0.0):
+            raise ConfigError(f"the exercise's current need must be > 0 A, got {need_a!r}", key="exercise")
+        lim = self.limits
+        cur = min(lim.max_current_a, lim.current_envelope_margin * need_a)
+        self._torque_max_nm = min(lim.max_torque_nm, cur * self._k_t)
+        return self._torque_max_nm / self._k_t
 
     def clear_request(self) -> None:
         """The service performed :attr:`drive_request` and handled :attr:`reseed`."""
@@ -682,7 +774,8 @@ class Supervisor:
             self.offset_gain = 1.0  # gravity offset in full from the first tick: no sag
             self._prev_cmd_nm = self._current_a * self._k_t  # the drive's own hold torque (slew start)
             return
-        self._go(t_s, S.IDLE, Reason.FAULT_ACK_NO_HOLD, 0.0, float(_PHASES.index(drive_phase)))
+        self._go(t_s, S.IDLE, Reason.FAULT_ACK_BRAKE if self.limits.holding_brake else Reason.FAULT_ACK_NO_HOLD,
+                 0.0, float(_PHASES.index(drive_phase)))
         self._seen_sample = False
         self._last_fresh_t_s = t_s
 
@@ -786,11 +879,19 @@ class Supervisor:
             if hot and feedback_lag_s > lim.max_feedback_lag_s:
                 self._go(t_s, S.FAULT, Reason.FEEDBACK_LATE, feedback_lag_s, lim.max_feedback_lag_s)
                 return
+            if hot and fresh:  # sustained late feedback: every sample late, samples still arriving
+                if feedback_lag_s >= lim.latency_lag_s:
+                    self._late_n += 1
+                    if self._late_n >= lim.latency_samples:
+                        self._go(t_s, S.FAULT, Reason.FEEDBACK_LATE_SUSTAINED, feedback_lag_s, lim.latency_lag_s)
+                        return
+                else:
+                    self._late_n = 0
             if not bus_ok:
                 self._go(t_s, S.FAULT, Reason.BUS_ERROR)
                 return
             if phase is DrivePhase.FAULT and not (st is S.IDLE and t_s - self._ack_t_s <= lim.enable_timeout_s):
-                self._go(t_s, S.FAULT, Reason.DRIVE_FAULT, float(fault_code))
+                self._go(t_s, S.FAULT, Reason.DRIVE_FAULT, float(fault_code), 1.0 if lim.holding_brake else 0.0)
                 return
             if self._emcy_count >= 0 and emcy_count > self._emcy_count and fault_code != 0:
                 self._emcy_count = emcy_count
@@ -965,6 +1066,12 @@ class Supervisor:
         # sustained saturation, and reversals of the PID current (oscillation)
         if clamped:
             self._sat_s += self.dt_s
+            if self._sat_s >= lim.saturation_fault_s and st is S.HOLDING and not self.plausible:
+                # the model the envelope rests on is not verified yet: a scale fault, lowered under
+                # control (the direction is checked first by the test move's tracking)
+                self.plausibility_failed(t_s, Reason.IMPLAUSIBLE_SATURATED, self._sat_s, lim.saturation_fault_s,
+                                         reversed_direction=False)
+                return
             if self._sat_s >= lim.saturation_fault_s:
                 self._go(t_s, S.FAULT, Reason.SATURATED, self._sat_s, lim.saturation_fault_s)
                 self.torque_nm = 0.0
@@ -1038,7 +1145,8 @@ def format_reason(reason: Reason, value: float, limit: float, state: SupervisorS
         phase = _PHASES[int(limit)].value if 0 <= limit < len(_PHASES) else "?"
         return reason.value.format(value=value if reason.name not in ("DRIVE_FAULT", "DRIVE_EMCY") else int(value),
                                    limit=limit, state=state.name, value_ms=value * 1e3, limit_ms=limit * 1e3,
-                                   phase=phase)
+                                   phase=phase, brake=("the holding brake holds the arm" if limit >= 1.0 else
+                                                       "no holding brake fitted, the arm is NOT held: support it"))
     except (ValueError, KeyError):
         return reason.value
 

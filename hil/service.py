@@ -265,6 +265,8 @@ class HilService:
         self.ff = GravityFeedForward(cfg.feedforward, dt_s=dt)
         self.pid = cfg.controller.make_pid(dt)
         self.sup = Supervisor(cfg.safety, k_t_nm_per_a=cfg.robot.k_t_nm_per_a, dt_s=dt)
+        self.current_clamp_a = self._set_current_envelope(cfg.exercise.amplitude_rad, cfg.exercise.period_s,
+                                                          cfg.exercise.centre_rad)
         self.plaus = PlausibilityCheck(cfg.safety, cfg.robot.g_r_nm, cfg.robot.k_t_nm_per_a)
         self._theta_meas = 0.0  # last measured (fresh-sample) angle: stale ticks hold on it
         self._fresh_t_s = 0.0  # loop time of the last fresh sample (s)
@@ -1108,6 +1110,15 @@ class HilService:
         except CommandRejected as err:
             return False, err.reason, None
 
+    def _set_current_envelope(self, amplitude_rad: float, period_s: float, centre_rad: float) -> float:
+        """The current clamp for the planned exercise (hil.safety.exercise_current_need_a)."""
+        from hil.safety import exercise_current_need_a
+
+        est = self.cfg.estimators
+        need = exercise_current_need_a(self.cfg.robot, est.j_h0_kgm2, est.g_h0_nm, amplitude_rad, period_s,
+                                       centre_rad, self.cfg.safety)
+        return self.sup.set_current_envelope(need)
+
     def _refuse(self, r: Reason | None, value: float = 0.0, limit: float = 0.0) -> tuple[bool, str, None]:
         if r is None:
             return True, "", None
@@ -1165,6 +1176,8 @@ class HilService:
                 return False, (f"refused: exercise range [{lo:.4f}, {hi:.4f}] rad leaves the range of motion "
                                f"[{sup.limits.rom_min_rad:.4f}, {sup.limits.rom_max_rad:.4f}] rad"), None
             self._next_traj = traj
+            self.current_clamp_a = self._set_current_envelope(params["amplitude_rad"], params["period_s"],
+                                                          params["centre_rad"])
             return True, "", {"exercise": params}
         if name == "set_support":
             self.ff.set_support(args["level"])

@@ -306,9 +306,15 @@ def test_wrong_torque_constant_is_refused_and_the_arm_lowered(sim_factory: Any, 
     try:
         _start_manual(svc)
         run_until(svc, truth, lambda: svc.sup.state is S.STOPPING, limit=5000)
-        assert svc.sup.reason is Reason.IMPLAUSIBLE_SCALE, svc.sup.reason_text()
-        ratio = svc.plaus.ratio
-        assert (ratio > svc.cfg.safety.plausibility_ratio_max) if kt_factor < 1 else (ratio < svc.cfg.safety.plausibility_ratio_min), ratio
+        # a drive with half the torque needs twice the current to hold: above the exercise's
+        # envelope (hil.safety.exercise_current_need_a) before the ratio's window ends, which is
+        # the same scale fault, found by the saturation of the unverified hold
+        if kt_factor < 1 and svc.sup.reason is Reason.IMPLAUSIBLE_SATURATED:
+            assert svc.sup.implausible and not svc.sup.plausible
+        else:
+            assert svc.sup.reason is Reason.IMPLAUSIBLE_SCALE, svc.sup.reason_text()
+            ratio = svc.plaus.ratio
+            assert (ratio > svc.cfg.safety.plausibility_ratio_max) if kt_factor < 1 else (ratio < svc.cfg.safety.plausibility_ratio_min), ratio
         run_until(svc, truth, lambda: svc.sup.state is S.IDLE, limit=10000)
         assert svc.rom_achieved_max_rad == -math.inf
         assert truth.v_max <= LOWER_MAX_RAD_S
@@ -397,3 +403,141 @@ def test_plausibility_verdicts_on_a_synthetic_arm() -> None:
     pl = PlausibilityCheck(SafetyLimits(rom_min_rad=-0.7), g_r_nm=0.981)
     pl.begin(0.0, 1.5, 2.557)
     assert pl.verdict is Reason.IMPLAUSIBLE_GRAVITY and not pl.active
+
+
+# ---------------------------------------------------------------------------------------------
+# holding brake: a drive fault whose reaction switches the power stage off (hil/faultmatrix.py's
+# lockstep scenario; truth from the simulated plant)
+# ---------------------------------------------------------------------------------------------
+def _encoder_fault_run(tmp_path: Path, brake: bool) -> tuple[Any, Any]:
+    import dataclasses
+
+    from hil import faultmatrix as fm
+
+    row = dataclasses.replace(
+        fm.ROW_BY_KEY["encoder_fault"],
+        sim={} if brake else {"holding_brake_torque_nm": None},
+        service={} if brake else {"safety": {"holding_brake": False}})
+    ref = fm.reference("lockstep", tmp_path)
+    run = fm._InProcess(row, "lockstep", tmp_path)
+    tr, _ = run.run()
+    return fm.measure(row, ref, tr, 0.001), run
+
+
+def test_with_a_holding_brake_an_encoder_fault_does_not_drop_the_arm(tmp_path: Path) -> None:
+    res, run = _encoder_fault_run(tmp_path, brake=True)
+    assert res.drop_rad is not None and res.drop_rad <= DROP_MAX, res.notes
+    assert res.peak_velocity_rad_s is not None and res.peak_velocity_rad_s <= EXERCISE_PEAK_RAD_S + V_MARGIN
+    assert res.passed, res.failures
+    assert "the holding brake holds the arm" in res.notes  # the acknowledgement says what holds it
+    assert run.sim.brake_engaged  # power stage off, brake on (0x3158:03)
+
+
+def test_without_a_brake_the_service_says_the_arm_is_not_held(tmp_path: Path) -> None:
+    res, _ = _encoder_fault_run(tmp_path, brake=False)
+    assert res.drop_rad is not None and res.drop_rad > 0.5  # it falls: a drive without power cannot hold
+    assert "NO holding brake is fitted" in res.notes, res.notes
+    from hil.safety import format_reason
+
+    text = format_reason(Reason.DRIVE_FAULT, float(0x7320), 0.0, S.FAULT)
+    assert text.startswith("drive fault 0x7320") and "NOT held" in text
+    assert "holding brake holds" in format_reason(Reason.DRIVE_FAULT, float(0x7320), 1.0, S.FAULT)
+
+
+def test_the_sim_brake_holds_a_released_arm_and_reads_on_0x3158() -> None:
+    from drivers.base import BusConfig
+    from drivers.sim.config import SimDriveConfig
+    from drivers.sim.drive import SimDrive
+
+    # 1 Nm + the joint's 0.3 Nm friction < the arm's 3.5 Nm gravity at +0.3 rad: it slips
+    for torque, held in ((5.2, True), (None, False), (1.0, False)):
+        cfg = SimDriveConfig.from_mapping({"theta0_rad": 0.3, "lockstep": True, "holding_brake_torque_nm": torque})
+        sim = SimDrive(BusConfig("virtual", f"brake-{torque}"), cfg)
+        assert sim.brake_engaged is (torque is not None) and sim._on_sdo_read(0x3158, 3, None) == int(torque is not None)
+        for _ in range(300):  # power stage off: 0.3 s
+            sim._physics_step(0.0)
+        fell = 0.3 - sim.plant.theta_rad
+        # held: only the free fall of the brake's 10 ms fall time (0x3158:02), ~2.4 mrad
+        assert (fell < 0.005) is held and (held or fell > 0.1), (torque, fell)
+        if held:
+            assert sim.plant.dtheta_rad_s == 0.0
+
+
+# ---------------------------------------------------------------------------------------------
+# the current envelope: the command is bounded by what the planned exercise can need
+# ---------------------------------------------------------------------------------------------
+def test_the_current_clamp_is_what_the_exercise_needs(tmp_path: Path) -> None:
+    from hil.params import PAPER_ROBOT
+    from hil.safety import SafetyLimits, Supervisor, exercise_current_need_a
+
+    lim = SafetyLimits(rom_min_rad=-0.7, rom_max_rad=1.3, stop_speed_rad_s=0.25)
+    need = exercise_current_need_a(PAPER_ROBOT, 0.065, 3.5, AMP, PERIOD, 0.3, lim)
+    # the model torque J a + B v + F_S + G cos(theta) along theta = 0.3 + 0.4 sin(w t), densely:
+    # its worst is just after the bottom of the swing (accelerating up, damping, gravity near full)
+    w = 2 * math.pi / PERIOD
+    j, g = 0.1 + 0.065, 0.981 + 3.5
+    dense = max(abs(j * AMP * w * w * math.sin(x) + 0.3925 * AMP * w * math.cos(x) + g * math.cos(0.3 - AMP * math.sin(x)))
+                for x in (2 * math.pi * k / 100_000 for k in range(100_000))) + 0.2966
+    assert need == pytest.approx(dense / 1.4, rel=1e-4)
+    bottom = (j * AMP * w * w + g * math.cos(-0.1) + 0.2966) / 1.4
+    assert bottom < need < (j * AMP * w * w + 0.3925 * AMP * w + g + 0.2966) / 1.4  # above the bottom, below the sum of peaks
+    sup = Supervisor(lim, k_t_nm_per_a=1.4, dt_s=0.001)
+    assert sup.torque_limit_nm == pytest.approx(8.0 * 1.4)  # max_current_a until an exercise is planned
+    assert sup.set_current_envelope(need) == pytest.approx(lim.current_envelope_margin * need)
+    assert sup.torque_limit_nm == pytest.approx(lim.current_envelope_margin * need * 1.4)
+    # a faster, larger exercise needs more, but never more than max_current_a
+    assert sup.set_current_envelope(exercise_current_need_a(PAPER_ROBOT, 0.065, 3.5, 1.0, 0.5, 0.3, lim)) == 8.0
+    with pytest.raises(Exception):
+        sup.set_current_envelope(math.nan)
+    # the service clamps at its planned exercise's envelope, and set_exercise moves it
+    cfg = make_cfg("envelope-unused", tmp_path, safety={"rom_max_rad": 1.3, "stop_speed_rad_s": 0.25})
+    svc = HilService(cfg, install_signal_handlers=False)
+    est = cfg.estimators
+    base = exercise_current_need_a(cfg.robot, est.j_h0_kgm2, est.g_h0_nm, AMP, PERIOD, 0.3, cfg.safety)
+    assert svc.current_clamp_a == pytest.approx(1.1 * base) and svc.current_clamp_a < 5.0
+    assert svc.sup.torque_limit_nm == pytest.approx(svc.current_clamp_a * cfg.robot.k_t_nm_per_a)
+    ok, why, _ = svc.execute("set_exercise", {"amplitude_rad": 0.2, "period_s": 4.0, "centre_rad": 0.3})
+    assert ok, why
+    assert svc.current_clamp_a < 1.1 * base
+
+
+# ---------------------------------------------------------------------------------------------
+# sustained late feedback: caught in ms even where the instantaneous lag limit is wide
+# ---------------------------------------------------------------------------------------------
+def _lag_run(lags_ms: list[float], fresh: list[bool], **limits: Any) -> Any:
+    from drivers.base import DrivePhase as P
+    from hil.safety import SafetyLimits
+    from test_safety import DT, Rig
+
+    r = Rig(SafetyLimits(stale_feedback_s=0.03, max_feedback_lag_s=0.03, **limits))  # config/demo.yaml's
+    r.to_exercising()
+    for lag, fr in zip(lags_ms, fresh):
+        r.t += DT
+        r.sup.observe(r.t, fr, r.theta, 0.0, 0.0, P.ENABLED, 0, 0, 0, False, True, lag * 1e-3, 0.0)
+        if r.sup.state is S.FAULT:
+            break
+    return r
+
+
+def test_a_constant_20ms_latency_faults_within_ms_with_the_demos_wide_lag_limit() -> None:
+    # 20 ms latency: 20 SYNCs unanswered, then every SYNC answered 20 ms late (lag stays at 20)
+    lags = [float(k) for k in range(20)] + [20.0] * 200
+    fresh = [False] * 20 + [True] * 200
+    r = _lag_run(lags, fresh)
+    assert r.sup.state is S.FAULT and r.sup.reason is Reason.FEEDBACK_LATE_SUSTAINED, r.sup.reason_text()
+    # detected on the 10th late sample: 30 ms after the latency began, not at the 30 ms lag limit
+    # (never reached) nor by another watchdog 0.5 s later
+    assert r.t == pytest.approx(0.003 + 0.030, abs=0.0015)
+
+
+def test_a_host_stall_with_a_burst_of_answers_is_not_late_feedback() -> None:
+    # a 25 ms stall of the drive: the lag rises, then the burst of answers brings it back to 1
+    lags, fresh = [], []
+    for _ in range(20):
+        lags += [float(k) for k in range(1, 26)] + [1.0] * 100
+        fresh += [False] * 25 + [True] * 100
+    r = _lag_run(lags, fresh)
+    assert r.sup.state is S.EXERCISING, r.sup.reason_text()
+    # a drive 4 periods late on every sample (below latency_lag_s 5 ms): not a fault either
+    r = _lag_run([4.0] * 500, [True] * 500)
+    assert r.sup.state is S.EXERCISING, r.sup.reason_text()

@@ -19,19 +19,11 @@ import pytest
 from hil import faultmatrix as fm
 
 
-# Rows that still fail after the last merge of the product branch (issue9) because the product
-# does not handle them: each reason gives the numbers of that run (tools/fault_matrix.py). They are
-# strict: the day the product handles one, its test XPASSes and fails, and the mark must go.
-PRODUCT_GAPS = {
-    "estop_ack_bottom": "the simulated drive's own quick-stop velocity loop peaks at 6.92 A for about 1 ms as it "
-                        "takes over from the applied torque at the bottom of the swing (-0.08 rad, moving): above "
-                        "the 4.58 A envelope; the arm itself is held (drop 0, 0.47 rad/s)",
-    "encoder_fault": "the drive's own reaction to 0x7320 switches the power stage off at once (as an EPOS4's "
-                     "does): the arm falls 0.83 rad at up to 4.71 rad/s; software cannot hold it (a brake or "
-                     "a holding fault reaction is needed)",
-    "overcurrent": "the drive's own reaction to 0x2310 switches the power stage off at once: the arm falls "
-                   "0.83 rad at up to 4.71 rad/s; software cannot hold it (a brake is needed)",
-}
+# Rows that fail for a reason the product cannot mend, each with the numbers of its run
+# (tools/fault_matrix.py); strict: the day one passes, its test XPASSes and fails, and the mark
+# must go. None now: encoder_fault and overcurrent pass with the exoskeleton's holding brake
+# (faultmatrix.SIM_SECTION), estop_ack_bottom with the drive's quick stop inside the envelope.
+PRODUCT_GAPS: dict[str, str] = {}
 
 # Real-time and process rows judge a loop that must keep 1 kHz against a drive in another
 # thread or process. On a shared 2-core VM whose empty 1 kHz loop alone misses 3-5 % of its
