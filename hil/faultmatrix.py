@@ -18,8 +18,10 @@ Where it runs (:attr:`Row.mode`):
   about time (a late, lost or missing frame), which lockstep cannot show since in lockstep the
   service waits for every answer. Faults are set through the drive's in-process fault API (what
   an SDO write to 0x5F00 sets), so no SDO transfer blocks the drive's thread.
-- ``multiprocess``: the same, for faults of a process (SIGKILL, SIGSTOP of the service); for
-  "drive killed", ``hil sim-drive`` is a process too.
+- ``multiprocess``: the same, for faults of a process (SIGKILL, SIGSTOP of the service) and of
+  the drive's controller ("drive killed": :meth:`~drivers.sim.drive.SimDrive.kill_controller`,
+  no frame handled or sent any more, the power stage off, while the arm's physics goes on; a
+  killed ``hil sim-drive`` process would take the simulated arm with it).
 
 The exercise's own peaks come from the fault-free run in lockstep (:func:`reference`): they are
 the plant's, not the clock's. A real-time run that faults before its injection (a stall of the
@@ -27,8 +29,7 @@ host) measures nothing about its row and is run again (:data:`REALTIME_ATTEMPTS`
 
 Truth: every physics step of the simulated drive is recorded (angle, velocity, true motor current,
 whether the power stage is on, CiA 402 state), by wrapping the plant's ``step`` of the in-process
-SimDrive. Only the "drive killed" row has no truth after the kill (the simulated arm dies with its
-process); it is measured on the service's own command, from its session file.
+SimDrive, in every row (the "drive killed" row too: the controller dies, the arm does not).
 
 Measures (:class:`RowResult`), all times relative to the injection:
 
@@ -209,8 +210,8 @@ ROWS: tuple[Row, ...] = (
     Row("service_stalled", "the service stalled 0.5 s (SIGSTOP, SIGCONT)", "multiprocess", ("H8", "H3"),
         inject=("stop_service", None), follow_up=((0.5, "cont_service", None), (1.5, "ack", None)),
         observe_s=3.0),
-    Row("drive_killed", "the simulated drive killed (SIGKILL) mid-swing", "multiprocess", ("H9", "H3", "H7"),
-        inject=("kill_drive", None), observe_s=1.0, stop_budget_s=3.0),
+    Row("drive_killed", "the drive's controller killed mid-swing (no frame any more, power stage off)",
+        "multiprocess", ("H9", "H3", "H7"), inject=("kill_drive", None), observe_s=1.0, stop_budget_s=3.0),
 )
 """Every row of the matrix."""
 
@@ -480,6 +481,10 @@ def service_doc(bus: Mapping[str, Any], tmp: Path, row: Row | None, *, lockstep:
         for key in ("stale_feedback_s", "max_feedback_lag_s"):
             if key in names:
                 doc["safety"][key] = 0.03
+        # sustained latency: this host's drive runs up to ~9 ms behind for stretches on its own
+        # (measured); an injected 20 ms shows as 15-20 ms of lag: 12 ms on 10 samples in a row
+        doc["safety"]["latency_lag_s"] = 0.012
+        doc["safety"]["latency_samples"] = 10
         if "plausibility_max_error_rad" in names:  # the test move's tracking under host stalls
             doc["safety"]["plausibility_max_error_rad"] = 0.06
     if row is not None:
@@ -756,16 +761,18 @@ def run_row(row: Row | str, tmp: Path | None = None) -> RowResult:
         elif row.mode in ("realtime", "multiprocess"):
             # on this shared machine a real-time run can fault on its own before the injection
             # (a stall of the host): that run says nothing about the row, so it is run again
+            earlier: list[str] = []
             for attempt in range(1, REALTIME_ATTEMPTS + 1):
                 try:
                     res, final = _run_multiprocess(row, ref, work / f"try{attempt}")
                     break
                 except NoExercise as err:
                     if attempt == REALTIME_ATTEMPTS:
-                        raise
+                        raise NoExercise(f"{err} (earlier attempts: {'; '.join(earlier) or '-'})") from None
+                    earlier.append(str(err))
                     log.warning("%s: %s; running it again", row.key, err)
             if attempt > 1:
-                res.notes += f"; attempt {attempt} (the earlier one faulted before the injection)"
+                res.notes += f"; attempt {attempt} (the earlier ones faulted before the injection: {'; '.join(earlier)})"
         else:
             raise ValueError(f"unknown mode {row.mode!r}")
     res.final_state = final
@@ -937,7 +944,6 @@ def _run_multiprocess(row: Row, ref: Reference, work: Path) -> tuple[RowResult, 
     bus = {"interface": "udp_multicast", "channel": group, "port": port}
     sock = str(work / "ctl.sock")
     doc = service_doc(bus, work, row, lockstep=False, control_socket=sock)
-    doc["telemetry"]["record"] = row.key == "drive_killed"  # the command is its only measure
     doc["sim"] = {**SIM_SECTION, **row.sim}
     work.mkdir(parents=True, exist_ok=True)
     sock = str(work / "ctl.sock")
@@ -947,8 +953,6 @@ def _run_multiprocess(row: Row, ref: Reference, work: Path) -> tuple[RowResult, 
     env = dict(os.environ)
     env["PYTHONPATH"] = str(ROOT) + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
     env.pop("CAN_CONFIG", None)  # bus.port decides
-    if row.key == "drive_killed":
-        return _run_drive_killed(row, ref, work, cfg_path, env, sock)
     sim = SimDrive(BusConfig("udp_multicast", group, port=port), _sim_config(False, row=row))
     sim.start()
     rec = TruthRecorder(sim)
@@ -962,8 +966,13 @@ def _run_multiprocess(row: Row, ref: Reference, work: Path) -> tuple[RowResult, 
         deadline = time.monotonic() + 60.0
         while True:  # the trigger, on the truth
             st = svc.status()
-            if st is None:
-                raise RuntimeError(f"service gone before the injection: {svc.stderr()}")
+            if st is None:  # no answer within 0.5 s: gone, or only slow on this loaded host
+                if svc.proc.poll() is not None:
+                    raise RuntimeError(f"service gone before the injection: {svc.stderr()}")
+                if time.monotonic() > deadline:
+                    raise NoExercise("the service did not answer get_status before the injection")
+                time.sleep(0.05)
+                continue
             if st["state"] == "exercising" and st["t_s"] >= row.after_s:
                 break
             if st["state"] in ("fault", "estop") or time.monotonic() > deadline:
@@ -993,6 +1002,8 @@ def _run_multiprocess(row: Row, ref: Reference, work: Path) -> tuple[RowResult, 
                     sim.set_silent(value / 1000.0)
                 else:
                     raise ValueError(f"0x5F00:{sub:02X} is not a row's fault")
+            elif name == "kill_drive":
+                sim.kill_controller()
             elif name == "kill_service":
                 os.kill(svc.proc.pid, signal.SIGKILL)
                 svc.proc.wait(10)
@@ -1048,64 +1059,3 @@ def _run_multiprocess(row: Row, ref: Reference, work: Path) -> tuple[RowResult, 
         sim.stop()
     tr.notes = notes
     return measure(row, ref, tr, 0.001), final
-
-
-def _run_drive_killed(row: Row, ref: Reference, work: Path, cfg_path: Path, env: Mapping[str, str],
-                      sock: str) -> tuple[RowResult, str]:
-    """The drive's process is killed: no truth after that; measured on the service's command."""
-    from drivers.sim.launcher import start_sim_drive_process, stop_process
-    from hil.telemetry import read_session
-
-    notes = ["the simulated arm dies with the drive's process: measured on the service's command "
-             "(session file), not on the truth"]
-    sim = start_sim_drive_process(cfg_path, interface="udp_multicast", channel=_read_bus(cfg_path)["channel"],
-                                  lockstep=False)
-    svc = _ServiceProcess(cfg_path, work, env)
-    final = ""
-    try:
-        svc.connect(sock)
-        deadline = time.monotonic() + 60.0
-        while True:
-            st = svc.status()
-            if st is None:
-                raise RuntimeError(f"service gone before the injection: {svc.stderr()}")
-            if st["state"] == "exercising" and st["t_s"] >= row.after_s and (st.get("dtheta_rad_s") or 0.0) > 0.9:
-                break
-            if st["state"] in ("fault", "estop") or time.monotonic() > deadline:
-                raise NoExercise(f"no exercise to inject into: {st['state']} ({st['state_reason']})")
-            time.sleep(0.005)
-        t_kill_svc = float(st["t_s"])
-        sim.kill()
-        sim.wait(10)
-        time.sleep(row.observe_s)
-        svc.stop()
-        summ = json.loads(svc.json_path.read_text())
-        final = summ.get("final_state", "")
-        recs = read_session(summ["session_file"]).records
-    finally:
-        svc.stop()
-        stop_process(sim)
-    t = recs["t_s"]
-    cmd = recs["current_ref_a"]
-    after = [i for i in range(len(t)) if t[i] >= t_kill_svc]
-    res = RowResult(row.key, row.fault, row.mode, list(row.hazards), None, None, None, ref.peak_velocity_rad_s,
-                    None, None, None, ref.envelope_current_a, reaction_expected=row.reaction)
-    if after:
-        i0 = after[0]
-        res.peak_current_a = float(max(abs(cmd[i]) for i in after))
-        faults = [tr for tr in summ["transitions"] if tr["to"] in ("fault", "estop")]
-        if faults:
-            res.detection_s = max(0.0, float(faults[0]["t_s"]) - float(t[i0]))
-        zero = next((i for i in after if all(cmd[j] == 0.0 for j in range(i, len(t)))), None)
-        if zero is not None:
-            res.safe_s = float(t[zero] - t[i0])
-            notes.append("safe_s: from the kill to the service's command held at zero")
-        notes.append(f"last transition: {summ['transitions'][-1]['reason'] if summ['transitions'] else '-'}")
-    res.notes = "; ".join(notes)
-    return judge(res), final
-
-
-def _read_bus(cfg_path: Path) -> dict[str, Any]:
-    from hil.config import read_yaml
-
-    return dict(read_yaml(cfg_path)["bus"])

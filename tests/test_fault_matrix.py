@@ -49,8 +49,7 @@ def test_fault_matrix_row(row: fm.Row, tmp_path: Path) -> None:
     res = fm.run_row(row, tmp_path)
     # the measures exist (a row that measured nothing cannot pass by it)
     assert res.peak_current_a is not None, res.notes
-    if row.key != "drive_killed":
-        assert res.peak_velocity_rad_s is not None and res.drop_rad is not None, res.notes
+    assert res.peak_velocity_rad_s is not None and res.drop_rad is not None, res.notes
     assert res.passed, f"{row.fault}: " + "; ".join(res.failures) + f" [{res.to_dict()}]"
 
 

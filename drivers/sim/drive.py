@@ -297,6 +297,7 @@ class SimDrive:
         self._period_s = sim_config.period_s
         self._lockstep = sim_config.lockstep
         self._delayed: collections.deque[tuple[float, int, bytes]] = collections.deque()
+        self._dead = False  # kill_controller(): nothing handled or sent any more; the plant goes on
         self._post_store: list[Callable[[], None]] = []
         self._sample: dict[tuple[int, int], int] = {}
         self._reset_application()
@@ -719,6 +720,8 @@ class SimDrive:
     # receive path
     # ==========================================================================================
     def _on_frame(self, msg: can.Message) -> None:
+        if self._dead:
+            return
         self.counters.rx_frames += 1
         if msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id:
             self.counters.rx_ignored += 1
@@ -867,6 +870,8 @@ class SimDrive:
     # transmit path
     # ==========================================================================================
     def _tx(self, can_id: int, data: bytes, *, now: float | None = None) -> bool:
+        if self._dead:
+            return False
         if self.faults.silent_until_s and self.faults.is_silent(time.monotonic() if now is None else now):
             return False
         bus = self._bus
@@ -1326,6 +1331,16 @@ class SimDrive:
     def inject_fault(self, code: int) -> None:
         """Raise fault ``code`` at the next physics step (same as SDO 0x5F00:06)."""
         self.faults.inject(code)
+
+    def kill_controller(self) -> None:
+        """The drive's controller dies (a crash, its logic supply lost) while the arm, being
+        physics, goes on: from now on no frame is handled or sent (no TPDO, heartbeat, EMCY or
+        SDO answer), and the power stage is off at once (a dead controller drives no current; its
+        brake output drops, so a fitted holding brake engages). Unlike killing a ``hil sim-drive``
+        process, the simulated arm survives, so its truth can be measured. Not reversible."""
+        self._dead = True
+        self._stop_ramp_active = False
+        self._sm.state = Cia402State.NOT_READY_TO_SWITCH_ON
 
     def set_silent(self, duration_s: float | None) -> None:
         """Go silent for ``duration_s`` (None: for ever; 0: end the silence)."""
