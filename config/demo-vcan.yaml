@@ -15,6 +15,10 @@ drive:                           # required
   counts_per_motor_rev: 3200     # EPOS4 DCF 0x3000:05
   master_heartbeat_period_s: 0.02
   drive_heartbeat_timeout_s: 0.25 # the drive quick-stops 0.25 s after the service dies (VM stalls reach 90 ms)
+  quick_stop_deceleration: 2000  # 0x6085 (motor rpm/s): 16 rad/s^2 at the joint, inside the exercise's current
+                                 #   envelope (the EPOS4 default 10000 is 80 rad/s^2: docs/hazards.md, H4)
+  max_current_a: 4.2             # 0x3001:02, the drive's own limit (its quick stop too): the service's clamp
+                                 #   for this exercise, 1.25 x 3.32 A (hil.safety.exercise_current_need_a)
 
 robot:                           # NOMINAL robot = the sim's actual robot (Table II)
   j_kgm2: 0.1
@@ -73,6 +77,9 @@ safety:
   tpdo_timeout_s: 0.15            # no sample for 150 ms -> FAULT (this shared 2-core VM stalls up to ~90 ms)
   stale_feedback_s: 0.03          # hold on the last measured angle, then FAULT (default 0.01; see config/demo.yaml)
   max_feedback_lag_s: 0.03
+  latency_lag_s: 0.012            # sustained lag: 10 samples in a row each >= 12 ms behind -> FAULT. This VM's
+  latency_samples: 10             #   drive runs up to ~9 ms behind for stretches; an injected 20 ms is caught in ~40 ms
+  holding_brake: true             # the simulated motor has a holding brake (sim.holding_brake_torque_nm)
   max_overrun_streak: 200
 
 telemetry:
@@ -85,6 +92,7 @@ service:
   velocity_source: drive
 
 sim:                             # only `hil sim-drive` / `hil demo` read this section
+  holding_brake_torque_nm: 5.2   # a holding brake: 0.4 Nm at the motor x 13; engaged whenever the power stage is off
   lockstep: false
   period_s: 0.001
   theta0_rad: -0.7               # the arm rests on the lower end stop when the drive is off

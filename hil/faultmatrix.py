@@ -459,7 +459,8 @@ def service_doc(bus: Mapping[str, Any], tmp: Path, row: Row | None, *, lockstep:
         "loop": {"mode": "lockstep" if lockstep else "realtime", "realtime": {"timer_slack_ns": 1}},
         "exercise": dict(EXERCISE),
         # the feed-forward's estimator only: the others do not act on the arm (and cost time)
-        "estimators": {"run": ["kalman_pc"]},
+        # the shipped configs' prior (Winter 70 kg forearm + hand): the current envelope rests on it
+        "estimators": {"run": ["kalman_pc"], "j_h0_kgm2": 0.065, "g_h0_nm": 2.557},
         "feedforward": {"estimator": "kalman_pc"},
         "telemetry": {"data_dir": str(tmp / "data"), "record": False},
         "control": {"enabled": control_socket is not None, "socket_path": control_socket},

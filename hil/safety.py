@@ -294,7 +294,7 @@ class SafetyLimits:
     plausibility_min_cos: float = 0.3
     plausibility_max_error_rad: float = 0.06
     holding_brake: bool = False
-    current_envelope_margin: float = 1.1
+    current_envelope_margin: float = 1.25
     latency_lag_s: float = 0.005
     latency_samples: int = 10
 

@@ -265,6 +265,7 @@ class HilService:
         self.ff = GravityFeedForward(cfg.feedforward, dt_s=dt)
         self.pid = cfg.controller.make_pid(dt)
         self.sup = Supervisor(cfg.safety, k_t_nm_per_a=cfg.robot.k_t_nm_per_a, dt_s=dt)
+        self._env_patient = (cfg.estimators.j_h0_kgm2, cfg.estimators.g_h0_nm)  # the envelope's patient (prior)
         self.current_clamp_a = self._set_current_envelope(cfg.exercise.amplitude_rad, cfg.exercise.period_s,
                                                           cfg.exercise.centre_rad)
         self.plaus = PlausibilityCheck(cfg.safety, cfg.robot.g_r_nm, cfg.robot.k_t_nm_per_a)
@@ -1114,9 +1115,8 @@ class HilService:
         """The current clamp for the planned exercise (hil.safety.exercise_current_need_a)."""
         from hil.safety import exercise_current_need_a
 
-        est = self.cfg.estimators
-        need = exercise_current_need_a(self.cfg.robot, est.j_h0_kgm2, est.g_h0_nm, amplitude_rad, period_s,
-                                       centre_rad, self.cfg.safety)
+        j_h, g_h = self._env_patient
+        need = exercise_current_need_a(self.cfg.robot, j_h, g_h, amplitude_rad, period_s, centre_rad, self.cfg.safety)
         return self.sup.set_current_envelope(need)
 
     def _refuse(self, r: Reason | None, value: float = 0.0, limit: float = 0.0) -> tuple[bool, str, None]:
@@ -1230,6 +1230,10 @@ class HilService:
                     self.writer.log_event({"kind": "estimator_reset", "name": e.name, "j_h0_kgm2": last.j_h_kgm2,
                                            "g_h0_nm": last.g_h_nm})
             self.ff.reset()
+            # the current envelope for this patient: their last estimate, not the anthropometric prior
+            self._env_patient = (last.j_h_kgm2, last.g_h_nm)
+            nt = self._next_traj
+            self.current_clamp_a = self._set_current_envelope(nt.amplitude_rad, nt.period_s, nt.centre_rad)
         if self.writer is not None:
             self.writer.log_event({"kind": "session_start", "patient_id": pid, "seeded": last is not None,
                                    "started_at": self.session_started_at})

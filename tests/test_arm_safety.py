@@ -494,11 +494,12 @@ def test_the_current_clamp_is_what_the_exercise_needs(tmp_path: Path) -> None:
     svc = HilService(cfg, install_signal_handlers=False)
     est = cfg.estimators
     base = exercise_current_need_a(cfg.robot, est.j_h0_kgm2, est.g_h0_nm, AMP, PERIOD, 0.3, cfg.safety)
-    assert svc.current_clamp_a == pytest.approx(1.1 * base) and svc.current_clamp_a < 5.0
+    margin = cfg.safety.current_envelope_margin
+    assert svc.current_clamp_a == pytest.approx(margin * base) and svc.current_clamp_a < cfg.safety.max_current_a
     assert svc.sup.torque_limit_nm == pytest.approx(svc.current_clamp_a * cfg.robot.k_t_nm_per_a)
     ok, why, _ = svc.execute("set_exercise", {"amplitude_rad": 0.2, "period_s": 4.0, "centre_rad": 0.3})
     assert ok, why
-    assert svc.current_clamp_a < 1.1 * base
+    assert svc.current_clamp_a < margin * base
 
 
 # ---------------------------------------------------------------------------------------------
