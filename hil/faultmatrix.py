@@ -160,6 +160,7 @@ class Row:
 
 
 _ACK = ((1.0, "ack", None),)
+_LAB_HEARTBEAT = {"drive": {"drive_heartbeat_timeout_s": 0.1}}
 
 ROWS: tuple[Row, ...] = (
     # -- no fault: the exercise's start from rest, against the exercise's own steady peaks ---
@@ -205,11 +206,14 @@ ROWS: tuple[Row, ...] = (
     Row("drive_silent", "drive silent for 0.5 s (0x5F00:05 = 500)", "realtime", ("H3", "H7"),
         inject=("sdo", (5, 500)), follow_up=((1.0, "ack", None),), observe_s=2.5),
     # -- processes ----------------------------------------------------------------------------
+    # a dead or hung master leaves its last torque applied until the drive's consumer heartbeat
+    # trips: these rows run with the lab PC's 0.1 s (config/epos4-can0.yaml), not the 0.25 s the
+    # other real-time rows keep against this VM's stalls
     Row("master_killed", "the service killed (SIGKILL) mid-swing", "multiprocess", ("H8", "H7"),
-        inject=("kill_service", None), observe_s=2.0, stop_budget_s=0.0),
+        inject=("kill_service", None), observe_s=2.0, stop_budget_s=0.0, service=_LAB_HEARTBEAT),
     Row("service_stalled", "the service stalled 0.5 s (SIGSTOP, SIGCONT)", "multiprocess", ("H8", "H3"),
         inject=("stop_service", None), follow_up=((0.5, "cont_service", None), (1.5, "ack", None)),
-        observe_s=3.0),
+        observe_s=3.0, service=_LAB_HEARTBEAT),
     Row("drive_killed", "the drive's controller killed mid-swing (no frame any more, power stage off)",
         "multiprocess", ("H9", "H3", "H7"), inject=("kill_drive", None), observe_s=1.0, stop_budget_s=3.0),
 )
