@@ -199,16 +199,18 @@ ROWS: tuple[Row, ...] = (
         inject=("sdo", (1, 500)), follow_up=((1.0, "sdo", (1, 0)),)),
     Row("tpdo_latency_20ms", "TPDO latency 20 ms (0x5F00:04 = 20000)", "realtime", ("H3", "H7"),
         inject=("sdo", (4, 20000)), follow_up=((1.0, "sdo", (4, 0)),)),
+    # a drive that hears no RPDO keeps the last command until its heartbeat reaction (the EPOS4
+    # has no RPDO deadline): these rows measure that time, at the lab PC's 0.1 s (_LAB_HEARTBEAT)
     Row("rpdo_drop", "every received SYNC/RPDO dropped (0x5F00:02 = 1000)", "realtime", ("H3", "H7"),
-        inject=("sdo", (2, 1000)), follow_up=((1.0, "sdo", (2, 0)),)),
+        inject=("sdo", (2, 1000)), follow_up=((1.0, "sdo", (2, 0)),), service=_LAB_HEARTBEAT),
     Row("rpdo_drop_half", "50 % of received SYNC/RPDO dropped (0x5F00:02 = 500)", "realtime", ("H3", "H7"),
-        inject=("sdo", (2, 500)), follow_up=((1.0, "sdo", (2, 0)),)),
+        inject=("sdo", (2, 500)), follow_up=((1.0, "sdo", (2, 0)),), service=_LAB_HEARTBEAT),
     Row("drive_silent", "drive silent for 0.5 s (0x5F00:05 = 500)", "realtime", ("H3", "H7"),
         inject=("sdo", (5, 500)), follow_up=((1.0, "ack", None),), observe_s=2.5),
     # -- processes ----------------------------------------------------------------------------
     # a dead or hung master leaves its last torque applied until the drive's consumer heartbeat
     # trips: these rows run with the lab PC's 0.1 s (config/epos4-can0.yaml), not the 0.25 s the
-    # other real-time rows keep against this VM's stalls
+    # other real-time rows keep against this VM's stalls (_LAB_HEARTBEAT)
     Row("master_killed", "the service killed (SIGKILL) mid-swing", "multiprocess", ("H8", "H7"),
         inject=("kill_service", None), observe_s=2.0, stop_budget_s=0.0, service=_LAB_HEARTBEAT),
     Row("service_stalled", "the service stalled 0.5 s (SIGSTOP, SIGCONT)", "multiprocess", ("H8", "H3"),
