@@ -542,3 +542,21 @@ def test_a_host_stall_with_a_burst_of_answers_is_not_late_feedback() -> None:
     # a drive 4 periods late on every sample (below latency_lag_s 5 ms): not a fault either
     r = _lag_run([4.0] * 500, [True] * 500)
     assert r.sup.state is S.EXERCISING, r.sup.reason_text()
+
+
+def test_a_known_patient_gets_the_envelope_of_their_last_estimate(tmp_path: Path) -> None:
+    from hil.patients import PatientStore, default_patient_root
+    from hil.safety import exercise_current_need_a
+
+    cfg = make_cfg("envelope-patient-unused", tmp_path, exercise={"autostart": False})
+    store = PatientStore(default_patient_root(cfg.telemetry.data_dir))
+    store.record_session("pat-090", j_h_kgm2=0.09, g_h_nm=4.6, var_j_h=1e-6, var_g_h=1e-4,
+                         started_at="2026-01-01T00:00:00+00:00", ended_at="2026-01-01T00:10:00+00:00",
+                         session_file="", estimator="kalman_pc")
+    svc = HilService(cfg, install_signal_handlers=False)
+    before = svc.current_clamp_a
+    ok, reason, _ = svc.execute("start_session", {"patient_id": "pat-090"})
+    assert ok, reason
+    need = exercise_current_need_a(cfg.robot, 0.09, 4.6, AMP, PERIOD, 0.3, cfg.safety)
+    assert svc.current_clamp_a == pytest.approx(min(cfg.safety.max_current_a, cfg.safety.current_envelope_margin * need))
+    assert svc.current_clamp_a > before  # heavier than the prior (g_h0 3.5 Nm): a wider envelope
