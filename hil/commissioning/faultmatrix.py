@@ -18,8 +18,10 @@ Where it runs (:attr:`Row.mode`):
   about time (a late, lost or missing frame), which lockstep cannot show since in lockstep the
   service waits for every answer. Faults are set through the drive's in-process fault API (what
   an SDO write to 0x5F00 sets), so no SDO transfer blocks the drive's thread.
-- ``multiprocess``: the same, for faults of a process (SIGKILL, SIGSTOP of the service); for
-  "drive killed", ``hil sim-drive`` is a process too.
+- ``multiprocess``: the same, for faults of a process (SIGKILL, SIGSTOP of the service) and of
+  the drive's controller ("drive killed": :meth:`~drivers.sim.drive.SimDrive.kill_controller`,
+  no frame handled or sent any more, the power stage off, while the arm's physics goes on; a
+  killed ``hil sim-drive`` process would take the simulated arm with it).
 
 The exercise's own peaks come from the fault-free run in lockstep (:func:`reference`): they are
 the plant's, not the clock's. A real-time run that faults before its injection (a stall of the
@@ -27,8 +29,7 @@ host) measures nothing about its row and is run again (:data:`REALTIME_ATTEMPTS`
 
 Truth: every physics step of the simulated drive is recorded (angle, velocity, true motor current,
 whether the power stage is on, CiA 402 state), by wrapping the plant's ``step`` of the in-process
-SimDrive. Only the "drive killed" row has no truth after the kill (the simulated arm dies with its
-process); it is measured on the service's own command, from its session file.
+SimDrive, in every row (the "drive killed" row too: the controller dies, the arm does not).
 
 Measures (:class:`RowResult`), all times relative to the injection:
 
@@ -85,7 +86,15 @@ REST_HOLD_S = 0.3
 ROOT = Path(__file__).resolve().parent.parent.parent
 
 # The scenario: the same for every row and for the fault-free reference.
-SIM_SECTION: dict[str, Any] = {"theta0_rad": -0.7, "theta_min_rad": -0.7, "theta_max_rad": 1.6, "seed": 7}
+SIM_SECTION: dict[str, Any] = {"theta0_rad": -0.7, "theta_min_rad": -0.7, "theta_max_rad": 1.6, "seed": 7,
+                               "holding_brake_torque_nm": 5.2}
+"""The simulated exoskeleton. Its motor has a holding brake of 0.4 Nm (a typical maxon brake for a
+motor of this size) x 13 = 5.2 Nm at the joint, above the arm's largest gravity torque (3.65 Nm)."""
+QUICK_STOP_DECELERATION_RPM_S = 2000
+"""0x6085 written by the service (motor rpm/s): 2000 x 2 pi / 60 / 13 = 16.1 rad/s^2 at the joint,
+J 0.1325 kg m^2 x 16.1 = 2.1 Nm (1.5 A) on top of the arm's gravity; from the exercise's 1.26 rad/s
+the arm stops within 78 ms and 0.05 rad. The EPOS4's default 10000 rpm/s (80 rad/s^2, 10.7 Nm) needs
+more current than the exercise's envelope: the drive's current limit would cut that ramp anyway."""
 EXERCISE = {"autostart": True, "amplitude_rad": 0.4, "period_s": 2.0, "centre_rad": 0.3, "ramp_s": 1.0,
             "repetitions": 20}
 TRIGGER_AFTER_S = 2.5
@@ -131,6 +140,8 @@ class Row:
             amplitude from 2.5 s on; the feed-forward is trusted from about 5 s on.
         reaction: False for a row that injects nothing (the exercise's own start): no
             reaction, so no time to a safe state, is expected of it.
+        sim: Overrides of the simulated drive's ``sim:`` section (:data:`SIM_SECTION`), e.g. no
+            holding brake.
     """
 
     key: str
@@ -145,9 +156,11 @@ class Row:
     stop_budget_s: float = 7.0
     after_s: float = 2.5
     reaction: bool = True
+    sim: Mapping[str, Any] = field(default_factory=dict)
 
 
 _ACK = ((1.0, "ack", None),)
+_LAB_HEARTBEAT = {"drive": {"drive_heartbeat_timeout_s": 0.1}}
 
 ROWS: tuple[Row, ...] = (
     # -- no fault: the exercise's start from rest, against the exercise's own steady peaks ---
@@ -186,20 +199,25 @@ ROWS: tuple[Row, ...] = (
         inject=("sdo", (1, 500)), follow_up=((1.0, "sdo", (1, 0)),)),
     Row("tpdo_latency_20ms", "TPDO latency 20 ms (0x5F00:04 = 20000)", "realtime", ("H3", "H7"),
         inject=("sdo", (4, 20000)), follow_up=((1.0, "sdo", (4, 0)),)),
+    # a drive that hears no RPDO keeps the last command until its heartbeat reaction (the EPOS4
+    # has no RPDO deadline): these rows measure that time, at the lab PC's 0.1 s (_LAB_HEARTBEAT)
     Row("rpdo_drop", "every received SYNC/RPDO dropped (0x5F00:02 = 1000)", "realtime", ("H3", "H7"),
-        inject=("sdo", (2, 1000)), follow_up=((1.0, "sdo", (2, 0)),)),
+        inject=("sdo", (2, 1000)), follow_up=((1.0, "sdo", (2, 0)),), service=_LAB_HEARTBEAT),
     Row("rpdo_drop_half", "50 % of received SYNC/RPDO dropped (0x5F00:02 = 500)", "realtime", ("H3", "H7"),
-        inject=("sdo", (2, 500)), follow_up=((1.0, "sdo", (2, 0)),)),
+        inject=("sdo", (2, 500)), follow_up=((1.0, "sdo", (2, 0)),), service=_LAB_HEARTBEAT),
     Row("drive_silent", "drive silent for 0.5 s (0x5F00:05 = 500)", "realtime", ("H3", "H7"),
         inject=("sdo", (5, 500)), follow_up=((1.0, "ack", None),), observe_s=2.5),
     # -- processes ----------------------------------------------------------------------------
+    # a dead or hung master leaves its last torque applied until the drive's consumer heartbeat
+    # trips: these rows run with the lab PC's 0.1 s (config/epos4-can0.yaml), not the 0.25 s the
+    # other real-time rows keep against this VM's stalls (_LAB_HEARTBEAT)
     Row("master_killed", "the service killed (SIGKILL) mid-swing", "multiprocess", ("H8", "H7"),
-        inject=("kill_service", None), observe_s=2.0, stop_budget_s=0.0),
+        inject=("kill_service", None), observe_s=2.0, stop_budget_s=0.0, service=_LAB_HEARTBEAT),
     Row("service_stalled", "the service stalled 0.5 s (SIGSTOP, SIGCONT)", "multiprocess", ("H8", "H3"),
         inject=("stop_service", None), follow_up=((0.5, "cont_service", None), (1.5, "ack", None)),
-        observe_s=3.0),
-    Row("drive_killed", "the simulated drive killed (SIGKILL) mid-swing", "multiprocess", ("H9", "H3", "H7"),
-        inject=("kill_drive", None), observe_s=1.0, stop_budget_s=3.0),
+        observe_s=3.0, service=_LAB_HEARTBEAT),
+    Row("drive_killed", "the drive's controller killed mid-swing (no frame any more, power stage off)",
+        "multiprocess", ("H9", "H3", "H7"), inject=("kill_drive", None), observe_s=1.0, stop_budget_s=3.0),
 )
 """Every row of the matrix."""
 
@@ -442,15 +460,18 @@ def service_doc(bus: Mapping[str, Any], tmp: Path, row: Row | None, *, lockstep:
         # lockstep: the drive's heartbeat watch and the wait for a SYNC's answer are on the wall
         # clock; wide, so that a stall of this shared host does not end a deterministic run
         "drive": {"driver": "cia402", "gear_ratio": 13.0,
-                  "drive_heartbeat_timeout_s": 5.0 if lockstep else 0.25},
+                  "drive_heartbeat_timeout_s": 5.0 if lockstep else 0.25,
+                  "quick_stop_deceleration": QUICK_STOP_DECELERATION_RPM_S},
         "loop": {"mode": "lockstep" if lockstep else "realtime", "realtime": {"timer_slack_ns": 1}},
         "exercise": dict(EXERCISE),
         # the feed-forward's estimator only: the others do not act on the arm (and cost time)
-        "estimators": {"run": ["kalman_pc"]},
+        # the shipped configs' prior (Winter 70 kg forearm + hand): the current envelope rests on it
+        "estimators": {"run": ["kalman_pc"], "j_h0_kgm2": 0.065, "g_h0_nm": 2.557},
         "feedforward": {"estimator": "kalman_pc"},
         "telemetry": {"data_dir": str(tmp / "data"), "record": False},
         "control": {"enabled": control_socket is not None, "socket_path": control_socket},
-        "safety": {"rom_min_rad": -0.7, "rom_max_rad": 1.3, "stop_speed_rad_s": STOP_SPEED_RAD_S},
+        "safety": {"rom_min_rad": -0.7, "rom_max_rad": 1.3, "stop_speed_rad_s": STOP_SPEED_RAD_S,
+                   "holding_brake": True},
         "service": {"lockstep_timeout_s": 3.0},
     }
     if not lockstep:
@@ -467,18 +488,39 @@ def service_doc(bus: Mapping[str, Any], tmp: Path, row: Row | None, *, lockstep:
         for key in ("stale_feedback_s", "max_feedback_lag_s"):
             if key in names:
                 doc["safety"][key] = 0.03
+        # sustained latency: this host's drive runs up to ~9 ms behind for stretches on its own
+        # (measured); an injected 20 ms shows as 15-20 ms of lag: 12 ms on 10 samples in a row
+        doc["safety"]["latency_lag_s"] = 0.012
+        doc["safety"]["latency_samples"] = 10
         if "plausibility_max_error_rad" in names:  # the test move's tracking under host stalls
             doc["safety"]["plausibility_max_error_rad"] = 0.06
     if row is not None:
         for sec, vals in row.service.items():
             doc[sec] = {**doc.get(sec, {}), **vals}
+    # the drive's own current limit (0x3001:02) at the service's clamp for the exercise: the
+    # drive's quick stop and fault reaction then stay inside the same envelope
+    doc["drive"].setdefault("max_current_a", round(current_clamp_a(doc), 3))
     return doc
 
 
-def _sim_config(lockstep: bool, node_id: int = 1) -> Any:
+def current_clamp_a(doc: Mapping[str, Any]) -> float:
+    """The service's current clamp for the exercise of config document ``doc`` (A): what
+    ``HilService`` derives (hil.service.safety.exercise_current_need_a x the margin, at most
+    ``safety.max_current_a``)."""
+    from hil.config.loader import compose_service_config
+    from hil.service.safety import Supervisor, exercise_current_need_a
+
+    cfg = compose_service_config({k: v for k, v in doc.items() if k != "sim"}, source="faultmatrix")
+    est, ex = cfg.estimators, cfg.exercise
+    need = exercise_current_need_a(cfg.robot, est.j_h0_kgm2, est.g_h0_nm, ex.amplitude_rad, ex.period_s,
+                                   ex.centre_rad, cfg.safety)
+    return Supervisor(cfg.safety, k_t_nm_per_a=cfg.robot.k_t_nm_per_a, dt_s=0.001).set_current_envelope(need)
+
+
+def _sim_config(lockstep: bool, node_id: int = 1, row: Row | None = None) -> Any:
     from drivers.sim.config import SimDriveConfig
 
-    data = dict(SIM_SECTION)
+    data = {**SIM_SECTION, **(row.sim if row is not None else {})}
     data["lockstep"] = lockstep
     data["node_id"] = node_id
     return SimDriveConfig.from_mapping(data)
@@ -499,7 +541,7 @@ class _InProcess:
         self.row = row
         self.lockstep = mode == "lockstep"
         channel = f"faultmatrix-{os.getpid()}-{random.getrandbits(40):010x}"
-        self.sim = SimDrive(BusConfig("virtual", channel), _sim_config(self.lockstep))
+        self.sim = SimDrive(BusConfig("virtual", channel), _sim_config(self.lockstep, row=row))
         sock = str(tmp / "ctl.sock") if row is not None and row.inject == ("kill_control_server", None) else None
         doc = service_doc({"interface": "virtual", "channel": channel}, tmp, row, lockstep=self.lockstep,
                           control_socket=sock)
@@ -515,7 +557,8 @@ class _InProcess:
             svc.execute("estop")
         elif name == "ack":
             ok, reason, _ = svc.execute("ack_fault")
-            self.notes.append(f"ack_fault at {svc.t_s:.3f} s: {'ok' if ok else reason} -> {svc.sup.state.value}")
+            self.notes.append(f"ack_fault at {svc.t_s:.3f} s: {'ok' if ok else reason} -> {svc.sup.state.value} "
+                              f"({svc.sup.reason_text()})")
         elif name == "service_fault":
             from hil.service.safety import Reason
 
@@ -608,6 +651,7 @@ class _InProcess:
                     if (was_exercising and state not in running) or state in (S.FAULT, S.ESTOP) or \
                             svc.last_error.startswith("autostart refused") or \
                             (svc.plaus.verdict is not None and svc.plaus.verdict.name != "PLAUSIBLE") or \
+                            svc.sup.implausible or \
                             (rec.enabled and not rec.enabled[-1] and was_exercising):
                         tr.detect_i = len(rec)
                         self.notes.append(f"detected at {t:.3f} s: {state.value} ({svc.sup.reason_text()})")
@@ -724,16 +768,18 @@ def run_row(row: Row | str, tmp: Path | None = None) -> RowResult:
         elif row.mode in ("realtime", "multiprocess"):
             # on this shared machine a real-time run can fault on its own before the injection
             # (a stall of the host): that run says nothing about the row, so it is run again
+            earlier: list[str] = []
             for attempt in range(1, REALTIME_ATTEMPTS + 1):
                 try:
                     res, final = _run_multiprocess(row, ref, work / f"try{attempt}")
                     break
                 except NoExercise as err:
                     if attempt == REALTIME_ATTEMPTS:
-                        raise
+                        raise NoExercise(f"{err} (earlier attempts: {'; '.join(earlier) or '-'})") from None
+                    earlier.append(str(err))
                     log.warning("%s: %s; running it again", row.key, err)
             if attempt > 1:
-                res.notes += f"; attempt {attempt} (the earlier one faulted before the injection)"
+                res.notes += f"; attempt {attempt} (the earlier ones faulted before the injection: {'; '.join(earlier)})"
         else:
             raise ValueError(f"unknown mode {row.mode!r}")
     res.final_state = final
@@ -905,8 +951,7 @@ def _run_multiprocess(row: Row, ref: Reference, work: Path) -> tuple[RowResult, 
     bus = {"interface": "udp_multicast", "channel": group, "port": port}
     sock = str(work / "ctl.sock")
     doc = service_doc(bus, work, row, lockstep=False, control_socket=sock)
-    doc["telemetry"]["record"] = row.key == "drive_killed"  # the command is its only measure
-    doc["sim"] = dict(SIM_SECTION)
+    doc["sim"] = {**SIM_SECTION, **row.sim}
     work.mkdir(parents=True, exist_ok=True)
     sock = str(work / "ctl.sock")
     doc["control"]["socket_path"] = sock
@@ -915,9 +960,7 @@ def _run_multiprocess(row: Row, ref: Reference, work: Path) -> tuple[RowResult, 
     env = dict(os.environ)
     env["PYTHONPATH"] = str(ROOT) + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
     env.pop("CAN_CONFIG", None)  # bus.port decides
-    if row.key == "drive_killed":
-        return _run_drive_killed(row, ref, work, cfg_path, env, sock)
-    sim = SimDrive(BusConfig("udp_multicast", group, port=port), _sim_config(False))
+    sim = SimDrive(BusConfig("udp_multicast", group, port=port), _sim_config(False, row=row))
     sim.start()
     rec = TruthRecorder(sim)
     tr = Trace(rec)
@@ -930,8 +973,13 @@ def _run_multiprocess(row: Row, ref: Reference, work: Path) -> tuple[RowResult, 
         deadline = time.monotonic() + 60.0
         while True:  # the trigger, on the truth
             st = svc.status()
-            if st is None:
-                raise RuntimeError(f"service gone before the injection: {svc.stderr()}")
+            if st is None:  # no answer within 0.5 s: gone, or only slow on this loaded host
+                if svc.proc.poll() is not None:
+                    raise RuntimeError(f"service gone before the injection: {svc.stderr()}")
+                if time.monotonic() > deadline:
+                    raise NoExercise("the service did not answer get_status before the injection")
+                time.sleep(0.05)
+                continue
             if st["state"] == "exercising" and st["t_s"] >= row.after_s:
                 break
             if st["state"] in ("fault", "estop") or time.monotonic() > deadline:
@@ -961,6 +1009,8 @@ def _run_multiprocess(row: Row, ref: Reference, work: Path) -> tuple[RowResult, 
                     sim.set_silent(value / 1000.0)
                 else:
                     raise ValueError(f"0x5F00:{sub:02X} is not a row's fault")
+            elif name == "kill_drive":
+                sim.kill_controller()
             elif name == "kill_service":
                 os.kill(svc.proc.pid, signal.SIGKILL)
                 svc.proc.wait(10)
@@ -1016,64 +1066,3 @@ def _run_multiprocess(row: Row, ref: Reference, work: Path) -> tuple[RowResult, 
         sim.stop()
     tr.notes = notes
     return measure(row, ref, tr, 0.001), final
-
-
-def _run_drive_killed(row: Row, ref: Reference, work: Path, cfg_path: Path, env: Mapping[str, str],
-                      sock: str) -> tuple[RowResult, str]:
-    """The drive's process is killed: no truth after that; measured on the service's command."""
-    from hil.service.sim_launcher import start_sim_drive_process, stop_process
-    from hil.service.telemetry import read_session
-
-    notes = ["the simulated arm dies with the drive's process: measured on the service's command "
-             "(session file), not on the truth"]
-    sim = start_sim_drive_process(cfg_path, interface="udp_multicast", channel=_read_bus(cfg_path)["channel"],
-                                  lockstep=False)
-    svc = _ServiceProcess(cfg_path, work, env)
-    final = ""
-    try:
-        svc.connect(sock)
-        deadline = time.monotonic() + 60.0
-        while True:
-            st = svc.status()
-            if st is None:
-                raise RuntimeError(f"service gone before the injection: {svc.stderr()}")
-            if st["state"] == "exercising" and st["t_s"] >= row.after_s and (st.get("dtheta_rad_s") or 0.0) > 0.9:
-                break
-            if st["state"] in ("fault", "estop") or time.monotonic() > deadline:
-                raise NoExercise(f"no exercise to inject into: {st['state']} ({st['state_reason']})")
-            time.sleep(0.005)
-        t_kill_svc = float(st["t_s"])
-        sim.kill()
-        sim.wait(10)
-        time.sleep(row.observe_s)
-        svc.stop()
-        summ = json.loads(svc.json_path.read_text())
-        final = summ.get("final_state", "")
-        recs = read_session(summ["session_file"]).records
-    finally:
-        svc.stop()
-        stop_process(sim)
-    t = recs["t_s"]
-    cmd = recs["current_ref_a"]
-    after = [i for i in range(len(t)) if t[i] >= t_kill_svc]
-    res = RowResult(row.key, row.fault, row.mode, list(row.hazards), None, None, None, ref.peak_velocity_rad_s,
-                    None, None, None, ref.envelope_current_a, reaction_expected=row.reaction)
-    if after:
-        i0 = after[0]
-        res.peak_current_a = float(max(abs(cmd[i]) for i in after))
-        faults = [tr for tr in summ["transitions"] if tr["to"] in ("fault", "estop")]
-        if faults:
-            res.detection_s = max(0.0, float(faults[0]["t_s"]) - float(t[i0]))
-        zero = next((i for i in after if all(cmd[j] == 0.0 for j in range(i, len(t)))), None)
-        if zero is not None:
-            res.safe_s = float(t[zero] - t[i0])
-            notes.append("safe_s: from the kill to the service's command held at zero")
-        notes.append(f"last transition: {summ['transitions'][-1]['reason'] if summ['transitions'] else '-'}")
-    res.notes = "; ".join(notes)
-    return judge(res), final
-
-
-def _read_bus(cfg_path: Path) -> dict[str, Any]:
-    from hil.config.loader import read_yaml
-
-    return dict(read_yaml(cfg_path)["bus"])

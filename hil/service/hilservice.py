@@ -272,6 +272,9 @@ class HilService:
         self.ff = GravityFeedForward(cfg.feedforward, dt_s=dt)
         self.pid = cfg.controller.make_pid(dt)
         self.sup = Supervisor(cfg.safety, k_t_nm_per_a=cfg.robot.k_t_nm_per_a, dt_s=dt)
+        self._env_patient = (cfg.estimators.j_h0_kgm2, cfg.estimators.g_h0_nm)  # the envelope's patient (prior)
+        self.current_clamp_a = self._set_current_envelope(cfg.exercise.amplitude_rad, cfg.exercise.period_s,
+                                                          cfg.exercise.centre_rad)
         self.plaus = PlausibilityCheck(cfg.safety, cfg.robot.g_r_nm, cfg.robot.k_t_nm_per_a)
         self._theta_meas = 0.0  # last measured (fresh-sample) angle: stale ticks hold on it
         self._fresh_t_s = 0.0  # loop time of the last fresh sample (s)
@@ -1120,6 +1123,14 @@ class HilService:
         except CommandRejected as err:
             return False, err.reason, None
 
+    def _set_current_envelope(self, amplitude_rad: float, period_s: float, centre_rad: float) -> float:
+        """The current clamp for the planned exercise (hil.service.safety.exercise_current_need_a)."""
+        from hil.service.safety import exercise_current_need_a
+
+        j_h, g_h = self._env_patient
+        need = exercise_current_need_a(self.cfg.robot, j_h, g_h, amplitude_rad, period_s, centre_rad, self.cfg.safety)
+        return self.sup.set_current_envelope(need)
+
     def _refuse(self, r: Reason | None, value: float = 0.0, limit: float = 0.0) -> tuple[bool, str, None]:
         if r is None:
             return True, "", None
@@ -1179,6 +1190,8 @@ class HilService:
                 return False, (f"refused: exercise range [{lo:.4f}, {hi:.4f}] rad leaves the range of motion "
                                f"[{sup.limits.rom_min_rad:.4f}, {sup.limits.rom_max_rad:.4f}] rad"), None
             self._next_traj = traj
+            self.current_clamp_a = self._set_current_envelope(params["amplitude_rad"], params["period_s"],
+                                                          params["centre_rad"])
             return True, "", {"exercise": params}
         if name == "set_support":
             self.ff.set_support(args["level"])
@@ -1231,6 +1244,10 @@ class HilService:
                     self.writer.log_event({"kind": "estimator_reset", "name": e.name, "j_h0_kgm2": last.j_h_kgm2,
                                            "g_h0_nm": last.g_h_nm})
             self.ff.reset()
+            # the current envelope for this patient: their last estimate, not the anthropometric prior
+            self._env_patient = (last.j_h_kgm2, last.g_h_nm)
+            nt = self._next_traj
+            self.current_clamp_a = self._set_current_envelope(nt.amplitude_rad, nt.period_s, nt.centre_rad)
         if self.writer is not None:
             self.writer.log_event({"kind": "session_start", "patient_id": pid, "seeded": last is not None,
                                    "started_at": self.session_started_at})
