@@ -324,7 +324,7 @@ def _can_trace_cost(n: int = 20000) -> dict:
     """Per-frame cost of hil.service.telemetry.CanTraceRecorder: the tick's enqueue, and the writer
     thread's Message build + python-can logger write (measured as wall time to drain)."""
     sys.path.insert(0, str(REPO))
-    from hil.service.telemetry import CanTraceRecorder
+    from hil.service.telemetry.cantrace import CanTraceRecorder
 
     out = {}
     with tempfile.TemporaryDirectory(prefix="bench_trace_") as d:

@@ -36,7 +36,7 @@ from drivers.sim.drive import SimDrive  # noqa: E402
 from hil.config.loader import compose_service_config, read_yaml  # noqa: E402
 from hil.core.metrics import joint_settling_time  # noqa: E402
 from hil.service.hilservice import HilService  # noqa: E402
-from hil.service.telemetry import read_session  # noqa: E402
+from hil.service.telemetry.reader import read_session  # noqa: E402
 
 PATIENT_ID = "P-0001"
 

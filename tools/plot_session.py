@@ -40,7 +40,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from hil.service.export import patient_segments, session_truth, UNASSIGNED  # noqa: E402
-from hil.service.telemetry import Session, SessionFormatError, read_session  # noqa: E402
+from hil.service.telemetry.reader import Session, SessionFormatError, read_session  # noqa: E402
 
 QUANT = (("j_h_kgm2", "$J_H$ (kg m$^2$)"), ("g_h_nm", "$m_H g r_H$ (Nm)"))
 LABELS = {

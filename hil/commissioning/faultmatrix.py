@@ -1022,7 +1022,7 @@ def _run_drive_killed(row: Row, ref: Reference, work: Path, cfg_path: Path, env:
                       sock: str) -> tuple[RowResult, str]:
     """The drive's process is killed: no truth after that; measured on the service's command."""
     from hil.service.sim_launcher import start_sim_drive_process, stop_process
-    from hil.service.telemetry import read_session
+    from hil.service.telemetry.reader import read_session
 
     notes = ["the simulated arm dies with the drive's process: measured on the service's command "
              "(session file), not on the truth"]

@@ -45,7 +45,7 @@ from typing import Any, Callable, Mapping, Sequence
 import numpy as np
 
 from hil.errors import ConfigError, NotAvailableError
-from hil.service.telemetry import Session, SessionFormatError, read_session
+from hil.service.telemetry.reader import Session, SessionFormatError, read_session
 
 FORMATS = ("parquet", "csv", "mcap")
 UNASSIGNED = "unassigned"

@@ -434,7 +434,7 @@ class HilService:
         path = self.cfg.telemetry.can_trace
         if path is None:
             return
-        from hil.service.telemetry import start_can_trace_process
+        from hil.service.telemetry.cantrace import start_can_trace_process
 
         p = Path(path).expanduser()
         if p.exists():
@@ -450,7 +450,7 @@ class HilService:
         if proc is None:
             return
         self._can_trace_proc = None
-        from hil.service.telemetry import stop_can_trace_process
+        from hil.service.telemetry.cantrace import stop_can_trace_process
 
         try:
             # the logger is stopped by SIGINT and drops whatever it has not read by then: give it
@@ -463,7 +463,9 @@ class HilService:
             log.error("CAN trace logger stop failed: %s", err)
 
     def _open_telemetry(self) -> None:
-        from hil.service.telemetry import RecordLayout, SessionWriter, TelemetryRing, default_fields
+        from hil.service.telemetry.layout import RecordLayout, default_fields
+        from hil.service.telemetry.ring import TelemetryRing
+        from hil.service.telemetry.writer import SessionWriter
 
         tcfg = self.cfg.telemetry
         layout = RecordLayout(default_fields(self.est_names, REPORT_FIELDS))
@@ -508,7 +510,7 @@ class HilService:
         """The session's directory must be ours (hil.config.trusted_dirs) and hold the planned recording:
         the run's duration if it has one, else ``telemetry.min_free_s``, at the measured bytes per
         second (288-byte records at 1 kHz: about 1.04 GB/h), plus 10 %."""
-        from hil.service.telemetry import check_free_space, session_bytes_per_s
+        from hil.service.telemetry.writer import check_free_space, session_bytes_per_s
         from hil.config.trusted_dirs import ensure_private_dir
 
         tcfg = self.cfg.telemetry

@@ -48,7 +48,7 @@ from pathlib import Path
 from typing import Any, Mapping, Sequence
 
 from hil.errors import ConfigError, OperationError
-from hil.service.telemetry import Field
+from hil.service.telemetry.layout import Field
 
 log = logging.getLogger(__name__)
 
@@ -357,7 +357,7 @@ def load_patient_session(path: str | os.PathLike[str], *, started_at: str | None
     Raises:
         OperationError: unreadable file, no such session.
     """
-    from hil.service.telemetry import SessionFormatError, read_session  # noqa: PLC0415
+    from hil.service.telemetry.reader import SessionFormatError, read_session  # noqa: PLC0415
 
     p = Path(path)
     deadline = time.monotonic() + wait_s
