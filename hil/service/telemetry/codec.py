@@ -75,7 +75,7 @@ import numpy as np
 
 from hil import __version__
 from hil.errors import ConfigError
-from hil.service.telemetry.layout import RecordLayout
+from hil.service.telemetry.layout import STORAGE_DTYPES, RecordLayout
 
 FILE_MAGIC = b"RHILSESS"
 CHUNK_MAGIC = b"RHCK"
@@ -92,6 +92,7 @@ FILE_HEAD = struct.Struct("<8sHHI")  # magic, version, flags, json_len
 CHUNK_HEAD = struct.Struct("<4sHHIQII")  # magic, kind, flags, seq, first, n, length
 CRC = struct.Struct("<I")  # the crc32 that ends the header and every chunk
 MAX_JSON_BYTES = 16 * 1024 * 1024
+_SIZES = tuple(np.dtype(dt).itemsize for dt in STORAGE_DTYPES)  # bytes of a value of each column group
 
 
 def utc_now_iso() -> str:
@@ -182,13 +183,11 @@ def encode_records(layout: RecordLayout, rows: bytes, level: int = ZLIB_LEVEL) -
     cols = np.frombuffer(rows, dtype="<f8", count=n * layout.n).reshape(n, layout.n).T  # (field, record) view
     parts = []
     # a few whole-block numpy operations, not a few per field: the writer holds the GIL less
-    f8, f4 = layout.storage_groups
-    if len(f8):
-        parts.append(cols[f8].view(np.uint8).reshape(len(f8), n, 8).transpose(0, 2, 1).tobytes())
-    if len(f4):
-        with np.errstate(over="ignore"):  # a float32 field beyond 3.4e38 is stored as inf
-            c4 = cols[f4].astype("<f4")
-        parts.append(c4.view(np.uint8).reshape(len(f4), n, 4).transpose(0, 2, 1).tobytes())
+    for idx, dt, size in zip(layout.storage_groups, STORAGE_DTYPES, _SIZES, strict=True):
+        if len(idx):
+            with np.errstate(over="ignore"):  # a float32 field beyond 3.4e38 is stored as inf
+                block = cols[idx].astype(dt, copy=False)  # the float64 group: no copy
+            parts.append(block.view(np.uint8).reshape(len(idx), n, size).transpose(0, 2, 1).tobytes())
     return CHUNK_ZLIB | CHUNK_SHUFFLE, zlib.compress(b"".join(parts), level)
 
 
@@ -222,7 +221,7 @@ def decode_records(layout: RecordLayout, payload: Any, n: int, flags: int, out: 
     buf = np.frombuffer(raw, dtype=np.uint8)
     at = 0
     names = layout.names
-    for idx, dt, size in zip(layout.storage_groups, ("<f8", "<f4"), (8, 4)):
+    for idx, dt, size in zip(layout.storage_groups, STORAGE_DTYPES, _SIZES, strict=True):
         k = len(idx)
         if not k:
             continue

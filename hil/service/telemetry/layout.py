@@ -153,8 +153,8 @@ class RecordLayout:
         self.storage_dtype = np.dtype([(f.name, f.dtype) for f in fields])
         self.storage_size = self.storage_dtype.itemsize
         # (float64 field indices, float32 field indices): the order of a version-2 payload
-        self.storage_groups = (np.array([i for i, f in enumerate(fields) if f.dtype == "<f8"], dtype=np.intp),
-                               np.array([i for i, f in enumerate(fields) if f.dtype == "<f4"], dtype=np.intp))
+        self.storage_groups = tuple(np.array([i for i, f in enumerate(fields) if f.dtype == dt], dtype=np.intp)
+                                    for dt in STORAGE_DTYPES)
         self._index = {n: i for i, n in enumerate(names)}
 
     def index(self, name: str) -> int:
