@@ -22,6 +22,7 @@ import ctypes
 import ctypes.util
 import os
 import signal
+import subprocess
 from types import FrameType
 from typing import Any, Callable
 
@@ -56,6 +57,24 @@ def parent_death_preexec(sig: int = signal.SIGTERM) -> Callable[[], None]:
 def die_with_parent() -> Callable[[], None]:
     """:func:`parent_death_preexec` with SIGTERM (the orderly stop of every child here)."""
     return parent_death_preexec(signal.SIGTERM)
+
+
+def stop_child(proc: subprocess.Popen[Any], sig: int = signal.SIGTERM, timeout_s: float = 5.0) -> int:
+    """End a child: ``sig`` (its orderly stop), wait up to ``timeout_s``, then SIGKILL and wait
+    again. Idempotent: a child that has already exited is only reaped. Its pipes are the
+    caller's to close.
+
+    Returns:
+        The exit code (negative: ended by that signal).
+    """
+    if proc.poll() is None:
+        proc.send_signal(sig)
+        try:
+            proc.wait(timeout_s)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(timeout_s)
+    return proc.returncode
 
 
 class Terminated(BaseException):
@@ -98,4 +117,5 @@ def terminate_on_signals(signals: tuple[int, ...] = (signal.SIGTERM, signal.SIGH
     return restore
 
 
-__all__ = ["PR_SET_PDEATHSIG", "Terminated", "die_with_parent", "parent_death_preexec", "terminate_on_signals"]
+__all__ = ["PR_SET_PDEATHSIG", "Terminated", "die_with_parent", "parent_death_preexec", "stop_child",
+           "terminate_on_signals"]

@@ -26,7 +26,7 @@ from pathlib import Path
 from typing import Any
 
 from hil.errors import InitializationError, NotAvailableError
-from hil.service.proclife import parent_death_preexec
+from hil.service.proclife import parent_death_preexec, stop_child
 
 log = logging.getLogger(__name__)
 
@@ -192,14 +192,8 @@ def start_can_trace_process(
 def stop_can_trace_process(proc: subprocess.Popen[bytes], timeout_s: float = 5.0) -> int:
     """Stop a logger from :func:`start_can_trace_process` cleanly (SIGINT: it flushes and closes
     the file), killing it after ``timeout_s``. Returns its exit code. Idempotent."""
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGINT)
-        try:
-            proc.wait(timeout_s)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(timeout_s)
+    rc = stop_child(proc, signal.SIGINT, timeout_s)
     for f in (proc.stdout, proc.stderr):
         if f is not None:
             f.close()
-    return proc.returncode
+    return rc

@@ -1,0 +1,50 @@
+"""hil.service.proclife.stop_child: the one way a child is ended (signal, wait, then SIGKILL)."""
+
+from __future__ import annotations
+
+import signal
+import subprocess
+import sys
+import time
+
+from hil.service.proclife import stop_child
+
+# prints "ready" once its handler is in place, so that the signal cannot arrive before it
+_IGNORES = "import signal, sys, time; signal.signal(signal.{sig}, signal.SIG_IGN); print('ready', flush=True); time.sleep(60)"
+
+
+def _child(code: str) -> subprocess.Popen[bytes]:
+    proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE)
+    assert proc.stdout is not None and proc.stdout.readline() == b"ready\n"
+    return proc
+
+
+def test_a_child_that_obeys_ends_by_the_signal_given() -> None:
+    proc = _child("import time; print('ready', flush=True); time.sleep(60)")
+    try:
+        t0 = time.monotonic()
+        assert stop_child(proc, signal.SIGINT, timeout_s=30.0) == -signal.SIGINT  # Python re-raises it at exit
+        assert time.monotonic() - t0 < 30.0  # ended by the signal, not by the SIGKILL after the timeout
+    finally:
+        proc.kill()
+        proc.wait()
+        proc.stdout.close()  # type: ignore[union-attr]
+
+
+def test_a_child_that_ignores_the_signal_is_killed_after_the_timeout() -> None:
+    proc = _child(_IGNORES.format(sig="SIGTERM"))
+    try:
+        t0 = time.monotonic()
+        assert stop_child(proc, signal.SIGTERM, timeout_s=0.3) == -signal.SIGKILL
+        assert time.monotonic() - t0 >= 0.3
+    finally:
+        proc.kill()
+        proc.wait()
+        proc.stdout.close()  # type: ignore[union-attr]
+
+
+def test_stopping_an_ended_child_again_returns_its_code() -> None:
+    proc = subprocess.Popen([sys.executable, "-c", "raise SystemExit(3)"])
+    proc.wait()
+    assert stop_child(proc) == 3
+    assert stop_child(proc) == 3
