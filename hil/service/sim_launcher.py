@@ -101,13 +101,9 @@ def stop_process(proc: subprocess.Popen[str], timeout_s: float = 5.0) -> int:
     Returns:
         The exit code (negative: killed by that signal).
     """
-    if proc.poll() is None:
-        try:
-            proc.send_signal(signal.SIGTERM)
-            proc.wait(timeout_s)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(timeout_s)
+    from hil.service.proclife import stop_child
+
+    stop_child(proc, signal.SIGTERM, timeout_s)
     for stream in (proc.stdout, proc.stdin):
         if stream is not None:
             stream.close()
