@@ -424,10 +424,13 @@ def test_can_trace_process_records_the_bus_from_outside(tmp_path: Path):
     from hil.service.telemetry import start_can_trace_process, stop_can_trace_process
 
     group = f"239.255.{random.randint(1, 254)}.{random.randint(1, 254)}"
+    # A private port: Linux delivers every group joined on a shared port to every socket bound to
+    # it, so another simulated bus on python-can's default port would leak into this trace.
+    port = random.randint(45000, 49000)
     path = tmp_path / "wire.asc"
-    proc = start_can_trace_process(path, interface="udp_multicast", channel=group)
+    proc = start_can_trace_process(path, interface="udp_multicast", channel=group, port=port)
     try:
-        with can.Bus(interface="udp_multicast", channel=group) as bus:
+        with can.Bus(interface="udp_multicast", channel=group, port=port) as bus:
             time.sleep(0.2)
             for k in range(30):
                 bus.send(can.Message(arbitration_id=0x200 + (k % 3), data=bytes([k]) * 4, is_extended_id=False))
