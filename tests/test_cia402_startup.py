@@ -28,10 +28,11 @@ import can
 import pytest
 
 from drivers.cia402 import codec as c
+from drivers.cia402 import startup as su
 from drivers.cia402.config import Cia402Config
 from drivers.cia402.driver import Cia402Drive
-from drivers.cia402.profiles import GENERIC_EDS
-from hil.errors import HilError
+from drivers.cia402.profiles import GENERIC_EDS, MotorData
+from hil.errors import HilError, InitializationError
 
 HERE = Path(__file__).resolve().parent
 GOLDEN = HERE / "fixtures" / "cia402_startup.json"
@@ -208,3 +209,77 @@ def test_golden_record_covers_every_branch_of_the_sequence() -> None:
         assert ("read", where) in generic, where
     assert ("write", "0x6073:00") in generic
     assert all(golden[n]["error"] for n in SCENARIOS if "mismatch" in n or "range" in n or "without-velocity" in n)
+
+
+def test_the_golden_comparison_sees_a_reordered_write(sim_factory: Any, virtual_channel: str, tmp_path: Path,
+                                                      monkeypatch: pytest.MonkeyPatch) -> None:
+    """The comparison can fail: the same two writes in the other order is another sequence."""
+
+    def swapped(sdo: su.SdoSession) -> None:
+        sdo.write(0x60B2, 0, "h", 0, "torque offset = 0")
+        sdo.write(0x6071, 0, "h", 0, "target torque = 0")
+
+    monkeypatch.setattr(su, "zero_targets", swapped)
+    got = _run("epos4", sim_factory, virtual_channel, tmp_path)
+    want = _golden()["epos4"]["frames"]
+    i = want.index(["write", "0x6071:00", "0000"])
+    assert got["frames"][i] == ["write", "0x60B2:00", "0000"] and got["frames"] != want
+
+
+# ---------------------------------------------------------------------------------- the steps alone
+def test_sdo_session_names_the_object_of_an_abort(sim_factory: Any, virtual_channel: str) -> None:
+    import canopen
+
+    sim = sim_factory("virtual", virtual_channel, config=EPOS4_SIM)
+    network = canopen.Network()
+    network.NOTIFIER_CYCLE = 0.05
+    network.connect(interface="virtual", channel=virtual_channel, receive_own_messages=False)
+    try:
+        od = canopen.import_od(Cia402Config().dcf_path, sim.node_id)
+        node = canopen.RemoteNode(sim.node_id, od)
+        node.sdo.RESPONSE_TIMEOUT = 0.5
+        network.add_node(node)
+        sdo = su.SdoSession(canopen, node, od, sim.node_id)
+        assert sdo.read(0x1000, 0, "device type") & 0xFFFF == 402
+        assert sdo.has(0x3001, 5) and not sdo.has(0x3001, 0x7F) and not sdo.has(0x2FFF)
+        with pytest.raises(InitializationError, match=r"node 1: reading nothing 0x2FFF:00 aborted with 0x0602000"):
+            sdo.read(0x2FFF, 0, "nothing")
+        with pytest.raises(InitializationError, match=r"node 1 refused a mode: writing 3 to 0x6060:00 aborted"):
+            sdo.write(0x6060, 0, "b", 3, "a mode")  # the simulator implements CST only
+    finally:
+        network.disconnect()
+
+
+def test_encoder_counts_from_the_config_or_the_drive_never_guessed() -> None:
+    assert su.encoder_counts(1, Cia402Config(), MotorData.EPOS4, 3200) == 3200
+    assert su.encoder_counts(1, Cia402Config(counts_per_motor_rev=4096), MotorData.EPOS4, None) == 4096
+    with pytest.raises(InitializationError, match="counts_per_motor_rev 4096 in the config.* is 3200"):
+        su.encoder_counts(1, Cia402Config(counts_per_motor_rev=4096), MotorData.EPOS4, 3200)
+    with pytest.raises(InitializationError, match=r"no 0x608F\); set drive.counts_per_motor_rev"):
+        su.encoder_counts(1, Cia402Config(profile="generic"), MotorData.CIA402, None)
+
+
+def test_current_limit_in_per_mille_of_the_rated_current() -> None:
+    assert su.current_limit_permille(1, 4.5, 3.0) == 1500
+    for bad in (500.0, 1e-4):
+        with pytest.raises(InitializationError, match="outside 0x6073's range"):
+            su.current_limit_permille(1, bad, 3.0)
+
+
+def test_joint_torque_limit_is_the_least_of_drive_current_and_config(caplog: pytest.LogCaptureFixture) -> None:
+    cfg = Cia402Config(gear_ratio=-13.0)
+    assert su.joint_torque_limit(1, cfg, 20.0, None, None) == 20.0
+    assert su.joint_torque_limit(1, cfg, 20.0, 5.0, 0.1) == pytest.approx(5.0 * 0.1 * 13)
+    assert su.joint_torque_limit(1, Cia402Config(max_torque_nm=4.0), 20.0, 5.0, 0.1) == 4.0
+    assert not caplog.records
+    assert su.joint_torque_limit(1, Cia402Config(max_torque_nm=30.0), 20.0, None, None) == 20.0
+    assert "max_torque_nm 30.000 exceeds what the drive can give (20.000 Nm)" in caplog.text
+
+
+def test_gear_note_is_recorded_and_a_mismatch_only_warned(caplog: pytest.LogCaptureFixture) -> None:
+    ident: dict[str, Any] = {}
+    su.check_gear(1, Cia402Config(gear_ratio=-13.0), MotorData.EPOS4, (13, 1), ident)
+    assert ident == {"gear_reduction": (13, 1)} and not caplog.records
+    su.check_gear(1, Cia402Config(gear_ratio=13.0), MotorData.CIA402, (26, 1), ident)
+    assert "drive says 0x6091 = 26:1; using config" in caplog.text
+    su.check_gear(1, Cia402Config(), MotorData.EPOS4, None, {})

@@ -48,9 +48,9 @@ from typing import Any, Callable, Mapping
 
 from drivers.base import BusConfig, DriveABC, DrivePhase, DriveState, open_bus
 from drivers.cia402 import codec as c
+from drivers.cia402 import startup as su
 from drivers.cia402 import statemachine as sm
 from drivers.cia402.config import Cia402Config
-from drivers.cia402.profiles import MotorData, velocity_rev_s_per_unit
 from drivers.cia402.emcy import describe_emcy, describe_emcy_frame
 from hil.errors import (
     HilTimeoutError,
@@ -64,9 +64,9 @@ from hil.core.hotpath import realtime
 log = logging.getLogger(__name__)
 
 S = sm.Cia402State
-MODE_CST = 10
-MODE_CST_SUPPORTED_BIT = 1 << 9  # 0x6502 bit 9
-DEVICE_PROFILE_402 = 402
+MODE_CST = su.MODE_CST
+MODE_CST_SUPPORTED_BIT = su.MODE_CST_SUPPORTED_BIT  # 0x6502 bit 9
+DEVICE_PROFILE_402 = su.DEVICE_PROFILE_402
 FAULT_RESET_HOLD_CYCLES = 20
 """Cycles the fault-reset bit is held high before the attempt is given up."""
 MAX_FRAMES_PER_POLL = 512
@@ -256,236 +256,77 @@ class Cia402Drive(DriveABC):
                 network.notifier = None
 
     def _setup_node(self, canopen: Any, node: Any, od: Any) -> None:
+        """The SDO start-up sequence (:mod:`.startup` has the steps), then NMT start."""
         cfg = self.config
         n = cfg.node_id
-
-        def read(index: int, sub: int, what: str, signed: bool = False) -> int:
-            try:
-                data = node.sdo.upload(index, sub)
-            except canopen.SdoAbortedError as err:
-                raise InitializationError(
-                    f"node {n}: reading {what} 0x{index:04X}:{sub:02X} aborted with "
-                    f"0x{err.code:08X} ({c.SDO_ABORT_TEXT.get(err.code, 'unknown abort code')})"
-                ) from err
-            except canopen.SdoCommunicationError as err:
-                raise InitializationError(
-                    f"node {n} does not answer SDO (reading {what} 0x{index:04X}:{sub:02X}): {err}"
-                ) from err
-            return int.from_bytes(data, "little", signed=signed)
-
-        def write(index: int, sub: int, fmt: str, value: int, what: str) -> None:
-            try:
-                node.sdo.download(index, sub, struct.pack("<" + fmt, value))
-            except canopen.SdoAbortedError as err:
-                raise InitializationError(
-                    f"node {n} refused {what}: writing {value} to 0x{index:04X}:{sub:02X} aborted "
-                    f"with 0x{err.code:08X} ({c.SDO_ABORT_TEXT.get(err.code, 'unknown abort code')})"
-                ) from err
-            except canopen.SdoCommunicationError as err:
-                raise InitializationError(
-                    f"node {n} does not answer SDO (writing {what} 0x{index:04X}:{sub:02X}): {err}"
-                ) from err
-
-        def has(index: int, sub: int | None = None) -> bool:
-            if index not in od:
-                return False
-            return sub is None or sub in od[index]
-
-        # -- NMT pre-operational, identity ------------------------------------------------
         prof = self.profile
-        spec = prof.spec
+        motor_data = prof.spec.motor_data
+        sdo = su.SdoSession(canopen, node, od, n)
+        # -- NMT pre-operational, identity, drive data (SI from here on) ----------------------
         node.nmt.send_command(int(c.NmtCommand.ENTER_PRE_OPERATIONAL))
         time.sleep(0.01)
-        device_type = read(0x1000, 0, "device type")
-        if device_type & 0xFFFF != DEVICE_PROFILE_402:
-            raise InitializationError(
-                f"node {n}: device type 0x{device_type:08X} is not a CiA 402 drive "
-                f"(low word {device_type & 0xFFFF}, expected {DEVICE_PROFILE_402})")
-        vendor = read(0x1018, 1, "vendor id")
-        product = read(0x1018, 2, "product code")
-        described = f"{prof.vendor_name} {prof.product_name}".strip() or "the drive it describes"
-        if prof.vendor_id is not None and vendor != prof.vendor_id:
-            raise InitializationError(
-                f"node {n}: vendor id 0x{vendor:08X}, expected 0x{prof.vendor_id:08X} ({prof.identity_source}: "
-                f"{described}); the drive on the bus is not the one {cfg.dcf_path} describes: give its own EDS "
-                "as drive.dcf_path (and drive.profile), or set drive.expected_vendor_id")
-        if prof.product_code is not None and product != prof.product_code:
-            raise InitializationError(
-                f"node {n}: product code 0x{product:08X}, expected 0x{prof.product_code:08X} ({prof.identity_source}: "
-                f"{described}); give this drive's EDS as drive.dcf_path, or set drive.expected_product_code "
-                "(a number, or 'any')")
-        ident: dict[str, Any] = {"device_type": device_type, "vendor_id": vendor, "product_code": product}
-        for sub, name in ((3, "revision"), (4, "serial")):
-            try:
-                ident[name] = read(0x1018, sub, name)
-            except InitializationError as err:
-                log.warning("%s", err)
-        ident.update(prof.describe())
+        ident = su.check_identity(sdo, cfg, prof)
+        data = su.read_drive_data(sdo, cfg, prof, ident)
+        counts = su.encoder_counts(n, cfg, motor_data, data.drive_counts)
+        su.check_gear(n, cfg, motor_data, data.gear, ident)
+        su.note_torque_constant(data.kt_motor_nm_per_a, ident)
+        self.scale = c.UnitScale(data.rated_nm, cfg.gear_ratio, counts, su.read_velocity_unit(sdo, prof, counts))
+        self._set_feedback_decode(data)
+        statusword = sdo.read(0x6041, 0, "statusword")
+        ident["statusword_at_start"] = statusword
+        # -- PDO mapping; mode, heartbeats, reactions, limits ----------------------------------
+        self._map_pdos(sdo)
+        su.set_mode_cst(sdo, cfg)
+        su.set_heartbeats_and_reactions(sdo, cfg)
+        current_limit_a = su.set_current_limit(sdo, cfg, motor_data, data)
+        su.zero_targets(sdo)
+        ident["output_current_limit_ma"] = round(current_limit_a * 1e3) if current_limit_a is not None else None
+        # -- torque limit (joint) -------------------------------------------------------------
+        drive_limit_nm = abs(self.scale.permille_to_nm(su.max_torque_permille(sdo)))
+        limit_nm = su.joint_torque_limit(n, cfg, drive_limit_nm, current_limit_a, data.kt_motor_nm_per_a)
+        self._max_torque_nm = limit_nm
+        ident["max_torque_nm"] = limit_nm
+        # -- initial state, then NMT start -------------------------------------------------
+        self._take_initial_state(statusword)
+        self.identity = ident
+        node.nmt.send_command(int(c.NmtCommand.START))
 
-        # -- drive data (where this profile keeps it; SI from here on) ------------------------
-        supported = read(0x6502, 0, "supported drive modes")
-        if not supported & MODE_CST_SUPPORTED_BIT:
-            raise InitializationError(
-                f"node {n}: 0x6502 = 0x{supported:08X} does not support cyclic synchronous "
-                "torque (mode 10, bit 9)")
-        rated_raw = read(0x6076, 0, "motor rated torque")
-        if rated_raw <= 0:
-            raise InitializationError(f"node {n}: 0x6076 motor rated torque is {rated_raw}")
-        rated_nm = rated_raw * cfg.rated_torque_unit
-        ident.update(supported_modes=supported, rated_torque_unm=round(rated_nm * 1e6), rated_torque_nm=rated_nm)
-        kt_motor: float | None = None  # motor torque constant (Nm/A)
-        rated_current_a: float | None = None
-        current_limit_a: float | None = None
-        counts = cfg.counts_per_motor_rev
-        drive_counts: int | None = None
-        gear: tuple[int, int] | None = None
-        if spec.motor_data is MotorData.EPOS4:
-            if has(0x3001):
-                ident["nominal_current_ma"] = read(0x3001, 1, "nominal current")
-                current_limit_a = read(0x3001, 2, "output current limit") * 1e-3
-                kt_motor = read(0x3001, 5, "torque constant") * 1e-6 or None
-            if has(0x3000, 5):
-                drive_counts = read(0x3000, 5, "main sensor resolution")
-                ident["main_sensor_resolution"] = drive_counts
-            if has(0x3003, 1) and has(0x3003, 2):
-                gear = (read(0x3003, 1, "gear numerator"), read(0x3003, 2, "gear denominator"))
-        else:
-            if has(0x6075):
-                rated_current_a = read(0x6075, 0, "motor rated current") * spec.rated_current_unit_a
-                ident["rated_current_ma"] = round(rated_current_a * 1e3)
-                if rated_current_a > 0:
-                    kt_motor = rated_nm / rated_current_a
-                    if has(0x6073):
-                        current_limit_a = read(0x6073, 0, "max current") * 1e-3 * rated_current_a
-            if has(0x608F, 1) and has(0x608F, 2):
-                inc = read(0x608F, 1, "position encoder resolution: increments")
-                revs = read(0x608F, 2, "position encoder resolution: motor revolutions")
-                if revs > 0 and inc % revs == 0:
-                    drive_counts = inc // revs
-                    ident["main_sensor_resolution"] = drive_counts
-            if has(0x6091, 1) and has(0x6091, 2):
-                gear = (read(0x6091, 1, "gear ratio: motor revolutions"), read(0x6091, 2, "gear ratio: shaft revolutions"))
-        if drive_counts is not None:
-            if counts is None:
-                counts = drive_counts
-            elif counts != drive_counts:
-                # a wrong resolution scales every angle (and so the ROM): refuse, never guess
-                raise InitializationError(
-                    f"node {n}: drive.counts_per_motor_rev {counts} in the config, but the drive's "
-                    f"encoder resolution (0x3000:05, or 0x608F on a generic drive) is {drive_counts}; fix the config")
-        if counts is None or counts <= 0:
-            where = "0x3000:05" if spec.motor_data is MotorData.EPOS4 else "0x608F"
-            raise InitializationError(
-                f"node {n}: encoder resolution unknown (no {where}); set drive.counts_per_motor_rev")
-        if gear is not None:
-            num, den = gear
-            ident["gear_reduction"] = (num, den)
-            where = "0x3003" if spec.motor_data is MotorData.EPOS4 else "0x6091"
-            if den and not math.isclose(num / den, abs(cfg.gear_ratio), rel_tol=1e-6):
-                # 0x3003 is only the drive's own note of the gearhead (the EPOS4 DCF says 26:1,
-                # the robot here has 13): a warning; a wrong gear's scale and sign are caught
-                # by the plausibility check at enable (hil/service/plausibility.py)
-                log.warning("node %d: gear_ratio %g in config, drive says %s = %d:%d; using config",
-                            n, cfg.gear_ratio, where, num, den)
-        if kt_motor is not None:
-            ident["torque_constant_nm_per_a"] = kt_motor
-            ident["torque_constant_unm_a"] = round(kt_motor * 1e6)
-        try:
-            vel_unit = velocity_rev_s_per_unit(prof.velocity_unit, counts,
-                                               read(0x60A9, 0, "SI unit velocity") if has(0x60A9) else None)
-        except ValueError as err:
-            raise InitializationError(f"node {n}: {err}") from err
-        self.scale = c.UnitScale(rated_nm, cfg.gear_ratio, counts, vel_unit)
-        # cyclic decode of the feedback this profile maps
+    def _set_feedback_decode(self, data: su.DriveData) -> None:
+        """The cyclic decode of the feedback this profile maps (current unit, torque source, TPDOs)."""
+        prof = self.profile
+        n = self.config.node_id
         if prof.current_per_mille:
-            if not rated_current_a:
+            if not data.rated_current_a:
                 raise InitializationError(f"node {n}: 0x6078 is per-mille of 0x6075, which reads 0")
-            self._a_per_current_unit = rated_current_a * 1e-3
+            self._a_per_current_unit = data.rated_current_a * 1e-3
         else:
             self._a_per_current_unit = prof.current_unit_a
         self._torque_in_pdo = prof.torque_in_pdo
         if not prof.torque_in_pdo:
-            if kt_motor is None:
+            if data.kt_motor_nm_per_a is None:
                 raise InitializationError(f"node {n}: no 0x6077 torque actual and no torque constant to derive it")
-            self._nm_per_a_joint = kt_motor * cfg.gear_ratio
+            self._nm_per_a_joint = data.kt_motor_nm_per_a * self.config.gear_ratio
         self._tpdo1_struct, self._tpdo1_size = prof.tpdo1.struct, prof.tpdo1.size
         self._tpdo2_struct, self._tpdo2_size = prof.tpdo2.struct, prof.tpdo2.size
-        statusword = read(0x6041, 0, "statusword")
-        ident["statusword_at_start"] = statusword
 
-        # -- PDO mapping --------------------------------------------------------------------
-        self._map_pdo(write, read, has, 0x1400, 0x1600, self._ids.rpdo1, prof.rpdo, rx=True)
-        self._map_pdo(write, read, has, 0x1800, 0x1A00, self._ids.tpdo1, prof.tpdo1, rx=False)
-        self._map_pdo(write, read, has, 0x1801, 0x1A01, self._ids.tpdo2, prof.tpdo2, rx=False)
-        for comm in (0x1401, 0x1402, 0x1403, 0x1802, 0x1803):
-            if has(comm, 1):
-                cob = read(comm, 1, f"PDO COB-ID 0x{comm:04X}")
-                if not cob & 0x8000_0000:
-                    write(comm, 1, "I", cob | 0x8000_0000, f"disabling unused PDO 0x{comm:04X}")
+    def _map_pdos(self, sdo: su.SdoSession) -> None:
+        """RPDO1, TPDO1, TPDO2 as the profile lays them out; every other PDO disabled."""
+        prof = self.profile
+        self._map_pdo(sdo.write, sdo.read, sdo.has, 0x1400, 0x1600, self._ids.rpdo1, prof.rpdo, rx=True)
+        self._map_pdo(sdo.write, sdo.read, sdo.has, 0x1800, 0x1A00, self._ids.tpdo1, prof.tpdo1, rx=False)
+        self._map_pdo(sdo.write, sdo.read, sdo.has, 0x1801, 0x1A01, self._ids.tpdo2, prof.tpdo2, rx=False)
+        su.disable_unused_pdos(sdo)
 
-        # -- mode, heartbeats, reactions, limits ---------------------------------------------
-        write(0x6060, 0, "b", MODE_CST, "modes of operation = 10 (CST)")
-        deadline = time.monotonic() + max(0.5, cfg.sdo_timeout_s)
-        while True:
-            mode = read(0x6061, 0, "modes of operation display", signed=True)
-            if mode == MODE_CST:
-                break
-            if time.monotonic() > deadline:
-                raise InitializationError(f"node {n}: 0x6061 shows mode {mode}, not 10 (CST)")
-            time.sleep(0.01)
-        write(0x1016, 1, "I", (cfg.master_node_id << 16) | round(cfg.drive_heartbeat_timeout_s * 1000),
-              "consumer heartbeat time")
-        write(0x1017, 0, "H", round(cfg.drive_producer_heartbeat_s * 1000), "producer heartbeat time")
-        write(0x6007, 0, "h", cfg.abort_connection_option, "abort connection option code")
-        write(0x605A, 0, "h", cfg.quick_stop_option, "quick stop option code")
-        if cfg.quick_stop_deceleration is not None:
-            write(0x6085, 0, "I", cfg.quick_stop_deceleration, "quick stop deceleration")
-        if cfg.max_current_a is not None:
-            current_limit_a = cfg.max_current_a
-            if spec.motor_data is MotorData.EPOS4:
-                write(0x3001, 2, "I", round(cfg.max_current_a * 1000), "output current limit")
-            elif has(0x6073) and rated_current_a:
-                pm = round(cfg.max_current_a / rated_current_a * 1000)
-                if not 1 <= pm <= 0xFFFF:
-                    raise InitializationError(f"node {n}: max_current_a {cfg.max_current_a:g} A is {pm} per-mille of "
-                                              f"0x6075 = {rated_current_a:g} A, outside 0x6073's range")
-                write(0x6073, 0, "H", pm, "max current (per-mille of 0x6075)")
-                current_limit_a = pm * 1e-3 * rated_current_a
-            else:
-                raise InitializationError(f"node {n}: drive.max_current_a needs 0x6073 max current and 0x6075 motor "
-                                          f"rated current, which {cfg.dcf_path} lacks: set max_current_a: null")
-        write(0x6071, 0, "h", 0, "target torque = 0")
-        write(0x60B2, 0, "h", 0, "torque offset = 0")
-        ident["output_current_limit_ma"] = round(current_limit_a * 1e3) if current_limit_a is not None else None
-
-        # -- torque limit (joint) -------------------------------------------------------------
-        pm_hi = 32767
-        if has(0x6071) and od[0x6071].max is not None:
-            pm_hi = min(int(od[0x6071].max), -int(od[0x6071].min) if od[0x6071].min is not None else pm_hi)
-        if has(0x6072):
-            pm_hi = min(pm_hi, read(0x6072, 0, "max torque") or pm_hi)
-        limit_nm = abs(self.scale.permille_to_nm(pm_hi))
-        if current_limit_a and kt_motor:
-            limit_nm = min(limit_nm, current_limit_a * kt_motor * abs(cfg.gear_ratio))
-        if cfg.max_torque_nm is not None:
-            if cfg.max_torque_nm > limit_nm * (1 + 1e-9):
-                log.warning("node %d: max_torque_nm %.3f exceeds what the drive can give (%.3f Nm)",
-                            n, cfg.max_torque_nm, limit_nm)
-            limit_nm = min(limit_nm, cfg.max_torque_nm)
-        self._max_torque_nm = limit_nm
-        ident["max_torque_nm"] = limit_nm
-
-        # -- initial state, then NMT start -------------------------------------------------
+    def _take_initial_state(self, statusword: int) -> None:
+        """A drive found holding (OPERATION ENABLED or QUICK STOP ACTIVE) is kept in quick stop."""
         st = sm.decode_statusword(statusword)
         self._cia_state = st
         if st in (S.OPERATION_ENABLED, S.QUICK_STOP_ACTIVE):
-            log.warning("node %d was %s at start-up; holding it in quick stop", n,
+            log.warning("node %d was %s at start-up; holding it in quick stop", self.config.node_id,
                         st.value if st else st)
             self._target = S.QUICK_STOP_ACTIVE
         else:
             self._target = S.SWITCH_ON_DISABLED
-        self.identity = ident
-        node.nmt.send_command(int(c.NmtCommand.START))
 
     def _map_pdo(self, write: Any, read: Any, has: Any, comm: int, mapping: int, cob: int,
                  layout: c.PdoLayout, *, rx: bool) -> None:
