@@ -322,3 +322,13 @@ def test_configure_realtime_reports_what_was_refused():
     assert any("CPU affinity" in n for n in rep["notes"])
     assert rep["fifo_requested"] is False and rep["sched_policy"] == "SCHED_OTHER"
     assert rep["timer_slack_ns"] == 1 and rep["timer_slack_granted"] is True
+
+
+def test_loop_config_types_live_in_the_config_layer():
+    # hil.config composes them without importing the service; the loop re-exports the same objects
+    import hil.config.loop as config_loop
+    import hil.service.rtloop as rtloop
+
+    for name in ("LoopConfig", "LoopMode", "RealtimeConfig"):
+        assert getattr(rtloop, name) is getattr(config_loop, name)
+        assert getattr(config_loop, name).__module__ == "hil.config.loop"

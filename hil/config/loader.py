@@ -190,7 +190,7 @@ def check_sections(doc: Mapping[str, Any], allowed: tuple[str, ...], *, source: 
 #   bus           drivers.base.BusConfig                  which CAN bus
 #   drive         drivers.<backend> from_config           ``driver:`` + the backend's keys
 #   robot         hil.core.params.RobotParams                  NOMINAL robot (commissioning)
-#   loop          hil.service.rtloop.LoopConfig                   period, realtime/lockstep, OS set-up
+#   loop          hil.config.loop.LoopConfig                      period, realtime/lockstep, OS set-up
 #   state_filter  hil.core.statefilter.StateFilterConfig       theta/dtheta/ddtheta from the encoder
 #   controller    hil.core.controller.ControllerConfig         PID gains
 #   rtob          RtobConfig (below)                      observer cut-off, friction, gravity
@@ -670,7 +670,7 @@ class ServiceConfig:
     @property
     def lockstep(self) -> bool:
         """The loop runs in lockstep with the (simulated) drive."""
-        from hil.service.rtloop import LoopMode
+        from hil.config.loop import LoopMode
 
         return self.loop.mode is LoopMode.LOCKSTEP
 
@@ -678,7 +678,7 @@ class ServiceConfig:
         """A copy with the loop mode set (CLI precedence: ``--lockstep`` beats YAML)."""
         import dataclasses
 
-        from hil.service.rtloop import LoopMode
+        from hil.config.loop import LoopMode
 
         mode = LoopMode.LOCKSTEP if lockstep else LoopMode.REALTIME
         return dataclasses.replace(self, loop=dataclasses.replace(self.loop, mode=mode))
@@ -703,7 +703,7 @@ def compose_service_config(doc: Mapping[str, Any], *, source: str | None = None)
     from hil.core.controller import ControllerConfig
     from hil.core.feedforward import FeedForwardConfig
     from hil.core.params import RobotParams
-    from hil.service.rtloop import LoopConfig
+    from hil.config.loop import LoopConfig
     from hil.service.safety import SafetyLimits
     from hil.core.statefilter import StateFilterConfig
 

@@ -123,7 +123,7 @@ def compare(unit_text: str, realtime: Any, bus: Any = None) -> list[Difference]:
 
     Args:
         unit_text: The unit file's text.
-        realtime: :class:`hil.service.rtloop.RealtimeConfig` (``loop.realtime``).
+        realtime: :class:`hil.config.loop.RealtimeConfig` (``loop.realtime``).
         bus: :class:`drivers.base.BusConfig`, or None to skip the PrivateDevices rule.
 
     Returns:
@@ -212,7 +212,7 @@ def render(template_text: str, realtime: Any, bus: Any = None) -> str:
 
     Args:
         template_text: A unit file (the shipped ``rehab-hil.service``).
-        realtime: :class:`hil.service.rtloop.RealtimeConfig`.
+        realtime: :class:`hil.config.loop.RealtimeConfig`.
         bus: :class:`drivers.base.BusConfig`, or None to leave PrivateDevices alone.
     """
     trailing = template_text.endswith("\n")
