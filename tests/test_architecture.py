@@ -40,3 +40,13 @@ def test_a_broken_contract_fails(tmp_path: Path) -> None:
         )
     r = _lint(broken)
     assert r.returncode != 0 and "known false BROKEN" in r.stdout, r.stdout + r.stderr
+
+
+def test_the_dashboard_client_never_loads_the_control_server() -> None:
+    """At run time too: the dashboard's client finds the socket without importing the server."""
+    code = ("import sys; from hil.dashboard import client; p = client.default_socket_path(); "
+            "from hil.service import control_client; assert p == control_client.default_socket_path(); "
+            "loaded = sorted(m for m in sys.modules if m.startswith('hil.service.')); "
+            "assert 'hil.service.control' not in loaded, loaded; print(loaded)")
+    r = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stdout + r.stderr

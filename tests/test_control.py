@@ -139,7 +139,7 @@ def test_default_socket_path(monkeypatch, sockdir):
     # another user: the system service's runtime directory if it exists (the dashboard of a
     # clinician finds the systemd service), else the runtime dir only if it is theirs (or root's)
     # and writable by nobody else (changed by issue 10: any runtime dir was used as is)
-    import hil.service.control as hc
+    import hil.service.control_client as hc  # where the rule lives (hil.service.control re-exports it)
 
     uid = 4321
     monkeypatch.setattr(os, "geteuid", lambda: uid)

@@ -1,8 +1,8 @@
 """``hil dashboard [--socket PATH] [--patient ID]``: the clinician's terminal dashboard.
 
 Precedence: defaults, then the command line. The socket defaults to the deployed service's
-(:func:`hil.service.control.default_socket_path`, the one rule both sides use). Session reports are made
-by the service (``hil report``); the dashboard prints the paths the service announced.
+(:func:`hil.service.control_client.default_socket_path`, the one rule both sides use). Session
+reports are made by the service (``hil report``); the dashboard prints the paths the service announced.
 """
 
 from __future__ import annotations

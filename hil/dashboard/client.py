@@ -33,7 +33,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Mapping
 
-from hil.service import protocol
+from hil.service import control_client, protocol
 from hil.errors import HilError, HilTimeoutError, OperationError
 
 log = logging.getLogger(__name__)
@@ -43,11 +43,9 @@ MAX_LINE_BYTES = protocol.MAX_LINE_BYTES
 
 
 def default_socket_path() -> Path:
-    """The service's default control socket: :func:`hil.service.control.default_socket_path` (the one
-    rule the service and its clients share)."""
-    from hil.service import control  # noqa: PLC0415
-
-    return Path(control.default_socket_path())
+    """The service's default control socket: :func:`hil.service.control_client.default_socket_path`
+    (the one rule the service and its clients share)."""
+    return Path(control_client.default_socket_path())
 
 
 class LinkPhase(enum.Enum):
