@@ -14,7 +14,8 @@ from drivers.base import BusConfig
 from drivers.sim.config import SimDriveConfig
 from drivers.sim.drive import SimDrive
 from hil.service.hilservice import HilService
-from hil.service.safety import SupervisorState as S, SafetyLimits
+from hil.config.safety_limits import SafetyLimits
+from hil.service.safety import SupervisorState as S
 from hil.config.loader import compose_service_config
 
 

@@ -85,7 +85,7 @@ def main() -> int:
     a = ap.parse_args()
     import yaml
 
-    from hil.service.safety import SafetyLimits
+    from hil.config.safety_limits import SafetyLimits
 
     lim = SafetyLimits()
     rows = []

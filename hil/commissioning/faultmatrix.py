@@ -482,7 +482,7 @@ def service_doc(bus: Mapping[str, Any], tmp: Path, row: Row | None, *, lockstep:
         # this host's own stalls would otherwise fault a run before its injection
         from dataclasses import fields
 
-        from hil.service.safety import SafetyLimits
+        from hil.config.safety_limits import SafetyLimits
 
         names = {f.name for f in fields(SafetyLimits)}
         for key in ("stale_feedback_s", "max_feedback_lag_s"):

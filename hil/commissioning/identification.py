@@ -220,14 +220,14 @@ class MotionLimits:
 
     @classmethod
     def from_safety_section(cls, data: Any, *, source: str | None = None) -> "MotionLimits":
-        """From the raw ``safety:`` mapping, parsed by :class:`hil.service.safety.SafetyLimits`.
+        """From the raw ``safety:`` mapping, parsed by :class:`hil.config.safety_limits.SafetyLimits`.
 
         Raises:
             CalibrationRefused: One of :attr:`REQUIRED` is not written explicitly (defaults are
                 not good enough to move a robot: the ROM must be this robot's).
             ConfigError: The section is invalid.
         """
-        from hil.service.safety import SafetyLimits
+        from hil.config.safety_limits import SafetyLimits
 
         raw = dict(data or {})
         missing = [k for k in cls.REQUIRED if k not in raw]

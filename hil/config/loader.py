@@ -197,7 +197,7 @@ def check_sections(doc: Mapping[str, Any], allowed: tuple[str, ...], *, source: 
 #   estimators    EstimatorsConfig (below)                which estimators, W(0), parameters
 #   exercise      ExerciseConfig (below)                  the passive ROM exercise
 #   feedforward   hil.core.feedforward.FeedForwardConfig       trust gate, ramp, support level
-#   safety        hil.service.safety.SafetyLimits                 limits and watchdogs
+#   safety        hil.config.safety_limits.SafetyLimits           limits and watchdogs
 #   telemetry     TelemetryConfig (below)                 data dir, session file, ring
 #   control       ControlConfig (below)                   control socket
 #   service       ServiceOptions (below)                  session/patient, lockstep timeout
@@ -704,7 +704,7 @@ def compose_service_config(doc: Mapping[str, Any], *, source: str | None = None)
     from hil.core.feedforward import FeedForwardConfig
     from hil.core.params import RobotParams
     from hil.service.rtloop import LoopConfig
-    from hil.service.safety import SafetyLimits
+    from hil.config.safety_limits import SafetyLimits
     from hil.core.statefilter import StateFilterConfig
 
     check_sections(doc, SERVICE_SECTIONS, source=source)

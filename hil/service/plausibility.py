@@ -40,7 +40,8 @@ from __future__ import annotations
 
 import math
 
-from hil.service.safety import Reason, SafetyLimits
+from hil.config.safety_limits import SafetyLimits
+from hil.service.safety import Reason
 from hil.core.controller import quintic_smoothstep
 from hil.core.hotpath import realtime
 
