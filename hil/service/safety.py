@@ -553,132 +553,199 @@ class Supervisor:
                 the stale-feedback watchdog; < 0: use the time since the last fresh sample.
         """
         st = self.state
-        lim = self.limits
         if fresh:
             self._last_fresh_t_s = t_s
             self._seen_sample = True
         self.feedback_age_s = feedback_age_s if feedback_age_s >= 0.0 else t_s - self._last_fresh_t_s
         self._current_a = current_a
         if st is S.ESTOP or st is S.FAULT:
-            if fresh and math.isfinite(theta_rad) and math.isfinite(dtheta_rad_s):
-                self._theta_rad = theta_rad  # ack_fault resumes the hold HERE: keep it current
-                self._dtheta_rad_s = dtheta_rad_s
-            if self._recover_t_s < math.inf:  # an acknowledgement waits for the drive to come back
-                if fresh and t_s > self._recover_t_s and phase is not DrivePhase.OFFLINE:
-                    self._finish_ack(t_s, phase)
-                elif t_s - self._recover_t_s > lim.enable_timeout_s:
-                    self._event(t_s, Reason.RECOVERY_FAILED, t_s - self._recover_t_s, lim.enable_timeout_s)
-                    self._recover_t_s = math.inf
+            self._observe_latched(t_s, fresh, theta_rad, dtheta_rad_s, phase)
             return
-        if st is not S.FAULT:
-            # --- watchdogs, in order of severity --------------------------------------------------
-            age = t_s - self._last_fresh_t_s
-            hot = ((st is S.HOLDING or st is S.EXERCISING or (st is S.STOPPING and not self._stop_ramp_done))
-                   or (st is S.ENABLING and self.resuming))
-            if hot and self.feedback_age_s > lim.stale_feedback_s:
-                self._go(t_s, S.FAULT, Reason.STALE_FEEDBACK, self.feedback_age_s, lim.stale_feedback_s)
+        # --- watchdogs, in order of severity; the first that trips ends the tick -------------------
+        if self._check_feedback(t_s, st, fresh, feedback_lag_s):
+            return
+        if self._check_drive(t_s, st, phase, fault_code, emcy_count, bus_ok):
+            return
+        if self._check_loop(t_s, overrun_streak, theta_rad, dtheta_rad_s, current_a):
+            return
+        self._theta_rad = theta_rad
+        self._dtheta_rad_s = dtheta_rad_s
+        if st is S.HOLDING or st is S.EXERCISING or st is S.STOPPING:
+            if self._check_powered(t_s, st, theta_rad, dtheta_rad_s, current_a, phase, ff_estimator_diverged):
                 return
-            if age > lim.tpdo_timeout_s:
-                self._go(t_s, S.FAULT, Reason.TPDO_TIMEOUT, age, lim.tpdo_timeout_s)
-                return
-            if hot and feedback_lag_s > lim.max_feedback_lag_s:
-                self._go(t_s, S.FAULT, Reason.FEEDBACK_LATE, feedback_lag_s, lim.max_feedback_lag_s)
-                return
-            if hot and fresh:  # sustained late feedback: every sample late, samples still arriving
-                if feedback_lag_s >= lim.latency_lag_s:
-                    self._late_n += 1
-                    if self._late_n >= lim.latency_samples:
-                        self._go(t_s, S.FAULT, Reason.FEEDBACK_LATE_SUSTAINED, feedback_lag_s, lim.latency_lag_s)
-                        return
-                else:
-                    self._late_n = 0
-            if not bus_ok:
-                self._go(t_s, S.FAULT, Reason.BUS_ERROR)
-                return
-            if phase is DrivePhase.FAULT and not (st is S.IDLE and t_s - self._ack_t_s <= lim.enable_timeout_s):
-                self._go(t_s, S.FAULT, Reason.DRIVE_FAULT, float(fault_code), 1.0 if lim.holding_brake else 0.0)
-                return
-            if self._emcy_count >= 0 and emcy_count > self._emcy_count and fault_code != 0:
-                self._emcy_count = emcy_count
-                self._go(t_s, S.FAULT, Reason.DRIVE_EMCY, float(fault_code))
-                return
-            self._emcy_count = emcy_count
-            if overrun_streak >= lim.max_overrun_streak:
-                self._go(t_s, S.FAULT, Reason.OVERRUN_STREAK, float(overrun_streak), float(lim.max_overrun_streak))
-                return
-            if not (math.isfinite(theta_rad) and math.isfinite(dtheta_rad_s) and math.isfinite(current_a)):
-                self._go(t_s, S.FAULT, Reason.NON_FINITE_STATE)
-                return
-            self._theta_rad = theta_rad
+        # --- progress -------------------------------------------------------------------------------
+        if st is S.ENABLING:
+            self._progress_enabling(t_s, phase, theta_rad)
+        elif st is S.STOPPING:
+            self._progress_stopping(t_s, phase)
+
+    @realtime
+    def _observe_latched(self, t_s: float, fresh: bool, theta_rad: float, dtheta_rad_s: float,
+                         phase: DrivePhase) -> None:
+        """FAULT / ESTOP: keep the hold angle current, and finish (or time out) an acknowledgement."""
+        lim = self.limits
+        if fresh and math.isfinite(theta_rad) and math.isfinite(dtheta_rad_s):
+            self._theta_rad = theta_rad  # ack_fault resumes the hold HERE: keep it current
             self._dtheta_rad_s = dtheta_rad_s
-            powered = st is S.HOLDING or st is S.EXERCISING or st is S.STOPPING
-            if powered:
-                if phase is not DrivePhase.ENABLED and not (st is S.STOPPING and self._stop_ramp_done):
-                    self._go(t_s, S.FAULT, Reason.DRIVE_LOST_ENABLE)
-                    return
-                lo = lim.rom_min_rad - lim.rom_margin_rad
-                hi = lim.rom_max_rad + lim.rom_margin_rad
-                if not self._ramping:  # released arms settle on their rest: not a ROM fault
-                    if theta_rad < lo:
-                        self._go(t_s, S.FAULT, Reason.ROM_EXCEEDED, theta_rad, lo)
-                        return
-                    if theta_rad > hi:
-                        self._go(t_s, S.FAULT, Reason.ROM_EXCEEDED, theta_rad, hi)
-                        return
-                if abs(dtheta_rad_s) > lim.max_velocity_rad_s:
-                    self._go(t_s, S.FAULT, Reason.VELOCITY_EXCEEDED, abs(dtheta_rad_s), lim.max_velocity_rad_s)
-                    return
-                if abs(current_a) > lim.fault_current_a:
-                    self._over_current_s += self.dt_s
-                    if self._over_current_s >= lim.fault_current_s:
-                        self._go(t_s, S.FAULT, Reason.CURRENT_EXCEEDED, abs(current_a), lim.fault_current_a)
-                        return
-                else:
-                    self._over_current_s = 0.0
-                if ff_estimator_diverged and not self._ff_diverged_seen:
-                    self._ff_diverged_seen = True
-                    self.warnings += 1
-                    act = lim.on_estimator_divergence
-                    if act == "fault":
-                        self._go(t_s, S.FAULT, Reason.ESTIMATOR_DIVERGED)
-                        return
-                    if act == "stop" and st is not S.STOPPING:
-                        self._go(t_s, S.STOPPING, Reason.ESTIMATOR_DIVERGED)
-                        return
-            # --- progress -------------------------------------------------------------------------
-            if st is S.ENABLING:
-                if self.resuming:
-                    if phase is DrivePhase.ENABLED:
-                        self._go(t_s, S.HOLDING, Reason.RESUMED, self.hold_rad)
-                    elif phase is not DrivePhase.QUICK_STOP:
-                        self._go(t_s, S.FAULT, Reason.DRIVE_LOST_ENABLE)
-                    elif t_s - self.t_state_s > lim.enable_timeout_s:
-                        self._go(t_s, S.FAULT, Reason.RESUME_TIMEOUT, t_s - self.t_state_s, lim.enable_timeout_s)
-                    return
-                if phase is DrivePhase.ENABLED:
-                    self._go(t_s, S.HOLDING, Reason.ENABLED, theta_rad)
-                    if self.exercise_pending and self.plausible:
-                        self.exercise_pending = False
-                        self._go(t_s, S.EXERCISING, Reason.EXERCISE_STARTED)
-                elif t_s - self.t_state_s > lim.enable_timeout_s:
-                    self._go(t_s, S.FAULT, Reason.ENABLE_TIMEOUT, t_s - self.t_state_s, lim.enable_timeout_s)
-                return
-            if st is S.STOPPING:
-                if not self._ramping and t_s - self.t_state_s > lim.stop_timeout_s:
-                    self._ramping = True
-                    self.warnings += 1
-                if not self._stop_ramp_done:
-                    if self.torque_gain <= 0.0:
-                        self._stop_ramp_done = True
-                        self._stop_done_t_s = t_s
-                        self.drive_request = DriveRequest.DISABLE
-                else:
-                    if phase is not DrivePhase.ENABLED and phase is not DrivePhase.ENABLING:
-                        self._go(t_s, S.IDLE, Reason.STOPPED)
-                    elif t_s - self._stop_done_t_s > lim.disable_timeout_s:
-                        self._go(t_s, S.FAULT, Reason.DISABLE_TIMEOUT, t_s - self._stop_done_t_s, lim.disable_timeout_s)
-                return
-        # FAULT: keep asking for the quick stop while the drive is still enabled (idempotent).
+        if self._recover_t_s < math.inf:  # an acknowledgement waits for the drive to come back
+            if fresh and t_s > self._recover_t_s and phase is not DrivePhase.OFFLINE:
+                self._finish_ack(t_s, phase)
+            elif t_s - self._recover_t_s > lim.enable_timeout_s:
+                self._event(t_s, Reason.RECOVERY_FAILED, t_s - self._recover_t_s, lim.enable_timeout_s)
+                self._recover_t_s = math.inf
+
+    @realtime
+    def _check_feedback(self, t_s: float, st: SupervisorState, fresh: bool, feedback_lag_s: float) -> bool:
+        """Stale feedback, TPDO timeout, late feedback, sustained late feedback -> FAULT (True if tripped)."""
+        lim = self.limits
+        age = t_s - self._last_fresh_t_s
+        hot = ((st is S.HOLDING or st is S.EXERCISING or (st is S.STOPPING and not self._stop_ramp_done))
+               or (st is S.ENABLING and self.resuming))
+        if hot and self.feedback_age_s > lim.stale_feedback_s:
+            self._go(t_s, S.FAULT, Reason.STALE_FEEDBACK, self.feedback_age_s, lim.stale_feedback_s)
+            return True
+        if age > lim.tpdo_timeout_s:
+            self._go(t_s, S.FAULT, Reason.TPDO_TIMEOUT, age, lim.tpdo_timeout_s)
+            return True
+        if hot and feedback_lag_s > lim.max_feedback_lag_s:
+            self._go(t_s, S.FAULT, Reason.FEEDBACK_LATE, feedback_lag_s, lim.max_feedback_lag_s)
+            return True
+        if hot and fresh:  # sustained late feedback: every sample late, samples still arriving
+            if not feedback_lag_s >= lim.latency_lag_s:  # not "<": a NaN lag resets the count
+                self._late_n = 0
+                return False
+            self._late_n += 1
+            if self._late_n >= lim.latency_samples:
+                self._go(t_s, S.FAULT, Reason.FEEDBACK_LATE_SUSTAINED, feedback_lag_s, lim.latency_lag_s)
+                return True
+        return False
+
+    @realtime
+    def _check_drive(self, t_s: float, st: SupervisorState, phase: DrivePhase, fault_code: int, emcy_count: int,
+                     bus_ok: bool) -> bool:
+        """Bus error, drive FAULT (except just after an acknowledgement), new EMCY -> FAULT (True if tripped)."""
+        lim = self.limits
+        if not bus_ok:
+            self._go(t_s, S.FAULT, Reason.BUS_ERROR)
+            return True
+        if phase is DrivePhase.FAULT and not (st is S.IDLE and t_s - self._ack_t_s <= lim.enable_timeout_s):
+            self._go(t_s, S.FAULT, Reason.DRIVE_FAULT, float(fault_code), 1.0 if lim.holding_brake else 0.0)
+            return True
+        if self._emcy_count >= 0 and emcy_count > self._emcy_count and fault_code != 0:
+            self._emcy_count = emcy_count
+            self._go(t_s, S.FAULT, Reason.DRIVE_EMCY, float(fault_code))
+            return True
+        self._emcy_count = emcy_count
+        return False
+
+    @realtime
+    def _check_loop(self, t_s: float, overrun_streak: int, theta_rad: float, dtheta_rad_s: float,
+                    current_a: float) -> bool:
+        """Missed deadlines in a row, a non-finite measured state -> FAULT (True if tripped)."""
+        lim = self.limits
+        if overrun_streak >= lim.max_overrun_streak:
+            self._go(t_s, S.FAULT, Reason.OVERRUN_STREAK, float(overrun_streak), float(lim.max_overrun_streak))
+            return True
+        if not (math.isfinite(theta_rad) and math.isfinite(dtheta_rad_s) and math.isfinite(current_a)):
+            self._go(t_s, S.FAULT, Reason.NON_FINITE_STATE)
+            return True
+        return False
+
+    @realtime
+    def _check_powered(self, t_s: float, st: SupervisorState, theta_rad: float, dtheta_rad_s: float,
+                       current_a: float, phase: DrivePhase, ff_estimator_diverged: bool) -> bool:
+        """While the drive is powered (HOLDING, EXERCISING, STOPPING): the enable, the range of
+        motion, the velocity, the current and the feed-forward's estimator (True if tripped)."""
+        if phase is not DrivePhase.ENABLED and not (st is S.STOPPING and self._stop_ramp_done):
+            self._go(t_s, S.FAULT, Reason.DRIVE_LOST_ENABLE)
+            return True
+        return (self._check_motion(t_s, theta_rad, dtheta_rad_s) or self._check_current(t_s, current_a)
+                or self._check_estimator(t_s, st, ff_estimator_diverged))
+
+    @realtime
+    def _check_motion(self, t_s: float, theta_rad: float, dtheta_rad_s: float) -> bool:
+        """Measured angle outside the ROM + margin (not while ramping out), |velocity| too high -> FAULT."""
+        lim = self.limits
+        lo = lim.rom_min_rad - lim.rom_margin_rad
+        hi = lim.rom_max_rad + lim.rom_margin_rad
+        if not self._ramping:  # released arms settle on their rest: not a ROM fault
+            if theta_rad < lo:
+                self._go(t_s, S.FAULT, Reason.ROM_EXCEEDED, theta_rad, lo)
+                return True
+            if theta_rad > hi:
+                self._go(t_s, S.FAULT, Reason.ROM_EXCEEDED, theta_rad, hi)
+                return True
+        if abs(dtheta_rad_s) > lim.max_velocity_rad_s:
+            self._go(t_s, S.FAULT, Reason.VELOCITY_EXCEEDED, abs(dtheta_rad_s), lim.max_velocity_rad_s)
+            return True
+        return False
+
+    @realtime
+    def _check_current(self, t_s: float, current_a: float) -> bool:
+        """|measured current| above ``fault_current_a`` for ``fault_current_s`` -> FAULT."""
+        lim = self.limits
+        if not abs(current_a) > lim.fault_current_a:
+            self._over_current_s = 0.0
+            return False
+        self._over_current_s += self.dt_s
+        if self._over_current_s >= lim.fault_current_s:
+            self._go(t_s, S.FAULT, Reason.CURRENT_EXCEEDED, abs(current_a), lim.fault_current_a)
+            return True
+        return False
+
+    @realtime
+    def _check_estimator(self, t_s: float, st: SupervisorState, ff_estimator_diverged: bool) -> bool:
+        """The feed-forward's estimator diverged (first time): warn, and FAULT or STOPPING per config."""
+        if not ff_estimator_diverged or self._ff_diverged_seen:
+            return False
+        self._ff_diverged_seen = True
+        self.warnings += 1
+        act = self.limits.on_estimator_divergence
+        if act == "fault":
+            self._go(t_s, S.FAULT, Reason.ESTIMATOR_DIVERGED)
+            return True
+        if act == "stop" and st is not S.STOPPING:
+            self._go(t_s, S.STOPPING, Reason.ESTIMATOR_DIVERGED)
+            return True
+        return False
+
+    @realtime
+    def _progress_enabling(self, t_s: float, phase: DrivePhase, theta_rad: float) -> None:
+        """ENABLING: to HOLDING (and on to EXERCISING if pending) once the drive is enabled, or time out."""
+        lim = self.limits
+        if self.resuming:
+            if phase is DrivePhase.ENABLED:
+                self._go(t_s, S.HOLDING, Reason.RESUMED, self.hold_rad)
+            elif phase is not DrivePhase.QUICK_STOP:
+                self._go(t_s, S.FAULT, Reason.DRIVE_LOST_ENABLE)
+            elif t_s - self.t_state_s > lim.enable_timeout_s:
+                self._go(t_s, S.FAULT, Reason.RESUME_TIMEOUT, t_s - self.t_state_s, lim.enable_timeout_s)
+            return
+        if phase is DrivePhase.ENABLED:
+            self._go(t_s, S.HOLDING, Reason.ENABLED, theta_rad)
+            if self.exercise_pending and self.plausible:
+                self.exercise_pending = False
+                self._go(t_s, S.EXERCISING, Reason.EXERCISE_STARTED)
+        elif t_s - self.t_state_s > lim.enable_timeout_s:
+            self._go(t_s, S.FAULT, Reason.ENABLE_TIMEOUT, t_s - self.t_state_s, lim.enable_timeout_s)
+
+    @realtime
+    def _progress_stopping(self, t_s: float, phase: DrivePhase) -> None:
+        """STOPPING: ramp out where the arm is after ``stop_timeout_s``; once the ramp-out is done,
+        ask to disable, then to IDLE when the drive is off (or FAULT after ``disable_timeout_s``)."""
+        lim = self.limits
+        if not self._ramping and t_s - self.t_state_s > lim.stop_timeout_s:
+            self._ramping = True
+            self.warnings += 1
+        if not self._stop_ramp_done:
+            if self.torque_gain <= 0.0:
+                self._stop_ramp_done = True
+                self._stop_done_t_s = t_s
+                self.drive_request = DriveRequest.DISABLE
+        elif phase is not DrivePhase.ENABLED and phase is not DrivePhase.ENABLING:
+            self._go(t_s, S.IDLE, Reason.STOPPED)
+        elif t_s - self._stop_done_t_s > lim.disable_timeout_s:
+            self._go(t_s, S.FAULT, Reason.DISABLE_TIMEOUT, t_s - self._stop_done_t_s, lim.disable_timeout_s)
 
     @realtime
     def limit(self, t_s: float, torque_nm: float, offset_nm: float, theta_ref_rad: float, theta_rad: float) -> None:
