@@ -47,13 +47,13 @@ from __future__ import annotations
 
 import enum
 import math
-from dataclasses import asdict, dataclass
-from typing import Any, Mapping
+from typing import Any
 
 from drivers.base import DrivePhase
-from hil.core import validate as v
 from hil.errors import ConfigError
 from hil.core.hotpath import realtime
+from hil.config.safety_limits import MAX_OSC_REVERSALS, SafetyLimits
+from hil.core.safety_reasons import Reason
 
 
 class SupervisorState(enum.Enum):
@@ -97,305 +97,8 @@ class DriveRequest(enum.Enum):
     RECOVER = "recover"  # NMT start + sample counters re-synchronised (drive left OPERATIONAL)
 
 
-class Reason(enum.Enum):
-    """Why a transition happened or a request was refused.
-
-    The value is a text template formatted off the tick with ``value`` and ``limit``.
-    """
-
-    START = "supervisor started"
-    START_REQUESTED = "exercise start requested"
-    ENABLED = "drive enabled; holding {value:.4f} rad"
-    EXERCISE_STARTED = "exercise started"
-    PAUSED = "exercise paused"
-    EXERCISE_DONE = "exercise finished ({value:.0f} repetitions)"
-    EXERCISE_STOPPED = "exercise stopped"
-    STOP_REQUESTED = "stop requested"
-    STOP_TIMEOUT = "lowering did not finish within {limit:.1f} s; ramping out where the arm is"
-    SHUTDOWN = "service shutting down"
-    STOPPED = "stopped: command ramped out and drive disabled"
-    FAULT_ACK = "fault acknowledged"
-    ESTOP_SOCKET = "e-stop from the control socket"
-    ESTOP_SIGNAL = "e-stop"
-    # watchdogs / limits
-    TPDO_TIMEOUT = "no TPDO from the drive for {value:.3f} s (limit {limit:.3f} s)"
-    OVERRUN_STREAK = "{value:.0f} consecutive missed deadlines (limit {limit:.0f})"
-    NON_FINITE_STATE = "non-finite measured state"
-    NON_FINITE_COMMAND = "non-finite command"
-    ESTIMATOR_DIVERGED = "the feed-forward estimator diverged"
-    DRIVE_FAULT = "drive fault 0x{value:04X}; power stage off: {brake}"
-    DRIVE_EMCY = "drive EMCY 0x{value:04X}"
-    DRIVE_LOST_ENABLE = "drive left OPERATION ENABLED unexpectedly"
-    BUS_ERROR = "CAN bus error"
-    ROM_EXCEEDED = "angle {value:.4f} rad outside the range of motion + margin (limit {limit:.4f} rad)"
-    VELOCITY_EXCEEDED = "|velocity| {value:.3f} rad/s above the limit {limit:.3f} rad/s"
-    CURRENT_EXCEEDED = "|current| {value:.3f} A above the fault limit {limit:.3f} A"
-    TRACKING_ERROR = "|tracking error| {value:.4f} rad above the limit {limit:.4f} rad"
-    ENABLE_TIMEOUT = "drive did not enable within {limit:.2f} s"
-    DISABLE_TIMEOUT = "drive did not disable within {limit:.2f} s"
-    # acknowledgement and recovery (hil/service/safety.py: ack_fault)
-    FAULT_ACK_HOLD = "fault acknowledged; the drive holds the arm: resuming the hold at {value:.4f} rad"
-    RESUMED = "drive back in OPERATION ENABLED; holding {value:.4f} rad"
-    FAULT_ACK_NO_HOLD = ("fault acknowledged; the drive could not hold the arm (drive phase {phase}): "
-                         "fault reset, power stage off; NO holding brake is fitted (safety.holding_brake): "
-                         "nothing holds the arm")
-    FAULT_ACK_BRAKE = ("fault acknowledged; the drive's power stage is off (drive phase {phase}): fault reset; "
-                       "the holding brake holds the arm")
-    RECOVERING = "fault acknowledged; bringing the drive back (NMT start, fault reset)"
-    RECOVERY_FAILED = "recovery failed: no sample from the drive {value:.2f} s after the NMT start (limit {limit:.2f} s)"
-    RESUME_TIMEOUT = "the drive did not leave its quick stop within {limit:.2f} s (it still holds the arm)"
-    # feedback and command health
-    STALE_FEEDBACK = "no fresh sample for {value_ms:.1f} ms while powered (limit {limit_ms:.1f} ms)"
-    FEEDBACK_LATE = "feedback {value_ms:.1f} ms behind the SYNCs (limit {limit_ms:.1f} ms)"
-    FEEDBACK_LATE_SUSTAINED = ("feedback {value_ms:.1f} ms behind the SYNCs on every sample of a row "
-                               "(limit {limit_ms:.1f} ms, safety.latency_lag_s / latency_samples): late feedback")
-    OSCILLATION = "current command reversed {value:.0f} times within {limit:.2f} s (oscillation)"
-    SATURATED = "current command at its limit for {value:.3f} s (limit {limit:.3f} s)"
-    # plausibility at enable (hil/service/plausibility.py)
-    IMPLAUSIBLE_SIGN = ("drive direction reversed against the robot model: hold-torque ratio {value:+.2f} "
-                        "(expected +{limit:.2f}..); quick stop, the drive holds the arm; fix drive.gear_ratio")
-    IMPLAUSIBLE_SCALE = ("drive scale does not match the robot model: hold-torque ratio {value:.2f} "
-                         "(bound {limit:.2f}); lowering to rest; check robot.k_t_nm_per_a and drive.gear_ratio")
-    IMPLAUSIBLE_MOTION = ("position and drive velocity disagree: ratio {value:.2f} (bound {limit:.2f}); "
-                          "lowering to rest; check drive.counts_per_motor_rev")
-    IMPLAUSIBLE_FOLLOW = ("the arm did not follow the plausibility test move: |error| {value:.4f} rad "
-                          "(limit {limit:.4f} rad); quick stop")
-    IMPLAUSIBLE_GRAVITY = ("gravity is uninformative at {value:.3f} rad (|cos| below {limit:.2f}); "
-                           "lower the arm before starting")
-    IMPLAUSIBLE_SATURATED = ("the hold before the plausibility check's verdict needs more than the exercise's "
-                             "current envelope for {value:.3f} s (limit {limit:.3f} s): drive scale does not match "
-                             "the robot model; lowering to rest; check robot.k_t_nm_per_a and drive.gear_ratio")
-    PLAUSIBLE = "plausibility at enable passed: hold-torque ratio {value:.2f}, motion ratio {limit:.2f}"
-    # refusals
-    REFUSED_IMPLAUSIBLE = "refused: the drive failed the plausibility check ({state}); fix the configuration"
-    REFUSED_REVERSED = ("refused: the drive direction is reversed against the robot model; the drive's "
-                        "quick stop holds the arm: support it, then shut down and fix drive.gear_ratio")
-    REFUSED_LATCHED = "refused: {state} is latched until the fault is acknowledged"
-    REFUSED_STATE = "refused in state {state}"
-    REFUSED_NOT_LATCHED = "refused: nothing to acknowledge"
-    REFUSED_OUT_OF_ROM = "refused: arm at {value:.4f} rad is outside the range of motion"
-    REFUSED_ROM = "refused: exercise range [{value:.4f}, {limit:.4f}] rad leaves the range of motion"
-    REFUSED_DRIVE_FAULT = "refused: the drive still reports a fault"
-    REFUSED_NO_DRIVE = "refused: no state received from the drive yet"
-    REFUSED_MOVING = "refused: the arm is moving at {value:.3f} rad/s (limit {limit:.3f} rad/s for enabling)"
-
-
-DIVERGENCE_ACTIONS = ("fault", "stop", "warn")
-
-
-@dataclass(frozen=True, slots=True)
-class SafetyLimits:
-    """The ``safety:`` config section: every limit and watchdog threshold, in SI units.
-
-    Attributes:
-        rom_min_rad: Lowest angle the exercise may command (rad).
-        rom_max_rad: Highest angle the exercise may command (rad).
-        rom_margin_rad: Measured angle beyond the ROM by more than this -> FAULT (rad).
-        max_velocity_rad_s: |measured velocity| above this while powered -> FAULT (rad/s).
-        max_torque_nm: Clamp on |target + offset| at the joint (Nm).
-        max_current_a: Clamp on the current reference |target + offset| / k_t (A).
-        fault_current_a: |measured current| above this for ``fault_current_s`` -> FAULT (A).
-        fault_current_s: Duration the over-current must last (s).
-        max_ff_nm: Clamp on |offset| (robot + human gravity feed-forward) (Nm).
-        max_ff_rate_nm_s: Slew limit on the offset (Nm/s).
-        max_tracking_error_rad: |theta_ref - theta| above this while powered -> FAULT (rad).
-        tpdo_timeout_s: No fresh TPDO sample for this long -> FAULT (s); the watchdog period.
-        max_overrun_streak: This many consecutive missed deadlines -> FAULT.
-        enable_timeout_s: Drive not ENABLED this long after the request -> FAULT (s).
-        enable_ramp_s: Gravity offset ramp-in after enabling (s).
-        stop_ramp_s: Command ramp-out in STOPPING, after the arm was lowered (s).
-        rest_rad: Angle the arm is lowered to in STOPPING before the ramp-out (rad); None =
-            ``rom_min_rad``. Must lie inside the ROM.
-        stop_speed_rad_s: Mean speed of that lowering (rad/s).
-        stop_timeout_s: Lowering longer than this -> ramp out where the arm is (s).
-        start_max_velocity_rad_s: Enabling is refused while |velocity| exceeds this (rad/s): the
-            hold angle is seeded from the present state, which must be at rest.
-        disable_timeout_s: Drive not disabled this long after the stop ramp -> FAULT (s).
-        on_estimator_divergence: ``fault``, ``stop`` (orderly STOPPING) or ``warn`` (the
-            feed-forward alone drops it) when the feed-forward's estimator diverges while powered.
-        stale_feedback_s: While powered, a tick without a fresh sample commands a bounded hold
-            (gravity at the last measured angle, the PID torque decaying to zero, no feedback on
-            extrapolated state); no fresh sample for this long -> FAULT (quick stop) (s).
-        max_feedback_lag_s: SYNCs unanswered by a sample (counted by the driver since the last
-            re-sync) x period above this while powered -> FAULT: late feedback (s).
-        max_current_slew_a_s: Slew limit on the total current command |d(target + offset)/dt|/k_t
-            (A/s).
-        osc_current_a: A reversal of the PID current (target / k_t) counts for the oscillation
-            watchdog when it swings from above +this to below -this or back (A).
-        osc_window_s: ``osc_max_reversals`` such reversals within this window -> FAULT (s).
-        osc_max_reversals: See ``osc_window_s``.
-        saturation_fault_s: The total current command clamped at its limit this long without a
-            break -> FAULT (s).
-        plausibility_check: Check the drive's direction and scale against the robot model after
-            each enable, before an exercise may start (:mod:`hil.service.plausibility`).
-        plausibility_lift_rad: Size of the check's test move, toward the middle of the ROM (rad).
-        plausibility_window_s: Hold window over which the hold torque is averaged (s).
-        plausibility_ratio_min: Lowest accepted ratio of the commanded hold torque to the model's
-            gravity (robot + human prior) at the held angle.
-        plausibility_ratio_max: Highest accepted ratio (see ``plausibility_ratio_min``).
-        plausibility_motion_tol: Accepted relative disagreement of the test move's position change
-            and the integral of the drive's velocity (a wrong counts per revolution).
-        plausibility_min_cos: Below this |cos theta| at the hold angle gravity says nothing about
-            the drive's direction: the start is refused.
-        plausibility_max_error_rad: |tracking error| during the test move above this -> the arm
-            does not follow: FAULT (quick stop) (rad).
-        holding_brake: A holding brake is fitted and wired to the drive's brake output (it
-            engages whenever the power stage is off). Without one, a drive fault whose reaction
-            switches the power stage off (encoder, overcurrent) lets the arm fall, and every
-            message about it says that the arm is not held.
-        current_envelope_margin: The current command is clamped at this times what the planned
-            exercise needs (:func:`exercise_current_need_a`), and at ``max_current_a``.
-        latency_lag_s: Sustained late feedback: while powered, ``latency_samples`` fresh samples
-            in a row each arriving with the SYNC-to-TPDO lag (the driver's count x period) at or
-            above this -> FAULT (s). A late link answers every SYNC, late, so the lag stays up
-            while samples keep arriving; a stall of the host delays answers and then delivers
-            them in a burst that brings the lag back down (``max_feedback_lag_s`` is the
-            instantaneous limit, which a loaded host needs wide).
-        latency_samples: See ``latency_lag_s``.
-
-    Raises:
-        ConfigError: A value is non-finite, out of its range, or the ROM is empty.
-    """
-
-    rom_min_rad: float = -0.6
-    rom_max_rad: float = 1.3
-    rom_margin_rad: float = 0.15
-    max_velocity_rad_s: float = 4.0
-    max_torque_nm: float = 12.0
-    max_current_a: float = 8.0
-    fault_current_a: float = 10.0
-    fault_current_s: float = 0.05
-    max_ff_nm: float = 8.0
-    max_ff_rate_nm_s: float = 20.0
-    max_tracking_error_rad: float = 0.25
-    tpdo_timeout_s: float = 0.05
-    max_overrun_streak: int = 100
-    enable_timeout_s: float = 2.0
-    enable_ramp_s: float = 0.5
-    stop_ramp_s: float = 1.0
-    rest_rad: float | None = None
-    stop_speed_rad_s: float = 0.5
-    stop_timeout_s: float = 10.0
-    start_max_velocity_rad_s: float = 0.5
-    disable_timeout_s: float = 1.0
-    on_estimator_divergence: str = "stop"
-    stale_feedback_s: float = 0.01
-    max_feedback_lag_s: float = 0.01
-    max_current_slew_a_s: float = 2000.0
-    osc_current_a: float = 4.0
-    osc_window_s: float = 0.5
-    osc_max_reversals: int = 8
-    saturation_fault_s: float = 0.1
-    plausibility_check: bool = True
-    plausibility_lift_rad: float = 0.1
-    plausibility_window_s: float = 0.2
-    plausibility_ratio_min: float = 0.62
-    plausibility_ratio_max: float = 1.25
-    plausibility_motion_tol: float = 0.2
-    plausibility_min_cos: float = 0.3
-    plausibility_max_error_rad: float = 0.06
-    holding_brake: bool = False
-    current_envelope_margin: float = 1.25
-    latency_lag_s: float = 0.005
-    latency_samples: int = 10
-
-    def __post_init__(self) -> None:
-        k = "safety."
-        v.in_range(k + "rom_min_rad", self.rom_min_rad, -math.pi, math.pi, unit="rad")
-        v.in_range(k + "rom_max_rad", self.rom_max_rad, -math.pi, math.pi, unit="rad")
-        if not self.rom_max_rad > self.rom_min_rad:
-            raise ConfigError(
-                f"rom_max_rad {self.rom_max_rad:g} must be above rom_min_rad {self.rom_min_rad:g}",
-                key=k + "rom_max_rad",
-                allowed=f"({self.rom_min_rad:g}, pi] rad",
-            )
-        v.in_range(k + "rom_margin_rad", self.rom_margin_rad, 0.0, 1.0, unit="rad")
-        v.in_range(k + "max_velocity_rad_s", self.max_velocity_rad_s, 0.0, 20.0, lo_open=True, unit="rad/s")
-        v.in_range(k + "max_torque_nm", self.max_torque_nm, 0.0, 200.0, lo_open=True, unit="Nm")
-        v.in_range(k + "max_current_a", self.max_current_a, 0.0, 100.0, lo_open=True, unit="A")
-        v.in_range(k + "fault_current_a", self.fault_current_a, 0.0, 200.0, lo_open=True, unit="A")
-        v.in_range(k + "fault_current_s", self.fault_current_s, 0.0, 10.0, unit="s")
-        v.in_range(k + "max_ff_nm", self.max_ff_nm, 0.0, 100.0, unit="Nm")
-        v.in_range(k + "max_ff_rate_nm_s", self.max_ff_rate_nm_s, 0.0, 1000.0, lo_open=True, unit="Nm/s")
-        v.in_range(k + "max_tracking_error_rad", self.max_tracking_error_rad, 0.0, 2.0, lo_open=True, unit="rad")
-        v.in_range(k + "tpdo_timeout_s", self.tpdo_timeout_s, 0.0, 5.0, lo_open=True, unit="s")
-        v.integer(k + "max_overrun_streak", self.max_overrun_streak, 1, 1_000_000)
-        v.in_range(k + "enable_timeout_s", self.enable_timeout_s, 0.0, 60.0, lo_open=True, unit="s")
-        v.in_range(k + "enable_ramp_s", self.enable_ramp_s, 0.0, 60.0, unit="s")
-        v.in_range(k + "stop_ramp_s", self.stop_ramp_s, 0.0, 60.0, unit="s")
-        if self.rest_rad is not None:
-            v.in_range(k + "rest_rad", self.rest_rad, self.rom_min_rad, self.rom_max_rad, unit="rad")
-        v.in_range(k + "stop_speed_rad_s", self.stop_speed_rad_s, 0.0, 5.0, lo_open=True, unit="rad/s")
-        v.in_range(k + "stop_timeout_s", self.stop_timeout_s, 0.0, 600.0, lo_open=True, unit="s")
-        v.in_range(k + "start_max_velocity_rad_s", self.start_max_velocity_rad_s, 0.0, 20.0, lo_open=True, unit="rad/s")
-        v.in_range(k + "disable_timeout_s", self.disable_timeout_s, 0.0, 60.0, lo_open=True, unit="s")
-        v.one_of(k + "on_estimator_divergence", self.on_estimator_divergence, DIVERGENCE_ACTIONS)
-        v.in_range(k + "stale_feedback_s", self.stale_feedback_s, 0.0, 1.0, lo_open=True, unit="s")
-        v.in_range(k + "max_feedback_lag_s", self.max_feedback_lag_s, 0.0, 1.0, lo_open=True, unit="s")
-        v.in_range(k + "max_current_slew_a_s", self.max_current_slew_a_s, 0.0, 1e6, lo_open=True, unit="A/s")
-        v.in_range(k + "osc_current_a", self.osc_current_a, 0.0, 100.0, lo_open=True, unit="A")
-        v.in_range(k + "osc_window_s", self.osc_window_s, 0.0, 10.0, lo_open=True, unit="s")
-        v.integer(k + "osc_max_reversals", self.osc_max_reversals, 2, _OSC_RING)
-        v.in_range(k + "saturation_fault_s", self.saturation_fault_s, 0.0, 10.0, lo_open=True, unit="s")
-        if not isinstance(self.plausibility_check, bool):
-            raise ConfigError(f"must be true or false, got {self.plausibility_check!r}",
-                              key=k + "plausibility_check", allowed="true | false")
-        v.in_range(k + "plausibility_lift_rad", self.plausibility_lift_rad, 0.0, 0.5, unit="rad")
-        v.in_range(k + "plausibility_window_s", self.plausibility_window_s, 0.0, 5.0, lo_open=True, unit="s")
-        v.in_range(k + "plausibility_ratio_min", self.plausibility_ratio_min, 0.0, 1.0, lo_open=True)
-        v.in_range(k + "plausibility_ratio_max", self.plausibility_ratio_max, 1.0, 10.0)
-        v.in_range(k + "plausibility_motion_tol", self.plausibility_motion_tol, 0.0, 1.0, lo_open=True)
-        v.in_range(k + "plausibility_min_cos", self.plausibility_min_cos, 0.0, 1.0)
-        v.in_range(k + "plausibility_max_error_rad", self.plausibility_max_error_rad, 0.0, 1.0, lo_open=True,
-                   unit="rad")
-        if not isinstance(self.holding_brake, bool):
-            raise ConfigError(f"must be true or false, got {self.holding_brake!r}",
-                              key=k + "holding_brake", allowed="true | false")
-        v.in_range(k + "current_envelope_margin", self.current_envelope_margin, 1.0, 10.0)
-        v.in_range(k + "latency_lag_s", self.latency_lag_s, 0.0, 1.0, lo_open=True, unit="s")
-        v.integer(k + "latency_samples", self.latency_samples, 1, 100_000)
-        if self.fault_current_a < self.max_current_a:
-            raise ConfigError(
-                f"fault_current_a {self.fault_current_a:g} is below max_current_a {self.max_current_a:g}",
-                key=k + "fault_current_a",
-                allowed=f">= max_current_a ({self.max_current_a:g} A)",
-            )
-
-    @classmethod
-    def from_mapping(cls, data: Mapping[str, Any], *, source: str | None = None) -> "SafetyLimits":
-        """Build from the YAML ``safety:`` mapping; unknown keys are rejected.
-
-        Raises:
-            ConfigError: Unknown key or invalid value (names ``source`` and the key).
-        """
-        from hil.core.validate import dataclass_from_mapping
-
-        return dataclass_from_mapping(cls, data, "safety", source)
-
-    def to_dict(self) -> dict[str, Any]:
-        """Plain-dict form (for snapshots and session headers)."""
-        return asdict(self)
-
-    @property
-    def rest_angle_rad(self) -> float:
-        """Where STOPPING lowers the arm (rad)."""
-        return self.rom_min_rad if self.rest_rad is None else self.rest_rad
-
-    def rom_refusal(self, low_rad: float, high_rad: float) -> "Reason | None":
-        """Check that an exercise range [low, high] lies inside the ROM.
-
-        Returns:
-            None if acceptable, else :attr:`Reason.REFUSED_ROM`.
-        """
-        if not (math.isfinite(low_rad) and math.isfinite(high_rad)):
-            return Reason.REFUSED_ROM
-        if low_rad < self.rom_min_rad or high_rad > self.rom_max_rad:
-            return Reason.REFUSED_ROM
-        return None
-
-
 _EVENT_RING = 256
-_OSC_RING = 64
+_OSC_RING = MAX_OSC_REVERSALS  # the reversal times the oscillation watchdog keeps
 
 LOWERING_PEAK_FACTOR = 1.875
 """Peak speed of the minimum-jerk lowering over its mean speed (``stop_speed_rad_s``)."""
@@ -850,132 +553,199 @@ class Supervisor:
                 the stale-feedback watchdog; < 0: use the time since the last fresh sample.
         """
         st = self.state
-        lim = self.limits
         if fresh:
             self._last_fresh_t_s = t_s
             self._seen_sample = True
         self.feedback_age_s = feedback_age_s if feedback_age_s >= 0.0 else t_s - self._last_fresh_t_s
         self._current_a = current_a
         if st is S.ESTOP or st is S.FAULT:
-            if fresh and math.isfinite(theta_rad) and math.isfinite(dtheta_rad_s):
-                self._theta_rad = theta_rad  # ack_fault resumes the hold HERE: keep it current
-                self._dtheta_rad_s = dtheta_rad_s
-            if self._recover_t_s < math.inf:  # an acknowledgement waits for the drive to come back
-                if fresh and t_s > self._recover_t_s and phase is not DrivePhase.OFFLINE:
-                    self._finish_ack(t_s, phase)
-                elif t_s - self._recover_t_s > lim.enable_timeout_s:
-                    self._event(t_s, Reason.RECOVERY_FAILED, t_s - self._recover_t_s, lim.enable_timeout_s)
-                    self._recover_t_s = math.inf
+            self._observe_latched(t_s, fresh, theta_rad, dtheta_rad_s, phase)
             return
-        if st is not S.FAULT:
-            # --- watchdogs, in order of severity --------------------------------------------------
-            age = t_s - self._last_fresh_t_s
-            hot = ((st is S.HOLDING or st is S.EXERCISING or (st is S.STOPPING and not self._stop_ramp_done))
-                   or (st is S.ENABLING and self.resuming))
-            if hot and self.feedback_age_s > lim.stale_feedback_s:
-                self._go(t_s, S.FAULT, Reason.STALE_FEEDBACK, self.feedback_age_s, lim.stale_feedback_s)
+        # --- watchdogs, in order of severity; the first that trips ends the tick -------------------
+        if self._check_feedback(t_s, st, fresh, feedback_lag_s):
+            return
+        if self._check_drive(t_s, st, phase, fault_code, emcy_count, bus_ok):
+            return
+        if self._check_loop(t_s, overrun_streak, theta_rad, dtheta_rad_s, current_a):
+            return
+        self._theta_rad = theta_rad
+        self._dtheta_rad_s = dtheta_rad_s
+        if st is S.HOLDING or st is S.EXERCISING or st is S.STOPPING:
+            if self._check_powered(t_s, st, theta_rad, dtheta_rad_s, current_a, phase, ff_estimator_diverged):
                 return
-            if age > lim.tpdo_timeout_s:
-                self._go(t_s, S.FAULT, Reason.TPDO_TIMEOUT, age, lim.tpdo_timeout_s)
-                return
-            if hot and feedback_lag_s > lim.max_feedback_lag_s:
-                self._go(t_s, S.FAULT, Reason.FEEDBACK_LATE, feedback_lag_s, lim.max_feedback_lag_s)
-                return
-            if hot and fresh:  # sustained late feedback: every sample late, samples still arriving
-                if feedback_lag_s >= lim.latency_lag_s:
-                    self._late_n += 1
-                    if self._late_n >= lim.latency_samples:
-                        self._go(t_s, S.FAULT, Reason.FEEDBACK_LATE_SUSTAINED, feedback_lag_s, lim.latency_lag_s)
-                        return
-                else:
-                    self._late_n = 0
-            if not bus_ok:
-                self._go(t_s, S.FAULT, Reason.BUS_ERROR)
-                return
-            if phase is DrivePhase.FAULT and not (st is S.IDLE and t_s - self._ack_t_s <= lim.enable_timeout_s):
-                self._go(t_s, S.FAULT, Reason.DRIVE_FAULT, float(fault_code), 1.0 if lim.holding_brake else 0.0)
-                return
-            if self._emcy_count >= 0 and emcy_count > self._emcy_count and fault_code != 0:
-                self._emcy_count = emcy_count
-                self._go(t_s, S.FAULT, Reason.DRIVE_EMCY, float(fault_code))
-                return
-            self._emcy_count = emcy_count
-            if overrun_streak >= lim.max_overrun_streak:
-                self._go(t_s, S.FAULT, Reason.OVERRUN_STREAK, float(overrun_streak), float(lim.max_overrun_streak))
-                return
-            if not (math.isfinite(theta_rad) and math.isfinite(dtheta_rad_s) and math.isfinite(current_a)):
-                self._go(t_s, S.FAULT, Reason.NON_FINITE_STATE)
-                return
-            self._theta_rad = theta_rad
+        # --- progress -------------------------------------------------------------------------------
+        if st is S.ENABLING:
+            self._progress_enabling(t_s, phase, theta_rad)
+        elif st is S.STOPPING:
+            self._progress_stopping(t_s, phase)
+
+    @realtime
+    def _observe_latched(self, t_s: float, fresh: bool, theta_rad: float, dtheta_rad_s: float,
+                         phase: DrivePhase) -> None:
+        """FAULT / ESTOP: keep the hold angle current, and finish (or time out) an acknowledgement."""
+        lim = self.limits
+        if fresh and math.isfinite(theta_rad) and math.isfinite(dtheta_rad_s):
+            self._theta_rad = theta_rad  # ack_fault resumes the hold HERE: keep it current
             self._dtheta_rad_s = dtheta_rad_s
-            powered = st is S.HOLDING or st is S.EXERCISING or st is S.STOPPING
-            if powered:
-                if phase is not DrivePhase.ENABLED and not (st is S.STOPPING and self._stop_ramp_done):
-                    self._go(t_s, S.FAULT, Reason.DRIVE_LOST_ENABLE)
-                    return
-                lo = lim.rom_min_rad - lim.rom_margin_rad
-                hi = lim.rom_max_rad + lim.rom_margin_rad
-                if not self._ramping:  # released arms settle on their rest: not a ROM fault
-                    if theta_rad < lo:
-                        self._go(t_s, S.FAULT, Reason.ROM_EXCEEDED, theta_rad, lo)
-                        return
-                    if theta_rad > hi:
-                        self._go(t_s, S.FAULT, Reason.ROM_EXCEEDED, theta_rad, hi)
-                        return
-                if abs(dtheta_rad_s) > lim.max_velocity_rad_s:
-                    self._go(t_s, S.FAULT, Reason.VELOCITY_EXCEEDED, abs(dtheta_rad_s), lim.max_velocity_rad_s)
-                    return
-                if abs(current_a) > lim.fault_current_a:
-                    self._over_current_s += self.dt_s
-                    if self._over_current_s >= lim.fault_current_s:
-                        self._go(t_s, S.FAULT, Reason.CURRENT_EXCEEDED, abs(current_a), lim.fault_current_a)
-                        return
-                else:
-                    self._over_current_s = 0.0
-                if ff_estimator_diverged and not self._ff_diverged_seen:
-                    self._ff_diverged_seen = True
-                    self.warnings += 1
-                    act = lim.on_estimator_divergence
-                    if act == "fault":
-                        self._go(t_s, S.FAULT, Reason.ESTIMATOR_DIVERGED)
-                        return
-                    if act == "stop" and st is not S.STOPPING:
-                        self._go(t_s, S.STOPPING, Reason.ESTIMATOR_DIVERGED)
-                        return
-            # --- progress -------------------------------------------------------------------------
-            if st is S.ENABLING:
-                if self.resuming:
-                    if phase is DrivePhase.ENABLED:
-                        self._go(t_s, S.HOLDING, Reason.RESUMED, self.hold_rad)
-                    elif phase is not DrivePhase.QUICK_STOP:
-                        self._go(t_s, S.FAULT, Reason.DRIVE_LOST_ENABLE)
-                    elif t_s - self.t_state_s > lim.enable_timeout_s:
-                        self._go(t_s, S.FAULT, Reason.RESUME_TIMEOUT, t_s - self.t_state_s, lim.enable_timeout_s)
-                    return
-                if phase is DrivePhase.ENABLED:
-                    self._go(t_s, S.HOLDING, Reason.ENABLED, theta_rad)
-                    if self.exercise_pending and self.plausible:
-                        self.exercise_pending = False
-                        self._go(t_s, S.EXERCISING, Reason.EXERCISE_STARTED)
-                elif t_s - self.t_state_s > lim.enable_timeout_s:
-                    self._go(t_s, S.FAULT, Reason.ENABLE_TIMEOUT, t_s - self.t_state_s, lim.enable_timeout_s)
-                return
-            if st is S.STOPPING:
-                if not self._ramping and t_s - self.t_state_s > lim.stop_timeout_s:
-                    self._ramping = True
-                    self.warnings += 1
-                if not self._stop_ramp_done:
-                    if self.torque_gain <= 0.0:
-                        self._stop_ramp_done = True
-                        self._stop_done_t_s = t_s
-                        self.drive_request = DriveRequest.DISABLE
-                else:
-                    if phase is not DrivePhase.ENABLED and phase is not DrivePhase.ENABLING:
-                        self._go(t_s, S.IDLE, Reason.STOPPED)
-                    elif t_s - self._stop_done_t_s > lim.disable_timeout_s:
-                        self._go(t_s, S.FAULT, Reason.DISABLE_TIMEOUT, t_s - self._stop_done_t_s, lim.disable_timeout_s)
-                return
-        # FAULT: keep asking for the quick stop while the drive is still enabled (idempotent).
+        if self._recover_t_s < math.inf:  # an acknowledgement waits for the drive to come back
+            if fresh and t_s > self._recover_t_s and phase is not DrivePhase.OFFLINE:
+                self._finish_ack(t_s, phase)
+            elif t_s - self._recover_t_s > lim.enable_timeout_s:
+                self._event(t_s, Reason.RECOVERY_FAILED, t_s - self._recover_t_s, lim.enable_timeout_s)
+                self._recover_t_s = math.inf
+
+    @realtime
+    def _check_feedback(self, t_s: float, st: SupervisorState, fresh: bool, feedback_lag_s: float) -> bool:
+        """Stale feedback, TPDO timeout, late feedback, sustained late feedback -> FAULT (True if tripped)."""
+        lim = self.limits
+        age = t_s - self._last_fresh_t_s
+        hot = ((st is S.HOLDING or st is S.EXERCISING or (st is S.STOPPING and not self._stop_ramp_done))
+               or (st is S.ENABLING and self.resuming))
+        if hot and self.feedback_age_s > lim.stale_feedback_s:
+            self._go(t_s, S.FAULT, Reason.STALE_FEEDBACK, self.feedback_age_s, lim.stale_feedback_s)
+            return True
+        if age > lim.tpdo_timeout_s:
+            self._go(t_s, S.FAULT, Reason.TPDO_TIMEOUT, age, lim.tpdo_timeout_s)
+            return True
+        if hot and feedback_lag_s > lim.max_feedback_lag_s:
+            self._go(t_s, S.FAULT, Reason.FEEDBACK_LATE, feedback_lag_s, lim.max_feedback_lag_s)
+            return True
+        if hot and fresh:  # sustained late feedback: every sample late, samples still arriving
+            if not feedback_lag_s >= lim.latency_lag_s:  # not "<": a NaN lag resets the count
+                self._late_n = 0
+                return False
+            self._late_n += 1
+            if self._late_n >= lim.latency_samples:
+                self._go(t_s, S.FAULT, Reason.FEEDBACK_LATE_SUSTAINED, feedback_lag_s, lim.latency_lag_s)
+                return True
+        return False
+
+    @realtime
+    def _check_drive(self, t_s: float, st: SupervisorState, phase: DrivePhase, fault_code: int, emcy_count: int,
+                     bus_ok: bool) -> bool:
+        """Bus error, drive FAULT (except just after an acknowledgement), new EMCY -> FAULT (True if tripped)."""
+        lim = self.limits
+        if not bus_ok:
+            self._go(t_s, S.FAULT, Reason.BUS_ERROR)
+            return True
+        if phase is DrivePhase.FAULT and not (st is S.IDLE and t_s - self._ack_t_s <= lim.enable_timeout_s):
+            self._go(t_s, S.FAULT, Reason.DRIVE_FAULT, float(fault_code), 1.0 if lim.holding_brake else 0.0)
+            return True
+        if self._emcy_count >= 0 and emcy_count > self._emcy_count and fault_code != 0:
+            self._emcy_count = emcy_count
+            self._go(t_s, S.FAULT, Reason.DRIVE_EMCY, float(fault_code))
+            return True
+        self._emcy_count = emcy_count
+        return False
+
+    @realtime
+    def _check_loop(self, t_s: float, overrun_streak: int, theta_rad: float, dtheta_rad_s: float,
+                    current_a: float) -> bool:
+        """Missed deadlines in a row, a non-finite measured state -> FAULT (True if tripped)."""
+        lim = self.limits
+        if overrun_streak >= lim.max_overrun_streak:
+            self._go(t_s, S.FAULT, Reason.OVERRUN_STREAK, float(overrun_streak), float(lim.max_overrun_streak))
+            return True
+        if not (math.isfinite(theta_rad) and math.isfinite(dtheta_rad_s) and math.isfinite(current_a)):
+            self._go(t_s, S.FAULT, Reason.NON_FINITE_STATE)
+            return True
+        return False
+
+    @realtime
+    def _check_powered(self, t_s: float, st: SupervisorState, theta_rad: float, dtheta_rad_s: float,
+                       current_a: float, phase: DrivePhase, ff_estimator_diverged: bool) -> bool:
+        """While the drive is powered (HOLDING, EXERCISING, STOPPING): the enable, the range of
+        motion, the velocity, the current and the feed-forward's estimator (True if tripped)."""
+        if phase is not DrivePhase.ENABLED and not (st is S.STOPPING and self._stop_ramp_done):
+            self._go(t_s, S.FAULT, Reason.DRIVE_LOST_ENABLE)
+            return True
+        return (self._check_motion(t_s, theta_rad, dtheta_rad_s) or self._check_current(t_s, current_a)
+                or self._check_estimator(t_s, st, ff_estimator_diverged))
+
+    @realtime
+    def _check_motion(self, t_s: float, theta_rad: float, dtheta_rad_s: float) -> bool:
+        """Measured angle outside the ROM + margin (not while ramping out), |velocity| too high -> FAULT."""
+        lim = self.limits
+        lo = lim.rom_min_rad - lim.rom_margin_rad
+        hi = lim.rom_max_rad + lim.rom_margin_rad
+        if not self._ramping:  # released arms settle on their rest: not a ROM fault
+            if theta_rad < lo:
+                self._go(t_s, S.FAULT, Reason.ROM_EXCEEDED, theta_rad, lo)
+                return True
+            if theta_rad > hi:
+                self._go(t_s, S.FAULT, Reason.ROM_EXCEEDED, theta_rad, hi)
+                return True
+        if abs(dtheta_rad_s) > lim.max_velocity_rad_s:
+            self._go(t_s, S.FAULT, Reason.VELOCITY_EXCEEDED, abs(dtheta_rad_s), lim.max_velocity_rad_s)
+            return True
+        return False
+
+    @realtime
+    def _check_current(self, t_s: float, current_a: float) -> bool:
+        """|measured current| above ``fault_current_a`` for ``fault_current_s`` -> FAULT."""
+        lim = self.limits
+        if not abs(current_a) > lim.fault_current_a:
+            self._over_current_s = 0.0
+            return False
+        self._over_current_s += self.dt_s
+        if self._over_current_s >= lim.fault_current_s:
+            self._go(t_s, S.FAULT, Reason.CURRENT_EXCEEDED, abs(current_a), lim.fault_current_a)
+            return True
+        return False
+
+    @realtime
+    def _check_estimator(self, t_s: float, st: SupervisorState, ff_estimator_diverged: bool) -> bool:
+        """The feed-forward's estimator diverged (first time): warn, and FAULT or STOPPING per config."""
+        if not ff_estimator_diverged or self._ff_diverged_seen:
+            return False
+        self._ff_diverged_seen = True
+        self.warnings += 1
+        act = self.limits.on_estimator_divergence
+        if act == "fault":
+            self._go(t_s, S.FAULT, Reason.ESTIMATOR_DIVERGED)
+            return True
+        if act == "stop" and st is not S.STOPPING:
+            self._go(t_s, S.STOPPING, Reason.ESTIMATOR_DIVERGED)
+            return True
+        return False
+
+    @realtime
+    def _progress_enabling(self, t_s: float, phase: DrivePhase, theta_rad: float) -> None:
+        """ENABLING: to HOLDING (and on to EXERCISING if pending) once the drive is enabled, or time out."""
+        lim = self.limits
+        if self.resuming:
+            if phase is DrivePhase.ENABLED:
+                self._go(t_s, S.HOLDING, Reason.RESUMED, self.hold_rad)
+            elif phase is not DrivePhase.QUICK_STOP:
+                self._go(t_s, S.FAULT, Reason.DRIVE_LOST_ENABLE)
+            elif t_s - self.t_state_s > lim.enable_timeout_s:
+                self._go(t_s, S.FAULT, Reason.RESUME_TIMEOUT, t_s - self.t_state_s, lim.enable_timeout_s)
+            return
+        if phase is DrivePhase.ENABLED:
+            self._go(t_s, S.HOLDING, Reason.ENABLED, theta_rad)
+            if self.exercise_pending and self.plausible:
+                self.exercise_pending = False
+                self._go(t_s, S.EXERCISING, Reason.EXERCISE_STARTED)
+        elif t_s - self.t_state_s > lim.enable_timeout_s:
+            self._go(t_s, S.FAULT, Reason.ENABLE_TIMEOUT, t_s - self.t_state_s, lim.enable_timeout_s)
+
+    @realtime
+    def _progress_stopping(self, t_s: float, phase: DrivePhase) -> None:
+        """STOPPING: ramp out where the arm is after ``stop_timeout_s``; once the ramp-out is done,
+        ask to disable, then to IDLE when the drive is off (or FAULT after ``disable_timeout_s``)."""
+        lim = self.limits
+        if not self._ramping and t_s - self.t_state_s > lim.stop_timeout_s:
+            self._ramping = True
+            self.warnings += 1
+        if not self._stop_ramp_done:
+            if self.torque_gain <= 0.0:
+                self._stop_ramp_done = True
+                self._stop_done_t_s = t_s
+                self.drive_request = DriveRequest.DISABLE
+        elif phase is not DrivePhase.ENABLED and phase is not DrivePhase.ENABLING:
+            self._go(t_s, S.IDLE, Reason.STOPPED)
+        elif t_s - self._stop_done_t_s > lim.disable_timeout_s:
+            self._go(t_s, S.FAULT, Reason.DISABLE_TIMEOUT, t_s - self._stop_done_t_s, lim.disable_timeout_s)
 
     @realtime
     def limit(self, t_s: float, torque_nm: float, offset_nm: float, theta_ref_rad: float, theta_rad: float) -> None:
