@@ -433,14 +433,120 @@ class AdalineEstimator(Estimator):
         return {"name": self.name, "alpha_i": self.alpha_i, "alpha_f": self.alpha_f, "t_max_s": self.t_max_s}
 
 
-class KalmanParameterEstimator(Estimator):
-    """Kalman filter on W with phase-consistent regressors.
+class _KalmanEstimator(Estimator):
+    """What ``kalman_pc`` and ``kalman_iv`` share: the random-walk model, its prior, and the step.
 
     Model: W(k) = W(k-1) + w(k), w ~ N(0, diag(q_j, q_g)) (random walk: slow changes of the
-    forearm); y_k = x_f(k)^T W(k) + v(k), v ~ N(0, r), with x_f the regressors low-passed like
-    the RTOB output (see :class:`PhaseConsistentRlsEstimator`). P(0) = diag(sigma_j0^2,
-    sigma_g0^2): the prior spread of the initial weights (anthropometric patients), so the
-    initial guess is weighed as what it is instead of being discarded by P(0) = 1e5 I.
+    forearm); y_k = x(k)^T W(k) + v(k), v ~ N(0, r). P(0) = diag(sigma_j0^2, sigma_g0^2), or the
+    prior variances given to :meth:`Estimator.reset`.
+
+    P is stored in full (p11, p12, p21, p22): with an instrument z in place of x in the gain
+    (``kalman_iv``) it is not symmetric. Without one (z = x) the subclass keeps p21 = p12 before
+    each step, and :meth:`_kalman_step` then computes exactly the symmetric filter.
+
+    Args:
+        r_nm2: Measurement variance r of y_k (Nm^2), > 0.
+        q_j: Per-sample random-walk variance of J_H ((kg m^2)^2), >= 0.
+        q_g: Per-sample random-walk variance of m_H g r_H (Nm^2), >= 0.
+        sigma_j0_kgm2: Prior standard deviation of J_H (kg m^2), > 0.
+        sigma_g0_nm: Prior standard deviation of m_H g r_H (Nm), > 0.
+        divergence_limit: See module docstring.
+
+    Raises:
+        ConfigError: Any parameter out of range or non-finite.
+    """
+
+    __slots__ = ("r", "q_j", "q_g", "sigma_j0", "sigma_g0", "g_rec_rad_s", "p11", "p12", "p21", "p22")
+    #: Skip a sample whose innovation variance is not positive (``kalman_iv``), rather than let it
+    #: reach the divergence check (``kalman_pc``). Each keeps the behaviour it was measured with.
+    _skip_bad_innovation: ClassVar[bool] = False
+
+    def __init__(self, *, r_nm2: float, q_j: float, q_g: float, sigma_j0_kgm2: float, sigma_g0_nm: float,
+                 divergence_limit: float) -> None:
+        super().__init__(divergence_limit=divergence_limit)
+        k = f"estimator.{self.name}"
+        self.r = v.positive(f"{k}.r_nm2", r_nm2, unit="Nm^2")
+        self.q_j = v.non_negative(f"{k}.q_j", q_j)
+        self.q_g = v.non_negative(f"{k}.q_g", q_g)
+        self.sigma_j0 = v.positive(f"{k}.sigma_j0_kgm2", sigma_j0_kgm2, unit="kg m^2")
+        self.sigma_g0 = v.positive(f"{k}.sigma_g0_nm", sigma_g0_nm, unit="Nm")
+        self.g_rec_rad_s = 0.0
+        self.p11 = self.p12 = self.p21 = self.p22 = 0.0
+
+    def _reset_prior(self) -> None:
+        """P(0) from the prior variances given to :meth:`Estimator.reset`, else from sigma_j0, sigma_g0."""
+        self.p11 = self.sigma_j0 * self.sigma_j0 if self._var_j0 is None else self._var_j0
+        self.p12 = self.p21 = 0.0
+        self.p22 = self.sigma_g0 * self.sigma_g0 if self._var_g0 is None else self._var_g0
+        self.var_j_h = self.p11
+        self.var_g_h = self.p22
+
+    @realtime
+    def _kalman_step(self, x1: float, x2: float, z1: float, y: float) -> bool:
+        """One predict and correct on the regressors x = [x1, x2], the instrument z = [z1, x2], target y (Nm).
+
+        Returns True if the sample was used; False (W and P as they were) if the update would
+        diverge (then ``diverged`` is set) or, with ``_skip_bad_innovation``, if the innovation
+        variance S is not positive (or NaN). Without it such a sample goes on to the divergence check.
+        The variances ``var_j_h``/``var_g_h`` are set to P's diagonal as it is.
+        """
+        w1 = self.j_h_kgm2
+        w2 = self.g_h_nm
+        # predict: W(k|k-1) = W(k-1), P(k|k-1) = P(k-1) + Q
+        p11 = self.p11 + self.q_j
+        p12 = self.p12
+        p21 = self.p21
+        p22 = self.p22 + self.q_g
+        # innovation e = y - x^T W,  S = x^T P z + r
+        e = y - (x1 * w1 + x2 * w2)
+        # P z, x^T P (P is not symmetric with an instrument; with z = x and p21 = p12 these are
+        # P x twice, to the last bit: a product and a sum of two terms commute exactly)
+        pz1 = p11 * z1 + p12 * x2
+        pz2 = p21 * z1 + p22 * x2
+        xp1 = x1 * p11 + x2 * p21
+        xp2 = x1 * p12 + x2 * p22
+        s = x1 * pz1 + x2 * pz2 + self.r
+        if not s > 0.0 and self._skip_bad_innovation:
+            return False
+        # gain K = P z / S, update W += K e, P -= K x^T P
+        k1 = pz1 / s
+        k2 = pz2 / s
+        nw1 = w1 + k1 * e
+        nw2 = w2 + k2 * e
+        if not self._ok(nw1, nw2):
+            return False
+        self.j_h_kgm2 = nw1
+        self.g_h_nm = nw2
+        self.p11 = p11 - k1 * xp1
+        self.p12 = p12 - k1 * xp2
+        self.p21 = p21 - k2 * xp1
+        self.p22 = p22 - k2 * xp2
+        self.var_j_h = self.p11
+        self.var_g_h = self.p22
+        self.error_nm = e
+        self.n_updates += 1
+        return True
+
+    def describe(self) -> dict[str, Any]:
+        return {
+            "name": self.name,
+            "r_nm2": self.r,
+            "q_j": self.q_j,
+            "q_g": self.q_g,
+            "sigma_j0_kgm2": self.sigma_j0,
+            "sigma_g0_nm": self.sigma_g0,
+            "g_rec_rad_s": self.g_rec_rad_s,
+        }
+
+
+class KalmanParameterEstimator(_KalmanEstimator):
+    """Kalman filter on W with phase-consistent regressors.
+
+    The model of :class:`_KalmanEstimator` on x_f, the regressors low-passed like the RTOB output
+    (see :class:`PhaseConsistentRlsEstimator`), with no instrument (z = x_f: P symmetric).
+    P(0) = diag(sigma_j0^2, sigma_g0^2): the prior spread of the initial weights (anthropometric
+    patients), so the initial guess is weighed as what it is instead of being discarded by
+    P(0) = 1e5 I.
 
     ``var_j_h``/``var_g_h`` are P's diagonal: the posterior variance under the model.
 
@@ -458,7 +564,7 @@ class KalmanParameterEstimator(Estimator):
     """
 
     name: ClassVar[str] = "kalman_pc"
-    __slots__ = ("r", "q_j", "q_g", "sigma_j0", "sigma_g0", "g_rec_rad_s", "p11", "p12", "p22", "_pc")
+    __slots__ = ("_pc",)
 
     def __init__(
         self,
@@ -472,70 +578,22 @@ class KalmanParameterEstimator(Estimator):
         dt_s: float = 0.001,
         divergence_limit: float = DEFAULT_DIVERGENCE_LIMIT,
     ) -> None:
-        super().__init__(divergence_limit=divergence_limit)
-        k = f"estimator.{self.name}"
-        self.r = v.positive(f"{k}.r_nm2", r_nm2, unit="Nm^2")
-        self.q_j = v.non_negative(f"{k}.q_j", q_j)
-        self.q_g = v.non_negative(f"{k}.q_g", q_g)
-        self.sigma_j0 = v.positive(f"{k}.sigma_j0_kgm2", sigma_j0_kgm2, unit="kg m^2")
-        self.sigma_g0 = v.positive(f"{k}.sigma_g0_nm", sigma_g0_nm, unit="Nm")
+        super().__init__(r_nm2=r_nm2, q_j=q_j, q_g=q_g, sigma_j0_kgm2=sigma_j0_kgm2, sigma_g0_nm=sigma_g0_nm,
+                         divergence_limit=divergence_limit)
         self.g_rec_rad_s = float(g_rec_rad_s)
         self._pc = _PhaseConsistent(g_rec_rad_s, dt_s)
-        self.p11 = self.p12 = self.p22 = 0.0
         self.reset(0.0, 0.0)
 
     def _reset_state(self) -> None:
-        self.p11 = self.sigma_j0 * self.sigma_j0 if self._var_j0 is None else self._var_j0
-        self.p12 = 0.0
-        self.p22 = self.sigma_g0 * self.sigma_g0 if self._var_g0 is None else self._var_g0
-        self.var_j_h = self.p11
-        self.var_g_h = self.p22
+        self._reset_prior()
         self._pc.reset()
 
     @realtime
     def _update(self, x1: float, x2: float, y: float) -> None:
         pc = self._pc
         pc.update(x1, x2)
-        x1 = pc.z1
-        x2 = pc.z2
-        w1 = self.j_h_kgm2
-        w2 = self.g_h_nm
-        # predict: W(k|k-1) = W(k-1), P(k|k-1) = P(k-1) + Q
-        p11 = self.p11 + self.q_j
-        p12 = self.p12
-        p22 = self.p22 + self.q_g
-        # innovation e = y - x^T W,  S = x^T P x + r
-        e = y - (x1 * w1 + x2 * w2)
-        px1 = p11 * x1 + p12 * x2
-        px2 = p12 * x1 + p22 * x2
-        s = x1 * px1 + x2 * px2 + self.r
-        # gain K = P x / S, update W += K e, P -= K x^T P
-        k1 = px1 / s
-        k2 = px2 / s
-        nw1 = w1 + k1 * e
-        nw2 = w2 + k2 * e
-        if not self._ok(nw1, nw2):
-            return
-        self.j_h_kgm2 = nw1
-        self.g_h_nm = nw2
-        self.p11 = p11 - k1 * px1
-        self.p12 = p12 - k1 * px2
-        self.p22 = p22 - k2 * px2
-        self.var_j_h = self.p11
-        self.var_g_h = self.p22
-        self.error_nm = e
-        self.n_updates += 1
-
-    def describe(self) -> dict[str, Any]:
-        return {
-            "name": self.name,
-            "r_nm2": self.r,
-            "q_j": self.q_j,
-            "q_g": self.q_g,
-            "sigma_j0_kgm2": self.sigma_j0,
-            "sigma_g0_nm": self.sigma_g0,
-            "g_rec_rad_s": self.g_rec_rad_s,
-        }
+        self.p21 = self.p12  # no instrument: P stays symmetric
+        self._kalman_step(pc.z1, pc.z2, pc.z1, y)
 
 
 class _Lowpass2:
@@ -562,7 +620,7 @@ INSTRUMENTS = ("reference", "none")
 """``kalman_iv`` instruments: the reference acceleration, or none (the regressor is its own)."""
 
 
-class InstrumentalKalmanEstimator(Estimator):
+class InstrumentalKalmanEstimator(_KalmanEstimator):
     """Kalman parameter estimator that stays consistent on measured regressors (errors in variables).
 
     The acceleration regressor of a real loop is the encoder angle differentiated twice. Its
@@ -618,11 +676,12 @@ class InstrumentalKalmanEstimator(Estimator):
     """
 
     name: ClassVar[str] = "kalman_iv"
+    _skip_bad_innovation: ClassVar[bool] = True
     __slots__ = (
-        "r", "q_j", "q_g", "sigma_j0", "sigma_g0", "g_rec_rad_s", "lp_rad_s", "instrument", "v_min_rad_s",
+        "lp_rad_s", "instrument", "v_min_rad_s",
         "reversal_holdoff_s", "excitation_window_s", "excitation_scale_s2", "min_excitation", "excitation",
         "n_skipped_reversal", "n_skipped_excitation", "last_used",
-        "p11", "p12", "p21", "p22", "_use_ref", "_c1", "_c2", "_f", "_hold_n", "_skip", "_a", "_r11", "_r12", "_r22",
+        "_use_ref", "_c1", "_c2", "_f", "_hold_n", "_skip", "_a", "_r11", "_r12", "_r22",
         "_wsum",
     )
 
@@ -645,13 +704,9 @@ class InstrumentalKalmanEstimator(Estimator):
         min_excitation: float = 0.02,
         divergence_limit: float = DEFAULT_DIVERGENCE_LIMIT,
     ) -> None:
-        super().__init__(divergence_limit=divergence_limit)
+        super().__init__(r_nm2=r_nm2, q_j=q_j, q_g=q_g, sigma_j0_kgm2=sigma_j0_kgm2, sigma_g0_nm=sigma_g0_nm,
+                         divergence_limit=divergence_limit)
         k = f"estimator.{self.name}"
-        self.r = v.positive(f"{k}.r_nm2", r_nm2, unit="Nm^2")
-        self.q_j = v.non_negative(f"{k}.q_j", q_j)
-        self.q_g = v.non_negative(f"{k}.q_g", q_g)
-        self.sigma_j0 = v.positive(f"{k}.sigma_j0_kgm2", sigma_j0_kgm2, unit="kg m^2")
-        self.sigma_g0 = v.positive(f"{k}.sigma_g0_nm", sigma_g0_nm, unit="Nm")
         self.g_rec_rad_s = v.positive(f"{k}.g_rec_rad_s", g_rec_rad_s, unit="rad/s")
         dt = v.positive(f"{k}.dt_s", dt_s, unit="s")
         self.lp_rad_s = v.in_range(f"{k}.lp_rad_s", lp_rad_s, 0.0, 0.5 * math.pi / dt, unit="rad/s")
@@ -671,7 +726,6 @@ class InstrumentalKalmanEstimator(Estimator):
                    _Lowpass2(c2))
         self._hold_n = int(round(self.reversal_holdoff_s / dt))
         self._a = min(1.0, dt / self.excitation_window_s)
-        self.p11 = self.p12 = self.p21 = self.p22 = 0.0
         self.excitation = 0.0
         self.n_skipped_reversal = 0
         self.n_skipped_excitation = 0
@@ -681,11 +735,7 @@ class InstrumentalKalmanEstimator(Estimator):
         self.reset(0.0, 0.0)
 
     def _reset_state(self) -> None:
-        self.p11 = self.sigma_j0 * self.sigma_j0 if self._var_j0 is None else self._var_j0
-        self.p12 = self.p21 = 0.0
-        self.p22 = self.sigma_g0 * self.sigma_g0 if self._var_g0 is None else self._var_g0
-        self.var_j_h = self.p11
-        self.var_g_h = self.p22
+        self._reset_prior()
         for f in self._f:
             f.z = 0.0
             f.primed = False
@@ -738,50 +788,25 @@ class InstrumentalKalmanEstimator(Estimator):
         if self.excitation < self.min_excitation:
             self.n_skipped_excitation += 1
             return
-        w1 = self.j_h_kgm2
-        w2 = self.g_h_nm
-        p11 = self.p11 + self.q_j
-        p12 = self.p12
-        p21 = self.p21
-        p22 = self.p22 + self.q_g
-        e = y - (x1 * w1 + x2 * w2)
-        # P z, x^T P (P is not symmetric with an instrument)
-        pz1 = p11 * z1 + p12 * x2
-        pz2 = p21 * z1 + p22 * x2
-        xp1 = x1 * p11 + x2 * p21
-        xp2 = x1 * p12 + x2 * p22
-        s = x1 * pz1 + x2 * pz2 + self.r
-        if not s > 0.0:
+        if not self._kalman_step(x1, x2, z1, y):
             return
-        k1 = pz1 / s
-        k2 = pz2 / s
-        nw1 = w1 + k1 * e
-        nw2 = w2 + k2 * e
-        if not self._ok(nw1, nw2):
-            return
-        self.j_h_kgm2 = nw1
-        self.g_h_nm = nw2
-        self.p11 = p11 - k1 * xp1
-        self.p12 = p12 - k1 * xp2
-        self.p21 = p21 - k2 * xp1
-        self.p22 = p22 - k2 * xp2
-        self.var_j_h = self.p11 if self.p11 > 0.0 else 0.0
-        self.var_g_h = self.p22 if self.p22 > 0.0 else 0.0
-        self.error_nm = e
-        self.n_updates += 1
+        if not self.p11 > 0.0:
+            self.var_j_h = 0.0  # a variance, even where rounding took P's diagonal below zero
+        if not self.p22 > 0.0:
+            self.var_g_h = 0.0
         self.last_used = True
 
     def _update(self, x1: float, x2: float, y: float) -> None:  # pragma: no cover - update() is overridden
         self.update(x1, x2, y)
 
     def describe(self) -> dict[str, Any]:
-        return {
-            "name": self.name, "r_nm2": self.r, "q_j": self.q_j, "q_g": self.q_g, "sigma_j0_kgm2": self.sigma_j0,
-            "sigma_g0_nm": self.sigma_g0, "g_rec_rad_s": self.g_rec_rad_s, "lp_rad_s": self.lp_rad_s,
-            "instrument": self.instrument, "v_min_rad_s": self.v_min_rad_s,
-            "reversal_holdoff_s": self.reversal_holdoff_s, "excitation_window_s": self.excitation_window_s,
-            "excitation_scale_s2": self.excitation_scale_s2, "min_excitation": self.min_excitation,
-        }
+        d = super().describe()
+        d.update(
+            lp_rad_s=self.lp_rad_s, instrument=self.instrument, v_min_rad_s=self.v_min_rad_s,
+            reversal_holdoff_s=self.reversal_holdoff_s, excitation_window_s=self.excitation_window_s,
+            excitation_scale_s2=self.excitation_scale_s2, min_excitation=self.min_excitation,
+        )
+        return d
 
 
 ESTIMATORS: dict[str, type] = {
