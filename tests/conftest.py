@@ -6,6 +6,8 @@
   group per test (several people run the suite on one machine at once).
 - :func:`sim_factory`: start a simulated drive in-process (``virtual``) or as a separate process
   (``udp_multicast``, ``socketcan``), stopped at teardown.
+- :func:`sim`: the usual simulated drive of the in-process service rig (tests/rigs.py): in-process on
+  the test's virtual channel, lockstep, the arm resting on the lower end stop at -0.7 rad.
 - :func:`require_socketcan`: skip with the reason when this kernel has no AF_CAN or no vcan0;
   inside ``tools/uml-vcan.sh`` (or with REHAB_HIL_REQUIRE_SOCKETCAN=1) fail instead, so a
   SocketCAN stage can never pass by skipping everything.
@@ -193,3 +195,11 @@ def sim_factory() -> Iterator[Callable[..., SimHandle]]:
     yield start
     for h in handles:
         h.stop()
+
+
+@pytest.fixture
+def sim(sim_factory: Callable[..., SimHandle], virtual_channel: str) -> SimHandle:
+    """The rig's simulated drive (tests/rigs.py ``RESTING_SIM``) on :func:`virtual_channel`."""
+    from rigs import RESTING_SIM
+
+    return sim_factory("virtual", virtual_channel, **RESTING_SIM)

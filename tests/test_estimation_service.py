@@ -7,8 +7,8 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from rigs import RESTING_SIM, run_ticks, service_config, open_and_start
 
-from hil.config.loader import compose_service_config
 from hil.errors import ConfigError
 from hil.service.safety import SupervisorState as S
 from hil.service.hilservice import HilService
@@ -18,34 +18,6 @@ TRUTH_J = 0.0325
 TRUTH_G = 2.6736
 
 
-def _cfg(channel: str, tmp_path: Path, **sections: dict[str, Any]) -> Any:
-    doc: dict[str, Any] = {
-        "bus": {"interface": "virtual", "channel": channel},
-        "drive": {"driver": "cia402", "drive_heartbeat_timeout_s": 1.0},
-        "loop": {"mode": "lockstep"},
-        "exercise": {"autostart": True, "amplitude_rad": 0.4, "period_s": 2.0, "centre_rad": 0.3},
-        "telemetry": {"data_dir": str(tmp_path / "data"), "record": False},
-        "control": {"enabled": False},
-        "safety": {"rom_min_rad": -0.7},
-    }
-    for k, v in sections.items():
-        doc[k] = {**doc.get(k, {}), **v}
-    return compose_service_config(doc, source="test")
-
-
-def _ticks(svc: HilService, n: int) -> None:
-    loop = svc.loop
-    for _ in range(n):
-        loop.wait_next()
-        svc._tick()
-        loop.tick_done()
-
-
-@pytest.fixture
-def sim(sim_factory: Any, virtual_channel: str) -> Any:
-    return sim_factory("virtual", virtual_channel, lockstep=True, theta0_rad=-0.7, theta_min_rad=-0.7)
-
-
 @pytest.mark.slow
 def test_held_still_60_s_after_an_exercise_the_feedforward_estimate_does_not_drift(
         sim: Any, virtual_channel: str, tmp_path: Path) -> None:
@@ -53,15 +25,13 @@ def test_held_still_60_s_after_an_exercise_the_feedforward_estimate_does_not_dri
     updating on the hold's biased target (stiction) and walked g_h from +0.07 % to +8 %; the
     feed-forward estimator must move by at most 0.2 % (g_h) and 0.5 % (J_H), and the accepted
     feed-forward value not at all."""
-    cfg = _cfg(virtual_channel, tmp_path, exercise={"repetitions": 3})
+    cfg = service_config(virtual_channel, tmp_path, record=False, exercise={"repetitions": 3})
     assert cfg.estimators.regressor == "velocity_difference"  # the default: a measured regressor
     svc = HilService(cfg, install_signal_handlers=False)
     try:
-        svc.open()
-        svc.sup.reset(0.0)
-        svc.loop.start()
+        open_and_start(svc)
         for _ in range(400):
-            _ticks(svc, 50)
+            run_ticks(svc, 50)
             if svc.sup.state is S.HOLDING and svc.runner.done:
                 break
         assert svc.sup.state is S.HOLDING and svc.runner.done, svc.sup.reason_text()
@@ -70,7 +40,7 @@ def test_held_still_60_s_after_an_exercise_the_feedforward_estimate_does_not_dri
         assert abs(j0 / TRUTH_J - 1) < 0.03 and abs(g0 / TRUTH_G - 1) < 0.01  # it did learn
         assert svc.ff.trusted
         used = svc.ff.g_h_used_nm
-        _ticks(svc, 60_000)
+        run_ticks(svc, 60_000)
         assert svc.sup.state is S.HOLDING
         assert abs(fe.g_h_nm / g0 - 1.0) <= 0.002, (g0, fe.g_h_nm)
         assert abs(fe.j_h_kgm2 / j0 - 1.0) <= 0.005, (j0, fe.j_h_kgm2)
@@ -98,7 +68,7 @@ def test_injected_stalls_in_lockstep_and_the_measured_regressor_keeps_j_h(
     """10 % of the time stalled (30 ms stalls, seeded) in lockstep: the drive runs on with the
     last command, the service sees each stall as an irregular sample and pauses the estimators.
     The feed-forward estimator on the measured regressor ends within 2 % of the patient."""
-    cfg = _cfg(virtual_channel, tmp_path, exercise={"repetitions": 20})
+    cfg = service_config(virtual_channel, tmp_path, record=False, exercise={"repetitions": 20})
     svc = HilService(cfg, duration_s=20.0, install_signal_handlers=False)
     svc.stalls = StallInjector(StallPlan(seed=1, fraction=0.10, stall_s=0.03), dt_s=cfg.dt_s)
     try:
@@ -125,7 +95,7 @@ def _t2_from_start(svc: HilService, n_ticks: int) -> tuple[float, float, float]:
     t0 = svc.t_s
     last_out = 0.0
     for _ in range(n_ticks // 10):
-        _ticks(svc, 10)
+        run_ticks(svc, 10)
         if abs(fe.j_h_kgm2 / TRUTH_J - 1.0) > 0.02 or abs(fe.g_h_nm / TRUTH_G - 1.0) > 0.02:
             last_out = svc.t_s - t0
     return last_out, fe.j_h_kgm2 / TRUTH_J - 1.0, fe.g_h_nm / TRUTH_G - 1.0
@@ -143,17 +113,15 @@ def test_the_identification_exercise_through_the_service_converges_faster_than_t
     results = {}
     for i, kind in enumerate(("passive_rom", "identification")):
         ch = f"{virtual_channel}-{i}"
-        sim_factory("virtual", ch, lockstep=True, theta0_rad=-0.7, theta_min_rad=-0.7)
+        sim_factory("virtual", ch, **RESTING_SIM)
         ex: dict[str, Any] = {"autostart": False, "repetitions": 6}
         if via == "config":
             ex["kind"] = kind
-        cfg = _cfg(ch, tmp_path / kind, exercise=ex)
+        cfg = service_config(ch, tmp_path / kind, record=False, exercise=ex)
         svc = HilService(cfg, install_signal_handlers=False)
         try:
-            svc.open()
-            svc.sup.reset(0.0)
-            svc.loop.start()
-            _ticks(svc, 300)
+            open_and_start(svc)
+            run_ticks(svc, 300)
             if via == "set_exercise":
                 ok, why, data = svc.execute("set_exercise", {"kind": kind})
                 assert ok and data["exercise"]["kind"] == kind, why
@@ -161,12 +129,12 @@ def test_the_identification_exercise_through_the_service_converges_faster_than_t
             ok, why, _ = svc.execute("start_exercise")
             assert ok, why
             for _ in range(300):  # enabling, the plausibility check, then the exercise
-                _ticks(svc, 10)
+                run_ticks(svc, 10)
                 if svc.sup.state is S.EXERCISING:
                     break
             assert svc.sup.state is S.EXERCISING, svc.sup.reason_text()
             while not svc.runner.on_trajectory:  # the blend from the hold angle is informative too:
-                _ticks(svc, 10)                  # count from the exercise's own start, from the prior
+                run_ticks(svc, 10)                  # count from the exercise's own start, from the prior
             svc.ff_estimator.reset(cfg.estimators.j_h0_kgm2, cfg.estimators.g_h0_nm)
             results[kind] = _t2_from_start(svc, 8000)
             assert svc.sup.state is S.EXERCISING, svc.sup.reason_text()
@@ -183,7 +151,7 @@ def test_the_identification_exercise_through_the_service_converges_faster_than_t
 
 def test_set_exercise_refuses_an_unknown_kind_and_keeps_the_planned_exercise(
         sim: Any, virtual_channel: str, tmp_path: Path) -> None:
-    cfg = _cfg(virtual_channel, tmp_path, exercise={"autostart": False})
+    cfg = service_config(virtual_channel, tmp_path, record=False, exercise={"autostart": False})
     svc = HilService(cfg, install_signal_handlers=False)
     try:
         svc.open()
@@ -201,4 +169,4 @@ def test_set_exercise_refuses_an_unknown_kind_and_keeps_the_planned_exercise(
     finally:
         svc.close()
     with pytest.raises(ConfigError, match="exercise.kind"):
-        _cfg(virtual_channel, tmp_path, exercise={"kind": "chirp"})
+        service_config(virtual_channel, tmp_path, record=False, exercise={"kind": "chirp"})

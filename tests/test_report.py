@@ -20,8 +20,8 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from rigs import open_and_start, run_ticks, service_config
 
-from hil.config.loader import compose_service_config
 from hil.service.safety import SupervisorState as S
 from hil.service.hilservice import HilService
 
@@ -29,29 +29,8 @@ pytestmark = pytest.mark.timeout(300)
 
 
 def make_cfg(channel: str, tmp_path: Path) -> Any:
-    doc: dict[str, Any] = {
-        "bus": {"interface": "virtual", "channel": channel},
-        "drive": {"driver": "cia402", "drive_heartbeat_timeout_s": 1.0},
-        "loop": {"mode": "lockstep"},
-        "exercise": {"autostart": False, "amplitude_rad": 0.4, "period_s": 2.0, "centre_rad": 0.3},
-        "telemetry": {"data_dir": str(tmp_path / "data")},
-        "control": {"enabled": False},
-        "safety": {"rom_min_rad": -0.7},
-    }
-    return compose_service_config(doc, source="test")
-
-
-@pytest.fixture
-def sim(sim_factory: Any, virtual_channel: str) -> Any:
-    return sim_factory("virtual", virtual_channel, lockstep=True, theta0_rad=-0.7, theta_min_rad=-0.7)
-
-
-def ticks(svc: HilService, n: int) -> None:
-    loop = svc.loop
-    for _ in range(n):
-        loop.wait_next()
-        svc._tick()
-        loop.tick_done()
+    """The rig's config (tests/rigs.py), the exercise started by command."""
+    return service_config(channel, tmp_path, exercise={"autostart": False})
 
 
 def ok(svc: HilService, cmd: str, args: dict[str, Any] | None = None) -> Any:
@@ -87,10 +66,8 @@ def test_session_commands_refused_without_a_session_and_checked(sim: Any, virtua
 
     svc = HilService(make_cfg(virtual_channel, tmp_path), install_signal_handlers=False)
     try:
-        svc.open()
-        svc.sup.reset(0.0)
-        svc.loop.start()
-        ticks(svc, 10)
+        open_and_start(svc)
+        run_ticks(svc, 10)
         good, reason, _ = svc.execute("add_note", {"text": "hello"})
         assert not good and "no session" in reason
         ok(svc, "start_session", {"patient_id": "P0042"})
@@ -118,10 +95,8 @@ def test_service_report_from_the_session_file(sim: Any, virtual_channel: str, tm
     svc = HilService(cfg, install_signal_handlers=False)
     svc.reports.finish_timeout_s = 280.0  # a loaded test machine; the service's own default is 10 s
     try:
-        svc.open()
-        svc.sup.reset(0.0)
-        svc.loop.start()
-        ticks(svc, 20)
+        open_and_start(svc)
+        run_ticks(svc, 20)
         ok(svc, "start_session", {"patient_id": "P0042"})
         ok(svc, "set_therapist", {"name": "Dr. A. Weber"})
         ok(svc, "add_note", {"text": "patient slept badly; started gently"})
@@ -129,7 +104,7 @@ def test_service_report_from_the_session_file(sim: Any, virtual_channel: str, tm
                                  "period_s": 2.0, "repetitions": 3})
         ok(svc, "set_support", {"level": 0.6})
         ok(svc, "start_exercise")
-        ticks(svc, 12000)  # enable, blend up from the rest angle (-40 deg), 3 repetitions, finish
+        run_ticks(svc, 12000)  # enable, blend up from the rest angle (-40 deg), 3 repetitions, finish
         snap = svc.snapshot()
         ex = snap["exercise"]
         dash_lo, dash_hi = ex["rom_achieved_min_rad"], ex["rom_achieved_max_rad"]
@@ -138,11 +113,11 @@ def test_service_report_from_the_session_file(sim: Any, virtual_channel: str, tm
         # a second exercise, stopped by an e-stop: its repetition count survives the e-stop
         ok(svc, "set_exercise", {"repetitions": 5})
         ok(svc, "start_exercise")
-        ticks(svc, 4500)
+        run_ticks(svc, 4500)
         reps_before = svc.snapshot()["exercise"]["last_rep_done"]
         assert reps_before >= 1
         ok(svc, "estop")
-        ticks(svc, 50)
+        run_ticks(svc, 50)
         assert svc.sup.state is S.ESTOP
         after = svc.snapshot()["exercise"]
         assert after["last_rep_done"] == reps_before and after["last_rep_planned"] == 5

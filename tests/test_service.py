@@ -13,7 +13,11 @@ from typing import Any
 
 import pytest
 
-from hil.config.loader import compose_service_config
+from rigs import run_ticks, service_config, open_and_start
+
+# tests/test_arm_safety.py (edited on another branch now) still imports the rig from here, by its old names
+from rigs import open_and_start as _start_manual, run_ticks as _manual, service_config as make_cfg  # noqa: F401
+
 from hil.service.safety import Reason, SupervisorState as S
 from hil.service.hilservice import ExerciseRunner, HilService, LoweringMove
 
@@ -21,32 +25,11 @@ TRUTH_J = 0.0325
 TRUTH_G = 2.6736
 
 
-def make_cfg(channel: str, tmp_path: Path, **sections: dict[str, Any]) -> Any:
-    doc: dict[str, Any] = {
-        "bus": {"interface": "virtual", "channel": channel},
-        # lockstep on a shared machine: a 100 ms stall of this process must not look like a dead master
-        "drive": {"driver": "cia402", "drive_heartbeat_timeout_s": 1.0},
-        "loop": {"mode": "lockstep"},
-        "exercise": {"autostart": True, "amplitude_rad": 0.4, "period_s": 2.0, "centre_rad": 0.3},
-        "telemetry": {"data_dir": str(tmp_path / "data")},
-        "control": {"enabled": False},
-        "safety": {"rom_min_rad": -0.7},  # the arm rests on the sim's lower end stop at -0.7 rad
-    }
-    for k, v in sections.items():
-        doc[k] = {**doc.get(k, {}), **v}
-    return compose_service_config(doc, source="test")
-
-
-@pytest.fixture
-def sim(sim_factory: Any, virtual_channel: str) -> Any:
-    return sim_factory("virtual", virtual_channel, lockstep=True, theta0_rad=-0.7, theta_min_rad=-0.7)
-
-
 def test_passive_exercise_estimates_within_3_percent_and_feedforward(sim: Any, virtual_channel: str,
                                                                      tmp_path: Path) -> None:
     # the reference regressor: the paper's estimators are consistent only on it (issue 11 made the
     # measured one the default; tests/test_estimation_service.py covers that)
-    svc = HilService(make_cfg(virtual_channel, tmp_path, estimators={"regressor": "reference"}), duration_s=10.0,
+    svc = HilService(service_config(virtual_channel, tmp_path, estimators={"regressor": "reference"}), duration_s=10.0,
                      install_signal_handlers=False)
     try:
         svc.open()
@@ -78,20 +61,6 @@ def test_passive_exercise_estimates_within_3_percent_and_feedforward(sim: Any, v
     assert sim.drive.plant.theta_rad < -0.3
 
 
-def _manual(svc: HilService, n: int) -> None:
-    loop = svc.loop
-    for _ in range(n):
-        loop.wait_next()
-        svc._tick()
-        loop.tick_done()
-
-
-def _start_manual(svc: HilService) -> None:
-    svc.open()
-    svc.sup.reset(0.0)
-    svc.loop.start()
-
-
 @pytest.mark.multiprocess
 def test_tick_retains_no_gc_tracked_objects(sim_factory: Any, mcast_group: str, tmp_path: Path,
                                             monkeypatch: pytest.MonkeyPatch) -> None:
@@ -110,18 +79,18 @@ def test_tick_retains_no_gc_tracked_objects(sim_factory: Any, mcast_group: str, 
     sim_cfg = tmp_path / "sim.yaml"
     sim_cfg.write_text(yaml.safe_dump({"sim": {"theta0_rad": -0.7, "theta_min_rad": -0.7}}), encoding="utf-8")
     sim_factory("udp_multicast", mcast_group, config=sim_cfg, lockstep=True)
-    cfg = make_cfg("unused", tmp_path, bus={"interface": "udp_multicast", "channel": mcast_group},
-                   telemetry={"record": False})
+    cfg = service_config("unused", tmp_path, bus={"interface": "udp_multicast", "channel": mcast_group},
+                         telemetry={"record": False})
     svc = HilService(cfg, install_signal_handlers=False)
     try:
-        _start_manual(svc)
-        _manual(svc, 2000)
+        open_and_start(svc)
+        run_ticks(svc, 2000)
         assert svc.sup.state is S.EXERCISING, svc.sup.reason_text()
         gc.collect()
         gc.disable()
         try:
             before = gc.get_count()[0]
-            _manual(svc, 3000)
+            run_ticks(svc, 3000)
             grown = gc.get_count()[0] - before
         finally:
             gc.enable()
@@ -134,10 +103,10 @@ def test_tick_retains_no_gc_tracked_objects(sim_factory: Any, mcast_group: str, 
 
 
 def test_commands_pause_resume_stop_estop_ack(sim: Any, virtual_channel: str, tmp_path: Path) -> None:
-    svc = HilService(make_cfg(virtual_channel, tmp_path), install_signal_handlers=False)
+    svc = HilService(service_config(virtual_channel, tmp_path), install_signal_handlers=False)
     try:
-        _start_manual(svc)
-        _manual(svc, 1500)
+        open_and_start(svc)
+        run_ticks(svc, 1500)
         assert svc.sup.state is S.EXERCISING
         ok, reason, _ = svc.execute("set_exercise", {"amplitude_rad": 0.2})
         assert not ok and "while it runs" in reason
@@ -145,16 +114,16 @@ def test_commands_pause_resume_stop_estop_ack(sim: Any, virtual_channel: str, tm
         assert ok and data == {"support_level": 0.5}
         ok, _, _ = svc.execute("pause_exercise")
         assert ok and svc.sup.state is S.HOLDING and svc.runner.paused
-        _manual(svc, 800)
+        run_ticks(svc, 800)
         assert svc.runner.rate == 0.0 and abs(svc.dtheta_ref_rad_s) < 1e-9  # slowed to rest, smoothly
         tau = svc.runner.tau_s
         ok, _, _ = svc.execute("start_exercise")
         assert ok and svc.sup.state is S.EXERCISING
-        _manual(svc, 800)
+        run_ticks(svc, 800)
         assert svc.runner.tau_s > tau  # resumed where it paused
         ok, _, _ = svc.execute("stop_exercise")
         assert ok and svc.sup.state is S.HOLDING
-        _manual(svc, 800)
+        run_ticks(svc, 800)
         assert not svc.runner.active
         # the exercise is stopped: now set_exercise is accepted, out-of-ROM is refused with a reason
         ok, reason, _ = svc.execute("set_exercise", {"amplitude_rad": 1.2, "centre_rad": 0.3})
@@ -165,7 +134,7 @@ def test_commands_pause_resume_stop_estop_ack(sim: Any, virtual_channel: str, tm
         assert not ok and "nothing to acknowledge" in reason
         ok, _, _ = svc.execute("estop")
         assert ok and svc.sup.state is S.ESTOP
-        _manual(svc, 50)
+        run_ticks(svc, 50)
         assert svc.torque_nm == 0.0 and svc.offset_nm == 0.0
         ok, reason, _ = svc.execute("start_exercise")
         assert not ok and "latched" in reason
@@ -174,12 +143,12 @@ def test_commands_pause_resume_stop_estop_ack(sim: Any, virtual_channel: str, tm
         theta_held = sim.drive.plant.theta_rad
         ok, reason, _ = svc.execute("ack_fault")
         assert ok and svc.sup.state is S.ENABLING and "resuming the hold" in reason, reason
-        _manual(svc, 100)
+        run_ticks(svc, 100)
         assert svc.sup.state is S.HOLDING, svc.sup.reason_text()
         assert abs(sim.drive.plant.theta_rad - theta_held) < 0.01
         ok, reason, _ = svc.execute("start_exercise")
         assert ok, reason
-        _manual(svc, 300)
+        run_ticks(svc, 300)
         assert svc.sup.state is S.EXERCISING
         assert svc.runner.traj.amplitude_rad == 0.2  # the new exercise
     finally:
@@ -188,29 +157,29 @@ def test_commands_pause_resume_stop_estop_ack(sim: Any, virtual_channel: str, tm
 
 def test_snapshot_names_the_feedforward_estimator_and_the_rom_achieved(sim: Any, virtual_channel: str,
                                                                         tmp_path: Path) -> None:
-    svc = HilService(make_cfg(virtual_channel, tmp_path, exercise={"ramp_s": 0.5}), install_signal_handlers=False)
+    svc = HilService(service_config(virtual_channel, tmp_path, exercise={"ramp_s": 0.5}), install_signal_handlers=False)
     try:
-        _start_manual(svc)
+        open_and_start(svc)
         snap = svc.snapshot()
         assert snap["ff_estimator"] == svc.ff_estimator.name and snap["ff_estimator"] in snap["estimates"]
         assert snap["exercise"]["rom_achieved_min_rad"] is None  # no exercise yet
         assert snap["exercise"]["autostart_pending"] is True
         for _ in range(200):
-            _manual(svc, 50)
+            run_ticks(svc, 50)
             if svc.sup.state is S.EXERCISING:
                 break
         assert svc.sup.state is S.EXERCISING, svc.sup.reason_text()
         assert svc.snapshot()["exercise"]["autostart_pending"] is False
-        _manual(svc, 10)  # the blend from the rest angle (-0.7 rad) is not part of the exercise's ROM
+        run_ticks(svc, 10)  # the blend from the rest angle (-0.7 rad) is not part of the exercise's ROM
         assert not svc.runner.on_trajectory and svc.snapshot()["exercise"]["rom_achieved_min_rad"] is None
-        _manual(svc, 5000)  # more than two 2 s periods at full amplitude
+        run_ticks(svc, 5000)  # more than two 2 s periods at full amplitude
         ex = svc.snapshot()["exercise"]
         lo, hi = ex["rom_achieved_min_rad"], ex["rom_achieved_max_rad"]
         # the arm tracks centre 0.3 +- amplitude 0.4 rad: it reached both ends, within 10 mrad
         assert lo == pytest.approx(0.3 - 0.4, abs=0.01) and hi == pytest.approx(0.3 + 0.4, abs=0.01)
         ok, _, _ = svc.execute("stop_exercise")
         assert ok
-        _manual(svc, 2000)
+        run_ticks(svc, 2000)
         ex = svc.snapshot()["exercise"]
         assert (ex["rom_achieved_min_rad"], ex["rom_achieved_max_rad"]) == (lo, hi)  # the last exercise's
     finally:
@@ -218,18 +187,18 @@ def test_snapshot_names_the_feedforward_estimator_and_the_rom_achieved(sim: Any,
 
 
 def test_stop_in_holding_lowers_then_releases(sim: Any, virtual_channel: str, tmp_path: Path) -> None:
-    svc = HilService(make_cfg(virtual_channel, tmp_path), install_signal_handlers=False)
+    svc = HilService(service_config(virtual_channel, tmp_path), install_signal_handlers=False)
     try:
-        _start_manual(svc)
-        _manual(svc, 500)
+        open_and_start(svc)
+        run_ticks(svc, 500)
         svc.execute("stop_exercise")
-        _manual(svc, 800)
+        run_ticks(svc, 800)
         ok, _, _ = svc.execute("stop_exercise")  # in HOLDING: orderly power-down
         assert ok and svc.sup.state is S.STOPPING
         rest = svc.cfg.safety.rest_angle_rad
         refs = []
         for _ in range(8000):
-            _manual(svc, 1)
+            run_ticks(svc, 1)
             if svc.sup.state is S.IDLE:
                 break
             refs.append(svc.theta_ref_rad)
@@ -244,8 +213,8 @@ def test_stop_in_holding_lowers_then_releases(sim: Any, virtual_channel: str, tm
 def test_diverging_feedforward_estimator_never_reaches_the_feedforward(sim: Any, virtual_channel: str,
                                                                        tmp_path: Path) -> None:
     # ADALINE whose learning rate grows past LMS stability (alpha_f > 1): it diverges mid-exercise.
-    cfg = make_cfg(virtual_channel, tmp_path, feedforward={"estimator": "adaline"},
-                   estimators={"params": {"adaline": {"alpha_i": 0.03, "alpha_f": 3.0, "t_max_s": 4.0}}})
+    cfg = service_config(virtual_channel, tmp_path, feedforward={"estimator": "adaline"},
+                         estimators={"params": {"adaline": {"alpha_i": 0.03, "alpha_f": 3.0, "t_max_s": 4.0}}})
     svc = HilService(cfg, duration_s=10.0, install_signal_handlers=False)
     try:
         svc.open()
@@ -265,22 +234,22 @@ def test_diverging_feedforward_estimator_never_reaches_the_feedforward(sim: Any,
 def test_session_seeds_estimators_and_records(sim: Any, virtual_channel: str, tmp_path: Path) -> None:
     from hil.patients.store import PatientStore, default_patient_root
 
-    cfg = make_cfg(virtual_channel, tmp_path, exercise={"autostart": False})
+    cfg = service_config(virtual_channel, tmp_path, exercise={"autostart": False})
     store = PatientStore(default_patient_root(cfg.telemetry.data_dir))
     store.record_session("pat-001", j_h_kgm2=0.04, g_h_nm=2.5, var_j_h=1e-6, var_g_h=1e-4,
                          started_at="2026-01-01T00:00:00+00:00", ended_at="2026-01-01T00:10:00+00:00",
                          session_file="", estimator="rls")
     svc = HilService(cfg, install_signal_handlers=False)
     try:
-        _start_manual(svc)
-        _manual(svc, 20)
+        open_and_start(svc)
+        run_ticks(svc, 20)
         ok, reason, _ = svc.execute("start_session", {"patient_id": "pat-001"})
         assert ok, reason
         assert all((e.j_h_kgm2, e.g_h_nm) == (0.04, 2.5) for e in svc.estimators)
         ok, reason, _ = svc.execute("start_session", {"patient_id": "pat-002"})
         assert not ok and "end it first" in reason
         svc.execute("start_exercise")
-        _manual(svc, 4000)
+        run_ticks(svc, 4000)
         ok, _, rec = svc.execute("end_session")
         assert ok and rec["recorded"] is True
         ok, reason, _ = svc.execute("end_session")
@@ -293,22 +262,22 @@ def test_session_seeds_estimators_and_records(sim: Any, virtual_channel: str, tm
 
 def test_drive_silence_faults_at_the_first_missing_sample_in_lockstep(sim: Any, virtual_channel: str,
                                                                       tmp_path: Path) -> None:
-    cfg = make_cfg(virtual_channel, tmp_path, service={"lockstep_timeout_s": 0.2})
+    cfg = service_config(virtual_channel, tmp_path, service={"lockstep_timeout_s": 0.2})
     svc = HilService(cfg, install_signal_handlers=False)
     try:
-        _start_manual(svc)
-        _manual(svc, 1000)
+        open_and_start(svc)
+        run_ticks(svc, 1000)
         assert svc.sup.state is S.EXERCISING
         sim.drive.set_silent(None)  # the drive stops transmitting for ever
         ticks = 0
         while svc.sup.state is not S.FAULT and ticks < 10:
-            _manual(svc, 1)
+            run_ticks(svc, 1)
             ticks += 1
         assert svc.sup.state is S.FAULT and svc.sup.reason is Reason.TPDO_TIMEOUT
         assert ticks <= 2  # lockstep: the first SYNC left unanswered (a TPDO already queued may come first)
         assert "no TPDO" in svc.sup.reason_text()
         assert svc.torque_nm == 0.0 and svc.offset_nm == 0.0
-        _manual(svc, 3)
+        run_ticks(svc, 3)
         assert svc._done and "stopped answering" in svc.last_error  # a lockstep run without its drive ends
     finally:
         svc.close()
@@ -365,11 +334,11 @@ def test_bus_port_and_can_trace_end_to_end(sim_factory: Any, mcast_group: str, t
     trace = tmp_path / "trace" / "wire.asc"
     try:
         sim_factory("udp_multicast", mcast_group, config=sim_cfg, lockstep=True)
-        cfg = make_cfg("unused", tmp_path, bus=bus, telemetry={"record": False, "can_trace": str(trace)})
+        cfg = service_config("unused", tmp_path, bus=bus, telemetry={"record": False, "can_trace": str(trace)})
         svc = HilService(cfg, install_signal_handlers=False)
         try:
-            _start_manual(svc)
-            _manual(svc, 1500)
+            open_and_start(svc)
+            run_ticks(svc, 1500)
             assert svc.sup.state is S.EXERCISING, svc.sup.reason_text()
             assert svc.summary()["can_trace_file"] == str(trace)
         finally:
@@ -402,17 +371,17 @@ def test_a_stall_inside_a_tick_pauses_the_estimators_from_the_late_sync(sim_fact
 
     sim_factory("virtual", virtual_channel, lockstep=False, theta0_rad=-0.7, theta_min_rad=-0.7)
     # watchdogs wide enough that the injected 40 ms stall plus one of the VM's own cannot fault it
-    cfg = make_cfg(virtual_channel, tmp_path, loop={"mode": "realtime"}, telemetry={"record": False},
-                   safety={"tpdo_timeout_s": 0.5, "max_overrun_streak": 1000,
+    cfg = service_config(virtual_channel, tmp_path, loop={"mode": "realtime"}, telemetry={"record": False},
+                         safety={"tpdo_timeout_s": 0.5, "max_overrun_streak": 1000,
                            # this test is about the estimators' pause, not the feedback watchdogs
                            # (this VM under load trips them without any fault): as wide as main's
                            "stale_feedback_s": 0.5, "max_feedback_lag_s": 0.5, "osc_current_a": 20.0,
                            "plausibility_check": False})
     svc = HilService(cfg, install_signal_handlers=False)
     try:
-        _start_manual(svc)
+        open_and_start(svc)
         for _ in range(100):
-            _manual(svc, 50)
+            run_ticks(svc, 50)
             if svc.sup.state is S.EXERCISING and svc.est_updates > 200:
                 break
         assert svc.sup.state is S.EXERCISING and svc.est_updates > 200, svc.sup.reason_text()
@@ -438,9 +407,9 @@ def test_a_stall_inside_a_tick_pauses_the_estimators_from_the_late_sync(sim_fact
         assert svc._holdoff_until_s >= t_stalled + 0.04 + cfg.estimators.gap_holdoff_s - 0.002
         updates = svc.est_updates
         while svc.t_s < t_stalled + 0.04 + cfg.estimators.gap_holdoff_s - 0.002:
-            _manual(svc, 1)
+            run_ticks(svc, 1)
         assert svc.est_updates == updates, "samples within the pause reached the estimators"
-        _manual(svc, 200)
+        run_ticks(svc, 200)
         assert svc.est_updates > updates  # and estimation resumes afterwards
     finally:
         svc.close()

@@ -5,46 +5,19 @@ from __future__ import annotations
 
 import random
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
 import can
 import pytest
 import yaml
+from rigs import run_ticks, service_config, open_and_start
 
-from hil.config.loader import compose_service_config
 from hil.service.control import ControlClient
 from hil.service.safety import SupervisorState as S
 from hil.service.hilservice import HilService
-
-
-def make_cfg(channel: str, tmp_path: Path, **sections: dict[str, Any]) -> Any:
-    doc: dict[str, Any] = {
-        "bus": {"interface": "virtual", "channel": channel},
-        "drive": {"driver": "cia402", "drive_heartbeat_timeout_s": 1.0},
-        "loop": {"mode": "lockstep"},
-        "exercise": {"autostart": True, "amplitude_rad": 0.4, "period_s": 2.0, "centre_rad": 0.3},
-        "telemetry": {"data_dir": str(tmp_path / "data"), "record": False},
-        "control": {"enabled": False},
-        "safety": {"rom_min_rad": -0.7},
-    }
-    for k, v in sections.items():
-        doc[k] = {**doc.get(k, {}), **v}
-    return compose_service_config(doc, source="test")
-
-
-def _manual(svc: HilService, n: int) -> None:
-    loop = svc.loop
-    for _ in range(n):
-        loop.wait_next()
-        svc._tick()
-        loop.tick_done()
-
-
-def _start_manual(svc: HilService) -> None:
-    svc.open()
-    svc.sup.reset(0.0)
-    svc.loop.start()
 
 
 @pytest.mark.multiprocess
@@ -59,16 +32,16 @@ def test_garbage_datagrams_on_the_bus_are_counted_and_only_a_flood_faults(sim_fa
     sim_cfg = tmp_path / "sim.yaml"
     sim_cfg.write_text(yaml.safe_dump({"bus": bus, "sim": {"theta0_rad": -0.7, "theta_min_rad": -0.7}}))
     sim_factory("udp_multicast", mcast_group, config=sim_cfg, lockstep=True)
-    svc = HilService(make_cfg("unused", tmp_path, bus=bus), install_signal_handlers=False)
+    svc = HilService(service_config("unused", tmp_path, record=False, bus=bus), install_signal_handlers=False)
     attacker = can.Bus(interface="udp_multicast", channel=mcast_group, port=port, receive_own_messages=False)
     try:
-        _start_manual(svc)
-        _manual(svc, 1500)
+        open_and_start(svc)
+        run_ticks(svc, 1500)
         assert svc.sup.state is S.EXERCISING, svc.sup.reason_text()
         for _ in range(5):
             attacker._multicast.send(b"\x00not a python-can message")  # the raw datagram
         samples = svc.drive.state.sample_index
-        _manual(svc, 300)
+        run_ticks(svc, 300)
         assert svc.sup.state is S.EXERCISING, svc.sup.reason_text()
         assert svc.drive.rx_errors == 5 and svc.drive.bus_ok
         assert svc.drive.duplicate_frames == 0  # our own echoes (udp_multicast) are not a second producer
@@ -78,7 +51,7 @@ def test_garbage_datagrams_on_the_bus_are_counted_and_only_a_flood_faults(sim_fa
         # sustained: past drive.bus_error_limit_per_s (20) within a second, the supervisor faults
         for _ in range(40):
             attacker._multicast.send(b"\xff" * 7)
-        _manual(svc, 20)
+        run_ticks(svc, 20)
         assert svc.sup.state is S.FAULT and "bus" in svc.sup.reason_text().lower()
         assert "receive errors" in svc.drive.bus_fault_text
         assert svc.summary()["bus_health"]["rx_errors"] == 45
@@ -87,54 +60,50 @@ def test_garbage_datagrams_on_the_bus_are_counted_and_only_a_flood_faults(sim_fa
         svc.close()
 
 
-@pytest.mark.multiprocess
-def test_a_second_producer_of_tpdo1_faults(sim_factory: Any, virtual_channel: str, tmp_path: Path) -> None:
-    """A second node sending the drive's TPDO1 COB-ID was accepted without notice."""
-    sim_factory("virtual", virtual_channel, lockstep=True, theta0_rad=-0.7, theta_min_rad=-0.7)
-    svc = HilService(make_cfg(virtual_channel, tmp_path), install_signal_handlers=False)
-    rogue = can.Bus(interface="virtual", channel=virtual_channel, receive_own_messages=False)
+@contextmanager
+def _exercising_with_a_rogue(channel: str, tmp_path: Path) -> Iterator[tuple[HilService, can.BusABC]]:
+    """The service exercising the arm (1500 ticks in), and a second node on its bus; both closed after."""
+    svc = HilService(service_config(channel, tmp_path, record=False), install_signal_handlers=False)
+    rogue = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
     try:
-        _start_manual(svc)
-        _manual(svc, 1500)
+        open_and_start(svc)
+        run_ticks(svc, 1500)
         assert svc.sup.state is S.EXERCISING, svc.sup.reason_text()
+        yield svc, rogue
+    finally:
+        rogue.shutdown()
+        svc.close()
+
+
+@pytest.mark.multiprocess
+def test_a_second_producer_of_tpdo1_faults(sim: Any, virtual_channel: str, tmp_path: Path) -> None:
+    """A second node sending the drive's TPDO1 COB-ID was accepted without notice."""
+    with _exercising_with_a_rogue(virtual_channel, tmp_path) as (svc, rogue):
         frame = can.Message(arbitration_id=0x181, data=bytes.fromhex("3700000000000000"), is_extended_id=False)
         for _ in range(10):
             rogue.send(frame)
-            _manual(svc, 1)
+            run_ticks(svc, 1)
         assert svc.sup.state is S.FAULT, svc.sup.reason_text()
         assert svc.drive.duplicate_frames >= 3
         assert "0x181" in svc.drive.bus_fault_text and "more TPDO1 frames than SYNCs" in svc.drive.bus_fault_text
-    finally:
-        rogue.shutdown()
-        svc.close()
 
 
 @pytest.mark.multiprocess
-def test_a_sync_or_rpdo_from_someone_else_faults(sim_factory: Any, virtual_channel: str, tmp_path: Path) -> None:
-    sim_factory("virtual", virtual_channel, lockstep=True, theta0_rad=-0.7, theta_min_rad=-0.7)
-    svc = HilService(make_cfg(virtual_channel, tmp_path), install_signal_handlers=False)
-    rogue = can.Bus(interface="virtual", channel=virtual_channel, receive_own_messages=False)
-    try:
-        _start_manual(svc)
-        _manual(svc, 1500)
-        assert svc.sup.state is S.EXERCISING
+def test_a_sync_or_rpdo_from_someone_else_faults(sim: Any, virtual_channel: str, tmp_path: Path) -> None:
+    with _exercising_with_a_rogue(virtual_channel, tmp_path) as (svc, rogue):
         for _ in range(3):
             rogue.send(can.Message(arbitration_id=0x201, data=bytes(6), is_extended_id=False))
-            _manual(svc, 1)
+            run_ticks(svc, 1)
         assert svc.sup.state is S.FAULT
         assert "0x201" in svc.drive.bus_fault_text
-    finally:
-        rogue.shutdown()
-        svc.close()
 
 
 @pytest.mark.multiprocess
-def test_a_dead_control_server_pauses_the_exercise_and_is_restarted(sim_factory: Any, virtual_channel: str,
+def test_a_dead_control_server_pauses_the_exercise_and_is_restarted(sim: Any, virtual_channel: str,
                                                                    tmp_path: Path) -> None:
     """The e-stop path died silently: clients connected but got no reply, and the exercise ran on."""
-    sim_factory("virtual", virtual_channel, lockstep=True, theta0_rad=-0.7, theta_min_rad=-0.7)
     sock = tmp_path / "run" / "control.sock"
-    svc = HilService(make_cfg(virtual_channel, tmp_path, control={"enabled": True, "socket_path": str(sock)}),
+    svc = HilService(service_config(virtual_channel, tmp_path, record=False, control={"enabled": True, "socket_path": str(sock)}),
                      install_signal_handlers=False)
 
     class Boom(BaseException):
@@ -144,8 +113,8 @@ def test_a_dead_control_server_pauses_the_exercise_and_is_restarted(sim_factory:
         raise Boom("the server's own machinery failed")
 
     try:
-        _start_manual(svc)
-        _manual(svc, 1500)
+        open_and_start(svc)
+        run_ticks(svc, 1500)
         assert svc.sup.state is S.EXERCISING
         good = svc.control._provider
         svc.control._provider = dies
@@ -156,7 +125,7 @@ def test_a_dead_control_server_pauses_the_exercise_and_is_restarted(sim_factory:
                 time.sleep(0.01)
         assert not svc.control.running
         svc.control._provider = good
-        _manual(svc, 1)  # within one tick
+        run_ticks(svc, 1)  # within one tick
         assert svc.sup.state is S.HOLDING and svc.runner.paused
         assert svc.control_deaths == 1 and "control server died" in svc.last_error
         svc._restart_control()  # what housekeeping does off the tick
@@ -166,7 +135,7 @@ def test_a_dead_control_server_pauses_the_exercise_and_is_restarted(sim_factory:
             i = c.send("estop")
             deadline = time.monotonic() + 3
             while svc.sup.state is not S.ESTOP and time.monotonic() < deadline:
-                _manual(svc, 1)
+                run_ticks(svc, 1)
                 time.sleep(0.001)
             assert svc.sup.state is S.ESTOP
             assert c.wait_reply(i)["ok"]
@@ -196,25 +165,24 @@ def tiny_fs(tmp_path: Path):
 
 @pytest.mark.multiprocess
 def test_a_full_disk_reaches_the_snapshot_and_the_summary_and_the_arm_stays_held(
-        sim_factory: Any, virtual_channel: str, tmp_path: Path, tiny_fs: Path) -> None:
+        sim: Any, virtual_channel: str, tmp_path: Path, tiny_fs: Path) -> None:
     """With the session on a 2 MB tmpfs the writer stopped with ENOSPC after 7 s: one log line,
     nothing in the summary JSON, the snapshot or the dashboard."""
-    sim_factory("virtual", virtual_channel, lockstep=True, theta0_rad=-0.7, theta_min_rad=-0.7)
-    cfg = make_cfg(virtual_channel, tmp_path, telemetry={"data_dir": str(tiny_fs), "record": True, "min_free_s": 1.0},
-                   control={"enabled": True, "socket_path": str(tmp_path / "run" / "c.sock")})
+    cfg = service_config(virtual_channel, tmp_path, telemetry={"data_dir": str(tiny_fs), "record": True, "min_free_s": 1.0},
+                         control={"enabled": True, "socket_path": str(tmp_path / "run" / "c.sock")})
     svc = HilService(cfg, install_signal_handlers=False)
     try:
-        _start_manual(svc)
+        open_and_start(svc)
         with ControlClient(tmp_path / "run" / "c.sock", timeout_s=2.0) as client:
             client.request("subscribe", {"rate_hz": 1.0})
-            _manual(svc, 1500)
+            run_ticks(svc, 1500)
             assert svc.sup.state is S.EXERCISING
             assert svc.snapshot()["recording"]["ok"] is True
             deadline = time.monotonic() + 60
             while svc.writer.error is None and time.monotonic() < deadline:
-                _manual(svc, 200)
+                run_ticks(svc, 200)
             assert svc.writer.error is not None
-            _manual(svc, 500)
+            run_ticks(svc, 500)
             rec = svc.snapshot()["recording"]
             assert rec["ok"] is False and rec["errno"] == 28 and "No space left" in rec["error"]
             assert rec["records_lost"] >= 500
@@ -232,8 +200,8 @@ def test_a_session_that_cannot_fit_is_refused_before_it_starts(virtual_channel: 
                                                                tiny_fs: Path) -> None:
     from hil.errors import InitializationError
 
-    cfg = make_cfg(virtual_channel, tmp_path, telemetry={"data_dir": str(tiny_fs), "record": True,
-                                                         "min_free_s": 60.0})
+    cfg = service_config(virtual_channel, tmp_path, telemetry={"data_dir": str(tiny_fs), "record": True,
+                         "min_free_s": 60.0})
     svc = HilService(cfg, install_signal_handlers=False)
     with pytest.raises(InitializationError, match="not enough free space"):
         svc.open()
@@ -248,7 +216,7 @@ def test_a_session_directory_of_another_user_is_refused(virtual_channel: str, tm
     data = tmp_path / "data"
     (data / "sessions").mkdir(parents=True)
     os.chown(data / "sessions", 12345, 12345)
-    svc = HilService(make_cfg(virtual_channel, tmp_path, telemetry={"data_dir": str(data), "record": True}),
+    svc = HilService(service_config(virtual_channel, tmp_path, telemetry={"data_dir": str(data), "record": True}),
                      install_signal_handlers=False)
     with pytest.raises(InitializationError, match="another user"):
         svc.open()

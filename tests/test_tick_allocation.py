@@ -32,7 +32,7 @@ from typing import Any
 
 import pytest
 import yaml
-from test_service import _manual, _start_manual, make_cfg
+from rigs import open_and_start, run_ticks, service_config
 
 from hil.service.safety import SupervisorState as S
 from hil.service.hilservice import HilService
@@ -48,8 +48,8 @@ def _service(sim_factory: Any, mcast_group: str, tmp_path: Path, monkeypatch: py
     sim_cfg = tmp_path / "sim.yaml"
     sim_cfg.write_text(yaml.safe_dump({"sim": {"theta0_rad": -0.7, "theta_min_rad": -0.7}}), encoding="utf-8")
     sim_factory("udp_multicast", mcast_group, config=sim_cfg, lockstep=True)
-    cfg = make_cfg("unused", tmp_path, bus={"interface": "udp_multicast", "channel": mcast_group},
-                   telemetry={"record": False})  # estimators: the default runs all five
+    cfg = service_config("unused", tmp_path, bus={"interface": "udp_multicast", "channel": mcast_group},
+                         telemetry={"record": False})  # estimators: the default runs all five
     return HilService(cfg, install_signal_handlers=False)
 
 
@@ -157,7 +157,7 @@ def measure(svc: HilService, n: int = N, per_stage: bool = False) -> dict[str, A
         meter.wrap(noop, "f", "noop")  # the meter's own cost, in the same heap state as the stages
     tracemalloc.start(8)
     try:
-        _manual(svc, 50)  # tracemalloc's own first-use allocations
+        run_ticks(svc, 50)  # tracemalloc's own first-use allocations
         snap0 = tracemalloc.take_snapshot()
         cur0 = tracemalloc.get_traced_memory()[0]
         for i in range(n):
@@ -208,8 +208,8 @@ def net_stage_bytes(staged: dict[str, Any], noise_per_call: float) -> dict[str, 
 def run_measurement(sim_factory: Any, mcast_group: str, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> dict:
     svc = _service(sim_factory, mcast_group, tmp_path, monkeypatch)
     try:
-        _start_manual(svc)
-        _manual(svc, N_WARM)
+        open_and_start(svc)
+        run_ticks(svc, N_WARM)
         assert svc.sup.state is S.EXERCISING, svc.sup.reason_text()
         updates0 = svc.est_updates
         whole = measure(svc)

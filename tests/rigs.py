@@ -1,0 +1,80 @@
+"""The rig of the in-process service tests: a HilService and a simulated drive in lockstep on a bus.
+
+The service runs in the test's thread and its tick is driven by hand, so every run is the same: in
+lockstep the simulated drive answers each SYNC, and ``loop.wait_next()`` waits for that answer,
+not for a deadline. The simulated drive itself comes from the ``sim_factory`` fixture, or the
+``sim`` fixture (tests/conftest.py) for the usual one: in-process, lockstep, the arm resting on the
+lower end stop at -0.7 rad.
+
+- :func:`service_doc`, :func:`service_config`: the service's config for that rig, with sections
+  merged over it key by key.
+- :func:`open_and_start`: open the service, reset the supervisor and start the loop, without
+  :meth:`HilService.run`.
+- :func:`run_ticks`: drive ``n`` ticks by hand.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+from hil.config.loader import ServiceConfig, compose_service_config
+from hil.service.hilservice import HilService
+
+#: The simulated drive's overrides for the usual rig: lockstep, the arm on the lower end stop.
+RESTING_SIM: dict[str, Any] = {"lockstep": True, "theta0_rad": -0.7, "theta_min_rad": -0.7}
+
+
+def service_doc(
+    channel: str, tmp_path: Path, *, record: bool = True, **sections: dict[str, Any]
+) -> dict[str, Any]:
+    """The service config document of the rig, before validation.
+
+    Args:
+        channel: Virtual-bus channel (the ``virtual_channel`` fixture); a ``bus`` section replaces it.
+        tmp_path: Where the session files go (``tmp_path / "data"``).
+        record: False: no session file (``telemetry.record: false``); the ring is still filled.
+        **sections: Per section, keys that replace or add to the rig's (``exercise={"repetitions": 3}``).
+    """
+    doc: dict[str, Any] = {
+        "bus": {"interface": "virtual", "channel": channel},
+        # lockstep on a shared machine: a 100 ms stall of this process must not look like a dead master
+        "drive": {"driver": "cia402", "drive_heartbeat_timeout_s": 1.0},
+        "loop": {"mode": "lockstep"},
+        "exercise": {"autostart": True, "amplitude_rad": 0.4, "period_s": 2.0, "centre_rad": 0.3},
+        "telemetry": {"data_dir": str(tmp_path / "data")},
+        "control": {"enabled": False},
+        "safety": {"rom_min_rad": -0.7},  # the arm rests on the sim's lower end stop at -0.7 rad
+    }
+    if not record:
+        doc["telemetry"]["record"] = False
+    for k, v in sections.items():
+        doc[k] = {**doc.get(k, {}), **v}
+    return doc
+
+
+def service_config(
+    channel: str, tmp_path: Path, *, record: bool = True, **sections: dict[str, Any]
+) -> ServiceConfig:
+    """:func:`service_doc`, validated (``hil.config.loader.compose_service_config``).
+
+    Raises:
+        ConfigError: A section the loader refuses.
+    """
+    return compose_service_config(service_doc(channel, tmp_path, record=record, **sections), source="test")
+
+
+def open_and_start(svc: HilService) -> None:
+    """Open the service, reset the supervisor and start the loop: ready for :func:`run_ticks`."""
+    svc.open()
+    svc.sup.reset(0.0)
+    svc.loop.start()
+
+
+def run_ticks(svc: HilService, n: int) -> None:
+    """Drive ``n`` ticks by hand: wait for the period (in lockstep: the drive's answer), tick, account."""
+    loop = svc.loop
+    for _ in range(n):
+        loop.wait_next()
+        svc._tick()
+        loop.tick_done()
