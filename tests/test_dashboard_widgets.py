@@ -84,3 +84,21 @@ def test_repetitions_of_the_last_exercise_survive_its_end() -> None:
     assert exercise_reps(after_estop) == (4, 10, True)
     assert "repetitions 4 of 10 (last exercise)" in format_exercise_clinical(after_estop).plain
 
+
+
+def test_both_exercise_panels_name_the_same_status() -> None:
+    from hil.dashboard.widgets import MISSING, format_exercise_clinical
+
+    cases = [
+        (_snap(0.1, running=True, paused=True), "PAUSED"),  # paused wins over running
+        (_snap(0.1, running=True), "RUNNING"),
+        (_snap(0.1, running=False), "not running"),
+        ({"theta_rad": 0.1}, "not running"),  # a snapshot without an exercise section
+    ]
+    for fmt in (format_exercise, format_exercise_clinical):
+        for snap, status in cases:
+            text = fmt(snap).plain
+            assert status in text, (fmt.__name__, snap, text)
+            assert all(other not in text for _, other in cases if other != status), (fmt.__name__, text)
+        assert MISSING in fmt(None).plain
+        assert all(s not in fmt(None).plain for s in ("PAUSED", "RUNNING", "not running"))

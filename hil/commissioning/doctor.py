@@ -580,16 +580,9 @@ def parse_cpu_list(text: str) -> set[int]:
     Raises:
         ValueError: The text is not a CPU list.
     """
-    cpus: set[int] = set()
-    for part in text.strip().split(","):
-        if not part:
-            continue
-        if "-" in part:
-            a, b = part.split("-", 1)
-            cpus.update(range(int(a), int(b) + 1))
-        else:
-            cpus.add(int(part))
-    return cpus
+    from hil.config.unitfile import parse_cpu_set
+
+    return parse_cpu_set(text, separators=",")
 
 
 def check_realtime(opts: DoctorOptions) -> list[Check]:

@@ -91,14 +91,19 @@ def parse_service(text: str) -> dict[str, str]:
     return out
 
 
-def parse_cpu_set(text: str) -> set[int]:
-    """``"1 2"``, ``"1,2"``, ``"0-3"`` -> a set of CPU indices.
+def parse_cpu_set(text: str, *, separators: str = r"[\s,]+") -> set[int]:
+    """``"1 2"``, ``"1,2"``, ``"0-3"`` -> a set of CPU indices; ``""`` gives an empty set.
+
+    Args:
+        text: The CPU list.
+        separators: Regular expression between the items: white space or commas (systemd's
+            ``CPUAffinity=``); ``","`` for the kernel's lists (``/sys/devices/system/cpu/isolated``).
 
     Raises:
         ValueError: Not a CPU list.
     """
     cpus: set[int] = set()
-    for part in re.split(r"[\s,]+", text.strip()):
+    for part in re.split(separators, text.strip()):
         if not part:
             continue
         if "-" in part:

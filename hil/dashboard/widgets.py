@@ -160,17 +160,21 @@ class RomTracker:
             self.max_rad = theta if self.max_rad is None else max(self.max_rad, theta)
 
 
+def _exercise_status(snapshot: Mapping[str, Any] | None, ex: Mapping[str, Any]) -> str:
+    """``PAUSED``, ``RUNNING``, ``not running``, or :data:`MISSING` with no snapshot; ``ex`` its exercise section."""
+    if ex.get("paused"):
+        return "PAUSED"
+    if ex.get("running"):
+        return "RUNNING"
+    if snapshot is None:
+        return MISSING
+    return "not running"
+
+
 def format_exercise(snapshot: Mapping[str, Any] | None, rom: RomTracker | None = None) -> Text:
     """Exercise progress: running/paused, repetitions done/planned, time, ROM achieved, plan."""
     ex = _section(snapshot or {}, "exercise")
-    if ex.get("paused"):
-        status = "PAUSED"
-    elif ex.get("running"):
-        status = "RUNNING"
-    elif snapshot is None:
-        status = MISSING
-    else:
-        status = "not running"
+    status = _exercise_status(snapshot, ex)
     rep_done = num(ex.get("rep_done"))
     rep_planned = num(ex.get("rep_planned"))
     reps = f"{int(rep_done) if rep_done is not None else MISSING}/" + (
@@ -598,14 +602,7 @@ def format_feedback(snapshot: Mapping[str, Any] | None) -> Text | None:
 def format_exercise_clinical(snapshot: Mapping[str, Any] | None, rom: RomTracker | None = None) -> Text:
     """The exercise in clinical units: status, repetitions, time, range achieved and planned."""
     ex = _section(snapshot or {}, "exercise")
-    if ex.get("paused"):
-        status = "PAUSED"
-    elif ex.get("running"):
-        status = "RUNNING"
-    elif snapshot is None:
-        status = MISSING
-    else:
-        status = "not running"
+    status = _exercise_status(snapshot, ex)
     done, planned, last = exercise_reps(snapshot)
     reps = f"{MISSING if done is None else done} of {MISSING if planned is None else planned}"
     lo = rom.min_rad if rom is not None else None
