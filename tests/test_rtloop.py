@@ -209,6 +209,17 @@ def test_loop_config_from_mapping():
         LoopConfig.from_mapping({"realtime": {"lock_memory": "yes"}})
 
 
+
+def test_an_unknown_key_of_loop_or_realtime_names_the_key_the_file_and_the_allowed_keys():
+    with pytest.raises(ConfigError) as err:
+        LoopConfig.from_mapping({"period_s": 0.001, "perod_s": 0.001, "mdoe": "lockstep"}, source="x.yaml")
+    assert (err.value.message, err.value.key, err.value.source) == ("unknown key", "loop.perod_s", "x.yaml")
+    assert err.value.allowed == "late_threshold_s, mode, period_s, realtime, spin_s"
+    with pytest.raises(ConfigError) as err:
+        RealtimeConfig.from_mapping({"priorty": 10}, source="y.yaml")
+    assert (err.value.message, err.value.key, err.value.source) == ("unknown key", "realtime.priorty", "y.yaml")
+    assert err.value.allowed == "cpus, lock_memory, priority, switch_interval_s, timer_slack_ns"
+
 # ---------------------------------------------------------------- GC and allocation
 
 

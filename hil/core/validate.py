@@ -74,6 +74,20 @@ def one_of(key: str, value: Any, allowed: tuple[str, ...], source: str | None = 
     return str(value)
 
 
+def known_keys(section: str, data: Mapping[str, Any], allowed: set[str], source: str | None = None) -> None:
+    """Raise ConfigError naming the first key of ``data`` (in its order) that is not in ``allowed``.
+
+    Args:
+        section: Dotted name of the section (the error's key is ``section.key``).
+        data: The section's mapping.
+        allowed: The keys the section takes.
+        source: File the mapping came from.
+    """
+    for key in data:
+        if key not in allowed:
+            raise ConfigError("unknown key", key=f"{section}.{key}", allowed=", ".join(sorted(allowed)), source=source)
+
+
 def dataclass_from_mapping(cls: Any, data: Any, key: str, source: str | None = None) -> Any:
     """Build the frozen config dataclass ``cls`` from a YAML mapping, strictly.
 

@@ -133,10 +133,7 @@ class RealtimeConfig:
         Raises:
             ConfigError: Unknown key or a value out of range (names the key and the range).
         """
-        allowed = {"priority", "cpus", "timer_slack_ns", "lock_memory", "switch_interval_s"}
-        for key in data:
-            if key not in allowed:
-                raise ConfigError("unknown key", key=f"realtime.{key}", allowed=", ".join(sorted(allowed)), source=source)
+        v.known_keys("realtime", data, {"priority", "cpus", "timer_slack_ns", "lock_memory", "switch_interval_s"}, source)
         try:
             cpus = data.get("cpus")
             if cpus is not None and not isinstance(cpus, (list, tuple)):
@@ -189,10 +186,7 @@ class LoopConfig:
         Raises:
             ConfigError: Unknown key or a value out of range (names the key and the range).
         """
-        allowed = {"period_s", "mode", "spin_s", "late_threshold_s", "realtime"}
-        for key in data:
-            if key not in allowed:
-                raise ConfigError("unknown key", key=f"loop.{key}", allowed=", ".join(sorted(allowed)), source=source)
+        v.known_keys("loop", data, {"period_s", "mode", "spin_s", "late_threshold_s", "realtime"}, source)
         try:
             mode = v.one_of("loop.mode", data.get("mode", "realtime"), tuple(m.value for m in LoopMode))
             rt = data.get("realtime") or {}
