@@ -1,4 +1,6 @@
-"""The rig of the in-process service tests: a HilService and a simulated drive in lockstep on a bus.
+"""What several test files share: the in-process service rig, and loading a script of tools/.
+
+The service rig: a HilService and a simulated drive in lockstep on a bus.
 
 The service runs in the test's thread and its tick is driven by hand, so every run is the same: in
 lockstep the simulated drive answers each SYNC, and ``loop.wait_next()`` waits for that answer,
@@ -11,15 +13,22 @@ lower end stop at -0.7 rad.
 - :func:`open_and_start`: open the service, reset the supervisor and start the loop, without
   :meth:`HilService.run`.
 - :func:`run_ticks`: drive ``n`` ticks by hand.
+
+:func:`load_tool` imports a script of ``tools/`` (not a package) as a module, for the tests of
+what it computes.
 """
 
 from __future__ import annotations
 
+import importlib.util
+from types import ModuleType
 from pathlib import Path
 from typing import Any
 
 from hil.config.loader import ServiceConfig, compose_service_config
 from hil.service.hilservice import HilService
+
+TOOLS = Path(__file__).resolve().parents[1] / "tools"
 
 #: The simulated drive's overrides for the usual rig: lockstep, the arm on the lower end stop.
 RESTING_SIM: dict[str, Any] = {"lockstep": True, "theta0_rad": -0.7, "theta_min_rad": -0.7}
@@ -78,3 +87,12 @@ def run_ticks(svc: HilService, n: int) -> None:
         loop.wait_next()
         svc._tick()
         loop.tick_done()
+
+
+def load_tool(name: str) -> ModuleType:
+    """Import ``tools/<name>.py`` as a module named ``name`` (not entered in ``sys.modules``)."""
+    spec = importlib.util.spec_from_file_location(name, TOOLS / f"{name}.py")
+    assert spec is not None and spec.loader is not None, name
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod

@@ -227,12 +227,9 @@ def test_drive_without_torque_actual_reports_current_times_kt(sim_factory: Any, 
 
 def test_bus_budget_rows_behind_the_readme() -> None:
     """tools/bench_driver.py's bus budget (worst-case stuffing): what the README's table says."""
-    import importlib.util
+    from rigs import load_tool
 
-    spec = importlib.util.spec_from_file_location("bench_driver", Path(__file__).resolve().parent.parent / "tools"
-                                                  / "bench_driver.py")
-    bench = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(bench)
+    bench = load_tool("bench_driver")
     rows = {}
     for name in ("epos4", "generic"):
         _spec, prof = bench._profile_layouts(name)

@@ -11,7 +11,6 @@ the misbehaving services the link must survive, not stand-ins for the real one.
 from __future__ import annotations
 
 import asyncio
-import importlib.util
 import json
 import math
 import os
@@ -25,6 +24,7 @@ from pathlib import Path
 from typing import Any, Callable, Iterator
 
 import pytest
+from rigs import load_tool
 
 from hil.service.control import ControlClient
 from hil.dashboard.client import LinkPhase, NotConnectedError, ServiceLink, ServiceProtocolError
@@ -61,16 +61,8 @@ LOCKSTEP = os.environ.get("HIL_DASHBOARD_REALTIME", "") != "1"
 UI_TEST_WATCHDOGS = {"drive": {"drive_heartbeat_timeout_s": 3.0}, "service": {"lockstep_timeout_s": 3.0}}
 
 
-def _load_tool() -> Any:
-    """``tools/dashboard_load.py`` holds :class:`ServiceUnderTest` (shared with the benchmark)."""
-    spec = importlib.util.spec_from_file_location("dashboard_load", REPO / "tools" / "dashboard_load.py")
-    mod = importlib.util.module_from_spec(spec)
-    assert spec.loader is not None
-    spec.loader.exec_module(mod)
-    return mod
-
-
-TOOL = _load_tool()
+#: ``tools/dashboard_load.py`` holds :class:`ServiceUnderTest` (shared with the benchmark).
+TOOL: Any = load_tool("dashboard_load")
 
 
 @pytest.fixture

@@ -10,7 +10,6 @@ Set ``HIL_TMUX_CAPTURE_DIR`` to keep the captures (the README's screenshots in d
 
 from __future__ import annotations
 
-import importlib.util
 import os
 import re
 import shutil
@@ -22,6 +21,7 @@ from pathlib import Path
 from typing import Any, Callable, Iterator
 
 import pytest
+from rigs import load_tool
 
 from hil.service.control import ControlClient
 
@@ -70,15 +70,7 @@ def test_committed_capture_fixture() -> None:
 UI_TEST_WATCHDOGS = {"drive": {"drive_heartbeat_timeout_s": 3.0}, "service": {"lockstep_timeout_s": 10.0}}
 
 
-def _load_tool() -> Any:
-    spec = importlib.util.spec_from_file_location("dashboard_load", REPO / "tools" / "dashboard_load.py")
-    mod = importlib.util.module_from_spec(spec)
-    assert spec.loader is not None
-    spec.loader.exec_module(mod)
-    return mod
-
-
-TOOL = _load_tool()
+TOOL: Any = load_tool("dashboard_load")
 
 
 @pytest.fixture(scope="module")

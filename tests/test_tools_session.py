@@ -242,12 +242,9 @@ def test_bench_session_size_prints_before_and_after(session_file: Path):
 
 
 def _plot_module():
-    import importlib.util
+    from rigs import load_tool
 
-    spec = importlib.util.spec_from_file_location("plot_session", PLOT)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_tool("plot_session")
 
 
 def test_plot_session_uses_the_header_truth_titles_and_the_applied_feedforward(tmp_path: Path):
