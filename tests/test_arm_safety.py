@@ -21,6 +21,7 @@ from typing import Any
 import pytest
 
 from drivers.base import DrivePhase
+from hil.errors import ConfigError
 from hil.service.safety import Reason, SupervisorState as S
 from hil.service.hilservice import HilService
 from test_service import _manual, _start_manual, make_cfg
@@ -487,7 +488,7 @@ def test_the_current_clamp_is_what_the_exercise_needs(tmp_path: Path) -> None:
     assert sup.torque_limit_nm == pytest.approx(lim.current_envelope_margin * need * 1.4)
     # a faster, larger exercise needs more, but never more than max_current_a
     assert sup.set_current_envelope(exercise_current_need_a(PAPER_ROBOT, 0.065, 3.5, 1.0, 0.5, 0.3, lim)) == 8.0
-    with pytest.raises(Exception):
+    with pytest.raises(ConfigError, match="current need"):
         sup.set_current_envelope(math.nan)
     # the service clamps at its planned exercise's envelope, and set_exercise moves it
     cfg = make_cfg("envelope-unused", tmp_path, safety={"rom_max_rad": 1.3, "stop_speed_rad_s": 0.25})
