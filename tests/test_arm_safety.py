@@ -24,6 +24,7 @@ from drivers.base import DrivePhase
 from hil.errors import ConfigError
 from hil.service.safety import Reason, SupervisorState as S
 from hil.service.hilservice import HilService
+from rigs import open_and_start, run_ticks
 from test_service import _manual, _start_manual, make_cfg
 
 AMP, PERIOD = 0.4, 2.0  # make_cfg's exercise: centre 0.3 rad
@@ -561,3 +562,46 @@ def test_a_known_patient_gets_the_envelope_of_their_last_estimate(tmp_path: Path
     need = exercise_current_need_a(cfg.robot, 0.09, 4.6, AMP, PERIOD, 0.3, cfg.safety)
     assert svc.current_clamp_a == pytest.approx(min(cfg.safety.max_current_a, cfg.safety.current_envelope_margin * need))
     assert svc.current_clamp_a > before  # heavier than the prior (g_h0 3.5 Nm): a wider envelope
+
+
+@pytest.mark.parametrize("seed", [0, 3])
+def test_service_stalls_keep_the_true_arm_on_its_exercise(seed: int, virtual_channel: str) -> None:
+    """The demo's set-up in lockstep, 10 % of the time stalled (30 ms stalls, seeded): the drive
+    holds the last command through each stall and the arm moves on. The exercise's clock must
+    jump with the wall clock after a stall: a reference left behind (it used to catch up 3
+    periods per tick) made the PID brake the arm against its motion, then chase it: with seed 0
+    the true arm reached 2.6 rad/s and the run faulted on its tracking error."""
+    import argparse
+
+    from drivers.base import BusConfig
+    from drivers.sim.config import SimDriveConfig
+    from drivers.sim.drive import SimDrive
+    from hil.config.loader import compose_service_config
+    from hil.service.demo import build_doc
+    from hil.service.stalls import StallInjector, StallPlan
+
+    doc, src = build_doc(argparse.Namespace(config=None, patient=None, duration=4.0, lockstep=True))
+    doc["bus"] = {"interface": "virtual", "channel": virtual_channel}
+    doc["control"] = {"enabled": False}
+    doc["telemetry"] = {"record": False}
+    doc["sim"] = dict(doc["sim"], lockstep=True)
+    cfg = compose_service_config(doc, source=src)
+    sim = SimDrive(BusConfig("virtual", virtual_channel), SimDriveConfig.from_mapping(doc["sim"], source=src))
+    sim.start()
+    svc = HilService(cfg, duration_s=4.0, install_signal_handlers=False)
+    svc.stalls = StallInjector(StallPlan(seed=seed, fraction=0.10, stall_s=0.03), dt_s=cfg.dt_s)
+    ex = cfg.exercise
+    own_peak_rad_s = ex.amplitude_rad * 2.0 * math.pi / ex.period_s  # the cosine's own peak speed
+    peak = 0.0
+    try:
+        open_and_start(svc)
+        while not svc._done and svc.t_s < 4.0:  # tick by tick, to read the true arm after each
+            run_ticks(svc, 1)
+            peak = max(peak, abs(sim.plant.dtheta_rad_s))
+    finally:
+        svc.close()
+        sim.stop()
+    st = svc.stalls.summary()
+    assert st["n_stalls"] >= 5, st
+    assert svc.sup.state in (S.EXERCISING, S.IDLE, S.HOLDING), svc.sup.reason_text()
+    assert peak <= own_peak_rad_s + 0.3, f"true arm {peak:.2f} rad/s, exercise's own {own_peak_rad_s:.2f}"

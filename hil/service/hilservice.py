@@ -329,7 +329,12 @@ class HilService:
         self._sync_ns = [0, 0]  # last two SYNC send times (perf_counter_ns), newest first
         self._lockstep_misses = 0
         self._period_ns = int(round(dt * 1e9))
-        self._max_step_s = 3.0 * dt
+        # After a stall the exercise clock jumps to the wall clock, up to the feedback watchdog's
+        # window (a longer stall faults anyway): the drive held its last command and the arm moved
+        # on meanwhile, so a reference that lags behind it (catching up a few periods per tick)
+        # makes the PID brake the arm against the motion, then chase it past the ROM (issue 9/11:
+        # 2.6 rad/s on the true arm, and a fault, with 10 % of the time stalled).
+        self._max_step_s = max(3.0 * dt, cfg.safety.tpdo_timeout_s)
         self._jitter_ns = int(round(cfg.estimators.max_sample_jitter * dt * 1e9))
         self._holdoff_s = cfg.estimators.gap_holdoff_s
         self._holdoff_until_s = 0.0
@@ -682,7 +687,7 @@ class HilService:
         if self.stalls is not None:  # test/benchmark seam: injected stalls (hil/service/stalls.py)
             t = self.stalls.inject(self, t)
         # Exercise time follows the deadline grid (skipped grid points included) so the
-        # reference runs at wall-clock speed, but never jumps more than 3 periods after a stall.
+        # reference runs at wall-clock speed; after a stall it jumps (up to _max_step_s) with it.
         elapsed = t - self.t_s if t > self.t_s else dt
         if elapsed > self._max_step_s:
             elapsed = self._max_step_s

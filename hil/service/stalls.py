@@ -17,8 +17,8 @@ What a stall is, at the start of a tick whose time has reached the next planned 
   the last command; the SYNC of this tick goes out late, the loop sees late ticks and skipped grid
   points, exactly as with a real stall;
 * **lockstep**: the drive is advanced ``round(stall_s / dt)`` SYNCs with the last command held and
-  their samples are dropped, and service time jumps by as much (the reference then catches up by
-  at most 3 periods per tick, as in real time). The next sample the service sees is irregular.
+  their samples are dropped, and service time jumps by as much (the exercise's reference with it,
+  as in real time). The next sample the service sees is irregular.
 
 Plan: stall starts are drawn from a seeded PCG64 stream as a renewal process: gaps between the end
 of one stall and the start of the next are exponential with mean ``stall_s (1 - f) / f``, so the
