@@ -1,6 +1,7 @@
 """The service: the real-time tick that joins every piece, and its life cycle.
 
-One tick (``HilService._tick``), in order::
+One tick (``HilService._tick``) runs the stages of :mod:`hil.service.tick`, each a function of its
+own module, exchanging values through one preallocated frame; in order::
 
     drive.poll            TPDOs -> DriveState (SI)            [lockstep: send_sync first, then a
                                                                bounded wait for this SYNC's TPDOs]
@@ -47,6 +48,15 @@ from hil.service.rtloop import RtLoop, configure_realtime, gc_frozen
 from hil.service.safety import TORQUE_STATES, DriveRequest, Reason, Supervisor, SupervisorState, format_reason
 from hil.core.controller import quintic_smoothstep
 from hil.core.hotpath import realtime
+from hil.service.tick.command import command_out
+from hil.service.tick.commands import MAX_COMMANDS_PER_TICK, autostart, control_commands, end_of_run
+from hil.service.tick.drive_state import clock, drive_state
+from hil.service.tick.estimation import estimate, feedforward
+from hil.service.tick.frame import TickFrame
+from hil.service.tick.observer import observer, state_filter
+from hil.service.tick.record import STATE_CODES, record
+from hil.service.tick.reference import pid_torque, reference
+from hil.service.tick.supervise import supervise
 
 log = logging.getLogger(__name__)
 
@@ -54,10 +64,8 @@ STALE_PID_DECAY_S = 0.01  # longest decay of the held PID torque on stale ticks 
 CAN_TRACE_DRAIN_S = 0.3  # time the raw-trace logger gets to read queued frames before it is stopped
 
 S = SupervisorState
-STATE_CODES: dict[SupervisorState, float] = {st: float(i) for i, st in enumerate(SupervisorState)}
-"""Telemetry ``state_code``: index of the state in :class:`~hil.service.safety.SupervisorState`."""
 
-_MAX_COMMANDS_PER_TICK = 4
+_MAX_COMMANDS_PER_TICK = MAX_COMMANDS_PER_TICK
 
 
 class ExerciseRunner:
@@ -380,6 +388,7 @@ class HilService:
         self._recording_failed = False
         self.control_deaths = 0  # control-server threads found dead by the tick (restarted off the tick)
         self._control_dead = False
+        self._frame = TickFrame()  # this tick's values, stage to stage (hil/service/tick): allocated once
 
     # ==========================================================================================
     # Life cycle
@@ -665,283 +674,23 @@ class HilService:
             log.error("final safe command failed: %s", err)
 
     @realtime
-    def _tick(self) -> None:  # noqa: C901 - the one place everything joins
-        loop = self.loop
-        dt = self.dt_s
-        drive = self.drive
-        sup = self.sup
-        if self.lockstep:
-            t = (loop.tick_index + 1 + self._stall_ticks) * dt
-        else:
-            # the tick's deadline on the grid: advances by exactly (skipped + 1) periods
-            if loop.tick_index == 0:
-                self._t0_ns = loop.deadline_ns - loop.period_ns
-            t = (loop.deadline_ns - self._t0_ns) * 1e-9
-        if self.stalls is not None:  # test/benchmark seam: injected stalls (hil/service/stalls.py)
-            t = self.stalls.inject(self, t)
-        # Exercise time follows the deadline grid (skipped grid points included) so the
-        # reference runs at wall-clock speed, but never jumps more than 3 periods after a stall.
-        elapsed = t - self.t_s if t > self.t_s else dt
-        if elapsed > self._max_step_s:
-            elapsed = self._max_step_s
-        self.t_s = t
-        # ---- 1. drive state ------------------------------------------------------------------
-        try:
-            if self.lockstep:
-                drive.send_sync()
-                st = drive.poll(self._lockstep_timeout_s)
-            else:
-                st = drive.poll(0.0)
-        except HilTimeoutError:
-            self.poll_timeouts += 1
-            st = drive.state
-            if self.lockstep:
-                # In lockstep no sample means no drive: tick time would crawl (one period per
-                # timeout), so the watchdog decides at once, and a run without it ends.
-                self._lockstep_misses += 1
-                sup.fault(t, Reason.TPDO_TIMEOUT, self._lockstep_timeout_s, self._lockstep_timeout_s)
-                if self._lockstep_misses >= 3:
-                    self.last_error = "lockstep: the drive stopped answering SYNC"
-                    self._done = True
-        except Exception:  # noqa: BLE001 - a transport error the driver did not absorb: no sample this tick
-            self.poll_errors += 1
-            self.tick_errors += 1
-            st = drive.state
-        else:
-            self._lockstep_misses = 0
-        si = st.sample_index
-        fresh = si != self._last_sample
-        if fresh and si - self._last_sample != 1:
-            # Irregular sample (one lost, or several at once): the RTOB's one-period model is
-            # wrong for it; the estimators pause until it is forgotten. (An irregular SYNC
-            # interval starts the same pause when that SYNC is sent, step 5.)
-            self.irregular_samples += 1
-            self._holdoff_until_s = t + self._holdoff_s
-        self._last_sample = si
-        # ---- 2. state filter, RTOB, estimators, feed-forward ---------------------------------
-        filt = self.filter
-        try:
-            if fresh and self._first_sample:
-                self._first_sample = False
-                filt.reset(st.position_rad)
-            elif fresh:
-                filt.update(st.position_rad)
-            else:
-                self.tpdo_missing += 1
-                filt.coast()
-        except NonFiniteError:
-            self.tick_errors += 1
-        theta = filt.theta_rad
-        if fresh:
-            self._fresh_t_s = t
-            self._theta_meas = theta
-            self._have_meas = True
-            self._sample_dt_s = st.t_s - self._sample_t_s if self._sample_t_s > 0.0 else dt
-            self._sample_t_s = st.t_s
-        elif self._have_meas:
-            theta = self._theta_meas  # no feedback on extrapolated state (safety.stale_feedback_s)
-        self.fresh = fresh
-        # Feedback age counted from the SYNC that asked for the missing sample, not from the
-        # last sample: a stall of THIS process sends no SYNC, so it does not make feedback stale.
-        if fresh or self.lockstep:
-            self._wait_ns = 0
-            fb_age = 0.0
-        elif self._wait_ns:
-            fb_age = (time.perf_counter_ns() - self._wait_ns) * 1e-9
-        else:
-            fb_age = 0.0
-        self.feedback_age_s = fb_age
-        dtheta = st.velocity_rad_s if self._vel_drive else filt.dtheta_rad_s
-        if self._reg_vdiff:
-            ddtheta = (dtheta - self._dtheta_prev) * self._inv_dt if fresh else self.ddtheta_rad_s2
-            if fresh:
-                self._dtheta_prev = dtheta
-        else:
-            ddtheta = filt.ddtheta_rad_s2
-        self.theta_rad = theta
-        self.dtheta_rad_s = dtheta
-        self._rom_sample = fresh and sup.state is S.EXERCISING and self.runner.on_trajectory
-        if self._rom_sample:  # ROM achieved, every sample on the exercise's own trajectory
-            if theta < self.rom_achieved_min_rad:
-                self.rom_achieved_min_rad = theta
-            if theta > self.rom_achieved_max_rad:
-                self.rom_achieved_max_rad = theta
-        self.ddtheta_rad_s2 = ddtheta
-        cur = st.current_a
-        self.current_a = cur
-        state = sup.state
-        powered = state is S.HOLDING or state is S.EXERCISING
-        y = self.y_nm
-        if fresh:
-            y = self.rtob.update(cur, theta, dtheta)
-            self.y_nm = y
-        cos_th = math.cos(theta) if math.isfinite(theta) else 0.0
-        est_update = fresh and powered and (t - self._enabled_t_s) >= self._warmup_s and t >= self._holdoff_until_s
-        if self._reg_ref:
-            # the reference acceleration of the command that acted during the last step; valid
-            # only while the PID tracks the reference
-            ddtheta = self._ddref_applied
-            e = self.theta_ref_rad - filt.theta_rad  # the filter's own (coasted) angle, as before issue 9
-            if (e > self._track_gate or e < -self._track_gate) and powered:
-                self.untracked_samples += 1
-                self._holdoff_until_s = t + self._holdoff_s
-                est_update = False
-        self._ddref_used = self._ddref_applied  # recorded: replay feeds kalman_iv the same instrument
-        if est_update:
-            for e in self.estimators:  # velocity and reference: kalman_iv's reversal gate and instrument
-                e.update(ddtheta, cos_th, y, dtheta, self._ddref_applied)
-            self.est_updates += 1
-        fe = self.ff_estimator
-        if fe is not None:
-            ffh = self.ff.update(theta, ddtheta, fe.j_h_kgm2, fe.g_h_nm, fe.var_j_h, fe.var_g_h, fe.diverged,
-                                 state is S.HOLDING or state is S.EXERCISING or state is S.STOPPING)
-            diverged = fe.diverged or self.ff.diverged_latched
-        else:
-            ffh = 0.0
-            diverged = False
-        self.ff_h_nm = ffh
-        # ---- 3. supervisor: watchdogs and state ----------------------------------------------
-        if self._stop_requested:
-            self._handle_stop_request(t)
-        sup.observe(t, fresh, theta, dtheta, cur, st.phase, st.fault_code, st.emcy_count,
-                    loop.stats.streak, diverged, drive.bus_ok, drive.feedback_lag_periods * dt,
-                    -1.0 if self.lockstep else fb_age)
-        # Latched with no answer from the drive: it may not hear our quick stop either (lost
-        # RPDOs). Withhold the master heartbeat so that its own heartbeat reaction takes over.
-        lat = sup.state
-        drive.heartbeat_paused = (lat is S.FAULT or lat is S.ESTOP) and t - self._fresh_t_s > self._hb_pause_s
-        req = sup.drive_request
-        if req is not DriveRequest.NONE or sup.reseed:
-            self._perform_request(req, theta)
-        state = sup.state
-        if state is not self._prev_state:
-            self._on_state_change(self._prev_state, state, t, theta)
-            self._prev_state = state
-        # ---- 4. reference and PID ------------------------------------------------------------
-        run = self.runner
-        low = self.lowering
-        hold_like = state is S.ENABLING and sup.resuming  # resuming a hold from the drive's quick stop
-        pl = self.plaus
-        if pl.active and (state is not S.HOLDING or run.active):
-            pl.cancel()
-        if state is S.HOLDING and pl.active:
-            pl.step(elapsed, theta, st.velocity_rad_s, self.torque_nm + self.offset_nm,
-                    (dt if self.lockstep else self._sample_dt_s) if fresh else 0.0, cur)
-            self.hold_rad = pl.theta_ref_rad
-            if pl.verdict is not None:
-                self._plausibility_verdict(t)
-        if state is S.STOPPING and not run.active:
-            if not low.active and not low.done:
-                low.begin(self.hold_rad, self._rest_rad, self._stop_speed)
-            low.step(elapsed)
-            ref = low.theta_ref_rad
-            dref = low.dtheta_ref_rad_s
-            ddref = low.ddtheta_ref_rad_s2
-            if low.done and not sup.ramping_out:
-                sup.begin_ramp_out(t)
-        elif state is S.EXERCISING or ((state is S.HOLDING or state is S.STOPPING) and run.active):
-            if state is S.STOPPING and not run.stopping:
-                run.stop()
-            run.step(elapsed)
-            ref = run.theta_ref_rad
-            dref = run.dtheta_ref_rad_s
-            ddref = run.ddtheta_ref_rad_s2
-            if run.done:
-                self.hold_rad = ref
-                if state is S.EXERCISING:
-                    sup.exercise_finished(t, float(run.traj.repetitions_done))
-        elif state is S.HOLDING and pl.active:
-            ref = pl.theta_ref_rad
-            dref = pl.dtheta_ref_rad_s
-            ddref = pl.ddtheta_ref_rad_s2
-        elif state is S.HOLDING or state is S.STOPPING or hold_like:
-            ref = self.hold_rad
-            dref = 0.0
-            ddref = 0.0
-        else:
-            ref = theta
-            dref = 0.0
-            ddref = 0.0
-        self.theta_ref_rad = ref
-        self.dtheta_ref_rad_s = dref
-        self._ddref_applied = self.ddtheta_ref_rad_s2  # computed last tick: acts during this step
-        self.ddtheta_ref_rad_s2 = ddref
-        torque = 0.0
-        offset = 0.0
-        if (state in TORQUE_STATES or hold_like) and not fresh and self._have_meas:
-            # stale: a bounded hold, no feedback on extrapolated state; gravity at the last
-            # measured angle, the last PID torque decaying to zero over stale_feedback_s, then
-            # the supervisor quick-stops
-            k = 1.0 - fb_age / self._stale_s
-            torque = self._pid_tq_nm * k if k > 0.0 else 0.0
-            offset = self._g_r * cos_th + ffh
-        elif state in TORQUE_STATES or hold_like:
-            try:
-                a_ref = self.pid.update(ref, dref, theta, dtheta, ddref)
-                torque = self._j_model * a_ref
-            except NonFiniteError:
-                torque = math.nan  # the supervisor turns it into FAULT and a zero command
-            self._pid_tq_nm = torque
-            offset = self._g_r * cos_th + ffh
-        sup.limit(t, torque, offset, ref, theta)
-        tq = sup.torque_nm
-        off = sup.offset_nm
-        self.torque_nm = tq
-        self.offset_nm = off
-        self.current_ref_a = (tq + off) / self._k_t
-        # ---- 5. command out --------------------------------------------------------------------
-        try:
-            drive.write(tq, off)
-            if not self.lockstep:
-                drive.send_sync()
-                sn = self._sync_ns
-                sn[1] = sn[0]
-                sn[0] = time.perf_counter_ns()
-                if not self._wait_ns:
-                    self._wait_ns = sn[0]
-                # A SYNC interval far from the period (this process stalled, or skipped grid
-                # points) makes the sample answering this SYNC, and the motion behind it, span
-                # the wrong time. Its answer arrives a tick or more later, possibly after a tick
-                # with no sample at all, so the pause starts now, when the interval is known:
-                # checked on arrival, the newest two SYNCs no longer bracket that sample.
-                gap = sn[0] - sn[1]
-                if sn[1] and abs(gap - self._period_ns) > self._jitter_ns:
-                    self.irregular_syncs += 1
-                    # counted from now, not from the tick's deadline: a stall inside this tick
-                    # must not use the pause up before the next tick starts
-                    self._holdoff_until_s = t + (sn[0] - loop.deadline_ns) * 1e-9 + self._holdoff_s
-        except HilError:
-            self.tick_errors += 1
-            sup.fault(t, Reason.BUS_ERROR)
-        # ---- 6. telemetry ----------------------------------------------------------------------
-        ring = self.ring
-        if ring is not None:
-            self._record(ring, t, st, theta, dtheta, ddtheta, cos_th, ref, cur, y, est_update, off)
-        # ---- 7. commands, autostart, end ------------------------------------------------------------
-        ctl = self.control
-        if ctl is not None and not self._control_dead and not ctl.running:
-            self._on_control_dead(t)
-        if ctl is not None:
-            for _ in range(_MAX_COMMANDS_PER_TICK):
-                cmd = ctl.poll_command()
-                if cmd is None:
-                    break
-                self._handle_command(cmd, t)
-        if self._autostart_pending and fresh and sup.state is S.IDLE and t > 0.05:
-            self._autostart_pending = False
-            r = sup.request_start(t)
-            if r is not None:
-                if r is Reason.REFUSED_MOVING:
-                    self._autostart_pending = True  # wait until the arm has come to rest
-                else:
-                    self.last_error = "autostart refused: " + format_reason(r, theta, 0.0, sup.state)  # hot: ok once
-        if self.duration_s is not None and t >= self.duration_s and not self._stop_requested:
-            self.request_stop(Reason.SHUTDOWN)
-            self._signals -= 1
-        if self._stop_requested:
-            st_now = sup.state
-            if st_now is S.IDLE or st_now is S.FAULT or st_now is S.ESTOP or t >= self._stop_t_s:
-                self._done = True
+    def _tick(self) -> None:
+        """One period: the stages of hil/service/tick, in order, through the one frame."""
+        fr = self._frame
+        clock(self, fr)
+        drive_state(self, fr)  # 1. drive state
+        state_filter(self, fr)  # 2. filter and observer
+        observer(self, fr)
+        estimate(self, fr)  # 3. estimators and feed-forward
+        feedforward(self, fr)
+        supervise(self, fr)  # 4. supervisor: watchdogs and state
+        reference(self, fr)  # 5. reference and PID (the supervisor's limits)
+        pid_torque(self, fr)
+        command_out(self, fr)  # 6. command out
+        record(self, fr)  # 7. telemetry
+        control_commands(self, fr)  # 8. commands, autostart, end
+        autostart(self, fr)
+        end_of_run(self, fr)
 
     def _on_control_dead(self, t: float) -> None:
         """The control server's thread died: nobody can e-stop through the socket. Rare: allocates.
@@ -970,45 +719,6 @@ class HilService:
             log.warning("control server restarted at %s (%d deaths so far)", ctl.path, self.control_deaths)
         except Exception as err:  # noqa: BLE001 - try again on the next round
             log.error("control server restart failed: %s", err)
-
-    @realtime
-    def _record(self, ring: Any, t: float, st: Any, theta: float, dtheta: float, ddtheta: float, cos_th: float,
-                ref: float, cur: float, y: float, est_update: bool, off: float) -> None:
-        ix = self._ix
-        row = ring.claim()
-        row[ix[0]] = t
-        row[ix[1]] = self.loop.tick_index
-        row[ix[2]] = theta
-        row[ix[3]] = dtheta
-        row[ix[4]] = ddtheta
-        row[ix[5]] = cos_th
-        row[ix[6]] = ref
-        row[ix[7]] = self.current_ref_a
-        row[ix[8]] = cur
-        row[ix[9]] = st.torque_nm
-        row[ix[10]] = self.rtob.tau_rec_nm
-        row[ix[11]] = y
-        row[ix[12]] = 1.0 if est_update else 0.0
-        k = 0
-        for e in self.estimators:
-            a, b, c, d = self._est_idx[k]
-            row[a] = e.j_h_kgm2
-            row[b] = e.g_h_nm
-            row[c] = e.var_j_h
-            row[d] = e.var_g_h
-            k += 1
-        row[ix[13]] = off
-        row[ix[14]] = 1.0 if self.ff.gain > 0.0 else 0.0
-        row[ix[15]] = self.ff.support_eff
-        row[ix[16]] = STATE_CODES[self.sup.state]
-        stats = self.loop.stats
-        row[ix[17]] = stats.last_wake_ns * 1e-3
-        row[ix[18]] = stats.last_cost_ns * 1e-3
-        row[ix[19]] = st.statusword
-        row[ix[20]] = 1.0 if self._rom_sample else 0.0
-        row[ix[21]] = self.runner.traj.repetitions_done
-        row[ix[22]] = self._ddref_used
-        ring.commit()
 
     def _handle_stop_request(self, t: float) -> None:
         sup = self.sup

@@ -1,0 +1,60 @@
+"""Stage 8, control: a dead control server noticed, at most a few queued commands answered (rare
+and bounded: a command may allocate), the autostart, and the end of the run.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+from hil.core.hotpath import realtime
+from hil.service.safety import Reason, SupervisorState as S, format_reason
+from hil.service.tick.frame import TickFrame
+
+if TYPE_CHECKING:
+    from hil.service.hilservice import HilService
+
+__all__ = ["MAX_COMMANDS_PER_TICK", "autostart", "control_commands", "end_of_run"]
+
+MAX_COMMANDS_PER_TICK = 4
+
+
+@realtime
+def control_commands(svc: HilService, fr: TickFrame) -> None:
+    """Answer at most :data:`MAX_COMMANDS_PER_TICK` commands from the control socket's queue."""
+    ctl = svc.control
+    if ctl is None:
+        return
+    if not svc._control_dead and not ctl.running:
+        svc._on_control_dead(fr.t_s)
+    for _ in range(MAX_COMMANDS_PER_TICK):
+        cmd = ctl.poll_command()
+        if cmd is None:
+            break
+        svc._handle_command(cmd, fr.t_s)
+
+
+@realtime
+def autostart(svc: HilService, fr: TickFrame) -> None:
+    """``exercise.autostart``: ask for the start once a fresh sample is in, from IDLE."""
+    t = fr.t_s
+    sup = svc.sup
+    if svc._autostart_pending and fr.fresh and sup.state is S.IDLE and t > 0.05:
+        svc._autostart_pending = False
+        r = sup.request_start(t)
+        if r is Reason.REFUSED_MOVING:
+            svc._autostart_pending = True  # wait until the arm has come to rest
+        elif r is not None:
+            svc.last_error = "autostart refused: " + format_reason(r, fr.theta_rad, 0.0, sup.state)  # hot: ok once
+
+
+@realtime
+def end_of_run(svc: HilService, fr: TickFrame) -> None:
+    """``duration_s`` over: an orderly stop; the run is done once the stop has come to rest (or timed out)."""
+    t = fr.t_s
+    if svc.duration_s is not None and t >= svc.duration_s and not svc._stop_requested:
+        svc.request_stop(Reason.SHUTDOWN)
+        svc._signals -= 1
+    if svc._stop_requested:
+        st_now = svc.sup.state
+        if st_now is S.IDLE or st_now is S.FAULT or st_now is S.ESTOP or t >= svc._stop_t_s:
+            svc._done = True
