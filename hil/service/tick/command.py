@@ -22,6 +22,8 @@ __all__ = ["command_out"]
 def command_out(svc: HilService, fr: TickFrame) -> None:
     """Write the command; a bus error faults the supervisor (a zero command from the next tick)."""
     drive = svc.drive
+    if TYPE_CHECKING:  # opened: the tick runs only after HilService.open built the drive
+        assert drive is not None
     try:
         drive.write(svc.torque_nm, fr.offset_nm)
         if not svc.lockstep:

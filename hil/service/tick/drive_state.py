@@ -48,6 +48,8 @@ def drive_state(svc: HilService, fr: TickFrame) -> None:
     """``fr.st`` and ``fr.fresh``: poll the drive; a lost or late sample is counted, never raised."""
     t = fr.t_s
     drive = svc.drive
+    if TYPE_CHECKING:  # opened: the tick runs only after HilService.open built the drive
+        assert drive is not None
     try:
         if svc.lockstep:
             drive.send_sync()

@@ -23,8 +23,8 @@ __all__ = ["observer", "state_filter"]
 
 @realtime
 def state_filter(svc: HilService, fr: TickFrame) -> None:
-    """``fr.theta_rad`` and ``fr.fb_age_s``: the filter on a fresh sample (seeded on the first one),
-    coasting otherwise."""
+    """``fr.theta_rad`` and ``fr.fb_age_s`` (the feedback's age): the filter on a fresh sample
+    (seeded on the first one), coasting otherwise."""
     filt = svc.filter
     st = fr.st
     fresh = fr.fresh
@@ -49,28 +49,24 @@ def state_filter(svc: HilService, fr: TickFrame) -> None:
     elif svc._have_meas:
         theta = svc._theta_meas  # no feedback on extrapolated state (safety.stale_feedback_s)
     svc.fresh = fresh
-    fb_age = _feedback_age(svc, fresh)
+    # Feedback age counted from the SYNC that asked for the missing sample, not from the
+    # last sample: a stall of THIS process sends no SYNC, so it does not make feedback stale.
+    if fresh or svc.lockstep:
+        svc._wait_ns = 0
+        fb_age = 0.0
+    elif svc._wait_ns:
+        fb_age = (time.perf_counter_ns() - svc._wait_ns) * 1e-9
+    else:
+        fb_age = 0.0
     svc.feedback_age_s = fb_age
     fr.theta_rad = theta
     fr.fb_age_s = fb_age
 
 
 @realtime
-def _feedback_age(svc: HilService, fresh: bool) -> float:
-    # Feedback age counted from the SYNC that asked for the missing sample, not from the
-    # last sample: a stall of THIS process sends no SYNC, so it does not make feedback stale.
-    if fresh or svc.lockstep:
-        svc._wait_ns = 0
-        return 0.0
-    if svc._wait_ns:
-        return (time.perf_counter_ns() - svc._wait_ns) * 1e-9
-    return 0.0
-
-
-@realtime
 def observer(svc: HilService, fr: TickFrame) -> None:
     """``fr.dtheta_rad_s``, ``fr.ddtheta_rad_s2`` (the measured regressor), ``fr.current_a``,
-    ``fr.y_nm`` (RTOB, on a fresh sample only) and ``fr.cos_theta``."""
+    ``fr.y_nm`` (RTOB, on a fresh sample only) and ``fr.cos_theta``; the range of motion achieved."""
     st = fr.st
     fresh = fr.fresh
     theta = fr.theta_rad
@@ -84,7 +80,12 @@ def observer(svc: HilService, fr: TickFrame) -> None:
         ddtheta = filt.ddtheta_rad_s2
     svc.theta_rad = theta
     svc.dtheta_rad_s = dtheta
-    rom_achieved(svc, fresh, theta)
+    svc._rom_sample = rom = fresh and svc.sup.state is S.EXERCISING and svc.runner.on_trajectory
+    if rom:  # the range of motion achieved: every sample on the exercise's own trajectory
+        if theta < svc.rom_achieved_min_rad:
+            svc.rom_achieved_min_rad = theta
+        if theta > svc.rom_achieved_max_rad:
+            svc.rom_achieved_max_rad = theta
     svc.ddtheta_rad_s2 = ddtheta
     cur = st.current_a
     svc.current_a = cur
@@ -98,13 +99,3 @@ def observer(svc: HilService, fr: TickFrame) -> None:
     fr.y_nm = y
     fr.cos_theta = math.cos(theta) if math.isfinite(theta) else 0.0
 
-
-@realtime
-def rom_achieved(svc: HilService, fresh: bool, theta: float) -> None:
-    """The range of motion achieved: every fresh sample on the exercise's own trajectory."""
-    svc._rom_sample = fresh and svc.sup.state is S.EXERCISING and svc.runner.on_trajectory
-    if svc._rom_sample:
-        if theta < svc.rom_achieved_min_rad:
-            svc.rom_achieved_min_rad = theta
-        if theta > svc.rom_achieved_max_rad:
-            svc.rom_achieved_max_rad = theta

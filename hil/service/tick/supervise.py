@@ -22,6 +22,8 @@ def supervise(svc: HilService, fr: TickFrame) -> None:
     t = fr.t_s
     sup = svc.sup
     drive = svc.drive
+    if TYPE_CHECKING:  # opened: the tick runs only after HilService.open built the drive
+        assert drive is not None
     st = fr.st
     theta = fr.theta_rad
     if svc._stop_requested:
