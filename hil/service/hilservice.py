@@ -48,6 +48,7 @@ from hil.service.rtloop import RtLoop, configure_realtime, gc_frozen
 from hil.service.safety import TORQUE_STATES, DriveRequest, Reason, Supervisor, SupervisorState, format_reason
 from hil.core.controller import quintic_smoothstep
 from hil.core.hotpath import realtime
+from hil.service.session import _iso_now, _jsonable, end_session, patient_store, start_session
 from hil.service.tick.command import command_out
 from hil.service.tick.commands import MAX_COMMANDS_PER_TICK, autostart, control_commands, end_of_run
 from hil.service.tick.drive_state import clock, drive_state
@@ -243,10 +244,6 @@ class LoweringMove:
         if self.t_s >= big_t:
             self.active = False
             self.done = True
-
-
-def _iso_now() -> str:
-    return _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="milliseconds")
 
 
 class HilService:
@@ -925,62 +922,14 @@ class HilService:
         return False, f"unknown command {name!r}", None
 
     def _patient_store(self) -> Any:
-        from hil.patients.store import PatientStore, default_patient_root
-
-        return PatientStore(default_patient_root(self.cfg.telemetry.data_dir))
+        return patient_store(self)
 
     def _start_session(self, patient_id: str) -> str:
-        """Start a session; returns '' or the refusal reason."""
-        from hil.core.patient_id import validate_patient_id
-
-        try:
-            pid = validate_patient_id(patient_id)
-        except ConfigError as err:
-            return f"refused: {err}"
-        if self.patient_id is not None:
-            return f"refused: session for {self.patient_id} is active; end it first"
-        if self.sup.state is S.EXERCISING or self.runner.active:
-            return "refused: stop the exercise before starting a session"
-        last = self._patient_store().last_estimate(pid)
-        self.patient_id = pid
-        self.session_started_at = _iso_now()
-        if last is not None:
-            rel = self.cfg.service.seed_prior_rel_std
-            var_j = max(last.var_j_h, (rel * last.j_h_kgm2) ** 2) if math.isfinite(last.var_j_h) else None
-            var_g = max(last.var_g_h, (rel * last.g_h_nm) ** 2) if math.isfinite(last.var_g_h) else None
-            for e in self.estimators:
-                e.reset(last.j_h_kgm2, last.g_h_nm, var_j_h0=var_j or None, var_g_h0=var_g or None)
-                if self.writer is not None:
-                    self.writer.log_event({"kind": "estimator_reset", "name": e.name, "j_h0_kgm2": last.j_h_kgm2,
-                                           "g_h0_nm": last.g_h_nm})
-            self.ff.reset()
-            # the current envelope for this patient: their last estimate, not the anthropometric prior
-            self._env_patient = (last.j_h_kgm2, last.g_h_nm)
-            nt = self._next_traj
-            self.current_clamp_a = self._set_current_envelope(nt.amplitude_rad, nt.period_s, nt.centre_rad)
-        if self.writer is not None:
-            self.writer.log_event({"kind": "session_start", "patient_id": pid, "seeded": last is not None,
-                                   "started_at": self.session_started_at})
-        return ""
+        """Start a session; returns '' or the refusal reason (hil.service.session)."""
+        return start_session(self, patient_id)
 
     def _end_session(self) -> dict[str, Any]:
-        e = self.ff_estimator or self.estimators[0]
-        rec = {"patient_id": self.patient_id, "j_h_kgm2": e.j_h_kgm2, "g_h_nm": e.g_h_nm, "estimator": e.name}
-        if e.n_updates > 0 and not e.diverged and math.isfinite(e.var_g_h):
-            self._patient_store().record_session(
-                self.patient_id, j_h_kgm2=e.j_h_kgm2, g_h_nm=e.g_h_nm, var_j_h=e.var_j_h, var_g_h=e.var_g_h,
-                started_at=self.session_started_at or _iso_now(), ended_at=_iso_now(),
-                session_file=self.session_file or "", estimator=e.name)
-            self.sessions_recorded += 1
-            rec["recorded"] = True
-        else:
-            rec["recorded"] = False
-            rec["reason"] = "no usable estimate (never updated, diverged or no covariance)"
-        if self.writer is not None:
-            self.writer.log_event({"kind": "session_end", "ended_at": _iso_now(), **_jsonable(rec)})
-        rec.update(self.reports.schedule(self.patient_id, self.session_started_at))
-        self.patient_id = None
-        return rec
+        return end_session(self)
 
     # ==========================================================================================
     # Off the tick: housekeeping, snapshots, summary
@@ -1139,18 +1088,6 @@ def _bus_health_of(drive: Any) -> dict[str, Any]:
 
 def _num(x: float) -> float | None:
     return x if math.isfinite(x) else None
-
-
-def _jsonable(o: Any) -> Any:
-    if isinstance(o, dict):
-        return {str(k): _jsonable(v) for k, v in o.items()}
-    if isinstance(o, (list, tuple)):
-        return [_jsonable(v) for v in o]
-    if isinstance(o, float) and not math.isfinite(o):
-        return None
-    if isinstance(o, (str, int, float, bool)) or o is None:
-        return o
-    return str(o)
 
 
 __all__ = ["HilService", "ExerciseRunner", "STATE_CODES"]

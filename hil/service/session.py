@@ -1,0 +1,98 @@
+"""Patient sessions: the start seeds the estimators, the feed-forward and the current envelope
+from the patient's last estimate; the end records the session's estimate in the patient store.
+
+Off the tick (a control command, or :meth:`HilService.open`/``close``): these allocate, read
+and write files. The state (``patient_id``, ``session_started_at``, ``sessions_recorded``) stays
+on the service, which the snapshot reads.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import math
+from typing import TYPE_CHECKING, Any
+
+from hil.errors import ConfigError
+from hil.service.safety import SupervisorState as S
+
+if TYPE_CHECKING:
+    from hil.service.hilservice import HilService
+
+__all__ = ["end_session", "patient_store", "start_session"]
+
+
+def _iso_now() -> str:
+    return _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="milliseconds")
+
+
+def _jsonable(o: Any) -> Any:
+    if isinstance(o, dict):
+        return {str(k): _jsonable(v) for k, v in o.items()}
+    if isinstance(o, (list, tuple)):
+        return [_jsonable(v) for v in o]
+    if isinstance(o, float) and not math.isfinite(o):
+        return None
+    if isinstance(o, (str, int, float, bool)) or o is None:
+        return o
+    return str(o)
+
+
+def patient_store(svc: HilService) -> Any:
+    """The patient store under the telemetry data directory."""
+    from hil.patients.store import PatientStore, default_patient_root
+
+    return PatientStore(default_patient_root(svc.cfg.telemetry.data_dir))
+
+def start_session(svc: HilService, patient_id: str) -> str:
+    """Start a session; returns '' or the refusal reason."""
+    from hil.core.patient_id import validate_patient_id
+
+    try:
+        pid = validate_patient_id(patient_id)
+    except ConfigError as err:
+        return f"refused: {err}"
+    if svc.patient_id is not None:
+        return f"refused: session for {svc.patient_id} is active; end it first"
+    if svc.sup.state is S.EXERCISING or svc.runner.active:
+        return "refused: stop the exercise before starting a session"
+    last = patient_store(svc).last_estimate(pid)
+    svc.patient_id = pid
+    svc.session_started_at = _iso_now()
+    if last is not None:
+        rel = svc.cfg.service.seed_prior_rel_std
+        var_j = max(last.var_j_h, (rel * last.j_h_kgm2) ** 2) if math.isfinite(last.var_j_h) else None
+        var_g = max(last.var_g_h, (rel * last.g_h_nm) ** 2) if math.isfinite(last.var_g_h) else None
+        for e in svc.estimators:
+            e.reset(last.j_h_kgm2, last.g_h_nm, var_j_h0=var_j or None, var_g_h0=var_g or None)
+            if svc.writer is not None:
+                svc.writer.log_event({"kind": "estimator_reset", "name": e.name, "j_h0_kgm2": last.j_h_kgm2,
+                                   "g_h0_nm": last.g_h_nm})
+        svc.ff.reset()
+        # the current envelope for this patient: their last estimate, not the anthropometric prior
+        svc._env_patient = (last.j_h_kgm2, last.g_h_nm)
+        nt = svc._next_traj
+        svc.current_clamp_a = svc._set_current_envelope(nt.amplitude_rad, nt.period_s, nt.centre_rad)
+    if svc.writer is not None:
+        svc.writer.log_event({"kind": "session_start", "patient_id": pid, "seeded": last is not None,
+                              "started_at": svc.session_started_at})
+    return ""
+
+def end_session(svc: HilService) -> dict[str, Any]:
+    """End the session: its estimate into the patient store (if usable), the reports scheduled."""
+    e = svc.ff_estimator or svc.estimators[0]
+    rec = {"patient_id": svc.patient_id, "j_h_kgm2": e.j_h_kgm2, "g_h_nm": e.g_h_nm, "estimator": e.name}
+    if e.n_updates > 0 and not e.diverged and math.isfinite(e.var_g_h):
+        patient_store(svc).record_session(
+            svc.patient_id, j_h_kgm2=e.j_h_kgm2, g_h_nm=e.g_h_nm, var_j_h=e.var_j_h, var_g_h=e.var_g_h,
+            started_at=svc.session_started_at or _iso_now(), ended_at=_iso_now(),
+            session_file=svc.session_file or "", estimator=e.name)
+        svc.sessions_recorded += 1
+        rec["recorded"] = True
+    else:
+        rec["recorded"] = False
+        rec["reason"] = "no usable estimate (never updated, diverged or no covariance)"
+    if svc.writer is not None:
+        svc.writer.log_event({"kind": "session_end", "ended_at": _iso_now(), **_jsonable(rec)})
+    rec.update(svc.reports.schedule(svc.patient_id, svc.session_started_at))
+    svc.patient_id = None
+    return rec
