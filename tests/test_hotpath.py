@@ -76,6 +76,7 @@ REQUIRED = (
     "hil.service.tick.command:command_out",
     "hil.service.tick.command:_sync_sent",
     "hil.service.tick.record:record",
+    "hil.service.tick.commands:control",
     "hil.service.tick.commands:control_commands",
     "hil.service.tick.commands:autostart",
     "hil.service.tick.commands:end_of_run",

@@ -50,7 +50,7 @@ from hil.core.controller import quintic_smoothstep
 from hil.core.hotpath import realtime
 from hil.service.session import _iso_now, _jsonable, end_session, patient_store, start_session
 from hil.service.tick.command import command_out
-from hil.service.tick.commands import MAX_COMMANDS_PER_TICK, autostart, control_commands, end_of_run
+from hil.service.tick.commands import MAX_COMMANDS_PER_TICK, control
 from hil.service.tick.drive_state import clock, drive_state
 from hil.service.tick.estimation import estimate, feedforward
 from hil.service.tick.frame import TickFrame
@@ -685,9 +685,7 @@ class HilService:
         pid_torque(self, fr)
         command_out(self, fr)  # 6. command out
         record(self, fr)  # 7. telemetry
-        control_commands(self, fr)  # 8. commands, autostart, end
-        autostart(self, fr)
-        end_of_run(self, fr)
+        control(self, fr)  # 8. commands, autostart, end
 
     def _on_control_dead(self, t: float) -> None:
         """The control server's thread died: nobody can e-stop through the socket. Rare: allocates.

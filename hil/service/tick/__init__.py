@@ -12,9 +12,8 @@
     reference.pid_torque         PID -> torque; supervisor.limit, the one place limits apply
     command.command_out          RPDO (+ SYNC in real time, with the SYNC-interval check)
     record.record                one telemetry record into the ring (no I/O)
-    commands.control_commands    a few control commands answered (rare; may allocate)
-    commands.autostart           the exercise's autostart
-    commands.end_of_run          duration over, stop complete -> the loop ends
+    commands.control             a few control commands answered (rare; may allocate), the
+                                 autostart while pending, the end of the run
 
 Each stage is a function ``stage(svc, frame)`` marked ``@realtime`` (hil/core/hotpath.py): the
 hot-loop rules (no allocation, no blocking, no logging or formatting) are checked on its code by

@@ -4,7 +4,7 @@ and bounded: a command may allocate), the autostart, and the end of the run.
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 from hil.core.hotpath import realtime
 from hil.service.safety import Reason, SupervisorState as S, format_reason
@@ -13,24 +13,32 @@ from hil.service.tick.frame import TickFrame
 if TYPE_CHECKING:
     from hil.service.hilservice import HilService
 
-__all__ = ["MAX_COMMANDS_PER_TICK", "autostart", "control_commands", "end_of_run"]
+__all__ = ["MAX_COMMANDS_PER_TICK", "autostart", "control", "control_commands", "end_of_run"]
 
 MAX_COMMANDS_PER_TICK = 4
 
 
 @realtime
-def control_commands(svc: HilService, fr: TickFrame) -> None:
-    """Answer at most :data:`MAX_COMMANDS_PER_TICK` commands from the control socket's queue."""
+def control(svc: HilService, fr: TickFrame) -> None:
+    """Commands from the control socket, the autostart while pending, and the end of the run."""
     ctl = svc.control
-    if ctl is None:
-        return
+    if ctl is not None:
+        control_commands(svc, ctl, fr.t_s)
+    if svc._autostart_pending:
+        autostart(svc, fr)
+    end_of_run(svc, fr.t_s)
+
+
+@realtime
+def control_commands(svc: HilService, ctl: Any, t: float) -> None:
+    """A dead server noticed; at most :data:`MAX_COMMANDS_PER_TICK` commands answered."""
     if not svc._control_dead and not ctl.running:
-        svc._on_control_dead(fr.t_s)
+        svc._on_control_dead(t)
     for _ in range(MAX_COMMANDS_PER_TICK):
         cmd = ctl.poll_command()
         if cmd is None:
             break
-        svc._handle_command(cmd, fr.t_s)
+        svc._handle_command(cmd, t)
 
 
 @realtime
@@ -38,7 +46,7 @@ def autostart(svc: HilService, fr: TickFrame) -> None:
     """``exercise.autostart``: ask for the start once a fresh sample is in, from IDLE."""
     t = fr.t_s
     sup = svc.sup
-    if svc._autostart_pending and fr.fresh and sup.state is S.IDLE and t > 0.05:
+    if fr.fresh and sup.state is S.IDLE and t > 0.05:
         svc._autostart_pending = False
         r = sup.request_start(t)
         if r is Reason.REFUSED_MOVING:
@@ -48,9 +56,8 @@ def autostart(svc: HilService, fr: TickFrame) -> None:
 
 
 @realtime
-def end_of_run(svc: HilService, fr: TickFrame) -> None:
+def end_of_run(svc: HilService, t: float) -> None:
     """``duration_s`` over: an orderly stop; the run is done once the stop has come to rest (or timed out)."""
-    t = fr.t_s
     if svc.duration_s is not None and t >= svc.duration_s and not svc._stop_requested:
         svc.request_stop(Reason.SHUTDOWN)
         svc._signals -= 1

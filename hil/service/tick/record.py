@@ -17,6 +17,10 @@ __all__ = ["STATE_CODES", "record"]
 STATE_CODES: dict[SupervisorState, float] = {st: float(i) for i, st in enumerate(SupervisorState)}
 """Telemetry ``state_code``: index of the state in :class:`~hil.service.safety.SupervisorState`."""
 
+#: The same codes keyed by the state's value: a str hashes from its cache, where an Enum member's
+#: ``__hash__`` is a Python call (about 0.2 us a lookup, every tick).
+_CODE_BY_VALUE: dict[str, float] = {st._value_: c for st, c in STATE_CODES.items()}
+
 
 @realtime
 def record(svc: HilService, fr: TickFrame) -> None:
@@ -53,7 +57,7 @@ def record(svc: HilService, fr: TickFrame) -> None:
     ff = svc.ff
     row[ix[14]] = 1.0 if ff.gain > 0.0 else 0.0
     row[ix[15]] = ff.support_eff
-    row[ix[16]] = STATE_CODES[svc.sup.state]
+    row[ix[16]] = _CODE_BY_VALUE[svc.sup.state._value_]
     stats = svc.loop.stats
     row[ix[17]] = stats.last_wake_ns * 1e-3
     row[ix[18]] = stats.last_cost_ns * 1e-3

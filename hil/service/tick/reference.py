@@ -22,6 +22,10 @@ if TYPE_CHECKING:
 
 __all__ = ["pid_torque", "reference"]
 
+#: TORQUE_STATES by the state's value (a str hashes from its cache; an Enum member's ``__hash__``
+#: is a Python call, about 0.2 us, every tick).
+_TORQUE_VALUES = frozenset(st._value_ for st in TORQUE_STATES)
+
 
 @realtime
 def reference(svc: HilService, fr: TickFrame) -> None:
@@ -107,7 +111,7 @@ def pid_torque(svc: HilService, fr: TickFrame) -> None:
     ref = fr.ref_rad
     torque = 0.0
     offset = 0.0
-    if state in TORQUE_STATES or fr.hold_like:
+    if state._value_ in _TORQUE_VALUES or fr.hold_like:
         if not fr.fresh and svc._have_meas:
             # stale: a bounded hold, no feedback on extrapolated state; gravity at the last
             # measured angle, the last PID torque decaying to zero over stale_feedback_s, then
