@@ -21,7 +21,7 @@ BACKENDS: dict[str, tuple[str, str]] = {
 """Driver name -> (module, class)."""
 
 
-def get_driver_class(name: str) -> "type[DriveABC]":
+def get_driver_class(name: str) -> type[DriveABC]:
     """Return the driver class registered as ``name``.
 
     Raises:

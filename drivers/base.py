@@ -28,9 +28,10 @@ import abc
 import enum
 import logging
 import warnings
+from collections.abc import Mapping
 from dataclasses import dataclass
 from types import TracebackType
-from typing import Any, Mapping
+from typing import Any
 
 from hil.core import validate as v
 
@@ -185,7 +186,7 @@ class BusConfig:
         return kw
 
     @classmethod
-    def from_mapping(cls, data: Mapping[str, Any], *, source: str | None = None) -> "BusConfig":
+    def from_mapping(cls, data: Mapping[str, Any], *, source: str | None = None) -> BusConfig:
         """Build from a YAML mapping; errors name ``source`` and the key."""
         from hil.core.validate import dataclass_from_mapping
 
@@ -399,7 +400,7 @@ class DriveABC(abc.ABC):
     @abc.abstractmethod
     def _shutdown(self) -> None: ...
 
-    def __enter__(self) -> "DriveABC":
+    def __enter__(self) -> DriveABC:
         return self
 
     def __exit__(

@@ -55,7 +55,7 @@ class ConfigError(HilError, ValueError):
             text += f" (allowed: {allowed})"
         super().__init__(text)
 
-    def with_source(self, source: str) -> "ConfigError":
+    def with_source(self, source: str) -> ConfigError:
         """Return the same error attributed to ``source`` (a file path)."""
         return ConfigError(self.message, key=self.key, allowed=self.allowed, source=source)
 

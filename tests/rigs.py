@@ -21,8 +21,8 @@ what it computes.
 from __future__ import annotations
 
 import importlib.util
-from types import ModuleType
 from pathlib import Path
+from types import ModuleType
 from typing import Any
 
 from hil.config.loader import ServiceConfig, compose_service_config

@@ -19,13 +19,14 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from rigs import open_and_start, run_ticks
+from test_service import _start_manual, make_cfg
 
 from drivers.base import DrivePhase
 from hil.errors import ConfigError
-from hil.service.safety import Reason, SupervisorState as S
 from hil.service.hilservice import HilService
-from rigs import open_and_start, run_ticks
-from test_service import _manual, _start_manual, make_cfg
+from hil.service.safety import Reason
+from hil.service.safety import SupervisorState as S
 
 AMP, PERIOD = 0.4, 2.0  # make_cfg's exercise: centre 0.3 rad
 EXERCISE_PEAK_RAD_S = AMP * 2.0 * math.pi / PERIOD  # 1.257 rad/s
@@ -508,9 +509,10 @@ def test_the_current_clamp_is_what_the_exercise_needs(tmp_path: Path) -> None:
 # sustained late feedback: caught in ms even where the instantaneous lag limit is wide
 # ---------------------------------------------------------------------------------------------
 def _lag_run(lags_ms: list[float], fresh: list[bool], **limits: Any) -> Any:
+    from test_safety import DT, Rig
+
     from drivers.base import DrivePhase as P
     from hil.service.safety import SafetyLimits
-    from test_safety import DT, Rig
 
     r = Rig(SafetyLimits(stale_feedback_s=0.03, max_feedback_lag_s=0.03, **limits))  # config/demo.yaml's
     r.to_exercising()

@@ -19,8 +19,8 @@ from typing import Any
 import pytest
 import yaml
 
-from hil.service.bridge import TOPICS, split_snapshot
 from hil.config.loader import CONFIG_DIR, read_yaml
+from hil.service.bridge import TOPICS, split_snapshot
 
 ROOT = Path(__file__).resolve().parent.parent
 STATES = {"idle", "enabling", "holding", "exercising", "stopping", "fault", "estop"}

@@ -4,11 +4,11 @@ stated tolerances, the test-mass route to k_t, and the refusals."""
 
 from __future__ import annotations
 
+import os
 import random
 import uuid
-import os
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any
 
 import pytest
 import yaml
@@ -195,8 +195,13 @@ def test_rehearsal_on_the_simulator_from_the_shipped_config(tmp_path: Path, mcas
 
 
 def test_rom_bound_at_the_rest_angle_is_inclusive() -> None:
-    from hil.commissioning.identification import ROM_START_TOLERANCE_RAD, CalibrationRefused, ExcitationConfig, MotionLimits, \
-        build_excitation
+    from hil.commissioning.identification import (
+        ROM_START_TOLERANCE_RAD,
+        CalibrationRefused,
+        ExcitationConfig,
+        MotionLimits,
+        build_excitation,
+    )
 
     lim = MotionLimits(-0.7, 1.3, 0.15, 4.0, 8.0)
     cfg = ExcitationConfig()

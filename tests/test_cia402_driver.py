@@ -26,8 +26,14 @@ from drivers.cia402 import codec as c
 from drivers.cia402 import statemachine as sm
 from drivers.cia402.config import DEFAULT_DCF, Cia402Config
 from drivers.cia402.driver import Cia402Drive
-from hil.errors import (ConfigError, HilTimeoutError, InitializationError, NonFiniteError, NotAvailableError,
-                        OperationError)
+from hil.errors import (
+    ConfigError,
+    HilTimeoutError,
+    InitializationError,
+    NonFiniteError,
+    NotAvailableError,
+    OperationError,
+)
 
 S = sm.Cia402State
 NODE = 1

@@ -12,7 +12,7 @@ from typing import Any
 import canopen
 import pytest
 
-from drivers.base import BusConfig, DrivePhase
+from drivers.base import DrivePhase
 from drivers.cia402 import codec as c
 from drivers.cia402.config import Cia402Config
 from drivers.cia402.driver import Cia402Drive

@@ -9,9 +9,15 @@ from pathlib import Path
 import pytest
 import yaml
 
-from hil.config.loader import CONFIG_DIR, SERVICE_SECTIONS, compose_service_config, load_service_config, read_yaml
-from hil.errors import ConfigError
+from hil.config.loader import (
+    CONFIG_DIR,
+    SERVICE_SECTIONS,
+    compose_service_config,
+    load_service_config,
+    read_yaml,
+)
 from hil.core.params import PatientParams
+from hil.errors import ConfigError
 
 PROFILES = ["demo.yaml", "demo-vcan.yaml", "epos4-can0.yaml"]
 

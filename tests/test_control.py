@@ -13,8 +13,8 @@ from pathlib import Path
 
 import pytest
 
-from hil.service.control import ConnectionClosed, ControlClient, ControlServer, default_socket_path
 from hil.errors import HilTimeoutError, InitializationError, NotAvailableError
+from hil.service.control import ConnectionClosed, ControlClient, ControlServer, default_socket_path
 from hil.service.protocol import MAX_LINE_BYTES, Command
 
 

@@ -18,8 +18,8 @@ from hil.core.anthropometry import (
     generate_patients,
     paper_pair_comparison,
 )
-from hil.errors import ConfigError
 from hil.core.params import PAPER_PATIENT, PatientParams
+from hil.errors import ConfigError
 
 
 def _sig4(x: float) -> float:

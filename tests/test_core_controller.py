@@ -18,10 +18,10 @@ from hil.core.controller import (
     current_reference_a,
     gravity_feedforward_nm,
 )
-from hil.errors import ConfigError, NonFiniteError
 from hil.core.params import PAPER_PATIENT, PAPER_ROBOT, PatientParams, RobotParams
 from hil.core.plant import ElbowPlant
 from hil.core.statefilter import make_state_filter
+from hil.errors import ConfigError, NonFiniteError
 
 DT = 0.001
 

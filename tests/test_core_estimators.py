@@ -6,7 +6,6 @@ import math
 
 import pytest
 
-from hil.errors import ConfigError
 from hil.core.estimators import (
     BEST_ESTIMATOR,
     ESTIMATORS,
@@ -18,6 +17,7 @@ from hil.core.estimators import (
     make_estimator,
 )
 from hil.core.rtob import Lowpass
+from hil.errors import ConfigError
 
 J_H = 0.0325
 G_H = 2.6736

@@ -13,9 +13,9 @@ import math
 import numpy as np
 import pytest
 
-from hil.errors import NonFiniteError
 from hil.core.params import PAPER_PATIENT, PAPER_ROBOT, PatientParams, RobotParams
 from hil.core.plant import ElbowPlant
+from hil.errors import NonFiniteError
 
 NO_PATIENT = PatientParams(j_h_kgm2=0.0, g_h_nm=0.0, label="none")
 DT = 0.001

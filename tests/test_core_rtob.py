@@ -7,10 +7,10 @@ import math
 
 import pytest
 
-from hil.errors import ConfigError
 from hil.core.params import PAPER_PATIENT, PAPER_ROBOT
 from hil.core.plant import ElbowPlant
 from hil.core.rtob import Lowpass, Rtob, lowpass_coefficient
+from hil.errors import ConfigError
 
 DT = 0.001
 G_TOT = PAPER_ROBOT.g_r_nm + PAPER_PATIENT.g_h_nm

@@ -9,7 +9,6 @@ import math
 import numpy as np
 import pytest
 
-from hil.errors import ConfigError
 from hil.core.stability import (
     closed_loop_modes,
     max_stable_kd,
@@ -18,6 +17,7 @@ from hil.core.stability import (
     stability_table,
     zoh_double_integrator,
 )
+from hil.errors import ConfigError
 
 DT = 0.001
 JN, B = 0.1, 0.3925

@@ -23,7 +23,6 @@ import math
 import numpy as np
 import pytest
 
-from hil.errors import ConfigError, NonFiniteError
 from hil.core.statefilter import (
     DEFAULT_ENCODER_STEP_RAD,
     KINDS,
@@ -36,6 +35,7 @@ from hil.core.statefilter import (
     pseudo_diff_coefficients,
     relative_response,
 )
+from hil.errors import ConfigError, NonFiniteError
 
 DT = 0.001
 Q = DEFAULT_ENCODER_STEP_RAD

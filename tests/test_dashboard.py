@@ -16,19 +16,18 @@ import math
 import os
 import re
 import socket
-import sys
 import threading
 import time
 import uuid
+from collections.abc import Callable, Iterator
 from pathlib import Path
-from typing import Any, Callable, Iterator
+from typing import Any
 
 import pytest
 from rigs import load_tool
 
-from hil.service.control import ControlClient
 from hil.dashboard.client import LinkPhase, NotConnectedError, ServiceLink, ServiceProtocolError
-from hil.errors import HilError
+from hil.service.control import ControlClient
 
 pytestmark = pytest.mark.timeout(240)
 

@@ -7,11 +7,11 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from rigs import RESTING_SIM, run_ticks, service_config, open_and_start
+from rigs import RESTING_SIM, open_and_start, run_ticks, service_config
 
 from hil.errors import ConfigError
-from hil.service.safety import SupervisorState as S
 from hil.service.hilservice import HilService
+from hil.service.safety import SupervisorState as S
 from hil.service.stalls import StallInjector, StallPlan
 
 TRUTH_J = 0.0325
@@ -140,7 +140,7 @@ def test_the_identification_exercise_through_the_service_converges_faster_than_t
             assert svc.sup.state is S.EXERCISING, svc.sup.reason_text()
             snap = svc.snapshot()["exercise"]
             assert snap["kind"] == kind
-            assert -0.1 - 0.02 <= svc.rom_achieved_min_rad and svc.rom_achieved_max_rad <= 0.7 + 0.02  # tracking
+            assert svc.rom_achieved_min_rad >= -0.1 - 0.02 and svc.rom_achieved_max_rad <= 0.7 + 0.02  # tracking
         finally:
             svc.close()
     t_def, t_id = results["passive_rom"][0], results["identification"][0]

@@ -7,8 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from hil.errors import ConfigError, NonFiniteError
 from hil.core.excitation import IdentificationTrajectory, design_multisine
+from hil.errors import ConfigError, NonFiniteError
 
 
 def _sampled(traj, t_end, dt=0.001):

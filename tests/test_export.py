@@ -15,8 +15,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from hil.service.export import UNASSIGNED, patient_segments, session_start_ns, session_truth, strict_json, to_pandas
 from hil.errors import NotAvailableError
+from hil.service.export import (
+    UNASSIGNED,
+    patient_segments,
+    session_start_ns,
+    session_truth,
+    strict_json,
+    to_pandas,
+)
 from hil.service.telemetry import RecordLayout, SessionWriter, TelemetryRing, default_fields, read_session
 
 REPO = Path(__file__).resolve().parent.parent
@@ -253,7 +260,7 @@ def test_a_clinic_dataset_answers_the_readme_query_in_duckdb(tmp_path: Path):
                 continue
             r = s.records[seg.start:seg.stop]
             th = r["theta_rad"][r["state_code"] == 3]
-            day = dt.datetime.fromtimestamp((session_start_ns(s) + r["t_s"][0] * 1e9) / 1e9, dt.timezone.utc).date()
+            day = dt.datetime.fromtimestamp((session_start_ns(s) + r["t_s"][0] * 1e9) / 1e9, dt.UTC).date()
             week = day - dt.timedelta(days=day.weekday())
             expected.setdefault((seg.patient, week), []).append(float(th.max()) - float(th.min()))
     sql = _readme_query().replace("DATASET", str(out))

@@ -18,7 +18,6 @@ import pytest
 
 from hil.commissioning import faultmatrix as fm
 
-
 # Rows that fail for a reason the product cannot mend, each with the numbers of its run
 # (tools/fault_matrix.py); strict: the day one passes, its test XPASSes and fails, and the mark
 # must go. None now: encoder_fault and overcurrent pass with the exoskeleton's holding brake

@@ -12,9 +12,9 @@ import random
 
 import pytest
 
-from hil.errors import ConfigError
 from hil.core.estimators import make_estimator
 from hil.core.feedforward import FeedForwardConfig, GravityFeedForward, TrustStatus
+from hil.errors import ConfigError
 
 DT = 0.001
 J_H = 0.0325

@@ -8,7 +8,6 @@ import math
 import numpy as np
 import pytest
 
-from hil.errors import ConfigError
 from hil.commissioning.identification import (
     CalibrationAborted,
     CalibrationRefused,
@@ -27,6 +26,7 @@ from hil.commissioning.identification import (
 )
 from hil.core.params import PAPER_PATIENT, PAPER_ROBOT, PatientParams, RobotParams
 from hil.core.plant import ElbowPlant
+from hil.errors import ConfigError
 
 NOMINAL = PAPER_ROBOT
 ACTUAL = RobotParams(j_kgm2=0.13, k_t_nm_per_a=1.6, b_nms_per_rad=0.5, f_s_nm=0.22, g_r_nm=1.3)

@@ -35,7 +35,7 @@ def rejected(obj) -> ProtocolError:
 
 
 def test_table_covers_the_agreed_commands():
-    assert INTERFACE_COMMANDS <= set(COMMANDS)
+    assert set(COMMANDS) >= INTERFACE_COMMANDS
     assert {d["cmd"] for d in describe_commands()} == set(COMMANDS)
     json.dumps(describe_commands())
 

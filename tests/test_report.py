@@ -22,8 +22,8 @@ from typing import Any
 import pytest
 from rigs import open_and_start, run_ticks, service_config
 
-from hil.service.safety import SupervisorState as S
 from hil.service.hilservice import HilService
+from hil.service.safety import SupervisorState as S
 
 pytestmark = pytest.mark.timeout(300)
 

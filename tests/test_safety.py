@@ -16,9 +16,9 @@ from hil.service.safety import (
     Reason,
     SafetyLimits,
     Supervisor,
-    SupervisorState as S,
     format_reason,
 )
+from hil.service.safety import SupervisorState as S
 
 DT = 0.001
 KT = 1.4

@@ -12,14 +12,14 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-
-from rigs import run_ticks, service_config, open_and_start
+from rigs import open_and_start, run_ticks, service_config
 
 # tests/test_arm_safety.py (edited on another branch now) still imports the rig from here, by its old names
-from rigs import open_and_start as _start_manual, run_ticks as _manual, service_config as make_cfg  # noqa: F401
+from rigs import open_and_start as _start_manual  # noqa: F401
 
-from hil.service.safety import Reason, SupervisorState as S
 from hil.service.hilservice import ExerciseRunner, HilService, LoweringMove
+from hil.service.safety import Reason
+from hil.service.safety import SupervisorState as S
 
 TRUTH_J = 0.0325
 TRUTH_G = 2.6736

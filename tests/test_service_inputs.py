@@ -13,11 +13,11 @@ from typing import Any
 import can
 import pytest
 import yaml
-from rigs import run_ticks, service_config, open_and_start
+from rigs import open_and_start, run_ticks, service_config
 
 from hil.service.control import ControlClient
-from hil.service.safety import SupervisorState as S
 from hil.service.hilservice import HilService
+from hil.service.safety import SupervisorState as S
 
 
 @pytest.mark.multiprocess

@@ -34,8 +34,8 @@ import pytest
 import yaml
 from rigs import open_and_start, run_ticks, service_config
 
-from hil.service.safety import SupervisorState as S
 from hil.service.hilservice import HilService
+from hil.service.safety import SupervisorState as S
 
 N_WARM = 2000
 N = 2000

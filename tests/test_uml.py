@@ -5,12 +5,12 @@ AF_CAN (runs natively where it has), so it is marked slow; the candump check is 
 from __future__ import annotations
 
 import re
-import signal
-import time
 import shutil
+import signal
 import statistics
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest

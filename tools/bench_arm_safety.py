@@ -7,16 +7,22 @@ peak true current, the time to FAULT (real-time cases) and the final state and r
 
     python tools/bench_arm_safety.py [estop_high estop_low drop late reversed heartbeat]
 """
-import sys, os, json, math, time, tempfile
+import json
+import os
+import sys
+import tempfile
+import time
+
 sys.path.insert(0, os.getcwd())
 from pathlib import Path
+
 from drivers.base import BusConfig
 from drivers.sim.config import SimDriveConfig
 from drivers.sim.drive import SimDrive
-from hil.service.hilservice import HilService
-from hil.config.safety_limits import SafetyLimits
-from hil.service.safety import SupervisorState as S
 from hil.config.loader import compose_service_config
+from hil.config.safety_limits import SafetyLimits
+from hil.service.hilservice import HilService
+from hil.service.safety import SupervisorState as S
 
 
 def make_cfg(channel, tmp_path, **sections):

@@ -28,8 +28,8 @@ from hil.core.controller import PassiveRomTrajectory, Pid, current_reference_a
 from hil.core.estimators import ESTIMATORS, make_estimator
 from hil.core.params import PAPER_ROBOT
 from hil.core.rtob import Rtob
-from hil.paper.simulate import SimConfig, simulate_run
 from hil.core.statefilter import make_state_filter
+from hil.paper.simulate import SimConfig, simulate_run
 
 
 def _stats(ns: list[int], overhead_ns: float) -> dict[str, float]:

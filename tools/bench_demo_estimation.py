@@ -46,10 +46,10 @@ def baseline(duration_s: float) -> dict[str, Any] | None:
 
 
 def one_run(duration_s: float, stall_pct: float, seed: int) -> dict[str, Any]:
-    from hil.service.sim_launcher import start_sim_drive_process, stop_process
     from hil.config.loader import compose_service_config
     from hil.service.demo import _multicast_ok, _set_fifo, build_doc
     from hil.service.hilservice import HilService
+    from hil.service.sim_launcher import start_sim_drive_process, stop_process
     from hil.service.stalls import StallInjector, StallPlan
 
     ns = argparse.Namespace(config=None, patient=None, duration=duration_s, lockstep=False)

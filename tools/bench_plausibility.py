@@ -38,7 +38,6 @@ def run_case(patient: dict[str, Any], drive_cfg: dict[str, Any], sim_opt: dict[s
     from drivers.sim.config import SimDriveConfig
     from drivers.sim.drive import SimDrive
     from hil.config.loader import compose_service_config
-    from hil.service.safety import SupervisorState as S
     from hil.service.hilservice import HilService
 
     ch = f"bench-plaus-{os.getpid()}-{time.monotonic_ns()}"

@@ -38,14 +38,15 @@ import tempfile
 import termios
 import threading
 import time
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from hil.service.control import ControlClient  # noqa: E402
 from hil.errors import HilError  # noqa: E402
+from hil.service.control import ControlClient  # noqa: E402
 
 
 def demo_available() -> bool:
@@ -126,7 +127,7 @@ class ServiceUnderTest:
         path.write_text(yaml.safe_dump(doc, sort_keys=False))
         return path
 
-    def start(self, timeout_s: float = 60.0) -> "ServiceUnderTest":
+    def start(self, timeout_s: float = 60.0) -> ServiceUnderTest:
         """Start and return once ``get_status`` answers with a state.
 
         Raises:
@@ -194,7 +195,7 @@ class ServiceUnderTest:
         for p in reversed(self.procs):
             stop_group(p)
 
-    def __enter__(self) -> "ServiceUnderTest":
+    def __enter__(self) -> ServiceUnderTest:
         return self.start()
 
     def __exit__(self, *exc: object) -> None:

@@ -39,7 +39,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from hil.service.export import patient_segments, session_truth, UNASSIGNED  # noqa: E402
+from hil.service.export import UNASSIGNED, patient_segments, session_truth  # noqa: E402
 from hil.service.telemetry.reader import Session, SessionFormatError, read_session  # noqa: E402
 
 QUANT = (("j_h_kgm2", "$J_H$ (kg m$^2$)"), ("g_h_nm", "$m_H g r_H$ (Nm)"))
@@ -60,7 +60,7 @@ def session_title(s: Session) -> str:
     import datetime as dt
 
     try:
-        t = dt.datetime.fromisoformat(s.header.created_at).astimezone(dt.timezone.utc)
+        t = dt.datetime.fromisoformat(s.header.created_at).astimezone(dt.UTC)
         when = t.strftime("%Y-%m-%d %H:%M UTC")
     except (TypeError, ValueError):
         when = "unknown start"

@@ -41,10 +41,11 @@ from __future__ import annotations
 import enum
 import math
 import struct
-from typing import NamedTuple, Sequence
+from collections.abc import Sequence
+from typing import NamedTuple
 
-from hil.errors import NonFiniteError
 from hil.core.hotpath import realtime
+from hil.errors import NonFiniteError
 
 # --------------------------------------------------------------------------------------------
 # COB-IDs (CiA 301 pre-defined connection set)

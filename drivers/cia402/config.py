@@ -31,9 +31,10 @@ Safety choices (defaults, and why):
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any
 
 from hil.core import validate as v
 from hil.errors import ConfigError
@@ -219,7 +220,7 @@ class Cia402Config:
         v.integer(f"{k}.duplicate_frame_limit", self.duplicate_frame_limit, 1, 100_000)
 
     @classmethod
-    def from_mapping(cls, data: Mapping[str, Any], *, source: str | None = None) -> "Cia402Config":
+    def from_mapping(cls, data: Mapping[str, Any], *, source: str | None = None) -> Cia402Config:
         """Build from the YAML ``drive:`` mapping (without ``driver:``).
 
         Raises:

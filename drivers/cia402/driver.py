@@ -44,7 +44,8 @@ import logging
 import math
 import struct
 import time
-from typing import Any, Callable, Mapping
+from collections.abc import Callable, Mapping
+from typing import Any
 
 from drivers.base import BusConfig, DriveABC, DrivePhase, DriveState, open_bus
 from drivers.cia402 import codec as c
@@ -52,6 +53,7 @@ from drivers.cia402 import startup as su
 from drivers.cia402 import statemachine as sm
 from drivers.cia402.config import Cia402Config
 from drivers.cia402.emcy import describe_emcy, describe_emcy_frame
+from hil.core.hotpath import realtime
 from hil.errors import (
     HilTimeoutError,
     InitializationError,
@@ -59,7 +61,6 @@ from hil.errors import (
     NotAvailableError,
     OperationError,
 )
-from hil.core.hotpath import realtime
 
 log = logging.getLogger(__name__)
 
@@ -179,7 +180,7 @@ class Cia402Drive(DriveABC):
     # ------------------------------------------------------------------ construction
     @classmethod
     def from_config(cls, bus: BusConfig, section: Mapping[str, Any], *, period_s: float,
-                    lockstep: bool, source: str | None = None) -> "Cia402Drive":
+                    lockstep: bool, source: str | None = None) -> Cia402Drive:
         """Build from the YAML ``drive:`` mapping (minus ``driver:``); does not open the bus.
 
         Raises:

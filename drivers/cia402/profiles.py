@@ -29,9 +29,10 @@ simulated drive can serve a second vendor's dictionary. Nothing here touches a b
 from __future__ import annotations
 
 import enum
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 from drivers.cia402.codec import MappedObject, PdoLayout
 from hil.errors import ConfigError

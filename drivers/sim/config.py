@@ -62,14 +62,14 @@ encoder increments per second (the EDS has no 0x60A9), no manufacturer objects.
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Any, Mapping
+from typing import Any
 
 from hil.core import validate as v
+from hil.core.params import PAPER_PATIENT, PAPER_ROBOT, PatientParams, RobotParams
 from hil.core.validate import dataclass_from_mapping
 from hil.errors import ConfigError
-from hil.core.params import PAPER_PATIENT, PAPER_ROBOT, PatientParams, RobotParams
-
 
 NO_PATIENT = PatientParams(j_h_kgm2=0.0, g_h_nm=0.0, label="none (sim.patient: null): nothing attached")
 """What ``sim.patient: null`` means: no forearm on the robot."""
@@ -118,7 +118,7 @@ class SimFaultConfig:
             v.in_range("sim.faults.silent_for_s", self.silent_for_s, 0.0, 1e6, lo_open=True, unit="s")
 
     @classmethod
-    def from_mapping(cls, data: Mapping[str, Any], *, source: str | None = None) -> "SimFaultConfig":
+    def from_mapping(cls, data: Mapping[str, Any], *, source: str | None = None) -> SimFaultConfig:
         """Build from the ``sim.faults`` mapping; unknown keys are refused."""
         return dataclass_from_mapping(cls, data, "sim.faults", source)
 
@@ -221,12 +221,12 @@ class SimDriveConfig:
         """0x6076 motor rated torque (Nm, motor side) = nominal current x drive k_t."""
         return self.nominal_current_a * self.motor_k_t_nm_per_a
 
-    def with_overrides(self, **changes: Any) -> "SimDriveConfig":
+    def with_overrides(self, **changes: Any) -> SimDriveConfig:
         """A copy with some fields replaced (the CLI's precedence step); validated again."""
         return dataclasses.replace(self, **{k: val for k, val in changes.items() if val is not None})
 
     @classmethod
-    def from_mapping(cls, data: Mapping[str, Any], *, source: str | None = None) -> "SimDriveConfig":
+    def from_mapping(cls, data: Mapping[str, Any], *, source: str | None = None) -> SimDriveConfig:
         """Build from the YAML ``sim:`` mapping (nested ``robot``, ``patient``, ``faults``).
 
         Raises:

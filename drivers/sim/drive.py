@@ -99,7 +99,8 @@ import math
 import random
 import threading
 import time
-from typing import Any, Callable, Final
+from collections.abc import Callable
+from typing import Any, Final
 
 import can
 import canopen
@@ -167,7 +168,7 @@ class _TxAdapter:
 
     __slots__ = ("_drive",)
 
-    def __init__(self, drive: "SimDrive") -> None:
+    def __init__(self, drive: SimDrive) -> None:
         self._drive = drive
 
     def send_message(self, can_id: int, data: bytes | bytearray, remote: bool = False) -> None:
@@ -309,7 +310,7 @@ class SimDrive(ObjectDictionary, NmtServices, PdoEngine, Cia402Device, DrivePhys
                 self._bus.shutdown()
                 self._bus = None
 
-    def __enter__(self) -> "SimDrive":
+    def __enter__(self) -> SimDrive:
         self.start()
         return self
 

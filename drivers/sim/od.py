@@ -23,8 +23,9 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Callable, Final
+from typing import Any, Final
 
 import canopen.objectdictionary as cod
 from canopen.sdo.exceptions import SdoAbortedError

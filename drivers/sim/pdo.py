@@ -19,7 +19,8 @@ from __future__ import annotations
 import logging
 import math
 import time
-from typing import Callable, Final
+from collections.abc import Callable
+from typing import Final
 
 import can
 import canopen.objectdictionary as cod
@@ -30,8 +31,14 @@ from drivers.cia402.codec import MappedObject, NmtState, PdoLayout
 from drivers.sim import faults as F
 from drivers.sim.cia402 import SUPPORTED_MODES
 from drivers.sim.od import (
-    ABORT_DEVICE_STATE, ABORT_INVALID_VALUE, ABORT_NO_SUBINDEX, ABORT_NOT_IN_OD, ABORT_NOT_MAPPABLE, ABORT_PDO_LENGTH,
-    ABORT_UNSUPPORTED_ACCESS, ABORT_VALUE_TOO_HIGH,
+    ABORT_DEVICE_STATE,
+    ABORT_INVALID_VALUE,
+    ABORT_NO_SUBINDEX,
+    ABORT_NOT_IN_OD,
+    ABORT_NOT_MAPPABLE,
+    ABORT_PDO_LENGTH,
+    ABORT_UNSUPPORTED_ACCESS,
+    ABORT_VALUE_TOO_HIGH,
 )
 
 log = logging.getLogger(__name__)

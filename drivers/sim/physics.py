@@ -22,10 +22,10 @@ from __future__ import annotations
 import math
 from typing import Final
 
+from drivers.cia402.codec import NmtState
 from drivers.cia402.statemachine import Cia402State
 from drivers.sim import faults as F
 from drivers.sim.cia402 import MODE_CST
-from drivers.cia402.codec import NmtState
 
 MAX_CATCH_UP_STEPS: Final = 20
 STOP_PI_BANDWIDTH_HZ: Final = 25.0

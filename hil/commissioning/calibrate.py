@@ -41,7 +41,6 @@ from typing import Any
 
 import numpy as np
 
-from hil.errors import ConfigError, HilError, HilTimeoutError
 from hil.commissioning.identification import (
     CalibrationAborted,
     CalibrationRefused,
@@ -57,6 +56,7 @@ from hil.commissioning.identification import (
     with_added_load,
 )
 from hil.core.params import RobotParams
+from hil.errors import ConfigError, HilError, HilTimeoutError
 
 log = logging.getLogger(__name__)
 
@@ -302,7 +302,7 @@ def _load(path: Path) -> dict[str, Any]:
 
 
 def _out_paths(args: argparse.Namespace, config: Path) -> Path:
-    stamp = _dt.datetime.now(tz=_dt.timezone.utc).strftime("%Y%m%dT%H%M%SZ")
+    stamp = _dt.datetime.now(tz=_dt.UTC).strftime("%Y%m%dT%H%M%SZ")
     out = Path(args.out) if args.out else Path(f"calibration-{stamp}.yaml")
     if out.suffix not in (".yaml", ".yml"):
         raise ConfigError("must end in .yaml", key="--out")
@@ -341,7 +341,7 @@ def fragment_text(ident: Identified, *, config: str, identity: dict[str, Any], n
     p = ident.params
     lines = [
         "# Robot identification by `hil calibrate` -- REVIEW before use.",
-        f"# Date (UTC): {_dt.datetime.now(tz=_dt.timezone.utc).isoformat(timespec='seconds')}",
+        f"# Date (UTC): {_dt.datetime.now(tz=_dt.UTC).isoformat(timespec='seconds')}",
         f"# Config: {config}",
         f"# Drive: {json.dumps({k: identity[k] for k in sorted(identity) if isinstance(identity[k], (int, float, str))})}",
         f"# Scale: {ident.kt_source.value}",

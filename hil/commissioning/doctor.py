@@ -51,10 +51,10 @@ import stat
 import struct
 import subprocess
 import time
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterable, Mapping, Sequence
-
+from typing import Any
 
 log = logging.getLogger(__name__)
 
@@ -194,7 +194,6 @@ def _drive_expectation(drive: Mapping[str, Any], source: str | None) -> DriveExp
     if not drive:
         return None
     from drivers.cia402.config import Cia402Config
-
     from drivers.cia402.profiles import expected_identity
 
     body = {k: val for k, val in drive.items() if k != "driver"}

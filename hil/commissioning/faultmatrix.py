@@ -58,15 +58,14 @@ import math
 import os
 import random
 import signal
-import struct
 import subprocess
 import sys
 import tempfile
-import threading
 import time
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterable, Mapping, Sequence
+from typing import Any
 
 from hil.errors import HilError
 
@@ -273,7 +272,7 @@ class Reference:
     def envelope_current_a(self) -> float:
         return ENVELOPE_FACTOR * self.peak_current_a
 
-    def for_row(self, row: "Row") -> "Reference":
+    def for_row(self, row: Row) -> Reference:
         """The peaks a row is judged against: a configuration fault acts from the start, so it is
         compared with the whole fault-free run, the start from rest included; every other row
         (and the ``exercise_start`` row itself) with the exercise on its trajectory."""

@@ -51,14 +51,15 @@ from __future__ import annotations
 import enum
 import logging
 import math
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Any, Callable, Protocol, Sequence
+from typing import Any, Protocol
 
 import numpy as np
 
-from hil.errors import ConfigError, HilError, OperationError
-from hil.core.params import GRAVITY_M_S2, RobotParams
 from hil.core import validate as v
+from hil.core.params import GRAVITY_M_S2, RobotParams
+from hil.errors import ConfigError, HilError, OperationError
 
 log = logging.getLogger(__name__)
 
@@ -165,7 +166,7 @@ class ExcitationConfig:
         v.in_range(f"{k}.plausible_factor", self.plausible_factor, 1.05, 100.0)
 
     @classmethod
-    def from_mapping(cls, data: Any, *, source: str | None = None) -> "ExcitationConfig":
+    def from_mapping(cls, data: Any, *, source: str | None = None) -> ExcitationConfig:
         """Build from the YAML ``calibration:`` mapping (unknown keys rejected)."""
         from hil.core.validate import dataclass_from_mapping
 
@@ -219,7 +220,7 @@ class MotionLimits:
         v.positive("safety.tpdo_timeout_s", self.tpdo_timeout_s, "s")
 
     @classmethod
-    def from_safety_section(cls, data: Any, *, source: str | None = None) -> "MotionLimits":
+    def from_safety_section(cls, data: Any, *, source: str | None = None) -> MotionLimits:
         """From the raw ``safety:`` mapping, parsed by :class:`hil.config.safety_limits.SafetyLimits`.
 
         Raises:

@@ -12,8 +12,9 @@ is one, the allowed range, and it is raised before anything moves.
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any
 
 import yaml
 
@@ -176,7 +177,7 @@ def check_sections(doc: Mapping[str, Any], allowed: tuple[str, ...], *, source: 
     Raises:
         ConfigError: A top-level key is not in ``allowed``.
     """
-    unknown = sorted((str(k) for k in set(doc) - set(allowed)))  # keys may be any YAML scalar (None, 1, ...)
+    unknown = sorted(str(k) for k in set(doc) - set(allowed))  # keys may be any YAML scalar (None, 1, ...)
     if unknown:
         raise ConfigError(f"unknown section(s) {unknown}", allowed=", ".join(allowed), source=source)
 
@@ -206,7 +207,9 @@ def check_sections(doc: Mapping[str, Any], allowed: tuple[str, ...], *, source: 
 
 import math as _math  # noqa: E402
 import os as _os  # noqa: E402
-from dataclasses import asdict as _asdict, dataclass as _dataclass, field as _field  # noqa: E402
+from dataclasses import asdict as _asdict  # noqa: E402
+from dataclasses import dataclass as _dataclass
+from dataclasses import field as _field
 
 from hil.core import validate as _v  # noqa: E402
 
@@ -254,7 +257,7 @@ class RtobConfig:
         _v.one_of("rtob.friction_velocity", self.friction_velocity, ("midpoint", "tick"))
 
     @classmethod
-    def from_mapping(cls, data: Mapping[str, Any], *, source: str | None = None) -> "RtobConfig":
+    def from_mapping(cls, data: Mapping[str, Any], *, source: str | None = None) -> RtobConfig:
         """Build from the ``rtob:`` mapping (unknown keys rejected)."""
         return _strict(cls, data, "rtob", source)
 
@@ -345,7 +348,7 @@ class EstimatorsConfig:
         self.build(0.001, 200.0)  # validates every parameter
 
     @classmethod
-    def from_mapping(cls, data: Mapping[str, Any], *, source: str | None = None) -> "EstimatorsConfig":
+    def from_mapping(cls, data: Mapping[str, Any], *, source: str | None = None) -> EstimatorsConfig:
         """Build from the ``estimators:`` mapping (unknown keys rejected)."""
         return _strict(cls, data, "estimators", source)
 
@@ -404,7 +407,7 @@ class ExerciseConfig:
         self.trajectory()  # validates with the owner's ranges
 
     @classmethod
-    def from_mapping(cls, data: Mapping[str, Any], *, source: str | None = None) -> "ExerciseConfig":
+    def from_mapping(cls, data: Mapping[str, Any], *, source: str | None = None) -> ExerciseConfig:
         """Build from the ``exercise:`` mapping (unknown keys rejected)."""
         return _strict(cls, data, "exercise", source)
 
@@ -474,7 +477,7 @@ class TelemetryConfig:
                               allowed=".asc, .blf, .log")
 
     @classmethod
-    def from_mapping(cls, data: Mapping[str, Any], *, source: str | None = None) -> "TelemetryConfig":
+    def from_mapping(cls, data: Mapping[str, Any], *, source: str | None = None) -> TelemetryConfig:
         """Build from the ``telemetry:`` mapping (unknown keys rejected)."""
         return _strict(cls, data, "telemetry", source)
 
@@ -538,7 +541,7 @@ class ControlConfig:
         _v.integer("control.max_read_bytes_per_s", self.max_read_bytes_per_s, 4096, 16 << 20)
 
     @classmethod
-    def from_mapping(cls, data: Mapping[str, Any], *, source: str | None = None) -> "ControlConfig":
+    def from_mapping(cls, data: Mapping[str, Any], *, source: str | None = None) -> ControlConfig:
         """Build from the ``control:`` mapping (unknown keys rejected)."""
         return _strict(cls, data, "control", source)
 
@@ -594,7 +597,7 @@ class ServiceOptions:
         _v.in_range("service.seed_prior_rel_std", self.seed_prior_rel_std, 1e-4, 1.0)
 
     @classmethod
-    def from_mapping(cls, data: Mapping[str, Any], *, source: str | None = None) -> "ServiceOptions":
+    def from_mapping(cls, data: Mapping[str, Any], *, source: str | None = None) -> ServiceOptions:
         """Build from the ``service:`` mapping (unknown keys rejected)."""
         return _strict(cls, data, "service", source)
 
@@ -616,7 +619,7 @@ class DriveSection:
     validated: Any = None
 
     @classmethod
-    def from_mapping(cls, data: Mapping[str, Any], *, source: str | None = None) -> "DriveSection":
+    def from_mapping(cls, data: Mapping[str, Any], *, source: str | None = None) -> DriveSection:
         """Validate the driver name and, where the backend offers one, its section.
 
         Raises:
@@ -674,7 +677,7 @@ class ServiceConfig:
 
         return self.loop.mode is LoopMode.LOCKSTEP
 
-    def with_lockstep(self, lockstep: bool) -> "ServiceConfig":
+    def with_lockstep(self, lockstep: bool) -> ServiceConfig:
         """A copy with the loop mode set (CLI precedence: ``--lockstep`` beats YAML)."""
         import dataclasses
 
@@ -683,7 +686,7 @@ class ServiceConfig:
         mode = LoopMode.LOCKSTEP if lockstep else LoopMode.REALTIME
         return dataclasses.replace(self, loop=dataclasses.replace(self.loop, mode=mode))
 
-    def with_socket(self, path: str | None) -> "ServiceConfig":
+    def with_socket(self, path: str | None) -> ServiceConfig:
         """A copy with the control socket path set (CLI ``--socket``)."""
         import dataclasses
 
@@ -700,11 +703,11 @@ def compose_service_config(doc: Mapping[str, Any], *, source: str | None = None)
             sections (names the file, the key and the allowed range).
     """
     from drivers.base import BusConfig
+    from hil.config.loop import LoopConfig
+    from hil.config.safety_limits import SafetyLimits
     from hil.core.controller import ControllerConfig
     from hil.core.feedforward import FeedForwardConfig
     from hil.core.params import RobotParams
-    from hil.config.loop import LoopConfig
-    from hil.config.safety_limits import SafetyLimits
     from hil.core.statefilter import StateFilterConfig
 
     check_sections(doc, SERVICE_SECTIONS, source=source)

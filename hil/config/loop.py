@@ -9,8 +9,9 @@ The loop that uses them is :mod:`hil.service.rtloop` (which re-exports them, so
 from __future__ import annotations
 
 import enum
+from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Any, Mapping
+from typing import Any
 
 from hil.core import validate as v
 from hil.errors import ConfigError
@@ -61,7 +62,7 @@ class RealtimeConfig:
             v.in_range("realtime.switch_interval_s", self.switch_interval_s, 1e-5, 0.1, unit="s")
 
     @classmethod
-    def from_mapping(cls, data: Mapping[str, Any], *, source: str | None = None) -> "RealtimeConfig":
+    def from_mapping(cls, data: Mapping[str, Any], *, source: str | None = None) -> RealtimeConfig:
         """Build from a YAML mapping (keys: priority, cpus, timer_slack_ns, lock_memory,
         switch_interval_s).
 
@@ -115,7 +116,7 @@ class LoopConfig:
             raise ConfigError(f"expected a LoopMode, got {self.mode!r}", key="loop.mode")
 
     @classmethod
-    def from_mapping(cls, data: Mapping[str, Any], *, source: str | None = None) -> "LoopConfig":
+    def from_mapping(cls, data: Mapping[str, Any], *, source: str | None = None) -> LoopConfig:
         """Build from a YAML mapping (keys: period_s, mode, spin_s, late_threshold_s, realtime).
 
         Raises:

@@ -7,13 +7,13 @@ supervisor (:mod:`hil.service.safety`, which re-exports it) and the plausibility
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from dataclasses import asdict, dataclass
-from typing import Any, Final, Mapping
+from typing import Any, Final
 
 from hil.core import validate as v
 from hil.core.safety_reasons import Reason
 from hil.errors import ConfigError
-
 
 DIVERGENCE_ACTIONS: Final = ("fault", "stop", "warn")
 """What ``on_estimator_divergence`` may say."""
@@ -201,7 +201,7 @@ class SafetyLimits:
             )
 
     @classmethod
-    def from_mapping(cls, data: Mapping[str, Any], *, source: str | None = None) -> "SafetyLimits":
+    def from_mapping(cls, data: Mapping[str, Any], *, source: str | None = None) -> SafetyLimits:
         """Build from the YAML ``safety:`` mapping; unknown keys are rejected.
 
         Raises:
@@ -220,7 +220,7 @@ class SafetyLimits:
         """Where STOPPING lowers the arm (rad)."""
         return self.rom_min_rad if self.rest_rad is None else self.rest_rad
 
-    def rom_refusal(self, low_rad: float, high_rad: float) -> "Reason | None":
+    def rom_refusal(self, low_rad: float, high_rad: float) -> Reason | None:
         """Check that an exercise range [low, high] lies inside the ROM.
 
         Returns:

@@ -30,8 +30,8 @@ from dataclasses import asdict, dataclass
 from typing import Any
 
 from hil.core import validate as v
-from hil.errors import ConfigError
 from hil.core.params import GRAVITY_M_S2, PatientParams
+from hil.errors import ConfigError
 
 
 @dataclass(frozen=True, slots=True)

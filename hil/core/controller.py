@@ -18,12 +18,13 @@ see :mod:`hil.core.stability` for the closed-loop modes with each velocity sourc
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Any, Mapping
+from typing import Any
 
 from hil.core import validate as v
-from hil.errors import ConfigError, NonFiniteError
 from hil.core.hotpath import realtime
+from hil.errors import ConfigError, NonFiniteError
 
 PAPER_KP = 11200.0
 """Table II proportional gain (1/s^2: rad/s^2 of acceleration reference per rad of error)."""
@@ -159,7 +160,7 @@ class ControllerConfig:
         Pid(self.kp, self.ki, self.kd, 0.001, self.integral_limit)  # validates
 
     @classmethod
-    def from_mapping(cls, data: Mapping[str, Any], *, source: str | None = None) -> "ControllerConfig":
+    def from_mapping(cls, data: Mapping[str, Any], *, source: str | None = None) -> ControllerConfig:
         """Build from a mapping, rejecting unknown keys."""
         if not isinstance(data, Mapping):
             raise ConfigError(f"expected a mapping, got {type(data).__name__}", key="controller", source=source)

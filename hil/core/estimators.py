@@ -48,9 +48,9 @@ import math
 from typing import Any, ClassVar
 
 from hil.core import validate as v
-from hil.errors import ConfigError
 from hil.core.hotpath import realtime
 from hil.core.rtob import lowpass_coefficient
+from hil.errors import ConfigError
 
 DEFAULT_DIVERGENCE_LIMIT = 1e3
 

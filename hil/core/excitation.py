@@ -29,8 +29,8 @@ from typing import Any
 import numpy as np
 
 from hil.core import validate as v
-from hil.errors import ConfigError, NonFiniteError
 from hil.core.controller import quintic_smoothstep
+from hil.errors import ConfigError, NonFiniteError
 
 
 def design_multisine(

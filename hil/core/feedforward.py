@@ -47,12 +47,13 @@ from __future__ import annotations
 
 import enum
 import math
+from collections.abc import Mapping
 from dataclasses import asdict, dataclass
-from typing import Any, Mapping
+from typing import Any
 
 from hil.core import validate as v
-from hil.errors import ConfigError
 from hil.core.hotpath import realtime
+from hil.errors import ConfigError
 
 _RING = 32
 
@@ -154,7 +155,7 @@ class FeedForwardConfig:
             )
 
     @classmethod
-    def from_mapping(cls, data: Mapping[str, Any], *, source: str | None = None) -> "FeedForwardConfig":
+    def from_mapping(cls, data: Mapping[str, Any], *, source: str | None = None) -> FeedForwardConfig:
         """Build from the YAML ``feedforward:`` mapping; unknown keys are rejected.
 
         Raises:

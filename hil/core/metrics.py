@@ -27,7 +27,7 @@ different quantile rule (midpoints of n equal-probability bins); for n = 10 both
 from __future__ import annotations
 
 import math
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
 

@@ -10,8 +10,9 @@ m_R g r_R; we choose m_R = 1.0 kg at r_R = 0.10 m (0.981 Nm) and say so in the R
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import asdict, dataclass
-from typing import Any, Mapping
+from typing import Any
 
 from hil.core import validate as v
 
@@ -48,7 +49,7 @@ class RobotParams:
         v.in_range("robot.g_r_nm", self.g_r_nm, 0.0, 200.0, unit="Nm")
 
     @classmethod
-    def from_mapping(cls, data: Mapping[str, Any], *, key: str = "robot", source: str | None = None) -> "RobotParams":
+    def from_mapping(cls, data: Mapping[str, Any], *, key: str = "robot", source: str | None = None) -> RobotParams:
         """Build from a YAML mapping, rejecting unknown keys; errors name ``source`` and ``key``."""
         return v.dataclass_from_mapping(cls, data, key, source)
 
@@ -79,7 +80,7 @@ class PatientParams:
         v.in_range("patient.g_h_nm", self.g_h_nm, 0.0, 50.0, unit="Nm")
 
     @classmethod
-    def from_mapping(cls, data: Mapping[str, Any], *, key: str = "patient", source: str | None = None) -> "PatientParams":
+    def from_mapping(cls, data: Mapping[str, Any], *, key: str = "patient", source: str | None = None) -> PatientParams:
         """Build from a YAML mapping, rejecting unknown keys; errors name ``source`` and ``key``."""
         return v.dataclass_from_mapping(cls, data, key, source)
 

@@ -27,8 +27,8 @@ from __future__ import annotations
 
 import math
 
-from hil.errors import NonFiniteError
 from hil.core.params import PatientParams, RobotParams
+from hil.errors import NonFiniteError
 
 _STICK_EPS_RAD_S = 1e-9
 

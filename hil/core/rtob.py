@@ -41,9 +41,9 @@ from __future__ import annotations
 import math
 
 from hil.core import validate as v
-from hil.errors import ConfigError
 from hil.core.hotpath import realtime
 from hil.core.params import RobotParams
+from hil.errors import ConfigError
 
 GRAVITY_REMOVAL_MODES = ("filtered", "direct")
 FRICTION_VELOCITY_MODES = ("midpoint", "tick")

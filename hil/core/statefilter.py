@@ -63,14 +63,15 @@ from __future__ import annotations
 
 import math
 from abc import ABC, abstractmethod
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
-from typing import Any, Callable, Mapping
+from typing import Any
 
 import numpy as np
 
 from hil.core import validate as v
-from hil.errors import ConfigError, NonFiniteError
 from hil.core.hotpath import realtime
+from hil.errors import ConfigError, NonFiniteError
 
 DEFAULT_ENCODER_STEP_RAD = 2.0 * math.pi / (3200 * 4 * 13)
 """Angle quantum of the reference encoder: 3200 lines, x4 quadrature, 13:1 gear (rad)."""
@@ -671,7 +672,7 @@ class StateFilterConfig:
     params: Mapping[str, Any] = field(default_factory=dict)
 
     @classmethod
-    def from_mapping(cls, data: Mapping[str, Any], *, source: str | None = None) -> "StateFilterConfig":
+    def from_mapping(cls, data: Mapping[str, Any], *, source: str | None = None) -> StateFilterConfig:
         """Validate (by building a filter at dt = 1 ms) and return the config.
 
         Raises:

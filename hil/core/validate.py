@@ -4,8 +4,9 @@ naming the key and the allowed range."""
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from dataclasses import fields, is_dataclass
-from typing import Any, Mapping
+from typing import Any
 
 from hil.errors import ConfigError
 

@@ -39,8 +39,9 @@ import logging
 import math
 import textwrap
 import time
+from collections.abc import Callable, Mapping
 from pathlib import Path
-from typing import Any, Callable, Mapping
+from typing import Any
 
 from rich.text import Text
 from textual.app import App, ComposeResult

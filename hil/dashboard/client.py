@@ -28,13 +28,14 @@ import select
 import socket
 import threading
 import time
+from collections.abc import Callable, Mapping
 from concurrent.futures import Future
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Mapping
+from typing import Any
 
-from hil.service import control_client, protocol
 from hil.errors import HilError, HilTimeoutError, OperationError
+from hil.service import control_client, protocol
 
 log = logging.getLogger(__name__)
 
@@ -236,7 +237,7 @@ class ServiceLink:
         self.snapshots_received = 0
 
     # ---------------------------------------------------------------- UI-side API (non-blocking)
-    def start(self) -> "ServiceLink":
+    def start(self) -> ServiceLink:
         """Start the link thread (idempotent). Returns self."""
         if self._thread is None:
             self._thread = threading.Thread(target=self._run, name="hil-dashboard-link", daemon=True)
@@ -257,7 +258,7 @@ class ServiceLink:
             except OSError:
                 pass
 
-    def __enter__(self) -> "ServiceLink":
+    def __enter__(self) -> ServiceLink:
         return self.start()
 
     def __exit__(self, *exc: object) -> None:
@@ -463,7 +464,7 @@ class ServiceLink:
         pending[req_id] = item
         try:
             sock.sendall(item.payload)
-        except socket.timeout as err:
+        except TimeoutError as err:
             raise HilTimeoutError(f"write to the service blocked for {self.write_timeout_s:g} s") from err
 
     def _dispatch(self, msg: dict[str, Any], pending: dict[int, _Pending]) -> None:

@@ -14,7 +14,8 @@ from __future__ import annotations
 import math
 import time
 from collections import deque
-from typing import Any, Iterable, Mapping, Sequence
+from collections.abc import Iterable, Mapping, Sequence
+from typing import Any
 
 from rich.text import Text
 from textual.widgets import Static
@@ -333,7 +334,7 @@ def local_clock(iso: Any) -> str:
     except ValueError:
         return iso
     if ts.tzinfo is None:
-        ts = ts.replace(tzinfo=_dt.timezone.utc)
+        ts = ts.replace(tzinfo=_dt.UTC)
     return ts.astimezone().strftime("%H:%M:%S %Z")
 
 

@@ -15,12 +15,20 @@ from __future__ import annotations
 import argparse
 import dataclasses
 
-from hil.errors import ConfigError
 from hil.core.estimators import ESTIMATORS
-from hil.paper.reproduction import DEFAULT_T_AFTER_S, run_reproduction
 from hil.core.params import PAPER_PATIENT, PatientParams
-from hil.paper.simulate import DEFAULT_METHODS, INIT_MODES, REGRESSORS, SCENARIOS, TRAJECTORIES, VELOCITY_SOURCES, SimConfig
 from hil.core.statefilter import KINDS
+from hil.errors import ConfigError
+from hil.paper.reproduction import DEFAULT_T_AFTER_S, run_reproduction
+from hil.paper.simulate import (
+    DEFAULT_METHODS,
+    INIT_MODES,
+    REGRESSORS,
+    SCENARIOS,
+    TRAJECTORIES,
+    VELOCITY_SOURCES,
+    SimConfig,
+)
 
 _D = SimConfig.__dataclass_fields__
 

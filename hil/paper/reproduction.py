@@ -34,14 +34,22 @@ import logging
 import math
 import os
 import time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Any
 
 import numpy as np
 
 from hil.core import metrics as m
-from hil.paper.simulate import RunResult, SimConfig, batch_least_squares, lowpass_array, oracle_estimates, simulate_run
+from hil.paper.simulate import (
+    RunResult,
+    SimConfig,
+    batch_least_squares,
+    lowpass_array,
+    oracle_estimates,
+    simulate_run,
+)
 
 log = logging.getLogger(__name__)
 

@@ -39,19 +39,20 @@ from __future__ import annotations
 
 import math
 import random
+from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field
-from typing import Any, Mapping
+from typing import Any
 
 import numpy as np
 
 from hil.core import validate as v
 from hil.core.controller import PassiveRomTrajectory, Pid, current_reference_a
-from hil.errors import ConfigError
 from hil.core.estimators import Estimator, make_estimator
 from hil.core.params import PAPER_PATIENT, PAPER_ROBOT, PatientParams, RobotParams
 from hil.core.plant import ElbowPlant
 from hil.core.rtob import Rtob
 from hil.core.statefilter import make_state_filter
+from hil.errors import ConfigError
 
 SCENARIOS = ("paper", "realistic")
 INIT_MODES = ("anthropometric", "truth", "zero")

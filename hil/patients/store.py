@@ -30,12 +30,13 @@ import json
 import logging
 import math
 import os
+from collections.abc import Iterable
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any, Iterable
+from typing import Any
 
-from hil.errors import ConfigError
 from hil.core.patient_id import PATIENT_ID_RE, validate_patient_id  # noqa: F401  (the rule lives there; re-exported)
+from hil.errors import ConfigError
 
 log = logging.getLogger(__name__)
 
@@ -86,7 +87,7 @@ def _timestamp(key: str, value: Any) -> str:
     elif isinstance(value, (int, float)) and not isinstance(value, bool):
         if not math.isfinite(value):
             raise ConfigError(f"must be finite, got {value!r}", key=key)
-        ts = _dt.datetime.fromtimestamp(float(value), tz=_dt.timezone.utc)
+        ts = _dt.datetime.fromtimestamp(float(value), tz=_dt.UTC)
     elif isinstance(value, str):
         try:
             ts = _dt.datetime.fromisoformat(value)
@@ -97,7 +98,7 @@ def _timestamp(key: str, value: Any) -> str:
             f"expected a datetime, epoch seconds or ISO 8601 string, got {type(value).__name__}", key=key
         )
     if ts.tzinfo is None:
-        ts = ts.replace(tzinfo=_dt.timezone.utc)
+        ts = ts.replace(tzinfo=_dt.UTC)
     return ts.isoformat()
 
 
@@ -158,7 +159,7 @@ class PatientEstimate:
         return d
 
     @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> "PatientEstimate":
+    def from_dict(cls, d: dict[str, Any]) -> PatientEstimate:
         """Parse one stored record.
 
         Raises:
@@ -241,7 +242,7 @@ class SessionProgress:
         return d
 
     @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> "SessionProgress":
+    def from_dict(cls, d: dict[str, Any]) -> SessionProgress:
         """Parse one stored record.
 
         Raises:
@@ -335,7 +336,7 @@ class PatientStore:
         """
         if not isinstance(estimator, str) or not estimator.strip():
             raise ConfigError("must be a non-empty string", key="estimator")
-        now = _dt.datetime.now(tz=_dt.timezone.utc).isoformat()
+        now = _dt.datetime.now(tz=_dt.UTC).isoformat()
         rec = PatientEstimate(
             patient_id=validate_patient_id(patient_id),
             j_h_kgm2=_number("j_h_kgm2", j_h_kgm2, 0.0, _J_H_MAX_KGM2),

@@ -58,12 +58,14 @@ import stat
 import struct
 import threading
 import time
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Mapping
+from typing import Any
 
-from hil.service import protocol as proto
+from hil.core.hotpath import realtime
 from hil.errors import InitializationError
+from hil.service import protocol as proto
 from hil.service.control_client import (  # the client side (re-exported: the names stay importable from here)
     SYSTEM_SOCKET_PATH,
     ConnectionClosed,
@@ -72,7 +74,6 @@ from hil.service.control_client import (  # the client side (re-exported: the na
     send_estop,
 )
 from hil.service.protocol import Command
-from hil.core.hotpath import realtime
 
 log = logging.getLogger(__name__)
 
@@ -257,7 +258,7 @@ class ControlServer:
 
     # -- lifecycle --------------------------------------------------------------------------
 
-    def start(self) -> "ControlServer":
+    def start(self) -> ControlServer:
         """Create the socket and start the thread. Returns self.
 
         Raises:
@@ -393,7 +394,7 @@ class ControlServer:
         self._c["restarts"] += 1
         self.start()
 
-    def __enter__(self) -> "ControlServer":
+    def __enter__(self) -> ControlServer:
         return self.start()
 
     def __exit__(self, *exc: object) -> None:

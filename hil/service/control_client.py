@@ -19,11 +19,12 @@ import os
 import socket
 import stat
 import time
+from collections.abc import Callable, Iterator, Mapping
 from pathlib import Path
-from typing import Any, Callable, Iterator, Mapping
+from typing import Any
 
-from hil.service import protocol as proto
 from hil.errors import HilTimeoutError, NotAvailableError, OperationError
+from hil.service import protocol as proto
 
 log = logging.getLogger("hil.service.control")  # the client's log lines, as before the split
 
@@ -105,7 +106,7 @@ class ControlClient:
         self._ids = itertools.count(1)
         self._closed_by_peer = False
 
-    def connect(self) -> "ControlClient":
+    def connect(self) -> ControlClient:
         """Connect. Returns self.
 
         Raises:
@@ -127,7 +128,7 @@ class ControlClient:
         self._sock = s
         return self
 
-    def __enter__(self) -> "ControlClient":
+    def __enter__(self) -> ControlClient:
         return self.connect() if self._sock is None else self
 
     def __exit__(self, *exc: object) -> None:
@@ -171,7 +172,7 @@ class ControlClient:
         self._sock.settimeout(remaining)
         try:
             data = self._sock.recv(65536)
-        except (socket.timeout, BlockingIOError):
+        except (TimeoutError, BlockingIOError):
             return False
         except (ConnectionResetError, BrokenPipeError) as err:
             raise ConnectionClosed(f"service at {self.path} closed the connection") from err

@@ -38,9 +38,10 @@ import datetime as _dt
 import json
 import math
 import sys
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Mapping, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -101,7 +102,7 @@ def session_start_ns(s: Session) -> int:
     except (TypeError, ValueError):
         raise SessionFormatError(f"{s.path}: header created_at {s.header.created_at!r} is not ISO-8601") from None
     if t.tzinfo is None:
-        t = t.replace(tzinfo=_dt.timezone.utc)
+        t = t.replace(tzinfo=_dt.UTC)
     return int(round(t.timestamp() * 1e6)) * 1000
 
 
@@ -466,7 +467,7 @@ def export_dataset_session(s: Session, out_dir: Path) -> list[Path]:
     written = []
     for k, seg in enumerate(patient_segments(s)):
         first_ns = t0 + (int(round(float(t[seg.start]) * 1e9)) if t is not None else 0)
-        date = _dt.datetime.fromtimestamp(first_ns / 1e9, _dt.timezone.utc).date().isoformat()
+        date = _dt.datetime.fromtimestamp(first_ns / 1e9, _dt.UTC).date().isoformat()
         d = out_dir / f"patient={seg.patient}" / f"date={date}"
         d.mkdir(parents=True, exist_ok=True)
         p = d / f"{s.path.stem}-{k}.parquet"

@@ -40,15 +40,20 @@ from typing import Any
 
 from drivers.base import DriveABC, DrivePhase
 from hil.config.loader import ServiceConfig
-from hil.errors import CommandRejected, ConfigError, HilError, HilTimeoutError, InitializationError, NonFiniteError
+from hil.core.controller import quintic_smoothstep
 from hil.core.feedforward import GravityFeedForward
-from hil.service.report import REPORT_FIELDS, SESSION_NOTE_COMMANDS, SessionReports, exercise_event
+from hil.core.hotpath import realtime
+from hil.errors import (
+    CommandRejected,
+    ConfigError,
+    HilError,
+    InitializationError,
+)
 from hil.service.plausibility import PlausibilityCheck
+from hil.service.report import REPORT_FIELDS, SESSION_NOTE_COMMANDS, SessionReports, exercise_event
 from hil.service.rtloop import RtLoop, configure_realtime, gc_frozen
 from hil.service.safety import TORQUE_STATES, DriveRequest, Reason, Supervisor, SupervisorState, format_reason
-from hil.core.controller import quintic_smoothstep
-from hil.core.hotpath import realtime
-from hil.service.session import _iso_now, _jsonable, end_session, patient_store, start_session
+from hil.service.session import _jsonable, end_session, patient_store, start_session
 from hil.service.tick.command import command_out
 from hil.service.tick.commands import MAX_COMMANDS_PER_TICK, control
 from hil.service.tick.drive_state import clock, drive_state
@@ -497,7 +502,7 @@ class HilService:
         if tcfg.session_file:
             path = Path(tcfg.session_file).expanduser()
         else:
-            stamp = _dt.datetime.now(_dt.timezone.utc).strftime("%Y%m%dT%H%M%S.%fZ")
+            stamp = _dt.datetime.now(_dt.UTC).strftime("%Y%m%dT%H%M%S.%fZ")
             path = tcfg.resolved_data_dir() / "sessions" / f"session-{stamp}-{os.getpid()}.rhs"
         meta = {
             "config_file": self.cfg.source,
@@ -524,8 +529,8 @@ class HilService:
         """The session's directory must be ours (hil.config.trusted_dirs) and hold the planned recording:
         the run's duration if it has one, else ``telemetry.min_free_s``, at the measured bytes per
         second (288-byte records at 1 kHz: about 1.04 GB/h), plus 10 %."""
-        from hil.service.telemetry.writer import check_free_space, session_bytes_per_s
         from hil.config.trusted_dirs import ensure_private_dir
+        from hil.service.telemetry.writer import check_free_space, session_bytes_per_s
 
         tcfg = self.cfg.telemetry
         ensure_private_dir(path.parent, what="session directory", mode=0o750)
@@ -593,7 +598,7 @@ class HilService:
             self.control = None
         self._restore_signals()
 
-    def __enter__(self) -> "HilService":
+    def __enter__(self) -> HilService:
         self.open()
         return self
 
@@ -783,9 +788,7 @@ class HilService:
                 self.plaus.begin(t, self.sup.hold_rad, g_h)
         elif to is S.EXERCISING:
             run = self.runner
-            if run.active and run.paused:
-                run.resume()
-            elif run.active and run.stopping:
+            if run.active and run.paused or run.active and run.stopping:
                 run.resume()
             else:
                 self.pid.reset()
@@ -794,7 +797,9 @@ class HilService:
                 nt = self._next_traj
                 self.rom_achieved_min_rad = math.inf  # a new exercise: its own range of motion
                 self.rom_achieved_max_rad = -math.inf
-                from hil.core.excitation import make_exercise  # a fresh copy of the plan (its design is cached)
+                from hil.core.excitation import (
+                    make_exercise,  # a fresh copy of the plan (its design is cached)
+                )
 
                 run.begin(make_exercise(nt.kind, amplitude_rad=nt.amplitude_rad, period_s=nt.period_s,
                                         centre_rad=nt.centre_rad, repetitions=nt.repetitions, ramp_s=nt.ramp_s),

@@ -41,9 +41,9 @@ from __future__ import annotations
 import math
 
 from hil.config.safety_limits import SafetyLimits
-from hil.service.safety import Reason
 from hil.core.controller import quintic_smoothstep
 from hil.core.hotpath import realtime
+from hil.service.safety import Reason
 
 SETTLE_S = 0.1
 """Hold after the test move before the averaging window (s)."""

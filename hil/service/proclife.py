@@ -23,8 +23,9 @@ import ctypes.util
 import os
 import signal
 import subprocess
+from collections.abc import Callable
 from types import FrameType
-from typing import Any, Callable
+from typing import Any
 
 PR_SET_PDEATHSIG = 1
 

@@ -43,9 +43,10 @@ import re
 import subprocess
 import sys
 import time
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Mapping, Sequence
+from typing import Any
 
 from hil.errors import ConfigError, OperationError
 from hil.service.telemetry.layout import Field
@@ -137,7 +138,7 @@ def report_dir_for(root: Path, patient_id: str, started_at: str) -> Path:
     The name is fixed by the session (remaking a report replaces it), only ``[0-9A-Za-z._-]``.
     """
     try:
-        ts = _dt.datetime.fromisoformat(started_at).astimezone(_dt.timezone.utc)
+        ts = _dt.datetime.fromisoformat(started_at).astimezone(_dt.UTC)
         stamp = ts.strftime("%Y%m%dT%H%M%S.%f")[:-3] + "Z"
     except (TypeError, ValueError):
         stamp = re.sub(r"[^0-9A-Za-z._-]", "-", started_at or "unknown")
@@ -150,7 +151,7 @@ class _Job:
     patient_id: str
     started_at: str
     out_dir: Path
-    proc: "subprocess.Popen[str] | None" = None
+    proc: subprocess.Popen[str] | None = None
     launched_s: float = 0.0
 
 
@@ -200,7 +201,7 @@ class SessionReports:
         except ConfigError as err:
             return False, f"refused: {err}", None
         ev.update({"t_s": t_s, "patient_id": svc.patient_id,
-                   "wall_time": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")})
+                   "wall_time": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")})
         if svc.writer is not None:
             svc.writer.log_event(ev)
         if svc.control is not None:
@@ -488,7 +489,7 @@ def local_time(iso: str) -> str:
     except ValueError:
         return iso
     if ts.tzinfo is None:
-        ts = ts.replace(tzinfo=_dt.timezone.utc)
+        ts = ts.replace(tzinfo=_dt.UTC)
     loc = ts.astimezone()
     return loc.strftime("%Y-%m-%d %H:%M:%S ") + f"{loc.tzname()} (UTC{loc.strftime('%z')})"
 
@@ -674,9 +675,9 @@ def _decimate(n: int, max_points: int = 4000) -> slice:
 
 def make_figures(ps: PatientSession, s: SessionSummary, progress: Sequence[Any] = ()) -> list[tuple[str, Any]]:
     """The report's figures (matplotlib Figures, Agg; object API, no pyplot state): caption, figure."""
+    import numpy as np  # noqa: PLC0415
     from matplotlib.backends.backend_agg import FigureCanvasAgg  # noqa: PLC0415
     from matplotlib.figure import Figure  # noqa: PLC0415
-    import numpy as np  # noqa: PLC0415
 
     def fig_of(rows: int, height_in: float) -> tuple[Any, list[Any]]:
         fig = Figure(figsize=(8.0, height_in), dpi=100, layout="constrained")
@@ -800,7 +801,7 @@ def render_html(s: SessionSummary, tables: Sequence[Table], figures: Sequence[tu
 
 
 def _now_iso() -> str:
-    return _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
+    return _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")
 
 
 def write_pdf(path: Path, s: SessionSummary, tables: Sequence[Table], figures: Sequence[tuple[str, Any]]) -> Path:

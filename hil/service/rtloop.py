@@ -59,8 +59,9 @@ import resource
 import sys
 import time
 from array import array
+from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass
-from typing import Any, Callable, Iterator
+from typing import Any
 
 from hil.config.loop import LoopConfig, LoopMode, RealtimeConfig  # the loop's config types (re-exported)
 from hil.core.hotpath import realtime
@@ -340,7 +341,7 @@ class RtLoop:
         self.tick_index = -1
 
     @classmethod
-    def from_config(cls, cfg: LoopConfig) -> "RtLoop":
+    def from_config(cls, cfg: LoopConfig) -> RtLoop:
         """Build from a validated :class:`LoopConfig`."""
         return cls(cfg.period_s, mode=cfg.mode, spin_s=cfg.spin_s, late_threshold_s=cfg.late_threshold_s)
 

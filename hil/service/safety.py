@@ -50,10 +50,10 @@ import math
 from typing import Any
 
 from drivers.base import DrivePhase
-from hil.errors import ConfigError
-from hil.core.hotpath import realtime
 from hil.config.safety_limits import MAX_OSC_REVERSALS, SafetyLimits
+from hil.core.hotpath import realtime
 from hil.core.safety_reasons import Reason
+from hil.errors import ConfigError
 
 
 class SupervisorState(enum.Enum):

@@ -22,7 +22,7 @@ __all__ = ["end_session", "patient_store", "start_session"]
 
 
 def _iso_now() -> str:
-    return _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="milliseconds")
+    return _dt.datetime.now(_dt.UTC).isoformat(timespec="milliseconds")
 
 
 def _jsonable(o: Any) -> Any:

@@ -7,7 +7,8 @@ from __future__ import annotations
 from typing import TYPE_CHECKING, Any
 
 from hil.core.hotpath import realtime
-from hil.service.safety import Reason, SupervisorState as S, format_reason
+from hil.service.safety import Reason, format_reason
+from hil.service.safety import SupervisorState as S
 from hil.service.tick.frame import TickFrame
 
 if TYPE_CHECKING:

@@ -14,7 +14,8 @@ from typing import TYPE_CHECKING
 
 from hil.core.hotpath import realtime
 from hil.errors import NonFiniteError
-from hil.service.safety import TORQUE_STATES, SupervisorState as S
+from hil.service.safety import TORQUE_STATES
+from hil.service.safety import SupervisorState as S
 from hil.service.tick.frame import TickFrame
 
 if TYPE_CHECKING:

@@ -7,7 +7,8 @@ from __future__ import annotations
 from typing import TYPE_CHECKING
 
 from hil.core.hotpath import realtime
-from hil.service.safety import DriveRequest, SupervisorState as S
+from hil.service.safety import DriveRequest
+from hil.service.safety import SupervisorState as S
 from hil.service.tick.frame import TickFrame
 
 if TYPE_CHECKING:
