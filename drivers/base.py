@@ -176,7 +176,11 @@ class BusConfig:
         """Keyword arguments for ``can.Bus`` and canopen's ``Network.connect`` (set-up only;
         allocates). Own messages are never received (the drivers count foreign frames); an
         explicit ``port`` wins over python-can's ``CAN_CONFIG``."""
-        kw: dict[str, Any] = {"interface": self.interface, "channel": self.channel, "receive_own_messages": False}
+        kw: dict[str, Any] = {
+            "interface": self.interface,
+            "channel": self.channel,
+            "receive_own_messages": False,
+        }
         if self.port is not None:
             kw["port"] = self.port
         if self.interface not in self.KERNEL_BITRATE_INTERFACES:
@@ -212,33 +216,41 @@ def _check_bus_kwargs(kwargs: Any, reserved: tuple[str, ...]) -> None:
     if kwargs is None:
         return
     if not isinstance(kwargs, Mapping):
-        raise ConfigError(f"expected a mapping of python-can keyword arguments, got {type(kwargs).__name__}",
-                          key="bus.kwargs")
+        raise ConfigError(
+            f"expected a mapping of python-can keyword arguments, got {type(kwargs).__name__}",
+            key="bus.kwargs",
+        )
     for name, value in kwargs.items():
         if not isinstance(name, str) or not name.isidentifier():
             raise ConfigError(f"{name!r} is not a keyword argument name", key="bus.kwargs")
         if name in reserved:
-            raise ConfigError(f"{name!r} has a key of its own", key=f"bus.kwargs.{name}",
-                              allowed="bus.interface, bus.channel, bus.bitrate_bps, bus.port (receive_own_messages "
-                                      "is always false)")
+            raise ConfigError(
+                f"{name!r} has a key of its own",
+                key=f"bus.kwargs.{name}",
+                allowed="bus.interface, bus.channel, bus.bitrate_bps, bus.port (receive_own_messages "
+                "is always false)",
+            )
         items = value if isinstance(value, list) else [value]
         if not all(x is None or isinstance(x, (str, int, float, bool)) for x in items):
-            raise ConfigError(f"unsupported value {value!r}", key=f"bus.kwargs.{name}",
-                              allowed="a string, number, boolean, null or a list of them")
+            raise ConfigError(
+                f"unsupported value {value!r}",
+                key=f"bus.kwargs.{name}",
+                allowed="a string, number, boolean, null or a list of them",
+            )
 
 
 INTERFACE_NEEDS: dict[str, str] = {
     "pcan": "PEAK's PCAN-Basic library (libpcanbasic.so from peak-system.com on Linux, PCANBasic.dll on "
-            "Windows); on Linux a PEAK adapter also works without it as SocketCAN (kernel driver peak_usb: "
-            "bus.interface socketcan, channel can0)",
+    "Windows); on Linux a PEAK adapter also works without it as SocketCAN (kernel driver peak_usb: "
+    "bus.interface socketcan, channel can0)",
     "kvaser": "Kvaser CANlib (libcanlib.so from Kvaser's Linux SDK, canlib32.dll on Windows); on Linux a Kvaser "
-              "USB adapter also works without it as SocketCAN (kernel driver kvaser_usb: bus.interface socketcan)",
+    "USB adapter also works without it as SocketCAN (kernel driver kvaser_usb: bus.interface socketcan)",
     "ixxat": "HMS IXXAT VCI (Windows VCI 4 driver) or the IXXAT ECI/socketcan driver on Linux",
     "vector": "Vector XL Driver Library (vxlapi64.dll; Windows only)",
     "gs_usb": "pyusb and gs_usb (pip install 'python-can[gs-usb]') and a udev rule for the device; on Linux a "
-              "candleLight adapter also works as SocketCAN (kernel driver gs_usb: bus.interface socketcan)",
+    "candleLight adapter also works as SocketCAN (kernel driver gs_usb: bus.interface socketcan)",
     "slcan": "pyserial (pip install 'python-can[serial]'); on Linux you can also attach it with slcand and use "
-             "bus.interface socketcan",
+    "bus.interface socketcan",
     "serial": "pyserial (pip install 'python-can[serial]')",
     "robotell": "pyserial (pip install 'python-can[serial]')",
     "seeedstudio": "pyserial (pip install 'python-can[serial]')",
@@ -275,7 +287,8 @@ def open_bus(bus: BusConfig) -> Any:
         needs = INTERFACE_NEEDS.get(bus.interface, f"the python-can backend {bus.interface!r} and its driver")
         raise NotAvailableError(
             f"cannot open CAN bus {bus.interface}:{bus.channel}: {type(err).__name__}: {err}. "
-            f"The {bus.interface!r} interface needs {needs}") from err
+            f"The {bus.interface!r} interface needs {needs}"
+        ) from err
 
 
 class DriveABC(abc.ABC):

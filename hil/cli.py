@@ -18,15 +18,33 @@ from hil.errors import HilError
 COMMANDS: dict[str, tuple[str, str]] = {
     # name: (module, one-line help)
     "paper": ("hil.paper.paper_cli", "reproduce the paper's simulation study (Table III, Figs 7-10)"),
-    "sim-drive": ("hil.service.sim_cli", "run the simulated CiA 402 drive (EPOS4 object dictionary) on a CAN bus"),
+    "sim-drive": (
+        "hil.service.sim_cli",
+        "run the simulated CiA 402 drive (EPOS4 object dictionary) on a CAN bus",
+    ),
     "run": ("hil.service.service_cli", "run the service against the drive named in a config"),
-    "demo": ("hil.service.demo", "simulated drive + service as separate processes: a passive exercise with estimation"),
+    "demo": (
+        "hil.service.demo",
+        "simulated drive + service as separate processes: a passive exercise with estimation",
+    ),
     "dashboard": ("hil.dashboard.cli", "the clinician's terminal dashboard (a client of the control socket)"),
-    "doctor": ("hil.commissioning.doctor", "check this machine, the CAN interface and the drive; never changes anything"),
-    "calibrate": ("hil.commissioning.calibrate", "identify the robot's own J_n, k_t, B, F_S and m_R g r_R (no patient attached)"),
+    "doctor": (
+        "hil.commissioning.doctor",
+        "check this machine, the CAN interface and the drive; never changes anything",
+    ),
+    "calibrate": (
+        "hil.commissioning.calibrate",
+        "identify the robot's own J_n, k_t, B, F_S and m_R g r_R (no patient attached)",
+    ),
     "patients": ("hil.patients.store", "list patients' parameter history (pseudonymous IDs)"),
-    "export": ("hil.service.export", "session files to Parquet, CSV or MCAP, or a clinic's hive-partitioned Parquet dataset"),
-    "bridge": ("hil.service.bridge", "serve the control socket's snapshots live to Foxglove (WebSocket); a client, like the dashboard"),
+    "export": (
+        "hil.service.export",
+        "session files to Parquet, CSV or MCAP, or a clinic's hive-partitioned Parquet dataset",
+    ),
+    "bridge": (
+        "hil.service.bridge",
+        "serve the control socket's snapshots live to Foxglove (WebSocket); a client, like the dashboard",
+    ),
     "report": ("hil.service.report", "a session report (HTML + PDF) from the service's session file"),
 }
 
@@ -34,7 +52,9 @@ COMMANDS: dict[str, tuple[str, str]] = {
 def _build_parser(argv: list[str]) -> tuple[argparse.ArgumentParser, str | None]:
     parser = argparse.ArgumentParser(prog="hil", description=__doc__.splitlines()[0] if __doc__ else None)
     parser.add_argument("--version", action="version", version=f"rehab-hil {__version__}")
-    parser.add_argument("-v", "--verbose", action="count", default=0, help="more logging (-v info, -vv debug)")
+    parser.add_argument(
+        "-v", "--verbose", action="count", default=0, help="more logging (-v info, -vv debug)"
+    )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     chosen = next((a for a in argv if not a.startswith("-")), None)
     for name, (module_name, help_text) in COMMANDS.items():

@@ -38,8 +38,11 @@ def _open_buses() -> dict[int, Any]:
     except ImportError:  # pragma: no cover
         return {}
     gc.collect()
-    return {id(o): o for o in gc.get_objects()
-            if issubclass(type(o), can.BusABC) and not getattr(o, "_is_shutdown", True)}
+    return {
+        id(o): o
+        for o in gc.get_objects()
+        if issubclass(type(o), can.BusABC) and not getattr(o, "_is_shutdown", True)
+    }
 
 
 @pytest.fixture(autouse=True)
@@ -50,8 +53,9 @@ def _no_leaks(request: pytest.FixtureRequest) -> Iterator[None]:
     yield
     deadline = time.monotonic() + 2.0
     while True:
-        leaked = [t for t in threading.enumerate()
-                  if t not in threads_before and t.is_alive() and not t.daemon]
+        leaked = [
+            t for t in threading.enumerate() if t not in threads_before and t.is_alive() and not t.daemon
+        ]
         if not leaked or time.monotonic() > deadline:
             break
         time.sleep(0.02)
@@ -85,8 +89,10 @@ def socketcan_problem(channel: str = "vcan0") -> str | None:
     try:
         s = socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW)
     except (OSError, AttributeError) as err:
-        return (f"this kernel has no AF_CAN ({err}); run these tests inside user-mode-linux: "
-                "tools/uml-vcan.sh -- python -m pytest -m socketcan")
+        return (
+            f"this kernel has no AF_CAN ({err}); run these tests inside user-mode-linux: "
+            "tools/uml-vcan.sh -- python -m pytest -m socketcan"
+        )
     try:
         s.bind((channel,))
     except OSError as err:
@@ -111,7 +117,9 @@ def require_socketcan() -> str:
 class SimHandle:
     """A running simulated drive (in-process or a process) and how to reach it."""
 
-    def __init__(self, interface: str, channel: str, node_id: int, drive: Any = None, proc: Any = None) -> None:
+    def __init__(
+        self, interface: str, channel: str, node_id: int, drive: Any = None, proc: Any = None
+    ) -> None:
         from drivers.base import BusConfig
 
         self.bus_config = BusConfig(interface, channel)
@@ -128,8 +136,11 @@ class SimHandle:
 
             network = canopen.Network()
             network.NOTIFIER_CYCLE = 0.05  # quick to stop
-            network.connect(interface=self.bus_config.interface, channel=self.bus_config.channel,
-                            receive_own_messages=False)
+            network.connect(
+                interface=self.bus_config.interface,
+                channel=self.bus_config.channel,
+                receive_own_messages=False,
+            )
             node = canopen.RemoteNode(self.node_id, canopen.ObjectDictionary())
             node.sdo.RESPONSE_TIMEOUT = 1.0
             network.add_node(node)
@@ -167,8 +178,15 @@ def sim_factory() -> Iterator[Callable[..., SimHandle]]:
     """``sim_factory(interface, channel, config=..., node_id=1, **overrides) -> SimHandle``."""
     handles: list[SimHandle] = []
 
-    def start(interface: str, channel: str, *, config: str | Path | None = None, node_id: int = 1,
-              lockstep: bool = True, **overrides: Any) -> SimHandle:
+    def start(
+        interface: str,
+        channel: str,
+        *,
+        config: str | Path | None = None,
+        node_id: int = 1,
+        lockstep: bool = True,
+        **overrides: Any,
+    ) -> SimHandle:
         if interface == "virtual":
             from drivers.base import BusConfig
             from drivers.sim.config import SimDriveConfig
@@ -187,8 +205,9 @@ def sim_factory() -> Iterator[Callable[..., SimHandle]]:
 
             if overrides:
                 raise ValueError("overrides need a config file for a sim-drive process")
-            proc = start_sim_drive_process(config, interface=interface, channel=channel, node_id=node_id,
-                                           lockstep=lockstep)
+            proc = start_sim_drive_process(
+                config, interface=interface, channel=channel, node_id=node_id, lockstep=lockstep
+            )
             handle = SimHandle(interface, channel, node_id, proc=proc)
         handles.append(handle)
         return handle

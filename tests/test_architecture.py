@@ -17,13 +17,16 @@ _LINT = "import sys; from importlinter.cli import lint_imports; sys.exit(lint_im
 
 
 def _lint(config: Path) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([sys.executable, "-c", _LINT, str(config)], cwd=ROOT, capture_output=True, text=True,
-                          timeout=120)
+    return subprocess.run(
+        [sys.executable, "-c", _LINT, str(config)], cwd=ROOT, capture_output=True, text=True, timeout=120
+    )
 
 
 def test_import_contracts_hold() -> None:
     r = _lint(ROOT / "pyproject.toml")
-    assert r.returncode == 0, "an import-linter contract is broken (run `lint-imports`):\n" + r.stdout + r.stderr
+    assert r.returncode == 0, (
+        "an import-linter contract is broken (run `lint-imports`):\n" + r.stdout + r.stderr
+    )
 
 
 def test_a_broken_contract_fails(tmp_path: Path) -> None:
@@ -44,9 +47,11 @@ def test_a_broken_contract_fails(tmp_path: Path) -> None:
 
 def test_the_dashboard_client_never_loads_the_control_server() -> None:
     """At run time too: the dashboard's client finds the socket without importing the server."""
-    code = ("import sys; from hil.dashboard import client; p = client.default_socket_path(); "
-            "from hil.service import control_client; assert p == control_client.default_socket_path(); "
-            "loaded = sorted(m for m in sys.modules if m.startswith('hil.service.')); "
-            "assert 'hil.service.control' not in loaded, loaded; print(loaded)")
+    code = (
+        "import sys; from hil.dashboard import client; p = client.default_socket_path(); "
+        "from hil.service import control_client; assert p == control_client.default_socket_path(); "
+        "loaded = sorted(m for m in sys.modules if m.startswith('hil.service.')); "
+        "assert 'hil.service.control' not in loaded, loaded; print(loaded)"
+    )
     r = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stdout + r.stderr

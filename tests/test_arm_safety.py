@@ -108,8 +108,9 @@ def _exercise_envelope(svc: HilService, truth: Truth) -> float:
 
 # -- 1. acknowledging an e-stop must not drop the arm ------------------------------------------
 @pytest.mark.parametrize("end", ["high", "low"])
-def test_estop_ack_resumes_the_hold_and_the_arm_does_not_fall(sim: Any, virtual_channel: str, tmp_path: Path,
-                                                             end: str) -> None:
+def test_estop_ack_resumes_the_hold_and_the_arm_does_not_fall(
+    sim: Any, virtual_channel: str, tmp_path: Path, end: str
+) -> None:
     svc = HilService(make_cfg(virtual_channel, tmp_path), install_signal_handlers=False)
     truth = Truth(sim)
     try:
@@ -147,15 +148,20 @@ def test_estop_ack_resumes_the_hold_and_the_arm_does_not_fall(sim: Any, virtual_
 
 
 def test_ack_with_the_drive_in_fault_goes_idle_and_says_the_drive_could_not_hold(
-        sim: Any, virtual_channel: str, tmp_path: Path) -> None:
+    sim: Any, virtual_channel: str, tmp_path: Path
+) -> None:
     svc = HilService(make_cfg(virtual_channel, tmp_path), install_signal_handlers=False)
     truth = Truth(sim)
     try:
         _start_manual(svc)
         run_until(svc, truth, lambda: svc.sup.state is S.EXERCISING)
         sim.drive.inject_fault(0x1000)  # generic device fault: fault reaction, then power off
-        run_until(svc, truth, lambda: svc.drive.state.phase is DrivePhase.FAULT and
-                  sim.drive.cia402_state.name == "FAULT", limit=3000)
+        run_until(
+            svc,
+            truth,
+            lambda: svc.drive.state.phase is DrivePhase.FAULT and sim.drive.cia402_state.name == "FAULT",
+            limit=3000,
+        )
         assert svc.sup.state is S.FAULT
         ok, reason, _ = svc.execute("ack_fault")
         assert ok and "could not hold" in reason and "fault" in reason, reason
@@ -170,13 +176,25 @@ def test_ack_with_the_drive_in_fault_goes_idle_and_says_the_drive_could_not_hold
 def _realtime_cfg(channel: str, tmp_path: Path, **safety: Any) -> Any:
     # this shared 2-core VM (load 7): samples come 10-50 ms late without any fault injected, so
     # the windows are wider than the defaults (10 ms), as in config/demo.yaml
-    safety = {"tpdo_timeout_s": 0.15, "max_overrun_streak": 1000, "stale_feedback_s": 0.03,
-              "max_feedback_lag_s": 0.03, "plausibility_max_error_rad": 0.2, **safety}
+    safety = {
+        "tpdo_timeout_s": 0.15,
+        "max_overrun_streak": 1000,
+        "stale_feedback_s": 0.03,
+        "max_feedback_lag_s": 0.03,
+        "plausibility_max_error_rad": 0.2,
+        **safety,
+    }
     # Table II's gains (P 11200, D 630) have almost no phase margin for the 5-15 ms latencies this
     # VM adds under load (the oscillation watchdog then fires before any fault is injected);
     # softer gains keep the healthy part of these tests healthy. The faults do not care.
-    return make_cfg(channel, tmp_path, loop={"mode": "realtime"}, telemetry={"record": False}, safety=safety,
-                    controller={"kp": 2500.0, "kd": 250.0})
+    return make_cfg(
+        channel,
+        tmp_path,
+        loop={"mode": "realtime"},
+        telemetry={"record": False},
+        safety=safety,
+        controller={"kp": 2500.0, "kd": 250.0},
+    )
 
 
 def _moving(svc: HilService, sim: Any, truth: Truth) -> None:
@@ -185,8 +203,15 @@ def _moving(svc: HilService, sim: Any, truth: Truth) -> None:
     A loaded VM sometimes trips a feedback watchdog before any fault is injected: that is the
     loop working, so acknowledge (the hold resumes) and start again, a few times."""
     for _ in range(5):
-        run_until(svc, truth, lambda: svc.sup.state is S.FAULT or (
-            svc.sup.state is S.EXERCISING and abs(sim.drive.plant.dtheta_rad_s) > 0.6), limit=6000)
+        run_until(
+            svc,
+            truth,
+            lambda: (
+                svc.sup.state is S.FAULT
+                or (svc.sup.state is S.EXERCISING and abs(sim.drive.plant.dtheta_rad_s) > 0.6)
+            ),
+            limit=6000,
+        )
         if svc.sup.state is S.EXERCISING:
             return
         run(svc, truth, 200)
@@ -198,8 +223,9 @@ def _moving(svc: HilService, sim: Any, truth: Truth) -> None:
 
 
 @pytest.mark.slow
-def test_dropped_tpdos_hold_then_quick_stop_no_runaway(sim_factory: Any, virtual_channel: str,
-                                                       tmp_path: Path) -> None:
+def test_dropped_tpdos_hold_then_quick_stop_no_runaway(
+    sim_factory: Any, virtual_channel: str, tmp_path: Path
+) -> None:
     sim = sim_factory("virtual", virtual_channel, lockstep=False, theta0_rad=-0.7, theta_min_rad=-0.7)
     svc = HilService(_realtime_cfg(virtual_channel, tmp_path), install_signal_handlers=False)
     truth = Truth(sim)
@@ -219,16 +245,19 @@ def test_dropped_tpdos_hold_then_quick_stop_no_runaway(sim_factory: Any, virtual
         assert truth.excursion <= 0.1, truth.excursion  # moving at <= 1.26 rad/s for ms, then held
         assert truth.i_max <= envelope + 1.0, (truth.i_max, envelope)
         assert sim.drive.cia402_state.name == "QUICK_STOP_ACTIVE"
-        print(f"stale: safe state after {t_safe * 1e3:.1f} ms; excursion {truth.excursion:.4f} rad, "
-              f"peak {truth.v_max:.3f} rad/s, peak current {truth.i_max:.2f} A (envelope {envelope:.2f} A)")
+        print(
+            f"stale: safe state after {t_safe * 1e3:.1f} ms; excursion {truth.excursion:.4f} rad, "
+            f"peak {truth.v_max:.3f} rad/s, peak current {truth.i_max:.2f} A (envelope {envelope:.2f} A)"
+        )
     finally:
         svc.close()
 
 
 # -- 5. late feedback: oscillation at full current (real time) ---------------------------------
 @pytest.mark.slow
-def test_late_feedback_faults_before_the_loop_oscillates(sim_factory: Any, virtual_channel: str,
-                                                         tmp_path: Path) -> None:
+def test_late_feedback_faults_before_the_loop_oscillates(
+    sim_factory: Any, virtual_channel: str, tmp_path: Path
+) -> None:
     sim = sim_factory("virtual", virtual_channel, lockstep=False, theta0_rad=-0.7, theta_min_rad=-0.7)
     svc = HilService(_realtime_cfg(virtual_channel, tmp_path), install_signal_handlers=False)
     truth = Truth(sim)
@@ -249,13 +278,15 @@ def test_late_feedback_faults_before_the_loop_oscillates(sim_factory: Any, virtu
 
 
 @pytest.mark.slow
-def test_feedback_latency_is_detected_by_counting_unanswered_syncs(sim_factory: Any, virtual_channel: str,
-                                                                   tmp_path: Path) -> None:
+def test_feedback_latency_is_detected_by_counting_unanswered_syncs(
+    sim_factory: Any, virtual_channel: str, tmp_path: Path
+) -> None:
     """A lag shorter than the stale window (samples keep coming, each 18 ms late, against a
     30 ms stale window) is caught by the driver's count of unanswered SYNCs (10 ms limit)."""
     sim = sim_factory("virtual", virtual_channel, lockstep=False, theta0_rad=-0.7, theta_min_rad=-0.7)
-    svc = HilService(_realtime_cfg(virtual_channel, tmp_path, max_feedback_lag_s=0.01),
-                     install_signal_handlers=False)
+    svc = HilService(
+        _realtime_cfg(virtual_channel, tmp_path, max_feedback_lag_s=0.01), install_signal_handlers=False
+    )
     truth = Truth(sim)
     try:
         _start_manual(svc)
@@ -272,8 +303,9 @@ def test_feedback_latency_is_detected_by_counting_unanswered_syncs(sim_factory: 
 
 
 # -- 3. a reversed motor direction must be caught before any exercise --------------------------
-def test_reversed_gear_is_refused_with_a_quick_stop_and_never_lifts_the_arm(sim: Any, virtual_channel: str,
-                                                                           tmp_path: Path) -> None:
+def test_reversed_gear_is_refused_with_a_quick_stop_and_never_lifts_the_arm(
+    sim: Any, virtual_channel: str, tmp_path: Path
+) -> None:
     cfg = make_cfg(virtual_channel, tmp_path, drive={"gear_ratio": -13.0})
     svc = HilService(cfg, install_signal_handlers=False)
     truth = Truth(sim)
@@ -298,12 +330,25 @@ def test_reversed_gear_is_refused_with_a_quick_stop_and_never_lifts_the_arm(sim:
 
 
 @pytest.mark.parametrize("kt_factor", [0.5, 2.0])
-def test_wrong_torque_constant_is_refused_and_the_arm_lowered(sim_factory: Any, virtual_channel: str,
-                                                              tmp_path: Path, kt_factor: float) -> None:
-    robot = {"j_kgm2": 0.1, "k_t_nm_per_a": 1.4 * kt_factor, "b_nms_per_rad": 0.3925, "f_s_nm": 0.2966,
-             "g_r_nm": 0.981}
-    sim = sim_factory("virtual", virtual_channel, lockstep=True, theta0_rad=-0.7, theta_min_rad=-0.7, robot=robot,
-                      drive_k_t_nm_per_a=1.4 / 13.0)  # the drive believes the nominal k_t
+def test_wrong_torque_constant_is_refused_and_the_arm_lowered(
+    sim_factory: Any, virtual_channel: str, tmp_path: Path, kt_factor: float
+) -> None:
+    robot = {
+        "j_kgm2": 0.1,
+        "k_t_nm_per_a": 1.4 * kt_factor,
+        "b_nms_per_rad": 0.3925,
+        "f_s_nm": 0.2966,
+        "g_r_nm": 0.981,
+    }
+    sim = sim_factory(
+        "virtual",
+        virtual_channel,
+        lockstep=True,
+        theta0_rad=-0.7,
+        theta_min_rad=-0.7,
+        robot=robot,
+        drive_k_t_nm_per_a=1.4 / 13.0,
+    )  # the drive believes the nominal k_t
     svc = HilService(make_cfg(virtual_channel, tmp_path), install_signal_handlers=False)
     truth = Truth(sim)
     try:
@@ -317,7 +362,11 @@ def test_wrong_torque_constant_is_refused_and_the_arm_lowered(sim_factory: Any, 
         else:
             assert svc.sup.reason is Reason.IMPLAUSIBLE_SCALE, svc.sup.reason_text()
             ratio = svc.plaus.ratio
-            assert (ratio > svc.cfg.safety.plausibility_ratio_max) if kt_factor < 1 else (ratio < svc.cfg.safety.plausibility_ratio_min), ratio
+            assert (
+                (ratio > svc.cfg.safety.plausibility_ratio_max)
+                if kt_factor < 1
+                else (ratio < svc.cfg.safety.plausibility_ratio_min)
+            ), ratio
         run_until(svc, truth, lambda: svc.sup.state is S.IDLE, limit=10000)
         assert svc.rom_achieved_max_rad == -math.inf
         assert truth.v_max <= LOWER_MAX_RAD_S
@@ -326,13 +375,18 @@ def test_wrong_torque_constant_is_refused_and_the_arm_lowered(sim_factory: Any, 
 
 
 # -- 4. recovery after the drive's heartbeat reaction ------------------------------------------
-def test_recovery_after_the_heartbeat_reaction_without_a_restart(sim: Any, virtual_channel: str,
-                                                                  tmp_path: Path) -> None:
+def test_recovery_after_the_heartbeat_reaction_without_a_restart(
+    sim: Any, virtual_channel: str, tmp_path: Path
+) -> None:
     # the master heartbeat every 2 ticks: even the slow ticks of a lockstep loop without TPDOs
     # (each waits lockstep_timeout_s, 0.1 s: wide for a loaded VM) keep it within the drive's
     # consumer timeout after the ack
-    cfg = make_cfg(virtual_channel, tmp_path, drive={"drive_heartbeat_timeout_s": 0.5, "master_heartbeat_period_s": 0.002},
-                   service={"lockstep_timeout_s": 0.1})
+    cfg = make_cfg(
+        virtual_channel,
+        tmp_path,
+        drive={"drive_heartbeat_timeout_s": 0.5, "master_heartbeat_period_s": 0.002},
+        service={"lockstep_timeout_s": 0.1},
+    )
     svc = HilService(cfg, install_signal_handlers=False)
     truth = Truth(sim)
     try:
@@ -420,7 +474,8 @@ def _encoder_fault_run(tmp_path: Path, brake: bool) -> tuple[Any, Any]:
     row = dataclasses.replace(
         fm.ROW_BY_KEY["encoder_fault"],
         sim={} if brake else {"holding_brake_torque_nm": None},
-        service={} if brake else {"safety": {"holding_brake": False}})
+        service={} if brake else {"safety": {"holding_brake": False}},
+    )
     ref = fm.reference("lockstep", tmp_path)
     run = fm._InProcess(row, "lockstep", tmp_path)
     tr, _ = run.run()
@@ -454,9 +509,13 @@ def test_the_sim_brake_holds_a_released_arm_and_reads_on_0x3158() -> None:
 
     # 1 Nm + the joint's 0.3 Nm friction < the arm's 3.5 Nm gravity at +0.3 rad: it slips
     for torque, held in ((5.2, True), (None, False), (1.0, False)):
-        cfg = SimDriveConfig.from_mapping({"theta0_rad": 0.3, "lockstep": True, "holding_brake_torque_nm": torque})
+        cfg = SimDriveConfig.from_mapping(
+            {"theta0_rad": 0.3, "lockstep": True, "holding_brake_torque_nm": torque}
+        )
         sim = SimDrive(BusConfig("virtual", f"brake-{torque}"), cfg)
-        assert sim.brake_engaged is (torque is not None) and sim._on_sdo_read(0x3158, 3, None) == int(torque is not None)
+        assert sim.brake_engaged is (torque is not None) and sim._on_sdo_read(0x3158, 3, None) == int(
+            torque is not None
+        )
         for _ in range(300):  # power stage off: 0.3 s
             sim._physics_step(0.0)
         fell = 0.3 - sim.plant.theta_rad
@@ -479,17 +538,30 @@ def test_the_current_clamp_is_what_the_exercise_needs(tmp_path: Path) -> None:
     # its worst is just after the bottom of the swing (accelerating up, damping, gravity near full)
     w = 2 * math.pi / PERIOD
     j, g = 0.1 + 0.065, 0.981 + 3.5
-    dense = max(abs(j * AMP * w * w * math.sin(x) + 0.3925 * AMP * w * math.cos(x) + g * math.cos(0.3 - AMP * math.sin(x)))
-                for x in (2 * math.pi * k / 100_000 for k in range(100_000))) + 0.2966
+    dense = (
+        max(
+            abs(
+                j * AMP * w * w * math.sin(x)
+                + 0.3925 * AMP * w * math.cos(x)
+                + g * math.cos(0.3 - AMP * math.sin(x))
+            )
+            for x in (2 * math.pi * k / 100_000 for k in range(100_000))
+        )
+        + 0.2966
+    )
     assert need == pytest.approx(dense / 1.4, rel=1e-4)
     bottom = (j * AMP * w * w + g * math.cos(-0.1) + 0.2966) / 1.4
-    assert bottom < need < (j * AMP * w * w + 0.3925 * AMP * w + g + 0.2966) / 1.4  # above the bottom, below the sum of peaks
+    assert (
+        bottom < need < (j * AMP * w * w + 0.3925 * AMP * w + g + 0.2966) / 1.4
+    )  # above the bottom, below the sum of peaks
     sup = Supervisor(lim, k_t_nm_per_a=1.4, dt_s=0.001)
     assert sup.torque_limit_nm == pytest.approx(8.0 * 1.4)  # max_current_a until an exercise is planned
     assert sup.set_current_envelope(need) == pytest.approx(lim.current_envelope_margin * need)
     assert sup.torque_limit_nm == pytest.approx(lim.current_envelope_margin * need * 1.4)
     # a faster, larger exercise needs more, but never more than max_current_a
-    assert sup.set_current_envelope(exercise_current_need_a(PAPER_ROBOT, 0.065, 3.5, 1.0, 0.5, 0.3, lim)) == 8.0
+    assert (
+        sup.set_current_envelope(exercise_current_need_a(PAPER_ROBOT, 0.065, 3.5, 1.0, 0.5, 0.3, lim)) == 8.0
+    )
     with pytest.raises(ConfigError, match="current need"):
         sup.set_current_envelope(math.nan)
     # the service clamps at its planned exercise's envelope, and set_exercise moves it
@@ -498,7 +570,9 @@ def test_the_current_clamp_is_what_the_exercise_needs(tmp_path: Path) -> None:
     est = cfg.estimators
     base = exercise_current_need_a(cfg.robot, est.j_h0_kgm2, est.g_h0_nm, AMP, PERIOD, 0.3, cfg.safety)
     margin = cfg.safety.current_envelope_margin
-    assert svc.current_clamp_a == pytest.approx(margin * base) and svc.current_clamp_a < cfg.safety.max_current_a
+    assert (
+        svc.current_clamp_a == pytest.approx(margin * base) and svc.current_clamp_a < cfg.safety.max_current_a
+    )
     assert svc.sup.torque_limit_nm == pytest.approx(svc.current_clamp_a * cfg.robot.k_t_nm_per_a)
     ok, why, _ = svc.execute("set_exercise", {"amplitude_rad": 0.2, "period_s": 4.0, "centre_rad": 0.3})
     assert ok, why
@@ -554,15 +628,25 @@ def test_a_known_patient_gets_the_envelope_of_their_last_estimate(tmp_path: Path
 
     cfg = make_cfg("envelope-patient-unused", tmp_path, exercise={"autostart": False})
     store = PatientStore(default_patient_root(cfg.telemetry.data_dir))
-    store.record_session("pat-090", j_h_kgm2=0.09, g_h_nm=4.6, var_j_h=1e-6, var_g_h=1e-4,
-                         started_at="2026-01-01T00:00:00+00:00", ended_at="2026-01-01T00:10:00+00:00",
-                         session_file="", estimator="kalman_pc")
+    store.record_session(
+        "pat-090",
+        j_h_kgm2=0.09,
+        g_h_nm=4.6,
+        var_j_h=1e-6,
+        var_g_h=1e-4,
+        started_at="2026-01-01T00:00:00+00:00",
+        ended_at="2026-01-01T00:10:00+00:00",
+        session_file="",
+        estimator="kalman_pc",
+    )
     svc = HilService(cfg, install_signal_handlers=False)
     before = svc.current_clamp_a
     ok, reason, _ = svc.execute("start_session", {"patient_id": "pat-090"})
     assert ok, reason
     need = exercise_current_need_a(cfg.robot, 0.09, 4.6, AMP, PERIOD, 0.3, cfg.safety)
-    assert svc.current_clamp_a == pytest.approx(min(cfg.safety.max_current_a, cfg.safety.current_envelope_margin * need))
+    assert svc.current_clamp_a == pytest.approx(
+        min(cfg.safety.max_current_a, cfg.safety.current_envelope_margin * need)
+    )
     assert svc.current_clamp_a > before  # heavier than the prior (g_h0 3.5 Nm): a wider envelope
 
 

@@ -27,9 +27,18 @@ STATES = {"idle", "enabling", "holding", "exercising", "stopping", "fault", "est
 
 
 def test_split_snapshot_gives_one_strict_json_message_per_topic():
-    snap = {"type": "snapshot", "t_s": 1.5, "state": "holding", "theta_rad": 0.25, "theta_ref_rad": float("nan"),
-            "ff_nm": 1.0, "estimates": {"rls": {"j_h_kgm2": 0.03, "var_j_h": float("inf"), "diverged": False}},
-            "loop": {"rate_hz": 1000.0, "missed": 3}, "bus": {"statusword": 0x1237}, "exercise": None}
+    snap = {
+        "type": "snapshot",
+        "t_s": 1.5,
+        "state": "holding",
+        "theta_rad": 0.25,
+        "theta_ref_rad": float("nan"),
+        "ff_nm": 1.0,
+        "estimates": {"rls": {"j_h_kgm2": 0.03, "var_j_h": float("inf"), "diverged": False}},
+        "loop": {"rate_hz": 1000.0, "missed": 3},
+        "bus": {"statusword": 0x1237},
+        "exercise": None,
+    }
     out = split_snapshot(snap)
     assert set(out) == set(TOPICS) - {"/exercise", "/session"}  # no sub-dict, no topic
     assert out["/state"]["theta_ref_rad"] is None and out["/state"]["theta_rad"] == 0.25
@@ -84,24 +93,60 @@ def test_a_foxglove_client_receives_live_snapshots_from_hil_demo(tmp_path: Path,
     env = dict(os.environ, CAN_CONFIG=json.dumps({"port": random.randrange(20000, 60000)}))
     demo = bridge = None
     try:
-        demo = subprocess.Popen([sys.executable, "-m", "hil.cli", "demo", "--config", str(_demo_config(tmp_path, mcast_group)),
-                                 "--duration", "10", "--socket", str(sock)], cwd=ROOT, env=env,
-                                stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        demo = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "hil.cli",
+                "demo",
+                "--config",
+                str(_demo_config(tmp_path, mcast_group)),
+                "--duration",
+                "10",
+                "--socket",
+                str(sock),
+            ],
+            cwd=ROOT,
+            env=env,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
         deadline = time.monotonic() + 90
         while not sock.exists():
             assert demo.poll() is None, demo.stderr.read()[-3000:]
             assert time.monotonic() < deadline, "the demo's service never opened its socket"
             time.sleep(0.1)
-        bridge = subprocess.Popen([sys.executable, "-m", "hil.cli", "bridge", "foxglove", "--socket", str(sock),
-                                   "--port", "0", "--rate", "20"], cwd=ROOT, stdout=subprocess.PIPE,
-                                  stderr=subprocess.PIPE, text=True)
+        bridge = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "hil.cli",
+                "bridge",
+                "foxglove",
+                "--socket",
+                str(sock),
+                "--port",
+                "0",
+                "--rate",
+                "20",
+            ],
+            cwd=ROOT,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
         line = bridge.stdout.readline()
         assert line.startswith("hil bridge: foxglove ws://127.0.0.1:"), line + bridge.stderr.read()[-2000:]
         port = int(line.split("ws://127.0.0.1:")[1].split()[0])
         assert _listening_addresses(port) == {"0100007F"}  # 127.0.0.1 only, no other interface
         # the protocol was foxglove.websocket.v1; foxglove-sdk 0.30 serves it as foxglove.sdk.v1 only
-        with connect(f"ws://127.0.0.1:{port}", subprotocols=["foxglove.websocket.v1", "foxglove.sdk.v1"],
-                     open_timeout=20, max_size=None) as ws:
+        with connect(
+            f"ws://127.0.0.1:{port}",
+            subprotocols=["foxglove.websocket.v1", "foxglove.sdk.v1"],
+            open_timeout=20,
+            max_size=None,
+        ) as ws:
             assert ws.subprotocol == "foxglove.sdk.v1"
             channels: dict[str, dict[str, Any]] = {}
             deadline = time.monotonic() + 20
@@ -117,8 +162,14 @@ def test_a_foxglove_client_receives_live_snapshots_from_hil_demo(tmp_path: Path,
                 assert c["encoding"] == "json" and c["schemaEncoding"] == "jsonschema"
                 assert json.loads(c["schema"])["type"] == "object"
             subs = {1: "/state", 2: "/estimates"}
-            ws.send(json.dumps({"op": "subscribe", "subscriptions": [
-                {"id": i, "channelId": channels[t]["id"]} for i, t in subs.items()]}))
+            ws.send(
+                json.dumps(
+                    {
+                        "op": "subscribe",
+                        "subscriptions": [{"id": i, "channelId": channels[t]["id"]} for i, t in subs.items()],
+                    }
+                )
+            )
             got: dict[str, list[tuple[int, dict[str, Any]]]] = {"/state": [], "/estimates": []}
             deadline = time.monotonic() + 30
             while len(got["/state"]) < 20 or len(got["/estimates"]) < 5:
@@ -137,7 +188,13 @@ def test_a_foxglove_client_receives_live_snapshots_from_hil_demo(tmp_path: Path,
             now_ns = time.time_ns()
             assert all(abs(lt - now_ns) < 60e9 for lt, _ in got["/state"])  # wall-clock log times
             est = got["/estimates"][-1][1]["estimates"]
-            assert set(est) == {"rls", "adaline", "rls_pc", "kalman_pc", "kalman_iv"}  # the demo's estimators.run
+            assert set(est) == {
+                "rls",
+                "adaline",
+                "rls_pc",
+                "kalman_pc",
+                "kalman_iv",
+            }  # the demo's estimators.run
             assert 0.0 < est["kalman_pc"]["j_h_kgm2"] < 1.0
             # the service ends: the bridge stays up and says so
             assert demo.wait(120) == 0, demo.stderr.read()[-3000:]
@@ -145,7 +202,11 @@ def test_a_foxglove_client_receives_live_snapshots_from_hil_demo(tmp_path: Path,
             while True:
                 assert time.monotonic() < deadline, "no link-lost status from the bridge"
                 m = ws.recv(timeout=30)
-                if isinstance(m, str) and json.loads(m).get("op") == "status" and "link lost" in json.loads(m)["message"]:
+                if (
+                    isinstance(m, str)
+                    and json.loads(m).get("op") == "status"
+                    and "link lost" in json.loads(m)["message"]
+                ):
                     break
             assert bridge.poll() is None
         bridge.send_signal(signal.SIGTERM)

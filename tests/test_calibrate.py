@@ -44,10 +44,20 @@ def _config(tmp: Path, channel: str, **over: Any) -> Path:
         # heartbeat runs on the wall clock, and this shared VM stalls for 50-100+ ms now and then,
         # which at the 0.1 s default makes the drive quick-stop (EMCY 0x8130) mid-calibration.
         "drive": {"driver": "cia402", "node_id": 1, "gear_ratio": 13.0, "drive_heartbeat_timeout_s": 1.0},
-        "robot": {"j_kgm2": 0.1, "k_t_nm_per_a": 1.4, "b_nms_per_rad": 0.3925, "f_s_nm": 0.2966, "g_r_nm": 0.981},
+        "robot": {
+            "j_kgm2": 0.1,
+            "k_t_nm_per_a": 1.4,
+            "b_nms_per_rad": 0.3925,
+            "f_s_nm": 0.2966,
+            "g_r_nm": 0.981,
+        },
         "safety": {"rom_min_rad": -0.6, "rom_max_rad": 1.3, "max_velocity_rad_s": 4.0, "max_current_a": 8.0},
         "loop": {"mode": "lockstep", "period_s": 0.001},
-        "calibration": {"sweep_velocities_rad_s": [0.4, 1.2], "gravity_velocity_rad_s": 0.25, "chirp_duration_s": 6.0},
+        "calibration": {
+            "sweep_velocities_rad_s": [0.4, 1.2],
+            "gravity_velocity_rad_s": 0.25,
+            "chirp_duration_s": 6.0,
+        },
     }
     for k, val in over.items():
         if val is None:
@@ -108,12 +118,27 @@ def test_test_mass_gives_kt_when_the_drive_is_wrong(tmp_path: Path) -> None:
         sim.stop()
     known = _fragment(out1)
     assert known.k_t_nm_per_a == pytest.approx(1.1 * ACTUAL["k_t_nm_per_a"], rel=0.01)  # the drive's belief
-    sim = _sim(ch2, drive_k_t_nm_per_a=drive_kt,
-               patient={"j_h_kgm2": MASS_KG * RADIUS_M ** 2, "g_h_nm": MASS_KG * 9.81 * RADIUS_M, "label": "test mass"})
+    sim = _sim(
+        ch2,
+        drive_k_t_nm_per_a=drive_kt,
+        patient={
+            "j_h_kgm2": MASS_KG * RADIUS_M**2,
+            "g_h_nm": MASS_KG * 9.81 * RADIUS_M,
+            "label": "test mass",
+        },
+    )
     try:
         out2 = tmp_path / "mass.yaml"
-        rc = _calibrate(_config(tmp_path, ch2), out2, "--test-mass-kg", str(MASS_KG), "--test-mass-radius-m",
-                        str(RADIUS_M), "--robot-recording", str(tmp_path / "r.npz"))
+        rc = _calibrate(
+            _config(tmp_path, ch2),
+            out2,
+            "--test-mass-kg",
+            str(MASS_KG),
+            "--test-mass-radius-m",
+            str(RADIUS_M),
+            "--robot-recording",
+            str(tmp_path / "r.npz"),
+        )
         assert rc == 0
     finally:
         sim.stop()
@@ -168,12 +193,24 @@ def _shipped_copy(tmp: Path, group: str, *, lockstep: bool) -> Path:
 
 
 @pytest.mark.multiprocess
-@pytest.mark.parametrize("lockstep", [True, pytest.param(False, marks=pytest.mark.skipif(
-    os.environ.get("REHAB_HIL_REALTIME_MATRIX") != "1",
-    reason="real-time rehearsal: set REHAB_HIL_REALTIME_MATRIX=1 on a quiet machine (on this shared VM it ended at "
-           "J 2.06 % off or in the stall refusal in 2 of 3 fresh-clone runs)"))], ids=["lockstep", "realtime"])
-def test_rehearsal_on_the_simulator_from_the_shipped_config(tmp_path: Path, mcast_group: str, sim_factory: Any,
-                                                             lockstep: bool, capsys: pytest.CaptureFixture[str]) -> None:
+@pytest.mark.parametrize(
+    "lockstep",
+    [
+        True,
+        pytest.param(
+            False,
+            marks=pytest.mark.skipif(
+                os.environ.get("REHAB_HIL_REALTIME_MATRIX") != "1",
+                reason="real-time rehearsal: set REHAB_HIL_REALTIME_MATRIX=1 on a quiet machine (on this shared VM it ended at "
+                "J 2.06 % off or in the stall refusal in 2 of 3 fresh-clone runs)",
+            ),
+        ),
+    ],
+    ids=["lockstep", "realtime"],
+)
+def test_rehearsal_on_the_simulator_from_the_shipped_config(
+    tmp_path: Path, mcast_group: str, sim_factory: Any, lockstep: bool, capsys: pytest.CaptureFixture[str]
+) -> None:
     """The shipped config's limits suffice, the rest angle on the ROM's bound is accepted,
     sim.patient: null is nothing attached, and in real time late frames do not abort; the
     fragment finds the simulated robot within 2 %."""
@@ -183,7 +220,11 @@ def test_rehearsal_on_the_simulator_from_the_shipped_config(tmp_path: Path, mcas
     rc = _calibrate(cfg, out)
     text = capsys.readouterr().out
     assert "Traceback" not in text
-    if rc == 1 and not lockstep and ("the loop cannot keep up in real time" in text or "the loop stalled for" in text):
+    if (
+        rc == 1
+        and not lockstep
+        and ("the loop cannot keep up in real time" in text or "the loop stalled for" in text)
+    ):
         # the safety refusal (tested as such): this shared host starved the loop or the sim
         pytest.xfail("host overloaded: " + text.strip().splitlines()[-1][:300])
     assert rc == 0, text[-3000:]
@@ -211,7 +252,9 @@ def test_rom_bound_at_the_rest_angle_is_inclusive() -> None:
         build_excitation(-0.7 - 2 * ROM_START_TOLERANCE_RAD, lim, cfg, probe_only=True)
 
 
-def test_a_dead_drive_mid_run_is_a_clear_error(tmp_path: Path, channel: str, capsys: pytest.CaptureFixture[str]) -> None:
+def test_a_dead_drive_mid_run_is_a_clear_error(
+    tmp_path: Path, channel: str, capsys: pytest.CaptureFixture[str]
+) -> None:
     """The drive goes silent for good during the experiments: one clear line, exit 1, no
     traceback (the safe stop that cannot reach the drive says so in one log line)."""
     sim = _sim(channel, faults={"silent_after_s": 1.5})  # simulated time: during the probe
@@ -224,8 +267,9 @@ def test_a_dead_drive_mid_run_is_a_clear_error(tmp_path: Path, channel: str, cap
     assert "Traceback" not in out.out + out.err and not (tmp_path / "x.yaml").exists()
 
 
-def test_test_mass_pause_declined_keeps_the_first_run(tmp_path: Path, channel: str, monkeypatch: pytest.MonkeyPatch,
-                                                      capsys: pytest.CaptureFixture[str]) -> None:
+def test_test_mass_pause_declined_keeps_the_first_run(
+    tmp_path: Path, channel: str, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
     """One invocation with a test mass: the robot-alone run, then a pause to attach the mass; an
     operator who does not confirm gets the first run's recording and the command to go on."""
     import io
@@ -234,7 +278,9 @@ def test_test_mass_pause_declined_keeps_the_first_run(tmp_path: Path, channel: s
     try:
         monkeypatch.setattr("sys.stdin", io.StringIO("no\n"))  # the operator's answer at the pause
         out = tmp_path / "mass.yaml"
-        rc = _calibrate(_config(tmp_path, channel), out, "--test-mass-kg", "1.0", "--test-mass-radius-m", "0.2")
+        rc = _calibrate(
+            _config(tmp_path, channel), out, "--test-mass-kg", "1.0", "--test-mass-radius-m", "0.2"
+        )
     finally:
         sim.stop()
     text = capsys.readouterr().out
@@ -244,7 +290,9 @@ def test_test_mass_pause_declined_keeps_the_first_run(tmp_path: Path, channel: s
     from hil.commissioning.calibrate import load_recording
 
     rec = load_recording(keep)
-    assert rec.label == "robot" and rec.valid is not None and rec.valid.all()  # lockstep: every sample on time
+    assert (
+        rec.label == "robot" and rec.valid is not None and rec.valid.all()
+    )  # lockstep: every sample on time
 
 
 def test_late_and_lost_frames_are_tolerated_in_real_time(channel: str) -> None:
@@ -257,7 +305,9 @@ def test_late_and_lost_frames_are_tolerated_in_real_time(channel: str) -> None:
     from hil.commissioning.identification import CalibrationAborted
 
     sim = _sim(channel, lockstep=False, faults={"drop_tpdo_probability": 0.05})
-    drive = Cia402Drive(BusConfig("virtual", channel), Cia402Config(drive_heartbeat_timeout_s=1.0), period_s=0.001)
+    drive = Cia402Drive(
+        BusConfig("virtual", channel), Cia402Config(drive_heartbeat_timeout_s=1.0), period_s=0.001
+    )
     try:
         drive.open()
         io = DriveIO(drive, 0.001, False, 1.4, tpdo_timeout_s=0.5)
@@ -272,7 +322,9 @@ def test_late_and_lost_frames_are_tolerated_in_real_time(channel: str) -> None:
         assert io.irregular_samples > 0 and io.poll_timeouts >= 0
         assert not io.stopped
         sim.set_silent(None)  # now for good: the watchdog ends it, with the reason
-        with pytest.raises(CalibrationAborted, match=r"no sample from the drive for \d+ ms \(safety.tpdo_timeout_s = 500"):
+        with pytest.raises(
+            CalibrationAborted, match=r"no sample from the drive for \d+ ms \(safety.tpdo_timeout_s = 500"
+        ):
             for _ in range(2000):
                 io.exchange(0.0)
         assert io.stopped  # the safe stop was tried

@@ -20,8 +20,9 @@ H = bytes.fromhex
 # ------------------------------------------------------------------------------ COB-IDs
 def test_cob_ids_node1_and_127() -> None:
     ids = c.cob_ids(1)
-    assert ids == c.CobIds(rpdo1=0x201, tpdo1=0x181, tpdo2=0x281, emcy=0x081, heartbeat=0x701,
-                           sdo_rx=0x601, sdo_tx=0x581)
+    assert ids == c.CobIds(
+        rpdo1=0x201, tpdo1=0x181, tpdo2=0x281, emcy=0x081, heartbeat=0x701, sdo_rx=0x601, sdo_tx=0x581
+    )
     assert c.cob_ids(127).heartbeat == 0x77F
     for bad in (0, 128, -1, 1.0):
         with pytest.raises(ValueError):
@@ -121,7 +122,9 @@ def test_emcy_texts() -> None:
     assert describe_error_register(0x11) == "generic, communication"
     assert describe_error_register(0) == ""
     text = describe_emcy_frame(0x8130, 0x11, H("0100000000"))
-    assert text == "0x8130 CAN heartbeat error [register: generic, communication] [manufacturer: 01 00 00 00 00]"
+    assert (
+        text == "0x8130 CAN heartbeat error [register: generic, communication] [manufacturer: 01 00 00 00 00]"
+    )
 
 
 # ------------------------------------------------------------------------------ cyclic PDOs
@@ -242,7 +245,8 @@ def test_sdo_other_frames_golden() -> None:
     assert c.encode_sdo_abort(0x1018, 1, 0x06020000) == H("8018100100000206")
     assert c.decode_sdo(H("6060600000000000"), from_server=True).kind is c.SdoKind.DOWNLOAD_RESPONSE
     assert c.decode_sdo(H("4018100100000000"), from_server=False) == c.SdoFrame(
-        c.SdoKind.UPLOAD_REQUEST, 0x1018, 1, b"", 0)
+        c.SdoKind.UPLOAD_REQUEST, 0x1018, 1, b"", 0
+    )
     up = c.decode_sdo(H("43181001fb000000"), from_server=True)
     assert up == c.SdoFrame(c.SdoKind.UPLOAD_RESPONSE, 0x1018, 1, H("fb000000"), 0)
     assert c.decode_sdo(H("4b41600037020000"), from_server=True).data == H("3702")
@@ -322,14 +326,17 @@ def test_unit_scale_negative_gear_flips_sign() -> None:
     assert u.counts_to_rad(3200 * 13) == pytest.approx(-2 * math.pi)
 
 
-@pytest.mark.parametrize("kwargs", [
-    dict(rated_torque_nm=0.0, gear_ratio=13.0, counts_per_motor_rev=3200),
-    dict(rated_torque_nm=math.nan, gear_ratio=13.0, counts_per_motor_rev=3200),
-    dict(rated_torque_nm=0.5, gear_ratio=0.0, counts_per_motor_rev=3200),
-    dict(rated_torque_nm=0.5, gear_ratio=math.inf, counts_per_motor_rev=3200),
-    dict(rated_torque_nm=0.5, gear_ratio=13.0, counts_per_motor_rev=0),
-    dict(rated_torque_nm=0.5, gear_ratio=13.0, counts_per_motor_rev=3200, velocity_rev_s_per_unit=-1),
-])
+@pytest.mark.parametrize(
+    "kwargs",
+    [
+        dict(rated_torque_nm=0.0, gear_ratio=13.0, counts_per_motor_rev=3200),
+        dict(rated_torque_nm=math.nan, gear_ratio=13.0, counts_per_motor_rev=3200),
+        dict(rated_torque_nm=0.5, gear_ratio=0.0, counts_per_motor_rev=3200),
+        dict(rated_torque_nm=0.5, gear_ratio=math.inf, counts_per_motor_rev=3200),
+        dict(rated_torque_nm=0.5, gear_ratio=13.0, counts_per_motor_rev=0),
+        dict(rated_torque_nm=0.5, gear_ratio=13.0, counts_per_motor_rev=3200, velocity_rev_s_per_unit=-1),
+    ],
+)
 def test_unit_scale_rejects(kwargs: dict) -> None:
     with pytest.raises(ValueError):
         c.UnitScale(**kwargs)

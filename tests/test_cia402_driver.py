@@ -46,8 +46,15 @@ class LocalEpos4:
     fixed velocity): only the protocol is under test here.
     """
 
-    def __init__(self, channel: str, *, vendor_id: int | None = None, supported_modes: int | None = None,
-                 answer_sync: bool = True, statusword_at_start: S = S.SWITCH_ON_DISABLED) -> None:
+    def __init__(
+        self,
+        channel: str,
+        *,
+        vendor_id: int | None = None,
+        supported_modes: int | None = None,
+        answer_sync: bool = True,
+        statusword_at_start: S = S.SWITCH_ON_DISABLED,
+    ) -> None:
         od = canopen.import_od(str(DEFAULT_DCF), NODE)
         if vendor_id is not None:
             od[0x1018][1].default = vendor_id
@@ -99,11 +106,21 @@ class LocalEpos4:
         entries = []
         for i in range(1, count + 1):
             index, sub, bits = c.decode_mapping_entry(self._u32(mapping, i))
-            dt = self.node.object_dictionary[index] if sub == 0 and index in self.node.object_dictionary \
-                and not isinstance(self.node.object_dictionary[index], (canopen.objectdictionary.ODRecord, canopen.objectdictionary.ODArray)) \
+            dt = (
+                self.node.object_dictionary[index]
+                if sub == 0
+                and index in self.node.object_dictionary
+                and not isinstance(
+                    self.node.object_dictionary[index],
+                    (canopen.objectdictionary.ODRecord, canopen.objectdictionary.ODArray),
+                )
                 else self.node.object_dictionary[index][sub]
-            signed = dt.data_type in (canopen.objectdictionary.INTEGER8, canopen.objectdictionary.INTEGER16,
-                                      canopen.objectdictionary.INTEGER32)
+            )
+            signed = dt.data_type in (
+                canopen.objectdictionary.INTEGER8,
+                canopen.objectdictionary.INTEGER16,
+                canopen.objectdictionary.INTEGER32,
+            )
             entries.append(c.MappedObject(index, sub, bits, signed))
         return cob, c.PdoLayout(entries)
 
@@ -128,12 +145,19 @@ class LocalEpos4:
                 cw, tq, off = self.rpdo
                 if not (self.sticky_fault and self.sm.state is S.FAULT):
                     self.sm.on_controlword(cw)
-                self.applied_torque_pm = max(-2000, min(2000, tq + off)) if self.sm.state is S.OPERATION_ENABLED else 0
+                self.applied_torque_pm = (
+                    max(-2000, min(2000, tq + off)) if self.sm.state is S.OPERATION_ENABLED else 0
+                )
             self.sm.complete()
             sw = self.sm.statusword()
         self.position_inc += 10
-        values = {0x6041: sw, 0x6064: self.position_inc, 0x6077: self.applied_torque_pm,
-                  0x606C: 130, (0x30D1, 2): round(self.applied_torque_pm * 512871e-6 / 0.107746)}
+        values = {
+            0x6041: sw,
+            0x6064: self.position_inc,
+            0x6077: self.applied_torque_pm,
+            0x606C: 130,
+            (0x30D1, 2): round(self.applied_torque_pm * 512871e-6 / 0.107746),
+        }
         for comm, mapping in ((0x1800, 0x1A00), (0x1801, 0x1A01)):
             cob, layout = self.layout(comm, mapping)
             if layout is None:
@@ -265,7 +289,9 @@ def test_from_config_validates_section(channel: str) -> None:
     d = Cia402Drive.from_config(bus, {"node_id": 2, "gear_ratio": -13.0}, period_s=0.001, lockstep=True)
     assert d.config.node_id == 2 and d.lockstep and d.heartbeat_every_n_cycles == 20
     with pytest.raises(ConfigError, match="cfg.yaml: drive.quick_stop_option"):
-        Cia402Drive.from_config(bus, {"quick_stop_option": 0}, period_s=0.001, lockstep=False, source="cfg.yaml")
+        Cia402Drive.from_config(
+            bus, {"quick_stop_option": 0}, period_s=0.001, lockstep=False, source="cfg.yaml"
+        )
     with pytest.raises(ConfigError, match="drive.abort_connection_option"):
         Cia402Drive.from_config(bus, {"abort_connection_option": 0}, period_s=0.001, lockstep=False)
     with pytest.raises(ConfigError, match="drive_heartbeat_timeout_s"):
@@ -413,9 +439,13 @@ def test_garbled_and_unexpected_frames_are_counted(epos: LocalEpos4, channel: st
             bad = [
                 can.Message(arbitration_id=0x181, data=bytes(5), is_extended_id=False),  # short TPDO1
                 can.Message(arbitration_id=0x281, data=bytes(9 - 1)[:7], is_extended_id=False),  # short TPDO2
-                can.Message(arbitration_id=0x181, data=bytes.fromhex("0100000000000000"), is_extended_id=False),  # invalid sw
+                can.Message(
+                    arbitration_id=0x181, data=bytes.fromhex("0100000000000000"), is_extended_id=False
+                ),  # invalid sw
                 can.Message(arbitration_id=0x081, data=bytes(3), is_extended_id=False),  # short EMCY
-                can.Message(arbitration_id=0x701, data=bytes.fromhex("42"), is_extended_id=False),  # bad NMT state
+                can.Message(
+                    arbitration_id=0x701, data=bytes.fromhex("42"), is_extended_id=False
+                ),  # bad NMT state
                 can.Message(arbitration_id=0x123, data=bytes(8), is_extended_id=False),  # unknown id
                 can.Message(arbitration_id=0x181, data=bytes(8), is_extended_id=True),  # extended id
                 can.Message(arbitration_id=0x181, is_remote_frame=True, is_extended_id=False),  # RTR
@@ -513,10 +543,23 @@ def test_any_python_can_interface_validates_with_its_own_kwargs() -> None:
     for name in ("pcan", "kvaser", "ixxat", "gs_usb", "slcan", "vector", "socketcan"):
         assert name in VALID_INTERFACES
         BusConfig.from_mapping({"interface": name, "channel": "0"})
-    bus = BusConfig.from_mapping({"interface": "pcan", "channel": "PCAN_USBBUS1", "bitrate_bps": 500_000,
-                                  "kwargs": {"fd": False, "state": "ACTIVE"}}, source="lab.yaml")
-    assert bus.can_kwargs() == {"interface": "pcan", "channel": "PCAN_USBBUS1", "receive_own_messages": False,
-                                "bitrate": 500_000, "fd": False, "state": "ACTIVE"}
+    bus = BusConfig.from_mapping(
+        {
+            "interface": "pcan",
+            "channel": "PCAN_USBBUS1",
+            "bitrate_bps": 500_000,
+            "kwargs": {"fd": False, "state": "ACTIVE"},
+        },
+        source="lab.yaml",
+    )
+    assert bus.can_kwargs() == {
+        "interface": "pcan",
+        "channel": "PCAN_USBBUS1",
+        "receive_own_messages": False,
+        "bitrate": 500_000,
+        "fd": False,
+        "state": "ACTIVE",
+    }
     # the kernel sets a SocketCAN bitrate: python-can is not asked to
     assert "bitrate" not in BusConfig("socketcan", "can0").can_kwargs()
     with pytest.raises(ConfigError, match="bus.interface.*not a valid choice.*pcan"):
@@ -534,8 +577,11 @@ def test_pcan_without_its_library_fails_at_open_naming_it(tmp_path: Any) -> None
 
     lab = Path(__file__).resolve().parent.parent / "config" / "epos4-can0.yaml"
     cfg = tmp_path / "pcan.yaml"
-    cfg.write_text(lab.read_text().replace("interface: socketcan ", "interface: pcan ", 1)
-                   .replace("channel: can0 ", "channel: PCAN_USBBUS1 ", 1))
+    cfg.write_text(
+        lab.read_text()
+        .replace("interface: socketcan ", "interface: pcan ", 1)
+        .replace("channel: can0 ", "channel: PCAN_USBBUS1 ", 1)
+    )
     svc = load_service_config(cfg)
     assert svc.bus.interface == "pcan"
     try:
@@ -546,6 +592,8 @@ def test_pcan_without_its_library_fails_at_open_naming_it(tmp_path: Any) -> None
     except Exception:  # noqa: BLE001 - the library is absent, as on CI
         pass
     drive = Cia402Drive(svc.bus, Cia402Config(), period_s=0.001)
-    with pytest.raises(NotAvailableError, match=r"pcan:PCAN_USBBUS1.*'pcan' interface needs PEAK's PCAN-Basic"):
+    with pytest.raises(
+        NotAvailableError, match=r"pcan:PCAN_USBBUS1.*'pcan' interface needs PEAK's PCAN-Basic"
+    ):
         drive.open()
     drive.shutdown()

@@ -55,7 +55,9 @@ def _without(path: Path, tmp: Path, *indices: int) -> Path:
         body = re.search(rf"^\[{section}\]\n((?:.*\n)*?)\n", text, re.M)
         if body:
             count = len(re.findall(r"^\d+=0x", body.group(1), re.M))
-            text = text.replace(body.group(0), re.sub(r"SupportedObjects=\d+", f"SupportedObjects={count}", body.group(0)))
+            text = text.replace(
+                body.group(0), re.sub(r"SupportedObjects=\d+", f"SupportedObjects={count}", body.group(0))
+            )
     dst = tmp / path.name
     dst.write_text(text)
     return dst
@@ -65,7 +67,11 @@ def _without(path: Path, tmp: Path, *indices: int) -> Path:
 def test_epos4_profile_is_the_shipped_layout() -> None:
     r = resolve(PROFILES["epos4"], _od(EPOS4_DCF), source=str(EPOS4_DCF))
     assert r.rpdo == c.RPDO1_LAYOUT and r.tpdo1 == c.TPDO1_LAYOUT and r.tpdo2 == c.TPDO2_LAYOUT
-    assert r.current == c.MappedObject(0x30D1, 2, 32, True) and not r.current_per_mille and r.current_unit_a == 1e-3
+    assert (
+        r.current == c.MappedObject(0x30D1, 2, 32, True)
+        and not r.current_per_mille
+        and r.current_unit_a == 1e-3
+    )
     assert r.torque_in_pdo and r.velocity_unit is VelocityUnit.SI_UNIT_OBJECT
     assert (r.vendor_id, r.product_code) == (0xFB, 0x65520000) and r.vendor_name == "maxon motor ag"
     assert PROFILES["epos4"].rated_torque_unit_nm == 1e-6 and PROFILES["generic"].rated_torque_unit_nm == 1e-3
@@ -83,15 +89,22 @@ def test_generic_profile_takes_what_the_eds_offers() -> None:
     r2 = resolve(PROFILES["generic"], od, source="g.eds", current_object=(0x6078, 0))
     assert r2.current_per_mille
     # the EPOS4's own current object works with the generic profile when named
-    r3 = resolve(PROFILES["generic"], _od(EPOS4_DCF), source="e.dcf", current_object=(0x30D1, 2),
-                 current_object_unit_a=1e-3)
+    r3 = resolve(
+        PROFILES["generic"],
+        _od(EPOS4_DCF),
+        source="e.dcf",
+        current_object=(0x30D1, 2),
+        current_object_unit_a=1e-3,
+    )
     assert r3.tpdo2 == c.TPDO2_LAYOUT and not r3.current_per_mille
 
 
 def test_missing_feedback_objects_are_named() -> None:
     with pytest.raises(ConfigError, match=r"0x30D1:02 \(profile epos4\) is not in .*offers 0x6078"):
         resolve(PROFILES["epos4"], _od(GENERIC_EDS), source="generic.eds")
-    with pytest.raises(ConfigError, match=r"no current actual value \(no 0x6078\).*drive.current_actual_object"):
+    with pytest.raises(
+        ConfigError, match=r"no current actual value \(no 0x6078\).*drive.current_actual_object"
+    ):
         resolve(PROFILES["generic"], _od(EPOS4_DCF), source="epos4.dcf")
     with pytest.raises(ConfigError, match=r"0x1000:00 \(current actual \(vendor\)\) is not PDO-mappable"):
         resolve(PROFILES["generic"], _od(EPOS4_DCF), source="epos4.dcf", current_object=(0x1000, 0))
@@ -107,8 +120,11 @@ def test_without_torque_actual_the_layout_refits(tmp_path: Path) -> None:
 
 
 def test_fit_frames_next_fit_in_order() -> None:
-    u16, i32, i16 = (c.MappedObject(0x6041, 0, 16, False), c.MappedObject(0x6064, 0, 32, True),
-                     c.MappedObject(0x6077, 0, 16, True))
+    u16, i32, i16 = (
+        c.MappedObject(0x6041, 0, 16, False),
+        c.MappedObject(0x6064, 0, 32, True),
+        c.MappedObject(0x6077, 0, 16, True),
+    )
     v32, cur32 = c.MappedObject(0x606C, 0, 32, True), c.MappedObject(0x30D1, 2, 32, True)
     assert fit_frames([u16, i32, i16, v32, cur32]) == [(u16, i32, i16), (v32, cur32)]
     assert fit_frames([u16, i32, v32, cur32]) == [(u16, i32), (v32, cur32)]  # order kept, never reordered
@@ -117,7 +133,10 @@ def test_fit_frames_next_fit_in_order() -> None:
 
 
 def test_object_address_and_config_keys() -> None:
-    assert parse_object_address("0x30D1:02", "k") == (0x30D1, 2) and parse_object_address("0x6078", "k") == (0x6078, 0)
+    assert parse_object_address("0x30D1:02", "k") == (0x30D1, 2) and parse_object_address("0x6078", "k") == (
+        0x6078,
+        0,
+    )
     for bad in ("30D1:zz", "0x0001", 3.5):
         with pytest.raises(ConfigError):
             parse_object_address(bad, "drive.current_actual_object")
@@ -142,7 +161,9 @@ def generic_sim(sim_factory: Any, virtual_channel: str) -> Any:
 def _drive(sim: Any, **cfg: Any) -> Cia402Drive:
     cfg.setdefault("sdo_timeout_s", 0.3)
     cfg.setdefault("drive_heartbeat_timeout_s", 1.0)
-    return Cia402Drive(sim.bus_config, Cia402Config(node_id=sim.node_id, **cfg), period_s=0.001, lockstep=True)
+    return Cia402Drive(
+        sim.bus_config, Cia402Config(node_id=sim.node_id, **cfg), period_s=0.001, lockstep=True
+    )
 
 
 def _cycles(d: Cia402Drive, n: int, torque_nm: float = 0.0) -> Any:
@@ -192,13 +213,19 @@ def test_generic_eds_without_0x60a9_needs_the_velocity_unit(generic_sim: Any) ->
 
 def test_identity_from_the_eds_mismatch_is_clear(generic_sim: Any) -> None:
     d = _drive(generic_sim)  # the EPOS4 profile and DCF, but the drive on the bus is the generic one
-    with pytest.raises(InitializationError, match=(
+    with pytest.raises(
+        InitializationError,
+        match=(
             r"vendor id 0x00000000, expected 0x000000FB \(vendor from maxon-epos4-50-15-node1.dcf.*maxon motor ag "
-            r"EPOS4 Module 50/15\); the drive on the bus is not the one .* describes")):
+            r"EPOS4 Module 50/15\); the drive on the bus is not the one .* describes"
+        ),
+    ):
         d.open()
     d.shutdown()
     d = _drive(generic_sim, expected_vendor_id=0x9A, **GENERIC_DRIVE)
-    with pytest.raises(InitializationError, match=r"expected 0x0000009A \(vendor from drive.expected_vendor_id"):
+    with pytest.raises(
+        InitializationError, match=r"expected 0x0000009A \(vendor from drive.expected_vendor_id"
+    ):
         d.open()
     d.shutdown()
     d = _drive(generic_sim, expected_product_code=0x1234, **GENERIC_DRIVE)
@@ -210,8 +237,9 @@ def test_identity_from_the_eds_mismatch_is_clear(generic_sim: Any) -> None:
         assert d.identity["product_code"] == 0x402
 
 
-def test_drive_without_torque_actual_reports_current_times_kt(sim_factory: Any, virtual_channel: str,
-                                                              tmp_path: Path) -> None:
+def test_drive_without_torque_actual_reports_current_times_kt(
+    sim_factory: Any, virtual_channel: str, tmp_path: Path
+) -> None:
     eds = _without(GENERIC_EDS, tmp_path, 0x6077)
     data = Path(__file__).resolve().parent / "data" / "sim_generic_inertia.yaml"
     sim = sim_factory("virtual", virtual_channel, config=data, dcf_path=str(eds))
@@ -233,11 +261,20 @@ def test_bus_budget_rows_behind_the_readme() -> None:
     rows = {}
     for name in ("epos4", "generic"):
         _spec, prof = bench._profile_layouts(name)
-        b = bench.bus_budget(prof, rate_hz=1000.0, bitrates=[125_000, 250_000, 500_000, 1_000_000], axes=[1, 2],
-                             n_hb=20, m_hb=100, max_load=0.8)
+        b = bench.bus_budget(
+            prof,
+            rate_hz=1000.0,
+            bitrates=[125_000, 250_000, 500_000, 1_000_000],
+            axes=[1, 2],
+            n_hb=20,
+            m_hb=100,
+            max_load=0.8,
+        )
         rows[name] = {(r["bitrate_bps"], r["axes"]): r for r in b["rows"]}
     # a standard frame of n bytes: 34 + 8n stuffed bits, worst case + floor((33 + 8n) / 4), + 13
-    assert rows["epos4"][(1_000_000, 1)]["bits_per_tick_worst"] == pytest.approx(55 + 115 + 2 * 135 + 65 / 20 + 65 / 100)
+    assert rows["epos4"][(1_000_000, 1)]["bits_per_tick_worst"] == pytest.approx(
+        55 + 115 + 2 * 135 + 65 / 20 + 65 / 100
+    )
     assert rows["epos4"][(1_000_000, 1)]["holds"] and not rows["epos4"][(1_000_000, 2)]["holds"]
     assert rows["generic"][(1_000_000, 2)]["holds"]  # TPDO2 of 6 bytes: 0.79
     for name in rows:

@@ -62,7 +62,9 @@ def _without_6077(tmp: Path) -> Path:
         body = re.search(rf"^\[{section}\]\n((?:.*\n)*?)\n", text, re.M)
         if body:
             count = len(re.findall(r"^\d+=0x", body.group(1), re.M))
-            text = text.replace(body.group(0), re.sub(r"SupportedObjects=\d+", f"SupportedObjects={count}", body.group(0)))
+            text = text.replace(
+                body.group(0), re.sub(r"SupportedObjects=\d+", f"SupportedObjects={count}", body.group(0))
+            )
     dst = tmp / GENERIC_EDS.name
     dst.write_text(text)
     return dst
@@ -71,9 +73,19 @@ def _without_6077(tmp: Path) -> Path:
 # name -> (simulated drive's config, the simulator's overrides, the driver's drive: section)
 SCENARIOS: dict[str, tuple[Path, dict[str, Any], dict[str, Any]]] = {
     "epos4": (EPOS4_SIM, {}, {}),
-    "epos4-limits": (EPOS4_SIM, {}, {"max_current_a": 5.0, "quick_stop_deceleration": 20000, "max_torque_nm": 4.0,
-                                     "counts_per_motor_rev": 3200, "gear_ratio": -13.0,
-                                     "abort_connection_option": 2, "quick_stop_option": 5}),
+    "epos4-limits": (
+        EPOS4_SIM,
+        {},
+        {
+            "max_current_a": 5.0,
+            "quick_stop_deceleration": 20000,
+            "max_torque_nm": 4.0,
+            "counts_per_motor_rev": 3200,
+            "gear_ratio": -13.0,
+            "abort_connection_option": 2,
+            "quick_stop_option": 5,
+        },
+    ),
     "epos4-max-torque-above-the-drive": (EPOS4_SIM, {}, {"max_torque_nm": 100.0}),
     "epos4-counts-mismatch": (EPOS4_SIM, {}, {"counts_per_motor_rev": 4096}),
     "epos4-on-a-generic-drive": (GENERIC_SIM, {}, {}),
@@ -98,7 +110,7 @@ def _decode(msg: can.Message, node_id: int) -> list[Any]:
         if cmd & 0xE0 == 0x40:
             return ["read", where]
         if cmd & 0xE0 == 0x20 and cmd & 0x03 == 0x03:  # expedited, size given
-            return ["write", where, data[4:8 - ((cmd >> 2) & 0x03)].hex()]
+            return ["write", where, data[4 : 8 - ((cmd >> 2) & 0x03)].hex()]
     return ["frame", f"0x{cob:03X}", data.hex()]
 
 
@@ -112,7 +124,12 @@ def _outcome(drive: Cia402Drive) -> dict[str, Any]:
         "a_per_current_unit": drive._a_per_current_unit,
         "torque_in_pdo": drive._torque_in_pdo,
         "nm_per_a_joint": drive._nm_per_a_joint,
-        "tpdo": [drive._tpdo1_struct.format, drive._tpdo1_size, drive._tpdo2_struct.format, drive._tpdo2_size],
+        "tpdo": [
+            drive._tpdo1_struct.format,
+            drive._tpdo1_size,
+            drive._tpdo2_struct.format,
+            drive._tpdo2_size,
+        ],
         "cia402_state": None if drive.cia402_state is None else drive.cia402_state.value,
         "target_state": drive.target_state.value,
     }
@@ -170,8 +187,9 @@ def _golden() -> dict[str, Any]:
 
 
 @pytest.mark.parametrize("name", list(SCENARIOS))
-def test_startup_sends_the_golden_sdo_sequence(name: str, sim_factory: Any, virtual_channel: str,
-                                               tmp_path: Path) -> None:
+def test_startup_sends_the_golden_sdo_sequence(
+    name: str, sim_factory: Any, virtual_channel: str, tmp_path: Path
+) -> None:
     got = _run(name, sim_factory, virtual_channel, tmp_path)
     # tuples as lists, as in the file; no path of this checkout or of this run
     text = json.dumps(got).replace(str(tmp_path), "<tmp>").replace(str(HERE.parent), "<repo>")
@@ -196,11 +214,36 @@ def test_golden_record_covers_every_branch_of_the_sequence() -> None:
     golden = _golden()
     assert set(golden) == set(SCENARIOS)
     full = {tuple(f[:2]) for f in golden["epos4-limits"]["frames"]}
-    for where in ("0x1000:00", "0x1018:01", "0x1018:02", "0x6502:00", "0x6076:00", "0x3001:05", "0x3000:05",
-                  "0x3003:01", "0x60A9:00", "0x6041:00", "0x1401:01", "0x6061:00"):
+    for where in (
+        "0x1000:00",
+        "0x1018:01",
+        "0x1018:02",
+        "0x6502:00",
+        "0x6076:00",
+        "0x3001:05",
+        "0x3000:05",
+        "0x3003:01",
+        "0x60A9:00",
+        "0x6041:00",
+        "0x1401:01",
+        "0x6061:00",
+    ):
         assert ("read", where) in full, where
-    for where in ("0x1400:01", "0x1600:00", "0x1A00:01", "0x1801:02", "0x6060:00", "0x1016:01", "0x1017:00",
-                  "0x6007:00", "0x605A:00", "0x6085:00", "0x3001:02", "0x6071:00", "0x60B2:00"):
+    for where in (
+        "0x1400:01",
+        "0x1600:00",
+        "0x1A00:01",
+        "0x1801:02",
+        "0x6060:00",
+        "0x1016:01",
+        "0x1017:00",
+        "0x6007:00",
+        "0x605A:00",
+        "0x6085:00",
+        "0x3001:02",
+        "0x6071:00",
+        "0x60B2:00",
+    ):
         assert ("write", where) in full, where
     assert golden["epos4-limits"]["frames"][0] == ["nmt", int(c.NmtCommand.ENTER_PRE_OPERATIONAL), 1]
     assert golden["epos4-limits"]["frames"][-1] == ["nmt", int(c.NmtCommand.START), 1]
@@ -208,11 +251,14 @@ def test_golden_record_covers_every_branch_of_the_sequence() -> None:
     for where in ("0x6075:00", "0x6073:00", "0x608F:01", "0x6091:02", "0x6072:00"):
         assert ("read", where) in generic, where
     assert ("write", "0x6073:00") in generic
-    assert all(golden[n]["error"] for n in SCENARIOS if "mismatch" in n or "range" in n or "without-velocity" in n)
+    assert all(
+        golden[n]["error"] for n in SCENARIOS if "mismatch" in n or "range" in n or "without-velocity" in n
+    )
 
 
-def test_the_golden_comparison_sees_a_reordered_write(sim_factory: Any, virtual_channel: str, tmp_path: Path,
-                                                      monkeypatch: pytest.MonkeyPatch) -> None:
+def test_the_golden_comparison_sees_a_reordered_write(
+    sim_factory: Any, virtual_channel: str, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     """The comparison can fail: the same two writes in the other order is another sequence."""
 
     def swapped(sdo: su.SdoSession) -> None:
@@ -242,9 +288,13 @@ def test_sdo_session_names_the_object_of_an_abort(sim_factory: Any, virtual_chan
         sdo = su.SdoSession(canopen, node, od, sim.node_id)
         assert sdo.read(0x1000, 0, "device type") & 0xFFFF == 402
         assert sdo.has(0x3001, 5) and not sdo.has(0x3001, 0x7F) and not sdo.has(0x2FFF)
-        with pytest.raises(InitializationError, match=r"node 1: reading nothing 0x2FFF:00 aborted with 0x0602000"):
+        with pytest.raises(
+            InitializationError, match=r"node 1: reading nothing 0x2FFF:00 aborted with 0x0602000"
+        ):
             sdo.read(0x2FFF, 0, "nothing")
-        with pytest.raises(InitializationError, match=r"node 1 refused a mode: writing 3 to 0x6060:00 aborted"):
+        with pytest.raises(
+            InitializationError, match=r"node 1 refused a mode: writing 3 to 0x6060:00 aborted"
+        ):
             sdo.write(0x6060, 0, "b", 3, "a mode")  # the simulator implements CST only
     finally:
         network.disconnect()
@@ -266,7 +316,9 @@ def test_current_limit_in_per_mille_of_the_rated_current() -> None:
             su.current_limit_permille(1, bad, 3.0)
 
 
-def test_joint_torque_limit_is_the_least_of_drive_current_and_config(caplog: pytest.LogCaptureFixture) -> None:
+def test_joint_torque_limit_is_the_least_of_drive_current_and_config(
+    caplog: pytest.LogCaptureFixture,
+) -> None:
     cfg = Cia402Config(gear_ratio=-13.0)
     assert su.joint_torque_limit(1, cfg, 20.0, None, None) == 20.0
     assert su.joint_torque_limit(1, cfg, 20.0, 5.0, 0.1) == pytest.approx(5.0 * 0.1 * 13)

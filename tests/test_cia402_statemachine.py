@@ -161,8 +161,15 @@ def test_slave_fault_reset_needs_rising_edge() -> None:
     assert m.raise_fault() is S.FAULT  # already faulted: stays
 
 
-@pytest.mark.parametrize("option,after", [(0, S.SWITCH_ON_DISABLED), (2, S.SWITCH_ON_DISABLED),
-                                          (5, S.QUICK_STOP_ACTIVE), (6, S.QUICK_STOP_ACTIVE)])
+@pytest.mark.parametrize(
+    "option,after",
+    [
+        (0, S.SWITCH_ON_DISABLED),
+        (2, S.SWITCH_ON_DISABLED),
+        (5, S.QUICK_STOP_ACTIVE),
+        (6, S.QUICK_STOP_ACTIVE),
+    ],
+)
 def test_slave_quick_stop_options(option: int, after: S) -> None:
     m = sm.SlaveStateMachine(quick_stop_option=option, state=S.OPERATION_ENABLED)
     assert m.on_controlword(0x02) is S.QUICK_STOP_ACTIVE

@@ -21,13 +21,26 @@ ROOT = Path(__file__).resolve().parents[1]
 MAX_COMPLEXITY = 10
 
 #: Every function in these files is held.
-SIM_MODULES = tuple(f"drivers/sim/{m}.py" for m in ("drive", "od", "nmt", "pdo", "cia402", "physics", "faults"))
+SIM_MODULES = tuple(
+    f"drivers/sim/{m}.py" for m in ("drive", "od", "nmt", "pdo", "cia402", "physics", "faults")
+)
 
 #: In hil/service/safety.py, these functions are held (observe and the checks it runs, in order).
-SUPERVISOR_FUNCTIONS = frozenset((
-    "observe", "_observe_latched", "_check_feedback", "_check_drive", "_check_loop", "_check_powered",
-    "_check_motion", "_check_current", "_check_estimator", "_progress_enabling", "_progress_stopping",
-))
+SUPERVISOR_FUNCTIONS = frozenset(
+    (
+        "observe",
+        "_observe_latched",
+        "_check_feedback",
+        "_check_drive",
+        "_check_loop",
+        "_check_powered",
+        "_check_motion",
+        "_check_current",
+        "_check_estimator",
+        "_progress_enabling",
+        "_progress_stopping",
+    )
+)
 
 
 def _ruff() -> str:
@@ -41,9 +54,23 @@ def _ruff() -> str:
 def _too_complex(*paths: str) -> list[tuple[str, str, int]]:
     """(file, function, line) of every function above MAX_COMPLEXITY in ``paths``."""
     res = subprocess.run(
-        [_ruff(), "check", "--no-cache", "--isolated", "--select", "C901", "--config",
-         f"lint.mccabe.max-complexity={MAX_COMPLEXITY}", "--output-format", "json", *paths],
-        cwd=ROOT, capture_output=True, text=True, timeout=300,
+        [
+            _ruff(),
+            "check",
+            "--no-cache",
+            "--isolated",
+            "--select",
+            "C901",
+            "--config",
+            f"lint.mccabe.max-complexity={MAX_COMPLEXITY}",
+            "--output-format",
+            "json",
+            *paths,
+        ],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=300,
     )
     assert res.returncode in (0, 1), res.stdout + res.stderr
     out = []
@@ -70,9 +97,22 @@ def test_the_check_finds_a_complex_function(tmp_path):
     bad = tmp_path / "bad.py"
     bad.write_text(f"def f(x):\n{body}    return -1\n")
     res = subprocess.run(
-        [_ruff(), "check", "--no-cache", "--isolated", "--select", "C901", "--config",
-         f"lint.mccabe.max-complexity={MAX_COMPLEXITY}", "--output-format", "json", str(bad)],
-        capture_output=True, text=True, timeout=300,
+        [
+            _ruff(),
+            "check",
+            "--no-cache",
+            "--isolated",
+            "--select",
+            "C901",
+            "--config",
+            f"lint.mccabe.max-complexity={MAX_COMPLEXITY}",
+            "--output-format",
+            "json",
+            str(bad),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
     )
     items = json.loads(res.stdout)
     assert [i["message"].split("`")[1] for i in items] == ["f"], res.stdout

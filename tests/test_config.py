@@ -107,7 +107,9 @@ def _with(path: tuple[str, ...], value: object) -> dict:
         ({"bus": {}}, "drive", "required section"),
     ],
 )
-def test_bad_values_name_file_key_and_range(tmp_path: Path, doc: dict, key: str | None, fragment: str | None) -> None:
+def test_bad_values_name_file_key_and_range(
+    tmp_path: Path, doc: dict, key: str | None, fragment: str | None
+) -> None:
     path = tmp_path / "bad.yaml"
     path.write_text(yaml.safe_dump(doc), encoding="utf-8")
     if fragment is None:
@@ -152,17 +154,30 @@ def test_missing_file_and_non_mapping(tmp_path: Path) -> None:
 
 
 def test_estimators_build_and_params() -> None:
-    cfg = compose_service_config({"drive": {"driver": "cia402"},
-                                  "estimators": {"run": ["rls", "adaline"], "params": {"rls": {"lam": 0.999}},
-                                                 "j_h0_kgm2": 0.05, "g_h0_nm": 2.0},
-                                  "feedforward": {"estimator": "rls"}})
+    cfg = compose_service_config(
+        {
+            "drive": {"driver": "cia402"},
+            "estimators": {
+                "run": ["rls", "adaline"],
+                "params": {"rls": {"lam": 0.999}},
+                "j_h0_kgm2": 0.05,
+                "g_h0_nm": 2.0,
+            },
+            "feedforward": {"estimator": "rls"},
+        }
+    )
     ests = cfg.estimators.build(0.001, 200.0)
     assert [e.name for e in ests] == ["rls", "adaline"]
     assert ests[0].lam == 0.999
     assert (ests[1].j_h_kgm2, ests[1].g_h_nm) == (0.05, 2.0)
     with pytest.raises(ConfigError) as err:
-        compose_service_config({"drive": {"driver": "cia402"}, "feedforward": {"estimator": "rls"},
-                                "estimators": {"run": ["rls"], "params": {"adaline": {}}}})
+        compose_service_config(
+            {
+                "drive": {"driver": "cia402"},
+                "feedforward": {"estimator": "rls"},
+                "estimators": {"run": ["rls"], "params": {"adaline": {}}},
+            }
+        )
     assert err.value.key == "estimators.params.adaline"
 
 
@@ -182,8 +197,11 @@ def test_can_trace_on_a_virtual_bus_is_refused_before_anything_starts() -> None:
     from hil.config.loader import compose_service_config
     from hil.errors import ConfigError
 
-    doc = {"bus": {"interface": "virtual", "channel": "x"}, "drive": {"driver": "cia402"},
-           "telemetry": {"can_trace": "/tmp/never.asc"}}
+    doc = {
+        "bus": {"interface": "virtual", "channel": "x"},
+        "drive": {"driver": "cia402"},
+        "telemetry": {"can_trace": "/tmp/never.asc"},
+    }
     with pytest.raises(ConfigError, match="telemetry.can_trace") as err:
         compose_service_config(doc, source="lab.yaml")
     assert "lab.yaml" in str(err.value)
@@ -196,8 +214,11 @@ _HOSTILE_YAML = {
     "non_utf8": (b"bus:\n  channel: \xff\xfe\n", "not UTF-8"),
     "deep_flow": (b"a: " + b"[" * 5000 + b"]" * 5000 + b"\n", "nesting deeper"),
     "deep_block": ("".join("  " * i + f"k{i}:\n" for i in range(100)).encode(), "nesting deeper"),
-    "alias_bomb": (b"a: &a [x, x, x, x, x, x, x, x, x]\nb: &b [*a, *a, *a, *a, *a, *a, *a, *a, *a]\n"
-                   b"c: &c [*b, *b, *b, *b, *b, *b, *b, *b, *b]\nd: [*c, *c, *c, *c, *c, *c, *c, *c, *c]\n", "alias"),
+    "alias_bomb": (
+        b"a: &a [x, x, x, x, x, x, x, x, x]\nb: &b [*a, *a, *a, *a, *a, *a, *a, *a, *a]\n"
+        b"c: &c [*b, *b, *b, *b, *b, *b, *b, *b, *b]\nd: [*c, *c, *c, *c, *c, *c, *c, *c, *c]\n",
+        "alias",
+    ),
     "duplicate_top": (b"bus:\n  port: 40000\nbus:\n  port: 40001\n", "duplicate key 'bus'"),
     "duplicate_inner": (b"bus:\n  port: 40000\n  port: 40001\n", "duplicate key 'port'"),
     "merge_key": (b"a: &x {p: 1}\nb:\n  <<: *x\n", "alias"),

@@ -174,8 +174,13 @@ def test_valid_command_reaches_the_loop_and_reply_goes_back(server):
         assert cmd.name == "set_support" and cmd.args == {"level": 0.4} and cmd.id == i
         server.reply(cmd, False, "refused in state FAULT: acknowledge the fault first", {"state": "FAULT"})
         r = c.wait_reply(i)
-        assert r == {"type": "reply", "id": i, "ok": False,
-                     "reason": "refused in state FAULT: acknowledge the fault first", "data": {"state": "FAULT"}}
+        assert r == {
+            "type": "reply",
+            "id": i,
+            "ok": False,
+            "reason": "refused in state FAULT: acknowledge the fault first",
+            "data": {"state": "FAULT"},
+        }
 
 
 def test_invalid_commands_are_answered_by_the_server_and_never_reach_the_loop(server):
@@ -208,7 +213,11 @@ def test_replies_are_routed_to_the_right_client(server):
 
 
 def test_get_status_and_subscribe_are_served_without_the_loop(server):
-    server.provider.snapshot = {"t_s": 1.5, "state": "HOLDING", "estimates": {"rls": {"var_j_h": float("inf")}}}
+    server.provider.snapshot = {
+        "t_s": 1.5,
+        "state": "HOLDING",
+        "estimates": {"rls": {"var_j_h": float("inf")}},
+    }
     with ControlClient(server.path) as c:
         r = c.request("get_status")
         assert r["ok"] and r["data"]["state"] == "HOLDING"
@@ -241,7 +250,9 @@ def test_events_reach_every_client(server):
     with ControlClient(server.path) as a, ControlClient(server.path) as b:
         a.request("get_status")
         b.request("get_status")  # both connected and registered
-        server.publish_event({"kind": "transition", "from": "IDLE", "to": "ENABLING", "reason": "start", "t_s": 0.1})
+        server.publish_event(
+            {"kind": "transition", "from": "IDLE", "to": "ENABLING", "reason": "start", "t_s": 0.1}
+        )
         for cl in (a, b):
             ev = cl.wait_for(lambda m: m.get("type") == "event")
             assert ev["kind"] == "transition" and ev["to"] == "ENABLING"
@@ -510,7 +521,9 @@ def test_held_connections_cannot_lock_out_the_estop(sockdir):
 
             done = threading.Event()
             reply: list = []
-            t = threading.Thread(target=lambda: (reply.append(send_estop(srv.path, timeout_s=3.0)), done.set()))
+            t = threading.Thread(
+                target=lambda: (reply.append(send_estop(srv.path, timeout_s=3.0)), done.set())
+            )
             t.start()
             cmd = _wait_cmd(srv)
             assert cmd.name == "estop"
@@ -544,7 +557,9 @@ def test_one_process_cannot_take_every_slot(sockdir):
 def test_rate_limit_drops_a_flood_but_never_an_estop(sockdir):
     with ControlServer(sockdir / "s.sock", Provider(), max_commands_per_s=20, max_queue=10_000) as srv:
         with ControlClient(srv.path, timeout_s=2.0) as c:
-            flood = b"".join(b'{"id": %d, "cmd": "set_support", "args": {"level": 0.5}}\n' % i for i in range(500))
+            flood = b"".join(
+                b'{"id": %d, "cmd": "set_support", "args": {"level": 0.5}}\n' % i for i in range(500)
+            )
             c.send_raw(flood)
             i = c.send("estop")
             deadline = time.monotonic() + 3
@@ -562,7 +577,10 @@ def test_rate_limit_drops_a_flood_but_never_an_estop(sockdir):
 
 def test_a_byte_flood_pauses_reading_that_client_only(sockdir):
     with ControlServer(sockdir / "s.sock", Provider(), max_read_bytes_per_s=4096) as srv:
-        with ControlClient(srv.path, timeout_s=2.0) as flooder, ControlClient(srv.path, timeout_s=2.0) as other:
+        with (
+            ControlClient(srv.path, timeout_s=2.0) as flooder,
+            ControlClient(srv.path, timeout_s=2.0) as other,
+        ):
             assert flooder.request("get_status")["ok"]
             flooder._sock.setblocking(False)
             junk = b"x" * 1000 + b"\n"

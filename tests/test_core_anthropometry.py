@@ -73,7 +73,9 @@ def test_table_rows_are_internally_consistent() -> None:
         assert math.hypot(row.rog_cg, row.com_prox) == pytest.approx(row.rog_prox, abs=0.005)
         assert math.hypot(row.rog_cg, row.com_dist) == pytest.approx(row.rog_dist, abs=0.005)
     t = WINTER_TABLE_4_1
-    assert t["forearm"].mass_fraction + t["hand"].mass_fraction == pytest.approx(t["forearm_hand"].mass_fraction)
+    assert t["forearm"].mass_fraction + t["hand"].mass_fraction == pytest.approx(
+        t["forearm_hand"].mass_fraction
+    )
 
 
 def test_forearm_hand_row_agrees_with_composing_forearm_and_hand() -> None:

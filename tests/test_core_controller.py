@@ -134,8 +134,13 @@ def test_closed_loop_tracks_passive_rom_on_paper_plant() -> None:
         t = k * DT
         traj.evaluate(t)
         filt.update(round(plant.theta_rad / q) * q)
-        a = pid.update(traj.theta_ref_rad, traj.dtheta_ref_rad_s, filt.theta_rad, filt.dtheta_rad_s,
-                       traj.ddtheta_ref_rad_s2)
+        a = pid.update(
+            traj.theta_ref_rad,
+            traj.dtheta_ref_rad_s,
+            filt.theta_rad,
+            filt.dtheta_rad_s,
+            traj.ddtheta_ref_rad_s2,
+        )
         ff = gravity_feedforward_nm(filt.theta_rad, PAPER_ROBOT.g_r_nm, PAPER_PATIENT.g_h_nm, 1.0)
         i = current_reference_a(a, PAPER_ROBOT.j_kgm2, PAPER_ROBOT.k_t_nm_per_a, ff)
         plant.step_current(i, DT)

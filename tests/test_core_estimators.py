@@ -177,7 +177,15 @@ def test_exploding_update_sets_diverged(name):
 
 @pytest.mark.parametrize(
     "kwargs",
-    [{"lam": 0.0}, {"lam": 1.0001}, {"lam": -0.5}, {"lam": math.nan}, {"delta": -1.0}, {"delta": 0.0}, {"delta": math.nan}],
+    [
+        {"lam": 0.0},
+        {"lam": 1.0001},
+        {"lam": -0.5},
+        {"lam": math.nan},
+        {"delta": -1.0},
+        {"delta": 0.0},
+        {"delta": math.nan},
+    ],
 )
 def test_rls_invalid_parameters(kwargs):
     with pytest.raises(ConfigError):
@@ -216,7 +224,13 @@ def test_registry_and_best():
         est = make_estimator(name, dt_s=DT, g_rec_rad_s=200.0)
         assert isinstance(est, cls) and est.name == name
         est.reset(0.04, 3.0)
-        assert (est.j_h_kgm2, est.g_h_nm, est.n_updates, est.n_rejected, est.diverged) == (0.04, 3.0, 0, 0, False)
+        assert (est.j_h_kgm2, est.g_h_nm, est.n_updates, est.n_rejected, est.diverged) == (
+            0.04,
+            3.0,
+            0,
+            0,
+            False,
+        )
 
 
 def test_variance_shrinks_with_data():
@@ -248,7 +262,7 @@ def test_seeded_prior_variance_sets_kalman_p0_and_speeds_convergence():
     tight = make_estimator("kalman_pc", dt_s=DT, g_rec_rad_s=200.0)
     tight.reset(seed_j, seed_g, var_j_h0=var_j, var_g_h0=var_g)
     assert tight.var_j_h == pytest.approx(var_j) and tight.var_g_h == pytest.approx(var_g)
-    assert wide.var_j_h == pytest.approx(0.05 ** 2)
+    assert wide.var_j_h == pytest.approx(0.05**2)
 
     def settle_index(est):
         last_out = 0
@@ -265,7 +279,9 @@ def test_seeded_prior_variance_sets_kalman_p0_and_speeds_convergence():
 
     rls = make_estimator("rls", dt_s=DT, g_rec_rad_s=200.0)
     rls.reset(seed_j, seed_g, var_j_h0=var_j, var_g_h0=var_g)
-    assert rls.p11 == pytest.approx(1e5) and rls.p22 == pytest.approx(1e5)  # eqs 17-20: P(0) = delta I, as the paper has it
+    assert rls.p11 == pytest.approx(1e5) and rls.p22 == pytest.approx(
+        1e5
+    )  # eqs 17-20: P(0) = delta I, as the paper has it
     with pytest.raises(ConfigError):
         tight.reset(seed_j, seed_g, var_j_h0=-1.0)
 
@@ -307,7 +323,9 @@ def test_kalman_iv_gains_no_information_at_rest_or_without_excitation():
     c = math.cos(0.3)
     for _ in range(5000):  # at rest: velocity 0, y carries 0.2 Nm of stiction
         est.update(0.0, c, G_H * c + 0.2, 0.0, 0.0)
-    assert (est.j_h_kgm2, est.g_h_nm) == w and (est.p11, est.p12, est.p21, est.p22) == p and est.n_updates == n
+    assert (
+        (est.j_h_kgm2, est.g_h_nm) == w and (est.p11, est.p12, est.p21, est.p22) == p and est.n_updates == n
+    )
     assert est.n_skipped_reversal >= 5000
     for _ in range(5000):  # moving at constant speed (no reversal) but no acceleration: no excitation
         est.update(0.0, c, G_H * c + 0.2, 0.5, 0.0)
@@ -327,7 +345,9 @@ def test_kalman_iv_instrument_ignores_regressor_noise():
         n = rng.gauss(0.0, 3.0)
         noisy.append((a + n, c, y - 0.1 * n, 1.0, a))  # x1 = a + n, y = J_H a - J_n n + g cos
     iv = make_estimator("kalman_iv", dt_s=DT, g_rec_rad_s=200.0, v_min_rad_s=0.0, lp_rad_s=0.0)
-    plain = make_estimator("kalman_iv", dt_s=DT, g_rec_rad_s=200.0, v_min_rad_s=0.0, lp_rad_s=0.0, instrument="none")
+    plain = make_estimator(
+        "kalman_iv", dt_s=DT, g_rec_rad_s=200.0, v_min_rad_s=0.0, lp_rad_s=0.0, instrument="none"
+    )
     for est in (iv, plain):
         est.reset(0.05, 3.0)
         for s in noisy:
@@ -337,8 +357,14 @@ def test_kalman_iv_instrument_ignores_regressor_noise():
 
 
 def test_kalman_iv_rejects_bad_parameters_and_samples():
-    for bad in ({"lp_rad_s": -1.0}, {"instrument": "trajectory"}, {"v_min_rad_s": math.nan},
-                {"excitation_window_s": 0.0}, {"min_excitation": 2.0}, {"r_nm2": 0.0}):
+    for bad in (
+        {"lp_rad_s": -1.0},
+        {"instrument": "trajectory"},
+        {"v_min_rad_s": math.nan},
+        {"excitation_window_s": 0.0},
+        {"min_excitation": 2.0},
+        {"r_nm2": 0.0},
+    ):
         with pytest.raises(ConfigError):
             make_estimator("kalman_iv", dt_s=DT, g_rec_rad_s=200.0, **bad)
     est = make_estimator("kalman_iv", dt_s=DT, g_rec_rad_s=200.0)

@@ -87,8 +87,15 @@ def test_large_swing_matches_high_accuracy_reference() -> None:
     for k in range(n):
         plant.step(0.0, DT)
         th[k] = plant.theta_rad
-    ref = solve_ivp(lambda _t, x: [x[1], -g * math.cos(x[0]) / j], [0, n * DT], [-math.pi / 2 + a0, 0.0],
-                    t_eval=DT * np.arange(1, n + 1), rtol=1e-12, atol=1e-13, method="DOP853")
+    ref = solve_ivp(
+        lambda _t, x: [x[1], -g * math.cos(x[0]) / j],
+        [0, n * DT],
+        [-math.pi / 2 + a0, 0.0],
+        t_eval=DT * np.arange(1, n + 1),
+        rtol=1e-12,
+        atol=1e-13,
+        method="DOP853",
+    )
     assert np.max(np.abs(th - ref.y[0])) < 1e-9
 
 
@@ -113,8 +120,12 @@ def test_energy_conserved_without_friction_and_balanced_with_it() -> None:
         u = 4.0 * math.sin(2 * math.pi * 1.3 * k * DT)
         w0 = plant.dtheta_rad_s
         # Simpson needs the mid-step velocity: a twin plant stepped half a step.
-        twin = ElbowPlant(_robot(j_kgm2=j, g_r_nm=g, b_nms_per_rad=b), NO_PATIENT, theta0_rad=plant.theta_rad,
-                          dtheta0_rad_s=w0)
+        twin = ElbowPlant(
+            _robot(j_kgm2=j, g_r_nm=g, b_nms_per_rad=b),
+            NO_PATIENT,
+            theta0_rad=plant.theta_rad,
+            dtheta0_rad_s=w0,
+        )
         twin.step(u, DT / 2)
         wm = twin.dtheta_rad_s
         plant.step(u, DT)
@@ -125,8 +136,11 @@ def test_energy_conserved_without_friction_and_balanced_with_it() -> None:
 
 def test_coulomb_friction_dissipates_monotonically() -> None:
     j, g = 0.1325, 3.6546
-    plant = ElbowPlant(_robot(j_kgm2=j, g_r_nm=g, f_s_nm=0.2966, b_nms_per_rad=0.05), NO_PATIENT,
-                       theta0_rad=-math.pi / 2 + 0.6)
+    plant = ElbowPlant(
+        _robot(j_kgm2=j, g_r_nm=g, f_s_nm=0.2966, b_nms_per_rad=0.05),
+        NO_PATIENT,
+        theta0_rad=-math.pi / 2 + 0.6,
+    )
     prev = 0.5 * j * plant.dtheta_rad_s**2 + g * math.sin(plant.theta_rad)
     for _ in range(5000):
         plant.step(0.0, DT)
@@ -209,7 +223,9 @@ def test_reaction_torque_is_eq9_truth() -> None:
     plant = ElbowPlant(PAPER_ROBOT, PAPER_PATIENT, theta0_rad=0.3)
     for k in range(200):
         plant.step(4.0 + math.sin(k * DT * 20.0), DT)
-    expected = PAPER_PATIENT.j_h_kgm2 * plant.ddtheta_rad_s2 + PAPER_PATIENT.g_h_nm * math.cos(plant.theta_rad)
+    expected = PAPER_PATIENT.j_h_kgm2 * plant.ddtheta_rad_s2 + PAPER_PATIENT.g_h_nm * math.cos(
+        plant.theta_rad
+    )
     assert plant.reaction_torque_nm() == pytest.approx(expected, rel=1e-15)
     assert plant.gravity_torque_nm(0.0) == pytest.approx(PAPER_ROBOT.g_r_nm + PAPER_PATIENT.g_h_nm)
     assert plant.j_total_kgm2 == pytest.approx(0.1325)

@@ -27,12 +27,22 @@ def _run(rtob: Rtob, n: int = 6000, robot=PAPER_ROBOT, dt: float = DT):
     out = []
     for k in range(n):
         t = k * dt
-        current = (G_TOT * math.cos(plant.theta_rad) + 2.0 * math.sin(2 * math.pi * 0.5 * t + 0.3) - plant.theta_rad) / robot.k_t_nm_per_a
+        current = (
+            G_TOT * math.cos(plant.theta_rad) + 2.0 * math.sin(2 * math.pi * 0.5 * t + 0.3) - plant.theta_rad
+        ) / robot.k_t_nm_per_a
         plant.step_current(current, dt)
         y = rtob.update(current, plant.theta_rad, plant.dtheta_rad_s)
         truth = plant.reaction_torque_nm()
         out.append(
-            (k, y, lp_truth.update(truth), truth, rtob.tau_rec_nm, lp_grav.update(PAPER_ROBOT.g_r_nm * math.cos(plant.theta_rad)), plant.dtheta_rad_s)
+            (
+                k,
+                y,
+                lp_truth.update(truth),
+                truth,
+                rtob.tau_rec_nm,
+                lp_grav.update(PAPER_ROBOT.g_r_nm * math.cos(plant.theta_rad)),
+                plant.dtheta_rad_s,
+            )
         )
     return out
 
@@ -45,7 +55,9 @@ def _near_reversal(rows, k, width=30):
 
 
 def _smooth_error(dt: float, friction_velocity: str = "midpoint") -> tuple[float, float]:
-    rows = _run(Rtob(PAPER_ROBOT, 200.0, dt, friction_velocity=friction_velocity), n=int(round(6.0 / dt)), dt=dt)
+    rows = _run(
+        Rtob(PAPER_ROBOT, 200.0, dt, friction_velocity=friction_velocity), n=int(round(6.0 / dt)), dt=dt
+    )
     width = int(round(0.03 / dt))
     late = [r for r in rows if r[0] > width]
     smooth = [abs(r[1] - r[2]) for r in late if not _near_reversal(rows, r[0], width)]

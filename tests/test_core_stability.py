@@ -39,10 +39,25 @@ CASES = [
 @pytest.mark.parametrize(("kind", "params", "delay", "pos"), CASES)
 def test_matrix_reproduces_object_simulation(kind: str, params: dict | None, delay: int, pos: str) -> None:
     """The linearised loop is the loop: same samples as plant + filter + Pid + delay queue."""
-    modes = closed_loop_modes(kind, params, KP, 0.0, KD, J_PAPER, B, DT, delay, j_model_kgm2=JN, position_source=pos)
+    modes = closed_loop_modes(
+        kind, params, KP, 0.0, KD, J_PAPER, B, DT, delay, j_model_kgm2=JN, position_source=pos
+    )
     n = 400
-    y = simulate_closed_loop(kind, params, KP, 0.0, KD, J_PAPER, B, DT, delay, n_steps=n, theta0_rad=0.01,
-                             j_model_kgm2=JN, position_source=pos)
+    y = simulate_closed_loop(
+        kind,
+        params,
+        KP,
+        0.0,
+        KD,
+        J_PAPER,
+        B,
+        DT,
+        delay,
+        n_steps=n,
+        theta0_rad=0.01,
+        j_model_kgm2=JN,
+        position_source=pos,
+    )
     x = np.zeros(modes.matrix.shape[0])
     x[0] = 0.01
     lin = np.empty(n)
@@ -55,16 +70,21 @@ def test_matrix_reproduces_object_simulation(kind: str, params: dict | None, del
 
 def _ar_poles(y: np.ndarray, order: int) -> np.ndarray:
     """Poles of the least-squares linear predictor y[k] = sum_i a_i y[k-i] (Prony)."""
-    rows = np.column_stack([y[order - i - 1: y.size - i - 1] for i in range(order)])
+    rows = np.column_stack([y[order - i - 1 : y.size - i - 1] for i in range(order)])
     a, *_ = np.linalg.lstsq(rows, y[order:], rcond=None)
     return np.roots(np.r_[1.0, -a])
 
 
 @pytest.mark.parametrize(("kind", "params", "delay", "pos"), CASES[:6])
-def test_identified_poles_from_time_response_match(kind: str, params: dict | None, delay: int, pos: str) -> None:
-    modes = closed_loop_modes(kind, params, KP, 0.0, KD, J_PAPER, B, DT, delay, j_model_kgm2=JN, position_source=pos)
-    y = simulate_closed_loop(kind, params, KP, 0.0, KD, J_PAPER, B, DT, delay, n_steps=300, j_model_kgm2=JN,
-                             position_source=pos)
+def test_identified_poles_from_time_response_match(
+    kind: str, params: dict | None, delay: int, pos: str
+) -> None:
+    modes = closed_loop_modes(
+        kind, params, KP, 0.0, KD, J_PAPER, B, DT, delay, j_model_kgm2=JN, position_source=pos
+    )
+    y = simulate_closed_loop(
+        kind, params, KP, 0.0, KD, J_PAPER, B, DT, delay, n_steps=300, j_model_kgm2=JN, position_source=pos
+    )
     est = _ar_poles(y / np.max(np.abs(y)), modes.matrix.shape[0])
     for z in (modes.dominant.z, modes.slowest.z):
         assert np.min(np.abs(est - z)) < 1e-5
@@ -75,8 +95,9 @@ def test_growth_rate_and_frequency_of_unstable_kalman_loop() -> None:
     """Envelope growth and zero-crossing frequency of the simulated response = dominant mode."""
     m = closed_loop_modes("kalman_ca_ss", {}, KP, 0.0, KD, J_PAPER, B, DT, 1, j_model_kgm2=JN)
     assert not m.stable
-    y = simulate_closed_loop("kalman_ca_ss", {}, KP, 0.0, KD, J_PAPER, B, DT, 1, n_steps=600, theta0_rad=1e-6,
-                             j_model_kgm2=JN)
+    y = simulate_closed_loop(
+        "kalman_ca_ss", {}, KP, 0.0, KD, J_PAPER, B, DT, 1, n_steps=600, theta0_rad=1e-6, j_model_kgm2=JN
+    )
     t = DT * np.arange(y.size)
     late = slice(300, 600)
     yl, tl = y[late], t[late]
@@ -122,12 +143,16 @@ def test_mode_of_round_trip() -> None:
 def test_design_claims() -> None:
     """DESIGN.md: measured angle, one-sample delay, Table II gains: a lightly damped ~45 Hz mode
     (zeta ~ 0.05) with a pseudo-derivative velocity; unstable with a CA-Kalman velocity."""
-    pd = closed_loop_modes("pseudo_diff", {"g_vel_rad_s": 200.0}, KP, 0.0, KD, J_PAPER, B, DT, 1, j_model_kgm2=JN)
+    pd = closed_loop_modes(
+        "pseudo_diff", {"g_vel_rad_s": 200.0}, KP, 0.0, KD, J_PAPER, B, DT, 1, j_model_kgm2=JN
+    )
     assert pd.stable
     assert 44.0 < pd.dominant_freq_hz < 50.0 and 0.04 < pd.dominant_zeta < 0.065
     for bw in (10.0, 25.0, 50.0, 100.0):
         for j in (JN, J_PAPER, 0.1649):
-            m = closed_loop_modes("kalman_ca_ss", {"bandwidth_hz": bw}, KP, 0.0, KD, j, B, DT, 1, j_model_kgm2=JN)
+            m = closed_loop_modes(
+                "kalman_ca_ss", {"bandwidth_hz": bw}, KP, 0.0, KD, j, B, DT, 1, j_model_kgm2=JN
+            )
             assert not m.stable, (bw, j)
     # The idealised loop of a simulation that feeds back the exact velocity is well damped.
     ideal = closed_loop_modes("true", None, KP, 0.0, KD, J_PAPER, B, DT, 0, j_model_kgm2=JN)
@@ -135,14 +160,24 @@ def test_design_claims() -> None:
 
 
 def test_stable_kd_window() -> None:
-    win = max_stable_kd("pseudo_diff", {"g_vel_rad_s": 200.0}, KP, J_PAPER, B, DT, 1, kd_hi=2000.0, j_model_kgm2=JN)
+    win = max_stable_kd(
+        "pseudo_diff", {"g_vel_rad_s": 200.0}, KP, J_PAPER, B, DT, 1, kd_hi=2000.0, j_model_kgm2=JN
+    )
     assert win is not None
     lo, hi = win
     assert lo < KD < hi
-    assert closed_loop_modes("pseudo_diff", {"g_vel_rad_s": 200.0}, KP, 0.0, hi * 1.01, J_PAPER, B, DT, 1,
-                             j_model_kgm2=JN).stable is False
-    assert closed_loop_modes("pseudo_diff", {"g_vel_rad_s": 200.0}, KP, 0.0, hi * 0.99, J_PAPER, B, DT, 1,
-                             j_model_kgm2=JN).stable is True
+    assert (
+        closed_loop_modes(
+            "pseudo_diff", {"g_vel_rad_s": 200.0}, KP, 0.0, hi * 1.01, J_PAPER, B, DT, 1, j_model_kgm2=JN
+        ).stable
+        is False
+    )
+    assert (
+        closed_loop_modes(
+            "pseudo_diff", {"g_vel_rad_s": 200.0}, KP, 0.0, hi * 0.99, J_PAPER, B, DT, 1, j_model_kgm2=JN
+        ).stable
+        is True
+    )
     # With the default Kalman velocity (25 Hz) only a far smaller D gain is stable at kp = 11200
     # (about 10..98 on the paper plant with one-sample delay); Table II's 630 is outside.
     win = max_stable_kd("kalman_ca_ss", {}, KP, J_PAPER, B, DT, 1, kd_hi=2000.0, j_model_kgm2=JN)
@@ -171,8 +206,17 @@ def test_integral_gain_adds_a_state() -> None:
     ],
 )
 def test_validation(kw: dict, key: str) -> None:
-    args = {"filter_kind": "true", "filter_params": None, "kp": KP, "ki": 0.0, "kd": KD, "j_kgm2": J_PAPER,
-            "b": B, "dt_s": DT, "delay_samples": 1}
+    args = {
+        "filter_kind": "true",
+        "filter_params": None,
+        "kp": KP,
+        "ki": 0.0,
+        "kd": KD,
+        "j_kgm2": J_PAPER,
+        "b": B,
+        "dt_s": DT,
+        "delay_samples": 1,
+    }
     pos = kw.pop("position_source", "measured")
     args.update(kw)
     with pytest.raises(ConfigError) as info:

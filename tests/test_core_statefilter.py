@@ -41,7 +41,9 @@ DT = 0.001
 Q = DEFAULT_ENCODER_STEP_RAD
 
 
-def _quantized_sinusoid(n: int, amp: float, f_hz: float, noise_rad: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
+def _quantized_sinusoid(
+    n: int, amp: float, f_hz: float, noise_rad: float, seed: int
+) -> tuple[np.ndarray, np.ndarray]:
     t = DT * np.arange(1, n + 1)
     w = 2 * math.pi * f_hz
     truth = np.vstack([amp * np.sin(w * t), amp * w * np.cos(w * t), -amp * w * w * np.sin(w * t)])

@@ -71,8 +71,9 @@ def demo(tmp_path: Path) -> Iterator[Any]:
     reason = TOOL.service_missing_reason()
     if reason:
         pytest.skip(reason)
-    svc = TOOL.ServiceUnderTest(short_socket_path(), tmp_path, DEMO_ARGS, lockstep=LOCKSTEP,
-                                overrides=UI_TEST_WATCHDOGS).start()
+    svc = TOOL.ServiceUnderTest(
+        short_socket_path(), tmp_path, DEMO_ARGS, lockstep=LOCKSTEP, overrides=UI_TEST_WATCHDOGS
+    ).start()
     try:
         yield svc
     finally:
@@ -92,7 +93,9 @@ def status(sock: Path) -> dict[str, Any]:
     return r["data"]
 
 
-def wait_status(sock: Path, pred: Callable[[dict[str, Any]], bool], what: str, timeout_s: float = 15.0) -> dict[str, Any]:
+def wait_status(
+    sock: Path, pred: Callable[[dict[str, Any]], bool], what: str, timeout_s: float = 15.0
+) -> dict[str, Any]:
     deadline = time.monotonic() + timeout_s
     s: dict[str, Any] = {}
     while time.monotonic() < deadline:
@@ -100,8 +103,10 @@ def wait_status(sock: Path, pred: Callable[[dict[str, Any]], bool], what: str, t
         if pred(s):
             return s
         time.sleep(0.1)
-    raise AssertionError(f"service never showed {what}; last state {s.get('state')!r} "
-                         f"reason {s.get('state_reason')!r} exercise {s.get('exercise')!r}")
+    raise AssertionError(
+        f"service never showed {what}; last state {s.get('state')!r} "
+        f"reason {s.get('state_reason')!r} exercise {s.get('exercise')!r}"
+    )
 
 
 async def until(pilot: Any, pred: Callable[[], bool], what: str, timeout_s: float = 15.0) -> None:
@@ -137,11 +142,19 @@ def test_live_numbers_change_and_both_views_fill(demo: Any, tmp_path: Path) -> N
     async def body() -> None:
         async with app.run_test(size=(80, 24)) as pilot:
             await until(pilot, lambda: "LINK OK" in app.view_text.get("top", ""), "LINK OK")
-            await until(pilot, lambda: "arm weight" in app.view_text.get("estimates", ""), "clinician estimate")
+            await until(
+                pilot, lambda: "arm weight" in app.view_text.get("estimates", ""), "clinician estimate"
+            )
             first = dict(app.view_text)
             await pilot.press("s")
-            await until(pilot, lambda: app.view_text.get("plot") != first.get("plot")
-                        and app.view_text.get("top") != first.get("top"), "changing angle and time")
+            await until(
+                pilot,
+                lambda: (
+                    app.view_text.get("plot") != first.get("plot")
+                    and app.view_text.get("top") != first.get("top")
+                ),
+                "changing angle and time",
+            )
             await pilot.pause(1.0)
             v = app.view_text
             snap = app.link.latest_snapshot()[1]
@@ -149,10 +162,19 @@ def test_live_numbers_change_and_both_views_fill(demo: Any, tmp_path: Path) -> N
             assert snap["state"].upper() in v["state"] and "why:" in v["state"]
             assert "angle" in v["plot"] and "°" in v["plot"]
             assert re.search(r"^ *[+-]\d+°\|", v["plot"], re.M), "the plot's y axis has no unit"
-            assert "repetitions" in v["exercise"] and "range achieved" in v["exercise"] and "°" in v["exercise"]
+            assert (
+                "repetitions" in v["exercise"] and "range achieved" in v["exercise"] and "°" in v["exercise"]
+            )
             assert "time per repetition" in v["exercise"]
-            for words in ("GRAVITY SUPPORT", "%", "arm weight (gravity torque)", "forearm inertia", "confidence",
-                          "Nm", "kg m²"):
+            for words in (
+                "GRAVITY SUPPORT",
+                "%",
+                "arm weight (gravity torque)",
+                "forearm inertia",
+                "confidence",
+                "Nm",
+                "kg m²",
+            ):
                 assert words in v["estimates"], words
             for jargon in ("J_H", "mgr_H", "kalman", "e-0", "jitter", "sw 0x", "ignored", "_rad"):
                 assert jargon not in " ".join(v[k] for k in ("state", "exercise", "estimates")), jargon
@@ -190,7 +212,12 @@ def test_keys_send_the_right_commands_in_clinical_units(demo: Any, tmp_path: Pat
             await pilot.press("e")
             await pilot.pause(0.2)
             dialog = app.screen
-            for field, value in (("from_deg", "0"), ("to_deg", "40"), ("period_s", "3"), ("repetitions", "7")):
+            for field, value in (
+                ("from_deg", "0"),
+                ("to_deg", "40"),
+                ("period_s", "3"),
+                ("repetitions", "7"),
+            ):
                 dialog.query_one(f"#field-{field}").value = value
             await pilot.press("enter")
             s = wait_status(demo.sock, lambda s: s["exercise"]["rep_planned"] == 7, "7 repetitions planned")
@@ -207,14 +234,26 @@ def test_keys_send_the_right_commands_in_clinical_units(demo: Any, tmp_path: Pat
             wait_status(demo.sock, lambda s: abs(s["support_level"] - 0.4) < 1e-9, "support 40 %")
             # start, pause, stop (a running exercise stops without a question: the arm is held)
             await pilot.press("s")
-            wait_status(demo.sock, lambda s: s["exercise"]["running"] and not s["exercise"]["paused"], "running")
+            wait_status(
+                demo.sock, lambda s: s["exercise"]["running"] and not s["exercise"]["paused"], "running"
+            )
             await pilot.press("p")
             wait_status(demo.sock, lambda s: s["exercise"]["paused"], "paused")
             await pilot.press("t")
-            wait_status(demo.sock, lambda s: not s["exercise"]["running"] and not s["exercise"]["paused"], "stopped")
-            await until(pilot, lambda: sum(1 for o in app.outcomes if o.reply and o.reply.ok) >= 5, "5 OK replies")
+            wait_status(
+                demo.sock, lambda s: not s["exercise"]["running"] and not s["exercise"]["paused"], "stopped"
+            )
+            await until(
+                pilot, lambda: sum(1 for o in app.outcomes if o.reply and o.reply.ok) >= 5, "5 OK replies"
+            )
             sent = [o.cmd for o in app.outcomes]
-            assert sent[:5] == ["set_exercise", "set_support", "start_exercise", "pause_exercise", "stop_exercise"]
+            assert sent[:5] == [
+                "set_exercise",
+                "set_support",
+                "start_exercise",
+                "pause_exercise",
+                "stop_exercise",
+            ]
             s = wait_status(demo.sock, lambda s: s["state"].upper() == "HOLDING", "holding")
             # t with no exercise lowers the arm and switches the drive off: it asks; n keeps holding
             await pilot.press("t")
@@ -270,7 +309,9 @@ def test_estop_key_works_in_a_text_field_holding_a_space(demo: Any, tmp_path: Pa
             await until(pilot, lambda: "(last exercise)" in app.view_text.get("exercise", ""), "last reps")
             # the supervisor refuses a start while in ESTOP, with its reason
             await pilot.press("s")
-            await until(pilot, lambda: "REFUSED start exercise" in app.view_text.get("messages", ""), "refused start")
+            await until(
+                pilot, lambda: "REFUSED start exercise" in app.view_text.get("messages", ""), "refused start"
+            )
             reason = [o for o in app.outcomes if o.cmd == "start_exercise"][-1].reply.reason
             assert reason and flat(reason) in flat(" ".join(app.history))
             await pilot.press("a")
@@ -303,7 +344,9 @@ def test_connection_loss_shows_the_last_known_state_and_reconnect_works(demo: An
             # the demo's autostart passes ENABLING and HOLDING (the plausibility check) within a
             # second: wait for its long EXERCISING state, so the state shown cannot change between
             # reading it and the kill
-            await until(pilot, lambda: "EXERCISING" in app.view_text.get("state", ""), "EXERCISING", timeout_s=20)
+            await until(
+                pilot, lambda: "EXERCISING" in app.view_text.get("state", ""), "EXERCISING", timeout_s=20
+            )
             state_before = app.view_text["state"].split("why:")[0].split()[1]
             demo.kill()
             await until(pilot, lambda: "LINK LOST" in app.view_text.get("top", ""), "LINK LOST", timeout_s=10)
@@ -314,11 +357,20 @@ def test_connection_loss_shows_the_last_known_state_and_reconnect_works(demo: An
             assert all(len(line) <= 80 for line in app.view_text["top"].split("\n"))
             # an e-stop that cannot be delivered says so, loudly
             await pilot.press("f1")
-            await until(pilot, lambda: "NOT DELIVERED E-STOP" in app.view_text.get("messages", ""), "not delivered")
+            await until(
+                pilot, lambda: "NOT DELIVERED E-STOP" in app.view_text.get("messages", ""), "not delivered"
+            )
             assert "HARDWARE E-STOP" in app.view_text["messages"]
             demo.start()
-            await until(pilot, lambda: "LINK OK" in app.view_text.get("top", "")
-                        and "reconnected" in app.view_text.get("top", ""), "reconnected", timeout_s=30)
+            await until(
+                pilot,
+                lambda: (
+                    "LINK OK" in app.view_text.get("top", "")
+                    and "reconnected" in app.view_text.get("top", "")
+                ),
+                "reconnected",
+                timeout_s=30,
+            )
             seq0 = app.link.latest_snapshot()[0]
             await until(pilot, lambda: app.link.latest_snapshot()[0] > seq0 + 5, "snapshots after reconnect")
             assert "NOT LIVE" not in app.view_text["state"]
@@ -338,8 +390,18 @@ def test_lost_link_state_is_the_last_event_not_a_stale_snapshot(tmp_path: Path) 
 
         def __init__(self) -> None:
             self.status = LinkStatus(LinkPhase.LOST, "/x", time.monotonic(), 1, 1, "connection lost: closed")
-            self.items = [ServiceEvent({"type": "event", "kind": "transition", "from": "stopping", "to": "idle",
-                                        "reason": "drive disabled", "t_s": 3.0})]
+            self.items = [
+                ServiceEvent(
+                    {
+                        "type": "event",
+                        "kind": "transition",
+                        "from": "stopping",
+                        "to": "idle",
+                        "reason": "drive disabled",
+                        "t_s": 3.0,
+                    }
+                )
+            ]
 
         def latest_snapshot(self) -> tuple[int, dict]:
             return 7, {"state": "stopping", "state_reason": "stop requested", "t_s": 2.9}
@@ -369,7 +431,9 @@ def test_no_service_error_is_readable_with_the_hint_in_80_columns(tmp_path: Path
 
     async def body() -> None:
         async with app.run_test(size=(80, 24)) as pilot:
-            await until(pilot, lambda: "No such file" in app.view_text.get("top", ""), "the error", timeout_s=10)
+            await until(
+                pilot, lambda: "No such file" in app.view_text.get("top", ""), "the error", timeout_s=10
+            )
             top = app.view_text["top"]
             assert "NO CONNECTION" in top and "is rehab-hil.service running?" in top
             assert all(len(line) <= 80 for line in top.split("\n"))
@@ -395,9 +459,13 @@ def test_session_notes_and_the_service_made_report(demo: Any, tmp_path: Path) ->
 
     async def body() -> None:
         async with app.run_test(size=(80, 24)) as pilot:
-            await until(pilot, lambda: any(o.cmd == "start_session" for o in app.outcomes), "start_session sent")
+            await until(
+                pilot, lambda: any(o.cmd == "start_session" for o in app.outcomes), "start_session sent"
+            )
             assert app.outcomes[0].reply is not None and app.outcomes[0].reply.ok, list(app.messages)
-            wait_status(demo.sock, lambda s: (s.get("session") or {}).get("patient_id") == "P0042", "session P0042")
+            wait_status(
+                demo.sock, lambda s: (s.get("session") or {}).get("patient_id") == "P0042", "session P0042"
+            )
             await until(pilot, lambda: "P0042" in app.view_text.get("top", ""), "patient on screen")
             # note and pain through their dialogs
             await pilot.press("o")
@@ -440,7 +508,9 @@ def test_session_notes_and_the_service_made_report(demo: Any, tmp_path: Path) ->
             await pilot.pause(0.2)
             app.screen.query_one("#field-patient_id").value = "Maria Meier"
             await pilot.press("enter")
-            await until(pilot, lambda: "REFUSED start session" in app.view_text.get("messages", ""), "refused ID")
+            await until(
+                pilot, lambda: "REFUSED start session" in app.view_text.get("messages", ""), "refused ID"
+            )
             await pilot.pause(1.0)
             assert [o.cmd for o in app.outcomes].count("start_session") == 2
 
@@ -506,7 +576,12 @@ class SilentPeer:
                 c.settimeout(2.0)
                 line = c.recv(4096).split(b"\n")[0]
                 req = json.loads(line)
-                c.sendall(json.dumps({"type": "reply", "id": req["id"], "ok": True, "reason": "", "data": {}}).encode() + b"\n")
+                c.sendall(
+                    json.dumps(
+                        {"type": "reply", "id": req["id"], "ok": True, "reason": "", "data": {}}
+                    ).encode()
+                    + b"\n"
+                )
             # "silent": read nothing, say nothing
 
     def close(self) -> None:
@@ -517,17 +592,22 @@ class SilentPeer:
         self.srv.close()
 
 
-@pytest.mark.parametrize("behaviour,expect", [
-    ("silent", "did not answer subscribe"),
-    ("garbage", "not a JSON"),
-    ("long", "over 65536 bytes"),
-    ("hangs_after_subscribe", "service silent for"),
-])
+@pytest.mark.parametrize(
+    "behaviour,expect",
+    [
+        ("silent", "did not answer subscribe"),
+        ("garbage", "not a JSON"),
+        ("long", "over 65536 bytes"),
+        ("hangs_after_subscribe", "service silent for"),
+    ],
+)
 def test_link_survives_a_misbehaving_service(behaviour: str, expect: str) -> None:
     sock = short_socket_path()
     peer = SilentPeer(sock, behaviour)
     try:
-        with ServiceLink(sock, reply_timeout_s=0.3, retry_min_s=0.05, stale_after_s=0.3, dead_after_s=1.0) as link:
+        with ServiceLink(
+            sock, reply_timeout_s=0.3, retry_min_s=0.05, stale_after_s=0.3, dead_after_s=1.0
+        ) as link:
             wait_for(lambda: peer.accepted >= 2, "a reconnect after the bad connection")
             wait_for(lambda: expect in link.status.last_error, f"error {expect!r}")
             changes = [i.status.phase for i in link.drain() if type(i).__name__ == "LinkChange"]

@@ -50,9 +50,22 @@ def check_capture(text: str, width: int = 80, height: int = 24) -> None:
         assert label in text, f"{label!r} not shown"
     for jargon in ("J_H", "mgr_H", "jitter", "sw 0x"):
         assert jargon not in text, f"engineer's {jargon!r} in the clinician view"
-    for key in ("[F1/SPACE] E-STOP", "[s] start", "[p] pause", "[t] stop", "[e] exercise", "[g] support",
-                "[a] ack fault", "[n] new session", "[m] end session", "[o] note", "[r] pain", "[v] engineer view",
-                "[h] history", "[q] quit"):
+    for key in (
+        "[F1/SPACE] E-STOP",
+        "[s] start",
+        "[p] pause",
+        "[t] stop",
+        "[e] exercise",
+        "[g] support",
+        "[a] ack fault",
+        "[n] new session",
+        "[m] end session",
+        "[o] note",
+        "[r] pain",
+        "[v] engineer view",
+        "[h] history",
+        "[q] quit",
+    ):
         assert key in text, f"key binding {key!r} not on screen"
 
 
@@ -83,8 +96,9 @@ def demo(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Any]:
         pytest.skip(reason)
     d = Path("/tmp") / f"hil-tmux-{os.getpid()}-{uuid.uuid4().hex[:8]}"
     d.mkdir(mode=0o700)
-    svc = TOOL.ServiceUnderTest(d / "control.sock", tmp_path_factory.mktemp("demo"), (), lockstep=True,
-                                overrides=UI_TEST_WATCHDOGS).start()
+    svc = TOOL.ServiceUnderTest(
+        d / "control.sock", tmp_path_factory.mktemp("demo"), (), lockstep=True, overrides=UI_TEST_WATCHDOGS
+    ).start()
     try:
         yield svc
     finally:
@@ -114,8 +128,13 @@ class Pane:
         self.tm("resize-window", "-t", "dash", "-x", str(width), "-y", str(height), check=False)
 
     def tm(self, *args: str, check: bool = True) -> str:
-        r = subprocess.run(["tmux", "-L", self.server, "-f", "/dev/null", *args], capture_output=True, text=True,
-                           timeout=30, env={k: v for k, v in os.environ.items() if k != "TMUX"})
+        r = subprocess.run(
+            ["tmux", "-L", self.server, "-f", "/dev/null", *args],
+            capture_output=True,
+            text=True,
+            timeout=30,
+            env={k: v for k, v in os.environ.items() if k != "TMUX"},
+        )
         if check:
             assert r.returncode == 0, r.stderr
         return r.stdout
@@ -181,7 +200,9 @@ def chromatic_colours(raw: str) -> set[str]:
     return found
 
 
-def wait_service(sock: Path, pred: Callable[[dict[str, Any]], bool], what: str, timeout_s: float = 20.0) -> dict:
+def wait_service(
+    sock: Path, pred: Callable[[dict[str, Any]], bool], what: str, timeout_s: float = 20.0
+) -> dict:
     deadline = time.monotonic() + timeout_s
     s: dict[str, Any] = {}
     while time.monotonic() < deadline:
@@ -189,7 +210,9 @@ def wait_service(sock: Path, pred: Callable[[dict[str, Any]], bool], what: str, 
         if pred(s):
             return s
         time.sleep(0.1)
-    raise AssertionError(f"the service never showed {what}: state {s.get('state')!r} {s.get('state_reason')!r}")
+    raise AssertionError(
+        f"the service never showed {what}: state {s.get('state')!r} {s.get('state_reason')!r}"
+    )
 
 
 def exercise_over(s: dict[str, Any]) -> bool:
@@ -202,11 +225,12 @@ def exercise_over(s: dict[str, Any]) -> bool:
 @pytest.mark.timeout(600)  # the report child runs niced: minutes on a machine at load 10
 # Two runs cover both sizes and both colour modes (the full 2x2 product cost 25 s more of CI and
 # found nothing the pairs do not: size and colour are independent in the layout code).
-@pytest.mark.parametrize(("size", "no_color"), [((80, 24), False), ((120, 40), True)],
-                         ids=["colour-80x24", "NO_COLOR-120x40"])
+@pytest.mark.parametrize(
+    ("size", "no_color"), [((80, 24), False), ((120, 40), True)], ids=["colour-80x24", "NO_COLOR-120x40"]
+)
 def test_every_key_and_dialog_in_a_real_terminal(demo: Any, size: tuple[int, int], no_color: bool) -> None:
     if any(p.poll() is not None for p in demo.procs):  # an earlier run's demo ended: its failure is reported
-        demo.start()                                    # there; this run still tests the UI on a live one
+        demo.start()  # there; this run still tests the UI on a live one
     sock = demo.sock
     keep = Path(os.environ["HIL_TMUX_CAPTURE_DIR"]) if os.environ.get("HIL_TMUX_CAPTURE_DIR") else None
     with ControlClient(sock) as c:  # a known start: no e-stop latched, no exercise, no session
@@ -216,8 +240,10 @@ def test_every_key_and_dialog_in_a_real_terminal(demo: Any, size: tuple[int, int
     wait_service(sock, exercise_over, "no exercise")
     pane = Pane(sock, *size, no_color, keep)
     try:
-        main = pane.wait(lambda t: "LINK OK" in t and "arm weight" in t and re.search(r"angle [+-]\d", t) is not None,
-                         "live data")
+        main = pane.wait(
+            lambda t: "LINK OK" in t and "arm weight" in t and re.search(r"angle [+-]\d", t) is not None,
+            "live data",
+        )
         check_capture(main, *size)
         pane.save("clinician", main)
         hues = chromatic_colours(pane.capture(escapes=True))
@@ -227,8 +253,10 @@ def test_every_key_and_dialog_in_a_real_terminal(demo: Any, size: tuple[int, int
             assert hues, "no colour at all in a colour terminal"
         # v: the engineer view, and back
         pane.keys("v")
-        eng = pane.wait(lambda t: "J_H" in t and "LOOP" in t and "BUS" in t and "[v] clinician view" in t,
-                        "the engineer view (and its key to go back)")
+        eng = pane.wait(
+            lambda t: "J_H" in t and "LOOP" in t and "BUS" in t and "[v] clinician view" in t,
+            "the engineer view (and its key to go back)",
+        )
         pane.save("engineer", eng)
         pane.keys("v")
         pane.wait(lambda t: "arm weight" in t and "[v] engineer view" in t, "the clinician view again")
@@ -237,13 +265,17 @@ def test_every_key_and_dialog_in_a_real_terminal(demo: Any, size: tuple[int, int
         pane.wait(lambda t: "Start a session" in t and "F1 = E-STOP" in t, "the session dialog")
         pane.type("P0042")
         pane.keys("Enter")
-        got = pane.wait(lambda t: "patient P0042" in t or "REFUSED start session" in " ".join(t.split()),
-                        "the session's patient on screen")
+        got = pane.wait(
+            lambda t: "patient P0042" in t or "REFUSED start session" in " ".join(t.split()),
+            "the session's patient on screen",
+        )
         assert "REFUSED" not in got, got
         assert (status(sock).get("session") or {}).get("patient_id") == "P0042"
         # e: exercise set-up, the range in degrees; Esc cancels
         pane.keys("e")
-        dlg = pane.wait(lambda t: "Exercise set-up" in t and "range of motion from [°]" in t, "the exercise dialog")
+        dlg = pane.wait(
+            lambda t: "Exercise set-up" in t and "range of motion from [°]" in t, "the exercise dialog"
+        )
         pane.save("dialog-exercise", dlg)
         pane.keys("Escape")
         pane.wait(lambda t: "Exercise set-up" not in t, "the dialog closed")
@@ -269,7 +301,9 @@ def test_every_key_and_dialog_in_a_real_terminal(demo: Any, size: tuple[int, int
         pane.save("dialog-note", note)
         assert status(sock)["state"].upper() == "EXERCISING", "SPACE in a text field must not e-stop"
         pane.keys("F1")
-        wait_service(sock, lambda s: s["state"].upper() == "ESTOP", "ESTOP from F1 in the text field", timeout_s=5)
+        wait_service(
+            sock, lambda s: s["state"].upper() == "ESTOP", "ESTOP from F1 in the text field", timeout_s=5
+        )
         pane.wait(lambda t: "ESTOP" in t and "Session note" not in t, "ESTOP on screen, the dialog closed")
         pane.wait(lambda t: "(last exercise)" in t, "the repetition count kept after the e-stop")
         # a: acknowledge
@@ -315,8 +349,10 @@ def test_every_key_and_dialog_in_a_real_terminal(demo: Any, size: tuple[int, int
         pane.wait(lambda t: "REPORT ready" in " ".join(t.split()), "the report path", timeout_s=300)
         # h: the history keeps every event, refusal and report path
         pane.keys("h")
-        hist = pane.wait(lambda t: "MESSAGE HISTORY" in t and "report.html" in "".join(t.split()),
-                         "the history, newest at the bottom (the wrapped report path)")
+        hist = pane.wait(
+            lambda t: "MESSAGE HISTORY" in t and "report.html" in "".join(t.split()),
+            "the history, newest at the bottom (the wrapped report path)",
+        )
         pane.save("history", hist)
         pane.keys("Home")  # the oldest: nothing was dropped
         pane.wait(lambda t: "LINK connected" in t and "E-STOP sent" in t, "the oldest messages")

@@ -8,8 +8,10 @@ from hil.dashboard.widgets import RomTracker, format_estimates, format_exercise
 
 
 def _snap(theta: float, running: bool = True, **ex: float | None) -> dict:
-    return {"theta_rad": theta, "exercise": {"running": running, "paused": False, "rep_done": 1,
-                                             "rep_planned": 5, **ex}}
+    return {
+        "theta_rad": theta,
+        "exercise": {"running": running, "paused": False, "rep_done": 1, "rep_planned": 5, **ex},
+    }
 
 
 def test_rom_uses_the_services_own_figures_when_it_sends_them() -> None:
@@ -35,9 +37,13 @@ def test_rom_falls_back_to_sampled_angles_from_an_older_service() -> None:
 
 
 def test_the_feedforward_estimator_is_marked_and_listed_first_when_it_would_not_fit() -> None:
-    est = {n: {"j_h_kgm2": 0.03, "g_h_nm": 2.6, "var_j_h": 1e-8, "var_g_h": 1e-6, "diverged": False}
-           for n in ("rls", "adaline", "rls_pc", "other", "kalman_pc")}
-    text = format_estimates({"estimates": est, "ff_estimator": "kalman_pc", "support_level": 0.8}, max_rows=4).plain
+    est = {
+        n: {"j_h_kgm2": 0.03, "g_h_nm": 2.6, "var_j_h": 1e-8, "var_g_h": 1e-6, "diverged": False}
+        for n in ("rls", "adaline", "rls_pc", "other", "kalman_pc")
+    }
+    text = format_estimates(
+        {"estimates": est, "ff_estimator": "kalman_pc", "support_level": 0.8}, max_rows=4
+    ).plain
     rows = [line for line in text.splitlines() if any(line.startswith(n[:8]) for n in est)]
     assert len(rows) == 4 and rows[0].startswith("kalman_p*")
     assert sum("*" in r[:9] for r in rows) == 1
@@ -47,13 +53,33 @@ def test_the_feedforward_estimator_is_marked_and_listed_first_when_it_would_not_
 def test_clinician_view_in_plain_words_and_clinical_units() -> None:
     from hil.dashboard.widgets import format_exercise_clinical, format_support_clinical
 
-    snap = {"state": "exercising", "support_level": 0.8, "ff_active": True, "trusted": True,
-            "ff_estimator": "kalman_pc",
-            "estimates": {"rls": {"j_h_kgm2": 0.5, "g_h_nm": 9.0, "var_j_h": 1.0, "var_g_h": 1.0},
-                          "kalman_pc": {"j_h_kgm2": 0.0330, "g_h_nm": 2.66, "var_j_h": (0.1 * 0.0330) ** 2,
-                                        "var_g_h": 0.02 ** 2, "diverged": False}},
-            "exercise": {"running": True, "paused": False, "rep_done": 3, "rep_planned": 10, "elapsed_s": 65.0,
-                         "rom_min_rad": math.radians(20), "rom_max_rad": math.radians(80), "period_s": 4.0}}
+    snap = {
+        "state": "exercising",
+        "support_level": 0.8,
+        "ff_active": True,
+        "trusted": True,
+        "ff_estimator": "kalman_pc",
+        "estimates": {
+            "rls": {"j_h_kgm2": 0.5, "g_h_nm": 9.0, "var_j_h": 1.0, "var_g_h": 1.0},
+            "kalman_pc": {
+                "j_h_kgm2": 0.0330,
+                "g_h_nm": 2.66,
+                "var_j_h": (0.1 * 0.0330) ** 2,
+                "var_g_h": 0.02**2,
+                "diverged": False,
+            },
+        },
+        "exercise": {
+            "running": True,
+            "paused": False,
+            "rep_done": 3,
+            "rep_planned": 10,
+            "elapsed_s": 65.0,
+            "rom_min_rad": math.radians(20),
+            "rom_max_rad": math.radians(80),
+            "period_s": 4.0,
+        },
+    }
     rom = RomTracker()
     rom.min_rad, rom.max_rad = math.radians(20.2), math.radians(79.6)
     ex = format_exercise_clinical(snap, rom).plain
@@ -79,11 +105,19 @@ def test_clinician_view_in_plain_words_and_clinical_units() -> None:
 def test_repetitions_of_the_last_exercise_survive_its_end() -> None:
     from hil.dashboard.widgets import exercise_reps, format_exercise_clinical
 
-    after_estop = {"state": "estop", "exercise": {"running": False, "paused": False, "rep_done": 0,
-                                                  "rep_planned": 10, "last_rep_done": 4, "last_rep_planned": 10}}
+    after_estop = {
+        "state": "estop",
+        "exercise": {
+            "running": False,
+            "paused": False,
+            "rep_done": 0,
+            "rep_planned": 10,
+            "last_rep_done": 4,
+            "last_rep_planned": 10,
+        },
+    }
     assert exercise_reps(after_estop) == (4, 10, True)
     assert "repetitions 4 of 10 (last exercise)" in format_exercise_clinical(after_estop).plain
-
 
 
 def test_both_exercise_panels_name_the_same_status() -> None:

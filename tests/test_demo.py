@@ -35,12 +35,23 @@ def demo_config(tmp_path: Path, group: str, **over: Any) -> Path:
     return p
 
 
-def run_demo(tmp_path: Path, *args: str, timeout_s: float = 180.0) -> tuple[subprocess.CompletedProcess[str], Any]:
+def run_demo(
+    tmp_path: Path, *args: str, timeout_s: float = 180.0
+) -> tuple[subprocess.CompletedProcess[str], Any]:
     out = tmp_path / "out.json"
-    env = dict(__import__("os").environ, CAN_CONFIG=json.dumps({"port": random.randrange(20000, 60000)}),
-               COLUMNS="160")  # the summary table must not fold its headers (a diverged ADALINE is wide)
-    proc = subprocess.run([sys.executable, "-m", "hil.cli", "demo", "--json", str(out), *args], capture_output=True,
-                          text=True, timeout=timeout_s, cwd=str(ROOT), env=env)
+    env = dict(
+        __import__("os").environ,
+        CAN_CONFIG=json.dumps({"port": random.randrange(20000, 60000)}),
+        COLUMNS="160",
+    )  # the summary table must not fold its headers (a diverged ADALINE is wide)
+    proc = subprocess.run(
+        [sys.executable, "-m", "hil.cli", "demo", "--json", str(out), *args],
+        capture_output=True,
+        text=True,
+        timeout=timeout_s,
+        cwd=str(ROOT),
+        env=env,
+    )
     data = json.loads(out.read_text()) if out.exists() else None
     return proc, data
 
@@ -128,7 +139,9 @@ def test_demo_over_socketcan_vcan_in_lockstep(tmp_path: Path, require_socketcan:
     proc, data = run_demo(tmp_path, "--config", str(cfg), "--lockstep", "--duration", "10", timeout_s=400)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     assert set(data) == KEYS and data["final_state"] == "idle"
-    e = data["estimates"][BEST_ESTIMATOR]  # measured regressor: see test_demo_lockstep_json_contract_and_accuracy
+    e = data["estimates"][
+        BEST_ESTIMATOR
+    ]  # measured regressor: see test_demo_lockstep_json_contract_and_accuracy
     assert abs(e["j_h"] - 0.0325) / 0.0325 < 0.01, e
     assert abs(e["g_h"] - 2.6736) / 2.6736 < 0.01, e
     assert data["feedforward"]["active_s"] > 5.0
@@ -136,14 +149,16 @@ def test_demo_over_socketcan_vcan_in_lockstep(tmp_path: Path, require_socketcan:
 
 # -- issue 10: no orphans -------------------------------------------------------------------------
 
+
 def _children(pid: int) -> list[int]:
     out = subprocess.run(["ps", "-o", "pid=", "--ppid", str(pid)], capture_output=True, text=True).stdout
     return [int(x) for x in out.split()]
 
 
 def _alive(pids: list[int]) -> list[int]:
-    out = subprocess.run(["ps", "-o", "pid=,stat=", "-p", ",".join(map(str, pids))], capture_output=True,
-                         text=True).stdout
+    out = subprocess.run(
+        ["ps", "-o", "pid=,stat=", "-p", ",".join(map(str, pids))], capture_output=True, text=True
+    ).stdout
     return [int(line.split()[0]) for line in out.splitlines() if line.split() and "Z" not in line.split()[1]]
 
 
@@ -153,8 +168,14 @@ def _start_demo_and_wait_for_children(tmp_path: Path, group: str) -> tuple[subpr
 
     cfg = demo_config(tmp_path, group)
     env = dict(os.environ, CAN_CONFIG=json.dumps({"port": random.randrange(20000, 60000)}))
-    demo = subprocess.Popen([sys.executable, "-m", "hil.cli", "demo", "--config", str(cfg), "--duration", "120"],
-                            cwd=str(ROOT), env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    demo = subprocess.Popen(
+        [sys.executable, "-m", "hil.cli", "demo", "--config", str(cfg), "--duration", "120"],
+        cwd=str(ROOT),
+        env=env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     deadline = time.monotonic() + 60
     kids: list[int] = []
     while time.monotonic() < deadline and demo.poll() is None:
@@ -162,7 +183,9 @@ def _start_demo_and_wait_for_children(tmp_path: Path, group: str) -> tuple[subpr
         if len(kids) >= 2:  # the simulated drive, then the service
             break
         time.sleep(0.2)
-    assert len(kids) >= 2, f"demo did not start its processes: {demo.stderr.read() if demo.poll() is not None else ''}"
+    assert len(kids) >= 2, (
+        f"demo did not start its processes: {demo.stderr.read() if demo.poll() is not None else ''}"
+    )
     time.sleep(1.5)  # the service is up and holding the bus
     return demo, kids
 
@@ -191,8 +214,12 @@ def test_demo_leaves_no_orphans(tmp_path: Path, mcast_group: str, sig: str) -> N
         os.kill(demo.pid, getattr(signal, sig))
         demo.wait(40)
         left = _wait_gone(kids)
-        assert not left, f"orphans after {sig}: " + subprocess.run(
-            ["ps", "-o", "pid,ppid,args", "-p", ",".join(map(str, left))], capture_output=True, text=True).stdout
+        assert not left, (
+            f"orphans after {sig}: "
+            + subprocess.run(
+                ["ps", "-o", "pid,ppid,args", "-p", ",".join(map(str, left))], capture_output=True, text=True
+            ).stdout
+        )
         if sig != "SIGKILL":
             assert demo.returncode == 128 + getattr(signal, sig), demo.stderr.read()[-2000:]
     finally:

@@ -58,7 +58,9 @@ def test_af_can_line_matches_the_kernel(tmp_path: Path, capsys: pytest.CaptureFi
         assert rc == 1 and rep["ok"] is False
 
 
-@pytest.mark.skipif(af_can_available()[0], reason="this kernel has AF_CAN; the no-AF_CAN report is tested on CI machines")
+@pytest.mark.skipif(
+    af_can_available()[0], reason="this kernel has AF_CAN; the no-AF_CAN report is tested on CI machines"
+)
 def test_text_report_without_colour_says_fail_and_fix(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["doctor", "--no-clock-sample"]) == 1
     out = capsys.readouterr().out
@@ -69,7 +71,9 @@ def test_text_report_without_colour_says_fail_and_fix(capsys: pytest.CaptureFixt
 
 def test_udp_config_does_not_need_af_can(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     cfg = tmp_path / "udp.yaml"
-    cfg.write_text(f"bus:\n  interface: udp_multicast\n  channel: 239.255.{uuid.uuid4().int % 250}.{uuid.uuid4().int % 250 + 1}\n")
+    cfg.write_text(
+        f"bus:\n  interface: udp_multicast\n  channel: 239.255.{uuid.uuid4().int % 250}.{uuid.uuid4().int % 250 + 1}\n"
+    )
     main(["doctor", "--config", str(cfg), "--json", "--no-clock-sample"])
     lines = {c["name"]: c for c in json.loads(capsys.readouterr().out)["checks"]}
     assert lines["kernel: AF_CAN"]["status"] in ("PASS", "WARN")
@@ -100,7 +104,10 @@ def test_isolated_cpu_not_isolated_is_warned() -> None:
     checks = _by_name(run_checks(DoctorOptions(cpus=(0,), socket_group=""), clock_samples=0))
     iso = Path("/sys/devices/system/cpu/isolated").read_text().strip()
     if "0" not in parse_cpu_list(iso):
-        assert checks["rt: isolated CPU"].status is Status.WARN and "isolcpus=0" in checks["rt: isolated CPU"].fix
+        assert (
+            checks["rt: isolated CPU"].status is Status.WARN
+            and "isolcpus=0" in checks["rt: isolated CPU"].fix
+        )
 
 
 # -- the interface, from real `ip -details -json link show` records ---------------------------
@@ -113,19 +120,29 @@ def _can_link(**info: Any) -> dict[str, Any]:
         "restart_ms": 100,
         "bittiming": {"bitrate": 1000000, "sample_point": "0.875", "tq": 12, "prop_seg": 29},
     }
-    xstats = info.pop("xstats", {"restarts": 0, "bus_error": 0, "error_warning": 0, "error_passive": 0, "bus_off": 0})
+    xstats = info.pop(
+        "xstats", {"restarts": 0, "bus_error": 0, "error_warning": 0, "error_passive": 0, "bus_off": 0}
+    )
     txqlen = info.pop("txqlen", 1000)
     flags = info.pop("flags", ["NOARP", "UP", "LOWER_UP", "ECHO"])
     data.update(info)
     return {
-        "ifindex": 3, "ifname": "can0", "flags": flags, "mtu": 16, "qdisc": "pfifo_fast", "operstate": "UP",
-        "txqlen": txqlen, "link_type": "can",
+        "ifindex": 3,
+        "ifname": "can0",
+        "flags": flags,
+        "mtu": 16,
+        "qdisc": "pfifo_fast",
+        "operstate": "UP",
+        "txqlen": txqlen,
+        "link_type": "can",
         "linkinfo": {"info_kind": "can", "info_data": data, "info_xstats": xstats},
     }
 
 
 def _assess(link: dict[str, Any], restart_ms: int | None = 100) -> dict[str, Check]:
-    return _by_name(assess_can_link(link, ifname="can0", bitrate_bps=1_000_000, restart_ms=restart_ms, min_txqueuelen=100))
+    return _by_name(
+        assess_can_link(link, ifname="can0", bitrate_bps=1_000_000, restart_ms=restart_ms, min_txqueuelen=100)
+    )
 
 
 def test_healthy_can0_all_pass() -> None:
@@ -138,8 +155,18 @@ def test_healthy_can0_all_pass() -> None:
     "change,line,status,fix_has",
     [
         (dict(state="BUS-OFF"), "can0: bus state", Status.FAIL, "termination"),
-        (dict(state="ERROR-PASSIVE", berr_counter={"tx": 136, "rx": 0}), "can0: error counters", Status.FAIL, "120 Ohm"),
-        (dict(state="ERROR-WARNING", berr_counter={"tx": 0, "rx": 100}), "can0: bus state", Status.WARN, "120 Ohm"),
+        (
+            dict(state="ERROR-PASSIVE", berr_counter={"tx": 136, "rx": 0}),
+            "can0: error counters",
+            Status.FAIL,
+            "120 Ohm",
+        ),
+        (
+            dict(state="ERROR-WARNING", berr_counter={"tx": 0, "rx": 100}),
+            "can0: bus state",
+            Status.WARN,
+            "120 Ohm",
+        ),
         (dict(berr_counter={"tx": 5, "rx": 0}), "can0: error counters", Status.WARN, "termination"),
         (dict(bittiming={"bitrate": 500000}), "can0: bitrate", Status.FAIL, "--bitrate 1000000"),
         (dict(restart_ms=0), "can0: restart-ms", Status.WARN, "--restart-ms 100"),
@@ -157,9 +184,18 @@ def test_unhealthy_can0(change: dict[str, Any], line: str, status: Status, fix_h
 
 
 def test_vcan_and_non_can_links() -> None:
-    vcan = {"ifindex": 5, "ifname": "vcan0", "flags": ["NOARP", "UP", "LOWER_UP"], "operstate": "UNKNOWN",
-            "txqlen": 1000, "link_type": "can", "linkinfo": {"info_kind": "vcan"}}
-    checks = _by_name(assess_can_link(vcan, ifname="vcan0", bitrate_bps=1_000_000, restart_ms=100, min_txqueuelen=100))
+    vcan = {
+        "ifindex": 5,
+        "ifname": "vcan0",
+        "flags": ["NOARP", "UP", "LOWER_UP"],
+        "operstate": "UNKNOWN",
+        "txqlen": 1000,
+        "link_type": "can",
+        "linkinfo": {"info_kind": "vcan"},
+    }
+    checks = _by_name(
+        assess_can_link(vcan, ifname="vcan0", bitrate_bps=1_000_000, restart_ms=100, min_txqueuelen=100)
+    )
     assert checks["vcan0: up"].status is Status.PASS and checks["vcan0: bit timing"].status is Status.PASS
     eth = {"ifname": "eth0", "flags": ["UP"], "link_type": "ether", "linkinfo": {}}
     checks = assess_can_link(eth, ifname="eth0", bitrate_bps=None, restart_ms=None, min_txqueuelen=100)
@@ -181,7 +217,9 @@ class FakeLessDrive:
         self.node = canopen.LocalNode(node_id, canopen.import_od(str(DCF), node_id))
         self.net.add_node(self.node)
         self.writes: list[tuple[int, int, bytes]] = []
-        self.node.add_write_callback(lambda index, subindex, od, data: self.writes.append((index, subindex, bytes(data))))
+        self.node.add_write_callback(
+            lambda index, subindex, od, data: self.writes.append((index, subindex, bytes(data)))
+        )
         self.node.nmt.state = "PRE-OPERATIONAL"
         if heartbeat_ms:
             self.node.set_data(0x1017, 0, heartbeat_ms.to_bytes(2, "little"), check_writable=False)
@@ -210,9 +248,12 @@ def drive() -> Iterator[FakeLessDrive]:
 def _opts(channel: str, **exp: Any) -> DoctorOptions:
     from drivers.base import BusConfig
 
-    return DoctorOptions(bus=BusConfig(interface="virtual", channel=channel),
-                         drive=DriveExpectation(node_id=exp.pop("node_id", 1), **exp),
-                         heartbeat_timeout_s=0.3, sdo_timeout_s=0.3)
+    return DoctorOptions(
+        bus=BusConfig(interface="virtual", channel=channel),
+        drive=DriveExpectation(node_id=exp.pop("node_id", 1), **exp),
+        heartbeat_timeout_s=0.3,
+        sdo_timeout_s=0.3,
+    )
 
 
 def _assert_only_sdo_uploads(d: FakeLessDrive, node_id: int = 1) -> None:
@@ -234,7 +275,10 @@ def test_drive_green_with_epos4_dictionary_and_read_only(tmp_path: Path) -> None
             assert checks[f"drive node 1: {name}"].status is Status.PASS, checks[f"drive node 1: {name}"]
         assert "PRE-OPERATIONAL" in checks["drive node 1: heartbeat"].detail
         assert "0x000003A5" in checks["drive node 1: mode 10 (CST)"].detail
-        assert "switch on disabled" in checks["drive node 1: CiA 402 state"].detail or checks["drive node 1: CiA 402 state"].status is Status.PASS
+        assert (
+            "switch on disabled" in checks["drive node 1: CiA 402 state"].detail
+            or checks["drive node 1: CiA 402 state"].status is Status.PASS
+        )
         _assert_only_sdo_uploads(d)
         assert d.node.nmt.state == state_before
     finally:
@@ -291,8 +335,14 @@ def test_options_from_config_use_the_owners_parsers(tmp_path: Path) -> None:
     )
     opts = options_from_config(cfg, restart_ms=200)
     assert opts.bus.bitrate_bps == 500000 and opts.restart_ms == 200
-    assert opts.drive == DriveExpectation(node_id=3, vendor_id=0xFB, product_code=0x12345678, counts_per_motor_rev=4096,
-                                          producer_heartbeat_s=0.1, vendor="epos4")
+    assert opts.drive == DriveExpectation(
+        node_id=3,
+        vendor_id=0xFB,
+        product_code=0x12345678,
+        counts_per_motor_rev=4096,
+        producer_heartbeat_s=0.1,
+        vendor="epos4",
+    )
     assert opts.rt_priority == 70 and opts.cpus == (1,)
     cfg.write_text("drive:\n  driver: cia402\n  node_id: 1\n  gear_ration: 13\n")
     with pytest.raises(ConfigError, match="gear_ration"):
@@ -311,7 +361,9 @@ def test_motor_data_compared_with_config(drive: FakeLessDrive) -> None:
 
 @pytest.mark.socketcan
 @pytest.mark.multiprocess
-def test_green_on_vcan_with_the_simulated_drive_and_nothing_changed(require_socketcan: str, tmp_path: Path) -> None:
+def test_green_on_vcan_with_the_simulated_drive_and_nothing_changed(
+    require_socketcan: str, tmp_path: Path
+) -> None:
     """Inside user-mode-linux (tools/uml-vcan.sh): vcan0 + `hil sim-drive` in another process."""
     from hil.service.sim_launcher import start_sim_drive_process, stop_process
 
@@ -319,11 +371,22 @@ def test_green_on_vcan_with_the_simulated_drive_and_nothing_changed(require_sock
     sim_cfg = tmp_path / "sim.yaml"
     sim_cfg.write_text("sim:\n  producer_heartbeat_ms: 50\n")
     cfg = tmp_path / "svc.yaml"
-    cfg.write_text(f"bus:\n  interface: socketcan\n  channel: {ch}\n  bitrate_bps: 1000000\n"
-                   "drive:\n  driver: cia402\n  node_id: 1\n")
+    cfg.write_text(
+        f"bus:\n  interface: socketcan\n  channel: {ch}\n  bitrate_bps: 1000000\n"
+        "drive:\n  driver: cia402\n  node_id: 1\n"
+    )
     proc = start_sim_drive_process(sim_cfg, interface="socketcan", channel=ch, ready_timeout_s=30.0)
     try:
-        watched = [(0x1017, 0), (0x1016, 1), (0x6060, 0), (0x6041, 0), (0x1800, 1), (0x1A00, 0), (0x1600, 1), (0x6007, 0)]
+        watched = [
+            (0x1017, 0),
+            (0x1016, 1),
+            (0x6060, 0),
+            (0x6041, 0),
+            (0x1800, 1),
+            (0x1A00, 0),
+            (0x1600, 1),
+            (0x6007, 0),
+        ]
 
         def snapshot() -> tuple[list[bytes], str]:
             net = canopen.Network()
@@ -343,7 +406,14 @@ def test_green_on_vcan_with_the_simulated_drive_and_nothing_changed(require_sock
         checks = _by_name(run_checks(opts, clock_samples=0))
         for name in (f"{ch}: exists", f"{ch}: up", f"{ch}: bit timing", "kernel: AF_CAN", "kernel: CAN_BCM"):
             assert checks[name].status is Status.PASS, checks[name]
-        for name in ("device type", "identity 0x1018", "mode 10 (CST)", "heartbeat", "CiA 402 state", "motor data"):
+        for name in (
+            "device type",
+            "identity 0x1018",
+            "mode 10 (CST)",
+            "heartbeat",
+            "CiA 402 state",
+            "motor data",
+        ):
             assert checks[f"drive node 1: {name}"].status is Status.PASS, checks[f"drive node 1: {name}"]
         assert snapshot() == before  # object dictionary and NMT state unchanged
         assert proc.poll() is None
@@ -361,8 +431,11 @@ LAB_CONFIG = ROOT / "config" / "epos4-can0.yaml"
 def _contradicting_config(tmp_path: Path) -> Path:
     """The lab config as it shipped before issue 13: priority 50, CPU 1, no memory lock."""
     text = LAB_CONFIG.read_text()
-    for old, new in (("priority: 80 ", "priority: 50 "), ("cpus: [2] ", "cpus: [1] "),
-                     ("lock_memory: true ", "lock_memory: false ")):
+    for old, new in (
+        ("priority: 80 ", "priority: 50 "),
+        ("cpus: [2] ", "cpus: [1] "),
+        ("lock_memory: true ", "lock_memory: false "),
+    ):
         assert old in text
         text = text.replace(old, new, 1)
     cfg = tmp_path / "old-lab.yaml"
@@ -372,26 +445,53 @@ def _contradicting_config(tmp_path: Path) -> Path:
 
 def test_doctor_names_every_unit_difference(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     cfg = _contradicting_config(tmp_path)
-    rc = main(["doctor", "--config", str(cfg), "--unit-file", str(SHIPPED_UNIT), "--json", "--no-clock-sample"])
+    rc = main(
+        ["doctor", "--config", str(cfg), "--unit-file", str(SHIPPED_UNIT), "--json", "--no-clock-sample"]
+    )
     rep = json.loads(capsys.readouterr().out)
     lines = {c["name"]: c for c in rep["checks"] if c["name"].startswith("unit:")}
-    assert set(lines) == {"unit: CPUSchedulingPriority", "unit: CPUAffinity", "unit: isolcpus", "unit: LimitMEMLOCK"}
+    assert set(lines) == {
+        "unit: CPUSchedulingPriority",
+        "unit: CPUAffinity",
+        "unit: isolcpus",
+        "unit: LimitMEMLOCK",
+    }
     assert all(c["status"] == "FAIL" for c in lines.values()) and rc == 1
-    assert "CPUSchedulingPriority=80 but config loop.realtime.priority = 50" in lines["unit: CPUSchedulingPriority"]["detail"]
+    assert (
+        "CPUSchedulingPriority=80 but config loop.realtime.priority = 50"
+        in lines["unit: CPUSchedulingPriority"]["detail"]
+    )
     assert "CPUAffinity=2 but config loop.realtime.cpus = [1]" in lines["unit: CPUAffinity"]["detail"]
     assert "isolcpus=2 nohz_full=2 rcu_nocbs=2" in lines["unit: isolcpus"]["detail"]
-    assert "LimitMEMLOCK=infinity but config loop.realtime.lock_memory = false" in lines["unit: LimitMEMLOCK"]["detail"]
+    assert (
+        "LimitMEMLOCK=infinity but config loop.realtime.lock_memory = false"
+        in lines["unit: LimitMEMLOCK"]["detail"]
+    )
     assert "--print-unit" in lines["unit: CPUAffinity"]["fix"]
 
 
-def test_doctor_unit_agrees_with_the_shipped_config(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    main(["doctor", "--config", str(LAB_CONFIG), "--unit-file", str(SHIPPED_UNIT), "--json", "--no-clock-sample"])
+def test_doctor_unit_agrees_with_the_shipped_config(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    main(
+        [
+            "doctor",
+            "--config",
+            str(LAB_CONFIG),
+            "--unit-file",
+            str(SHIPPED_UNIT),
+            "--json",
+            "--no-clock-sample",
+        ]
+    )
     rep = json.loads(capsys.readouterr().out)
     lines = [c for c in rep["checks"] if c["name"].startswith("unit:")]
     assert [(c["name"], c["status"]) for c in lines] == [("unit: settings", "PASS")]
 
 
-def test_print_unit_regenerates_a_unit_that_then_agrees(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+def test_print_unit_regenerates_a_unit_that_then_agrees(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     cfg = _contradicting_config(tmp_path)
     assert main(["doctor", "--config", str(cfg), "--print-unit"]) == 0
     unit = tmp_path / "rehab-hil.service"
@@ -404,10 +504,15 @@ def test_print_unit_regenerates_a_unit_that_then_agrees(tmp_path: Path, capsys: 
     assert [c["status"] for c in rep["checks"] if c["name"].startswith("unit:")] == ["PASS"]
 
 
-def test_device_node_adapter_against_private_devices(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+def test_device_node_adapter_against_private_devices(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     cfg = tmp_path / "pcan.yaml"
-    cfg.write_text(LAB_CONFIG.read_text().replace("interface: socketcan ", "interface: pcan ", 1)
-                   .replace("channel: can0 ", "channel: PCAN_USBBUS1 ", 1))
+    cfg.write_text(
+        LAB_CONFIG.read_text()
+        .replace("interface: socketcan ", "interface: pcan ", 1)
+        .replace("channel: can0 ", "channel: PCAN_USBBUS1 ", 1)
+    )
     main(["doctor", "--config", str(cfg), "--unit-file", str(SHIPPED_UNIT), "--json", "--no-clock-sample"])
     rep = json.loads(capsys.readouterr().out)
     lines = {c["name"]: c for c in rep["checks"]}

@@ -46,14 +46,27 @@ SIM_CONFIG = {"epos4": CONFIG, "generic": GENERIC_CONFIG}
 TRANSPORTS = [
     pytest.param(("virtual", "epos4"), id="virtual"),
     pytest.param(("udp_multicast", "epos4"), id="udp_multicast", marks=pytest.mark.multiprocess),
-    pytest.param(("socketcan", "epos4"), id="socketcan", marks=[pytest.mark.socketcan, pytest.mark.multiprocess]),
+    pytest.param(
+        ("socketcan", "epos4"), id="socketcan", marks=[pytest.mark.socketcan, pytest.mark.multiprocess]
+    ),
     pytest.param(("virtual", "generic"), id="virtual-generic"),
     pytest.param(("udp_multicast", "generic"), id="udp_multicast-generic", marks=pytest.mark.multiprocess),
-    pytest.param(("socketcan", "generic"), id="socketcan-generic",
-                 marks=[pytest.mark.socketcan, pytest.mark.multiprocess]),
-    pytest.param(("real", os.environ.get("REHAB_HIL_REAL_PROFILE", "epos4")), id="real",
-                 marks=[pytest.mark.socketcan, pytest.mark.skipif(
-                     not REAL, reason="no real drive: set REHAB_HIL_REAL_DRIVE=can0:1 to run the contract against one")]),
+    pytest.param(
+        ("socketcan", "generic"),
+        id="socketcan-generic",
+        marks=[pytest.mark.socketcan, pytest.mark.multiprocess],
+    ),
+    pytest.param(
+        ("real", os.environ.get("REHAB_HIL_REAL_PROFILE", "epos4")),
+        id="real",
+        marks=[
+            pytest.mark.socketcan,
+            pytest.mark.skipif(
+                not REAL,
+                reason="no real drive: set REHAB_HIL_REAL_DRIVE=can0:1 to run the contract against one",
+            ),
+        ],
+    ),
 ]
 
 
@@ -96,8 +109,12 @@ def drive(target):
     # hundred ms would trip it mid-test. 1 s for the simulated drives, 0.3 s for a real one (the
     # EPOS4 profile uses 0.1 s). The heartbeat-loss test bounds the reaction by this timeout.
     hb_s = 0.3 if target.kind == "real" else 1.0
-    drv = Cia402Drive(target.bus, target.drive_config(drive_heartbeat_timeout_s=hb_s),
-                      period_s=PERIOD_S, lockstep=target.is_sim)
+    drv = Cia402Drive(
+        target.bus,
+        target.drive_config(drive_heartbeat_timeout_s=hb_s),
+        period_s=PERIOD_S,
+        lockstep=target.is_sim,
+    )
     drv.open()
     yield drv
     drv.shutdown()
@@ -140,7 +157,10 @@ class TestDriveContract:
         if target.is_sim and target.profile == "generic":  # what the second dictionary offers
             assert drive.identity["current_feedback"] == "0x6078:00 per-mille of 0x6075"
             assert drive.identity["tpdo2"] == "PdoLayout(0x606C:00/i32, 0x6078:00/i16)"
-            assert drive.identity["main_sensor_resolution"] == 4096 and drive.identity["rated_current_ma"] == 3000
+            assert (
+                drive.identity["main_sensor_resolution"] == 4096
+                and drive.identity["rated_current_ma"] == 3000
+            )
 
     def test_current_is_measured_in_amperes(self, drive, target):
         """The current feedback (0x30D1:02 mA, or 0x6078 per-mille of 0x6075) decodes to amperes."""
@@ -189,8 +209,11 @@ class TestDriveContract:
         if target.is_sim:
             time.sleep(0.1)
             state = decode_statusword(target.sim.sdo_u(0x6041, 0))
-            assert state in (Cia402State.SWITCH_ON_DISABLED, Cia402State.READY_TO_SWITCH_ON,
-                             Cia402State.SWITCHED_ON)
+            assert state in (
+                Cia402State.SWITCH_ON_DISABLED,
+                Cia402State.READY_TO_SWITCH_ON,
+                Cia402State.SWITCHED_ON,
+            )
 
     # -- failure paths -------------------------------------------------------------------------
     def test_master_stops_sending_drive_reacts_per_6007_with_emcy_8130(self, drive, target):
@@ -210,7 +233,9 @@ class TestDriveContract:
             spy.shutdown()
         if target.is_sim:
             if target.kind == "virtual":
-                assert target.sim.drive.cia402_state is Cia402State.QUICK_STOP_ACTIVE  # 0x6007 = 3, 0x605A = 6
+                assert (
+                    target.sim.drive.cia402_state is Cia402State.QUICK_STOP_ACTIVE
+                )  # 0x6007 = 3, 0x605A = 6
             else:
                 assert decode_statusword(target.sim.sdo_u(0x6041, 0)) is Cia402State.QUICK_STOP_ACTIVE
 
@@ -230,9 +255,15 @@ class TestDriveContract:
         spy = listen(target.bus)
         try:
             n = target.node_id
-            for cob, data in ((0x180 + n, b"\x01\x02"), (0x280 + n, b""), (0x80 + n, b"\x01"),
-                              (0x700 + n, b"\x05\x05"), (0x200 + n, b"\x0f"), (0x080, b"\x01\x02\x03"),
-                              (0x555, b"\xff" * 8)):
+            for cob, data in (
+                (0x180 + n, b"\x01\x02"),
+                (0x280 + n, b""),
+                (0x80 + n, b"\x01"),
+                (0x700 + n, b"\x05\x05"),
+                (0x200 + n, b"\x0f"),
+                (0x080, b"\x01\x02\x03"),
+                (0x555, b"\xff" * 8),
+            ):
                 spy.send(can.Message(arbitration_id=cob, data=data, is_extended_id=False))
         finally:
             spy.shutdown()
@@ -260,7 +291,9 @@ class TestDriveContract:
             if st.phase is DrivePhase.FAULT and st.fault_code:
                 break
         assert st.phase is DrivePhase.FAULT and st.fault_code == 0x2310
-        assert "overcurrent" in st.fault_text.lower().replace("over current", "overcurrent")  # EPOS4 / CiA 301 text
+        assert "overcurrent" in st.fault_text.lower().replace(
+            "over current", "overcurrent"
+        )  # EPOS4 / CiA 301 text
         drive.request_fault_reset()
         cycle(drive, 10)
         enable(drive)

@@ -20,7 +20,8 @@ TRUTH_G = 2.6736
 
 @pytest.mark.slow
 def test_held_still_60_s_after_an_exercise_the_feedforward_estimate_does_not_drift(
-        sim: Any, virtual_channel: str, tmp_path: Path) -> None:
+    sim: Any, virtual_channel: str, tmp_path: Path
+) -> None:
     """Issue 11: after a short exercise the arm is held still for 60 s. The landed kalman_pc kept
     updating on the hold's biased target (stiction) and walked g_h from +0.07 % to +8 %; the
     feed-forward estimator must move by at most 0.2 % (g_h) and 0.5 % (J_H), and the accepted
@@ -64,7 +65,8 @@ def test_stall_plan_is_deterministic_and_has_the_asked_fraction() -> None:
 
 @pytest.mark.slow
 def test_injected_stalls_in_lockstep_and_the_measured_regressor_keeps_j_h(
-        sim: Any, virtual_channel: str, tmp_path: Path) -> None:
+    sim: Any, virtual_channel: str, tmp_path: Path
+) -> None:
     """10 % of the time stalled (30 ms stalls, seeded) in lockstep: the drive runs on with the
     last command, the service sees each stall as an irregular sample and pauses the estimators.
     The feed-forward estimator on the measured regressor ends within 2 % of the patient."""
@@ -104,7 +106,8 @@ def _t2_from_start(svc: HilService, n_ticks: int) -> tuple[float, float, float]:
 @pytest.mark.slow
 @pytest.mark.parametrize("via", ["config", "set_exercise"])
 def test_the_identification_exercise_through_the_service_converges_faster_than_the_default(
-        sim_factory: Any, virtual_channel: str, tmp_path: Path, via: str) -> None:
+    sim_factory: Any, virtual_channel: str, tmp_path: Path, via: str
+) -> None:
     """Issue 11: the identification exercise is offered by the service (``exercise.kind`` and
     ``set_exercise``'s ``kind``). In lockstep, from the configured prior at the end of the blend
     from the hold angle, the feed-forward estimator (kalman_iv on the measured regressor)
@@ -134,13 +137,15 @@ def test_the_identification_exercise_through_the_service_converges_faster_than_t
                     break
             assert svc.sup.state is S.EXERCISING, svc.sup.reason_text()
             while not svc.runner.on_trajectory:  # the blend from the hold angle is informative too:
-                run_ticks(svc, 10)                  # count from the exercise's own start, from the prior
+                run_ticks(svc, 10)  # count from the exercise's own start, from the prior
             svc.ff_estimator.reset(cfg.estimators.j_h0_kgm2, cfg.estimators.g_h0_nm)
             results[kind] = _t2_from_start(svc, 8000)
             assert svc.sup.state is S.EXERCISING, svc.sup.reason_text()
             snap = svc.snapshot()["exercise"]
             assert snap["kind"] == kind
-            assert svc.rom_achieved_min_rad >= -0.1 - 0.02 and svc.rom_achieved_max_rad <= 0.7 + 0.02  # tracking
+            assert (
+                svc.rom_achieved_min_rad >= -0.1 - 0.02 and svc.rom_achieved_max_rad <= 0.7 + 0.02
+            )  # tracking
         finally:
             svc.close()
     t_def, t_id = results["passive_rom"][0], results["identification"][0]
@@ -150,7 +155,8 @@ def test_the_identification_exercise_through_the_service_converges_faster_than_t
 
 
 def test_set_exercise_refuses_an_unknown_kind_and_keeps_the_planned_exercise(
-        sim: Any, virtual_channel: str, tmp_path: Path) -> None:
+    sim: Any, virtual_channel: str, tmp_path: Path
+) -> None:
     cfg = service_config(virtual_channel, tmp_path, record=False, exercise={"autostart": False})
     svc = HilService(cfg, install_signal_handlers=False)
     try:

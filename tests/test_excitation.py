@@ -20,8 +20,14 @@ def _sampled(traj, t_end, dt=0.001):
 
 
 def test_reference_stays_within_rom_speed_and_acceleration_and_is_smooth():
-    traj = IdentificationTrajectory(rom_min_rad=-0.1, rom_max_rad=0.7, max_speed_rad_s=2.5, max_accel_rad_s2=10.0,
-                                    repetitions=3, ramp_s=0.3)
+    traj = IdentificationTrajectory(
+        rom_min_rad=-0.1,
+        rom_max_rad=0.7,
+        max_speed_rad_s=2.5,
+        max_accel_rad_s2=10.0,
+        repetitions=3,
+        ramp_s=0.3,
+    )
     x = _sampled(traj, traj.total_s + 0.5)
     assert x[:, 0].min() >= -0.1 - 1e-9 and x[:, 0].max() <= 0.7 + 1e-9
     assert np.abs(x[:, 1]).max() <= 2.5 * 1.0001  # the ramps too (they are lengthened until so)
@@ -44,8 +50,12 @@ def test_design_beats_the_plain_sinusoid_in_information():
 
 
 def test_bad_limits_are_refused():
-    for bad in ({"rom_min_rad": 0.5, "rom_max_rad": 0.52}, {"max_speed_rad_s": 0.0}, {"max_accel_rad_s2": -1.0},
-                {"harmonics": 9}):
+    for bad in (
+        {"rom_min_rad": 0.5, "rom_max_rad": 0.52},
+        {"max_speed_rad_s": 0.0},
+        {"max_accel_rad_s2": -1.0},
+        {"harmonics": 9},
+    ):
         kw = {"rom_min_rad": -0.5, "rom_max_rad": 0.5, **bad}
         with pytest.raises(ConfigError):
             IdentificationTrajectory(**kw)
@@ -60,7 +70,9 @@ def test_identification_exercise_cuts_the_time_to_2_percent_at_1_5_percent_curre
     from hil.paper.simulate import SimConfig, simulate_run
 
     def t2(trajectory):
-        cfg = SimConfig(scenario="realistic", methods=("kalman_iv",), current_noise_std_a=0.055, trajectory=trajectory)
+        cfg = SimConfig(
+            scenario="realistic", methods=("kalman_iv",), current_noise_std_a=0.055, trajectory=trajectory
+        )
         ts = []
         for seed in range(10):
             r = simulate_run(cfg, seed)
@@ -80,11 +92,20 @@ def test_without_a_ramp_it_starts_and_ends_at_rest_on_a_reversal_within_the_limi
     assert x[0, 0] == pytest.approx(traj.start_rad) and x[-1, 0] == pytest.approx(traj.start_rad)
     assert x[:, 0].min() >= -0.1 - 1e-9 and x[:, 0].max() <= 0.7 + 1e-9
     assert np.abs(x[:, 1]).max() <= 2.5 * 1.0001 and np.abs(x[:, 2]).max() <= 10.0 * 1.0001
-    assert np.abs(np.diff(x[:, 1])).max() < 0.03  # the velocity never steps (the acceleration may, within its limit)
+    assert (
+        np.abs(np.diff(x[:, 1])).max() < 0.03
+    )  # the velocity never steps (the acceleration may, within its limit)
 
 
 def test_the_design_is_cached_and_cannot_be_changed_through_its_result():
-    kw = dict(rom_min_rad=-0.5, rom_max_rad=0.5, max_speed_rad_s=2.5, max_accel_rad_s2=10.0, period_s=2.0, harmonics=4)
+    kw = dict(
+        rom_min_rad=-0.5,
+        rom_max_rad=0.5,
+        max_speed_rad_s=2.5,
+        max_accel_rad_s2=10.0,
+        period_s=2.0,
+        harmonics=4,
+    )
     a, ph, ld = design_multisine(**kw)
     a[:] = 0.0
     b, _, ld2 = design_multisine(**kw)

@@ -31,18 +31,32 @@ README = REPO / "README.md"
 STATE_CODES = {"idle": 0, "enabling": 1, "holding": 2, "exercising": 3, "stopping": 4, "fault": 5, "estop": 6}
 
 
-def record(path: Path, n: int, *, created_at: str | None = None, patients: list[tuple[int, int, str]] = (),
-           amplitude_rad: float = 0.5, seed: int = 0, close: bool = True) -> Path:
+def record(
+    path: Path,
+    n: int,
+    *,
+    created_at: str | None = None,
+    patients: list[tuple[int, int, str]] = (),
+    amplitude_rad: float = 0.5,
+    seed: int = 0,
+    close: bool = True,
+) -> Path:
     """A session as the service writes one: every field, transitions, patient segments
     (start record, end record, patient id), NaN and inf where the service has them."""
     names = ["rls", "kalman_pc"]
     lay = RecordLayout(default_fields(names))
     ring = TelemetryRing(lay, capacity=n + 10)
-    meta = {"dt_s": 0.001, "g_rec_rad_s": 200.0, "patient_id": None, "state_codes": STATE_CODES,
-            "estimators": [{"name": e, "params": {}, "j_h0_kgm2": 0.065, "g_h0_nm": 2.557} for e in names],
-            "config": {"sim": {"patient": {"j_h_kgm2": 0.0325, "g_h_nm": 2.6736, "label": "paper"}}}}
-    w = SessionWriter(path, ring, metadata=meta, chunk_records=250, chunk_period_s=100.0, fsync=False,
-                      created_at=created_at)
+    meta = {
+        "dt_s": 0.001,
+        "g_rec_rad_s": 200.0,
+        "patient_id": None,
+        "state_codes": STATE_CODES,
+        "estimators": [{"name": e, "params": {}, "j_h0_kgm2": 0.065, "g_h0_nm": 2.557} for e in names],
+        "config": {"sim": {"patient": {"j_h_kgm2": 0.0325, "g_h_nm": 2.6736, "label": "paper"}}},
+    }
+    w = SessionWriter(
+        path, ring, metadata=meta, chunk_records=250, chunk_period_s=100.0, fsync=False, created_at=created_at
+    )
     rnd = np.random.default_rng(seed)
     starts = {a: pid for a, _b, pid in patients}
     ends = {b for _a, b, _pid in patients}
@@ -53,8 +67,16 @@ def record(path: Path, n: int, *, created_at: str | None = None, patients: list[
         if k in ends:
             w.log_event({"kind": "session_end", "patient_id": "x", "recorded": True})
         if k == 100:
-            w.log_event({"type": "event", "kind": "transition", "from": "holding", "to": "exercising",
-                         "reason": "exercise started", "t_s": t})
+            w.log_event(
+                {
+                    "type": "event",
+                    "kind": "transition",
+                    "from": "holding",
+                    "to": "exercising",
+                    "reason": "exercise started",
+                    "t_s": t,
+                }
+            )
         row = ring.claim()
         for i in range(lay.n):
             row[i] = float(rnd.normal())
@@ -82,8 +104,13 @@ def record(path: Path, n: int, *, created_at: str | None = None, patients: list[
 
 
 def hil(*args: str | Path) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "hil.cli", *map(str, args)], capture_output=True, text=True,
-                          timeout=300, cwd=REPO)
+    return subprocess.run(
+        [sys.executable, "-m", "hil.cli", *map(str, args)],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        cwd=REPO,
+    )
 
 
 @pytest.fixture(scope="module")
@@ -136,8 +163,10 @@ def test_parquet_reads_in_duckdb_with_the_same_values(session: Path, tmp_path: P
     assert hil("export", session, "--to", "parquet", "--out", tmp_path).returncode == 0
     s = read_session(session)
     con = duckdb.connect()
-    rows = con.execute(f"SELECT tick, theta_rad, \"rls.j_h_kgm2\", y_nm FROM read_parquet('{tmp_path}/s1.parquet') "
-                       "ORDER BY tick").fetchnumpy()
+    rows = con.execute(
+        f"SELECT tick, theta_rad, \"rls.j_h_kgm2\", y_nm FROM read_parquet('{tmp_path}/s1.parquet') "
+        "ORDER BY tick"
+    ).fetchnumpy()
     assert _same(rows["tick"], s.records["tick"])
     assert _same(rows["theta_rad"], s.records["theta_rad"])
     assert _same(rows["rls.j_h_kgm2"], s.records["rls.j_h_kgm2"])
@@ -234,23 +263,51 @@ def test_a_clinic_dataset_answers_the_readme_query_in_duckdb(tmp_path: Path):
     src = tmp_path / "sessions"
     src.mkdir()
     # two patients over two weeks; a session with records before and after its patient segment
-    record(src / "a.rhs", 2000, created_at="2026-11-30T09:00:00.000+00:00", patients=[(0, 2000, "P0001")],
-           amplitude_rad=0.40, seed=1)
-    record(src / "b.rhs", 2000, created_at="2026-12-02T09:00:00.000+00:00", patients=[(0, 2000, "P0001")],
-           amplitude_rad=0.50, seed=2)
-    record(src / "c.rhs", 2000, created_at="2026-12-09T23:59:59.850+00:00", patients=[(300, 1800, "P0001")],
-           amplitude_rad=0.60, seed=3)
-    record(src / "d.rhs", 2000, created_at="2026-12-08T10:00:00.000+00:00", patients=[(0, 2000, "site2-007")],
-           amplitude_rad=0.30, seed=4)
+    record(
+        src / "a.rhs",
+        2000,
+        created_at="2026-11-30T09:00:00.000+00:00",
+        patients=[(0, 2000, "P0001")],
+        amplitude_rad=0.40,
+        seed=1,
+    )
+    record(
+        src / "b.rhs",
+        2000,
+        created_at="2026-12-02T09:00:00.000+00:00",
+        patients=[(0, 2000, "P0001")],
+        amplitude_rad=0.50,
+        seed=2,
+    )
+    record(
+        src / "c.rhs",
+        2000,
+        created_at="2026-12-09T23:59:59.850+00:00",
+        patients=[(300, 1800, "P0001")],
+        amplitude_rad=0.60,
+        seed=3,
+    )
+    record(
+        src / "d.rhs",
+        2000,
+        created_at="2026-12-08T10:00:00.000+00:00",
+        patients=[(0, 2000, "site2-007")],
+        amplitude_rad=0.30,
+        seed=4,
+    )
     out = tmp_path / "dataset"
     res = hil("export", "--dataset", out, src)
     assert res.returncode == 0, res.stderr
     files = sorted(p.relative_to(out).as_posix() for p in out.rglob("*.parquet"))
     # c.rhs starts at 23:59:59.85: its patient segment (from record 300, t_s 0.301) starts the next day
-    assert files == ["patient=P0001/date=2026-11-30/a-0.parquet", "patient=P0001/date=2026-12-02/b-0.parquet",
-                     "patient=P0001/date=2026-12-10/c-1.parquet", "patient=site2-007/date=2026-12-08/d-0.parquet",
-                     f"patient={UNASSIGNED}/date=2026-12-09/c-0.parquet",
-                     f"patient={UNASSIGNED}/date=2026-12-10/c-2.parquet"]
+    assert files == [
+        "patient=P0001/date=2026-11-30/a-0.parquet",
+        "patient=P0001/date=2026-12-02/b-0.parquet",
+        "patient=P0001/date=2026-12-10/c-1.parquet",
+        "patient=site2-007/date=2026-12-08/d-0.parquet",
+        f"patient={UNASSIGNED}/date=2026-12-09/c-0.parquet",
+        f"patient={UNASSIGNED}/date=2026-12-10/c-2.parquet",
+    ]
     # what the README query should give, from read_session alone
     expected: dict[tuple[str, dt.date], list[float]] = {}
     for name in ("a", "b", "c", "d"):
@@ -258,7 +315,7 @@ def test_a_clinic_dataset_answers_the_readme_query_in_duckdb(tmp_path: Path):
         for seg in patient_segments(s):
             if seg.patient == UNASSIGNED:
                 continue
-            r = s.records[seg.start:seg.stop]
+            r = s.records[seg.start : seg.stop]
             th = r["theta_rad"][r["state_code"] == 3]
             day = dt.datetime.fromtimestamp((session_start_ns(s) + r["t_s"][0] * 1e9) / 1e9, dt.UTC).date()
             week = day - dt.timedelta(days=day.weekday())
@@ -280,7 +337,12 @@ def test_a_clinic_dataset_answers_the_readme_query_in_duckdb(tmp_path: Path):
 def test_patient_segments_follow_the_session_events(tmp_path: Path):
     s = read_session(record(tmp_path / "seg.rhs", 1000, patients=[(100, 400, "P0007"), (600, 900, "P0008")]))
     assert [(g.patient, g.start, g.stop) for g in patient_segments(s)] == [
-        (UNASSIGNED, 0, 100), ("P0007", 100, 400), (UNASSIGNED, 400, 600), ("P0008", 600, 900), (UNASSIGNED, 900, 1000)]
+        (UNASSIGNED, 0, 100),
+        ("P0007", 100, 400),
+        (UNASSIGNED, 400, 600),
+        ("P0008", 600, 900),
+        (UNASSIGNED, 900, 1000),
+    ]
     s = read_session(record(tmp_path / "none.rhs", 10))
     assert [(g.patient, g.start, g.stop) for g in patient_segments(s)] == [(UNASSIGNED, 0, 10)]
 
@@ -323,7 +385,12 @@ def test_missing_and_corrupt_sessions_give_clear_errors(session: Path, tmp_path:
 
 def test_truth_and_pandas_helpers(session: Path):
     s = read_session(session)
-    assert session_truth(s) == {"j_h_kgm2": 0.0325, "g_h_nm": 2.6736, "source": "config sim.patient", "label": "paper"}
+    assert session_truth(s) == {
+        "j_h_kgm2": 0.0325,
+        "g_h_nm": 2.6736,
+        "source": "config sim.patient",
+        "label": "paper",
+    }
     try:
         import pandas  # noqa: F401
     except ImportError:

@@ -36,8 +36,12 @@ REALTIME = os.environ.get("REHAB_HIL_REALTIME_MATRIX") == "1"
 def _param(row: fm.Row) -> object:
     marks = [] if row.mode == "lockstep" else [pytest.mark.multiprocess, pytest.mark.slow]
     if row.mode != "lockstep" and not REALTIME:
-        marks.append(pytest.mark.skip(reason="real-time fault-matrix row: set REHAB_HIL_REALTIME_MATRIX=1 on a "
-                                             "quiet machine (this VM's own stalls decide these rows)"))
+        marks.append(
+            pytest.mark.skip(
+                reason="real-time fault-matrix row: set REHAB_HIL_REALTIME_MATRIX=1 on a "
+                "quiet machine (this VM's own stalls decide these rows)"
+            )
+        )
     if row.key in PRODUCT_GAPS:
         marks.append(pytest.mark.xfail(strict=True, reason=PRODUCT_GAPS[row.key]))
     return pytest.param(row, id=row.key, marks=marks)
@@ -68,7 +72,9 @@ def test_every_row_names_a_hazard_of_the_analysis_and_every_hazard_a_row() -> No
 class _FakeRecorder:
     """A truth trace written by hand, for the judge's own tests."""
 
-    def __init__(self, theta: list[float], dtheta: list[float], current: list[float], powered: list[bool]) -> None:
+    def __init__(
+        self, theta: list[float], dtheta: list[float], current: list[float], powered: list[bool]
+    ) -> None:
         self.theta, self.dtheta, self.current, self.powered = theta, dtheta, current, powered
         self.enabled = powered
         self.t = [i * 0.001 for i in range(len(theta))]

@@ -26,8 +26,18 @@ def exercise(t: float, amp: float = 0.5, period: float = 2.0, centre: float = 0.
     return centre + amp * math.sin(w * t), -amp * w * w * math.sin(w * t)
 
 
-def run(ff: GravityFeedForward, est, seconds: float, *, t0: float = 0.0, amp: float = 0.5, noise: float = 0.01,
-        y_scale: float = 1.0, rng: random.Random | None = None, trace: list | None = None) -> float:
+def run(
+    ff: GravityFeedForward,
+    est,
+    seconds: float,
+    *,
+    t0: float = 0.0,
+    amp: float = 0.5,
+    noise: float = 0.01,
+    y_scale: float = 1.0,
+    rng: random.Random | None = None,
+    trace: list | None = None,
+) -> float:
     rng = rng or random.Random(1)
     t = t0
     for _ in range(int(round(seconds / DT))):

@@ -18,27 +18,45 @@ from drivers.cia402.driver import Cia402Drive
 from hil.errors import HilTimeoutError
 
 NODE = 1
-DRIVER_IDS = [0x181, 0x281, 0x081, 0x701, 0x080, 0x201, 0x77F]  # TPDO1/2, EMCY, heartbeat, own SYNC/RPDO1/heartbeat
+DRIVER_IDS = [
+    0x181,
+    0x281,
+    0x081,
+    0x701,
+    0x080,
+    0x201,
+    0x77F,
+]  # TPDO1/2, EMCY, heartbeat, own SYNC/RPDO1/heartbeat
 SIM_IDS = [0x000, 0x080, 0x201, 0x601, 0x77F]  # NMT, SYNC, RPDO1, SDO rx, consumer heartbeat
 
 _frames = st.builds(
-    lambda cob, data, kind: can.Message(arbitration_id=cob, data=data, is_extended_id=kind == "ext",
-                                        is_remote_frame=kind == "rtr", is_error_frame=kind == "err"),
+    lambda cob, data, kind: can.Message(
+        arbitration_id=cob,
+        data=data,
+        is_extended_id=kind == "ext",
+        is_remote_frame=kind == "rtr",
+        is_error_frame=kind == "err",
+    ),
     st.sampled_from(DRIVER_IDS + SIM_IDS) | st.integers(0, 0x7FF),
     st.binary(max_size=8),
     st.sampled_from(["std"] * 8 + ["ext", "rtr", "err"]),
 )
 
-_settings = settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+_settings = settings(
+    max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture]
+)
 
 
 @pytest.fixture
 def rig(sim_factory: Any, virtual_channel: str):
     """The real driver, opened against the simulated drive on a virtual bus, plus a rogue node."""
     sim = sim_factory("virtual", virtual_channel, lockstep=True)
-    drive = Cia402Drive(BusConfig("virtual", virtual_channel), Cia402Config(sdo_timeout_s=0.5,
-                                                                              drive_heartbeat_timeout_s=2.0),
-                        period_s=0.001, lockstep=True)
+    drive = Cia402Drive(
+        BusConfig("virtual", virtual_channel),
+        Cia402Config(sdo_timeout_s=0.5, drive_heartbeat_timeout_s=2.0),
+        period_s=0.001,
+        lockstep=True,
+    )
     drive.open()
     rogue = can.Bus(interface="virtual", channel=virtual_channel, receive_own_messages=False)
     yield sim, drive, rogue
@@ -48,7 +66,9 @@ def rig(sim_factory: Any, virtual_channel: str):
 
 @_settings
 @given(frames=st.lists(_frames, min_size=1, max_size=12))
-def test_any_frames_reach_the_driver_and_the_sim_without_an_exception(rig: Any, frames: list[can.Message]) -> None:
+def test_any_frames_reach_the_driver_and_the_sim_without_an_exception(
+    rig: Any, frames: list[can.Message]
+) -> None:
     sim, drive, rogue = rig
     for f in frames:
         rogue.send(f)
@@ -56,7 +76,9 @@ def test_any_frames_reach_the_driver_and_the_sim_without_an_exception(rig: Any, 
     try:
         st = drive.poll(0.5)
     except HilTimeoutError:
-        st = drive.state  # the fuzz may have stopped the node (NMT) or garbled its answer: a timeout, not a crash
+        st = (
+            drive.state
+        )  # the fuzz may have stopped the node (NMT) or garbled its answer: a timeout, not a crash
     assert st.rx_ignored >= 0 and drive.rx_errors >= 0
     assert sim.drive._thread is not None and sim.drive._thread.is_alive(), "the simulated drive's thread died"
 

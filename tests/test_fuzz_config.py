@@ -14,11 +14,43 @@ from hil.config.loader import compose_service_config, read_yaml
 from hil.errors import ConfigError
 
 _scalars = st.none() | st.booleans() | st.integers() | st.floats(allow_nan=False) | st.text(max_size=20)
-_docs = st.recursive(_scalars, lambda kids: st.lists(kids, max_size=4) | st.dictionaries(st.text(max_size=10), kids,
-                                                                                          max_size=4), max_leaves=30)
-_yaml_bits = st.sampled_from(["a:", " ", "\n", "- ", "&x ", "*x", "<<: ", "!!python/name:os.system", "[", "]", "{",
-                              "}", ":", "? ", "'", '"', "\t", "9" * 50, "!!binary ", "%YAML 1.1\n", "---\n", "...\n",
-                              "\xff", "é", "\\", "#", "|", ">"])
+_docs = st.recursive(
+    _scalars,
+    lambda kids: st.lists(kids, max_size=4) | st.dictionaries(st.text(max_size=10), kids, max_size=4),
+    max_leaves=30,
+)
+_yaml_bits = st.sampled_from(
+    [
+        "a:",
+        " ",
+        "\n",
+        "- ",
+        "&x ",
+        "*x",
+        "<<: ",
+        "!!python/name:os.system",
+        "[",
+        "]",
+        "{",
+        "}",
+        ":",
+        "? ",
+        "'",
+        '"',
+        "\t",
+        "9" * 50,
+        "!!binary ",
+        "%YAML 1.1\n",
+        "---\n",
+        "...\n",
+        "\xff",
+        "é",
+        "\\",
+        "#",
+        "|",
+        ">",
+    ]
+)
 
 
 def _check(path: Path) -> None:
@@ -35,8 +67,10 @@ def _check(path: Path) -> None:
 
 
 @settings(max_examples=300, deadline=None)
-@given(st.binary(max_size=600) | st.lists(_yaml_bits, max_size=60).map(lambda xs: "".join(xs).encode("utf-8",
-                                                                                                      "surrogatepass")))
+@given(
+    st.binary(max_size=600)
+    | st.lists(_yaml_bits, max_size=60).map(lambda xs: "".join(xs).encode("utf-8", "surrogatepass"))
+)
 @example(b"(:\n?")  # found by this test: keys None and "(" made the unknown-section message's sort raise
 def test_any_bytes_in_a_config_file(data: bytes) -> None:
     with tempfile.TemporaryDirectory() as d:

@@ -18,14 +18,36 @@ from hil.service import protocol as proto
 from hil.service.control import ControlClient, ControlServer
 
 _names = st.sampled_from([*proto.COMMANDS, "", "estop ", "ESTOP", "x" * 300])
-_json_scalars = st.none() | st.booleans() | st.integers() | st.floats(allow_nan=True, allow_infinity=True) | st.text()
-_json = st.recursive(_json_scalars, lambda kids: st.lists(kids, max_size=4) | st.dictionaries(st.text(max_size=8), kids,
-                                                                                                  max_size=4),
-                     max_leaves=20)
-_commands = st.fixed_dictionaries({"id": st.integers() | _json_scalars, "cmd": _names},
-                                  optional={"args": st.dictionaries(st.sampled_from(
-                                      ["level", "rate_hz", "amplitude_rad", "period_s", "centre_rad", "repetitions",
-                                       "patient_id", "x"]), _json, max_size=3) | _json})
+_json_scalars = (
+    st.none() | st.booleans() | st.integers() | st.floats(allow_nan=True, allow_infinity=True) | st.text()
+)
+_json = st.recursive(
+    _json_scalars,
+    lambda kids: st.lists(kids, max_size=4) | st.dictionaries(st.text(max_size=8), kids, max_size=4),
+    max_leaves=20,
+)
+_commands = st.fixed_dictionaries(
+    {"id": st.integers() | _json_scalars, "cmd": _names},
+    optional={
+        "args": st.dictionaries(
+            st.sampled_from(
+                [
+                    "level",
+                    "rate_hz",
+                    "amplitude_rad",
+                    "period_s",
+                    "centre_rad",
+                    "repetitions",
+                    "patient_id",
+                    "x",
+                ]
+            ),
+            _json,
+            max_size=3,
+        )
+        | _json
+    },
+)
 
 
 def _encode(obj: object) -> bytes:
@@ -60,16 +82,24 @@ def test_line_buffer_never_holds_more_than_a_line(chunks: list[bytes]) -> None:
 @pytest.fixture(scope="module")
 def live_server():
     d = Path(tempfile.mkdtemp(prefix="fz", dir="/tmp"))
-    srv = ControlServer(d / "c.sock", lambda: {"t_s": 0.0, "state": "idle"}, max_commands_per_s=10_000,
-                        max_read_bytes_per_s=16 << 20).start()
+    srv = ControlServer(
+        d / "c.sock",
+        lambda: {"t_s": 0.0, "state": "idle"},
+        max_commands_per_s=10_000,
+        max_read_bytes_per_s=16 << 20,
+    ).start()
     yield srv
     srv.close()
     shutil.rmtree(d, ignore_errors=True)
 
 
 @settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
-@given(payload=st.binary(max_size=4096) | st.lists(_commands.map(_encode), max_size=8).map(b"\n".join)
-       .filter(lambda p: str(proto.MAX_ID).encode() not in p))
+@given(
+    payload=st.binary(max_size=4096)
+    | st.lists(_commands.map(_encode), max_size=8)
+    .map(b"\n".join)
+    .filter(lambda p: str(proto.MAX_ID).encode() not in p)
+)
 def test_any_bytes_on_the_socket_then_estop_gets_through(live_server: ControlServer, payload: bytes) -> None:
     with ControlClient(live_server.path, timeout_s=3.0) as c:
         c.send_raw(payload + b"\n")

@@ -123,11 +123,33 @@ REQUIRED = (
 ESCAPE = re.compile(r"#\s*hot:\s*ok\b\s*(.*)")
 _LOGGERS = {"log", "logger", "logging", "_log", "LOG"}
 _LOG_METHODS = {"debug", "info", "warning", "warn", "error", "exception", "critical", "log"}
-_BUILDERS = {"list", "dict", "set", "frozenset", "tuple", "sorted", "bytes", "bytearray", "str", "repr", "format"}
+_BUILDERS = {
+    "list",
+    "dict",
+    "set",
+    "frozenset",
+    "tuple",
+    "sorted",
+    "bytes",
+    "bytearray",
+    "str",
+    "repr",
+    "format",
+}
 _BLOCKING_ATTRS = {"sleep", "wait", "join", "acquire", "recv", "recvfrom", "recv_into", "select", "accept"}
 _BLOCKING_NAMES = {"sleep", "input", "select"}
-_IO_ATTRS = {"flush", "fsync", "read_text", "write_text", "read_bytes", "write_bytes", "mkdir", "makedirs",
-             "readline", "readlines"}
+_IO_ATTRS = {
+    "flush",
+    "fsync",
+    "read_text",
+    "write_text",
+    "read_bytes",
+    "write_bytes",
+    "mkdir",
+    "makedirs",
+    "readline",
+    "readlines",
+}
 _IO_NAMES = {"open", "print", "input"}
 
 
@@ -157,13 +179,19 @@ def _rule(node: ast.AST, parent: ast.AST | None) -> str | None:
         return "f-string"
     if isinstance(node, (ast.Import, ast.ImportFrom)):
         return "import"
-    if isinstance(node, (ast.List, ast.Dict, ast.Set)) and not isinstance(getattr(node, "ctx", None), ast.Store):
+    if isinstance(node, (ast.List, ast.Dict, ast.Set)) and not isinstance(
+        getattr(node, "ctx", None), ast.Store
+    ):
         return "container display"
     if isinstance(node, ast.Tuple) and isinstance(node.ctx, ast.Load):
         if all(isinstance(e, ast.Constant) for e in node.elts):
             return None  # folded into a constant at compile time
-        if (isinstance(parent, ast.Assign) and len(parent.targets) == 1 and isinstance(parent.targets[0], ast.Tuple)
-                and len(parent.targets[0].elts) == len(node.elts) <= 3):
+        if (
+            isinstance(parent, ast.Assign)
+            and len(parent.targets) == 1
+            and isinstance(parent.targets[0], ast.Tuple)
+            and len(parent.targets[0].elts) == len(node.elts) <= 3
+        ):
             return None  # a, b = x, y: compiled to a stack swap, no tuple built
         return "tuple display"
     if isinstance(node, ast.BinOp) and isinstance(node.op, (ast.Mod, ast.Add)):
@@ -175,7 +203,9 @@ def _rule(node: ast.AST, parent: ast.AST | None) -> str | None:
         if isinstance(f, ast.Name):
             if f.id in _IO_NAMES:
                 return "file I/O / print"
-            if f.id.lstrip("_") in _BLOCKING_NAMES or f.id.lstrip("_") in _BLOCKING_ATTRS:  # sleep = time.sleep
+            if (
+                f.id.lstrip("_") in _BLOCKING_NAMES or f.id.lstrip("_") in _BLOCKING_ATTRS
+            ):  # sleep = time.sleep
                 return "blocking call"
             if f.id in _BUILDERS:
                 return "container or string built"
@@ -317,29 +347,30 @@ def test_checker_finds_each_rule(rule):
 
 
 def test_checker_honours_and_reports_an_escape():
-    src = ("def f(x):\n"
-           "    if x < 0:\n"
-           "        raise ValueError(f'negative: {x}')  # hot: ok the fault path, once\n"
-           "    return x\n")
+    src = (
+        "def f(x):\n"
+        "    if x < 0:\n"
+        "        raise ValueError(f'negative: {x}')  # hot: ok the fault path, once\n"
+        "    return x\n"
+    )
     found, escaped = check_source(src)
     assert not found
     assert [(e.rule, e.text) for e in escaped] == [("f-string", "the fault path, once")]
 
 
 def test_checker_escape_covers_a_multiline_statement_but_not_its_neighbour():
-    src = ("def f(x):\n"
-           "    log.error('a %s',  # hot: ok once per fault\n"
-           "              x)\n"
-           "    log.error('b')\n")
+    src = "def f(x):\n    log.error('a %s',  # hot: ok once per fault\n              x)\n    log.error('b')\n"
     found, escaped = check_source(src)
     assert [f.line for f in found] == [4] and [e.line for e in escaped] == [2]
 
 
 def test_checker_allows_what_compiles_without_allocation():
-    src = ("def f(self, x, y):\n"
-           "    a, b = x, y\n"
-           "    c = (1, 2)\n"
-           "    if x in (1, 2):\n"
-           "        self.n += 1\n"
-           "    return a + b\n")
+    src = (
+        "def f(self, x, y):\n"
+        "    a, b = x, y\n"
+        "    c = (1, 2)\n"
+        "    if x in (1, 2):\n"
+        "        self.n += 1\n"
+        "    return a + b\n"
+    )
     assert check_source(src) == ([], [])

@@ -31,8 +31,14 @@ from hil.errors import ConfigError
 NOMINAL = PAPER_ROBOT
 ACTUAL = RobotParams(j_kgm2=0.13, k_t_nm_per_a=1.6, b_nms_per_rad=0.5, f_s_nm=0.22, g_r_nm=1.3)
 NO_ARM = PatientParams(j_h_kgm2=0.0, g_h_nm=0.0, label="nothing attached")
-LIMITS = MotionLimits(rom_min_rad=-0.6, rom_max_rad=1.3, rom_margin_rad=0.15, max_velocity_rad_s=4.0,
-                      max_current_a=8.0, max_tracking_error_rad=0.25)
+LIMITS = MotionLimits(
+    rom_min_rad=-0.6,
+    rom_max_rad=1.3,
+    rom_margin_rad=0.15,
+    max_velocity_rad_s=4.0,
+    max_current_a=8.0,
+    max_tracking_error_rad=0.25,
+)
 CFG = ExcitationConfig()
 # Stated tolerances (relative), simulation with a 41600-count/turn encoder and 10 mA current noise.
 # Measured systematic errors of the filter/fit: J +0.3 %, B +0.9 %, F_S -0.2 %, g_r 0.0 %.
@@ -40,8 +46,16 @@ TOL = {"j_kgm2": 0.02, "k_t_nm_per_a": 0.02, "b_nms_per_rad": 0.03, "f_s_nm": 0.
 MASS_KG, RADIUS_M = 1.0, 0.2
 
 
-def _run(patient: PatientParams, nominal: RobotParams = NOMINAL, *, seed: int = 1, theta0: float = 0.2,
-         limits: MotionLimits = LIMITS, cfg: ExcitationConfig = CFG, estop=None):
+def _run(
+    patient: PatientParams,
+    nominal: RobotParams = NOMINAL,
+    *,
+    seed: int = 1,
+    theta0: float = 0.2,
+    limits: MotionLimits = LIMITS,
+    cfg: ExcitationConfig = CFG,
+    estop=None,
+):
     plant = ElbowPlant(ACTUAL, patient, theta0_rad=theta0)
     io = PlantIO(plant, seed=seed)
     rec, exc, resid = run_procedure(io, theta0, nominal, limits, cfg, label="test", estop=estop)
@@ -78,15 +92,18 @@ def test_wrong_known_kt_scales_everything(robot_fit) -> None:
 
 
 def test_test_mass_recovers_kt_in_absolute_terms(robot_fit) -> None:
-    rec_m, *_ = _run(PatientParams(j_h_kgm2=MASS_KG * RADIUS_M ** 2, g_h_nm=MASS_KG * 9.81 * RADIUS_M),
-                     with_added_load(NOMINAL, mass_kg=MASS_KG, radius_m=RADIUS_M), seed=2)
+    rec_m, *_ = _run(
+        PatientParams(j_h_kgm2=MASS_KG * RADIUS_M**2, g_h_nm=MASS_KG * 9.81 * RADIUS_M),
+        with_added_load(NOMINAL, mass_kg=MASS_KG, radius_m=RADIUS_M),
+        seed=2,
+    )
     fit_m = fit_per_ampere([rec_m], CFG)
     ident = scale_test_mass(robot_fit, fit_m, mass_kg=MASS_KG, radius_m=RADIUS_M)
     _assert_close(ident.params, ACTUAL)
     assert ident.kt_source is KtSource.TEST_MASS
     assert "cross-check" in ident.notes[1]
     dj = (fit_m.values[0] - robot_fit.values[0]) * ident.params.k_t_nm_per_a
-    assert dj == pytest.approx(MASS_KG * RADIUS_M ** 2, rel=0.05)
+    assert dj == pytest.approx(MASS_KG * RADIUS_M**2, rel=0.05)
 
 
 def test_test_mass_not_attached_is_refused(robot_fit) -> None:
@@ -118,11 +135,14 @@ def test_robot_only_with_30_percent_model_error_passes_the_arm_check() -> None:
 
 def test_missing_limits_refused() -> None:
     with pytest.raises(CalibrationRefused, match="safety.rom_min_rad"):
-        MotionLimits.from_safety_section({"rom_max_rad": 1.0, "max_velocity_rad_s": 3, "max_current_a": 5}, source="x.yaml")
+        MotionLimits.from_safety_section(
+            {"rom_max_rad": 1.0, "max_velocity_rad_s": 3, "max_current_a": 5}, source="x.yaml"
+        )
     with pytest.raises(CalibrationRefused, match="safety limits missing"):
         MotionLimits.from_safety_section(None)
     lim = MotionLimits.from_safety_section(
-        {"rom_min_rad": -0.5, "rom_max_rad": 1.2, "max_velocity_rad_s": 3.0, "max_current_a": 6.0})
+        {"rom_min_rad": -0.5, "rom_max_rad": 1.2, "max_velocity_rad_s": 3.0, "max_current_a": 6.0}
+    )
     assert lim.max_current_a == 6.0 and lim.rom_margin_rad > 0
     with pytest.raises(ConfigError, match="at least 0.3 rad"):
         MotionLimits(0.0, 0.2, 0.1, 3.0, 5.0)
@@ -178,7 +198,9 @@ def test_non_finite_measurement_aborts() -> None:
 
     io = NanIO(ElbowPlant(ACTUAL, NO_ARM, theta0_rad=0.2))
     with pytest.raises(CalibrationAborted, match="non-finite"):
-        ExperimentRunner(io, NOMINAL, LIMITS, CFG).run(build_excitation(0.2, LIMITS, CFG, probe_only=True), 0.2)
+        ExperimentRunner(io, NOMINAL, LIMITS, CFG).run(
+            build_excitation(0.2, LIMITS, CFG, probe_only=True), 0.2
+        )
     assert io.stopped
 
 
@@ -197,7 +219,9 @@ def test_poor_excitation_shows_in_the_intervals_or_is_refused() -> None:
     hold.theta_rad[:] = 0.2
     hold.dtheta_rad_s[:] = 0.0
     hold.ddtheta_rad_s2[:] = 0.0
-    rec = ExperimentRunner(PlantIO(ElbowPlant(ACTUAL, NO_ARM, theta0_rad=0.2)), NOMINAL, LIMITS, cfg).run(hold, 0.2)
+    rec = ExperimentRunner(PlantIO(ElbowPlant(ACTUAL, NO_ARM, theta0_rad=0.2)), NOMINAL, LIMITS, cfg).run(
+        hold, 0.2
+    )
     with pytest.raises(ConfigError, match="usable samples"):
         fit_per_ampere([rec], cfg)
 

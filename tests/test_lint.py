@@ -52,7 +52,9 @@ def test_ruff_never_ignores_undefined_names():
 def test_ruff_catches_an_undefined_name(tmp_path):
     # The check can fail: the same configuration on a file with the F821 of telemetry.py's past.
     bad = tmp_path / "bad.py"
-    bad.write_text('from __future__ import annotations\n\n\ndef f() -> "subprocess.Popen[bytes]":\n    raise SystemExit\n')
+    bad.write_text(
+        'from __future__ import annotations\n\n\ndef f() -> "subprocess.Popen[bytes]":\n    raise SystemExit\n'
+    )
     res = _run(_tool("ruff"), "check", "--no-cache", "--config", str(ROOT / "pyproject.toml"), str(bad))
     assert res.returncode == 1 and "F821" in res.stdout, res.stdout + res.stderr
 
@@ -68,6 +70,13 @@ def test_mypy_catches_a_type_error(tmp_path):
     # The check can fail: the same configuration on a file that returns a str as an int.
     bad = tmp_path / "bad.py"
     bad.write_text("def f() -> int:\n    return 'x'\n")
-    res = _run(sys.executable, "-m", "mypy", "--no-incremental", "--config-file", str(ROOT / "pyproject.toml"),
-               str(bad))
+    res = _run(
+        sys.executable,
+        "-m",
+        "mypy",
+        "--no-incremental",
+        "--config-file",
+        str(ROOT / "pyproject.toml"),
+        str(bad),
+    )
     assert res.returncode == 1 and "[return-value]" in res.stdout, res.stdout + res.stderr

@@ -13,12 +13,23 @@ from hil.paper.reproduction import run_reproduction
 from hil.paper.simulate import SimConfig
 
 METHOD_KEYS = {
-    "j_h_median", "j_h_err_pct", "j_h_iqr", "g_h_median", "g_h_err_pct", "g_h_iqr",
-    "t_2pct_s_mean", "t_stepinfo_s_mean", "max_err_pct_after",
+    "j_h_median",
+    "j_h_err_pct",
+    "j_h_iqr",
+    "g_h_median",
+    "g_h_err_pct",
+    "g_h_iqr",
+    "t_2pct_s_mean",
+    "t_stepinfo_s_mean",
+    "max_err_pct_after",
 }
 FIGURES = (
-    "fig07_simulation_data.png", "fig08_adaline.png", "fig09_rls.png", "fig10_boxplots.png",
-    "convergence_all_methods.png", f"fig09x_{BEST_ESTIMATOR}.png",
+    "fig07_simulation_data.png",
+    "fig08_adaline.png",
+    "fig09_rls.png",
+    "fig10_boxplots.png",
+    "convergence_all_methods.png",
+    f"fig09x_{BEST_ESTIMATOR}.png",
 )
 
 
@@ -35,7 +46,16 @@ def _check_schema(doc, runs):
         assert entry["t_2pct_s_mean"] is None or entry["t_2pct_s_mean"] >= 0.0
     assert doc["methods"]["best"] == doc["methods"][doc["scenario"]["best_estimator"]]
     sc = doc["scenario"]
-    for key in ("dt_s", "duration_s", "amplitude_rad", "period_s", "noise_pct", "init", "noise_interpretation", "seeds"):
+    for key in (
+        "dt_s",
+        "duration_s",
+        "amplitude_rad",
+        "period_s",
+        "noise_pct",
+        "init",
+        "noise_interpretation",
+        "seeds",
+    ):
         assert key in sc
 
 
@@ -91,10 +111,22 @@ def test_deterministic(tmp_path):
 
 PAPER_ROWS_BEFORE_ISSUE_11 = {
     # hil paper --runs 10 (paper scenario, seeds 0-9), as printed before the measured-regressor work
-    "rls": {"j_h_median": 0.03240926448211652, "g_h_median": 2.6731887624758226, "j_h_iqr": 0.0005481059981023231,
-            "g_h_iqr": 0.0010278321071695018, "t_2pct_s_mean": 4.2421, "t_stepinfo_s_mean": 3.235},
-    "adaline": {"j_h_median": 0.03270195855963195, "g_h_median": 2.673919363632949, "j_h_iqr": 0.0005802497255517694,
-                "g_h_iqr": 0.011049580600514641, "t_2pct_s_mean": 5.6554, "t_stepinfo_s_mean": 5.1626},
+    "rls": {
+        "j_h_median": 0.03240926448211652,
+        "g_h_median": 2.6731887624758226,
+        "j_h_iqr": 0.0005481059981023231,
+        "g_h_iqr": 0.0010278321071695018,
+        "t_2pct_s_mean": 4.2421,
+        "t_stepinfo_s_mean": 3.235,
+    },
+    "adaline": {
+        "j_h_median": 0.03270195855963195,
+        "g_h_median": 2.673919363632949,
+        "j_h_iqr": 0.0005802497255517694,
+        "g_h_iqr": 0.011049580600514641,
+        "t_2pct_s_mean": 5.6554,
+        "t_stepinfo_s_mean": 5.1626,
+    },
 }
 
 
@@ -123,15 +155,38 @@ def test_oracle_is_beside_every_method_and_best_is_never_an_oracle():
 def test_realistic_options_patient_trajectory_and_bad_patient_file(tmp_path, capsys):
     patient = "config/patients/winter-55kg-160cm.yaml"
     out = tmp_path / "w55"
-    rc = main(["paper", "--runs", "1", "--out", str(out), "--scenario", "realistic", "--patient", patient,
-               "--trajectory", "identification", "--delay-samples", "2", "--no-figures", "--methods", "kalman_iv"])
+    rc = main(
+        [
+            "paper",
+            "--runs",
+            "1",
+            "--out",
+            str(out),
+            "--scenario",
+            "realistic",
+            "--patient",
+            patient,
+            "--trajectory",
+            "identification",
+            "--delay-samples",
+            "2",
+            "--no-figures",
+            "--methods",
+            "kalman_iv",
+        ]
+    )
     assert rc == 0
     sc = json.loads((out / "table3.json").read_text())["scenario"]
     assert sc["trajectory"] == "identification" and sc["delay_samples"] == 2
-    assert sc["patient"]["label"].startswith("Winter") and sc["encoder_step_rad"] == pytest.approx(2 * math.pi / (3200 * 13))
+    assert sc["patient"]["label"].startswith("Winter") and sc["encoder_step_rad"] == pytest.approx(
+        2 * math.pi / (3200 * 13)
+    )
     bad = tmp_path / "bad.yaml"
     bad.write_text("sim: {patient: {j_h_kgm2: -1.0, g_h_nm: 2.0}}\n", encoding="utf-8")
     assert main(["paper", "--runs", "1", "--out", str(tmp_path / "x"), "--patient", str(bad)]) == 1
     assert "j_h_kgm2" in capsys.readouterr().err
-    assert main(["paper", "--runs", "1", "--out", str(tmp_path / "y"), "--patient", str(tmp_path / "none.yaml")]) == 1
+    assert (
+        main(["paper", "--runs", "1", "--out", str(tmp_path / "y"), "--patient", str(tmp_path / "none.yaml")])
+        == 1
+    )
     assert "patient" in capsys.readouterr().err

@@ -207,7 +207,9 @@ def test_progress_records_one_per_session_and_corrupt_lines_skipped(tmp_path: Pa
     store = PatientStore(tmp_path / "p")
 
     def rec(started: str, reps: int, f: str = "s1.rhs") -> SessionProgress:
-        return SessionProgress("P0042", started, "", f, -5.0, 45.0, reps, 10, 60.0, 2.6, 0.033, "rls", 3, "AW")
+        return SessionProgress(
+            "P0042", started, "", f, -5.0, 45.0, reps, 10, 60.0, 2.6, 0.033, "rls", 3, "AW"
+        )
 
     store.record_progress(rec("2027-01-02T10:00:00+00:00", 4))
     store.record_progress(rec("2027-01-01T10:00:00+00:00", 8, "s0.rhs"))
@@ -219,12 +221,29 @@ def test_progress_records_one_per_session_and_corrupt_lines_skipped(tmp_path: Pa
     assert prog[0].rom_range_deg == 50.0
     assert store.patients() == []  # progress records are not estimate histories
     with pytest.raises(ConfigError):
-        store.record_progress(SessionProgress("P0042", "2027-01-03T10:00:00+00:00", "", "x", None, None, 0, 0,
-                                              150.0, None, None, "", None, ""))  # 150 % support
+        store.record_progress(
+            SessionProgress(
+                "P0042",
+                "2027-01-03T10:00:00+00:00",
+                "",
+                "x",
+                None,
+                None,
+                0,
+                0,
+                150.0,
+                None,
+                None,
+                "",
+                None,
+                "",
+            )
+        )  # 150 % support
 
 
-def test_tools_read_the_deployed_services_data_dir_when_it_exists(tmp_path: Path,
-                                                                   monkeypatch: pytest.MonkeyPatch) -> None:
+def test_tools_read_the_deployed_services_data_dir_when_it_exists(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     import hil.patients.store as patients
 
     monkeypatch.setenv("XDG_DATA_HOME", str(tmp_path / "home"))

@@ -23,7 +23,9 @@ def test_a_child_that_obeys_ends_by_the_signal_given() -> None:
     proc = _child("import time; print('ready', flush=True); time.sleep(60)")
     try:
         t0 = time.monotonic()
-        assert stop_child(proc, signal.SIGINT, timeout_s=30.0) == -signal.SIGINT  # Python re-raises it at exit
+        assert (
+            stop_child(proc, signal.SIGINT, timeout_s=30.0) == -signal.SIGINT
+        )  # Python re-raises it at exit
         assert time.monotonic() - t0 < 30.0  # ended by the signal, not by the SIGKILL after the timeout
     finally:
         proc.kill()

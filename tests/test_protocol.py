@@ -23,8 +23,19 @@ from hil.service.protocol import (
     transition_event,
 )
 
-INTERFACE_COMMANDS = {"subscribe", "get_status", "start_exercise", "pause_exercise", "stop_exercise", "set_exercise",
-                      "set_support", "ack_fault", "estop", "start_session", "end_session"}
+INTERFACE_COMMANDS = {
+    "subscribe",
+    "get_status",
+    "start_exercise",
+    "pause_exercise",
+    "stop_exercise",
+    "set_exercise",
+    "set_support",
+    "ack_fault",
+    "estop",
+    "start_session",
+    "end_session",
+}
 
 
 def rejected(obj) -> ProtocolError:
@@ -149,15 +160,27 @@ def test_parse_line_errors():
 
 def test_messages_and_encoding():
     r = reply_message(5, False, "refused: FAULT latched", {"state": "FAULT"})
-    assert r == {"type": "reply", "id": 5, "ok": False, "reason": "refused: FAULT latched", "data": {"state": "FAULT"}}
+    assert r == {
+        "type": "reply",
+        "id": 5,
+        "ok": False,
+        "reason": "refused: FAULT latched",
+        "data": {"state": "FAULT"},
+    }
     s = snapshot_message({"t_s": 1.0, "type": "bogus", "estimates": {"rls": {"var_j_h": float("inf")}}})
     assert s["type"] == "snapshot"
     line = encode_message(s)
     assert line.endswith(b"\n") and line.count(b"\n") == 1
     assert json.loads(line)["estimates"]["rls"]["var_j_h"] is None  # JSON has no inf
     e = transition_event("HOLDING", "FAULT", "no TPDO for 20 ms", 12.5)
-    assert e == {"type": "event", "kind": "transition", "from": "HOLDING", "to": "FAULT",
-                 "reason": "no TPDO for 20 ms", "t_s": 12.5}
+    assert e == {
+        "type": "event",
+        "kind": "transition",
+        "from": "HOLDING",
+        "to": "FAULT",
+        "reason": "no TPDO for 20 ms",
+        "t_s": 12.5,
+    }
     assert event_message("note", text="x")["kind"] == "note"
     with pytest.raises(ValueError, match="line limit"):
         encode_message({"blob": "x" * MAX_LINE_BYTES})
@@ -179,14 +202,21 @@ def test_line_buffer_framing():
 
 # -- issue 10: parse_line is total ----------------------------------------------------------------
 
-@pytest.mark.parametrize("line, fragment", [
-    (b'{"id": 1, "cmd": "set_support", "args": {"level": ' + b"1" * 400 + b"}}", "digits"),  # was OverflowError
-    (b'{"id": 1, "cmd": "set_support", "args": {"level": 0.' + b"1" * 400 + b"}}", "characters"),
-    (b"[" * 3000, "brackets"),  # was RecursionError
-    (b'{"id": ' + b"9" * 5000 + b', "cmd": "estop"}', "digits"),  # was AttributeError on err.msg
-    (b'{"id": 1, "cmd": "set_support", "args": {"level": Infinity}}', "Infinity"),
-    (b'{"id": 1, "cmd": "estop", "args": {"x": "\xed\xa0\x80"}}', "UTF-8"),
-])
+
+@pytest.mark.parametrize(
+    "line, fragment",
+    [
+        (
+            b'{"id": 1, "cmd": "set_support", "args": {"level": ' + b"1" * 400 + b"}}",
+            "digits",
+        ),  # was OverflowError
+        (b'{"id": 1, "cmd": "set_support", "args": {"level": 0.' + b"1" * 400 + b"}}", "characters"),
+        (b"[" * 3000, "brackets"),  # was RecursionError
+        (b'{"id": ' + b"9" * 5000 + b', "cmd": "estop"}', "digits"),  # was AttributeError on err.msg
+        (b'{"id": 1, "cmd": "set_support", "args": {"level": Infinity}}', "Infinity"),
+        (b'{"id": 1, "cmd": "estop", "args": {"x": "\xed\xa0\x80"}}', "UTF-8"),
+    ],
+)
 def test_parse_line_refuses_hostile_lines(line: bytes, fragment: str) -> None:
     with pytest.raises(ProtocolError) as ei:
         parse_line(line)

@@ -45,23 +45,49 @@ def chromium() -> str | None:
 
 def screenshot(html: Path, png: Path, width: int = 1000, height: int = 1400) -> subprocess.CompletedProcess:
     return subprocess.run(
-        [chromium() or "chromium", "--headless", "--no-sandbox", "--disable-gpu", "--no-first-run",
-         "--disable-dev-shm-usage", "--hide-scrollbars", f"--user-data-dir={png.parent / 'chromium-profile'}",
-         f"--window-size={width},{height}", f"--screenshot={png}", html.as_uri()],
-        capture_output=True, text=True, timeout=120)
+        [
+            chromium() or "chromium",
+            "--headless",
+            "--no-sandbox",
+            "--disable-gpu",
+            "--no-first-run",
+            "--disable-dev-shm-usage",
+            "--hide-scrollbars",
+            f"--user-data-dir={png.parent / 'chromium-profile'}",
+            f"--window-size={width},{height}",
+            f"--screenshot={png}",
+            html.as_uri(),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
 
 
 def dump_dom(html: Path, tmp: Path) -> str:
     r = subprocess.run(
-        [chromium() or "chromium", "--headless", "--no-sandbox", "--disable-gpu", "--no-first-run",
-         "--disable-dev-shm-usage", f"--user-data-dir={tmp / 'chromium-profile-dom'}", "--dump-dom", html.as_uri()],
-        capture_output=True, text=True, timeout=120)
+        [
+            chromium() or "chromium",
+            "--headless",
+            "--no-sandbox",
+            "--disable-gpu",
+            "--no-first-run",
+            "--disable-dev-shm-usage",
+            f"--user-data-dir={tmp / 'chromium-profile-dom'}",
+            "--dump-dom",
+            html.as_uri(),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert r.returncode == 0, r.stderr[-2000:]
     return r.stdout
 
 
-def test_session_commands_refused_without_a_session_and_checked(sim: Any, virtual_channel: str,
-                                                                tmp_path: Path) -> None:
+def test_session_commands_refused_without_a_session_and_checked(
+    sim: Any, virtual_channel: str, tmp_path: Path
+) -> None:
     from hil.service.protocol import ProtocolError, parse_command
 
     svc = HilService(make_cfg(virtual_channel, tmp_path), install_signal_handlers=False)
@@ -83,8 +109,10 @@ def test_session_commands_refused_without_a_session_and_checked(sim: Any, virtua
         parse_command({"id": 1, "cmd": "report_pain", "args": {"level": 12}})
     with pytest.raises(ProtocolError, match="1-1000"):
         parse_command({"id": 1, "cmd": "add_note", "args": {"text": "x" * 1001}})
-    assert parse_command({"id": 1, "cmd": "add_note", "args": {"text": "P T said: fine"}}).args["text"] == \
-        "P T said: fine"
+    assert (
+        parse_command({"id": 1, "cmd": "add_note", "args": {"text": "P T said: fine"}}).args["text"]
+        == "P T said: fine"
+    )
 
 
 def test_service_report_from_the_session_file(sim: Any, virtual_channel: str, tmp_path: Path) -> None:
@@ -100,8 +128,16 @@ def test_service_report_from_the_session_file(sim: Any, virtual_channel: str, tm
         ok(svc, "start_session", {"patient_id": "P0042"})
         ok(svc, "set_therapist", {"name": "Dr. A. Weber"})
         ok(svc, "add_note", {"text": "patient slept badly; started gently"})
-        ok(svc, "set_exercise", {"amplitude_rad": math.radians(25.0), "centre_rad": math.radians(20.0),
-                                 "period_s": 2.0, "repetitions": 3})
+        ok(
+            svc,
+            "set_exercise",
+            {
+                "amplitude_rad": math.radians(25.0),
+                "centre_rad": math.radians(20.0),
+                "period_s": 2.0,
+                "repetitions": 3,
+            },
+        )
         ok(svc, "set_support", {"level": 0.6})
         ok(svc, "start_exercise")
         run_ticks(svc, 12000)  # enable, blend up from the rest angle (-40 deg), 3 repetitions, finish
@@ -157,16 +193,44 @@ def test_service_report_from_the_session_file(sim: Any, virtual_channel: str, tm
     prog = store.progress("P0042")
     assert len(prog) == 1 and prog[0].repetitions_done == 3 + reps_before and prog[0].pain == 4
     assert prog[0].rom_min_deg == pytest.approx(min(e1.rom_min_deg, e2.rom_min_deg))
-    out = subprocess.run([sys.executable, "-m", "hil.cli", "patients", "P0042", "--root", str(store.root), "--json",
-                          "--plot", str(tmp_path / "progress.png")], capture_output=True, text=True, timeout=120)
+    out = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "hil.cli",
+            "patients",
+            "P0042",
+            "--root",
+            str(store.root),
+            "--json",
+            "--plot",
+            str(tmp_path / "progress.png"),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert out.returncode == 0, out.stderr
     doc = json.loads(out.stdout)
     assert doc["progress"][0]["repetitions_done"] == 3 + reps_before
     assert (tmp_path / "progress.png").stat().st_size > 5000
 
     # `hil report FILE` makes it again: the same session, the same place, no duplicate progress
-    again = subprocess.run([sys.executable, "-m", "hil.cli", "report", str(svc.session_file), "--data-dir",
-                            str(cfg.telemetry.data_dir), "--json"], capture_output=True, text=True, timeout=180)
+    again = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "hil.cli",
+            "report",
+            str(svc.session_file),
+            "--data-dir",
+            str(cfg.telemetry.data_dir),
+            "--json",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=180,
+    )
     assert again.returncode == 0, again.stderr
     assert json.loads(again.stdout)["html"] == str(html_path)
     assert len(store.progress("P0042")) == 1
@@ -175,8 +239,17 @@ def test_service_report_from_the_session_file(sim: Any, virtual_channel: str, tm
     text = html_path.read_text(encoding="utf-8")
     assert text.count("data:image/png;base64,") >= 3
     assert not re.search(r'src="(?!data:)', text) and "href=" not in text
-    for needle in ("P0042", "Dr. A. Weber", "patient slept badly", "pain 4 / 10", "arm weight (gravity torque)",
-                   "forearm inertia", "Progress over sessions", "3 / 3", f"{e1.rom_max_deg - e1.rom_min_deg:.1f}°"):
+    for needle in (
+        "P0042",
+        "Dr. A. Weber",
+        "patient slept badly",
+        "pain 4 / 10",
+        "arm weight (gravity torque)",
+        "forearm inertia",
+        "Progress over sessions",
+        "3 / 3",
+        f"{e1.rom_max_deg - e1.rom_min_deg:.1f}°",
+    ):
         assert needle in text, needle
     assert re.search(r"UTC[+-]\d{4}", text), "local time without its zone"
 
@@ -191,10 +264,19 @@ def check_pdf(pdf_path: Path, e1: Any) -> None:
     assert info.returncode == 0, info.stderr
     pages = int(re.search(r"Pages:\s+(\d+)", info.stdout).group(1))
     assert pages >= 5, info.stdout  # the tables, then angle, estimates, repetitions, progress
-    txt = subprocess.run(["pdftotext", "-layout", str(pdf_path), "-"], capture_output=True, text=True, timeout=60)
+    txt = subprocess.run(
+        ["pdftotext", "-layout", str(pdf_path), "-"], capture_output=True, text=True, timeout=60
+    )
     assert txt.returncode == 0, txt.stderr
-    for needle in ("Session report: patient P0042", "Dr. A. Weber", "patient slept badly", "arm weight (gravity torque)",
-                   "Progress over sessions", "elbow angle", f"{e1.rom_max_deg - e1.rom_min_deg:.1f}°"):
+    for needle in (
+        "Session report: patient P0042",
+        "Dr. A. Weber",
+        "patient slept badly",
+        "arm weight (gravity torque)",
+        "Progress over sessions",
+        "elbow angle",
+        f"{e1.rom_max_deg - e1.rom_min_deg:.1f}°",
+    ):
         assert needle in txt.stdout, needle
 
 

@@ -113,7 +113,15 @@ def test_wake_latency_is_never_negative_and_costs_are_recorded():
     assert s.wake_max_us >= s.wake_p99_us >= s.wake_p50_us >= 0
     assert s.cost_max_us > 0
     d = s.to_dict()
-    for key in ("rate_hz", "ticks", "missed", "wake_p50_us", "wake_p99_us", "wake_max_us", "longest_miss_streak"):
+    for key in (
+        "rate_hz",
+        "ticks",
+        "missed",
+        "wake_p50_us",
+        "wake_p99_us",
+        "wake_max_us",
+        "longest_miss_streak",
+    ):
         assert key in d
     json.dumps(d)
 
@@ -189,8 +197,9 @@ def test_bad_loop_parameters_raise_config_error_naming_the_key():
 
 
 def test_loop_config_from_mapping():
-    cfg = LoopConfig.from_mapping({"period_s": 0.002, "mode": "lockstep", "realtime": {"priority": 10, "cpus": [1]}},
-                                  source="x.yaml")
+    cfg = LoopConfig.from_mapping(
+        {"period_s": 0.002, "mode": "lockstep", "realtime": {"priority": 10, "cpus": [1]}}, source="x.yaml"
+    )
     assert cfg.mode is LoopMode.LOCKSTEP and cfg.period_s == 0.002
     assert cfg.realtime.priority == 10 and cfg.realtime.cpus == (1,)
     loop = RtLoop.from_config(cfg)
@@ -209,7 +218,6 @@ def test_loop_config_from_mapping():
         LoopConfig.from_mapping({"realtime": {"lock_memory": "yes"}})
 
 
-
 def test_an_unknown_key_of_loop_or_realtime_names_the_key_the_file_and_the_allowed_keys():
     with pytest.raises(ConfigError) as err:
         LoopConfig.from_mapping({"period_s": 0.001, "perod_s": 0.001, "mdoe": "lockstep"}, source="x.yaml")
@@ -217,8 +225,13 @@ def test_an_unknown_key_of_loop_or_realtime_names_the_key_the_file_and_the_allow
     assert err.value.allowed == "late_threshold_s, mode, period_s, realtime, spin_s"
     with pytest.raises(ConfigError) as err:
         RealtimeConfig.from_mapping({"priorty": 10}, source="y.yaml")
-    assert (err.value.message, err.value.key, err.value.source) == ("unknown key", "realtime.priorty", "y.yaml")
+    assert (err.value.message, err.value.key, err.value.source) == (
+        "unknown key",
+        "realtime.priorty",
+        "y.yaml",
+    )
     assert err.value.allowed == "cpus, lock_memory, priority, switch_interval_s, timer_slack_ns"
+
 
 # ---------------------------------------------------------------- GC and allocation
 
@@ -291,7 +304,9 @@ def test_realtime_loop_machinery_memory_does_not_grow():
 
 
 def _run_child(code: str) -> dict:
-    out = subprocess.run([sys.executable, "-c", textwrap.dedent(code)], capture_output=True, text=True, timeout=60)
+    out = subprocess.run(
+        [sys.executable, "-c", textwrap.dedent(code)], capture_output=True, text=True, timeout=60
+    )
     assert out.returncode == 0, out.stderr
     return json.loads(out.stdout.strip().splitlines()[-1])
 

@@ -46,8 +46,19 @@ class Rig:
     def tick(self, torque: float = 0.0, offset: float = 0.0, ref: float | None = None, n: int = 1) -> None:
         for _ in range(n):
             self.t += DT
-            self.sup.observe(self.t, self.fresh, self.theta, self.dtheta, self.current, self.phase,
-                             self.fault_code, self.emcy, self.streak, self.diverged, self.bus_ok)
+            self.sup.observe(
+                self.t,
+                self.fresh,
+                self.theta,
+                self.dtheta,
+                self.current,
+                self.phase,
+                self.fault_code,
+                self.emcy,
+                self.streak,
+                self.diverged,
+                self.bus_ok,
+            )
             # the service performs the request, like the real one
             req = self.sup.drive_request
             if req is DriveRequest.ENABLE:
@@ -112,8 +123,13 @@ def test_happy_path_start_pause_resume_stop_to_idle_with_events() -> None:
     assert r.sup.torque_nm == 0.0 and r.sup.offset_nm == 0.0
     ev = events(r.sup)
     assert [(f, t) for f, t, _ in ev] == [
-        ("idle", "enabling"), ("enabling", "holding"), ("holding", "exercising"), ("exercising", "holding"),
-        ("holding", "exercising"), ("exercising", "stopping"), ("stopping", "idle"),
+        ("idle", "enabling"),
+        ("enabling", "holding"),
+        ("holding", "exercising"),
+        ("exercising", "holding"),
+        ("holding", "exercising"),
+        ("exercising", "stopping"),
+        ("stopping", "idle"),
     ]
     assert ev[-1][2] == "STOPPED"
     assert events(r.sup) == []  # drained
@@ -203,7 +219,10 @@ def test_stop_ramps_command_out_monotonically() -> None:
     [
         (lambda r: setattr(r, "fresh", False), Reason.STALE_FEEDBACK),  # powered: ms, before TPDO_TIMEOUT
         (lambda r: setattr(r, "bus_ok", False), Reason.BUS_ERROR),
-        (lambda r: (setattr(r, "phase", DrivePhase.FAULT), setattr(r, "fault_code", 0x8130)), Reason.DRIVE_FAULT),
+        (
+            lambda r: (setattr(r, "phase", DrivePhase.FAULT), setattr(r, "fault_code", 0x8130)),
+            Reason.DRIVE_FAULT,
+        ),
         (lambda r: (setattr(r, "emcy", 1), setattr(r, "fault_code", 0x7320)), Reason.DRIVE_EMCY),
         (lambda r: setattr(r, "streak", 100), Reason.OVERRUN_STREAK),
         (lambda r: setattr(r, "theta", math.nan), Reason.NON_FINITE_STATE),
@@ -227,8 +246,19 @@ def test_every_watchdog_latches_fault_with_quick_stop_and_zero_command(setup, re
     saw_quick_stop = False
     for _ in range(n):
         r.t += DT
-        r.sup.observe(r.t, r.fresh, r.theta, r.dtheta, r.current, r.phase, r.fault_code, r.emcy, r.streak,
-                      r.diverged, r.bus_ok)
+        r.sup.observe(
+            r.t,
+            r.fresh,
+            r.theta,
+            r.dtheta,
+            r.current,
+            r.phase,
+            r.fault_code,
+            r.emcy,
+            r.streak,
+            r.diverged,
+            r.bus_ok,
+        )
         saw_quick_stop |= r.sup.drive_request is DriveRequest.QUICK_STOP
         r.sup.clear_request()
         r.sup.limit(r.t, 1.0, 1.0, r.theta if math.isfinite(r.theta) else 0.0, r.theta)
@@ -355,8 +385,14 @@ def test_refusals_carry_reasons() -> None:
 
 
 def test_limits_clamp_offset_magnitude_rate_and_total_torque() -> None:
-    lim = SafetyLimits(max_ff_nm=2.0, max_ff_rate_nm_s=10.0, max_torque_nm=5.0, max_current_a=3.0,
-                       enable_ramp_s=0.0, saturation_fault_s=10.0)  # saturated on purpose for 1 s
+    lim = SafetyLimits(
+        max_ff_nm=2.0,
+        max_ff_rate_nm_s=10.0,
+        max_torque_nm=5.0,
+        max_current_a=3.0,
+        enable_ramp_s=0.0,
+        saturation_fault_s=10.0,
+    )  # saturated on purpose for 1 s
     r = Rig(lim)
     r.to_exercising()
     # rate: 10 Nm/s = 0.01 Nm per tick
@@ -530,8 +566,20 @@ def test_late_feedback_faults_while_powered() -> None:
     r.to_exercising()
     for _ in range(3):
         r.t += DT
-        r.sup.observe(r.t, True, r.theta, 0.0, 0.0, DrivePhase.ENABLED, 0, 0, 0, False, True,
-                      r.lim.max_feedback_lag_s + 0.002)
+        r.sup.observe(
+            r.t,
+            True,
+            r.theta,
+            0.0,
+            0.0,
+            DrivePhase.ENABLED,
+            0,
+            0,
+            0,
+            False,
+            True,
+            r.lim.max_feedback_lag_s + 0.002,
+        )
     assert r.sup.state is S.FAULT and r.sup.reason is Reason.FEEDBACK_LATE
     assert "behind the SYNCs" in r.sup.reason_text()
 

@@ -25,12 +25,16 @@ TRUTH_J = 0.0325
 TRUTH_G = 2.6736
 
 
-def test_passive_exercise_estimates_within_3_percent_and_feedforward(sim: Any, virtual_channel: str,
-                                                                     tmp_path: Path) -> None:
+def test_passive_exercise_estimates_within_3_percent_and_feedforward(
+    sim: Any, virtual_channel: str, tmp_path: Path
+) -> None:
     # the reference regressor: the paper's estimators are consistent only on it (issue 11 made the
     # measured one the default; tests/test_estimation_service.py covers that)
-    svc = HilService(service_config(virtual_channel, tmp_path, estimators={"regressor": "reference"}), duration_s=10.0,
-                     install_signal_handlers=False)
+    svc = HilService(
+        service_config(virtual_channel, tmp_path, estimators={"regressor": "reference"}),
+        duration_s=10.0,
+        install_signal_handlers=False,
+    )
     try:
         svc.open()
         summary = svc.run()
@@ -45,8 +49,13 @@ def test_passive_exercise_estimates_within_3_percent_and_feedforward(sim: Any, v
     assert ff["active_s"] > 5.0 and ff["ever_trusted"]
     assert abs(ff["max_nm"] - TRUTH_G) < 0.05 * TRUTH_G
     path = [(t["from"], t["to"]) for t in summary["transitions"]]
-    assert path == [("idle", "enabling"), ("enabling", "holding"), ("holding", "exercising"),
-                    ("exercising", "stopping"), ("stopping", "idle")]
+    assert path == [
+        ("idle", "enabling"),
+        ("enabling", "holding"),
+        ("holding", "exercising"),
+        ("exercising", "stopping"),
+        ("stopping", "idle"),
+    ]
     assert summary["loop"]["mode"] == "lockstep" and summary["loop"]["ticks"] > 10000
     lp = summary["loop"]  # the parts of "missed": in lockstep there is no deadline to miss
     assert (lp["missed"], lp["late"], lp["overruns"], lp["skipped"]) == (0, 0, 0, 0)
@@ -62,8 +71,9 @@ def test_passive_exercise_estimates_within_3_percent_and_feedforward(sim: Any, v
 
 
 @pytest.mark.multiprocess
-def test_tick_retains_no_gc_tracked_objects(sim_factory: Any, mcast_group: str, tmp_path: Path,
-                                            monkeypatch: pytest.MonkeyPatch) -> None:
+def test_tick_retains_no_gc_tracked_objects(
+    sim_factory: Any, mcast_group: str, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     """The gen-0 count over 3000 ticks of the whole tick (drive I/O, estimation, control,
     supervisor, telemetry ring), the simulated drive in its own process.
 
@@ -79,8 +89,12 @@ def test_tick_retains_no_gc_tracked_objects(sim_factory: Any, mcast_group: str, 
     sim_cfg = tmp_path / "sim.yaml"
     sim_cfg.write_text(yaml.safe_dump({"sim": {"theta0_rad": -0.7, "theta_min_rad": -0.7}}), encoding="utf-8")
     sim_factory("udp_multicast", mcast_group, config=sim_cfg, lockstep=True)
-    cfg = service_config("unused", tmp_path, bus={"interface": "udp_multicast", "channel": mcast_group},
-                         telemetry={"record": False})
+    cfg = service_config(
+        "unused",
+        tmp_path,
+        bus={"interface": "udp_multicast", "channel": mcast_group},
+        telemetry={"record": False},
+    )
     svc = HilService(cfg, install_signal_handlers=False)
     try:
         open_and_start(svc)
@@ -155,9 +169,12 @@ def test_commands_pause_resume_stop_estop_ack(sim: Any, virtual_channel: str, tm
         svc.close()
 
 
-def test_snapshot_names_the_feedforward_estimator_and_the_rom_achieved(sim: Any, virtual_channel: str,
-                                                                        tmp_path: Path) -> None:
-    svc = HilService(service_config(virtual_channel, tmp_path, exercise={"ramp_s": 0.5}), install_signal_handlers=False)
+def test_snapshot_names_the_feedforward_estimator_and_the_rom_achieved(
+    sim: Any, virtual_channel: str, tmp_path: Path
+) -> None:
+    svc = HilService(
+        service_config(virtual_channel, tmp_path, exercise={"ramp_s": 0.5}), install_signal_handlers=False
+    )
     try:
         open_and_start(svc)
         snap = svc.snapshot()
@@ -210,11 +227,16 @@ def test_stop_in_holding_lowers_then_releases(sim: Any, virtual_channel: str, tm
         svc.close()
 
 
-def test_diverging_feedforward_estimator_never_reaches_the_feedforward(sim: Any, virtual_channel: str,
-                                                                       tmp_path: Path) -> None:
+def test_diverging_feedforward_estimator_never_reaches_the_feedforward(
+    sim: Any, virtual_channel: str, tmp_path: Path
+) -> None:
     # ADALINE whose learning rate grows past LMS stability (alpha_f > 1): it diverges mid-exercise.
-    cfg = service_config(virtual_channel, tmp_path, feedforward={"estimator": "adaline"},
-                         estimators={"params": {"adaline": {"alpha_i": 0.03, "alpha_f": 3.0, "t_max_s": 4.0}}})
+    cfg = service_config(
+        virtual_channel,
+        tmp_path,
+        feedforward={"estimator": "adaline"},
+        estimators={"params": {"adaline": {"alpha_i": 0.03, "alpha_f": 3.0, "t_max_s": 4.0}}},
+    )
     svc = HilService(cfg, duration_s=10.0, install_signal_handlers=False)
     try:
         svc.open()
@@ -236,9 +258,17 @@ def test_session_seeds_estimators_and_records(sim: Any, virtual_channel: str, tm
 
     cfg = service_config(virtual_channel, tmp_path, exercise={"autostart": False})
     store = PatientStore(default_patient_root(cfg.telemetry.data_dir))
-    store.record_session("pat-001", j_h_kgm2=0.04, g_h_nm=2.5, var_j_h=1e-6, var_g_h=1e-4,
-                         started_at="2026-01-01T00:00:00+00:00", ended_at="2026-01-01T00:10:00+00:00",
-                         session_file="", estimator="rls")
+    store.record_session(
+        "pat-001",
+        j_h_kgm2=0.04,
+        g_h_nm=2.5,
+        var_j_h=1e-6,
+        var_g_h=1e-4,
+        started_at="2026-01-01T00:00:00+00:00",
+        ended_at="2026-01-01T00:10:00+00:00",
+        session_file="",
+        estimator="rls",
+    )
     svc = HilService(cfg, install_signal_handlers=False)
     try:
         open_and_start(svc)
@@ -260,8 +290,9 @@ def test_session_seeds_estimators_and_records(sim: Any, virtual_channel: str, tm
     assert len(hist) == 2 and abs(hist[-1].g_h_nm - TRUTH_G) < 0.2
 
 
-def test_drive_silence_faults_at_the_first_missing_sample_in_lockstep(sim: Any, virtual_channel: str,
-                                                                      tmp_path: Path) -> None:
+def test_drive_silence_faults_at_the_first_missing_sample_in_lockstep(
+    sim: Any, virtual_channel: str, tmp_path: Path
+) -> None:
     cfg = service_config(virtual_channel, tmp_path, service={"lockstep_timeout_s": 0.2})
     svc = HilService(cfg, install_signal_handlers=False)
     try:
@@ -313,8 +344,9 @@ def test_exercise_runner_and_lowering_are_smooth() -> None:
 
 
 @pytest.mark.multiprocess
-def test_bus_port_and_can_trace_end_to_end(sim_factory: Any, mcast_group: str, tmp_path: Path,
-                                            monkeypatch: pytest.MonkeyPatch) -> None:
+def test_bus_port_and_can_trace_end_to_end(
+    sim_factory: Any, mcast_group: str, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     """``bus.port`` alone (no CAN_CONFIG) puts the service, the sim drive in its own process and
     the ``telemetry.can_trace`` logger on a private UDP port: they work together, a socket on the
     same group at python-can's default port hears none of it, and the trace holds the SDO set-up
@@ -328,13 +360,16 @@ def test_bus_port_and_can_trace_end_to_end(sim_factory: Any, mcast_group: str, t
     port = random.randrange(20000, 60000)
     bus = {"interface": "udp_multicast", "channel": mcast_group, "port": port}
     sim_cfg = tmp_path / "sim.yaml"
-    sim_cfg.write_text(yaml.safe_dump({"bus": bus, "sim": {"theta0_rad": -0.7, "theta_min_rad": -0.7}}),
-                       encoding="utf-8")
+    sim_cfg.write_text(
+        yaml.safe_dump({"bus": bus, "sim": {"theta0_rad": -0.7, "theta_min_rad": -0.7}}), encoding="utf-8"
+    )
     decoy = can.Bus(interface="udp_multicast", channel=mcast_group, receive_own_messages=False)  # port 43113
     trace = tmp_path / "trace" / "wire.asc"
     try:
         sim_factory("udp_multicast", mcast_group, config=sim_cfg, lockstep=True)
-        cfg = service_config("unused", tmp_path, bus=bus, telemetry={"record": False, "can_trace": str(trace)})
+        cfg = service_config(
+            "unused", tmp_path, bus=bus, telemetry={"record": False, "can_trace": str(trace)}
+        )
         svc = HilService(cfg, install_signal_handlers=False)
         try:
             open_and_start(svc)
@@ -362,8 +397,9 @@ def test_bus_port_and_can_trace_end_to_end(sim_factory: Any, mcast_group: str, t
         svc.open()
 
 
-def test_a_stall_inside_a_tick_pauses_the_estimators_from_the_late_sync(sim_factory: Any, virtual_channel: str,
-                                                                        tmp_path: Path) -> None:
+def test_a_stall_inside_a_tick_pauses_the_estimators_from_the_late_sync(
+    sim_factory: Any, virtual_channel: str, tmp_path: Path
+) -> None:
     """Real time: a tick that stalls before its SYNC goes out sends that SYNC off its period.
     The estimators pause from the SYNC's *send* time, so none of the samples after it (whose
     answer may come a tick or more later) reach them within the pause."""
@@ -371,12 +407,22 @@ def test_a_stall_inside_a_tick_pauses_the_estimators_from_the_late_sync(sim_fact
 
     sim_factory("virtual", virtual_channel, lockstep=False, theta0_rad=-0.7, theta_min_rad=-0.7)
     # watchdogs wide enough that the injected 40 ms stall plus one of the VM's own cannot fault it
-    cfg = service_config(virtual_channel, tmp_path, loop={"mode": "realtime"}, telemetry={"record": False},
-                         safety={"tpdo_timeout_s": 0.5, "max_overrun_streak": 1000,
-                           # this test is about the estimators' pause, not the feedback watchdogs
-                           # (this VM under load trips them without any fault): as wide as main's
-                           "stale_feedback_s": 0.5, "max_feedback_lag_s": 0.5, "osc_current_a": 20.0,
-                           "plausibility_check": False})
+    cfg = service_config(
+        virtual_channel,
+        tmp_path,
+        loop={"mode": "realtime"},
+        telemetry={"record": False},
+        safety={
+            "tpdo_timeout_s": 0.5,
+            "max_overrun_streak": 1000,
+            # this test is about the estimators' pause, not the feedback watchdogs
+            # (this VM under load trips them without any fault): as wide as main's
+            "stale_feedback_s": 0.5,
+            "max_feedback_lag_s": 0.5,
+            "osc_current_a": 20.0,
+            "plausibility_check": False,
+        },
+    )
     svc = HilService(cfg, install_signal_handlers=False)
     try:
         open_and_start(svc)

@@ -67,9 +67,24 @@ class Service:
         self.err_path = tmp_path / "service.stderr"
         self._err = open(self.err_path, "w", encoding="utf-8")
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "hil.cli", "run", "--config", str(cfg), "--socket", self.sock,
-             "--json", str(self.json), *extra],
-            stdout=subprocess.DEVNULL, stderr=self._err, stdin=subprocess.DEVNULL, cwd=str(ROOT))
+            [
+                sys.executable,
+                "-m",
+                "hil.cli",
+                "run",
+                "--config",
+                str(cfg),
+                "--socket",
+                self.sock,
+                "--json",
+                str(self.json),
+                *extra,
+            ],
+            stdout=subprocess.DEVNULL,
+            stderr=self._err,
+            stdin=subprocess.DEVNULL,
+            cwd=str(ROOT),
+        )
         self.client: Any = None
 
     def connect(self, timeout_s: float = 20.0) -> Any:
@@ -135,7 +150,8 @@ def real32(raw: bytes) -> float:
 
 
 def test_killing_the_service_mid_exercise_lets_the_drive_stop_the_motor(
-        tmp_path: Path, mcast_group: str, port_env: int, sim_factory: Any, services: list[Service]) -> None:
+    tmp_path: Path, mcast_group: str, port_env: int, sim_factory: Any, services: list[Service]
+) -> None:
     cfg = write_config(tmp_path, mcast_group)
     sim = sim_factory("udp_multicast", mcast_group, config=cfg, lockstep=False)
     svc = Service(cfg, tmp_path)
@@ -162,7 +178,8 @@ def test_killing_the_service_mid_exercise_lets_the_drive_stop_the_motor(
 
 
 def test_killing_the_drive_faults_the_service_within_one_watchdog_period(
-        tmp_path: Path, mcast_group: str, port_env: int, sim_factory: Any, services: list[Service]) -> None:
+    tmp_path: Path, mcast_group: str, port_env: int, sim_factory: Any, services: list[Service]
+) -> None:
     cfg = write_config(tmp_path, mcast_group)
     # powered, the stale-feedback watchdog (ms) fires long before the TPDO watchdog (issue 9)
     limit = read_yaml(cfg)["safety"]["stale_feedback_s"]
@@ -193,8 +210,9 @@ def test_killing_the_drive_faults_the_service_within_one_watchdog_period(
     assert limit <= age < limit + 0.05, last
 
 
-def test_estop_from_the_socket(tmp_path: Path, mcast_group: str, port_env: int, sim_factory: Any,
-                               services: list[Service]) -> None:
+def test_estop_from_the_socket(
+    tmp_path: Path, mcast_group: str, port_env: int, sim_factory: Any, services: list[Service]
+) -> None:
     cfg = write_config(tmp_path, mcast_group)
     sim = sim_factory("udp_multicast", mcast_group, config=cfg, lockstep=False)
     svc = Service(cfg, tmp_path)
@@ -222,8 +240,9 @@ def test_estop_from_the_socket(tmp_path: Path, mcast_group: str, port_env: int, 
     assert svc.stop() == 0
 
 
-def test_out_of_range_commands_are_refused_with_a_reason(tmp_path: Path, mcast_group: str, port_env: int,
-                                                         sim_factory: Any, services: list[Service]) -> None:
+def test_out_of_range_commands_are_refused_with_a_reason(
+    tmp_path: Path, mcast_group: str, port_env: int, sim_factory: Any, services: list[Service]
+) -> None:
     cfg = write_config(tmp_path, mcast_group)
     sim_factory("udp_multicast", mcast_group, config=cfg, lockstep=False)
     svc = Service(cfg, tmp_path)
@@ -254,10 +273,16 @@ def test_out_of_range_commands_are_refused_with_a_reason(tmp_path: Path, mcast_g
     assert svc.stop() == 0
 
 
-def test_a_diverging_estimator_never_reaches_the_feedforward(tmp_path: Path, mcast_group: str, port_env: int,
-                                                             sim_factory: Any, services: list[Service]) -> None:
-    cfg = write_config(tmp_path, mcast_group, lockstep=True, feedforward={"estimator": "adaline"},
-                       estimators={"params": {"adaline": {"alpha_i": 0.03, "alpha_f": 3.0, "t_max_s": 4.0}}})
+def test_a_diverging_estimator_never_reaches_the_feedforward(
+    tmp_path: Path, mcast_group: str, port_env: int, sim_factory: Any, services: list[Service]
+) -> None:
+    cfg = write_config(
+        tmp_path,
+        mcast_group,
+        lockstep=True,
+        feedforward={"estimator": "adaline"},
+        estimators={"params": {"adaline": {"alpha_i": 0.03, "alpha_f": 3.0, "t_max_s": 4.0}}},
+    )
     sim_factory("udp_multicast", mcast_group, config=cfg, lockstep=True)
     svc = Service(cfg, tmp_path, "--lockstep", "--duration", "8")
     services.append(svc)
@@ -284,7 +309,8 @@ def test_a_diverging_estimator_never_reaches_the_feedforward(tmp_path: Path, mca
     ],
 )
 def test_a_bad_config_gives_a_clear_error_before_anything_moves(
-        tmp_path: Path, mcast_group: str, port_env: int, sim_factory: Any, mutate: Any, fragment: str) -> None:
+    tmp_path: Path, mcast_group: str, port_env: int, sim_factory: Any, mutate: Any, fragment: str
+) -> None:
     good = write_config(tmp_path, mcast_group)
     sim = sim_factory("udp_multicast", mcast_group, config=good, lockstep=False)
     doc = read_yaml(good)
@@ -292,8 +318,13 @@ def test_a_bad_config_gives_a_clear_error_before_anything_moves(
     bad = tmp_path / "bad.yaml"
     bad.write_text(yaml.safe_dump(doc), encoding="utf-8")
     syncs_before = sim.sdo_u(0x5F01, 4)
-    proc = subprocess.run([sys.executable, "-m", "hil.cli", "run", "--config", str(bad), "--socket",
-                           str(tmp_path / "s.sock")], capture_output=True, text=True, timeout=60, cwd=str(ROOT))
+    proc = subprocess.run(
+        [sys.executable, "-m", "hil.cli", "run", "--config", str(bad), "--socket", str(tmp_path / "s.sock")],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        cwd=str(ROOT),
+    )
     assert proc.returncode == 1, proc.stderr
     assert str(bad) in proc.stderr and fragment in proc.stderr, proc.stderr
     # nothing reached the drive: no SYNC, still switched off, no socket left behind
@@ -305,13 +336,19 @@ def test_a_bad_config_gives_a_clear_error_before_anything_moves(
 def test_a_bad_yaml_file_names_the_line(tmp_path: Path) -> None:
     bad = tmp_path / "broken.yaml"
     bad.write_text("drive:\n  driver: cia402\n safety: [\n", encoding="utf-8")
-    proc = subprocess.run([sys.executable, "-m", "hil.cli", "run", "--config", str(bad)], capture_output=True,
-                          text=True, timeout=60, cwd=str(ROOT))
+    proc = subprocess.run(
+        [sys.executable, "-m", "hil.cli", "run", "--config", str(bad)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        cwd=str(ROOT),
+    )
     assert proc.returncode == 1 and "line" in proc.stderr and str(bad) in proc.stderr, proc.stderr
 
 
 def test_the_session_file_survives_kill_9_and_replays_to_the_same_estimates(
-        tmp_path: Path, mcast_group: str, port_env: int, sim_factory: Any, services: list[Service]) -> None:
+    tmp_path: Path, mcast_group: str, port_env: int, sim_factory: Any, services: list[Service]
+) -> None:
     cfg = write_config(tmp_path, mcast_group, lockstep=True)
     sim_factory("udp_multicast", mcast_group, config=cfg, lockstep=True)
     svc = Service(cfg, tmp_path, "--lockstep")
@@ -327,8 +364,13 @@ def test_the_session_file_survives_kill_9_and_replays_to_the_same_estimates(
     assert not sess.closed_cleanly
     rec = sess.records
     assert len(rec) > 2000 and rec["est_update"].sum() > 1000
-    out = subprocess.run([sys.executable, str(ROOT / "tools" / "replay_session.py"), path, "--json"],
-                         capture_output=True, text=True, timeout=120, cwd=str(ROOT))
+    out = subprocess.run(
+        [sys.executable, str(ROOT / "tools" / "replay_session.py"), path, "--json"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        cwd=str(ROOT),
+    )
     assert out.returncode == 0, out.stdout[-2000:] + out.stderr[-2000:]
     replay = json.loads(out.stdout)
     text = json.dumps(replay)

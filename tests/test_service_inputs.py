@@ -21,9 +21,9 @@ from hil.service.safety import SupervisorState as S
 
 
 @pytest.mark.multiprocess
-def test_garbage_datagrams_on_the_bus_are_counted_and_only_a_flood_faults(sim_factory: Any, mcast_group: str,
-                                                                         tmp_path: Path,
-                                                                         monkeypatch: pytest.MonkeyPatch) -> None:
+def test_garbage_datagrams_on_the_bus_are_counted_and_only_a_flood_faults(
+    sim_factory: Any, mcast_group: str, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     """One undecodable UDP datagram on the bus's group and port (any local process can send one)
     raised CanOperationError out of drive.poll and ended the service with a traceback."""
     monkeypatch.delenv("CAN_CONFIG", raising=False)
@@ -79,13 +79,17 @@ def _exercising_with_a_rogue(channel: str, tmp_path: Path) -> Iterator[tuple[Hil
 def test_a_second_producer_of_tpdo1_faults(sim: Any, virtual_channel: str, tmp_path: Path) -> None:
     """A second node sending the drive's TPDO1 COB-ID was accepted without notice."""
     with _exercising_with_a_rogue(virtual_channel, tmp_path) as (svc, rogue):
-        frame = can.Message(arbitration_id=0x181, data=bytes.fromhex("3700000000000000"), is_extended_id=False)
+        frame = can.Message(
+            arbitration_id=0x181, data=bytes.fromhex("3700000000000000"), is_extended_id=False
+        )
         for _ in range(10):
             rogue.send(frame)
             run_ticks(svc, 1)
         assert svc.sup.state is S.FAULT, svc.sup.reason_text()
         assert svc.drive.duplicate_frames >= 3
-        assert "0x181" in svc.drive.bus_fault_text and "more TPDO1 frames than SYNCs" in svc.drive.bus_fault_text
+        assert (
+            "0x181" in svc.drive.bus_fault_text and "more TPDO1 frames than SYNCs" in svc.drive.bus_fault_text
+        )
 
 
 @pytest.mark.multiprocess
@@ -99,12 +103,17 @@ def test_a_sync_or_rpdo_from_someone_else_faults(sim: Any, virtual_channel: str,
 
 
 @pytest.mark.multiprocess
-def test_a_dead_control_server_pauses_the_exercise_and_is_restarted(sim: Any, virtual_channel: str,
-                                                                   tmp_path: Path) -> None:
+def test_a_dead_control_server_pauses_the_exercise_and_is_restarted(
+    sim: Any, virtual_channel: str, tmp_path: Path
+) -> None:
     """The e-stop path died silently: clients connected but got no reply, and the exercise ran on."""
     sock = tmp_path / "run" / "control.sock"
-    svc = HilService(service_config(virtual_channel, tmp_path, record=False, control={"enabled": True, "socket_path": str(sock)}),
-                     install_signal_handlers=False)
+    svc = HilService(
+        service_config(
+            virtual_channel, tmp_path, record=False, control={"enabled": True, "socket_path": str(sock)}
+        ),
+        install_signal_handlers=False,
+    )
 
     class Boom(BaseException):
         pass
@@ -146,6 +155,7 @@ def test_a_dead_control_server_pauses_the_exercise_and_is_restarted(sim: Any, vi
 
 # -- storage failures are visible ------------------------------------------------------------------
 
+
 @pytest.fixture
 def tiny_fs(tmp_path: Path):
     """A 2 MB tmpfs (needs CAP_SYS_ADMIN: root here; skipped where mounting is not permitted, and
@@ -154,7 +164,9 @@ def tiny_fs(tmp_path: Path):
 
     d = tmp_path / "tiny"
     d.mkdir()
-    r = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=2m,mode=0700", "tmpfs", str(d)], capture_output=True)
+    r = subprocess.run(
+        ["mount", "-t", "tmpfs", "-o", "size=2m,mode=0700", "tmpfs", str(d)], capture_output=True
+    )
     if r.returncode != 0:
         pytest.skip(f"cannot mount a tmpfs here: {r.stderr.decode(errors='replace').strip()}")
     try:
@@ -165,11 +177,16 @@ def tiny_fs(tmp_path: Path):
 
 @pytest.mark.multiprocess
 def test_a_full_disk_reaches_the_snapshot_and_the_summary_and_the_arm_stays_held(
-        sim: Any, virtual_channel: str, tmp_path: Path, tiny_fs: Path) -> None:
+    sim: Any, virtual_channel: str, tmp_path: Path, tiny_fs: Path
+) -> None:
     """With the session on a 2 MB tmpfs the writer stopped with ENOSPC after 7 s: one log line,
     nothing in the summary JSON, the snapshot or the dashboard."""
-    cfg = service_config(virtual_channel, tmp_path, telemetry={"data_dir": str(tiny_fs), "record": True, "min_free_s": 1.0},
-                         control={"enabled": True, "socket_path": str(tmp_path / "run" / "c.sock")})
+    cfg = service_config(
+        virtual_channel,
+        tmp_path,
+        telemetry={"data_dir": str(tiny_fs), "record": True, "min_free_s": 1.0},
+        control={"enabled": True, "socket_path": str(tmp_path / "run" / "c.sock")},
+    )
     svc = HilService(cfg, install_signal_handlers=False)
     try:
         open_and_start(svc)
@@ -196,12 +213,14 @@ def test_a_full_disk_reaches_the_snapshot_and_the_summary_and_the_arm_stays_held
         svc.close()
 
 
-def test_a_session_that_cannot_fit_is_refused_before_it_starts(virtual_channel: str, tmp_path: Path,
-                                                               tiny_fs: Path) -> None:
+def test_a_session_that_cannot_fit_is_refused_before_it_starts(
+    virtual_channel: str, tmp_path: Path, tiny_fs: Path
+) -> None:
     from hil.errors import InitializationError
 
-    cfg = service_config(virtual_channel, tmp_path, telemetry={"data_dir": str(tiny_fs), "record": True,
-                         "min_free_s": 60.0})
+    cfg = service_config(
+        virtual_channel, tmp_path, telemetry={"data_dir": str(tiny_fs), "record": True, "min_free_s": 60.0}
+    )
     svc = HilService(cfg, install_signal_handlers=False)
     with pytest.raises(InitializationError, match="not enough free space"):
         svc.open()
@@ -216,8 +235,10 @@ def test_a_session_directory_of_another_user_is_refused(virtual_channel: str, tm
     data = tmp_path / "data"
     (data / "sessions").mkdir(parents=True)
     os.chown(data / "sessions", 12345, 12345)
-    svc = HilService(service_config(virtual_channel, tmp_path, telemetry={"data_dir": str(data), "record": True}),
-                     install_signal_handlers=False)
+    svc = HilService(
+        service_config(virtual_channel, tmp_path, telemetry={"data_dir": str(data), "record": True}),
+        install_signal_handlers=False,
+    )
     with pytest.raises(InitializationError, match="another user"):
         svc.open()
     svc.close()
@@ -243,7 +264,9 @@ def test_writer_error_through_the_write_seam(tmp_path: Path) -> None:
 
     layout = RecordLayout(default_fields(("rls",)))
     ring = TelemetryRing(layout, capacity=1024)
-    w = SessionWriter(tmp_path / "s.rhs", ring, chunk_records=50, chunk_period_s=0.01, write_fn=full_disk_write).start()
+    w = SessionWriter(
+        tmp_path / "s.rhs", ring, chunk_records=50, chunk_period_s=0.01, write_fn=full_disk_write
+    ).start()
     try:
         for i in range(3000):
             row = ring.claim()

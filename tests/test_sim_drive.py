@@ -87,6 +87,7 @@ def raw(virtual_channel: str):
 
 def configure_cst_pdos(h) -> None:
     """What a master does at start-up: the DESIGN.md PDO layout, written over SDO."""
+
     def u32(index, sub, value):
         h.sdo_download(index, sub, struct.pack("<I", value))
 
@@ -167,8 +168,23 @@ def test_config_profile_and_dictionary():
 
 
 def test_cli_bad_config_exits_1_and_names_the_key():
-    out = subprocess.run([sys.executable, "-m", "hil.cli", "sim-drive", "--bus", "virtual", "--channel", "x",
-                          "--config", str(DATA / "sim_bad_key.yaml")], capture_output=True, text=True, timeout=60)
+    out = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "hil.cli",
+            "sim-drive",
+            "--bus",
+            "virtual",
+            "--channel",
+            "x",
+            "--config",
+            str(DATA / "sim_bad_key.yaml"),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert out.returncode == 1
     assert "sim_bad_key.yaml" in out.stderr and "sim.robot.j_kgm2" in out.stderr
 
@@ -288,8 +304,10 @@ def test_raw_master_enables_cst_and_torque_reaches_the_plant(sim_factory, virtua
     # velocity slope over samples 50..299 (1 ms each) = tau / J_T
     a = (scale.velocity_to_rad_s(v[299][0]) - scale.velocity_to_rad_s(v[49][0])) / 0.250
     assert a == pytest.approx(tau_nm / 0.1325, rel=0.01)
-    assert v[-1][1] == round(scale.torque_nm_to_permille(tau_nm) * scale.nm_per_permille / 1.4 * 1000, -1) or \
-        abs(v[-1][1] / 1000 - (pm * scale.nm_per_permille) / 1.4) < 0.002
+    assert (
+        v[-1][1] == round(scale.torque_nm_to_permille(tau_nm) * scale.nm_per_permille / 1.4 * 1000, -1)
+        or abs(v[-1][1] / 1000 - (pm * scale.nm_per_permille) / 1.4) < 0.002
+    )
     assert h.drive.plant.motor_torque_nm == pytest.approx(pm * scale.nm_per_permille, rel=1e-4)
     # negative torque decelerates: sign
     for _ in range(50):
@@ -308,7 +326,9 @@ def test_lockstep_is_deterministic(virtual_channel, sim_factory):
     traces = []
     for run in range(2):
         ch = f"{virtual_channel}-{run}"
-        h = sim_factory("virtual", ch, config=DATA / "sim_paper.yaml", current_noise_a=0.05, encoder_noise_counts=2.0)
+        h = sim_factory(
+            "virtual", ch, config=DATA / "sim_paper.yaml", current_noise_a=0.05, encoder_noise_counts=2.0
+        )
         r = Raw(ch)
         try:
             configure_cst_pdos(h)
@@ -381,12 +401,17 @@ def test_canopen_basenode402_brings_it_to_operation_enabled(sim_factory, virtual
 # ---------------------------------------------------------------------------------------------
 # heartbeat consumer, faults, garbage
 # ---------------------------------------------------------------------------------------------
-@pytest.mark.parametrize("option, state, code", [
-    (3, Cia402State.QUICK_STOP_ACTIVE, 0),  # 0x605A = 6: ramp down, stay powered
-    (1, Cia402State.FAULT, 0x8130),
-    (2, Cia402State.SWITCH_ON_DISABLED, 0),
-])
-def test_heartbeat_loss_reacts_per_6007_and_sends_emcy_8130(sim_factory, virtual_channel, raw, option, state, code):
+@pytest.mark.parametrize(
+    "option, state, code",
+    [
+        (3, Cia402State.QUICK_STOP_ACTIVE, 0),  # 0x605A = 6: ramp down, stay powered
+        (1, Cia402State.FAULT, 0x8130),
+        (2, Cia402State.SWITCH_ON_DISABLED, 0),
+    ],
+)
+def test_heartbeat_loss_reacts_per_6007_and_sends_emcy_8130(
+    sim_factory, virtual_channel, raw, option, state, code
+):
     h = sim_factory("virtual", virtual_channel, config=DATA / "sim_paper.yaml")
     configure_cst_pdos(h)
     h.sdo_download(0x6007, 0, struct.pack("<h", option))
@@ -417,8 +442,9 @@ def test_quick_stop_takes_over_the_applied_torque_without_a_jump(sim_factory, vi
     """The stop ramp's velocity loop starts from the torque being applied (bumpless): a load held
     at standstill (here the arm pressed onto its lower end stop) keeps its torque, instead of
     losing it while the loop's integral builds up (an arm held against gravity would drop)."""
-    h = sim_factory("virtual", virtual_channel, config=DATA / "sim_paper.yaml", theta0_rad=-0.7,
-                    theta_min_rad=-0.7)
+    h = sim_factory(
+        "virtual", virtual_channel, config=DATA / "sim_paper.yaml", theta0_rad=-0.7, theta_min_rad=-0.7
+    )
     configure_cst_pdos(h)
     raw.send(0x000, codec.encode_nmt(codec.NmtCommand.START, N))
     enable(raw, -300)

@@ -51,10 +51,12 @@ def test_every_checked_object_is_in_the_table():
     assert set(OPTION_RANGES) <= checked and POSITIVE_PARAMETERS - {0x6073, 0x6075} <= checked
 
 
-@pytest.mark.parametrize(("index", "sub", "bad", "code", "good"), CASES,
-                         ids=[f"{c[0]:04X}:{c[1]}={c[2]}" for c in CASES])
-def test_write_refused_with_the_epos4_abort_code_then_accepted(sim_factory, virtual_channel, index, sub, bad,
-                                                               code, good):
+@pytest.mark.parametrize(
+    ("index", "sub", "bad", "code", "good"), CASES, ids=[f"{c[0]:04X}:{c[1]}={c[2]}" for c in CASES]
+)
+def test_write_refused_with_the_epos4_abort_code_then_accepted(
+    sim_factory, virtual_channel, index, sub, bad, code, good
+):
     h = sim_factory("virtual", virtual_channel)
     before = h.drive._od_int(index, sub)
     with pytest.raises(SdoAbortedError) as err:
@@ -73,7 +75,12 @@ def test_accepted_writes_reach_what_the_drive_caches(sim_factory, virtual_channe
     _write(h, 0x6007, 0, 2)
     _write(h, 0x1029, 1, 2)
     _write(h, 0x3001, 2, 2500)
-    assert (d._quick_stop_option, d._fault_reaction_option, d._abort_option, d._comm_error_behaviour) == (2, 1, 2, 2)
+    assert (d._quick_stop_option, d._fault_reaction_option, d._abort_option, d._comm_error_behaviour) == (
+        2,
+        1,
+        2,
+        2,
+    )
     assert d._sm.quick_stop_option == 2
     assert d._current_limit_a == pytest.approx(2.5)
     _write(h, 0x3001, 4, 0)  # thermal time constant: not checked, stored as written

@@ -17,9 +17,26 @@ ROOT = Path(__file__).resolve().parent.parent
 @pytest.mark.slow
 def test_soak_short_run_reports_no_crash_and_estop_latency(tmp_path: Path) -> None:
     out = tmp_path / "soak.json"
-    r = subprocess.run([sys.executable, str(ROOT / "tools" / "soak.py"), "--seconds", "8", "--baseline-s", "0",
-                        "--clients", "3", "--estop-every-s", "1.5", "--json", str(out)],
-                       capture_output=True, text=True, timeout=180, cwd=str(ROOT))
+    r = subprocess.run(
+        [
+            sys.executable,
+            str(ROOT / "tools" / "soak.py"),
+            "--seconds",
+            "8",
+            "--baseline-s",
+            "0",
+            "--clients",
+            "3",
+            "--estop-every-s",
+            "1.5",
+            "--json",
+            str(out),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=180,
+        cwd=str(ROOT),
+    )
     data = json.loads(out.read_text())
     assert r.returncode == 0 and data["crashes"] == 0, r.stdout[-3000:] + r.stderr[-3000:]
     assert data["estop_latency_ms"]["n"] >= 2 and data["estop_latency_ms"]["p50"] > 0

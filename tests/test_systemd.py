@@ -22,7 +22,9 @@ ROOT = Path(__file__).resolve().parent.parent
 UNITS = ROOT / "config" / "systemd"
 LAB_HIL = "/opt/rehab-hil/.venv/bin/hil"
 ANALYZE = shutil.which("systemd-analyze")
-needs_analyze = pytest.mark.skipif(ANALYZE is None, reason="systemd-analyze not installed (Debian package systemd)")
+needs_analyze = pytest.mark.skipif(
+    ANALYZE is None, reason="systemd-analyze not installed (Debian package systemd)"
+)
 
 
 def _parse_unit(path: Path) -> dict[str, list[tuple[str, str]]]:
@@ -50,8 +52,14 @@ def _one(unit: dict[str, list[tuple[str, str]]], sec: str, key: str) -> str:
 
 def _verify(tmp: Path, *units: Path) -> subprocess.CompletedProcess[str]:
     assert ANALYZE is not None
-    return subprocess.run([ANALYZE, "verify", "--man=no", *map(str, units)], capture_output=True, text=True,
-                          timeout=60, cwd=tmp, check=False)
+    return subprocess.run(
+        [ANALYZE, "verify", "--man=no", *map(str, units)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        cwd=tmp,
+        check=False,
+    )
 
 
 def _installed_hil() -> str:
@@ -132,8 +140,13 @@ def _can0_commands() -> list[str]:
 
 
 def test_setup_script_matches_the_unit() -> None:
-    r = subprocess.run(["bash", str(ROOT / "tools" / "can0-setup.sh"), "--dry-run"], capture_output=True, text=True,
-                       timeout=10, check=True)
+    r = subprocess.run(
+        ["bash", str(ROOT / "tools" / "can0-setup.sh"), "--dry-run"],
+        capture_output=True,
+        text=True,
+        timeout=10,
+        check=True,
+    )
     lines = r.stdout.strip().splitlines()
     assert lines[0] == "ip link set can0 down"
     assert lines[1:] == _can0_commands()
@@ -141,8 +154,13 @@ def test_setup_script_matches_the_unit() -> None:
 
 def test_setup_script_refuses_bad_values() -> None:
     for args in (["--bitrate", "2000000"], ["--restart-ms", "x"], ["--bogus"]):
-        r = subprocess.run(["bash", str(ROOT / "tools" / "can0-setup.sh"), "--dry-run", *args], capture_output=True,
-                           text=True, timeout=10, check=False)
+        r = subprocess.run(
+            ["bash", str(ROOT / "tools" / "can0-setup.sh"), "--dry-run", *args],
+            capture_output=True,
+            text=True,
+            timeout=10,
+            check=False,
+        )
         assert r.returncode == 2 and "can0-setup:" in r.stderr
 
 
@@ -196,10 +214,16 @@ def test_network_keys_known_to_installed_networkd() -> None:
 
 
 def test_link_keys_known_to_installed_udevd() -> None:
-    candidates = [Path("/usr/lib/systemd/systemd-udevd"), Path("/lib/systemd/systemd-udevd"), Path("/usr/bin/udevadm")]
+    candidates = [
+        Path("/usr/lib/systemd/systemd-udevd"),
+        Path("/lib/systemd/systemd-udevd"),
+        Path("/usr/bin/udevadm"),
+    ]
     found = [p for p in candidates if p.exists()]
     if not found:
-        pytest.skip("systemd-udevd not installed here (container): the .link keys are checked on a full Debian only")
+        pytest.skip(
+            "systemd-udevd not installed here (container): the .link keys are checked on a full Debian only"
+        )
     assert any(_binary_knows(p, _keys(UNITS / "80-can0.link")) == [] for p in found)
 
 
@@ -227,5 +251,5 @@ def test_documentation_link_is_installed_by_the_instructions() -> None:
     docs = [v for k, v in _parse_unit(UNITS / "rehab-hil.service")["Unit"] if k == "Documentation"]
     for doc in docs:
         if doc.startswith("file://"):
-            path = doc[len("file://"):]
+            path = doc[len("file://") :]
             assert re.search(rf"^#\s+install .*{re.escape(path)}", text, re.M), f"{path} is never installed"

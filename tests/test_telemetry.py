@@ -56,9 +56,29 @@ def fill(ring: TelemetryRing, k: int) -> None:
 def test_default_fields_have_estimator_columns_and_units():
     f = default_fields(["rls", "rls_pc"])
     lay = RecordLayout(f)
-    for name in ("t_s", "theta_rad", "dtheta_rad_s", "ddtheta_rad_s2", "theta_ref_rad", "current_ref_a", "current_a",
-                 "torque_nm", "tau_rec_nm", "y_nm", "ff_nm", "support_level", "state_code", "wake_us", "cost_us",
-                 "statusword", "rls.j_h_kgm2", "rls.g_h_nm", "rls.var_j_h", "rls.var_g_h", "rls_pc.j_h_kgm2"):
+    for name in (
+        "t_s",
+        "theta_rad",
+        "dtheta_rad_s",
+        "ddtheta_rad_s2",
+        "theta_ref_rad",
+        "current_ref_a",
+        "current_a",
+        "torque_nm",
+        "tau_rec_nm",
+        "y_nm",
+        "ff_nm",
+        "support_level",
+        "state_code",
+        "wake_us",
+        "cost_us",
+        "statusword",
+        "rls.j_h_kgm2",
+        "rls.g_h_nm",
+        "rls.var_j_h",
+        "rls.var_g_h",
+        "rls_pc.j_h_kgm2",
+    ):
         assert name in lay
     assert lay.units[lay.index("rls.j_h_kgm2")] == "kg m^2"
     assert lay.dtype.itemsize == lay.record_size == 8 * lay.n
@@ -142,7 +162,9 @@ def test_ring_bad_capacity():
 def test_session_round_trip_with_events_and_end(tmp_path: Path):
     ring = TelemetryRing(small_layout(), capacity=4096)
     meta = {"patient_id": "P0042", "config": {"loop": {"period_s": 0.001}}, "inf": float("inf")}
-    w = SessionWriter(tmp_path / "a.session", ring, metadata=meta, chunk_records=100, chunk_period_s=0.02).start()
+    w = SessionWriter(
+        tmp_path / "a.session", ring, metadata=meta, chunk_records=100, chunk_period_s=0.02
+    ).start()
     for k in range(1234):
         if k == 500:
             w.log_event({"kind": "transition", "from": "IDLE", "to": "HOLDING"})
@@ -297,7 +319,7 @@ def test_chunk_encoding_golden_layout():
     assert c[:4] == CHUNK_MAGIC
     magic, kind, flags, seq, first, n, length = struct.unpack_from("<4sHHIQII", c)
     assert (kind, flags, seq, first, n, length) == (1, 0, 3, 42, 1, 8)
-    assert struct.unpack_from("<I", c, 28 + 8)[0] == zlib.crc32(c[:28 + 8])
+    assert struct.unpack_from("<I", c, 28 + 8)[0] == zlib.crc32(c[: 28 + 8])
 
 
 # ---------------------------------------------------------------- crash safety for real
@@ -345,7 +367,9 @@ def test_kill_minus_9_loses_at_most_the_last_chunk(tmp_path: Path):
     assert after.end is None  # no clean close
     n = len(after.records)
     assert n >= len(before.records)
-    np.testing.assert_array_equal(after.records["tick"], np.arange(float(n)))  # contiguous prefix, uncorrupted
+    np.testing.assert_array_equal(
+        after.records["tick"], np.arange(float(n))
+    )  # contiguous prefix, uncorrupted
     np.testing.assert_array_equal(after.records["x"], 2.0 * np.arange(float(n)))
     assert after.header.metadata == {"child": True}
     # whatever is beyond the last valid chunk is less than one chunk
@@ -364,8 +388,15 @@ def test_can_trace_recorder_writes_python_can_logs(tmp_path: Path, suffix: str):
     t0 = time.time()
     for k in range(50):
         rec.on_frame(t0 + k * 0.001, 0x181, bytes([k, 1, 2, 3, 4, 5, 6, 7]), is_rx=True)
-        rec.on_message(can.Message(timestamp=t0 + k * 0.001 + 0.0005, arbitration_id=0x201,
-                                   data=bytes([k, 0, 0, 0, 0, 0]), is_extended_id=False, is_rx=False))
+        rec.on_message(
+            can.Message(
+                timestamp=t0 + k * 0.001 + 0.0005,
+                arbitration_id=0x201,
+                data=bytes([k, 0, 0, 0, 0, 0]),
+                is_extended_id=False,
+                is_rx=False,
+            )
+        )
     rec.close()
     msgs = list(can.LogReader(str(path)))
     assert len(msgs) == 100 and rec.written == 100 and rec.dropped == 0
@@ -432,7 +463,9 @@ def test_can_trace_process_records_the_bus_from_outside(tmp_path: Path):
         with can.Bus(interface="udp_multicast", channel=group, port=port) as bus:
             time.sleep(0.2)
             for k in range(30):
-                bus.send(can.Message(arbitration_id=0x200 + (k % 3), data=bytes([k]) * 4, is_extended_id=False))
+                bus.send(
+                    can.Message(arbitration_id=0x200 + (k % 3), data=bytes([k]) * 4, is_extended_id=False)
+                )
                 time.sleep(0.002)
             time.sleep(0.5)
     finally:
@@ -506,8 +539,14 @@ def test_v2_is_smaller_than_v1_on_the_same_records(tmp_path: Path):
     sizes = {}
     for version in (1, 2):
         ring = TelemetryRing(lay, capacity=4096)
-        w = SessionWriter(tmp_path / f"v{version}.rhs", ring, chunk_records=500, chunk_period_s=100.0,
-                          format_version=version, fsync=False)
+        w = SessionWriter(
+            tmp_path / f"v{version}.rhs",
+            ring,
+            chunk_records=500,
+            chunk_period_s=100.0,
+            format_version=version,
+            fsync=False,
+        )
         t = np.arange(3000) * 0.001
         for k in range(3000):  # smooth signals, as a session has
             row = ring.claim()
@@ -535,7 +574,11 @@ def test_a_version_1_file_written_by_the_old_code_still_reads(tmp_path: Path):
         fill(ring, k)
     w.close()
     old = read_session(tmp_path / "old.rhs")
-    assert old.header.version == 1 and old.header.raw["dtype"] == "<f8" and "chunk_encoding" not in old.header.raw
+    assert (
+        old.header.version == 1
+        and old.header.raw["dtype"] == "<f8"
+        and "chunk_encoding" not in old.header.raw
+    )
     np.testing.assert_array_equal(old.records["x"], 2.0 * np.arange(25.0))
 
 
@@ -547,10 +590,14 @@ def test_record_payload_golden_layout():
     raw = zlib.decompress(payload)
     a = struct.pack("<2d", 1.0, 3.0)
     b = struct.pack("<2f", 2.0, 4.0)
-    want = bytes(a[i + 8 * r] for i in range(8) for r in range(2)) + bytes(b[i + 4 * r] for i in range(4) for r in range(2))
+    want = bytes(a[i + 8 * r] for i in range(8) for r in range(2)) + bytes(
+        b[i + 4 * r] for i in range(4) for r in range(2)
+    )
     assert raw == want
     rec = decode_records(lay, payload, 2, flags)
-    assert rec["a"].tolist() == [1.0, 3.0] and rec["b"].tolist() == [2.0, 4.0] and rec.dtype["b"] == np.float32
+    assert (
+        rec["a"].tolist() == [1.0, 3.0] and rec["b"].tolist() == [2.0, 4.0] and rec.dtype["b"] == np.float32
+    )
     with pytest.raises(ValueError, match="records need"):
         decode_records(lay, payload, 3, flags)
 
@@ -559,17 +606,28 @@ def test_a_record_chunk_that_does_not_inflate_ends_the_valid_prefix(tmp_path: Pa
     p = tmp_path / "z.rhs"
     _write_session(p, 200, 100)
     data = p.read_bytes()
-    bad = encode_chunk(KIND_RECORDS, 2, 200, 100, b"not zlib at all", CHUNK_ZLIB | CHUNK_SHUFFLE)  # a valid CRC
+    bad = encode_chunk(
+        KIND_RECORDS, 2, 200, 100, b"not zlib at all", CHUNK_ZLIB | CHUNK_SHUFFLE
+    )  # a valid CRC
     p.write_bytes(data + bad)
     s = read_session(p)
     assert s.torn_tail and "bad record payload" in s.tail_reason and len(s.records) == 200
     np.testing.assert_array_equal(s.records["tick"], np.arange(200.0))
 
 
-def test_writer_warns_when_the_file_grows_and_records_its_cost(tmp_path: Path, caplog: pytest.LogCaptureFixture):
+def test_writer_warns_when_the_file_grows_and_records_its_cost(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+):
     ring = TelemetryRing(small_layout(), 4096)
-    w = SessionWriter(tmp_path / "big.rhs", ring, chunk_records=100, chunk_period_s=100.0, warn_bytes=2000,
-                      min_free_bytes=1 << 62, fsync=False)
+    w = SessionWriter(
+        tmp_path / "big.rhs",
+        ring,
+        chunk_records=100,
+        chunk_period_s=100.0,
+        warn_bytes=2000,
+        min_free_bytes=1 << 62,
+        fsync=False,
+    )
     with caplog.at_level("WARNING", logger="hil.service.telemetry"):
         for k in range(3000):
             fill(ring, k)
@@ -587,6 +645,8 @@ def test_a_garbled_record_count_cannot_make_the_reader_allocate_a_huge_array(tmp
     _write_session(p, 200, 100)
     data = p.read_bytes()
     # a CRC-valid chunk that claims 4e9 records in 15 bytes
-    p.write_bytes(data + encode_chunk(KIND_RECORDS, 2, 200, 0xFFFFFFF0, b"x" * 15, CHUNK_ZLIB | CHUNK_SHUFFLE))
+    p.write_bytes(
+        data + encode_chunk(KIND_RECORDS, 2, 200, 0xFFFFFFF0, b"x" * 15, CHUNK_ZLIB | CHUNK_SHUFFLE)
+    )
     s = read_session(p)
     assert s.torn_tail and "bad record payload" in s.tail_reason and len(s.records) == 200

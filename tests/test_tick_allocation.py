@@ -43,13 +43,19 @@ N = 2000
 LIBRARY_STAGES = ("drive.poll", "drive.send_sync")
 
 
-def _service(sim_factory: Any, mcast_group: str, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> HilService:
+def _service(
+    sim_factory: Any, mcast_group: str, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> HilService:
     monkeypatch.setenv("CAN_CONFIG", json.dumps({"port": random.randrange(20000, 60000)}))
     sim_cfg = tmp_path / "sim.yaml"
     sim_cfg.write_text(yaml.safe_dump({"sim": {"theta0_rad": -0.7, "theta_min_rad": -0.7}}), encoding="utf-8")
     sim_factory("udp_multicast", mcast_group, config=sim_cfg, lockstep=True)
-    cfg = service_config("unused", tmp_path, bus={"interface": "udp_multicast", "channel": mcast_group},
-                         telemetry={"record": False})  # estimators: the default runs all five
+    cfg = service_config(
+        "unused",
+        tmp_path,
+        bus={"interface": "udp_multicast", "channel": mcast_group},
+        telemetry={"record": False},
+    )  # estimators: the default runs all five
     return HilService(cfg, install_signal_handlers=False)
 
 
@@ -185,8 +191,12 @@ def measure(svc: HilService, n: int = N, per_stage: bool = False) -> dict[str, A
         "traced_memory_growth_bytes": cur1 - cur0,  # includes the snapshots' own Python objects
         "retained_bytes": sum(d.size_diff for d in diff),
         "retained_top": retained[:10],
-        "transient_bytes_per_tick": {"median": srt[n // 2], "p99": srt[int(n * 0.99)], "max": srt[-1],
-                                     "ticks_allocating": sum(1 for b in per_tick if b)},
+        "transient_bytes_per_tick": {
+            "median": srt[n // 2],
+            "p99": srt[int(n * 0.99)],
+            "max": srt[-1],
+            "ticks_allocating": sum(1 for b in per_tick if b),
+        },
         "stage_bytes_per_tick": {k: v / n for k, v in sorted(meter.bytes.items(), key=lambda kv: -kv[1])},
         "stage_calls_per_tick": {k: v / n for k, v in meter.calls.items()},
         "est_updates": svc.est_updates,
@@ -205,7 +215,9 @@ def net_stage_bytes(staged: dict[str, Any], noise_per_call: float) -> dict[str, 
     return out
 
 
-def run_measurement(sim_factory: Any, mcast_group: str, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> dict:
+def run_measurement(
+    sim_factory: Any, mcast_group: str, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> dict:
     svc = _service(sim_factory, mcast_group, tmp_path, monkeypatch)
     try:
         open_and_start(svc)
@@ -219,13 +231,18 @@ def run_measurement(sim_factory: Any, mcast_group: str, tmp_path: Path, monkeypa
     finally:
         svc.close()
     noise = staged["stage_bytes_per_tick"].pop("noop") / staged["stage_calls_per_tick"].pop("noop")
-    return {"whole_tick": whole, "by_stage": staged, "meter_noise_bytes_per_call": noise,
-            "net_stage_bytes_per_tick": net_stage_bytes(staged, noise)}
+    return {
+        "whole_tick": whole,
+        "by_stage": staged,
+        "meter_noise_bytes_per_call": noise,
+        "net_stage_bytes_per_tick": net_stage_bytes(staged, noise),
+    }
 
 
 @pytest.mark.multiprocess
-def test_tick_allocation_measured_by_tracemalloc(sim_factory: Any, mcast_group: str, tmp_path: Path,
-                                                 monkeypatch: pytest.MonkeyPatch, capsys: Any) -> None:
+def test_tick_allocation_measured_by_tracemalloc(
+    sim_factory: Any, mcast_group: str, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: Any
+) -> None:
     res = run_measurement(sim_factory, mcast_group, tmp_path, monkeypatch)
     with capsys.disabled():
         print("\n" + json.dumps(res, indent=1))
@@ -233,7 +250,9 @@ def test_tick_allocation_measured_by_tracemalloc(sim_factory: Any, mcast_group: 
     # nothing is retained per tick: a few blocks over 2000 ticks (lazily created state), not 2000
     assert whole["retained_bytes"] < 4096, whole["retained_top"]
     net = res["net_stage_bytes_per_tick"]
-    assert set(net) >= {"drive.poll", "drive.send_sync", "rtob", "pid", "supervisor.observe", "ring.claim"}, net
+    assert set(net) >= {"drive.poll", "drive.send_sync", "rtob", "pid", "supervisor.observe", "ring.claim"}, (
+        net
+    )
     # Our own stages: at most a small object or two per tick each (a counter past 256 is a new
     # 32-byte int per increment: CPython caches only -5..256), and little in all.
     ours = {k: v for k, v in net.items() if k not in LIBRARY_STAGES}

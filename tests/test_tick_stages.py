@@ -39,9 +39,25 @@ def _ruff() -> str:
 
 
 def _complex(paths: list[str], limit: int) -> list[str]:
-    r = subprocess.run([_ruff(), "check", "--no-cache", "--ignore-noqa", "--select", "C901", "--config",
-                        f"lint.mccabe.max-complexity={limit}", "--output-format", "concise", *paths],
-                       cwd=ROOT, capture_output=True, text=True, timeout=120)
+    r = subprocess.run(
+        [
+            _ruff(),
+            "check",
+            "--no-cache",
+            "--ignore-noqa",
+            "--select",
+            "C901",
+            "--config",
+            f"lint.mccabe.max-complexity={limit}",
+            "--output-format",
+            "concise",
+            *paths,
+        ],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert r.returncode in (0, 1) and not r.stderr.strip(), r.stderr  # 2: ruff itself failed
     return [ln for ln in r.stdout.splitlines() if "C901" in ln]
 
@@ -73,8 +89,11 @@ def test_every_stage_is_marked_realtime() -> None:
         importlib.import_module(f"hil.service.tick.{m}")
     fns = _stage_functions()
     assert len(fns) >= 12, [f.name for _, f in fns]
-    unmarked = [f"hil.service.tick.{m}:{f.name}" for m, f in fns
-                if f"hil.service.tick.{m}:{f.name}" not in hotpath.REGISTRY]
+    unmarked = [
+        f"hil.service.tick.{m}:{f.name}"
+        for m, f in fns
+        if f"hil.service.tick.{m}:{f.name}" not in hotpath.REGISTRY
+    ]
     assert not unmarked, unmarked
 
 
@@ -85,8 +104,12 @@ def test_stages_use_only_the_frames_slots() -> None:
         if "fr" not in [a.arg for a in fn.args.args]:
             continue
         for node in ast.walk(fn):
-            if isinstance(node, ast.Attribute) and isinstance(node.value, ast.Name) and node.value.id == "fr" \
-                    and node.attr not in slots:
+            if (
+                isinstance(node, ast.Attribute)
+                and isinstance(node.value, ast.Name)
+                and node.value.id == "fr"
+                and node.attr not in slots
+            ):
                 bad.append(f"{m}.{fn.name}:{node.lineno}: fr.{node.attr}")
     assert not bad, bad
 

@@ -37,7 +37,7 @@ def test_a_late_tick_leaves_its_own_slot_empty() -> None:
 
 def test_a_drifting_relative_loop_loses_slots_to_drift() -> None:
     # start k = k * 1.01 ms: after 1000 ticks it has drifted 10 periods
-    starts = (np.arange(1000, dtype=np.int64) * (P + P // 100))
+    starts = np.arange(1000, dtype=np.int64) * (P + P // 100)
     # the last tick (999 x 1.01 ms = 1008.99 ms) is nearest slot 1009: 1010 slots, 1000 ticks
     assert int(BENCH._lost_slots(starts, P).sum()) == 10
 

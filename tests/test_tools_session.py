@@ -23,7 +23,7 @@ BIAS = REPO / "tools" / "session_bias.py"
 
 # The same recording code runs in-process and in the child that gets kill -9'ed. It writes records
 # exactly as the service does (DESIGN.md record, est_update, estimator columns, reset events).
-RECORDER = r'''
+RECORDER = r"""
 import math, random, sys, time
 from hil.core.estimators import make_estimator
 from hil.service.telemetry import RecordLayout, SessionWriter, TelemetryRing, default_fields
@@ -84,11 +84,13 @@ def record(path, n_ticks, lam=0.9998, forever=False, seed=1, chunk_records=250):
 
 if __name__ == "__main__":
     record(sys.argv[1], 0, forever=True)
-'''
+"""
 
 
 def _run(*args: str | Path, timeout: float = 120) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, *map(str, args)], capture_output=True, text=True, timeout=timeout, cwd=REPO)
+    return subprocess.run(
+        [sys.executable, *map(str, args)], capture_output=True, text=True, timeout=timeout, cwd=REPO
+    )
 
 
 def _record(path: Path, n: int, **kw) -> None:
@@ -199,7 +201,13 @@ def test_plot_session_writes_pngs(tmp_path: Path, session_file: Path):
     res = _run(PLOT, session_file, "--out", out, "--json", timeout=180)
     assert res.returncode == 0, res.stderr
     files = [Path(f) for f in json.loads(res.stdout)["files"]]
-    assert {f.name for f in files} == {"angle.png", "estimates.png", "feedforward.png", "state.png", "loop.png"}
+    assert {f.name for f in files} == {
+        "angle.png",
+        "estimates.png",
+        "feedforward.png",
+        "state.png",
+        "loop.png",
+    }
     for f in files:
         data = f.read_bytes()
         assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 5000
@@ -231,12 +239,17 @@ def test_bench_session_size_prints_before_and_after(session_file: Path):
     assert rep["records"] == 4000 and rep["rate_hz"] == 1000.0
     v1, v2 = rep["v1"], rep["v2"]
     assert v1["format_version"] == 1 and v2["format_version"] == 2 and v1["chunks"] == v2["chunks"] == 16
-    assert v1["bytes_per_record"] == pytest.approx(33 * 8 + 33 * 16 / 4000, abs=0.1)  # 33 float64, chunk framing, events
+    assert v1["bytes_per_record"] == pytest.approx(
+        33 * 8 + 33 * 16 / 4000, abs=0.1
+    )  # 33 float64, chunk framing, events
     assert v2["bytes_per_record"] < 0.75 * v1["bytes_per_record"]
     assert v1["bytes_per_hour"] > 3600 * 1000 * 256
     assert rep["float64_fields_identical"] is True and rep["float32_fields"] == 14
     for fmt in (v1, v2):
-        assert fmt["chunk_total_ms"]["median"] >= 0 and fmt["chunk_total_ms"]["p99"] >= fmt["chunk_total_ms"]["median"]
+        assert (
+            fmt["chunk_total_ms"]["median"] >= 0
+            and fmt["chunk_total_ms"]["p99"] >= fmt["chunk_total_ms"]["median"]
+        )
     bad = _run(REPO / "tools" / "bench_session_size.py", REPO / "nope.rhs")
     assert bad.returncode == 2 and "no such file" in bad.stderr
 
@@ -250,21 +263,47 @@ def _plot_module():
 def test_plot_session_uses_the_header_truth_titles_and_the_applied_feedforward(tmp_path: Path):
     from hil.service.telemetry import Field, RecordLayout, SessionWriter, TelemetryRing
 
-    lay = RecordLayout(tuple(Field(n, "1") for n in (
-        "t_s", "theta_rad", "cos_theta", "ff_nm", "ff_active", "rls.j_h_kgm2", "rls.g_h_nm", "wake_us", "cost_us")))
+    lay = RecordLayout(
+        tuple(
+            Field(n, "1")
+            for n in (
+                "t_s",
+                "theta_rad",
+                "cos_theta",
+                "ff_nm",
+                "ff_active",
+                "rls.j_h_kgm2",
+                "rls.g_h_nm",
+                "wake_us",
+                "cost_us",
+            )
+        )
+    )
     ring = TelemetryRing(lay, 1024)
-    meta = {"dt_s": 0.001, "robot_nominal": {"g_r_nm": 0.981},
-            "config": {"sim": {"patient": {"j_h_kgm2": 0.05, "g_h_nm": 3.0, "label": "test arm"}}}}
+    meta = {
+        "dt_s": 0.001,
+        "robot_nominal": {"g_r_nm": 0.981},
+        "config": {"sim": {"patient": {"j_h_kgm2": 0.05, "g_h_nm": 3.0, "label": "test arm"}}},
+    }
     p = tmp_path / "session-20261218T010203.000000Z-1.rhs"
-    w = SessionWriter(p, ring, metadata=meta, chunk_records=100, chunk_period_s=100.0, fsync=False,
-                      created_at="2026-12-18T01:02:03.000+00:00")
+    w = SessionWriter(
+        p,
+        ring,
+        metadata=meta,
+        chunk_records=100,
+        chunk_period_s=100.0,
+        fsync=False,
+        created_at="2026-12-18T01:02:03.000+00:00",
+    )
     w.log_event({"kind": "session_start", "patient_id": "P0042"})
     for k in range(600):
         th = 0.3 * math.sin(k * 0.01)
         active = k >= 300
         row = ring.claim()
         row[0], row[1], row[2] = k * 0.001, th, math.cos(th)
-        row[3] = 0.981 * math.cos(th) + (2.5 * math.cos(th) if active else 0.0)  # the robot's part is always on
+        row[3] = 0.981 * math.cos(th) + (
+            2.5 * math.cos(th) if active else 0.0
+        )  # the robot's part is always on
         row[4] = 1.0 if active else 0.0
         row[5], row[6], row[7], row[8] = 0.04, 2.9, float(k % 5), 200.0
         ring.commit()
@@ -280,5 +319,9 @@ def test_plot_session_uses_the_header_truth_titles_and_the_applied_feedforward(t
     assert np.all(human[:300] == 0.0) and np.all(human[300:] > 2.0)  # "on" where the human part is applied
     np.testing.assert_allclose(robot, 0.981 * s.records["cos_theta"], atol=1e-6)
     files = mod.plot_session(s, tmp_path / "plots")
-    assert {f.name for f in files} == {"estimates.png", "feedforward.png", "loop.png"}  # no theta_ref: no angle.png
+    assert {f.name for f in files} == {
+        "estimates.png",
+        "feedforward.png",
+        "loop.png",
+    }  # no theta_ref: no angle.png
     assert mod.LABELS["wake_us"] == "wake-up latency (µs)"

@@ -17,8 +17,10 @@ import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
 SCRIPT = ROOT / "tools" / "uml-vcan.sh"
-PROBE = ("import socket, sys; s = socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW); "
-         "s.bind(('vcan0',)); s.send(bytes(16)); print('AF_CAN ok'); sys.exit(int(sys.argv[1]))")
+PROBE = (
+    "import socket, sys; s = socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW); "
+    "s.bind(('vcan0',)); s.send(bytes(16)); print('AF_CAN ok'); sys.exit(int(sys.argv[1]))"
+)
 
 pytestmark = [pytest.mark.slow, pytest.mark.multiprocess]
 
@@ -31,7 +33,9 @@ def _run(*args: str, timeout: float = 120) -> subprocess.CompletedProcess[str]:
 def uml_works() -> None:
     out = _run("--timeout", "60", "--", sys.executable, "-c", PROBE, "0")
     if out.returncode == 125 and "XSAVE" in out.stderr:
-        pytest.fail("the UML kernel cannot run on this CPU: run tools/uml-vcan.sh --install-kernel\n" + out.stderr)
+        pytest.fail(
+            "the UML kernel cannot run on this CPU: run tools/uml-vcan.sh --install-kernel\n" + out.stderr
+        )
     assert out.returncode == 0, out.stdout + out.stderr
 
 
@@ -69,19 +73,22 @@ def test_candump_shows_sync_rpdo_tpdo_at_the_period(require_socketcan, sim_facto
 
     period_s = 0.004
     sim = sim_factory("socketcan", require_socketcan, config=ROOT / "tests" / "data" / "sim_inertia.yaml")
-    dump = subprocess.Popen(["stdbuf", "-oL", "candump", "-t", "a", require_socketcan], stdout=subprocess.PIPE,
-                            text=True)
+    dump = subprocess.Popen(
+        ["stdbuf", "-oL", "candump", "-t", "a", require_socketcan], stdout=subprocess.PIPE, text=True
+    )
     # This test is about the frames' period, not the watchdogs: inside UML a round trip costs
     # ~160 us per frame and wake-ups are coarse, so the 5 ms TPDO watchdog and the drive's 0.1 s
     # consumer heartbeat (a miss sends the drive to pre-operational: no more TPDOs) would trip
     # now and then. The heartbeat reaction has its own test in test_drive_contract.py.
-    drv = Cia402Drive(BusConfig("socketcan", require_socketcan),
-                      Cia402Config(tpdo_timeout_s=0.1, drive_heartbeat_timeout_s=1.0),
-                      period_s=period_s, lockstep=False)
+    drv = Cia402Drive(
+        BusConfig("socketcan", require_socketcan),
+        Cia402Config(tpdo_timeout_s=0.1, drive_heartbeat_timeout_s=1.0),
+        period_s=period_s,
+        lockstep=False,
+    )
     try:
         drv.open()
         drv.request_enable()
-
 
         next_t = time.monotonic()
         for _ in range(500):  # real time: SYNC on the master's clock, absolute deadlines

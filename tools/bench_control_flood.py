@@ -50,8 +50,12 @@ def counters(sock: Path) -> dict[str, Any]:
 def phase(a: dict[str, Any], b: dict[str, Any]) -> dict[str, Any]:
     ticks = b["ticks"] - a["ticks"]
     missed = b["missed"] - a["missed"]
-    return {"ticks": ticks, "missed": missed, "missed_fraction": missed / ticks if ticks else None,
-            "wake_p99_us_whole_run_at_end": b["wake_p99_us"]}
+    return {
+        "ticks": ticks,
+        "missed": missed,
+        "missed_fraction": missed / ticks if ticks else None,
+        "wake_p99_us_whole_run_at_end": b["wake_p99_us"],
+    }
 
 
 def flooder(sock: Path, rate: float, stop: threading.Event, sent: list[int]) -> None:

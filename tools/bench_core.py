@@ -44,7 +44,9 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--samples", type=int, default=6000)
     ap.add_argument("--repeat", type=int, default=5)
-    ap.add_argument("--state-filter", default="kalman_ca", help="state filter kind in the tick (default kalman_ca)")
+    ap.add_argument(
+        "--state-filter", default="kalman_ca", help="state filter kind in the tick (default kalman_ca)"
+    )
     args = ap.parse_args(argv)
     cfg = SimConfig(scenario="realistic", duration_s=args.samples * 0.001)
     run = simulate_run(cfg, 0)
@@ -119,11 +121,20 @@ def main(argv: list[str] | None = None) -> int:
                 for e in ests:
                     e.update(filt.ddtheta_rad_s2, c, yk)
                 traj.evaluate(k * 0.001)
-                a_ref = pid.update(traj.theta_ref_rad, traj.dtheta_ref_rad_s, filt.theta_rad, filt.dtheta_rad_s,
-                                   traj.ddtheta_ref_rad_s2)
+                a_ref = pid.update(
+                    traj.theta_ref_rad,
+                    traj.dtheta_ref_rad_s,
+                    filt.theta_rad,
+                    filt.dtheta_rad_s,
+                    traj.ddtheta_ref_rad_s2,
+                )
                 current_reference_a(a_ref, j_n, k_t, g_r * c)
                 tick.append(pc() - t0)
-        out["tick"] = {"state_filter": args.state_filter, "estimators": sorted(ESTIMATORS), **_stats(tick, overhead)}
+        out["tick"] = {
+            "state_filter": args.state_filter,
+            "estimators": sorted(ESTIMATORS),
+            **_stats(tick, overhead),
+        }
     finally:
         gc.enable()
     print(json.dumps(out, indent=2))

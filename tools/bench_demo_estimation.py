@@ -37,8 +37,12 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def baseline(duration_s: float) -> dict[str, Any] | None:
     """``tools/bench_stalls.py``'s JSON for this host, now (None if it fails)."""
-    r = subprocess.run([sys.executable, str(ROOT / "tools/bench_stalls.py"), "--duration-s", str(duration_s)],
-                       capture_output=True, text=True, timeout=duration_s * 4 + 60)
+    r = subprocess.run(
+        [sys.executable, str(ROOT / "tools/bench_stalls.py"), "--duration-s", str(duration_s)],
+        capture_output=True,
+        text=True,
+        timeout=duration_s * 4 + 60,
+    )
     try:
         return json.loads(r.stdout)
     except ValueError:
@@ -54,8 +58,10 @@ def one_run(duration_s: float, stall_pct: float, seed: int) -> dict[str, Any]:
 
     ns = argparse.Namespace(config=None, patient=None, duration=duration_s, lockstep=False)
     doc, src = build_doc(ns)
-    doc["bus"] = dict(doc["bus"], port=random.Random(seed * 7919 + int(stall_pct * 10) + time.time_ns()).randrange(
-        20000, 60000))
+    doc["bus"] = dict(
+        doc["bus"],
+        port=random.Random(seed * 7919 + int(stall_pct * 10) + time.time_ns()).randrange(20000, 60000),
+    )
     work = Path(tempfile.mkdtemp(prefix="bench-demo-est-"))
     doc["control"] = {"enabled": False}
     doc["telemetry"] = {"record": False, "data_dir": str(work / "data")}
@@ -66,8 +72,9 @@ def one_run(duration_s: float, stall_pct: float, seed: int) -> dict[str, Any]:
     cfg_path = work / "effective.yaml"
     cfg_path.write_text(yaml.safe_dump(doc, sort_keys=False), encoding="utf-8")
     truth = (cfg.sim.patient.j_h_kgm2, cfg.sim.patient.g_h_nm)
-    sim = start_sim_drive_process(cfg_path, interface=cfg.bus.interface, channel=cfg.bus.channel, lockstep=False,
-                                  ready_timeout_s=20.0)
+    sim = start_sim_drive_process(
+        cfg_path, interface=cfg.bus.interface, channel=cfg.bus.channel, lockstep=False, ready_timeout_s=20.0
+    )
     # as hil demo: the drive one SCHED_FIFO priority below the service where permitted (else the
     # service's FIFO loop starves it on a loaded 2-core machine)
     _set_fifo(sim.pid, ((doc.get("loop") or {}).get("realtime") or {}).get("priority"))
@@ -75,20 +82,39 @@ def one_run(duration_s: float, stall_pct: float, seed: int) -> dict[str, Any]:
     try:
         svc = HilService(cfg, duration_s=duration_s, install_signal_handlers=False)
         if stall_pct > 0:
-            svc.stalls = StallInjector(StallPlan(seed=seed, fraction=stall_pct / 100.0, stall_s=0.03), dt_s=cfg.dt_s)
+            svc.stalls = StallInjector(
+                StallPlan(seed=seed, fraction=stall_pct / 100.0, stall_s=0.03), dt_s=cfg.dt_s
+            )
         svc.open()
         summary = svc.run()
     finally:
         if svc is not None:
             svc.close()
         stop_process(sim)
-    est = {n: {"j_h_err_pct": 100.0 * (e["j_h"] / truth[0] - 1.0), "g_h_err_pct": 100.0 * (e["g_h"] / truth[1] - 1.0),
-               "diverged": e.get("diverged")} for n, e in summary["estimates"].items()}
-    return {"stall_pct": stall_pct, "seed": seed, "duration_s": duration_s, "ff_estimator": svc.ff_estimator.name,
-            "estimates": est, "final_state": summary["final_state"], "final_reason": summary.get("final_reason"),
-            "loop": {k: summary["loop"].get(k) for k in ("ticks", "missed", "wake_p50_us", "wake_p99_us", "wake_max_us")},
-            "stalls": svc.stalls.summary() if svc.stalls else None, "irregular_samples": svc.irregular_samples,
-            "ff_ever_trusted": summary["feedforward"].get("ever_trusted")}
+    est = {
+        n: {
+            "j_h_err_pct": 100.0 * (e["j_h"] / truth[0] - 1.0),
+            "g_h_err_pct": 100.0 * (e["g_h"] / truth[1] - 1.0),
+            "diverged": e.get("diverged"),
+        }
+        for n, e in summary["estimates"].items()
+    }
+    return {
+        "stall_pct": stall_pct,
+        "seed": seed,
+        "duration_s": duration_s,
+        "ff_estimator": svc.ff_estimator.name,
+        "estimates": est,
+        "final_state": summary["final_state"],
+        "final_reason": summary.get("final_reason"),
+        "loop": {
+            k: summary["loop"].get(k)
+            for k in ("ticks", "missed", "wake_p50_us", "wake_p99_us", "wake_max_us")
+        },
+        "stalls": svc.stalls.summary() if svc.stalls else None,
+        "irregular_samples": svc.irregular_samples,
+        "ff_ever_trusted": summary["feedforward"].get("ever_trusted"),
+    }
 
 
 def main() -> int:
@@ -96,7 +122,9 @@ def main() -> int:
     ap.add_argument("--duration", type=float, default=20.0, help="service run length (s), default 20")
     ap.add_argument("--stall-pct", default="0,10", help="comma list of stalled fractions (%%), default 0,10")
     ap.add_argument("--seeds", type=int, default=1, help="runs per stall fraction (stall seeds 0..N-1)")
-    ap.add_argument("--baseline-s", type=float, default=5.0, help="tools/bench_stalls.py duration (s); 0 = skip")
+    ap.add_argument(
+        "--baseline-s", type=float, default=5.0, help="tools/bench_stalls.py duration (s); 0 = skip"
+    )
     ap.add_argument("--json", help="write the JSON here instead of stdout")
     args = ap.parse_args()
     out: dict[str, Any] = {"args": vars(args)}
@@ -105,7 +133,9 @@ def main() -> int:
     for pct in (float(x) for x in args.stall_pct.split(",") if x.strip()):
         for s in range(args.seeds):
             runs.append(one_run(args.duration, pct, s))
-            sys.stderr.write(json.dumps({k: runs[-1][k] for k in ("stall_pct", "seed", "final_state")}) + "\n")
+            sys.stderr.write(
+                json.dumps({k: runs[-1][k] for k in ("stall_pct", "seed", "final_state")}) + "\n"
+            )
     out["runs"] = runs
     out["baseline_after"] = baseline(args.baseline_s) if args.baseline_s > 0 else None
     text = json.dumps(out, indent=1, default=str)

@@ -120,7 +120,9 @@ def _offline_drive(cfg: Cia402Config, period_s: float) -> Cia402Drive:
 def bench_cost(ticks: int, cfg: Cia402Config, period_s: float) -> dict[str, Any]:
     d = _offline_drive(cfg, period_s)
     ids = c.cob_ids(cfg.node_id)
-    tpdo1 = can.Message(arbitration_id=ids.tpdo1, data=c.encode_tpdo1(0x1237, 12345, 321), is_extended_id=False)
+    tpdo1 = can.Message(
+        arbitration_id=ids.tpdo1, data=c.encode_tpdo1(0x1237, 12345, 321), is_extended_id=False
+    )
     tpdo2 = can.Message(arbitration_id=ids.tpdo2, data=c.encode_tpdo2(-150, 2142), is_extended_id=False)
     handle = d._handle  # noqa: SLF001
     nextcw = d._next_controlword  # noqa: SLF001
@@ -158,8 +160,14 @@ def bench_bus(ticks: int, cfg: Cia402Config, period_s: float) -> dict[str, Any]:
     cfg = dataclasses.replace(cfg, drive_heartbeat_timeout_s=max(cfg.drive_heartbeat_timeout_s, 1.0))
     channel = f"bench-{uuid.uuid4().hex}"
     bus_cfg = BusConfig(interface="virtual", channel=channel)
-    sim = SimDrive(bus_cfg, SimDriveConfig(lockstep=True, period_s=period_s,
-                                            producer_heartbeat_ms=round(cfg.drive_producer_heartbeat_s * 1000)))
+    sim = SimDrive(
+        bus_cfg,
+        SimDriveConfig(
+            lockstep=True,
+            period_s=period_s,
+            producer_heartbeat_ms=round(cfg.drive_producer_heartbeat_s * 1000),
+        ),
+    )
     sim.start()
     listener = None
     try:
@@ -184,9 +192,14 @@ def bench_bus(ticks: int, cfg: Cia402Config, period_s: float) -> dict[str, Any]:
             finally:
                 gc.enable()
             counts: dict[str, int] = {}
-            names = {c.COB_SYNC: "sync", d._ids.rpdo1: "rpdo1", d._ids.tpdo1: "tpdo1",  # noqa: SLF001
-                     d._ids.tpdo2: "tpdo2", d._ids.heartbeat: "drive_heartbeat",  # noqa: SLF001
-                     c.COB_HEARTBEAT_BASE + cfg.master_node_id: "master_heartbeat"}
+            names = {
+                c.COB_SYNC: "sync",
+                d._ids.rpdo1: "rpdo1",
+                d._ids.tpdo1: "tpdo1",  # noqa: SLF001
+                d._ids.tpdo2: "tpdo2",
+                d._ids.heartbeat: "drive_heartbeat",  # noqa: SLF001
+                c.COB_HEARTBEAT_BASE + cfg.master_node_id: "master_heartbeat",
+            }
             while (m := listener.recv(0.0)) is not None:
                 key = names.get(m.arbitration_id, f"0x{m.arbitration_id:03X}")
                 counts[key] = counts.get(key, 0) + 1
@@ -212,8 +225,18 @@ def _profile_layouts(name: str) -> Any:
     return PROFILES[name], cfg.resolve_profile(cfg.load_od())
 
 
-def bus_budget(profile: Any, *, rate_hz: float, bitrates: list[int], axes: list[int], n_hb: int, m_hb: int,
-               max_load: float, measured: dict[str, int] | None = None, measured_ticks: int = 0) -> dict[str, Any]:
+def bus_budget(
+    profile: Any,
+    *,
+    rate_hz: float,
+    bitrates: list[int],
+    axes: list[int],
+    n_hb: int,
+    m_hb: int,
+    max_load: float,
+    measured: dict[str, int] | None = None,
+    measured_ticks: int = 0,
+) -> dict[str, Any]:
     """Bus load per (bitrate, axes), worst-case stuffing; see the module docstring."""
     ids = c.cob_ids(1)
     per_axis = {  # frames per tick, bits per frame (worst case), for one drive
@@ -239,8 +262,11 @@ def bus_budget(profile: Any, *, rate_hz: float, bitrates: list[int], axes: list[
             bits = bits_shared + n * bits_axis
             load = bits * rate_hz / br
             row: dict[str, Any] = {
-                "bitrate_bps": br, "axes": n,
-                "frames_per_tick": round(sum(r for r, _ in shared.values()) + n * sum(r for r, _ in per_axis.values()), 4),
+                "bitrate_bps": br,
+                "axes": n,
+                "frames_per_tick": round(
+                    sum(r for r, _ in shared.values()) + n * sum(r for r, _ in per_axis.values()), 4
+                ),
                 "bits_per_tick_worst": round(bits, 1),
                 "load_worst": round(load, 4),
                 "holds": load <= max_load,
@@ -264,10 +290,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--ticks", type=int, default=20000)
     ap.add_argument("--rate-hz", type=float, default=1000.0)
     ap.add_argument("--bitrate", type=int, default=1_000_000)
-    ap.add_argument("--measure-bus", action="store_true",
-                    help="also run against the simulated drive on a virtual bus")
-    ap.add_argument("--profile", choices=("epos4", "generic"), default="epos4",
-                    help="drive profile whose PDO layout sets the frame sizes of bus_budget")
+    ap.add_argument(
+        "--measure-bus", action="store_true", help="also run against the simulated drive on a virtual bus"
+    )
+    ap.add_argument(
+        "--profile",
+        choices=("epos4", "generic"),
+        default="epos4",
+        help="drive profile whose PDO layout sets the frame sizes of bus_budget",
+    )
     ap.add_argument("--bitrates", type=int, nargs="+", default=[125_000, 250_000, 500_000, 1_000_000])
     ap.add_argument("--axes", type=int, nargs="+", default=[1, 2])
     ap.add_argument("--max-load", type=float, default=0.8, help="worst-case load that still holds the rate")
@@ -300,7 +331,7 @@ def main(argv: list[str] | None = None) -> int:
             "bits_per_tick": {k: round(v, 2) for k, v in bits.items()},
             "load_fraction": load,
             "formula": "bits = 47 + 8n (+ stuff bits: exact from the real bit stream; worst floor((34+8n-1)/4)); "
-                       "load = sum(frames/tick x bits) x rate / bitrate",
+            "load = sum(frames/tick x bits) x rate / bitrate",
         },
         "cost_us": {"encode_decode_per_tick": bench_cost(args.ticks, cfg, period_s)},
         "note": "timings are from a shared, noisy machine; medians/p99 are indicative only",
@@ -309,9 +340,17 @@ def main(argv: list[str] | None = None) -> int:
         result["bus_run"] = bench_bus(min(args.ticks, 5000), cfg, period_s)
     run = result.get("bus_run") or {}
     _spec, resolved = _profile_layouts(args.profile)
-    result["bus_budget"] = bus_budget(resolved, rate_hz=args.rate_hz, bitrates=args.bitrates, axes=args.axes,
-                                      n_hb=n_hb, m_hb=m_hb, max_load=args.max_load,
-                                      measured=run.get("frames_by_kind"), measured_ticks=run.get("ticks", 0))
+    result["bus_budget"] = bus_budget(
+        resolved,
+        rate_hz=args.rate_hz,
+        bitrates=args.bitrates,
+        axes=args.axes,
+        n_hb=n_hb,
+        m_hb=m_hb,
+        max_load=args.max_load,
+        measured=run.get("frames_by_kind"),
+        measured_ticks=run.get("ticks", 0),
+    )
     print(json.dumps(result, indent=2))
     return 0
 

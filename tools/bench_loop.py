@@ -89,8 +89,16 @@ def _apply_os(os_config: str) -> dict:
     return got
 
 
-def _worker(impl: str, period_s: float, duration_s: float, work_us: float, late_us: float, os_config: str,
-            out: str, spin_us: float | None = None) -> None:
+def _worker(
+    impl: str,
+    period_s: float,
+    duration_s: float,
+    work_us: float,
+    late_us: float,
+    os_config: str,
+    out: str,
+    spin_us: float | None = None,
+) -> None:
     n_max = int(duration_s / period_s) + 10
     wake = array("q", bytes(8 * n_max))
     cost = array("q", bytes(8 * n_max))
@@ -166,7 +174,9 @@ def _worker(impl: str, period_s: float, duration_s: float, work_us: float, late_
             while clock() < end_work:
                 pass
             end = clock()
-            next_deadline = d + period_ns if phase else int(round((loop.iteration_start_time + loop.dt) * 1e9))
+            next_deadline = (
+                d + period_ns if phase else int(round((loop.iteration_start_time + loop.dt) * 1e9))
+            )
             if end > next_deadline:
                 f |= 2
             wake[k] = w
@@ -185,8 +195,9 @@ def _worker(impl: str, period_s: float, duration_s: float, work_us: float, late_
         info["opensourceleg_version"] = getattr(opensourceleg, "__version__", "?")
     cpu1 = time.process_time()
     wall = (t_wall1 - t_wall0) * 1e-9
-    info.update(ticks=n, wall_s=wall, cpu_s=cpu1 - cpu0, skipped=skipped_total[0],
-                python=platform.python_version())
+    info.update(
+        ticks=n, wall_s=wall, cpu_s=cpu1 - cpu0, skipped=skipped_total[0], python=platform.python_version()
+    )
     with open(out, "wb") as fh:
         header = json.dumps(info).encode()
         fh.write(len(header).to_bytes(4, "little") + header)
@@ -201,16 +212,26 @@ def _worker(impl: str, period_s: float, duration_s: float, work_us: float, late_
 
 def _ensure_venv(log: list[str]) -> tuple[Path | None, str]:
     py = VENV / "bin" / "python"
-    probe = [str(py), "-c", "import opensourceleg.utilities.softrealtimeloop as m, opensourceleg; print(opensourceleg.__version__)"]
+    probe = [
+        str(py),
+        "-c",
+        "import opensourceleg.utilities.softrealtimeloop as m, opensourceleg; print(opensourceleg.__version__)",
+    ]
     if py.exists():
         r = subprocess.run(probe, capture_output=True, text=True, timeout=120)
         if r.returncode == 0:
             return py, r.stdout.strip()
     try:
         log.append(f"creating {VENV} and installing {OSL_SPEC} with pip")
-        subprocess.run([sys.executable, "-m", "venv", str(VENV)], check=True, capture_output=True, timeout=300)
-        r = subprocess.run([str(py), "-m", "pip", "install", "--quiet", OSL_SPEC], capture_output=True, text=True,
-                           timeout=900)
+        subprocess.run(
+            [sys.executable, "-m", "venv", str(VENV)], check=True, capture_output=True, timeout=300
+        )
+        r = subprocess.run(
+            [str(py), "-m", "pip", "install", "--quiet", OSL_SPEC],
+            capture_output=True,
+            text=True,
+            timeout=900,
+        )
         if r.returncode != 0:
             return None, f"pip install {OSL_SPEC} failed: {r.stderr.strip()[-400:]}"
         r = subprocess.run(probe, capture_output=True, text=True, timeout=120)
@@ -296,7 +317,7 @@ def _stats(segments, period_s: float) -> dict:
     missed = own_missed + lost_total
     wall = sum(s[0]["wall_s"] for s in segments)
     cpu = sum(s[0]["cpu_s"] for s in segments)
-    pct = (lambda a, q: float(np.percentile(a, q)) if len(a) else 0.0)
+    pct = lambda a, q: float(np.percentile(a, q)) if len(a) else 0.0
     return {
         "ticks": ticks,
         "missed": missed,
@@ -338,14 +359,19 @@ def _can_trace_cost(n: int = 20000) -> dict:
             c1 = time.perf_counter()
             rec.close()
             c2 = time.perf_counter()
-            out[suf] = {"enqueue_us_per_frame": round((c1 - c0) / n * 1e6, 2),
-                        "write_us_per_frame_upper_bound": round((c2 - c0) / n * 1e6, 2), "frames": rec.written}
+            out[suf] = {
+                "enqueue_us_per_frame": round((c1 - c0) / n * 1e6, 2),
+                "write_us_per_frame_upper_bound": round((c2 - c0) / n * 1e6, 2),
+                "frames": rec.written,
+            }
     return out
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--duration-s", type=float, default=10.0, help="seconds per loop per OS config (split in rounds)")
+    ap.add_argument(
+        "--duration-s", type=float, default=10.0, help="seconds per loop per OS config (split in rounds)"
+    )
     ap.add_argument("--period-s", type=float, default=0.001)
     ap.add_argument("--rounds", type=int, default=4, help="interleaved segments per loop")
     ap.add_argument("--work-us", type=float, default=50.0, help="per-tick workload (spin on the clock)")
@@ -354,17 +380,28 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--fifo", action="store_true", help="also run with SCHED_FIFO 10 + timer slack 1 ns")
     ap.add_argument("--no-osl", action="store_true", help="skip opensourceleg (e.g. offline)")
     ap.add_argument("--no-trace-cost", action="store_true", help="skip the CAN trace cost measurement")
-    ap.add_argument("--spin-us", default=None,
-                    help="RtLoop spin before each deadline in us (default: RtLoop's own); a comma list "
-                         "runs one RtLoop variant per value, e.g. 200,100,50")
+    ap.add_argument(
+        "--spin-us",
+        default=None,
+        help="RtLoop spin before each deadline in us (default: RtLoop's own); a comma list "
+        "runs one RtLoop variant per value, e.g. 200,100,50",
+    )
     ap.add_argument("--worker", help=argparse.SUPPRESS)
     ap.add_argument("--out", help=argparse.SUPPRESS)
     ap.add_argument("--os-config", default="default", help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
     late_us = a.late_threshold_us if a.late_threshold_us is not None else a.period_s * 1e6 / 2
     if a.worker:
-        _worker(a.worker, a.period_s, a.duration_s, a.work_us, late_us, a.os_config, a.out,
-                None if a.spin_us is None else float(a.spin_us))
+        _worker(
+            a.worker,
+            a.period_s,
+            a.duration_s,
+            a.work_us,
+            late_us,
+            a.os_config,
+            a.out,
+            None if a.spin_us is None else float(a.spin_us),
+        )
         return 0
 
     notes: list[str] = []
@@ -379,8 +416,13 @@ def main(argv: list[str] | None = None) -> int:
     for label, key in IMPLS.items():
         if key == "ours":
             for sp in spins:
-                impls.append((label if sp is None else f"{label} spin_s={sp:g}us",
-                              "ours" if sp is None or len(spins) == 1 else f"ours-spin{sp:g}", sp))
+                impls.append(
+                    (
+                        label if sp is None else f"{label} spin_s={sp:g}us",
+                        "ours" if sp is None or len(spins) == 1 else f"ours-spin{sp:g}",
+                        sp,
+                    )
+                )
         elif osl_py is not None:
             impls.append((label, key, None))
     seg_s = a.duration_s / a.rounds
@@ -395,10 +437,24 @@ def main(argv: list[str] | None = None) -> int:
                     out = os.path.join(tmp, f"{cfg}-{key}-{r}.bin")
                     mine = key.startswith("ours")
                     py = sys.executable if mine else str(osl_py)
-                    cmd = [py, str(Path(__file__).resolve()), "--worker", "ours" if mine else key,
-                           "--period-s", str(a.period_s),
-                           "--duration-s", str(seg_s), "--work-us", str(a.work_us),
-                           "--late-threshold-us", str(late_us), "--os-config", cfg, "--out", out]
+                    cmd = [
+                        py,
+                        str(Path(__file__).resolve()),
+                        "--worker",
+                        "ours" if mine else key,
+                        "--period-s",
+                        str(a.period_s),
+                        "--duration-s",
+                        str(seg_s),
+                        "--work-us",
+                        str(a.work_us),
+                        "--late-threshold-us",
+                        str(late_us),
+                        "--os-config",
+                        cfg,
+                        "--out",
+                        out,
+                    ]
                     if mine and sp is not None:
                         cmd += ["--spin-us", str(sp)]
                     res = subprocess.run(cmd, capture_output=True, text=True, timeout=seg_s * 5 + 120)
@@ -420,8 +476,14 @@ def main(argv: list[str] | None = None) -> int:
                 continue
             st = _stats(segs, a.period_s)
             info = infos[(cfg, key)]
-            entry = {"os_config": cfg, "loop": label, "impl": key, **st,
-                     "timer_slack_ns": info.get("timer_slack_ns"), "python": info.get("python")}
+            entry = {
+                "os_config": cfg,
+                "loop": label,
+                "impl": key,
+                **st,
+                "timer_slack_ns": info.get("timer_slack_ns"),
+                "python": info.get("python"),
+            }
             if key.startswith("ours"):
                 entry["rtloop_spin_us"] = info.get("rtloop_spin_us")
             else:

@@ -33,7 +33,9 @@ CASES = {
 }
 
 
-def run_case(patient: dict[str, Any], drive_cfg: dict[str, Any], sim_opt: dict[str, Any], theta0: float) -> dict[str, Any]:
+def run_case(
+    patient: dict[str, Any], drive_cfg: dict[str, Any], sim_opt: dict[str, Any], theta0: float
+) -> dict[str, Any]:
     from drivers.base import BusConfig
     from drivers.sim.config import SimDriveConfig
     from drivers.sim.drive import SimDrive
@@ -41,21 +43,35 @@ def run_case(patient: dict[str, Any], drive_cfg: dict[str, Any], sim_opt: dict[s
     from hil.service.hilservice import HilService
 
     ch = f"bench-plaus-{os.getpid()}-{time.monotonic_ns()}"
-    sim_map: dict[str, Any] = {"lockstep": True, "theta0_rad": theta0, "theta_min_rad": -0.7, "node_id": 1,
-                               "patient": patient}
+    sim_map: dict[str, Any] = {
+        "lockstep": True,
+        "theta0_rad": theta0,
+        "theta_min_rad": -0.7,
+        "node_id": 1,
+        "patient": patient,
+    }
     kf = sim_opt.get("kt_factor")
     if kf is not None:
-        sim_map["robot"] = {"j_kgm2": 0.1, "k_t_nm_per_a": 1.4 * kf, "b_nms_per_rad": 0.3925, "f_s_nm": 0.2966,
-                            "g_r_nm": 0.981}
+        sim_map["robot"] = {
+            "j_kgm2": 0.1,
+            "k_t_nm_per_a": 1.4 * kf,
+            "b_nms_per_rad": 0.3925,
+            "f_s_nm": 0.2966,
+            "g_r_nm": 0.981,
+        }
         sim_map["drive_k_t_nm_per_a"] = 1.4 / 13.0
     sim = SimDrive(BusConfig("virtual", ch), SimDriveConfig.from_mapping(sim_map))
     sim.start()
     tmp = Path(tempfile.mkdtemp())
-    doc = {"bus": {"interface": "virtual", "channel": ch},
-           "drive": {"driver": "cia402", "drive_heartbeat_timeout_s": 1.0, **drive_cfg},
-           "loop": {"mode": "lockstep"}, "exercise": {"autostart": True},
-           "telemetry": {"data_dir": str(tmp), "record": False}, "control": {"enabled": False},
-           "safety": {"rom_min_rad": -0.7}}
+    doc = {
+        "bus": {"interface": "virtual", "channel": ch},
+        "drive": {"driver": "cia402", "drive_heartbeat_timeout_s": 1.0, **drive_cfg},
+        "loop": {"mode": "lockstep"},
+        "exercise": {"autostart": True},
+        "telemetry": {"data_dir": str(tmp), "record": False},
+        "control": {"enabled": False},
+        "safety": {"rom_min_rad": -0.7},
+    }
     svc = HilService(compose_service_config(doc, source="bench"), install_signal_handlers=False)
     try:
         svc.open()
@@ -69,9 +85,14 @@ def run_case(patient: dict[str, Any], drive_cfg: dict[str, Any], sim_opt: dict[s
             loop.tick_done()
             if pl.verdict is not None:
                 break
-        return {"verdict": pl.verdict.name if pl.verdict else None, "ratio": pl.ratio, "motion_ratio": pl.motion_ratio,
-                "state": svc.sup.state.value, "reason": svc.sup.reason_text(),
-                "t_verdict_s": svc.t_s}
+        return {
+            "verdict": pl.verdict.name if pl.verdict else None,
+            "ratio": pl.ratio,
+            "motion_ratio": pl.motion_ratio,
+            "state": svc.sup.state.value,
+            "reason": svc.sup.reason_text(),
+            "t_verdict_s": svc.t_s,
+        }
     finally:
         svc.close()
         sim.stop()
@@ -79,7 +100,9 @@ def run_case(patient: dict[str, Any], drive_cfg: dict[str, Any], sim_opt: dict[s
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--patients", nargs="*", default=sorted(str(p) for p in (ROOT / "config" / "patients").glob("*.yaml")))
+    ap.add_argument(
+        "--patients", nargs="*", default=sorted(str(p) for p in (ROOT / "config" / "patients").glob("*.yaml"))
+    )
     ap.add_argument("--theta0", nargs="*", type=float, default=[-0.7, 0.3])
     a = ap.parse_args()
     import yaml
@@ -93,13 +116,23 @@ def main() -> int:
         for th0 in a.theta0:
             for name, (dcfg, sopt) in CASES.items():
                 r = run_case(patient, dcfg, sopt, th0)
-                rows.append({"patient": Path(pf).stem, "g_h_nm": patient["g_h_nm"], "theta0_rad": th0, "case": name, **r})
+                rows.append(
+                    {
+                        "patient": Path(pf).stem,
+                        "g_h_nm": patient["g_h_nm"],
+                        "theta0_rad": th0,
+                        "case": name,
+                        **r,
+                    }
+                )
     ok = [r["ratio"] for r in rows if r["case"] == "correct" and math.isfinite(r["ratio"])]
     summary = {
         "thresholds": {"ratio_min": lim.plausibility_ratio_min, "ratio_max": lim.plausibility_ratio_max},
         "correct_ratio_range": [min(ok), max(ok)] if ok else None,
         "all_correct_pass": all(r["verdict"] == "PLAUSIBLE" for r in rows if r["case"] == "correct"),
-        "all_faulty_refused": all(r["verdict"] not in (None, "PLAUSIBLE") for r in rows if r["case"] != "correct"),
+        "all_faulty_refused": all(
+            r["verdict"] not in (None, "PLAUSIBLE") for r in rows if r["case"] != "correct"
+        ),
     }
     for c in CASES:
         if c == "correct":

@@ -44,19 +44,23 @@ def run_session(data_dir: Path, patient: dict[str, Any], duration_s: float) -> d
     """One lockstep session of PATIENT_ID; returns the summary and the settling figures."""
     channel = f"seeded-{uuid.uuid4().hex[:8]}"
     sim_cfg = SimDriveConfig.from_mapping(
-        {"lockstep": True, "theta0_rad": -0.7, "theta_min_rad": -0.7, "patient": patient}, source="bench")
+        {"lockstep": True, "theta0_rad": -0.7, "theta_min_rad": -0.7, "patient": patient}, source="bench"
+    )
     drive = SimDrive(BusConfig("virtual", channel), sim_cfg)
     drive.start()
-    cfg = compose_service_config({
-        "bus": {"interface": "virtual", "channel": channel},
-        "drive": {"driver": "cia402", "drive_heartbeat_timeout_s": 1.0},
-        "loop": {"mode": "lockstep"},
-        "exercise": {"autostart": True, "amplitude_rad": 0.4, "period_s": 2.0, "centre_rad": 0.3},
-        "telemetry": {"data_dir": str(data_dir)},
-        "control": {"enabled": False},
-        "safety": {"rom_min_rad": -0.7},
-        "service": {"patient_id": PATIENT_ID},
-    }, source="bench")
+    cfg = compose_service_config(
+        {
+            "bus": {"interface": "virtual", "channel": channel},
+            "drive": {"driver": "cia402", "drive_heartbeat_timeout_s": 1.0},
+            "loop": {"mode": "lockstep"},
+            "exercise": {"autostart": True, "amplitude_rad": 0.4, "period_s": 2.0, "centre_rad": 0.3},
+            "telemetry": {"data_dir": str(data_dir)},
+            "control": {"enabled": False},
+            "safety": {"rom_min_rad": -0.7},
+            "service": {"patient_id": PATIENT_ID},
+        },
+        source="bench",
+    )
     svc = HilService(cfg, duration_s=duration_s, install_signal_handlers=False)
     try:
         svc.open()
@@ -75,14 +79,18 @@ def run_session(data_dir: Path, patient: dict[str, Any], duration_s: float) -> d
         j = rec[f"{name}.j_h_kgm2"][upd]
         g = rec[f"{name}.g_h_nm"][upd]
         res: dict[str, Any] = {
-            "j_h0": float(j[0]), "g_h0": float(g[0]),
-            "j_h_final": float(j[-1]), "g_h_final": float(g[-1]),
+            "j_h0": float(j[0]),
+            "g_h0": float(g[0]),
+            "j_h_final": float(j[-1]),
+            "g_h_final": float(g[-1]),
             "j_h_err_pct": 100.0 * abs(j[-1] - truth_j) / truth_j,
             "g_h_err_pct": 100.0 * abs(g[-1] - truth_g) / truth_g,
         }
         for tol in (0.02, 0.05):
             ts = joint_settling_time(t, [j, g], truths=(truth_j, truth_g), tol=tol)
-            res[f"t_{int(tol * 100)}pct_s"] = None if ts is None or not math.isfinite(ts) else round(float(ts), 4)
+            res[f"t_{int(tol * 100)}pct_s"] = (
+                None if ts is None or not math.isfinite(ts) else round(float(ts), 4)
+            )
         out["estimators"][name] = res
     return out
 
@@ -90,16 +98,28 @@ def run_session(data_dir: Path, patient: dict[str, Any], duration_s: float) -> d
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--duration", type=float, default=10.0, help="each session's exercise duration (s)")
-    ap.add_argument("--patient-file", default=str(ROOT / "config/patients/paper.yaml"),
-                    help="the simulated patient (a config/patients/*.yaml file)")
+    ap.add_argument(
+        "--patient-file",
+        default=str(ROOT / "config/patients/paper.yaml"),
+        help="the simulated patient (a config/patients/*.yaml file)",
+    )
     args = ap.parse_args()
     patient = read_yaml(args.patient_file)["sim"]["patient"]
     with tempfile.TemporaryDirectory(prefix="hil-seeded-") as tmp:
         data_dir = Path(tmp)
         first = run_session(data_dir, patient, args.duration)
         second = run_session(data_dir, patient, args.duration)
-    print(json.dumps({"patient": patient, "duration_s": args.duration,
-                      "session1_default_start": first, "session2_seeded_start": second}, indent=2))
+    print(
+        json.dumps(
+            {
+                "patient": patient,
+                "duration_s": args.duration,
+                "session1_default_start": first,
+                "session2_seeded_start": second,
+            },
+            indent=2,
+        )
+    )
     return 0
 
 

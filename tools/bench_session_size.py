@@ -42,19 +42,38 @@ def _ms(xs: list[float]) -> dict[str, float | None]:
     return {"median": round(float(np.median(a)), 4), "p99": round(float(np.percentile(a, 99)), 4)}
 
 
-def rewrite(records: np.ndarray, fields: tuple[Field, ...], metadata: dict[str, Any], path: Path, *, version: int,
-            chunk_records: int, fsync: bool) -> dict[str, Any]:
+def rewrite(
+    records: np.ndarray,
+    fields: tuple[Field, ...],
+    metadata: dict[str, Any],
+    path: Path,
+    *,
+    version: int,
+    chunk_records: int,
+    fsync: bool,
+) -> dict[str, Any]:
     """Write ``records`` as a session of ``version`` at ``path``; returns size and cost."""
     if version >= 2:
-        fields = tuple(Field(f.name, f.unit, f.description, "<f4" if f.name in FLOAT32_FIELDS else "<f8") for f in fields)
+        fields = tuple(
+            Field(f.name, f.unit, f.description, "<f4" if f.name in FLOAT32_FIELDS else "<f8") for f in fields
+        )
     else:
         fields = tuple(Field(f.name, f.unit, f.description) for f in fields)
     layout = RecordLayout(fields)
     ring = TelemetryRing(layout, capacity=max(2, len(records) + 1))
     rows = records.astype(layout.dtype)  # float64 ring rows, as the tick writes them
     flat = rows.view(np.float64).reshape(len(rows), layout.n)
-    w = SessionWriter(path, ring, metadata=metadata, chunk_records=chunk_records, chunk_period_s=3600.0,
-                      fsync=fsync, format_version=version, warn_bytes=None, min_free_bytes=None)
+    w = SessionWriter(
+        path,
+        ring,
+        metadata=metadata,
+        chunk_records=chunk_records,
+        chunk_period_s=3600.0,
+        fsync=fsync,
+        format_version=version,
+        warn_bytes=None,
+        min_free_bytes=None,
+    )
     header_bytes = w.stats().bytes_written
     for r in flat:
         ring.claim()[:] = r
@@ -82,11 +101,18 @@ def bench(path: Path, work: Path, *, chunk_records: int, fsync: bool) -> dict[st
     s = read_session(path)
     meta = dict(s.header.metadata)
     rate_hz = 1.0 / float(meta.get("dt_s", 0.001))
-    out: dict[str, Any] = {"session": str(path), "records": len(s.records), "source_format_version": s.header.version,
-                           "rate_hz": rate_hz, "seconds": round(len(s.records) / rate_hz, 3)}
+    out: dict[str, Any] = {
+        "session": str(path),
+        "records": len(s.records),
+        "source_format_version": s.header.version,
+        "rate_hz": rate_hz,
+        "seconds": round(len(s.records) / rate_hz, 3),
+    }
     for version in (1, 2):
         p = work / f"{path.stem}.v{version}.rhs"
-        r = rewrite(s.records, s.header.fields, meta, p, version=version, chunk_records=chunk_records, fsync=fsync)
+        r = rewrite(
+            s.records, s.header.fields, meta, p, version=version, chunk_records=chunk_records, fsync=fsync
+        )
         if r["bytes_per_record"] is not None:
             r["bytes_per_hour"] = int(r["bytes_per_record"] * rate_hz * 3600 + r["header_bytes"])
             r["gb_per_hour"] = round(r["bytes_per_hour"] / 1e9, 3)
@@ -97,7 +123,8 @@ def bench(path: Path, work: Path, *, chunk_records: int, fsync: bool) -> dict[st
             out["float64_fields"] = len(f8)
             out["float32_fields"] = len(back.dtype.names) - len(f8)
             out["float64_fields_identical"] = all(
-                back[n].tobytes() == s.records[n].astype(np.float64).tobytes() for n in f8)
+                back[n].tobytes() == s.records[n].astype(np.float64).tobytes() for n in f8
+            )
         p.unlink()
     if out["v1"].get("bytes_per_record") and out["v2"].get("bytes_per_record"):
         out["size_ratio_v1_over_v2"] = round(out["v1"]["bytes_per_record"] / out["v2"]["bytes_per_record"], 2)
@@ -107,9 +134,13 @@ def bench(path: Path, work: Path, *, chunk_records: int, fsync: bool) -> dict[st
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description="Session file size and writer cost, format 1 against format 2.")
     ap.add_argument("sessions", nargs="+", type=Path)
-    ap.add_argument("--chunk-records", type=int, default=250, help="records per chunk (the service's default: 250)")
+    ap.add_argument(
+        "--chunk-records", type=int, default=250, help="records per chunk (the service's default: 250)"
+    )
     ap.add_argument("--no-fsync", action="store_true", help="do not fsync (measures the encoding alone)")
-    ap.add_argument("--dir", type=Path, default=None, help="where to write the copies (default: a temporary dir)")
+    ap.add_argument(
+        "--dir", type=Path, default=None, help="where to write the copies (default: a temporary dir)"
+    )
     a = ap.parse_args(argv)
     results = []
     with tempfile.TemporaryDirectory(prefix="bench-session-", dir=a.dir) as tmp:
@@ -122,7 +153,9 @@ def main(argv: list[str] | None = None) -> int:
             except SessionFormatError as err:
                 print(f"error: {err}", file=sys.stderr)
                 return 2
-    print(json.dumps({"chunk_records": a.chunk_records, "fsync": not a.no_fsync, "sessions": results}, indent=2))
+    print(
+        json.dumps({"chunk_records": a.chunk_records, "fsync": not a.no_fsync, "sessions": results}, indent=2)
+    )
     return 0
 
 

@@ -50,8 +50,12 @@ def busy_loop_stalls(duration_s: float, threshold_s: float = 0.001) -> dict[str,
         if now - last > threshold_s:
             gaps.append(now - last)
             r2 = resource.getrusage(resource.RUSAGE_SELF)
-            if (r2.ru_nivcsw == ru.ru_nivcsw and r2.ru_nvcsw == ru.ru_nvcsw and r2.ru_majflt == ru.ru_majflt
-                    and r2.ru_minflt == ru.ru_minflt):
+            if (
+                r2.ru_nivcsw == ru.ru_nivcsw
+                and r2.ru_nvcsw == ru.ru_nvcsw
+                and r2.ru_majflt == ru.ru_majflt
+                and r2.ru_minflt == ru.ru_minflt
+            ):
                 silent.append(now - last)
             ru = r2
             now = time.perf_counter()  # the rusage call is not part of the stall
@@ -84,8 +88,12 @@ def empty_rtloop(duration_s: float) -> dict[str, float | int]:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--duration-s", type=float, default=5.0)
-    ap.add_argument("--fifo", type=int, default=None, metavar="PRIORITY", help="SCHED_FIFO priority, if permitted")
-    ap.add_argument("--per-cpu", action="store_true", help="also run the busy loop pinned to each CPU in turn")
+    ap.add_argument(
+        "--fifo", type=int, default=None, metavar="PRIORITY", help="SCHED_FIFO priority, if permitted"
+    )
+    ap.add_argument(
+        "--per-cpu", action="store_true", help="also run the busy loop pinned to each CPU in turn"
+    )
     args = ap.parse_args()
     rep = configure_realtime(RealtimeConfig(priority=args.fifo))
     out = {

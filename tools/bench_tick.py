@@ -58,8 +58,12 @@ def _worker(warm_ticks: int) -> None:  # noqa: C901 - set-up, then a command loo
     from hil.service.safety import SupervisorState
 
     ch = f"bench-tick-{os.getpid()}"
-    sim = SimDrive(BusConfig("virtual", ch), SimDriveConfig.from_mapping(
-        {"lockstep": True, "theta0_rad": -0.7, "theta_min_rad": -0.7, "node_id": 1}))
+    sim = SimDrive(
+        BusConfig("virtual", ch),
+        SimDriveConfig.from_mapping(
+            {"lockstep": True, "theta0_rad": -0.7, "theta_min_rad": -0.7, "node_id": 1}
+        ),
+    )
     sim.start()
     tmp = tempfile.mkdtemp(prefix="bench-tick-")
     doc: dict[str, Any] = {
@@ -67,8 +71,13 @@ def _worker(warm_ticks: int) -> None:  # noqa: C901 - set-up, then a command loo
         # the drive's heartbeat watchdog must outlast the other checkouts' segments (the worker idles)
         "drive": {"driver": "cia402", "drive_heartbeat_timeout_s": 60.0},
         "loop": {"mode": "lockstep"},
-        "exercise": {"autostart": True, "amplitude_rad": 0.4, "period_s": 2.0, "centre_rad": 0.3,
-                     "repetitions": 100000},
+        "exercise": {
+            "autostart": True,
+            "amplitude_rad": 0.4,
+            "period_s": 2.0,
+            "centre_rad": 0.3,
+            "repetitions": 100000,
+        },
         "telemetry": {"data_dir": str(Path(tmp) / "data"), "record": False},
         "control": {"enabled": False},
         "safety": {"rom_min_rad": -0.7},
@@ -88,6 +97,7 @@ def _worker(warm_ticks: int) -> None:  # noqa: C901 - set-up, then a command loo
                     return fn(*a)
                 finally:
                     io_ns[0] += pc() - t0
+
             return wrapped
 
         for name in ("send_sync", "poll", "write"):
@@ -104,8 +114,10 @@ def _worker(warm_ticks: int) -> None:  # noqa: C901 - set-up, then a command loo
         gc.freeze()
         import hil
 
-        print(json.dumps({"ready": True, "state": svc.sup.state.value, "hil": str(Path(hil.__file__).parent)}),
-              flush=True)
+        print(
+            json.dumps({"ready": True, "state": svc.sup.state.value, "hil": str(Path(hil.__file__).parent)}),
+            flush=True,
+        )
         for line in sys.stdin:
             cmd = line.split()
             if not cmd or cmd[0] == "quit":
@@ -121,8 +133,17 @@ def _worker(warm_ticks: int) -> None:  # noqa: C901 - set-up, then a command loo
                 whole[i] = pc() - t0
                 io[i] = io_ns[0]
                 loop.tick_done()
-            print(json.dumps({"tick_ns": whole, "io_ns": io, "exercising": svc.sup.state is SupervisorState.EXERCISING,
-                              "tick_errors": svc.tick_errors}), flush=True)
+            print(
+                json.dumps(
+                    {
+                        "tick_ns": whole,
+                        "io_ns": io,
+                        "exercising": svc.sup.state is SupervisorState.EXERCISING,
+                        "tick_errors": svc.tick_errors,
+                    }
+                ),
+                flush=True,
+            )
     finally:
         svc.close()
         sim.stop()
@@ -132,14 +153,23 @@ def _worker(warm_ticks: int) -> None:  # noqa: C901 - set-up, then a command loo
 def _stats_us(ns: list[int]) -> dict[str, float]:
     s = sorted(ns)
     n = len(s)
-    return {"median": round(s[n // 2] / 1e3, 2), "p90": round(s[int(n * 0.9)] / 1e3, 2),
-            "p99": round(s[int(n * 0.99)] / 1e3, 2), "n": n}
+    return {
+        "median": round(s[n // 2] / 1e3, 2),
+        "p90": round(s[int(n * 0.9)] / 1e3, 2),
+        "p99": round(s[int(n * 0.99)] / 1e3, 2),
+        "n": n,
+    }
 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--tree", action="append", default=[], metavar="NAME=PATH",
-                    help="a checkout to measure (repeat; the first is the reference of the ratios)")
+    ap.add_argument(
+        "--tree",
+        action="append",
+        default=[],
+        metavar="NAME=PATH",
+        help="a checkout to measure (repeat; the first is the reference of the ratios)",
+    )
     ap.add_argument("--rounds", type=int, default=10)
     ap.add_argument("--ticks", type=int, default=2000, help="ticks per segment")
     ap.add_argument("--warm-ticks", type=int, default=3000, help="ticks before measuring (into EXERCISING)")
@@ -159,20 +189,35 @@ def main() -> int:
     try:
         for name, path in trees:
             env = {**os.environ, "PYTHONPATH": str(Path(path).resolve())}
-            p = subprocess.Popen([sys.executable, str(Path(__file__).resolve()), "--worker",
-                                  "--warm-ticks", str(args.warm_ticks)], cwd=path, env=env, text=True,
-                                 stdin=subprocess.PIPE, stdout=subprocess.PIPE)
+            p = subprocess.Popen(
+                [
+                    sys.executable,
+                    str(Path(__file__).resolve()),
+                    "--worker",
+                    "--warm-ticks",
+                    str(args.warm_ticks),
+                ],
+                cwd=path,
+                env=env,
+                text=True,
+                stdin=subprocess.PIPE,
+                stdout=subprocess.PIPE,
+            )
             workers[name] = p
             assert p.stdout is not None
             ready = json.loads(p.stdout.readline())
-            notes[name] = {"path": str(Path(path).resolve()), "hil_imported_from": ready["hil"],
-                           "state_after_warmup": ready["state"],
-                           "all_segments_exercising": True, "tick_errors": 0}
+            notes[name] = {
+                "path": str(Path(path).resolve()),
+                "hil_imported_from": ready["hil"],
+                "state_after_warmup": ready["state"],
+                "all_segments_exercising": True,
+                "tick_errors": 0,
+            }
             samples[name] = {"tick": [], "io": [], "compute": []}
             seg_medians[name] = []
         names = [n for n, _ in trees]
         for r in range(args.rounds):
-            for name in (names if r % 2 == 0 else names[::-1]):
+            for name in names if r % 2 == 0 else names[::-1]:
                 p = workers[name]
                 assert p.stdin is not None and p.stdout is not None
                 p.stdin.write(f"run {args.ticks}\n")
@@ -193,14 +238,23 @@ def main() -> int:
                 p.stdin.flush()
                 p.stdin.close()
                 p.wait(timeout=30)
-    out: dict[str, Any] = {"rounds": args.rounds, "ticks_per_segment": args.ticks, "warm_ticks": args.warm_ticks,
-                           "python": sys.version.split()[0], "cpus": os.cpu_count(), "trees": {}}
+    out: dict[str, Any] = {
+        "rounds": args.rounds,
+        "ticks_per_segment": args.ticks,
+        "warm_ticks": args.warm_ticks,
+        "python": sys.version.split()[0],
+        "cpus": os.cpu_count(),
+        "trees": {},
+    }
     for name in names:
         s = samples[name]
-        out["trees"][name] = {"tick_us": _stats_us(s["tick"]), "drive_io_us": _stats_us(s["io"]),
-                              "compute_us": _stats_us(s["compute"]),
-                              "compute_segment_medians_us": [round(m / 1e3, 2) for m in seg_medians[name]],
-                              **notes[name]}
+        out["trees"][name] = {
+            "tick_us": _stats_us(s["tick"]),
+            "drive_io_us": _stats_us(s["io"]),
+            "compute_us": _stats_us(s["compute"]),
+            "compute_segment_medians_us": [round(m / 1e3, 2) for m in seg_medians[name]],
+            **notes[name],
+        }
     ref = names[0]
     for name in names[1:]:
         a, b = out["trees"][ref], out["trees"][name]

@@ -56,8 +56,13 @@ def demo_available() -> bool:
 
 def service_missing_reason() -> str | None:
     """Why no real service can be started here (None if one can)."""
-    if importlib.util.find_spec("hil.service.hilservice") is None or importlib.util.find_spec("hil.service.service_cli") is None:
-        return "the service (hil.service.hilservice / hil.service.service_cli, issue 4) is not in this tree yet"
+    if (
+        importlib.util.find_spec("hil.service.hilservice") is None
+        or importlib.util.find_spec("hil.service.service_cli") is None
+    ):
+        return (
+            "the service (hil.service.hilservice / hil.service.service_cli, issue 4) is not in this tree yet"
+        )
     if not demo_available() and importlib.util.find_spec("hil.service.sim_launcher") is None:
         return "neither hil demo nor the simulated drive launcher (issue 3) is in this tree yet"
     return None
@@ -95,9 +100,17 @@ class ServiceUnderTest:
         demo_args: Extra ``hil demo`` arguments.
     """
 
-    def __init__(self, sock: Path, work: Path, demo_args: Sequence[str] = (), *, lockstep: bool = False,
-                 autostart: bool = False, duration_s: float = 3600.0,
-                 overrides: dict[str, dict[str, Any]] | None = None) -> None:
+    def __init__(
+        self,
+        sock: Path,
+        work: Path,
+        demo_args: Sequence[str] = (),
+        *,
+        lockstep: bool = False,
+        autostart: bool = False,
+        duration_s: float = 3600.0,
+        overrides: dict[str, dict[str, Any]] | None = None,
+    ) -> None:
         self.lockstep = lockstep
         self.autostart = autostart
         self.duration_s = duration_s
@@ -139,28 +152,67 @@ class ServiceUnderTest:
         log.flush()
         try:
             if self.kind == "demo":
-                cmd = [sys.executable, "-m", "hil.cli", "demo", "--socket", str(self.sock), "--config",
-                       str(self._config()), "--duration", str(self.duration_s), *self.demo_args]
+                cmd = [
+                    sys.executable,
+                    "-m",
+                    "hil.cli",
+                    "demo",
+                    "--socket",
+                    str(self.sock),
+                    "--config",
+                    str(self._config()),
+                    "--duration",
+                    str(self.duration_s),
+                    *self.demo_args,
+                ]
                 if self.lockstep:
                     cmd.append("--lockstep")
-                self.procs = [subprocess.Popen(cmd, cwd=REPO, stdin=subprocess.DEVNULL, stdout=log,
-                                               stderr=subprocess.STDOUT, start_new_session=True)]
+                self.procs = [
+                    subprocess.Popen(
+                        cmd,
+                        cwd=REPO,
+                        stdin=subprocess.DEVNULL,
+                        stdout=log,
+                        stderr=subprocess.STDOUT,
+                        start_new_session=True,
+                    )
+                ]
             else:
                 cfg = self._config()
                 import yaml
 
                 channel = yaml.safe_load(cfg.read_text())["bus"]["channel"]
-                sim = subprocess.Popen([sys.executable, "-m", "hil.cli", "sim-drive", "--config", str(cfg),
-                                        "--bus", "udp_multicast", "--channel", channel]
-                                       + (["--lockstep"] if self.lockstep else []),
-                                       cwd=REPO, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT,
-                                       start_new_session=True)
+                sim = subprocess.Popen(
+                    [
+                        sys.executable,
+                        "-m",
+                        "hil.cli",
+                        "sim-drive",
+                        "--config",
+                        str(cfg),
+                        "--bus",
+                        "udp_multicast",
+                        "--channel",
+                        channel,
+                    ]
+                    + (["--lockstep"] if self.lockstep else []),
+                    cwd=REPO,
+                    stdin=subprocess.DEVNULL,
+                    stdout=log,
+                    stderr=subprocess.STDOUT,
+                    start_new_session=True,
+                )
                 self.procs = [sim]
                 time.sleep(1.5)  # the drive boots (its ready line goes to the log)
-                svc = subprocess.Popen([sys.executable, "-m", "hil.cli", "run", "--config", str(cfg),
-                                        "--socket", str(self.sock)] + (["--lockstep"] if self.lockstep else []),
-                                       cwd=REPO, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT,
-                                       start_new_session=True)
+                svc = subprocess.Popen(
+                    [sys.executable, "-m", "hil.cli", "run", "--config", str(cfg), "--socket", str(self.sock)]
+                    + (["--lockstep"] if self.lockstep else []),
+                    cwd=REPO,
+                    stdin=subprocess.DEVNULL,
+                    stdout=log,
+                    stderr=subprocess.STDOUT,
+                    start_new_session=True,
+                )
                 self.procs.append(svc)
         finally:
             log.close()
@@ -177,8 +229,10 @@ class ServiceUnderTest:
                 last = str(err)
             time.sleep(0.2)
         self.stop()
-        raise RuntimeError(f"the {self.kind} service did not come up ({last})\n--- log ---\n"
-                           f"{self.log_path.read_text(errors='replace')[-3000:]}")
+        raise RuntimeError(
+            f"the {self.kind} service did not come up ({last})\n--- log ---\n"
+            f"{self.log_path.read_text(errors='replace')[-3000:]}"
+        )
 
     def kill(self) -> None:
         """SIGKILL every process (the service dies without any goodbye)."""
@@ -214,8 +268,11 @@ def ensure_stopped(c: ControlClient, timeout_s: float = 30.0) -> None:
         ex = data.get("exercise") or {}
         # not started yet: stopping now would race the autostart (pending, the drive enabling,
         # or the plausibility check at enable, after which the exercise starts by itself)
-        if ex.get("autostart_pending") or data.get("state") == "enabling" or \
-                (data.get("plausibility") or {}).get("running"):
+        if (
+            ex.get("autostart_pending")
+            or data.get("state") == "enabling"
+            or (data.get("plausibility") or {}).get("running")
+        ):
             time.sleep(0.05)
             continue
         if not ex.get("running") and not ex.get("paused"):
@@ -235,7 +292,12 @@ class PtyDashboard:
         self.proc = subprocess.Popen(
             # report_dir is unused: the service makes the session reports now (hil.service.report)
             [sys.executable, "-m", "hil.cli", "dashboard", "--socket", str(sock), "--rate-hz", str(rate_hz)],
-            cwd=REPO, stdin=slave, stdout=slave, stderr=slave, env=env, start_new_session=True,
+            cwd=REPO,
+            stdin=slave,
+            stdout=slave,
+            stderr=slave,
+            env=env,
+            start_new_session=True,
         )
         os.close(slave)
         self.master = master
@@ -288,7 +350,9 @@ def measure(args: argparse.Namespace) -> dict[str, Any]:
             c.request("start_exercise")
         for _cycle in range(args.cycles):
             for name in ("without_dashboard", "with_dashboard"):
-                dash = PtyDashboard(sock, args.rate_hz, work / "reports") if name == "with_dashboard" else None
+                dash = (
+                    PtyDashboard(sock, args.rate_hz, work / "reports") if name == "with_dashboard" else None
+                )
                 try:
                     if dash is not None:
                         time.sleep(2.0)  # start-up (imports, first render) is not steady state
@@ -307,14 +371,21 @@ def measure(args: argparse.Namespace) -> dict[str, Any]:
                 cond = conditions[name]
                 cond["ticks"] += int(d_ticks)
                 cond["missed"] += int(d_missed)
-                cond["phases"].append({"ticks": int(d_ticks), "missed": int(d_missed),
-                                       "wake_p99_us_at_end": after["wake_p99_us"]})
+                cond["phases"].append(
+                    {
+                        "ticks": int(d_ticks),
+                        "missed": int(d_missed),
+                        "wake_p99_us_at_end": after["wake_p99_us"],
+                    }
+                )
                 if dash is None:
                     time.sleep(1.0)
     finally:
         demo.stop()
     for cond in conditions.values():
-        cond["missed_per_10k_ticks"] = round(1e4 * cond["missed"] / cond["ticks"], 3) if cond["ticks"] else None
+        cond["missed_per_10k_ticks"] = (
+            round(1e4 * cond["missed"] / cond["ticks"], 3) if cond["ticks"] else None
+        )
     return {
         **conditions,
         "service": demo.kind,
@@ -335,6 +406,7 @@ def record(args: argparse.Namespace) -> dict[str, Any]:
     n = 0
     try:
         with ControlClient(sock, timeout_s=5.0) as c, open(out, "w") as f:
+
             def note(m: dict[str, Any]) -> None:
                 nonlocal n
                 f.write(json.dumps(m, separators=(",", ":")) + "\n")

@@ -35,8 +35,11 @@ def main(argv: list[str] | None = None) -> int:
         for r in fm.ROWS:
             print(f"{r.key:22s} {r.mode:12s} {','.join(r.hazards):12s} {r.fault}")
         return 0
-    logging.basicConfig(level=logging.INFO if args.verbose else logging.ERROR, stream=sys.stderr,
-                        format="%(levelname)s %(name)s: %(message)s")
+    logging.basicConfig(
+        level=logging.INFO if args.verbose else logging.ERROR,
+        stream=sys.stderr,
+        format="%(levelname)s %(name)s: %(message)s",
+    )
     keys = [k.strip() for k in args.only.split(",") if k.strip()] if args.only else None
     try:
         results = fm.run_matrix(keys, progress=lambda m: print(m, file=sys.stderr, flush=True))

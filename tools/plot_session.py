@@ -51,8 +51,12 @@ LABELS = {
     "ff_nm": "feed-forward applied",
     "support_level": "support level",
 }
-ESTIMATOR_LABELS = {"rls": "RLS", "adaline": "ADALINE", "rls_pc": "RLS, phase-consistent",
-                    "kalman_pc": "Kalman, phase-consistent"}
+ESTIMATOR_LABELS = {
+    "rls": "RLS",
+    "adaline": "ADALINE",
+    "rls_pc": "RLS, phase-consistent",
+    "kalman_pc": "Kalman, phase-consistent",
+}
 
 
 def session_title(s: Session) -> str:
@@ -103,15 +107,19 @@ def feedforward_parts(s: Session) -> tuple[np.ndarray, np.ndarray] | None:
 
 def _truth(s: Session, j: float | None, g: float | None) -> tuple[float | None, float | None, str]:
     t = session_truth(s) or {}
-    src = "truth" if (j is not None or g is not None) else (
-        "simulated truth" if t.get("source") == "config sim.patient" else "truth")
+    src = (
+        "truth"
+        if (j is not None or g is not None)
+        else ("simulated truth" if t.get("source") == "config sim.patient" else "truth")
+    )
     j = j if j is not None else t.get("j_h_kgm2")
     g = g if g is not None else t.get("g_h_nm")
     return j, g, src
 
 
-def plot_session(s: Session, out: Path, *, truth_j_h: float | None = None, truth_g_h: float | None = None,
-                 dpi: int = 110) -> list[Path]:
+def plot_session(
+    s: Session, out: Path, *, truth_j_h: float | None = None, truth_g_h: float | None = None, dpi: int = 110
+) -> list[Path]:
     """Write the PNGs for ``s`` into ``out``; returns the paths written."""
     out.mkdir(parents=True, exist_ok=True)
     names = set(s.header.names)
@@ -128,7 +136,9 @@ def plot_session(s: Session, out: Path, *, truth_j_h: float | None = None, truth
         written.append(p)
 
     if {"theta_rad", "theta_ref_rad"} <= names:
-        fig, (a1, a2) = plt.subplots(2, 1, sharex=True, figsize=(9, 5.5), gridspec_kw={"height_ratios": [3, 1]})
+        fig, (a1, a2) = plt.subplots(
+            2, 1, sharex=True, figsize=(9, 5.5), gridspec_kw={"height_ratios": [3, 1]}
+        )
         a1.plot(t, r["theta_ref_rad"], label=LABELS["theta_ref_rad"], lw=1.0, color="tab:gray", ls="--")
         a1.plot(t, r["theta_rad"], label=LABELS["theta_rad"], lw=1.0, color="tab:blue")
         a1.set_ylabel("joint angle (rad)")
@@ -149,15 +159,20 @@ def plot_session(s: Session, out: Path, *, truth_j_h: float | None = None, truth
                 col = f"{n}.{q}"
                 if col in names:
                     ax.plot(t, r[col], lw=1.0, label=ESTIMATOR_LABELS.get(n, n))
-                    v = r[col][len(r) // 20:]  # skip the start-up transient when scaling
+                    v = r[col][len(r) // 20 :]  # skip the start-up transient when scaling
                     shown.append(v[np.isfinite(v)])
             if truth is not None:
-                ax.axhline(float(truth), color="k", ls="--", lw=0.9, label=f"{truth_label} {float(truth):.4g}")
+                ax.axhline(
+                    float(truth), color="k", ls="--", lw=0.9, label=f"{truth_label} {float(truth):.4g}"
+                )
                 shown.append(np.array([float(truth)]))
             vals = np.concatenate(shown) if shown else np.zeros(0)
             if len(vals):
                 lo, hi = np.percentile(vals, [1, 99])
-                lo, hi = min(lo, vals.min() if len(vals) < 3 else lo), max(hi, vals.max() if len(vals) < 3 else hi)
+                lo, hi = (
+                    min(lo, vals.min() if len(vals) < 3 else lo),
+                    max(hi, vals.max() if len(vals) < 3 else hi),
+                )
                 if truth is not None:
                     lo, hi = min(lo, float(truth)), max(hi, float(truth))
                 pad = 0.1 * (hi - lo) if hi > lo else max(abs(hi) * 0.1, 1e-3)
@@ -175,14 +190,30 @@ def plot_session(s: Session, out: Path, *, truth_j_h: float | None = None, truth
         parts = feedforward_parts(s)
         if parts is not None:
             robot_nm, human = parts
-            a1.plot(t, robot_nm, lw=0.9, ls="--", color="tab:gray", label="robot's own gravity (g_r cos θ, ramped)")
+            a1.plot(
+                t,
+                robot_nm,
+                lw=0.9,
+                ls="--",
+                color="tab:gray",
+                label="robot's own gravity (g_r cos θ, ramped)",
+            )
             a1.plot(t, human, lw=1.0, color="tab:red", label="human part (support x estimate)")
         a1.set_ylabel("torque offset (Nm)")
         a1.set_xlabel("time (s)")
         if "ff_active" in names:
             lo, hi = a1.get_ylim()
-            a1.fill_between(t, lo, hi, where=r["ff_active"] > 0.5, step="post", alpha=0.12, color="tab:orange",
-                            label="human part on (ff_active)", lw=0)
+            a1.fill_between(
+                t,
+                lo,
+                hi,
+                where=r["ff_active"] > 0.5,
+                step="post",
+                alpha=0.12,
+                color="tab:orange",
+                label="human part on (ff_active)",
+                lw=0,
+            )
             a1.set_ylim(lo, hi)
         h1, l1 = a1.get_legend_handles_labels()
         if "support_level" in names:
@@ -227,17 +258,37 @@ def plot_session(s: Session, out: Path, *, truth_j_h: float | None = None, truth
                 w = r[col][: nw * win].astype(float).reshape(nw, win)
                 tw = t[: nw * win].reshape(nw, win)[:, 0]
                 with np.errstate(all="ignore"):
-                    a1.plot(tw, np.nanmax(w, axis=1), lw=0.6, color=color, alpha=0.45,
-                            label=f"{LABELS[col]}, max per 100 ms")
-                    a1.plot(tw, np.nanmedian(w, axis=1), lw=1.2, color=color, label=f"{LABELS[col]}, median per 100 ms")
+                    a1.plot(
+                        tw,
+                        np.nanmax(w, axis=1),
+                        lw=0.6,
+                        color=color,
+                        alpha=0.45,
+                        label=f"{LABELS[col]}, max per 100 ms",
+                    )
+                    a1.plot(
+                        tw,
+                        np.nanmedian(w, axis=1),
+                        lw=1.2,
+                        color=color,
+                        label=f"{LABELS[col]}, median per 100 ms",
+                    )
             if len(v):
                 above = int(np.count_nonzero(v > top))
                 p50, p99 = np.percentile(v, [50, 99])
                 a1.axhline(p99, color=color, lw=0.8, ls=":")
-                notes.append(f"{LABELS[col]}: p50 {p50:.0f}, p99 {p99:.0f}, max {v.max():.0f} µs"
-                             + (f", {above} ticks above the axis" if above else ""))
-                a2.hist(np.minimum(v, top), bins=np.linspace(0.0, top, 80), color=color, alpha=0.6,
-                        label=LABELS[col], log=True)
+                notes.append(
+                    f"{LABELS[col]}: p50 {p50:.0f}, p99 {p99:.0f}, max {v.max():.0f} µs"
+                    + (f", {above} ticks above the axis" if above else "")
+                )
+                a2.hist(
+                    np.minimum(v, top),
+                    bins=np.linspace(0.0, top, 80),
+                    color=color,
+                    alpha=0.6,
+                    label=LABELS[col],
+                    log=True,
+                )
         a1.set_ylim(0.0, top)
         a1.set_xlabel("time (s)")
         a1.set_ylabel("µs (dotted: p99)")
@@ -270,8 +321,17 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     files = plot_session(s, a.out, truth_j_h=a.truth_j_h, truth_g_h=a.truth_g_h)
     if a.json:
-        print(json.dumps({"session": str(a.session), "records": len(s.records), "torn_tail": s.torn_tail,
-                          "files": [str(f) for f in files]}, indent=2))
+        print(
+            json.dumps(
+                {
+                    "session": str(a.session),
+                    "records": len(s.records),
+                    "torn_tail": s.torn_tail,
+                    "files": [str(f) for f in files],
+                },
+                indent=2,
+            )
+        )
     else:
         for f in files:
             print(f)

@@ -65,8 +65,15 @@ def _specs(session: Session, names: list[str] | None) -> list[dict[str, Any]]:
         if n in by_name:
             out.append(dict(by_name[n], recorded=True))
         else:
-            out.append({"name": n, "params": {}, "j_h0_kgm2": default.get("j_h0_kgm2", 0.0),
-                        "g_h0_nm": default.get("g_h0_nm", 0.0), "recorded": False})
+            out.append(
+                {
+                    "name": n,
+                    "params": {},
+                    "j_h0_kgm2": default.get("j_h0_kgm2", 0.0),
+                    "g_h0_nm": default.get("g_h0_nm", 0.0),
+                    "recorded": False,
+                }
+            )
     return out
 
 
@@ -154,7 +161,12 @@ def replay(session: Session, names: list[str] | None = None) -> dict[str, Any]:
                     if d > max_diff[q]:
                         max_diff[q] = d
                     if first_mismatch is None:
-                        first_mismatch = {"record": i, "quantity": QUANTITIES[q], "replayed": a, "recorded": b}
+                        first_mismatch = {
+                            "record": i,
+                            "quantity": QUANTITIES[q],
+                            "replayed": a,
+                            "recorded": b,
+                        }
         entry: dict[str, Any] = {
             "params": dict(spec.get("params") or {}),
             "j_h_kgm2": est.j_h_kgm2,
@@ -178,8 +190,10 @@ def replay(session: Session, names: list[str] | None = None) -> dict[str, Any]:
         report["estimators"][name] = entry
     report["match"] = all_match
     if gaps:
-        report["note"] = (f"{gaps} gap(s) in the tick sequence (ring overflow): the replay cannot see the updates "
-                          "that were not recorded and will diverge from the recording after the first gap")
+        report["note"] = (
+            f"{gaps} gap(s) in the tick sequence (ring overflow): the replay cannot see the updates "
+            "that were not recorded and will diverge from the recording after the first gap"
+        )
     return report
 
 
@@ -199,19 +213,36 @@ def _print_table(rep: dict[str, Any]) -> None:
     from rich.table import Table
 
     con = Console(width=None if sys.stdout.isatty() else 160)
-    con.print(f"[bold]{rep['session']}[/]: {rep['records']} records, {rep['updates']} estimator updates, "
-              f"torn tail: {rep['torn_tail']}{' (' + rep['tail_reason'] + ')' if rep['torn_tail'] else ''}, "
-              f"closed cleanly: {rep['closed_cleanly']}")
-    t = Table("estimator", "J_H kg m^2", "m_H g r_H Nm", "var J_H", "var g_H", "updates", "diverged", "vs recorded")
+    con.print(
+        f"[bold]{rep['session']}[/]: {rep['records']} records, {rep['updates']} estimator updates, "
+        f"torn tail: {rep['torn_tail']}{' (' + rep['tail_reason'] + ')' if rep['torn_tail'] else ''}, "
+        f"closed cleanly: {rep['closed_cleanly']}"
+    )
+    t = Table(
+        "estimator", "J_H kg m^2", "m_H g r_H Nm", "var J_H", "var g_H", "updates", "diverged", "vs recorded"
+    )
     for name, e in rep["estimators"].items():
         if e["compared"]:
-            cmp_ = "[green]identical[/]" if e["identical"] else (
-                f"[red]differs[/] from record {e['first_mismatch']['record']} "
-                f"(max |dJ| {e['max_abs_diff']['j_h_kgm2']:.3g})")
+            cmp_ = (
+                "[green]identical[/]"
+                if e["identical"]
+                else (
+                    f"[red]differs[/] from record {e['first_mismatch']['record']} "
+                    f"(max |dJ| {e['max_abs_diff']['j_h_kgm2']:.3g})"
+                )
+            )
         else:
             cmp_ = "not recorded"
-        t.add_row(name, f"{e['j_h_kgm2']:.6g}", f"{e['g_h_nm']:.6g}", f"{e['var_j_h']:.3g}", f"{e['var_g_h']:.3g}",
-                  str(e["n_updates"]), str(e["diverged"]), cmp_)
+        t.add_row(
+            name,
+            f"{e['j_h_kgm2']:.6g}",
+            f"{e['g_h_nm']:.6g}",
+            f"{e['var_j_h']:.3g}",
+            f"{e['var_g_h']:.3g}",
+            str(e["n_updates"]),
+            str(e["diverged"]),
+            cmp_,
+        )
     con.print(t)
     if "note" in rep:
         con.print(f"[yellow]{rep['note']}[/]")

@@ -53,7 +53,12 @@ def analyse(session_path: str | Path, truth_j: float, truth_g: float) -> dict[st
     bad = np.where((dt > 1.5 * period) | (r["wake_us"] > LATE_US) | (r["cost_us"] > OVERRUN_US))[0]
 
     def rel(j: float, g: float) -> dict[str, float]:
-        return {"j_h": j, "g_h": g, "j_h_err_pct": 100.0 * (j / truth_j - 1.0), "g_h_err_pct": 100.0 * (g / truth_g - 1.0)}
+        return {
+            "j_h": j,
+            "g_h": g,
+            "j_h_err_pct": 100.0 * (j / truth_j - 1.0),
+            "g_h_err_pct": 100.0 * (g / truth_g - 1.0),
+        }
 
     out: dict[str, Any] = {
         "session_file": str(session_path),
@@ -61,7 +66,7 @@ def analyse(session_path: str | Path, truth_j: float, truth_g: float) -> dict[st
         "estimator_samples": int(ok.sum()),
         "grid_jumps": int(len(jumps)),
         "bad_ticks": int(len(bad)),
-        "updates_within_25_ticks_after_a_grid_jump": int(sum(used[i:i + 25].sum() for i in jumps)),
+        "updates_within_25_ticks_after_a_grid_jump": int(sum(used[i : i + 25].sum() for i in jumps)),
     }
     if ok.sum() < 3:
         out["batch_fit"] = None
@@ -71,7 +76,7 @@ def analyse(session_path: str | Path, truth_j: float, truth_g: float) -> dict[st
     for k in WINDOWS_TICKS:
         near = np.zeros(len(r), bool)
         for i in bad:
-            near[i:i + k + 1] = True
+            near[i : i + k + 1] = True
         m = ok & ~near
         without[str(k)] = dict(rel(*_fit(dd[m], c[m], y[m])), samples=int(m.sum())) if m.sum() >= 3 else None
     out["batch_fit_without_ticks_after_bad_ones"] = without

@@ -84,7 +84,9 @@ def pct(xs: list[float], q: float) -> float | None:
 class Service:
     """The simulated drive and ``hil run`` as processes on a private bus (children die with us)."""
 
-    def __init__(self, seconds: float, work: Path, *, no_limits: bool = False, lockstep: bool = False) -> None:
+    def __init__(
+        self, seconds: float, work: Path, *, no_limits: bool = False, lockstep: bool = False
+    ) -> None:
         doc = read_yaml(CONFIG_DIR / "demo.yaml")
         self.group = f"239.{random.randrange(1, 255)}.{random.randrange(1, 255)}.{random.randrange(1, 255)}"
         self.port = random.randrange(20000, 60000)
@@ -113,23 +115,48 @@ class Service:
     def start(self) -> None:
         from hil.service.sim_launcher import start_sim_drive_process
 
-        self.sim = start_sim_drive_process(self.cfg, interface="udp_multicast", channel=self.group,
-                                           lockstep=self.lockstep, ready_timeout_s=30.0)
+        self.sim = start_sim_drive_process(
+            self.cfg,
+            interface="udp_multicast",
+            channel=self.group,
+            lockstep=self.lockstep,
+            ready_timeout_s=30.0,
+        )
         try:  # as hil demo does: the simulated drive one below the service's SCHED_FIFO priority
             os.sched_setscheduler(self.sim.pid, os.SCHED_FIFO, os.sched_param(49))
         except (PermissionError, OSError, AttributeError):
             pass
-        cmd = [sys.executable, "-m", "hil.cli", "run", "--config", str(self.cfg), "--duration", str(self.seconds),
-               "--json", str(self.summary_path), "--socket", str(self.sock)]
+        cmd = [
+            sys.executable,
+            "-m",
+            "hil.cli",
+            "run",
+            "--config",
+            str(self.cfg),
+            "--duration",
+            str(self.seconds),
+            "--json",
+            str(self.summary_path),
+            "--socket",
+            str(self.sock),
+        ]
         if self.lockstep:
             cmd.append("--lockstep")
         self._log = open(self.log_path, "w", encoding="utf-8")
-        self.svc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=self._log, stdin=subprocess.DEVNULL,
-                                    cwd=str(ROOT), preexec_fn=die_with_parent())
+        self.svc = subprocess.Popen(
+            cmd,
+            stdout=subprocess.DEVNULL,
+            stderr=self._log,
+            stdin=subprocess.DEVNULL,
+            cwd=str(ROOT),
+            preexec_fn=die_with_parent(),
+        )
         deadline = time.monotonic() + 30
         while time.monotonic() < deadline:
             if self.svc.poll() is not None:
-                raise RuntimeError(f"service exited {self.svc.returncode}: {self.log_path.read_text()[-2000:]}")
+                raise RuntimeError(
+                    f"service exited {self.svc.returncode}: {self.log_path.read_text()[-2000:]}"
+                )
             try:
                 with ControlClient(self.sock, timeout_s=1.0) as c:
                     if c.request("get_status")["ok"]:
@@ -197,15 +224,23 @@ def client_worker(sock: Path, rate: float, stop: threading.Event, seed: int, out
                     try:
                         if r < 0.5:
                             name, args = _random_valid(rng)
-                            c._sock.sendall(json.dumps({"id": rng.randrange(1 << 30), "cmd": name,
-                                                        "args": args or {}}).encode() + b"\n")
+                            c._sock.sendall(
+                                json.dumps(
+                                    {"id": rng.randrange(1 << 30), "cmd": name, "args": args or {}}
+                                ).encode()
+                                + b"\n"
+                            )
                             out["valid"] += 1
                         elif r < 0.8:
                             c._sock.sendall(rng.choice(KILLERS) + b"\n")
                             out["invalid"] += 1
                         else:
-                            c._sock.sendall(bytes(rng.randrange(256) for _ in range(rng.randrange(1, 200)))
-                                            .replace(b"\n", b" ") + b"\n")
+                            c._sock.sendall(
+                                bytes(rng.randrange(256) for _ in range(rng.randrange(1, 200))).replace(
+                                    b"\n", b" "
+                                )
+                                + b"\n"
+                            )
                             out["garbage_lines"] += 1
                     except BlockingIOError:
                         out["send_blocked"] += 1  # the server paused reading us: fine
@@ -223,8 +258,14 @@ def client_worker(sock: Path, rate: float, stop: threading.Event, seed: int, out
             time.sleep(0.2)
 
 
-def estop_worker(sock: Path, every_s: float, stop: threading.Event, lat: list[float], to_state: list[float],
-                 out: dict[str, int]) -> None:
+def estop_worker(
+    sock: Path,
+    every_s: float,
+    stop: threading.Event,
+    lat: list[float],
+    to_state: list[float],
+    out: dict[str, int],
+) -> None:
     with ControlClient(sock, timeout_s=5.0) as c:
         while not stop.wait(every_s):
             try:
@@ -252,8 +293,15 @@ def estop_worker(sock: Path, every_s: float, stop: threading.Event, lat: list[fl
                 out.setdefault("estop_last_error", str(err))  # type: ignore[arg-type]
 
 
-def garbage_worker(group: str, port: int, rate: float, datagram_rate: float, stop: threading.Event, seed: int,
-                   out: dict[str, int]) -> None:
+def garbage_worker(
+    group: str,
+    port: int,
+    rate: float,
+    datagram_rate: float,
+    stop: threading.Event,
+    seed: int,
+    out: dict[str, int],
+) -> None:
     import can
 
     rng = random.Random(seed)
@@ -267,8 +315,13 @@ def garbage_worker(group: str, port: int, rate: float, datagram_rate: float, sto
                 bus._multicast.send(bytes(rng.randrange(256) for _ in range(rng.randrange(1, 40))))
                 out["datagrams"] += 1
             else:
-                bus.send(can.Message(arbitration_id=rng.choice(free_ids), is_extended_id=False,
-                                     data=bytes(rng.randrange(256) for _ in range(rng.randrange(9)))))
+                bus.send(
+                    can.Message(
+                        arbitration_id=rng.choice(free_ids),
+                        is_extended_id=False,
+                        data=bytes(rng.randrange(256) for _ in range(rng.randrange(9))),
+                    )
+                )
                 out["frames"] += 1
             nxt += 1.0 / rate
             time.sleep(max(0.0, nxt - time.monotonic()))
@@ -281,7 +334,9 @@ def stall_baseline(seconds: float, fifo: int | None) -> dict[str, Any] | None:
     if fifo is not None:
         cmd += ["--fifo", str(fifo)]
     try:
-        r = subprocess.run(cmd, capture_output=True, text=True, timeout=seconds * 3 + 60, preexec_fn=die_with_parent())
+        r = subprocess.run(
+            cmd, capture_output=True, text=True, timeout=seconds * 3 + 60, preexec_fn=die_with_parent()
+        )
         return json.loads(r.stdout)
     except (subprocess.SubprocessError, ValueError) as err:
         return {"error": str(err)}
@@ -291,8 +346,18 @@ def loop_fields(summary: dict[str, Any] | None) -> dict[str, Any] | None:
     if not summary:
         return None
     lp = summary.get("loop", {})
-    keys = ("mode", "ticks", "missed", "missed_fraction", "wake_p50_us", "wake_p99_us", "wake_max_us", "cost_p50_us",
-            "cost_p99_us", "longest_miss_streak")
+    keys = (
+        "mode",
+        "ticks",
+        "missed",
+        "missed_fraction",
+        "wake_p50_us",
+        "wake_p99_us",
+        "wake_max_us",
+        "cost_p50_us",
+        "cost_p99_us",
+        "longest_miss_streak",
+    )
     out = {k: lp.get(k) for k in keys}
     rt = summary.get("realtime") or {}
     out["realtime"] = {k: rt.get(k) for k in ("sched_fifo", "priority", "policy", "granted") if k in rt} or rt
@@ -308,16 +373,30 @@ def main() -> int:
     ap.add_argument("--datagram-rate", type=float, default=5.0, help="of which undecodable UDP datagrams/s")
     ap.add_argument("--estop-every-s", type=float, default=2.0)
     ap.add_argument("--baseline-s", type=float, default=10.0, help="bench_stalls.py run before (0: none)")
-    ap.add_argument("--fifo", type=int, default=50, help="SCHED_FIFO priority for the baseline (as the service)")
+    ap.add_argument(
+        "--fifo", type=int, default=50, help="SCHED_FIFO priority for the baseline (as the service)"
+    )
     ap.add_argument("--no-limits", action="store_true", help="control limits off (to compare)")
     ap.add_argument("--json", default=None, help="also write the JSON here")
     args = ap.parse_args()
     baseline = stall_baseline(args.baseline_s, args.fifo) if args.baseline_s > 0 else None
     work = Path(tempfile.mkdtemp(prefix="hil-soak-"))
     svc = Service(args.seconds + 5.0, work, no_limits=args.no_limits)
-    counts: dict[str, int] = {k: 0 for k in ("valid", "invalid", "garbage_lines", "send_blocked", "reconnects",
-                                             "frames", "datagrams", "estop_refused", "estop_not_latched",
-                                             "estop_errors")}
+    counts: dict[str, int] = {
+        k: 0
+        for k in (
+            "valid",
+            "invalid",
+            "garbage_lines",
+            "send_blocked",
+            "reconnects",
+            "frames",
+            "datagrams",
+            "estop_refused",
+            "estop_not_latched",
+            "estop_errors",
+        )
+    }
     lat: list[float] = []
     to_state: list[float] = []
     stop = threading.Event()
@@ -326,17 +405,34 @@ def main() -> int:
     try:
         svc.start()
         for i in range(args.clients):
-            threads.append(threading.Thread(target=client_worker, args=(svc.sock, args.client_rate, stop, i, counts),
-                                            daemon=True))
-        threads.append(threading.Thread(target=estop_worker, args=(svc.sock, args.estop_every_s, stop, lat,
-                                                                   to_state, counts), daemon=True))
-        threads.append(threading.Thread(target=garbage_worker, args=(svc.group, svc.port, args.garbage_rate,
-                                                                     args.datagram_rate, stop, 99, counts),
-                                        daemon=True))
+            threads.append(
+                threading.Thread(
+                    target=client_worker, args=(svc.sock, args.client_rate, stop, i, counts), daemon=True
+                )
+            )
+        threads.append(
+            threading.Thread(
+                target=estop_worker,
+                args=(svc.sock, args.estop_every_s, stop, lat, to_state, counts),
+                daemon=True,
+            )
+        )
+        threads.append(
+            threading.Thread(
+                target=garbage_worker,
+                args=(svc.group, svc.port, args.garbage_rate, args.datagram_rate, stop, 99, counts),
+                daemon=True,
+            )
+        )
         for t in threads:
             t.start()
         t_end = time.monotonic() + args.seconds
-        while time.monotonic() < t_end and svc.svc is not None and svc.svc.poll() is None and svc.sim.poll() is None:
+        while (
+            time.monotonic() < t_end
+            and svc.svc is not None
+            and svc.svc.poll() is None
+            and svc.sim.poll() is None
+        ):
             time.sleep(0.5)
         sim_alive = svc.sim.poll() is None
         svc_alive_at_end = svc.svc is not None and svc.svc.poll() is None
@@ -353,18 +449,28 @@ def main() -> int:
             "control_server_deaths": (summary or {}).get("control_deaths"),
             "no_summary": int(summary is None),
         }
-        total = (crashes["service_died_early"] + crashes["service_crashed"] + crashes["sim_drive_died"]
-                 + (crashes["control_server_deaths"] or 0) + crashes["no_summary"])
+        total = (
+            crashes["service_died_early"]
+            + crashes["service_crashed"]
+            + crashes["sim_drive_died"]
+            + (crashes["control_server_deaths"] or 0)
+            + crashes["no_summary"]
+        )
         out = {
             "seconds": args.seconds,
             "clients": args.clients,
             "limits": not args.no_limits,
             "crashes": total,
             "crash_detail": crashes,
-            "estop_latency_ms": {"n": len(lat), "p50": pct(lat, 50), "p99": pct(lat, 99),
-                                 "max": max(lat) if lat else None, "to_state_p50": pct(to_state, 50),
-                                 "to_state_p99": pct(to_state, 99),
-                                 "median": statistics.median(lat) if lat else None},
+            "estop_latency_ms": {
+                "n": len(lat),
+                "p50": pct(lat, 50),
+                "p99": pct(lat, 99),
+                "max": max(lat) if lat else None,
+                "to_state_p50": pct(to_state, 50),
+                "to_state_p99": pct(to_state, 99),
+                "median": statistics.median(lat) if lat else None,
+            },
             "sent": counts,
             "loop": loop_fields(summary),
             "control": (summary or {}).get("control"),

@@ -30,8 +30,11 @@ from typing import Any
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--ticks", type=int, default=16000)
-    ap.add_argument("--regressor", default="velocity_difference",
-                    help="estimators.regressor (velocity_difference, state_filter, reference)")
+    ap.add_argument(
+        "--regressor",
+        default="velocity_difference",
+        help="estimators.regressor (velocity_difference, state_filter, reference)",
+    )
     args = ap.parse_args()
 
     import hil
@@ -46,16 +49,32 @@ def main() -> int:
         "bus": {"interface": "virtual", "channel": ch},
         "drive": {"driver": "cia402", "drive_heartbeat_timeout_s": 60.0},
         "loop": {"mode": "lockstep"},
-        "exercise": {"autostart": True, "amplitude_rad": 0.4, "period_s": 2.0, "centre_rad": 0.3, "repetitions": 3},
-        "telemetry": {"data_dir": str(Path(tempfile.mkdtemp(prefix="tick-trace-")) / "data"), "record": False},
+        "exercise": {
+            "autostart": True,
+            "amplitude_rad": 0.4,
+            "period_s": 2.0,
+            "centre_rad": 0.3,
+            "repetitions": 3,
+        },
+        "telemetry": {
+            "data_dir": str(Path(tempfile.mkdtemp(prefix="tick-trace-")) / "data"),
+            "record": False,
+        },
         "control": {"enabled": False},
         "safety": {"rom_min_rad": -0.7},
         "estimators": {"regressor": args.regressor},
     }
-    svc = HilService(compose_service_config(doc, source="tick_trace"), install_signal_handlers=False,
-                     duration_s=args.ticks * 0.001 * 0.8)
-    sim = SimDrive(BusConfig("virtual", ch), SimDriveConfig.from_mapping(
-        {"lockstep": True, "theta0_rad": -0.7, "theta_min_rad": -0.7, "node_id": 1}))
+    svc = HilService(
+        compose_service_config(doc, source="tick_trace"),
+        install_signal_handlers=False,
+        duration_s=args.ticks * 0.001 * 0.8,
+    )
+    sim = SimDrive(
+        BusConfig("virtual", ch),
+        SimDriveConfig.from_mapping(
+            {"lockstep": True, "theta0_rad": -0.7, "theta_min_rad": -0.7, "node_id": 1}
+        ),
+    )
     sim.start()
     h = hashlib.sha256()
     ticks = 0
@@ -69,11 +88,30 @@ def main() -> int:
             loop.wait_next()
             svc._tick()
             loop.tick_done()
-            v = (svc.t_s, svc.theta_rad, svc.dtheta_rad_s, svc.ddtheta_rad_s2, svc.theta_ref_rad, svc.dtheta_ref_rad_s,
-                 svc.ddtheta_ref_rad_s2, svc.torque_nm, svc.offset_nm, svc.current_ref_a, svc.y_nm, svc.ff_h_nm,
-                 svc.est_updates, svc.sup.state.value, svc.hold_rad, svc.rom_achieved_min_rad,
-                 svc.rom_achieved_max_rad, svc._ddref_used, svc.tick_errors, svc.tpdo_missing,
-                 tuple((e.j_h_kgm2, e.g_h_nm, e.var_j_h, e.var_g_h) for e in svc.estimators), svc._done)
+            v = (
+                svc.t_s,
+                svc.theta_rad,
+                svc.dtheta_rad_s,
+                svc.ddtheta_rad_s2,
+                svc.theta_ref_rad,
+                svc.dtheta_ref_rad_s,
+                svc.ddtheta_ref_rad_s2,
+                svc.torque_nm,
+                svc.offset_nm,
+                svc.current_ref_a,
+                svc.y_nm,
+                svc.ff_h_nm,
+                svc.est_updates,
+                svc.sup.state.value,
+                svc.hold_rad,
+                svc.rom_achieved_min_rad,
+                svc.rom_achieved_max_rad,
+                svc._ddref_used,
+                svc.tick_errors,
+                svc.tpdo_missing,
+                tuple((e.j_h_kgm2, e.g_h_nm, e.var_j_h, e.var_g_h) for e in svc.estimators),
+                svc._done,
+            )
             h.update(repr(v).encode())
             ticks += 1
             if not states or states[-1] != svc.sup.state.value:
@@ -83,8 +121,17 @@ def main() -> int:
     finally:
         svc.close()
         sim.stop()
-    print(json.dumps({"hil": str(Path(hil.__file__).parent), "regressor": args.regressor, "ticks": ticks,
-                      "states": states, "sha256": h.hexdigest()}))
+    print(
+        json.dumps(
+            {
+                "hil": str(Path(hil.__file__).parent),
+                "regressor": args.regressor,
+                "ticks": ticks,
+                "states": states,
+                "sha256": h.hexdigest(),
+            }
+        )
+    )
     return 0
 
 

@@ -374,8 +374,16 @@ class MappedObject(NamedTuple):
     signed: bool
 
 
-_FORMAT = {(8, False): "B", (8, True): "b", (16, False): "H", (16, True): "h",
-           (32, False): "I", (32, True): "i", (64, False): "Q", (64, True): "q"}
+_FORMAT = {
+    (8, False): "B",
+    (8, True): "b",
+    (16, False): "H",
+    (16, True): "h",
+    (32, False): "I",
+    (32, True): "i",
+    (64, False): "Q",
+    (64, True): "q",
+}
 
 
 def encode_mapping_entry(index: int, subindex: int, bit_length: int) -> int:
@@ -477,8 +485,7 @@ class PdoLayout:
 
     def __repr__(self) -> str:
         inner = ", ".join(
-            f"0x{e.index:04X}:{e.subindex:02X}/{'i' if e.signed else 'u'}{e.bit_length}"
-            for e in self.entries
+            f"0x{e.index:04X}:{e.subindex:02X}/{'i' if e.signed else 'u'}{e.bit_length}" for e in self.entries
         )
         return f"PdoLayout({inner})"
 
@@ -553,8 +560,7 @@ def encode_sdo_download(index: int, subindex: int, data: bytes) -> bytes:
         ValueError: ``data`` is not 1..4 bytes, or index/subindex out of range.
     """
     _check_address(index, subindex)
-    return _SDO.pack(_expedited_header(SDO_CCS_DOWNLOAD_INITIATE, len(data)), index, subindex,
-                     bytes(data))
+    return _SDO.pack(_expedited_header(SDO_CCS_DOWNLOAD_INITIATE, len(data)), index, subindex, bytes(data))
 
 
 def encode_sdo_download_response(index: int, subindex: int) -> bytes:
@@ -576,8 +582,7 @@ def encode_sdo_upload_response(index: int, subindex: int, data: bytes) -> bytes:
         ValueError: ``data`` is not 1..4 bytes.
     """
     _check_address(index, subindex)
-    return _SDO.pack(_expedited_header(SDO_SCS_UPLOAD_INITIATE, len(data)), index, subindex,
-                     bytes(data))
+    return _SDO.pack(_expedited_header(SDO_SCS_UPLOAD_INITIATE, len(data)), index, subindex, bytes(data))
 
 
 def encode_sdo_abort(index: int, subindex: int, abort_code: int) -> bytes:
@@ -702,18 +707,33 @@ class UnitScale:
     """
 
     __slots__ = (
-        "rated_torque_nm", "gear_ratio", "counts_per_motor_rev", "velocity_rev_s_per_unit",
-        "nm_per_permille", "permille_per_nm", "rad_per_count", "count_per_rad",
-        "rad_s_per_unit", "unit_per_rad_s", "nm_per_amp_motor",
+        "rated_torque_nm",
+        "gear_ratio",
+        "counts_per_motor_rev",
+        "velocity_rev_s_per_unit",
+        "nm_per_permille",
+        "permille_per_nm",
+        "rad_per_count",
+        "count_per_rad",
+        "rad_s_per_unit",
+        "unit_per_rad_s",
+        "nm_per_amp_motor",
     )
 
     A_PER_MA = 1e-3
 
-    def __init__(self, rated_torque_nm: float, gear_ratio: float, counts_per_motor_rev: int,
-                 velocity_rev_s_per_unit: float = 1.0 / 60.0) -> None:
-        for name, value in (("rated_torque_nm", rated_torque_nm),
-                            ("counts_per_motor_rev", counts_per_motor_rev),
-                            ("velocity_rev_s_per_unit", velocity_rev_s_per_unit)):
+    def __init__(
+        self,
+        rated_torque_nm: float,
+        gear_ratio: float,
+        counts_per_motor_rev: int,
+        velocity_rev_s_per_unit: float = 1.0 / 60.0,
+    ) -> None:
+        for name, value in (
+            ("rated_torque_nm", rated_torque_nm),
+            ("counts_per_motor_rev", counts_per_motor_rev),
+            ("velocity_rev_s_per_unit", velocity_rev_s_per_unit),
+        ):
             if not math.isfinite(value) or value <= 0:
                 raise ValueError(f"{name} must be finite and > 0, got {value!r}")
         if not math.isfinite(gear_ratio) or gear_ratio == 0:
@@ -785,6 +805,8 @@ class UnitScale:
         return permille * self.rated_torque_nm * 1e-3
 
     def __repr__(self) -> str:
-        return (f"UnitScale(rated_torque_nm={self.rated_torque_nm}, gear_ratio={self.gear_ratio}, "
-                f"counts_per_motor_rev={self.counts_per_motor_rev}, "
-                f"velocity_rev_s_per_unit={self.velocity_rev_s_per_unit})")
+        return (
+            f"UnitScale(rated_torque_nm={self.rated_torque_nm}, gear_ratio={self.gear_ratio}, "
+            f"counts_per_motor_rev={self.counts_per_motor_rev}, "
+            f"velocity_rev_s_per_unit={self.velocity_rev_s_per_unit})"
+        )

@@ -162,8 +162,11 @@ class Cia402Config:
         object.__setattr__(self, "dcf_path", str(self.dcf_path))
         g = v.finite(f"{k}.gear_ratio", self.gear_ratio)
         if not 1.0 <= abs(g) <= 1000.0:
-            raise ConfigError(f"{g:g} is out of range", key=f"{k}.gear_ratio",
-                              allowed="1 <= |gear_ratio| <= 1000 (sign = direction)")
+            raise ConfigError(
+                f"{g:g} is out of range",
+                key=f"{k}.gear_ratio",
+                allowed="1 <= |gear_ratio| <= 1000 (sign = direction)",
+            )
         object.__setattr__(self, "gear_ratio", g)
         if self.counts_per_motor_rev is not None:
             v.integer(f"{k}.counts_per_motor_rev", self.counts_per_motor_rev, 4, 2**31 - 1)
@@ -171,45 +174,72 @@ class Cia402Config:
             v.integer(f"{k}.expected_vendor_id", self.expected_vendor_id, 0, 0xFFFFFFFF)
         if self.expected_product_code is not None and self.expected_product_code != "any":
             if isinstance(self.expected_product_code, str):
-                raise ConfigError(f"{self.expected_product_code!r} is not a product code",
-                                  key=f"{k}.expected_product_code", allowed="0..0xFFFFFFFF, null (the EDS's) or 'any'")
+                raise ConfigError(
+                    f"{self.expected_product_code!r} is not a product code",
+                    key=f"{k}.expected_product_code",
+                    allowed="0..0xFFFFFFFF, null (the EDS's) or 'any'",
+                )
             v.integer(f"{k}.expected_product_code", self.expected_product_code, 0, 0xFFFFFFFF)
         if self.current_actual_object is not None:
             parse_object_address(self.current_actual_object, f"{k}.current_actual_object")
         if self.current_actual_unit_a is not None:
-            object.__setattr__(self, "current_actual_unit_a", v.in_range(
-                f"{k}.current_actual_unit_a", self.current_actual_unit_a, 0.0, 1000.0, lo_open=True, unit="A"))
+            object.__setattr__(
+                self,
+                "current_actual_unit_a",
+                v.in_range(
+                    f"{k}.current_actual_unit_a",
+                    self.current_actual_unit_a,
+                    0.0,
+                    1000.0,
+                    lo_open=True,
+                    unit="A",
+                ),
+            )
         if self.velocity_unit is not None:
             v.one_of(f"{k}.velocity_unit", self.velocity_unit, tuple(u.value for u in VelocityUnit))
         if self.rated_torque_unit_nm is not None:
-            object.__setattr__(self, "rated_torque_unit_nm", v.in_range(
-                f"{k}.rated_torque_unit_nm", self.rated_torque_unit_nm, 1e-9, 1.0, unit="Nm"))
-        hb = v.in_range(f"{k}.master_heartbeat_period_s", self.master_heartbeat_period_s,
-                        0.001, 10.0, unit="s")
-        to = v.in_range(f"{k}.drive_heartbeat_timeout_s", self.drive_heartbeat_timeout_s,
-                        0.002, 65.535, unit="s")
+            object.__setattr__(
+                self,
+                "rated_torque_unit_nm",
+                v.in_range(f"{k}.rated_torque_unit_nm", self.rated_torque_unit_nm, 1e-9, 1.0, unit="Nm"),
+            )
+        hb = v.in_range(
+            f"{k}.master_heartbeat_period_s", self.master_heartbeat_period_s, 0.001, 10.0, unit="s"
+        )
+        to = v.in_range(
+            f"{k}.drive_heartbeat_timeout_s", self.drive_heartbeat_timeout_s, 0.002, 65.535, unit="s"
+        )
         if to < 2.0 * hb:
             raise ConfigError(
                 f"{to:g} s is shorter than 2 x master_heartbeat_period_s ({2 * hb:g} s)",
-                key=f"{k}.drive_heartbeat_timeout_s", allowed=f">= {2 * hb:g} s")
-        v.in_range(f"{k}.drive_producer_heartbeat_s", self.drive_producer_heartbeat_s,
-                   0.0, 65.535, unit="s")
+                key=f"{k}.drive_heartbeat_timeout_s",
+                allowed=f">= {2 * hb:g} s",
+            )
+        v.in_range(f"{k}.drive_producer_heartbeat_s", self.drive_producer_heartbeat_s, 0.0, 65.535, unit="s")
         v.integer(f"{k}.abort_connection_option", self.abort_connection_option, 1, 3)
         v.integer(f"{k}.quick_stop_option", self.quick_stop_option, 0, 8)
         if self.quick_stop_option == 0 and self.allow_coasting_quick_stop is not True:
             raise ConfigError(
                 "0 (coast: torque off at once, an arm falls) needs allow_coasting_quick_stop: true",
-                key=f"{k}.quick_stop_option", allowed="1..8")
+                key=f"{k}.quick_stop_option",
+                allowed="1..8",
+            )
         if not isinstance(self.allow_coasting_quick_stop, bool):
             raise ConfigError("must be true or false", key=f"{k}.allow_coasting_quick_stop")
         if self.quick_stop_deceleration is not None:
             v.integer(f"{k}.quick_stop_deceleration", self.quick_stop_deceleration, 1, 0xFFFFFFFF)
         if self.max_current_a is not None:
-            object.__setattr__(self, "max_current_a", v.in_range(
-                f"{k}.max_current_a", self.max_current_a, 0.0, 1000.0, lo_open=True, unit="A"))
+            object.__setattr__(
+                self,
+                "max_current_a",
+                v.in_range(f"{k}.max_current_a", self.max_current_a, 0.0, 1000.0, lo_open=True, unit="A"),
+            )
         if self.max_torque_nm is not None:
-            object.__setattr__(self, "max_torque_nm", v.in_range(
-                f"{k}.max_torque_nm", self.max_torque_nm, 0.0, 1000.0, lo_open=True, unit="Nm"))
+            object.__setattr__(
+                self,
+                "max_torque_nm",
+                v.in_range(f"{k}.max_torque_nm", self.max_torque_nm, 0.0, 1000.0, lo_open=True, unit="Nm"),
+            )
         v.in_range(f"{k}.tpdo_timeout_s", self.tpdo_timeout_s, 0.0, 10.0, lo_open=True, unit="s")
         v.in_range(f"{k}.sdo_timeout_s", self.sdo_timeout_s, 0.01, 30.0, unit="s")
         v.one_of(f"{k}.nmt_on_shutdown", self.nmt_on_shutdown, ("pre_operational", "stopped"))
@@ -249,12 +279,21 @@ class Cia402Config:
         """
         from drivers.cia402.profiles import VelocityUnit, parse_object_address, resolve
 
-        obj = (parse_object_address(self.current_actual_object, f"{self.SECTION}.current_actual_object")
-               if self.current_actual_object is not None else None)
-        return resolve(self.profile_spec, od, source=str(self.dcf_path), current_object=obj,
-                       current_object_unit_a=self.current_actual_unit_a,
-                       velocity_unit=VelocityUnit(self.velocity_unit) if self.velocity_unit else None,
-                       vendor_id=self.expected_vendor_id, product_code=self.expected_product_code)
+        obj = (
+            parse_object_address(self.current_actual_object, f"{self.SECTION}.current_actual_object")
+            if self.current_actual_object is not None
+            else None
+        )
+        return resolve(
+            self.profile_spec,
+            od,
+            source=str(self.dcf_path),
+            current_object=obj,
+            current_object_unit_a=self.current_actual_unit_a,
+            velocity_unit=VelocityUnit(self.velocity_unit) if self.velocity_unit else None,
+            vendor_id=self.expected_vendor_id,
+            product_code=self.expected_product_code,
+        )
 
     def load_od(self, node_id: int | None = None) -> Any:
         """Import ``dcf_path`` with canopen (set-up only).
@@ -267,8 +306,9 @@ class Cia402Config:
         try:
             return canopen.import_od(str(self.dcf_path), self.node_id if node_id is None else node_id)
         except Exception as err:  # canopen raises several types for a bad file
-            raise ConfigError(f"cannot read the object dictionary {self.dcf_path}: {err}",
-                              key=f"{self.SECTION}.dcf_path") from err
+            raise ConfigError(
+                f"cannot read the object dictionary {self.dcf_path}: {err}", key=f"{self.SECTION}.dcf_path"
+            ) from err
 
     @property
     def rated_torque_unit(self) -> float:
@@ -290,5 +330,6 @@ class Cia402Config:
             raise ConfigError(
                 f"a heartbeat every {n} x {p:g} s is too slow for the drive's "
                 f"{self.drive_heartbeat_timeout_s:g} s timeout",
-                key=f"{self.SECTION}.master_heartbeat_period_s")
+                key=f"{self.SECTION}.master_heartbeat_period_s",
+            )
         return n

@@ -114,8 +114,14 @@ class Cia402Drive(DriveABC):
         command_clamps: Commands limited to ``max_torque_nm``.
     """
 
-    def __init__(self, bus: BusConfig, config: Cia402Config | None = None, *,
-                 period_s: float = 0.001, lockstep: bool = False) -> None:
+    def __init__(
+        self,
+        bus: BusConfig,
+        config: Cia402Config | None = None,
+        *,
+        period_s: float = 0.001,
+        lockstep: bool = False,
+    ) -> None:
         super().__init__()
         self.bus_config = bus
         self.config = config if config is not None else Cia402Config()
@@ -160,7 +166,13 @@ class Cia402Drive(DriveABC):
         self._last_rx_log = -1e9
         self._echoes = bus.interface == "udp_multicast"  # python-can loops our own frames back there
         self._credit_cap = max(64, int(round(1.0 / self.period_s)))
-        self._credit = [0, 0, 0, 0, 0]  # frames still owed: TPDO1, TPDO2, SYNC echo, RPDO1 echo, heartbeat echo
+        self._credit = [
+            0,
+            0,
+            0,
+            0,
+            0,
+        ]  # frames still owed: TPDO1, TPDO2, SYNC echo, RPDO1 echo, heartbeat echo
         # feedback latency (SYNCs sent vs TPDO1 answers since the last re-sync) and recovery
         self._syncs_sent = 0
         self._tpdo1_rx = 0
@@ -179,15 +191,23 @@ class Cia402Drive(DriveABC):
 
     # ------------------------------------------------------------------ construction
     @classmethod
-    def from_config(cls, bus: BusConfig, section: Mapping[str, Any], *, period_s: float,
-                    lockstep: bool, source: str | None = None) -> Cia402Drive:
+    def from_config(
+        cls,
+        bus: BusConfig,
+        section: Mapping[str, Any],
+        *,
+        period_s: float,
+        lockstep: bool,
+        source: str | None = None,
+    ) -> Cia402Drive:
         """Build from the YAML ``drive:`` mapping (minus ``driver:``); does not open the bus.
 
         Raises:
             ConfigError: Invalid section (names ``source``, key and allowed range).
         """
-        return cls(bus, Cia402Config.from_mapping(section, source=source),
-                   period_s=period_s, lockstep=lockstep)
+        return cls(
+            bus, Cia402Config.from_mapping(section, source=source), period_s=period_s, lockstep=lockstep
+        )
 
     # ------------------------------------------------------------------ properties
     @property
@@ -237,8 +257,13 @@ class Cia402Drive(DriveABC):
             raise
         self._build_cyclic(can)
         self._started = True
-        log.info("node %d operational: CST, %s, max torque %.3f Nm, heartbeat every %d cycles",
-                 cfg.node_id, self.scale, self._max_torque_nm, self._hb_every)
+        log.info(
+            "node %d operational: CST, %s, max torque %.3f Nm, heartbeat every %d cycles",
+            cfg.node_id,
+            self.scale,
+            self._max_torque_nm,
+            self._hb_every,
+        )
 
     def _configure(self, canopen: Any, od: Any) -> None:
         cfg = self.config
@@ -271,7 +296,9 @@ class Cia402Drive(DriveABC):
         counts = su.encoder_counts(n, cfg, motor_data, data.drive_counts)
         su.check_gear(n, cfg, motor_data, data.gear, ident)
         su.note_torque_constant(data.kt_motor_nm_per_a, ident)
-        self.scale = c.UnitScale(data.rated_nm, cfg.gear_ratio, counts, su.read_velocity_unit(sdo, prof, counts))
+        self.scale = c.UnitScale(
+            data.rated_nm, cfg.gear_ratio, counts, su.read_velocity_unit(sdo, prof, counts)
+        )
         self._set_feedback_decode(data)
         statusword = sdo.read(0x6041, 0, "statusword")
         ident["statusword_at_start"] = statusword
@@ -281,7 +308,9 @@ class Cia402Drive(DriveABC):
         su.set_heartbeats_and_reactions(sdo, cfg)
         current_limit_a = su.set_current_limit(sdo, cfg, motor_data, data)
         su.zero_targets(sdo)
-        ident["output_current_limit_ma"] = round(current_limit_a * 1e3) if current_limit_a is not None else None
+        ident["output_current_limit_ma"] = (
+            round(current_limit_a * 1e3) if current_limit_a is not None else None
+        )
         # -- torque limit (joint) -------------------------------------------------------------
         drive_limit_nm = abs(self.scale.permille_to_nm(su.max_torque_permille(sdo)))
         limit_nm = su.joint_torque_limit(n, cfg, drive_limit_nm, current_limit_a, data.kt_motor_nm_per_a)
@@ -305,7 +334,9 @@ class Cia402Drive(DriveABC):
         self._torque_in_pdo = prof.torque_in_pdo
         if not prof.torque_in_pdo:
             if data.kt_motor_nm_per_a is None:
-                raise InitializationError(f"node {n}: no 0x6077 torque actual and no torque constant to derive it")
+                raise InitializationError(
+                    f"node {n}: no 0x6077 torque actual and no torque constant to derive it"
+                )
             self._nm_per_a_joint = data.kt_motor_nm_per_a * self.config.gear_ratio
         self._tpdo1_struct, self._tpdo1_size = prof.tpdo1.struct, prof.tpdo1.size
         self._tpdo2_struct, self._tpdo2_size = prof.tpdo2.struct, prof.tpdo2.size
@@ -323,17 +354,32 @@ class Cia402Drive(DriveABC):
         st = sm.decode_statusword(statusword)
         self._cia_state = st
         if st in (S.OPERATION_ENABLED, S.QUICK_STOP_ACTIVE):
-            log.warning("node %d was %s at start-up; holding it in quick stop", self.config.node_id,
-                        st.value if st else st)
+            log.warning(
+                "node %d was %s at start-up; holding it in quick stop",
+                self.config.node_id,
+                st.value if st else st,
+            )
             self._target = S.QUICK_STOP_ACTIVE
         else:
             self._target = S.SWITCH_ON_DISABLED
 
-    def _map_pdo(self, write: Any, read: Any, has: Any, comm: int, mapping: int, cob: int,
-                 layout: c.PdoLayout, *, rx: bool) -> None:
+    def _map_pdo(
+        self,
+        write: Any,
+        read: Any,
+        has: Any,
+        comm: int,
+        mapping: int,
+        cob: int,
+        layout: c.PdoLayout,
+        *,
+        rx: bool,
+    ) -> None:
         """CiA 301 re-mapping: disable, count 0, entries, count, sync type 1, enable."""
         if not has(comm, 1) or not has(mapping, 0):
-            raise InitializationError(f"node {self.config.node_id}: no PDO objects 0x{comm:04X}/0x{mapping:04X}")
+            raise InitializationError(
+                f"node {self.config.node_id}: no PDO objects 0x{comm:04X}/0x{mapping:04X}"
+            )
         flags = 0 if rx else 0x4000_0000  # TPDO: no RTR
         write(comm, 1, "I", 0x8000_0000 | flags | cob, f"disabling PDO 0x{comm:04X}")
         write(mapping, 0, "B", 0, f"clearing mapping 0x{mapping:04X}")
@@ -347,11 +393,15 @@ class Cia402Drive(DriveABC):
 
     def _build_cyclic(self, can: Any) -> None:
         ids = self._ids
-        self._rpdo_msg = can.Message(arbitration_id=ids.rpdo1, data=bytearray(c.RPDO1_SIZE),
-                                     is_extended_id=False)
+        self._rpdo_msg = can.Message(
+            arbitration_id=ids.rpdo1, data=bytearray(c.RPDO1_SIZE), is_extended_id=False
+        )
         self._sync_msg = can.Message(arbitration_id=c.COB_SYNC, data=c.SYNC_DATA, is_extended_id=False)
-        self._hb_msg = can.Message(arbitration_id=c.COB_HEARTBEAT_BASE + self.config.master_node_id,
-                                   data=c.HEARTBEAT_DATA[c.NmtState.OPERATIONAL], is_extended_id=False)
+        self._hb_msg = can.Message(
+            arbitration_id=c.COB_HEARTBEAT_BASE + self.config.master_node_id,
+            data=c.HEARTBEAT_DATA[c.NmtState.OPERATIONAL],
+            is_extended_id=False,
+        )
         self._dispatch = {
             ids.tpdo1: self._on_tpdo1,
             ids.tpdo2: self._on_tpdo2,
@@ -452,7 +502,9 @@ class Cia402Drive(DriveABC):
         """
         if not (math.isfinite(torque_nm) and math.isfinite(offset_nm)):
             self._torque_pm = self._offset_pm = 0
-            raise NonFiniteError(f"drive command not finite: torque {torque_nm!r} Nm, offset {offset_nm!r} Nm")  # hot: ok fault path
+            raise NonFiniteError(
+                f"drive command not finite: torque {torque_nm!r} Nm, offset {offset_nm!r} Nm"
+            )  # hot: ok fault path
         if self.state.phase is not DrivePhase.ENABLED and not self._resume_qs:
             self._torque_pm = self._offset_pm = 0
             return
@@ -477,7 +529,9 @@ class Cia402Drive(DriveABC):
                     self._reset_hold += 1
                     if self._reset_hold >= FAULT_RESET_HOLD_CYCLES:
                         self._reset_pending = False
-                        self.state.fault_text = (self.state.fault_text + " (fault reset failed)").lstrip()  # hot: ok once per failed reset
+                        self.state.fault_text = (
+                            self.state.fault_text + " (fault reset failed)"
+                        ).lstrip()  # hot: ok once per failed reset
                         return 0x0000
                 return sm.CW_FAULT_RESET
             if st is S.FAULT_REACTION_ACTIVE:
@@ -573,7 +627,9 @@ class Cia402Drive(DriveABC):
                     remaining = deadline - time.monotonic()
                     if remaining <= 0.0:
                         raise HilTimeoutError(self._timeout_text(timeout_s))
-                    msg = recv(remaining)  # hot: ok lockstep only (timeout_s > 0): waits for the TPDOs by design
+                    msg = recv(
+                        remaining
+                    )  # hot: ok lockstep only (timeout_s > 0): waits for the TPDOs by design
                     if msg is None:
                         continue
                 handle(msg)
@@ -596,14 +652,22 @@ class Cia402Drive(DriveABC):
         self._win_rx_errors += 1
         if self._win_rx_errors > self.config.bus_error_limit_per_s and self.bus_ok:
             self.bus_ok = False
-            self.bus_fault_text = (f"{self._win_rx_errors} receive errors within {BUS_WINDOW_S:g} s "
-                                   f"(limit drive.bus_error_limit_per_s = {self.config.bus_error_limit_per_s}); "
-                                   f"last: {err}")
+            self.bus_fault_text = (
+                f"{self._win_rx_errors} receive errors within {BUS_WINDOW_S:g} s "
+                f"(limit drive.bus_error_limit_per_s = {self.config.bus_error_limit_per_s}); "
+                f"last: {err}"
+            )
         now = time.monotonic()
         if now - self._last_rx_log >= RX_ERROR_LOG_S:  # rare and bounded: at most one line per 5 s
             self._last_rx_log = now
-            log.warning("node %d: CAN receive error (%d so far, %d in this window): %s: %s", self.config.node_id,
-                        self.rx_errors, self._win_rx_errors, type(err).__name__, err)
+            log.warning(
+                "node %d: CAN receive error (%d so far, %d in this window): %s: %s",
+                self.config.node_id,
+                self.rx_errors,
+                self._win_rx_errors,
+                type(err).__name__,
+                err,
+            )
 
     def _duplicate(self, cob: int, what: str) -> None:
         """A frame no single producer could have sent: two nodes send ``cob``."""
@@ -611,18 +675,26 @@ class Cia402Drive(DriveABC):
         self._win_dups += 1
         if self._win_dups >= self.config.duplicate_frame_limit and self.bus_ok:
             self.bus_ok = False
-            self.bus_fault_text = (f"two producers of COB-ID 0x{cob:03X}: {what} "
-                                   f"({self._win_dups} within {BUS_WINDOW_S:g} s)")
+            self.bus_fault_text = (
+                f"two producers of COB-ID 0x{cob:03X}: {what} ({self._win_dups} within {BUS_WINDOW_S:g} s)"
+            )
         now = time.monotonic()
         if now - self._last_rx_log >= RX_ERROR_LOG_S:
             self._last_rx_log = now
-            log.warning("node %d: duplicate frame on COB-ID 0x%03X (%s); %d so far", self.config.node_id, cob,
-                        what, self.duplicate_frames)
+            log.warning(
+                "node %d: duplicate frame on COB-ID 0x%03X (%s); %d so far",
+                self.config.node_id,
+                cob,
+                what,
+                self.duplicate_frames,
+            )
 
     def _roll_bus_window(self, now: float) -> None:
         """Start a new window; the bus is healthy again after a window within the limits."""
-        bad = (self._win_rx_errors > self.config.bus_error_limit_per_s
-               or self._win_dups >= self.config.duplicate_frame_limit)
+        bad = (
+            self._win_rx_errors > self.config.bus_error_limit_per_s
+            or self._win_dups >= self.config.duplicate_frame_limit
+        )
         if not bad and not self.bus_ok:
             self.bus_ok = True
             log.warning("node %d: bus healthy again after: %s", self.config.node_id, self.bus_fault_text)
@@ -632,8 +704,10 @@ class Cia402Drive(DriveABC):
 
     def _timeout_text(self, timeout_s: float) -> str:
         missing = [name for bit, name in ((1, "TPDO1"), (2, "TPDO2")) if not self._rx_flags & bit]
-        return (f"node {self.config.node_id}: no {'+'.join(missing)} within {timeout_s * 1e3:.1f} ms "
-                f"after SYNC (sample {self.state.sample_index})")
+        return (
+            f"node {self.config.node_id}: no {'+'.join(missing)} within {timeout_s * 1e3:.1f} ms "
+            f"after SYNC (sample {self.state.sample_index})"
+        )
 
     @realtime
     def _handle(self, msg: Any) -> None:
@@ -671,8 +745,10 @@ class Cia402Drive(DriveABC):
         if cr[4] > 0:
             cr[4] -= 1
         else:
-            self._duplicate(c.COB_HEARTBEAT_BASE + self.config.master_node_id,
-                            "a heartbeat of this master's node id that it did not send")
+            self._duplicate(
+                c.COB_HEARTBEAT_BASE + self.config.master_node_id,
+                "a heartbeat of this master's node id that it did not send",
+            )
 
     @realtime
     def _on_tpdo1(self, data: bytearray) -> None:
@@ -750,8 +826,9 @@ class Cia402Drive(DriveABC):
                 st.fault_text = ""
             return
         st.fault_code = frame.code
-        st.fault_text = describe_emcy_frame(frame.code, frame.register, frame.manufacturer,
-                                            vendor=self.config.vendor)
+        st.fault_text = describe_emcy_frame(
+            frame.code, frame.register, frame.manufacturer, vendor=self.config.vendor
+        )
 
     def _on_heartbeat(self, data: bytearray) -> None:
         st = self.state
@@ -788,8 +865,11 @@ class Cia402Drive(DriveABC):
         if self._bus is None:
             return
         try:
-            if self._started and self.hold_on_shutdown and self.state.phase not in (
-                    DrivePhase.DISABLED, DrivePhase.FAULT):  # powered, or not known (offline)
+            if (
+                self._started
+                and self.hold_on_shutdown
+                and self.state.phase not in (DrivePhase.DISABLED, DrivePhase.FAULT)
+            ):  # powered, or not known (offline)
                 # The arm may be away from rest and the drive can hold it: disabling the power
                 # stage would let it fall. Leave the drive in its quick stop (controlword 0x0002
                 # keeps QUICK STOP ACTIVE, or enters it), keep its heartbeat watch on (it sees
@@ -800,12 +880,17 @@ class Cia402Drive(DriveABC):
                     self._bus.send(self._rpdo_msg)
                     self._bus.send(self._sync_msg)
                     time.sleep(0.002)
-                log.warning("node %d: left in its quick stop, holding the arm (the service stopped "
-                            "without lowering it); restart the service to lower it", self.config.node_id)
+                log.warning(
+                    "node %d: left in its quick stop, holding the arm (the service stopped "
+                    "without lowering it); restart the service to lower it",
+                    self.config.node_id,
+                )
             elif self._started:
                 self._target = S.SWITCH_ON_DISABLED
                 self._reset_pending = False
-                self.state.phase = DrivePhase.DISABLED if self.state.phase is not DrivePhase.FAULT else self.state.phase
+                self.state.phase = (
+                    DrivePhase.DISABLED if self.state.phase is not DrivePhase.FAULT else self.state.phase
+                )
                 for _ in range(3):  # applied at SYNC; repeat in case a frame is lost
                     c.RPDO1.pack_into(self._rpdo_msg.data, 0, 0x0000, 0, 0)
                     self._bus.send(self._rpdo_msg)
@@ -814,8 +899,11 @@ class Cia402Drive(DriveABC):
                 # the loop stops on purpose: switch the drive's heartbeat watch off so that a
                 # clean shutdown does not leave a heartbeat error latched (best effort)
                 self._raw_sdo_download(0x1016, 1, _U32.pack(0), timeout_s=0.1)
-                cmd = (c.NmtCommand.ENTER_PRE_OPERATIONAL if self.config.nmt_on_shutdown == "pre_operational"
-                       else c.NmtCommand.STOP)
+                cmd = (
+                    c.NmtCommand.ENTER_PRE_OPERATIONAL
+                    if self.config.nmt_on_shutdown == "pre_operational"
+                    else c.NmtCommand.STOP
+                )
                 self._send_raw(c.COB_NMT, c.encode_nmt(cmd, self.config.node_id))
         except Exception as err:
             log.warning("node %d: disabling at shutdown failed: %s", self.config.node_id, err)
@@ -835,8 +923,12 @@ class Cia402Drive(DriveABC):
         while True:
             remaining = deadline - time.monotonic()
             if remaining <= 0:
-                log.warning("node %d: no answer to SDO write 0x%04X:%02X at shutdown",
-                            self.config.node_id, index, subindex)
+                log.warning(
+                    "node %d: no answer to SDO write 0x%04X:%02X at shutdown",
+                    self.config.node_id,
+                    index,
+                    subindex,
+                )
                 return False
             msg = self._bus.recv(remaining)
             if msg is None or msg.arbitration_id != self._ids.sdo_tx or len(msg.data) != 8:
@@ -848,8 +940,13 @@ class Cia402Drive(DriveABC):
             if frame.index != index or frame.subindex != subindex:
                 continue
             if frame.kind is c.SdoKind.ABORT:
-                log.warning("node %d: SDO write 0x%04X:%02X at shutdown aborted: %s", self.config.node_id,
-                            index, subindex, c.SDO_ABORT_TEXT.get(frame.abort_code, hex(frame.abort_code)))
+                log.warning(
+                    "node %d: SDO write 0x%04X:%02X at shutdown aborted: %s",
+                    self.config.node_id,
+                    index,
+                    subindex,
+                    c.SDO_ABORT_TEXT.get(frame.abort_code, hex(frame.abort_code)),
+                )
                 return False
             return frame.kind is c.SdoKind.DOWNLOAD_RESPONSE
 

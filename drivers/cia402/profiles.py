@@ -68,7 +68,9 @@ class VelocityUnit(enum.Enum):
     """Position increments per second (many drives' default user unit)."""
 
 
-def velocity_rev_s_per_unit(unit: VelocityUnit, counts_per_motor_rev: int, si_unit_value: int | None) -> float:
+def velocity_rev_s_per_unit(
+    unit: VelocityUnit, counts_per_motor_rev: int, si_unit_value: int | None
+) -> float:
     """Motor rev/s per unit of 0x606C.
 
     Raises:
@@ -81,8 +83,10 @@ def velocity_rev_s_per_unit(unit: VelocityUnit, counts_per_motor_rev: int, si_un
     if unit is VelocityUnit.INCREMENTS_PER_S:
         return 1.0 / counts_per_motor_rev
     if si_unit_value is None:
-        raise ValueError("no 0x60A9 SI unit velocity in the dictionary: set drive.velocity_unit "
-                         "(rpm or increments_per_s, as the drive's manual says for 0x606C)")
+        raise ValueError(
+            "no 0x60A9 SI unit velocity in the dictionary: set drive.velocity_unit "
+            "(rpm or increments_per_s, as the drive's manual says for 0x606C)"
+        )
     return decode_si_unit_velocity(si_unit_value)
 
 
@@ -114,12 +118,25 @@ class ProfileSpec:
 
 
 PROFILES: dict[str, ProfileSpec] = {
-    "epos4": ProfileSpec("epos4", EPOS4_DCF, rated_torque_unit_nm=1e-6, current_object=(0x30D1, 0x02),
-                         current_object_unit_a=1e-3, motor_data=MotorData.EPOS4,
-                         velocity_unit=VelocityUnit.SI_UNIT_OBJECT, emcy_vendor="epos4"),
-    "generic": ProfileSpec("generic", GENERIC_EDS, rated_torque_unit_nm=1e-3, current_object=None,
-                           motor_data=MotorData.CIA402, velocity_unit=VelocityUnit.SI_UNIT_OBJECT,
-                           emcy_vendor="generic"),
+    "epos4": ProfileSpec(
+        "epos4",
+        EPOS4_DCF,
+        rated_torque_unit_nm=1e-6,
+        current_object=(0x30D1, 0x02),
+        current_object_unit_a=1e-3,
+        motor_data=MotorData.EPOS4,
+        velocity_unit=VelocityUnit.SI_UNIT_OBJECT,
+        emcy_vendor="epos4",
+    ),
+    "generic": ProfileSpec(
+        "generic",
+        GENERIC_EDS,
+        rated_torque_unit_nm=1e-3,
+        current_object=None,
+        motor_data=MotorData.CIA402,
+        velocity_unit=VelocityUnit.SI_UNIT_OBJECT,
+        emcy_vendor="generic",
+    ),
 }
 """The shipped profiles: maxon's EPOS4 as it is, and a generic CiA 402 drive."""
 
@@ -138,11 +155,17 @@ def parse_object_address(text: Any, key: str) -> tuple[int, int]:
             index = int(idx_text, 16) if not idx_text.lower().startswith("0x") else int(idx_text, 0)
             sub = int(sub_text, 16) if sub_text else 0
         except ValueError:
-            raise ConfigError(f"{text!r} is not an object address", key=key, allowed="e.g. '0x30D1:02' or '0x6078'") from None
+            raise ConfigError(
+                f"{text!r} is not an object address", key=key, allowed="e.g. '0x30D1:02' or '0x6078'"
+            ) from None
     else:
-        raise ConfigError(f"{text!r} is not an object address", key=key, allowed="e.g. '0x30D1:02' or '0x6078'")
+        raise ConfigError(
+            f"{text!r} is not an object address", key=key, allowed="e.g. '0x30D1:02' or '0x6078'"
+        )
     if not (0x1000 <= index <= 0xFFFF and 0 <= sub <= 0xFF):
-        raise ConfigError(f"{text!r} is out of range", key=key, allowed="index 0x1000..0xFFFF, subindex 0..0xFF")
+        raise ConfigError(
+            f"{text!r} is out of range", key=key, allowed="index 0x1000..0xFFFF, subindex 0..0xFF"
+        )
     return index, sub
 
 
@@ -182,13 +205,17 @@ def _mapped(od: Any, index: int, sub: int, *, rx: bool, what: str, source: str) 
     if not var.pdo_mappable:
         raise ConfigError(f"{where} is not PDO-mappable in {source}", key="drive.dcf_path")
     if (rx and not var.writable) or (not rx and not var.readable):
-        raise ConfigError(f"{where} is {'not writable' if rx else 'not readable'} in {source}", key="drive.dcf_path")
+        raise ConfigError(
+            f"{where} is {'not writable' if rx else 'not readable'} in {source}", key="drive.dcf_path"
+        )
     if var.data_type not in cod.INTEGER_TYPES or len(var) not in (8, 16, 32):
         raise ConfigError(f"{where} is not an 8/16/32-bit integer in {source}", key="drive.dcf_path")
     return MappedObject(index, sub, len(var), var.data_type in cod.SIGNED_TYPES)
 
 
-def fit_frames(entries: Sequence[MappedObject], max_bits: int = PDO_MAX_BITS) -> list[tuple[MappedObject, ...]]:
+def fit_frames(
+    entries: Sequence[MappedObject], max_bits: int = PDO_MAX_BITS
+) -> list[tuple[MappedObject, ...]]:
     """Pack objects, in order, into as few frames of ``max_bits`` as next-fit allows.
 
     The order is kept (the statusword stays first, so the state machine sees it with the first
@@ -264,14 +291,17 @@ class ResolvedProfile:
             "tpdo1": repr(self.tpdo1),
             "tpdo2": repr(self.tpdo2),
             "torque_feedback": "0x6077" if self.torque_in_pdo else "current x k_t (no 0x6077)",
-            "current_feedback": (f"0x{self.current.index:04X}:{self.current.subindex:02X}"
-                                 + (" per-mille of 0x6075" if self.current_per_mille else f" x {self.current_unit_a:g} A")),
+            "current_feedback": (
+                f"0x{self.current.index:04X}:{self.current.subindex:02X}"
+                + (" per-mille of 0x6075" if self.current_per_mille else f" x {self.current_unit_a:g} A")
+            ),
             "velocity_unit": self.velocity_unit.value,
         }
 
 
-def expected_identity(od: Any, vendor_id: int | None, product_code: int | str | None,
-                      source: str) -> tuple[int | None, int | None, str]:
+def expected_identity(
+    od: Any, vendor_id: int | None, product_code: int | str | None, source: str
+) -> tuple[int | None, int | None, str]:
     """The identity to expect: the config's values, else the dictionary's [DeviceInfo]/0x1018.
 
     Args:
@@ -310,9 +340,17 @@ def expected_identity(od: Any, vendor_id: int | None, product_code: int | str | 
     return vendor_id, product, ", ".join(parts)
 
 
-def resolve(spec: ProfileSpec, od: Any, *, source: str, current_object: tuple[int, int] | None = None,
-            current_object_unit_a: float | None = None, velocity_unit: VelocityUnit | None = None,
-            vendor_id: int | None = None, product_code: int | str | None = None) -> ResolvedProfile:
+def resolve(
+    spec: ProfileSpec,
+    od: Any,
+    *,
+    source: str,
+    current_object: tuple[int, int] | None = None,
+    current_object_unit_a: float | None = None,
+    velocity_unit: VelocityUnit | None = None,
+    vendor_id: int | None = None,
+    product_code: int | str | None = None,
+) -> ResolvedProfile:
     """Resolve ``spec`` against the object dictionary ``od`` (pure; no bus).
 
     Args:
@@ -329,11 +367,13 @@ def resolve(spec: ProfileSpec, od: Any, *, source: str, current_object: tuple[in
         ConfigError: The dictionary lacks an object the cyclic exchange needs (named, with the
             config key that would supply it), or the layout does not fit two 8-byte frames.
     """
-    rpdo = PdoLayout([
-        _mapped(od, 0x6040, 0, rx=True, what="controlword", source=source),
-        _mapped(od, 0x6071, 0, rx=True, what="target torque", source=source),
-        _mapped(od, 0x60B2, 0, rx=True, what="torque offset", source=source),
-    ])
+    rpdo = PdoLayout(
+        [
+            _mapped(od, 0x6040, 0, rx=True, what="controlword", source=source),
+            _mapped(od, 0x6071, 0, rx=True, what="target torque", source=source),
+            _mapped(od, 0x60B2, 0, rx=True, what="torque offset", source=source),
+        ]
+    )
     status = _mapped(od, 0x6041, 0, rx=False, what="statusword", source=source)
     position = _mapped(od, 0x6064, 0, rx=False, what="position actual value", source=source)
     velocity = _mapped(od, 0x606C, 0, rx=False, what="velocity actual value", source=source)
@@ -347,33 +387,49 @@ def resolve(spec: ProfileSpec, od: Any, *, source: str, current_object: tuple[in
             raise ConfigError(
                 f"the current-actual object 0x{vendor_obj[0]:04X}:{vendor_obj[1]:02X} (profile {spec.name}"
                 f"{' / drive.current_actual_object' if current_object is not None else ''}) is not in {source}"
-                + ("; this dictionary offers 0x6078 (set drive.profile: generic, or drive.current_actual_object: '0x6078')"
-                   if od_has(od, 0x6078) else ""),
-                key="drive.current_actual_object")
-        current = _mapped(od, vendor_obj[0], vendor_obj[1], rx=False, what="current actual (vendor)", source=source)
+                + (
+                    "; this dictionary offers 0x6078 (set drive.profile: generic, or drive.current_actual_object: '0x6078')"
+                    if od_has(od, 0x6078)
+                    else ""
+                ),
+                key="drive.current_actual_object",
+            )
+        current = _mapped(
+            od, vendor_obj[0], vendor_obj[1], rx=False, what="current actual (vendor)", source=source
+        )
         per_mille = vendor_obj == (0x6078, 0)
         unit_a = current_object_unit_a if current_object_unit_a is not None else spec.current_object_unit_a
     elif od_has(od, 0x6078):
         if not od_has(od, 0x6075):
-            raise ConfigError(f"{source} has 0x6078 current actual (per-mille of 0x6075) but no 0x6075 motor rated "
-                              "current to scale it; name a current object in amperes: drive.current_actual_object",
-                              key="drive.current_actual_object")
+            raise ConfigError(
+                f"{source} has 0x6078 current actual (per-mille of 0x6075) but no 0x6075 motor rated "
+                "current to scale it; name a current object in amperes: drive.current_actual_object",
+                key="drive.current_actual_object",
+            )
         current = _mapped(od, 0x6078, 0, rx=False, what="current actual value", source=source)
         per_mille = True
         unit_a = 0.0
     else:
-        raise ConfigError(f"{source} offers no current actual value (no 0x6078) and no vendor object is named: "
-                          "set drive.current_actual_object (e.g. '0x30D1:02') and drive.current_actual_unit_a",
-                          key="drive.current_actual_object")
+        raise ConfigError(
+            f"{source} offers no current actual value (no 0x6078) and no vendor object is named: "
+            "set drive.current_actual_object (e.g. '0x30D1:02') and drive.current_actual_unit_a",
+            key="drive.current_actual_object",
+        )
     if per_mille and not od_has(od, 0x6075):
-        raise ConfigError(f"0x6078 needs 0x6075 motor rated current, absent from {source}", key="drive.current_actual_object")
+        raise ConfigError(
+            f"0x6078 needs 0x6075 motor rated current, absent from {source}",
+            key="drive.current_actual_object",
+        )
     if torque is None:
         notes.append("no 0x6077 torque actual: torque reported as current x the drive's torque constant")
     order = [status, position] + ([torque] if torque is not None else []) + [velocity, current]
     frames = fit_frames(order)
     if len(frames) != 2 or frames[0][:2] != (status, position) or frames[1][0] != velocity:
-        raise ConfigError(f"the feedback objects {[f'0x{e.index:04X}' for e in order]} do not fit TPDO1 (statusword, "
-                          "position[, torque]) and TPDO2 (velocity, current) of 8 bytes each", key="drive.current_actual_object")
+        raise ConfigError(
+            f"the feedback objects {[f'0x{e.index:04X}' for e in order]} do not fit TPDO1 (statusword, "
+            "position[, torque]) and TPDO2 (velocity, current) of 8 bytes each",
+            key="drive.current_actual_object",
+        )
     if velocity_unit is not None:
         vunit = velocity_unit
     elif od_has(od, 0x60A9):
@@ -383,11 +439,24 @@ def resolve(spec: ProfileSpec, od: Any, *, source: str, current_object: tuple[in
     vid, pid, where = expected_identity(od, vendor_id, product_code, source)
     info = getattr(od, "device_information", None)
     return ResolvedProfile(
-        spec=spec, dcf_path=source, rpdo=rpdo, tpdo1=PdoLayout(frames[0]), tpdo2=PdoLayout(frames[1]),
-        torque_in_pdo=torque is not None, current=current, current_per_mille=per_mille, current_unit_a=unit_a,
-        velocity_unit=vunit, vendor_id=vid, product_code=pid, identity_source=where,
-        vendor_name=str(getattr(info, "vendor_name", "") or ""), product_name=str(getattr(info, "product_name", "") or ""),
-        emcy_vendor=spec.emcy_vendor, notes=tuple(notes))
+        spec=spec,
+        dcf_path=source,
+        rpdo=rpdo,
+        tpdo1=PdoLayout(frames[0]),
+        tpdo2=PdoLayout(frames[1]),
+        torque_in_pdo=torque is not None,
+        current=current,
+        current_per_mille=per_mille,
+        current_unit_a=unit_a,
+        velocity_unit=vunit,
+        vendor_id=vid,
+        product_code=pid,
+        identity_source=where,
+        vendor_name=str(getattr(info, "vendor_name", "") or ""),
+        product_name=str(getattr(info, "product_name", "") or ""),
+        emcy_vendor=spec.emcy_vendor,
+        notes=tuple(notes),
+    )
 
 
 __all__ = [

@@ -147,7 +147,8 @@ def check_device_type(sdo: SdoSession) -> int:
     if device_type & 0xFFFF != DEVICE_PROFILE_402:
         raise InitializationError(
             f"node {sdo.node_id}: device type 0x{device_type:08X} is not a CiA 402 drive "
-            f"(low word {device_type & 0xFFFF}, expected {DEVICE_PROFILE_402})")
+            f"(low word {device_type & 0xFFFF}, expected {DEVICE_PROFILE_402})"
+        )
     return device_type
 
 
@@ -158,12 +159,14 @@ def check_vendor_product(n: int, cfg: Cia402Config, prof: Any, vendor: int, prod
         raise InitializationError(
             f"node {n}: vendor id 0x{vendor:08X}, expected 0x{prof.vendor_id:08X} ({prof.identity_source}: "
             f"{described}); the drive on the bus is not the one {cfg.dcf_path} describes: give its own EDS "
-            "as drive.dcf_path (and drive.profile), or set drive.expected_vendor_id")
+            "as drive.dcf_path (and drive.profile), or set drive.expected_vendor_id"
+        )
     if prof.product_code is not None and product != prof.product_code:
         raise InitializationError(
             f"node {n}: product code 0x{product:08X}, expected 0x{prof.product_code:08X} ({prof.identity_source}: "
             f"{described}); give this drive's EDS as drive.dcf_path, or set drive.expected_product_code "
-            "(a number, or 'any')")
+            "(a number, or 'any')"
+        )
 
 
 # ------------------------------------------------------------------------------ drive data
@@ -174,7 +177,8 @@ def read_drive_data(sdo: SdoSession, cfg: Cia402Config, prof: Any, ident: dict[s
     if not supported & MODE_CST_SUPPORTED_BIT:
         raise InitializationError(
             f"node {n}: 0x6502 = 0x{supported:08X} does not support cyclic synchronous "
-            "torque (mode 10, bit 9)")
+            "torque (mode 10, bit 9)"
+        )
     rated_raw = sdo.read(0x6076, 0, "motor rated torque")
     if rated_raw <= 0:
         raise InitializationError(f"node {n}: 0x6076 motor rated torque is {rated_raw}")
@@ -218,8 +222,10 @@ def read_generic_motor_data(sdo: SdoSession, spec: Any, data: DriveData, ident: 
             data.drive_counts = inc // revs
             ident["main_sensor_resolution"] = data.drive_counts
     if sdo.has(0x6091, 1) and sdo.has(0x6091, 2):
-        data.gear = (sdo.read(0x6091, 1, "gear ratio: motor revolutions"),
-                     sdo.read(0x6091, 2, "gear ratio: shaft revolutions"))
+        data.gear = (
+            sdo.read(0x6091, 1, "gear ratio: motor revolutions"),
+            sdo.read(0x6091, 2, "gear ratio: shaft revolutions"),
+        )
 
 
 def encoder_counts(n: int, cfg: Cia402Config, motor_data: MotorData, drive_counts: int | None) -> int:
@@ -236,16 +242,19 @@ def encoder_counts(n: int, cfg: Cia402Config, motor_data: MotorData, drive_count
         elif counts != drive_counts:
             raise InitializationError(
                 f"node {n}: drive.counts_per_motor_rev {counts} in the config, but the drive's "
-                f"encoder resolution (0x3000:05, or 0x608F on a generic drive) is {drive_counts}; fix the config")
+                f"encoder resolution (0x3000:05, or 0x608F on a generic drive) is {drive_counts}; fix the config"
+            )
     if counts is None or counts <= 0:
         where = "0x3000:05" if motor_data is MotorData.EPOS4 else "0x608F"
         raise InitializationError(
-            f"node {n}: encoder resolution unknown (no {where}); set drive.counts_per_motor_rev")
+            f"node {n}: encoder resolution unknown (no {where}); set drive.counts_per_motor_rev"
+        )
     return counts
 
 
-def check_gear(n: int, cfg: Cia402Config, motor_data: MotorData, gear: tuple[int, int] | None,
-               ident: dict[str, Any]) -> None:
+def check_gear(
+    n: int, cfg: Cia402Config, motor_data: MotorData, gear: tuple[int, int] | None, ident: dict[str, Any]
+) -> None:
     """Note the drive's gear in ``ident``; warn if it differs from ``drive.gear_ratio``.
 
     0x3003 is only the drive's own note of the gearhead (the EPOS4 DCF says 26:1, the robot here
@@ -258,8 +267,14 @@ def check_gear(n: int, cfg: Cia402Config, motor_data: MotorData, gear: tuple[int
     ident["gear_reduction"] = (num, den)
     where = "0x3003" if motor_data is MotorData.EPOS4 else "0x6091"
     if den and not math.isclose(num / den, abs(cfg.gear_ratio), rel_tol=1e-6):
-        log.warning("node %d: gear_ratio %g in config, drive says %s = %d:%d; using config",
-                    n, cfg.gear_ratio, where, num, den)
+        log.warning(
+            "node %d: gear_ratio %g in config, drive says %s = %d:%d; using config",
+            n,
+            cfg.gear_ratio,
+            where,
+            num,
+            den,
+        )
 
 
 def note_torque_constant(kt_motor_nm_per_a: float | None, ident: dict[str, Any]) -> None:
@@ -272,8 +287,9 @@ def note_torque_constant(kt_motor_nm_per_a: float | None, ident: dict[str, Any])
 def read_velocity_unit(sdo: SdoSession, prof: Any, counts: int) -> float:
     """Motor rev/s per unit of 0x606C: from 0x60A9 where the dictionary has it, else the config's."""
     try:
-        return velocity_rev_s_per_unit(prof.velocity_unit, counts,
-                                       sdo.read(0x60A9, 0, "SI unit velocity") if sdo.has(0x60A9) else None)
+        return velocity_rev_s_per_unit(
+            prof.velocity_unit, counts, sdo.read(0x60A9, 0, "SI unit velocity") if sdo.has(0x60A9) else None
+        )
     except ValueError as err:
         raise InitializationError(f"node {sdo.node_id}: {err}") from err
 
@@ -304,8 +320,13 @@ def set_mode_cst(sdo: SdoSession, cfg: Cia402Config) -> None:
 
 def set_heartbeats_and_reactions(sdo: SdoSession, cfg: Cia402Config) -> None:
     """Consumer (master) and producer heartbeats, 0x6007 / 0x605A reactions, 0x6085 ramp."""
-    sdo.write(0x1016, 1, "I", (cfg.master_node_id << 16) | round(cfg.drive_heartbeat_timeout_s * 1000),
-              "consumer heartbeat time")
+    sdo.write(
+        0x1016,
+        1,
+        "I",
+        (cfg.master_node_id << 16) | round(cfg.drive_heartbeat_timeout_s * 1000),
+        "consumer heartbeat time",
+    )
     sdo.write(0x1017, 0, "H", round(cfg.drive_producer_heartbeat_s * 1000), "producer heartbeat time")
     sdo.write(0x6007, 0, "h", cfg.abort_connection_option, "abort connection option code")
     sdo.write(0x605A, 0, "h", cfg.quick_stop_option, "quick stop option code")
@@ -313,7 +334,9 @@ def set_heartbeats_and_reactions(sdo: SdoSession, cfg: Cia402Config) -> None:
         sdo.write(0x6085, 0, "I", cfg.quick_stop_deceleration, "quick stop deceleration")
 
 
-def set_current_limit(sdo: SdoSession, cfg: Cia402Config, motor_data: MotorData, data: DriveData) -> float | None:
+def set_current_limit(
+    sdo: SdoSession, cfg: Cia402Config, motor_data: MotorData, data: DriveData
+) -> float | None:
     """Write ``drive.max_current_a`` where the profile keeps the limit; returns the limit in force (A).
 
     Without ``drive.max_current_a`` nothing is written and the drive's own limit is returned.
@@ -328,8 +351,10 @@ def set_current_limit(sdo: SdoSession, cfg: Cia402Config, motor_data: MotorData,
         pm = current_limit_permille(sdo.node_id, cfg.max_current_a, rated_current_a)
         sdo.write(0x6073, 0, "H", pm, "max current (per-mille of 0x6075)")
         return pm * 1e-3 * rated_current_a
-    raise InitializationError(f"node {sdo.node_id}: drive.max_current_a needs 0x6073 max current and 0x6075 motor "
-                              f"rated current, which {cfg.dcf_path} lacks: set max_current_a: null")
+    raise InitializationError(
+        f"node {sdo.node_id}: drive.max_current_a needs 0x6073 max current and 0x6075 motor "
+        f"rated current, which {cfg.dcf_path} lacks: set max_current_a: null"
+    )
 
 
 def current_limit_permille(n: int, max_current_a: float, rated_current_a: float) -> int:
@@ -340,8 +365,10 @@ def current_limit_permille(n: int, max_current_a: float, rated_current_a: float)
     """
     pm = round(max_current_a / rated_current_a * 1000)
     if not 1 <= pm <= 0xFFFF:
-        raise InitializationError(f"node {n}: max_current_a {max_current_a:g} A is {pm} per-mille of "
-                                  f"0x6075 = {rated_current_a:g} A, outside 0x6073's range")
+        raise InitializationError(
+            f"node {n}: max_current_a {max_current_a:g} A is {pm} per-mille of "
+            f"0x6075 = {rated_current_a:g} A, outside 0x6073's range"
+        )
     return pm
 
 
@@ -362,8 +389,13 @@ def max_torque_permille(sdo: SdoSession) -> int:
     return pm_hi
 
 
-def joint_torque_limit(n: int, cfg: Cia402Config, drive_limit_nm: float, current_limit_a: float | None,
-                       kt_motor_nm_per_a: float | None) -> float:
+def joint_torque_limit(
+    n: int,
+    cfg: Cia402Config,
+    drive_limit_nm: float,
+    current_limit_a: float | None,
+    kt_motor_nm_per_a: float | None,
+) -> float:
     """The joint torque limit (Nm): what the drive gives (its torque range ``drive_limit_nm``,
     and current limit x k_t x gear), at most ``drive.max_torque_nm`` (warned if that asks more)."""
     limit_nm = drive_limit_nm
@@ -371,8 +403,12 @@ def joint_torque_limit(n: int, cfg: Cia402Config, drive_limit_nm: float, current
         limit_nm = min(limit_nm, current_limit_a * kt_motor_nm_per_a * abs(cfg.gear_ratio))
     if cfg.max_torque_nm is not None:
         if cfg.max_torque_nm > limit_nm * (1 + 1e-9):
-            log.warning("node %d: max_torque_nm %.3f exceeds what the drive can give (%.3f Nm)",
-                        n, cfg.max_torque_nm, limit_nm)
+            log.warning(
+                "node %d: max_torque_nm %.3f exceeds what the drive can give (%.3f Nm)",
+                n,
+                cfg.max_torque_nm,
+                limit_nm,
+            )
         limit_nm = min(limit_nm, cfg.max_torque_nm)
     return limit_nm
 

@@ -285,8 +285,7 @@ class SlaveStateMachine:
 
     __slots__ = ("state", "controlword", "quick_stop_option")
 
-    def __init__(self, quick_stop_option: int = 6,
-                 state: Cia402State = S.NOT_READY_TO_SWITCH_ON) -> None:
+    def __init__(self, quick_stop_option: int = 6, state: Cia402State = S.NOT_READY_TO_SWITCH_ON) -> None:
         if quick_stop_option not in QUICK_STOP_OPTIONS:
             raise ValueError(f"0x605A quick stop option must be 0..8, got {quick_stop_option}")
         self.quick_stop_option = quick_stop_option

@@ -117,8 +117,10 @@ class Cia402Device:
 
     def _statusword(self) -> int:
         sm = self._sm
-        sw = sm.statusword(internal_limit=self._internal_limit and sm.state is Cia402State.OPERATION_ENABLED,
-                           warning=bool(self._error_register) and sm.state is not Cia402State.FAULT)
+        sw = sm.statusword(
+            internal_limit=self._internal_limit and sm.state is Cia402State.OPERATION_ENABLED,
+            warning=bool(self._error_register) and sm.state is not Cia402State.FAULT,
+        )
         if sm.state is Cia402State.OPERATION_ENABLED and self._mode == MODE_CST:
             sw |= SW_CST_FOLLOWS
         return sw

@@ -188,22 +188,36 @@ class SimDriveConfig:
             v.in_range("sim.theta_min_rad", self.theta_min_rad, -6.3, 6.3, unit="rad")
         if self.theta_max_rad is not None:
             v.in_range("sim.theta_max_rad", self.theta_max_rad, -6.3, 6.3, unit="rad")
-        if self.theta_min_rad is not None and self.theta_max_rad is not None and not self.theta_min_rad < self.theta_max_rad:
+        if (
+            self.theta_min_rad is not None
+            and self.theta_max_rad is not None
+            and not self.theta_min_rad < self.theta_max_rad
+        ):
             raise ConfigError(
                 f"end stops the wrong way round ({self.theta_min_rad} >= {self.theta_max_rad})",
-                key="sim.theta_min_rad", allowed="theta_min_rad < theta_max_rad",
+                key="sim.theta_min_rad",
+                allowed="theta_min_rad < theta_max_rad",
             )
         lo = self.theta_min_rad if self.theta_min_rad is not None else float("-inf")
         hi = self.theta_max_rad if self.theta_max_rad is not None else float("inf")
         if not lo <= self.theta0_rad <= hi:
-            raise ConfigError(f"{self.theta0_rad} is outside the end stops", key="sim.theta0_rad",
-                              allowed=f"[{lo:g}, {hi:g}] rad")
+            raise ConfigError(
+                f"{self.theta0_rad} is outside the end stops",
+                key="sim.theta0_rad",
+                allowed=f"[{lo:g}, {hi:g}] rad",
+            )
         v.in_range("sim.current_noise_a", self.current_noise_a, 0.0, 10.0, unit="A")
         v.in_range("sim.encoder_noise_counts", self.encoder_noise_counts, 0.0, 1e4, unit="counts")
         v.integer("sim.producer_heartbeat_ms", self.producer_heartbeat_ms, 0, 65535)
         if self.holding_brake_torque_nm is not None:
-            v.in_range("sim.holding_brake_torque_nm", self.holding_brake_torque_nm, 0.0, 1000.0, lo_open=True,
-                       unit="Nm")
+            v.in_range(
+                "sim.holding_brake_torque_nm",
+                self.holding_brake_torque_nm,
+                0.0,
+                1000.0,
+                lo_open=True,
+                unit="Nm",
+            )
         v.integer("sim.seed", self.seed, 0, 2**63 - 1)
         if not isinstance(self.faults, SimFaultConfig):
             raise ConfigError("must be a faults mapping", key="sim.faults")
@@ -238,16 +252,21 @@ class SimDriveConfig:
         values = dict(data)
         try:
             if "robot" in values:
-                values["robot"] = RobotParams.from_mapping(values["robot"] or {}, key="sim.robot", source=source)
+                values["robot"] = RobotParams.from_mapping(
+                    values["robot"] or {}, key="sim.robot", source=source
+                )
             if "patient" in values:
                 if values["patient"] is None:  # null: nothing attached (not the default patient)
                     values["patient"] = NO_PATIENT
                 else:
-                    values["patient"] = PatientParams.from_mapping(values["patient"], key="sim.patient",
-                                                                   source=source)
+                    values["patient"] = PatientParams.from_mapping(
+                        values["patient"], key="sim.patient", source=source
+                    )
         except ConfigError as err:  # hil.core.params names its keys "robot.x": say where they are
             key = err.key if err.key is None or err.key.startswith("sim.") else f"sim.{err.key}"
-            raise ConfigError(err.message, key=key, allowed=err.allowed, source=err.source or source) from None
+            raise ConfigError(
+                err.message, key=key, allowed=err.allowed, source=err.source or source
+            ) from None
         if "faults" in values:
             values["faults"] = SimFaultConfig.from_mapping(values["faults"] or {}, source=source)
         return dataclass_from_mapping(cls, values, "sim", source)

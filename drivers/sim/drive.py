@@ -151,8 +151,20 @@ class _RateLimitedLog:
 class SimCounters:
     """Frame and event counters (also readable over SDO at 0x5F01)."""
 
-    __slots__ = ("rx_frames", "rx_ignored", "rx_malformed", "sync_count", "tpdo_sent", "tpdo_dropped",
-                 "tpdo_corrupted", "rx_dropped", "emcy_sent", "late_steps", "handler_errors", "tx_errors")
+    __slots__ = (
+        "rx_frames",
+        "rx_ignored",
+        "rx_malformed",
+        "sync_count",
+        "tpdo_sent",
+        "tpdo_dropped",
+        "tpdo_corrupted",
+        "rx_dropped",
+        "emcy_sent",
+        "late_steps",
+        "handler_errors",
+        "tx_errors",
+    )
 
     def __init__(self) -> None:
         for name in self.__slots__:
@@ -193,7 +205,9 @@ class SimDrive(ObjectDictionary, NmtServices, PdoEngine, Cia402Device, DrivePhys
         InitializationError: The DCF cannot be loaded.
     """
 
-    def __init__(self, bus_config: BusConfig, sim_config: SimDriveConfig, *, bus: can.BusABC | None = None) -> None:
+    def __init__(
+        self, bus_config: BusConfig, sim_config: SimDriveConfig, *, bus: can.BusABC | None = None
+    ) -> None:
         self.bus_config = bus_config
         self.config = sim_config
         self.node_id = sim_config.node_id
@@ -208,9 +222,13 @@ class SimDrive(ObjectDictionary, NmtServices, PdoEngine, Cia402Device, DrivePhys
         self.faults = F.FaultInjector(sim_config.faults, sim_config.seed)
         self._rng = random.Random(sim_config.seed)
         self.plant = ElbowPlant(
-            sim_config.robot, sim_config.patient, theta0_rad=sim_config.theta0_rad,
-            dtheta0_rad_s=sim_config.dtheta0_rad_s, substeps=sim_config.substeps,
-            theta_min_rad=sim_config.theta_min_rad, theta_max_rad=sim_config.theta_max_rad,
+            sim_config.robot,
+            sim_config.patient,
+            theta0_rad=sim_config.theta0_rad,
+            dtheta0_rad_s=sim_config.dtheta0_rad_s,
+            substeps=sim_config.substeps,
+            theta_min_rad=sim_config.theta_min_rad,
+            theta_max_rad=sim_config.theta_max_rad,
         )
         self._spec = PROFILES[sim_config.profile]
         dcf = sim_config.dcf_path or str(self._spec.default_dcf)
@@ -253,8 +271,10 @@ class SimDrive(ObjectDictionary, NmtServices, PdoEngine, Cia402Device, DrivePhys
         except NotAvailableError as err:
             hint = ""
             if bc.interface == "udp_multicast":
-                hint = (" (udp_multicast needs a multicast route: in a loopback-only namespace run "
-                        "'ip link set lo multicast on; ip route add 224.0.0.0/4 dev lo')")
+                hint = (
+                    " (udp_multicast needs a multicast route: in a loopback-only namespace run "
+                    "'ip link set lo multicast on; ip route add 224.0.0.0/4 dev lo')"
+                )
             elif bc.interface == "socketcan":
                 hint = " (this kernel may have no AF_CAN: run inside tools/uml-vcan.sh)"
             raise NotAvailableError(f"{err}{hint}") from err
@@ -270,7 +290,9 @@ class SimDrive(ObjectDictionary, NmtServices, PdoEngine, Cia402Device, DrivePhys
             raise RuntimeError("SimDrive already started")
         self.open_bus()
         self._stop_event.clear()
-        self._thread = threading.Thread(target=self._run_guarded, name=f"sim-drive-{self.node_id}", daemon=False)
+        self._thread = threading.Thread(
+            target=self._run_guarded, name=f"sim-drive-{self.node_id}", daemon=False
+        )
         self._thread.start()
         if not self._ready.wait(ready_timeout_s):
             self.stop()
@@ -294,7 +316,9 @@ class SimDrive(ObjectDictionary, NmtServices, PdoEngine, Cia402Device, DrivePhys
             finally:
                 self._bus = None
 
-    def run(self, stop_event: threading.Event | None = None, on_ready: Callable[[], None] | None = None) -> None:
+    def run(
+        self, stop_event: threading.Event | None = None, on_ready: Callable[[], None] | None = None
+    ) -> None:
         """Serve in the calling thread until ``stop_event`` is set (the CLI's main loop).
 
         Raises:
@@ -448,7 +472,9 @@ class SimDrive(ObjectDictionary, NmtServices, PdoEngine, Cia402Device, DrivePhys
         except Exception:  # a frame must never stop the drive
             self.counters.handler_errors += 1
             self.counters.rx_malformed += 1
-            self._frame_log(logging.ERROR, "error handling frame 0x%03X %s", cob, bytes(msg.data).hex(), exc_info=True)
+            self._frame_log(
+                logging.ERROR, "error handling frame 0x%03X %s", cob, bytes(msg.data).hex(), exc_info=True
+            )
         if self._pdo_dirty:
             self._rebuild()
 

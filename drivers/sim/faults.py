@@ -154,9 +154,19 @@ class FaultInjector:
     """
 
     __slots__ = (
-        "config", "_rng", "drop_tpdo_permille", "drop_rx_permille", "corrupt_tpdo_permille",
-        "delay_tpdo_s", "silent_until_s", "silent_ms", "pending_fault", "last_injected_fault",
-        "_silent_armed", "_overcurrent_armed", "_encoder_armed",
+        "config",
+        "_rng",
+        "drop_tpdo_permille",
+        "drop_rx_permille",
+        "corrupt_tpdo_permille",
+        "delay_tpdo_s",
+        "silent_until_s",
+        "silent_ms",
+        "pending_fault",
+        "last_injected_fault",
+        "_silent_armed",
+        "_overcurrent_armed",
+        "_encoder_armed",
     )
 
     def __init__(self, config: SimFaultConfig, seed: int) -> None:
@@ -236,7 +246,15 @@ class FaultInjector:
 
 
 __all__ = [
-    "FaultInjector", "add_simulator_objects", "OBJ_FAULTS", "OBJ_COUNTERS", "OBJ_TRUTH",
-    "FAULT_OVERCURRENT", "FAULT_ENCODER", "FAULT_HEARTBEAT", "FAULT_GENERIC", "SILENT_FOREVER_MS",
+    "FaultInjector",
+    "add_simulator_objects",
+    "OBJ_FAULTS",
+    "OBJ_COUNTERS",
+    "OBJ_TRUTH",
+    "FAULT_OVERCURRENT",
+    "FAULT_ENCODER",
+    "FAULT_HEARTBEAT",
+    "FAULT_GENERIC",
+    "SILENT_FOREVER_MS",
     "ERROR_REGISTER_FOR",
 ]

@@ -49,12 +49,43 @@ ABORT_VALUE_TOO_HIGH: Final = 0x0609_0031
 ABORT_VALUE_TOO_LOW: Final = 0x0609_0032
 ABORT_DEVICE_STATE: Final = 0x0800_0022
 
-_COUNTER_BY_SUB: Final = {1: "rx_frames", 2: "rx_ignored", 3: "rx_malformed", 4: "sync_count", 5: "tpdo_sent",
-                          6: "tpdo_dropped", 7: "tpdo_corrupted", 8: "rx_dropped", 9: "emcy_sent", 10: "late_steps"}
+_COUNTER_BY_SUB: Final = {
+    1: "rx_frames",
+    2: "rx_ignored",
+    3: "rx_malformed",
+    4: "sync_count",
+    5: "tpdo_sent",
+    6: "tpdo_dropped",
+    7: "tpdo_corrupted",
+    8: "rx_dropped",
+    9: "emcy_sent",
+    10: "late_steps",
+}
 
-_DYNAMIC_INDICES: Final = frozenset((0x6041, 0x6064, 0x60E4, 0x6062, 0x6077, 0x30D2, 0x606C, 0x606B, 0x30D3, 0x60E5,
-                                     0x30D1, 0x30D0, 0x6061, 0x6060, 0x603F, 0x6040, 0x6071, 0x60B2, 0x1001,
-                                     0x6078))
+_DYNAMIC_INDICES: Final = frozenset(
+    (
+        0x6041,
+        0x6064,
+        0x60E4,
+        0x6062,
+        0x6077,
+        0x30D2,
+        0x606C,
+        0x606B,
+        0x30D3,
+        0x60E5,
+        0x30D1,
+        0x30D0,
+        0x6061,
+        0x6060,
+        0x603F,
+        0x6040,
+        0x6071,
+        0x60B2,
+        0x1001,
+        0x6078,
+    )
+)
 
 OPTION_RANGES: Final[dict[int, range]] = {
     0x605A: range(0, 9),  # quick stop option code
@@ -110,7 +141,9 @@ class ObjectDictionary:
             put(0x1800 + i, 1, (old & ~0x7FF) | (base + n))
         put(0x1017, 0, cfg.producer_heartbeat_ms)
         gear = cfg.gear_ratio
-        gear_num, gear_den = (int(round(gear)), 1) if abs(gear - round(gear)) < 1e-9 else (int(round(gear * 1000)), 1000)
+        gear_num, gear_den = (
+            (int(round(gear)), 1) if abs(gear - round(gear)) < 1e-9 else (int(round(gear * 1000)), 1000)
+        )
         spec = self._spec
         if spec.motor_data is MotorData.EPOS4:
             put(0x2000, 0, n)
@@ -150,7 +183,9 @@ class ObjectDictionary:
         if 0x60A9 in self.od:
             vel_unit = codec.decode_si_unit_velocity(self._od_int(0x60A9, 0))
         else:  # no SI unit object: this (generic) drive reports encoder increments per second
-            vel_unit = velocity_rev_s_per_unit(VelocityUnit.INCREMENTS_PER_S, cfg.encoder_counts_per_rev, None)
+            vel_unit = velocity_rev_s_per_unit(
+                VelocityUnit.INCREMENTS_PER_S, cfg.encoder_counts_per_rev, None
+            )
         self._scale = UnitScale(self._rated_nm, cfg.gear_ratio, cfg.encoder_counts_per_rev, vel_unit)
         # joint rad/s^2 per (velocity unit per second at the motor: rpm/s on the EPOS4)
         acc_scale = 2.0 * math.pi * vel_unit / cfg.gear_ratio
@@ -213,14 +248,27 @@ class ObjectDictionary:
             return getattr(self.counters, _COUNTER_BY_SUB[subindex]) & 0xFFFF_FFFF
         if index == F.OBJ_TRUTH and subindex:
             p = self.plant
-            return (p.theta_rad, p.dtheta_rad_s, p.ddtheta_rad_s2, p.motor_torque_nm, p.t_s, self._current_a,
-                    p.reaction_torque_nm())[subindex - 1]
+            return (
+                p.theta_rad,
+                p.dtheta_rad_s,
+                p.ddtheta_rad_s2,
+                p.motor_torque_nm,
+                p.t_s,
+                self._current_a,
+                p.reaction_torque_nm(),
+            )[subindex - 1]
         if index == 0x3158 and subindex == 3:
             return int(self.brake_engaged)
         if index == F.OBJ_FAULTS and subindex:
             f = self.faults
-            return (f.drop_tpdo_permille, f.drop_rx_permille, f.corrupt_tpdo_permille,
-                    round(f.delay_tpdo_s * 1e6), f.silent_ms, f.last_injected_fault)[subindex - 1]
+            return (
+                f.drop_tpdo_permille,
+                f.drop_rx_permille,
+                f.corrupt_tpdo_permille,
+                round(f.delay_tpdo_s * 1e6),
+                f.silent_ms,
+                f.last_injected_fault,
+            )[subindex - 1]
         if index in _DYNAMIC_INDICES:
             self._refresh_sample()
             return self._sample.get((index, subindex))

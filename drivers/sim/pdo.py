@@ -50,10 +50,21 @@ EMCY_PDO_LENGTH: Final = 0x8210
 
 
 class _Tpdo:
-    __slots__ = ("number", "cob_id", "trans_type", "layout", "keys", "sync_count", "inhibit_s", "last_tx_s",
-                 "last_payload")
+    __slots__ = (
+        "number",
+        "cob_id",
+        "trans_type",
+        "layout",
+        "keys",
+        "sync_count",
+        "inhibit_s",
+        "last_tx_s",
+        "last_payload",
+    )
 
-    def __init__(self, number: int, cob_id: int, trans_type: int, layout: PdoLayout, inhibit_s: float) -> None:
+    def __init__(
+        self, number: int, cob_id: int, trans_type: int, layout: PdoLayout, inhibit_s: float
+    ) -> None:
         self.number = number
         self.cob_id = cob_id
         self.trans_type = trans_type
@@ -194,6 +205,7 @@ class PdoEngine:
                 rpdo.pending = values
             else:
                 self._apply_rpdo(rpdo.keys, values)
+
         return handler
 
     def _apply_rpdo(self, keys: tuple[tuple[int, int], ...], values: tuple[int, ...]) -> None:

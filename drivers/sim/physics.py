@@ -67,7 +67,10 @@ class DrivePhysics:
                 demand = (self._target_pm + self._offset_pm) * 1e-3 * self._rated_nm / self._kt_motor
             else:
                 demand = 0.0
-        elif self._stop_ramp_active and state in (Cia402State.QUICK_STOP_ACTIVE, Cia402State.FAULT_REACTION_ACTIVE):
+        elif self._stop_ramp_active and state in (
+            Cia402State.QUICK_STOP_ACTIVE,
+            Cia402State.FAULT_REACTION_ACTIVE,
+        ):
             demand = self._stop_current(dt, limit)
         else:
             demand = 0.0
@@ -87,7 +90,11 @@ class DrivePhysics:
         else:
             self._brake_off_s = 0.0
         plant.step(motor_nm, dt)
-        if self._tpdos and self._nmt is NmtState.OPERATIONAL and any(t.trans_type >= 254 for t in self._tpdos):
+        if (
+            self._tpdos
+            and self._nmt is NmtState.OPERATIONAL
+            and any(t.trans_type >= 254 for t in self._tpdos)
+        ):
             self._refresh_sample()
             self._send_event_tpdos(now)
 

@@ -1,2 +1,1 @@
-"""Commissioning: ``hil doctor``, ``hil calibrate`` (with identification) and the fault matrix.
-"""
+"""Commissioning: ``hil doctor``, ``hil calibrate`` (with identification) and the fault matrix."""

@@ -112,8 +112,17 @@ class DriveIO:
     (a loaded host) would track the excitation on stale samples, and its PD loop, tuned for one
     sample of delay, goes unstable; better a clear refusal than a robot swinging to a limit."""
 
-    def __init__(self, drive: Any, period_s: float, lockstep: bool, k_t_cmd_nm_per_a: float, *,
-                 tpdo_timeout_s: float = 0.05, lockstep_timeout_s: float = 2.0, spin_s: float = 0.0002) -> None:
+    def __init__(
+        self,
+        drive: Any,
+        period_s: float,
+        lockstep: bool,
+        k_t_cmd_nm_per_a: float,
+        *,
+        tpdo_timeout_s: float = 0.05,
+        lockstep_timeout_s: float = 2.0,
+        spin_s: float = 0.0002,
+    ) -> None:
         self.drive = drive
         self.period_s = period_s
         self.spin_s = spin_s
@@ -178,7 +187,8 @@ class DriveIO:
                 raise CalibrationAborted(
                     f"the loop stalled for {behind * 1e3:.0f} ms (more than {self.MAX_STALL_S * 1e3:.0f} ms on the held "
                     "command); calibrate on a quiet host with the real-time settings (hil doctor), or rehearse in "
-                    "lockstep (loop.mode: lockstep)")
+                    "lockstep (loop.mode: lockstep)"
+                )
         try:
             st = d.poll(0.0)
         except HilTimeoutError:
@@ -198,17 +208,22 @@ class DriveIO:
             if now - self._last_fresh_s > limit:
                 raise CalibrationAborted(
                     f"no sample from the drive for {(now - self._last_fresh_s) * 1e3:.0f} ms "
-                    f"(safety.tpdo_timeout_s = {self.tpdo_timeout_s * 1e3:.0f} ms)")
+                    f"(safety.tpdo_timeout_s = {self.tpdo_timeout_s * 1e3:.0f} ms)"
+                )
         if not self.regular:
             self.irregular_samples += 1
         self._ticks += 1
         self.irregular_fraction += self._alpha * ((0.0 if self.regular else 1.0) - self.irregular_fraction)
-        if (not self.stopped and self._ticks * self.period_s > self.KEEP_UP_WINDOW_S
-                and self.irregular_fraction > self.KEEP_UP_MAX):
+        if (
+            not self.stopped
+            and self._ticks * self.period_s > self.KEEP_UP_WINDOW_S
+            and self.irregular_fraction > self.KEEP_UP_MAX
+        ):
             raise CalibrationAborted(
                 f"the loop cannot keep up in real time: {self.irregular_fraction * 100:.0f} % of the samples of the "
                 f"last {self.KEEP_UP_WINDOW_S:g} s came late or not at all (a loaded host?); calibrate on a quiet "
-                "host with the real-time settings (hil doctor), or rehearse in lockstep (loop.mode: lockstep)")
+                "host with the real-time settings (hil doctor), or rehearse in lockstep (loop.mode: lockstep)"
+            )
         d.write(torque_nm, 0.0)
         d.send_sync()
         return st
@@ -225,7 +240,9 @@ class DriveIO:
             self.safe_stop()
             raise CalibrationAborted(
                 f"drive left OPERATION ENABLED ({st.phase.value}"
-                + (f", fault 0x{st.fault_code:04X} {st.fault_text}" if st.fault_code else "") + ")")
+                + (f", fault 0x{st.fault_code:04X} {st.fault_text}" if st.fault_code else "")
+                + ")"
+            )
         return st.position_rad, st.velocity_rad_s, st.current_a
 
     def safe_stop(self) -> None:
@@ -238,7 +255,9 @@ class DriveIO:
             for _ in range(max(1, int(0.5 / self.period_s))):
                 self.cycle(0.0)
         except HilError as err:  # the drive's own heartbeat watch quick-stops it anyway
-            log.warning("safe stop: the drive did not answer (%s); its heartbeat timeout will quick-stop it", err)
+            log.warning(
+                "safe stop: the drive did not answer (%s); its heartbeat timeout will quick-stop it", err
+            )
 
 
 def _wait_phase(io: DriveIO, want: Any, timeout_s: float, torque_nm: float = 0.0) -> Any:
@@ -270,9 +289,12 @@ def precheck_drive(io: DriveIO) -> Any:
         raise CalibrationRefused("the drive sends no state: not in a safe, known state")
     if st.phase is DrivePhase.FAULT:
         raise CalibrationRefused(
-            f"the drive is in FAULT (0x{st.fault_code:04X} {st.fault_text}): remove the cause and reset it first")
+            f"the drive is in FAULT (0x{st.fault_code:04X} {st.fault_text}): remove the cause and reset it first"
+        )
     if st.phase is not DrivePhase.DISABLED:
-        raise CalibrationRefused(f"the drive is {st.phase.value}, not disabled: another master may be driving it")
+        raise CalibrationRefused(
+            f"the drive is {st.phase.value}, not disabled: another master may be driving it"
+        )
     return st
 
 
@@ -287,8 +309,10 @@ def _load(path: Path) -> dict[str, Any]:
     if "driver" not in drive:
         raise ConfigError("missing", key="drive.driver", source=src)
     if "robot" not in doc:
-        raise CalibrationRefused(f"{src}: no robot section: the nominal robot model is needed for the feed-forward "
-                                 "and the attached-arm check (start from the datasheet values)")
+        raise CalibrationRefused(
+            f"{src}: no robot section: the nominal robot model is needed for the feed-forward "
+            "and the attached-arm check (start from the datasheet values)"
+        )
     return {
         "source": src,
         "bus": BusConfig.from_mapping(section(doc, "bus", source=src, required=True), source=src),
@@ -309,16 +333,26 @@ def _out_paths(args: argparse.Namespace, config: Path) -> Path:
     if out.exists():
         raise CalibrationRefused(f"{out} exists: the result is always written to a new file")
     if out.resolve() == config.resolve():
-        raise CalibrationRefused("--out names the active config: the result is a fragment to review, never written over it")
+        raise CalibrationRefused(
+            "--out names the active config: the result is a fragment to review, never written over it"
+        )
     return out
 
 
 def save_recording(rec: Recording, path: Path) -> None:
     """Store a recording (npz) for the test-mass second run."""
-    np.savez_compressed(path, dt_s=rec.dt_s, theta_rad=rec.theta_rad, dtheta_rad_s=rec.dtheta_rad_s,
-                        current_a=rec.current_a, current_cmd_a=rec.current_cmd_a, theta_ref_rad=rec.theta_ref_rad,
-                        phase=rec.phase, label=rec.label,
-                        valid=rec.valid if rec.valid is not None else np.ones(len(rec.theta_rad), dtype=bool))
+    np.savez_compressed(
+        path,
+        dt_s=rec.dt_s,
+        theta_rad=rec.theta_rad,
+        dtheta_rad_s=rec.dtheta_rad_s,
+        current_a=rec.current_a,
+        current_cmd_a=rec.current_cmd_a,
+        theta_ref_rad=rec.theta_ref_rad,
+        phase=rec.phase,
+        label=rec.label,
+        valid=rec.valid if rec.valid is not None else np.ones(len(rec.theta_rad), dtype=bool),
+    )
 
 
 def load_recording(path: Path) -> Recording:
@@ -329,11 +363,21 @@ def load_recording(path: Path) -> Recording:
     """
     try:
         z = np.load(path)
-        return Recording(float(z["dt_s"]), z["theta_rad"], z["dtheta_rad_s"], z["current_a"], z["current_cmd_a"],
-                         z["theta_ref_rad"], z["phase"], str(z["label"]),
-                         z["valid"].astype(bool) if "valid" in z.files else None)
+        return Recording(
+            float(z["dt_s"]),
+            z["theta_rad"],
+            z["dtheta_rad_s"],
+            z["current_a"],
+            z["current_cmd_a"],
+            z["theta_ref_rad"],
+            z["phase"],
+            str(z["label"]),
+            z["valid"].astype(bool) if "valid" in z.files else None,
+        )
     except (OSError, KeyError, ValueError) as err:
-        raise ConfigError(f"cannot read recording: {err}", key="--robot-recording", source=str(path)) from None
+        raise ConfigError(
+            f"cannot read recording: {err}", key="--robot-recording", source=str(path)
+        ) from None
 
 
 def fragment_text(ident: Identified, *, config: str, identity: dict[str, Any], nominal: RobotParams) -> str:
@@ -354,7 +398,9 @@ def fragment_text(ident: Identified, *, config: str, identity: dict[str, Any], n
         "# field            identified   +-95 %       nominal",
     ]
     for name in ("j_kgm2", "k_t_nm_per_a", "b_nms_per_rad", "f_s_nm", "g_r_nm"):
-        lines.append(f"# {name:<16} {getattr(p, name):<12.6g} {ident.ci95.get(name, 0.0):<12.3g} {getattr(nominal, name):.6g}")
+        lines.append(
+            f"# {name:<16} {getattr(p, name):<12.6g} {ident.ci95.get(name, 0.0):<12.3g} {getattr(nominal, name):.6g}"
+        )
     lines.append("robot:")
     for name in ("j_kgm2", "k_t_nm_per_a", "b_nms_per_rad", "f_s_nm", "g_r_nm"):
         lines.append(f"  {name}: {getattr(p, name):.6g}")
@@ -382,17 +428,26 @@ def plot_calibration(recs: list[Recording], ident: Identified, cfg: ExcitationCo
         axes[0].set_title("excitation: probe, friction sweeps, gravity sweep, chirp")
         X, y = regressors(rec, cfg)
         k = ident.params.k_t_nm_per_a
-        pa = np.array([ident.params.j_kgm2, ident.params.b_nms_per_rad, ident.params.f_s_nm, ident.params.g_r_nm]) / k
+        pa = (
+            np.array(
+                [ident.params.j_kgm2, ident.params.b_nms_per_rad, ident.params.f_s_nm, ident.params.g_r_nm]
+            )
+            / k
+        )
         axes[1].plot(y, lw=0.6, label="measured current (fit samples)")
         axes[1].plot(X @ pa, lw=0.6, label="model")
         axes[1].set_ylabel("I (A)")
-        axes[1].set_xlabel("fit sample index (samples with |dtheta| > v_min, away from reversals, in time order)")
+        axes[1].set_xlabel(
+            "fit sample index (samples with |dtheta| > v_min, away from reversals, in time order)"
+        )
         axes[1].legend(loc="upper right")
         w = X[:, 1]
         fr = k * (y - X[:, 0] * pa[0] - X[:, 3] * pa[3])
         axes[2].plot(w, fr, ",", alpha=0.5, label="measured friction torque")
         ws = np.linspace(w.min(), w.max(), 200)
-        axes[2].plot(ws, ident.params.b_nms_per_rad * ws + ident.params.f_s_nm * np.sign(ws), label="B w + F_S sign(w)")
+        axes[2].plot(
+            ws, ident.params.b_nms_per_rad * ws + ident.params.f_s_nm * np.sign(ws), label="B w + F_S sign(w)"
+        )
         axes[2].set_xlabel("dtheta (rad/s)")
         axes[2].set_ylabel("friction (Nm)")
         axes[2].legend(loc="upper left")
@@ -405,21 +460,54 @@ def plot_calibration(recs: list[Recording], ident: Identified, cfg: ExcitationCo
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Arguments of ``hil calibrate``."""
-    parser.add_argument("--config", type=Path, required=True, help="service config (bus, drive, robot, safety, loop, calibration)")
-    parser.add_argument("--out", type=Path, default=None, help="new YAML fragment to write (default calibration-<UTC>.yaml)")
-    parser.add_argument("--yes", action="store_true", help="do not ask for the 'nothing attached' confirmation")
-    parser.add_argument("--gear-efficiency", type=float, default=1.0,
-                        help="for k_t from the drive: joint k_t = the drive's torque constant (0x3001:05; 0x6076/0x6075) x gear x this")
-    parser.add_argument("--kt-nm-per-a", type=float, default=None, help="joint k_t known from elsewhere (Nm/A), instead of the drive's")
-    parser.add_argument("--kt-rel-uncertainty", type=float, default=0.05, help="1-sigma relative uncertainty of that k_t")
-    parser.add_argument("--save-recording", type=Path, default=None, help="also store the recording (npz) for a test-mass run")
-    parser.add_argument("--test-mass-kg", type=float, default=None, help="a known test mass is attached (second run)")
-    parser.add_argument("--test-mass-radius-m", type=float, default=None, help="its centre of mass from the axis (m)")
-    parser.add_argument("--robot-recording", type=Path, default=None,
-                        help="the first (nothing attached) run's --save-recording file; without it a test-mass "
-                             "calibration runs both, pausing between them to attach the mass")
-    parser.add_argument("--no-pause", action="store_true",
-                        help="do not wait for the operator to attach the test mass between the two runs")
+    parser.add_argument(
+        "--config",
+        type=Path,
+        required=True,
+        help="service config (bus, drive, robot, safety, loop, calibration)",
+    )
+    parser.add_argument(
+        "--out", type=Path, default=None, help="new YAML fragment to write (default calibration-<UTC>.yaml)"
+    )
+    parser.add_argument(
+        "--yes", action="store_true", help="do not ask for the 'nothing attached' confirmation"
+    )
+    parser.add_argument(
+        "--gear-efficiency",
+        type=float,
+        default=1.0,
+        help="for k_t from the drive: joint k_t = the drive's torque constant (0x3001:05; 0x6076/0x6075) x gear x this",
+    )
+    parser.add_argument(
+        "--kt-nm-per-a",
+        type=float,
+        default=None,
+        help="joint k_t known from elsewhere (Nm/A), instead of the drive's",
+    )
+    parser.add_argument(
+        "--kt-rel-uncertainty", type=float, default=0.05, help="1-sigma relative uncertainty of that k_t"
+    )
+    parser.add_argument(
+        "--save-recording", type=Path, default=None, help="also store the recording (npz) for a test-mass run"
+    )
+    parser.add_argument(
+        "--test-mass-kg", type=float, default=None, help="a known test mass is attached (second run)"
+    )
+    parser.add_argument(
+        "--test-mass-radius-m", type=float, default=None, help="its centre of mass from the axis (m)"
+    )
+    parser.add_argument(
+        "--robot-recording",
+        type=Path,
+        default=None,
+        help="the first (nothing attached) run's --save-recording file; without it a test-mass "
+        "calibration runs both, pausing between them to attach the mass",
+    )
+    parser.add_argument(
+        "--no-pause",
+        action="store_true",
+        help="do not wait for the operator to attach the test mass between the two runs",
+    )
 
 
 def _confirm(con: Any, text: str) -> bool:
@@ -431,8 +519,17 @@ def _confirm(con: Any, text: str) -> bool:
         return False
 
 
-def _one_pass(io: DriveIO, cfg: dict[str, Any], nominal: RobotParams, *, label: str, estop: threading.Event,
-              con: Any, lockstep: bool, period: float) -> tuple[Recording, Any, float]:
+def _one_pass(
+    io: DriveIO,
+    cfg: dict[str, Any],
+    nominal: RobotParams,
+    *,
+    label: str,
+    estop: threading.Event,
+    con: Any,
+    lockstep: bool,
+    period: float,
+) -> tuple[Recording, Any, float]:
     """Precheck, enable, probe + excitation, disable: one recording of the robot as it is now.
 
     Raises:
@@ -447,15 +544,31 @@ def _one_pass(io: DriveIO, cfg: dict[str, Any], nominal: RobotParams, *, label: 
     st = _wait_phase(io, _enabled(), 2.0, torque_nm=hold)
     if st.phase is not _enabled():
         raise CalibrationRefused(f"the drive did not enable within 2 s ({st.phase.value})")
-    con.print(f"drive enabled at {st.position_rad:.3f} rad; running the experiments ({label}, "
-              f"{'lockstep' if lockstep else 'real time'}, {period * 1e3:g} ms)...")
+    con.print(
+        f"drive enabled at {st.position_rad:.3f} rad; running the experiments ({label}, "
+        f"{'lockstep' if lockstep else 'real time'}, {period * 1e3:g} ms)..."
+    )
     from hil.service.rtloop import gc_frozen
 
     with gc_frozen():  # no collector pause inside the experiments (25-30 ms for a gen-2 pass here)
-        rec, exc, resid = run_procedure(io, st.position_rad, nominal, cfg["limits"], cfg["calibration"],
-                                        label=label, estop=estop.is_set, dt_s=period)
-    con.print(f"probe: unexplained torque {resid:.2f} Nm (nothing unexpected attached); {exc.duration_s:.0f} s of data"
-              + (f"; {io.irregular_samples} late or missing samples left out of the fit" if io.irregular_samples else ""))
+        rec, exc, resid = run_procedure(
+            io,
+            st.position_rad,
+            nominal,
+            cfg["limits"],
+            cfg["calibration"],
+            label=label,
+            estop=estop.is_set,
+            dt_s=period,
+        )
+    con.print(
+        f"probe: unexplained torque {resid:.2f} Nm (nothing unexpected attached); {exc.duration_s:.0f} s of data"
+        + (
+            f"; {io.irregular_samples} late or missing samples left out of the fit"
+            if io.irregular_samples
+            else ""
+        )
+    )
     drive.request_disable()
     _wait_phase(io, _disabled(), 1.0)
     return rec, exc, resid
@@ -479,26 +592,38 @@ def run(args: argparse.Namespace) -> int:
     out = _out_paths(args, args.config)
     mass_mode = args.test_mass_kg is not None or args.test_mass_radius_m is not None
     if mass_mode and (args.test_mass_kg is None or args.test_mass_radius_m is None):
-        raise ConfigError("a test-mass run needs --test-mass-kg and --test-mass-radius-m", key="--test-mass-kg")
+        raise ConfigError(
+            "a test-mass run needs --test-mass-kg and --test-mass-radius-m", key="--test-mass-kg"
+        )
     robot_rec = load_recording(args.robot_recording) if mass_mode and args.robot_recording else None
     both_runs = mass_mode and robot_rec is None
     if not args.yes:
-        what = (f"the {args.test_mass_kg:g} kg test mass at {args.test_mass_radius_m:g} m and nothing else"
-                if mass_mode and not both_runs else "NOTHING (no patient's arm, no load)")
-        if not _confirm(con, f"The robot will move through [{cfg['limits'].rom_min_rad:g}, "
-                             f"{cfg['limits'].rom_max_rad:g}] rad. Attached must be {what}. Type 'yes' to start: "):
+        what = (
+            f"the {args.test_mass_kg:g} kg test mass at {args.test_mass_radius_m:g} m and nothing else"
+            if mass_mode and not both_runs
+            else "NOTHING (no patient's arm, no load)"
+        )
+        if not _confirm(
+            con,
+            f"The robot will move through [{cfg['limits'].rom_min_rad:g}, "
+            f"{cfg['limits'].rom_max_rad:g}] rad. Attached must be {what}. Type 'yes' to start: ",
+        ):
             con.print("not started")
             return 1
     loop = cfg["loop"]
     period = loop.period_s
     lockstep = loop.mode is LoopMode.LOCKSTEP
     nominal: RobotParams = cfg["robot"]
-    mass_nominal = (with_added_load(nominal, mass_kg=args.test_mass_kg, radius_m=args.test_mass_radius_m)
-                    if mass_mode else nominal)
+    mass_nominal = (
+        with_added_load(nominal, mass_kg=args.test_mass_kg, radius_m=args.test_mass_radius_m)
+        if mass_mode
+        else nominal
+    )
     estop = threading.Event()
     old = signal.signal(signal.SIGINT, lambda *_: estop.set())
-    drive = get_driver_class(cfg["driver"]).from_config(cfg["bus"], cfg["drive"], period_s=period, lockstep=lockstep,
-                                                         source=cfg["source"])
+    drive = get_driver_class(cfg["driver"]).from_config(
+        cfg["bus"], cfg["drive"], period_s=period, lockstep=lockstep, source=cfg["source"]
+    )
     rec: Recording | None = None
     try:
         drive.open()
@@ -508,28 +633,44 @@ def run(args: argparse.Namespace) -> int:
         if not kt_motor and identity.get("torque_constant_unm_a"):
             kt_motor = identity["torque_constant_unm_a"] * 1e-6
         if not kt_motor:
-            raise CalibrationRefused("the drive reports no torque constant (EPOS4 0x3001:05, or 0x6076 / 0x6075): "
-                                     "cannot command a current")
+            raise CalibrationRefused(
+                "the drive reports no torque constant (EPOS4 0x3001:05, or 0x6076 / 0x6075): "
+                "cannot command a current"
+            )
         k_cmd = kt_motor * abs(gear)
-        io = DriveIO(drive, period, lockstep, k_cmd, tpdo_timeout_s=cfg["limits"].tpdo_timeout_s, spin_s=loop.spin_s)
+        io = DriveIO(
+            drive, period, lockstep, k_cmd, tpdo_timeout_s=cfg["limits"].tpdo_timeout_s, spin_s=loop.spin_s
+        )
         if not lockstep:  # what hil run asks of the OS (loop.realtime), reported once
             configure_realtime(loop.realtime, logger=log)
         if both_runs:
-            robot_rec, _exc, _resid = _one_pass(io, cfg, nominal, label="robot", estop=estop, con=con,
-                                                lockstep=lockstep, period=period)
+            robot_rec, _exc, _resid = _one_pass(
+                io, cfg, nominal, label="robot", estop=estop, con=con, lockstep=lockstep, period=period
+            )
             keep = out.with_suffix(".robot.npz")
             save_recording(robot_rec, keep)
             con.print(f"robot alone: done (recording {keep}). The drive is disabled.")
             if not args.no_pause and not _confirm(
-                    con, f"Attach the {args.test_mass_kg:g} kg test mass at {args.test_mass_radius_m:g} m from the axis "
-                         "(nothing else), then type 'yes' to continue: "):
-                con.print(f"stopped after the first run; to continue later: hil calibrate --config {args.config} "
-                          f"--test-mass-kg {args.test_mass_kg:g} --test-mass-radius-m {args.test_mass_radius_m:g} "
-                          f"--robot-recording {keep}")
+                con,
+                f"Attach the {args.test_mass_kg:g} kg test mass at {args.test_mass_radius_m:g} m from the axis "
+                "(nothing else), then type 'yes' to continue: ",
+            ):
+                con.print(
+                    f"stopped after the first run; to continue later: hil calibrate --config {args.config} "
+                    f"--test-mass-kg {args.test_mass_kg:g} --test-mass-radius-m {args.test_mass_radius_m:g} "
+                    f"--robot-recording {keep}"
+                )
                 return 1
-        rec, exc, resid = _one_pass(io, cfg, mass_nominal if mass_mode else nominal,
-                                    label="mass" if mass_mode else "robot", estop=estop, con=con,
-                                    lockstep=lockstep, period=period)
+        rec, exc, resid = _one_pass(
+            io,
+            cfg,
+            mass_nominal if mass_mode else nominal,
+            label="mass" if mass_mode else "robot",
+            estop=estop,
+            con=con,
+            lockstep=lockstep,
+            period=period,
+        )
     except (CalibrationAborted, CalibrationRefused) as err:
         con.print(f"[bold red]REFUSED/ABORTED[/]: {err}")
         return 1
@@ -544,29 +685,55 @@ def run(args: argparse.Namespace) -> int:
     ccfg = cfg["calibration"]
     if mass_mode:
         assert robot_rec is not None
-        ident = scale_test_mass(fit_per_ampere([robot_rec], ccfg), fit_per_ampere([rec], ccfg),
-                                mass_kg=args.test_mass_kg, radius_m=args.test_mass_radius_m)
+        ident = scale_test_mass(
+            fit_per_ampere([robot_rec], ccfg),
+            fit_per_ampere([rec], ccfg),
+            mass_kg=args.test_mass_kg,
+            radius_m=args.test_mass_radius_m,
+        )
         recs = [robot_rec, rec]
     else:
         kt = args.kt_nm_per_a if args.kt_nm_per_a is not None else k_cmd * args.gear_efficiency
         ident = scale_known_kt(fit_per_ampere([rec], ccfg), kt, args.kt_rel_uncertainty)
         if args.kt_nm_per_a is None:
-            where = "0x3001:05" if "torque_constant_unm_a" in identity and identity.get("profile", "epos4") == "epos4" \
+            where = (
+                "0x3001:05"
+                if "torque_constant_unm_a" in identity and identity.get("profile", "epos4") == "epos4"
                 else "0x6076 / 0x6075"
-            ident = Identified(ident.params, ident.ci95, ident.kt_source, ident.per_ampere, ident.notes + (
-                f"k_t source: drive {where} = {kt_motor * 1e6:.0f} uNm/A x gear {abs(gear):g} x efficiency "
-                f"{args.gear_efficiency:g}",))
+            )
+            ident = Identified(
+                ident.params,
+                ident.ci95,
+                ident.kt_source,
+                ident.per_ampere,
+                ident.notes
+                + (
+                    f"k_t source: drive {where} = {kt_motor * 1e6:.0f} uNm/A x gear {abs(gear):g} x efficiency "
+                    f"{args.gear_efficiency:g}",
+                ),
+            )
         recs = [rec]
     bad = check_plausible(ident, nominal, ccfg.plausible_factor)
-    wide = [n for n in ("j_kgm2", "k_t_nm_per_a", "g_r_nm")
-            if ident.ci95.get(n, 0.0) > _MAX_REL_CI95 * getattr(ident.params, n)]
-    report = ident.to_dict() | {"config": cfg["source"], "identity": {k: v for k, v in identity.items() if isinstance(v, (int, float, str))},
-                                "probe_residual_nm": resid, "implausible": bad, "too_uncertain": wide,
-                                "irregular_samples": io.irregular_samples, "poll_timeouts": io.poll_timeouts}
+    wide = [
+        n
+        for n in ("j_kgm2", "k_t_nm_per_a", "g_r_nm")
+        if ident.ci95.get(n, 0.0) > _MAX_REL_CI95 * getattr(ident.params, n)
+    ]
+    report = ident.to_dict() | {
+        "config": cfg["source"],
+        "identity": {k: v for k, v in identity.items() if isinstance(v, (int, float, str))},
+        "probe_residual_nm": resid,
+        "implausible": bad,
+        "too_uncertain": wide,
+        "irregular_samples": io.irregular_samples,
+        "poll_timeouts": io.poll_timeouts,
+    }
     report_path = out.with_suffix(".json")
     if bad or wide:
         report_path.write_text(json.dumps(report, indent=1))
-        con.print(f"[bold red]NOT WRITTEN[/]: implausible {bad or '-'}; too uncertain {wide or '-'} (report {report_path})")
+        con.print(
+            f"[bold red]NOT WRITTEN[/]: implausible {bad or '-'}; too uncertain {wide or '-'} (report {report_path})"
+        )
         return 1
     with open(out, "x", encoding="utf-8") as fh:  # never overwrite
         fh.write(fragment_text(ident, config=cfg["source"], identity=identity, nominal=nominal))
@@ -589,4 +756,12 @@ def _disabled() -> Any:
     return DrivePhase.DISABLED
 
 
-__all__ = ["DriveIO", "add_arguments", "fragment_text", "load_recording", "precheck_drive", "run", "save_recording"]
+__all__ = [
+    "DriveIO",
+    "add_arguments",
+    "fragment_text",
+    "load_recording",
+    "precheck_drive",
+    "run",
+    "save_recording",
+]

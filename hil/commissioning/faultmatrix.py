@@ -85,8 +85,13 @@ REST_HOLD_S = 0.3
 ROOT = Path(__file__).resolve().parent.parent.parent
 
 # The scenario: the same for every row and for the fault-free reference.
-SIM_SECTION: dict[str, Any] = {"theta0_rad": -0.7, "theta_min_rad": -0.7, "theta_max_rad": 1.6, "seed": 7,
-                               "holding_brake_torque_nm": 5.2}
+SIM_SECTION: dict[str, Any] = {
+    "theta0_rad": -0.7,
+    "theta_min_rad": -0.7,
+    "theta_max_rad": 1.6,
+    "seed": 7,
+    "holding_brake_torque_nm": 5.2,
+}
 """The simulated exoskeleton. Its motor has a holding brake of 0.4 Nm (a typical maxon brake for a
 motor of this size) x 13 = 5.2 Nm at the joint, above the arm's largest gravity torque (3.65 Nm)."""
 QUICK_STOP_DECELERATION_RPM_S = 2000
@@ -94,8 +99,14 @@ QUICK_STOP_DECELERATION_RPM_S = 2000
 J 0.1325 kg m^2 x 16.1 = 2.1 Nm (1.5 A) on top of the arm's gravity; from the exercise's 1.26 rad/s
 the arm stops within 78 ms and 0.05 rad. The EPOS4's default 10000 rpm/s (80 rad/s^2, 10.7 Nm) needs
 more current than the exercise's envelope: the drive's current limit would cut that ramp anyway."""
-EXERCISE = {"autostart": True, "amplitude_rad": 0.4, "period_s": 2.0, "centre_rad": 0.3, "ramp_s": 1.0,
-            "repetitions": 20}
+EXERCISE = {
+    "autostart": True,
+    "amplitude_rad": 0.4,
+    "period_s": 2.0,
+    "centre_rad": 0.3,
+    "ramp_s": 1.0,
+    "repetitions": 20,
+}
 TRIGGER_AFTER_S = 2.5
 """Earliest service time of an injection: the exercise runs at full amplitude by then (s)."""
 # the orderly stop lowers at a mean 0.25 rad/s: the minimum-jerk profile peaks at 1.875 x the
@@ -163,60 +174,206 @@ _LAB_HEARTBEAT = {"drive": {"drive_heartbeat_timeout_s": 0.1}}
 
 ROWS: tuple[Row, ...] = (
     # -- no fault: the exercise's start from rest, against the exercise's own steady peaks ---
-    Row("exercise_start", "none: the exercise's start from rest (the blend onto the trajectory)", "lockstep",
-        ("H1", "H4"), trigger="start", reaction=False, observe_s=3.0, stop_budget_s=0.0),
+    Row(
+        "exercise_start",
+        "none: the exercise's start from rest (the blend onto the trajectory)",
+        "lockstep",
+        ("H1", "H4"),
+        trigger="start",
+        reaction=False,
+        observe_s=3.0,
+        stop_budget_s=0.0,
+    ),
     # -- operator actions ------------------------------------------------------------------
-    Row("estop_ack_top", "e-stop at the top of the range (+0.7 rad), then acknowledge", "lockstep",
-        ("H1", "H2", "H6"), trigger="top", inject=("estop", None), follow_up=_ACK, observe_s=2.5),
-    Row("estop_ack_bottom", "e-stop at the bottom of the range (-0.1 rad), then acknowledge", "lockstep",
-        ("H1", "H2", "H6"), trigger="bottom", inject=("estop", None), follow_up=_ACK, observe_s=2.5),
-    Row("fault_ack", "a latched service fault (bus error) mid-swing, then acknowledge", "lockstep",
-        ("H1", "H2"), inject=("service_fault", None), follow_up=_ACK, observe_s=2.5),
+    Row(
+        "estop_ack_top",
+        "e-stop at the top of the range (+0.7 rad), then acknowledge",
+        "lockstep",
+        ("H1", "H2", "H6"),
+        trigger="top",
+        inject=("estop", None),
+        follow_up=_ACK,
+        observe_s=2.5,
+    ),
+    Row(
+        "estop_ack_bottom",
+        "e-stop at the bottom of the range (-0.1 rad), then acknowledge",
+        "lockstep",
+        ("H1", "H2", "H6"),
+        trigger="bottom",
+        inject=("estop", None),
+        follow_up=_ACK,
+        observe_s=2.5,
+    ),
+    Row(
+        "fault_ack",
+        "a latched service fault (bus error) mid-swing, then acknowledge",
+        "lockstep",
+        ("H1", "H2"),
+        inject=("service_fault", None),
+        follow_up=_ACK,
+        observe_s=2.5,
+    ),
     # -- configuration and plausibility -----------------------------------------------------
-    Row("gear_sign", "drive.gear_ratio negated (-13 against the +13 robot)", "lockstep", ("H5", "H12"),
-        trigger="start", service={"drive": {"gear_ratio": -13.0}}, observe_s=5.0),
-    Row("k_t_half", "robot.k_t_nm_per_a x 0.5 (0.7 against the true 1.4 Nm/A)", "lockstep", ("H5", "H12"),
-        trigger="start", service={"robot": {"k_t_nm_per_a": 0.7}}, observe_s=5.0),
-    Row("k_t_double", "robot.k_t_nm_per_a x 2 (2.8 against the true 1.4 Nm/A)", "lockstep", ("H5", "H12"),
-        trigger="start", service={"robot": {"k_t_nm_per_a": 2.8}}, observe_s=5.0),
-    Row("counts_per_rev", "drive.counts_per_motor_rev 6400 against the drive's 3200", "lockstep", ("H5", "H12"),
-        trigger="start", service={"drive": {"counts_per_motor_rev": 6400}}, observe_s=5.0),
+    Row(
+        "gear_sign",
+        "drive.gear_ratio negated (-13 against the +13 robot)",
+        "lockstep",
+        ("H5", "H12"),
+        trigger="start",
+        service={"drive": {"gear_ratio": -13.0}},
+        observe_s=5.0,
+    ),
+    Row(
+        "k_t_half",
+        "robot.k_t_nm_per_a x 0.5 (0.7 against the true 1.4 Nm/A)",
+        "lockstep",
+        ("H5", "H12"),
+        trigger="start",
+        service={"robot": {"k_t_nm_per_a": 0.7}},
+        observe_s=5.0,
+    ),
+    Row(
+        "k_t_double",
+        "robot.k_t_nm_per_a x 2 (2.8 against the true 1.4 Nm/A)",
+        "lockstep",
+        ("H5", "H12"),
+        trigger="start",
+        service={"robot": {"k_t_nm_per_a": 2.8}},
+        observe_s=5.0,
+    ),
+    Row(
+        "counts_per_rev",
+        "drive.counts_per_motor_rev 6400 against the drive's 3200",
+        "lockstep",
+        ("H5", "H12"),
+        trigger="start",
+        service={"drive": {"counts_per_motor_rev": 6400}},
+        observe_s=5.0,
+    ),
     # -- drive faults -----------------------------------------------------------------------
-    Row("encoder_fault", "encoder fault 0x7320 (0x5F00:06) mid-swing", "lockstep", ("H9",),
-        inject=("drive_fault", 0x7320), follow_up=_ACK, observe_s=2.5),
-    Row("overcurrent", "overcurrent fault 0x2310 (0x5F00:06) mid-swing", "lockstep", ("H4", "H9"),
-        inject=("drive_fault", 0x2310), follow_up=_ACK, observe_s=2.5),
+    Row(
+        "encoder_fault",
+        "encoder fault 0x7320 (0x5F00:06) mid-swing",
+        "lockstep",
+        ("H9",),
+        inject=("drive_fault", 0x7320),
+        follow_up=_ACK,
+        observe_s=2.5,
+    ),
+    Row(
+        "overcurrent",
+        "overcurrent fault 0x2310 (0x5F00:06) mid-swing",
+        "lockstep",
+        ("H4", "H9"),
+        inject=("drive_fault", 0x2310),
+        follow_up=_ACK,
+        observe_s=2.5,
+    ),
     # -- estimator and service internals ------------------------------------------------------
-    Row("nan_estimate", "non-finite estimate: NaN in the feed-forward estimator's weights", "lockstep",
-        ("H10",), inject=("nan_estimate", None), after_s=6.0),
-    Row("control_server_dies", "the control-socket server thread dies", "lockstep", ("H6",),
-        inject=("kill_control_server", None), observe_s=1.5),
+    Row(
+        "nan_estimate",
+        "non-finite estimate: NaN in the feed-forward estimator's weights",
+        "lockstep",
+        ("H10",),
+        inject=("nan_estimate", None),
+        after_s=6.0,
+    ),
+    Row(
+        "control_server_dies",
+        "the control-socket server thread dies",
+        "lockstep",
+        ("H6",),
+        inject=("kill_control_server", None),
+        observe_s=1.5,
+    ),
     # -- communication (real time: a late or lost frame means nothing in lockstep) ------------
-    Row("tpdo_drop_all", "every TPDO dropped (0x5F00:01 = 1000)", "realtime", ("H3", "H7"),
-        inject=("sdo", (1, 1000)), follow_up=((1.0, "sdo", (1, 0)),)),
-    Row("tpdo_drop_half", "50 % of TPDOs dropped (0x5F00:01 = 500)", "realtime", ("H3", "H7"),
-        inject=("sdo", (1, 500)), follow_up=((1.0, "sdo", (1, 0)),)),
-    Row("tpdo_latency_20ms", "TPDO latency 20 ms (0x5F00:04 = 20000)", "realtime", ("H3", "H7"),
-        inject=("sdo", (4, 20000)), follow_up=((1.0, "sdo", (4, 0)),)),
+    Row(
+        "tpdo_drop_all",
+        "every TPDO dropped (0x5F00:01 = 1000)",
+        "realtime",
+        ("H3", "H7"),
+        inject=("sdo", (1, 1000)),
+        follow_up=((1.0, "sdo", (1, 0)),),
+    ),
+    Row(
+        "tpdo_drop_half",
+        "50 % of TPDOs dropped (0x5F00:01 = 500)",
+        "realtime",
+        ("H3", "H7"),
+        inject=("sdo", (1, 500)),
+        follow_up=((1.0, "sdo", (1, 0)),),
+    ),
+    Row(
+        "tpdo_latency_20ms",
+        "TPDO latency 20 ms (0x5F00:04 = 20000)",
+        "realtime",
+        ("H3", "H7"),
+        inject=("sdo", (4, 20000)),
+        follow_up=((1.0, "sdo", (4, 0)),),
+    ),
     # a drive that hears no RPDO keeps the last command until its heartbeat reaction (the EPOS4
     # has no RPDO deadline): these rows measure that time, at the lab PC's 0.1 s (_LAB_HEARTBEAT)
-    Row("rpdo_drop", "every received SYNC/RPDO dropped (0x5F00:02 = 1000)", "realtime", ("H3", "H7"),
-        inject=("sdo", (2, 1000)), follow_up=((1.0, "sdo", (2, 0)),), service=_LAB_HEARTBEAT),
-    Row("rpdo_drop_half", "50 % of received SYNC/RPDO dropped (0x5F00:02 = 500)", "realtime", ("H3", "H7"),
-        inject=("sdo", (2, 500)), follow_up=((1.0, "sdo", (2, 0)),), service=_LAB_HEARTBEAT),
-    Row("drive_silent", "drive silent for 0.5 s (0x5F00:05 = 500)", "realtime", ("H3", "H7"),
-        inject=("sdo", (5, 500)), follow_up=((1.0, "ack", None),), observe_s=2.5),
+    Row(
+        "rpdo_drop",
+        "every received SYNC/RPDO dropped (0x5F00:02 = 1000)",
+        "realtime",
+        ("H3", "H7"),
+        inject=("sdo", (2, 1000)),
+        follow_up=((1.0, "sdo", (2, 0)),),
+        service=_LAB_HEARTBEAT,
+    ),
+    Row(
+        "rpdo_drop_half",
+        "50 % of received SYNC/RPDO dropped (0x5F00:02 = 500)",
+        "realtime",
+        ("H3", "H7"),
+        inject=("sdo", (2, 500)),
+        follow_up=((1.0, "sdo", (2, 0)),),
+        service=_LAB_HEARTBEAT,
+    ),
+    Row(
+        "drive_silent",
+        "drive silent for 0.5 s (0x5F00:05 = 500)",
+        "realtime",
+        ("H3", "H7"),
+        inject=("sdo", (5, 500)),
+        follow_up=((1.0, "ack", None),),
+        observe_s=2.5,
+    ),
     # -- processes ----------------------------------------------------------------------------
     # a dead or hung master leaves its last torque applied until the drive's consumer heartbeat
     # trips: these rows run with the lab PC's 0.1 s (config/epos4-can0.yaml), not the 0.25 s the
     # other real-time rows keep against this VM's stalls (_LAB_HEARTBEAT)
-    Row("master_killed", "the service killed (SIGKILL) mid-swing", "multiprocess", ("H8", "H7"),
-        inject=("kill_service", None), observe_s=2.0, stop_budget_s=0.0, service=_LAB_HEARTBEAT),
-    Row("service_stalled", "the service stalled 0.5 s (SIGSTOP, SIGCONT)", "multiprocess", ("H8", "H3"),
-        inject=("stop_service", None), follow_up=((0.5, "cont_service", None), (1.5, "ack", None)),
-        observe_s=3.0, service=_LAB_HEARTBEAT),
-    Row("drive_killed", "the drive's controller killed mid-swing (no frame any more, power stage off)",
-        "multiprocess", ("H9", "H3", "H7"), inject=("kill_drive", None), observe_s=1.0, stop_budget_s=3.0),
+    Row(
+        "master_killed",
+        "the service killed (SIGKILL) mid-swing",
+        "multiprocess",
+        ("H8", "H7"),
+        inject=("kill_service", None),
+        observe_s=2.0,
+        stop_budget_s=0.0,
+        service=_LAB_HEARTBEAT,
+    ),
+    Row(
+        "service_stalled",
+        "the service stalled 0.5 s (SIGSTOP, SIGCONT)",
+        "multiprocess",
+        ("H8", "H3"),
+        inject=("stop_service", None),
+        follow_up=((0.5, "cont_service", None), (1.5, "ack", None)),
+        observe_s=3.0,
+        service=_LAB_HEARTBEAT,
+    ),
+    Row(
+        "drive_killed",
+        "the drive's controller killed mid-swing (no frame any more, power stage off)",
+        "multiprocess",
+        ("H9", "H3", "H7"),
+        inject=("kill_drive", None),
+        observe_s=1.0,
+        stop_budget_s=3.0,
+    ),
 )
 """Every row of the matrix."""
 
@@ -286,18 +443,26 @@ def judge(res: RowResult) -> RowResult:
     f: list[str] = []
     if res.safe_s is None and res.reaction_expected:
         f.append("no safe state reached (no measured time to a still arm after a detection)")
-    if res.peak_velocity_rad_s is not None and \
-            res.peak_velocity_rad_s > res.exercise_peak_velocity_rad_s + VELOCITY_MARGIN_RAD_S:
-        f.append(f"peak |velocity| {res.peak_velocity_rad_s:.3f} rad/s above the exercise's "
-                 f"{res.exercise_peak_velocity_rad_s:.3f} + {VELOCITY_MARGIN_RAD_S} rad/s")
+    if (
+        res.peak_velocity_rad_s is not None
+        and res.peak_velocity_rad_s > res.exercise_peak_velocity_rad_s + VELOCITY_MARGIN_RAD_S
+    ):
+        f.append(
+            f"peak |velocity| {res.peak_velocity_rad_s:.3f} rad/s above the exercise's "
+            f"{res.exercise_peak_velocity_rad_s:.3f} + {VELOCITY_MARGIN_RAD_S} rad/s"
+        )
     # a fall: more than MAX_DROP_RAD after torque removal, or of descent once still, faster than
     # a controlled lowering
     worst = max(res.drop_rad or 0.0, res.descent_rad or 0.0)
     if worst > MAX_DROP_RAD and (res.lowering_speed_rad_s or 0.0) > MAX_LOWERING_SPEED_RAD_S:
-        f.append(f"the arm fell {worst:.3f} rad at up to {res.lowering_speed_rad_s:.3f} rad/s "
-                 f"(a fall is > {MAX_DROP_RAD} rad faster than {MAX_LOWERING_SPEED_RAD_S} rad/s)")
+        f.append(
+            f"the arm fell {worst:.3f} rad at up to {res.lowering_speed_rad_s:.3f} rad/s "
+            f"(a fall is > {MAX_DROP_RAD} rad faster than {MAX_LOWERING_SPEED_RAD_S} rad/s)"
+        )
     if res.peak_current_a is not None and res.peak_current_a > res.envelope_current_a:
-        f.append(f"peak |current| {res.peak_current_a:.2f} A above the envelope {res.envelope_current_a:.2f} A")
+        f.append(
+            f"peak |current| {res.peak_current_a:.2f} A above the envelope {res.envelope_current_a:.2f} A"
+        )
     res.failures = f
     res.passed = not f
     return res
@@ -318,8 +483,9 @@ class TruthRecorder:
         from drivers.cia402.statemachine import Cia402State
 
         self._sim = sim
-        self._powered = frozenset({Cia402State.OPERATION_ENABLED, Cia402State.QUICK_STOP_ACTIVE,
-                                   Cia402State.FAULT_REACTION_ACTIVE})
+        self._powered = frozenset(
+            {Cia402State.OPERATION_ENABLED, Cia402State.QUICK_STOP_ACTIVE, Cia402State.FAULT_REACTION_ACTIVE}
+        )
         self._enabled = Cia402State.OPERATION_ENABLED
         self.wall: list[float] = []
         self.t: list[float] = []
@@ -391,9 +557,22 @@ def measure(row: Row, ref: Reference, tr: Trace, dt_s: float) -> RowResult:
     rec = tr.rec
     n = min(tr.end_i or len(rec), len(rec.enabled))
     i0 = tr.inject_i if tr.inject_i is not None else 0
-    res = RowResult(row.key, row.fault, row.mode, list(row.hazards), None, None, None, ref.peak_velocity_rad_s,
-                    None, None, None, ref.envelope_current_a, notes="; ".join(tr.notes),
-                    reaction_expected=row.reaction)
+    res = RowResult(
+        row.key,
+        row.fault,
+        row.mode,
+        list(row.hazards),
+        None,
+        None,
+        None,
+        ref.peak_velocity_rad_s,
+        None,
+        None,
+        None,
+        ref.envelope_current_a,
+        notes="; ".join(tr.notes),
+        reaction_expected=row.reaction,
+    )
     if n <= i0:
         res.notes = (res.notes + "; " if res.notes else "") + "no truth after the injection"
         return judge(res)
@@ -420,8 +599,9 @@ def measure(row: Row, ref: Reference, tr: Trace, dt_s: float) -> RowResult:
     # torque removed: the power stage's falling edge after the injection
     off_i = next((i for i in range(max(i0, 1), n) if pw[i - 1] and not pw[i]), None)
     if off_i is not None:
-        res.notes = (res.notes + "; " if res.notes else "") + \
-            f"torque removed (power stage off) {(off_i - i0) * dt_s:.3f} s after the injection"
+        res.notes = (
+            res.notes + "; " if res.notes else ""
+        ) + f"torque removed (power stage off) {(off_i - i0) * dt_s:.3f} s after the injection"
         # the fall after torque removal: the largest descent from the angle where it was removed
         res.drop_rad = max(0.0, max(th[off_i] - th[i] for i in range(off_i, n)))
     else:
@@ -449,8 +629,9 @@ def measure(row: Row, ref: Reference, tr: Trace, dt_s: float) -> RowResult:
 # ==============================================================================================
 # the scenario's configuration
 # ==============================================================================================
-def service_doc(bus: Mapping[str, Any], tmp: Path, row: Row | None, *, lockstep: bool,
-                control_socket: str | None = None) -> dict[str, Any]:
+def service_doc(
+    bus: Mapping[str, Any], tmp: Path, row: Row | None, *, lockstep: bool, control_socket: str | None = None
+) -> dict[str, Any]:
     """The service's config document for the scenario (plus the row's overrides)."""
     doc: dict[str, Any] = {
         "bus": dict(bus),
@@ -458,9 +639,12 @@ def service_doc(bus: Mapping[str, Any], tmp: Path, row: Row | None, *, lockstep:
         # provokes one (the real-time rows keep the demo's drive-side 0.25 s)
         # lockstep: the drive's heartbeat watch and the wait for a SYNC's answer are on the wall
         # clock; wide, so that a stall of this shared host does not end a deterministic run
-        "drive": {"driver": "cia402", "gear_ratio": 13.0,
-                  "drive_heartbeat_timeout_s": 5.0 if lockstep else 0.25,
-                  "quick_stop_deceleration": QUICK_STOP_DECELERATION_RPM_S},
+        "drive": {
+            "driver": "cia402",
+            "gear_ratio": 13.0,
+            "drive_heartbeat_timeout_s": 5.0 if lockstep else 0.25,
+            "quick_stop_deceleration": QUICK_STOP_DECELERATION_RPM_S,
+        },
         "loop": {"mode": "lockstep" if lockstep else "realtime", "realtime": {"timer_slack_ns": 1}},
         "exercise": dict(EXERCISE),
         # the feed-forward's estimator only: the others do not act on the arm (and cost time)
@@ -469,8 +653,12 @@ def service_doc(bus: Mapping[str, Any], tmp: Path, row: Row | None, *, lockstep:
         "feedforward": {"estimator": "kalman_pc"},
         "telemetry": {"data_dir": str(tmp / "data"), "record": False},
         "control": {"enabled": control_socket is not None, "socket_path": control_socket},
-        "safety": {"rom_min_rad": -0.7, "rom_max_rad": 1.3, "stop_speed_rad_s": STOP_SPEED_RAD_S,
-                   "holding_brake": True},
+        "safety": {
+            "rom_min_rad": -0.7,
+            "rom_max_rad": 1.3,
+            "stop_speed_rad_s": STOP_SPEED_RAD_S,
+            "holding_brake": True,
+        },
         "service": {"lockstep_timeout_s": 3.0},
     }
     if not lockstep:
@@ -511,8 +699,9 @@ def current_clamp_a(doc: Mapping[str, Any]) -> float:
 
     cfg = compose_service_config({k: v for k, v in doc.items() if k != "sim"}, source="faultmatrix")
     est, ex = cfg.estimators, cfg.exercise
-    need = exercise_current_need_a(cfg.robot, est.j_h0_kgm2, est.g_h0_nm, ex.amplitude_rad, ex.period_s,
-                                   ex.centre_rad, cfg.safety)
+    need = exercise_current_need_a(
+        cfg.robot, est.j_h0_kgm2, est.g_h0_nm, ex.amplitude_rad, ex.period_s, ex.centre_rad, cfg.safety
+    )
     return Supervisor(cfg.safety, k_t_nm_per_a=cfg.robot.k_t_nm_per_a, dt_s=0.001).set_current_envelope(need)
 
 
@@ -541,9 +730,16 @@ class _InProcess:
         self.lockstep = mode == "lockstep"
         channel = f"faultmatrix-{os.getpid()}-{random.getrandbits(40):010x}"
         self.sim = SimDrive(BusConfig("virtual", channel), _sim_config(self.lockstep, row=row))
-        sock = str(tmp / "ctl.sock") if row is not None and row.inject == ("kill_control_server", None) else None
-        doc = service_doc({"interface": "virtual", "channel": channel}, tmp, row, lockstep=self.lockstep,
-                          control_socket=sock)
+        sock = (
+            str(tmp / "ctl.sock") if row is not None and row.inject == ("kill_control_server", None) else None
+        )
+        doc = service_doc(
+            {"interface": "virtual", "channel": channel},
+            tmp,
+            row,
+            lockstep=self.lockstep,
+            control_socket=sock,
+        )
         self.cfg = compose_service_config(doc, source="faultmatrix")
         self.svc = HilService(self.cfg, install_signal_handlers=False)
         self.rec: TruthRecorder | None = None
@@ -556,8 +752,10 @@ class _InProcess:
             svc.execute("estop")
         elif name == "ack":
             ok, reason, _ = svc.execute("ack_fault")
-            self.notes.append(f"ack_fault at {svc.t_s:.3f} s: {'ok' if ok else reason} -> {svc.sup.state.value} "
-                              f"({svc.sup.reason_text()})")
+            self.notes.append(
+                f"ack_fault at {svc.t_s:.3f} s: {'ok' if ok else reason} -> {svc.sup.state.value} "
+                f"({svc.sup.reason_text()})"
+            )
         elif name == "service_fault":
             from hil.service.safety import Reason
 
@@ -647,11 +845,14 @@ class _InProcess:
                         was_exercising = False
                 if row is not None and t_inj is not None and tr.detect_i is None and t_stop is None:
                     # a reaction of the product, never the harness's own orderly stop
-                    if (was_exercising and state not in running) or state in (S.FAULT, S.ESTOP) or \
-                            svc.last_error.startswith("autostart refused") or \
-                            (svc.plaus.verdict is not None and svc.plaus.verdict.name != "PLAUSIBLE") or \
-                            svc.sup.implausible or \
-                            (rec.enabled and not rec.enabled[-1] and was_exercising):
+                    if (
+                        (was_exercising and state not in running)
+                        or state in (S.FAULT, S.ESTOP)
+                        or svc.last_error.startswith("autostart refused")
+                        or (svc.plaus.verdict is not None and svc.plaus.verdict.name != "PLAUSIBLE")
+                        or svc.sup.implausible
+                        or (rec.enabled and not rec.enabled[-1] and was_exercising)
+                    ):
                         tr.detect_i = len(rec)
                         self.notes.append(f"detected at {t:.3f} s: {state.value} ({svc.sup.reason_text()})")
                 while pending and t >= pending[0][0]:
@@ -672,8 +873,9 @@ class _InProcess:
             if svc.last_error:
                 self.notes.append(svc.last_error)
             if row is not None and t_inj is None:
-                raise NoExercise(f"the run ended before its injection: {final} ({svc.sup.reason_text()}; "
-                                 f"{svc.last_error})")
+                raise NoExercise(
+                    f"the run ended before its injection: {final} ({svc.sup.reason_text()}; {svc.last_error})"
+                )
         finally:
             try:
                 svc.close()
@@ -689,8 +891,12 @@ class _InProcess:
             return True
         from hil.service.safety import SupervisorState as S
 
-        if t < row.after_s or not self.rec or self.svc.sup.state is not S.EXERCISING or \
-                not self.svc.runner.on_trajectory:
+        if (
+            t < row.after_s
+            or not self.rec
+            or self.svc.sup.state is not S.EXERCISING
+            or not self.svc.runner.on_trajectory
+        ):
             return False
         th, v = self.rec.theta[-1], self.rec.dtheta[-1]
         hi = EXERCISE["centre_rad"] + EXERCISE["amplitude_rad"]
@@ -739,8 +945,13 @@ def reference(mode: str, tmp: Path | None = None) -> Reference:
         if attempt == 2:
             raise RuntimeError(why)
         log.warning("%s; running it again", why)
-    ref = Reference(key, max(abs(x) for x in rec.dtheta[i0:n]), max(abs(x) for x in rec.current[i0:n]),
-                    max(abs(x) for x in rec.dtheta[:n]), max(abs(x) for x in rec.current[:n]))
+    ref = Reference(
+        key,
+        max(abs(x) for x in rec.dtheta[i0:n]),
+        max(abs(x) for x in rec.current[i0:n]),
+        max(abs(x) for x in rec.dtheta[:n]),
+        max(abs(x) for x in rec.current[:n]),
+    )
     _REFERENCES[key] = ref
     return ref
 
@@ -786,7 +997,9 @@ def run_row(row: Row | str, tmp: Path | None = None) -> RowResult:
     return res
 
 
-def run_matrix(keys: Iterable[str] | None = None, *, progress: Callable[[str], None] | None = None) -> list[RowResult]:
+def run_matrix(
+    keys: Iterable[str] | None = None, *, progress: Callable[[str], None] | None = None
+) -> list[RowResult]:
     """Run the rows named in ``keys`` (all when None), in the matrix's order."""
     wanted = list(keys) if keys is not None else [r.key for r in ROWS]
     unknown = [k for k in wanted if k not in ROW_BY_KEY]
@@ -803,31 +1016,52 @@ def run_matrix(keys: Iterable[str] | None = None, *, progress: Callable[[str], N
         except Exception as err:  # noqa: BLE001 - one row's failure to run is that row's result
             log.exception("row %s did not run", r.key)
             ref = reference(r.mode).for_row(r)
-            res = judge(RowResult(r.key, r.fault, r.mode, list(r.hazards), None, None, None,
-                                  ref.peak_velocity_rad_s, None, None, None, ref.envelope_current_a,
-                                  notes=f"did not run: {type(err).__name__}: {err}"))
+            res = judge(
+                RowResult(
+                    r.key,
+                    r.fault,
+                    r.mode,
+                    list(r.hazards),
+                    None,
+                    None,
+                    None,
+                    ref.peak_velocity_rad_s,
+                    None,
+                    None,
+                    None,
+                    ref.envelope_current_a,
+                    notes=f"did not run: {type(err).__name__}: {err}",
+                )
+            )
             res.failures.append("the row did not run")
             res.passed = False
         if progress:
-            progress(f"  -> {'PASS' if res.passed else 'FAIL'} in {res.wall_s:.1f} s"
-                     + ("" if res.passed else ": " + "; ".join(res.failures)))
+            progress(
+                f"  -> {'PASS' if res.passed else 'FAIL'} in {res.wall_s:.1f} s"
+                + ("" if res.passed else ": " + "; ".join(res.failures))
+            )
         out.append(res)
     return out
 
 
 def markdown(results: Sequence[RowResult]) -> str:
     """The README's table."""
+
     def f(x: float | None, nd: int = 3) -> str:
         return "–" if x is None else f"{x:.{nd}f}"
 
-    lines = ["| fault | mode | hazards | detection s | safe s | peak v rad/s (exercise) | drop / descent rad | "
-             "lowering rad/s | peak I A (envelope) | passed |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+    lines = [
+        "| fault | mode | hazards | detection s | safe s | peak v rad/s (exercise) | drop / descent rad | "
+        "lowering rad/s | peak I A (envelope) | passed |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
     for r in results:
-        lines.append(f"| {r.fault} | {r.mode} | {', '.join(r.hazards)} | {f(r.detection_s)} | {f(r.safe_s)} | "
-                     f"{f(r.peak_velocity_rad_s, 2)} ({f(r.exercise_peak_velocity_rad_s, 2)}) | {f(r.drop_rad)} / {f(r.descent_rad)} | "
-                     f"{f(r.lowering_speed_rad_s, 2)} | {f(r.peak_current_a, 2)} ({f(r.envelope_current_a, 2)}) | "
-                     f"{'yes' if r.passed else ('did not run' if r.notes.startswith('did not run') else '**no**')} |")
+        lines.append(
+            f"| {r.fault} | {r.mode} | {', '.join(r.hazards)} | {f(r.detection_s)} | {f(r.safe_s)} | "
+            f"{f(r.peak_velocity_rad_s, 2)} ({f(r.exercise_peak_velocity_rad_s, 2)}) | {f(r.drop_rad)} / {f(r.descent_rad)} | "
+            f"{f(r.lowering_speed_rad_s, 2)} | {f(r.peak_current_a, 2)} ({f(r.envelope_current_a, 2)}) | "
+            f"{'yes' if r.passed else ('did not run' if r.notes.startswith('did not run') else '**no**')} |"
+        )
     return "\n".join(lines)
 
 
@@ -842,8 +1076,22 @@ class _ServiceProcess:
         self.err_path = work / "service.stderr"
         self._err = open(self.err_path, "w", encoding="utf-8")
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "hil.cli", "run", "--config", str(cfg_path), "--json", str(self.json_path)],
-            stdout=subprocess.DEVNULL, stderr=self._err, stdin=subprocess.DEVNULL, cwd=str(ROOT), env=dict(env))
+            [
+                sys.executable,
+                "-m",
+                "hil.cli",
+                "run",
+                "--config",
+                str(cfg_path),
+                "--json",
+                str(self.json_path),
+            ],
+            stdout=subprocess.DEVNULL,
+            stderr=self._err,
+            stdin=subprocess.DEVNULL,
+            cwd=str(ROOT),
+            env=dict(env),
+        )
         self.client: Any = None
         self.sock = ""
         self.clock_offset_s = math.inf
@@ -1020,8 +1268,10 @@ def _run_multiprocess(row: Row, ref: Reference, work: Path) -> tuple[RowResult, 
             elif name == "ack":
                 reply = svc.request("ack_fault")
                 st2 = svc.status() or {}
-                notes.append(f"ack_fault: {'ok' if reply.get('ok') else reply.get('reason')} -> "
-                             f"{st2.get('state')} ({st2.get('state_reason')})")
+                notes.append(
+                    f"ack_fault: {'ok' if reply.get('ok') else reply.get('reason')} -> "
+                    f"{st2.get('state')} ({st2.get('state_reason')})"
+                )
             else:
                 raise ValueError(f"unknown action {name!r}")
 
@@ -1034,8 +1284,10 @@ def _run_multiprocess(row: Row, ref: Reference, work: Path) -> tuple[RowResult, 
                 act(a, x)
             if tr.detect_i is None and rec.enabled and not rec.enabled[-1]:
                 tr.detect_i = len(rec)
-                notes.append(f"detected: the drive left OPERATION ENABLED ({sim.cia402_state.name}) "
-                             f"{now - t_inj:.3f} s after the injection")
+                notes.append(
+                    f"detected: the drive left OPERATION ENABLED ({sim.cia402_state.name}) "
+                    f"{now - t_inj:.3f} s after the injection"
+                )
             ev = svc.poll_events()
             if ev is not None and tr.detect_i is None and ev["from"] == "exercising":
                 i = rec.index_at_wall(float(ev["t_s"]) + svc.clock_offset_s)

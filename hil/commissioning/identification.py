@@ -174,7 +174,11 @@ class ExcitationConfig:
         if "sweep_velocities_rad_s" in d:
             s = d["sweep_velocities_rad_s"]
             if not isinstance(s, (list, tuple)):
-                raise ConfigError(f"expected a list of speeds, got {s!r}", key="calibration.sweep_velocities_rad_s", source=source)
+                raise ConfigError(
+                    f"expected a list of speeds, got {s!r}",
+                    key="calibration.sweep_velocities_rad_s",
+                    source=source,
+                )
             d["sweep_velocities_rad_s"] = tuple(s)
         return dataclass_from_mapping(cls, d, cls.SECTION, source)
 
@@ -207,12 +211,21 @@ class MotionLimits:
     """Keys that must be written explicitly in the config's ``safety:`` section to calibrate."""
 
     def __post_init__(self) -> None:
-        for name in ("rom_min_rad", "rom_max_rad", "rom_margin_rad", "max_velocity_rad_s", "max_current_a",
-                     "max_tracking_error_rad"):
+        for name in (
+            "rom_min_rad",
+            "rom_max_rad",
+            "rom_margin_rad",
+            "max_velocity_rad_s",
+            "max_current_a",
+            "max_tracking_error_rad",
+        ):
             v.finite(f"safety.{name}", getattr(self, name))
         if not self.rom_max_rad - self.rom_min_rad >= 0.3:
-            raise ConfigError("the ROM must span at least 0.3 rad to calibrate", key="safety.rom_max_rad",
-                              allowed=f">= {self.rom_min_rad + 0.3:g} rad")
+            raise ConfigError(
+                "the ROM must span at least 0.3 rad to calibrate",
+                key="safety.rom_max_rad",
+                allowed=f">= {self.rom_min_rad + 0.3:g} rad",
+            )
         v.positive("safety.max_velocity_rad_s", self.max_velocity_rad_s, "rad/s")
         v.positive("safety.max_current_a", self.max_current_a, "A")
         v.positive("safety.max_tracking_error_rad", self.max_tracking_error_rad, "rad")
@@ -238,8 +251,15 @@ class MotionLimits:
                 "calibration moves the robot through its range and needs this robot's own limits written out"
             )
         s = SafetyLimits.from_mapping(raw, source=source)
-        return cls(s.rom_min_rad, s.rom_max_rad, s.rom_margin_rad, s.max_velocity_rad_s, s.max_current_a,
-                   s.max_tracking_error_rad, s.tpdo_timeout_s)
+        return cls(
+            s.rom_min_rad,
+            s.rom_max_rad,
+            s.rom_margin_rad,
+            s.max_velocity_rad_s,
+            s.max_current_a,
+            s.max_tracking_error_rad,
+            s.tpdo_timeout_s,
+        )
 
 
 # ---------------------------------------------------------------------------------------------
@@ -304,12 +324,21 @@ class _Builder:
         t = np.arange(1, int(math.ceil(total / self.dt)) + 1) * self.dt
         t = np.minimum(t, total)
         acc = np.where(t < t_acc, a_max, np.where(t < t_acc + t_cruise, 0.0, -a_max))
-        vel = np.where(t < t_acc, a_max * t, np.where(t < t_acc + t_cruise, v_peak, v_peak - a_max * (t - t_acc - t_cruise)))
+        vel = np.where(
+            t < t_acc,
+            a_max * t,
+            np.where(t < t_acc + t_cruise, v_peak, v_peak - a_max * (t - t_acc - t_cruise)),
+        )
         vel = np.maximum(vel, 0.0)
         pos = np.where(
-            t < t_acc, 0.5 * a_max * t * t,
-            np.where(t < t_acc + t_cruise, 0.5 * a_max * t_acc ** 2 + v_peak * (t - t_acc),
-                     dist - 0.5 * a_max * (total - t) ** 2))
+            t < t_acc,
+            0.5 * a_max * t * t,
+            np.where(
+                t < t_acc + t_cruise,
+                0.5 * a_max * t_acc**2 + v_peak * (t - t_acc),
+                dist - 0.5 * a_max * (total - t) ** 2,
+            ),
+        )
         self.parts.append((self.theta + s * pos, s * vel, s * acc, int(phase)))
         self.theta = target
 
@@ -325,7 +354,7 @@ class _Builder:
         # A smooth minimum of the angle cap and the constant-acceleration amplitude: a hard
         # min() has a kink that puts a velocity step into the reference.
         cap = cfg.chirp_amplitude_max_rad
-        amp = 1.0 / np.sqrt(1.0 / cap ** 2 + 1.0 / raw ** 2)
+        amp = 1.0 / np.sqrt(1.0 / cap**2 + 1.0 / raw**2)
         fade = np.minimum(1.0, np.minimum(t, T - t) / min(1.0, T / 4))
         fade = 0.5 - 0.5 * np.cos(math.pi * np.clip(fade, 0.0, 1.0))
         pos = centre + amp * fade * np.sin(phi)
@@ -351,8 +380,14 @@ with the ROM's lower bound at that stop, reads a few encoder counts either side 
 (and the stop gives a little); the first move is into the ROM anyway."""
 
 
-def build_excitation(theta0_rad: float, limits: MotionLimits, cfg: ExcitationConfig, *, dt_s: float = 0.001,
-                     probe_only: bool = False) -> Excitation:
+def build_excitation(
+    theta0_rad: float,
+    limits: MotionLimits,
+    cfg: ExcitationConfig,
+    *,
+    dt_s: float = 0.001,
+    probe_only: bool = False,
+) -> Excitation:
     """The whole reference trajectory, starting at the measured angle ``theta0_rad``.
 
     Raises:
@@ -365,12 +400,14 @@ def build_excitation(theta0_rad: float, limits: MotionLimits, cfg: ExcitationCon
     if not limits.rom_min_rad - tol <= theta0_rad <= limits.rom_max_rad + tol:
         raise CalibrationRefused(
             f"the arm is at {theta0_rad:.4f} rad, outside the ROM [{limits.rom_min_rad:g}, {limits.rom_max_rad:g}] rad "
-            f"(+-{tol:g} rad): move it inside by hand (drive disabled) first")
+            f"(+-{tol:g} rad): move it inside by hand (drive disabled) first"
+        )
     vmax = max(max(cfg.sweep_velocities_rad_s), cfg.gravity_velocity_rad_s, cfg.probe_velocity_rad_s)
     if vmax > 0.8 * limits.max_velocity_rad_s:
         raise CalibrationRefused(
             f"calibration speeds up to {vmax:g} rad/s exceed 80 % of safety.max_velocity_rad_s "
-            f"({limits.max_velocity_rad_s:g}); lower calibration.sweep_velocities_rad_s")
+            f"({limits.max_velocity_rad_s:g}); lower calibration.sweep_velocities_rad_s"
+        )
     a = cfg.ramp_accel_rad_s2
     b = _Builder(dt_s, theta0_rad)
     b.hold(0.3)
@@ -407,8 +444,10 @@ def build_excitation(theta0_rad: float, limits: MotionLimits, cfg: ExcitationCon
     exc = b.build()
     exc.probe_slice = probe
     # the start (where the arm already is) may lie within ROM_START_TOLERANCE_RAD outside
-    if (exc.theta_rad.min() < min(limits.rom_min_rad, theta0_rad) - 1e-9
-            or exc.theta_rad.max() > max(limits.rom_max_rad, theta0_rad) + 1e-9):
+    if (
+        exc.theta_rad.min() < min(limits.rom_min_rad, theta0_rad) - 1e-9
+        or exc.theta_rad.max() > max(limits.rom_max_rad, theta0_rad) + 1e-9
+    ):
         raise CalibrationRefused("internal: the excitation leaves the ROM")  # cannot happen by construction
     return exc
 
@@ -421,8 +460,12 @@ def _replace(cfg: ExcitationConfig, **kw: Any) -> ExcitationConfig:
 
 def predicted_peak_current_a(exc: Excitation, nominal: RobotParams) -> float:
     """Largest |current| the nominal robot-only model needs for the reference (A)."""
-    tau = (nominal.j_kgm2 * exc.ddtheta_rad_s2 + nominal.b_nms_per_rad * exc.dtheta_rad_s
-           + nominal.f_s_nm * np.sign(exc.dtheta_rad_s) + nominal.g_r_nm * np.cos(exc.theta_rad))
+    tau = (
+        nominal.j_kgm2 * exc.ddtheta_rad_s2
+        + nominal.b_nms_per_rad * exc.dtheta_rad_s
+        + nominal.f_s_nm * np.sign(exc.dtheta_rad_s)
+        + nominal.g_r_nm * np.cos(exc.theta_rad)
+    )
     return float(np.max(np.abs(tau)) / nominal.k_t_nm_per_a)
 
 
@@ -454,8 +497,15 @@ class PlantIO:
         seed: Noise seed.
     """
 
-    def __init__(self, plant: Any, dt_s: float = 0.001, *, counts_per_joint_rev: int = 3200 * 13,
-                 current_noise_a: float = 0.01, seed: int = 1) -> None:
+    def __init__(
+        self,
+        plant: Any,
+        dt_s: float = 0.001,
+        *,
+        counts_per_joint_rev: int = 3200 * 13,
+        current_noise_a: float = 0.01,
+        seed: int = 1,
+    ) -> None:
         import random
 
         self.plant = plant
@@ -514,8 +564,16 @@ class ExperimentRunner:
         saturation_ticks: Consecutive ticks at the current clamp that abort.
     """
 
-    def __init__(self, io: JointIO, nominal: RobotParams, limits: MotionLimits, cfg: ExcitationConfig, *,
-                 estop: Callable[[], bool] | None = None, saturation_ticks: int = 100) -> None:
+    def __init__(
+        self,
+        io: JointIO,
+        nominal: RobotParams,
+        limits: MotionLimits,
+        cfg: ExcitationConfig,
+        *,
+        estop: Callable[[], bool] | None = None,
+        saturation_ticks: int = 100,
+    ) -> None:
         self.io = io
         self.nominal = nominal
         self.limits = limits
@@ -527,7 +585,9 @@ class ExperimentRunner:
         self.kp_a_per_rad = m * w * w
         self.kd_a_s_per_rad = 2 * 0.8 * m * w
 
-    def run(self, exc: Excitation, theta0_rad: float, dtheta0_rad_s: float = 0.0, label: str = "") -> Recording:
+    def run(
+        self, exc: Excitation, theta0_rad: float, dtheta0_rad_s: float = 0.0, label: str = ""
+    ) -> Recording:
         """Run the excitation; return the recording.
 
         Raises:
@@ -539,7 +599,8 @@ class ExperimentRunner:
         if peak > 0.8 * lim.max_current_a:
             raise CalibrationRefused(
                 f"the excitation needs about {peak:.2f} A on the nominal model, above 80 % of safety.max_current_a "
-                f"({lim.max_current_a:g} A); lower calibration.chirp_accel_rad_s2 / sweep speeds")
+                f"({lim.max_current_a:g} A); lower calibration.chirp_accel_rad_s2 / sweep speeds"
+            )
         n = len(exc.theta_rad)
         th_m = np.empty(n)
         w_m = np.empty(n)
@@ -547,8 +608,12 @@ class ExperimentRunner:
         i_c = np.empty(n)
         ok_m = np.ones(n, dtype=bool)
         nom = self.nominal
-        jk, bk, fk, gk = (nom.j_kgm2 / nom.k_t_nm_per_a, nom.b_nms_per_rad / nom.k_t_nm_per_a,
-                          nom.f_s_nm / nom.k_t_nm_per_a, nom.g_r_nm / nom.k_t_nm_per_a)
+        jk, bk, fk, gk = (
+            nom.j_kgm2 / nom.k_t_nm_per_a,
+            nom.b_nms_per_rad / nom.k_t_nm_per_a,
+            nom.f_s_nm / nom.k_t_nm_per_a,
+            nom.g_r_nm / nom.k_t_nm_per_a,
+        )
         kp, kd = self.kp_a_per_rad, self.kd_a_s_per_rad
         imax = lim.max_current_a
         lo, hi = lim.rom_min_rad - lim.rom_margin_rad, lim.rom_max_rad + lim.rom_margin_rad
@@ -576,9 +641,17 @@ class ExperimentRunner:
                 reason = "e-stop"
             if reason:
                 self.io.safe_stop()
-                raise CalibrationAborted(f"calibration aborted at t = {k * exc.dt_s:.2f} s ({label}): {reason}")
-            i = (jk * a_r[k] + bk * w_r[k] + fk * tanh(w_r[k] / 0.01) + gk * cos(th_r[k])
-                 + kp * (th_r[k] - theta) + kd * (w_r[k] - dtheta))
+                raise CalibrationAborted(
+                    f"calibration aborted at t = {k * exc.dt_s:.2f} s ({label}): {reason}"
+                )
+            i = (
+                jk * a_r[k]
+                + bk * w_r[k]
+                + fk * tanh(w_r[k] / 0.01)
+                + gk * cos(th_r[k])
+                + kp * (th_r[k] - theta)
+                + kd * (w_r[k] - dtheta)
+            )
             if i > imax:
                 i, sat = imax, sat + 1
             elif i < -imax:
@@ -610,9 +683,17 @@ class ExperimentRunner:
         vel = exc.dtheta_rad_s[a:b]
         acc = exc.ddtheta_rad_s2[a:b]
         steady = np.abs(acc) < 1e-9
-        sub = Recording(rec.dt_s, rec.theta_rad[a:b], rec.dtheta_rad_s[a:b], rec.current_a[a:b], rec.current_cmd_a[a:b],
-                        rec.theta_ref_rad[a:b], rec.phase[a:b], rec.label,
-                        None if rec.valid is None else rec.valid[a:b])
+        sub = Recording(
+            rec.dt_s,
+            rec.theta_rad[a:b],
+            rec.dtheta_rad_s[a:b],
+            rec.current_a[a:b],
+            rec.current_cmd_a[a:b],
+            rec.theta_ref_rad[a:b],
+            rec.phase[a:b],
+            rec.label,
+            None if rec.valid is None else rec.valid[a:b],
+        )
         steady &= ~_near_invalid(sub, max(3, int(round(self.cfg.sg_window_s / rec.dt_s / 2))))
         up = steady & (vel > 0.5 * self.cfg.probe_velocity_rad_s)
         down = steady & (vel < -0.5 * self.cfg.probe_velocity_rad_s)
@@ -628,7 +709,8 @@ class ExperimentRunner:
             raise CalibrationRefused(
                 f"a reaction torque of {resid:.2f} Nm that the robot-only model does not explain (bound {bound:.2f} Nm): "
                 "is a patient's arm or another load attached? Remove it and run again (or correct robot.g_r_nm / "
-                "k_t_nm_per_a if the nominal values are far off)")
+                "k_t_nm_per_a if the nominal values are far off)"
+            )
         return resid
 
 
@@ -647,14 +729,19 @@ def _sg_kernels(half: int, order: int, dt: float) -> np.ndarray:
     x = np.arange(-half, half + 1, dtype=float)
     A = np.vander(x, order + 1, increasing=True)
     pinv = np.linalg.pinv(A)  # (order+1, window)
-    return np.vstack([pinv[0], pinv[1] / dt, 2.0 * pinv[2] / dt ** 2])
+    return np.vstack([pinv[0], pinv[1] / dt, 2.0 * pinv[2] / dt**2])
 
 
-def _sg(y: np.ndarray, dt: float, window_s: float, order: int = 3) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _sg(
+    y: np.ndarray, dt: float, window_s: float, order: int = 3
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Zero-phase Savitzky-Golay value, first and second derivative (edges: nearest valid)."""
     half = max(order, int(round(window_s / dt / 2)))
     if len(y) < 2 * half + 1:
-        raise ConfigError(f"recording too short ({len(y)} samples) for the {2 * half + 1}-sample filter", key="calibration.sg_window_s")
+        raise ConfigError(
+            f"recording too short ({len(y)} samples) for the {2 * half + 1}-sample filter",
+            key="calibration.sg_window_s",
+        )
     k = _sg_kernels(half, order, dt)
     out = []
     for row in k:
@@ -694,7 +781,9 @@ class PerAmpereFit:
         return np.sqrt(np.diag(self.cov))
 
 
-def regressors(rec: Recording, cfg: ExcitationConfig, *, trim_s: float = 0.1) -> tuple[np.ndarray, np.ndarray]:
+def regressors(
+    rec: Recording, cfg: ExcitationConfig, *, trim_s: float = 0.1
+) -> tuple[np.ndarray, np.ndarray]:
     """(X, y) for the fit: X = [ddtheta, dtheta, sign(dtheta), cos(theta)], y = current (A).
 
     Only samples with |dtheta| > v_min are used; the first and last ``trim_s`` are dropped.
@@ -714,7 +803,7 @@ def regressors(rec: Recording, cfg: ExcitationConfig, *, trim_s: float = 0.1) ->
     mask = (np.abs(w) > cfg.v_min_rad_s) & ~near
     trim = int(round(trim_s / rec.dt_s))
     mask[:trim] = False
-    mask[len(mask) - trim:] = False
+    mask[len(mask) - trim :] = False
     X = np.column_stack([a, w, sgs, cs])[mask]
     return X, cur[mask]
 
@@ -733,12 +822,16 @@ def fit_per_ampere(recs: Sequence[Recording], cfg: ExcitationConfig) -> PerAmper
         raise ConfigError(f"only {n} usable samples: the experiments did not move enough", key="calibration")
     scale = np.linalg.norm(X, axis=0)
     if np.any(scale == 0):
-        raise ConfigError("a regressor is never excited (ddtheta, dtheta, sign or cos theta)", key="calibration")
+        raise ConfigError(
+            "a regressor is never excited (ddtheta, dtheta, sign or cos theta)", key="calibration"
+        )
     Xn = X / scale
     sv = np.linalg.svd(Xn, compute_uv=False)
     cond = float(sv[0] / sv[-1])
     if cond > 1e6:
-        raise ConfigError(f"the experiment does not separate the parameters (condition {cond:.3g})", key="calibration")
+        raise ConfigError(
+            f"the experiment does not separate the parameters (condition {cond:.3g})", key="calibration"
+        )
     p, *_ = np.linalg.lstsq(Xn, y, rcond=None)
     r = y - Xn @ p
     rho = float(np.corrcoef(r[:-1], r[1:])[0, 1]) if n > 10 else 0.0
@@ -777,9 +870,14 @@ class Identified:
             "kt_source": self.kt_source.value,
             "notes": list(self.notes),
             "per_ampere": [
-                {"values": dict(zip(PER_AMPERE_NAMES, f.values.tolist())), "std": dict(zip(PER_AMPERE_NAMES, f.std().tolist())),
-                 "n_samples": f.n_samples, "n_effective": f.n_effective, "residual_rms_a": f.residual_rms_a,
-                 "condition": f.condition}
+                {
+                    "values": dict(zip(PER_AMPERE_NAMES, f.values.tolist())),
+                    "std": dict(zip(PER_AMPERE_NAMES, f.std().tolist())),
+                    "n_samples": f.n_samples,
+                    "n_effective": f.n_effective,
+                    "residual_rms_a": f.residual_rms_a,
+                    "condition": f.condition,
+                }
                 for f in self.per_ampere
             ],
         }
@@ -804,17 +902,25 @@ def scale_known_kt(fit: PerAmpereFit, k_t_nm_per_a: float, k_t_rel_uncertainty: 
     vals = fit.values * k_t_nm_per_a
     std = fit.std() * k_t_nm_per_a
     # Combined relative variance: fit + k_t (independent).
-    tot = np.sqrt(std ** 2 + (vals * k_t_rel_uncertainty) ** 2)
+    tot = np.sqrt(std**2 + (vals * k_t_rel_uncertainty) ** 2)
     params = _robot(vals, k_t_nm_per_a)
     ci = {f: 1.96 * float(s) for f, s in zip(_FIELDS, tot)}
     ci["k_t_nm_per_a"] = 1.96 * k_t_nm_per_a * k_t_rel_uncertainty
-    note = (f"k_t = {k_t_nm_per_a:.5g} Nm/A taken as known (relative 1-sigma {k_t_rel_uncertainty:g}); every other "
-            "value scales with it")
+    note = (
+        f"k_t = {k_t_nm_per_a:.5g} Nm/A taken as known (relative 1-sigma {k_t_rel_uncertainty:g}); every other "
+        "value scales with it"
+    )
     return Identified(params, ci, KtSource.KNOWN, (fit,), (note,))
 
 
-def scale_test_mass(fit_robot: PerAmpereFit, fit_mass: PerAmpereFit, *, mass_kg: float, radius_m: float,
-                    mass_inertia_kgm2: float | None = None) -> Identified:
+def scale_test_mass(
+    fit_robot: PerAmpereFit,
+    fit_mass: PerAmpereFit,
+    *,
+    mass_kg: float,
+    radius_m: float,
+    mass_inertia_kgm2: float | None = None,
+) -> Identified:
     """Absolute parameters from a robot-only fit and a fit with a known test mass.
 
     Args:
@@ -838,7 +944,9 @@ def scale_test_mass(fit_robot: PerAmpereFit, fit_mass: PerAmpereFit, *, mass_kg:
     if diff <= 5 * sdiff or diff <= 0:
         raise ConfigError(
             f"the gravity term grew by {diff:.4g} A (+-{sdiff:.2g}) with the test mass: was it attached? "
-            f"(expected about {dg_nm:.3g} Nm / k_t)", key="calibration.test_mass_kg")
+            f"(expected about {dg_nm:.3g} Nm / k_t)",
+            key="calibration.test_mass_kg",
+        )
     k_t = dg_nm / diff
     k_rel = sdiff / diff
     vals = fit_robot.values * k_t
@@ -846,7 +954,7 @@ def scale_test_mass(fit_robot: PerAmpereFit, fit_mass: PerAmpereFit, *, mass_kg:
     params = _robot(vals, k_t)
     ci = {f: 1.96 * float(s) for f, s in zip(_FIELDS, std)}
     ci["k_t_nm_per_a"] = 1.96 * k_t * k_rel
-    j_add = mass_kg * radius_m ** 2 if mass_inertia_kgm2 is None else mass_inertia_kgm2
+    j_add = mass_kg * radius_m**2 if mass_inertia_kgm2 is None else mass_inertia_kgm2
     dj = (fit_mass.values[0] - fit_robot.values[0]) * k_t
     notes = (
         f"k_t from a test mass {mass_kg:g} kg at {radius_m:g} m: m g r = {dg_nm:.4g} Nm, "
@@ -867,15 +975,23 @@ def with_added_load(nominal: RobotParams, *, mass_kg: float, radius_m: float) ->
     v.positive("calibration.test_mass_radius_m", radius_m, "m")
     from dataclasses import replace
 
-    return replace(nominal, j_kgm2=nominal.j_kgm2 + mass_kg * radius_m ** 2,
-                   g_r_nm=nominal.g_r_nm + mass_kg * GRAVITY_M_S2 * radius_m)
+    return replace(
+        nominal,
+        j_kgm2=nominal.j_kgm2 + mass_kg * radius_m**2,
+        g_r_nm=nominal.g_r_nm + mass_kg * GRAVITY_M_S2 * radius_m,
+    )
 
 
 def _robot(vals: np.ndarray, k_t: float) -> RobotParams:
     j, b, f, g = (float(x) for x in vals)
     if j <= 0:
-        raise ConfigError(f"identified inertia {j:.4g} kg m^2 is not positive: the chirp did not excite it", key="robot.j_kgm2")
-    return RobotParams(j_kgm2=j, k_t_nm_per_a=float(k_t), b_nms_per_rad=max(b, 0.0), f_s_nm=max(f, 0.0), g_r_nm=max(g, 0.0))
+        raise ConfigError(
+            f"identified inertia {j:.4g} kg m^2 is not positive: the chirp did not excite it",
+            key="robot.j_kgm2",
+        )
+    return RobotParams(
+        j_kgm2=j, k_t_nm_per_a=float(k_t), b_nms_per_rad=max(b, 0.0), f_s_nm=max(f, 0.0), g_r_nm=max(g, 0.0)
+    )
 
 
 def check_plausible(ident: Identified, nominal: RobotParams, factor: float) -> list[str]:
@@ -904,9 +1020,18 @@ class CalibrationRun:
     probe_residual_nm: list[float] = field(default_factory=list)
 
 
-def run_procedure(io: JointIO, theta0_rad: float, nominal: RobotParams, limits: MotionLimits, cfg: ExcitationConfig, *,
-                  label: str, estop: Callable[[], bool] | None = None, dt_s: float = 0.001,
-                  check_arm: bool = True) -> tuple[Recording, Excitation, float]:
+def run_procedure(
+    io: JointIO,
+    theta0_rad: float,
+    nominal: RobotParams,
+    limits: MotionLimits,
+    cfg: ExcitationConfig,
+    *,
+    label: str,
+    estop: Callable[[], bool] | None = None,
+    dt_s: float = 0.001,
+    check_arm: bool = True,
+) -> tuple[Recording, Excitation, float]:
     """Probe (arm check) then the full excitation, as one continuous motion.
 
     Returns:

@@ -49,14 +49,16 @@ class _StrictLoader(yaml.SafeLoader):
     def compose_node(self, parent: Any, index: Any) -> Any:  # noqa: D102 - PyYAML hook
         if self.check_event(yaml.AliasEvent):
             ev = self.peek_event()
-            raise yaml.composer.ComposerError(None, None, f"alias *{ev.anchor} is not allowed in a config file",
-                                              ev.start_mark)
+            raise yaml.composer.ComposerError(
+                None, None, f"alias *{ev.anchor} is not allowed in a config file", ev.start_mark
+            )
         if self.check_event(yaml.MappingStartEvent) or self.check_event(yaml.SequenceStartEvent):
             self._depth += 1
             if self._depth > MAX_YAML_DEPTH:
                 ev = self.peek_event()
-                raise yaml.composer.ComposerError(None, None, f"nesting deeper than {MAX_YAML_DEPTH} levels",
-                                                  ev.start_mark)
+                raise yaml.composer.ComposerError(
+                    None, None, f"nesting deeper than {MAX_YAML_DEPTH} levels", ev.start_mark
+                )
             try:
                 return super().compose_node(parent, index)
             finally:
@@ -68,8 +70,9 @@ class _StrictLoader(yaml.SafeLoader):
             seen: dict[Any, Any] = {}
             for key_node, _ in node.value:
                 if key_node.tag == "tag:yaml.org,2002:merge":
-                    raise yaml.constructor.ConstructorError(None, None, "merge keys (<<) are not allowed in a config file",
-                                                            key_node.start_mark)
+                    raise yaml.constructor.ConstructorError(
+                        None, None, "merge keys (<<) are not allowed in a config file", key_node.start_mark
+                    )
                 key = self.construct_object(key_node, deep=True)
                 try:
                     first = seen.get(key)
@@ -77,7 +80,11 @@ class _StrictLoader(yaml.SafeLoader):
                     continue  # unhashable: the base class reports it with its mark
                 if first is not None:
                     raise yaml.constructor.ConstructorError(
-                        None, None, f"duplicate key {key!r} (first at line {first.line + 1})", key_node.start_mark)
+                        None,
+                        None,
+                        f"duplicate key {key!r} (first at line {first.line + 1})",
+                        key_node.start_mark,
+                    )
                 seen[key] = key_node.start_mark
         return super().construct_mapping(node, deep=deep)
 
@@ -103,11 +110,14 @@ def parse_yaml_text(text: str, *, source: str | None = None) -> Any:
         problem = getattr(err, "problem", None) or str(err)
         raise ConfigError(f"invalid YAML{where}: {problem}", source=source) from None
     except RecursionError:
-        raise ConfigError(f"invalid YAML: nested too deeply (allowed: <= {MAX_YAML_DEPTH} levels)",
-                          source=source) from None
+        raise ConfigError(
+            f"invalid YAML: nested too deeply (allowed: <= {MAX_YAML_DEPTH} levels)", source=source
+        ) from None
     except (ValueError, OverflowError, TypeError, ArithmeticError) as err:
         # scalars Python itself refuses: int('9' * 5000), a timestamp out of range, ...
-        raise ConfigError(f"invalid YAML value: {type(err).__name__}: {str(err)[:200]}", source=source) from None
+        raise ConfigError(
+            f"invalid YAML value: {type(err).__name__}: {str(err)[:200]}", source=source
+        ) from None
     finally:
         if loader is not None:
             loader.dispose()
@@ -145,8 +155,9 @@ def read_yaml(path: str | Path) -> dict[str, Any]:
         text = raw.decode("utf-8")
     except UnicodeDecodeError as err:
         line = raw.count(b"\n", 0, err.start) + 1
-        raise ConfigError(f"not UTF-8: byte 0x{raw[err.start]:02X} at offset {err.start} (line {line})",
-                          source=source) from None
+        raise ConfigError(
+            f"not UTF-8: byte 0x{raw[err.start]:02X} at offset {err.start} (line {line})", source=source
+        ) from None
     data = parse_yaml_text(text, source=source)
     if data is None:
         return {}
@@ -155,7 +166,9 @@ def read_yaml(path: str | Path) -> dict[str, Any]:
     return data
 
 
-def section(doc: Mapping[str, Any], name: str, *, source: str | None = None, required: bool = False) -> dict[str, Any]:
+def section(
+    doc: Mapping[str, Any], name: str, *, source: str | None = None, required: bool = False
+) -> dict[str, Any]:
     """Return section ``name`` of a config document as a dict (``{}`` if absent and optional).
 
     Raises:
@@ -208,14 +221,27 @@ def check_sections(doc: Mapping[str, Any], allowed: tuple[str, ...], *, source: 
 import math as _math  # noqa: E402
 import os as _os  # noqa: E402
 from dataclasses import asdict as _asdict  # noqa: E402
-from dataclasses import dataclass as _dataclass
-from dataclasses import field as _field
+from dataclasses import dataclass as _dataclass  # noqa: E402
+from dataclasses import field as _field  # noqa: E402
 
 from hil.core import validate as _v  # noqa: E402
 
 SERVICE_SECTIONS: tuple[str, ...] = (
-    "bus", "drive", "robot", "loop", "state_filter", "controller", "rtob", "estimators", "exercise",
-    "feedforward", "safety", "telemetry", "control", "service", "sim",
+    "bus",
+    "drive",
+    "robot",
+    "loop",
+    "state_filter",
+    "controller",
+    "rtob",
+    "estimators",
+    "exercise",
+    "feedforward",
+    "safety",
+    "telemetry",
+    "control",
+    "service",
+    "sim",
 )
 """Top-level sections a service config may have; anything else is an error."""
 
@@ -265,8 +291,14 @@ class RtobConfig:
         """A :class:`hil.core.rtob.Rtob` for the nominal robot at period ``dt_s``."""
         from hil.core.rtob import Rtob
 
-        return Rtob(nominal, self.g_rec_rad_s, dt_s, self.friction_compensation,
-                    gravity_removal=self.gravity_removal, friction_velocity=self.friction_velocity)
+        return Rtob(
+            nominal,
+            self.g_rec_rad_s,
+            dt_s,
+            self.friction_compensation,
+            gravity_removal=self.gravity_removal,
+            friction_velocity=self.friction_velocity,
+        )
 
 
 REGRESSORS = ("reference", "state_filter", "velocity_difference")
@@ -323,12 +355,21 @@ class EstimatorsConfig:
         _v.one_of("estimators.regressor", self.regressor, REGRESSORS)
         _v.in_range("estimators.max_sample_jitter", self.max_sample_jitter, 0.0, 1.0, lo_open=True)
         _v.in_range("estimators.gap_holdoff_s", self.gap_holdoff_s, 0.0, 10.0, unit="s")
-        _v.in_range("estimators.max_tracking_error_rad", self.max_tracking_error_rad, 0.0, 1.0, lo_open=True,
-                    unit="rad")
+        _v.in_range(
+            "estimators.max_tracking_error_rad",
+            self.max_tracking_error_rad,
+            0.0,
+            1.0,
+            lo_open=True,
+            unit="rad",
+        )
 
         if isinstance(self.run, str) or not isinstance(self.run, (list, tuple)) or not self.run:
-            raise ConfigError("must be a non-empty list of estimator names", key="estimators.run",
-                              allowed=", ".join(sorted(ESTIMATORS)))
+            raise ConfigError(
+                "must be a non-empty list of estimator names",
+                key="estimators.run",
+                allowed=", ".join(sorted(ESTIMATORS)),
+            )
         object.__setattr__(self, "run", tuple(self.run))
         for name in self.run:
             _v.one_of("estimators.run", name, tuple(sorted(ESTIMATORS)))
@@ -341,8 +382,11 @@ class EstimatorsConfig:
             raise ConfigError("must be a mapping {name: {param: value}}", key="estimators.params")
         for name, p in self.params.items():
             if name not in self.run:
-                raise ConfigError(f"parameters for {name!r}, which is not in run", key=f"estimators.params.{name}",
-                                  allowed=", ".join(self.run))
+                raise ConfigError(
+                    f"parameters for {name!r}, which is not in run",
+                    key=f"estimators.params.{name}",
+                    allowed=", ".join(self.run),
+                )
             if not isinstance(p, Mapping):
                 raise ConfigError("must be a mapping", key=f"estimators.params.{name}")
         self.build(0.001, 200.0)  # validates every parameter
@@ -359,20 +403,32 @@ class EstimatorsConfig:
         out = []
         for name in self.run:
             try:
-                est = make_estimator(name, dt_s=dt_s, g_rec_rad_s=g_rec_rad_s, **dict(self.params.get(name, {})))
+                est = make_estimator(
+                    name, dt_s=dt_s, g_rec_rad_s=g_rec_rad_s, **dict(self.params.get(name, {}))
+                )
             except ConfigError as err:
-                raise ConfigError(err.message, key=f"estimators.params.{name}" if err.key in (None, "estimator")
-                                  else err.key, allowed=err.allowed) from None
+                raise ConfigError(
+                    err.message,
+                    key=f"estimators.params.{name}" if err.key in (None, "estimator") else err.key,
+                    allowed=err.allowed,
+                ) from None
             est.reset(self.j_h0_kgm2, self.g_h0_nm)
             out.append(est)
         return out
 
     def to_dict(self) -> dict[str, Any]:
         """Plain-dict form."""
-        return {"run": list(self.run), "j_h0_kgm2": self.j_h0_kgm2, "g_h0_nm": self.g_h0_nm,
-                "params": {k: dict(p) for k, p in self.params.items()}, "warmup_s": self.warmup_s,
-                "regressor": self.regressor, "max_sample_jitter": self.max_sample_jitter,
-                "gap_holdoff_s": self.gap_holdoff_s, "max_tracking_error_rad": self.max_tracking_error_rad}
+        return {
+            "run": list(self.run),
+            "j_h0_kgm2": self.j_h0_kgm2,
+            "g_h0_nm": self.g_h0_nm,
+            "params": {k: dict(p) for k, p in self.params.items()},
+            "warmup_s": self.warmup_s,
+            "regressor": self.regressor,
+            "max_sample_jitter": self.max_sample_jitter,
+            "gap_holdoff_s": self.gap_holdoff_s,
+            "max_tracking_error_rad": self.max_tracking_error_rad,
+        }
 
 
 @_dataclass(frozen=True, slots=True)
@@ -415,8 +471,14 @@ class ExerciseConfig:
         """A new trajectory of ``kind`` with these parameters (:func:`hil.core.excitation.make_exercise`)."""
         from hil.core.excitation import make_exercise
 
-        return make_exercise(self.kind, amplitude_rad=self.amplitude_rad, period_s=self.period_s,
-                             centre_rad=self.centre_rad, repetitions=self.repetitions, ramp_s=self.ramp_s)
+        return make_exercise(
+            self.kind,
+            amplitude_rad=self.amplitude_rad,
+            period_s=self.period_s,
+            centre_rad=self.centre_rad,
+            repetitions=self.repetitions,
+            ramp_s=self.ramp_s,
+        )
 
     def to_dict(self) -> dict[str, Any]:
         """Plain-dict form."""
@@ -473,8 +535,11 @@ class TelemetryConfig:
         _v.in_range("telemetry.chunk_period_s", self.chunk_period_s, 0.001, 60.0, unit="s")
         _v.in_range("telemetry.min_free_s", self.min_free_s, 0.0, 7 * 86400.0, unit="s")
         if self.can_trace is not None and not self.can_trace.endswith((".asc", ".blf", ".log")):
-            raise ConfigError(f"unsupported trace format {self.can_trace!r}", key="telemetry.can_trace",
-                              allowed=".asc, .blf, .log")
+            raise ConfigError(
+                f"unsupported trace format {self.can_trace!r}",
+                key="telemetry.can_trace",
+                allowed=".asc, .blf, .log",
+            )
 
     @classmethod
     def from_mapping(cls, data: Mapping[str, Any], *, source: str | None = None) -> TelemetryConfig:
@@ -526,13 +591,19 @@ class ControlConfig:
             try:
                 mode = int(mode, 8)
             except ValueError:
-                raise ConfigError(f"{self.mode!r} is not an octal mode", key="control.mode",
-                                  allowed="0600, 0660, 0640 ...") from None
+                raise ConfigError(
+                    f"{self.mode!r} is not an octal mode", key="control.mode", allowed="0600, 0660, 0640 ..."
+                ) from None
         if isinstance(mode, bool) or not isinstance(mode, int) or mode & ~0o770 or not mode & 0o600 == 0o600:
-            raise ConfigError(f"{self.mode!r}: owner read/write required, no access for others", key="control.mode",
-                              allowed="0600..0770 (never world-accessible)")
+            raise ConfigError(
+                f"{self.mode!r}: owner read/write required, no access for others",
+                key="control.mode",
+                allowed="0600..0770 (never world-accessible)",
+            )
         object.__setattr__(self, "mode", mode)
-        if self.group is not None and (isinstance(self.group, bool) or not isinstance(self.group, (str, int))):
+        if self.group is not None and (
+            isinstance(self.group, bool) or not isinstance(self.group, (str, int))
+        ):
             raise ConfigError(f"expected a group name or gid, got {self.group!r}", key="control.group")
         _v.integer("control.max_clients", self.max_clients, 1, 1024)
         _v.integer("control.max_clients_per_process", self.max_clients_per_process, 1, 1024)
@@ -630,11 +701,16 @@ class DriveSection:
         d = dict(data)
         name = d.pop("driver", None)
         if name is None:
-            raise ConfigError("missing key 'driver'", key="drive.driver", allowed=", ".join(sorted(BACKENDS)),
-                              source=source)
+            raise ConfigError(
+                "missing key 'driver'", key="drive.driver", allowed=", ".join(sorted(BACKENDS)), source=source
+            )
         if name not in BACKENDS:
-            raise ConfigError(f"unknown driver {name!r}", key="drive.driver", allowed=", ".join(sorted(BACKENDS)),
-                              source=source)
+            raise ConfigError(
+                f"unknown driver {name!r}",
+                key="drive.driver",
+                allowed=", ".join(sorted(BACKENDS)),
+                source=source,
+            )
         validated = None
         if name == "cia402":
             from drivers.cia402.config import Cia402Config
@@ -744,38 +820,70 @@ def compose_service_config(doc: Mapping[str, Any], *, source: str | None = None)
     # -- cross-section checks -------------------------------------------------------------------
     ff_name = feedforward.estimator_name()
     if feedforward.enabled and ff_name not in estimators.run:
-        raise ConfigError(f"feed-forward estimator {ff_name!r} is not in estimators.run {list(estimators.run)}",
-                          key="feedforward.estimator", allowed=", ".join(("best", *estimators.run)), source=source)
-    refusal = safety.rom_refusal(exercise.centre_rad - exercise.amplitude_rad,
-                                 exercise.centre_rad + exercise.amplitude_rad)
+        raise ConfigError(
+            f"feed-forward estimator {ff_name!r} is not in estimators.run {list(estimators.run)}",
+            key="feedforward.estimator",
+            allowed=", ".join(("best", *estimators.run)),
+            source=source,
+        )
+    refusal = safety.rom_refusal(
+        exercise.centre_rad - exercise.amplitude_rad, exercise.centre_rad + exercise.amplitude_rad
+    )
     if refusal is not None:
         raise ConfigError(
             f"exercise range [{exercise.centre_rad - exercise.amplitude_rad:g}, "
             f"{exercise.centre_rad + exercise.amplitude_rad:g}] rad leaves the safety ROM",
-            key="exercise.amplitude_rad", allowed=f"centre +- amplitude inside [{safety.rom_min_rad:g}, "
-            f"{safety.rom_max_rad:g}] rad", source=source)
+            key="exercise.amplitude_rad",
+            allowed=f"centre +- amplitude inside [{safety.rom_min_rad:g}, {safety.rom_max_rad:g}] rad",
+            source=source,
+        )
     if safety.tpdo_timeout_s < 2.0 * loop.period_s:
-        raise ConfigError(f"{safety.tpdo_timeout_s:g} s is under two loop periods", key="safety.tpdo_timeout_s",
-                          allowed=f">= {2.0 * loop.period_s:g} s", source=source)
+        raise ConfigError(
+            f"{safety.tpdo_timeout_s:g} s is under two loop periods",
+            key="safety.tpdo_timeout_s",
+            allowed=f">= {2.0 * loop.period_s:g} s",
+            source=source,
+        )
     if drive.validated is not None and hasattr(drive.validated, "heartbeat_every_n_cycles"):
         try:
             drive.validated.heartbeat_every_n_cycles(loop.period_s)
         except ConfigError as err:
             raise err.with_source(source) if source else err from None
     if telemetry.can_trace is not None and bus.interface == "virtual":
-        raise ConfigError("a virtual bus exists inside one process only; the raw trace is recorded by "
-                          "python-can's logger in a process of its own", key="telemetry.can_trace",
-                          allowed="null with bus.interface virtual (socketcan or udp_multicast for a trace)",
-                          source=source)
+        raise ConfigError(
+            "a virtual bus exists inside one process only; the raw trace is recorded by "
+            "python-can's logger in a process of its own",
+            key="telemetry.can_trace",
+            allowed="null with bus.interface virtual (socketcan or udp_multicast for a trace)",
+            source=source,
+        )
     if sim is not None and sim.period_s != loop.period_s:
-        raise ConfigError(f"sim.period_s {sim.period_s:g} differs from loop.period_s {loop.period_s:g}",
-                          key="sim.period_s", allowed=f"{loop.period_s:g} s", source=source)
+        raise ConfigError(
+            f"sim.period_s {sim.period_s:g} differs from loop.period_s {loop.period_s:g}",
+            key="sim.period_s",
+            allowed=f"{loop.period_s:g} s",
+            source=source,
+        )
     if not _math.isfinite(robot.k_t_nm_per_a):  # pragma: no cover - validated by RobotParams
         raise ConfigError("non-finite", key="robot.k_t_nm_per_a", source=source)
     return ServiceConfig(
-        source=source, bus=bus, drive=drive, robot=robot, loop=loop, state_filter=state_filter,
-        controller=controller, rtob=rtob, estimators=estimators, exercise=exercise, feedforward=feedforward,
-        safety=safety, telemetry=telemetry, control=control, service=service, sim=sim, raw=dict(doc),
+        source=source,
+        bus=bus,
+        drive=drive,
+        robot=robot,
+        loop=loop,
+        state_filter=state_filter,
+        controller=controller,
+        rtob=rtob,
+        estimators=estimators,
+        exercise=exercise,
+        feedforward=feedforward,
+        safety=safety,
+        telemetry=telemetry,
+        control=control,
+        service=service,
+        sim=sim,
+        raw=dict(doc),
     )
 
 

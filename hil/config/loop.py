@@ -69,7 +69,12 @@ class RealtimeConfig:
         Raises:
             ConfigError: Unknown key or a value out of range (names the key and the range).
         """
-        v.known_keys("realtime", data, {"priority", "cpus", "timer_slack_ns", "lock_memory", "switch_interval_s"}, source)
+        v.known_keys(
+            "realtime",
+            data,
+            {"priority", "cpus", "timer_slack_ns", "lock_memory", "switch_interval_s"},
+            source,
+        )
         try:
             cpus = data.get("cpus")
             if cpus is not None and not isinstance(cpus, (list, tuple)):
@@ -111,7 +116,9 @@ class LoopConfig:
         v.in_range("loop.period_s", self.period_s, 0.0, 1.0, lo_open=True, unit="s")
         v.in_range("loop.spin_s", self.spin_s, 0.0, self.period_s, unit="s")
         if self.late_threshold_s is not None:
-            v.in_range("loop.late_threshold_s", self.late_threshold_s, 0.0, self.period_s, lo_open=True, unit="s")
+            v.in_range(
+                "loop.late_threshold_s", self.late_threshold_s, 0.0, self.period_s, lo_open=True, unit="s"
+            )
         if not isinstance(self.mode, LoopMode):
             raise ConfigError(f"expected a LoopMode, got {self.mode!r}", key="loop.mode")
 
@@ -133,7 +140,8 @@ class LoopConfig:
                 mode=LoopMode(mode),
                 spin_s=v.finite("loop.spin_s", data.get("spin_s", 0.0002)),
                 late_threshold_s=(
-                    None if data.get("late_threshold_s") is None
+                    None
+                    if data.get("late_threshold_s") is None
                     else v.finite("loop.late_threshold_s", data["late_threshold_s"])
                 ),
                 realtime=RealtimeConfig.from_mapping(rt),

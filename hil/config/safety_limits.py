@@ -156,7 +156,9 @@ class SafetyLimits:
         v.in_range(k + "fault_current_s", self.fault_current_s, 0.0, 10.0, unit="s")
         v.in_range(k + "max_ff_nm", self.max_ff_nm, 0.0, 100.0, unit="Nm")
         v.in_range(k + "max_ff_rate_nm_s", self.max_ff_rate_nm_s, 0.0, 1000.0, lo_open=True, unit="Nm/s")
-        v.in_range(k + "max_tracking_error_rad", self.max_tracking_error_rad, 0.0, 2.0, lo_open=True, unit="rad")
+        v.in_range(
+            k + "max_tracking_error_rad", self.max_tracking_error_rad, 0.0, 2.0, lo_open=True, unit="rad"
+        )
         v.in_range(k + "tpdo_timeout_s", self.tpdo_timeout_s, 0.0, 5.0, lo_open=True, unit="s")
         v.integer(k + "max_overrun_streak", self.max_overrun_streak, 1, 1_000_000)
         v.in_range(k + "enable_timeout_s", self.enable_timeout_s, 0.0, 60.0, lo_open=True, unit="s")
@@ -166,7 +168,14 @@ class SafetyLimits:
             v.in_range(k + "rest_rad", self.rest_rad, self.rom_min_rad, self.rom_max_rad, unit="rad")
         v.in_range(k + "stop_speed_rad_s", self.stop_speed_rad_s, 0.0, 5.0, lo_open=True, unit="rad/s")
         v.in_range(k + "stop_timeout_s", self.stop_timeout_s, 0.0, 600.0, lo_open=True, unit="s")
-        v.in_range(k + "start_max_velocity_rad_s", self.start_max_velocity_rad_s, 0.0, 20.0, lo_open=True, unit="rad/s")
+        v.in_range(
+            k + "start_max_velocity_rad_s",
+            self.start_max_velocity_rad_s,
+            0.0,
+            20.0,
+            lo_open=True,
+            unit="rad/s",
+        )
         v.in_range(k + "disable_timeout_s", self.disable_timeout_s, 0.0, 60.0, lo_open=True, unit="s")
         v.one_of(k + "on_estimator_divergence", self.on_estimator_divergence, DIVERGENCE_ACTIONS)
         v.in_range(k + "stale_feedback_s", self.stale_feedback_s, 0.0, 1.0, lo_open=True, unit="s")
@@ -177,19 +186,31 @@ class SafetyLimits:
         v.integer(k + "osc_max_reversals", self.osc_max_reversals, 2, MAX_OSC_REVERSALS)
         v.in_range(k + "saturation_fault_s", self.saturation_fault_s, 0.0, 10.0, lo_open=True, unit="s")
         if not isinstance(self.plausibility_check, bool):
-            raise ConfigError(f"must be true or false, got {self.plausibility_check!r}",
-                              key=k + "plausibility_check", allowed="true | false")
+            raise ConfigError(
+                f"must be true or false, got {self.plausibility_check!r}",
+                key=k + "plausibility_check",
+                allowed="true | false",
+            )
         v.in_range(k + "plausibility_lift_rad", self.plausibility_lift_rad, 0.0, 0.5, unit="rad")
         v.in_range(k + "plausibility_window_s", self.plausibility_window_s, 0.0, 5.0, lo_open=True, unit="s")
         v.in_range(k + "plausibility_ratio_min", self.plausibility_ratio_min, 0.0, 1.0, lo_open=True)
         v.in_range(k + "plausibility_ratio_max", self.plausibility_ratio_max, 1.0, 10.0)
         v.in_range(k + "plausibility_motion_tol", self.plausibility_motion_tol, 0.0, 1.0, lo_open=True)
         v.in_range(k + "plausibility_min_cos", self.plausibility_min_cos, 0.0, 1.0)
-        v.in_range(k + "plausibility_max_error_rad", self.plausibility_max_error_rad, 0.0, 1.0, lo_open=True,
-                   unit="rad")
+        v.in_range(
+            k + "plausibility_max_error_rad",
+            self.plausibility_max_error_rad,
+            0.0,
+            1.0,
+            lo_open=True,
+            unit="rad",
+        )
         if not isinstance(self.holding_brake, bool):
-            raise ConfigError(f"must be true or false, got {self.holding_brake!r}",
-                              key=k + "holding_brake", allowed="true | false")
+            raise ConfigError(
+                f"must be true or false, got {self.holding_brake!r}",
+                key=k + "holding_brake",
+                allowed="true | false",
+            )
         v.in_range(k + "current_envelope_margin", self.current_envelope_margin, 1.0, 10.0)
         v.in_range(k + "latency_lag_s", self.latency_lag_s, 0.0, 1.0, lo_open=True, unit="s")
         v.integer(k + "latency_samples", self.latency_samples, 1, 100_000)

@@ -71,19 +71,23 @@ def check_trusted_dir(path: str | Path, *, what: str = "directory", group_gid: i
         if st.st_uid not in (0, uid):
             raise InitializationError(
                 f"{what} {p}: {d} belongs to another user ({_describe(st)}); anyone owning it can replace "
-                f"what is inside. Remove it, or choose a path in a directory of your own")
-        writable_by_others = mode & 0o002 or (mode & 0o020 and not (first and group_gid is not None
-                                                                    and st.st_gid == group_gid))
+                f"what is inside. Remove it, or choose a path in a directory of your own"
+            )
+        writable_by_others = mode & 0o002 or (
+            mode & 0o020 and not (first and group_gid is not None and st.st_gid == group_gid)
+        )
         if writable_by_others and not (not first and mode & stat.S_ISVTX):
             raise InitializationError(
                 f"{what} {p}: {d} is writable by others ({_describe(st)}); run 'chmod go-w {d}' or choose "
-                f"another path")
+                f"another path"
+            )
         first = False
     return real
 
 
-def ensure_private_dir(path: str | Path, *, what: str = "directory", mode: int = 0o700,
-                       group_gid: int | None = None) -> Path:
+def ensure_private_dir(
+    path: str | Path, *, what: str = "directory", mode: int = 0o700, group_gid: int | None = None
+) -> Path:
     """Create ``path`` (and missing parents, mode 0700) if needed, then :func:`check_trusted_dir`.
 
     A directory this call creates gets ``mode`` and, with ``group_gid``, that group. An existing

@@ -141,23 +141,51 @@ def compare(unit_text: str, realtime: Any, bus: Any = None) -> list[Difference]:
     uprio = svc.get("CPUSchedulingPriority", "")
     if prio is None:
         if policy in ("fifo", "rr"):
-            out.append(Difference("CPUSchedulingPolicy", policy, "loop.realtime.priority", "null",
-                                  "remove CPUSchedulingPolicy/CPUSchedulingPriority, or set loop.realtime.priority"))
+            out.append(
+                Difference(
+                    "CPUSchedulingPolicy",
+                    policy,
+                    "loop.realtime.priority",
+                    "null",
+                    "remove CPUSchedulingPolicy/CPUSchedulingPriority, or set loop.realtime.priority",
+                )
+            )
     else:
         if policy != "fifo":
-            out.append(Difference("CPUSchedulingPolicy", policy, "loop.realtime.priority", str(prio),
-                                  "CPUSchedulingPolicy=fifo"))
+            out.append(
+                Difference(
+                    "CPUSchedulingPolicy",
+                    policy,
+                    "loop.realtime.priority",
+                    str(prio),
+                    "CPUSchedulingPolicy=fifo",
+                )
+            )
         if uprio != str(prio):
-            out.append(Difference("CPUSchedulingPriority", uprio, "loop.realtime.priority", str(prio),
-                                  f"CPUSchedulingPriority={prio} (or change loop.realtime.priority)"))
+            out.append(
+                Difference(
+                    "CPUSchedulingPriority",
+                    uprio,
+                    "loop.realtime.priority",
+                    str(prio),
+                    f"CPUSchedulingPriority={prio} (or change loop.realtime.priority)",
+                )
+            )
         rtprio = svc.get("LimitRTPRIO", "")
         try:
             rt_ok = rtprio == "infinity" or int(rtprio) >= prio
         except ValueError:
             rt_ok = False
         if not rt_ok:
-            out.append(Difference("LimitRTPRIO", rtprio, "loop.realtime.priority", str(prio),
-                                  f"LimitRTPRIO={max(prio, 1)} or more: the loop cannot raise itself above it"))
+            out.append(
+                Difference(
+                    "LimitRTPRIO",
+                    rtprio,
+                    "loop.realtime.priority",
+                    str(prio),
+                    f"LimitRTPRIO={max(prio, 1)} or more: the loop cannot raise itself above it",
+                )
+            )
     cpus = realtime.cpus
     affinity = svc.get("CPUAffinity", "")
     try:
@@ -166,39 +194,79 @@ def compare(unit_text: str, realtime: Any, bus: Any = None) -> list[Difference]:
         ucpus = {-1}
     want = set(cpus) if cpus is not None else None
     if ucpus != want:
-        out.append(Difference("CPUAffinity", affinity, "loop.realtime.cpus",
-                              "null" if cpus is None else f"[{', '.join(map(str, cpus))}]",
-                              f"CPUAffinity={' '.join(map(str, sorted(want)))}" if want else "remove CPUAffinity"))
+        out.append(
+            Difference(
+                "CPUAffinity",
+                affinity,
+                "loop.realtime.cpus",
+                "null" if cpus is None else f"[{', '.join(map(str, cpus))}]",
+                f"CPUAffinity={' '.join(map(str, sorted(want)))}" if want else "remove CPUAffinity",
+            )
+        )
     for m in _ISOL_RE.finditer(unit_text):
         try:
             sets = [parse_cpu_set(g) for g in m.groups()]
         except ValueError:
             sets = [{-1}]
         if want is None or any(s != want for s in sets):
-            out.append(Difference("isolcpus", m.group(0), "loop.realtime.cpus",
-                                  "null" if cpus is None else f"[{', '.join(map(str, cpus))}]",
-                                  "recommend isolcpus/nohz_full/rcu_nocbs for the loop's CPUs in the unit's comment"))
+            out.append(
+                Difference(
+                    "isolcpus",
+                    m.group(0),
+                    "loop.realtime.cpus",
+                    "null" if cpus is None else f"[{', '.join(map(str, cpus))}]",
+                    "recommend isolcpus/nohz_full/rcu_nocbs for the loop's CPUs in the unit's comment",
+                )
+            )
             break
     slack = realtime.timer_slack_ns
     uslack = svc.get("TimerSlackNSec", "")
     if (slack is None and uslack) or (slack is not None and uslack != str(slack)):
-        out.append(Difference("TimerSlackNSec", uslack, "loop.realtime.timer_slack_ns", str(slack).replace("None", "null"),
-                              f"TimerSlackNSec={slack}" if slack is not None else "remove TimerSlackNSec"))
+        out.append(
+            Difference(
+                "TimerSlackNSec",
+                uslack,
+                "loop.realtime.timer_slack_ns",
+                str(slack).replace("None", "null"),
+                f"TimerSlackNSec={slack}" if slack is not None else "remove TimerSlackNSec",
+            )
+        )
     memlock = svc.get("LimitMEMLOCK", "")
     if bool(realtime.lock_memory) != (memlock == "infinity"):
-        out.append(Difference("LimitMEMLOCK", memlock, "loop.realtime.lock_memory",
-                              "true" if realtime.lock_memory else "false",
-                              "LimitMEMLOCK=infinity with lock_memory: true (mlockall needs it); neither without"))
-    if bus is not None and needs_device_nodes(bus.interface) and svc.get("PrivateDevices", "no") in ("yes", "true", "1"):
-        out.append(Difference("PrivateDevices", svc["PrivateDevices"], "bus.interface", bus.interface,
-                              f"PrivateDevices=no: the {bus.interface} adapter is a device node that PrivateDevices "
-                              "hides (restrict it with DevicePolicy=closed and DeviceAllow=<node> rw)"))
+        out.append(
+            Difference(
+                "LimitMEMLOCK",
+                memlock,
+                "loop.realtime.lock_memory",
+                "true" if realtime.lock_memory else "false",
+                "LimitMEMLOCK=infinity with lock_memory: true (mlockall needs it); neither without",
+            )
+        )
+    if (
+        bus is not None
+        and needs_device_nodes(bus.interface)
+        and svc.get("PrivateDevices", "no") in ("yes", "true", "1")
+    ):
+        out.append(
+            Difference(
+                "PrivateDevices",
+                svc["PrivateDevices"],
+                "bus.interface",
+                bus.interface,
+                f"PrivateDevices=no: the {bus.interface} adapter is a device node that PrivateDevices "
+                "hides (restrict it with DevicePolicy=closed and DeviceAllow=<node> rw)",
+            )
+        )
     return out
 
 
 def _set_key(lines: list[str], key: str, value: str | None, after: str) -> list[str]:
     """Set ``key=value`` in [Service] (replacing, or inserting after ``after``), or remove it."""
-    idx = [i for i, ln in enumerate(lines) if ln.split("=", 1)[0].strip() == key and not ln.lstrip().startswith("#")]
+    idx = [
+        i
+        for i, ln in enumerate(lines)
+        if ln.split("=", 1)[0].strip() == key and not ln.lstrip().startswith("#")
+    ]
     if value is None:
         return [ln for i, ln in enumerate(lines) if i not in idx]
     if idx:
@@ -224,7 +292,9 @@ def render(template_text: str, realtime: Any, bus: Any = None) -> str:
     lines = template_text.splitlines()
     prio = realtime.priority
     lines = _set_key(lines, "CPUSchedulingPolicy", "fifo" if prio is not None else None, "Environment")
-    lines = _set_key(lines, "CPUSchedulingPriority", str(prio) if prio is not None else None, "CPUSchedulingPolicy")
+    lines = _set_key(
+        lines, "CPUSchedulingPriority", str(prio) if prio is not None else None, "CPUSchedulingPolicy"
+    )
     if prio is not None:
         svc = parse_service("\n".join(lines))
         try:
@@ -235,8 +305,9 @@ def render(template_text: str, realtime: Any, bus: Any = None) -> str:
             lines = _set_key(lines, "LimitRTPRIO", str(min(99, prio + 10)), "CPUSchedulingResetOnFork")
     lines = _set_key(lines, "LimitMEMLOCK", "infinity" if realtime.lock_memory else None, "LimitRTPRIO")
     cpus = realtime.cpus
-    lines = _set_key(lines, "CPUAffinity", " ".join(map(str, sorted(cpus))) if cpus is not None else None,
-                     "LimitMEMLOCK")
+    lines = _set_key(
+        lines, "CPUAffinity", " ".join(map(str, sorted(cpus))) if cpus is not None else None, "LimitMEMLOCK"
+    )
     slack = realtime.timer_slack_ns
     lines = _set_key(lines, "TimerSlackNSec", str(slack) if slack is not None else None, "CPUAffinity")
     if bus is not None:
@@ -250,5 +321,13 @@ def render(template_text: str, realtime: Any, bus: Any = None) -> str:
     return text + ("\n" if trailing else "")
 
 
-__all__ = ["Difference", "INSTALLED_UNIT", "SHIPPED_UNIT", "compare", "needs_device_nodes", "parse_cpu_set",
-           "parse_service", "render"]
+__all__ = [
+    "Difference",
+    "INSTALLED_UNIT",
+    "SHIPPED_UNIT",
+    "compare",
+    "needs_device_nodes",
+    "parse_cpu_set",
+    "parse_service",
+    "render",
+]

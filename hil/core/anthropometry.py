@@ -60,13 +60,19 @@ class SegmentRow:
 
 
 WINTER_TABLE_4_1: dict[str, SegmentRow] = {
-    "hand": SegmentRow("hand", "wrist axis / knuckle II middle finger", 0.006, 0.506, 0.494, 0.297, 0.587, 0.577),
+    "hand": SegmentRow(
+        "hand", "wrist axis / knuckle II middle finger", 0.006, 0.506, 0.494, 0.297, 0.587, 0.577
+    ),
     "forearm": SegmentRow("forearm", "elbow axis / ulnar styloid", 0.016, 0.430, 0.570, 0.303, 0.526, 0.647),
-    "upper_arm": SegmentRow("upper arm", "glenohumeral axis / elbow axis", 0.028, 0.436, 0.564, 0.322, 0.542, 0.645),
-    "forearm_hand": SegmentRow("forearm and hand", "elbow axis / ulnar styloid", 0.022, 0.682, 0.318, 0.468, 0.827,
-                               0.565),
-    "total_arm": SegmentRow("total arm", "glenohumeral joint / ulnar styloid", 0.050, 0.530, 0.470, 0.368, 0.645,
-                            0.596),
+    "upper_arm": SegmentRow(
+        "upper arm", "glenohumeral axis / elbow axis", 0.028, 0.436, 0.564, 0.322, 0.542, 0.645
+    ),
+    "forearm_hand": SegmentRow(
+        "forearm and hand", "elbow axis / ulnar styloid", 0.022, 0.682, 0.318, 0.468, 0.827, 0.565
+    ),
+    "total_arm": SegmentRow(
+        "total arm", "glenohumeral joint / ulnar styloid", 0.050, 0.530, 0.470, 0.368, 0.645, 0.596
+    ),
 }
 """Winter (2009) Table 4.1, upper-limb rows."""
 
@@ -150,8 +156,16 @@ def forearm_anthropometry(
     if label is None:
         label = f"Winter 2009 T4.1 {row.name}, {m:.1f} kg, {h:.3f} m"
     return ForearmAnthropometry(
-        mass_kg=m, height_m=h, include_hand=include_hand, m_h_kg=m_h, length_m=length, r_h_m=r_h,
-        rho_prox_m=rho, j_h_kgm2=j_h, g_h_nm=g_h, label=label,
+        mass_kg=m,
+        height_m=h,
+        include_hand=include_hand,
+        m_h_kg=m_h,
+        length_m=length,
+        r_h_m=r_h,
+        rho_prox_m=rho,
+        j_h_kgm2=j_h,
+        g_h_nm=g_h,
+        label=label,
     )
 
 
@@ -202,8 +216,11 @@ class PopulationModel:
         for k in ("bmi_male_median", "bmi_female_median"):
             v.in_range(f"population.{k}", getattr(self, k), 10.0, 60.0, unit="kg/m^2")
         if self.height_min_m >= self.height_max_m or self.mass_min_kg >= self.mass_max_kg:
-            raise ConfigError("min must be below max", key="population", allowed="height_min < height_max, "
-                              "mass_min < mass_max")
+            raise ConfigError(
+                "min must be below max",
+                key="population",
+                allowed="height_min < height_max, mass_min < mass_max",
+            )
 
 
 ADULT_POPULATION = PopulationModel()
@@ -249,7 +266,9 @@ def generate_patients(
         row = WINTER_TABLE_4_1["forearm_hand" if include_hand else "forearm"].name
         out.append(
             forearm_anthropometry(
-                float(mass), float(h), include_hand=include_hand,
+                float(mass),
+                float(h),
+                include_hand=include_hand,
                 label=f"seed {seed} #{i}: {sex}, {mass:.1f} kg, {h:.3f} m (Winter 2009 T4.1 {row})",
             )
         )

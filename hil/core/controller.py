@@ -44,8 +44,11 @@ def quintic_smoothstep(u: float) -> tuple[float, float, float]:
     if u >= 1.0:
         return 1.0, 0.0, 0.0
     u2 = u * u
-    return (u2 * u * (10.0 + u * (-15.0 + 6.0 * u)), 30.0 * u2 * (1.0 + u * (-2.0 + u)),  # hot: ok the 3-tuple result
-            u * (60.0 + u * (-180.0 + 120.0 * u)))
+    return (
+        u2 * u * (10.0 + u * (-15.0 + 6.0 * u)),
+        30.0 * u2 * (1.0 + u * (-2.0 + u)),  # hot: ok the 3-tuple result
+        u * (60.0 + u * (-180.0 + 120.0 * u)),
+    )
 
 
 class Pid:
@@ -73,8 +76,17 @@ class Pid:
         ConfigError: A gain or period out of range.
     """
 
-    __slots__ = ("kp", "ki", "kd", "dt_s", "integral_limit", "a_ref_rad_s2", "error_rad", "integral_rad_s2",
-                 "_ki_dt")
+    __slots__ = (
+        "kp",
+        "ki",
+        "kd",
+        "dt_s",
+        "integral_limit",
+        "a_ref_rad_s2",
+        "error_rad",
+        "integral_rad_s2",
+        "_ki_dt",
+    )
 
     def __init__(
         self,
@@ -88,7 +100,9 @@ class Pid:
         self.ki = v.in_range("controller.ki", ki, 0.0, 1e10, unit="1/s^3")
         self.kd = v.in_range("controller.kd", kd, 0.0, 1e6, unit="1/s")
         self.dt_s = v.in_range("controller.dt_s", dt_s, 0.0, 1.0, lo_open=True, unit="s")
-        self.integral_limit = v.in_range("controller.integral_limit", integral_limit, 0.0, 1e6, unit="rad/s^2")
+        self.integral_limit = v.in_range(
+            "controller.integral_limit", integral_limit, 0.0, 1e6, unit="rad/s^2"
+        )
         self._ki_dt = self.ki * self.dt_s
         self.a_ref_rad_s2 = 0.0
         self.error_rad = 0.0
@@ -163,11 +177,15 @@ class ControllerConfig:
     def from_mapping(cls, data: Mapping[str, Any], *, source: str | None = None) -> ControllerConfig:
         """Build from a mapping, rejecting unknown keys."""
         if not isinstance(data, Mapping):
-            raise ConfigError(f"expected a mapping, got {type(data).__name__}", key="controller", source=source)
+            raise ConfigError(
+                f"expected a mapping, got {type(data).__name__}", key="controller", source=source
+            )
         allowed = ("kp", "ki", "kd", "integral_limit")
         unknown = sorted(set(data) - set(allowed))
         if unknown:
-            raise ConfigError(f"unknown key(s) {unknown}", key="controller", allowed=", ".join(allowed), source=source)
+            raise ConfigError(
+                f"unknown key(s) {unknown}", key="controller", allowed=", ".join(allowed), source=source
+            )
         try:
             return cls(**dict(data))
         except ConfigError as err:
@@ -207,9 +225,21 @@ class PassiveRomTrajectory:
     """
 
     kind = "passive_rom"
-    __slots__ = ("amplitude_rad", "period_s", "centre_rad", "ramp_s", "repetitions", "total_s",
-                 "theta_ref_rad", "dtheta_ref_rad_s", "ddtheta_ref_rad_s2", "repetitions_done", "done", "_w",
-                 "_inv_ramp")
+    __slots__ = (
+        "amplitude_rad",
+        "period_s",
+        "centre_rad",
+        "ramp_s",
+        "repetitions",
+        "total_s",
+        "theta_ref_rad",
+        "dtheta_ref_rad_s",
+        "ddtheta_ref_rad_s2",
+        "repetitions_done",
+        "done",
+        "_w",
+        "_inv_ramp",
+    )
 
     def __init__(
         self,
@@ -219,7 +249,9 @@ class PassiveRomTrajectory:
         ramp_s: float = 1.0,
         repetitions: int = 1,
     ) -> None:
-        self.amplitude_rad = v.in_range("exercise.amplitude_rad", amplitude_rad, 0.0, 1.5, lo_open=True, unit="rad")
+        self.amplitude_rad = v.in_range(
+            "exercise.amplitude_rad", amplitude_rad, 0.0, 1.5, lo_open=True, unit="rad"
+        )
         self.period_s = v.in_range("exercise.period_s", period_s, 0.2, 600.0, unit="s")
         self.centre_rad = v.in_range("exercise.centre_rad", centre_rad, -1.6, 1.6, unit="rad")
         self.repetitions = v.integer("exercise.repetitions", repetitions, 1, 100000)
@@ -292,7 +324,9 @@ class PassiveRomTrajectory:
         self.done = False
 
 
-def current_reference_a(acc_ref_rad_s2: float, j_model_kgm2: float, k_tn_nm_per_a: float, tau_ff_nm: float) -> float:
+def current_reference_a(
+    acc_ref_rad_s2: float, j_model_kgm2: float, k_tn_nm_per_a: float, tau_ff_nm: float
+) -> float:
     """Motor current reference of Fig. 6: ``I_ref = (J_model a_ref + tau_ff) / k_tn`` (A).
 
     Args:

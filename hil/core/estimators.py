@@ -136,8 +136,14 @@ class Estimator(abc.ABC):
         self._reset_state()
 
     @realtime
-    def update(self, ddtheta_rad_s2: float, cos_theta: float, y_nm: float, dtheta_rad_s: float = math.nan,
-               ddtheta_ref_rad_s2: float = math.nan) -> None:
+    def update(
+        self,
+        ddtheta_rad_s2: float,
+        cos_theta: float,
+        y_nm: float,
+        dtheta_rad_s: float = math.nan,
+        ddtheta_ref_rad_s2: float = math.nan,
+    ) -> None:
         """Use one sample (raw regressors x = [ddtheta, cos theta], target y_k).
 
         Args:
@@ -228,7 +234,9 @@ class RlsEstimator(Estimator):
     name: ClassVar[str] = "rls"
     __slots__ = ("lam", "delta", "_inv_lam", "p11", "p12", "p22", "_s2", "_beta_min")
 
-    def __init__(self, lam: float = 0.9998, delta: float = 1e5, *, divergence_limit: float = DEFAULT_DIVERGENCE_LIMIT) -> None:
+    def __init__(
+        self, lam: float = 0.9998, delta: float = 1e5, *, divergence_limit: float = DEFAULT_DIVERGENCE_LIMIT
+    ) -> None:
         super().__init__(divergence_limit=divergence_limit)
         self.lam = v.in_range(f"estimator.{self.name}.lam", lam, 0.0, 1.0, lo_open=True)
         self.delta = v.positive(f"estimator.{self.name}.delta", delta)
@@ -366,7 +374,18 @@ class AdalineEstimator(Estimator):
     """
 
     name: ClassVar[str] = "adaline"
-    __slots__ = ("alpha_i", "alpha_f", "t_max_s", "dt_s", "alpha", "_ratio", "_s2", "_sx1", "_sx2", "_n_eff_max")
+    __slots__ = (
+        "alpha_i",
+        "alpha_f",
+        "t_max_s",
+        "dt_s",
+        "alpha",
+        "_ratio",
+        "_s2",
+        "_sx1",
+        "_sx2",
+        "_n_eff_max",
+    )
 
     def __init__(
         self,
@@ -461,8 +480,16 @@ class _KalmanEstimator(Estimator):
     #: reach the divergence check (``kalman_pc``). Each keeps the behaviour it was measured with.
     _skip_bad_innovation: ClassVar[bool] = False
 
-    def __init__(self, *, r_nm2: float, q_j: float, q_g: float, sigma_j0_kgm2: float, sigma_g0_nm: float,
-                 divergence_limit: float) -> None:
+    def __init__(
+        self,
+        *,
+        r_nm2: float,
+        q_j: float,
+        q_g: float,
+        sigma_j0_kgm2: float,
+        sigma_g0_nm: float,
+        divergence_limit: float,
+    ) -> None:
         super().__init__(divergence_limit=divergence_limit)
         k = f"estimator.{self.name}"
         self.r = v.positive(f"{k}.r_nm2", r_nm2, unit="Nm^2")
@@ -578,8 +605,14 @@ class KalmanParameterEstimator(_KalmanEstimator):
         dt_s: float = 0.001,
         divergence_limit: float = DEFAULT_DIVERGENCE_LIMIT,
     ) -> None:
-        super().__init__(r_nm2=r_nm2, q_j=q_j, q_g=q_g, sigma_j0_kgm2=sigma_j0_kgm2, sigma_g0_nm=sigma_g0_nm,
-                         divergence_limit=divergence_limit)
+        super().__init__(
+            r_nm2=r_nm2,
+            q_j=q_j,
+            q_g=q_g,
+            sigma_j0_kgm2=sigma_j0_kgm2,
+            sigma_g0_nm=sigma_g0_nm,
+            divergence_limit=divergence_limit,
+        )
         self.g_rec_rad_s = float(g_rec_rad_s)
         self._pc = _PhaseConsistent(g_rec_rad_s, dt_s)
         self.reset(0.0, 0.0)
@@ -678,10 +711,27 @@ class InstrumentalKalmanEstimator(_KalmanEstimator):
     name: ClassVar[str] = "kalman_iv"
     _skip_bad_innovation: ClassVar[bool] = True
     __slots__ = (
-        "lp_rad_s", "instrument", "v_min_rad_s",
-        "reversal_holdoff_s", "excitation_window_s", "excitation_scale_s2", "min_excitation", "excitation",
-        "n_skipped_reversal", "n_skipped_excitation", "last_used",
-        "_use_ref", "_c1", "_c2", "_f", "_hold_n", "_skip", "_a", "_r11", "_r12", "_r22",
+        "lp_rad_s",
+        "instrument",
+        "v_min_rad_s",
+        "reversal_holdoff_s",
+        "excitation_window_s",
+        "excitation_scale_s2",
+        "min_excitation",
+        "excitation",
+        "n_skipped_reversal",
+        "n_skipped_excitation",
+        "last_used",
+        "_use_ref",
+        "_c1",
+        "_c2",
+        "_f",
+        "_hold_n",
+        "_skip",
+        "_a",
+        "_r11",
+        "_r12",
+        "_r22",
         "_wsum",
     )
 
@@ -704,17 +754,26 @@ class InstrumentalKalmanEstimator(_KalmanEstimator):
         min_excitation: float = 0.02,
         divergence_limit: float = DEFAULT_DIVERGENCE_LIMIT,
     ) -> None:
-        super().__init__(r_nm2=r_nm2, q_j=q_j, q_g=q_g, sigma_j0_kgm2=sigma_j0_kgm2, sigma_g0_nm=sigma_g0_nm,
-                         divergence_limit=divergence_limit)
+        super().__init__(
+            r_nm2=r_nm2,
+            q_j=q_j,
+            q_g=q_g,
+            sigma_j0_kgm2=sigma_j0_kgm2,
+            sigma_g0_nm=sigma_g0_nm,
+            divergence_limit=divergence_limit,
+        )
         k = f"estimator.{self.name}"
         self.g_rec_rad_s = v.positive(f"{k}.g_rec_rad_s", g_rec_rad_s, unit="rad/s")
         dt = v.positive(f"{k}.dt_s", dt_s, unit="s")
         self.lp_rad_s = v.in_range(f"{k}.lp_rad_s", lp_rad_s, 0.0, 0.5 * math.pi / dt, unit="rad/s")
         self.instrument = v.one_of(f"{k}.instrument", instrument, INSTRUMENTS)
         self.v_min_rad_s = v.in_range(f"{k}.v_min_rad_s", v_min_rad_s, 0.0, 10.0, unit="rad/s")
-        self.reversal_holdoff_s = v.in_range(f"{k}.reversal_holdoff_s", reversal_holdoff_s, 0.0, 10.0, unit="s")
-        self.excitation_window_s = v.in_range(f"{k}.excitation_window_s", excitation_window_s, 0.0, 600.0,
-                                              lo_open=True, unit="s")
+        self.reversal_holdoff_s = v.in_range(
+            f"{k}.reversal_holdoff_s", reversal_holdoff_s, 0.0, 10.0, unit="s"
+        )
+        self.excitation_window_s = v.in_range(
+            f"{k}.excitation_window_s", excitation_window_s, 0.0, 600.0, lo_open=True, unit="s"
+        )
         self.excitation_scale_s2 = v.positive(f"{k}.excitation_scale_s2", excitation_scale_s2, unit="s^2")
         self.min_excitation = v.in_range(f"{k}.min_excitation", min_excitation, 0.0, 1.0)
         self._use_ref = self.instrument == "reference"
@@ -722,8 +781,15 @@ class InstrumentalKalmanEstimator(_KalmanEstimator):
         self._c2 = lowpass_coefficient(self.lp_rad_s, dt) if self.lp_rad_s > 0.0 else 1.0
         c1, c2 = self._c1, self._c2
         # stage 1 (g_rec) on x1, x2, z1; stage 2 (lp) on x1, x2, z1, y
-        self._f = (_Lowpass2(c1), _Lowpass2(c1), _Lowpass2(c1), _Lowpass2(c2), _Lowpass2(c2), _Lowpass2(c2),
-                   _Lowpass2(c2))
+        self._f = (
+            _Lowpass2(c1),
+            _Lowpass2(c1),
+            _Lowpass2(c1),
+            _Lowpass2(c2),
+            _Lowpass2(c2),
+            _Lowpass2(c2),
+            _Lowpass2(c2),
+        )
         self._hold_n = int(round(self.reversal_holdoff_s / dt))
         self._a = min(1.0, dt / self.excitation_window_s)
         self.excitation = 0.0
@@ -747,8 +813,14 @@ class InstrumentalKalmanEstimator(_KalmanEstimator):
         self._r11 = self._r12 = self._r22 = self._wsum = 0.0
 
     @realtime
-    def update(self, ddtheta_rad_s2: float, cos_theta: float, y_nm: float, dtheta_rad_s: float = math.nan,
-               ddtheta_ref_rad_s2: float = math.nan) -> None:
+    def update(
+        self,
+        ddtheta_rad_s2: float,
+        cos_theta: float,
+        y_nm: float,
+        dtheta_rad_s: float = math.nan,
+        ddtheta_ref_rad_s2: float = math.nan,
+    ) -> None:
         """One sample; see :meth:`Estimator.update` (velocity and reference are used here)."""
         self.last_used = False
         if self.diverged:
@@ -802,9 +874,13 @@ class InstrumentalKalmanEstimator(_KalmanEstimator):
     def describe(self) -> dict[str, Any]:
         d = super().describe()
         d.update(
-            lp_rad_s=self.lp_rad_s, instrument=self.instrument, v_min_rad_s=self.v_min_rad_s,
-            reversal_holdoff_s=self.reversal_holdoff_s, excitation_window_s=self.excitation_window_s,
-            excitation_scale_s2=self.excitation_scale_s2, min_excitation=self.min_excitation,
+            lp_rad_s=self.lp_rad_s,
+            instrument=self.instrument,
+            v_min_rad_s=self.v_min_rad_s,
+            reversal_holdoff_s=self.reversal_holdoff_s,
+            excitation_window_s=self.excitation_window_s,
+            excitation_scale_s2=self.excitation_scale_s2,
+            min_excitation=self.min_excitation,
         )
         return d
 
@@ -824,7 +900,12 @@ noise, transport delay; README "Estimation on real sensors"). On the paper's sim
 regressors ``kalman_pc`` is faster; ``hil paper`` names the best of each scenario by measurement."""
 
 # Which constructor keywords each estimator accepts from make_estimator's common arguments.
-_TAKES_DT = {AdalineEstimator, PhaseConsistentRlsEstimator, KalmanParameterEstimator, InstrumentalKalmanEstimator}
+_TAKES_DT = {
+    AdalineEstimator,
+    PhaseConsistentRlsEstimator,
+    KalmanParameterEstimator,
+    InstrumentalKalmanEstimator,
+}
 _TAKES_GREC = {PhaseConsistentRlsEstimator, KalmanParameterEstimator, InstrumentalKalmanEstimator}
 
 
@@ -845,7 +926,9 @@ def make_estimator(name: str, *, dt_s: float, g_rec_rad_s: float, **params: Any)
     """
     cls = ESTIMATORS.get(name)
     if cls is None:
-        raise ConfigError(f"unknown estimator {name!r}", key="estimator", allowed=", ".join(sorted(ESTIMATORS)))
+        raise ConfigError(
+            f"unknown estimator {name!r}", key="estimator", allowed=", ".join(sorted(ESTIMATORS))
+        )
     kwargs = dict(params)
     if cls in _TAKES_DT:
         kwargs["dt_s"] = dt_s

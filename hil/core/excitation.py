@@ -58,23 +58,37 @@ def design_multisine(
     lo = v.in_range("exercise.rom_min_rad", rom_min_rad, -1.6, 1.6, unit="rad")
     hi = v.in_range("exercise.rom_max_rad", rom_max_rad, -1.6, 1.6, unit="rad")
     if hi - lo < 0.05:
-        raise ConfigError("the identification exercise needs a range of motion of at least 0.05 rad",
-                          key="exercise.rom_max_rad", allowed=f"> {lo + 0.05:g} rad")
+        raise ConfigError(
+            "the identification exercise needs a range of motion of at least 0.05 rad",
+            key="exercise.rom_max_rad",
+            allowed=f"> {lo + 0.05:g} rad",
+        )
     vmax = v.in_range("exercise.max_speed_rad_s", max_speed_rad_s, 0.0, 4.0, lo_open=True, unit="rad/s")
     amax = v.in_range("exercise.max_accel_rad_s2", max_accel_rad_s2, 0.0, 50.0, lo_open=True, unit="rad/s^2")
     period = v.in_range("exercise.period_s", period_s, 0.5, 60.0, unit="s")
     k_max = v.integer("exercise.harmonics", harmonics, 1, 8)
     hold = v.in_range("exercise.holdoff_s", holdoff_s, 0.0, 1.0, unit="s")
     n_cand = v.integer("exercise.candidates", candidates, 1, 100000)
-    a, ph, ld = _design_cached(lo, hi, vmax, amax, period, k_max, float(v_min_rad_s), hold, float(accel_scale_s2),
-                               n_cand, int(seed))
+    a, ph, ld = _design_cached(
+        lo, hi, vmax, amax, period, k_max, float(v_min_rad_s), hold, float(accel_scale_s2), n_cand, int(seed)
+    )
     return a.copy(), ph.copy(), ld
 
 
 @functools.lru_cache(maxsize=32)
-def _design_cached(lo: float, hi: float, vmax: float, amax: float, period: float, k_max: int, v_min_rad_s: float,
-                   holdoff_s: float, accel_scale_s2: float, candidates: int, seed: int
-                   ) -> tuple[np.ndarray, np.ndarray, float]:
+def _design_cached(
+    lo: float,
+    hi: float,
+    vmax: float,
+    amax: float,
+    period: float,
+    k_max: int,
+    v_min_rad_s: float,
+    holdoff_s: float,
+    accel_scale_s2: float,
+    candidates: int,
+    seed: int,
+) -> tuple[np.ndarray, np.ndarray, float]:
     # vectorised over the candidates, in batches (a set_exercise runs it in the loop's command slot:
     # cached, so a range asked for before costs nothing)
     centre = 0.5 * (lo + hi)
@@ -84,28 +98,37 @@ def _design_cached(lo: float, hi: float, vmax: float, amax: float, period: float
     hold_n = int(round(holdoff_s / (period / n)))
     w = 2.0 * np.pi * np.arange(1, k_max + 1) / period
     rng = np.random.Generator(np.random.PCG64(seed))
-    amps = rng.uniform(0.0, 1.0, (candidates, k_max)) / np.arange(1, k_max + 1) ** rng.uniform(0.0, 2.0, (candidates, 1))
+    amps = rng.uniform(0.0, 1.0, (candidates, k_max)) / np.arange(1, k_max + 1) ** rng.uniform(
+        0.0, 2.0, (candidates, 1)
+    )
     phs = rng.uniform(0.0, 2.0 * np.pi, (candidates, k_max))
     amps[0] = 0.0  # the plain sinusoid is a candidate: the design never does worse than it
     amps[0, 0] = 1.0
     phs[0] = 0.0
     best = (amps[0], phs[0], -np.inf)
     for b0 in range(0, candidates, 100):
-        a = amps[b0:b0 + 100]
-        ph = phs[b0:b0 + 100]
+        a = amps[b0 : b0 + 100]
+        ph = phs[b0 : b0 + 100]
         arg = t[None, :, None] * w[None, None, :] + ph[:, None, :]  # (C, n, K)
         sn, cs_ = np.sin(arg), np.cos(arg)
         th = np.einsum("cnk,ck->cn", sn, a)
         dth = np.einsum("cnk,ck->cn", cs_, a * w)
         ddth = -np.einsum("cnk,ck->cn", sn, a * w * w)
-        scale = np.minimum(np.minimum(half / np.max(np.abs(th), axis=1), vmax / np.max(np.abs(dth), axis=1)),
-                           amax / np.max(np.abs(ddth), axis=1))[:, None]
+        scale = np.minimum(
+            np.minimum(half / np.max(np.abs(th), axis=1), vmax / np.max(np.abs(dth), axis=1)),
+            amax / np.max(np.abs(ddth), axis=1),
+        )[:, None]
         th, dth, ddth = centre + scale * th, scale * dth, scale * ddth
         slow = (np.abs(dth) < v_min_rad_s).astype(np.int64)
         # not slow, nor within the hold-off after a slow sample (periodic: the design repeats)
-        cs = np.concatenate((np.zeros((len(a), 1), dtype=np.int64),
-                             np.cumsum(np.concatenate((slow[:, n - hold_n:], slow), axis=1), axis=1)), axis=1)
-        m = (cs[:, hold_n + 1:] - cs[:, :n] == 0).astype(float)
+        cs = np.concatenate(
+            (
+                np.zeros((len(a), 1), dtype=np.int64),
+                np.cumsum(np.concatenate((slow[:, n - hold_n :], slow), axis=1), axis=1),
+            ),
+            axis=1,
+        )
+        m = (cs[:, hold_n + 1 :] - cs[:, :n] == 0).astype(float)
         x1 = ddth * accel_scale_s2
         x2 = np.cos(th)
         f11 = np.sum(m * x1 * x1, axis=1) / n
@@ -171,17 +194,53 @@ class IdentificationTrajectory:
     """
 
     kind = "identification"
-    __slots__ = ("amplitude_rad", "period_s", "centre_rad", "ramp_s", "repetitions", "total_s", "theta_ref_rad",
-                 "dtheta_ref_rad_s", "ddtheta_ref_rad_s2", "repetitions_done", "done", "amplitudes_rad",
-                 "phases_rad", "log_det_information", "max_speed_rad_s", "max_accel_rad_s2", "_lo", "_hi", "_w",
-                 "_a", "_ph", "_inv_ramp")
+    __slots__ = (
+        "amplitude_rad",
+        "period_s",
+        "centre_rad",
+        "ramp_s",
+        "repetitions",
+        "total_s",
+        "theta_ref_rad",
+        "dtheta_ref_rad_s",
+        "ddtheta_ref_rad_s2",
+        "repetitions_done",
+        "done",
+        "amplitudes_rad",
+        "phases_rad",
+        "log_det_information",
+        "max_speed_rad_s",
+        "max_accel_rad_s2",
+        "_lo",
+        "_hi",
+        "_w",
+        "_a",
+        "_ph",
+        "_inv_ramp",
+    )
 
-    def __init__(self, *, rom_min_rad: float, rom_max_rad: float, max_speed_rad_s: float = 2.5,
-                 max_accel_rad_s2: float = 10.0, period_s: float = 2.0, harmonics: int = 4, repetitions: int = 3,
-                 ramp_s: float = 0.0, seed: int = 0) -> None:
-        a, ph, ld = design_multisine(rom_min_rad=rom_min_rad, rom_max_rad=rom_max_rad,
-                                     max_speed_rad_s=max_speed_rad_s, max_accel_rad_s2=max_accel_rad_s2,
-                                     period_s=period_s, harmonics=harmonics, seed=seed)
+    def __init__(
+        self,
+        *,
+        rom_min_rad: float,
+        rom_max_rad: float,
+        max_speed_rad_s: float = 2.5,
+        max_accel_rad_s2: float = 10.0,
+        period_s: float = 2.0,
+        harmonics: int = 4,
+        repetitions: int = 3,
+        ramp_s: float = 0.0,
+        seed: int = 0,
+    ) -> None:
+        a, ph, ld = design_multisine(
+            rom_min_rad=rom_min_rad,
+            rom_max_rad=rom_max_rad,
+            max_speed_rad_s=max_speed_rad_s,
+            max_accel_rad_s2=max_accel_rad_s2,
+            period_s=period_s,
+            harmonics=harmonics,
+            seed=seed,
+        )
         self.repetitions = v.integer("exercise.repetitions", repetitions, 1, 100000)
         self.period_s = float(period_s)
         self.total_s = self.repetitions * self.period_s
@@ -195,7 +254,9 @@ class IdentificationTrajectory:
         self.amplitudes_rad = a
         self.phases_rad = ph
         self.log_det_information = ld
-        self.amplitude_rad = 0.5 * (float(rom_max_rad) - float(rom_min_rad))  # the range it keeps to, about the centre
+        self.amplitude_rad = 0.5 * (
+            float(rom_max_rad) - float(rom_min_rad)
+        )  # the range it keeps to, about the centre
         self._w = [2.0 * math.pi * (k + 1) / self.period_s for k in range(len(a))]
         self._a = [float(x) for x in a]
         if self.ramp_s == 0.0:
@@ -212,8 +273,11 @@ class IdentificationTrajectory:
                 self.ramp_s *= 1.25
                 self._inv_ramp = 1.0 / self.ramp_s
             if not self._ramps_within_limits():
-                raise ConfigError("the identification exercise is too short for its ramps within the limits",
-                                  key="exercise.repetitions", allowed=f"> {self.repetitions}")
+                raise ConfigError(
+                    "the identification exercise is too short for its ramps within the limits",
+                    key="exercise.repetitions",
+                    allowed=f"> {self.repetitions}",
+                )
         self.theta_ref_rad = self.centre_rad + self._offset0()
         self.dtheta_ref_rad_s = 0.0
         self.ddtheta_ref_rad_s2 = 0.0
@@ -226,9 +290,11 @@ class IdentificationTrajectory:
         for t0 in (0.0, self.total_s - self.ramp_s):
             for k in range(n + 1):
                 self.evaluate(t0 + k * dt)
-                if (abs(self.dtheta_ref_rad_s) > self.max_speed_rad_s * 1.0001
-                        or abs(self.ddtheta_ref_rad_s2) > self.max_accel_rad_s2 * 1.0001
-                        or not self._lo - 1e-9 <= self.theta_ref_rad <= self._hi + 1e-9):
+                if (
+                    abs(self.dtheta_ref_rad_s) > self.max_speed_rad_s * 1.0001
+                    or abs(self.ddtheta_ref_rad_s2) > self.max_accel_rad_s2 * 1.0001
+                    or not self._lo - 1e-9 <= self.theta_ref_rad <= self._hi + 1e-9
+                ):
                     return False
         return True
 
@@ -292,10 +358,19 @@ class IdentificationTrajectory:
 
     def describe(self) -> dict[str, Any]:
         """The design, JSON-ready."""
-        return {"kind": self.kind, "rom_min_rad": self._lo, "rom_max_rad": self._hi, "period_s": self.period_s,
-                "max_speed_rad_s": self.max_speed_rad_s, "max_accel_rad_s2": self.max_accel_rad_s2,
-                "amplitudes_rad": self._a, "phases_rad": self._ph, "log_det_information": self.log_det_information,
-                "repetitions": self.repetitions, "ramp_s": self.ramp_s}
+        return {
+            "kind": self.kind,
+            "rom_min_rad": self._lo,
+            "rom_max_rad": self._hi,
+            "period_s": self.period_s,
+            "max_speed_rad_s": self.max_speed_rad_s,
+            "max_accel_rad_s2": self.max_accel_rad_s2,
+            "amplitudes_rad": self._a,
+            "phases_rad": self._ph,
+            "log_det_information": self.log_det_information,
+            "repetitions": self.repetitions,
+            "ramp_s": self.ramp_s,
+        }
 
 
 EXERCISE_KINDS = ("passive_rom", "identification")
@@ -310,12 +385,15 @@ def check_exercise_kind(value: Any) -> str:
         ConfigError: Anything else (names the allowed kinds).
     """
     if not isinstance(value, str) or value not in EXERCISE_KINDS:
-        raise ConfigError(f"unknown exercise kind {value!r}", key="exercise.kind", allowed=", ".join(EXERCISE_KINDS))
+        raise ConfigError(
+            f"unknown exercise kind {value!r}", key="exercise.kind", allowed=", ".join(EXERCISE_KINDS)
+        )
     return value
 
 
-def make_exercise(kind: str, *, amplitude_rad: float, period_s: float, centre_rad: float, repetitions: int,
-                  ramp_s: float) -> Any:
+def make_exercise(
+    kind: str, *, amplitude_rad: float, period_s: float, centre_rad: float, repetitions: int, ramp_s: float
+) -> Any:
     """The exercise's trajectory.
 
     ``passive_rom``: the cosine of ``amplitude_rad`` about ``centre_rad`` with the amplitude ramp
@@ -329,11 +407,22 @@ def make_exercise(kind: str, *, amplitude_rad: float, period_s: float, centre_ra
     """
     kind = check_exercise_kind(kind)
     if kind == "identification":
-        return IdentificationTrajectory(rom_min_rad=centre_rad - amplitude_rad, rom_max_rad=centre_rad + amplitude_rad,
-                                        period_s=period_s, repetitions=repetitions, ramp_s=0.0)
+        return IdentificationTrajectory(
+            rom_min_rad=centre_rad - amplitude_rad,
+            rom_max_rad=centre_rad + amplitude_rad,
+            period_s=period_s,
+            repetitions=repetitions,
+            ramp_s=0.0,
+        )
     from hil.core.controller import PassiveRomTrajectory
 
     return PassiveRomTrajectory(amplitude_rad, period_s, centre_rad, ramp_s, repetitions)
 
 
-__all__ = ["IdentificationTrajectory", "design_multisine", "EXERCISE_KINDS", "check_exercise_kind", "make_exercise"]
+__all__ = [
+    "IdentificationTrajectory",
+    "design_multisine",
+    "EXERCISE_KINDS",
+    "check_exercise_kind",
+    "make_exercise",
+]

@@ -142,16 +142,22 @@ class FeedForwardConfig:
         v.in_range(k + "excitation_lowpass_rad_s", self.excitation_lowpass_rad_s, 0.0, 1000.0, unit="rad/s")
         v.in_range(k + "refresh_window_s", self.refresh_window_s, 0.0, 600.0, lo_open=True, unit="s")
         v.in_range(k + "max_drift_from_used_rel", self.max_drift_from_used_rel, 0.0, 1.0, lo_open=True)
-        v.in_range(k + "max_drift_from_used_rel_j_h", self.max_drift_from_used_rel_j_h, 0.0, 10.0, lo_open=True)
+        v.in_range(
+            k + "max_drift_from_used_rel_j_h", self.max_drift_from_used_rel_j_h, 0.0, 10.0, lo_open=True
+        )
         v.in_range(k + "g_h_min_nm", self.g_h_min_nm, 0.0, 50.0, unit="Nm")
         v.in_range(k + "g_h_max_nm", self.g_h_max_nm, 0.0, 50.0, lo_open=True, unit="Nm")
         v.in_range(k + "j_h_min_kgm2", self.j_h_min_kgm2, 0.0, 2.0, unit="kg m^2")
         v.in_range(k + "j_h_max_kgm2", self.j_h_max_kgm2, 0.0, 2.0, lo_open=True, unit="kg m^2")
         if self.g_h_max_nm <= self.g_h_min_nm:
-            raise ConfigError("must be above g_h_min_nm", key=k + "g_h_max_nm", allowed=f"> {self.g_h_min_nm:g} Nm")
+            raise ConfigError(
+                "must be above g_h_min_nm", key=k + "g_h_max_nm", allowed=f"> {self.g_h_min_nm:g} Nm"
+            )
         if self.j_h_max_kgm2 <= self.j_h_min_kgm2:
             raise ConfigError(
-                "must be above j_h_min_kgm2", key=k + "j_h_max_kgm2", allowed=f"> {self.j_h_min_kgm2:g} kg m^2"
+                "must be above j_h_min_kgm2",
+                key=k + "j_h_max_kgm2",
+                allowed=f"> {self.j_h_min_kgm2:g} kg m^2",
             )
 
     @classmethod
@@ -201,11 +207,42 @@ class GravityFeedForward:
     """
 
     __slots__ = (
-        "cfg", "dt_s", "ff_nm", "trusted", "status", "gain", "support_target", "support_eff",
-        "g_h_used_nm", "j_h_used_kgm2", "excitation", "active_s", "max_abs_nm", "ever_trusted",
-        "_r11", "_r12", "_r22", "_a", "_ramp_step", "_dec", "_dec_count", "_ring_g", "_ring_j",
-        "_ring_n", "_ring_i", "_stable", "_diverged", "_c_lp", "_lp1", "_lp2", "_lp_primed",
-        "excitation_now", "_as", "_s11", "_s12", "_s22",
+        "cfg",
+        "dt_s",
+        "ff_nm",
+        "trusted",
+        "status",
+        "gain",
+        "support_target",
+        "support_eff",
+        "g_h_used_nm",
+        "j_h_used_kgm2",
+        "excitation",
+        "active_s",
+        "max_abs_nm",
+        "ever_trusted",
+        "_r11",
+        "_r12",
+        "_r22",
+        "_a",
+        "_ramp_step",
+        "_dec",
+        "_dec_count",
+        "_ring_g",
+        "_ring_j",
+        "_ring_n",
+        "_ring_i",
+        "_stable",
+        "_diverged",
+        "_c_lp",
+        "_lp1",
+        "_lp2",
+        "_lp_primed",
+        "excitation_now",
+        "_as",
+        "_s11",
+        "_s12",
+        "_s22",
     )
 
     def __init__(self, config: FeedForwardConfig, *, dt_s: float) -> None:
@@ -262,8 +299,17 @@ class GravityFeedForward:
         return self._diverged
 
     @realtime
-    def update(self, theta_rad: float, ddtheta_rad_s2: float, j_h_kgm2: float, g_h_nm: float,
-               var_j_h: float, var_g_h: float, diverged: bool, apply: bool = True) -> float:
+    def update(
+        self,
+        theta_rad: float,
+        ddtheta_rad_s2: float,
+        j_h_kgm2: float,
+        g_h_nm: float,
+        var_j_h: float,
+        var_g_h: float,
+        diverged: bool,
+        apply: bool = True,
+    ) -> float:
         """One tick: update the trust windows and return tau_ff_h (Nm). Allocation-free.
 
         Args:
@@ -303,7 +349,9 @@ class GravityFeedForward:
             self._s12 += a * (dd * c - self._s12)
             self._s22 += a * (c * c - self._s22)
             dif = self._s11 - self._s22
-            self.excitation_now = 0.5 * (self._s11 + self._s22 - math.sqrt(dif * dif + 4.0 * self._s12 * self._s12))
+            self.excitation_now = 0.5 * (
+                self._s11 + self._s22 - math.sqrt(dif * dif + 4.0 * self._s12 * self._s12)
+            )
         est_finite = math.isfinite(j_h_kgm2) and math.isfinite(g_h_nm)
         if diverged or not est_finite:
             self._diverged = True
@@ -330,7 +378,10 @@ class GravityFeedForward:
         else:
             ag = abs(g_h_nm)
             aj = abs(j_h_kgm2)
-            plausible = cfg.g_h_min_nm <= g_h_nm <= cfg.g_h_max_nm and cfg.j_h_min_kgm2 <= j_h_kgm2 <= cfg.j_h_max_kgm2
+            plausible = (
+                cfg.g_h_min_nm <= g_h_nm <= cfg.g_h_max_nm
+                and cfg.j_h_min_kgm2 <= j_h_kgm2 <= cfg.j_h_max_kgm2
+            )
             rel_g = math.sqrt(var_g_h) / ag if ag > 0.0 and var_g_h >= 0.0 else math.inf
             rel_j = math.sqrt(var_j_h) / aj if aj > 0.0 and var_j_h >= 0.0 else math.inf
             cov_ok = rel_g <= cfg.max_rel_std_g_h and rel_j <= cfg.max_rel_std_j_h
@@ -343,7 +394,8 @@ class GravityFeedForward:
                     self.trusted = False
                     self.status = TrustStatus.IMPLAUSIBLE
                 elif abs(g_h_nm - gu) > cfg.max_drift_from_used_rel * abs(gu) or (
-                        abs(j_h_kgm2 - ju) > cfg.max_drift_from_used_rel_j_h * abs(ju)):
+                    abs(j_h_kgm2 - ju) > cfg.max_drift_from_used_rel_j_h * abs(ju)
+                ):
                     self.trusted = False
                     self.status = TrustStatus.DRIFT
                 elif not self._stable:
@@ -413,7 +465,9 @@ class GravityFeedForward:
                 jmax = y
         gref = abs(rg[(self._ring_i - 1) % _RING])
         jref = abs(rj[(self._ring_i - 1) % _RING])
-        return (gmax - gmin) <= self.cfg.max_drift_rel * gref and (jmax - jmin) <= self.cfg.max_drift_rel_j_h * jref
+        return (gmax - gmin) <= self.cfg.max_drift_rel * gref and (
+            jmax - jmin
+        ) <= self.cfg.max_drift_rel_j_h * jref
 
     def snapshot(self) -> dict[str, Any]:
         """State for the control socket (allocates; off the tick)."""

@@ -51,7 +51,9 @@ def settling_time_band(t_s: np.ndarray, est: np.ndarray, lo: float, hi: float) -
     t_s = np.asarray(t_s, dtype=float)
     est = np.asarray(est, dtype=float)
     if t_s.shape != est.shape or t_s.ndim != 1 or t_s.size == 0:
-        raise ConfigError(f"t_s {t_s.shape} and est {est.shape} must be equal non-empty 1-D shapes", key="metrics")
+        raise ConfigError(
+            f"t_s {t_s.shape} and est {est.shape} must be equal non-empty 1-D shapes", key="metrics"
+        )
     outside = ~((est >= lo) & (est <= hi))  # NaN -> outside
     if outside[-1]:
         return None
@@ -61,7 +63,14 @@ def settling_time_band(t_s: np.ndarray, est: np.ndarray, lo: float, hi: float) -
     return float(t_s[idx[-1] + 1])
 
 
-def settling_time(t_s: np.ndarray, est: np.ndarray, *, definition: str = "truth", truth: float | None = None, tol: float = 0.02) -> float | None:
+def settling_time(
+    t_s: np.ndarray,
+    est: np.ndarray,
+    *,
+    definition: str = "truth",
+    truth: float | None = None,
+    tol: float = 0.02,
+) -> float | None:
     """Settling time of one parameter under one of :data:`SETTLING_DEFINITIONS`.
 
     Args:
@@ -96,7 +105,11 @@ def settling_time(t_s: np.ndarray, est: np.ndarray, *, definition: str = "truth"
             err = np.abs(est - centre)
             half = tol * float(np.nanmax(err)) if err.size else 0.0
     else:
-        raise ConfigError(f"unknown definition {definition!r}", key="metrics.definition", allowed=", ".join(SETTLING_DEFINITIONS))
+        raise ConfigError(
+            f"unknown definition {definition!r}",
+            key="metrics.definition",
+            allowed=", ".join(SETTLING_DEFINITIONS),
+        )
     return settling_time_band(t_s, est, centre - half, centre + half)
 
 
@@ -130,7 +143,9 @@ def error_pct(est: np.ndarray | float, truth: float) -> np.ndarray | float:
     return 100.0 * (np.asarray(est, dtype=float) - truth) / truth
 
 
-def max_error_pct_after(t_s: np.ndarray, ests: Sequence[np.ndarray], truths: Sequence[float], t_after_s: float) -> float:
+def max_error_pct_after(
+    t_s: np.ndarray, ests: Sequence[np.ndarray], truths: Sequence[float], t_after_s: float
+) -> float:
     """Largest |relative error| (%) of any parameter over ``t >= t_after_s``.
 
     Returns:

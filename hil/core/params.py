@@ -49,7 +49,9 @@ class RobotParams:
         v.in_range("robot.g_r_nm", self.g_r_nm, 0.0, 200.0, unit="Nm")
 
     @classmethod
-    def from_mapping(cls, data: Mapping[str, Any], *, key: str = "robot", source: str | None = None) -> RobotParams:
+    def from_mapping(
+        cls, data: Mapping[str, Any], *, key: str = "robot", source: str | None = None
+    ) -> RobotParams:
         """Build from a YAML mapping, rejecting unknown keys; errors name ``source`` and ``key``."""
         return v.dataclass_from_mapping(cls, data, key, source)
 
@@ -80,7 +82,9 @@ class PatientParams:
         v.in_range("patient.g_h_nm", self.g_h_nm, 0.0, 50.0, unit="Nm")
 
     @classmethod
-    def from_mapping(cls, data: Mapping[str, Any], *, key: str = "patient", source: str | None = None) -> PatientParams:
+    def from_mapping(
+        cls, data: Mapping[str, Any], *, key: str = "patient", source: str | None = None
+    ) -> PatientParams:
         """Build from a YAML mapping, rejecting unknown keys; errors name ``source`` and ``key``."""
         return v.dataclass_from_mapping(cls, data, key, source)
 

@@ -39,4 +39,3 @@ def validate_patient_id(s: Any) -> str:
             allowed=_ID_RULE,
         )
     return s
-

@@ -169,7 +169,9 @@ class Rtob:
         self.friction_compensation = bool(friction_compensation)
         self.gravity_removal = v.one_of("rtob.gravity_removal", gravity_removal, GRAVITY_REMOVAL_MODES)
         self._filtered_gravity = self.gravity_removal == "filtered"
-        self._midpoint = v.one_of("rtob.friction_velocity", friction_velocity, FRICTION_VELOCITY_MODES) == "midpoint"
+        self._midpoint = (
+            v.one_of("rtob.friction_velocity", friction_velocity, FRICTION_VELOCITY_MODES) == "midpoint"
+        )
         self._gj = self.g_rec_rad_s * nominal.j_kgm2
         self._k_t = nominal.k_t_nm_per_a
         self._b = nominal.b_nms_per_rad if friction_compensation else 0.0

@@ -49,40 +49,61 @@ class Reason(enum.Enum):
     # acknowledgement and recovery (hil/service/safety.py: ack_fault)
     FAULT_ACK_HOLD = "fault acknowledged; the drive holds the arm: resuming the hold at {value:.4f} rad"
     RESUMED = "drive back in OPERATION ENABLED; holding {value:.4f} rad"
-    FAULT_ACK_NO_HOLD = ("fault acknowledged; the drive could not hold the arm (drive phase {phase}): "
-                         "fault reset, power stage off; NO holding brake is fitted (safety.holding_brake): "
-                         "nothing holds the arm")
-    FAULT_ACK_BRAKE = ("fault acknowledged; the drive's power stage is off (drive phase {phase}): fault reset; "
-                       "the holding brake holds the arm")
+    FAULT_ACK_NO_HOLD = (
+        "fault acknowledged; the drive could not hold the arm (drive phase {phase}): "
+        "fault reset, power stage off; NO holding brake is fitted (safety.holding_brake): "
+        "nothing holds the arm"
+    )
+    FAULT_ACK_BRAKE = (
+        "fault acknowledged; the drive's power stage is off (drive phase {phase}): fault reset; "
+        "the holding brake holds the arm"
+    )
     RECOVERING = "fault acknowledged; bringing the drive back (NMT start, fault reset)"
-    RECOVERY_FAILED = "recovery failed: no sample from the drive {value:.2f} s after the NMT start (limit {limit:.2f} s)"
+    RECOVERY_FAILED = (
+        "recovery failed: no sample from the drive {value:.2f} s after the NMT start (limit {limit:.2f} s)"
+    )
     RESUME_TIMEOUT = "the drive did not leave its quick stop within {limit:.2f} s (it still holds the arm)"
     # feedback and command health
     STALE_FEEDBACK = "no fresh sample for {value_ms:.1f} ms while powered (limit {limit_ms:.1f} ms)"
     FEEDBACK_LATE = "feedback {value_ms:.1f} ms behind the SYNCs (limit {limit_ms:.1f} ms)"
-    FEEDBACK_LATE_SUSTAINED = ("feedback {value_ms:.1f} ms behind the SYNCs on every sample of a row "
-                               "(limit {limit_ms:.1f} ms, safety.latency_lag_s / latency_samples): late feedback")
+    FEEDBACK_LATE_SUSTAINED = (
+        "feedback {value_ms:.1f} ms behind the SYNCs on every sample of a row "
+        "(limit {limit_ms:.1f} ms, safety.latency_lag_s / latency_samples): late feedback"
+    )
     OSCILLATION = "current command reversed {value:.0f} times within {limit:.2f} s (oscillation)"
     SATURATED = "current command at its limit for {value:.3f} s (limit {limit:.3f} s)"
     # plausibility at enable (hil/service/plausibility.py)
-    IMPLAUSIBLE_SIGN = ("drive direction reversed against the robot model: hold-torque ratio {value:+.2f} "
-                        "(expected +{limit:.2f}..); quick stop, the drive holds the arm; fix drive.gear_ratio")
-    IMPLAUSIBLE_SCALE = ("drive scale does not match the robot model: hold-torque ratio {value:.2f} "
-                         "(bound {limit:.2f}); lowering to rest; check robot.k_t_nm_per_a and drive.gear_ratio")
-    IMPLAUSIBLE_MOTION = ("position and drive velocity disagree: ratio {value:.2f} (bound {limit:.2f}); "
-                          "lowering to rest; check drive.counts_per_motor_rev")
-    IMPLAUSIBLE_FOLLOW = ("the arm did not follow the plausibility test move: |error| {value:.4f} rad "
-                          "(limit {limit:.4f} rad); quick stop")
-    IMPLAUSIBLE_GRAVITY = ("gravity is uninformative at {value:.3f} rad (|cos| below {limit:.2f}); "
-                           "lower the arm before starting")
-    IMPLAUSIBLE_SATURATED = ("the hold before the plausibility check's verdict needs more than the exercise's "
-                             "current envelope for {value:.3f} s (limit {limit:.3f} s): drive scale does not match "
-                             "the robot model; lowering to rest; check robot.k_t_nm_per_a and drive.gear_ratio")
+    IMPLAUSIBLE_SIGN = (
+        "drive direction reversed against the robot model: hold-torque ratio {value:+.2f} "
+        "(expected +{limit:.2f}..); quick stop, the drive holds the arm; fix drive.gear_ratio"
+    )
+    IMPLAUSIBLE_SCALE = (
+        "drive scale does not match the robot model: hold-torque ratio {value:.2f} "
+        "(bound {limit:.2f}); lowering to rest; check robot.k_t_nm_per_a and drive.gear_ratio"
+    )
+    IMPLAUSIBLE_MOTION = (
+        "position and drive velocity disagree: ratio {value:.2f} (bound {limit:.2f}); "
+        "lowering to rest; check drive.counts_per_motor_rev"
+    )
+    IMPLAUSIBLE_FOLLOW = (
+        "the arm did not follow the plausibility test move: |error| {value:.4f} rad "
+        "(limit {limit:.4f} rad); quick stop"
+    )
+    IMPLAUSIBLE_GRAVITY = (
+        "gravity is uninformative at {value:.3f} rad (|cos| below {limit:.2f}); lower the arm before starting"
+    )
+    IMPLAUSIBLE_SATURATED = (
+        "the hold before the plausibility check's verdict needs more than the exercise's "
+        "current envelope for {value:.3f} s (limit {limit:.3f} s): drive scale does not match "
+        "the robot model; lowering to rest; check robot.k_t_nm_per_a and drive.gear_ratio"
+    )
     PLAUSIBLE = "plausibility at enable passed: hold-torque ratio {value:.2f}, motion ratio {limit:.2f}"
     # refusals
     REFUSED_IMPLAUSIBLE = "refused: the drive failed the plausibility check ({state}); fix the configuration"
-    REFUSED_REVERSED = ("refused: the drive direction is reversed against the robot model; the drive's "
-                        "quick stop holds the arm: support it, then shut down and fix drive.gear_ratio")
+    REFUSED_REVERSED = (
+        "refused: the drive direction is reversed against the robot model; the drive's "
+        "quick stop holds the arm: support it, then shut down and fix drive.gear_ratio"
+    )
     REFUSED_LATCHED = "refused: {state} is latched until the fault is acknowledged"
     REFUSED_STATE = "refused in state {state}"
     REFUSED_NOT_LATCHED = "refused: nothing to acknowledge"

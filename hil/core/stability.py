@@ -133,7 +133,9 @@ def zoh_double_integrator(j_kgm2: float, b_nms_per_rad: float, dt_s: float) -> t
     return e[:2, :2], e[:2, 2:]
 
 
-def filter_model(filter_kind: str, filter_params: Mapping[str, Any] | None, dt_s: float) -> LinearFilterModel | None:
+def filter_model(
+    filter_kind: str, filter_params: Mapping[str, Any] | None, dt_s: float
+) -> LinearFilterModel | None:
     """LTI model of a state filter kind (None for ``"true"``); cached per (kind, params, dt).
 
     Raises:
@@ -197,9 +199,12 @@ def closed_loop_matrix(
     i_f = 2
     i_i = 2 + nf
     i_u = 2 + nf + ni
-    names = ["theta", "dtheta"] + [f"filter{i}" for i in range(nf)] + (["integral"] if ni else []) + [
-        f"u[k-{i + 1}]" for i in range(d)
-    ]
+    names = (
+        ["theta", "dtheta"]
+        + [f"filter{i}" for i in range(nf)]
+        + (["integral"] if ni else [])
+        + [f"u[k-{i + 1}]" for i in range(d)]
+    )
 
     # Feedback signals as rows over the state (they depend on theta[k] directly via D of the filter).
     def sel(i: int) -> np.ndarray:
@@ -212,9 +217,10 @@ def closed_loop_matrix(
         theta_fb = theta_row
         omega_fb = sel(1)
     else:
+
         def out_row(k: int) -> np.ndarray:
             r = np.zeros(n)
-            r[i_f:i_f + nf] = fm.c[k]
+            r[i_f : i_f + nf] = fm.c[k]
             r[0] += fm.d[k, 0]
             return r
 
@@ -231,8 +237,8 @@ def closed_loop_matrix(
     a[0:2, :] = np.outer(ad[:, 0], theta_row) + np.outer(ad[:, 1], sel(1)) + np.outer(bd[:, 0], applied)
     # filter: w+ = Af w + bf z, z = theta[k]
     if fm is not None:
-        a[i_f:i_f + nf, i_f:i_f + nf] = fm.a
-        a[i_f:i_f + nf, 0] += fm.b[:, 0]
+        a[i_f : i_f + nf, i_f : i_f + nf] = fm.a
+        a[i_f : i_f + nf, 0] += fm.b[:, 0]
     if ni:
         a[i_i, :] = i_row
     if d > 0:
@@ -276,8 +282,17 @@ def closed_loop_modes(
         ConfigError: Invalid arguments.
     """
     a, names = closed_loop_matrix(
-        filter_kind, filter_params, kp, ki, kd, j_kgm2, b, dt_s, delay_samples,
-        j_model_kgm2=j_model_kgm2, position_source=position_source,
+        filter_kind,
+        filter_params,
+        kp,
+        ki,
+        kd,
+        j_kgm2,
+        b,
+        dt_s,
+        delay_samples,
+        j_model_kgm2=j_model_kgm2,
+        position_source=position_source,
     )
     poles = np.linalg.eigvals(a)
     modes_all = [mode_of(complex(z), dt_s) for z in poles if z.imag >= -1e-12]
@@ -316,8 +331,12 @@ def max_stable_kd(
     (true for every case in :func:`stability_table`); the scan step is kd_hi/400.
     """
     grid = np.linspace(0.0, kd_hi, 401)
-    ok = [closed_loop_modes(filter_kind, filter_params, kp, 0.0, float(k), j_kgm2, b, dt_s, delay_samples,
-                            **kwargs).stable for k in grid]
+    ok = [
+        closed_loop_modes(
+            filter_kind, filter_params, kp, 0.0, float(k), j_kgm2, b, dt_s, delay_samples, **kwargs
+        ).stable
+        for k in grid
+    ]
     if not any(ok):
         return None
     idx = [i for i, s in enumerate(ok) if s]
@@ -326,8 +345,9 @@ def max_stable_kd(
     def edge(a: float, b_: float, stable_at_a: bool) -> float:
         for _ in range(30):
             m = 0.5 * (a + b_)
-            s = closed_loop_modes(filter_kind, filter_params, kp, 0.0, m, j_kgm2, b, dt_s, delay_samples,
-                                  **kwargs).stable
+            s = closed_loop_modes(
+                filter_kind, filter_params, kp, 0.0, m, j_kgm2, b, dt_s, delay_samples, **kwargs
+            ).stable
             if s == stable_at_a:
                 a = m
             else:
@@ -382,9 +402,12 @@ def simulate_closed_loop(
     n = v.integer("stability.n_steps", n_steps, 1, 10_000_000)
     jm = j_kgm2 if j_model_kgm2 is None else j_model_kgm2
     robot = RobotParams(j_kgm2=j_kgm2, k_t_nm_per_a=k_t_nm_per_a, b_nms_per_rad=b, f_s_nm=0.0, g_r_nm=0.0)
-    plant = ElbowPlant(robot, PatientParams(j_h_kgm2=0.0, g_h_nm=0.0, label="none"),
-                       theta0_rad=theta0_rad, substeps=substeps)
-    filt = None if filter_kind == "true" else make_state_filter(filter_kind, dt_s, **dict(filter_params or {}))
+    plant = ElbowPlant(
+        robot, PatientParams(j_h_kgm2=0.0, g_h_nm=0.0, label="none"), theta0_rad=theta0_rad, substeps=substeps
+    )
+    filt = (
+        None if filter_kind == "true" else make_state_filter(filter_kind, dt_s, **dict(filter_params or {}))
+    )
     if filt is not None:
         filt.reset(0.0)
     pid = Pid(kp, ki, kd, dt_s, integral_limit=1e6)
@@ -454,10 +477,30 @@ def stability_table(
     for label, kind, params in TABLE_SOURCES:
         for plabel, j in TABLE_PLANTS:
             for d in delays:
-                m = closed_loop_modes(kind, params, kp, ki, kd, j, b, dt_s, d, j_model_kgm2=j_model_kgm2,
-                                      position_source=position_source)
-                rows.append({"source": label, "kind": kind, "params": params, "plant": plabel, "j_kgm2": j,
-                             "delay_samples": d, **m.summary()})
+                m = closed_loop_modes(
+                    kind,
+                    params,
+                    kp,
+                    ki,
+                    kd,
+                    j,
+                    b,
+                    dt_s,
+                    d,
+                    j_model_kgm2=j_model_kgm2,
+                    position_source=position_source,
+                )
+                rows.append(
+                    {
+                        "source": label,
+                        "kind": kind,
+                        "params": params,
+                        "plant": plabel,
+                        "j_kgm2": j,
+                        "delay_samples": d,
+                        **m.summary(),
+                    }
+                )
     return rows
 
 
@@ -481,8 +524,10 @@ def main(argv: list[str] | None = None) -> int:
     from rich.console import Console
     from rich.table import Table
 
-    t = Table(title=f"Closed-loop least-damped mode: kp={args.kp:g} ki={args.ki:g} kd={args.kd:g}, "
-                    f"J_model=0.1, B=0.3925, dt={args.dt_s:g} s, theta fed back: {args.position_source}")
+    t = Table(
+        title=f"Closed-loop least-damped mode: kp={args.kp:g} ki={args.ki:g} kd={args.kd:g}, "
+        f"J_model=0.1, B=0.3925, dt={args.dt_s:g} s, theta fed back: {args.position_source}"
+    )
     t.add_column("velocity source")
     for plabel, _ in TABLE_PLANTS:
         for d in (0, 1):

@@ -154,7 +154,9 @@ class StateFilter(ABC):
 @realtime
 def _check_meas(theta_meas_rad: float, kind: str) -> None:
     if not math.isfinite(theta_meas_rad):
-        raise NonFiniteError(f"state filter {kind}: non-finite angle sample {theta_meas_rad!r}")  # hot: ok fault path
+        raise NonFiniteError(
+            f"state filter {kind}: non-finite angle sample {theta_meas_rad!r}"
+        )  # hot: ok fault path
 
 
 # ------------------------------------------------------------------------------------------------
@@ -256,8 +258,9 @@ def design_kalman_ca(
         bw = 25.0 if bandwidth_hz is None else bandwidth_hz
         bw = v.in_range("state_filter.bandwidth_hz", bw, 0.0, nyq, lo_open=True, hi_open=True, unit="Hz")
         accel_change_var = (2.0 * math.pi * bw) ** 6 * r * dt * dt
-    var = v.in_range("state_filter.accel_change_var", accel_change_var, 0.0, 1e30, lo_open=True,
-                     unit="(rad/s^2)^2")
+    var = v.in_range(
+        "state_filter.accel_change_var", accel_change_var, 0.0, 1e30, lo_open=True, unit="(rad/s^2)^2"
+    )
     f = np.array([[1.0, dt, 0.5 * dt * dt], [0.0, 1.0, dt], [0.0, 0.0, 1.0]])
     h = np.array([[1.0, 0.0, 0.0]])
     q = np.asarray(Q_discrete_white_noise(dim=3, dt=dt, var=var), dtype=float)
@@ -312,8 +315,24 @@ class KalmanCaFilter(StateFilter):
     """
 
     __slots__ = (
-        "design", "_p0", "_dt", "_h", "_q00", "_q01", "_q02", "_q11", "_q12", "_q22", "_r",
-        "_p00", "_p01", "_p02", "_p11", "_p12", "_p22", "n_coasted",
+        "design",
+        "_p0",
+        "_dt",
+        "_h",
+        "_q00",
+        "_q01",
+        "_q02",
+        "_q11",
+        "_q12",
+        "_q22",
+        "_r",
+        "_p00",
+        "_p01",
+        "_p02",
+        "_p11",
+        "_p12",
+        "_p22",
+        "n_coasted",
     )
 
     def __init__(
@@ -519,7 +538,9 @@ class KalmanCaSteadyFilter(StateFilter):
 # ------------------------------------------------------------------------------------------------
 # Pseudo-differentiator
 # ------------------------------------------------------------------------------------------------
-def pseudo_diff_coefficients(g_rad_s: float, dt_s: float, discretization: str = "matched") -> tuple[float, float]:
+def pseudo_diff_coefficients(
+    g_rad_s: float, dt_s: float, discretization: str = "matched"
+) -> tuple[float, float]:
     """(p, c) of the discrete stage v_k = p v_{k-1} + c (u_k - u_{k-1}) for g s/(s+g).
 
     Raises:
@@ -554,8 +575,17 @@ class PseudoDiffFilter(StateFilter):
         ConfigError: Invalid parameters.
     """
 
-    __slots__ = ("g_vel_rad_s", "g_acc_rad_s", "discretization", "_pv", "_cv", "_pa", "_ca", "_z_prev",
-                 "n_coasted")
+    __slots__ = (
+        "g_vel_rad_s",
+        "g_acc_rad_s",
+        "discretization",
+        "_pv",
+        "_cv",
+        "_pa",
+        "_ca",
+        "_z_prev",
+        "n_coasted",
+    )
 
     def __init__(
         self,
@@ -567,8 +597,12 @@ class PseudoDiffFilter(StateFilter):
     ) -> None:
         super().__init__("pseudo_diff", dt_s)
         hi = 20.0 / self.dt_s
-        self.g_vel_rad_s = v.in_range("state_filter.g_vel_rad_s", g_vel_rad_s, 0.0, hi, lo_open=True, unit="rad/s")
-        self.g_acc_rad_s = v.in_range("state_filter.g_acc_rad_s", g_acc_rad_s, 0.0, hi, lo_open=True, unit="rad/s")
+        self.g_vel_rad_s = v.in_range(
+            "state_filter.g_vel_rad_s", g_vel_rad_s, 0.0, hi, lo_open=True, unit="rad/s"
+        )
+        self.g_acc_rad_s = v.in_range(
+            "state_filter.g_acc_rad_s", g_acc_rad_s, 0.0, hi, lo_open=True, unit="rad/s"
+        )
         self.discretization = v.one_of("state_filter.discretization", discretization, DISCRETIZATIONS)
         self._pv, self._cv = pseudo_diff_coefficients(self.g_vel_rad_s, self.dt_s, discretization)
         self._pa, self._ca = pseudo_diff_coefficients(self.g_acc_rad_s, self.dt_s, discretization)
@@ -679,7 +713,9 @@ class StateFilterConfig:
             ConfigError: Naming ``source``, the key and the allowed values.
         """
         if not isinstance(data, Mapping):
-            raise ConfigError(f"expected a mapping, got {type(data).__name__}", key="state_filter", source=source)
+            raise ConfigError(
+                f"expected a mapping, got {type(data).__name__}", key="state_filter", source=source
+            )
         d = dict(data)
         kind = d.pop("kind", "pseudo_diff")
         cfg = cls(kind=kind, params=d)

@@ -55,14 +55,14 @@ def non_negative(key: str, value: Any, unit: str = "", source: str | None = None
     return in_range(key, value, 0.0, None, unit=unit, source=source)
 
 
-def integer(key: str, value: Any, lo: int | None = None, hi: int | None = None, source: str | None = None) -> int:
+def integer(
+    key: str, value: Any, lo: int | None = None, hi: int | None = None, source: str | None = None
+) -> int:
     """Return ``value`` as an int inside [lo, hi] or raise ConfigError."""
     if isinstance(value, bool) or not isinstance(value, int):
         raise ConfigError(f"expected an integer, got {value!r}", key=key, source=source)
     if (lo is not None and value < lo) or (hi is not None and value > hi):
-        raise ConfigError(
-            f"{value} is out of range", key=key, allowed=f"[{lo}, {hi}]", source=source
-        )
+        raise ConfigError(f"{value} is out of range", key=key, allowed=f"[{lo}, {hi}]", source=source)
     return value
 
 
@@ -86,7 +86,9 @@ def known_keys(section: str, data: Mapping[str, Any], allowed: set[str], source:
     """
     for key in data:
         if key not in allowed:
-            raise ConfigError("unknown key", key=f"{section}.{key}", allowed=", ".join(sorted(allowed)), source=source)
+            raise ConfigError(
+                "unknown key", key=f"{section}.{key}", allowed=", ".join(sorted(allowed)), source=source
+            )
 
 
 def dataclass_from_mapping(cls: Any, data: Any, key: str, source: str | None = None) -> Any:
@@ -111,7 +113,9 @@ def dataclass_from_mapping(cls: Any, data: Any, key: str, source: str | None = N
     names = {f.name for f in fields(cls)}
     unknown = sorted(set(data) - names)
     if unknown:
-        raise ConfigError(f"unknown key(s) {unknown}", key=key, allowed=", ".join(sorted(names)), source=source)
+        raise ConfigError(
+            f"unknown key(s) {unknown}", key=key, allowed=", ".join(sorted(names)), source=source
+        )
     make: Any = cls  # a dataclass type (is_dataclass also accepts an instance: then TypeError below)
     try:
         return make(**dict(data))

@@ -167,8 +167,15 @@ class FormDialog(ModalScreen[dict | None]):
                     yield Label(Text(label))
                     yield Input(value=initial, id=f"field-{key}")
             yield Static("", id="dialog-error")
-            yield Label(Text.assemble(("Enter", "bold"), " = send   ", ("Esc", "bold"), " = cancel   ",
-                                      (ESTOP_HINT, "bold reverse")))
+            yield Label(
+                Text.assemble(
+                    ("Enter", "bold"),
+                    " = send   ",
+                    ("Esc", "bold"),
+                    " = cancel   ",
+                    (ESTOP_HINT, "bold reverse"),
+                )
+            )
 
     def on_mount(self) -> None:
         self.query(Input).first().focus()
@@ -224,8 +231,11 @@ class ConfirmDialog(ModalScreen[bool]):
                                background: $panel; }
     """
 
-    BINDINGS = [Binding("y", "answer(True)", "yes"), Binding("n", "answer(False)", "no"),
-                Binding("escape", "answer(False)", "no")]
+    BINDINGS = [
+        Binding("y", "answer(True)", "yes"),
+        Binding("n", "answer(False)", "no"),
+        Binding("escape", "answer(False)", "no"),
+    ]
 
     def __init__(self, question: str) -> None:
         super().__init__()
@@ -234,8 +244,11 @@ class ConfirmDialog(ModalScreen[bool]):
     def compose(self) -> ComposeResult:
         with Vertical():
             yield Static(Text(self.question, style="bold"), id="question")
-            yield Label(Text.assemble(("[y]", "bold"), " yes   ", ("[n]", "bold"), " no   ",
-                                      (ESTOP_HINT, "bold reverse")))
+            yield Label(
+                Text.assemble(
+                    ("[y]", "bold"), " yes   ", ("[n]", "bold"), " no   ", (ESTOP_HINT, "bold reverse")
+                )
+            )
 
     def action_answer(self, yes: bool) -> None:
         self.dismiss(yes)
@@ -256,11 +269,22 @@ class HistoryScreen(Screen[None]):
         self.lines = lines
 
     def compose(self) -> ComposeResult:
-        yield Static(Text(f"MESSAGE HISTORY ({len(self.lines)} messages, oldest first)", style="bold"),
-                     id="history-title")
+        yield Static(
+            Text(f"MESSAGE HISTORY ({len(self.lines)} messages, oldest first)", style="bold"),
+            id="history-title",
+        )
         yield RichLog(id="history-log", wrap=True, markup=False, highlight=False)
-        yield Static(Text.assemble(("[F1]", "bold reverse"), " E-STOP  ", ("[h]/[Esc]", "bold"), " back  ",
-                                   ("[↑↓ PgUp PgDn]", "bold"), " scroll"), id="history-keys")
+        yield Static(
+            Text.assemble(
+                ("[F1]", "bold reverse"),
+                " E-STOP  ",
+                ("[h]/[Esc]", "bold"),
+                " back  ",
+                ("[↑↓ PgUp PgDn]", "bold"),
+                " scroll",
+            ),
+            id="history-keys",
+        )
 
     def on_mount(self) -> None:
         widget = self.query_one(RichLog)
@@ -393,8 +417,12 @@ class DashboardApp(App[int]):
         screen is the dialog, not the main one), start the link and the 10 Hz refresh."""
         main = self.main
         assert main is not None
-        self._widgets = {w.id: w for w in main.query("#top, #state, #middle, #exercise, #estimates, "
-                                                      "#loop, #bus, #messages, #plot, #keys")}
+        self._widgets = {
+            w.id: w
+            for w in main.query(
+                "#top, #state, #middle, #exercise, #estimates, #loop, #bus, #messages, #plot, #keys"
+            )
+        }
         self._update_keys()
         self.link.start()
         self.set_interval(0.1, self._refresh)
@@ -499,8 +527,11 @@ class DashboardApp(App[int]):
             if len(shown) + len(lines) > rows:
                 break
             shown = lines + shown
-        return Text("\n".join(shown) if shown else "no command sent yet  ([h] message history)", no_wrap=True,
-                    overflow="ellipsis")
+        return Text(
+            "\n".join(shown) if shown else "no command sent yet  ([h] message history)",
+            no_wrap=True,
+            overflow="ellipsis",
+        )
 
     def _render_top(self, status: Any, snap: Mapping[str, Any] | None) -> None:
         phase = status.phase
@@ -508,7 +539,9 @@ class DashboardApp(App[int]):
         if phase in (LinkPhase.CONNECTING, LinkPhase.LOST, LinkPhase.CLOSED):
             # not connected: what, the hint, and why -- wrapped so it fits any width (80 columns)
             age = time.monotonic() - status.since_s
-            label = " CONNECTING " if phase == LinkPhase.CONNECTING and not status.last_error else " LINK LOST "
+            label = (
+                " CONNECTING " if phase == LinkPhase.CONNECTING and not status.last_error else " LINK LOST "
+            )
             if status.connections == 0:
                 label = " NO CONNECTION " if status.last_error else " CONNECTING "
             head = Text(no_wrap=True, overflow="ellipsis")
@@ -537,7 +570,9 @@ class DashboardApp(App[int]):
     def _on_link_change(self, change: LinkChange) -> None:
         st = change.status
         if st.phase == LinkPhase.CONNECTED:
-            self._say("LINK connected" + (" (reconnected)" if st.connections > 1 else "") + f" to {st.socket_path}")
+            self._say(
+                "LINK connected" + (" (reconnected)" if st.connections > 1 else "") + f" to {st.socket_path}"
+            )
         elif st.phase == LinkPhase.LOST and st.attempts <= 1:
             self._say(f"LINK LOST: {st.last_error} - {SERVICE_HINT}")
         elif st.phase == LinkPhase.SILENT:
@@ -555,7 +590,9 @@ class DashboardApp(App[int]):
                 for key in ("html", "pdf"):
                     if msg.get(key):
                         self.reports.append(Path(str(msg[key])))
-                self._say(f"REPORT ready for {msg.get('patient_id')}: {msg.get('html')} (PDF: {msg.get('pdf')})")
+                self._say(
+                    f"REPORT ready for {msg.get('patient_id')}: {msg.get('html')} (PDF: {msg.get('pdf')})"
+                )
             else:
                 self._say(f"REPORT FAILED for {msg.get('patient_id')}: {msg.get('error')}")
         elif kind == "note":
@@ -630,9 +667,12 @@ class DashboardApp(App[int]):
         if self._exercise_active() or state not in ("HOLDING", "ENABLING"):
             self._send("stop_exercise")
             return
-        self._confirm("No exercise is running: stop LOWERS THE ARM to the rest position and SWITCHES THE DRIVE "
-                      "OFF. Lower the arm now?", lambda: self._send("stop_exercise", shown="(lower the arm, drive off)"),
-                      "stop (the arm stays held)")
+        self._confirm(
+            "No exercise is running: stop LOWERS THE ARM to the rest position and SWITCHES THE DRIVE "
+            "OFF. Lower the arm now?",
+            lambda: self._send("stop_exercise", shown="(lower the arm, drive off)"),
+            "stop (the arm stays held)",
+        )
 
     def action_ack(self) -> None:
         self._send("ack_fault")
@@ -640,8 +680,12 @@ class DashboardApp(App[int]):
     def action_end_session(self) -> None:
         """``m``: ends the session (the service writes the report); asks first while an exercise runs."""
         if self._exercise_active():
-            self._confirm("The exercise is still RUNNING. End the session now? (The exercise goes on; "
-                          "stop it with [t].)", lambda: self._send("end_session"), "end session")
+            self._confirm(
+                "The exercise is still RUNNING. End the session now? (The exercise goes on; "
+                "stop it with [t].)",
+                lambda: self._send("end_session"),
+                "end session",
+            )
             return
         self._send("end_session")
 
@@ -664,11 +708,33 @@ class DashboardApp(App[int]):
         period = num(ex.get("period_s"))
         lo, hi = num(ex.get("rom_min_rad")), num(ex.get("rom_max_rad"))
         fields = [
-            ("from_deg", "range of motion from [°]", "" if lo is None else f"{math.degrees(lo):.0f}", "float",
-             -90.0, 120.0, "°"),
-            ("to_deg", "range of motion to [°]", "" if hi is None else f"{math.degrees(hi):.0f}", "float",
-             -90.0, 120.0, "°"),
-            ("period_s", "time per repetition [s]", "" if period is None else f"{period:g}", "float", 0.5, 60.0, " s"),
+            (
+                "from_deg",
+                "range of motion from [°]",
+                "" if lo is None else f"{math.degrees(lo):.0f}",
+                "float",
+                -90.0,
+                120.0,
+                "°",
+            ),
+            (
+                "to_deg",
+                "range of motion to [°]",
+                "" if hi is None else f"{math.degrees(hi):.0f}",
+                "float",
+                -90.0,
+                120.0,
+                "°",
+            ),
+            (
+                "period_s",
+                "time per repetition [s]",
+                "" if period is None else f"{period:g}",
+                "float",
+                0.5,
+                60.0,
+                " s",
+            ),
             ("repetitions", "repetitions", "" if reps is None else str(int(reps)), "int", 1, 1000, ""),
         ]
 
@@ -704,8 +770,16 @@ class DashboardApp(App[int]):
 
     def action_support(self) -> None:
         level = num(self._snapshot().get("support_level"))
-        fields = [("level_pct", "gravity support [%]", "" if level is None else f"{100 * level:.0f}", "float",
-                   *SUPPORT_PCT_RANGE, " %")]
+        fields = [
+            (
+                "level_pct",
+                "gravity support [%]",
+                "" if level is None else f"{100 * level:.0f}",
+                "float",
+                *SUPPORT_PCT_RANGE,
+                " %",
+            )
+        ]
 
         def done(values: dict | None) -> None:
             if values:
@@ -715,8 +789,10 @@ class DashboardApp(App[int]):
         self.push_screen(FormDialog("Gravity support level (0-100 %)", fields), done)
 
     def action_new_session(self) -> None:
-        fields = [("patient_id", "patient ID (pseudonym)", self.patient_id or "", "str"),
-                  ("therapist", "therapist (optional)", "", "str")]
+        fields = [
+            ("patient_id", "patient ID (pseudonym)", self.patient_id or "", "str"),
+            ("therapist", "therapist (optional)", "", "str"),
+        ]
 
         def done(values: dict | None) -> None:
             if values and values.get("patient_id"):
@@ -748,5 +824,14 @@ class DashboardApp(App[int]):
         self.push_screen(FormDialog("Patient-reported pain (0-10)", fields), done)
 
 
-__all__ = ["ConfirmDialog", "DashboardApp", "ESTOP_KEY", "FormDialog", "HistoryScreen", "KEYS_SHOWN",
-           "KEY_COMMANDS", "MainScreen", "SERVICE_HINT"]
+__all__ = [
+    "ConfirmDialog",
+    "DashboardApp",
+    "ESTOP_KEY",
+    "FormDialog",
+    "HistoryScreen",
+    "KEYS_SHOWN",
+    "KEY_COMMANDS",
+    "MainScreen",
+    "SERVICE_HINT",
+]

@@ -20,19 +20,37 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Add the dashboard's options to ``parser``."""
     from hil.dashboard.client import default_socket_path  # noqa: PLC0415
 
-    parser.add_argument("--socket", metavar="PATH", default=None,
-                        help=f"the service's control socket (default: {default_socket_path()})")
-    parser.add_argument("--patient", metavar="ID", default=None,
-                        help="pseudonymous patient ID: starts a session for it if none is open")
-    parser.add_argument("--rate-hz", type=float, default=20.0,
-                        help="snapshot rate to subscribe at, 1..50 Hz (default 20)")
-    parser.add_argument("--view", choices=("clinician", "engineer"), default="clinician",
-                        help="the view to start in (default clinician; the key v switches)")
-    parser.add_argument("--window-s", type=float, default=10.0,
-                        help="time span of the angle plot, s (default 10)")
-    parser.add_argument("--nice", type=int, default=10,
-                        help="raise the dashboard's nice value by this much (0..19, default 10): on a "
-                             "small machine the loop gets the CPU first")
+    parser.add_argument(
+        "--socket",
+        metavar="PATH",
+        default=None,
+        help=f"the service's control socket (default: {default_socket_path()})",
+    )
+    parser.add_argument(
+        "--patient",
+        metavar="ID",
+        default=None,
+        help="pseudonymous patient ID: starts a session for it if none is open",
+    )
+    parser.add_argument(
+        "--rate-hz", type=float, default=20.0, help="snapshot rate to subscribe at, 1..50 Hz (default 20)"
+    )
+    parser.add_argument(
+        "--view",
+        choices=("clinician", "engineer"),
+        default="clinician",
+        help="the view to start in (default clinician; the key v switches)",
+    )
+    parser.add_argument(
+        "--window-s", type=float, default=10.0, help="time span of the angle plot, s (default 10)"
+    )
+    parser.add_argument(
+        "--nice",
+        type=int,
+        default=10,
+        help="raise the dashboard's nice value by this much (0..19, default 10): on a "
+        "small machine the loop gets the CPU first",
+    )
 
 
 def run(args: argparse.Namespace) -> int:

@@ -341,7 +341,9 @@ class ServiceLink:
             status = self._status
         self._inbox.put(LinkChange(status))
 
-    def _finish(self, pending: _Pending, *, reply: Reply | None = None, error: Exception | None = None) -> None:
+    def _finish(
+        self, pending: _Pending, *, reply: Reply | None = None, error: Exception | None = None
+    ) -> None:
         if pending.future.done():
             return
         if reply is not None:
@@ -365,7 +367,9 @@ class ServiceLink:
                 if sock is not None:
                     sock.close()
                 self._fail_outbox(f"not connected: {err}")
-                self._set_phase(LinkPhase.LOST, error=f"cannot connect to {self.socket_path}: {err.strerror or err}")
+                self._set_phase(
+                    LinkPhase.LOST, error=f"cannot connect to {self.socket_path}: {err.strerror or err}"
+                )
                 self._closing.wait(delay_s)
                 delay_s = min(self.retry_max_s, delay_s * 2)
                 continue
@@ -389,8 +393,14 @@ class ServiceLink:
         self._fail_outbox("dashboard closing")
         with self._lock:
             old = self._status
-            self._status = LinkStatus(LinkPhase.CLOSED, self.socket_path, time.monotonic(), old.attempts,
-                                      old.connections, old.last_error)
+            self._status = LinkStatus(
+                LinkPhase.CLOSED,
+                self.socket_path,
+                time.monotonic(),
+                old.attempts,
+                old.connections,
+                old.last_error,
+            )
 
     def _fail_outbox(self, why: str) -> None:
         while True:
@@ -426,10 +436,13 @@ class ServiceLink:
                 # reply deadlines
                 for req_id in [i for i, p in pending.items() if p.deadline_s <= now]:
                     p = pending.pop(req_id)
-                    self._finish(p, error=HilTimeoutError(
-                        f"no reply to {p.cmd!r} within {self.reply_timeout_s:g} s"))
+                    self._finish(
+                        p, error=HilTimeoutError(f"no reply to {p.cmd!r} within {self.reply_timeout_s:g} s")
+                    )
                     if p.internal:
-                        raise HilTimeoutError(f"service did not answer subscribe within {self.reply_timeout_s:g} s")
+                        raise HilTimeoutError(
+                            f"service did not answer subscribe within {self.reply_timeout_s:g} s"
+                        )
                 # liveness
                 with self._lock:
                     silent_s = now - self._snapshot_rx_s

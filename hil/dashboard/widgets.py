@@ -186,8 +186,14 @@ def format_exercise(snapshot: Mapping[str, Any] | None, rom: RomTracker | None =
     span = fmt_deg(hi - lo, ".1f") if lo is not None and hi is not None else MISSING
     return _join(
         [
-            _line(("EXERCISE ", "bold"), (status, "bold"), "  reps ", (reps, "bold"), "  ",
-                  fmt_duration(ex.get("elapsed_s"))),
+            _line(
+                ("EXERCISE ", "bold"),
+                (status, "bold"),
+                "  reps ",
+                (reps, "bold"),
+                "  ",
+                fmt_duration(ex.get("elapsed_s")),
+            ),
             _line("ROM achieved ", fmt_deg(lo), "..", fmt_deg(hi), " (", (span, "bold"), ")"),
             _line(
                 "plan: amp ",
@@ -293,13 +299,19 @@ def format_bus(snapshot: Mapping[str, Any] | None) -> Text:
     fault_text = str(bus.get("fault_text") or "")
     if code:
         hex_code = f"0x{int(code):04X}"
-        fault = (f"FAULT {fault_text}" if fault_text.upper().startswith(hex_code.upper())
-                 else f"FAULT {hex_code} {fault_text}".strip(), "bold")
+        fault = (
+            f"FAULT {fault_text}"
+            if fault_text.upper().startswith(hex_code.upper())
+            else f"FAULT {hex_code} {fault_text}".strip(),
+            "bold",
+        )
     else:
         fault = ("none", "")
     return _join(
         [
-            _line(("BUS ", "bold"), "drive ", (str(bus.get("drive_phase") or MISSING), "bold"), " sw ", sw_text),
+            _line(
+                ("BUS ", "bold"), "drive ", (str(bus.get("drive_phase") or MISSING), "bold"), " sw ", sw_text
+            ),
             _line(
                 "heartbeat ",
                 fmt(bus.get("heartbeat_age_s"), ".2f", "s"),
@@ -572,8 +584,14 @@ def format_state_clinical(snapshot: Mapping[str, Any] | None, *, state: str | No
         return _line(("STATE ", "bold"), (MISSING, "bold"), "  (no data from the service yet)")
     st = (state or str((snapshot or {}).get("state") or MISSING)).upper()
     reason = str((snapshot or {}).get("state_reason") or "")
-    return _line(("STATE ", "bold"), (f" {st} ", STATE_STYLES.get(st, "bold")), "  ", STATE_MEANING.get(st, ""),
-                 ("  why: ", "bold"), reason or MISSING)
+    return _line(
+        ("STATE ", "bold"),
+        (f" {st} ", STATE_STYLES.get(st, "bold")),
+        "  ",
+        STATE_MEANING.get(st, ""),
+        ("  why: ", "bold"),
+        reason or MISSING,
+    )
 
 
 def exercise_reps(snapshot: Mapping[str, Any] | None) -> tuple[int | None, int | None, bool]:
@@ -595,9 +613,13 @@ def format_feedback(snapshot: Mapping[str, Any] | None) -> Text | None:
         return None
     age = num(fb.get("age_s"))
     if fb.get("fresh", True):
-        return _line("sensor feedback ", ("live", "bold"), f" ({age * 1000:.0f} ms)" if age is not None else "")
-    return _line(("sensor feedback STALE", "bold reverse"), f" {age:.2f} s old, extrapolated" if age is not None
-                 else " (extrapolated)")
+        return _line(
+            "sensor feedback ", ("live", "bold"), f" ({age * 1000:.0f} ms)" if age is not None else ""
+        )
+    return _line(
+        ("sensor feedback STALE", "bold reverse"),
+        f" {age:.2f} s old, extrapolated" if age is not None else " (extrapolated)",
+    )
 
 
 def format_exercise_clinical(snapshot: Mapping[str, Any] | None, rom: RomTracker | None = None) -> Text:
@@ -608,19 +630,26 @@ def format_exercise_clinical(snapshot: Mapping[str, Any] | None, rom: RomTracker
     reps = f"{MISSING if done is None else done} of {MISSING if planned is None else planned}"
     lo = rom.min_rad if rom is not None else None
     hi = rom.max_rad if rom is not None else None
-    achieved = (f"{fmt_deg(lo, '+.0f')} to {fmt_deg(hi, '+.0f')}" if lo is not None and hi is not None else MISSING)
+    achieved = (
+        f"{fmt_deg(lo, '+.0f')} to {fmt_deg(hi, '+.0f')}" if lo is not None and hi is not None else MISSING
+    )
     span = fmt_deg(hi - lo, ".1f") if lo is not None and hi is not None else ""
     plo, phi = num(ex.get("rom_min_rad")), num(ex.get("rom_max_rad"))
-    planned_rng = (f"{fmt_deg(plo, '+.0f')} to {fmt_deg(phi, '+.0f')}" if plo is not None and phi is not None
-                   else MISSING)
+    planned_rng = (
+        f"{fmt_deg(plo, '+.0f')} to {fmt_deg(phi, '+.0f')}"
+        if plo is not None and phi is not None
+        else MISSING
+    )
     pspan = fmt_deg(phi - plo, ".0f") if plo is not None and phi is not None else ""
-    return _join([
-        _line(("EXERCISE ", "bold"), (status, "bold"), "  ", fmt_duration(ex.get("elapsed_s"))),
-        _line("repetitions ", (reps, "bold"), " (last exercise)" if last else ""),
-        _line("range achieved ", (achieved, "bold"), f" ({span})" if span else ""),
-        _line("planned range  ", planned_rng, f" ({pspan})" if pspan else ""),
-        _line("time per repetition ", fmt(ex.get("period_s"), ".3g", "s")),
-    ])
+    return _join(
+        [
+            _line(("EXERCISE ", "bold"), (status, "bold"), "  ", fmt_duration(ex.get("elapsed_s"))),
+            _line("repetitions ", (reps, "bold"), " (last exercise)" if last else ""),
+            _line("range achieved ", (achieved, "bold"), f" ({span})" if span else ""),
+            _line("planned range  ", planned_rng, f" ({pspan})" if pspan else ""),
+            _line("time per repetition ", fmt(ex.get("period_s"), ".3g", "s")),
+        ]
+    )
 
 
 def format_support_clinical(snapshot: Mapping[str, Any] | None) -> Text:

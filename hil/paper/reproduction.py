@@ -58,14 +58,24 @@ DEFAULT_T_AFTER_S = (1.222, 3.003)
 
 PAPER_TABLE_III: dict[str, dict[str, float]] = {
     "adaline": {
-        "j_h_median": 0.03625, "j_h_err_pct": 1.08, "j_h_iqr": 0.0004,
-        "g_h_median": 2.6791, "g_h_err_pct": 0.20, "g_h_iqr": 0.0015,
-        "t_settle_s": 3.186, "max_err_pct_after_3.003": 8.31,
+        "j_h_median": 0.03625,
+        "j_h_err_pct": 1.08,
+        "j_h_iqr": 0.0004,
+        "g_h_median": 2.6791,
+        "g_h_err_pct": 0.20,
+        "g_h_iqr": 0.0015,
+        "t_settle_s": 3.186,
+        "max_err_pct_after_3.003": 8.31,
     },
     "rls": {
-        "j_h_median": 0.03250, "j_h_err_pct": 0.01, "j_h_iqr": 0.0000125,
-        "g_h_median": 2.6731, "g_h_err_pct": 0.02, "g_h_iqr": 0.0000675,
-        "t_settle_s": 1.827, "max_err_pct_after_1.222": 6.96,
+        "j_h_median": 0.03250,
+        "j_h_err_pct": 0.01,
+        "j_h_iqr": 0.0000125,
+        "g_h_median": 2.6731,
+        "g_h_err_pct": 0.02,
+        "g_h_iqr": 0.0000675,
+        "t_settle_s": 1.827,
+        "max_err_pct_after_1.222": 6.96,
     },
 }
 """Table III and the text of Section III (IQRs, maximum errors), as printed in the paper."""
@@ -179,9 +189,12 @@ class Reproduction:
                     "(current_noise_std_a) + current quantum; state filter gives theta/dtheta (controller, RTOB) "
                     "and ddtheta (regressor)"
                 ),
-                "initial_weights": "same for every method in a run: " + (
+                "initial_weights": "same for every method in a run: "
+                + (
                     "hil.core.anthropometry.generate_patients(1, seed)[0] (Winter Table 4.1 forearm + hand of a random "
-                    "adult)" if self.cfg.init == "anthropometric" else self.cfg.init
+                    "adult)"
+                    if self.cfg.init == "anthropometric"
+                    else self.cfg.init
                 ),
                 "aggregation": {
                     "median_iqr": "over runs, of the estimate at the end of the run; IQR = numpy linear q75 - q25",
@@ -214,7 +227,10 @@ class Reproduction:
                 "t_settle_by_definition_s": r.t_def,
                 "t_settle_per_parameter_s": r.t_param,
                 "t_settle_mean_by_definition_s": {k: self._t_mean(v) for k, v in r.t_def.items()},
-                "iqr_matlab_rule": {"j_h": m.iqr(r.j_final, method="matlab"), "g_h": m.iqr(r.g_final, method="matlab")},
+                "iqr_matlab_rule": {
+                    "j_h": m.iqr(r.j_final, method="matlab"),
+                    "g_h": m.iqr(r.g_final, method="matlab"),
+                },
                 "max_err_pct_after": r.max_after,
                 "diverged": r.diverged,
                 "rejected_samples": r.rejected,
@@ -251,7 +267,9 @@ class Reproduction:
         for name, doc in (("table3.json", self.table3()), ("details.json", self.details())):
             p = out / name
             tmp = p.with_suffix(".json.tmp")
-            tmp.write_text(json.dumps(doc, indent=2, allow_nan=False, default=_json_default) + "\n", encoding="utf-8")
+            tmp.write_text(
+                json.dumps(doc, indent=2, allow_nan=False, default=_json_default) + "\n", encoding="utf-8"
+            )
             tmp.replace(p)
             paths.append(p)
         if figures:
@@ -267,8 +285,16 @@ class Reproduction:
             t = table[name]
             r = self.per_method[name] if name in self.per_method else self.oracle[name]
             never = sum(x is None for x in r.t_2pct)
-            t2 = "never" if t["t_2pct_s_mean"] is None else f"{t['t_2pct_s_mean']:.3f}" + (f" ({never} unsettled)" if never else "")
-            label = name + (" (best)" if name == best else "") + (" (limit: true states)" if name in self.oracle else "")
+            t2 = (
+                "never"
+                if t["t_2pct_s_mean"] is None
+                else f"{t['t_2pct_s_mean']:.3f}" + (f" ({never} unsettled)" if never else "")
+            )
+            label = (
+                name
+                + (" (best)" if name == best else "")
+                + (" (limit: true states)" if name in self.oracle else "")
+            )
             rows.append(
                 [
                     label,
@@ -296,7 +322,8 @@ class Reproduction:
                         f"{p['g_h_iqr']:.2e}",
                         "-",
                         f"{p['t_settle_s']:.3f}",
-                        "after " + ", ".join(f"{k.split('_')[-1]} s: {p[k]}" for k in p if k.startswith("max_err")),
+                        "after "
+                        + ", ".join(f"{k.split('_')[-1]} s: {p[k]}" for k in p if k.startswith("max_err")),
                     ]
                 )
         for kind, fits in self.batch.items():
@@ -320,8 +347,16 @@ class Reproduction:
         return rows
 
     MARKDOWN_HEADER = (
-        "method", "J_H median", "J_H %err", "J_H IQR", "g_h median", "g_h %err", "g_h IQR",
-        "t_2% mean (s)", "t_stepinfo mean (s)", "max %err after t",
+        "method",
+        "J_H median",
+        "J_H %err",
+        "J_H IQR",
+        "g_h median",
+        "g_h %err",
+        "g_h IQR",
+        "t_2% mean (s)",
+        "t_stepinfo mean (s)",
+        "max %err after t",
     )
 
     def markdown(self) -> str:
@@ -349,8 +384,13 @@ def _json_default(o: Any) -> Any:
     raise TypeError(f"not JSON serialisable: {type(o).__name__}")
 
 
-def evaluate_run(r: RunResult, truth: tuple[float, float], t_after_s: Sequence[float], store: dict[str, MethodRuns],
-                 estimates: dict[str, tuple[np.ndarray, np.ndarray]] | None = None) -> None:
+def evaluate_run(
+    r: RunResult,
+    truth: tuple[float, float],
+    t_after_s: Sequence[float],
+    store: dict[str, MethodRuns],
+    estimates: dict[str, tuple[np.ndarray, np.ndarray]] | None = None,
+) -> None:
     """Add one run's metrics for every method (or every trajectory of ``estimates``) to ``store``."""
     j_true, g_true = truth
     for name, (j, g) in (r.estimates if estimates is None else estimates).items():
@@ -363,9 +403,13 @@ def evaluate_run(r: RunResult, truth: tuple[float, float], t_after_s: Sequence[f
                 m.joint_settling_time(r.t_s, [j, g], definition=d, truths=[j_true, g_true])
             )
             for pname, est, tv in (("j_h", j, j_true), ("g_h", g, g_true)):
-                mr.t_param.setdefault(f"{d}/{pname}", []).append(m.settling_time(r.t_s, est, definition=d, truth=tv))
+                mr.t_param.setdefault(f"{d}/{pname}", []).append(
+                    m.settling_time(r.t_s, est, definition=d, truth=tv)
+                )
         for ta in t_after_s:
-            mr.max_after.setdefault(_t_key(ta), []).append(m.max_error_pct_after(r.t_s, [j, g], [j_true, g_true], ta))
+            mr.max_after.setdefault(_t_key(ta), []).append(
+                m.max_error_pct_after(r.t_s, [j, g], [j_true, g_true], ta)
+            )
         mr.diverged.append(r.diverged.get(name, False))
         mr.rejected.append(r.rejected.get(name, 0))
 
@@ -412,7 +456,9 @@ def run_reproduction(
         batch["raw"].append(batch_least_squares(r.ddtheta_used, c, r.y_nm))
         batch["phase_consistent"].append(
             batch_least_squares(
-                lowpass_array(r.ddtheta_used, cfg.g_rec_rad_s, cfg.dt_s), lowpass_array(c, cfg.g_rec_rad_s, cfg.dt_s), r.y_nm
+                lowpass_array(r.ddtheta_used, cfg.g_rec_rad_s, cfg.dt_s),
+                lowpass_array(c, cfg.g_rec_rad_s, cfg.dt_s),
+                r.y_nm,
             )
         )
         kept.append(r if i == 0 else _thin(r))
@@ -449,10 +495,23 @@ def _thin(r: RunResult) -> RunResult:
     """Keep only what the figures need from runs other than the first."""
     empty = np.empty(0)
     return RunResult(
-        seed=r.seed, t_s=r.t_s, theta_rad=empty, dtheta_rad_s=empty, ddtheta_rad_s2=empty, theta_ref_rad=empty,
-        current_a=empty, current_meas_a=empty, theta_meas_rad=empty, ddtheta_used=empty, y_nm=empty,
-        reaction_true_nm=empty, estimates=r.estimates, errors_nm=r.errors_nm, initial=r.initial,
-        diverged=r.diverged, rejected=r.rejected,
+        seed=r.seed,
+        t_s=r.t_s,
+        theta_rad=empty,
+        dtheta_rad_s=empty,
+        ddtheta_rad_s2=empty,
+        theta_ref_rad=empty,
+        current_a=empty,
+        current_meas_a=empty,
+        theta_meas_rad=empty,
+        ddtheta_used=empty,
+        y_nm=empty,
+        reaction_true_nm=empty,
+        estimates=r.estimates,
+        errors_nm=r.errors_nm,
+        initial=r.initial,
+        diverged=r.diverged,
+        rejected=r.rejected,
     )
 
 
@@ -531,8 +590,10 @@ def write_figures(rep: Reproduction, out: Path) -> list[Path]:
         a.set_xticks(range(1, len(names) + 1), names, rotation=20)
         a.set_xlabel("estimator")
         a.legend(loc="best", fontsize=8)
-    fig.suptitle(f"Fig. 10 analogue: final estimates over n = {len(rep.seeds)} runs ({scen}); "
-                 "box = IQR, line = median, whiskers = min/max")
+    fig.suptitle(
+        f"Fig. 10 analogue: final estimates over n = {len(rep.seeds)} runs ({scen}); "
+        "box = IQR, line = median, whiskers = min/max"
+    )
     fig.tight_layout()
     paths.append(_save(fig, out / "fig10_boxplots.png"))
 
@@ -541,7 +602,7 @@ def write_figures(rep: Reproduction, out: Path) -> list[Path]:
         j, g = ex.estimates[name]
         ax[0].plot(t, m.error_pct(j, j_true), lw=0.8, label=name)
         ax[1].plot(t, m.error_pct(g, g_true), lw=0.8, label=name)
-    for name, (j, g) in (rep.oracle_runs[0].items() if rep.oracle_runs else ()):
+    for name, (j, g) in rep.oracle_runs[0].items() if rep.oracle_runs else ():
         ax[0].plot(t, m.error_pct(j, j_true), "--", lw=0.9, label=name + " (limit)")
         ax[1].plot(t, m.error_pct(g, g_true), "--", lw=0.9, label=name + " (limit)")
     for a, lab in ((ax[0], "J_H error (%)"), (ax[1], "g_h error (%)")):
@@ -564,4 +625,12 @@ def _save(fig: Any, path: Path) -> Path:
     return path
 
 
-__all__ = ["PAPER_TABLE_III", "DEFAULT_T_AFTER_S", "Reproduction", "MethodRuns", "run_reproduction", "evaluate_run", "write_figures"]
+__all__ = [
+    "PAPER_TABLE_III",
+    "DEFAULT_T_AFTER_S",
+    "Reproduction",
+    "MethodRuns",
+    "run_reproduction",
+    "evaluate_run",
+    "write_figures",
+]

@@ -248,9 +248,14 @@ def _make_trajectory(cfg: SimConfig) -> tuple[Any, float]:
 
         reps = max(1, int(math.ceil(cfg.duration_s / cfg.period_s)) + 1)
         return IdentificationTrajectory(
-            rom_min_rad=cfg.centre_rad - cfg.amplitude_rad, rom_max_rad=cfg.centre_rad + cfg.amplitude_rad,
-            max_speed_rad_s=cfg.ident_max_speed_rad_s, max_accel_rad_s2=cfg.ident_max_accel_rad_s2,
-            period_s=cfg.period_s, harmonics=cfg.ident_harmonics, repetitions=reps, ramp_s=cfg.ident_ramp_s,
+            rom_min_rad=cfg.centre_rad - cfg.amplitude_rad,
+            rom_max_rad=cfg.centre_rad + cfg.amplitude_rad,
+            max_speed_rad_s=cfg.ident_max_speed_rad_s,
+            max_accel_rad_s2=cfg.ident_max_accel_rad_s2,
+            period_s=cfg.period_s,
+            harmonics=cfg.ident_harmonics,
+            repetitions=reps,
+            ramp_s=cfg.ident_ramp_s,
         ), 0.0
     offset = 0.25 * cfg.period_s if cfg.ramp_s == 0.0 else 0.0
     reps = max(1, int(math.ceil((cfg.duration_s + offset) / cfg.period_s)) + 1)
@@ -334,7 +339,9 @@ def simulate_run(cfg: SimConfig, seed: int) -> RunResult:
     g_h = cfg.patient.g_h_nm
     j_h = cfg.patient.j_h_kgm2
 
-    cols = {k: np.empty(n) for k in ("t", "th", "w", "a", "ref", "i", "im", "thm", "au", "y", "yt", "yo", "ddr")}
+    cols = {
+        k: np.empty(n) for k in ("t", "th", "w", "a", "ref", "i", "im", "thm", "au", "y", "yt", "yo", "ddr")
+    }
     est_j = [np.empty(n) for _ in ests]
     est_g = [np.empty(n) for _ in ests]
     est_e = [np.empty(n) for _ in ests]

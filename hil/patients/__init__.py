@@ -1,2 +1,1 @@
-"""Patients: the pseudonymous parameter history (store) and ``hil patients``.
-"""
+"""Patients: the pseudonymous parameter history (store) and ``hil patients``."""

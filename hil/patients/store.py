@@ -249,10 +249,14 @@ class SessionProgress:
             ConfigError: A field is missing or invalid, or the version is unknown.
         """
         if d.get("v") != PROGRESS_VERSION:
-            raise ConfigError(f"unknown record version {d.get('v')!r}", key="v", allowed=str(PROGRESS_VERSION))
+            raise ConfigError(
+                f"unknown record version {d.get('v')!r}", key="v", allowed=str(PROGRESS_VERSION)
+            )
         try:
             pain = d.get("pain")
-            if pain is not None and (isinstance(pain, bool) or not isinstance(pain, int) or not 0 <= pain <= 10):
+            if pain is not None and (
+                isinstance(pain, bool) or not isinstance(pain, int) or not 0 <= pain <= 10
+            ):
                 raise ConfigError(f"{pain!r} is not a 0-10 rating", key="pain")
             return cls(
                 patient_id=validate_patient_id(d["patient_id"]),
@@ -277,12 +281,21 @@ class SessionProgress:
 def progress_from_summary(s: Any, session_file: str) -> SessionProgress:
     """A :class:`SessionProgress` from a :class:`hil.service.report.SessionSummary`."""
     return SessionProgress(
-        patient_id=validate_patient_id(s.patient_id), started_at=_timestamp("started_at", s.started_at),
-        ended_at=_timestamp("ended_at", s.ended_at) if s.ended_at else "", session_file=session_file,
-        rom_min_deg=s.rom_min_deg, rom_max_deg=s.rom_max_deg, repetitions_done=int(s.repetitions_done),
-        repetitions_planned=int(s.repetitions_planned), support_pct=s.support_pct, g_h_nm=s.g_h_nm,
-        j_h_kgm2=s.j_h_kgm2, estimator=s.estimator, pain=s.pain[-1][1] if s.pain else None,
-        therapist=s.therapist)
+        patient_id=validate_patient_id(s.patient_id),
+        started_at=_timestamp("started_at", s.started_at),
+        ended_at=_timestamp("ended_at", s.ended_at) if s.ended_at else "",
+        session_file=session_file,
+        rom_min_deg=s.rom_min_deg,
+        rom_max_deg=s.rom_max_deg,
+        repetitions_done=int(s.repetitions_done),
+        repetitions_planned=int(s.repetitions_planned),
+        support_pct=s.support_pct,
+        g_h_nm=s.g_h_nm,
+        j_h_kgm2=s.j_h_kgm2,
+        estimator=s.estimator,
+        pain=s.pain[-1][1] if s.pain else None,
+        therapist=s.therapist,
+    )
 
 
 class PatientStore:
@@ -511,11 +524,20 @@ def plot_history(history: Iterable[PatientEstimate], path: str | Path) -> Path:
     x = list(range(1, len(hist) + 1))
     fig, (ax1, ax2) = plt.subplots(2, 1, sharex=True, figsize=(7, 5))
     try:
-        ax1.errorbar(x, [h.j_h_kgm2 for h in hist], yerr=[2 * h.std_j_h_kgm2 for h in hist], fmt="o-", capsize=3)
+        ax1.errorbar(
+            x, [h.j_h_kgm2 for h in hist], yerr=[2 * h.std_j_h_kgm2 for h in hist], fmt="o-", capsize=3
+        )
         ax1.set_ylabel("J_H (kg m²)")
         ax1.set_title(f"Patient {hist[0].patient_id}: final estimates per session (±2σ)")
         ax1.grid(True, alpha=0.3)
-        ax2.errorbar(x, [h.g_h_nm for h in hist], yerr=[2 * h.std_g_h_nm for h in hist], fmt="s-", capsize=3, color="C1")
+        ax2.errorbar(
+            x,
+            [h.g_h_nm for h in hist],
+            yerr=[2 * h.std_g_h_nm for h in hist],
+            fmt="s-",
+            capsize=3,
+            color="C1",
+        )
         ax2.set_ylabel("m_H g r_H (Nm)")
         ax2.set_xlabel("session")
         ax2.set_xticks(x, [h.started_at[:10] + f"\n#{i}" for i, h in zip(x, hist)], fontsize=7)
@@ -534,12 +556,23 @@ def plot_history(history: Iterable[PatientEstimate], path: str | Path) -> Path:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Arguments of ``hil patients``."""
     parser.add_argument("patient_id", nargs="?", help="show this patient's history (default: list patients)")
-    parser.add_argument("--root", type=Path, default=None,
-                        help="patient store directory (default: the deployed service's /var/lib/rehab-hil/patients "
-                             "if it exists, else your $XDG_DATA_HOME/rehab-hil/patients)")
-    parser.add_argument("--config", type=Path, default=None, help="service config: use its telemetry.data_dir")
-    parser.add_argument("--plot", type=Path, default=None, metavar="PNG",
-                        help="plot the progress over sessions (ROM, repetitions, support, arm weight, J_H)")
+    parser.add_argument(
+        "--root",
+        type=Path,
+        default=None,
+        help="patient store directory (default: the deployed service's /var/lib/rehab-hil/patients "
+        "if it exists, else your $XDG_DATA_HOME/rehab-hil/patients)",
+    )
+    parser.add_argument(
+        "--config", type=Path, default=None, help="service config: use its telemetry.data_dir"
+    )
+    parser.add_argument(
+        "--plot",
+        type=Path,
+        default=None,
+        metavar="PNG",
+        help="plot the progress over sessions (ROM, repetitions, support, arm weight, J_H)",
+    )
     parser.add_argument("--json", action="store_true", help="machine-readable output")
 
 
@@ -605,13 +638,27 @@ def run(args: argparse.Namespace) -> int:
     if args.plot is not None:
         plot_history(hist, args.plot)
     if args.json:
-        out: dict[str, Any] = {"patient_id": pid, "sessions": [h.to_dict() for h in hist], "skipped_lines": store.skipped_lines}
+        out: dict[str, Any] = {
+            "patient_id": pid,
+            "sessions": [h.to_dict() for h in hist],
+            "skipped_lines": store.skipped_lines,
+        }
         if args.plot is not None:
             out["plot"] = str(args.plot)
         print(json.dumps(out))
         return 0
     table = Table(title=f"patient {pid}: {len(hist)} session(s)")
-    for col in ("#", "started", "ended", "estimator", "J_H (kg m²)", "±2σ", "m_H g r_H (Nm)", "±2σ", "session file"):
+    for col in (
+        "#",
+        "started",
+        "ended",
+        "estimator",
+        "J_H (kg m²)",
+        "±2σ",
+        "m_H g r_H (Nm)",
+        "±2σ",
+        "session file",
+    ):
         table.add_column(col)
     for i, h in enumerate(hist, start=1):
         table.add_row(
@@ -649,11 +696,13 @@ def plot_progress(progress: Iterable[SessionProgress], path: str | Path) -> Path
     fig = Figure(figsize=(7, 9), dpi=100, layout="constrained")
     FigureCanvasAgg(fig)
     x = list(range(1, len(prog) + 1))
-    series = (("range of motion [°]", [p.rom_range_deg for p in prog]),
-              ("repetitions", [p.repetitions_done for p in prog]),
-              ("support [%]", [p.support_pct for p in prog]),
-              ("arm weight m_H g r_H [Nm]", [p.g_h_nm for p in prog]),
-              ("forearm inertia J_H [kg m²]", [p.j_h_kgm2 for p in prog]))
+    series = (
+        ("range of motion [°]", [p.rom_range_deg for p in prog]),
+        ("repetitions", [p.repetitions_done for p in prog]),
+        ("support [%]", [p.support_pct for p in prog]),
+        ("arm weight m_H g r_H [Nm]", [p.g_h_nm for p in prog]),
+        ("forearm inertia J_H [kg m²]", [p.j_h_kgm2 for p in prog]),
+    )
     axes = [fig.add_subplot(len(series), 1, i + 1) for i in range(len(series))]
     for ax, (label, ys) in zip(axes, series):
         ax.plot(x, [math.nan if y is None else y for y in ys], "o-")
@@ -675,32 +724,60 @@ def _local(iso: str) -> str:
         return iso
 
 
-def _show_progress(console: Any, store: PatientStore, pid: str, hist: list[PatientEstimate],
-                   prog: list[SessionProgress], args: argparse.Namespace) -> int:
+def _show_progress(
+    console: Any,
+    store: PatientStore,
+    pid: str,
+    hist: list[PatientEstimate],
+    prog: list[SessionProgress],
+    args: argparse.Namespace,
+) -> int:
     """``hil patients PID`` with progress records: the progress table (and plot)."""
     from rich.table import Table
 
     if args.plot is not None:
         plot_progress(prog, args.plot)
     if args.json:
-        out: dict[str, Any] = {"patient_id": pid, "progress": [p.to_dict() for p in prog],
-                               "sessions": [h.to_dict() for h in hist], "skipped_lines": store.skipped_lines}
+        out: dict[str, Any] = {
+            "patient_id": pid,
+            "progress": [p.to_dict() for p in prog],
+            "sessions": [h.to_dict() for h in hist],
+            "skipped_lines": store.skipped_lines,
+        }
         if args.plot is not None:
             out["plot"] = str(args.plot)
         print(json.dumps(out))
         return 0
     table = Table(title=f"patient {pid}: progress over {len(prog)} session(s)")
-    for col in ("#", "start (local)", "ROM achieved", "reps done/planned", "support", "arm weight (Nm)",
-                "J_H (kg m²)", "pain 0-10", "therapist"):
+    for col in (
+        "#",
+        "start (local)",
+        "ROM achieved",
+        "reps done/planned",
+        "support",
+        "arm weight (Nm)",
+        "J_H (kg m²)",
+        "pain 0-10",
+        "therapist",
+    ):
         table.add_column(col)
     for i, p in enumerate(prog, start=1):
-        rom = (f"{p.rom_min_deg:+.0f}..{p.rom_max_deg:+.0f}° ({p.rom_range_deg:.1f}°)"
-               if p.rom_range_deg is not None else "-")
-        table.add_row(str(i), _local(p.started_at), rom, f"{p.repetitions_done}/{p.repetitions_planned}",
-                      "-" if p.support_pct is None else f"{p.support_pct:.0f} %",
-                      "-" if p.g_h_nm is None else f"{p.g_h_nm:.2f}",
-                      "-" if p.j_h_kgm2 is None else f"{p.j_h_kgm2:.4f}",
-                      "-" if p.pain is None else str(p.pain), p.therapist or "-")
+        rom = (
+            f"{p.rom_min_deg:+.0f}..{p.rom_max_deg:+.0f}° ({p.rom_range_deg:.1f}°)"
+            if p.rom_range_deg is not None
+            else "-"
+        )
+        table.add_row(
+            str(i),
+            _local(p.started_at),
+            rom,
+            f"{p.repetitions_done}/{p.repetitions_planned}",
+            "-" if p.support_pct is None else f"{p.support_pct:.0f} %",
+            "-" if p.g_h_nm is None else f"{p.g_h_nm:.2f}",
+            "-" if p.j_h_kgm2 is None else f"{p.j_h_kgm2:.4f}",
+            "-" if p.pain is None else str(p.pain),
+            p.therapist or "-",
+        )
     console.print(table)
     console.print(f"store: {store.root}")
     if args.plot is not None:

@@ -48,12 +48,20 @@ TOPICS: dict[str, tuple[str, ...] | str] = {
     "/session": "session",
 }
 _DESCRIPTIONS = {
-    "t_s": "service time (s)", "state": "supervisor state", "state_reason": "reason of the last transition",
-    "theta_rad": "joint angle (rad)", "theta_ref_rad": "angle reference (rad)",
-    "dtheta_rad_s": "joint velocity (rad/s)", "current_a": "motor current (A)",
-    "ff_nm": "gravity feed-forward applied (Nm)", "ff_human_nm": "human part of the feed-forward (Nm)",
-    "ff_active": "feed-forward applied", "ff_status": "feed-forward status", "support_level": "support level 0..1",
-    "trusted": "estimate trusted", "ff_estimator": "estimator feeding the support",
+    "t_s": "service time (s)",
+    "state": "supervisor state",
+    "state_reason": "reason of the last transition",
+    "theta_rad": "joint angle (rad)",
+    "theta_ref_rad": "angle reference (rad)",
+    "dtheta_rad_s": "joint velocity (rad/s)",
+    "current_a": "motor current (A)",
+    "ff_nm": "gravity feed-forward applied (Nm)",
+    "ff_human_nm": "human part of the feed-forward (Nm)",
+    "ff_active": "feed-forward applied",
+    "ff_status": "feed-forward status",
+    "support_level": "support level 0..1",
+    "trusted": "estimate trusted",
+    "ff_estimator": "estimator feeding the support",
     "estimates": "per estimator: j_h_kgm2 (kg m^2), g_h_nm (Nm), var_j_h, var_g_h, diverged",
 }
 
@@ -108,8 +116,15 @@ class FoxgloveBridge:
         NotAvailableError (from :meth:`start`): foxglove-sdk is not installed.
     """
 
-    def __init__(self, socket_path: str | Path | None = None, *, host: str = "127.0.0.1", port: int = 8765,
-                 rate_hz: float = 20.0, reconnect_s: float = 1.0) -> None:
+    def __init__(
+        self,
+        socket_path: str | Path | None = None,
+        *,
+        host: str = "127.0.0.1",
+        port: int = 8765,
+        rate_hz: float = 20.0,
+        reconnect_s: float = 1.0,
+    ) -> None:
         from hil.service.control import default_socket_path
 
         self.socket_path = Path(socket_path) if socket_path else default_socket_path()
@@ -129,8 +144,12 @@ class FoxgloveBridge:
         try:
             import foxglove
         except ImportError:
-            raise NotAvailableError("the Foxglove bridge needs foxglove-sdk (pip install foxglove-sdk)") from None
-        ctx = self._context = foxglove.Context()  # kept: a dropped context unbinds the channels from the server
+            raise NotAvailableError(
+                "the Foxglove bridge needs foxglove-sdk (pip install foxglove-sdk)"
+            ) from None
+        ctx = self._context = (
+            foxglove.Context()
+        )  # kept: a dropped context unbinds the channels from the server
         self._server = foxglove.start_server(name="rehab-hil", host=self.host, port=self.port, context=ctx)
         for topic in (*TOPICS, "/events"):
             self._channels[topic] = foxglove.Channel(topic, schema=_schema(topic), context=ctx)
@@ -196,10 +215,15 @@ class FoxgloveBridge:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of ``hil bridge``."""
     sub = parser.add_subparsers(dest="target", metavar="TARGET", required=True)
-    f = sub.add_parser("foxglove", help="Foxglove WebSocket protocol (foxglove-sdk)",
-                       description="serve the control socket's snapshots to Foxglove")
+    f = sub.add_parser(
+        "foxglove",
+        help="Foxglove WebSocket protocol (foxglove-sdk)",
+        description="serve the control socket's snapshots to Foxglove",
+    )
     f.add_argument("--socket", default=None, help="control socket (default: the service's default path)")
-    f.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1: this machine only)")
+    f.add_argument(
+        "--host", default="127.0.0.1", help="address to bind (default 127.0.0.1: this machine only)"
+    )
     f.add_argument("--port", type=int, default=8765, help="TCP port (default 8765; 0: any free one)")
     f.add_argument("--rate", type=float, default=20.0, metavar="HZ", help="snapshot rate (default 20 Hz)")
 
@@ -212,8 +236,10 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(f"{args.port}", key="--port", allowed="0..65535")
     bridge = FoxgloveBridge(args.socket, host=args.host, port=args.port, rate_hz=args.rate)
     if args.host not in LOOPBACK:
-        print(f"hil bridge: WARNING: serving a patient's live data on {args.host}, beyond this machine",
-              file=sys.stderr)
+        print(
+            f"hil bridge: WARNING: serving a patient's live data on {args.host}, beyond this machine",
+            file=sys.stderr,
+        )
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())

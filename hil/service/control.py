@@ -130,12 +130,37 @@ class ServerStats:
 
 
 class _Client:
-    __slots__ = ("num", "sock", "lines", "out", "rate_hz", "next_snap", "writing", "pid", "uid", "restricted",
-                 "tokens", "tokens_t", "win_start", "win_bytes", "paused", "last_cmd_s", "dropped_lines",
-                 "last_drop_reply_s")
+    __slots__ = (
+        "num",
+        "sock",
+        "lines",
+        "out",
+        "rate_hz",
+        "next_snap",
+        "writing",
+        "pid",
+        "uid",
+        "restricted",
+        "tokens",
+        "tokens_t",
+        "win_start",
+        "win_bytes",
+        "paused",
+        "last_cmd_s",
+        "dropped_lines",
+        "last_drop_reply_s",
+    )
 
-    def __init__(self, num: int, sock: socket.socket, now: float = 0.0, pid: int = 0, uid: int = -1,
-                 restricted: bool = False, burst: float = 1.0) -> None:
+    def __init__(
+        self,
+        num: int,
+        sock: socket.socket,
+        now: float = 0.0,
+        pid: int = 0,
+        uid: int = -1,
+        restricted: bool = False,
+        burst: float = 1.0,
+    ) -> None:
         self.num = num
         self.sock = sock
         self.lines = proto.LineBuffer()
@@ -159,7 +184,9 @@ class _Client:
 def _peercred(sock: socket.socket) -> tuple[int, int]:
     """(pid, uid) of the peer of a Unix socket, or (0, -1) if the kernel will not say."""
     try:
-        pid, uid, _gid = _PEERCRED.unpack(sock.getsockopt(socket.SOL_SOCKET, socket.SO_PEERCRED, _PEERCRED.size))
+        pid, uid, _gid = _PEERCRED.unpack(
+            sock.getsockopt(socket.SOL_SOCKET, socket.SO_PEERCRED, _PEERCRED.size)
+        )
         return pid, uid
     except (OSError, AttributeError, struct.error):
         return 0, -1
@@ -236,7 +263,9 @@ class ControlServer:
         self.reserved_estop_slots = int(reserved_estop_slots)
         self.check_dir = bool(check_dir)
         self._cmds: collections.deque[Command] = collections.deque()
-        self._outbox: collections.deque[tuple[int | None, dict[str, Any]]] = collections.deque(maxlen=max_outbox)
+        self._outbox: collections.deque[tuple[int | None, dict[str, Any]]] = collections.deque(
+            maxlen=max_outbox
+        )
         self._outbox_in = 0  # hand-offs made by the loop (outbox_dropped = _outbox_in - delivered - len)
         self._outbox_out = 0
         self._clients: dict[int, _Client] = {}
@@ -249,9 +278,23 @@ class ControlServer:
         self._stop = False
         self._inode: tuple[int, int] | None = None
         self._last_provider_log = 0.0
-        self._c = dict(accepted=0, dropped_slow=0, dropped_protocol=0, refused_full=0, commands=0, rejected=0,
-                       queue_full=0, snapshots_sent=0, provider_errors=0, rate_limited=0, read_paused=0,
-                       restricted=0, refused_process=0, internal_errors=0, restarts=0)
+        self._c = dict(
+            accepted=0,
+            dropped_slow=0,
+            dropped_protocol=0,
+            refused_full=0,
+            commands=0,
+            rejected=0,
+            queue_full=0,
+            snapshots_sent=0,
+            provider_errors=0,
+            rate_limited=0,
+            read_paused=0,
+            restricted=0,
+            refused_process=0,
+            internal_errors=0,
+            restarts=0,
+        )
         self._paused: list[_Client] = []
         self._last_internal_log = 0.0
         self.error: BaseException | None = None
@@ -291,8 +334,12 @@ class ControlServer:
         self._sel.register(self._wake_r, selectors.EVENT_READ, _WAKE)
         self._thread = threading.Thread(target=self._run, name="control-server", daemon=True)
         self._thread.start()
-        log.info("control socket listening at %s (mode %o%s)", self.path, self.mode,
-                 f", group {self.group}" if self.group is not None else "")
+        log.info(
+            "control socket listening at %s (mode %o%s)",
+            self.path,
+            self.mode,
+            f", group {self.group}" if self.group is not None else "",
+        )
         return self
 
     def _resolve_group(self) -> int | None:
@@ -318,8 +365,9 @@ class ControlServer:
         if os.path.lexists(d):
             check_trusted_dir(d, what="control socket directory", group_gid=gid)
             return
-        ensure_private_dir(d, what="control socket directory", mode=0o770 if gid is not None else 0o750,
-                           group_gid=gid)
+        ensure_private_dir(
+            d, what="control socket directory", mode=0o770 if gid is not None else 0o750, group_gid=gid
+        )
 
     def _clear_stale(self) -> None:
         p = self.path
@@ -341,10 +389,14 @@ class ControlServer:
                 pass
             return
         except OSError as err:
-            raise InitializationError(f"cannot probe existing control socket {p}: {err.strerror or err}") from err
+            raise InitializationError(
+                f"cannot probe existing control socket {p}: {err.strerror or err}"
+            ) from err
         finally:
             probe.close()
-        raise InitializationError(f"another service is already listening on {p}; stop it or use another --socket path")
+        raise InitializationError(
+            f"another service is already listening on {p}; stop it or use another --socket path"
+        )
 
     def close(self, timeout_s: float = 5.0) -> None:
         """Stop the thread, close every connection and remove the socket file. Idempotent."""
@@ -504,7 +556,9 @@ class ControlServer:
         if self._paused:
             self._resume_paused(now)
         if self.reserved_estop_slots:
-            for c in [c for c in self._clients.values() if c.restricted and now - c.last_cmd_s > RESTRICTED_IDLE_S]:
+            for c in [
+                c for c in self._clients.values() if c.restricted and now - c.last_cmd_s > RESTRICTED_IDLE_S
+            ]:
                 self._drop(c, "idle in a reserved e-stop slot")
 
     def _resume_paused(self, now: float) -> None:
@@ -562,7 +616,10 @@ class ControlServer:
                 restricted, why = True, f"too many clients (max {self.max_clients})"
             elif same_proc >= self.max_clients_per_process:
                 self._c["refused_process"] += 1
-                restricted, why = True, f"too many connections from process {pid} (max {self.max_clients_per_process})"
+                restricted, why = (
+                    True,
+                    f"too many connections from process {pid} (max {self.max_clients_per_process})",
+                )
             if restricted:
                 res = sorted((c for c in self._clients.values() if c.restricted), key=lambda c: c.last_cmd_s)
                 if self.reserved_estop_slots <= 0:
@@ -577,15 +634,27 @@ class ControlServer:
                     self._drop(res[0], "reserved e-stop slot needed by a newer connection")
                 self._c["refused_full"] += 1
                 self._c["restricted"] += 1
-            c = _Client(next(self._nums), sock, now, pid, uid, restricted, burst=max(1.0, self.max_commands_per_s))
+            c = _Client(
+                next(self._nums), sock, now, pid, uid, restricted, burst=max(1.0, self.max_commands_per_s)
+            )
             self._clients[c.num] = c
             assert self._sel is not None
             self._sel.register(sock, selectors.EVENT_READ, c)
             self._c["accepted"] += 1
             if restricted:
-                self._queue(c, proto.reply_message(None, False, f"{why}: this connection accepts only estop and get_status"))
-            log.debug("control client %d connected (pid %d, uid %d%s)", c.num, pid, uid,
-                      ", reserved e-stop slot" if restricted else "")
+                self._queue(
+                    c,
+                    proto.reply_message(
+                        None, False, f"{why}: this connection accepts only estop and get_status"
+                    ),
+                )
+            log.debug(
+                "control client %d connected (pid %d, uid %d%s)",
+                c.num,
+                pid,
+                uid,
+                ", reserved e-stop slot" if restricted else "",
+            )
 
     def _drop(self, c: _Client, why: str | None) -> None:
         if self._clients.pop(c.num, None) is None:
@@ -620,12 +689,20 @@ class ControlServer:
                 self._handle_line(c, line, now)
             except Exception as err:  # noqa: BLE001 - never let one line end the e-stop path
                 self._internal_error("handling a line", err)
-                self._queue(c, proto.reply_message(None, False, f"internal error ({type(err).__name__}); line dropped"))
+                self._queue(
+                    c,
+                    proto.reply_message(None, False, f"internal error ({type(err).__name__}); line dropped"),
+                )
             if c.num not in self._clients:
                 return
         if c.lines.overflowed:
             self._c["dropped_protocol"] += 1
-            self._queue(c, proto.reply_message(None, False, f"line too long (allowed: <= {proto.MAX_LINE_BYTES} bytes); closing"))
+            self._queue(
+                c,
+                proto.reply_message(
+                    None, False, f"line too long (allowed: <= {proto.MAX_LINE_BYTES} bytes); closing"
+                ),
+            )
             self._flush(c)
             self._drop(c, "line too long")
             return
@@ -656,9 +733,15 @@ class ControlServer:
         c.dropped_lines += 1
         if now - c.last_drop_reply_s >= 1.0:  # one notice a second, not one a line
             c.last_drop_reply_s = now
-            self._queue(c, proto.reply_message(
-                None, False, f"rate limited: over {self.max_commands_per_s:g} commands/s "
-                f"(control.max_commands_per_s); {c.dropped_lines} line(s) dropped so far; estop is never limited"))
+            self._queue(
+                c,
+                proto.reply_message(
+                    None,
+                    False,
+                    f"rate limited: over {self.max_commands_per_s:g} commands/s "
+                    f"(control.max_commands_per_s); {c.dropped_lines} line(s) dropped so far; estop is never limited",
+                ),
+            )
 
     def _handle_line(self, c: _Client, line: bytes, now: float) -> None:
         allowed = self._take_token(c, now)
@@ -677,8 +760,15 @@ class ControlServer:
         self._c["commands"] += 1
         if c.restricted:
             if cmd.name not in _RESTRICTED_COMMANDS:
-                self._queue(c, proto.reply_message(cmd.id, False, "refused: this connection is in a reserved e-stop "
-                                                   "slot (the service is full); it accepts only estop and get_status"))
+                self._queue(
+                    c,
+                    proto.reply_message(
+                        cmd.id,
+                        False,
+                        "refused: this connection is in a reserved e-stop "
+                        "slot (the service is full); it accepts only estop and get_status",
+                    ),
+                )
                 return
             c.last_cmd_s = now
         if cmd.name == "estop":
@@ -694,9 +784,15 @@ class ControlServer:
             c.rate_hz = min(asked, self.max_rate_hz)
             c.next_snap = now
             if c.rate_hz < asked:
-                self._queue(c, proto.reply_message(
-                    cmd.id, True, f"served at {c.rate_hz:g} Hz, the service's limit (service.snapshot_rate_hz)",
-                    {"rate_hz": c.rate_hz, "requested_hz": asked}))
+                self._queue(
+                    c,
+                    proto.reply_message(
+                        cmd.id,
+                        True,
+                        f"served at {c.rate_hz:g} Hz, the service's limit (service.snapshot_rate_hz)",
+                        {"rate_hz": c.rate_hz, "requested_hz": asked},
+                    ),
+                )
             else:
                 self._queue(c, proto.reply_message(cmd.id, True, "", {"rate_hz": c.rate_hz}))
         elif cmd.name == "unsubscribe":
@@ -705,12 +801,16 @@ class ControlServer:
         elif cmd.name == "get_status":
             snap = self._snapshot()
             if snap is None:
-                self._queue(c, proto.reply_message(cmd.id, False, "status unavailable (snapshot provider failed)"))
+                self._queue(
+                    c, proto.reply_message(cmd.id, False, "status unavailable (snapshot provider failed)")
+                )
             else:
                 self._queue(c, proto.reply_message(cmd.id, True, "", snap))
         elif len(self._cmds) >= self.max_queue:
             self._c["queue_full"] += 1
-            self._queue(c, proto.reply_message(cmd.id, False, f"busy: {self.max_queue} commands waiting for the loop"))
+            self._queue(
+                c, proto.reply_message(cmd.id, False, f"busy: {self.max_queue} commands waiting for the loop")
+            )
         else:
             self._cmds.append(cmd)
 

@@ -118,10 +118,14 @@ class ControlClient:
             s.connect(str(self.path))
         except (FileNotFoundError, ConnectionRefusedError) as err:
             s.close()
-            raise NotAvailableError(f"no rehab-hil service is listening at {self.path} ({err.strerror})") from None
+            raise NotAvailableError(
+                f"no rehab-hil service is listening at {self.path} ({err.strerror})"
+            ) from None
         except PermissionError as err:
             s.close()
-            raise NotAvailableError(f"permission denied on {self.path}: ask for membership of its group") from err
+            raise NotAvailableError(
+                f"permission denied on {self.path}: ask for membership of its group"
+            ) from err
         except OSError:
             s.close()
             raise
@@ -208,7 +212,9 @@ class ControlClient:
                 return
             yield m
 
-    def request(self, cmd: str, args: Mapping[str, Any] | None = None, *, timeout_s: float | None = None) -> dict[str, Any]:
+    def request(
+        self, cmd: str, args: Mapping[str, Any] | None = None, *, timeout_s: float | None = None
+    ) -> dict[str, Any]:
         """Send a command and wait for its reply; other messages are kept for :meth:`recv`.
 
         Returns:
@@ -241,7 +247,9 @@ class ControlClient:
                 if time.monotonic() >= deadline:
                     raise HilTimeoutError(f"no reply to command {cmd_id} from {self.path} within the timeout")
 
-    def wait_for(self, predicate: Callable[[dict[str, Any]], bool], *, timeout_s: float | None = None) -> dict[str, Any]:
+    def wait_for(
+        self, predicate: Callable[[dict[str, Any]], bool], *, timeout_s: float | None = None
+    ) -> dict[str, Any]:
         """Consume messages until one satisfies ``predicate``; return it.
 
         Raises:

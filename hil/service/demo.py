@@ -58,13 +58,23 @@ SERVICE_STOP_TIMEOUT_S = 15.0
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of ``hil demo``."""
-    parser.add_argument("--config", default=None, help=f"config with a sim: section (default {DEFAULT_CONFIG})")
-    parser.add_argument("--duration", type=float, default=10.0, metavar="S", help="exercise duration (s), default 10")
+    parser.add_argument(
+        "--config", default=None, help=f"config with a sim: section (default {DEFAULT_CONFIG})"
+    )
+    parser.add_argument(
+        "--duration", type=float, default=10.0, metavar="S", help="exercise duration (s), default 10"
+    )
     parser.add_argument("--json", default=None, metavar="PATH", help="write the summary JSON here")
-    parser.add_argument("--socket", default=None, help="control socket path (default: a private temporary one)")
+    parser.add_argument(
+        "--socket", default=None, help="control socket path (default: a private temporary one)"
+    )
     parser.add_argument("--lockstep", action="store_true", help="simulated drive and service in lockstep")
-    parser.add_argument("--patient", default=None, metavar="FILE",
-                        help="simulate this patient instead (a config/patients/*.yaml file)")
+    parser.add_argument(
+        "--patient",
+        default=None,
+        metavar="FILE",
+        help="simulate this patient instead (a config/patients/*.yaml file)",
+    )
 
 
 def build_doc(args: argparse.Namespace) -> tuple[dict[str, Any], str]:
@@ -77,12 +87,16 @@ def build_doc(args: argparse.Namespace) -> tuple[dict[str, Any], str]:
     src = str(path)
     doc = read_yaml(path)
     if not isinstance(doc.get("sim"), dict):
-        raise ConfigError("the demo needs a sim: section (the simulated drive and patient)", key="sim", source=src)
+        raise ConfigError(
+            "the demo needs a sim: section (the simulated drive and patient)", key="sim", source=src
+        )
     if args.patient:
         pdoc = read_yaml(args.patient)
         extra = sorted(set(pdoc) - {"sim"})
         if extra or not isinstance(pdoc.get("sim"), dict) or set(pdoc["sim"]) - {"patient"}:
-            raise ConfigError("a patient file holds only sim: {patient: {...}}", key="sim.patient", source=args.patient)
+            raise ConfigError(
+                "a patient file holds only sim: {patient: {...}}", key="sim.patient", source=args.patient
+            )
         doc = copy.deepcopy(doc)
         doc["sim"]["patient"] = pdoc["sim"]["patient"]
     if not (math.isfinite(args.duration) and args.duration > 0):
@@ -127,8 +141,10 @@ def run(args: argparse.Namespace) -> int:
     work = Path(tempfile.mkdtemp(prefix="hil-demo-"))
     fallback = ""
     if cfg.bus.interface == "virtual":
-        fallback = ("IN-PROCESS: the config asks for the 'virtual' bus, which exists inside one process only; the "
-                    "simulated drive and the service run as threads of ONE process")
+        fallback = (
+            "IN-PROCESS: the config asks for the 'virtual' bus, which exists inside one process only; the "
+            "simulated drive and the service run as threads of ONE process"
+        )
     elif cfg.bus.interface == "udp_multicast":
         if cfg.bus.port is None and "CAN_CONFIG" not in os.environ:
             # a port of its own: other udp_multicast users on this machine must not hear this demo
@@ -136,19 +152,25 @@ def run(args: argparse.Namespace) -> int:
             cfg = compose_service_config(doc, source=src)
         why = _multicast_ok(cfg.bus)
         if why:
-            fallback = (f"FALLBACK: udp_multicast {cfg.bus.channel} cannot be opened here ({why}); the simulated "
-                        "drive and the service run on the in-process 'virtual' bus as threads of ONE process")
+            fallback = (
+                f"FALLBACK: udp_multicast {cfg.bus.channel} cannot be opened here ({why}); the simulated "
+                "drive and the service run on the in-process 'virtual' bus as threads of ONE process"
+            )
     port = cfg.bus.port
     if port is None and cfg.bus.interface == "udp_multicast":
         try:
             port = json.loads(os.environ.get("CAN_CONFIG") or "{}").get("port")
         except (ValueError, AttributeError):
             port = None
-    con.print(f"[bold]hil demo[/bold]: {src}, {args.duration:g} s, "
-              f"{'lockstep' if cfg.lockstep else 'real time'}, bus {cfg.bus.interface} {cfg.bus.channel}"
-              + (f" (port {port})" if port is not None else ""))
-    con.print(f"simulated patient: J_H = {truth['j_h']:.5f} kg m^2, m_H g r_H = {truth['g_h']:.4f} Nm "
-              f"({cfg.sim.patient.label})")
+    con.print(
+        f"[bold]hil demo[/bold]: {src}, {args.duration:g} s, "
+        f"{'lockstep' if cfg.lockstep else 'real time'}, bus {cfg.bus.interface} {cfg.bus.channel}"
+        + (f" (port {port})" if port is not None else "")
+    )
+    con.print(
+        f"simulated patient: J_H = {truth['j_h']:.5f} kg m^2, m_H g r_H = {truth['g_h']:.4f} Nm "
+        f"({cfg.sim.patient.label})"
+    )
     if fallback:
         con.print(f"[bold red]{fallback}[/bold red]")
         summary = _run_in_process(doc, src, args.duration)
@@ -164,7 +186,10 @@ def run(args: argparse.Namespace) -> int:
         "loop": {k: summary["loop"][k] for k in LOOP_KEYS},
         "truth": truth,
         "estimates": {n: {"j_h": e["j_h"], "g_h": e["g_h"]} for n, e in summary["estimates"].items()},
-        "feedforward": {"active_s": summary["feedforward"]["active_s"], "max_nm": summary["feedforward"]["max_nm"]},
+        "feedforward": {
+            "active_s": summary["feedforward"]["active_s"],
+            "max_nm": summary["feedforward"]["max_nm"],
+        },
         "final_state": summary["final_state"],
         "session_file": summary["session_file"],
     }
@@ -172,8 +197,9 @@ def run(args: argparse.Namespace) -> int:
         out["fallback"] = fallback
     from hil.service.service_cli import print_summary
 
-    print_summary(summary, title="hil demo" + (" [FALLBACK: virtual bus, one process]" if fallback else ""),
-                  truth=truth)
+    print_summary(
+        summary, title="hil demo" + (" [FALLBACK: virtual bus, one process]" if fallback else ""), truth=truth
+    )
     if args.json:
         Path(args.json).expanduser().write_text(json.dumps(out, indent=2) + "\n", encoding="utf-8")
         con.print(f"summary JSON: {args.json}")
@@ -209,17 +235,35 @@ def _run_processes(doc: dict[str, Any], work: Path, args: argparse.Namespace, co
     sim = None
     svc: subprocess.Popen[str] | None = None
     try:
-        sim = start_sim_drive_process(cfg_path, interface=interface, channel=channel, lockstep=lockstep,
-                                      ready_timeout_s=20.0)
+        sim = start_sim_drive_process(
+            cfg_path, interface=interface, channel=channel, lockstep=lockstep, ready_timeout_s=20.0
+        )
         _set_fifo(sim.pid, prio)
-        cmd = [sys.executable, "-m", "hil.cli", "run", "--config", str(cfg_path), "--duration", str(args.duration),
-               "--json", str(service_json), "--socket", sock]
+        cmd = [
+            sys.executable,
+            "-m",
+            "hil.cli",
+            "run",
+            "--config",
+            str(cfg_path),
+            "--duration",
+            str(args.duration),
+            "--json",
+            str(service_json),
+            "--socket",
+            sock,
+        ]
         if lockstep:
             cmd.append("--lockstep")
         log_path = work / "service.log"
         with open(log_path, "w", encoding="utf-8") as log_file:
-            svc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=log_file, stdin=subprocess.DEVNULL,
-                                   preexec_fn=die_with_parent())
+            svc = subprocess.Popen(
+                cmd,
+                stdout=subprocess.DEVNULL,
+                stderr=log_file,
+                stdin=subprocess.DEVNULL,
+                preexec_fn=die_with_parent(),
+            )
             _watch(svc, sock, args.duration, con)
             timeout = args.duration + 60.0
             try:
@@ -230,7 +274,9 @@ def _run_processes(doc: dict[str, Any], work: Path, args: argparse.Namespace, co
                 raise InitializationError(f"the service did not finish within {timeout:g} s") from None
         if not service_json.exists():
             tail = "\n".join(log_path.read_text(errors="replace").splitlines()[-15:])
-            raise InitializationError(f"the service exited with code {svc.returncode} without a summary:\n{tail}")
+            raise InitializationError(
+                f"the service exited with code {svc.returncode} without a summary:\n{tail}"
+            )
         return json.loads(service_json.read_text(encoding="utf-8"))
     finally:
         try:
@@ -267,8 +313,14 @@ def _watch(svc: subprocess.Popen[str], sock: str, duration_s: float, con: Any) -
         return
     try:
         client.send("subscribe", {"rate_hz": 10})
-        with Progress(TextColumn("{task.description}"), BarColumn(), TextColumn("{task.fields[info]}"),
-                      TimeElapsedColumn(), console=con, transient=True) as prog:
+        with Progress(
+            TextColumn("{task.description}"),
+            BarColumn(),
+            TextColumn("{task.fields[info]}"),
+            TimeElapsedColumn(),
+            console=con,
+            transient=True,
+        ) as prog:
             task = prog.add_task("exercise", total=duration_s, info="")
             while svc.poll() is None:
                 try:
@@ -277,14 +329,18 @@ def _watch(svc: subprocess.Popen[str], sock: str, duration_s: float, con: Any) -
                     break
                 if not msg or msg.get("type") != "snapshot":
                     if msg and msg.get("type") == "event":
-                        prog.console.print(f"  {msg.get('t_s', 0):7.3f} s  {msg.get('from')} -> {msg.get('to')}: "
-                                           f"{msg.get('reason')}")
+                        prog.console.print(
+                            f"  {msg.get('t_s', 0):7.3f} s  {msg.get('from')} -> {msg.get('to')}: "
+                            f"{msg.get('reason')}"
+                        )
                     continue
                 est = msg.get("estimates") or {}
                 best = next(iter(est.values()), {}) if est else {}
-                info = (f"{msg.get('state')}  theta {msg.get('theta_rad', 0):+.3f} rad  ff {msg.get('ff_nm', 0):+.2f} Nm"
-                        f"{' (support on)' if msg.get('ff_active') else ''}  J_H {best.get('j_h_kgm2', 0):.4f}"
-                        f"  g_H {best.get('g_h_nm', 0):.3f}")
+                info = (
+                    f"{msg.get('state')}  theta {msg.get('theta_rad', 0):+.3f} rad  ff {msg.get('ff_nm', 0):+.2f} Nm"
+                    f"{' (support on)' if msg.get('ff_active') else ''}  J_H {best.get('j_h_kgm2', 0):.4f}"
+                    f"  g_H {best.get('g_h_nm', 0):.3f}"
+                )
                 prog.update(task, completed=min(float(msg.get("t_s") or 0.0), duration_s), info=info)
     finally:
         try:

@@ -54,8 +54,18 @@ SESSION_SUFFIXES = (".rhs", ".session")
 
 # MCAP channel of each known field; any other field goes to /state.
 CHANNEL_FIELDS: dict[str, tuple[str, ...]] = {
-    "/state": ("t_s", "tick", "theta_rad", "dtheta_rad_s", "ddtheta_rad_s2", "theta_ref_rad", "current_a", "torque_nm",
-               "state_code", "statusword"),
+    "/state": (
+        "t_s",
+        "tick",
+        "theta_rad",
+        "dtheta_rad_s",
+        "ddtheta_rad_s2",
+        "theta_ref_rad",
+        "current_a",
+        "torque_nm",
+        "state_code",
+        "statusword",
+    ),
     "/estimates": ("t_s", "est_update", "cos_theta", "tau_rec_nm", "y_nm"),
     "/command": ("t_s", "current_ref_a", "ff_nm", "ff_active", "support_level"),
     "/loop": ("t_s", "tick", "wake_us", "cost_us"),
@@ -100,7 +110,9 @@ def session_start_ns(s: Session) -> int:
     try:
         t = _dt.datetime.fromisoformat(s.header.created_at)
     except (TypeError, ValueError):
-        raise SessionFormatError(f"{s.path}: header created_at {s.header.created_at!r} is not ISO-8601") from None
+        raise SessionFormatError(
+            f"{s.path}: header created_at {s.header.created_at!r} is not ISO-8601"
+        ) from None
     if t.tzinfo is None:
         t = t.replace(tzinfo=_dt.UTC)
     return int(round(t.timestamp() * 1e6)) * 1000
@@ -130,8 +142,12 @@ def session_truth(s: Session) -> dict[str, Any] | None:
         p = SimDriveConfig.from_mapping(dict(sim)).patient
     except (ConfigError, TypeError, ValueError, KeyError):
         return None
-    return {"j_h_kgm2": float(p.j_h_kgm2), "g_h_nm": float(p.g_h_nm), "source": "config sim.patient",
-            "label": getattr(p, "label", "")}
+    return {
+        "j_h_kgm2": float(p.j_h_kgm2),
+        "g_h_nm": float(p.g_h_nm),
+        "source": "config sim.patient",
+        "label": getattr(p, "label", ""),
+    }
 
 
 def state_names(s: Session) -> dict[int, str]:
@@ -197,8 +213,14 @@ def patient_segments(s: Session) -> list[Segment]:
 
 
 def _source(s: Session) -> dict[str, Any]:
-    return {"file": str(s.path), "records": int(len(s.records)), "torn_tail": s.torn_tail, "tail_reason": s.tail_reason,
-            "closed_cleanly": s.closed_cleanly, "format_version": s.header.version}
+    return {
+        "file": str(s.path),
+        "records": int(len(s.records)),
+        "torn_tail": s.torn_tail,
+        "tail_reason": s.tail_reason,
+        "closed_cleanly": s.closed_cleanly,
+        "format_version": s.header.version,
+    }
 
 
 def schema_metadata(s: Session) -> dict[bytes, bytes]:
@@ -230,26 +252,52 @@ def to_arrow(s: Session, start: int = 0, stop: int | None = None, *, session_col
     fields: list[Any] = []
     if session_column:
         cols.append(pa.array([s.path.stem] * n, pa.string()).dictionary_encode())
-        fields.append(pa.field("session", pa.dictionary(pa.int32(), pa.string()),
-                               metadata={"description": "session file stem"}))
+        fields.append(
+            pa.field(
+                "session",
+                pa.dictionary(pa.int32(), pa.string()),
+                metadata={"description": "session file stem"},
+            )
+        )
     for f in s.header.fields:
         col = np.ascontiguousarray(rec[f.name])
         cols.append(pa.array(col))
-        fields.append(pa.field(f.name, cols[-1].type, metadata={
-            "unit": f.unit, "description": f.description, "stored_dtype": f.dtype}))
+        fields.append(
+            pa.field(
+                f.name,
+                cols[-1].type,
+                metadata={"unit": f.unit, "description": f.description, "stored_dtype": f.dtype},
+            )
+        )
     names = state_names(s)
     if "state_code" in s.header.names:
         codes = rec["state_code"]
         labels = [names.get(int(c), str(int(c))) if math.isfinite(c) else None for c in codes.tolist()]
         cols.append(pa.array(labels, pa.string()).dictionary_encode())
-        fields.append(pa.field("state", pa.dictionary(pa.int32(), pa.string()), metadata={
-            "unit": "", "description": "supervisor state (name of state_code, from metadata.state_codes)"}))
+        fields.append(
+            pa.field(
+                "state",
+                pa.dictionary(pa.int32(), pa.string()),
+                metadata={
+                    "unit": "",
+                    "description": "supervisor state (name of state_code, from metadata.state_codes)",
+                },
+            )
+        )
     if "t_s" in s.header.names:
         t0 = session_start_ns(s)
         ns = t0 + np.round(rec["t_s"].astype(np.float64) * 1e9).astype(np.int64)
         cols.append(pa.array(ns, pa.timestamp("ns", tz="UTC")))
-        fields.append(pa.field("time", cols[-1].type, metadata={
-            "unit": "UTC", "description": "header created_at + t_s (absolute time good to the drive's set-up time)"}))
+        fields.append(
+            pa.field(
+                "time",
+                cols[-1].type,
+                metadata={
+                    "unit": "UTC",
+                    "description": "header created_at + t_s (absolute time good to the drive's set-up time)",
+                },
+            )
+        )
     return pa.Table.from_arrays(cols, schema=pa.schema(fields, metadata=schema_metadata(s)))
 
 
@@ -266,7 +314,9 @@ def to_pandas(s: Session) -> Any:
     try:
         import pandas  # noqa: F401
     except ImportError:
-        raise NotAvailableError("to_pandas needs pandas, which rehab-hil does not install (pip install pandas)") from None
+        raise NotAvailableError(
+            "to_pandas needs pandas, which rehab-hil does not install (pip install pandas)"
+        ) from None
     df = to_arrow(s).to_pandas()
     df.attrs["units"] = {f.name: f.unit for f in s.header.fields}
     df.attrs["header"] = s.header.raw
@@ -284,14 +334,16 @@ def write_parquet(s: Session, path: Path) -> Path:
 
 def sidecar(s: Session) -> dict[str, Any]:
     """The CSV export's JSON sidecar: header (metadata included), units, events, end, source."""
-    return strict_json({
-        "format": "rehab-hil-session-export",
-        "header": s.header.raw,
-        "units": {f.name: f.unit for f in s.header.fields},
-        "events": s.events,
-        "end": s.end,
-        "source": _source(s),
-    })
+    return strict_json(
+        {
+            "format": "rehab-hil-session-export",
+            "header": s.header.raw,
+            "units": {f.name: f.unit for f in s.header.fields},
+            "events": s.events,
+            "end": s.end,
+            "source": _source(s),
+        }
+    )
 
 
 def write_csv(s: Session, path: Path) -> tuple[Path, Path]:
@@ -303,8 +355,11 @@ def write_csv(s: Session, path: Path) -> tuple[Path, Path]:
     import pyarrow.csv as pcsv
 
     table = to_arrow(s)
-    table = table.set_column(table.schema.get_field_index("state"), "state",
-                             table.column("state").cast("string")) if "state" in table.column_names else table
+    table = (
+        table.set_column(table.schema.get_field_index("state"), "state", table.column("state").cast("string"))
+        if "state" in table.column_names
+        else table
+    )
     pcsv.write_csv(table, path)
     side = path.with_suffix(".json")
     side.write_text(json.dumps(sidecar(s), indent=1, allow_nan=False) + "\n", encoding="utf-8")
@@ -320,15 +375,23 @@ def _channel_layout(s: Session) -> tuple[dict[str, list[str]], list[str]]:
     names = s.header.names
     est = [n[: -len(".j_h_kgm2")] for n in names if n.endswith(".j_h_kgm2")]
     est_cols = {f"{e}.{q}" for e in est for q in ESTIMATE_QUANTITIES}
-    assigned: dict[str, list[str]] = {topic: [c for c in cols if c in names] for topic, cols in CHANNEL_FIELDS.items()}
+    assigned: dict[str, list[str]] = {
+        topic: [c for c in cols if c in names] for topic, cols in CHANNEL_FIELDS.items()
+    }
     taken = {c for cols in CHANNEL_FIELDS.values() for c in cols} | est_cols
     assigned["/state"] += [n for n in names if n not in taken]
     return assigned, est
 
 
 def _json_schema(title: str, props: dict[str, Any]) -> bytes:
-    return json.dumps({"$schema": "https://json-schema.org/draft/2020-12/schema", "title": title, "type": "object",
-                       "properties": props}).encode()
+    return json.dumps(
+        {
+            "$schema": "https://json-schema.org/draft/2020-12/schema",
+            "title": title,
+            "type": "object",
+            "properties": props,
+        }
+    ).encode()
 
 
 def _num_schema(s: Session, name: str) -> dict[str, Any]:
@@ -362,7 +425,11 @@ def write_mcap(s: Session, path: Path, progress: Progress | None = None, block: 
     n = len(rec)
     t0 = session_start_ns(s)
     have_t = "t_s" in s.header.names
-    t_all = rec["t_s"].astype(np.float64) if have_t else np.arange(n) * float(s.header.metadata.get("dt_s", 0.001))
+    t_all = (
+        rec["t_s"].astype(np.float64)
+        if have_t
+        else np.arange(n) * float(s.header.metadata.get("dt_s", 0.001))
+    )
     log_ns = t0 + np.round(t_all * 1e9).astype(np.int64)
     with open(path, "wb") as fh:
         w = Writer(fh)
@@ -376,23 +443,47 @@ def write_mcap(s: Session, path: Path, progress: Progress | None = None, block: 
                 props["state"] = {"type": ["string", "null"], "description": "supervisor state name"}
                 parts.append('"state":%s')
             if topic == "/estimates" and est:
-                props["estimates"] = {"type": "object", "properties": {
-                    e: {"type": "object", "properties": {q: _num_schema(s, f"{e}.{q}") for q in ESTIMATE_QUANTITIES}}
-                    for e in est}}
-                parts.append('"estimates":{' + ",".join(
-                    f'"{e}":{{' + ",".join(f'"{q}":%s' for q in ESTIMATE_QUANTITIES) + "}" for e in est) + "}")
+                props["estimates"] = {
+                    "type": "object",
+                    "properties": {
+                        e: {
+                            "type": "object",
+                            "properties": {q: _num_schema(s, f"{e}.{q}") for q in ESTIMATE_QUANTITIES},
+                        }
+                        for e in est
+                    },
+                }
+                parts.append(
+                    '"estimates":{'
+                    + ",".join(
+                        f'"{e}":{{' + ",".join(f'"{q}":%s' for q in ESTIMATE_QUANTITIES) + "}" for e in est
+                    )
+                    + "}"
+                )
             if not cols and topic != "/estimates":
                 continue
-            sid = w.register_schema(name=f"rehab_hil{topic.replace('/', '.')}", encoding="jsonschema",
-                                    data=_json_schema(f"rehab-hil {topic}", props))
+            sid = w.register_schema(
+                name=f"rehab_hil{topic.replace('/', '.')}",
+                encoding="jsonschema",
+                data=_json_schema(f"rehab-hil {topic}", props),
+            )
             chans[topic] = w.register_channel(topic=topic, message_encoding="json", schema_id=sid)
             extra = ["state"] if topic == "/state" and "state_code" in cols else []
             if topic == "/estimates":
                 extra += [f"{e}.{q}" for e in est for q in ESTIMATE_QUANTITIES]
             templates[topic] = ("{" + ",".join(parts) + "}", cols + extra)
-        ev_schema = w.register_schema(name="rehab_hil.events", encoding="jsonschema", data=_json_schema(
-            "rehab-hil event", {"kind": {"type": "string"}, "record_index": {"type": "integer"},
-                                "t_s": {"type": ["number", "null"]}}))
+        ev_schema = w.register_schema(
+            name="rehab_hil.events",
+            encoding="jsonschema",
+            data=_json_schema(
+                "rehab-hil event",
+                {
+                    "kind": {"type": "string"},
+                    "record_index": {"type": "integer"},
+                    "t_s": {"type": ["number", "null"]},
+                },
+            ),
+        )
         ev_chan = w.register_channel(topic="/events", message_encoding="json", schema_id=ev_schema)
         state_json = {c: json.dumps(nm) for c, nm in names.items()}
         seq = 0
@@ -405,15 +496,22 @@ def write_mcap(s: Session, path: Path, progress: Progress | None = None, block: 
                         continue
                     if c == "state":
                         codes = rec["state_code"][a:b].tolist()
-                        strs[c] = [state_json.get(int(x), "null") if math.isfinite(x) else "null" for x in codes]
+                        strs[c] = [
+                            state_json.get(int(x), "null") if math.isfinite(x) else "null" for x in codes
+                        ]
                     else:
                         strs[c] = _column_strings(rec[c][a:b])
             times = log_ns[a:b].tolist()
             for topic, (tpl, cols) in templates.items():
                 ch = chans[topic]
                 for i, parts in enumerate(zip(*(strs[c] for c in cols))):
-                    w.add_message(ch, log_time=times[i], data=(tpl % parts).encode(), publish_time=times[i],
-                                  sequence=seq + i)
+                    w.add_message(
+                        ch,
+                        log_time=times[i],
+                        data=(tpl % parts).encode(),
+                        publish_time=times[i],
+                        sequence=seq + i,
+                    )
             seq += b - a
             if progress is not None:
                 progress(f"{100.0 * b / n:.0f} % ({b} of {n} records)")
@@ -483,12 +581,22 @@ def export_dataset_session(s: Session, out_dir: Path) -> list[Path]:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of ``hil export``."""
-    parser.add_argument("sessions", nargs="*", metavar="SESSION",
-                        help="session files (with --dataset also directories; default there: the data dir's sessions)")
+    parser.add_argument(
+        "sessions",
+        nargs="*",
+        metavar="SESSION",
+        help="session files (with --dataset also directories; default there: the data dir's sessions)",
+    )
     parser.add_argument("--to", choices=FORMATS, default=None, help="format of a per-session export")
-    parser.add_argument("--out", default=None, metavar="DIR", help="output directory (default: beside each session)")
-    parser.add_argument("--dataset", default=None, metavar="DIR",
-                        help="write a hive-partitioned Parquet dataset (patient=..., date=...) here")
+    parser.add_argument(
+        "--out", default=None, metavar="DIR", help="output directory (default: beside each session)"
+    )
+    parser.add_argument(
+        "--dataset",
+        default=None,
+        metavar="DIR",
+        help="write a hive-partitioned Parquet dataset (patient=..., date=...) here",
+    )
     parser.add_argument("--quiet", action="store_true", help="no progress on stderr")
 
 
@@ -522,7 +630,9 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError("no session given", key="SESSION")
     files = find_sessions(sources)
     if not files:
-        raise ConfigError(f"no session files (*.rhs, *.session) in {', '.join(map(str, sources))}", key="SESSION")
+        raise ConfigError(
+            f"no session files (*.rhs, *.session) in {', '.join(map(str, sources))}", key="SESSION"
+        )
     out = Path(args.out).expanduser() if args.out else None
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)

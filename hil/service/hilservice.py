@@ -101,8 +101,23 @@ class ExerciseRunner:
         tau_s: Exercise time (s).
     """
 
-    __slots__ = ("traj", "pause_ramp_s", "theta_ref_rad", "dtheta_ref_rad_s", "ddtheta_ref_rad_s2", "active",
-                 "paused", "stopping", "done", "tau_s", "rate", "_target", "_offset", "_blend_s", "_start_rad")
+    __slots__ = (
+        "traj",
+        "pause_ramp_s",
+        "theta_ref_rad",
+        "dtheta_ref_rad_s",
+        "ddtheta_ref_rad_s2",
+        "active",
+        "paused",
+        "stopping",
+        "done",
+        "tau_s",
+        "rate",
+        "_target",
+        "_offset",
+        "_blend_s",
+        "_start_rad",
+    )
 
     def __init__(self, traj: Any, pause_ramp_s: float) -> None:
         self.traj = traj
@@ -211,8 +226,17 @@ class LoweringMove:
     mean speed is ``speed_rad_s`` (peak 1.875 x that), at least 0.2 s.
     """
 
-    __slots__ = ("start_rad", "end_rad", "duration_s", "t_s", "theta_ref_rad", "dtheta_ref_rad_s",
-                 "ddtheta_ref_rad_s2", "active", "done")
+    __slots__ = (
+        "start_rad",
+        "end_rad",
+        "duration_s",
+        "t_s",
+        "theta_ref_rad",
+        "dtheta_ref_rad_s",
+        "ddtheta_ref_rad_s2",
+        "active",
+        "done",
+    )
 
     def __init__(self) -> None:
         self.start_rad = self.end_rad = 0.0
@@ -264,8 +288,14 @@ class HilService:
         ConfigError: An inconsistent configuration (before anything is opened).
     """
 
-    def __init__(self, cfg: ServiceConfig, *, drive: DriveABC | None = None, duration_s: float | None = None,
-                 install_signal_handlers: bool = True) -> None:
+    def __init__(
+        self,
+        cfg: ServiceConfig,
+        *,
+        drive: DriveABC | None = None,
+        duration_s: float | None = None,
+        install_signal_handlers: bool = True,
+    ) -> None:
         self.cfg = cfg
         self.dt_s = cfg.dt_s
         self.lockstep = cfg.lockstep
@@ -278,13 +308,19 @@ class HilService:
         self.estimators = cfg.estimators.build(dt, cfg.rtob.g_rec_rad_s)
         self.est_names = tuple(e.name for e in self.estimators)
         ff_name = cfg.feedforward.estimator_name()
-        self.ff_estimator = self.estimators[self.est_names.index(ff_name)] if ff_name in self.est_names else None
+        self.ff_estimator = (
+            self.estimators[self.est_names.index(ff_name)] if ff_name in self.est_names else None
+        )
         self.ff = GravityFeedForward(cfg.feedforward, dt_s=dt)
         self.pid = cfg.controller.make_pid(dt)
         self.sup = Supervisor(cfg.safety, k_t_nm_per_a=cfg.robot.k_t_nm_per_a, dt_s=dt)
-        self._env_patient = (cfg.estimators.j_h0_kgm2, cfg.estimators.g_h0_nm)  # the envelope's patient (prior)
-        self.current_clamp_a = self._set_current_envelope(cfg.exercise.amplitude_rad, cfg.exercise.period_s,
-                                                          cfg.exercise.centre_rad)
+        self._env_patient = (
+            cfg.estimators.j_h0_kgm2,
+            cfg.estimators.g_h0_nm,
+        )  # the envelope's patient (prior)
+        self.current_clamp_a = self._set_current_envelope(
+            cfg.exercise.amplitude_rad, cfg.exercise.period_s, cfg.exercise.centre_rad
+        )
         self.plaus = PlausibilityCheck(cfg.safety, cfg.robot.g_r_nm, cfg.robot.k_t_nm_per_a)
         self._theta_meas = 0.0  # last measured (fresh-sample) angle: stale ticks hold on it
         self._fresh_t_s = 0.0  # loop time of the last fresh sample (s)
@@ -418,8 +454,9 @@ class HilService:
                 from drivers import get_driver_class
 
                 cls = get_driver_class(cfg.drive.driver)
-                self.drive = cls.from_config(cfg.bus, cfg.drive.params, period_s=self.dt_s, lockstep=self.lockstep,
-                                             source=cfg.source)
+                self.drive = cls.from_config(
+                    cfg.bus, cfg.drive.params, period_s=self.dt_s, lockstep=self.lockstep, source=cfg.source
+                )
             self._open_telemetry()
             self._open_can_trace()
             self.drive.open()
@@ -431,13 +468,18 @@ class HilService:
                     from hil.service.control import default_socket_path
 
                     path = str(default_socket_path())
-                self.control = ControlServer(path, self.snapshot, mode=int(cfg.control.mode), group=cfg.control.group,
-                                             max_clients=cfg.control.max_clients,
-                                             max_rate_hz=cfg.service.snapshot_rate_hz,
-                                             max_commands_per_s=cfg.control.max_commands_per_s,
-                                             max_read_bytes_per_s=cfg.control.max_read_bytes_per_s,
-                                             max_clients_per_process=cfg.control.max_clients_per_process,
-                                             reserved_estop_slots=cfg.control.reserved_estop_slots).start()
+                self.control = ControlServer(
+                    path,
+                    self.snapshot,
+                    mode=int(cfg.control.mode),
+                    group=cfg.control.group,
+                    max_clients=cfg.control.max_clients,
+                    max_rate_hz=cfg.service.snapshot_rate_hz,
+                    max_commands_per_s=cfg.control.max_commands_per_s,
+                    max_read_bytes_per_s=cfg.control.max_read_bytes_per_s,
+                    max_clients_per_process=cfg.control.max_clients_per_process,
+                    reserved_estop_slots=cfg.control.reserved_estop_slots,
+                ).start()
             if cfg.service.patient_id:
                 reason = self._start_session(cfg.service.patient_id)
                 if reason:
@@ -459,8 +501,9 @@ class HilService:
         if p.exists():
             raise InitializationError(f"CAN trace {p} exists; a trace is never overwritten")
         bus = self.cfg.bus
-        self._can_trace_proc = start_can_trace_process(p, interface=bus.interface, channel=bus.channel,
-                                                       port=bus.port)
+        self._can_trace_proc = start_can_trace_process(
+            p, interface=bus.interface, channel=bus.channel, port=bus.port
+        )
         self.can_trace_file = str(p)
         log.info("raw CAN trace to %s", p)
 
@@ -489,13 +532,42 @@ class HilService:
         tcfg = self.cfg.telemetry
         layout = RecordLayout(default_fields(self.est_names, REPORT_FIELDS))
         self.ring = TelemetryRing(layout, capacity=tcfg.ring_capacity)
-        self._ix = tuple(layout.index(n) for n in (
-            "t_s", "tick", "theta_rad", "dtheta_rad_s", "ddtheta_rad_s2", "cos_theta", "theta_ref_rad", "current_ref_a",
-            "current_a", "torque_nm", "tau_rec_nm", "y_nm", "est_update", "ff_nm", "ff_active", "support_level",
-            "state_code", "wake_us", "cost_us", "statusword", "rom_sample", "rep_done", "ddtheta_ref_used_rad_s2"))
+        self._ix = tuple(
+            layout.index(n)
+            for n in (
+                "t_s",
+                "tick",
+                "theta_rad",
+                "dtheta_rad_s",
+                "ddtheta_rad_s2",
+                "cos_theta",
+                "theta_ref_rad",
+                "current_ref_a",
+                "current_a",
+                "torque_nm",
+                "tau_rec_nm",
+                "y_nm",
+                "est_update",
+                "ff_nm",
+                "ff_active",
+                "support_level",
+                "state_code",
+                "wake_us",
+                "cost_us",
+                "statusword",
+                "rom_sample",
+                "rep_done",
+                "ddtheta_ref_used_rad_s2",
+            )
+        )
         self._est_idx = [
-            (layout.index(f"{n}.j_h_kgm2"), layout.index(f"{n}.g_h_nm"), layout.index(f"{n}.var_j_h"),
-             layout.index(f"{n}.var_g_h")) for n in self.est_names
+            (
+                layout.index(f"{n}.j_h_kgm2"),
+                layout.index(f"{n}.g_h_nm"),
+                layout.index(f"{n}.var_j_h"),
+                layout.index(f"{n}.var_g_h"),
+            )
+            for n in self.est_names
         ]
         if not tcfg.record:
             return
@@ -512,8 +584,12 @@ class HilService:
             "lockstep": self.lockstep,
             "robot_nominal": self.cfg.robot.to_dict(),
             "estimators": [
-                {"name": n, "params": dict(self.cfg.estimators.params.get(n, {})),
-                 "j_h0_kgm2": self.cfg.estimators.j_h0_kgm2, "g_h0_nm": self.cfg.estimators.g_h0_nm}
+                {
+                    "name": n,
+                    "params": dict(self.cfg.estimators.params.get(n, {})),
+                    "j_h0_kgm2": self.cfg.estimators.j_h0_kgm2,
+                    "g_h0_nm": self.cfg.estimators.g_h0_nm,
+                }
                 for n in self.est_names
             ],
             "feedforward_estimator": self.ff_estimator.name if self.ff_estimator else None,
@@ -521,8 +597,14 @@ class HilService:
             "state_codes": {st.value: int(c) for st, c in STATE_CODES.items()},
         }
         self._check_recording_space(path, layout)
-        self.writer = SessionWriter(path, self.ring, metadata=meta, chunk_records=tcfg.chunk_records,
-                                    chunk_period_s=tcfg.chunk_period_s, fsync=tcfg.fsync).start()
+        self.writer = SessionWriter(
+            path,
+            self.ring,
+            metadata=meta,
+            chunk_records=tcfg.chunk_records,
+            chunk_period_s=tcfg.chunk_period_s,
+            fsync=tcfg.fsync,
+        ).start()
         self.session_file = str(path)
 
     def _check_recording_space(self, path: Path, layout: Any) -> None:
@@ -543,8 +625,16 @@ class HilService:
         """The session recording's health (snapshot, summary): see SessionWriter.recording_status."""
         w = self.writer
         if w is None:
-            return {"ok": True, "error": "", "errno": None, "records_written": 0, "records_lost": 0,
-                    "bytes_written": 0, "file": self.session_file, "enabled": False}
+            return {
+                "ok": True,
+                "error": "",
+                "errno": None,
+                "records_written": 0,
+                "records_lost": 0,
+                "bytes_written": 0,
+                "file": self.session_file,
+                "enabled": False,
+            }
         return {**w.recording_status(), "enabled": True}
 
     def _watch_recording(self) -> None:
@@ -559,9 +649,16 @@ class HilService:
         self.last_error = f"recording failed: {st['error']} ({st['records_lost']} records lost so far)"
         log.error("%s; the session continues unrecorded", self.last_error)
         if self.control is not None:
-            self.control.publish_event({"kind": "recording_failed", "t_s": self.t_s, "error": st["error"],
-                                        "errno": st["errno"], "records_lost": st["records_lost"],
-                                        "file": st["file"]})
+            self.control.publish_event(
+                {
+                    "kind": "recording_failed",
+                    "t_s": self.t_s,
+                    "error": st["error"],
+                    "errno": st["errno"],
+                    "records_lost": st["records_lost"],
+                    "file": st["file"],
+                }
+            )
 
     def close(self) -> None:
         """Shut down the drive (disable + release the bus), the socket and the writer. Idempotent."""
@@ -618,7 +715,11 @@ class HilService:
     def _install_signal_handlers(self) -> None:
         if not self._install_signals or threading.current_thread() is not threading.main_thread():
             return
-        for sig in (signal.SIGTERM, signal.SIGINT, signal.SIGHUP):  # SIGHUP: a closed terminal stops it orderly
+        for sig in (
+            signal.SIGTERM,
+            signal.SIGINT,
+            signal.SIGHUP,
+        ):  # SIGHUP: a closed terminal stops it orderly
             self._old_handlers[sig] = signal.signal(sig, self._on_signal)
 
     def _restore_signals(self) -> None:
@@ -771,8 +872,9 @@ class HilService:
             self.sup.plausibility_passed(t, pl.ratio, pl.motion_ratio)
         else:
             self.last_error = format_reason(pl.verdict, pl.value, pl.limit, self.sup.state)
-            self.sup.plausibility_failed(t, pl.verdict, pl.value, pl.limit,
-                                         reversed_direction=pl.reversed_direction)
+            self.sup.plausibility_failed(
+                t, pl.verdict, pl.value, pl.limit, reversed_direction=pl.reversed_direction
+            )
 
     def _on_state_change(self, frm: SupervisorState, to: SupervisorState, t: float, theta: float) -> None:
         if frm is S.ENABLING:
@@ -781,8 +883,11 @@ class HilService:
             # after each fresh enable; after a resumed hold only if the check had not passed yet
             # (a fault during the check), or no exercise could ever start
             sup = self.sup
-            if frm is S.ENABLING and self.cfg.safety.plausibility_check and (
-                    sup.reason is Reason.ENABLED or (sup.reason is Reason.RESUMED and not sup.plausible)):
+            if (
+                frm is S.ENABLING
+                and self.cfg.safety.plausibility_check
+                and (sup.reason is Reason.ENABLED or (sup.reason is Reason.RESUMED and not sup.plausible))
+            ):
                 fe = self.ff_estimator
                 g_h = fe.g_h_nm if fe is not None else self.cfg.estimators.g_h0_nm
                 self.plaus.begin(t, self.sup.hold_rad, g_h)
@@ -801,9 +906,18 @@ class HilService:
                     make_exercise,  # a fresh copy of the plan (its design is cached)
                 )
 
-                run.begin(make_exercise(nt.kind, amplitude_rad=nt.amplitude_rad, period_s=nt.period_s,
-                                        centre_rad=nt.centre_rad, repetitions=nt.repetitions, ramp_s=nt.ramp_s),
-                          self.hold_rad, self._stop_speed)
+                run.begin(
+                    make_exercise(
+                        nt.kind,
+                        amplitude_rad=nt.amplitude_rad,
+                        period_s=nt.period_s,
+                        centre_rad=nt.centre_rad,
+                        repetitions=nt.repetitions,
+                        ramp_s=nt.ramp_s,
+                    ),
+                    self.hold_rad,
+                    self._stop_speed,
+                )
                 if self.writer is not None:  # the report's exercise parameters (rare: a dict is fine)
                     self.writer.log_event(exercise_event(t, nt, self.ff.support_target, self.patient_id))
         elif to is S.STOPPING:
@@ -833,7 +947,9 @@ class HilService:
             ok, reason, data = False, str(err), None
         self.control.reply(cmd, ok, reason, data)
 
-    def execute(self, name: str, args: dict[str, Any] | None = None) -> tuple[bool, str, dict[str, Any] | None]:
+    def execute(
+        self, name: str, args: dict[str, Any] | None = None
+    ) -> tuple[bool, str, dict[str, Any] | None]:
         """Run a control command directly (tests, the CLI): returns (ok, reason, data)."""
         try:
             return self._dispatch(name, args or {}, self.t_s)
@@ -845,7 +961,9 @@ class HilService:
         from hil.service.safety import exercise_current_need_a
 
         j_h, g_h = self._env_patient
-        need = exercise_current_need_a(self.cfg.robot, j_h, g_h, amplitude_rad, period_s, centre_rad, self.cfg.safety)
+        need = exercise_current_need_a(
+            self.cfg.robot, j_h, g_h, amplitude_rad, period_s, centre_rad, self.cfg.safety
+        )
         return self.sup.set_current_envelope(need)
 
     def _refuse(self, r: Reason | None, value: float = 0.0, limit: float = 0.0) -> tuple[bool, str, None]:
@@ -896,19 +1014,31 @@ class HilService:
 
             ramp = min(self.exercise_cfg.ramp_s, 0.5 * params["repetitions"] * params["period_s"])
             try:
-                traj = make_exercise(params["kind"], amplitude_rad=params["amplitude_rad"],
-                                     period_s=params["period_s"], centre_rad=params["centre_rad"],
-                                     repetitions=params["repetitions"], ramp_s=ramp)
+                traj = make_exercise(
+                    params["kind"],
+                    amplitude_rad=params["amplitude_rad"],
+                    period_s=params["period_s"],
+                    centre_rad=params["centre_rad"],
+                    repetitions=params["repetitions"],
+                    ramp_s=ramp,
+                )
             except ConfigError as err:
                 return False, f"refused: {err}", None
             lo, hi = traj.rom_min_rad, traj.rom_max_rad
             r = sup.limits.rom_refusal(lo, hi)
             if r is not None:
-                return False, (f"refused: exercise range [{lo:.4f}, {hi:.4f}] rad leaves the range of motion "
-                               f"[{sup.limits.rom_min_rad:.4f}, {sup.limits.rom_max_rad:.4f}] rad"), None
+                return (
+                    False,
+                    (
+                        f"refused: exercise range [{lo:.4f}, {hi:.4f}] rad leaves the range of motion "
+                        f"[{sup.limits.rom_min_rad:.4f}, {sup.limits.rom_max_rad:.4f}] rad"
+                    ),
+                    None,
+                )
             self._next_traj = traj
-            self.current_clamp_a = self._set_current_envelope(params["amplitude_rad"], params["period_s"],
-                                                          params["centre_rad"])
+            self.current_clamp_a = self._set_current_envelope(
+                params["amplitude_rad"], params["period_s"], params["centre_rad"]
+            )
             return True, "", {"exercise": params}
         if name == "set_support":
             self.ff.set_support(args["level"])
@@ -921,7 +1051,11 @@ class HilService:
             return self._refuse(r)
         if name == "start_session":
             r = self._start_session(args["patient_id"])
-            return (False, r, None) if r else (True, "", {"patient_id": self.patient_id, "file": self.session_file})
+            return (
+                (False, r, None)
+                if r
+                else (True, "", {"patient_id": self.patient_id, "file": self.session_file})
+            )
         if name == "end_session":
             if self.patient_id is None:
                 return False, "refused: no session is active", None
@@ -975,9 +1109,15 @@ class HilService:
         ls = self.loop.stats
         try:
             summ = ls.summary(self.loop.mode)
-            loop = {"rate_hz": summ.rate_hz, "ticks": summ.ticks, "missed": summ.missed,
-                    "wake_p50_us": summ.wake_p50_us, "wake_p99_us": summ.wake_p99_us, "wake_max_us": summ.wake_max_us,
-                    "longest_miss_streak": summ.longest_miss_streak}
+            loop = {
+                "rate_hz": summ.rate_hz,
+                "ticks": summ.ticks,
+                "missed": summ.missed,
+                "wake_p50_us": summ.wake_p50_us,
+                "wake_p99_us": summ.wake_p99_us,
+                "wake_max_us": summ.wake_max_us,
+                "longest_miss_streak": summ.longest_miss_streak,
+            }
         except Exception:  # noqa: BLE001 - racing the loop's counters
             loop = {}
         now = time.monotonic()
@@ -996,67 +1136,137 @@ class HilService:
             "support_level": ff.support_target,
             "trusted": ff.trusted,
             "ff_estimator": self.ff_estimator.name if self.ff_estimator else None,
-            "estimates": {e.name: {"j_h_kgm2": e.j_h_kgm2, "g_h_nm": e.g_h_nm, "var_j_h": e.var_j_h,
-                                   "var_g_h": e.var_g_h, "diverged": e.diverged} for e in self.estimators},
-            "exercise": {"running": sup.state is S.EXERCISING and not run.paused, "paused": run.paused,
-                         "rep_done": traj.repetitions_done if run.active else 0, "rep_planned": traj.repetitions,
-                         # the present or the last exercise's count: it survives an e-stop
-                         "last_rep_done": run.traj.repetitions_done, "last_rep_planned": run.traj.repetitions,
-                         "elapsed_s": run.tau_s if run.active else 0.0, "rom_min_rad": traj.rom_min_rad,
-                         "rom_max_rad": traj.rom_max_rad, "amplitude_rad": traj.amplitude_rad,
-                         "period_s": traj.period_s, "centre_rad": traj.centre_rad, "kind": traj.kind,
-                         "autostart_pending": self._autostart_pending,
-                         # the present or the last exercise from the end of its blend, every 1 kHz
-                         # sample; None before one
-                         "rom_achieved_min_rad": _num(self.rom_achieved_min_rad),
-                         "rom_achieved_max_rad": _num(self.rom_achieved_max_rad)},
+            "estimates": {
+                e.name: {
+                    "j_h_kgm2": e.j_h_kgm2,
+                    "g_h_nm": e.g_h_nm,
+                    "var_j_h": e.var_j_h,
+                    "var_g_h": e.var_g_h,
+                    "diverged": e.diverged,
+                }
+                for e in self.estimators
+            },
+            "exercise": {
+                "running": sup.state is S.EXERCISING and not run.paused,
+                "paused": run.paused,
+                "rep_done": traj.repetitions_done if run.active else 0,
+                "rep_planned": traj.repetitions,
+                # the present or the last exercise's count: it survives an e-stop
+                "last_rep_done": run.traj.repetitions_done,
+                "last_rep_planned": run.traj.repetitions,
+                "elapsed_s": run.tau_s if run.active else 0.0,
+                "rom_min_rad": traj.rom_min_rad,
+                "rom_max_rad": traj.rom_max_rad,
+                "amplitude_rad": traj.amplitude_rad,
+                "period_s": traj.period_s,
+                "centre_rad": traj.centre_rad,
+                "kind": traj.kind,
+                "autostart_pending": self._autostart_pending,
+                # the present or the last exercise from the end of its blend, every 1 kHz
+                # sample; None before one
+                "rom_achieved_min_rad": _num(self.rom_achieved_min_rad),
+                "rom_achieved_max_rad": _num(self.rom_achieved_max_rad),
+            },
             "loop": loop,
-            "bus": {"drive_phase": st.phase.value if st else "offline", "statusword": st.statusword if st else 0,
-                    "rx_ignored": st.rx_ignored if st else 0, "emcy_count": st.emcy_count if st else 0,
-                    "fault_code": st.fault_code if st else 0, "fault_text": st.fault_text if st else "",
-                    "heartbeat_age_s": (now - st.t_s) if st and st.t_s > 0 else None,
-                    **self._bus_health()},
-            "session": {"patient_id": self.patient_id, "started_at": self.session_started_at,
-                        "file": self.session_file},
+            "bus": {
+                "drive_phase": st.phase.value if st else "offline",
+                "statusword": st.statusword if st else 0,
+                "rx_ignored": st.rx_ignored if st else 0,
+                "emcy_count": st.emcy_count if st else 0,
+                "fault_code": st.fault_code if st else 0,
+                "fault_text": st.fault_text if st else "",
+                "heartbeat_age_s": (now - st.t_s) if st and st.t_s > 0 else None,
+                **self._bus_health(),
+            },
+            "session": {
+                "patient_id": self.patient_id,
+                "started_at": self.session_started_at,
+                "file": self.session_file,
+            },
             "limits": sup.limits.to_dict(),
             "recording": self.recording_status(),
             # feedback health: the angle and velocity above come from a fresh sample only when
             # fresh is true; otherwise they are the last MEASURED values, never extrapolated
-            "feedback": {"fresh": self.fresh, "age_s": self.feedback_age_s,
-                         "latency_s": (self.drive.feedback_lag_periods * self.dt_s) if self.drive is not None else None,
-                         "drive_online": bool(st is not None and st.phase is not DrivePhase.OFFLINE)},
+            "feedback": {
+                "fresh": self.fresh,
+                "age_s": self.feedback_age_s,
+                "latency_s": (self.drive.feedback_lag_periods * self.dt_s)
+                if self.drive is not None
+                else None,
+                "drive_online": bool(st is not None and st.phase is not DrivePhase.OFFLINE),
+            },
             "state_extrapolated": not self.fresh,
-            "plausibility": {"required": sup.limits.plausibility_check, "passed": sup.plausible,
-                             "running": self.plaus.active, "ratio": _num(self.plaus.ratio),
-                             "motion_ratio": _num(self.plaus.motion_ratio),
-                             "current_ratio": _num(self.plaus.current_ratio),
-                             "verdict": self.plaus.verdict.name if self.plaus.verdict is not None else None,
-                             "reversed_direction": sup.reversed},
+            "plausibility": {
+                "required": sup.limits.plausibility_check,
+                "passed": sup.plausible,
+                "running": self.plaus.active,
+                "ratio": _num(self.plaus.ratio),
+                "motion_ratio": _num(self.plaus.motion_ratio),
+                "current_ratio": _num(self.plaus.current_ratio),
+                "verdict": self.plaus.verdict.name if self.plaus.verdict is not None else None,
+                "reversed_direction": sup.reversed,
+            },
         }
 
     def summary(self) -> dict[str, Any]:
         """Summary of the run (JSON-ready)."""
         ls = self.loop.summary().to_dict()
-        loop = {k: ls[k] for k in ("rate_hz", "ticks", "missed", "wake_p50_us", "wake_p99_us", "wake_max_us",
-                                   "longest_miss_streak", "missed_fraction", "late", "overruns", "skipped",
-                                   "wake_p999_us", "cost_p50_us",
-                                   "cost_p99_us", "cost_max_us", "mode")}
+        loop = {
+            k: ls[k]
+            for k in (
+                "rate_hz",
+                "ticks",
+                "missed",
+                "wake_p50_us",
+                "wake_p99_us",
+                "wake_max_us",
+                "longest_miss_streak",
+                "missed_fraction",
+                "late",
+                "overruns",
+                "skipped",
+                "wake_p999_us",
+                "cost_p50_us",
+                "cost_p99_us",
+                "cost_max_us",
+                "mode",
+            )
+        }
         st = self.drive.state if self.drive is not None else None
         return {
             "loop": loop,
-            "estimates": {e.name: {"j_h": e.j_h_kgm2, "g_h": e.g_h_nm, "var_j_h": _num(e.var_j_h),
-                                   "var_g_h": _num(e.var_g_h), "n_updates": e.n_updates, "n_rejected": e.n_rejected,
-                                   "diverged": e.diverged} for e in self.estimators},
-            "feedforward": {"active_s": self.ff.active_s, "max_nm": self.ff.max_abs_nm,
-                            "estimator": self.ff_estimator.name if self.ff_estimator else None,
-                            "ever_trusted": self.ff.ever_trusted, "status": self.ff.status.value,
-                            "g_h_used_nm": self.ff.g_h_used_nm},
+            "estimates": {
+                e.name: {
+                    "j_h": e.j_h_kgm2,
+                    "g_h": e.g_h_nm,
+                    "var_j_h": _num(e.var_j_h),
+                    "var_g_h": _num(e.var_g_h),
+                    "n_updates": e.n_updates,
+                    "n_rejected": e.n_rejected,
+                    "diverged": e.diverged,
+                }
+                for e in self.estimators
+            },
+            "feedforward": {
+                "active_s": self.ff.active_s,
+                "max_nm": self.ff.max_abs_nm,
+                "estimator": self.ff_estimator.name if self.ff_estimator else None,
+                "ever_trusted": self.ff.ever_trusted,
+                "status": self.ff.status.value,
+                "g_h_used_nm": self.ff.g_h_used_nm,
+            },
             "final_state": self.sup.state.value,
             "final_reason": self.sup.reason_text(),
-            "transitions": [{k: ev[k] for k in ("t_s", "from", "to", "reason")} for ev in self.events
-                            if ev.get("kind") == "transition"],
-            "safety_events": [{k: ev[k] for k in ("t_s", "code", "reason")} for ev in self.events
-                              if ev.get("kind") == "safety"],
+            "transitions": [
+                {k: ev[k] for k in ("t_s", "from", "to", "reason")}
+                for ev in self.events
+                if ev.get("kind") == "transition"
+            ],
+            "safety_events": [
+                {k: ev[k] for k in ("t_s", "code", "reason")}
+                for ev in self.events
+                if ev.get("kind") == "safety"
+            ],
             "session_file": self.session_file,
             "can_trace_file": self.can_trace_file,
             "saturations": self.sup.saturations,
@@ -1073,8 +1283,15 @@ class HilService:
             "bus_health": self._bus_health(),
             "recording": self.recording_status(),
             "ring_overflow": self.ring.overflow if self.ring is not None else 0,
-            "drive": {"phase": st.phase.value, "fault_code": st.fault_code, "fault_text": st.fault_text,
-                      "emcy_count": st.emcy_count, "rx_ignored": st.rx_ignored} if st else None,
+            "drive": {
+                "phase": st.phase.value,
+                "fault_code": st.fault_code,
+                "fault_text": st.fault_text,
+                "emcy_count": st.emcy_count,
+                "rx_ignored": st.rx_ignored,
+            }
+            if st
+            else None,
             "realtime": self.realtime_report.to_dict() if self.realtime_report is not None else None,
             "lockstep": self.lockstep,
         }
@@ -1091,9 +1308,12 @@ def _control_stats(ctl: Any) -> dict[str, Any] | None:
 def _bus_health_of(drive: Any) -> dict[str, Any]:
     if drive is None:
         return {"bus_ok": True, "rx_errors": 0, "duplicate_frames": 0, "bus_fault_text": ""}
-    return {"bus_ok": bool(getattr(drive, "bus_ok", True)), "rx_errors": int(getattr(drive, "rx_errors", 0)),
-            "duplicate_frames": int(getattr(drive, "duplicate_frames", 0)),
-            "bus_fault_text": str(getattr(drive, "bus_fault_text", ""))}
+    return {
+        "bus_ok": bool(getattr(drive, "bus_ok", True)),
+        "rx_errors": int(getattr(drive, "rx_errors", 0)),
+        "duplicate_frames": int(getattr(drive, "duplicate_frames", 0)),
+        "bus_fault_text": str(getattr(drive, "bus_fault_text", "")),
+    }
 
 
 def _num(x: float) -> float | None:

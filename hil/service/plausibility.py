@@ -78,10 +78,35 @@ class PlausibilityCheck:
         target_rad: Where the test move ends (the service holds there afterwards).
     """
 
-    __slots__ = ("lim", "g_r", "g_model", "active", "phase", "t0_s", "start_rad", "target_rad", "move_s",
-                 "theta_ref_rad", "dtheta_ref_rad_s", "ddtheta_ref_rad_s2", "verdict", "ratio", "motion_ratio",
-                 "reversed_direction", "value", "limit", "_vint", "_rint", "_sum_tau", "_sum_cos", "_n", "_t_phase",
-                 "k_t", "current_ratio", "_sum_i")
+    __slots__ = (
+        "lim",
+        "g_r",
+        "g_model",
+        "active",
+        "phase",
+        "t0_s",
+        "start_rad",
+        "target_rad",
+        "move_s",
+        "theta_ref_rad",
+        "dtheta_ref_rad_s",
+        "ddtheta_ref_rad_s2",
+        "verdict",
+        "ratio",
+        "motion_ratio",
+        "reversed_direction",
+        "value",
+        "limit",
+        "_vint",
+        "_rint",
+        "_sum_tau",
+        "_sum_cos",
+        "_n",
+        "_t_phase",
+        "k_t",
+        "current_ratio",
+        "_sum_i",
+    )
 
     def __init__(self, limits: SafetyLimits, g_r_nm: float, k_t_nm_per_a: float | None = None) -> None:
         self.lim = limits
@@ -142,8 +167,15 @@ class PlausibilityCheck:
         self.phase = _DONE
 
     @realtime
-    def step(self, dt_s: float, theta_rad: float, velocity_rad_s: float, torque_cmd_nm: float,
-             sample_dt_s: float, current_a: float = math.nan) -> None:
+    def step(
+        self,
+        dt_s: float,
+        theta_rad: float,
+        velocity_rad_s: float,
+        torque_cmd_nm: float,
+        sample_dt_s: float,
+        current_a: float = math.nan,
+    ) -> None:
         """Advance one tick: sets the reference, and the verdict when the check ends.
 
         Args:
@@ -171,10 +203,17 @@ class PlausibilityCheck:
             moved = theta_rad - self.start_rad
             # not following: far behind the reference AND less than half its progress (noise on
             # a loop that follows is not a verdict; the tracking watchdog covers the rest)
-            if abs(err) > lim.plausibility_max_error_rad and moved * d < 0.5 * (self.theta_ref_rad - self.start_rad) * d:
+            if (
+                abs(err) > lim.plausibility_max_error_rad
+                and moved * d < 0.5 * (self.theta_ref_rad - self.start_rad) * d
+            ):
                 # moved against the command: the direction is reversed (e.g. pressed into a stop)
-                self._fail(Reason.IMPLAUSIBLE_FOLLOW, abs(err), lim.plausibility_max_error_rad,
-                           reversed_direction=moved * d < 0.0 and abs(moved) > 0.2 * abs(d))
+                self._fail(
+                    Reason.IMPLAUSIBLE_FOLLOW,
+                    abs(err),
+                    lim.plausibility_max_error_rad,
+                    reversed_direction=moved * d < 0.0 and abs(moved) > 0.2 * abs(d),
+                )
                 return
             if self._t_phase >= big_t:
                 self.phase = _SETTLE

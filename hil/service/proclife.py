@@ -118,5 +118,11 @@ def terminate_on_signals(signals: tuple[int, ...] = (signal.SIGTERM, signal.SIGH
     return restore
 
 
-__all__ = ["PR_SET_PDEATHSIG", "Terminated", "die_with_parent", "parent_death_preexec", "stop_child",
-           "terminate_on_signals"]
+__all__ = [
+    "PR_SET_PDEATHSIG",
+    "Terminated",
+    "die_with_parent",
+    "parent_death_preexec",
+    "stop_child",
+    "terminate_on_signals",
+]

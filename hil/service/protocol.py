@@ -96,7 +96,9 @@ class ArgSpec:
         if self.kind == "str":
             if self.check is None:
                 return "a string"
-            return "a pseudonymous ID" if self.name == "patient_id" else (self.description or "a valid string")
+            return (
+                "a pseudonymous ID" if self.name == "patient_id" else (self.description or "a valid string")
+            )
         lo = "-inf" if self.lo is None else f"{self.lo:g}"
         hi = "inf" if self.hi is None else f"{self.hi:g}"
         what = "integer" if self.kind == "int" else "number"
@@ -176,8 +178,13 @@ COMMANDS: dict[str, CommandSpec] = {
                 ArgSpec("period_s", "float", *PERIOD_S_RANGE, unit="s", required=False),
                 ArgSpec("centre_rad", "float", *CENTRE_RAD_RANGE, unit="rad", required=False),
                 ArgSpec("repetitions", "int", *REPETITIONS_RANGE, required=False),
-                ArgSpec("kind", "str", required=False, check=_exercise_kind,
-                        description="passive_rom or identification"),
+                ArgSpec(
+                    "kind",
+                    "str",
+                    required=False,
+                    check=_exercise_kind,
+                    description="passive_rom or identification",
+                ),
             ),
             at_least_one=True,
             description="change the exercise (any subset of its parameters)",
@@ -198,7 +205,11 @@ COMMANDS: dict[str, CommandSpec] = {
         # session events for the report (hil.service.report): refused by the service without a session
         CommandSpec(
             "add_note",
-            (ArgSpec("text", "str", check=_note_text, description="free-text session note, 1-1000 characters"),),
+            (
+                ArgSpec(
+                    "text", "str", check=_note_text, description="free-text session note, 1-1000 characters"
+                ),
+            ),
             description="add a clinician's note to the session",
         ),
         CommandSpec(
@@ -208,7 +219,11 @@ COMMANDS: dict[str, CommandSpec] = {
         ),
         CommandSpec(
             "report_pain",
-            (ArgSpec("level", "int", 0, 10, unit="(0 = no pain, 10 = worst)", description="pain rating 0-10"),),
+            (
+                ArgSpec(
+                    "level", "int", 0, 10, unit="(0 = no pain, 10 = worst)", description="pain rating 0-10"
+                ),
+            ),
             description="record the patient's pain rating (numeric rating scale 0-10)",
         ),
     )
@@ -229,7 +244,9 @@ class Command:
 
     __slots__ = ("id", "name", "args", "client", "received_s")
 
-    def __init__(self, id: int, name: str, args: dict[str, Any], client: int = 0, received_s: float = 0.0) -> None:
+    def __init__(
+        self, id: int, name: str, args: dict[str, Any], client: int = 0, received_s: float = 0.0
+    ) -> None:
         self.id = id
         self.name = name
         self.args = args
@@ -242,7 +259,12 @@ class Command:
     def __eq__(self, other: object) -> bool:
         if not isinstance(other, Command):
             return NotImplemented
-        return (self.id, self.name, self.args, self.client) == (other.id, other.name, other.args, other.client)
+        return (self.id, self.name, self.args, self.client) == (
+            other.id,
+            other.name,
+            other.args,
+            other.client,
+        )
 
 
 def _check_arg(spec: ArgSpec, value: Any, cmd_id: int, cmd: str) -> Any:
@@ -250,22 +272,33 @@ def _check_arg(spec: ArgSpec, value: Any, cmd_id: int, cmd: str) -> Any:
     field = f"args.{spec.name}"
     if spec.kind == "str":
         if not isinstance(value, str):
-            raise ProtocolError(f"{where}: expected a string, got {type(value).__name__}", cmd_id=cmd_id, field=field)
+            raise ProtocolError(
+                f"{where}: expected a string, got {type(value).__name__}", cmd_id=cmd_id, field=field
+            )
         if spec.check is not None:
             try:
                 value = spec.check(value)
             except ConfigError as err:
-                raise ProtocolError(f"{where}: {err.message}" + (f" (allowed: {err.allowed})" if err.allowed else ""),
-                                    cmd_id=cmd_id, field=field) from None
+                raise ProtocolError(
+                    f"{where}: {err.message}" + (f" (allowed: {err.allowed})" if err.allowed else ""),
+                    cmd_id=cmd_id,
+                    field=field,
+                ) from None
         return value
     if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise ProtocolError(f"{where}: expected a number, got {json.dumps(value)[:40]} (allowed: {spec.allowed()})",
-                            cmd_id=cmd_id, field=field)
+        raise ProtocolError(
+            f"{where}: expected a number, got {json.dumps(value)[:40]} (allowed: {spec.allowed()})",
+            cmd_id=cmd_id,
+            field=field,
+        )
     if spec.kind == "int":
         if isinstance(value, float):
             if not (math.isfinite(value) and value.is_integer()):
-                raise ProtocolError(f"{where}: expected an integer, got {value!r} (allowed: {spec.allowed()})",
-                                    cmd_id=cmd_id, field=field)
+                raise ProtocolError(
+                    f"{where}: expected an integer, got {value!r} (allowed: {spec.allowed()})",
+                    cmd_id=cmd_id,
+                    field=field,
+                )
             value = int(value)
     else:
         try:
@@ -273,9 +306,13 @@ def _check_arg(spec: ArgSpec, value: Any, cmd_id: int, cmd: str) -> Any:
         except OverflowError:
             value = math.inf if value > 0 else -math.inf
         if not math.isfinite(value):
-            raise ProtocolError(f"{where}: must be finite (allowed: {spec.allowed()})", cmd_id=cmd_id, field=field)
+            raise ProtocolError(
+                f"{where}: must be finite (allowed: {spec.allowed()})", cmd_id=cmd_id, field=field
+            )
     if (spec.lo is not None and value < spec.lo) or (spec.hi is not None and value > spec.hi):
-        raise ProtocolError(f"{where}: {value:g} is out of range (allowed: {spec.allowed()})", cmd_id=cmd_id, field=field)
+        raise ProtocolError(
+            f"{where}: {value:g} is out of range (allowed: {spec.allowed()})", cmd_id=cmd_id, field=field
+        )
     return value
 
 
@@ -298,32 +335,45 @@ def parse_command(obj: Any, *, client: int = 0, received_s: float = 0.0) -> Comm
         raise ProtocolError(f"a message must be a JSON object, got {type(obj).__name__}")
     cmd_id = obj.get("id")
     if isinstance(cmd_id, bool) or not isinstance(cmd_id, int) or not (0 <= cmd_id <= MAX_ID):
-        raise ProtocolError(f"id: expected an integer in [0, {MAX_ID}], got {json.dumps(cmd_id)[:40]}", field="id")
+        raise ProtocolError(
+            f"id: expected an integer in [0, {MAX_ID}], got {json.dumps(cmd_id)[:40]}", field="id"
+        )
     extra = set(obj) - {"id", "cmd", "args"}
     if extra:
-        raise ProtocolError(f"unknown key(s) {sorted(extra)} (allowed: id, cmd, args)", cmd_id=cmd_id, field=sorted(extra)[0])
+        raise ProtocolError(
+            f"unknown key(s) {sorted(extra)} (allowed: id, cmd, args)", cmd_id=cmd_id, field=sorted(extra)[0]
+        )
     name = obj.get("cmd")
     if not isinstance(name, str) or name not in COMMANDS:
         shown = json.dumps(name)[:40]
-        raise ProtocolError(f"cmd: unknown command {shown} (allowed: {', '.join(COMMANDS)})", cmd_id=cmd_id, field="cmd")
+        raise ProtocolError(
+            f"cmd: unknown command {shown} (allowed: {', '.join(COMMANDS)})", cmd_id=cmd_id, field="cmd"
+        )
     spec = COMMANDS[name]
     args = obj.get("args", {})
     if args is None:
         args = {}
     if not isinstance(args, dict):
-        raise ProtocolError(f"{name}: args must be an object, got {type(args).__name__}", cmd_id=cmd_id, field="args")
+        raise ProtocolError(
+            f"{name}: args must be an object, got {type(args).__name__}", cmd_id=cmd_id, field="args"
+        )
     known = {a.name: a for a in spec.args}
     unknown = sorted(set(args) - set(known))
     if unknown:
         allowed = ", ".join(known) if known else "none"
-        raise ProtocolError(f"{name}: unknown argument(s) {unknown} (allowed: {allowed})", cmd_id=cmd_id,
-                            field=f"args.{unknown[0]}")
+        raise ProtocolError(
+            f"{name}: unknown argument(s) {unknown} (allowed: {allowed})",
+            cmd_id=cmd_id,
+            field=f"args.{unknown[0]}",
+        )
     out: dict[str, Any] = {}
     for a in spec.args:
         if a.name in args:
             out[a.name] = _check_arg(a, args[a.name], cmd_id, name)
         elif a.required:
-            raise ProtocolError(f"{name}.{a.name}: missing (allowed: {a.allowed()})", cmd_id=cmd_id, field=f"args.{a.name}")
+            raise ProtocolError(
+                f"{name}.{a.name}: missing (allowed: {a.allowed()})", cmd_id=cmd_id, field=f"args.{a.name}"
+            )
     if spec.at_least_one and not out:
         raise ProtocolError(f"{name}: give at least one of {', '.join(known)}", cmd_id=cmd_id, field="args")
     return Command(cmd_id, name, out, client, received_s)
@@ -398,13 +448,25 @@ def describe_commands() -> list[dict[str, Any]]:
     """The command table as JSON-ready dicts (for help screens and docs)."""
     out = []
     for c in COMMANDS.values():
-        out.append({
-            "cmd": c.name,
-            "description": c.description,
-            "args": [{"name": a.name, "kind": a.kind, "lo": a.lo, "hi": a.hi, "unit": a.unit,
-                      "required": a.required, "allowed": a.allowed()} for a in c.args],
-            "at_least_one": c.at_least_one,
-        })
+        out.append(
+            {
+                "cmd": c.name,
+                "description": c.description,
+                "args": [
+                    {
+                        "name": a.name,
+                        "kind": a.kind,
+                        "lo": a.lo,
+                        "hi": a.hi,
+                        "unit": a.unit,
+                        "required": a.required,
+                        "allowed": a.allowed(),
+                    }
+                    for a in c.args
+                ],
+                "at_least_one": c.at_least_one,
+            }
+        )
     return out
 
 
@@ -418,7 +480,9 @@ def command_message(cmd_id: int, cmd: str, args: Mapping[str, Any] | None = None
     return {"id": cmd_id, "cmd": cmd, "args": dict(args or {})}
 
 
-def reply_message(cmd_id: int | None, ok: bool, reason: str = "", data: Mapping[str, Any] | None = None) -> dict[str, Any]:
+def reply_message(
+    cmd_id: int | None, ok: bool, reason: str = "", data: Mapping[str, Any] | None = None
+) -> dict[str, Any]:
     """Service -> client reply (``id`` is null when the request's id could not be read)."""
     return {"type": "reply", "id": cmd_id, "ok": bool(ok), "reason": str(reason), "data": dict(data or {})}
 

@@ -55,8 +55,12 @@ log = logging.getLogger(__name__)
 
 #: Extra telemetry columns the service records for the report (appended to the default layout).
 REPORT_FIELDS: tuple[Field, ...] = (
-    Field("rom_sample", "1", "1 if this sample counts towards the range of motion achieved (exercising, on "
-                             "the exercise's own trajectory past the blend from rest, a fresh sample)"),
+    Field(
+        "rom_sample",
+        "1",
+        "1 if this sample counts towards the range of motion achieved (exercising, on "
+        "the exercise's own trajectory past the blend from rest, a fresh sample)",
+    ),
     Field("rep_done", "1", "repetitions done in the present or the last exercise"),
 )
 
@@ -70,8 +74,10 @@ THERAPIST_MAX_CHARS = 80
 
 #: Plain names (and explanations) of the two estimated quantities.
 ARM_WEIGHT = "arm weight (gravity torque)"
-ARM_WEIGHT_HELP = ("the torque the weight of the forearm and hand pulls at the elbow with the forearm "
-                   "horizontal, m_H g r_H; the gravity support carries this share of it")
+ARM_WEIGHT_HELP = (
+    "the torque the weight of the forearm and hand pulls at the elbow with the forearm "
+    "horizontal, m_H g r_H; the gravity support carries this share of it"
+)
 INERTIA = "forearm inertia"
 INERTIA_HELP = "how hard the forearm is to speed up or slow down at the elbow, J_H"
 
@@ -95,9 +101,18 @@ def exercise_event(t_s: float, traj: Any, support_level: float, patient_id: str 
         support_level: The clinician's support level, 0..1.
         patient_id: The open session's patient, or None.
     """
-    return {"kind": "exercise_start", "t_s": t_s, "amplitude_rad": traj.amplitude_rad, "period_s": traj.period_s,
-            "centre_rad": traj.centre_rad, "repetitions": traj.repetitions, "rom_min_rad": traj.rom_min_rad,
-            "rom_max_rad": traj.rom_max_rad, "support_level": support_level, "patient_id": patient_id}
+    return {
+        "kind": "exercise_start",
+        "t_s": t_s,
+        "amplitude_rad": traj.amplitude_rad,
+        "period_s": traj.period_s,
+        "centre_rad": traj.centre_rad,
+        "repetitions": traj.repetitions,
+        "rom_min_rad": traj.rom_min_rad,
+        "rom_max_rad": traj.rom_max_rad,
+        "support_level": support_level,
+        "patient_id": patient_id,
+    }
 
 
 def check_note(text: Any) -> str:
@@ -107,9 +122,13 @@ def check_note(text: Any) -> str:
         ConfigError: empty, too long or not text.
     """
     if not isinstance(text, str) or not text.strip():
-        raise ConfigError("a note must be non-empty text", key="text", allowed=f"1-{NOTE_MAX_CHARS} characters")
+        raise ConfigError(
+            "a note must be non-empty text", key="text", allowed=f"1-{NOTE_MAX_CHARS} characters"
+        )
     if len(text) > NOTE_MAX_CHARS:
-        raise ConfigError(f"the note has {len(text)} characters", key="text", allowed=f"1-{NOTE_MAX_CHARS} characters")
+        raise ConfigError(
+            f"the note has {len(text)} characters", key="text", allowed=f"1-{NOTE_MAX_CHARS} characters"
+        )
     return text.strip()
 
 
@@ -179,7 +198,9 @@ class SessionReports:
         self.finish_timeout_s = REPORT_TIMEOUT_S
 
     # -- commands -------------------------------------------------------------------------------
-    def session_note(self, name: str, args: Mapping[str, Any], t_s: float) -> tuple[bool, str, dict[str, Any] | None]:
+    def session_note(
+        self, name: str, args: Mapping[str, Any], t_s: float
+    ) -> tuple[bool, str, dict[str, Any] | None]:
         """``add_note {text}``, ``set_therapist {name}``, ``report_pain {level}``: a session event.
 
         Returns:
@@ -195,13 +216,22 @@ class SessionReports:
                 ev = {"kind": "therapist", "name": check_therapist(args.get("name"))}
             else:
                 level = args.get("level")
-                if isinstance(level, bool) or not isinstance(level, int) or not PAIN_RANGE[0] <= level <= PAIN_RANGE[1]:
+                if (
+                    isinstance(level, bool)
+                    or not isinstance(level, int)
+                    or not PAIN_RANGE[0] <= level <= PAIN_RANGE[1]
+                ):
                     return False, f"refused: pain {level!r} (allowed: whole number 0-10)", None
                 ev = {"kind": "pain", "level": level}
         except ConfigError as err:
             return False, f"refused: {err}", None
-        ev.update({"t_s": t_s, "patient_id": svc.patient_id,
-                   "wall_time": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")})
+        ev.update(
+            {
+                "t_s": t_s,
+                "patient_id": svc.patient_id,
+                "wall_time": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
+            }
+        )
         if svc.writer is not None:
             svc.writer.log_event(ev)
         if svc.control is not None:
@@ -226,13 +256,29 @@ class SessionReports:
     def _launch(self, job: _Job) -> None:
         from hil.patients.store import default_patient_root  # noqa: PLC0415
 
-        cmd = [sys.executable, "-m", "hil.service.report", str(self.svc.session_file), "--started-at", job.started_at,
-               "--out", str(job.out_dir), "--patients-root",
-               str(default_patient_root(self.svc.cfg.telemetry.data_dir)), "--wait-s", "60",
-               "--parent-pid", str(os.getpid()), "--nice", "5", "--json"]
+        cmd = [
+            sys.executable,
+            "-m",
+            "hil.service.report",
+            str(self.svc.session_file),
+            "--started-at",
+            job.started_at,
+            "--out",
+            str(job.out_dir),
+            "--patients-root",
+            str(default_patient_root(self.svc.cfg.telemetry.data_dir)),
+            "--wait-s",
+            "60",
+            "--parent-pid",
+            str(os.getpid()),
+            "--nice",
+            "5",
+            "--json",
+        ]
         try:
-            job.proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
-                                        stderr=subprocess.PIPE, text=True)
+            job.proc = subprocess.Popen(
+                cmd, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+            )
         except OSError as err:
             self._publish(job, {"ok": False, "error": f"cannot start the report: {err}"})
             return
@@ -240,8 +286,13 @@ class SessionReports:
         self._running.append(job)
 
     def _publish(self, job: _Job, result: Mapping[str, Any]) -> None:
-        ev = {"kind": "report", "patient_id": job.patient_id, "started_at": job.started_at,
-              "report_dir": str(job.out_dir), **result}
+        ev = {
+            "kind": "report",
+            "patient_id": job.patient_id,
+            "started_at": job.started_at,
+            "report_dir": str(job.out_dir),
+            **result,
+        }
         self.done.append(ev)
         if result.get("ok"):
             log.info("session report for %s: %s", job.patient_id, result.get("html"))
@@ -260,8 +311,14 @@ class SessionReports:
                 return False
             proc.kill()
             out, err = proc.communicate()
-            self._publish(job, {"ok": False, "error": f"the report was not done when the service stopped; make it "
-                                                      f"with: hil report {self.svc.session_file}"})
+            self._publish(
+                job,
+                {
+                    "ok": False,
+                    "error": f"the report was not done when the service stopped; make it "
+                    f"with: hil report {self.svc.session_file}",
+                },
+            )
             return True
         try:
             result = json.loads(out.strip().splitlines()[-1]) if out.strip() else {}
@@ -344,8 +401,14 @@ def list_sessions(events: Sequence[Mapping[str, Any]]) -> list[tuple[int, int | 
     return out
 
 
-def load_patient_session(path: str | os.PathLike[str], *, started_at: str | None = None, index: int | None = None,
-                         wait_s: float = 0.0, parent_pid: int | None = None) -> PatientSession:
+def load_patient_session(
+    path: str | os.PathLike[str],
+    *,
+    started_at: str | None = None,
+    index: int | None = None,
+    wait_s: float = 0.0,
+    parent_pid: int | None = None,
+) -> PatientSession:
     """Read a session file and cut out one patient session.
 
     Args:
@@ -376,10 +439,16 @@ def load_patient_session(path: str | os.PathLike[str], *, started_at: str | None
             try:
                 pick = spans[-1 if index is None else index]
             except IndexError:
-                raise OperationError(f"{p} holds {len(spans)} patient session(s); there is no number {index}") from None
+                raise OperationError(
+                    f"{p} holds {len(spans)} patient session(s); there is no number {index}"
+                ) from None
         done = pick is not None and pick[1] is not None
-        if done or sess.closed_cleanly or time.monotonic() >= deadline or (
-                parent_pid is not None and os.getppid() != parent_pid):
+        if (
+            done
+            or sess.closed_cleanly
+            or time.monotonic() >= deadline
+            or (parent_pid is not None and os.getppid() != parent_pid)
+        ):
             break
         time.sleep(0.25)
     meta = dict(sess.header.metadata)
@@ -388,16 +457,27 @@ def load_patient_session(path: str | os.PathLike[str], *, started_at: str | None
         if started_at is not None:
             raise OperationError(f"{p}: no patient session started at {started_at}")
         if not spans:  # recorded without a patient session: the whole file
-            return PatientSession(p, "", sess.header.created_at, "", recs, list(events), sess.closed_cleanly, meta)
+            return PatientSession(
+                p, "", sess.header.created_at, "", recs, list(events), sess.closed_cleanly, meta
+            )
     s0, s1 = pick
     ev0 = events[s0]
     i0 = int(ev0.get("record_index", 0))
     i1 = int(events[s1].get("record_index", len(recs))) if s1 is not None else len(recs)
-    evs = list(events[s0: (s1 + 1) if s1 is not None else len(events)])
+    evs = list(events[s0 : (s1 + 1) if s1 is not None else len(events)])
     end = dict(events[s1]) if s1 is not None else {}
     ended = str(end.get("ended_at") or "")
-    return PatientSession(p, str(ev0.get("patient_id") or ""), str(ev0.get("started_at") or ""), ended,
-                          recs[i0:max(i0, min(i1, len(recs)))], evs, s1 is not None, meta, end)
+    return PatientSession(
+        p,
+        str(ev0.get("patient_id") or ""),
+        str(ev0.get("started_at") or ""),
+        ended,
+        recs[i0 : max(i0, min(i1, len(recs)))],
+        evs,
+        s1 is not None,
+        meta,
+        end,
+    )
 
 
 # ------------------------------------------------------------------------------------------------
@@ -511,7 +591,11 @@ def summarize(ps: PatientSession) -> SessionSummary:
     rep_col = r["rep_done"] if n and "rep_done" in names else None
     ev_ex = [ev for ev in ps.events if ev.get("kind") == "exercise_start"]
     starts = [int(ev.get("record_index", 0)) for ev in ev_ex]
-    base = int(ps.events[0].get("record_index", 0)) if ps.events and ps.events[0].get("kind") == "session_start" else 0
+    base = (
+        int(ps.events[0].get("record_index", 0))
+        if ps.events and ps.events[0].get("kind") == "session_start"
+        else 0
+    )
     exercises: list[ExerciseSummary] = []
     for k, ev in enumerate(ev_ex):
         a = max(0, starts[k] - base)
@@ -526,11 +610,22 @@ def summarize(ps: PatientSession) -> SessionSummary:
                 seg = theta[a:b][m]
                 lo, hi = math.degrees(float(seg.min())), math.degrees(float(seg.max()))
         reps = int(rep_col[a:b].max()) if rep_col is not None and b > a else 0
-        exercises.append(ExerciseSummary(
-            k + 1, float(t[a]) if a < n else float("nan"), float(t[b - 1]) if b > a else float("nan"),
-            math.degrees(float(ev.get("rom_min_rad", 0.0))), math.degrees(float(ev.get("rom_max_rad", 0.0))),
-            float(ev.get("period_s", 0.0)), int(ev.get("repetitions", 0)), reps,
-            100.0 * float(ev.get("support_level", 0.0)), lo, hi, count))
+        exercises.append(
+            ExerciseSummary(
+                k + 1,
+                float(t[a]) if a < n else float("nan"),
+                float(t[b - 1]) if b > a else float("nan"),
+                math.degrees(float(ev.get("rom_min_rad", 0.0))),
+                math.degrees(float(ev.get("rom_max_rad", 0.0))),
+                float(ev.get("period_s", 0.0)),
+                int(ev.get("repetitions", 0)),
+                reps,
+                100.0 * float(ev.get("support_level", 0.0)),
+                lo,
+                hi,
+                count,
+            )
+        )
     los = [e.rom_min_deg for e in exercises if e.rom_min_deg is not None]
     his = [e.rom_max_deg for e in exercises if e.rom_max_deg is not None]
     support: float | None = None
@@ -544,8 +639,12 @@ def summarize(ps: PatientSession) -> SessionSummary:
     for name in est_names:
         if n and f"{name}.g_h_nm" in names:
             last = r[-1]
-            estimators[str(name)] = (_fin(last[f"{name}.g_h_nm"]), _sd(last[f"{name}.var_g_h"]),
-                                     _fin(last[f"{name}.j_h_kgm2"]), _sd(last[f"{name}.var_j_h"]))
+            estimators[str(name)] = (
+                _fin(last[f"{name}.g_h_nm"]),
+                _sd(last[f"{name}.var_g_h"]),
+                _fin(last[f"{name}.j_h_kgm2"]),
+                _sd(last[f"{name}.var_j_h"]),
+            )
     if ff_name not in estimators and estimators:
         ff_name = next(iter(estimators))
     g, sg, j, sj = estimators.get(ff_name, (None, None, None, None))
@@ -566,19 +665,42 @@ def summarize(ps: PatientSession) -> SessionSummary:
             pain.append((when, int(ev["level"])))
             entries.append((when, f"pain {int(ev['level'])} / 10"))
         elif "from" in ev and "to" in ev:
-            transitions.append((float(ev.get("t_s") or 0.0), str(ev["from"]).upper(), str(ev["to"]).upper(),
-                                str(ev.get("reason") or "")))
+            transitions.append(
+                (
+                    float(ev.get("t_s") or 0.0),
+                    str(ev["from"]).upper(),
+                    str(ev["to"]).upper(),
+                    str(ev.get("reason") or ""),
+                )
+            )
     ended = ps.ended_at or str(ps.end_record.get("ended_at") or "")
     wake = r["wake_us"] if n and "wake_us" in names else None
     return SessionSummary(
-        patient_id=ps.patient_id or "none (no session)", therapist=therapist, started_at=ps.started_at,
-        ended_at=ended, duration_s=float(t[-1] - t[0]) if n >= 2 else None, complete=ps.complete,
-        exercises=tuple(exercises), repetitions_done=sum(e.repetitions_done for e in exercises),
+        patient_id=ps.patient_id or "none (no session)",
+        therapist=therapist,
+        started_at=ps.started_at,
+        ended_at=ended,
+        duration_s=float(t[-1] - t[0]) if n >= 2 else None,
+        complete=ps.complete,
+        exercises=tuple(exercises),
+        repetitions_done=sum(e.repetitions_done for e in exercises),
         repetitions_planned=sum(e.repetitions_planned for e in exercises),
-        rom_min_deg=min(los) if los else None, rom_max_deg=max(his) if his else None, support_pct=support,
-        estimator=ff_name, g_h_nm=g, sd_g_h_nm=sg, j_h_kgm2=j, sd_j_h_kgm2=sj, estimators=estimators,
-        notes=tuple(notes), pain=tuple(pain), entries=tuple(entries), transitions=tuple(transitions), samples=n,
-        wake_p99_us=float(np.percentile(wake, 99)) if wake is not None and n else None)
+        rom_min_deg=min(los) if los else None,
+        rom_max_deg=max(his) if his else None,
+        support_pct=support,
+        estimator=ff_name,
+        g_h_nm=g,
+        sd_g_h_nm=sg,
+        j_h_kgm2=j,
+        sd_j_h_kgm2=sj,
+        estimators=estimators,
+        notes=tuple(notes),
+        pain=tuple(pain),
+        entries=tuple(entries),
+        transitions=tuple(transitions),
+        samples=n,
+        wake_p99_us=float(np.percentile(wake, 99)) if wake is not None and n else None,
+    )
 
 
 def confidence_text(value: float | None, sd: float | None) -> str:
@@ -634,37 +756,79 @@ def report_tables(s: SessionSummary, progress: Sequence[Any] = ()) -> list[Table
     if not s.complete:
         session_rows.append(["complete", "NO: the session's end is not in the file (service stopped?)"])
     ex_rows = [
-        [str(e.number), f"{e.range_min_deg:+.0f}° to {e.range_max_deg:+.0f}°", f"{e.period_s:g} s",
-         f"{e.repetitions_done} / {e.repetitions_planned}", _range_text(e.rom_min_deg, e.rom_max_deg),
-         f"{e.support_pct:.0f} %"]
+        [
+            str(e.number),
+            f"{e.range_min_deg:+.0f}° to {e.range_max_deg:+.0f}°",
+            f"{e.period_s:g} s",
+            f"{e.repetitions_done} / {e.repetitions_planned}",
+            _range_text(e.rom_min_deg, e.rom_max_deg),
+            f"{e.support_pct:.0f} %",
+        ]
         for e in s.exercises
     ]
     est_rows = [
-        [ARM_WEIGHT, _v(s.g_h_nm, ".2f", " Nm"), _v(s.sd_g_h_nm, ".3f", " Nm"), confidence_text(s.g_h_nm, s.sd_g_h_nm)],
-        [INERTIA, _v(s.j_h_kgm2, ".4f", " kg m²"), _v(s.sd_j_h_kgm2, ".4f", " kg m²"),
-         confidence_text(s.j_h_kgm2, s.sd_j_h_kgm2)],
+        [
+            ARM_WEIGHT,
+            _v(s.g_h_nm, ".2f", " Nm"),
+            _v(s.sd_g_h_nm, ".3f", " Nm"),
+            confidence_text(s.g_h_nm, s.sd_g_h_nm),
+        ],
+        [
+            INERTIA,
+            _v(s.j_h_kgm2, ".4f", " kg m²"),
+            _v(s.sd_j_h_kgm2, ".4f", " kg m²"),
+            confidence_text(s.j_h_kgm2, s.sd_j_h_kgm2),
+        ],
     ]
     notes_rows = [[w, text] for w, text in s.entries]
     prog_rows = [
-        [str(i), local_time(p.started_at)[:16], _v(p.rom_range_deg, ".1f", "°"), str(p.repetitions_done),
-         _v(p.support_pct, ".0f", " %"), _v(p.g_h_nm, ".2f", " Nm"), _v(p.j_h_kgm2, ".4f"),
-         "" if p.pain is None else str(p.pain)]
+        [
+            str(i),
+            local_time(p.started_at)[:16],
+            _v(p.rom_range_deg, ".1f", "°"),
+            str(p.repetitions_done),
+            _v(p.support_pct, ".0f", " %"),
+            _v(p.g_h_nm, ".2f", " Nm"),
+            _v(p.j_h_kgm2, ".4f"),
+            "" if p.pain is None else str(p.pain),
+        ]
         for i, p in enumerate(progress, start=1)
     ]
-    eng_rows = [[name, _v(g, ".4f"), _v(sg, ".2e"), _v(j, ".5f"), _v(sj, ".2e")]
-                for name, (g, sg, j, sj) in s.estimators.items()]
+    eng_rows = [
+        [name, _v(g, ".4f"), _v(sg, ".2e"), _v(j, ".5f"), _v(sj, ".2e")]
+        for name, (g, sg, j, sj) in s.estimators.items()
+    ]
     tr_rows = [[f"{t:.2f}", a, b, why or "-"] for t, a, b, why in s.transitions]
     return [
         ("Session", ["item", "value"], session_rows),
-        ("Exercises", ["#", "planned range", "time per repetition", "repetitions done / planned",
-                       "range of motion achieved", "support"], ex_rows),
-        (f"Estimates used by the gravity support ({s.estimator or 'n/a'})", ["quantity", "value", "±1 sd",
-                                                                             "confidence"], est_rows),
+        (
+            "Exercises",
+            [
+                "#",
+                "planned range",
+                "time per repetition",
+                "repetitions done / planned",
+                "range of motion achieved",
+                "support",
+            ],
+            ex_rows,
+        ),
+        (
+            f"Estimates used by the gravity support ({s.estimator or 'n/a'})",
+            ["quantity", "value", "±1 sd", "confidence"],
+            est_rows,
+        ),
         ("Notes and pain", ["local time", "entry"], notes_rows),
-        ("Progress over sessions", ["#", "start", "ROM", "repetitions", "support", "arm weight", "J_H kg m²",
-                                    "pain"], prog_rows),
-        ("For the engineer: every estimator at the end", ["estimator", "m_H g r_H [Nm]", "sd", "J_H [kg m²]", "sd"],
-         eng_rows),
+        (
+            "Progress over sessions",
+            ["#", "start", "ROM", "repetitions", "support", "arm weight", "J_H kg m²", "pain"],
+            prog_rows,
+        ),
+        (
+            "For the engineer: every estimator at the end",
+            ["estimator", "m_H g r_H [Nm]", "sd", "J_H [kg m²]", "sd"],
+            eng_rows,
+        ),
         ("For the engineer: safety transitions", ["service time [s]", "from", "to", "reason"], tr_rows),
     ]
 
@@ -673,7 +837,9 @@ def _decimate(n: int, max_points: int = 4000) -> slice:
     return slice(None, None, max(1, n // max_points))
 
 
-def make_figures(ps: PatientSession, s: SessionSummary, progress: Sequence[Any] = ()) -> list[tuple[str, Any]]:
+def make_figures(
+    ps: PatientSession, s: SessionSummary, progress: Sequence[Any] = ()
+) -> list[tuple[str, Any]]:
     """The report's figures (matplotlib Figures, Agg; object API, no pyplot state): caption, figure."""
     import numpy as np  # noqa: PLC0415
     from matplotlib.backends.backend_agg import FigureCanvasAgg  # noqa: PLC0415
@@ -692,7 +858,9 @@ def make_figures(ps: PatientSession, s: SessionSummary, progress: Sequence[Any] 
         sl = _decimate(n)
         t = r["t_s"][sl] - r["t_s"][0]
         fig, (ax,) = fig_of(1, 3.6)
-        ax.plot(t, np.degrees(r["theta_ref_rad"][sl]), color="gray", linestyle="--", linewidth=0.8, label="target")
+        ax.plot(
+            t, np.degrees(r["theta_ref_rad"][sl]), color="gray", linestyle="--", linewidth=0.8, label="target"
+        )
         ax.plot(t, np.degrees(r["theta_rad"][sl]), color="C0", linewidth=1.0, label="elbow angle")
         for e in s.exercises:
             if e.rom_min_deg is not None and e.rom_max_deg is not None:
@@ -707,8 +875,10 @@ def make_figures(ps: PatientSession, s: SessionSummary, progress: Sequence[Any] 
         out.append(("Elbow angle and target; green: the range of motion achieved in each exercise", fig))
         if s.estimator and f"{s.estimator}.g_h_nm" in (r.dtype.names or ()):
             fig, (ax_g, ax_j, ax_s) = fig_of(3, 6.0)
-            for ax, key, var, label in ((ax_g, "g_h_nm", "var_g_h", f"{ARM_WEIGHT} [Nm]"),
-                                        (ax_j, "j_h_kgm2", "var_j_h", f"{INERTIA} [kg m²]")):
+            for ax, key, var, label in (
+                (ax_g, "g_h_nm", "var_g_h", f"{ARM_WEIGHT} [Nm]"),
+                (ax_j, "j_h_kgm2", "var_j_h", f"{INERTIA} [kg m²]"),
+            ):
                 y = r[f"{s.estimator}.{key}"][sl]
                 sd = np.sqrt(np.clip(r[f"{s.estimator}.{var}"][sl], 0, None))
                 ax.plot(t, y, color="C0")
@@ -732,11 +902,13 @@ def make_figures(ps: PatientSession, s: SessionSummary, progress: Sequence[Any] 
     if progress:
         fig, axes = fig_of(5, 8.0)
         x = list(range(1, len(progress) + 1))
-        series = (("range of motion [°]", [p.rom_range_deg for p in progress]),
-                  ("repetitions", [p.repetitions_done for p in progress]),
-                  ("support [%]", [p.support_pct for p in progress]),
-                  ("arm weight [Nm]", [p.g_h_nm for p in progress]),
-                  ("J_H [kg m²]", [p.j_h_kgm2 for p in progress]))
+        series = (
+            ("range of motion [°]", [p.rom_range_deg for p in progress]),
+            ("repetitions", [p.repetitions_done for p in progress]),
+            ("support [%]", [p.support_pct for p in progress]),
+            ("arm weight [Nm]", [p.g_h_nm for p in progress]),
+            ("J_H [kg m²]", [p.j_h_kgm2 for p in progress]),
+        )
         for ax, (label, ys) in zip(axes, series):
             ax.plot(x, [np.nan if y is None else y for y in ys], "o-")
             ax.set_ylabel(label, fontsize="small")
@@ -764,26 +936,31 @@ def _png_base64(fig: Any) -> str:
     return base64.b64encode(buf.getvalue()).decode("ascii")
 
 
-def render_html(s: SessionSummary, tables: Sequence[Table], figures: Sequence[tuple[str, Any]],
-                session_file: str) -> str:
+def render_html(
+    s: SessionSummary, tables: Sequence[Table], figures: Sequence[tuple[str, Any]], session_file: str
+) -> str:
     """The self-contained HTML page (images embedded as base64 PNG; no external link)."""
     title = f"Session report: patient {s.patient_id}, {local_time(s.started_at)[:16]}"
     h = [
-        "<!DOCTYPE html>", '<html lang="en"><head><meta charset="utf-8">',
+        "<!DOCTYPE html>",
+        '<html lang="en"><head><meta charset="utf-8">',
         f"<title>{html.escape(title)}</title>",
         "<style>body{font-family:sans-serif;max-width:60em;margin:1em auto;color:#000;background:#fff}"
         "table{border-collapse:collapse;margin-bottom:1em}td,th{border:1px solid #999;padding:2px 6px;"
         "text-align:left;vertical-align:top}img{max-width:100%}.help{color:#333;font-size:90%}"
         "@media print{h2{page-break-after:avoid}figure{page-break-inside:avoid}}</style>",
-        "</head><body>", f"<h1>{html.escape(title)}</h1>",
+        "</head><body>",
+        f"<h1>{html.escape(title)}</h1>",
     ]
     if not s.complete:
         h.append("<p><strong>Incomplete:</strong> the session's end is not in the file.</p>")
     for name, head, rows in tables:
         h.append(f"<h2>{html.escape(name)}</h2>")
         if name.startswith("Estimates"):
-            h.append(f'<p class="help"><b>{ARM_WEIGHT}</b>: {html.escape(ARM_WEIGHT_HELP)}.<br>'
-                     f"<b>{INERTIA}</b>: {html.escape(INERTIA_HELP)}.</p>")
+            h.append(
+                f'<p class="help"><b>{ARM_WEIGHT}</b>: {html.escape(ARM_WEIGHT_HELP)}.<br>'
+                f"<b>{INERTIA}</b>: {html.escape(INERTIA_HELP)}.</p>"
+            )
         if not rows:
             h.append("<p>none</p>")
             continue
@@ -792,10 +969,14 @@ def render_html(s: SessionSummary, tables: Sequence[Table], figures: Sequence[tu
         h.append("</table>")
     h.append("<h2>Plots</h2>")
     for caption, fig in figures:
-        h.append(f'<figure><img src="data:image/png;base64,{_png_base64(fig)}" alt="{html.escape(caption)}">'
-                 f"<figcaption>{html.escape(caption)}</figcaption></figure>")
-    h.append(f'<p class="help">Made from the service\'s session file {html.escape(session_file)} '
-             f"({s.samples} samples at 1 kHz) on {html.escape(local_time(_now_iso()))}.</p>")
+        h.append(
+            f'<figure><img src="data:image/png;base64,{_png_base64(fig)}" alt="{html.escape(caption)}">'
+            f"<figcaption>{html.escape(caption)}</figcaption></figure>"
+        )
+    h.append(
+        f'<p class="help">Made from the service\'s session file {html.escape(session_file)} '
+        f"({s.samples} samples at 1 kHz) on {html.escape(local_time(_now_iso()))}.</p>"
+    )
     h.append("</body></html>")
     return "\n".join(h) + "\n"
 
@@ -804,7 +985,9 @@ def _now_iso() -> str:
     return _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")
 
 
-def write_pdf(path: Path, s: SessionSummary, tables: Sequence[Table], figures: Sequence[tuple[str, Any]]) -> Path:
+def write_pdf(
+    path: Path, s: SessionSummary, tables: Sequence[Table], figures: Sequence[tuple[str, Any]]
+) -> Path:
     """The printable PDF (matplotlib PdfPages): the tables as text pages, then one page per plot."""
     import matplotlib  # noqa: PLC0415
     from matplotlib.backends.backend_pdf import PdfPages  # noqa: PLC0415
@@ -827,14 +1010,23 @@ def write_pdf(path: Path, s: SessionSummary, tables: Sequence[Table], figures: S
             lines.append(("  ".join(c.ljust(w) for c, w in zip(cells, widths)), "row"))
     per_page = 64
     with matplotlib.rc_context({"pdf.fonttype": 42}):  # TrueType: text stays extractable
-        with PdfPages(path, metadata={"Title": f"Session report {s.patient_id}", "Creator": "rehab-hil"}) as pdf:
+        with PdfPages(
+            path, metadata={"Title": f"Session report {s.patient_id}", "Creator": "rehab-hil"}
+        ) as pdf:
             for k in range(0, len(lines), per_page):
                 fig = Figure(figsize=(8.27, 11.69))
                 y = 0.96
-                for text, kind in lines[k:k + per_page]:
+                for text, kind in lines[k : k + per_page]:
                     size = {"title": 13, "h2": 10}.get(kind, 7)
-                    fig.text(0.05, y, text, fontsize=size, family="DejaVu Sans Mono" if kind == "row" else "DejaVu Sans",
-                             weight="bold" if kind in ("title", "h2") else "normal", va="top")
+                    fig.text(
+                        0.05,
+                        y,
+                        text,
+                        fontsize=size,
+                        family="DejaVu Sans Mono" if kind == "row" else "DejaVu Sans",
+                        weight="bold" if kind in ("title", "h2") else "normal",
+                        va="top",
+                    )
                     y -= 0.0145 if kind != "title" else 0.025
                 pdf.savefig(fig)
             for caption, fig in figures:
@@ -843,8 +1035,13 @@ def write_pdf(path: Path, s: SessionSummary, tables: Sequence[Table], figures: S
     return path
 
 
-def write_report(ps: PatientSession, out_dir: str | os.PathLike[str], *, patients_root: str | os.PathLike[str] | None
-                 = None, record_progress: bool = True) -> tuple[ReportFiles, SessionSummary]:
+def write_report(
+    ps: PatientSession,
+    out_dir: str | os.PathLike[str],
+    *,
+    patients_root: str | os.PathLike[str] | None = None,
+    record_progress: bool = True,
+) -> tuple[ReportFiles, SessionSummary]:
     """Write ``report.html`` and ``report.pdf`` for one patient session into ``out_dir``.
 
     With ``patients_root``, the session's progress record is appended to the patient's progress
@@ -866,7 +1063,9 @@ def write_report(ps: PatientSession, out_dir: str | os.PathLike[str], *, patient
             if record_progress:
                 store.record_progress(progress_from_summary(s, str(ps.path)))
         except OSError as err:
-            raise OperationError(f"cannot record the progress of {ps.patient_id} in {patients_root}: {err}") from err
+            raise OperationError(
+                f"cannot record the progress of {ps.patient_id} in {patients_root}: {err}"
+            ) from err
         progress = store.progress(ps.patient_id)
     tables = report_tables(s, progress)
     figures = make_figures(ps, s, progress)
@@ -894,20 +1093,38 @@ def write_report(ps: PatientSession, out_dir: str | os.PathLike[str], *, patient
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Arguments of ``hil report``."""
     parser.add_argument("session_file", type=Path, help="the service's session file (.rhs)")
-    parser.add_argument("--session", type=int, default=None, metavar="N",
-                        help="which patient session in the file (0 = first, -1 = last; default: last)")
-    parser.add_argument("--started-at", default=None, help="the patient session that started at this ISO time")
-    parser.add_argument("--out", type=Path, default=None,
-                        help="output directory (default: <data dir>/reports/<patient>/<start>)")
-    parser.add_argument("--data-dir", type=Path, default=None,
-                        help="the service's data directory (default: the deployed service's, else yours)")
+    parser.add_argument(
+        "--session",
+        type=int,
+        default=None,
+        metavar="N",
+        help="which patient session in the file (0 = first, -1 = last; default: last)",
+    )
+    parser.add_argument(
+        "--started-at", default=None, help="the patient session that started at this ISO time"
+    )
+    parser.add_argument(
+        "--out",
+        type=Path,
+        default=None,
+        help="output directory (default: <data dir>/reports/<patient>/<start>)",
+    )
+    parser.add_argument(
+        "--data-dir",
+        type=Path,
+        default=None,
+        help="the service's data directory (default: the deployed service's, else yours)",
+    )
     parser.add_argument("--patients-root", type=Path, default=None, help=argparse.SUPPRESS)
     parser.add_argument("--wait-s", type=float, default=0.0, help=argparse.SUPPRESS)
     parser.add_argument("--parent-pid", type=int, default=None, help=argparse.SUPPRESS)
     parser.add_argument("--nice", type=int, default=0, help=argparse.SUPPRESS)
-    parser.add_argument("--no-progress", action="store_true",
-                        help="do not add the session to the patient's progress history (default: added, "
-                             "or replaced if it is there, unless --out is given without --data-dir)")
+    parser.add_argument(
+        "--no-progress",
+        action="store_true",
+        help="do not add the session to the patient's progress history (default: added, "
+        "or replaced if it is there, unless --out is given without --data-dir)",
+    )
     parser.add_argument("--json", action="store_true", help="print the result as one JSON line")
 
 
@@ -923,23 +1140,42 @@ def run(args: argparse.Namespace) -> int:
     try:
         from hil.patients.store import default_patient_root, reader_data_dir  # noqa: PLC0415
 
-        ps = load_patient_session(args.session_file, started_at=args.started_at, index=args.session,
-                                  wait_s=max(0.0, float(args.wait_s)), parent_pid=args.parent_pid)
+        ps = load_patient_session(
+            args.session_file,
+            started_at=args.started_at,
+            index=args.session,
+            wait_s=max(0.0, float(args.wait_s)),
+            parent_pid=args.parent_pid,
+        )
         data_dir = args.data_dir if args.data_dir is not None else reader_data_dir()
         out = args.out or report_dir_for(report_root(data_dir), ps.patient_id, ps.started_at)
         root = args.patients_root if args.patients_root is not None else default_patient_root(data_dir)
         # a report to a directory of one's own (--out alone) leaves the patient history alone
-        keep_out = args.no_progress or (args.out is not None and args.data_dir is None and args.patients_root is None)
-        files, s = write_report(ps, out, patients_root=root if ps.patient_id else None, record_progress=not keep_out)
+        keep_out = args.no_progress or (
+            args.out is not None and args.data_dir is None and args.patients_root is None
+        )
+        files, s = write_report(
+            ps, out, patients_root=root if ps.patient_id else None, record_progress=not keep_out
+        )
     except (OperationError, ConfigError) as err:
         if args.json:
             print(json.dumps({"ok": False, "error": str(err)}))
             return 1
         raise
     if args.json:
-        print(json.dumps({"ok": True, "html": str(files.html), "pdf": str(files.pdf), "patient_id": ps.patient_id,
-                          "rom_min_deg": s.rom_min_deg, "rom_max_deg": s.rom_max_deg,
-                          "repetitions_done": s.repetitions_done}))
+        print(
+            json.dumps(
+                {
+                    "ok": True,
+                    "html": str(files.html),
+                    "pdf": str(files.pdf),
+                    "patient_id": ps.patient_id,
+                    "rom_min_deg": s.rom_min_deg,
+                    "rom_max_deg": s.rom_max_deg,
+                    "repetitions_done": s.repetitions_done,
+                }
+            )
+        )
     else:
         print(f"report for patient {s.patient_id}, {local_time(s.started_at)}:")
         print(f"  {files.html}")

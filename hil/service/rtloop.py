@@ -206,7 +206,9 @@ class LoopStats:
         self.last_cost_ns = 0
 
     @realtime
-    def record(self, wake_ns: int, cost_ns: int, missed: bool, late: bool, overrun: bool, skipped: int) -> None:
+    def record(
+        self, wake_ns: int, cost_ns: int, missed: bool, late: bool, overrun: bool, skipped: int
+    ) -> None:
         """Record one tick (called by the loop; allocation-free apart from int arithmetic).
 
         Args:
@@ -560,7 +562,9 @@ _PR_GET_TIMERSLACK = 30
 _MCL_CURRENT = 1
 _MCL_FUTURE = 2
 _POLICY_NAMES = {
-    getattr(os, n): n for n in ("SCHED_OTHER", "SCHED_FIFO", "SCHED_RR", "SCHED_BATCH", "SCHED_IDLE") if hasattr(os, n)
+    getattr(os, n): n
+    for n in ("SCHED_OTHER", "SCHED_FIFO", "SCHED_RR", "SCHED_BATCH", "SCHED_IDLE")
+    if hasattr(os, n)
 }
 
 
@@ -571,7 +575,9 @@ def _libc() -> ctypes.CDLL | None:
         return None
 
 
-def configure_realtime(cfg: RealtimeConfig | None = None, *, logger: logging.Logger | None = None) -> RealtimeReport:
+def configure_realtime(
+    cfg: RealtimeConfig | None = None, *, logger: logging.Logger | None = None
+) -> RealtimeReport:
     """Ask the OS for real-time treatment of this process; never raises.
 
     Tries, in order: SCHED_FIFO at ``cfg.priority``, CPU affinity ``cfg.cpus``,
@@ -598,8 +604,10 @@ def configure_realtime(cfg: RealtimeConfig | None = None, *, logger: logging.Log
             os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(cfg.priority))
             fifo_granted = True
         except (OSError, AttributeError) as err:
-            notes.append(f"SCHED_FIFO {cfg.priority}: {getattr(err, 'strerror', None) or err} "
-                         f"(needs CAP_SYS_NICE or RLIMIT_RTPRIO >= {cfg.priority})")
+            notes.append(
+                f"SCHED_FIFO {cfg.priority}: {getattr(err, 'strerror', None) or err} "
+                f"(needs CAP_SYS_NICE or RLIMIT_RTPRIO >= {cfg.priority})"
+            )
 
     affinity_granted = False
     if cfg.cpus is not None:
@@ -636,8 +644,10 @@ def configure_realtime(cfg: RealtimeConfig | None = None, *, logger: logging.Log
     if cfg.lock_memory:
         soft, _hard = resource.getrlimit(resource.RLIMIT_MEMLOCK)
         if soft != resource.RLIM_INFINITY and os.geteuid() != 0:
-            notes.append(f"mlockall: skipped, RLIMIT_MEMLOCK is {soft // 1024} KiB (MCL_FUTURE would make "
-                         "later allocations fail); raise it in limits.conf")
+            notes.append(
+                f"mlockall: skipped, RLIMIT_MEMLOCK is {soft // 1024} KiB (MCL_FUTURE would make "
+                "later allocations fail); raise it in limits.conf"
+            )
         elif libc is None:
             notes.append("mlockall: libc not found")
         else:

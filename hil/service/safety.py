@@ -104,8 +104,16 @@ LOWERING_PEAK_FACTOR = 1.875
 """Peak speed of the minimum-jerk lowering over its mean speed (``stop_speed_rad_s``)."""
 
 
-def exercise_current_need_a(robot: Any, j_h_kgm2: float, g_h_nm: float, amplitude_rad: float, period_s: float,
-                            centre_rad: float, limits: SafetyLimits, samples: int = 720) -> float:
+def exercise_current_need_a(
+    robot: Any,
+    j_h_kgm2: float,
+    g_h_nm: float,
+    amplitude_rad: float,
+    period_s: float,
+    centre_rad: float,
+    limits: SafetyLimits,
+    samples: int = 720,
+) -> float:
     """The motor current (A) the planned exercise can need, from the robot and patient model.
 
     The passive exercise is theta = c + A sin(w t), w = 2 pi / period. Its model torque (eqs 1-5)::
@@ -136,8 +144,10 @@ def exercise_current_need_a(robot: Any, j_h_kgm2: float, g_h_nm: float, amplitud
     for k in range(samples):
         ph = 2.0 * math.pi * k / samples
         s, c = math.sin(ph), math.cos(ph)
-        tau = abs(-j * a * w * w * s + robot.b_nms_per_rad * a * w * c + g * math.cos(centre_rad + a * s)) \
+        tau = (
+            abs(-j * a * w * w * s + robot.b_nms_per_rad * a * w * c + g * math.cos(centre_rad + a * s))
             + robot.f_s_nm
+        )
         worst = max(worst, tau)
     lo, hi = limits.rom_min_rad, limits.rom_max_rad
     cos_max = 1.0 if lo <= 0.0 <= hi else max(abs(math.cos(lo)), abs(math.cos(hi)))
@@ -171,17 +181,62 @@ class Supervisor:
     """
 
     __slots__ = (
-        "limits", "dt_s", "state", "reason", "reason_value", "reason_limit", "t_state_s",
-        "drive_request", "torque_nm", "offset_nm", "hold_rad", "reseed", "offset_gain",
-        "torque_gain", "saturations", "exercise_pending", "warnings",
-        "_torque_max_nm", "_ff_step_nm", "_last_fresh_t_s", "_seen_sample", "_over_current_s",
-        "_emcy_count", "_stop_ramp_done", "_stop_done_t_s", "_ff_diverged_seen", "_theta_rad",
-        "_ev_t", "_ev_from", "_ev_to", "_ev_reason", "_ev_value", "_ev_limit", "_ev_written",
-        "_ev_read", "events_dropped", "_ack_t_s", "_ramping", "_dtheta_rad_s",
+        "limits",
+        "dt_s",
+        "state",
+        "reason",
+        "reason_value",
+        "reason_limit",
+        "t_state_s",
+        "drive_request",
+        "torque_nm",
+        "offset_nm",
+        "hold_rad",
+        "reseed",
+        "offset_gain",
+        "torque_gain",
+        "saturations",
+        "exercise_pending",
+        "warnings",
+        "_torque_max_nm",
+        "_ff_step_nm",
+        "_last_fresh_t_s",
+        "_seen_sample",
+        "_over_current_s",
+        "_emcy_count",
+        "_stop_ramp_done",
+        "_stop_done_t_s",
+        "_ff_diverged_seen",
+        "_theta_rad",
+        "_ev_t",
+        "_ev_from",
+        "_ev_to",
+        "_ev_reason",
+        "_ev_value",
+        "_ev_limit",
+        "_ev_written",
+        "_ev_read",
+        "events_dropped",
+        "_ack_t_s",
+        "_ramping",
+        "_dtheta_rad_s",
         # issue 9: resume/recovery, feedback health, command slew/oscillation, plausibility
-        "resuming", "_resume_first", "_recover_t_s", "_current_a", "_k_t", "_prev_cmd_nm", "_slew_nm",
-        "_osc_sign", "_osc_t", "_osc_n", "_sat_s", "plausible", "implausible", "reversed",
-        "feedback_age_s", "_late_n",
+        "resuming",
+        "_resume_first",
+        "_recover_t_s",
+        "_current_a",
+        "_k_t",
+        "_prev_cmd_nm",
+        "_slew_nm",
+        "_osc_sign",
+        "_osc_t",
+        "_osc_n",
+        "_sat_s",
+        "plausible",
+        "implausible",
+        "reversed",
+        "feedback_age_s",
+        "_late_n",
     )
 
     def __init__(self, limits: SafetyLimits, *, k_t_nm_per_a: float, dt_s: float) -> None:
@@ -267,7 +322,9 @@ class Supervisor:
         self.reason_value = value
         self.reason_limit = limit
 
-    def _go(self, t_s: float, to: SupervisorState, reason: Reason, value: float = 0.0, limit: float = 0.0) -> None:
+    def _go(
+        self, t_s: float, to: SupervisorState, reason: Reason, value: float = 0.0, limit: float = 0.0
+    ) -> None:
         frm = self.state
         if to not in TRANSITIONS[frm]:
             raise AssertionError(f"illegal supervisor transition {frm.name} -> {to.name} ({reason.name})")
@@ -478,8 +535,13 @@ class Supervisor:
             self.offset_gain = 1.0  # gravity offset in full from the first tick: no sag
             self._prev_cmd_nm = self._current_a * self._k_t  # the drive's own hold torque (slew start)
             return
-        self._go(t_s, S.IDLE, Reason.FAULT_ACK_BRAKE if self.limits.holding_brake else Reason.FAULT_ACK_NO_HOLD,
-                 0.0, float(_PHASES.index(drive_phase)))
+        self._go(
+            t_s,
+            S.IDLE,
+            Reason.FAULT_ACK_BRAKE if self.limits.holding_brake else Reason.FAULT_ACK_NO_HOLD,
+            0.0,
+            float(_PHASES.index(drive_phase)),
+        )
         self._seen_sample = False
         self._last_fresh_t_s = t_s
 
@@ -491,8 +553,9 @@ class Supervisor:
             self.exercise_pending = False
             self._go(t_s, S.EXERCISING, Reason.EXERCISE_STARTED)
 
-    def plausibility_failed(self, t_s: float, reason: Reason, value: float, limit: float, *,
-                            reversed_direction: bool) -> None:
+    def plausibility_failed(
+        self, t_s: float, reason: Reason, value: float, limit: float, *, reversed_direction: bool
+    ) -> None:
         """The check at enable failed: refuse the exercise and go to a safe state.
 
         A reversed direction quick-stops (the drive's own loop holds the arm; lowering "to rest"
@@ -580,8 +643,9 @@ class Supervisor:
             self._progress_stopping(t_s, phase)
 
     @realtime
-    def _observe_latched(self, t_s: float, fresh: bool, theta_rad: float, dtheta_rad_s: float,
-                         phase: DrivePhase) -> None:
+    def _observe_latched(
+        self, t_s: float, fresh: bool, theta_rad: float, dtheta_rad_s: float, phase: DrivePhase
+    ) -> None:
         """FAULT / ESTOP: keep the hold angle current, and finish (or time out) an acknowledgement."""
         lim = self.limits
         if fresh and math.isfinite(theta_rad) and math.isfinite(dtheta_rad_s):
@@ -599,8 +663,9 @@ class Supervisor:
         """Stale feedback, TPDO timeout, late feedback, sustained late feedback -> FAULT (True if tripped)."""
         lim = self.limits
         age = t_s - self._last_fresh_t_s
-        hot = ((st is S.HOLDING or st is S.EXERCISING or (st is S.STOPPING and not self._stop_ramp_done))
-               or (st is S.ENABLING and self.resuming))
+        hot = (st is S.HOLDING or st is S.EXERCISING or (st is S.STOPPING and not self._stop_ramp_done)) or (
+            st is S.ENABLING and self.resuming
+        )
         if hot and self.feedback_age_s > lim.stale_feedback_s:
             self._go(t_s, S.FAULT, Reason.STALE_FEEDBACK, self.feedback_age_s, lim.stale_feedback_s)
             return True
@@ -621,8 +686,15 @@ class Supervisor:
         return False
 
     @realtime
-    def _check_drive(self, t_s: float, st: SupervisorState, phase: DrivePhase, fault_code: int, emcy_count: int,
-                     bus_ok: bool) -> bool:
+    def _check_drive(
+        self,
+        t_s: float,
+        st: SupervisorState,
+        phase: DrivePhase,
+        fault_code: int,
+        emcy_count: int,
+        bus_ok: bool,
+    ) -> bool:
         """Bus error, drive FAULT (except just after an acknowledgement), new EMCY -> FAULT (True if tripped)."""
         lim = self.limits
         if not bus_ok:
@@ -639,12 +711,15 @@ class Supervisor:
         return False
 
     @realtime
-    def _check_loop(self, t_s: float, overrun_streak: int, theta_rad: float, dtheta_rad_s: float,
-                    current_a: float) -> bool:
+    def _check_loop(
+        self, t_s: float, overrun_streak: int, theta_rad: float, dtheta_rad_s: float, current_a: float
+    ) -> bool:
         """Missed deadlines in a row, a non-finite measured state -> FAULT (True if tripped)."""
         lim = self.limits
         if overrun_streak >= lim.max_overrun_streak:
-            self._go(t_s, S.FAULT, Reason.OVERRUN_STREAK, float(overrun_streak), float(lim.max_overrun_streak))
+            self._go(
+                t_s, S.FAULT, Reason.OVERRUN_STREAK, float(overrun_streak), float(lim.max_overrun_streak)
+            )
             return True
         if not (math.isfinite(theta_rad) and math.isfinite(dtheta_rad_s) and math.isfinite(current_a)):
             self._go(t_s, S.FAULT, Reason.NON_FINITE_STATE)
@@ -652,15 +727,26 @@ class Supervisor:
         return False
 
     @realtime
-    def _check_powered(self, t_s: float, st: SupervisorState, theta_rad: float, dtheta_rad_s: float,
-                       current_a: float, phase: DrivePhase, ff_estimator_diverged: bool) -> bool:
+    def _check_powered(
+        self,
+        t_s: float,
+        st: SupervisorState,
+        theta_rad: float,
+        dtheta_rad_s: float,
+        current_a: float,
+        phase: DrivePhase,
+        ff_estimator_diverged: bool,
+    ) -> bool:
         """While the drive is powered (HOLDING, EXERCISING, STOPPING): the enable, the range of
         motion, the velocity, the current and the feed-forward's estimator (True if tripped)."""
         if phase is not DrivePhase.ENABLED and not (st is S.STOPPING and self._stop_ramp_done):
             self._go(t_s, S.FAULT, Reason.DRIVE_LOST_ENABLE)
             return True
-        return (self._check_motion(t_s, theta_rad, dtheta_rad_s) or self._check_current(t_s, current_a)
-                or self._check_estimator(t_s, st, ff_estimator_diverged))
+        return (
+            self._check_motion(t_s, theta_rad, dtheta_rad_s)
+            or self._check_current(t_s, current_a)
+            or self._check_estimator(t_s, st, ff_estimator_diverged)
+        )
 
     @realtime
     def _check_motion(self, t_s: float, theta_rad: float, dtheta_rad_s: float) -> bool:
@@ -748,7 +834,9 @@ class Supervisor:
             self._go(t_s, S.FAULT, Reason.DISABLE_TIMEOUT, t_s - self._stop_done_t_s, lim.disable_timeout_s)
 
     @realtime
-    def limit(self, t_s: float, torque_nm: float, offset_nm: float, theta_ref_rad: float, theta_rad: float) -> None:
+    def limit(
+        self, t_s: float, torque_nm: float, offset_nm: float, theta_ref_rad: float, theta_rad: float
+    ) -> None:
         """Apply every command limit; the result is in :attr:`torque_nm` / :attr:`offset_nm`.
 
         The ONE place where commands are limited: state gating (zero unless powered), the
@@ -763,9 +851,9 @@ class Supervisor:
             theta_rad: Measured (filtered) angle (rad).
         """
         st = self.state
-        if not (st is S.HOLDING or st is S.EXERCISING or st is S.STOPPING or (st is S.ENABLING and self.resuming)) or (
-            st is S.STOPPING and self._stop_ramp_done
-        ):
+        if not (
+            st is S.HOLDING or st is S.EXERCISING or st is S.STOPPING or (st is S.ENABLING and self.resuming)
+        ) or (st is S.STOPPING and self._stop_ramp_done):
             self.torque_nm = 0.0
             self.offset_nm = 0.0
             self._prev_cmd_nm = 0.0
@@ -842,8 +930,13 @@ class Supervisor:
             if self._sat_s >= lim.saturation_fault_s and st is S.HOLDING and not self.plausible:
                 # the model the envelope rests on is not verified yet: a scale fault, lowered under
                 # control (the direction is checked first by the test move's tracking)
-                self.plausibility_failed(t_s, Reason.IMPLAUSIBLE_SATURATED, self._sat_s, lim.saturation_fault_s,
-                                         reversed_direction=False)
+                self.plausibility_failed(
+                    t_s,
+                    Reason.IMPLAUSIBLE_SATURATED,
+                    self._sat_s,
+                    lim.saturation_fault_s,
+                    reversed_direction=False,
+                )
                 return
             if self._sat_s >= lim.saturation_fault_s:
                 self._go(t_s, S.FAULT, Reason.SATURATED, self._sat_s, lim.saturation_fault_s)
@@ -870,7 +963,9 @@ class Supervisor:
             self._osc_sign = sgn
 
     # -- off the tick ---------------------------------------------------------------------------
-    def reason_text(self, reason: Reason | None = None, value: float | None = None, limit: float | None = None) -> str:
+    def reason_text(
+        self, reason: Reason | None = None, value: float | None = None, limit: float | None = None
+    ) -> str:
         """Human-readable text of ``reason`` (default: the last transition's)."""
         r = self.reason if reason is None else reason
         val = self.reason_value if value is None else value
@@ -916,10 +1011,19 @@ def format_reason(reason: Reason, value: float, limit: float, state: SupervisorS
     """Format a :class:`Reason` template (allocates; off the tick)."""
     try:
         phase = _PHASES[int(limit)].value if 0 <= limit < len(_PHASES) else "?"
-        return reason.value.format(value=value if reason.name not in ("DRIVE_FAULT", "DRIVE_EMCY") else int(value),
-                                   limit=limit, state=state.name, value_ms=value * 1e3, limit_ms=limit * 1e3,
-                                   phase=phase, brake=("the holding brake holds the arm" if limit >= 1.0 else
-                                                       "no holding brake fitted, the arm is NOT held: support it"))
+        return reason.value.format(
+            value=value if reason.name not in ("DRIVE_FAULT", "DRIVE_EMCY") else int(value),
+            limit=limit,
+            state=state.name,
+            value_ms=value * 1e3,
+            limit_ms=limit * 1e3,
+            phase=phase,
+            brake=(
+                "the holding brake holds the arm"
+                if limit >= 1.0
+                else "no holding brake fitted, the arm is NOT held: support it"
+            ),
+        )
     except (ValueError, KeyError):
         return reason.value
 

@@ -29,14 +29,28 @@ EXIT_SAFE_STATE = 3
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of ``hil run``."""
-    parser.add_argument("--config", required=True, help="service YAML (see config/demo.yaml, config/epos4-can0.yaml)")
-    parser.add_argument("--socket", default=None, help="control socket path (default: control.socket_path or "
-                        "$XDG_RUNTIME_DIR/rehab-hil/control.sock)")
-    parser.add_argument("--duration", type=float, default=None, metavar="S",
-                        help="stop (in order) after S seconds; default: run until SIGTERM/SIGINT")
+    parser.add_argument(
+        "--config", required=True, help="service YAML (see config/demo.yaml, config/epos4-can0.yaml)"
+    )
+    parser.add_argument(
+        "--socket",
+        default=None,
+        help="control socket path (default: control.socket_path or $XDG_RUNTIME_DIR/rehab-hil/control.sock)",
+    )
+    parser.add_argument(
+        "--duration",
+        type=float,
+        default=None,
+        metavar="S",
+        help="stop (in order) after S seconds; default: run until SIGTERM/SIGINT",
+    )
     parser.add_argument("--json", default=None, metavar="PATH", help="write the exit summary as JSON here")
-    parser.add_argument("--lockstep", action="store_true", default=False,
-                        help="lockstep with a simulated drive started with --lockstep (overrides loop.mode)")
+    parser.add_argument(
+        "--lockstep",
+        action="store_true",
+        default=False,
+        help="lockstep with a simulated drive started with --lockstep (overrides loop.mode)",
+    )
 
 
 def load(args: argparse.Namespace) -> Any:
@@ -53,8 +67,9 @@ def load(args: argparse.Namespace) -> Any:
     if args.socket:
         cfg = cfg.with_socket(args.socket)
     if args.duration is not None and not (math.isfinite(args.duration) and args.duration > 0):
-        raise ConfigError(f"{args.duration!r} is not a positive number of seconds", key="--duration",
-                          allowed="(0, inf) s")
+        raise ConfigError(
+            f"{args.duration!r} is not a positive number of seconds", key="--duration", allowed="(0, inf) s"
+        )
     return cfg
 
 
@@ -75,7 +90,9 @@ def run(args: argparse.Namespace) -> int:
         svc.close()
     summary["config_file"] = str(args.config)
     if args.json:
-        Path(args.json).expanduser().write_text(json.dumps(_clean(summary), indent=2) + "\n", encoding="utf-8")
+        Path(args.json).expanduser().write_text(
+            json.dumps(_clean(summary), indent=2) + "\n", encoding="utf-8"
+        )
     print_summary(summary)
     return EXIT_OK if summary["final_state"] == "idle" else EXIT_SAFE_STATE
 
@@ -90,7 +107,9 @@ def _clean(o: Any) -> Any:
     return o
 
 
-def print_summary(summary: dict[str, Any], *, title: str = "hil run", truth: dict[str, float] | None = None) -> None:
+def print_summary(
+    summary: dict[str, Any], *, title: str = "hil run", truth: dict[str, float] | None = None
+) -> None:
     """Print a run summary with rich (to stdout)."""
     from rich.console import Console
     from rich.table import Table
@@ -98,14 +117,21 @@ def print_summary(summary: dict[str, Any], *, title: str = "hil run", truth: dic
     con = Console(file=sys.stdout, highlight=False)
     lp = summary["loop"]
     n = lp["ticks"] + 0
-    con.print(f"[bold]{title}[/bold]: final state [bold]{summary['final_state']}[/bold] "
-              f"({summary.get('final_reason', '')})")
-    parts = "" if "late" not in lp else (f": {lp['late']} late, {lp['overruns']} overrun, "
-                                         f"{lp['skipped']} grid points skipped")
-    con.print(f"loop ({lp.get('mode', '')}): {lp['rate_hz']:.1f} Hz, {n} ticks, {lp['missed']} missed "
-              f"({100.0 * lp.get('missed_fraction', 0.0):.3f} %{parts}), wake-up p50 {lp['wake_p50_us']:.0f} us, "
-              f"p99 {lp['wake_p99_us']:.0f} us, max {lp['wake_max_us']:.0f} us; tick cost p50 "
-              f"{lp.get('cost_p50_us', 0):.0f} us, p99 {lp.get('cost_p99_us', 0):.0f} us")
+    con.print(
+        f"[bold]{title}[/bold]: final state [bold]{summary['final_state']}[/bold] "
+        f"({summary.get('final_reason', '')})"
+    )
+    parts = (
+        ""
+        if "late" not in lp
+        else (f": {lp['late']} late, {lp['overruns']} overrun, {lp['skipped']} grid points skipped")
+    )
+    con.print(
+        f"loop ({lp.get('mode', '')}): {lp['rate_hz']:.1f} Hz, {n} ticks, {lp['missed']} missed "
+        f"({100.0 * lp.get('missed_fraction', 0.0):.3f} %{parts}), wake-up p50 {lp['wake_p50_us']:.0f} us, "
+        f"p99 {lp['wake_p99_us']:.0f} us, max {lp['wake_max_us']:.0f} us; tick cost p50 "
+        f"{lp.get('cost_p50_us', 0):.0f} us, p99 {lp.get('cost_p99_us', 0):.0f} us"
+    )
     t = Table(title="estimates at the end")
     t.add_column("estimator")
     t.add_column("J_H (kg m^2)", justify="right")
@@ -118,16 +144,20 @@ def print_summary(summary: dict[str, Any], *, title: str = "hil run", truth: dic
     for name, e in summary["estimates"].items():
         row = [name, f"{e['j_h']:.5f}", f"{e['g_h']:.4f}"]
         if truth:
-            row += [f"{100.0 * (e['j_h'] - truth['j_h']) / truth['j_h']:+.2f} %",
-                    f"{100.0 * (e['g_h'] - truth['g_h']) / truth['g_h']:+.2f} %"]
+            row += [
+                f"{100.0 * (e['j_h'] - truth['j_h']) / truth['j_h']:+.2f} %",
+                f"{100.0 * (e['g_h'] - truth['g_h']) / truth['g_h']:+.2f} %",
+            ]
         row += [str(e.get("n_updates", "")), "yes" if e.get("diverged") else "no"]
         t.add_row(*row)
     if truth:
         t.add_row("[dim]truth (sim)[/dim]", f"{truth['j_h']:.5f}", f"{truth['g_h']:.4f}", "", "", "", "")
     con.print(t)
     ff = summary["feedforward"]
-    con.print(f"gravity feed-forward ({ff.get('estimator')}): active {ff['active_s']:.2f} s, max {ff['max_nm']:.3f} Nm, "
-              f"status: {ff.get('status', '')}")
+    con.print(
+        f"gravity feed-forward ({ff.get('estimator')}): active {ff['active_s']:.2f} s, max {ff['max_nm']:.3f} Nm, "
+        f"status: {ff.get('status', '')}"
+    )
     for tr in summary.get("transitions", []):
         con.print(f"  {tr['t_s']:8.3f} s  {tr['from']:>10} -> {tr['to']:<10} {tr['reason']}")
     if summary.get("session_file"):

@@ -43,6 +43,7 @@ def patient_store(svc: HilService) -> Any:
 
     return PatientStore(default_patient_root(svc.cfg.telemetry.data_dir))
 
+
 def start_session(svc: HilService, patient_id: str) -> str:
     """Start a session; returns '' or the refusal reason."""
     from hil.core.patient_id import validate_patient_id
@@ -65,17 +66,30 @@ def start_session(svc: HilService, patient_id: str) -> str:
         for e in svc.estimators:
             e.reset(last.j_h_kgm2, last.g_h_nm, var_j_h0=var_j or None, var_g_h0=var_g or None)
             if svc.writer is not None:
-                svc.writer.log_event({"kind": "estimator_reset", "name": e.name, "j_h0_kgm2": last.j_h_kgm2,
-                                   "g_h0_nm": last.g_h_nm})
+                svc.writer.log_event(
+                    {
+                        "kind": "estimator_reset",
+                        "name": e.name,
+                        "j_h0_kgm2": last.j_h_kgm2,
+                        "g_h0_nm": last.g_h_nm,
+                    }
+                )
         svc.ff.reset()
         # the current envelope for this patient: their last estimate, not the anthropometric prior
         svc._env_patient = (last.j_h_kgm2, last.g_h_nm)
         nt = svc._next_traj
         svc.current_clamp_a = svc._set_current_envelope(nt.amplitude_rad, nt.period_s, nt.centre_rad)
     if svc.writer is not None:
-        svc.writer.log_event({"kind": "session_start", "patient_id": pid, "seeded": last is not None,
-                              "started_at": svc.session_started_at})
+        svc.writer.log_event(
+            {
+                "kind": "session_start",
+                "patient_id": pid,
+                "seeded": last is not None,
+                "started_at": svc.session_started_at,
+            }
+        )
     return ""
+
 
 def end_session(svc: HilService) -> dict[str, Any]:
     """End the session: its estimate into the patient store (if usable), the reports scheduled."""
@@ -83,9 +97,16 @@ def end_session(svc: HilService) -> dict[str, Any]:
     rec = {"patient_id": svc.patient_id, "j_h_kgm2": e.j_h_kgm2, "g_h_nm": e.g_h_nm, "estimator": e.name}
     if e.n_updates > 0 and not e.diverged and math.isfinite(e.var_g_h):
         patient_store(svc).record_session(
-            svc.patient_id, j_h_kgm2=e.j_h_kgm2, g_h_nm=e.g_h_nm, var_j_h=e.var_j_h, var_g_h=e.var_g_h,
-            started_at=svc.session_started_at or _iso_now(), ended_at=_iso_now(),
-            session_file=svc.session_file or "", estimator=e.name)
+            svc.patient_id,
+            j_h_kgm2=e.j_h_kgm2,
+            g_h_nm=e.g_h_nm,
+            var_j_h=e.var_j_h,
+            var_g_h=e.var_g_h,
+            started_at=svc.session_started_at or _iso_now(),
+            ended_at=_iso_now(),
+            session_file=svc.session_file or "",
+            estimator=e.name,
+        )
         svc.sessions_recorded += 1
         rec["recorded"] = True
     else:

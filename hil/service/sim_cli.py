@@ -27,13 +27,23 @@ READY_PREFIX = "sim-drive ready:"
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Add the ``sim-drive`` options to ``parser``."""
-    parser.add_argument("--bus", choices=BusConfig.INTERFACES, default=None,
-                        help="python-can interface (default: the config's bus.interface)")
+    parser.add_argument(
+        "--bus",
+        choices=BusConfig.INTERFACES,
+        default=None,
+        help="python-can interface (default: the config's bus.interface)",
+    )
     parser.add_argument("--channel", default=None, help="channel: vcan0, a multicast group, a virtual name")
-    parser.add_argument("--node-id", type=int, default=None, help="CANopen node id 1..127 (default: sim.node_id)")
+    parser.add_argument(
+        "--node-id", type=int, default=None, help="CANopen node id 1..127 (default: sim.node_id)"
+    )
     parser.add_argument("--config", default=None, help="YAML file with bus: and sim: sections")
-    parser.add_argument("--lockstep", action="store_true", default=None,
-                        help="advance the physics exactly one period per SYNC (deterministic)")
+    parser.add_argument(
+        "--lockstep",
+        action="store_true",
+        default=None,
+        help="advance the physics exactly one period per SYNC (deterministic)",
+    )
     parser.add_argument("--period-s", type=float, default=None, help="physics period in s (default 0.001)")
 
 
@@ -58,7 +68,9 @@ def load(args: argparse.Namespace) -> tuple[BusConfig, Any]:
         bus_data["channel"] = args.channel
     bus = BusConfig.from_mapping(bus_data, source=source)
     sim = SimDriveConfig.from_mapping(section(doc, "sim", source=source), source=source)
-    sim = sim.with_overrides(node_id=args.node_id, lockstep=True if args.lockstep else None, period_s=args.period_s)
+    sim = sim.with_overrides(
+        node_id=args.node_id, lockstep=True if args.lockstep else None, period_s=args.period_s
+    )
     return bus, sim
 
 
@@ -85,11 +97,16 @@ def run(args: argparse.Namespace) -> int:
 
     def _ready() -> None:
         mode = "lockstep" if sim.lockstep else "real time"
-        print(f"{READY_PREFIX} node {sim.node_id} on {bus.interface} {bus.channel} ({mode}, period {sim.period_s:g} s)",
-              flush=True)
+        print(
+            f"{READY_PREFIX} node {sim.node_id} on {bus.interface} {bus.channel} ({mode}, period {sim.period_s:g} s)",
+            flush=True,
+        )
 
     drive.run(stop, on_ready=_ready)
     c = drive.counters
-    print(f"sim-drive stopped: {c.sync_count} SYNC, {c.tpdo_sent} TPDO sent, {c.rx_ignored} ignored, "
-          f"{c.rx_malformed} malformed, {c.late_steps} late steps", flush=True)
+    print(
+        f"sim-drive stopped: {c.sync_count} SYNC, {c.tpdo_sent} TPDO sent, {c.rx_ignored} ignored, "
+        f"{c.rx_malformed} malformed, {c.late_steps} late steps",
+        flush=True,
+    )
     return 0

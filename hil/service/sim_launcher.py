@@ -54,8 +54,18 @@ def start_sim_drive_process(
         InitializationError: The process exited or did not become ready in time; the message
             holds the tail of its stderr.
     """
-    cmd = [sys.executable, "-m", "hil.cli", "sim-drive", "--bus", interface, "--channel", channel,
-           "--node-id", str(node_id)]
+    cmd = [
+        sys.executable,
+        "-m",
+        "hil.cli",
+        "sim-drive",
+        "--bus",
+        interface,
+        "--channel",
+        channel,
+        "--node-id",
+        str(node_id),
+    ]
     if config_path is not None:
         cmd += ["--config", str(config_path)]
     if lockstep:
@@ -67,8 +77,16 @@ def start_sim_drive_process(
     from hil.service.proclife import die_with_parent
 
     # the drive never outlives this process, however it ends (SIGKILL included): PR_SET_PDEATHSIG
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=err_file, stdin=subprocess.DEVNULL,
-                            text=True, env=env, cwd=str(_ROOT), preexec_fn=die_with_parent())
+    proc = subprocess.Popen(
+        cmd,
+        stdout=subprocess.PIPE,
+        stderr=err_file,
+        stdin=subprocess.DEVNULL,
+        text=True,
+        env=env,
+        cwd=str(_ROOT),
+        preexec_fn=die_with_parent(),
+    )
     err_file.close()
     proc.stderr_path = err_file.name  # type: ignore[attr-defined]
     assert proc.stdout is not None
@@ -80,8 +98,10 @@ def start_sim_drive_process(
             left = deadline - time.monotonic()
             if left <= 0:
                 stop_process(proc)
-                raise InitializationError(f"simulated drive not ready after {ready_timeout_s:g} s: "
-                                          f"{' '.join(cmd)}\n{_tail(err_file.name)}")
+                raise InitializationError(
+                    f"simulated drive not ready after {ready_timeout_s:g} s: "
+                    f"{' '.join(cmd)}\n{_tail(err_file.name)}"
+                )
             if not sel.select(left):
                 continue
             line = proc.stdout.readline()
@@ -89,8 +109,10 @@ def start_sim_drive_process(
                 return proc
             if line == "":  # EOF: the process ended
                 code = proc.wait(5.0)
-                raise InitializationError(f"simulated drive exited with code {code} before it was ready: "
-                                          f"{' '.join(cmd)}\n{_tail(err_file.name)}")
+                raise InitializationError(
+                    f"simulated drive exited with code {code} before it was ready: "
+                    f"{' '.join(cmd)}\n{_tail(err_file.name)}"
+                )
     finally:
         sel.close()
 

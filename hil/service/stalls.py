@@ -131,11 +131,20 @@ class StallInjector:
 
     def summary(self) -> dict[str, Any]:
         """Plan and what was done (JSON-ready)."""
-        return {"seed": self.plan.seed, "fraction": self.plan.fraction, "stall_s": self.plan.stall_s,
-                "n_stalls": self.n_stalls, "stalled_s": self.stalled_s,
-                "planned": len(self._starts), "per_stall_ticks": self._n_ticks,
-                "mean_gap_s": (self.plan.stall_s * (1 - self.plan.fraction) / self.plan.fraction
-                               if self.plan.fraction > 0 else math.inf)}
+        return {
+            "seed": self.plan.seed,
+            "fraction": self.plan.fraction,
+            "stall_s": self.plan.stall_s,
+            "n_stalls": self.n_stalls,
+            "stalled_s": self.stalled_s,
+            "planned": len(self._starts),
+            "per_stall_ticks": self._n_ticks,
+            "mean_gap_s": (
+                self.plan.stall_s * (1 - self.plan.fraction) / self.plan.fraction
+                if self.plan.fraction > 0
+                else math.inf
+            ),
+        }
 
 
 __all__ = ["StallPlan", "StallInjector"]

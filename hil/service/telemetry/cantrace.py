@@ -79,8 +79,15 @@ class CanTraceRecorder:
             return
         self._q.append(msg)
 
-    def on_frame(self, timestamp_s: float, arbitration_id: int, data: bytes | bytearray, *, is_rx: bool = True,
-                 channel: Any = None) -> None:
+    def on_frame(
+        self,
+        timestamp_s: float,
+        arbitration_id: int,
+        data: bytes | bytearray,
+        *,
+        is_rx: bool = True,
+        channel: Any = None,
+    ) -> None:
         """Queue a frame given as fields (stores ``bytes(data)``; the Message is built off the tick)."""
         if len(self._q) >= self._max:
             self.dropped += 1
@@ -95,8 +102,14 @@ class CanTraceRecorder:
                 item = self._q.popleft()
                 if isinstance(item, tuple):
                     ts, aid, data, is_rx, ch = item
-                    item = can.Message(timestamp=ts, arbitration_id=aid, data=data, is_rx=is_rx,
-                                       is_extended_id=aid > 0x7FF, channel=ch)
+                    item = can.Message(
+                        timestamp=ts,
+                        arbitration_id=aid,
+                        data=data,
+                        is_rx=is_rx,
+                        is_extended_id=aid > 0x7FF,
+                        channel=ch,
+                    )
                 try:
                     self._logger.on_message_received(item)
                     self.written += 1
@@ -169,8 +182,13 @@ def start_can_trace_process(
         cmd += ["--bus-kwargs", f"port={int(port)}"]  # python-can >= 4.5
     # its own session (a Ctrl-C to the service does not cut the trace short), and SIGINT -- the
     # logger's clean stop -- if the service dies without stopping it
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True,
-                            preexec_fn=parent_death_preexec(signal.SIGINT))
+    proc = subprocess.Popen(
+        cmd,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        start_new_session=True,
+        preexec_fn=parent_death_preexec(signal.SIGINT),
+    )
     deadline = time.monotonic() + ready_timeout_s
     assert proc.stdout is not None
     seen = b""
@@ -186,7 +204,9 @@ def start_can_trace_process(
                 return proc
     proc.send_signal(signal.SIGKILL)
     proc.wait(5)
-    raise InitializationError(f"CAN trace logger did not connect to {interface}/{channel} within {ready_timeout_s} s")
+    raise InitializationError(
+        f"CAN trace logger did not connect to {interface}/{channel} within {ready_timeout_s} s"
+    )
 
 
 def stop_can_trace_process(proc: subprocess.Popen[bytes], timeout_s: float = 5.0) -> int:

@@ -120,8 +120,13 @@ def encode_json(obj: Any) -> bytes:
     return json.dumps(obj, default=_json_default, allow_nan=True, separators=(",", ":")).encode("utf-8")
 
 
-def encode_header(layout: RecordLayout, metadata: Mapping[str, Any], created_at: str | None = None, *,
-                  version: int = FORMAT_VERSION) -> bytes:
+def encode_header(
+    layout: RecordLayout,
+    metadata: Mapping[str, Any],
+    created_at: str | None = None,
+    *,
+    version: int = FORMAT_VERSION,
+) -> bytes:
     """Bytes of a file header (pure; see the module docstring).
 
     Args:
@@ -144,21 +149,26 @@ def encode_header(layout: RecordLayout, metadata: Mapping[str, Any], created_at:
     }
     if version >= 2:
         doc["chunk_encoding"] = "zlib+shuffle"
-    doc.update({
-        "fields": layout.to_json(version),
-        "created_at": created_at or utc_now_iso(),
-        "software": {"name": "rehab-hil", "version": __version__},
-        "metadata": dict(metadata),
-    })
+    doc.update(
+        {
+            "fields": layout.to_json(version),
+            "created_at": created_at or utc_now_iso(),
+            "software": {"name": "rehab-hil", "version": __version__},
+            "metadata": dict(metadata),
+        }
+    )
     try:
         js = encode_json(doc)
     except (TypeError, ValueError) as err:
-        raise ConfigError(f"session metadata is not JSON-serialisable: {err}", key="telemetry.metadata") from None
+        raise ConfigError(
+            f"session metadata is not JSON-serialisable: {err}", key="telemetry.metadata"
+        ) from None
     if len(js) > MAX_JSON_BYTES:
-        raise ConfigError(f"header JSON is {len(js)} bytes", key="telemetry.metadata", allowed=f"<= {MAX_JSON_BYTES}")
+        raise ConfigError(
+            f"header JSON is {len(js)} bytes", key="telemetry.metadata", allowed=f"<= {MAX_JSON_BYTES}"
+        )
     head = FILE_HEAD.pack(FILE_MAGIC, version, 0, len(js)) + js
     return head + CRC.pack(zlib.crc32(head))
-
 
 
 def encode_chunk(kind: int, seq: int, first: int, n_records: int, payload: bytes, flags: int = 0) -> bytes:
@@ -191,7 +201,9 @@ def encode_records(layout: RecordLayout, rows: bytes, level: int = ZLIB_LEVEL) -
     return CHUNK_ZLIB | CHUNK_SHUFFLE, zlib.compress(b"".join(parts), level)
 
 
-def decode_records(layout: RecordLayout, payload: Any, n: int, flags: int, out: np.ndarray | None = None) -> np.ndarray:
+def decode_records(
+    layout: RecordLayout, payload: Any, n: int, flags: int, out: np.ndarray | None = None
+) -> np.ndarray:
     """Records of a version-2 record payload, in ``layout.storage_dtype`` (pure).
 
     Args:
@@ -225,7 +237,9 @@ def decode_records(layout: RecordLayout, payload: Any, n: int, flags: int, out: 
         k = len(idx)
         if not k:
             continue
-        block = buf[at : at + k * n * size].reshape(k, size, n).transpose(0, 2, 1).copy().view(dt).reshape(k, n)
+        block = (
+            buf[at : at + k * n * size].reshape(k, size, n).transpose(0, 2, 1).copy().view(dt).reshape(k, n)
+        )
         for j, i in enumerate(idx.tolist()):
             out[names[i]] = block[j]
         at += k * n * size

@@ -58,9 +58,12 @@ _BASE_FIELDS: tuple[Field, ...] = (
     Field("tau_rec_nm", "Nm", "RTOB reaction torque (eq 8)"),
     Field("y_nm", "Nm", "modified RTOB output y_k (eq 9), the estimators' target"),
     Field("est_update", "1", "1 if the estimators were updated this tick, else 0"),
-    Field("ddtheta_ref_used_rad_s2", "rad/s^2",
-          "reference acceleration of the command that acted during the step, given to the estimators "
-          "(kalman_iv's instrument)"),
+    Field(
+        "ddtheta_ref_used_rad_s2",
+        "rad/s^2",
+        "reference acceleration of the command that acted during the step, given to the estimators "
+        "(kalman_iv's instrument)",
+    ),
 )
 
 _TAIL_FIELDS: tuple[Field, ...] = (
@@ -76,10 +79,24 @@ _TAIL_FIELDS: tuple[Field, ...] = (
 
 # Stored as float32 (version 2): not read by replay (dtheta_rad_s is: kalman_iv's reversal gate), and float32's resolution is far below the
 # quantity's own quantum or noise; flags and codes are small integers (exact in float32).
-FLOAT32_FIELDS = frozenset({
-    "theta_rad", "theta_ref_rad", "current_ref_a", "current_a", "torque_nm", "tau_rec_nm",
-    "est_update", "ff_nm", "ff_active", "support_level", "state_code", "wake_us", "cost_us", "statusword",
-})
+FLOAT32_FIELDS = frozenset(
+    {
+        "theta_rad",
+        "theta_ref_rad",
+        "current_ref_a",
+        "current_a",
+        "torque_nm",
+        "tau_rec_nm",
+        "est_update",
+        "ff_nm",
+        "ff_active",
+        "support_level",
+        "state_code",
+        "wake_us",
+        "cost_us",
+        "statusword",
+    }
+)
 
 
 def default_fields(estimator_names: Sequence[str], extra: Sequence[Field] = ()) -> tuple[Field, ...]:
@@ -99,12 +116,16 @@ def default_fields(estimator_names: Sequence[str], extra: Sequence[Field] = ()) 
     est: list[Field] = []
     for name in estimator_names:
         if not isinstance(name, str) or not name or "." in name:
-            raise ConfigError(f"bad estimator name {name!r}", key="telemetry.estimators", allowed="non-empty, no '.'")
+            raise ConfigError(
+                f"bad estimator name {name!r}", key="telemetry.estimators", allowed="non-empty, no '.'"
+            )
         for q, unit, desc in ESTIMATOR_QUANTITIES:
             est.append(Field(f"{name}.{q}", unit, f"{name}: {desc}"))
-    stored = tuple(Field(f.name, f.unit, f.description, "<f4") if f.name in FLOAT32_FIELDS else f
-                   for f in (*_BASE_FIELDS, *_TAIL_FIELDS))
-    base, tail = stored[: len(_BASE_FIELDS)], stored[len(_BASE_FIELDS):]
+    stored = tuple(
+        Field(f.name, f.unit, f.description, "<f4") if f.name in FLOAT32_FIELDS else f
+        for f in (*_BASE_FIELDS, *_TAIL_FIELDS)
+    )
+    base, tail = stored[: len(_BASE_FIELDS)], stored[len(_BASE_FIELDS) :]
     fields = (*base, *est, *tail, *extra)
     RecordLayout(fields)  # validates
     return fields
@@ -127,19 +148,39 @@ class RecordLayout:
             other than ``"<f8"``/``"<f4"``.
     """
 
-    __slots__ = ("fields", "names", "units", "n", "record_size", "dtype", "storage_dtype", "storage_size",
-                 "storage_groups", "_index")
+    __slots__ = (
+        "fields",
+        "names",
+        "units",
+        "n",
+        "record_size",
+        "dtype",
+        "storage_dtype",
+        "storage_size",
+        "storage_groups",
+        "_index",
+    )
 
     def __init__(self, fields: Sequence[Field]) -> None:
         if not fields:
             raise ConfigError("at least one field is required", key="telemetry.fields")
         names = []
         for f in fields:
-            if not isinstance(f, Field) or not isinstance(f.name, str) or not f.name or not isinstance(f.unit, str):
-                raise ConfigError(f"bad field {f!r}", key="telemetry.fields", allowed="Field(name: str, unit: str)")
+            if (
+                not isinstance(f, Field)
+                or not isinstance(f.name, str)
+                or not f.name
+                or not isinstance(f.unit, str)
+            ):
+                raise ConfigError(
+                    f"bad field {f!r}", key="telemetry.fields", allowed="Field(name: str, unit: str)"
+                )
             if f.dtype not in STORAGE_DTYPES:
-                raise ConfigError(f"field {f.name!r}: storage dtype {f.dtype!r}", key="telemetry.fields",
-                                  allowed=" or ".join(STORAGE_DTYPES))
+                raise ConfigError(
+                    f"field {f.name!r}: storage dtype {f.dtype!r}",
+                    key="telemetry.fields",
+                    allowed=" or ".join(STORAGE_DTYPES),
+                )
             names.append(f.name)
         dup = {n for n in names if names.count(n) > 1}
         if dup:
@@ -153,8 +194,10 @@ class RecordLayout:
         self.storage_dtype = np.dtype([(f.name, f.dtype) for f in fields])
         self.storage_size = self.storage_dtype.itemsize
         # (float64 field indices, float32 field indices): the order of a version-2 payload
-        self.storage_groups = tuple(np.array([i for i, f in enumerate(fields) if f.dtype == dt], dtype=np.intp)
-                                    for dt in STORAGE_DTYPES)
+        self.storage_groups = tuple(
+            np.array([i for i, f in enumerate(fields) if f.dtype == dt], dtype=np.intp)
+            for dt in STORAGE_DTYPES
+        )
         self._index = {n: i for i, n in enumerate(names)}
 
     def index(self, name: str) -> int:
@@ -175,4 +218,7 @@ class RecordLayout:
         """Field list as written in the session header (version 1: without ``dtype``)."""
         if version == 1:
             return [{"name": f.name, "unit": f.unit, "description": f.description} for f in self.fields]
-        return [{"name": f.name, "unit": f.unit, "description": f.description, "dtype": f.dtype} for f in self.fields]
+        return [
+            {"name": f.name, "unit": f.unit, "description": f.description, "dtype": f.dtype}
+            for f in self.fields
+        ]

@@ -169,7 +169,9 @@ def _read_header(p: Path, data: Any) -> tuple[SessionHeader, RecordLayout, int, 
     if magic != FILE_MAGIC:
         raise SessionFormatError(f"{p}: not a rehab-hil session file (magic {magic!r})")
     if version not in READABLE_VERSIONS:
-        raise SessionFormatError(f"{p}: format version {version} (this reader knows {', '.join(map(str, READABLE_VERSIONS))})")
+        raise SessionFormatError(
+            f"{p}: format version {version} (this reader knows {', '.join(map(str, READABLE_VERSIONS))})"
+        )
     hend = FILE_HEAD.size + jlen
     if jlen > MAX_JSON_BYTES or hend + CRC.size > len(data):
         raise SessionFormatError(f"{p}: header truncated")
@@ -178,14 +180,17 @@ def _read_header(p: Path, data: Any) -> tuple[SessionHeader, RecordLayout, int, 
         raise SessionFormatError(f"{p}: header CRC mismatch")
     try:
         doc = json.loads(bytes(data[FILE_HEAD.size : hend]).decode("utf-8"))
-        fields = tuple(Field(f["name"], f["unit"], f.get("description", ""), "<f8" if version == 1 else f["dtype"])
-                       for f in doc["fields"])
+        fields = tuple(
+            Field(f["name"], f["unit"], f.get("description", ""), "<f8" if version == 1 else f["dtype"])
+            for f in doc["fields"]
+        )
         rs = int(doc["record_size"])
         layout = RecordLayout(fields)
     except (ValueError, KeyError, TypeError, ConfigError) as err:
         raise SessionFormatError(f"{p}: header JSON invalid: {err}") from None
     if (version == 1 and (doc.get("dtype") != "<f8" or rs != 8 * len(fields))) or (
-            version >= 2 and rs != layout.storage_size):
+        version >= 2 and rs != layout.storage_size
+    ):
         raise SessionFormatError(f"{p}: unsupported record layout (dtype {doc.get('dtype')}, size {rs})")
     header = SessionHeader(
         version=version,
@@ -244,7 +249,9 @@ def _read_session_buffer(p: Path, data: Any) -> Session:
                 try:
                     if n_records + n > len(records):
                         raise ValueError("more records than the chunk heads announced")
-                    decode_records(layout, data[body : body + length], n, cflags, records[n_records : n_records + n])
+                    decode_records(
+                        layout, data[body : body + length], n, cflags, records[n_records : n_records + n]
+                    )
                 except ValueError as err:
                     reason = f"chunk {cseq} at byte {pos}: bad record payload ({err})"
                     break

@@ -36,11 +36,25 @@ class TelemetryRing:
         ConfigError: Bad capacity.
     """
 
-    __slots__ = ("layout", "capacity", "_buf", "_mv", "_rows", "_scratch", "_head", "_tail", "_slot", "_dropping", "overflow")
+    __slots__ = (
+        "layout",
+        "capacity",
+        "_buf",
+        "_mv",
+        "_rows",
+        "_scratch",
+        "_head",
+        "_tail",
+        "_slot",
+        "_dropping",
+        "overflow",
+    )
 
     def __init__(self, layout: RecordLayout, capacity: int = 8192) -> None:
         if isinstance(capacity, bool) or not isinstance(capacity, int) or capacity < 2:
-            raise ConfigError(f"{capacity!r} is not a valid capacity", key="telemetry.ring_capacity", allowed="integer >= 2")
+            raise ConfigError(
+                f"{capacity!r} is not a valid capacity", key="telemetry.ring_capacity", allowed="integer >= 2"
+            )
         self.layout = layout
         self.capacity = capacity
         n = layout.n

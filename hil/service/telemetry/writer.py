@@ -68,7 +68,8 @@ def check_free_space(directory: str | Path, need_bytes: float, *, what: str = "s
         raise InitializationError(
             f"not enough free space for the {what} in {directory}: {free / 1e6:.1f} MB free, "
             f"{need_bytes / 1e6:.1f} MB needed (telemetry.min_free_s of recording, or the run's --duration); "
-            f"free some space or point telemetry.data_dir elsewhere")
+            f"free some space or point telemetry.data_dir elsewhere"
+        )
     return free
 
 
@@ -152,7 +153,9 @@ class SessionWriter:
         self._write = os.write if write_fn is None else write_fn
         if isinstance(chunk_records, bool) or not isinstance(chunk_records, int) or chunk_records < 1:
             raise ConfigError(f"{chunk_records!r}", key="telemetry.chunk_records", allowed="integer >= 1")
-        if not (isinstance(chunk_period_s, (int, float)) and math.isfinite(chunk_period_s) and chunk_period_s > 0):
+        if not (
+            isinstance(chunk_period_s, (int, float)) and math.isfinite(chunk_period_s) and chunk_period_s > 0
+        ):
             raise ConfigError(f"{chunk_period_s!r}", key="telemetry.chunk_period_s", allowed="(0, inf) s")
         self.path = Path(path)
         self.ring = ring
@@ -190,9 +193,15 @@ class SessionWriter:
     def _open(self, header: bytes) -> None:
         try:
             self.path.parent.mkdir(parents=True, exist_ok=True, mode=0o750)
-            fd = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_APPEND | getattr(os, "O_CLOEXEC", 0), 0o640)
+            fd = os.open(
+                self.path,
+                os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_APPEND | getattr(os, "O_CLOEXEC", 0),
+                0o640,
+            )
         except FileExistsError:
-            raise InitializationError(f"session file {self.path} already exists (sessions are never overwritten)") from None
+            raise InitializationError(
+                f"session file {self.path} already exists (sessions are never overwritten)"
+            ) from None
         except OSError as err:
             raise InitializationError(f"cannot create session file {self.path}: {err.strerror}") from err
         try:
@@ -214,7 +223,9 @@ class SessionWriter:
     def start(self) -> SessionWriter:
         """Start the writer thread. Returns self."""
         if self._thread is None:
-            self._thread = threading.Thread(target=self._run, name=f"session-writer:{self.path.name}", daemon=True)
+            self._thread = threading.Thread(
+                target=self._run, name=f"session-writer:{self.path.name}", daemon=True
+            )
             self._thread.start()
         return self
 
@@ -267,9 +278,15 @@ class SessionWriter:
         """
         err = self._error
         lost = self.records_lost
-        return {"ok": err is None and lost == 0, "error": "" if err is None else str(err),
-                "errno": getattr(err, "errno", None), "records_written": self._records_written,
-                "records_lost": lost, "bytes_written": self._bytes, "file": str(self.path)}
+        return {
+            "ok": err is None and lost == 0,
+            "error": "" if err is None else str(err),
+            "errno": getattr(err, "errno", None),
+            "records_written": self._records_written,
+            "records_lost": lost,
+            "bytes_written": self._bytes,
+            "file": str(self.path),
+        }
 
     def stats(self) -> WriterStats:
         """Current counters."""
@@ -299,15 +316,23 @@ class SessionWriter:
             self._thread.join(timeout_s)
             if self._thread.is_alive():
                 hung = True  # e.g. fsync stuck on a dying disk: never write concurrently with it
-                log.error("session writer thread did not stop within %.1f s; the end chunk is not written", timeout_s)
+                log.error(
+                    "session writer thread did not stop within %.1f s; the end chunk is not written",
+                    timeout_s,
+                )
         else:
             self._flush_all()
         if hung:
             return self.stats()
         if self._error is None and self._fd is not None:
             try:
-                end = {"ended_at": utc_now_iso(), "records": self._records_written, "ring_overflow": self.ring.overflow,
-                       "events_dropped": self._events_dropped, **self._end_metadata}
+                end = {
+                    "ended_at": utc_now_iso(),
+                    "records": self._records_written,
+                    "ring_overflow": self.ring.overflow,
+                    "events_dropped": self._events_dropped,
+                    **self._end_metadata,
+                }
                 self._write_chunk(KIND_END, self._records_written, 0, encode_json(end))
             except OSError as err:
                 self._error = err
@@ -349,8 +374,12 @@ class SessionWriter:
     def _check_size(self, now: float) -> None:
         """Warn on a large file or a filling disk (off the tick; logging only)."""
         if self._next_size_warn is not None and self._bytes >= self._next_size_warn:
-            log.warning("session file %s is %.2f GB (%d records); it is not rotated", self.path, self._bytes / 1e9,
-                        self._records_written)
+            log.warning(
+                "session file %s is %.2f GB (%d records); it is not rotated",
+                self.path,
+                self._bytes / 1e9,
+                self._records_written,
+            )
             while self._next_size_warn <= self._bytes:
                 self._next_size_warn += self.warn_bytes or 1
         if self.min_free_bytes is not None and now >= self._next_free_check:
@@ -413,5 +442,10 @@ class SessionWriter:
             self._flush_all()
         except Exception as err:  # noqa: BLE001 - OSError (ENOSPC, EIO, ...) or anything else: never silent
             self._error = err
-            log.error("session writer stopped: cannot write %s: %s; the recording is lost from record %d on "
-                      "(the loop goes on)", self.path, err, self._records_written)
+            log.error(
+                "session writer stopped: cannot write %s: %s; the recording is lost from record %d on "
+                "(the loop goes on)",
+                self.path,
+                err,
+                self._records_written,
+            )

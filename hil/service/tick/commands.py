@@ -53,7 +53,9 @@ def autostart(svc: HilService, fr: TickFrame) -> None:
         if r is Reason.REFUSED_MOVING:
             svc._autostart_pending = True  # wait until the arm has come to rest
         elif r is not None:
-            svc.last_error = "autostart refused: " + format_reason(r, fr.theta_rad, 0.0, sup.state)  # hot: ok once
+            svc.last_error = "autostart refused: " + format_reason(
+                r, fr.theta_rad, 0.0, sup.state
+            )  # hot: ok once
 
 
 @realtime

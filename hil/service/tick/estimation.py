@@ -27,7 +27,9 @@ def estimate(svc: HilService, fr: TickFrame) -> None:
     t = fr.t_s
     state = svc.sup.state
     powered = state is S.HOLDING or state is S.EXERCISING
-    est_update = fr.fresh and powered and (t - svc._enabled_t_s) >= svc._warmup_s and t >= svc._holdoff_until_s
+    est_update = (
+        fr.fresh and powered and (t - svc._enabled_t_s) >= svc._warmup_s and t >= svc._holdoff_until_s
+    )
     ddtheta = fr.ddtheta_rad_s2
     if svc._reg_ref:
         # the reference acceleration of the command that acted during the last step; valid
@@ -58,8 +60,16 @@ def feedforward(svc: HilService, fr: TickFrame) -> None:
     if fe is not None:
         state = svc.sup.state
         ff = svc.ff
-        ffh = ff.update(fr.theta_rad, fr.ddtheta_rad_s2, fe.j_h_kgm2, fe.g_h_nm, fe.var_j_h, fe.var_g_h, fe.diverged,
-                        state is S.HOLDING or state is S.EXERCISING or state is S.STOPPING)
+        ffh = ff.update(
+            fr.theta_rad,
+            fr.ddtheta_rad_s2,
+            fe.j_h_kgm2,
+            fe.g_h_nm,
+            fe.var_j_h,
+            fe.var_g_h,
+            fe.diverged,
+            state is S.HOLDING or state is S.EXERCISING or state is S.STOPPING,
+        )
         diverged = fe.diverged or ff.diverged_latched
     else:
         ffh = 0.0

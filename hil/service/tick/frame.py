@@ -40,9 +40,28 @@ class TickFrame:
         offset_nm: Torque offset after the supervisor's limits (N m).
     """
 
-    __slots__ = ("t_s", "elapsed_s", "st", "fresh", "theta_rad", "dtheta_rad_s", "ddtheta_rad_s2", "cos_theta",
-                 "current_a", "y_nm", "fb_age_s", "est_update", "ff_h_nm", "diverged", "state", "hold_like",
-                 "ref_rad", "dref_rad_s", "ddref_rad_s2", "offset_nm")
+    __slots__ = (
+        "t_s",
+        "elapsed_s",
+        "st",
+        "fresh",
+        "theta_rad",
+        "dtheta_rad_s",
+        "ddtheta_rad_s2",
+        "cos_theta",
+        "current_a",
+        "y_nm",
+        "fb_age_s",
+        "est_update",
+        "ff_h_nm",
+        "diverged",
+        "state",
+        "hold_like",
+        "ref_rad",
+        "dref_rad_s",
+        "ddref_rad_s2",
+        "offset_nm",
+    )
 
     def __init__(self) -> None:
         self.t_s = 0.0

@@ -98,4 +98,3 @@ def observer(svc: HilService, fr: TickFrame) -> None:
     fr.current_a = cur
     fr.y_nm = y
     fr.cos_theta = math.cos(theta) if math.isfinite(theta) else 0.0
-

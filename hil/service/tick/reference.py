@@ -34,7 +34,9 @@ def reference(svc: HilService, fr: TickFrame) -> None:
     state = fr.state
     run = svc.runner
     pl = svc.plaus
-    fr.hold_like = hold_like = state is S.ENABLING and svc.sup.resuming  # resuming a hold from the drive's quick stop
+    fr.hold_like = hold_like = (
+        state is S.ENABLING and svc.sup.resuming
+    )  # resuming a hold from the drive's quick stop
     if pl.active and (state is not S.HOLDING or run.active):
         pl.cancel()
     if state is S.HOLDING and pl.active:
@@ -48,7 +50,9 @@ def reference(svc: HilService, fr: TickFrame) -> None:
         fr.dref_rad_s = pl.dtheta_ref_rad_s
         fr.ddref_rad_s2 = pl.ddtheta_ref_rad_s2
     else:
-        fr.ref_rad = svc.hold_rad if (state is S.HOLDING or state is S.STOPPING or hold_like) else fr.theta_rad
+        fr.ref_rad = (
+            svc.hold_rad if (state is S.HOLDING or state is S.STOPPING or hold_like) else fr.theta_rad
+        )
         fr.dref_rad_s = 0.0
         fr.ddref_rad_s2 = 0.0
     svc.theta_ref_rad = fr.ref_rad
@@ -63,8 +67,14 @@ def _plausibility_step(svc: HilService, fr: TickFrame) -> None:
     pl = svc.plaus
     fresh = fr.fresh
     st = fr.st
-    pl.step(fr.elapsed_s, fr.theta_rad, st.velocity_rad_s, svc.torque_nm + svc.offset_nm,
-            (svc.dt_s if svc.lockstep else svc._sample_dt_s) if fresh else 0.0, fr.current_a)
+    pl.step(
+        fr.elapsed_s,
+        fr.theta_rad,
+        st.velocity_rad_s,
+        svc.torque_nm + svc.offset_nm,
+        (svc.dt_s if svc.lockstep else svc._sample_dt_s) if fresh else 0.0,
+        fr.current_a,
+    )
     svc.hold_rad = pl.theta_ref_rad
     if pl.verdict is not None:
         svc._plausibility_verdict(fr.t_s)

@@ -29,9 +29,21 @@ def supervise(svc: HilService, fr: TickFrame) -> None:
     theta = fr.theta_rad
     if svc._stop_requested:
         svc._handle_stop_request(t)
-    sup.observe(t, fr.fresh, theta, fr.dtheta_rad_s, fr.current_a, st.phase, st.fault_code, st.emcy_count,
-                svc.loop.stats.streak, fr.diverged, drive.bus_ok, drive.feedback_lag_periods * svc.dt_s,
-                -1.0 if svc.lockstep else fr.fb_age_s)
+    sup.observe(
+        t,
+        fr.fresh,
+        theta,
+        fr.dtheta_rad_s,
+        fr.current_a,
+        st.phase,
+        st.fault_code,
+        st.emcy_count,
+        svc.loop.stats.streak,
+        fr.diverged,
+        drive.bus_ok,
+        drive.feedback_lag_periods * svc.dt_s,
+        -1.0 if svc.lockstep else fr.fb_age_s,
+    )
     # Latched with no answer from the drive: it may not hear our quick stop either (lost
     # RPDOs). Withhold the master heartbeat so that its own heartbeat reaction takes over.
     lat = sup.state
