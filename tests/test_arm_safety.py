@@ -19,8 +19,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from rigs import open_and_start, run_ticks
-from test_service import _start_manual, make_cfg
+from rigs import open_and_start, run_ticks, service_config
 
 from drivers.base import DrivePhase
 from hil.errors import ConfigError
@@ -28,7 +27,7 @@ from hil.service.hilservice import HilService
 from hil.service.safety import Reason
 from hil.service.safety import SupervisorState as S
 
-AMP, PERIOD = 0.4, 2.0  # make_cfg's exercise: centre 0.3 rad
+AMP, PERIOD = 0.4, 2.0  # service_config's exercise: centre 0.3 rad
 EXERCISE_PEAK_RAD_S = AMP * 2.0 * math.pi / PERIOD  # 1.257 rad/s
 V_MARGIN = 0.3
 DROP_MAX = 0.05
@@ -111,10 +110,10 @@ def _exercise_envelope(svc: HilService, truth: Truth) -> float:
 def test_estop_ack_resumes_the_hold_and_the_arm_does_not_fall(
     sim: Any, virtual_channel: str, tmp_path: Path, end: str
 ) -> None:
-    svc = HilService(make_cfg(virtual_channel, tmp_path), install_signal_handlers=False)
+    svc = HilService(service_config(virtual_channel, tmp_path), install_signal_handlers=False)
     truth = Truth(sim)
     try:
-        _start_manual(svc)
+        open_and_start(svc)
         _exercise_envelope(svc, truth)
         plant = sim.drive.plant
         if end == "high":  # near the top of the exercise (0.7 rad), rising
@@ -150,10 +149,10 @@ def test_estop_ack_resumes_the_hold_and_the_arm_does_not_fall(
 def test_ack_with_the_drive_in_fault_goes_idle_and_says_the_drive_could_not_hold(
     sim: Any, virtual_channel: str, tmp_path: Path
 ) -> None:
-    svc = HilService(make_cfg(virtual_channel, tmp_path), install_signal_handlers=False)
+    svc = HilService(service_config(virtual_channel, tmp_path), install_signal_handlers=False)
     truth = Truth(sim)
     try:
-        _start_manual(svc)
+        open_and_start(svc)
         run_until(svc, truth, lambda: svc.sup.state is S.EXERCISING)
         sim.drive.inject_fault(0x1000)  # generic device fault: fault reaction, then power off
         run_until(
@@ -187,7 +186,7 @@ def _realtime_cfg(channel: str, tmp_path: Path, **safety: Any) -> Any:
     # Table II's gains (P 11200, D 630) have almost no phase margin for the 5-15 ms latencies this
     # VM adds under load (the oscillation watchdog then fires before any fault is injected);
     # softer gains keep the healthy part of these tests healthy. The faults do not care.
-    return make_cfg(
+    return service_config(
         channel,
         tmp_path,
         loop={"mode": "realtime"},
@@ -230,7 +229,7 @@ def test_dropped_tpdos_hold_then_quick_stop_no_runaway(
     svc = HilService(_realtime_cfg(virtual_channel, tmp_path), install_signal_handlers=False)
     truth = Truth(sim)
     try:
-        _start_manual(svc)
+        open_and_start(svc)
         envelope = model_envelope_a()
         _moving(svc, sim, truth)
         truth.reset()
@@ -262,7 +261,7 @@ def test_late_feedback_faults_before_the_loop_oscillates(
     svc = HilService(_realtime_cfg(virtual_channel, tmp_path), install_signal_handlers=False)
     truth = Truth(sim)
     try:
-        _start_manual(svc)
+        open_and_start(svc)
         envelope = model_envelope_a()
         _moving(svc, sim, truth)
         truth.reset()
@@ -289,7 +288,7 @@ def test_feedback_latency_is_detected_by_counting_unanswered_syncs(
     )
     truth = Truth(sim)
     try:
-        _start_manual(svc)
+        open_and_start(svc)
         run_until(svc, truth, lambda: svc.sup.state is S.EXERCISING)
         svc.execute("pause_exercise")  # holding: the quietest real-time state on a loaded VM
         run(svc, truth, 300)
@@ -306,11 +305,11 @@ def test_feedback_latency_is_detected_by_counting_unanswered_syncs(
 def test_reversed_gear_is_refused_with_a_quick_stop_and_never_lifts_the_arm(
     sim: Any, virtual_channel: str, tmp_path: Path
 ) -> None:
-    cfg = make_cfg(virtual_channel, tmp_path, drive={"gear_ratio": -13.0})
+    cfg = service_config(virtual_channel, tmp_path, drive={"gear_ratio": -13.0})
     svc = HilService(cfg, install_signal_handlers=False)
     truth = Truth(sim)
     try:
-        _start_manual(svc)
+        open_and_start(svc)
         run_until(svc, truth, lambda: svc.sup.state is S.FAULT, limit=5000)
         assert svc.sup.reason is Reason.IMPLAUSIBLE_SIGN, svc.sup.reason_text()
         assert "reversed" in svc.sup.reason_text()
@@ -349,10 +348,10 @@ def test_wrong_torque_constant_is_refused_and_the_arm_lowered(
         robot=robot,
         drive_k_t_nm_per_a=1.4 / 13.0,
     )  # the drive believes the nominal k_t
-    svc = HilService(make_cfg(virtual_channel, tmp_path), install_signal_handlers=False)
+    svc = HilService(service_config(virtual_channel, tmp_path), install_signal_handlers=False)
     truth = Truth(sim)
     try:
-        _start_manual(svc)
+        open_and_start(svc)
         run_until(svc, truth, lambda: svc.sup.state is S.STOPPING, limit=5000)
         # a drive with half the torque needs twice the current to hold: above the exercise's
         # envelope (hil.service.safety.exercise_current_need_a) before the ratio's window ends, which is
@@ -381,7 +380,7 @@ def test_recovery_after_the_heartbeat_reaction_without_a_restart(
     # the master heartbeat every 2 ticks: even the slow ticks of a lockstep loop without TPDOs
     # (each waits lockstep_timeout_s, 0.1 s: wide for a loaded VM) keep it within the drive's
     # consumer timeout after the ack
-    cfg = make_cfg(
+    cfg = service_config(
         virtual_channel,
         tmp_path,
         drive={"drive_heartbeat_timeout_s": 0.5, "master_heartbeat_period_s": 0.002},
@@ -390,7 +389,7 @@ def test_recovery_after_the_heartbeat_reaction_without_a_restart(
     svc = HilService(cfg, install_signal_handlers=False)
     truth = Truth(sim)
     try:
-        _start_manual(svc)
+        open_and_start(svc)
         run_until(svc, truth, lambda: svc.sup.state is S.EXERCISING)
         svc.execute("pause_exercise")
         run(svc, truth, 800)
@@ -565,7 +564,7 @@ def test_the_current_clamp_is_what_the_exercise_needs(tmp_path: Path) -> None:
     with pytest.raises(ConfigError, match="current need"):
         sup.set_current_envelope(math.nan)
     # the service clamps at its planned exercise's envelope, and set_exercise moves it
-    cfg = make_cfg("envelope-unused", tmp_path, safety={"rom_max_rad": 1.3, "stop_speed_rad_s": 0.25})
+    cfg = service_config("envelope-unused", tmp_path, safety={"rom_max_rad": 1.3, "stop_speed_rad_s": 0.25})
     svc = HilService(cfg, install_signal_handlers=False)
     est = cfg.estimators
     base = exercise_current_need_a(cfg.robot, est.j_h0_kgm2, est.g_h0_nm, AMP, PERIOD, 0.3, cfg.safety)
@@ -626,7 +625,7 @@ def test_a_known_patient_gets_the_envelope_of_their_last_estimate(tmp_path: Path
     from hil.patients.store import PatientStore, default_patient_root
     from hil.service.safety import exercise_current_need_a
 
-    cfg = make_cfg("envelope-patient-unused", tmp_path, exercise={"autostart": False})
+    cfg = service_config("envelope-patient-unused", tmp_path, exercise={"autostart": False})
     store = PatientStore(default_patient_root(cfg.telemetry.data_dir))
     store.record_session(
         "pat-090",
