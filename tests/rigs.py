@@ -21,6 +21,7 @@ what it computes.
 from __future__ import annotations
 
 import importlib.util
+import re
 from pathlib import Path
 from types import ModuleType
 from typing import Any
@@ -96,3 +97,32 @@ def load_tool(name: str) -> ModuleType:
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     return mod
+
+
+def eds_without(path: Path, tmp: Path, *indices: int) -> Path:
+    """A copy of an EDS with whole objects removed (sections and list entries)."""
+    text = path.read_text()
+    for index in indices:
+        text = re.sub(rf"^\[{index:04X}(sub[0-9A-F]+)?\]\n(?:[^\[\n].*\n|\n)*", "", text, flags=re.M)
+        text = re.sub(rf"^\d+=0x{index:04X}\n", "", text, flags=re.M)
+    # renumber the object lists so that the file stays conformant
+    out, n = [], 0
+    for line in text.splitlines():
+        if line.startswith("[") and line.endswith("Objects]"):
+            n = 0
+        m = re.fullmatch(r"\d+=(0x[0-9A-F]{4})", line)
+        if m:
+            n += 1
+            line = f"{n}={m.group(1)}"
+        out.append(line)
+    text = "\n".join(out) + "\n"
+    for section in ("MandatoryObjects", "OptionalObjects"):
+        body = re.search(rf"^\[{section}\]\n((?:.*\n)*?)\n", text, re.M)
+        if body:
+            count = len(re.findall(r"^\d+=0x", body.group(1), re.M))
+            text = text.replace(
+                body.group(0), re.sub(r"SupportedObjects=\d+", f"SupportedObjects={count}", body.group(0))
+            )
+    dst = tmp / path.name
+    dst.write_text(text)
+    return dst

@@ -11,6 +11,7 @@ from typing import Any
 
 import canopen
 import pytest
+from rigs import eds_without
 
 from drivers.base import DrivePhase
 from drivers.cia402 import codec as c
@@ -32,35 +33,6 @@ GENERIC_DRIVE = {"profile": "generic", "velocity_unit": "increments_per_s"}
 
 def _od(path: Path) -> Any:
     return canopen.import_od(str(path), 1)
-
-
-def _without(path: Path, tmp: Path, *indices: int) -> Path:
-    """A copy of an EDS with whole objects removed (sections and list entries)."""
-    text = path.read_text()
-    for index in indices:
-        text = re.sub(rf"^\[{index:04X}(sub[0-9A-F]+)?\]\n(?:[^\[\n].*\n|\n)*", "", text, flags=re.M)
-        text = re.sub(rf"^\d+=0x{index:04X}\n", "", text, flags=re.M)
-    # renumber the object lists so that the file stays conformant
-    out, n = [], 0
-    for line in text.splitlines():
-        if line.startswith("[") and line.endswith("Objects]"):
-            n = 0
-        m = re.fullmatch(r"\d+=(0x[0-9A-F]{4})", line)
-        if m:
-            n += 1
-            line = f"{n}={m.group(1)}"
-        out.append(line)
-    text = "\n".join(out) + "\n"
-    for section in ("MandatoryObjects", "OptionalObjects"):
-        body = re.search(rf"^\[{section}\]\n((?:.*\n)*?)\n", text, re.M)
-        if body:
-            count = len(re.findall(r"^\d+=0x", body.group(1), re.M))
-            text = text.replace(
-                body.group(0), re.sub(r"SupportedObjects=\d+", f"SupportedObjects={count}", body.group(0))
-            )
-    dst = tmp / path.name
-    dst.write_text(text)
-    return dst
 
 
 # ---------------------------------------------------------------------------------- pure
@@ -111,7 +83,7 @@ def test_missing_feedback_objects_are_named() -> None:
 
 
 def test_without_torque_actual_the_layout_refits(tmp_path: Path) -> None:
-    eds = _without(GENERIC_EDS, tmp_path, 0x6077)
+    eds = eds_without(GENERIC_EDS, tmp_path, 0x6077)
     od = _od(eds)
     assert 0x6077 not in od and 0x6041 in od
     r = resolve(PROFILES["generic"], od, source=str(eds))
@@ -240,7 +212,7 @@ def test_identity_from_the_eds_mismatch_is_clear(generic_sim: Any) -> None:
 def test_drive_without_torque_actual_reports_current_times_kt(
     sim_factory: Any, virtual_channel: str, tmp_path: Path
 ) -> None:
-    eds = _without(GENERIC_EDS, tmp_path, 0x6077)
+    eds = eds_without(GENERIC_EDS, tmp_path, 0x6077)
     data = Path(__file__).resolve().parent / "data" / "sim_generic_inertia.yaml"
     sim = sim_factory("virtual", virtual_channel, config=data, dcf_path=str(eds))
     with _drive(sim, dcf_path=str(eds), **GENERIC_DRIVE) as d:

@@ -26,6 +26,7 @@ from typing import Any
 
 import can
 import pytest
+from rigs import eds_without
 
 from drivers.cia402 import codec as c
 from drivers.cia402 import startup as su
@@ -45,29 +46,7 @@ MASTER_NODE = 127
 
 def _without_6077(tmp: Path) -> Path:
     """The generic EDS without 0x6077 torque actual (the driver then derives torque from current)."""
-    text = GENERIC_EDS.read_text()
-    text = re.sub(r"^\[6077(sub[0-9A-F]+)?\]\n(?:[^\[\n].*\n|\n)*", "", text, flags=re.M)
-    text = re.sub(r"^\d+=0x6077\n", "", text, flags=re.M)
-    out, n = [], 0
-    for line in text.splitlines():
-        if line.startswith("[") and line.endswith("Objects]"):
-            n = 0
-        m = re.fullmatch(r"\d+=(0x[0-9A-F]{4})", line)
-        if m:
-            n += 1
-            line = f"{n}={m.group(1)}"
-        out.append(line)
-    text = "\n".join(out) + "\n"
-    for section in ("MandatoryObjects", "OptionalObjects"):
-        body = re.search(rf"^\[{section}\]\n((?:.*\n)*?)\n", text, re.M)
-        if body:
-            count = len(re.findall(r"^\d+=0x", body.group(1), re.M))
-            text = text.replace(
-                body.group(0), re.sub(r"SupportedObjects=\d+", f"SupportedObjects={count}", body.group(0))
-            )
-    dst = tmp / GENERIC_EDS.name
-    dst.write_text(text)
-    return dst
+    return eds_without(GENERIC_EDS, tmp, 0x6077)
 
 
 # name -> (simulated drive's config, the simulator's overrides, the driver's drive: section)
