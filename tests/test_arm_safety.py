@@ -590,7 +590,7 @@ def _lag_run(lags_ms: list[float], fresh: list[bool], **limits: Any) -> Any:
 
     r = Rig(SafetyLimits(stale_feedback_s=0.03, max_feedback_lag_s=0.03, **limits))  # config/demo.yaml's
     r.to_exercising()
-    for lag, fr in zip(lags_ms, fresh):
+    for lag, fr in zip(lags_ms, fresh, strict=True):
         r.t += DT
         r.sup.observe(r.t, fr, r.theta, 0.0, 0.0, P.ENABLED, 0, 0, 0, False, True, lag * 1e-3, 0.0)
         if r.sup.state is S.FAULT:

@@ -181,7 +181,7 @@ def test_a_foxglove_client_receives_live_snapshots_from_hil_demo(tmp_path: Path,
                     got[subs[sub_id]].append((log_time, json.loads(m[13:])))
             states = [body for _, body in got["/state"]]
             t = [s["t_s"] for s in states]
-            assert all(b > a for a, b in zip(t, t[1:])), t  # live: the service's time moves on
+            assert all(b > a for a, b in zip(t, t[1:], strict=False)), t  # live: the service's time moves on
             assert all(s["state"] in STATES and isinstance(s["theta_rad"], float) for s in states)
             assert any(s["state"] == "exercising" for s in states)
             assert all(math.isfinite(s["theta_rad"]) and -0.8 < s["theta_rad"] < 1.4 for s in states)

@@ -203,7 +203,7 @@ def test_startup_sends_the_golden_sdo_sequence(
     assert want is not None, f"no golden record of {name!r}: record it (module docstring)"
     assert got["error"] == want["error"]
     # frame by frame first: the first difference is the message
-    for i, (g, w) in enumerate(zip(got["frames"], want["frames"])):
+    for i, (g, w) in enumerate(zip(got["frames"], want["frames"], strict=False)):
         assert g == w, f"frame {i}: sent {g}, the golden sequence has {w}"
     assert len(got["frames"]) == len(want["frames"])
     assert got == want

@@ -46,7 +46,13 @@ def test_decode_statusword_examples() -> None:
 @pytest.mark.parametrize("state", list(S))
 def test_encode_statusword_roundtrip_all_flags(state: S) -> None:
     for flags in itertools.product((False, True), repeat=5):
-        kw = dict(zip(("voltage_enabled", "warning", "remote", "target_reached", "internal_limit"), flags))
+        kw = dict(
+            zip(
+                ("voltage_enabled", "warning", "remote", "target_reached", "internal_limit"),
+                flags,
+                strict=True,
+            )
+        )
         sw = sm.encode_statusword(state, **kw)
         assert sm.decode_statusword(sw) is state
         assert bool(sw & sm.SW_VOLTAGE_ENABLED) == kw["voltage_enabled"]
@@ -81,7 +87,7 @@ COMMAND_PATTERNS = [
 
 def _matches(pattern: str, cw: int) -> bool:
     bits = [(cw >> b) & 1 for b in (7, 3, 2, 1, 0)]
-    return all(p == "x" or int(p) == v for p, v in zip(pattern, bits))
+    return all(p == "x" or int(p) == v for p, v in zip(pattern, bits, strict=True))
 
 
 def test_decode_command_exhaustive_against_cia_patterns() -> None:

@@ -255,7 +255,7 @@ def test_seeded_prior_variance_sets_kalman_p0_and_speeds_convergence():
     var_j, var_g = (0.05 * seed_j) ** 2, (0.05 * seed_g) ** 2
     data = _samples(n=3000, lowpass_y=True)
     noise = [0.02 * math.sin(12.9898 * k) for k in range(len(data))]  # deterministic, zero-mean-ish
-    data = [(a, c, y + e) for (a, c, y), e in zip(data, noise)]
+    data = [(a, c, y + e) for (a, c, y), e in zip(data, noise, strict=True)]
 
     wide = make_estimator("kalman_pc", dt_s=DT, g_rec_rad_s=200.0)
     wide.reset(seed_j, seed_g)

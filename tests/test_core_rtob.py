@@ -104,7 +104,7 @@ def test_lowpass_lag_is_real_against_raw_truth():
 def test_eq9_gravity_removal_modes():
     filt = _run(Rtob(PAPER_ROBOT, 200.0, DT), n=2000)
     direct = _run(Rtob(PAPER_ROBOT, 200.0, DT, gravity_removal="direct"), n=2000)
-    for rf, rd in zip(filt[1:], direct[1:]):
+    for rf, rd in zip(filt[1:], direct[1:], strict=True):
         # tau_rec identical (eq 8); y differs only by how g_r cos(theta) is removed (eq 9)
         assert rf[4] == pytest.approx(rd[4], abs=1e-12)
         assert rf[1] == pytest.approx(rf[4] - rf[5], abs=1e-9)
@@ -117,14 +117,14 @@ def test_nominal_inertia_error_biases_output():
     wrong = dataclasses.replace(PAPER_ROBOT, j_kgm2=PAPER_ROBOT.j_kgm2 * 1.05)
     good = _run(Rtob(PAPER_ROBOT, 200.0, DT), n=3000)
     bad = _run(Rtob(wrong, 200.0, DT), n=3000)
-    diff = max(abs(a[1] - b[1]) for a, b in zip(good[50:], bad[50:]))
+    diff = max(abs(a[1] - b[1]) for a, b in zip(good[50:], bad[50:], strict=True))
     assert diff > 0.005
 
 
 def test_friction_compensation_switch():
     on = _run(Rtob(PAPER_ROBOT, 200.0, DT), n=3000)
     off = _run(Rtob(PAPER_ROBOT, 200.0, DT, friction_compensation=False), n=3000)
-    d = [b[1] - a[1] for a, b in zip(on[100:], off[100:]) if abs(a[6]) > 0.05]
+    d = [b[1] - a[1] for a, b in zip(on[100:], off[100:], strict=True) if abs(a[6]) > 0.05]
     # without compensation y contains + B dtheta + F_S sign(dtheta) (low-passed)
     assert max(abs(x) for x in d) > PAPER_ROBOT.f_s_nm
 

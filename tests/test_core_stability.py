@@ -104,7 +104,7 @@ def test_growth_rate_and_frequency_of_unstable_kalman_loop() -> None:
     idx = np.where(np.sign(yl[:-1]) != np.sign(yl[1:]))[0]
     tc = tl[idx] - yl[idx] * DT / (yl[idx + 1] - yl[idx])
     freq = 1.0 / (2.0 * np.mean(np.diff(tc)))
-    peaks = [np.max(np.abs(yl[i0:i1])) for i0, i1 in zip(idx[:-1], idx[1:])]
+    peaks = [np.max(np.abs(yl[i0:i1])) for i0, i1 in zip(idx[:-1], idx[1:], strict=True)]
     growth = np.polyfit(tc[:-1], np.log(peaks), 1)[0]
     assert freq == pytest.approx(m.dominant_freq_hz, rel=0.01)
     assert growth == pytest.approx(-m.dominant.decay_rate_s, rel=0.03)

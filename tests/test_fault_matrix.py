@@ -84,7 +84,7 @@ class _FakeRecorder:
 
 
 def _judge(theta: list[float], powered: list[bool], current: float = 1.0, detect_i: int = 10) -> fm.RowResult:
-    dtheta = [0.0] + [(b - a) / 0.001 for a, b in zip(theta, theta[1:])]
+    dtheta = [0.0] + [(b - a) / 0.001 for a, b in zip(theta, theta[1:], strict=False)]
     rec = _FakeRecorder(theta, dtheta, [current] * len(theta), powered)
     tr = fm.Trace(rec, inject_i=0, detect_i=detect_i, end_i=len(theta))  # type: ignore[arg-type]
     return fm.measure(fm.ROW_BY_KEY["estop_ack_top"], fm.Reference("lockstep", 1.26, 3.6), tr, 0.001)

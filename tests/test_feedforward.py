@@ -70,7 +70,7 @@ def test_converged_estimate_is_trusted_ramped_in_and_scaled_by_support() -> None
     assert ff.active_s > 0.0 and ff.max_abs_nm <= G_H * 1.02
     # ramp: the gain never steps by more than dt/ramp_s
     gains = [g for _, _, _, g, _ in trace]
-    assert max(abs(b - a) for a, b in zip(gains, gains[1:])) <= DT / ff.cfg.ramp_s + 1e-12
+    assert max(abs(b - a) for a, b in zip(gains, gains[1:], strict=False)) <= DT / ff.cfg.ramp_s + 1e-12
     # nothing before trust: the first samples give zero output
     assert trace[0][0] == 0.0
     # support 40 %: slews (no jump), then settles at 0.4 x

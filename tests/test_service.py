@@ -222,7 +222,7 @@ def test_stop_in_holding_lowers_then_releases(sim: Any, virtual_channel: str, tm
         assert svc.sup.state is S.IDLE, svc.sup.reason_text()
         # the reference went down smoothly to the rest angle (no step bigger than a slow move)
         assert min(refs) == pytest.approx(rest, abs=1e-6)
-        assert max(abs(b - a) for a, b in zip(refs, refs[1:])) < 0.002
+        assert max(abs(b - a) for a, b in zip(refs, refs[1:], strict=False)) < 0.002
     finally:
         svc.close()
 

@@ -111,8 +111,8 @@ def test_candump_shows_sync_rpdo_tpdo_at_the_period(require_socketcan, sim_facto
             stamps.setdefault(int(m.group(2), 16), []).append(float(m.group(1)))
     for cob in (0x080, 0x201, 0x181, 0x281):
         assert len(stamps.get(cob, [])) > 100, f"0x{cob:03X}: {len(stamps.get(cob, []))} frames"
-    gaps = [b - a for a, b in zip(stamps[0x080], stamps[0x080][1:])]
+    gaps = [b - a for a, b in zip(stamps[0x080], stamps[0x080][1:], strict=False)]
     assert statistics.median(gaps) == pytest.approx(period_s, rel=0.25)
     for cob in (0x181, 0x281):
-        g = [b - a for a, b in zip(stamps[cob], stamps[cob][1:])]
+        g = [b - a for a, b in zip(stamps[cob], stamps[cob][1:], strict=False)]
         assert statistics.median(g) == pytest.approx(period_s, rel=0.25)

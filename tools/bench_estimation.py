@@ -198,7 +198,10 @@ def _bias(
     """
     ej = [r["err_j_pct"] for r in per["kalman_iv"]]
     eg = [r["err_g_pct"] for r in per["kalman_iv"]]
-    dj = [a["err_j_pct"] - b["err_j_pct"] for a, b in zip(per["kalman_iv"], per["oracle_kalman_iv"])]
+    dj = [
+        a["err_j_pct"] - b["err_j_pct"]
+        for a, b in zip(per["kalman_iv"], per["oracle_kalman_iv"], strict=True)
+    ]
     for s in range(seeds, bias_seeds):
         r = simulate_run(cfg, s)
         j, g = r.estimates["kalman_iv"]

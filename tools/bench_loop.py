@@ -258,7 +258,7 @@ def _read_segment(path: str):
 
 def _streak(missed_mask, skipped_before) -> int:
     best = cur = 0
-    for m, s in zip(missed_mask.tolist(), skipped_before.tolist()):
+    for m, s in zip(missed_mask.tolist(), skipped_before.tolist(), strict=True):
         if s:
             cur += s
         if m:

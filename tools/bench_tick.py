@@ -223,7 +223,7 @@ def main() -> int:
                 p.stdin.write(f"run {args.ticks}\n")
                 p.stdin.flush()
                 seg = json.loads(p.stdout.readline())
-                comp = [a - b for a, b in zip(seg["tick_ns"], seg["io_ns"])]
+                comp = [a - b for a, b in zip(seg["tick_ns"], seg["io_ns"], strict=True)]
                 samples[name]["tick"] += seg["tick_ns"]
                 samples[name]["io"] += seg["io_ns"]
                 samples[name]["compute"] += comp
@@ -258,7 +258,7 @@ def main() -> int:
     ref = names[0]
     for name in names[1:]:
         a, b = out["trees"][ref], out["trees"][name]
-        per_round = [y / x for x, y in zip(seg_medians[ref], seg_medians[name])]
+        per_round = [y / x for x, y in zip(seg_medians[ref], seg_medians[name], strict=True)]
         out[f"ratio {name}/{ref}"] = {
             "tick_median": round(b["tick_us"]["median"] / a["tick_us"]["median"], 3),
             "tick_p99": round(b["tick_us"]["p99"] / a["tick_us"]["p99"], 3),

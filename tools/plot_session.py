@@ -153,7 +153,7 @@ def plot_session(
     if est:
         tj, tg, truth_label = _truth(s, truth_j_h, truth_g_h)
         fig, axes = plt.subplots(2, 1, sharex=True, figsize=(9, 6))
-        for ax, (q, label), truth in zip(axes, QUANT, (tj, tg)):
+        for ax, (q, label), truth in zip(axes, QUANT, (tj, tg), strict=True):
             shown = []
             for n in est:
                 col = f"{n}.{q}"
@@ -253,7 +253,7 @@ def plot_session(
         notes = []
         win = max(1, int(round(0.1 / float(s.header.metadata.get("dt_s", 0.001)))))  # 100 ms windows
         nw = len(r) // win
-        for (col, color), v in zip(cols, finite):
+        for (col, color), v in zip(cols, finite, strict=True):
             if nw:
                 w = r[col][: nw * win].astype(float).reshape(nw, win)
                 tw = t[: nw * win].reshape(nw, win)[:, 0]

@@ -457,7 +457,7 @@ class PdoLayout:
         if len(values) != len(self.entries):
             raise ValueError(f"expected {len(self.entries)} values, got {len(values)}")
         out = []
-        for e, val in zip(self.entries, values):
+        for e, val in zip(self.entries, values, strict=True):
             bits = e.bit_length
             if e.signed:
                 lo, hi = -(1 << (bits - 1)), (1 << (bits - 1)) - 1

@@ -209,7 +209,7 @@ class PdoEngine:
         return handler
 
     def _apply_rpdo(self, keys: tuple[tuple[int, int], ...], values: tuple[int, ...]) -> None:
-        for key, value in zip(keys, values):
+        for key, value in zip(keys, values, strict=True):
             if key == (0x6040, 0):
                 self._on_controlword(value)
             elif key == (0x6071, 0):

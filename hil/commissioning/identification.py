@@ -814,7 +814,7 @@ def fit_per_ampere(recs: Sequence[Recording], cfg: ExcitationConfig) -> PerAmper
     Raises:
         ConfigError: Too few usable samples, or the regressors are not excited (singular).
     """
-    Xs, ys = zip(*(regressors(r, cfg) for r in recs))
+    Xs, ys = zip(*(regressors(r, cfg) for r in recs), strict=True)
     X = np.vstack(Xs)
     y = np.concatenate(ys)
     n = len(y)
@@ -871,8 +871,8 @@ class Identified:
             "notes": list(self.notes),
             "per_ampere": [
                 {
-                    "values": dict(zip(PER_AMPERE_NAMES, f.values.tolist())),
-                    "std": dict(zip(PER_AMPERE_NAMES, f.std().tolist())),
+                    "values": dict(zip(PER_AMPERE_NAMES, f.values.tolist(), strict=True)),
+                    "std": dict(zip(PER_AMPERE_NAMES, f.std().tolist(), strict=True)),
                     "n_samples": f.n_samples,
                     "n_effective": f.n_effective,
                     "residual_rms_a": f.residual_rms_a,
@@ -904,7 +904,7 @@ def scale_known_kt(fit: PerAmpereFit, k_t_nm_per_a: float, k_t_rel_uncertainty: 
     # Combined relative variance: fit + k_t (independent).
     tot = np.sqrt(std**2 + (vals * k_t_rel_uncertainty) ** 2)
     params = _robot(vals, k_t_nm_per_a)
-    ci = {f: 1.96 * float(s) for f, s in zip(_FIELDS, tot)}
+    ci = {f: 1.96 * float(s) for f, s in zip(_FIELDS, tot, strict=True)}
     ci["k_t_nm_per_a"] = 1.96 * k_t_nm_per_a * k_t_rel_uncertainty
     note = (
         f"k_t = {k_t_nm_per_a:.5g} Nm/A taken as known (relative 1-sigma {k_t_rel_uncertainty:g}); every other "
@@ -952,7 +952,7 @@ def scale_test_mass(
     vals = fit_robot.values * k_t
     std = np.sqrt((fit_robot.std() * k_t) ** 2 + (vals * k_rel) ** 2)
     params = _robot(vals, k_t)
-    ci = {f: 1.96 * float(s) for f, s in zip(_FIELDS, std)}
+    ci = {f: 1.96 * float(s) for f, s in zip(_FIELDS, std, strict=True)}
     ci["k_t_nm_per_a"] = 1.96 * k_t * k_rel
     j_add = mass_kg * radius_m**2 if mass_inertia_kgm2 is None else mass_inertia_kgm2
     dj = (fit_mass.values[0] - fit_robot.values[0]) * k_t

@@ -299,7 +299,11 @@ class IdentificationTrajectory:
         return True
 
     def _offset0(self) -> float:
-        return sum(a * math.sin(p) for a, p in zip(self._a, self._ph)) if self.ramp_s == 0.0 else 0.0
+        return (
+            sum(a * math.sin(p) for a, p in zip(self._a, self._ph, strict=True))
+            if self.ramp_s == 0.0
+            else 0.0
+        )
 
     @property
     def start_rad(self) -> float:
@@ -336,7 +340,7 @@ class IdentificationTrajectory:
                 return
             t_s = t_c
         th = dth = ddth = 0.0
-        for a, w, p in zip(self._a, self._w, self._ph):
+        for a, w, p in zip(self._a, self._w, self._ph):  # noqa: B905 - runs every tick; the tuples are built together
             s = math.sin(w * t_s + p)
             c = math.cos(w * t_s + p)
             th += a * s

@@ -156,7 +156,7 @@ def max_error_pct_after(
     if not mask.any():
         return math.nan
     worst = 0.0
-    for est, truth in zip(ests, truths):
+    for est, truth in zip(ests, truths, strict=True):
         e = np.abs(error_pct(np.asarray(est, dtype=float)[mask], truth))
         m = float(np.max(e)) if np.all(np.isfinite(e)) else math.inf
         worst = max(worst, m)

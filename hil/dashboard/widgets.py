@@ -400,7 +400,7 @@ def render_braille_plot(
 
     last_a: dict[int, float] = {}
     last_t: dict[int, float] = {}
-    for t, a, r in zip(t_s, angle_deg, target_deg):
+    for t, a, r in zip(t_s, angle_deg, target_deg, strict=True):
         if t < t_start:
             continue
         col = int((t - t_start) / window_s * (n_cols - 1) + 0.5)

@@ -540,7 +540,7 @@ def plot_history(history: Iterable[PatientEstimate], path: str | Path) -> Path:
         )
         ax2.set_ylabel("m_H g r_H (Nm)")
         ax2.set_xlabel("session")
-        ax2.set_xticks(x, [h.started_at[:10] + f"\n#{i}" for i, h in zip(x, hist)], fontsize=7)
+        ax2.set_xticks(x, [h.started_at[:10] + f"\n#{i}" for i, h in zip(x, hist, strict=True)], fontsize=7)
         ax2.grid(True, alpha=0.3)
         fig.tight_layout()
         out = Path(path)
@@ -704,13 +704,15 @@ def plot_progress(progress: Iterable[SessionProgress], path: str | Path) -> Path
         ("forearm inertia J_H [kg m²]", [p.j_h_kgm2 for p in prog]),
     )
     axes = [fig.add_subplot(len(series), 1, i + 1) for i in range(len(series))]
-    for ax, (label, ys) in zip(axes, series):
+    for ax, (label, ys) in zip(axes, series, strict=True):
         ax.plot(x, [math.nan if y is None else y for y in ys], "o-")
         ax.set_ylabel(label, fontsize="small")
         ax.set_xticks(x)
         ax.grid(True, alpha=0.3)
     axes[0].set_title(f"Patient {prog[0].patient_id}: progress over sessions")
-    axes[-1].set_xticklabels([p.started_at[:10] + f"\n#{i}" for i, p in zip(x, prog)], fontsize=7)
+    axes[-1].set_xticklabels(
+        [p.started_at[:10] + f"\n#{i}" for i, p in zip(x, prog, strict=True)], fontsize=7
+    )
     axes[-1].set_xlabel("session")
     out = Path(path)
     fig.savefig(out)

@@ -909,7 +909,7 @@ def make_figures(
             ("arm weight [Nm]", [p.g_h_nm for p in progress]),
             ("J_H [kg m²]", [p.j_h_kgm2 for p in progress]),
         )
-        for ax, (label, ys) in zip(axes, series):
+        for ax, (label, ys) in zip(axes, series, strict=True):
             ax.plot(x, [np.nan if y is None else y for y in ys], "o-")
             ax.set_ylabel(label, fontsize="small")
             ax.grid(True, alpha=0.3)
@@ -1003,11 +1003,11 @@ def write_pdf(
         if not rows:
             lines.append(("none", ""))
             continue
-        widths = [max(len(c) for c in col) for col in zip(head, *rows)]
+        widths = [max(len(c) for c in col) for col in zip(head, *rows, strict=True)]
         widths = [min(w, 48) for w in widths]
         for row in [head] + rows:
-            cells = [c if len(c) <= w else c[: w - 1] + "…" for c, w in zip(row, widths)]
-            lines.append(("  ".join(c.ljust(w) for c, w in zip(cells, widths)), "row"))
+            cells = [c if len(c) <= w else c[: w - 1] + "…" for c, w in zip(row, widths, strict=True)]
+            lines.append(("  ".join(c.ljust(w) for c, w in zip(cells, widths, strict=True)), "row"))
     per_page = 64
     with matplotlib.rc_context({"pdf.fonttype": 42}):  # TrueType: text stays extractable
         with PdfPages(
