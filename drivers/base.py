@@ -386,7 +386,7 @@ class DriveABC(abc.ABC):
         """
         self.request_enable()
 
-    def request_recover(self) -> None:
+    def request_recover(self) -> None:  # noqa: B027 - a deliberate no-op default, not abstract
         """Bring a drive that left its cyclic state (e.g. NMT PRE-OPERATIONAL after its
         heartbeat reaction) back: NMT start, sample counters re-synchronised. Default: nothing."""
 

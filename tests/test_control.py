@@ -100,9 +100,8 @@ def test_refuses_a_live_server_and_removes_a_stale_socket(server, sockdir):
     s.bind(str(stale))
     s.close()
     assert stale.exists()
-    with ControlServer(stale, Provider()) as srv2:
-        with ControlClient(stale) as c:
-            assert c.request("get_status")["ok"]
+    with ControlServer(stale, Provider()), ControlClient(stale) as c:
+        assert c.request("get_status")["ok"]
     assert not stale.exists()
 
 
@@ -374,9 +373,8 @@ def test_max_clients_is_enforced_with_a_reason(sockdir):
 def test_client_errors(sockdir, server):
     with pytest.raises(NotAvailableError, match="no rehab-hil service is listening"):
         ControlClient(sockdir / "nothing.sock").connect()
-    with ControlClient(server.path, timeout_s=0.3) as c:
-        with pytest.raises(HilTimeoutError):
-            c.request("start_exercise")  # queued for a loop that never answers
+    with ControlClient(server.path, timeout_s=0.3) as c, pytest.raises(HilTimeoutError):
+        c.request("start_exercise")  # queued for a loop that never answers
     c = ControlClient(server.path).connect()
     server.close()
     with pytest.raises(ConnectionClosed):
@@ -483,13 +481,12 @@ def test_a_failing_step_is_counted_and_the_thread_lives(sockdir):
 
     prov = Provider()
     prov.snapshot = {"t_s": 0.0, "bad": Weird()}
-    with ControlServer(sockdir / "s.sock", prov) as srv:
-        with ControlClient(srv.path, timeout_s=2.0) as c:
-            c.request("subscribe", {"rate_hz": 50.0})
-            time.sleep(0.2)
-            assert srv.running
-            i = c.send("estop")
-            assert _wait_cmd(srv).id == i
+    with ControlServer(sockdir / "s.sock", prov) as srv, ControlClient(srv.path, timeout_s=2.0) as c:
+        c.request("subscribe", {"rate_hz": 50.0})
+        time.sleep(0.2)
+        assert srv.running
+        i = c.send("estop")
+        assert _wait_cmd(srv).id == i
 
 
 def test_estop_beats_a_full_queue(sockdir):
@@ -576,25 +573,25 @@ def test_rate_limit_drops_a_flood_but_never_an_estop(sockdir):
 
 
 def test_a_byte_flood_pauses_reading_that_client_only(sockdir):
-    with ControlServer(sockdir / "s.sock", Provider(), max_read_bytes_per_s=4096) as srv:
-        with (
-            ControlClient(srv.path, timeout_s=2.0) as flooder,
-            ControlClient(srv.path, timeout_s=2.0) as other,
-        ):
-            assert flooder.request("get_status")["ok"]
-            flooder._sock.setblocking(False)
-            junk = b"x" * 1000 + b"\n"
-            deadline = time.monotonic() + 5
-            while srv.stats().read_paused < 1 and time.monotonic() < deadline:
-                try:
-                    flooder._sock.send(junk)
-                except BlockingIOError:
-                    time.sleep(0.05)  # the server stopped reading: the kernel buffer is full
-            flooder._sock.setblocking(True)
-            assert srv.stats().read_paused >= 1
-            t0 = time.monotonic()
-            assert other.request("get_status", timeout_s=2.0)["ok"]
-            assert time.monotonic() - t0 < 2.0
+    with (
+        ControlServer(sockdir / "s.sock", Provider(), max_read_bytes_per_s=4096) as srv,
+        ControlClient(srv.path, timeout_s=2.0) as flooder,
+        ControlClient(srv.path, timeout_s=2.0) as other,
+    ):
+        assert flooder.request("get_status")["ok"]
+        flooder._sock.setblocking(False)
+        junk = b"x" * 1000 + b"\n"
+        deadline = time.monotonic() + 5
+        while srv.stats().read_paused < 1 and time.monotonic() < deadline:
+            try:
+                flooder._sock.send(junk)
+            except BlockingIOError:
+                time.sleep(0.05)  # the server stopped reading: the kernel buffer is full
+        flooder._sock.setblocking(True)
+        assert srv.stats().read_paused >= 1
+        t0 = time.monotonic()
+        assert other.request("get_status", timeout_s=2.0)["ok"]
+        assert time.monotonic() - t0 < 2.0
 
 
 def test_socket_directory_of_another_user_is_refused(sockdir):

@@ -66,7 +66,7 @@ def test_demo_lockstep_json_contract_and_accuracy(tmp_path: Path, mcast_group: s
     assert set(data["loop"]) == LOOP_KEYS
     assert data["truth"] == {"j_h": 0.0325, "g_h": 2.6736}
     assert set(data["estimates"]) == {"rls", "adaline", "rls_pc", "kalman_pc", "kalman_iv"}
-    for name, e in data["estimates"].items():
+    for e in data["estimates"].values():
         assert set(e) == {"j_h", "g_h"}
     # the demo's regressor is measured (the state filter's ddtheta): the feed-forward's estimator
     # is consistent on it; the paper's are biased by its noise by design (README, issue 11)

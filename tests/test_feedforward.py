@@ -173,7 +173,7 @@ def test_non_finite_estimate_latches_divergence() -> None:
 def test_non_finite_angle_gives_zero_output() -> None:
     ff = GravityFeedForward(FeedForwardConfig(), dt_s=DT)
     est = rls()
-    t = run(ff, est, 8.0)
+    run(ff, est, 8.0)
     assert ff.trusted
     assert ff.update(math.nan, 0.0, J_H, G_H, 1e-8, 1e-8, False) == 0.0
     assert math.isfinite(ff.excitation)
@@ -234,7 +234,7 @@ def test_held_still_on_a_biased_target_the_drift_detector_releases_trust() -> No
     2 % from the accepted value, and the accepted value itself never follows it."""
     ff = GravityFeedForward(FeedForwardConfig(), dt_s=DT)
     est = rls()
-    t = run(ff, est, 8.0)
+    run(ff, est, 8.0)
     assert ff.trusted
     used = ff.g_h_used_nm
     trace: list = []
@@ -256,7 +256,6 @@ def test_measured_acceleration_noise_is_not_excitation() -> None:
     """A still arm with a twice-differentiated encoder: ddtheta is noise of several rad/s^2 RMS.
     The low-passes keep that from counting as excitation; trust is never acquired."""
     ff = GravityFeedForward(FeedForwardConfig(), dt_s=DT)
-    est = rls()
     rng = random.Random(3)
     for _ in range(8000):
         dd = rng.gauss(0.0, 4.0)

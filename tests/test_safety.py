@@ -465,7 +465,7 @@ def test_per_tick_path_allocates_no_tracked_objects() -> None:
     try:
         before = gc.get_count()[0]
         t = r.t
-        for i in range(5000):
+        for _ in range(5000):
             t += DT
             sup.observe(t, True, 0.2, 0.1, 1.0, DrivePhase.ENABLED, 0, 0, 0, False, True)
             sup.limit(t, 0.5, 1.0, 0.2, 0.2)

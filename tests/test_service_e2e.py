@@ -65,7 +65,7 @@ class Service:
         self.sock = str(tmp_path / "ctl.sock")
         self.json = tmp_path / "summary.json"
         self.err_path = tmp_path / "service.stderr"
-        self._err = open(self.err_path, "w", encoding="utf-8")
+        self._err = open(self.err_path, "w", encoding="utf-8")  # noqa: SIM115 - the service's stderr, closed in stop()
         self.proc = subprocess.Popen(
             [
                 sys.executable,

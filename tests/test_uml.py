@@ -72,7 +72,7 @@ def test_candump_shows_sync_rpdo_tpdo_at_the_period(require_socketcan, sim_facto
     from drivers.cia402.driver import Cia402Drive
 
     period_s = 0.004
-    sim = sim_factory("socketcan", require_socketcan, config=ROOT / "tests" / "data" / "sim_inertia.yaml")
+    sim_factory("socketcan", require_socketcan, config=ROOT / "tests" / "data" / "sim_inertia.yaml")
     dump = subprocess.Popen(
         ["stdbuf", "-oL", "candump", "-t", "a", require_socketcan], stdout=subprocess.PIPE, text=True
     )

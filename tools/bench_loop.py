@@ -304,7 +304,7 @@ def _stats(segments, period_s: float) -> dict:
     skipped = int(sum(s[0].get("skipped", 0) for s in segments))
     late = overruns = own_missed = lost_total = 0
     streak = 0
-    for info, w, c, f, st in segments:
+    for _info, _w, _c, f, st in segments:
         lm = (f & 1) != 0
         om = (f & 2) != 0
         mm = lm | om
@@ -317,7 +317,10 @@ def _stats(segments, period_s: float) -> dict:
     missed = own_missed + lost_total
     wall = sum(s[0]["wall_s"] for s in segments)
     cpu = sum(s[0]["cpu_s"] for s in segments)
-    pct = lambda a, q: float(np.percentile(a, q)) if len(a) else 0.0
+
+    def pct(a: np.ndarray, q: float) -> float:
+        return float(np.percentile(a, q)) if len(a) else 0.0
+
     return {
         "ticks": ticks,
         "missed": missed,
@@ -433,7 +436,7 @@ def main(argv: list[str] | None = None) -> int:
         for r in range(a.rounds):
             for cfg in configs:
                 order = impls if r % 2 == 0 else list(reversed(impls))
-                for label, key, sp in order:
+                for _label, key, sp in order:
                     out = os.path.join(tmp, f"{cfg}-{key}-{r}.bin")
                     mine = key.startswith("ours")
                     py = sys.executable if mine else str(osl_py)

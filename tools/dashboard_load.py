@@ -147,7 +147,7 @@ class ServiceUnderTest:
             RuntimeError: it did not come up (the message holds the log's tail).
         """
         self.starts += 1
-        log = open(self.log_path, "ab")
+        log = open(self.log_path, "ab")  # noqa: SIM115 - closed in the finally below, once the children hold it
         log.write(f"\n===== start {self.starts} ({self.kind}) =====\n".encode())
         log.flush()
         try:

@@ -142,7 +142,7 @@ class Service:
         ]
         if self.lockstep:
             cmd.append("--lockstep")
-        self._log = open(self.log_path, "w", encoding="utf-8")
+        self._log = open(self.log_path, "w", encoding="utf-8")  # noqa: SIM115 - the service's stderr, closed in stop()
         self.svc = subprocess.Popen(
             cmd,
             stdout=subprocess.DEVNULL,

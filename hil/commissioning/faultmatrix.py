@@ -843,18 +843,23 @@ class _InProcess:
                     pending = [(t_inj + d, a, x) for d, a, x in row.follow_up]
                     if row.trigger == "start":
                         was_exercising = False
-                if row is not None and t_inj is not None and tr.detect_i is None and t_stop is None:
-                    # a reaction of the product, never the harness's own orderly stop
-                    if (
+                # a reaction of the product, never the harness's own orderly stop
+                if (
+                    row is not None
+                    and t_inj is not None
+                    and tr.detect_i is None
+                    and t_stop is None
+                    and (
                         (was_exercising and state not in running)
                         or state in (S.FAULT, S.ESTOP)
                         or svc.last_error.startswith("autostart refused")
                         or (svc.plaus.verdict is not None and svc.plaus.verdict.name != "PLAUSIBLE")
                         or svc.sup.implausible
                         or (rec.enabled and not rec.enabled[-1] and was_exercising)
-                    ):
-                        tr.detect_i = len(rec)
-                        self.notes.append(f"detected at {t:.3f} s: {state.value} ({svc.sup.reason_text()})")
+                    )
+                ):
+                    tr.detect_i = len(rec)
+                    self.notes.append(f"detected at {t:.3f} s: {state.value} ({svc.sup.reason_text()})")
                 while pending and t >= pending[0][0]:
                     _, a, x = pending.pop(0)
                     self.act(a, x)
@@ -1074,7 +1079,7 @@ class _ServiceProcess:
     def __init__(self, cfg_path: Path, work: Path, env: Mapping[str, str]) -> None:
         self.json_path = work / "summary.json"
         self.err_path = work / "service.stderr"
-        self._err = open(self.err_path, "w", encoding="utf-8")
+        self._err = open(self.err_path, "w", encoding="utf-8")  # noqa: SIM115 - the child's stderr, closed in close()
         self.proc = subprocess.Popen(
             [
                 sys.executable,

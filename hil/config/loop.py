@@ -90,7 +90,7 @@ class RealtimeConfig:
                 switch_interval_s=data.get("switch_interval_s"),
             )
         except ConfigError as err:
-            raise err.with_source(source) if source else err
+            raise (err.with_source(source) if source else err) from None
 
 
 @dataclass(frozen=True)
@@ -147,7 +147,7 @@ class LoopConfig:
                 realtime=RealtimeConfig.from_mapping(rt),
             )
         except ConfigError as err:
-            raise err.with_source(source) if source else err
+            raise (err.with_source(source) if source else err) from None
 
 
 __all__ = ["LoopConfig", "LoopMode", "RealtimeConfig"]

@@ -243,9 +243,8 @@ class ControlClient:
                     del self._backlog[idx]
                     return m
             scanned = len(self._backlog)
-            if not self._read_more(deadline):
-                if time.monotonic() >= deadline:
-                    raise HilTimeoutError(f"no reply to command {cmd_id} from {self.path} within the timeout")
+            if not self._read_more(deadline) and time.monotonic() >= deadline:
+                raise HilTimeoutError(f"no reply to command {cmd_id} from {self.path} within the timeout")
 
     def wait_for(
         self, predicate: Callable[[dict[str, Any]], bool], *, timeout_s: float | None = None

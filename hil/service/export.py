@@ -490,7 +490,7 @@ def write_mcap(s: Session, path: Path, progress: Progress | None = None, block: 
         for a in range(0, n, block):
             b = min(n, a + block)
             strs: dict[str, list[str]] = {}
-            for topic, (_tpl, cols) in templates.items():
+            for _tpl, cols in templates.values():
                 for c in cols:
                     if c in strs:
                         continue

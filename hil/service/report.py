@@ -1009,29 +1009,29 @@ def write_pdf(
             cells = [c if len(c) <= w else c[: w - 1] + "…" for c, w in zip(row, widths, strict=True)]
             lines.append(("  ".join(c.ljust(w) for c, w in zip(cells, widths, strict=True)), "row"))
     per_page = 64
-    with matplotlib.rc_context({"pdf.fonttype": 42}):  # TrueType: text stays extractable
-        with PdfPages(
-            path, metadata={"Title": f"Session report {s.patient_id}", "Creator": "rehab-hil"}
-        ) as pdf:
-            for k in range(0, len(lines), per_page):
-                fig = Figure(figsize=(8.27, 11.69))
-                y = 0.96
-                for text, kind in lines[k : k + per_page]:
-                    size = {"title": 13, "h2": 10}.get(kind, 7)
-                    fig.text(
-                        0.05,
-                        y,
-                        text,
-                        fontsize=size,
-                        family="DejaVu Sans Mono" if kind == "row" else "DejaVu Sans",
-                        weight="bold" if kind in ("title", "h2") else "normal",
-                        va="top",
-                    )
-                    y -= 0.0145 if kind != "title" else 0.025
-                pdf.savefig(fig)
-            for caption, fig in figures:
-                fig.suptitle(caption, fontsize=9)
-                pdf.savefig(fig)
+    with (
+        matplotlib.rc_context({"pdf.fonttype": 42}),  # TrueType: text stays extractable
+        PdfPages(path, metadata={"Title": f"Session report {s.patient_id}", "Creator": "rehab-hil"}) as pdf,
+    ):
+        for k in range(0, len(lines), per_page):
+            fig = Figure(figsize=(8.27, 11.69))
+            y = 0.96
+            for text, kind in lines[k : k + per_page]:
+                size = {"title": 13, "h2": 10}.get(kind, 7)
+                fig.text(
+                    0.05,
+                    y,
+                    text,
+                    fontsize=size,
+                    family="DejaVu Sans Mono" if kind == "row" else "DejaVu Sans",
+                    weight="bold" if kind in ("title", "h2") else "normal",
+                    va="top",
+                )
+                y -= 0.0145 if kind != "title" else 0.025
+            pdf.savefig(fig)
+        for caption, fig in figures:
+            fig.suptitle(caption, fontsize=9)
+            pdf.savefig(fig)
     return path
 
 

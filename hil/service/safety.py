@@ -633,9 +633,10 @@ class Supervisor:
             return
         self._theta_rad = theta_rad
         self._dtheta_rad_s = dtheta_rad_s
-        if st is S.HOLDING or st is S.EXERCISING or st is S.STOPPING:
-            if self._check_powered(t_s, st, theta_rad, dtheta_rad_s, current_a, phase, ff_estimator_diverged):
-                return
+        if (st is S.HOLDING or st is S.EXERCISING or st is S.STOPPING) and self._check_powered(
+            t_s, st, theta_rad, dtheta_rad_s, current_a, phase, ff_estimator_diverged
+        ):
+            return
         # --- progress -------------------------------------------------------------------------------
         if st is S.ENABLING:
             self._progress_enabling(t_s, phase, theta_rad)

@@ -71,23 +71,23 @@ def start_sim_drive_process(
     if lockstep:
         cmd.append("--lockstep")
     cmd += list(extra_args)
-    err_file = tempfile.NamedTemporaryFile(prefix="sim-drive-", suffix=".stderr", delete=False)
     env = dict(os.environ)
     env["PYTHONPATH"] = str(_ROOT) + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
     from hil.service.proclife import die_with_parent
 
-    # the drive never outlives this process, however it ends (SIGKILL included): PR_SET_PDEATHSIG
-    proc = subprocess.Popen(
-        cmd,
-        stdout=subprocess.PIPE,
-        stderr=err_file,
-        stdin=subprocess.DEVNULL,
-        text=True,
-        env=env,
-        cwd=str(_ROOT),
-        preexec_fn=die_with_parent(),
-    )
-    err_file.close()
+    # the drive never outlives this process, however it ends (SIGKILL included): PR_SET_PDEATHSIG.
+    # The child keeps its own copy of the stderr file; delete=False keeps the file for its tail.
+    with tempfile.NamedTemporaryFile(prefix="sim-drive-", suffix=".stderr", delete=False) as err_file:
+        proc = subprocess.Popen(
+            cmd,
+            stdout=subprocess.PIPE,
+            stderr=err_file,
+            stdin=subprocess.DEVNULL,
+            text=True,
+            env=env,
+            cwd=str(_ROOT),
+            preexec_fn=die_with_parent(),
+        )
     proc.stderr_path = err_file.name  # type: ignore[attr-defined]
     assert proc.stdout is not None
     deadline = time.monotonic() + ready_timeout_s

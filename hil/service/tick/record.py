@@ -52,7 +52,7 @@ def record(svc: HilService, fr: TickFrame) -> None:
         row[b] = e.g_h_nm
         row[c] = e.var_j_h
         row[d] = e.var_g_h
-        k += 1
+        k += 1  # noqa: SIM113 - enumerate() would allocate an iterator and a tuple per tick
     row[ix[13]] = fr.offset_nm
     ff = svc.ff
     row[ix[14]] = 1.0 if ff.gain > 0.0 else 0.0
