@@ -16,6 +16,8 @@ from rigs import open_and_start, run_ticks, service_config
 
 # tests/test_arm_safety.py (edited on another branch now) still imports the rig from here, by its old names
 from rigs import open_and_start as _start_manual  # noqa: F401
+from rigs import run_ticks as _manual  # noqa: F401
+from rigs import service_config as make_cfg  # noqa: F401
 
 from hil.service.hilservice import ExerciseRunner, HilService, LoweringMove
 from hil.service.safety import Reason
