@@ -283,7 +283,7 @@ def open_bus(bus: BusConfig) -> Any:
         raise NotAvailableError(f"python-can is not installed: {err}") from err
     try:
         return can.Bus(**bus.can_kwargs())
-    except Exception as err:  # noqa: BLE001 - vendor backends raise OSError, NameError, CanError, ...
+    except Exception as err:  # vendor backends raise OSError, NameError, CanError, ...
         needs = INTERFACE_NEEDS.get(bus.interface, f"the python-can backend {bus.interface!r} and its driver")
         raise NotAvailableError(
             f"cannot open CAN bus {bus.interface}:{bus.channel}: {type(err).__name__}: {err}. "

@@ -1,11 +1,12 @@
 """ruff and mypy over the tree, with the configuration in pyproject.toml.
 
-- ``ruff check``: the rule sets in ``[tool.ruff.lint]`` minus its "pending" list, over every
-  Python file of the repository. A new violation of an enforced rule fails here.
+- ``ruff check``: every rule selected in ``[tool.ruff.lint]``, over every Python file of the
+  repository. A new violation fails here; ``ignore`` holds only the deliberate choices.
+- ``ruff format --check``: the tree is formatted (run ``ruff format .`` before committing).
 - ``mypy``: the modules listed in ``[tool.mypy] files`` (the ones clean today). A module joins the
   list once it is clean, and the list never shrinks.
 
-LINTFIX.md at the repository root says how the pending list empties after the package move.
+docs/design.md ("Lint and types") has the rule sets and how a module joins the mypy list.
 """
 
 from __future__ import annotations
@@ -39,6 +40,28 @@ def _run(*cmd: str) -> subprocess.CompletedProcess[str]:
 def test_ruff_check_is_clean():
     res = _run(_tool("ruff"), "check", "--no-cache", "--output-format", "concise", ".")
     assert res.returncode == 0, f"ruff check found:\n{res.stdout}{res.stderr}"
+
+
+def test_ruff_ignores_only_the_deliberate_choices():
+    # No "pending" list any more: a rule is either enforced or ignored on purpose, with its reason
+    # in pyproject.toml. Widening this set is a decision to make here, not in passing.
+    cfg = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["ruff"]["lint"]
+    assert set(cfg.get("ignore", [])) <= {"E501", "SIM105", "SIM108"}, cfg["ignore"]
+
+
+def test_ruff_format_is_clean():
+    res = _run(_tool("ruff"), "format", "--check", "--no-cache", ".")
+    assert res.returncode == 0, f"ruff format would reformat (run `ruff format .`):\n{res.stdout}{res.stderr}"
+
+
+def test_ruff_format_catches_an_unformatted_file(tmp_path):
+    # The check can fail: the same configuration on a file the formatter would change.
+    bad = tmp_path / "bad.py"
+    bad.write_text("x = {  'a':1 }\n")
+    res = _run(
+        _tool("ruff"), "format", "--check", "--no-cache", "--config", str(ROOT / "pyproject.toml"), str(bad)
+    )
+    assert res.returncode == 1 and "bad.py" in res.stdout + res.stderr, res.stdout + res.stderr
 
 
 def test_ruff_never_ignores_undefined_names():

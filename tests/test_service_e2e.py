@@ -97,7 +97,7 @@ class Service:
             try:
                 self.client = ControlClient(self.sock, timeout_s=5.0).connect()
                 return self.client
-            except Exception:  # noqa: BLE001 - not up yet
+            except Exception:  # not up yet
                 if time.monotonic() > deadline:
                     raise
                 time.sleep(0.1)

@@ -239,6 +239,6 @@ out = []
 for w in which:
     try:
         out.append(fns[w]())
-    except Exception as e:
+    except Exception as e:  # noqa: BLE001 - a failing case is reported; the others still run
         out.append({"case": w, "error": repr(e)[:300]})
 print(json.dumps({"code": "new" if NEW else "main", "results": out}, indent=1))

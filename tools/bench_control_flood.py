@@ -35,9 +35,9 @@ from typing import Any
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from soak import Service, stall_baseline  # noqa: E402
+from soak import Service, stall_baseline
 
-from hil.service.control import ControlClient  # noqa: E402
+from hil.service.control import ControlClient
 
 
 def counters(sock: Path) -> dict[str, Any]:

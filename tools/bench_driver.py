@@ -47,13 +47,13 @@ from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-import can  # noqa: E402
+import can
 
-from drivers.base import BusConfig, DrivePhase  # noqa: E402
-from drivers.cia402 import codec as c  # noqa: E402
-from drivers.cia402 import statemachine as sm  # noqa: E402
-from drivers.cia402.config import Cia402Config  # noqa: E402
-from drivers.cia402.driver import Cia402Drive  # noqa: E402
+from drivers.base import BusConfig, DrivePhase
+from drivers.cia402 import codec as c
+from drivers.cia402 import statemachine as sm
+from drivers.cia402.config import Cia402Config
+from drivers.cia402.driver import Cia402Drive
 
 
 # ------------------------------------------------------------------------------ CAN bit math

@@ -43,11 +43,11 @@ from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-import numpy as np  # noqa: E402
+import numpy as np
 
-from hil.core import metrics as m  # noqa: E402
-from hil.paper.paper_cli import load_patient  # noqa: E402
-from hil.paper.simulate import EPOS4_ENCODER_STEP_RAD, SimConfig, oracle_estimates, simulate_run  # noqa: E402
+from hil.core import metrics as m
+from hil.paper.paper_cli import load_patient
+from hil.paper.simulate import EPOS4_ENCODER_STEP_RAD, SimConfig, oracle_estimates, simulate_run
 
 ROOT = Path(__file__).resolve().parents[1]
 PATIENTS = {

@@ -27,12 +27,12 @@ from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-import numpy as np  # noqa: E402
+import numpy as np
 
-from hil.service.telemetry.layout import FLOAT32_FIELDS, Field, RecordLayout  # noqa: E402
-from hil.service.telemetry.reader import SessionFormatError, read_session  # noqa: E402
-from hil.service.telemetry.ring import TelemetryRing  # noqa: E402
-from hil.service.telemetry.writer import SessionWriter  # noqa: E402
+from hil.service.telemetry.layout import FLOAT32_FIELDS, Field, RecordLayout
+from hil.service.telemetry.reader import SessionFormatError, read_session
+from hil.service.telemetry.ring import TelemetryRing
+from hil.service.telemetry.writer import SessionWriter
 
 
 def _ms(xs: list[float]) -> dict[str, float | None]:

@@ -17,7 +17,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from hil.service.rtloop import RealtimeConfig, RtLoop, configure_realtime, gc_frozen  # noqa: E402
+from hil.service.rtloop import RealtimeConfig, RtLoop, configure_realtime, gc_frozen
 
 
 def _steal_ticks() -> int | None:

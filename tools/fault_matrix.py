@@ -21,7 +21,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from hil.commissioning import faultmatrix as fm  # noqa: E402
+from hil.commissioning import faultmatrix as fm
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -33,14 +33,14 @@ from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-import matplotlib  # noqa: E402
+import matplotlib
 
 matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+import matplotlib.pyplot as plt
+import numpy as np
 
-from hil.service.export import UNASSIGNED, patient_segments, session_truth  # noqa: E402
-from hil.service.telemetry.reader import Session, SessionFormatError, read_session  # noqa: E402
+from hil.service.export import UNASSIGNED, patient_segments, session_truth
+from hil.service.telemetry.reader import Session, SessionFormatError, read_session
 
 QUANT = (("j_h_kgm2", "$J_H$ (kg m$^2$)"), ("g_h_nm", "$m_H g r_H$ (Nm)"))
 LABELS = {

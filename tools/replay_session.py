@@ -34,8 +34,8 @@ from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from hil.errors import ConfigError, HilError  # noqa: E402
-from hil.service.telemetry.reader import Session, SessionFormatError, read_session  # noqa: E402
+from hil.errors import ConfigError, HilError
+from hil.service.telemetry.reader import Session, SessionFormatError, read_session
 
 REQUIRED_FIELDS = ("ddtheta_rad_s2", "cos_theta", "y_nm", "est_update")
 QUANTITIES = ("j_h_kgm2", "g_h_nm", "var_j_h", "var_g_h")

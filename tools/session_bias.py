@@ -27,8 +27,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from hil.errors import HilError  # noqa: E402
-from hil.service.telemetry.reader import read_session  # noqa: E402
+from hil.errors import HilError
+from hil.service.telemetry.reader import read_session
 
 WINDOWS_TICKS = (5, 10, 20, 50)
 LATE_US = 500.0  # half a period at 1 kHz

@@ -570,7 +570,7 @@ class Cia402Drive(DriveABC):
                 cr[0] += 1
             if cr[1] < cap:
                 cr[1] += 1
-        except Exception as err:  # can.CanError, OSError: counted, raised when persistent
+        except Exception as err:  # noqa: BLE001 - can.CanError, OSError: counted, raised when persistent
             ok = False
             self._tx_failed(err)
         self._cycle += 1
@@ -579,7 +579,7 @@ class Cia402Drive(DriveABC):
                 send(self._hb_msg)
                 if self._echoes and cr[4] < cap:
                     cr[4] += 1
-            except Exception as err:
+            except Exception as err:  # noqa: BLE001 - as above: counted, raised when persistent
                 ok = False
                 self._tx_failed(err)
         if ok:
@@ -905,7 +905,7 @@ class Cia402Drive(DriveABC):
                     else c.NmtCommand.STOP
                 )
                 self._send_raw(c.COB_NMT, c.encode_nmt(cmd, self.config.node_id))
-        except Exception as err:
+        except Exception as err:  # noqa: BLE001 - best effort at shutdown: logged, the bus closes next
             log.warning("node %d: disabling at shutdown failed: %s", self.config.node_id, err)
         finally:
             self._started = False
@@ -955,13 +955,13 @@ class Cia402Drive(DriveABC):
         if net is not None and net.notifier is not None:
             try:
                 net.notifier.stop(1.0)
-            except Exception:  # pragma: no cover
+            except Exception:  # pragma: no cover  # noqa: BLE001 - shutdown is best effort
                 pass
         bus, self._bus = self._bus, None
         if bus is not None:
             try:
                 bus.shutdown()
-            except Exception as err:  # pragma: no cover
+            except Exception as err:  # pragma: no cover  # noqa: BLE001 - shutdown is best effort
                 log.warning("bus shutdown failed: %s", err)
 
 

@@ -469,7 +469,7 @@ class SimDrive(ObjectDictionary, NmtServices, PdoEngine, Cia402Device, DrivePhys
             return
         try:
             handler(msg)
-        except Exception:  # a frame must never stop the drive
+        except Exception:  # noqa: BLE001 - a frame must never stop the drive
             self.counters.handler_errors += 1
             self.counters.rx_malformed += 1
             self._frame_log(

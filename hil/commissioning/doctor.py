@@ -1292,7 +1292,7 @@ def check_drive(opts: DoctorOptions) -> list[Check]:
     finally:
         try:
             net.disconnect()
-        except Exception:  # noqa: BLE001
+        except Exception:
             log.debug("disconnect failed", exc_info=True)
     return out
 
@@ -1378,7 +1378,7 @@ def run_checks(opts: DoctorOptions, *, clock_samples: int = 200) -> list[Check]:
     ):
         try:
             checks.extend(fn())
-        except Exception as err:  # noqa: BLE001 - a crashing check must not hide the others
+        except Exception as err:  # a crashing check must not hide the others
             log.exception("check crashed")
             checks.append(
                 Check(

@@ -1018,7 +1018,7 @@ def run_matrix(
             progress(f"{r.key} ({r.mode}): {r.fault}")
         try:
             res = run_row(r)
-        except Exception as err:  # noqa: BLE001 - one row's failure to run is that row's result
+        except Exception as err:  # one row's failure to run is that row's result
             log.exception("row %s did not run", r.key)
             ref = reference(r.mode).for_row(r)
             res = judge(
@@ -1112,7 +1112,7 @@ class _ServiceProcess:
             try:
                 self.client = ControlClient(sock, timeout_s=2.0).connect()
                 return
-            except Exception:  # noqa: BLE001 - not up yet
+            except Exception:  # not up yet
                 if time.monotonic() > deadline:
                     raise
                 time.sleep(0.05)

@@ -35,7 +35,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
-from hil.core.patient_id import PATIENT_ID_RE, validate_patient_id  # noqa: F401  (the rule lives there; re-exported)
+from hil.core.patient_id import PATIENT_ID_RE, validate_patient_id  # the rule lives there; re-exported
 from hil.errors import ConfigError
 
 log = logging.getLogger(__name__)

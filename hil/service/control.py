@@ -507,7 +507,7 @@ class ControlServer:
                 try:
                     self._step()
                     failures = 0
-                except Exception as err:  # noqa: BLE001 - counted, logged, and the e-stop path lives on
+                except Exception as err:  # counted, logged, and the e-stop path lives on
                     failures += 1
                     self._internal_error("server step", err)
                     if failures >= _STEP_FAILURES_LIMIT:
@@ -817,7 +817,7 @@ class ControlServer:
     def _snapshot(self) -> dict[str, Any] | None:
         try:
             return dict(self._provider())
-        except Exception as err:  # the provider is foreign code: never let it kill the server
+        except Exception as err:  # noqa: BLE001 - the provider is foreign code: it must not kill the server
             self._c["provider_errors"] += 1
             now = time.monotonic()
             if now - self._last_provider_log > 10.0:
