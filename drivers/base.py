@@ -31,7 +31,7 @@ import warnings
 from collections.abc import Mapping
 from dataclasses import dataclass
 from types import TracebackType
-from typing import Any
+from typing import TYPE_CHECKING, Any, Self
 
 from hil.core import validate as v
 
@@ -318,6 +318,22 @@ class DriveABC(abc.ABC):
         self._is_shutdown = False
         self._is_open = False
         self.state = DriveState()
+
+    if TYPE_CHECKING:  # declared for the type checker only: a registered driver defines it
+
+        @classmethod
+        def from_config(
+            cls,
+            bus: BusConfig,
+            section: Mapping[str, Any],
+            *,
+            period_s: float,
+            lockstep: bool,
+            source: str | None = None,
+        ) -> Self:
+            """The driver built from its configuration section (what :func:`drivers.get_driver_class`
+            callers use)."""
+            ...
 
     # -- set-up (blocking allowed) -------------------------------------------------------------
     def open(self) -> None:

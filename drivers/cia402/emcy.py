@@ -151,7 +151,7 @@ ERROR_REGISTER_BITS: Final[tuple[str, ...]] = (
 """Meaning of 0x1001 error register bits 0..7."""
 
 
-def describe_emcy(code: int, *, vendor: str = "epos4") -> str:
+def describe_emcy(code: int, *, vendor: str | None = "epos4") -> str:
     """Human-readable text for an EMCY / 0x603F error code. Never raises.
 
     Lookup order: the vendor's table (``"epos4"``; any other value skips it), CiA 402,
@@ -183,7 +183,9 @@ def describe_error_register(register: int) -> str:
     return ", ".join(name for bit, name in enumerate(ERROR_REGISTER_BITS) if register & (1 << bit))
 
 
-def describe_emcy_frame(code: int, register: int, manufacturer: bytes, *, vendor: str = "epos4") -> str:
+def describe_emcy_frame(
+    code: int, register: int, manufacturer: bytes, *, vendor: str | None = "epos4"
+) -> str:
     """One-line description of a whole EMCY frame (code text, register bits, manuf. bytes)."""
     text = f"0x{code:04X} {describe_emcy(code, vendor=vendor)}"
     regs = describe_error_register(register)

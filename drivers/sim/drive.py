@@ -165,6 +165,19 @@ class SimCounters:
         "handler_errors",
         "tx_errors",
     )
+    # the slots' types (set to 0 in __init__)
+    rx_frames: int
+    rx_ignored: int
+    rx_malformed: int
+    sync_count: int
+    tpdo_sent: int
+    tpdo_dropped: int
+    tpdo_corrupted: int
+    rx_dropped: int
+    emcy_sent: int
+    late_steps: int
+    handler_errors: int
+    tx_errors: int
 
     def __init__(self) -> None:
         for name in self.__slots__:

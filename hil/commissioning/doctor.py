@@ -134,7 +134,7 @@ class DriveExpectation:
     serial_number: int | None = None
     counts_per_motor_rev: int | None = None
     producer_heartbeat_s: float | None = None
-    vendor: str = "epos4"
+    vendor: str | None = "epos4"
 
 
 @dataclass(frozen=True)
@@ -1346,7 +1346,7 @@ def _epos4_motor_data(
     return out
 
 
-def _fault_text(code: int, vendor: str) -> str:
+def _fault_text(code: int, vendor: str | None) -> str:
     from drivers.cia402.emcy import describe_emcy
 
     return describe_emcy(code, vendor=vendor)

@@ -388,7 +388,7 @@ class DashboardApp(App[int]):
         self.link.on_snapshot = self._on_snapshot_thread
         self._seq_shown = -1
         self._view_shown = ""
-        self._widgets: dict[str, Any] = {}
+        self._widgets: dict[str | None, Any] = {}  # keyed by widget id (textual types it str | None)
         self._auto_session_sent = False
         self._pending_therapist: str | None = None
         self.main: MainScreen | None = None
@@ -492,7 +492,8 @@ class DashboardApp(App[int]):
         self._show("messages", self._message_text(self._widgets["messages"].size.width or 80))
         if live and snap is not None and self.patient_id and not self._auto_session_sent:
             self._auto_session_sent = True
-            session = snap.get("session") if isinstance(snap.get("session"), Mapping) else {}
+            raw = snap.get("session")
+            session = raw if isinstance(raw, Mapping) else {}
             open_pid = session.get("patient_id")
             if not open_pid:
                 self._send("start_session", {"patient_id": self.patient_id})

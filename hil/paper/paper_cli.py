@@ -35,7 +35,7 @@ _D = SimConfig.__dataclass_fields__
 
 def _default(name: str):
     f = _D[name]
-    return f.default if f.default is not dataclasses.MISSING else f.default_factory()  # type: ignore[misc]
+    return f.default if f.default is not dataclasses.MISSING else f.default_factory()  # type: ignore[operator]
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

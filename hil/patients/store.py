@@ -310,7 +310,7 @@ class PatientStore:
         skipped_lines: Corrupt or torn lines skipped by the last :meth:`history` call.
     """
 
-    def __init__(self, root: str | Path | None = None) -> None:
+    def __init__(self, root: str | os.PathLike[str] | None = None) -> None:
         self.root = Path(root) if root is not None else default_patient_root()
         self.skipped_lines = 0
 
@@ -696,7 +696,7 @@ def plot_progress(progress: Iterable[SessionProgress], path: str | Path) -> Path
     fig = Figure(figsize=(7, 9), dpi=100, layout="constrained")
     FigureCanvasAgg(fig)
     x = list(range(1, len(prog) + 1))
-    series = (
+    series: tuple[tuple[str, list[Any]], ...] = (
         ("range of motion [°]", [p.rom_range_deg for p in prog]),
         ("repetitions", [p.repetitions_done for p in prog]),
         ("support [%]", [p.support_pct for p in prog]),

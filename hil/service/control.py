@@ -873,9 +873,9 @@ class ControlServer:
                 for c in list(self._clients.values()):
                     self._queue_bytes(c, data)
             else:
-                c = self._clients.get(target)
-                if c is not None:
-                    self._queue_bytes(c, data)
+                client = self._clients.get(target)
+                if client is not None:
+                    self._queue_bytes(client, data)
 
     def _snapshots(self, now: float) -> None:
         due = [c for c in self._clients.values() if c.rate_hz > 0 and now >= c.next_snap]

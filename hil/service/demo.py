@@ -233,7 +233,7 @@ def _run_processes(doc: dict[str, Any], work: Path, args: argparse.Namespace, co
     # this process is killed outright, PR_SET_PDEATHSIG sends them SIGTERM (no orphans either way)
     restore = terminate_on_signals()
     sim = None
-    svc: subprocess.Popen[str] | None = None
+    svc: subprocess.Popen[bytes] | None = None
     try:
         sim = start_sim_drive_process(
             cfg_path, interface=interface, channel=channel, lockstep=lockstep, ready_timeout_s=20.0
@@ -294,7 +294,7 @@ def _run_processes(doc: dict[str, Any], work: Path, args: argparse.Namespace, co
             restore()
 
 
-def _watch(svc: subprocess.Popen[str], sock: str, duration_s: float, con: Any) -> None:
+def _watch(svc: subprocess.Popen[bytes], sock: str, duration_s: float, con: Any) -> None:
     """Show progress from the control socket until the service exits (best effort)."""
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
@@ -335,7 +335,7 @@ def _watch(svc: subprocess.Popen[str], sock: str, duration_s: float, con: Any) -
                         )
                     continue
                 est = msg.get("estimates") or {}
-                best = next(iter(est.values()), {}) if est else {}
+                best: dict[str, Any] = next(iter(est.values()), {}) if est else {}
                 info = (
                     f"{msg.get('state')}  theta {msg.get('theta_rad', 0):+.3f} rad  ff {msg.get('ff_nm', 0):+.2f} Nm"
                     f"{' (support on)' if msg.get('ff_active') else ''}  J_H {best.get('j_h_kgm2', 0):.4f}"

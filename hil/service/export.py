@@ -504,11 +504,11 @@ def write_mcap(s: Session, path: Path, progress: Progress | None = None, block: 
             times = log_ns[a:b].tolist()
             for topic, (tpl, cols) in templates.items():
                 ch = chans[topic]
-                for i, parts in enumerate(zip(*(strs[c] for c in cols), strict=True)):
+                for i, cells in enumerate(zip(*(strs[c] for c in cols), strict=True)):
                     w.add_message(
                         ch,
                         log_time=times[i],
-                        data=(tpl % parts).encode(),
+                        data=(tpl % cells).encode(),
                         publish_time=times[i],
                         sequence=seq + i,
                     )

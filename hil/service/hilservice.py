@@ -36,7 +36,7 @@ import sys
 import threading
 import time
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from drivers.base import DriveABC, DrivePhase
 from hil.config.loader import ServiceConfig
@@ -839,6 +839,8 @@ class HilService:
 
     def _perform_request(self, req: DriveRequest, theta: float) -> None:
         d = self.drive
+        if TYPE_CHECKING:  # opened: requests come from the tick, which runs after open()
+            assert d is not None
         try:
             if req is DriveRequest.ENABLE:
                 d.request_enable()
@@ -868,6 +870,8 @@ class HilService:
     def _plausibility_verdict(self, t: float) -> None:
         """The check at enable ended (rare): tell the supervisor, which refuses or lets go."""
         pl = self.plaus
+        if TYPE_CHECKING:  # called once the check ended: there is a verdict
+            assert pl.verdict is not None
         if pl.verdict is Reason.PLAUSIBLE:
             self.sup.plausibility_passed(t, pl.ratio, pl.motion_ratio)
         else:
@@ -930,6 +934,8 @@ class HilService:
             self.runner.done = False
             self.pid.reset()
             if to is S.IDLE and frm in (S.FAULT, S.ESTOP):
+                if TYPE_CHECKING:  # state changes come from the tick, which runs after open()
+                    assert self.drive is not None
                 try:
                     self.drive.request_disable()
                 except HilError:
@@ -1050,10 +1056,10 @@ class HilService:
                 return True, sup.reason_text(), None
             return self._refuse(r)
         if name == "start_session":
-            r = self._start_session(args["patient_id"])
+            refusal = self._start_session(args["patient_id"])
             return (
-                (False, r, None)
-                if r
+                (False, refusal, None)
+                if refusal
                 else (True, "", {"patient_id": self.patient_id, "file": self.session_file})
             )
         if name == "end_session":

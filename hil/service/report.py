@@ -46,7 +46,7 @@ import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from hil.errors import ConfigError, OperationError
 from hil.service.telemetry.layout import Field
@@ -460,6 +460,8 @@ def load_patient_session(
             return PatientSession(
                 p, "", sess.header.created_at, "", recs, list(events), sess.closed_cleanly, meta
             )
+    if TYPE_CHECKING:  # no pick means no spans (or a missing start, refused above): returned there
+        assert pick is not None
     s0, s1 = pick
     ev0 = events[s0]
     i0 = int(ev0.get("record_index", 0))
