@@ -31,7 +31,7 @@ import warnings
 from collections.abc import Mapping
 from dataclasses import dataclass
 from types import TracebackType
-from typing import Any
+from typing import TYPE_CHECKING, Any, Self
 
 from hil.core import validate as v
 
@@ -283,7 +283,7 @@ def open_bus(bus: BusConfig) -> Any:
         raise NotAvailableError(f"python-can is not installed: {err}") from err
     try:
         return can.Bus(**bus.can_kwargs())
-    except Exception as err:  # noqa: BLE001 - vendor backends raise OSError, NameError, CanError, ...
+    except Exception as err:  # vendor backends raise OSError, NameError, CanError, ...
         needs = INTERFACE_NEEDS.get(bus.interface, f"the python-can backend {bus.interface!r} and its driver")
         raise NotAvailableError(
             f"cannot open CAN bus {bus.interface}:{bus.channel}: {type(err).__name__}: {err}. "
@@ -318,6 +318,22 @@ class DriveABC(abc.ABC):
         self._is_shutdown = False
         self._is_open = False
         self.state = DriveState()
+
+    if TYPE_CHECKING:  # declared for the type checker only: a registered driver defines it
+
+        @classmethod
+        def from_config(
+            cls,
+            bus: BusConfig,
+            section: Mapping[str, Any],
+            *,
+            period_s: float,
+            lockstep: bool,
+            source: str | None = None,
+        ) -> Self:
+            """The driver built from its configuration section (what :func:`drivers.get_driver_class`
+            callers use)."""
+            ...
 
     # -- set-up (blocking allowed) -------------------------------------------------------------
     def open(self) -> None:
@@ -386,7 +402,7 @@ class DriveABC(abc.ABC):
         """
         self.request_enable()
 
-    def request_recover(self) -> None:
+    def request_recover(self) -> None:  # noqa: B027 - a deliberate no-op default, not abstract
         """Bring a drive that left its cyclic state (e.g. NMT PRE-OPERATIONAL after its
         heartbeat reaction) back: NMT start, sample counters re-synchronised. Default: nothing."""
 

@@ -65,7 +65,7 @@ class Service:
         self.sock = str(tmp_path / "ctl.sock")
         self.json = tmp_path / "summary.json"
         self.err_path = tmp_path / "service.stderr"
-        self._err = open(self.err_path, "w", encoding="utf-8")
+        self._err = open(self.err_path, "w", encoding="utf-8")  # noqa: SIM115 - the service's stderr, closed in stop()
         self.proc = subprocess.Popen(
             [
                 sys.executable,
@@ -97,7 +97,7 @@ class Service:
             try:
                 self.client = ControlClient(self.sock, timeout_s=5.0).connect()
                 return self.client
-            except Exception:  # noqa: BLE001 - not up yet
+            except Exception:  # not up yet
                 if time.monotonic() > deadline:
                     raise
                 time.sleep(0.1)

@@ -134,7 +134,7 @@ class DriveExpectation:
     serial_number: int | None = None
     counts_per_motor_rev: int | None = None
     producer_heartbeat_s: float | None = None
-    vendor: str = "epos4"
+    vendor: str | None = "epos4"
 
 
 @dataclass(frozen=True)
@@ -1292,7 +1292,7 @@ def check_drive(opts: DoctorOptions) -> list[Check]:
     finally:
         try:
             net.disconnect()
-        except Exception:  # noqa: BLE001
+        except Exception:
             log.debug("disconnect failed", exc_info=True)
     return out
 
@@ -1346,7 +1346,7 @@ def _epos4_motor_data(
     return out
 
 
-def _fault_text(code: int, vendor: str) -> str:
+def _fault_text(code: int, vendor: str | None) -> str:
     from drivers.cia402.emcy import describe_emcy
 
     return describe_emcy(code, vendor=vendor)
@@ -1378,7 +1378,7 @@ def run_checks(opts: DoctorOptions, *, clock_samples: int = 200) -> list[Check]:
     ):
         try:
             checks.extend(fn())
-        except Exception as err:  # noqa: BLE001 - a crashing check must not hide the others
+        except Exception as err:  # a crashing check must not hide the others
             log.exception("check crashed")
             checks.append(
                 Check(

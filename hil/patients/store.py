@@ -35,7 +35,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
-from hil.core.patient_id import PATIENT_ID_RE, validate_patient_id  # noqa: F401  (the rule lives there; re-exported)
+from hil.core.patient_id import PATIENT_ID_RE, validate_patient_id  # the rule lives there; re-exported
 from hil.errors import ConfigError
 
 log = logging.getLogger(__name__)
@@ -310,7 +310,7 @@ class PatientStore:
         skipped_lines: Corrupt or torn lines skipped by the last :meth:`history` call.
     """
 
-    def __init__(self, root: str | Path | None = None) -> None:
+    def __init__(self, root: str | os.PathLike[str] | None = None) -> None:
         self.root = Path(root) if root is not None else default_patient_root()
         self.skipped_lines = 0
 
@@ -540,7 +540,7 @@ def plot_history(history: Iterable[PatientEstimate], path: str | Path) -> Path:
         )
         ax2.set_ylabel("m_H g r_H (Nm)")
         ax2.set_xlabel("session")
-        ax2.set_xticks(x, [h.started_at[:10] + f"\n#{i}" for i, h in zip(x, hist)], fontsize=7)
+        ax2.set_xticks(x, [h.started_at[:10] + f"\n#{i}" for i, h in zip(x, hist, strict=True)], fontsize=7)
         ax2.grid(True, alpha=0.3)
         fig.tight_layout()
         out = Path(path)
@@ -696,7 +696,7 @@ def plot_progress(progress: Iterable[SessionProgress], path: str | Path) -> Path
     fig = Figure(figsize=(7, 9), dpi=100, layout="constrained")
     FigureCanvasAgg(fig)
     x = list(range(1, len(prog) + 1))
-    series = (
+    series: tuple[tuple[str, list[Any]], ...] = (
         ("range of motion [°]", [p.rom_range_deg for p in prog]),
         ("repetitions", [p.repetitions_done for p in prog]),
         ("support [%]", [p.support_pct for p in prog]),
@@ -704,13 +704,15 @@ def plot_progress(progress: Iterable[SessionProgress], path: str | Path) -> Path
         ("forearm inertia J_H [kg m²]", [p.j_h_kgm2 for p in prog]),
     )
     axes = [fig.add_subplot(len(series), 1, i + 1) for i in range(len(series))]
-    for ax, (label, ys) in zip(axes, series):
+    for ax, (label, ys) in zip(axes, series, strict=True):
         ax.plot(x, [math.nan if y is None else y for y in ys], "o-")
         ax.set_ylabel(label, fontsize="small")
         ax.set_xticks(x)
         ax.grid(True, alpha=0.3)
     axes[0].set_title(f"Patient {prog[0].patient_id}: progress over sessions")
-    axes[-1].set_xticklabels([p.started_at[:10] + f"\n#{i}" for i, p in zip(x, prog)], fontsize=7)
+    axes[-1].set_xticklabels(
+        [p.started_at[:10] + f"\n#{i}" for i, p in zip(x, prog, strict=True)], fontsize=7
+    )
     axes[-1].set_xlabel("session")
     out = Path(path)
     fig.savefig(out)

@@ -490,7 +490,7 @@ def write_mcap(s: Session, path: Path, progress: Progress | None = None, block: 
         for a in range(0, n, block):
             b = min(n, a + block)
             strs: dict[str, list[str]] = {}
-            for topic, (_tpl, cols) in templates.items():
+            for _tpl, cols in templates.values():
                 for c in cols:
                     if c in strs:
                         continue
@@ -504,11 +504,11 @@ def write_mcap(s: Session, path: Path, progress: Progress | None = None, block: 
             times = log_ns[a:b].tolist()
             for topic, (tpl, cols) in templates.items():
                 ch = chans[topic]
-                for i, parts in enumerate(zip(*(strs[c] for c in cols))):
+                for i, cells in enumerate(zip(*(strs[c] for c in cols), strict=True)):
                     w.add_message(
                         ch,
                         log_time=times[i],
-                        data=(tpl % parts).encode(),
+                        data=(tpl % cells).encode(),
                         publish_time=times[i],
                         sequence=seq + i,
                     )

@@ -46,7 +46,7 @@ import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from hil.errors import ConfigError, OperationError
 from hil.service.telemetry.layout import Field
@@ -460,6 +460,8 @@ def load_patient_session(
             return PatientSession(
                 p, "", sess.header.created_at, "", recs, list(events), sess.closed_cleanly, meta
             )
+    if TYPE_CHECKING:  # no pick means no spans (or a missing start, refused above): returned there
+        assert pick is not None
     s0, s1 = pick
     ev0 = events[s0]
     i0 = int(ev0.get("record_index", 0))
@@ -909,7 +911,7 @@ def make_figures(
             ("arm weight [Nm]", [p.g_h_nm for p in progress]),
             ("J_H [kg m²]", [p.j_h_kgm2 for p in progress]),
         )
-        for ax, (label, ys) in zip(axes, series):
+        for ax, (label, ys) in zip(axes, series, strict=True):
             ax.plot(x, [np.nan if y is None else y for y in ys], "o-")
             ax.set_ylabel(label, fontsize="small")
             ax.grid(True, alpha=0.3)
@@ -1003,35 +1005,35 @@ def write_pdf(
         if not rows:
             lines.append(("none", ""))
             continue
-        widths = [max(len(c) for c in col) for col in zip(head, *rows)]
+        widths = [max(len(c) for c in col) for col in zip(head, *rows, strict=True)]
         widths = [min(w, 48) for w in widths]
         for row in [head] + rows:
-            cells = [c if len(c) <= w else c[: w - 1] + "…" for c, w in zip(row, widths)]
-            lines.append(("  ".join(c.ljust(w) for c, w in zip(cells, widths)), "row"))
+            cells = [c if len(c) <= w else c[: w - 1] + "…" for c, w in zip(row, widths, strict=True)]
+            lines.append(("  ".join(c.ljust(w) for c, w in zip(cells, widths, strict=True)), "row"))
     per_page = 64
-    with matplotlib.rc_context({"pdf.fonttype": 42}):  # TrueType: text stays extractable
-        with PdfPages(
-            path, metadata={"Title": f"Session report {s.patient_id}", "Creator": "rehab-hil"}
-        ) as pdf:
-            for k in range(0, len(lines), per_page):
-                fig = Figure(figsize=(8.27, 11.69))
-                y = 0.96
-                for text, kind in lines[k : k + per_page]:
-                    size = {"title": 13, "h2": 10}.get(kind, 7)
-                    fig.text(
-                        0.05,
-                        y,
-                        text,
-                        fontsize=size,
-                        family="DejaVu Sans Mono" if kind == "row" else "DejaVu Sans",
-                        weight="bold" if kind in ("title", "h2") else "normal",
-                        va="top",
-                    )
-                    y -= 0.0145 if kind != "title" else 0.025
-                pdf.savefig(fig)
-            for caption, fig in figures:
-                fig.suptitle(caption, fontsize=9)
-                pdf.savefig(fig)
+    with (
+        matplotlib.rc_context({"pdf.fonttype": 42}),  # TrueType: text stays extractable
+        PdfPages(path, metadata={"Title": f"Session report {s.patient_id}", "Creator": "rehab-hil"}) as pdf,
+    ):
+        for k in range(0, len(lines), per_page):
+            fig = Figure(figsize=(8.27, 11.69))
+            y = 0.96
+            for text, kind in lines[k : k + per_page]:
+                size = {"title": 13, "h2": 10}.get(kind, 7)
+                fig.text(
+                    0.05,
+                    y,
+                    text,
+                    fontsize=size,
+                    family="DejaVu Sans Mono" if kind == "row" else "DejaVu Sans",
+                    weight="bold" if kind in ("title", "h2") else "normal",
+                    va="top",
+                )
+                y -= 0.0145 if kind != "title" else 0.025
+            pdf.savefig(fig)
+        for caption, fig in figures:
+            fig.suptitle(caption, fontsize=9)
+            pdf.savefig(fig)
     return path
 
 
