@@ -5,7 +5,6 @@ against the simulated drive serving each dictionary on a ``virtual`` bus."""
 
 from __future__ import annotations
 
-import re
 from pathlib import Path
 from typing import Any
 
