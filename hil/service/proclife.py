@@ -42,12 +42,18 @@ def _prctl() -> Any:
 def parent_death_preexec(sig: int = signal.SIGTERM) -> Callable[[], None]:
     """A ``preexec_fn`` that makes the child receive ``sig`` when this process dies.
 
+    ``sig`` is the child's orderly stop, so the child gets its default disposition back: a parent
+    started in the background by a non-interactive shell (``hil run &`` in a script) inherits
+    SIGINT ignored and would pass that on, and a logger stopped by SIGINT would then run until
+    the SIGKILL after the stop's timeout, losing what it had not written.
+
     Built in the parent (libc is looked up here, not in the forked child).
     """
     prctl = _prctl()
     parent = os.getpid()
 
     def preexec() -> None:
+        signal.signal(sig, signal.SIG_DFL)
         prctl(PR_SET_PDEATHSIG, int(sig), 0, 0, 0)
         if os.getppid() != parent:  # the parent died before the prctl took effect
             os._exit(1)
