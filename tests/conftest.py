@@ -22,6 +22,7 @@ import random
 import socket
 import threading
 import time
+import weakref
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
@@ -32,17 +33,37 @@ DATA = Path(__file__).resolve().parent / "data"
 _counter = itertools.count()
 
 
-def _open_buses() -> dict[int, Any]:
+def _track_buses() -> weakref.WeakSet[Any]:
+    """Every python-can bus created from now on, weakly: ``BusABC.__init__`` registers it (every
+    interface calls it). A walk of ``gc.get_objects()`` per test cost 0.1-0.7 s as the heap grew,
+    most of the suite's time."""
+    buses: weakref.WeakSet[Any] = weakref.WeakSet()
     try:
         import can
     except ImportError:  # pragma: no cover
-        return {}
-    gc.collect()
-    return {
-        id(o): o
-        for o in gc.get_objects()
-        if issubclass(type(o), can.BusABC) and not getattr(o, "_is_shutdown", True)
-    }
+        return buses
+    init = can.BusABC.__init__
+
+    def tracked_init(self: Any, *args: Any, **kwargs: Any) -> None:
+        buses.add(self)
+        init(self, *args, **kwargs)
+
+    can.BusABC.__init__ = tracked_init  # type: ignore[method-assign]
+    return buses
+
+
+_BUSES = _track_buses()
+
+
+def _open_buses() -> dict[int, Any]:
+    def still_open() -> dict[int, Any]:
+        return {id(b): b for b in list(_BUSES) if not getattr(b, "_is_shutdown", True)}
+
+    found = still_open()
+    if found:  # an unreachable bus in a reference cycle is not a leak once collected
+        gc.collect()
+        found = still_open()
+    return found
 
 
 @pytest.fixture(autouse=True)
