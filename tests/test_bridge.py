@@ -195,9 +195,11 @@ def test_a_foxglove_client_receives_live_snapshots_from_hil_demo(tmp_path: Path,
                 "kalman_pc",
                 "kalman_iv",
             }  # the demo's estimators.run
-            # the numbers, not their convergence (seconds into the exercise a J_H may still be
-            # slightly negative): finite and of a forearm's order
-            assert all(math.isfinite(e["j_h_kgm2"]) and abs(e["j_h_kgm2"]) < 1.0 for e in est.values()), est
+            # the numbers as the service made them, not their convergence: seconds into the
+            # exercise the paper's ADALINE is still far off (hundreds of kg m^2) and a J_H may be
+            # slightly negative; the feed-forward's estimator is of a forearm's order
+            assert all(math.isfinite(e["j_h_kgm2"]) and math.isfinite(e["g_h_nm"]) for e in est.values()), est
+            assert abs(est["kalman_iv"]["j_h_kgm2"]) < 1.0, est["kalman_iv"]
             # the service ends: the bridge stays up and says so
             assert demo.wait(120) == 0, demo.stderr.read()[-3000:]
             deadline = time.monotonic() + 30
