@@ -222,6 +222,7 @@ def _moving(svc: HilService, sim: Any, truth: Truth) -> None:
 
 
 @pytest.mark.slow
+@pytest.mark.realtime
 def test_dropped_tpdos_hold_then_quick_stop_no_runaway(
     sim_factory: Any, virtual_channel: str, tmp_path: Path
 ) -> None:
@@ -254,6 +255,7 @@ def test_dropped_tpdos_hold_then_quick_stop_no_runaway(
 
 # -- 5. late feedback: oscillation at full current (real time) ---------------------------------
 @pytest.mark.slow
+@pytest.mark.realtime
 def test_late_feedback_faults_before_the_loop_oscillates(
     sim_factory: Any, virtual_channel: str, tmp_path: Path
 ) -> None:
@@ -277,6 +279,7 @@ def test_late_feedback_faults_before_the_loop_oscillates(
 
 
 @pytest.mark.slow
+@pytest.mark.realtime
 def test_feedback_latency_is_detected_by_counting_unanswered_syncs(
     sim_factory: Any, virtual_channel: str, tmp_path: Path
 ) -> None:

@@ -295,6 +295,7 @@ def test_test_mass_pause_declined_keeps_the_first_run(
     )  # lockstep: every sample on time
 
 
+@pytest.mark.realtime
 def test_late_and_lost_frames_are_tolerated_in_real_time(channel: str) -> None:
     """hil run's TPDO semantics: a lost or late sample is marked, not fatal (it used to be: "no
     TPDO1+TPDO2 within 5.0 ms after SYNC" ended the calibration); only the watchdog aborts."""

@@ -79,6 +79,7 @@ def test_stats_overflow_bin_and_empty_summary():
 # ---------------------------------------------------------------- the scheduler
 
 
+@pytest.mark.realtime
 def test_deadlines_lie_on_a_fixed_grid_without_drift():
     loop = RtLoop(0.001, spin_s=0.0002)
     deadlines = array("q", bytes(8 * 300))
@@ -104,6 +105,7 @@ def test_deadlines_lie_on_a_fixed_grid_without_drift():
     assert s.skipped >= 6
 
 
+@pytest.mark.realtime
 def test_wake_latency_is_never_negative_and_costs_are_recorded():
     loop = RtLoop(0.0005)
     wakes = []

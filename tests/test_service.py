@@ -394,6 +394,7 @@ def test_bus_port_and_can_trace_end_to_end(
         svc.open()
 
 
+@pytest.mark.realtime
 def test_a_stall_inside_a_tick_pauses_the_estimators_from_the_late_sync(
     sim_factory: Any, virtual_channel: str, tmp_path: Path
 ) -> None:

@@ -346,6 +346,7 @@ def test_lockstep_is_deterministic(virtual_channel, sim_factory):
     assert len({t[0][1] for t in traces[0]}) > 50  # it moved
 
 
+@pytest.mark.realtime
 def test_real_time_physics_follows_the_clock_without_sync(sim_factory, virtual_channel):
     h = sim_factory("virtual", virtual_channel, lockstep=False)
     t0 = h.drive.plant.t_s

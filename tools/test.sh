@@ -1,8 +1,12 @@
 #!/usr/bin/env bash
-# README command 2: set up (idempotent) and run the whole test suite:
-#   1. everything that does not need a SocketCAN interface, on the host;
-#   2. the SocketCAN tests (marker `socketcan`) over a real vcan0: natively where the kernel has
-#      AF_CAN, otherwise inside user-mode-linux via tools/uml-vcan.sh.
+# README command 2: set up (idempotent) and run the whole test suite, in three stages:
+#   1. host: the in-process tests (none of the markers `multiprocess`, `realtime`, `socketcan`),
+#      on pytest-xdist workers, one per core (REHAB_HIL_TEST_WORKERS overrides; 0 runs them in
+#      this process);
+#   2. processes: the tests that start processes (`multiprocess`) or judge a loop on the wall
+#      clock (`realtime`), one at a time, so that no other test competes with their deadlines;
+#   3. socketcan: the SocketCAN tests (marker `socketcan`) over a real vcan0: natively where the
+#      kernel has AF_CAN, otherwise inside user-mode-linux via tools/uml-vcan.sh.
 # Either stage collecting no test (pytest exit 5) is a failure, as is any failed test.
 set -uo pipefail
 cd "$(dirname "$0")/.."
@@ -24,6 +28,8 @@ run_stage() {  # name, command...
   fi
 }
 
-run_stage host "$PY" -m pytest -m "not socketcan" "$@"
+workers=${REHAB_HIL_TEST_WORKERS:-auto}
+run_stage host "$PY" -m pytest -m "not socketcan and not multiprocess and not realtime" -n "$workers" "$@"
+run_stage processes "$PY" -m pytest -m "(multiprocess or realtime) and not socketcan" "$@"
 run_stage socketcan tools/uml-vcan.sh -- "$PY" -m pytest -m socketcan -p no:cacheprovider "$@"
 exit $status
