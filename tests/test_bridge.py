@@ -21,6 +21,7 @@ import yaml
 
 from hil.config.loader import CONFIG_DIR, read_yaml
 from hil.service.bridge import TOPICS, split_snapshot
+from hil.service.proclife import die_with_parent
 
 ROOT = Path(__file__).resolve().parent.parent
 STATES = {"idle", "enabling", "holding", "exercising", "stopping", "fault", "estop"}
@@ -111,6 +112,7 @@ def test_a_foxglove_client_receives_live_snapshots_from_hil_demo(tmp_path: Path,
             stdout=subprocess.DEVNULL,
             stderr=subprocess.PIPE,
             text=True,
+            preexec_fn=die_with_parent(),
         )
         deadline = time.monotonic() + 90
         while not sock.exists():
@@ -135,6 +137,7 @@ def test_a_foxglove_client_receives_live_snapshots_from_hil_demo(tmp_path: Path,
             stdout=subprocess.PIPE,
             stderr=subprocess.PIPE,
             text=True,
+            preexec_fn=die_with_parent(),
         )
         line = bridge.stdout.readline()
         assert line.startswith("hil bridge: foxglove ws://127.0.0.1:"), line + bridge.stderr.read()[-2000:]

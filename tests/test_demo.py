@@ -15,6 +15,7 @@ import yaml
 
 from hil.config.loader import CONFIG_DIR, read_yaml
 from hil.core.estimators import BEST_ESTIMATOR
+from hil.service.proclife import die_with_parent
 
 ROOT = Path(__file__).resolve().parent.parent
 KEYS = {"loop", "truth", "estimates", "feedforward", "final_state", "session_file"}
@@ -175,6 +176,7 @@ def _start_demo_and_wait_for_children(tmp_path: Path, group: str) -> tuple[subpr
         stdout=subprocess.DEVNULL,
         stderr=subprocess.PIPE,
         text=True,
+        preexec_fn=die_with_parent(),
     )
     deadline = time.monotonic() + 60
     kids: list[int] = []

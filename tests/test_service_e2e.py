@@ -24,6 +24,7 @@ import pytest
 import yaml
 
 from hil.config.loader import CONFIG_DIR, read_yaml
+from hil.service.proclife import die_with_parent
 
 pytestmark = [pytest.mark.multiprocess, pytest.mark.slow]
 
@@ -84,6 +85,7 @@ class Service:
             stderr=self._err,
             stdin=subprocess.DEVNULL,
             cwd=str(ROOT),
+            preexec_fn=die_with_parent(),
         )
         self.client: Any = None
 

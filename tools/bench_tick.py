@@ -44,6 +44,13 @@ from typing import Any
 REPO = Path(__file__).resolve().parent.parent
 
 
+def _die_with_parent() -> Any:
+    sys.path.insert(0, str(REPO))
+    from hil.service.proclife import die_with_parent
+
+    return die_with_parent()
+
+
 # ---- the worker -------------------------------------------------------------------------------------
 def _worker(warm_ticks: int) -> None:  # noqa: C901 - set-up, then a command loop
     import gc
@@ -202,6 +209,7 @@ def main() -> int:
                 text=True,
                 stdin=subprocess.PIPE,
                 stdout=subprocess.PIPE,
+                preexec_fn=_die_with_parent(),
             )
             workers[name] = p
             assert p.stdout is not None

@@ -47,6 +47,7 @@ sys.path.insert(0, str(REPO))
 
 from hil.errors import HilError  # noqa: E402
 from hil.service.control import ControlClient  # noqa: E402
+from hil.service.proclife import die_with_parent  # noqa: E402 - after the path
 
 
 def demo_available() -> bool:
@@ -175,6 +176,7 @@ class ServiceUnderTest:
                         stdout=log,
                         stderr=subprocess.STDOUT,
                         start_new_session=True,
+                        preexec_fn=die_with_parent(),
                     )
                 ]
             else:
@@ -201,6 +203,7 @@ class ServiceUnderTest:
                     stdout=log,
                     stderr=subprocess.STDOUT,
                     start_new_session=True,
+                    preexec_fn=die_with_parent(),
                 )
                 self.procs = [sim]
                 time.sleep(1.5)  # the drive boots (its ready line goes to the log)
@@ -212,6 +215,7 @@ class ServiceUnderTest:
                     stdout=log,
                     stderr=subprocess.STDOUT,
                     start_new_session=True,
+                    preexec_fn=die_with_parent(),
                 )
                 self.procs.append(svc)
         finally:
@@ -298,6 +302,7 @@ class PtyDashboard:
             stderr=slave,
             env=env,
             start_new_session=True,
+            preexec_fn=die_with_parent(),
         )
         os.close(slave)
         self.master = master
