@@ -25,8 +25,9 @@ drive:
   expected_product_code: 0x65520000  # 0x1018:02 must match (EPOS4 50/15); null: the DCF's; any: any maxon product
   current_actual_object: null    # null: the profile's (EPOS4: 0x30D1:02 current actual value, mA)
   velocity_unit: null            # null: 0x60A9 (the EPOS4 default: motor rpm)
-  master_heartbeat_period_s: 0.02    # our heartbeat, sent from the tick (a hung loop stops it)
-  drive_heartbeat_timeout_s: 0.1     # 0x1016:01: the drive reacts 0.1 s after our heartbeat stops
+  master_heartbeat_period_s: 0.01    # our heartbeat, sent from the tick (a hung loop stops it)
+  drive_heartbeat_timeout_s: 0.05    # 0x1016:01: the drive quick-stops 50 ms (5 heartbeats) after ours stops;
+                                     # a dead service's last command acts that long (fault matrix: master_killed)
   drive_producer_heartbeat_s: 0.1    # 0x1017: the drive's own heartbeat
   abort_connection_option: 3     # 0x6007 on heartbeat loss: 3 = quick stop (1 fault, 2 disable voltage drop the arm)
   quick_stop_option: 6           # 0x605A: ramp down on 0x6085, then STAY in QUICK STOP ACTIVE holding the arm

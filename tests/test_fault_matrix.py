@@ -11,7 +11,6 @@ real time; real-time and process rows start ``hil run`` as a process (marked ``m
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import pytest
@@ -24,24 +23,14 @@ from hil.commissioning import faultmatrix as fm
 # (faultmatrix.SIM_SECTION), estop_ack_bottom with the drive's quick stop inside the envelope.
 PRODUCT_GAPS: dict[str, str] = {}
 
-# Real-time and process rows judge a loop that must keep 1 kHz against a drive in another
-# thread or process. On a shared 2-core VM whose empty 1 kHz loop alone misses 3-5 % of its
-# deadlines (tools/bench_stalls.py) they fault on the host's own stalls before or after the
-# injection, so their verdicts are the host's, not the product's. They run where asked
-# (a quiet lab PC, SCHED_FIFO): REHAB_HIL_REALTIME_MATRIX=1; tools/fault_matrix.py measures them
-# anywhere and the README shows its last table.
-REALTIME = os.environ.get("REHAB_HIL_REALTIME_MATRIX") == "1"
+# Real-time and process rows judge a loop that keeps 1 kHz against a drive in another thread or
+# process, on the wall clock: they run in every suite (CI too), the service at SCHED_FIFO 50 where
+# the host grants it (faultmatrix.service_doc), as `hil demo` and the lab PC run it. A host stall
+# before the injection says nothing about the row and runs it again (faultmatrix.REALTIME_ATTEMPTS).
 
 
 def _param(row: fm.Row) -> object:
     marks = [] if row.mode == "lockstep" else [pytest.mark.multiprocess, pytest.mark.slow]
-    if row.mode != "lockstep" and not REALTIME:
-        marks.append(
-            pytest.mark.skip(
-                reason="real-time fault-matrix row: set REHAB_HIL_REALTIME_MATRIX=1 on a "
-                "quiet machine (this VM's own stalls decide these rows)"
-            )
-        )
     if row.key in PRODUCT_GAPS:
         marks.append(pytest.mark.xfail(strict=True, reason=PRODUCT_GAPS[row.key]))
     return pytest.param(row, id=row.key, marks=marks)

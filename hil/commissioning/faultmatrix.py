@@ -68,6 +68,7 @@ from pathlib import Path
 from typing import Any
 
 from hil.errors import HilError
+from hil.service.proclife import die_with_parent
 
 VELOCITY_MARGIN_RAD_S = 0.3
 """A row's peak |velocity| may exceed the exercise's own by at most this (rad/s)."""
@@ -170,7 +171,8 @@ class Row:
 
 
 _ACK = ((1.0, "ack", None),)
-_LAB_HEARTBEAT = {"drive": {"drive_heartbeat_timeout_s": 0.1}}
+# the lab PC's drive-side watchdog (config/epos4-can0.yaml): 50 ms, our heartbeat every 10 ms
+_LAB_HEARTBEAT = {"drive": {"drive_heartbeat_timeout_s": 0.05, "master_heartbeat_period_s": 0.01}}
 
 ROWS: tuple[Row, ...] = (
     # -- no fault: the exercise's start from rest, against the exercise's own steady peaks ---
@@ -313,7 +315,7 @@ ROWS: tuple[Row, ...] = (
         follow_up=((1.0, "sdo", (4, 0)),),
     ),
     # a drive that hears no RPDO keeps the last command until its heartbeat reaction (the EPOS4
-    # has no RPDO deadline): these rows measure that time, at the lab PC's 0.1 s (_LAB_HEARTBEAT)
+    # has no RPDO deadline): these rows measure that time, at the lab PC's 50 ms (_LAB_HEARTBEAT)
     Row(
         "rpdo_drop",
         "every received SYNC/RPDO dropped (0x5F00:02 = 1000)",
@@ -343,7 +345,7 @@ ROWS: tuple[Row, ...] = (
     ),
     # -- processes ----------------------------------------------------------------------------
     # a dead or hung master leaves its last torque applied until the drive's consumer heartbeat
-    # trips: these rows run with the lab PC's 0.1 s (config/epos4-can0.yaml), not the 0.25 s the
+    # trips: these rows run with the lab PC's 50 ms (config/epos4-can0.yaml), not the 0.25 s the
     # other real-time rows keep against this VM's stalls (_LAB_HEARTBEAT)
     Row(
         "master_killed",
@@ -645,7 +647,11 @@ def service_doc(
             "drive_heartbeat_timeout_s": 5.0 if lockstep else 0.25,
             "quick_stop_deceleration": QUICK_STOP_DECELERATION_RPM_S,
         },
-        "loop": {"mode": "lockstep" if lockstep else "realtime", "realtime": {"timer_slack_ns": 1}},
+        # real time: SCHED_FIFO 50 where the host grants it (the demo's; the lab PC's is 80)
+        "loop": {
+            "mode": "lockstep" if lockstep else "realtime",
+            "realtime": {"timer_slack_ns": 1} if lockstep else {"timer_slack_ns": 1, "priority": 50},
+        },
         "exercise": dict(EXERCISE),
         # the feed-forward's estimator only: the others do not act on the arm (and cost time)
         # the shipped configs' prior (Winter 70 kg forearm + hand): the current envelope rests on it
@@ -1096,6 +1102,7 @@ class _ServiceProcess:
             stdin=subprocess.DEVNULL,
             cwd=str(ROOT),
             env=dict(env),
+            preexec_fn=die_with_parent(),
         )
         self.client: Any = None
         self.sock = ""
