@@ -92,6 +92,30 @@ def _no_leaks(request: pytest.FixtureRequest) -> Iterator[None]:
         pytest.fail(f"{request.node.nodeid} leaked resources: " + "; ".join(problems), pytrace=False)
 
 
+def _udp_rcvbuf_errors() -> int | None:
+    """The kernel's count of UDP datagrams dropped on a full receive buffer (all sockets)."""
+    try:
+        lines = [
+            ln.split() for ln in Path("/proc/net/snmp").read_text().splitlines() if ln.startswith("Udp:")
+        ]
+        return int(lines[1][lines[0].index("RcvbufErrors")])
+    except (OSError, ValueError, IndexError):
+        return None
+
+
+@pytest.fixture(autouse=True)
+def _udp_drops(request: pytest.FixtureRequest) -> Iterator[None]:
+    """Name, in a failed test's report, the UDP datagrams the host dropped while it ran: on
+    udp_multicast a dropped SYNC or TPDO stalls a lockstep pair until its timeout."""
+    before = _udp_rcvbuf_errors()
+    yield
+    after = _udp_rcvbuf_errors()
+    if before is not None and after is not None and after > before:
+        request.node.add_report_section(
+            "teardown", "udp", f"{after - before} UDP datagrams dropped on full receive buffers (host-wide)"
+        )
+
+
 @pytest.fixture
 def virtual_channel(request: pytest.FixtureRequest) -> str:
     """A virtual-bus channel name nobody else uses."""

@@ -8,6 +8,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import can
 import canopen
@@ -550,3 +551,38 @@ def test_sim_drive_process_over_udp_multicast(sim_factory, mcast_group):
     h.sdo_download(0x5F00, 6, struct.pack("<H", 0x1234))
     assert h.sdo_u(0x5F00, 6) == 0x1234
     assert stop_process(h.proc) == 0
+
+
+@pytest.mark.parametrize("lockstep", [True, False], ids=["lockstep", "realtime"])
+def test_a_send_that_times_out_is_retried_in_lockstep_and_dropped_in_real_time(
+    sim_factory: Any, virtual_channel: str, lockstep: bool
+) -> None:
+    """A udp_multicast send blocks while the host's receivers are behind. In lockstep a lost
+    TPDO is an answer the master waits for until its lockstep timeout (seen: 'no TPDO from the
+    drive for 10.000 s' after one 'transmit of 0x181 failed'), so the drive retries, as a CAN
+    controller retransmits; in real time it drops the late frame and its physics goes on."""
+    drive = sim_factory("virtual", virtual_channel, lockstep=lockstep).drive
+    bus = drive._bus
+    real_send = bus.send
+    sent: list[int] = []
+    timeouts = {"left": 3}
+
+    def send(msg: can.Message, timeout: float | None = None) -> None:
+        if msg.arbitration_id == 0x7E5 and timeouts["left"] > 0:
+            timeouts["left"] -= 1
+            raise can.CanTimeoutError()
+        sent.append(msg.arbitration_id)
+        real_send(msg, timeout)
+
+    bus.send = send
+    try:
+        ok = drive._tx(0x7E5, bytes(8))
+    finally:
+        bus.send = real_send
+    c = drive.counters
+    if lockstep:
+        assert ok and sent == [0x7E5]
+        assert (c.tx_retries, c.tx_errors) == (3, 0)
+    else:
+        assert not ok and sent == []
+        assert (c.tx_retries, c.tx_errors) == (0, 1)

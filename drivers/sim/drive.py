@@ -122,6 +122,9 @@ from hil.errors import InitializationError, NotAvailableError
 
 log = logging.getLogger(__name__)
 
+LOCKSTEP_TX_WAIT_S = 2.0
+"""How long a lockstep drive retries a frame whose send timed out (s) before it counts it lost."""
+
 _RX_LOG_INTERVAL_S: Final = 5.0  # at most one log line per this long about bad received frames
 _RX_BACKOFF_AFTER: Final = 20  # consecutive receive errors before the receive loop backs off 10 ms
 IDLE_WAKE_S: Final = 0.05
@@ -164,6 +167,7 @@ class SimCounters:
         "late_steps",
         "handler_errors",
         "tx_errors",
+        "tx_retries",
     )
     # the slots' types (set to 0 in __init__)
     rx_frames: int
@@ -178,6 +182,7 @@ class SimCounters:
     late_steps: int
     handler_errors: int
     tx_errors: int
+    tx_retries: int
 
     def __init__(self) -> None:
         for name in self.__slots__:
@@ -515,14 +520,28 @@ class SimDrive(ObjectDictionary, NmtServices, PdoEngine, Cia402Device, DrivePhys
         bus = self._bus
         if bus is None:
             return False
-        try:
-            bus.send(can.Message(arbitration_id=can_id, data=data, is_extended_id=False), timeout=0.05)
-        except can.CanError as err:
-            self.counters.tx_errors += 1
-            if self.counters.tx_errors == 1 or self.counters.tx_errors % 1000 == 0:
-                log.warning("transmit of 0x%03X failed (%d so far): %s", can_id, self.counters.tx_errors, err)
-            return False
-        return True
+        msg = can.Message(arbitration_id=can_id, data=data, is_extended_id=False)
+        # in lockstep a frame that is not sent is an answer the master waits for until its
+        # lockstep timeout: retry for up to LOCKSTEP_TX_WAIT_S, as a CAN controller retransmits
+        # until the frame is acknowledged (a udp_multicast send blocks while the host's receivers
+        # are behind); in real time a frame that late is worthless, and the physics must go on
+        deadline = time.monotonic() + (LOCKSTEP_TX_WAIT_S if self._lockstep else 0.0)
+        while True:
+            try:
+                bus.send(msg, timeout=0.05)
+                return True
+            except can.CanTimeoutError as err:
+                if time.monotonic() < deadline and not self._dead:
+                    self.counters.tx_retries += 1
+                    continue
+                failure: can.CanError = err
+            except can.CanError as err:
+                failure = err
+            break
+        self.counters.tx_errors += 1
+        if self.counters.tx_errors == 1 or self.counters.tx_errors % 1000 == 0:
+            log.warning("transmit of 0x%03X failed (%d so far): %r", can_id, self.counters.tx_errors, failure)
+        return False
 
     # ==========================================================================================
     # in-process test API and introspection
