@@ -67,6 +67,10 @@ from hil.service.tick.supervise import supervise
 log = logging.getLogger(__name__)
 
 STALE_PID_DECAY_S = 0.01  # longest decay of the held PID torque on stale ticks (s)
+# ticks without a fresh sample after which the master heartbeat is withheld: a master that cannot
+# see the drive is not in control of it (and the drive may not hear it either: lost RPDOs), so
+# the drive's own heartbeat reaction (quick stop) follows once that lasts its consumer time
+HEARTBEAT_PAUSE_PERIODS = 3
 CAN_TRACE_DRAIN_S = 0.3  # time the raw-trace logger gets to read queued frames before it is stopped
 
 S = SupervisorState
@@ -325,7 +329,8 @@ class HilService:
         self._theta_meas = 0.0  # last measured (fresh-sample) angle: stale ticks hold on it
         self._fresh_t_s = 0.0  # loop time of the last fresh sample (s)
         self._ddref_used = 0.0  # the reference acceleration given to the estimators this tick (rad/s^2)
-        self._hb_pause_s = cfg.safety.stale_feedback_s  # latched and silent this long: heartbeat withheld
+        # no fresh sample for this long: the master heartbeat is withheld (tick.supervise)
+        self._hb_pause_s = HEARTBEAT_PAUSE_PERIODS * self.dt_s
         self._pid_tq_nm = 0.0  # last PID torque computed from a fresh sample (decays while stale)
         # the last PID torque decays to zero over this while stale (at most 10 ms: a torque held
         # open-loop for long would push the arm wherever it last pushed)

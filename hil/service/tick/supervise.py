@@ -8,7 +8,6 @@ from typing import TYPE_CHECKING
 
 from hil.core.hotpath import realtime
 from hil.service.safety import DriveRequest
-from hil.service.safety import SupervisorState as S
 from hil.service.tick.frame import TickFrame
 
 if TYPE_CHECKING:
@@ -44,10 +43,11 @@ def supervise(svc: HilService, fr: TickFrame) -> None:
         drive.feedback_lag_periods * svc.dt_s,
         -1.0 if svc.lockstep else fr.fb_age_s,
     )
-    # Latched with no answer from the drive: it may not hear our quick stop either (lost
-    # RPDOs). Withhold the master heartbeat so that its own heartbeat reaction takes over.
-    lat = sup.state
-    drive.heartbeat_paused = (lat is S.FAULT or lat is S.ESTOP) and t - svc._fresh_t_s > svc._hb_pause_s
+    # No answer from the drive for a few ticks, in any state: it may not hear our hold or quick
+    # stop either (lost RPDOs). Withhold the master heartbeat while that lasts, so that the
+    # drive's own heartbeat reaction takes over once it has lasted the consumer time (it was
+    # withheld only once latched: 30 ms later, the drive's last command acting all that time).
+    drive.heartbeat_paused = t - svc._fresh_t_s > svc._hb_pause_s
     req = sup.drive_request
     if req is not DriveRequest.NONE or sup.reseed:
         svc._perform_request(req, theta)
