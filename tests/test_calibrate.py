@@ -200,8 +200,8 @@ def _shipped_copy(tmp: Path, group: str, *, lockstep: bool) -> Path:
         pytest.param(
             False,
             marks=pytest.mark.skipif(
-                os.environ.get("REHAB_HIL_REALTIME_MATRIX") != "1",
-                reason="real-time rehearsal: set REHAB_HIL_REALTIME_MATRIX=1 on a quiet machine (on this shared VM it ended at "
+                os.environ.get("REHAB_HIL_REALTIME_REHEARSAL") != "1",
+                reason="real-time rehearsal: set REHAB_HIL_REALTIME_REHEARSAL=1 on a quiet machine (on this shared VM it ended at "
                 "J 2.06 % off or in the stall refusal in 2 of 3 fresh-clone runs)",
             ),
         ),
