@@ -253,6 +253,55 @@ def test_dropped_tpdos_hold_then_quick_stop_no_runaway(
         svc.close()
 
 
+@pytest.mark.slow
+@pytest.mark.realtime
+def test_the_master_heartbeat_is_withheld_while_the_drive_is_silent_before_any_latch(
+    sim_factory: Any, virtual_channel: str, tmp_path: Path
+) -> None:
+    """With every TPDO lost the drive may not hear us either (lost RPDOs: it keeps its last
+    command until its consumer heartbeat trips). The heartbeat is withheld from the third tick
+    without a fresh sample, in any state, not only once the stale-feedback fault has latched
+    (30 ms here): that wait was added to the drive's own (rpdo_drop held its last command for
+    77-79 ms at the lab's 50 ms heartbeat). Fresh samples bring it back."""
+    sim = sim_factory("virtual", virtual_channel, lockstep=False, theta0_rad=-0.7, theta_min_rad=-0.7)
+    svc = HilService(_realtime_cfg(virtual_channel, tmp_path), install_signal_handlers=False)
+    truth = Truth(sim)
+    try:
+        open_and_start(svc)
+        drive = svc.drive
+        for _attempt in range(3):
+            _moving(svc, sim, truth)
+            assert not drive.heartbeat_paused
+            sim.drive.faults.drop_tpdo_permille = 1000
+            t0 = last = time.monotonic()
+            paused_at, gap_s = None, 0.0
+            for _ in range(2000):
+                run(svc, truth, 1)
+                now = time.monotonic()
+                if paused_at is None:
+                    gap_s = max(gap_s, now - last)
+                last = now
+                if drive.heartbeat_paused and paused_at is None:
+                    paused_at = (now - t0, svc.sup.state)
+                if svc.sup.state is S.FAULT:
+                    break
+            assert paused_at is not None, "the heartbeat was never withheld"
+            if gap_s < 0.01:  # a host stall of 30 ms would latch in the same tick: try again
+                break
+            sim.drive.faults.drop_tpdo_permille = 0
+            run(svc, truth, 300)
+            svc.execute("ack_fault")
+            run(svc, truth, 300)
+            svc.execute("start_exercise")
+        # old: withheld only from the latch on; now from the third silent tick, still exercising
+        assert paused_at[1] is S.EXERCISING, (paused_at, gap_s)
+        assert paused_at[0] < 0.02, (paused_at, gap_s)
+        sim.drive.faults.drop_tpdo_permille = 0
+        run_until(svc, truth, lambda: not drive.heartbeat_paused, limit=200)
+    finally:
+        svc.close()
+
+
 # -- 5. late feedback: oscillation at full current (real time) ---------------------------------
 @pytest.mark.slow
 @pytest.mark.realtime
