@@ -769,18 +769,7 @@ class _InProcess:
         elif name == "drive_fault":
             sim.inject_fault(int(arg))
         elif name == "sdo":
-            sub, value = arg
-            f = sim.faults
-            if sub == 1:
-                f.drop_tpdo_permille = value
-            elif sub == 2:
-                f.drop_rx_permille = value
-            elif sub == 4:
-                f.delay_tpdo_s = value * 1e-6
-            elif sub == 5:
-                sim.set_silent(value / 1000.0)
-            else:
-                raise ValueError(f"0x5F00:{sub:02X} is not a row's fault")
+            _set_sim_fault(sim, *arg)
         elif name == "nan_estimate":
             fe = svc.ff_estimator
             if fe is None:
@@ -919,6 +908,23 @@ class _InProcess:
         if row.trigger == "bottom":
             return th < lo + 0.02
         raise ValueError(f"unknown trigger {row.trigger!r}")
+
+
+def _set_sim_fault(sim: Any, sub: int, value: int) -> None:
+    """What an SDO write of ``value`` to 0x5F00:``sub`` sets, through the drive's in-process fault
+    API: no SDO transfer blocks the drive's thread, and silence starts at once (by SDO it starts
+    after the write's answer)."""
+    f = sim.faults
+    if sub == 1:
+        f.drop_tpdo_permille = value
+    elif sub == 2:
+        f.drop_rx_permille = value
+    elif sub == 4:
+        f.delay_tpdo_s = value * 1e-6
+    elif sub == 5:
+        sim.set_silent(value / 1000.0)
+    else:
+        raise ValueError(f"0x5F00:{sub:02X} is not a row's fault")
 
 
 def _poison(est: Any) -> None:
@@ -1255,19 +1261,8 @@ def _run_multiprocess(row: Row, ref: Reference, work: Path) -> tuple[RowResult, 
         svc.drain()
 
         def act(name: str, arg: Any) -> None:
-            if name == "sdo":  # the drive's in-process fault API: what an SDO write to 0x5F00 sets
-                sub, value = arg
-                f = sim.faults
-                if sub == 1:
-                    f.drop_tpdo_permille = value
-                elif sub == 2:
-                    f.drop_rx_permille = value
-                elif sub == 4:
-                    f.delay_tpdo_s = value * 1e-6
-                elif sub == 5:
-                    sim.set_silent(value / 1000.0)
-                else:
-                    raise ValueError(f"0x5F00:{sub:02X} is not a row's fault")
+            if name == "sdo":
+                _set_sim_fault(sim, *arg)
             elif name == "kill_drive":
                 sim.kill_controller()
             elif name == "kill_service":
