@@ -3,7 +3,8 @@
 #  - Debian packages: user-mode-linux + kmod + iproute2 + can-utils (SocketCAN tests on kernels
 #    without AF_CAN), tmux (terminal check of the dashboard), systemd (systemd-analyze verify),
 #    chromium + poppler-utils (the session report rendered and its PDF read back in the tests).
-#  - a virtual environment in .venv with the project and its test extras.
+#  - a virtual environment in .venv with the locked dependencies (requirements/lock.txt) and the
+#    project, editable.
 # Re-running it is cheap: it installs only what is missing.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -45,11 +46,19 @@ if [ ! -x .venv/bin/python ]; then
   echo "setup: creating .venv with $($PY --version)"
   "$PY" -m venv .venv
 fi
+# Everything comes from the lock (requirements/lock.txt, every package pinned with its hashes), so a
+# fresh clone in a year installs what CI tested today. The project itself goes in editable, without
+# build isolation (its build tools, setuptools and setuptools-scm, are in the lock too), and again
+# whenever the lock, pyproject.toml or the commit changes (the version comes from git).
 stamp=.venv/.rehab-hil-installed
-if [ ! -f "$stamp" ] || [ pyproject.toml -nt "$stamp" ]; then
-  echo "setup: installing rehab-hil and its dependencies into .venv"
-  .venv/bin/python -m pip install -q --upgrade pip
-  .venv/bin/python -m pip install -q -e '.[test]'
-  touch "$stamp"
+want="$(cat requirements/lock.txt pyproject.toml | sha256sum | cut -c1-16) $(git rev-parse HEAD 2>/dev/null || echo no-git)"
+if [ "$(cat "$stamp" 2>/dev/null)" != "$want" ]; then
+  echo "setup: installing the locked dependencies and rehab-hil into .venv"
+  .venv/bin/python -m pip install -q --disable-pip-version-check --require-hashes --no-deps \
+    -r requirements/lock.txt || exit 1
+  .venv/bin/python -m pip install -q --disable-pip-version-check --no-deps --no-build-isolation -e . || exit 1
+  .venv/bin/python -m pip check --disable-pip-version-check >/dev/null || {
+    .venv/bin/python -m pip check; echo "setup: the lock is inconsistent (tools/lock.sh refreshes it)" >&2; exit 1; }
+  echo "$want" >"$stamp"
 fi
 echo "setup: ok ($(.venv/bin/python --version), $(.venv/bin/hil --version))"

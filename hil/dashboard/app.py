@@ -41,7 +41,7 @@ import textwrap
 import time
 from collections.abc import Callable, Mapping
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 from rich.text import Text
 from textual.app import App, ComposeResult
@@ -126,6 +126,18 @@ ESTOP_HINT = "F1 = E-STOP (always)"
 SUPPORT_PCT_RANGE = (0.0, 100.0)
 
 
+class FormField(NamedTuple):
+    """One line of a :class:`FormDialog`: what is asked, how it is parsed, and its range."""
+
+    key: str
+    label: str
+    initial: str
+    kind: str  # "float", "int" or "str"
+    lo: float | None = None
+    hi: float | None = None
+    unit: str = ""
+
+
 class FormDialog(ModalScreen[dict | None]):
     """A small modal form: one line per field, Enter sends, Esc cancels, F1 is the e-stop.
 
@@ -156,16 +168,16 @@ class FormDialog(ModalScreen[dict | None]):
         super().__init__()
         self.dialog_title = title
         # (key, label, initial, kind) gets no range: (..., lo=None, hi=None, unit="")
-        self.fields = [tuple(f) if len(f) == 7 else (*f, None, None, "") for f in fields]
+        self.fields = [FormField(*f) for f in fields]
         self.check = check
 
     def compose(self) -> ComposeResult:
         with Vertical():
             yield Label(Text(self.dialog_title, style="bold"))
-            for key, label, initial, *_rest in self.fields:
+            for field in self.fields:
                 with Horizontal(classes="row"):
-                    yield Label(Text(label))
-                    yield Input(value=initial, id=f"field-{key}")
+                    yield Label(Text(field.label))
+                    yield Input(value=field.initial, id=f"field-{field.key}")
             yield Static("", id="dialog-error")
             yield Label(
                 Text.assemble(
