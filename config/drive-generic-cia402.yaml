@@ -18,7 +18,7 @@ bus:
 drive:
   driver: cia402
   profile: generic               # CiA 402 units and objects (epos4: maxon's)
-  dcf_path: drivers/data/generic-cia402-cst.eds   # REPLACE with your drive's EDS from its vendor
+  dcf_path: null                 # REPLACE with your drive's EDS from its vendor (null: the shipped generic CST EDS)
   node_id: 1
   gear_ratio: 13.0               # motor turns per joint turn (sign = direction); checked against 0x6091
   counts_per_motor_rev: null     # null: 0x608F increments / motor revolutions; else set it (after quadrature)

@@ -14,6 +14,7 @@ import sys
 
 from hil import __version__
 from hil.errors import HilError
+from hil.extras import MissingExtraError
 
 COMMANDS: dict[str, tuple[str, str]] = {
     # name: (module, one-line help)
@@ -46,7 +47,16 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "serve the control socket's snapshots live to Foxglove (WebSocket); a client, like the dashboard",
     ),
     "report": ("hil.service.report", "a session report (HTML + PDF) from the service's session file"),
+    "config": ("hil.config.cli", "the shipped profiles (list, show) and which config file a command reads"),
 }
+
+
+def _missing_extra(err: ModuleNotFoundError) -> str | None:
+    """One line naming the extra to install, when ``err`` is an optional package's absence."""
+    from hil.extras import EXTRAS, missing_extra_message
+
+    top = (err.name or "").split(".")[0]
+    return missing_extra_message(top) if top in EXTRAS else None
 
 
 def _build_parser(argv: list[str]) -> tuple[argparse.ArgumentParser, str | None]:
@@ -71,7 +81,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         parser, chosen = _build_parser(argv)
     except ImportError as err:
-        print(f"hil: cannot load this command: {err}", file=sys.stderr)
+        hint = _missing_extra(err) if isinstance(err, ModuleNotFoundError) else None
+        print(f"hil: {hint}" if hint else f"hil: cannot load this command: {err}", file=sys.stderr)
         return 2
     args = parser.parse_args(argv)
     logging.basicConfig(
@@ -84,9 +95,18 @@ def main(argv: list[str] | None = None) -> int:
     module = importlib.import_module(COMMANDS[args.command][0])
     try:
         return int(module.run(args) or 0)
+    except MissingExtraError as err:
+        print(f"hil {args.command}: {err}", file=sys.stderr)
+        return 2
     except HilError as err:
         print(f"hil {args.command}: error: {err}", file=sys.stderr)
         return 1
+    except ModuleNotFoundError as err:
+        hint = _missing_extra(err)
+        if hint is None:
+            raise
+        print(f"hil {args.command}: {hint}", file=sys.stderr)
+        return 2
     except KeyboardInterrupt:
         print(f"hil {args.command}: interrupted", file=sys.stderr)
         return 130

@@ -462,9 +462,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Arguments of ``hil calibrate``."""
     parser.add_argument(
         "--config",
-        type=Path,
-        required=True,
-        help="service config (bus, drive, robot, safety, loop, calibration)",
+        default=None,
+        help="service config (bus, drive, robot, safety, loop, calibration): a file or a shipped profile; "
+        "default: $REHAB_HIL_CONFIG, /etc/rehab-hil/config.yaml, ~/.config/rehab-hil/config.yaml",
     )
     parser.add_argument(
         "--out", type=Path, default=None, help="new YAML fragment to write (default calibration-<UTC>.yaml)"
@@ -588,6 +588,9 @@ def run(args: argparse.Namespace) -> int:
     from hil.service.rtloop import LoopMode, configure_realtime
 
     con = Console(highlight=False, soft_wrap=True)
+    from hil.config.discovery import resolve_config
+
+    args.config = resolve_config(args.config)
     cfg = _load(args.config)
     out = _out_paths(args, args.config)
     mass_mode = args.test_mass_kg is not None or args.test_mass_radius_m is not None

@@ -1425,9 +1425,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Arguments of ``hil doctor``."""
     parser.add_argument(
         "--config",
-        type=Path,
         default=None,
-        help="service config to check against (e.g. config/epos4-can0.yaml)",
+        help="service config to check against: a file, or a shipped profile's name (e.g. epos4-can0)",
     )
     parser.add_argument("--json", action="store_true", help="machine-readable report")
     parser.add_argument(
@@ -1463,6 +1462,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Run ``hil doctor``; exit 0 when no line is FAIL."""
+    if args.config is not None:
+        from hil.config.discovery import resolve_config
+
+        args.config = resolve_config(args.config)
     opts = options_from_config(
         args.config,
         restart_ms=args.restart_ms,

@@ -18,10 +18,11 @@ from typing import Any
 
 import yaml
 
+from hil.config.discovery import shipped_dir
 from hil.errors import ConfigError
 
-CONFIG_DIR = Path(__file__).resolve().parent.parent.parent / "config"
-"""The project's ``config/`` folder (profiles shipped with the source tree)."""
+CONFIG_DIR = shipped_dir()
+"""The shipped profiles (``config/`` in a checkout, ``hil/profiles`` in the installed package)."""
 
 
 MAX_CONFIG_BYTES = 1 << 20

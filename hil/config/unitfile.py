@@ -36,8 +36,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-SHIPPED_UNIT = Path(__file__).resolve().parent.parent.parent / "config" / "systemd" / "rehab-hil.service"
-"""The unit in a source checkout (the template for :func:`render`)."""
+from hil.config.discovery import shipped_unit
+
+SHIPPED_UNIT = shipped_unit("rehab-hil.service")
+"""The shipped unit (the template for :func:`render`)."""
 
 INSTALLED_UNIT = Path("/etc/systemd/system/rehab-hil.service")
 """Where the README installs it; ``hil doctor`` checks it when it exists."""

@@ -59,7 +59,9 @@ SERVICE_STOP_TIMEOUT_S = 15.0
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of ``hil demo``."""
     parser.add_argument(
-        "--config", default=None, help=f"config with a sim: section (default {DEFAULT_CONFIG})"
+        "--config",
+        default=None,
+        help="config with a sim: section, or a shipped profile's name (default: the shipped demo)",
     )
     parser.add_argument(
         "--duration", type=float, default=10.0, metavar="S", help="exercise duration (s), default 10"
@@ -73,7 +75,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--patient",
         default=None,
         metavar="FILE",
-        help="simulate this patient instead (a config/patients/*.yaml file)",
+        help="simulate this patient instead: a file, or a shipped example (patients/winter-90kg-185cm)",
     )
 
 
@@ -83,7 +85,9 @@ def build_doc(args: argparse.Namespace) -> tuple[dict[str, Any], str]:
     Raises:
         ConfigError: Bad file, missing sim: section, bad patient file or duration.
     """
-    path = Path(args.config) if args.config else DEFAULT_CONFIG
+    from hil.config.discovery import resolve_config
+
+    path = resolve_config(args.config, default_profile="demo")
     src = str(path)
     doc = read_yaml(path)
     if not isinstance(doc.get("sim"), dict):
@@ -91,6 +95,7 @@ def build_doc(args: argparse.Namespace) -> tuple[dict[str, Any], str]:
             "the demo needs a sim: section (the simulated drive and patient)", key="sim", source=src
         )
     if args.patient:
+        args.patient = str(resolve_config(args.patient))  # a file, or a shipped one: patients/paper
         pdoc = read_yaml(args.patient)
         extra = sorted(set(pdoc) - {"sim"})
         if extra or not isinstance(pdoc.get("sim"), dict) or set(pdoc["sim"]) - {"patient"}:

@@ -30,7 +30,10 @@ EXIT_SAFE_STATE = 3
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of ``hil run``."""
     parser.add_argument(
-        "--config", required=True, help="service YAML (see config/demo.yaml, config/epos4-can0.yaml)"
+        "--config",
+        default=None,
+        help="service YAML, or a shipped profile's name (`hil config list`); default: $REHAB_HIL_CONFIG, "
+        "then /etc/rehab-hil/config.yaml, then ~/.config/rehab-hil/config.yaml",
     )
     parser.add_argument(
         "--socket",
@@ -59,8 +62,10 @@ def load(args: argparse.Namespace) -> Any:
     Raises:
         ConfigError: Bad file or option.
     """
+    from hil.config.discovery import resolve_config
     from hil.config.loader import load_service_config
 
+    args.config = str(resolve_config(args.config))
     cfg = load_service_config(args.config)
     if args.lockstep:
         cfg = cfg.with_lockstep(True)

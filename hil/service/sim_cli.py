@@ -59,8 +59,10 @@ def load(args: argparse.Namespace) -> tuple[BusConfig, Any]:
     doc: dict[str, Any] = {}
     source = None
     if args.config:
-        source = str(args.config)
-        doc = read_yaml(args.config)
+        from hil.config.discovery import resolve_config
+
+        source = str(resolve_config(args.config))
+        doc = read_yaml(source)
     bus_data = section(doc, "bus", source=source)
     if args.bus is not None:
         bus_data["interface"] = args.bus
