@@ -6,7 +6,6 @@ inside; drive units appear only in the codecs under :mod:`drivers`.
 """
 
 
-
 def _installed_version() -> str:
     """The version setuptools-scm derived from the git tag when this copy was built or installed.
 
@@ -18,10 +17,11 @@ def _installed_version() -> str:
 
         return str(version)
     except ImportError:
-        from importlib.metadata import PackageNotFoundError, version
+        from importlib.metadata import PackageNotFoundError
+        from importlib.metadata import version as dist_version
 
         try:
-            return version("rehab-hil")
+            return dist_version("rehab-hil")
         except PackageNotFoundError:
             return "0.0.0+unknown"
 

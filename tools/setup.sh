@@ -6,10 +6,16 @@
 #  - a virtual environment in .venv with the locked dependencies (requirements/lock.txt) and the
 #    project, editable.
 # Re-running it is cheap: it installs only what is missing.
+#
+#   tools/setup.sh            the full test machine (root for apt; tools/test.sh calls this)
+#   tools/setup.sh --python   only the virtual environment: no apt, no root (tools/demo.sh calls this)
 set -euo pipefail
 cd "$(dirname "$0")/.."
+python_only=0
+[ "${1:-}" = "--python" ] && python_only=1
 
 need_apt=()
+if [ $python_only = 0 ]; then
 command -v linux.uml >/dev/null 2>&1 || need_apt+=(user-mode-linux)
 command -v insmod >/dev/null 2>&1 || need_apt+=(kmod)
 command -v ip >/dev/null 2>&1 || need_apt+=(iproute2)
@@ -40,6 +46,7 @@ if ! python3 -c 'import socket; socket.socket(socket.AF_CAN, socket.SOCK_RAW, so
     tools/uml-vcan.sh --install-kernel || echo "setup: could not install a bootable UML kernel; the SocketCAN tests will fail" >&2
   fi
 fi
+fi  # python_only
 
 PY=${PYTHON:-python3}
 if [ ! -x .venv/bin/python ]; then

@@ -10,8 +10,14 @@
 # Either stage collecting no test (pytest exit 5) is a failure, as is any failed test.
 set -uo pipefail
 cd "$(dirname "$0")/.."
-tools/setup.sh || exit 1
-PY=.venv/bin/python
+# REHAB_HIL_PYTHON: run the suite with another interpreter's packages (tools/check-latest.sh);
+# the default is the locked .venv that tools/setup.sh makes.
+if [ -n "${REHAB_HIL_PYTHON:-}" ]; then
+  PY=$REHAB_HIL_PYTHON
+else
+  tools/setup.sh || exit 1
+  PY=.venv/bin/python
+fi
 status=0
 
 run_stage() {  # name, command...

@@ -72,6 +72,9 @@ def run(args: argparse.Namespace) -> int:
             os.nice(nice)
         except OSError as err:  # not fatal: say so once
             print(f"hil dashboard: cannot lower its priority ({err}); continuing", file=sys.stderr)
+    from hil.extras import require  # noqa: PLC0415
+
+    require("textual")  # before the terminal check: a missing extra is the first thing to fix
     if not sys.stdout.isatty():
         raise ConfigError("the dashboard needs a terminal (stdout is not a TTY)", key="stdout")
     from hil.dashboard.app import DashboardApp  # noqa: PLC0415

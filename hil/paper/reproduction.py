@@ -268,7 +268,8 @@ class Reproduction:
             p = out / name
             tmp = p.with_suffix(".json.tmp")
             tmp.write_text(
-                json.dumps(doc, indent=2, allow_nan=False, default=_json_default) + "\n", encoding="utf-8"
+                json.dumps(_nan_to_null(doc), indent=2, allow_nan=False, default=_json_default) + "\n",
+                encoding="utf-8",
             )
             tmp.replace(p)
             paths.append(p)
@@ -306,7 +307,7 @@ class Reproduction:
                     f"{t['g_h_iqr']:.2e}",
                     t2,
                     f"{t['t_stepinfo_s_mean']:.3f}" if t["t_stepinfo_s_mean"] is not None else "-",
-                    " / ".join(f"{v:.2f}" for v in t["max_err_pct_after"].values()),
+                    " / ".join("-" if v is None else f"{v:.2f}" for v in t["max_err_pct_after"].values()),
                 ]
             )
             if name in PAPER_TABLE_III:
@@ -372,6 +373,17 @@ def _finite_mean(xs: Sequence[float]) -> float | None:
     if len(vals) != len(xs) or not vals:
         return None
     return float(np.mean(vals))
+
+
+def _nan_to_null(o: Any) -> Any:
+    """JSON has no NaN: a figure a short run could not compute (nothing converged) is null."""
+    if isinstance(o, float | np.floating) and not math.isfinite(float(o)):
+        return None
+    if isinstance(o, dict):
+        return {k: _nan_to_null(v) for k, v in o.items()}
+    if isinstance(o, list | tuple):
+        return [_nan_to_null(v) for v in o]
+    return o
 
 
 def _json_default(o: Any) -> Any:

@@ -141,12 +141,9 @@ class FoxgloveBridge:
 
     def start(self) -> int:
         """Start the WebSocket server. Returns the port it listens on."""
-        try:
-            import foxglove
-        except ImportError:
-            raise NotAvailableError(
-                "the Foxglove bridge needs foxglove-sdk (pip install foxglove-sdk)"
-            ) from None
+        from hil.extras import require
+
+        foxglove = require("foxglove")
         ctx = self._context = (
             foxglove.Context()
         )  # kept: a dropped context unbinds the channels from the server

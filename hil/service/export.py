@@ -242,10 +242,9 @@ def to_arrow(s: Session, start: int = 0, stop: int | None = None, *, session_col
     Raises:
         NotAvailableError: pyarrow is not installed.
     """
-    try:
-        import pyarrow as pa
-    except ImportError:
-        raise NotAvailableError("exporting needs pyarrow (pip install pyarrow)") from None
+    from hil.extras import require
+
+    pa = require("pyarrow")
     rec = s.records[start:stop]
     n = len(rec)
     cols: list[Any] = []
@@ -415,10 +414,9 @@ def write_mcap(s: Session, path: Path, progress: Progress | None = None, block: 
     Raises:
         NotAvailableError: The ``mcap`` package is not installed.
     """
-    try:
-        from mcap.writer import Writer
-    except ImportError:
-        raise NotAvailableError("MCAP export needs the mcap package (pip install mcap)") from None
+    from hil.extras import require
+
+    Writer = require("mcap.writer").Writer
     layout, est = _channel_layout(s)
     names = state_names(s)
     rec = s.records
