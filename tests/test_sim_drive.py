@@ -403,6 +403,7 @@ def test_canopen_basenode402_brings_it_to_operation_enabled(sim_factory, virtual
 # ---------------------------------------------------------------------------------------------
 # heartbeat consumer, faults, garbage
 # ---------------------------------------------------------------------------------------------
+@pytest.mark.realtime  # a 50 ms consumer heartbeat on the wall clock: a busy worker beside it trips it early
 @pytest.mark.parametrize(
     "option, state, code",
     [
