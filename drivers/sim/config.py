@@ -23,6 +23,9 @@ Schema (every key optional; defaults shown)::
         j_h_kgm2: 0.0325           # (nothing attached: J_H = 0, m_H g r_H = 0), as for hil calibrate
         g_h_nm: 2.6736
         label: ...
+        strength: 0.0              # ... and what the patient does (drivers/sim/patient.py,
+                                   # docs/sim-patient.md): voluntary torque, fatigue, spasticity,
+                                   # spasms, tremor; the default is passive (no torque)
       gear_ratio: 13.0             # motor turns per joint turn (0x3003:01/02; generic: 0x6091)
       encoder_counts_per_rev: 3200 # motor increments per turn after quadrature (0x3000:05; generic: 0x608F)
       drive_k_t_nm_per_a: null     # the drive's own motor torque constant 0x3001:05 (Nm/A, motor
@@ -66,6 +69,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
+from drivers.sim.patient import PASSIVE_PATIENT, PatientModelConfig, split_patient_mapping
 from hil.core import validate as v
 from hil.core.params import PAPER_PATIENT, PAPER_ROBOT, PatientParams, RobotParams
 from hil.core.validate import dataclass_from_mapping
@@ -155,6 +159,8 @@ class SimDriveConfig:
     holding_brake_torque_nm: float | None = None
     seed: int = 1
     faults: SimFaultConfig = field(default_factory=SimFaultConfig)
+    patient_model: PatientModelConfig = PASSIVE_PATIENT
+    """What the patient does: the keys of ``sim.patient`` other than the forearm's (not a YAML key)."""
 
     def __post_init__(self) -> None:
         v.integer("sim.node_id", self.node_id, 1, 127)
@@ -221,6 +227,8 @@ class SimDriveConfig:
         v.integer("sim.seed", self.seed, 0, 2**63 - 1)
         if not isinstance(self.faults, SimFaultConfig):
             raise ConfigError("must be a faults mapping", key="sim.faults")
+        if not isinstance(self.patient_model, PatientModelConfig):
+            raise ConfigError("must be a patient mapping", key="sim.patient")
 
     # -- derived ---------------------------------------------------------------------------
     @property
@@ -250,6 +258,8 @@ class SimDriveConfig:
         if not isinstance(data, Mapping):
             raise ConfigError(f"expected a mapping, got {type(data).__name__}", key="sim", source=source)
         values = dict(data)
+        if "patient_model" in values:  # set through sim.patient, never on its own
+            raise ConfigError("unknown key(s) ['patient_model']", key="sim", source=source)
         try:
             if "robot" in values:
                 values["robot"] = RobotParams.from_mapping(
@@ -259,9 +269,11 @@ class SimDriveConfig:
                 if values["patient"] is None:  # null: nothing attached (not the default patient)
                     values["patient"] = NO_PATIENT
                 else:
-                    values["patient"] = PatientParams.from_mapping(
-                        values["patient"], key="sim.patient", source=source
-                    )
+                    body = values["patient"]
+                    if isinstance(body, Mapping):
+                        body, model = split_patient_mapping(body)
+                        values["patient_model"] = PatientModelConfig.from_mapping(model, source=source)
+                    values["patient"] = PatientParams.from_mapping(body, key="sim.patient", source=source)
         except ConfigError as err:  # hil.core.params names its keys "robot.x": say where they are
             key = err.key if err.key is None or err.key.startswith("sim.") else f"sim.{err.key}"
             raise ConfigError(

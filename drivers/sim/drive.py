@@ -88,7 +88,8 @@ composition, the receive loop and the transmit path):
 - :mod:`.pdo`: the PDO engine (mapping, SYNC, TPDOs, RPDOs);
 - :mod:`.cia402`: the CiA 402 power state machine, quick stop, faults, statusword;
 - :mod:`.physics`: the current loop, the stop ramps, the holding brake and the plant;
-- :mod:`.faults`: fault injection and the simulator-only objects 0x5F00..0x5F02.
+- :mod:`.faults`: fault injection and the simulator-only objects 0x5F00..0x5F02;
+- :mod:`.patient`: the simulated patient and obstacle (their torque on the joint).
 """
 
 from __future__ import annotations
@@ -115,6 +116,7 @@ from drivers.sim.cia402 import MODE_CST, Cia402Device
 from drivers.sim.config import SimDriveConfig
 from drivers.sim.nmt import NMT_TABLE, NmtServices
 from drivers.sim.od import DCF_PATH, ObjectDictionary
+from drivers.sim.patient import SimPatient
 from drivers.sim.pdo import PdoEngine, _Rpdo, _Tpdo
 from drivers.sim.physics import DrivePhysics
 from hil.core.plant import ElbowPlant
@@ -218,6 +220,8 @@ class SimDrive(ObjectDictionary, NmtServices, PdoEngine, Cia402Device, DrivePhys
         plant: The physics (:class:`hil.core.plant.ElbowPlant`), readable for in-process tests.
         counters: :class:`SimCounters`.
         faults: :class:`drivers.sim.faults.FaultInjector` (the in-process test API).
+        patient: :class:`drivers.sim.patient.SimPatient`, the simulated patient and obstacle
+            (``sim.patient``, 0x5F00:07..09); its torque is the truth 0x5F02:08.
 
     Raises:
         InitializationError: The DCF cannot be loaded.
@@ -247,6 +251,14 @@ class SimDrive(ObjectDictionary, NmtServices, PdoEngine, Cia402Device, DrivePhys
             substeps=sim_config.substeps,
             theta_min_rad=sim_config.theta_min_rad,
             theta_max_rad=sim_config.theta_max_rad,
+        )
+        model = sim_config.patient_model
+        self.patient = SimPatient(
+            model,
+            sim_config.patient,
+            j_total_kgm2=self.plant.j_total_kgm2,
+            period_s=sim_config.period_s,
+            seed=sim_config.seed if model.seed is None else model.seed,
         )
         self._spec = PROFILES[sim_config.profile]
         dcf = sim_config.dcf_path or str(self._spec.default_dcf)
@@ -570,6 +582,12 @@ class SimDrive(ObjectDictionary, NmtServices, PdoEngine, Cia402Device, DrivePhys
     def current_a(self) -> float:
         """Motor current applied in the last physics step (A)."""
         return self._current_a
+
+    @property
+    def patient_torque_nm(self) -> float:
+        """The patient's torque applied in the last physics step (Nm, + = flexion; 0x5F02:08):
+        the simulated patient's own, the wall's and the injected torque (0x5F00:07) together."""
+        return self.patient.total_nm
 
     def inject_fault(self, code: int) -> None:
         """Raise fault ``code`` at the next physics step (same as SDO 0x5F00:06)."""

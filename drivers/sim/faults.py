@@ -19,6 +19,12 @@ Object     Sub  Type    Meaning
 \           06  u16     raise a fault with this error code now: 0x2310 overcurrent, 0x7320
                         position sensor (encoder) fault, or any other code (generic device
                         fault). Reads back the last code raised this way.
+\           07  i32     external joint torque, mNm (+ = flexion), held until rewritten (0 = none);
+                        |value| <= 50000. Added to the simulated patient's own torque.
+\           08  i32     wall angle, mrad (|value| <= 6300): the wall blocks flexion beyond it
+\           09  u32     wall stiffness, mNm/rad (<= 2000000; 0 = no wall): when theta > the wall
+                        angle the joint gets -stiffness x (theta - angle); nothing below it.
+                        (drivers/sim/patient.py, docs/sim-patient.md)
 0x5F01          RECORD  **Simulator counters** (ro, u32)
 \           01          frames received
 \           02          frames ignored (not for this node, own echoes excluded; error/remote frames)
@@ -38,6 +44,15 @@ Object     Sub  Type    Meaning
 \           05          simulated time (s)
 \           06          motor current, true (A)
 \           07          the forearm's reaction torque J_H ddtheta + m_H g r_H cos theta (Nm)
+                        (passive part only: what the RTOB observes is 07 - 08)
+\           08          patient torque: the total external torque on the joint from the
+                        patient, the wall and 0x5F00:07 (Nm, + = flexion)
+\           09          the simulated patient's own torque: voluntary + spasticity + spasm +
+                        tremor (Nm, + = flexion)
+\           0A          the wall's torque (Nm, <= 0)
+\           0B          the patient's voluntary torque (Nm)
+\           0C          the patient's maximum voluntary torque now: strength x fatigue x
+                        m_H g r_H (Nm)
 =========  ===  ======  ===========================================================================
 
 Every fault produces what an EPOS4 produces: an EMCY with the error code and the error register
@@ -89,6 +104,9 @@ FAULT_FIELDS: Final = (
     (4, "TPDO delay us", cod.UNSIGNED32),
     (5, "silent for ms", cod.UNSIGNED32),
     (6, "raise fault code", cod.UNSIGNED16),
+    (7, "external torque mNm", cod.INTEGER32),
+    (8, "wall angle mrad", cod.INTEGER32),
+    (9, "wall stiffness mNm/rad", cod.UNSIGNED32),
 )
 COUNTER_FIELDS: Final = (
     (1, "rx frames"),
@@ -110,7 +128,19 @@ TRUTH_FIELDS: Final = (
     (5, "simulated time s"),
     (6, "current true A"),
     (7, "reaction torque Nm"),
+    (8, "patient torque Nm"),
+    (9, "patient model torque Nm"),
+    (10, "wall torque Nm"),
+    (11, "voluntary torque Nm"),
+    (12, "max voluntary torque Nm"),
 )
+
+MAX_EXTERNAL_TORQUE_MNM: Final = 50_000
+"""0x5F00:07 limit (|mNm|)."""
+MAX_WALL_ANGLE_MRAD: Final = 6_300
+"""0x5F00:08 limit (|mrad|)."""
+MAX_WALL_STIFFNESS_MNM_PER_RAD: Final = 2_000_000
+"""0x5F00:09 limit (mNm/rad): 2000 Nm/rad keeps the wall stable at the 1 ms physics step."""
 
 
 def _record(index: int, name: str, fields: tuple, access: str, data_type: int | None = None) -> cod.ODRecord:
@@ -257,4 +287,7 @@ __all__ = [
     "FAULT_GENERIC",
     "SILENT_FOREVER_MS",
     "ERROR_REGISTER_FOR",
+    "MAX_EXTERNAL_TORQUE_MNM",
+    "MAX_WALL_ANGLE_MRAD",
+    "MAX_WALL_STIFFNESS_MNM_PER_RAD",
 ]

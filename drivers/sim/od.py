@@ -256,6 +256,11 @@ class ObjectDictionary:
                 p.t_s,
                 self._current_a,
                 p.reaction_torque_nm(),
+                self.patient.total_nm,
+                self.patient.model_nm,
+                self.patient.wall_nm,
+                self.patient.voluntary_nm,
+                self.patient.max_voluntary_nm,
             )[subindex - 1]
         if index == 0x3158 and subindex == 3:
             return int(self.brake_engaged)
@@ -268,6 +273,9 @@ class ObjectDictionary:
                 round(f.delay_tpdo_s * 1e6),
                 f.silent_ms,
                 f.last_injected_fault,
+                round(self.patient.injected_nm * 1e3),
+                round(self.patient.wall_rad * 1e3),
+                round(self.patient.wall_stiffness_nm_per_rad * 1e3),
             )[subindex - 1]
         if index in _DYNAMIC_INDICES:
             self._refresh_sample()
@@ -370,6 +378,18 @@ class ObjectDictionary:
                 # no physics step may come (no SYNC): raise it now, as the EPOS4 would
                 code, f.pending_fault = f.pending_fault, 0
                 self._raise_fault(code, immediate=code in (F.FAULT_OVERCURRENT, F.FAULT_ENCODER))
+        elif subindex == 7:
+            if abs(value) > F.MAX_EXTERNAL_TORQUE_MNM:
+                raise SdoAbortedError(ABORT_VALUE_TOO_HIGH if value > 0 else ABORT_VALUE_TOO_LOW)
+            self.patient.set_injected_torque_nm(value * 1e-3)
+        elif subindex == 8:
+            if abs(value) > F.MAX_WALL_ANGLE_MRAD:
+                raise SdoAbortedError(ABORT_VALUE_TOO_HIGH if value > 0 else ABORT_VALUE_TOO_LOW)
+            self.patient.set_wall(value * 1e-3, self.patient.wall_stiffness_nm_per_rad)
+        elif subindex == 9:
+            if value > F.MAX_WALL_STIFFNESS_MNM_PER_RAD:
+                raise SdoAbortedError(ABORT_VALUE_TOO_HIGH)
+            self.patient.set_wall(self.patient.wall_rad, value * 1e-3)
 
 
 SdoWriteHandler = Callable[[ObjectDictionary, int, int, int], None]

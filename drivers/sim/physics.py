@@ -9,6 +9,9 @@
   true plant inertia (25 Hz), bumpless from the torque being applied.
 - **Holding brake**: engaged whenever the power stage is off, it grips after the fall time
   0x3158:02, then acts as a friction torque of up to ``holding_brake_torque_nm`` at the joint.
+- **Patient**: the simulated patient's torque (:mod:`.patient`: voluntary, spasticity, spasm,
+  tremor, the wall and the torque injected by 0x5F00:07) is applied to the joint every step
+  beside the motor's; the brake holds against both. A passive patient adds exactly 0.0.
 - **Time**: in real time the physics advances on absolute deadlines of the monotonic clock,
   catching up by up to :data:`MAX_CATCH_UP_STEPS` steps (the rest counted as late).
 
@@ -83,13 +86,14 @@ class DrivePhysics:
         self._current_demand_a = demand
         self._current_a = current
         motor_nm = plant.robot.k_t_nm_per_a * current
+        patient_nm = self.patient.step(plant.t_s, plant.theta_rad, plant.dtheta_rad_s)
         if self._brake_nm > 0.0 and not self._sm.power_stage_on:
             self._brake_off_s += dt
             if self._brake_off_s >= self._brake_fall_s:
-                motor_nm += self._brake_torque(motor_nm, dt)
+                motor_nm += self._brake_torque(motor_nm + patient_nm, dt)
         else:
             self._brake_off_s = 0.0
-        plant.step(motor_nm, dt)
+        plant.step(motor_nm, dt, patient_nm)
         if (
             self._tpdos
             and self._nmt is NmtState.OPERATIONAL
@@ -152,6 +156,8 @@ class DrivePhysics:
 
     def _brake_torque(self, motor_nm: float, dt: float) -> float:
         """The closed holding brake's torque at the joint (Nm): a friction of up to its rating.
+
+        ``motor_nm`` is every torque on the joint but gravity and the brake's (motor + patient).
 
         If the brake can stop the joint within this step (and hold it against the load), the
         joint is locked: its velocity is zeroed and the brake cancels the load exactly, so the
