@@ -38,6 +38,10 @@ CASES = [
     (0x1800, 1, 0x2000_0181 | 0x8000_0000, INVALID, 0xC000_0181),  # no 29-bit COB-ID
     (F.OBJ_FAULTS, 1, 1001, TOO_HIGH, 0),  # drop TPDO per-mille <= 1000
     (F.OBJ_FAULTS, 4, 1_000_001, TOO_HIGH, 0),  # TPDO delay <= 1 s (us)
+    (F.OBJ_FAULTS, 7, 50_001, TOO_HIGH, 1500),  # external torque |mNm| <= 50000
+    (F.OBJ_FAULTS, 7, -50_001, TOO_LOW, -1500),
+    (F.OBJ_FAULTS, 8, 6_301, TOO_HIGH, -200),  # wall angle |mrad| <= 6300
+    (F.OBJ_FAULTS, 9, 2_000_001, TOO_HIGH, 100_000),  # wall stiffness mNm/rad <= 2000000
 ]
 
 
@@ -87,6 +91,14 @@ def test_accepted_writes_reach_what_the_drive_caches(sim_factory, virtual_channe
     assert d._od_int(0x3001, 4) == 0
     _write(h, F.OBJ_FAULTS, 1, 1000)
     assert d.faults.drop_tpdo_permille == 1000
+    _write(h, F.OBJ_FAULTS, 7, -1500)
+    _write(h, F.OBJ_FAULTS, 8, 450)
+    _write(h, F.OBJ_FAULTS, 9, 80_000)
+    assert (d.patient.injected_nm, d.patient.wall_rad, d.patient.wall_stiffness_nm_per_rad) == (
+        -1.5,
+        0.45,
+        80.0,
+    )
 
 
 def test_writing_zero_clears_the_error_history(sim_factory, virtual_channel):

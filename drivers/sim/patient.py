@@ -549,8 +549,12 @@ class SimPatient:
                 s = math.sin(phase)
                 ff = -self._j * a * w * w * s
                 phase_d = phase - w * self._delay_n * self.period_s
-                e = it.centre_rad + a * math.sin(phase_d) - theta_d
-                de = a * w * math.cos(phase_d) - dtheta_d
+                if phase_d >= 0.0:
+                    e = it.centre_rad + a * math.sin(phase_d) - theta_d
+                    de = a * w * math.cos(phase_d) - dtheta_d
+                else:  # what the patient perceived before the start: the target at rest at the centre
+                    e = it.centre_rad - theta_d
+                    de = -dtheta_d
                 integral = self._integral + self._ki * e * self.period_s
                 if integral > tau_max:
                     integral = tau_max
