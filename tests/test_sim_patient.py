@@ -140,9 +140,7 @@ def test_feed_forward_and_adaptation():
     flat = patient(strength=5.0, adaptation_time_s=None, intent={"amplitude_rad": 0.0, "centre_rad": 0.1})
     g, f = drive_open_loop(grow, 2.0), drive_open_loop(flat, 2.0)
     kp = J_T * math.pi**2
-    assert f[-1] == pytest.approx(kp * 0.1) and g[-1] == pytest.approx(
-        kp * 0.1 * (1 + 1.999 / 0.5), rel=0.01
-    )
+    assert f[-1] == pytest.approx(kp * 0.1) and g[-1] == pytest.approx(kp * 0.1 * (1 + 1.999 / 0.5), rel=0.01)
 
 
 def test_fatigue_and_training_over_repetitions():
@@ -194,6 +192,20 @@ def test_spasms_by_time_and_by_angle_with_their_profile():
     assert at(1.05) == 8.0 and at(1.15) == pytest.approx(4.0, abs=0.01) and at(1.201) == 0.0
     assert p.spasm_onsets_s[0] == pytest.approx(0.5) and p.spasm_onsets_s[1] == pytest.approx(2.0, abs=2 * DT)
     assert at(2.1) == -4.0 and at(2.4) == 0.0 and len(p.spasm_onsets_s) == 2
+
+
+def test_a_spasm_at_an_angle_waits_for_its_direction_of_crossing():
+    p = patient(
+        spasms=[
+            {"at_rad": 0.3, "crossing": "extension", "torque_nm": 1.0, "hold_s": 0.05, "fall_s": 0.0},
+            {"at_rad": 0.5, "crossing": "flexion", "torque_nm": 2.0, "hold_s": 0.05, "fall_s": 0.0},
+        ]
+    )
+    # 0.5 rad is crossed going up at t = 1/6 and down at 5/6; 0.3 rad going down at t = 1
+    torques = drive_open_loop(p, 2.0, theta=lambda t: 0.3 + 0.4 * math.sin(math.pi * t))
+    assert p.spasm_onsets_s == [pytest.approx(1 / 6, abs=2 * DT), pytest.approx(1.0, abs=2 * DT)]
+    assert torques[round(0.19 / DT)] == 2.0 and torques[round(1.02 / DT)] == 1.0
+    assert sum(1 for tq in torques if tq) == pytest.approx(100, abs=2)
 
 
 def test_random_spasms_follow_the_rate_and_the_seed():

@@ -146,18 +146,23 @@ def _check_profile(key: str, rise_s: float, hold_s: float, fall_s: float) -> Non
     v.in_range(f"{key}.fall_s", fall_s, 0.0, 60.0, unit="s")
 
 
+CROSSINGS: Final = ("either", "flexion", "extension")
+
+
 @dataclass(frozen=True, slots=True)
 class SpasmConfig:
     """One item of ``sim.patient.spasms``: a sudden torque (+ flexor, - extensor) with a trapezoid profile.
 
     It starts at simulated time ``at_s``, or when the joint first crosses ``at_rad`` (after
-    ``at_s`` if both are given); at least one of them is required. A ramp of 20 Nm/s to 8 Nm is
-    ``torque_nm: 8, rise_s: 0.4``; a step is ``rise_s: 0``.
+    ``at_s`` if both are given) in the direction ``crossing`` (``either``, ``flexion``: moving
+    up through it, ``extension``: moving down); at least one of ``at_s``, ``at_rad`` is
+    required. A ramp of 20 Nm/s to 8 Nm is ``torque_nm: 8, rise_s: 0.4``; a step is ``rise_s: 0``.
     """
 
     torque_nm: float = 4.0
     at_s: float | None = None
     at_rad: float | None = None
+    crossing: str = "either"
     rise_s: float = 0.0
     hold_s: float = 1.0
     fall_s: float = 0.1
@@ -173,6 +178,7 @@ class SpasmConfig:
             v.in_range(f"{key}.at_s", self.at_s, 0.0, 1e6, unit="s")
         if self.at_rad is not None:
             v.in_range(f"{key}.at_rad", self.at_rad, -6.3, 6.3, unit="rad")
+        v.one_of(f"{key}.crossing", self.crossing, CROSSINGS)
         _check_profile(key, self.rise_s, self.hold_s, self.fall_s)
 
 
@@ -588,7 +594,13 @@ class SimPatient:
             if self._spasm_armed[j]:
                 due = sc.at_s is None or t_s >= sc.at_s
                 if due and sc.at_rad is not None:
-                    due = last == last and (last - sc.at_rad) * (theta - sc.at_rad) <= 0.0 and last != theta
+                    at = sc.at_rad
+                    if sc.crossing == "flexion":
+                        due = last < at <= theta
+                    elif sc.crossing == "extension":
+                        due = last > at >= theta
+                    else:
+                        due = last < at <= theta or last > at >= theta
                 if due:
                     self._spasm_armed[j] = False
                     self._spasm_onset[j] = t_s
