@@ -197,14 +197,14 @@ def test_spasms_by_time_and_by_angle_with_their_profile():
 def test_a_spasm_at_an_angle_waits_for_its_direction_of_crossing():
     p = patient(
         spasms=[
-            {"at_rad": 0.3, "crossing": "extension", "torque_nm": 1.0, "hold_s": 0.05, "fall_s": 0.0},
-            {"at_rad": 0.5, "crossing": "flexion", "torque_nm": 2.0, "hold_s": 0.05, "fall_s": 0.0},
+            {"at_rad": 0.5, "crossing": "extension", "torque_nm": 1.0, "hold_s": 0.05, "fall_s": 0.0},
+            {"at_rad": 0.3, "crossing": "flexion", "torque_nm": 2.0, "hold_s": 0.05, "fall_s": 0.0},
         ]
     )
-    # 0.5 rad is crossed going up at t = 1/6 and down at 5/6; 0.3 rad going down at t = 1
-    torques = drive_open_loop(p, 2.0, theta=lambda t: 0.3 + 0.4 * math.sin(math.pi * t))
-    assert p.spasm_onsets_s == [pytest.approx(1 / 6, abs=2 * DT), pytest.approx(1.0, abs=2 * DT)]
-    assert torques[round(0.19 / DT)] == 2.0 and torques[round(1.02 / DT)] == 1.0
+    # 0.5 rad is crossed going up at t = 1/6, down at 5/6; 0.3 rad going down at t = 1, up at 2
+    torques = drive_open_loop(p, 2.5, theta=lambda t: 0.3 + 0.4 * math.sin(math.pi * t))
+    assert p.spasm_onsets_s == [pytest.approx(5 / 6, abs=2 * DT), pytest.approx(2.0, abs=2 * DT)]
+    assert torques[round(0.86 / DT)] == 1.0 and torques[round(2.02 / DT)] == 2.0
     assert sum(1 for tq in torques if tq) == pytest.approx(100, abs=2)
 
 

@@ -378,18 +378,24 @@ class ObjectDictionary:
                 # no physics step may come (no SYNC): raise it now, as the EPOS4 would
                 code, f.pending_fault = f.pending_fault, 0
                 self._raise_fault(code, immediate=code in (F.FAULT_OVERCURRENT, F.FAULT_ENCODER))
-        elif subindex == 7:
+        else:
+            self._write_interaction(subindex, value)
+
+    def _write_interaction(self, subindex: int, value: int) -> None:
+        """0x5F00:07..09, the torque and the wall the simulated patient's surroundings apply."""
+        p = self.patient
+        if subindex == 7:
             if abs(value) > F.MAX_EXTERNAL_TORQUE_MNM:
                 raise SdoAbortedError(ABORT_VALUE_TOO_HIGH if value > 0 else ABORT_VALUE_TOO_LOW)
-            self.patient.set_injected_torque_nm(value * 1e-3)
+            p.set_injected_torque_nm(value * 1e-3)
         elif subindex == 8:
             if abs(value) > F.MAX_WALL_ANGLE_MRAD:
                 raise SdoAbortedError(ABORT_VALUE_TOO_HIGH if value > 0 else ABORT_VALUE_TOO_LOW)
-            self.patient.set_wall(value * 1e-3, self.patient.wall_stiffness_nm_per_rad)
+            p.set_wall(value * 1e-3, p.wall_stiffness_nm_per_rad)
         elif subindex == 9:
             if value > F.MAX_WALL_STIFFNESS_MNM_PER_RAD:
                 raise SdoAbortedError(ABORT_VALUE_TOO_HIGH)
-            self.patient.set_wall(self.patient.wall_rad, value * 1e-3)
+            p.set_wall(p.wall_rad, value * 1e-3)
 
 
 SdoWriteHandler = Callable[[ObjectDictionary, int, int, int], None]

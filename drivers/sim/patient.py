@@ -216,6 +216,16 @@ class TremorConfig:
         v.in_range("sim.patient.tremor.frequency_hz", self.frequency_hz, 0.5, 30.0, unit="Hz")
 
 
+_PARTS: Final[tuple[tuple[str, type], ...]] = (
+    ("intent", IntentConfig),
+    ("fatigue", FatigueConfig),
+    ("spasticity", SpasticityConfig),
+    ("random_spasms", RandomSpasmConfig),
+    ("tremor", TremorConfig),
+)
+"""The nested mappings of ``sim.patient`` and their types."""
+
+
 @dataclass(frozen=True, slots=True)
 class PatientModelConfig:
     """What the simulated patient does: the keys of ``sim.patient`` besides j_h_kgm2, g_h_nm, label.
@@ -248,13 +258,10 @@ class PatientModelConfig:
         v.in_range("sim.patient.damping_ratio", self.damping_ratio, 0.1, 5.0)
         if self.adaptation_time_s is not None:
             v.in_range("sim.patient.adaptation_time_s", self.adaptation_time_s, 0.05, 1000.0, unit="s")
-        for name, typ in (
-            ("intent", IntentConfig),
-            ("fatigue", FatigueConfig),
-            ("spasticity", SpasticityConfig),
-            ("random_spasms", RandomSpasmConfig),
-            ("tremor", TremorConfig),
-        ):
+        self._check_parts()
+
+    def _check_parts(self) -> None:
+        for name, typ in _PARTS:
             if not isinstance(getattr(self, name), typ):
                 raise ConfigError("must be a mapping", key=f"sim.patient.{name}")
         if not isinstance(self.spasms, tuple) or not all(isinstance(s, SpasmConfig) for s in self.spasms):
@@ -280,13 +287,7 @@ class PatientModelConfig:
                 f"expected a mapping, got {type(data).__name__}", key="sim.patient", source=source
             )
         values = dict(data)
-        for name, typ in (
-            ("intent", IntentConfig),
-            ("fatigue", FatigueConfig),
-            ("spasticity", SpasticityConfig),
-            ("random_spasms", RandomSpasmConfig),
-            ("tremor", TremorConfig),
-        ):
+        for name, typ in _PARTS:
             if name in values:
                 values[name] = dataclass_from_mapping(typ, values[name] or {}, f"sim.patient.{name}", source)
         if "spasms" in values:
@@ -519,8 +520,21 @@ class SimPatient:
         return total
 
     def _model_step(self, t_s: float, theta: float, dtheta: float) -> float:
-        cfg = self.config
-        # the delay lines: the state of delay_n / reflex_n periods ago
+        i = self._record(theta, dtheta)
+        vol = self._voluntary(t_s, i)
+        spastic = self._spasticity(i) if self._spastic else 0.0
+        spasm = self._listed_spasms(t_s, theta) + self._random_spasm(t_s)
+        self._last_theta = theta
+        amp = self.config.tremor.amplitude_nm
+        tremor = amp * math.sin(self._tremor_w * t_s + self._tremor_phase) if amp > 0.0 else 0.0
+        self.voluntary_nm = vol
+        self.spasticity_nm = spastic
+        self.spasm_nm = spasm
+        self.tremor_nm = tremor
+        return vol + spastic + spasm + tremor
+
+    def _record(self, theta: float, dtheta: float) -> int:
+        """Push the state into the delay lines (the first push fills them); the newest index."""
         line_th = self._theta_line
         line_w = self._dtheta_line
         n = len(line_th)
@@ -535,110 +549,98 @@ class SimPatient:
             line_th[i] = theta
             line_w[i] = dtheta
         self._line_i = i
-        d = (i - self._delay_n) % n
-        theta_d = line_th[d]
-        dtheta_d = line_w[d]
-        # voluntary
-        vol = 0.0
-        it = cfg.intent
+        return i
+
+    def _voluntary(self, t_s: float, i: int) -> float:
+        """The voluntary torque: feed-forward + delayed PD + adaptation, saturated at tau_max."""
+        it = self.config.intent
         since = t_s - self.intent_start_s
-        if since >= 0.0:
-            reps = int(since / it.period_s)
-            if reps != self._rep_cached:
-                self._update_strength(reps)
-                self.repetitions_done = reps
-            tau_max = self.max_voluntary_nm
-            if tau_max > 0.0 and (it.repetitions is None or reps < it.repetitions):
-                a = it.amplitude_rad
-                w = self._w
-                phase = w * since
-                s = math.sin(phase)
-                ff = -self._j * a * w * w * s
-                phase_d = phase - w * self._delay_n * self.period_s
-                if phase_d >= 0.0:
-                    e = it.centre_rad + a * math.sin(phase_d) - theta_d
-                    de = a * w * math.cos(phase_d) - dtheta_d
-                else:  # what the patient perceived before the start: the target at rest at the centre
-                    e = it.centre_rad - theta_d
-                    de = -dtheta_d
-                integral = self._integral + self._ki * e * self.period_s
-                if integral > tau_max:
-                    integral = tau_max
-                elif integral < -tau_max:
-                    integral = -tau_max
-                self._integral = integral
-                vol = ff + self._kp * e + self._kd * de + integral
-                if vol > tau_max:
-                    vol = tau_max
-                elif vol < -tau_max:
-                    vol = -tau_max
-            else:
-                self._integral = 0.0
-        self.voluntary_nm = vol
-        # spasticity
-        spastic = 0.0
-        if self._spastic:
-            sp = cfg.spasticity
-            catch = sp.catch_velocity_rad_s
-            assert catch is not None
-            w_r = line_w[(i - self._reflex_n) % n]
-            if sp.muscles != "extensors" and -w_r > catch:  # flexors stretched: the elbow extends
-                spastic += min(sp.gain_nms_per_rad * (-w_r - catch), sp.max_nm)
-            if sp.muscles != "flexors" and w_r > catch:  # extensors stretched: the elbow flexes
-                spastic -= min(sp.gain_nms_per_rad * (w_r - catch), sp.max_nm)
-        self.spasticity_nm = spastic
-        # spasms
-        spasm = 0.0
-        last = self._last_theta
-        for j, sc in enumerate(cfg.spasms):
-            if self._spasm_armed[j]:
-                due = sc.at_s is None or t_s >= sc.at_s
-                if due and sc.at_rad is not None:
-                    at = sc.at_rad
-                    if sc.crossing == "flexion":
-                        due = last < at <= theta
-                    elif sc.crossing == "extension":
-                        due = last > at >= theta
-                    else:
-                        due = last < at <= theta or last > at >= theta
-                if due:
-                    self._spasm_armed[j] = False
-                    self._spasm_onset[j] = t_s
-                    self.spasm_onsets_s.append(t_s)  # hot: ok once per spasm
-            onset = self._spasm_onset[j]
-            if onset == onset:
+        if since < 0.0:
+            return 0.0
+        reps = int(since / it.period_s)
+        if reps != self._rep_cached:
+            self._update_strength(reps)
+            self.repetitions_done = reps
+        tau_max = self.max_voluntary_nm
+        if tau_max <= 0.0 or (it.repetitions is not None and reps >= it.repetitions):
+            self._integral = 0.0
+            return 0.0
+        d = (i - self._delay_n) % len(self._theta_line)
+        theta_d = self._theta_line[d]
+        dtheta_d = self._dtheta_line[d]
+        a = it.amplitude_rad
+        w = self._w
+        phase = w * since
+        ff = -self._j * a * w * w * math.sin(phase)
+        phase_d = phase - w * self._delay_n * self.period_s
+        if phase_d >= 0.0:
+            e = it.centre_rad + a * math.sin(phase_d) - theta_d
+            de = a * w * math.cos(phase_d) - dtheta_d
+        else:  # what the patient perceived before the start: the target at rest at the centre
+            e = it.centre_rad - theta_d
+            de = -dtheta_d
+        integral = min(max(self._integral + self._ki * e * self.period_s, -tau_max), tau_max)
+        self._integral = integral
+        return min(max(ff + self._kp * e + self._kd * de + integral, -tau_max), tau_max)
+
+    def _spasticity(self, i: int) -> float:
+        """The stretch reflex from the velocity reflex_delay_s ago."""
+        sp = self.config.spasticity
+        catch = sp.catch_velocity_rad_s
+        assert catch is not None
+        w_r = self._dtheta_line[(i - self._reflex_n) % len(self._dtheta_line)]
+        torque = 0.0
+        if sp.muscles != "extensors" and -w_r > catch:  # flexors stretched: the elbow extends
+            torque += min(sp.gain_nms_per_rad * (-w_r - catch), sp.max_nm)
+        if sp.muscles != "flexors" and w_r > catch:  # extensors stretched: the elbow flexes
+            torque -= min(sp.gain_nms_per_rad * (w_r - catch), sp.max_nm)
+        return torque
+
+    def _spasm_due(self, sc: SpasmConfig, t_s: float, theta: float) -> bool:
+        if sc.at_s is not None and t_s < sc.at_s:
+            return False
+        if sc.at_rad is None:
+            return True
+        last, at = self._last_theta, sc.at_rad  # last is NaN at the first step: no crossing
+        up = last < at <= theta
+        down = last > at >= theta
+        return up if sc.crossing == "flexion" else down if sc.crossing == "extension" else up or down
+
+    def _listed_spasms(self, t_s: float, theta: float) -> float:
+        torque = 0.0
+        onsets = self._spasm_onset
+        for j, sc in enumerate(self.config.spasms):
+            if self._spasm_armed[j] and self._spasm_due(sc, t_s, theta):
+                self._spasm_armed[j] = False
+                onsets[j] = t_s
+                self.spasm_onsets_s.append(t_s)  # hot: ok once per spasm
+            onset = onsets[j]
+            if onset == onset:  # not NaN: under way
                 f = _trapezoid(t_s - onset, sc.rise_s, sc.hold_s, sc.fall_s)
                 if f < 0.0:
-                    self._spasm_onset[j] = math.nan
+                    onsets[j] = math.nan
                 else:
-                    spasm += sc.torque_nm * f
-        self._last_theta = theta
-        rs = cfg.random_spasms
+                    torque += sc.torque_nm * f
+        return torque
+
+    def _random_spasm(self, t_s: float) -> float:
+        rs = self.config.random_spasms
         if t_s >= self._random_next_s:
             self._random_onset_s = t_s
             self.spasm_onsets_s.append(t_s)  # hot: ok once per spasm
-            if rs.direction == "flexor":
-                self._random_sign = 1.0
-            elif rs.direction == "extensor":
-                self._random_sign = -1.0
-            else:
+            if rs.direction == "either":
                 self._random_sign = 1.0 if self._rng.random() < 0.5 else -1.0
+            else:
+                self._random_sign = 1.0 if rs.direction == "flexor" else -1.0
             self._random_next_s = t_s + self._rng.expovariate(rs.rate_per_min / 60.0)
         onset = self._random_onset_s
-        if onset == onset:
-            f = _trapezoid(t_s - onset, rs.rise_s, rs.hold_s, rs.fall_s)
-            if f < 0.0:
-                self._random_onset_s = math.nan
-            else:
-                spasm += self._random_sign * rs.torque_nm * f
-        self.spasm_nm = spasm
-        # tremor
-        tremor = 0.0
-        amp = cfg.tremor.amplitude_nm
-        if amp > 0.0:
-            tremor = amp * math.sin(self._tremor_w * t_s + self._tremor_phase)
-        self.tremor_nm = tremor
-        return vol + spastic + spasm + tremor
+        if onset != onset:  # NaN: none under way
+            return 0.0
+        f = _trapezoid(t_s - onset, rs.rise_s, rs.hold_s, rs.fall_s)
+        if f < 0.0:
+            self._random_onset_s = math.nan
+            return 0.0
+        return self._random_sign * rs.torque_nm * f
 
 
 __all__ = [
