@@ -384,8 +384,16 @@ def test_the_patient_models_truth_over_sdo(sim_factory, virtual_channel, sync):
         assert _truth(h, sub) == pytest.approx(value, rel=1e-6), sub
     assert p.model_nm == p.voluntary_nm + p.tremor_nm and p.tremor_nm != 0.0
     h.sdo_download(0x5F00, 7, _i32(-1000))
+    h.sdo_download(0x5F00, 8, _i32(-1200))  # a wall the arm is beyond
+    h.sdo_download(0x5F00, 9, struct.pack("<I", 10_000))
     sync.steps(d, 1)
-    assert _truth(h, 8) == pytest.approx(p.model_nm - 1.0, rel=1e-6)
+    assert -10.0 * 0.3 < p.wall_nm < 0.0  # 10 Nm/rad, the arm about 0.2 rad beyond the wall
+    assert _truth(h, 8) == pytest.approx(p.model_nm - 1.0 + p.wall_nm, rel=1e-6)
+    # the torque the robot applies to the forearm: its reaction less the patient's own torques
+    reaction = d.plant.reaction_torque_nm()
+    assert reaction == pytest.approx(_truth(h, 7), rel=1e-6)
+    assert _truth(h, 13) == pytest.approx(reaction - (p.model_nm - 1.0), rel=1e-6)
+    assert d.robot_on_forearm_nm == reaction - (p.total_nm - p.wall_nm)
 
 
 def test_the_holding_brake_holds_against_the_patient(sim_factory, virtual_channel, sync):

@@ -589,6 +589,14 @@ class SimDrive(ObjectDictionary, NmtServices, PdoEngine, Cia402Device, DrivePhys
         the simulated patient's own, the wall's and the injected torque (0x5F00:07) together."""
         return self.patient.total_nm
 
+    @property
+    def robot_on_forearm_nm(self) -> float:
+        """The torque the robot applied to the forearm in the last physics step (Nm, + = lifting
+        it; 0x5F02:0D): the forearm's reaction torque J_H ddtheta + m_H g r_H cos theta less the
+        patient's own torque (the model's and 0x5F00:07's; the wall acts on the robot's link)."""
+        p = self.patient
+        return self.plant.reaction_torque_nm() - (p.total_nm - p.wall_nm)
+
     def inject_fault(self, code: int) -> None:
         """Raise fault ``code`` at the next physics step (same as SDO 0x5F00:06)."""
         self.faults.inject(code)

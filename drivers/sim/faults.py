@@ -53,6 +53,9 @@ Object     Sub  Type    Meaning
 \           0B          the patient's voluntary torque (Nm)
 \           0C          the patient's maximum voluntary torque now: strength x fatigue x
                         m_H g r_H (Nm)
+\           0D          the torque the robot applies to the forearm: 07 - 08 + 0A, i.e.
+                        J_H ddtheta + m_H g r_H cos theta - (patient model + 0x5F00:07)
+                        (Nm, + = lifting it; the wall acts on the robot's link)
 =========  ===  ======  ===========================================================================
 
 Every fault produces what an EPOS4 produces: an EMCY with the error code and the error register
@@ -133,6 +136,7 @@ TRUTH_FIELDS: Final = (
     (10, "wall torque Nm"),
     (11, "voluntary torque Nm"),
     (12, "max voluntary torque Nm"),
+    (13, "robot on forearm torque Nm"),
 )
 
 MAX_EXTERNAL_TORQUE_MNM: Final = 50_000

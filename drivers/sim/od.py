@@ -261,6 +261,7 @@ class ObjectDictionary:
                 self.patient.wall_nm,
                 self.patient.voluntary_nm,
                 self.patient.max_voluntary_nm,
+                self.robot_on_forearm_nm,
             )[subindex - 1]
         if index == 0x3158 and subindex == 3:
             return int(self.brake_engaged)
