@@ -447,3 +447,16 @@ def test_the_default_patient_leaves_the_drives_plant_exactly_as_the_plant_alone(
     for motor, theta, dtheta, patient_nm in rec:
         ref.step(motor, cfg.period_s)
         assert (ref.theta_rad, ref.dtheta_rad_s, patient_nm) == (theta, dtheta, 0.0)
+
+
+def test_the_torque_on_a_still_forearm_is_its_weight_less_the_patients_push(
+    sim_factory, virtual_channel, sync
+):
+    h = sim_factory("virtual", virtual_channel, theta0_rad=0.0, holding_brake_torque_nm=20.0)
+    d = h.drive
+    h.sdo_download(0x5F00, 7, _i32(1000))  # the patient pushes up with 1 Nm
+    sync.steps(d, 200)  # the brake has gripped: the arm is still
+    assert d.plant.dtheta_rad_s == 0.0 and d.plant.ddtheta_rad_s2 == 0.0
+    want = G_H * math.cos(d.plant.theta_rad) - 1.0
+    assert d.robot_on_forearm_nm == pytest.approx(want) and _truth(h, 13) == pytest.approx(want, rel=1e-6)
+    assert abs(d.plant.theta_rad) < 0.01
