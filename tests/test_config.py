@@ -80,7 +80,7 @@ def _with(path: tuple[str, ...], value: object) -> dict:
     [
         (_with(("robto",), {}), None, "unknown section"),
         (_with(("safety", "max_velocity_rad_s"), -1), "safety.max_velocity_rad_s", "allowed"),
-        (_with(("safety", "typo_key"), 1), "safety", "unknown key"),
+        (_with(("safety", "typo_key"), 1), "safety.typo_key", "unknown key"),
         (_with(("bus", "interface"), "can-over-carrier-pigeon"), "bus.interface", "socketcan"),
         (_with(("drive", "driver"), "nope"), "drive.driver", "cia402"),
         (_with(("drive", "node_id"), 300), "drive.node_id", "[1, 127]"),
@@ -223,7 +223,7 @@ _HOSTILE_YAML = {
     "duplicate_inner": (b"bus:\n  port: 40000\n  port: 40001\n", "duplicate key 'port'"),
     "merge_key": (b"a: &x {p: 1}\nb:\n  <<: *x\n", "alias"),
     "huge_int": (b"loop:\n  period_s: " + b"9" * 5000 + b"\n", "4300 digits"),
-    "bad_timestamp": (b"a: 2024-13-45\n", "month"),
+    "yaml11_bool_tag": (b"a: !!bool yes\n", "not a YAML 1.2 boolean"),  # 2024-13-45 is a string now
     "huge_file": (b"a: 1\n" + b"#" * (2 << 20) + b"\n", "too large"),
     "control_char": (b"a: \x01\n", "invalid YAML"),  # found by tests/test_fuzz_config.py
 }
@@ -252,3 +252,79 @@ def test_anchor_without_alias_and_shipped_profiles_still_load(tmp_path: Path) ->
 def test_a_directory_is_a_config_error(tmp_path: Path) -> None:
     with pytest.raises(ConfigError, match="directory"):
         read_yaml(tmp_path)
+
+
+# -- issue 24: a typed config, YAML 1.2 scalars, a schema and a generated reference ---------------
+
+
+def test_yaml_1_2_scalars(tmp_path: Path) -> None:
+    p = tmp_path / "scalars.yaml"
+    p.write_text(
+        "a: yes\nb: no\nc: on\nd: off\ne: 1e3\nf: 0660\ng: 0o660\nh: 2024-13-45\ni: 1_000\n"
+        "j: true\nk: ~\nl: -.inf\nm: 12:30\nn: 0x1F\n"
+    )
+    assert read_yaml(p) == {
+        "a": "yes", "b": "no", "c": "on", "d": "off", "e": 1000.0, "f": 660, "g": 0o660,
+        "h": "2024-13-45", "i": "1_000", "j": True, "k": None, "l": float("-inf"), "m": "12:30", "n": 31,
+    }  # fmt: skip
+
+
+@pytest.mark.parametrize(
+    "text, key, expected",
+    [
+        ("rtob:\n  g_rec_rad_s: '200'\n", "rtob.g_rec_rad_s", "a number"),
+        ("exercise:\n  autostart: yes\n", "exercise.autostart", "true or false"),
+        ("telemetry:\n  fsync: on\n", "telemetry.fsync", "true or false"),
+        ("safety:\n  max_overrun_streak: 1e3\n", "safety.max_overrun_streak", "an integer"),
+        ("drive:\n  driver: cia402\n  node_id: 1.0\n", "drive.node_id", "an integer"),
+        ("loop:\n  realtime:\n    cpus: [0, '1']\n", "loop.realtime.cpus[1]", "an integer"),
+        ("sim:\n  robot:\n    j_kgm2: '0.1'\n", "sim.robot.j_kgm2", "a number"),
+        ("estimators:\n  params:\n    rls: {lam: '0.99'}\n", "estimators.params.rls.lam", "a number"),
+        ("state_filter:\n  g_vel_rad_s: [500]\n", "state_filter.g_vel_rad_s", "a number"),
+        ("rtob:\n  g_rec: 200\n", "rtob.g_rec", "g_rec_rad_s"),
+        ("sim:\n  faults:\n    drop: 1\n", "sim.faults.drop", "drop_tpdo_probability"),
+    ],
+)
+def test_a_wrong_type_names_the_file_the_key_and_the_type(
+    tmp_path: Path, text: str, key: str, expected: str
+) -> None:
+    p = tmp_path / "typed.yaml"
+    base = "" if text.startswith("drive:") else "drive:\n  driver: cia402\n"
+    p.write_text(base + text)
+    with pytest.raises(ConfigError) as err:
+        load_service_config(p)
+    assert err.value.source == str(p) and err.value.key == key, str(err.value)
+    assert expected in str(err.value.allowed), str(err.value)
+
+
+def test_an_integer_where_a_float_is_expected_is_accepted() -> None:
+    cfg = compose_service_config({"drive": {"driver": "cia402"}, "rtob": {"g_rec_rad_s": 200}})
+    assert cfg.rtob.g_rec_rad_s == 200
+
+
+def test_json_schema_covers_every_section_and_forbids_unknown_keys() -> None:
+    import json
+
+    from hil.config.typed import service_schema
+
+    schema = service_schema()
+    json.dumps(schema, allow_nan=False)
+    assert set(schema["properties"]) == set(SERVICE_SECTIONS)
+    assert schema["required"] == ["drive"] and schema["additionalProperties"] is False
+    for name, sub in schema["$defs"].items():
+        if sub.get("type") == "object":
+            assert sub.get("additionalProperties") is False, name
+    rtob = schema["$defs"]["Rtob"]["properties"]["g_rec_rad_s"]
+    assert rtob["type"] == "number" and rtob["default"] == 200.0 and "cut-off" in rtob["description"]
+
+
+def test_the_config_reference_is_generated_and_names_every_key() -> None:
+    from hil.config.typed import config_reference_markdown, iter_keys
+
+    ref = Path(__file__).resolve().parent.parent / "docs" / "config-reference.md"
+    text = ref.read_text(encoding="utf-8")
+    assert text == config_reference_markdown(), "regenerate: python tools/config_reference.py"
+    for key, *_ in iter_keys():
+        assert f"| `{key}` |" in text, key
+    for key in ("rtob.g_rec_rad_s", "safety.stop_speed_rad_s", "drive.gear_ratio", "sim.robot.k_t_nm_per_a"):
+        assert f"| `{key}` |" in text, key

@@ -1,17 +1,32 @@
 """Property-based (hypothesis): any YAML document, and any bytes in a config file, give a
-mapping or a ConfigError naming the file; never another exception or a hang."""
+mapping or a ConfigError naming the file; never another exception or a hang. Every wrongly typed
+value of every key of every section is refused with its file and its key."""
 
 from __future__ import annotations
 
+import copy
 import tempfile
+import types
+import typing
 from pathlib import Path
+from typing import Any, Literal
 
+import pydantic
+import pytest
 import yaml
 from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
-from hil.config.loader import compose_service_config, read_yaml
+from hil.config.loader import CONFIG_DIR, STRICT_RESOLVERS, compose_service_config, read_yaml
+from hil.config.typed import section_models
 from hil.errors import ConfigError
+
+
+class _Yaml12Dumper(yaml.SafeDumper):
+    """Quotes what the strict (YAML 1.2) loader would read as a non-string (``1e3``, ``0o7``)."""
+
+    yaml_implicit_resolvers = STRICT_RESOLVERS
+
 
 _scalars = st.none() | st.booleans() | st.integers() | st.floats(allow_nan=False) | st.text(max_size=20)
 _docs = st.recursive(
@@ -84,7 +99,112 @@ def test_any_bytes_in_a_config_file(data: bytes) -> None:
 def test_any_yaml_document(doc: object) -> None:
     with tempfile.TemporaryDirectory() as d:
         p = Path(d) / "doc.yaml"
-        p.write_text(yaml.safe_dump(doc), encoding="utf-8")
+        p.write_text(yaml.dump(doc, Dumper=_Yaml12Dumper), encoding="utf-8")
         _check(p)
         if isinstance(doc, dict):
             assert read_yaml(p) == doc  # a plain document round-trips unchanged
+
+
+# -- every key of every section refuses every wrongly typed value -----------------------------------
+
+
+def _accepts(tp: Any, value: Any) -> bool:
+    """Whether YAML value ``value`` has type ``tp`` (written out here, apart from pydantic)."""
+    if tp is Any:
+        return True
+    origin, args = typing.get_origin(tp), typing.get_args(tp)
+    if origin in (typing.Union, types.UnionType):
+        return any(_accepts(a, value) for a in args)
+    if origin is Literal:
+        return any(type(value) is type(a) and value == a for a in args)
+    if origin is list:
+        return isinstance(value, list) and all(_accepts(args[0], v) for v in value)
+    if origin is dict:
+        return isinstance(value, dict)
+    if isinstance(tp, type) and issubclass(tp, pydantic.BaseModel):
+        return isinstance(value, dict)
+    if tp is type(None):
+        return value is None
+    if tp is float:
+        return type(value) in (int, float)
+    return type(value) is tp
+
+
+def _leaves() -> list[tuple[str, tuple[str, ...], Any, dict[str, Any]]]:
+    """(section, path inside it, annotation, what the section needs besides) for every key."""
+    out = []
+
+    def visit(section: str, path: tuple[str, ...], model: Any, needs: dict[str, Any]) -> None:
+        for name, fi in model.model_fields.items():
+            if fi.annotation is Any:
+                continue
+            out.append((section, (*path, name), fi.annotation, needs))
+            inner = [a for a in typing.get_args(fi.annotation) if a is not type(None)] or [fi.annotation]
+            if len(inner) == 1 and isinstance(inner[0], type) and issubclass(inner[0], pydantic.BaseModel):
+                visit(section, (*path, name), inner[0], needs)
+
+    for section, model in section_models().items():
+        for m in typing.get_args(model) or (model,):
+            needs = {}
+            for tag in {"drive": ("driver",), "state_filter": ("kind",)}.get(section, ()):
+                if tag in m.model_fields:
+                    needs[tag] = typing.get_args(m.model_fields[tag].annotation)[0]
+            visit(section, (), m, needs)
+    return out
+
+
+LEAVES = _leaves()
+_BASE = read_yaml(CONFIG_DIR / "demo.yaml")
+_values = (
+    st.text(max_size=6)
+    | st.booleans()
+    | st.integers(-3, 3)
+    | st.floats(allow_nan=False, width=32)
+    | st.none()
+    | st.lists(st.integers(0, 3) | st.text(max_size=2), max_size=2)
+    | st.dictionaries(st.text(max_size=2), st.integers(), max_size=1)
+)
+
+
+def _dotted(section: str, path: tuple[str, ...]) -> str:
+    return ".".join((section, *path))
+
+
+def test_every_section_has_typed_keys() -> None:
+    sections = {leaf[0] for leaf in LEAVES}
+    assert sections == set(section_models())
+    keys = {_dotted(s, p) for s, p, _, _ in LEAVES}
+    for key in (
+        "rtob.g_rec_rad_s",
+        "sim.robot.j_kgm2",
+        "drive.gear_ratio",
+        "loop.realtime.cpus",
+        "estimators.params.rls.lam",
+        "state_filter.g_vel_rad_s",
+        "safety.max_velocity_rad_s",
+    ):
+        assert key in keys
+    assert len(keys) > 200
+
+
+@pytest.mark.parametrize("leaf", LEAVES, ids=[_dotted(s, p) for s, p, _, _ in LEAVES])
+@settings(max_examples=8, deadline=None)
+@given(data=st.data())
+def test_a_wrongly_typed_value_is_refused_with_its_key(leaf: Any, data: Any) -> None:
+    section, path, tp, needs = leaf
+    value = data.draw(_values.filter(lambda v: not _accepts(tp, v)), label="value")
+    doc = copy.deepcopy(_BASE)
+    sec = doc.setdefault(section, {})
+    if section == "state_filter" and sec.get("kind", "pseudo_diff") != needs.get("kind"):
+        sec = doc[section] = {"kind": needs["kind"]}
+    for part in path[:-1]:
+        if not isinstance(sec.get(part), dict):
+            sec[part] = {}
+        sec = sec[part]
+    sec[path[-1]] = value
+    key = _dotted(section, path)
+    with pytest.raises(ConfigError) as err:
+        compose_service_config(doc, source="typed.yaml")
+    assert err.value.source == "typed.yaml"
+    assert err.value.key is not None
+    assert err.value.key == key or err.value.key.startswith(key + "["), str(err.value)

@@ -12,6 +12,7 @@ is one, the allowed range, and it is raised before anything moves.
 
 from __future__ import annotations
 
+import re
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -87,6 +88,74 @@ class _StrictLoader(yaml.SafeLoader):
                     )
                 seen[key] = key_node.start_mark
         return super().construct_mapping(node, deep=deep)
+
+
+# YAML 1.2 core schema for plain scalars (PyYAML implements YAML 1.1): ``yes``/``no``/``on``/
+# ``off`` are strings, not booleans; ``1e3`` is a float, not a string; ``0660`` is the decimal 660
+# (octal is ``0o660``); ``1_000`` and ``2024-01-01`` are strings. A config's meaning must not
+# depend on which YAML version the reader happens to implement.
+_CORE = "tag:yaml.org,2002:"
+_CORE_BOOL = re.compile(r"^(?:true|True|TRUE|false|False|FALSE)$")
+_CORE_NULL = re.compile(r"^(?:~|null|Null|NULL|)$")
+_CORE_INT = re.compile(r"^(?:[-+]?[0-9]+|0o[0-7]+|0x[0-9a-fA-F]+)$")
+_CORE_FLOAT = re.compile(
+    r"^(?:[-+]?(?:\.[0-9]+|[0-9]+(?:\.[0-9]*)?)(?:[eE][-+]?[0-9]+)?|[-+]?\.(?:inf|Inf|INF)|\.(?:nan|NaN|NAN))$"
+)
+_StrictLoader.yaml_implicit_resolvers = {
+    first: [
+        (tag, rx)
+        for tag, rx in resolvers
+        if tag not in {_CORE + t for t in ("bool", "int", "float", "null", "timestamp")}
+    ]
+    for first, resolvers in yaml.SafeLoader.yaml_implicit_resolvers.items()
+}
+_StrictLoader.add_implicit_resolver(_CORE + "bool", _CORE_BOOL, list("tTfF"))
+_StrictLoader.add_implicit_resolver(_CORE + "null", _CORE_NULL, ["~", "n", "N", ""])
+_StrictLoader.add_implicit_resolver(_CORE + "int", _CORE_INT, list("-+0123456789"))
+_StrictLoader.add_implicit_resolver(_CORE + "float", _CORE_FLOAT, list("-+0123456789."))
+
+
+def _core_scalar(loader: _StrictLoader, node: Any, pattern: re.Pattern[str], kind: str) -> str:
+    value = str(loader.construct_scalar(node))
+    if not pattern.match(value):
+        raise yaml.constructor.ConstructorError(
+            None, None, f"{value!r} is not a YAML 1.2 {kind}", node.start_mark
+        )
+    return value
+
+
+def _construct_bool(loader: _StrictLoader, node: Any) -> bool:
+    return _core_scalar(loader, node, _CORE_BOOL, "boolean").lower() == "true"
+
+
+def _construct_int(loader: _StrictLoader, node: Any) -> int:
+    value = _core_scalar(loader, node, _CORE_INT, "integer")
+    if value.startswith("0o"):
+        return int(value[2:], 8)
+    if value.startswith("0x"):
+        return int(value[2:], 16)
+    return int(value, 10)
+
+
+def _construct_float(loader: _StrictLoader, node: Any) -> float:
+    value = _core_scalar(loader, node, _CORE_FLOAT, "float").lower()
+    if value.endswith(".inf"):
+        return -_INF if value.startswith("-") else _INF
+    if value == ".nan":
+        return _NAN
+    return float(value)
+
+
+_INF = float("inf")
+_NAN = float("nan")
+_StrictLoader.add_constructor(_CORE + "bool", _construct_bool)
+_StrictLoader.add_constructor(_CORE + "int", _construct_int)
+_StrictLoader.add_constructor(_CORE + "float", _construct_float)
+_StrictLoader.add_constructor(_CORE + "timestamp", yaml.SafeLoader.yaml_constructors[_CORE + "str"])
+
+STRICT_RESOLVERS = _StrictLoader.yaml_implicit_resolvers
+"""The implicit resolvers of the strict loader (YAML 1.2 core): a dumper that uses them quotes
+exactly the strings the loader would otherwise read as something else."""
 
 
 def parse_yaml_text(text: str, *, source: str | None = None) -> Any:
@@ -790,6 +859,9 @@ def compose_service_config(doc: Mapping[str, Any], *, source: str | None = None)
 
     def sec(name: str, builder: Any, required: bool = False) -> Any:
         data = section(doc, name, source=source, required=required)
+        from hil.config.typed import check_section
+
+        check_section(name, data, source=source)  # types first: every field typed from its annotation
         try:
             return builder(data, source=source)
         except ConfigError as err:
