@@ -909,6 +909,14 @@ def compose_service_config(doc: Mapping[str, Any], *, source: str | None = None)
             allowed=f"centre +- amplitude inside [{safety.rom_min_rad:g}, {safety.rom_max_rad:g}] rad",
             source=source,
         )
+    too_fast = safety.plan_refusal(exercise.trajectory())
+    if too_fast is not None:
+        raise ConfigError(
+            too_fast,
+            key="exercise.period_s",
+            allowed=f"a plan whose peak speed is below safety.max_velocity_rad_s {safety.max_velocity_rad_s:g} rad/s",
+            source=source,
+        )
     if safety.tpdo_timeout_s < 2.0 * loop.period_s:
         raise ConfigError(
             f"{safety.tpdo_timeout_s:g} s is under two loop periods",

@@ -253,5 +253,62 @@ class SafetyLimits:
             return Reason.REFUSED_ROM
         return None
 
+    def plan_refusal(self, traj: Any) -> str | None:
+        """Why these limits would fault on the planned exercise ``traj``, with the number it
+        exceeds; None when they would not.
 
-__all__ = ["DIVERGENCE_ACTIONS", "MAX_OSC_REVERSALS", "SafetyLimits"]
+        A plan is refused when its reference range leaves [rom_min_rad, rom_max_rad], or its peak
+        reference speed (:func:`planned_peak_speed_rad_s`) is not below ``max_velocity_rad_s``:
+        the velocity watchdog would fault mid-swing on a plan that asks for it.
+        """
+        lo, hi = float(traj.rom_min_rad), float(traj.rom_max_rad)
+        if self.rom_refusal(lo, hi) is not None:
+            return (
+                f"exercise range [{lo:.4f}, {hi:.4f}] rad leaves the range of motion "
+                f"[{self.rom_min_rad:.4f}, {self.rom_max_rad:.4f}] rad"
+            )
+        peak = planned_peak_speed_rad_s(traj)
+        if not peak < self.max_velocity_rad_s:
+            return (
+                f"exercise peak speed {peak:.3f} rad/s is not below safety.max_velocity_rad_s "
+                f"{self.max_velocity_rad_s:g} rad/s"
+            )
+        return None
+
+
+def planned_peak_speed_rad_s(traj: Any) -> float:
+    """Largest |dtheta_ref| of an exercise trajectory over its run (rad/s), before it runs.
+
+    * A trajectory that states its design bound (``max_speed_rad_s``, the identification
+      multi-sine, whose construction checks it over the ramps too) gives that bound.
+    * The passive ROM cosine (``kind == "passive_rom"``): ``A w`` in the steady part, and over
+      the quintic ramp-in ``A'(t) sin(w t) + A(t) w cos(w t)`` on a grid of min(1 ms, period/200)
+      (the ramp-out mirrors it).
+    * Any other trajectory is sampled at 1 ms over its first ramp and period (ramp-out mirrors
+      ramp-in), and over the whole run if it is shorter; it is left evaluated at t = 0.
+    """
+    bound = getattr(traj, "max_speed_rad_s", None)
+    if isinstance(bound, (int, float)) and not isinstance(bound, bool):
+        return float(bound)
+    if getattr(traj, "kind", None) == "passive_rom":
+        amp, w, ramp = float(traj.amplitude_rad), 2.0 * math.pi / float(traj.period_s), float(traj.ramp_s)
+        peak = amp * w
+        if ramp > 0.0:
+            step = min(0.001, float(traj.period_s) / 200.0)
+            for k in range(int(ramp / step) + 1):
+                t = k * step
+                u = t / ramp
+                env = amp * u**3 * (10.0 + u * (-15.0 + 6.0 * u))
+                denv = amp / ramp * 30.0 * u * u * (1.0 + u * (-2.0 + u))
+                peak = max(peak, abs(denv * math.sin(w * t) + env * w * math.cos(w * t)))
+        return peak
+    span = min(float(traj.total_s), float(getattr(traj, "ramp_s", 0.0)) + float(traj.period_s))
+    peak = 0.0
+    for k in range(int(span / 0.001) + 2):
+        traj.evaluate(min(k * 0.001, span))
+        peak = max(peak, abs(float(traj.dtheta_ref_rad_s)))
+    traj.evaluate(0.0)
+    return peak
+
+
+__all__ = ["DIVERGENCE_ACTIONS", "MAX_OSC_REVERSALS", "SafetyLimits", "planned_peak_speed_rad_s"]

@@ -1035,17 +1035,9 @@ class HilService:
                 )
             except ConfigError as err:
                 return False, f"refused: {err}", None
-            lo, hi = traj.rom_min_rad, traj.rom_max_rad
-            r = sup.limits.rom_refusal(lo, hi)
-            if r is not None:
-                return (
-                    False,
-                    (
-                        f"refused: exercise range [{lo:.4f}, {hi:.4f}] rad leaves the range of motion "
-                        f"[{sup.limits.rom_min_rad:.4f}, {sup.limits.rom_max_rad:.4f}] rad"
-                    ),
-                    None,
-                )
+            why = sup.limits.plan_refusal(traj)  # range and peak speed, with the number exceeded
+            if why is not None:
+                return False, f"refused: {why}", None
             self._next_traj = traj
             self.current_clamp_a = self._set_current_envelope(
                 params["amplitude_rad"], params["period_s"], params["centre_rad"]
