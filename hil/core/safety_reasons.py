@@ -40,6 +40,8 @@ class Reason(enum.Enum):
     DRIVE_EMCY = "drive EMCY 0x{value:04X}"
     DRIVE_LOST_ENABLE = "drive left OPERATION ENABLED unexpectedly"
     BUS_ERROR = "CAN bus error"
+    TICK_EXCEPTION = "internal error in the tick; zero command and the drive's quick stop hold the arm"
+    DRIVE_REQUEST_FAILED = "a request to the drive failed; zero command and its quick stop hold the arm"
     ROM_EXCEEDED = "angle {value:.4f} rad outside the range of motion + margin (limit {limit:.4f} rad)"
     VELOCITY_EXCEEDED = "|velocity| {value:.3f} rad/s above the limit {limit:.3f} rad/s"
     CURRENT_EXCEEDED = "|current| {value:.3f} A above the fault limit {limit:.3f} A"

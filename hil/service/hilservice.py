@@ -372,6 +372,9 @@ class HilService:
         self.poll_timeouts = 0
         self.irregular_syncs = 0  # SYNC intervals off the period by more than the jitter limit
         self.tick_errors = 0
+        self.tick_exceptions = 0  # exceptions out of a tick stage (each one latched a FAULT)
+        self.tick_exception_stage = ""  # the stage of the last one
+        self.request_failures = 0  # drive requests that failed (each one latched a FAULT)
         self.last_error = ""
         self._last_sample = -1
         self._first_sample = True
@@ -792,18 +795,68 @@ class HilService:
     def _tick(self) -> None:
         """One period: the stages of hil/service/tick, in order, through the one frame."""
         fr = self._frame
-        clock(self, fr)
-        drive_state(self, fr)  # 1. drive state
-        state_filter(self, fr)  # 2. filter and observer
-        observer(self, fr)
-        estimate(self, fr)  # 3. estimators and feed-forward
-        feedforward(self, fr)
-        supervise(self, fr)  # 4. supervisor: watchdogs and state
-        reference(self, fr)  # 5. reference and PID (the supervisor's limits)
-        pid_torque(self, fr)
-        command_out(self, fr)  # 6. command out
-        record(self, fr)  # 7. telemetry
-        control(self, fr)  # 8. commands, autostart, end
+        try:
+            clock(self, fr)
+            drive_state(self, fr)  # 1. drive state
+            state_filter(self, fr)  # 2. filter and observer
+            observer(self, fr)
+            estimate(self, fr)  # 3. estimators and feed-forward
+            feedforward(self, fr)
+            supervise(self, fr)  # 4. supervisor: watchdogs and state
+            reference(self, fr)  # 5. reference and PID (the supervisor's limits)
+            pid_torque(self, fr)
+            command_out(self, fr)  # 6. command out
+            record(self, fr)  # 7. telemetry
+            control(self, fr)  # 8. commands, autostart, end
+        except Exception as err:  # noqa: BLE001 - the tick's one exception policy
+            self._on_tick_exception(err)
+
+    def _on_tick_exception(self, err: Exception) -> None:
+        """The tick's one exception policy (cold: allocates and logs, once per failing tick).
+
+        Any exception out of any stage ends in the defined safe state: FAULT (latched), a zero
+        command and the drive's quick stop, which holds the arm (0x605A = 6). The process and the
+        loop go on, so the control socket keeps answering (this tick's commands are still
+        served when a stage before them failed) and, after ``ack_fault``, the clinician can lower
+        the arm with ``stop_exercise`` like after any fault. A stage that fails on every tick
+        keeps the service in FAULT with the drive holding; the count and the last error say so.
+        """
+        tb = err.__traceback__
+        inner = tb.tb_next if tb is not None else None
+        stage = inner.tb_frame.f_code.co_name if inner is not None else "?"
+        self.tick_exceptions += 1
+        self.tick_exception_stage = stage
+        self.last_error = f"internal error in tick stage {stage}: {type(err).__name__}: {err}"
+        if self.tick_exceptions <= 10 or self.tick_exceptions % 1000 == 0:
+            log.error("%s (%d so far)", self.last_error, self.tick_exceptions, exc_info=err)
+        t = self.t_s
+        sup = self.sup
+        sup.fault(t, Reason.TICK_EXCEPTION)
+        d = self.drive
+        if d is not None:
+            try:
+                d.write(0.0, 0.0)
+                if sup.drive_request is DriveRequest.QUICK_STOP:
+                    d.request_quick_stop()
+                    sup.clear_request()
+                if not self.lockstep:
+                    d.send_sync()
+            except Exception as err2:  # noqa: BLE001 - the drive's heartbeat reaction remains
+                self.tick_errors += 1
+                log.error("safe command after the tick exception failed: %s", err2)
+        try:
+            st = sup.state
+            if st is not self._prev_state:
+                self._on_state_change(self._prev_state, st, t, self.theta_rad)
+                self._prev_state = st
+        except Exception as err3:  # noqa: BLE001 - the state is latched regardless
+            log.error("state change after the tick exception failed: %s", err3)
+        ctl = self.control
+        if ctl is not None and stage not in ("control", "control_commands", "autostart", "end_of_run"):
+            try:
+                control(self, self._frame)  # commands answered, the end of the run still seen
+            except Exception as err4:  # noqa: BLE001
+                log.error("control stage after the tick exception failed: %s", err4)
 
     def _on_control_dead(self, t: float) -> None:
         """The control server's thread died: nobody can e-stop through the socket. Rare: allocates.
@@ -846,6 +899,7 @@ class HilService:
         d = self.drive
         if TYPE_CHECKING:  # opened: requests come from the tick, which runs after open()
             assert d is not None
+        failed: HilError | None
         try:
             if req is DriveRequest.ENABLE:
                 d.request_enable()
@@ -864,13 +918,25 @@ class HilService:
                 rs = getattr(d, "resync_feedback", None)
                 if rs is not None:
                     rs()
-        except HilError:
-            self.tick_errors += 1
+        except HilError as err:
+            failed = err
+        else:
+            failed = None
         if self.sup.reseed:
             # Entering HOLDING from ENABLING (or STOPPING): hold where the arm is, no jump.
             self.pid.reset()
             self.hold_rad = self.sup.hold_rad
         self.sup.clear_request()
+        if failed is not None:
+            self._request_failed(req, failed)
+
+    def _request_failed(self, req: DriveRequest, err: HilError) -> None:
+        """A drive request failed (cold): it surfaces as a FAULT, whose quick stop holds the arm."""
+        self.tick_errors += 1
+        self.request_failures += 1
+        self.last_error = f"drive request {req.name} failed: {err}"
+        log.error("%s", self.last_error)
+        self.sup.fault(self.t_s, Reason.DRIVE_REQUEST_FAILED)
 
     def _plausibility_verdict(self, t: float) -> None:
         """The check at enable ended (rare): tell the supervisor, which refuses or lets go."""
@@ -956,6 +1022,10 @@ class HilService:
             ok, reason, data = False, err.reason, None
         except HilError as err:
             ok, reason, data = False, str(err), None
+        except Exception as err:
+            # a bug behind a command: the client gets its answer, then the tick's policy faults
+            self.control.reply(cmd, False, f"internal error: {type(err).__name__}: {err}", None)
+            raise
         self.control.reply(cmd, ok, reason, data)
 
     def execute(
