@@ -32,10 +32,10 @@ drive:
   abort_connection_option: 3     # 0x6007 on heartbeat loss: 3 = quick stop (1 fault, 2 disable voltage drop the arm)
   quick_stop_option: 6           # 0x605A: ramp down on 0x6085, then STAY in QUICK STOP ACTIVE holding the arm
   allow_coasting_quick_stop: false   # must be true to allow quick_stop_option 0 (coast: the arm falls)
-  quick_stop_deceleration: 2000  # 0x6085 in rpm/s (motor): 16 rad/s^2 at the joint (x 2 pi / 60 / 13), 2.1 Nm
-                                 # of inertia torque on top of gravity; the EPOS4 default 10000 (80 rad/s^2,
-                                 # 10.7 Nm) needs more current than any exercise (docs/hazards.md, H4)
-  max_current_a: 8.0             # written to 0x3001:02 (A, motor; generic: 0x6073); the drive's own hard limit:
+  quick_stop_deceleration: 2000  # 0x6085 in rpm/s (motor): 8.1 rad/s^2 at the joint (x 2 pi / 60 / 26), 1.1 Nm
+                                 # of inertia torque on top of gravity; the EPOS4 default 10000 (40 rad/s^2,
+                                 # 5.4 Nm) needs more current than any exercise (docs/hazards.md, H4)
+  max_current_a: 4.0             # written to 0x3001:02 (A, motor; generic: 0x6073); the drive's own hard limit:
                                  # it also bounds the drive's quick stop and fault reaction. Set it near the
                                  # service's clamp for the exercises in use (the fault matrix sets it to that)
   max_torque_nm: null            # driver-side clamp on target + offset (Nm, joint); null: from the drive
@@ -48,7 +48,8 @@ drive:
 
 robot:                           # NOMINAL robot at the joint (commissioning: hil calibrate)
   j_kgm2: 0.1                    # J_M + J_R (kg m^2) = J_n of the paper
-  k_t_nm_per_a: 1.4              # joint torque per motor ampere (Nm/A) = k_tn (0.1077 Nm/A x gear)
+  k_t_nm_per_a: 2.8014           # joint torque per motor ampere (Nm/A) = the DCF's 0x3001:05 motor torque
+                                 # constant 0.107746 Nm/A x its 0x3003 gear 26:1 (gear losses: hil calibrate)
   b_nms_per_rad: 0.3925          # viscous friction B (Nm s/rad)
   f_s_nm: 0.2966                 # Coulomb friction F_S (Nm)
   g_r_nm: 0.981                  # robot gravity m_R g r_R (Nm): always compensated (not the "support")
@@ -128,14 +129,14 @@ safety:                          # checked in one place, the supervisor (hil/ser
   rom_margin_rad: 0.15           # measured angle beyond the ROM by more -> FAULT
   max_velocity_rad_s: 4.0        # |velocity| above -> FAULT
   max_torque_nm: 12.0            # clamp on |target + offset| (Nm, joint)
-  max_current_a: 8.0             # clamp on the current reference (A); torque limit = min(12, 8 x 1.4); the
+  max_current_a: 4.0             # clamp on the current reference (A); torque limit = min(12, 4 x 2.8014); the
                                  # clamp in use is lower: current_envelope_margin x the exercise's need
   current_envelope_margin: 1.25  # clamp = this x what the planned exercise needs from the robot + patient
                                  # prior model (hil.service.safety.exercise_current_need_a; docs/hazards.md, H4)
   holding_brake: false           # a holding brake is fitted on the drive's brake output (it engages whenever
                                  # the power stage is off). Without one, an encoder or overcurrent fault
                                  # switches the power off and the arm FALLS: the messages say so
-  fault_current_a: 10.0          # |measured current| above this for fault_current_s -> FAULT
+  fault_current_a: 5.0           # |measured current| above this for fault_current_s -> FAULT (14 Nm at the joint)
   fault_current_s: 0.05
   max_ff_nm: 8.0                 # clamp on the gravity offset (Nm)
   max_ff_rate_nm_s: 20.0         # slew limit on the offset (Nm/s)
@@ -156,8 +157,8 @@ safety:                          # checked in one place, the supervisor (hil/ser
   max_feedback_lag_s: 0.01       # SYNCs unanswered x period above this -> FAULT (late feedback)
   latency_lag_s: 0.005           # sustained late feedback: latency_samples fresh samples in a row, each with
   latency_samples: 10            #   the SYNC-to-TPDO lag >= this -> FAULT (a 20 ms latency: caught in ~30 ms)
-  max_current_slew_a_s: 2000.0   # slew limit on the total current command (A/s; ~4x the noise of a normal exercise)
-  osc_current_a: 4.0             # a reversal of the PID current from above +4 A to below -4 A (or back) ...
+  max_current_slew_a_s: 1000.0   # slew limit on the total current command (A/s; ~4x the noise of a normal exercise)
+  osc_current_a: 2.0             # a reversal of the PID current from above +2 A to below -2 A (or back) ...
   osc_window_s: 0.5              # ... osc_max_reversals times within this window -> FAULT (oscillation)
   osc_max_reversals: 8
   saturation_fault_s: 0.1        # total current command at its clamp this long without a break -> FAULT

@@ -328,3 +328,18 @@ def test_the_config_reference_is_generated_and_names_every_key() -> None:
         assert f"| `{key}` |" in text, key
     for key in ("rtob.g_rec_rad_s", "safety.stop_speed_rad_s", "drive.gear_ratio", "sim.robot.k_t_nm_per_a"):
         assert f"| `{key}` |" in text, key
+
+
+def test_the_lab_config_k_t_is_the_dcf_motor_k_t_times_its_gear() -> None:
+    """config/epos4-can0.yaml's joint k_t follows from the shipped DCF: 0x3001:05 (uNm/A) x 0x3003."""
+    import configparser
+
+    dcf = configparser.ConfigParser(strict=False)
+    dcf.read(Path(__file__).resolve().parent.parent / "drivers" / "data" / "maxon-epos4-50-15-node1.dcf")
+    motor_k_t = int(dcf["3001sub5"]["ParameterValue"]) * 1e-6  # Nm/A at the motor
+    gear = int(dcf["3003sub1"]["ParameterValue"]) / int(dcf["3003sub2"]["ParameterValue"])
+    lab = load_service_config(CONFIG_DIR / "epos4-can0.yaml")
+    assert abs(lab.drive.validated.gear_ratio) == gear == 26
+    assert lab.robot.k_t_nm_per_a == pytest.approx(motor_k_t * gear, rel=1e-4)
+    # the current limits keep the joint torque they stand for: below the torque clamp
+    assert lab.safety.max_current_a * lab.robot.k_t_nm_per_a <= lab.safety.max_torque_nm
