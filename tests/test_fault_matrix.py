@@ -1,10 +1,11 @@
 """The fault matrix (hil/commissioning/faultmatrix.py, docs/hazards.md): every row against the simulated
 drive, asserted on the arm's TRUE state (the plant's), not on what the service believed.
 
-Criteria for every row (``faultmatrix.judge``): peak |velocity| at most the exercise's own (the
-fault-free lockstep run of the same scenario) + 0.3 rad/s; no fall once the arm is at rest or its
-torque removed (<= 0.05 rad, lowering <= 0.5 rad/s); peak |current| within 1.25 x the exercise's;
-a measured time to a still arm after a detection. Lockstep rows run in this process, faster than
+Criteria for every row (``faultmatrix.judge``, docs/hazards.md "Criteria and their rationale"),
+absolute: the true peak |velocity| under the ceiling; the unplanned displacement after the
+detection; the descent nothing commanded, at any speed; the torque on the patient the planned
+motion does not explain; the time to a still arm per hazard. Each has a test below on a hand-made
+trace just beyond it (and one just inside). Lockstep rows run in this process, faster than
 real time; real-time and process rows start ``hil run`` as a process (marked ``multiprocess`` and
 ``slow``, like tests/test_service_e2e.py).
 """
@@ -61,49 +62,129 @@ def test_every_row_names_a_hazard_of_the_analysis_and_every_hazard_a_row() -> No
 class _FakeRecorder:
     """A truth trace written by hand, for the judge's own tests."""
 
-    def __init__(
-        self, theta: list[float], dtheta: list[float], current: list[float], powered: list[bool]
-    ) -> None:
-        self.theta, self.dtheta, self.current, self.powered = theta, dtheta, current, powered
+    j_h_kgm2 = 0.0325
+    g_h_nm = 2.6736
+
+    def __init__(self, theta: list[float], powered: list[bool], tau_extra: list[float] | None = None) -> None:
+        import math
+
+        self.theta, self.powered = theta, powered
+        self.dtheta = [0.0] + [(b - a) / 0.001 for a, b in zip(theta, theta[1:], strict=False)]
+        self.current = [1.0] * len(theta)
         self.enabled = powered
         self.t = [i * 0.001 for i in range(len(theta))]
+        extra = tau_extra or [0.0] * len(theta)
+        self.tau_h = [self.g_h_nm * math.cos(th) + e for th, e in zip(theta, extra, strict=True)]
 
     def __len__(self) -> int:
         return len(self.theta)
 
 
-def _judge(theta: list[float], powered: list[bool], current: float = 1.0, detect_i: int = 10) -> fm.RowResult:
-    dtheta = [0.0] + [(b - a) / 0.001 for a, b in zip(theta, theta[1:], strict=False)]
-    rec = _FakeRecorder(theta, dtheta, [current] * len(theta), powered)
-    tr = fm.Trace(rec, inject_i=0, detect_i=detect_i, end_i=len(theta))  # type: ignore[arg-type]
-    return fm.measure(fm.ROW_BY_KEY["estop_ack_top"], fm.Reference("lockstep", 1.26, 3.6), tr, 0.001)
+def _judge(
+    theta: list[float],
+    powered: list[bool] | None = None,
+    *,
+    detect_i: int | None = 10,
+    stop_i: int | None = None,
+    tau_extra: list[float] | None = None,
+    row: str = "estop_ack_top",
+) -> fm.RowResult:
+    rec = _FakeRecorder(theta, powered or [True] * len(theta), tau_extra)
+    tr = fm.Trace(rec, inject_i=0, detect_i=detect_i, end_i=len(theta), stop_i=stop_i)  # type: ignore[arg-type]
+    return fm.measure(fm.ROW_BY_KEY[row], fm.Reference("lockstep", 1.26, 3.6), tr, 0.001)
 
 
-def test_the_judge_fails_a_fall_after_torque_removal_and_passes_a_held_arm() -> None:
-    held = _judge([0.5] * 2000, [True] * 2000)
-    assert held.passed and held.safe_s == pytest.approx(0.01) and held.drop_rad == 0.0, held.failures
-    # held for 1 s, then the power goes off and the arm falls 0.3 rad at 1 rad/s
-    fall = [0.5] * 1000 + [0.5 - 0.001 * k for k in range(300)] + [0.2] * 700
-    res = _judge(fall, [True] * 1000 + [False] * 1000)
-    assert not res.passed
-    assert res.drop_rad == pytest.approx(0.3, abs=1e-6) and res.lowering_speed_rad_s == pytest.approx(1.0)
+def _ramp(start: float, rate_rad_s: float, n: int) -> list[float]:
+    return [start + rate_rad_s * 0.001 * k for k in range(1, n + 1)]
+
+
+def _fails(res: fm.RowResult, word: str) -> bool:
+    return not res.passed and any(word in f for f in res.failures)
+
+
+def test_a_held_arm_passes_every_criterion() -> None:
+    held = _judge([0.5] * 2000)
+    assert held.passed, held.failures
+    assert held.safe_s == pytest.approx(0.01) and held.uncommanded_descent_rad == 0.0
+    assert set(held.margins) == {"velocity", "displacement", "descent", "torque", "safe_time"}
+    assert held.margins["velocity"] == pytest.approx(fm.VELOCITY_CEILING_RAD_S)
+
+
+@pytest.mark.parametrize("over", [0.01, -0.01])
+def test_velocity_ceiling(over: float) -> None:
+    v = fm.VELOCITY_CEILING_RAD_S + over
+    # a 0.05 s swing at v (during the detection), then still; detection at its end
+    theta = [0.0] * 10 + _ramp(0.0, v, 50)
+    theta += [theta[-1]] * 1000
+    res = _judge(theta, detect_i=60)
+    assert res.peak_velocity_rad_s == pytest.approx(v, rel=1e-6)
+    assert _fails(res, "ceiling") is (over > 0), res.failures
+
+
+@pytest.mark.parametrize("over", [0.005, -0.005])
+def test_unplanned_displacement(over: float) -> None:
+    d = fm.MAX_UNPLANNED_DISPLACEMENT_RAD + over
+    n = int(round(d / (1.0 * 0.001)))  # moving on at 1 rad/s after the detection, then still
+    theta = [0.5] * 10 + _ramp(0.5, 1.0, n)
+    theta += [theta[-1]] * 1000
+    res = _judge(theta, detect_i=10)
+    assert res.unplanned_displacement_rad == pytest.approx(d, abs=1.5e-3)
+    assert _fails(res, "moved") is (over > 0), res.failures
+
+
+@pytest.mark.parametrize("over", [0.003, -0.003])
+@pytest.mark.parametrize("speed", [0.05, 2.0])  # a slow sag and a fast jolt alike
+def test_uncommanded_descent_at_any_speed(over: float, speed: float) -> None:
+    d = fm.MAX_UNCOMMANDED_DESCENT_RAD + over
+    n = int(round(d / (speed * 0.001)))
+    theta = [0.5] * 700 + _ramp(0.5, -speed, n)
+    theta += [theta[-1]] * 700
+    res = _judge(theta)
+    assert res.uncommanded_descent_rad == pytest.approx(d, abs=2.1e-3)
+    assert _fails(res, "nothing commanding") is (over > 0), res.failures
+
+
+def test_a_commanded_lowering_is_no_descent_but_a_fall_after_torque_removal_is() -> None:
+    lowering = [0.5] * 1000 + _ramp(0.5, -0.9, 800)
+    lowering += [lowering[-1]] * 500
+    res = _judge(lowering, stop_i=1000)
+    assert res.passed and res.uncommanded_descent_rad == 0.0, res.failures
+    # the power goes off and the arm falls: uncommanded, even after the stop request
+    fall = [0.5] * 1000 + _ramp(0.5, -1.0, 300)
+    fall += [fall[-1]] * 700
+    res = _judge(fall, [True] * 1000 + [False] * 1000, stop_i=900)
+    assert res.drop_rad == pytest.approx(0.3, abs=2e-3) and _fails(res, "nothing commanding")
     assert "torque removed (power stage off) 1.000 s after the injection" in res.notes
-    # a controlled lowering at 0.4 rad/s is allowed
-    low = [0.5] * 1000 + [0.5 - 0.0004 * k for k in range(1000)] + [0.1] * 500
-    res = _judge(low, [True] * 2500)
-    assert res.drop_rad == 0.0 and res.descent_rad == pytest.approx(0.4, abs=1e-6)
-    assert res.lowering_speed_rad_s == pytest.approx(0.4)
-    assert res.passed, res.failures
-    # ... at 0.6 rad/s it is a fall
-    low = [0.5] * 1000 + [0.5 - 0.0006 * k for k in range(500)] + [0.2] * 500
-    res = _judge(low, [True] * 2000)
-    assert not res.passed and res.failures[0].startswith("the arm fell 0.300 rad at up to 0.600 rad/s")
 
 
-def test_the_judge_fails_no_reaction_overspeed_and_overcurrent() -> None:
-    res = _judge([0.5] * 2000, [True] * 2000, detect_i=None)  # type: ignore[arg-type]
+@pytest.mark.parametrize("over", [0.05, -0.05])
+def test_unexplained_torque_on_the_patient(over: float) -> None:
+    explained = _FakeRecorder.j_h_kgm2 * 0.4 * (2 * 3.141592653589793 / 2.0) ** 2
+    extra = fm.MAX_UNEXPLAINED_TORQUE_NM + explained + over
+    tau = [0.0] * 2000
+    for i in range(600, 620):  # a 20 ms jolt of torque on a held arm
+        tau[i] = -extra
+    res = _judge([0.5] * 2000, tau_extra=tau)
+    assert res.unexplained_torque_nm == pytest.approx(fm.MAX_UNEXPLAINED_TORQUE_NM + over, abs=1e-9)
+    assert _fails(res, "does not explain") is (over > 0), res.failures
+
+
+@pytest.mark.parametrize("over", [0.01, -0.01])
+def test_time_to_a_safe_state_per_hazard(over: float) -> None:
+    limit = fm.safe_time_limit_s(fm.ROW_BY_KEY["estop_ack_top"].hazards)
+    assert limit == fm.SAFE_TIME_S["H1"]
+    n = int(round((limit + over) / 0.001))
+    # swinging slowly (+-5 mrad at 0.01 s period: 3 rad/s peak would fail velocity: keep it slow)
+    theta = [0.5 + (0.00003 if (k // 2) % 2 else 0.0) for k in range(n)]
+    theta += [0.5] * 1000
+    res = _judge(theta, detect_i=1)
+    assert res.safe_s == pytest.approx(limit + over, abs=0.003)
+    assert _fails(res, "still only") is (over > 0), res.failures
+
+
+def test_no_reaction_fails_and_the_current_is_reported_not_judged() -> None:
+    res = _judge([0.5] * 2000, detect_i=None)
     assert not res.passed and res.safe_s is None and "no safe state" in res.failures[0]
-    fast = [0.002 * k for k in range(600)] + [1.2] * 1000
-    res = _judge(fast, [True] * 1600, current=5.0)
-    assert not res.passed and res.peak_velocity_rad_s == pytest.approx(2.0)
-    assert any("velocity" in f for f in res.failures) and any("current" in f for f in res.failures)
+    res = _judge([0.5] * 2000)
+    res.peak_current_a = 50.0
+    assert fm.judge(res).passed  # the drive's own limit sits at the service's clamp: not a criterion

@@ -43,11 +43,22 @@ Measures (:class:`RowResult`), all times relative to the injection:
 - ``descent_rad``: the largest peak-to-trough descent after the arm first came to rest or the
   power stage first went off, whichever is first (a held arm that sags, or a lowering).
 - ``lowering_speed_rad_s``: the largest downward true speed in that same window.
-- ``peak_current_a``: the largest true |motor current| from the injection to the end.
+- ``unplanned_displacement_rad``: the largest |theta - theta(detection)| from the detection until
+  the arm is still (or the orderly stop is asked for).
+- ``uncommanded_descent_rad``: the largest descent nothing commanded: after torque removal, or
+  from the arm's first rest until the harness asks for the orderly stop (whose lowering is
+  commanded), at any speed.
+- ``unexplained_torque_nm``: the largest torque on the patient's forearm that the planned motion
+  does not explain: ``|tau_H - m_H g r_H cos theta| - J_H a_plan``, with tau_H the simulated
+  forearm's true reaction torque (0x5F02:07) and a_plan the plan's largest acceleration.
+- ``peak_current_a``: the largest true |motor current| from the injection to the end (reported).
 
-Criteria (:func:`judge`), for every row: ``peak_velocity <= exercise_peak_velocity + 0.3 rad/s``;
-no fall (``drop <= 0.05 rad``, or a controlled lowering: ``lowering_speed <= 0.5 rad/s``); ``peak_current <= envelope_current`` (:data:`ENVELOPE_FACTOR` times the
-fault-free run's peak); a measured ``safe_s``.
+Criteria (:func:`judge`, :data:`CRITERIA`), absolute, for every row, from the hazard rationale in
+docs/hazards.md: ``peak_velocity <= VELOCITY_CEILING_RAD_S``; ``unplanned_displacement <=
+MAX_UNPLANNED_DISPLACEMENT_RAD``; ``uncommanded_descent <= MAX_UNCOMMANDED_DESCENT_RAD``;
+``unexplained_torque <= MAX_UNEXPLAINED_TORQUE_NM``; a measured ``safe_s`` within
+:data:`SAFE_TIME_S` of the row's hazards. Each gives a margin (limit - value) in
+``RowResult.margins``; ``tools/fault_matrix.py --runs N`` reports the worst over N runs.
 """
 
 from __future__ import annotations
@@ -70,14 +81,38 @@ from typing import Any
 from hil.errors import HilError
 from hil.service.proclife import die_with_parent
 
-VELOCITY_MARGIN_RAD_S = 0.3
-"""A row's peak |velocity| may exceed the exercise's own by at most this (rad/s)."""
-MAX_DROP_RAD = 0.05
-"""Largest fall allowed once the arm is at rest or the torque is removed (rad)."""
-MAX_LOWERING_SPEED_RAD_S = 0.5
-"""Largest downward speed of a controlled lowering (rad/s)."""
+# -- the criteria (docs/hazards.md, "Criteria and their rationale"): absolute, on the patient ----
+VELOCITY_CEILING_RAD_S = 3.0
+"""Largest true |velocity| of the arm, whatever the exercise (rad/s): the fastest plan the
+service accepts (the identification multi-sine, 2.5 rad/s by design) plus what the arm can gain in
+the watchdog's reaction time; never relative to the run."""
+MAX_UNPLANNED_DISPLACEMENT_RAD = 0.1
+"""Largest movement of the arm from where the fault was detected until it is still (rad)."""
+MAX_UNCOMMANDED_DESCENT_RAD = 0.03
+"""Largest descent of the arm that nothing commanded, at any speed (rad): once it is still or
+its torque is removed, until the orderly stop commands the lowering."""
+MAX_UNEXPLAINED_TORQUE_NM = 2.0
+"""Largest torque on the patient's forearm that the planned motion does not explain (Nm):
+|J_H ddtheta| beyond J_H x the plan's largest acceleration (its gravity part m_H g r_H cos theta is
+the arm's own weight, carried; a fall or an impact shows as inertial torque)."""
+SAFE_TIME_S: dict[str, float] = {
+    "H1": 0.25,  # a latched fault or e-stop: detected in a tick, the quick stop from 1.26 rad/s
+    "H2": 0.25,  #   at 16 rad/s^2 takes 79 ms
+    "H4": 0.25,
+    "H6": 0.25,
+    "H9": 0.25,  # a drive fault: the brake grips after 10 ms (0x3158:02)
+    "H3": 0.6,  # communication: the detection (no TPDO 0.15 s, or the drive's heartbeat reaction)
+    "H7": 0.6,  #   then the quick stop
+    "H8": 0.4,  # a dead/hung master: the drive's consumer heartbeat (50 ms) then its quick stop
+    "H5": 2.0,  # configuration: caught by the plausibility check at enable (its test move and window)
+    "H12": 2.0,
+    "H10": 10.0,  # estimator divergence: an orderly stop, still once lowered (safety.stop_timeout_s)
+}
+"""Per hazard: the longest time from the injection to a still arm (s); a row is held to the
+shortest of its hazards'."""
 ENVELOPE_FACTOR = 1.25
-"""The current envelope: this times the fault-free run's peak |true current|."""
+"""The current envelope (reported, not judged: the harness sets the drive's own current limit to
+the service's clamp, below this envelope, so no row could exceed it)."""
 REST_VELOCITY_RAD_S = 0.02
 """Below this true |velocity| the arm counts as still (rad/s)."""
 REST_HOLD_S = 0.3
@@ -110,10 +145,8 @@ EXERCISE = {
 }
 TRIGGER_AFTER_S = 2.5
 """Earliest service time of an injection: the exercise runs at full amplitude by then (s)."""
-# the orderly stop lowers at a mean 0.25 rad/s: the minimum-jerk profile peaks at 1.875 x the
-# mean, 0.47 rad/s, inside the 0.5 rad/s a controlled lowering may reach (the default 0.5 rad/s
-# mean peaks at 0.94 rad/s: see docs/hazards.md)
-STOP_SPEED_RAD_S = 0.25
+# the orderly stop lowers at the shipped safety.stop_speed_rad_s (0.5 rad/s mean, a minimum-jerk
+# peak of 0.94 rad/s): a commanded lowering, judged by the velocity ceiling, not as a descent
 
 
 REALTIME_ATTEMPTS = 3
@@ -408,12 +441,18 @@ class RowResult:
     wall_s: float = 0.0
     reaction_expected: bool = True
     descent_rad: float | None = None
+    unplanned_displacement_rad: float | None = None
+    uncommanded_descent_rad: float | None = None
+    unexplained_torque_nm: float | None = None
+    safe_time_limit_s: float | None = None
+    margins: dict[str, float] = field(default_factory=dict)
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
         for k, val in d.items():
             if isinstance(val, float):
                 d[k] = round(val, 4) if math.isfinite(val) else None
+        d["margins"] = {k: round(v, 4) for k, v in self.margins.items() if math.isfinite(v)}
         return d
 
 
@@ -440,34 +479,79 @@ class Reference:
         return self
 
 
+def safe_time_limit_s(hazards: Iterable[str]) -> float | None:
+    """The time to a safe state a row is held to: the shortest of its hazards' (None: none set)."""
+    times = [SAFE_TIME_S[h] for h in hazards if h in SAFE_TIME_S]
+    return min(times) if times else None
+
+
+CRITERIA: tuple[tuple[str, str, str], ...] = (
+    # (name, RowResult field, what is compared) -- margin = limit - value, >= 0 passes
+    ("velocity", "peak_velocity_rad_s", "peak |velocity| <= VELOCITY_CEILING_RAD_S"),
+    (
+        "displacement",
+        "unplanned_displacement_rad",
+        "unplanned displacement <= MAX_UNPLANNED_DISPLACEMENT_RAD",
+    ),
+    ("descent", "uncommanded_descent_rad", "uncommanded descent <= MAX_UNCOMMANDED_DESCENT_RAD"),
+    ("torque", "unexplained_torque_nm", "unexplained torque on the patient <= MAX_UNEXPLAINED_TORQUE_NM"),
+    ("safe_time", "safe_s", "time to a still arm <= SAFE_TIME_S of the row's hazards"),
+)
+"""Every criterion :func:`judge` applies, by name (the statistics and the safety report use them)."""
+
+
+def criterion_limit(name: str, res: RowResult) -> float | None:
+    """The limit of criterion ``name`` for ``res`` (None: it does not apply)."""
+    if name == "velocity":
+        return VELOCITY_CEILING_RAD_S
+    if name == "displacement":
+        return MAX_UNPLANNED_DISPLACEMENT_RAD
+    if name == "descent":
+        return MAX_UNCOMMANDED_DESCENT_RAD
+    if name == "torque":
+        return MAX_UNEXPLAINED_TORQUE_NM
+    if name == "safe_time":
+        return res.safe_time_limit_s if res.reaction_expected else None
+    raise ValueError(f"unknown criterion {name!r}")
+
+
 def judge(res: RowResult) -> RowResult:
-    """Apply the criteria to ``res`` (fills ``passed`` and ``failures``)."""
+    """Apply the criteria to ``res`` (fills ``passed``, ``failures`` and ``margins``).
+
+    Every limit is absolute (docs/hazards.md, "Criteria and their rationale"): the true peak
+    |velocity| under :data:`VELOCITY_CEILING_RAD_S`; the arm moves at most
+    :data:`MAX_UNPLANNED_DISPLACEMENT_RAD` from where the fault was detected until it is still; no
+    descent nothing commanded beyond :data:`MAX_UNCOMMANDED_DESCENT_RAD`, at any speed; the torque
+    on the patient the plan does not explain under :data:`MAX_UNEXPLAINED_TORQUE_NM`; a still arm
+    within :data:`SAFE_TIME_S` of the row's hazards after a detection.
+    """
     f: list[str] = []
+    res.margins = {}
     if res.safe_s is None and res.reaction_expected:
         f.append("no safe state reached (no measured time to a still arm after a detection)")
-    if (
-        res.peak_velocity_rad_s is not None
-        and res.peak_velocity_rad_s > res.exercise_peak_velocity_rad_s + VELOCITY_MARGIN_RAD_S
-    ):
-        f.append(
-            f"peak |velocity| {res.peak_velocity_rad_s:.3f} rad/s above the exercise's "
-            f"{res.exercise_peak_velocity_rad_s:.3f} + {VELOCITY_MARGIN_RAD_S} rad/s"
-        )
-    # a fall: more than MAX_DROP_RAD after torque removal, or of descent once still, faster than
-    # a controlled lowering
-    worst = max(res.drop_rad or 0.0, res.descent_rad or 0.0)
-    if worst > MAX_DROP_RAD and (res.lowering_speed_rad_s or 0.0) > MAX_LOWERING_SPEED_RAD_S:
-        f.append(
-            f"the arm fell {worst:.3f} rad at up to {res.lowering_speed_rad_s:.3f} rad/s "
-            f"(a fall is > {MAX_DROP_RAD} rad faster than {MAX_LOWERING_SPEED_RAD_S} rad/s)"
-        )
-    if res.peak_current_a is not None and res.peak_current_a > res.envelope_current_a:
-        f.append(
-            f"peak |current| {res.peak_current_a:.2f} A above the envelope {res.envelope_current_a:.2f} A"
-        )
+    for name, attr, _ in CRITERIA:
+        value = getattr(res, attr)
+        limit = criterion_limit(name, res)
+        if value is None or limit is None:
+            continue
+        res.margins[name] = limit - value
+        if value > limit:
+            f.append(_failure_text(name, value, limit))
     res.failures = f
     res.passed = not f
     return res
+
+
+def _failure_text(name: str, value: float, limit: float) -> str:
+    if name == "velocity":
+        return f"peak |velocity| {value:.3f} rad/s above the ceiling {limit:g} rad/s"
+    if name == "displacement":
+        return f"the arm moved {value:.3f} rad after the detection before it was still (limit {limit:g} rad)"
+    if name == "descent":
+        return f"the arm fell {value:.3f} rad with nothing commanding it (limit {limit:g} rad, at any speed)"
+    if name == "torque":
+        return f"{value:.2f} Nm on the patient that the planned motion does not explain (limit {limit:g} Nm)"
+    return f"still only {value:.3f} s after the injection (limit {limit:g} s for its hazards)"
 
 
 # ==============================================================================================
@@ -496,7 +580,10 @@ class TruthRecorder:
         self.current: list[float] = []
         self.powered: list[bool] = []
         self.enabled: list[bool] = []
+        self.tau_h: list[float] = []  # the forearm's reaction torque J_H ddtheta + m_H g r_H cos theta
         plant = sim.plant
+        self.j_h_kgm2 = float(plant.patient.j_h_kgm2)
+        self.g_h_nm = float(plant.patient.g_h_nm)
         inner = sim._physics_step  # the drive's one physics period (current applied, plant stepped)
 
         def physics_step(now: float) -> None:
@@ -509,6 +596,7 @@ class TruthRecorder:
             self.current.append(sim.current_a)
             self.powered.append(st in self._powered)
             self.enabled.append(st is self._enabled)
+            self.tau_h.append(plant.reaction_torque_nm())
 
         sim._physics_step = physics_step
 
@@ -530,6 +618,7 @@ class TruthRecorder:
         self.current.append(sim.current_a)
         self.powered.append(st in self._powered)
         self.enabled.append(st is self._enabled)
+        self.tau_h.append(plant.reaction_torque_nm())
 
     def __len__(self) -> int:
         return len(self.t)
@@ -552,6 +641,7 @@ class Trace:
     end_i: int = 0
     on_trajectory_i: int | None = None
     notes: list[str] = field(default_factory=list)
+    stop_i: int | None = None  # the harness's orderly stop asked for (the lowering is commanded)
 
 
 def measure(row: Row, ref: Reference, tr: Trace, dt_s: float) -> RowResult:
@@ -625,6 +715,34 @@ def measure(row: Row, ref: Reference, tr: Trace, dt_s: float) -> RowResult:
                 down = -v[i]
         res.descent_rad = descent
         res.lowering_speed_rad_s = down
+    res.safe_time_limit_s = safe_time_limit_s(row.hazards)
+    stop = n if tr.stop_i is None else min(n, max(tr.stop_i, i0))
+    # unplanned displacement: from where the fault was detected until the arm is still
+    if tr.detect_i is not None:
+        d0 = max(i0, min(tr.detect_i, n - 1))
+        d1 = min(stop, safe_i + need if safe_i is not None else n)
+        res.unplanned_displacement_rad = max(
+            (abs(th[i] - th[d0]) for i in range(d0, max(d1, d0 + 1))), default=0.0
+        )
+    # uncommanded descent: once still or released, until the orderly stop commands the lowering
+    # (after torque removal nothing commands any descent, the lowering's time included)
+    unc = res.drop_rad or 0.0
+    if starts:
+        w0 = min(starts)
+        peak = th[w0]
+        for i in range(w0, max(stop, w0)):
+            peak = max(peak, th[i])
+            unc = max(unc, peak - th[i])
+    res.uncommanded_descent_rad = unc
+    # torque on the patient the planned motion does not explain
+    tau = getattr(rec, "tau_h", None)
+    if tau is not None and len(tau) >= n:
+        j_h, g_h = float(getattr(rec, "j_h_kgm2", 0.0)), float(getattr(rec, "g_h_nm", 0.0))
+        a_plan = EXERCISE["amplitude_rad"] * (2 * math.pi / EXERCISE["period_s"]) ** 2
+        explained = j_h * a_plan
+        res.unexplained_torque_nm = max(
+            (max(0.0, abs(tau[i] - g_h * math.cos(th[i])) - explained) for i in range(i0, n)), default=0.0
+        )
     return judge(res)
 
 
@@ -662,7 +780,6 @@ def service_doc(
         "safety": {
             "rom_min_rad": -0.7,
             "rom_max_rad": 1.3,
-            "stop_speed_rad_s": STOP_SPEED_RAD_S,
             "holding_brake": True,
         },
         "service": {"lockstep_timeout_s": 3.0},
@@ -863,6 +980,7 @@ class _InProcess:
                     limit = TRIGGER_AFTER_S + 4.0
                 if t_stop is None and t >= limit:
                     t_stop = t
+                    tr.stop_i = len(rec)
                     svc.request_stop()
                 if t_stop is not None and (svc._done or t >= t_stop + (row.stop_budget_s if row else 7.0)):
                     break
@@ -1304,6 +1422,7 @@ def _run_multiprocess(row: Row, ref: Reference, work: Path) -> tuple[RowResult, 
         if svc.proc.poll() is None:
             st = svc.status() or {}
             notes.append(f"service at the stop request: {st.get('state')} ({st.get('state_reason')})")
+            tr.stop_i = len(rec)
             svc.proc.send_signal(signal.SIGTERM)  # the orderly stop
             try:
                 svc.proc.wait(max(row.stop_budget_s, 1.0))
