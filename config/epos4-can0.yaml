@@ -127,7 +127,8 @@ safety:                          # checked in one place, the supervisor (hil/ser
   rom_min_rad: -0.6              # lowest commanded angle (rad); also where STOPPING lowers the arm
   rom_max_rad: 1.3               # highest commanded angle (rad)
   rom_margin_rad: 0.15           # measured angle beyond the ROM by more -> FAULT
-  max_velocity_rad_s: 4.0        # |velocity| above -> FAULT
+  max_velocity_rad_s: 2.8        # |velocity| above -> FAULT; a plan not below it is refused. Under the fault
+                                 # matrix's 3.0 rad/s ceiling (docs/hazards.md); the identification plan: 2.5
   max_torque_nm: 12.0            # clamp on |target + offset| (Nm, joint)
   max_current_a: 4.0             # clamp on the current reference (A); torque limit = min(12, 4 x 2.8014); the
                                  # clamp in use is lower: current_envelope_margin x the exercise's need

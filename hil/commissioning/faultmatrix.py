@@ -91,15 +91,20 @@ MAX_UNPLANNED_DISPLACEMENT_RAD = 0.1
 MAX_UNCOMMANDED_DESCENT_RAD = 0.03
 """Largest descent of the arm that nothing commanded, at any speed (rad): once it is still or
 its torque is removed, until the orderly stop commands the lowering."""
-MAX_UNEXPLAINED_TORQUE_NM = 2.0
-"""Largest torque on the patient's forearm that the planned motion does not explain (Nm):
-|J_H ddtheta| beyond J_H x the plan's largest acceleration (its gravity part m_H g r_H cos theta is
-the arm's own weight, carried; a fall or an impact shows as inertial torque)."""
+MAX_UNEXPLAINED_TORQUE_NM = 3.0
+"""Largest torque on the patient's forearm that the planned motion does not explain (Nm), over
+:data:`TORQUE_WINDOW_S`: |tau_H - m_H g r_H cos theta| beyond J_H x the plan's largest
+acceleration (the gravity part is the arm's own weight, carried; a fall or an impact shows as
+inertial torque). The harshest stop the design has, the holding brake's grip, puts about 2.2 Nm
+on the paper's patient."""
+TORQUE_WINDOW_S = 0.01
+"""The unexplained torque is averaged over this (s): the simulated end stop is rigid and stops
+the arm within one physics substep, an acceleration no padded cuff passes on to the forearm."""
 SAFE_TIME_S: dict[str, float] = {
     "H1": 0.25,  # a latched fault or e-stop: detected in a tick, the quick stop from 1.26 rad/s
     "H2": 0.25,  #   at 16 rad/s^2 takes 79 ms
     "H4": 0.25,
-    "H6": 0.25,
+    "H6": 1.0,  # a lost e-stop path: the exercise pauses along its path (exercise.pause_ramp_s 0.5 s)
     "H9": 0.25,  # a drive fault: the brake grips after 10 ms (0x3158:02)
     "H3": 0.6,  # communication: the detection (no TPDO 0.15 s, or the drive's heartbeat reaction)
     "H7": 0.6,  #   then the quick stop
@@ -446,6 +451,7 @@ class RowResult:
     unexplained_torque_nm: float | None = None
     safe_time_limit_s: float | None = None
     margins: dict[str, float] = field(default_factory=dict)
+    injection: str = "row"
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
@@ -642,6 +648,9 @@ class Trace:
     on_trajectory_i: int | None = None
     notes: list[str] = field(default_factory=list)
     stop_i: int | None = None  # the harness's orderly stop asked for (the lowering is commanded)
+    commanded_i: int | None = (
+        None  # the reaction commands a planned motion: its stop's lowering or the pause ramp
+    )
 
 
 def measure(row: Row, ref: Reference, tr: Trace, dt_s: float) -> RowResult:
@@ -716,7 +725,7 @@ def measure(row: Row, ref: Reference, tr: Trace, dt_s: float) -> RowResult:
         res.descent_rad = descent
         res.lowering_speed_rad_s = down
     res.safe_time_limit_s = safe_time_limit_s(row.hazards)
-    stop = n if tr.stop_i is None else min(n, max(tr.stop_i, i0))
+    stop = min([n] + [max(i, i0) for i in (tr.stop_i, tr.commanded_i) if i is not None])
     # unplanned displacement: from where the fault was detected until the arm is still
     if tr.detect_i is not None:
         d0 = max(i0, min(tr.detect_i, n - 1))
@@ -740,9 +749,16 @@ def measure(row: Row, ref: Reference, tr: Trace, dt_s: float) -> RowResult:
         j_h, g_h = float(getattr(rec, "j_h_kgm2", 0.0)), float(getattr(rec, "g_h_nm", 0.0))
         a_plan = EXERCISE["amplitude_rad"] * (2 * math.pi / EXERCISE["period_s"]) ** 2
         explained = j_h * a_plan
-        res.unexplained_torque_nm = max(
-            (max(0.0, abs(tau[i] - g_h * math.cos(th[i])) - explained) for i in range(i0, n)), default=0.0
-        )
+        w = max(1, int(round(TORQUE_WINDOW_S / dt_s)))
+        inertial = [tau[i] - g_h * math.cos(th[i]) for i in range(i0, n)]
+        acc = 0.0
+        worst = 0.0
+        for k, x in enumerate(inertial):  # the mean over the window ending at each step
+            acc += x
+            if k >= w:
+                acc -= inertial[k - w]
+            worst = max(worst, abs(acc) / min(k + 1, w) - explained)
+        res.unexplained_torque_nm = worst
     return judge(res)
 
 
@@ -843,13 +859,14 @@ def _sim_config(lockstep: bool, node_id: int = 1, row: Row | None = None) -> Any
 class _InProcess:
     """The service and the simulated drive in this process, on a virtual bus."""
 
-    def __init__(self, row: Row | None, mode: str, tmp: Path) -> None:
+    def __init__(self, row: Row | None, mode: str, tmp: Path, when: Injection | None = None) -> None:
         from drivers.base import BusConfig
         from drivers.sim.drive import SimDrive
         from hil.config.loader import compose_service_config
         from hil.service.hilservice import HilService
 
         self.row = row
+        self.when = when
         self.lockstep = mode == "lockstep"
         channel = f"faultmatrix-{os.getpid()}-{random.getrandbits(40):010x}"
         self.sim = SimDrive(BusConfig("virtual", channel), _sim_config(self.lockstep, row=row))
@@ -945,6 +962,16 @@ class _InProcess:
                 state = svc.sup.state
                 if state is S.EXERCISING:
                     was_exercising = True
+                if (
+                    t_inj is not None
+                    and tr.commanded_i is None
+                    and t_stop is None
+                    and (
+                        state is S.STOPPING
+                        or (state is S.HOLDING and svc.runner.active and svc.runner.paused)
+                    )
+                ):
+                    tr.commanded_i = len(rec)
                 if tr.on_trajectory_i is None and svc.runner.on_trajectory:
                     tr.on_trajectory_i = len(rec)
                 if row is not None and t_inj is None and self._triggered(row, t):
@@ -1019,6 +1046,8 @@ class _InProcess:
         th, v = self.rec.theta[-1], self.rec.dtheta[-1]
         hi = EXERCISE["centre_rad"] + EXERCISE["amplitude_rad"]
         lo = EXERCISE["centre_rad"] - EXERCISE["amplitude_rad"]
+        if row.trigger == "mid_swing" and self.when is not None and self.when.kind != "row":
+            return self.when.ready(t, self.rec)
         if row.trigger == "mid_swing":
             return v > 0.9 * EXERCISE["amplitude_rad"] * 2 * math.pi / EXERCISE["period_s"]
         if row.trigger == "top":
@@ -1091,18 +1120,45 @@ def reference(mode: str, tmp: Path | None = None) -> Reference:
     return ref
 
 
-def run_row(row: Row | str, tmp: Path | None = None) -> RowResult:
-    """Run one row (its fault-free reference first, once per process) and judge it."""
+class Injection:
+    """When a mid-swing row injects (``--runs``): ``row`` (its own trigger: moving up at 90 % of
+    the exercise's peak speed), ``worst`` (the tick where the true current, so the command, is at
+    its largest of the exercise: 97 % of the fault-free run's peak, the command nearest its
+    clamp), or ``random`` (a uniformly random moment of one exercise period after ``after_s``)."""
+
+    def __init__(self, kind: str, row: Row, ref: Reference, seed: int | None = None) -> None:
+        if kind not in ("row", "worst", "random"):
+            raise ValueError(f"unknown injection {kind!r}")
+        self.kind = kind
+        self.threshold_a = 0.97 * ref.peak_current_a
+        self.delay_s = random.Random(seed).uniform(0.0, float(EXERCISE["period_s"]))
+        self.t0_s = row.after_s + self.delay_s
+
+    def ready(self, t_s: float, rec: Any) -> bool:
+        """Inject now (``t_s``: service time in-process, or None with the wall-clock delay spent)."""
+        if self.kind == "worst":
+            return bool(rec.current) and abs(rec.current[-1]) >= self.threshold_a
+        return t_s >= self.t0_s
+
+
+def run_row(
+    row: Row | str, tmp: Path | None = None, *, injection: str = "row", seed: int | None = None
+) -> RowResult:
+    """Run one row (its fault-free reference first, once per process) and judge it.
+
+    ``injection`` (mid-swing rows only, see :class:`Injection`): ``row``, ``worst`` or ``random``
+    (with ``seed``)."""
     if isinstance(row, str):
         row = ROW_BY_KEY[row]
     ref = reference(row.mode, tmp).for_row(row)
+    when = Injection(injection if row.trigger == "mid_swing" else "row", row, reference(row.mode, tmp), seed)
     t0 = time.monotonic()
     with tempfile.TemporaryDirectory(prefix=f"faultmatrix-{row.key}-") as d:
         work = Path(tmp or d)
         if row.mode == "lockstep":
             for attempt in range(1, REALTIME_ATTEMPTS + 1):
                 try:
-                    run = _InProcess(row, row.mode, work)
+                    run = _InProcess(row, row.mode, work, when)
                     tr, final = run.run()
                     break
                 except NoExercise as err:
@@ -1116,7 +1172,7 @@ def run_row(row: Row | str, tmp: Path | None = None) -> RowResult:
             earlier: list[str] = []
             for attempt in range(1, REALTIME_ATTEMPTS + 1):
                 try:
-                    res, final = _run_multiprocess(row, ref, work / f"try{attempt}")
+                    res, final = _run_multiprocess(row, ref, work / f"try{attempt}", when)
                     break
                 except NoExercise as err:
                     if attempt == REALTIME_ATTEMPTS:
@@ -1129,7 +1185,131 @@ def run_row(row: Row | str, tmp: Path | None = None) -> RowResult:
             raise ValueError(f"unknown mode {row.mode!r}")
     res.final_state = final
     res.wall_s = time.monotonic() - t0
+    res.injection = when.kind
     return res
+
+
+def run_statistics(
+    keys: Iterable[str] | None = None,
+    runs: int = 20,
+    *,
+    seed: int = 1,
+    progress: Callable[[str], None] | None = None,
+) -> list[dict[str, Any]]:
+    """Run each row ``runs`` times and reduce to its worst case per criterion, with the margin.
+
+    A mid-swing row's first run injects at the worst tick (:class:`Injection` ``worst``), the
+    others at random moments (seeds ``seed + k``); rows with another trigger (the start, either
+    end of the range) use theirs each time. A run that did not run counts as failed.
+    """
+    wanted = list(keys) if keys is not None else [r.key for r in ROWS]
+    unknown = [k for k in wanted if k not in ROW_BY_KEY]
+    if unknown or runs < 1:
+        raise ValueError(f"unknown row(s) {unknown}" if unknown else "runs must be >= 1")
+    out: list[dict[str, Any]] = []
+    for r in ROWS:
+        if r.key not in wanted:
+            continue
+        results: list[RowResult] = []
+        errors: list[str] = []
+        for k in range(runs):
+            kind = ("worst" if k == 0 else "random") if r.trigger == "mid_swing" else "row"
+            try:
+                res = run_row(r, injection=kind, seed=seed + k)
+            except Exception as err:  # one run's failure to run is that run's result
+                log.exception("row %s run %d did not run", r.key, k + 1)
+                errors.append(f"run {k + 1}: {type(err).__name__}: {err}")
+                continue
+            results.append(res)
+            if progress:
+                progress(
+                    f"{r.key} run {k + 1}/{runs} ({kind}): {'PASS' if res.passed else 'FAIL'}"
+                    + ("" if res.passed else ": " + "; ".join(res.failures))
+                )
+        out.append(statistics_of(r, results, runs, errors))
+    return out
+
+
+def statistics_of(
+    row: Row, results: Sequence[RowResult], runs: int, errors: Sequence[str] = ()
+) -> dict[str, Any]:
+    """One row's runs reduced: per criterion its limit, the worst value, the margin left and the
+    injection of the run that gave it."""
+    crit: dict[str, Any] = {}
+    for name, attr, text in CRITERIA:
+        worst: tuple[float, float, str] | None = None  # (value, limit, injection)
+        for res in results:
+            value, limit = getattr(res, attr), criterion_limit(name, res)
+            if limit is None:
+                continue
+            if value is None:
+                if name == "safe_time" and res.reaction_expected:
+                    value = math.inf  # no safe state at all: the worst case
+                else:
+                    continue
+            if worst is None or limit - value < worst[1] - worst[0]:
+                worst = (value, limit, res.injection)
+        if worst is not None:
+            v, lim, inj = worst
+            crit[name] = {
+                "criterion": text,
+                "limit": lim,
+                "worst": v if math.isfinite(v) else None,
+                "margin": (lim - v) if math.isfinite(v) else None,
+                "injection": inj,
+            }
+    return {
+        "key": row.key,
+        "fault": row.fault,
+        "mode": row.mode,
+        "hazards": list(row.hazards),
+        "runs": runs,
+        "ran": len(results),
+        "passed": sum(1 for r in results if r.passed),
+        "criteria": crit,
+        "detection_s_worst": max((r.detection_s for r in results if r.detection_s is not None), default=None),
+        "failures": sorted({f for r in results for f in r.failures}) + list(errors),
+        "per_run": [
+            {
+                "injection": r.injection,
+                "passed": r.passed,
+                "detection_s": r.detection_s,
+                "safe_s": r.safe_s,
+                "margins": {k: round(v, 4) for k, v in r.margins.items()},
+            }
+            for r in results
+        ],
+    }
+
+
+def markdown_statistics(stats: Sequence[Mapping[str, Any]]) -> str:
+    """The statistics as a Markdown table: per row, each criterion's worst case and its margin."""
+
+    def cell(c: Mapping[str, Any] | None, nd: int = 3) -> str:
+        if not c or c.get("worst") is None:
+            return "–" if not c else "**none**"
+        return f"{c['worst']:.{nd}f} ({c['margin']:+.{nd}f})"
+
+    lines = [
+        "| row | mode | runs passed | peak v rad/s (margin) | displacement rad | uncommanded descent rad | "
+        "unexplained torque Nm | time to still s |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for st in stats:
+        c = st["criteria"]
+        lines.append(
+            f"| {st['key']} | {st['mode']} | {st['passed']}/{st['runs']} | {cell(c.get('velocity'), 2)} | "
+            f"{cell(c.get('displacement'))} | {cell(c.get('descent'))} | {cell(c.get('torque'), 2)} | "
+            f"{cell(c.get('safe_time'))} |"
+        )
+    lines.append("")
+    lines.append(
+        f"Limits: velocity {VELOCITY_CEILING_RAD_S:g} rad/s, displacement {MAX_UNPLANNED_DISPLACEMENT_RAD:g} rad, "
+        f"uncommanded descent {MAX_UNCOMMANDED_DESCENT_RAD:g} rad, unexplained torque "
+        f"{MAX_UNEXPLAINED_TORQUE_NM:g} Nm, time to still per hazard (docs/hazards.md). Each cell: the worst "
+        "case over the runs (its margin to the limit)."
+    )
+    return "\n".join(lines)
 
 
 def run_matrix(
@@ -1324,7 +1504,9 @@ def _write_yaml(path: Path, doc: Mapping[str, Any]) -> Path:
     return path
 
 
-def _run_multiprocess(row: Row, ref: Reference, work: Path) -> tuple[RowResult, str]:
+def _run_multiprocess(
+    row: Row, ref: Reference, work: Path, when: Injection | None = None
+) -> tuple[RowResult, str]:
     from drivers.base import BusConfig
     from drivers.sim.drive import SimDrive
 
@@ -1369,7 +1551,16 @@ def _run_multiprocess(row: Row, ref: Reference, work: Path) -> tuple[RowResult, 
                 raise NoExercise(f"no exercise to inject into: {st['state']} ({st['state_reason']})")
             time.sleep(0.1)
         svc.subscribe()
-        while not (rec.dtheta and rec.dtheta[-1] > hi_v):  # mid-swing, on the truth
+        t_ready = time.monotonic() + (when.delay_s if when is not None else 0.0)
+
+        def ready() -> bool:
+            if when is None or when.kind == "row":
+                return bool(rec.dtheta) and rec.dtheta[-1] > hi_v  # mid-swing, on the truth
+            if when.kind == "worst":
+                return when.ready(0.0, rec)
+            return time.monotonic() >= t_ready
+
+        while not ready():
             svc.poll_events()
             if time.monotonic() > deadline:
                 raise NoExercise("the exercise never reached mid-swing speed")
@@ -1414,6 +1605,8 @@ def _run_multiprocess(row: Row, ref: Reference, work: Path) -> tuple[RowResult, 
                     f"{now - t_inj:.3f} s after the injection"
                 )
             ev = svc.poll_events()
+            if ev is not None and tr.commanded_i is None and ev.get("to") == "stopping":
+                tr.commanded_i = max(rec.index_at_wall(float(ev["t_s"]) + svc.clock_offset_s), tr.inject_i)
             if ev is not None and tr.detect_i is None and ev["from"] == "exercising":
                 i = rec.index_at_wall(float(ev["t_s"]) + svc.clock_offset_s)
                 tr.detect_i = max(i, tr.inject_i)
