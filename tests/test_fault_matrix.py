@@ -188,3 +188,39 @@ def test_no_reaction_fails_and_the_current_is_reported_not_judged() -> None:
     res = _judge([0.5] * 2000)
     res.peak_current_a = 50.0
     assert fm.judge(res).passed  # the drive's own limit sits at the service's clamp: not a criterion
+
+
+def test_statistics_keep_each_criterion_s_worst_run_and_its_margin() -> None:
+    good = _judge([0.5] * 2000)
+    good.injection = "worst"
+    sag = [0.5] * 700 + _ramp(0.5, -0.05, 500)  # 25 mrad of slow sag: inside, but the worst
+    sag += [sag[-1]] * 700
+    bad = _judge(sag)
+    bad.injection = "random"
+    st = fm.statistics_of(fm.ROW_BY_KEY["estop_ack_top"], [good, bad], 2)
+    assert st["runs"] == 2 and st["passed"] == 2
+    d = st["criteria"]["descent"]
+    assert d["worst"] == pytest.approx(0.025, abs=1e-3) and d["injection"] == "random"
+    assert d["margin"] == pytest.approx(fm.MAX_UNCOMMANDED_DESCENT_RAD - d["worst"])
+    table = fm.markdown_statistics([st])
+    assert "| estop_ack_top | lockstep | 2/2 |" in table and f"({d['margin']:+.3f})" in table
+    # a run without a safe state is the worst case of that criterion
+    none = _judge([0.5] * 2000, detect_i=None)
+    st = fm.statistics_of(fm.ROW_BY_KEY["estop_ack_top"], [good, none], 2)
+    assert st["passed"] == 1 and st["criteria"]["safe_time"]["worst"] is None
+
+
+def test_the_worst_tick_is_the_largest_current_and_a_random_one_is_seeded() -> None:
+    row = fm.ROW_BY_KEY["fault_ack"]
+    ref = fm.Reference("lockstep", 1.26, 3.0)
+    worst = fm.Injection("worst", row, ref)
+
+    class Rec:
+        current = [2.0, 2.8, 2.92]
+
+    assert not worst.ready(10.0, type("R", (), {"current": [2.8]})())
+    assert worst.ready(0.0, Rec())
+    a, b = fm.Injection("random", row, ref, seed=3), fm.Injection("random", row, ref, seed=3)
+    assert a.t0_s == b.t0_s and row.after_s <= a.t0_s <= row.after_s + fm.EXERCISE["period_s"]
+    assert fm.Injection("random", row, ref, seed=4).t0_s != a.t0_s
+    assert not a.ready(a.t0_s - 0.001, Rec()) and a.ready(a.t0_s, Rec())

@@ -28,7 +28,7 @@ from hil.commissioning import faultmatrix as fm
 HAZARDS_MD = fm.ROOT / "docs" / "hazards.md"
 
 _CRITERIA_WORDS = {
-    "velocity": ("peak |velocity|", "rad/s"),
+    "velocity": ("peak true speed", "rad/s"),
     "displacement": ("unplanned displacement", "rad"),
     "descent": ("uncommanded descent", "rad"),
     "torque": ("unexplained torque on the patient", "Nm"),

@@ -1,0 +1,75 @@
+"""The safety report (hil/commissioning/safety_report.py): hazard -> detection -> reaction -> rows
+-> runs, worst case, margin, from docs/hazards.md and the fault matrix's JSON."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from hil.commissioning import faultmatrix as fm
+from hil.commissioning import safety_report as sr
+
+HAZARDS = (Path(__file__).resolve().parent.parent / "docs" / "hazards.md").read_text(encoding="utf-8")
+
+
+def _stats() -> list[dict]:
+    row = fm.ROW_BY_KEY["encoder_fault"]
+    crit = {
+        "velocity": {"criterion": "v", "limit": 3.0, "worst": 1.1, "margin": 1.9, "injection": "worst"},
+        "torque": {"criterion": "t", "limit": 3.0, "worst": 3.4, "margin": -0.4, "injection": "random"},
+    }
+    return [
+        {
+            "key": row.key,
+            "fault": row.fault,
+            "mode": row.mode,
+            "hazards": list(row.hazards),
+            "runs": 3,
+            "ran": 3,
+            "passed": 2,
+            "criteria": crit,
+            "failures": ["3.40 Nm on the patient that the planned motion does not explain (limit 3 Nm)"],
+        }
+    ]
+
+
+def test_every_hazard_of_the_analysis_has_its_detection_and_reaction() -> None:
+    hz = sr.parse_hazards(HAZARDS)
+    ids = [h["id"] for h in hz]
+    assert ids[:3] == ["H1", "H2", "H3"] and "H13" in ids
+    for h in hz:
+        assert h.get("detection") and h.get("reaction"), h["id"]
+    h9 = next(h for h in hz if h["id"] == "H9")
+    assert "statusword fault bit" in h9["detection"] and "brake" in h9["reaction"]
+
+
+def test_the_report_chains_hazard_detection_reaction_rows_runs_worst_and_margin() -> None:
+    text = sr.report_markdown(_stats(), HAZARDS)
+    h9 = text[text.index("## H9 ") :]
+    h9 = h9[: h9.index("\n## ", 1)]
+    assert "- **Detection.** The statusword fault bit" in h9 and "- **Reaction.** FAULT" in h9
+    assert "| encoder_fault (lockstep) | 2/3 | peak true speed | 1.100 rad/s | 3 rad/s | +1.900 |" in h9
+    assert "| 3.400 Nm | 3 Nm | -0.400 |" in h9 and "failures" in h9
+    assert "Time to a safe state.** <= 0.25 s" in h9
+    h11 = text[text.index("## H11 ") :]
+    assert "none in these results (no row by design)" in h11[:600]
+
+
+def test_the_report_reads_one_run_results_and_writes_a_file(tmp_path: Path) -> None:
+    res = {
+        "key": "fault_ack",
+        "fault": "f",
+        "mode": "lockstep",
+        "hazards": ["H1", "H2"],
+        "passed": True,
+        "peak_velocity_rad_s": 1.2,
+        "margins": {"velocity": 1.8},
+        "failures": [],
+    }
+    src = tmp_path / "one.json"
+    src.write_text(json.dumps([res]))
+    out = tmp_path / "report.md"
+    assert sr.main([str(src), "-o", str(out)]) == 0
+    text = out.read_text()
+    assert "| fault_ack (lockstep) | 1/1 | peak true speed | 1.200 rad/s | 3 rad/s | +1.800 |" in text
+    assert sr.main([str(tmp_path / "missing.json")]) == 2
