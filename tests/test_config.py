@@ -343,3 +343,18 @@ def test_the_lab_config_k_t_is_the_dcf_motor_k_t_times_its_gear() -> None:
     assert lab.robot.k_t_nm_per_a == pytest.approx(motor_k_t * gear, rel=1e-4)
     # the current limits keep the joint torque they stand for: below the torque clamp
     assert lab.safety.max_current_a * lab.robot.k_t_nm_per_a <= lab.safety.max_torque_nm
+
+
+def test_hil_config_schema_prints_and_writes_the_schema(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    import json
+
+    from hil.config import schema_cli
+
+    assert schema_cli.main([]) == 0
+    printed = json.loads(capsys.readouterr().out)
+    assert printed["title"] == "rehab-hil service config" and "safety" in printed["properties"]
+    out = tmp_path / "config.schema.json"
+    assert schema_cli.main(["-o", str(out)]) == 0
+    assert json.loads(out.read_text()) == printed

@@ -104,7 +104,7 @@ def yaml_type(tp: Any, where: str) -> Any:
         return functools.reduce(lambda a, b: a | b, members) if len(members) > 1 else members[0]
     if origin is Literal:
         return tp
-    if origin in (tuple, Sequence, list) or tp in (tuple, list):
+    if origin in (tuple, Sequence, list, set, frozenset) or tp in (tuple, list, set, frozenset):
         item = args[0] if args else Any
         return list[yaml_type(item, where)]  # type: ignore[misc]
     if origin in (Mapping, dict) or tp in (dict, Mapping):
@@ -118,7 +118,8 @@ def yaml_type(tp: Any, where: str) -> Any:
         return type(None)
     if tp in (bool, int, float, str):
         return tp
-    raise TypeError(f"{where}: no YAML type for annotation {tp!r}")
+    # a type YAML has no form for (a Path, a callable, ...): the owner's own validation decides
+    return Any
 
 
 def _json_default(value: Any) -> tuple[bool, Any]:
@@ -442,6 +443,8 @@ def check_section(name: str, data: Mapping[str, Any], *, source: str | None = No
         ConfigError: A value has the wrong type, or a key is unknown; names ``source``, the
             dotted key and the expected type.
     """
+    if not data:
+        return  # nothing to type (defaults); an empty required section is its owner's error
     for section, tag in (("drive", "driver"), ("state_filter", "kind")):
         if name == section and tag in data and not isinstance(data[tag], str):
             value = data[tag]
