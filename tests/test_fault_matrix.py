@@ -224,3 +224,16 @@ def test_the_worst_tick_is_the_largest_current_and_a_random_one_is_seeded() -> N
     assert a.t0_s == b.t0_s and row.after_s <= a.t0_s <= row.after_s + fm.EXERCISE["period_s"]
     assert fm.Injection("random", row, ref, seed=4).t0_s != a.t0_s
     assert not a.ready(a.t0_s - 0.001, Rec()) and a.ready(a.t0_s, Rec())
+
+
+def test_run_statistics_injects_at_the_worst_tick_then_at_random_ones() -> None:
+    """``tools/fault_matrix.py --runs N`` on one lockstep row, N = 2 (about 20 s)."""
+    (st,) = fm.run_statistics(["fault_ack"], 2, seed=5)
+    assert [r["injection"] for r in st["per_run"]] == ["worst", "random"]
+    assert st["ran"] == 2 and st["passed"] == 2, st["failures"]
+    assert set(st["criteria"]) == {"velocity", "displacement", "descent", "torque", "safe_time"}
+    for c in st["criteria"].values():
+        assert c["margin"] is not None and c["margin"] >= 0 and c["worst"] <= c["limit"]
+    # the two runs injected at different moments: they measured different arms
+    a, b = (r["margins"] for r in st["per_run"])
+    assert a != b
