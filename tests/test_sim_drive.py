@@ -190,6 +190,21 @@ def test_cli_bad_config_exits_1_and_names_the_key():
     assert "sim_bad_key.yaml" in out.stderr and "sim.robot.j_kgm2" in out.stderr
 
 
+def test_cli_a_wrongly_typed_sim_key_exits_1_and_names_it(tmp_path: Path) -> None:
+    """``hil sim-drive`` types its config as the service's loader does: ``"0.1"`` is not a number."""
+    from hil.service.sim_cli import add_arguments, run
+
+    cfg = tmp_path / "typed.yaml"
+    cfg.write_text("sim:\n  robot:\n    j_kgm2: '0.1'\n")
+    import argparse
+
+    p = argparse.ArgumentParser()
+    add_arguments(p)
+    with pytest.raises(ConfigError) as err:
+        run(p.parse_args(["--bus", "virtual", "--channel", "x", "--config", str(cfg)]))
+    assert err.value.key == "sim.robot.j_kgm2" and err.value.source == str(cfg)
+
+
 # ---------------------------------------------------------------------------------------------
 # boot, SDO, NMT
 # ---------------------------------------------------------------------------------------------

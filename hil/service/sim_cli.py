@@ -66,8 +66,13 @@ def load(args: argparse.Namespace) -> tuple[BusConfig, Any]:
         bus_data["interface"] = args.bus
     if args.channel is not None:
         bus_data["channel"] = args.channel
+    from hil.config.typed import check_section
+
+    check_section("bus", bus_data, source=source)  # the same typed check as the service's loader
     bus = BusConfig.from_mapping(bus_data, source=source)
-    sim = SimDriveConfig.from_mapping(section(doc, "sim", source=source), source=source)
+    sim_data = section(doc, "sim", source=source)
+    check_section("sim", sim_data, source=source)
+    sim = SimDriveConfig.from_mapping(sim_data, source=source)
     sim = sim.with_overrides(
         node_id=args.node_id, lockstep=True if args.lockstep else None, period_s=args.period_s
     )
