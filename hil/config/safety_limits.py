@@ -30,7 +30,9 @@ class SafetyLimits:
         rom_min_rad: Lowest angle the exercise may command (rad).
         rom_max_rad: Highest angle the exercise may command (rad).
         rom_margin_rad: Measured angle beyond the ROM by more than this -> FAULT (rad).
-        max_velocity_rad_s: |measured velocity| above this while powered -> FAULT (rad/s).
+        max_velocity_rad_s: |measured velocity| above this while powered -> FAULT (rad/s); a plan
+            whose peak is not below it is refused. 2.8: above the identification plan's 2.5, under
+            the fault matrix's 3.0 rad/s ceiling (docs/hazards.md), so that the watchdog acts first.
         max_torque_nm: Clamp on |target + offset| at the joint (Nm).
         max_current_a: Clamp on the current reference |target + offset| / k_t (A).
         fault_current_a: |measured current| above this for ``fault_current_s`` -> FAULT (A).
@@ -99,7 +101,7 @@ class SafetyLimits:
     rom_min_rad: float = -0.6
     rom_max_rad: float = 1.3
     rom_margin_rad: float = 0.15
-    max_velocity_rad_s: float = 4.0
+    max_velocity_rad_s: float = 2.8
     max_torque_nm: float = 12.0
     max_current_a: float = 8.0
     fault_current_a: float = 10.0
