@@ -44,8 +44,6 @@ from hil.errors import ConfigError
 
 _STRICT = ConfigDict(strict=True, extra="forbid", arbitrary_types_allowed=False)
 
-_SCHEMA_ID = "https://github.com/rehab-hil/rehab-hil/config.schema.json"
-
 
 # ------------------------------------------------------------------------------------------------
 # Docstrings: the field descriptions come from each dataclass's "Attributes:" section.
@@ -490,7 +488,6 @@ def service_schema() -> dict[str, Any]:
     servers read it from a ``# yaml-language-server: $schema=...`` comment)."""
     schema = service_model().model_json_schema(mode="validation")
     schema["$schema"] = "https://json-schema.org/draft/2020-12/schema"
-    schema["$id"] = _SCHEMA_ID
     return schema
 
 
