@@ -47,7 +47,14 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "serve the control socket's snapshots live to Foxglove (WebSocket); a client, like the dashboard",
     ),
     "report": ("hil.service.report", "a session report (HTML + PDF) from the service's session file"),
-    "config": ("hil.config.cli", "the shipped profiles (list, show) and which config file a command reads"),
+    "config": (
+        "hil.config.cli",
+        "the shipped profiles (list, show), which config file a command reads, the schema",
+    ),
+    "safety-report": (
+        "hil.commissioning.safety_report",
+        "the safety evidence: hazard, detection, reaction, fault-matrix rows, worst case and margin",
+    ),
 }
 
 

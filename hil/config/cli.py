@@ -3,6 +3,7 @@
     hil config list            every shipped profile and patient example, with its first comment
     hil config show NAME       print one (to copy: hil config show epos4-can0 > /etc/rehab-hil/config.yaml)
     hil config which           the file `hil run` would read now, and why
+    hil config schema [-o F]   the JSON Schema of a config file (for an editor's YAML language server)
 
 Exit codes: 0 done; 1 no such profile, or no config found (``which``); 2 bad arguments.
 """
@@ -24,6 +25,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     show.add_argument("name", help="profile name, as `hil config list` prints it (e.g. epos4-can0)")
     which = sub.add_parser("which", help="the config file a command would read, and why")
     which.add_argument("--config", default=None, help="as given to the command")
+    from hil.config import schema_cli
+
+    schema_cli.add_arguments(sub.add_parser("schema", help="the JSON Schema of a config file, for editors"))
 
 
 def _summary(path: os.PathLike[str]) -> str:
@@ -47,6 +51,10 @@ def run(args: argparse.Namespace) -> int:
             print(f"{name:<{width}}  {_summary(path)}")
         print(f"\n(shipped in {discovery.shipped_dir()}; `hil config show NAME` prints one)")
         return 0
+    if args.config_command == "schema":
+        from hil.config import schema_cli
+
+        return schema_cli.run(args)
     if args.config_command == "show":
         shown = discovery.shipped_profile(args.name)
         if shown is None:
