@@ -46,7 +46,7 @@ def run_demo(
         COLUMNS="160",
     )  # the summary table must not fold its headers (a diverged ADALINE is wide)
     proc = subprocess.run(
-        [sys.executable, "-m", "hil.cli", "demo", "--json", str(out), *args],
+        [sys.executable, "-m", "hil.cli", "demo", "-o", str(out), *args],
         capture_output=True,
         text=True,
         timeout=timeout_s,

@@ -77,7 +77,7 @@ class Service:
                 str(cfg),
                 "--socket",
                 self.sock,
-                "--json",
+                "-o",
                 str(self.json),
                 *extra,
             ],

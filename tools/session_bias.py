@@ -9,7 +9,7 @@ estimator updates that fell within 25 ticks after a grid jump (0 when the stall 
 
 Usage::
 
-    python tools/session_bias.py DEMO_JSON [DEMO_JSON ...]      # hil demo --json output (truth + session)
+    python tools/session_bias.py DEMO_JSON [DEMO_JSON ...]      # hil demo -o FILE output (truth + session)
     python tools/session_bias.py --session FILE --truth-j J --truth-g G
 
 Prints JSON, one entry per session. Exit status 2 when a file cannot be read.
@@ -85,7 +85,7 @@ def analyse(session_path: str | Path, truth_j: float, truth_g: float) -> dict[st
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("demo_json", nargs="*", help="hil demo --json outputs (truth and session file)")
+    ap.add_argument("demo_json", nargs="*", help="hil demo -o FILE outputs (truth and session file)")
     ap.add_argument("--session", help="a session file, with --truth-j and --truth-g")
     ap.add_argument("--truth-j", type=float, help="true J_H (kg m^2)")
     ap.add_argument("--truth-g", type=float, help="true m_H g r_H (Nm)")

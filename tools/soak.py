@@ -135,7 +135,7 @@ class Service:
             str(self.cfg),
             "--duration",
             str(self.seconds),
-            "--json",
+            "-o",
             str(self.summary_path),
             "--socket",
             str(self.sock),

@@ -1100,7 +1100,7 @@ class _ServiceProcess:
                 "run",
                 "--config",
                 str(cfg_path),
-                "--json",
+                "-o",
                 str(self.json_path),
             ],
             stdout=subprocess.DEVNULL,

@@ -487,7 +487,11 @@ class ExerciseConfig:
 
 
 def default_data_dir() -> Path:
-    """``$XDG_DATA_HOME/rehab-hil``, else ``~/.local/share/rehab-hil``."""
+    """``$REHAB_HIL_DATA_DIR`` (what ``hil ... --data-dir`` sets), else ``$XDG_DATA_HOME/rehab-hil``,
+    else ``~/.local/share/rehab-hil``."""
+    explicit = _os.environ.get("REHAB_HIL_DATA_DIR")
+    if explicit:
+        return Path(explicit).expanduser()
     xdg = _os.environ.get("XDG_DATA_HOME")
     if xdg:
         return Path(xdg) / "rehab-hil"

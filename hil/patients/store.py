@@ -54,11 +54,14 @@ def default_patient_root(data_dir: str | Path | None = None) -> Path:
         data_dir: The config's ``telemetry.data_dir``, if set: the store is ``<data_dir>/patients``.
 
     Returns:
-        ``<data_dir>/patients``, else ``$XDG_DATA_HOME/rehab-hil/patients``, else
-        ``~/.local/share/rehab-hil/patients``.
+        ``<data_dir>/patients``, else ``$REHAB_HIL_DATA_DIR/patients`` (``--data-dir``), else
+        ``$XDG_DATA_HOME/rehab-hil/patients``, else ``~/.local/share/rehab-hil/patients``.
     """
     if data_dir is not None:
         return Path(data_dir).expanduser() / "patients"
+    explicit = os.environ.get("REHAB_HIL_DATA_DIR")
+    if explicit:
+        return Path(explicit).expanduser() / "patients"
     xdg = os.environ.get("XDG_DATA_HOME")
     base = Path(xdg) if xdg else Path.home() / ".local" / "share"
     return base / "rehab-hil" / "patients"
@@ -75,6 +78,8 @@ def reader_data_dir() -> Path:
     (:func:`hil.config.loader.default_data_dir`, where a service run by this user writes)."""
     from hil.config.loader import default_data_dir  # noqa: PLC0415
 
+    if os.environ.get("REHAB_HIL_DATA_DIR"):  # --data-dir: exactly that one
+        return default_data_dir()
     if (DEPLOYED_DATA_DIR / "patients").is_dir() or (DEPLOYED_DATA_DIR / "reports").is_dir():
         return DEPLOYED_DATA_DIR
     return default_data_dir()
@@ -579,6 +584,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def _root_from_args(args: argparse.Namespace) -> Path:
     if args.root is not None:
         return args.root
+    if getattr(args, "data_dir", None) is not None:  # the command line beats the config
+        return default_patient_root(args.data_dir)
     if args.config is not None:
         from hil.config.loader import read_yaml, section
 

@@ -1,7 +1,7 @@
 """``hil demo``: the simulated drive and the service as separate processes, a passive exercise
 with online estimation and gravity support, a summary on the terminal and as JSON.
 
-    hil demo [--config FILE] [--duration S] [--json PATH] [--socket PATH] [--lockstep] [--patient FILE]
+    hil demo [--config FILE] [--duration S] [--json] [-o PATH] [--socket PATH] [--lockstep] [--patient FILE]
 
 1. The config (default ``config/demo.yaml``: udp_multicast on loopback, the embedded default)
    is validated completely before anything starts; it must have a ``sim:`` section.
@@ -17,7 +17,7 @@ with online estimation and gravity support, a summary on the terminal and as JSO
    (separate threads, not processes). That is labelled on the terminal and in the JSON
    (``"fallback": ...``) instead of failing.
 
-JSON (``--json``), exactly: ``loop`` {rate_hz, ticks, missed, wake_p50_us, wake_p99_us,
+JSON (``--json`` on stdout, the progress and the table then go to stderr; ``-o PATH`` to a file), exactly: ``loop`` {rate_hz, ticks, missed, wake_p50_us, wake_p99_us,
 wake_max_us}, ``truth`` {j_h, g_h} (the simulated patient), ``estimates`` {name: {j_h, g_h}},
 ``feedforward`` {active_s, max_nm}, ``final_state``, ``session_file`` (+ ``fallback`` only when
 the fallback ran).
@@ -56,6 +56,10 @@ SERVICE_STOP_TIMEOUT_S = 15.0
 """How long the demo waits for the service's orderly stop (SIGTERM) before it kills it (s)."""
 
 
+HANDLES_OUTPUT = True
+"""``-o`` is handled here (the table on the terminal, the JSON in the file), not by hil.cli."""
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of ``hil demo``."""
     parser.add_argument(
@@ -66,7 +70,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--duration", type=float, default=10.0, metavar="S", help="exercise duration (s), default 10"
     )
-    parser.add_argument("--json", default=None, metavar="PATH", help="write the summary JSON here")
+    from hil.service.service_cli import add_json_arguments  # noqa: PLC0415
+
+    add_json_arguments(parser, "the summary")
     parser.add_argument(
         "--socket", default=None, help="control socket path (default: a private temporary one)"
     )
@@ -135,14 +141,13 @@ def run(args: argparse.Namespace) -> int:
     """Run the demo; returns the exit code."""
     from rich.console import Console
 
-    con = Console(highlight=False)
+    from hil.service.service_cli import json_destination  # noqa: PLC0415
+
+    json_file, json_stdout = json_destination(args, "demo")
+    con = Console(highlight=False, stderr=json_stdout)  # stdout carries only the JSON then
     doc, src = build_doc(args)
     cfg = compose_service_config(doc, source=src)
     truth = {"j_h": cfg.sim.patient.j_h_kgm2, "g_h": cfg.sim.patient.g_h_nm}
-    if args.json:
-        parent = Path(args.json).expanduser().resolve().parent
-        if not parent.is_dir():
-            raise ConfigError(f"directory {parent} does not exist", key="--json")
     work = Path(tempfile.mkdtemp(prefix="hil-demo-"))
     fallback = ""
     if cfg.bus.interface == "virtual":
@@ -202,12 +207,15 @@ def run(args: argparse.Namespace) -> int:
         out["fallback"] = fallback
     from hil.service.service_cli import print_summary
 
-    print_summary(
-        summary, title="hil demo" + (" [FALLBACK: virtual bus, one process]" if fallback else ""), truth=truth
-    )
-    if args.json:
-        Path(args.json).expanduser().write_text(json.dumps(out, indent=2) + "\n", encoding="utf-8")
-        con.print(f"summary JSON: {args.json}")
+    title = "hil demo" + (" [FALLBACK: virtual bus, one process]" if fallback else "")
+    text = json.dumps(out, indent=2) + "\n"
+    if json_stdout:
+        sys.stdout.write(text)
+    else:
+        print_summary(summary, title=title, truth=truth)
+    if json_file is not None:
+        json_file.write_text(text, encoding="utf-8")
+        con.print(f"summary JSON: {json_file}")
     return 0 if summary["final_state"] == "idle" else 3
 
 
@@ -253,13 +261,15 @@ def _run_processes(doc: dict[str, Any], work: Path, args: argparse.Namespace, co
             str(cfg_path),
             "--duration",
             str(args.duration),
-            "--json",
+            "-o",
             str(service_json),
             "--socket",
             sock,
         ]
         if lockstep:
             cmd.append("--lockstep")
+        if getattr(args, "data_dir", None) is not None:
+            cmd += ["--data-dir", str(args.data_dir)]
         log_path = work / "service.log"
         with open(log_path, "w", encoding="utf-8") as log_file:
             svc = subprocess.Popen(

@@ -53,6 +53,7 @@ from hil.service.plausibility import PlausibilityCheck
 from hil.service.report import REPORT_FIELDS, SESSION_NOTE_COMMANDS, SessionReports, exercise_event
 from hil.service.rtloop import RtLoop, configure_realtime, gc_frozen
 from hil.service.safety import TORQUE_STATES, DriveRequest, Reason, Supervisor, SupervisorState, format_reason
+from hil.service.sdnotify import LoopWatchdog, Notifier
 from hil.service.session import _jsonable, end_session, patient_store, start_session
 from hil.service.tick.command import command_out
 from hil.service.tick.commands import MAX_COMMANDS_PER_TICK, control
@@ -425,6 +426,9 @@ class HilService:
         self._est_idx: list[tuple[int, int, int, int]] = []
         self._housekeeper: threading.Thread | None = None
         self._hk_stop = threading.Event()
+        # systemd (Type=notify): READY once the socket is up, watchdog pings from the loop's health
+        self.notifier = Notifier.from_environ()
+        self.watchdog = LoopWatchdog(self.notifier, lambda: self.loop.stats.last_end_ns)
         self.events: list[dict[str, Any]] = []
         self._t0_ns = 0
         self._summary: dict[str, Any] | None = None
@@ -490,6 +494,8 @@ class HilService:
                 if reason:
                     raise ConfigError(reason, key="service.patient_id", source=cfg.source)
             self._opened = True
+            sock = self.control.path if self.control is not None else "no control socket"
+            self.notifier.ready(f"{sock}; state {self.sup.state.value}")
         except BaseException:
             self.close()
             raise
@@ -667,6 +673,7 @@ class HilService:
 
     def close(self) -> None:
         """Shut down the drive (disable + release the bus), the socket and the writer. Idempotent."""
+        self.notifier.stopping(f"final state {self.sup.state.value}")
         self._hk_stop.set()
         if self._housekeeper is not None:
             self._housekeeper.join(timeout=2.0)
@@ -1097,6 +1104,7 @@ class HilService:
                 self._watch_recording()
                 self._drain_events()
                 self.reports.poll()
+                self.watchdog.poll()
             except Exception as err:  # noqa: BLE001 - never kill the thread
                 log.error("housekeeping: %s", err)
 

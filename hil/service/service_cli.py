@@ -1,12 +1,14 @@
 """``hil run``: the service against the drive named in a config.
 
-    hil run --config FILE [--socket PATH] [--duration S] [--json PATH] [--lockstep]
+    hil run --config FILE [--socket PATH] [--duration S] [--json] [-o PATH] [--lockstep]
 
 Precedence: dataclass defaults, then the YAML file, then these options. The whole file is
 validated before anything opens, so a bad file gives a clear error (file, key, allowed range)
 and exit code 1 before the drive is touched. SIGTERM/SIGINT stop the service in order (the
 arm is lowered, the command ramped out, the drive disabled); a second signal forces the drive's
-quick stop. At exit a summary is printed (and written as JSON with ``--json``).
+quick stop. At exit a summary is printed: as a table, or as JSON on stdout with ``--json``;
+``-o PATH`` writes the JSON to PATH as well as the table (``--json PATH`` is the deprecated
+spelling of ``-o PATH``).
 
 Exit codes: 0 the run ended in IDLE; 3 it ended in FAULT or ESTOP (the summary says why);
 1 a configuration or start-up error; 130 interrupted before the loop started.
@@ -25,6 +27,47 @@ from hil.errors import ConfigError
 
 EXIT_OK = 0
 EXIT_SAFE_STATE = 3
+
+HANDLES_OUTPUT = True
+"""``-o`` is handled here (the table on the terminal, the JSON in the file), not by hil.cli."""
+
+
+def add_json_arguments(parser: argparse.ArgumentParser, what: str) -> None:
+    """``--json`` (stdout) and ``-o PATH`` (a file), with ``--json PATH`` as a deprecated alias."""
+    parser.add_argument(
+        "--json",
+        nargs="?",
+        const="-",
+        default=None,
+        metavar="PATH",
+        help=f"print {what} as JSON on stdout instead of the table (--json PATH: deprecated, use -o PATH)",
+    )
+    parser.add_argument(
+        "-o", dest="output", default=None, metavar="PATH", help=f"also write {what} as JSON to PATH"
+    )
+
+
+def json_destination(args: argparse.Namespace, command: str) -> tuple[Path | None, bool]:
+    """``(file or None, print JSON on stdout)`` from ``--json``/``-o``; checks the file's directory.
+
+    Raises:
+        ConfigError: The file's directory does not exist.
+    """
+    to_stdout = args.json == "-"
+    path = args.output
+    if args.json not in (None, "-"):
+        print(
+            f"hil {command}: --json PATH is deprecated; use -o PATH (--json alone prints JSON)",
+            file=sys.stderr,
+        )
+        path = path or args.json
+    if path is None:
+        return None, to_stdout
+    target = Path(path).expanduser()
+    parent = target.resolve().parent
+    if not parent.is_dir():
+        raise ConfigError(f"directory {parent} does not exist", key="-o")
+    return target, to_stdout
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -47,7 +90,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="S",
         help="stop (in order) after S seconds; default: run until SIGTERM/SIGINT",
     )
-    parser.add_argument("--json", default=None, metavar="PATH", help="write the exit summary as JSON here")
+    add_json_arguments(parser, "the exit summary")
     parser.add_argument(
         "--lockstep",
         action="store_true",
@@ -75,6 +118,13 @@ def load(args: argparse.Namespace) -> Any:
         raise ConfigError(
             f"{args.duration!r} is not a positive number of seconds", key="--duration", allowed="(0, inf) s"
         )
+    data_dir = getattr(args, "data_dir", None)
+    if data_dir is not None:  # the command line beats the config's telemetry.data_dir
+        import dataclasses
+
+        cfg = dataclasses.replace(
+            cfg, telemetry=dataclasses.replace(cfg.telemetry, data_dir=str(Path(data_dir).expanduser()))
+        )
     return cfg
 
 
@@ -83,10 +133,7 @@ def run(args: argparse.Namespace) -> int:
     from hil.service.hilservice import HilService
 
     cfg = load(args)
-    if args.json:
-        parent = Path(args.json).expanduser().resolve().parent
-        if not parent.is_dir():
-            raise ConfigError(f"directory {parent} does not exist", key="--json")
+    json_file, json_stdout = json_destination(args, "run")
     svc = HilService(cfg, duration_s=args.duration)
     try:
         svc.open()
@@ -94,11 +141,13 @@ def run(args: argparse.Namespace) -> int:
     finally:
         svc.close()
     summary["config_file"] = str(args.config)
-    if args.json:
-        Path(args.json).expanduser().write_text(
-            json.dumps(_clean(summary), indent=2) + "\n", encoding="utf-8"
-        )
-    print_summary(summary)
+    text = json.dumps(_clean(summary), indent=2) + "\n"
+    if json_file is not None:
+        json_file.write_text(text, encoding="utf-8")
+    if json_stdout:
+        sys.stdout.write(text)
+    else:
+        print_summary(summary)
     return EXIT_OK if summary["final_state"] == "idle" else EXIT_SAFE_STATE
 
 
@@ -169,4 +218,4 @@ def print_summary(
         con.print(f"session file: {summary['session_file']}")
 
 
-__all__ = ["add_arguments", "run", "load", "print_summary"]
+__all__ = ["add_arguments", "add_json_arguments", "json_destination", "load", "print_summary", "run"]
