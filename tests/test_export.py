@@ -27,7 +27,7 @@ from hil.service.export import (
 from hil.service.telemetry import RecordLayout, SessionWriter, TelemetryRing, default_fields, read_session
 
 REPO = Path(__file__).resolve().parent.parent
-README = REPO / "README.md"
+DATA_PAGE = REPO / "docs" / "research" / "data.md"  # the research engineer's Session data page
 STATE_CODES = {"idle": 0, "enabling": 1, "holding": 2, "exercising": 3, "stopping": 4, "fault": 5, "estop": 6}
 
 
@@ -252,9 +252,9 @@ def test_mcap_round_trip_with_the_mcap_reader(session: Path, tmp_path: Path):
 
 
 def _readme_query() -> str:
-    text = README.read_text(encoding="utf-8")
+    text = DATA_PAGE.read_text(encoding="utf-8")
     m = re.search(r"<!-- rom-query -->\s*```sql\n(.*?)```", text, re.S)
-    assert m, "README's Session data section must hold the ROM query after <!-- rom-query -->"
+    assert m, "docs/research/data.md must hold the ROM query after <!-- rom-query -->"
     return m.group(1)
 
 
@@ -308,7 +308,7 @@ def test_a_clinic_dataset_answers_the_readme_query_in_duckdb(tmp_path: Path):
         f"patient={UNASSIGNED}/date=2026-12-09/c-0.parquet",
         f"patient={UNASSIGNED}/date=2026-12-10/c-2.parquet",
     ]
-    # what the README query should give, from read_session alone
+    # what the documented query should give, from read_session alone
     expected: dict[tuple[str, dt.date], list[float]] = {}
     for name in ("a", "b", "c", "d"):
         s = read_session(src / f"{name}.rhs")

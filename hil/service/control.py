@@ -798,6 +798,8 @@ class ControlServer:
         elif cmd.name == "unsubscribe":
             c.rate_hz = 0.0
             self._queue(c, proto.reply_message(cmd.id, True, ""))
+        elif cmd.name == "describe":
+            self._queue(c, proto.reply_message(cmd.id, True, "", proto.message_schemas()))
         elif cmd.name == "get_status":
             snap = self._snapshot()
             if snap is None:

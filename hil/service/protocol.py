@@ -1,7 +1,8 @@
 """Control-socket protocol: command table, validation, message builders, line framing.
 
-Wire format (INTERFACES.md "Control socket"): newline-delimited UTF-8 JSON, one object per
-line, at most :data:`MAX_LINE_BYTES` bytes per line (newline excluded).
+Wire format (the control-protocol reference, docs/reference/protocol.md, is generated from this
+module): newline-delimited UTF-8 JSON, one object per line, at most :data:`MAX_LINE_BYTES` bytes
+per line (newline excluded).
 
 Client -> service::
 
@@ -168,6 +169,12 @@ COMMANDS: dict[str, CommandSpec] = {
         ),
         CommandSpec("unsubscribe", (), server_side=True, description="stop the snapshot stream"),
         CommandSpec("get_status", (), server_side=True, description="reply carries one snapshot in data"),
+        CommandSpec(
+            "describe",
+            (),
+            server_side=True,
+            description="reply data: the protocol version and a JSON Schema per command and event",
+        ),
         CommandSpec("start_exercise", (), description="start (or resume) the passive exercise"),
         CommandSpec("pause_exercise", (), description="pause the exercise (hold position)"),
         CommandSpec("stop_exercise", (), description="stop the exercise (ramped), back to holding"),
@@ -470,6 +477,153 @@ def describe_commands() -> list[dict[str, Any]]:
     return out
 
 
+@dataclass(frozen=True)
+class FieldSpec:
+    """One field of a service -> client event.
+
+    Attributes:
+        name: Key in the event object.
+        kind: JSON type: "number", "integer", "string", "boolean", or "string|null" etc.
+        description: What it is, with its unit.
+        required: Always present.
+    """
+
+    name: str
+    kind: str
+    description: str = ""
+    required: bool = True
+
+
+def _session_fields() -> tuple[FieldSpec, ...]:
+    return (
+        FieldSpec("t_s", "number", "service time of the event, s"),
+        FieldSpec("patient_id", "string", "the open session's pseudonymous patient ID"),
+        FieldSpec("wall_time", "string", "UTC time, ISO 8601, seconds"),
+    )
+
+
+_TRANSITION_FIELDS = (
+    FieldSpec(
+        "from", "string", "safety state before (idle, enabling, holding, exercising, stopping, fault, estop)"
+    ),
+    FieldSpec("to", "string", "safety state after"),
+    FieldSpec("reason", "string", "why, with the measured value and the limit"),
+    FieldSpec("code", "string", "the reason's code (hil.service.safety.Reason)"),
+    FieldSpec("t_s", "number", "service time, s"),
+)
+
+EVENTS: dict[str, tuple[str, tuple[FieldSpec, ...]]] = {
+    "transition": ("the supervisor changed the safety state", _TRANSITION_FIELDS),
+    "safety": (
+        "a safety verdict without a state change (plausibility, recovery); from == to",
+        _TRANSITION_FIELDS,
+    ),
+    "note": (
+        "a clinician's note was added (add_note)",
+        (FieldSpec("text", "string", "the note, 1-1000 characters"), *_session_fields()),
+    ),
+    "therapist": (
+        "the session's therapist was named (set_therapist)",
+        (FieldSpec("name", "string", "name or initials, one line"), *_session_fields()),
+    ),
+    "pain": (
+        "a pain rating was recorded (report_pain)",
+        (FieldSpec("level", "integer", "numeric rating scale, 0 = no pain, 10 = worst"), *_session_fields()),
+    ),
+    "report": (
+        "the session report after end_session: written, or why not",
+        (
+            FieldSpec("patient_id", "string", "pseudonymous patient ID"),
+            FieldSpec("started_at", "string", "the session's start, ISO 8601"),
+            FieldSpec("report_dir", "string", "the report's directory"),
+            FieldSpec("ok", "boolean", "the report was written"),
+            FieldSpec("html", "string", "the HTML report's path (when ok)", required=False),
+            FieldSpec("pdf", "string", "the PDF report's path (when ok)", required=False),
+            FieldSpec("error", "string", "why there is no report (when not ok)", required=False),
+        ),
+    ),
+    "recording_failed": (
+        "the session file cannot be written any more; the exercise goes on, unrecorded",
+        (
+            FieldSpec("t_s", "number", "service time, s"),
+            FieldSpec("error", "string", "the writer's error"),
+            FieldSpec("errno", "integer|null", "the OS error number, if any"),
+            FieldSpec("records_lost", "integer", "records not written so far"),
+            FieldSpec("file", "string|null", "the session file"),
+        ),
+    ),
+}
+"""Every event kind the service publishes (``{"type": "event", "kind": ...}``): what it means and
+its fields. The protocol reference and :func:`message_schemas` come from this table."""
+
+
+def _json_type(kind: str) -> Any:
+    names = {"float": "number", "int": "integer", "str": "string"}
+    types = [names.get(k, k) for k in kind.split("|")]
+    return types[0] if len(types) == 1 else types
+
+
+def command_schema(spec: CommandSpec) -> dict[str, Any]:
+    """The JSON Schema (draft 2020-12) of one client -> service command line."""
+    props: dict[str, Any] = {}
+    for a in spec.args:
+        p: dict[str, Any] = {"type": _json_type(a.kind)}
+        if a.kind in ("float", "int"):
+            if a.lo is not None:
+                p["minimum"] = a.lo if a.kind == "float" else int(a.lo)
+            if a.hi is not None:
+                p["maximum"] = a.hi if a.kind == "float" else int(a.hi)
+        desc = a.description or a.allowed()
+        p["description"] = desc + (f" ({a.unit})" if a.unit and a.unit not in desc else "")
+        props[a.name] = p
+    args: dict[str, Any] = {"type": "object", "properties": props, "additionalProperties": False}
+    required = [a.name for a in spec.args if a.required]
+    if required:
+        args["required"] = required
+    if spec.at_least_one:
+        args["minProperties"] = 1
+    top_required = ["id", "cmd"] + (["args"] if required or spec.at_least_one else [])
+    return {
+        "$schema": "https://json-schema.org/draft/2020-12/schema",
+        "title": spec.name,
+        "description": spec.description,
+        "type": "object",
+        "properties": {
+            "id": {"type": "integer", "minimum": 0, "maximum": MAX_ID},
+            "cmd": {"const": spec.name},
+            "args": args,
+        },
+        "required": top_required,
+        "additionalProperties": False,
+    }
+
+
+def event_schema(kind: str) -> dict[str, Any]:
+    """The JSON Schema of one event kind (:data:`EVENTS`)."""
+    description, fields = EVENTS[kind]
+    props: dict[str, Any] = {"type": {"const": "event"}, "kind": {"const": kind}}
+    for f in fields:
+        props[f.name] = {"type": _json_type(f.kind), "description": f.description}
+    return {
+        "$schema": "https://json-schema.org/draft/2020-12/schema",
+        "title": f"event {kind}",
+        "description": description,
+        "type": "object",
+        "properties": props,
+        "required": ["type", "kind", *[f.name for f in fields if f.required]],
+    }
+
+
+def message_schemas() -> dict[str, Any]:
+    """The protocol's version and a schema per command and per event (docs, clients)."""
+    return {
+        "protocol_version": PROTOCOL_VERSION,
+        "max_line_bytes": MAX_LINE_BYTES,
+        "commands": {name: command_schema(spec) for name, spec in COMMANDS.items()},
+        "events": {kind: event_schema(kind) for kind in EVENTS},
+    }
+
+
 # --------------------------------------------------------------------------------------------
 # Messages
 # --------------------------------------------------------------------------------------------
@@ -614,6 +768,11 @@ __all__ = [
     "describe_commands",
     "encode_message",
     "event_message",
+    "EVENTS",
+    "FieldSpec",
+    "command_schema",
+    "event_schema",
+    "message_schemas",
     "parse_command",
     "parse_line",
     "reply_message",
