@@ -40,7 +40,7 @@ state_filter:
   g_vel_rad_s: 500.0
   g_acc_rad_s: 200.0
 
-controller:                      # Table II gains; stable with the drive's velocity (see README)
+controller:                      # Table II gains; stable with the drive's velocity (docs/research/simulator.md)
   kp: 11200.0
   ki: 0.0
   kd: 630.0
@@ -55,7 +55,7 @@ estimators:
   j_h0_kgm2: 0.065               # W(0): an anthropometric forearm (Winter, 70 kg, 1.70 m)
   g_h0_nm: 2.557
   warmup_s: 0.2
-  regressor: velocity_difference  # measured; kalman_iv (best) is consistent on it (README)
+  regressor: velocity_difference  # measured; kalman_iv (best) is consistent on it (docs/research/estimation.md)
 
 exercise:
   amplitude_rad: 0.4

@@ -42,7 +42,7 @@ state_filter:
   g_vel_rad_s: 500.0
   g_acc_rad_s: 200.0
 
-controller:                      # Table II gains; stable with the drive's velocity (see README)
+controller:                      # Table II gains; stable with the drive's velocity (docs/research/simulator.md)
   kp: 11200.0
   ki: 0.0
   kd: 630.0
@@ -57,7 +57,7 @@ estimators:
   j_h0_kgm2: 0.065               # W(0): an anthropometric forearm (Winter, 70 kg, 1.70 m)
   g_h0_nm: 2.557
   warmup_s: 0.2
-  regressor: velocity_difference  # measured; kalman_iv (best) is consistent on it (README)
+  regressor: velocity_difference  # measured; kalman_iv (best) is consistent on it (docs/research/estimation.md)
 
 exercise:
   amplitude_rad: 0.4
@@ -78,7 +78,7 @@ safety:
   rom_max_rad: 1.3
   tpdo_timeout_s: 0.15            # no sample for 150 ms -> FAULT (this shared 2-core VM stalls up to ~90 ms)
   stale_feedback_s: 0.03          # hold on the last measured angle, then FAULT (default 0.01; this VM's samples
-  max_feedback_lag_s: 0.03        #   come 10-50 ms late under load without any fault: README, Arm safety)
+  max_feedback_lag_s: 0.03        #   come 10-50 ms late under load without any fault: docs/lab/safety.md)
   latency_lag_s: 0.012            # sustained lag: 10 samples in a row each >= 12 ms behind -> FAULT. This VM's
   latency_samples: 10             #   drive runs up to ~9 ms behind for stretches; an injected 20 ms is caught in ~40 ms
   holding_brake: true             # the simulated motor has a holding brake (sim.holding_brake_torque_nm)

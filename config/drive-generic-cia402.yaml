@@ -13,7 +13,7 @@ bus:
   interface: socketcan           # any python-can interface: socketcan (PEAK/Kvaser/candleLight/slcand on Linux), pcan, kvaser, ixxat, ...
   channel: can0
   bitrate_bps: 1000000
-  # kwargs: {}                   # the interface's own can.Bus keyword arguments, passed through (README "CAN adapters")
+  # kwargs: {}                   # the interface's own can.Bus keyword arguments, passed through (docs/lab/can.md, "CAN adapters")
 
 drive:
   driver: cia402
@@ -29,7 +29,7 @@ drive:
   velocity_unit: increments_per_s    # 0x606C unit when the EDS has no 0x60A9: rpm | increments_per_s (see the drive's manual)
   rated_torque_unit_nm: null     # Nm per unit of 0x6076 (null: 0.001 = mNm, the CiA 402 unit)
   master_heartbeat_period_s: 0.01
-  drive_heartbeat_timeout_s: 0.05    # the drive quick-stops 50 ms after our heartbeat stops (README, fault matrix)
+  drive_heartbeat_timeout_s: 0.05    # the drive quick-stops 50 ms after our heartbeat stops (docs/lab/safety.md, fault matrix)
   drive_producer_heartbeat_s: 0.1
   abort_connection_option: 3     # 0x6007: quick stop on heartbeat loss (the arm is held, not dropped)
   quick_stop_option: 6           # 0x605A: ramp, then stay in QUICK STOP ACTIVE (check your drive supports 6)

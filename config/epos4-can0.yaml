@@ -17,7 +17,7 @@ drive:
   driver: cia402                 # drivers.BACKENDS name: the CiA 402 CST (mode 10) driver
   node_id: 1                     # the EPOS4's CANopen node id (DIP switches / 0x2000)
   master_node_id: 127            # our heartbeat's node id; the drive's consumer heartbeat 0x1016 watches it
-  profile: epos4                 # drive profile: epos4 (0x30D1:02 mA, 0x6076 in uNm) | generic (any CiA 402 EDS; README)
+  profile: epos4                 # drive profile: epos4 (0x30D1:02 mA, 0x6076 in uNm) | generic (any CiA 402 EDS; docs/lab/can.md)
   # dcf_path: /path/to/your-drive.dcf   # object dictionary; default: the profile's (the shipped EPOS4 50/15 DCF)
   gear_ratio: 26.0               # motor turns per joint turn (sign = direction); the DCF's gear says 26:1
   counts_per_motor_rev: null     # null: read 0x3000:05 (3200 for a 800-pulse MILE encoder x 4)
@@ -88,7 +88,7 @@ estimators:
   j_h0_kgm2: 0.065               # W(0) for a new patient: Winter forearm + hand, 70 kg, 1.70 m
   g_h0_nm: 2.557
   warmup_s: 0.2                  # estimators start 0.2 s after the drive is enabled
-  regressor: velocity_difference # acceleration regressor: velocity_difference | state_filter (measured) | reference (README)
+  regressor: velocity_difference # acceleration regressor: velocity_difference | state_filter (measured) | reference (docs/research/estimation.md)
   max_sample_jitter: 0.3         # a SYNC interval off by > 30 % of the period is an irregular sample ...
   gap_holdoff_s: 0.03            # ... after which the estimators pause 30 ms (the RTOB forgets it)
   params:                        # per-estimator constructor parameters (Table II defaults)
@@ -102,7 +102,7 @@ exercise:                        # the passive range-of-motion exercise
   repetitions: 20
   pause_ramp_s: 0.5              # pause/stop slow the exercise to rest over this (s)
   autostart: false               # the clinician starts it (dashboard / control socket)
-  kind: passive_rom              # or identification: a multi-sine in the same range for the inertia estimate (README)
+  kind: passive_rom              # or identification: a multi-sine in the same range for the inertia estimate (docs/research/estimation.md)
 
 feedforward:                     # human gravity support; the thresholds decide when it is trustworthy
   enabled: true
@@ -150,7 +150,7 @@ safety:                          # checked in one place, the supervisor (hil/ser
   stop_timeout_s: 10.0           # lowering longer -> ramp out where the arm is
   disable_timeout_s: 1.0         # drive not disabled after the ramp-out -> FAULT
   on_estimator_divergence: stop  # fault | stop | warn when the feed-forward's estimator diverges
-  # -- feedback and command health (README "Arm safety on faults and operator actions") --
+  # -- feedback and command health (docs/lab/safety.md, "Arm safety on faults and operator actions") --
   stale_feedback_s: 0.01         # a tick without a fresh sample holds (gravity at the last measured angle,
                                  # PID torque decaying); none for this long (from the SYNC that asked) -> FAULT
   max_feedback_lag_s: 0.01       # SYNCs unanswered x period above this -> FAULT (late feedback)

@@ -225,7 +225,7 @@ def test_drive_without_torque_actual_reports_current_times_kt(
 
 
 def test_bus_budget_rows_behind_the_readme() -> None:
-    """tools/bench_driver.py's bus budget (worst-case stuffing): what the README's table says."""
+    """tools/bench_driver.py's bus budget (worst-case stuffing): what docs/lab/can.md's table says."""
     from rigs import load_tool
 
     bench = load_tool("bench_driver")

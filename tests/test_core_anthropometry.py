@@ -33,7 +33,7 @@ def test_golden_70kg_170m_forearm_and_hand() -> None:
     assert _sig4(a.length_m) == 0.2482
     assert _sig4(a.r_h_m) == 0.1693
     assert _sig4(a.rho_prox_m) == 0.2053
-    assert _sig4(a.j_h_kgm2) == 0.06488  # DESIGN.md: "about 0.065"
+    assert _sig4(a.j_h_kgm2) == 0.06488  # docs/design.md: "about 0.065"
     assert _sig4(a.g_h_nm) == 2.557
     assert a.j_h_kgm2 == pytest.approx(1.54 * (0.827 * 0.146 * 1.70) ** 2, rel=1e-12)
     p = a.to_patient()

@@ -57,7 +57,7 @@ def _rel(est):
 @pytest.mark.parametrize("name, params, n", [("rls", {}, 6000), ("adaline", {"t_max_s": 10.0}, 10000)])
 def test_paper_estimators_converge_on_noise_free_raw_data(name, params, n):
     """RLS in 6 s; ADALINE's decaying rate (alpha_f reached at T_max) needs T_max = 10 s for 0.1 %
-    from this start (at T_max = 6 s it stops at 0.3-0.4 %, see README)."""
+    from this start (at T_max = 6 s it stops at 0.3-0.4 %, see docs/research/paper.md)."""
     est = make_estimator(name, dt_s=DT, g_rec_rad_s=200.0, **params)
     est.reset(0.065, 4.0)  # an anthropometric-looking initial guess, far from the truth
     _feed(est, _samples(n=n))

@@ -1,5 +1,5 @@
 """Closed-loop stability analysis (hil/core/stability.py) against time-domain simulation with the real
-per-tick objects, against the continuous limit, and DESIGN.md's claims."""
+per-tick objects, against the continuous limit, and docs/design.md's claims."""
 
 from __future__ import annotations
 
@@ -141,7 +141,7 @@ def test_mode_of_round_trip() -> None:
 
 
 def test_design_claims() -> None:
-    """DESIGN.md: measured angle, one-sample delay, Table II gains: a lightly damped ~45 Hz mode
+    """docs/design.md: measured angle, one-sample delay, Table II gains: a lightly damped ~45 Hz mode
     (zeta ~ 0.05) with a pseudo-derivative velocity; unstable with a CA-Kalman velocity."""
     pd = closed_loop_modes(
         "pseudo_diff", {"g_vel_rad_s": 200.0}, KP, 0.0, KD, J_PAPER, B, DT, 1, j_model_kgm2=JN

@@ -86,7 +86,7 @@ def flat(text: str) -> str:
 
 
 def status(sock: Path) -> dict[str, Any]:
-    """One snapshot through a second, independent client (E1's ControlClient)."""
+    """One snapshot through a second, independent client (hil.service.control_client.ControlClient)."""
     with ControlClient(sock, timeout_s=5.0) as c:
         r = c.request("get_status")
     assert r["ok"], r

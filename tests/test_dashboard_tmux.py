@@ -5,7 +5,7 @@ fit the pane and show the e-stop key; the service is asked (a second client) wha
 
 ``tools/dashboard_tmux.sh`` (a one-shot capture for a quick look) is checked against the
 committed capture ``tests/fixtures/dashboard_tmux_80x24.txt`` by :func:`check_capture`.
-Set ``HIL_TMUX_CAPTURE_DIR`` to keep the captures (the README's screenshots in docs/ come from it).
+Set ``HIL_TMUX_CAPTURE_DIR`` to keep the captures (the screenshots in docs/ come from it).
 """
 
 from __future__ import annotations

@@ -70,7 +70,7 @@ def test_demo_lockstep_json_contract_and_accuracy(tmp_path: Path, mcast_group: s
     for e in data["estimates"].values():
         assert set(e) == {"j_h", "g_h"}
     # the demo's regressor is measured (the state filter's ddtheta): the feed-forward's estimator
-    # is consistent on it; the paper's are biased by its noise by design (README, issue 11)
+    # is consistent on it; the paper's are biased by its noise by design (docs/research/estimation.md)
     e = data["estimates"][BEST_ESTIMATOR]
     assert abs(e["j_h"] - 0.0325) / 0.0325 < 0.01, e
     assert abs(e["g_h"] - 2.6736) / 2.6736 < 0.01, e

@@ -87,7 +87,7 @@ def raw(virtual_channel: str):
 
 
 def configure_cst_pdos(h) -> None:
-    """What a master does at start-up: the DESIGN.md PDO layout, written over SDO."""
+    """What a master does at start-up: the PDO layout of docs/design.md, written over SDO."""
 
     def u32(index, sub, value):
         h.sdo_download(index, sub, struct.pack("<I", value))

@@ -188,7 +188,7 @@ def test_bitrate_restart_txqueuelen_agree_everywhere() -> None:
 
     assert DoctorOptions().restart_ms == restart_ms and DoctorOptions().min_txqueuelen <= txq
     cfg = ROOT / "config" / "epos4-can0.yaml"
-    if cfg.exists():  # E2's profile: its bus must be what the units bring up
+    if cfg.exists():  # the lab profile: its bus must be what the units bring up
         from hil.config.loader import read_yaml, section
 
         bus = section(read_yaml(cfg), "bus")

@@ -22,7 +22,7 @@ PLOT = REPO / "tools" / "plot_session.py"
 BIAS = REPO / "tools" / "session_bias.py"
 
 # The same recording code runs in-process and in the child that gets kill -9'ed. It writes records
-# exactly as the service does (DESIGN.md record, est_update, estimator columns, reset events).
+# exactly as the service does (the record of docs/design.md, est_update, estimator columns, reset events).
 RECORDER = r"""
 import math, random, sys, time
 from hil.core.estimators import make_estimator

@@ -5,7 +5,7 @@ One ``hil demo --socket PATH`` is started (real-time mode: simulated drive + ser
 processes). Phases of ``--phase-s`` seconds alternate: without a dashboard, then with a real
 ``hil dashboard`` process attached (in an 80x24 pseudo-terminal, rendering, subscribed at
 ``--rate-hz``), repeated ``--cycles`` times, so drift of the machine's load hits both alike.
-At each phase boundary one ``get_status`` (E1's ControlClient) reads the loop's counters
+At each phase boundary one ``get_status`` (:class:`hil.service.control_client.ControlClient`) reads the loop's counters
 (``loop.ticks``, ``loop.missed``, ``loop.wake_p99_us``); the differences are summed per condition.
 
 Prints one JSON object::

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# README command 1: set up (idempotent) and run the main job on the embedded default: the
+# The README's first command: set up (idempotent) and run the main job on the embedded default: the
 # simulated EPOS4 drive and the service as separate processes over udp_multicast, a 10 s passive
 # exercise with online estimation and gravity support. Extra arguments go to `hil demo`.
 # It needs Python 3.11 and nothing else: no apt, no root (the test machine's Debian packages come

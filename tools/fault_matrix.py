@@ -1,10 +1,10 @@
 #!/usr/bin/env python3
 """Run the fault matrix (hil/commissioning/faultmatrix.py) and print it: JSON (one object per row) or the
-README's Markdown table.
+the Markdown table of docs/lab/safety.md.
 
     python tools/fault_matrix.py                    # every row, JSON on stdout
     python tools/fault_matrix.py --only estop_ack_top,tpdo_drop_all
-    python tools/fault_matrix.py --markdown         # the table in README.md
+    python tools/fault_matrix.py --markdown         # the table in docs/lab/safety.md
     python tools/fault_matrix.py --list             # the rows, their modes and hazards
 
 Progress goes to stderr. The exit code is 0 whether rows pass or not (it measures; the tests in

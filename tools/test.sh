@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# README command 2: set up (idempotent) and run the whole test suite, in three stages:
+# The README's second command (CI runs it): set up (idempotent) and run the whole test suite, in three stages:
 #   1. host: the in-process tests (none of the markers `multiprocess`, `realtime`, `socketcan`),
 #      on pytest-xdist workers, one per core (REHAB_HIL_TEST_WORKERS overrides; 0 runs them in
 #      this process);

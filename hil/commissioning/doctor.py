@@ -177,7 +177,7 @@ class DoctorOptions:
 
 
 def default_socket_path() -> Path:
-    """The control socket's default path: E1's :func:`hil.service.control.default_socket_path`."""
+    """The control socket's default path: :func:`hil.service.control.default_socket_path`."""
     from hil.service.control import default_socket_path as _default
 
     return Path(_default())
@@ -563,7 +563,7 @@ def check_library_interface(bus: Any) -> list[Check]:
                 f"{name}: open",
                 Status.FAIL,
                 detail,
-                ("the " + needs) if needs else "see the README, CAN adapters",
+                ("the " + needs) if needs else "see docs/lab/can.md, CAN adapters",
             )
         ]
     try:

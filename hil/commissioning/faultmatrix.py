@@ -1062,7 +1062,7 @@ def run_matrix(
 
 
 def markdown(results: Sequence[RowResult]) -> str:
-    """The README's table."""
+    """The Markdown table of docs/lab/safety.md."""
 
     def f(x: float | None, nd: int = 3) -> str:
         return "–" if x is None else f"{x:.{nd}f}"

@@ -42,7 +42,7 @@ SHIPPED_UNIT = shipped_unit("rehab-hil.service")
 """The shipped unit (the template for :func:`render`)."""
 
 INSTALLED_UNIT = Path("/etc/systemd/system/rehab-hil.service")
-"""Where the README installs it; ``hil doctor`` checks it when it exists."""
+"""Where the commissioning checklist (docs/lab/commissioning.md) installs it; ``hil doctor`` checks it when it exists."""
 
 NO_DEVICE_NODE_INTERFACES = ("socketcan", "socketcand", "udp_multicast", "virtual")
 """python-can interfaces that need no device node (network interfaces and sockets)."""

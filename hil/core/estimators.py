@@ -20,8 +20,8 @@ Robustness contract (the same for all):
   update is discarded, ``diverged`` becomes True and the estimate stays frozen at the last good
   value until :meth:`Estimator.reset`. Nothing non-finite ever leaves an estimator.
 
-Two parameters only, so the math is written out in scalar Python (4-17x faster than numpy at this
-size, see the project's STYLE.md). P is symmetric; we store p11, p12, p22.
+Two parameters only, so the math is written out in scalar Python: at this size numpy's per-call
+overhead makes it 4-17x slower, and the tick has microseconds. P is symmetric; we store p11, p12, p22.
 
 Estimators:
 
@@ -660,7 +660,7 @@ class InstrumentalKalmanEstimator(_KalmanEstimator):
     noise n enters the regressor and, through the RTOB's -J_n ddtheta term, the target as well:
     y = J_H x - (J_n + J_H) LP(n) + ..., so least squares on x is biased towards a smaller (even
     negative) J_H, in proportion to var(n)/var(x). Four measures, each chosen by measurement
-    (README, "Estimation on real sensors"):
+    (docs/research/estimation.md):
 
     1. **Phase consistency**: x passes through the RTOB's g_rec low-pass, as in ``kalman_pc``.
     2. **A second common low-pass** (``lp_rad_s``) on both regressors, the instrument *and* the
@@ -896,7 +896,7 @@ ESTIMATORS: dict[str, type] = {
 
 BEST_ESTIMATOR: str = "kalman_iv"
 """The estimator measured best on real sensors (measured regressors, coarse encoder, current
-noise, transport delay; README "Estimation on real sensors"). On the paper's simulator-clean
+noise, transport delay; docs/research/estimation.md). On the paper's simulator-clean
 regressors ``kalman_pc`` is faster; ``hil paper`` names the best of each scenario by measurement."""
 
 # Which constructor keywords each estimator accepts from make_estimator's common arguments.

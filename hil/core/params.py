@@ -5,7 +5,7 @@ The same dataclasses describe the *actual* plant (what the simulated drive integ
 two instances of one type makes model error explicit: ``nominal != actual`` is a scenario.
 
 Defaults are the paper's Table II. The paper does not give the robot's own gravity torque
-m_R g r_R; we choose m_R = 1.0 kg at r_R = 0.10 m (0.981 Nm) and say so in the README.
+m_R g r_R; we choose m_R = 1.0 kg at r_R = 0.10 m (0.981 Nm) and say so in docs/research/paper.md.
 """
 
 from __future__ import annotations

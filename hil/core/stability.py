@@ -24,7 +24,7 @@ lightly damped resonance a user sees ring; ``slowest`` is the pole of largest |z
 Findings at Table II gains (kp = 11200, kd = 630, J_model = J_n = 0.1, B = 0.3925, dt = 1 ms,
 measured angle fed back; ``python -m hil.core.stability`` prints the full table):
 
-- DESIGN.md's "lightly damped mode near 45 Hz, zeta ~ 0.05" reproduces for a pseudo-derivative
+- docs/design.md's "lightly damped mode near 45 Hz, zeta ~ 0.05" reproduces for a pseudo-derivative
   velocity with g = 200 rad/s, one-sample delay, paper plant J = 0.1325: 47.7 Hz, zeta = 0.052. On
   the bare robot (J = 0.1) the same loop is unstable (54 Hz, zeta = -0.013).
 - The pseudo-derivative at g = 500 (default) gives 67.6 Hz, zeta = 0.12 (paper plant, delay 1);

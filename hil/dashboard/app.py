@@ -1,6 +1,6 @@
 """The clinician's dashboard: a textual App that renders the service's snapshots and sends commands.
 
-It only observes and asks (STYLE.md #10): every command goes to the service over the control socket
+It only observes and asks, so that a dashboard can never move the arm by itself: every command goes to the service over the control socket
 and the service validates it; the dashboard never talks to the drive. All socket I/O happens in the
 :class:`~hil.dashboard.client.ServiceLink` thread, so a dead or hung service never blocks the UI and
 a dead or hung dashboard never affects the loop.
@@ -103,7 +103,7 @@ KEYS_SHOWN: tuple[tuple[str, str], ...] = (
     ("q", "quit"),
 )
 
-#: Commands a key sends (key -> protocol command), for the tests and the README.
+#: Commands a key sends (key -> protocol command), for the tests and the docs.
 KEY_COMMANDS: dict[str, str] = {
     "f1": "estop",
     "space": "estop",

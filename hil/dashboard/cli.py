@@ -61,7 +61,7 @@ def run(args: argparse.Namespace) -> int:
     """
     patient = args.patient
     if patient is not None:
-        from hil.core.patient_id import validate_patient_id  # noqa: PLC0415  (owner G's rule)
+        from hil.core.patient_id import validate_patient_id  # noqa: PLC0415  (the one rule for pseudonyms)
 
         patient = validate_patient_id(patient)
     validate.in_range("--rate-hz", args.rate_hz, 1.0, 50.0, unit="Hz")

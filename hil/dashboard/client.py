@@ -11,7 +11,7 @@ The UI side calls only non-blocking methods: :meth:`ServiceLink.send` (returns a
 :meth:`ServiceLink.drain` (link changes, service events, command outcomes) and
 :attr:`ServiceLink.status`.
 
-Wire format (INTERFACES.md, "Control socket"): newline-delimited UTF-8 JSON, one object per line,
+Wire format (docs/reference/protocol.md): newline-delimited UTF-8 JSON, one object per line,
 at most 64 KiB per line. Requests are ``{"id", "cmd", "args"}``; the service answers with
 ``{"type": "reply", ...}`` and streams ``{"type": "snapshot", ...}`` and ``{"type": "event", ...}``.
 Argument ranges are validated by the service (``hil.service.protocol``), not here.
@@ -39,7 +39,7 @@ from hil.service import control_client, protocol
 
 log = logging.getLogger(__name__)
 
-#: Maximum length of one line on the control socket (INTERFACES.md; owned by hil.service.protocol).
+#: Maximum length of one line on the control socket (owned by hil.service.protocol).
 MAX_LINE_BYTES = protocol.MAX_LINE_BYTES
 
 

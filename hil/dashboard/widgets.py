@@ -1,7 +1,7 @@
 """Widgets and pure formatting helpers of the clinician's dashboard.
 
 The formatting functions take a snapshot mapping (the ``{"type": "snapshot", ...}`` object of the
-control socket, see INTERFACES.md) and return :class:`rich.text.Text`; they never raise on a
+control socket, docs/reference/protocol.md) and return :class:`rich.text.Text`; they never raise on a
 missing or malformed field: a value that is absent, not a number or not finite is shown as ``--``
 (the service and the protocol module validate; the dashboard only shows what it got).
 
@@ -32,7 +32,7 @@ _BRAILLE_BASE = 0x2800
 #: Glyph for the target where the angle trace does not cover it.
 TARGET_GLYPH = "·"
 
-#: Safety states (DESIGN.md) and the style that emphasises them when colour is available.
+#: Safety states (hil.service.safety, docs/design.md) and the style that emphasises them when colour is available.
 STATE_STYLES: dict[str, str] = {
     "IDLE": "bold",
     "ENABLING": "bold yellow",

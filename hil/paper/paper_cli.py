@@ -7,7 +7,7 @@ Example::
 
 Writes ``OUT/table3.json`` (issue 2 schema), ``OUT/details.json`` and PNG figures, prints the
 comparison with the paper's Table III. Defaults of every open choice are in
-:class:`hil.paper.simulate.SimConfig` (and the README); each has a flag here.
+:class:`hil.paper.simulate.SimConfig` (and docs/research/paper.md); each has a flag here.
 """
 
 from __future__ import annotations

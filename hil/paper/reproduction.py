@@ -14,7 +14,7 @@ method sees the same samples and the same initial weights), computes the metrics
   in ``table3.json``'s ``methods`` and in the tables, marked as oracles, never as ``best``;
 * PNG figures like the paper's Figs 7-10.
 
-Aggregation (stated, also in the README):
+Aggregation (stated, also in docs/research/paper.md):
 
 * ``*_median``, ``*_iqr``: over runs, of the estimate at the end of the run;
 * ``*_err_pct``: ``100 |median - truth| / truth``;
@@ -131,7 +131,7 @@ class Reproduction:
         """The estimator measured best here: the lowest t_2pct mean, then the lowest final error.
 
         Chosen per scenario by measurement (oracles excluded): ``kalman_pc`` on the paper's
-        simulator-clean regressors, ``kalman_iv`` on measured ones (README).
+        simulator-clean regressors, ``kalman_iv`` on measured ones (docs/research/estimation.md).
         """
         table = self.method_table(oracles=False)
         j_true, g_true = self.truth

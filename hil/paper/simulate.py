@@ -32,7 +32,7 @@ starts at rest at the top of the range, so velocity is continuous and |ddtheta| 
 (4.93 rad/s^2 for the defaults 0.5 rad, 2 s, below ADALINE's 5.7 rad/s^2 stability limit). It is
 :class:`hil.core.controller.PassiveRomTrajectory` evaluated a quarter period late. ``ramp_s > 0``
 uses that class's smoothstep ramp from the centre instead (peak acceleration is then higher, see
-README).
+docs/research/paper.md).
 """
 
 from __future__ import annotations

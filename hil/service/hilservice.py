@@ -1119,7 +1119,7 @@ class HilService:
                 self.writer.log_event(ev)
 
     def snapshot(self) -> dict[str, Any]:
-        """The control-socket snapshot (INTERFACES.md fields). Called off the tick."""
+        """The control-socket snapshot (``get_status``, ``subscribe``; docs/reference/protocol.md). Called off the tick."""
         sup = self.sup
         ff = self.ff
         run = self.runner

@@ -29,7 +29,7 @@ Statistics live in preallocated ``array('q')`` histograms with 1 us bins (0..20 
 overflow bin), so percentiles cover the *whole* run at 1 us resolution and recording a tick
 allocates no GC-tracked object. The exact maximum is tracked separately.
 
-Typical use (E2's service)::
+Typical use (the service, :class:`hil.service.hilservice.HilService`)::
 
     report = configure_realtime(RealtimeConfig(priority=50))   # logs once what was granted
     loop = RtLoop(period_s=0.001, mode=LoopMode.REALTIME)
@@ -126,7 +126,7 @@ class LoopSummary:
         return self.missed / n if n else 0.0
 
     def to_dict(self) -> dict[str, Any]:
-        """JSON-ready dict; includes the INTERFACES.md ``loop`` keys (rate_hz, ticks, missed,
+        """JSON-ready dict; includes the snapshot's ``loop`` keys (docs/reference/protocol.md) (rate_hz, ticks, missed,
         wake_p50_us, wake_p99_us, wake_max_us, longest_miss_streak)."""
         d = asdict(self)
         d["missed_fraction"] = self.missed_fraction

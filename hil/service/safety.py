@@ -34,7 +34,7 @@ Every transition records a :class:`Reason` (a constant text template) with a mea
 the limit it was checked against into a preallocated event ring; :meth:`Supervisor.drain_events`
 (off the tick) turns them into dicts for the log and the control socket.
 
-Safe-state choice for an arm (DESIGN.md): on FAULT and ESTOP the supervisor commands zero torque
+Safe-state choice for an arm (docs/design.md, docs/hazards.md): on FAULT and ESTOP the supervisor commands zero torque
 *and* the drive's quick stop; the drive ramps its torque down with its configured quick-stop
 reaction (0x605A, owned by the CiA 402 driver), so the arm is lowered onto its rest by gravity
 rather than held by a controller that can no longer be trusted. An orderly stop (STOPPING)
@@ -903,7 +903,7 @@ class Supervisor:
             off = prev - d
             sat = True
         tq = torque_nm * self.torque_gain
-        # slew limit on the total command (what the exercise can need; measured, README)
+        # slew limit on the total command (what the exercise can need; measured: docs/lab/safety.md)
         pc = self._prev_cmd_nm
         ds = self._slew_nm
         if tq + off > pc + ds:

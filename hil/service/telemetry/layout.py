@@ -100,7 +100,7 @@ FLOAT32_FIELDS = frozenset(
 
 
 def default_fields(estimator_names: Sequence[str], extra: Sequence[Field] = ()) -> tuple[Field, ...]:
-    """DESIGN.md's per-tick record, with four columns per estimator.
+    """The per-tick record (docs/design.md), with four columns per estimator.
 
     Args:
         estimator_names: Estimator names; each adds ``<name>.j_h_kgm2``, ``<name>.g_h_nm``,
