@@ -232,3 +232,36 @@ def test_plain_log_lines_under_journald(tmp_path: Path) -> None:
         subprocess.run([sys.executable, "-c", prog], stderr=f, env=env, check=True, timeout=60)
     line = err.read_text()
     assert line.endswith("WARNING root: hello\n") and line[:2] == "20"  # a timestamp first
+
+
+@pytest.mark.multiprocess
+def test_demo_json_goes_to_stdout_alone(tmp_path: Path) -> None:
+    """`hil demo --json`: stdout is the JSON and nothing else (the progress and table go to stderr)."""
+    import random
+
+    env = dict(os.environ, CAN_CONFIG=json.dumps({"port": random.randrange(20000, 60000)}))
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "hil",
+            "demo",
+            "--lockstep",
+            "--duration",
+            "2",
+            "--json",
+            "--data-dir",
+            str(tmp_path),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=240,
+        cwd=tmp_path,
+        env=env,
+        check=False,
+    )
+    assert r.returncode == 0, r.stderr[-3000:]
+    out = json.loads(r.stdout)
+    assert out["final_state"] == "idle" and "kalman_iv" in out["estimates"]
+    # --data-dir reached the service process: its session file is under it
+    assert Path(out["session_file"]).resolve().is_relative_to(tmp_path.resolve())
