@@ -17,6 +17,7 @@ markdown_extensions:
   - admonition
   - attr_list
   - tables
+  - pymdownx.superfences
   - toc:
       permalink: true
 

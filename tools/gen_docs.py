@@ -134,7 +134,10 @@ def cli_page() -> str:
         if parser.description:
             lines += [_md(parser.description), ""]
         usage = _machine_free(parser.format_usage().strip())
-        lines += ["```text", usage.removeprefix("usage: "), "```", ""]
+        # argparse indents continuation lines under "usage: hil run ": keep them under "hil run "
+        first, *rest = usage.removeprefix("usage: ").splitlines()
+        usage = "\n".join([first, *(r[len("usage: ") :] if r.startswith(" " * 7) else r for r in rest)])
+        lines += ["```text", usage, "```", ""]
         rows = [
             a
             for a in parser._actions
