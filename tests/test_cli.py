@@ -143,6 +143,25 @@ def test_status_and_estop_against_a_running_service(
         out = tmp_path / "status.json"
         assert cli.main(["status", "--socket", str(sock), "-o", str(out)]) == 0
         assert json.loads(out.read_text())["state"] == snap["state"]
+        # the protocol on connect: the first line is the hello, with the version and the schemas
+        import socket as _socket
+
+        from hil.service import protocol as proto
+        from hil.service.control_client import ControlClient
+
+        raw = _socket.socket(_socket.AF_UNIX, _socket.SOCK_STREAM)
+        raw.settimeout(5.0)
+        raw.connect(str(sock))
+        buf = b""
+        while b"\n" not in buf:
+            buf += raw.recv(65536)
+        raw.close()
+        hello = json.loads(buf.split(b"\n", 1)[0])
+        assert hello["kind"] == "hello" and hello["protocol_version"] == proto.PROTOCOL_VERSION
+        assert set(hello["commands"]) == set(proto.COMMANDS) and set(hello["events"]) == set(proto.EVENTS)
+        with ControlClient(sock, timeout_s=5.0) as c:
+            described = c.request("describe")["data"]
+            assert c.hello is not None and c.hello["commands"] == described["commands"]
         assert cli.main(["estop", "--socket", str(sock)]) == 0
         assert "e-stop accepted" in capsys.readouterr().out
         assert cli.main(["status", "--socket", str(sock), "--json"]) == 3  # in ESTOP now

@@ -641,6 +641,8 @@ class ControlServer:
             assert self._sel is not None
             self._sel.register(sock, selectors.EVENT_READ, c)
             self._c["accepted"] += 1
+            # first line on every connection: the protocol version and its schemas
+            self._queue(c, proto.hello_event())
             if restricted:
                 self._queue(
                     c,

@@ -105,6 +105,8 @@ class ControlClient:
         self._backlog: collections.deque[dict[str, Any]] = collections.deque()
         self._ids = itertools.count(1)
         self._closed_by_peer = False
+        self.hello: dict[str, Any] | None = None
+        """The service's ``hello`` (protocol version, schemas) once read; never in :meth:`recv`."""
 
     def connect(self) -> ControlClient:
         """Connect. Returns self.
@@ -184,9 +186,14 @@ class ControlClient:
             raise ConnectionClosed(f"service at {self.path} closed the connection")
         for line in self._lines.feed(data):
             try:
-                self._backlog.append(proto.decode_message(line))
+                msg = proto.decode_message(line)
             except ValueError:
                 log.warning("control client: ignoring a malformed line from the service")
+                continue
+            if self.hello is None and msg.get("type") == "event" and msg.get("kind") == "hello":
+                self.hello = msg  # the connection's first line: version and schemas, kept apart
+                continue
+            self._backlog.append(msg)
         return True
 
     def recv(self, timeout_s: float | None = None) -> dict[str, Any] | None:

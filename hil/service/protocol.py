@@ -513,6 +513,17 @@ _TRANSITION_FIELDS = (
 )
 
 EVENTS: dict[str, tuple[str, tuple[FieldSpec, ...]]] = {
+    "hello": (
+        "the first line on every connection: the protocol version and a JSON Schema per command and event",
+        (
+            FieldSpec(
+                "protocol_version", "integer", "PROTOCOL_VERSION; a client refuses a version it does not know"
+            ),
+            FieldSpec("max_line_bytes", "integer", "the longest line either side may send, bytes"),
+            FieldSpec("commands", "object", "command name -> JSON Schema of its line"),
+            FieldSpec("events", "object", "event kind -> JSON Schema"),
+        ),
+    ),
     "transition": ("the supervisor changed the safety state", _TRANSITION_FIELDS),
     "safety": (
         "a safety verdict without a state change (plausibility, recovery); from == to",
@@ -622,6 +633,12 @@ def message_schemas() -> dict[str, Any]:
         "commands": {name: command_schema(spec) for name, spec in COMMANDS.items()},
         "events": {kind: event_schema(kind) for kind in EVENTS},
     }
+
+
+def hello_event() -> dict[str, Any]:
+    """The first line the service sends on every connection: ``{"type": "event", "kind":
+    "hello", "protocol_version", "max_line_bytes", "commands", "events"}`` (:func:`message_schemas`)."""
+    return {"type": "event", "kind": "hello", **message_schemas()}
 
 
 # --------------------------------------------------------------------------------------------
@@ -773,6 +790,7 @@ __all__ = [
     "command_schema",
     "event_schema",
     "message_schemas",
+    "hello_event",
     "parse_command",
     "parse_line",
     "reply_message",
