@@ -198,8 +198,9 @@ def protocol_page() -> str:
         wire.replace("::", ":"),
         "```",
         "",
-        "A client learns the version and every schema below at run time with `describe` "
-        '(`{"id": 1, "cmd": "describe"}`: the reply\'s `data` is `hil.service.protocol.message_schemas()`). '
+        "The first line the service sends on every connection is the [`hello`](#event-hello) event: the "
+        "protocol version and every schema below (`hil.service.protocol.message_schemas()`); `describe` "
+        '(`{"id": 1, "cmd": "describe"}`) returns the same in its reply\'s `data`. '
         "Every command is answered by one reply with its `id`; a refusal has `ok: false` and the reason "
         "(the field and the allowed range, or the supervisor's reason in the present state). "
         "Validation here is syntax and range; whether a command is acceptable now is the supervisor's decision. "
