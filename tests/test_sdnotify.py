@@ -3,15 +3,16 @@ READY once the control socket is up, WATCHDOG pings from the housekeeping thread
 loop ticks, STOPPING on the way out. A bound AF_UNIX datagram socket stands in for systemd's
 $NOTIFY_SOCKET.
 
-systemd itself cannot run units here unless PID 1 is systemd; the test of the unit under a real
-systemd skips with that reason otherwise (tests/test_systemd.py verifies the unit file).
+Not tested here: the shipped unit under a real systemd (reaching "active", restarted by the
+watchdog). The test containers have no systemd as PID 1 and no user manager; tests/test_systemd.py
+verifies the unit file with systemd-analyze, and the commissioning checklist (step 10) checks it
+on the lab PC.
 """
 
 from __future__ import annotations
 
 import os
 import socket
-import subprocess
 import threading
 import time
 from collections.abc import Iterator
@@ -239,23 +240,3 @@ def test_shipped_unit_is_type_notify_with_a_watchdog() -> None:
     assert lines["Type"] == "notify" and lines["NotifyAccess"] == "main"
     assert lines["WatchdogSec"].endswith("s") and float(lines["WatchdogSec"][:-1]) >= 1.0
     assert "commissioning.md" in text and 'README "Lab PC set-up"' not in text
-
-
-def _systemd_runs_units() -> str | None:
-    if not Path("/run/systemd/system").is_dir():
-        return "PID 1 is not systemd here (container): no unit can be started"
-    r = subprocess.run(["systemctl", "is-system-running"], capture_output=True, text=True, check=False)
-    if r.stdout.strip() not in ("running", "degraded"):
-        return f"systemd is {r.stdout.strip() or 'not answering'}"
-    if os.geteuid() != 0:
-        return "starting a system unit needs root"
-    return None
-
-
-def test_unit_reaches_active_under_systemd() -> None:
-    why = _systemd_runs_units()
-    if why:
-        pytest.skip(why)
-    pytest.skip(
-        "a lab-PC check: run the unit with the shipped config on a host with can0 (docs/lab/commissioning.md)"
-    )
