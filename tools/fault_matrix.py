@@ -1,10 +1,10 @@
 #!/usr/bin/env python3
 """Run the fault matrix (hil/commissioning/faultmatrix.py) and print it: JSON (one object per row) or the
-README's Markdown table.
+the Markdown table of docs/lab/safety.md.
 
     python tools/fault_matrix.py                    # every row, JSON on stdout
     python tools/fault_matrix.py --only estop_ack_top,tpdo_drop_all
-    python tools/fault_matrix.py --markdown         # the table in README.md
+    python tools/fault_matrix.py --markdown         # the table in docs/lab/safety.md
     python tools/fault_matrix.py --list             # the rows, their modes and hazards
     python tools/fault_matrix.py --runs 20 --only rpdo_drop --json stats.json --markdown
                                                     # statistics: each row N times, its worst case

@@ -641,6 +641,8 @@ class ControlServer:
             assert self._sel is not None
             self._sel.register(sock, selectors.EVENT_READ, c)
             self._c["accepted"] += 1
+            # first line on every connection: the protocol version and its schemas
+            self._queue(c, proto.hello_event())
             if restricted:
                 self._queue(
                     c,
@@ -798,6 +800,8 @@ class ControlServer:
         elif cmd.name == "unsubscribe":
             c.rate_hz = 0.0
             self._queue(c, proto.reply_message(cmd.id, True, ""))
+        elif cmd.name == "describe":
+            self._queue(c, proto.reply_message(cmd.id, True, "", proto.message_schemas()))
         elif cmd.name == "get_status":
             snap = self._snapshot()
             if snap is None:
