@@ -37,6 +37,7 @@ nav:
       - Paper reproduction: research/paper.md
       - Estimation on real sensors: research/estimation.md
       - Session data: research/data.md
+      - The simulated patient: sim-patient.md
   - Lab engineer:
       - Commissioning checklist: lab/commissioning.md
       - Running the service: lab/service.md
@@ -46,8 +47,10 @@ nav:
   - Reference:
       - CLI: reference/cli.md
       - Control protocol: reference/protocol.md
+      - Configuration: config-reference.md
   - Developer:
       - Architecture: architecture.md
       - Development: development.md
       - Design: design.md
       - Hazard analysis: hazards.md
+      - Safety report (example): safety-report-example.md

@@ -206,7 +206,7 @@ def test_bash_completion_from_the_tree(tree: argparse.ArgumentParser, tmp_path: 
     script.write_text(bash_script(tree))
     assert set(_complete(script, "hil", "")) == set(cli.COMMANDS)
     assert _complete(script, "hil", "sta") == ["status"]
-    assert _complete(script, "hil", "config", "") == ["list", "show", "which"]
+    assert _complete(script, "hil", "config", "") == ["list", "show", "which", "schema"]
     assert _complete(script, "hil", "dashboard", "--view", "") == ["clinician", "engineer"]
     assert _complete(script, "hil", "export", "--to", "") == ["parquet", "csv", "mcap"]
     opts = _complete(script, "hil", "-v", "run", "--")
