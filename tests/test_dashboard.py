@@ -25,7 +25,9 @@ from typing import Any
 
 import pytest
 from rigs import load_tool
+from textual.widgets import Label
 
+from hil.clinical import anatomical_zero_rad, has_engineering_words
 from hil.dashboard.client import LinkPhase, NotConnectedError, ServiceLink, ServiceProtocolError
 from hil.service.control import ControlClient
 
@@ -149,18 +151,15 @@ def test_live_numbers_change_and_both_views_fill(demo: Any, tmp_path: Path) -> N
             await pilot.press("s")
             await until(
                 pilot,
-                lambda: (
-                    app.view_text.get("plot") != first.get("plot")
-                    and app.view_text.get("top") != first.get("top")
-                ),
-                "changing angle and time",
+                lambda: app.view_text.get("plot") != first.get("plot"),
+                "changing angle",
             )
             await pilot.pause(1.0)
             v = app.view_text
             snap = app.link.latest_snapshot()[1]
             # the clinician view (default): plain words, clinical units, one estimate
             assert snap["state"].upper() in v["state"] and "why:" in v["state"]
-            assert "angle" in v["plot"] and "°" in v["plot"]
+            assert "flexion" in v["plot"] and "°" in v["plot"]
             assert re.search(r"^ *[+-]\d+°\|", v["plot"], re.M), "the plot's y axis has no unit"
             assert (
                 "repetitions" in v["exercise"] and "range achieved" in v["exercise"] and "°" in v["exercise"]
@@ -171,14 +170,18 @@ def test_live_numbers_change_and_both_views_fill(demo: Any, tmp_path: Path) -> N
                 "%",
                 "arm weight (gravity torque)",
                 "forearm inertia",
-                "confidence",
-                "Nm",
-                "kg m²",
+                "good",
             ):
                 assert words in v["estimates"], words
+            clinician = " ".join(v[k] for k in ("top", "state", "exercise", "estimates", "plot", "messages"))
             for jargon in ("J_H", "mgr_H", "kalman", "e-0", "jitter", "sw 0x", "ignored", "_rad"):
-                assert jargon not in " ".join(v[k] for k in ("state", "exercise", "estimates")), jargon
-            assert re.search(r"arm weight \(gravity torque\) \d+\.\d\d Nm", v["estimates"]), v["estimates"]
+                assert jargon not in clinician, jargon
+            assert not has_engineering_words(clinician), has_engineering_words(clinician)
+            # the angles are elbow flexion: the demo's exercise (robot -0.1..0.7 rad) is 84°..130°
+            zero = anatomical_zero_rad(snap)
+            ex = snap["exercise"]
+            want = f"{math.degrees(ex['rom_min_rad'] - zero):.0f}° - {math.degrees(ex['rom_max_rad'] - zero):.0f}°"
+            assert want in v["exercise"], (want, v["exercise"])
             # the engineer view, a key away: everything
             await pilot.press("v")
             await pilot.pause(0.3)
@@ -208,13 +211,35 @@ def test_keys_send_the_right_commands_in_clinical_units(demo: Any, tmp_path: Pat
             await until(pilot, lambda: "LINK OK" in app.view_text.get("top", ""), "LINK OK")
             with ControlClient(demo.sock) as c:  # hil demo autostarts the exercise: stop it first
                 TOOL.ensure_stopped(c)
-            # set-up dialog: the range in degrees (from, to), time per repetition, repetitions
+            # set-up dialog: the kind (1 = passive), then the range in degrees of flexion (from,
+            # to), time per repetition, repetitions; the dialog shows the robot's allowed range
             await pilot.press("e")
             await pilot.pause(0.2)
+            assert type(app.screen).__name__ == "ChoiceDialog"
+            await pilot.press("1")
+            await pilot.pause(0.2)
             dialog = app.screen
+            assert "allowed 56° to 164° of flexion" in str(dialog.query(Label).first().render())
+            # a range beyond the robot's and a repetition too fast are refused in the dialog
             for field, value in (
-                ("from_deg", "0"),
-                ("to_deg", "40"),
+                ("from_deg", "40"),
+                ("to_deg", "100"),
+                ("period_s", "3"),
+                ("repetitions", "7"),
+            ):
+                dialog.query_one(f"#field-{field}").value = value
+            await pilot.press("enter")
+            await pilot.pause(0.2)
+            assert "leaves the allowed range 56° to 164°" in str(dialog.query_one("#dialog-error").render())
+            dialog.query_one("#field-from_deg").value = "60"
+            dialog.query_one("#field-period_s").value = "0.5"
+            await pilot.press("enter")
+            await pilot.pause(0.2)
+            assert "too fast for this range" in str(dialog.query_one("#dialog-error").render())
+            assert not any(o.cmd == "set_exercise" for o in app.outcomes)
+            for field, value in (
+                ("from_deg", "60"),
+                ("to_deg", "100"),
                 ("period_s", "3"),
                 ("repetitions", "7"),
             ):
@@ -222,10 +247,11 @@ def test_keys_send_the_right_commands_in_clinical_units(demo: Any, tmp_path: Pat
             await pilot.press("enter")
             s = wait_status(demo.sock, lambda s: s["exercise"]["rep_planned"] == 7, "7 repetitions planned")
             assert s["exercise"]["amplitude_rad"] == pytest.approx(math.radians(20.0))
-            assert s["exercise"]["centre_rad"] == pytest.approx(math.radians(20.0))
+            # flexion 80° is the robot's -10° with the default anatomical zero (-90°)
+            assert s["exercise"]["centre_rad"] == pytest.approx(math.radians(80.0) + anatomical_zero_rad(s))
             assert s["exercise"]["period_s"] == pytest.approx(3.0)
             echo = [m for m in app.history if "-> set exercise" in m][-1]
-            assert "range +0° to +40° (40°)" in echo and "rad" not in echo
+            assert "flexion 60° to 100°" in echo and "rad" not in echo
             # support level dialog, in %
             await pilot.press("g")
             await pilot.pause(0.2)

@@ -10,6 +10,7 @@ m_R g r_R; we choose m_R = 1.0 kg at r_R = 0.10 m (0.981 Nm) and say so in the R
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 from dataclasses import asdict, dataclass
 from typing import Any
@@ -30,6 +31,11 @@ class RobotParams:
         b_nms_per_rad: Viscous friction coefficient B (Nm s/rad).
         f_s_nm: Coulomb ("static") friction magnitude F_S (Nm), applied as F_S sign(dtheta).
         g_r_nm: Robot gravity coefficient m_R g r_R (Nm); torque m_R g r_R cos(theta), eq 4.
+        anatomical_zero_rad: The joint angle at the elbow's full extension (rad): the anatomical
+            zero of goniometry. Everything a clinician reads shows elbow flexion, theta minus
+            this, in degrees (0 = full extension, flexion positive). The robot's own 0 is the
+            forearm horizontal; with the upper arm hanging vertically, full extension is the
+            forearm pointing down, -pi/2. Commission it with a goniometer on each robot.
 
     Raises:
         ConfigError: If a value is not finite or is out of its physical range.
@@ -40,6 +46,7 @@ class RobotParams:
     b_nms_per_rad: float = 0.3925
     f_s_nm: float = 0.2966
     g_r_nm: float = 1.0 * GRAVITY_M_S2 * 0.10
+    anatomical_zero_rad: float = -math.pi / 2
 
     def __post_init__(self) -> None:
         v.in_range("robot.j_kgm2", self.j_kgm2, 0.0, 10.0, lo_open=True, unit="kg m^2")
@@ -47,6 +54,7 @@ class RobotParams:
         v.in_range("robot.b_nms_per_rad", self.b_nms_per_rad, 0.0, 50.0, unit="Nm s/rad")
         v.in_range("robot.f_s_nm", self.f_s_nm, 0.0, 50.0, unit="Nm")
         v.in_range("robot.g_r_nm", self.g_r_nm, 0.0, 200.0, unit="Nm")
+        v.in_range("robot.anatomical_zero_rad", self.anatomical_zero_rad, -math.pi, math.pi, unit="rad")
 
     @classmethod
     def from_mapping(

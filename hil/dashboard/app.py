@@ -50,6 +50,15 @@ from textual.containers import Horizontal, Vertical
 from textual.screen import ModalScreen, Screen
 from textual.widgets import Input, Label, RichLog, Static
 
+from hil.clinical import (
+    EXERCISE_KINDS,
+    KIND_ALIASES,
+    anatomical_zero_rad,
+    fmt_flexion,
+    kind_name,
+    plain_reason,
+    theta_rad_of,
+)
 from hil.dashboard.client import (
     CommandOutcome,
     LinkChange,
@@ -66,13 +75,17 @@ from hil.dashboard.widgets import (
     format_exercise,
     format_exercise_clinical,
     format_feedback,
+    format_interaction_clinical,
+    format_interaction_engineer,
     format_loop,
     format_session,
     format_state_clinical,
     format_support_clinical,
+    format_top_clinical,
     local_time_text,
     num,
 )
+from hil.i18n import _
 
 log = logging.getLogger(__name__)
 
@@ -98,6 +111,7 @@ KEYS_SHOWN: tuple[tuple[str, str], ...] = (
     ("m", "end session"),
     ("o", "note"),
     ("r", "pain"),
+    ("w", "report"),
     ("v", "engineer view"),
     ("h", "history"),
     ("q", "quit"),
@@ -125,6 +139,138 @@ ESTOP_HINT = "F1 = E-STOP (always)"
 #: Support level range the dialog accepts, % (the service accepts the fraction 0..1).
 SUPPORT_PCT_RANGE = (0.0, 100.0)
 
+#: Text for a value not known.
+MISSING_TEXT = "--"
+
+#: The exercise dialog keeps the planned peak speed at most this share of the robot's velocity
+#: limit (``limits.max_velocity_rad_s``: above it the robot faults): the arm lags and overshoots
+#: its reference a little, and a patient may add speed of their own.
+SPEED_MARGIN = 0.6
+
+#: The contract's ranges of the exercise-kind parameters (SI) and how the dialog shows them: a
+#: clinician sets a resistance in % of the strongest the robot offers, never in Nm/rad.
+RESIST_DAMPING_MAX = 20.0  # resist_damping_nms_per_rad
+RESIST_STIFFNESS_MAX = 50.0  # resist_stiffness_nm_per_rad
+INTERACTION_LIMIT_RANGE_NM = (0.5, 15.0)  # interaction_limit_nm
+
+#: The kinds offered by key: 1..4.
+KIND_KEYS: tuple[str, ...] = ("passive", "active", "assisted", "resistive")
+
+
+def open_document(path: Path) -> bool:
+    """Open ``path`` with the desktop's viewer (``xdg-open``), which also prints it; False
+    without a desktop (no ``DISPLAY``/``WAYLAND_DISPLAY``) or without ``xdg-open``."""
+    import os  # noqa: PLC0415
+    import shutil  # noqa: PLC0415
+    import subprocess  # noqa: PLC0415
+
+    opener = shutil.which("xdg-open")
+    if opener is None or not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+        return False
+    try:
+        subprocess.Popen(  # the viewer is the clinician's: it may outlive the dashboard
+            [opener, str(path)],
+            stdin=subprocess.DEVNULL,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+            start_new_session=True,
+        )
+    except OSError:
+        return False
+    return True
+
+
+def exercise_limits(snapshot: Mapping[str, Any]) -> tuple[float | None, float | None, float | None]:
+    """``(lowest, highest flexion in degrees, fastest joint speed rad/s)`` the robot allows (the
+    snapshot's ``limits``); None where the snapshot does not say."""
+    limits = snapshot.get("limits")
+    limits = limits if isinstance(limits, Mapping) else {}
+    zero = anatomical_zero_rad(snapshot)
+    lo, hi = num(limits.get("rom_min_rad")), num(limits.get("rom_max_rad"))
+    vmax = num(limits.get("max_velocity_rad_s"))
+    return (
+        None if lo is None else math.degrees(lo - zero),
+        None if hi is None else math.degrees(hi - zero),
+        vmax,
+    )
+
+
+def fastest_period_s(from_deg: float, to_deg: float, vmax_rad_s: float | None) -> float:
+    """The shortest time per repetition for a range: the sinusoid's peak speed
+    ``pi (to - from) / period`` kept at :data:`SPEED_MARGIN` of the velocity limit (and the
+    protocol's 0.5 s)."""
+    if vmax_rad_s is None or vmax_rad_s <= 0:
+        return 0.5
+    span_rad = math.radians(abs(to_deg - from_deg))
+    return max(0.5, math.pi * span_rad / (SPEED_MARGIN * vmax_rad_s))
+
+
+def check_exercise_plan(values: Mapping[str, Any], snapshot: Mapping[str, Any]) -> str:
+    """Refuse, in plain words, a plan the robot would refuse or fault on: a range outside the
+    allowed flexion, reversed, or too fast for the robot's speed limit. '' if acceptable."""
+    a, b = values.get("from_deg"), values.get("to_deg")
+    if a is None or b is None:
+        return _("enter both ends of the range")
+    if not a < b:
+        return _("the range must go from less to more flexion (got {a}° to {b}°)").format(
+            a=f"{a:g}", b=f"{b:g}"
+        )
+    lo, hi, vmax = exercise_limits(snapshot)
+    if lo is not None and hi is not None and (a < lo - 0.5 or b > hi + 0.5):
+        return _("{a}° to {b}° leaves the allowed range {lo}° to {hi}° of flexion").format(
+            a=f"{a:g}", b=f"{b:g}", lo=f"{lo:.0f}", hi=f"{hi:.0f}"
+        )
+    period = values.get("period_s")
+    fastest = fastest_period_s(a, b, vmax)
+    if period is not None and period < fastest - 1e-9:
+        return _("{p} s per repetition is too fast for this range: at least {f} s").format(
+            p=f"{period:g}", f=f"{math.ceil(fastest * 10) / 10:g}"
+        )
+    return ""
+
+
+class ChoiceDialog(ModalScreen[str | None]):
+    """Choose one of a few options by its number key; Esc cancels; F1 is the e-stop."""
+
+    DEFAULT_CSS = """
+    ChoiceDialog { align: center middle; }
+    ChoiceDialog > Vertical { width: 74; max-width: 100%; height: auto; border: heavy $accent; padding: 0 1;
+                              background: $panel; }
+    """
+
+    BINDINGS = [Binding("escape", "cancel", "cancel")]
+
+    def __init__(self, title: str, options: list[tuple[str, str]], current: str = "") -> None:
+        super().__init__()
+        self.dialog_title = title
+        self.options = options
+        self.current = current
+
+    def compose(self) -> ComposeResult:
+        with Vertical():
+            yield Label(Text(self.dialog_title, style="bold"))
+            for i, (key, label) in enumerate(self.options, start=1):
+                mark = " *" if key == self.current else ""
+                yield Label(Text.assemble((f"[{i}] ", "bold"), label + mark))
+            yield Label(
+                Text.assemble(
+                    ("1-" + str(len(self.options)), "bold"),
+                    " = " + _("choose") + "   ",
+                    ("Esc", "bold"),
+                    " = " + _("cancel") + "   ",
+                    (ESTOP_HINT, "bold reverse"),
+                )
+            )
+
+    def on_key(self, event: Any) -> None:
+        key = getattr(event, "key", "")
+        if key.isdigit() and 1 <= int(key) <= len(self.options):
+            event.stop()
+            self.dismiss(self.options[int(key) - 1][0])
+
+    def action_cancel(self) -> None:
+        self.dismiss(None)
+
 
 class FormField(NamedTuple):
     """One line of a :class:`FormDialog`: what is asked, how it is parsed, and its range."""
@@ -136,6 +282,23 @@ class FormField(NamedTuple):
     lo: float | None = None
     hi: float | None = None
     unit: str = ""
+
+
+#: What the new-session dialog accepts for the arm (English and German words) -> the service's side.
+SIDE_WORDS: dict[str, str] = {
+    "left": "left",
+    "l": "left",
+    "links": "left",
+    "right": "right",
+    "r": "right",
+    "rechts": "right",
+}
+
+
+def current_kind(exercise: Mapping[str, Any]) -> str:
+    """The snapshot's exercise kind with the alias resolved (``passive_rom`` -> passive)."""
+    kind = str(exercise.get("kind") or "")
+    return KIND_ALIASES.get(kind, kind)
 
 
 class FormDialog(ModalScreen[dict | None]):
@@ -164,8 +327,16 @@ class FormDialog(ModalScreen[dict | None]):
 
     BINDINGS = [Binding("escape", "cancel", "cancel")]
 
-    def __init__(self, title: str, fields: list[tuple], check: Callable[[dict], str] | None = None) -> None:
+    def __init__(
+        self,
+        title: str,
+        fields: list[tuple],
+        check: Callable[[dict], str] | None = None,
+        *,
+        require_input: bool = True,
+    ) -> None:
         super().__init__()
+        self.require_input = require_input
         self.dialog_title = title
         # (key, label, initial, kind) gets no range: (..., lo=None, hi=None, unit="")
         self.fields = [FormField(*f) for f in fields]
@@ -223,8 +394,8 @@ class FormDialog(ModalScreen[dict | None]):
                 self._error(f"{name} {text}{unit} refused (allowed: {lo:g}-{hi:g}{unit})")
                 return
             values[key] = v
-        if not values:
-            self._error("nothing entered")
+        if not values and self.require_input:
+            self._error(_("nothing entered"))
             return
         problem = self.check(values) if self.check else ""
         if problem:
@@ -321,6 +492,7 @@ class MainScreen(Screen[None]):
         Binding("m", "app.end_session", "end session"),
         Binding("o", "app.note", "note"),
         Binding("r", "app.pain", "pain"),
+        Binding("w", "app.open_report", "report"),
         Binding("v", "app.toggle_view", "view"),
         Binding("h", "app.history", "history"),
         Binding("q", "app.quit_dashboard", "quit"),
@@ -367,7 +539,7 @@ class DashboardApp(App[int]):
     #state { height: 1; }
     #middle { height: 1fr; }
     #plot { width: 1fr; min-width: 30; }
-    #panels { width: 42; }
+    #panels { width: 46; }
     #panels Static { height: auto; margin-bottom: 1; }
     #panels #bus { margin-bottom: 0; }
     #messages { height: 3; }
@@ -406,8 +578,15 @@ class DashboardApp(App[int]):
         self.main: MainScreen | None = None
         #: Every message, oldest first (the history pane shows them all).
         self.history: list[str] = []
-        #: The newest messages (the message area).
+        #: The newest messages (the message area), as the engineer reads them.
         self.messages: collections.deque[str] = collections.deque(maxlen=50)
+        #: The same messages as the clinician reads them (plain words, degrees of flexion).
+        self.messages_clinical: collections.deque[str] = collections.deque(maxlen=50)
+        #: Every message as the clinician reads it, oldest first.
+        self.history_clinical: list[str] = []
+        #: The exercise the new session proposes (the patient's last), until it is used.
+        self.proposed_exercise: dict[str, Any] | None = None
+        self._proposal_for: str | None = None
         #: Every command outcome, oldest first (for tests and for the record).
         self.outcomes: list[CommandOutcome] = []
         #: Report files the service announced (``report`` events): HTML and PDF paths.
@@ -458,11 +637,22 @@ class DashboardApp(App[int]):
         self._widgets[name].update(text)
 
     # ------------------------------------------------------------------ UI refresh (10 Hz)
-    def _say(self, text: str) -> None:
-        line = f"{local_time_text()} {text}"
+    def _say(self, text: str, plain: str | None = None) -> None:
+        """A message: ``text`` for the engineer, ``plain`` (default ``text``) for the clinician."""
+        now = local_time_text()
+        line = f"{now} {text}"
         self.messages.append(line)
         self.history.append(line)
+        plain_line = line if plain is None else f"{now} {plain}"
+        self.messages_clinical.append(plain_line)
+        self.history_clinical.append(plain_line)
         log.info("dashboard: %s", text)
+
+    def _zero(self) -> float:
+        return anatomical_zero_rad(self.link.latest_snapshot()[1])
+
+    def _plain(self, reason: Any) -> str:
+        return plain_reason(reason, self._zero())
 
     def _refresh(self) -> None:
         for item in self.link.drain():
@@ -473,9 +663,10 @@ class DashboardApp(App[int]):
             elif isinstance(item, LinkChange):
                 self._on_link_change(item)
         plot = self._widgets["plot"]
-        while self._samples:
-            plot.add_sample(*self._samples.popleft())
         seq, snap = self.link.latest_snapshot()
+        zero = anatomical_zero_rad(snap)
+        while self._samples:
+            plot.add_sample(*self._samples.popleft(), zero_rad=zero)
         status = self.link.status
         live = status.phase == LinkPhase.CONNECTED
         self._render_top(status, snap)
@@ -486,22 +677,29 @@ class DashboardApp(App[int]):
             if self.view == "clinician":
                 self._show("exercise", format_exercise_clinical(snap, self.rom))
                 self._show("estimates", format_support_clinical(snap))
-                self._show("loop", Text(""))
+                inter = format_interaction_clinical(snap)
+                self._show("loop", inter if inter is not None else Text(""))
+                self._widgets["loop"].display = inter is not None
                 self._show("bus", Text(""))
+                self._widgets["bus"].display = False
             else:
-                self._show("exercise", format_exercise(snap, self.rom))
+                ex = format_exercise(snap, self.rom)
+                inter = format_interaction_engineer(snap)
+                self._show("exercise", Text("\n").join([ex, inter]) if inter is not None else ex)
                 self._show("estimates", format_estimates(snap))
                 loop = format_loop(snap)
                 fb = format_feedback(snap)
                 self._show("loop", Text("\n").join([loop, fb]) if fb is not None else loop)
                 self._show("bus", format_bus(snap))
-            for name in ("loop", "bus"):
-                self._widgets[name].display = self.view == "engineer"
+                for name in ("loop", "bus"):
+                    self._widgets[name].display = True
         plot.stale = not live
         self._widgets["middle"].set_class(not live, "stale")
         plot.redraw()
         self.view_text["plot"] = plot.plain
         self._show("messages", self._message_text(self._widgets["messages"].size.width or 80))
+        if live and snap is not None:
+            self._propose_last_exercise(snap)
         if live and snap is not None and self.patient_id and not self._auto_session_sent:
             self._auto_session_sent = True
             raw = snap.get("session")
@@ -526,13 +724,42 @@ class DashboardApp(App[int]):
         note = f" [LAST KNOWN{' at ' + when if when else ''} - NOT LIVE]"
         return Text.assemble(text, (note, "bold"))
 
+    def _propose_last_exercise(self, snap: Mapping[str, Any]) -> None:
+        """Once per session: the patient's last exercise (the service's ``session.last_exercise``)
+        is proposed; the exercise dialog ([e]) opens with it filled in."""
+        raw = snap.get("session")
+        session = raw if isinstance(raw, Mapping) else {}
+        key = f"{session.get('patient_id')}@{session.get('started_at')}"
+        if not session.get("patient_id") or key == self._proposal_for:
+            return
+        self._proposal_for = key
+        last = session.get("last_exercise")
+        if not isinstance(last, Mapping):
+            self.proposed_exercise = None
+            return
+        self.proposed_exercise = dict(last)
+        zero = anatomical_zero_rad(snap)
+        lo, hi = num(last.get("rom_min_rad")), num(last.get("rom_max_rad"))
+        text = _(
+            "PROPOSED the patient's last exercise: {kind}, {lo} - {hi} flexion, {n} repetitions; [e] to review and send"
+        ).format(
+            kind=kind_name(last.get("kind")),
+            lo=fmt_flexion(lo, zero),
+            hi=fmt_flexion(hi, zero),
+            n=MISSING_TEXT
+            if num(last.get("repetitions")) is None
+            else int(num(last.get("repetitions")) or 0),
+        )
+        self._say(f"PROPOSED last exercise {dict(last)}", text)
+
     def _message_text(self, width: int, rows: int = 3) -> Text:
         """The newest messages that fit in ``rows`` wrapped lines, oldest first. The newest one is
         always shown from its start (``REFUSED <cmd>: <reason>``), cut with '…' only if it alone
         needs more than ``rows`` lines."""
         width = max(20, width)
         shown: list[str] = []
-        for msg in reversed(list(self.messages)[-rows:]):
+        source = self.messages_clinical if self.view == "clinician" else self.messages
+        for msg in reversed(list(source)[-rows:]):
             lines = textwrap.wrap(msg, width=width, subsequent_indent="  ") or [""]
             if not shown and len(lines) > rows:
                 lines = lines[:rows]
@@ -574,6 +801,11 @@ class DashboardApp(App[int]):
         else:
             text.append(" LINK SILENT ", style="bold reverse")
             text.append(f" {status.last_error}")
+        if self.view == "clinician":
+            text.append("  ")
+            text.append_text(format_top_clinical(snap))
+            self._show("top", text)
+            return
         t_s = num((snap or {}).get("t_s"))
         text.append(f" t {t_s:.1f} s" if t_s is not None else " t --")
         text.append("  ")
@@ -597,23 +829,43 @@ class DashboardApp(App[int]):
             frm, to = str(msg.get("from") or "?").upper(), str(msg.get("to") or "?").upper()
             self.last_event = f"{frm} -> {to}: {msg.get('reason') or '-'}"
             self._last_transition = (to, local_time_text(), self.link.latest_snapshot()[0])
-            self._say(f"STATE {self.last_event}")
+            self._say(f"STATE {self.last_event}", f"{to}: {self._plain(msg.get('reason')) or '-'}")
+        elif kind == "safety":
+            self._say(f"SAFETY {msg.get('reason')}", self._plain(msg.get("reason")))
+        elif kind == "interaction":
+            from hil.clinical import event_sentence  # noqa: PLC0415
+
+            self._say(f"INTERACTION {msg.get('kind')} {dict(msg)}", event_sentence(msg, self._zero()))
         elif kind == "report":
             if msg.get("ok"):
                 for key in ("html", "pdf"):
                     if msg.get(key):
                         self.reports.append(Path(str(msg[key])))
                 self._say(
-                    f"REPORT ready for {msg.get('patient_id')}: {msg.get('html')} (PDF: {msg.get('pdf')})"
+                    f"REPORT ready for {msg.get('patient_id')}: {msg.get('html')} (PDF: {msg.get('pdf')})",
+                    _("REPORT ready for {pid}: [w] opens or prints it").format(pid=msg.get("patient_id")),
                 )
             else:
-                self._say(f"REPORT FAILED for {msg.get('patient_id')}: {msg.get('error')}")
+                self._say(
+                    f"REPORT FAILED for {msg.get('patient_id')}: {msg.get('error')}",
+                    _("REPORT FAILED for {pid}; the engineer view [v] says why").format(
+                        pid=msg.get("patient_id")
+                    ),
+                )
         elif kind == "note":
-            self._say(f"NOTE recorded: {msg.get('text')}")
+            self._say(
+                f"NOTE recorded: {msg.get('text')}", _("NOTE recorded: {text}").format(text=msg.get("text"))
+            )
         elif kind == "pain":
-            self._say(f"PAIN recorded: {msg.get('level')} / 10")
+            self._say(
+                f"PAIN recorded: {msg.get('level')} / 10",
+                _("PAIN recorded: {level} / 10").format(level=msg.get("level")),
+            )
         elif kind == "therapist":
-            self._say(f"THERAPIST recorded: {msg.get('name')}")
+            self._say(
+                f"THERAPIST recorded: {msg.get('name')}",
+                _("THERAPIST recorded: {name}").format(name=msg.get("name")),
+            )
 
     def _on_outcome(self, outcome: CommandOutcome) -> None:
         self.outcomes.append(outcome)
@@ -621,10 +873,16 @@ class DashboardApp(App[int]):
         label = "E-STOP" if cmd == "estop" else cmd.replace("_", " ")
         if outcome.reply is None:
             extra = " - USE THE HARDWARE E-STOP" if cmd == "estop" else f" - {SERVICE_HINT}"
-            self._say(f"NOT DELIVERED {label}: {outcome.error}{extra}")
+            plain_extra = _(" - USE THE HARDWARE E-STOP") if cmd == "estop" else " - " + _(SERVICE_HINT)
+            self._say(
+                f"NOT DELIVERED {label}: {outcome.error}{extra}",
+                _("NOT DELIVERED {what}: no connection to the robot's service").format(what=label)
+                + plain_extra,
+            )
             return
         if not outcome.reply.ok:
-            self._say(f"REFUSED {label}: {outcome.reply.reason or '(no reason given)'}")
+            reason = outcome.reply.reason or "(no reason given)"
+            self._say(f"REFUSED {label}: {reason}", f"{_('REFUSED')} {label}: {self._plain(reason)}")
             return
         note = f": {outcome.reply.reason}" if outcome.reply.reason else ""
         data = outcome.reply.data
@@ -632,7 +890,10 @@ class DashboardApp(App[int]):
             note = f": the service is writing the report to {data['report_dir']}"
         elif cmd == "end_session" and data.get("report"):
             note = f": {data['report']}"
-        self._say(f"OK {label}{note}")
+        plain_note = f": {self._plain(outcome.reply.reason)}" if outcome.reply.reason else ""
+        if cmd == "end_session" and (data.get("report_dir") or data.get("report")):
+            plain_note = ": " + _("the report is being written; [w] opens it when it is ready")
+        self._say(f"OK {label}{note}", f"OK {label}{plain_note}")
         if cmd == "start_session" and self._pending_therapist:
             name, self._pending_therapist = self._pending_therapist, None
             self._send("set_therapist", {"name": name})
@@ -712,74 +973,188 @@ class DashboardApp(App[int]):
         self._refresh()
 
     def action_history(self) -> None:
-        self.push_screen(HistoryScreen(list(self.history)))
+        self.push_screen(
+            HistoryScreen(list(self.history_clinical if self.view == "clinician" else self.history))
+        )
+
+    def action_open_report(self) -> None:
+        """``w``: the newest session report's PDF (else its HTML): its path in the message line,
+        and opened with ``xdg-open`` (the desktop's viewer, which prints) when there is a desktop."""
+        if not self.reports:
+            self._say(
+                "REPORT none announced by the service yet",
+                _("No report yet: end the session ([m]); the service writes it."),
+            )
+            return
+        pdfs = [p for p in self.reports if p.suffix == ".pdf"]
+        path = (pdfs or self.reports)[-1]
+        opened = open_document(path)
+        self._say(
+            f"REPORT {path}" + (" (opened)" if opened else ""),
+            _("REPORT {path}").format(path=path)
+            + (" " + _("(opened for viewing and printing)") if opened else ""),
+        )
 
     def action_exercise(self) -> None:
-        ex = self._snapshot().get("exercise")
+        """``e``: the exercise's kind (1-4), then its set-up in flexion degrees with the robot's
+        allowed range and the fastest time per repetition shown; what would fault is refused
+        in the dialog (the service checks again)."""
+        snap = self._snapshot()
+        ex = snap.get("exercise")
         ex = ex if isinstance(ex, Mapping) else {}
-        reps = num(ex.get("rep_planned"))
-        period = num(ex.get("period_s"))
-        lo, hi = num(ex.get("rom_min_rad")), num(ex.get("rom_max_rad"))
-        fields = [
-            (
-                "from_deg",
-                "range of motion from [°]",
-                "" if lo is None else f"{math.degrees(lo):.0f}",
-                "float",
-                -90.0,
-                120.0,
-                "°",
-            ),
-            (
-                "to_deg",
-                "range of motion to [°]",
-                "" if hi is None else f"{math.degrees(hi):.0f}",
-                "float",
-                -90.0,
-                120.0,
-                "°",
-            ),
+        current = KIND_ALIASES.get(str(ex.get("kind") or ""), str(ex.get("kind") or ""))
+        options = [(k, _(EXERCISE_KINDS[k])) for k in KIND_KEYS]
+
+        def chosen(kind: str | None) -> None:
+            if kind:
+                self._exercise_form(kind)
+
+        self.push_screen(ChoiceDialog(_("Exercise: choose the kind"), options, current), chosen)
+
+    def _exercise_form(self, kind: str) -> None:
+        snap = self._snapshot()
+        zero = anatomical_zero_rad(snap)
+        ex = snap.get("exercise")
+        ex = ex if isinstance(ex, Mapping) else {}
+        proposal = self.proposed_exercise or {}
+        src = proposal if proposal else ex
+        reps = num(src.get("repetitions", src.get("rep_planned")))
+        period = num(src.get("period_s"))
+        lo_rad, hi_rad = num(src.get("rom_min_rad")), num(src.get("rom_max_rad"))
+        lo_lim, hi_lim, vmax = exercise_limits(snap)
+        lo_f = -30.0 if lo_lim is None else lo_lim
+        hi_f = 180.0 if hi_lim is None else hi_lim
+        allowed = (
+            _("allowed {lo}° to {hi}° of flexion").format(lo=f"{lo_f:.0f}", hi=f"{hi_f:.0f}")
+            if lo_lim is not None
+            else ""
+        )
+        if lo_rad is not None and hi_rad is not None:
+            fastest = fastest_period_s(math.degrees(lo_rad - zero), math.degrees(hi_rad - zero), vmax)
+            allowed += "; " + _("fastest {f} s per repetition for this range").format(
+                f=f"{math.ceil(fastest * 10) / 10:g}"
+            )
+        deg = lambda r: "" if r is None else f"{math.degrees(r - zero):.0f}"  # noqa: E731
+        fields: list[tuple] = [
+            ("from_deg", _("flexion from [°]"), deg(lo_rad), "float", round(lo_f), round(hi_f), "°"),
+            ("to_deg", _("flexion to [°]"), deg(hi_rad), "float", round(lo_f), round(hi_f), "°"),
             (
                 "period_s",
-                "time per repetition [s]",
+                _("time per repetition [s]"),
                 "" if period is None else f"{period:g}",
                 "float",
                 0.5,
                 60.0,
                 " s",
             ),
-            ("repetitions", "repetitions", "" if reps is None else str(int(reps)), "int", 1, 1000, ""),
+            ("repetitions", _("repetitions"), "" if reps is None else str(int(reps)), "int", 1, 1000, ""),
         ]
+        if kind == "assisted":
+            fields += [
+                (
+                    "assist_max_pct",
+                    _("most assistance [%]"),
+                    f"{100 * (num(proposal.get('assist_max')) or 1.0):.0f}",
+                    "float",
+                    0.0,
+                    100.0,
+                    " %",
+                ),
+                (
+                    "assist_min_pct",
+                    _("least assistance [%]"),
+                    f"{100 * (num(proposal.get('assist_min')) or 0.0):.0f}",
+                    "float",
+                    0.0,
+                    100.0,
+                    " %",
+                ),
+            ]
+        if kind == "resistive":
+            fields += [
+                (
+                    "damping_pct",
+                    _("resistance to speed [%]"),
+                    f"{100 * (num(proposal.get('resist_damping_nms_per_rad')) or 0.0) / RESIST_DAMPING_MAX:.0f}",
+                    "float",
+                    0.0,
+                    100.0,
+                    " %",
+                ),
+                (
+                    "stiffness_pct",
+                    _("spring resistance [%]"),
+                    f"{100 * (num(proposal.get('resist_stiffness_nm_per_rad')) or 0.0) / RESIST_STIFFNESS_MAX:.0f}",
+                    "float",
+                    0.0,
+                    100.0,
+                    " %",
+                ),
+            ]
+        known = {
+            "from_deg": None if lo_rad is None else math.degrees(lo_rad - zero),
+            "to_deg": None if hi_rad is None else math.degrees(hi_rad - zero),
+            "period_s": period,
+        }
 
         def check(values: dict) -> str:
-            a = values.get("from_deg", None if lo is None else math.degrees(lo))
-            b = values.get("to_deg", None if hi is None else math.degrees(hi))
-            if ("from_deg" in values or "to_deg" in values) and (a is None or b is None):
-                return "enter both ends of the range"
-            if a is not None and b is not None and not a < b:
-                return f"the range must go from a smaller to a larger angle (got {a:g}° to {b:g}°)"
+            merged = {**known, **values}
+            problem = check_exercise_plan(merged, snap)
+            if problem:
+                return problem
+            if kind == "assisted":
+                a_max = values.get("assist_max_pct", 100.0)
+                a_min = values.get("assist_min_pct", 0.0)
+                if a_min > a_max:
+                    return _("the least assistance must not exceed the most")
             return ""
 
         def done(values: dict | None) -> None:
-            if not values:
+            if values is None:
                 return
-            args: dict[str, Any] = {}
-            parts = []
-            if "from_deg" in values or "to_deg" in values:
-                a = values.get("from_deg", math.degrees(lo or 0.0))
-                b = values.get("to_deg", math.degrees(hi or 0.0))
-                args["amplitude_rad"] = math.radians(0.5 * (b - a))
-                args["centre_rad"] = math.radians(0.5 * (a + b))
-                parts.append(f"range {a:+.0f}° to {b:+.0f}° ({b - a:.0f}°)")
-            if "period_s" in values:
-                args["period_s"] = values["period_s"]
-                parts.append(f"{values['period_s']:g} s per repetition")
-            if "repetitions" in values:
-                args["repetitions"] = values["repetitions"]
-                parts.append(f"{values['repetitions']} repetitions")
+            merged = {**known, **values}
+            a, b = merged["from_deg"], merged["to_deg"]
+            args: dict[str, Any] = {
+                "amplitude_rad": math.radians(0.5 * (b - a)),
+                "centre_rad": theta_rad_of(0.5 * (a + b), zero),
+            }
+            parts = [kind_name(kind), _("flexion {a}° to {b}°").format(a=f"{a:.0f}", b=f"{b:.0f}")]
+            if current_kind(ex) != kind:
+                args["kind"] = kind
+            if merged.get("period_s") is not None:
+                args["period_s"] = merged["period_s"]
+                parts.append(_("{p} s per repetition").format(p=f"{merged['period_s']:g}"))
+            n_reps = values.get("repetitions", reps)
+            if n_reps is not None:
+                args["repetitions"] = int(n_reps)
+                parts.append(_("{n} repetitions").format(n=args["repetitions"]))
+            if kind == "assisted":
+                args["assist_max"] = values.get("assist_max_pct", 100.0) / 100.0
+                args["assist_min"] = values.get("assist_min_pct", 0.0) / 100.0
+                parts.append(
+                    _("assistance {lo}-{hi} %").format(
+                        lo=f"{100 * args['assist_min']:.0f}", hi=f"{100 * args['assist_max']:.0f}"
+                    )
+                )
+            if kind == "resistive":
+                args["resist_damping_nms_per_rad"] = (
+                    values.get("damping_pct", 0.0) / 100.0 * RESIST_DAMPING_MAX
+                )
+                args["resist_stiffness_nm_per_rad"] = (
+                    values.get("stiffness_pct", 0.0) / 100.0 * RESIST_STIFFNESS_MAX
+                )
+                parts.append(
+                    _("resistance {d} % speed, {k} % spring").format(
+                        d=f"{values.get('damping_pct', 0.0):g}", k=f"{values.get('stiffness_pct', 0.0):g}"
+                    )
+                )
+            self.proposed_exercise = None
             self._send("set_exercise", args, shown=", ".join(parts))
 
-        self.push_screen(FormDialog("Exercise set-up (blank = unchanged)", fields, check), done)
+        title = _("Exercise set-up: {kind}").format(kind=kind_name(kind)) + (
+            f" ({allowed})" if allowed else ""
+        )
+        self.push_screen(FormDialog(title, fields, check, require_input=False), done)
 
     def action_support(self) -> None:
         level = num(self._snapshot().get("support_level"))
@@ -803,20 +1178,34 @@ class DashboardApp(App[int]):
 
     def action_new_session(self) -> None:
         fields = [
-            ("patient_id", "patient ID (pseudonym)", self.patient_id or "", "str"),
-            ("therapist", "therapist (optional)", "", "str"),
+            ("patient_id", _("patient ID (pseudonym)"), self.patient_id or "", "str"),
+            ("side", _("arm: left or right"), "", "str"),
+            ("therapist", _("therapist (optional)"), "", "str"),
         ]
+
+        def check(values: dict) -> str:
+            side = str(values.get("side") or "").strip().lower()
+            if side and side not in SIDE_WORDS:
+                return _("the arm is left or right (got {side!r})").format(side=values.get("side"))
+            return ""
 
         def done(values: dict | None) -> None:
             if values and values.get("patient_id"):
                 self.patient_id = values["patient_id"]
                 self._auto_session_sent = True  # the dialog sends it: never a second time
                 self._pending_therapist = values.get("therapist") or None
-                self._send("start_session", {"patient_id": values["patient_id"]})
+                args = {"patient_id": values["patient_id"]}
+                side = SIDE_WORDS.get(str(values.get("side") or "").strip().lower())
+                if side:
+                    args["side"] = side
+                self._send("start_session", args)
             elif values:
-                self._say("REFUSED new session: no patient ID entered")
+                self._say(
+                    "REFUSED new session: no patient ID entered",
+                    _("REFUSED new session: no patient ID entered"),
+                )
 
-        self.push_screen(FormDialog("Start a session", fields), done)
+        self.push_screen(FormDialog(_("Start a session"), fields, check), done)
 
     def action_note(self) -> None:
         fields = [("text", "note", "", "str")]

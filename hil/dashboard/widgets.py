@@ -20,6 +20,17 @@ from typing import Any
 from rich.text import Text
 from textual.widgets import Static
 
+from hil.clinical import (
+    anatomical_zero_rad,
+    estimate_phase,
+    event_sentence,
+    fmt_flexion,
+    fmt_span,
+    kind_name,
+    plain_reason,
+)
+from hil.i18n import _
+
 #: Text shown for a value that is missing, not a number or not finite.
 MISSING = "--"
 
@@ -456,8 +467,9 @@ class AnglePlot(Static):
         #: Plain text of the last rendering (for tests and logs).
         self.plain = ""
 
-    def add_sample(self, t_s: Any, theta_rad: Any, theta_ref_rad: Any) -> None:
-        """Append one sample (rad); out-of-order or missing times reset the trace."""
+    def add_sample(self, t_s: Any, theta_rad: Any, theta_ref_rad: Any, zero_rad: float = 0.0) -> None:
+        """Append one sample (rad), plotted as elbow flexion ``theta - zero_rad`` in degrees
+        (:mod:`hil.clinical`); out-of-order or missing times reset the trace."""
         t = num(t_s)
         if t is None:
             return
@@ -465,8 +477,8 @@ class AnglePlot(Static):
             self.clear()
         a, r = num(theta_rad), num(theta_ref_rad)
         self._t.append(t)
-        self._a.append(math.degrees(a) if a is not None else float("nan"))
-        self._r.append(math.degrees(r) if r is not None else float("nan"))
+        self._a.append(math.degrees(a - zero_rad) if a is not None else float("nan"))
+        self._r.append(math.degrees(r - zero_rad) if r is not None else float("nan"))
 
     def clear(self) -> None:
         """Forget every sample."""
@@ -495,9 +507,12 @@ class AnglePlot(Static):
             text.append("\n")
         angle = self._a[-1] if self._a else float("nan")
         target = self._r[-1] if self._r else float("nan")
-        text.append("angle ", style="bold")
+        text.append(_("flexion") + " ", style="bold")
         text.append(f"{angle:+.1f}°" if math.isfinite(angle) else MISSING, style="bold")
-        text.append(f" ⠿  target {target:+.1f}°" if math.isfinite(target) else f" ⠿  target {MISSING}")
+        target_word = _("target")
+        text.append(
+            f" ⠿  {target_word} {target:+.1f}°" if math.isfinite(target) else f" ⠿  {target_word} {MISSING}"
+        )
         text.append(f" {TARGET_GLYPH}  {self.window_s:.0f}s" + ("  STALE" if self.stale else ""))
         self.plain = text.plain
         self.update(text)
@@ -568,28 +583,30 @@ def confidence(value: Any, var: Any) -> tuple[str, str]:
     ``###`` good (< 5 %), ``##-`` fair (< 20 %), ``#--`` low (otherwise or unknown)."""
     v, sd = num(value), sd_of(var)
     if v is None or sd is None or v == 0:
-        return "■□□", "low"
+        return "■□□", _("low")
     rel = abs(sd / v)
-    pct = f"±{max(1, round(100 * rel))} %" if rel < 10 else "spread unknown"
+    pct = f"±{max(1, round(100 * rel))} %" if rel < 10 else _("spread unknown")
     if rel < 0.05:
-        return "■■■", f"good ({pct})"
+        return "■■■", f"{_('good')} ({pct})"
     if rel < 0.20:
-        return "■■□", f"fair ({pct})"
-    return "■□□", f"low ({pct})"
+        return "■■□", f"{_('fair')} ({pct})"
+    return "■□□", f"{_('low')} ({pct})"
 
 
 def format_state_clinical(snapshot: Mapping[str, Any] | None, *, state: str | None = None) -> Text:
-    """``STATE  EXERCISING  moving the arm ...  why: <reason>`` (``state`` overrides the snapshot's)."""
+    """``STATE  EXERCISING  moving the arm ...  why: <reason in plain words>`` (``state``
+    overrides the snapshot's). The service's reason is translated (:func:`hil.clinical.plain_reason`)."""
     if snapshot is None and state is None:
-        return _line(("STATE ", "bold"), (MISSING, "bold"), "  (no data from the service yet)")
+        return _line(("STATE ", "bold"), (MISSING, "bold"), _("  (no data from the service yet)"))
     st = (state or str((snapshot or {}).get("state") or MISSING)).upper()
-    reason = str((snapshot or {}).get("state_reason") or "")
+    reason = plain_reason((snapshot or {}).get("state_reason"), anatomical_zero_rad(snapshot))
+    meaning = STATE_MEANING.get(st, "")
     return _line(
         ("STATE ", "bold"),
         (f" {st} ", STATE_STYLES.get(st, "bold")),
         "  ",
-        STATE_MEANING.get(st, ""),
-        ("  why: ", "bold"),
+        _(meaning) if meaning else "",
+        ("  " + _("why:") + " ", "bold"),
         reason or MISSING,
     )
 
@@ -622,48 +639,72 @@ def format_feedback(snapshot: Mapping[str, Any] | None) -> Text | None:
     )
 
 
+def _pct(value: Any) -> str:
+    v = num(value)
+    return MISSING if v is None else f"{100 * v:.0f} %"
+
+
 def format_exercise_clinical(snapshot: Mapping[str, Any] | None, rom: RomTracker | None = None) -> Text:
-    """The exercise in clinical units: status, repetitions, time, range achieved and planned."""
+    """The exercise in clinical units: kind, status, repetitions, time, range achieved and
+    planned as elbow flexion (0° = full extension)."""
+    zero = anatomical_zero_rad(snapshot)
     ex = _section(snapshot or {}, "exercise")
     status = _exercise_status(snapshot, ex)
+    status = {"RUNNING": _("RUNNING"), "PAUSED": _("PAUSED"), "not running": _("not running")}.get(
+        status, status
+    )
     done, planned, last = exercise_reps(snapshot)
-    reps = f"{MISSING if done is None else done} of {MISSING if planned is None else planned}"
+    reps = _("{done} of {planned}").format(
+        done=MISSING if done is None else done, planned=MISSING if planned is None else planned
+    )
     lo = rom.min_rad if rom is not None else None
     hi = rom.max_rad if rom is not None else None
     achieved = (
-        f"{fmt_deg(lo, '+.0f')} to {fmt_deg(hi, '+.0f')}" if lo is not None and hi is not None else MISSING
+        f"{fmt_flexion(lo, zero)} - {fmt_flexion(hi, zero)}" if lo is not None and hi is not None else MISSING
     )
-    span = fmt_deg(hi - lo, ".1f") if lo is not None and hi is not None else ""
+    span = fmt_span(hi - lo) if lo is not None and hi is not None else ""
     plo, phi = num(ex.get("rom_min_rad")), num(ex.get("rom_max_rad"))
     planned_rng = (
-        f"{fmt_deg(plo, '+.0f')} to {fmt_deg(phi, '+.0f')}"
+        f"{fmt_flexion(plo, zero)} - {fmt_flexion(phi, zero)}"
         if plo is not None and phi is not None
         else MISSING
     )
-    pspan = fmt_deg(phi - plo, ".0f") if plo is not None and phi is not None else ""
+    pspan = fmt_span(phi - plo) if plo is not None and phi is not None else ""
+    kind = ex.get("kind")
     return _join(
         [
-            _line(("EXERCISE ", "bold"), (status, "bold"), "  ", fmt_duration(ex.get("elapsed_s"))),
-            _line("repetitions ", (reps, "bold"), " (last exercise)" if last else ""),
-            _line("range achieved ", (achieved, "bold"), f" ({span})" if span else ""),
-            _line("planned range  ", planned_rng, f" ({pspan})" if pspan else ""),
-            _line("time per repetition ", fmt(ex.get("period_s"), ".3g", "s")),
+            _line(
+                (_("EXERCISE") + " ", "bold"),
+                (status, "bold"),
+                f" {kind_name(kind)}" if kind else "",
+                "  ",
+                fmt_duration(ex.get("elapsed_s")),
+            ),
+            _line(_("repetitions") + " ", (reps, "bold"), (" " + _("(last exercise)")) if last else ""),
+            _line(_("range achieved") + " ", (achieved, "bold"), f" ({span})" if span else ""),
+            _line(_("planned") + " ", planned_rng, f" ({pspan})" if pspan else ""),
+            _line(
+                _("time per repetition") + " ",
+                fmt(ex.get("period_s"), ".3g", "s"),
+                ("  " + _("flexion, 0° = straight arm")),
+            ),
         ]
     )
 
 
 def format_support_clinical(snapshot: Mapping[str, Any] | None) -> Text:
-    """Gravity support and the one estimate it uses (the feed-forward's), in plain words."""
+    """Gravity support and how sure the arm's estimate is, in plain words (no units: the
+    numbers are in the engineer view)."""
     snap = snapshot or {}
     level = num(snap.get("support_level"))
     level_text = MISSING if level is None else f"{level * 100:.0f} %"
     if snapshot is None:
         on = MISSING
     elif snap.get("ff_active"):
-        on = "on"
+        on = _("on")
     else:
-        on = "off"
-    learn = "" if snapshot is None else ("" if snap.get("trusted") else " (still learning)")
+        on = _("off")
+    learn = "" if snapshot is None else ("" if snap.get("trusted") else " " + _("(still learning)"))
     estimates = _section(snap, "estimates")
     name = snap.get("ff_estimator")
     est = estimates.get(name) if isinstance(name, str) else None
@@ -671,19 +712,127 @@ def format_support_clinical(snapshot: Mapping[str, Any] | None) -> Text:
     g_bars, g_word = confidence(est.get("g_h_nm"), est.get("var_g_h"))
     j_bars, j_word = confidence(est.get("j_h_kgm2"), est.get("var_j_h"))
     diverged = bool(est.get("diverged"))
+    unusable = _("NOT USABLE (diverged)")
     lines = [
-        _line(("GRAVITY SUPPORT ", "bold"), (level_text, "bold"), f" {on}{learn}"),
-        _line(ARM_WEIGHT_LABEL, " ", (fmt(est.get("g_h_nm"), ".2f", "Nm"), "bold")),
-        _line("  ", ARM_WEIGHT_EXPLAINED),
-        _line("  confidence ", (g_bars, "bold"), " ", "NOT USABLE (diverged)" if diverged else g_word),
-        _line(INERTIA_LABEL, " ", (fmt(est.get("j_h_kgm2"), ".4f", "kg m²"), "bold")),
-        _line("  ", INERTIA_EXPLAINED),
-        _line("  confidence ", (j_bars, "bold"), " ", "NOT USABLE (diverged)" if diverged else j_word),
+        _line((_("GRAVITY SUPPORT") + " ", "bold"), (level_text, "bold"), f" {on}{learn}"),
+        _line(_(ARM_WEIGHT_LABEL) + " ", (g_bars, "bold"), " ", unusable if diverged else g_word),
+        _line(_(INERTIA_LABEL) + " ", (j_bars, "bold"), " ", unusable if diverged else j_word),
     ]
     fb = format_feedback(snapshot)
     if fb is not None:
         lines.append(fb)
     return _join(lines)
+
+
+def format_interaction_clinical(snapshot: Mapping[str, Any] | None) -> Text | None:
+    """What the therapist reads of the patient's own work (the snapshot's ``interaction``
+    mapping): range the patient moved, the robot's share of the work, the assistance, spasms
+    and obstacles with the last one in plain words, and where the arm estimate comes from.
+    None when the service sends no ``interaction`` (an older service: the panel is left out)."""
+    inter = (snapshot or {}).get("interaction")
+    if not isinstance(inter, Mapping):
+        return None
+    zero = anatomical_zero_rad(snapshot)
+    rom = inter.get("active_rom_rad")
+    moved = MISSING
+    if (
+        isinstance(rom, (list, tuple))
+        and len(rom) == 2
+        and num(rom[0]) is not None
+        and num(rom[1]) is not None
+    ):
+        lo, hi = float(rom[0]), float(rom[1])
+        moved = f"{fmt_flexion(lo, zero)} - {fmt_flexion(hi, zero)} ({fmt_span(hi - lo)})"
+    lines = [_line((_("PATIENT") + " ", "bold"), _("moved") + " ", (moved, "bold"))]
+    share = _pct(inter.get("robot_work_share"))
+    parts: list[tuple[str, str] | str] = [_("robot's share of the work") + " ", (share, "bold")]
+    if num(inter.get("assist_level")) is not None:
+        parts += ["  " + _("assistance") + " ", (_pct(inter.get("assist_level")), "bold")]
+    lines.append(_line(*parts))
+    events = num(inter.get("events"))
+    n = 0 if events is None else int(events)
+    last = inter.get("last_event")
+    count = _("spasms/obstacles") + f" {n}"
+    if isinstance(last, Mapping):
+        count += "  " + _("last at") + f" {fmt_flexion(last.get('angle_rad'), zero)}"
+    lines.append(_line(count))
+    if inter.get("yielded"):
+        lines.append(_line((_("YIELDED: the robot holds the arm softly"), "bold reverse")))
+    if isinstance(last, Mapping):
+        lines.append(_line(event_sentence(last, zero)))
+    phase = estimate_phase(inter.get("estimate_phase"))
+    if phase:
+        lines.append(_line(_("estimate") + ": " + phase))
+    return _join(lines)
+
+
+def format_interaction_engineer(snapshot: Mapping[str, Any] | None) -> Text | None:
+    """The ``interaction`` mapping in SI for the engineer (None when the service sends none)."""
+    inter = (snapshot or {}).get("interaction")
+    if not isinstance(inter, Mapping):
+        return None
+    return _join(
+        [
+            _line(
+                ("INTERACTION ", "bold"),
+                str(inter.get("kind") or MISSING),
+                "  tau_p ",
+                (fmt(inter.get("patient_torque_nm"), "+.2f"), "bold"),
+                "±",
+                fmt(inter.get("patient_torque_sigma_nm"), ".2f", "Nm"),
+            ),
+            _line(
+                "limit ",
+                fmt(inter.get("interaction_limit_nm"), ".1f", "Nm"),
+                " assist ",
+                fmt(inter.get("assist_level"), ".2f"),
+                " share ",
+                fmt(inter.get("robot_work_share"), ".2f"),
+            ),
+            _line(
+                "events ",
+                fmt(inter.get("events"), ".0f"),
+                " yielded " if inter.get("yielded") else " ",
+                str(inter.get("estimate_phase") or ""),
+            ),
+        ]
+    )
+
+
+def format_top_clinical(snapshot: Mapping[str, Any] | None, now_s: float | None = None) -> Text:
+    """The session for the clinician: patient (arm side), the session clock (time since the
+    session started, from the service's start time), the therapist and the last pain rating."""
+    session = _section(snapshot or {}, "session")
+    pid = session.get("patient_id")
+    if not pid:
+        return _line((_("patient") + " ", "bold"), _("none (no session)"))
+    side = {"left": _("left arm"), "right": _("right arm")}.get(str(session.get("side") or ""), "")
+    text = _line((_("patient") + " ", "bold"), (str(pid), "bold"), f" ({side})" if side else "")
+    text.append("  " + _("session") + " ")
+    text.append(session_clock(session.get("started_at"), now_s), style="bold")
+    therapist = session.get("therapist")
+    text.append("  " + _("therapist") + " ")
+    text.append(str(therapist) if therapist else MISSING, style="bold" if therapist else "")
+    pain = num(session.get("pain_last"))
+    text.append("  " + _("pain") + " ")
+    text.append(MISSING if pain is None else f"{int(pain)}/10", style="bold")
+    return text
+
+
+def session_clock(started_at: Any, now_s: float | None = None) -> str:
+    """Time since the session started (``m:ss`` / ``h:mm:ss``), or :data:`MISSING`."""
+    import datetime as _dt  # noqa: PLC0415
+
+    if not isinstance(started_at, str) or not started_at:
+        return MISSING
+    try:
+        ts = _dt.datetime.fromisoformat(started_at)
+    except ValueError:
+        return MISSING
+    if ts.tzinfo is None:
+        ts = ts.replace(tzinfo=_dt.UTC)
+    now = time.time() if now_s is None else now_s
+    return fmt_duration(max(0.0, now - ts.timestamp()))
 
 
 def local_time_text(epoch_s: float | None = None) -> str:

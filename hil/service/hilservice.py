@@ -53,7 +53,7 @@ from hil.service.plausibility import PlausibilityCheck
 from hil.service.report import REPORT_FIELDS, SESSION_NOTE_COMMANDS, SessionReports, exercise_event
 from hil.service.rtloop import RtLoop, configure_realtime, gc_frozen
 from hil.service.safety import TORQUE_STATES, DriveRequest, Reason, Supervisor, SupervisorState, format_reason
-from hil.service.session import _jsonable, end_session, patient_store, start_session
+from hil.service.session import _jsonable, end_session, patient_store, session_clinical, start_session
 from hil.service.tick.command import command_out
 from hil.service.tick.commands import MAX_COMMANDS_PER_TICK, control
 from hil.service.tick.drive_state import clock, drive_state
@@ -417,6 +417,8 @@ class HilService:
         self.control: Any = None
         self.session_file: str | None = None
         self.patient_id: str | None = None
+        self.session_side: str | None = None  # the arm the session exercises (start_session side)
+        self.last_exercise: dict[str, Any] | None = None  # the patient's last one (the progress history)
         self.session_started_at: str | None = None
         self.sessions_recorded = 0
         self.reports = SessionReports(self)  # hil.service.report: reports made from the session file
@@ -1061,7 +1063,7 @@ class HilService:
                 return True, sup.reason_text(), None
             return self._refuse(r)
         if name == "start_session":
-            refusal = self._start_session(args["patient_id"])
+            refusal = self._start_session(args["patient_id"], args.get("side"))
             return (
                 (False, refusal, None)
                 if refusal
@@ -1079,9 +1081,14 @@ class HilService:
     def _patient_store(self) -> Any:
         return patient_store(self)
 
-    def _start_session(self, patient_id: str) -> str:
+    def _start_session(self, patient_id: str, side: str | None = None) -> str:
         """Start a session; returns '' or the refusal reason (hil.service.session)."""
-        return start_session(self, patient_id)
+        return start_session(self, patient_id, side)
+
+    def session_clinical(self) -> dict[str, Any]:
+        """The session's therapist, arm side, pain ratings and the patient's last exercise
+        (the snapshot's ``session`` mapping; hil.service.session)."""
+        return session_clinical(self)
 
     def _end_session(self) -> dict[str, Any]:
         return end_session(self)
@@ -1193,7 +1200,11 @@ class HilService:
                 "patient_id": self.patient_id,
                 "started_at": self.session_started_at,
                 "file": self.session_file,
+                # what the clinician's screen shows beside the patient (hil.service.session)
+                **self.session_clinical(),
             },
+            # the anatomical convention of every angle a clinician reads (robot.anatomical_zero_rad)
+            "clinical": {"anatomical_zero_rad": self.cfg.robot.anatomical_zero_rad},
             "limits": sup.limits.to_dict(),
             "recording": self.recording_status(),
             # feedback health: the angle and velocity above come from a fresh sample only when

@@ -143,6 +143,12 @@ def _exercise_kind(value: Any) -> str:
     return check_exercise_kind(value)
 
 
+def _arm_side(value: Any) -> str:
+    if value not in ("left", "right"):
+        raise ConfigError(f"arm side {value!r}", key="side", allowed="left, right")
+    return str(value)
+
+
 def _therapist(value: Any) -> str:
     from hil.service.report import check_therapist  # lazy, as above
 
@@ -198,7 +204,10 @@ COMMANDS: dict[str, CommandSpec] = {
         CommandSpec("estop", (), description="emergency stop"),
         CommandSpec(
             "start_session",
-            (ArgSpec("patient_id", "str", check=_patient_id, description="pseudonymous patient ID"),),
+            (
+                ArgSpec("patient_id", "str", check=_patient_id, description="pseudonymous patient ID"),
+                ArgSpec("side", "str", required=False, check=_arm_side, description="the arm: left or right"),
+            ),
             description="start recording a session for a patient",
         ),
         CommandSpec("end_session", (), description="end the session"),

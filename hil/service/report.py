@@ -196,6 +196,15 @@ class SessionReports:
         self.done: list[dict[str, Any]] = []
         #: How long :meth:`finish` waits at close, s.
         self.finish_timeout_s = REPORT_TIMEOUT_S
+        #: The open session's therapist ("" until named) and pain ratings, oldest first (the
+        #: snapshot shows them; the session file holds them as events).
+        self.therapist = ""
+        self.pain_levels: list[int] = []
+
+    def new_session(self) -> None:
+        """A session starts: no therapist named, no pain rated yet."""
+        self.therapist = ""
+        self.pain_levels = []
 
     # -- commands -------------------------------------------------------------------------------
     def session_note(
@@ -232,6 +241,10 @@ class SessionReports:
                 "wall_time": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
             }
         )
+        if ev["kind"] == "therapist":
+            self.therapist = ev["name"]
+        elif ev["kind"] == "pain":
+            self.pain_levels.append(int(ev["level"]))
         if svc.writer is not None:
             svc.writer.log_event(ev)
         if svc.control is not None:

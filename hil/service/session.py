@@ -18,7 +18,10 @@ from hil.service.safety import SupervisorState as S
 if TYPE_CHECKING:
     from hil.service.hilservice import HilService
 
-__all__ = ["end_session", "patient_store", "start_session"]
+__all__ = ["ARM_SIDES", "end_session", "patient_store", "session_clinical", "start_session"]
+
+#: The arm a session exercises (``start_session``'s ``side``).
+ARM_SIDES = ("left", "right")
 
 
 def _iso_now() -> str:
@@ -44,14 +47,45 @@ def patient_store(svc: HilService) -> Any:
     return PatientStore(default_patient_root(svc.cfg.telemetry.data_dir))
 
 
-def start_session(svc: HilService, patient_id: str) -> str:
-    """Start a session; returns '' or the refusal reason."""
+def session_clinical(svc: HilService) -> dict[str, Any]:
+    """The open session's therapist, arm side and pain ratings (first and last, 0-10), and the
+    patient's last exercise from the progress history (None: none recorded): what the
+    clinician's screen shows beside the patient and proposes for the next exercise."""
+    rep = svc.reports
+    pain = rep.pain_levels
+    return {
+        "therapist": rep.therapist or None,
+        "side": svc.session_side,
+        "pain_first": pain[0] if pain else None,
+        "pain_last": pain[-1] if pain else None,
+        "last_exercise": svc.last_exercise,
+    }
+
+
+def _last_exercise(svc: HilService, pid: str) -> dict[str, Any] | None:
+    """The patient's last recorded exercise (its set-up, SI) from the progress history."""
+    try:
+        progress = patient_store(svc).progress(pid)
+    except (OSError, ConfigError):
+        return None
+    for rec in reversed(progress):
+        ex = getattr(rec, "exercise", None)
+        if ex:
+            return dict(ex)
+    return None
+
+
+def start_session(svc: HilService, patient_id: str, side: str | None = None) -> str:
+    """Start a session (``side``: the arm, :data:`ARM_SIDES`, or None if not said); returns ''
+    or the refusal reason."""
     from hil.core.patient_id import validate_patient_id
 
     try:
         pid = validate_patient_id(patient_id)
     except ConfigError as err:
         return f"refused: {err}"
+    if side is not None and side not in ARM_SIDES:
+        return f"refused: arm side {side!r} (allowed: left, right)"
     if svc.patient_id is not None:
         return f"refused: session for {svc.patient_id} is active; end it first"
     if svc.sup.state is S.EXERCISING or svc.runner.active:
@@ -59,6 +93,9 @@ def start_session(svc: HilService, patient_id: str) -> str:
     last = patient_store(svc).last_estimate(pid)
     svc.patient_id = pid
     svc.session_started_at = _iso_now()
+    svc.session_side = side
+    svc.last_exercise = _last_exercise(svc, pid)
+    svc.reports.new_session()
     if last is not None:
         rel = svc.cfg.service.seed_prior_rel_std
         var_j = max(last.var_j_h, (rel * last.j_h_kgm2) ** 2) if math.isfinite(last.var_j_h) else None
@@ -86,6 +123,7 @@ def start_session(svc: HilService, patient_id: str) -> str:
                 "patient_id": pid,
                 "seeded": last is not None,
                 "started_at": svc.session_started_at,
+                "side": side,
             }
         )
     return ""
