@@ -170,7 +170,7 @@ def test_live_numbers_change_and_both_views_fill(demo: Any, tmp_path: Path) -> N
                 "%",
                 "arm weight (gravity torque)",
                 "forearm inertia",
-                "good",
+                "■",
             ):
                 assert words in v["estimates"], words
             clinician = " ".join(v[k] for k in ("top", "state", "exercise", "estimates", "plot", "messages"))
@@ -219,7 +219,10 @@ def test_keys_send_the_right_commands_in_clinical_units(demo: Any, tmp_path: Pat
             await pilot.press("1")
             await pilot.pause(0.2)
             dialog = app.screen
-            assert "allowed 56° to 164° of flexion" in str(dialog.query(Label).first().render())
+            snap = status(demo.sock)
+            zero, lim = anatomical_zero_rad(snap), snap["limits"]
+            lo, hi = (f"{math.degrees(lim[k] - zero):.0f}°" for k in ("rom_min_rad", "rom_max_rad"))
+            assert f"allowed {lo} to {hi} of flexion" in str(dialog.query(Label).first().render())
             # a range beyond the robot's and a repetition too fast are refused in the dialog
             for field, value in (
                 ("from_deg", "40"),
@@ -230,7 +233,7 @@ def test_keys_send_the_right_commands_in_clinical_units(demo: Any, tmp_path: Pat
                 dialog.query_one(f"#field-{field}").value = value
             await pilot.press("enter")
             await pilot.pause(0.2)
-            assert "leaves the allowed range 56° to 164°" in str(dialog.query_one("#dialog-error").render())
+            assert f"refused (allowed: {lo[:-1]}-{hi})" in str(dialog.query_one("#dialog-error").render())
             dialog.query_one("#field-from_deg").value = "60"
             dialog.query_one("#field-period_s").value = "0.5"
             await pilot.press("enter")
