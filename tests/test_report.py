@@ -263,7 +263,7 @@ def check_pdf(pdf_path: Path, e1: Any) -> None:
     info = subprocess.run(["pdfinfo", str(pdf_path)], capture_output=True, text=True, timeout=60)
     assert info.returncode == 0, info.stderr
     pages = int(re.search(r"Pages:\s+(\d+)", info.stdout).group(1))
-    assert pages >= 5, info.stdout  # the tables, then angle, estimates, repetitions, progress
+    assert pages >= 2, info.stdout  # the clinical part, then the engineering appendix on its own page
     txt = subprocess.run(
         ["pdftotext", "-layout", str(pdf_path), "-"], capture_output=True, text=True, timeout=60
     )

@@ -211,6 +211,8 @@ class SessionProgress:
         estimator: The estimator the two come from.
         pain: The last pain rating 0-10 entered (None if none).
         therapist: As entered ("" if not).
+        exercise: The session's last exercise set-up (SI, as ``set_exercise`` takes it), which
+            the next session proposes; None if none ran (or an older record).
     """
 
     patient_id: str
@@ -227,6 +229,7 @@ class SessionProgress:
     estimator: str
     pain: int | None
     therapist: str
+    exercise: dict[str, Any] | None = None
 
     @property
     def rom_range_deg(self) -> float | None:
@@ -273,6 +276,7 @@ class SessionProgress:
                 estimator=str(d.get("estimator", "")),
                 pain=pain,
                 therapist=str(d.get("therapist", "")),
+                exercise=dict(d["exercise"]) if isinstance(d.get("exercise"), dict) else None,
             )
         except KeyError as err:
             raise ConfigError("missing field", key=str(err.args[0])) from None
@@ -295,6 +299,7 @@ def progress_from_summary(s: Any, session_file: str) -> SessionProgress:
         estimator=s.estimator,
         pain=s.pain[-1][1] if s.pain else None,
         therapist=s.therapist,
+        exercise=getattr(s, "last_exercise", None),
     )
 
 

@@ -48,7 +48,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from hil.clinical import DEFAULT_ANATOMICAL_ZERO_RAD, KIND_ALIASES, kind_name, plain_reason
 from hil.errors import ConfigError, OperationError
+from hil.i18n import _
 from hil.service.telemetry.layout import Field
 
 log = logging.getLogger(__name__)
@@ -286,6 +288,7 @@ class SessionReports:
             str(os.getpid()),
             "--nice",
             "5",
+            "--record-progress",
             "--json",
         ]
         try:
@@ -516,6 +519,7 @@ class ExerciseSummary:
     rom_min_deg: float | None
     rom_max_deg: float | None
     rom_samples: int
+    kind: str = "passive"
 
     @property
     def rom_range_deg(self) -> float | None:
@@ -553,6 +557,17 @@ class SessionSummary:
     transitions: tuple[tuple[float, str, str, str], ...]
     samples: int
     wake_p99_us: float | None
+    side: str = ""
+    anatomical_zero_rad: float = -math.pi / 2
+    #: (exercise number, repetition number, lowest, highest angle reached in degrees of the
+    #: joint) per completed repetition, on the exercise's own trajectory.
+    repetitions: tuple[tuple[int, int, float, float], ...] = ()
+    #: The last exercise's set-up (SI, as ``set_exercise`` takes it): the next session proposes it.
+    last_exercise: dict[str, Any] | None = None
+
+    def flexion(self, joint_deg: float | None) -> float | None:
+        """A joint angle in degrees as elbow flexion in degrees (0 = full extension)."""
+        return None if joint_deg is None else joint_deg - math.degrees(self.anatomical_zero_rad)
 
     @property
     def rom_range_deg(self) -> float | None:
@@ -612,6 +627,7 @@ def summarize(ps: PatientSession) -> SessionSummary:
         else 0
     )
     exercises: list[ExerciseSummary] = []
+    per_rep: list[tuple[int, int, float, float]] = []
     for k, ev in enumerate(ev_ex):
         a = max(0, starts[k] - base)
         b = max(a, (starts[k + 1] - base) if k + 1 < len(starts) else n)
@@ -625,6 +641,17 @@ def summarize(ps: PatientSession) -> SessionSummary:
                 seg = theta[a:b][m]
                 lo, hi = math.degrees(float(seg.min())), math.degrees(float(seg.max()))
         reps = int(rep_col[a:b].max()) if rep_col is not None and b > a else 0
+        if rom_flag is not None and rep_col is not None and b > a:
+            m = rom_flag[a:b]
+            rc = rep_col[a:b]
+            th = theta[a:b]
+            for rep_no in range(reps):
+                sel = m & (rc == rep_no)  # rep_done counts finished ones: rep_no runs now
+                if sel.any():
+                    seg = th[sel]
+                    per_rep.append(
+                        (k + 1, rep_no + 1, math.degrees(float(seg.min())), math.degrees(float(seg.max())))
+                    )
         exercises.append(
             ExerciseSummary(
                 k + 1,
@@ -639,6 +666,7 @@ def summarize(ps: PatientSession) -> SessionSummary:
                 lo,
                 hi,
                 count,
+                KIND_ALIASES.get(str(ev.get("kind") or "passive"), str(ev.get("kind") or "passive")),
             )
         )
     los = [e.rom_min_deg for e in exercises if e.rom_min_deg is not None]
@@ -689,6 +717,38 @@ def summarize(ps: PatientSession) -> SessionSummary:
                 )
             )
     ended = ps.ended_at or str(ps.end_record.get("ended_at") or "")
+    side = (
+        str(ps.events[0].get("side") or "")
+        if ps.events and ps.events[0].get("kind") == "session_start"
+        else ""
+    )
+    robot_cfg = (
+        (ps.metadata.get("config") or {}).get("robot")
+        if isinstance(ps.metadata.get("config"), Mapping)
+        else None
+    )
+    zero = _fin((robot_cfg or {}).get("anatomical_zero_rad")) if isinstance(robot_cfg, Mapping) else None
+    last_ex: dict[str, Any] | None = None
+    if ev_ex:
+        last_ex = {
+            k: ev_ex[-1][k]
+            for k in (
+                "kind",
+                "amplitude_rad",
+                "period_s",
+                "centre_rad",
+                "repetitions",
+                "rom_min_rad",
+                "rom_max_rad",
+                "support_level",
+                "assist_max",
+                "assist_min",
+                "resist_damping_nms_per_rad",
+                "resist_stiffness_nm_per_rad",
+                "interaction_limit_nm",
+            )
+            if k in ev_ex[-1] and ev_ex[-1][k] is not None
+        }
     wake = r["wake_us"] if n and "wake_us" in names else None
     return SessionSummary(
         patient_id=ps.patient_id or "none (no session)",
@@ -715,6 +775,10 @@ def summarize(ps: PatientSession) -> SessionSummary:
         transitions=tuple(transitions),
         samples=n,
         wake_p99_us=float(np.percentile(wake, 99)) if wake is not None and n else None,
+        side=side,
+        anatomical_zero_rad=DEFAULT_ANATOMICAL_ZERO_RAD if zero is None else zero,
+        repetitions=tuple(per_rep),
+        last_exercise=last_ex,
     )
 
 
@@ -755,31 +819,133 @@ def _duration(s: float | None) -> str:
 Table = tuple[str, list[str], list[list[str]]]
 
 
+#: The title that opens the report's engineering appendix: everything after it is for the
+#: engineer (SI units, estimator names, the service's own reasons); nothing before it is.
+ENGINEERING_APPENDIX = "Engineering appendix"
+
+
+def _flex(s: SessionSummary, joint_deg: float | None) -> str:
+    f = s.flexion(joint_deg)
+    return "n/a" if f is None else f"{f:.0f}°"
+
+
+def _flex_range(s: SessionSummary, lo: float | None, hi: float | None) -> str:
+    if lo is None or hi is None:
+        return _("not reached")
+    return f"{_flex(s, lo)} - {_flex(s, hi)} ({hi - lo:.1f}°)"
+
+
+def _previous(s: SessionSummary, progress: Sequence[Any]) -> Any | None:
+    """The patient's session before this one in the progress history (None: the first)."""
+    earlier = [p for p in progress if p.started_at and s.started_at and p.started_at < s.started_at]
+    return earlier[-1] if earlier else None
+
+
+def _delta(now: float | None, before: float | None, spec: str, unit: str) -> str:
+    if now is None or before is None:
+        return "n/a"
+    return f"{now - before:+{spec}}{unit}"
+
+
+def trend_text(values: Sequence[float | None]) -> str:
+    """The trend of a series over sessions in words: the least-squares slope per session
+    against 1 % of the mean (fewer than 3 values: not enough sessions)."""
+    ys = [(i, v) for i, v in enumerate(values) if v is not None]
+    if len(ys) < 3:
+        return _("not enough sessions for a trend (3 needed)")
+    n = len(ys)
+    mx = sum(i for i, _v in ys) / n
+    my = sum(v for _i, v in ys) / n
+    sxx = sum((i - mx) ** 2 for i, _v in ys)
+    slope = sum((i - mx) * (v - my) for i, v in ys) / sxx if sxx else 0.0
+    if abs(slope) < 0.01 * max(abs(my), 1e-9):
+        return _("stable over {n} sessions").format(n=n)
+    word = _("improving") if slope > 0 else _("declining")
+    return _("{word}: {slope} per session over {n} sessions").format(word=word, slope=f"{slope:+.1f}", n=n)
+
+
 def report_tables(s: SessionSummary, progress: Sequence[Any] = ()) -> list[Table]:
-    """The report's tables: (title, header, rows) -- the same in the HTML and the PDF."""
+    """The report's tables: (title, header, rows). The clinical part comes first, in clinical
+    units (elbow flexion, %, minutes); the tables after :data:`ENGINEERING_APPENDIX` are the
+    engineer's."""
+    side = {"left": _("left"), "right": _("right")}.get(s.side, _("not entered"))
+    pain_before = str(s.pain[0][1]) if s.pain else _("not entered")
+    pain_after = str(s.pain[-1][1]) if len(s.pain) > 1 else _("not entered")
     session_rows = [
-        ["patient (pseudonym)", s.patient_id],
-        ["therapist", s.therapist or "not entered"],
-        ["start (local time)", local_time(s.started_at)],
-        ["end (local time)", local_time(s.ended_at) if s.ended_at else "n/a"],
-        ["duration", _duration(s.duration_s)],
-        ["repetitions done / planned", f"{s.repetitions_done} / {s.repetitions_planned}"],
-        ["range of motion achieved", _range_text(s.rom_min_deg, s.rom_max_deg)],
-        ["gravity support while exercising", _v(s.support_pct, ".0f", " %")],
-        ["pain (0 = none, 10 = worst)", ", ".join(str(p) for _, p in s.pain) or "not entered"],
+        [_("patient (pseudonym)"), s.patient_id],
+        [_("arm"), side],
+        [_("therapist"), s.therapist or _("not entered")],
+        [_("start (local time)"), local_time(s.started_at)],
+        [_("end (local time)"), local_time(s.ended_at) if s.ended_at else "n/a"],
+        [_("duration"), _duration(s.duration_s)],
+        [_("repetitions done / planned"), f"{s.repetitions_done} / {s.repetitions_planned}"],
+        [_("range of motion achieved (elbow flexion)"), _flex_range(s, s.rom_min_deg, s.rom_max_deg)],
+        [_("gravity support while exercising"), _v(s.support_pct, ".0f", " %")],
+        [_("pain before (first rating, 0 = none, 10 = worst)"), pain_before],
+        [_("pain after (last rating)"), pain_after],
+        [_("all pain ratings"), ", ".join(str(p) for _w, p in s.pain) or _("not entered")],
     ]
     if not s.complete:
-        session_rows.append(["complete", "NO: the session's end is not in the file (service stopped?)"])
+        session_rows.append([_("complete"), _("NO: the session's end is not in the file (service stopped?)")])
     ex_rows = [
         [
             str(e.number),
-            f"{e.range_min_deg:+.0f}° to {e.range_max_deg:+.0f}°",
+            kind_name(e.kind),
+            f"{_flex(s, e.range_min_deg)} - {_flex(s, e.range_max_deg)}",
             f"{e.period_s:g} s",
+            _duration(e.t_end_s - e.t_start_s if math.isfinite(e.t_end_s - e.t_start_s) else None),
             f"{e.repetitions_done} / {e.repetitions_planned}",
-            _range_text(e.rom_min_deg, e.rom_max_deg),
+            _flex_range(s, e.rom_min_deg, e.rom_max_deg),
             f"{e.support_pct:.0f} %",
         ]
         for e in s.exercises
+    ]
+    rep_rows = [
+        [str(ex), str(k), _flex(s, lo), _flex(s, hi), f"{hi - lo:.1f}°"] for ex, k, lo, hi in s.repetitions
+    ]
+    notes_rows = [[w, text] for w, text in s.entries]
+    prev = _previous(s, progress)
+    if prev is not None:
+        cmp_rows = [
+            [_("previous session"), local_time(prev.started_at)[:16]],
+            [
+                _("range of motion"),
+                f"{_v(s.rom_range_deg, '.1f', '°')} ({_('before')}: {_v(prev.rom_range_deg, '.1f', '°')}, "
+                f"{_delta(s.rom_range_deg, prev.rom_range_deg, '.1f', '°')})",
+            ],
+            [
+                _("repetitions done"),
+                f"{s.repetitions_done} ({_('before')}: {prev.repetitions_done}, "
+                f"{s.repetitions_done - prev.repetitions_done:+d})",
+            ],
+            [
+                _("gravity support"),
+                f"{_v(s.support_pct, '.0f', ' %')} ({_('before')}: {_v(prev.support_pct, '.0f', ' %')}, "
+                f"{_delta(s.support_pct, prev.support_pct, '.0f', ' %')})",
+            ],
+            [
+                _("pain (last rating)"),
+                f"{pain_after if len(s.pain) > 1 else pain_before} ({_('before')}: "
+                f"{'n/a' if prev.pain is None else prev.pain})",
+            ],
+        ]
+    else:
+        cmp_rows = [[_("previous session"), _("none: this is the patient's first recorded session")]]
+    trend_rows = [
+        [_("range of motion"), trend_text([p.rom_range_deg for p in progress])],
+        [_("repetitions done"), trend_text([float(p.repetitions_done) for p in progress])],
+        [_("gravity support"), trend_text([p.support_pct for p in progress])],
+    ]
+    prog_rows = [
+        [
+            str(i),
+            local_time(p.started_at)[:16],
+            _v(p.rom_range_deg, ".1f", "°"),
+            str(p.repetitions_done),
+            _v(p.support_pct, ".0f", " %"),
+            "" if p.pain is None else str(p.pain),
+        ]
+        for i, p in enumerate(progress, start=1)
     ]
     est_rows = [
         [
@@ -795,56 +961,71 @@ def report_tables(s: SessionSummary, progress: Sequence[Any] = ()) -> list[Table
             confidence_text(s.j_h_kgm2, s.sd_j_h_kgm2),
         ],
     ]
-    notes_rows = [[w, text] for w, text in s.entries]
-    prog_rows = [
-        [
-            str(i),
-            local_time(p.started_at)[:16],
-            _v(p.rom_range_deg, ".1f", "°"),
-            str(p.repetitions_done),
-            _v(p.support_pct, ".0f", " %"),
-            _v(p.g_h_nm, ".2f", " Nm"),
-            _v(p.j_h_kgm2, ".4f"),
-            "" if p.pain is None else str(p.pain),
-        ]
+    eng_prog_rows = [
+        [str(i), local_time(p.started_at)[:16], _v(p.g_h_nm, ".2f", " Nm"), _v(p.j_h_kgm2, ".4f", " kg m²")]
         for i, p in enumerate(progress, start=1)
     ]
     eng_rows = [
         [name, _v(g, ".4f"), _v(sg, ".2e"), _v(j, ".5f"), _v(sj, ".2e")]
         for name, (g, sg, j, sj) in s.estimators.items()
     ]
-    tr_rows = [[f"{t:.2f}", a, b, why or "-"] for t, a, b, why in s.transitions]
+    zero = s.anatomical_zero_rad
+    tr_rows = [[f"{t:.2f}", a, b, why or "-", plain_reason(why, zero)] for t, a, b, why in s.transitions]
+    events_rows = [[f"{t:.1f} s", b, plain_reason(why, zero)] for t, _a, b, why in s.transitions]
     return [
-        ("Session", ["item", "value"], session_rows),
+        (_("Session"), [_("item"), _("value")], session_rows),
         (
-            "Exercises",
+            _("Exercises"),
             [
                 "#",
-                "planned range",
-                "time per repetition",
-                "repetitions done / planned",
-                "range of motion achieved",
-                "support",
+                _("kind"),
+                _("planned range (flexion)"),
+                _("time per repetition"),
+                _("duration"),
+                _("repetitions done / planned"),
+                _("range achieved (flexion)"),
+                _("support"),
             ],
             ex_rows,
         ),
         (
-            f"Estimates used by the gravity support ({s.estimator or 'n/a'})",
-            ["quantity", "value", "±1 sd", "confidence"],
-            est_rows,
+            _("Range achieved per repetition"),
+            [_("exercise"), _("repetition"), _("least flexion"), _("most flexion"), _("range")],
+            rep_rows,
         ),
-        ("Notes and pain", ["local time", "entry"], notes_rows),
+        (_("What happened"), [_("session time"), _("state"), _("what it means")], events_rows),
+        (_("Notes and pain"), [_("local time"), _("entry")], notes_rows),
         (
-            "Progress over sessions",
-            ["#", "start", "ROM", "repetitions", "support", "arm weight", "J_H kg m²", "pain"],
+            _("Comparison with the previous session"),
+            [_("item"), _("this session (previous, change)")],
+            cmp_rows,
+        ),
+        (_("Trend over sessions"), [_("item"), _("trend")], trend_rows),
+        (
+            _("Progress over sessions"),
+            ["#", _("start"), _("range of motion"), _("repetitions"), _("support"), _("pain")],
             prog_rows,
         ),
         (
-            "For the engineer: every estimator at the end",
+            f"{ENGINEERING_APPENDIX}: estimates used by the gravity support ({s.estimator or 'n/a'})",
+            ["quantity", "value", "±1 sd", "confidence"],
+            est_rows,
+        ),
+        (
+            f"{ENGINEERING_APPENDIX}: estimates over sessions",
+            ["#", "start", "m_H g r_H", "J_H"],
+            eng_prog_rows,
+        ),
+        (
+            f"{ENGINEERING_APPENDIX}: every estimator at the end",
             ["estimator", "m_H g r_H [Nm]", "sd", "J_H [kg m²]", "sd"],
             eng_rows,
         ),
-        ("For the engineer: safety transitions", ["service time [s]", "from", "to", "reason"], tr_rows),
+        (
+            f"{ENGINEERING_APPENDIX}: safety transitions",
+            ["service time [s]", "from", "to", "reason", "as the clinician read it"],
+            tr_rows,
+        ),
     ]
 
 
@@ -873,21 +1054,36 @@ def make_figures(
         sl = _decimate(n)
         t = r["t_s"][sl] - r["t_s"][0]
         fig, (ax,) = fig_of(1, 3.6)
+        zero = s.anatomical_zero_rad
         ax.plot(
-            t, np.degrees(r["theta_ref_rad"][sl]), color="gray", linestyle="--", linewidth=0.8, label="target"
+            t,
+            np.degrees(r["theta_ref_rad"][sl] - zero),
+            color="gray",
+            linestyle="--",
+            linewidth=0.8,
+            label=_("target"),
         )
-        ax.plot(t, np.degrees(r["theta_rad"][sl]), color="C0", linewidth=1.0, label="elbow angle")
+        ax.plot(t, np.degrees(r["theta_rad"][sl] - zero), color="C0", linewidth=1.0, label=_("elbow flexion"))
         for e in s.exercises:
             if e.rom_min_deg is not None and e.rom_max_deg is not None:
                 t0, t1 = e.t_start_s - r["t_s"][0], e.t_end_s - r["t_s"][0]
-                ax.hlines([e.rom_min_deg, e.rom_max_deg], t0, t1, color="C2", linewidth=1.2)
-        ax.plot([], [], color="C2", label="range of motion achieved")
-        ax.set_ylabel("elbow angle [°]")
+                ax.hlines(
+                    [s.flexion(e.rom_min_deg), s.flexion(e.rom_max_deg)], t0, t1, color="C2", linewidth=1.2
+                )
+        ax.plot([], [], color="C2", label=_("range of motion achieved"))
+        ax.set_ylabel(_("elbow flexion [°]"))
         ax.set_xlabel("time since the session started [s]")
         ax.legend(loc="upper right", fontsize="small")
         ax.grid(True, alpha=0.3)
         ax.set_title("Elbow angle and target")
-        out.append(("Elbow angle and target; green: the range of motion achieved in each exercise", fig))
+        out.append(
+            (
+                _(
+                    "The elbow angle (flexion, 0° = straight arm) and its target; green: the range of motion achieved in each exercise"
+                ),
+                fig,
+            )
+        )
         if s.estimator and f"{s.estimator}.g_h_nm" in (r.dtype.names or ()):
             fig, (ax_g, ax_j, ax_s) = fig_of(3, 6.0)
             for ax, key, var, label in (
@@ -905,7 +1101,7 @@ def make_figures(
             ax_s.set_xlabel("time since the session started [s]")
             ax_s.grid(True, alpha=0.3)
             ax_g.set_title("Estimates (±1 sd band) and the gravity support applied")
-            out.append(("Estimates over the session and the gravity support", fig))
+            out.append((f"{ENGINEERING_APPENDIX}: estimates over the session and the gravity support", fig))
         if "rep_done" in (r.dtype.names or ()):
             fig, (ax,) = fig_of(1, 2.4)
             ax.step(t, r["rep_done"][sl], where="post", color="C1")
@@ -915,14 +1111,12 @@ def make_figures(
             ax.set_title("Repetitions of the exercise running")
             out.append(("Repetitions", fig))
     if progress:
-        fig, axes = fig_of(5, 8.0)
+        fig, axes = fig_of(3, 5.5)
         x = list(range(1, len(progress) + 1))
         series = (
-            ("range of motion [°]", [p.rom_range_deg for p in progress]),
-            ("repetitions", [p.repetitions_done for p in progress]),
-            ("support [%]", [p.support_pct for p in progress]),
-            ("arm weight [Nm]", [p.g_h_nm for p in progress]),
-            ("J_H [kg m²]", [p.j_h_kgm2 for p in progress]),
+            (_("range of motion [°]"), [p.rom_range_deg for p in progress]),
+            (_("repetitions"), [p.repetitions_done for p in progress]),
+            (_("support [%]"), [p.support_pct for p in progress]),
         )
         for ax, (label, ys) in zip(axes, series, strict=True):
             ax.plot(x, [np.nan if y is None else y for y in ys], "o-")
@@ -930,9 +1124,9 @@ def make_figures(
             ax.grid(True, alpha=0.3)
             ax.set_xticks(x)
         axes[-1].set_xticklabels([local_time(p.started_at)[:10] for p in progress], fontsize=7, rotation=30)
-        axes[-1].set_xlabel("session")
-        axes[0].set_title(f"Progress over sessions, patient {s.patient_id}")
-        out.append(("Progress over sessions", fig))
+        axes[-1].set_xlabel(_("session"))
+        axes[0].set_title(_("Progress over sessions, patient {pid}").format(pid=s.patient_id))
+        out.append((_("Progress over sessions"), fig))
     return out
 
 
@@ -951,43 +1145,88 @@ def _png_base64(fig: Any) -> str:
     return base64.b64encode(buf.getvalue()).decode("ascii")
 
 
+_CSS = """
+@page { size: A4; margin: 15mm 14mm 18mm 14mm;
+        @bottom-center { content: "page " counter(page) " of " counter(pages); font-size: 8pt; } }
+body { font-family: "DejaVu Sans", sans-serif; font-size: 10pt; max-width: 60em; margin: 1em auto;
+       color: #000; background: #fff; }
+h1 { font-size: 15pt; } h2 { font-size: 12pt; margin-top: 1.2em; page-break-after: avoid; }
+table { border-collapse: collapse; margin-bottom: 1em; width: 100%; table-layout: auto; }
+td, th { border: 1px solid #999; padding: 2px 5px; text-align: left; vertical-align: top;
+         overflow-wrap: break-word; word-break: normal; white-space: normal; }
+tr { page-break-inside: avoid; }
+img { max-width: 100%; } figure { page-break-inside: avoid; margin: 0 0 1em 0; }
+.help { color: #333; font-size: 90%; }
+.signoff td { height: 2.2em; } .signoff th { width: 30%; }
+.appendix { page-break-before: always; }
+"""
+
+
 def render_html(
     s: SessionSummary, tables: Sequence[Table], figures: Sequence[tuple[str, Any]], session_file: str
 ) -> str:
-    """The self-contained HTML page (images embedded as base64 PNG; no external link)."""
-    title = f"Session report: patient {s.patient_id}, {local_time(s.started_at)[:16]}"
+    """The report: one self-contained HTML page (images embedded as base64 PNG; no external
+    link), the source of the PDF too. The clinical part first, with a sign-off; then the
+    engineering appendix on a page of its own. Nothing is cut: a cell wraps."""
+    from hil.i18n import language  # noqa: PLC0415
+
+    title = _("Session report: patient {pid}, {when}").format(
+        pid=s.patient_id, when=local_time(s.started_at)[:16]
+    )
     h = [
         "<!DOCTYPE html>",
-        '<html lang="en"><head><meta charset="utf-8">',
+        f'<html lang="{language()}"><head><meta charset="utf-8">',
         f"<title>{html.escape(title)}</title>",
-        "<style>body{font-family:sans-serif;max-width:60em;margin:1em auto;color:#000;background:#fff}"
-        "table{border-collapse:collapse;margin-bottom:1em}td,th{border:1px solid #999;padding:2px 6px;"
-        "text-align:left;vertical-align:top}img{max-width:100%}.help{color:#333;font-size:90%}"
-        "@media print{h2{page-break-after:avoid}figure{page-break-inside:avoid}}</style>",
+        f"<style>{_CSS}</style>",
         "</head><body>",
         f"<h1>{html.escape(title)}</h1>",
     ]
     if not s.complete:
-        h.append("<p><strong>Incomplete:</strong> the session's end is not in the file.</p>")
-    for name, head, rows in tables:
+        h.append(
+            "<p><strong>"
+            + html.escape(_("Incomplete: the session's end is not in the file."))
+            + "</strong></p>"
+        )
+
+    def table(name: str, head: Sequence[str], rows: Sequence[Sequence[str]]) -> None:
         h.append(f"<h2>{html.escape(name)}</h2>")
-        if name.startswith("Estimates"):
-            h.append(
-                f'<p class="help"><b>{ARM_WEIGHT}</b>: {html.escape(ARM_WEIGHT_HELP)}.<br>'
-                f"<b>{INERTIA}</b>: {html.escape(INERTIA_HELP)}.</p>"
-            )
         if not rows:
-            h.append("<p>none</p>")
-            continue
+            h.append("<p>" + html.escape(_("none")) + "</p>")
+            return
         h.append("<table><tr>" + "".join(f"<th>{html.escape(c)}</th>" for c in head) + "</tr>")
-        h += ["<tr>" + "".join(f"<td>{html.escape(c)}</td>" for c in row) + "</tr>" for row in rows]
+        h.extend("<tr>" + "".join(f"<td>{html.escape(c)}</td>" for c in row) + "</tr>" for row in rows)
         h.append("</table>")
-    h.append("<h2>Plots</h2>")
-    for caption, fig in figures:
+
+    def figure(caption: str, fig: Any) -> None:
         h.append(
             f'<figure><img src="data:image/png;base64,{_png_base64(fig)}" alt="{html.escape(caption)}">'
             f"<figcaption>{html.escape(caption)}</figcaption></figure>"
         )
+
+    clinical = [t for t in tables if not t[0].startswith(ENGINEERING_APPENDIX)]
+    engineering = [t for t in tables if t[0].startswith(ENGINEERING_APPENDIX)]
+    for name, head, rows in clinical:
+        table(name, head, rows)
+    for caption, fig in figures:
+        if not caption.startswith(ENGINEERING_APPENDIX):
+            figure(caption, fig)
+    h.append("<h2>" + html.escape(_("Sign-off")) + "</h2>")
+    h.append('<table class="signoff">')
+    for label in (_("therapist (name)"), _("signature"), _("date")):
+        h.append(f"<tr><th>{html.escape(label)}</th><td></td></tr>")
+    h.append("</table>")
+    h.append(f'<h1 class="appendix" id="engineering">{ENGINEERING_APPENDIX}</h1>')
+    h.append(
+        f'<p class="help"><b>{ARM_WEIGHT}</b>: {html.escape(ARM_WEIGHT_HELP)}.<br>'
+        f"<b>{INERTIA}</b>: {html.escape(INERTIA_HELP)}.<br>"
+        f"Angles in the clinical part are elbow flexion = joint angle - {math.degrees(s.anatomical_zero_rad):.1f}° "
+        f"(robot.anatomical_zero_rad = {s.anatomical_zero_rad:.4f} rad).</p>"
+    )
+    for name, head, rows in engineering:
+        table(name, head, rows)
+    for caption, fig in figures:
+        if caption.startswith(ENGINEERING_APPENDIX):
+            figure(caption, fig)
     h.append(
         f'<p class="help">Made from the service\'s session file {html.escape(session_file)} '
         f"({s.samples} samples at 1 kHz) on {html.escape(local_time(_now_iso()))}.</p>"
@@ -1000,53 +1239,19 @@ def _now_iso() -> str:
     return _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")
 
 
-def write_pdf(
-    path: Path, s: SessionSummary, tables: Sequence[Table], figures: Sequence[tuple[str, Any]]
-) -> Path:
-    """The printable PDF (matplotlib PdfPages): the tables as text pages, then one page per plot."""
-    import matplotlib  # noqa: PLC0415
-    from matplotlib.backends.backend_pdf import PdfPages  # noqa: PLC0415
-    from matplotlib.figure import Figure  # noqa: PLC0415
+def write_pdf(path: Path, html_text: str) -> Path:
+    """The printable PDF: the report's HTML rendered by WeasyPrint (the ``report`` extra).
 
-    lines: list[tuple[str, str]] = [(f"Session report: patient {s.patient_id}", "title")]
-    for name, head, rows in tables:
-        lines.append(("", ""))
-        lines.append((name, "h2"))
-        if name.startswith("Estimates"):
-            lines.append((f"{ARM_WEIGHT}: {ARM_WEIGHT_HELP}.", "help"))
-            lines.append((f"{INERTIA}: {INERTIA_HELP}.", "help"))
-        if not rows:
-            lines.append(("none", ""))
-            continue
-        widths = [max(len(c) for c in col) for col in zip(head, *rows, strict=True)]
-        widths = [min(w, 48) for w in widths]
-        for row in [head] + rows:
-            cells = [c if len(c) <= w else c[: w - 1] + "…" for c, w in zip(row, widths, strict=True)]
-            lines.append(("  ".join(c.ljust(w) for c, w in zip(cells, widths, strict=True)), "row"))
-    per_page = 64
-    with (
-        matplotlib.rc_context({"pdf.fonttype": 42}),  # TrueType: text stays extractable
-        PdfPages(path, metadata={"Title": f"Session report {s.patient_id}", "Creator": "rehab-hil"}) as pdf,
-    ):
-        for k in range(0, len(lines), per_page):
-            fig = Figure(figsize=(8.27, 11.69))
-            y = 0.96
-            for text, kind in lines[k : k + per_page]:
-                size = {"title": 13, "h2": 10}.get(kind, 7)
-                fig.text(
-                    0.05,
-                    y,
-                    text,
-                    fontsize=size,
-                    family="DejaVu Sans Mono" if kind == "row" else "DejaVu Sans",
-                    weight="bold" if kind in ("title", "h2") else "normal",
-                    va="top",
-                )
-                y -= 0.0145 if kind != "title" else 0.025
-            pdf.savefig(fig)
-        for caption, fig in figures:
-            fig.suptitle(caption, fontsize=9)
-            pdf.savefig(fig)
+    Raises:
+        OperationError: WeasyPrint is not installed (names the extra).
+    """
+    try:
+        from weasyprint import HTML  # noqa: PLC0415
+    except ImportError as err:
+        raise OperationError(f"the PDF needs WeasyPrint: pip install 'rehab-hil[report]' ({err})") from err
+    logging.getLogger("weasyprint").setLevel(logging.ERROR)
+    logging.getLogger("fontTools").setLevel(logging.ERROR)
+    HTML(string=html_text).write_pdf(str(path))
     return path
 
 
@@ -1093,7 +1298,7 @@ def write_report(
         tmp.write_text(text, encoding="utf-8")
         os.replace(tmp, html_path)
         tmp_pdf = pdf_path.with_suffix(".pdf.tmp")
-        write_pdf(tmp_pdf, s, tables, figures)
+        write_pdf(tmp_pdf, text)
         os.replace(tmp_pdf, pdf_path)
     except OSError as err:
         raise OperationError(f"cannot write the session report to {out}: {err}") from err
@@ -1135,10 +1340,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--parent-pid", type=int, default=None, help=argparse.SUPPRESS)
     parser.add_argument("--nice", type=int, default=0, help=argparse.SUPPRESS)
     parser.add_argument(
-        "--no-progress",
+        "--record-progress",
         action="store_true",
-        help="do not add the session to the patient's progress history (default: added, "
-        "or replaced if it is there, unless --out is given without --data-dir)",
+        help="add the session to the patient's progress history (replacing it if it is "
+        "there); without it the history is only read, for the comparison and the trend",
+    )
+    parser.add_argument(
+        "--language",
+        choices=("en", "de"),
+        default=None,
+        help="the language of the clinical part (default: $HIL_LANGUAGE, else en)",
     )
     parser.add_argument("--json", action="store_true", help="print the result as one JSON line")
 
@@ -1165,12 +1376,15 @@ def run(args: argparse.Namespace) -> int:
         data_dir = args.data_dir if args.data_dir is not None else reader_data_dir()
         out = args.out or report_dir_for(report_root(data_dir), ps.patient_id, ps.started_at)
         root = args.patients_root if args.patients_root is not None else default_patient_root(data_dir)
-        # a report to a directory of one's own (--out alone) leaves the patient history alone
-        keep_out = args.no_progress or (
-            args.out is not None and args.data_dir is None and args.patients_root is None
-        )
+        from hil.i18n import set_language  # noqa: PLC0415
+
+        try:
+            set_language(args.language)
+        except ValueError as err:
+            raise ConfigError(str(err), key="--language") from None
+        # the patient history is written only when asked (the service asks for its own report)
         files, s = write_report(
-            ps, out, patients_root=root if ps.patient_id else None, record_progress=not keep_out
+            ps, out, patients_root=root if ps.patient_id else None, record_progress=bool(args.record_progress)
         )
     except (OperationError, ConfigError) as err:
         if args.json:

@@ -1,0 +1,149 @@
+"""The session report's document: one HTML source rendered to PDF by WeasyPrint, read back with
+``pdftotext`` (poppler-utils). Built from hand-made summaries (the numbers from a real session
+file are tests/test_report.py's): nothing is truncated, the clinical part holds no engineering
+word, and a patient's second session is compared with the first."""
+
+from __future__ import annotations
+
+import math
+import re
+import shutil
+import subprocess
+from pathlib import Path
+
+import pytest
+
+from hil.clinical import has_engineering_words
+from hil.patients.store import SessionProgress
+from hil.service.report import (
+    ENGINEERING_APPENDIX,
+    ExerciseSummary,
+    SessionSummary,
+    render_html,
+    report_tables,
+    write_pdf,
+)
+
+ZERO = -math.pi / 2  # the default anatomical zero: flexion = joint angle + 90 deg
+
+NOTE = (" ".join(f"word{i:03d}" for i in range(125)) + ".")[
+    :1000
+]  # exactly 1000 characters, the last one a full stop
+assert len(NOTE) == 1000
+
+
+def summary(started_at: str, *, rom: tuple[float, float], reps: int, pain: tuple[int, ...]) -> SessionSummary:
+    lo, hi = rom
+    ex = ExerciseSummary(1, 10.0, 70.0, lo - 2, hi + 2, 2.0, reps, reps, 60.0, lo, hi, 5000, "assisted")
+    return SessionSummary(
+        patient_id="P0042",
+        therapist="Dr. A. Weber",
+        started_at=started_at,
+        ended_at=started_at.replace("10:00", "10:30"),
+        duration_s=1800.0,
+        complete=True,
+        exercises=(ex,),
+        repetitions_done=reps,
+        repetitions_planned=reps,
+        rom_min_deg=lo,
+        rom_max_deg=hi,
+        support_pct=60.0,
+        estimator="kalman_pc",
+        g_h_nm=2.71,
+        sd_g_h_nm=0.02,
+        j_h_kgm2=0.034,
+        sd_j_h_kgm2=0.002,
+        estimators={"kalman_pc": (2.71, 0.02, 0.034, 0.002)},
+        notes=(("10:05", NOTE),),
+        pain=tuple(("10:0" + str(i), p) for i, p in enumerate(pain)),
+        entries=(("10:05", NOTE),) + tuple(("10:0" + str(i), f"pain {p} / 10") for i, p in enumerate(pain)),
+        transitions=(
+            (12.0, "HOLDING", "EXERCISING", "exercise started"),
+            (40.0, "EXERCISING", "FAULT", "no TPDO from the drive for 0.060 s (limit 0.050 s)"),
+            (41.0, "FAULT", "HOLDING", "drive back in OPERATION ENABLED; holding -0.7001 rad"),
+        ),
+        samples=1_800_000,
+        wake_p99_us=80.0,
+        side="left",
+        anatomical_zero_rad=ZERO,
+        repetitions=tuple((1, k, lo + 0.1 * k, hi - 0.1 * k) for k in range(1, reps + 1)),
+    )
+
+
+def progress(s: SessionSummary) -> SessionProgress:
+    return SessionProgress(
+        patient_id=s.patient_id,
+        started_at=s.started_at,
+        ended_at=s.ended_at,
+        session_file="x.rhs",
+        rom_min_deg=s.rom_min_deg,
+        rom_max_deg=s.rom_max_deg,
+        repetitions_done=s.repetitions_done,
+        repetitions_planned=s.repetitions_planned,
+        support_pct=s.support_pct,
+        g_h_nm=s.g_h_nm,
+        j_h_kgm2=s.j_h_kgm2,
+        estimator=s.estimator,
+        pain=s.pain[-1][1] if s.pain else None,
+        therapist=s.therapist,
+    )
+
+
+def pdf_text(tmp_path: Path, s: SessionSummary, history: list[SessionProgress]) -> str:
+    if shutil.which("pdftotext") is None:
+        pytest.skip("poppler-utils (pdftotext) not installed: tools/setup.sh installs it")
+    html_text = render_html(s, report_tables(s, history), [], "x.rhs")
+    pdf = write_pdf(tmp_path / "report.pdf", html_text)
+    out = subprocess.run(["pdftotext", str(pdf), "-"], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    return out.stdout
+
+
+def squash(text: str) -> str:
+    return re.sub(r"\s+", "", text)
+
+
+def test_the_pdf_holds_a_long_note_whole_and_no_engineering_word_before_the_appendix(tmp_path: Path) -> None:
+    first = summary("2026-12-01T10:00:00+00:00", rom=(-20.0, 30.0), reps=8, pain=(3, 2))
+    text = pdf_text(tmp_path, first, [progress(first)])
+    assert squash(NOTE) in squash(text), "the 1000-character note is cut"
+    clinical, appendix = text.split(ENGINEERING_APPENDIX + "\n", 1)[0], text.split(ENGINEERING_APPENDIX, 1)[1]
+    assert "Session report: patient P0042" in clinical
+    assert not has_engineering_words(clinical), has_engineering_words(clinical)
+    # elbow flexion (joint -20..30 deg = 70..120 deg of flexion), pain before and after, sign-off
+    for needle in (
+        "70° - 120° (50.0°)",
+        "left",
+        "Dr. A. Weber",
+        "Sign-off",
+        "signature",
+        "Range achieved per repetition",
+    ):
+        assert needle in clinical, needle
+    flat = " ".join(clinical.split())
+    assert "pain before (first rating, 0 = none, 10 = worst) 3" in flat, flat
+    assert "pain after (last rating) 2" in flat
+    # the engineer's numbers are there, in the appendix only
+    assert "2.71 Nm" in appendix and "kg m²" in appendix and "TPDO" in appendix
+    assert "not enough sessions for a trend" in clinical
+
+
+def test_a_second_session_is_compared_with_the_first(tmp_path: Path) -> None:
+    first = summary("2026-12-01T10:00:00+00:00", rom=(-20.0, 30.0), reps=8, pain=(3, 2))
+    second = summary("2026-12-08T10:00:00+00:00", rom=(-25.0, 40.0), reps=10, pain=(2, 1))
+    text = pdf_text(tmp_path, second, [progress(first), progress(second)])
+    clinical = text.split(ENGINEERING_APPENDIX + "\n", 1)[0]
+    assert "Comparison with the previous session" in clinical
+    flat = " ".join(clinical.split())
+    # range 65 deg now, 50 deg before: +15 deg; 10 repetitions, 8 before: +2
+    assert "65.0° (before: 50.0°, +15.0°)" in flat, flat
+    assert "10 (before: 8, +2)" in flat
+    assert "first recorded session" not in flat
+    assert not has_engineering_words(clinical)
+
+
+def test_the_first_session_says_there_is_nothing_to_compare(tmp_path: Path) -> None:
+    first = summary("2026-12-01T10:00:00+00:00", rom=(-20.0, 30.0), reps=8, pain=(3,))
+    tables = {t[0]: t for t in report_tables(first, [progress(first)])}
+    rows = tables["Comparison with the previous session"][2]
+    assert "first recorded session" in rows[0][1]
