@@ -101,10 +101,10 @@ def fmt_flexion(theta_rad: Any, zero_rad: float, missing: str = "--") -> str:
     return missing if f is None else f"{f:.0f}°"
 
 
-def fmt_span(span_rad: Any, missing: str = "--") -> str:
-    """``"40°"``: an angle difference (no offset) in whole degrees."""
+def fmt_span(span_rad: Any, missing: str = "--", spec: str = ".0f") -> str:
+    """``"40°"``: an angle difference (no offset) in degrees (whole unless ``spec`` says)."""
     v = _num(span_rad)
-    return missing if v is None else f"{math.degrees(v):.0f}°"
+    return missing if v is None else f"{math.degrees(v):{spec}}°"
 
 
 # ------------------------------------------------------------------------------------------------

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 
+from hil.clinical import has_engineering_words
 from hil.dashboard.widgets import RomTracker, format_estimates, format_exercise
 
 
@@ -82,17 +83,19 @@ def test_clinician_view_in_plain_words_and_clinical_units() -> None:
     }
     rom = RomTracker()
     rom.min_rad, rom.max_rad = math.radians(20.2), math.radians(79.6)
+    # the robot's 0 is the forearm horizontal; this robot's full extension is at -80 deg
+    snap["clinical"] = {"anatomical_zero_rad": math.radians(-80)}
     ex = format_exercise_clinical(snap, rom).plain
     assert "repetitions 3 of 10" in ex and "1:05" in ex
-    assert "range achieved +20° to +80° (59.4°)" in ex and "planned range  +20° to +80° (60°)" in ex
+    assert "range achieved 100° - 160° (59.4°)" in ex and "planned 100° - 160° (60°)" in ex
     assert "time per repetition 4 s" in ex
     sup = format_support_clinical(snap).plain
     assert "GRAVITY SUPPORT 80 % on" in sup
-    # the feed-forward's estimate only (not rls's 9.00 Nm), named, explained, with its confidence
-    assert "arm weight (gravity torque) 2.66 Nm" in sup and "9.00" not in sup
-    assert "forearm inertia 0.0330 kg m²" in sup
-    assert "confidence ■■■ good (±1 %)" in sup and "confidence ■■□ fair (±10 %)" in sup
-    assert "weight of the forearm, at the elbow" in sup and "how hard the forearm is to move" in sup
+    # the feed-forward's estimate only (rls's spread would say "low"), named, with its confidence,
+    # and no engineering unit: the numbers are the engineer view's
+    assert "arm weight (gravity torque) ■■■ good (±1 %)" in sup
+    assert "forearm inertia ■■□ fair (±10 %)" in sup
+    assert not has_engineering_words(ex + sup) and "2.66" not in sup
     assert "sensor feedback" not in sup  # an older service without the field: nothing shown
     stale = format_support_clinical({**snap, "feedback": {"fresh": False, "age_s": 0.12}}).plain
     assert "sensor feedback STALE 0.12 s old, extrapolated" in stale

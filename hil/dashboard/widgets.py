@@ -662,7 +662,7 @@ def format_exercise_clinical(snapshot: Mapping[str, Any] | None, rom: RomTracker
     achieved = (
         f"{fmt_flexion(lo, zero)} - {fmt_flexion(hi, zero)}" if lo is not None and hi is not None else MISSING
     )
-    span = fmt_span(hi - lo) if lo is not None and hi is not None else ""
+    span = fmt_span(hi - lo, spec=".1f") if lo is not None and hi is not None else ""
     plo, phi = num(ex.get("rom_min_rad")), num(ex.get("rom_max_rad"))
     planned_rng = (
         f"{fmt_flexion(plo, zero)} - {fmt_flexion(phi, zero)}"
