@@ -65,7 +65,16 @@ def test_reasons_carry_their_angles_in_degrees_of_flexion() -> None:
 
 
 def test_engineering_words_are_found() -> None:
-    for text in ("0.7 rad", "2.80 Nm", "0.03 kg m²", "TPDO", "SYNC", "NMT", "statusword", "OPERATION ENABLED"):
+    for text in (
+        "0.7 rad",
+        "2.80 Nm",
+        "0.03 kg m²",
+        "TPDO",
+        "SYNC",
+        "NMT",
+        "statusword",
+        "OPERATION ENABLED",
+    ):
         assert has_engineering_words(text), text
     assert not has_engineering_words("range 84° to 142° flexion, radial side, Nmax")
 
@@ -107,7 +116,9 @@ def test_the_therapists_figures_from_the_interaction_mapping() -> None:
     )
     assert yielded is not None and "YIELDED" in yielded.plain and "assistance" not in yielded.plain
     # no event yet, no range yet: dashes, never a crash
-    empty = format_interaction_clinical({"interaction": interaction(active_rom_rad=None, last_event=None, events=0)})
+    empty = format_interaction_clinical(
+        {"interaction": interaction(active_rom_rad=None, last_event=None, events=0)}
+    )
     assert empty is not None and "moved --" in empty.plain and "spasms/obstacles 0" in empty.plain
     # the engineer reads the SI numbers
     eng = format_interaction_engineer(snap)

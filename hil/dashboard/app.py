@@ -99,6 +99,9 @@ ESTOP_KEY_MAIN = "space"
 SERVICE_HINT = "is rehab-hil.service running?"
 
 #: Key bindings shown on the main screen: (key as shown, label). The e-stop comes first.
+#: The view key's label: the view it switches to.
+VIEW_NAMES = ("clinician view", "engineer view")
+
 KEYS_SHOWN: tuple[tuple[str, str], ...] = (
     ("F1/SPACE", "E-STOP"),
     ("s", "start"),
@@ -623,8 +626,8 @@ class DashboardApp(App[int]):
         self.link.close()
 
     def _update_keys(self) -> None:
-        other = "clinician view" if self.view == "engineer" else "engineer view"
-        self._widgets["keys"].set_keys(tuple((k, other if k == "v" else label) for k, label in KEYS_SHOWN))
+        other = VIEW_NAMES[0] if self.view == "engineer" else VIEW_NAMES[1]
+        self._widgets["keys"].set_keys(tuple((k, _(other if k == "v" else label)) for k, label in KEYS_SHOWN))
 
     # ------------------------------------------------------------------ link thread side
     def _on_snapshot_thread(self, snap: Mapping[str, Any]) -> None:

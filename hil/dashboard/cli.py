@@ -45,6 +45,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--window-s", type=float, default=10.0, help="time span of the angle plot, s (default 10)"
     )
     parser.add_argument(
+        "--language",
+        choices=("en", "de"),
+        default=None,
+        help="the language of the clinician's texts (default: $HIL_LANGUAGE, the site's, else en)",
+    )
+    parser.add_argument(
         "--nice",
         type=int,
         default=10,
@@ -72,6 +78,12 @@ def run(args: argparse.Namespace) -> int:
             os.nice(nice)
         except OSError as err:  # not fatal: say so once
             print(f"hil dashboard: cannot lower its priority ({err}); continuing", file=sys.stderr)
+    from hil.i18n import LANGUAGE_ENV, set_language  # noqa: PLC0415
+
+    try:
+        set_language(getattr(args, "language", None))
+    except ValueError as err:
+        raise ConfigError(str(err), key=f"--language / ${LANGUAGE_ENV}") from None
     if not sys.stdout.isatty():
         raise ConfigError("the dashboard needs a terminal (stdout is not a TTY)", key="stdout")
     from hil.dashboard.app import DashboardApp  # noqa: PLC0415
