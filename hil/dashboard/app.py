@@ -539,7 +539,7 @@ class DashboardApp(App[int]):
     CSS = """
     MainScreen { layout: vertical; }
     #top { height: auto; max-height: 3; }
-    #state { height: 1; }
+    #state { height: auto; max-height: 2; }
     #middle { height: 1fr; }
     #plot { width: 1fr; min-width: 30; }
     #panels { width: 46; }
@@ -1154,8 +1154,11 @@ class DashboardApp(App[int]):
             self.proposed_exercise = None
             self._send("set_exercise", args, shown=", ".join(parts))
 
-        title = _("Exercise set-up: {kind}").format(kind=kind_name(kind)) + (
-            f" ({allowed})" if allowed else ""
+        title = (
+            _("Exercise set-up: {kind}").format(kind=kind_name(kind))
+            + (f" ({allowed})" if allowed else "")
+            + ". "
+            + _("flexion, 0° = straight arm")
         )
         self.push_screen(FormDialog(title, fields, check, require_input=False), done)
 

@@ -601,7 +601,7 @@ def format_state_clinical(snapshot: Mapping[str, Any] | None, *, state: str | No
     st = (state or str((snapshot or {}).get("state") or MISSING)).upper()
     reason = plain_reason((snapshot or {}).get("state_reason"), anatomical_zero_rad(snapshot))
     meaning = STATE_MEANING.get(st, "")
-    return _line(
+    text = _line(
         ("STATE ", "bold"),
         (f" {st} ", STATE_STYLES.get(st, "bold")),
         "  ",
@@ -609,6 +609,8 @@ def format_state_clinical(snapshot: Mapping[str, Any] | None, *, state: str | No
         ("  " + _("why:") + " ", "bold"),
         reason or MISSING,
     )
+    text.no_wrap = False  # two lines: the plain reason is a sentence, shown whole
+    return text
 
 
 def exercise_reps(snapshot: Mapping[str, Any] | None) -> tuple[int | None, int | None, bool]:
@@ -683,11 +685,7 @@ def format_exercise_clinical(snapshot: Mapping[str, Any] | None, rom: RomTracker
             _line(_("repetitions") + " ", (reps, "bold"), (" " + _("(last exercise)")) if last else ""),
             _line(_("range achieved") + " ", (achieved, "bold"), f" ({span})" if span else ""),
             _line(_("planned") + " ", planned_rng, f" ({pspan})" if pspan else ""),
-            _line(
-                _("time per repetition") + " ",
-                fmt(ex.get("period_s"), ".3g", "s"),
-                ("  " + _("flexion, 0° = straight arm")),
-            ),
+            _line(_("time per repetition") + " ", fmt(ex.get("period_s"), ".3g", "s")),
         ]
     )
 
