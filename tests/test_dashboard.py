@@ -25,7 +25,6 @@ from typing import Any
 
 import pytest
 from rigs import load_tool
-from textual.widgets import Label
 
 from hil.clinical import anatomical_zero_rad, has_engineering_words
 from hil.dashboard.client import LinkPhase, NotConnectedError, ServiceLink, ServiceProtocolError
@@ -222,7 +221,7 @@ def test_keys_send_the_right_commands_in_clinical_units(demo: Any, tmp_path: Pat
             snap = status(demo.sock)
             zero, lim = anatomical_zero_rad(snap), snap["limits"]
             lo, hi = (f"{math.degrees(lim[k] - zero):.0f}°" for k in ("rom_min_rad", "rom_max_rad"))
-            assert f"allowed {lo} to {hi} of flexion" in str(dialog.query(Label).first().render())
+            assert f"allowed {lo} to {hi} of flexion" in str(dialog.query_one("#dialog-title").render())
             # a range beyond the robot's and a repetition too fast are refused in the dialog
             for field, value in (
                 ("from_deg", "40"),

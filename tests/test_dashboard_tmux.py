@@ -39,12 +39,14 @@ def check_capture(text: str, width: int = 80, height: int = 24) -> None:
     assert "LINK OK" in text, "link state not shown as live"
     m = re.search(r"STATE\s+(\w+)\s", text)
     assert m and m.group(1) in STATES, "safety state not shown"
-    assert re.search(r"angle [+-]\d+\.\d°", text), "numeric joint angle not shown"
+    assert re.search(r"flexion [+-]\d+\.\d°", text), "numeric elbow flexion not shown"
     assert re.search(r"target [+-]\d+\.\d°", text), "numeric target not shown"
     assert re.search(r"[+-]\d+°\|", text), "the plot's y axis has no unit"
     assert re.search(r"[\u2801-\u28ff]", text), "no braille plot trace"
     assert "arm weight (gravity torque)" in text and "forearm inertia" in text, "the estimate is not named"
-    assert "confidence" in text, "no confidence indicator"
+    assert "■" in text, "no confidence indicator"
+    bad = re.findall(r"\brad\b|\bNm\b|\bTPDO\b|\bSYNC\b|\bNMT\b|\bstatusword\b|kg m", text, re.IGNORECASE)
+    assert not bad, f"engineer's words {bad} in the clinician view"
     assert re.search(r"GRAVITY SUPPORT \d+ %", text), "support level not shown in %"
     for label in ("EXERCISE", "repetitions", "range achieved", "time per repetition"):
         assert label in text, f"{label!r} not shown"
@@ -62,6 +64,7 @@ def check_capture(text: str, width: int = 80, height: int = 24) -> None:
         "[m] end session",
         "[o] note",
         "[r] pain",
+        "[w] report",
         "[v] engineer view",
         "[h] history",
         "[q] quit",
@@ -241,7 +244,7 @@ def test_every_key_and_dialog_in_a_real_terminal(demo: Any, size: tuple[int, int
     pane = Pane(sock, *size, no_color, keep)
     try:
         main = pane.wait(
-            lambda t: "LINK OK" in t and "arm weight" in t and re.search(r"angle [+-]\d", t) is not None,
+            lambda t: "LINK OK" in t and "arm weight" in t and re.search(r"flexion [+-]\d", t) is not None,
             "live data",
         )
         check_capture(main, *size)
@@ -271,11 +274,12 @@ def test_every_key_and_dialog_in_a_real_terminal(demo: Any, size: tuple[int, int
         )
         assert "REFUSED" not in got, got
         assert (status(sock).get("session") or {}).get("patient_id") == "P0042"
-        # e: exercise set-up, the range in degrees; Esc cancels
+        # e: the exercise's kind by number, then its set-up in degrees of flexion; Esc cancels
         pane.keys("e")
-        dlg = pane.wait(
-            lambda t: "Exercise set-up" in t and "range of motion from [°]" in t, "the exercise dialog"
-        )
+        kinds = pane.wait(lambda t: "choose the kind" in t, "the exercise kinds")
+        pane.save("dialog-exercise-kind", kinds)
+        pane.keys("1")
+        dlg = pane.wait(lambda t: "Exercise set-up" in t and "flexion from [°]" in t, "the exercise dialog")
         pane.save("dialog-exercise", dlg)
         pane.keys("Escape")
         pane.wait(lambda t: "Exercise set-up" not in t, "the dialog closed")
@@ -346,11 +350,14 @@ def test_every_key_and_dialog_in_a_real_terminal(demo: Any, size: tuple[int, int
         assert status(sock)["state"].upper() == "HOLDING"
         # m: end the session; the service writes the report and the path shows
         pane.keys("m")
-        pane.wait(lambda t: "REPORT ready" in " ".join(t.split()), "the report path", timeout_s=300)
+        pane.wait(lambda t: "REPORT ready" in " ".join(t.split()), "the report ready", timeout_s=300)
+        # w: the report's PDF (its path shown; opened with xdg-open where there is a desktop)
+        pane.keys("w")
+        pane.wait(lambda t: "report.pdf" in "".join(t.split()), "the report's path")
         # h: the history keeps every event, refusal and report path
         pane.keys("h")
         hist = pane.wait(
-            lambda t: "MESSAGE HISTORY" in t and "report.html" in "".join(t.split()),
+            lambda t: "MESSAGE HISTORY" in t and "report.pdf" in "".join(t.split()),
             "the history, newest at the bottom (the wrapped report path)",
         )
         pane.save("history", hist)

@@ -51,7 +51,13 @@ def contract_snapshot(t_s: float, kind: str, started_at: str) -> dict[str, Any]:
         "ff_nm": 2.1,
         "ff_estimator": "kalman_pc",
         "estimates": {
-            "kalman_pc": {"j_h_kgm2": 0.033, "g_h_nm": 2.66, "var_j_h": 1e-6, "var_g_h": 1e-4, "diverged": False}
+            "kalman_pc": {
+                "j_h_kgm2": 0.033,
+                "g_h_nm": 2.66,
+                "var_j_h": 1e-6,
+                "var_g_h": 1e-4,
+                "diverged": False,
+            }
         },
         "exercise": {
             "running": True,
@@ -211,7 +217,9 @@ def test_the_clinician_view_in_clinical_words_with_the_interaction_figures(
     keep = Path(os.environ["HIL_TMUX_CAPTURE_DIR"]) if os.environ.get("HIL_TMUX_CAPTURE_DIR") else None
     pane = Pane(peer.path, *size, False, keep)
     try:
-        text = pane.wait(lambda t: "LINK OK" in t and "PATIENT" in t and "robot's" in t, "the contract snapshot")
+        text = pane.wait(
+            lambda t: "LINK OK" in t and "PATIENT" in t and "robot's" in t, "the contract snapshot"
+        )
         pane.save("clinician-interaction", text)
         clinician_checks(text)
         flat = " ".join(text.split())

@@ -325,7 +325,7 @@ class FormDialog(ModalScreen[dict | None]):
     FormDialog .row { height: 1; }
     FormDialog .row Label { width: 30; }
     FormDialog Input, FormDialog Input:focus { border: none; height: 1; width: 1fr; padding: 0 1; }
-    FormDialog #dialog-error { height: auto; }
+    FormDialog #dialog-error, FormDialog #dialog-title { height: auto; }
     """
 
     BINDINGS = [Binding("escape", "cancel", "cancel")]
@@ -347,7 +347,8 @@ class FormDialog(ModalScreen[dict | None]):
 
     def compose(self) -> ComposeResult:
         with Vertical():
-            yield Label(Text(self.dialog_title, style="bold"))
+            # a Static wraps: the exercise dialog's title carries the allowed range and speed
+            yield Static(Text(self.dialog_title, style="bold"), id="dialog-title")
             for field in self.fields:
                 with Horizontal(classes="row"):
                     yield Label(Text(field.label))
