@@ -37,7 +37,9 @@ from hil.service import protocol
 FORBIDDEN = re.compile(r"\brad\b|\bNm\b|\bTPDO\b|\bSYNC\b|\bNMT\b|\bstatusword\b", re.IGNORECASE)
 
 
-def contract_snapshot(t_s: float, kind: str, started_at: str) -> dict[str, Any]:
+def contract_snapshot(
+    t_s: float, kind: str, started_at: str, last_exercise: dict[str, Any] | None = None
+) -> dict[str, Any]:
     theta = 0.3 + 0.4 * math.sin(2 * math.pi * t_s / 2.0)
     return {
         "t_s": t_s,
@@ -83,7 +85,7 @@ def contract_snapshot(t_s: float, kind: str, started_at: str) -> dict[str, Any]:
             "side": "left",
             "pain_first": 4,
             "pain_last": 2,
-            "last_exercise": None,
+            "last_exercise": last_exercise,
         },
         "clinical": {"anatomical_zero_rad": -math.pi / 2},
         "limits": {"rom_min_rad": -0.6, "rom_max_rad": 1.3, "max_velocity_rad_s": 4.0},
@@ -116,6 +118,7 @@ class ContractPeer:
         self.path = path
         self.commands: list[dict[str, Any]] = []
         self.kind = "passive"
+        self.last_exercise: dict[str, Any] | None = None
         self.started_at = (dt.datetime.now(dt.UTC) - dt.timedelta(minutes=3)).isoformat()
         self._stop = threading.Event()
         self._srv = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
@@ -165,7 +168,7 @@ class ContractPeer:
                 now = time.monotonic()
                 if subscribed and now >= next_s:
                     next_s = now + 0.1
-                    snap = contract_snapshot(now - self._t0, self.kind, self.started_at)
+                    snap = contract_snapshot(now - self._t0, self.kind, self.started_at, self.last_exercise)
                     try:
                         conn.sendall(protocol.encode_message(protocol.snapshot_message(snap)))
                     except OSError:
@@ -297,5 +300,45 @@ def test_each_exercise_kind_is_chosen_by_key_with_its_parameters(peer: ContractP
         pane.keys("Escape")
         time.sleep(0.5)
         assert len(peer.sent("set_exercise")) == n
+    finally:
+        pane.close()
+
+
+@pytest.mark.multiprocess
+@pytest.mark.slow
+@pytest.mark.timeout(300)
+def test_a_new_session_proposes_the_patients_last_exercise(peer: ContractPeer) -> None:
+    # the patient's last session: assisted, flexion 70..120 deg (the robot's -20..+30 deg)
+    peer.last_exercise = {
+        "kind": "assisted",
+        "rom_min_rad": math.radians(-20.0),
+        "rom_max_rad": math.radians(30.0),
+        "period_s": 3.0,
+        "repetitions": 12,
+        "assist_max": 0.6,
+        "assist_min": 0.1,
+    }
+    pane = Pane(peer.path, 80, 24, False, None)
+    try:
+        text = pane.wait(lambda t: "PROPOSED" in t, "the proposal")
+        flat = " ".join(text.split())
+        assert "assisted, 70° - 120° flexion, 12 repetitions" in flat, flat
+        pane.keys("e")
+        pane.wait(lambda t: "choose the kind" in t, "the kind choice")
+        pane.keys("3")
+        form = pane.wait(lambda t: "most assistance" in t, "the assisted form, filled in")
+        assert re.search(r"flexion from \[°\]\s+70\b", form) and re.search(
+            r"flexion to \[°\]\s+120\b", form
+        ), form
+        assert re.search(r"most assistance \[%\]\s+60\b", form), form
+        pane.keys("Enter")
+        deadline = time.monotonic() + 10
+        while time.monotonic() < deadline and not peer.sent("set_exercise"):
+            time.sleep(0.1)
+        args = peer.sent("set_exercise")[-1]
+        assert args["kind"] == "assisted" and args["repetitions"] == 12 and args["period_s"] == 3.0
+        assert args["centre_rad"] == pytest.approx(math.radians(5.0), abs=1e-6)
+        assert args["amplitude_rad"] == pytest.approx(math.radians(25.0), abs=1e-6)
+        assert (args["assist_max"], args["assist_min"]) == (pytest.approx(0.6), pytest.approx(0.1))
     finally:
         pane.close()

@@ -234,6 +234,33 @@ def test_service_report_from_the_session_file(sim: Any, virtual_channel: str, tm
     assert again.returncode == 0, again.stderr
     assert json.loads(again.stdout)["html"] == str(html_path)
     assert len(store.progress("P0042")) == 1
+    # `hil report` writes the patient's history only when asked (--record-progress); the
+    # service's own report asked for the record above
+    store._progress_path("P0042").unlink()
+
+    def report_again(*extra: str) -> None:
+        r = subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "hil.cli",
+                "report",
+                str(svc.session_file),
+                "--data-dir",
+                str(cfg.telemetry.data_dir),
+                "--json",
+                *extra,
+            ],
+            capture_output=True,
+            text=True,
+            timeout=180,
+        )
+        assert r.returncode == 0, r.stderr
+
+    report_again()
+    assert store.progress("P0042") == []
+    report_again("--record-progress")
+    assert len(store.progress("P0042")) == 1
 
     # self-contained HTML: images embedded, no link to anything outside
     text = html_path.read_text(encoding="utf-8")

@@ -67,6 +67,7 @@ def summary(started_at: str, *, rom: tuple[float, float], reps: int, pain: tuple
         side="left",
         anatomical_zero_rad=ZERO,
         repetitions=tuple((1, k, lo + 0.1 * k, hi - 0.1 * k) for k in range(1, reps + 1)),
+        interaction_events=((30.5, "spasm", 0.3), (50.0, "obstacle", -0.1)),
     )
 
 
@@ -86,6 +87,7 @@ def progress(s: SessionSummary) -> SessionProgress:
         estimator=s.estimator,
         pain=s.pain[-1][1] if s.pain else None,
         therapist=s.therapist,
+        yield_events=len(s.interaction_events),
     )
 
 
@@ -126,6 +128,9 @@ def test_the_pdf_holds_a_long_note_whole_and_no_engineering_word_before_the_appe
     # the engineer's numbers are there, in the appendix only
     assert "2.71 Nm" in appendix and "kg m²" in appendix and "TPDO" in appendix
     assert "not enough sessions for a trend" in clinical
+    # the spasms and obstacles the robot yielded to, with their angles in flexion
+    assert "Spasms and obstacles (2)" in clinical
+    assert "Spasm at 107° flexion" in flat and "Obstacle at 84° flexion" in flat
 
 
 def test_a_second_session_is_compared_with_the_first(tmp_path: Path) -> None:
@@ -139,6 +144,7 @@ def test_a_second_session_is_compared_with_the_first(tmp_path: Path) -> None:
     assert "65.0° (before: 50.0°, +15.0°)" in flat, flat
     assert "10 (before: 8, +2)" in flat
     assert "first recorded session" not in flat
+    assert "spasms/obstacles" in flat
     assert not has_engineering_words(clinical)
 
 

@@ -213,6 +213,7 @@ class SessionProgress:
         therapist: As entered ("" if not).
         exercise: The session's last exercise set-up (SI, as ``set_exercise`` takes it), which
             the next session proposes; None if none ran (or an older record).
+        yield_events: Spasms and obstacles the robot yielded to (None: an older record).
     """
 
     patient_id: str
@@ -230,6 +231,7 @@ class SessionProgress:
     pain: int | None
     therapist: str
     exercise: dict[str, Any] | None = None
+    yield_events: int | None = None
 
     @property
     def rom_range_deg(self) -> float | None:
@@ -277,6 +279,11 @@ class SessionProgress:
                 pain=pain,
                 therapist=str(d.get("therapist", "")),
                 exercise=dict(d["exercise"]) if isinstance(d.get("exercise"), dict) else None,
+                yield_events=(
+                    int(_number("yield_events", d["yield_events"], 0, 1e6))
+                    if d.get("yield_events") is not None
+                    else None
+                ),
             )
         except KeyError as err:
             raise ConfigError("missing field", key=str(err.args[0])) from None
@@ -300,6 +307,7 @@ def progress_from_summary(s: Any, session_file: str) -> SessionProgress:
         pain=s.pain[-1][1] if s.pain else None,
         therapist=s.therapist,
         exercise=getattr(s, "last_exercise", None),
+        yield_events=len(getattr(s, "interaction_events", ())),
     )
 
 

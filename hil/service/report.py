@@ -564,6 +564,9 @@ class SessionSummary:
     repetitions: tuple[tuple[int, int, float, float], ...] = ()
     #: The last exercise's set-up (SI, as ``set_exercise`` takes it): the next session proposes it.
     last_exercise: dict[str, Any] | None = None
+    #: The spasms and obstacles the robot yielded to (session events of kind ``interaction``):
+    #: (service time s, "spasm" | "obstacle", joint angle rad or None).
+    interaction_events: tuple[tuple[float, str, float | None], ...] = ()
 
     def flexion(self, joint_deg: float | None) -> float | None:
         """A joint angle in degrees as elbow flexion in degrees (0 = full extension)."""
@@ -602,6 +605,12 @@ def local_time(iso: str) -> str:
         ts = ts.replace(tzinfo=_dt.UTC)
     loc = ts.astimezone()
     return loc.strftime("%Y-%m-%d %H:%M:%S ") + f"{loc.tzname()} (UTC{loc.strftime('%z')})"
+
+
+def _event_kind(ev: Mapping[str, Any]) -> str:
+    """A session ``interaction`` event's own kind (spasm, obstacle). The event's ``kind`` key is
+    taken by the session file's event type, so the contract's kind travels as ``event_kind``."""
+    return str(ev.get("event_kind") or "spasm or obstacle")
 
 
 def summarize(ps: PatientSession) -> SessionSummary:
@@ -696,6 +705,7 @@ def summarize(ps: PatientSession) -> SessionSummary:
     pain: list[tuple[str, int]] = []
     entries: list[tuple[str, str]] = []  # notes and pain ratings in the order entered
     transitions: list[tuple[float, str, str, str]] = []
+    events: list[tuple[float, str, float | None]] = []
     for ev in ps.events:
         kind = ev.get("kind")
         when = local_time(str(ev.get("wall_time") or ""))
@@ -707,6 +717,14 @@ def summarize(ps: PatientSession) -> SessionSummary:
         elif kind == "pain" and isinstance(ev.get("level"), int):
             pain.append((when, int(ev["level"])))
             entries.append((when, f"pain {int(ev['level'])} / 10"))
+        elif kind == "interaction":
+            events.append(
+                (
+                    float(ev.get("t_s") or 0.0),
+                    _event_kind(ev),
+                    _fin(ev.get("angle_rad")),
+                )
+            )
         elif "from" in ev and "to" in ev:
             transitions.append(
                 (
@@ -779,6 +797,7 @@ def summarize(ps: PatientSession) -> SessionSummary:
         anatomical_zero_rad=DEFAULT_ANATOMICAL_ZERO_RAD if zero is None else zero,
         repetitions=tuple(per_rep),
         last_exercise=last_ex,
+        interaction_events=tuple(events),
     )
 
 
@@ -904,6 +923,18 @@ def report_tables(s: SessionSummary, progress: Sequence[Any] = ()) -> list[Table
         [str(ex), str(k), _flex(s, lo), _flex(s, hi), f"{hi - lo:.1f}°"] for ex, k, lo, hi in s.repetitions
     ]
     notes_rows = [[w, text] for w, text in s.entries]
+    from hil.clinical import event_sentence  # noqa: PLC0415
+
+    what = {"spasm": _("spasm"), "obstacle": _("obstacle")}
+    yield_rows = [
+        [
+            f"{t:.1f} s",
+            what.get(k, k),
+            _flex(s, None if a is None else math.degrees(a)),
+            event_sentence({"kind": k, "angle_rad": a}, s.anatomical_zero_rad),
+        ]
+        for t, k, a in s.interaction_events
+    ]
     prev = _previous(s, progress)
     if prev is not None:
         cmp_rows = [
@@ -944,6 +975,7 @@ def report_tables(s: SessionSummary, progress: Sequence[Any] = ()) -> list[Table
             str(p.repetitions_done),
             _v(p.support_pct, ".0f", " %"),
             "" if p.pain is None else str(p.pain),
+            "" if getattr(p, "yield_events", None) is None else str(p.yield_events),
         ]
         for i, p in enumerate(progress, start=1)
     ]
@@ -994,6 +1026,11 @@ def report_tables(s: SessionSummary, progress: Sequence[Any] = ()) -> list[Table
             rep_rows,
         ),
         (_("What happened"), [_("session time"), _("state"), _("what it means")], events_rows),
+        (
+            _("Spasms and obstacles ({n})").format(n=len(yield_rows)),
+            [_("session time"), _("kind"), _("flexion"), _("what the robot did")],
+            yield_rows,
+        ),
         (_("Notes and pain"), [_("local time"), _("entry")], notes_rows),
         (
             _("Comparison with the previous session"),
@@ -1003,7 +1040,15 @@ def report_tables(s: SessionSummary, progress: Sequence[Any] = ()) -> list[Table
         (_("Trend over sessions"), [_("item"), _("trend")], trend_rows),
         (
             _("Progress over sessions"),
-            ["#", _("start"), _("range of motion"), _("repetitions"), _("support"), _("pain")],
+            [
+                "#",
+                _("start"),
+                _("range of motion"),
+                _("repetitions"),
+                _("support"),
+                _("pain"),
+                _("spasms/obstacles"),
+            ],
             prog_rows,
         ),
         (
