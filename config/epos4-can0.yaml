@@ -52,6 +52,9 @@ robot:                           # NOMINAL robot at the joint (commissioning: hi
   b_nms_per_rad: 0.3925          # viscous friction B (Nm s/rad)
   f_s_nm: 0.2966                 # Coulomb friction F_S (Nm)
   g_r_nm: 0.981                  # robot gravity m_R g r_R (Nm): always compensated (not the "support")
+  anatomical_zero_rad: -1.5708   # the joint angle at the elbow's FULL EXTENSION (rad): every angle a clinician
+                                 # reads is flexion = theta - this (0 = straight arm). -pi/2: upper arm vertical.
+                                 # Commission with a goniometer (docs/clinician.md, "the anatomical zero")
 
 loop:
   period_s: 0.001                # tick period (s): 1 kHz as in Table II

@@ -68,9 +68,25 @@ def _(message: str) -> str:
     return _translation.gettext(message)
 
 
+def N_(message: str) -> str:
+    """Mark ``message`` as a clinician text translated later, where it is shown (returns it as
+    it is; tools/compile_catalogue.py collects it)."""
+    return message
+
+
 def ngettext(singular: str, plural: str, n: int) -> str:
     """Singular or plural of a text in the language in use."""
     return _translation.ngettext(singular, plural, n)
 
 
-__all__ = ["DOMAIN", "LANGUAGES", "LANGUAGE_ENV", "LOCALE_DIR", "language", "ngettext", "set_language", "_"]
+__all__ = [
+    "DOMAIN",
+    "LANGUAGES",
+    "LANGUAGE_ENV",
+    "LOCALE_DIR",
+    "N_",
+    "language",
+    "ngettext",
+    "set_language",
+    "_",
+]

@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """The clinician's message catalogue: extract its texts, compile the ``.po`` files, check both.
 
-The texts are every literal passed to ``hil.i18n._`` in :data:`SOURCES`, and the string values
+The texts are every literal passed to ``hil.i18n._`` (or marked with ``N_``) in :data:`SOURCES`, and the string values
 of the constants in :data:`CONSTANTS` (tables of texts that are translated where they are shown).
 
     python tools/compile_catalogue.py            # hil/locale/*/LC_MESSAGES/rehab-hil.po -> .mo
@@ -56,7 +56,7 @@ def extract() -> list[str]:
             if (
                 isinstance(node, ast.Call)
                 and isinstance(node.func, ast.Name)
-                and node.func.id == "_"
+                and node.func.id in ("_", "N_")
                 and node.args
                 and isinstance(node.args[0], ast.Constant)
                 and isinstance(node.args[0].value, str)

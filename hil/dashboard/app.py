@@ -7,18 +7,23 @@ a dead or hung dashboard never affects the loop.
 
 Two views of the same data (``v`` switches):
 
-- the **clinician view** (the default): plain language and clinical units -- the state and what
-  it means, repetitions, time, the range of motion achieved and planned in degrees, the gravity
-  support in %, and the one estimate the support uses, named "arm weight (gravity torque)" and
-  "forearm inertia", each explained, with a confidence indicator;
-- the **engineer view**: every estimator with its spread, loop timing, bus and drive state.
+- the **clinician view** (the default): plain language and clinical units (:mod:`hil.clinical`)
+  -- every angle is elbow flexion (0 deg = full extension) from the robot's
+  ``clinical.anatomical_zero_rad``, every reason and refusal one plain sentence, no rad, Nm, kg m2
+  or CiA 402 word; the top line has the session clock, the therapist, the arm and the last pain
+  rating; the exercise with its kind, the gravity support with the confidence of the arm's
+  estimate, and the therapist's figures of the ``interaction`` mapping when the service sends it;
+- the **engineer view**: every estimator with its spread, the interaction in SI, loop timing,
+  bus and drive state, and the service's own words in the messages.
+
+Every clinician text goes through the message catalogue (:mod:`hil.i18n`: English, German).
 
 Layout (fits 80x24; larger terminals give the plot more room)::
 
-    LINK OK  t 12.3 s  patient P0042 since ...                  (link + session; the error
-    STATE  EXERCISING  moving the arm ...  why: ...               and a hint when not connected)
-    +------------------------------+  clinician: EXERCISE / GRAVITY SUPPORT + estimate
-    | angle (braille) vs target (·)|  engineer:  EXERCISE / ESTIMATES / LOOP / BUS
+    LINK OK  patient P0042 (left arm)  session 3:00  therapist AW  pain 2/10
+    STATE  EXERCISING  moving the arm ...  why: <a plain sentence, two lines at most>
+    +------------------------------+  clinician: EXERCISE / GRAVITY SUPPORT / PATIENT
+    | flexion (braille) vs target  |  engineer:  EXERCISE + INTERACTION / ESTIMATES / LOOP / BUS
     +------------------------------+
     the newest messages (every one is kept: [h] shows the whole history)
     key bindings (always visible)
@@ -26,10 +31,13 @@ Layout (fits 80x24; larger terminals give the plot more room)::
 Keys: F1 E-STOP everywhere (a key no text field can take: it works inside every dialog, with
 anything typed in it), and SPACE too on the main screen (never inside a text field); s start/resume,
 p pause, t stop (stops the exercise and holds the arm; with no exercise running it lowers the arm
-to rest and switches the drive off, after a confirmation), e exercise set-up (range in degrees),
-g gravity support (%), a acknowledge a fault, n new session (patient ID, therapist), m end session
-(asks first while an exercise runs; the service then writes the report), o note, r pain (0-10),
-v clinician/engineer view, h message history, q quit (the service keeps running).
+to rest and switches the drive off, after a confirmation), e exercise (its kind by number 1-4:
+passive, active, assisted, resistive; then its set-up in degrees of flexion, with the robot's
+allowed range and the fastest repetition shown and enforced), g gravity support (%), a
+acknowledge a fault, n new session (patient ID, arm, therapist; the patient's last exercise is
+proposed), m end session (asks first while an exercise runs; the service then writes the report),
+o note, r pain (0-10), w the newest report (its path; opened with xdg-open on a desktop), v
+clinician/engineer view, h message history, q quit (the service keeps running).
 """
 
 from __future__ import annotations
@@ -85,7 +93,7 @@ from hil.dashboard.widgets import (
     local_time_text,
     num,
 )
-from hil.i18n import _
+from hil.i18n import N_, _
 
 log = logging.getLogger(__name__)
 
@@ -357,9 +365,9 @@ class FormDialog(ModalScreen[dict | None]):
             yield Label(
                 Text.assemble(
                     ("Enter", "bold"),
-                    " = send   ",
+                    " = " + _("send") + "   ",
                     ("Esc", "bold"),
-                    " = cancel   ",
+                    " = " + _("cancel") + "   ",
                     (ESTOP_HINT, "bold reverse"),
                 )
             )
@@ -391,11 +399,15 @@ class FormDialog(ModalScreen[dict | None]):
                 else:
                     v = text
             except ValueError:
-                what = "a whole number" if kind == "int" else "a number"
-                self._error(f"{name} must be {what}, got {text!r}")
+                what = _("a whole number") if kind == "int" else _("a number")
+                self._error(_("{name} must be {what}, got {text!r}").format(name=name, what=what, text=text))
                 return
             if kind != "str" and lo is not None and hi is not None and not lo <= v <= hi:
-                self._error(f"{name} {text}{unit} refused (allowed: {lo:g}-{hi:g}{unit})")
+                self._error(
+                    _("{name} {value} refused (allowed: {lo}-{hi})").format(
+                        name=name, value=f"{text}{unit}", lo=f"{lo:g}", hi=f"{hi:g}{unit}"
+                    )
+                )
                 return
             values[key] = v
         if not values and self.require_input:
@@ -433,7 +445,11 @@ class ConfirmDialog(ModalScreen[bool]):
             yield Static(Text(self.question, style="bold"), id="question")
             yield Label(
                 Text.assemble(
-                    ("[y]", "bold"), " yes   ", ("[n]", "bold"), " no   ", (ESTOP_HINT, "bold reverse")
+                    ("[y]", "bold"),
+                    " " + _("yes") + "   ",
+                    ("[n]", "bold"),
+                    " " + _("no") + "   ",
+                    (ESTOP_HINT, "bold reverse"),
                 )
             )
 
@@ -457,7 +473,7 @@ class HistoryScreen(Screen[None]):
 
     def compose(self) -> ComposeResult:
         yield Static(
-            Text(f"MESSAGE HISTORY ({len(self.lines)} messages, oldest first)", style="bold"),
+            Text(_("MESSAGE HISTORY ({n} messages, oldest first)").format(n=len(self.lines)), style="bold"),
             id="history-title",
         )
         yield RichLog(id="history-log", wrap=True, markup=False, highlight=False)
@@ -928,7 +944,7 @@ class DashboardApp(App[int]):
             if yes:
                 then()
             else:
-                self._say(f"CANCELLED {refused}")
+                self._say(f"CANCELLED {refused}", f"{_('CANCELLED')} {_(refused)}")
 
         self.push_screen(ConfirmDialog(question), done)
 
@@ -946,10 +962,12 @@ class DashboardApp(App[int]):
             self._send("stop_exercise")
             return
         self._confirm(
-            "No exercise is running: stop LOWERS THE ARM to the rest position and SWITCHES THE DRIVE "
-            "OFF. Lower the arm now?",
+            _(
+                "No exercise is running: stop LOWERS THE ARM to the rest position and SWITCHES THE DRIVE "
+                "OFF. Lower the arm now?"
+            ),
             lambda: self._send("stop_exercise", shown="(lower the arm, drive off)"),
-            "stop (the arm stays held)",
+            N_("stop (the arm stays held)"),
         )
 
     def action_ack(self) -> None:
@@ -959,8 +977,10 @@ class DashboardApp(App[int]):
         """``m``: ends the session (the service writes the report); asks first while an exercise runs."""
         if self._exercise_active():
             self._confirm(
-                "The exercise is still RUNNING. End the session now? (The exercise goes on; "
-                "stop it with [t].)",
+                _(
+                    "The exercise is still RUNNING. End the session now? (The exercise goes on; "
+                    "stop it with [t].)"
+                ),
                 lambda: self._send("end_session"),
                 "end session",
             )
@@ -1168,7 +1188,7 @@ class DashboardApp(App[int]):
         fields = [
             (
                 "level_pct",
-                "gravity support [%]",
+                _("gravity support [%]"),
                 "" if level is None else f"{100 * level:.0f}",
                 "float",
                 *SUPPORT_PCT_RANGE,
@@ -1181,7 +1201,7 @@ class DashboardApp(App[int]):
                 pct = values["level_pct"]
                 self._send("set_support", {"level": pct / 100.0}, shown=f"{pct:g} %")
 
-        self.push_screen(FormDialog("Gravity support level (0-100 %)", fields), done)
+        self.push_screen(FormDialog(_("Gravity support level (0-100 %)"), fields), done)
 
     def action_new_session(self) -> None:
         fields = [
@@ -1215,22 +1235,22 @@ class DashboardApp(App[int]):
         self.push_screen(FormDialog(_("Start a session"), fields, check), done)
 
     def action_note(self) -> None:
-        fields = [("text", "note", "", "str")]
+        fields = [("text", _("note"), "", "str")]
 
         def done(values: dict | None) -> None:
             if values:
                 self._send("add_note", {"text": values["text"]}, shown=repr(values["text"]))
 
-        self.push_screen(FormDialog("Session note (goes into the report)", fields), done)
+        self.push_screen(FormDialog(_("Session note (goes into the report)"), fields), done)
 
     def action_pain(self) -> None:
-        fields = [("level", "pain now, 0 = none, 10 = worst", "", "int", 0, 10, "")]
+        fields = [("level", _("pain now, 0 = none, 10 = worst"), "", "int", 0, 10, "")]
 
         def done(values: dict | None) -> None:
             if values:
                 self._send("report_pain", {"level": values["level"]}, shown=f"{values['level']} / 10")
 
-        self.push_screen(FormDialog("Patient-reported pain (0-10)", fields), done)
+        self.push_screen(FormDialog(_("Patient-reported pain (0-10)"), fields), done)
 
 
 __all__ = [
