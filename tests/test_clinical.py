@@ -105,7 +105,7 @@ def test_the_therapists_figures_from_the_interaction_mapping() -> None:
     assert text is not None
     plain = text.plain
     assert "moved 79° - 124° (46°)" in plain  # -0.2..0.6 rad of the joint
-    assert "robot's share of the work 64 %" in plain and "assistance 42 %" in plain
+    assert "robot did 64 % of the work" in plain and "assistance 42 %" in plain
     assert "spasms/obstacles 2  last at 107°" in plain
     assert "Spasm at 107° flexion: the robot yielded" in plain
     assert "arm weight kept while the patient works" in plain
@@ -181,3 +181,12 @@ def test_the_exercise_dialog_refuses_what_the_robot_would_refuse_or_fault_on() -
     assert check_exercise_plan({"from_deg": 60.0, "to_deg": 160.0, "period_s": 2.5}, snap) == ""
     # no limits in the snapshot: only the order of the ends is checked
     assert check_exercise_plan({"from_deg": 0.0, "to_deg": 170.0, "period_s": 0.5}, {}) == ""
+
+
+def test_the_state_line_is_plain_for_the_clinician_and_as_worded_for_the_engineer() -> None:
+    from hil.dashboard.widgets import format_state_clinical
+
+    snap = {"state": "holding", "state_reason": "drive enabled; holding -0.7001 rad"}
+    clinician = format_state_clinical(snap).plain
+    assert "holds the arm at 50° flexion" in clinician and not has_engineering_words(clinician)
+    assert "holding -0.7001 rad" in format_state_clinical(snap, plain=False).plain

@@ -163,7 +163,7 @@ def test_live_numbers_change_and_both_views_fill(demo: Any, tmp_path: Path) -> N
             assert (
                 "repetitions" in v["exercise"] and "range achieved" in v["exercise"] and "°" in v["exercise"]
             )
-            assert "time per repetition" in v["exercise"]
+            assert "s each" in v["exercise"]
             for words in (
                 "GRAVITY SUPPORT",
                 "%",

@@ -48,7 +48,7 @@ def check_capture(text: str, width: int = 80, height: int = 24) -> None:
     bad = re.findall(r"\brad\b|\bNm\b|\bTPDO\b|\bSYNC\b|\bNMT\b|\bstatusword\b|kg m", text, re.IGNORECASE)
     assert not bad, f"engineer's words {bad} in the clinician view"
     assert re.search(r"GRAVITY SUPPORT \d+ %", text), "support level not shown in %"
-    for label in ("EXERCISE", "repetitions", "range achieved", "time per repetition"):
+    for label in ("EXERCISE", "repetitions", "range achieved", "s each"):
         assert label in text, f"{label!r} not shown"
     for jargon in ("J_H", "mgr_H", "jitter", "sw 0x"):
         assert jargon not in text, f"engineer's {jargon!r} in the clinician view"

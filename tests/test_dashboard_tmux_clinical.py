@@ -221,13 +221,13 @@ def test_the_clinician_view_in_clinical_words_with_the_interaction_figures(
     pane = Pane(peer.path, *size, False, keep)
     try:
         text = pane.wait(
-            lambda t: "LINK OK" in t and "PATIENT" in t and "robot's" in t, "the contract snapshot"
+            lambda t: "LINK OK" in t and "PATIENT" in t and "robot did" in t, "the contract snapshot"
         )
         pane.save("clinician-interaction", text)
         clinician_checks(text)
         flat = " ".join(text.split())
         assert "moved 79° - 124° (46°)" in flat
-        assert "share of the work 64 %" in flat
+        assert "robot did 64 % of the work" in flat
         assert "spasms/obstacles 2" in flat and "107°" in flat
         if size[1] >= 40:  # room for every line of the panel
             assert "Spasm at 107° flexion" in flat and "estimate: arm weight kept" in flat

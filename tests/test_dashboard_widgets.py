@@ -88,7 +88,7 @@ def test_clinician_view_in_plain_words_and_clinical_units() -> None:
     ex = format_exercise_clinical(snap, rom).plain
     assert "repetitions 3 of 10" in ex and "1:05" in ex
     assert "range achieved 100° - 160° (59.4°)" in ex and "planned 100° - 160° (60°)" in ex
-    assert "time per repetition 4 s" in ex
+    assert "repetitions 3 of 10, 4 s each" in ex
     sup = format_support_clinical(snap).plain
     assert "GRAVITY SUPPORT 80 % on" in sup
     # the feed-forward's estimate only (rls's spread would say "low"), named, with its confidence,
@@ -100,7 +100,7 @@ def test_clinician_view_in_plain_words_and_clinical_units() -> None:
     stale = format_support_clinical({**snap, "feedback": {"fresh": False, "age_s": 0.12}}).plain
     assert "sensor feedback STALE 0.12 s old, extrapolated" in stale
     live = format_support_clinical({**snap, "feedback": {"fresh": True, "age_s": 0.001}}).plain
-    assert "sensor feedback live" in live
+    assert "sensor feedback" not in live  # live: nothing to say to the clinician
     learning = format_support_clinical({**snap, "trusted": False, "ff_active": False}).plain
     assert "80 % off (still learning)" in learning
 

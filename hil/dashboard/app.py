@@ -733,14 +733,15 @@ class DashboardApp(App[int]):
     def _state_text(self, snap: Mapping[str, Any] | None, live: bool) -> Text:
         """The state line; when the link is not live, the last KNOWN state: the newest of the
         last snapshot and the last transition event (an event after the last snapshot wins)."""
+        plain = self.view == "clinician"
         if live or snap is None and self._last_transition is None:
-            return format_state_clinical(snap)
+            return format_state_clinical(snap, plain=plain)
         seq = self.link.latest_snapshot()[0]
         state = None
         when = ""
         if self._last_transition is not None and self._last_transition[2] >= seq:
             state, when = self._last_transition[0], self._last_transition[1]
-        text = format_state_clinical(snap, state=state)
+        text = format_state_clinical(snap, state=state, plain=plain)
         note = f" [LAST KNOWN{' at ' + when if when else ''} - NOT LIVE]"
         return Text.assemble(text, (note, "bold"))
 

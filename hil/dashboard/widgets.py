@@ -593,13 +593,17 @@ def confidence(value: Any, var: Any) -> tuple[str, str]:
     return "■□□", f"{_('low')} ({pct})"
 
 
-def format_state_clinical(snapshot: Mapping[str, Any] | None, *, state: str | None = None) -> Text:
+def format_state_clinical(
+    snapshot: Mapping[str, Any] | None, *, state: str | None = None, plain: bool = True
+) -> Text:
     """``STATE  EXERCISING  moving the arm ...  why: <reason in plain words>`` (``state``
-    overrides the snapshot's). The service's reason is translated (:func:`hil.clinical.plain_reason`)."""
+    overrides the snapshot's). The service's reason is translated (:func:`hil.clinical.plain_reason`);
+    ``plain=False`` (the engineer view) shows it as the service worded it."""
     if snapshot is None and state is None:
         return _line(("STATE ", "bold"), (MISSING, "bold"), _("  (no data from the service yet)"))
     st = (state or str((snapshot or {}).get("state") or MISSING)).upper()
-    reason = plain_reason((snapshot or {}).get("state_reason"), anatomical_zero_rad(snapshot))
+    raw = (snapshot or {}).get("state_reason")
+    reason = plain_reason(raw, anatomical_zero_rad(snapshot)) if plain else str(raw or "")
     meaning = STATE_MEANING.get(st, "")
     text = _line(
         ("STATE ", "bold"),
@@ -682,10 +686,14 @@ def format_exercise_clinical(snapshot: Mapping[str, Any] | None, rom: RomTracker
                 "  ",
                 fmt_duration(ex.get("elapsed_s")),
             ),
-            _line(_("repetitions") + " ", (reps, "bold"), (" " + _("(last exercise)")) if last else ""),
+            _line(
+                _("repetitions") + " ",
+                (reps, "bold"),
+                (" " + _("(last exercise)")) if last else "",
+                ", " + _("{s} each").format(s=fmt(ex.get("period_s"), ".3g", "s")),
+            ),
             _line(_("range achieved") + " ", (achieved, "bold"), f" ({span})" if span else ""),
             _line(_("planned") + " ", planned_rng, f" ({pspan})" if pspan else ""),
-            _line(_("time per repetition") + " ", fmt(ex.get("period_s"), ".3g", "s")),
         ]
     )
 
@@ -717,8 +725,8 @@ def format_support_clinical(snapshot: Mapping[str, Any] | None) -> Text:
         _line(_(INERTIA_LABEL) + " ", (j_bars, "bold"), " ", unusable if diverged else j_word),
     ]
     fb = format_feedback(snapshot)
-    if fb is not None:
-        lines.append(fb)
+    if fb is not None and not _section(snap, "feedback").get("fresh", True):
+        lines.append(fb)  # the clinician hears of the sensor only when it is stale
     return _join(lines)
 
 
@@ -743,7 +751,7 @@ def format_interaction_clinical(snapshot: Mapping[str, Any] | None) -> Text | No
         moved = f"{fmt_flexion(lo, zero)} - {fmt_flexion(hi, zero)} ({fmt_span(hi - lo)})"
     lines = [_line((_("PATIENT") + " ", "bold"), _("moved") + " ", (moved, "bold"))]
     share = _pct(inter.get("robot_work_share"))
-    parts: list[tuple[str, str] | str] = [_("robot's share of the work") + " ", (share, "bold")]
+    parts: list[tuple[str, str] | str] = [_("robot did") + " ", (share, "bold"), " " + _("of the work")]
     if num(inter.get("assist_level")) is not None:
         parts += ["  " + _("assistance") + " ", (_pct(inter.get("assist_level")), "bold")]
     lines.append(_line(*parts))
