@@ -260,6 +260,10 @@ PLAIN_REASONS: dict[str, Callable[[_Values], str]] = {
         _("The robot failed its start-up check (it needs more strength than planned) and lowers the arm.")
     ),
     "PLAUSIBLE": lambda v: _("The robot passed its start-up check."),
+    # the patient in the loop (the exercise contract): the robot met a spasm or an obstacle
+    "INTERACTION_YIELD": lambda v: _(
+        "The patient pushed harder than the set limit: the robot yielded and holds the arm softly."
+    ),
     "REFUSED_IMPLAUSIBLE": lambda v: _chk(_("Refused: the robot failed its start-up check.")),
     "REFUSED_REVERSED": lambda v: _chk(_("Refused: the robot moves the wrong way; support the arm.")),
     "REFUSED_LATCHED": lambda v: _("Refused: acknowledge {state} first ([a]).").format(state=v.state()),

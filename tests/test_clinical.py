@@ -190,3 +190,17 @@ def test_the_state_line_is_plain_for_the_clinician_and_as_worded_for_the_enginee
     clinician = format_state_clinical(snap).plain
     assert "holds the arm at 50° flexion" in clinician and not has_engineering_words(clinician)
     assert "holding -0.7001 rad" in format_state_clinical(snap, plain=False).plain
+
+
+def test_the_yield_reason_of_the_exercise_contract_is_plain() -> None:
+    # worded as the service side of the contract words it (hil.core.safety_reasons on its branch)
+    raw = (
+        "the robot yielded: patient torque 4.4 Nm above the interaction limit 3.5 Nm; "
+        "holding the arm compliantly"
+    )
+    plain = plain_reason(raw, ZERO)
+    assert not has_engineering_words(plain)
+    if hasattr(Reason, "INTERACTION_YIELD"):
+        assert plain.startswith("The patient pushed harder than the set limit")
+    else:  # before that branch is merged: the unknown technical text is not shown to a clinician
+        assert plain == TECHNICAL

@@ -153,3 +153,81 @@ def test_the_first_session_says_there_is_nothing_to_compare(tmp_path: Path) -> N
     tables = {t[0]: t for t in report_tables(first, [progress(first)])}
     rows = tables["Comparison with the previous session"][2]
     assert "first recorded session" in rows[0][1]
+
+
+def test_summarize_counts_each_repetition_and_the_yield_events() -> None:
+    """The report's numbers from a hand-made patient session: the range of every repetition
+    (on the exercise's own samples), the arm, the anatomical zero from the recorded config, the
+    spasm and obstacle events as the service logs them (their kind under ``event``)."""
+    import numpy as np
+
+    from hil.service.report import PatientSession, summarize
+
+    n = 3000  # 3 s at 1 kHz: 3 repetitions of 1 s
+    t = np.arange(n) / 1000.0
+    rec = np.zeros(
+        n,
+        dtype=[
+            ("t_s", "f8"),
+            ("theta_rad", "f4"),
+            ("rom_sample", "f4"),
+            ("rep_done", "f4"),
+            ("support_level", "f4"),
+        ],
+    )
+    rec["t_s"] = t
+    amp = np.array([0.2, 0.3, 0.4])[np.minimum((t // 1.0).astype(int), 2)]  # a wider swing each time
+    rec["theta_rad"] = 0.1 + amp * np.sin(2 * np.pi * t)
+    rec["rom_sample"] = (t > 0.05).astype("f4")  # the first 50 ms: the blend, not counted
+    rec["rep_done"] = np.floor(t)
+    rec["rep_done"][-1] = 3  # the third finishes on the last sample (rep_done counts finished ones)
+    rec["support_level"] = 0.5
+    events = [
+        {
+            "kind": "session_start",
+            "record_index": 0,
+            "patient_id": "P0042",
+            "started_at": "2026-12-01T10:00:00+00:00",
+            "side": "right",
+        },
+        {
+            "kind": "exercise_start",
+            "record_index": 0,
+            "rom_min_rad": -0.3,
+            "rom_max_rad": 0.5,
+            "period_s": 1.0,
+            "repetitions": 3,
+            "support_level": 0.5,
+            "kind_": "x",
+        },
+        {
+            "type": "event",
+            "kind": "interaction",
+            "event": "spasm",
+            "angle_rad": 0.3,
+            "t_s": 1.5,
+            "torque_nm": 4.1,
+        },
+        {"kind": "session_end", "record_index": n, "ended_at": "2026-12-01T10:00:03+00:00"},
+    ]
+    ps = PatientSession(
+        Path("x.rhs"),
+        "P0042",
+        events[0]["started_at"],
+        events[-1]["ended_at"],
+        rec,
+        events,
+        True,
+        {"config": {"robot": {"anatomical_zero_rad": -1.4}}},
+    )
+    s = summarize(ps)
+    assert s.side == "right" and s.anatomical_zero_rad == pytest.approx(-1.4)
+    assert [r[:2] for r in s.repetitions] == [(1, 1), (1, 2), (1, 3)]
+    spans = [hi - lo for _ex, _k, lo, hi in s.repetitions]
+    for span, a in zip(spans, (0.2, 0.3, 0.4), strict=True):
+        assert span == pytest.approx(math.degrees(2 * a), abs=0.5)
+    assert s.interaction_events == ((1.5, "spasm", 0.3),)
+    tables = {name: rows for name, _head, rows in report_tables(s, [])}
+    (row,) = tables["Spasms and obstacles (1)"]
+    assert row[1] == "spasm" and row[2] == f"{math.degrees(0.3 + 1.4):.0f}°"
+    assert s.last_exercise is not None and s.last_exercise["repetitions"] == 3

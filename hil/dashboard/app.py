@@ -856,7 +856,9 @@ class DashboardApp(App[int]):
         elif kind == "interaction":
             from hil.clinical import event_sentence  # noqa: PLC0415
 
-            self._say(f"INTERACTION {msg.get('kind')} {dict(msg)}", event_sentence(msg, self._zero()))
+            # the contract's kind (spasm, obstacle) travels as "event": "kind" is the event's type
+            what = {**msg, "kind": msg.get("event") or msg.get("event_kind")}
+            self._say(f"INTERACTION {dict(msg)}", event_sentence(what, self._zero()))
         elif kind == "report":
             if msg.get("ok"):
                 for key in ("html", "pdf"):

@@ -609,8 +609,8 @@ def local_time(iso: str) -> str:
 
 def _event_kind(ev: Mapping[str, Any]) -> str:
     """A session ``interaction`` event's own kind (spasm, obstacle). The event's ``kind`` key is
-    taken by the session file's event type, so the contract's kind travels as ``event_kind``."""
-    return str(ev.get("event_kind") or "spasm or obstacle")
+    taken by the session file's event type, so the contract's kind travels as ``event``."""
+    return str(ev.get("event") or ev.get("event_kind") or "spasm or obstacle")
 
 
 def summarize(ps: PatientSession) -> SessionSummary:
