@@ -51,6 +51,8 @@ def test_the_snapshot_carries_the_clinicians_session(sim: Any, virtual_channel: 
             pain=2,
             therapist="AW",
             exercise=LAST,
+            side="right",
+            anatomical_zero_rad=-1.4,
         )
     )
     svc = HilService(cfg, install_signal_handlers=False)
@@ -76,6 +78,10 @@ def test_the_snapshot_carries_the_clinicians_session(sim: Any, virtual_channel: 
         s = svc.snapshot()["session"]
         assert s["therapist"] is None and s["pain_last"] is None and s["side"] is None
         assert s["last_exercise"] is None
+        ok(svc, "end_session")
+        # the patient's arm is in their record: a session that does not say gets it
+        ok(svc, "start_session", {"patient_id": "P0042"})
+        assert svc.snapshot()["session"]["side"] == "right"
     finally:
         svc.close()
     # the protocol checks the side on the socket too
@@ -83,3 +89,45 @@ def test_the_snapshot_carries_the_clinicians_session(sim: Any, virtual_channel: 
         parse_command({"id": 1, "cmd": "start_session", "args": {"patient_id": "P0042", "side": "up"}})
     assert parse_command({"id": 2, "cmd": "start_session", "args": {"patient_id": "P0042", "side": "right"}})
     assert math.isfinite(cfg.robot.anatomical_zero_rad)
+
+
+def test_the_progress_table_is_clinical_unless_the_engineer_asks(tmp_path: Path) -> None:
+    import subprocess
+    import sys
+
+    from hil.clinical import has_engineering_words
+
+    store = PatientStore(tmp_path / "patients")
+    store.record_progress(
+        SessionProgress(
+            patient_id="P0042",
+            started_at="2026-12-01T10:00:00+00:00",
+            ended_at="",
+            session_file="x.rhs",
+            rom_min_deg=-20.0,
+            rom_max_deg=30.0,
+            repetitions_done=12,
+            repetitions_planned=12,
+            support_pct=60.0,
+            g_h_nm=2.7,
+            j_h_kgm2=0.03,
+            estimator="kalman_pc",
+            pain=2,
+            therapist="AW",
+            side="left",
+            yield_events=1,
+        )
+    )
+
+    def show(*extra: str) -> str:
+        cmd = [sys.executable, "-m", "hil.cli", "patients", "P0042", "--root", str(store.root), *extra]
+        r = subprocess.run(
+            cmd, capture_output=True, text=True, timeout=120, env={"COLUMNS": "200", "PATH": ""}
+        )
+        assert r.returncode == 0, r.stderr
+        return r.stdout
+
+    clinical = show()
+    assert "70°-120° (50.0°)" in clinical and "left" in clinical  # flexion: joint + 90 deg
+    assert not has_engineering_words(clinical), clinical
+    assert "2.70" in show("--engineer") and "Nm" in show("--engineer")

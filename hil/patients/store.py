@@ -214,6 +214,11 @@ class SessionProgress:
         exercise: The session's last exercise set-up (SI, as ``set_exercise`` takes it), which
             the next session proposes; None if none ran (or an older record).
         yield_events: Spasms and obstacles the robot yielded to (None: an older record).
+        side: The arm exercised, ``left`` or ``right`` ("" if not said); the next session
+            of the patient takes it when the dashboard does not say.
+        anatomical_zero_rad: The robot's joint angle at full extension when the session ran
+            (``robot.anatomical_zero_rad``): the ROM above is in joint degrees, the clinician
+            reads flexion = joint angle - this (None: an older record).
     """
 
     patient_id: str
@@ -232,6 +237,8 @@ class SessionProgress:
     therapist: str
     exercise: dict[str, Any] | None = None
     yield_events: int | None = None
+    side: str = ""
+    anatomical_zero_rad: float | None = None
 
     @property
     def rom_range_deg(self) -> float | None:
@@ -284,6 +291,8 @@ class SessionProgress:
                     if d.get("yield_events") is not None
                     else None
                 ),
+                side=str(d.get("side") or "") if d.get("side") in ("left", "right") else "",
+                anatomical_zero_rad=_opt_number(d, "anatomical_zero_rad", -math.pi, math.pi),
             )
         except KeyError as err:
             raise ConfigError("missing field", key=str(err.args[0])) from None
@@ -308,6 +317,8 @@ def progress_from_summary(s: Any, session_file: str) -> SessionProgress:
         therapist=s.therapist,
         exercise=getattr(s, "last_exercise", None),
         yield_events=len(getattr(s, "interaction_events", ())),
+        side=str(getattr(s, "side", "") or ""),
+        anatomical_zero_rad=getattr(s, "anatomical_zero_rad", None),
     )
 
 
@@ -586,6 +597,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="PNG",
         help="plot the progress over sessions (ROM, repetitions, support, arm weight, J_H)",
     )
+    parser.add_argument(
+        "--engineer",
+        action="store_true",
+        help="add the engineer's columns to the progress table (arm weight in Nm, J_H in kg m²)",
+    )
     parser.add_argument("--json", action="store_true", help="machine-readable output")
 
 
@@ -763,36 +779,40 @@ def _show_progress(
             out["plot"] = str(args.plot)
         print(json.dumps(out))
         return 0
+    engineer = bool(getattr(args, "engineer", False))
     table = Table(title=f"patient {pid}: progress over {len(prog)} session(s)")
-    for col in (
-        "#",
-        "start (local)",
-        "ROM achieved",
-        "reps done/planned",
-        "support",
-        "arm weight (Nm)",
-        "J_H (kg m²)",
-        "pain 0-10",
-        "therapist",
-    ):
+    cols = ["#", "start (local)", "arm", "range of motion (flexion)", "reps done/planned", "support"]
+    cols += ["arm weight (Nm)", "J_H (kg m²)"] if engineer else []
+    cols += ["spasms/obstacles", "pain 0-10", "therapist"]
+    for col in cols:
         table.add_column(col)
     for i, p in enumerate(prog, start=1):
+        # the record's ROM is in joint degrees; the clinician reads elbow flexion (0 = straight)
+        zero_deg = math.degrees(p.anatomical_zero_rad if p.anatomical_zero_rad is not None else -math.pi / 2)
         rom = (
-            f"{p.rom_min_deg:+.0f}..{p.rom_max_deg:+.0f}° ({p.rom_range_deg:.1f}°)"
-            if p.rom_range_deg is not None
+            f"{p.rom_min_deg - zero_deg:.0f}°-{p.rom_max_deg - zero_deg:.0f}° ({p.rom_range_deg:.1f}°)"
+            if p.rom_range_deg is not None and p.rom_min_deg is not None and p.rom_max_deg is not None
             else "-"
         )
-        table.add_row(
+        row = [
             str(i),
             _local(p.started_at),
+            p.side or "-",
             rom,
             f"{p.repetitions_done}/{p.repetitions_planned}",
             "-" if p.support_pct is None else f"{p.support_pct:.0f} %",
-            "-" if p.g_h_nm is None else f"{p.g_h_nm:.2f}",
-            "-" if p.j_h_kgm2 is None else f"{p.j_h_kgm2:.4f}",
+        ]
+        if engineer:
+            row += [
+                "-" if p.g_h_nm is None else f"{p.g_h_nm:.2f}",
+                "-" if p.j_h_kgm2 is None else f"{p.j_h_kgm2:.4f}",
+            ]
+        row += [
+            "-" if p.yield_events is None else str(p.yield_events),
             "-" if p.pain is None else str(p.pain),
             p.therapist or "-",
-        )
+        ]
+        table.add_row(*row)
     console.print(table)
     console.print(f"store: {store.root}")
     if args.plot is not None:

@@ -62,22 +62,21 @@ def session_clinical(svc: HilService) -> dict[str, Any]:
     }
 
 
-def _last_exercise(svc: HilService, pid: str) -> dict[str, Any] | None:
-    """The patient's last recorded exercise (its set-up, SI) from the progress history."""
+def _last_recorded(svc: HilService, pid: str) -> tuple[dict[str, Any] | None, str | None]:
+    """The patient's last recorded exercise (its set-up, SI) and arm side from the progress
+    history (None where none is recorded)."""
     try:
         progress = patient_store(svc).progress(pid)
     except (OSError, ConfigError):
-        return None
-    for rec in reversed(progress):
-        ex = getattr(rec, "exercise", None)
-        if ex:
-            return dict(ex)
-    return None
+        return None, None
+    exercise = next((dict(r.exercise) for r in reversed(progress) if r.exercise), None)
+    side = next((r.side for r in reversed(progress) if r.side), None)
+    return exercise, side
 
 
 def start_session(svc: HilService, patient_id: str, side: str | None = None) -> str:
-    """Start a session (``side``: the arm, :data:`ARM_SIDES`, or None if not said); returns ''
-    or the refusal reason."""
+    """Start a session (``side``: the arm, :data:`ARM_SIDES`; None: the patient's last recorded
+    one, if any); returns '' or the refusal reason."""
     from hil.core.patient_id import validate_patient_id
 
     try:
@@ -93,8 +92,8 @@ def start_session(svc: HilService, patient_id: str, side: str | None = None) -> 
     last = patient_store(svc).last_estimate(pid)
     svc.patient_id = pid
     svc.session_started_at = _iso_now()
-    svc.session_side = side
-    svc.last_exercise = _last_exercise(svc, pid)
+    svc.last_exercise, last_side = _last_recorded(svc, pid)
+    svc.session_side = side or last_side  # the patient's arm, unless the dashboard says
     svc.reports.new_session()
     if last is not None:
         rel = svc.cfg.service.seed_prior_rel_std
@@ -123,7 +122,7 @@ def start_session(svc: HilService, patient_id: str, side: str | None = None) -> 
                 "patient_id": pid,
                 "seeded": last is not None,
                 "started_at": svc.session_started_at,
-                "side": side,
+                "side": svc.session_side,
             }
         )
     return ""
