@@ -250,7 +250,7 @@ def test_each_exercise_kind_is_chosen_by_key_with_its_parameters(peer: ContractP
         pane.wait(lambda t: "LINK OK" in t and "PATIENT" in t, "the contract snapshot")
         expected = {
             "1": ("passive", {}),
-            "2": ("active", {}),
+            "2": ("active", {"interaction_limit_nm": 2.66}),  # 100 % of the arm's 2.66 Nm
             "3": ("assisted", {"assist_max": 0.7, "assist_min": 0.2}),
             "4": ("resistive", {"resist_damping_nms_per_rad": 5.0, "resist_stiffness_nm_per_rad": 10.0}),
         }
@@ -262,6 +262,11 @@ def test_each_exercise_kind_is_chosen_by_key_with_its_parameters(peer: ContractP
             form = pane.wait(lambda t: "Exercise set-up" in t and "flexion from" in t, f"the {kind} form")
             assert not FORBIDDEN.findall(form), form
             assert "allowed 56° to 164° of flexion" in " ".join(form.split()), form
+            # the yield threshold in % of the arm's weight: 4 Nm of a 2.66 Nm arm is 150 %
+            assert re.search(r"robot yields above \[% of arm weight\]\s+150", form), form
+            if kind == "active":
+                pane.keys("Tab", "Tab", "Tab", "Tab")
+                pane.type("100")
             if kind == "assisted":
                 assert "most assistance [%]" in form and "least assistance [%]" in form
                 pane.keys("Tab", "Tab", "Tab", "Tab")  # from, to, period, repetitions
@@ -287,6 +292,8 @@ def test_each_exercise_kind_is_chosen_by_key_with_its_parameters(peer: ContractP
             assert args["amplitude_rad"] == pytest.approx(0.4, abs=0.01)
             for name, value in extra.items():
                 assert args[name] == pytest.approx(value), (name, args)
+            if kind != "active":  # the threshold left as it was is not sent
+                assert "interaction_limit_nm" not in args, args
             time.sleep(0.5)
         # a range the robot does not allow is refused in the form; nothing is sent
         n = len(peer.sent("set_exercise"))

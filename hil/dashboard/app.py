@@ -191,6 +191,18 @@ def open_document(path: Path) -> bool:
     return True
 
 
+def arm_weight_nm(snapshot: Mapping[str, Any]) -> float | None:
+    """The arm's gravity torque the support uses (the feed-forward estimator's), if usable: the
+    reference of the yield threshold a clinician sets in % of the arm's own weight."""
+    estimates = snapshot.get("estimates")
+    name = snapshot.get("ff_estimator")
+    est = estimates.get(name) if isinstance(estimates, Mapping) and isinstance(name, str) else None
+    if not isinstance(est, Mapping) or est.get("diverged"):
+        return None
+    g = num(est.get("g_h_nm"))
+    return g if g is not None and g > 0.2 else None
+
+
 def exercise_limits(snapshot: Mapping[str, Any]) -> tuple[float | None, float | None, float | None]:
     """``(lowest, highest flexion in degrees, fastest joint speed rad/s)`` the robot allows (the
     snapshot's ``limits``); None where the snapshot does not say."""
@@ -331,7 +343,7 @@ class FormDialog(ModalScreen[dict | None]):
     FormDialog > Vertical { width: 70; max-width: 100%; height: auto; border: heavy $accent; padding: 0 1;
                             background: $panel; }
     FormDialog .row { height: 1; }
-    FormDialog .row Label { width: 30; }
+    FormDialog .row Label { width: 38; }
     FormDialog Input, FormDialog Input:focus { border: none; height: 1; width: 1fr; padding: 0 1; }
     FormDialog #dialog-error, FormDialog #dialog-title { height: auto; }
     """
@@ -1118,6 +1130,26 @@ class DashboardApp(App[int]):
                     " %",
                 ),
             ]
+        # the yield threshold, in % of the arm's own weight: only with a service that yields
+        # (an ``interaction`` mapping) and once the arm's weight is estimated
+        arm_nm = arm_weight_nm(snap)
+        inter = snap.get("interaction")
+        limit_initial = ""
+        if isinstance(inter, Mapping) and arm_nm is not None:
+            now_nm = num(proposal.get("interaction_limit_nm")) or num(inter.get("interaction_limit_nm"))
+            limit_initial = "" if now_nm is None else f"{100 * now_nm / arm_nm:.0f}"
+            lo_nm, hi_nm = INTERACTION_LIMIT_RANGE_NM
+            fields.append(
+                (
+                    "limit_pct",
+                    _("robot yields above [% of arm weight]"),
+                    limit_initial,
+                    "float",
+                    math.ceil(100 * lo_nm / arm_nm),
+                    math.floor(100 * hi_nm / arm_nm),
+                    " %",
+                )
+            )
         known = {
             "from_deg": None if lo_rad is None else math.degrees(lo_rad - zero),
             "to_deg": None if hi_rad is None else math.degrees(hi_rad - zero),
@@ -1175,6 +1207,10 @@ class DashboardApp(App[int]):
                         d=f"{values.get('damping_pct', 0.0):g}", k=f"{values.get('stiffness_pct', 0.0):g}"
                     )
                 )
+            pct = values.get("limit_pct")
+            if pct is not None and arm_nm is not None and f"{pct:.0f}" != limit_initial:
+                args["interaction_limit_nm"] = pct / 100.0 * arm_nm
+                parts.append(_("the robot yields above {p} % of the arm's weight").format(p=f"{pct:g}"))
             self.proposed_exercise = None
             self._send("set_exercise", args, shown=", ".join(parts))
 
