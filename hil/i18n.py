@@ -68,6 +68,12 @@ def _(message: str) -> str:
     return _translation.gettext(message)
 
 
+def pgettext(context: str, message: str) -> str:
+    """``message`` in ``context`` (``msgctxt`` in the catalogue): the same English word may need
+    a shorter or another translation where it is shown (``key``: the key bar's labels)."""
+    return _translation.pgettext(context, message)
+
+
 def N_(message: str) -> str:
     """Mark ``message`` as a clinician text translated later, where it is shown (returns it as
     it is; tools/compile_catalogue.py collects it)."""
@@ -87,6 +93,7 @@ __all__ = [
     "N_",
     "language",
     "ngettext",
+    "pgettext",
     "set_language",
     "_",
 ]

@@ -119,12 +119,14 @@ def status(sock: Path) -> dict[str, Any]:
 class Pane:
     """One dashboard in its own tmux server, ``width`` x ``height``."""
 
-    def __init__(self, sock: Path, width: int, height: int, no_color: bool, keep: Path | None) -> None:
+    def __init__(
+        self, sock: Path, width: int, height: int, no_color: bool, keep: Path | None, env: str = ""
+    ) -> None:
         self.server = f"hil-dash-{os.getpid()}-{uuid.uuid4().hex[:6]}"
         self.width, self.height = width, height
         self.keep = keep
         self.shots = 0
-        env = f"{'NO_COLOR=1 ' if no_color else ''}TERM=xterm-256color"
+        env = f"{'NO_COLOR=1 ' if no_color else ''}{env + ' ' if env else ''}TERM=xterm-256color"
         cmd = f"{env} exec {sys.executable} -m hil.cli dashboard --socket '{sock}'"
         self.tm("new-session", "-d", "-s", "dash", "-x", str(width), "-y", str(height), cmd)
         self.tm("set-option", "-t", "dash", "status", "off")

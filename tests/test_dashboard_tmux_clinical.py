@@ -349,3 +349,27 @@ def test_a_new_session_proposes_the_patients_last_exercise(peer: ContractPeer) -
         assert (args["assist_max"], args["assist_min"]) == (pytest.approx(0.6), pytest.approx(0.1))
     finally:
         pane.close()
+
+
+@pytest.mark.multiprocess
+@pytest.mark.slow
+@pytest.mark.timeout(300)
+def test_the_clinician_view_in_the_sites_language(peer: ContractPeer) -> None:
+    peer.kind = "assisted"
+    pane = Pane(peer.path, 80, 24, False, None, env="HIL_LANGUAGE=de")
+    try:
+        text = pane.wait(lambda t: "LINK OK" in t and "Unterstützung 42 %" in t, "the German clinician view")
+        assert not FORBIDDEN.findall(text) and not has_engineering_words(text), text
+        flat = " ".join(text.split())
+        for needle in (
+            "Patient P0042 (linker Arm)",
+            "Schmerz 2/10",
+            "hält den Arm bei 50° Flexion",
+            "ÜBUNG LÄUFT unterstützt",
+            "der Roboter leistete 64 % der Arbeit",
+            "[q] beenden",  # every key, in three lines at 80 columns
+            "[F1/SPACE] E-STOP",
+        ):
+            assert needle in flat, (needle, text)
+    finally:
+        pane.close()

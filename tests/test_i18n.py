@@ -104,3 +104,9 @@ def test_the_clinician_view_and_its_reasons_in_german(german: None) -> None:
     top = format_top_clinical(snap).plain
     assert "(rechter Arm)" in top and "Therapeut/in AW" in top and "Schmerz 3/10" in top
     assert not has_engineering_words(state + top)
+
+
+def test_the_key_bar_has_its_own_short_words(german: None) -> None:
+    # the same English word, shorter where three lines of keys must fit 80 columns
+    assert i18n.pgettext("key", "support") == "Stütze" and i18n._("support") == "Unterstützung"
+    assert i18n.pgettext("key", "E-STOP") == "E-STOP"  # the e-stop key reads the same everywhere

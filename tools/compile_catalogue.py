@@ -34,13 +34,14 @@ SOURCES = (
     "hil/dashboard/widgets.py",
     "hil/service/report.py",
 )
-CONSTANTS = (
+#: (module, name) or (module, name, msgctxt): the constant's texts, in that context if given.
+CONSTANTS: tuple[tuple[str, ...], ...] = (
     ("hil.dashboard.widgets", "STATE_MEANING"),
     ("hil.dashboard.widgets", "ARM_WEIGHT_LABEL"),
     ("hil.dashboard.widgets", "INERTIA_LABEL"),
     ("hil.dashboard.app", "SERVICE_HINT"),
-    ("hil.dashboard.app", "KEYS_SHOWN"),
-    ("hil.dashboard.app", "VIEW_NAMES"),
+    ("hil.dashboard.app", "KEYS_SHOWN", "key"),
+    ("hil.dashboard.app", "VIEW_NAMES", "key"),
     ("hil.clinical", "EXERCISE_KINDS"),
     ("hil.clinical", "ESTIMATE_PHASES"),
     ("hil.clinical", "TECHNICAL"),
@@ -63,7 +64,8 @@ def extract() -> list[str]:
             ):
                 seen.setdefault(node.args[0].value, None)
     sys.path.insert(0, str(REPO))
-    for module, name in CONSTANTS:
+    for module, name, *ctx in CONSTANTS:
+        prefix = f"{ctx[0]}\x04" if ctx else ""  # gettext's context separator
         value = getattr(importlib.import_module(module), name)
         if isinstance(value, dict):
             texts = list(value.values())
@@ -73,7 +75,7 @@ def extract() -> list[str]:
             texts = [value]
         for text in texts:
             if text:
-                seen.setdefault(text, None)
+                seen.setdefault(prefix + text, None)
     return list(seen)
 
 
@@ -87,14 +89,16 @@ def parse_po(path: Path) -> dict[str, str]:
     out: dict[str, str] = {}
     msgid: list[str] | None = None
     msgstr: list[str] | None = None
+    msgctxt: list[str] | None = None
     fuzzy = False
     cur: list[str] | None = None
 
     def flush() -> None:
-        nonlocal msgid, msgstr, fuzzy
+        nonlocal msgid, msgstr, msgctxt, fuzzy
         if msgid is not None and msgstr is not None and not fuzzy:
-            out["".join(msgid)] = "".join(msgstr)
-        msgid, msgstr, fuzzy = None, None, False
+            ctx = "".join(msgctxt) + "\x04" if msgctxt is not None else ""
+            out[ctx + "".join(msgid)] = "".join(msgstr)
+        msgid, msgstr, msgctxt, fuzzy = None, None, None, False
 
     for raw in path.read_text(encoding="utf-8").splitlines():
         line = raw.strip()
@@ -104,8 +108,15 @@ def parse_po(path: Path) -> dict[str, str]:
         elif line.startswith("#") or not line:
             if msgstr is not None:
                 flush()
-        elif line.startswith("msgid "):
+        elif line.startswith("msgctxt "):
             if msgstr is not None:
+                keep = fuzzy
+                flush()
+                fuzzy = keep
+            msgctxt = [_unquote(line[8:])]
+            cur = msgctxt
+        elif line.startswith("msgid "):
+            if msgstr is not None and msgctxt is None:
                 keep = fuzzy
                 flush()
                 fuzzy = keep
@@ -149,7 +160,9 @@ def po_files() -> Iterable[Path]:
 def _po_entry(text: str) -> str:
     import json
 
-    return f'msgid {json.dumps(text, ensure_ascii=False)}\nmsgstr ""\n'
+    ctx, sep, msgid = text.rpartition("\x04")
+    head = f"msgctxt {json.dumps(ctx, ensure_ascii=False)}\n" if sep else ""
+    return f'{head}msgid {json.dumps(msgid, ensure_ascii=False)}\nmsgstr ""\n'
 
 
 def check() -> list[str]:

@@ -93,7 +93,7 @@ from hil.dashboard.widgets import (
     local_time_text,
     num,
 )
-from hil.i18n import N_, _
+from hil.i18n import N_, _, pgettext
 
 log = logging.getLogger(__name__)
 
@@ -656,7 +656,9 @@ class DashboardApp(App[int]):
 
     def _update_keys(self) -> None:
         other = VIEW_NAMES[0] if self.view == "engineer" else VIEW_NAMES[1]
-        self._widgets["keys"].set_keys(tuple((k, _(other if k == "v" else label)) for k, label in KEYS_SHOWN))
+        self._widgets["keys"].set_keys(
+            tuple((k, pgettext("key", other if k == "v" else label)) for k, label in KEYS_SHOWN)
+        )
 
     # ------------------------------------------------------------------ link thread side
     def _on_snapshot_thread(self, snap: Mapping[str, Any]) -> None:
