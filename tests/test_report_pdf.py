@@ -173,6 +173,7 @@ def test_summarize_counts_each_repetition_and_the_yield_events() -> None:
             ("rom_sample", "f4"),
             ("rep_done", "f4"),
             ("support_level", "f4"),
+            ("assist_level", "f4"),
         ],
     )
     rec["t_s"] = t
@@ -182,6 +183,7 @@ def test_summarize_counts_each_repetition_and_the_yield_events() -> None:
     rec["rep_done"] = np.floor(t)
     rec["rep_done"][-1] = 3  # the third finishes on the last sample (rep_done counts finished ones)
     rec["support_level"] = 0.5
+    rec["assist_level"] = np.linspace(0.8, 0.3, n)  # the assistance falls as the patient works
     events = [
         {
             "kind": "session_start",
@@ -198,7 +200,8 @@ def test_summarize_counts_each_repetition_and_the_yield_events() -> None:
             "period_s": 1.0,
             "repetitions": 3,
             "support_level": 0.5,
-            "kind_": "x",
+            "exercise_kind": "assisted",
+            "assist_max": 0.8,
         },
         {
             "type": "event",
@@ -231,3 +234,36 @@ def test_summarize_counts_each_repetition_and_the_yield_events() -> None:
     (row,) = tables["Spasms and obstacles (1)"]
     assert row[1] == "spasm" and row[2] == f"{math.degrees(0.3 + 1.4):.0f}°"
     assert s.last_exercise is not None and s.last_exercise["repetitions"] == 3
+    # the next session proposes it as set_exercise takes it: its kind and its assistance
+    assert s.last_exercise["kind"] == "assisted" and s.last_exercise["assist_max"] == 0.8
+    (ex,) = s.exercises
+    assert (
+        ex.kind == "assisted"
+        and ex.assist_start == pytest.approx(0.8)
+        and ex.assist_end == pytest.approx(0.3)
+    )
+    (ex_row,) = tables["Exercises"]
+    assert ex_row[1] == "assisted" and ex_row[-1] == "80 % → 30 %"
+
+
+def test_the_exercise_start_event_records_its_kind_and_set_up() -> None:
+    from types import SimpleNamespace
+
+    from hil.service.report import exercise_event
+
+    traj = SimpleNamespace(
+        kind="passive_rom",
+        amplitude_rad=0.4,
+        period_s=2.0,
+        centre_rad=0.3,
+        repetitions=5,
+        rom_min_rad=-0.1,
+        rom_max_rad=0.7,
+    )
+    ev = exercise_event(1.0, traj, 0.6, "P0042")
+    assert ev["kind"] == "exercise_start" and ev["exercise_kind"] == "passive"
+    ev = exercise_event(
+        1.0, traj, 0.6, "P0042", {"exercise_kind": "resistive", "resist_damping_nms_per_rad": 5.0}
+    )
+    assert ev["exercise_kind"] == "resistive" and ev["resist_damping_nms_per_rad"] == 5.0
+    assert "assist_max" not in ev

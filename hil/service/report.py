@@ -94,7 +94,25 @@ REPORT_TIMEOUT_S = 10.0
 # ------------------------------------------------------------------------------------------------
 
 
-def exercise_event(t_s: float, traj: Any, support_level: float, patient_id: str | None) -> dict[str, Any]:
+#: The exercise set-up an ``exercise_start`` event may carry beyond the trajectory (the
+#: exercise contract's ``set_exercise`` arguments, SI): the report shows them and the patient's
+#: next session proposes them.
+EXERCISE_SETUP_KEYS = (
+    "assist_max",
+    "assist_min",
+    "resist_damping_nms_per_rad",
+    "resist_stiffness_nm_per_rad",
+    "interaction_limit_nm",
+)
+
+
+def exercise_event(
+    t_s: float,
+    traj: Any,
+    support_level: float,
+    patient_id: str | None,
+    setup: Mapping[str, Any] | None = None,
+) -> dict[str, Any]:
     """The ``exercise_start`` session event: the exercise's parameters (SI) as it starts.
 
     Args:
@@ -102,8 +120,15 @@ def exercise_event(t_s: float, traj: Any, support_level: float, patient_id: str 
         traj: The :class:`~hil.core.controller.PassiveRomTrajectory` being started.
         support_level: The clinician's support level, 0..1.
         patient_id: The open session's patient, or None.
+        setup: The exercise's kind (``exercise_kind``: passive, active, assisted, resistive,
+            identification) and its :data:`EXERCISE_SETUP_KEYS`, where the service has them;
+            without a kind, the trajectory's own (``passive_rom`` is passive).
     """
+    extra = {k: setup[k] for k in EXERCISE_SETUP_KEYS if setup and setup.get(k) is not None}
+    kind = str((setup or {}).get("exercise_kind") or getattr(traj, "kind", "passive"))
     return {
+        **extra,
+        "exercise_kind": KIND_ALIASES.get(kind, kind),
         "kind": "exercise_start",
         "t_s": t_s,
         "amplitude_rad": traj.amplitude_rad,
@@ -520,6 +545,10 @@ class ExerciseSummary:
     rom_max_deg: float | None
     rom_samples: int
     kind: str = "passive"
+    #: The assisted exercise's adapted assistance (0..1) at its start and its end (the session
+    #: file's ``assist_level`` column; None without it or outside assisted exercise).
+    assist_start: float | None = None
+    assist_end: float | None = None
 
     @property
     def rom_range_deg(self) -> float | None:
@@ -628,6 +657,7 @@ def summarize(ps: PatientSession) -> SessionSummary:
     theta = r["theta_rad"] if n else np.zeros(0)
     rom_flag = (r["rom_sample"] > 0.5) if n and "rom_sample" in names else None
     rep_col = r["rep_done"] if n and "rep_done" in names else None
+    assist_col = r["assist_level"] if n and "assist_level" in names else None
     ev_ex = [ev for ev in ps.events if ev.get("kind") == "exercise_start"]
     starts = [int(ev.get("record_index", 0)) for ev in ev_ex]
     base = (
@@ -650,6 +680,12 @@ def summarize(ps: PatientSession) -> SessionSummary:
                 seg = theta[a:b][m]
                 lo, hi = math.degrees(float(seg.min())), math.degrees(float(seg.max()))
         reps = int(rep_col[a:b].max()) if rep_col is not None and b > a else 0
+        a_start = a_end = None
+        if assist_col is not None and b > a:
+            seg_a = assist_col[a:b]
+            fin = seg_a[np.isfinite(seg_a)]
+            if fin.size:
+                a_start, a_end = float(fin[0]), float(fin[-1])
         if rom_flag is not None and rep_col is not None and b > a:
             m = rom_flag[a:b]
             rc = rep_col[a:b]
@@ -675,7 +711,11 @@ def summarize(ps: PatientSession) -> SessionSummary:
                 lo,
                 hi,
                 count,
-                KIND_ALIASES.get(str(ev.get("kind") or "passive"), str(ev.get("kind") or "passive")),
+                KIND_ALIASES.get(
+                    str(ev.get("exercise_kind") or "passive"), str(ev.get("exercise_kind") or "passive")
+                ),
+                a_start,
+                a_end,
             )
         )
     los = [e.rom_min_deg for e in exercises if e.rom_min_deg is not None]
@@ -748,25 +788,14 @@ def summarize(ps: PatientSession) -> SessionSummary:
     zero = _fin((robot_cfg or {}).get("anatomical_zero_rad")) if isinstance(robot_cfg, Mapping) else None
     last_ex: dict[str, Any] | None = None
     if ev_ex:
+        last = ev_ex[-1]
+        keys = ("amplitude_rad", "period_s", "centre_rad", "repetitions", "rom_min_rad", "rom_max_rad")
         last_ex = {
-            k: ev_ex[-1][k]
-            for k in (
-                "kind",
-                "amplitude_rad",
-                "period_s",
-                "centre_rad",
-                "repetitions",
-                "rom_min_rad",
-                "rom_max_rad",
-                "support_level",
-                "assist_max",
-                "assist_min",
-                "resist_damping_nms_per_rad",
-                "resist_stiffness_nm_per_rad",
-                "interaction_limit_nm",
-            )
-            if k in ev_ex[-1] and ev_ex[-1][k] is not None
+            k: last[k] for k in (*keys, "support_level", *EXERCISE_SETUP_KEYS) if last.get(k) is not None
         }
+        # as set_exercise takes it: the kind under "kind" (the event's own "kind" is its type)
+        kind = str(last.get("exercise_kind") or "passive")
+        last_ex["kind"] = KIND_ALIASES.get(kind, kind)
     wake = r["wake_us"] if n and "wake_us" in names else None
     return SessionSummary(
         patient_id=ps.patient_id or "none (no session)",
@@ -916,6 +945,9 @@ def report_tables(s: SessionSummary, progress: Sequence[Any] = ()) -> list[Table
             f"{e.repetitions_done} / {e.repetitions_planned}",
             _flex_range(s, e.rom_min_deg, e.rom_max_deg),
             f"{e.support_pct:.0f} %",
+            "-"
+            if e.assist_start is None or e.assist_end is None
+            else f"{100 * e.assist_start:.0f} % → {100 * e.assist_end:.0f} %",
         ]
         for e in s.exercises
     ]
@@ -1017,6 +1049,7 @@ def report_tables(s: SessionSummary, progress: Sequence[Any] = ()) -> list[Table
                 _("repetitions done / planned"),
                 _("range achieved (flexion)"),
                 _("support"),
+                _("assistance (start → end)"),
             ],
             ex_rows,
         ),
