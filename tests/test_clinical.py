@@ -8,6 +8,7 @@ from __future__ import annotations
 import datetime as dt
 import math
 import time
+from pathlib import Path
 
 import pytest
 
@@ -204,3 +205,30 @@ def test_the_yield_reason_of_the_exercise_contract_is_plain() -> None:
         assert plain.startswith("The patient pushed harder than the set limit")
     else:  # before that branch is merged: the unknown technical text is not shown to a clinician
         assert plain == TECHNICAL
+
+
+def test_the_report_opens_with_the_desktops_viewer_only_where_there_is_one(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import os
+    import stat
+
+    from hil.dashboard.app import open_document
+
+    report = tmp_path / "report.pdf"
+    report.write_bytes(b"%PDF-1.7\n")
+    opened = tmp_path / "opened.txt"
+    opener = tmp_path / "bin" / "xdg-open"  # stands in for the desktop's: records what it was given
+    opener.parent.mkdir()
+    opener.write_text(f'#!/bin/sh\necho "$1" > {opened}\n')
+    opener.chmod(opener.stat().st_mode | stat.S_IXUSR)
+    monkeypatch.setenv("PATH", f"{opener.parent}{os.pathsep}{os.environ.get('PATH', '')}")
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    assert open_document(report) is False and not opened.exists()  # no desktop: only the path is shown
+    monkeypatch.setenv("DISPLAY", ":0")
+    assert open_document(report) is True
+    deadline = time.monotonic() + 10
+    while time.monotonic() < deadline and not opened.exists():
+        time.sleep(0.05)
+    assert opened.read_text().strip() == str(report)

@@ -119,6 +119,7 @@ class ContractPeer:
         self.commands: list[dict[str, Any]] = []
         self.kind = "passive"
         self.last_exercise: dict[str, Any] | None = None
+        self.report = path.parent / "reports" / "P0042" / "report.pdf"
         self.started_at = (dt.datetime.now(dt.UTC) - dt.timedelta(minutes=3)).isoformat()
         self._stop = threading.Event()
         self._srv = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
@@ -161,6 +162,15 @@ class ContractPeer:
                         if msg.get("cmd") == "set_exercise" and "kind" in msg.get("args", {}):
                             self.kind = msg["args"]["kind"]
                         conn.sendall(protocol.encode_message(protocol.reply_message(msg["id"], True, "")))
+                        if msg.get("cmd") == "end_session":  # the service's report, announced
+                            ev = protocol.event_message(
+                                "report",
+                                ok=True,
+                                patient_id="P0042",
+                                html=str(self.report),
+                                pdf=str(self.report),
+                            )
+                            conn.sendall(protocol.encode_message(ev))
                 except TimeoutError:
                     pass
                 except OSError:
@@ -371,5 +381,25 @@ def test_the_clinician_view_in_the_sites_language(peer: ContractPeer) -> None:
             "[F1/SPACE] E-STOP",
         ):
             assert needle in flat, (needle, text)
+    finally:
+        pane.close()
+
+
+@pytest.mark.multiprocess
+@pytest.mark.slow
+@pytest.mark.timeout(300)
+def test_the_report_key_shows_the_report_the_service_announced(peer: ContractPeer) -> None:
+    pane = Pane(peer.path, 80, 24, False, None)
+    try:
+        pane.wait(lambda t: "LINK OK" in t and "PATIENT" in t, "the contract snapshot")
+        pane.keys("w")  # nothing announced yet: says how to get one
+        pane.wait(lambda t: "No report yet: end the session ([m])" in " ".join(t.split()), "no report yet")
+        pane.keys("m")
+        pane.wait(lambda t: "still RUNNING" in t, "the end-session question")  # the peer's exercise runs
+        pane.keys("y")
+        pane.wait(lambda t: "REPORT ready for P0042: [w] opens or prints it" in " ".join(t.split()), "ready")
+        pane.keys("w")
+        # no desktop in the test's terminal: the path is shown, nothing is opened
+        pane.wait(lambda t: str(peer.report) in "".join(t.split()), "the report's path")
     finally:
         pane.close()
