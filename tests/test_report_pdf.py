@@ -170,6 +170,7 @@ def test_summarize_counts_each_repetition_and_the_yield_events() -> None:
         dtype=[
             ("t_s", "f8"),
             ("theta_rad", "f4"),
+            ("theta_ref_rad", "f4"),
             ("rom_sample", "f4"),
             ("rep_done", "f4"),
             ("support_level", "f4"),
@@ -244,6 +245,10 @@ def test_summarize_counts_each_repetition_and_the_yield_events() -> None:
     )
     (ex_row,) = tables["Exercises"]
     assert ex_row[1] == "assisted" and ex_row[-1] == "80 % → 30 %"
+    from hil.service.report import make_figures
+
+    captions = [c for c, _fig in make_figures(ps, s, [])]
+    assert any("assistance over the session" in c for c in captions), captions
 
 
 def test_the_exercise_start_event_records_its_kind_and_set_up() -> None:

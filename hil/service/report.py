@@ -1150,10 +1150,10 @@ def make_figures(
                 )
         ax.plot([], [], color="C2", label=_("range of motion achieved"))
         ax.set_ylabel(_("elbow flexion [°]"))
-        ax.set_xlabel("time since the session started [s]")
+        ax.set_xlabel(_("time since the session started [s]"))
         ax.legend(loc="upper right", fontsize="small")
         ax.grid(True, alpha=0.3)
-        ax.set_title("Elbow angle and target")
+        ax.set_title(_("Elbow flexion and target"))
         out.append(
             (
                 _(
@@ -1180,14 +1180,23 @@ def make_figures(
             ax_s.grid(True, alpha=0.3)
             ax_g.set_title("Estimates (±1 sd band) and the gravity support applied")
             out.append((f"{ENGINEERING_APPENDIX}: estimates over the session and the gravity support", fig))
+        if "assist_level" in (r.dtype.names or ()) and np.isfinite(r["assist_level"]).any():
+            fig, (ax,) = fig_of(1, 2.4)
+            ax.plot(t, 100.0 * r["assist_level"][sl], color="C3")
+            ax.set_ylabel(_("assistance [%]"))
+            ax.set_xlabel(_("time since the session started [s]"))
+            ax.set_ylim(0, 105)
+            ax.grid(True, alpha=0.3)
+            ax.set_title(_("The robot's assistance over the session (assisted exercise)"))
+            out.append((_("The robot's assistance over the session: it falls as the patient does more"), fig))
         if "rep_done" in (r.dtype.names or ()):
             fig, (ax,) = fig_of(1, 2.4)
             ax.step(t, r["rep_done"][sl], where="post", color="C1")
-            ax.set_ylabel("repetitions")
-            ax.set_xlabel("time since the session started [s]")
+            ax.set_ylabel(_("repetitions"))
+            ax.set_xlabel(_("time since the session started [s]"))
             ax.grid(True, alpha=0.3)
-            ax.set_title("Repetitions of the exercise running")
-            out.append(("Repetitions", fig))
+            ax.set_title(_("Repetitions of the exercise running"))
+            out.append((_("Repetitions"), fig))
     if progress:
         fig, axes = fig_of(3, 5.5)
         x = list(range(1, len(progress) + 1))
