@@ -44,6 +44,9 @@ nav:
       - CAN, drives and the bus budget: lab/can.md
       - Safety: lab/safety.md
       - The dashboard: lab/dashboard.md
+  - Clinician:
+      - Guide: clinician.md
+      - One-page card: clinician-card.md
   - Reference:
       - CLI: reference/cli.md
       - Control protocol: reference/protocol.md

@@ -234,6 +234,12 @@ PLAIN_REASONS: dict[str, Callable[[_Values], str]] = {
     "RECOVERING": lambda v: _("Fault acknowledged; the robot is being switched on again."),
     "RECOVERY_FAILED": lambda v: _chk(_("The robot could not be switched on again.")),
     "RESUME_TIMEOUT": lambda v: _chk(_("The robot still holds the arm in its emergency hold.")),
+    "TICK_EXCEPTION": lambda v: _chk(
+        _("The robot stopped and holds the arm: its control software had an error.")
+    ),
+    "DRIVE_REQUEST_FAILED": lambda v: _chk(
+        _("The robot stopped and holds the arm: the motor controller did not carry out a command.")
+    ),
     "STALE_FEEDBACK": lambda v: _chk(_("The robot stopped: the angle sensor stopped reporting.")),
     "FEEDBACK_LATE": lambda v: _chk(_("The robot stopped: the angle sensor reported late.")),
     "FEEDBACK_LATE_SUSTAINED": lambda v: _chk(_("The robot stopped: the angle sensor kept reporting late.")),

@@ -18,7 +18,7 @@ ROOT = Path(__file__).resolve().parents[1]
 DOCS = ROOT / "docs"
 
 #: Pages other branches write; the README links them before they land (checked once they exist).
-PENDING_PAGES = {"docs/clinician.md", "docs/clinician-card.md"}
+PENDING_PAGES: set[str] = set()  # pages the README may link before they exist (none now)
 
 
 def _gen_docs() -> ModuleType:
