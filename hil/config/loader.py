@@ -225,6 +225,7 @@ from dataclasses import dataclass as _dataclass  # noqa: E402
 from dataclasses import field as _field  # noqa: E402
 
 from hil.core import validate as _v  # noqa: E402
+from hil.core.interaction import DEFAULT_INTERACTION_LIMIT_NM, InteractionParams  # noqa: E402
 
 SERVICE_SECTIONS: tuple[str, ...] = (
     "bus",
@@ -444,8 +445,15 @@ class ExerciseConfig:
         repetitions: Repetitions per exercise.
         pause_ramp_s: Time to slow the exercise to a stop on pause/stop, and back on resume (s).
         autostart: Start the exercise by itself as soon as the drive answers (demo, tests).
-        kind: ``passive_rom`` (the cosine) or ``identification``: a multi-sine within the same range,
-            chosen for the information it gives the inertia estimate (:func:`hil.core.excitation.make_exercise`).
+        kind: ``passive`` (alias ``passive_rom``: the PID on the cosine), ``active``, ``assisted``,
+            ``resistive`` (the patient in the loop, :mod:`hil.core.interaction`; docs/interaction.md)
+            or ``identification``: a multi-sine within the same range, chosen for the information
+            it gives the inertia estimate (:func:`hil.core.excitation.make_exercise`).
+        assist_min, assist_max: ``assisted``: bounds of the adapted assistance (0..1 of the full
+            impedance).
+        resist_damping_nms_per_rad, resist_stiffness_nm_per_rad: ``resistive``: the viscous and
+            spring resistance (0..20 Nm s/rad, 0..50 Nm/rad).
+        interaction_limit_nm: The patient torque above which the robot yields (0.5..15 Nm).
     """
 
     amplitude_rad: float = 0.4
@@ -455,12 +463,29 @@ class ExerciseConfig:
     repetitions: int = 10
     pause_ramp_s: float = 0.5
     autostart: bool = False
-    kind: str = "passive_rom"
+    kind: str = "passive"
+    assist_min: float = 0.0
+    assist_max: float = 1.0
+    resist_damping_nms_per_rad: float = 1.0
+    resist_stiffness_nm_per_rad: float = 0.0
+    interaction_limit_nm: float = DEFAULT_INTERACTION_LIMIT_NM
 
     def __post_init__(self) -> None:
         _v.in_range("exercise.pause_ramp_s", self.pause_ramp_s, 0.01, 10.0, unit="s")
         _bool("exercise.autostart", self.autostart)
         self.trajectory()  # validates with the owner's ranges
+        self.interaction()  # the same
+
+    def interaction(self) -> InteractionParams:
+        """The patient-in-the-loop settings of this section (:class:`hil.core.interaction.InteractionParams`)."""
+        return InteractionParams(
+            kind=self.kind,
+            assist_min=self.assist_min,
+            assist_max=self.assist_max,
+            resist_damping_nms_per_rad=self.resist_damping_nms_per_rad,
+            resist_stiffness_nm_per_rad=self.resist_stiffness_nm_per_rad,
+            interaction_limit_nm=self.interaction_limit_nm,
+        )
 
     @classmethod
     def from_mapping(cls, data: Mapping[str, Any], *, source: str | None = None) -> ExerciseConfig:

@@ -30,6 +30,7 @@ import numpy as np
 
 from hil.core import validate as v
 from hil.core.controller import quintic_smoothstep
+from hil.core.interaction import KIND_ALIASES, KINDS, check_kind
 from hil.errors import ConfigError, NonFiniteError
 
 
@@ -377,22 +378,21 @@ class IdentificationTrajectory:
         }
 
 
-EXERCISE_KINDS = ("passive_rom", "identification")
-"""Exercise kinds (``exercise.kind``, ``set_exercise``'s ``kind``): the passive range-of-motion
-cosine (:class:`hil.core.controller.PassiveRomTrajectory`) or this module's identification multi-sine."""
+EXERCISE_KINDS = (*KINDS, *KIND_ALIASES)
+"""Exercise kinds (``exercise.kind``, ``set_exercise``'s ``kind``; :mod:`hil.core.interaction`):
+``identification`` runs this module's identification multi-sine, every other kind the range-of-motion
+cosine (:class:`hil.core.controller.PassiveRomTrajectory`), which the ``active``, ``assisted`` and
+``resistive`` control laws use as the patient's target."""
 
 
 def check_exercise_kind(value: Any) -> str:
-    """An exercise kind of :data:`EXERCISE_KINDS`.
+    """An exercise kind of :data:`EXERCISE_KINDS`, returned as given (an alias stays an alias).
 
     Raises:
         ConfigError: Anything else (names the allowed kinds).
     """
-    if not isinstance(value, str) or value not in EXERCISE_KINDS:
-        raise ConfigError(
-            f"unknown exercise kind {value!r}", key="exercise.kind", allowed=", ".join(EXERCISE_KINDS)
-        )
-    return value
+    check_kind(value)
+    return str(value)
 
 
 def make_exercise(
@@ -400,7 +400,7 @@ def make_exercise(
 ) -> Any:
     """The exercise's trajectory.
 
-    ``passive_rom``: the cosine of ``amplitude_rad`` about ``centre_rad`` with the amplitude ramp
+    ``passive`` (alias ``passive_rom``), ``active``, ``assisted``, ``resistive``: the cosine of ``amplitude_rad`` about ``centre_rad`` with the amplitude ramp
     ``ramp_s``. ``identification``: the multi-sine designed within the same range
     [centre - amplitude, centre + amplitude] (2.5 rad/s, 10 rad/s^2, 4 harmonics of ``period_s``),
     without an amplitude ramp: it starts and ends at rest on one of its velocity reversals, to which
@@ -409,7 +409,7 @@ def make_exercise(
     Raises:
         ConfigError: Unknown kind, or parameters out of range.
     """
-    kind = check_exercise_kind(kind)
+    kind = check_kind(kind)
     if kind == "identification":
         return IdentificationTrajectory(
             rom_min_rad=centre_rad - amplitude_rad,

@@ -21,6 +21,10 @@ class Reason(enum.Enum):
     ENABLED = "drive enabled; holding {value:.4f} rad"
     EXERCISE_STARTED = "exercise started"
     PAUSED = "exercise paused"
+    INTERACTION_YIELD = (
+        "the robot yielded: patient torque {value:.1f} Nm above the interaction limit {limit:.1f} Nm; "
+        "holding the arm compliantly"
+    )
     EXERCISE_DONE = "exercise finished ({value:.0f} repetitions)"
     EXERCISE_STOPPED = "exercise stopped"
     STOP_REQUESTED = "stop requested"

@@ -69,6 +69,16 @@ CHANNEL_FIELDS: dict[str, tuple[str, ...]] = {
     "/estimates": ("t_s", "est_update", "cos_theta", "tau_rec_nm", "y_nm"),
     "/command": ("t_s", "current_ref_a", "ff_nm", "ff_active", "support_level"),
     "/loop": ("t_s", "tick", "wake_us", "cost_us"),
+    # the patient in the loop (hil.service.telemetry.layout.INTERACTION_FIELDS)
+    "/interaction": (
+        "t_s",
+        "patient_torque_nm",
+        "patient_torque_sigma_nm",
+        "interaction_kind",
+        "assist_level",
+        "estimate_held",
+        "yielded",
+    ),
 }
 ESTIMATE_QUANTITIES = ("j_h_kgm2", "g_h_nm", "var_j_h", "var_g_h")
 
@@ -380,6 +390,8 @@ def _channel_layout(s: Session) -> tuple[dict[str, list[str]], list[str]]:
     }
     taken = {c for cols in CHANNEL_FIELDS.values() for c in cols} | est_cols
     assigned["/state"] += [n for n in names if n not in taken]
+    # a file from before a channel's fields existed has no such channel (not one of t_s alone)
+    assigned = {t: c for t, c in assigned.items() if t == "/state" or c != ["t_s"]}
     return assigned, est
 
 

@@ -59,6 +59,7 @@ from hil.service.tick.commands import MAX_COMMANDS_PER_TICK, control
 from hil.service.tick.drive_state import clock, drive_state
 from hil.service.tick.estimation import estimate, feedforward
 from hil.service.tick.frame import TickFrame
+from hil.service.tick.interaction import InteractionState, patient_torque
 from hil.service.tick.observer import observer, state_filter
 from hil.service.tick.record import STATE_CODES, record
 from hil.service.tick.reference import pid_torque, reference
@@ -74,6 +75,15 @@ HEARTBEAT_PAUSE_PERIODS = 3
 CAN_TRACE_DRAIN_S = 0.3  # time the raw-trace logger gets to read queued frames before it is stopped
 
 S = SupervisorState
+
+#: The ``set_exercise`` arguments of the patient in the loop (hil.core.interaction.InteractionParams).
+INTERACTION_ARGS = (
+    "assist_min",
+    "assist_max",
+    "resist_damping_nms_per_rad",
+    "resist_stiffness_nm_per_rad",
+    "interaction_limit_nm",
+)
 
 _MAX_COMMANDS_PER_TICK = MAX_COMMANDS_PER_TICK
 
@@ -344,6 +354,10 @@ class HilService:
         self.exercise_cfg = cfg.exercise
         self.runner = ExerciseRunner(cfg.exercise.trajectory(), cfg.exercise.pause_ramp_s)
         self._next_traj = cfg.exercise.trajectory()  # the planned exercise (set_exercise changes it)
+        # the patient in the loop: the exercise kind's control law, the patient's torque, yielding
+        self.interaction = InteractionState(
+            cfg.exercise.interaction(), dt_s=dt, g_rec_rad_s=cfg.rtob.g_rec_rad_s, robot=cfg.robot
+        )
         self.lowering = LoweringMove()
         self._rest_rad = cfg.safety.rest_angle_rad
         self._stop_speed = cfg.safety.stop_speed_rad_s
@@ -530,12 +544,12 @@ class HilService:
             log.error("CAN trace logger stop failed: %s", err)
 
     def _open_telemetry(self) -> None:
-        from hil.service.telemetry.layout import RecordLayout, default_fields
+        from hil.service.telemetry.layout import INTERACTION_FIELDS, RecordLayout, default_fields
         from hil.service.telemetry.ring import TelemetryRing
         from hil.service.telemetry.writer import SessionWriter
 
         tcfg = self.cfg.telemetry
-        layout = RecordLayout(default_fields(self.est_names, REPORT_FIELDS))
+        layout = RecordLayout(default_fields(self.est_names, (*REPORT_FIELDS, *INTERACTION_FIELDS)))
         self.ring = TelemetryRing(layout, capacity=tcfg.ring_capacity)
         self._ix = tuple(
             layout.index(n)
@@ -563,6 +577,7 @@ class HilService:
                 "rom_sample",
                 "rep_done",
                 "ddtheta_ref_used_rad_s2",
+                *(f.name for f in INTERACTION_FIELDS),
             )
         )
         self._est_idx = [
@@ -796,6 +811,7 @@ class HilService:
         drive_state(self, fr)  # 1. drive state
         state_filter(self, fr)  # 2. filter and observer
         observer(self, fr)
+        patient_torque(self, fr)  # the patient's torque: holds the estimators, yields
         estimate(self, fr)  # 3. estimators and feed-forward
         feedforward(self, fr)
         supervise(self, fr)  # 4. supervisor: watchdogs and state
@@ -872,6 +888,49 @@ class HilService:
             self.hold_rad = self.sup.hold_rad
         self.sup.clear_request()
 
+    def _on_yield(self, t: float, theta: float) -> None:
+        """A spasm or an obstacle (rare: from the tick): stop the trajectory, hold compliantly.
+
+        The trajectory ends at once (no slowing: the robot must not push on along it), the
+        supervisor goes to HOLDING with the reason, and the tick commands the compliant hold
+        (hil/service/tick/interaction.py) until the patient's torque has relaxed."""
+        ia = self.interaction
+        ia.yielded = True
+        ia.events += 1
+        run = self.runner
+        traj_active = run.active
+        run.active = False
+        run.done = False
+        run.paused = False
+        run.stopping = False
+        self.hold_rad = theta
+        self.pid.reset()
+        det = ia.yield_det
+        if traj_active or self.sup.state is S.EXERCISING:
+            self.sup.exercise_yielded(t, det.event_torque_nm, det.limit_nm)
+
+    def _on_yield_released(self, theta: float) -> None:
+        """The patient's torque relaxed (or the clinician restarts): a stiff hold where the arm is."""
+        ia = self.interaction
+        ia.yielded = False
+        ia.yield_det.rearm()
+        self.hold_rad = theta
+        self.pid.reset()
+
+    def interaction_event(self, k: int) -> dict[str, Any]:
+        """The session/control event of the last yield (off the tick; contract ``last_event``)."""
+        from hil.core.interaction import EVENT_KINDS, event_text
+
+        det = self.interaction.yield_det
+        return {
+            "kind": EVENT_KINDS[det.event_kind],
+            "angle_rad": det.event_angle_rad,
+            "t_s": det.event_t_s,
+            "torque_nm": det.event_torque_nm,
+            "text": event_text(det.event_kind, det.event_angle_rad, det.event_torque_nm, det.limit_nm),
+            "count": k,
+        }
+
     def _plausibility_verdict(self, t: float) -> None:
         """The check at enable ended (rare): tell the supervisor, which refuses or lets go."""
         pl = self.plaus
@@ -909,6 +968,7 @@ class HilService:
                 if frm is S.ENABLING or not math.isfinite(self.hold_rad):
                     self.hold_rad = theta
                 nt = self._next_traj
+                self.interaction.begin(self.interaction.next_params)
                 self.rom_achieved_min_rad = math.inf  # a new exercise: its own range of motion
                 self.rom_achieved_max_rad = -math.inf
                 from hil.core.excitation import (
@@ -993,6 +1053,8 @@ class HilService:
                 return True, "already exercising", None
             if sup.state is S.HOLDING and run.active and run.stopping:
                 return False, "refused: the exercise is still stopping", None
+            if self.interaction.yielded and sup.state is S.HOLDING:
+                self._on_yield_released(self.theta_rad)  # the clinician goes on: a new exercise
             r = sup.request_start(t)
             if r is Reason.REFUSED_MOVING:
                 return self._refuse(r, abs(self.dtheta_rad_s), sup.limits.start_max_velocity_rad_s)
@@ -1014,13 +1076,23 @@ class HilService:
             if sup.state is S.EXERCISING or run.active:
                 return False, "refused: cannot change the exercise while it runs; stop it first", None
             cur = self._next_traj
+            cur_ia = self.interaction.next_params
             params = {
                 "amplitude_rad": args.get("amplitude_rad", cur.amplitude_rad),
                 "period_s": args.get("period_s", cur.period_s),
                 "centre_rad": args.get("centre_rad", cur.centre_rad),
                 "repetitions": args.get("repetitions", cur.repetitions),
-                "kind": args.get("kind", cur.kind),
+                "kind": args.get("kind", cur_ia.kind),
             }
+            from hil.core.interaction import InteractionParams
+
+            try:
+                ia_params = InteractionParams(
+                    kind=params["kind"],
+                    **{k: args.get(k, getattr(cur_ia, k)) for k in INTERACTION_ARGS},
+                )
+            except ConfigError as err:
+                return False, f"refused: {err}", None
             from hil.core.excitation import make_exercise
 
             ramp = min(self.exercise_cfg.ramp_s, 0.5 * params["repetitions"] * params["period_s"])
@@ -1047,9 +1119,11 @@ class HilService:
                     None,
                 )
             self._next_traj = traj
+            self.interaction.next_params = ia_params
             self.current_clamp_a = self._set_current_envelope(
                 params["amplitude_rad"], params["period_s"], params["centre_rad"]
             )
+            params.update({k: getattr(ia_params, k) for k in INTERACTION_ARGS})
             return True, "", {"exercise": params}
         if name == "set_support":
             self.ff.set_support(args["level"])
@@ -1081,7 +1155,10 @@ class HilService:
 
     def _start_session(self, patient_id: str) -> str:
         """Start a session; returns '' or the refusal reason (hil.service.session)."""
-        return start_session(self, patient_id)
+        refusal = start_session(self, patient_id)
+        if not refusal:
+            self.interaction.new_session()
+        return refusal
 
     def _end_session(self) -> dict[str, Any]:
         return end_session(self)
@@ -1101,6 +1178,18 @@ class HilService:
                 log.error("housekeeping: %s", err)
 
     def _drain_events(self) -> None:
+        ia = self.interaction
+        while ia.published < ia.events:
+            ia.published = ia.events  # the last event's details (events are seconds apart)
+            last = self.interaction_event(ia.events)
+            # the contract's last_event fields; its kind (spasm, obstacle) as "event"
+            ev = {"type": "event", **last, "event": last["kind"], "kind": "interaction"}
+            self.events.append(ev)
+            log.warning("interaction: %s", last["text"])
+            if self.control is not None:
+                self.control.publish_event(ev)
+            if self.writer is not None:
+                self.writer.log_event(ev)
         for ev in self.sup.drain_events():
             self.events.append(ev)
             lvl = logging.WARNING if ev["to"] in ("fault", "estop") else logging.INFO
@@ -1178,6 +1267,7 @@ class HilService:
                 "rom_achieved_min_rad": _num(self.rom_achieved_min_rad),
                 "rom_achieved_max_rad": _num(self.rom_achieved_max_rad),
             },
+            "interaction": self._interaction_snapshot(),
             "loop": loop,
             "bus": {
                 "drive_phase": st.phase.value if st else "offline",
@@ -1217,6 +1307,29 @@ class HilService:
                 "verdict": self.plaus.verdict.name if self.plaus.verdict is not None else None,
                 "reversed_direction": sup.reversed,
             },
+        }
+
+    def _interaction_snapshot(self) -> dict[str, Any]:
+        """The snapshot's ``interaction`` mapping (CONTRACT-exercise; docs/interaction.md)."""
+        from hil.core.interaction import ESTIMATE_PHASES, KINDS
+
+        ia = self.interaction
+        obs = ia.observer
+        lo, hi = ia.rom_lo_rad, ia.rom_hi_rad
+        return {
+            "kind": KINDS[ia.kind] if self.runner.active else ia.next_params.kind,
+            "patient_torque_nm": obs.tau_nm,
+            "patient_torque_sigma_nm": obs.sigma_nm,
+            "interaction_limit_nm": ia.yield_det.limit_nm
+            if self.runner.active
+            else ia.next_params.interaction_limit_nm,
+            "assist_level": ia.assist_level,
+            "robot_work_share": ia.robot_work_share,
+            "active_rom_rad": [lo, hi] if hi >= lo else None,
+            "yielded": ia.yielded,
+            "events": ia.events,
+            "last_event": self.interaction_event(ia.events) if ia.events else None,
+            "estimate_phase": ESTIMATE_PHASES[ia.estimate_phase_code],
         }
 
     def summary(self) -> dict[str, Any]:

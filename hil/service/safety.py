@@ -449,6 +449,11 @@ class Supervisor:
             return Reason.REFUSED_LATCHED
         return Reason.REFUSED_STATE
 
+    def exercise_yielded(self, t_s: float, torque_nm: float, limit_nm: float) -> None:
+        """The robot yields to the patient (a spasm or an obstacle): EXERCISING -> HOLDING."""
+        if self.state is S.EXERCISING:
+            self._go(t_s, S.HOLDING, Reason.INTERACTION_YIELD, abs(torque_nm), limit_nm)
+
     def exercise_finished(self, t_s: float, repetitions: float) -> None:
         """The trajectory completed its repetitions: EXERCISING -> HOLDING."""
         if self.state is S.EXERCISING:

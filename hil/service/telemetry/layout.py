@@ -99,6 +99,18 @@ FLOAT32_FIELDS = frozenset(
 )
 
 
+#: The patient in the loop (hil/service/tick/interaction.py), appended by the service after the
+#: report's fields: float32 (estimates and codes far coarser than its resolution).
+INTERACTION_FIELDS: tuple[Field, ...] = (
+    Field("patient_torque_nm", "Nm", "estimated patient torque (+ = flexion), NaN when unknown", "<f4"),
+    Field("patient_torque_sigma_nm", "Nm", "1-sigma uncertainty of patient_torque_nm", "<f4"),
+    Field("interaction_kind", "1", "exercise kind code (index in hil.core.interaction.KINDS)", "<f4"),
+    Field("assist_level", "1", "assisted: the adapted assistance 0..1; NaN in other kinds", "<f4"),
+    Field("estimate_held", "1", "1 while the estimators are held (the patient active), else 0", "<f4"),
+    Field("yielded", "1", "1 while the robot holds compliantly after a spasm/obstacle", "<f4"),
+)
+
+
 def default_fields(estimator_names: Sequence[str], extra: Sequence[Field] = ()) -> tuple[Field, ...]:
     """DESIGN.md's per-tick record, with four columns per estimator.
 

@@ -28,7 +28,11 @@ def estimate(svc: HilService, fr: TickFrame) -> None:
     state = svc.sup.state
     powered = state is S.HOLDING or state is S.EXERCISING
     est_update = (
-        fr.fresh and powered and (t - svc._enabled_t_s) >= svc._warmup_s and t >= svc._holdoff_until_s
+        fr.fresh
+        and powered
+        and (t - svc._enabled_t_s) >= svc._warmup_s
+        and t >= svc._holdoff_until_s
+        and svc.interaction.learning  # held while the patient is active (hil/service/tick/interaction.py)
     )
     ddtheta = fr.ddtheta_rad_s2
     if svc._reg_ref:

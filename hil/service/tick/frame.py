@@ -38,6 +38,8 @@ class TickFrame:
         hold_like: ENABLING while resuming a hold from the drive's quick stop (torque is commanded).
         ref_rad, dref_rad_s, ddref_rad_s2: The reference of this tick (rad, rad/s, rad/s^2).
         offset_nm: Torque offset after the supervisor's limits (N m).
+        limit_ref_rad: The reference the supervisor's tracking watchdog compares with: ``ref_rad``,
+            or the arm's angle where the exercise does not track (hil/service/tick/interaction.py).
     """
 
     __slots__ = (
@@ -61,6 +63,7 @@ class TickFrame:
         "dref_rad_s",
         "ddref_rad_s2",
         "offset_nm",
+        "limit_ref_rad",
     )
 
     def __init__(self) -> None:
@@ -84,3 +87,4 @@ class TickFrame:
         self.dref_rad_s = 0.0
         self.ddref_rad_s2 = 0.0
         self.offset_nm = 0.0
+        self.limit_ref_rad = 0.0

@@ -65,4 +65,11 @@ def record(svc: HilService, fr: TickFrame) -> None:
     row[ix[20]] = 1.0 if svc._rom_sample else 0.0
     row[ix[21]] = svc.runner.traj.repetitions_done
     row[ix[22]] = svc._ddref_used
+    ia = svc.interaction
+    row[ix[23]] = ia.observer.tau_nm
+    row[ix[24]] = ia.observer.sigma_nm
+    row[ix[25]] = ia.kind
+    row[ix[26]] = ia.assist_level
+    row[ix[27]] = 0.0 if ia.learning else 1.0
+    row[ix[28]] = 1.0 if ia.yielded else 0.0
     ring.commit()

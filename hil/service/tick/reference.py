@@ -17,6 +17,7 @@ from hil.errors import NonFiniteError
 from hil.service.safety import TORQUE_STATES
 from hil.service.safety import SupervisorState as S
 from hil.service.tick.frame import TickFrame
+from hil.service.tick.interaction import exercise_torque
 
 if TYPE_CHECKING:
     from hil.service.hilservice import HilService
@@ -55,6 +56,8 @@ def reference(svc: HilService, fr: TickFrame) -> None:
         )
         fr.dref_rad_s = 0.0
         fr.ddref_rad_s2 = 0.0
+    if svc.interaction.yielded:
+        svc.hold_rad = fr.theta_rad  # the compliant hold follows the arm; a stiff hold starts there
     svc.theta_ref_rad = fr.ref_rad
     svc.dtheta_ref_rad_s = fr.dref_rad_s
     svc._ddref_applied = svc.ddtheta_ref_rad_s2  # computed last tick: acts during this step
@@ -108,7 +111,8 @@ def _exercise(svc: HilService, fr: TickFrame) -> None:
     fr.dref_rad_s = run.dtheta_ref_rad_s
     fr.ddref_rad_s2 = run.ddtheta_ref_rad_s2
     if run.done:
-        svc.hold_rad = ref
+        # where the robot tracked, the end of the trajectory; where the patient moved the arm, the arm
+        svc.hold_rad = fr.theta_rad if svc.interaction.free else ref
         if state is S.EXERCISING:
             svc.sup.exercise_finished(fr.t_s, float(run.traj.repetitions_done))
 
@@ -122,6 +126,7 @@ def pid_torque(svc: HilService, fr: TickFrame) -> None:
     ref = fr.ref_rad
     torque = 0.0
     offset = 0.0
+    fr.limit_ref_rad = ref
     if state._value_ in _TORQUE_VALUES or fr.hold_like:
         if not fr.fresh and svc._have_meas:
             # stale: a bounded hold, no feedback on extrapolated state; gravity at the last
@@ -130,15 +135,23 @@ def pid_torque(svc: HilService, fr: TickFrame) -> None:
             k = 1.0 - fr.fb_age_s / svc._stale_s
             torque = svc._pid_tq_nm * k if k > 0.0 else 0.0
         else:
-            try:
-                a_ref = svc.pid.update(ref, fr.dref_rad_s, theta, fr.dtheta_rad_s, fr.ddref_rad_s2)
-                torque = svc._j_model * a_ref
-            except NonFiniteError:
-                torque = math.nan  # the supervisor turns it into FAULT and a zero command
+            law = exercise_torque(svc, fr)  # the exercise's own control law, or NaN: the PID's
+            if law == law:
+                torque = law
+            else:
+                try:
+                    a_ref = svc.pid.update(ref, fr.dref_rad_s, theta, fr.dtheta_rad_s, fr.ddref_rad_s2)
+                    torque = svc._j_model * a_ref
+                except NonFiniteError:
+                    torque = math.nan  # the supervisor turns it into FAULT and a zero command
             svc._pid_tq_nm = torque
-        offset = svc._g_r * fr.cos_theta + fr.ff_h_nm
+        if svc.interaction.yielded:  # holding compliantly: the arm's whole gravity supported
+            ff = svc.ff
+            offset = (svc._g_r + ff.gain * ff.g_h_used_nm) * fr.cos_theta
+        else:
+            offset = svc._g_r * fr.cos_theta + fr.ff_h_nm
     sup = svc.sup
-    sup.limit(fr.t_s, torque, offset, ref, theta)
+    sup.limit(fr.t_s, torque, offset, fr.limit_ref_rad, theta)
     tq = sup.torque_nm
     off = sup.offset_nm
     svc.torque_nm = tq
