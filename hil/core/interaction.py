@@ -36,8 +36,8 @@ tau_ff_h``, where tau_ff_h is the arm's estimated gravity times the support leve
 mode's resistance is expected) above ``interaction_limit_nm`` for ``confirm_s`` trips the
 :class:`YieldDetector`; the service then stops the trajectory and holds compliantly
 (:func:`compliant_hold_torque_nm`: friction compensation, damping, walls; gravity support stays).
-The event is a *spasm*, or an *obstacle* when the arm moved at least ``obstacle_travel_rad`` into
-the rising torque (resistance that grows with the angle, as a wall's does).
+The event is an *obstacle* when the torque vanished within ``classify_s`` once the robot stopped
+pushing (a wall resists only while pushed), else a *spasm* (the patient's own torque persists).
 """
 
 from __future__ import annotations
@@ -61,7 +61,7 @@ ESTIMATE_PHASES = ("passive identification", "learning (patient passive)", "held
 
 EVENT_KINDS = ("spasm", "obstacle")
 
-DEFAULT_INTERACTION_LIMIT_NM = 3.0
+DEFAULT_INTERACTION_LIMIT_NM = 3.5
 """Default patient-torque limit (docs/interaction.md gives the reasoning)."""
 
 
@@ -147,7 +147,12 @@ class InteractionTuning:
         assist_gain_per_rad_s: gamma of ``da/dt = gamma |e|_lp - lambda a`` (1/(rad s)).
         assist_forgetting_per_s: lambda (1/s): the assistance's memory is 1/lambda.
         assist_error_lowpass_s: Time constant of |e|_lp (s).
-        yield_damping_nms_per_rad: Damping of the compliant hold.
+        yield_damping_nms_per_rad: Damping of the compliant hold: no stiffness, so the arm goes
+            where the patient takes it, at 0.5 rad/s under a 4 Nm spasm (the arm does not hit the
+            range's end at speed: an impact is what would hurt).
+        yield_stop_s: The damping acts on the velocity relative to the arm's velocity at the
+            yield, slewed to zero over this (s): braking a moving arm at once would itself push
+            on the patient (8 Nm s/rad x 1.26 rad/s = 10 Nm).
         activity_threshold_nm, activity_k_sigma: Voluntary activity: |tau_p| above
             max(threshold, k sigma).
         activity_onset_s, activity_hangover_s: It must last this long to count; it counts on this
@@ -156,7 +161,10 @@ class InteractionTuning:
         yield_confirm_s: The unexplained torque must stay above the limit this long to trip.
         yield_release_s: Below half the limit this long: the compliant hold ends (the robot holds
             where the arm is).
-        obstacle_travel_rad: See the module docstring.
+        yield_wall_inset_rad: The compliant hold's walls: the safety range of motion inset by this
+            (rad): a spasm may take the arm beyond the exercise's range, never to the supervisor's.
+        classify_s: After a trip, the torque gone below half the limit within this (s) while the
+            robot held compliantly was an obstacle (it pushed back only while pushed); else a spasm.
     """
 
     friction_comp_fraction: float = 0.9
@@ -170,15 +178,17 @@ class InteractionTuning:
     assist_gain_per_rad_s: float = 4.0
     assist_forgetting_per_s: float = 0.15
     assist_error_lowpass_s: float = 0.2
-    yield_damping_nms_per_rad: float = 0.5
+    yield_damping_nms_per_rad: float = 8.0
+    yield_stop_s: float = 0.25
+    yield_wall_inset_rad: float = 0.05
+    classify_s: float = 0.25
     activity_threshold_nm: float = 0.3
     activity_k_sigma: float = 3.0
     activity_onset_s: float = 0.02
     activity_hangover_s: float = 0.5
     sigma_floor_nm: float = 0.1
-    yield_confirm_s: float = 0.01
+    yield_confirm_s: float = 0.004
     yield_release_s: float = 1.0
-    obstacle_travel_rad: float = 0.02
 
 
 # -- control laws (pure functions) ---------------------------------------------------------------
@@ -241,11 +251,18 @@ def compliant_hold_torque_nm(
     b_nms_per_rad: float,
     f_s_nm: float,
     tune: InteractionTuning,
+    v_ref_rad_s: float = 0.0,
 ) -> float:
-    """The robot yielding: no stiffness, a light damping, friction cancelled, walls at [lo, hi]."""
+    """The robot yielding: no stiffness, friction cancelled, walls at [lo, hi], and a damping on
+    the speed outside the band between 0 and ``v_ref`` (the arm's velocity at the yield, slewing
+    to 0): it brakes, never pushes."""
+    lo_v = v_ref_rad_s if v_ref_rad_s < 0.0 else 0.0
+    hi_v = v_ref_rad_s if v_ref_rad_s > 0.0 else 0.0
+    w = dtheta_rad_s
+    excess = w - hi_v if w > hi_v else (w - lo_v if w < lo_v else 0.0)
     return (
         friction_comp_nm(dtheta_rad_s, b_nms_per_rad, f_s_nm, tune)
-        - tune.yield_damping_nms_per_rad * dtheta_rad_s
+        - tune.yield_damping_nms_per_rad * excess
         + wall_torque_nm(theta_rad, dtheta_rad_s, lo_rad, hi_rad, tune)
         + speed_brake_nm(dtheta_rad_s, tune)
     )
@@ -427,7 +444,8 @@ class YieldDetector:
     Attributes:
         limit_nm: The interaction limit (Nm).
         tripped: The limit was crossed (latched until :meth:`rearm`).
-        event_kind: 0 spasm, 1 obstacle (:data:`EVENT_KINDS`).
+        event_kind: 0 spasm, 1 obstacle (:data:`EVENT_KINDS`), once ``classified``.
+        classified: The tripped event's kind is known (``classify_s`` after the trip at most).
         event_t_s, event_angle_rad, event_torque_nm: When, where, and the torque at the trip.
         released: While tripped, the torque has stayed below half the limit for ``yield_release_s``.
     """
@@ -442,10 +460,10 @@ class YieldDetector:
         "event_t_s",
         "event_angle_rad",
         "event_torque_nm",
+        "classified",
         "_above_s",
         "_below_s",
-        "_half",
-        "_half_theta",
+        "_since_s",
     )
 
     def __init__(self, tune: InteractionTuning, dt_s: float, limit_nm: float) -> None:
@@ -462,10 +480,10 @@ class YieldDetector:
         """Watch again (after the compliant hold ended, or a new exercise)."""
         self.tripped = False
         self.released = False
+        self.classified = False
         self._above_s = 0.0
         self._below_s = 0.0
-        self._half = False
-        self._half_theta = 0.0
+        self._since_s = 0.0
 
     @realtime
     def update(self, t_s: float, residual_nm: float, theta_rad: float) -> bool:
@@ -473,6 +491,14 @@ class YieldDetector:
         lim = self.limit_nm
         a = abs(residual_nm)
         if self.tripped:
+            if not self.classified:
+                self._since_s += self.dt_s
+                if a < 0.5 * lim:
+                    self.event_kind = 1
+                    self.classified = True
+                elif self._since_s >= self.tune.classify_s:
+                    self.event_kind = 0
+                    self.classified = True
             if a < 0.5 * lim:
                 self._below_s += self.dt_s
                 if self._below_s >= self.tune.yield_release_s:
@@ -481,20 +507,12 @@ class YieldDetector:
                 self._below_s = 0.0
                 self.released = False
             return False
-        if not a >= 0.5 * lim:  # NaN too
-            self._half = False
-            self._above_s = 0.0
-            return False
-        if not self._half:
-            self._half = True
-            self._half_theta = theta_rad
         if a > lim:
             self._above_s += self.dt_s
             if self._above_s >= self.tune.yield_confirm_s:
-                travel = theta_rad - self._half_theta
-                # resistance grew while the arm moved into it (the torque opposes the travel)
-                into = travel * residual_nm < 0.0 and abs(travel) >= self.tune.obstacle_travel_rad
-                self.event_kind = 1 if into else 0
+                self.event_kind = 0
+                self.classified = False
+                self._since_s = 0.0
                 self.event_t_s = t_s
                 self.event_angle_rad = theta_rad
                 self.event_torque_nm = residual_nm
@@ -504,6 +522,13 @@ class YieldDetector:
         else:
             self._above_s = 0.0
         return False
+
+
+@realtime
+def yield_velocity_ref(v0_rad_s: float, since_s: float, tune: InteractionTuning) -> float:
+    """The compliant hold's velocity reference: ``v0 (1 - t / yield_stop_s)``, then 0."""
+    k = 1.0 - since_s / tune.yield_stop_s
+    return v0_rad_s * k if k > 0.0 else 0.0
 
 
 def event_text(kind: int, angle_rad: float, torque_nm: float, limit_nm: float) -> str:
@@ -548,4 +573,5 @@ __all__ = [
     "resistive_torque_nm",
     "speed_brake_nm",
     "wall_torque_nm",
+    "yield_velocity_ref",
 ]

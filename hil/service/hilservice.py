@@ -897,6 +897,8 @@ class HilService:
         ia = self.interaction
         ia.yielded = True
         ia.events += 1
+        ia.yield_t_s = t
+        ia.yield_v0_rad_s = self.dtheta_rad_s
         run = self.runner
         traj_active = run.active
         run.active = False
@@ -1179,7 +1181,7 @@ class HilService:
 
     def _drain_events(self) -> None:
         ia = self.interaction
-        while ia.published < ia.events:
+        while ia.published < ia.events and ia.yield_det.classified:
             ia.published = ia.events  # the last event's details (events are seconds apart)
             last = self.interaction_event(ia.events)
             # the contract's last_event fields; its kind (spasm, obstacle) as "event"
@@ -1328,7 +1330,10 @@ class HilService:
             "active_rom_rad": [lo, hi] if hi >= lo else None,
             "yielded": ia.yielded,
             "events": ia.events,
-            "last_event": self.interaction_event(ia.events) if ia.events else None,
+            # once its kind is known (at most classify_s after the trip)
+            "last_event": self.interaction_event(ia.events)
+            if ia.events and (ia.yield_det.classified or not ia.yield_det.tripped)
+            else None,
             "estimate_phase": ESTIMATE_PHASES[ia.estimate_phase_code],
         }
 

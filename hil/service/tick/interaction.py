@@ -74,6 +74,8 @@ class InteractionState:
         "b_nms_per_rad",
         "f_s_nm",
         "dt_s",
+        "yield_t_s",
+        "yield_v0_rad_s",
     )
 
     def __init__(self, params: ix.InteractionParams, *, dt_s: float, g_rec_rad_s: float, robot: Any) -> None:
@@ -97,6 +99,8 @@ class InteractionState:
         self.residual_nm = math.nan
         self.expected_nm = 0.0
         self.assist_level = math.nan
+        self.yield_t_s = 0.0
+        self.yield_v0_rad_s = 0.0
         self.new_session()
 
     def new_session(self) -> None:
@@ -220,11 +224,23 @@ def exercise_torque(svc: HilService, fr: TickFrame) -> float:
     fr.limit_ref_rad = fr.ref_rad
     ia.expected_nm = 0.0
     run = svc.runner
+    if ia.kind != ix.PASSIVE and ia.kind != ix.IDENTIFICATION:
+        # where the robot does not carry the whole arm, the patient carries the rest of its weight
+        ia.expected_nm = svc.ff.g_h_used_nm * fr.cos_theta - fr.ff_h_nm
     if ia.yielded:
         fr.limit_ref_rad = theta
-        tr = run.traj
+        lim = svc.sup.limits
+        inset = ia.tune.yield_wall_inset_rad
+        vr = ix.yield_velocity_ref(ia.yield_v0_rad_s, fr.t_s - ia.yield_t_s, ia.tune)
         return ix.compliant_hold_torque_nm(
-            theta, w, tr.rom_min_rad, tr.rom_max_rad, ia.b_nms_per_rad, ia.f_s_nm, ia.tune
+            theta,
+            w,
+            lim.rom_min_rad + inset,
+            lim.rom_max_rad - inset,
+            ia.b_nms_per_rad,
+            ia.f_s_nm,
+            ia.tune,
+            vr,
         )
     if not run.active or not (state is S.EXERCISING or state is S.HOLDING or state is S.STOPPING):
         ia.assist_level = math.nan if ia.kind != ix.ASSISTED else ia.adapter.level
@@ -246,7 +262,7 @@ def exercise_torque(svc: HilService, fr: TickFrame) -> float:
             r = ix.resistive_torque_nm(
                 theta, w, traj.centre_rad, p.resist_stiffness_nm_per_rad, p.resist_damping_nms_per_rad
             )
-            ia.expected_nm = -r  # the patient pushes against the resistance: expected, not a spasm
+            ia.expected_nm -= r  # the patient pushes against the resistance: expected, not a spasm
             tq += r
         ia.assist_level = math.nan
         return tq
