@@ -915,6 +915,9 @@ class HilService:
         """The patient's torque relaxed (or the clinician restarts): a stiff hold where the arm is."""
         ia = self.interaction
         ia.yielded = False
+        if ia.events > ia.ready:  # ended before its kind was known: the patient's torque persisted
+            ia.yield_det.classified = True
+            ia.ready = ia.events
         ia.yield_det.rearm()
         self.hold_rad = theta
         self.pid.reset()
@@ -1181,9 +1184,9 @@ class HilService:
 
     def _drain_events(self) -> None:
         ia = self.interaction
-        while ia.published < ia.events and ia.yield_det.classified:
-            ia.published = ia.events  # the last event's details (events are seconds apart)
-            last = self.interaction_event(ia.events)
+        while ia.published < ia.ready:
+            ia.published = ia.ready  # the last event's details (events are seconds apart)
+            last = self.interaction_event(ia.ready)
             # the contract's last_event fields; its kind (spasm, obstacle) as "event"
             ev = {"type": "event", **last, "event": last["kind"], "kind": "interaction"}
             self.events.append(ev)
@@ -1331,9 +1334,7 @@ class HilService:
             "yielded": ia.yielded,
             "events": ia.events,
             # once its kind is known (at most classify_s after the trip)
-            "last_event": self.interaction_event(ia.events)
-            if ia.events and (ia.yield_det.classified or not ia.yield_det.tripped)
-            else None,
+            "last_event": self.interaction_event(ia.ready) if ia.ready else None,
             "estimate_phase": ESTIMATE_PHASES[ia.estimate_phase_code],
         }
 

@@ -39,7 +39,8 @@ class InteractionState:
         learning: The estimators may learn this tick (a passive kind, the patient passive).
         estimate_phase_code: Index into :data:`hil.core.interaction.ESTIMATE_PHASES`.
         yielded: The robot holds compliantly after a spasm/obstacle.
-        events: Spasm/obstacle events this session; ``published`` of them went out as events.
+        events: Spasm/obstacle events this session; ``ready`` of them have their kind known,
+            ``published`` of them went out as session and control events.
         residual_nm: The patient torque the exercise does not explain (Nm).
         expected_nm: The torque the exercise expects of the patient (resistive: the resistance).
         assist_level: The assisted mode's present assistance (NaN in other kinds).
@@ -62,6 +63,7 @@ class InteractionState:
         "yielded",
         "events",
         "published",
+        "ready",
         "residual_nm",
         "expected_nm",
         "assist_level",
@@ -96,6 +98,7 @@ class InteractionState:
         self.yielded = False
         self.events = 0
         self.published = 0
+        self.ready = 0
         self.residual_nm = math.nan
         self.expected_nm = 0.0
         self.assist_level = math.nan
@@ -113,6 +116,7 @@ class InteractionState:
         self.rom_hi_rad = -math.inf
         self.events = 0
         self.published = 0
+        self.ready = 0
 
     def begin(self, params: ix.InteractionParams) -> None:
         """An exercise starts with ``params`` (off the tick: on the transition to EXERCISING)."""
@@ -181,6 +185,8 @@ def patient_torque(svc: HilService, fr: TickFrame) -> None:
             svc._on_yield(fr.t_s, fr.theta_rad)
         elif ia.yielded and ia.yield_det.released:
             svc._on_yield_released(fr.theta_rad)
+        if ia.yielded and ia.yield_det.classified:
+            ia.ready = ia.events  # its kind is known: the event can go out
         w = fr.dtheta_rad_s
         exercising = state is S.EXERCISING and run.on_trajectory
         if exercising:

@@ -1,0 +1,174 @@
+"""The patient in the loop in the real service tick, lockstep against the simulated drive and its
+simulated patient (docs/interaction.md, docs/sim-patient.md).
+
+The rig is tools/bench_interaction.py's (the benchmark's cases are these, measured over seeds):
+every run starts with a passive identification until the estimate is trusted (about 5 s of
+service time, about as long on the wall clock). Everything is judged on the simulated drive's TRUE
+arm and TRUE patient torque.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Any
+
+import pytest
+from rigs import load_tool, service_config
+
+from hil.errors import ConfigError
+from hil.service.hilservice import HilService
+
+bench = load_tool("bench_interaction")
+
+
+# -- set_exercise and the config: the new arguments ---------------------------------------------------
+def _svc(virtual_channel: str, tmp_path: Path, **exercise: Any) -> HilService:
+    return HilService(
+        service_config(virtual_channel, tmp_path, record=False, exercise=exercise), install_signal_handlers=False
+    )
+
+
+def test_set_exercise_new_arguments(virtual_channel: str, tmp_path: Path) -> None:
+    svc = _svc(virtual_channel, tmp_path, autostart=False)
+    assert svc.snapshot()["interaction"]["kind"] == "passive"
+    ok, why, data = svc.execute(
+        "set_exercise",
+        {"kind": "assisted", "assist_min": 0.2, "assist_max": 0.7, "interaction_limit_nm": 4.0},
+    )
+    assert ok, why
+    assert data is not None and data["exercise"]["assist_min"] == 0.2 and data["exercise"]["kind"] == "assisted"
+    snap = svc.snapshot()["interaction"]
+    assert snap["kind"] == "assisted" and snap["interaction_limit_nm"] == 4.0
+    assert snap["estimate_phase"] in ("learning (patient passive)", "held (patient active)")
+    # a subset keeps the rest
+    ok, why, data = svc.execute("set_exercise", {"resist_stiffness_nm_per_rad": 10.0, "kind": "resistive"})
+    assert ok, why
+    assert data is not None and data["exercise"]["assist_max"] == 0.7
+    ok, _, _ = svc.execute("set_exercise", {"kind": "passive_rom"})
+    assert ok and svc.interaction.next_params.kind == "passive"
+
+
+@pytest.mark.parametrize(
+    ("args", "words"),
+    [
+        ({"assist_min": 0.9, "assist_max": 0.5}, "assist_min"),
+        ({"interaction_limit_nm": 30.0}, "interaction_limit_nm"),
+        ({"resist_damping_nms_per_rad": -1.0}, "resist_damping_nms_per_rad"),
+        ({"kind": "isokinetic"}, "exercise.kind"),
+    ],
+)
+def test_set_exercise_refuses_bad_arguments(
+    virtual_channel: str, tmp_path: Path, args: dict[str, Any], words: str
+) -> None:
+    svc = _svc(virtual_channel, tmp_path, autostart=False)
+    before = svc.interaction.next_params
+    ok, why, _ = svc.execute("set_exercise", args)
+    assert not ok and words in why and why.startswith("refused")
+    assert svc.interaction.next_params is before, "nothing changed"
+
+
+def test_protocol_checks_the_new_arguments() -> None:
+    from hil.service.protocol import COMMANDS
+
+    spec = {a.name: a for a in COMMANDS["set_exercise"].args}
+    assert (spec["assist_max"].lo, spec["assist_max"].hi) == (0.0, 1.0)
+    assert (spec["interaction_limit_nm"].lo, spec["interaction_limit_nm"].hi) == (0.5, 15.0)
+    assert (spec["resist_stiffness_nm_per_rad"].lo, spec["resist_stiffness_nm_per_rad"].hi) == (0.0, 50.0)
+    assert (spec["resist_damping_nms_per_rad"].lo, spec["resist_damping_nms_per_rad"].hi) == (0.0, 20.0)
+
+
+def test_config_exercise_keys(virtual_channel: str, tmp_path: Path) -> None:
+    svc = _svc(virtual_channel, tmp_path, kind="resistive", resist_stiffness_nm_per_rad=5.0)
+    assert svc.interaction.params.kind == "resistive"
+    assert svc.interaction.params.resist_stiffness_nm_per_rad == 5.0
+    with pytest.raises(ConfigError, match="exercise.interaction_limit_nm"):
+        service_config(virtual_channel, tmp_path, exercise={"interaction_limit_nm": 0.1})
+
+
+# -- the modes on the true arm ---------------------------------------------------------------------
+def _active_range(tmp_path: Path, support: float, strength: float = 0.2) -> dict[str, Any]:
+    return bench.case_active_rom(tmp_path, 0, strength, support)
+
+
+@pytest.mark.slow
+def test_active_support_lets_a_weak_patient_move_the_arm(tmp_path: Path) -> None:
+    """The paper's claim: with the arm's weight supported a patient at 0.2 of it moves the arm
+    through the range; without, they cannot."""
+    sup = _active_range(tmp_path, 1.0)
+    none = _active_range(tmp_path, 0.0)
+    assert sup["state"] == "exercising" and none["state"] == "exercising"
+    assert sup["rom_fraction"] >= 0.9, sup
+    assert none["rom_fraction"] <= 0.3, none
+
+
+@pytest.mark.slow
+def test_spasm_makes_the_robot_yield(tmp_path: Path) -> None:
+    """A 4 Nm step mid-swing in the passive exercise: yielded within 100 ms of the true torque
+    crossing the limit, no more than the limit + 1 Nm on the patient, no fault, the event in the
+    snapshot and the session's events in plain words."""
+    r = bench.case_disturbance(tmp_path, 0, "spasm_step", True)
+    assert r["detection_delay_s"] is not None and 0.0 <= r["detection_delay_s"] <= 0.1, r
+    assert r["max_torque_on_patient_nm"] <= r["limit_nm"] + 1.0, r
+    assert r["state"] == "holding", r
+    assert r["events"] == 1
+    ev = r["last_event"]
+    assert ev["kind"] == "spasm" and math.isfinite(ev["angle_rad"]) and ev["text"].startswith("Spasm at")
+    (rec,) = r["session_events"]
+    assert rec["kind"] == "interaction" and rec["event"] == "spasm" and rec["angle_rad"] == ev["angle_rad"]
+    assert r["speed_at_end_rad_s"] < 0.1, "no runaway"
+
+
+@pytest.mark.slow
+def test_without_yield_the_robot_pushes_through_a_spasm(tmp_path: Path) -> None:
+    """The same spasm with the limit at its maximum: no event, the exercise pushes on."""
+    r = bench.case_disturbance(tmp_path, 0, "spasm_step", False)
+    assert r["detection_delay_s"] is None and r["events"] == 0 and r["state"] == "exercising"
+
+
+@pytest.mark.slow
+def test_wall_is_an_obstacle(tmp_path: Path) -> None:
+    r = bench.case_disturbance(tmp_path, 0, "wall", True)
+    assert r["detection_delay_s"] is not None and r["detection_delay_s"] <= 0.1
+    assert r["last_event"]["kind"] == "obstacle", r["last_event"]
+    assert r["true_range_rad"][1] < 0.6, "the robot did not push the arm through the wall"
+    assert r["state"] == "holding"
+
+
+@pytest.mark.slow
+def test_estimate_held_while_the_patient_is_active(tmp_path: Path) -> None:
+    r = bench.case_estimate_hold(tmp_path, 0, 0.5)
+    assert r["patient_torque_max_rel_gravity"] >= 0.2
+    assert r["held_fraction"] > 0.9
+    assert r["g_h_moved_rel"] <= 0.01, r
+    assert r["trusted_at_end"]
+
+
+@pytest.mark.slow
+def test_assisted_withdraws_as_the_patient_gets_stronger(tmp_path: Path) -> None:
+    r = bench.case_assisted(tmp_path, 0, True)
+    assert r["assist_fall"] >= 0.5, r["per_repetition"]
+    assert r["max_error_deg"] <= 5.0
+    assert r["state"] == "exercising"
+
+
+@pytest.mark.slow
+def test_snapshot_and_record_columns_while_active(tmp_path: Path) -> None:
+    with bench.Rig(tmp_path, seed=1, patient={"strength": 0.0}) as rig:
+        rig.passive_identification()
+        rig.start(0.5, kind="resistive", resist_stiffness_nm_per_rad=2.0)
+        rig.tick(1500)
+        svc = rig.svc
+        snap = svc.snapshot()["interaction"]
+        assert snap["kind"] == "resistive" and snap["estimate_phase"] == "held (patient active)"
+        assert math.isfinite(snap["patient_torque_nm"]) and snap["patient_torque_sigma_nm"] > 0.0
+        lo, hi = snap["active_rom_rad"]
+        assert hi > lo
+        assert 0.0 <= snap["robot_work_share"] <= 1.0
+        # the estimate against the truth: within a few sigma of the true patient torque
+        assert abs(snap["patient_torque_nm"] - rig.sim.patient_torque_nm) < 0.5
+        row = svc.ring.latest()  # the telemetry record of the last tick
+        assert row is not None
+        assert row["interaction_kind"] == 3.0 and row["estimate_held"] == 1.0 and row["yielded"] == 0.0
+        assert row["patient_torque_nm"] == pytest.approx(snap["patient_torque_nm"], abs=0.2)
+        assert math.isnan(row["assist_level"])
