@@ -58,7 +58,9 @@ def test_params_alias_canonical() -> None:
 
 
 # -- the patient's torque on the plant with the RTOB -------------------------------------------------
-def _observe(tau_ext_nm: float, *, seconds: float = 0.3, t_on: float = 0.1) -> list[tuple[float, float, float]]:
+def _observe(
+    tau_ext_nm: float, *, seconds: float = 0.3, t_on: float = 0.1
+) -> list[tuple[float, float, float]]:
     """The plant held by a PD at 0.3 rad with exact gravity compensation; an external torque from
     ``t_on``. Returns (t, true external, estimate) per tick."""
     plant = ElbowPlant(PAPER_ROBOT, PAPER_PATIENT, theta0_rad=0.3)
@@ -225,7 +227,9 @@ def test_resistive_law_resists() -> None:
 
 
 def test_assist_law_pulls_to_the_reference() -> None:
-    assert ix.assist_torque_nm(0.5, 0.01, 0.0, TUNE) == pytest.approx(0.5 * TUNE.assist_stiffness_nm_per_rad * 0.01)
+    assert ix.assist_torque_nm(0.5, 0.01, 0.0, TUNE) == pytest.approx(
+        0.5 * TUNE.assist_stiffness_nm_per_rad * 0.01
+    )
     assert ix.assist_torque_nm(0.0, 0.1, 1.0, TUNE) == 0.0
 
 

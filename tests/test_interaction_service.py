@@ -25,7 +25,8 @@ bench = load_tool("bench_interaction")
 # -- set_exercise and the config: the new arguments ---------------------------------------------------
 def _svc(virtual_channel: str, tmp_path: Path, **exercise: Any) -> HilService:
     return HilService(
-        service_config(virtual_channel, tmp_path, record=False, exercise=exercise), install_signal_handlers=False
+        service_config(virtual_channel, tmp_path, record=False, exercise=exercise),
+        install_signal_handlers=False,
     )
 
 
@@ -37,7 +38,9 @@ def test_set_exercise_new_arguments(virtual_channel: str, tmp_path: Path) -> Non
         {"kind": "assisted", "assist_min": 0.2, "assist_max": 0.7, "interaction_limit_nm": 4.0},
     )
     assert ok, why
-    assert data is not None and data["exercise"]["assist_min"] == 0.2 and data["exercise"]["kind"] == "assisted"
+    assert (
+        data is not None and data["exercise"]["assist_min"] == 0.2 and data["exercise"]["kind"] == "assisted"
+    )
     snap = svc.snapshot()["interaction"]
     assert snap["kind"] == "assisted" and snap["interaction_limit_nm"] == 4.0
     assert snap["estimate_phase"] in ("learning (patient passive)", "held (patient active)")

@@ -286,7 +286,11 @@ def case_transparency(tmp: Path, seed: int, support: float) -> dict[str, Any]:
         rig.tick(int(8.0 / rig.svc.dt_s), patient)
         pat.set_injected_torque_nm(0.0)
         n = st["n"]
-        return {"residual_rms_nm": math.sqrt(st["sq"] / n) if n else math.nan, "samples": n, "state": rig.state()}
+        return {
+            "residual_rms_nm": math.sqrt(st["sq"] / n) if n else math.nan,
+            "samples": n,
+            "state": rig.state(),
+        }
 
 
 def case_assisted(tmp: Path, seed: int, adaptive: bool) -> dict[str, Any]:
@@ -312,7 +316,9 @@ def case_assisted(tmp: Path, seed: int, adaptive: bool) -> dict[str, Any]:
             lv: list[float] = []
             work: list[float] = []
 
-            def watch(r: Rig) -> None:
+            def watch(
+                r: Rig, errs: list[float] = errs, lv: list[float] = lv, work: list[float] = work
+            ) -> None:
                 errs.append(abs(svc.theta_ref_rad - r.theta))
                 lv.append(svc.interaction.assist_level)
                 work.append(abs(svc.torque_nm))
@@ -330,7 +336,9 @@ def case_assisted(tmp: Path, seed: int, adaptive: bool) -> dict[str, Any]:
         return {
             "assist_first": first["assist_level"],
             "assist_last": last["assist_level"],
-            "assist_fall": 1.0 - last["assist_level"] / first["assist_level"] if first["assist_level"] > 0 else 0.0,
+            "assist_fall": 1.0 - last["assist_level"] / first["assist_level"]
+            if first["assist_level"] > 0
+            else 0.0,
             "robot_torque_fall": 1.0 - last["robot_torque_mean_abs_nm"] / first["robot_torque_mean_abs_nm"],
             "max_error_deg": max(p["max_error_deg"] for p in per_rep),
             "per_repetition": per_rep,
@@ -423,7 +431,9 @@ def case_estimate_hold(tmp: Path, seed: int, strength: float) -> dict[str, Any]:
         fe = svc.ff_estimator
         g0 = fe.g_h_nm
         # the patient's intent a quarter period ahead of the exercise: they push against the robot
-        pat.start_intent(rig.sim.plant.t_s - svc.runner.tau_s + svc.runner._blend_s - 0.25 * EXERCISE["period_s"])
+        pat.start_intent(
+            rig.sim.plant.t_s - svc.runner.tau_s + svc.runner._blend_s - 0.25 * EXERCISE["period_s"]
+        )
         pat.set_strength(strength)
         held = [0, 0]
         gmax = [0.0]
@@ -451,7 +461,13 @@ def _stats(xs: list[float | None]) -> dict[str, Any]:
     v = [x for x in xs if x is not None and math.isfinite(x)]
     if not v:
         return {"n": 0, "missing": len(xs)}
-    return {"mean": statistics.fmean(v), "min": min(v), "max": max(v), "n": len(v), "missing": len(xs) - len(v)}
+    return {
+        "mean": statistics.fmean(v),
+        "min": min(v),
+        "max": max(v),
+        "n": len(v),
+        "missing": len(xs) - len(v),
+    }
 
 
 def run(cases: tuple[str, ...], seeds: int) -> dict[str, Any]:
@@ -476,7 +492,9 @@ def run(cases: tuple[str, ...], seeds: int) -> dict[str, Any]:
             elif case == "transparency":
                 for sup in (1.0, 0.0):
                     rs = [case_transparency(tmp, k, sup) for k in range(seeds)]
-                    res[f"support_{int(sup * 100)}"] = {"residual_rms_nm": _stats([r["residual_rms_nm"] for r in rs])}
+                    res[f"support_{int(sup * 100)}"] = {
+                        "residual_rms_nm": _stats([r["residual_rms_nm"] for r in rs])
+                    }
                 res["target"] = "<= 0.2 Nm RMS with 100 % support"
             elif case == "assisted":
                 for name, adaptive in (("adaptive", True), ("fixed_full_assist", False)):
@@ -500,14 +518,18 @@ def run(cases: tuple[str, ...], seeds: int) -> dict[str, Any]:
                         "detected": sum(r["detection_delay_s"] is not None for r in rs),
                         "example": rs[0],
                     }
-                res["target"] = "detected <= 0.1 s after the true torque crosses the limit; on the patient <= limit + 1 Nm"
+                res["target"] = (
+                    "detected <= 0.1 s after the true torque crosses the limit; on the patient <= limit + 1 Nm"
+                )
             elif case == "estimate_hold":
                 for s in (0.2, 0.5):
                     rs = [case_estimate_hold(tmp, k, s) for k in range(seeds)]
                     res[f"strength_{s}"] = {
                         "g_h_moved_rel": _stats([r["g_h_moved_rel"] for r in rs]),
                         "held_fraction": _stats([r["held_fraction"] for r in rs]),
-                        "patient_torque_max_rel_gravity": _stats([r["patient_torque_max_rel_gravity"] for r in rs]),
+                        "patient_torque_max_rel_gravity": _stats(
+                            [r["patient_torque_max_rel_gravity"] for r in rs]
+                        ),
                     }
                 res["target"] = "the trusted estimate moves <= 1 % while the patient is active >= 20 %"
             else:

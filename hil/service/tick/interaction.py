@@ -150,71 +150,95 @@ def patient_torque(svc: HilService, fr: TickFrame) -> None:
     state = svc.sup.state
     powered = state is S.HOLDING or state is S.EXERCISING
     if fr.fresh and powered:
-        ff = svc.ff
-        fe = svc.ff_estimator
-        if ff.ever_trusted:
-            j_h = ff.j_h_used_kgm2
-            g_h = ff.g_h_used_nm
-        elif fe is not None:
-            j_h = fe.j_h_kgm2
-            g_h = fe.g_h_nm
-        else:
-            j_h = svc._env_patient[0]
-            g_h = svc._env_patient[1]
-        if fe is not None:
-            var_j = fe.var_j_h
-            var_g = fe.var_g_h
-        else:
-            var_j = 0.25 * j_h * j_h
-            var_g = 0.25 * g_h * g_h
-        tau = ia.observer.update(fr.y_nm, fr.theta_rad, fr.dtheta_rad_s, j_h, g_h, var_j, var_g)
-        active = ia.activity.update(tau, ia.observer.sigma_nm)
-        kind = ia.kind
-        passive_kind = kind == ix.PASSIVE or kind == ix.IDENTIFICATION
-        # the estimate is held while the patient is active, once it has been trusted (before,
-        # the residual is measured against the prior and means nothing), and always in the
-        # kinds where the patient is meant to be active
-        held = ia.yielded or (not passive_kind) or (active and ff.ever_trusted)
-        ia.learning = not held
-        ia.estimate_phase_code = 2 if held else (0 if kind == ix.IDENTIFICATION else 1)
-        residual = tau - ia.expected_nm
-        ia.residual_nm = residual
-        run = svc.runner
-        armed = state is S.EXERCISING or (state is S.HOLDING and not svc.plaus.active)
-        if armed and ia.yield_det.update(fr.t_s, residual, fr.theta_rad):
-            svc._on_yield(fr.t_s, fr.theta_rad)
-        elif ia.yielded and ia.yield_det.released:
-            svc._on_yield_released(fr.theta_rad)
-        if ia.yielded and ia.yield_det.classified:
-            ia.ready = ia.events  # its kind is known: the event can go out
-        w = fr.dtheta_rad_s
-        exercising = state is S.EXERCISING and run.on_trajectory
-        if exercising:
-            pr = fr.y_nm * w
-            pp = tau * w
-            dt = ia.dt_s
-            if pr > 0.0:
-                ia.work_robot_j += pr * dt
-            if pp > 0.0:
-                ia.work_patient_j += pp * dt
-            reps = run.traj.repetitions_done
-            if reps != ia.rep_seen:
-                ia.rep_seen = reps
-                tot = ia.work_robot_j + ia.work_patient_j
-                if tot > 0.0:
-                    ia.share_last = ia.work_robot_j / tot
-                ia.work_robot_j = 0.0
-                ia.work_patient_j = 0.0
-            if not passive_kind:
-                th = fr.theta_rad
-                if th < ia.rom_lo_rad:
-                    ia.rom_lo_rad = th
-                if th > ia.rom_hi_rad:
-                    ia.rom_hi_rad = th
+        tau = _estimate(svc, fr)
+        _yield_watch(svc, fr, tau)
+        if state is S.EXERCISING and svc.runner.on_trajectory:
+            _work_and_range(svc, fr, tau)
     elif not powered:
         ia.learning = True
         ia.residual_nm = math.nan
         ia.observer.tau_nm = math.nan
+
+
+@realtime
+def _estimate(svc: HilService, fr: TickFrame) -> float:
+    """tau_p^ from the trusted estimate (else the estimator's present one, else the prior); the
+    activity detector; whether the estimators may learn. Returns tau_p^ (Nm)."""
+    ia = svc.interaction
+    ff = svc.ff
+    fe = svc.ff_estimator
+    if ff.ever_trusted:
+        j_h = ff.j_h_used_kgm2
+        g_h = ff.g_h_used_nm
+    elif fe is not None:
+        j_h = fe.j_h_kgm2
+        g_h = fe.g_h_nm
+    else:
+        j_h = svc._env_patient[0]
+        g_h = svc._env_patient[1]
+    if fe is not None:
+        var_j = fe.var_j_h
+        var_g = fe.var_g_h
+    else:
+        var_j = 0.25 * j_h * j_h
+        var_g = 0.25 * g_h * g_h
+    tau = ia.observer.update(fr.y_nm, fr.theta_rad, fr.dtheta_rad_s, j_h, g_h, var_j, var_g)
+    active = ia.activity.update(tau, ia.observer.sigma_nm)
+    kind = ia.kind
+    passive_kind = kind == ix.PASSIVE or kind == ix.IDENTIFICATION
+    # the estimate is held while the patient is active, once it has been trusted (before, the
+    # residual is measured against the prior and means nothing), and always in the kinds where
+    # the patient is meant to be active
+    held = ia.yielded or (not passive_kind) or (active and ff.ever_trusted)
+    ia.learning = not held
+    ia.estimate_phase_code = 2 if held else (0 if kind == ix.IDENTIFICATION else 1)
+    return tau
+
+
+@realtime
+def _yield_watch(svc: HilService, fr: TickFrame, tau: float) -> None:
+    """The yield detector on the unexplained torque; the yield and its end (cold paths)."""
+    ia = svc.interaction
+    state = svc.sup.state
+    residual = tau - ia.expected_nm
+    ia.residual_nm = residual
+    armed = state is S.EXERCISING or (state is S.HOLDING and not svc.plaus.active)
+    if armed and ia.yield_det.update(fr.t_s, residual, fr.theta_rad):
+        svc._on_yield(fr.t_s, fr.theta_rad)
+    elif ia.yielded and ia.yield_det.released:
+        svc._on_yield_released(fr.theta_rad)
+    if ia.yielded and ia.yield_det.classified:
+        ia.ready = ia.events  # its kind is known: the event can go out
+
+
+@realtime
+def _work_and_range(svc: HilService, fr: TickFrame, tau: float) -> None:
+    """Positive work of the robot (y omega: y is the torque it puts on the forearm) and of the
+    patient per repetition; the range the patient moved in the non-passive kinds."""
+    ia = svc.interaction
+    run = svc.runner
+    w = fr.dtheta_rad_s
+    pr = fr.y_nm * w
+    pp = tau * w
+    dt = ia.dt_s
+    if pr > 0.0:
+        ia.work_robot_j += pr * dt
+    if pp > 0.0:
+        ia.work_patient_j += pp * dt
+    reps = run.traj.repetitions_done
+    if reps != ia.rep_seen:
+        ia.rep_seen = reps
+        tot = ia.work_robot_j + ia.work_patient_j
+        if tot > 0.0:
+            ia.share_last = ia.work_robot_j / tot
+        ia.work_robot_j = 0.0
+        ia.work_patient_j = 0.0
+    if ia.kind != ix.PASSIVE and ia.kind != ix.IDENTIFICATION:
+        th = fr.theta_rad
+        if th < ia.rom_lo_rad:
+            ia.rom_lo_rad = th
+        if th > ia.rom_hi_rad:
+            ia.rom_hi_rad = th
 
 
 @realtime
