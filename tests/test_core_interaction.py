@@ -266,3 +266,23 @@ def test_event_text_is_plain() -> None:
     txt = ix.event_text(0, math.radians(30.0), 4.2, 3.5)
     assert txt.startswith("Spasm at 30° elbow angle") and "4.2 Nm" in txt and "3.5 Nm" in txt
     assert ix.event_text(1, 0.5, -4.0, 3.5).startswith("Obstacle at 29°")
+
+
+def test_dither_frees_a_patient_weaker_than_stiction() -> None:
+    """0.25 Nm (below F_S = 0.30 Nm) on the supported arm at rest: stuck without the dither,
+    moving with it."""
+
+    def run(dither: bool) -> float:
+        plant = ElbowPlant(PAPER_ROBOT, PAPER_PATIENT, theta0_rad=0.3)
+        b, fs = PAPER_ROBOT.b_nms_per_rad, PAPER_ROBOT.f_s_nm
+        for k in range(int(1.0 / DT)):
+            th, w = plant.theta_rad, plant.dtheta_rad_s
+            tq = ix.friction_comp_nm(w, b, fs, TUNE) + (G_R + G_H) * math.cos(th)
+            if dither:
+                tq += ix.dither_nm(k * DT, w, fs, TUNE)
+            plant.step(tq, DT, 0.25)
+        return plant.theta_rad - 0.3
+
+    assert abs(run(False)) < 1e-6
+    assert run(True) > 0.05
+    assert ix.dither_nm(0.0, 1.0, 0.3, TUNE) == 0.0, "only at rest"

@@ -94,6 +94,7 @@ REQUIRED = (
     "hil.core.interaction:assist_torque_nm",
     "hil.core.interaction:compliant_hold_torque_nm",
     "hil.core.interaction:yield_velocity_ref",
+    "hil.core.interaction:dither_nm",
     "hil.service.tick.commands:control",
     "hil.service.tick.commands:control_commands",
     "hil.service.tick.commands:autostart",

@@ -22,7 +22,8 @@ trusted estimate only). Then the measured phase (docs/interaction.md):
   beside it, the same with the assistance held at its maximum (``assist_min = 1``).
 - ``spasm_step``, ``spasm_ramp``, ``wall``: a 4 Nm step mid-swing, a 20 Nm/s ramp to 8 Nm, a wall
   at 0.5 rad (``passive`` exercise): the detection delay after the TRUE patient torque crossed the
-  limit, the largest torque on the patient (``J_H ddtheta - tau_ext``, true) and whether the arm
+  limit, the largest torque on the patient (the torque the robot applies to the forearm,
+  0x5F02:0D, beyond carrying its weight: ``J_H ddtheta - tau_patient``, true) and whether the arm
   stayed in the range; beside each, the same with yielding off (the limit at its 15 Nm maximum).
 - ``estimate_hold``: a passive exercise with the patient active at 0.2 and 0.5 strength after the
   estimate is trusted: how far the trusted estimate (g_h) moved.
@@ -56,6 +57,7 @@ STRENGTHS = (0.1, 0.2, 0.5, 1.0)
 CASES = ("active_rom", "transparency", "assisted", "spasm_step", "spasm_ramp", "wall", "estimate_hold")
 EXERCISE = {"amplitude_rad": 0.4, "period_s": 2.0, "centre_rad": 0.3, "ramp_s": 1.0, "repetitions": 50}
 TRUST_TIMEOUT_S = 30.0
+G_H_TRUE = 2.6736  # the simulated forearm's m_H g r_H (Nm), the paper's patient
 
 
 class Rig:
@@ -85,7 +87,7 @@ class Rig:
         from hil.service.hilservice import HilService
 
         channel = f"bench-ia-{os.getpid()}-{random.getrandbits(40):010x}"
-        pat = {"j_h_kgm2": 0.0325, "g_h_nm": 2.6736, "seed": seed, **(patient or {})}
+        pat = {"j_h_kgm2": 0.0325, "g_h_nm": G_H_TRUE, "seed": seed, **(patient or {})}
         pat.setdefault("intent", {})
         pat["intent"] = {
             "centre_rad": EXERCISE["centre_rad"],
@@ -259,7 +261,7 @@ def case_transparency(tmp: Path, seed: int, support: float) -> dict[str, Any]:
         plant = rig.sim.plant
         c, a = EXERCISE["centre_rad"], EXERCISE["amplitude_rad"]
         lo, hi = c - a + 0.05, c + a - 0.05
-        g_h = 2.6736
+        g_h = G_H_TRUE
         # the tool's patient: a velocity loop to +-0.5 rad/s between lo and hi (turning at each end),
         # with the arm's whole weight supported by the patient when the robot gives no support
         st = {"dir": 1.0, "sq": 0.0, "n": 0, "prev_w": plant.dtheta_rad_s}
@@ -369,7 +371,7 @@ def case_disturbance(tmp: Path, seed: int, kind: str, yield_on: bool) -> dict[st
             "max_speed": 0.0,
             "lo": math.inf,
             "hi": -math.inf,
-            "prev_w": plant.dtheta_rad_s,
+            "max_fore": 0.0,
         }
         if kind == "wall":
             pat.set_wall(0.5, 200.0)
@@ -381,10 +383,12 @@ def case_disturbance(tmp: Path, seed: int, kind: str, yield_on: bool) -> dict[st
             elif kind == "spasm_ramp":
                 pat.set_injected_torque_nm(min(8.0, 20.0 * t) if t < 1.0 else 0.0)
             w = plant.dtheta_rad_s
-            dd = (w - st["prev_w"]) / svc.dt_s
-            st["prev_w"] = w
             tau = r.sim.patient_torque_nm
-            on_patient = abs(rig.j_h * dd - tau)
+            # the torque the robot puts on the forearm (0x5F02:0D) beyond carrying its weight:
+            # J_H ddtheta - tau_patient (a wall acts on the robot's link, not on the forearm)
+            fore = r.sim.robot_on_forearm_nm
+            on_patient = abs(fore - G_H_TRUE * math.cos(plant.theta_rad))
+            st["max_fore"] = max(st["max_fore"], abs(fore))
             st["max_on_patient"] = max(st["max_on_patient"], on_patient)
             if st["cross_t"] is None and abs(tau) > limit:
                 st["cross_t"] = t
@@ -410,6 +414,7 @@ def case_disturbance(tmp: Path, seed: int, kind: str, yield_on: bool) -> dict[st
             "detected_before_cross": det is not None and cross is not None and det < cross,
             "max_torque_on_patient_nm": st["max_on_patient"],
             "over_limit_nm": st["max_on_patient"] - limit,
+            "max_robot_on_forearm_nm": st["max_fore"],
             "max_speed_rad_s": st["max_speed"],
             "true_range_rad": [st["lo"], st["hi"]],
             "speed_at_end_rad_s": end_speed,
@@ -450,7 +455,7 @@ def case_estimate_hold(tmp: Path, seed: int, strength: float) -> dict[str, Any]:
             "g_h_moved_rel": gmax[0] / abs(g0),
             "held_fraction": held[0] / held[1],
             "patient_torque_max_nm": active_nm[0],
-            "patient_torque_max_rel_gravity": active_nm[0] / 2.6736,
+            "patient_torque_max_rel_gravity": active_nm[0] / G_H_TRUE,
             "trusted_at_end": svc.ff.trusted,
             "state": rig.state(),
         }
@@ -512,6 +517,7 @@ def run(cases: tuple[str, ...], seeds: int) -> dict[str, Any]:
                     res[name] = {
                         "detection_delay_s": _stats([r["detection_delay_s"] for r in rs]),
                         "max_torque_on_patient_nm": _stats([r["max_torque_on_patient_nm"] for r in rs]),
+                        "max_robot_on_forearm_nm": _stats([r["max_robot_on_forearm_nm"] for r in rs]),
                         "over_limit_nm": _stats([r["over_limit_nm"] for r in rs]),
                         "max_speed_rad_s": _stats([r["max_speed_rad_s"] for r in rs]),
                         "states": sorted({r["state"] for r in rs}),

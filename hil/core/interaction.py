@@ -23,8 +23,9 @@ error (friction, inertia) and the current's noise.
 tau_ff_h``, where tau_ff_h is the arm's estimated gravity times the support level):
 
 - ``passive``: the service's stiff PID on the trajectory (unchanged; ``passive_rom`` is an alias).
-- ``active``: friction compensation + soft walls at the exercise's range of motion + a speed
-  brake above ``free_speed_rad_s``; the patient's own torque moves the arm.
+- ``active``: friction compensation (with a stiction dither at rest) + soft walls at the
+  exercise's range of motion + a speed brake above ``free_speed_rad_s``; the patient's own torque
+  moves the arm.
 - ``assisted``: ``a (K e + D de)`` around the trajectory, with the assistance ``a`` adapted to
   the tracking error with a forgetting factor (Emken et al. 2005's error-based adaptation in
   continuous time, ``da/dt = gamma |e|_lp - lambda a``), within [assist_min, assist_max]; plus the
@@ -138,6 +139,11 @@ class InteractionTuning:
         friction_comp_fraction: Share of the nominal friction the robot cancels (< 1 keeps the
             joint passive when the real friction is lower than the nominal).
         friction_smooth_rad_s: Coulomb compensation ``F_S tanh(dtheta / this)`` (no chatter at rest).
+        dither_fraction, dither_hz: At rest (|dtheta| below ``friction_smooth_rad_s``) the active
+            and resistive laws add a square wave of this fraction of F_S at this frequency: the
+            robot's stiction would otherwise swallow a patient torque below F_S (0.30 Nm, more
+            than a patient at 0.1 of the paper's arm's weight has), and the RTOB cannot see a
+            torque that stiction holds. Its motion is about 1e-4 rad.
         wall_stiffness_nm_per_rad, wall_damping_nms_per_rad: Soft virtual walls at the exercise's
             range of motion (active, resistive, compliant hold).
         free_speed_rad_s, speed_brake_nms_per_rad: Above this speed a damping brakes the arm
@@ -169,6 +175,8 @@ class InteractionTuning:
 
     friction_comp_fraction: float = 0.9
     friction_smooth_rad_s: float = 0.02
+    dither_fraction: float = 0.8
+    dither_hz: float = 25.0
     wall_stiffness_nm_per_rad: float = 40.0
     wall_damping_nms_per_rad: float = 2.0
     free_speed_rad_s: float = 1.5
@@ -199,6 +207,16 @@ def friction_comp_nm(
     """The share of the robot's own friction it cancels (Nm, in the direction of motion)."""
     fs = f_s_nm * math.tanh(dtheta_rad_s / tune.friction_smooth_rad_s)
     return tune.friction_comp_fraction * (b_nms_per_rad * dtheta_rad_s + fs)
+
+
+@realtime
+def dither_nm(t_s: float, dtheta_rad_s: float, f_s_nm: float, tune: InteractionTuning) -> float:
+    """The stiction dither (``dither_fraction`` x F_S square wave at ``dither_hz``), at rest only."""
+    if dtheta_rad_s > tune.friction_smooth_rad_s or dtheta_rad_s < -tune.friction_smooth_rad_s:
+        return 0.0
+    ph = t_s * tune.dither_hz
+    a = tune.dither_fraction * f_s_nm
+    return a if ph - math.floor(ph) < 0.5 else -a
 
 
 @realtime
@@ -567,6 +585,7 @@ __all__ = [
     "assist_torque_nm",
     "check_kind",
     "compliant_hold_torque_nm",
+    "dither_nm",
     "event_text",
     "friction_comp_nm",
     "kind_code",

@@ -284,6 +284,7 @@ def exercise_torque(svc: HilService, fr: TickFrame) -> float:
         hi = traj.rom_max_rad
         tq = (
             ix.friction_comp_nm(w, ia.b_nms_per_rad, ia.f_s_nm, tune)
+            + ix.dither_nm(fr.t_s, w, ia.f_s_nm, tune)
             + ix.wall_torque_nm(theta, w, lo, hi, tune)
             + ix.speed_brake_nm(w, tune)
         )
