@@ -434,6 +434,8 @@ def case_estimate_hold(tmp: Path, seed: int, strength: float) -> dict[str, Any]:
         if not rig.until(lambda r: r.svc.ff.trusted and r.svc.ff.gain >= 1.0, TRUST_TIMEOUT_S):
             raise RuntimeError("no trusted estimate")
         fe = svc.ff_estimator
+        if fe is None:
+            raise RuntimeError("no feed-forward estimator")
         g0 = fe.g_h_nm
         # the patient's intent a quarter period ahead of the exercise: they push against the robot
         pat.start_intent(
