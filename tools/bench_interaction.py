@@ -60,6 +60,20 @@ TRUST_TIMEOUT_S = 30.0
 G_H_TRUE = 2.6736  # the simulated forearm's m_H g r_H (Nm), the paper's patient
 
 
+def patient_of_seed(seed: int) -> dict[str, Any]:
+    """The simulated patient's variation by seed (``sim.patient`` keys): reaction delay 0.10-0.20 s,
+    voluntary bandwidth 0.4-0.6 Hz, a tremor of 0-0.1 Nm at 4-6 Hz. Seed 0 is the model's default
+    patient without tremor."""
+    if seed == 0:
+        return {}
+    rnd = random.Random(seed * 7919 + 17)
+    return {
+        "reaction_delay_s": rnd.uniform(0.10, 0.20),
+        "bandwidth_hz": rnd.uniform(0.4, 0.6),
+        "tremor": {"amplitude_nm": rnd.uniform(0.0, 0.1), "frequency_hz": rnd.uniform(4.0, 6.0)},
+    }
+
+
 class Rig:
     """The service and the simulated drive with a simulated patient, lockstep, in this process.
 
@@ -87,7 +101,13 @@ class Rig:
         from hil.service.hilservice import HilService
 
         channel = f"bench-ia-{os.getpid()}-{random.getrandbits(40):010x}"
-        pat = {"j_h_kgm2": 0.0325, "g_h_nm": G_H_TRUE, "seed": seed, **(patient or {})}
+        pat = {
+            "j_h_kgm2": 0.0325,
+            "g_h_nm": G_H_TRUE,
+            "seed": seed,
+            **patient_of_seed(seed),
+            **(patient or {}),
+        }
         pat.setdefault("intent", {})
         pat["intent"] = {
             "centre_rad": EXERCISE["centre_rad"],
@@ -359,9 +379,16 @@ def case_disturbance(tmp: Path, seed: int, kind: str, yield_on: bool) -> dict[st
         svc = rig.svc
         pat = rig.sim.patient
         plant = rig.sim.plant
-        # mid-swing: rising through the centre
+        # mid-swing, rising or falling (by seed), then a delay of 0-0.2 s drawn from the seed; the
+        # spasm's direction by seed too (the wall blocks flexion only: it waits for the rise)
+        rnd = random.Random(seed * 104729 + 3)
+        up = kind == "wall" or seed % 2 == 0
+        sign = 1.0 if rnd.random() < 0.5 or kind == "wall" else -1.0
         c = EXERCISE["centre_rad"]
-        rig.until(lambda r: abs(r.theta - c) < 0.02 and r.sim.plant.dtheta_rad_s > 0.5, 4.0)
+        rig.until(
+            lambda r: abs(r.theta - c) < 0.02 and r.sim.plant.dtheta_rad_s * (1.0 if up else -1.0) > 0.5, 4.0
+        )
+        rig.tick(int(rnd.uniform(0.0, 0.2) / svc.dt_s) if kind != "wall" else 0)
         t0 = svc.t_s
         st: dict[str, Any] = {
             "cross_t": None,
@@ -379,9 +406,9 @@ def case_disturbance(tmp: Path, seed: int, kind: str, yield_on: bool) -> dict[st
         def drive(r: Rig) -> None:
             t = svc.t_s - t0
             if kind == "spasm_step":
-                pat.set_injected_torque_nm(4.0 if t < 1.0 else 0.0)
+                pat.set_injected_torque_nm(sign * 4.0 if t < 1.0 else 0.0)
             elif kind == "spasm_ramp":
-                pat.set_injected_torque_nm(min(8.0, 20.0 * t) if t < 1.0 else 0.0)
+                pat.set_injected_torque_nm(sign * min(8.0, 20.0 * t) if t < 1.0 else 0.0)
             w = plant.dtheta_rad_s
             tau = r.sim.patient_torque_nm
             # the torque the robot puts on the forearm (0x5F02:0D) beyond carrying its weight:
@@ -409,6 +436,8 @@ def case_disturbance(tmp: Path, seed: int, kind: str, yield_on: bool) -> dict[st
         cross, det = st["cross_t"], st["detect_t"]
         return {
             "limit_nm": limit,
+            "spasm_sign": sign,
+            "moving_up": up,
             "crossed_at_s": cross,
             "detection_delay_s": (det - cross) if (cross is not None and det is not None) else None,
             "detected_before_cross": det is not None and cross is not None and det < cross,

@@ -993,13 +993,27 @@ class HilService:
                     self._stop_speed,
                 )
                 if self.writer is not None:  # the report's exercise parameters (rare: a dict is fine)
-                    self.writer.log_event(exercise_event(t, nt, self.ff.support_target, self.patient_id))
+                    ev = exercise_event(t, nt, self.ff.support_target, self.patient_id)
+                    ia = self.interaction.params  # the patient in the loop (docs/interaction.md)
+                    ev.update(
+                        {
+                            "exercise_kind": ia.kind,
+                            "interaction_limit_nm": ia.interaction_limit_nm,
+                            "assist_min": ia.assist_min,
+                            "assist_max": ia.assist_max,
+                            "resist_damping_nms_per_rad": ia.resist_damping_nms_per_rad,
+                            "resist_stiffness_nm_per_rad": ia.resist_stiffness_nm_per_rad,
+                        }
+                    )
+                    self.writer.log_event(ev)
         elif to is S.STOPPING:
             self.lowering.active = False
             self.lowering.done = False
             if not self.runner.active:
                 self.hold_rad = self.theta_ref_rad if frm in TORQUE_STATES else self.sup.hold_rad
         elif to in (S.IDLE, S.FAULT, S.ESTOP):
+            if self.interaction.yielded:  # a compliant hold does not outlive the power stage
+                self._on_yield_released(theta)
             self.runner.active = False
             self.runner.done = False
             self.pid.reset()

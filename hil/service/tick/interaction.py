@@ -130,6 +130,11 @@ class InteractionState:
         self.rep_seen = 0
 
     @property
+    def tracks(self) -> bool:
+        """The robot's PID moves the arm along the trajectory (passive, identification)."""
+        return self.kind == ix.PASSIVE or self.kind == ix.IDENTIFICATION
+
+    @property
     def free(self) -> bool:
         """The robot does not track the trajectory: the patient moves the arm (active, resistive)."""
         return self.kind == ix.ACTIVE or self.kind == ix.RESISTIVE

@@ -112,7 +112,7 @@ def _exercise(svc: HilService, fr: TickFrame) -> None:
     fr.ddref_rad_s2 = run.ddtheta_ref_rad_s2
     if run.done:
         # where the robot tracked, the end of the trajectory; where the patient moved the arm, the arm
-        svc.hold_rad = fr.theta_rad if svc.interaction.free else ref
+        svc.hold_rad = ref if svc.interaction.tracks else fr.theta_rad
         if state is S.EXERCISING:
             svc.sup.exercise_finished(fr.t_s, float(run.traj.repetitions_done))
 
