@@ -175,3 +175,29 @@ def test_snapshot_and_record_columns_while_active(tmp_path: Path) -> None:
         assert row["interaction_kind"] == 3.0 and row["estimate_held"] == 1.0 and row["yielded"] == 0.0
         assert row["patient_torque_nm"] == pytest.approx(snap["patient_torque_nm"], abs=0.2)
         assert math.isnan(row["assist_level"])
+
+
+@pytest.mark.slow
+def test_yield_event_and_columns_in_the_session_file(tmp_path: Path) -> None:
+    """The session file holds the interaction event (kind, angle, plain text) and the new columns."""
+    from hil.service.telemetry.reader import read_session
+
+    with bench.Rig(tmp_path, seed=0, patient={"strength": 0.0}, record=True) as rig:
+        rig.passive_identification()
+        rig.start(0.0, kind="passive")
+        rig.sim.patient.set_injected_torque_nm(4.0)
+        assert rig.until(lambda r: r.svc.interaction.yielded, 0.5)
+        rig.tick(400)  # the spasm persists: classified
+        rig.sim.patient.set_injected_torque_nm(0.0)
+        rig.tick(100)
+        rig.svc._drain_events()  # what the housekeeping thread does off the tick
+        path = rig.svc.session_file
+    assert path is not None
+    s = read_session(path)
+    evs = [e for e in s.events if e.get("kind") == "interaction"]
+    assert len(evs) == 1 and evs[0]["event"] == "spasm", evs
+    assert math.isfinite(evs[0]["angle_rad"]) and "elbow angle" in evs[0]["text"]
+    start = [e for e in s.events if e.get("kind") == "exercise_start"]
+    assert start[-1]["exercise_kind"] == "passive" and start[-1]["interaction_limit_nm"] == 3.5
+    yielded = s.records["yielded"]
+    assert yielded.max() == 1.0 and s.records["estimate_held"].max() == 1.0

@@ -83,6 +83,7 @@ class Rig:
         patient: ``sim.patient`` keys beside the forearm's (docs/sim-patient.md).
         exercise: ``exercise`` keys over :data:`EXERCISE`.
         support: The clinician's support level.
+        record: Record a session file under ``tmp/data`` (``svc.session_file``).
     """
 
     def __init__(
@@ -93,6 +94,7 @@ class Rig:
         patient: dict[str, Any] | None = None,
         exercise: dict[str, Any] | None = None,
         support: float = 1.0,
+        record: bool = False,
     ) -> None:
         from drivers.base import BusConfig
         from drivers.sim.config import SimDriveConfig
@@ -136,7 +138,7 @@ class Rig:
             "exercise": {**ex, "autostart": True},
             "estimators": {"run": ["kalman_pc"], "j_h0_kgm2": 0.065, "g_h0_nm": 2.557},
             "feedforward": {"estimator": "kalman_pc", "support_level": support},
-            "telemetry": {"data_dir": str(tmp / "data"), "record": False},
+            "telemetry": {"data_dir": str(tmp / "data"), "record": record},
             "control": {"enabled": False},
             "safety": {"rom_min_rad": -0.7, "rom_max_rad": 1.3},
             "service": {"lockstep_timeout_s": 3.0},
