@@ -555,6 +555,22 @@ def run(cases: tuple[str, ...], seeds: int) -> dict[str, Any]:
                         "max_speed_rad_s": _stats([r["max_speed_rad_s"] for r in rs]),
                         "states": sorted({r["state"] for r in rs}),
                         "detected": sum(r["detection_delay_s"] is not None for r in rs),
+                        "per_seed": [
+                            {
+                                k: r[k]
+                                for k in (
+                                    "spasm_sign",
+                                    "moving_up",
+                                    "detection_delay_s",
+                                    "max_torque_on_patient_nm",
+                                    "max_speed_rad_s",
+                                    "true_range_rad",
+                                    "state",
+                                )
+                            }
+                            | {"event": r["last_event"]["kind"] if r["last_event"] else None}
+                            for r in rs
+                        ],
                         "example": rs[0],
                     }
                 res["target"] = (
