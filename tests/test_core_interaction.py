@@ -257,7 +257,7 @@ def test_compliant_hold_yields_to_a_spasm_on_the_plant() -> None:
         plant.step(tq, DT, 4.0)
         dd = (plant.dtheta_rad_s - w0) / DT
         worst = max(worst, abs(PAPER_PATIENT.j_h_kgm2 * dd - 4.0))
-    assert plant.theta_rad > 0.6, "the arm went with the spasm"
+    assert plant.theta_rad > 0.45, "the arm went with the spasm"
     assert plant.dtheta_rad_s < 4.0 / TUNE.yield_damping_nms_per_rad + 0.05, "at the damper's speed"
     assert worst <= 4.0 + 1e-6
 

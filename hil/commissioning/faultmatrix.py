@@ -379,6 +379,32 @@ ROWS: tuple[Row, ...] = (
 )
 """Every row of the matrix."""
 
+# -- the patient in the loop (docs/interaction.md): the robot yields to a spasm or an obstacle
+# instead of pushing; the simulated patient's torque and wall (0x5F00:07..09, docs/sim-patient.md)
+INTERACTION_ROWS: tuple[Row, ...] = (
+    Row(
+        "spasm_flexor",
+        "a 4 Nm flexor spasm step mid-swing for 1 s (0x5F00:07 = 4000 mNm)",
+        "lockstep",
+        ("H14", "H4"),
+        inject=("sdo", (7, 4000)),
+        follow_up=((1.0, "sdo", (7, 0)),),
+        observe_s=3.0,
+        after_s=6.0,  # the estimate trusted: the patient's torque measured against it
+    ),
+    Row(
+        "wall_flexion",
+        "a wall at 0.5 rad, 200 Nm/rad, in the rising swing (0x5F00:08 = 500 mrad, :09 = 200000)",
+        "lockstep",
+        ("H14", "H4", "H1"),
+        inject=("sdo", (8, 500)),
+        follow_up=((0.0, "sdo", (9, 200000)),),
+        observe_s=2.5,
+        after_s=6.0,
+    ),
+)
+ROWS = ROWS + INTERACTION_ROWS
+
 ROW_BY_KEY = {r.key: r for r in ROWS}
 
 
@@ -923,6 +949,12 @@ def _set_sim_fault(sim: Any, sub: int, value: int) -> None:
         f.delay_tpdo_s = value * 1e-6
     elif sub == 5:
         sim.set_silent(value / 1000.0)
+    elif sub == 7:  # the simulated patient's external torque (mNm), held
+        sim.patient.set_injected_torque_nm(value * 1e-3)
+    elif sub == 8:  # the wall's angle (mrad)
+        sim.patient.set_wall(value * 1e-3, sim.patient.wall_stiffness_nm_per_rad)
+    elif sub == 9:  # the wall's stiffness (mNm/rad)
+        sim.patient.set_wall(sim.patient.wall_rad, value * 1e-3)
     else:
         raise ValueError(f"0x5F00:{sub:02X} is not a row's fault")
 

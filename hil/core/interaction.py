@@ -154,11 +154,11 @@ class InteractionTuning:
         assist_forgetting_per_s: lambda (1/s): the assistance's memory is 1/lambda.
         assist_error_lowpass_s: Time constant of |e|_lp (s).
         yield_damping_nms_per_rad: Damping of the compliant hold: no stiffness, so the arm goes
-            where the patient takes it, at 0.5 rad/s under a 4 Nm spasm (the arm does not hit the
-            range's end at speed: an impact is what would hurt).
+            where the patient takes it, at 0.2 rad/s beyond the braking band under a 4 Nm spasm
+            (the arm does not hit the range's end at speed: an impact is what would hurt).
         yield_stop_s: The damping acts on the velocity relative to the arm's velocity at the
             yield, slewed to zero over this (s): braking a moving arm at once would itself push
-            on the patient (8 Nm s/rad x 1.26 rad/s = 10 Nm).
+            on the patient (20 Nm s/rad x 1.26 rad/s = 25 Nm).
         activity_threshold_nm, activity_k_sigma: Voluntary activity: |tau_p| above
             max(threshold, k sigma).
         activity_onset_s, activity_hangover_s: It must last this long to count; it counts on this
@@ -186,7 +186,7 @@ class InteractionTuning:
     assist_gain_per_rad_s: float = 4.0
     assist_forgetting_per_s: float = 0.15
     assist_error_lowpass_s: float = 0.2
-    yield_damping_nms_per_rad: float = 8.0
+    yield_damping_nms_per_rad: float = 20.0
     yield_stop_s: float = 0.25
     yield_wall_inset_rad: float = 0.05
     classify_s: float = 0.25
