@@ -456,10 +456,21 @@ def case_disturbance(tmp: Path, seed: int, kind: str, yield_on: bool) -> dict[st
         }
 
 
-def case_estimate_hold(tmp: Path, seed: int, strength: float) -> dict[str, Any]:
-    """After trust, the patient helps during the passive exercise: how far the estimate moves."""
+def case_estimate_hold(tmp: Path, seed: int, strength: float, hold: bool = True) -> dict[str, Any]:
+    """After trust, the patient pushes during the passive exercise: how far the estimate moves.
+
+    ``hold=False`` is the baseline: the activity detector blinded (its threshold out of reach),
+    so the estimators learn on through the patient's torque."""
     with Rig(tmp, seed=seed, patient={"strength": 0.0}) as rig:
         svc = rig.svc
+        if not hold:
+            import dataclasses
+
+            from hil.core.interaction import ActivityDetector
+
+            ia = svc.interaction
+            blind = dataclasses.replace(ia.tune, activity_threshold_nm=1e9)
+            ia.activity = ActivityDetector(blind, svc.dt_s)
         pat = rig.sim.patient
         pat.set_strength(0.0)
         if not rig.until(lambda r: r.svc.ff.trusted and r.svc.ff.gain >= 1.0, TRUST_TIMEOUT_S):
@@ -578,14 +589,18 @@ def run(cases: tuple[str, ...], seeds: int) -> dict[str, Any]:
                 )
             elif case == "estimate_hold":
                 for s in (0.2, 0.5):
-                    rs = [case_estimate_hold(tmp, k, s) for k in range(seeds)]
-                    res[f"strength_{s}"] = {
-                        "g_h_moved_rel": _stats([r["g_h_moved_rel"] for r in rs]),
-                        "held_fraction": _stats([r["held_fraction"] for r in rs]),
-                        "patient_torque_max_rel_gravity": _stats(
-                            [r["patient_torque_max_rel_gravity"] for r in rs]
-                        ),
-                    }
+                    row = {}
+                    for name, hold in (("hold", True), ("no_hold", False)):
+                        rs = [case_estimate_hold(tmp, k, s, hold) for k in range(seeds)]
+                        row[name] = {
+                            "g_h_moved_rel": _stats([r["g_h_moved_rel"] for r in rs]),
+                            "held_fraction": _stats([r["held_fraction"] for r in rs]),
+                            "patient_torque_max_rel_gravity": _stats(
+                                [r["patient_torque_max_rel_gravity"] for r in rs]
+                            ),
+                            "trusted_at_end": sum(bool(r["trusted_at_end"]) for r in rs),
+                        }
+                    res[f"strength_{s}"] = row
                 res["target"] = "the trusted estimate moves <= 1 % while the patient is active >= 20 %"
             else:
                 raise SystemExit(f"unknown case {case!r} (allowed: {', '.join(CASES)})")
