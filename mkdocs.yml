@@ -38,6 +38,7 @@ nav:
       - Estimation on real sensors: research/estimation.md
       - Session data: research/data.md
       - The simulated patient: sim-patient.md
+      - The patient in the loop: interaction.md
   - Lab engineer:
       - Commissioning checklist: lab/commissioning.md
       - Running the service: lab/service.md
