@@ -19,6 +19,7 @@ drive:
   counts_per_motor_rev: 3200
   master_heartbeat_period_s: 0.02
   drive_heartbeat_timeout_s: 1.0 # the drive quick-stops 1 s after calibrate dies (a loaded shared VM stalls a process for 0.5 s)
+  reference: absolute            # the simulated drive declares an absolute encoder (sim.absolute_encoder)
 
 robot:                           # NOMINAL robot: the datasheet values the feed-forward and the arm check start from
   j_kgm2: 0.1
@@ -47,6 +48,7 @@ calibration:                     # hil.commissioning.identification.ExcitationCo
   chirp_duration_s: 6.0
 
 sim:                             # read by `hil sim-drive` only
+  absolute_encoder: true         # reports the true angle, referenced from power-up (drive.reference: absolute)
   lockstep: false
   period_s: 0.001
   theta0_rad: -0.7               # at rest on the lower end stop

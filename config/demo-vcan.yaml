@@ -19,6 +19,12 @@ drive:                           # required
                                  #   envelope (the EPOS4 default 10000 is 80 rad/s^2: docs/hazards.md, H4)
   max_current_a: 4.2             # 0x3001:02, the drive's own limit (its quick stop too): the service's clamp
                                  #   for this exercise, 1.25 x 3.32 A (hil.service.safety.exercise_current_need_a)
+  reference: homing               # an incremental encoder: enable only once the drive reports homing attained
+  homing_at_startup: true        # home at start-up if the drive is not referenced (docs/commissioning-homing.md)
+  homing_method: -4              # 0x6098: current threshold, negative speed: onto the lower end stop
+  home_position_rad: -0.7        # 0x30B0: the lower end stop's angle (sim.theta_min_rad)
+  homing_speed_rad_s: 0.1        # 0x6099:01/02
+  homing_current_threshold_a: 1.5  # 0x30B2: 2.1 Nm against the stop marks it
 
 robot:                           # NOMINAL robot = the sim's actual robot (Table II)
   j_kgm2: 0.1
@@ -96,6 +102,7 @@ sim:                             # only `hil sim-drive` / `hil demo` read this s
   lockstep: false
   period_s: 0.001
   theta0_rad: -0.7               # the arm rests on the lower end stop when the drive is off
+  encoder_offset_rad: 0.4        # incremental encoder: powered up 0.4 rad off; homing at start-up finds the stop
   theta_min_rad: -0.7
   theta_max_rad: 1.6
   gear_ratio: 13.0

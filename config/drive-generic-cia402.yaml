@@ -36,3 +36,5 @@ drive:
   max_current_a: null            # written to 0x6073 (per-mille of 0x6075) when set
   max_torque_nm: null
   vendor: generic                # EMCY texts of CiA 301/402
+  reference: absolute            # the generic EDS has no homing objects: reference the drive its own way (its
+                                 # manual) and declare it here; homing: the EPOS4's (docs/commissioning-homing.md)

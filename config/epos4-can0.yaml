@@ -44,6 +44,17 @@ drive:
   nmt_on_shutdown: pre_operational   # NMT state left at exit (SDO stays available)
   vendor: epos4                  # EMCY text table (null: the profile's)
   bus_error_limit_per_s: 20      # receive errors (undecodable frames) tolerated per second; above: bus unhealthy -> FAULT
+  reference: homing              # the MILE encoder is incremental: no enable until the drive reports homing
+                                 # attained (0x6041 bit 12 in mode 6); it keeps that while powered, loses it on a
+                                 # reboot (docs/commissioning-homing.md). absolute: only with an absolute encoder
+  homing_at_startup: false       # true: home at start-up (the arm MOVES to the end stop): set home_position_rad first
+  homing_method: -4              # 0x6098: -4 current threshold onto the lower end stop | -3 upper | 37 actual position
+  home_position_rad: null        # 0x30B0: the joint angle of that end stop, measured once (rad; required for homing)
+  homing_speed_rad_s: 0.1        # 0x6099:01/02 at the joint
+  homing_acceleration_rad_s2: 1.0    # 0x609A
+  homing_current_threshold_a: 1.5    # 0x30B2: the current that marks the stop (bounded by max_current_a)
+  homing_move_distance_rad: 0.0  # 0x30B1: move this far off the stop before setting the home position
+  homing_timeout_s: 30.0
   duplicate_frame_limit: 3       # frames no single producer could send (2 producers of a COB-ID) per second before FAULT
 
 robot:                           # NOMINAL robot at the joint (commissioning: hil calibrate)

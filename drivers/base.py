@@ -309,6 +309,25 @@ class DriveABC(abc.ABC):
     own heartbeat reaction (0x6007: quick stop, which holds the arm) instead of applying the
     last command for ever. Cleared as soon as a fresh sample arrives."""
 
+    position_referenced: bool = True
+    """The drive's position is referenced to the joint (an absolute encoder, or an incremental one
+    after homing); the service refuses to enable while it is False. Drivers of incremental
+    encoders set it at start-up and clear it when the drive reboots (drivers/cia402)."""
+
+    reference_text: str = ""
+    """Why the position is (not) referenced, for the clinician and the log."""
+
+    setup_verified: bool = True
+    """The drive's safety-critical set-up was written and read back since it last booted; the
+    service refuses to enable while it is False."""
+
+    reinit_required: bool = False
+    """The drive rebooted: its full start-up must run again (:meth:`reinitialise`) before enable."""
+
+    def reinitialise(self) -> None:
+        """Run the drive's start-up again after it rebooted (blocking; drivers that can reboot)."""
+        raise NotImplementedError(f"{type(self).__name__} cannot re-initialise a drive")
+
     hold_on_shutdown: bool = False
     """Set by the service when it exits without an orderly stop (FAULT, ESTOP, or a powered
     state): :meth:`shutdown` then leaves a powered drive in its quick stop, which holds the arm,

@@ -49,7 +49,13 @@ def service_doc(
     doc: dict[str, Any] = {
         "bus": {"interface": "virtual", "channel": channel},
         # lockstep on a shared machine: a 100 ms stall of this process must not look like a dead master
-        "drive": {"driver": "cia402", "drive_heartbeat_timeout_s": 1.0},
+        # the rig's drive is referenced as the demo's is: homed onto the lower end stop at start-up
+        "drive": {
+            "driver": "cia402",
+            "drive_heartbeat_timeout_s": 1.0,
+            "homing_at_startup": True,
+            "home_position_rad": -0.7,
+        },
         "loop": {"mode": "lockstep"},
         "exercise": {"autostart": True, "amplitude_rad": 0.4, "period_s": 2.0, "centre_rad": 0.3},
         "telemetry": {"data_dir": str(tmp_path / "data")},

@@ -107,6 +107,26 @@ class Cia402Config:
             for an undecodable datagram, ``OSError``, ...) tolerated in any one-second window;
             above it the driver reports the bus unhealthy (``bus_ok``) and the supervisor faults.
             Fewer are counted and logged (rate-limited), and the loop goes on.
+        reference: How the position is referenced (docs/commissioning-homing.md): ``"homing"``
+            (an incremental encoder: the drive must report CiA 402 homing attained, 0x6041 bit 12
+            in mode 6, before the service enables) or ``"absolute"`` (an absolute encoder, declared
+            here: referenced from power-up, nothing checked).
+        homing_at_startup: With ``reference: homing``: run homing (mode 6) during start-up when
+            the drive is not referenced yet (the arm moves to an end stop, current-limited);
+            False: the service refuses to enable until the drive has been homed.
+        homing_method: 0x6098: -4 (current threshold, negative speed: the lower end stop), -3
+            (positive speed: the upper end stop) or 37 (the present position is the home
+            position); it must be in the drive's 0x60E3 list.
+        home_position_rad: The joint angle of the home position (rad): the end stop's angle for
+            -3/-4, the angle the arm is placed at for 37 (0x30B0). Required for homing.
+        homing_speed_rad_s: Joint speed of the search (0x6099:01) and of the move away from the
+            stop (0x6099:02) (rad/s).
+        homing_acceleration_rad_s2: 0x609A (rad/s^2 at the joint).
+        homing_current_threshold_a: 0x30B2: motor current that marks the end stop (A); with the
+            current limit it bounds how hard the arm is pushed against the stop.
+        homing_move_distance_rad: 0x30B1: how far the drive moves away from the stop before
+            it sets the home position (rad, >= 0).
+        homing_timeout_s: Start-up gives up homing after this long (s).
         duplicate_frame_limit: Frames beyond what one producer can send (a TPDO more often
             than SYNCs were sent, a SYNC or RPDO1 of ours that we did not send) tolerated in
             any one-second window before the bus is reported unhealthy: two producers of one
@@ -140,6 +160,15 @@ class Cia402Config:
     vendor: str | None = None
     bus_error_limit_per_s: int = 20
     duplicate_frame_limit: int = 3
+    reference: str = "homing"
+    homing_at_startup: bool = False
+    homing_method: int = -4
+    home_position_rad: float | None = None
+    homing_speed_rad_s: float = 0.1
+    homing_acceleration_rad_s2: float = 1.0
+    homing_current_threshold_a: float = 1.5
+    homing_move_distance_rad: float = 0.0
+    homing_timeout_s: float = 30.0
 
     SECTION = "drive"
 
@@ -248,6 +277,35 @@ class Cia402Config:
         v.one_of(f"{k}.vendor", self.vendor, ("epos4", "generic"))
         v.integer(f"{k}.bus_error_limit_per_s", self.bus_error_limit_per_s, 0, 100_000)
         v.integer(f"{k}.duplicate_frame_limit", self.duplicate_frame_limit, 1, 100_000)
+        self._check_reference(k)
+
+    def _check_reference(self, k: str) -> None:
+        v.one_of(f"{k}.reference", self.reference, ("homing", "absolute"))
+        if not isinstance(self.homing_at_startup, bool):
+            raise ConfigError("must be true or false", key=f"{k}.homing_at_startup")
+        if isinstance(self.homing_method, bool) or self.homing_method not in (-4, -3, 37):
+            raise ConfigError(
+                f"{self.homing_method!r} is not a homing method the driver runs",
+                key=f"{k}.homing_method",
+                allowed="-4 (current threshold, negative), -3 (positive), 37 (actual position)",
+            )
+        if self.home_position_rad is not None:
+            v.in_range(f"{k}.home_position_rad", self.home_position_rad, -6.3, 6.3, unit="rad")
+        elif self.reference == "homing" and self.homing_at_startup:
+            raise ConfigError(
+                "homing_at_startup needs the angle of the home position (the end stop's)",
+                key=f"{k}.home_position_rad",
+                allowed="-6.3..6.3 rad",
+            )
+        v.in_range(f"{k}.homing_speed_rad_s", self.homing_speed_rad_s, 0.001, 2.0, unit="rad/s")
+        v.in_range(
+            f"{k}.homing_acceleration_rad_s2", self.homing_acceleration_rad_s2, 0.01, 100.0, unit="rad/s^2"
+        )
+        v.in_range(
+            f"{k}.homing_current_threshold_a", self.homing_current_threshold_a, 0.01, 30.0, unit="A"
+        )
+        v.in_range(f"{k}.homing_move_distance_rad", self.homing_move_distance_rad, 0.0, 1.0, unit="rad")
+        v.in_range(f"{k}.homing_timeout_s", self.homing_timeout_s, 0.1, 600.0, unit="s")
 
     @classmethod
     def from_mapping(cls, data: Mapping[str, Any], *, source: str | None = None) -> Cia402Config:

@@ -188,6 +188,11 @@ class Cia402Drive(DriveABC):
         self._torque_in_pdo = True
         self._a_per_current_unit = UnitScale_A_PER_MA
         self._nm_per_a_joint = 0.0
+        self._od: Any = None
+        # the set-up, its read-back, and the drive reboots that undo them (see reinitialise)
+        self.setup_verified = False
+        self.reinit_required = False
+        self.reboot_text = ""
 
     # ------------------------------------------------------------------ construction
     @classmethod
@@ -249,6 +254,7 @@ class Cia402Drive(DriveABC):
         except Exception as err:
             raise InitializationError(f"cannot read the object dictionary {cfg.dcf_path}: {err}") from err
         self.profile = cfg.resolve_profile(od)  # ConfigError: the EDS lacks what CST needs
+        self._od = od
         self._bus = open_bus(self.bus_config)
         try:
             self._configure(canopen, od)
@@ -264,6 +270,43 @@ class Cia402Drive(DriveABC):
             self._max_torque_nm,
             self._hb_every,
         )
+
+    def reinitialise(self) -> None:
+        """The full start-up again (SDO set-up, reference, read-back, NMT start) on the open bus,
+        after the drive rebooted (:attr:`reinit_required`). Blocking, a cold path: the service
+        calls it only while nothing is powered (its recovery after an acknowledged fault).
+
+        Raises:
+            InitializationError: The start-up or its read-back failed; the drive stays
+                unverified and the service refuses to enable it.
+        """
+        import canopen
+
+        if self._bus is None:
+            raise OperationError("reinitialise() before open()")
+        n = self.config.node_id
+        log.warning("node %d: re-initialising after %s", n, self.reboot_text or "a request")
+        self._configure(canopen, self._od)
+        self.reinit_required = False
+        self.reboot_text = ""
+        self.resync_feedback()
+        self._rx_flags = 0
+        self._pending_since = None
+        self._first_sample = True
+        log.warning("node %d: re-initialised, %d objects read back", n, self.identity.get("objects_read_back", 0))
+
+    def _on_reboot(self, why: str) -> None:
+        """The drive rebooted (or may have): its set-up and its position reference are gone."""
+        if not self._started:
+            return
+        if not self.reinit_required:
+            self.reboot_text = why
+        self.reinit_required = True
+        self.setup_verified = False
+        if self.config.reference != "absolute":
+            self.position_referenced = False
+            self.reference_text = f"lost: {why}; the drive must be homed again"
+        log.error("node %d: %s: full start-up and read-back required before any enable", self.config.node_id, why)
 
     def _configure(self, canopen: Any, od: Any) -> None:
         cfg = self.config
@@ -311,15 +354,79 @@ class Cia402Drive(DriveABC):
         ident["output_current_limit_ma"] = (
             round(current_limit_a * 1e3) if current_limit_a is not None else None
         )
+        # -- the position reference (homing), CST again -------------------------------------
+        statusword = self._establish_reference(sdo, statusword, ident)
         # -- torque limit (joint) -------------------------------------------------------------
         drive_limit_nm = abs(self.scale.permille_to_nm(su.max_torque_permille(sdo)))
         limit_nm = su.joint_torque_limit(n, cfg, drive_limit_nm, current_limit_a, data.kt_motor_nm_per_a)
         self._max_torque_nm = limit_nm
         ident["max_torque_nm"] = limit_nm
-        # -- initial state, then NMT start -------------------------------------------------
+        # -- every set-up object read back, initial state, then NMT start ------------------
+        ident["objects_read_back"] = su.verify_written(sdo)
+        self.setup_verified = True
         self._take_initial_state(statusword)
         self.identity = ident
         node.nmt.send_command(int(c.NmtCommand.START))
+
+    def _establish_reference(self, sdo: su.SdoSession, statusword: int, ident: dict[str, Any]) -> int:
+        """Is the position referenced? Read the drive's homing attained, home it if configured.
+
+        Returns the statusword afterwards (homing powers the drive, then switches it off).
+        """
+        cfg = self.config
+        n = cfg.node_id
+        self.position_referenced = False
+        if cfg.reference == "absolute":
+            self.position_referenced = True
+            self.reference_text = "absolute encoder (drive.reference: absolute)"
+        elif not su.homing_supported(sdo):
+            self.reference_text = (
+                f"{cfg.dcf_path} has no homing objects (0x6098, 0x6099, 0x609A, 0x30B0..0x30B2): "
+                "reference the drive another way and declare drive.reference: absolute"
+            )
+        elif sm.decode_statusword(statusword) in (S.OPERATION_ENABLED, S.QUICK_STOP_ACTIVE):
+            self.reference_text = (
+                "the drive was powered at start-up: its homing state cannot be read without "
+                "changing its mode; lower the arm, disable and restart the service"
+            )
+        else:
+            attained = su.read_homing_attained(sdo, cfg)
+            if attained:
+                self.reference_text = "homing attained (0x6041 bit 12), kept by the drive since it was homed"
+            elif cfg.homing_at_startup:
+                assert self.scale is not None
+                su.write_homing_parameters(sdo, cfg, self.scale)
+                su.run_homing(sdo, cfg, self._setup_pump)
+                attained = su.read_homing_attained(sdo, cfg)
+                self.reference_text = (
+                    f"homed at start-up (method {cfg.homing_method}, home {cfg.home_position_rad} rad)"
+                    if attained
+                    else "homing ran at start-up but the drive does not report homing attained"
+                )
+            else:
+                self.reference_text = (
+                    "not homed: the drive reports no homing attained (0x6041 bit 12 in mode 6); "
+                    "home it (drive.homing_at_startup: true) before enabling"
+                )
+            self.position_referenced = attained
+            su.set_mode_cst(sdo, cfg)
+            statusword = sdo.read(0x6041, 0, "statusword")
+        ident["position_referenced"] = self.position_referenced
+        ident["reference"] = self.reference_text
+        (log.info if self.position_referenced else log.warning)("node %d: %s", n, self.reference_text)
+        return statusword
+
+    def _setup_pump(self) -> None:
+        """Between SDO polls of a start-up move (homing): the master heartbeat, and in lockstep
+        the SYNCs a simulated drive's physics advances on (10 periods); else 10 ms pass."""
+        self._send_raw(
+            c.COB_HEARTBEAT_BASE + self.config.master_node_id, c.HEARTBEAT_DATA[c.NmtState.OPERATIONAL]
+        )
+        if self.lockstep:
+            for _ in range(10):
+                self._send_raw(c.COB_SYNC, c.SYNC_DATA)
+        else:
+            time.sleep(0.01)
 
     def _set_feedback_decode(self, data: su.DriveData) -> None:
         """The cyclic decode of the feedback this profile maps (current unit, torque source, TPDOs)."""
@@ -835,9 +942,14 @@ class Cia402Drive(DriveABC):
         if len(data) != 1 or not c.is_nmt_state(data[0] & 0x7F):
             st.rx_ignored += 1
             return
+        prev = st.heartbeat_state
         st.heartbeat_state = data[0] & 0x7F
         self.heartbeat_t_s = time.monotonic()
         if st.heartbeat_state != c.NmtState.OPERATIONAL:
+            if st.heartbeat_state == c.NmtState.BOOTUP:
+                self._on_reboot("the drive rebooted (boot-up message)")
+            elif st.heartbeat_state == c.NmtState.PRE_OPERATIONAL and prev == c.NmtState.OPERATIONAL:
+                self._on_reboot("the drive's heartbeat shows pre-operational after operational")
             self._on_not_operational()
 
     def _update_phase(self) -> None:

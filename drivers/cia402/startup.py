@@ -15,6 +15,11 @@ object and what to change)::
     set_heartbeats_and_reactions  0x1016, 0x1017, 0x6007, 0x605A (, 0x6085)
     set_current_limit       0x3001:02 (EPOS4) or 0x6073 (generic), if drive.max_current_a
     zero_targets            0x6071 = 0, 0x60B2 = 0
+    (the driver: the position reference, drive.reference: homing)
+      read_homing_attained  0x6060 = 6, 0x6041 bit 12 (the drive keeps it while powered)
+      write_homing_parameters, run_homing   0x6098, 0x6099, 0x609A, 0x30B0..2; controlword
+                            bit 4 (if drive.homing_at_startup and not referenced)
+      set_mode_cst          CST again
     joint_torque_limit      0x6071's range, 0x6072, the current limit, drive.max_torque_nm
     (the driver: initial state, NMT start)
 
@@ -64,6 +69,8 @@ class SdoSession:
         self._node = node
         self.od = od
         self.node_id = node_id
+        self.written: dict[tuple[int, int], tuple[str, int, str]] = {}
+        """The last value written to each object: (fmt, value, what), for :func:`verify_written`."""
 
     def read(self, index: int, sub: int, what: str, signed: bool = False) -> int:
         """Upload ``index:sub`` as a little-endian integer."""
@@ -84,6 +91,7 @@ class SdoSession:
     def write(self, index: int, sub: int, fmt: str, value: int, what: str) -> None:
         """Download ``value`` packed as ``struct`` format ``fmt`` (little-endian) to ``index:sub``."""
         n = self.node_id
+        self.written[(index, sub)] = (fmt, value, what)
         try:
             self._node.sdo.download(index, sub, struct.pack("<" + fmt, value))
         except self._canopen.SdoAbortedError as err:
@@ -416,6 +424,14 @@ def joint_torque_limit(
 __all__ = [
     "DEVICE_PROFILE_402",
     "MODE_CST",
+    "MODE_HOMING",
+    "homing_supported",
+    "read_homing_attained",
+    "run_homing",
+    "set_mode",
+    "supported_homing_methods",
+    "verify_written",
+    "write_homing_parameters",
     "MODE_CST_SUPPORTED_BIT",
     "DriveData",
     "SdoSession",
@@ -438,3 +454,194 @@ __all__ = [
     "set_mode_cst",
     "zero_targets",
 ]
+
+
+# ------------------------------------------------------------------------------ position reference
+MODE_HOMING = 6
+SW_TARGET_REACHED = 1 << 10
+SW_HOMING_ATTAINED = 1 << 12
+SW_HOMING_ERROR = 1 << 13
+CW_SHUTDOWN, CW_SWITCH_ON, CW_ENABLE_OPERATION, CW_HOMING_START = 0x0006, 0x0007, 0x000F, 0x001F
+HOMING_OBJECTS = ((0x6098, None), (0x6099, 1), (0x6099, 2), (0x609A, None))
+"""The CiA 402 homing objects the driver writes (all in the shipped EPOS4 DCF)."""
+EPOS4_HOMING_OBJECTS = ((0x30B0, None), (0x30B1, None), (0x30B2, None))
+"""maxon's: home position, home offset move distance, current threshold (no 0x607C in the DCF)."""
+
+
+def homing_supported(sdo: SdoSession) -> bool:
+    """The dictionary has what homing with a current threshold needs (CiA 402 + EPOS4 objects)."""
+    return all(sdo.has(i, s) for i, s in HOMING_OBJECTS + EPOS4_HOMING_OBJECTS)
+
+
+def set_mode(sdo: SdoSession, cfg: Cia402Config, mode: int, what: str) -> None:
+    """0x6060 = ``mode``, then wait (at least 0.5 s, or the SDO timeout) for 0x6061 to show it."""
+    sdo.write(0x6060, 0, "b", mode, f"modes of operation = {mode} ({what})")
+    deadline = time.monotonic() + max(0.5, cfg.sdo_timeout_s)
+    while True:
+        shown = sdo.read(0x6061, 0, "modes of operation display", signed=True)
+        if shown == mode:
+            return
+        if time.monotonic() > deadline:
+            raise InitializationError(f"node {sdo.node_id}: 0x6061 shows mode {shown}, not {mode} ({what})")
+        time.sleep(0.01)
+
+
+def read_homing_attained(sdo: SdoSession, cfg: Cia402Config) -> bool:
+    """Mode 6 (homing, not started), then 0x6041 bit 12 (homing attained) without bit 13 (error).
+
+    The drive keeps its reference while it stays powered: a restarted master reads it here.
+    Leaves the drive in mode 6: the caller sets CST again.
+    """
+    set_mode(sdo, cfg, MODE_HOMING, "homing, to read the reference")
+    sw = sdo.read(0x6041, 0, "statusword (homing attained)")
+    return bool(sw & SW_HOMING_ATTAINED) and not sw & SW_HOMING_ERROR
+
+
+def supported_homing_methods(sdo: SdoSession) -> list[int] | None:
+    """0x60E3 supported homing methods (None: the dictionary has no such object)."""
+    if not sdo.has(0x60E3, 0):
+        return None
+    count = sdo.read(0x60E3, 0, "supported homing methods")
+    return [sdo.read(0x60E3, s, f"supported homing method {s}", signed=True) for s in range(1, count + 1)]
+
+
+def write_homing_parameters(sdo: SdoSession, cfg: Cia402Config, scale: c.UnitScale) -> None:
+    """0x6098 method (checked against 0x60E3), 0x6099 speeds, 0x609A, 0x30B0..0x30B2, from SI."""
+    n = sdo.node_id
+    methods = supported_homing_methods(sdo)
+    if methods is not None and cfg.homing_method not in methods:
+        raise InitializationError(
+            f"node {n}: drive.homing_method {cfg.homing_method} is not in the drive's 0x60E3 "
+            f"supported homing methods {methods}"
+        )
+    home_rad = cfg.home_position_rad if cfg.home_position_rad is not None else 0.0
+    speed = max(1, abs(scale.rad_s_to_velocity(cfg.homing_speed_rad_s)))
+    accel = max(1, abs(scale.rad_s_to_velocity(cfg.homing_acceleration_rad_s2)))
+    sdo.write(0x6098, 0, "b", cfg.homing_method, "homing method")
+    sdo.write(0x6099, 1, "I", speed, "homing speed for switch search")
+    sdo.write(0x6099, 2, "I", speed, "homing speed for zero search")
+    sdo.write(0x609A, 0, "I", accel, "homing acceleration")
+    sdo.write(0x30B2, 0, "H", round(cfg.homing_current_threshold_a * 1000), "current threshold for homing")
+    sdo.write(0x30B0, 0, "i", scale.rad_to_counts(home_rad), "home position")
+    sdo.write(0x30B1, 0, "i", abs(scale.rad_to_counts(cfg.homing_move_distance_rad)), "home offset move distance")
+
+
+def _walk(sdo: SdoSession, controlword: int, what: str) -> int:
+    sdo.write(0x6040, 0, "H", controlword, f"controlword 0x{controlword:04X} ({what})")
+    return sdo.read(0x6041, 0, "statusword")
+
+
+def run_homing(sdo: SdoSession, cfg: Cia402Config, pump: Any) -> None:
+    """Homing (mode 6) over SDO: enable, start (controlword bit 4), wait for bits 12 + 10, disable.
+
+    ``pump()`` is called between statusword reads: it keeps the master heartbeat going (and, in
+    lockstep, sends the SYNCs the simulated drive's physics advances on). Whatever happens the
+    power stage is switched off again (controlword 0x0006, then 0x0000) before this returns.
+
+    Raises:
+        InitializationError: The drive reports a homing error, leaves OPERATION ENABLED, or homing
+            takes longer than ``drive.homing_timeout_s``.
+    """
+    from drivers.cia402 import statemachine as sm
+
+    n = sdo.node_id
+    set_mode(sdo, cfg, MODE_HOMING, "homing")
+    try:
+        if sm.decode_statusword(sdo.read(0x6041, 0, "statusword")) is sm.Cia402State.FAULT:
+            _walk(sdo, 0x0080, "fault reset")
+        _walk(sdo, CW_SHUTDOWN, "shutdown")
+        _walk(sdo, CW_SWITCH_ON, "switch on")
+        sw = _walk(sdo, CW_ENABLE_OPERATION, "enable operation")
+        deadline = time.monotonic() + 1.0
+        while sm.decode_statusword(sw) is not sm.Cia402State.OPERATION_ENABLED:
+            if time.monotonic() > deadline:
+                raise InitializationError(
+                    f"node {n}: homing: the drive does not enable (statusword 0x{sw:04X})"
+                )
+            pump()
+            sw = sdo.read(0x6041, 0, "statusword")
+        sdo.write(0x6040, 0, "H", CW_HOMING_START, "controlword: homing operation start")
+        log.warning(
+            "node %d: homing (method %d) to the end stop at %s rad: the arm moves",
+            n,
+            cfg.homing_method,
+            cfg.home_position_rad,
+        )
+        deadline = time.monotonic() + cfg.homing_timeout_s
+        while True:
+            pump()
+            sw = sdo.read(0x6041, 0, "statusword (homing)")
+            if sw & SW_HOMING_ERROR:
+                raise InitializationError(f"node {n}: the drive reports a homing error (statusword 0x{sw:04X})")
+            if sm.decode_statusword(sw) is not sm.Cia402State.OPERATION_ENABLED:
+                raise InitializationError(
+                    f"node {n}: homing interrupted: the drive left OPERATION ENABLED (statusword 0x{sw:04X})"
+                )
+            if sw & SW_HOMING_ATTAINED and sw & SW_TARGET_REACHED:
+                log.warning("node %d: homing attained", n)
+                return
+            if time.monotonic() > deadline:
+                raise InitializationError(
+                    f"node {n}: homing not attained within drive.homing_timeout_s = {cfg.homing_timeout_s:g} s"
+                )
+    finally:
+        try:
+            sdo.write(0x6040, 0, "H", CW_SHUTDOWN, "controlword 0x0006 (power stage off after homing)")
+            sdo.write(0x6040, 0, "H", 0x0000, "controlword 0x0000 (disable voltage after homing)")
+        except InitializationError as err:
+            log.error("node %d: disabling after homing failed: %s", n, err)
+
+
+# ------------------------------------------------------------------------------ read-back
+NOT_READ_BACK = frozenset((0x6040, 0x6071, 0x60B2))
+"""Written at start-up but not set-up: the controlword and the (zeroed) command values."""
+
+
+def config_key_of(index: int) -> str:
+    """The config key whose value an object carries (for a read-back mismatch)."""
+    if 0x1400 <= index <= 0x1BFF:
+        return "drive.profile (the PDO layout it maps)"
+    return {
+        0x1016: "drive.drive_heartbeat_timeout_s and drive.master_node_id",
+        0x1017: "drive.drive_producer_heartbeat_s",
+        0x6007: "drive.abort_connection_option",
+        0x605A: "drive.quick_stop_option",
+        0x6085: "drive.quick_stop_deceleration",
+        0x3001: "drive.max_current_a",
+        0x6073: "drive.max_current_a",
+        0x6060: "drive (mode of operation: CST)",
+        0x6098: "drive.homing_method",
+        0x6099: "drive.homing_speed_rad_s",
+        0x609A: "drive.homing_acceleration_rad_s2",
+        0x30B0: "drive.home_position_rad",
+        0x30B1: "drive.homing_move_distance_rad",
+        0x30B2: "drive.homing_current_threshold_a",
+    }.get(index, "drive")
+
+
+def verify_written(sdo: SdoSession) -> int:
+    """Read back every set-up object written during start-up and compare it with what was written.
+
+    Runs at every start-up (and after a reboot, whose start-up is the same), before the driver
+    reports the set-up verified: a drive that silently kept or reverted a value (a reboot between
+    write and enable, a firmware that clamps) is refused here, never enabled. Returns how many
+    objects were compared.
+
+    Raises:
+        InitializationError: A value differs: names the object, both values and the config key.
+    """
+    n = sdo.node_id
+    count = 0
+    for (index, sub), (fmt, value, what) in sdo.written.items():
+        if index in NOT_READ_BACK:
+            continue
+        signed = fmt.islower()
+        got = sdo.read(index, sub, f"{what} (read-back)", signed=signed)
+        mask = (1 << (8 * struct.calcsize("<" + fmt))) - 1
+        if (got != value) if signed else (got & mask != value & mask):
+            raise InitializationError(
+                f"node {n}: read-back of {what} 0x{index:04X}:{sub:02X}: wrote {value}, the drive has "
+                f"{got}; config key {config_key_of(index)}. The drive is not enabled"
+            )
+        count += 1
+    return count

@@ -20,11 +20,12 @@ from typing import Final
 
 from drivers.cia402.statemachine import Cia402State, SlaveStateMachine
 from drivers.sim import faults as F
+from drivers.sim.homing import MODE_HOMING
 
 log = logging.getLogger(__name__)
 
 MODE_CST: Final = 10
-SUPPORTED_MODES: Final = frozenset((MODE_CST,))
+SUPPORTED_MODES: Final = frozenset((MODE_CST, MODE_HOMING))
 
 SW_CST_FOLLOWS: Final = 0x1000  # statusword bit 12 in CST: drive follows the command value
 
@@ -56,11 +57,11 @@ class Cia402Device:
 
     def _on_controlword(self, controlword: int) -> None:
         before = self._sm.state
-        self._controlword = controlword
+        cw_before, self._controlword = self._controlword, controlword
         after = self._sm.on_controlword(controlword)
-        if after is before:
-            return
-        self._on_state_change(before, after)
+        if after is not before:
+            self._on_state_change(before, after)
+        self._homing_on_controlword(cw_before, controlword)
 
     def _on_state_change(self, before: Cia402State, after: Cia402State) -> None:
         log.info("node %d CiA 402 %s -> %s", self.node_id, before.name, after.name)
@@ -87,7 +88,7 @@ class Cia402Device:
         self._sm.raise_fault()
         if code == F.FAULT_ENCODER:
             self._encoder_fault = True
-            self._frozen_counts = self._scale.rad_to_counts(self.plant.theta_rad)
+            self._frozen_counts = self._scale.rad_to_counts(self.reported_angle_rad)
         log.warning("node %d fault 0x%04X (%s -> fault)", self.node_id, code, before.name)
         if immediate or not power_on:
             self._stop_ramp_active = False
@@ -123,4 +124,6 @@ class Cia402Device:
         )
         if sm.state is Cia402State.OPERATION_ENABLED and self._mode == MODE_CST:
             sw |= SW_CST_FOLLOWS
+        elif self._mode == MODE_HOMING:
+            sw |= self._homing_statusword_bits()
         return sw

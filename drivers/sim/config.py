@@ -30,6 +30,10 @@ Schema (every key optional; defaults shown)::
       nominal_current_a: 4.76      # 0x3001:01 (generic: 0x6075); with drive k_t it gives 0x6076 rated torque
       current_limit_a: 9.52        # 0x3001:02 output current limit (generic: 0x6073 per-mille of 0x6075)
       theta0_rad: 0.0              # initial joint angle (0 = forearm horizontal)
+      encoder_offset_rad: 0.0      # incremental encoder: at power-up the count origin is at this
+                                   # true angle (the drive reports true - offset until homed,
+                                   # drivers/sim/homing.py); a reboot moves it to the angle then
+      absolute_encoder: false      # true: the drive reports the true angle, referenced from power-up
       dtheta0_rad_s: 0.0
       theta_min_rad: -1.2          # mechanical end stops (null = none)
       theta_max_rad: 1.6
@@ -146,6 +150,8 @@ class SimDriveConfig:
     nominal_current_a: float = 4.76
     current_limit_a: float = 9.52
     theta0_rad: float = 0.0
+    encoder_offset_rad: float = 0.0
+    absolute_encoder: bool = False
     dtheta0_rad_s: float = 0.0
     theta_min_rad: float | None = -1.2
     theta_max_rad: float | None = 1.6
@@ -183,6 +189,15 @@ class SimDriveConfig:
         v.in_range("sim.nominal_current_a", self.nominal_current_a, 0.01, 100.0, unit="A")
         v.in_range("sim.current_limit_a", self.current_limit_a, 0.01, 200.0, unit="A")
         v.finite("sim.theta0_rad", self.theta0_rad)
+        v.in_range("sim.encoder_offset_rad", self.encoder_offset_rad, -6.3, 6.3, unit="rad")
+        if not isinstance(self.absolute_encoder, bool):
+            raise ConfigError(f"expected true or false, got {self.absolute_encoder!r}", key="sim.absolute_encoder")
+        if self.absolute_encoder and self.encoder_offset_rad != 0.0:
+            raise ConfigError(
+                "an absolute encoder has no power-up offset",
+                key="sim.encoder_offset_rad",
+                allowed="0 with absolute_encoder: true",
+            )
         v.in_range("sim.dtheta0_rad_s", self.dtheta0_rad_s, -50.0, 50.0, unit="rad/s")
         if self.theta_min_rad is not None:
             v.in_range("sim.theta_min_rad", self.theta_min_rad, -6.3, 6.3, unit="rad")

@@ -41,7 +41,8 @@ What a master meets on the bus is what a real EPOS4 presents:
   0x3158:03 reads 1 while engaged. Not modelled: the rise time on enable (the EPOS4 waits for it
   before OPERATION ENABLED), wear, and which output 0x3151 assigns to the brake (fitted or not is
   this config key).
-- **CST** (mode 10; the only mode the simulator implements, so 0x6060 accepts only 10): torque
+- **CST** (mode 10; with homing, mode 6, the modes the simulator implements: 0x6060 accepts
+  only these; homing is described in :mod:`.homing`): torque
   = target 0x6071 + offset 0x60B2 (per-mille of 0x6076), converted to motor current with the
   drive's own torque constant 0x3001:05 and clamped at the output current limit 0x3001:02; the
   plant gets actual k_t x current (``sim.robot.k_t_nm_per_a``, which may differ from what the
@@ -51,8 +52,9 @@ What a master meets on the bus is what a real EPOS4 presents:
   SYNC, 254/255 at once; TPDO 0 and 1..240 every n-th SYNC, 254/255 on change, limited by the
   inhibit time). The cyclic path does not use canopen's PDO machinery: payloads are packed and
   unpacked with ``drivers.cia402.codec.PdoLayout`` built from the mapping.
-- **Units**: position 0x6064 in motor increments (``encoder_counts_per_rev`` per motor turn,
-  absolute: 0 = forearm horizontal, as after homing), velocity 0x606C in the unit of 0x60A9
+- **Units**: position 0x6064 in motor increments (``encoder_counts_per_rev`` per motor turn)
+  from the incremental counter's origin (:mod:`.homing`: ``sim.encoder_offset_rad`` at power-up,
+  the angle at a reboot, the home position after homing; ``sim.absolute_encoder``: the true angle), velocity 0x606C in the unit of 0x60A9
   (EPOS4 default rpm; a prefix such as 0xFD = 10^-3 is honoured), torque actual 0x6077 in
   per-mille of 0x6076 (the drive's estimate: current x its k_t), current actual 0x30D1:02 in mA.
 
@@ -88,6 +90,7 @@ composition, the receive loop and the transmit path):
 - :mod:`.pdo`: the PDO engine (mapping, SYNC, TPDOs, RPDOs);
 - :mod:`.cia402`: the CiA 402 power state machine, quick stop, faults, statusword;
 - :mod:`.physics`: the current loop, the stop ramps, the holding brake and the plant;
+- :mod:`.homing`: the incremental encoder's origin and CiA 402 homing (mode 6);
 - :mod:`.faults`: fault injection and the simulator-only objects 0x5F00..0x5F02.
 """
 
@@ -113,6 +116,7 @@ from drivers.cia402.statemachine import Cia402State
 from drivers.sim import faults as F
 from drivers.sim.cia402 import MODE_CST, Cia402Device
 from drivers.sim.config import SimDriveConfig
+from drivers.sim.homing import HomingDevice
 from drivers.sim.nmt import NMT_TABLE, NmtServices
 from drivers.sim.od import DCF_PATH, ObjectDictionary
 from drivers.sim.pdo import PdoEngine, _Rpdo, _Tpdo
@@ -205,7 +209,7 @@ class _TxAdapter:
         self._drive._tx(can_id, bytes(data))
 
 
-class SimDrive(ObjectDictionary, NmtServices, PdoEngine, Cia402Device, DrivePhysics):
+class SimDrive(ObjectDictionary, NmtServices, PdoEngine, Cia402Device, DrivePhysics, HomingDevice):
     """A simulated EPOS4 on a python-can bus (see the module docstring).
 
     Args:
@@ -270,7 +274,7 @@ class SimDrive(ObjectDictionary, NmtServices, PdoEngine, Cia402Device, DrivePhys
         self._dead = False  # kill_controller(): nothing handled or sent any more; the plant goes on
         self._post_store: list[Callable[[], None]] = []
         self._sample: dict[tuple[int, int], int] = {}
-        self._reset_application()
+        self._reset_application(power_up=True)
 
     # ==========================================================================================
     # life cycle
@@ -370,11 +374,13 @@ class SimDrive(ObjectDictionary, NmtServices, PdoEngine, Cia402Device, DrivePhys
     # ==========================================================================================
     # reset / initial values
     # ==========================================================================================
-    def _reset_application(self) -> None:
-        """Power-on / reset node: every object to its DCF value, then the config's values."""
+    def _reset_application(self, power_up: bool = False) -> None:
+        """Power-on / reset node: every object to its DCF value, then the config's values; the
+        incremental encoder's reference is lost (:mod:`.homing`)."""
         self.node.data_store.clear()
         self._apply_config_values()
         self._reset_drive_state()
+        self._reset_position_reference(power_up)
         self._reset_communication_state()
 
     def _reset_communication_state(self) -> None:

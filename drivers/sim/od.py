@@ -8,8 +8,8 @@ values, error code and register) are served from the simulation through a read c
 checks them and refused with the CiA 301 abort code a real drive sends
 (:meth:`ObjectDictionary._on_sdo_write`, one handler per object in :data:`SDO_WRITE_HANDLERS`).
 
-Units of the served values: position 0x6064 in motor increments (absolute: 0 = forearm
-horizontal, as after homing), velocity 0x606C in the unit of 0x60A9 (EPOS4 default rpm; a
+Units of the served values: position 0x6064 in motor increments from the count origin
+(:mod:`.homing`: the true angle minus ``sim.encoder_offset_rad`` until homed), velocity 0x606C in the unit of 0x60A9 (EPOS4 default rpm; a
 prefix such as 0xFD = 10^-3 is honoured; encoder increments per second where the dictionary has
 no 0x60A9), torque actual 0x6077 in per-mille of 0x6076 (the drive's estimate: current x its
 k_t), current actual 0x30D1:02 in mA (0x6078 in per-mille of the rated current).
@@ -35,6 +35,7 @@ from drivers.cia402.codec import UnitScale
 from drivers.cia402.profiles import MotorData, VelocityUnit, velocity_rev_s_per_unit
 from drivers.sim import faults as F
 from drivers.sim.cia402 import SUPPORTED_MODES
+from drivers.sim.homing import HOMING_METHODS_MODELLED
 from drivers.sim.physics import STOP_PI_BANDWIDTH_HZ, STOP_PI_INTEGRAL_HZ
 
 DCF_PATH: Final = Path(__file__).resolve().parent.parent / "data" / "maxon-epos4-50-15-node1.dcf"
@@ -207,7 +208,7 @@ class ObjectDictionary:
         if self._encoder_fault:
             counts = self._frozen_counts
         else:
-            theta = plant.theta_rad
+            theta = plant.theta_rad - self._pos_offset_rad
             if cfg.encoder_noise_counts:
                 theta += self._rng.gauss(0.0, cfg.encoder_noise_counts) * scale.rad_per_count
             counts = scale.rad_to_counts(theta)
@@ -295,7 +296,13 @@ class ObjectDictionary:
     def _write_mode(self, index: int, subindex: int, value: int) -> None:
         if value not in SUPPORTED_MODES:
             raise SdoAbortedError(ABORT_INVALID_VALUE)
+        if value != self._mode:
+            self._interrupt_homing()
         self._mode = value
+
+    def _write_homing_method(self, index: int, subindex: int, value: int) -> None:
+        if value not in HOMING_METHODS_MODELLED:
+            raise SdoAbortedError(ABORT_INVALID_VALUE)
 
     def _write_target_torque(self, index: int, subindex: int, value: int) -> None:
         self._target_pm = value
@@ -378,6 +385,7 @@ SdoWriteHandler = Callable[[ObjectDictionary, int, int, int], None]
 SDO_WRITE_HANDLERS: Final[dict[int, SdoWriteHandler]] = {
     0x6040: ObjectDictionary._write_controlword,
     0x6060: ObjectDictionary._write_mode,
+    0x6098: ObjectDictionary._write_homing_method,
     0x6071: ObjectDictionary._write_target_torque,
     0x60B2: ObjectDictionary._write_torque_offset,
     **{index: ObjectDictionary._write_positive_parameter for index in POSITIVE_PARAMETERS},

@@ -26,6 +26,7 @@ from drivers.cia402.codec import NmtState
 from drivers.cia402.statemachine import Cia402State
 from drivers.sim import faults as F
 from drivers.sim.cia402 import MODE_CST
+from drivers.sim.homing import MODE_HOMING
 
 MAX_CATCH_UP_STEPS: Final = 20
 STOP_PI_BANDWIDTH_HZ: Final = 25.0
@@ -65,6 +66,8 @@ class DrivePhysics:
         if state is Cia402State.OPERATION_ENABLED:
             if self._mode == MODE_CST and not self._controlword & 0x0100:
                 demand = (self._target_pm + self._offset_pm) * 1e-3 * self._rated_nm / self._kt_motor
+            elif self._mode == MODE_HOMING:
+                demand = self._homing_current(dt, limit)
             else:
                 demand = 0.0
         elif self._stop_ramp_active and state in (

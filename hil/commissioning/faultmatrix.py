@@ -646,6 +646,9 @@ def service_doc(
             "gear_ratio": 13.0,
             "drive_heartbeat_timeout_s": 5.0 if lockstep else 0.25,
             "quick_stop_deceleration": QUICK_STOP_DECELERATION_RPM_S,
+            # the incremental encoder is referenced by homing onto the lower end stop at start-up
+            "homing_at_startup": True,
+            "home_position_rad": -0.7,
         },
         # real time: SCHED_FIFO 50 where the host grants it (the demo's; the lab PC's is 80)
         "loop": {

@@ -465,6 +465,9 @@ class HilService:
             self._open_telemetry()
             self._open_can_trace()
             self.drive.open()
+            self.sup.reference_source = self.drive  # no enable unreferenced or unverified
+            if not self.drive.position_referenced:
+                log.warning("position not referenced: %s", self.drive.reference_text)
             if cfg.control.enabled:
                 from hil.service.control import ControlServer
 
@@ -858,7 +861,10 @@ class HilService:
             elif req is DriveRequest.RESUME:
                 d.request_resume_hold()  # transition 16: torque never removed
             elif req is DriveRequest.RECOVER:
-                d.request_recover()  # NMT start, counters re-synchronised
+                if d.reinit_required:
+                    self._reinitialise_drive()  # it rebooted: the full start-up and its read-back
+                else:
+                    d.request_recover()  # NMT start, counters re-synchronised
                 self._first_sample = True  # the filter is re-seeded from the first fresh sample
             if req is DriveRequest.ENABLE or req is DriveRequest.RESUME:
                 rs = getattr(d, "resync_feedback", None)
@@ -871,6 +877,18 @@ class HilService:
             self.pid.reset()
             self.hold_rad = self.sup.hold_rad
         self.sup.clear_request()
+
+    def _reinitialise_drive(self) -> None:
+        """The drive rebooted and a fault was acknowledged: its full start-up again (blocking,
+        a cold path: nothing is powered). A failure keeps it unverified: enabling stays refused."""
+        d = self.drive
+        assert d is not None
+        try:
+            d.reinitialise()
+        except HilError as err:
+            self.last_error = f"re-initialising the drive failed: {err}"
+            log.error("%s", self.last_error)
+            self.tick_errors += 1
 
     def _plausibility_verdict(self, t: float) -> None:
         """The check at enable ended (rare): tell the supervisor, which refuses or lets go."""
@@ -996,6 +1014,8 @@ class HilService:
             r = sup.request_start(t)
             if r is Reason.REFUSED_MOVING:
                 return self._refuse(r, abs(self.dtheta_rad_s), sup.limits.start_max_velocity_rad_s)
+            if r is Reason.REFUSED_NOT_REFERENCED or r is Reason.REFUSED_NOT_VERIFIED:
+                return False, f"{format_reason(r, 0.0, 0.0, sup.state)}: {self.reference_status()}", None
             return self._refuse(r, self.theta_rad)
         if name == "pause_exercise":
             if sup.state is not S.EXERCISING:
@@ -1075,6 +1095,19 @@ class HilService:
         if name in SESSION_NOTE_COMMANDS:
             return self.reports.session_note(name, args, t)
         return False, f"unknown command {name!r}", None
+
+    def reference_status(self) -> str:
+        """The drive's position reference and set-up verification, in words (off the tick)."""
+        d = self.drive
+        if d is None:
+            return "no drive"
+        parts = [d.reference_text or ("referenced" if d.position_referenced else "not referenced")]
+        if not d.setup_verified:
+            parts.append(
+                f"set-up not verified ({getattr(d, 'reboot_text', '') or 'not read back'}): "
+                "acknowledge the fault to re-initialise the drive"
+            )
+        return "; ".join(parts)
 
     def _patient_store(self) -> Any:
         return patient_store(self)

@@ -237,6 +237,7 @@ class Supervisor:
         "reversed",
         "feedback_age_s",
         "_late_n",
+        "reference_source",
     )
 
     def __init__(self, limits: SafetyLimits, *, k_t_nm_per_a: float, dt_s: float) -> None:
@@ -246,6 +247,8 @@ class Supervisor:
             raise ConfigError(f"dt must be > 0, got {dt_s!r}", key="loop.period_s")
         self.limits = limits
         self.dt_s = float(dt_s)
+        # the drive (its position_referenced / setup_verified flags), read at every enable request
+        self.reference_source: Any = None
         self._torque_max_nm = min(limits.max_torque_nm, limits.max_current_a * k_t_nm_per_a)
         self._ff_step_nm = limits.max_ff_rate_nm_s * self.dt_s
         self._k_t = float(k_t_nm_per_a)
@@ -417,6 +420,9 @@ class Supervisor:
             th = self._theta_rad
             if not self._seen_sample:
                 return Reason.REFUSED_NO_DRIVE
+            refusal = self.reference_refusal()
+            if refusal is not None:
+                return refusal
             if th < lim.rom_min_rad - lim.rom_margin_rad or th > lim.rom_max_rad + lim.rom_margin_rad:
                 return Reason.REFUSED_OUT_OF_ROM
             if abs(self._dtheta_rad_s) > lim.start_max_velocity_rad_s:
@@ -436,6 +442,18 @@ class Supervisor:
             self._go(t_s, S.EXERCISING, Reason.EXERCISE_STARTED)
             return None
         return Reason.REFUSED_STATE
+
+    def reference_refusal(self) -> Reason | None:
+        """Why the drive must not be enabled now: its position is not referenced, or its set-up
+        was not read back since it (re)booted (``reference_source``: the drive; None: no check)."""
+        src = self.reference_source
+        if src is None:
+            return None
+        if not getattr(src, "setup_verified", True):
+            return Reason.REFUSED_NOT_VERIFIED
+        if not getattr(src, "position_referenced", True):
+            return Reason.REFUSED_NOT_REFERENCED
+        return None
 
     def request_pause(self, t_s: float, reason: Reason = Reason.PAUSED) -> Reason | None:
         """EXERCISING -> HOLDING (the service slows its reference to a stop and holds it)."""
