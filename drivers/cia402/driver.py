@@ -287,6 +287,7 @@ class Cia402Drive(DriveABC):
         n = self.config.node_id
         log.warning("node %d: re-initialising after %s", n, self.reboot_text or "a request")
         self._configure(canopen, self._od)
+        self.state.phase = DrivePhase.OFFLINE  # until its first TPDO1 says what it is
         self.reinit_required = False
         self.reboot_text = ""
         self.resync_feedback()
@@ -303,6 +304,7 @@ class Cia402Drive(DriveABC):
             self.reboot_text = why
         self.reinit_required = True
         self.setup_verified = False
+        self._cia_state = None  # the last statusword is of the drive before its reboot: forgotten
         if self.config.reference != "absolute":
             self.position_referenced = False
             self.reference_text = f"lost: {why}; the drive must be homed again"
