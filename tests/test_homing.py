@@ -55,7 +55,11 @@ def test_sim_counts_from_its_power_up_origin_and_a_reboot_loses_it(sim_factory, 
     d.plant.theta_rad = -0.3  # the arm moved while the drive was powered
     bus = can.Bus(interface="virtual", channel=virtual_channel)
     try:
-        bus.send(can.Message(arbitration_id=0, data=codec.encode_nmt(codec.NmtCommand.RESET_NODE, 1), is_extended_id=False))
+        bus.send(
+            can.Message(
+                arbitration_id=0, data=codec.encode_nmt(codec.NmtCommand.RESET_NODE, 1), is_extended_id=False
+            )
+        )
         m = bus.recv(1.0)
         while m is not None and m.arbitration_id != 0x701:
             m = bus.recv(1.0)
@@ -195,7 +199,7 @@ def test_service_homed_keeps_the_true_arm_in_its_range(sim_factory, virtual_chan
             lo, hi = min(lo, th), max(hi, th)
         assert svc.sup.state in (S.EXERCISING, S.HOLDING), svc.sup.reason_text()
         assert hi > 0.6  # it did exercise (centre 0.3, amplitude 0.4)
-        assert ROM_MIN - ROM_SLACK <= lo and hi <= ROM_MAX + ROM_SLACK
+        assert lo >= ROM_MIN - ROM_SLACK and hi <= ROM_MAX + ROM_SLACK
     finally:
         svc.close()
 

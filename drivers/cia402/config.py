@@ -301,9 +301,7 @@ class Cia402Config:
         v.in_range(
             f"{k}.homing_acceleration_rad_s2", self.homing_acceleration_rad_s2, 0.01, 100.0, unit="rad/s^2"
         )
-        v.in_range(
-            f"{k}.homing_current_threshold_a", self.homing_current_threshold_a, 0.01, 30.0, unit="A"
-        )
+        v.in_range(f"{k}.homing_current_threshold_a", self.homing_current_threshold_a, 0.01, 30.0, unit="A")
         v.in_range(f"{k}.homing_move_distance_rad", self.homing_move_distance_rad, 0.0, 1.0, unit="rad")
         v.in_range(f"{k}.homing_timeout_s", self.homing_timeout_s, 0.1, 600.0, unit="s")
 

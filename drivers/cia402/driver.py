@@ -294,7 +294,9 @@ class Cia402Drive(DriveABC):
         self._rx_flags = 0
         self._pending_since = None
         self._first_sample = True
-        log.warning("node %d: re-initialised, %d objects read back", n, self.identity.get("objects_read_back", 0))
+        log.warning(
+            "node %d: re-initialised, %d objects read back", n, self.identity.get("objects_read_back", 0)
+        )
 
     def _on_reboot(self, why: str) -> None:
         """The drive rebooted (or may have): its set-up and its position reference are gone."""
@@ -308,7 +310,9 @@ class Cia402Drive(DriveABC):
         if self.config.reference != "absolute":
             self.position_referenced = False
             self.reference_text = f"lost: {why}; the drive must be homed again"
-        log.error("node %d: %s: full start-up and read-back required before any enable", self.config.node_id, why)
+        log.error(
+            "node %d: %s: full start-up and read-back required before any enable", self.config.node_id, why
+        )
 
     def _configure(self, canopen: Any, od: Any) -> None:
         cfg = self.config

@@ -523,7 +523,9 @@ def write_homing_parameters(sdo: SdoSession, cfg: Cia402Config, scale: c.UnitSca
     sdo.write(0x609A, 0, "I", accel, "homing acceleration")
     sdo.write(0x30B2, 0, "H", round(cfg.homing_current_threshold_a * 1000), "current threshold for homing")
     sdo.write(0x30B0, 0, "i", scale.rad_to_counts(home_rad), "home position")
-    sdo.write(0x30B1, 0, "i", abs(scale.rad_to_counts(cfg.homing_move_distance_rad)), "home offset move distance")
+    sdo.write(
+        0x30B1, 0, "i", abs(scale.rad_to_counts(cfg.homing_move_distance_rad)), "home offset move distance"
+    )
 
 
 def _walk(sdo: SdoSession, controlword: int, what: str) -> int:
@@ -572,7 +574,9 @@ def run_homing(sdo: SdoSession, cfg: Cia402Config, pump: Any) -> None:
             pump()
             sw = sdo.read(0x6041, 0, "statusword (homing)")
             if sw & SW_HOMING_ERROR:
-                raise InitializationError(f"node {n}: the drive reports a homing error (statusword 0x{sw:04X})")
+                raise InitializationError(
+                    f"node {n}: the drive reports a homing error (statusword 0x{sw:04X})"
+                )
             if sm.decode_statusword(sw) is not sm.Cia402State.OPERATION_ENABLED:
                 raise InitializationError(
                     f"node {n}: homing interrupted: the drive left OPERATION ENABLED (statusword 0x{sw:04X})"

@@ -191,7 +191,9 @@ class SimDriveConfig:
         v.finite("sim.theta0_rad", self.theta0_rad)
         v.in_range("sim.encoder_offset_rad", self.encoder_offset_rad, -6.3, 6.3, unit="rad")
         if not isinstance(self.absolute_encoder, bool):
-            raise ConfigError(f"expected true or false, got {self.absolute_encoder!r}", key="sim.absolute_encoder")
+            raise ConfigError(
+                f"expected true or false, got {self.absolute_encoder!r}", key="sim.absolute_encoder"
+            )
         if self.absolute_encoder and self.encoder_offset_rad != 0.0:
             raise ConfigError(
                 "an absolute encoder has no power-up offset",

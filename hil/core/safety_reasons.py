@@ -111,7 +111,9 @@ class Reason(enum.Enum):
     REFUSED_ROM = "refused: exercise range [{value:.4f}, {limit:.4f}] rad leaves the range of motion"
     REFUSED_DRIVE_FAULT = "refused: the drive still reports a fault"
     REFUSED_NO_DRIVE = "refused: no state received from the drive yet"
-    REFUSED_NOT_REFERENCED = "refused: the drive's position is not referenced (home it, docs/commissioning-homing.md)"
+    REFUSED_NOT_REFERENCED = (
+        "refused: the drive's position is not referenced (home it, docs/commissioning-homing.md)"
+    )
     REFUSED_NOT_VERIFIED = "refused: the drive's set-up is not read back and verified since it (re)booted"
     REFUSED_MOVING = "refused: the arm is moving at {value:.3f} rad/s (limit {limit:.3f} rad/s for enabling)"
 
