@@ -75,6 +75,15 @@ class Cia402Device:
         elif after is Cia402State.QUICK_STOP_ACTIVE:
             self._begin_stop(self._quick_stop_option, quick_stop=True)
 
+    def _operation_current(self, dt: float, limit_a: float) -> float:
+        """The current demand (A) in OPERATION ENABLED: CST (mode 10) target + offset, homing
+        (mode 6, :mod:`.homing`); halt (controlword bit 8) or another mode: zero."""
+        if self._mode == MODE_CST and not self._controlword & 0x0100:
+            return (self._target_pm + self._offset_pm) * 1e-3 * self._rated_nm / self._kt_motor
+        if self._mode == MODE_HOMING:
+            return self._homing_current(dt, limit_a)
+        return 0.0
+
     def _raise_fault(self, code: int, *, immediate: bool) -> None:
         if self._sm.state is Cia402State.FAULT and self._error_code:
             return

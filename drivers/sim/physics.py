@@ -25,8 +25,6 @@ from typing import Final
 from drivers.cia402.codec import NmtState
 from drivers.cia402.statemachine import Cia402State
 from drivers.sim import faults as F
-from drivers.sim.cia402 import MODE_CST
-from drivers.sim.homing import MODE_HOMING
 
 MAX_CATCH_UP_STEPS: Final = 20
 STOP_PI_BANDWIDTH_HZ: Final = 25.0
@@ -64,12 +62,7 @@ class DrivePhysics:
         state = self._sm.state
         limit = self._current_limit_a
         if state is Cia402State.OPERATION_ENABLED:
-            if self._mode == MODE_CST and not self._controlword & 0x0100:
-                demand = (self._target_pm + self._offset_pm) * 1e-3 * self._rated_nm / self._kt_motor
-            elif self._mode == MODE_HOMING:
-                demand = self._homing_current(dt, limit)
-            else:
-                demand = 0.0
+            demand = self._operation_current(dt, limit)
         elif self._stop_ramp_active and state in (
             Cia402State.QUICK_STOP_ACTIVE,
             Cia402State.FAULT_REACTION_ACTIVE,
