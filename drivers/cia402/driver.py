@@ -193,6 +193,8 @@ class Cia402Drive(DriveABC):
         self.setup_verified = False
         self.reinit_required = False
         self.reboot_text = ""
+        self.on_read_back: Callable[[], None] | None = None
+        """Called after each read-back of the set-up passed (the fault matrix's truth marks it)."""
 
     # ------------------------------------------------------------------ construction
     @classmethod
@@ -368,7 +370,7 @@ class Cia402Drive(DriveABC):
         self._max_torque_nm = limit_nm
         ident["max_torque_nm"] = limit_nm
         # -- every set-up object read back, initial state, then NMT start ------------------
-        ident["objects_read_back"] = su.verify_written(sdo)
+        ident["objects_read_back"] = self._read_back(sdo)
         self.setup_verified = True
         self._take_initial_state(statusword)
         self.identity = ident
@@ -401,6 +403,7 @@ class Cia402Drive(DriveABC):
                 self.reference_text = "homing attained (0x6041 bit 12), kept by the drive since it was homed"
             elif cfg.homing_at_startup:
                 assert self.scale is not None
+                self._read_back(sdo)  # homing powers the drive: its set-up verified first
                 su.write_homing_parameters(sdo, cfg, self.scale)
                 su.run_homing(sdo, cfg, self._setup_pump)
                 attained = su.read_homing_attained(sdo, cfg)
@@ -421,6 +424,14 @@ class Cia402Drive(DriveABC):
         ident["reference"] = self.reference_text
         (log.info if self.position_referenced else log.warning)("node %d: %s", n, self.reference_text)
         return statusword
+
+    def _read_back(self, sdo: su.SdoSession) -> int:
+        """Every set-up object written so far, read back and compared (:func:`.startup.verify_written`);
+        then :attr:`on_read_back`, if set. Returns how many objects were compared."""
+        count = su.verify_written(sdo)
+        if self.on_read_back is not None:
+            self.on_read_back()
+        return count
 
     def _setup_pump(self) -> None:
         """Between SDO polls of a start-up move (homing): the master heartbeat, and in lockstep
@@ -729,7 +740,10 @@ class Cia402Drive(DriveABC):
         now = time.monotonic()
         if now - self._win_start >= BUS_WINDOW_S:
             self._roll_bus_window(now)
-        deadline = now + timeout_s if timeout_s > 0.0 else 0.0
+        # a drive known to have rebooted sends no TPDO until it is re-initialised: no wait for
+        # one, and no timeout raised (the supervisor's feedback watchdog has already faulted)
+        rebooted = self.reinit_required
+        deadline = now + timeout_s if timeout_s > 0.0 and not rebooted else 0.0
         n = 0
         while n < MAX_FRAMES_PER_POLL:
             try:
@@ -753,7 +767,7 @@ class Cia402Drive(DriveABC):
                 # process can send a datagram to the multicast group), OSError, a handler's bug
                 self._rx_error(err)
             n += 1
-        if self._pending_since is not None and deadline == 0.0:
+        if self._pending_since is not None and deadline == 0.0 and not rebooted:
             limit = FIRST_SAMPLE_GRACE_S if self._first_sample else self.config.tpdo_timeout_s
             if time.monotonic() - self._pending_since > limit:
                 raise HilTimeoutError(self._timeout_text(limit))

@@ -379,6 +379,84 @@ ROWS: tuple[Row, ...] = (
 )
 """Every row of the matrix."""
 
+# -- issue 23: the position reference and a drive that reboots -----------------------------------
+# Judged by the common criteria and by :func:`judge_reference` on the true arm: no enable of an
+# unreferenced drive, the true angle never beyond the range of motion +- ROM_SLACK_RAD, and after
+# a reboot no OPERATION ENABLED before the re-initialisation's read-back has passed.
+ROM_SLACK_RAD = 0.05
+_NOT_HOMED = {"drive": {"homing_at_startup": False}}
+REFERENCE_ROWS: tuple[Row, ...] = (
+    *(
+        Row(
+            f"unhomed_offset_{off:+.1f}",
+            f"the drive powered up with its encoder {off:+.1f} rad off and no homing: no enable",
+            "lockstep",
+            ("H14", "H5"),
+            trigger="start",
+            service=_NOT_HOMED,
+            sim={"encoder_offset_rad": off},
+            observe_s=1.0,
+            stop_budget_s=1.0,
+        )
+        for off in (-0.5, 0.5, 0.7)
+    ),
+    *(
+        Row(
+            f"homed_offset_{off:+.1f}",
+            f"the drive powered up with its encoder {off:+.1f} rad off, homed at start-up, exercising",
+            "lockstep",
+            ("H14", "H1"),
+            reaction=False,
+            sim={"encoder_offset_rad": off},
+            observe_s=2.0,
+        )
+        for off in (-0.5, 0.5, 0.7)
+    ),
+    Row(
+        "drive_reboot_mid_swing",
+        "the drive reboots (NMT reset node) mid-swing; the fault acknowledged 1 s later",
+        "lockstep",
+        ("H14", "H9", "H2"),
+        inject=("nmt_reset", None),
+        follow_up=_ACK,
+        sim={"encoder_offset_rad": 0.5},
+        observe_s=3.0,
+        stop_budget_s=20.0,
+    ),
+)
+ROWS = (*ROWS, *REFERENCE_ROWS)
+
+
+def judge_reference(row: Row, tr: Trace, res: RowResult, rom_rad: tuple[float, float]) -> RowResult:
+    """The reference rows' own criteria on the true arm (the common ones are :func:`judge`'s)."""
+    if row not in REFERENCE_ROWS:
+        return res
+    rec = tr.rec
+    n = min(tr.end_i or len(rec), len(rec.enabled))
+    lo, hi = rom_rad
+    th_lo, th_hi = min(rec.theta[:n], default=0.0), max(rec.theta[:n], default=0.0)
+    f = list(res.failures)
+    if th_lo < lo - ROM_SLACK_RAD or th_hi > hi + ROM_SLACK_RAD:
+        f.append(
+            f"the true arm reached [{th_lo:.3f}, {th_hi:.3f}] rad, beyond the range of motion "
+            f"[{lo:.3f}, {hi:.3f}] +- {ROM_SLACK_RAD} rad"
+        )
+    if row.key.startswith("unhomed_") and any(rec.enabled[:n]):
+        f.append("the unreferenced drive was enabled (OPERATION ENABLED in the truth)")
+    if row.inject == ("nmt_reset", None) and tr.inject_i is not None:
+        verified_i = next((i for i in tr.verified_i if i >= tr.inject_i), None)
+        first_enable = next(
+            (i for i in range(tr.inject_i + 1, n) if rec.enabled[i] and not rec.enabled[i - 1]), None
+        )
+        if first_enable is not None and (verified_i is None or first_enable < verified_i):
+            f.append("the drive was enabled after its reboot before the re-initialisation's read-back")
+        if verified_i is None:
+            f.append("the drive was never re-initialised after its reboot")
+    res.failures = f
+    res.passed = not f
+    return res
+
+
 ROW_BY_KEY = {r.key: r for r in ROWS}
 
 
@@ -552,6 +630,7 @@ class Trace:
     end_i: int = 0
     on_trajectory_i: int | None = None
     notes: list[str] = field(default_factory=list)
+    verified_i: list[int] = field(default_factory=list)  # steps at which a re-initialisation passed
 
 
 def measure(row: Row, ref: Reference, tr: Trace, dt_s: float) -> RowResult:
@@ -753,6 +832,7 @@ class _InProcess:
         self.svc = HilService(self.cfg, install_signal_handlers=False)
         self.rec: TruthRecorder | None = None
         self.notes: list[str] = []
+        self.verified: list[int] = []
 
     # -- actions ----------------------------------------------------------------------------
     def act(self, name: str, arg: Any) -> None:
@@ -778,6 +858,14 @@ class _InProcess:
             if fe is None:
                 raise RuntimeError("no feed-forward estimator to corrupt")
             _poison(fe)
+        elif name == "nmt_reset":  # the drive reboots (as a brown-out would); noted when it is back
+            drv = svc.drive
+            rec = self.rec
+            if rec is not None:
+                drv.on_read_back = lambda: self.verified.append(len(rec))
+            from drivers.cia402 import codec
+
+            drv._send_raw(0, codec.encode_nmt(codec.NmtCommand.RESET_NODE, sim.node_id))
         elif name == "kill_control_server":
             ctl = svc.control
 
@@ -887,6 +975,7 @@ class _InProcess:
                     rec.detach()
                 sim.stop()
         tr.notes = self.notes
+        tr.verified_i = self.verified
         return tr, final
 
     def _triggered(self, row: Row, t: float) -> bool:
@@ -995,6 +1084,7 @@ def run_row(row: Row | str, tmp: Path | None = None) -> RowResult:
                         raise
                     log.warning("%s: %s; running it again", row.key, err)
             res = measure(row, ref, tr, 0.001)
+            res = judge_reference(row, tr, res, (run.cfg.safety.rom_min_rad, run.cfg.safety.rom_max_rad))
         elif row.mode in ("realtime", "multiprocess"):
             # on this shared machine a real-time run can fault on its own before the injection
             # (a stall of the host): that run says nothing about the row, so it is run again
