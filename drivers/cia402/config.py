@@ -127,6 +127,14 @@ class Cia402Config:
         homing_move_distance_rad: 0x30B1: how far the drive moves away from the stop before
             it sets the home position (rad, >= 0).
         homing_timeout_s: Start-up gives up homing after this long (s).
+        position_limit_min_rad, position_limit_max_rad: The drive's own software position limits
+            0x607D:01/02 (joint rad); ``None``: the service's range of motion widened by half its
+            ``rom_margin_rad`` (both None and no service: not written). Leaving them is an EPOS4
+            "software position limit error" (EMCY 0x8A82) and the fault reaction.
+        max_speed_rad_s: 0x6080 max motor speed and 0x607F max profile velocity (joint rad/s);
+            ``None``: the service's ``safety.max_velocity_rad_s``.
+        following_error_window_rad: 0x6065 (joint rad; monitored by the drive in its position
+            modes, homing included); ``None``: the service's ``safety.rom_margin_rad``.
         duplicate_frame_limit: Frames beyond what one producer can send (a TPDO more often
             than SYNCs were sent, a SYNC or RPDO1 of ours that we did not send) tolerated in
             any one-second window before the bus is reported unhealthy: two producers of one
@@ -169,6 +177,10 @@ class Cia402Config:
     homing_current_threshold_a: float = 1.5
     homing_move_distance_rad: float = 0.0
     homing_timeout_s: float = 30.0
+    position_limit_min_rad: float | None = None
+    position_limit_max_rad: float | None = None
+    max_speed_rad_s: float | None = None
+    following_error_window_rad: float | None = None
 
     SECTION = "drive"
 
@@ -304,6 +316,27 @@ class Cia402Config:
         v.in_range(f"{k}.homing_current_threshold_a", self.homing_current_threshold_a, 0.01, 30.0, unit="A")
         v.in_range(f"{k}.homing_move_distance_rad", self.homing_move_distance_rad, 0.0, 1.0, unit="rad")
         v.in_range(f"{k}.homing_timeout_s", self.homing_timeout_s, 0.1, 600.0, unit="s")
+        for name in ("position_limit_min_rad", "position_limit_max_rad"):
+            if getattr(self, name) is not None:
+                v.in_range(f"{k}.{name}", getattr(self, name), -6.3, 6.3, unit="rad")
+        if (self.position_limit_min_rad is None) != (self.position_limit_max_rad is None):
+            raise ConfigError("give both position limits, or neither", key=f"{k}.position_limit_min_rad")
+        if (
+            self.position_limit_min_rad is not None
+            and self.position_limit_max_rad is not None
+            and not self.position_limit_min_rad < self.position_limit_max_rad
+        ):
+            raise ConfigError(
+                "the position limits are the wrong way round",
+                key=f"{k}.position_limit_min_rad",
+                allowed="position_limit_min_rad < position_limit_max_rad",
+            )
+        if self.max_speed_rad_s is not None:
+            v.in_range(f"{k}.max_speed_rad_s", self.max_speed_rad_s, 0.01, 100.0, unit="rad/s")
+        if self.following_error_window_rad is not None:
+            v.in_range(
+                f"{k}.following_error_window_rad", self.following_error_window_rad, 0.001, 6.3, unit="rad"
+            )
 
     @classmethod
     def from_mapping(cls, data: Mapping[str, Any], *, source: str | None = None) -> Cia402Config:

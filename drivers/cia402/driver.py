@@ -193,6 +193,7 @@ class Cia402Drive(DriveABC):
         self.setup_verified = False
         self.reinit_required = False
         self.reboot_text = ""
+        self._safety_limits: su.MotionLimits | None = None
         self.on_read_back: Callable[[], None] | None = None
         """Called after each read-back of the set-up passed (the fault matrix's truth marks it)."""
 
@@ -359,6 +360,16 @@ class Cia402Drive(DriveABC):
         su.set_heartbeats_and_reactions(sdo, cfg)
         current_limit_a = su.set_current_limit(sdo, cfg, motor_data, data)
         su.zero_targets(sdo)
+        limits = self._motion_limits()
+        if limits is not None:
+            assert self.scale is not None
+            su.set_motion_limits(sdo, limits, self.scale)
+            ident["motion_limits"] = {
+                "position_min_rad": limits.position_min_rad,
+                "position_max_rad": limits.position_max_rad,
+                "max_speed_rad_s": limits.max_speed_rad_s,
+                "following_error_rad": limits.following_error_rad,
+            }
         ident["output_current_limit_ma"] = (
             round(current_limit_a * 1e3) if current_limit_a is not None else None
         )
@@ -424,6 +435,40 @@ class Cia402Drive(DriveABC):
         ident["reference"] = self.reference_text
         (log.info if self.position_referenced else log.warning)("node %d: %s", n, self.reference_text)
         return statusword
+
+    def set_motion_limits_from_safety(
+        self, rom_min_rad: float, rom_max_rad: float, rom_margin_rad: float, max_velocity_rad_s: float
+    ) -> None:
+        """The service's range of motion and speed, for the drive's own limits where the config
+        leaves them None (before :meth:`open`): the ROM widened by half the ROM margin (so the
+        drive trips before the service's own ROM fault), the speed limit, the margin as the
+        following-error window."""
+        self._safety_limits = su.MotionLimits(
+            rom_min_rad - 0.5 * rom_margin_rad,
+            rom_max_rad + 0.5 * rom_margin_rad,
+            max_velocity_rad_s,
+            rom_margin_rad,
+        )
+
+    def _motion_limits(self) -> su.MotionLimits | None:
+        cfg = self.config
+        base = self._safety_limits
+        if cfg.position_limit_min_rad is not None and cfg.position_limit_max_rad is not None:
+            lo, hi = cfg.position_limit_min_rad, cfg.position_limit_max_rad
+        elif base is not None:
+            lo, hi = base.position_min_rad, base.position_max_rad
+        else:
+            return None
+        return su.MotionLimits(
+            lo,
+            hi,
+            cfg.max_speed_rad_s
+            if cfg.max_speed_rad_s is not None
+            else (base.max_speed_rad_s if base else None),
+            cfg.following_error_window_rad
+            if cfg.following_error_window_rad is not None
+            else (base.following_error_rad if base else None),
+        )
 
     def _read_back(self, sdo: su.SdoSession) -> int:
         """Every set-up object written so far, read back and compared (:func:`.startup.verify_written`);

@@ -15,6 +15,7 @@ object and what to change)::
     set_heartbeats_and_reactions  0x1016, 0x1017, 0x6007, 0x605A (, 0x6085)
     set_current_limit       0x3001:02 (EPOS4) or 0x6073 (generic), if drive.max_current_a
     zero_targets            0x6071 = 0, 0x60B2 = 0
+    set_motion_limits       0x607D, 0x6080, 0x607F, 0x6065 (the config's, or the service's ROM)
     (the driver: the position reference, drive.reference: homing)
       read_homing_attained  0x6060 = 6, 0x6041 bit 12 (the drive keeps it while powered)
       write_homing_parameters, run_homing   0x6098, 0x6099, 0x609A, 0x30B0..2; controlword
@@ -429,6 +430,8 @@ __all__ = [
     "read_homing_attained",
     "run_homing",
     "set_mode",
+    "MotionLimits",
+    "set_motion_limits",
     "supported_homing_methods",
     "verify_written",
     "write_homing_parameters",
@@ -615,6 +618,10 @@ def config_key_of(index: int) -> str:
         0x6073: "drive.max_current_a",
         0x6060: "drive (mode of operation: CST)",
         0x6098: "drive.homing_method",
+        0x607D: "drive.position_limit_min_rad / _max_rad (or safety.rom_min_rad / rom_max_rad)",
+        0x6080: "drive.max_speed_rad_s (or safety.max_velocity_rad_s)",
+        0x607F: "drive.max_speed_rad_s (or safety.max_velocity_rad_s)",
+        0x6065: "drive.following_error_window_rad (or safety.rom_margin_rad)",
         0x6099: "drive.homing_speed_rad_s",
         0x609A: "drive.homing_acceleration_rad_s2",
         0x30B0: "drive.home_position_rad",
@@ -649,3 +656,34 @@ def verify_written(sdo: SdoSession) -> int:
             )
         count += 1
     return count
+
+
+# ------------------------------------------------------------------------------ limits in the drive
+@dataclass(frozen=True)
+class MotionLimits:
+    """The drive's own limits, SI (joint): 0x607D, 0x6080 / 0x607F, 0x6065 (None: not written)."""
+
+    position_min_rad: float
+    position_max_rad: float
+    max_speed_rad_s: float | None = None
+    following_error_rad: float | None = None
+
+
+def set_motion_limits(sdo: SdoSession, limits: MotionLimits, scale: c.UnitScale) -> None:
+    """Write the drive's own limits where the dictionary has the objects (read back later)."""
+    lo = scale.rad_to_counts(limits.position_min_rad)
+    hi = scale.rad_to_counts(limits.position_max_rad)
+    if lo > hi:  # a negative gear ratio turns the joint's range round in counts
+        lo, hi = hi, lo
+    if sdo.has(0x607D, 1) and sdo.has(0x607D, 2):
+        sdo.write(0x607D, 1, "i", lo, "software position limit: min")
+        sdo.write(0x607D, 2, "i", hi, "software position limit: max")
+    if limits.max_speed_rad_s is not None:
+        speed = max(1, abs(scale.rad_s_to_velocity(limits.max_speed_rad_s)))
+        if sdo.has(0x6080):
+            sdo.write(0x6080, 0, "I", speed, "max motor speed")
+        if sdo.has(0x607F):
+            sdo.write(0x607F, 0, "I", speed, "max profile velocity")
+    if limits.following_error_rad is not None and sdo.has(0x6065):
+        window = max(1, abs(scale.rad_to_counts(limits.following_error_rad)))
+        sdo.write(0x6065, 0, "I", window, "following error window")

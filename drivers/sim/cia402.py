@@ -28,6 +28,7 @@ MODE_CST: Final = 10
 SUPPORTED_MODES: Final = frozenset((MODE_CST, MODE_HOMING))
 
 SW_CST_FOLLOWS: Final = 0x1000  # statusword bit 12 in CST: drive follows the command value
+FAULT_SOFTWARE_POSITION_LIMIT: Final = 0x8A82  # EPOS4 "software position limit error"
 
 
 class Cia402Device:
@@ -78,11 +79,26 @@ class Cia402Device:
     def _operation_current(self, dt: float, limit_a: float) -> float:
         """The current demand (A) in OPERATION ENABLED: CST (mode 10) target + offset, homing
         (mode 6, :mod:`.homing`); halt (controlword bit 8) or another mode: zero."""
+        if self._mode == MODE_CST and self._beyond_position_limit():
+            self._raise_fault(FAULT_SOFTWARE_POSITION_LIMIT, immediate=False)  # the fault reaction ramps
+            return 0.0
         if self._mode == MODE_CST and not self._controlword & 0x0100:
             return (self._target_pm + self._offset_pm) * 1e-3 * self._rated_nm / self._kt_motor
         if self._mode == MODE_HOMING:
             return self._homing_current(dt, limit_a)
         return 0.0
+
+    def _beyond_position_limit(self) -> bool:
+        """0x607D software position limit (min < max: active) left, by the reported position.
+
+        Modelled in CST once the position is referenced (homing attained or an absolute encoder):
+        an EPOS4 "software position limit error" (0x8A82), then the fault reaction 0x605E.
+        """
+        lo, hi = self._position_limit_counts
+        if lo >= hi or not self._homed:
+            return False
+        counts = self._scale.rad_to_counts(self.reported_angle_rad)
+        return counts < lo or counts > hi
 
     def _raise_fault(self, code: int, *, immediate: bool) -> None:
         if self._sm.state is Cia402State.FAULT and self._error_code:

@@ -177,6 +177,9 @@ class ObjectDictionary:
             self._rated_current_a = self._od_int(0x6075, 0) * spec.rated_current_unit_a
             self._kt_motor = self._rated_nm / self._rated_current_a
             self._current_limit_a = self._od_int(0x6073, 0) * 1e-3 * self._rated_current_a
+        self._position_limit_counts = (
+            (self._od_int(0x607D, 1), self._od_int(0x607D, 2)) if 0x607D in self.od else (0, 0)
+        )
         self._quick_stop_option = self._od_int(0x605A, 0)
         self._fault_reaction_option = self._od_int(0x605E, 0)
         self._abort_option = self._od_int(0x6007, 0)
@@ -300,6 +303,9 @@ class ObjectDictionary:
             self._interrupt_homing()
         self._mode = value
 
+    def _write_position_limit(self, index: int, subindex: int, value: int) -> None:
+        self._after_store(self._reload_drive_params)
+
     def _write_homing_method(self, index: int, subindex: int, value: int) -> None:
         if value not in HOMING_METHODS_MODELLED:
             raise SdoAbortedError(ABORT_INVALID_VALUE)
@@ -386,6 +392,7 @@ SDO_WRITE_HANDLERS: Final[dict[int, SdoWriteHandler]] = {
     0x6040: ObjectDictionary._write_controlword,
     0x6060: ObjectDictionary._write_mode,
     0x6098: ObjectDictionary._write_homing_method,
+    0x607D: ObjectDictionary._write_position_limit,
     0x6071: ObjectDictionary._write_target_torque,
     0x60B2: ObjectDictionary._write_torque_offset,
     **{index: ObjectDictionary._write_positive_parameter for index in POSITIVE_PARAMETERS},

@@ -462,6 +462,10 @@ class HilService:
                 self.drive = cls.from_config(
                     cfg.bus, cfg.drive.params, period_s=self.dt_s, lockstep=self.lockstep, source=cfg.source
                 )
+            set_limits = getattr(self.drive, "set_motion_limits_from_safety", None)
+            if set_limits is not None:  # the drive's own limits from the range of motion and speed
+                sl = cfg.safety
+                set_limits(sl.rom_min_rad, sl.rom_max_rad, sl.rom_margin_rad, sl.max_velocity_rad_s)
             self._open_telemetry()
             self._open_can_trace()
             self.drive.open()
