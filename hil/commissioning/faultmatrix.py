@@ -413,6 +413,16 @@ REFERENCE_ROWS: tuple[Row, ...] = (
         for off in (-0.5, 0.5, 0.7)
     ),
     Row(
+        "host_pushes_past_rom",
+        "the host commands the arm up past its range, its own checks blind: the drive's limit stops it",
+        "lockstep",
+        ("H14", "H1"),
+        trigger="top",
+        inject=("push_up", 0.5),
+        service={"safety": {"max_tracking_error_rad": 2.0, "saturation_fault_s": 10.0}},
+        observe_s=3.0,
+    ),
+    Row(
         "drive_reboot_mid_swing",
         "the drive reboots (NMT reset node) mid-swing; the fault acknowledged 1 s later",
         "lockstep",
@@ -427,13 +437,20 @@ REFERENCE_ROWS: tuple[Row, ...] = (
 ROWS = (*ROWS, *REFERENCE_ROWS)
 
 
-def judge_reference(row: Row, tr: Trace, res: RowResult, rom_rad: tuple[float, float]) -> RowResult:
-    """The reference rows' own criteria on the true arm (the common ones are :func:`judge`'s)."""
+def judge_reference(row: Row, tr: Trace, res: RowResult, safety: Any) -> RowResult:
+    """The reference rows' own criteria on the true arm (the common ones are :func:`judge`'s).
+
+    ``safety``: the run's :class:`~hil.config.safety_limits.SafetyLimits`. The range allowed is
+    the ROM +- ROM_SLACK_RAD; where the host pushes past the ROM, the drive's own software limit
+    (the ROM + half the ROM margin, drivers/cia402) + ROM_SLACK_RAD, and its EMCY 0x8A82 must come.
+    """
     if row not in REFERENCE_ROWS:
         return res
     rec = tr.rec
     n = min(tr.end_i or len(rec), len(rec.enabled))
-    lo, hi = rom_rad
+    lo, hi = safety.rom_min_rad, safety.rom_max_rad
+    if row.inject is not None and row.inject[0] == "push_up":
+        hi += 0.5 * safety.rom_margin_rad
     th_lo, th_hi = min(rec.theta[:n], default=0.0), max(rec.theta[:n], default=0.0)
     f = list(res.failures)
     if th_lo < lo - ROM_SLACK_RAD or th_hi > hi + ROM_SLACK_RAD:
@@ -441,6 +458,8 @@ def judge_reference(row: Row, tr: Trace, res: RowResult, rom_rad: tuple[float, f
             f"the true arm reached [{th_lo:.3f}, {th_hi:.3f}] rad, beyond the range of motion "
             f"[{lo:.3f}, {hi:.3f}] +- {ROM_SLACK_RAD} rad"
         )
+    if row.inject is not None and row.inject[0] == "push_up" and "0x8A82" not in res.notes:
+        f.append("no software position limit EMCY (0x8A82) from the drive")
     if row.key.startswith("unhomed_") and any(rec.enabled[:n]):
         f.append("the unreferenced drive was enabled (OPERATION ENABLED in the truth)")
     if row.inject == ("nmt_reset", None) and tr.inject_i is not None:
@@ -859,13 +878,22 @@ class _InProcess:
                 raise RuntimeError("no feed-forward estimator to corrupt")
             _poison(fe)
         elif name == "nmt_reset":  # the drive reboots (as a brown-out would); noted when it is back
-            drv = svc.drive
+            drv: Any = svc.drive  # the CiA 402 driver (its raw send and read-back hook)
             rec = self.rec
             if rec is not None:
                 drv.on_read_back = lambda: self.verified.append(len(rec))
             from drivers.cia402 import codec
 
             drv._send_raw(0, codec.encode_nmt(codec.NmtCommand.RESET_NODE, sim.node_id))
+        elif name == "push_up":  # a host failure: gravity + arg Nm upwards, whatever the PID says
+            host: Any = svc.drive
+            inner = host.write
+            g_nm = self.cfg.robot.g_r_nm + sim.config.patient.g_h_nm
+
+            def write(torque_nm: float, offset_nm: float) -> None:
+                inner(float(arg) + g_nm * math.cos(svc.theta_rad), 0.0)
+
+            host.write = write
         elif name == "kill_control_server":
             ctl = svc.control
 
@@ -960,6 +988,9 @@ class _InProcess:
                 if svc._done:
                     break
             tr.end_i = len(rec)
+            emcy = getattr(svc.drive, "last_emcy", None)
+            if emcy is not None and emcy.code:
+                self.notes.append(f"last drive EMCY 0x{emcy.code:04X}")
             final = svc.sup.state.value
             if svc.last_error:
                 self.notes.append(svc.last_error)
@@ -1084,7 +1115,7 @@ def run_row(row: Row | str, tmp: Path | None = None) -> RowResult:
                         raise
                     log.warning("%s: %s; running it again", row.key, err)
             res = measure(row, ref, tr, 0.001)
-            res = judge_reference(row, tr, res, (run.cfg.safety.rom_min_rad, run.cfg.safety.rom_max_rad))
+            res = judge_reference(row, tr, res, run.cfg.safety)
         elif row.mode in ("realtime", "multiprocess"):
             # on this shared machine a real-time run can fault on its own before the injection
             # (a stall of the host): that run says nothing about the row, so it is run again
