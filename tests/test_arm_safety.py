@@ -692,7 +692,7 @@ def test_a_known_patient_gets_the_envelope_of_their_last_estimate(tmp_path: Path
     )
     svc = HilService(cfg, install_signal_handlers=False)
     before = svc.current_clamp_a
-    ok, reason, _ = svc.execute("start_session", {"patient_id": "pat-090"})
+    ok, reason, _ = svc.execute("start_session", {"patient_id": "pat-090", "confirm_patient_id": "pat-090"})
     assert ok, reason
     need = exercise_current_need_a(cfg.robot, 0.09, 4.6, AMP, PERIOD, 0.3, cfg.safety)
     assert svc.current_clamp_a == pytest.approx(

@@ -97,6 +97,11 @@ class Reason(enum.Enum):
         "current envelope for {value:.3f} s (limit {limit:.3f} s): drive scale does not match "
         "the robot model; lowering to rest; check robot.k_t_nm_per_a and drive.gear_ratio"
     )
+    IMPLAUSIBLE_HISTORY = (
+        "the patient's stored estimate gives the arm a gravity torque of {value:.3f} Nm (robot + "
+        "m_H g r_H), more than 10 % from the {limit:.3f} Nm measured at enable: is it this "
+        "patient's history? lowering to rest; end the session and start it with the right patient"
+    )
     PLAUSIBLE = "plausibility at enable passed: hold-torque ratio {value:.2f}, motion ratio {limit:.2f}"
     # refusals
     REFUSED_IMPLAUSIBLE = "refused: the drive failed the plausibility check ({state}); fix the configuration"

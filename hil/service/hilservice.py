@@ -53,7 +53,7 @@ from hil.service.plausibility import PlausibilityCheck
 from hil.service.report import REPORT_FIELDS, SESSION_NOTE_COMMANDS, SessionReports, exercise_event
 from hil.service.rtloop import RtLoop, configure_realtime, gc_frozen
 from hil.service.safety import TORQUE_STATES, DriveRequest, Reason, Supervisor, SupervisorState, format_reason
-from hil.service.session import _jsonable, end_session, patient_store, start_session
+from hil.service.session import _jsonable, end_session, history_mismatch, patient_store, start_session
 from hil.service.tick.command import command_out
 from hil.service.tick.commands import MAX_COMMANDS_PER_TICK, control
 from hil.service.tick.drive_state import clock, drive_state
@@ -417,6 +417,7 @@ class HilService:
         self.control: Any = None
         self.session_file: str | None = None
         self.patient_id: str | None = None
+        self.history_g_h_nm: float | None = None  # the session's seeded estimate (hil.service.session)
         self.session_started_at: str | None = None
         self.sessions_recorded = 0
         self.reports = SessionReports(self)  # hil.service.report: reports made from the session file
@@ -493,7 +494,8 @@ class HilService:
                     reserved_estop_slots=cfg.control.reserved_estop_slots,
                 ).start()
             if cfg.service.patient_id:
-                reason = self._start_session(cfg.service.patient_id)
+                # the configuration names the patient deliberately: that is the confirmation
+                reason = self._start_session(cfg.service.patient_id, cfg.service.patient_id)
                 if reason:
                     raise ConfigError(reason, key="service.patient_id", source=cfg.source)
             self._opened = True
@@ -899,7 +901,19 @@ class HilService:
         pl = self.plaus
         if TYPE_CHECKING:  # called once the check ended: there is a verdict
             assert pl.verdict is not None
-        if pl.verdict is Reason.PLAUSIBLE:
+        mismatch = (
+            history_mismatch(self, pl.ratio, pl.g_model, pl.target_rad - pl.start_rad)
+            if pl.verdict is Reason.PLAUSIBLE
+            else None
+        )
+        if mismatch is not None:  # the drive is right, the patient's history is not theirs
+            stored, measured = mismatch
+            self.last_error = format_reason(Reason.IMPLAUSIBLE_HISTORY, stored, measured, self.sup.state)
+            log.error("%s", self.last_error)
+            self.sup.plausibility_failed(
+                t, Reason.IMPLAUSIBLE_HISTORY, stored, measured, reversed_direction=False
+            )
+        elif pl.verdict is Reason.PLAUSIBLE:
             self.sup.plausibility_passed(t, pl.ratio, pl.motion_ratio)
         else:
             self.last_error = format_reason(pl.verdict, pl.value, pl.limit, self.sup.state)
@@ -1085,7 +1099,7 @@ class HilService:
                 return True, sup.reason_text(), None
             return self._refuse(r)
         if name == "start_session":
-            refusal = self._start_session(args["patient_id"])
+            refusal = self._start_session(args["patient_id"], args.get("confirm_patient_id"))
             return (
                 (False, refusal, None)
                 if refusal
@@ -1116,9 +1130,9 @@ class HilService:
     def _patient_store(self) -> Any:
         return patient_store(self)
 
-    def _start_session(self, patient_id: str) -> str:
+    def _start_session(self, patient_id: str, confirm_patient_id: str | None = None) -> str:
         """Start a session; returns '' or the refusal reason (hil.service.session)."""
-        return start_session(self, patient_id)
+        return start_session(self, patient_id, confirm_patient_id)
 
     def _end_session(self) -> dict[str, Any]:
         return end_session(self)

@@ -198,8 +198,17 @@ COMMANDS: dict[str, CommandSpec] = {
         CommandSpec("estop", (), description="emergency stop"),
         CommandSpec(
             "start_session",
-            (ArgSpec("patient_id", "str", check=_patient_id, description="pseudonymous patient ID"),),
-            description="start recording a session for a patient",
+            (
+                ArgSpec("patient_id", "str", check=_patient_id, description="pseudonymous patient ID"),
+                ArgSpec(
+                    "confirm_patient_id",
+                    "str",
+                    required=False,
+                    check=_patient_id,
+                    description="the patient ID again: confirms loading the patient's stored history",
+                ),
+            ),
+            description="start recording a session for a patient (a stored history needs the confirmation)",
         ),
         CommandSpec("end_session", (), description="end the session"),
         # session events for the report (hil.service.report): refused by the service without a session

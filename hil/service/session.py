@@ -18,7 +18,7 @@ from hil.service.safety import SupervisorState as S
 if TYPE_CHECKING:
     from hil.service.hilservice import HilService
 
-__all__ = ["end_session", "patient_store", "start_session"]
+__all__ = ["HISTORY_TOLERANCE", "end_session", "history_mismatch", "patient_store", "start_session"]
 
 
 def _iso_now() -> str:
@@ -44,8 +44,23 @@ def patient_store(svc: HilService) -> Any:
     return PatientStore(default_patient_root(svc.cfg.telemetry.data_dir))
 
 
-def start_session(svc: HilService, patient_id: str) -> str:
-    """Start a session; returns '' or the refusal reason."""
+HISTORY_TOLERANCE = 0.10
+"""A stored estimate whose gravity torque (robot g_R + the stored m_H g r_H) is more than this
+(relative) from the arm's gravity torque the plausibility check measures at enable is refused:
+another patient's history (a typo in the pseudonym). Judged on the arm's whole gravity torque,
+the quantity the check measures (a hold torque); the joint's friction in the direction of the
+check's test move (model f_s) is taken off it: the hold after a lift carries it (measured on the
+simulated arm: +0.25 Nm of 3.66, and of 2.87 for a 55 kg patient, without the correction)."""
+
+
+def start_session(svc: HilService, patient_id: str, confirm_patient_id: str | None = None) -> str:
+    """Start a session; returns '' or the refusal reason.
+
+    A patient with a stored history is seeded from their last estimate only when the patient is
+    confirmed (``confirm_patient_id`` equal to ``patient_id``): loading another patient's history
+    by a typo raises the current envelope and the feed-forward to the wrong arm. Without the
+    confirmation the session is refused, and the refusal names the history it would load.
+    """
     from hil.core.patient_id import validate_patient_id
 
     try:
@@ -57,7 +72,14 @@ def start_session(svc: HilService, patient_id: str) -> str:
     if svc.sup.state is S.EXERCISING or svc.runner.active:
         return "refused: stop the exercise before starting a session"
     last = patient_store(svc).last_estimate(pid)
+    if last is not None and confirm_patient_id != pid:
+        return (
+            f"refused: patient {pid} has a stored history (last session ended {last.ended_at}: "
+            f"J_H {last.j_h_kgm2:.4f} kg m^2, m_H g r_H {last.g_h_nm:.3f} Nm, {last.estimator}); "
+            f"confirm the patient (confirm_patient_id: {pid}) to load it"
+        )
     svc.patient_id = pid
+    svc.history_g_h_nm = last.g_h_nm if last is not None else None
     svc.session_started_at = _iso_now()
     if last is not None:
         rel = svc.cfg.service.seed_prior_rel_std
@@ -116,4 +138,27 @@ def end_session(svc: HilService) -> dict[str, Any]:
         svc.writer.log_event({"kind": "session_end", "ended_at": _iso_now(), **_jsonable(rec)})
     rec.update(svc.reports.schedule(svc.patient_id, svc.session_started_at))
     svc.patient_id = None
+    svc.history_g_h_nm = None
     return rec
+
+
+def history_mismatch(
+    svc: HilService, ratio: float, g_model_nm: float, lift_sign: float
+) -> tuple[float, float] | None:
+    """(stored, measured) gravity torque of the arm (Nm: robot g_R + m_H g r_H) when the
+    session's history is more than :data:`HISTORY_TOLERANCE` from what the plausibility check
+    measured, else None (also without a history).
+
+    The check's hold-torque ratio is the commanded hold torque over the model's gravity
+    ``g_model_nm`` (robot + the estimate the check ran with): the arm's measured gravity torque
+    is ratio x g_model, less the model's static friction f_s in the direction of the check's
+    test move (``lift_sign``: +1 up, -1 down).
+    """
+    stored_g_h = svc.history_g_h_nm
+    if stored_g_h is None or not (math.isfinite(ratio) and math.isfinite(g_model_nm)):
+        return None
+    stored = svc.cfg.robot.g_r_nm + stored_g_h
+    measured = ratio * g_model_nm - math.copysign(svc.cfg.robot.f_s_nm, lift_sign)
+    if measured > 0.0 and abs(stored - measured) <= HISTORY_TOLERANCE * measured:
+        return None
+    return stored, measured
