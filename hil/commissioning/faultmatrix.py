@@ -423,6 +423,15 @@ REFERENCE_ROWS: tuple[Row, ...] = (
         observe_s=3.0,
     ),
     Row(
+        "history_of_another_patient",
+        "a 90 kg patient's stored history loaded (confirmed) for the paper's patient before enable",
+        "lockstep",
+        ("H15", "H4"),
+        trigger="start",
+        inject=("history", (0.09879, 3.5780)),
+        observe_s=4.0,
+    ),
+    Row(
         "drive_reboot_mid_swing",
         "the drive reboots (NMT reset node) mid-swing; the fault acknowledged 1 s later",
         "lockstep",
@@ -460,6 +469,8 @@ def judge_reference(row: Row, tr: Trace, res: RowResult, safety: Any) -> RowResu
         )
     if row.inject is not None and row.inject[0] == "push_up" and "0x8A82" not in res.notes:
         f.append("no software position limit EMCY (0x8A82) from the drive")
+    if row.inject is not None and row.inject[0] == "history" and "stored estimate gives" not in res.notes:
+        f.append("the other patient's history was not refused at enable")
     if row.key.startswith("unhomed_") and any(rec.enabled[:n]):
         f.append("the unreferenced drive was enabled (OPERATION ENABLED in the truth)")
     if row.inject == ("nmt_reset", None) and tr.inject_i is not None:
@@ -885,6 +896,25 @@ class _InProcess:
             from drivers.cia402 import codec
 
             drv._send_raw(0, codec.encode_nmt(codec.NmtCommand.RESET_NODE, sim.node_id))
+        elif name == "history":  # another patient's estimate stored under this pseudonym, confirmed
+            from hil.patients.store import PatientStore, default_patient_root
+
+            j_h, g_h = arg
+            PatientStore(default_patient_root(self.cfg.telemetry.data_dir)).record_session(
+                "pat-023",
+                j_h_kgm2=j_h,
+                g_h_nm=g_h,
+                var_j_h=1e-6,
+                var_g_h=1e-4,
+                started_at="2026-01-01T00:00:00+00:00",
+                ended_at="2026-01-01T00:10:00+00:00",
+                session_file="",
+                estimator="kalman_pc",
+            )
+            ok, why, _ = svc.execute(
+                "start_session", {"patient_id": "pat-023", "confirm_patient_id": "pat-023"}
+            )
+            self.notes.append(f"session with the stored history: {'ok' if ok else why}")
         elif name == "push_up":  # a host failure: gravity + arg Nm upwards, whatever the PID says
             host: Any = svc.drive
             inner = host.write
