@@ -321,6 +321,10 @@ class DriveABC(abc.ABC):
     """The drive's safety-critical set-up was written and read back since it last booted; the
     service refuses to enable while it is False."""
 
+    sto_active: bool = False
+    """The drive reports its safe torque off active (the hardware e-stop pressed): it cannot
+    produce torque; the service refuses to enable and tells the clinician."""
+
     reinit_required: bool = False
     """The drive rebooted: its full start-up must run again (:meth:`reinitialise`) before enable."""
 

@@ -70,6 +70,8 @@ MODE_CST_SUPPORTED_BIT = su.MODE_CST_SUPPORTED_BIT  # 0x6502 bit 9
 DEVICE_PROFILE_402 = su.DEVICE_PROFILE_402
 FAULT_RESET_HOLD_CYCLES = 20
 """Cycles the fault-reset bit is held high before the attempt is given up."""
+EMCY_STO = 0x8A88
+"""EPOS4 "STO error": the safe torque off inputs de-energised (the hardware e-stop)."""
 MAX_FRAMES_PER_POLL = 512
 FIRST_SAMPLE_GRACE_S = 0.25
 """Real-time deadline for the very first sample after start-up (drives need a moment)."""
@@ -354,6 +356,10 @@ class Cia402Drive(DriveABC):
         self._set_feedback_decode(data)
         statusword = sdo.read(0x6041, 0, "statusword")
         ident["statusword_at_start"] = statusword
+        if sdo.has(0x3202, 1):  # EPOS4 "STO input states": both channels energised = 0x03
+            sto = sdo.read(0x3202, 1, "STO input states")
+            self.sto_active = sto & 0x03 != 0x03
+            ident["sto_input_states"] = sto
         # -- PDO mapping; mode, heartbeats, reactions, limits ----------------------------------
         self._map_pdos(sdo)
         su.set_mode_cst(sdo, cfg)
@@ -412,6 +418,11 @@ class Cia402Drive(DriveABC):
             attained = su.read_homing_attained(sdo, cfg)
             if attained:
                 self.reference_text = "homing attained (0x6041 bit 12), kept by the drive since it was homed"
+            elif cfg.homing_at_startup and self.sto_active:
+                self.reference_text = (
+                    "not homed: the hardware e-stop is pressed (STO), the drive cannot move; "
+                    "release it and restart the service to home"
+                )
             elif cfg.homing_at_startup:
                 assert self.scale is not None
                 self._read_back(sdo)  # homing powers the drive: its set-up verified first
@@ -994,9 +1005,12 @@ class Cia402Drive(DriveABC):
             # "error reset / no error": the fault is gone, even if the TPDO with the new
             # statusword has not arrived yet (a code left here re-latched FAULT on ack)
             st.fault_code = 0
+            self.sto_active = False
             if st.phase is not DrivePhase.FAULT:
                 st.fault_text = ""
             return
+        if frame.code == EMCY_STO:
+            self.sto_active = True  # until the drive's "no error" EMCY after a reset
         st.fault_code = frame.code
         st.fault_text = describe_emcy_frame(
             frame.code, frame.register, frame.manufacturer, vendor=self.config.vendor

@@ -58,6 +58,9 @@ class Cia402Device:
 
     def _on_controlword(self, controlword: int) -> None:
         before = self._sm.state
+        if before is Cia402State.FAULT and self._estop_blocks_reset():
+            self._controlword = controlword  # STO: no fault reset while the e-stop is pressed
+            return
         cw_before, self._controlword = self._controlword, controlword
         after = self._sm.on_controlword(controlword)
         if after is not before:
@@ -103,6 +106,7 @@ class Cia402Device:
     def _raise_fault(self, code: int, *, immediate: bool) -> None:
         if self._sm.state is Cia402State.FAULT and self._error_code:
             return
+        immediate = immediate or code == F.FAULT_STO  # safe torque off: the power stage at once
         register = F.ERROR_REGISTER_FOR.get(code, F.ERR_REG_GENERIC)
         self._error_code = code
         self._error_register |= register

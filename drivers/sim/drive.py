@@ -91,6 +91,7 @@ composition, the receive loop and the transmit path):
 - :mod:`.cia402`: the CiA 402 power state machine, quick stop, faults, statusword;
 - :mod:`.physics`: the current loop, the stop ramps, the holding brake and the plant;
 - :mod:`.homing`: the incremental encoder's origin and CiA 402 homing (mode 6);
+- :mod:`.estop`: the hardware e-stop: STO (category 0, or 1 after a quick stop) and its input;
 - :mod:`.faults`: fault injection and the simulator-only objects 0x5F00..0x5F02.
 """
 
@@ -116,6 +117,7 @@ from drivers.cia402.statemachine import Cia402State
 from drivers.sim import faults as F
 from drivers.sim.cia402 import MODE_CST, Cia402Device
 from drivers.sim.config import SimDriveConfig
+from drivers.sim.estop import EstopDevice
 from drivers.sim.homing import HomingDevice
 from drivers.sim.nmt import NMT_TABLE, NmtServices
 from drivers.sim.od import DCF_PATH, ObjectDictionary
@@ -209,7 +211,9 @@ class _TxAdapter:
         self._drive._tx(can_id, bytes(data))
 
 
-class SimDrive(ObjectDictionary, NmtServices, PdoEngine, Cia402Device, DrivePhysics, HomingDevice):
+class SimDrive(
+    ObjectDictionary, NmtServices, PdoEngine, Cia402Device, DrivePhysics, HomingDevice, EstopDevice
+):
     """A simulated EPOS4 on a python-can bus (see the module docstring).
 
     Args:
@@ -381,6 +385,7 @@ class SimDrive(ObjectDictionary, NmtServices, PdoEngine, Cia402Device, DrivePhys
         self._apply_config_values()
         self._reset_drive_state()
         self._reset_position_reference(power_up)
+        self._reset_estop()
         self._reset_communication_state()
 
     def _reset_communication_state(self) -> None:

@@ -48,6 +48,7 @@ the injected causes are one-shot, so the reset succeeds.
 
 from __future__ import annotations
 
+import math
 import random
 from typing import Final
 
@@ -66,6 +67,8 @@ FAULT_ENCODER: Final = 0x7320
 FAULT_HEARTBEAT: Final = 0x8130
 """CiA 301 "life guard error or heartbeat error" (EPOS4 "CAN heartbeat error")."""
 FAULT_GENERIC: Final = 0x1000
+FAULT_STO: Final = 0x8A88
+"""EPOS4 "STO error": the safe torque off inputs de-energised (drivers/sim/estop.py)."""
 
 SILENT_FOREVER_MS: Final = 0xFFFF_FFFF
 
@@ -167,6 +170,7 @@ class FaultInjector:
         "_silent_armed",
         "_overcurrent_armed",
         "_encoder_armed",
+        "sto_at_sim_s",
     )
 
     def __init__(self, config: SimFaultConfig, seed: int) -> None:
@@ -183,6 +187,7 @@ class FaultInjector:
         self._silent_armed = config.silent_after_s is not None
         self._overcurrent_armed = config.overcurrent_after_s is not None
         self._encoder_armed = config.encoder_fault_after_s is not None
+        self.sto_at_sim_s = math.inf  # a category 1 e-stop's delayed STO (drivers/sim/estop.py)
 
     # -- decisions (called per frame) -----------------------------------------------------------
     def drop_tpdo(self) -> bool:
@@ -237,6 +242,9 @@ class FaultInjector:
         if self._encoder_armed and sim_t_s >= cfg.encoder_fault_after_s:  # type: ignore[operator]
             self._encoder_armed = False
             self.pending_fault = FAULT_ENCODER
+        if sim_t_s >= self.sto_at_sim_s:
+            self.sto_at_sim_s = math.inf
+            self.pending_fault = FAULT_STO
 
     def inject(self, code: int) -> None:
         """Raise fault ``code`` at the next physics step (0x5F00:06)."""

@@ -263,6 +263,10 @@ class ObjectDictionary:
             )[subindex - 1]
         if index == 0x3158 and subindex == 3:
             return int(self.brake_engaged)
+        if index == 0x3202 and subindex == 1:
+            return self._sto_input_states()
+        if index == 0x60FD:
+            return self._digital_inputs()
         if index == F.OBJ_FAULTS and subindex:
             f = self.faults
             return (

@@ -119,6 +119,10 @@ class Reason(enum.Enum):
     REFUSED_NOT_REFERENCED = (
         "refused: the drive's position is not referenced (home it, docs/commissioning-homing.md)"
     )
+    REFUSED_STO = (
+        "refused: the hardware e-stop is pressed (the drive's safe torque off is active): "
+        "release it, then start again"
+    )
     REFUSED_NOT_VERIFIED = "refused: the drive's set-up is not read back and verified since it (re)booted"
     REFUSED_MOVING = "refused: the arm is moving at {value:.3f} rad/s (limit {limit:.3f} rad/s for enabling)"
 

@@ -1032,7 +1032,15 @@ class HilService:
             r = sup.request_start(t)
             if r is Reason.REFUSED_MOVING:
                 return self._refuse(r, abs(self.dtheta_rad_s), sup.limits.start_max_velocity_rad_s)
-            if r is Reason.REFUSED_NOT_REFERENCED or r is Reason.REFUSED_NOT_VERIFIED:
+            if r is Reason.REFUSED_STO and self.drive is not None:
+                # a fault reset never powers the drive; if the e-stop has been released the drive
+                # clears its STO fault ("no error" EMCY) and the next start is not refused
+                self.drive.request_fault_reset()
+            if (
+                r is Reason.REFUSED_NOT_REFERENCED
+                or r is Reason.REFUSED_NOT_VERIFIED
+                or r is Reason.REFUSED_STO
+            ):
                 return False, f"{format_reason(r, 0.0, 0.0, sup.state)}: {self.reference_status()}", None
             return self._refuse(r, self.theta_rad)
         if name == "pause_exercise":
@@ -1120,6 +1128,8 @@ class HilService:
         if d is None:
             return "no drive"
         parts = [d.reference_text or ("referenced" if d.position_referenced else "not referenced")]
+        if d.sto_active:
+            parts.insert(0, "the hardware e-stop is pressed (STO active)")
         if not d.setup_verified:
             parts.append(
                 f"set-up not verified ({getattr(d, 'reboot_text', '') or 'not read back'}): "

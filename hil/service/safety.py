@@ -444,11 +444,14 @@ class Supervisor:
         return Reason.REFUSED_STATE
 
     def reference_refusal(self) -> Reason | None:
-        """Why the drive must not be enabled now: its position is not referenced, or its set-up
-        was not read back since it (re)booted (``reference_source``: the drive; None: no check)."""
+        """Why the drive must not be enabled now: its safe torque off is active (the hardware
+        e-stop), its set-up was not read back since it (re)booted, or its position is not
+        referenced (``reference_source``: the drive; None: no check)."""
         src = self.reference_source
         if src is None:
             return None
+        if getattr(src, "sto_active", False):
+            return Reason.REFUSED_STO
         if not getattr(src, "setup_verified", True):
             return Reason.REFUSED_NOT_VERIFIED
         if not getattr(src, "position_referenced", True):
