@@ -325,6 +325,10 @@ class DriveABC(abc.ABC):
     """The drive reports its safe torque off active (the hardware e-stop pressed): it cannot
     produce torque; the service refuses to enable and tells the clinician."""
 
+    estop_category: int | None = None
+    """The hardware e-stop's stop category on this drive (0: STO at once, 1: quick stop then
+    STO, None: not wired to the drive), from the driver's configuration."""
+
     reinit_required: bool = False
     """The drive rebooted: its full start-up must run again (:meth:`reinitialise`) before enable."""
 

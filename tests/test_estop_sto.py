@@ -123,3 +123,19 @@ def test_sto_at_start_up_is_read_and_refuses(sim_factory, virtual_channel, tmp_p
         assert h.drive.cia402_state is not Cia402State.OPERATION_ENABLED
     finally:
         svc.close()
+
+
+def test_category_0_without_a_brake_is_refused_at_enable(sim_factory, virtual_channel, tmp_path):
+    h = sim_factory("virtual", virtual_channel, **RESTING_SIM)
+    cfg = service_config(
+        virtual_channel, tmp_path, record=False, drive={"estop_category": 0}, safety={"holding_brake": False}
+    )
+    svc = HilService(cfg, install_signal_handlers=False)
+    try:
+        open_and_start(svc)
+        run_ticks(svc, 300)
+        assert svc.sup.state is S.IDLE
+        assert svc.sup.request_start(svc.t_s) is Reason.REFUSED_STO_NO_BRAKE
+        assert h.drive.cia402_state is not Cia402State.OPERATION_ENABLED
+    finally:
+        svc.close()

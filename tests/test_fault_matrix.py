@@ -19,9 +19,15 @@ from hil.commissioning import faultmatrix as fm
 
 # Rows that fail for a reason the product cannot mend, each with the numbers of its run
 # (tools/fault_matrix.py); strict: the day one passes, its test XPASSes and fails, and the mark
-# must go. None now: encoder_fault and overcurrent pass with the exoskeleton's holding brake
+# must go. encoder_fault and overcurrent pass with the exoskeleton's holding brake
 # (faultmatrix.SIM_SECTION), estop_ack_bottom with the drive's quick stop inside the envelope.
-PRODUCT_GAPS: dict[str, str] = {}
+PRODUCT_GAPS: dict[str, str] = {
+    "sto_descending": (
+        "STO (category 0) while descending at 1.3 rad/s: the power stage is off at once and the 5.2 Nm "
+        "holding brake grips after its fall time: the true arm drops 0.056 rad (criterion 0.05). "
+        "Category 1 (quick stop first, sto_cat1_descending) passes: wire the e-stop as category 1"
+    ),
+}
 
 # Real-time and process rows judge a loop that keeps 1 kHz against a drive in another thread or
 # process, on the wall clock: they run in every suite (CI too), the service at SCHED_FIFO 50 where

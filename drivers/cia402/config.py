@@ -133,6 +133,11 @@ class Cia402Config:
             "software position limit error" (EMCY 0x8A82) and the fault reaction.
         max_speed_rad_s: 0x6080 max motor speed and 0x607F max profile velocity (joint rad/s);
             ``None``: the service's ``safety.max_velocity_rad_s``.
+        estop_category: How the hardware e-stop stops the drive: 0 (it cuts the STO inputs at
+            once: torque is gone, only a holding brake keeps the arm), 1 (a quick stop first, then
+            STO after a delay) or None (not wired to the drive). With 0 and no holding brake
+            (``safety.holding_brake: false``) the service refuses to enable: pressing it would
+            drop the arm.
         following_error_window_rad: 0x6065 (joint rad; monitored by the drive in its position
             modes, homing included); ``None``: the service's ``safety.rom_margin_rad``.
         duplicate_frame_limit: Frames beyond what one producer can send (a TPDO more often
@@ -181,6 +186,7 @@ class Cia402Config:
     position_limit_max_rad: float | None = None
     max_speed_rad_s: float | None = None
     following_error_window_rad: float | None = None
+    estop_category: int | None = None
 
     SECTION = "drive"
 
@@ -330,6 +336,14 @@ class Cia402Config:
                 "the position limits are the wrong way round",
                 key=f"{k}.position_limit_min_rad",
                 allowed="position_limit_min_rad < position_limit_max_rad",
+            )
+        if self.estop_category is not None and (
+            isinstance(self.estop_category, bool) or self.estop_category not in (0, 1)
+        ):
+            raise ConfigError(
+                f"{self.estop_category!r} is not a stop category",
+                key=f"{k}.estop_category",
+                allowed="0, 1 or null",
             )
         if self.max_speed_rad_s is not None:
             v.in_range(f"{k}.max_speed_rad_s", self.max_speed_rad_s, 0.01, 100.0, unit="rad/s")

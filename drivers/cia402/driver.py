@@ -195,6 +195,7 @@ class Cia402Drive(DriveABC):
         self.setup_verified = False
         self.reinit_required = False
         self.reboot_text = ""
+        self.estop_category = self.config.estop_category
         self._safety_limits: su.MotionLimits | None = None
         self.on_read_back: Callable[[], None] | None = None
         """Called after each read-back of the set-up passed (the fault matrix's truth marks it)."""

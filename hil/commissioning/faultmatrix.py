@@ -140,7 +140,7 @@ class Row:
         mode: ``lockstep``, ``realtime`` or ``multiprocess``.
         hazards: Ids of the hazards in docs/hazards.md this row covers.
         trigger: When: ``start`` (configuration faults, from t = 0), ``mid_swing`` (moving up at
-            >= 90 % of the exercise's peak speed), ``top`` / ``bottom`` (within 20 mrad of that
+            >= 90 % of the exercise's peak speed), ``mid_descent`` (moving down so), ``top`` / ``bottom`` (within 20 mrad of that
             end of the exercise's range).
         inject: Name of a harness action (see ``_Harness.act``) with its argument, or None.
         follow_up: (delay after the injection s, action, argument) triples.
@@ -430,6 +430,24 @@ REFERENCE_ROWS: tuple[Row, ...] = (
         trigger="start",
         inject=("history", (0.09879, 3.5780)),
         observe_s=4.0,
+    ),
+    Row(
+        "sto_descending",
+        "the hardware e-stop (STO, category 0) pressed while the arm descends at speed",
+        "lockstep",
+        ("H6", "H2"),
+        trigger="mid_descent",
+        inject=("sto", 0),
+        observe_s=1.5,
+    ),
+    Row(
+        "sto_cat1_descending",
+        "the hardware e-stop (category 1: quick stop, STO 0.3 s later) pressed while descending",
+        "lockstep",
+        ("H6", "H2"),
+        trigger="mid_descent",
+        inject=("sto", 1),
+        observe_s=1.5,
     ),
     Row(
         "drive_reboot_mid_swing",
@@ -915,6 +933,8 @@ class _InProcess:
                 "start_session", {"patient_id": "pat-023", "confirm_patient_id": "pat-023"}
             )
             self.notes.append(f"session with the stored history: {'ok' if ok else why}")
+        elif name == "sto":  # the hardware e-stop: category 0 (STO now) or 1 (quick stop, STO in 0.3 s)
+            sim.press_estop(int(arg), delay_s=0.3)
         elif name == "push_up":  # a host failure: gravity + arg Nm upwards, whatever the PID says
             host: Any = svc.drive
             inner = host.write
@@ -1056,6 +1076,8 @@ class _InProcess:
         lo = EXERCISE["centre_rad"] - EXERCISE["amplitude_rad"]
         if row.trigger == "mid_swing":
             return v > 0.9 * EXERCISE["amplitude_rad"] * 2 * math.pi / EXERCISE["period_s"]
+        if row.trigger == "mid_descent":  # the way down, where gravity does not help the stop
+            return v < -0.9 * EXERCISE["amplitude_rad"] * 2 * math.pi / EXERCISE["period_s"]
         if row.trigger == "top":
             return th > hi - 0.02
         if row.trigger == "bottom":

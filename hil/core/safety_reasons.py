@@ -123,6 +123,10 @@ class Reason(enum.Enum):
         "refused: the hardware e-stop is pressed (the drive's safe torque off is active): "
         "release it, then start again"
     )
+    REFUSED_STO_NO_BRAKE = (
+        "refused: the hardware e-stop cuts the torque at once (drive.estop_category 0) and no holding "
+        "brake is fitted (safety.holding_brake false): pressing it would drop the arm"
+    )
     REFUSED_NOT_VERIFIED = "refused: the drive's set-up is not read back and verified since it (re)booted"
     REFUSED_MOVING = "refused: the arm is moving at {value:.3f} rad/s (limit {limit:.3f} rad/s for enabling)"
 

@@ -452,6 +452,8 @@ class Supervisor:
             return None
         if getattr(src, "sto_active", False):
             return Reason.REFUSED_STO
+        if getattr(src, "estop_category", None) == 0 and not self.limits.holding_brake:
+            return Reason.REFUSED_STO_NO_BRAKE
         if not getattr(src, "setup_verified", True):
             return Reason.REFUSED_NOT_VERIFIED
         if not getattr(src, "position_referenced", True):
