@@ -55,6 +55,12 @@ drive:
   homing_current_threshold_a: 1.5    # 0x30B2: the current that marks the stop (bounded by max_current_a)
   homing_move_distance_rad: 0.0  # 0x30B1: move this far off the stop before setting the home position
   homing_timeout_s: 30.0
+  position_limit_min_rad: null   # 0x607D:01 (joint rad); null: safety.rom_min_rad - rom_margin_rad / 2
+  position_limit_max_rad: null   # 0x607D:02; null: safety.rom_max_rad + rom_margin_rad / 2 (inside the service's ROM fault)
+  max_speed_rad_s: null          # 0x6080 / 0x607F (joint rad/s); null: safety.max_velocity_rad_s
+  following_error_window_rad: null   # 0x6065 (joint rad); null: safety.rom_margin_rad
+  estop_category: null           # the hardware e-stop on the drive's STO: 0 cuts torque at once (refused without a
+                                 # holding brake: the arm would fall), 1 quick stop then STO; null: not wired
   duplicate_frame_limit: 3       # frames no single producer could send (2 producers of a COB-ID) per second before FAULT
 
 robot:                           # NOMINAL robot at the joint (commissioning: hil calibrate)
