@@ -181,6 +181,9 @@ def test_service_never_enables_an_unhomed_drive(sim_factory, virtual_channel, tm
         assert svc.sup.request_start(svc.t_s) is Reason.REFUSED_NOT_REFERENCED
         ok, why, _ = svc.execute("start_exercise")
         assert not ok and "not referenced" in why and "not homed" in why
+        ready = svc.snapshot()["readiness"]  # what the clinician's dashboard is told
+        assert ready["refusal"] == "REFUSED_NOT_REFERENCED" and not ready["position_referenced"]
+        assert "not homed" in ready["text"]
         assert abs(h.drive.plant.theta_rad - (-0.7)) < 1e-3  # the true arm never moved
     finally:
         svc.close()

@@ -358,9 +358,13 @@ class Cia402Drive(DriveABC):
         statusword = sdo.read(0x6041, 0, "statusword")
         ident["statusword_at_start"] = statusword
         if sdo.has(0x3202, 1):  # EPOS4 "STO input states": both channels energised = 0x03
-            sto = sdo.read(0x3202, 1, "STO input states")
-            self.sto_active = sto & 0x03 != 0x03
-            ident["sto_input_states"] = sto
+            try:
+                sto = sdo.read(0x3202, 1, "STO input states")
+            except InitializationError as err:  # unknown: the EMCY 0x8A88 still tells
+                log.warning("%s", err)
+            else:
+                self.sto_active = sto & 0x03 != 0x03
+                ident["sto_input_states"] = sto
         # -- PDO mapping; mode, heartbeats, reactions, limits ----------------------------------
         self._map_pdos(sdo)
         su.set_mode_cst(sdo, cfg)

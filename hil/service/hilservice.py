@@ -1268,6 +1268,15 @@ class HilService:
                 "drive_online": bool(st is not None and st.phase is not DrivePhase.OFFLINE),
             },
             "state_extrapolated": not self.fresh,
+            # may the drive be enabled at all (issue 23): its position reference, its set-up read
+            # back since it last booted, its safe torque off (the hardware e-stop)
+            "readiness": {
+                "position_referenced": bool(self.drive is not None and self.drive.position_referenced),
+                "setup_verified": bool(self.drive is not None and self.drive.setup_verified),
+                "sto_active": bool(self.drive is not None and self.drive.sto_active),
+                "refusal": (r.name if (r := sup.reference_refusal()) is not None else None),
+                "text": self.reference_status(),
+            },
             "plausibility": {
                 "required": sup.limits.plausibility_check,
                 "passed": sup.plausible,
