@@ -30,7 +30,9 @@ def test_config_refuses_half_or_reversed_position_limits() -> None:
 
 def test_driver_writes_and_reads_back_the_limits(sim_factory, virtual_channel) -> None:
     h = sim_factory("virtual", virtual_channel, **RESTING_SIM, absolute_encoder=True)
-    drv = Cia402Drive(BusConfig("virtual", virtual_channel), Cia402Config(reference="absolute"), lockstep=True)
+    drv = Cia402Drive(
+        BusConfig("virtual", virtual_channel), Cia402Config(reference="absolute"), lockstep=True
+    )
     drv.set_motion_limits_from_safety(-0.7, 1.3, 0.15, 4.0)
     drv.open()
     try:

@@ -54,7 +54,9 @@ def test_a_stored_history_needs_the_patient_confirmed(tmp_path: Path) -> None:
     assert ok, why
 
 
-def _run_with_history(sim_factory, virtual_channel, tmp_path: Path, history: tuple[float, float]) -> HilService:
+def _run_with_history(
+    sim_factory, virtual_channel, tmp_path: Path, history: tuple[float, float]
+) -> HilService:
     h = sim_factory("virtual", virtual_channel, **RESTING_SIM, patient=WINTER_55)
     cfg = service_config(virtual_channel, tmp_path, record=False, exercise={"autostart": False})
     _store_history(cfg, "pat-055", *history)

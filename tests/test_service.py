@@ -270,7 +270,9 @@ def test_session_seeds_estimators_and_records(sim: Any, virtual_channel: str, tm
     try:
         open_and_start(svc)
         run_ticks(svc, 20)
-        ok, reason, _ = svc.execute("start_session", {"patient_id": "pat-001", "confirm_patient_id": "pat-001"})
+        ok, reason, _ = svc.execute(
+            "start_session", {"patient_id": "pat-001", "confirm_patient_id": "pat-001"}
+        )
         assert ok, reason
         assert all((e.j_h_kgm2, e.g_h_nm) == (0.04, 2.5) for e in svc.estimators)
         ok, reason, _ = svc.execute("start_session", {"patient_id": "pat-002"})
