@@ -357,7 +357,10 @@ def test_feedback_latency_is_detected_by_counting_unanswered_syncs(
 def test_reversed_gear_is_refused_with_a_quick_stop_and_never_lifts_the_arm(
     sim: Any, virtual_channel: str, tmp_path: Path
 ) -> None:
-    cfg = service_config(virtual_channel, tmp_path, drive={"gear_ratio": -13.0})
+    # an absolute encoder (the sim's reports the true angle): the frame is mirrored about 0; homed
+    # onto the stop it is mirrored about the stop, and the test move pushes into it (refused as
+    # saturated instead, the arm never lifted: docs/hazards.md H5)
+    cfg = service_config(virtual_channel, tmp_path, drive={"gear_ratio": -13.0, "reference": "absolute"})
     svc = HilService(cfg, install_signal_handlers=False)
     truth = Truth(sim)
     try:

@@ -197,6 +197,7 @@ class Cia402Drive(DriveABC):
         self.reboot_text = ""
         self.estop_category = self.config.estop_category
         self._safety_limits: su.MotionLimits | None = None
+        self._setup_hb_s = -math.inf
         self.on_read_back: Callable[[], None] | None = None
         """Called after each read-back of the set-up passed (the fault matrix's truth marks it)."""
 
@@ -431,8 +432,18 @@ class Cia402Drive(DriveABC):
             elif cfg.homing_at_startup:
                 assert self.scale is not None
                 self._read_back(sdo)  # homing powers the drive: its set-up verified first
+                # the drive's heartbeat watch starts with our first heartbeat (homing sends it):
+                # from then on every SDO request of the start-up keeps it fed
+                sdo.before_request = self._setup_heartbeat
                 su.write_homing_parameters(sdo, cfg, self.scale)
-                su.run_homing(sdo, cfg, self._setup_pump)
+                try:
+                    su.run_homing(sdo, cfg, self._setup_pump)
+                finally:
+                    sdo.before_request = None
+                    # the watch restarts with the loop's first heartbeat, as it does without
+                    # homing: the rest of the start-up sends none (CiA 301: a changed consumer
+                    # entry waits for the next heartbeat)
+                    su.restart_heartbeat_watch(sdo, cfg)
                 attained = su.read_homing_attained(sdo, cfg)
                 self.reference_text = (
                     f"homed at start-up (method {cfg.homing_method}, home {cfg.home_position_rad} rad)"
@@ -494,12 +505,19 @@ class Cia402Drive(DriveABC):
             self.on_read_back()
         return count
 
+    def _setup_heartbeat(self) -> None:
+        """The master heartbeat during start-up, at most once per master heartbeat period."""
+        now = time.monotonic()
+        if now - self._setup_hb_s >= self.config.master_heartbeat_period_s:
+            self._setup_hb_s = now
+            self._send_raw(
+                c.COB_HEARTBEAT_BASE + self.config.master_node_id, c.HEARTBEAT_DATA[c.NmtState.OPERATIONAL]
+            )
+
     def _setup_pump(self) -> None:
         """Between SDO polls of a start-up move (homing): the master heartbeat, and in lockstep
         the SYNCs a simulated drive's physics advances on (10 periods); else 10 ms pass."""
-        self._send_raw(
-            c.COB_HEARTBEAT_BASE + self.config.master_node_id, c.HEARTBEAT_DATA[c.NmtState.OPERATIONAL]
-        )
+        self._setup_heartbeat()
         if self.lockstep:
             for _ in range(10):
                 self._send_raw(c.COB_SYNC, c.SYNC_DATA)

@@ -70,12 +70,16 @@ class SdoSession:
         self._node = node
         self.od = od
         self.node_id = node_id
+        self.before_request: Any = None
+        """Called before every request once set (the driver keeps its heartbeat going with it)."""
         self.written: dict[tuple[int, int], tuple[str, int, str]] = {}
         """The last value written to each object: (fmt, value, what), for :func:`verify_written`."""
 
     def read(self, index: int, sub: int, what: str, signed: bool = False) -> int:
         """Upload ``index:sub`` as a little-endian integer."""
         n = self.node_id
+        if self.before_request is not None:
+            self.before_request()
         try:
             data = self._node.sdo.upload(index, sub)
         except self._canopen.SdoAbortedError as err:
@@ -92,6 +96,8 @@ class SdoSession:
     def write(self, index: int, sub: int, fmt: str, value: int, what: str) -> None:
         """Download ``value`` packed as ``struct`` format ``fmt`` (little-endian) to ``index:sub``."""
         n = self.node_id
+        if self.before_request is not None:
+            self.before_request()
         self.written[(index, sub)] = (fmt, value, what)
         try:
             self._node.sdo.download(index, sub, struct.pack("<" + fmt, value))
@@ -343,6 +349,13 @@ def set_heartbeats_and_reactions(sdo: SdoSession, cfg: Cia402Config) -> None:
         sdo.write(0x6085, 0, "I", cfg.quick_stop_deceleration, "quick stop deceleration")
 
 
+def restart_heartbeat_watch(sdo: SdoSession, cfg: Cia402Config) -> None:
+    """0x1016:01 off, then as configured: the drive watches our heartbeat from the next one."""
+    value = (cfg.master_node_id << 16) | round(cfg.drive_heartbeat_timeout_s * 1000)
+    sdo.write(0x1016, 1, "I", 0, "consumer heartbeat time (off, to restart the watch)")
+    sdo.write(0x1016, 1, "I", value, "consumer heartbeat time")
+
+
 def set_current_limit(
     sdo: SdoSession, cfg: Cia402Config, motor_data: MotorData, data: DriveData
 ) -> float | None:
@@ -430,6 +443,7 @@ __all__ = [
     "read_homing_attained",
     "run_homing",
     "set_mode",
+    "restart_heartbeat_watch",
     "MotionLimits",
     "set_motion_limits",
     "supported_homing_methods",
