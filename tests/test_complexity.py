@@ -22,7 +22,7 @@ MAX_COMPLEXITY = 10
 
 #: Every function in these files is held.
 SIM_MODULES = tuple(
-    f"drivers/sim/{m}.py" for m in ("drive", "od", "nmt", "pdo", "cia402", "physics", "faults", "homing")
+    f"drivers/sim/{m}.py" for m in ("drive", "od", "nmt", "pdo", "cia402", "physics", "faults", "homing", "estop")
 )
 
 #: In hil/service/safety.py, these functions are held (observe and the checks it runs, in order).
