@@ -357,7 +357,10 @@ def test_feedback_latency_is_detected_by_counting_unanswered_syncs(
 def test_reversed_gear_is_refused_with_a_quick_stop_and_never_lifts_the_arm(
     sim: Any, virtual_channel: str, tmp_path: Path
 ) -> None:
-    cfg = service_config(virtual_channel, tmp_path, drive={"gear_ratio": -13.0})
+    # an absolute encoder (the sim's reports the true angle): the frame is mirrored about 0; homed
+    # onto the stop it is mirrored about the stop, and the test move pushes into it (refused as
+    # saturated instead, the arm never lifted: docs/hazards.md H5)
+    cfg = service_config(virtual_channel, tmp_path, drive={"gear_ratio": -13.0, "reference": "absolute"})
     svc = HilService(cfg, install_signal_handlers=False)
     truth = Truth(sim)
     try:
@@ -692,7 +695,7 @@ def test_a_known_patient_gets_the_envelope_of_their_last_estimate(tmp_path: Path
     )
     svc = HilService(cfg, install_signal_handlers=False)
     before = svc.current_clamp_a
-    ok, reason, _ = svc.execute("start_session", {"patient_id": "pat-090"})
+    ok, reason, _ = svc.execute("start_session", {"patient_id": "pat-090", "confirm_patient_id": "pat-090"})
     assert ok, reason
     need = exercise_current_need_a(cfg.robot, 0.09, 4.6, AMP, PERIOD, 0.3, cfg.safety)
     assert svc.current_clamp_a == pytest.approx(

@@ -107,6 +107,39 @@ class Cia402Config:
             for an undecodable datagram, ``OSError``, ...) tolerated in any one-second window;
             above it the driver reports the bus unhealthy (``bus_ok``) and the supervisor faults.
             Fewer are counted and logged (rate-limited), and the loop goes on.
+        reference: How the position is referenced (docs/commissioning-homing.md): ``"homing"``
+            (an incremental encoder: the drive must report CiA 402 homing attained, 0x6041 bit 12
+            in mode 6, before the service enables) or ``"absolute"`` (an absolute encoder, declared
+            here: referenced from power-up, nothing checked).
+        homing_at_startup: With ``reference: homing``: run homing (mode 6) during start-up when
+            the drive is not referenced yet (the arm moves to an end stop, current-limited);
+            False: the service refuses to enable until the drive has been homed.
+        homing_method: 0x6098: -4 (current threshold, negative speed: the lower end stop), -3
+            (positive speed: the upper end stop) or 37 (the present position is the home
+            position); it must be in the drive's 0x60E3 list.
+        home_position_rad: The joint angle of the home position (rad): the end stop's angle for
+            -3/-4, the angle the arm is placed at for 37 (0x30B0). Required for homing.
+        homing_speed_rad_s: Joint speed of the search (0x6099:01) and of the move away from the
+            stop (0x6099:02) (rad/s).
+        homing_acceleration_rad_s2: 0x609A (rad/s^2 at the joint).
+        homing_current_threshold_a: 0x30B2: motor current that marks the end stop (A); with the
+            current limit it bounds how hard the arm is pushed against the stop.
+        homing_move_distance_rad: 0x30B1: how far the drive moves away from the stop before
+            it sets the home position (rad, >= 0).
+        homing_timeout_s: Start-up gives up homing after this long (s).
+        position_limit_min_rad, position_limit_max_rad: The drive's own software position limits
+            0x607D:01/02 (joint rad); ``None``: the service's range of motion widened by half its
+            ``rom_margin_rad`` (both None and no service: not written). Leaving them is an EPOS4
+            "software position limit error" (EMCY 0x8A82) and the fault reaction.
+        max_speed_rad_s: 0x6080 max motor speed and 0x607F max profile velocity (joint rad/s);
+            ``None``: the service's ``safety.max_velocity_rad_s``.
+        estop_category: How the hardware e-stop stops the drive: 0 (it cuts the STO inputs at
+            once: torque is gone, only a holding brake keeps the arm), 1 (a quick stop first, then
+            STO after a delay) or None (not wired to the drive). With 0 and no holding brake
+            (``safety.holding_brake: false``) the service refuses to enable: pressing it would
+            drop the arm.
+        following_error_window_rad: 0x6065 (joint rad; monitored by the drive in its position
+            modes, homing included); ``None``: the service's ``safety.rom_margin_rad``.
         duplicate_frame_limit: Frames beyond what one producer can send (a TPDO more often
             than SYNCs were sent, a SYNC or RPDO1 of ours that we did not send) tolerated in
             any one-second window before the bus is reported unhealthy: two producers of one
@@ -140,6 +173,20 @@ class Cia402Config:
     vendor: str | None = None
     bus_error_limit_per_s: int = 20
     duplicate_frame_limit: int = 3
+    reference: str = "homing"
+    homing_at_startup: bool = False
+    homing_method: int = -4
+    home_position_rad: float | None = None
+    homing_speed_rad_s: float = 0.1
+    homing_acceleration_rad_s2: float = 1.0
+    homing_current_threshold_a: float = 1.5
+    homing_move_distance_rad: float = 0.0
+    homing_timeout_s: float = 30.0
+    position_limit_min_rad: float | None = None
+    position_limit_max_rad: float | None = None
+    max_speed_rad_s: float | None = None
+    following_error_window_rad: float | None = None
+    estop_category: int | None = None
 
     SECTION = "drive"
 
@@ -248,6 +295,62 @@ class Cia402Config:
         v.one_of(f"{k}.vendor", self.vendor, ("epos4", "generic"))
         v.integer(f"{k}.bus_error_limit_per_s", self.bus_error_limit_per_s, 0, 100_000)
         v.integer(f"{k}.duplicate_frame_limit", self.duplicate_frame_limit, 1, 100_000)
+        self._check_reference(k)
+
+    def _check_reference(self, k: str) -> None:
+        v.one_of(f"{k}.reference", self.reference, ("homing", "absolute"))
+        if not isinstance(self.homing_at_startup, bool):
+            raise ConfigError("must be true or false", key=f"{k}.homing_at_startup")
+        if isinstance(self.homing_method, bool) or self.homing_method not in (-4, -3, 37):
+            raise ConfigError(
+                f"{self.homing_method!r} is not a homing method the driver runs",
+                key=f"{k}.homing_method",
+                allowed="-4 (current threshold, negative), -3 (positive), 37 (actual position)",
+            )
+        if self.home_position_rad is not None:
+            v.in_range(f"{k}.home_position_rad", self.home_position_rad, -6.3, 6.3, unit="rad")
+        elif self.reference == "homing" and self.homing_at_startup:
+            raise ConfigError(
+                "homing_at_startup needs the angle of the home position (the end stop's)",
+                key=f"{k}.home_position_rad",
+                allowed="-6.3..6.3 rad",
+            )
+        v.in_range(f"{k}.homing_speed_rad_s", self.homing_speed_rad_s, 0.001, 2.0, unit="rad/s")
+        v.in_range(
+            f"{k}.homing_acceleration_rad_s2", self.homing_acceleration_rad_s2, 0.01, 100.0, unit="rad/s^2"
+        )
+        v.in_range(f"{k}.homing_current_threshold_a", self.homing_current_threshold_a, 0.01, 30.0, unit="A")
+        v.in_range(f"{k}.homing_move_distance_rad", self.homing_move_distance_rad, 0.0, 1.0, unit="rad")
+        v.in_range(f"{k}.homing_timeout_s", self.homing_timeout_s, 0.1, 600.0, unit="s")
+        for name in ("position_limit_min_rad", "position_limit_max_rad"):
+            if getattr(self, name) is not None:
+                v.in_range(f"{k}.{name}", getattr(self, name), -6.3, 6.3, unit="rad")
+        if (self.position_limit_min_rad is None) != (self.position_limit_max_rad is None):
+            raise ConfigError("give both position limits, or neither", key=f"{k}.position_limit_min_rad")
+        if (
+            self.position_limit_min_rad is not None
+            and self.position_limit_max_rad is not None
+            and not self.position_limit_min_rad < self.position_limit_max_rad
+        ):
+            raise ConfigError(
+                "the position limits are the wrong way round",
+                key=f"{k}.position_limit_min_rad",
+                allowed="position_limit_min_rad < position_limit_max_rad",
+            )
+        if self.estop_category is not None and (
+            isinstance(self.estop_category, bool) or self.estop_category not in (0, 1)
+        ):
+            raise ConfigError(
+                f"{self.estop_category!r} is not a stop category",
+                key=f"{k}.estop_category",
+                allowed="0, 1 or null",
+            )
+        if self.max_speed_rad_s is not None:
+            v.in_range(f"{k}.max_speed_rad_s", self.max_speed_rad_s, 0.01, 100.0, unit="rad/s")
+        if self.following_error_window_rad is not None:
+            v.in_range(
+                f"{k}.following_error_window_rad", self.following_error_window_rad, 0.001, 6.3, unit="rad"
+            )
 
     @classmethod
     def from_mapping(cls, data: Mapping[str, Any], *, source: str | None = None) -> Cia402Config:

@@ -70,6 +70,8 @@ MODE_CST_SUPPORTED_BIT = su.MODE_CST_SUPPORTED_BIT  # 0x6502 bit 9
 DEVICE_PROFILE_402 = su.DEVICE_PROFILE_402
 FAULT_RESET_HOLD_CYCLES = 20
 """Cycles the fault-reset bit is held high before the attempt is given up."""
+EMCY_STO = 0x8A88
+"""EPOS4 "STO error": the safe torque off inputs de-energised (the hardware e-stop)."""
 MAX_FRAMES_PER_POLL = 512
 FIRST_SAMPLE_GRACE_S = 0.25
 """Real-time deadline for the very first sample after start-up (drives need a moment)."""
@@ -188,6 +190,16 @@ class Cia402Drive(DriveABC):
         self._torque_in_pdo = True
         self._a_per_current_unit = UnitScale_A_PER_MA
         self._nm_per_a_joint = 0.0
+        self._od: Any = None
+        # the set-up, its read-back, and the drive reboots that undo them (see reinitialise)
+        self.setup_verified = False
+        self.reinit_required = False
+        self.reboot_text = ""
+        self.estop_category = self.config.estop_category
+        self._safety_limits: su.MotionLimits | None = None
+        self._setup_hb_s = -math.inf
+        self.on_read_back: Callable[[], None] | None = None
+        """Called after each read-back of the set-up passed (the fault matrix's truth marks it)."""
 
     # ------------------------------------------------------------------ construction
     @classmethod
@@ -249,6 +261,7 @@ class Cia402Drive(DriveABC):
         except Exception as err:
             raise InitializationError(f"cannot read the object dictionary {cfg.dcf_path}: {err}") from err
         self.profile = cfg.resolve_profile(od)  # ConfigError: the EDS lacks what CST needs
+        self._od = od
         self._bus = open_bus(self.bus_config)
         try:
             self._configure(canopen, od)
@@ -263,6 +276,49 @@ class Cia402Drive(DriveABC):
             self.scale,
             self._max_torque_nm,
             self._hb_every,
+        )
+
+    def reinitialise(self) -> None:
+        """The full start-up again (SDO set-up, reference, read-back, NMT start) on the open bus,
+        after the drive rebooted (:attr:`reinit_required`). Blocking, a cold path: the service
+        calls it only while nothing is powered (its recovery after an acknowledged fault).
+
+        Raises:
+            InitializationError: The start-up or its read-back failed; the drive stays
+                unverified and the service refuses to enable it.
+        """
+        import canopen
+
+        if self._bus is None:
+            raise OperationError("reinitialise() before open()")
+        n = self.config.node_id
+        log.warning("node %d: re-initialising after %s", n, self.reboot_text or "a request")
+        self._configure(canopen, self._od)
+        self.state.phase = DrivePhase.OFFLINE  # until its first TPDO1 says what it is
+        self.reinit_required = False
+        self.reboot_text = ""
+        self.resync_feedback()
+        self._rx_flags = 0
+        self._pending_since = None
+        self._first_sample = True
+        log.warning(
+            "node %d: re-initialised, %d objects read back", n, self.identity.get("objects_read_back", 0)
+        )
+
+    def _on_reboot(self, why: str) -> None:
+        """The drive rebooted (or may have): its set-up and its position reference are gone."""
+        if not self._started:
+            return
+        if not self.reinit_required:
+            self.reboot_text = why
+        self.reinit_required = True
+        self.setup_verified = False
+        self._cia_state = None  # the last statusword is of the drive before its reboot: forgotten
+        if self.config.reference != "absolute":
+            self.position_referenced = False
+            self.reference_text = f"lost: {why}; the drive must be homed again"
+        log.error(
+            "node %d: %s: full start-up and read-back required before any enable", self.config.node_id, why
         )
 
     def _configure(self, canopen: Any, od: Any) -> None:
@@ -302,24 +358,171 @@ class Cia402Drive(DriveABC):
         self._set_feedback_decode(data)
         statusword = sdo.read(0x6041, 0, "statusword")
         ident["statusword_at_start"] = statusword
+        if sdo.has(0x3202, 1):  # EPOS4 "STO input states": both channels energised = 0x03
+            try:
+                sto = sdo.read(0x3202, 1, "STO input states")
+            except InitializationError as err:  # unknown: the EMCY 0x8A88 still tells
+                log.warning("%s", err)
+            else:
+                self.sto_active = sto & 0x03 != 0x03
+                ident["sto_input_states"] = sto
         # -- PDO mapping; mode, heartbeats, reactions, limits ----------------------------------
         self._map_pdos(sdo)
         su.set_mode_cst(sdo, cfg)
         su.set_heartbeats_and_reactions(sdo, cfg)
         current_limit_a = su.set_current_limit(sdo, cfg, motor_data, data)
         su.zero_targets(sdo)
+        limits = self._motion_limits()
+        if limits is not None:
+            assert self.scale is not None
+            su.set_motion_limits(sdo, limits, self.scale)
+            ident["motion_limits"] = {
+                "position_min_rad": limits.position_min_rad,
+                "position_max_rad": limits.position_max_rad,
+                "max_speed_rad_s": limits.max_speed_rad_s,
+                "following_error_rad": limits.following_error_rad,
+            }
         ident["output_current_limit_ma"] = (
             round(current_limit_a * 1e3) if current_limit_a is not None else None
         )
+        # -- the position reference (homing), CST again -------------------------------------
+        statusword = self._establish_reference(sdo, statusword, ident)
         # -- torque limit (joint) -------------------------------------------------------------
         drive_limit_nm = abs(self.scale.permille_to_nm(su.max_torque_permille(sdo)))
         limit_nm = su.joint_torque_limit(n, cfg, drive_limit_nm, current_limit_a, data.kt_motor_nm_per_a)
         self._max_torque_nm = limit_nm
         ident["max_torque_nm"] = limit_nm
-        # -- initial state, then NMT start -------------------------------------------------
+        # -- every set-up object read back, initial state, then NMT start ------------------
+        ident["objects_read_back"] = self._read_back(sdo)
+        self.setup_verified = True
         self._take_initial_state(statusword)
         self.identity = ident
         node.nmt.send_command(int(c.NmtCommand.START))
+
+    def _establish_reference(self, sdo: su.SdoSession, statusword: int, ident: dict[str, Any]) -> int:
+        """Is the position referenced? Read the drive's homing attained, home it if configured.
+
+        Returns the statusword afterwards (homing powers the drive, then switches it off).
+        """
+        cfg = self.config
+        n = cfg.node_id
+        self.position_referenced = False
+        if cfg.reference == "absolute":
+            self.position_referenced = True
+            self.reference_text = "absolute encoder (drive.reference: absolute)"
+        elif not su.homing_supported(sdo):
+            self.reference_text = (
+                f"{cfg.dcf_path} has no homing objects (0x6098, 0x6099, 0x609A, 0x30B0..0x30B2): "
+                "reference the drive another way and declare drive.reference: absolute"
+            )
+        elif sm.decode_statusword(statusword) in (S.OPERATION_ENABLED, S.QUICK_STOP_ACTIVE):
+            self.reference_text = (
+                "the drive was powered at start-up: its homing state cannot be read without "
+                "changing its mode; lower the arm, disable and restart the service"
+            )
+        else:
+            attained = su.read_homing_attained(sdo, cfg)
+            if attained:
+                self.reference_text = "homing attained (0x6041 bit 12), kept by the drive since it was homed"
+            elif cfg.homing_at_startup and self.sto_active:
+                self.reference_text = (
+                    "not homed: the hardware e-stop is pressed (STO), the drive cannot move; "
+                    "release it and restart the service to home"
+                )
+            elif cfg.homing_at_startup:
+                assert self.scale is not None
+                self._read_back(sdo)  # homing powers the drive: its set-up verified first
+                # the drive's heartbeat watch starts with our first heartbeat (homing sends it):
+                # from then on every SDO request of the start-up keeps it fed
+                sdo.before_request = self._setup_heartbeat
+                su.write_homing_parameters(sdo, cfg, self.scale)
+                try:
+                    su.run_homing(sdo, cfg, self._setup_pump)
+                finally:
+                    sdo.before_request = None
+                    # the watch restarts with the loop's first heartbeat, as it does without
+                    # homing: the rest of the start-up sends none (CiA 301: a changed consumer
+                    # entry waits for the next heartbeat)
+                    su.restart_heartbeat_watch(sdo, cfg)
+                attained = su.read_homing_attained(sdo, cfg)
+                self.reference_text = (
+                    f"homed at start-up (method {cfg.homing_method}, home {cfg.home_position_rad} rad)"
+                    if attained
+                    else "homing ran at start-up but the drive does not report homing attained"
+                )
+            else:
+                self.reference_text = (
+                    "not homed: the drive reports no homing attained (0x6041 bit 12 in mode 6); "
+                    "home it (drive.homing_at_startup: true) before enabling"
+                )
+            self.position_referenced = attained
+            su.set_mode_cst(sdo, cfg)
+            statusword = sdo.read(0x6041, 0, "statusword")
+        ident["position_referenced"] = self.position_referenced
+        ident["reference"] = self.reference_text
+        (log.info if self.position_referenced else log.warning)("node %d: %s", n, self.reference_text)
+        return statusword
+
+    def set_motion_limits_from_safety(
+        self, rom_min_rad: float, rom_max_rad: float, rom_margin_rad: float, max_velocity_rad_s: float
+    ) -> None:
+        """The service's range of motion and speed, for the drive's own limits where the config
+        leaves them None (before :meth:`open`): the ROM widened by half the ROM margin (so the
+        drive trips before the service's own ROM fault), the speed limit, the margin as the
+        following-error window."""
+        self._safety_limits = su.MotionLimits(
+            rom_min_rad - 0.5 * rom_margin_rad,
+            rom_max_rad + 0.5 * rom_margin_rad,
+            max_velocity_rad_s,
+            rom_margin_rad,
+        )
+
+    def _motion_limits(self) -> su.MotionLimits | None:
+        cfg = self.config
+        base = self._safety_limits
+        if cfg.position_limit_min_rad is not None and cfg.position_limit_max_rad is not None:
+            lo, hi = cfg.position_limit_min_rad, cfg.position_limit_max_rad
+        elif base is not None:
+            lo, hi = base.position_min_rad, base.position_max_rad
+        else:
+            return None
+        return su.MotionLimits(
+            lo,
+            hi,
+            cfg.max_speed_rad_s
+            if cfg.max_speed_rad_s is not None
+            else (base.max_speed_rad_s if base else None),
+            cfg.following_error_window_rad
+            if cfg.following_error_window_rad is not None
+            else (base.following_error_rad if base else None),
+        )
+
+    def _read_back(self, sdo: su.SdoSession) -> int:
+        """Every set-up object written so far, read back and compared (:func:`.startup.verify_written`);
+        then :attr:`on_read_back`, if set. Returns how many objects were compared."""
+        count = su.verify_written(sdo)
+        if self.on_read_back is not None:
+            self.on_read_back()
+        return count
+
+    def _setup_heartbeat(self) -> None:
+        """The master heartbeat during start-up, at most once per master heartbeat period."""
+        now = time.monotonic()
+        if now - self._setup_hb_s >= self.config.master_heartbeat_period_s:
+            self._setup_hb_s = now
+            self._send_raw(
+                c.COB_HEARTBEAT_BASE + self.config.master_node_id, c.HEARTBEAT_DATA[c.NmtState.OPERATIONAL]
+            )
+
+    def _setup_pump(self) -> None:
+        """Between SDO polls of a start-up move (homing): the master heartbeat, and in lockstep
+        the SYNCs a simulated drive's physics advances on (10 periods); else 10 ms pass."""
+        self._setup_heartbeat()
+        if self.lockstep:
+            for _ in range(10):
+                self._send_raw(c.COB_SYNC, c.SYNC_DATA)
+        else:
+            time.sleep(0.01)
 
     def _set_feedback_decode(self, data: su.DriveData) -> None:
         """The cyclic decode of the feedback this profile maps (current unit, torque source, TPDOs)."""
@@ -616,7 +819,10 @@ class Cia402Drive(DriveABC):
         now = time.monotonic()
         if now - self._win_start >= BUS_WINDOW_S:
             self._roll_bus_window(now)
-        deadline = now + timeout_s if timeout_s > 0.0 else 0.0
+        # a drive known to have rebooted sends no TPDO until it is re-initialised: no wait for
+        # one, and no timeout raised (the supervisor's feedback watchdog has already faulted)
+        rebooted = self.reinit_required
+        deadline = now + timeout_s if timeout_s > 0.0 and not rebooted else 0.0
         n = 0
         while n < MAX_FRAMES_PER_POLL:
             try:
@@ -640,7 +846,7 @@ class Cia402Drive(DriveABC):
                 # process can send a datagram to the multicast group), OSError, a handler's bug
                 self._rx_error(err)
             n += 1
-        if self._pending_since is not None and deadline == 0.0:
+        if self._pending_since is not None and deadline == 0.0 and not rebooted:
             limit = FIRST_SAMPLE_GRACE_S if self._first_sample else self.config.tpdo_timeout_s
             if time.monotonic() - self._pending_since > limit:
                 raise HilTimeoutError(self._timeout_text(limit))
@@ -822,9 +1028,12 @@ class Cia402Drive(DriveABC):
             # "error reset / no error": the fault is gone, even if the TPDO with the new
             # statusword has not arrived yet (a code left here re-latched FAULT on ack)
             st.fault_code = 0
+            self.sto_active = False
             if st.phase is not DrivePhase.FAULT:
                 st.fault_text = ""
             return
+        if frame.code == EMCY_STO:
+            self.sto_active = True  # until the drive's "no error" EMCY after a reset
         st.fault_code = frame.code
         st.fault_text = describe_emcy_frame(
             frame.code, frame.register, frame.manufacturer, vendor=self.config.vendor
@@ -835,9 +1044,14 @@ class Cia402Drive(DriveABC):
         if len(data) != 1 or not c.is_nmt_state(data[0] & 0x7F):
             st.rx_ignored += 1
             return
+        prev = st.heartbeat_state
         st.heartbeat_state = data[0] & 0x7F
         self.heartbeat_t_s = time.monotonic()
         if st.heartbeat_state != c.NmtState.OPERATIONAL:
+            if st.heartbeat_state == c.NmtState.BOOTUP:
+                self._on_reboot("the drive rebooted (boot-up message)")
+            elif st.heartbeat_state == c.NmtState.PRE_OPERATIONAL and prev == c.NmtState.OPERATIONAL:
+                self._on_reboot("the drive's heartbeat shows pre-operational after operational")
             self._on_not_operational()
 
     def _update_phase(self) -> None:

@@ -20,13 +20,15 @@ from typing import Final
 
 from drivers.cia402.statemachine import Cia402State, SlaveStateMachine
 from drivers.sim import faults as F
+from drivers.sim.homing import MODE_HOMING
 
 log = logging.getLogger(__name__)
 
 MODE_CST: Final = 10
-SUPPORTED_MODES: Final = frozenset((MODE_CST,))
+SUPPORTED_MODES: Final = frozenset((MODE_CST, MODE_HOMING))
 
 SW_CST_FOLLOWS: Final = 0x1000  # statusword bit 12 in CST: drive follows the command value
+FAULT_SOFTWARE_POSITION_LIMIT: Final = 0x8A82  # EPOS4 "software position limit error"
 
 
 class Cia402Device:
@@ -56,11 +58,14 @@ class Cia402Device:
 
     def _on_controlword(self, controlword: int) -> None:
         before = self._sm.state
-        self._controlword = controlword
-        after = self._sm.on_controlword(controlword)
-        if after is before:
+        if before is Cia402State.FAULT and self._estop_blocks_reset():
+            self._controlword = controlword  # STO: no fault reset while the e-stop is pressed
             return
-        self._on_state_change(before, after)
+        cw_before, self._controlword = self._controlword, controlword
+        after = self._sm.on_controlword(controlword)
+        if after is not before:
+            self._on_state_change(before, after)
+        self._homing_on_controlword(cw_before, controlword)
 
     def _on_state_change(self, before: Cia402State, after: Cia402State) -> None:
         log.info("node %d CiA 402 %s -> %s", self.node_id, before.name, after.name)
@@ -74,9 +79,34 @@ class Cia402Device:
         elif after is Cia402State.QUICK_STOP_ACTIVE:
             self._begin_stop(self._quick_stop_option, quick_stop=True)
 
+    def _operation_current(self, dt: float, limit_a: float) -> float:
+        """The current demand (A) in OPERATION ENABLED: CST (mode 10) target + offset, homing
+        (mode 6, :mod:`.homing`); halt (controlword bit 8) or another mode: zero."""
+        if self._mode == MODE_CST and self._beyond_position_limit():
+            self._raise_fault(FAULT_SOFTWARE_POSITION_LIMIT, immediate=False)  # the fault reaction ramps
+            return 0.0
+        if self._mode == MODE_CST and not self._controlword & 0x0100:
+            return (self._target_pm + self._offset_pm) * 1e-3 * self._rated_nm / self._kt_motor
+        if self._mode == MODE_HOMING:
+            return self._homing_current(dt, limit_a)
+        return 0.0
+
+    def _beyond_position_limit(self) -> bool:
+        """0x607D software position limit (min < max: active) left, by the reported position.
+
+        Modelled in CST once the position is referenced (homing attained or an absolute encoder):
+        an EPOS4 "software position limit error" (0x8A82), then the fault reaction 0x605E.
+        """
+        lo, hi = self._position_limit_counts
+        if lo >= hi or not self._homed:
+            return False
+        counts = self._scale.rad_to_counts(self.reported_angle_rad)
+        return counts < lo or counts > hi
+
     def _raise_fault(self, code: int, *, immediate: bool) -> None:
         if self._sm.state is Cia402State.FAULT and self._error_code:
             return
+        immediate = immediate or code == F.FAULT_STO  # safe torque off: the power stage at once
         register = F.ERROR_REGISTER_FOR.get(code, F.ERR_REG_GENERIC)
         self._error_code = code
         self._error_register |= register
@@ -87,7 +117,7 @@ class Cia402Device:
         self._sm.raise_fault()
         if code == F.FAULT_ENCODER:
             self._encoder_fault = True
-            self._frozen_counts = self._scale.rad_to_counts(self.plant.theta_rad)
+            self._frozen_counts = self._scale.rad_to_counts(self.reported_angle_rad)
         log.warning("node %d fault 0x%04X (%s -> fault)", self.node_id, code, before.name)
         if immediate or not power_on:
             self._stop_ramp_active = False
@@ -123,4 +153,6 @@ class Cia402Device:
         )
         if sm.state is Cia402State.OPERATION_ENABLED and self._mode == MODE_CST:
             sw |= SW_CST_FOLLOWS
+        elif self._mode == MODE_HOMING:
+            sw |= self._homing_statusword_bits()
         return sw

@@ -8,8 +8,8 @@ values, error code and register) are served from the simulation through a read c
 checks them and refused with the CiA 301 abort code a real drive sends
 (:meth:`ObjectDictionary._on_sdo_write`, one handler per object in :data:`SDO_WRITE_HANDLERS`).
 
-Units of the served values: position 0x6064 in motor increments (absolute: 0 = forearm
-horizontal, as after homing), velocity 0x606C in the unit of 0x60A9 (EPOS4 default rpm; a
+Units of the served values: position 0x6064 in motor increments from the count origin
+(:mod:`.homing`: the true angle minus ``sim.encoder_offset_rad`` until homed), velocity 0x606C in the unit of 0x60A9 (EPOS4 default rpm; a
 prefix such as 0xFD = 10^-3 is honoured; encoder increments per second where the dictionary has
 no 0x60A9), torque actual 0x6077 in per-mille of 0x6076 (the drive's estimate: current x its
 k_t), current actual 0x30D1:02 in mA (0x6078 in per-mille of the rated current).
@@ -35,6 +35,7 @@ from drivers.cia402.codec import UnitScale
 from drivers.cia402.profiles import MotorData, VelocityUnit, velocity_rev_s_per_unit
 from drivers.sim import faults as F
 from drivers.sim.cia402 import SUPPORTED_MODES
+from drivers.sim.homing import HOMING_METHODS_MODELLED
 from drivers.sim.physics import STOP_PI_BANDWIDTH_HZ, STOP_PI_INTEGRAL_HZ
 
 DCF_PATH: Final = Path(__file__).resolve().parent.parent / "data" / "maxon-epos4-50-15-node1.dcf"
@@ -176,6 +177,9 @@ class ObjectDictionary:
             self._rated_current_a = self._od_int(0x6075, 0) * spec.rated_current_unit_a
             self._kt_motor = self._rated_nm / self._rated_current_a
             self._current_limit_a = self._od_int(0x6073, 0) * 1e-3 * self._rated_current_a
+        self._position_limit_counts = (
+            (self._od_int(0x607D, 1), self._od_int(0x607D, 2)) if 0x607D in self.od else (0, 0)
+        )
         self._quick_stop_option = self._od_int(0x605A, 0)
         self._fault_reaction_option = self._od_int(0x605E, 0)
         self._abort_option = self._od_int(0x6007, 0)
@@ -207,7 +211,7 @@ class ObjectDictionary:
         if self._encoder_fault:
             counts = self._frozen_counts
         else:
-            theta = plant.theta_rad
+            theta = plant.theta_rad - self._pos_offset_rad
             if cfg.encoder_noise_counts:
                 theta += self._rng.gauss(0.0, cfg.encoder_noise_counts) * scale.rad_per_count
             counts = scale.rad_to_counts(theta)
@@ -265,6 +269,10 @@ class ObjectDictionary:
             )[subindex - 1]
         if index == 0x3158 and subindex == 3:
             return int(self.brake_engaged)
+        if index == 0x3202 and subindex == 1:
+            return self._sto_input_states()
+        if index == 0x60FD:
+            return self._digital_inputs()
         if index == F.OBJ_FAULTS and subindex:
             f = self.faults
             return (
@@ -304,7 +312,16 @@ class ObjectDictionary:
     def _write_mode(self, index: int, subindex: int, value: int) -> None:
         if value not in SUPPORTED_MODES:
             raise SdoAbortedError(ABORT_INVALID_VALUE)
+        if value != self._mode:
+            self._interrupt_homing()
         self._mode = value
+
+    def _write_position_limit(self, index: int, subindex: int, value: int) -> None:
+        self._after_store(self._reload_drive_params)
+
+    def _write_homing_method(self, index: int, subindex: int, value: int) -> None:
+        if value not in HOMING_METHODS_MODELLED:
+            raise SdoAbortedError(ABORT_INVALID_VALUE)
 
     def _write_target_torque(self, index: int, subindex: int, value: int) -> None:
         self._target_pm = value
@@ -405,6 +422,8 @@ SdoWriteHandler = Callable[[ObjectDictionary, int, int, int], None]
 SDO_WRITE_HANDLERS: Final[dict[int, SdoWriteHandler]] = {
     0x6040: ObjectDictionary._write_controlword,
     0x6060: ObjectDictionary._write_mode,
+    0x6098: ObjectDictionary._write_homing_method,
+    0x607D: ObjectDictionary._write_position_limit,
     0x6071: ObjectDictionary._write_target_torque,
     0x60B2: ObjectDictionary._write_torque_offset,
     **{index: ObjectDictionary._write_positive_parameter for index in POSITIVE_PARAMETERS},

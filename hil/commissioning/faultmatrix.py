@@ -178,7 +178,7 @@ class Row:
         mode: ``lockstep``, ``realtime`` or ``multiprocess``.
         hazards: Ids of the hazards in docs/hazards.md this row covers.
         trigger: When: ``start`` (configuration faults, from t = 0), ``mid_swing`` (moving up at
-            >= 90 % of the exercise's peak speed), ``top`` / ``bottom`` (within 20 mrad of that
+            >= 90 % of the exercise's peak speed), ``mid_descent`` (moving down so), ``top`` / ``bottom`` (within 20 mrad of that
             end of the exercise's range).
         inject: Name of a harness action (see ``_Harness.act``) with its argument, or None.
         follow_up: (delay after the injection s, action, argument) triples.
@@ -443,6 +443,132 @@ INTERACTION_ROWS: tuple[Row, ...] = (
 )
 ROWS = ROWS + INTERACTION_ROWS
 
+# -- the position reference and a drive that reboots (docs/commissioning-homing.md) -----------------------------------
+# Judged by the common criteria and by :func:`judge_reference` on the true arm: no enable of an
+# unreferenced drive, the true angle never beyond the range of motion +- ROM_SLACK_RAD, and after
+# a reboot no OPERATION ENABLED before the re-initialisation's read-back has passed.
+ROM_SLACK_RAD = 0.05
+_NOT_HOMED = {"drive": {"homing_at_startup": False}}
+REFERENCE_ROWS: tuple[Row, ...] = (
+    *(
+        Row(
+            f"unhomed_offset_{off:+.1f}",
+            f"the drive powered up with its encoder {off:+.1f} rad off and no homing: no enable",
+            "lockstep",
+            ("H15", "H5"),
+            trigger="start",
+            service=_NOT_HOMED,
+            sim={"encoder_offset_rad": off},
+            observe_s=1.0,
+            stop_budget_s=1.0,
+        )
+        for off in (-0.5, 0.5, 0.7)
+    ),
+    *(
+        Row(
+            f"homed_offset_{off:+.1f}",
+            f"the drive powered up with its encoder {off:+.1f} rad off, homed at start-up, exercising",
+            "lockstep",
+            ("H15", "H1"),
+            reaction=False,
+            sim={"encoder_offset_rad": off},
+            observe_s=2.0,
+        )
+        for off in (-0.5, 0.5, 0.7)
+    ),
+    Row(
+        "host_pushes_past_rom",
+        "the host commands the arm up past its range, its own checks blind: the drive's limit stops it",
+        "lockstep",
+        ("H15", "H1"),
+        trigger="top",
+        inject=("push_up", 0.5),
+        service={"safety": {"max_tracking_error_rad": 2.0, "saturation_fault_s": 10.0}},
+        observe_s=3.0,
+    ),
+    Row(
+        "history_of_another_patient",
+        "a 90 kg patient's stored history loaded (confirmed) for the paper's patient before enable",
+        "lockstep",
+        ("H16", "H4"),
+        trigger="start",
+        inject=("history", (0.09879, 3.5780)),
+        observe_s=4.0,
+    ),
+    Row(
+        "sto_descending",
+        "the hardware e-stop (STO, category 0) pressed while the arm descends at speed",
+        "lockstep",
+        ("H6", "H2"),
+        trigger="mid_descent",
+        inject=("sto", 0),
+        observe_s=1.5,
+    ),
+    Row(
+        "sto_cat1_descending",
+        "the hardware e-stop (category 1: quick stop, STO 0.3 s later) pressed while descending",
+        "lockstep",
+        ("H6", "H2"),
+        trigger="mid_descent",
+        inject=("sto", 1),
+        observe_s=1.5,
+    ),
+    Row(
+        "drive_reboot_mid_swing",
+        "the drive reboots (NMT reset node) mid-swing; the fault acknowledged 1 s later",
+        "lockstep",
+        ("H15", "H9", "H2"),
+        inject=("nmt_reset", None),
+        follow_up=_ACK,
+        sim={"encoder_offset_rad": 0.5},
+        observe_s=3.0,
+        stop_budget_s=20.0,
+    ),
+)
+ROWS = (*ROWS, *REFERENCE_ROWS)
+
+
+def judge_reference(row: Row, tr: Trace, res: RowResult, safety: Any) -> RowResult:
+    """The reference rows' own criteria on the true arm (the common ones are :func:`judge`'s).
+
+    ``safety``: the run's :class:`~hil.config.safety_limits.SafetyLimits`. The range allowed is
+    the ROM +- ROM_SLACK_RAD; where the host pushes past the ROM, the drive's own software limit
+    (the ROM + half the ROM margin, drivers/cia402) + ROM_SLACK_RAD, and its EMCY 0x8A82 must come.
+    """
+    if row not in REFERENCE_ROWS:
+        return res
+    rec = tr.rec
+    n = min(tr.end_i or len(rec), len(rec.enabled))
+    lo, hi = safety.rom_min_rad, safety.rom_max_rad
+    if row.inject is not None and row.inject[0] == "push_up":
+        hi += 0.5 * safety.rom_margin_rad
+    th_lo, th_hi = min(rec.theta[:n], default=0.0), max(rec.theta[:n], default=0.0)
+    f = list(res.failures)
+    if th_lo < lo - ROM_SLACK_RAD or th_hi > hi + ROM_SLACK_RAD:
+        f.append(
+            f"the true arm reached [{th_lo:.3f}, {th_hi:.3f}] rad, beyond the range of motion "
+            f"[{lo:.3f}, {hi:.3f}] +- {ROM_SLACK_RAD} rad"
+        )
+    if row.inject is not None and row.inject[0] == "push_up" and "0x8A82" not in res.notes:
+        f.append("no software position limit EMCY (0x8A82) from the drive")
+    if row.inject is not None and row.inject[0] == "history" and "stored estimate gives" not in res.notes:
+        f.append("the other patient's history was not refused at enable")
+    if row.key.startswith("unhomed_") and any(rec.enabled[:n]):
+        f.append("the unreferenced drive was enabled (OPERATION ENABLED in the truth)")
+    if row.inject == ("nmt_reset", None) and tr.inject_i is not None:
+        verified_i = next((i for i in tr.verified_i if i >= tr.inject_i), None)
+        first_enable = next(
+            (i for i in range(tr.inject_i + 1, n) if rec.enabled[i] and not rec.enabled[i - 1]), None
+        )
+        if first_enable is not None and (verified_i is None or first_enable < verified_i):
+            f.append("the drive was enabled after its reboot before the re-initialisation's read-back")
+        if verified_i is None:
+            f.append("the drive was never re-initialised after its reboot")
+    res.failures = f
+    res.passed = not f
+    return res
+
+
 ROW_BY_KEY = {r.key: r for r in ROWS}
 
 
@@ -677,6 +803,7 @@ class Trace:
     commanded_i: int | None = (
         None  # the reaction commands a planned motion: its stop's lowering or the pause ramp
     )
+    verified_i: list[int] = field(default_factory=list)  # steps at which a re-initialisation passed
 
 
 def measure(row: Row, ref: Reference, tr: Trace, dt_s: float) -> RowResult:
@@ -806,6 +933,9 @@ def service_doc(
             "gear_ratio": 13.0,
             "drive_heartbeat_timeout_s": 5.0 if lockstep else 0.25,
             "quick_stop_deceleration": QUICK_STOP_DECELERATION_RPM_S,
+            # the incremental encoder is referenced by homing onto the lower end stop at start-up
+            "homing_at_startup": True,
+            "home_position_rad": -0.7,
         },
         # real time: SCHED_FIFO 50 where the host grants it (the demo's; the lab PC's is 80)
         "loop": {
@@ -910,6 +1040,7 @@ class _InProcess:
         self.svc = HilService(self.cfg, install_signal_handlers=False)
         self.rec: TruthRecorder | None = None
         self.notes: list[str] = []
+        self.verified: list[int] = []
 
     # -- actions ----------------------------------------------------------------------------
     def act(self, name: str, arg: Any) -> None:
@@ -935,6 +1066,44 @@ class _InProcess:
             if fe is None:
                 raise RuntimeError("no feed-forward estimator to corrupt")
             _poison(fe)
+        elif name == "nmt_reset":  # the drive reboots (as a brown-out would); noted when it is back
+            drv: Any = svc.drive  # the CiA 402 driver (its raw send and read-back hook)
+            rec = self.rec
+            if rec is not None:
+                drv.on_read_back = lambda: self.verified.append(len(rec))
+            from drivers.cia402 import codec
+
+            drv._send_raw(0, codec.encode_nmt(codec.NmtCommand.RESET_NODE, sim.node_id))
+        elif name == "history":  # another patient's estimate stored under this pseudonym, confirmed
+            from hil.patients.store import PatientStore, default_patient_root
+
+            j_h, g_h = arg
+            PatientStore(default_patient_root(self.cfg.telemetry.data_dir)).record_session(
+                "pat-023",
+                j_h_kgm2=j_h,
+                g_h_nm=g_h,
+                var_j_h=1e-6,
+                var_g_h=1e-4,
+                started_at="2026-01-01T00:00:00+00:00",
+                ended_at="2026-01-01T00:10:00+00:00",
+                session_file="",
+                estimator="kalman_pc",
+            )
+            ok, why, _ = svc.execute(
+                "start_session", {"patient_id": "pat-023", "confirm_patient_id": "pat-023"}
+            )
+            self.notes.append(f"session with the stored history: {'ok' if ok else why}")
+        elif name == "sto":  # the hardware e-stop: category 0 (STO now) or 1 (quick stop, STO in 0.3 s)
+            sim.press_estop(int(arg), delay_s=0.3)
+        elif name == "push_up":  # a host failure: gravity + arg Nm upwards, whatever the PID says
+            host: Any = svc.drive
+            inner = host.write
+            g_nm = self.cfg.robot.g_r_nm + sim.config.patient.g_h_nm
+
+            def write(torque_nm: float, offset_nm: float) -> None:
+                inner(float(arg) + g_nm * math.cos(svc.theta_rad), 0.0)
+
+            host.write = write
         elif name == "kill_control_server":
             ctl = svc.control
 
@@ -1040,6 +1209,9 @@ class _InProcess:
                 if svc._done:
                     break
             tr.end_i = len(rec)
+            emcy = getattr(svc.drive, "last_emcy", None)
+            if emcy is not None and emcy.code:
+                self.notes.append(f"last drive EMCY 0x{emcy.code:04X}")
             final = svc.sup.state.value
             if svc.last_error:
                 self.notes.append(svc.last_error)
@@ -1055,6 +1227,7 @@ class _InProcess:
                     rec.detach()
                 sim.stop()
         tr.notes = self.notes
+        tr.verified_i = self.verified
         return tr, final
 
     def _triggered(self, row: Row, t: float) -> bool:
@@ -1076,6 +1249,8 @@ class _InProcess:
             return self.when.ready(t, self.rec)
         if row.trigger == "mid_swing":
             return v > 0.9 * EXERCISE["amplitude_rad"] * 2 * math.pi / EXERCISE["period_s"]
+        if row.trigger == "mid_descent":  # the way down, where gravity does not help the stop
+            return v < -0.9 * EXERCISE["amplitude_rad"] * 2 * math.pi / EXERCISE["period_s"]
         if row.trigger == "top":
             return th > hi - 0.02
         if row.trigger == "bottom":
@@ -1198,6 +1373,7 @@ def run_row(
                         raise
                     log.warning("%s: %s; running it again", row.key, err)
             res = measure(row, ref, tr, 0.001)
+            res = judge_reference(row, tr, res, run.cfg.safety)
         elif row.mode in ("realtime", "multiprocess"):
             # on this shared machine a real-time run can fault on its own before the injection
             # (a stall of the host): that run says nothing about the row, so it is run again

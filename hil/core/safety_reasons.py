@@ -103,6 +103,11 @@ class Reason(enum.Enum):
         "current envelope for {value:.3f} s (limit {limit:.3f} s): drive scale does not match "
         "the robot model; lowering to rest; check robot.k_t_nm_per_a and drive.gear_ratio"
     )
+    IMPLAUSIBLE_HISTORY = (
+        "the patient's stored estimate gives the arm a gravity torque of {value:.3f} Nm (robot + "
+        "m_H g r_H), more than 10 % from the {limit:.3f} Nm measured at enable: is it this "
+        "patient's history? lowering to rest; end the session and start it with the right patient"
+    )
     PLAUSIBLE = "plausibility at enable passed: hold-torque ratio {value:.2f}, motion ratio {limit:.2f}"
     # refusals
     REFUSED_IMPLAUSIBLE = "refused: the drive failed the plausibility check ({state}); fix the configuration"
@@ -117,6 +122,18 @@ class Reason(enum.Enum):
     REFUSED_ROM = "refused: exercise range [{value:.4f}, {limit:.4f}] rad leaves the range of motion"
     REFUSED_DRIVE_FAULT = "refused: the drive still reports a fault"
     REFUSED_NO_DRIVE = "refused: no state received from the drive yet"
+    REFUSED_NOT_REFERENCED = (
+        "refused: the drive's position is not referenced (home it, docs/commissioning-homing.md)"
+    )
+    REFUSED_STO = (
+        "refused: the hardware e-stop is pressed (the drive's safe torque off is active): "
+        "release it, then start again"
+    )
+    REFUSED_STO_NO_BRAKE = (
+        "refused: the hardware e-stop cuts the torque at once (drive.estop_category 0) and no holding "
+        "brake is fitted (safety.holding_brake false): pressing it would drop the arm"
+    )
+    REFUSED_NOT_VERIFIED = "refused: the drive's set-up is not read back and verified since it (re)booted"
     REFUSED_MOVING = "refused: the arm is moving at {value:.3f} rad/s (limit {limit:.3f} rad/s for enabling)"
 
 

@@ -54,7 +54,14 @@ from hil.service.report import REPORT_FIELDS, SESSION_NOTE_COMMANDS, SessionRepo
 from hil.service.rtloop import RtLoop, configure_realtime, gc_frozen
 from hil.service.safety import TORQUE_STATES, DriveRequest, Reason, Supervisor, SupervisorState, format_reason
 from hil.service.sdnotify import LoopWatchdog, Notifier
-from hil.service.session import _jsonable, end_session, patient_store, session_clinical, start_session
+from hil.service.session import (
+    _jsonable,
+    end_session,
+    history_mismatch,
+    patient_store,
+    session_clinical,
+    start_session,
+)
 from hil.service.tick.command import command_out
 from hil.service.tick.commands import MAX_COMMANDS_PER_TICK, control
 from hil.service.tick.drive_state import clock, drive_state
@@ -437,6 +444,7 @@ class HilService:
         self.patient_id: str | None = None
         self.session_side: str | None = None  # the arm the session exercises (start_session side)
         self.last_exercise: dict[str, Any] | None = None  # the patient's last one (the progress history)
+        self.history_g_h_nm: float | None = None  # the session's seeded estimate (hil.service.session)
         self.session_started_at: str | None = None
         self.sessions_recorded = 0
         self.reports = SessionReports(self)  # hil.service.report: reports made from the session file
@@ -485,9 +493,16 @@ class HilService:
                 self.drive = cls.from_config(
                     cfg.bus, cfg.drive.params, period_s=self.dt_s, lockstep=self.lockstep, source=cfg.source
                 )
+            set_limits = getattr(self.drive, "set_motion_limits_from_safety", None)
+            if set_limits is not None:  # the drive's own limits from the range of motion and speed
+                sl = cfg.safety
+                set_limits(sl.rom_min_rad, sl.rom_max_rad, sl.rom_margin_rad, sl.max_velocity_rad_s)
             self._open_telemetry()
             self._open_can_trace()
             self.drive.open()
+            self.sup.reference_source = self.drive  # no enable unreferenced or unverified
+            if not self.drive.position_referenced:
+                log.warning("position not referenced: %s", self.drive.reference_text)
             if cfg.control.enabled:
                 from hil.service.control import ControlServer
 
@@ -509,7 +524,10 @@ class HilService:
                     reserved_estop_slots=cfg.control.reserved_estop_slots,
                 ).start()
             if cfg.service.patient_id:
-                reason = self._start_session(cfg.service.patient_id)
+                # the configuration names the patient deliberately: that is the confirmation
+                reason = self._start_session(
+                    cfg.service.patient_id, confirm_patient_id=cfg.service.patient_id
+                )
                 if reason:
                     raise ConfigError(reason, key="service.patient_id", source=cfg.source)
             self._opened = True
@@ -937,7 +955,10 @@ class HilService:
             elif req is DriveRequest.RESUME:
                 d.request_resume_hold()  # transition 16: torque never removed
             elif req is DriveRequest.RECOVER:
-                d.request_recover()  # NMT start, counters re-synchronised
+                if d.reinit_required:
+                    self._reinitialise_drive()  # it rebooted: the full start-up and its read-back
+                else:
+                    d.request_recover()  # NMT start, counters re-synchronised
                 self._first_sample = True  # the filter is re-seeded from the first fresh sample
             if req is DriveRequest.ENABLE or req is DriveRequest.RESUME:
                 rs = getattr(d, "resync_feedback", None)
@@ -1011,12 +1032,36 @@ class HilService:
             "count": k,
         }
 
+    def _reinitialise_drive(self) -> None:
+        """The drive rebooted and a fault was acknowledged: its full start-up again (blocking,
+        a cold path: nothing is powered). A failure keeps it unverified: enabling stays refused."""
+        d = self.drive
+        assert d is not None
+        try:
+            d.reinitialise()
+        except HilError as err:
+            self.last_error = f"re-initialising the drive failed: {err}"
+            log.error("%s", self.last_error)
+            self.tick_errors += 1
+
     def _plausibility_verdict(self, t: float) -> None:
         """The check at enable ended (rare): tell the supervisor, which refuses or lets go."""
         pl = self.plaus
         if TYPE_CHECKING:  # called once the check ended: there is a verdict
             assert pl.verdict is not None
-        if pl.verdict is Reason.PLAUSIBLE:
+        mismatch = (
+            history_mismatch(self, pl.ratio, pl.g_model, pl.target_rad - pl.start_rad)
+            if pl.verdict is Reason.PLAUSIBLE
+            else None
+        )
+        if mismatch is not None:  # the drive is right, the patient's history is not theirs
+            stored, measured = mismatch
+            self.last_error = format_reason(Reason.IMPLAUSIBLE_HISTORY, stored, measured, self.sup.state)
+            log.error("%s", self.last_error)
+            self.sup.plausibility_failed(
+                t, Reason.IMPLAUSIBLE_HISTORY, stored, measured, reversed_direction=False
+            )
+        elif pl.verdict is Reason.PLAUSIBLE:
             self.sup.plausibility_passed(t, pl.ratio, pl.motion_ratio)
         else:
             self.last_error = format_reason(pl.verdict, pl.value, pl.limit, self.sup.state)
@@ -1155,6 +1200,16 @@ class HilService:
             r = sup.request_start(t)
             if r is Reason.REFUSED_MOVING:
                 return self._refuse(r, abs(self.dtheta_rad_s), sup.limits.start_max_velocity_rad_s)
+            if r is Reason.REFUSED_STO and self.drive is not None:
+                # a fault reset never powers the drive; if the e-stop has been released the drive
+                # clears its STO fault ("no error" EMCY) and the next start is not refused
+                self.drive.request_fault_reset()
+            if (
+                r is Reason.REFUSED_NOT_REFERENCED
+                or r is Reason.REFUSED_NOT_VERIFIED
+                or r is Reason.REFUSED_STO
+            ):
+                return False, f"{format_reason(r, 0.0, 0.0, sup.state)}: {self.reference_status()}", None
             return self._refuse(r, self.theta_rad)
         if name == "pause_exercise":
             if sup.state is not S.EXERCISING:
@@ -1224,7 +1279,9 @@ class HilService:
                 return True, sup.reason_text(), None
             return self._refuse(r)
         if name == "start_session":
-            refusal = self._start_session(args["patient_id"], args.get("side"))
+            refusal = self._start_session(
+                args["patient_id"], args.get("side"), args.get("confirm_patient_id")
+            )
             return (
                 (False, refusal, None)
                 if refusal
@@ -1239,12 +1296,29 @@ class HilService:
             return self.reports.session_note(name, args, t)
         return False, f"unknown command {name!r}", None
 
+    def reference_status(self) -> str:
+        """The drive's position reference and set-up verification, in words (off the tick)."""
+        d = self.drive
+        if d is None:
+            return "no drive"
+        parts = [d.reference_text or ("referenced" if d.position_referenced else "not referenced")]
+        if d.sto_active:
+            parts.insert(0, "the hardware e-stop is pressed (STO active)")
+        if not d.setup_verified:
+            parts.append(
+                f"set-up not verified ({getattr(d, 'reboot_text', '') or 'not read back'}): "
+                "acknowledge the fault to re-initialise the drive"
+            )
+        return "; ".join(parts)
+
     def _patient_store(self) -> Any:
         return patient_store(self)
 
-    def _start_session(self, patient_id: str, side: str | None = None) -> str:
+    def _start_session(
+        self, patient_id: str, side: str | None = None, confirm_patient_id: str | None = None
+    ) -> str:
         """Start a session; returns '' or the refusal reason (hil.service.session)."""
-        refusal = start_session(self, patient_id, side)
+        refusal = start_session(self, patient_id, side, confirm_patient_id)
         if not refusal:
             self.interaction.new_session()
         return refusal
@@ -1396,6 +1470,15 @@ class HilService:
                 "drive_online": bool(st is not None and st.phase is not DrivePhase.OFFLINE),
             },
             "state_extrapolated": not self.fresh,
+            # may the drive be enabled at all (issue 23): its position reference, its set-up read
+            # back since it last booted, its safe torque off (the hardware e-stop)
+            "readiness": {
+                "position_referenced": bool(self.drive is not None and self.drive.position_referenced),
+                "setup_verified": bool(self.drive is not None and self.drive.setup_verified),
+                "sto_active": bool(self.drive is not None and self.drive.sto_active),
+                "refusal": (r.name if (r := sup.reference_refusal()) is not None else None),
+                "text": self.reference_status(),
+            },
             "plausibility": {
                 "required": sup.limits.plausibility_check,
                 "passed": sup.plausible,
