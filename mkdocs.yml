@@ -41,6 +41,7 @@ nav:
       - The patient in the loop: interaction.md
   - Lab engineer:
       - Commissioning checklist: lab/commissioning.md
+      - Homing, drive limits and the e-stop: commissioning-homing.md
       - Running the service: lab/service.md
       - CAN, drives and the bus budget: lab/can.md
       - Safety: lab/safety.md
