@@ -658,3 +658,64 @@ def test_link_rejects_unencodable_arguments_without_sending() -> None:
                 link.send("start_session", {"patient_id": "x" * 70000}).result(timeout=1.0)
     finally:
         peer.close()
+
+
+def test_a_returning_patient_is_confirmed_before_their_history_is_loaded(tmp_path: Path) -> None:
+    """The service refuses to load a stored history until the patient is confirmed (a typo in
+    the pseudonym would load another patient's arm): the dashboard asks in plain words, sends
+    the confirmation only on ``y``, and on ``n`` sends nothing more."""
+    from hil.dashboard.client import CommandOutcome, LinkStatus, Reply
+
+    refusal = (
+        "refused: patient P0042 has a stored history (last session ended 2026-12-01T10:00:00+00:00: "
+        "J_H 0.0410 kg m^2, m_H g r_H 2.900 Nm, kalman_iv); confirm the patient (confirm_patient_id: P0042)"
+    )
+
+    class FakeLink:  # the service's side of start_session, as hil.service.session answers it
+        on_snapshot = None
+
+        def __init__(self) -> None:
+            self.status = LinkStatus(LinkPhase.CONNECTED, "/x", time.monotonic(), 1, 0, "")
+            self.items: list[Any] = []
+            self.sent: list[tuple[str, dict]] = []
+
+        def latest_snapshot(self) -> tuple[int, dict]:
+            return 1, {"state": "idle", "state_reason": "", "t_s": 1.0, "session": {}}
+
+        def drain(self) -> list:
+            items, self.items = self.items, []
+            return items
+
+        def start(self) -> None: ...
+        def close(self) -> None: ...
+
+        def send(self, cmd: str, args: dict) -> None:
+            self.sent.append((cmd, dict(args)))
+            ok = cmd != "start_session" or args.get("confirm_patient_id") == args.get("patient_id")
+            reply = Reply(len(self.sent), cmd, ok, "" if ok else refusal, {}, 0.001)
+            self.items.append(CommandOutcome(cmd, dict(args), reply))
+
+    link = FakeLink()
+    app = make_app(Path("/x"), tmp_path, link=link)
+
+    async def new_session(pilot: Any) -> None:
+        await pilot.press("n")
+        await pilot.pause(0.2)
+        app.screen.query_one("#field-patient_id").value = "P0042"
+        await pilot.press("enter")
+        await until(pilot, lambda: type(app.screen).__name__ == "ConfirmDialog", "the confirmation")
+
+    async def body() -> None:
+        async with app.run_test(size=(80, 24)) as pilot:
+            await new_session(pilot)
+            question = str(app.screen.query_one("#question").render())
+            assert "P0042" in question and "2026-12-01" in question and "kg" not in question
+            await pilot.press("n")
+            await pilot.pause(0.3)
+            assert [c for c, _ in link.sent].count("start_session") == 1  # nothing more on "no"
+            await new_session(pilot)
+            await pilot.press("y")
+            await until(pilot, lambda: len(link.sent) == 3, "the confirmed start_session")
+            assert link.sent[-1] == ("start_session", {"patient_id": "P0042", "confirm_patient_id": "P0042"})
+
+    run(body())

@@ -45,6 +45,7 @@ from __future__ import annotations
 import collections
 import logging
 import math
+import re
 import textwrap
 import time
 from collections.abc import Callable, Mapping
@@ -919,6 +920,8 @@ class DashboardApp(App[int]):
             return
         if not outcome.reply.ok:
             reason = outcome.reply.reason or "(no reason given)"
+            if cmd == "start_session" and self._confirm_returning_patient(outcome.args, reason):
+                return
             self._say(f"REFUSED {label}: {reason}", f"{_('REFUSED')} {label}: {self._plain(reason)}")
             return
         note = f": {outcome.reply.reason}" if outcome.reply.reason else ""
@@ -934,6 +937,28 @@ class DashboardApp(App[int]):
         if cmd == "start_session" and self._pending_therapist:
             name, self._pending_therapist = self._pending_therapist, None
             self._send("set_therapist", {"name": name})
+
+    def _confirm_returning_patient(self, args: Mapping[str, Any], reason: str) -> bool:
+        """The service refuses to load a returning patient's stored arm estimate until the
+        clinician confirms who is in the chair (a typo in the pseudonym would load another
+        patient's arm). Ask, and on ``y`` send the session again with the confirmation. Returns
+        whether the refusal was that one (and so is handled here)."""
+        pid = str(args.get("patient_id") or "")
+        if "has a stored history" not in reason or not pid or args.get("confirm_patient_id"):
+            return False
+        m = re.search(r"last session ended (\S+?):", reason)
+        when = m.group(1)[:10] if m else _("an earlier day")
+        self._say(f"CONFIRM patient {pid}: {reason}", _("Confirm the patient, please."))
+        question = _(
+            "Patient {pid} has been treated with this robot before (last session {when}). "
+            "Is the patient in the chair {pid}? Yes loads their arm's last measurement."
+        ).format(pid=pid, when=when)
+
+        def resend() -> None:
+            self._send("start_session", {**args, "confirm_patient_id": pid})
+
+        self._confirm(question, resend, N_("new session: the patient was not confirmed"))
+        return True
 
     # ------------------------------------------------------------------ commands
     def _send(self, cmd: str, args: Mapping[str, Any] | None = None, shown: str | None = None) -> None:
