@@ -245,14 +245,29 @@ def live(tmp_path_factory: pytest.TempPathFactory) -> dict:
     limit_s = wd_s + restart_s + 30.0
     t = time.monotonic()
     out = subprocess.run(
-        [str(SCRIPT), "--timeout", str(RUN_TIMEOUT_S), "--systemd", str(d), "--",
-         sys.executable, f"{INSIDE}/checker.py", str(hold_s), str(limit_s)],
-        capture_output=True, text=True, timeout=RUN_TIMEOUT_S + 30, cwd=ROOT,
+        [
+            str(SCRIPT),
+            "--timeout",
+            str(RUN_TIMEOUT_S),
+            "--systemd",
+            str(d),
+            "--",
+            sys.executable,
+            f"{INSIDE}/checker.py",
+            str(hold_s),
+            str(limit_s),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=RUN_TIMEOUT_S + 30,
+        cwd=ROOT,
     )
     elapsed = time.monotonic() - t
     log = out.stdout + out.stderr
     if out.returncode == 125 and "XSAVE" in out.stderr:
-        pytest.skip("the UML kernel cannot run on this CPU: tools/uml-vcan.sh --install-kernel\n" + out.stderr)
+        pytest.skip(
+            "the UML kernel cannot run on this CPU: tools/uml-vcan.sh --install-kernel\n" + out.stderr
+        )
     result = d / "result.json"
     assert result.exists(), f"no result from inside UML (rc {out.returncode}):\n{log[-6000:]}"
     data = json.loads(result.read_text())
@@ -268,7 +283,8 @@ def test_reaches_active_after_ready(live: dict) -> None:
     assert first["Type"] == "notify" and first["NotifyAccess"] == "main"
     assert (first["ActiveState"], first["SubState"]) == ("active", "running")
     assert first["User"] == "rehab-hil"
-    assert "control.sock" in first["StatusText"] and "idle" in first["StatusText"].lower(), first["StatusText"]
+    status = first["StatusText"]
+    assert "control.sock" in status and "idle" in status.lower(), status
     assert live["socket"], "READY without the control socket"
     assert first["NRestarts"] == "0"
 
@@ -292,6 +308,11 @@ def test_watchdog_restarts_a_stopped_service(live: dict) -> None:
     assert back["MainPID"] != live["first"]["MainPID"]
     assert back["after_stop_s"] >= down["after_stop_s"] + live["restart_s"] - 0.5, back
     assert not live["old_pid_alive"], "the stopped process survived the watchdog"
+    print(
+        f"\nsystemd-live: active {live['start_s']:.1f} s after systemctl start; watchdog kill "
+        f"{down['after_stop_s']:.1f} s after SIGSTOP (WatchdogSec {live['wd_s']:g} s); active again "
+        f"{back['after_stop_s']:.1f} s after SIGSTOP; whole UML run {live['elapsed_s']:.1f} s"
+    )
 
 
 def test_whole_run_is_short(live: dict) -> None:
