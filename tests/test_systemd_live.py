@@ -227,6 +227,8 @@ def _build(d: Path, python_base: str) -> str:
 
 @pytest.fixture(scope="module")
 def live(tmp_path_factory: pytest.TempPathFactory) -> dict:
+    if os.environ.get("UML_VCAN_INSIDE"):
+        pytest.skip("already inside user-mode-linux (tools/uml-vcan.sh): UML does not nest")
     if not Path("/lib/systemd/systemd").exists():
         pytest.skip("systemd is not installed (Debian package systemd)")
     if shutil.which("linux.uml") is None and not os.environ.get("UML_VCAN_KERNEL"):
@@ -306,6 +308,7 @@ def test_watchdog_restarts_a_stopped_service(live: dict) -> None:
     assert back is not None, live["log"][-4000:]
     assert back["ActiveState"] == "active" and int(back["NRestarts"]) == 1, back
     assert back["MainPID"] != live["first"]["MainPID"]
+    assert "idle" in back["StatusText"].lower(), back  # restarted in IDLE: nothing moves on its own
     assert back["after_stop_s"] >= down["after_stop_s"] + live["restart_s"] - 0.5, back
     assert not live["old_pid_alive"], "the stopped process survived the watchdog"
     print(
