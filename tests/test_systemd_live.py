@@ -225,6 +225,14 @@ def _build(d: Path, python_base: str) -> str:
     return py
 
 
+def _snapshot(path: str) -> bytes | None:
+    """A file's bytes, b"dir" for a directory, None when absent: did UML write to the host?"""
+    p = Path(path)
+    if p.is_dir():
+        return b"dir"
+    return p.read_bytes() if p.exists() else None
+
+
 @pytest.fixture(scope="module")
 def live(tmp_path_factory: pytest.TempPathFactory) -> dict:
     if os.environ.get("UML_VCAN_INSIDE"):
@@ -245,6 +253,8 @@ def live(tmp_path_factory: pytest.TempPathFactory) -> dict:
     restart_s = _seconds(_unit_setting("RestartSec"))
     hold_s = wd_s + 1.5
     limit_s = wd_s + restart_s + 30.0
+    host_files = ("/etc/passwd", "/etc/group", "/var/lib/rehab-hil", "/var/log/rehab-hil")
+    before = {f: _snapshot(f) for f in host_files}
     t = time.monotonic()
     out = subprocess.run(
         [
@@ -274,6 +284,7 @@ def live(tmp_path_factory: pytest.TempPathFactory) -> dict:
     assert result.exists(), f"no result from inside UML (rc {out.returncode}):\n{log[-6000:]}"
     data = json.loads(result.read_text())
     data.update(rc=out.returncode, log=log, elapsed_s=elapsed, wd_s=wd_s, restart_s=restart_s)
+    data["host_changed"] = [f for f in host_files if _snapshot(f) != before[f]]
     return data
 
 
@@ -318,6 +329,8 @@ def test_watchdog_restarts_a_stopped_service(live: dict) -> None:
     )
 
 
-def test_whole_run_is_short(live: dict) -> None:
+def test_whole_run_is_short_and_leaves_the_host_alone(live: dict) -> None:
+    """The user, the state and log directories were made inside UML, not on this machine."""
+    assert live["host_changed"] == []
     assert live["rc"] == 0, live["log"][-4000:]
     assert live["elapsed_s"] < 90, live["elapsed_s"]
