@@ -334,3 +334,16 @@ def test_whole_run_is_short_and_leaves_the_host_alone(live: dict) -> None:
     assert live["host_changed"] == []
     assert live["rc"] == 0, live["log"][-4000:]
     assert live["elapsed_s"] < 90, live["elapsed_s"]
+
+
+def test_systemd_mode_usage_errors(tmp_path: Path) -> None:
+    """--systemd needs an existing directory and UML (not --native); no boot for these."""
+
+    def run(*args: str) -> subprocess.CompletedProcess[str]:
+        return subprocess.run([str(SCRIPT), *args], capture_output=True, text=True, timeout=30, cwd=ROOT)
+
+    missing = run("--systemd", str(tmp_path / "absent"), "--", "true")
+    assert missing.returncode == 2 and "no such directory" in missing.stderr
+    native = run("--systemd", str(tmp_path), "--native", "--", "true")
+    assert native.returncode == 2 and "--native" in native.stderr
+    assert "--systemd DIR" in run("--help").stderr

@@ -66,7 +66,7 @@ systemd_dir=
 extra_env=()
 
 say() { [ "$quiet" = 1 ] || echo "uml-vcan: $*" >&2; }
-usage() { sed -n '2,44p' "$0" | sed 's/^# \{0,1\}//' >&2; exit 2; }
+usage() { sed -n '2,54p' "$0" | sed 's/^# \{0,1\}//' >&2; exit 2; }
 
 while [ $# -gt 0 ]; do
   case "$1" in
