@@ -73,7 +73,7 @@ def _option_row(action: argparse.Action) -> str:
         and action.default not in (None, argparse.SUPPRESS, False, 0, [], "")
         and action.nargs != 0
     ):
-        default = f"`{action.default}`"
+        default = f"`{_machine_free(str(action.default))}`"
     help_text = _md(_machine_free(action.help or "")) if action.help != argparse.SUPPRESS else ""
     return f"| {names} | {value} | {default} | {help_text} |"
 
