@@ -270,6 +270,18 @@ PLAIN_REASONS: dict[str, Callable[[_Values], str]] = {
     "INTERACTION_YIELD": lambda v: _(
         "The patient pushed harder than the set limit: the robot yielded and holds the arm softly."
     ),
+    "IMPLAUSIBLE_HISTORY": lambda v: _(
+        "The arm weighs differently from this patient's last sessions: is it the right patient? "
+        "The robot lowers the arm to rest; end the session and start it with the right patient."
+    ),
+    "REFUSED_NOT_REFERENCED": lambda v: _chk(_("Refused: the robot does not know its arm position yet.")),
+    "REFUSED_STO": lambda v: _(
+        "Refused: the emergency stop button is pressed. Release it, then start again."
+    ),
+    "REFUSED_STO_NO_BRAKE": lambda v: _chk(
+        _("Refused: on this robot the emergency stop button would drop the arm (no brake).")
+    ),
+    "REFUSED_NOT_VERIFIED": lambda v: _chk(_("Refused: the robot restarted and is not checked yet.")),
     "REFUSED_IMPLAUSIBLE": lambda v: _chk(_("Refused: the robot failed its start-up check.")),
     "REFUSED_REVERSED": lambda v: _chk(_("Refused: the robot moves the wrong way; support the arm.")),
     "REFUSED_LATCHED": lambda v: _("Refused: acknowledge {state} first ([a]).").format(state=v.state()),
