@@ -149,6 +149,7 @@ class _Client:
         "last_cmd_s",
         "dropped_lines",
         "last_drop_reply_s",
+        "write_closed",
     )
 
     def __init__(
@@ -179,6 +180,7 @@ class _Client:
         self.last_cmd_s = now
         self.dropped_lines = 0
         self.last_drop_reply_s = -1e9
+        self.write_closed = False  # the peer stopped reading: what it sent is still served
 
 
 def _peercred(sock: socket.socket) -> tuple[int, int]:
@@ -838,7 +840,7 @@ class ControlServer:
         self._queue_bytes(c, data)
 
     def _queue_bytes(self, c: _Client, data: bytes) -> None:
-        if c.num not in self._clients:
+        if c.num not in self._clients or c.write_closed:
             return
         c.out += data
         if len(c.out) > self.max_out_bytes:
@@ -855,8 +857,12 @@ class ControlServer:
             except (BlockingIOError, InterruptedError):
                 pass
             except OSError as err:
-                self._drop(c, f"write error: {err}")
-                return
+                # A peer that closed its end (EPIPE) may still have lines in our receive buffer,
+                # an e-stop among them: those are served, and the read side drops it at EOF.
+                # Only its output is discarded from here on.
+                log.debug("control client %d: write error (%s); reading what it sent", c.num, err)
+                c.write_closed = True
+                c.out.clear()
         want = bool(c.out)
         if want != c.writing and self._sel is not None:
             self._set_events(c)
