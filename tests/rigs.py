@@ -82,12 +82,8 @@ def open_and_start(svc: HilService) -> None:
 
 
 def run_ticks(svc: HilService, n: int) -> None:
-    """Drive ``n`` ticks by hand: wait for the period (in lockstep: the drive's answer), tick, account."""
-    loop = svc.loop
-    for _ in range(n):
-        loop.wait_next()
-        svc._tick()
-        loop.tick_done()
+    """Drive ``n`` ticks through :meth:`HilService.step` (in lockstep: each waits for the drive's answer)."""
+    svc.step(n)
 
 
 def load_tool(name: str) -> ModuleType:

@@ -67,11 +67,8 @@ class Truth:
 
 
 def run(svc: HilService, truth: Truth, n: int) -> None:
-    loop = svc.loop
     for _ in range(n):
-        loop.wait_next()
-        svc._tick()
-        loop.tick_done()
+        svc.step()
         truth.sample()
 
 

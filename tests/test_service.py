@@ -14,6 +14,7 @@ from typing import Any
 import pytest
 from rigs import open_and_start, run_ticks, service_config
 
+from hil.errors import OperationError
 from hil.service.hilservice import ExerciseRunner, HilService, LoweringMove
 from hil.service.safety import Reason
 from hil.service.safety import SupervisorState as S
@@ -311,6 +312,29 @@ def test_drive_silence_faults_at_the_first_missing_sample_in_lockstep(
         svc.close()
 
 
+@pytest.mark.multiprocess
+def test_step_runs_exactly_n_ticks_and_refuses_a_closed_service(
+    sim: Any, virtual_channel: str, tmp_path: Path
+) -> None:
+    svc = HilService(service_config(virtual_channel, tmp_path), install_signal_handlers=False)
+    with pytest.raises(OperationError, match="before open"):
+        svc.step()
+    assert svc.loop.stats.ticks == 0 and svc.t_s == 0.0
+    try:
+        svc.open()
+        svc.sup.reset(0.0)
+        svc.step(250)
+        assert svc.loop.stats.ticks == 250 and svc.loop.tick_index == 249  # k = 0, 1, ..., n - 1
+        assert svc.t_s == pytest.approx(250 * svc.dt_s)  # lockstep: time is the tick count
+        svc.step()
+        assert svc.loop.stats.ticks == 251 and svc.t_s == pytest.approx(251 * svc.dt_s)
+        svc.step(0)
+        assert svc.loop.stats.ticks == 251
+        assert svc.sup.state is not S.IDLE  # the ticks ran the supervisor: autostart left IDLE
+    finally:
+        svc.close()
+
+
 def test_exercise_runner_and_lowering_are_smooth() -> None:
     from hil.core.controller import PassiveRomTrajectory
 
@@ -441,10 +465,8 @@ def test_a_stall_inside_a_tick_pauses_the_estimators_from_the_late_sync(
 
         before = svc.irregular_syncs
         drive.send_sync = stall_once
-        svc.loop.wait_next()
-        svc._tick()
+        svc.step()
         t_stalled = svc.t_s
-        svc.loop.tick_done()
         drive.send_sync = real_send
         assert svc.irregular_syncs == before + 1
         # the pause runs from the late SYNC's send, 40 ms after the tick's deadline

@@ -78,11 +78,8 @@ class Arm:
         self.v_max = 0.0
 
     def tick(self, n: int = 1) -> None:
-        loop = self.svc.loop
         for _ in range(n):
-            loop.wait_next()
-            self.svc._tick()
-            loop.tick_done()
+            self.svc.step()
             th = self.plant.theta_rad
             self.lo, self.hi = min(self.lo, th), max(self.hi, th)
             self.v_max = max(self.v_max, abs(self.plant.dtheta_rad_s))

@@ -95,12 +95,19 @@ def setup(lockstep, cfg_extra=None, sim_extra=None):
     return d, svc, Truth(d)
 
 
-def run(svc, tr, n, until=None):
-    lp = svc.loop
-    for _ in range(n):
-        lp.wait_next()
+def step(svc):
+    """One tick through ``HilService.step``; an older checkout's service, without it, by its three calls."""
+    if hasattr(svc, "step"):
+        svc.step()
+    else:
+        svc.loop.wait_next()
         svc._tick()
-        lp.tick_done()
+        svc.loop.tick_done()
+
+
+def run(svc, tr, n, until=None):
+    for _ in range(n):
+        step(svc)
         tr.sample()
         if until and until():
             return True

@@ -271,10 +271,7 @@ def service_point(seeds: int, *, mode: str, stall_pct: float, duration_s: float)
             svc.sup.reset(0.0)
             svc.loop.start()
             while svc.t_s < duration_s + 2.0:
-                for _ in range(10):
-                    svc.loop.wait_next()
-                    svc._tick()
-                    svc.loop.tick_done()
+                svc.step(10)
                 if t_ex is None and svc.est_updates > 0:
                     t_ex = svc.t_s
                 if t_ex is not None:

@@ -76,13 +76,10 @@ def run_case(
     try:
         svc.open()
         svc.sup.reset(0.0)
-        loop = svc.loop
-        loop.start()
+        svc.loop.start()
         pl = svc.plaus
         for _ in range(5000):
-            loop.wait_next()
-            svc._tick()
-            loop.tick_done()
+            svc.step()
             if pl.verdict is not None:
                 break
         return {

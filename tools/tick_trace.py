@@ -27,6 +27,20 @@ from pathlib import Path
 from typing import Any
 
 
+def _by_hand(svc: Any) -> Any:
+    """The three calls ``HilService.step`` makes, for a checkout whose service has no ``step``.
+
+    The trace compares two checkouts with this one tool, so it must tick an older tree too."""
+    loop = svc.loop
+
+    def step() -> None:
+        loop.wait_next()
+        svc._tick()
+        loop.tick_done()
+
+    return step
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--ticks", type=int, default=16000)
@@ -82,12 +96,10 @@ def main() -> int:
     try:
         svc.open()
         svc.sup.reset(0.0)
-        loop = svc.loop
-        loop.start()
+        svc.loop.start()
+        step = getattr(svc, "step", None) or _by_hand(svc)
         for _ in range(args.ticks):
-            loop.wait_next()
-            svc._tick()
-            loop.tick_done()
+            step()
             v = (
                 svc.t_s,
                 svc.theta_rad,

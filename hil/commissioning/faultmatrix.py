@@ -955,9 +955,7 @@ class _InProcess:
             was_exercising = False
             budget_ticks = int(60.0 / svc.dt_s)
             for _ in range(budget_ticks):
-                loop.wait_next()
-                svc._tick()
-                loop.tick_done()
+                svc.step()
                 t = svc.t_s
                 state = svc.sup.state
                 if state is S.EXERCISING:

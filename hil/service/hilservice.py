@@ -48,6 +48,7 @@ from hil.errors import (
     ConfigError,
     HilError,
     InitializationError,
+    OperationError,
 )
 from hil.service.plausibility import PlausibilityCheck
 from hil.service.report import REPORT_FIELDS, SESSION_NOTE_COMMANDS, SessionReports, exercise_event
@@ -783,6 +784,33 @@ class HilService:
         self._drain_events()
         self._summary = self.summary()
         return self._summary
+
+    def step(self, n: int = 1) -> None:
+        """Run ``n`` ticks exactly as :meth:`run`'s loop does: wait for the period, tick, account.
+
+        The one way tests, tools and the fault matrix drive the service in-process, tick by
+        tick: in lockstep each wait returns at once and the tick waits for the drive's answer to
+        its SYNC, so the run is deterministic; in real time each wait sleeps to the deadline.
+        Everything else :meth:`run` owns stays with the caller: no signal handlers, no
+        housekeeping thread (transitions queue until :meth:`close`), no GIL switch interval, no
+        frozen GC, no final safe command. Open the service and reset the supervisor first::
+
+            svc.open()
+            svc.sup.reset(0.0)
+            svc.step(1000)
+
+        Raises:
+            OperationError: The service is not open (ticking a closed service would command a
+                drive nobody set up).
+        """
+        if not self._opened:
+            raise OperationError("HilService.step() before open(): open the service first")
+        loop = self.loop
+        tick = self._tick
+        for _ in range(n):
+            loop.wait_next()
+            tick()
+            loop.tick_done()
 
     def _final_drive_safe(self) -> None:
         d = self.drive
