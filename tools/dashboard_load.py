@@ -47,7 +47,7 @@ sys.path.insert(0, str(REPO))
 
 from hil.errors import HilError  # noqa: E402
 from hil.service.control import ControlClient  # noqa: E402
-from hil.service.proclife import die_with_parent  # noqa: E402 - after the path
+from hil.service.launch import hil_argv, sim_drive_argv, spawn, start_service  # noqa: E402 - after the path
 
 
 def demo_available() -> bool:
@@ -153,10 +153,7 @@ class ServiceUnderTest:
         log.flush()
         try:
             if self.kind == "demo":
-                cmd = [
-                    sys.executable,
-                    "-m",
-                    "hil.cli",
+                cmd = hil_argv(
                     "demo",
                     "--socket",
                     str(self.sock),
@@ -165,57 +162,32 @@ class ServiceUnderTest:
                     "--duration",
                     str(self.duration_s),
                     *self.demo_args,
-                ]
+                )
                 if self.lockstep:
                     cmd.append("--lockstep")
-                self.procs = [
-                    subprocess.Popen(
-                        cmd,
-                        cwd=REPO,
-                        stdin=subprocess.DEVNULL,
-                        stdout=log,
-                        stderr=subprocess.STDOUT,
-                        start_new_session=True,
-                        preexec_fn=die_with_parent(),
-                    )
-                ]
+                self.procs = [spawn(cmd, cwd=REPO, stdout=log, stderr=subprocess.STDOUT, new_session=True)]
             else:
                 cfg = self._config()
                 import yaml
 
                 channel = yaml.safe_load(cfg.read_text())["bus"]["channel"]
-                sim = subprocess.Popen(
-                    [
-                        sys.executable,
-                        "-m",
-                        "hil.cli",
-                        "sim-drive",
-                        "--config",
-                        str(cfg),
-                        "--bus",
-                        "udp_multicast",
-                        "--channel",
-                        channel,
-                    ]
-                    + (["--lockstep"] if self.lockstep else []),
+                sim = spawn(
+                    sim_drive_argv(cfg, interface="udp_multicast", channel=channel, lockstep=self.lockstep),
                     cwd=REPO,
-                    stdin=subprocess.DEVNULL,
                     stdout=log,
                     stderr=subprocess.STDOUT,
-                    start_new_session=True,
-                    preexec_fn=die_with_parent(),
+                    new_session=True,
                 )
                 self.procs = [sim]
                 time.sleep(1.5)  # the drive boots (its ready line goes to the log)
-                svc = subprocess.Popen(
-                    [sys.executable, "-m", "hil.cli", "run", "--config", str(cfg), "--socket", str(self.sock)]
-                    + (["--lockstep"] if self.lockstep else []),
+                svc = start_service(
+                    cfg,
+                    socket=self.sock,
+                    lockstep=self.lockstep,
                     cwd=REPO,
-                    stdin=subprocess.DEVNULL,
                     stdout=log,
                     stderr=subprocess.STDOUT,
-                    start_new_session=True,
-                    preexec_fn=die_with_parent(),
+                    new_session=True,
                 )
                 self.procs.append(svc)
         finally:
@@ -293,16 +265,15 @@ class PtyDashboard:
         master, slave = pty.openpty()
         fcntl.ioctl(slave, termios.TIOCSWINSZ, struct.pack("HHHH", 24, 80, 0, 0))
         env = dict(os.environ, TERM="xterm-256color")
-        self.proc = subprocess.Popen(
+        self.proc = spawn(
             # report_dir is unused: the service makes the session reports now (hil.service.report)
-            [sys.executable, "-m", "hil.cli", "dashboard", "--socket", str(sock), "--rate-hz", str(rate_hz)],
+            hil_argv("dashboard", "--socket", str(sock), "--rate-hz", str(rate_hz)),
             cwd=REPO,
             stdin=slave,
             stdout=slave,
             stderr=slave,
             env=env,
-            start_new_session=True,
-            preexec_fn=die_with_parent(),
+            new_session=True,
         )
         os.close(slave)
         self.master = master

@@ -35,6 +35,7 @@ from typing import Any
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from hil.errors import ConfigError, HilError
+from hil.service.session import jsonable
 from hil.service.telemetry.reader import Session, SessionFormatError, read_session
 
 REQUIRED_FIELDS = ("ddtheta_rad_s2", "cos_theta", "y_nm", "est_update")
@@ -197,17 +198,6 @@ def replay(session: Session, names: list[str] | None = None) -> dict[str, Any]:
     return report
 
 
-def _jsonable(o: Any) -> Any:
-    """Strict JSON: non-finite floats become null."""
-    if isinstance(o, float):
-        return o if math.isfinite(o) else None
-    if isinstance(o, dict):
-        return {k: _jsonable(v) for k, v in o.items()}
-    if isinstance(o, (list, tuple)):
-        return [_jsonable(v) for v in o]
-    return o
-
-
 def _print_table(rep: dict[str, Any]) -> None:
     from rich.console import Console
     from rich.table import Table
@@ -265,7 +255,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {err}", file=sys.stderr)
         return 2
     if a.json:
-        print(json.dumps(_jsonable(rep), indent=2, allow_nan=False, default=str))
+        print(json.dumps(jsonable(rep), indent=2, allow_nan=False))
     else:
         _print_table(rep)
     return 0 if rep["match"] else 1

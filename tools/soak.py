@@ -25,7 +25,12 @@ control-server thread died, a client lost its connection without being told why)
 missed deadlines and wake-up percentiles), ``control`` (the server's counters), ``bus``
 (rx_errors, duplicate_frames), ``baseline`` (bench_stalls), and what was sent.
 
-Usage: python tools/soak.py [--seconds 600] [--clients 8] [--no-limits] [--json OUT]
+``--switch-interval S`` runs the service's loop with ``sys.setswitchinterval(S)``
+(``service.gil_switch_interval_s`` in its config), the value ``loop.gil_switch_interval_s`` then
+reports as the service read it back: run the soak with and without it on a quiet machine to
+put a shorter GIL switch interval beside the default.
+
+Usage: python tools/soak.py [--seconds 600] [--clients 8] [--no-limits] [--switch-interval S] [--json OUT]
 """
 
 from __future__ import annotations
@@ -50,6 +55,7 @@ import yaml  # noqa: E402
 
 from hil.config.loader import CONFIG_DIR, read_yaml  # noqa: E402
 from hil.service.control import ControlClient  # noqa: E402
+from hil.service.launch import start_service  # noqa: E402
 from hil.service.proclife import die_with_parent  # noqa: E402
 
 KILLERS = [
@@ -85,7 +91,13 @@ class Service:
     """The simulated drive and ``hil run`` as processes on a private bus (children die with us)."""
 
     def __init__(
-        self, seconds: float, work: Path, *, no_limits: bool = False, lockstep: bool = False
+        self,
+        seconds: float,
+        work: Path,
+        *,
+        no_limits: bool = False,
+        lockstep: bool = False,
+        switch_interval_s: float | None = None,
     ) -> None:
         doc = read_yaml(CONFIG_DIR / "demo.yaml")
         self.group = f"239.{random.randrange(1, 255)}.{random.randrange(1, 255)}.{random.randrange(1, 255)}"
@@ -99,6 +111,8 @@ class Service:
         doc["control"] = dict(doc.get("control") or {}, max_clients_per_process=64)
         if no_limits:  # the mechanism off, to measure what it buys
             doc["control"] = dict(doc["control"], max_commands_per_s=10_000.0, max_read_bytes_per_s=16 << 20)
+        if switch_interval_s is not None:  # the GIL hand-off bound while the loop runs
+            doc["service"] = dict(doc.get("service") or {}, gil_switch_interval_s=switch_interval_s)
         if lockstep:
             doc["loop"] = dict(doc["loop"], mode="lockstep")
             doc["sim"]["lockstep"] = True
@@ -126,30 +140,16 @@ class Service:
             os.sched_setscheduler(self.sim.pid, os.SCHED_FIFO, os.sched_param(49))
         except (PermissionError, OSError, AttributeError):
             pass
-        cmd = [
-            sys.executable,
-            "-m",
-            "hil.cli",
-            "run",
-            "--config",
-            str(self.cfg),
-            "--duration",
-            str(self.seconds),
-            "-o",
-            str(self.summary_path),
-            "--socket",
-            str(self.sock),
-        ]
-        if self.lockstep:
-            cmd.append("--lockstep")
         self._log = open(self.log_path, "w", encoding="utf-8")  # noqa: SIM115 - the service's stderr, closed in stop()
-        self.svc = subprocess.Popen(
-            cmd,
+        self.svc = start_service(
+            self.cfg,
+            duration_s=self.seconds,
+            summary_json=self.summary_path,
+            socket=self.sock,
+            lockstep=self.lockstep,
             stdout=subprocess.DEVNULL,
             stderr=self._log,
-            stdin=subprocess.DEVNULL,
-            cwd=str(ROOT),
-            preexec_fn=die_with_parent(),
+            cwd=ROOT,
         )
         deadline = time.monotonic() + 30
         while time.monotonic() < deadline:
@@ -359,6 +359,7 @@ def loop_fields(summary: dict[str, Any] | None) -> dict[str, Any] | None:
         "longest_miss_streak",
     )
     out = {k: lp.get(k) for k in keys}
+    out["gil_switch_interval_s"] = summary.get("gil_switch_interval_s")  # as the service measured it
     rt = summary.get("realtime") or {}
     out["realtime"] = {k: rt.get(k) for k in ("sched_fifo", "priority", "policy", "granted") if k in rt} or rt
     return out
@@ -377,11 +378,19 @@ def main() -> int:
         "--fifo", type=int, default=50, help="SCHED_FIFO priority for the baseline (as the service)"
     )
     ap.add_argument("--no-limits", action="store_true", help="control limits off (to compare)")
+    ap.add_argument(
+        "--switch-interval",
+        type=float,
+        default=None,
+        metavar="S",
+        help="the service's GIL switch interval while its loop runs (s; service.gil_switch_interval_s, "
+        "1e-5..0.1); default: the config's",
+    )
     ap.add_argument("--json", default=None, help="also write the JSON here")
     args = ap.parse_args()
     baseline = stall_baseline(args.baseline_s, args.fifo) if args.baseline_s > 0 else None
     work = Path(tempfile.mkdtemp(prefix="hil-soak-"))
-    svc = Service(args.seconds + 5.0, work, no_limits=args.no_limits)
+    svc = Service(args.seconds + 5.0, work, no_limits=args.no_limits, switch_interval_s=args.switch_interval)
     counts: dict[str, int] = {
         k: 0
         for k in (
@@ -460,6 +469,7 @@ def main() -> int:
             "seconds": args.seconds,
             "clients": args.clients,
             "limits": not args.no_limits,
+            "switch_interval_s": args.switch_interval,
             "crashes": total,
             "crash_detail": crashes,
             "estop_latency_ms": {

@@ -56,6 +56,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from hil.service.control_client import default_socket_path
+
 log = logging.getLogger(__name__)
 
 SERVICE_GROUP = "rehab-hil"
@@ -166,7 +168,7 @@ class DoctorOptions:
     min_txqueuelen: int = 100
     heartbeat_timeout_s: float = 1.0
     sdo_timeout_s: float = 0.5
-    socket_path: Path = field(default_factory=lambda: default_socket_path())
+    socket_path: Path = field(default_factory=default_socket_path)
     socket_group: str = SERVICE_GROUP
     rt_priority: int | None = 80
     cpus: tuple[int, ...] | None = None
@@ -174,13 +176,6 @@ class DoctorOptions:
     source: str | None = None
     realtime: Any = None
     unit_path: Path | None = None
-
-
-def default_socket_path() -> Path:
-    """The control socket's default path: :func:`hil.service.control.default_socket_path`."""
-    from hil.service.control import default_socket_path as _default
-
-    return Path(_default())
 
 
 # ---------------------------------------------------------------------------------------------

@@ -70,7 +70,6 @@ import os
 import random
 import signal
 import subprocess
-import sys
 import tempfile
 import time
 from collections.abc import Callable, Iterable, Mapping, Sequence
@@ -79,7 +78,7 @@ from pathlib import Path
 from typing import Any
 
 from hil.errors import HilError
-from hil.service.proclife import die_with_parent
+from hil.service.launch import start_service
 
 # -- the criteria (docs/hazards.md, "Criteria and their rationale"): absolute, on the patient ----
 VELOCITY_CEILING_RAD_S = 3.0
@@ -1388,23 +1387,13 @@ class _ServiceProcess:
         self.json_path = work / "summary.json"
         self.err_path = work / "service.stderr"
         self._err = open(self.err_path, "w", encoding="utf-8")  # noqa: SIM115 - the child's stderr, closed in close()
-        self.proc = subprocess.Popen(
-            [
-                sys.executable,
-                "-m",
-                "hil.cli",
-                "run",
-                "--config",
-                str(cfg_path),
-                "-o",
-                str(self.json_path),
-            ],
+        self.proc = start_service(
+            cfg_path,
+            summary_json=self.json_path,
             stdout=subprocess.DEVNULL,
             stderr=self._err,
-            stdin=subprocess.DEVNULL,
-            cwd=str(ROOT),
-            env=dict(env),
-            preexec_fn=die_with_parent(),
+            cwd=ROOT,
+            env=env,
         )
         self.client: Any = None
         self.sock = ""
@@ -1520,8 +1509,7 @@ def _run_multiprocess(
     doc["control"]["socket_path"] = sock
     doc["telemetry"]["data_dir"] = str(work / "data")
     cfg_path = _write_yaml(work / "service.yaml", doc)
-    env = dict(os.environ)
-    env["PYTHONPATH"] = str(ROOT) + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+    env = dict(os.environ)  # spawn puts this tree first on PYTHONPATH
     env.pop("CAN_CONFIG", None)  # bus.port decides
     sim = SimDrive(BusConfig("udp_multicast", group, port=port), _sim_config(False, row=row))
     sim.start()

@@ -31,7 +31,6 @@ import time
 from collections.abc import Callable, Mapping
 from concurrent.futures import Future
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 from hil.errors import HilError, HilTimeoutError, OperationError
@@ -43,10 +42,8 @@ log = logging.getLogger(__name__)
 MAX_LINE_BYTES = protocol.MAX_LINE_BYTES
 
 
-def default_socket_path() -> Path:
-    """The service's default control socket: :func:`hil.service.control_client.default_socket_path`
-    (the one rule the service and its clients share)."""
-    return Path(control_client.default_socket_path())
+#: The service's default control socket: the one rule the service and its clients share.
+default_socket_path = control_client.default_socket_path
 
 
 class LinkPhase(enum.Enum):

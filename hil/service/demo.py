@@ -240,7 +240,8 @@ def _run_processes(doc: dict[str, Any], work: Path, args: argparse.Namespace, co
     channel = bus.get("channel", "239.74.163.2")
     lockstep = bool(doc["sim"].get("lockstep"))
     prio = ((doc.get("loop") or {}).get("realtime") or {}).get("priority")
-    from hil.service.proclife import die_with_parent, terminate_on_signals
+    from hil.service.launch import start_service
+    from hil.service.proclife import terminate_on_signals
 
     # SIGTERM/SIGHUP raise here like Ctrl-C does, so the finally below stops both children; if
     # this process is killed outright, PR_SET_PDEATHSIG sends them SIGTERM (no orphans either way)
@@ -252,32 +253,17 @@ def _run_processes(doc: dict[str, Any], work: Path, args: argparse.Namespace, co
             cfg_path, interface=interface, channel=channel, lockstep=lockstep, ready_timeout_s=20.0
         )
         _set_fifo(sim.pid, prio)
-        cmd = [
-            sys.executable,
-            "-m",
-            "hil.cli",
-            "run",
-            "--config",
-            str(cfg_path),
-            "--duration",
-            str(args.duration),
-            "-o",
-            str(service_json),
-            "--socket",
-            sock,
-        ]
-        if lockstep:
-            cmd.append("--lockstep")
-        if getattr(args, "data_dir", None) is not None:
-            cmd += ["--data-dir", str(args.data_dir)]
         log_path = work / "service.log"
         with open(log_path, "w", encoding="utf-8") as log_file:
-            svc = subprocess.Popen(
-                cmd,
+            svc = start_service(
+                cfg_path,
+                duration_s=args.duration,
+                summary_json=service_json,
+                socket=sock,
+                lockstep=lockstep,
+                data_dir=getattr(args, "data_dir", None),
                 stdout=subprocess.DEVNULL,
                 stderr=log_file,
-                stdin=subprocess.DEVNULL,
-                preexec_fn=die_with_parent(),
             )
             _watch(svc, sock, args.duration, con)
             timeout = args.duration + 60.0

@@ -55,7 +55,7 @@ from hil.service.report import REPORT_FIELDS, SESSION_NOTE_COMMANDS, SessionRepo
 from hil.service.rtloop import RtLoop, configure_realtime, gc_frozen
 from hil.service.safety import TORQUE_STATES, DriveRequest, Reason, Supervisor, SupervisorState, format_reason
 from hil.service.sdnotify import LoopWatchdog, Notifier
-from hil.service.session import _jsonable, end_session, patient_store, session_clinical, start_session
+from hil.service.session import end_session, jsonable, patient_store, session_clinical, start_session
 from hil.service.tick.command import command_out
 from hil.service.tick.commands import MAX_COMMANDS_PER_TICK, control
 from hil.service.tick.drive_state import clock, drive_state
@@ -352,6 +352,7 @@ class HilService:
         self.loop = RtLoop.from_config(cfg.loop)
         self.drive = drive
         self.realtime_report: Any = None
+        self.gil_switch_interval_s: float | None = None  # sys.getswitchinterval() while run() ticks
         # -- state read by other threads (snapshot) -------------------------------------------
         self.t_s = 0.0
         self.theta_rad = 0.0
@@ -595,7 +596,7 @@ class HilService:
             path = tcfg.resolved_data_dir() / "sessions" / f"session-{stamp}-{os.getpid()}.rhs"
         meta = {
             "config_file": self.cfg.source,
-            "config": _jsonable(self.cfg.raw),
+            "config": jsonable(self.cfg.raw),
             "dt_s": self.dt_s,
             "g_rec_rad_s": self.cfg.rtob.g_rec_rad_s,
             "lockstep": self.lockstep,
@@ -699,7 +700,7 @@ class HilService:
         if self.writer is not None:
             try:
                 if self._summary is not None:
-                    self.writer.set_end_metadata({"summary": _jsonable(self._summary)})
+                    self.writer.set_end_metadata({"summary": jsonable(self._summary)})
                 self.writer.close()
             except Exception as err:  # noqa: BLE001
                 log.error("session writer close failed: %s", err)
@@ -769,6 +770,7 @@ class HilService:
         tick = self._tick
         old_switch = sys.getswitchinterval()
         sys.setswitchinterval(self.cfg.service.gil_switch_interval_s)
+        self.gil_switch_interval_s = sys.getswitchinterval()
         try:
             with gc_frozen():
                 loop.start()
@@ -1416,6 +1418,7 @@ class HilService:
             if st
             else None,
             "realtime": self.realtime_report.to_dict() if self.realtime_report is not None else None,
+            "gil_switch_interval_s": self.gil_switch_interval_s,
             "lockstep": self.lockstep,
         }
 

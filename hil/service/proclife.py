@@ -2,14 +2,14 @@
 
 Two mechanisms, because either alone leaves a gap:
 
-* :func:`die_with_parent` is a ``preexec_fn`` for :class:`subprocess.Popen`: in the child,
-  between fork and exec, it asks Linux for ``PR_SET_PDEATHSIG`` = SIGTERM, so the child is sent
-  SIGTERM when its parent dies *for any reason*, SIGKILL included (nothing in the parent runs
-  then). The signal is SIGTERM, not SIGKILL, so a ``hil run`` child still performs its orderly
+* :func:`die_with_parent` is the ``preexec_fn`` :func:`hil.service.launch.spawn` (the one
+  launcher) gives every child: in the child, between fork and exec, it asks Linux for
+  ``PR_SET_PDEATHSIG`` = SIGTERM, so the child is sent SIGTERM when its parent dies *for any
+  reason*, SIGKILL included (nothing in the parent runs then). The signal is SIGTERM, not SIGKILL, so a ``hil run`` child still performs its orderly
   stop (lower the arm, disable the drive). Caveat from prctl(2): the signal follows the death
   of the parent *thread* that forked, so start children from a long-lived thread (the main
   thread, as everything here does). If the parent died before the prctl, the child exits at
-  once.
+  once. A child of a parent with threads calls :func:`die_with_parent_now` itself instead.
 * :func:`terminate_on_signals` turns SIGTERM and SIGHUP (SIGINT already is) into an exception in
   the main thread, so the ``finally`` blocks that stop the children run: ``kill PID``, a
   systemd stop, a closed terminal and a test harness's ``terminate()`` then end the children
@@ -64,6 +64,27 @@ def parent_death_preexec(sig: int = signal.SIGTERM) -> Callable[[], None]:
 def die_with_parent() -> Callable[[], None]:
     """:func:`parent_death_preexec` with SIGTERM (the orderly stop of every child here)."""
     return parent_death_preexec(signal.SIGTERM)
+
+
+def die_with_parent_now(parent_pid: int, sig: int = signal.SIGTERM) -> bool:
+    """In a child that was started without :func:`parent_death_preexec`: ask for ``sig`` when
+    the parent dies, from now on. For a parent with threads of its own, where a ``preexec_fn`` is
+    unsafe (the forked child may wait for ever on a lock another thread held): the service starts
+    its report children from its housekeeping thread and each calls this first.
+
+    Args:
+        parent_pid: The parent's pid as the parent saw it (passed on the command line): if this
+            process's parent is another by now, the parent died before the request took effect.
+
+    Returns:
+        False when the parent is already gone (the caller ends at once), else True. Without
+        ``prctl`` (not Linux) only that check is made.
+    """
+    try:
+        _prctl()(PR_SET_PDEATHSIG, int(sig), 0, 0, 0)
+    except (OSError, AttributeError):
+        pass
+    return os.getppid() == parent_pid
 
 
 def stop_child(proc: subprocess.Popen[Any], sig: int = signal.SIGTERM, timeout_s: float = 5.0) -> int:
@@ -128,6 +149,7 @@ __all__ = [
     "PR_SET_PDEATHSIG",
     "Terminated",
     "die_with_parent",
+    "die_with_parent_now",
     "parent_death_preexec",
     "stop_child",
     "terminate_on_signals",

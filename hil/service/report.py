@@ -1500,17 +1500,11 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _die_with_parent(parent_pid: int) -> None:
-    """The service's report child never outlives the service: SIGTERM when it dies (Linux
-    ``PR_SET_PDEATHSIG``), and out at once if it is already gone."""
-    import signal  # noqa: PLC0415
+    """The service's report child never outlives the service: SIGTERM when it dies, and out at
+    once if it is already gone (started from the housekeeping thread, so without a ``preexec_fn``)."""
+    from hil.service.proclife import die_with_parent_now  # noqa: PLC0415
 
-    try:
-        import ctypes  # noqa: PLC0415
-
-        ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGTERM), 0, 0, 0)  # PR_SET_PDEATHSIG = 1
-    except (OSError, AttributeError):
-        pass
-    if os.getppid() != parent_pid:
+    if not die_with_parent_now(parent_pid):
         raise OperationError(f"the service (pid {parent_pid}) is gone; no report")
 
 

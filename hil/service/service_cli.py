@@ -140,8 +140,10 @@ def run(args: argparse.Namespace) -> int:
         summary = svc.run()
     finally:
         svc.close()
+    from hil.service.session import jsonable  # noqa: PLC0415
+
     summary["config_file"] = str(args.config)
-    text = json.dumps(_clean(summary), indent=2) + "\n"
+    text = json.dumps(jsonable(summary), indent=2) + "\n"
     if json_file is not None:
         json_file.write_text(text, encoding="utf-8")
     if json_stdout:
@@ -149,16 +151,6 @@ def run(args: argparse.Namespace) -> int:
     else:
         print_summary(summary)
     return EXIT_OK if summary["final_state"] == "idle" else EXIT_SAFE_STATE
-
-
-def _clean(o: Any) -> Any:
-    if isinstance(o, dict):
-        return {k: _clean(v) for k, v in o.items()}
-    if isinstance(o, (list, tuple)):
-        return [_clean(v) for v in o]
-    if isinstance(o, float) and not math.isfinite(o):
-        return None
-    return o
 
 
 def print_summary(

@@ -18,7 +18,7 @@ from hil.service.safety import SupervisorState as S
 if TYPE_CHECKING:
     from hil.service.hilservice import HilService
 
-__all__ = ["ARM_SIDES", "end_session", "patient_store", "session_clinical", "start_session"]
+__all__ = ["ARM_SIDES", "end_session", "jsonable", "patient_store", "session_clinical", "start_session"]
 
 #: The arm a session exercises (``start_session``'s ``side``).
 ARM_SIDES = ("left", "right")
@@ -28,11 +28,13 @@ def _iso_now() -> str:
     return _dt.datetime.now(_dt.UTC).isoformat(timespec="milliseconds")
 
 
-def _jsonable(o: Any) -> Any:
+def jsonable(o: Any) -> Any:
+    """``o`` as strict JSON values: keys as strings, tuples as lists, non-finite floats as None,
+    anything else that is not a JSON scalar as its ``str`` (a config's paths, an enum)."""
     if isinstance(o, dict):
-        return {str(k): _jsonable(v) for k, v in o.items()}
+        return {str(k): jsonable(v) for k, v in o.items()}
     if isinstance(o, (list, tuple)):
-        return [_jsonable(v) for v in o]
+        return [jsonable(v) for v in o]
     if isinstance(o, float) and not math.isfinite(o):
         return None
     if isinstance(o, (str, int, float, bool)) or o is None:
@@ -150,7 +152,7 @@ def end_session(svc: HilService) -> dict[str, Any]:
         rec["recorded"] = False
         rec["reason"] = "no usable estimate (never updated, diverged or no covariance)"
     if svc.writer is not None:
-        svc.writer.log_event({"kind": "session_end", "ended_at": _iso_now(), **_jsonable(rec)})
+        svc.writer.log_event({"kind": "session_end", "ended_at": _iso_now(), **jsonable(rec)})
     rec.update(svc.reports.schedule(svc.patient_id, svc.session_started_at))
     svc.patient_id = None
     return rec

@@ -2,9 +2,10 @@
 
 :func:`start_sim_drive_process` runs ``python -m hil.cli sim-drive ...`` and returns once the
 drive has printed its ready line (booted, SDO server answering); :func:`stop_process` ends it
-(SIGTERM, then SIGKILL). The child gets SIGTERM if this process dies first, however it dies
-(``PR_SET_PDEATHSIG``, :mod:`hil.service.proclife`): no orphaned drive. The child's stderr goes to a temporary file whose tail is put into the
-error when the drive fails to start; its path is ``proc.stderr_path``.
+(SIGTERM, then SIGKILL). The child is started by :func:`hil.service.launch.spawn`: it gets
+SIGTERM if this process dies first, however it dies, so no drive is orphaned. The child's stderr
+goes to a temporary file whose tail is put into the error when the drive fails to start; its path
+is ``proc.stderr_path``.
 """
 
 from __future__ import annotations
@@ -13,7 +14,6 @@ import os
 import selectors
 import signal
 import subprocess
-import sys
 import tempfile
 import time
 from collections.abc import Sequence
@@ -22,7 +22,6 @@ from pathlib import Path
 from hil.errors import InitializationError
 
 READY_PREFIX = "sim-drive ready:"
-_ROOT = Path(__file__).resolve().parent.parent.parent
 
 
 def start_sim_drive_process(
@@ -54,40 +53,20 @@ def start_sim_drive_process(
         InitializationError: The process exited or did not become ready in time; the message
             holds the tail of its stderr.
     """
-    cmd = [
-        sys.executable,
-        "-m",
-        "hil.cli",
-        "sim-drive",
-        "--bus",
-        interface,
-        "--channel",
-        channel,
-        "--node-id",
-        str(node_id),
-    ]
-    if config_path is not None:
-        cmd += ["--config", str(config_path)]
-    if lockstep:
-        cmd.append("--lockstep")
-    cmd += list(extra_args)
-    env = dict(os.environ)
-    env["PYTHONPATH"] = str(_ROOT) + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
-    from hil.service.proclife import die_with_parent
+    from hil.service.launch import REPO_ROOT, sim_drive_argv, spawn
 
-    # the drive never outlives this process, however it ends (SIGKILL included): PR_SET_PDEATHSIG.
+    cmd = sim_drive_argv(
+        config_path,
+        interface=interface,
+        channel=channel,
+        node_id=node_id,
+        lockstep=lockstep,
+        extra=extra_args,
+    )
+    # spawn: the drive never outlives this process, however it ends (SIGKILL included).
     # The child keeps its own copy of the stderr file; delete=False keeps the file for its tail.
     with tempfile.NamedTemporaryFile(prefix="sim-drive-", suffix=".stderr", delete=False) as err_file:
-        proc = subprocess.Popen(
-            cmd,
-            stdout=subprocess.PIPE,
-            stderr=err_file,
-            stdin=subprocess.DEVNULL,
-            text=True,
-            env=env,
-            cwd=str(_ROOT),
-            preexec_fn=die_with_parent(),
-        )
+        proc = spawn(cmd, stdout=subprocess.PIPE, stderr=err_file, text=True, cwd=REPO_ROOT)
     proc.stderr_path = err_file.name  # type: ignore[attr-defined]
     assert proc.stdout is not None
     deadline = time.monotonic() + ready_timeout_s
