@@ -29,6 +29,8 @@ def test_soak_short_run_reports_no_crash_and_estop_latency(tmp_path: Path) -> No
             "3",
             "--estop-every-s",
             "1.5",
+            "--switch-interval",
+            "0.0005",
             "--json",
             str(out),
         ],
@@ -43,3 +45,5 @@ def test_soak_short_run_reports_no_crash_and_estop_latency(tmp_path: Path) -> No
     assert data["sent"]["valid"] > 0 and data["sent"]["invalid"] > 0 and data["sent"]["frames"] > 0
     assert data["sent"]["datagrams"] > 0 and data["bus"]["rx_errors"] > 0  # counted, survived
     assert data["loop"]["ticks"] > 1000 and data["control"]["internal_errors"] == 0
+    # the service's loop ran with the interval asked for (read back in the service's process)
+    assert data["switch_interval_s"] == 0.0005 and data["loop"]["gil_switch_interval_s"] == 0.0005

@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""Issue 9's five failures, measured on the simulated arm's TRUE state (the SimDrive plant).
+"""The arm-safety failure cases, measured on the simulated arm's TRUE state (the SimDrive plant).
 
 Run from a checkout's root (its ``hil`` is imported, so the same script measures an older
 checkout too). Prints JSON: per case the peak |velocity|, the drop and excursion of the arm, the

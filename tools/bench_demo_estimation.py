@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""``hil demo``'s estimation in real time, quiet and with 10 % of the time stalled (issue 11).
+"""``hil demo``'s estimation in real time, quiet and with 10 % of the time stalled.
 
 The topology of ``hil demo``: the simulated drive (``hil sim-drive``) in a process of its own on
 udp_multicast, ``config/demo.yaml`` (the measured regressor, ``estimators.regressor:

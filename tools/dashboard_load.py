@@ -51,7 +51,7 @@ from hil.service.launch import hil_argv, sim_drive_argv, spawn, start_service  #
 
 
 def demo_available() -> bool:
-    """True if ``hil demo`` (issue 4) is in this tree."""
+    """True if ``hil demo`` is in this tree."""
     return importlib.util.find_spec("hil.service.demo") is not None
 
 
@@ -61,11 +61,9 @@ def service_missing_reason() -> str | None:
         importlib.util.find_spec("hil.service.hilservice") is None
         or importlib.util.find_spec("hil.service.service_cli") is None
     ):
-        return (
-            "the service (hil.service.hilservice / hil.service.service_cli, issue 4) is not in this tree yet"
-        )
+        return "the service (hil.service.hilservice / hil.service.service_cli) is not in this tree"
     if not demo_available() and importlib.util.find_spec("hil.service.sim_launcher") is None:
-        return "neither hil demo nor the simulated drive launcher (issue 3) is in this tree yet"
+        return "neither hil demo nor the simulated drive launcher is in this tree"
     return None
 
 
@@ -266,7 +264,7 @@ class PtyDashboard:
         fcntl.ioctl(slave, termios.TIOCSWINSZ, struct.pack("HHHH", 24, 80, 0, 0))
         env = dict(os.environ, TERM="xterm-256color")
         self.proc = spawn(
-            # report_dir is unused: the service makes the session reports now (hil.service.report)
+            # report_dir is unused: the service makes the session reports (hil.service.report)
             hil_argv("dashboard", "--socket", str(sock), "--rate-hz", str(rate_hz)),
             cwd=REPO,
             stdin=slave,

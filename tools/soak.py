@@ -6,7 +6,7 @@ The simulated drive and ``hil run`` start as two processes on a private udp_mult
 
 * ``--clients`` (8) clients each send a random mix of valid and invalid commands at
   ``--client-rate`` (20/s each): get_status, subscribe, set_support, set_exercise, pause, start,
-  stop, and garbage lines (random bytes, bad arguments, the one-line killers of issue 10);
+  stop, and garbage lines (random bytes, bad arguments, the one-line killers in ``KILLERS``);
 * one more client measures the e-stop every ``--estop-every-s`` (2 s): the time from sending
   ``estop`` to its reply (the loop has then latched ESTOP), and to a ``get_status`` reply that
   shows ``estop``; then it acknowledges and restarts the exercise;

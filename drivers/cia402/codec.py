@@ -761,7 +761,7 @@ class UnitScale:
             NonFiniteError: ``torque_nm`` is NaN or infinite.
         """
         x = torque_nm * self.permille_per_nm
-        if not math.isfinite(x):  # (was `x in (math.inf, -math.inf)`: a tuple built per call)
+        if not math.isfinite(x):  # NaN as well as both infinities, and no tuple built per call
             raise NonFiniteError(f"torque command is not finite: {torque_nm!r} Nm")  # hot: ok fault path
         if x >= I16_MAX:
             return I16_MAX

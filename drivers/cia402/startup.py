@@ -36,7 +36,7 @@ from drivers.cia402.config import Cia402Config
 from drivers.cia402.profiles import MotorData, velocity_rev_s_per_unit
 from hil.errors import InitializationError
 
-log = logging.getLogger("drivers.cia402.driver")  # the driver's log lines, as before the split
+log = logging.getLogger("drivers.cia402.driver")  # start-up logs under the driver's name
 
 MODE_CST = 10
 MODE_CST_SUPPORTED_BIT = 1 << 9  # 0x6502 bit 9

@@ -256,7 +256,7 @@ class RlsEstimator(Estimator):
 
     @realtime
     def _regressors(self, x1: float, x2: float) -> tuple[float, float]:
-        return x1, x2  # hot: ok a 2-tuple from the free list; the stage frame (issue 15) removes it
+        return x1, x2  # hot: ok a 2-tuple from the free list
 
     @realtime
     def _update(self, x1: float, x2: float, y: float) -> None:
@@ -342,7 +342,7 @@ class PhaseConsistentRlsEstimator(RlsEstimator):
     def _regressors(self, x1: float, x2: float) -> tuple[float, float]:
         pc = self._pc
         pc.update(x1, x2)
-        return pc.z1, pc.z2  # hot: ok a 2-tuple from the free list; the stage frame (issue 15) removes it
+        return pc.z1, pc.z2  # hot: ok a 2-tuple from the free list
 
     def describe(self) -> dict[str, Any]:
         d = super().describe()

@@ -1,4 +1,4 @@
-"""An identification exercise: a multi-sine reference chosen for information (issue 11).
+"""An identification exercise: a multi-sine reference chosen for information.
 
 The default passive exercise is one sinusoid: its acceleration regressor is a single frequency,
 strongly correlated with cos(theta), and half of its most informative samples (the acceleration

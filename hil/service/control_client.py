@@ -26,7 +26,7 @@ from typing import Any
 from hil.errors import HilTimeoutError, NotAvailableError, OperationError
 from hil.service import protocol as proto
 
-log = logging.getLogger("hil.service.control")  # the client's log lines, as before the split
+log = logging.getLogger("hil.service.control")  # one logger for both ends of the control socket
 
 
 SYSTEM_SOCKET_PATH = Path("/run/rehab-hil/control.sock")

@@ -389,7 +389,7 @@ class HilService:
         # After a stall the exercise clock jumps to the wall clock, up to the feedback watchdog's
         # window (a longer stall faults anyway): the drive held its last command and the arm moved
         # on meanwhile, so a reference that lags behind it (catching up a few periods per tick)
-        # makes the PID brake the arm against the motion, then chase it past the ROM (issue 9/11:
+        # makes the PID brake the arm against the motion, then chase it past the ROM (measured:
         # 2.6 rad/s on the true arm, and a fault, with 10 % of the time stalled).
         self._max_step_s = max(3.0 * dt, cfg.safety.tpdo_timeout_s)
         self._jitter_ns = int(round(cfg.estimators.max_sample_jitter * dt * 1e9))

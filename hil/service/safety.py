@@ -220,7 +220,7 @@ class Supervisor:
         "_ack_t_s",
         "_ramping",
         "_dtheta_rad_s",
-        # issue 9: resume/recovery, feedback health, command slew/oscillation, plausibility
+        # resume/recovery, feedback health, command slew/oscillation, plausibility
         "resuming",
         "_resume_first",
         "_recover_t_s",

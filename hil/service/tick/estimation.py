@@ -35,7 +35,8 @@ def estimate(svc: HilService, fr: TickFrame) -> None:
         # the reference acceleration of the command that acted during the last step; valid
         # only while the PID tracks the reference
         ddtheta = svc._ddref_applied
-        e = svc.theta_ref_rad - svc.filter.theta_rad  # the filter's own (coasted) angle, as before issue 9
+        # the filter's (coasted) angle: the held measurement would pause on every stale tick
+        e = svc.theta_ref_rad - svc.filter.theta_rad
         if (e > svc._track_gate or e < -svc._track_gate) and powered:
             svc.untracked_samples += 1
             svc._holdoff_until_s = t + svc._holdoff_s

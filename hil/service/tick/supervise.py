@@ -45,8 +45,8 @@ def supervise(svc: HilService, fr: TickFrame) -> None:
     )
     # No answer from the drive for a few ticks, in any state: it may not hear our hold or quick
     # stop either (lost RPDOs). Withhold the master heartbeat while that lasts, so that the
-    # drive's own heartbeat reaction takes over once it has lasted the consumer time (it was
-    # withheld only once latched: 30 ms later, the drive's last command acting all that time).
+    # drive's own heartbeat reaction takes over once it has lasted the consumer time (withheld
+    # only once latched, it would be 30 ms later, the drive's last command acting all that time).
     drive.heartbeat_paused = t - svc._fresh_t_s > svc._hb_pause_s
     req = sup.drive_request
     if req is not DriveRequest.NONE or sup.reseed:
