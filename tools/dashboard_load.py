@@ -47,7 +47,7 @@ sys.path.insert(0, str(REPO))
 
 from hil.errors import HilError  # noqa: E402
 from hil.service.control import ControlClient  # noqa: E402
-from hil.service.launch import hil_argv, sim_drive_argv, spawn, start_service  # noqa: E402 - after the path
+from hil.service.launch import hil_argv, hil_run_argv, sim_drive_argv, spawn  # noqa: E402 - after the path
 
 
 def demo_available() -> bool:
@@ -178,10 +178,8 @@ class ServiceUnderTest:
                 )
                 self.procs = [sim]
                 time.sleep(1.5)  # the drive boots (its ready line goes to the log)
-                svc = start_service(
-                    cfg,
-                    socket=self.sock,
-                    lockstep=self.lockstep,
+                svc = spawn(
+                    hil_run_argv(cfg, socket=self.sock, lockstep=self.lockstep),
                     cwd=REPO,
                     stdout=log,
                     stderr=subprocess.STDOUT,

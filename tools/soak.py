@@ -55,7 +55,7 @@ import yaml  # noqa: E402
 
 from hil.config.loader import CONFIG_DIR, read_yaml  # noqa: E402
 from hil.service.control import ControlClient  # noqa: E402
-from hil.service.launch import start_service  # noqa: E402
+from hil.service.launch import hil_run_argv, spawn  # noqa: E402
 from hil.service.proclife import die_with_parent  # noqa: E402
 
 KILLERS = [
@@ -141,12 +141,14 @@ class Service:
         except (PermissionError, OSError, AttributeError):
             pass
         self._log = open(self.log_path, "w", encoding="utf-8")  # noqa: SIM115 - the service's stderr, closed in stop()
-        self.svc = start_service(
-            self.cfg,
-            duration_s=self.seconds,
-            summary_json=self.summary_path,
-            socket=self.sock,
-            lockstep=self.lockstep,
+        self.svc = spawn(
+            hil_run_argv(
+                self.cfg,
+                duration_s=self.seconds,
+                summary_json=self.summary_path,
+                socket=self.sock,
+                lockstep=self.lockstep,
+            ),
             stdout=subprocess.DEVNULL,
             stderr=self._log,
             cwd=ROOT,

@@ -78,7 +78,7 @@ from pathlib import Path
 from typing import Any
 
 from hil.errors import HilError
-from hil.service.launch import start_service
+from hil.service.launch import hil_run_argv, spawn
 
 # -- the criteria (docs/hazards.md, "Criteria and their rationale"): absolute, on the patient ----
 VELOCITY_CEILING_RAD_S = 3.0
@@ -1387,9 +1387,8 @@ class _ServiceProcess:
         self.json_path = work / "summary.json"
         self.err_path = work / "service.stderr"
         self._err = open(self.err_path, "w", encoding="utf-8")  # noqa: SIM115 - the child's stderr, closed in close()
-        self.proc = start_service(
-            cfg_path,
-            summary_json=self.json_path,
+        self.proc = spawn(
+            hil_run_argv(cfg_path, summary_json=self.json_path),
             stdout=subprocess.DEVNULL,
             stderr=self._err,
             cwd=ROOT,

@@ -240,7 +240,7 @@ def _run_processes(doc: dict[str, Any], work: Path, args: argparse.Namespace, co
     channel = bus.get("channel", "239.74.163.2")
     lockstep = bool(doc["sim"].get("lockstep"))
     prio = ((doc.get("loop") or {}).get("realtime") or {}).get("priority")
-    from hil.service.launch import start_service
+    from hil.service.launch import hil_run_argv, spawn
     from hil.service.proclife import terminate_on_signals
 
     # SIGTERM/SIGHUP raise here like Ctrl-C does, so the finally below stops both children; if
@@ -255,13 +255,15 @@ def _run_processes(doc: dict[str, Any], work: Path, args: argparse.Namespace, co
         _set_fifo(sim.pid, prio)
         log_path = work / "service.log"
         with open(log_path, "w", encoding="utf-8") as log_file:
-            svc = start_service(
-                cfg_path,
-                duration_s=args.duration,
-                summary_json=service_json,
-                socket=sock,
-                lockstep=lockstep,
-                data_dir=getattr(args, "data_dir", None),
+            svc = spawn(
+                hil_run_argv(
+                    cfg_path,
+                    duration_s=args.duration,
+                    summary_json=service_json,
+                    socket=sock,
+                    lockstep=lockstep,
+                    data_dir=getattr(args, "data_dir", None),
+                ),
                 stdout=subprocess.DEVNULL,
                 stderr=log_file,
             )

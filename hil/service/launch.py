@@ -6,7 +6,7 @@ parent dies however it dies (``PR_SET_PDEATHSIG``, :func:`hil.service.proclife.d
 its stdin is ``/dev/null`` unless given, and by default it imports this same tree (the repository
 root first on ``PYTHONPATH``), so a parent never runs its children on another checkout's code.
 :func:`hil_run_argv` and :func:`sim_drive_argv` build the command lines of ``hil run`` and
-``hil sim-drive``; :func:`start_service` is ``spawn(hil_run_argv(...))``.
+``hil sim-drive``: ``spawn(hil_run_argv(cfg, socket=...), stderr=log)`` starts a service.
 
 Stopping a child stays with :func:`hil.service.proclife.stop_child` (and
 :func:`hil.service.sim_launcher.stop_process` for a drive started by
@@ -155,32 +155,6 @@ def spawn(
     )
 
 
-def start_service(
-    config: str | os.PathLike[str],
-    *,
-    socket: str | os.PathLike[str] | None = None,
-    summary_json: str | os.PathLike[str] | None = None,
-    duration_s: float | None = None,
-    lockstep: bool = False,
-    data_dir: str | os.PathLike[str] | None = None,
-    extra: Sequence[str] = (),
-    **spawn_kw: Any,
-) -> subprocess.Popen[Any]:
-    """``hil run`` as a child: :func:`spawn` of :func:`hil_run_argv` (the same arguments); the
-    keyword arguments of :func:`spawn` pass through. Returns at once: the caller waits for the
-    control socket (the service answers ``get_status`` once it is up)."""
-    argv = hil_run_argv(
-        config,
-        socket=socket,
-        summary_json=summary_json,
-        duration_s=duration_s,
-        lockstep=lockstep,
-        data_dir=data_dir,
-        extra=extra,
-    )
-    return spawn(argv, **spawn_kw)
-
-
 __all__ = [
     "REPO_ROOT",
     "child_env",
@@ -188,5 +162,4 @@ __all__ = [
     "hil_run_argv",
     "sim_drive_argv",
     "spawn",
-    "start_service",
 ]
