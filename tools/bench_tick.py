@@ -44,11 +44,12 @@ from typing import Any
 REPO = Path(__file__).resolve().parent.parent
 
 
-def _die_with_parent() -> Any:
+def _spawn() -> Any:
+    """This tree's :func:`hil.service.launch.spawn` (the parent only: a worker imports its own tree)."""
     sys.path.insert(0, str(REPO))
-    from hil.service.proclife import die_with_parent
+    from hil.service.launch import spawn
 
-    return die_with_parent()
+    return spawn
 
 
 # ---- the worker -------------------------------------------------------------------------------------
@@ -193,10 +194,11 @@ def main() -> int:
     samples: dict[str, dict[str, list[int]]] = {}
     seg_medians: dict[str, list[float]] = {}
     notes: dict[str, Any] = {}
+    spawn = _spawn()
     try:
         for name, path in trees:
             env = {**os.environ, "PYTHONPATH": str(Path(path).resolve())}
-            p = subprocess.Popen(
+            p = spawn(
                 [
                     sys.executable,
                     str(Path(__file__).resolve()),
@@ -206,10 +208,10 @@ def main() -> int:
                 ],
                 cwd=path,
                 env=env,
+                same_tree=False,  # the worker imports the tree it measures
                 text=True,
                 stdin=subprocess.PIPE,
                 stdout=subprocess.PIPE,
-                preexec_fn=_die_with_parent(),
             )
             workers[name] = p
             assert p.stdout is not None
