@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""Issue 9's five failures, measured on the simulated arm's TRUE state (the SimDrive plant).
+"""The arm-safety failure cases, measured on the simulated arm's TRUE state (the SimDrive plant).
 
 Run from a checkout's root (its ``hil`` is imported, so the same script measures an older
 checkout too). Prints JSON: per case the peak |velocity|, the drop and excursion of the arm, the
@@ -95,12 +95,19 @@ def setup(lockstep, cfg_extra=None, sim_extra=None):
     return d, svc, Truth(d)
 
 
-def run(svc, tr, n, until=None):
-    lp = svc.loop
-    for _ in range(n):
-        lp.wait_next()
+def step(svc):
+    """One tick through ``HilService.step``; an older checkout's service, without it, by its three calls."""
+    if hasattr(svc, "step"):
+        svc.step()
+    else:
+        svc.loop.wait_next()
         svc._tick()
-        lp.tick_done()
+        svc.loop.tick_done()
+
+
+def run(svc, tr, n, until=None):
+    for _ in range(n):
+        step(svc)
         tr.sample()
         if until and until():
             return True

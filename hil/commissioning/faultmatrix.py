@@ -70,7 +70,6 @@ import os
 import random
 import signal
 import subprocess
-import sys
 import tempfile
 import time
 from collections.abc import Callable, Iterable, Mapping, Sequence
@@ -79,7 +78,7 @@ from pathlib import Path
 from typing import Any
 
 from hil.errors import HilError
-from hil.service.proclife import die_with_parent
+from hil.service.launch import hil_run_argv, spawn
 
 # -- the criteria (docs/hazards.md, "Criteria and their rationale"): absolute, on the patient ----
 VELOCITY_CEILING_RAD_S = 3.0
@@ -1150,9 +1149,7 @@ class _InProcess:
             was_exercising = False
             budget_ticks = int(60.0 / svc.dt_s)
             for _ in range(budget_ticks):
-                loop.wait_next()
-                svc._tick()
-                loop.tick_done()
+                svc.step()
                 t = svc.t_s
                 state = svc.sup.state
                 if state is S.EXERCISING:
@@ -1598,23 +1595,12 @@ class _ServiceProcess:
         self.json_path = work / "summary.json"
         self.err_path = work / "service.stderr"
         self._err = open(self.err_path, "w", encoding="utf-8")  # noqa: SIM115 - the child's stderr, closed in close()
-        self.proc = subprocess.Popen(
-            [
-                sys.executable,
-                "-m",
-                "hil.cli",
-                "run",
-                "--config",
-                str(cfg_path),
-                "-o",
-                str(self.json_path),
-            ],
+        self.proc = spawn(
+            hil_run_argv(cfg_path, summary_json=self.json_path),
             stdout=subprocess.DEVNULL,
             stderr=self._err,
-            stdin=subprocess.DEVNULL,
-            cwd=str(ROOT),
-            env=dict(env),
-            preexec_fn=die_with_parent(),
+            cwd=ROOT,
+            env=env,
         )
         self.client: Any = None
         self.sock = ""
@@ -1730,8 +1716,7 @@ def _run_multiprocess(
     doc["control"]["socket_path"] = sock
     doc["telemetry"]["data_dir"] = str(work / "data")
     cfg_path = _write_yaml(work / "service.yaml", doc)
-    env = dict(os.environ)
-    env["PYTHONPATH"] = str(ROOT) + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+    env = dict(os.environ)  # spawn puts this tree first on PYTHONPATH
     env.pop("CAN_CONFIG", None)  # bus.port decides
     sim = SimDrive(BusConfig("udp_multicast", group, port=port), _sim_config(False, row=row))
     sim.start()

@@ -48,6 +48,7 @@ from hil.errors import (
     ConfigError,
     HilError,
     InitializationError,
+    OperationError,
 )
 from hil.service.plausibility import PlausibilityCheck
 from hil.service.report import REPORT_FIELDS, SESSION_NOTE_COMMANDS, SessionReports, exercise_event
@@ -55,9 +56,9 @@ from hil.service.rtloop import RtLoop, configure_realtime, gc_frozen
 from hil.service.safety import TORQUE_STATES, DriveRequest, Reason, Supervisor, SupervisorState, format_reason
 from hil.service.sdnotify import LoopWatchdog, Notifier
 from hil.service.session import (
-    _jsonable,
     end_session,
     history_mismatch,
+    jsonable,
     patient_store,
     session_clinical,
     start_session,
@@ -372,6 +373,7 @@ class HilService:
         self.loop = RtLoop.from_config(cfg.loop)
         self.drive = drive
         self.realtime_report: Any = None
+        self.gil_switch_interval_s: float | None = None  # sys.getswitchinterval() while run() ticks
         # -- state read by other threads (snapshot) -------------------------------------------
         self.t_s = 0.0
         self.theta_rad = 0.0
@@ -408,7 +410,7 @@ class HilService:
         # After a stall the exercise clock jumps to the wall clock, up to the feedback watchdog's
         # window (a longer stall faults anyway): the drive held its last command and the arm moved
         # on meanwhile, so a reference that lags behind it (catching up a few periods per tick)
-        # makes the PID brake the arm against the motion, then chase it past the ROM (issue 9/11:
+        # makes the PID brake the arm against the motion, then chase it past the ROM (measured:
         # 2.6 rad/s on the true arm, and a fault, with 10 % of the time stalled).
         self._max_step_s = max(3.0 * dt, cfg.safety.tpdo_timeout_s)
         self._jitter_ns = int(round(cfg.estimators.max_sample_jitter * dt * 1e9))
@@ -627,7 +629,7 @@ class HilService:
             path = tcfg.resolved_data_dir() / "sessions" / f"session-{stamp}-{os.getpid()}.rhs"
         meta = {
             "config_file": self.cfg.source,
-            "config": _jsonable(self.cfg.raw),
+            "config": jsonable(self.cfg.raw),
             "dt_s": self.dt_s,
             "g_rec_rad_s": self.cfg.rtob.g_rec_rad_s,
             "lockstep": self.lockstep,
@@ -731,7 +733,7 @@ class HilService:
         if self.writer is not None:
             try:
                 if self._summary is not None:
-                    self.writer.set_end_metadata({"summary": _jsonable(self._summary)})
+                    self.writer.set_end_metadata({"summary": jsonable(self._summary)})
                 self.writer.close()
             except Exception as err:  # noqa: BLE001
                 log.error("session writer close failed: %s", err)
@@ -801,6 +803,7 @@ class HilService:
         tick = self._tick
         old_switch = sys.getswitchinterval()
         sys.setswitchinterval(self.cfg.service.gil_switch_interval_s)
+        self.gil_switch_interval_s = sys.getswitchinterval()
         try:
             with gc_frozen():
                 loop.start()
@@ -816,6 +819,33 @@ class HilService:
         self._drain_events()
         self._summary = self.summary()
         return self._summary
+
+    def step(self, n: int = 1) -> None:
+        """Run ``n`` ticks exactly as :meth:`run`'s loop does: wait for the period, tick, account.
+
+        The one way tests, tools and the fault matrix drive the service in-process, tick by
+        tick: in lockstep each wait returns at once and the tick waits for the drive's answer to
+        its SYNC, so the run is deterministic; in real time each wait sleeps to the deadline.
+        Everything else :meth:`run` owns stays with the caller: no signal handlers, no
+        housekeeping thread (transitions queue until :meth:`close`), no GIL switch interval, no
+        frozen GC, no final safe command. Open the service and reset the supervisor first::
+
+            svc.open()
+            svc.sup.reset(0.0)
+            svc.step(1000)
+
+        Raises:
+            OperationError: The service is not open (ticking a closed service would command a
+                drive nobody set up).
+        """
+        if not self._opened:
+            raise OperationError("HilService.step() before open(): open the service first")
+        loop = self.loop
+        tick = self._tick
+        for _ in range(n):
+            loop.wait_next()
+            tick()
+            loop.tick_done()
 
     def _final_drive_safe(self) -> None:
         d = self.drive
@@ -1603,6 +1633,7 @@ class HilService:
             if st
             else None,
             "realtime": self.realtime_report.to_dict() if self.realtime_report is not None else None,
+            "gil_switch_interval_s": self.gil_switch_interval_s,
             "lockstep": self.lockstep,
         }
 
