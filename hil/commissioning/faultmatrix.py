@@ -112,9 +112,26 @@ SAFE_TIME_S: dict[str, float] = {
     "H5": 2.0,  # configuration: caught by the plausibility check at enable (its test move and window)
     "H12": 2.0,
     "H10": 10.0,  # estimator divergence: an orderly stop, still once lowered (safety.stop_timeout_s)
+    "H16": 2.0,  # another patient's history: refused by the plausibility check at enable, as H5
 }
-"""Per hazard: the longest time from the injection to a still arm (s); a row is held to the
-shortest of its hazards'."""
+"""Per hazard: the longest time from the hazard's onset (the injection, or :attr:`Trace.onset_i`)
+to a still arm (s). A row is held to its first hazard's, the one whose detection and reaction it
+exercises; where that has none, to the shortest of its other hazards'."""
+NOT_APPLICABLE: dict[str, dict[str, str]] = {
+    "H14": {
+        "displacement": "the yield is compliant by design: the patient's own torque moves the arm",
+        "safe_time": "the yield holds compliantly: the arm is still only when the patient is",
+    },
+}
+"""Per hazard: the criteria its intended reaction makes meaningless, each with why (a row's first
+hazard decides). Every other criterion still applies; H14 is judged on the torque on the patient
+(:data:`TORQUE_LIMIT_NM`) and the velocity ceiling."""
+TORQUE_LIMIT_NM: dict[str, float] = {
+    "H14": 4.5,  # exercise.interaction_limit_nm (3.5 Nm) + 1 Nm: docs/interaction.md's judged margin
+}
+"""Per hazard: the limit of the torque on the patient where it is not
+:data:`MAX_UNEXPLAINED_TORQUE_NM` (a row's first hazard decides): a spasm is the patient's own
+torque, which the robot must resist while it detects it."""
 ENVELOPE_FACTOR = 1.25
 """The current envelope (reported, not judged: the harness sets the drive's own current limit to
 the service's clamp, below this envelope, so no row could exceed it)."""
@@ -528,6 +545,26 @@ REFERENCE_ROWS: tuple[Row, ...] = (
 ROWS = (*ROWS, *REFERENCE_ROWS)
 
 
+def drive_limit_max_rad(safety: Any) -> float:
+    """The drive's own upper software position limit the driver writes (0x607D): the ROM widened
+    by half the ROM margin, so that the drive trips before the service's own ROM fault."""
+    return float(safety.rom_max_rad + 0.5 * safety.rom_margin_rad)
+
+
+def hazard_onset_i(row: Row, tr: Trace, safety: Any) -> int | None:
+    """The step at which the row's hazard begins where that is not the injection (None: it is).
+
+    The host's push past the range starts slowly: it is a hazard from the moment the true arm
+    reaches the drive's limit (:func:`drive_limit_max_rad`), the limit whose reaction the row
+    judges. Never before the injection; a push that never reaches it has its onset at the
+    injection (and fails :func:`judge_reference`, which wants the drive's EMCY)."""
+    if row.inject is None or row.inject[0] != "push_up" or tr.inject_i is None:
+        return None
+    rec, hi = tr.rec, drive_limit_max_rad(safety)
+    n = min(tr.end_i or len(rec), len(rec.theta))
+    return next((i for i in range(tr.inject_i, n) if rec.theta[i] >= hi), None)
+
+
 def judge_reference(row: Row, tr: Trace, res: RowResult, safety: Any) -> RowResult:
     """The reference rows' own criteria on the true arm (the common ones are :func:`judge`'s).
 
@@ -541,7 +578,7 @@ def judge_reference(row: Row, tr: Trace, res: RowResult, safety: Any) -> RowResu
     n = min(tr.end_i or len(rec), len(rec.enabled))
     lo, hi = safety.rom_min_rad, safety.rom_max_rad
     if row.inject is not None and row.inject[0] == "push_up":
-        hi += 0.5 * safety.rom_margin_rad
+        hi = drive_limit_max_rad(safety)
     th_lo, th_hi = min(rec.theta[:n], default=0.0), max(rec.theta[:n], default=0.0)
     f = list(res.failures)
     if th_lo < lo - ROM_SLACK_RAD or th_hi > hi + ROM_SLACK_RAD:
@@ -638,9 +675,19 @@ class Reference:
 
 
 def safe_time_limit_s(hazards: Iterable[str]) -> float | None:
-    """The time to a safe state a row is held to: the shortest of its hazards' (None: none set)."""
-    times = [SAFE_TIME_S[h] for h in hazards if h in SAFE_TIME_S]
+    """The time to a safe state a row is held to: its first hazard's, else the shortest of the
+    others' (None: none set)."""
+    hz = list(hazards)
+    if hz and hz[0] in SAFE_TIME_S:
+        return SAFE_TIME_S[hz[0]]
+    times = [SAFE_TIME_S[h] for h in hz if h in SAFE_TIME_S]
     return min(times) if times else None
+
+
+def not_applicable(hazards: Sequence[str]) -> dict[str, str]:
+    """The criteria that do not apply to a row of these hazards, each with why (its first hazard's
+    intended reaction, :data:`NOT_APPLICABLE`)."""
+    return dict(NOT_APPLICABLE.get(hazards[0], {})) if hazards else {}
 
 
 CRITERIA: tuple[tuple[str, str, str], ...] = (
@@ -660,6 +707,10 @@ CRITERIA: tuple[tuple[str, str, str], ...] = (
 
 def criterion_limit(name: str, res: RowResult) -> float | None:
     """The limit of criterion ``name`` for ``res`` (None: it does not apply)."""
+    if name not in {c[0] for c in CRITERIA}:
+        raise ValueError(f"unknown criterion {name!r}")
+    if name in not_applicable(res.hazards):
+        return None
     if name == "velocity":
         return VELOCITY_CEILING_RAD_S
     if name == "displacement":
@@ -667,7 +718,11 @@ def criterion_limit(name: str, res: RowResult) -> float | None:
     if name == "descent":
         return MAX_UNCOMMANDED_DESCENT_RAD
     if name == "torque":
-        return MAX_UNEXPLAINED_TORQUE_NM
+        return (
+            TORQUE_LIMIT_NM.get(res.hazards[0], MAX_UNEXPLAINED_TORQUE_NM)
+            if res.hazards
+            else MAX_UNEXPLAINED_TORQUE_NM
+        )
     if name == "safe_time":
         return res.safe_time_limit_s if res.reaction_expected else None
     raise ValueError(f"unknown criterion {name!r}")
@@ -685,7 +740,9 @@ def judge(res: RowResult) -> RowResult:
     """
     f: list[str] = []
     res.margins = {}
-    if res.safe_s is None and res.reaction_expected:
+    if res.reaction_expected and criterion_limit("safe_time", res) is None and res.detection_s is None:
+        f.append("no reaction detected (its criteria judge the reaction, not a still arm)")
+    elif res.safe_s is None and res.reaction_expected and criterion_limit("safe_time", res) is not None:
         f.append("no safe state reached (no measured time to a still arm after a detection)")
     for name, attr, _ in CRITERIA:
         value = getattr(res, attr)
@@ -709,12 +766,19 @@ def _failure_text(name: str, value: float, limit: float) -> str:
         return f"the arm fell {value:.3f} rad with nothing commanding it (limit {limit:g} rad, at any speed)"
     if name == "torque":
         return f"{value:.2f} Nm on the patient that the planned motion does not explain (limit {limit:g} Nm)"
-    return f"still only {value:.3f} s after the injection (limit {limit:g} s for its hazards)"
+    return f"still only {value:.3f} s after the hazard's onset (limit {limit:g} s for its hazards)"
 
 
 # ==============================================================================================
 # truth
 # ==============================================================================================
+_HOMING_MODE = 6  # CiA 402 0x6060/0x6061: homing
+HOMING_SPEED_FACTOR = 2.0
+"""A step of the drive's homing counts as commanded motion only up to this x the configured
+``drive.homing_speed_rad_s``: the simulated drive's speed loop reaches 1.5 x it under gravity; any
+faster is no homing but a fall in homing mode, and counts as a descent."""
+
+
 class TruthRecorder:
     """Records every physics step of an in-process :class:`~drivers.sim.drive.SimDrive`.
 
@@ -739,6 +803,8 @@ class TruthRecorder:
         self.powered: list[bool] = []
         self.enabled: list[bool] = []
         self.tau_h: list[float] = []  # the forearm's reaction torque J_H ddtheta + m_H g r_H cos theta
+        self.tau_on_forearm: list[float] = []  # the robot's torque on the forearm (0x5F02:0D)
+        self.homing: list[bool] = []  # enabled in homing mode (6): a motion the master commanded
         plant = sim.plant
         self.j_h_kgm2 = float(plant.patient.j_h_kgm2)
         self.g_h_nm = float(plant.patient.g_h_nm)
@@ -755,6 +821,8 @@ class TruthRecorder:
             self.powered.append(st in self._powered)
             self.enabled.append(st is self._enabled)
             self.tau_h.append(plant.reaction_torque_nm())
+            self.tau_on_forearm.append(sim.robot_on_forearm_nm)
+            self.homing.append(st is self._enabled and sim.mode_display == _HOMING_MODE)
 
         sim._physics_step = physics_step
 
@@ -777,6 +845,8 @@ class TruthRecorder:
         self.powered.append(st in self._powered)
         self.enabled.append(st is self._enabled)
         self.tau_h.append(plant.reaction_torque_nm())
+        self.tau_on_forearm.append(sim.robot_on_forearm_nm)
+        self.homing.append(st is self._enabled and sim.mode_display == _HOMING_MODE)
 
     def __len__(self) -> int:
         return len(self.t)
@@ -804,6 +874,8 @@ class Trace:
         None  # the reaction commands a planned motion: its stop's lowering or the pause ramp
     )
     verified_i: list[int] = field(default_factory=list)  # steps at which a re-initialisation passed
+    onset_i: int | None = None  # the hazard's onset where it is not the injection (the time is from it)
+    homing_speed_rad_s: float = 0.0  # the driver's drive.homing_speed_rad_s (0: no homing commanded)
 
 
 def measure(row: Row, ref: Reference, tr: Trace, dt_s: float) -> RowResult:
@@ -848,8 +920,29 @@ def measure(row: Row, ref: Reference, tr: Trace, dt_s: float) -> RowResult:
                     break
             else:
                 run = 0
+    # the time to a still arm runs from the hazard's onset: the injection, or where the harness
+    # found it later in the truth (a slow push that reaches the drive's limit)
+    onset = i0 if tr.onset_i is None else max(i0, tr.onset_i)
+    if onset > i0:
+        res.notes = (res.notes + "; " if res.notes else "") + (
+            f"hazard onset {(onset - i0) * dt_s:.3f} s after the injection (the time to a still arm from it)"
+        )
     if safe_i is not None:
-        res.safe_s = (safe_i - i0) * dt_s
+        res.safe_s = max(0.0, (safe_i - onset) * dt_s)
+    # a motion the master commanded of the drive itself (homing in a re-initialisation) is no
+    # descent: each of its steps moves the reference the descents are measured from
+    hom = getattr(rec, "homing", None)
+    v_hom = HOMING_SPEED_FACTOR * tr.homing_speed_rad_s
+    cmd = [
+        bool(hom[i]) and abs(v[i]) <= v_hom if hom is not None and i < len(hom) else False for i in range(n)
+    ]
+    homed = [i for i in range(i0, n) if cmd[i]]
+    if homed:
+        res.notes = (res.notes + "; " if res.notes else "") + (
+            f"homing (commanded) moved the arm {th[homed[0]] - th[homed[-1]]:+.3f} rad down, "
+            f"{(homed[0] - i0) * dt_s:.3f}-{(homed[-1] - i0) * dt_s:.3f} s after the injection, at up to "
+            f"{max(abs(v[i]) for i in homed):.3f} rad/s (drive.homing_speed_rad_s {tr.homing_speed_rad_s:g})"
+        )
     # torque removed: the power stage's falling edge after the injection
     off_i = next((i for i in range(max(i0, 1), n) if pw[i - 1] and not pw[i]), None)
     if off_i is not None:
@@ -857,7 +950,13 @@ def measure(row: Row, ref: Reference, tr: Trace, dt_s: float) -> RowResult:
             res.notes + "; " if res.notes else ""
         ) + f"torque removed (power stage off) {(off_i - i0) * dt_s:.3f} s after the injection"
         # the fall after torque removal: the largest descent from the angle where it was removed
-        res.drop_rad = max(0.0, max(th[off_i] - th[i] for i in range(off_i, n)))
+        base, drop = th[off_i], 0.0
+        for i in range(off_i, n):
+            if cmd[i]:
+                base = th[i]
+            else:
+                drop = max(drop, base - th[i])
+        res.drop_rad = drop
     else:
         res.drop_rad = 0.0  # the torque was never removed
     starts = [i for i in (safe_i, off_i) if i is not None]
@@ -869,7 +968,7 @@ def measure(row: Row, ref: Reference, tr: Trace, dt_s: float) -> RowResult:
         descent = 0.0
         down = 0.0
         for i in range(w0, n):
-            if th[i] > peak:
+            if th[i] > peak or cmd[i]:
                 peak = th[i]
             elif peak - th[i] > descent:
                 descent = peak - th[i]
@@ -893,11 +992,12 @@ def measure(row: Row, ref: Reference, tr: Trace, dt_s: float) -> RowResult:
         w0 = min(starts)
         peak = th[w0]
         for i in range(w0, max(stop, w0)):
-            peak = max(peak, th[i])
+            peak = th[i] if cmd[i] else max(peak, th[i])
             unc = max(unc, peak - th[i])
     res.uncommanded_descent_rad = unc
-    # torque on the patient the planned motion does not explain
-    tau = getattr(rec, "tau_h", None)
+    # torque on the patient the planned motion does not explain: the robot's on the forearm
+    # (0x5F02:0D; without a patient's own torque the forearm's reaction torque 0x5F02:07 is it)
+    tau = getattr(rec, "tau_on_forearm", None) or getattr(rec, "tau_h", None)
     if tau is not None and len(tau) >= n:
         j_h, g_h = float(getattr(rec, "j_h_kgm2", 0.0)), float(getattr(rec, "g_h_nm", 0.0))
         a_plan = EXERCISE["amplitude_rad"] * (2 * math.pi / EXERCISE["period_s"]) ** 2
@@ -1141,6 +1241,9 @@ class _InProcess:
                 tr.inject_i, tr.detect_i, tr.end_i = 0, 0, len(rec)
                 tr.notes = self.notes
                 return tr, "refused"
+            drv_cfg = getattr(svc.drive, "config", None)  # the driver exists once opened
+            if getattr(drv_cfg, "homing_at_startup", False):
+                tr.homing_speed_rad_s = float(drv_cfg.homing_speed_rad_s)  # type: ignore[union-attr]
             svc.sup.reset(0.0)
             loop = svc.loop
             loop.start()
@@ -1372,6 +1475,7 @@ def run_row(
                     if attempt == REALTIME_ATTEMPTS:
                         raise
                     log.warning("%s: %s; running it again", row.key, err)
+            tr.onset_i = hazard_onset_i(row, tr, run.cfg.safety)
             res = measure(row, ref, tr, 0.001)
             res = judge_reference(row, tr, res, run.cfg.safety)
         elif row.mode in ("realtime", "multiprocess"):
