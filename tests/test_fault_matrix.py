@@ -1,7 +1,8 @@
 """The fault matrix (hil/commissioning/faultmatrix.py, docs/hazards.md): every row against the simulated
 drive, asserted on the arm's TRUE state (the plant's), not on what the service believed.
 
-Criteria for every row (``faultmatrix.judge``, docs/hazards.md "Criteria and their rationale"),
+Criteria (``faultmatrix.judge``, docs/hazards.md "Criteria and their rationale"; a row's first
+hazard selects them, ``faultmatrix.NOT_APPLICABLE``),
 absolute: the true peak |velocity| under the ceiling; the unplanned displacement after the
 detection; the descent nothing commanded, at any speed; the torque on the patient the planned
 motion does not explain; the time to a still arm per hazard. Each has a test below on a hand-made
@@ -71,10 +72,18 @@ class _FakeRecorder:
     j_h_kgm2 = 0.0325
     g_h_nm = 2.6736
 
-    def __init__(self, theta: list[float], powered: list[bool], tau_extra: list[float] | None = None) -> None:
+    def __init__(
+        self,
+        theta: list[float],
+        powered: list[bool],
+        tau_extra: list[float] | None = None,
+        homing: list[bool] | None = None,
+    ) -> None:
         import math
 
         self.theta, self.powered = theta, powered
+        if homing is not None:
+            self.homing = homing
         self.dtheta = [0.0] + [(b - a) / 0.001 for a, b in zip(theta, theta[1:], strict=False)]
         self.current = [1.0] * len(theta)
         self.enabled = powered
@@ -94,9 +103,13 @@ def _judge(
     stop_i: int | None = None,
     tau_extra: list[float] | None = None,
     row: str = "estop_ack_top",
+    homing: list[bool] | None = None,
+    homing_speed_rad_s: float = 0.0,
+    onset_i: int | None = None,
 ) -> fm.RowResult:
-    rec = _FakeRecorder(theta, powered or [True] * len(theta), tau_extra)
+    rec = _FakeRecorder(theta, powered or [True] * len(theta), tau_extra, homing)
     tr = fm.Trace(rec, inject_i=0, detect_i=detect_i, end_i=len(theta), stop_i=stop_i)  # type: ignore[arg-type]
+    tr.homing_speed_rad_s, tr.onset_i = homing_speed_rad_s, onset_i
     return fm.measure(fm.ROW_BY_KEY[row], fm.Reference("lockstep", 1.26, 3.6), tr, 0.001)
 
 
@@ -186,6 +199,80 @@ def test_time_to_a_safe_state_per_hazard(over: float) -> None:
     res = _judge(theta, detect_i=1)
     assert res.safe_s == pytest.approx(limit + over, abs=0.003)
     assert _fails(res, "still only") is (over > 0), res.failures
+
+
+def test_a_compliant_yield_is_judged_on_the_torque_on_the_patient_not_on_stillness() -> None:
+    """H14 (spasm_flexor): the patient's torque moves the yielding arm 0.3 rad and keeps it moving
+    for 2 s; displacement and time to a still arm do not apply, the torque and velocity do."""
+    row = "spasm_flexor"
+    assert set(fm.not_applicable(fm.ROW_BY_KEY[row].hazards)) == {"displacement", "safe_time"}
+    moved = [0.5] * 10 + [0.5 + 0.3 * k / 2000 for k in range(1, 2001)]
+    moved += [moved[-1]] * 10
+    res = _judge(moved, detect_i=10, row=row)
+    assert res.passed, res.failures
+    assert res.unplanned_displacement_rad == pytest.approx(0.3, abs=1e-3) and res.safe_s is None
+    assert set(res.margins) == {"velocity", "descent", "torque"}
+    # the same motion under an e-stop's hazards fails both
+    assert _fails(_judge(moved, detect_i=10), "moved") and _fails(_judge(moved, detect_i=10), "no safe state")
+    # no yield at all fails
+    assert _fails(_judge(moved, detect_i=None, row=row), "no reaction detected")
+
+
+@pytest.mark.parametrize("over", [0.05, -0.05])
+def test_the_torque_on_a_yielding_patient_is_held_to_the_interaction_margin(over: float) -> None:
+    explained = _FakeRecorder.j_h_kgm2 * 0.4 * (2 * 3.141592653589793 / 2.0) ** 2
+    limit = fm.TORQUE_LIMIT_NM["H14"]
+    assert limit > fm.MAX_UNEXPLAINED_TORQUE_NM
+    tau = [0.0] * 2000
+    for i in range(600, 620):
+        tau[i] = -(limit + explained + over)
+    res = _judge([0.5] * 2000, tau_extra=tau, row="spasm_flexor")
+    assert res.unexplained_torque_nm == pytest.approx(limit + over, abs=1e-9)
+    assert _fails(res, "does not explain") is (over > 0), res.failures
+
+
+def test_the_drive_s_homing_is_commanded_motion_but_a_fall_in_homing_mode_is_not() -> None:
+    """drive_reboot_mid_swing: power off (the brake holds), then the re-initialisation homes the
+    arm down at the homing speed: no drop, no uncommanded descent. Faster than
+    HOMING_SPEED_FACTOR x the homing speed it is a fall, homing mode or not; without the homing
+    flag the same descent is one too."""
+    speed = 0.1
+    off = [0.5] * 300
+    down = _ramp(0.5, -1.5 * speed, 2000)  # the simulated drive's homing runs at 1.5 x its setting
+    theta = [0.5] * 100 + off + down + [down[-1]] * 400
+    powered = [True] * 100 + [False] * 300 + [True] * 2400
+    homing = [False] * 400 + [True] * 2000 + [False] * 400
+    res = _judge(theta, powered, detect_i=100, homing=homing, homing_speed_rad_s=speed)
+    assert res.passed and res.drop_rad == 0.0 and res.uncommanded_descent_rad == 0.0, res.failures
+    assert "homing (commanded) moved the arm +0.300 rad down" in res.notes
+    fast = _ramp(0.5, -2.5 * speed, 1200)
+    theta = [0.5] * 400 + fast + [fast[-1]] * 1200
+    res = _judge(theta, powered, detect_i=100, homing=homing, homing_speed_rad_s=speed)
+    assert _fails(res, "nothing commanding") and res.uncommanded_descent_rad == pytest.approx(0.3, abs=2e-3)
+    res = _judge([0.5] * 400 + down + [down[-1]] * 400, powered, detect_i=100, homing_speed_rad_s=speed)
+    assert _fails(res, "nothing commanding")
+
+
+@pytest.mark.parametrize("over", [0.01, -0.01])
+def test_the_time_to_a_still_arm_runs_from_the_hazard_s_onset(over: float) -> None:
+    """host_pushes_past_rom: a slow push for 1.4 s, then the limit: the time is from there."""
+    limit = fm.safe_time_limit_s(fm.ROW_BY_KEY["host_pushes_past_rom"].hazards)
+    assert limit == fm.SAFE_TIME_S["H1"]
+    onset = 1400
+    n = onset + int(round((limit + over) / 0.001))
+    theta = [0.5 + (0.00003 if (k // 2) % 2 else 0.0) for k in range(n)] + [0.5] * 1000
+    res = _judge(theta, detect_i=onset, row="host_pushes_past_rom", onset_i=onset)
+    assert res.safe_s == pytest.approx(limit + over, abs=0.003)
+    assert _fails(res, "still only") is (over > 0), res.failures
+    assert _fails(_judge(theta, detect_i=onset, row="host_pushes_past_rom"), "still only")
+
+
+def test_a_row_is_held_to_its_first_hazard_s_time() -> None:
+    # the category 1 e-stop (H6: quick stop, STO 0.3 s later, the brake) and its fall (H2)
+    assert fm.safe_time_limit_s(("H6", "H2")) == fm.SAFE_TIME_S["H6"]
+    # a first hazard without its own time: the shortest of the others'
+    assert fm.safe_time_limit_s(("H15", "H5", "H1")) == fm.SAFE_TIME_S["H1"]
+    assert fm.safe_time_limit_s(("H16", "H4")) == fm.SAFE_TIME_S["H16"]
 
 
 def test_no_reaction_fails_and_the_current_is_reported_not_judged() -> None:

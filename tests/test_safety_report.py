@@ -73,3 +73,13 @@ def test_the_report_reads_one_run_results_and_writes_a_file(tmp_path: Path) -> N
     text = out.read_text()
     assert "| fault_ack (lockstep) | 1/1 | peak true speed | 1.200 rad/s | 3 rad/s | +1.800 |" in text
     assert sr.main([str(tmp_path / "missing.json")]) == 2
+
+
+def test_the_report_says_which_criteria_a_hazard_s_reaction_makes_meaningless() -> None:
+    text = sr.report_markdown(_stats(), HAZARDS)
+    h14 = text[text.index("## H14 ") :]
+    h14 = h14[: h14.index("\n## ", 1)]
+    assert "- **Torque on the patient.** <= 4.5 Nm" in h14
+    assert "**Not judged (its intended reaction).** unplanned displacement: the yield is compliant" in h14
+    h9 = text[text.index("## H9 ") :]
+    assert "Not judged" not in h9[: h9.index("\n## ", 1)]

@@ -36,7 +36,7 @@ Measures (:class:`RowResult`), all times relative to the injection:
 - ``detection_s``: the first reaction: the service leaves its running state (FAULT, ESTOP,
   HOLDING, STOPPING, IDLE, or a refusal to start) or the drive leaves OPERATION ENABLED.
 - ``safe_s``: the first moment from which the true |velocity| stays below ``REST_VELOCITY_RAD_S``
-  for ``REST_HOLD_S``, after the detection (the arm is held or at rest).
+  for ``REST_HOLD_S``, after the detection (the arm is held or at rest), from the hazard's onset.
 - ``peak_velocity_rad_s``: the largest true |velocity| from the injection to the end.
 - ``drop_rad``: the fall after torque removal: the largest descent below the angle at which the
   power stage went off (0 if it never did during the run).
@@ -49,8 +49,8 @@ Measures (:class:`RowResult`), all times relative to the injection:
   from the arm's first rest until the harness asks for the orderly stop (whose lowering is
   commanded), at any speed.
 - ``unexplained_torque_nm``: the largest torque on the patient's forearm that the planned motion
-  does not explain: ``|tau_H - m_H g r_H cos theta| - J_H a_plan``, with tau_H the simulated
-  forearm's true reaction torque (0x5F02:07) and a_plan the plan's largest acceleration.
+  does not explain: ``|tau_R - m_H g r_H cos theta| - J_H a_plan``, with tau_R the simulated
+  robot's true torque on the forearm (0x5F02:0D) and a_plan the plan's largest acceleration.
 - ``peak_current_a``: the largest true |motor current| from the injection to the end (reported).
 
 Criteria (:func:`judge`, :data:`CRITERIA`), absolute, for every row, from the hazard rationale in
@@ -59,6 +59,12 @@ MAX_UNPLANNED_DISPLACEMENT_RAD``; ``uncommanded_descent <= MAX_UNCOMMANDED_DESCE
 ``unexplained_torque <= MAX_UNEXPLAINED_TORQUE_NM``; a measured ``safe_s`` within
 :data:`SAFE_TIME_S` of the row's hazards. Each gives a margin (limit - value) in
 ``RowResult.margins``; ``tools/fault_matrix.py --runs N`` reports the worst over N runs.
+
+A row's first hazard decides which criteria apply and some limits: :data:`NOT_APPLICABLE` (a
+compliant yield, H14, is not judged on displacement nor stillness), :data:`TORQUE_LIMIT_NM`, its
+own :data:`SAFE_TIME_S`. The time to a still arm runs from the hazard's onset
+(:func:`hazard_onset_i`); the drive's homing in a re-initialisation is commanded motion
+(:data:`HOMING_SPEED_FACTOR`), as the stop's lowering is.
 """
 
 from __future__ import annotations

@@ -109,7 +109,8 @@ def report_markdown(results: Sequence[Mapping[str, Any]], hazards_text: str) -> 
         f"peak |velocity| <= {fm.VELOCITY_CEILING_RAD_S:g} rad/s; unplanned displacement <= "
         f"{fm.MAX_UNPLANNED_DISPLACEMENT_RAD:g} rad; uncommanded descent <= {fm.MAX_UNCOMMANDED_DESCENT_RAD:g} rad; "
         f"unexplained torque on the patient <= {fm.MAX_UNEXPLAINED_TORQUE_NM:g} Nm; a still arm within the "
-        "hazard's time. A margin is the limit minus the worst case (negative: the criterion failed).",
+        "hazard's time; a row's first hazard selects the criteria and may set its own limits. A margin is "
+        "the limit minus the worst case (negative: the criterion failed).",
         "",
     ]
     total_runs = sum(int(s["ran"]) for s in stats)
@@ -123,6 +124,13 @@ def report_markdown(results: Sequence[Mapping[str, Any]], hazards_text: str) -> 
         limit = fm.SAFE_TIME_S.get(h["id"])
         if limit is not None:
             lines.append(f"- **Time to a safe state.** <= {limit:g} s")
+        torque = fm.TORQUE_LIMIT_NM.get(h["id"])
+        if torque is not None:
+            lines.append(f"- **Torque on the patient.** <= {torque:g} Nm (its rows' limit)")
+        waived = fm.NOT_APPLICABLE.get(h["id"], {})
+        if waived:
+            why = "; ".join(f"{_CRITERIA_WORDS.get(k, (k, ''))[0]}: {v}" for k, v in waived.items())
+            lines.append(f"- **Not judged (its intended reaction).** {why}")
         if not rows:
             lines += [
                 "- **Rows.** none in these results"
