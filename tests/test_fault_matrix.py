@@ -26,7 +26,7 @@ from hil.commissioning import faultmatrix as fm
 PRODUCT_GAPS: dict[str, str] = {
     "sto_descending": (
         "STO (category 0) while descending at 1.3 rad/s: the power stage is off at once and the 5.2 Nm "
-        "holding brake grips after its fall time: the true arm drops 0.056 rad (criterion 0.05). "
+        "holding brake grips after its fall time: the true arm drops 0.056 rad with nothing commanding it (uncommanded descent, limit 0.03 rad). "
         "Category 1 (quick stop first, sto_cat1_descending) passes: wire the e-stop as category 1"
     ),
 }
