@@ -29,6 +29,19 @@ PRODUCT_GAPS: dict[str, str] = {
         "holding brake grips after its fall time: the true arm drops 0.056 rad with nothing commanding it (uncommanded descent, limit 0.03 rad). "
         "Category 1 (quick stop first, sto_cat1_descending) passes: wire the e-stop as category 1"
     ),
+    # Found by the uncommanded-descent criterion (docs/hazards.md, criteria) on the true arm, in two
+    # quiet runs on the 2-core VM (0.068 / 0.069 rad): the old drop criterion (faster than 0.5 rad/s)
+    # missed it. Between the drive's quick stop and the hold after the acknowledgement, the arm
+    # sags about 0.07 rad with nothing commanding it.
+    "drive_silent": (
+        "drive silent 0.5 s, then acknowledged: between the drive's quick stop and the hold after "
+        "the acknowledgement the true arm sags 0.068 rad with nothing commanding it (limit 0.03 rad)"
+    ),
+    "service_stalled": (
+        "service stalled 0.5 s (SIGSTOP), then acknowledged: between the drive's quick stop and the "
+        "hold after the acknowledgement the true arm sags 0.069 rad with nothing commanding it "
+        "(limit 0.03 rad)"
+    ),
 }
 
 # Real-time and process rows judge a loop that keeps 1 kHz against a drive in another thread or
