@@ -133,7 +133,15 @@ class Rig:
         ex = {**EXERCISE, "kind": "passive", **(exercise or {})}
         doc = {
             "bus": {"interface": "virtual", "channel": channel},
-            "drive": {"driver": "cia402", "gear_ratio": 13.0, "drive_heartbeat_timeout_s": 5.0},
+            # referenced as the product is by default: homed onto the lower end stop (where the sim's arm
+            # rests) at start-up, so the service enables the drive; the homing run is part of open()
+            "drive": {
+                "driver": "cia402",
+                "gear_ratio": 13.0,
+                "drive_heartbeat_timeout_s": 5.0,
+                "homing_at_startup": True,
+                "home_position_rad": -0.7,
+            },
             "loop": {"mode": "lockstep"},
             "exercise": {**ex, "autostart": True},
             "estimators": {"run": ["kalman_pc"], "j_h0_kgm2": 0.065, "g_h0_nm": 2.557},
