@@ -326,7 +326,14 @@ def test_the_config_reference_is_generated_and_names_every_key() -> None:
     assert text == config_reference_markdown(), "regenerate: python tools/config_reference.py"
     for key, *_ in iter_keys():
         assert f"| `{key}` |" in text, key
-    for key in ("rtob.g_rec_rad_s", "safety.stop_speed_rad_s", "drive.gear_ratio", "sim.robot.k_t_nm_per_a"):
+    for key in (
+        "rtob.g_rec_rad_s",
+        "safety.stop_speed_rad_s",
+        "drive.gear_ratio",
+        "sim.robot.k_t_nm_per_a",
+        "sim.patient.strength",
+        "sim.patient.spasms[].at_s",
+    ):
         assert f"| `{key}` |" in text, key
 
 

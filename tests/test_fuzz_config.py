@@ -130,6 +130,16 @@ def _accepts(tp: Any, value: Any) -> bool:
     return type(value) is tp
 
 
+def _is_model(tp: Any) -> bool:
+    return isinstance(tp, type) and issubclass(tp, pydantic.BaseModel)
+
+
+def _item(list_tp: Any) -> Any:
+    """The item type of ``list[X]`` or ``list[X | None]``."""
+    args = [a for a in typing.get_args(typing.get_args(list_tp)[0]) if a is not type(None)]
+    return args[0] if len(args) == 1 else typing.get_args(list_tp)[0]
+
+
 def _leaves() -> list[tuple[str, tuple[str, ...], Any, dict[str, Any]]]:
     """(section, path inside it, annotation, what the section needs besides) for every key."""
     out = []
@@ -139,9 +149,15 @@ def _leaves() -> list[tuple[str, tuple[str, ...], Any, dict[str, Any]]]:
             if fi.annotation is Any:
                 continue
             out.append((section, (*path, name), fi.annotation, needs))
-            inner = [a for a in typing.get_args(fi.annotation) if a is not type(None)] or [fi.annotation]
-            if len(inner) == 1 and isinstance(inner[0], type) and issubclass(inner[0], pydantic.BaseModel):
-                visit(section, (*path, name), inner[0], needs)
+            ann = fi.annotation
+            if typing.get_origin(ann) in (typing.Union, types.UnionType):
+                rest = [a for a in typing.get_args(ann) if a is not type(None)]
+                ann = rest[0] if len(rest) == 1 else ann
+            if _is_model(ann):
+                visit(section, (*path, name), ann, needs)
+            elif typing.get_origin(ann) is list and _is_model(_item(ann)):
+                # a list of mappings: the keys of its first item, path part "[0]"
+                visit(section, (*path, name, "[0]"), _item(ann), needs)
 
     for section, model in section_models().items():
         for m in typing.get_args(model) or (model,):
@@ -167,7 +183,11 @@ _values = (
 
 
 def _dotted(section: str, path: tuple[str, ...]) -> str:
-    return ".".join((section, *path))
+    """``sim.patient.spasms[0].at_s``: list indices join without a dot, as the errors name them."""
+    key = section
+    for part in path:
+        key += part if part.startswith("[") else f".{part}"
+    return key
 
 
 def test_every_section_has_typed_keys() -> None:
@@ -182,9 +202,30 @@ def test_every_section_has_typed_keys() -> None:
         "estimators.params.rls.lam",
         "state_filter.g_vel_rad_s",
         "safety.max_velocity_rad_s",
+        "sim.patient.j_h_kgm2",
+        "sim.patient.strength",
+        "sim.patient.intent.period_s",
+        "sim.patient.spasms",
+        "sim.patient.spasms[0].at_s",
     ):
         assert key in keys
+    # an internal field (set by its owner's from_mapping, hil.config.typed.YAML_IN) is no key
+    assert not any(k == "sim.patient_model" or k.startswith("sim.patient_model.") for k in keys)
     assert len(keys) > 200
+
+
+def test_an_internal_field_in_a_file_is_an_unknown_key() -> None:
+    doc = copy.deepcopy(_BASE)
+    doc.setdefault("sim", {})["patient_model"] = {"strength": 0.5}
+    with pytest.raises(ConfigError, match="unknown key") as err:
+        compose_service_config(doc, source="typed.yaml")
+    assert err.value.key == "sim.patient_model"
+    # the same keys where they belong are taken, as the patient model's
+    doc = copy.deepcopy(_BASE)
+    doc.setdefault("sim", {})["patient"] = {"strength": 0.5, "spasms": [{"at_s": 1.0, "torque_nm": -2.0}]}
+    cfg = compose_service_config(doc, source="typed.yaml")
+    assert cfg.sim is not None
+    assert cfg.sim.patient_model.strength == 0.5 and cfg.sim.patient_model.spasms[0].torque_nm == -2.0
 
 
 @pytest.mark.parametrize("leaf", LEAVES, ids=[_dotted(s, p) for s, p, _, _ in LEAVES])
@@ -197,10 +238,18 @@ def test_a_wrongly_typed_value_is_refused_with_its_key(leaf: Any, data: Any) -> 
     sec = doc.setdefault(section, {})
     if section == "state_filter" and sec.get("kind", "pseudo_diff") != needs.get("kind"):
         sec = doc[section] = {"kind": needs["kind"]}
-    for part in path[:-1]:
-        if not isinstance(sec.get(part), dict):
-            sec[part] = {}
-        sec = sec[part]
+    for i, part in enumerate(path[:-1]):
+        if part == "[0]":
+            continue  # entered below, with the list that holds it
+        if path[i + 1] == "[0]":  # a list of mappings: the wrong value goes in its first item
+            items = sec.get(part)
+            if not (isinstance(items, list) and items and isinstance(items[0], dict)):
+                sec[part] = [{}]
+            sec = sec[part][0]
+        else:
+            if not isinstance(sec.get(part), dict):
+                sec[part] = {}
+            sec = sec[part]
     sec[path[-1]] = value
     key = _dotted(section, path)
     with pytest.raises(ConfigError) as err:

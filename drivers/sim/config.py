@@ -165,7 +165,8 @@ class SimDriveConfig:
     holding_brake_torque_nm: float | None = None
     seed: int = 1
     faults: SimFaultConfig = field(default_factory=SimFaultConfig)
-    patient_model: PatientModelConfig = PASSIVE_PATIENT
+    # written inside sim.patient, beside the forearm's keys (hil.config.typed.YAML_IN)
+    patient_model: PatientModelConfig = field(default=PASSIVE_PATIENT, metadata={"yaml_in": "patient"})
     """What the patient does: the keys of ``sim.patient`` other than the forearm's (not a YAML key)."""
 
     def __post_init__(self) -> None:

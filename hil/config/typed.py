@@ -35,7 +35,7 @@ import re
 import types
 import typing
 from collections.abc import Mapping, Sequence
-from typing import Any, Literal
+from typing import Any, Final, Literal
 
 import pydantic
 from pydantic import ConfigDict, Field
@@ -135,8 +135,10 @@ def _json_default(value: Any) -> tuple[bool, Any]:
     return True, value
 
 
-def _field_spec(tp: Any, default: Any, required: bool, description: str | None, where: str) -> Any:
-    ytype = yaml_type(tp, where)
+def _field_spec(
+    tp: Any, default: Any, required: bool, description: str | None, where: str, ytype: Any = None
+) -> Any:
+    ytype = yaml_type(tp, where) if ytype is None else ytype
     nested = isinstance(ytype, type) and issubclass(ytype, pydantic.BaseModel)
     if nested:
         ytype = ytype | None  # an empty section may be written as null
@@ -152,23 +154,70 @@ def _model_name(where: str) -> str:
     return "".join(p.capitalize() for p in re.split(r"[._]", where) if p) or "Root"
 
 
-@functools.cache
-def dataclass_model(cls: type, where: str) -> type[pydantic.BaseModel]:
-    """A strict pydantic model of the YAML form of the config dataclass ``cls`` at key ``where``."""
-    hints = typing.get_type_hints(cls)
-    docs = attribute_docs(cls)
-    spec: dict[str, Any] = {}
+NOT_YAML: Final = "yaml"
+"""Field metadata key: ``field(metadata={"yaml": False})`` marks a config dataclass field that
+is set by its owner's ``from_mapping``, never written in a file: it is no key of the typed model,
+the schema or the reference (so a file that writes it gets "unknown key")."""
+
+YAML_IN: Final = "yaml_in"
+"""Field metadata key: ``field(metadata={"yaml_in": "patient"})`` marks a field whose keys are
+written inside the sibling key ``patient`` (a nested dataclass) rather than under its own name:
+the field is no key itself, and its dataclass's fields are merged into the sibling's model.
+``SimDriveConfig.patient_model`` is built from the keys of ``sim.patient`` this way."""
+
+
+def yaml_fields(cls: type) -> list[dataclasses.Field[Any]]:
+    """The fields of config dataclass ``cls`` that are keys of its YAML mapping, in order."""
+    return [
+        f
+        for f in dataclasses.fields(cls)
+        if f.init and f.metadata.get(NOT_YAML, True) is not False and YAML_IN not in f.metadata
+    ]
+
+
+def _merged_into(cls: type, hints: Mapping[str, Any]) -> dict[str, tuple[type, ...]]:
+    """``{sibling: (dataclass, ...)}`` of the fields of ``cls`` marked :data:`YAML_IN`."""
+    out: dict[str, tuple[type, ...]] = {}
     for f in dataclasses.fields(cls):
-        if not f.init:
+        target = f.metadata.get(YAML_IN)
+        if target is None:
             continue
-        required = f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING
-        if f.default is not dataclasses.MISSING:
-            default = f.default
-        elif f.default_factory is not dataclasses.MISSING:
-            default = f.default_factory()
-        else:
-            default = None
-        spec[f.name] = _field_spec(hints[f.name], default, required, docs.get(f.name), f"{where}.{f.name}")
+        tp = hints[f.name]
+        siblings = {g.name for g in dataclasses.fields(cls)}
+        if not (isinstance(tp, type) and dataclasses.is_dataclass(tp)) or target not in siblings:
+            raise TypeError(f"{cls.__name__}.{f.name}: yaml_in needs a dataclass field and a sibling field")
+        out[target] = (*out.get(target, ()), tp)
+    return out
+
+
+@functools.cache
+def dataclass_model(cls: type, where: str, also: tuple[type, ...] = ()) -> type[pydantic.BaseModel]:
+    """A strict pydantic model of the YAML form of the config dataclass ``cls`` at key ``where``.
+
+    ``also``: further dataclasses whose YAML keys are written in the same mapping (their fields
+    follow ``cls``'s; see :data:`YAML_IN`).
+    """
+    spec: dict[str, Any] = {}
+    for c in (cls, *also):
+        hints = typing.get_type_hints(c)
+        docs = attribute_docs(c)
+        merged = _merged_into(c, hints)
+        for f in yaml_fields(c):
+            if f.name in spec:
+                raise TypeError(f"{where}.{f.name}: a key of two merged dataclasses")
+            required = f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING
+            if f.default is not dataclasses.MISSING:
+                default = f.default
+            elif f.default_factory is not dataclasses.MISSING:
+                default = f.default_factory()
+            else:
+                default = None
+            key = f"{where}.{f.name}"
+            ytype = None
+            if f.name in merged:
+                tp = _strip_none(hints[f.name])
+                ytype = dataclass_model(tp, key, merged[f.name])
+            spec[f.name] = _field_spec(hints[f.name], default, required, docs.get(f.name), key, ytype)
     doc = (inspect.getdoc(cls) or "").split("\n\n")[0]
     return pydantic.create_model(
         _model_name(where), __config__=ConfigDict(**_STRICT, title=where), __doc__=doc, **spec
@@ -506,6 +555,9 @@ def iter_keys() -> list[tuple[str, str, Any, str]]:
                 out.append((key, describe(fi.annotation), default, fi.description or ""))
             if nested:
                 visit(key, inner)
+            item = _strip_none(typing.get_args(inner)[0]) if typing.get_origin(inner) is list else None
+            if isinstance(item, type) and issubclass(item, pydantic.BaseModel):
+                visit(f"{key}[]", item)  # the keys of each item of a list of mappings
 
     seen: set[str] = set()
     for name, model in section_models().items():
@@ -525,7 +577,8 @@ def config_reference_markdown() -> str:
         "Types are strict: a number where a number is expected (an integer is accepted for a float),",
         "`true`/`false` for a switch (YAML 1.2: `yes`, `no`, `on`, `off` are strings), and an unknown",
         "key is an error naming the file and the key. Ranges are checked by each section's owner after",
-        "the types. The JSON Schema for editors: `hil config schema` (or `python -m hil.config.schema_cli`).",
+        "the types. `key[].item` is a key of each mapping in the list `key`. The JSON Schema for",
+        "editors: `hil config schema` (or `python -m hil.config.schema_cli`).",
         "",
     ]
     section = None
@@ -554,6 +607,9 @@ __all__ = [
     "dataclass_model",
     "describe",
     "iter_keys",
+    "NOT_YAML",
+    "YAML_IN",
+    "yaml_fields",
     "section_models",
     "service_schema",
     "yaml_type",
