@@ -4,6 +4,7 @@ error naming the file, the key and the allowed range."""
 from __future__ import annotations
 
 import copy
+import dataclasses
 from pathlib import Path
 
 import pytest
@@ -365,3 +366,34 @@ def test_hil_config_schema_prints_and_writes_the_schema(
     out = tmp_path / "config.schema.json"
     assert schema_cli.main(["-o", str(out)]) == 0
     assert json.loads(out.read_text()) == printed
+
+
+@dataclasses.dataclass(frozen=True)
+class _Inner:
+    a: float = 1.0
+
+
+@dataclasses.dataclass(frozen=True)
+class _Extra:
+    b: int = 2
+
+
+@dataclasses.dataclass(frozen=True)
+class _Outer:
+    x: _Inner = _Inner()
+    hidden: int = dataclasses.field(default=0, metadata={"yaml": False})
+    more: _Extra = dataclasses.field(default=_Extra(), metadata={"yaml_in": "x"})
+
+
+def test_fields_marked_internal_are_no_keys_of_the_typed_model() -> None:
+    """``metadata={"yaml": False}`` hides a field; ``{"yaml_in": "x"}`` merges its keys into ``x``."""
+    import pydantic
+
+    from hil.config.typed import dataclass_model
+
+    model = dataclass_model(_Outer, "toy")
+    assert set(model.model_fields) == {"x"}
+    model.model_validate({"x": {"a": 2.0, "b": 3}}, strict=True)
+    for bad in ({"hidden": 1}, {"more": {}}, {"x": {"b": "3"}}):
+        with pytest.raises(pydantic.ValidationError):
+            model.model_validate(bad, strict=True)
