@@ -177,11 +177,8 @@ class Rig:
     def tick(self, n: int = 1, each: Any = None) -> None:
         """``n`` service ticks (each answered by one simulated drive period); ``each(rig)`` after each."""
         svc = self.svc
-        loop = svc.loop
         for _ in range(n):
-            loop.wait_next()
-            svc._tick()
-            loop.tick_done()
+            svc.step()
             if each is not None:
                 each(self)
 
