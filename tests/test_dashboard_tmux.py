@@ -271,9 +271,21 @@ def test_every_key_and_dialog_in_a_real_terminal(demo: Any, size: tuple[int, int
         pane.type("P0042")
         pane.keys("Enter")
         got = pane.wait(
-            lambda t: "patient P0042" in t or "REFUSED start session" in " ".join(t.split()),
-            "the session's patient on screen",
+            lambda t: (
+                "patient P0042" in t
+                or "REFUSED start session" in " ".join(t.split())
+                or "treated with this robot before" in " ".join(t.split())
+            ),
+            "the session's patient on screen, or the returning patient's confirmation",
         )
+        if "treated with this robot before" in " ".join(got.split()):
+            # an earlier walk on this demo ended a session for P0042: its history is confirmed
+            pane.save("dialog-confirm-patient", got)
+            pane.keys("y")
+            got = pane.wait(
+                lambda t: "patient P0042" in t or "REFUSED start session" in " ".join(t.split()),
+                "the session's patient on screen after the confirmation",
+            )
         assert "REFUSED" not in got, got
         assert (status(sock).get("session") or {}).get("patient_id") == "P0042"
         # e: the exercise's kind by number, then its set-up in degrees of flexion; Esc cancels

@@ -296,6 +296,12 @@ class ChoiceDialog(ModalScreen[str | None]):
         self.dismiss(None)
 
 
+def _section_of(snapshot: Mapping[str, Any] | None, name: str) -> Mapping[str, Any] | None:
+    """``snapshot[name]`` when it is a mapping (an older service may not send it)."""
+    value = (snapshot or {}).get(name)
+    return value if isinstance(value, Mapping) else None
+
+
 class FormField(NamedTuple):
     """One line of a :class:`FormDialog`: what is asked, how it is parsed, and its range."""
 
@@ -723,7 +729,10 @@ class DashboardApp(App[int]):
                 self._show("exercise", Text("\n").join([ex, inter]) if inter is not None else ex)
                 self._show("estimates", format_estimates(snap))
                 loop = format_loop(snap)
-                fb = format_feedback(snap)
+                # the sensor's freshness only when it is stale: a live one costs the row that
+                # BUS needs in an 80x24 terminal, and says nothing the LOOP line does not
+                stale = not bool((_section_of(snap, "feedback") or {}).get("fresh", True))
+                fb = format_feedback(snap) if stale else None
                 self._show("loop", Text("\n").join([loop, fb]) if fb is not None else loop)
                 self._show("bus", format_bus(snap))
                 for name in ("loop", "bus"):

@@ -636,8 +636,8 @@ def format_feedback(snapshot: Mapping[str, Any] | None) -> Text | None:
         return None
     age = num(fb.get("age_s"))
     if fb.get("fresh", True):
-        return _line(
-            "sensor feedback ", ("live", "bold"), f" ({age * 1000:.0f} ms)" if age is not None else ""
+        return _line(  # short: it shares the 80-column angle line with the flexion and target
+            "sensor ", ("live", "bold"), f" ({age * 1000:.0f} ms)" if age is not None else ""
         )
     return _line(
         ("sensor feedback STALE", "bold reverse"),
@@ -773,36 +773,43 @@ def format_interaction_clinical(snapshot: Mapping[str, Any] | None) -> Text | No
 
 
 def format_interaction_engineer(snapshot: Mapping[str, Any] | None) -> Text | None:
-    """The ``interaction`` mapping in SI for the engineer (None when the service sends none)."""
+    """The ``interaction`` mapping in SI for the engineer (None when the service sends none).
+
+    One line in a passive exercise with nothing to report, so that LOOP and BUS still fit an
+    80x24 terminal; a second line (assistance, the robot's share, events) once there is more."""
     inter = (snapshot or {}).get("interaction")
     if not isinstance(inter, Mapping):
         return None
-    return _join(
-        [
+    lines = [
+        _line(
+            ("INTERACTION ", "bold"),
+            str(inter.get("kind") or MISSING),
+            " tau_p ",
+            (fmt(inter.get("patient_torque_nm"), "+.2f"), "bold"),
+            "±",
+            fmt(inter.get("patient_torque_sigma_nm"), ".2f", "Nm"),
+        )
+    ]
+    quiet = (
+        str(inter.get("kind") or "passive") == "passive"
+        and not inter.get("events")
+        and not inter.get("yielded")
+    )
+    if not quiet:
+        lines.append(
             _line(
-                ("INTERACTION ", "bold"),
-                str(inter.get("kind") or MISSING),
-                "  tau_p ",
-                (fmt(inter.get("patient_torque_nm"), "+.2f"), "bold"),
-                "±",
-                fmt(inter.get("patient_torque_sigma_nm"), ".2f", "Nm"),
-            ),
-            _line(
-                "limit ",
+                "lim ",
                 fmt(inter.get("interaction_limit_nm"), ".1f", "Nm"),
-                " assist ",
+                " asst ",
                 fmt(inter.get("assist_level"), ".2f"),
                 " share ",
                 fmt(inter.get("robot_work_share"), ".2f"),
-            ),
-            _line(
-                "events ",
+                " ev ",
                 fmt(inter.get("events"), ".0f"),
-                " yielded " if inter.get("yielded") else " ",
-                str(inter.get("estimate_phase") or ""),
-            ),
-        ]
-    )
+                (" YIELDED", "bold") if inter.get("yielded") else "",
+            )
+        )
+    return _join(lines)
 
 
 def format_top_clinical(snapshot: Mapping[str, Any] | None, now_s: float | None = None) -> Text:
