@@ -156,13 +156,13 @@ def test_a_value_the_drive_does_not_keep_is_refused_at_read_back(sim_factory, vi
 # ---------------------------------------------------------------------------------------------
 # the service, judged on the true arm
 # ---------------------------------------------------------------------------------------------
-def _service(channel: str, tmp_path: Path, **drive: Any) -> HilService:
+def _service(channel: str, tmp_path: Path, lockstep_timeout_s: float = 0.05, **drive: Any) -> HilService:
     cfg = service_config(
         channel,
         tmp_path,
         record=False,
         drive=drive,
-        service={"lockstep_timeout_s": 0.05},
+        service={"lockstep_timeout_s": lockstep_timeout_s},
         exercise={"repetitions": 2},
     )
     return HilService(cfg, install_signal_handlers=False)
@@ -192,7 +192,8 @@ def test_service_never_enables_an_unhomed_drive(sim_factory, virtual_channel, tm
 @pytest.mark.parametrize("offset_rad", [-0.5, 0.5, 0.7])
 def test_service_homed_keeps_the_true_arm_in_its_range(sim_factory, virtual_channel, tmp_path, offset_rad):
     h = sim_factory("virtual", virtual_channel, **RESTING_SIM, encoder_offset_rad=offset_rad)
-    svc = _service(virtual_channel, tmp_path)
+    # lockstep: the drive's thread may be starved by a parallel test worker; 50 ms is no bound here
+    svc = _service(virtual_channel, tmp_path, lockstep_timeout_s=1.0)
     lo, hi = math.inf, -math.inf
     try:
         open_and_start(svc)
