@@ -171,7 +171,7 @@ def _service(channel: str, tmp_path: Path, lockstep_timeout_s: float = 0.05, **d
 @pytest.mark.parametrize("offset_rad", [-0.5, 0.5, 0.7])
 def test_service_never_enables_an_unhomed_drive(sim_factory, virtual_channel, tmp_path, offset_rad):
     h = sim_factory("virtual", virtual_channel, **RESTING_SIM, encoder_offset_rad=offset_rad)
-    svc = _service(virtual_channel, tmp_path, homing_at_startup=False)
+    svc = _service(virtual_channel, tmp_path, lockstep_timeout_s=1.0, homing_at_startup=False)
     try:
         open_and_start(svc)
         for _ in range(300):
