@@ -26,9 +26,9 @@
 #   --systemd DIR   boot a real systemd as PID 1 inside UML instead (always UML; see below)
 #
 #   tools/uml-vcan.sh --systemd DIR [options] -- CMD [ARG...]
-#       The init script does the same set-up (vcan0 up), then mounts tmpfs on /run, /tmp,
-#       /var/tmp, /var/lib, /var/log and /var/cache (UML's own mounts: nothing a unit writes there
-#       reaches the host), creates the users of DIR/*.sysusers.conf with systemd-sysusers into
+#       The init script does the same set-up (vcan0 up), then mounts tmpfs on /run, /var/lib,
+#       /var/log and /var/cache (UML's own mounts: nothing a unit writes there reaches the host;
+#       /tmp stays the host's, where a checkout may live), creates the users of DIR/*.sysusers.conf with systemd-sysusers into
 #       UML-private copies of /etc/passwd and /etc/group, and execs /lib/systemd/systemd --system.
 #       systemd loads units ONLY from DIR and from generated ones (SYSTEMD_UNIT_PATH): empty
 #       sysinit.target, basic.target and shutdown.target (unless DIR has them) and uml-vcan.target,
@@ -248,7 +248,8 @@ EOF
   echo 'mkdir -p /run/uml-vcan/work /run/uml-vcan/dir /run/uml-vcan/root/etc'
   printf 'mount --bind %q /run/uml-vcan/work\n' "$work"
   printf 'mount --bind %q /run/uml-vcan/dir\n' "$systemd_dir"
-  echo 'mount -t tmpfs -o mode=1777 tmpfs /tmp && mount -t tmpfs -o mode=1777 tmpfs /var/tmp'
+  # /tmp and /var/tmp stay the host's: the checkout, its venv and the caller's files may live there
+  # (a CI clone under /tmp); a unit's PrivateTmp= makes its own directory below them.
   echo 'for d in /var/lib /var/log /var/cache; do mount -t tmpfs -o mode=0755 tmpfs $d; done'
   echo 'set -- /run/uml-vcan/dir/*.sysusers.conf'
   echo 'if [ -e "$1" ]; then'
