@@ -241,6 +241,16 @@ def live(tmp_path_factory: pytest.TempPathFactory) -> dict:
         pytest.skip("systemd is not installed (Debian package systemd)")
     if shutil.which("linux.uml") is None and not os.environ.get("UML_VCAN_KERNEL"):
         pytest.skip("user-mode-linux is not installed (apt-get install user-mode-linux)")
+    hidden = [
+        q
+        for q in (ROOT, Path(sys.executable).parent)
+        if any(q.resolve().is_relative_to(t) for t in ("/tmp", "/var/tmp"))
+    ]
+    if hidden:
+        pytest.skip(
+            f"{hidden[0]} lies under /tmp, which the shipped unit's PrivateTmp=yes hides from the service: "
+            "run this test from a checkout elsewhere"
+        )
     python_base = _system_python()
     if python_base is None:
         pytest.skip("no python of this version outside a home directory for User=rehab-hil (ProtectHome=yes)")
