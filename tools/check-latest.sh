@@ -6,9 +6,12 @@
 # broke, and commit the lock with the fixes.
 #
 #   tools/check-latest.sh [pytest args...]     e.g. tools/check-latest.sh -x
+#   tools/check-latest.sh --versions-only      only what the newest releases would change (no suite)
 # Exit code: the suite's (0 = the newest releases pass).
 set -uo pipefail
 cd "$(dirname "$0")/.."
+versions_only=0
+if [ "${1:-}" = "--versions-only" ]; then versions_only=1; shift; fi
 venv=${REHAB_HIL_LATEST_VENV:-.venv-latest}
 rm -rf "$venv"
 python3 -m venv "$venv"
@@ -46,6 +49,7 @@ for dist in sorted(metadata.distributions(), key=lambda d: d.metadata["Name"].lo
 print(f"  ({changed} packages differ)" if changed else "  (none: the lock is current)")
 PY
 
+[ $versions_only = 1 ] && exit 0
 echo "== the suite on the newest releases =="
 report=$(mktemp)
 REHAB_HIL_PYTHON="$venv/bin/python" bash tools/test.sh -p no:cacheprovider "$@" 2>&1 | tee "$report"
