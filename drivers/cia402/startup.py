@@ -322,15 +322,7 @@ def disable_unused_pdos(sdo: SdoSession) -> None:
 # ------------------------------------------------------------------------------ mode, heartbeats, limits
 def set_mode_cst(sdo: SdoSession, cfg: Cia402Config) -> None:
     """0x6060 = 10 (CST), then wait (at least 0.5 s, or the SDO timeout) for 0x6061 to show it."""
-    sdo.write(0x6060, 0, "b", MODE_CST, "modes of operation = 10 (CST)")
-    deadline = time.monotonic() + max(0.5, cfg.sdo_timeout_s)
-    while True:
-        mode = sdo.read(0x6061, 0, "modes of operation display", signed=True)
-        if mode == MODE_CST:
-            return
-        if time.monotonic() > deadline:
-            raise InitializationError(f"node {sdo.node_id}: 0x6061 shows mode {mode}, not 10 (CST)")
-        time.sleep(0.01)
+    set_mode(sdo, cfg, MODE_CST, "CST")
 
 
 def set_heartbeats_and_reactions(sdo: SdoSession, cfg: Cia402Config) -> None:
