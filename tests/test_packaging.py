@@ -122,8 +122,9 @@ def test_the_wheel_carries_the_profiles_units_and_drive_dictionaries_and_the_git
     )
     if exact.returncode == 0 and not _git("status", "--porcelain", "--untracked-files=no"):
         assert version == exact.stdout.strip().lstrip("v")
-    else:  # between tags (or none in this clone): the commit is in the version
-        assert re.search(rf"\+g{head}", version.replace("_", "+")), (version, head)
+    else:  # between tags, or none in this clone (CI clones without tags): the commit is in the version
+        # setuptools-scm writes "+g<hash>" after a tag and "+unknown.g<hash>" without one
+        assert re.search(rf"[+.]g{head}", version.replace("_", "+")), (version, head)
 
 
 @pytest.mark.multiprocess
