@@ -10,9 +10,17 @@ the Markdown table of docs/lab/safety.md.
                                                     # statistics: each row N times, its worst case
                                                     # and margin per criterion (JSON + Markdown)
 
-With ``--runs N`` a mid-swing row's first run injects at the worst tick (the command at its
-largest, nearest its clamp), the others at random moments; JSON goes to ``--json`` (or stdout), the
-Markdown table to stdout with ``--markdown``. CI runs each row once (tests/test_fault_matrix.py).
+    python tools/fault_matrix.py --profile lab --only rpdo_drop        # the lab profile's values
+    python tools/fault_matrix.py --runs 1 --patient winter-55,winter-70,winter-90 \
+        --exercise standard,wide_slow,high_fast --only fault_ack --json sweep.json
+                                                    # a sweep: every combination, same criteria
+
+With ``--runs N`` a mid-swing row alternates its worst tick (faultmatrix.WORST_TICK: the command
+nearest its clamp, the peak downward speed or the largest gravity torque, per row) and random
+moments, the worst first; JSON goes to ``--json`` (or stdout), the Markdown table to stdout with
+``--markdown``. ``--profile``, ``--patient`` and ``--exercise`` take one name or a comma list (a
+sweep over every combination, with ``--runs``); the names: ``--list``. CI runs each row once
+(tests/test_fault_matrix.py) and a small sweep (tests/test_fault_matrix_sweep.py).
 
 Progress goes to stderr. The exit code is 0 whether rows pass or not (it measures; the tests in
 tests/test_fault_matrix.py judge), 2 on a bad --only.
@@ -31,6 +39,17 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from hil.commissioning import faultmatrix as fm
 
 
+def scenarios_of(profiles: str, patients: str, exercises: str) -> list[fm.Scenario]:
+    """Every combination of the comma-separated names (ValueError names an unknown one)."""
+
+    def names(text: str) -> list[str]:
+        return [x.strip() for x in text.split(",") if x.strip()]
+
+    return [
+        fm.Scenario(p, pt, ex) for p in names(profiles) for pt in names(patients) for ex in names(exercises)
+    ]
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--only", help="comma-separated row keys (see --list)")
@@ -42,11 +61,39 @@ def main(argv: list[str] | None = None) -> int:
     )
     ap.add_argument("--seed", type=int, default=1, help="first seed of the random injection times (--runs)")
     ap.add_argument("--json", type=Path, default=None, help="with --runs: write the statistics JSON here")
+    ap.add_argument(
+        "--profile",
+        default=fm.DEFAULT_PROFILE,
+        help=f"shipped profile(s), comma-separated: {', '.join(fm.PROFILES)} (default {fm.DEFAULT_PROFILE})",
+    )
+    ap.add_argument(
+        "--patient",
+        default=fm.DEFAULT_PATIENT,
+        help=f"simulated patient(s), comma-separated: {', '.join(fm.PATIENTS)} (default {fm.DEFAULT_PATIENT})",
+    )
+    ap.add_argument(
+        "--exercise",
+        default=fm.DEFAULT_EXERCISE,
+        help=f"exercise(s), comma-separated: {', '.join(fm.EXERCISES)} (default {fm.DEFAULT_EXERCISE})",
+    )
     args = ap.parse_args(argv)
     if args.list:
         for r in fm.ROWS:
             print(f"{r.key:22s} {r.mode:12s} {','.join(r.hazards):12s} {r.fault}")
+        print(f"profiles:  {', '.join(f'{k} ({v})' for k, v in fm.PROFILES.items())}")
+        print(f"patients:  {', '.join(fm.PATIENTS)}")
+        print(f"exercises: {', '.join(f'{k} {v}' for k, v in fm.EXERCISES.items())}")
         return 0
+    try:
+        scenarios = scenarios_of(args.profile, args.patient, args.exercise)
+    except ValueError as err:
+        print(f"fault_matrix: {err}", file=sys.stderr)
+        return 2
+    if len(scenarios) > 1 and not args.runs:
+        print(
+            "fault_matrix: a sweep (several profiles, patients or exercises) needs --runs N", file=sys.stderr
+        )
+        return 2
     logging.basicConfig(
         level=logging.INFO if args.verbose else logging.ERROR,
         stream=sys.stderr,
@@ -56,7 +103,11 @@ def main(argv: list[str] | None = None) -> int:
     if args.runs:
         try:
             stats = fm.run_statistics(
-                keys, args.runs, seed=args.seed, progress=lambda m: print(m, file=sys.stderr, flush=True)
+                keys,
+                args.runs,
+                seed=args.seed,
+                progress=lambda m: print(m, file=sys.stderr, flush=True),
+                scenarios=scenarios,
             )
         except ValueError as err:
             print(f"fault_matrix: {err}", file=sys.stderr)
@@ -70,7 +121,9 @@ def main(argv: list[str] | None = None) -> int:
             print(text)
         return 0
     try:
-        results = fm.run_matrix(keys, progress=lambda m: print(m, file=sys.stderr, flush=True))
+        results = fm.run_matrix(
+            keys, progress=lambda m: print(m, file=sys.stderr, flush=True), scenario=scenarios[0]
+        )
     except ValueError as err:
         print(f"fault_matrix: {err}", file=sys.stderr)
         return 2

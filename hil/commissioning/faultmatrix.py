@@ -175,6 +175,212 @@ TRIGGER_AFTER_S = 2.5
 # the orderly stop lowers at the shipped safety.stop_speed_rad_s (0.5 rad/s mean, a minimum-jerk
 # peak of 0.94 rad/s): a commanded lowering, judged by the velocity ceiling, not as a descent
 
+# -- the scenario's axes (tools/fault_matrix.py --profile, --patient, --exercise) ---------------
+PROFILES: dict[str, str] = {
+    "demo": "config/demo.yaml",
+    "lab": "config/epos4-can0.yaml",
+}
+"""The shipped profiles the matrix runs with: their ``safety`` and ``robot`` sections, the drive
+keys of :data:`PROFILE_DRIVE_KEYS`, and their holding brake (``safety.holding_brake``; the
+simulated brake's torque from the profile's ``sim`` section, else :data:`BRAKE_TORQUE_NM`)."""
+DEFAULT_PROFILE = "demo"
+PROFILE_DRIVE_KEYS = (
+    "gear_ratio",
+    "master_heartbeat_period_s",
+    "drive_heartbeat_timeout_s",
+    "drive_producer_heartbeat_s",
+    "abort_connection_option",
+    "quick_stop_option",
+    "allow_coasting_quick_stop",
+    "quick_stop_deceleration",
+    "max_current_a",
+    "tpdo_timeout_s",
+)
+"""The drive keys a profile decides (its timing and reactions, its gear and current limit); the
+others are the simulated rig's (bus, node, encoder, homing onto the simulator's end stop)."""
+SCENARIO_SAFETY_KEYS = ("rom_min_rad", "rom_max_rad")
+"""Safety keys the scenario decides, not the profile: the range of motion is the patient's and the
+exercise's (set per patient by the clinician); the simulated arm rests on its end stop at -0.7 rad."""
+BRAKE_TORQUE_NM = 5.2
+"""A profile that says a brake is fitted but gives no ``sim.holding_brake_torque_nm``: 0.4 Nm at
+the motor x 13 (a typical maxon brake for a motor of this size), above the arm's gravity."""
+SIMULATOR_WIDENINGS: dict[str, dict[str, tuple[str, str, float, str]]] = {
+    # mode -> key -> (section, key, value, why); applied only where the profile's value is narrower
+    "realtime": {
+        "tpdo_timeout_s": (
+            "safety",
+            "tpdo_timeout_s",
+            0.15,
+            "the UDP multicast bus on this shared 2-core machine delivers no TPDO for up to ~90 ms "
+            "with no fault injected (tools/bench_stalls.py); a CAN bus on the lab PC does not",
+        ),
+        "stale_feedback_s": (
+            "safety",
+            "stale_feedback_s",
+            0.03,
+            "this machine's samples come 10-50 ms late under load without a fault (UDP, 2 cores)",
+        ),
+        "max_feedback_lag_s": (
+            "safety",
+            "max_feedback_lag_s",
+            0.03,
+            "as stale_feedback_s: host lag, not the drive's",
+        ),
+        "latency_lag_s": (
+            "safety",
+            "latency_lag_s",
+            0.012,
+            "the simulated drive's thread runs up to ~9 ms behind for stretches on this host; an "
+            "injected 20 ms is still caught",
+        ),
+        "max_overrun_streak": (
+            "safety",
+            "max_overrun_streak",
+            200,
+            "a 2-core host shared by other work misses runs of deadlines the lab PC's isolated, "
+            "pinned core (loop.realtime.cpus) does not",
+        ),
+    },
+    "lockstep": {
+        "drive_heartbeat_timeout_s": (
+            "drive",
+            "drive_heartbeat_timeout_s",
+            5.0,
+            "in lockstep the simulated drive's consumer heartbeat watch runs on the wall clock while "
+            "the service's heartbeat follows simulated time: a stall of the host is no dead master "
+            "(the heartbeat's own rows run in real time, at the profile's value)",
+        ),
+    },
+}
+"""The only departures from a profile's values, each with why: this machine's simulator, not the
+product (docs/hazards.md, "The shipped configs in the matrix"). The ``multiprocess`` rows use the
+``realtime`` ones."""
+
+PATIENTS: dict[str, str] = {
+    "paper": "config/patients/paper.yaml",
+    "winter-55": "config/patients/winter-55kg-160cm.yaml",
+    "winter-70": "config/patients/winter-70kg-170cm.yaml",
+    "winter-90": "config/patients/winter-90kg-185cm.yaml",
+}
+"""The simulated patients (their ``sim.patient``): the paper's and Winter's 55, 70 and 90 kg."""
+DEFAULT_PATIENT = "paper"
+EXERCISES: dict[str, dict[str, float]] = {
+    "standard": {"centre_rad": 0.3, "amplitude_rad": 0.4, "period_s": 2.0},  # -0.1..0.7 rad, 1.26 rad/s
+    "wide_slow": {"centre_rad": 0.3, "amplitude_rad": 0.8, "period_s": 4.0},  # -0.5..1.1 rad, 1.26 rad/s
+    "high_fast": {"centre_rad": 0.7, "amplitude_rad": 0.3, "period_s": 1.2},  # 0.4..1.0 rad, 1.57 rad/s
+    "low_slow": {"centre_rad": -0.2, "amplitude_rad": 0.3, "period_s": 3.0},  # -0.5..0.1 rad, 0.63 rad/s
+}
+"""The exercises (passive range of motion, a sine): ranges across the ROM and speeds from 0.6 to
+1.6 rad/s, the largest acceleration (``high_fast``) 8.2 rad/s^2."""
+DEFAULT_EXERCISE = "standard"
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """What a run exercises besides its row's fault: a shipped profile, a patient, an exercise."""
+
+    profile: str = DEFAULT_PROFILE
+    patient: str = DEFAULT_PATIENT
+    exercise: str = DEFAULT_EXERCISE
+
+    def __post_init__(self) -> None:
+        for what, name, known in (
+            ("profile", self.profile, PROFILES),
+            ("patient", self.patient, PATIENTS),
+            ("exercise", self.exercise, EXERCISES),
+        ):
+            if name not in known:
+                raise ValueError(f"unknown {what} {name!r}; {what}s are {sorted(known)}")
+
+    @property
+    def key(self) -> str:
+        return f"{self.profile}/{self.patient}/{self.exercise}"
+
+    @property
+    def exercise_section(self) -> dict[str, Any]:
+        return {**EXERCISE, **EXERCISES[self.exercise]}
+
+    @property
+    def peak_speed_rad_s(self) -> float:
+        ex = EXERCISES[self.exercise]
+        return ex["amplitude_rad"] * 2 * math.pi / ex["period_s"]
+
+    @property
+    def peak_acceleration_rad_s2(self) -> float:
+        ex = EXERCISES[self.exercise]
+        return ex["amplitude_rad"] * (2 * math.pi / ex["period_s"]) ** 2
+
+    @property
+    def range_rad(self) -> tuple[float, float]:
+        ex = EXERCISES[self.exercise]
+        return ex["centre_rad"] - ex["amplitude_rad"], ex["centre_rad"] + ex["amplitude_rad"]
+
+    def profile_doc(self) -> dict[str, Any]:
+        return _read_config(PROFILES[self.profile])
+
+    def patient_section(self) -> dict[str, Any]:
+        doc = _read_config(PATIENTS[self.patient])
+        return dict((doc.get("sim") or {}).get("patient") or {})
+
+
+DEFAULT_SCENARIO = Scenario()
+
+_CONFIG_CACHE: dict[str, dict[str, Any]] = {}
+
+
+def _read_config(rel: str) -> dict[str, Any]:
+    """A shipped YAML file of the repository (the project's strict YAML 1.2 reader), cached."""
+    if rel not in _CONFIG_CACHE:
+        from hil.config.loader import read_yaml
+
+        _CONFIG_CACHE[rel] = read_yaml(ROOT / rel)
+    return _CONFIG_CACHE[rel]
+
+
+def profile_sections(scenario: Scenario, mode: str) -> tuple[dict[str, dict[str, Any]], dict[str, str]]:
+    """The service sections a scenario's profile sets for a run of ``mode``, and the widenings of
+    :data:`SIMULATOR_WIDENINGS` applied ("section.key" -> "profile value -> value: why")."""
+    prof = scenario.profile_doc()
+    drive = {k: v for k, v in (prof.get("drive") or {}).items() if k in PROFILE_DRIVE_KEYS}
+    safety = {k: v for k, v in (prof.get("safety") or {}).items() if k not in SCENARIO_SAFETY_KEYS}
+    out: dict[str, dict[str, Any]] = {"drive": drive, "safety": safety}
+    if prof.get("robot"):
+        out["robot"] = dict(prof["robot"])
+    widened: dict[str, str] = {}
+    from hil.config.safety_limits import SafetyLimits
+
+    wmode = "lockstep" if mode == "lockstep" else "realtime"
+    for sec, key, value, why in SIMULATOR_WIDENINGS[wmode].values():
+        default = getattr(SafetyLimits(), key, None) if sec == "safety" else None
+        current = out[sec].get(key, default)
+        if current is None or float(current) < float(value):
+            out[sec][key] = value
+            widened[f"{sec}.{key}"] = f"{current} -> {value:g}: {why}"
+    return out, widened
+
+
+def sim_section(scenario: Scenario, row: Row | None = None) -> dict[str, Any]:
+    """The simulated drive's ``sim:`` section: :data:`SIM_SECTION`, the profile's robot, gear and
+    brake (the rig it describes), the scenario's patient, then the row's overrides."""
+    prof = scenario.profile_doc()
+    data: dict[str, Any] = dict(SIM_SECTION)
+    psim = prof.get("sim") or {}
+    brake = bool((prof.get("safety") or {}).get("holding_brake", False))
+    data["holding_brake_torque_nm"] = (
+        float(psim.get("holding_brake_torque_nm") or BRAKE_TORQUE_NM) if brake else None
+    )
+    gear = (prof.get("drive") or {}).get("gear_ratio")
+    if gear is not None:
+        data["gear_ratio"] = float(gear)
+    robot = prof.get("robot") or {}
+    keys = ("j_kgm2", "k_t_nm_per_a", "b_nms_per_rad", "f_s_nm", "g_r_nm")
+    if any(k in robot for k in keys):  # the profile's nominal robot is the simulated rig's truth
+        data["robot"] = {k: robot[k] for k in keys if k in robot}
+    data["patient"] = scenario.patient_section()
+    if row is not None:
+        data.update(row.sim)
+    return data
+
 
 REALTIME_ATTEMPTS = 3
 """Runs of a real-time row before giving up when each faults before its injection."""
@@ -646,6 +852,9 @@ class RowResult:
     safe_time_limit_s: float | None = None
     margins: dict[str, float] = field(default_factory=dict)
     injection: str = "row"
+    injected_at: dict[str, float] = field(default_factory=dict)  # the truth at the injection
+    scenario: str = DEFAULT_SCENARIO.key
+    widened: dict[str, str] = field(default_factory=dict)  # SIMULATOR_WIDENINGS applied
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
@@ -653,6 +862,7 @@ class RowResult:
             if isinstance(val, float):
                 d[k] = round(val, 4) if math.isfinite(val) else None
         d["margins"] = {k: round(v, 4) for k, v in self.margins.items() if math.isfinite(v)}
+        d["injected_at"] = {k: round(v, 4) for k, v in self.injected_at.items()}
         return d
 
 
@@ -665,6 +875,10 @@ class Reference:
     peak_current_a: float
     start_peak_velocity_rad_s: float = math.nan
     start_peak_current_a: float = math.nan
+    swing_peak_current_a: float = math.nan  # the exercise alone (its trajectory, before the stop)
+    swing_peak_down_speed_rad_s: float = math.nan
+    swing_theta_min_rad: float = math.nan
+    swing_theta_max_rad: float = math.nan
 
     @property
     def envelope_current_a(self) -> float:
@@ -881,6 +1095,7 @@ class Trace:
     verified_i: list[int] = field(default_factory=list)  # steps at which a re-initialisation passed
     onset_i: int | None = None  # the hazard's onset where it is not the injection (the time is from it)
     homing_speed_rad_s: float = 0.0  # the driver's drive.homing_speed_rad_s (0: no homing commanded)
+    a_plan_rad_s2: float = DEFAULT_SCENARIO.peak_acceleration_rad_s2  # the exercise's largest
 
 
 def measure(row: Row, ref: Reference, tr: Trace, dt_s: float) -> RowResult:
@@ -908,6 +1123,8 @@ def measure(row: Row, ref: Reference, tr: Trace, dt_s: float) -> RowResult:
         res.notes = (res.notes + "; " if res.notes else "") + "no truth after the injection"
         return judge(res)
     th, v, cur, pw = rec.theta, rec.dtheta, rec.current, rec.powered
+    k = max(0, min(i0, n) - 1)  # the last step the trigger saw
+    res.injected_at = {"theta_rad": th[k], "velocity_rad_s": v[k], "current_a": cur[k]}
     res.peak_velocity_rad_s = max(abs(v[i]) for i in range(i0, n))
     res.peak_current_a = max(abs(cur[i]) for i in range(i0, n))
     if tr.detect_i is not None:
@@ -1005,7 +1222,7 @@ def measure(row: Row, ref: Reference, tr: Trace, dt_s: float) -> RowResult:
     tau = getattr(rec, "tau_on_forearm", None) or getattr(rec, "tau_h", None)
     if tau is not None and len(tau) >= n:
         j_h, g_h = float(getattr(rec, "j_h_kgm2", 0.0)), float(getattr(rec, "g_h_nm", 0.0))
-        a_plan = EXERCISE["amplitude_rad"] * (2 * math.pi / EXERCISE["period_s"]) ** 2
+        a_plan = tr.a_plan_rad_s2
         explained = j_h * a_plan
         w = max(1, int(round(TORQUE_WINDOW_S / dt_s)))
         inertial = [tau[i] - g_h * math.cos(th[i]) for i in range(i0, n)]
@@ -1024,30 +1241,42 @@ def measure(row: Row, ref: Reference, tr: Trace, dt_s: float) -> RowResult:
 # the scenario's configuration
 # ==============================================================================================
 def service_doc(
-    bus: Mapping[str, Any], tmp: Path, row: Row | None, *, lockstep: bool, control_socket: str | None = None
+    bus: Mapping[str, Any],
+    tmp: Path,
+    row: Row | None,
+    *,
+    lockstep: bool,
+    control_socket: str | None = None,
+    scenario: Scenario = DEFAULT_SCENARIO,
+    widened: dict[str, str] | None = None,
 ) -> dict[str, Any]:
-    """The service's config document for the scenario (plus the row's overrides)."""
+    """The service's config document for the scenario (plus the row's overrides).
+
+    The scenario's profile (:data:`PROFILES`) gives the ``safety`` and ``robot`` sections and the
+    drive keys of :data:`PROFILE_DRIVE_KEYS`; the harness adds only the simulated rig (bus, homing
+    onto the simulator's end stop), the exercise, the loop's mode and the
+    :data:`SIMULATOR_WIDENINGS` (recorded in ``widened`` when given); the row's overrides last."""
+    sections, wide = profile_sections(scenario, "lockstep" if lockstep else "realtime")
+    if widened is not None:
+        widened.update(wide)
     doc: dict[str, Any] = {
         "bus": dict(bus),
-        # a stall of this shared machine must not look like a dead master, except where a row
-        # provokes one (the real-time rows keep the demo's drive-side 0.25 s)
-        # lockstep: the drive's heartbeat watch and the wait for a SYNC's answer are on the wall
-        # clock; wide, so that a stall of this shared host does not end a deterministic run
         "drive": {
             "driver": "cia402",
             "gear_ratio": 13.0,
-            "drive_heartbeat_timeout_s": 5.0 if lockstep else 0.25,
             "quick_stop_deceleration": QUICK_STOP_DECELERATION_RPM_S,
+            **sections["drive"],
             # the incremental encoder is referenced by homing onto the lower end stop at start-up
             "homing_at_startup": True,
             "home_position_rad": -0.7,
         },
-        # real time: SCHED_FIFO 50 where the host grants it (the demo's; the lab PC's is 80)
+        # real time: SCHED_FIFO 50 where the host grants it (the demo's; the lab PC's is 80 on a
+        # core of its own, which this 2-core machine has not)
         "loop": {
             "mode": "lockstep" if lockstep else "realtime",
             "realtime": {"timer_slack_ns": 1} if lockstep else {"timer_slack_ns": 1, "priority": 50},
         },
-        "exercise": dict(EXERCISE),
+        "exercise": scenario.exercise_section,
         # the feed-forward's estimator only: the others do not act on the arm (and cost time)
         # the shipped configs' prior (Winter 70 kg forearm + hand): the current envelope rests on it
         "estimators": {"run": ["kalman_pc"], "j_h0_kgm2": 0.065, "g_h0_nm": 2.557},
@@ -1055,37 +1284,19 @@ def service_doc(
         "telemetry": {"data_dir": str(tmp / "data"), "record": False},
         "control": {"enabled": control_socket is not None, "socket_path": control_socket},
         "safety": {
+            **sections["safety"],
             "rom_min_rad": -0.7,
             "rom_max_rad": 1.3,
-            "holding_brake": True,
         },
         "service": {"lockstep_timeout_s": 3.0},
     }
-    if not lockstep:
-        doc["safety"]["tpdo_timeout_s"] = 0.15  # the demo's: this VM stalls up to ~90 ms
-        # a host stall is not the row's fault: the streak watchdog is wide (as in test_service's stall test)
-        doc["safety"]["max_overrun_streak"] = 1000
-        # the stale- and late-feedback windows at 30 ms (tests/test_arm_safety.py's), not 10 ms:
-        # this host's own stalls would otherwise fault a run before its injection
-        from dataclasses import fields
-
-        from hil.config.safety_limits import SafetyLimits
-
-        names = {f.name for f in fields(SafetyLimits)}
-        for key in ("stale_feedback_s", "max_feedback_lag_s"):
-            if key in names:
-                doc["safety"][key] = 0.03
-        # sustained latency: this host's drive runs up to ~9 ms behind for stretches on its own
-        # (measured); an injected 20 ms shows as 15-20 ms of lag: 12 ms on 10 samples in a row
-        doc["safety"]["latency_lag_s"] = 0.012
-        doc["safety"]["latency_samples"] = 10
-        if "plausibility_max_error_rad" in names:  # the test move's tracking under host stalls
-            doc["safety"]["plausibility_max_error_rad"] = 0.06
+    if "robot" in sections:
+        doc["robot"] = sections["robot"]
     if row is not None:
         for sec, vals in row.service.items():
             doc[sec] = {**doc.get(sec, {}), **vals}
-    # the drive's own current limit (0x3001:02) at the service's clamp for the exercise: the
-    # drive's quick stop and fault reaction then stay inside the same envelope
+    # a profile without a drive current limit (0x3001:02): the service's clamp for the exercise,
+    # so that the drive's quick stop and fault reaction stay inside the same envelope
     doc["drive"].setdefault("max_current_a", round(current_clamp_a(doc), 3))
     return doc
 
@@ -1105,10 +1316,12 @@ def current_clamp_a(doc: Mapping[str, Any]) -> float:
     return Supervisor(cfg.safety, k_t_nm_per_a=cfg.robot.k_t_nm_per_a, dt_s=0.001).set_current_envelope(need)
 
 
-def _sim_config(lockstep: bool, node_id: int = 1, row: Row | None = None) -> Any:
+def _sim_config(
+    lockstep: bool, node_id: int = 1, row: Row | None = None, scenario: Scenario = DEFAULT_SCENARIO
+) -> Any:
     from drivers.sim.config import SimDriveConfig
 
-    data = {**SIM_SECTION, **(row.sim if row is not None else {})}
+    data = sim_section(scenario, row)
     data["lockstep"] = lockstep
     data["node_id"] = node_id
     return SimDriveConfig.from_mapping(data)
@@ -1120,7 +1333,14 @@ def _sim_config(lockstep: bool, node_id: int = 1, row: Row | None = None) -> Any
 class _InProcess:
     """The service and the simulated drive in this process, on a virtual bus."""
 
-    def __init__(self, row: Row | None, mode: str, tmp: Path, when: Injection | None = None) -> None:
+    def __init__(
+        self,
+        row: Row | None,
+        mode: str,
+        tmp: Path,
+        when: Injection | None = None,
+        scenario: Scenario = DEFAULT_SCENARIO,
+    ) -> None:
         from drivers.base import BusConfig
         from drivers.sim.drive import SimDrive
         from hil.config.loader import compose_service_config
@@ -1128,9 +1348,13 @@ class _InProcess:
 
         self.row = row
         self.when = when
+        self.scenario = scenario
+        self.widened: dict[str, str] = {}
         self.lockstep = mode == "lockstep"
         channel = f"faultmatrix-{os.getpid()}-{random.getrandbits(40):010x}"
-        self.sim = SimDrive(BusConfig("virtual", channel), _sim_config(self.lockstep, row=row))
+        self.sim = SimDrive(
+            BusConfig("virtual", channel), _sim_config(self.lockstep, row=row, scenario=scenario)
+        )
         sock = (
             str(tmp / "ctl.sock") if row is not None and row.inject == ("kill_control_server", None) else None
         )
@@ -1140,6 +1364,8 @@ class _InProcess:
             row,
             lockstep=self.lockstep,
             control_socket=sock,
+            scenario=scenario,
+            widened=self.widened,
         )
         self.cfg = compose_service_config(doc, source="faultmatrix")
         self.svc = HilService(self.cfg, install_signal_handlers=False)
@@ -1230,7 +1456,7 @@ class _InProcess:
         svc, sim, row = self.svc, self.sim, self.row
         sim.start()
         self.rec = rec = TruthRecorder(sim)
-        tr = Trace(rec)
+        tr = Trace(rec, a_plan_rad_s2=self.scenario.peak_acceleration_rad_s2)
         running = (S.EXERCISING,)
         try:
             try:
@@ -1349,14 +1575,13 @@ class _InProcess:
         ):
             return False
         th, v = self.rec.theta[-1], self.rec.dtheta[-1]
-        hi = EXERCISE["centre_rad"] + EXERCISE["amplitude_rad"]
-        lo = EXERCISE["centre_rad"] - EXERCISE["amplitude_rad"]
+        lo, hi = self.scenario.range_rad
         if row.trigger == "mid_swing" and self.when is not None and self.when.kind != "row":
             return self.when.ready(t, self.rec)
         if row.trigger == "mid_swing":
-            return v > 0.9 * EXERCISE["amplitude_rad"] * 2 * math.pi / EXERCISE["period_s"]
+            return v > 0.9 * self.scenario.peak_speed_rad_s
         if row.trigger == "mid_descent":  # the way down, where gravity does not help the stop
-            return v < -0.9 * EXERCISE["amplitude_rad"] * 2 * math.pi / EXERCISE["period_s"]
+            return v < -0.9 * self.scenario.peak_speed_rad_s
         if row.trigger == "top":
             return th > hi - 0.02
         if row.trigger == "bottom":
@@ -1397,19 +1622,20 @@ def _poison(est: Any) -> None:
 # ==============================================================================================
 # running rows
 # ==============================================================================================
-_REFERENCES: dict[str, Reference] = {}
+_REFERENCES: dict[tuple[str, Scenario], Reference] = {}
 
 
-def reference(mode: str, tmp: Path | None = None) -> Reference:
-    """The fault-free run of ``mode`` (cached per process): the exercise's own peak |velocity|
-    and peak |true current|, from the moment it is on its trajectory (the blend from rest is the
-    ``exercise_start`` row's) to the end of the orderly stop."""
+def reference(mode: str, tmp: Path | None = None, scenario: Scenario = DEFAULT_SCENARIO) -> Reference:
+    """The fault-free run of ``mode`` in ``scenario`` (cached per process): the exercise's own peak
+    |velocity| and peak |true current|, from the moment it is on its trajectory (the blend from
+    rest is the ``exercise_start`` row's) to the end of the orderly stop; and the exercise's own
+    (its trajectory before the stop): the worst ticks of :class:`Injection` are found on them."""
     key = "lockstep"  # the exercise's own peaks are the plant's, not the clock's: measured deterministically
-    if key in _REFERENCES:
-        return _REFERENCES[key]
+    if (key, scenario) in _REFERENCES:
+        return _REFERENCES[(key, scenario)]
     for attempt in (1, 2):
         with tempfile.TemporaryDirectory(prefix="faultmatrix-ref-") as d:
-            run = _InProcess(None, key, Path(tmp or d))
+            run = _InProcess(None, key, Path(tmp or d), scenario=scenario)
             tr, final = run.run()
         rec = tr.rec
         n = min(tr.end_i or len(rec), len(rec.enabled))
@@ -1422,62 +1648,141 @@ def reference(mode: str, tmp: Path | None = None) -> Reference:
         if attempt == 2:
             raise RuntimeError(why)
         log.warning("%s; running it again", why)
+    s1 = max(i0 + 1, min(tr.stop_i or n, n))  # the swing alone: the stop's lowering is not the exercise's
     ref = Reference(
         key,
         max(abs(x) for x in rec.dtheta[i0:n]),
         max(abs(x) for x in rec.current[i0:n]),
         max(abs(x) for x in rec.dtheta[:n]),
         max(abs(x) for x in rec.current[:n]),
+        max(abs(x) for x in rec.current[i0:s1]),
+        max(-x for x in rec.dtheta[i0:s1]),
+        min(rec.theta[i0:s1]),
+        max(rec.theta[i0:s1]),
     )
-    _REFERENCES[key] = ref
+    _REFERENCES[(key, scenario)] = ref
     return ref
+
+
+WORST_TICK: dict[str, str] = {
+    # the service is blind (no sample, or late ones) and its detection waits for a timeout or a
+    # streak: the arm coasts meanwhile; the most to stop is at the peak speed, descending
+    "tpdo_drop_all": "speed",
+    "tpdo_drop_half": "speed",
+    "tpdo_latency_20ms": "speed",
+    "drive_silent": "speed",
+    # the drive hears no command and keeps the last one until its heartbeat reaction: the largest
+    # command (nearest its clamp) is the largest torque applied unsupervised
+    "rpdo_drop": "command",
+    "rpdo_drop_half": "command",
+    # the power stage goes off (a drive fault, a dead controller): the arm's weight, largest at
+    # the horizontal, is what the brake (or nothing) must catch, descending at once
+    "encoder_fault": "gravity",
+    "overcurrent": "gravity",
+    "drive_killed": "gravity",
+}
+"""Per mid-swing row, what its worst tick is (:class:`Injection` ``worst``); a row not listed is
+injected where the command is at its largest (``command``). Why per kind: :data:`WORST_TICK_WHY`."""
+WORST_TICK_WHY: dict[str, str] = {
+    "command": "the true current at >= 97 % of the exercise's peak: the command nearest its clamp, "
+    "the largest torque a lost or stale command leaves applied",
+    "speed": "descending at >= 97 % of the exercise's peak downward speed: the most motion to "
+    "stop while the service waits for a timeout, with gravity adding to it",
+    "gravity": "descending within 10 mrad of the exercise's angle nearest the horizontal: the "
+    "largest gravity torque when the power goes off",
+}
+WORST_TICK_FRACTION = 0.97
+"""The worst tick: at or beyond this fraction of the exercise's own peak (current, speed)."""
+WORST_TICK_ANGLE_RAD = 0.01
+"""The worst tick of ``gravity``: within this of the angle of the largest gravity torque."""
+
+
+def worst_tick_kind(row: Row) -> str:
+    """What the worst tick of ``row`` is (:data:`WORST_TICK`, else ``command``)."""
+    return WORST_TICK.get(row.key, "command")
 
 
 class Injection:
     """When a mid-swing row injects (``--runs``): ``row`` (its own trigger: moving up at 90 % of
-    the exercise's peak speed), ``worst`` (the tick where the true current, so the command, is at
-    its largest of the exercise: 97 % of the fault-free run's peak, the command nearest its
-    clamp), or ``random`` (a uniformly random moment of one exercise period after ``after_s``)."""
+    the exercise's peak speed), ``worst`` (the row's worst tick, :data:`WORST_TICK`: the command
+    nearest its clamp, the peak downward speed, or the largest gravity torque, each found on the
+    fault-free run's own peaks), or ``random`` (a uniformly random moment of one exercise period
+    after ``after_s``, seeded)."""
 
-    def __init__(self, kind: str, row: Row, ref: Reference, seed: int | None = None) -> None:
+    def __init__(
+        self,
+        kind: str,
+        row: Row,
+        ref: Reference,
+        seed: int | None = None,
+        scenario: Scenario = DEFAULT_SCENARIO,
+    ) -> None:
         if kind not in ("row", "worst", "random"):
             raise ValueError(f"unknown injection {kind!r}")
         self.kind = kind
-        self.threshold_a = 0.97 * ref.peak_current_a
-        self.delay_s = random.Random(seed).uniform(0.0, float(EXERCISE["period_s"]))
+        self.tick = worst_tick_kind(row) if kind == "worst" else kind
+        peak_i = ref.swing_peak_current_a if math.isfinite(ref.swing_peak_current_a) else ref.peak_current_a
+        self.threshold_a = WORST_TICK_FRACTION * peak_i
+        down = (
+            ref.swing_peak_down_speed_rad_s
+            if math.isfinite(ref.swing_peak_down_speed_rad_s)
+            else ref.peak_velocity_rad_s
+        )
+        self.threshold_down_rad_s = WORST_TICK_FRACTION * down
+        lo, hi = scenario.range_rad
+        if math.isfinite(ref.swing_theta_min_rad):
+            lo, hi = ref.swing_theta_min_rad, ref.swing_theta_max_rad
+        self.gravity_angle_rad = min(max(0.0, lo), hi)  # cos theta is largest nearest 0
+        self.delay_s = random.Random(seed).uniform(0.0, float(EXERCISES[scenario.exercise]["period_s"]))
         self.t0_s = row.after_s + self.delay_s
 
     def ready(self, t_s: float, rec: Any) -> bool:
         """Inject now (``t_s``: service time in-process, or None with the wall-clock delay spent)."""
         if self.kind == "worst":
+            if self.tick == "speed":
+                return bool(rec.dtheta) and -rec.dtheta[-1] >= self.threshold_down_rad_s
+            if self.tick == "gravity":
+                return (
+                    bool(rec.theta)
+                    and rec.dtheta[-1] <= 0.0
+                    and abs(rec.theta[-1] - self.gravity_angle_rad) <= WORST_TICK_ANGLE_RAD
+                )
             return bool(rec.current) and abs(rec.current[-1]) >= self.threshold_a
         return t_s >= self.t0_s
 
 
 def run_row(
-    row: Row | str, tmp: Path | None = None, *, injection: str = "row", seed: int | None = None
+    row: Row | str,
+    tmp: Path | None = None,
+    *,
+    injection: str = "row",
+    seed: int | None = None,
+    scenario: Scenario = DEFAULT_SCENARIO,
 ) -> RowResult:
-    """Run one row (its fault-free reference first, once per process) and judge it.
+    """Run one row (its fault-free reference first, once per process and scenario) and judge it.
 
     ``injection`` (mid-swing rows only, see :class:`Injection`): ``row``, ``worst`` or ``random``
-    (with ``seed``)."""
+    (with ``seed``). ``scenario``: the profile, patient and exercise (:class:`Scenario`)."""
     if isinstance(row, str):
         row = ROW_BY_KEY[row]
-    ref = reference(row.mode, tmp).for_row(row)
-    when = Injection(injection if row.trigger == "mid_swing" else "row", row, reference(row.mode, tmp), seed)
+    full_ref = reference(row.mode, tmp, scenario)
+    ref = full_ref.for_row(row)
+    when = Injection(injection if row.trigger == "mid_swing" else "row", row, full_ref, seed, scenario)
     t0 = time.monotonic()
+    widened: dict[str, str] = {}
     with tempfile.TemporaryDirectory(prefix=f"faultmatrix-{row.key}-") as d:
         work = Path(tmp or d)
         if row.mode == "lockstep":
             for attempt in range(1, REALTIME_ATTEMPTS + 1):
                 try:
-                    run = _InProcess(row, row.mode, work, when)
+                    run = _InProcess(row, row.mode, work, when, scenario)
                     tr, final = run.run()
                     break
                 except NoExercise as err:
                     if attempt == REALTIME_ATTEMPTS:
                         raise
                     log.warning("%s: %s; running it again", row.key, err)
+            widened = run.widened
             tr.onset_i = hazard_onset_i(row, tr, run.cfg.safety)
             res = measure(row, ref, tr, 0.001)
             res = judge_reference(row, tr, res, run.cfg.safety)
@@ -1487,7 +1792,7 @@ def run_row(
             earlier: list[str] = []
             for attempt in range(1, REALTIME_ATTEMPTS + 1):
                 try:
-                    res, final = _run_multiprocess(row, ref, work / f"try{attempt}", when)
+                    res, final = _run_multiprocess(row, ref, work / f"try{attempt}", when, scenario, widened)
                     break
                 except NoExercise as err:
                     if attempt == REALTIME_ATTEMPTS:
@@ -1500,8 +1805,18 @@ def run_row(
             raise ValueError(f"unknown mode {row.mode!r}")
     res.final_state = final
     res.wall_s = time.monotonic() - t0
-    res.injection = when.kind
+    res.injection = when.kind if when.kind != "worst" else f"worst:{when.tick}"
+    res.scenario = scenario.key
+    res.widened = widened
     return res
+
+
+def injection_plan(row: Row, runs: int) -> list[str]:
+    """The injections of ``runs`` runs of ``row``: a mid-swing row alternates its worst tick and
+    a random one, the worst first (so N >= 2 has both); any other row its own trigger."""
+    if row.trigger != "mid_swing":
+        return ["row"] * runs
+    return ["worst" if k % 2 == 0 else "random" for k in range(runs)]
 
 
 def run_statistics(
@@ -1510,38 +1825,51 @@ def run_statistics(
     *,
     seed: int = 1,
     progress: Callable[[str], None] | None = None,
+    scenarios: Sequence[Scenario] = (DEFAULT_SCENARIO,),
 ) -> list[dict[str, Any]]:
-    """Run each row ``runs`` times and reduce to its worst case per criterion, with the margin.
+    """Run each row ``runs`` times in each scenario and reduce to its worst case per criterion,
+    with the margin (one entry per row and scenario).
 
-    A mid-swing row's first run injects at the worst tick (:class:`Injection` ``worst``), the
-    others at random moments (seeds ``seed + k``); rows with another trigger (the start, either
-    end of the range) use theirs each time. A run that did not run counts as failed.
+    A mid-swing row alternates its worst tick (:class:`Injection` ``worst``, first) and random
+    moments (seeds ``seed + k``, :func:`injection_plan`); rows with another trigger (the start,
+    either end of the range) use theirs each time. A run that did not run counts as failed.
     """
     wanted = list(keys) if keys is not None else [r.key for r in ROWS]
     unknown = [k for k in wanted if k not in ROW_BY_KEY]
     if unknown or runs < 1:
         raise ValueError(f"unknown row(s) {unknown}" if unknown else "runs must be >= 1")
     out: list[dict[str, Any]] = []
-    for r in ROWS:
-        if r.key not in wanted:
-            continue
-        results: list[RowResult] = []
-        errors: list[str] = []
-        for k in range(runs):
-            kind = ("worst" if k == 0 else "random") if r.trigger == "mid_swing" else "row"
-            try:
-                res = run_row(r, injection=kind, seed=seed + k)
-            except Exception as err:  # one run's failure to run is that run's result
-                log.exception("row %s run %d did not run", r.key, k + 1)
-                errors.append(f"run {k + 1}: {type(err).__name__}: {err}")
+    for scn in scenarios:
+        for r in ROWS:
+            if r.key not in wanted:
                 continue
-            results.append(res)
-            if progress:
-                progress(
-                    f"{r.key} run {k + 1}/{runs} ({kind}): {'PASS' if res.passed else 'FAIL'}"
-                    + ("" if res.passed else ": " + "; ".join(res.failures))
-                )
-        out.append(statistics_of(r, results, runs, errors))
+            results: list[RowResult] = []
+            errors: list[str] = []
+            t0 = time.monotonic()
+            for k, kind in enumerate(injection_plan(r, runs)):
+                try:
+                    res = run_row(r, injection=kind, seed=seed + k, scenario=scn)
+                except Exception as err:  # one run's failure to run is that run's result
+                    log.exception("row %s run %d did not run", r.key, k + 1)
+                    errors.append(f"run {k + 1}: {type(err).__name__}: {err}")
+                    continue
+                results.append(res)
+                if progress:
+                    progress(
+                        f"{scn.key} {r.key} run {k + 1}/{runs} ({res.injection}): "
+                        f"{'PASS' if res.passed else 'FAIL'} in {res.wall_s:.1f} s"
+                        + ("" if res.passed else ": " + "; ".join(res.failures))
+                    )
+            st = statistics_of(r, results, runs, errors)
+            st.update(
+                profile=scn.profile,
+                patient=scn.patient,
+                exercise=scn.exercise,
+                wall_s=round(time.monotonic() - t0, 1),
+                worst_tick=worst_tick_kind(r) if r.trigger == "mid_swing" else r.trigger,
+                widened=results[0].widened if results else {},
+            )
+            out.append(st)
     return out
 
 
@@ -1591,10 +1919,24 @@ def statistics_of(
                 "detection_s": r.detection_s,
                 "safe_s": r.safe_s,
                 "margins": {k: round(v, 4) for k, v in r.margins.items()},
+                "injected_at": {k: round(v, 4) for k, v in r.injected_at.items()},
             }
             for r in results
         ],
+        "margin_by_injection": margin_by_injection(results),
     }
+
+
+def margin_by_injection(results: Sequence[RowResult]) -> dict[str, dict[str, float]]:
+    """Per criterion, the smallest margin among the runs of each injection (``worst:<kind>``,
+    ``random``, ``row``): whether the worst tick is the worst is an outcome to check, not assumed."""
+    out: dict[str, dict[str, float]] = {}
+    for res in results:
+        for name, m in res.margins.items():
+            if math.isfinite(m):
+                d = out.setdefault(name, {})
+                d[res.injection] = round(min(m, d.get(res.injection, math.inf)), 4)
+    return out
 
 
 def markdown_statistics(stats: Sequence[Mapping[str, Any]]) -> str:
@@ -1628,7 +1970,10 @@ def markdown_statistics(stats: Sequence[Mapping[str, Any]]) -> str:
 
 
 def run_matrix(
-    keys: Iterable[str] | None = None, *, progress: Callable[[str], None] | None = None
+    keys: Iterable[str] | None = None,
+    *,
+    progress: Callable[[str], None] | None = None,
+    scenario: Scenario = DEFAULT_SCENARIO,
 ) -> list[RowResult]:
     """Run the rows named in ``keys`` (all when None), in the matrix's order."""
     wanted = list(keys) if keys is not None else [r.key for r in ROWS]
@@ -1642,10 +1987,10 @@ def run_matrix(
         if progress:
             progress(f"{r.key} ({r.mode}): {r.fault}")
         try:
-            res = run_row(r)
+            res = run_row(r, scenario=scenario)
         except Exception as err:  # one row's failure to run is that row's result
             log.exception("row %s did not run", r.key)
-            ref = reference(r.mode).for_row(r)
+            ref = reference(r.mode, scenario=scenario).for_row(r)
             res = judge(
                 RowResult(
                     r.key,
@@ -1809,7 +2154,12 @@ def _write_yaml(path: Path, doc: Mapping[str, Any]) -> Path:
 
 
 def _run_multiprocess(
-    row: Row, ref: Reference, work: Path, when: Injection | None = None
+    row: Row,
+    ref: Reference,
+    work: Path,
+    when: Injection | None = None,
+    scenario: Scenario = DEFAULT_SCENARIO,
+    widened: dict[str, str] | None = None,
 ) -> tuple[RowResult, str]:
     from drivers.base import BusConfig
     from drivers.sim.drive import SimDrive
@@ -1819,8 +2169,8 @@ def _run_multiprocess(
     port = rnd.randrange(20000, 60000)
     bus = {"interface": "udp_multicast", "channel": group, "port": port}
     sock = str(work / "ctl.sock")
-    doc = service_doc(bus, work, row, lockstep=False, control_socket=sock)
-    doc["sim"] = {**SIM_SECTION, **row.sim}
+    doc = service_doc(bus, work, row, lockstep=False, control_socket=sock, scenario=scenario, widened=widened)
+    doc["sim"] = sim_section(scenario, row)
     work.mkdir(parents=True, exist_ok=True)
     sock = str(work / "ctl.sock")
     doc["control"]["socket_path"] = sock
@@ -1828,16 +2178,18 @@ def _run_multiprocess(
     cfg_path = _write_yaml(work / "service.yaml", doc)
     env = dict(os.environ)  # spawn puts this tree first on PYTHONPATH
     env.pop("CAN_CONFIG", None)  # bus.port decides
-    sim = SimDrive(BusConfig("udp_multicast", group, port=port), _sim_config(False, row=row))
+    sim = SimDrive(
+        BusConfig("udp_multicast", group, port=port), _sim_config(False, row=row, scenario=scenario)
+    )
     sim.start()
     rec = TruthRecorder(sim)
-    tr = Trace(rec)
+    tr = Trace(rec, a_plan_rad_s2=scenario.peak_acceleration_rad_s2)
     notes: list[str] = ["service in its own process; the drive and the truth in the harness's"]
     svc = _ServiceProcess(cfg_path, work, env)
     final = ""
     try:
         svc.connect(sock)
-        hi_v = 0.9 * EXERCISE["amplitude_rad"] * 2 * math.pi / EXERCISE["period_s"]
+        hi_v = 0.9 * scenario.peak_speed_rad_s
         deadline = time.monotonic() + 60.0
         while True:  # the trigger, on the truth
             st = svc.status()
