@@ -32,9 +32,12 @@ drive:
   abort_connection_option: 3     # 0x6007 on heartbeat loss: 3 = quick stop (1 fault, 2 disable voltage drop the arm)
   quick_stop_option: 6           # 0x605A: ramp down on 0x6085, then STAY in QUICK STOP ACTIVE holding the arm
   allow_coasting_quick_stop: false   # must be true to allow quick_stop_option 0 (coast: the arm falls)
-  quick_stop_deceleration: 2000  # 0x6085 in rpm/s (motor): 8.1 rad/s^2 at the joint (x 2 pi / 60 / 26), 1.1 Nm
-                                 # of inertia torque on top of gravity; the EPOS4 default 10000 (40 rad/s^2,
-                                 # 5.4 Nm) needs more current than any exercise (docs/hazards.md, H4)
+  quick_stop_deceleration: 4000  # 0x6085 in rpm/s (motor): 16.1 rad/s^2 at the joint (x 2 pi / 60 / 26), 2.1 Nm
+                                 # (0.77 A) of inertia torque on top of gravity; the demo's 16 rad/s^2 at gear 26.
+                                 # 2000 (8.1 rad/s^2) let a quick stop from the peak descending speed run
+                                 # 0.15 rad, over the fault matrix's 0.1 rad (docs/safety-evidence.md); the EPOS4
+                                 # default 10000 (40 rad/s^2, 5.4 Nm) needs more current than any exercise
+                                 # (docs/hazards.md, H4)
   max_current_a: 4.0             # written to 0x3001:02 (A, motor; generic: 0x6073); the drive's own hard limit:
                                  # it also bounds the drive's quick stop and fault reaction. Set it near the
                                  # service's clamp for the exercises in use (the fault matrix sets it to that)
