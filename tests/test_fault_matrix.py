@@ -318,6 +318,7 @@ def test_statistics_keep_each_criterion_s_worst_run_and_its_margin() -> None:
 
 def test_the_worst_tick_is_the_largest_current_and_a_random_one_is_seeded() -> None:
     row = fm.ROW_BY_KEY["fault_ack"]
+    assert fm.worst_tick_kind(row) == "command"
     ref = fm.Reference("lockstep", 1.26, 3.0)
     worst = fm.Injection("worst", row, ref)
 
@@ -330,12 +331,52 @@ def test_the_worst_tick_is_the_largest_current_and_a_random_one_is_seeded() -> N
     assert a.t0_s == b.t0_s and row.after_s <= a.t0_s <= row.after_s + fm.EXERCISE["period_s"]
     assert fm.Injection("random", row, ref, seed=4).t0_s != a.t0_s
     assert not a.ready(a.t0_s - 0.001, Rec()) and a.ready(a.t0_s, Rec())
+    # a random moment spans the scenario's own period
+    slow = fm.Scenario(exercise="wide_slow")
+    delays = [fm.Injection("random", row, ref, seed=k, scenario=slow).delay_s for k in range(40)]
+    assert max(delays) > fm.EXERCISE["period_s"] and max(delays) <= fm.EXERCISES["wide_slow"]["period_s"]
+
+
+def _rec(theta: float, dtheta: float, current: float) -> object:
+    return type("R", (), {"theta": [theta], "dtheta": [dtheta], "current": [current]})()
+
+
+def test_each_real_time_row_has_a_worst_tick_and_each_kind_its_reason() -> None:
+    realtime = [r.key for r in fm.ROWS if r.mode == "realtime"]
+    assert realtime and all(k in fm.WORST_TICK for k in realtime), set(realtime) - set(fm.WORST_TICK)
+    assert all(k in fm.ROW_BY_KEY and fm.ROW_BY_KEY[k].trigger == "mid_swing" for k in fm.WORST_TICK)
+    assert set(fm.WORST_TICK.values()) <= set(fm.WORST_TICK_WHY)
+
+
+def test_the_worst_tick_of_a_blind_service_is_the_peak_descending_speed() -> None:
+    row = fm.ROW_BY_KEY["tpdo_drop_all"]
+    ref = fm.Reference("lockstep", 1.26, 3.0, swing_peak_current_a=3.0, swing_peak_down_speed_rad_s=1.25)
+    w = fm.Injection("worst", row, ref)
+    assert w.tick == "speed"
+    assert w.ready(0.0, _rec(0.3, -1.22, 0.5))  # descending at 98 % of the peak
+    assert not w.ready(0.0, _rec(0.3, 1.25, 3.0))  # rising at the peak, the command at its clamp
+    assert not w.ready(0.0, _rec(0.3, -1.0, 3.0))
+    # the row's own trigger (rising mid-swing) is not it
+    assert fm.Injection("row", row, ref).tick == "row"
+
+
+def test_the_worst_tick_of_a_power_loss_is_the_largest_gravity_torque() -> None:
+    row = fm.ROW_BY_KEY["encoder_fault"]
+    ref = fm.Reference(
+        "lockstep", 1.26, 3.0, swing_peak_current_a=3.0, swing_theta_min_rad=-0.1, swing_theta_max_rad=0.7
+    )
+    w = fm.Injection("worst", row, ref)
+    assert w.tick == "gravity" and w.gravity_angle_rad == 0.0  # the horizontal is in the range
+    assert w.ready(0.0, _rec(0.005, -1.0, 1.0)) and not w.ready(0.0, _rec(0.005, 1.0, 3.0))
+    assert not w.ready(0.0, _rec(0.3, -1.25, 3.0))
+    high = fm.Reference("lockstep", 1.5, 3.0, swing_theta_min_rad=0.4, swing_theta_max_rad=1.0)
+    assert fm.Injection("worst", row, high).gravity_angle_rad == 0.4  # its lowest angle
 
 
 def test_run_statistics_injects_at_the_worst_tick_then_at_random_ones() -> None:
     """``tools/fault_matrix.py --runs N`` on one lockstep row, N = 2 (about 20 s)."""
     (st,) = fm.run_statistics(["fault_ack"], 2, seed=5)
-    assert [r["injection"] for r in st["per_run"]] == ["worst", "random"]
+    assert [r["injection"] for r in st["per_run"]] == ["worst:command", "random"]
     assert st["ran"] == 2 and st["passed"] == 2, st["failures"]
     assert set(st["criteria"]) == {"velocity", "displacement", "descent", "torque", "safe_time"}
     for c in st["criteria"].values():
@@ -343,3 +384,55 @@ def test_run_statistics_injects_at_the_worst_tick_then_at_random_ones() -> None:
     # the two runs injected at different moments: they measured different arms
     a, b = (r["margins"] for r in st["per_run"])
     assert a != b
+    # the worst run injected where the true current was within 3 % of the exercise's own peak
+    # (the row's own trigger, rising mid-swing, has the command well below it)
+    ref = fm.reference("lockstep")
+    at = st["per_run"][0]["injected_at"]
+    assert abs(at["current_a"]) >= fm.WORST_TICK_FRACTION * ref.swing_peak_current_a - 1e-3, (at, ref)
+    assert set(st["margin_by_injection"]["displacement"]) == {"worst:command", "random"}
+    assert st["profile"] == fm.DEFAULT_PROFILE and st["patient"] == fm.DEFAULT_PATIENT
+
+
+def test_the_matrix_runs_with_the_shipped_profiles_values(tmp_path: Path) -> None:
+    """Each profile's safety, robot and drive timing reach the service; the only departures are
+    SIMULATOR_WIDENINGS, each in docs/hazards.md; the brake is the profile's."""
+    from hil.config.loader import read_yaml
+
+    root = Path(__file__).resolve().parent.parent
+    text = (root / "docs" / "hazards.md").read_text(encoding="utf-8")
+    hazards = text.split("## The shipped configs in the matrix", 1)[1].split("\n## ", 1)[0]
+    for name, rel in fm.PROFILES.items():
+        shipped = read_yaml(root / rel)
+        scn = fm.Scenario(profile=name)
+        for lockstep in (True, False):
+            wide: dict[str, str] = {}
+            doc = fm.service_doc(
+                {"interface": "virtual"}, tmp_path, None, lockstep=lockstep, scenario=scn, widened=wide
+            )
+            for sec in ("safety", "drive"):
+                for key, value in shipped[sec].items():
+                    if (
+                        sec == "drive" and key not in fm.PROFILE_DRIVE_KEYS
+                    ) or key in fm.SCENARIO_SAFETY_KEYS:
+                        continue
+                    if f"{sec}.{key}" in wide:
+                        assert doc[sec][key] > value, (name, key)  # a widening only widens
+                    else:
+                        assert doc[sec][key] == value, (name, sec, key, doc[sec][key], value)
+            for where, why in wide.items():
+                value = why.split(" -> ")[1].split(":")[0]
+                assert f"| `{where}` | {value}" in hazards, (
+                    f"the widening {where} = {value} is not in docs/hazards.md"
+                )
+        sim = fm.sim_section(scn)
+        brake = shipped["safety"].get("holding_brake", False)
+        assert (sim["holding_brake_torque_nm"] is not None) == brake, name
+        assert sim["gear_ratio"] == shipped["drive"]["gear_ratio"]
+        assert sim["robot"]["k_t_nm_per_a"] == shipped["robot"]["k_t_nm_per_a"]
+    lab = fm.Scenario(profile="lab")
+    rt = fm.service_doc({"interface": "virtual"}, tmp_path, None, lockstep=False, scenario=lab)
+    assert rt["drive"]["drive_heartbeat_timeout_s"] == 0.05  # the lab's, in real time
+    assert rt["safety"]["stop_speed_rad_s"] == 0.5 and rt["safety"]["holding_brake"] is False
+    assert fm.sim_section(fm.Scenario(patient="winter-90"))["patient"]["g_h_nm"] == pytest.approx(3.578)
+    with pytest.raises(ValueError, match="unknown exercise"):
+        fm.Scenario(exercise="nope")

@@ -855,6 +855,7 @@ class RowResult:
     injected_at: dict[str, float] = field(default_factory=dict)  # the truth at the injection
     scenario: str = DEFAULT_SCENARIO.key
     widened: dict[str, str] = field(default_factory=dict)  # SIMULATOR_WIDENINGS applied
+    attempts: int = 1  # runs started until one reached its injection (the others: host stalls)
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
@@ -1799,6 +1800,7 @@ def run_row(
                         raise NoExercise(f"{err} (earlier attempts: {'; '.join(earlier) or '-'})") from None
                     earlier.append(str(err))
                     log.warning("%s: %s; running it again", row.key, err)
+            res.attempts = attempt
             if attempt > 1:
                 res.notes += f"; attempt {attempt} (the earlier ones faulted before the injection: {'; '.join(earlier)})"
         else:
@@ -1817,6 +1819,26 @@ def injection_plan(row: Row, runs: int) -> list[str]:
     if row.trigger != "mid_swing":
         return ["row"] * runs
     return ["worst" if k % 2 == 0 else "random" for k in range(runs)]
+
+
+STATISTICS_RETRIES = 3
+"""With ``--runs``: a run whose every attempt (:data:`REALTIME_ATTEMPTS`) faulted before its
+injection (the host's stall, not the row) is run again up to this many times, so that N runs
+measure the row; the attempts lost are counted (``host_faults_before_injection``)."""
+
+
+def _run_reaching_injection(row: Row, kind: str, seed: int, scenario: Scenario) -> RowResult:
+    for retry in range(STATISTICS_RETRIES):
+        try:
+            res = run_row(row, injection=kind, seed=seed, scenario=scenario)
+        except NoExercise as err:
+            if retry == STATISTICS_RETRIES - 1:
+                raise
+            log.warning("%s: %s; run again", row.key, err)
+            continue
+        res.attempts += retry * REALTIME_ATTEMPTS
+        return res
+    raise AssertionError("unreachable")
 
 
 def run_statistics(
@@ -1846,13 +1868,19 @@ def run_statistics(
             results: list[RowResult] = []
             errors: list[str] = []
             t0 = time.monotonic()
+            host_faults = 0
             for k, kind in enumerate(injection_plan(r, runs)):
                 try:
-                    res = run_row(r, injection=kind, seed=seed + k, scenario=scn)
+                    res = _run_reaching_injection(r, kind, seed + k, scn)
+                except NoExercise as err:  # the host's, every attempt: no run of the row
+                    host_faults += REALTIME_ATTEMPTS * STATISTICS_RETRIES
+                    errors.append(f"run {k + 1}: never reached its injection: {err}")
+                    continue
                 except Exception as err:  # one run's failure to run is that run's result
                     log.exception("row %s run %d did not run", r.key, k + 1)
                     errors.append(f"run {k + 1}: {type(err).__name__}: {err}")
                     continue
+                host_faults += res.attempts - 1
                 results.append(res)
                 if progress:
                     progress(
@@ -1866,6 +1894,7 @@ def run_statistics(
                 patient=scn.patient,
                 exercise=scn.exercise,
                 wall_s=round(time.monotonic() - t0, 1),
+                host_faults_before_injection=host_faults,
                 worst_tick=worst_tick_kind(r) if r.trigger == "mid_swing" else r.trigger,
                 widened=results[0].widened if results else {},
             )
