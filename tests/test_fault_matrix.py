@@ -309,7 +309,9 @@ def test_statistics_keep_each_criterion_s_worst_run_and_its_margin() -> None:
     assert d["worst"] == pytest.approx(0.025, abs=1e-3) and d["injection"] == "random"
     assert d["margin"] == pytest.approx(fm.MAX_UNCOMMANDED_DESCENT_RAD - d["worst"])
     table = fm.markdown_statistics([st])
-    assert "| estop_ack_top | lockstep | 2/2 |" in table and f"({d['margin']:+.3f})" in table
+    assert (
+        "| estop_ack_top | demo | paper | standard | – | 2/2 |" in table and f"({d['margin']:+.3f})" in table
+    )
     # a run without a safe state is the worst case of that criterion
     none = _judge([0.5] * 2000, detect_i=None)
     st = fm.statistics_of(fm.ROW_BY_KEY["estop_ack_top"], [good, none], 2)

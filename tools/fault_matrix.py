@@ -102,19 +102,25 @@ def main(argv: list[str] | None = None) -> int:
     keys = [k.strip() for k in args.only.split(",") if k.strip()] if args.only else None
     if args.runs:
         try:
-            stats = fm.run_statistics(
-                keys,
-                args.runs,
-                seed=args.seed,
-                progress=lambda m: print(m, file=sys.stderr, flush=True),
-                scenarios=scenarios,
-            )
+            fm.run_statistics(keys, 1, scenarios=())  # the keys checked before any run
         except ValueError as err:
             print(f"fault_matrix: {err}", file=sys.stderr)
             return 2
+        stats = []
+        for scn in scenarios:  # written after each row: a long run's figures survive its end
+            for row in fm.ROWS:
+                if keys is not None and row.key not in keys:
+                    continue
+                stats += fm.run_statistics(
+                    [row.key],
+                    args.runs,
+                    seed=args.seed,
+                    progress=lambda m: print(m, file=sys.stderr, flush=True),
+                    scenarios=(scn,),
+                )
+                if args.json is not None:
+                    args.json.write_text(json.dumps(stats, indent=1) + "\n", encoding="utf-8")
         text = json.dumps(stats, indent=1)
-        if args.json is not None:
-            args.json.write_text(text + "\n", encoding="utf-8")
         if args.markdown:
             print(fm.markdown_statistics(stats))
         elif args.json is None:

@@ -1968,33 +1968,70 @@ def margin_by_injection(results: Sequence[RowResult]) -> dict[str, dict[str, flo
     return out
 
 
+_STAT_CRITERIA = (
+    ("velocity", 2),
+    ("displacement", 3),
+    ("descent", 3),
+    ("torque", 2),
+    ("safe_time", 3),
+)
+
+
 def markdown_statistics(stats: Sequence[Mapping[str, Any]]) -> str:
-    """The statistics as a Markdown table: per row, each criterion's worst case and its margin."""
+    """The statistics as a Markdown table: per row and scenario, each criterion's worst case and
+    its margin, with the injections (the worst tick's kind) and the runs lost to the host."""
 
     def cell(c: Mapping[str, Any] | None, nd: int = 3) -> str:
         if not c or c.get("worst") is None:
             return "–" if not c else "**none**"
-        return f"{c['worst']:.{nd}f} ({c['margin']:+.{nd}f})"
+        text = f"{c['worst']:.{nd}f} ({c['margin']:+.{nd}f})"
+        return text if c["margin"] >= 0 else f"**{text}**"
 
     lines = [
-        "| row | mode | runs passed | peak v rad/s (margin) | displacement rad | uncommanded descent rad | "
-        "unexplained torque Nm | time to still s |",
-        "|---|---|---|---|---|---|---|---|",
+        "| row | profile | patient | exercise | worst tick | runs passed | peak v rad/s (margin) | "
+        "displacement rad | uncommanded descent rad | unexplained torque Nm | time to still s | "
+        "host faults |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for st in stats:
         c = st["criteria"]
+        cells = " | ".join(cell(c.get(name), nd) for name, nd in _STAT_CRITERIA)
         lines.append(
-            f"| {st['key']} | {st['mode']} | {st['passed']}/{st['runs']} | {cell(c.get('velocity'), 2)} | "
-            f"{cell(c.get('displacement'))} | {cell(c.get('descent'))} | {cell(c.get('torque'), 2)} | "
-            f"{cell(c.get('safe_time'))} |"
+            f"| {st['key']} | {st.get('profile', DEFAULT_PROFILE)} | {st.get('patient', DEFAULT_PATIENT)} | "
+            f"{st.get('exercise', DEFAULT_EXERCISE)} | {st.get('worst_tick', '–')} | "
+            f"{st['passed']}/{st['runs']} | {cells} | {st.get('host_faults_before_injection', '–')} |"
         )
     lines.append("")
     lines.append(
         f"Limits: velocity {VELOCITY_CEILING_RAD_S:g} rad/s, displacement {MAX_UNPLANNED_DISPLACEMENT_RAD:g} rad, "
         f"uncommanded descent {MAX_UNCOMMANDED_DESCENT_RAD:g} rad, unexplained torque "
-        f"{MAX_UNEXPLAINED_TORQUE_NM:g} Nm, time to still per hazard (docs/hazards.md). Each cell: the worst "
-        "case over the runs (its margin to the limit)."
+        f"{MAX_UNEXPLAINED_TORQUE_NM:g} Nm (H14 {TORQUE_LIMIT_NM.get('H14', 0):g} Nm), time to still per hazard "
+        "(docs/hazards.md). Each cell: the worst case over the runs (its margin to the limit; bold: "
+        "over it). Host faults: runs that faulted before their injection on this host's stalls "
+        "(run again; they measure nothing about the row)."
     )
+    return "\n".join(lines)
+
+
+def markdown_margin_by_injection(stats: Sequence[Mapping[str, Any]]) -> str:
+    """Per row and scenario with more than one injection: each criterion's smallest margin at the
+    worst tick and at the random ones (is the worst tick the worst?)."""
+    lines = [
+        "| row | profile | patient | exercise | criterion | margin at the worst tick | margin at random ticks |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for st in stats:
+        by = st.get("margin_by_injection") or {}
+        for name, _ in _STAT_CRITERIA:
+            d = by.get(name) or {}
+            worst = [v for k, v in d.items() if k.startswith("worst")]
+            rnd = d.get("random")
+            if not worst or rnd is None:
+                continue
+            lines.append(
+                f"| {st['key']} | {st.get('profile', DEFAULT_PROFILE)} | {st.get('patient', DEFAULT_PATIENT)} | "
+                f"{st.get('exercise', DEFAULT_EXERCISE)} | {name} | {min(worst):+.3f} | {rnd:+.3f} |"
+            )
     return "\n".join(lines)
 
 
