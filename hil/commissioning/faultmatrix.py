@@ -318,6 +318,17 @@ class Scenario:
     def profile_doc(self) -> dict[str, Any]:
         return _read_config(PROFILES[self.profile])
 
+    def prior(self) -> dict[str, float]:
+        """The estimators' prior: a Winter patient's own anthropometric estimate (what the clinic
+        enters for that patient's weight and height; the simulated forearm is that estimate), the
+        shipped configs' Winter 70 kg for the paper's patient. With the 70 kg prior the 90 kg
+        patient is refused at enable: gravity 1.29 x the expected, over
+        ``safety.plausibility_ratio_max`` 1.25 (H16's check)."""
+        if self.patient == DEFAULT_PATIENT:
+            return {"j_h0_kgm2": 0.065, "g_h0_nm": 2.557}
+        p = self.patient_section()
+        return {"j_h0_kgm2": float(p["j_h_kgm2"]), "g_h0_nm": float(p["g_h_nm"])}
+
     def patient_section(self) -> dict[str, Any]:
         doc = _read_config(PATIENTS[self.patient])
         return dict((doc.get("sim") or {}).get("patient") or {})
@@ -1279,8 +1290,8 @@ def service_doc(
         },
         "exercise": scenario.exercise_section,
         # the feed-forward's estimator only: the others do not act on the arm (and cost time)
-        # the shipped configs' prior (Winter 70 kg forearm + hand): the current envelope rests on it
-        "estimators": {"run": ["kalman_pc"], "j_h0_kgm2": 0.065, "g_h0_nm": 2.557},
+        # the prior: the current envelope and the plausibility check at enable rest on it
+        "estimators": {"run": ["kalman_pc"], **scenario.prior()},
         "feedforward": {"estimator": "kalman_pc"},
         "telemetry": {"data_dir": str(tmp / "data"), "record": False},
         "control": {"enabled": control_socket is not None, "socket_path": control_socket},
@@ -2212,6 +2223,27 @@ class _ServiceProcess:
         return self.proc.returncode
 
 
+DRIVE_THREAD_PRIORITY = 50
+"""SCHED_FIFO priority of the simulated drive's thread in real-time rows, where the host grants
+it: the simulated drive stands for the EPOS4's own processor, which no load of the PC delays; at
+normal priority this shared host's other work made it answer 20-30 ms late before any injection
+(the service runs at SCHED_FIFO 50 too, ``loop.realtime.priority``)."""
+
+
+def _drive_thread_realtime(sim: Any) -> str:
+    """Put the simulated drive's thread at :data:`DRIVE_THREAD_PRIORITY` (SCHED_FIFO); what was
+    granted, in words."""
+    th = getattr(sim, "_thread", None)
+    tid = getattr(th, "native_id", None)
+    if tid is None or not hasattr(os, "sched_setscheduler"):
+        return "drive thread at normal priority (no thread id)"
+    try:
+        os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(DRIVE_THREAD_PRIORITY))
+    except OSError as err:
+        return f"drive thread at normal priority ({err.strerror})"
+    return f"drive thread at SCHED_FIFO {DRIVE_THREAD_PRIORITY}"
+
+
 def _write_yaml(path: Path, doc: Mapping[str, Any]) -> Path:
     import yaml
 
@@ -2248,9 +2280,10 @@ def _run_multiprocess(
         BusConfig("udp_multicast", group, port=port), _sim_config(False, row=row, scenario=scenario)
     )
     sim.start()
+    drive_rt = _drive_thread_realtime(sim)
     rec = TruthRecorder(sim)
     tr = Trace(rec, a_plan_rad_s2=scenario.peak_acceleration_rad_s2)
-    notes: list[str] = ["service in its own process; the drive and the truth in the harness's"]
+    notes: list[str] = [f"service in its own process; the drive and the truth in the harness's ({drive_rt})"]
     svc = _ServiceProcess(cfg_path, work, env)
     final = ""
     try:

@@ -95,6 +95,15 @@ def _as_stats(results: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
     return out
 
 
+def _scenario_label(s: Mapping[str, Any]) -> str:
+    """The row's mode and, for statistics, its profile, patient, exercise and worst tick."""
+    parts = [str(s["mode"])]
+    parts += [str(s[k]) for k in ("profile", "patient", "exercise") if s.get(k)]
+    if s.get("worst_tick"):
+        parts.append(f"worst tick: {s['worst_tick']}")
+    return ", ".join(parts)
+
+
 def report_markdown(results: Sequence[Mapping[str, Any]], hazards_text: str) -> str:
     """The report as Markdown (see the module docstring)."""
     stats = _as_stats(results)
@@ -149,7 +158,7 @@ def report_markdown(results: Sequence[Mapping[str, Any]], hazards_text: str) -> 
                 words, unit = _CRITERIA_WORDS.get(name, (name, ""))
                 worst = "none" if c.get("worst") is None else f"{c['worst']:.3f} {unit}"
                 margin = "–" if c.get("margin") is None else f"{c['margin']:+.3f}"
-                head = f"{s['key']} ({s['mode']})" if first else ""
+                head = f"{s['key']} ({_scenario_label(s)})" if first else ""
                 runs = f"{s['passed']}/{s['runs']}" if first else ""
                 lines.append(f"| {head} | {runs} | {words} | {worst} | {c['limit']:g} {unit} | {margin} |")
                 first = False
@@ -162,7 +171,10 @@ def report_markdown(results: Sequence[Mapping[str, Any]], hazards_text: str) -> 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of the report."""
     parser.add_argument(
-        "results", type=Path, help="fault-matrix JSON (tools/fault_matrix.py, with or without --runs)"
+        "results",
+        type=Path,
+        nargs="+",
+        help="fault-matrix JSON (tools/fault_matrix.py, with or without --runs); several are joined",
     )
     parser.add_argument(
         "--hazards", type=Path, default=HAZARDS_MD, help="the hazard analysis (docs/hazards.md)"
@@ -175,7 +187,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     """Print (or write) the report; 0, or 2 on an unreadable input."""
     try:
-        results = json.loads(args.results.read_text(encoding="utf-8"))
+        results = [r for p in args.results for r in json.loads(p.read_text(encoding="utf-8"))]
         hazards = args.hazards.read_text(encoding="utf-8")
     except (OSError, ValueError) as err:
         print(f"safety-report: {err}", file=sys.stderr)
