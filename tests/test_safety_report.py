@@ -83,3 +83,38 @@ def test_the_report_says_which_criteria_a_hazard_s_reaction_makes_meaningless() 
     assert "**Not judged (its intended reaction).** unplanned displacement: the yield is compliant" in h14
     h9 = text[text.index("## H9 ") :]
     assert "Not judged" not in h9[: h9.index("\n## ", 1)]
+
+
+def test_the_report_names_each_run_s_scenario_and_joins_several_files(tmp_path: Path) -> None:
+    a = _stats()[0]
+    b = {**a, "profile": "lab", "patient": "winter-90", "exercise": "high_fast", "worst_tick": "gravity"}
+    pa, pb = tmp_path / "a.json", tmp_path / "b.json"
+    pa.write_text(json.dumps([a]), encoding="utf-8")
+    pb.write_text(json.dumps([b]), encoding="utf-8")
+    out = tmp_path / "r.md"
+    parser = __import__("argparse").ArgumentParser()
+    sr.add_arguments(parser)
+    assert sr.run(parser.parse_args([str(pa), str(pb), "-o", str(out)])) == 0
+    text = out.read_text(encoding="utf-8")
+    assert "Rows: 2; runs: 6, passed: 4." in text
+    assert "| encoder_fault (lockstep, lab, winter-90, high_fast, worst tick: gravity) | 2/3 |" in text
+
+
+def test_the_evidence_page_is_generated_from_the_recipes_json(tmp_path: Path) -> None:
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("safety_evidence", fm.ROOT / "tools" / "safety_evidence.py")
+    assert spec is not None and spec.loader is not None
+    ev = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(ev)
+    first = ev.RECIPES[0][0]
+    st = {**_stats()[0], "profile": "lab", "patient": "paper", "exercise": "standard", "wall_s": 30.0}
+    (tmp_path / f"{first}.json").write_text(json.dumps([st]), encoding="utf-8")
+    (tmp_path / f"{first}_before.txt").write_text(
+        "Tue Dec 22 10:00:00 UTC 2026\n 10:00 up 1:00, load average: 9.50, 8.00, 7.00\n{}\n", encoding="utf-8"
+    )
+    text = ev.evidence_markdown(tmp_path)
+    assert ev.command(ev.RECIPES[0][2]) in text and "load average 9.50, 8.00, 7.00" in text
+    assert "| encoder_fault | lab | paper | standard |" in text and "**3.40 (-0.40)**" in text
+    assert text.count("Not run for this version of the file.") == len(ev.RECIPES) - 1
+    assert "| encoder_fault | lab | 3 | 2 | torque: 3.400 (-0.400) |" in ev.readme_table(tmp_path)

@@ -1660,6 +1660,7 @@ def reference(mode: str, tmp: Path | None = None, scenario: Scenario = DEFAULT_S
         if attempt == 2:
             raise RuntimeError(why)
         log.warning("%s; running it again", why)
+    assert i0 is not None  # the loop above breaks only with it
     s1 = max(i0 + 1, min(tr.stop_i or n, n))  # the swing alone: the stop's lowering is not the exercise's
     ref = Reference(
         key,
