@@ -30,7 +30,6 @@ sys.path.insert(0, str(ROOT))
 
 from hil.commissioning import faultmatrix as fm  # noqa: E402
 
-REALTIME_ROWS = "tpdo_drop_all,tpdo_drop_half,tpdo_latency_20ms,rpdo_drop,rpdo_drop_half,drive_silent"
 WINTER = "winter-55,winter-70,winter-90"
 EXERCISES_SWEPT = "standard,wide_slow,high_fast"
 RECIPES: tuple[tuple[str, str, tuple[str, ...]], ...] = (
@@ -45,9 +44,14 @@ RECIPES: tuple[tuple[str, str, tuple[str, ...]], ...] = (
         ("--runs", "20", "--seed", "1", "--profile", "lab", "--only", "rpdo_drop,rpdo_drop_half,drive_silent"),
     ),
     (
-        "demo_rt",
-        "the real-time rows on the demo profile, N = 20",
-        ("--runs", "20", "--seed", "1", "--profile", "demo", "--only", REALTIME_ROWS),
+        "demo_rt_tpdo",
+        "the real-time rows that blind the service, demo profile, N = 20",
+        ("--runs", "20", "--seed", "1", "--profile", "demo", "--only", "tpdo_drop_all,tpdo_drop_half,tpdo_latency_20ms"),
+    ),
+    (
+        "demo_rt_rpdo",
+        "the real-time rows that silence the command or the drive, demo profile, N = 20",
+        ("--runs", "20", "--seed", "1", "--profile", "demo", "--only", "rpdo_drop,rpdo_drop_half,drive_silent"),
     ),
     (
         "sweep_lab",
