@@ -58,4 +58,5 @@ nav:
       - Development: development.md
       - Design: design.md
       - Hazard analysis: hazards.md
+      - Safety evidence: safety-evidence.md
       - Safety report (example): safety-report-example.md
