@@ -138,8 +138,8 @@ TORQUE_LIMIT_NM: dict[str, float] = {
 :data:`MAX_UNEXPLAINED_TORQUE_NM` (a row's first hazard decides): a spasm is the patient's own
 torque, which the robot must resist while it detects it."""
 ENVELOPE_FACTOR = 1.25
-"""The current envelope (reported, not judged: the harness sets the drive's own current limit to
-the service's clamp, below this envelope, so no row could exceed it)."""
+"""The current envelope (reported, not judged: the drive's own current limit, the profile's
+``drive.max_current_a``, sits at or near the service's clamp, below this envelope)."""
 REST_VELOCITY_RAD_S = 0.02
 """Below this true |velocity| the arm counts as still (rad/s)."""
 REST_HOLD_S = 0.3
