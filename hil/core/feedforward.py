@@ -309,6 +309,7 @@ class GravityFeedForward:
         var_g_h: float,
         diverged: bool,
         apply: bool = True,
+        keep_gain: bool = False,
     ) -> float:
         """One tick: update the trust windows and return tau_ff_h (Nm). Allocation-free.
 
@@ -318,8 +319,12 @@ class GravityFeedForward:
             j_h_kgm2, g_h_nm: The feeding estimator's present estimate.
             var_j_h, var_g_h: Its variances ((kg m^2)^2, Nm^2).
             diverged: Its divergence flag.
-            apply: False while the drive is not powered: the trust windows keep running, the
-                output is 0 and the gain restarts from 0 (ramps in again) when applied.
+            apply: False while the service commands no torque: the trust windows keep running,
+                the output is 0 and the gain restarts from 0 (ramps in again) when applied.
+            keep_gain: With ``apply`` False: the gain is kept, not reset (a latched fault whose
+                quick stop holds the arm with the drive's own current: the hold resumed from it
+                by transition 16 needs the patient's gravity in full from its first tick, or the
+                arm sags by what the ramp leaves out).
 
         Returns:
             The human gravity feed-forward (Nm), before the supervisor's clamps.
@@ -424,7 +429,8 @@ class GravityFeedForward:
         # ramps
         step = self._ramp_step
         if not apply:
-            self.gain = 0.0
+            if not keep_gain:
+                self.gain = 0.0
         elif self.trusted:
             g = self.gain + step
             self.gain = g if g < 1.0 else 1.0

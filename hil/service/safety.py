@@ -56,6 +56,12 @@ from hil.core.safety_reasons import Reason
 from hil.errors import ConfigError
 
 
+RESUME_BIAS_S = 1.0
+"""A hold resumed from the drive's quick stop (transition 16) starts at the drive's own holding
+torque; the part the service's model does not give (the feed-forward still ramping in, friction)
+is handed to the PID over this time (s), as the feed-forward's ramp (``feedforward.ramp_s``)."""
+
+
 class SupervisorState(enum.Enum):
     """Supervisor states (see the module docstring for what each one commands)."""
 
@@ -223,6 +229,8 @@ class Supervisor:
         # resume/recovery, feedback health, command slew/oscillation, plausibility
         "resuming",
         "_resume_first",
+        "_resume_bias_nm",
+        "_resume_bias_step_nm",
         "_recover_t_s",
         "_current_a",
         "_k_t",
@@ -297,6 +305,8 @@ class Supervisor:
         self._dtheta_rad_s = 0.0
         self.resuming = False
         self._resume_first = False
+        self._resume_bias_nm = 0.0
+        self._resume_bias_step_nm = 0.0
         self._recover_t_s = math.inf
         self._current_a = 0.0
         self._prev_cmd_nm = 0.0
@@ -922,7 +932,25 @@ class Supervisor:
         prev = self.offset_nm
         if self._resume_first:  # resuming a hold: the gravity offset in full at once (the drive held it)
             self._resume_first = False
-            prev = off
+            # bumpless from the drive's own hold: what its quick stop holds the arm with beyond
+            # the model's offset and the PID (the patient's gravity the feed-forward does not
+            # carry yet, friction) is carried on, then handed to the PID over RESUME_BIAS_S
+            bias = self._prev_cmd_nm - (off + torque_nm * self.torque_gain)
+            cap = self._torque_max_nm
+            bias = cap if bias > cap else (-cap if bias < -cap else bias)
+            self._resume_bias_nm = bias
+            self._resume_bias_step_nm = abs(bias) * self.dt_s / RESUME_BIAS_S
+            prev = off + bias
+        rb = self._resume_bias_nm
+        if rb != 0.0:
+            if st is not S.HOLDING and not (st is S.ENABLING and self.resuming):
+                rb = 0.0
+            elif rb > 0.0:
+                rb = rb - self._resume_bias_step_nm if rb > self._resume_bias_step_nm else 0.0
+            else:
+                rb = rb + self._resume_bias_step_nm if rb < -self._resume_bias_step_nm else 0.0
+            self._resume_bias_nm = rb
+            off += rb
         d = self._ff_step_nm
         if off > prev + d:
             off = prev + d

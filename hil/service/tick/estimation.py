@@ -73,7 +73,13 @@ def feedforward(svc: HilService, fr: TickFrame) -> None:
             fe.var_j_h,
             fe.var_g_h,
             fe.diverged,
-            state is S.HOLDING or state is S.EXERCISING or state is S.STOPPING,
+            state is S.HOLDING
+            or state is S.EXERCISING
+            or state is S.STOPPING
+            or (state is S.ENABLING and svc.sup.resuming),
+            # latched: the drive's quick stop (0x605A 5..8) may be holding the arm; an
+            # acknowledgement resumes that hold with the patient's gravity in full, no ramp
+            state is S.FAULT or state is S.ESTOP,
         )
         diverged = fe.diverged or ff.diverged_latched
     else:
