@@ -262,3 +262,25 @@ def test_measured_acceleration_noise_is_not_excitation() -> None:
         ff.update(0.3, dd, J_H, G_H, 1e-12, 1e-12, False)
     assert ff.excitation < ff.cfg.min_excitation and not ff.ever_trusted
     assert ff.status is TrustStatus.NO_EXCITATION
+
+
+@pytest.mark.parametrize("keep_gain", [True, False])
+def test_a_latched_fault_keeps_the_gain_for_the_resumed_hold(keep_gain: bool) -> None:
+    """Not applied (no torque commanded): output 0. Latched with the drive's quick stop holding
+    (``keep_gain``) the gain is kept, so a hold resumed from it gets the patient's gravity in
+    full at once; after a power-off (IDLE) it restarts from 0 and ramps in again."""
+    ff = GravityFeedForward(FeedForwardConfig(), dt_s=DT)
+    est = rls()
+    t = run(ff, est, 8.0)
+    assert ff.gain == 1.0
+    th, dd = exercise(t)
+    for _ in range(500):
+        out = ff.update(
+            th, dd, est.j_h_kgm2, est.g_h_nm, est.var_j_h, est.var_g_h, est.diverged, False, keep_gain
+        )
+        assert out == 0.0
+    assert ff.gain == (1.0 if keep_gain else 0.0)
+    out = ff.update(th, dd, est.j_h_kgm2, est.g_h_nm, est.var_j_h, est.var_g_h, est.diverged, True)
+    assert out == pytest.approx(
+        (ff.g_h_used_nm if keep_gain else DT / ff.cfg.ramp_s * ff.g_h_used_nm) * math.cos(th)
+    )

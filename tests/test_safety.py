@@ -590,6 +590,7 @@ def test_ack_resumes_a_holding_drive_and_recovers_an_offline_one() -> None:
     r.theta = 0.4
     r.tick(n=5)
     r.sup.request_estop(r.t)
+    r.current = 2.0 / KT  # the drive's quick stop holds the arm with what the model gives
     r.tick(n=5)  # the drive is in QUICK_STOP, samples fresh
     assert r.sup.ack_fault(r.t, DrivePhase.QUICK_STOP) is None
     assert r.sup.state is S.ENABLING and r.sup.resuming and r.sup.drive_request is DriveRequest.RESUME
@@ -618,3 +619,31 @@ def test_ack_resumes_a_holding_drive_and_recovers_an_offline_one() -> None:
     assert r2.sup.state is S.FAULT
     assert r2.sup.ack_fault(r2.t, DrivePhase.FAULT) is None
     assert r2.sup.state is S.IDLE and "could not hold" in r2.sup.reason_text()
+
+
+@pytest.mark.parametrize("drive_hold_nm", [3.3, 1.2])
+def test_a_resumed_hold_starts_at_the_drive_s_own_holding_torque(drive_hold_nm: float) -> None:
+    """drive_silent / service_stalled: the drive's quick stop holds the arm with 3.3 Nm while the
+    service's model gives 2.0 Nm (the feed-forward still ramping in): the resumed hold's first
+    command is the drive's 3.3 Nm, and the difference ramps out over RESUME_BIAS_S (a model
+    above the drive's hold likewise). Without it the arm sagged 0.07 rad."""
+    from hil.service.safety import RESUME_BIAS_S
+
+    r = Rig()
+    r.to_exercising()
+    r.theta = 0.15
+    r.tick(n=5)
+    r.sup.request_estop(r.t)
+    r.current = drive_hold_nm / KT
+    r.tick(n=5)
+    assert r.sup.ack_fault(r.t, DrivePhase.QUICK_STOP) is None
+    r.sup.clear_request()
+    r.sup.limit(r.t, 0.0, 2.0, 0.15, 0.15)
+    assert r.sup.torque_nm + r.sup.offset_nm == pytest.approx(drive_hold_nm, abs=0.005)
+    r.phase = DrivePhase.ENABLED
+    half = int(round(0.5 * RESUME_BIAS_S / DT))
+    r.tick(0.0, 2.0, 0.15, n=half)  # each tick: the observation, then the limited command
+    assert r.sup.state is S.HOLDING
+    assert r.sup.offset_nm == pytest.approx(2.0 + 0.5 * (drive_hold_nm - 2.0), abs=0.01)
+    r.tick(0.0, 2.0, 0.15, n=half + 5)
+    assert r.sup.offset_nm == pytest.approx(2.0, abs=1e-9)

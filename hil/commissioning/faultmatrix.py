@@ -79,7 +79,7 @@ import subprocess
 import tempfile
 import time
 from collections.abc import Callable, Iterable, Mapping, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -200,7 +200,9 @@ class Row:
         mode: ``lockstep``, ``realtime`` or ``multiprocess``.
         hazards: Ids of the hazards in docs/hazards.md this row covers.
         trigger: When: ``start`` (configuration faults, from t = 0), ``mid_swing`` (moving up at
-            >= 90 % of the exercise's peak speed), ``mid_descent`` (moving down so), ``top`` / ``bottom`` (within 20 mrad of that
+            >= 90 % of the exercise's peak speed), ``mid_descent`` (moving down so), ``lowering`` (the orderly stop's lowering
+            to rest, asked for at ``after_s``, moving down faster than
+            :data:`LOWERING_TRIGGER_RAD_S`), ``top`` / ``bottom`` (within 20 mrad of that
             end of the exercise's range).
         inject: Name of a harness action (see ``_Harness.act``) with its argument, or None.
         follow_up: (delay after the injection s, action, argument) triples.
@@ -548,6 +550,139 @@ REFERENCE_ROWS: tuple[Row, ...] = (
     ),
 )
 ROWS = (*ROWS, *REFERENCE_ROWS)
+
+# -- faults while the arm moves down (docs/hazards.md, "Rows on the way down") -------------------
+# Every mid-swing trigger above fires on the way up, where gravity helps the stop. Each
+# power-loss style row again: descending at speed (``mid_descent``) and during the controlled
+# lowering to rest (``lowering``), for the paper's patient and for the Winter 90 kg patient.
+LOWERING_TRIGGER_RAD_S = 0.6
+"""The ``lowering`` trigger: the orderly stop's lowering (the shipped stop speed 0.5 rad/s mean,
+a minimum-jerk peak of 0.94 rad/s) moving down faster than this (rad/s), below the exercise's
+range (so it is the lowering, not the exercise slowing to its stop)."""
+
+
+def lowering_now(theta_rad: float, dtheta_rad_s: float) -> bool:
+    """The ``lowering`` trigger on the true arm: below the exercise's range, moving down faster
+    than :data:`LOWERING_TRIGGER_RAD_S`."""
+    bottom = EXERCISE["centre_rad"] - EXERCISE["amplitude_rad"]
+    return theta_rad < bottom and dtheta_rad_s < -LOWERING_TRIGGER_RAD_S
+
+
+PATIENTS_DIR = ROOT / "config" / "patients"
+
+
+def patient_sim(name: str) -> dict[str, Any]:
+    """The ``sim.patient`` mapping of ``config/patients/<name>.yaml`` (the shipped examples)."""
+    import yaml
+
+    path = PATIENTS_DIR / f"{name}.yaml"
+    doc = yaml.safe_load(path.read_text(encoding="utf-8"))
+    try:
+        return dict(doc["sim"]["patient"])
+    except (KeyError, TypeError) as err:
+        raise HilError(f"{path}: no sim.patient mapping") from err
+
+
+DESCENT_BASES: tuple[tuple[str, str], ...] = (
+    ("encoder_fault", "encoder_fault"),
+    ("overcurrent", "overcurrent"),
+    ("drive_killed", "drive_killed"),
+    ("master_killed", "master_killed"),
+    ("rpdo_drop", "rpdo_drop"),
+    ("sto", "sto_descending"),
+    ("sto_cat1", "sto_cat1_descending"),
+)
+"""(the variants' key stem, the row they are made from): the power-loss style rows."""
+DESCENT_PHASES: dict[str, tuple[str, str]] = {
+    "descending": ("mid_descent", "while the arm descends at speed"),
+    "lowering": ("lowering", "during the controlled lowering to rest"),
+}
+DESCENT_PATIENTS: dict[str, str | None] = {"": None, "90kg": "winter-90kg-185cm"}
+"""Key suffix -> config/patients file (None: the paper's patient, :data:`SIM_SECTION`)."""
+
+
+def descent_variant(base: Row, stem: str, phase: str, patient: str = "") -> Row:
+    """``base`` triggered on the way down: ``phase`` ``descending`` or ``lowering``, for the
+    paper's patient (``patient`` "") or a shipped one (:data:`DESCENT_PATIENTS`); key
+    ``<stem>@<phase>[:<patient>]``. Everything else (injection, follow-ups, overrides, hazards,
+    observation) is the base row's."""
+    trigger, words = DESCENT_PHASES[phase]
+    sim = dict(base.sim)
+    service = {sec: dict(vals) for sec, vals in base.service.items()}
+    label = ""
+    file = DESCENT_PATIENTS[patient]
+    if file is not None:
+        sim["patient"] = pat = patient_sim(file)
+        label = f", patient {file}"
+        # the clinic's prior for this patient (Winter's tables from the weight and height): the
+        # plausibility check at enable and the current envelope rest on it
+        service["estimators"] = {
+            **service.get("estimators", {}),
+            "j_h0_kgm2": float(pat["j_h_kgm2"]),
+            "g_h0_nm": float(pat["g_h_nm"]),
+        }
+    fault = base.fault
+    for up in (" mid-swing", " while the arm descends at speed", " while descending"):
+        fault = fault.replace(up, "")
+    return replace(
+        base,
+        key=f"{stem}@{phase}" + (f":{patient}" if patient else ""),
+        fault=f"{fault} {words}{label}",
+        trigger=trigger,
+        sim=sim,
+        service=service,
+    )
+
+
+def _descent_rows() -> tuple[Row, ...]:
+    by_key = {r.key: r for r in ROWS}
+    out = []
+    for stem, src in DESCENT_BASES:
+        for phase in DESCENT_PHASES:
+            for patient in DESCENT_PATIENTS:
+                v = descent_variant(by_key[src], stem, phase, patient)
+                if by_key[src].trigger == v.trigger and not patient:
+                    continue  # the base row itself (sto_descending, sto_cat1_descending)
+                out.append(v)
+    return tuple(out)
+
+
+def brake_stop_bound_rad(
+    v0_rad_s: float,
+    theta_rad: float,
+    *,
+    j_kgm2: float,
+    g_nm: float,
+    brake_nm: float,
+    fall_s: float = 0.01,
+    b_nms_per_rad: float = 0.0,
+    f_s_nm: float = 0.0,
+    dt_s: float = 1e-5,
+) -> float:
+    """How far an arm descending at ``v0_rad_s`` (> 0, downwards) from ``theta_rad`` travels
+    when its torque is cut at once (STO category 0, a device error): free under gravity for the
+    brake's fall time, then braked at ``brake_nm`` (rad). ``j_kgm2`` and ``g_nm`` (m g r, the
+    gravity torque is ``g_nm cos theta``) are robot + patient; viscous ``b`` and Coulomb ``f_s``
+    friction help the stop. inf where the brake cannot hold the arm at all."""
+    th, v, x, t = theta_rad, v0_rad_s, 0.0, 0.0
+    while v > 0.0:
+        g = g_nm * math.cos(th)
+        brake = brake_nm if t >= fall_s else 0.0
+        a = (g - b_nms_per_rad * v - f_s_nm - brake) / j_kgm2
+        if t >= fall_s and a >= 0.0:
+            return math.inf
+        v += a * dt_s
+        x += v * dt_s
+        th -= v * dt_s
+        t += dt_s
+        if t > 10.0:
+            return math.inf
+    return x
+
+
+DESCENT_ROWS: tuple[Row, ...] = _descent_rows()
+"""The power-loss rows on the way down (:func:`descent_variant`): 26 rows."""
+ROWS = (*ROWS, *DESCENT_ROWS)
 
 
 def drive_limit_max_rad(safety: Any) -> float:
@@ -1257,6 +1392,8 @@ class _InProcess:
             t_stop = None
             was_exercising = False
             budget_ticks = int(60.0 / svc.dt_s)
+            lowering = row is not None and row.trigger == "lowering"
+            left_stopping = not lowering  # a lowering row: the stop asked before the injection
             for _ in range(budget_ticks):
                 svc.step()
                 t = svc.t_s
@@ -1264,7 +1401,20 @@ class _InProcess:
                 if state is S.EXERCISING:
                     was_exercising = True
                 if (
+                    lowering
+                    and t_inj is None
+                    and state is S.EXERCISING
+                    and t >= row.after_s  # type: ignore[union-attr]
+                    and svc.runner.on_trajectory
+                ):
+                    # the clinician's stop: the exercise slows to its end, then the lowering to rest
+                    svc.sup.request_stop(t)
+                    self.notes.append(f"orderly stop (the lowering) asked for at {t:.3f} s")
+                if t_inj is not None and state is not S.STOPPING:
+                    left_stopping = True
+                if (
                     t_inj is not None
+                    and left_stopping
                     and tr.commanded_i is None
                     and t_stop is None
                     and (
@@ -1283,6 +1433,8 @@ class _InProcess:
                     pending = [(t_inj + d, a, x) for d, a, x in row.follow_up]
                     if row.trigger == "start":
                         was_exercising = False
+                    if lowering:
+                        running = (S.STOPPING,)  # the lowering was running: leaving it reacts
                 # a reaction of the product, never the harness's own orderly stop
                 if (
                     row is not None
@@ -1341,6 +1493,13 @@ class _InProcess:
             return True
         from hil.service.safety import SupervisorState as S
 
+        if row.trigger == "lowering":
+            return (
+                bool(self.rec)
+                and self.svc.sup.state is S.STOPPING
+                and self.svc.lowering.active
+                and lowering_now(self.rec.theta[-1], self.rec.dtheta[-1])
+            )
         if (
             t < row.after_s
             or not self.rec
@@ -1855,8 +2014,15 @@ def _run_multiprocess(
             time.sleep(0.1)
         svc.subscribe()
         t_ready = time.monotonic() + (when.delay_s if when is not None else 0.0)
+        if row.trigger == "lowering":  # the orderly stop (SIGTERM): the lowering to rest
+            svc.proc.send_signal(signal.SIGTERM)
+            notes.append("orderly stop (SIGTERM, the lowering) asked for before the injection")
 
         def ready() -> bool:
+            if row.trigger == "mid_descent":
+                return bool(rec.dtheta) and rec.dtheta[-1] < -hi_v  # the way down, on the truth
+            if row.trigger == "lowering":
+                return bool(rec.dtheta) and lowering_now(rec.theta[-1], rec.dtheta[-1])
             if when is None or when.kind == "row":
                 return bool(rec.dtheta) and rec.dtheta[-1] > hi_v  # mid-swing, on the truth
             if when.kind == "worst":
@@ -1910,7 +2076,8 @@ def _run_multiprocess(
             ev = svc.poll_events()
             if ev is not None and tr.commanded_i is None and ev.get("to") == "stopping":
                 tr.commanded_i = max(rec.index_at_wall(float(ev["t_s"]) + svc.clock_offset_s), tr.inject_i)
-            if ev is not None and tr.detect_i is None and ev["from"] == "exercising":
+            was = "stopping" if row.trigger == "lowering" else "exercising"
+            if ev is not None and tr.detect_i is None and ev["from"] == was:
                 i = rec.index_at_wall(float(ev["t_s"]) + svc.clock_offset_s)
                 tr.detect_i = max(i, tr.inject_i)
                 notes.append(f"detected: service {ev['from']} -> {ev['to']} ({ev['reason']})")

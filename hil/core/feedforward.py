@@ -444,7 +444,7 @@ class GravityFeedForward:
         elif s > tgt:
             s = s - step if s - step > tgt else tgt
         self.support_eff = s
-        ff = self.gain * s * self.g_h_used_nm * c if finite_in else 0.0
+        ff = self.gain * s * self.g_h_used_nm * c if finite_in and apply else 0.0
         self.ff_nm = ff
         if ff != 0.0:
             self.active_s += self.dt_s

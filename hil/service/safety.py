@@ -55,11 +55,11 @@ from hil.core.hotpath import realtime
 from hil.core.safety_reasons import Reason
 from hil.errors import ConfigError
 
-
 RESUME_BIAS_S = 1.0
 """A hold resumed from the drive's quick stop (transition 16) starts at the drive's own holding
-torque; the part the service's model does not give (the feed-forward still ramping in, friction)
-is handed to the PID over this time (s), as the feed-forward's ramp (``feedforward.ramp_s``)."""
+torque: the part of it the service's command does not give (the patient's gravity while the
+feed-forward ramps in, friction) is carried on and ramped out over this time (s), as the
+feed-forward ramps in over its ``feedforward.ramp_s`` (1 s); the PID holds the rest."""
 
 
 class SupervisorState(enum.Enum):
@@ -934,7 +934,7 @@ class Supervisor:
             self._resume_first = False
             # bumpless from the drive's own hold: what its quick stop holds the arm with beyond
             # the model's offset and the PID (the patient's gravity the feed-forward does not
-            # carry yet, friction) is carried on, then handed to the PID over RESUME_BIAS_S
+            # carry yet, friction) is carried on, then ramped out over RESUME_BIAS_S
             bias = self._prev_cmd_nm - (off + torque_nm * self.torque_gain)
             cap = self._torque_max_nm
             bias = cap if bias > cap else (-cap if bias < -cap else bias)
