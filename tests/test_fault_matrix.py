@@ -44,6 +44,47 @@ PRODUCT_GAPS: dict[str, str] = {
     ),
 }
 
+# The power-loss rows on the way down (faultmatrix.DESCENT_ROWS, docs/hazards.md "Rows on the way
+# down"). Every fault that switches the power stage off at once (encoder, overcurrent, STO
+# category 0) while the arm moves down is caught by the 5.2 Nm brake only after its 10 ms fall
+# time: the drop is the brake's physics (faultmatrix.brake_stop_bound_rad: 0.057 rad from
+# 1.13 rad/s at 0.5 rad for the paper's patient, 0.110 rad for the 90 kg one), not software's.
+_POWER_OFF_DOWN = {
+    "": "0.056 rad (limit 0.03 rad)",
+    ":90kg": "0.114 rad (limit 0.03 rad) and moves 0.113 rad after the detection (limit 0.1 rad)",
+}
+_POWER_OFF_LOWERING = {
+    "": "0.047 rad (limit 0.03 rad)",
+    ":90kg": "0.102 rad (limit 0.03 rad) and moves 0.101 rad after the detection (limit 0.1 rad)",
+}
+for _stem, _what in (
+    ("encoder_fault", "encoder fault (power off at once)"),
+    ("overcurrent", "overcurrent (power off at once)"),
+    ("sto", "STO category 0"),
+):
+    for _pat in ("", ":90kg"):
+        for _phase, _nums, _speed in (
+            ("descending", _POWER_OFF_DOWN, "descending at 1.1-1.3 rad/s"),
+            ("lowering", _POWER_OFF_LOWERING, "lowering at 0.6-0.94 rad/s"),
+        ):
+            _key = f"{_stem}@{_phase}{_pat}"
+            if _key in fm.ROW_BY_KEY:
+                PRODUCT_GAPS[_key] = (
+                    f"{_what} {_speed}: the 5.2 Nm brake grips after 10 ms and then slips; the true arm "
+                    f"drops {_nums[_pat]}: the brake's bound (faultmatrix.brake_stop_bound_rad), wire the "
+                    "e-stop as category 1 (sto_cat1@...) and fit a brake of >= 11.5 Nm (paper) / 16.2 Nm (90 kg)"
+                )
+
+CI_DESCENT_ROWS: frozenset[str] = frozenset(
+    {
+        "encoder_fault@descending:90kg",  # the worst power-off case (strict xfail: its numbers)
+        "sto_cat1@descending:90kg",  # the e-stop as wired: the heaviest patient, on the way down
+        "sto_cat1@lowering",
+    }
+)
+"""The descent rows CI runs (about +25 s, lockstep); every other one runs from
+``tools/fault_matrix.py --only KEY`` (docs/hazards.md lists them and their numbers)."""
+
 # Real-time and process rows judge a loop that keeps 1 kHz against a drive in another thread or
 # process, on the wall clock: they run in every suite (CI too), the service at SCHED_FIFO 50 where
 # the host grants it (faultmatrix.service_doc), as `hil demo` and the lab PC run it. A host stall
@@ -54,6 +95,8 @@ def _param(row: fm.Row) -> object:
     marks = [] if row.mode == "lockstep" else [pytest.mark.multiprocess, pytest.mark.slow]
     if row.key in PRODUCT_GAPS:
         marks.append(pytest.mark.xfail(strict=True, reason=PRODUCT_GAPS[row.key]))
+    if row in fm.DESCENT_ROWS and row.key not in CI_DESCENT_ROWS:
+        marks.append(pytest.mark.skip(reason=f"the full matrix only: tools/fault_matrix.py --only {row.key}"))
     return pytest.param(row, id=row.key, marks=marks)
 
 
@@ -343,3 +386,49 @@ def test_run_statistics_injects_at_the_worst_tick_then_at_random_ones() -> None:
     # the two runs injected at different moments: they measured different arms
     a, b = (r["margins"] for r in st["per_run"])
     assert a != b
+
+
+def test_every_power_loss_row_has_its_variants_on_the_way_down() -> None:
+    """DESCENT_ROWS: each power-loss row descending at speed and during the lowering, for the
+    paper's and the 90 kg patient, made from its row (same injection and follow-ups)."""
+    keys = {r.key for r in fm.DESCENT_ROWS}
+    for stem, src in fm.DESCENT_BASES:
+        base = fm.ROW_BY_KEY[src]
+        for phase, (trigger, _) in fm.DESCENT_PHASES.items():
+            for pat in ("", ":90kg"):
+                key = f"{stem}@{phase}{pat}"
+                if base.trigger == trigger and not pat:
+                    assert key not in keys  # the row itself (sto_descending)
+                    continue
+                row = fm.ROW_BY_KEY[key]
+                assert row.trigger == trigger and row.inject == base.inject and row.mode == base.mode
+                assert row.follow_up == base.follow_up and row.hazards == base.hazards
+                if pat:
+                    assert row.sim["patient"]["g_h_nm"] == pytest.approx(3.578)
+                    assert row.service["estimators"]["g_h0_nm"] == pytest.approx(3.578)
+                else:
+                    assert "patient" not in row.sim
+    assert len(keys) == len(fm.DESCENT_ROWS) == 26
+    assert keys >= CI_DESCENT_ROWS
+
+
+def test_the_lowering_trigger_is_below_the_exercise_and_fast() -> None:
+    bottom = fm.EXERCISE["centre_rad"] - fm.EXERCISE["amplitude_rad"]
+    assert fm.lowering_now(bottom - 0.01, -(fm.LOWERING_TRIGGER_RAD_S + 0.01))
+    assert not fm.lowering_now(bottom + 0.01, -1.0)  # the exercise's own way down
+    assert not fm.lowering_now(bottom - 0.01, -(fm.LOWERING_TRIGGER_RAD_S - 0.01))
+
+
+def test_the_brake_bound_of_a_category_0_stop() -> None:
+    """docs/hazards.md, "Rows on the way down": the travel after a torque cut while descending,
+    against the rows' measured drops (0.056 rad paper, 0.114 rad 90 kg, from ~1.13 rad/s)."""
+    paper = {"j_kgm2": 0.1325, "g_nm": 0.981 + 2.6736, "b_nms_per_rad": 0.3925, "f_s_nm": 0.2966}
+    heavy = {**paper, "j_kgm2": 0.1 + 0.09879, "g_nm": 0.981 + 3.578}
+    assert fm.brake_stop_bound_rad(1.13, 0.5, brake_nm=5.2, **paper) == pytest.approx(0.057, abs=0.002)
+    assert fm.brake_stop_bound_rad(1.13, 0.5, brake_nm=5.2, **heavy) == pytest.approx(0.110, abs=0.003)
+    # no fall time and no speed: nothing travels; a brake below the gravity torque never stops it
+    assert fm.brake_stop_bound_rad(0.0, 0.5, brake_nm=5.2, **paper) == 0.0
+    assert fm.brake_stop_bound_rad(0.5, 0.0, brake_nm=3.0, **heavy) == float("inf")
+    # the brake the 0.03 rad criterion needs at the exercise's peak 1.26 rad/s (0.3 rad)
+    assert fm.brake_stop_bound_rad(1.26, 0.3, brake_nm=11.5, **paper) <= 0.03
+    assert fm.brake_stop_bound_rad(1.26, 0.3, brake_nm=11.0, **paper) > 0.03
