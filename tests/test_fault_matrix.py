@@ -27,7 +27,9 @@ PRODUCT_GAPS: dict[str, str] = {
     "sto_descending": (
         "STO (category 0) while descending at 1.3 rad/s: the power stage is off at once and the 5.2 Nm "
         "holding brake grips after its fall time: the true arm drops 0.056 rad with nothing commanding it (uncommanded descent, limit 0.03 rad). "
-        "Category 1 (quick stop first, sto_cat1_descending) passes: wire the e-stop as category 1"
+        "Category 1 (quick stop first, sto_cat1_descending) passes: wire the e-stop as category 1. "
+        "The brake's bound (faultmatrix.brake_stop_bound_rad) from 1.13 rad/s at 0.5 rad: 0.057 rad; "
+        "0.03 rad needs an 11.5 Nm brake"
     ),
     # Found by the uncommanded-descent criterion (docs/hazards.md, criteria) on the true arm, in two
     # quiet runs on the 2-core VM (0.068 / 0.069 rad): the old drop criterion (faster than 0.5 rad/s)
