@@ -31,19 +31,6 @@ PRODUCT_GAPS: dict[str, str] = {
         "The brake's bound (faultmatrix.brake_stop_bound_rad) from 1.13 rad/s at 0.5 rad: 0.057 rad; "
         "0.03 rad needs an 11.5 Nm brake"
     ),
-    # Found by the uncommanded-descent criterion (docs/hazards.md, criteria) on the true arm, in two
-    # quiet runs on the 2-core VM (0.068 / 0.069 rad): the old drop criterion (faster than 0.5 rad/s)
-    # missed it. Between the drive's quick stop and the hold after the acknowledgement, the arm
-    # sags about 0.07 rad with nothing commanding it.
-    "drive_silent": (
-        "drive silent 0.5 s, then acknowledged: between the drive's quick stop and the hold after "
-        "the acknowledgement the true arm sags 0.068 rad with nothing commanding it (limit 0.03 rad)"
-    ),
-    "service_stalled": (
-        "service stalled 0.5 s (SIGSTOP), then acknowledged: between the drive's quick stop and the "
-        "hold after the acknowledgement the true arm sags 0.069 rad with nothing commanding it "
-        "(limit 0.03 rad)"
-    ),
 }
 
 # The power-loss rows on the way down (faultmatrix.DESCENT_ROWS, docs/hazards.md "Rows on the way
@@ -63,6 +50,7 @@ for _stem, _what in (
     ("encoder_fault", "encoder fault (power off at once)"),
     ("overcurrent", "overcurrent (power off at once)"),
     ("sto", "STO category 0"),
+    ("drive_killed", "the drive's controller dead (power stage off)"),
 ):
     for _pat in ("", ":90kg"):
         for _phase, _nums, _speed in (
