@@ -1494,11 +1494,13 @@ class _InProcess:
         from hil.service.safety import SupervisorState as S
 
         if row.trigger == "lowering":
+            rec = self.rec
             return (
-                bool(self.rec)
+                rec is not None
+                and len(rec) > 0
                 and self.svc.sup.state is S.STOPPING
                 and self.svc.lowering.active
-                and lowering_now(self.rec.theta[-1], self.rec.dtheta[-1])
+                and lowering_now(rec.theta[-1], rec.dtheta[-1])
             )
         if (
             t < row.after_s
