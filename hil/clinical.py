@@ -281,6 +281,13 @@ PLAIN_REASONS: dict[str, Callable[[_Values], str]] = {
     "REFUSED_STO_NO_BRAKE": lambda v: _chk(
         _("Refused: on this robot the emergency stop button would drop the arm (no brake).")
     ),
+    "REFUSED_BRAKE_TEST": lambda v: _chk(
+        _(
+            "Refused: the arm brake failed its safety test: it let the arm move {moved} "
+            "(allowed: {allowed}). The brake must be repaired before the robot may move the arm."
+        ).format(moved=fmt_span(v._f("value"), "?", ".2f"), allowed=fmt_span(v._f("limit"), "?", ".2f"))
+    ),
+    "REFUSED_BRAKE_UNTESTED": lambda v: _chk(_("Refused: the arm brake could not be tested at start-up.")),
     "REFUSED_NOT_VERIFIED": lambda v: _chk(_("Refused: the robot restarted and is not checked yet.")),
     "REFUSED_IMPLAUSIBLE": lambda v: _chk(_("Refused: the robot failed its start-up check.")),
     "REFUSED_REVERSED": lambda v: _chk(_("Refused: the robot moves the wrong way; support the arm.")),

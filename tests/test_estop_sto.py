@@ -20,7 +20,11 @@ BRAKE = {"holding_brake_torque_nm": 5.2}
 
 def _exercising(sim_factory, virtual_channel: str, tmp_path: Path) -> tuple[HilService, object]:
     h = sim_factory("virtual", virtual_channel, **RESTING_SIM, **BRAKE)
-    cfg = service_config(virtual_channel, tmp_path, record=False, safety={"holding_brake": True})
+    # the shipped configs' patient prior: the start-up brake test asks 1.3 x (0.98 + 2.56) = 4.6 Nm
+    # of the 5.2 Nm brake (the rig's default prior, 3.5 Nm, would ask more than it has)
+    cfg = service_config(
+        virtual_channel, tmp_path, record=False, safety={"holding_brake": True}, estimators={"g_h0_nm": 2.557}
+    )
     svc = HilService(cfg, install_signal_handlers=False)
     open_and_start(svc)
     run_ticks(svc, 2600)

@@ -48,6 +48,7 @@ from collections.abc import Callable, Mapping
 from typing import Any
 
 from drivers.base import BusConfig, DriveABC, DrivePhase, DriveState, open_bus
+from drivers.cia402 import braketest as bt
 from drivers.cia402 import codec as c
 from drivers.cia402 import startup as su
 from drivers.cia402 import statemachine as sm
@@ -197,6 +198,10 @@ class Cia402Drive(DriveABC):
         self.reboot_text = ""
         self.estop_category = self.config.estop_category
         self._safety_limits: su.MotionLimits | None = None
+        # the start-up brake test (drivers/cia402/braketest.py): asked for by the service
+        self._brake_plan: bt.BrakeTestPlan | None = None
+        self.brake_test: bt.BrakeTestResult | None = None
+        self.brake_test_text = "no brake test asked for"
         self._setup_hb_s = -math.inf
         self.on_read_back: Callable[[], None] | None = None
         """Called after each read-back of the set-up passed (the fault matrix's truth marks it)."""
@@ -387,6 +392,8 @@ class Cia402Drive(DriveABC):
         )
         # -- the position reference (homing), CST again -------------------------------------
         statusword = self._establish_reference(sdo, statusword, ident)
+        # -- the holding brake's test (the motor against the closed brake) -------------------
+        self._test_brake(sdo, motor_data, data, current_limit_a, ident)
         # -- torque limit (joint) -------------------------------------------------------------
         drive_limit_nm = abs(self.scale.permille_to_nm(su.max_torque_permille(sdo)))
         limit_nm = su.joint_torque_limit(n, cfg, drive_limit_nm, current_limit_a, data.kt_motor_nm_per_a)
@@ -462,6 +469,74 @@ class Cia402Drive(DriveABC):
         ident["reference"] = self.reference_text
         (log.info if self.position_referenced else log.warning)("node %d: %s", n, self.reference_text)
         return statusword
+
+    def set_brake_test(self, plan: bt.BrakeTestPlan | None) -> None:
+        """Test the holding brake at every start-up with ``plan`` (before :meth:`open`); None:
+        no brake declared, or its test switched off (said in :attr:`brake_test_text`)."""
+        self._brake_plan = plan
+
+    @property
+    def brake_test_failed(self) -> bool:
+        """The brake test ran and the brake slipped: no enable."""
+        return self.brake_test is not None and self.brake_test.passed is False
+
+    @property
+    def brake_untested(self) -> bool:
+        """A brake test was asked for and has not passed nor failed (it could not run): no enable."""
+        return self._brake_plan is not None and (self.brake_test is None or self.brake_test.passed is None)
+
+    def _test_brake(
+        self,
+        sdo: su.SdoSession,
+        motor_data: Any,
+        data: su.DriveData,
+        current_limit_a: float | None,
+        ident: dict[str, Any],
+    ) -> None:
+        """The brake test (:mod:`.braketest`) when asked for and possible; its verdict in
+        :attr:`brake_test` and :attr:`brake_test_text` (the service refuses to enable unless it passed)."""
+        plan = self._brake_plan
+        n = self.config.node_id
+        self.brake_test = None
+        if plan is None:
+            self.brake_test_text = "no brake test: no holding brake declared (or safety.brake_test false)"
+        elif not self.position_referenced:
+            self.brake_test_text = "brake not tested: the position is not referenced"
+        elif self.sto_active:
+            self.brake_test_text = "brake not tested: the hardware e-stop is pressed (STO)"
+        elif not bt.supported(sdo):
+            self.brake_test_text = (
+                f"brake not tested: {self.config.dcf_path} has no 0x60FE:01 digital outputs to hold "
+                "the brake closed; test it another way, then set safety.brake_test: false"
+            )
+        else:
+            assert self.scale is not None
+            self._read_back(sdo)  # the test powers the drive: its set-up verified first
+            sdo.before_request = self._setup_heartbeat
+            try:
+                self.brake_test = bt.run_brake_test(
+                    sdo, plan, self.scale, motor_data, data, current_limit_a, self._brake_test_pump
+                )
+            finally:
+                sdo.before_request = None
+                su.restart_heartbeat_watch(sdo, self.config)
+            self.brake_test_text = self.brake_test.text
+        if plan is not None:
+            ident["brake_test"] = self.brake_test_text
+            (log.info if self.brake_test is not None and self.brake_test.passed else log.warning)(
+                "node %d: %s", n, self.brake_test_text
+            )
+
+    def _brake_test_pump(self, steps: int) -> None:
+        """``steps`` steps of the brake test: the master heartbeat, and in lockstep the SYNCs a
+        simulated drive's physics advances on; else the time passes."""
+        self._setup_heartbeat()
+        if self.lockstep:
+            per_step = max(1, round(bt.STEP_S / self.period_s))
+            for _ in range(steps * per_step):
+                self._send_raw(c.COB_SYNC, c.SYNC_DATA)
+        else:
+            time.sleep(steps * bt.STEP_S)
 
     def set_motion_limits_from_safety(
         self, rom_min_rad: float, rom_max_rad: float, rom_margin_rad: float, max_velocity_rad_s: float

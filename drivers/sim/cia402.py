@@ -53,7 +53,8 @@ class Cia402Device:
         self._stop_integral = 0.0
         self._stop_decel = 0.0
         self._standstill_s = 0.0
-        self._brake_off_s = 0.0  # how long the power stage has been off (the brake's fall time runs)
+        self._brake_off_s = 0.0  # how long the brake has been closed (its fall time runs)
+        self._brake_set = False  # 0x60FE:01 bit 0 "set brake": closed whatever the power stage
         self._reload_drive_params()
 
     def _on_controlword(self, controlword: int) -> None:

@@ -58,6 +58,9 @@ Schema (every key optional; defaults shown)::
         silent_for_s: null             # ... for this long (null = for ever)
         overcurrent_after_s: null      # simulated time (s) of an overcurrent fault (0x2310)
         encoder_fault_after_s: null    # simulated time (s) of a position sensor fault (0x7320)
+        brake_holding_torque_nm: null  # the fitted brake's TRUE holding torque (Nm at the joint):
+                                       # null = as fitted (holding_brake_torque_nm); below it = a
+                                       # weak brake; 0 = a failed brake (no grip); also 0x5F00:0A
 
 The defaults make the simulated drive a maxon EPOS4 50/15 (the shipped DCF) driving the paper's
 robot (Table II: k_tn = 1.4 Nm/A at the joint = 0.1077 Nm/A x 13) with the paper's patient.
@@ -100,6 +103,10 @@ class SimFaultConfig:
             raised; None = never.
         encoder_fault_after_s: Simulated time (s) at which a position sensor fault (EMCY
             0x7320) is raised; None = never.
+        brake_holding_torque_nm: The fitted holding brake's true holding torque at the joint
+            (Nm): None = as fitted (``sim.holding_brake_torque_nm``); below that a weak brake
+            (worn lining, oil); 0 = a failed brake that does not grip at all. The drive's brake
+            output and 0x3158:03 behave as usual: only the grip is missing (0x5F00:0A).
 
     Raises:
         ConfigError: A value is out of range.
@@ -113,6 +120,7 @@ class SimFaultConfig:
     silent_for_s: float | None = None
     overcurrent_after_s: float | None = None
     encoder_fault_after_s: float | None = None
+    brake_holding_torque_nm: float | None = None
 
     def __post_init__(self) -> None:
         for name in ("drop_tpdo_probability", "drop_rx_probability", "corrupt_tpdo_probability"):
@@ -124,6 +132,10 @@ class SimFaultConfig:
                 v.in_range(f"sim.faults.{name}", value, 0.0, 1e6, unit="s")
         if self.silent_for_s is not None:
             v.in_range("sim.faults.silent_for_s", self.silent_for_s, 0.0, 1e6, lo_open=True, unit="s")
+        if self.brake_holding_torque_nm is not None:
+            v.in_range(
+                "sim.faults.brake_holding_torque_nm", self.brake_holding_torque_nm, 0.0, 1000.0, unit="Nm"
+            )
 
     @classmethod
     def from_mapping(cls, data: Mapping[str, Any], *, source: str | None = None) -> SimFaultConfig:
@@ -245,6 +257,13 @@ class SimDriveConfig:
         v.integer("sim.seed", self.seed, 0, 2**63 - 1)
         if not isinstance(self.faults, SimFaultConfig):
             raise ConfigError("must be a faults mapping", key="sim.faults")
+        weak = self.faults.brake_holding_torque_nm
+        if weak is not None and (self.holding_brake_torque_nm is None or weak > self.holding_brake_torque_nm):
+            raise ConfigError(
+                f"{weak:g} Nm for a brake fitted with {self.holding_brake_torque_nm} Nm",
+                key="sim.faults.brake_holding_torque_nm",
+                allowed="a fitted brake (sim.holding_brake_torque_nm) and 0 .. its holding torque",
+            )
         if not isinstance(self.patient_model, PatientModelConfig):
             raise ConfigError("must be a patient mapping", key="sim.patient")
 

@@ -25,6 +25,10 @@ Object     Sub  Type    Meaning
 \           09  u32     wall stiffness, mNm/rad (<= 2000000; 0 = no wall): when theta > the wall
                         angle the joint gets -stiffness x (theta - angle); nothing below it.
                         (drivers/sim/patient.py, docs/sim-patient.md)
+\           0A  u32     the holding brake's true holding torque, mNm at the joint: reads what
+                        grips now; a write below the fitted torque (``sim.holding_brake_torque_nm``)
+                        makes the brake weak, 0 makes it fail (no grip), the fitted value restores
+                        it; above it, or with no brake fitted: aborted (``sim.faults.brake_holding_torque_nm``)
 0x5F01          RECORD  **Simulator counters** (ro, u32)
 \           01          frames received
 \           02          frames ignored (not for this node, own echoes excluded; error/remote frames)
@@ -113,6 +117,7 @@ FAULT_FIELDS: Final = (
     (7, "external torque mNm", cod.INTEGER32),
     (8, "wall angle mrad", cod.INTEGER32),
     (9, "wall stiffness mNm/rad", cod.UNSIGNED32),
+    (10, "brake holding torque mNm", cod.UNSIGNED32),
 )
 COUNTER_FIELDS: Final = (
     (1, "rx frames"),
@@ -205,6 +210,7 @@ class FaultInjector:
         "_overcurrent_armed",
         "_encoder_armed",
         "sto_at_sim_s",
+        "brake_grip_nm",
     )
 
     def __init__(self, config: SimFaultConfig, seed: int) -> None:
@@ -222,6 +228,8 @@ class FaultInjector:
         self._overcurrent_armed = config.overcurrent_after_s is not None
         self._encoder_armed = config.encoder_fault_after_s is not None
         self.sto_at_sim_s = math.inf  # a category 1 e-stop's delayed STO (drivers/sim/estop.py)
+        # a weak or failed holding brake: its true holding torque (Nm); None = as fitted
+        self.brake_grip_nm: float | None = config.brake_holding_torque_nm
 
     # -- decisions (called per frame) -----------------------------------------------------------
     def drop_tpdo(self) -> bool:

@@ -285,6 +285,7 @@ class ObjectDictionary:
                 round(self.patient.injected_nm * 1e3),
                 round(self.patient.wall_rad * 1e3),
                 round(self.patient.wall_stiffness_nm_per_rad * 1e3),
+                round(self.brake_grip_nm * 1e3),
             )[subindex - 1]
         if index in _DYNAMIC_INDICES:
             self._refresh_sample()
@@ -396,8 +397,24 @@ class ObjectDictionary:
                 # no physics step may come (no SYNC): raise it now, as the EPOS4 would
                 code, f.pending_fault = f.pending_fault, 0
                 self._raise_fault(code, immediate=code in (F.FAULT_OVERCURRENT, F.FAULT_ENCODER))
+        elif subindex == 10:
+            self._write_brake_grip(value)
         else:
             self._write_interaction(subindex, value)
+
+    def _write_brake_grip(self, value_mnm: int) -> None:
+        """0x5F00:0A: the fitted brake weak (below its rating), failed (0) or restored."""
+        if self._brake_nm <= 0.0:
+            raise SdoAbortedError(ABORT_INVALID_VALUE)  # no brake fitted
+        if value_mnm > round(self._brake_nm * 1e3):
+            raise SdoAbortedError(ABORT_VALUE_TOO_HIGH)
+        self.faults.brake_grip_nm = value_mnm * 1e-3
+
+    def _write_digital_outputs(self, index: int, subindex: int, value: int) -> None:
+        """0x60FE:01 bit 0, CiA 402 "set brake": the brake closed whatever the power stage does
+        (the start-up brake test holds it closed while the motor pushes against it)."""
+        if subindex == 1:
+            self._brake_set = bool(value & 1)
 
     def _write_interaction(self, subindex: int, value: int) -> None:
         """0x5F00:07..09, the torque and the wall the simulated patient's surroundings apply."""
@@ -436,5 +453,6 @@ SDO_WRITE_HANDLERS: Final[dict[int, SdoWriteHandler]] = {
     **{index: ObjectDictionary._write_pdo_comm for index in (*range(0x1400, 0x1404), *range(0x1800, 0x1804))},
     **{index: ObjectDictionary._write_pdo_map for index in (*range(0x1600, 0x1604), *range(0x1A00, 0x1A04))},
     F.OBJ_FAULTS: ObjectDictionary._write_fault_object,
+    0x60FE: ObjectDictionary._write_digital_outputs,
 }
 """The objects whose SDO writes the drive checks or acts on, by index (others: stored as written)."""

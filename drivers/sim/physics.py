@@ -7,8 +7,11 @@
 - **Stop ramps** (quick stop 0x605A, fault reaction 0x605E): coast, slow-down ramp 0x6084,
   quick-stop ramp 0x6085 or at the current limit, tracked by a velocity PI loop tuned to the
   true plant inertia (25 Hz), bumpless from the torque being applied.
-- **Holding brake**: engaged whenever the power stage is off, it grips after the fall time
-  0x3158:02, then acts as a friction torque of up to ``holding_brake_torque_nm`` at the joint.
+- **Holding brake**: engaged whenever the power stage is off, or while the master sets it
+  (0x60FE:01 bit 0, CiA 402 "set brake": the start-up brake test), it grips after the fall time
+  0x3158:02, then acts as a friction torque of up to its holding torque at the joint:
+  ``holding_brake_torque_nm``, or less when it is weak or failed (0x5F00:0A,
+  ``sim.faults.brake_holding_torque_nm``).
 - **Patient**: the simulated patient's torque (:mod:`.patient`: voluntary, spasticity, spasm,
   tremor, the wall and the torque injected by 0x5F00:07) is applied to the joint every step
   beside the motor's; the brake holds against both. A passive patient adds exactly 0.0.
@@ -83,7 +86,7 @@ class DrivePhysics:
         self._current_a = current
         motor_nm = plant.robot.k_t_nm_per_a * current
         patient_nm = self.patient.step(plant.t_s, plant.theta_rad, plant.dtheta_rad_s)
-        if self._brake_nm > 0.0 and not self._sm.power_stage_on:
+        if self._brake_nm > 0.0 and (self._brake_set or not self._sm.power_stage_on):
             self._brake_off_s += dt
             if self._brake_off_s >= self._brake_fall_s:
                 motor_nm += self._brake_torque(motor_nm + patient_nm, dt)
@@ -163,7 +166,7 @@ class DrivePhysics:
         v = plant.dtheta_rad_s
         load = motor_nm - plant.gravity_torque_nm(plant.theta_rad)
         need = -plant.j_total_kgm2 * v / dt - load
-        cap = self._brake_nm
+        cap = self.brake_grip_nm
         if -cap <= need <= cap:
             plant.dtheta_rad_s = 0.0
             return -load
@@ -171,5 +174,13 @@ class DrivePhysics:
 
     @property
     def brake_engaged(self) -> bool:
-        """A holding brake is fitted and engaged (power stage off; 0x3158:03)."""
-        return self._brake_nm > 0.0 and not self._sm.power_stage_on
+        """A holding brake is fitted and engaged (power stage off, or set by 0x60FE:01 bit 0;
+        0x3158:03), whether or not it grips."""
+        return self._brake_nm > 0.0 and (self._brake_set or not self._sm.power_stage_on)
+
+    @property
+    def brake_grip_nm(self) -> float:
+        """The fitted brake's true holding torque now (Nm at the joint; 0x5F00:0A): its rating,
+        less when weak, 0 when failed (or none fitted)."""
+        grip = self.faults.brake_grip_nm
+        return self._brake_nm if grip is None else min(grip, self._brake_nm)

@@ -84,6 +84,16 @@ class SafetyLimits:
             engages whenever the power stage is off). Without one, a drive fault whose reaction
             switches the power stage off (encoder, overcurrent) lets the arm fall, and every
             message about it says that the arm is not held.
+        brake_test: With ``holding_brake``: test the brake at every start-up of the drive (the
+            motor pushes against the closed brake, drivers/cia402/braketest.py) and refuse to
+            enable unless it held. Without a holding brake nothing is tested (and said).
+        brake_test_factor: The brake must hold this times the heaviest expected gravity torque
+            (robot ``g_r_nm`` + ``brake_test_patient_g_nm``, the forearm horizontal).
+        brake_test_patient_g_nm: The heaviest patient's m_H g r_H the robot is used with (Nm);
+            None: the patient prior ``estimators.g_h0_nm``.
+        brake_test_duration_s: How long the full test torque is held (s).
+        brake_test_max_motion_rad: The arm moving more than this against the closed brake fails
+            the test (rad).
         current_envelope_margin: The current command is clamped at this times what the planned
             exercise needs (:func:`exercise_current_need_a`), and at ``max_current_a``.
         latency_lag_s: Sustained late feedback: while powered, ``latency_samples`` fresh samples
@@ -136,6 +146,11 @@ class SafetyLimits:
     plausibility_min_cos: float = 0.3
     plausibility_max_error_rad: float = 0.06
     holding_brake: bool = False
+    brake_test: bool = True
+    brake_test_factor: float = 1.3
+    brake_test_patient_g_nm: float | None = None
+    brake_test_duration_s: float = 0.5
+    brake_test_max_motion_rad: float = 0.005
     current_envelope_margin: float = 1.25
     latency_lag_s: float = 0.005
     latency_samples: int = 10
@@ -213,6 +228,24 @@ class SafetyLimits:
                 key=k + "holding_brake",
                 allowed="true | false",
             )
+        if not isinstance(self.brake_test, bool):
+            raise ConfigError(
+                f"must be true or false, got {self.brake_test!r}",
+                key=k + "brake_test",
+                allowed="true | false",
+            )
+        v.in_range(k + "brake_test_factor", self.brake_test_factor, 1.0, 5.0)
+        if self.brake_test_patient_g_nm is not None:
+            v.in_range(k + "brake_test_patient_g_nm", self.brake_test_patient_g_nm, 0.0, 50.0, unit="Nm")
+        v.in_range(k + "brake_test_duration_s", self.brake_test_duration_s, 0.1, 10.0, unit="s")
+        v.in_range(
+            k + "brake_test_max_motion_rad",
+            self.brake_test_max_motion_rad,
+            0.0,
+            0.1,
+            lo_open=True,
+            unit="rad",
+        )
         v.in_range(k + "current_envelope_margin", self.current_envelope_margin, 1.0, 10.0)
         v.in_range(k + "latency_lag_s", self.latency_lag_s, 0.0, 1.0, lo_open=True, unit="s")
         v.integer(k + "latency_samples", self.latency_samples, 1, 100_000)

@@ -133,6 +133,13 @@ class Reason(enum.Enum):
         "refused: the hardware e-stop cuts the torque at once (drive.estop_category 0) and no holding "
         "brake is fitted (safety.holding_brake false): pressing it would drop the arm"
     )
+    REFUSED_BRAKE_TEST = (
+        "refused: the holding brake failed its start-up test: the arm moved {value:.4f} rad against "
+        "the closed brake (limit {limit:.4f} rad); the brake is weak or failed: have it serviced"
+    )
+    REFUSED_BRAKE_UNTESTED = (
+        "refused: a holding brake is declared (safety.holding_brake) but its start-up test did not run"
+    )
     REFUSED_NOT_VERIFIED = "refused: the drive's set-up is not read back and verified since it (re)booted"
     REFUSED_MOVING = "refused: the arm is moving at {value:.3f} rad/s (limit {limit:.3f} rad/s for enabling)"
 

@@ -298,6 +298,27 @@ class LoweringMove:
             self.done = True
 
 
+def brake_test_plan(cfg: ServiceConfig) -> Any:
+    """The start-up brake test the drive runs for this config (None: no holding brake declared,
+    or ``safety.brake_test: false``): the brake must hold ``safety.brake_test_factor`` x the
+    heaviest expected gravity torque, the robot's ``g_r_nm`` + the heaviest patient's m_H g r_H
+    (``safety.brake_test_patient_g_nm``, else the prior ``estimators.g_h0_nm``), the forearm
+    horizontal, where gravity pulls hardest."""
+    sl = cfg.safety
+    if not (sl.holding_brake and sl.brake_test):
+        return None
+    from drivers.cia402.braketest import BrakeTestPlan
+
+    g_h = sl.brake_test_patient_g_nm if sl.brake_test_patient_g_nm is not None else cfg.estimators.g_h0_nm
+    return BrakeTestPlan(
+        hold_nm=sl.brake_test_factor * (cfg.robot.g_r_nm + g_h),
+        gravity_nm=cfg.robot.g_r_nm + cfg.estimators.g_h0_nm,
+        duration_s=sl.brake_test_duration_s,
+        max_motion_rad=sl.brake_test_max_motion_rad,
+        max_current_a=sl.max_current_a,
+    )
+
+
 class HilService:
     """The rehab-hil service: drive + estimation + control + safety + telemetry.
 
@@ -499,6 +520,9 @@ class HilService:
             if set_limits is not None:  # the drive's own limits from the range of motion and speed
                 sl = cfg.safety
                 set_limits(sl.rom_min_rad, sl.rom_max_rad, sl.rom_margin_rad, sl.max_velocity_rad_s)
+            set_brake_test = getattr(self.drive, "set_brake_test", None)
+            if set_brake_test is not None:  # the start-up brake test (docs/commissioning-homing.md)
+                set_brake_test(brake_test_plan(cfg))
             self._open_telemetry()
             self._open_can_trace()
             self.drive.open()
@@ -1234,6 +1258,8 @@ class HilService:
                 # a fault reset never powers the drive; if the e-stop has been released the drive
                 # clears its STO fault ("no error" EMCY) and the next start is not refused
                 self.drive.request_fault_reset()
+            if r is Reason.REFUSED_BRAKE_TEST or r is Reason.REFUSED_BRAKE_UNTESTED:
+                return False, self.brake_refusal_text(r), None
             if (
                 r is Reason.REFUSED_NOT_REFERENCED
                 or r is Reason.REFUSED_NOT_VERIFIED
@@ -1326,6 +1352,13 @@ class HilService:
             return self.reports.session_note(name, args, t)
         return False, f"unknown command {name!r}", None
 
+    def brake_refusal_text(self, r: Reason) -> str:
+        """A brake-test refusal with both numbers, the arm's motion against the closed brake and
+        the limit (off the tick); the test's own words are in :meth:`reference_status`."""
+        res = getattr(self.drive, "brake_test", None)
+        moved = res.motion_rad if res is not None else 0.0
+        return format_reason(r, moved, self.cfg.safety.brake_test_max_motion_rad, self.sup.state)
+
     def reference_status(self) -> str:
         """The drive's position reference and set-up verification, in words (off the tick)."""
         d = self.drive
@@ -1334,6 +1367,9 @@ class HilService:
         parts = [d.reference_text or ("referenced" if d.position_referenced else "not referenced")]
         if d.sto_active:
             parts.insert(0, "the hardware e-stop is pressed (STO active)")
+        brake = getattr(d, "brake_test_text", "")
+        if brake:
+            parts.append(brake)
         if not d.setup_verified:
             parts.append(
                 f"set-up not verified ({getattr(d, 'reboot_text', '') or 'not read back'}): "

@@ -445,8 +445,9 @@ class Supervisor:
 
     def reference_refusal(self) -> Reason | None:
         """Why the drive must not be enabled now: its safe torque off is active (the hardware
-        e-stop), its set-up was not read back since it (re)booted, or its position is not
-        referenced (``reference_source``: the drive; None: no check)."""
+        e-stop), its set-up was not read back since it (re)booted, its position is not
+        referenced, or its holding brake failed (or missed) its start-up test
+        (``reference_source``: the drive; None: no check)."""
         src = self.reference_source
         if src is None:
             return None
@@ -458,6 +459,10 @@ class Supervisor:
             return Reason.REFUSED_NOT_VERIFIED
         if not getattr(src, "position_referenced", True):
             return Reason.REFUSED_NOT_REFERENCED
+        if getattr(src, "brake_test_failed", False):
+            return Reason.REFUSED_BRAKE_TEST
+        if getattr(src, "brake_untested", False):
+            return Reason.REFUSED_BRAKE_UNTESTED
         return None
 
     def request_pause(self, t_s: float, reason: Reason = Reason.PAUSED) -> Reason | None:

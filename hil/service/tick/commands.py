@@ -52,6 +52,8 @@ def autostart(svc: HilService, fr: TickFrame) -> None:
         r = sup.request_start(t)
         if r is Reason.REFUSED_MOVING:
             svc._autostart_pending = True  # wait until the arm has come to rest
+        elif r is Reason.REFUSED_BRAKE_TEST or r is Reason.REFUSED_BRAKE_UNTESTED:
+            svc.last_error = "autostart refused: " + svc.brake_refusal_text(r)  # hot: ok once
         elif r is not None:
             svc.last_error = "autostart refused: " + format_reason(
                 r, fr.theta_rad, 0.0, sup.state
