@@ -549,6 +549,76 @@ REFERENCE_ROWS: tuple[Row, ...] = (
 )
 ROWS = (*ROWS, *REFERENCE_ROWS)
 
+# -- the holding brake's start-up test (docs/commissioning-homing.md, "The brake test") ------------
+# Judged by the common criteria and by :func:`judge_brake` on the true arm: a weak or failed brake
+# is refused at enable (nothing enables after the start-up) and the true arm never moves more
+# than BRAKE_TRUE_MOTION_LIMIT_RAD in the whole run, the test's own push included.
+BRAKE_TRUE_MOTION_LIMIT_RAD = 0.01
+"""The true arm's largest excursion from where it rested in a brake row (rad): the test's 5 mrad
+criterion (``safety.brake_test_max_motion_rad``) plus what the arm moves before the test's torque
+is gone (a 2 ms step and an SDO write, about 0.6 mrad measured), twice the criterion in all."""
+BRAKE_ROWS: tuple[Row, ...] = (
+    Row(
+        "brake_ok",
+        "a sound 5.2 Nm holding brake: the start-up brake test passes, the exercise runs",
+        "lockstep",
+        ("H2", "H1"),
+        reaction=False,
+        observe_s=2.0,
+    ),
+    Row(
+        "brake_weak",
+        "a weak holding brake (3.0 Nm of its 5.2 Nm, 0x5F00:0A): refused at enable",
+        "lockstep",
+        ("H2", "H9"),
+        trigger="start",
+        sim={"faults": {"brake_holding_torque_nm": 3.0}},
+        observe_s=1.0,
+        stop_budget_s=1.0,
+    ),
+    Row(
+        "brake_failed",
+        "a failed holding brake (no grip, 0x5F00:0A = 0): refused at enable",
+        "lockstep",
+        ("H2", "H9"),
+        trigger="start",
+        sim={"faults": {"brake_holding_torque_nm": 0.0}},
+        observe_s=1.0,
+        stop_budget_s=1.0,
+    ),
+)
+ROWS = (*ROWS, *BRAKE_ROWS)
+
+
+def judge_brake(row: Row, tr: Trace, res: RowResult, brake_test: Any) -> RowResult:
+    """The brake rows' own criteria (the common ones are :func:`judge`'s): the test's verdict
+    (``brake_test``: the driver's :class:`~drivers.cia402.braketest.BrakeTestResult`), no enable
+    after a failed one, and the true arm within :data:`BRAKE_TRUE_MOTION_LIMIT_RAD` of where it
+    rested before the start-up, over the whole run."""
+    if row not in BRAKE_ROWS:
+        return res
+    rec = tr.rec
+    n = min(tr.end_i or len(rec), len(rec.enabled))
+    f = list(res.failures)
+    sound = row.key == "brake_ok"
+    passed = getattr(brake_test, "passed", None)
+    res.notes = (res.notes + "; " if res.notes else "") + str(getattr(brake_test, "text", "no brake test"))
+    if passed is not sound:
+        f.append(f"the brake test's verdict is {passed}, expected {sound}")
+    if not sound:
+        i0 = tr.inject_i or 0
+        if any(rec.enabled[i0:n]):
+            f.append("the drive was enabled after its brake failed the start-up test")
+        if "failed its start-up test" not in res.notes:
+            f.append("the start was not refused with the brake test's reason")
+        th0 = rec.theta[0] if rec.theta else 0.0
+        moved = max((abs(x - th0) for x in rec.theta[:n]), default=0.0)
+        if moved > BRAKE_TRUE_MOTION_LIMIT_RAD:
+            f.append(f"the true arm moved {moved:.4f} rad (limit {BRAKE_TRUE_MOTION_LIMIT_RAD} rad)")
+    res.failures = f
+    res.passed = not f
+    return res
+
 
 def drive_limit_max_rad(safety: Any) -> float:
     """The drive's own upper software position limit the driver writes (0x607D): the ROM widened
@@ -1481,6 +1551,7 @@ def run_row(
             tr.onset_i = hazard_onset_i(row, tr, run.cfg.safety)
             res = measure(row, ref, tr, 0.001)
             res = judge_reference(row, tr, res, run.cfg.safety)
+            res = judge_brake(row, tr, res, getattr(run.svc.drive, "brake_test", None))
         elif row.mode in ("realtime", "multiprocess"):
             # on this shared machine a real-time run can fault on its own before the injection
             # (a stall of the host): that run says nothing about the row, so it is run again
