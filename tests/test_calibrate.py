@@ -30,7 +30,15 @@ def _sim(channel: str, **sim: Any):
     from drivers.sim.config import SimDriveConfig
     from drivers.sim.drive import SimDrive
 
-    data = dict(lockstep=True, robot=ACTUAL, patient=NO_ARM, theta0_rad=0.2, current_noise_a=0.01)
+    # an absolute encoder (drive.reference: absolute): calibrate refuses an unreferenced drive
+    data = dict(
+        lockstep=True,
+        robot=ACTUAL,
+        patient=NO_ARM,
+        theta0_rad=0.2,
+        current_noise_a=0.01,
+        absolute_encoder=True,
+    )
     data.update(sim)
     d = SimDrive(BusConfig("virtual", channel), SimDriveConfig.from_mapping(data))
     d.start()
@@ -43,7 +51,13 @@ def _config(tmp: Path, channel: str, **over: Any) -> Path:
         # A heartbeat timeout of 1 s, as the service's in-process tests use: the drive's consumer
         # heartbeat runs on the wall clock, and this shared VM stalls for 50-100+ ms now and then,
         # which at the 0.1 s default makes the drive quick-stop (EMCY 0x8130) mid-calibration.
-        "drive": {"driver": "cia402", "node_id": 1, "gear_ratio": 13.0, "drive_heartbeat_timeout_s": 1.0},
+        "drive": {
+            "driver": "cia402",
+            "node_id": 1,
+            "gear_ratio": 13.0,
+            "drive_heartbeat_timeout_s": 1.0,
+            "reference": "absolute",
+        },
         "robot": {
             "j_kgm2": 0.1,
             "k_t_nm_per_a": 1.4,
@@ -173,6 +187,21 @@ def test_drive_in_fault_refused(tmp_path: Path, channel: str, capsys: pytest.Cap
         sim.stop()
     out = capsys.readouterr()
     assert "FAULT" in out.out + out.err and not (tmp_path / "x.yaml").exists()
+
+
+def test_unreferenced_drive_refused(tmp_path: Path, channel: str, capsys: pytest.CaptureFixture[str]) -> None:
+    """An incremental encoder 0.5 rad off and not homed: refused before anything moves, as the
+    service refuses to enable it; the true arm stays where it was."""
+    sim = _sim(channel, absolute_encoder=False, encoder_offset_rad=0.5)
+    drive = {"driver": "cia402", "node_id": 1, "gear_ratio": 13.0, "drive_heartbeat_timeout_s": 1.0}
+    try:
+        assert _calibrate(_config(tmp_path, channel, drive=drive), tmp_path / "x.yaml") == 1
+        assert abs(sim.plant.theta_rad - 0.2) < 1e-3
+    finally:
+        sim.stop()
+    out = capsys.readouterr().out
+    assert "REFUSED" in out and "not referenced" in out and "home it" in out, out
+    assert not (tmp_path / "x.yaml").exists()
 
 
 # -- the rehearsal from the shipped config (config/calibrate-sim.yaml) --------------------------

@@ -274,6 +274,32 @@ def _wait_phase(io: DriveIO, want: Any, timeout_s: float, torque_nm: float = 0.0
     return st
 
 
+def check_reference(drive: Any, holding_brake: bool = False) -> None:
+    """The service's own enable check (:meth:`hil.service.safety.Supervisor.reference_refusal`)
+    before calibration moves the arm: the drive's position referenced (homed, or an absolute
+    encoder), its set-up read back, its safe torque off not active. An unreferenced incremental
+    encoder counts from wherever the arm was at power-up, so the ROM calibration moves through
+    would be off by as much.
+
+    ``holding_brake``: the config's ``safety.holding_brake`` (a category 0 e-stop without one is
+    refused, as by the service).
+
+    Raises:
+        CalibrationRefused: The service would refuse to enable this drive (its reason, and the
+            drive's own words on its reference).
+    """
+    from hil.service.safety import SafetyLimits, Supervisor, format_reason
+
+    sup = Supervisor(SafetyLimits(holding_brake=holding_brake), k_t_nm_per_a=1.0, dt_s=0.001)
+    sup.reference_source = drive
+    r = sup.reference_refusal()
+    if r is not None:
+        raise CalibrationRefused(
+            f"{format_reason(r, 0.0, 0.0, sup.state)} ({getattr(drive, 'reference_text', '') or 'no reference'}); "
+            "hil calibrate moves the arm through the range of motion only on a referenced drive"
+        )
+
+
 def precheck_drive(io: DriveIO) -> Any:
     """The drive must be powered off and fault-free before calibration takes it over.
 
@@ -320,6 +346,7 @@ def _load(path: Path) -> dict[str, Any]:
         "drive": {k: val for k, val in drive.items() if k != "driver"},
         "robot": RobotParams.from_mapping(section(doc, "robot", source=src), source=src),
         "limits": MotionLimits.from_safety_section(doc.get("safety"), source=src),
+        "holding_brake": (doc.get("safety") or {}).get("holding_brake", False) is True,
         "loop": LoopConfig.from_mapping(section(doc, "loop", source=src), source=src),
         "calibration": ExcitationConfig.from_mapping(section(doc, "calibration", source=src), source=src),
     }
@@ -630,6 +657,7 @@ def run(args: argparse.Namespace) -> int:
     rec: Recording | None = None
     try:
         drive.open()
+        check_reference(drive, cfg["holding_brake"])
         identity = dict(getattr(drive, "identity", {}) or {})
         gear = float(getattr(getattr(drive, "config", None), "gear_ratio", 1.0))
         kt_motor = identity.get("torque_constant_nm_per_a")
