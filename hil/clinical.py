@@ -267,6 +267,10 @@ PLAIN_REASONS: dict[str, Callable[[_Values], str]] = {
     ),
     "PLAUSIBLE": lambda v: _("The robot passed its start-up check."),
     # the patient in the loop (the exercise contract): the robot met a spasm or an obstacle
+    "PRESENCE_LOST": lambda v: _(
+        "The dashboard was out of contact for {seconds}: the exercise stopped and the robot holds the arm."
+    ).format(seconds=v.seconds()),
+    "REFUSED_NO_PRESENCE": lambda v: _("Refused: open the dashboard first; no one is watching the exercise."),
     "INTERACTION_YIELD": lambda v: _(
         "The patient pushed harder than the set limit: the robot yielded and holds the arm softly."
     ),

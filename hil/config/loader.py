@@ -654,6 +654,10 @@ class TelemetryConfig:
         return _asdict(self)
 
 
+PRESENCE_RULES = ("declared", "required", "off")
+"""``control.presence``: when the clinician-presence keepalive holds the arm."""
+
+
 @_dataclass(frozen=True, slots=True)
 class ControlConfig:
     """Section ``control:``: the local control socket (:class:`hil.service.control.ControlServer`).
@@ -669,6 +673,14 @@ class ControlConfig:
         reserved_estop_slots: Extra connections that accept only estop and get_status.
         max_commands_per_s: Commands parsed per client per second (estop exempt).
         max_read_bytes_per_s: Bytes read per client per second before it is paused.
+        presence: The clinician-presence keepalive (docs/hazards.md, H6): ``declared`` (the
+            default) holds the arm when a dashboard that declared itself present for this
+            exercise (the ``presence`` command) has not been heard for ``presence_timeout_s``;
+            an exercise started by a script or the CLI with no dashboard is not held.
+            ``required``: an exercise does not start without a present dashboard and is held
+            whenever none is heard. ``off``: never held for it.
+        presence_timeout_s: No ``presence`` for this long during an exercise -> the exercise
+            stops along its path and the arm is held (s).
     """
 
     enabled: bool = True
@@ -680,9 +692,13 @@ class ControlConfig:
     reserved_estop_slots: int = 4
     max_commands_per_s: float = 50.0
     max_read_bytes_per_s: int = 65536
+    presence: str = "declared"
+    presence_timeout_s: float = 1.0
 
     def __post_init__(self) -> None:
         _bool("control.enabled", self.enabled)
+        _v.one_of("control.presence", self.presence, PRESENCE_RULES)
+        _v.in_range("control.presence_timeout_s", self.presence_timeout_s, 0.1, 60.0, unit="s")
         if self.socket_path is not None and (not isinstance(self.socket_path, str) or not self.socket_path):
             raise ConfigError(f"expected a path or null, got {self.socket_path!r}", key="control.socket_path")
         mode = self.mode

@@ -21,6 +21,10 @@ class Reason(enum.Enum):
     ENABLED = "drive enabled; holding {value:.4f} rad"
     EXERCISE_STARTED = "exercise started"
     PAUSED = "exercise paused"
+    PRESENCE_LOST = (
+        "the clinician's dashboard was not heard for {value:.2f} s (limit {limit:.2f} s, "
+        "control.presence_timeout_s): the exercise stopped along its path; holding the arm"
+    )
     INTERACTION_YIELD = (
         "the robot yielded: patient torque {value:.1f} Nm above the interaction limit {limit:.1f} Nm; "
         "holding the arm compliantly"
@@ -139,6 +143,9 @@ class Reason(enum.Enum):
     )
     REFUSED_BRAKE_UNTESTED = (
         "refused: a holding brake is declared (safety.holding_brake) but its start-up test did not run"
+    )
+    REFUSED_NO_PRESENCE = (
+        "refused: no clinician's dashboard is present (control.presence: required): open the dashboard"
     )
     REFUSED_NOT_VERIFIED = "refused: the drive's set-up is not read back and verified since it (re)booted"
     REFUSED_MOVING = "refused: the arm is moving at {value:.3f} rad/s (limit {limit:.3f} rad/s for enabling)"

@@ -69,6 +69,7 @@ from hil.clinical import (
     theta_rad_of,
 )
 from hil.dashboard.client import (
+    PRESENCE_PERIOD_S,
     CommandOutcome,
     LinkChange,
     LinkPhase,
@@ -607,7 +608,11 @@ class DashboardApp(App[int]):
         self.view = view if view in ("clinician", "engineer") else "clinician"
         self._samples: collections.deque[tuple[Any, Any, Any]] = collections.deque(maxlen=5000)
         self.rom = RomTracker()
-        self.link = link or ServiceLink(self.socket_path, rate_hz=rate_hz)
+        # the clinician-presence keepalive: the service holds an exercise this dashboard
+        # watches when it falls silent (control.presence, docs/hazards.md H6)
+        self.link = link or ServiceLink(
+            self.socket_path, rate_hz=rate_hz, presence_period_s=PRESENCE_PERIOD_S
+        )
         self.link.on_snapshot = self._on_snapshot_thread
         self._seq_shown = -1
         self._view_shown = ""
@@ -696,6 +701,7 @@ class DashboardApp(App[int]):
         return plain_reason(reason, self._zero())
 
     def _refresh(self) -> None:
+        self.link.ui_alive()  # the presence keepalive goes out while this refresh runs
         for item in self.link.drain():
             if isinstance(item, CommandOutcome):
                 self._on_outcome(item)

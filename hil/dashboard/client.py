@@ -22,6 +22,7 @@ from __future__ import annotations
 import enum
 import itertools
 import logging
+import math
 import os
 import queue
 import select
@@ -37,6 +38,11 @@ from hil.errors import HilError, HilTimeoutError, OperationError
 from hil.service import control_client, protocol
 
 log = logging.getLogger(__name__)
+
+UI_ALIVE_S = 0.5
+"""The presence keepalive goes out only while the UI has said it runs within this long (s)."""
+PRESENCE_PERIOD_S = 0.25
+"""The dashboard's keepalive period (s): four per second against the service's 1 s default."""
 
 #: Maximum length of one line on the control socket (owned by hil.service.protocol).
 MAX_LINE_BYTES = protocol.MAX_LINE_BYTES
@@ -192,6 +198,11 @@ class ServiceLink:
         retry_max_s: Longest reconnect delay, s.
         on_snapshot: Called in the link thread with every snapshot (keep it cheap; exceptions are
             logged and swallowed so they cannot kill the link).
+        presence_period_s: Send the clinician-presence keepalive (the ``presence`` command) this
+            often while connected, s; None: never (a tool, not a clinician's dashboard). It is
+            sent only while the UI says it is alive (:meth:`ui_alive`, within
+            :data:`UI_ALIVE_S`): a hung UI, like a dead or stopped process, stops it, and the
+            service holds an exercise the dashboard watched (``control.presence``).
     """
 
     def __init__(
@@ -207,8 +218,13 @@ class ServiceLink:
         retry_min_s: float = 0.2,
         retry_max_s: float = 2.0,
         on_snapshot: Callable[[Mapping[str, Any]], None] | None = None,
+        presence_period_s: float | None = None,
     ) -> None:
         self.socket_path = str(socket_path)
+        self.presence_period_s = presence_period_s
+        self._ui_alive_s = -math.inf  # when the UI last said it runs (monotonic s)
+        self._presence_sent_s = -math.inf
+        self.presence_sent = 0
         self.rate_hz = rate_hz
         self.connect_timeout_s = connect_timeout_s
         self.reply_timeout_s = reply_timeout_s
@@ -234,6 +250,10 @@ class ServiceLink:
         self.snapshots_received = 0
 
     # ---------------------------------------------------------------- UI-side API (non-blocking)
+    def ui_alive(self) -> None:
+        """The UI is running (called from its refresh): the presence keepalive may go out."""
+        self._ui_alive_s = time.monotonic()
+
     def start(self) -> ServiceLink:
         """Start the link thread (idempotent). Returns self."""
         if self._thread is None:
@@ -430,6 +450,18 @@ class ServiceLink:
                     except queue.Empty:
                         break
                     self._write(sock, item, pending, item.request_id)
+                # the clinician-presence keepalive, while the UI runs
+                if (
+                    self.presence_period_s is not None
+                    and now - self._presence_sent_s >= self.presence_period_s
+                    and now - self._ui_alive_s <= UI_ALIVE_S
+                ):
+                    self._presence_sent_s = now
+                    item = _Pending("presence", {}, Future(), internal=True)
+                    pid = next(self._ids)
+                    item.payload = encode_request(pid, item.cmd, item.args)
+                    self._write(sock, item, pending, pid)
+                    self.presence_sent += 1
                 # reply deadlines
                 for req_id in [i for i, p in pending.items() if p.deadline_s <= now]:
                     p = pending.pop(req_id)
@@ -507,6 +539,10 @@ class ServiceLink:
                 time.monotonic() - p.sent_s,
             )
             self._finish(p, reply=reply)
+            if p.cmd == "presence" and not reply.ok:  # a service that has no keepalive
+                log.warning("the service refused the presence keepalive: %s", reply.reason)
+                self.presence_period_s = None
+                return
             if p.internal and not reply.ok:
                 raise ServiceProtocolError(f"the service refused subscribe: {reply.reason}")
         elif kind == "event":
@@ -526,7 +562,9 @@ __all__ = [
     "ServiceProtocolError",
     "Reply",
     "ServiceEvent",
+    "PRESENCE_PERIOD_S",
     "ServiceLink",
+    "UI_ALIVE_S",
     "decode_line",
     "default_socket_path",
     "encode_request",

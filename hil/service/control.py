@@ -300,6 +300,10 @@ class ControlServer:
         self._paused: list[_Client] = []
         self._last_internal_log = 0.0
         self.error: BaseException | None = None
+        # the clinician-presence keepalive: when a dashboard was last heard (monotonic s, 0.0:
+        # never), written by the server thread, read by the loop (one float: atomic)
+        self.presence_s = 0.0
+        self.presence_count = 0
 
     # -- lifecycle --------------------------------------------------------------------------
 
@@ -799,6 +803,10 @@ class ControlServer:
                 )
             else:
                 self._queue(c, proto.reply_message(cmd.id, True, "", {"rate_hz": c.rate_hz}))
+        elif cmd.name == "presence":
+            self.presence_s = now
+            self.presence_count += 1
+            self._queue(c, proto.reply_message(cmd.id, True, ""))
         elif cmd.name == "unsubscribe":
             c.rate_hz = 0.0
             self._queue(c, proto.reply_message(cmd.id, True, ""))

@@ -491,6 +491,13 @@ class HilService:
         self.control_deaths = 0  # control-server threads found dead by the tick (restarted off the tick)
         self._control_dead = False
         self._frame = TickFrame()  # this tick's values, stage to stage (hil/service/tick): allocated once
+        # the clinician-presence keepalive (control.presence, docs/hazards.md H6): the rule, its
+        # timeout, and when (monotonic s) the present exercise began (a presence heard from its
+        # start - the timeout on arms the rule for it)
+        self._presence_rule = cfg.control.presence if cfg.control.enabled else "off"
+        self._presence_timeout_s = cfg.control.presence_timeout_s
+        self._exercise_begun_s = math.inf
+        self.presence_holds = 0  # exercises held because the dashboard went silent
 
     # ==========================================================================================
     # Life cycle
@@ -955,6 +962,35 @@ class HilService:
             except Exception as err4:  # noqa: BLE001
                 log.error("control stage after the tick exception failed: %s", err4)
 
+    def presence_armed(self, now_s: float) -> bool:
+        """The presence rule watches the present exercise: ``required``, or ``declared`` and a
+        dashboard heard since the exercise began (or within the timeout before)."""
+        rule = self._presence_rule
+        if rule == "off" or self.control is None:
+            return False
+        if rule == "required":
+            return True
+        return bool(self.control.presence_s >= self._exercise_begun_s - self._presence_timeout_s)
+
+    def presence_missing(self, now_s: float) -> bool:
+        """No dashboard heard within ``control.presence_timeout_s`` of ``now_s`` (monotonic)."""
+        ctl = self.control
+        return ctl is None or now_s - ctl.presence_s > self._presence_timeout_s
+
+    def _on_presence_lost(self, t: float, silent_s: float) -> None:
+        """No dashboard for ``silent_s`` during an exercise it watched: the exercise stops along
+        its path (the pause ramp) and the arm is held, with the reason the dashboard shows when
+        it comes back (cold: once per exercise)."""
+        self.presence_holds += 1
+        self.runner.pause()
+        self.sup.request_pause(t, Reason.PRESENCE_LOST, silent_s, self._presence_timeout_s)
+        log.warning(
+            "no clinician's dashboard heard for %.2f s (control.presence_timeout_s %.2f s): "
+            "exercise stopped, holding the arm",
+            silent_s,
+            self._presence_timeout_s,
+        )
+
     def _on_control_dead(self, t: float) -> None:
         """The control server's thread died: nobody can e-stop through the socket. Rare: allocates.
 
@@ -1139,6 +1175,7 @@ class HilService:
                 g_h = fe.g_h_nm if fe is not None else self.cfg.estimators.g_h0_nm
                 self.plaus.begin(t, self.sup.hold_rad, g_h)
         elif to is S.EXERCISING:
+            self._exercise_begun_s = time.monotonic()  # the presence rule watches from here
             run = self.runner
             if run.active and run.paused or run.active and run.stopping:
                 run.resume()
@@ -1251,6 +1288,8 @@ class HilService:
                 return False, "refused: the exercise is still stopping", None
             if self.interaction.yielded and sup.state is S.HOLDING:
                 self._on_yield_released(self.theta_rad)  # the clinician goes on: a new exercise
+            if self._presence_rule == "required" and self.presence_missing(time.monotonic()):
+                return self._refuse(Reason.REFUSED_NO_PRESENCE)
             r = sup.request_start(t)
             if r is Reason.REFUSED_MOVING:
                 return self._refuse(r, abs(self.dtheta_rad_s), sup.limits.start_max_velocity_rad_s)
@@ -1456,7 +1495,16 @@ class HilService:
         except Exception:  # noqa: BLE001 - racing the loop's counters
             loop = {}
         now = time.monotonic()
+        ctl = self.control
+        heard = ctl.presence_s if ctl is not None else 0.0
         return {
+            "presence": {
+                "rule": self._presence_rule,
+                "timeout_s": self._presence_timeout_s,
+                "heard_s_ago": now - heard if heard > 0.0 else None,
+                "watching": sup.state is S.EXERCISING and self.presence_armed(now),
+                "holds": self.presence_holds,
+            },
             "t_s": self.t_s,
             "state": sup.state.value,
             "state_reason": sup.reason_text(),

@@ -181,6 +181,13 @@ COMMANDS: dict[str, CommandSpec] = {
             server_side=True,
             description="reply data: the protocol version and a JSON Schema per command and event",
         ),
+        CommandSpec(
+            "presence",
+            (),
+            server_side=True,
+            description="a clinician's dashboard is present (send at least every "
+            "control.presence_timeout_s, 1 s by default): an exercise it watches is held when it goes silent",
+        ),
         CommandSpec("start_exercise", (), description="start (or resume) the passive exercise"),
         CommandSpec("pause_exercise", (), description="pause the exercise (hold position)"),
         CommandSpec("stop_exercise", (), description="stop the exercise (ramped), back to holding"),

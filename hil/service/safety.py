@@ -465,10 +465,13 @@ class Supervisor:
             return Reason.REFUSED_BRAKE_UNTESTED
         return None
 
-    def request_pause(self, t_s: float, reason: Reason = Reason.PAUSED) -> Reason | None:
-        """EXERCISING -> HOLDING (the service slows its reference to a stop and holds it)."""
+    def request_pause(
+        self, t_s: float, reason: Reason = Reason.PAUSED, value: float = 0.0, limit: float = 0.0
+    ) -> Reason | None:
+        """EXERCISING -> HOLDING (the service slows its reference to a stop and holds it);
+        ``value``/``limit``: the reason's numbers."""
         if self.state is S.EXERCISING:
-            self._go(t_s, S.HOLDING, reason)
+            self._go(t_s, S.HOLDING, reason, value, limit)
             return None
         if self.state is S.ENABLING and self.exercise_pending:
             self.exercise_pending = False

@@ -4,6 +4,7 @@ and bounded: a command may allocate), the autostart, and the end of the run.
 
 from __future__ import annotations
 
+import time
 from typing import TYPE_CHECKING, Any
 
 from hil.core.hotpath import realtime
@@ -14,7 +15,7 @@ from hil.service.tick.frame import TickFrame
 if TYPE_CHECKING:
     from hil.service.hilservice import HilService
 
-__all__ = ["MAX_COMMANDS_PER_TICK", "autostart", "control", "control_commands", "end_of_run"]
+__all__ = ["MAX_COMMANDS_PER_TICK", "autostart", "control", "control_commands", "end_of_run", "presence"]
 
 MAX_COMMANDS_PER_TICK = 4
 
@@ -25,6 +26,8 @@ def control(svc: HilService, fr: TickFrame) -> None:
     ctl = svc.control
     if ctl is not None:
         control_commands(svc, ctl, fr.t_s)
+        if svc.sup.state is S.EXERCISING:
+            presence(svc, ctl, fr.t_s)
     if svc._autostart_pending:
         autostart(svc, fr)
     end_of_run(svc, fr.t_s)
@@ -43,11 +46,25 @@ def control_commands(svc: HilService, ctl: Any, t: float) -> None:
 
 
 @realtime
+def presence(svc: HilService, ctl: Any, t: float) -> None:
+    """The clinician-presence keepalive (``control.presence``): an exercise a dashboard watches
+    is held once no dashboard has been heard for ``control.presence_timeout_s`` (wall clock:
+    the dashboard's keepalive is)."""
+    now = time.monotonic()
+    if svc.presence_armed(now):
+        silent = now - ctl.presence_s
+        if silent > svc._presence_timeout_s:
+            svc._on_presence_lost(t, silent)
+
+
+@realtime
 def autostart(svc: HilService, fr: TickFrame) -> None:
     """``exercise.autostart``: ask for the start once a fresh sample is in, from IDLE."""
     t = fr.t_s
     sup = svc.sup
     if fr.fresh and sup.state is S.IDLE and t > 0.05:
+        if svc._presence_rule == "required" and svc.presence_missing(time.monotonic()):
+            return  # waits for a clinician's dashboard
         svc._autostart_pending = False
         r = sup.request_start(t)
         if r is Reason.REFUSED_MOVING:
