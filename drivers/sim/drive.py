@@ -38,9 +38,12 @@ What a master meets on the bus is what a real EPOS4 presents:
   is on (OPERATION ENABLED, QUICK STOP ACTIVE, FAULT REACTION ACTIVE). Engaged, it grips after the
   fall time 0x3158:02, then acts as a friction torque of up to ``holding_brake_torque_nm`` at the
   joint: it locks the joint if that stops it within the step, else it brakes at that torque.
-  0x3158:03 reads 1 while engaged. Not modelled: the rise time on enable (the EPOS4 waits for it
-  before OPERATION ENABLED), wear, and which output 0x3151 assigns to the brake (fitted or not is
-  this config key).
+  0x3158:03 reads 1 while engaged. The master can hold it closed whatever the power stage does
+  with 0x60FE:01 bit 0 (CiA 402 "set brake": the start-up brake test, drivers/cia402/braketest.py).
+  Wear is a fault to inject: the brake's true holding torque weak or failed
+  (``sim.faults.brake_holding_torque_nm``, 0x5F00:0A). Not modelled: the rise time on enable (the
+  EPOS4 waits for it before OPERATION ENABLED), and which output 0x3151 assigns to the brake
+  (fitted or not is this config key).
 - **CST** (mode 10; with homing, mode 6, the modes the simulator implements: 0x6060 accepts
   only these; homing is described in :mod:`.homing`): torque
   = target 0x6071 + offset 0x60B2 (per-mille of 0x6076), converted to motor current with the
