@@ -170,3 +170,32 @@ def test_no_brake_declared_no_test_and_it_says_so(sim_factory, virtual_channel, 
         assert h.drive.faults.brake_grip_nm is None
     finally:
         svc.close()
+
+
+def test_judge_brake_fails_an_enable_a_motion_or_a_verdict_it_should_not() -> None:
+    """The brake rows' own criteria on hand-made traces (tools/fault_matrix.py runs the rows)."""
+    from types import SimpleNamespace
+
+    from hil.commissioning import faultmatrix as fm
+
+    row = fm.ROW_BY_KEY["brake_weak"]
+    refused = "autostart refused: refused: the holding brake failed its start-up test: ..."
+
+    def judged(
+        theta: list[float], enabled: list[bool], passed: bool | None, notes: str = refused
+    ) -> list[str]:
+        rec = SimpleNamespace(theta=theta, enabled=enabled)
+        tr = fm.Trace(rec, inject_i=2, end_i=len(theta))  # type: ignore[arg-type]
+        res = fm.RowResult(
+            row.key, row.fault, row.mode, list(row.hazards), 0.0, 0.0, 0.1, 1.26, 0.0, 0.0, 0.0, 6.5
+        )
+        res.notes = notes
+        return fm.judge_brake(row, tr, res, SimpleNamespace(passed=passed, text="brake test FAILED")).failures
+
+    rest = [-0.7] * 10
+    assert judged(rest, [False] * 10, False) == []
+    assert any("enabled" in f for f in judged(rest, [False] * 5 + [True] * 5, False))
+    assert any("moved" in f for f in judged([-0.7] * 5 + [-0.685] * 5, [False] * 10, False))
+    assert any("verdict" in f for f in judged(rest, [False] * 10, True))
+    assert any("not refused" in f for f in judged(rest, [False] * 10, False, notes="idle"))
+    assert fm.BRAKE_TRUE_MOTION_LIMIT_RAD == 2 * 0.005
