@@ -35,17 +35,17 @@ def _sim(**over: Any) -> SimDrive:
 def test_the_sim_brake_is_set_weak_or_failed_by_config_and_by_sdo() -> None:
     sim = _sim()
     assert sim._on_sdo_read(0x5F00, 10, None) == 5200 and sim.brake_grip_nm == FITTED_NM
-    sim._write_fault(10, 3000)  # weak
+    sim._write_fault_object(0x5F00, 10, 3000)  # weak
     assert sim.brake_grip_nm == pytest.approx(3.0) and sim._on_sdo_read(0x5F00, 10, None) == 3000
-    sim._write_fault(10, 0)  # failed
+    sim._write_fault_object(0x5F00, 10, 0)  # failed
     assert sim.brake_grip_nm == 0.0
     with pytest.raises(SdoAbortedError):  # stronger than fitted: not a fault one can inject
-        sim._write_fault(10, 5201)
-    sim._write_fault(10, 5200)
+        sim._write_fault_object(0x5F00, 10, 5201)
+    sim._write_fault_object(0x5F00, 10, 5200)
     assert sim.brake_grip_nm == FITTED_NM
     assert _sim(faults={"brake_holding_torque_nm": 0.0}).brake_grip_nm == 0.0
     with pytest.raises(SdoAbortedError):  # no brake fitted
-        _sim(holding_brake_torque_nm=None)._write_fault(10, 0)
+        _sim(holding_brake_torque_nm=None)._write_fault_object(0x5F00, 10, 0)
     with pytest.raises(ConfigError, match="brake_holding_torque_nm"):
         _sim(faults={"brake_holding_torque_nm": 6.0})
     with pytest.raises(ConfigError, match="brake_holding_torque_nm"):

@@ -372,7 +372,10 @@ class ObjectDictionary:
         self._pdo_dirty = True
 
     def _write_fault_object(self, index: int, subindex: int, value: int) -> None:
-        self._write_fault(subindex, value)
+        if subindex == 10:  # the brake, not a fault of the communication or the patient
+            self._write_brake_grip(value)
+        else:
+            self._write_fault(subindex, value)
 
     def _write_fault(self, subindex: int, value: int) -> None:
         f = self.faults
@@ -397,8 +400,6 @@ class ObjectDictionary:
                 # no physics step may come (no SYNC): raise it now, as the EPOS4 would
                 code, f.pending_fault = f.pending_fault, 0
                 self._raise_fault(code, immediate=code in (F.FAULT_OVERCURRENT, F.FAULT_ENCODER))
-        elif subindex == 10:
-            self._write_brake_grip(value)
         else:
             self._write_interaction(subindex, value)
 
