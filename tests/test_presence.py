@@ -181,3 +181,25 @@ def test_required_refuses_a_start_without_a_dashboard(sim_factory, virtual_chann
         assert svc.sup.state is not S.IDLE  # the autostart went ahead
     finally:
         svc.close()
+
+
+def test_the_dashboard_link_sends_the_keepalive_only_while_its_ui_runs(tmp_path: Path) -> None:
+    from hil.dashboard.client import UI_ALIVE_S, ServiceLink
+    from hil.service.control import ControlServer
+
+    srv = ControlServer(tmp_path / "ctl" / "c.sock", lambda: {"t_s": 0.0, "state": "idle"}).start()
+    try:
+        with ServiceLink(srv.path, presence_period_s=0.1) as link, ServiceLink(srv.path):  # the 2nd: a tool
+            t_end = time.monotonic() + 1.0
+            while time.monotonic() < t_end:  # the UI's refresh runs
+                link.ui_alive()
+                time.sleep(0.05)
+            sent = srv.presence_count
+            assert sent >= 5 and link.presence_sent >= sent
+            time.sleep(UI_ALIVE_S + 0.3)  # the UI hangs: the link thread alone sends nothing
+            hung = srv.presence_count
+            time.sleep(0.5)
+            assert srv.presence_count == hung and hung <= sent + 6
+            assert time.monotonic() - srv.presence_s > 0.5
+    finally:
+        srv.close()

@@ -701,7 +701,9 @@ class DashboardApp(App[int]):
         return plain_reason(reason, self._zero())
 
     def _refresh(self) -> None:
-        self.link.ui_alive()  # the presence keepalive goes out while this refresh runs
+        alive = getattr(self.link, "ui_alive", None)  # a link without the keepalive has none
+        if alive is not None:
+            alive()  # the presence keepalive goes out while this refresh runs
         for item in self.link.drain():
             if isinstance(item, CommandOutcome):
                 self._on_outcome(item)

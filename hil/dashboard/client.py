@@ -468,7 +468,7 @@ class ServiceLink:
                     self._finish(
                         p, error=HilTimeoutError(f"no reply to {p.cmd!r} within {self.reply_timeout_s:g} s")
                     )
-                    if p.internal:
+                    if p.internal and p.cmd == "subscribe":  # a keepalive's lost reply is no error
                         raise HilTimeoutError(
                             f"service did not answer subscribe within {self.reply_timeout_s:g} s"
                         )
