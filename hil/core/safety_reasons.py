@@ -21,6 +21,10 @@ class Reason(enum.Enum):
     ENABLED = "drive enabled; holding {value:.4f} rad"
     EXERCISE_STARTED = "exercise started"
     PAUSED = "exercise paused"
+    PRESENCE_LOST = (
+        "the clinician's dashboard was not heard for {value:.2f} s (limit {limit:.2f} s, "
+        "control.presence_timeout_s): the exercise stopped along its path; holding the arm"
+    )
     INTERACTION_YIELD = (
         "the robot yielded: patient torque {value:.1f} Nm above the interaction limit {limit:.1f} Nm; "
         "holding the arm compliantly"
@@ -132,6 +136,16 @@ class Reason(enum.Enum):
     REFUSED_STO_NO_BRAKE = (
         "refused: the hardware e-stop cuts the torque at once (drive.estop_category 0) and no holding "
         "brake is fitted (safety.holding_brake false): pressing it would drop the arm"
+    )
+    REFUSED_BRAKE_TEST = (
+        "refused: the holding brake failed its start-up test: the arm moved {value:.4f} rad against "
+        "the closed brake (limit {limit:.4f} rad); the brake is weak or failed: have it serviced"
+    )
+    REFUSED_BRAKE_UNTESTED = (
+        "refused: a holding brake is declared (safety.holding_brake) but its start-up test did not run"
+    )
+    REFUSED_NO_PRESENCE = (
+        "refused: no clinician's dashboard is present (control.presence: required): open the dashboard"
     )
     REFUSED_NOT_VERIFIED = "refused: the drive's set-up is not read back and verified since it (re)booted"
     REFUSED_MOVING = "refused: the arm is moving at {value:.3f} rad/s (limit {limit:.3f} rad/s for enabling)"

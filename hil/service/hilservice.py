@@ -298,6 +298,27 @@ class LoweringMove:
             self.done = True
 
 
+def brake_test_plan(cfg: ServiceConfig) -> Any:
+    """The start-up brake test the drive runs for this config (None: no holding brake declared,
+    or ``safety.brake_test: false``): the brake must hold ``safety.brake_test_factor`` x the
+    heaviest expected gravity torque, the robot's ``g_r_nm`` + the heaviest patient's m_H g r_H
+    (``safety.brake_test_patient_g_nm``, else the prior ``estimators.g_h0_nm``), the forearm
+    horizontal, where gravity pulls hardest."""
+    sl = cfg.safety
+    if not (sl.holding_brake and sl.brake_test):
+        return None
+    from drivers.cia402.braketest import BrakeTestPlan
+
+    g_h = sl.brake_test_patient_g_nm if sl.brake_test_patient_g_nm is not None else cfg.estimators.g_h0_nm
+    return BrakeTestPlan(
+        hold_nm=sl.brake_test_factor * (cfg.robot.g_r_nm + g_h),
+        gravity_nm=cfg.robot.g_r_nm + cfg.estimators.g_h0_nm,
+        duration_s=sl.brake_test_duration_s,
+        max_motion_rad=sl.brake_test_max_motion_rad,
+        max_current_a=sl.max_current_a,
+    )
+
+
 class HilService:
     """The rehab-hil service: drive + estimation + control + safety + telemetry.
 
@@ -470,6 +491,13 @@ class HilService:
         self.control_deaths = 0  # control-server threads found dead by the tick (restarted off the tick)
         self._control_dead = False
         self._frame = TickFrame()  # this tick's values, stage to stage (hil/service/tick): allocated once
+        # the clinician-presence keepalive (control.presence, docs/hazards.md H6): the rule, its
+        # timeout, and when (monotonic s) the present exercise began (a presence heard from its
+        # start - the timeout on arms the rule for it)
+        self._presence_rule = cfg.control.presence if cfg.control.enabled else "off"
+        self._presence_timeout_s = cfg.control.presence_timeout_s
+        self._exercise_begun_s = math.inf
+        self.presence_holds = 0  # exercises held because the dashboard went silent
 
     # ==========================================================================================
     # Life cycle
@@ -499,6 +527,9 @@ class HilService:
             if set_limits is not None:  # the drive's own limits from the range of motion and speed
                 sl = cfg.safety
                 set_limits(sl.rom_min_rad, sl.rom_max_rad, sl.rom_margin_rad, sl.max_velocity_rad_s)
+            set_brake_test = getattr(self.drive, "set_brake_test", None)
+            if set_brake_test is not None:  # the start-up brake test (docs/commissioning-homing.md)
+                set_brake_test(brake_test_plan(cfg))
             self._open_telemetry()
             self._open_can_trace()
             self.drive.open()
@@ -931,6 +962,35 @@ class HilService:
             except Exception as err4:  # noqa: BLE001
                 log.error("control stage after the tick exception failed: %s", err4)
 
+    def presence_armed(self, now_s: float) -> bool:
+        """The presence rule watches the present exercise: ``required``, or ``declared`` and a
+        dashboard heard since the exercise began (or within the timeout before)."""
+        rule = self._presence_rule
+        if rule == "off" or self.control is None:
+            return False
+        if rule == "required":
+            return True
+        return bool(self.control.presence_s >= self._exercise_begun_s - self._presence_timeout_s)
+
+    def presence_missing(self, now_s: float) -> bool:
+        """No dashboard heard within ``control.presence_timeout_s`` of ``now_s`` (monotonic)."""
+        ctl = self.control
+        return ctl is None or now_s - ctl.presence_s > self._presence_timeout_s
+
+    def _on_presence_lost(self, t: float, silent_s: float) -> None:
+        """No dashboard for ``silent_s`` during an exercise it watched: the exercise stops along
+        its path (the pause ramp) and the arm is held, with the reason the dashboard shows when
+        it comes back (cold: once per exercise)."""
+        self.presence_holds += 1
+        self.runner.pause()
+        self.sup.request_pause(t, Reason.PRESENCE_LOST, silent_s, self._presence_timeout_s)
+        log.warning(
+            "no clinician's dashboard heard for %.2f s (control.presence_timeout_s %.2f s): "
+            "exercise stopped, holding the arm",
+            silent_s,
+            self._presence_timeout_s,
+        )
+
     def _on_control_dead(self, t: float) -> None:
         """The control server's thread died: nobody can e-stop through the socket. Rare: allocates.
 
@@ -1115,6 +1175,7 @@ class HilService:
                 g_h = fe.g_h_nm if fe is not None else self.cfg.estimators.g_h0_nm
                 self.plaus.begin(t, self.sup.hold_rad, g_h)
         elif to is S.EXERCISING:
+            self._exercise_begun_s = time.monotonic()  # the presence rule watches from here
             run = self.runner
             if run.active and run.paused or run.active and run.stopping:
                 run.resume()
@@ -1227,6 +1288,8 @@ class HilService:
                 return False, "refused: the exercise is still stopping", None
             if self.interaction.yielded and sup.state is S.HOLDING:
                 self._on_yield_released(self.theta_rad)  # the clinician goes on: a new exercise
+            if self._presence_rule == "required" and self.presence_missing(time.monotonic()):
+                return self._refuse(Reason.REFUSED_NO_PRESENCE)
             r = sup.request_start(t)
             if r is Reason.REFUSED_MOVING:
                 return self._refuse(r, abs(self.dtheta_rad_s), sup.limits.start_max_velocity_rad_s)
@@ -1234,6 +1297,8 @@ class HilService:
                 # a fault reset never powers the drive; if the e-stop has been released the drive
                 # clears its STO fault ("no error" EMCY) and the next start is not refused
                 self.drive.request_fault_reset()
+            if r is Reason.REFUSED_BRAKE_TEST or r is Reason.REFUSED_BRAKE_UNTESTED:
+                return False, self.brake_refusal_text(r), None
             if (
                 r is Reason.REFUSED_NOT_REFERENCED
                 or r is Reason.REFUSED_NOT_VERIFIED
@@ -1326,6 +1391,13 @@ class HilService:
             return self.reports.session_note(name, args, t)
         return False, f"unknown command {name!r}", None
 
+    def brake_refusal_text(self, r: Reason) -> str:
+        """A brake-test refusal with both numbers, the arm's motion against the closed brake and
+        the limit (off the tick); the test's own words are in :meth:`reference_status`."""
+        res = getattr(self.drive, "brake_test", None)
+        moved = res.motion_rad if res is not None else 0.0
+        return format_reason(r, moved, self.cfg.safety.brake_test_max_motion_rad, self.sup.state)
+
     def reference_status(self) -> str:
         """The drive's position reference and set-up verification, in words (off the tick)."""
         d = self.drive
@@ -1334,6 +1406,9 @@ class HilService:
         parts = [d.reference_text or ("referenced" if d.position_referenced else "not referenced")]
         if d.sto_active:
             parts.insert(0, "the hardware e-stop is pressed (STO active)")
+        brake = getattr(d, "brake_test_text", "")
+        if brake:
+            parts.append(brake)
         if not d.setup_verified:
             parts.append(
                 f"set-up not verified ({getattr(d, 'reboot_text', '') or 'not read back'}): "
@@ -1420,7 +1495,16 @@ class HilService:
         except Exception:  # noqa: BLE001 - racing the loop's counters
             loop = {}
         now = time.monotonic()
+        ctl = self.control
+        heard = ctl.presence_s if ctl is not None else 0.0
         return {
+            "presence": {
+                "rule": self._presence_rule,
+                "timeout_s": self._presence_timeout_s,
+                "heard_s_ago": now - heard if heard > 0.0 else None,
+                "watching": sup.state is S.EXERCISING and self.presence_armed(now),
+                "holds": self.presence_holds,
+            },
             "t_s": self.t_s,
             "state": sup.state.value,
             "state_reason": sup.reason_text(),
