@@ -64,6 +64,19 @@ EVENT_KINDS = ("spasm", "obstacle")
 
 DEFAULT_INTERACTION_LIMIT_NM = 3.5
 """Default patient-torque limit (docs/interaction.md gives the reasoning)."""
+YIELD_MARGIN_NM = 1.0
+"""The judged margin above the interaction limit: the torque on the patient stays within
+limit + this while the robot yields (docs/interaction.md)."""
+
+
+def yield_budget_nm(limit_nm: float) -> float:
+    """What a compliant yield may need beyond the exercise's current envelope (Nm): braking the
+    arm against the patient's torque up to ``limit_nm`` + :data:`YIELD_MARGIN_NM`. An extensor
+    spasm pulls the arm down with gravity, so the robot's weight support and that braking add up
+    (4 Nm near horizontal: 3.5 + 4 Nm, above the 5.8 Nm envelope of the default exercise); a
+    flexor spasm unloads the robot instead. The supervisor adds it to the clamp while yielding
+    (``Supervisor.begin_yield``), never beyond ``max_current_a``."""
+    return limit_nm + YIELD_MARGIN_NM
 
 
 def check_kind(value: object) -> str:
@@ -592,5 +605,7 @@ __all__ = [
     "resistive_torque_nm",
     "speed_brake_nm",
     "wall_torque_nm",
+    "yield_budget_nm",
     "yield_velocity_ref",
+    "YIELD_MARGIN_NM",
 ]

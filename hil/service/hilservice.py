@@ -40,6 +40,7 @@ from typing import TYPE_CHECKING, Any
 
 from drivers.base import DriveABC, DrivePhase
 from hil.config.loader import ServiceConfig
+from hil.core import interaction as ix
 from hil.core.controller import quintic_smoothstep
 from hil.core.feedforward import GravityFeedForward
 from hil.core.hotpath import realtime
@@ -1034,6 +1035,7 @@ class HilService:
         self.hold_rad = theta
         self.pid.reset()
         det = ia.yield_det
+        self.sup.begin_yield(ix.yield_budget_nm(det.limit_nm))
         if traj_active or self.sup.state is S.EXERCISING:
             self.sup.exercise_yielded(t, det.event_torque_nm, det.limit_nm)
 
@@ -1041,6 +1043,7 @@ class HilService:
         """The patient's torque relaxed (or the clinician restarts): a stiff hold where the arm is."""
         ia = self.interaction
         ia.yielded = False
+        self.sup.end_yield()
         if ia.events > ia.ready:  # ended before its kind was known: the patient's torque persisted
             ia.yield_det.classified = True
             ia.ready = ia.events

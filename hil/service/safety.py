@@ -199,6 +199,9 @@ class Supervisor:
         "exercise_pending",
         "warnings",
         "_torque_max_nm",
+        "_torque_cap_nm",
+        "_yield_extra_nm",
+        "yielding",
         "_ff_step_nm",
         "_last_fresh_t_s",
         "_seen_sample",
@@ -249,7 +252,10 @@ class Supervisor:
         self.dt_s = float(dt_s)
         # the drive (its position_referenced / setup_verified flags), read at every enable request
         self.reference_source: Any = None
-        self._torque_max_nm = min(limits.max_torque_nm, limits.max_current_a * k_t_nm_per_a)
+        self._torque_cap_nm = min(limits.max_torque_nm, limits.max_current_a * k_t_nm_per_a)
+        self._torque_max_nm = self._torque_cap_nm
+        self._yield_extra_nm = 0.0
+        self.yielding = False
         self._ff_step_nm = limits.max_ff_rate_nm_s * self.dt_s
         self._k_t = float(k_t_nm_per_a)
         self._slew_nm = limits.max_current_slew_a_s * self._k_t * self.dt_s
@@ -284,6 +290,7 @@ class Supervisor:
         self.torque_gain = 1.0
         self.saturations = 0
         self.exercise_pending = False
+        self.yielding = False
         self._last_fresh_t_s = t_s
         self._seen_sample = False
         self._over_current_s = 0.0
@@ -476,6 +483,23 @@ class Supervisor:
         """The robot yields to the patient (a spasm or an obstacle): EXERCISING -> HOLDING."""
         if self.state is S.EXERCISING:
             self._go(t_s, S.HOLDING, Reason.INTERACTION_YIELD, abs(torque_nm), limit_nm)
+
+    def begin_yield(self, extra_nm: float) -> None:
+        """The robot yields compliantly (hil.core.interaction): while HOLDING so, the clamp on
+        |target + offset| is the exercise's envelope plus ``extra_nm``, at most ``max_torque_nm``
+        and ``max_current_a``.
+
+        The envelope covers what the planned exercise needs; a yield must also brake the arm
+        against the patient's torque up to the interaction limit + its margin (an extensor spasm
+        pulls the arm down with gravity: the robot's weight support plus that braking is more
+        than the exercise ever needs). A non-finite or negative ``extra_nm`` counts as 0.
+        """
+        self._yield_extra_nm = extra_nm if extra_nm > 0.0 and math.isfinite(extra_nm) else 0.0
+        self.yielding = True
+
+    def end_yield(self) -> None:
+        """The compliant hold ended: the exercise's envelope again."""
+        self.yielding = False
 
     def exercise_finished(self, t_s: float, repetitions: float) -> None:
         """The trajectory completed its repetitions: EXERCISING -> HOLDING."""
@@ -941,6 +965,10 @@ class Supervisor:
             tq = pc - ds - off
             sat = True
         tmax = self._torque_max_nm
+        if self.yielding and st is S.HOLDING:
+            tmax += self._yield_extra_nm
+            if tmax > self._torque_cap_nm:
+                tmax = self._torque_cap_nm
         clamped = False
         if tq + off > tmax:
             tq = tmax - off
