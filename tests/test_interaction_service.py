@@ -201,3 +201,17 @@ def test_yield_event_and_columns_in_the_session_file(tmp_path: Path) -> None:
     assert start[-1]["exercise_kind"] == "passive" and start[-1]["interaction_limit_nm"] == 3.5
     yielded = s.records["yielded"]
     assert yielded.max() == 1.0 and s.records["estimate_held"].max() == 1.0
+
+
+@pytest.mark.slow
+def test_an_extensor_spasm_lowers_the_yielding_arm_without_a_fault(tmp_path: Path) -> None:
+    """A 4 Nm extensor spasm near horizontal (seed 2: rising, extensor): gravity and the spasm
+    pull the arm down together; the yield lets it go down damped, within the limit + 1 Nm on the
+    patient, no saturation FAULT, and the arm stops once the spasm ends."""
+    r = bench.case_disturbance(tmp_path, 2, "spasm_step", True)
+    assert r["spasm_sign"] < 0 and r["moving_up"], r
+    assert r["detection_delay_s"] is not None and r["detection_delay_s"] <= 0.1, r
+    assert r["max_torque_on_patient_nm"] <= r["limit_nm"] + 1.0, r
+    assert r["state"] == "holding", r
+    assert r["true_range_rad"][0] < 0.25, "the yield let the arm go down"
+    assert r["max_speed_rad_s"] < 1.5 and r["speed_at_end_rad_s"] < 0.1, "no runaway"

@@ -618,3 +618,31 @@ def test_ack_resumes_a_holding_drive_and_recovers_an_offline_one() -> None:
     assert r2.sup.state is S.FAULT
     assert r2.sup.ack_fault(r2.t, DrivePhase.FAULT) is None
     assert r2.sup.state is S.IDLE and "could not hold" in r2.sup.reason_text()
+
+
+def test_a_compliant_yield_may_brake_beyond_the_exercise_envelope_but_not_the_hard_clamp() -> None:
+    """While yielding in HOLDING, the clamp is the exercise's envelope + the yield's budget (an
+    extensor spasm pulls the arm down with gravity), at most max_current_a k_t; otherwise (and
+    after the yield, or when exercising) the envelope."""
+    lim = SafetyLimits(max_torque_nm=20.0, max_current_a=5.0, enable_ramp_s=0.0, saturation_fault_s=10.0)
+    r = Rig(lim)
+    env_nm = r.sup.set_current_envelope(2.0) * KT  # 1.25 x 2 A = 2.5 A: 3.5 Nm
+    r.to_exercising()
+    assert r.sup.request_pause(r.t) is None and r.sup.state is S.HOLDING
+
+    def total(n: int = 200) -> float:
+        r.tick(torque=50.0, n=n)  # slewed up to the clamp, whichever it is
+        return r.sup.torque_nm + r.sup.offset_nm
+
+    assert total() == pytest.approx(env_nm)
+    r.sup.begin_yield(2.0)
+    assert total() == pytest.approx(env_nm + 2.0)
+    r.sup.begin_yield(100.0)  # never beyond max_current_a k_t = 7 Nm
+    assert total() == pytest.approx(5.0 * KT)
+    r.sup.end_yield()
+    assert total() == pytest.approx(env_nm)
+    r.sup.begin_yield(math.nan)  # a bad budget adds nothing
+    assert total() == pytest.approx(env_nm)
+    r.sup.begin_yield(2.0)
+    assert r.sup.request_start(r.t) is None and r.sup.state is S.EXERCISING
+    assert total() == pytest.approx(env_nm), "the budget is the compliant hold's only"

@@ -453,6 +453,20 @@ INTERACTION_ROWS: tuple[Row, ...] = (
         after_s=6.0,  # the estimate trusted: the patient's torque measured against it
     ),
     Row(
+        "spasm_extensor",
+        "a 4 Nm extensor spasm step mid-swing for 1 s (0x5F00:07 = -4000 mNm)",
+        "lockstep",
+        ("H14", "H4"),
+        inject=("sdo", (7, -4000)),
+        follow_up=((1.0, "sdo", (7, 0)),),
+        observe_s=3.0,
+        after_s=6.0,
+        # the drive's own limit covers the yield's budget (the exercise's 4.15 A clamp + 4.5 Nm
+        # at 1.4 Nm/A, Supervisor.begin_yield): at the exercise's clamp nothing can brake the arm
+        # against gravity + the spasm (7.5 Nm), it falls onto the end stop
+        service={"drive": {"max_current_a": 7.4}},
+    ),
+    Row(
         "wall_flexion",
         "a wall at 0.5 rad, 200 Nm/rad, in the rising swing (0x5F00:08 = 500 mrad, :09 = 200000)",
         "lockstep",
