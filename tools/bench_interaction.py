@@ -25,6 +25,13 @@ trusted estimate only). Then the measured phase (docs/interaction.md):
   limit, the largest torque on the patient (the torque the robot applies to the forearm,
   0x5F02:0D, beyond carrying its weight: ``J_H ddtheta - tau_patient``, true) and whether the arm
   stayed in the range; beside each, the same with yielding off (the limit at its 15 Nm maximum).
+- ``yield_bound``: the IDEAL yield, on the simulated drive's own plant (its parameters and end
+  stops) without the service: from mid-swing, the robot's torque exactly the arm's and its own
+  gravity and friction (perfect support, zero torque of its own on the patient), the same spasm
+  (step, ramp; flexor and extensor): the torque on the patient while the arm moves, and where the
+  arm meets the end stop (speed, the 10 ms mean torque there, the torque resting against it). No
+  yield of any controller does better while the spasm lasts: what it leaves on the forearm is the
+  spasm less J_H x the forearm's acceleration, and the acceleration can only run out of range.
 - ``estimate_hold``: a passive exercise with the patient active at 0.2 and 0.5 strength after the
   estimate is trusted: how far the trusted estimate (g_h) moved.
 
@@ -54,7 +61,16 @@ if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
 STRENGTHS = (0.1, 0.2, 0.5, 1.0)
-CASES = ("active_rom", "transparency", "assisted", "spasm_step", "spasm_ramp", "wall", "estimate_hold")
+CASES = (
+    "active_rom",
+    "transparency",
+    "assisted",
+    "spasm_step",
+    "spasm_ramp",
+    "wall",
+    "yield_bound",
+    "estimate_hold",
+)
 EXERCISE = {"amplitude_rad": 0.4, "period_s": 2.0, "centre_rad": 0.3, "ramp_s": 1.0, "repetitions": 50}
 TRUST_TIMEOUT_S = 30.0
 G_H_TRUE = 2.6736  # the simulated forearm's m_H g r_H (Nm), the paper's patient
@@ -461,6 +477,97 @@ def case_disturbance(tmp: Path, seed: int, kind: str, yield_on: bool) -> dict[st
         }
 
 
+def spasm_torque_nm(kind: str, t_s: float) -> float:
+    """The benchmark's spasm profile at ``t_s`` after its onset (Nm, magnitude): a 4 Nm step, or
+    a 20 Nm/s ramp to 8 Nm, for 1 s."""
+    if t_s >= 1.0:
+        return 0.0
+    return 4.0 if kind == "spasm_step" else min(8.0, 20.0 * t_s)
+
+
+def case_yield_bound(tmp: Path, kind: str, sign: float, up: bool) -> dict[str, Any]:
+    """The ideal yield on the simulated drive's plant (module docstring): no service, the motor
+    torque exactly gravity + friction of the true plant."""
+    from hil.core.plant import ElbowPlant
+
+    rig = Rig(tmp)  # not entered: its simulated drive's plant parameters and end stops only
+    src = rig.sim.plant
+    c, a = EXERCISE["centre_rad"], EXERCISE["amplitude_rad"]
+    v0 = a * 2.0 * math.pi / EXERCISE["period_s"] * (1.0 if up else -1.0)
+    plant = ElbowPlant(
+        src.robot,
+        src.patient,
+        theta0_rad=c,
+        dtheta0_rad_s=v0,
+        theta_min_rad=src.theta_min_rad,
+        theta_max_rad=src.theta_max_rad,
+    )
+    r, pa = src.robot, src.patient
+    g_tot = r.g_r_nm + pa.g_h_nm
+    dt = 0.001
+    win = int(round(0.01 / dt))
+    ring: list[float] = []
+    moving_max = 0.0
+    contact: dict[str, Any] = {"t_s": None, "speed_rad_s": None, "angle_rad": None}
+    at_stop_max = 0.0
+    resting = 0.0
+    for k in range(int(2.0 / dt)):
+        t = k * dt
+        tau = sign * spasm_torque_nm(kind, t)
+        w = plant.dtheta_rad_s
+        fs = r.f_s_nm * (1.0 if w > 0.0 else (-1.0 if w < 0.0 else 0.0))
+        motor = g_tot * math.cos(plant.theta_rad) + r.b_nms_per_rad * w + fs
+        w_before = w
+        plant.step(motor, dt, tau)
+        on_patient = abs(pa.j_h_kgm2 * plant.ddtheta_rad_s2 - tau)
+        ring.append(on_patient)
+        if len(ring) > win:
+            ring.pop(0)
+        mean = statistics.fmean(ring)
+        th = plant.theta_rad
+        at_stop = (src.theta_min_rad is not None and th <= src.theta_min_rad) or (
+            src.theta_max_rad is not None and th >= src.theta_max_rad
+        )
+        if at_stop and contact["t_s"] is None:
+            contact = {"t_s": t, "speed_rad_s": abs(w_before), "angle_rad": th}
+        if contact["t_s"] is None:
+            moving_max = max(moving_max, on_patient)
+        else:
+            at_stop_max = max(at_stop_max, mean)
+            # resting against the stop (the impact's own tick left behind), the spasm still on
+            if plant.dtheta_rad_s == 0.0 and tau != 0.0 and t > contact["t_s"] + 0.02:
+                resting = max(resting, on_patient)
+    j_t = plant.j_total_kgm2
+    return {
+        "spasm_sign": sign,
+        "moving_up": up,
+        "max_torque_on_patient_moving_nm": moving_max,
+        "inertia_bound_nm": (1.0 - pa.j_h_kgm2 / j_t) * spasm_torque_nm(kind, 0.999),
+        "end_stop": contact,
+        "max_torque_on_patient_at_stop_10ms_nm": at_stop_max,
+        "torque_on_patient_resting_on_stop_nm": resting,
+        "robot_share_of_inertia": 1.0 - pa.j_h_kgm2 / j_t,
+        # what the forearm must travel to keep the torque on it at the limit + 1 Nm while the
+        # spasm lasts: it accelerates at (tau - margin) / J_H the whole time (never decelerates)
+        "travel_needed_for_limit_plus_1_rad": _travel_needed(kind, pa.j_h_kgm2),
+        "range_available_rad": (c - src.theta_min_rad) if sign < 0 else (src.theta_max_rad - c),
+    }
+
+
+def _travel_needed(kind: str, j_h_kgm2: float) -> float:
+    """Displacement of a forearm kept at limit + 1 Nm (4.5 Nm) under the spasm, over the spasm (rad)."""
+    from hil.core.interaction import DEFAULT_INTERACTION_LIMIT_NM, YIELD_MARGIN_NM
+
+    cap = DEFAULT_INTERACTION_LIMIT_NM + YIELD_MARGIN_NM
+    dt = 0.001
+    v = x = 0.0
+    for k in range(int(1.0 / dt)):
+        acc = max(0.0, spasm_torque_nm(kind, k * dt) - cap) / j_h_kgm2
+        v += acc * dt
+        x += v * dt
+    return x
+
+
 def case_estimate_hold(tmp: Path, seed: int, strength: float, hold: bool = True) -> dict[str, Any]:
     """After trust, the patient pushes during the passive exercise: how far the estimate moves.
 
@@ -591,6 +698,13 @@ def run(cases: tuple[str, ...], seeds: int) -> dict[str, Any]:
                     }
                 res["target"] = (
                     "detected <= 0.1 s after the true torque crosses the limit; on the patient <= limit + 1 Nm"
+                )
+            elif case == "yield_bound":
+                for kind in ("spasm_step", "spasm_ramp"):
+                    for sign, name in ((1.0, "flexor"), (-1.0, "extensor")):
+                        res[f"{kind}_{name}"] = [case_yield_bound(tmp, kind, sign, up) for up in (True, False)]
+                res["target"] = (
+                    "the floor of the torque on the patient for ANY yield (compare spasm_step, spasm_ramp)"
                 )
             elif case == "estimate_hold":
                 for s in (0.2, 0.5):
