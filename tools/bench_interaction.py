@@ -25,6 +25,11 @@ trusted estimate only). Then the measured phase (docs/interaction.md):
   limit, the largest torque on the patient (the torque the robot applies to the forearm,
   0x5F02:0D, beyond carrying its weight: ``J_H ddtheta - tau_patient``, true) and whether the arm
   stayed in the range; beside each, the same with yielding off (the limit at its 15 Nm maximum).
+- ``resistive``: ``resistive`` with a programmed viscous and spring resistance (and beside it
+  none, D = K = 0), the patient (this tool's torque, as in ``transparency``) moving the arm
+  through the range at 0.3-0.7 rad/s: the resistance the patient feels, ``tau_ext - J_T ddtheta``
+  on the true plant (the arm's weight supported), fitted by least squares to
+  ``D dtheta + K (theta - centre) + c``: the felt D and K against the programmed ones.
 - ``yield_bound``: the IDEAL yield, on the simulated drive's own plant (its parameters and end
   stops) without the service: from mid-swing, the robot's torque exactly the arm's and its own
   gravity and friction (perfect support, zero torque of its own on the patient), the same spasm
@@ -68,6 +73,7 @@ CASES = (
     "spasm_step",
     "spasm_ramp",
     "wall",
+    "resistive",
     "yield_bound",
     "estimate_hold",
 )
@@ -477,6 +483,87 @@ def case_disturbance(tmp: Path, seed: int, kind: str, yield_on: bool) -> dict[st
         }
 
 
+RESIST_D_NMS_PER_RAD = 1.0
+RESIST_K_NM_PER_RAD = 2.0
+"""The benchmark's resistance: at 0.7 rad/s, 0.35 rad from the centre, 1.4 Nm on top of the arm's
+weight, inside the exercise's current envelope (5.8 Nm; the envelope does not count a
+resistance: 2 Nm s/rad and 5 Nm/rad saturate it at the range's lower end)."""
+
+
+def case_resistive(tmp: Path, seed: int, damping: float, stiffness: float) -> dict[str, Any]:
+    """The patient (this tool's torque) moves the arm against the resistive exercise; the felt
+    resistance fitted to D dtheta + K (theta - centre) + c (module docstring)."""
+    with Rig(tmp, seed=seed, patient={"strength": 0.0}) as rig:
+        rig.passive_identification()
+        rig.start(
+            0.0,
+            kind="resistive",
+            resist_damping_nms_per_rad=damping,
+            resist_stiffness_nm_per_rad=stiffness,
+        )
+        pat = rig.sim.patient
+        plant = rig.sim.plant
+        c, a = EXERCISE["centre_rad"], EXERCISE["amplitude_rad"]
+        lo, hi = c - a + 0.05, c + a - 0.05
+        # the tool's patient: a velocity loop between lo and hi, its speed alternating 0.3 / 0.7
+        # rad/s by stroke (the fit needs velocity and angle apart), turning at 3 rad/s^2: a
+        # patient's turn, not a torque step the robot would take for a spasm
+        st: dict[str, Any] = {"dir": 1.0, "strokes": 0, "prev_w": plant.dtheta_rad_s, "v_d": 0.0}
+        rows: list[tuple[float, float, float]] = []
+        kv = 4.0
+        dv = 3.0 * rig.svc.dt_s
+
+        def patient(r: Rig) -> None:
+            th = plant.theta_rad
+            w = plant.dtheta_rad_s
+            if th > hi and st["dir"] > 0.0:
+                st["dir"] = -1.0
+                st["strokes"] += 1
+            elif th < lo and st["dir"] < 0.0:
+                st["dir"] = 1.0
+                st["strokes"] += 1
+            speed = 0.3 if st["strokes"] % 4 < 2 else 0.7
+            target = st["dir"] * speed
+            v_d = st["v_d"]
+            v_d = min(v_d + dv, target) if target > v_d else max(v_d - dv, target)
+            st["v_d"] = v_d
+            tau = kv * (v_d - w) + damping * w + stiffness * (th - c)
+            dd = (w - st["prev_w"]) / r.svc.dt_s
+            st["prev_w"] = w
+            if lo < th < hi and abs(w) > 0.1:
+                rows.append((w, th - c, r.sim.patient_torque_nm - rig.j_t * dd))
+            pat.set_injected_torque_nm(tau)
+
+        rig.tick(int(12.0 / rig.svc.dt_s), patient)
+        pat.set_injected_torque_nm(0.0)
+        fit = _lstsq3(rows)
+        d_hat, k_hat, c_hat = fit
+        res = [y - (d_hat * w + k_hat * x + c_hat) for w, x, y in rows]
+        return {
+            "programmed_d_nms_per_rad": damping,
+            "programmed_k_nm_per_rad": stiffness,
+            "felt_d_nms_per_rad": d_hat,
+            "felt_k_nm_per_rad": k_hat,
+            "felt_offset_nm": c_hat,
+            "fit_residual_rms_nm": math.sqrt(statistics.fmean([e * e for e in res])) if res else math.nan,
+            "samples": len(rows),
+            "state": rig.state(),
+            "yielded": rig.svc.interaction.events,
+        }
+
+
+def _lstsq3(rows: list[tuple[float, float, float]]) -> tuple[float, float, float]:
+    """Least squares of y = p0 w + p1 x + p2 over ``rows`` of (w, x, y) (normal equations)."""
+    import numpy as np
+
+    if len(rows) < 3:
+        return (math.nan, math.nan, math.nan)
+    m = np.array(rows, dtype=float)
+    a = np.column_stack([m[:, 0], m[:, 1], np.ones(len(m))])
+    p, *_ = np.linalg.lstsq(a, m[:, 2], rcond=None)
+    return (float(p[0]), float(p[1]), float(p[2]))
+
+
 def spasm_torque_nm(kind: str, t_s: float) -> float:
     """The benchmark's spasm profile at ``t_s`` after its onset (Nm, magnitude): a 4 Nm step, or
     a 20 Nm/s ramp to 8 Nm, for 1 s."""
@@ -699,6 +786,24 @@ def run(cases: tuple[str, ...], seeds: int) -> dict[str, Any]:
                 res["target"] = (
                     "detected <= 0.1 s after the true torque crosses the limit; on the patient <= limit + 1 Nm"
                 )
+            elif case == "resistive":
+                for name, d, k in (
+                    ("programmed", RESIST_D_NMS_PER_RAD, RESIST_K_NM_PER_RAD),
+                    ("no_resistance", 0.0, 0.0),
+                ):
+                    rs = [case_resistive(tmp, s, d, k) for s in range(seeds)]
+                    res[name] = {
+                        "programmed_d_nms_per_rad": d,
+                        "programmed_k_nm_per_rad": k,
+                        "felt_d_nms_per_rad": _stats([r["felt_d_nms_per_rad"] for r in rs]),
+                        "felt_k_nm_per_rad": _stats([r["felt_k_nm_per_rad"] for r in rs]),
+                        "felt_d_error_nms_per_rad": _stats([r["felt_d_nms_per_rad"] - d for r in rs]),
+                        "felt_k_error_nm_per_rad": _stats([r["felt_k_nm_per_rad"] - k for r in rs]),
+                        "fit_residual_rms_nm": _stats([r["fit_residual_rms_nm"] for r in rs]),
+                        "states": sorted({r["state"] for r in rs}),
+                        "yield_events": sum(r["yielded"] for r in rs),
+                    }
+                res["target"] = "the felt D and K within 10 % of the programmed ones (none: near 0)"
             elif case == "yield_bound":
                 for kind in ("spasm_step", "spasm_ramp"):
                     for sign, name in ((1.0, "flexor"), (-1.0, "extensor")):
