@@ -272,3 +272,79 @@ def test_the_exercise_start_event_records_its_kind_and_set_up() -> None:
     )
     assert ev["exercise_kind"] == "resistive" and ev["resist_damping_nms_per_rad"] == 5.0
     assert "assist_max" not in ev
+
+
+def test_each_repetition_gets_the_patient_s_range_and_the_robot_s_share_of_the_work() -> None:
+    """Per repetition (an assisted exercise, hand-made records): the range the patient moved, the
+    robot's share of the positive work from the service's estimate (y dtheta against tau_p^
+    dtheta), the mean assistance; in their table and their figure."""
+    import numpy as np
+
+    from hil.service.report import PatientSession, make_figures, summarize
+
+    n = 3000
+    t = np.arange(n) / 1000.0
+    cols = ("theta_rad", "theta_ref_rad", "rom_sample", "rep_done", "support_level", "assist_level")
+    rec = np.zeros(
+        n, dtype=[("t_s", "f8"), *((c, "f4") for c in (*cols, "dtheta_rad_s", "y_nm", "patient_torque_nm"))]
+    )
+    rec["t_s"] = t
+    rep = np.minimum((t // 1.0).astype(int), 2)
+    amp = np.array([0.2, 0.3, 0.4])[rep]
+    w = 2 * np.pi * t
+    rec["theta_rad"] = 0.1 + amp * np.sin(w)
+    rec["dtheta_rad_s"] = amp * 2 * np.pi * np.cos(w)
+    robot = np.array([0.8, 0.5, 0.2])[rep]  # the robot does less each time, the patient more
+    rec["y_nm"] = 2.0 * robot * np.sign(rec["dtheta_rad_s"])
+    rec["patient_torque_nm"] = 2.0 * (1.0 - robot) * np.sign(rec["dtheta_rad_s"])
+    rec["rom_sample"] = 1.0
+    rec["rep_done"] = np.floor(t)
+    rec["rep_done"][-1] = 3
+    rec["support_level"] = 1.0
+    rec["assist_level"] = np.array([0.9, 0.6, 0.3])[rep]
+    events = [
+        {
+            "kind": "session_start",
+            "record_index": 0,
+            "patient_id": "P0042",
+            "started_at": "2026-12-01T10:00:00+00:00",
+        },
+        {
+            "kind": "exercise_start",
+            "record_index": 0,
+            "rom_min_rad": -0.3,
+            "rom_max_rad": 0.5,
+            "period_s": 1.0,
+            "repetitions": 3,
+            "support_level": 1.0,
+            "exercise_kind": "assisted",
+        },
+        {"kind": "session_end", "record_index": n, "ended_at": "2026-12-01T10:00:03+00:00"},
+    ]
+    ps = PatientSession(
+        Path("x.rhs"), "P0042", events[0]["started_at"], events[-1]["ended_at"], rec, events, True, {}
+    )
+    s = summarize(ps)
+    assert [w[:3] for w in s.repetition_work] == [(1, 1, "assisted"), (1, 2, "assisted"), (1, 3, "assisted")]
+    for (_ex, _k, _kind, share, lvl), want, a in zip(
+        s.repetition_work, (0.8, 0.5, 0.2), (0.9, 0.6, 0.3), strict=True
+    ):
+        assert share == pytest.approx(want, abs=0.01) and lvl == pytest.approx(a, abs=1e-6)
+    tables = {name: rows for name, _head, rows in report_tables(s, [])}
+    rows = tables["What the patient did per repetition"]
+    assert [r[4] for r in rows] == ["80 %", "50 %", "20 %"] and [r[5] for r in rows] == [
+        "90 %",
+        "60 %",
+        "30 %",
+    ]
+    assert rows[0][3] == f"{math.degrees(0.4):.1f}°" and rows[2][3] == f"{math.degrees(0.8):.1f}°"
+    captions = [c for c, _fig in make_figures(ps, s, [])]
+    assert any("robot's share of the work in each repetition" in c for c in captions), captions
+    # a passive exercise: the robot moved the arm, no active range, no figure
+    events[1]["exercise_kind"] = "passive"
+    s = summarize(ps)
+    (row, *_rest) = {name: rows for name, _head, rows in report_tables(s, [])}[
+        "What the patient did per repetition"
+    ]
+    assert row[3] == "the robot moved the arm"
+    assert not any("in each repetition" in c for c, _fig in make_figures(ps, s, []))

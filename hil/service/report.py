@@ -596,6 +596,12 @@ class SessionSummary:
     #: The spasms and obstacles the robot yielded to (session events of kind ``interaction``):
     #: (service time s, "spasm" | "obstacle", joint angle rad or None).
     interaction_events: tuple[tuple[float, str, float | None], ...] = ()
+    #: Per completed repetition, beside :attr:`repetitions`: (exercise number, repetition number,
+    #: exercise kind, the robot's share of the positive work 0..1 or None, the mean assistance
+    #: 0..1 or None). The share is the service's own estimate (hil/service/tick/interaction.py):
+    #: the robot's power on the forearm ``y dtheta`` and the patient's ``tau_p^ dtheta``, each
+    #: counted where positive.
+    repetition_work: tuple[tuple[int, int, str, float | None, float | None], ...] = ()
 
     def flexion(self, joint_deg: float | None) -> float | None:
         """A joint angle in degrees as elbow flexion in degrees (0 = full extension)."""
@@ -658,6 +664,9 @@ def summarize(ps: PatientSession) -> SessionSummary:
     rom_flag = (r["rom_sample"] > 0.5) if n and "rom_sample" in names else None
     rep_col = r["rep_done"] if n and "rep_done" in names else None
     assist_col = r["assist_level"] if n and "assist_level" in names else None
+    have_work = n and all(c in names for c in ("dtheta_rad_s", "y_nm", "patient_torque_nm"))
+    p_robot = np.clip(r["y_nm"] * r["dtheta_rad_s"], 0.0, None) if have_work else None
+    p_patient = np.clip(r["patient_torque_nm"] * r["dtheta_rad_s"], 0.0, None) if have_work else None
     ev_ex = [ev for ev in ps.events if ev.get("kind") == "exercise_start"]
     starts = [int(ev.get("record_index", 0)) for ev in ev_ex]
     base = (
@@ -667,7 +676,10 @@ def summarize(ps: PatientSession) -> SessionSummary:
     )
     exercises: list[ExerciseSummary] = []
     per_rep: list[tuple[int, int, float, float]] = []
+    rep_work: list[tuple[int, int, str, float | None, float | None]] = []
     for k, ev in enumerate(ev_ex):
+        ex_kind = str(ev.get("exercise_kind") or "passive")
+        ex_kind = KIND_ALIASES.get(ex_kind, ex_kind)
         a = max(0, starts[k] - base)
         b = max(a, (starts[k + 1] - base) if k + 1 < len(starts) else n)
         b = min(b, n)
@@ -696,6 +708,9 @@ def summarize(ps: PatientSession) -> SessionSummary:
                     seg = th[sel]
                     per_rep.append(
                         (k + 1, rep_no + 1, math.degrees(float(seg.min())), math.degrees(float(seg.max())))
+                    )
+                    rep_work.append(
+                        (k + 1, rep_no + 1, ex_kind, *_rep_work(p_robot, p_patient, assist_col, a, b, sel))
                     )
         exercises.append(
             ExerciseSummary(
@@ -827,7 +842,28 @@ def summarize(ps: PatientSession) -> SessionSummary:
         repetitions=tuple(per_rep),
         last_exercise=last_ex,
         interaction_events=tuple(events),
+        repetition_work=tuple(rep_work),
     )
+
+
+def _rep_work(
+    p_robot: Any, p_patient: Any, assist: Any, a: int, b: int, sel: Any
+) -> tuple[float | None, float | None]:
+    """The robot's share of the positive work and the mean assistance of one repetition (the
+    records ``a:b`` where ``sel``); None where the file lacks the columns or nothing was done."""
+    import numpy as np  # noqa: PLC0415
+
+    share = None
+    if p_robot is not None and p_patient is not None:
+        wr = float(np.nansum(p_robot[a:b][sel]))
+        wp = float(np.nansum(p_patient[a:b][sel]))
+        share = wr / (wr + wp) if wr + wp > 0.0 else None
+    lvl = None
+    if assist is not None:
+        seg = assist[a:b][sel]
+        fin = seg[np.isfinite(seg)]
+        lvl = float(fin.mean()) if fin.size else None
+    return share, lvl
 
 
 def confidence_text(value: float | None, sd: float | None) -> str:
@@ -954,6 +990,20 @@ def report_tables(s: SessionSummary, progress: Sequence[Any] = ()) -> list[Table
     rep_rows = [
         [str(ex), str(k), _flex(s, lo), _flex(s, hi), f"{hi - lo:.1f}°"] for ex, k, lo, hi in s.repetitions
     ]
+    ranges = {(ex, k): hi - lo for ex, k, lo, hi in s.repetitions}
+    work_rows = [
+        [
+            str(ex),
+            str(k),
+            kind_name(kind),
+            _("the robot moved the arm")
+            if kind in ("passive", "identification")
+            else f"{ranges.get((ex, k), float('nan')):.1f}°",
+            _v(None if share is None else 100.0 * share, ".0f", " %"),
+            _v(None if lvl is None else 100.0 * lvl, ".0f", " %"),
+        ]
+        for ex, k, kind, share, lvl in s.repetition_work
+    ]
     notes_rows = [[w, text] for w, text in s.entries]
     from hil.clinical import event_sentence  # noqa: PLC0415
 
@@ -1057,6 +1107,18 @@ def report_tables(s: SessionSummary, progress: Sequence[Any] = ()) -> list[Table
             _("Range achieved per repetition"),
             [_("exercise"), _("repetition"), _("least flexion"), _("most flexion"), _("range")],
             rep_rows,
+        ),
+        (
+            _("What the patient did per repetition"),
+            [
+                _("exercise"),
+                _("repetition"),
+                _("kind"),
+                _("range the patient moved"),
+                _("the robot's share of the work"),
+                _("assistance"),
+            ],
+            work_rows,
         ),
         (_("What happened"), [_("session time"), _("state"), _("what it means")], events_rows),
         (
@@ -1189,6 +1251,44 @@ def make_figures(
             ax.grid(True, alpha=0.3)
             ax.set_title(_("The robot's assistance over the session (assisted exercise)"))
             out.append((_("The robot's assistance over the session: it falls as the patient does more"), fig))
+        active = [w for w in s.repetition_work if w[2] not in ("passive", "identification")]
+        if active:
+            ranges = {(ex, k): hi - lo for ex, k, lo, hi in s.repetitions}
+            x = list(range(1, len(active) + 1))
+            fig, (ax_r, ax_w) = fig_of(2, 4.0)
+            ax_r.plot(x, [ranges.get((ex, k), np.nan) for ex, k, *_w in active], "o-", color="C0")
+            ax_r.set_ylabel(_("range moved [°]"), fontsize="small")
+            ax_r.grid(True, alpha=0.3)
+            ax_r.set_title(_("What the patient did per repetition"))
+            nan = float("nan")
+            ax_w.plot(
+                x,
+                [nan if w[3] is None else 100.0 * w[3] for w in active],
+                "o-",
+                color="C1",
+                label=_("the robot's share of the work"),
+            )
+            if any(w[4] is not None for w in active):
+                ax_w.plot(
+                    x,
+                    [nan if w[4] is None else 100.0 * w[4] for w in active],
+                    "s--",
+                    color="C3",
+                    label=_("assistance"),
+                )
+            ax_w.set_ylim(0, 105)
+            ax_w.set_ylabel("%", fontsize="small")
+            ax_w.set_xlabel(_("repetition (active, assisted and resistive exercises)"))
+            ax_w.legend(loc="upper right", fontsize="small")
+            ax_w.grid(True, alpha=0.3)
+            out.append(
+                (
+                    _(
+                        "The range the patient moved and the robot's share of the work in each repetition: the share falls as the patient does more"
+                    ),
+                    fig,
+                )
+            )
         if "rep_done" in (r.dtype.names or ()):
             fig, (ax,) = fig_of(1, 2.4)
             ax.step(t, r["rep_done"][sl], where="post", color="C1")
