@@ -340,6 +340,17 @@ def test_each_repetition_gets_the_patient_s_range_and_the_robot_s_share_of_the_w
     assert rows[0][3] == f"{math.degrees(0.4):.1f}°" and rows[2][3] == f"{math.degrees(0.8):.1f}°"
     captions = [c for c, _fig in make_figures(ps, s, [])]
     assert any("robot's share of the work in each repetition" in c for c in captions), captions
+    # progress over sessions: the largest range the patient moved, the robot's median share
+    from hil.patients.store import SessionProgress, progress_from_summary
+
+    p = progress_from_summary(s, "x.rhs")
+    assert p.active_rom_deg == pytest.approx(math.degrees(0.8), abs=0.5)
+    assert p.robot_work_pct == pytest.approx(50.0, abs=1.0)
+    assert SessionProgress.from_dict(p.to_dict()) == p
+    (prow,) = {name: rows for name, _head, rows in report_tables(s, [p])}["Progress over sessions"]
+    assert prow[-2:] == [f"{p.active_rom_deg:.1f}°", "50 %"], prow
+    (prog_fig,) = [f for c, f in make_figures(ps, s, [p]) if c == "Progress over sessions"]
+    assert len(prog_fig.axes) == 4, "the robot's share over sessions is plotted"
     # a passive exercise: the robot moved the arm, no active range, no figure
     events[1]["exercise_kind"] = "passive"
     s = summarize(ps)

@@ -224,6 +224,10 @@ class SessionProgress:
         anatomical_zero_rad: The robot's joint angle at full extension when the session ran
             (``robot.anatomical_zero_rad``): the ROM above is in joint degrees, the clinician
             reads flexion = joint angle - this (None: an older record).
+        active_rom_deg: The largest range the patient moved in one repetition of an active,
+            assisted or resistive exercise, degrees (None: none ran, or an older record).
+        robot_work_pct: The robot's share of the positive work over those repetitions (their
+            median), % (None: none ran, or an older record).
     """
 
     patient_id: str
@@ -244,6 +248,8 @@ class SessionProgress:
     yield_events: int | None = None
     side: str = ""
     anatomical_zero_rad: float | None = None
+    active_rom_deg: float | None = None
+    robot_work_pct: float | None = None
 
     @property
     def rom_range_deg(self) -> float | None:
@@ -298,6 +304,8 @@ class SessionProgress:
                 ),
                 side=str(d.get("side") or "") if d.get("side") in ("left", "right") else "",
                 anatomical_zero_rad=_opt_number(d, "anatomical_zero_rad", -math.pi, math.pi),
+                active_rom_deg=_opt_number(d, "active_rom_deg", 0.0, 360.0),
+                robot_work_pct=_opt_number(d, "robot_work_pct", 0.0, 100.0),
             )
         except KeyError as err:
             raise ConfigError("missing field", key=str(err.args[0])) from None
@@ -324,7 +332,23 @@ def progress_from_summary(s: Any, session_file: str) -> SessionProgress:
         yield_events=len(getattr(s, "interaction_events", ())),
         side=str(getattr(s, "side", "") or ""),
         anatomical_zero_rad=getattr(s, "anatomical_zero_rad", None),
+        **_active_progress(s),
     )
+
+
+def _active_progress(s: Any) -> dict[str, float | None]:
+    """``active_rom_deg`` and ``robot_work_pct`` of a session summary's repetitions in the active
+    kinds (``repetition_work`` beside ``repetitions``)."""
+    import statistics
+
+    ranges = {(ex, k): hi - lo for ex, k, lo, hi in getattr(s, "repetitions", ())}
+    active = [w for w in getattr(s, "repetition_work", ()) if w[2] not in ("passive", "identification")]
+    moved = [ranges[(w[0], w[1])] for w in active if (w[0], w[1]) in ranges]
+    shares = [100.0 * w[3] for w in active if w[3] is not None]
+    return {
+        "active_rom_deg": max(moved) if moved else None,
+        "robot_work_pct": statistics.median(shares) if shares else None,
+    }
 
 
 class PatientStore:

@@ -1061,6 +1061,15 @@ def report_tables(s: SessionSummary, progress: Sequence[Any] = ()) -> list[Table
         ]
         for i, p in enumerate(progress, start=1)
     ]
+    # the patient's own range and the robot's share, where a session had active exercise
+    prog_head_active: list[str] = []
+    if any(getattr(p, "robot_work_pct", None) is not None for p in progress):
+        prog_head_active = [_("active range"), _("robot's work")]
+        for row, p in zip(prog_rows, progress, strict=True):
+            row += [
+                _v(getattr(p, "active_rom_deg", None), ".1f", "°"),
+                _v(getattr(p, "robot_work_pct", None), ".0f", " %"),
+            ]
     est_rows = [
         [
             ARM_WEIGHT,
@@ -1143,6 +1152,7 @@ def report_tables(s: SessionSummary, progress: Sequence[Any] = ()) -> list[Table
                 _("support"),
                 _("pain"),
                 _("spasms/obstacles"),
+                *prog_head_active,
             ],
             prog_rows,
         ),
@@ -1298,13 +1308,16 @@ def make_figures(
             ax.set_title(_("Repetitions of the exercise running"))
             out.append((_("Repetitions"), fig))
     if progress:
-        fig, axes = fig_of(3, 5.5)
         x = list(range(1, len(progress) + 1))
-        series = (
+        series = [
             (_("range of motion [°]"), [p.rom_range_deg for p in progress]),
             (_("repetitions"), [p.repetitions_done for p in progress]),
             (_("support [%]"), [p.support_pct for p in progress]),
-        )
+        ]
+        work = [getattr(p, "robot_work_pct", None) for p in progress]
+        if any(w is not None for w in work):  # sessions with active exercise
+            series.append((_("robot's share of the work [%]"), work))
+        fig, axes = fig_of(len(series), 1.8 * len(series) + 0.1)
         for ax, (label, ys) in zip(axes, series, strict=True):
             ax.plot(x, [np.nan if y is None else y for y in ys], "o-")
             ax.set_ylabel(label, fontsize="small")
