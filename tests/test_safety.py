@@ -647,3 +647,31 @@ def test_a_resumed_hold_starts_at_the_drive_s_own_holding_torque(drive_hold_nm: 
     assert r.sup.offset_nm == pytest.approx(2.0 + 0.5 * (drive_hold_nm - 2.0), abs=0.01)
     r.tick(0.0, 2.0, 0.15, n=half + 5)
     assert r.sup.offset_nm == pytest.approx(2.0, abs=1e-9)
+
+
+def test_a_compliant_yield_may_brake_beyond_the_exercise_envelope_but_not_the_hard_clamp() -> None:
+    """While yielding in HOLDING, the clamp is the exercise's envelope + the yield's budget (an
+    extensor spasm pulls the arm down with gravity), at most max_current_a k_t; otherwise (and
+    after the yield, or when exercising) the envelope."""
+    lim = SafetyLimits(max_torque_nm=20.0, max_current_a=5.0, enable_ramp_s=0.0, saturation_fault_s=10.0)
+    r = Rig(lim)
+    env_nm = r.sup.set_current_envelope(2.0) * KT  # 1.25 x 2 A = 2.5 A: 3.5 Nm
+    r.to_exercising()
+    assert r.sup.request_pause(r.t) is None and r.sup.state is S.HOLDING
+
+    def total(n: int = 200) -> float:
+        r.tick(torque=50.0, n=n)  # slewed up to the clamp, whichever it is
+        return r.sup.torque_nm + r.sup.offset_nm
+
+    assert total() == pytest.approx(env_nm)
+    r.sup.begin_yield(2.0)
+    assert total() == pytest.approx(env_nm + 2.0)
+    r.sup.begin_yield(100.0)  # never beyond max_current_a k_t = 7 Nm
+    assert total() == pytest.approx(5.0 * KT)
+    r.sup.end_yield()
+    assert total() == pytest.approx(env_nm)
+    r.sup.begin_yield(math.nan)  # a bad budget adds nothing
+    assert total() == pytest.approx(env_nm)
+    r.sup.begin_yield(2.0)
+    assert r.sup.request_start(r.t) is None and r.sup.state is S.EXERCISING
+    assert total() == pytest.approx(env_nm), "the budget is the compliant hold's only"

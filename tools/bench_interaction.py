@@ -25,6 +25,18 @@ trusted estimate only). Then the measured phase (docs/interaction.md):
   limit, the largest torque on the patient (the torque the robot applies to the forearm,
   0x5F02:0D, beyond carrying its weight: ``J_H ddtheta - tau_patient``, true) and whether the arm
   stayed in the range; beside each, the same with yielding off (the limit at its 15 Nm maximum).
+- ``resistive``: ``resistive`` with a programmed viscous and spring resistance (and beside it
+  none, D = K = 0), the patient (this tool's torque, as in ``transparency``) moving the arm
+  through the range at 0.3-0.7 rad/s: the resistance the patient feels, ``tau_ext - J_T ddtheta``
+  on the true plant (the arm's weight supported), fitted by least squares to
+  ``D dtheta + K (theta - centre) + c``: the felt D and K against the programmed ones.
+- ``yield_bound``: the IDEAL yield, on the simulated drive's own plant (its parameters and end
+  stops) without the service: from mid-swing, the robot's torque exactly the arm's and its own
+  gravity and friction (perfect support, zero torque of its own on the patient), the same spasm
+  (step, ramp; flexor and extensor): the torque on the patient while the arm moves, and where the
+  arm meets the end stop (speed, the 10 ms mean torque there, the torque resting against it). No
+  yield of any controller does better while the spasm lasts: what it leaves on the forearm is the
+  spasm less J_H x the forearm's acceleration, and the acceleration can only run out of range.
 - ``estimate_hold``: a passive exercise with the patient active at 0.2 and 0.5 strength after the
   estimate is trusted: how far the trusted estimate (g_h) moved.
 
@@ -54,7 +66,17 @@ if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
 STRENGTHS = (0.1, 0.2, 0.5, 1.0)
-CASES = ("active_rom", "transparency", "assisted", "spasm_step", "spasm_ramp", "wall", "estimate_hold")
+CASES = (
+    "active_rom",
+    "transparency",
+    "assisted",
+    "spasm_step",
+    "spasm_ramp",
+    "wall",
+    "resistive",
+    "yield_bound",
+    "estimate_hold",
+)
 EXERCISE = {"amplitude_rad": 0.4, "period_s": 2.0, "centre_rad": 0.3, "ramp_s": 1.0, "repetitions": 50}
 TRUST_TIMEOUT_S = 30.0
 G_H_TRUE = 2.6736  # the simulated forearm's m_H g r_H (Nm), the paper's patient
@@ -461,6 +483,178 @@ def case_disturbance(tmp: Path, seed: int, kind: str, yield_on: bool) -> dict[st
         }
 
 
+RESIST_D_NMS_PER_RAD = 1.0
+RESIST_K_NM_PER_RAD = 2.0
+"""The benchmark's resistance: at 0.7 rad/s, 0.35 rad from the centre, 1.4 Nm on top of the arm's
+weight, inside the exercise's current envelope (5.8 Nm; the envelope does not count a
+resistance: 2 Nm s/rad and 5 Nm/rad saturate it at the range's lower end)."""
+
+
+def case_resistive(tmp: Path, seed: int, damping: float, stiffness: float) -> dict[str, Any]:
+    """The patient (this tool's torque) moves the arm against the resistive exercise; the felt
+    resistance fitted to D dtheta + K (theta - centre) + c (module docstring)."""
+    with Rig(tmp, seed=seed, patient={"strength": 0.0}) as rig:
+        rig.passive_identification()
+        rig.start(
+            0.0,
+            kind="resistive",
+            resist_damping_nms_per_rad=damping,
+            resist_stiffness_nm_per_rad=stiffness,
+        )
+        pat = rig.sim.patient
+        plant = rig.sim.plant
+        c, a = EXERCISE["centre_rad"], EXERCISE["amplitude_rad"]
+        lo, hi = c - a + 0.05, c + a - 0.05
+        # the tool's patient: a velocity loop between lo and hi, its speed alternating 0.3 / 0.7
+        # rad/s by stroke (the fit needs velocity and angle apart), turning at 3 rad/s^2: a
+        # patient's turn, not a torque step the robot would take for a spasm
+        st: dict[str, Any] = {"dir": 1.0, "strokes": 0, "prev_w": plant.dtheta_rad_s, "v_d": 0.0}
+        rows: list[tuple[float, float, float]] = []
+        kv = 4.0
+        dv = 3.0 * rig.svc.dt_s
+
+        def patient(r: Rig) -> None:
+            th = plant.theta_rad
+            w = plant.dtheta_rad_s
+            if th > hi and st["dir"] > 0.0:
+                st["dir"] = -1.0
+                st["strokes"] += 1
+            elif th < lo and st["dir"] < 0.0:
+                st["dir"] = 1.0
+                st["strokes"] += 1
+            speed = 0.3 if st["strokes"] % 4 < 2 else 0.7
+            target = st["dir"] * speed
+            v_d = st["v_d"]
+            v_d = min(v_d + dv, target) if target > v_d else max(v_d - dv, target)
+            st["v_d"] = v_d
+            tau = kv * (v_d - w) + damping * w + stiffness * (th - c)
+            dd = (w - st["prev_w"]) / r.svc.dt_s
+            st["prev_w"] = w
+            if lo < th < hi and abs(w) > 0.1:
+                rows.append((w, th - c, r.sim.patient_torque_nm - rig.j_t * dd))
+            pat.set_injected_torque_nm(tau)
+
+        rig.tick(int(12.0 / rig.svc.dt_s), patient)
+        pat.set_injected_torque_nm(0.0)
+        fit = _lstsq3(rows)
+        d_hat, k_hat, c_hat = fit
+        res = [y - (d_hat * w + k_hat * x + c_hat) for w, x, y in rows]
+        return {
+            "programmed_d_nms_per_rad": damping,
+            "programmed_k_nm_per_rad": stiffness,
+            "felt_d_nms_per_rad": d_hat,
+            "felt_k_nm_per_rad": k_hat,
+            "felt_offset_nm": c_hat,
+            "fit_residual_rms_nm": math.sqrt(statistics.fmean([e * e for e in res])) if res else math.nan,
+            "samples": len(rows),
+            "state": rig.state(),
+            "yielded": rig.svc.interaction.events,
+        }
+
+
+def _lstsq3(rows: list[tuple[float, float, float]]) -> tuple[float, float, float]:
+    """Least squares of y = p0 w + p1 x + p2 over ``rows`` of (w, x, y) (normal equations)."""
+    import numpy as np
+
+    if len(rows) < 3:
+        return (math.nan, math.nan, math.nan)
+    m = np.array(rows, dtype=float)
+    a = np.column_stack([m[:, 0], m[:, 1], np.ones(len(m))])
+    p, *_ = np.linalg.lstsq(a, m[:, 2], rcond=None)
+    return (float(p[0]), float(p[1]), float(p[2]))
+
+
+def spasm_torque_nm(kind: str, t_s: float) -> float:
+    """The benchmark's spasm profile at ``t_s`` after its onset (Nm, magnitude): a 4 Nm step, or
+    a 20 Nm/s ramp to 8 Nm, for 1 s."""
+    if t_s >= 1.0:
+        return 0.0
+    return 4.0 if kind == "spasm_step" else min(8.0, 20.0 * t_s)
+
+
+def case_yield_bound(tmp: Path, kind: str, sign: float, up: bool) -> dict[str, Any]:
+    """The ideal yield on the simulated drive's plant (module docstring): no service, the motor
+    torque exactly gravity + friction of the true plant."""
+    from hil.core.plant import ElbowPlant
+
+    rig = Rig(tmp)  # not entered: its simulated drive's plant parameters and end stops only
+    src = rig.sim.plant
+    c, a = EXERCISE["centre_rad"], EXERCISE["amplitude_rad"]
+    v0 = a * 2.0 * math.pi / EXERCISE["period_s"] * (1.0 if up else -1.0)
+    plant = ElbowPlant(
+        src.robot,
+        src.patient,
+        theta0_rad=c,
+        dtheta0_rad_s=v0,
+        theta_min_rad=src.theta_min_rad,
+        theta_max_rad=src.theta_max_rad,
+    )
+    r, pa = src.robot, src.patient
+    g_tot = r.g_r_nm + pa.g_h_nm
+    dt = 0.001
+    win = int(round(0.01 / dt))
+    ring: list[float] = []
+    moving_max = 0.0
+    contact: dict[str, Any] = {"t_s": None, "speed_rad_s": None, "angle_rad": None}
+    at_stop_max = 0.0
+    resting = 0.0
+    for k in range(int(2.0 / dt)):
+        t = k * dt
+        tau = sign * spasm_torque_nm(kind, t)
+        w = plant.dtheta_rad_s
+        fs = r.f_s_nm * (1.0 if w > 0.0 else (-1.0 if w < 0.0 else 0.0))
+        motor = g_tot * math.cos(plant.theta_rad) + r.b_nms_per_rad * w + fs
+        w_before = w
+        plant.step(motor, dt, tau)
+        on_patient = abs(pa.j_h_kgm2 * plant.ddtheta_rad_s2 - tau)
+        ring.append(on_patient)
+        if len(ring) > win:
+            ring.pop(0)
+        mean = statistics.fmean(ring)
+        th = plant.theta_rad
+        at_stop = (src.theta_min_rad is not None and th <= src.theta_min_rad) or (
+            src.theta_max_rad is not None and th >= src.theta_max_rad
+        )
+        if at_stop and contact["t_s"] is None:
+            contact = {"t_s": t, "speed_rad_s": abs(w_before), "angle_rad": th}
+        if contact["t_s"] is None:
+            moving_max = max(moving_max, on_patient)
+        else:
+            at_stop_max = max(at_stop_max, mean)
+            # resting against the stop (the impact's own tick left behind), the spasm still on
+            if plant.dtheta_rad_s == 0.0 and tau != 0.0 and t > contact["t_s"] + 0.02:
+                resting = max(resting, on_patient)
+    j_t = plant.j_total_kgm2
+    return {
+        "spasm_sign": sign,
+        "moving_up": up,
+        "max_torque_on_patient_moving_nm": moving_max,
+        "inertia_bound_nm": (1.0 - pa.j_h_kgm2 / j_t) * spasm_torque_nm(kind, 0.999),
+        "end_stop": contact,
+        "max_torque_on_patient_at_stop_10ms_nm": at_stop_max,
+        "torque_on_patient_resting_on_stop_nm": resting,
+        "robot_share_of_inertia": 1.0 - pa.j_h_kgm2 / j_t,
+        # what the forearm must travel to keep the torque on it at the limit + 1 Nm while the
+        # spasm lasts: it accelerates at (tau - margin) / J_H the whole time (never decelerates)
+        "travel_needed_for_limit_plus_1_rad": _travel_needed(kind, pa.j_h_kgm2),
+        "range_available_rad": (c - src.theta_min_rad) if sign < 0 else (src.theta_max_rad - c),
+    }
+
+
+def _travel_needed(kind: str, j_h_kgm2: float) -> float:
+    """Displacement of a forearm kept at limit + 1 Nm (4.5 Nm) under the spasm, over the spasm (rad)."""
+    from hil.core.interaction import DEFAULT_INTERACTION_LIMIT_NM, YIELD_MARGIN_NM
+
+    cap = DEFAULT_INTERACTION_LIMIT_NM + YIELD_MARGIN_NM
+    dt = 0.001
+    v = x = 0.0
+    for k in range(int(1.0 / dt)):
+        acc = max(0.0, spasm_torque_nm(kind, k * dt) - cap) / j_h_kgm2
+        v += acc * dt
+        x += v * dt
+    return x
+
+
 def case_estimate_hold(tmp: Path, seed: int, strength: float, hold: bool = True) -> dict[str, Any]:
     """After trust, the patient pushes during the passive exercise: how far the estimate moves.
 
@@ -591,6 +785,31 @@ def run(cases: tuple[str, ...], seeds: int) -> dict[str, Any]:
                     }
                 res["target"] = (
                     "detected <= 0.1 s after the true torque crosses the limit; on the patient <= limit + 1 Nm"
+                )
+            elif case == "resistive":
+                for name, d, k in (
+                    ("programmed", RESIST_D_NMS_PER_RAD, RESIST_K_NM_PER_RAD),
+                    ("no_resistance", 0.0, 0.0),
+                ):
+                    rs = [case_resistive(tmp, s, d, k) for s in range(seeds)]
+                    res[name] = {
+                        "programmed_d_nms_per_rad": d,
+                        "programmed_k_nm_per_rad": k,
+                        "felt_d_nms_per_rad": _stats([r["felt_d_nms_per_rad"] for r in rs]),
+                        "felt_k_nm_per_rad": _stats([r["felt_k_nm_per_rad"] for r in rs]),
+                        "felt_d_error_nms_per_rad": _stats([r["felt_d_nms_per_rad"] - d for r in rs]),
+                        "felt_k_error_nm_per_rad": _stats([r["felt_k_nm_per_rad"] - k for r in rs]),
+                        "fit_residual_rms_nm": _stats([r["fit_residual_rms_nm"] for r in rs]),
+                        "states": sorted({r["state"] for r in rs}),
+                        "yield_events": sum(r["yielded"] for r in rs),
+                    }
+                res["target"] = "the felt D and K within 10 % of the programmed ones (none: near 0)"
+            elif case == "yield_bound":
+                for kind in ("spasm_step", "spasm_ramp"):
+                    for sign, name in ((1.0, "flexor"), (-1.0, "extensor")):
+                        res[f"{kind}_{name}"] = [case_yield_bound(tmp, kind, sign, up) for up in (True, False)]
+                res["target"] = (
+                    "the floor of the torque on the patient for ANY yield (compare spasm_step, spasm_ramp)"
                 )
             elif case == "estimate_hold":
                 for s in (0.2, 0.5):
