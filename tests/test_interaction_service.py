@@ -215,3 +215,26 @@ def test_an_extensor_spasm_lowers_the_yielding_arm_without_a_fault(tmp_path: Pat
     assert r["state"] == "holding", r
     assert r["true_range_rad"][0] < 0.25, "the yield let the arm go down"
     assert r["max_speed_rad_s"] < 1.5 and r["speed_at_end_rad_s"] < 0.1, "no runaway"
+
+
+def test_the_ideal_yield_to_a_held_8_nm_spasm_runs_out_of_range(tmp_path: Path) -> None:
+    """The bound docs/interaction.md states: zero robot torque of its own leaves (1 - J_H/J_T) of
+    the spasm on the forearm while it moves, then the arm meets the end stop fast and rests on
+    it with the whole spasm; keeping 4.5 Nm would need far more travel than the range has."""
+    r = bench.case_yield_bound(tmp_path, "spasm_ramp", -1.0, True)
+    assert r["max_torque_on_patient_moving_nm"] <= r["inertia_bound_nm"] + 0.05, r
+    assert r["end_stop"]["t_s"] is not None and r["end_stop"]["speed_rad_s"] > 3.0, r
+    assert r["torque_on_patient_resting_on_stop_nm"] == pytest.approx(8.0, abs=0.05), r
+    assert r["travel_needed_for_limit_plus_1_rad"] > 10.0 * r["range_available_rad"], r
+
+
+@pytest.mark.slow
+def test_the_patient_feels_the_programmed_resistance(tmp_path: Path) -> None:
+    """resistive: the felt D and K (fitted on the true plant) are the programmed ones (D plus
+    the robot's uncancelled friction); without resistance both are near 0."""
+    r = bench.case_resistive(tmp_path, 0, 1.0, 2.0)
+    assert r["state"] == "exercising" and r["yielded"] == 0, r
+    assert r["felt_k_nm_per_rad"] == pytest.approx(2.0, rel=0.05), r
+    assert r["felt_d_nms_per_rad"] == pytest.approx(1.0, abs=0.2), r
+    none = bench.case_resistive(tmp_path, 0, 0.0, 0.0)
+    assert abs(none["felt_k_nm_per_rad"]) < 0.1 and abs(none["felt_d_nms_per_rad"]) < 0.2, none

@@ -637,8 +637,13 @@ def case_yield_bound(tmp: Path, kind: str, sign: float, up: bool) -> dict[str, A
         # what the forearm must travel to keep the torque on it at the limit + 1 Nm while the
         # spasm lasts: it accelerates at (tau - margin) / J_H the whole time (never decelerates)
         "travel_needed_for_limit_plus_1_rad": _travel_needed(kind, pa.j_h_kgm2),
-        "range_available_rad": (c - src.theta_min_rad) if sign < 0 else (src.theta_max_rad - c),
+        "range_available_rad": _range_left(c, src.theta_min_rad if sign < 0 else src.theta_max_rad),
     }
+
+
+def _range_left(theta_rad: float, stop_rad: float | None) -> float:
+    """The distance from ``theta_rad`` to an end stop (rad; inf without one)."""
+    return math.inf if stop_rad is None else abs(stop_rad - theta_rad)
 
 
 def _travel_needed(kind: str, j_h_kgm2: float) -> float:
@@ -787,18 +792,18 @@ def run(cases: tuple[str, ...], seeds: int) -> dict[str, Any]:
                     "detected <= 0.1 s after the true torque crosses the limit; on the patient <= limit + 1 Nm"
                 )
             elif case == "resistive":
-                for name, d, k in (
+                for name, d_nms, k_nm in (
                     ("programmed", RESIST_D_NMS_PER_RAD, RESIST_K_NM_PER_RAD),
                     ("no_resistance", 0.0, 0.0),
                 ):
-                    rs = [case_resistive(tmp, s, d, k) for s in range(seeds)]
+                    rs = [case_resistive(tmp, s, d_nms, k_nm) for s in range(seeds)]
                     res[name] = {
-                        "programmed_d_nms_per_rad": d,
-                        "programmed_k_nm_per_rad": k,
+                        "programmed_d_nms_per_rad": d_nms,
+                        "programmed_k_nm_per_rad": k_nm,
                         "felt_d_nms_per_rad": _stats([r["felt_d_nms_per_rad"] for r in rs]),
                         "felt_k_nm_per_rad": _stats([r["felt_k_nm_per_rad"] for r in rs]),
-                        "felt_d_error_nms_per_rad": _stats([r["felt_d_nms_per_rad"] - d for r in rs]),
-                        "felt_k_error_nm_per_rad": _stats([r["felt_k_nm_per_rad"] - k for r in rs]),
+                        "felt_d_error_nms_per_rad": _stats([r["felt_d_nms_per_rad"] - d_nms for r in rs]),
+                        "felt_k_error_nm_per_rad": _stats([r["felt_k_nm_per_rad"] - k_nm for r in rs]),
                         "fit_residual_rms_nm": _stats([r["fit_residual_rms_nm"] for r in rs]),
                         "states": sorted({r["state"] for r in rs}),
                         "yield_events": sum(r["yielded"] for r in rs),
@@ -807,7 +812,9 @@ def run(cases: tuple[str, ...], seeds: int) -> dict[str, Any]:
             elif case == "yield_bound":
                 for kind in ("spasm_step", "spasm_ramp"):
                     for sign, name in ((1.0, "flexor"), (-1.0, "extensor")):
-                        res[f"{kind}_{name}"] = [case_yield_bound(tmp, kind, sign, up) for up in (True, False)]
+                        res[f"{kind}_{name}"] = [
+                            case_yield_bound(tmp, kind, sign, up) for up in (True, False)
+                        ]
                 res["target"] = (
                     "the floor of the torque on the patient for ANY yield (compare spasm_step, spasm_ramp)"
                 )
