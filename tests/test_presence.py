@@ -15,6 +15,7 @@ import signal
 import subprocess
 import sys
 import textwrap
+import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -138,13 +139,22 @@ def test_no_dashboard_declared_a_scripted_exercise_runs_on(sim_factory, virtual_
         _exercising(svc)
         with ControlClient(sock) as c:  # a script: commands, no keepalive
             assert c.request("get_status")["ok"]
-        t0 = svc.t_s
-        while svc.t_s < t0 + 1.5 * TIMEOUT_S:  # simulated; lockstep runs slower than the wall here
+        t0, w0 = svc.t_s, time.monotonic()
+        while svc.t_s < t0 + 1.5 * TIMEOUT_S or time.monotonic() < w0 + 1.5 * TIMEOUT_S:  # both clocks
             run_ticks(svc, 100)
             assert svc.sup.state is S.EXERCISING, svc.sup.reason_text()
         assert svc.snapshot()["presence"]["watching"] is False
     finally:
         svc.close()
+
+
+def _keepalive(sock: str, stop: threading.Event, sent: list[float]) -> None:
+    """A dashboard's keepalive, from a thread of its own, until ``stop``; ``sent[0]``: the last."""
+    with ControlClient(sock) as c:
+        while not stop.is_set():
+            c.request("presence")
+            sent[0] = time.monotonic()
+            stop.wait(0.2)
 
 
 def test_a_dashboard_that_leaves_holds_the_exercise_it_watched(
@@ -154,12 +164,19 @@ def test_a_dashboard_that_leaves_holds_the_exercise_it_watched(
     rule off (``control.presence: off``) never holds."""
     for rule, holds in (("declared", True), ("off", False)):
         svc, sim, sock = _service(sim_factory, f"{virtual_channel}-{rule}", tmp_path / rule, presence=rule)
+        stop = threading.Event()
+        sent = [0.0]
+
+        th = threading.Thread(target=_keepalive, args=(sock, stop, sent))
+        th.start()
         try:
-            with ControlClient(sock) as c:
-                c.request("presence")
+            try:
                 _exercising(svc)
-                c.request("presence")
-            last = time.monotonic()
+            finally:
+                stop.set()
+                th.join(5)
+            last = svc.control.presence_s  # when the service heard the last one
+            assert sent[0] >= last > 0.0
             held, _ = _run_until_hold(svc, sim, 1.5 * TIMEOUT_S + 0.5)
             assert (held is not None) is holds, (rule, svc.sup.reason_text())
             if held is not None:
