@@ -962,7 +962,8 @@ class HilService:
             except Exception as err4:  # noqa: BLE001
                 log.error("control stage after the tick exception failed: %s", err4)
 
-    def presence_armed(self, now_s: float) -> bool:
+    @realtime
+    def presence_armed(self) -> bool:
         """The presence rule watches the present exercise: ``required``, or ``declared`` and a
         dashboard heard since the exercise began (or within the timeout before)."""
         rule = self._presence_rule
@@ -972,6 +973,7 @@ class HilService:
             return True
         return bool(self.control.presence_s >= self._exercise_begun_s - self._presence_timeout_s)
 
+    @realtime
     def presence_missing(self, now_s: float) -> bool:
         """No dashboard heard within ``control.presence_timeout_s`` of ``now_s`` (monotonic)."""
         ctl = self.control
@@ -1502,7 +1504,7 @@ class HilService:
                 "rule": self._presence_rule,
                 "timeout_s": self._presence_timeout_s,
                 "heard_s_ago": now - heard if heard > 0.0 else None,
-                "watching": sup.state is S.EXERCISING and self.presence_armed(now),
+                "watching": sup.state is S.EXERCISING and self.presence_armed(),
                 "holds": self.presence_holds,
             },
             "t_s": self.t_s,

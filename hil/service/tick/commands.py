@@ -51,7 +51,7 @@ def presence(svc: HilService, ctl: Any, t: float) -> None:
     is held once no dashboard has been heard for ``control.presence_timeout_s`` (wall clock:
     the dashboard's keepalive is)."""
     now = time.monotonic()
-    if svc.presence_armed(now):
+    if svc.presence_armed():
         silent = now - ctl.presence_s
         if silent > svc._presence_timeout_s:
             svc._on_presence_lost(t, silent)
