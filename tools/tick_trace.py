@@ -61,7 +61,14 @@ def main() -> int:
     ch = f"tick-trace-{os.getpid()}"
     doc: dict[str, Any] = {
         "bus": {"interface": "virtual", "channel": ch},
-        "drive": {"driver": "cia402", "drive_heartbeat_timeout_s": 60.0},
+        # homed onto the lower end stop at start-up, as the rig is: an unreferenced drive is never
+        # enabled, and a trace that stays idle fingerprints nothing of the tick
+        "drive": {
+            "driver": "cia402",
+            "drive_heartbeat_timeout_s": 60.0,
+            "homing_at_startup": True,
+            "home_position_rad": -0.7,
+        },
         "loop": {"mode": "lockstep"},
         "exercise": {
             "autostart": True,
