@@ -35,6 +35,7 @@ from hil.core import hotpath
 MODULES = (
     "hil.service.hilservice",
     "hil.service.tick.drive_state",
+    "hil.service.tick.holdoff",
     "hil.service.tick.observer",
     "hil.service.tick.estimation",
     "hil.service.tick.supervise",
@@ -65,6 +66,8 @@ REQUIRED = (
     "hil.service.tick.drive_state:clock",
     "hil.service.tick.drive_state:drive_state",
     "hil.service.tick.drive_state:_lockstep_miss",
+    "hil.service.tick.holdoff:Holdoff.hold",
+    "hil.service.tick.holdoff:Holdoff.active",
     "hil.service.tick.observer:state_filter",
     "hil.service.tick.observer:observer",
     "hil.service.tick.estimation:estimate",

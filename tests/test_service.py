@@ -472,7 +472,7 @@ def test_a_stall_inside_a_tick_pauses_the_estimators_from_the_late_sync(
         drive.send_sync = real_send
         assert svc.irregular_syncs == before + 1
         # the pause runs from the late SYNC's send, 40 ms after the tick's deadline
-        assert svc._holdoff_until_s >= t_stalled + 0.04 + cfg.estimators.gap_holdoff_s - 0.002
+        assert svc.holdoff.until_s >= t_stalled + 0.04 + cfg.estimators.gap_holdoff_s - 0.002
         updates = svc.est_updates
         while svc.t_s < t_stalled + 0.04 + cfg.estimators.gap_holdoff_s - 0.002:
             run_ticks(svc, 1)

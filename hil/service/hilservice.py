@@ -68,6 +68,7 @@ from hil.service.tick.commands import MAX_COMMANDS_PER_TICK, control
 from hil.service.tick.drive_state import clock, drive_state
 from hil.service.tick.estimation import estimate, feedforward
 from hil.service.tick.frame import TickFrame
+from hil.service.tick.holdoff import Holdoff
 from hil.service.tick.interaction import InteractionState, patient_torque
 from hil.service.tick.observer import observer, state_filter
 from hil.service.tick.record import STATE_CODES, record
@@ -414,8 +415,7 @@ class HilService:
         # 2.6 rad/s on the true arm, and a fault, with 10 % of the time stalled).
         self._max_step_s = max(3.0 * dt, cfg.safety.tpdo_timeout_s)
         self._jitter_ns = int(round(cfg.estimators.max_sample_jitter * dt * 1e9))
-        self._holdoff_s = cfg.estimators.gap_holdoff_s
-        self._holdoff_until_s = 0.0
+        self.holdoff = Holdoff(cfg.estimators.gap_holdoff_s)  # the estimators' pause (one owner)
         self.irregular_samples = 0
         self.untracked_samples = 0
         self._track_gate = cfg.estimators.max_tracking_error_rad

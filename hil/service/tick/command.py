@@ -51,4 +51,4 @@ def _sync_sent(svc: HilService, t: float) -> None:
         svc.irregular_syncs += 1
         # counted from now, not from the tick's deadline: a stall inside this tick
         # must not use the pause up before the next tick starts
-        svc._holdoff_until_s = t + (sn[0] - svc.loop.deadline_ns) * 1e-9 + svc._holdoff_s
+        svc.holdoff.hold(t + (sn[0] - svc.loop.deadline_ns) * 1e-9)

@@ -74,7 +74,7 @@ def drive_state(svc: HilService, fr: TickFrame) -> None:
         # wrong for it; the estimators pause until it is forgotten. (An irregular SYNC
         # interval starts the same pause when that SYNC is sent, stage 6.)
         svc.irregular_samples += 1
-        svc._holdoff_until_s = t + svc._holdoff_s
+        svc.holdoff.hold(t)
     svc._last_sample = si
     fr.st = st
     fr.fresh = fresh

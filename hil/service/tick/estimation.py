@@ -31,7 +31,7 @@ def estimate(svc: HilService, fr: TickFrame) -> None:
         fr.fresh
         and powered
         and (t - svc._enabled_t_s) >= svc._warmup_s
-        and t >= svc._holdoff_until_s
+        and not svc.holdoff.active(t)
         and svc.interaction.learning  # held while the patient is active (hil/service/tick/interaction.py)
     )
     ddtheta = fr.ddtheta_rad_s2
@@ -43,7 +43,7 @@ def estimate(svc: HilService, fr: TickFrame) -> None:
         e = svc.theta_ref_rad - svc.filter.theta_rad
         if (e > svc._track_gate or e < -svc._track_gate) and powered:
             svc.untracked_samples += 1
-            svc._holdoff_until_s = t + svc._holdoff_s
+            svc.holdoff.hold(t)
             est_update = False
     svc._ddref_used = svc._ddref_applied  # recorded: replay feeds kalman_iv the same instrument
     if est_update:
