@@ -80,7 +80,7 @@ REQUIRED = (
     "hil.service.tick.reference:pid_torque",
     "hil.service.tick.command:command_out",
     "hil.service.tick.command:_sync_sent",
-    "hil.service.tick.record:record",
+    "hil.service.tick.record:Record.update",
     "hil.service.tick.interaction:patient_torque",
     "hil.service.tick.interaction:exercise_torque",
     "hil.service.tick.interaction:_estimate",

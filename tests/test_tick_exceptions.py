@@ -44,22 +44,45 @@ class Injected(RuntimeError):
     """The injected failure (a bug in a stage)."""
 
 
+def _stage_class(name: str) -> type | None:
+    """The stage object's class the service composes under ``name`` (its ``name`` attribute)."""
+    for v in vars(hs).values():
+        if isinstance(v, type) and "update" in vars(v) and getattr(v, "name", None) == name:
+            return v
+    return None
+
+
 class Inject:
-    """Replaces stage ``name`` in the service module: raises ``times`` times once armed."""
+    """Replaces stage ``name`` (a stage object's ``update``, or a stage function in the service
+    module): raises ``times`` times once armed."""
 
     def __init__(self, monkeypatch: pytest.MonkeyPatch, name: str, times: int | None = 1) -> None:
-        self.orig = getattr(hs, name)
         self.armed = False
         self.left = times
         self.raised = 0
 
-        def stage(svc: Any, fr: Any) -> None:
+        def fire() -> None:
             if self.armed and (self.left is None or self.left > 0):
                 if self.left is not None:
                     self.left -= 1
                 self.raised += 1
                 raise Injected(f"injected into {name}")
-            self.orig(svc, fr)
+
+        cls = _stage_class(name)
+        if cls is not None:
+            orig_update = cls.update
+
+            def update(self: Any, fr: Any) -> None:  # named self: the service names the stage from it
+                fire()
+                orig_update(self, fr)
+
+            monkeypatch.setattr(cls, "update", update)
+            return
+        orig = getattr(hs, name)
+
+        def stage(svc: Any, fr: Any) -> None:
+            fire()
+            orig(svc, fr)
 
         stage.__code__ = stage.__code__.replace(co_name=name, co_qualname=name)  # as the service names it
         monkeypatch.setattr(hs, name, stage)

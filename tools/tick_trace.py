@@ -6,8 +6,9 @@ an autostarted 3-repetition exercise, then the orderly stop at ``0.8 x --ticks``
 after every tick, the values the tick produces: time, angle, velocity, acceleration, the reference
 and its derivatives, torque, offset, current reference, y_k, the feed-forward, the estimator
 update count, the supervisor state, the hold angle, the ROM achieved, every estimator's
-estimates and variances, the error counters. Timing (wake-up, cost) is left out: only it may
-differ between runs. Lockstep makes the run deterministic, so two checkouts that tick alike
+estimates and variances, the error counters; and, as ``ring_sha256``, every telemetry record the
+tick wrote into the ring (all its columns but the loop's ``wake_us`` and ``cost_us``). Timing
+(wake-up, cost) is left out: only it may differ between runs. Lockstep makes the run deterministic, so two checkouts that tick alike
 print the same ``sha256``. Prints JSON.
 
 Run it for each checkout with that checkout first on the path::
@@ -50,6 +51,8 @@ def main() -> int:
         help="estimators.regressor (velocity_difference, state_filter, reference)",
     )
     args = ap.parse_args()
+
+    import numpy as np
 
     import hil
     from drivers.base import BusConfig
@@ -98,6 +101,7 @@ def main() -> int:
     )
     sim.start()
     h = hashlib.sha256()
+    hr = hashlib.sha256()
     ticks = 0
     states: list[str] = []
     try:
@@ -105,8 +109,20 @@ def main() -> int:
         svc.sup.reset(0.0)
         svc.loop.start()
         step = getattr(svc, "step", None) or _by_hand(svc)
+        ring = svc.ring
+        timing = [n for n in ("wake_us", "cost_us") if n in ring.layout.names]
+
+        def drain_ring() -> None:
+            _first, payload = ring.drain()
+            rows = np.frombuffer(payload, dtype=ring.layout.dtype).copy()
+            for n in timing:
+                rows[n] = 0.0
+            hr.update(rows.tobytes())
+
         for _ in range(args.ticks):
             step()
+            if ring.pending() >= ring.capacity // 2:
+                drain_ring()
             v = (
                 svc.t_s,
                 svc.theta_rad,
@@ -137,6 +153,7 @@ def main() -> int:
                 states.append(svc.sup.state.value)
             if svc._done:
                 break
+        drain_ring()
     finally:
         svc.close()
         sim.stop()
@@ -148,6 +165,7 @@ def main() -> int:
                 "ticks": ticks,
                 "states": states,
                 "sha256": h.hexdigest(),
+                "ring_sha256": hr.hexdigest(),
             }
         )
     )

@@ -71,7 +71,7 @@ from hil.service.tick.frame import TickFrame
 from hil.service.tick.holdoff import Holdoff
 from hil.service.tick.interaction import InteractionState, patient_torque
 from hil.service.tick.observer import observer, state_filter
-from hil.service.tick.record import STATE_CODES, record
+from hil.service.tick.record import STATE_CODES, Record, RecordColumns
 from hil.service.tick.reference import pid_torque, reference
 from hil.service.tick.supervise import supervise
 
@@ -451,8 +451,7 @@ class HilService:
         self.sessions_recorded = 0
         self.reports = SessionReports(self)  # hil.service.report: reports made from the session file
         self._rom_sample = False  # this tick's sample counts towards the ROM achieved (telemetry)
-        self._ix: tuple[int, ...] = ()
-        self._est_idx: list[tuple[int, int, int, int]] = []
+        self._record: Record | None = None  # the telemetry stage, once the ring is open
         self._housekeeper: threading.Thread | None = None
         self._hk_stop = threading.Event()
         # systemd (Type=notify): READY once the socket is up, watchdog pings from the loop's health
@@ -582,44 +581,17 @@ class HilService:
         tcfg = self.cfg.telemetry
         layout = RecordLayout(default_fields(self.est_names, (*REPORT_FIELDS, *INTERACTION_FIELDS)))
         self.ring = TelemetryRing(layout, capacity=tcfg.ring_capacity)
-        self._ix = tuple(
-            layout.index(n)
-            for n in (
-                "t_s",
-                "tick",
-                "theta_rad",
-                "dtheta_rad_s",
-                "ddtheta_rad_s2",
-                "cos_theta",
-                "theta_ref_rad",
-                "current_ref_a",
-                "current_a",
-                "torque_nm",
-                "tau_rec_nm",
-                "y_nm",
-                "est_update",
-                "ff_nm",
-                "ff_active",
-                "support_level",
-                "state_code",
-                "wake_us",
-                "cost_us",
-                "statusword",
-                "rom_sample",
-                "rep_done",
-                "ddtheta_ref_used_rad_s2",
-                *(f.name for f in INTERACTION_FIELDS),
-            )
+        self._record = Record(
+            self.ring,
+            RecordColumns(layout, self.est_names),
+            loop=self.loop,
+            rtob=self.rtob,
+            estimators=self.estimators,
+            ff=self.ff,
+            sup=self.sup,
+            runner=self.runner,
+            interaction=self.interaction,
         )
-        self._est_idx = [
-            (
-                layout.index(f"{n}.j_h_kgm2"),
-                layout.index(f"{n}.g_h_nm"),
-                layout.index(f"{n}.var_j_h"),
-                layout.index(f"{n}.var_g_h"),
-            )
-            for n in self.est_names
-        ]
         if not tcfg.record:
             return
         if tcfg.session_file:
@@ -879,7 +851,9 @@ class HilService:
             reference(self, fr)  # 5. reference and PID (the supervisor's limits)
             pid_torque(self, fr)
             command_out(self, fr)  # 6. command out
-            record(self, fr)  # 7. telemetry
+            rec = self._record
+            if rec is not None:
+                rec.update(fr)  # 7. telemetry
             control(self, fr)  # 8. commands, autostart, end
         except Exception as err:  # noqa: BLE001 - the tick's one exception policy
             self._on_tick_exception(err)
@@ -896,7 +870,9 @@ class HilService:
         """
         tb = err.__traceback__
         inner = tb.tb_next if tb is not None else None
-        stage = inner.tb_frame.f_code.co_name if inner is not None else "?"
+        # a stage object's ``name`` (its method is ``update``), else the stage function's name
+        owner = inner.tb_frame.f_locals.get("self") if inner is not None else None
+        stage = getattr(owner, "name", None) or (inner.tb_frame.f_code.co_name if inner is not None else "?")
         self.tick_exceptions += 1
         self.tick_exception_stage = stage
         self.last_error = f"internal error in tick stage {stage}: {type(err).__name__}: {err}"

@@ -45,7 +45,9 @@ def estimate(svc: HilService, fr: TickFrame) -> None:
             svc.untracked_samples += 1
             svc.holdoff.hold(t)
             est_update = False
-    svc._ddref_used = svc._ddref_applied  # recorded: replay feeds kalman_iv the same instrument
+    svc._ddref_used = fr.ddref_used_rad_s2 = (
+        svc._ddref_applied
+    )  # recorded: replay feeds kalman_iv the same instrument
     if est_update:
         cos_th = fr.cos_theta
         y = fr.y_nm

@@ -40,6 +40,9 @@ class TickFrame:
         offset_nm: Torque offset after the supervisor's limits (N m).
         limit_ref_rad: The reference the supervisor's tracking watchdog compares with: ``ref_rad``,
             or the arm's angle where the exercise does not track (hil/service/tick/interaction.py).
+        rom_sample: This tick's sample counts towards the range of motion achieved.
+        ddref_used_rad_s2: The reference acceleration given to the estimators (rad/s^2).
+        current_ref_a: The motor current the limited torque and offset command (A).
     """
 
     __slots__ = (
@@ -64,6 +67,9 @@ class TickFrame:
         "ddref_rad_s2",
         "offset_nm",
         "limit_ref_rad",
+        "rom_sample",
+        "ddref_used_rad_s2",
+        "current_ref_a",
     )
 
     def __init__(self) -> None:
@@ -88,3 +94,6 @@ class TickFrame:
         self.ddref_rad_s2 = 0.0
         self.offset_nm = 0.0
         self.limit_ref_rad = 0.0
+        self.rom_sample = False
+        self.ddref_used_rad_s2 = 0.0
+        self.current_ref_a = 0.0

@@ -80,7 +80,9 @@ def observer(svc: HilService, fr: TickFrame) -> None:
         ddtheta = filt.ddtheta_rad_s2
     svc.theta_rad = theta
     svc.dtheta_rad_s = dtheta
-    svc._rom_sample = rom = fresh and svc.sup.state is S.EXERCISING and svc.runner.on_trajectory
+    svc._rom_sample = fr.rom_sample = rom = (
+        fresh and svc.sup.state is S.EXERCISING and svc.runner.on_trajectory
+    )
     if rom:  # the range of motion achieved: every sample on the exercise's own trajectory
         if theta < svc.rom_achieved_min_rad:
             svc.rom_achieved_min_rad = theta

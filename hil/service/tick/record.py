@@ -1,18 +1,23 @@
 """Stage 7, telemetry: one record of this tick into the ring (no I/O: the session writer, a
-thread of its own, drains the ring off the tick)."""
+thread of its own, drains the ring off the tick).
+
+The record's columns are named: :class:`RecordColumns` resolves every field of the layout to its
+index once, at set-up, so the stage writes ``row[c.theta_rad]``; a field of the layout no column
+fills, or a column the layout lacks, fails there, not as a silently shifted record.
+"""
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
+from collections.abc import Sequence
+from typing import Any
 
 from hil.core.hotpath import realtime
+from hil.errors import ConfigError
 from hil.service.safety import SupervisorState
+from hil.service.telemetry.layout import ESTIMATOR_QUANTITIES, RecordLayout
 from hil.service.tick.frame import TickFrame
 
-if TYPE_CHECKING:
-    from hil.service.hilservice import HilService
-
-__all__ = ["STATE_CODES", "record"]
+__all__ = ["STATE_CODES", "Record", "RecordColumns"]
 
 STATE_CODES: dict[SupervisorState, float] = {st: float(i) for i, st in enumerate(SupervisorState)}
 """Telemetry ``state_code``: index of the state in :class:`~hil.service.safety.SupervisorState`."""
@@ -22,54 +27,176 @@ STATE_CODES: dict[SupervisorState, float] = {st: float(i) for i, st in enumerate
 _CODE_BY_VALUE: dict[str, float] = {st._value_: c for st, c in STATE_CODES.items()}
 
 
-@realtime
-def record(svc: HilService, fr: TickFrame) -> None:
-    """Claim a ring slot and fill it in the layout's order (``svc._ix``, ``svc._est_idx``)."""
-    ring = svc.ring
-    if ring is None:
-        return
-    ix = svc._ix
-    st = fr.st
-    row = ring.claim()
-    row[ix[0]] = fr.t_s
-    row[ix[1]] = svc.loop.tick_index
-    row[ix[2]] = fr.theta_rad
-    row[ix[3]] = fr.dtheta_rad_s
-    row[ix[4]] = fr.ddtheta_rad_s2
-    row[ix[5]] = fr.cos_theta
-    row[ix[6]] = fr.ref_rad
-    row[ix[7]] = svc.current_ref_a
-    row[ix[8]] = fr.current_a
-    row[ix[9]] = st.torque_nm
-    row[ix[10]] = svc.rtob.tau_rec_nm
-    row[ix[11]] = fr.y_nm
-    row[ix[12]] = 1.0 if fr.est_update else 0.0
-    k = 0
-    est_idx = svc._est_idx
-    for e in svc.estimators:
-        a, b, c, d = est_idx[k]
-        row[a] = e.j_h_kgm2
-        row[b] = e.g_h_nm
-        row[c] = e.var_j_h
-        row[d] = e.var_g_h
-        k += 1  # noqa: SIM113 - enumerate() would allocate an iterator and a tuple per tick
-    row[ix[13]] = fr.offset_nm
-    ff = svc.ff
-    row[ix[14]] = 1.0 if ff.gain > 0.0 else 0.0
-    row[ix[15]] = ff.support_eff
-    row[ix[16]] = _CODE_BY_VALUE[svc.sup.state._value_]
-    stats = svc.loop.stats
-    row[ix[17]] = stats.last_wake_ns * 1e-3
-    row[ix[18]] = stats.last_cost_ns * 1e-3
-    row[ix[19]] = st.statusword
-    row[ix[20]] = 1.0 if svc._rom_sample else 0.0
-    row[ix[21]] = svc.runner.traj.repetitions_done
-    row[ix[22]] = svc._ddref_used
-    ia = svc.interaction
-    row[ix[23]] = ia.observer.tau_nm
-    row[ix[24]] = ia.observer.sigma_nm
-    row[ix[25]] = ia.kind
-    row[ix[26]] = ia.assist_level
-    row[ix[27]] = 0.0 if ia.learning else 1.0
-    row[ix[28]] = 1.0 if ia.yielded else 0.0
-    ring.commit()
+class RecordColumns:
+    """The column index of every field the record stage writes, by the field's name.
+
+    Args:
+        layout: The ring's layout.
+        estimator_names: The estimators, in the order the record stage writes them.
+
+    Attributes:
+        est: Per estimator, the columns of its ``j_h_kgm2``, ``g_h_nm``, ``var_j_h``, ``var_g_h``.
+        (every other slot): The column of the field of that name.
+
+    Raises:
+        ConfigError: A slot's field is not in the layout, or a field of the layout has no slot
+            (neither would be recorded right).
+    """
+
+    __slots__ = (
+        "t_s",
+        "tick",
+        "theta_rad",
+        "dtheta_rad_s",
+        "ddtheta_rad_s2",
+        "cos_theta",
+        "theta_ref_rad",
+        "current_ref_a",
+        "current_a",
+        "torque_nm",
+        "tau_rec_nm",
+        "y_nm",
+        "est_update",
+        "ddtheta_ref_used_rad_s2",
+        "ff_nm",
+        "ff_active",
+        "support_level",
+        "state_code",
+        "wake_us",
+        "cost_us",
+        "statusword",
+        "rom_sample",
+        "rep_done",
+        "patient_torque_nm",
+        "patient_torque_sigma_nm",
+        "interaction_kind",
+        "assist_level",
+        "estimate_held",
+        "yielded",
+        "est",
+    )
+
+    def __init__(self, layout: RecordLayout, estimator_names: Sequence[str]) -> None:
+        named = [n for n in self.__slots__ if n != "est"]
+        missing = [n for n in named if n not in layout]
+        est_names = [f"{e}.{q}" for e in estimator_names for q, _u, _d in ESTIMATOR_QUANTITIES]
+        missing += [n for n in est_names if n not in layout]
+        if missing:
+            raise ConfigError(
+                f"the record stage writes {', '.join(missing)}, which the telemetry layout lacks",
+                key="telemetry.fields",
+                allowed=", ".join(layout.names),
+            )
+        unfilled = [n for n in layout.names if n not in named and n not in est_names]
+        if unfilled:
+            raise ConfigError(
+                f"no column of the record stage fills {', '.join(unfilled)}",
+                key="telemetry.fields",
+                allowed=", ".join((*named, *est_names)),
+            )
+        for n in named:
+            setattr(self, n, layout.index(n))
+        q = [q for q, _u, _d in ESTIMATOR_QUANTITIES]
+        self.est: tuple[tuple[int, int, int, int], ...] = tuple(
+            (
+                layout.index(f"{e}.{q[0]}"),
+                layout.index(f"{e}.{q[1]}"),
+                layout.index(f"{e}.{q[2]}"),
+                layout.index(f"{e}.{q[3]}"),
+            )
+            for e in estimator_names
+        )
+
+
+class Record:
+    """The telemetry stage: one ring record per tick, in the layout's named columns.
+
+    Args:
+        ring: The telemetry ring (:class:`hil.service.telemetry.ring.TelemetryRing`).
+        cols: Its columns (:class:`RecordColumns` of the ring's layout and ``estimators``).
+        loop: The real-time loop (tick index, wake-up and cost of the tick).
+        rtob, estimators, ff, sup, runner, interaction: What the record reads its values from
+            (the RTOB, the estimators in ``cols.est`` order, the feed-forward, the supervisor,
+            the exercise runner, the patient in the loop).
+    """
+
+    __slots__ = ("ring", "cols", "loop", "rtob", "estimators", "ff", "sup", "runner", "interaction")
+
+    name = "record"
+
+    def __init__(
+        self,
+        ring: Any,
+        cols: RecordColumns,
+        *,
+        loop: Any,
+        rtob: Any,
+        estimators: Sequence[Any],
+        ff: Any,
+        sup: Any,
+        runner: Any,
+        interaction: Any,
+    ) -> None:
+        if len(cols.est) != len(estimators):
+            raise ConfigError(
+                f"{len(estimators)} estimators, but the record's columns are for {len(cols.est)}",
+                key="telemetry.fields",
+            )
+        self.ring = ring
+        self.cols = cols
+        self.loop = loop
+        self.rtob = rtob
+        self.estimators = estimators
+        self.ff = ff
+        self.sup = sup
+        self.runner = runner
+        self.interaction = interaction
+
+    @realtime
+    def update(self, fr: TickFrame) -> None:
+        """Claim a ring slot and fill it, column by column."""
+        c = self.cols
+        st = fr.st
+        row = self.ring.claim()
+        row[c.t_s] = fr.t_s
+        row[c.tick] = self.loop.tick_index
+        row[c.theta_rad] = fr.theta_rad
+        row[c.dtheta_rad_s] = fr.dtheta_rad_s
+        row[c.ddtheta_rad_s2] = fr.ddtheta_rad_s2
+        row[c.cos_theta] = fr.cos_theta
+        row[c.theta_ref_rad] = fr.ref_rad
+        row[c.current_ref_a] = fr.current_ref_a
+        row[c.current_a] = fr.current_a
+        row[c.torque_nm] = st.torque_nm
+        row[c.tau_rec_nm] = self.rtob.tau_rec_nm
+        row[c.y_nm] = fr.y_nm
+        row[c.est_update] = 1.0 if fr.est_update else 0.0
+        k = 0
+        est_idx = c.est
+        for e in self.estimators:
+            a, b, cv, d = est_idx[k]
+            row[a] = e.j_h_kgm2
+            row[b] = e.g_h_nm
+            row[cv] = e.var_j_h
+            row[d] = e.var_g_h
+            k += 1  # noqa: SIM113 - enumerate() would allocate an iterator and a tuple per tick
+        row[c.ff_nm] = fr.offset_nm
+        ff = self.ff
+        row[c.ff_active] = 1.0 if ff.gain > 0.0 else 0.0
+        row[c.support_level] = ff.support_eff
+        row[c.state_code] = _CODE_BY_VALUE[self.sup.state._value_]
+        stats = self.loop.stats
+        row[c.wake_us] = stats.last_wake_ns * 1e-3
+        row[c.cost_us] = stats.last_cost_ns * 1e-3
+        row[c.statusword] = st.statusword
+        row[c.rom_sample] = 1.0 if fr.rom_sample else 0.0
+        row[c.rep_done] = self.runner.traj.repetitions_done
+        row[c.ddtheta_ref_used_rad_s2] = fr.ddref_used_rad_s2
+        ia = self.interaction
+        row[c.patient_torque_nm] = ia.observer.tau_nm
+        row[c.patient_torque_sigma_nm] = ia.observer.sigma_nm
+        row[c.interaction_kind] = ia.kind
+        row[c.assist_level] = ia.assist_level
+        row[c.estimate_held] = 0.0 if ia.learning else 1.0
+        row[c.yielded] = 1.0 if ia.yielded else 0.0
+        self.ring.commit()

@@ -156,5 +156,5 @@ def pid_torque(svc: HilService, fr: TickFrame) -> None:
     off = sup.offset_nm
     svc.torque_nm = tq
     svc.offset_nm = off
-    svc.current_ref_a = (tq + off) / svc._k_t
+    svc.current_ref_a = fr.current_ref_a = (tq + off) / svc._k_t
     fr.offset_nm = off
