@@ -77,7 +77,14 @@ def _worker(warm_ticks: int) -> None:  # noqa: C901 - set-up, then a command loo
     doc: dict[str, Any] = {
         "bus": {"interface": "virtual", "channel": ch},
         # the drive's heartbeat watchdog must outlast the other checkouts' segments (the worker idles)
-        "drive": {"driver": "cia402", "drive_heartbeat_timeout_s": 60.0},
+        # homed onto the lower end stop at start-up, as the rig is: an unreferenced drive is never
+        # enabled, and the warm-up would end in IDLE instead of EXERCISING
+        "drive": {
+            "driver": "cia402",
+            "drive_heartbeat_timeout_s": 60.0,
+            "homing_at_startup": True,
+            "home_position_rad": -0.7,
+        },
         "loop": {"mode": "lockstep"},
         "exercise": {
             "autostart": True,
