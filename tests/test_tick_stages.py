@@ -51,3 +51,18 @@ def test_holdoff_pauses_from_the_event_and_a_later_event_replaces_it() -> None:
     assert h.active(1.0) and h.active(1.029) and not h.active(1.03)
     h.hold(1.01)
     assert h.until_s == pytest.approx(1.04) and h.active(1.035)
+
+
+def test_the_stages_never_import_the_service_is_a_contract() -> None:
+    import tomllib
+    from pathlib import Path
+
+    doc = tomllib.loads((Path(__file__).resolve().parent.parent / "pyproject.toml").read_text())
+    contracts = doc["tool"]["importlinter"]["contracts"]
+    assert any(
+        c["type"] == "forbidden"
+        and c["source_modules"] == ["hil.service.tick"]
+        and "hil.service.hilservice" in c["forbidden_modules"]
+        and not c.get("allow_indirect_imports", False)
+        for c in contracts
+    )

@@ -11,14 +11,19 @@
     reference.reference          hold / exercise (time-warped) / plausibility move / lowering
     reference.pid_torque         PID -> torque; supervisor.limit, the one place limits apply
     command.command_out          RPDO (+ SYNC in real time, with the SYNC-interval check)
-    record.record                one telemetry record into the ring (no I/O)
+    record.Record.update         one telemetry record into the ring (no I/O)
     commands.control             a few control commands answered (rare; may allocate), the
                                  autostart while pending, the end of the run
 
-Each stage is a function ``stage(svc, frame)`` marked ``@realtime`` (hil/core/hotpath.py): the
-hot-loop rules (no allocation, no blocking, no logging or formatting) are checked on its code by
-tests/test_hotpath.py. The stages exchange this tick's values through one preallocated
-:class:`~hil.service.tick.frame.TickFrame` (slots only); state that lives across ticks stays on
-the service. Cold paths (a transition, a command, a fault) are methods of the service that the
-stages call.
+A stage is either an object with ``__slots__`` that the service builds once with its
+collaborators and that owns what it keeps across ticks (``record.Record``, with its named
+``RecordColumns``), or a function ``stage(svc, frame)`` that still keeps its state on the service,
+which it sees through the :class:`~hil.service.tick.view.ServiceView` Protocol: the stages never
+import the service (an import-linter contract). The estimators' hold-off has one owner,
+:class:`~hil.service.tick.holdoff.Holdoff`, given to the three stages that start it. Hot methods
+and functions are marked ``@realtime`` (hil/core/hotpath.py): the hot-loop rules (no allocation,
+no blocking, no logging or formatting) are checked on their code by tests/test_hotpath.py. The
+stages exchange this tick's values through one preallocated
+:class:`~hil.service.tick.frame.TickFrame` (slots only). Cold paths (a transition, a command, a
+fault) are methods of the service that the stages call.
 """

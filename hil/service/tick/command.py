@@ -13,13 +13,13 @@ from hil.service.safety import Reason
 from hil.service.tick.frame import TickFrame
 
 if TYPE_CHECKING:
-    from hil.service.hilservice import HilService
+    from hil.service.tick.view import ServiceView
 
 __all__ = ["command_out"]
 
 
 @realtime
-def command_out(svc: HilService, fr: TickFrame) -> None:
+def command_out(svc: ServiceView, fr: TickFrame) -> None:
     """Write the command; a bus error faults the supervisor (a zero command from the next tick)."""
     drive = svc.drive
     if TYPE_CHECKING:  # opened: the tick runs only after HilService.open built the drive
@@ -35,7 +35,7 @@ def command_out(svc: HilService, fr: TickFrame) -> None:
 
 
 @realtime
-def _sync_sent(svc: HilService, t: float) -> None:
+def _sync_sent(svc: ServiceView, t: float) -> None:
     sn = svc._sync_ns
     sn[1] = sn[0]
     sn[0] = time.perf_counter_ns()

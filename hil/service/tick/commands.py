@@ -12,7 +12,7 @@ from hil.service.safety import SupervisorState as S
 from hil.service.tick.frame import TickFrame
 
 if TYPE_CHECKING:
-    from hil.service.hilservice import HilService
+    from hil.service.tick.view import ServiceView
 
 __all__ = ["MAX_COMMANDS_PER_TICK", "autostart", "control", "control_commands", "end_of_run"]
 
@@ -20,7 +20,7 @@ MAX_COMMANDS_PER_TICK = 4
 
 
 @realtime
-def control(svc: HilService, fr: TickFrame) -> None:
+def control(svc: ServiceView, fr: TickFrame) -> None:
     """Commands from the control socket, the autostart while pending, and the end of the run."""
     ctl = svc.control
     if ctl is not None:
@@ -31,7 +31,7 @@ def control(svc: HilService, fr: TickFrame) -> None:
 
 
 @realtime
-def control_commands(svc: HilService, ctl: Any, t: float) -> None:
+def control_commands(svc: ServiceView, ctl: Any, t: float) -> None:
     """A dead server noticed; at most :data:`MAX_COMMANDS_PER_TICK` commands answered."""
     if not svc._control_dead and not ctl.running:
         svc._on_control_dead(t)
@@ -43,7 +43,7 @@ def control_commands(svc: HilService, ctl: Any, t: float) -> None:
 
 
 @realtime
-def autostart(svc: HilService, fr: TickFrame) -> None:
+def autostart(svc: ServiceView, fr: TickFrame) -> None:
     """``exercise.autostart``: ask for the start once a fresh sample is in, from IDLE."""
     t = fr.t_s
     sup = svc.sup
@@ -59,7 +59,7 @@ def autostart(svc: HilService, fr: TickFrame) -> None:
 
 
 @realtime
-def end_of_run(svc: HilService, t: float) -> None:
+def end_of_run(svc: ServiceView, t: float) -> None:
     """``duration_s`` over: an orderly stop; the run is done once the stop has come to rest (or timed out)."""
     if svc.duration_s is not None and t >= svc.duration_s and not svc._stop_requested:
         svc.request_stop(Reason.SHUTDOWN)

@@ -14,13 +14,13 @@ from hil.service.safety import Reason
 from hil.service.tick.frame import TickFrame
 
 if TYPE_CHECKING:
-    from hil.service.hilservice import HilService
+    from hil.service.tick.view import ServiceView
 
 __all__ = ["clock", "drive_state"]
 
 
 @realtime
-def clock(svc: HilService, fr: TickFrame) -> None:
+def clock(svc: ServiceView, fr: TickFrame) -> None:
     """``fr.t_s`` and ``fr.elapsed_s``; ``svc.t_s`` advances to this tick."""
     loop = svc.loop
     dt = svc.dt_s
@@ -44,7 +44,7 @@ def clock(svc: HilService, fr: TickFrame) -> None:
 
 
 @realtime
-def drive_state(svc: HilService, fr: TickFrame) -> None:
+def drive_state(svc: ServiceView, fr: TickFrame) -> None:
     """``fr.st`` and ``fr.fresh``: poll the drive; a lost or late sample is counted, never raised."""
     t = fr.t_s
     drive = svc.drive
@@ -81,7 +81,7 @@ def drive_state(svc: HilService, fr: TickFrame) -> None:
 
 
 @realtime
-def _lockstep_miss(svc: HilService, t: float) -> None:
+def _lockstep_miss(svc: ServiceView, t: float) -> None:
     # In lockstep no sample means no drive: tick time would crawl (one period per
     # timeout), so the watchdog decides at once, and a run without it ends.
     svc._lockstep_misses += 1

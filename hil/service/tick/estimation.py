@@ -15,13 +15,13 @@ from hil.service.safety import SupervisorState as S
 from hil.service.tick.frame import TickFrame
 
 if TYPE_CHECKING:
-    from hil.service.hilservice import HilService
+    from hil.service.tick.view import ServiceView
 
 __all__ = ["estimate", "feedforward"]
 
 
 @realtime
-def estimate(svc: HilService, fr: TickFrame) -> None:
+def estimate(svc: ServiceView, fr: TickFrame) -> None:
     """``fr.est_update``; on the reference regressor ``fr.ddtheta_rad_s2`` becomes the reference
     acceleration that acted during the last step."""
     t = fr.t_s
@@ -61,7 +61,7 @@ def estimate(svc: HilService, fr: TickFrame) -> None:
 
 
 @realtime
-def feedforward(svc: HilService, fr: TickFrame) -> None:
+def feedforward(svc: ServiceView, fr: TickFrame) -> None:
     """``fr.ff_h_nm`` and ``fr.diverged``: the feed-forward from the feeding estimator, if any."""
     fe = svc.ff_estimator
     if fe is not None:

@@ -24,7 +24,7 @@ from hil.service.safety import SupervisorState as S
 from hil.service.tick.frame import TickFrame
 
 if TYPE_CHECKING:
-    from hil.service.hilservice import HilService
+    from hil.service.tick.view import ServiceView
 
 __all__ = ["InteractionState", "exercise_torque", "patient_torque"]
 
@@ -149,7 +149,7 @@ class InteractionState:
 
 
 @realtime
-def patient_torque(svc: HilService, fr: TickFrame) -> None:
+def patient_torque(svc: ServiceView, fr: TickFrame) -> None:
     """The patient's torque, the activity and yield detectors (module docstring)."""
     ia = svc.interaction
     state = svc.sup.state
@@ -166,7 +166,7 @@ def patient_torque(svc: HilService, fr: TickFrame) -> None:
 
 
 @realtime
-def _estimate(svc: HilService, fr: TickFrame) -> float:
+def _estimate(svc: ServiceView, fr: TickFrame) -> float:
     """tau_p^ from the trusted estimate (else the estimator's present one, else the prior); the
     activity detector; whether the estimators may learn. Returns tau_p^ (Nm)."""
     ia = svc.interaction
@@ -201,7 +201,7 @@ def _estimate(svc: HilService, fr: TickFrame) -> float:
 
 
 @realtime
-def _yield_watch(svc: HilService, fr: TickFrame, tau: float) -> None:
+def _yield_watch(svc: ServiceView, fr: TickFrame, tau: float) -> None:
     """The yield detector on the unexplained torque; the yield and its end (cold paths)."""
     ia = svc.interaction
     state = svc.sup.state
@@ -217,7 +217,7 @@ def _yield_watch(svc: HilService, fr: TickFrame, tau: float) -> None:
 
 
 @realtime
-def _work_and_range(svc: HilService, fr: TickFrame, tau: float) -> None:
+def _work_and_range(svc: ServiceView, fr: TickFrame, tau: float) -> None:
     """Positive work of the robot (y omega: y is the torque it puts on the forearm) and of the
     patient per repetition; the range the patient moved in the non-passive kinds."""
     ia = svc.interaction
@@ -247,7 +247,7 @@ def _work_and_range(svc: HilService, fr: TickFrame, tau: float) -> None:
 
 
 @realtime
-def exercise_torque(svc: HilService, fr: TickFrame) -> float:
+def exercise_torque(svc: ServiceView, fr: TickFrame) -> float:
     """The control law's torque for this tick (Nm) where the PID is not the exercise's; NaN where it is.
 
     Sets ``fr.limit_ref_rad``: the reference the supervisor's tracking watchdog compares with.

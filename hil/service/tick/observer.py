@@ -16,13 +16,13 @@ from hil.service.safety import SupervisorState as S
 from hil.service.tick.frame import TickFrame
 
 if TYPE_CHECKING:
-    from hil.service.hilservice import HilService
+    from hil.service.tick.view import ServiceView
 
 __all__ = ["observer", "state_filter"]
 
 
 @realtime
-def state_filter(svc: HilService, fr: TickFrame) -> None:
+def state_filter(svc: ServiceView, fr: TickFrame) -> None:
     """``fr.theta_rad`` and ``fr.fb_age_s`` (the feedback's age): the filter on a fresh sample
     (seeded on the first one), coasting otherwise."""
     filt = svc.filter
@@ -64,7 +64,7 @@ def state_filter(svc: HilService, fr: TickFrame) -> None:
 
 
 @realtime
-def observer(svc: HilService, fr: TickFrame) -> None:
+def observer(svc: ServiceView, fr: TickFrame) -> None:
     """``fr.dtheta_rad_s``, ``fr.ddtheta_rad_s2`` (the measured regressor), ``fr.current_a``,
     ``fr.y_nm`` (RTOB, on a fresh sample only) and ``fr.cos_theta``; the range of motion achieved."""
     st = fr.st

@@ -76,6 +76,37 @@ class RecordColumns:
         "est",
     )
 
+    t_s: int
+    tick: int
+    theta_rad: int
+    dtheta_rad_s: int
+    ddtheta_rad_s2: int
+    cos_theta: int
+    theta_ref_rad: int
+    current_ref_a: int
+    current_a: int
+    torque_nm: int
+    tau_rec_nm: int
+    y_nm: int
+    est_update: int
+    ddtheta_ref_used_rad_s2: int
+    ff_nm: int
+    ff_active: int
+    support_level: int
+    state_code: int
+    wake_us: int
+    cost_us: int
+    statusword: int
+    rom_sample: int
+    rep_done: int
+    patient_torque_nm: int
+    patient_torque_sigma_nm: int
+    interaction_kind: int
+    assist_level: int
+    estimate_held: int
+    yielded: int
+    est: tuple[tuple[int, int, int, int], ...]
+
     def __init__(self, layout: RecordLayout, estimator_names: Sequence[str]) -> None:
         named = [n for n in self.__slots__ if n != "est"]
         missing = [n for n in named if n not in layout]
@@ -97,7 +128,7 @@ class RecordColumns:
         for n in named:
             setattr(self, n, layout.index(n))
         q = [q for q, _u, _d in ESTIMATOR_QUANTITIES]
-        self.est: tuple[tuple[int, int, int, int], ...] = tuple(
+        self.est = tuple(
             (
                 layout.index(f"{e}.{q[0]}"),
                 layout.index(f"{e}.{q[1]}"),

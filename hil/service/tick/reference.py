@@ -20,7 +20,7 @@ from hil.service.tick.frame import TickFrame
 from hil.service.tick.interaction import exercise_torque
 
 if TYPE_CHECKING:
-    from hil.service.hilservice import HilService
+    from hil.service.tick.view import ServiceView
 
 __all__ = ["pid_torque", "reference"]
 
@@ -30,7 +30,7 @@ _TORQUE_VALUES = frozenset(st._value_ for st in TORQUE_STATES)
 
 
 @realtime
-def reference(svc: HilService, fr: TickFrame) -> None:
+def reference(svc: ServiceView, fr: TickFrame) -> None:
     """``fr.ref_rad``, ``fr.dref_rad_s``, ``fr.ddref_rad_s2`` and ``fr.hold_like``."""
     state = fr.state
     run = svc.runner
@@ -65,7 +65,7 @@ def reference(svc: HilService, fr: TickFrame) -> None:
 
 
 @realtime
-def _plausibility_step(svc: HilService, fr: TickFrame) -> None:
+def _plausibility_step(svc: ServiceView, fr: TickFrame) -> None:
     """The plausibility check at enable moves the hold angle; its verdict goes to the supervisor."""
     pl = svc.plaus
     fresh = fr.fresh
@@ -84,7 +84,7 @@ def _plausibility_step(svc: HilService, fr: TickFrame) -> None:
 
 
 @realtime
-def _lowering(svc: HilService, fr: TickFrame) -> None:
+def _lowering(svc: ServiceView, fr: TickFrame) -> None:
     """STOPPING with no exercise: the minimum-jerk move to the rest angle, then the ramp-out."""
     low = svc.lowering
     if not low.active and not low.done:
@@ -99,7 +99,7 @@ def _lowering(svc: HilService, fr: TickFrame) -> None:
 
 
 @realtime
-def _exercise(svc: HilService, fr: TickFrame) -> None:
+def _exercise(svc: ServiceView, fr: TickFrame) -> None:
     """The exercise on its warped clock (slowing to a stop when STOPPING)."""
     state = fr.state
     run = svc.runner
@@ -118,7 +118,7 @@ def _exercise(svc: HilService, fr: TickFrame) -> None:
 
 
 @realtime
-def pid_torque(svc: HilService, fr: TickFrame) -> None:
+def pid_torque(svc: ServiceView, fr: TickFrame) -> None:
     """The PID's torque and the gravity offset, limited by the supervisor -> ``fr.offset_nm``,
     ``svc.torque_nm``, ``svc.offset_nm``, ``svc.current_ref_a``."""
     state = fr.state

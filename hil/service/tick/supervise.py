@@ -11,13 +11,13 @@ from hil.service.safety import DriveRequest
 from hil.service.tick.frame import TickFrame
 
 if TYPE_CHECKING:
-    from hil.service.hilservice import HilService
+    from hil.service.tick.view import ServiceView
 
 __all__ = ["supervise"]
 
 
 @realtime
-def supervise(svc: HilService, fr: TickFrame) -> None:
+def supervise(svc: ServiceView, fr: TickFrame) -> None:
     """``fr.state``: the supervisor's state after this tick's observation."""
     t = fr.t_s
     sup = svc.sup
