@@ -69,10 +69,10 @@ from hil.service.tick.drive_state import clock, drive_state
 from hil.service.tick.estimation import estimate, feedforward
 from hil.service.tick.frame import TickFrame
 from hil.service.tick.holdoff import Holdoff
-from hil.service.tick.interaction import InteractionState, patient_torque
+from hil.service.tick.interaction import InteractionState, PatientTorque
 from hil.service.tick.observer import observer, state_filter
 from hil.service.tick.record import STATE_CODES, Record, RecordColumns
-from hil.service.tick.reference import pid_torque, reference
+from hil.service.tick.reference import PidTorque, Reference
 from hil.service.tick.supervise import supervise
 
 log = logging.getLogger(__name__)
@@ -351,7 +351,6 @@ class HilService:
         self._ddref_used = 0.0  # the reference acceleration given to the estimators this tick (rad/s^2)
         # no fresh sample for this long: the master heartbeat is withheld (tick.supervise)
         self._hb_pause_s = HEARTBEAT_PAUSE_PERIODS * self.dt_s
-        self._pid_tq_nm = 0.0  # last PID torque computed from a fresh sample (decays while stale)
         # the last PID torque decays to zero over this while stale (at most 10 ms: a torque held
         # open-loop for long would push the arm wherever it last pushed)
         self._stale_s = min(cfg.safety.stale_feedback_s, STALE_PID_DECAY_S)
@@ -382,16 +381,9 @@ class HilService:
         self.rom_achieved_max_rad = -math.inf
         self.dtheta_rad_s = 0.0
         self.ddtheta_rad_s2 = 0.0
-        self.theta_ref_rad = 0.0
-        self.dtheta_ref_rad_s = 0.0
-        self.ddtheta_ref_rad_s2 = 0.0
         self.current_a = 0.0
-        self.current_ref_a = 0.0
         self.y_nm = 0.0
         self.ff_h_nm = 0.0
-        self.offset_nm = 0.0
-        self.torque_nm = 0.0
-        self.hold_rad = 0.0
         self.est_updates = 0
         self.tpdo_missing = 0
         self.poll_timeouts = 0
@@ -404,7 +396,6 @@ class HilService:
         self._last_sample = -1
         self._first_sample = True
         self._dtheta_prev = 0.0
-        self._ddref_applied = 0.0
         self._sync_ns = [0, 0]  # last two SYNC send times (perf_counter_ns), newest first
         self._lockstep_misses = 0
         self._period_ns = int(round(dt * 1e9))
@@ -438,6 +429,42 @@ class HilService:
         self._lockstep_timeout_s = cfg.service.lockstep_timeout_s
         self.stalls: Any = None  # a hil.service.stalls.StallInjector, attached by tests and benchmarks only
         self._stall_ticks = 0  # lockstep ticks the injector stalled (service time includes them)
+        # -- the stage objects (hil/service/tick), each with its collaborators, once -----------------
+        self._s_patient = PatientTorque(
+            self.interaction,
+            sup=self.sup,
+            runner=self.runner,
+            ff=self.ff,
+            ff_estimator=self.ff_estimator,
+            plaus=self.plaus,
+            env_patient=self._env_patient,
+            on_yield=self._on_yield,
+            on_yield_released=self._on_yield_released,
+        )
+        self._s_pid = PidTorque(
+            sup=self.sup,
+            pid=self.pid,
+            ff=self.ff,
+            ia=self.interaction,
+            patient=self._s_patient,
+            j_model_kgm2=cfg.robot.j_kgm2,
+            g_r_nm=cfg.robot.g_r_nm,
+            k_t_nm_per_a=cfg.robot.k_t_nm_per_a,
+            stale_s=self._stale_s,
+        )
+        self._s_reference = Reference(
+            sup=self.sup,
+            runner=self.runner,
+            plaus=self.plaus,
+            lowering=self.lowering,
+            ia=self.interaction,
+            out=self._s_pid,
+            dt_s=dt,
+            lockstep=self.lockstep,
+            rest_rad=self._rest_rad,
+            stop_speed_rad_s=self._stop_speed,
+            on_plausibility_verdict=self._plausibility_verdict,
+        )
         # -- telemetry / control / session -------------------------------------------------------
         self.ring: Any = None
         self.writer: Any = None
@@ -792,6 +819,50 @@ class HilService:
         self._summary = self.summary()
         return self._summary
 
+    # -- what the stages own, read by the snapshot, the cold paths and the tests -------------------
+    @property
+    def hold_rad(self) -> float:
+        """The angle held in HOLDING, where STOPPING lowers from (rad; the reference stage's)."""
+        return self._s_reference.hold_rad
+
+    @hold_rad.setter
+    def hold_rad(self, value: float) -> None:
+        self._s_reference.hold_rad = value
+
+    @property
+    def theta_ref_rad(self) -> float:
+        """The last tick's reference angle (rad)."""
+        return self._s_reference.theta_ref_rad
+
+    @property
+    def dtheta_ref_rad_s(self) -> float:
+        """The last tick's reference velocity (rad/s)."""
+        return self._s_reference.dtheta_ref_rad_s
+
+    @property
+    def ddtheta_ref_rad_s2(self) -> float:
+        """The last tick's reference acceleration (rad/s^2)."""
+        return self._s_reference.ddtheta_ref_rad_s2
+
+    @property
+    def _ddref_applied(self) -> float:
+        return self._s_reference.ddref_applied_rad_s2
+
+    @property
+    def torque_nm(self) -> float:
+        """The last tick's limited torque command (N m)."""
+        return self._s_pid.torque_nm
+
+    @property
+    def offset_nm(self) -> float:
+        """The last tick's limited torque offset (gravity and feed-forward) (N m)."""
+        return self._s_pid.offset_nm
+
+    @property
+    def current_ref_a(self) -> float:
+        """The motor current the last tick commanded (A)."""
+        return self._s_pid.current_ref_a
+
     def step(self, n: int = 1) -> None:
         """Run ``n`` ticks exactly as :meth:`run`'s loop does: wait for the period, tick, account.
 
@@ -844,12 +915,12 @@ class HilService:
             drive_state(self, fr)  # 1. drive state
             state_filter(self, fr)  # 2. filter and observer
             observer(self, fr)
-            patient_torque(self, fr)  # the patient's torque: holds the estimators, yields
+            self._s_patient.update(fr)  # the patient's torque: holds the estimators, yields
             estimate(self, fr)  # 3. estimators and feed-forward
             feedforward(self, fr)
             supervise(self, fr)  # 4. supervisor: watchdogs and state
-            reference(self, fr)  # 5. reference and PID (the supervisor's limits)
-            pid_torque(self, fr)
+            self._s_reference.update(fr)  # 5. reference and PID (the supervisor's limits)
+            self._s_pid.update(fr)
             command_out(self, fr)  # 6. command out
             rec = self._record
             if rec is not None:

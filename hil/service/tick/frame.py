@@ -43,6 +43,8 @@ class TickFrame:
         rom_sample: This tick's sample counts towards the range of motion achieved.
         ddref_used_rad_s2: The reference acceleration given to the estimators (rad/s^2).
         current_ref_a: The motor current the limited torque and offset command (A).
+        have_meas: A fresh sample has arrived since the filter was seeded.
+        sample_dt_s: The drive-clock interval between the last two fresh samples (s).
     """
 
     __slots__ = (
@@ -70,6 +72,8 @@ class TickFrame:
         "rom_sample",
         "ddref_used_rad_s2",
         "current_ref_a",
+        "have_meas",
+        "sample_dt_s",
     )
 
     def __init__(self) -> None:
@@ -97,3 +101,5 @@ class TickFrame:
         self.rom_sample = False
         self.ddref_used_rad_s2 = 0.0
         self.current_ref_a = 0.0
+        self.have_meas = False
+        self.sample_dt_s = 0.0

@@ -49,6 +49,8 @@ def state_filter(svc: ServiceView, fr: TickFrame) -> None:
     elif svc._have_meas:
         theta = svc._theta_meas  # no feedback on extrapolated state (safety.stale_feedback_s)
     svc.fresh = fresh
+    fr.have_meas = svc._have_meas
+    fr.sample_dt_s = svc._sample_dt_s
     # Feedback age counted from the SYNC that asked for the missing sample, not from the
     # last sample: a stall of THIS process sends no SYNC, so it does not make feedback stale.
     if fresh or svc.lockstep:

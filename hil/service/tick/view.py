@@ -14,7 +14,6 @@ from collections.abc import Sequence
 from typing import Any, Protocol
 
 from hil.core.feedforward import GravityFeedForward
-from hil.service.plausibility import PlausibilityCheck
 from hil.service.rtloop import RtLoop
 from hil.service.safety import DriveRequest, Reason, Supervisor, SupervisorState
 from hil.service.tick.holdoff import Holdoff
@@ -36,31 +35,21 @@ class ServiceView(Protocol):
     estimators: Sequence[Any]
     ff_estimator: Any
     ff: GravityFeedForward
-    pid: Any
-    plaus: PlausibilityCheck
     runner: Any
-    lowering: Any
     interaction: Any
     holdoff: Holdoff
     # -- configuration, fixed at construction
     dt_s: float
     lockstep: bool
     duration_s: float | None
-    _env_patient: tuple[float, float]
-    _g_r: float
     _hb_pause_s: float
     _inv_dt: float
-    _j_model: float
     _jitter_ns: int
-    _k_t: float
     _lockstep_timeout_s: float
     _max_step_s: float
     _period_ns: int
     _reg_ref: bool
     _reg_vdiff: bool
-    _rest_rad: float
-    _stale_s: float
-    _stop_speed: float
     _track_gate: float
     _vel_drive: bool
     _warmup_s: float
@@ -69,16 +58,9 @@ class ServiceView(Protocol):
     theta_rad: float
     dtheta_rad_s: float
     ddtheta_rad_s2: float
-    theta_ref_rad: float
-    dtheta_ref_rad_s: float
-    ddtheta_ref_rad_s2: float
     current_a: float
-    current_ref_a: float
     y_nm: float
     ff_h_nm: float
-    offset_nm: float
-    torque_nm: float
-    hold_rad: float
     fresh: bool
     feedback_age_s: float
     rom_achieved_min_rad: float
@@ -94,7 +76,6 @@ class ServiceView(Protocol):
     last_error: str
     _autostart_pending: bool
     _control_dead: bool
-    _ddref_applied: float
     _ddref_used: float
     _done: bool
     _dtheta_prev: float
@@ -104,7 +85,6 @@ class ServiceView(Protocol):
     _have_meas: bool
     _last_sample: int
     _lockstep_misses: int
-    _pid_tq_nm: float
     _prev_state: SupervisorState
     _rom_sample: bool
     _sample_dt_s: float
@@ -118,13 +98,18 @@ class ServiceView(Protocol):
     _theta_meas: float
     _wait_ns: int
 
+    # -- owned by a stage object, read through the service
+    @property
+    def theta_ref_rad(self) -> float: ...
+    @property
+    def torque_nm(self) -> float: ...
+    @property
+    def _ddref_applied(self) -> float: ...
+
     # -- the cold paths the stages call (a transition, a command, a fault)
     def request_stop(self, reason: Reason = Reason.SHUTDOWN) -> None: ...
     def _handle_command(self, cmd: Any, t: float) -> None: ...
     def _handle_stop_request(self, t: float) -> None: ...
     def _on_control_dead(self, t: float) -> None: ...
     def _on_state_change(self, frm: SupervisorState, to: SupervisorState, t: float, theta: float) -> None: ...
-    def _on_yield(self, t: float, theta: float) -> None: ...
-    def _on_yield_released(self, theta: float) -> None: ...
     def _perform_request(self, req: DriveRequest, theta: float) -> None: ...
-    def _plausibility_verdict(self, t: float) -> None: ...
