@@ -66,3 +66,24 @@ def test_the_stages_never_import_the_service_is_a_contract() -> None:
         and not c.get("allow_indirect_imports", False)
         for c in contracts
     )
+
+
+def test_leaving_enabling_starts_the_estimators_warm_up() -> None:
+    from hil.service.safety import SupervisorState as S
+    from hil.service.tick.estimation import Estimate
+
+    est = Estimate(
+        sup=None,
+        ia=None,
+        filt=None,
+        estimators=(),
+        holdoff=Holdoff(0.03),
+        reference=None,  # type: ignore[arg-type]
+        warmup_s=0.5,
+        track_gate_rad=0.1,
+        reg_ref=False,
+    )
+    est.on_state_change(S.IDLE, S.ENABLING, 1.0)
+    assert est.enabled_t_s == float("-inf")
+    est.on_state_change(S.ENABLING, S.HOLDING, 2.0)
+    assert est.enabled_t_s == 2.0

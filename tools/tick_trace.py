@@ -141,7 +141,10 @@ def main() -> int:
                 svc.hold_rad,
                 svc.rom_achieved_min_rad,
                 svc.rom_achieved_max_rad,
-                svc._ddref_used,
+                # a public property of the service, or (an older tree) its private attribute
+                getattr(svc, "ddtheta_ref_used_rad_s2", None)
+                if hasattr(type(svc), "ddtheta_ref_used_rad_s2")
+                else svc._ddref_used,
                 svc.tick_errors,
                 svc.tpdo_missing,
                 tuple((e.j_h_kgm2, e.g_h_nm, e.var_j_h, e.var_g_h) for e in svc.estimators),

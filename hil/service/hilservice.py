@@ -66,7 +66,7 @@ from hil.service.session import (
 from hil.service.tick.command import command_out
 from hil.service.tick.commands import MAX_COMMANDS_PER_TICK, control
 from hil.service.tick.drive_state import clock, drive_state
-from hil.service.tick.estimation import estimate, feedforward
+from hil.service.tick.estimation import Estimate, FeedForward
 from hil.service.tick.frame import TickFrame
 from hil.service.tick.holdoff import Holdoff
 from hil.service.tick.interaction import InteractionState, PatientTorque
@@ -348,7 +348,6 @@ class HilService:
         self.plaus = PlausibilityCheck(cfg.safety, cfg.robot.g_r_nm, cfg.robot.k_t_nm_per_a)
         self._theta_meas = 0.0  # last measured (fresh-sample) angle: stale ticks hold on it
         self._fresh_t_s = 0.0  # loop time of the last fresh sample (s)
-        self._ddref_used = 0.0  # the reference acceleration given to the estimators this tick (rad/s^2)
         # no fresh sample for this long: the master heartbeat is withheld (tick.supervise)
         self._hb_pause_s = HEARTBEAT_PAUSE_PERIODS * self.dt_s
         # the last PID torque decays to zero over this while stale (at most 10 ms: a torque held
@@ -383,8 +382,6 @@ class HilService:
         self.ddtheta_rad_s2 = 0.0
         self.current_a = 0.0
         self.y_nm = 0.0
-        self.ff_h_nm = 0.0
-        self.est_updates = 0
         self.tpdo_missing = 0
         self.poll_timeouts = 0
         self.irregular_syncs = 0  # SYNC intervals off the period by more than the jitter limit
@@ -408,14 +405,10 @@ class HilService:
         self._jitter_ns = int(round(cfg.estimators.max_sample_jitter * dt * 1e9))
         self.holdoff = Holdoff(cfg.estimators.gap_holdoff_s)  # the estimators' pause (one owner)
         self.irregular_samples = 0
-        self.untracked_samples = 0
-        self._track_gate = cfg.estimators.max_tracking_error_rad
         self._inv_dt = 1.0 / dt
         self._reg_vdiff = cfg.estimators.regressor == "velocity_difference"
-        self._reg_ref = cfg.estimators.regressor == "reference"
         self._vel_drive = cfg.service.velocity_source == "drive"
         self._prev_state = S.IDLE
-        self._enabled_t_s = -math.inf
         self._stop_requested = False
         self._stop_reason = Reason.SHUTDOWN
         self._stop_t_s = math.inf
@@ -425,7 +418,6 @@ class HilService:
         self._k_t = cfg.robot.k_t_nm_per_a
         self._j_model = cfg.robot.j_kgm2
         self._g_r = cfg.robot.g_r_nm
-        self._warmup_s = cfg.estimators.warmup_s
         self._lockstep_timeout_s = cfg.service.lockstep_timeout_s
         self.stalls: Any = None  # a hil.service.stalls.StallInjector, attached by tests and benchmarks only
         self._stall_ticks = 0  # lockstep ticks the injector stalled (service time includes them)
@@ -465,6 +457,18 @@ class HilService:
             stop_speed_rad_s=self._stop_speed,
             on_plausibility_verdict=self._plausibility_verdict,
         )
+        self._s_estimate = Estimate(
+            sup=self.sup,
+            ia=self.interaction,
+            filt=self.filter,
+            estimators=self.estimators,
+            holdoff=self.holdoff,
+            reference=self._s_reference,
+            warmup_s=cfg.estimators.warmup_s,
+            track_gate_rad=cfg.estimators.max_tracking_error_rad,
+            reg_ref=cfg.estimators.regressor == "reference",
+        )
+        self._s_feedforward = FeedForward(sup=self.sup, ff=self.ff, ff_estimator=self.ff_estimator)
         # -- telemetry / control / session -------------------------------------------------------
         self.ring: Any = None
         self.writer: Any = None
@@ -845,8 +849,24 @@ class HilService:
         return self._s_reference.ddtheta_ref_rad_s2
 
     @property
-    def _ddref_applied(self) -> float:
-        return self._s_reference.ddref_applied_rad_s2
+    def est_updates(self) -> int:
+        """Ticks the estimators were updated on."""
+        return self._s_estimate.est_updates
+
+    @property
+    def untracked_samples(self) -> int:
+        """Samples the estimators skipped for a tracking error (the reference regressor)."""
+        return self._s_estimate.untracked_samples
+
+    @property
+    def ddtheta_ref_used_rad_s2(self) -> float:
+        """The reference acceleration given to the estimators this tick (rad/s^2)."""
+        return self._s_estimate.ddref_used_rad_s2
+
+    @property
+    def ff_h_nm(self) -> float:
+        """The last tick's feed-forward of the human's gravity torque (N m)."""
+        return self._s_feedforward.ff_h_nm
 
     @property
     def torque_nm(self) -> float:
@@ -916,8 +936,8 @@ class HilService:
             state_filter(self, fr)  # 2. filter and observer
             observer(self, fr)
             self._s_patient.update(fr)  # the patient's torque: holds the estimators, yields
-            estimate(self, fr)  # 3. estimators and feed-forward
-            feedforward(self, fr)
+            self._s_estimate.update(fr)  # 3. estimators and feed-forward
+            self._s_feedforward.update(fr)
             supervise(self, fr)  # 4. supervisor: watchdogs and state
             self._s_reference.update(fr)  # 5. reference and PID (the supervisor's limits)
             self._s_pid.update(fr)
@@ -1147,8 +1167,7 @@ class HilService:
             )
 
     def _on_state_change(self, frm: SupervisorState, to: SupervisorState, t: float, theta: float) -> None:
-        if frm is S.ENABLING:
-            self._enabled_t_s = t
+        self._s_estimate.on_state_change(frm, to, t)
         if to is S.HOLDING:
             # after each fresh enable; after a resumed hold only if the check had not passed yet
             # (a fault during the check), or no exercise could ever start

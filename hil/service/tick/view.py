@@ -10,10 +10,8 @@ object that owns its state (like :class:`hil.service.tick.record.Record` and
 
 from __future__ import annotations
 
-from collections.abc import Sequence
 from typing import Any, Protocol
 
-from hil.core.feedforward import GravityFeedForward
 from hil.service.rtloop import RtLoop
 from hil.service.safety import DriveRequest, Reason, Supervisor, SupervisorState
 from hil.service.tick.holdoff import Holdoff
@@ -32,9 +30,6 @@ class ServiceView(Protocol):
     sup: Supervisor
     filter: Any
     rtob: Any
-    estimators: Sequence[Any]
-    ff_estimator: Any
-    ff: GravityFeedForward
     runner: Any
     interaction: Any
     holdoff: Holdoff
@@ -48,11 +43,8 @@ class ServiceView(Protocol):
     _lockstep_timeout_s: float
     _max_step_s: float
     _period_ns: int
-    _reg_ref: bool
     _reg_vdiff: bool
-    _track_gate: float
     _vel_drive: bool
-    _warmup_s: float
     # -- what survives the tick, read by the snapshot and the cold paths
     t_s: float
     theta_rad: float
@@ -60,26 +52,21 @@ class ServiceView(Protocol):
     ddtheta_rad_s2: float
     current_a: float
     y_nm: float
-    ff_h_nm: float
     fresh: bool
     feedback_age_s: float
     rom_achieved_min_rad: float
     rom_achieved_max_rad: float
-    est_updates: int
     tpdo_missing: int
     poll_timeouts: int
     poll_errors: int
     irregular_samples: int
     irregular_syncs: int
-    untracked_samples: int
     tick_errors: int
     last_error: str
     _autostart_pending: bool
     _control_dead: bool
-    _ddref_used: float
     _done: bool
     _dtheta_prev: float
-    _enabled_t_s: float
     _first_sample: bool
     _fresh_t_s: float
     _have_meas: bool
@@ -100,11 +87,7 @@ class ServiceView(Protocol):
 
     # -- owned by a stage object, read through the service
     @property
-    def theta_ref_rad(self) -> float: ...
-    @property
     def torque_nm(self) -> float: ...
-    @property
-    def _ddref_applied(self) -> float: ...
 
     # -- the cold paths the stages call (a transition, a command, a fault)
     def request_stop(self, reason: Reason = Reason.SHUTDOWN) -> None: ...
