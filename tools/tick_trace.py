@@ -144,7 +144,7 @@ def main() -> int:
                 # a public property of the service, or (an older tree) its private attribute
                 getattr(svc, "ddtheta_ref_used_rad_s2", None)
                 if hasattr(type(svc), "ddtheta_ref_used_rad_s2")
-                else svc._ddref_used,
+                else getattr(svc, "_ddref_used"),  # noqa: B009 - an older tree only
                 svc.tick_errors,
                 svc.tpdo_missing,
                 tuple((e.j_h_kgm2, e.g_h_nm, e.var_j_h, e.var_g_h) for e in svc.estimators),
