@@ -6,8 +6,9 @@ an autostarted 3-repetition exercise, then the orderly stop at ``0.8 x --ticks``
 after every tick, the values the tick produces: time, angle, velocity, acceleration, the reference
 and its derivatives, torque, offset, current reference, y_k, the feed-forward, the estimator
 update count, the supervisor state, the hold angle, the ROM achieved, every estimator's
-estimates and variances, the error counters. Timing (wake-up, cost) is left out: only it may
-differ between runs. Lockstep makes the run deterministic, so two checkouts that tick alike
+estimates and variances, the error counters; and, as ``ring_sha256``, every telemetry record the
+tick wrote into the ring (all its columns but the loop's ``wake_us`` and ``cost_us``). Timing
+(wake-up, cost) is left out: only it may differ between runs. Lockstep makes the run deterministic, so two checkouts that tick alike
 print the same ``sha256``. Prints JSON.
 
 Run it for each checkout with that checkout first on the path::
@@ -51,6 +52,8 @@ def main() -> int:
     )
     args = ap.parse_args()
 
+    import numpy as np
+
     import hil
     from drivers.base import BusConfig
     from drivers.sim.config import SimDriveConfig
@@ -61,7 +64,14 @@ def main() -> int:
     ch = f"tick-trace-{os.getpid()}"
     doc: dict[str, Any] = {
         "bus": {"interface": "virtual", "channel": ch},
-        "drive": {"driver": "cia402", "drive_heartbeat_timeout_s": 60.0},
+        # homed onto the lower end stop at start-up, as the rig is: an unreferenced drive is never
+        # enabled, and a trace that stays idle fingerprints nothing of the tick
+        "drive": {
+            "driver": "cia402",
+            "drive_heartbeat_timeout_s": 60.0,
+            "homing_at_startup": True,
+            "home_position_rad": -0.7,
+        },
         "loop": {"mode": "lockstep"},
         "exercise": {
             "autostart": True,
@@ -91,6 +101,7 @@ def main() -> int:
     )
     sim.start()
     h = hashlib.sha256()
+    hr = hashlib.sha256()
     ticks = 0
     states: list[str] = []
     try:
@@ -98,8 +109,20 @@ def main() -> int:
         svc.sup.reset(0.0)
         svc.loop.start()
         step = getattr(svc, "step", None) or _by_hand(svc)
+        ring = svc.ring
+        timing = [n for n in ("wake_us", "cost_us") if n in ring.layout.names]
+
+        def drain_ring() -> None:
+            _first, payload = ring.drain()
+            rows = np.frombuffer(payload, dtype=ring.layout.dtype).copy()
+            for n in timing:
+                rows[n] = 0.0
+            hr.update(rows.tobytes())
+
         for _ in range(args.ticks):
             step()
+            if ring.pending() >= ring.capacity // 2:
+                drain_ring()
             v = (
                 svc.t_s,
                 svc.theta_rad,
@@ -118,7 +141,10 @@ def main() -> int:
                 svc.hold_rad,
                 svc.rom_achieved_min_rad,
                 svc.rom_achieved_max_rad,
-                svc._ddref_used,
+                # a public property of the service, or (an older tree) its private attribute
+                getattr(svc, "ddtheta_ref_used_rad_s2", None)
+                if hasattr(type(svc), "ddtheta_ref_used_rad_s2")
+                else getattr(svc, "_ddref_used"),  # noqa: B009 - an older tree only
                 svc.tick_errors,
                 svc.tpdo_missing,
                 tuple((e.j_h_kgm2, e.g_h_nm, e.var_j_h, e.var_g_h) for e in svc.estimators),
@@ -130,6 +156,7 @@ def main() -> int:
                 states.append(svc.sup.state.value)
             if svc._done:
                 break
+        drain_ring()
     finally:
         svc.close()
         sim.stop()
@@ -141,6 +168,7 @@ def main() -> int:
                 "ticks": ticks,
                 "states": states,
                 "sha256": h.hexdigest(),
+                "ring_sha256": hr.hexdigest(),
             }
         )
     )

@@ -67,12 +67,13 @@ from hil.service.session import (
 from hil.service.tick.command import command_out
 from hil.service.tick.commands import MAX_COMMANDS_PER_TICK, control
 from hil.service.tick.drive_state import clock, drive_state
-from hil.service.tick.estimation import estimate, feedforward
+from hil.service.tick.estimation import Estimate, FeedForward
 from hil.service.tick.frame import TickFrame
-from hil.service.tick.interaction import InteractionState, patient_torque
+from hil.service.tick.holdoff import Holdoff
+from hil.service.tick.interaction import InteractionState, PatientTorque
 from hil.service.tick.observer import observer, state_filter
-from hil.service.tick.record import STATE_CODES, record
-from hil.service.tick.reference import pid_torque, reference
+from hil.service.tick.record import STATE_CODES, Record, RecordColumns
+from hil.service.tick.reference import PidTorque, Reference
 from hil.service.tick.supervise import supervise
 
 log = logging.getLogger(__name__)
@@ -369,10 +370,8 @@ class HilService:
         self.plaus = PlausibilityCheck(cfg.safety, cfg.robot.g_r_nm, cfg.robot.k_t_nm_per_a)
         self._theta_meas = 0.0  # last measured (fresh-sample) angle: stale ticks hold on it
         self._fresh_t_s = 0.0  # loop time of the last fresh sample (s)
-        self._ddref_used = 0.0  # the reference acceleration given to the estimators this tick (rad/s^2)
         # no fresh sample for this long: the master heartbeat is withheld (tick.supervise)
         self._hb_pause_s = HEARTBEAT_PAUSE_PERIODS * self.dt_s
-        self._pid_tq_nm = 0.0  # last PID torque computed from a fresh sample (decays while stale)
         # the last PID torque decays to zero over this while stale (at most 10 ms: a torque held
         # open-loop for long would push the arm wherever it last pushed)
         self._stale_s = min(cfg.safety.stale_feedback_s, STALE_PID_DECAY_S)
@@ -403,17 +402,8 @@ class HilService:
         self.rom_achieved_max_rad = -math.inf
         self.dtheta_rad_s = 0.0
         self.ddtheta_rad_s2 = 0.0
-        self.theta_ref_rad = 0.0
-        self.dtheta_ref_rad_s = 0.0
-        self.ddtheta_ref_rad_s2 = 0.0
         self.current_a = 0.0
-        self.current_ref_a = 0.0
         self.y_nm = 0.0
-        self.ff_h_nm = 0.0
-        self.offset_nm = 0.0
-        self.torque_nm = 0.0
-        self.hold_rad = 0.0
-        self.est_updates = 0
         self.tpdo_missing = 0
         self.poll_timeouts = 0
         self.irregular_syncs = 0  # SYNC intervals off the period by more than the jitter limit
@@ -425,7 +415,6 @@ class HilService:
         self._last_sample = -1
         self._first_sample = True
         self._dtheta_prev = 0.0
-        self._ddref_applied = 0.0
         self._sync_ns = [0, 0]  # last two SYNC send times (perf_counter_ns), newest first
         self._lockstep_misses = 0
         self._period_ns = int(round(dt * 1e9))
@@ -436,17 +425,12 @@ class HilService:
         # 2.6 rad/s on the true arm, and a fault, with 10 % of the time stalled).
         self._max_step_s = max(3.0 * dt, cfg.safety.tpdo_timeout_s)
         self._jitter_ns = int(round(cfg.estimators.max_sample_jitter * dt * 1e9))
-        self._holdoff_s = cfg.estimators.gap_holdoff_s
-        self._holdoff_until_s = 0.0
+        self.holdoff = Holdoff(cfg.estimators.gap_holdoff_s)  # the estimators' pause (one owner)
         self.irregular_samples = 0
-        self.untracked_samples = 0
-        self._track_gate = cfg.estimators.max_tracking_error_rad
         self._inv_dt = 1.0 / dt
         self._reg_vdiff = cfg.estimators.regressor == "velocity_difference"
-        self._reg_ref = cfg.estimators.regressor == "reference"
         self._vel_drive = cfg.service.velocity_source == "drive"
         self._prev_state = S.IDLE
-        self._enabled_t_s = -math.inf
         self._stop_requested = False
         self._stop_reason = Reason.SHUTDOWN
         self._stop_t_s = math.inf
@@ -456,10 +440,57 @@ class HilService:
         self._k_t = cfg.robot.k_t_nm_per_a
         self._j_model = cfg.robot.j_kgm2
         self._g_r = cfg.robot.g_r_nm
-        self._warmup_s = cfg.estimators.warmup_s
         self._lockstep_timeout_s = cfg.service.lockstep_timeout_s
         self.stalls: Any = None  # a hil.service.stalls.StallInjector, attached by tests and benchmarks only
         self._stall_ticks = 0  # lockstep ticks the injector stalled (service time includes them)
+        # -- the stage objects (hil/service/tick), each with its collaborators, once -----------------
+        self._s_patient = PatientTorque(
+            self.interaction,
+            sup=self.sup,
+            runner=self.runner,
+            ff=self.ff,
+            ff_estimator=self.ff_estimator,
+            plaus=self.plaus,
+            env_patient=self._env_patient,
+            on_yield=self._on_yield,
+            on_yield_released=self._on_yield_released,
+        )
+        self._s_pid = PidTorque(
+            sup=self.sup,
+            pid=self.pid,
+            ff=self.ff,
+            ia=self.interaction,
+            patient=self._s_patient,
+            j_model_kgm2=cfg.robot.j_kgm2,
+            g_r_nm=cfg.robot.g_r_nm,
+            k_t_nm_per_a=cfg.robot.k_t_nm_per_a,
+            stale_s=self._stale_s,
+        )
+        self._s_reference = Reference(
+            sup=self.sup,
+            runner=self.runner,
+            plaus=self.plaus,
+            lowering=self.lowering,
+            ia=self.interaction,
+            out=self._s_pid,
+            dt_s=dt,
+            lockstep=self.lockstep,
+            rest_rad=self._rest_rad,
+            stop_speed_rad_s=self._stop_speed,
+            on_plausibility_verdict=self._plausibility_verdict,
+        )
+        self._s_estimate = Estimate(
+            sup=self.sup,
+            ia=self.interaction,
+            filt=self.filter,
+            estimators=self.estimators,
+            holdoff=self.holdoff,
+            reference=self._s_reference,
+            warmup_s=cfg.estimators.warmup_s,
+            track_gate_rad=cfg.estimators.max_tracking_error_rad,
+            reg_ref=cfg.estimators.regressor == "reference",
+        )
+        self._s_feedforward = FeedForward(sup=self.sup, ff=self.ff, ff_estimator=self.ff_estimator)
         # -- telemetry / control / session -------------------------------------------------------
         self.ring: Any = None
         self.writer: Any = None
@@ -473,8 +504,7 @@ class HilService:
         self.sessions_recorded = 0
         self.reports = SessionReports(self)  # hil.service.report: reports made from the session file
         self._rom_sample = False  # this tick's sample counts towards the ROM achieved (telemetry)
-        self._ix: tuple[int, ...] = ()
-        self._est_idx: list[tuple[int, int, int, int]] = []
+        self._record: Record | None = None  # the telemetry stage, once the ring is open
         self._housekeeper: threading.Thread | None = None
         self._hk_stop = threading.Event()
         # systemd (Type=notify): READY once the socket is up, watchdog pings from the loop's health
@@ -614,44 +644,17 @@ class HilService:
         tcfg = self.cfg.telemetry
         layout = RecordLayout(default_fields(self.est_names, (*REPORT_FIELDS, *INTERACTION_FIELDS)))
         self.ring = TelemetryRing(layout, capacity=tcfg.ring_capacity)
-        self._ix = tuple(
-            layout.index(n)
-            for n in (
-                "t_s",
-                "tick",
-                "theta_rad",
-                "dtheta_rad_s",
-                "ddtheta_rad_s2",
-                "cos_theta",
-                "theta_ref_rad",
-                "current_ref_a",
-                "current_a",
-                "torque_nm",
-                "tau_rec_nm",
-                "y_nm",
-                "est_update",
-                "ff_nm",
-                "ff_active",
-                "support_level",
-                "state_code",
-                "wake_us",
-                "cost_us",
-                "statusword",
-                "rom_sample",
-                "rep_done",
-                "ddtheta_ref_used_rad_s2",
-                *(f.name for f in INTERACTION_FIELDS),
-            )
+        self._record = Record(
+            self.ring,
+            RecordColumns(layout, self.est_names),
+            loop=self.loop,
+            rtob=self.rtob,
+            estimators=self.estimators,
+            ff=self.ff,
+            sup=self.sup,
+            runner=self.runner,
+            interaction=self.interaction,
         )
-        self._est_idx = [
-            (
-                layout.index(f"{n}.j_h_kgm2"),
-                layout.index(f"{n}.g_h_nm"),
-                layout.index(f"{n}.var_j_h"),
-                layout.index(f"{n}.var_g_h"),
-            )
-            for n in self.est_names
-        ]
         if not tcfg.record:
             return
         if tcfg.session_file:
@@ -852,6 +855,66 @@ class HilService:
         self._summary = self.summary()
         return self._summary
 
+    # -- what the stages own, read by the snapshot, the cold paths and the tests -------------------
+    @property
+    def hold_rad(self) -> float:
+        """The angle held in HOLDING, where STOPPING lowers from (rad; the reference stage's)."""
+        return self._s_reference.hold_rad
+
+    @hold_rad.setter
+    def hold_rad(self, value: float) -> None:
+        self._s_reference.hold_rad = value
+
+    @property
+    def theta_ref_rad(self) -> float:
+        """The last tick's reference angle (rad)."""
+        return self._s_reference.theta_ref_rad
+
+    @property
+    def dtheta_ref_rad_s(self) -> float:
+        """The last tick's reference velocity (rad/s)."""
+        return self._s_reference.dtheta_ref_rad_s
+
+    @property
+    def ddtheta_ref_rad_s2(self) -> float:
+        """The last tick's reference acceleration (rad/s^2)."""
+        return self._s_reference.ddtheta_ref_rad_s2
+
+    @property
+    def est_updates(self) -> int:
+        """Ticks the estimators were updated on."""
+        return self._s_estimate.est_updates
+
+    @property
+    def untracked_samples(self) -> int:
+        """Samples the estimators skipped for a tracking error (the reference regressor)."""
+        return self._s_estimate.untracked_samples
+
+    @property
+    def ddtheta_ref_used_rad_s2(self) -> float:
+        """The reference acceleration given to the estimators this tick (rad/s^2)."""
+        return self._s_estimate.ddref_used_rad_s2
+
+    @property
+    def ff_h_nm(self) -> float:
+        """The last tick's feed-forward of the human's gravity torque (N m)."""
+        return self._s_feedforward.ff_h_nm
+
+    @property
+    def torque_nm(self) -> float:
+        """The last tick's limited torque command (N m)."""
+        return self._s_pid.torque_nm
+
+    @property
+    def offset_nm(self) -> float:
+        """The last tick's limited torque offset (gravity and feed-forward) (N m)."""
+        return self._s_pid.offset_nm
+
+    @property
+    def current_ref_a(self) -> float:
+        """The motor current the last tick commanded (A)."""
+        return self._s_pid.current_ref_a
+
     def step(self, n: int = 1) -> None:
         """Run ``n`` ticks exactly as :meth:`run`'s loop does: wait for the period, tick, account.
 
@@ -904,14 +967,16 @@ class HilService:
             drive_state(self, fr)  # 1. drive state
             state_filter(self, fr)  # 2. filter and observer
             observer(self, fr)
-            patient_torque(self, fr)  # the patient's torque: holds the estimators, yields
-            estimate(self, fr)  # 3. estimators and feed-forward
-            feedforward(self, fr)
+            self._s_patient.update(fr)  # the patient's torque: holds the estimators, yields
+            self._s_estimate.update(fr)  # 3. estimators and feed-forward
+            self._s_feedforward.update(fr)
             supervise(self, fr)  # 4. supervisor: watchdogs and state
-            reference(self, fr)  # 5. reference and PID (the supervisor's limits)
-            pid_torque(self, fr)
+            self._s_reference.update(fr)  # 5. reference and PID (the supervisor's limits)
+            self._s_pid.update(fr)
             command_out(self, fr)  # 6. command out
-            record(self, fr)  # 7. telemetry
+            rec = self._record
+            if rec is not None:
+                rec.update(fr)  # 7. telemetry
             control(self, fr)  # 8. commands, autostart, end
         except Exception as err:  # noqa: BLE001 - the tick's one exception policy
             self._on_tick_exception(err)
@@ -928,7 +993,9 @@ class HilService:
         """
         tb = err.__traceback__
         inner = tb.tb_next if tb is not None else None
-        stage = inner.tb_frame.f_code.co_name if inner is not None else "?"
+        # a stage object's ``name`` (its method is ``update``), else the stage function's name
+        owner = inner.tb_frame.f_locals.get("self") if inner is not None else None
+        stage = getattr(owner, "name", None) or (inner.tb_frame.f_code.co_name if inner is not None else "?")
         self.tick_exceptions += 1
         self.tick_exception_stage = stage
         self.last_error = f"internal error in tick stage {stage}: {type(err).__name__}: {err}"
@@ -1165,8 +1232,7 @@ class HilService:
             )
 
     def _on_state_change(self, frm: SupervisorState, to: SupervisorState, t: float, theta: float) -> None:
-        if frm is S.ENABLING:
-            self._enabled_t_s = t
+        self._s_estimate.on_state_change(frm, to, t)
         if to is S.HOLDING:
             # after each fresh enable; after a resumed hold only if the check had not passed yet
             # (a fault during the check), or no exercise could ever start

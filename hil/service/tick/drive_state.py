@@ -14,13 +14,13 @@ from hil.service.safety import Reason
 from hil.service.tick.frame import TickFrame
 
 if TYPE_CHECKING:
-    from hil.service.hilservice import HilService
+    from hil.service.tick.view import ServiceView
 
 __all__ = ["clock", "drive_state"]
 
 
 @realtime
-def clock(svc: HilService, fr: TickFrame) -> None:
+def clock(svc: ServiceView, fr: TickFrame) -> None:
     """``fr.t_s`` and ``fr.elapsed_s``; ``svc.t_s`` advances to this tick."""
     loop = svc.loop
     dt = svc.dt_s
@@ -44,7 +44,7 @@ def clock(svc: HilService, fr: TickFrame) -> None:
 
 
 @realtime
-def drive_state(svc: HilService, fr: TickFrame) -> None:
+def drive_state(svc: ServiceView, fr: TickFrame) -> None:
     """``fr.st`` and ``fr.fresh``: poll the drive; a lost or late sample is counted, never raised."""
     t = fr.t_s
     drive = svc.drive
@@ -74,14 +74,14 @@ def drive_state(svc: HilService, fr: TickFrame) -> None:
         # wrong for it; the estimators pause until it is forgotten. (An irregular SYNC
         # interval starts the same pause when that SYNC is sent, stage 6.)
         svc.irregular_samples += 1
-        svc._holdoff_until_s = t + svc._holdoff_s
+        svc.holdoff.hold(t)
     svc._last_sample = si
     fr.st = st
     fr.fresh = fresh
 
 
 @realtime
-def _lockstep_miss(svc: HilService, t: float) -> None:
+def _lockstep_miss(svc: ServiceView, t: float) -> None:
     # In lockstep no sample means no drive: tick time would crawl (one period per
     # timeout), so the watchdog decides at once, and a run without it ends.
     svc._lockstep_misses += 1

@@ -16,13 +16,13 @@ from hil.service.safety import SupervisorState as S
 from hil.service.tick.frame import TickFrame
 
 if TYPE_CHECKING:
-    from hil.service.hilservice import HilService
+    from hil.service.tick.view import ServiceView
 
 __all__ = ["observer", "state_filter"]
 
 
 @realtime
-def state_filter(svc: HilService, fr: TickFrame) -> None:
+def state_filter(svc: ServiceView, fr: TickFrame) -> None:
     """``fr.theta_rad`` and ``fr.fb_age_s`` (the feedback's age): the filter on a fresh sample
     (seeded on the first one), coasting otherwise."""
     filt = svc.filter
@@ -49,6 +49,8 @@ def state_filter(svc: HilService, fr: TickFrame) -> None:
     elif svc._have_meas:
         theta = svc._theta_meas  # no feedback on extrapolated state (safety.stale_feedback_s)
     svc.fresh = fresh
+    fr.have_meas = svc._have_meas
+    fr.sample_dt_s = svc._sample_dt_s
     # Feedback age counted from the SYNC that asked for the missing sample, not from the
     # last sample: a stall of THIS process sends no SYNC, so it does not make feedback stale.
     if fresh or svc.lockstep:
@@ -64,7 +66,7 @@ def state_filter(svc: HilService, fr: TickFrame) -> None:
 
 
 @realtime
-def observer(svc: HilService, fr: TickFrame) -> None:
+def observer(svc: ServiceView, fr: TickFrame) -> None:
     """``fr.dtheta_rad_s``, ``fr.ddtheta_rad_s2`` (the measured regressor), ``fr.current_a``,
     ``fr.y_nm`` (RTOB, on a fresh sample only) and ``fr.cos_theta``; the range of motion achieved."""
     st = fr.st
@@ -80,7 +82,9 @@ def observer(svc: HilService, fr: TickFrame) -> None:
         ddtheta = filt.ddtheta_rad_s2
     svc.theta_rad = theta
     svc.dtheta_rad_s = dtheta
-    svc._rom_sample = rom = fresh and svc.sup.state is S.EXERCISING and svc.runner.on_trajectory
+    svc._rom_sample = fr.rom_sample = rom = (
+        fresh and svc.sup.state is S.EXERCISING and svc.runner.on_trajectory
+    )
     if rom:  # the range of motion achieved: every sample on the exercise's own trajectory
         if theta < svc.rom_achieved_min_rad:
             svc.rom_achieved_min_rad = theta
