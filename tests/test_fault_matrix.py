@@ -35,16 +35,17 @@ PRODUCT_GAPS: dict[str, str] = {
 
 # The power-loss rows on the way down (faultmatrix.DESCENT_ROWS, docs/hazards.md "Rows on the way
 # down"). Every fault that switches the power stage off at once (encoder, overcurrent, STO
-# category 0) while the arm moves down is caught by the 5.2 Nm brake only after its 10 ms fall
-# time: the drop is the brake's physics (faultmatrix.brake_stop_bound_rad: 0.057 rad from
-# 1.13 rad/s at 0.5 rad for the paper's patient, 0.110 rad for the 90 kg one), not software's.
+# category 0) while the arm moves down is caught by the brake only after its 10 ms fall time: the
+# drop is the brake's physics (faultmatrix.brake_stop_bound_rad: 0.057 rad from 1.13 rad/s at
+# 0.5 rad for the paper's patient on 5.2 Nm), not software's. The 90 kg patient's rows run on the
+# 6.84 Nm brake a rig for them fits (faultmatrix.RIG_BRAKE_FACTOR: the start-up test refuses 5.2 Nm).
 _POWER_OFF_DOWN = {
     "": "0.056 rad (limit 0.03 rad)",
-    ":90kg": "0.114 rad (limit 0.03 rad) and moves 0.113 rad after the detection (limit 0.1 rad)",
+    ":90kg": "0.060 rad (limit 0.03 rad)",
 }
 _POWER_OFF_LOWERING = {
     "": "0.047 rad (limit 0.03 rad)",
-    ":90kg": "0.102 rad (limit 0.03 rad) and moves 0.101 rad after the detection (limit 0.1 rad)",
+    ":90kg": "0.050 rad (limit 0.03 rad)",
 }
 for _stem, _what in (
     ("encoder_fault", "encoder fault (power off at once)"),
@@ -60,7 +61,7 @@ for _stem, _what in (
             _key = f"{_stem}@{_phase}{_pat}"
             if _key in fm.ROW_BY_KEY:
                 PRODUCT_GAPS[_key] = (
-                    f"{_what} {_speed}: the 5.2 Nm brake grips after 10 ms and then slips; the true arm "
+                    f"{_what} {_speed}: the brake (5.2 Nm; 6.84 Nm on a rig for 90 kg) grips after 10 ms; the true arm "
                     f"drops {_nums[_pat]}: the brake's bound (faultmatrix.brake_stop_bound_rad), wire the "
                     "e-stop as category 1 (sto_cat1@...) and fit a brake of >= 11.5 Nm (paper) / 16.2 Nm (90 kg)"
                 )
@@ -377,7 +378,8 @@ def _rec(theta: float, dtheta: float, current: float) -> object:
 
 
 def test_each_real_time_row_has_a_worst_tick_and_each_kind_its_reason() -> None:
-    realtime = [r.key for r in fm.ROWS if r.mode == "realtime"]
+    # the mid-swing rows; the rows on the way down (DESCENT_ROWS) are injected at their phase
+    realtime = [r.key for r in fm.ROWS if r.mode == "realtime" and r.trigger == "mid_swing"]
     assert realtime and all(k in fm.WORST_TICK for k in realtime), set(realtime) - set(fm.WORST_TICK)
     assert all(k in fm.ROW_BY_KEY and fm.ROW_BY_KEY[k].trigger == "mid_swing" for k in fm.WORST_TICK)
     assert set(fm.WORST_TICK.values()) <= set(fm.WORST_TICK_WHY)

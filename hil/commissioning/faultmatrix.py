@@ -390,7 +390,30 @@ def sim_section(scenario: Scenario, row: Row | None = None) -> dict[str, Any]:
     data["patient"] = scenario.patient_section()
     if row is not None:
         data.update(row.sim)
+    fitted = data.get("holding_brake_torque_nm")
+    if fitted is not None:
+        load = BRAKE_TEST_FACTOR * rig_gravity_nm(data)
+        if load >= fitted:
+            # the start-up brake test refuses this patient on the profile's brake (as it should,
+            # tests/test_fault_matrix_sweep.py): a rig that serves them fits one sized for them
+            data["holding_brake_torque_nm"] = RIG_BRAKE_FACTOR * rig_gravity_nm(data)
     return data
+
+
+BRAKE_TEST_FACTOR = 1.3
+"""The start-up brake test's load over the heaviest gravity torque (``safety.brake_test_factor``)."""
+RIG_BRAKE_FACTOR = 1.5
+"""A patient the start-up test refuses on the profile's brake (the Winter 90 kg one on the demo's
+5.2 Nm: 1.3 x 4.56 = 5.93 Nm) is run on a rig with a brake of this many times the arm's and the
+patient's gravity torque (6.84 Nm for them): the test's 1.3x and a margin above it."""
+
+
+def rig_gravity_nm(sim: Mapping[str, Any]) -> float:
+    """The heaviest gravity torque the ``sim`` section's brake must hold (N m): the robot's and
+    the patient's, with the forearm horizontal."""
+    robot = {**(SIM_SECTION.get("robot") or {}), **(sim.get("robot") or {})}
+    patient = sim.get("patient") or {}
+    return float(robot.get("g_r_nm", 0.981)) + float(patient.get("g_h_nm", 0.0) or 0.0)
 
 
 REALTIME_ATTEMPTS = 3
