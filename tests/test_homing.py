@@ -237,3 +237,50 @@ def test_reboot_mid_exercise_nothing_enables_before_the_read_back(sim_factory, v
         assert abs(svc.theta_rad - d.plant.theta_rad) < 5e-3  # the service's angle is the true one again
     finally:
         svc.close()
+
+
+@pytest.mark.realtime  # the drive's heartbeat consumer runs on the wall clock
+def test_a_service_killed_after_the_recovery_still_gets_the_drive_s_quick_stop(
+    sim_factory, virtual_channel, tmp_path
+):
+    """After a reboot and the re-initialisation, the drive's heartbeat consumer (0x1016) and its
+    reaction (0x6007) are the configured ones again: a service that dies mid-exercise after the
+    recovery (no more SYNC, RPDO or heartbeat) is met by the drive's own quick stop within its
+    heartbeat timeout, as before the reboot."""
+    import time
+
+    h = sim_factory("virtual", virtual_channel, **RESTING_SIM, encoder_offset_rad=0.5)
+    d = h.drive
+    svc = _service(virtual_channel, tmp_path, lockstep_timeout_s=1.0)
+    try:
+        open_and_start(svc)
+        run_ticks(svc, 1500)
+        assert svc.sup.state is S.EXERCISING
+        svc.drive._send_raw(0, codec.encode_nmt(codec.NmtCommand.RESET_NODE, 1))
+        run_ticks(svc, 400)
+        ok, why, _ = svc.execute("ack_fault")
+        assert ok, why
+        run_ticks(svc, 600)
+        assert svc.sup.state is S.IDLE and svc.drive.setup_verified, svc.sup.reason_text()
+        ok, why, _ = svc.execute("start_exercise")
+        assert ok, why
+        for _ in range(3000):
+            run_ticks(svc, 1)
+            if svc.sup.state is S.EXERCISING and svc.t_s > 0:
+                break
+        run_ticks(svc, 300)
+        assert svc.sup.state is S.EXERCISING and d.cia402_state is Cia402State.OPERATION_ENABLED
+        assert not d._hb_lost and d._consumers  # 0x1016 written again by the re-initialisation
+        timeout_s = max(d._consumers.values())
+        died = time.monotonic()  # the service is dead from here: nothing ticks any more
+        while time.monotonic() - died < timeout_s + 2.0:
+            if d._hb_lost and d.cia402_state is not Cia402State.OPERATION_ENABLED:
+                break
+            time.sleep(0.005)
+        reacted_s = time.monotonic() - died
+        print(f"the drive reacted {reacted_s:.3f} s after the service died (heartbeat timeout {timeout_s} s)")
+        assert d._hb_lost, "the drive never noticed the dead master"
+        assert d.cia402_state is not Cia402State.OPERATION_ENABLED, d.cia402_state
+        assert reacted_s <= timeout_s + 0.5, (reacted_s, timeout_s)
+    finally:
+        svc.close()
