@@ -392,7 +392,11 @@ def sim_section(scenario: Scenario, row: Row | None = None) -> dict[str, Any]:
         data.update(row.sim)
     fitted = data.get("holding_brake_torque_nm")
     if fitted is not None:
-        load = BRAKE_TEST_FACTOR * rig_gravity_nm(data)
+        from hil.config.safety_limits import SafetyLimits
+
+        # the start-up test's own factor: the profile's, else the config's default
+        factor = float((prof.get("safety") or {}).get("brake_test_factor", SafetyLimits().brake_test_factor))
+        load = factor * rig_gravity_nm(data)
         if load >= fitted:
             # the start-up brake test refuses this patient on the profile's brake (as it should,
             # tests/test_fault_matrix_sweep.py): a rig that serves them fits one sized for them
@@ -400,8 +404,6 @@ def sim_section(scenario: Scenario, row: Row | None = None) -> dict[str, Any]:
     return data
 
 
-BRAKE_TEST_FACTOR = 1.3
-"""The start-up brake test's load over the heaviest gravity torque (``safety.brake_test_factor``)."""
 RIG_BRAKE_FACTOR = 1.5
 """A patient the start-up test refuses on the profile's brake (the Winter 90 kg one on the demo's
 5.2 Nm: 1.3 x 4.56 = 5.93 Nm) is run on a rig with a brake of this many times the arm's and the
